@@ -1,0 +1,229 @@
+"""The onboard evaluator: the single source of truth for what a motion map means.
+
+Two paths, which agree to 1e-12 (``tests/firmware_sim/test_evaluator.py``):
+
+- :func:`evaluate`: one agent at one time, in plain Python floats.  This is what a vehicle runs
+  every control tick; it allocates a few tuples and costs a few microseconds.
+- :func:`affine_state` / :func:`evaluate_swarm`: numpy, many times or many agents at once.  The
+  server's certificate and sampler use these, so the server proves safe exactly what flies.
+
+Meaning of a phase with profile s(tau), tau = (t - t0) / T, and end poses a -> b:
+
+    c(t)   = c_a + s (c_b - c_a)                  centre, m
+    psi(t) = psi_a + s (psi_b - psi_a)            yaw, rad
+    S(t)   = S_a + s (S_b - S_a)                  per-axis stretch, 1
+    x_i(t) = c(t) + R(psi(t)) diag(S(t)) R(psi0)^T (X_i - Xbar)
+
+Before t = 0 every agent holds its reference position; after the map's end it holds the final
+pose.  Velocities and accelerations are zero at both (the profiles start and stop at rest).
+"""
+
+from __future__ import annotations
+
+import bisect
+from math import cos, sin
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from collections.abc import Sequence
+
+    from firmware_sim.motion_map import MotionMap
+
+Vector = tuple[float, ...]
+
+
+def _phase_at(m: MotionMap, t: float) -> tuple[tuple, float, bool]:
+    """(packed phase, tau, moving) for time t, s."""
+    packed = m._packed
+    if t <= 0.0:
+        return packed[0], 0.0, False
+    if t >= m.duration_s:
+        return packed[-1], 1.0, False
+    k = bisect.bisect_right(m._starts, t) - 1
+    ph = packed[k]
+    return ph, (t - ph[0]) / ph[1], True
+
+
+def evaluate(m: MotionMap, t: float, X: Sequence[float]) -> tuple[Vector, Vector, Vector]:
+    """Setpoint of one agent: position, velocity and acceleration at time t.
+
+    m: the motion map.
+    t: time since the map's start, s (any real; clamped to the map's hold poses outside it).
+    X: the agent's reference position X_i, m, length dim.
+    Returns (x, v, a): position m, velocity m/s, acceleration m/s^2, each a tuple of length dim.
+    """
+    ph, tau, moving = _phase_at(m, t)
+    _t0, T, deriv, c0, dc, psi0, dpsi, S0, dS = ph
+    s, s1, s2, _ = deriv(tau)
+    if moving:
+        sd = s1 / T
+        sdd = s2 / (T * T)
+    else:
+        sd = sdd = 0.0
+    xbar, cr, sr = m._ref
+    dx = X[0] - xbar[0]
+    dy = X[1] - xbar[1]
+    # body coordinates in the start box's axes, then stretched: b = S(s) * y0
+    y0x = cr * dx + sr * dy
+    y0y = -sr * dx + cr * dy
+    ex = dS[0] * y0x
+    ey = dS[1] * y0y
+    bx = S0[0] * y0x + s * ex
+    by = S0[1] * y0y + s * ey
+    psi = psi0 + s * dpsi
+    cp = cos(psi)
+    sp = sin(psi)
+    # r = R(psi) b, its 90-degree turn perp(r) = R'(psi) b, and the same for b' and b''
+    rx = cp * bx - sp * by
+    ry = sp * bx + cp * by
+    qx = cp * ex - sp * ey  # R(psi) (dS * y0)
+    qy = sp * ex + cp * ey
+    wd = sd * dpsi
+    wdd = sdd * dpsi
+    px = c0[0] + s * dc[0] + rx
+    py = c0[1] + s * dc[1] + ry
+    vx = sd * dc[0] - wd * ry + sd * qx
+    vy = sd * dc[1] + wd * rx + sd * qy
+    ax = sdd * dc[0] - wdd * ry - wd * wd * rx - 2.0 * wd * sd * qy + sdd * qx
+    ay = sdd * dc[1] + wdd * rx - wd * wd * ry + 2.0 * wd * sd * qx + sdd * qy
+    if m.dim == 2:
+        return (px, py), (vx, vy), (ax, ay)
+    dz = X[2] - xbar[2]
+    ez = dS[2] * dz
+    pz = c0[2] + s * dc[2] + S0[2] * dz + s * ez
+    vz = sd * (dc[2] + ez)
+    az = sdd * (dc[2] + ez)
+    return (px, py, pz), (vx, vy, vz), (ax, ay, az)
+
+
+@dataclass(frozen=True)
+class AffineState:
+    """Q(t), D(t) and their first two time derivatives at K times.
+
+    x_i(t) = Q X_i + D,  x_i' = Q' X_i + D',  x_i'' = Q'' X_i + D''.
+    """
+
+    t: np.ndarray
+    """Times, s, shape (K,)."""
+    Q: np.ndarray
+    """Q(t), 1, shape (K, dim, dim)."""
+    dQ: np.ndarray
+    """Q'(t), 1/s, shape (K, dim, dim)."""
+    ddQ: np.ndarray
+    """Q''(t), 1/s^2, shape (K, dim, dim)."""
+    D: np.ndarray
+    """D(t), m, shape (K, dim)."""
+    dD: np.ndarray
+    """D'(t), m/s, shape (K, dim)."""
+    ddD: np.ndarray
+    """D''(t), m/s^2, shape (K, dim)."""
+
+    def apply(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Positions, velocities, accelerations of agents X at every time.
+
+        X: reference positions, m, shape (N, dim).
+        Returns three arrays of shape (K, N, dim): m, m/s, m/s^2.
+        """
+        X = np.asarray(X, dtype=float)
+        x = np.einsum("kij,nj->kni", self.Q, X) + self.D[:, None, :]
+        v = np.einsum("kij,nj->kni", self.dQ, X) + self.dD[:, None, :]
+        a = np.einsum("kij,nj->kni", self.ddQ, X) + self.ddD[:, None, :]
+        return x, v, a
+
+
+def affine_state(m: MotionMap, t: np.ndarray | Sequence[float] | float) -> AffineState:
+    """Q, D and their derivatives at the times t (vectorised over time).
+
+    m: the motion map.
+    t: times since the map's start, s, scalar or shape (K,).
+    Returns an :class:`AffineState` with K = t.size.
+    """
+    t = np.atleast_1d(np.asarray(t, dtype=float)).ravel()
+    n = m.dim
+    K = t.size
+    starts = np.asarray(m._starts)
+    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(m.phases) - 1)
+    T = np.array([p.duration_s for p in m.phases])[k]
+    t0 = starts[k]
+    tau = np.clip((t - t0) / T, 0.0, 1.0)
+    moving = (t > 0.0) & (t < m.duration_s)
+    s = np.empty(K)
+    s1 = np.empty(K)
+    s2 = np.empty(K)
+    for j, ph in enumerate(m.phases):
+        sel = k == j
+        if sel.any():
+            a0, a1, a2, _ = ph.timing.derivatives_array(tau[sel])
+            s[sel], s1[sel], s2[sel] = a0, a1, a2
+    s = np.where(t <= 0.0, 0.0, np.where(t >= m.duration_s, 1.0, s))
+    sd = np.where(moving, s1 / T, 0.0)
+    sdd = np.where(moving, s2 / (T * T), 0.0)
+
+    c0 = np.array([p.start.center for p in m.phases])[k]
+    dc = np.array([np.subtract(p.end.center, p.start.center) for p in m.phases])[k]
+    psi0 = np.array([p.start.yaw_rad for p in m.phases])[k]
+    dpsi = np.array([p.end.yaw_rad - p.start.yaw_rad for p in m.phases])[k]
+    S0 = np.array([p.start.scale for p in m.phases])[k]
+    dS = np.array([np.subtract(p.end.scale, p.start.scale) for p in m.phases])[k]
+
+    psi = psi0 + s * dpsi
+    wd = sd * dpsi
+    wdd = sdd * dpsi
+    R = _rot(psi, n)  # (K, n, n)
+    J = np.zeros((n, n))
+    J[0, 1], J[1, 0] = -1.0, 1.0
+    RJ = R @ J  # R'(psi) = R(psi) J on the horizontal block, zero on z
+    Rpp = -R.copy()  # R''(psi)
+    if n == 3:
+        Rpp[:, 2, 2] = 0.0
+    S = S0 + s[:, None] * dS
+    Sd = sd[:, None] * dS
+    Sdd = sdd[:, None] * dS
+
+    R0T = _rot(np.array([m.reference_yaw_rad]), n)[0].T
+    Q = (R * S[:, None, :]) @ R0T
+    dQ = ((RJ * (wd[:, None, None] * S[:, None, :])) + R * Sd[:, None, :]) @ R0T
+    ddQ = (
+        Rpp * ((wd * wd)[:, None, None] * S[:, None, :])
+        + RJ * (wdd[:, None, None] * S[:, None, :])
+        + 2.0 * RJ * (wd[:, None, None] * Sd[:, None, :])
+        + R * Sdd[:, None, :]
+    ) @ R0T
+    xbar = np.asarray(m.reference_center, dtype=float)
+    c = c0 + s[:, None] * dc
+    D = c - Q @ xbar
+    dD = sd[:, None] * dc - dQ @ xbar
+    ddD = sdd[:, None] * dc - ddQ @ xbar
+    return AffineState(t=t, Q=Q, dQ=dQ, ddQ=ddQ, D=D, dD=dD, ddD=ddD)
+
+
+def evaluate_swarm(
+    m: MotionMap, t: float, X: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Setpoints of N agents at one time.
+
+    m: the motion map.
+    t: time since the map's start, s.
+    X: reference positions, m, shape (N, dim).
+    Returns (x, v, a), each shape (N, dim): m, m/s, m/s^2.
+    """
+    st = affine_state(m, t)
+    X = np.asarray(X, dtype=float)
+    x = X @ st.Q[0].T + st.D[0]
+    v = X @ st.dQ[0].T + st.dD[0]
+    a = X @ st.ddQ[0].T + st.ddD[0]
+    return x, v, a
+
+
+def _rot(psi: np.ndarray, n: int) -> np.ndarray:
+    """Rotations about the up axis by psi, rad, shape (K,) -> (K, n, n)."""
+    c = np.cos(psi)
+    s = np.sin(psi)
+    R = np.zeros((psi.size, n, n))
+    R[:, 0, 0], R[:, 0, 1], R[:, 1, 0], R[:, 1, 1] = c, -s, s, c
+    if n == 3:
+        R[:, 2, 2] = 1.0
+    return R

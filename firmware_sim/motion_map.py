@@ -1,0 +1,292 @@
+"""The motion map: one piecewise description of the whole swarm's motion.
+
+Every agent's trajectory is x_i(t) = Q(t) X_i + D(t) (paper eqs. 1, 2).  The map does not store
+Q and D directly: it stores the pose of the swarm's containment box at the ends of each phase
+(centre, yaw, per-axis stretch) and a timing profile.  Interpolating these features, not leader
+positions, keeps the stretch's eigenvalues between their end values, so the map never folds.
+
+With reference centre Xbar and reference yaw psi0 (the start box), a pose (c, psi, S) means
+
+    Q = R(psi) diag(S) R(psi0)^T,      D = c - Q Xbar,
+
+i.e. Q = R U with the rotation R = R(psi - psi0) and the symmetric positive definite stretch
+U = R(psi0) diag(S) R(psi0)^T.  3-D maps use the ENU frame (z up) and rotate about z only.
+
+This module holds the value objects and their wire dictionary (what agents receive); the
+evaluator in :mod:`firmware_sim.evaluator` gives them their meaning.  The dictionary's size
+depends on the number of phases only, never on the number of agents.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from firmware_sim.profiles import PROFILES, TimingProfile
+
+MAP_FORMAT = "continuum-fleet/motion-map"
+"""The ``format`` tag of a map dictionary."""
+
+MAP_FORMAT_VERSION = 1
+"""The version of the map dictionary's layout."""
+
+_CONTIGUITY_TOL_S = 1e-9
+
+
+class MapFormatError(ValueError):
+    """A motion map (or its dictionary) is malformed; the message names the field."""
+
+
+def _finite_tuple(values: Any, dim: int, what: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise MapFormatError(f"{what}: expected {dim} numbers, got {values!r}") from None
+    if len(out) != dim:
+        raise MapFormatError(f"{what}: expected {dim} numbers, got {len(out)}")
+    if not all(math.isfinite(v) for v in out):
+        raise MapFormatError(f"{what}: every value must be finite, got {out}")
+    return out
+
+
+@dataclass(frozen=True)
+class BoxPose:
+    """The containment box's pose at one instant, relative to the start box."""
+
+    center: tuple[float, ...]
+    """Box centre c, m, length dim (ENU in 3-D)."""
+    yaw_rad: float
+    """Box yaw psi about the up axis, rad (absolute, not relative to the start box)."""
+    scale: tuple[float, ...]
+    """Per-axis stretch S in the box's own axes, relative to the start box, 1, length dim, > 0."""
+
+    def validate(self, dim: int, what: str) -> None:
+        """Raise :class:`MapFormatError` unless the pose is finite, of dimension dim, unfolded."""
+        _finite_tuple(self.center, dim, f"{what}.center")
+        _finite_tuple(self.scale, dim, f"{what}.scale")
+        if not math.isfinite(self.yaw_rad):
+            raise MapFormatError(f"{what}.yaw_rad must be finite, got {self.yaw_rad}")
+        if min(self.scale) <= 0.0:
+            raise MapFormatError(
+                f"{what}.scale must be > 0 on every axis (a zero or negative scale folds the "
+                f"swarm), got {self.scale}"
+            )
+
+    def to_dict(self) -> dict[str, Any]:
+        """Wire form: ``{"center": [...], "yaw_rad": ..., "scale": [...]}``."""
+        return {"center": list(self.center), "yaw_rad": self.yaw_rad, "scale": list(self.scale)}
+
+    @classmethod
+    def from_dict(cls, data: Any, dim: int, what: str) -> BoxPose:
+        """Parse the wire form; raises :class:`MapFormatError` naming ``what`` on bad input."""
+        if not isinstance(data, dict) or set(data) != {"center", "yaw_rad", "scale"}:
+            raise MapFormatError(f"{what}: expected an object with center, yaw_rad and scale")
+        yaw = data["yaw_rad"]
+        if isinstance(yaw, bool) or not isinstance(yaw, int | float):
+            raise MapFormatError(f"{what}.yaw_rad: expected a number, got {yaw!r}")
+        pose = cls(
+            center=_finite_tuple(data["center"], dim, f"{what}.center"),
+            yaw_rad=float(yaw),
+            scale=_finite_tuple(data["scale"], dim, f"{what}.scale"),
+        )
+        pose.validate(dim, what)
+        return pose
+
+
+@dataclass(frozen=True)
+class Phase:
+    """One piece of the map: the box moves from ``start`` to ``end`` through a profile."""
+
+    t0_s: float
+    """Phase start, s, relative to the map's start time."""
+    duration_s: float
+    """Phase duration T, s, > 0."""
+    profile: str
+    """Timing profile name, a key of :data:`firmware_sim.profiles.PROFILES`."""
+    start: BoxPose
+    """Box pose at t0_s."""
+    end: BoxPose
+    """Box pose at t0_s + duration_s."""
+
+    @property
+    def t1_s(self) -> float:
+        """Phase end, s."""
+        return self.t0_s + self.duration_s
+
+    @property
+    def timing(self) -> TimingProfile:
+        """The profile object named by :attr:`profile`."""
+        return PROFILES[self.profile]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Wire form of the phase."""
+        return {
+            "t0_s": self.t0_s,
+            "duration_s": self.duration_s,
+            "profile": self.profile,
+            "from": self.start.to_dict(),
+            "to": self.end.to_dict(),
+        }
+
+
+@dataclass(frozen=True)
+class MotionMap:
+    """A whole plan's map: reference box and contiguous phases starting at t = 0.
+
+    Agents evaluate it with :func:`firmware_sim.evaluator.evaluate`; before t = 0 they hold their
+    reference positions, after the last phase they hold the final pose.
+    """
+
+    dim: int
+    """Space dimension n, 2 or 3."""
+    reference_center: tuple[float, ...]
+    """Xbar: the start box's centre, m, length dim."""
+    reference_yaw_rad: float
+    """psi0: the start box's yaw, rad."""
+    phases: tuple[Phase, ...]
+    """The phases in time order; phase k starts where phase k-1 ends."""
+    _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
+    _packed: tuple[tuple[Any, ...], ...] = field(init=False, repr=False, compare=False)
+    _ref: tuple[Any, ...] = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.dim not in (2, 3):
+            raise MapFormatError(f"dim must be 2 or 3, got {self.dim!r}")
+        _finite_tuple(self.reference_center, self.dim, "reference.center")
+        if not math.isfinite(self.reference_yaw_rad):
+            raise MapFormatError("reference.yaw_rad must be finite")
+        if not self.phases:
+            raise MapFormatError("phases: a map needs at least one phase")
+        t_expected = 0.0
+        for k, ph in enumerate(self.phases):
+            what = f"phases[{k}]"
+            if ph.profile not in PROFILES:
+                raise MapFormatError(
+                    f"{what}.profile: unknown profile {ph.profile!r}; known: {sorted(PROFILES)}"
+                )
+            if not (math.isfinite(ph.duration_s) and ph.duration_s > 0.0):
+                raise MapFormatError(f"{what}.duration_s must be finite and > 0")
+            if not math.isfinite(ph.t0_s) or abs(ph.t0_s - t_expected) > _CONTIGUITY_TOL_S * max(
+                1.0, t_expected
+            ):
+                raise MapFormatError(
+                    f"{what}.t0_s is {ph.t0_s}, expected {t_expected} (phases must be contiguous)"
+                )
+            ph.start.validate(self.dim, f"{what}.from")
+            ph.end.validate(self.dim, f"{what}.to")
+            if k > 0 and ph.start != self.phases[k - 1].end:
+                raise MapFormatError(f"{what}.from must equal phases[{k - 1}].to")
+            t_expected = ph.t1_s
+        first = self.phases[0].start
+        if (
+            max(abs(a - b) for a, b in zip(first.center, self.reference_center, strict=True))
+            > 1e-12
+            or abs(first.yaw_rad - self.reference_yaw_rad) > 1e-12
+            or max(abs(s - 1.0) for s in first.scale) > 1e-12
+        ):
+            raise MapFormatError("phases[0].from must be the reference pose (scale 1)")
+        object.__setattr__(self, "_starts", tuple(ph.t0_s for ph in self.phases))
+        object.__setattr__(self, "_packed", tuple(_pack(ph) for ph in self.phases))
+        object.__setattr__(
+            self,
+            "_ref",
+            (
+                self.reference_center,
+                math.cos(self.reference_yaw_rad),
+                math.sin(self.reference_yaw_rad),
+            ),
+        )
+
+    @property
+    def duration_s(self) -> float:
+        """Total duration, s."""
+        return self.phases[-1].t1_s
+
+    @property
+    def final_pose(self) -> BoxPose:
+        """The box pose held after the last phase."""
+        return self.phases[-1].end
+
+    def to_dict(self) -> dict[str, Any]:
+        """The wire dictionary agents receive (JSON-serialisable, independent of N)."""
+        return {
+            "format": MAP_FORMAT,
+            "version": MAP_FORMAT_VERSION,
+            "dim": self.dim,
+            "reference": {
+                "center": list(self.reference_center),
+                "yaw_rad": self.reference_yaw_rad,
+            },
+            "phases": [ph.to_dict() for ph in self.phases],
+        }
+
+    @classmethod
+    def from_dict(cls, data: Any) -> MotionMap:
+        """Parse :meth:`to_dict`'s output; raises :class:`MapFormatError` on any defect."""
+        if not isinstance(data, dict):
+            raise MapFormatError("a motion map must be a JSON object")
+        if data.get("format") != MAP_FORMAT:
+            raise MapFormatError(f"format must be {MAP_FORMAT!r}, got {data.get('format')!r}")
+        if data.get("version") != MAP_FORMAT_VERSION:
+            raise MapFormatError(
+                f"version {data.get('version')!r} is not supported (this build reads "
+                f"{MAP_FORMAT_VERSION})"
+            )
+        extra = set(data) - {"format", "version", "dim", "reference", "phases"}
+        if extra:
+            raise MapFormatError(f"unknown keys in motion map: {sorted(extra)}")
+        dim = data.get("dim")
+        if dim not in (2, 3) or isinstance(dim, bool):
+            raise MapFormatError(f"dim must be 2 or 3, got {dim!r}")
+        ref = data.get("reference")
+        if not isinstance(ref, dict) or set(ref) != {"center", "yaw_rad"}:
+            raise MapFormatError("reference: expected an object with center and yaw_rad")
+        raw_phases = data.get("phases")
+        if not isinstance(raw_phases, list):
+            raise MapFormatError("phases: expected a list")
+        phases = []
+        for k, raw in enumerate(raw_phases):
+            what = f"phases[{k}]"
+            keys = {"t0_s", "duration_s", "profile", "from", "to"}
+            if not isinstance(raw, dict) or set(raw) != keys:
+                raise MapFormatError(f"{what}: expected an object with keys {sorted(keys)}")
+            for key in ("t0_s", "duration_s"):
+                if isinstance(raw[key], bool) or not isinstance(raw[key], int | float):
+                    raise MapFormatError(f"{what}.{key}: expected a number")
+            if not isinstance(raw["profile"], str):
+                raise MapFormatError(f"{what}.profile: expected a string")
+            phases.append(
+                Phase(
+                    t0_s=float(raw["t0_s"]),
+                    duration_s=float(raw["duration_s"]),
+                    profile=raw["profile"],
+                    start=BoxPose.from_dict(raw["from"], dim, f"{what}.from"),
+                    end=BoxPose.from_dict(raw["to"], dim, f"{what}.to"),
+                )
+            )
+        yaw = ref["yaw_rad"]
+        if isinstance(yaw, bool) or not isinstance(yaw, int | float):
+            raise MapFormatError("reference.yaw_rad: expected a number")
+        return cls(
+            dim=dim,
+            reference_center=_finite_tuple(ref["center"], dim, "reference.center"),
+            reference_yaw_rad=float(yaw),
+            phases=tuple(phases),
+        )
+
+
+def _pack(ph: Phase) -> tuple[Any, ...]:
+    """Per-phase constants for the scalar evaluator: plain floats, no lookups per call."""
+    a, b = ph.start, ph.end
+    return (
+        ph.t0_s,
+        ph.duration_s,
+        PROFILES[ph.profile].derivatives,
+        a.center,
+        tuple(cb - ca for ca, cb in zip(a.center, b.center, strict=True)),
+        a.yaw_rad,
+        b.yaw_rad - a.yaw_rad,
+        a.scale,
+        tuple(sb - sa for sa, sb in zip(a.scale, b.scale, strict=True)),
+    )

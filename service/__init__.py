@@ -1,0 +1,1 @@
+"""Continuum Fleet: what plans and watches (mission server, planner, certificate)."""
