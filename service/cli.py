@@ -1,0 +1,50 @@
+"""The ``fleet`` command line: one entry point, one module per group of subcommands.
+
+Each module in :data:`COMMANDS` exposes ``register(subparsers)``, which adds its subcommands and
+sets ``func`` on them; ``func(args) -> int`` is the exit status.  Modules are imported lazily so
+that ``fleet agent`` on a small onboard computer never imports the web stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+COMMANDS: list[str] = [
+    "service.commands.planning",  # plan, sample, check
+]
+"""Modules that register subcommands, in the order they appear in ``fleet --help``."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``fleet`` argument parser with every registered subcommand."""
+    parser = argparse.ArgumentParser(
+        prog="fleet",
+        description=(
+            "Continuum Fleet: plan one motion map x_i(t) = Q(t) X_i + D(t) for a whole swarm, "
+            "prove it safe, publish it, and fly it."
+        ),
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name in COMMANDS:
+        importlib.import_module(name).register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``fleet``; returns the exit status (also used as the console script)."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help(sys.stderr)
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("fleet: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
