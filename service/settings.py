@@ -1,0 +1,166 @@
+"""The mission server's settings: one validated object, read from ``FLEET_*`` variables or flags.
+
+Nothing here runs at import time: :class:`Settings` is built by ``fleet serve`` (environment plus
+command-line flags, flags win) or by a test, and handed to :func:`service.api.app.create_app`.
+
+The bearer token for writes comes, in this order, from ``FLEET_TOKEN`` (``--token``), from the
+file named by ``FLEET_TOKEN_FILE`` (``--token-file``), or from ``<data dir>/token``; when none of
+these exists, :func:`ensure_token` generates a random token, stores it in ``<data dir>/token``
+(mode 0600) and says so, so that ``fleet serve`` can print it exactly once.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+TOKEN_FILE_NAME = "token"
+"""Name of the generated token's file inside the data directory."""
+
+DB_FILE_NAME = "missions.sqlite3"
+"""Name of the SQLite store inside the data directory."""
+
+MIN_TOKEN_CHARS = 16
+"""Shortest bearer token accepted, characters (a generated one has 43)."""
+
+_LOOPBACK_HOSTS = frozenset({"127.0.0.1", "::1", "localhost"})
+
+
+class Settings(BaseSettings):
+    """Everything ``fleet serve`` can be told; each field is ``FLEET_<NAME>`` and ``--<name>``."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="FLEET_",
+        extra="forbid",
+        validate_default=True,
+        case_sensitive=False,
+    )
+
+    host: str = Field(
+        "127.0.0.1",
+        description="Address to bind; loopback by default, so nothing is exposed without intent.",
+    )
+    port: int = Field(8080, ge=1, le=65535, description="TCP port to listen on.")
+    data_dir: Path = Field(
+        Path("fleet-data"),
+        description="Directory for the SQLite store and the generated token (created if missing).",
+    )
+    token: SecretStr | None = Field(
+        None,
+        description=(
+            "Bearer token that writes (and closed reads) require; at least 16 characters. "
+            "If neither this nor a token file is set, one is generated in the data directory."
+        ),
+    )
+    token_file: Path | None = Field(
+        None, description="File holding the bearer token (first line; used when no token is set)."
+    )
+    open_reads: bool = Field(
+        True, description="Serve GET requests without a token (writes always need one)."
+    )
+    max_sample_points_json: int = Field(
+        200_000,
+        ge=1,
+        description=(
+            "Largest samples x agents answered by GET .../samples?format=json (422 beyond)."
+        ),
+    )
+    max_sample_points_npz: int = Field(
+        5_000_000,
+        ge=1,
+        description=(
+            "Largest samples x agents answered by GET .../samples?format=npz (422 beyond)."
+        ),
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
+        "info", description="uvicorn's log level."
+    )
+
+    @field_validator("host")
+    @classmethod
+    def _host_not_empty(cls, value: str) -> str:
+        if not value.strip():
+            raise ValueError("host must not be empty (use 127.0.0.1 for loopback only)")
+        return value.strip()
+
+    @field_validator("token")
+    @classmethod
+    def _token_long_enough(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None and len(value.get_secret_value().strip()) < MIN_TOKEN_CHARS:
+            raise ValueError(
+                f"token must have at least {MIN_TOKEN_CHARS} characters "
+                "(unset it to have a random one generated)"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _token_file_exists(self) -> Settings:
+        if self.token is None and self.token_file is not None and not self.token_file.is_file():
+            raise ValueError(f"token_file {self.token_file} does not exist or is not a file")
+        return self
+
+    @property
+    def loopback_only(self) -> bool:
+        """Whether the server binds only a loopback address."""
+        return self.host in _LOOPBACK_HOSTS
+
+    @property
+    def db_path(self) -> Path:
+        """The SQLite store's file."""
+        return self.data_dir / DB_FILE_NAME
+
+
+@dataclass(frozen=True)
+class TokenSource:
+    """The bearer token in force and where it came from."""
+
+    token: str
+    """The token itself."""
+    origin: Literal["setting", "token_file", "data_dir", "generated"]
+    """Where it was found; ``generated`` means it was created just now."""
+    path: Path | None = None
+    """The file it was read from or written to, if any."""
+
+
+def _read_token_file(path: Path) -> str:
+    text = path.read_text(encoding="utf-8").strip()
+    token = text.splitlines()[0].strip() if text else ""
+    if len(token) < MIN_TOKEN_CHARS:
+        raise ValueError(
+            f"token file {path} holds no token of at least {MIN_TOKEN_CHARS} characters"
+        )
+    return token
+
+
+def ensure_token(settings: Settings) -> TokenSource:
+    """Resolve the bearer token, generating and storing one in the data directory if needed.
+
+    Creates the data directory if missing.  A generated token is written with mode 0600; later
+    calls (and later server runs) find it there with ``origin == "data_dir"``.
+    Raises ValueError if a configured token file holds no usable token.
+    """
+    if settings.token is not None:
+        return TokenSource(settings.token.get_secret_value().strip(), "setting")
+    if settings.token_file is not None:
+        path = settings.token_file
+        return TokenSource(_read_token_file(path), "token_file", path)
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    path = settings.data_dir / TOKEN_FILE_NAME
+    if path.exists():
+        return TokenSource(_read_token_file(path), "data_dir", path)
+    token = secrets.token_urlsafe(32)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    except FileExistsError:  # another process generated it a moment ago
+        return TokenSource(_read_token_file(path), "data_dir", path)
+    with os.fdopen(fd, "w", encoding="utf-8") as f:
+        f.write(token + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+    return TokenSource(token, "generated", path)

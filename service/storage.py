@@ -1,0 +1,535 @@
+"""Durable mission store: one SQLite file in WAL mode, and the mission state machine.
+
+States and transitions (times are Unix seconds from the injected clock)::
+
+    planned --start--> started --(clock passes start + duration)--> completed
+                          \\--abort--> aborted
+
+``completed`` is not an action: a started mission is completed as soon as the clock reaches its
+start time plus its plan's duration.  Reads report that state at once (:func:`effective_state`);
+the next write settles it into the file.  ``delete`` refuses a started mission (it may be flying
+or counting down to take-off): abort it first.
+
+Durability: every write is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` with ``synchronous=FULL``, so a
+call that returned has reached the file and survives SIGKILL of the process (and power loss, as
+far as the disk keeps its promises).  One connection serialised by a lock is shared by the
+server's worker threads; SQLite's own locking keeps several processes on one file consistent.
+
+Errors carry :class:`service.errors.Reason` items and no HTTP codes: :class:`MissionNotFoundError`
+for an unknown id and :class:`MissionStateError` for a transition the state machine refuses.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sqlite3
+import threading
+import uuid
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from service.errors import FleetError, Reason
+
+MissionState = Literal["planned", "started", "completed", "aborted"]
+"""A mission's state."""
+
+STATES: tuple[MissionState, ...] = ("planned", "started", "completed", "aborted")
+"""Every state, in the order a mission passes through them."""
+
+SCHEMA_VERSION = 1
+"""Layout version of the SQLite file (``PRAGMA user_version``)."""
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS missions (
+    seq              INTEGER PRIMARY KEY AUTOINCREMENT,
+    id               TEXT NOT NULL UNIQUE,
+    name             TEXT NOT NULL,
+    state            TEXT NOT NULL CHECK (state IN ('planned','started','completed','aborted')),
+    created_unix_s   REAL NOT NULL,
+    updated_unix_s   REAL NOT NULL,
+    start_unix_s     REAL,
+    duration_s       REAL NOT NULL,
+    n_agents         INTEGER NOT NULL,
+    dim              INTEGER NOT NULL,
+    certificate_ok   INTEGER NOT NULL,
+    plan_json        TEXT NOT NULL,
+    certificate_json TEXT NOT NULL,
+    publication_json TEXT,
+    report_json      TEXT
+);
+CREATE TABLE IF NOT EXISTS events (
+    seq         INTEGER PRIMARY KEY AUTOINCREMENT,
+    mission_id  TEXT NOT NULL,
+    at_unix_s   REAL NOT NULL,
+    from_state  TEXT,
+    to_state    TEXT NOT NULL
+);
+CREATE INDEX IF NOT EXISTS events_by_mission ON events (mission_id, seq);
+"""
+
+_SUMMARY_COLUMNS = (
+    "id, name, state, created_unix_s, updated_unix_s, start_unix_s, duration_s, n_agents, dim, "
+    "certificate_ok, publication_json, report_json IS NOT NULL"
+)
+
+
+class MissionNotFoundError(FleetError, LookupError):
+    """No mission has this id (never existed, or deleted)."""
+
+
+class MissionStateError(FleetError):
+    """The state machine refuses this action in the mission's current state."""
+
+
+@dataclass(frozen=True)
+class MissionRecord:
+    """One stored mission without its (possibly large) plan document."""
+
+    id: str
+    """The mission's id (a UUID4 string)."""
+    name: str
+    """The scenario's name."""
+    state: MissionState
+    """State at the time of the read (``completed`` already applied, see module docs)."""
+    created_unix_s: float
+    """When it was accepted, Unix time, s."""
+    updated_unix_s: float
+    """When its state last changed, Unix time, s."""
+    start_unix_s: float | None
+    """Start time of the map (t = 0), Unix time, s; None until started."""
+    duration_s: float
+    """The plan's duration T, s."""
+    n_agents: int
+    """Number of agents N."""
+    dim: int
+    """Spatial dimension, 2 or 3."""
+    certificate_ok: bool
+    """The stored certificate's verdict."""
+    publication: dict[str, Any] | None
+    """What the publisher returned when the mission started (version, validity), or None."""
+    has_report: bool
+    """Whether a monitoring report has been stored."""
+
+    @property
+    def end_unix_s(self) -> float | None:
+        """Start time plus duration, Unix time, s; None until started."""
+        return None if self.start_unix_s is None else self.start_unix_s + self.duration_s
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (the API's mission summary)."""
+        return {
+            "id": self.id,
+            "name": self.name,
+            "state": self.state,
+            "created_unix_s": self.created_unix_s,
+            "updated_unix_s": self.updated_unix_s,
+            "start_time_unix_s": self.start_unix_s,
+            "end_time_unix_s": self.end_unix_s,
+            "duration_s": self.duration_s,
+            "n_agents": self.n_agents,
+            "dim": self.dim,
+            "certificate_ok": self.certificate_ok,
+            "publication": self.publication,
+            "has_report": self.has_report,
+        }
+
+
+@dataclass(frozen=True)
+class MissionPage:
+    """One page of missions, oldest first."""
+
+    items: list[MissionRecord]
+    """The missions on this page."""
+    total: int
+    """Missions matching the filter, count."""
+    offset: int
+    """Index of the first item within all matches."""
+    limit: int
+    """Largest page size asked for, count."""
+
+    @property
+    def next_offset(self) -> int | None:
+        """Offset of the next page, or None on the last page."""
+        nxt = self.offset + len(self.items)
+        return nxt if nxt < self.total and self.items else None
+
+
+def effective_state(
+    state: MissionState, start_unix_s: float | None, duration_s: float, now_unix_s: float
+) -> MissionState:
+    """The state at time now: a started mission whose end has passed is completed.
+
+    start_unix_s: map start time, Unix s (None if never started); duration_s: plan duration, s;
+    now_unix_s: the current time, Unix s.
+    """
+    if state == "started" and start_unix_s is not None and now_unix_s >= start_unix_s + duration_s:
+        return "completed"
+    return state
+
+
+def _dumps(obj: Any) -> str:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False)
+
+
+def _plan_facts(plan: dict[str, Any]) -> tuple[str, float, int, int, dict[str, Any]]:
+    """(name, duration_s, n_agents, dim, certificate) of a plan document; ValueError if absent."""
+    try:
+        name = str(plan.get("name") or "")
+        duration_s = float(plan["duration_s"])
+        dim = int(plan["dim"])
+        n_agents = len(plan["agents"])
+        certificate = plan["certificate"]
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"not a plan document: {exc!r}") from None
+    if not isinstance(certificate, dict):
+        raise ValueError("not a plan document: certificate is not an object")
+    if not math.isfinite(duration_s) or duration_s < 0.0:
+        raise ValueError(f"not a plan document: duration_s = {duration_s}")
+    return name, duration_s, n_agents, dim, certificate
+
+
+class MissionStore:
+    """Missions in one SQLite file; thread-safe; every method commits before it returns.
+
+    clock: returns the current Unix time, s (injected so tests control completion).
+    """
+
+    def __init__(self, path: Path, *, clock: Callable[[], float]) -> None:
+        self.path = Path(path)
+        """The SQLite file."""
+        self._clock = clock
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = threading.RLock()
+        self._conn = sqlite3.connect(
+            self.path, check_same_thread=False, isolation_level=None, timeout=30.0
+        )
+        self._conn.execute("PRAGMA journal_mode=WAL")
+        self._conn.execute("PRAGMA synchronous=FULL")
+        self._conn.execute("PRAGMA foreign_keys=ON")
+        with self._write() as c:
+            for stmt in _SCHEMA.strip().split(";"):
+                if stmt.strip():
+                    c.execute(stmt)
+            (version,) = c.execute("PRAGMA user_version").fetchone()
+            if version == 0:
+                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+            elif version != SCHEMA_VERSION:
+                raise RuntimeError(
+                    f"{self.path}: store layout version {version}, this server reads "
+                    f"{SCHEMA_VERSION}"
+                )
+
+    # -- plumbing ---------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Close the connection (the file stays)."""
+        with self._lock:
+            self._conn.close()
+
+    @property
+    def journal_mode(self) -> str:
+        """SQLite's journal mode of the open file (``wal``)."""
+        with self._lock:
+            return str(self._conn.execute("PRAGMA journal_mode").fetchone()[0])
+
+    @contextmanager
+    def _write(self) -> Iterator[sqlite3.Connection]:
+        with self._lock:
+            self._conn.execute("BEGIN IMMEDIATE")
+            try:
+                yield self._conn
+            except BaseException:
+                self._conn.execute("ROLLBACK")
+                raise
+            self._conn.execute("COMMIT")
+
+    def _settle(self, c: sqlite3.Connection, now: float) -> None:
+        """Persist ``completed`` for every started mission whose end has passed."""
+        rows = c.execute(
+            "SELECT id FROM missions WHERE state='started' AND start_unix_s + duration_s <= ?",
+            (now,),
+        ).fetchall()
+        for (mid,) in rows:
+            c.execute(
+                "UPDATE missions SET state='completed', updated_unix_s=start_unix_s+duration_s "
+                "WHERE id=?",
+                (mid,),
+            )
+            c.execute(
+                "INSERT INTO events (mission_id, at_unix_s, from_state, to_state) "
+                "SELECT id, start_unix_s + duration_s, 'started', 'completed' FROM missions "
+                "WHERE id=?",
+                (mid,),
+            )
+
+    def _record(self, row: tuple[Any, ...], now: float) -> MissionRecord:
+        (mid, name, state, created, updated, start, duration, n, dim, ok, pub, has_rep) = row
+        eff = effective_state(state, start, duration, now)
+        if eff != state:
+            updated = start + duration
+        return MissionRecord(
+            id=mid,
+            name=name,
+            state=eff,
+            created_unix_s=created,
+            updated_unix_s=updated,
+            start_unix_s=start,
+            duration_s=duration,
+            n_agents=n,
+            dim=dim,
+            certificate_ok=bool(ok),
+            publication=json.loads(pub) if pub else None,
+            has_report=bool(has_rep),
+        )
+
+    def _get(self, c: sqlite3.Connection, mission_id: str, now: float) -> MissionRecord:
+        row = c.execute(
+            f"SELECT {_SUMMARY_COLUMNS} FROM missions WHERE id=?", (mission_id,)
+        ).fetchone()
+        if row is None:
+            raise MissionNotFoundError(
+                Reason("mission_id", f"no mission {mission_id!r}", "list them with GET /missions")
+            )
+        return self._record(row, now)
+
+    def _event(self, c: sqlite3.Connection, mid: str, now: float, frm: str | None, to: str) -> None:
+        c.execute(
+            "INSERT INTO events (mission_id, at_unix_s, from_state, to_state) VALUES (?,?,?,?)",
+            (mid, now, frm, to),
+        )
+
+    # -- writes -----------------------------------------------------------------------------
+
+    def create(self, plan: dict[str, Any]) -> MissionRecord:
+        """Store a certified plan document as a new ``planned`` mission; committed on return.
+
+        plan: the plan JSON document (keys ``name``, ``dim``, ``duration_s`` in s, ``agents``
+        (N entries), ``certificate``, ...).  Raises ValueError if it lacks those keys or holds
+        non-finite numbers (which JSON cannot carry).
+        """
+        name, duration_s, n_agents, dim, certificate = _plan_facts(plan)
+        plan_json = _dumps(plan)
+        cert_json = _dumps(certificate)
+        mid = str(uuid.uuid4())
+        with self._write() as c:
+            now = self._clock()
+            c.execute(
+                "INSERT INTO missions (id, name, state, created_unix_s, updated_unix_s, "
+                "start_unix_s, duration_s, n_agents, dim, certificate_ok, plan_json, "
+                "certificate_json) VALUES (?,?,?,?,?,NULL,?,?,?,?,?,?)",
+                (
+                    mid,
+                    name,
+                    "planned",
+                    now,
+                    now,
+                    duration_s,
+                    n_agents,
+                    dim,
+                    int(bool(certificate.get("ok"))),
+                    plan_json,
+                    cert_json,
+                ),
+            )
+            self._event(c, mid, now, None, "planned")
+            return self._get(c, mid, now)
+
+    def start(
+        self,
+        mission_id: str,
+        start_unix_s: float | None = None,
+        *,
+        publish: Callable[[dict[str, Any], float], dict[str, Any]] | None = None,
+    ) -> MissionRecord:
+        """planned -> started, with the map's t = 0 at start_unix_s (Unix s; default now).
+
+        publish: called as ``publish(plan_doc, start_unix_s)`` while the mission is held; what it
+        returns (JSON-able) is stored as the mission's publication.  If it raises, the mission
+        stays planned and the error propagates.
+        Raises MissionNotFoundError, MissionStateError (not planned; start time not finite, or
+        so far in the past that the whole plan would already be over).
+        """
+        with self._write() as c:
+            now = self._clock()
+            self._settle(c, now)
+            rec = self._get(c, mission_id, now)
+            if rec.state != "planned":
+                raise MissionStateError(
+                    Reason(
+                        "state",
+                        f"mission {mission_id} is {rec.state}; only a planned mission can start",
+                        "submit the scenario again for a new mission",
+                    )
+                )
+            start = now if start_unix_s is None else float(start_unix_s)
+            if not math.isfinite(start):
+                raise MissionStateError(Reason("start_time_unix_s", "must be finite"))
+            if start + rec.duration_s <= now:
+                raise MissionStateError(
+                    Reason(
+                        "start_time_unix_s",
+                        f"start {start} s plus the plan's {rec.duration_s} s is already past "
+                        f"(now {now:.3f} s)",
+                        "omit the start time to start now, or give a later one",
+                    )
+                )
+            publication = None
+            if publish is not None:
+                plan = json.loads(
+                    c.execute(
+                        "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
+                    ).fetchone()[0]
+                )
+                publication = _dumps(publish(plan, start))
+            c.execute(
+                "UPDATE missions SET state='started', start_unix_s=?, updated_unix_s=?, "
+                "publication_json=? WHERE id=?",
+                (start, now, publication, mission_id),
+            )
+            self._event(c, mission_id, now, "planned", "started")
+            return self._get(c, mission_id, now)
+
+    def abort(self, mission_id: str) -> MissionRecord:
+        """started -> aborted; an already aborted mission is returned unchanged (idempotent).
+
+        Raises MissionNotFoundError, or MissionStateError for a planned or completed mission.
+        """
+        with self._write() as c:
+            now = self._clock()
+            self._settle(c, now)
+            rec = self._get(c, mission_id, now)
+            if rec.state == "aborted":
+                return rec
+            if rec.state != "started":
+                raise MissionStateError(
+                    Reason(
+                        "state",
+                        f"mission {mission_id} is {rec.state}; only a started mission can abort",
+                        "delete a planned mission instead" if rec.state == "planned" else None,
+                    )
+                )
+            c.execute(
+                "UPDATE missions SET state='aborted', updated_unix_s=? WHERE id=?",
+                (now, mission_id),
+            )
+            self._event(c, mission_id, now, "started", "aborted")
+            return self._get(c, mission_id, now)
+
+    def delete(self, mission_id: str) -> None:
+        """Remove a mission that is not started (planned, completed or aborted).
+
+        Raises MissionNotFoundError, or MissionStateError while it is started (flying or about
+        to take off).
+        """
+        with self._write() as c:
+            now = self._clock()
+            self._settle(c, now)
+            rec = self._get(c, mission_id, now)
+            if rec.state == "started":
+                raise MissionStateError(
+                    Reason(
+                        "state",
+                        f"mission {mission_id} is started (flying or about to); refusing to "
+                        "delete it",
+                        f"abort it first (POST /missions/{mission_id}/abort)",
+                    )
+                )
+            c.execute("DELETE FROM missions WHERE id=?", (mission_id,))
+            c.execute("DELETE FROM events WHERE mission_id=?", (mission_id,))
+
+    def save_report(self, mission_id: str, report: dict[str, Any]) -> None:
+        """Store (or replace) the monitoring report of a mission; raises MissionNotFoundError."""
+        text = _dumps(report)
+        with self._write() as c:
+            cur = c.execute("UPDATE missions SET report_json=? WHERE id=?", (text, mission_id))
+            if cur.rowcount == 0:
+                raise MissionNotFoundError(Reason("mission_id", f"no mission {mission_id!r}"))
+
+    # -- reads ------------------------------------------------------------------------------
+
+    def get(self, mission_id: str) -> MissionRecord:
+        """The mission's summary; raises MissionNotFoundError."""
+        with self._lock:
+            return self._get(self._conn, mission_id, self._clock())
+
+    def _text(self, mission_id: str, column: str) -> str | None:
+        with self._lock:
+            row = self._conn.execute(
+                f"SELECT {column} FROM missions WHERE id=?", (mission_id,)
+            ).fetchone()
+        if row is None:
+            raise MissionNotFoundError(
+                Reason("mission_id", f"no mission {mission_id!r}", "list them with GET /missions")
+            )
+        return row[0]
+
+    def plan_json(self, mission_id: str) -> str:
+        """The stored plan document as JSON text; raises MissionNotFoundError."""
+        return str(self._text(mission_id, "plan_json"))
+
+    def plan(self, mission_id: str) -> dict[str, Any]:
+        """The stored plan document; raises MissionNotFoundError."""
+        return json.loads(self.plan_json(mission_id))
+
+    def certificate_json(self, mission_id: str) -> str:
+        """The stored certificate as JSON text; raises MissionNotFoundError."""
+        return str(self._text(mission_id, "certificate_json"))
+
+    def report(self, mission_id: str) -> dict[str, Any] | None:
+        """The stored monitoring report, or None if none yet; raises MissionNotFoundError."""
+        text = self._text(mission_id, "report_json")
+        return None if text is None else json.loads(text)
+
+    def events(self, mission_id: str) -> list[dict[str, Any]]:
+        """State changes of a mission, oldest first: ``{"at_unix_s", "from", "to"}``."""
+        rec = self.get(mission_id)
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT at_unix_s, from_state, to_state FROM events WHERE mission_id=? "
+                "ORDER BY seq",
+                (mission_id,),
+            ).fetchall()
+        out = [{"at_unix_s": at, "from": frm, "to": to} for at, frm, to in rows]
+        if rec.state == "completed" and out and out[-1]["to"] == "started":
+            out.append({"at_unix_s": rec.end_unix_s, "from": "started", "to": "completed"})
+        return out
+
+    def list(
+        self, *, offset: int = 0, limit: int = 50, state: MissionState | None = None
+    ) -> MissionPage:
+        """One page of missions, oldest first; offset and limit are counts (limit >= 1).
+
+        state: only missions in this state (as of now, ``completed`` applied).
+        """
+        if offset < 0 or limit < 1:
+            raise ValueError(f"offset must be >= 0 and limit >= 1, got {offset}, {limit}")
+        with self._lock:
+            now = self._clock()
+            where, params = "", ()
+            if state is not None:
+                # Effective state: a started mission past its end counts as completed.
+                ends = "start_unix_s + duration_s"
+                where, params = {
+                    "started": (f"WHERE state='started' AND {ends} > ?", (now,)),
+                    "completed": (
+                        f"WHERE state='completed' OR (state='started' AND {ends} <= ?)",
+                        (now,),
+                    ),
+                }.get(state, ("WHERE state=?", (state,)))
+            (total,) = self._conn.execute(
+                f"SELECT COUNT(*) FROM missions {where}", params
+            ).fetchone()
+            rows = self._conn.execute(
+                f"SELECT {_SUMMARY_COLUMNS} FROM missions {where} ORDER BY seq LIMIT ? OFFSET ?",
+                (*params, limit, offset),
+            ).fetchall()
+        return MissionPage([self._record(r, now) for r in rows], int(total), offset, limit)
+
+    def count(self) -> int:
+        """Number of stored missions."""
+        with self._lock:
+            return int(self._conn.execute("SELECT COUNT(*) FROM missions").fetchone()[0])

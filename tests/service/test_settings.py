@@ -1,0 +1,94 @@
+"""Settings from FLEET_* variables, and the bearer token's resolution."""
+
+from __future__ import annotations
+
+import stat
+from pathlib import Path
+
+import pytest
+from pydantic import ValidationError
+
+from service.settings import Settings, ensure_token
+
+
+@pytest.fixture(autouse=True)
+def _clean_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    import os
+
+    for key in list(os.environ):
+        if key.upper().startswith("FLEET_"):
+            monkeypatch.delenv(key)
+
+
+def test_safe_defaults() -> None:
+    s = Settings()
+    assert s.host == "127.0.0.1"
+    assert s.loopback_only
+    assert s.token is None
+    assert s.open_reads is True
+
+
+def test_env_prefix(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    monkeypatch.setenv("FLEET_TOKEN", "t" * 20)
+    monkeypatch.setenv("FLEET_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("FLEET_HOST", "0.0.0.0")
+    monkeypatch.setenv("FLEET_PORT", "9123")
+    monkeypatch.setenv("FLEET_OPEN_READS", "false")
+    s = Settings()
+    assert s.token is not None and s.token.get_secret_value() == "t" * 20
+    assert (s.data_dir, s.host, s.port, s.open_reads) == (tmp_path, "0.0.0.0", 9123, False)
+    assert not s.loopback_only
+    assert "t" * 20 not in repr(s)  # the token is a secret
+
+
+def test_init_arguments_override_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLEET_PORT", "9123")
+    assert Settings(port=9200).port == 9200
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "match"),
+    [
+        ("port", 0, "greater than or equal to 1"),
+        ("port", 70000, "less than or equal to 65535"),
+        ("token", "short", "at least 16 characters"),
+        ("host", " ", "must not be empty"),
+        ("log_level", "loud", "log_level"),
+        ("tokn", "x" * 20, "Extra inputs are not permitted"),
+    ],
+)
+def test_refused_values(field: str, value: object, match: str) -> None:
+    with pytest.raises(ValidationError, match=match):
+        Settings(**{field: value})
+
+
+def test_missing_token_file_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValidationError, match="does not exist"):
+        Settings(token_file=tmp_path / "absent")
+
+
+def test_token_generated_once_then_reused(tmp_path: Path) -> None:
+    s = Settings(data_dir=tmp_path / "data")
+    first = ensure_token(s)
+    assert first.origin == "generated"
+    assert len(first.token) >= 40
+    assert first.path == tmp_path / "data" / "token"
+    assert stat.S_IMODE(first.path.stat().st_mode) == 0o600
+    second = ensure_token(s)
+    assert (second.origin, second.token) == ("data_dir", first.token)
+
+
+def test_token_precedence(tmp_path: Path) -> None:
+    f = tmp_path / "tok"
+    f.write_text("file-token-0123456789\n")
+    assert ensure_token(Settings(data_dir=tmp_path, token_file=f)).token == "file-token-0123456789"
+    s = Settings(data_dir=tmp_path, token_file=f, token="setting-token-0123456789")
+    assert ensure_token(s).origin == "setting"
+    assert not (tmp_path / "token").exists()
+
+
+def test_unusable_token_file(tmp_path: Path) -> None:
+    f = tmp_path / "tok"
+    f.write_text("\n")
+    with pytest.raises(ValueError, match="holds no token"):
+        ensure_token(Settings(data_dir=tmp_path, token_file=f))
