@@ -1,0 +1,121 @@
+"""The mission server's app factory and its error mapping.
+
+:func:`create_app` does no I/O: the store is opened and the token resolved by the app's lifespan
+(so ``fleet openapi`` can build the app anywhere).  Every error answer has the body
+``{"detail": str, "reasons": [{"field", "message", "fix"}, ...]}``:
+
+===============================  =====
+planner / store / request error  code
+===============================  =====
+ScenarioError, UnsafePlanError   422
+PlanFileError, bad parameters    422
+MissionNotFoundError             404
+MissionStateError                409
+the publisher failed             503
+===============================  =====
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from service.api.deps import Publisher
+from service.api.routes import API_VERSION, PublisherError, router
+from service.errors import FleetError, PlanFileError, ScenarioError, UnsafePlanError
+from service.settings import Settings, ensure_token
+from service.storage import MissionNotFoundError, MissionStateError, MissionStore
+
+_SUMMARIES: list[tuple[type[FleetError], int, str]] = [
+    (UnsafePlanError, 422, "the plan is unsafe"),
+    (ScenarioError, 422, "the scenario is invalid"),
+    (PlanFileError, 422, "the plan cannot be sampled"),
+    (MissionNotFoundError, 404, "no such mission"),
+    (MissionStateError, 409, "not allowed in the mission's state"),
+    (PublisherError, 503, "the publisher failed"),
+]
+
+
+def _error(status: int, detail: str, reasons: list[dict[str, Any]], headers=None) -> JSONResponse:
+    return JSONResponse({"detail": detail, "reasons": reasons}, status_code=status, headers=headers)
+
+
+async def _fleet_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, FleetError)
+    status, summary = 422, "invalid request"
+    for cls, code, text in _SUMMARIES:
+        if isinstance(exc, cls):
+            status, summary = code, text
+            break
+    reasons = [r.to_dict() for r in exc.reasons]
+    detail = f"{summary}: {exc.reasons[0]}" if len(exc.reasons) == 1 else (
+        f"{summary}: {len(exc.reasons)} reasons"
+    )
+    return _error(status, detail, reasons)
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    reasons = []
+    for err in exc.errors():
+        loc = ".".join(str(p) for p in err.get("loc", ()))
+        reasons.append({"field": loc or "request", "message": str(err.get("msg")), "fix": None})
+    detail = f"invalid request: {reasons[0]['field']}: {reasons[0]['message']}" if reasons else (
+        "invalid request"
+    )
+    return _error(422, detail, reasons)
+
+
+async def _http_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, StarletteHTTPException)
+    return _error(exc.status_code, str(exc.detail), [], headers=exc.headers)
+
+
+def create_app(
+    settings: Settings,
+    *,
+    publisher: Publisher | None = None,
+    clock: Callable[[], float] = time.time,
+) -> FastAPI:
+    """The mission server as an ASGI app.
+
+    settings: validated settings (data directory, token, read access, sample bounds).
+    publisher: called on start (``publish``) and abort (``withdraw``); None publishes nothing.
+    clock: returns the current Unix time, s; drives ``completed`` and default start times.
+    The store (``app.state.store``, a :class:`MissionStore`) opens when the app starts.
+    """
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+        app.state.token = ensure_token(settings).token
+        app.state.store = MissionStore(settings.db_path, clock=clock)
+        try:
+            yield
+        finally:
+            app.state.store.close()
+
+    app = FastAPI(
+        title="Continuum Fleet mission server",
+        version=str(API_VERSION),
+        description=(
+            "Plan, certify, store and start swarm missions. Writes need `Authorization: Bearer "
+            "<token>`; reads too when the server runs with `--no-open-reads`. Every error has "
+            "the body `{detail, reasons: [{field, message, fix}]}`."
+        ),
+        lifespan=lifespan,
+    )
+    app.state.settings = settings
+    app.state.publisher = publisher
+    app.state.clock = clock
+    app.include_router(router)
+    app.add_exception_handler(FleetError, _fleet_error)
+    app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
+    return app

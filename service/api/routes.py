@@ -1,0 +1,333 @@
+"""The mission server's routes.  Each validates, calls one planner or store function, and answers.
+
+Errors are raised, not answered here: the store's and the planner's exceptions reach the
+handlers in :mod:`service.api.app`, which map them to status codes (404, 409, 422, 503) with the
+body ``{"detail": ..., "reasons": [...]}`` (:class:`service.schemas.api.ErrorOut`).
+"""
+
+from __future__ import annotations
+
+import io
+import math
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Body, HTTPException, Path, Query, Request, Response
+from fastapi.concurrency import run_in_threadpool
+from fastapi.responses import JSONResponse
+
+from service.api.deps import (
+    PublisherDep,
+    ReadAuth,
+    SettingsDep,
+    StoreDep,
+    WriteAuth,
+    read_body_limited,
+)
+from service.errors import FleetError, Reason
+from service.pipeline import MAX_SCENARIO_BYTES, parse_scenario_bytes, plan_document, sample_plan
+from service.schemas.api import (
+    ErrorOut,
+    HealthOut,
+    MissionCreatedOut,
+    MissionOut,
+    MissionPageOut,
+    MissionStateName,
+    SamplesOut,
+    StartIn,
+    VersionOut,
+)
+
+API_VERSION = 1
+"""Version of this HTTP API (``GET /version``)."""
+
+MAX_PAGE_SIZE = 200
+"""Largest ``limit`` of ``GET /missions``, missions."""
+
+NPZ_MEDIA_TYPE = "application/octet-stream"
+"""Media type of ``samples?format=npz`` (a numpy ``.npz`` archive)."""
+
+_DESCRIPTIONS = {
+    401: "Missing or wrong bearer token.",
+    404: "No such mission (or no report yet).",
+    409: "The mission's state does not allow this action.",
+    413: f"Body larger than {MAX_SCENARIO_BYTES} bytes.",
+    422: "Invalid request, scenario or unsafe plan; `reasons` lists every failure.",
+    503: "The publisher failed; the mission's state is as it was (start) or recorded (abort).",
+}
+
+
+def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+    return {c: {"model": ErrorOut, "description": _DESCRIPTIONS[c]} for c in codes}
+
+
+class PublisherError(FleetError):
+    """The publisher raised; mapped to 503."""
+
+
+MissionId = Annotated[str, Path(description="The mission's id.")]
+
+router = APIRouter()
+
+
+def _plan_bytes(data: bytes) -> dict[str, Any]:
+    return plan_document(parse_scenario_bytes(data))
+
+
+@router.post(
+    "/missions",
+    status_code=201,
+    response_model=MissionCreatedOut,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 413, 422),
+    summary="Submit a scenario; plan and certify it",
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "description": (
+                f"A scenario JSON object (see `docs/scenario.md`), at most {MAX_SCENARIO_BYTES} "
+                "bytes."
+            ),
+            "content": {"application/json": {"schema": {"type": "object"}}},
+        }
+    },
+)
+async def submit_mission(request: Request, store: StoreDep) -> Response:
+    """Plan and certify the scenario in the body; the mission is committed before the 201."""
+    data = await read_body_limited(request, MAX_SCENARIO_BYTES)
+    plan = await run_in_threadpool(_plan_bytes, data)
+    rec = await run_in_threadpool(store.create, plan)
+    body = {"id": rec.id, "state": rec.state, "plan": plan, "certificate": plan["certificate"]}
+    return JSONResponse(body, status_code=201, headers={"Location": f"/missions/{rec.id}"})
+
+
+@router.get(
+    "/missions",
+    response_model=MissionPageOut,
+    dependencies=[ReadAuth],
+    responses=_errors(401, 422),
+    summary="List missions, oldest first, one page at a time",
+)
+def list_missions(
+    store: StoreDep,
+    offset: Annotated[int, Query(ge=0, le=2**62, description="Skip this many.")] = 0,
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE, description="Page size.")] = 50,
+    state: Annotated[MissionStateName | None, Query(description="Only this state.")] = None,
+) -> dict[str, Any]:
+    """A page of mission summaries; ``next_offset`` is null on the last page."""
+    page = store.list(offset=offset, limit=limit, state=state)
+    return {
+        "items": [r.to_dict() for r in page.items],
+        "total": page.total,
+        "offset": page.offset,
+        "limit": page.limit,
+        "next_offset": page.next_offset,
+    }
+
+
+@router.get(
+    "/missions/{mission_id}",
+    response_model=MissionOut,
+    dependencies=[ReadAuth],
+    responses=_errors(401, 404, 422),
+    summary="One mission's summary and state",
+)
+def get_mission(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
+    """The mission's summary (state already accounts for the clock)."""
+    return store.get(mission_id).to_dict()
+
+
+_OBJECT = {"application/json": {"schema": {"type": "object"}}}
+
+
+@router.get(
+    "/missions/{mission_id}/plan",
+    dependencies=[ReadAuth],
+    responses={200: {"content": _OBJECT, "description": "The plan document."}}
+    | _errors(401, 404, 422),
+    summary="The plan document: motion map, agents, certificate",
+)
+def get_plan(mission_id: MissionId, store: StoreDep) -> Response:
+    """The stored plan JSON, byte for byte as stored."""
+    return Response(store.plan_json(mission_id), media_type="application/json")
+
+
+@router.get(
+    "/missions/{mission_id}/certificate",
+    dependencies=[ReadAuth],
+    responses={200: {"content": _OBJECT, "description": "The certificate."}}
+    | _errors(401, 404, 422),
+    summary="The plan's safety certificate",
+)
+def get_certificate(mission_id: MissionId, store: StoreDep) -> Response:
+    """The stored certificate JSON."""
+    return Response(store.certificate_json(mission_id), media_type="application/json")
+
+
+@router.get(
+    "/missions/{mission_id}/report",
+    dependencies=[ReadAuth],
+    responses={200: {"content": _OBJECT, "description": "The monitoring report."}}
+    | _errors(401, 404, 422),
+    summary="The telemetry checker's report (404 until one exists)",
+)
+def get_report(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
+    """The monitoring report stored for this mission."""
+    report = store.report(mission_id)
+    if report is None:
+        raise HTTPException(404, f"mission {mission_id} has no report yet")
+    return report
+
+
+@router.get(
+    "/missions/{mission_id}/samples",
+    dependencies=[ReadAuth],
+    responses={
+        200: {
+            "description": "Samples: JSON (format=json) or a numpy .npz archive (format=npz).",
+            "content": {
+                "application/json": {"schema": SamplesOut.model_json_schema()},
+                NPZ_MEDIA_TYPE: {"schema": {"type": "string", "format": "binary"}},
+            },
+        }
+    }
+    | _errors(401, 404, 422),
+    summary="Every agent's position, velocity and acceleration at a fixed step",
+)
+def get_samples(
+    mission_id: MissionId,
+    store: StoreDep,
+    settings: SettingsDep,
+    dt: Annotated[
+        float,
+        Query(gt=0.0, le=3600.0, allow_inf_nan=False, description="Sampling step, s."),
+    ],
+    format: Annotated[
+        str, Query(pattern="^(json|npz)$", description="`json` or `npz`.")
+    ] = "json",
+) -> Response:
+    """Samples t (T,), x, v, a (T, N, dim) from t = 0 to the plan's end.  T x N is bounded by
+    the settings ``max_sample_points_json`` / ``max_sample_points_npz`` (422 beyond)."""
+    rec = store.get(mission_id)
+    limit = settings.max_sample_points_npz if format == "npz" else settings.max_sample_points_json
+    n_times = math.floor(rec.duration_s / dt) + 2
+    if n_times * max(rec.n_agents, 1) > limit:
+        shortest = rec.duration_s * max(rec.n_agents, 1) / max(limit - 2 * rec.n_agents, 1)
+        raise FleetError(
+            Reason(
+                "dt",
+                f"{n_times} samples x {rec.n_agents} agents exceeds the {format} limit of "
+                f"{limit} agent-samples",
+                f"use dt >= {shortest:.6g} s" + ("" if format == "npz" else " or format=npz"),
+            )
+        )
+    try:
+        arrays = sample_plan(store.plan(mission_id), dt)
+    except ValueError as exc:  # PlanFileError is a ValueError too
+        if isinstance(exc, FleetError):
+            raise
+        raise FleetError(Reason("dt", str(exc))) from exc
+    if format == "npz":
+        buf = io.BytesIO()
+        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        return Response(
+            buf.getvalue(),
+            media_type=NPZ_MEDIA_TYPE,
+            headers={"Content-Disposition": f'attachment; filename="{mission_id}.npz"'},
+        )
+    body = {"dt_s": dt, "n_agents": rec.n_agents, "dim": rec.dim}
+    body |= {k: np.asarray(arrays[k]).tolist() for k in ("t", "x", "v", "a")}
+    return JSONResponse(body)
+
+
+@router.post(
+    "/missions/{mission_id}/start",
+    response_model=MissionOut,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 404, 409, 422, 503),
+    summary="Start a planned mission (publishes its map when a publisher is configured)",
+)
+def start_mission(
+    mission_id: MissionId,
+    store: StoreDep,
+    publisher: PublisherDep,
+    body: Annotated[StartIn | None, Body()] = None,
+) -> dict[str, Any]:
+    """planned -> started, with the map's t = 0 at ``start_time_unix_s`` (default now)."""
+    publish = None
+    if publisher is not None:
+
+        def publish(plan: dict[str, Any], start_unix_s: float) -> dict[str, Any]:
+            try:
+                return publisher.publish(mission_id, plan, start_unix_s)
+            except Exception as exc:
+                raise PublisherError(
+                    Reason("publisher", f"publishing failed: {exc}", "retry the start")
+                ) from exc
+
+    start = None if body is None else body.start_time_unix_s
+    return store.start(mission_id, start, publish=publish).to_dict()
+
+
+@router.post(
+    "/missions/{mission_id}/abort",
+    response_model=MissionOut,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 404, 409, 422, 503),
+    summary="Abort a started mission (withdraws its map); repeating it retries the withdrawal",
+)
+def abort_mission(
+    mission_id: MissionId, store: StoreDep, publisher: PublisherDep
+) -> dict[str, Any]:
+    """started -> aborted; the abort is recorded before the map is withdrawn."""
+    rec = store.abort(mission_id)
+    if publisher is not None:
+        try:
+            publisher.withdraw(mission_id)
+        except Exception as exc:
+            raise PublisherError(
+                Reason(
+                    "publisher",
+                    f"the abort is recorded but withdrawing the map failed: {exc}",
+                    "repeat the abort to retry the withdrawal",
+                )
+            ) from exc
+    return rec.to_dict()
+
+
+@router.delete(
+    "/missions/{mission_id}",
+    status_code=204,
+    response_class=Response,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 404, 409, 422),
+    summary="Delete a mission that is not started",
+)
+def delete_mission(mission_id: MissionId, store: StoreDep) -> Response:
+    """Remove a planned, completed or aborted mission (409 while started)."""
+    store.delete(mission_id)
+    return Response(status_code=204)
+
+
+@router.get("/healthz", response_model=HealthOut, summary="Liveness")
+def healthz(store: StoreDep) -> dict[str, Any]:
+    """``ok`` and the store's mission count and journal mode."""
+    return {"status": "ok", "missions": store.count(), "journal_mode": store.journal_mode}
+
+
+@router.get("/version", response_model=VersionOut, summary="What is running")
+def version() -> dict[str, Any]:
+    """Package and API versions and the scenario size limit."""
+    from importlib.metadata import PackageNotFoundError
+    from importlib.metadata import version as dist_version
+
+    try:
+        ver = dist_version("continuum-fleet")
+    except PackageNotFoundError:  # pragma: no cover - running from a bare checkout
+        ver = "0+unknown"
+    return {
+        "name": "continuum-fleet",
+        "version": ver,
+        "api_version": API_VERSION,
+        "max_scenario_bytes": MAX_SCENARIO_BYTES,
+    }

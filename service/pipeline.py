@@ -1,0 +1,195 @@
+"""The planning pipeline as the CLI and the server use it: bytes or dicts in, documents out.
+
+A *plan document* is the JSON object ``fleet plan`` writes and the server stores:
+
+- ``format`` (``continuum-fleet/plan``), ``version``, ``name``, ``dim``, ``duration_s``;
+- ``phases``: per phase ``index``, ``name``, ``t0_s``, ``duration_s``, ``profile``, ``timing``
+  (``given`` or ``minimum``), ``min_duration_s``, ``peak_force_N`` (2-D) or ``peak_thrust_N`` and
+  ``min_thrust_N`` (3-D), ``binding_agent``;
+- ``motion_map``: what agents receive (:meth:`firmware_sim.motion_map.MotionMap.to_dict`);
+- ``scenario``: the validated scenario (agents' reference positions are regenerated from it);
+- ``agents``: ``count``, ``radius_m``, ``mass_kg``, ``min_spacing_m``, ``hull_vertices``;
+- ``certificate``: see :class:`service.certificate.Certificate`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from firmware_sim.evaluator import affine_state
+from firmware_sim.motion_map import MapFormatError, MotionMap
+from service.certificate import Certificate, certify
+from service.errors import PlanFileError, Reason, ScenarioError, UnsafePlanError
+from service.planner import Plan, plan
+from service.scenario import MAX_SCENARIO_BYTES, Scenario, load_scenario, parse_scenario_bytes
+from service.swarm import reference_stats
+
+__all__ = [
+    "MAX_SAMPLE_VALUES",
+    "MAX_SCENARIO_BYTES",
+    "PLAN_FORMAT",
+    "LoadedPlan",
+    "certify_document",
+    "load_plan_document",
+    "parse_scenario_bytes",
+    "plan_document",
+    "plan_scenario",
+    "plan_to_document",
+    "sample_plan",
+]
+
+PLAN_FORMAT = "continuum-fleet/plan"
+"""The ``format`` tag of plan documents."""
+PLAN_VERSION = 1
+"""Plan document layout version."""
+MAX_SAMPLE_VALUES = 50_000_000
+"""Largest samples x agents x dim a sampling request may produce (about 1.2 GB of float64)."""
+
+
+def plan_scenario(raw: dict[str, Any]) -> Plan:
+    """Validate, plan and certify; returns the :class:`~service.planner.Plan` (safe or not).
+
+    Raises ScenarioError for a malformed scenario.
+    """
+    return plan(load_scenario(raw))
+
+
+def plan_to_document(p: Plan) -> dict[str, Any]:
+    """The plan document (module doc) of a plan."""
+    cert = p.certificate.to_dict()
+    phases = []
+    for k, (ph, info, fig) in enumerate(
+        zip(p.motion_map.phases, p.phases, cert["phases"], strict=True)
+    ):
+        entry: dict[str, Any] = {
+            "index": k,
+            "name": info.name,
+            "t0_s": ph.t0_s,
+            "duration_s": ph.duration_s,
+            "profile": ph.profile,
+            "timing": info.timing,
+            "min_duration_s": info.min_duration_s,
+        }
+        if p.scenario.dim == 2:
+            entry["peak_force_N"] = fig["peak_force_N"]
+        else:
+            entry["peak_thrust_N"] = fig["peak_thrust_N"]
+            entry["min_thrust_N"] = fig["min_thrust_N"]
+        entry["binding_agent"] = fig["binding_agent"]
+        entry["peak_t_s"] = fig["peak_t_s"]
+        phases.append(entry)
+    return {
+        "format": PLAN_FORMAT,
+        "version": PLAN_VERSION,
+        "name": p.scenario.name,
+        "dim": p.scenario.dim,
+        "duration_s": p.motion_map.duration_s,
+        "phases": phases,
+        "motion_map": p.motion_map.to_dict(),
+        "scenario": p.scenario.document,
+        "agents": {
+            "count": p.stats.count,
+            "radius_m": p.scenario.radius_m,
+            "mass_kg": p.scenario.mass_kg,
+            "min_spacing_m": p.stats.min_spacing_m if math.isfinite(p.stats.min_spacing_m)
+            else None,
+            "hull_vertices": [int(i) for i in p.stats.hull],
+        },
+        "certificate": cert,
+    }
+
+
+def unsafe_reasons(cert: Certificate) -> list[Reason]:
+    """One reason per violation of a certificate."""
+    return [
+        Reason(f"certificate.{v.constraint}", v.message(), v.fix) for v in cert.violations
+    ]
+
+
+def plan_document(raw: dict[str, Any]) -> dict[str, Any]:
+    """Validate, plan and certify; the plan document of a safe plan.
+
+    Raises ScenarioError (malformed) or UnsafePlanError (the certificate lists violations).
+    """
+    p = plan_scenario(raw)
+    if not p.certificate.ok:
+        raise UnsafePlanError(unsafe_reasons(p.certificate))
+    return plan_to_document(p)
+
+
+@dataclass(frozen=True, eq=False)
+class LoadedPlan:
+    """A plan document parsed back into value objects."""
+
+    document: dict[str, Any]
+    """The document as read."""
+    motion_map: MotionMap
+    """The map it carries."""
+    scenario: Scenario
+    """Its scenario, validated again."""
+
+    @property
+    def reference_positions(self) -> np.ndarray:
+        """X_i, m, shape (N, dim)."""
+        return self.scenario.positions
+
+
+def load_plan_document(doc: Any) -> LoadedPlan:
+    """Parse a plan document.  Raises PlanFileError naming what is wrong."""
+    if not isinstance(doc, dict):
+        raise PlanFileError(Reason("plan", "a plan must be a JSON object"))
+    if doc.get("format") != PLAN_FORMAT:
+        raise PlanFileError(
+            Reason("format", f"expected {PLAN_FORMAT!r}, got {doc.get('format')!r}",
+                   "pass a file written by `fleet plan`")
+        )
+    try:
+        m = MotionMap.from_dict(doc.get("motion_map"))
+    except MapFormatError as e:
+        raise PlanFileError(Reason("motion_map", str(e))) from None
+    try:
+        sc = load_scenario(doc.get("scenario"))
+    except ScenarioError as e:
+        raise PlanFileError(
+            [Reason(f"scenario.{r.field}", r.message, r.fix) for r in e.reasons]
+        ) from None
+    if m.dim != sc.dim:
+        raise PlanFileError(Reason("motion_map.dim", "differs from scenario.dim"))
+    return LoadedPlan(doc, m, sc)
+
+
+def certify_document(doc: Any) -> Certificate:
+    """Re-certify a plan document's map against its scenario (catches hand edits)."""
+    lp = load_plan_document(doc)
+    stats = reference_stats(lp.scenario.positions)
+    return certify(lp.scenario, lp.motion_map, stats)
+
+
+def sample_plan(doc: Any, dt_s: float) -> dict[str, np.ndarray]:
+    """Sample every agent of a plan with the onboard evaluator.
+
+    dt_s: time step, s, > 0.
+    Returns ``t`` shape (K,) s, and ``x``, ``v``, ``a`` shape (K, N, dim) in m, m/s, m/s^2;
+    K = floor(T / dt) + 1 (the end time is always included).
+    Raises ValueError for a bad dt or an oversized request, PlanFileError for a bad plan.
+    """
+    if not (isinstance(dt_s, int | float) and math.isfinite(dt_s) and dt_s > 0):
+        raise ValueError(f"dt must be a finite number > 0 s, got {dt_s!r}")
+    lp = load_plan_document(doc)
+    T = lp.motion_map.duration_s
+    t = np.arange(0.0, T, dt_s)
+    t = np.append(t, T) if t.size == 0 or t[-1] < T else t
+    X = lp.reference_positions
+    size = t.size * X.size
+    if size > MAX_SAMPLE_VALUES:
+        raise ValueError(
+            f"sampling {len(X)} agents every {dt_s} s over {T:.4g} s gives {size} values, "
+            f"above the limit of {MAX_SAMPLE_VALUES}; use a larger dt"
+        )
+    st = affine_state(lp.motion_map, t)
+    x, v, a = st.apply(X)
+    return {"t": t, "x": x, "v": v, "a": a}

@@ -1,0 +1,114 @@
+"""The mission server's request and response models, in one place.
+
+Requests are strict (no ``false`` for a number, no ``"1"`` for a float) and refuse unknown keys.
+Plans, certificates and reports are the planner's and the checker's JSON documents; the API
+passes them through as objects and does not restate their schema here.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MissionStateName = Literal["planned", "started", "completed", "aborted"]
+"""A mission's state (see :mod:`service.storage`)."""
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(strict=True, extra="forbid", allow_inf_nan=False)
+
+
+class ReasonOut(_Strict):
+    """One failed field or constraint: where, what is wrong, and what would fix it."""
+
+    field: str = Field(description="Dotted path into the request, or a constraint's name.")
+    message: str = Field(description="What is wrong.")
+    fix: str | None = Field(description="What would fix it, where the server can say.")
+
+
+class ErrorOut(_Strict):
+    """Every error response: a summary and the list of reasons (possibly empty)."""
+
+    detail: str = Field(description="One-line summary.")
+    reasons: list[ReasonOut] = Field(description="Each failed field or constraint.")
+
+
+class StartIn(_Strict):
+    """Body of ``POST /missions/{id}/start`` (optional)."""
+
+    start_time_unix_s: Annotated[float, Field(allow_inf_nan=False)] | None = Field(
+        None,
+        description=(
+            "Unix time, s, at which the map's t = 0 falls; default now. May be in the past as "
+            "long as the plan is not already over."
+        ),
+    )
+
+
+class MissionOut(_Strict):
+    """A mission's summary (no plan)."""
+
+    id: str = Field(description="The mission's id.")
+    name: str = Field(description="The scenario's name.")
+    state: MissionStateName = Field(description="Current state.")
+    created_unix_s: float = Field(description="Accepted at, Unix time, s.")
+    updated_unix_s: float = Field(description="Last state change, Unix time, s.")
+    start_time_unix_s: float | None = Field(description="Map t = 0, Unix time, s; None if planned.")
+    end_time_unix_s: float | None = Field(description="Start + duration, Unix time, s.")
+    duration_s: float = Field(description="Plan duration T, s.")
+    n_agents: int = Field(description="Number of agents N.")
+    dim: int = Field(description="Spatial dimension, 2 or 3.")
+    certificate_ok: bool = Field(description="The certificate's verdict (always true when stored).")
+    publication: dict[str, Any] | None = Field(
+        description="What the publisher reported at start (plan version, validity), if any."
+    )
+    has_report: bool = Field(description="Whether GET /missions/{id}/report has a report.")
+
+
+class MissionCreatedOut(_Strict):
+    """Answer to ``POST /missions``: the new mission's id, its plan and its certificate."""
+
+    id: str = Field(description="The mission's id.")
+    state: MissionStateName = Field(description="Always ``planned``.")
+    plan: dict[str, Any] = Field(description="The plan document (motion map, agents, ...).")
+    certificate: dict[str, Any] = Field(description="The plan's safety certificate.")
+
+
+class MissionPageOut(_Strict):
+    """One page of ``GET /missions``, oldest first."""
+
+    items: list[MissionOut] = Field(description="Missions on this page.")
+    total: int = Field(description="Missions matching the filter, count.")
+    offset: int = Field(description="Index of the first item among all matches.")
+    limit: int = Field(description="Page size asked for, count.")
+    next_offset: int | None = Field(description="Offset of the next page; null on the last.")
+
+
+class SamplesOut(_Strict):
+    """Sampled trajectories (``format=json``); arrays are nested lists."""
+
+    dt_s: float = Field(description="Sampling step, s.")
+    n_agents: int = Field(description="Number of agents N.")
+    dim: int = Field(description="Spatial dimension.")
+    t: list[float] = Field(description="Sample times since the map's start, s, shape (T,).")
+    x: list[list[list[float]]] = Field(description="Positions, m, shape (T, N, dim).")
+    v: list[list[list[float]]] = Field(description="Velocities, m/s, shape (T, N, dim).")
+    a: list[list[list[float]]] = Field(description="Accelerations, m/s^2, shape (T, N, dim).")
+
+
+class HealthOut(_Strict):
+    """Liveness and the store's state."""
+
+    status: Literal["ok"] = Field(description="Always ``ok`` when the server answers.")
+    missions: int = Field(description="Stored missions, count.")
+    journal_mode: str = Field(description="SQLite journal mode (``wal``).")
+
+
+class VersionOut(_Strict):
+    """What is running."""
+
+    name: str = Field(description="Distribution name.")
+    version: str = Field(description="Package version.")
+    api_version: int = Field(description="Version of this HTTP API.")
+    max_scenario_bytes: int = Field(description="Largest accepted scenario body, bytes.")

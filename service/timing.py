@@ -1,0 +1,104 @@
+"""Minimum-time phase durations under the actuator limits.
+
+Within a phase every acceleration scales as 1/T^2: with tau = t / T,
+x_i''(t) = A_i(tau) / T^2, where A_i is the acceleration the same phase would have with T = 1 s.
+So the limits give closed forms once the peak of A over the phase and the swarm is known:
+
+- 2-D, |F| = m |A| / T^2 <= f_max:  T* = sqrt(m max|A| / f_max)  (a cycloid translation of
+  length l has max|A| = 2 pi l, so T* = sqrt(2 pi m l / f_max), the paper's eq. 18).
+- 3-D, thrust m |A u + g e_z| with u = 1/T^2: |A u + g e_z|^2 is a convex quadratic in u equal
+  to g^2 at u = 0, so the upper limit holds exactly for u up to its positive root; the lower
+  limit is kept through the vertical component, m (A_z u + g) >= f_min (the certificate proves
+  the lower bound through the same supporting direction), which holds for u <= (g - f_min/m)/(-A_z).
+
+The peak over the swarm is taken at the convex hull's vertices (|A_i| is convex in X_i, so this
+is exact and independent of N) and over tau on a fine grid; the certificate then proves the
+result between samples, and the planner adds a small margin (:data:`TIMING_MARGIN`) so that the
+proof's slack fits.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware_sim.evaluator import affine_state
+from firmware_sim.motion_map import MotionMap
+
+TAU_SAMPLES = 2048
+"""Intervals of the tau grid per phase used to find peaks (includes tau = 1/4, 3/4 exactly)."""
+
+TIMING_MARGIN = 1e-4
+"""Relative lengthening of minimum durations, 1: force peaks land at 1 - 2e-4 of the limit."""
+
+
+@dataclass(frozen=True)
+class PhaseTiming:
+    """The minimum duration of one phase and what binds it."""
+
+    min_duration_s: float
+    """T*, s (0 when the phase does not move the box)."""
+    binding_vertex: int
+    """Index into the hull vertices of the agent that sets T*, or -1."""
+    binding_tau: float
+    """Normalised time of the binding peak, 1."""
+
+
+def unit_accelerations(unit_map: MotionMap, hull_X: np.ndarray) -> np.ndarray:
+    """A_k(tau) of every phase at unit duration, at the hull vertices.
+
+    unit_map: the map with every phase's duration set to 1 s.
+    hull_X: hull vertices' reference positions, m, shape (H, dim).
+    Returns accelerations, m/s^2 (at T = 1 s), shape (P, TAU_SAMPLES + 1, H, dim).
+    """
+    tau = np.linspace(0.0, 1.0, TAU_SAMPLES + 1)
+    P = len(unit_map.phases)
+    # sample each phase strictly inside its own interval so phase boundaries are not ambiguous
+    inner = np.clip(tau, 1e-12, 1.0 - 1e-12)
+    t = (np.arange(P)[:, None] + inner[None, :]).ravel()
+    st = affine_state(unit_map, t)
+    a = np.einsum("kij,hj->khi", st.ddQ, hull_X) + st.ddD[:, None, :]
+    return a.reshape(P, TAU_SAMPLES + 1, len(hull_X), unit_map.dim)
+
+
+def minimum_duration_2d(A: np.ndarray, mass_kg: float, max_force_N: float) -> PhaseTiming:
+    """T* for a 2-D phase.
+
+    A: unit-duration accelerations, m/s^2, shape (K, H, 2); mass_kg: kg; max_force_N: N.
+    """
+    mag = np.linalg.norm(A, axis=-1)
+    k, h = np.unravel_index(int(np.argmax(mag)), mag.shape)
+    peak = float(mag[k, h])
+    if peak <= 0.0:
+        return PhaseTiming(0.0, -1, 0.0)
+    return PhaseTiming(
+        math.sqrt(mass_kg * peak / max_force_N), int(h), k / (mag.shape[0] - 1)
+    )
+
+
+def minimum_duration_3d(
+    A: np.ndarray, mass_kg: float, min_thrust_N: float, max_thrust_N: float, g: float
+) -> PhaseTiming:
+    """T* for a 3-D phase (ENU, thrust includes gravity g m/s^2).
+
+    A: unit-duration accelerations, m/s^2, shape (K, H, 3); mass_kg: kg; thrust limits: N.
+    """
+    fmax = max_thrust_N / mass_kg
+    fmin = min_thrust_N / mass_kg
+    a2 = np.einsum("khi,khi->kh", A, A)
+    az = A[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        # |A|^2 u^2 + 2 g A_z u + g^2 - fmax^2 = 0, positive root
+        c = g * g - fmax * fmax  # < 0 when hover is feasible
+        disc = np.sqrt(np.maximum((g * az) ** 2 - a2 * c, 0.0))
+        u_up = np.where(a2 > 0, (-g * az + disc) / a2, np.inf)
+        # vertical component g + A_z u >= fmin
+        u_lo = np.where(az < 0, (g - fmin) / (-az), np.inf)
+    u = np.minimum(u_up, u_lo)
+    k, h = np.unravel_index(int(np.argmin(u)), u.shape)
+    umin = float(u[k, h])
+    if not math.isfinite(umin):
+        return PhaseTiming(0.0, -1, 0.0)
+    return PhaseTiming(1.0 / math.sqrt(umin), int(h), k / (u.shape[0] - 1))
