@@ -1,0 +1,210 @@
+"""``fleet plan``, ``fleet sample`` and ``fleet check``: the planner from the command line.
+
+Exit status: 0 success (a safe plan), 1 a plan that the certificate refuses, 2 bad input.
+A user's mistake prints one line per reason, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from service.errors import FleetError, PlanFileError, Reason, ScenarioError
+
+EXIT_OK = 0
+EXIT_UNSAFE = 1
+EXIT_BAD_INPUT = 2
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``plan``, ``sample`` and ``check`` to the ``fleet`` parser."""
+    p = sub.add_parser(
+        "plan",
+        help="plan and certify a scenario file",
+        description=(
+            "Plan a scenario: time every route phase (given durations are kept, missing ones "
+            "get the minimum time under the actuator limits), certify the plan for all t, print "
+            "a table and write the plan JSON.  Exit 0 when the plan is safe, 1 when the "
+            "certificate refuses it (the plan is written only with --write-unsafe), 2 on bad "
+            "input."
+        ),
+    )
+    p.add_argument("scenario", type=Path, help="scenario JSON file (see docs/scenario.md)")
+    p.add_argument("-o", "--output", type=Path, help="write the plan JSON here")
+    p.add_argument("--json", action="store_true", help="print the plan JSON on stdout")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("--write-unsafe", action="store_true",
+                   help="write the plan even when the certificate refuses it")
+    p.set_defaults(func=cmd_plan)
+
+    s = sub.add_parser(
+        "sample",
+        help="sample every agent of a plan with the onboard evaluator",
+        description=(
+            "Evaluate every agent's position, velocity and acceleration with the onboard "
+            "evaluator every DT seconds and save numpy arrays t (T,), x, v, a (T, N, dim)."
+        ),
+    )
+    s.add_argument("plan", type=Path, help="plan JSON written by `fleet plan`")
+    s.add_argument("--dt", type=float, default=0.01, help="time step, s (default 0.01)")
+    s.add_argument("-o", "--output", type=Path, default=Path("samples.npz"),
+                   help="output .npz file (default samples.npz)")
+    s.set_defaults(func=cmd_sample)
+
+    c = sub.add_parser(
+        "check",
+        help="re-certify a plan file (catches hand edits)",
+        description=(
+            "Certify a plan file's motion map again against its scenario, ignoring the "
+            "certificate stored in it.  Exit 0 when safe, 1 when not, 2 on a malformed file."
+        ),
+    )
+    c.add_argument("plan", type=Path, help="plan JSON file")
+    c.add_argument("--json", action="store_true", help="print the certificate JSON on stdout")
+    c.set_defaults(func=cmd_check)
+
+
+def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
+    """Read and decode a JSON file with the scenario size limit; raises ``error`` on failure."""
+    from service.scenario import MAX_SCENARIO_BYTES, parse_scenario_bytes
+
+    try:
+        size = os.stat(path).st_size
+        if size > MAX_SCENARIO_BYTES:
+            raise error(Reason(str(path), f"the {what} is {size} bytes, above the "
+                               f"{MAX_SCENARIO_BYTES} byte limit"))
+        data = path.read_bytes()
+    except OSError as e:
+        raise error(Reason(str(path), f"cannot read the {what}: {e.strerror}")) from None
+    try:
+        return parse_scenario_bytes(data)
+    except ScenarioError as e:
+        raise error([Reason(str(path), r.message, r.fix) for r in e.reasons]) from None
+
+
+def _fail(e: FleetError) -> int:
+    for r in e.reasons:
+        print(f"fleet: {r}", file=sys.stderr)
+    return EXIT_BAD_INPUT
+
+
+def _fmt(x: float | None, spec: str = ".4f") -> str:
+    return "-" if x is None else format(x, spec)
+
+
+def print_plan_table(doc: dict[str, Any], file: Any = sys.stdout) -> None:
+    """A readable table of a plan document's phases and certificate."""
+    dim = doc["dim"]
+    cert = doc["certificate"]
+    print(f"plan {doc['name']!r}: {doc['agents']['count']} agents, {dim}-D, "
+          f"{doc['duration_s']:.4f} s", file=file)
+    if dim == 2:
+        head = f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} " \
+               f"{'T min s':>8} {'peak F N':>9} {'agent':>6}"
+    else:
+        head = f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} " \
+               f"{'T min s':>8} {'max thr N':>9} {'min thr N':>9} {'agent':>6}"
+    print(head, file=file)
+    for ph in doc["phases"]:
+        row = (f"{ph['index']:>5}  {ph['name'][:16]:<16} {ph['timing']:<8} {ph['t0_s']:>8.4f} "
+               f"{ph['duration_s']:>8.4f} {ph['min_duration_s']:>8.4f} ")
+        if dim == 2:
+            row += f"{_fmt(ph['peak_force_N']):>9} "
+        else:
+            row += f"{_fmt(ph['peak_thrust_N']):>9} {_fmt(ph['min_thrust_N']):>9} "
+        print(row + f"{ph['binding_agent']:>6}", file=file)
+    print_certificate(cert, dim, file=file)
+
+
+def print_certificate(cert: dict[str, Any], dim: int, file: Any = sys.stdout) -> None:
+    """A few lines summarising a certificate dictionary."""
+    verdict = "SAFE (proven for all t)" if cert["ok"] else "NOT SAFE"
+    print(f"certificate: {verdict}", file=file)
+    print(f"  min separation {_fmt(cert['min_separation_m'])} m at t = "
+          f"{_fmt(cert['min_separation_t_s'])} s (pair {cert['closest_pair']}); "
+          f"min det Q {cert['min_det_Q']:.4f}", file=file)
+    if dim == 2:
+        print(f"  max force {_fmt(cert['max_force_N'])} N at t = {_fmt(cert['max_force_t_s'])} s "
+              f"(agent {cert['max_force_agent']})", file=file)
+    else:
+        print(f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N",
+              file=file)
+    print(f"  min obstacle clearance {_fmt(cert['min_obstacle_clearance_m'])} m "
+          f"({cert['closest_obstacle']}), min domain clearance "
+          f"{_fmt(cert['min_domain_clearance_m'])} m", file=file)
+    for v in cert["violations"]:
+        where = f"phase {v['phase']}, " if v["phase"] is not None else ""
+        print(f"  VIOLATION {v['constraint']} ({v['status']}): {v['value']:.6g} vs limit "
+              f"{v['limit']:.6g} ({where}t = {v['t_s']:.4f} s, {v['binding']}); fix: {v['fix']}",
+              file=file)
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    """``fleet plan``."""
+    from service.pipeline import plan_scenario, plan_to_document
+
+    try:
+        raw = read_json_file(args.scenario, "scenario", ScenarioError)
+        p = plan_scenario(raw)
+    except FleetError as e:
+        return _fail(e)
+    doc = plan_to_document(p)
+    out = sys.stderr if args.json else sys.stdout
+    if not args.quiet:
+        print_plan_table(doc, file=out)
+    elif not p.certificate.ok:
+        print_certificate(doc["certificate"], doc["dim"], file=sys.stderr)
+    if args.output and (p.certificate.ok or args.write_unsafe):
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        tmp = args.output.with_suffix(args.output.suffix + ".tmp")
+        tmp.write_text(json.dumps(doc, indent=1))
+        os.replace(tmp, args.output)  # never leave a half-written plan behind
+        if not args.quiet:
+            print(f"wrote {args.output}", file=out)
+    if args.json:
+        json.dump(doc, sys.stdout)
+        print()
+    return EXIT_OK if p.certificate.ok else EXIT_UNSAFE
+
+
+def cmd_sample(args: argparse.Namespace) -> int:
+    """``fleet sample``."""
+    from service.pipeline import sample_plan
+
+    try:
+        doc = read_json_file(args.plan, "plan", PlanFileError)
+        arrays = sample_plan(doc, args.dt)
+    except FleetError as e:
+        return _fail(e)
+    except ValueError as e:
+        print(f"fleet: --dt: {e}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    with open(args.output, "wb") as f:
+        np.savez(f, **arrays)
+    t, x = arrays["t"], arrays["x"]
+    print(f"wrote {args.output}: {t.size} times x {x.shape[1]} agents x {x.shape[2]} axes")
+    return EXIT_OK
+
+
+def cmd_check(args: argparse.Namespace) -> int:
+    """``fleet check``."""
+    from service.pipeline import certify_document
+
+    try:
+        doc = read_json_file(args.plan, "plan", PlanFileError)
+        cert = certify_document(doc).to_dict()
+    except FleetError as e:
+        return _fail(e)
+    if args.json:
+        json.dump(cert, sys.stdout)
+        print()
+    else:
+        print_certificate(cert, doc.get("dim", 2))
+    return EXIT_OK if cert["ok"] else EXIT_UNSAFE
