@@ -13,6 +13,7 @@ import sys
 
 COMMANDS: list[str] = [
     "service.commands.planning",  # plan, sample, check
+    "service.commands.server",  # serve, openapi
 ]
 """Modules that register subcommands, in the order they appear in ``fleet --help``."""
 

@@ -16,7 +16,8 @@ far as the disk keeps its promises).  One connection serialised by a lock is sha
 server's worker threads; SQLite's own locking keeps several processes on one file consistent.
 
 Errors carry :class:`service.errors.Reason` items and no HTTP codes: :class:`MissionNotFoundError`
-for an unknown id and :class:`MissionStateError` for a transition the state machine refuses.
+for an unknown id, :class:`MissionStateError` for a transition the state machine refuses, and a
+plain :class:`service.errors.FleetError` for a bad argument (a start time already over).
 """
 
 from __future__ import annotations
@@ -181,7 +182,8 @@ def _plan_facts(plan: dict[str, Any]) -> tuple[str, float, int, int, dict[str, A
         name = str(plan.get("name") or "")
         duration_s = float(plan["duration_s"])
         dim = int(plan["dim"])
-        n_agents = len(plan["agents"])
+        agents = plan["agents"]
+        n_agents = int(agents["count"]) if isinstance(agents, dict) else len(agents)
         certificate = plan["certificate"]
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"not a plan document: {exc!r}") from None
@@ -308,8 +310,9 @@ class MissionStore:
         """Store a certified plan document as a new ``planned`` mission; committed on return.
 
         plan: the plan JSON document (keys ``name``, ``dim``, ``duration_s`` in s, ``agents``
-        (N entries), ``certificate``, ...).  Raises ValueError if it lacks those keys or holds
-        non-finite numbers (which JSON cannot carry).
+        (an object with ``count`` N, or a list of N entries), ``certificate``, ...).
+        Raises ValueError if it lacks those keys or holds non-finite numbers (which JSON cannot
+        carry).
         """
         name, duration_s, n_agents, dim, certificate = _plan_facts(plan)
         plan_json = _dumps(plan)
@@ -350,8 +353,8 @@ class MissionStore:
         publish: called as ``publish(plan_doc, start_unix_s)`` while the mission is held; what it
         returns (JSON-able) is stored as the mission's publication.  If it raises, the mission
         stays planned and the error propagates.
-        Raises MissionNotFoundError, MissionStateError (not planned; start time not finite, or
-        so far in the past that the whole plan would already be over).
+        Raises MissionNotFoundError, MissionStateError (not planned), or FleetError (start time
+        not finite, or so far in the past that the whole plan would already be over).
         """
         with self._write() as c:
             now = self._clock()
@@ -367,9 +370,9 @@ class MissionStore:
                 )
             start = now if start_unix_s is None else float(start_unix_s)
             if not math.isfinite(start):
-                raise MissionStateError(Reason("start_time_unix_s", "must be finite"))
+                raise FleetError(Reason("start_time_unix_s", "must be finite"))
             if start + rec.duration_s <= now:
-                raise MissionStateError(
+                raise FleetError(
                     Reason(
                         "start_time_unix_s",
                         f"start {start} s plus the plan's {rec.duration_s} s is already past "

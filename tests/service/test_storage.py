@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from service.errors import FleetError
 from service.storage import (
     MissionNotFoundError,
     MissionStateError,
@@ -115,9 +116,9 @@ def test_abort_is_idempotent_and_deletable(store: MissionStore, clock: Clock) ->
 
 def test_start_refuses_a_start_time_already_over(store: MissionStore, clock: Clock) -> None:
     rec = store.create(plan_doc(duration_s=10.0))
-    with pytest.raises(MissionStateError, match="already past"):
+    with pytest.raises(FleetError, match="already past"):
         store.start(rec.id, clock.t - 10.0)
-    with pytest.raises(MissionStateError, match="finite"):
+    with pytest.raises(FleetError, match="finite"):
         store.start(rec.id, float("inf"))
     assert store.start(rec.id, clock.t - 9.0).state == "started"
 

@@ -1,0 +1,61 @@
+"""Helpers shared by the mission server's tests (imported by name; fixtures are in conftest)."""
+
+from __future__ import annotations
+
+import copy
+import json
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from fastapi.testclient import TestClient
+
+TOKEN = "test-token-0123456789abcdef"
+"""The bearer token the unit tests configure."""
+
+AUTH = {"Authorization": f"Bearer {TOKEN}"}
+"""Headers of an authorised request."""
+
+CASE_STUDY = Path(__file__).resolve().parents[3] / "examples" / "paper_case_study.json"
+"""The paper's case study scenario."""
+
+
+class Clock:
+    """A clock the test moves by hand; returns Unix time, s."""
+
+    def __init__(self, t: float = 1_800_000_000.0) -> None:
+        self.t = t
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def small_scenario(name: str = "square4") -> dict[str, Any]:
+    """A 2-D scenario of our own: 4 agents on a 2 m square, moved 3 m along x; plans in ms."""
+    return {
+        "name": name,
+        "dim": 2,
+        "agents": {
+            "positions": [[-1.0, -1.0], [1.0, -1.0], [-1.0, 1.0], [1.0, 1.0]],
+            "radius_m": 0.05,
+            "mass_kg": 0.2,
+        },
+        "limits": {"max_force_N": 2.0, "min_separation_m": 0.2},
+        "start": {"center": [0.0, 0.0], "size": [2.0, 2.0]},
+        "goal": {"center": [3.0, 0.0]},
+        "route": [{"name": "east", "move_to": [3.0, 0.0], "duration_s": 3.0}],
+    }
+
+
+def submit(client: TestClient, scenario: dict[str, Any]) -> dict[str, Any]:
+    """POST a scenario and return the 201 body (fails the test otherwise)."""
+    r = client.post("/missions", json=scenario, headers=AUTH)
+    assert r.status_code == 201, r.text
+    return r.json()
+
+
+def variant(scenario: dict[str, Any], edit: Callable[[dict[str, Any]], None]) -> bytes:
+    """The scenario after edit(copy), as JSON bytes."""
+    s = copy.deepcopy(scenario)
+    edit(s)
+    return json.dumps(s).encode()

@@ -1,0 +1,327 @@
+"""The mission API through the ASGI app: submission, reads, auth, errors, state machine, hooks."""
+
+from __future__ import annotations
+
+import io
+import json
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.pipeline import MAX_SCENARIO_BYTES
+from tests.service.api.api_helpers import AUTH, TOKEN, Clock, small_scenario, submit, variant
+
+
+def test_submit_then_read_back(client: TestClient, scenario: dict[str, Any]) -> None:
+    body = submit(client, scenario)
+    mid = body["id"]
+    assert body["state"] == "planned"
+    assert body["certificate"]["ok"] is True
+    assert body["plan"]["certificate"] == body["certificate"]
+    assert body["plan"]["name"] == "square4"
+    assert body["plan"]["agents"]["count"] == 4
+    summary = client.get(f"/missions/{mid}").json()
+    assert summary["state"] == "planned"
+    assert (summary["n_agents"], summary["dim"], summary["certificate_ok"]) == (4, 2, True)
+    assert summary["duration_s"] == body["plan"]["duration_s"] > 0
+    assert client.get(f"/missions/{mid}/plan").json() == body["plan"]
+    assert client.get(f"/missions/{mid}/certificate").json() == body["certificate"]
+
+
+def test_writes_need_the_token(client: TestClient, scenario: dict[str, Any]) -> None:
+    wrong = {"Authorization": "Bearer wrong-token-0123456789"}
+    for headers in ({}, wrong, {"Authorization": TOKEN}):
+        r = client.post("/missions", json=scenario, headers=headers)
+        assert r.status_code == 401, headers
+        assert r.headers["www-authenticate"] == "Bearer"
+        assert r.json()["reasons"] == []
+    mid = submit(client, scenario)["id"]
+    for method, path in (
+        ("post", f"/missions/{mid}/start"),
+        ("post", f"/missions/{mid}/abort"),
+        ("delete", f"/missions/{mid}"),
+    ):
+        assert client.request(method, path).status_code == 401, path
+    assert client.get("/missions").json()["total"] == 1  # reads are open by default
+    assert client.get(f"/missions/{mid}").json()["state"] == "planned"  # nothing changed
+
+
+def test_closed_reads(make_client, scenario: dict[str, Any]) -> None:
+    client = make_client(open_reads=False)
+    mid = submit(client, scenario)["id"]
+    for path in ("/missions", f"/missions/{mid}", f"/missions/{mid}/plan"):
+        assert client.get(path).status_code == 401, path
+        assert client.get(path, headers={"Authorization": "Bearer nope"}).status_code == 401
+        assert client.get(path, headers=AUTH).status_code == 200, path
+    assert client.get("/healthz").status_code == 200
+
+
+def _set(path: str, value: Any):
+    def edit(s: dict[str, Any]) -> None:
+        *parents, last = path.split(".")
+        node = s
+        for p in parents:
+            node = node[p]
+        node[last] = value
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("case", "field"),
+    [
+        ("not_json", "file"),
+        ("empty", "file"),
+        ("unknown_key", "max_forse_N"),
+        ("non_finite", "file"),
+        ("too_close", "agents"),
+        ("wrong_dimension", "goal.center"),
+        ("not_an_object", "file"),
+    ],
+)
+def test_bad_input_is_422_with_reasons(
+    client: TestClient, scenario: dict[str, Any], case: str, field: str
+) -> None:
+    bodies = {
+        "not_json": b"{this is not json",
+        "empty": b"",
+        "unknown_key": variant(scenario, _set("limits.max_forse_N", 2.0)),
+        "non_finite": variant(scenario, lambda s: None).replace(b"2.0", b"NaN", 1),
+        "too_close": variant(
+            scenario, _set("agents.positions", [[-1.0, -1.0], [-0.95, -1.0], [1.0, 1.0]])
+        ),
+        "wrong_dimension": variant(scenario, _set("goal.center", [3.0, 0.0, 1.0])),
+        "not_an_object": b"[1, 2]",
+    }
+    r = client.post(
+        "/missions", content=bodies[case], headers=AUTH | {"Content-Type": "application/json"}
+    )
+    assert r.status_code == 422, r.text
+    body = r.json()
+    assert set(body) == {"detail", "reasons"}
+    assert body["reasons"], body
+    assert all(set(x) == {"field", "message", "fix"} for x in body["reasons"])
+    assert any(field in x["field"] or field in x["message"] for x in body["reasons"]), body
+    assert client.get("/missions").json()["total"] == 0
+
+
+def test_every_failed_reason_is_listed(client: TestClient, scenario: dict[str, Any]) -> None:
+    def edit(s: dict[str, Any]) -> None:
+        s["limits"]["max_forse_N"] = 2.0
+        s["start"]["colour"] = "red"
+
+    r = client.post("/missions", content=variant(scenario, edit), headers=AUTH)
+    assert r.status_code == 422
+    fields = " ".join(x["field"] for x in r.json()["reasons"])
+    assert "max_forse_N" in fields and "colour" in fields
+
+
+def test_oversized_body_is_413(client: TestClient) -> None:
+    big = b" " * (MAX_SCENARIO_BYTES + 1)
+    r = client.post("/missions", content=big, headers=AUTH)
+    assert r.status_code == 413
+    assert str(MAX_SCENARIO_BYTES) in r.json()["detail"]
+
+    def chunks():  # no Content-Length: refused while streaming
+        chunk = b" " * (1 << 20)
+        for _ in range(MAX_SCENARIO_BYTES // len(chunk) + 1):
+            yield chunk
+
+    r = client.post("/missions", content=chunks(), headers=AUTH)
+    assert r.status_code == 413
+
+
+def test_request_validation_errors_share_the_shape(client: TestClient) -> None:
+    r = client.get("/missions", params={"limit": 0})
+    assert r.status_code == 422
+    body = r.json()
+    assert body["reasons"][0]["field"] == "query.limit"
+    assert set(body["reasons"][0]) == {"field", "message", "fix"}
+    assert client.get("/missions", params={"state": "flying"}).status_code == 422
+
+
+def test_state_machine(client: TestClient, scenario: dict[str, Any], clock: Clock) -> None:
+    mid = submit(client, scenario)["id"]
+    duration = client.get(f"/missions/{mid}").json()["duration_s"]
+    start = {"start_time_unix_s": clock.t + 10.0}
+    r = client.post(f"/missions/{mid}/start", json=start, headers=AUTH)
+    assert r.status_code == 200, r.text
+    assert r.json()["state"] == "started"
+    assert r.json()["start_time_unix_s"] == clock.t + 10.0
+    assert r.json()["end_time_unix_s"] == clock.t + 10.0 + duration
+    again = client.post(f"/missions/{mid}/start", headers=AUTH)
+    assert again.status_code == 409
+    assert again.json()["reasons"][0]["field"] == "state"
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 409
+    clock.t += 10.0 + duration
+    assert client.get(f"/missions/{mid}").json()["state"] == "completed"
+    assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 409
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 204
+    assert client.get(f"/missions/{mid}").status_code == 404
+    assert client.get(f"/missions/{mid}/plan").status_code == 404
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 404
+
+
+def test_abort_and_start_body_validation(
+    client: TestClient, scenario: dict[str, Any], clock: Clock
+) -> None:
+    mid = submit(client, scenario)["id"]
+    assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 409
+    for bad in ({"start_time_unix_s": "1"}, {"start": 1.0}, {"start_time_unix_s": True}):
+        r = client.post(f"/missions/{mid}/start", json=bad, headers=AUTH)
+        assert r.status_code == 422, bad
+        assert r.json()["reasons"][0]["field"].startswith("body")
+    past = client.post(
+        f"/missions/{mid}/start", json={"start_time_unix_s": clock.t - 1e6}, headers=AUTH
+    )
+    assert past.status_code == 422
+    assert past.json()["reasons"][0]["field"] == "start_time_unix_s"
+    now = client.post(f"/missions/{mid}/start", headers=AUTH)
+    assert now.json()["start_time_unix_s"] == clock.t
+    r = client.post(f"/missions/{mid}/abort", headers=AUTH)
+    assert (r.status_code, r.json()["state"]) == (200, "aborted")
+    assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 200
+    assert client.post(f"/missions/{mid}/start", headers=AUTH).status_code == 409
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 204
+
+
+class RecordingPublisher:
+    """A real, in-memory publisher: remembers what it published and withdrew."""
+
+    def __init__(self, fail: bool = False) -> None:
+        self.fail = fail
+        self.published: list[tuple[str, str, float]] = []
+        self.withdrawn: list[str] = []
+
+    def publish(self, mission_id: str, plan_doc: dict, start_time_unix_s: float) -> dict:
+        if self.fail:
+            raise ConnectionError("no router")
+        self.published.append((mission_id, plan_doc["name"], start_time_unix_s))
+        return {"version": len(self.published), "valid_until_unix_s": start_time_unix_s + 3600}
+
+    def withdraw(self, mission_id: str) -> None:
+        if self.fail:
+            raise ConnectionError("no router")
+        self.withdrawn.append(mission_id)
+
+
+def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> None:
+    pub = RecordingPublisher()
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    r = client.post(f"/missions/{mid}/start", json={"start_time_unix_s": clock.t + 5}, headers=AUTH)
+    assert r.json()["publication"] == {"version": 1, "valid_until_unix_s": clock.t + 3605}
+    assert pub.published == [(mid, "square4", clock.t + 5)]
+    assert client.get(f"/missions/{mid}").json()["publication"]["version"] == 1
+    client.post(f"/missions/{mid}/abort", headers=AUTH)
+    assert pub.withdrawn == [mid]
+
+
+def test_failing_publisher_is_503_and_start_is_not_recorded(
+    make_client, scenario: dict[str, Any]
+) -> None:
+    pub = RecordingPublisher(fail=True)
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    r = client.post(f"/missions/{mid}/start", headers=AUTH)
+    assert r.status_code == 503
+    assert "no router" in r.json()["reasons"][0]["message"]
+    assert client.get(f"/missions/{mid}").json()["state"] == "planned"
+    pub.fail = False
+    assert client.post(f"/missions/{mid}/start", headers=AUTH).status_code == 200
+    pub.fail = True
+    r = client.post(f"/missions/{mid}/abort", headers=AUTH)
+    assert r.status_code == 503
+    assert client.get(f"/missions/{mid}").json()["state"] == "aborted"  # recorded first
+    pub.fail = False
+    assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 200
+    assert pub.withdrawn == [mid]
+
+
+def test_paging(client: TestClient) -> None:
+    ids = [submit(client, small_scenario(f"s{i}"))["id"] for i in range(5)]
+    first = client.get("/missions", params={"limit": 2}).json()
+    assert [m["id"] for m in first["items"]] == ids[:2]
+    assert (first["total"], first["next_offset"]) == (5, 2)
+    seen, offset = [], 0
+    while offset is not None:
+        page = client.get("/missions", params={"limit": 2, "offset": offset}).json()
+        seen += [m["id"] for m in page["items"]]
+        offset = page["next_offset"]
+    assert seen == ids
+    client.post(f"/missions/{ids[3]}/start", headers=AUTH)
+    started = client.get("/missions", params={"state": "started"}).json()
+    assert [m["id"] for m in started["items"]] == [ids[3]]
+
+
+def test_samples_json_and_npz(client: TestClient, scenario: dict[str, Any]) -> None:
+    body = submit(client, scenario)
+    mid, duration = body["id"], body["plan"]["duration_s"]
+    r = client.get(f"/missions/{mid}/samples", params={"dt": 0.5})
+    assert r.status_code == 200, r.text
+    js = r.json()
+    t = np.asarray(js["t"])
+    x = np.asarray(js["x"])
+    assert t[0] == 0.0 and t[-1] == pytest.approx(duration, abs=0.5)
+    assert x.shape == (len(t), 4, 2)
+    assert np.asarray(js["v"]).shape == np.asarray(js["a"]).shape == x.shape
+    np.testing.assert_allclose(x[0], np.asarray(scenario["agents"]["positions"]), atol=1e-9)
+    np.testing.assert_allclose(x[-1].mean(axis=0), scenario["goal"]["center"], atol=1e-6)
+    r = client.get(f"/missions/{mid}/samples", params={"dt": 0.5, "format": "npz"})
+    assert r.headers["content-type"] == "application/octet-stream"
+    with np.load(io.BytesIO(r.content)) as npz:
+        np.testing.assert_array_equal(npz["t"], t)
+        np.testing.assert_allclose(npz["x"], x)
+
+
+@pytest.mark.parametrize(
+    "params",
+    [{"dt": 0}, {"dt": -1}, {"dt": "nan"}, {"dt": "inf"}, {"dt": 0.1, "format": "xml"}, {}],
+)
+def test_bad_sample_requests(client: TestClient, scenario: dict[str, Any], params: dict) -> None:
+    mid = submit(client, scenario)["id"]
+    r = client.get(f"/missions/{mid}/samples", params=params)
+    assert r.status_code == 422, params
+    assert r.json()["reasons"]
+
+
+def test_sample_size_is_bounded(make_client, scenario: dict[str, Any]) -> None:
+    client = make_client(max_sample_points_json=1000)
+    mid = submit(client, scenario)["id"]
+    r = client.get(f"/missions/{mid}/samples", params={"dt": 1e-3})
+    assert r.status_code == 422
+    reason = r.json()["reasons"][0]
+    assert reason["field"] == "dt" and "format=npz" in reason["fix"]
+    shortest = float(reason["fix"].split(">= ")[1].split(" s")[0])
+    url = f"/missions/{mid}/samples"
+    assert client.get(url, params={"dt": shortest * 1.01}).status_code == 200
+    assert client.get(url, params={"dt": 1e-3, "format": "npz"}).status_code == 200
+
+
+def test_report_hook(client: TestClient, scenario: dict[str, Any]) -> None:
+    mid = submit(client, scenario)["id"]
+    r = client.get(f"/missions/{mid}/report")
+    assert r.status_code == 404 and "no report" in r.json()["detail"]
+    assert client.get("/missions/nope/report").status_code == 404
+    client.app.state.store.save_report(mid, {"agents_seen": 4, "violations": []})
+    assert client.get(f"/missions/{mid}/report").json() == {"agents_seen": 4, "violations": []}
+    assert client.get(f"/missions/{mid}").json()["has_report"] is True
+
+
+def test_health_and_version(client: TestClient, scenario: dict[str, Any]) -> None:
+    submit(client, scenario)
+    assert client.get("/healthz").json() == {"status": "ok", "missions": 1, "journal_mode": "wal"}
+    v = client.get("/version").json()
+    assert v["name"] == "continuum-fleet" and v["api_version"] == 1
+    assert v["max_scenario_bytes"] == MAX_SCENARIO_BYTES
+
+
+def test_missions_persist_across_app_restarts(make_client, scenario: dict[str, Any]) -> None:
+    first = make_client()
+    mid = submit(first, scenario)["id"]
+    first.__exit__(None, None, None)
+    second = make_client()
+    assert second.get(f"/missions/{mid}").json()["id"] == mid
+    assert json.loads(second.get(f"/missions/{mid}/plan").text)["name"] == "square4"
