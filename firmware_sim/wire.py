@@ -369,8 +369,9 @@ def envelope_body(
 def sign_envelope(envelope: MapEnvelope, private_key: Ed25519PrivateKey) -> MapEnvelope:
     """The envelope signed with private_key (Ed25519 is deterministic: same key, same bytes)."""
     signature = private_key.sign(envelope.signed_bytes)
-    return MapEnvelope(**{**envelope.__dict__, "key_id": key_id(private_key),
-                          "signature": signature})
+    return MapEnvelope(
+        **{**envelope.__dict__, "key_id": key_id(private_key), "signature": signature}
+    )
 
 
 def encode_envelope(envelope: MapEnvelope) -> bytes:
@@ -461,8 +462,15 @@ def parse_map_envelope(payload: bytes | bytearray | memoryview) -> MapEnvelope:
     body = data.get("body")
     if not isinstance(body, dict):
         raise WireFormatError("body: expected an object")
-    keys = {"kind", "fleet", "mission_id", "plan_version", "start_time_unix_s",
-            "valid_until_unix_s", "map"}
+    keys = {
+        "kind",
+        "fleet",
+        "mission_id",
+        "plan_version",
+        "start_time_unix_s",
+        "valid_until_unix_s",
+        "map",
+    }
     if set(body) != keys:
         raise WireFormatError(f"body: expected exactly the keys {sorted(keys)}, got {sorted(body)}")
     try:
@@ -549,7 +557,7 @@ class TelemetrySample:
     """Velocity, m/s, ENU, length dim."""
     command: tuple[float, ...]
     """Commanded force (2-D) or thrust vector (3-D), N, length dim."""
-    command_N: float  # noqa: N815
+    command_N: float
     """|command|, N."""
     command_kind: str
     """``"force"`` or ``"thrust"``."""
@@ -592,8 +600,9 @@ def build_telemetry(sample: TelemetrySample) -> bytes:
     if sample.state not in AGENT_STATES:
         raise WireFormatError(f"state: expected one of {AGENT_STATES}, got {sample.state!r}")
     if sample.command_kind not in (COMMAND_FORCE, COMMAND_THRUST):
-        raise WireFormatError(f"command_kind: expected 'force' or 'thrust', got "
-                              f"{sample.command_kind!r}")
+        raise WireFormatError(
+            f"command_kind: expected 'force' or 'thrust', got {sample.command_kind!r}"
+        )
     return canonical_json(
         {
             "kind": "telemetry",
@@ -683,8 +692,9 @@ def parse_agent_message(payload: bytes | bytearray | memoryview) -> TelemetrySam
             detail=str(data.get("detail", "")),
         )
     if kind != "telemetry":
-        raise WireFormatError(f"telemetry.kind: expected 'telemetry' or 'map_rejected', "
-                              f"got {kind!r}")
+        raise WireFormatError(
+            f"telemetry.kind: expected 'telemetry' or 'map_rejected', got {kind!r}"
+        )
     state = data.get("state")
     if state not in AGENT_STATES:
         raise WireFormatError(f"telemetry.state: expected one of {AGENT_STATES}, got {state!r}")
@@ -694,8 +704,7 @@ def parse_agent_message(payload: bytes | bytearray | memoryview) -> TelemetrySam
     dim = len(pos)
     cmd_kind = data.get("cmd_kind")
     if cmd_kind not in (COMMAND_FORCE, COMMAND_THRUST):
-        raise WireFormatError(f"telemetry.cmd_kind: expected 'force' or 'thrust', got "
-                              f"{cmd_kind!r}")
+        raise WireFormatError(f"telemetry.cmd_kind: expected 'force' or 'thrust', got {cmd_kind!r}")
     return TelemetrySample(
         agent_id=agent,
         t_unix_s=t,
@@ -772,8 +781,7 @@ class Violation:
 def build_violation(violation: Violation) -> bytes:
     """A violation's payload bytes on the violations topic (``"kind": "violation"``)."""
     if violation.check not in VIOLATION_CHECKS:
-        raise WireFormatError(f"check: expected one of {VIOLATION_CHECKS}, got "
-                              f"{violation.check!r}")
+        raise WireFormatError(f"check: expected one of {VIOLATION_CHECKS}, got {violation.check!r}")
     return canonical_json({"kind": "violation", "v": TELEMETRY_VERSION, **violation.to_dict()})
 
 

@@ -83,7 +83,10 @@ def test_map_envelope_matches_golden_bytes() -> None:
 
 def test_withdraw_envelope_matches_golden_bytes() -> None:
     data = wire.build_withdraw_envelope(
-        fleet="demo", mission_id="m-0001", plan_version=8, issued_unix_s=1_797_000_002.0,
+        fleet="demo",
+        mission_id="m-0001",
+        plan_version=8,
+        issued_unix_s=1_797_000_002.0,
         private_key=KEY,
     )
     assert data == golden("withdraw_envelope.json", data)
@@ -100,8 +103,12 @@ def test_telemetry_matches_golden_bytes_and_round_trips() -> None:
 
 def test_map_rejected_matches_golden_bytes_and_round_trips() -> None:
     notice = wire.MapRejected(
-        agent_id="a03", t_unix_s=1_797_000_000.5, mission_id="m-0001", plan_version=6,
-        reason="stale_version", detail="plan version 6 is not newer than 7",
+        agent_id="a03",
+        t_unix_s=1_797_000_000.5,
+        mission_id="m-0001",
+        plan_version=6,
+        reason="stale_version",
+        detail="plan version 6 is not newer than 7",
     )
     data = wire.build_map_rejected(notice)
     assert data == golden("map_rejected.json", data)
@@ -110,8 +117,14 @@ def test_map_rejected_matches_golden_bytes_and_round_trips() -> None:
 
 def test_violation_matches_golden_bytes_and_round_trips() -> None:
     v = wire.Violation(
-        check="separation", agents=("a01", "a02"), t_unix_s=1_797_000_003.0, t_mission_s=2.75,
-        value=0.31, limit=0.5, unit="m", mission_id="m-0001",
+        check="separation",
+        agents=("a01", "a02"),
+        t_unix_s=1_797_000_003.0,
+        t_mission_s=2.75,
+        value=0.31,
+        limit=0.5,
+        unit="m",
+        mission_id="m-0001",
         message="a01 and a02 are 0.310 m apart (min 0.5 m)",
     )
     data = wire.build_violation(v)

@@ -1,0 +1,295 @@
+"""The agent loop: fly the verified map locally, publish telemetry.
+
+Each agent knows only the map (from :class:`firmware_sim.zlink.MapReceiver`) and its own
+reference position X_i.  Every control tick (50 Hz by default) it
+
+1. advances its vehicle model from the previous tick under the previous setpoint,
+2. evaluates its new setpoint x_i(t), v_i(t), a_i(t) with the onboard evaluator,
+3. publishes a telemetry sample: time, position, velocity, command, setpoint, tracking error,
+   state.
+
+States (:data:`firmware_sim.wire.AGENT_STATES`): ``idle`` (no map: hold the initial position),
+``waiting`` (before the start time: hold the reference position, which the evaluator gives for
+t < 0), ``flying``, ``at_goal`` (after the end: the evaluator holds the final pose),
+``expired`` (the map's validity ended with no renewal: hold where it was) and ``withdrawn``
+(the mission was aborted: hold where it was).
+
+:class:`AgentCore` is one agent's logic without I/O (tests drive it with a fake clock);
+:class:`AgentRunner` runs K cores in one process against one Zenoh session, each with its own
+liveliness token and telemetry key.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+
+from firmware_sim import wire
+from firmware_sim.evaluator import evaluate
+from firmware_sim.vehicles import VehicleModel, VehicleState
+from firmware_sim.zlink import MapReceiver, Rejection, VerifiedMap
+
+log = logging.getLogger("continuum_fleet.agent")
+
+DEFAULT_RATE_HZ = 50.0
+"""Default control and telemetry rate, Hz."""
+
+MAX_STEP_S = 0.25
+"""Longest simulated step after a stall (a suspended process), s; longer gaps are clipped."""
+
+
+class AgentConfigError(ValueError):
+    """An agent's arguments are invalid; the message names the argument and the fix."""
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    """Who one agent is."""
+
+    agent_id: str
+    """The agent's id (one key-expression chunk)."""
+    reference_position: tuple[float, ...]
+    """Its reference position X_i, m, ENU, length dim."""
+    initial_position: tuple[float, ...] | None = None
+    """Where the simulated vehicle starts, m; None: at the reference position."""
+
+    def __post_init__(self) -> None:
+        wire.check_name(self.agent_id, "agent_id")
+        ref = self.reference_position
+        if len(ref) not in (2, 3) or not all(math.isfinite(v) for v in ref):
+            raise AgentConfigError(
+                f"reference_position: expected 2 or 3 finite numbers (m), got {ref!r}"
+            )
+        if self.initial_position is not None and len(self.initial_position) != len(ref):
+            raise AgentConfigError(
+                "initial_position: must have the same length as reference_position"
+            )
+
+
+class AgentCore:
+    """One agent's decisions, no I/O: which setpoint, which state, which telemetry.
+
+    spec: the agent's id and reference position.
+    model: its vehicle model (dimension must match the reference position).
+    start_time_unix_s: when the simulated vehicle's state is first valid, s since the epoch.
+    """
+
+    def __init__(self, spec: AgentSpec, model: VehicleModel, start_time_unix_s: float) -> None:
+        if model.dim != len(spec.reference_position):
+            raise AgentConfigError(
+                f"reference_position: length {len(spec.reference_position)} does not match the "
+                f"{model.dim}-D vehicle model; give {model.dim} coordinates"
+            )
+        self.spec = spec
+        self.model = model
+        self.command_kind = wire.COMMAND_THRUST if model.dim == 3 else wire.COMMAND_FORCE
+        self.state: VehicleState = model.at_rest(spec.initial_position or spec.reference_position)
+        self.t_unix_s = float(start_time_unix_s)
+        zero = tuple(0.0 for _ in spec.reference_position)
+        self.setpoint: tuple[Sequence[float], Sequence[float], Sequence[float]] = (
+            self.state.position,
+            zero,
+            zero,
+        )
+        self.mode = wire.STATE_IDLE
+        self._hold: tuple[float, ...] | None = self.state.position
+        self._hold_for: tuple[str, int, str] | None = None
+
+    def _hold_here(self, key: tuple[str, int, str]) -> tuple[float, ...]:
+        if self._hold_for != key or self._hold is None:
+            self._hold = self.state.position
+            self._hold_for = key
+        return self._hold
+
+    def decide(
+        self, vm: VerifiedMap | None, now_unix_s: float
+    ) -> tuple[str, tuple[Sequence[float], Sequence[float], Sequence[float]]]:
+        """The state name and setpoint (m, m/s, m/s^2, each length dim) at now_unix_s (s)."""
+        dim = self.model.dim
+        zero = tuple(0.0 for _ in range(dim))
+        if vm is None:
+            return wire.STATE_IDLE, (self._hold_here(("", 0, "idle")), zero, zero)
+        key = (vm.mission_id, vm.plan_version, "")
+        if vm.withdrawn:
+            return wire.STATE_WITHDRAWN, (self._hold_here((*key[:2], "withdrawn")), zero, zero)
+        if now_unix_s > vm.valid_until_unix_s:
+            return wire.STATE_EXPIRED, (self._hold_here((*key[:2], "expired")), zero, zero)
+        m = vm.motion_map
+        assert m is not None
+        if m.dim != dim:
+            return wire.STATE_IDLE, (self._hold_here((*key[:2], "dim")), zero, zero)
+        t = now_unix_s - vm.start_time_unix_s
+        sp = evaluate(m, t, self.spec.reference_position)
+        self._hold_for = None
+        if t < 0.0:
+            return wire.STATE_WAITING, sp
+        if t < m.duration_s:
+            return wire.STATE_FLYING, sp
+        return wire.STATE_AT_GOAL, sp
+
+    def tick(self, vm: VerifiedMap | None, now_unix_s: float) -> wire.TelemetrySample:
+        """Advance to now_unix_s (s since the epoch) and return this tick's telemetry sample."""
+        dt = now_unix_s - self.t_unix_s
+        if dt > 0.0:
+            self.state = self.model.step(self.state, self.setpoint, min(dt, MAX_STEP_S))
+            self.t_unix_s = now_unix_s
+        self.mode, self.setpoint = self.decide(vm, now_unix_s)
+        pos = self.state.position
+        sp_pos = tuple(self.setpoint[0])
+        err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, sp_pos, strict=True)))
+        return wire.TelemetrySample(
+            agent_id=self.spec.agent_id,
+            t_unix_s=now_unix_s,
+            mission_id=None if vm is None else vm.mission_id,
+            plan_version=None if vm is None else vm.plan_version,
+            state=self.mode,
+            position=pos,
+            velocity=self.state.velocity,
+            command=self.state.command,
+            command_N=self.model.command_magnitude_N(self.state),
+            command_kind=self.command_kind,
+            setpoint_position=sp_pos,
+            setpoint_velocity=tuple(self.setpoint[1]),
+            setpoint_acceleration=tuple(self.setpoint[2]),
+            tracking_error_m=err,
+        )
+
+
+class AgentRunner:
+    """K agents in one process, sharing one session and one :class:`MapReceiver`.
+
+    session: an open Zenoh client session.
+    fleet: the fleet name.
+    specs: the agents hosted here (K >= 1), each with its own reference position.
+    model_factory: makes one vehicle model per agent.
+    receiver: the map receiver (not yet started; :meth:`run` starts it).
+    rate_hz: control and telemetry rate, Hz (default 50).
+    clock: wall clock, s since the Unix epoch.
+    sleep: sleeps for a number of seconds.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        specs: Sequence[AgentSpec],
+        model_factory: Callable[[], VehicleModel],
+        receiver: MapReceiver,
+        *,
+        rate_hz: float = DEFAULT_RATE_HZ,
+        clock: Callable[[], float] = time.time,
+        sleep: Callable[[float], None] = time.sleep,
+    ) -> None:
+        if not specs:
+            raise AgentConfigError("specs: host at least one agent")
+        if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= 1000.0):
+            raise AgentConfigError(f"rate_hz: must be in (0, 1000] Hz, got {rate_hz!r}")
+        ids = [s.agent_id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise AgentConfigError(f"agent ids must be unique, got {ids}")
+        self.session = session
+        self.fleet = wire.check_name(fleet, "fleet")
+        self.rate_hz = float(rate_hz)
+        self.clock = clock
+        self.sleep = sleep
+        now = clock()
+        self.cores = [AgentCore(s, model_factory(), now) for s in specs]
+        self.receiver = receiver
+        self._rejections: list[Rejection] = []
+        self._rej_lock = threading.Lock()
+        previous = receiver.on_reject
+
+        def on_reject(r: Rejection) -> None:
+            with self._rej_lock:
+                self._rejections.append(r)
+            if previous is not None:
+                previous(r)
+
+        receiver.on_reject = on_reject
+        self.ticks = 0
+        """Ticks run so far."""
+
+    def run(
+        self,
+        *,
+        stop: threading.Event | None = None,
+        duration_s: float | None = None,
+        max_ticks: int | None = None,
+        query_timeout_s: float = 2.0,
+    ) -> int:
+        """Fly until stop is set, duration_s (s) has passed or max_ticks ticks ran.
+
+        At least one bound is required.  Returns the number of ticks run.
+        """
+        if stop is None and duration_s is None and max_ticks is None:
+            raise AgentConfigError("run: give stop, duration_s or max_ticks so the loop ends")
+        pubs: list[Any] = []
+        tokens: list[Any] = []
+        try:
+            for core in self.cores:
+                aid = core.spec.agent_id
+                pubs.append(self.session.declare_publisher(wire.telemetry_key(self.fleet, aid)))
+                tokens.append(
+                    self.session.liveliness().declare_token(wire.alive_key(self.fleet, aid))
+                )
+            self.receiver.start(query_timeout_s)
+            period = 1.0 / self.rate_hz
+            t_begin = self.clock()
+            next_tick = t_begin
+            end = math.inf if duration_s is None else t_begin + float(duration_s)
+            while True:
+                if stop is not None and stop.is_set():
+                    break
+                if max_ticks is not None and self.ticks >= max_ticks:
+                    break
+                now = self.clock()
+                if now >= end:
+                    break
+                if now < next_tick:
+                    self.sleep(min(next_tick - now, period))
+                    continue
+                self._tick(pubs, now)
+                self.ticks += 1
+                next_tick += period
+                if next_tick < now - period:  # fell behind (stall): skip, do not burst
+                    next_tick = now + period
+        finally:
+            for tok in tokens:
+                _undeclare(tok)
+            for pub in pubs:
+                _undeclare(pub)
+            self.receiver.close()
+        return self.ticks
+
+    def _tick(self, pubs: list[Any], now: float) -> None:
+        vm = self.receiver.current()
+        with self._rej_lock:
+            rejections, self._rejections = self._rejections, []
+        for core, pub in zip(self.cores, pubs, strict=True):
+            for r in rejections:
+                pub.put(
+                    wire.build_map_rejected(
+                        wire.MapRejected(
+                            agent_id=core.spec.agent_id,
+                            t_unix_s=r.t_unix_s,
+                            mission_id=r.mission_id,
+                            plan_version=r.plan_version,
+                            reason=r.reason,
+                            detail=r.detail,
+                        )
+                    )
+                )
+            pub.put(wire.build_telemetry(core.tick(vm, now)))
+
+
+def _undeclare(entity: Any) -> None:
+    with contextlib.suppress(zenoh.ZError):
+        entity.undeclare()

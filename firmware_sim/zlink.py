@@ -1,0 +1,311 @@
+"""The agent side of Zenoh: the client session and the verified current map.
+
+An agent is a Zenoh *client*: it connects to one or more routers (the fleet server hosts one by
+default) and never talks to other agents.  :class:`MapReceiver` keeps the one map the agent may
+fly: at start it asks the fleet's queryable for the current map (so an agent that starts or
+restarts late gets it at once), then follows the map key expression.  Every envelope is checked
+before it is used: structure, Ed25519 signature under the fleet's public key, fleet name, and a
+plan version strictly newer than the one held.  A refused envelope is logged and handed to
+``on_reject`` (the agent loop publishes it in its telemetry); the map held so far stays.
+
+The MAVLink bridge reuses :class:`MapReceiver` unchanged.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from firmware_sim import wire
+from firmware_sim.motion_map import MotionMap
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+"""The router endpoint a fleet server hosts by default."""
+
+DEFAULT_LEASE_MS = 1000
+"""Agent-side transport lease, ms: a frozen agent's liveliness token vanishes after about this
+long (Zenoh's default is 10 s; setting it on the router has no effect)."""
+
+log = logging.getLogger("continuum_fleet.zlink")
+
+
+class LinkError(ConnectionError):
+    """A Zenoh session could not be opened; the message names the endpoint and the fix."""
+
+
+def client_config(
+    connect: Sequence[str] = (DEFAULT_ROUTER,), *, lease_ms: int = DEFAULT_LEASE_MS
+) -> zenoh.Config:
+    """A client-mode session config: connect to routers, multicast scouting off.
+
+    connect: router endpoints, e.g. ``["tcp/127.0.0.1:7447"]``; at least one.
+    lease_ms: transport lease, ms, > 0 (how soon a frozen client's liveliness token vanishes).
+    """
+    endpoints = [str(e) for e in connect]
+    if not endpoints:
+        raise LinkError("connect: give at least one router endpoint, e.g. tcp/127.0.0.1:7447")
+    if int(lease_ms) <= 0:
+        raise LinkError(f"lease_ms: must be > 0, got {lease_ms!r}")
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps(endpoints))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    return conf
+
+
+def open_client(
+    connect: Sequence[str] = (DEFAULT_ROUTER,),
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    retry_for_s: float = 0.0,
+    clock: Callable[[], float] = time.monotonic,
+    sleep: Callable[[float], None] = time.sleep,
+) -> zenoh.Session:
+    """Open a client session, retrying for up to retry_for_s seconds while no router answers.
+
+    retry_for_s: how long to keep retrying, s (0: one attempt).
+    Raises :class:`LinkError` naming the endpoints when no router could be reached.
+    """
+    deadline = clock() + max(0.0, float(retry_for_s))
+    while True:
+        try:
+            return zenoh.open(client_config(connect, lease_ms=lease_ms))
+        except zenoh.ZError as exc:
+            if clock() >= deadline:
+                raise LinkError(
+                    f"router: cannot connect to {list(connect)} ({exc}); start the fleet server "
+                    "(fleet serve) or a router (fleet router), or pass the right --router"
+                ) from None
+            sleep(0.2)
+
+
+@dataclass(frozen=True)
+class VerifiedMap:
+    """A map envelope that passed every check, with its parsed map."""
+
+    envelope: wire.MapEnvelope
+    """The envelope (signature verified)."""
+    motion_map: MotionMap | None
+    """The parsed map; None for a withdraw."""
+    received_unix_s: float
+    """When it was accepted, s since the Unix epoch (agent clock)."""
+
+    @property
+    def mission_id(self) -> str:
+        """The mission id."""
+        return self.envelope.mission_id
+
+    @property
+    def plan_version(self) -> int:
+        """The plan version."""
+        return self.envelope.plan_version
+
+    @property
+    def start_time_unix_s(self) -> float:
+        """The map's t = 0, s since the Unix epoch."""
+        return self.envelope.start_time_unix_s
+
+    @property
+    def valid_until_unix_s(self) -> float:
+        """Validity end, s since the Unix epoch."""
+        return self.envelope.valid_until_unix_s
+
+    @property
+    def withdrawn(self) -> bool:
+        """True when this is a withdraw (abort) notice."""
+        return self.envelope.kind == wire.KIND_WITHDRAW
+
+
+@dataclass(frozen=True)
+class Rejection:
+    """Why an envelope was refused (the agent turns it into a :class:`wire.MapRejected`)."""
+
+    t_unix_s: float
+    """When, s since the Unix epoch."""
+    mission_id: str | None
+    """The refused envelope's mission, when readable."""
+    plan_version: int | None
+    """The refused envelope's plan version, when readable."""
+    reason: str
+    """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``, ``wrong_fleet`` or
+    ``malformed``."""
+    detail: str
+    """Explanation for people."""
+
+
+class MapReceiver:
+    """Holds the newest verified map of one fleet; thread-safe.
+
+    session: an open Zenoh session (client mode for agents).
+    fleet: the fleet name.
+    public_key: the fleet server's Ed25519 public key.
+    clock: wall clock, s since the Unix epoch.
+    on_change: called with the new :class:`VerifiedMap` after each accepted envelope.
+    on_reject: called with a :class:`Rejection` after each refused one.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session | None,
+        fleet: str,
+        public_key: Ed25519PublicKey,
+        *,
+        clock: Callable[[], float] = time.time,
+        on_change: Callable[[VerifiedMap], None] | None = None,
+        on_reject: Callable[[Rejection], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.fleet = wire.check_name(fleet, "fleet")
+        self.public_key = public_key
+        self.clock = clock
+        self.on_change = on_change
+        self.on_reject = on_reject
+        self._lock = threading.Lock()
+        self._current: VerifiedMap | None = None
+        self._subscriber: Any = None
+        self.accepted = 0
+        """How many envelopes were accepted."""
+        self.rejected = 0
+        """How many envelopes were refused."""
+
+    def current(self) -> VerifiedMap | None:
+        """The newest verified map (or withdraw), or None before the first one."""
+        return self._current
+
+    def start(self, query_timeout_s: float = 2.0) -> VerifiedMap | None:
+        """Subscribe to the fleet's map key, then fetch the current map from the queryable.
+
+        query_timeout_s: how long to wait for queryable replies, s.
+        Returns the current map after the query (None when no server answered with one).
+        """
+        if self.session is None:
+            raise LinkError("MapReceiver.start: no session; pass an open Zenoh session")
+        key = wire.all_maps_key(self.fleet)
+        self._subscriber = self.session.declare_subscriber(
+            key, lambda sample: self.offer(sample.payload.to_bytes(), source="subscriber")
+        )
+        self.refresh(query_timeout_s)
+        return self.current()
+
+    def refresh(self, query_timeout_s: float = 2.0) -> None:
+        """Ask the queryable for the current map(s) and offer the replies, oldest version first.
+
+        Replies older than the map held are skipped quietly: they are history, not replays.
+        """
+        if self.session is None:
+            return
+        payloads: list[tuple[int, bytes]] = []
+        for reply in self.session.get(wire.all_maps_key(self.fleet), timeout=query_timeout_s):
+            if reply.ok is None:
+                continue
+            data = reply.ok.payload.to_bytes()
+            try:
+                version = wire.parse_map_envelope(data).plan_version
+            except wire.WireFormatError:
+                version = 0
+            payloads.append((version, data))
+        for _version, data in sorted(payloads, key=lambda p: p[0]):
+            self.offer(data, source="query")
+
+    def close(self) -> None:
+        """Undeclare the subscriber (the session stays open: the caller owns it)."""
+        if self._subscriber is not None:
+            with contextlib.suppress(zenoh.ZError):
+                self._subscriber.undeclare()
+            self._subscriber = None
+
+    def offer(self, payload: bytes, *, source: str = "direct") -> VerifiedMap | Rejection | None:
+        """Check one envelope and adopt it if it passes.
+
+        payload: the envelope's bytes.
+        source: where it came from (``subscriber``, ``query``), for the log.
+        Returns the new :class:`VerifiedMap`, a :class:`Rejection`, or None for a duplicate of
+        the map held (or an old reply to a query).
+        """
+        now = self.clock()
+        try:
+            env = wire.parse_map_envelope(payload)
+        except wire.WireFormatError as exc:
+            return self._reject(Rejection(now, None, None, "malformed", str(exc)), source)
+        try:
+            wire.verify_map_envelope(env, self.public_key)
+        except wire.SignatureError as exc:
+            return self._reject(
+                Rejection(now, env.mission_id, env.plan_version, exc.reason, str(exc)), source
+            )
+        if env.fleet != self.fleet:
+            return self._reject(
+                Rejection(
+                    now,
+                    env.mission_id,
+                    env.plan_version,
+                    "wrong_fleet",
+                    f"map is for fleet {env.fleet!r}, this agent flies in {self.fleet!r}",
+                ),
+                source,
+            )
+        with self._lock:
+            cur = self._current
+            if cur is not None and env.plan_version <= cur.plan_version:
+                if env.plan_version == cur.plan_version and env == cur.envelope:
+                    return None
+                if source == "query":
+                    return None
+                stale = Rejection(
+                    now,
+                    env.mission_id,
+                    env.plan_version,
+                    "stale_version",
+                    f"plan version {env.plan_version} (mission {env.mission_id}) is not newer "
+                    f"than the version held, {cur.plan_version} (mission {cur.mission_id}); "
+                    "a replayed or out-of-date map is never flown",
+                )
+            else:
+                stale = None
+                if env.kind == wire.KIND_WITHDRAW and (
+                    cur is None or cur.mission_id != env.mission_id
+                ):
+                    return None  # a withdraw of a mission this agent does not fly
+                vm = VerifiedMap(
+                    envelope=env,
+                    motion_map=env.motion_map() if env.kind == wire.KIND_MAP else None,
+                    received_unix_s=now,
+                )
+                self._current = vm
+                self.accepted += 1
+        if stale is not None:
+            return self._reject(stale, source)
+        log.info(
+            "accepted %s of mission %s, plan version %d (from %s)",
+            env.kind,
+            env.mission_id,
+            env.plan_version,
+            source,
+        )
+        if self.on_change is not None:
+            self.on_change(vm)
+        return vm
+
+    def _reject(self, rejection: Rejection, source: str) -> Rejection:
+        self.rejected += 1
+        log.warning(
+            "rejected map (mission %s, version %s, from %s): %s: %s",
+            rejection.mission_id,
+            rejection.plan_version,
+            source,
+            rejection.reason,
+            rejection.detail,
+        )
+        if self.on_reject is not None:
+            self.on_reject(rejection)
+        return rejection

@@ -1,0 +1,190 @@
+"""MapReceiver against a real pure-Python Zenoh router on loopback.
+
+The router is hosted by this test process (router mode, multicast scouting off); the receiver
+uses a client session, as an agent does.
+"""
+
+from __future__ import annotations
+
+import json
+import socket
+import time
+
+import pytest
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from firmware_sim import wire, zlink
+from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+
+KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
+FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def line_map(dx: float = 10.0) -> MotionMap:
+    a = BoxPose(center=(0.0, 0.0), yaw_rad=0.0, scale=(1.0, 1.0))
+    b = BoxPose(center=(dx, 0.0), yaw_rad=0.0, scale=(1.0, 1.0))
+    return MotionMap(
+        dim=2,
+        reference_center=(0.0, 0.0),
+        reference_yaw_rad=0.0,
+        phases=(Phase(t0_s=0.0, duration_s=2.0, profile="min_jerk", start=a, end=b),),
+    )
+
+
+def envelope(
+    version: int,
+    *,
+    key: Ed25519PrivateKey = KEY,
+    mission: str = "m1",
+    fleet: str = "t",
+    dx: float = 10.0,
+) -> bytes:
+    return wire.build_map_envelope(
+        line_map(dx),
+        fleet=fleet,
+        mission_id=mission,
+        plan_version=version,
+        start_time_unix_s=1000.0,
+        valid_until_unix_s=2000.0,
+        private_key=key,
+    )
+
+
+@pytest.fixture()
+def router():
+    port = free_port()
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")
+    session = zenoh.open(conf)
+    try:
+        yield session, f"tcp/127.0.0.1:{port}"
+    finally:
+        session.close()
+
+
+def wait_for(cond, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return cond()
+
+
+# -- offer(): the checks, without a network ------------------------------------------------------
+
+
+def receiver(**kw) -> zlink.MapReceiver:
+    return zlink.MapReceiver(None, "t", KEY.public_key(), clock=lambda: 1500.0, **kw)
+
+
+def test_a_signed_map_is_accepted_and_parsed() -> None:
+    r = receiver()
+    vm = r.offer(envelope(5))
+    assert isinstance(vm, zlink.VerifiedMap)
+    assert r.current() is vm and vm.plan_version == 5 and vm.motion_map == line_map()
+
+
+@pytest.mark.parametrize(
+    "payload, reason",
+    [
+        (lambda: envelope(5, key=FORGER), "wrong_key"),
+        (lambda: _strip_signature(envelope(5)), "unsigned"),
+        (lambda: _tamper(envelope(5)), "bad_signature"),
+        (lambda: envelope(5, fleet="other"), "wrong_fleet"),
+        (lambda: b"garbage", "malformed"),
+    ],
+)
+def test_bad_envelopes_are_rejected_with_a_reason(payload, reason: str) -> None:
+    seen: list[zlink.Rejection] = []
+    r = receiver(on_reject=seen.append)
+    out = r.offer(payload())
+    assert isinstance(out, zlink.Rejection) and out.reason == reason
+    assert seen == [out] and r.current() is None
+
+
+def _strip_signature(data: bytes) -> bytes:
+    msg = json.loads(data)
+    del msg["signature"], msg["key_id"]
+    return wire.canonical_json(msg)
+
+
+def _tamper(data: bytes) -> bytes:
+    msg = json.loads(data)
+    msg["body"]["valid_until_unix_s"] = 9e9
+    return wire.canonical_json(msg)
+
+
+def test_an_older_or_equal_version_is_rejected_and_the_newer_map_kept() -> None:
+    r = receiver()
+    r.offer(envelope(7))
+    old = r.offer(envelope(6, dx=3.0))
+    assert isinstance(old, zlink.Rejection) and old.reason == "stale_version"
+    same_version_other_map = r.offer(envelope(7, dx=3.0))
+    assert isinstance(same_version_other_map, zlink.Rejection)
+    assert r.offer(envelope(7)) is None  # the same envelope again is a duplicate, not an error
+    assert r.current().plan_version == 7 and r.current().motion_map == line_map()
+    assert r.offer(envelope(8, dx=3.0)).plan_version == 8
+
+
+def test_a_withdraw_of_the_current_mission_is_adopted() -> None:
+    r = receiver()
+    r.offer(envelope(3))
+    w = wire.build_withdraw_envelope(
+        fleet="t", mission_id="m1", plan_version=4, issued_unix_s=1200.0, private_key=KEY
+    )
+    vm = r.offer(w)
+    assert vm.withdrawn and vm.motion_map is None
+    other = wire.build_withdraw_envelope(
+        fleet="t", mission_id="zz", plan_version=9, issued_unix_s=1200.0, private_key=KEY
+    )
+    assert r.offer(other) is None and r.current() is vm
+
+
+# -- over Zenoh --------------------------------------------------------------------------------
+
+
+def test_late_receiver_gets_the_current_map_from_the_queryable_then_follows(router) -> None:
+    rsession, endpoint = router
+    current = {"data": envelope(10)}
+    q = rsession.declare_queryable(
+        wire.all_maps_key("t"),
+        lambda query: query.reply(wire.map_key("t", "m1"), current["data"]),
+    )
+    client = zlink.open_client([endpoint])
+    changes: list[zlink.VerifiedMap] = []
+    rejects: list[zlink.Rejection] = []
+    try:
+        r = zlink.MapReceiver(
+            client, "t", KEY.public_key(), on_change=changes.append, on_reject=rejects.append
+        )
+        vm = r.start(query_timeout_s=2.0)
+        assert vm is not None and vm.plan_version == 10
+        rsession.put(wire.map_key("t", "m1"), envelope(11, dx=4.0))
+        assert wait_for(lambda: r.current().plan_version == 11)
+        rsession.put(wire.map_key("t", "m1"), envelope(9))  # a replay of an old version
+        rsession.put(wire.map_key("t", "m1"), envelope(12, key=FORGER))  # a forgery
+        assert wait_for(lambda: len(rejects) == 2)
+        assert sorted(x.reason for x in rejects) == ["stale_version", "wrong_key"]
+        assert r.current().plan_version == 11
+        assert [c.plan_version for c in changes] == [10, 11]
+        r.close()
+    finally:
+        q.undeclare()
+        client.close()
+
+
+def test_open_client_without_a_router_names_the_endpoint() -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(zlink.LinkError, match=endpoint.replace(".", r"\.")):
+        zlink.open_client([endpoint], retry_for_s=0.0)
