@@ -64,6 +64,11 @@ class Settings(BaseSettings):
     open_reads: bool = Field(
         True, description="Serve GET requests without a token (writes always need one)."
     )
+    max_agents: int = Field(
+        1_000_000,
+        ge=1,
+        description="Largest swarm POST /missions plans, agents (listed or generated; 422 beyond).",
+    )
     max_sample_points_json: int = Field(
         200_000,
         ge=1,

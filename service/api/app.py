@@ -24,12 +24,14 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from service.api.deps import Publisher
 from service.api.routes import API_VERSION, PublisherError, router
 from service.errors import FleetError, PlanFileError, ScenarioError, UnsafePlanError
+from service.schemas.scenario import ScenarioModel
 from service.settings import Settings, ensure_token
 from service.storage import MissionNotFoundError, MissionStateError, MissionStore
 
@@ -78,6 +80,27 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return _error(exc.status_code, str(exc.detail), [], headers=exc.headers)
 
 
+def _openapi_with_scenario(app: FastAPI) -> dict[str, Any]:
+    """FastAPI's document, with ``POST /missions``' body given the scenario's schema.
+
+    The route reads the raw body itself (for the 413 and the planner's own reasons), so FastAPI
+    cannot see the model; its JSON schema goes into ``components`` here.
+    """
+    if app.openapi_schema:
+        return app.openapi_schema
+    doc = get_openapi(
+        title=app.title, version=app.version, description=app.description, routes=app.routes
+    )
+    scenario = ScenarioModel.model_json_schema(ref_template="#/components/schemas/{model}")
+    schemas = doc.setdefault("components", {}).setdefault("schemas", {})
+    schemas.update(scenario.pop("$defs", {}))
+    schemas["Scenario"] = scenario
+    body = doc["paths"]["/missions"]["post"]["requestBody"]["content"]["application/json"]
+    body["schema"] = {"$ref": "#/components/schemas/Scenario"}
+    app.openapi_schema = doc
+    return doc
+
+
 def create_app(
     settings: Settings,
     *,
@@ -115,6 +138,7 @@ def create_app(
     app.state.publisher = publisher
     app.state.clock = clock
     app.include_router(router)
+    app.openapi = lambda: _openapi_with_scenario(app)  # type: ignore[method-assign]
     app.add_exception_handler(FleetError, _fleet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)

@@ -24,7 +24,7 @@ from service.api.deps import (
     WriteAuth,
     read_body_limited,
 )
-from service.errors import FleetError, Reason
+from service.errors import FleetError, Reason, ScenarioError
 from service.pipeline import MAX_SCENARIO_BYTES, parse_scenario_bytes, plan_document, sample_plan
 from service.schemas.api import (
     ErrorOut,
@@ -70,8 +70,31 @@ MissionId = Annotated[str, Path(description="The mission's id.")]
 router = APIRouter()
 
 
-def _plan_bytes(data: bytes) -> dict[str, Any]:
-    return plan_document(parse_scenario_bytes(data))
+def _declared_agents(raw: dict[str, Any]) -> int | None:
+    """How many agents a raw scenario asks for (listed or generated), if it says clearly."""
+    agents = raw.get("agents")
+    if not isinstance(agents, dict):
+        return None
+    if isinstance(agents.get("positions"), list):
+        return len(agents["positions"])
+    gen = agents.get("generate")
+    if isinstance(gen, dict) and isinstance(gen.get("count"), int):
+        return int(gen["count"])
+    return None
+
+
+def _plan_bytes(data: bytes, max_agents: int) -> dict[str, Any]:
+    raw = parse_scenario_bytes(data)
+    n = _declared_agents(raw)
+    if n is not None and n > max_agents:
+        raise ScenarioError(
+            Reason(
+                "agents",
+                f"{n} agents; this server plans at most {max_agents}",
+                "plan it with `fleet plan`, or raise the server's --max-agents",
+            )
+        )
+    return plan_document(raw)
 
 
 @router.post(
@@ -88,14 +111,15 @@ def _plan_bytes(data: bytes) -> dict[str, Any]:
                 f"A scenario JSON object (see `docs/scenario.md`), at most {MAX_SCENARIO_BYTES} "
                 "bytes."
             ),
+            # The scenario's schema replaces this in service.api.app._openapi_with_scenario.
             "content": {"application/json": {"schema": {"type": "object"}}},
         }
     },
 )
-async def submit_mission(request: Request, store: StoreDep) -> Response:
+async def submit_mission(request: Request, store: StoreDep, settings: SettingsDep) -> Response:
     """Plan and certify the scenario in the body; the mission is committed before the 201."""
     data = await read_body_limited(request, MAX_SCENARIO_BYTES)
-    plan = await run_in_threadpool(_plan_bytes, data)
+    plan = await run_in_threadpool(_plan_bytes, data, settings.max_agents)
     rec = await run_in_threadpool(store.create, plan)
     body = {"id": rec.id, "state": rec.state, "plan": plan, "certificate": plan["certificate"]}
     return JSONResponse(body, status_code=201, headers={"Location": f"/missions/{rec.id}"})
