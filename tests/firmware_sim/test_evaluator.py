@@ -1,0 +1,100 @@
+"""The onboard evaluator: scalar and vectorised paths agree, derivatives are consistent."""
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_sim.evaluator import affine_state, evaluate, evaluate_swarm
+from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from tests.strategies import motion_maps, reference_points
+
+
+@settings(max_examples=150, deadline=None)
+@given(data=st.data())
+def test_scalar_and_vectorised_paths_agree_to_1e_12(data: st.DataObject) -> None:
+    m = data.draw(motion_maps())
+    X = reference_points(data.draw, m.dim, 5)
+    for t in [-1.0, 0.0, *np.linspace(0, m.duration_s, 9)[1:-1], m.duration_s, m.duration_s + 3]:
+        xs, vs, as_ = evaluate_swarm(m, t, X)
+        for i in range(len(X)):
+            x, v, a = evaluate(m, t, X[i])
+            scale = 1.0 + float(np.max(np.abs(X)))
+            np.testing.assert_allclose(x, xs[i], rtol=0, atol=1e-12 * scale)
+            np.testing.assert_allclose(v, vs[i], rtol=0, atol=1e-12 * scale)
+            np.testing.assert_allclose(a, as_[i], rtol=0, atol=1e-12 * scale * 100)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_velocity_and_acceleration_are_derivatives_of_position(data: st.DataObject) -> None:
+    m = data.draw(motion_maps())
+    X = reference_points(data.draw, m.dim, 1)[0]
+    h = 1e-6
+    for ph in m.phases:
+        t = ph.t0_s + data.draw(st.floats(0.05, 0.95)) * ph.duration_s
+        x0, v0, a0 = evaluate(m, t, X)
+        xp, vp, _ = evaluate(m, t + h, X)
+        xm, vm, _ = evaluate(m, t - h, X)
+        tol = 1e-5 * (1 + max(map(abs, v0)) + max(map(abs, a0)))
+        np.testing.assert_allclose((np.subtract(xp, xm)) / (2 * h), v0, atol=tol * 10)
+        np.testing.assert_allclose((np.subtract(vp, vm)) / (2 * h), a0, atol=tol * 1e3)
+
+
+@settings(max_examples=60, deadline=None)
+@given(m=motion_maps())
+def test_at_rest_at_every_phase_boundary_and_holds_outside(m: MotionMap) -> None:
+    X = np.array(m.reference_center) + 0.7
+    for t in [-5.0, 0.0] + [ph.t1_s for ph in m.phases] + [m.duration_s + 10]:
+        _, v, a = evaluate(m, t, X)
+        assert max(map(abs, v)) < 1e-9 and max(map(abs, a)) < 1e-9
+    x_before, _, _ = evaluate(m, -1.0, X)
+    np.testing.assert_allclose(x_before, X, atol=1e-12)
+
+
+def test_reference_pose_is_identity_and_final_pose_is_reached() -> None:
+    ref = BoxPose((1.0, 2.0), 0.3, (1.0, 1.0))
+    end = BoxPose((5.0, -1.0), 1.1, (0.5, 2.0))
+    m = MotionMap(2, (1.0, 2.0), 0.3, (Phase(0.0, 2.0, "cycloid", ref, end),))
+    X = np.array([[1.0, 2.0], [2.0, 2.5]])
+    st0 = affine_state(m, 0.0)
+    np.testing.assert_allclose(st0.Q[0], np.eye(2), atol=1e-15)
+    np.testing.assert_allclose(st0.D[0], 0.0, atol=1e-15)
+    x, _, _ = evaluate_swarm(m, 2.0, X)
+    np.testing.assert_allclose(x[0], [5.0, -1.0], atol=1e-12)  # the centre goes to the centre
+    # the second agent sits 1 m along the box's yaw-0.3 axis... scaled by 0.5, rotated to 1.1
+    d = X[1] - X[0]
+    c0, s0 = math.cos(0.3), math.sin(0.3)
+    body = np.array([c0 * d[0] + s0 * d[1], -s0 * d[0] + c0 * d[1]]) * [0.5, 2.0]
+    c1, s1 = math.cos(1.1), math.sin(1.1)
+    np.testing.assert_allclose(
+        x[1], [5.0 + c1 * body[0] - s1 * body[1], -1.0 + s1 * body[0] + c1 * body[1]], atol=1e-12
+    )
+
+
+def test_paper_contraction_matches_equations_10_and_11() -> None:
+    ref = BoxPose((0.0, 0.0), 0.0, (1.0, 1.0))
+    end = BoxPose((0.0, 0.0), 0.0, (0.5, 0.45))
+    m = MotionMap(2, (0.0, 0.0), 0.0, (Phase(0.0, 1.0, "cycloid", ref, end),))
+    for t in np.linspace(0, 1, 11):
+        Q = affine_state(m, t).Q[0]
+        w = 2 * math.pi * t
+        assert Q[0, 0] == pytest.approx(1 - 0.5 / (2 * math.pi) * (w - math.sin(w)), abs=1e-14)
+        assert Q[1, 1] == pytest.approx(1 - 0.55 / (2 * math.pi) * (w - math.sin(w)), abs=1e-14)
+        assert Q[0, 1] == pytest.approx(0.0, abs=1e-15)
+
+
+def test_affine_state_apply_matches_evaluate_swarm() -> None:
+    ref = BoxPose((0.0, 0.0, 1.0), 0.0, (1.0, 1.0, 1.0))
+    end = BoxPose((3.0, 1.0, 4.0), 0.8, (0.5, 0.7, 1.3))
+    m = MotionMap(3, (0.0, 0.0, 1.0), 0.0, (Phase(0.0, 2.0, "min_jerk", ref, end),))
+    X = np.random.default_rng(1).uniform(-1, 1, (7, 3))
+    t = np.array([0.1, 0.9, 1.7])
+    x, v, a = affine_state(m, t).apply(X)
+    for k, tk in enumerate(t):
+        xs, vs, as_ = evaluate_swarm(m, float(tk), X)
+        np.testing.assert_allclose(x[k], xs, atol=1e-13)
+        np.testing.assert_allclose(v[k], vs, atol=1e-13)
+        np.testing.assert_allclose(a[k], as_, atol=1e-13)
