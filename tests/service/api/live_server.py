@@ -1,0 +1,89 @@
+"""Start ``fleet serve`` as a real process on a free loopback port, and always stop it."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+
+START_TIMEOUT_S = 30.0
+"""Longest wait for the server to answer /healthz, s."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def fleet_command() -> list[str]:
+    """The ``fleet`` console script of this interpreter's environment (or ``-m service.cli``)."""
+    script = Path(sys.executable).parent / "fleet"
+    return [str(script)] if script.exists() else [sys.executable, "-m", "service.cli"]
+
+
+@dataclass
+class LiveServer:
+    """A running server process."""
+
+    proc: subprocess.Popen[bytes]
+    """The process."""
+    url: str
+    """Its base URL, ``http://127.0.0.1:PORT``."""
+    log: Path
+    """Its combined stdout and stderr."""
+
+    def output(self) -> str:
+        """Everything it printed so far."""
+        return self.log.read_text(encoding="utf-8", errors="replace")
+
+    def sigkill(self) -> None:
+        """Kill it with SIGKILL (no shutdown of any kind) and reap it."""
+        self.proc.send_signal(signal.SIGKILL)
+        self.proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def live_server(
+    data_dir: Path, *extra: str, port: int | None = None, env: dict[str, str] | None = None
+) -> Iterator[LiveServer]:
+    """Run ``fleet serve --data-dir DATA --port PORT EXTRA...`` until the block exits."""
+    port = port or free_port()
+    environ = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_")}
+    environ |= env or {}
+    log = data_dir.parent / f"server-{port}-{time.monotonic_ns()}.log"
+    cmd = [*fleet_command(), "serve", "--data-dir", str(data_dir), "--port", str(port)]
+    cmd += ["--log-level", "warning", *extra]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=environ)
+    server = LiveServer(proc, f"http://127.0.0.1:{port}", log)
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while True:
+            if proc.poll() is not None:
+                raise RuntimeError(f"server exited with {proc.returncode}:\n{server.output()}")
+            try:
+                if httpx.get(server.url + "/healthz", timeout=1.0).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > deadline:
+                raise TimeoutError(
+                    f"server did not start in {START_TIMEOUT_S} s:\n{server.output()}"
+                )
+            time.sleep(0.05)
+        yield server
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=10)
