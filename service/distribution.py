@@ -1,0 +1,418 @@
+"""Server-side Zenoh: the router, the signing key, map publishing and the map queryable.
+
+By default the fleet server *is* the fleet's Zenoh router: :class:`Distributor` opens a
+pure-Python session in router mode listening on ``tcp/127.0.0.1:7447`` (multicast scouting off),
+so nothing else must be installed.  For fleets that span machines, set ``connect`` to external
+routers instead: the server then opens a client session to them and hosts no router.
+
+Maps are signed with the server's Ed25519 key, generated on first run and kept in the data dir
+(``fleet_ed25519.key``, mode 0600; the public half in ``fleet_ed25519.pub``, which agents are
+given).  :meth:`Distributor.publish` is what ``POST /missions/{id}/start`` calls;
+:meth:`Distributor.withdraw` is what abort calls.  A queryable on
+``fleet/<fleet>/missions/*/map`` serves each mission's newest envelope, so a late agent gets the
+current map at once.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.hazmat.primitives.serialization import (
+    Encoding,
+    NoEncryption,
+    PrivateFormat,
+    load_pem_private_key,
+)
+
+from firmware_sim import wire, zlink
+from firmware_sim.motion_map import MapFormatError, MotionMap
+
+log = logging.getLogger("continuum_fleet.distribution")
+
+DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+"""Where the hosted router listens by default."""
+
+KEY_FILE = "fleet_ed25519.key"
+"""The signing key's file name in the data dir (PKCS#8 PEM, mode 0600)."""
+
+PUBLIC_KEY_FILE = "fleet_ed25519.pub"
+"""The public key's file name in the data dir (base64 of the raw 32 bytes, one line)."""
+
+
+class DistributionError(RuntimeError):
+    """Publishing failed; the message names the field or setting and the fix."""
+
+
+class PlanDocumentError(DistributionError, ValueError):
+    """A plan document handed to :meth:`Distributor.publish` is malformed."""
+
+
+@dataclass(frozen=True)
+class DistributionSettings:
+    """How the server talks Zenoh."""
+
+    data_dir: Path
+    """Where the signing key lives (created if missing)."""
+    fleet: str = "default"
+    """The fleet name: every key starts with ``fleet/<fleet>/``."""
+    listen: tuple[str, ...] = DEFAULT_LISTEN
+    """Endpoints the hosted router listens on (ignored when :attr:`connect` is set)."""
+    connect: tuple[str, ...] = ()
+    """External router endpoints; when non-empty, no router is hosted and the server is a
+    client of these."""
+    validity_margin_s: float = 600.0
+    """How long after the map's end its validity lasts, s (agents hold where they are after
+    that unless the map is renewed)."""
+
+    def __post_init__(self) -> None:
+        wire.check_name(self.fleet, "fleet")
+        if not self.connect and not self.listen:
+            raise DistributionError(
+                "listen: give at least one endpoint to host a router, or set connect to "
+                "external routers"
+            )
+        if not self.validity_margin_s >= 0.0:
+            raise DistributionError(
+                f"validity_margin_s: must be >= 0 s, got {self.validity_margin_s!r}"
+            )
+
+
+def router_config(listen: Sequence[str] = DEFAULT_LISTEN) -> zenoh.Config:
+    """A router-mode session config: listen on the endpoints, multicast scouting off, no delay.
+
+    listen: endpoints such as ``["tcp/127.0.0.1:7447"]``.
+    """
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"router"')
+    conf.insert_json5("listen/endpoints", json.dumps([str(e) for e in listen]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("scouting/delay", "0")
+    return conf
+
+
+def open_router(listen: Sequence[str] = DEFAULT_LISTEN) -> zenoh.Session:
+    """Open a pure-Python Zenoh router session; raises :class:`DistributionError` naming the
+    endpoint when it cannot listen (for example, the port is taken)."""
+    try:
+        return zenoh.open(router_config(listen))
+    except zenoh.ZError as exc:
+        raise DistributionError(
+            f"listen: cannot host a Zenoh router on {list(listen)} ({exc}); pick a free port or "
+            "connect to an external router instead"
+        ) from None
+
+
+def load_or_create_signing_key(data_dir: Path) -> Ed25519PrivateKey:
+    """The server's Ed25519 key from data_dir, generated (and saved, mode 0600) on first run.
+
+    Also (re)writes the public key file :data:`PUBLIC_KEY_FILE` next to it.
+    """
+    data_dir = Path(data_dir)
+    data_dir.mkdir(parents=True, exist_ok=True)
+    path = data_dir / KEY_FILE
+    if path.exists():
+        try:
+            key = load_pem_private_key(path.read_bytes(), password=None)
+        except ValueError:
+            raise DistributionError(
+                f"{KEY_FILE}: not a PEM private key; move it away to generate a new key "
+                "(agents then need the new public key)"
+            ) from None
+        if not isinstance(key, Ed25519PrivateKey):
+            raise DistributionError(f"{KEY_FILE}: expected an Ed25519 key")
+    else:
+        key = Ed25519PrivateKey.generate()
+        pem = key.private_bytes(Encoding.PEM, PrivateFormat.PKCS8, NoEncryption())
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(pem)
+        log.info("generated the fleet signing key (key id %s)", wire.key_id(key))
+    pub = data_dir / PUBLIC_KEY_FILE
+    text = wire.encode_public_key(key) + "\n"
+    if not pub.exists() or pub.read_text() != text:
+        pub.write_text(text)
+    return key
+
+
+def motion_map_of(plan_doc: dict[str, Any]) -> MotionMap:
+    """The :class:`MotionMap` in a plan document (its ``motion_map`` wire dict).
+
+    Raises :class:`PlanDocumentError` naming the field.
+    """
+    if not isinstance(plan_doc, dict) or not isinstance(plan_doc.get("motion_map"), dict):
+        raise PlanDocumentError(
+            "plan_doc.motion_map: expected the motion map's wire dictionary; pass the plan "
+            "document made by service.pipeline.plan_document"
+        )
+    try:
+        return MotionMap.from_dict(plan_doc["motion_map"])
+    except MapFormatError as exc:
+        raise PlanDocumentError(f"plan_doc.motion_map: {exc}") from None
+
+
+@dataclass
+class _Mission:
+    envelope: bytes
+    plan_version: int
+    motion_map: MotionMap | None
+    start_time_unix_s: float
+    valid_until_unix_s: float
+    plan_doc: dict[str, Any] | None = field(default=None, repr=False)
+
+
+class Distributor:
+    """The server's Zenoh side and its mission publisher.
+
+    settings: where to listen or connect, the fleet, the data dir.
+    clock: wall clock, s since the Unix epoch.
+    private_key: the signing key; default: :func:`load_or_create_signing_key` in the data dir.
+    on_publish: called with (mission_id, plan_doc, publish result) after each publish, e.g. to
+        start a telemetry checker.
+
+    Use as a context manager, or call :meth:`open` and :meth:`close`.
+    """
+
+    def __init__(
+        self,
+        settings: DistributionSettings,
+        *,
+        clock: Callable[[], float] = time.time,
+        private_key: Ed25519PrivateKey | None = None,
+        on_publish: Callable[[str, dict[str, Any], dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.settings = settings
+        self.clock = clock
+        self.private_key = private_key or load_or_create_signing_key(settings.data_dir)
+        self.on_publish = on_publish
+        self.session: zenoh.Session | None = None
+        self._queryable: Any = None
+        self._lock = threading.Lock()
+        self._missions: dict[str, _Mission] = {}
+        self._last_version = 0
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    @property
+    def hosts_router(self) -> bool:
+        """True when this process is the fleet's router (no external routers configured)."""
+        return not self.settings.connect
+
+    @property
+    def endpoints(self) -> tuple[str, ...]:
+        """The endpoints agents should connect to."""
+        return self.settings.connect or self.settings.listen
+
+    @property
+    def public_key_text(self) -> str:
+        """The public key agents are given (base64 of the raw 32 bytes)."""
+        return wire.encode_public_key(self.private_key)
+
+    def open(self) -> Distributor:
+        """Host the router (or connect to the external ones) and declare the map queryable."""
+        if self.session is not None:
+            return self
+        if self.hosts_router:
+            self.session = open_router(self.settings.listen)
+        else:
+            self.session = zlink.open_client(self.settings.connect, retry_for_s=5.0)
+        self._queryable = self.session.declare_queryable(
+            wire.all_maps_key(self.settings.fleet), self._on_query
+        )
+        log.info(
+            "zenoh %s on %s, fleet %s, key id %s",
+            "router" if self.hosts_router else "client",
+            list(self.endpoints),
+            self.settings.fleet,
+            wire.key_id(self.private_key),
+        )
+        return self
+
+    def close(self) -> None:
+        """Undeclare the queryable and close the session (stops the hosted router)."""
+        session, self.session = self.session, None
+        if session is None:
+            return
+        try:
+            if self._queryable is not None:
+                self._queryable.undeclare()
+        except zenoh.ZError:
+            pass
+        self._queryable = None
+        session.close()
+
+    def __enter__(self) -> Distributor:
+        return self.open()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # -- publishing -----------------------------------------------------------------------
+
+    def _next_version(self) -> int:
+        """Strictly increasing, and above any earlier run's: max(last + 1, now in ms)."""
+        self._last_version = max(self._last_version + 1, int(self.clock() * 1000.0))
+        return self._last_version
+
+    def publish(
+        self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
+    ) -> dict[str, Any]:
+        """Sign and publish a mission's map; the queryable serves it from now on.
+
+        mission_id: the mission's id (one key-expression chunk).
+        plan_doc: the plan document (its ``motion_map`` is sent; nothing per agent is).
+        start_time_unix_s: the map's t = 0, s since the Unix epoch.
+        Returns ``{"fleet", "mission_id", "key_expr", "plan_version", "start_time_unix_s",
+        "valid_until_unix_s", "duration_s", "map_bytes", "key_id", "public_key"}``.
+        """
+        m = motion_map_of(plan_doc)
+        start = float(start_time_unix_s)
+        until = start + m.duration_s + self.settings.validity_margin_s
+        result = self._put(mission_id, m, start, until, plan_doc)
+        if self.on_publish is not None:
+            self.on_publish(mission_id, plan_doc, result)
+        return result
+
+    def renew(self, mission_id: str, valid_until_unix_s: float) -> dict[str, Any]:
+        """Re-sign a mission's map with a later validity end and a new plan version.
+
+        valid_until_unix_s: the new validity end, s since the Unix epoch.
+        """
+        with self._lock:
+            cur = self._missions.get(mission_id)
+        if cur is None or cur.motion_map is None:
+            raise DistributionError(f"mission_id: {mission_id!r} has no published map to renew")
+        return self._put(
+            mission_id,
+            cur.motion_map,
+            cur.start_time_unix_s,
+            float(valid_until_unix_s),
+            cur.plan_doc,
+        )
+
+    def _put(
+        self,
+        mission_id: str,
+        m: MotionMap,
+        start: float,
+        until: float,
+        plan_doc: dict[str, Any] | None,
+    ) -> dict[str, Any]:
+        session = self._require_session()
+        with self._lock:
+            version = self._next_version()
+            data = wire.build_map_envelope(
+                m,
+                fleet=self.settings.fleet,
+                mission_id=mission_id,
+                plan_version=version,
+                start_time_unix_s=start,
+                valid_until_unix_s=until,
+                private_key=self.private_key,
+            )
+            self._missions[mission_id] = _Mission(data, version, m, start, until, plan_doc)
+        key = wire.map_key(self.settings.fleet, mission_id)
+        session.put(key, data)
+        log.info(
+            "published mission %s, plan version %d, %d bytes, start %.3f, valid until %.3f",
+            mission_id,
+            version,
+            len(data),
+            start,
+            until,
+        )
+        return {
+            "fleet": self.settings.fleet,
+            "mission_id": mission_id,
+            "key_expr": key,
+            "plan_version": version,
+            "start_time_unix_s": start,
+            "valid_until_unix_s": until,
+            "duration_s": m.duration_s,
+            "map_bytes": len(data),
+            "key_id": wire.key_id(self.private_key),
+            "public_key": self.public_key_text,
+        }
+
+    def withdraw(self, mission_id: str) -> dict[str, Any]:
+        """Publish a signed withdraw: agents flying the mission hold where they are.
+
+        Returns ``{"fleet", "mission_id", "key_expr", "plan_version", "withdrawn_unix_s"}``.
+        """
+        session = self._require_session()
+        now = float(self.clock())
+        with self._lock:
+            version = self._next_version()
+            data = wire.build_withdraw_envelope(
+                fleet=self.settings.fleet,
+                mission_id=mission_id,
+                plan_version=version,
+                issued_unix_s=now,
+                private_key=self.private_key,
+            )
+            self._missions[mission_id] = _Mission(data, version, None, now, now)
+        key = wire.map_key(self.settings.fleet, mission_id)
+        session.put(key, data)
+        log.info("withdrew mission %s with plan version %d", mission_id, version)
+        return {
+            "fleet": self.settings.fleet,
+            "mission_id": mission_id,
+            "key_expr": key,
+            "plan_version": version,
+            "withdrawn_unix_s": now,
+        }
+
+    def current_envelope(self, mission_id: str) -> bytes | None:
+        """The newest envelope bytes of a mission, or None."""
+        with self._lock:
+            cur = self._missions.get(mission_id)
+        return None if cur is None else cur.envelope
+
+    def _require_session(self) -> zenoh.Session:
+        if self.session is None:
+            raise DistributionError("Distributor is not open; call open() (or use `with`)")
+        return self.session
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        with self._lock:
+            items = [(mid, m.envelope) for mid, m in self._missions.items()]
+        for mission_id, data in items:
+            key = wire.map_key(self.settings.fleet, mission_id)
+            if zenoh.KeyExpr(key).intersects(query.key_expr):
+                query.reply(key, data)
+
+
+class ZenohPublisher:
+    """The publisher object the REST server's start/abort routes call.
+
+    ``publish(mission_id, plan_doc, start_time_unix_s) -> dict`` and ``withdraw(mission_id)``;
+    wraps a :class:`Distributor` (opened on first use, closed by :meth:`close`).
+    """
+
+    def __init__(self, distributor: Distributor) -> None:
+        self.distributor = distributor
+
+    def publish(
+        self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
+    ) -> dict[str, Any]:
+        """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch)."""
+        self.distributor.open()
+        return self.distributor.publish(mission_id, plan_doc, start_time_unix_s)
+
+    def withdraw(self, mission_id: str) -> dict[str, Any]:
+        """See :meth:`Distributor.withdraw`."""
+        self.distributor.open()
+        return self.distributor.withdraw(mission_id)
+
+    def close(self) -> None:
+        """Close the distributor (and the hosted router)."""
+        self.distributor.close()
