@@ -21,8 +21,8 @@ pose.  Velocities and accelerations are zero at both (the profiles start and sto
 from __future__ import annotations
 
 import bisect
-from math import cos, sin
 from dataclasses import dataclass
+from math import cos, sin
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -212,10 +212,23 @@ def evaluate_swarm(
     """
     st = affine_state(m, t)
     X = np.asarray(X, dtype=float)
-    x = X @ st.Q[0].T + st.D[0]
-    v = X @ st.dQ[0].T + st.dD[0]
-    a = X @ st.ddQ[0].T + st.ddD[0]
-    return x, v, a
+    N, n = X.shape
+    cols = [X[:, j] for j in range(n)]
+    out = []
+    # column by column with in-place multiply-adds: for dim 2 or 3 this is several times faster
+    # than ``X @ Q.T + D`` (numpy's matmul is slow for a tiny inner dimension)
+    for M, off in ((st.Q[0], st.D[0]), (st.dQ[0], st.dD[0]), (st.ddQ[0], st.ddD[0])):
+        y = np.empty((N, n))
+        tmp = np.empty(N)
+        for i in range(n):
+            yi = y[:, i]
+            np.multiply(cols[0], M[i, 0], out=yi)
+            for j in range(1, n):
+                np.multiply(cols[j], M[i, j], out=tmp)
+                yi += tmp
+            yi += off[i]
+        out.append(y)
+    return out[0], out[1], out[2]
 
 
 def _rot(psi: np.ndarray, n: int) -> np.ndarray:

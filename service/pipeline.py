@@ -26,7 +26,6 @@ from service.certificate import Certificate, certify
 from service.errors import PlanFileError, Reason, ScenarioError, UnsafePlanError
 from service.planner import Plan, plan
 from service.scenario import MAX_SCENARIO_BYTES, Scenario, load_scenario, parse_scenario_bytes
-from service.swarm import reference_stats
 
 __all__ = [
     "MAX_SAMPLE_VALUES",
@@ -165,8 +164,7 @@ def load_plan_document(doc: Any) -> LoadedPlan:
 def certify_document(doc: Any) -> Certificate:
     """Re-certify a plan document's map against its scenario (catches hand edits)."""
     lp = load_plan_document(doc)
-    stats = reference_stats(lp.scenario.positions)
-    return certify(lp.scenario, lp.motion_map, stats)
+    return certify(lp.scenario, lp.motion_map, lp.scenario.stats)
 
 
 def sample_plan(doc: Any, dt_s: float) -> dict[str, np.ndarray]:

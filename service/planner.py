@@ -17,7 +17,7 @@ from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
 from service.scenario import GRAVITY_MPS2, Scenario
-from service.swarm import ReferenceStats, reference_stats
+from service.swarm import ReferenceStats
 from service.timing import (
     TIMING_MARGIN,
     PhaseTiming,
@@ -122,7 +122,7 @@ def plan(scenario: Scenario) -> Plan:
     """Time and certify a scenario's route.  Raises ScenarioError for an untimeable route."""
     poses = route_poses(scenario)
     assert scenario.route is not None
-    stats = reference_stats(scenario.positions)
+    stats = scenario.stats
     timings = phase_timings(scenario, poses, scenario.positions[stats.hull])
     durations: list[float] = []
     kinds: list[str] = []

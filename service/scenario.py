@@ -18,7 +18,7 @@ from pydantic import ValidationError
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
 from service.schemas.scenario import ScenarioModel
-from service.swarm import box_frame, generate_agents, reference_stats
+from service.swarm import ReferenceStats, box_frame, generate_agents, reference_stats
 
 GRAVITY_MPS2 = 9.80665
 """Standard gravity, m/s^2 (3-D thrust includes it)."""
@@ -117,6 +117,8 @@ class Scenario:
     """The hand-made route, or None."""
     document: dict[str, Any]
     """The scenario as validated (JSON-ready), stored in plans."""
+    stats: ReferenceStats
+    """Nearest pair, hull and diameter of the reference positions (computed once)."""
 
     @property
     def inflation_m(self) -> float:
@@ -291,6 +293,7 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
 
     # agents
     positions = None
+    stats = None
     ag = model.agents
     if ag.positions is not None:
         bad = [k for k, p in enumerate(ag.positions) if len(p) != dim]
@@ -392,7 +395,7 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
     if reasons:
         raise ScenarioError(reasons)
     assert positions is not None and start_center is not None and start_size is not None
-    assert goal_center is not None
+    assert goal_center is not None and stats is not None
     return Scenario(
         name=model.name,
         dim=dim,
@@ -410,6 +413,7 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
         profile=model.profile,
         route=route,
         document=model.model_dump(mode="json", exclude_none=True),
+        stats=stats,
     )
 
 

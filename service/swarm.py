@@ -107,17 +107,27 @@ def hull_vertices(X: np.ndarray) -> np.ndarray:
     if N <= 2:
         return np.arange(N)
     mean = X.mean(axis=0)
-    _, sv, vt = np.linalg.svd(X - mean, full_matrices=False)
-    scale = max(float(sv[0]), 1e-300)
-    rank = int(np.sum(sv > 1e-10 * scale))
+    centred = X - mean
+    # the affine rank from the covariance's eigenvalues (cheap: a dim x dim matrix); eigh is
+    # accurate to about eps x the largest eigenvalue, hence the 1e-12 relative threshold
+    evals, evecs = np.linalg.eigh(centred.T @ centred)
+    top = max(float(evals[-1]), 1e-300)
+    rank = int(np.sum(evals > 1e-12 * top))
+    if rank == X.shape[1] and rank < N:
+        try:
+            return np.sort(ConvexHull(X).vertices)
+        except QhullError:  # flat to qhull's precision: work in the span of the others
+            rank -= 1
     if rank == 0:
         return np.array([0])
-    Y = (X - mean) @ vt[:rank].T
+    Y = centred @ evecs[:, -rank:]
     if rank == 1:
         return np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))])
+    if rank >= N:
+        return np.arange(N)
     try:
         return np.sort(ConvexHull(Y).vertices)
-    except QhullError:  # pragma: no cover - rank test above should exclude this
+    except QhullError:  # pragma: no cover - degenerate beyond the rank test: keep every point
         return np.arange(N)
 
 
@@ -146,7 +156,9 @@ def reference_stats(X: np.ndarray) -> ReferenceStats:
     hull = hull_vertices(X)
     if N < 2:
         return ReferenceStats(N, math.inf, None, hull, 0.0, None)
-    dist, nn = cKDTree(X).query(X, k=2, workers=-1)
+    # an unbalanced, non-compact tree builds 3x faster and queries as fast for these layouts
+    tree = cKDTree(X, balanced_tree=False, compact_nodes=False)
+    dist, nn = tree.query(X, k=2, workers=-1)
     i = int(np.argmin(dist[:, 1]))
     j = int(nn[i, 1])
     H = X[hull]

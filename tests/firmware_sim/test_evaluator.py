@@ -35,7 +35,7 @@ def test_velocity_and_acceleration_are_derivatives_of_position(data: st.DataObje
     h = 1e-6
     for ph in m.phases:
         t = ph.t0_s + data.draw(st.floats(0.05, 0.95)) * ph.duration_s
-        x0, v0, a0 = evaluate(m, t, X)
+        _, v0, a0 = evaluate(m, t, X)
         xp, vp, _ = evaluate(m, t + h, X)
         xm, vm, _ = evaluate(m, t - h, X)
         tol = 1e-5 * (1 + max(map(abs, v0)) + max(map(abs, a0)))

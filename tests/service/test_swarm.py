@@ -1,0 +1,70 @@
+"""Agent generation and reference figures."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial import ConvexHull
+from scipy.spatial.distance import pdist
+
+from service.swarm import box_frame, generate_agents, hull_vertices, reference_stats
+
+
+@settings(max_examples=60, deadline=None)
+@given(
+    count=st.integers(1, 400),
+    layout=st.sampled_from(["grid", "random"]),
+    dim=st.sampled_from([2, 3]),
+    yaw=st.floats(-3.0, 3.0),
+    seed=st.integers(0, 1000),
+)
+def test_generated_agents_fill_the_box_and_keep_their_spacing(count, layout, dim, yaw, seed):
+    size = np.array([4.0, 3.0, 2.0][:dim])
+    center = np.array([1.0, -2.0, 5.0][:dim])
+    X = generate_agents(count, layout, 0.05, seed, center, size, yaw)
+    assert X.shape == (count, dim)
+    local = box_frame(X, center, yaw)
+    assert np.all(np.abs(local) <= size / 2 + 1e-9)
+    if count > 1:
+        assert pdist(X).min() >= 0.05 - 1e-9
+
+
+def test_generation_is_deterministic_for_a_seed() -> None:
+    a = generate_agents(50, "random", 0.1, 4, np.zeros(2), np.array([3.0, 3.0]), 0.2)
+    b = generate_agents(50, "random", 0.1, 4, np.zeros(2), np.array([3.0, 3.0]), 0.2)
+    c = generate_agents(50, "random", 0.1, 5, np.zeros(2), np.array([3.0, 3.0]), 0.2)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+
+
+def test_a_box_too_small_is_refused() -> None:
+    with pytest.raises(ValueError, match="min_spacing_m"):
+        generate_agents(100, "grid", 0.5, 0, np.zeros(2), np.array([1.0, 1.0]), 0.0)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(4, 60), dim=st.sampled_from([2, 3]), seed=st.integers(0, 10**6))
+def test_hull_vertices_match_qhull_and_nearest_pair_matches_brute_force(n, dim, seed):
+    X = np.random.default_rng(seed).normal(size=(n, dim))
+    assert set(hull_vertices(X)) == set(ConvexHull(X).vertices)
+    st_ = reference_stats(X)
+    assert st_.min_spacing_m == pytest.approx(pdist(X).min())
+    assert st_.diameter_m == pytest.approx(pdist(X).max())
+
+
+@pytest.mark.parametrize(
+    "X",
+    [
+        np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0], [0.5, 0.5]]),  # collinear in 2-D
+        np.array([[0.0, 0.0, 0.0], [1.0, 0, 0], [0, 1.0, 0], [0.2, 0.2, 0.0]]),  # coplanar
+        np.array([[1.0, 2.0, 3.0]]),
+        np.array([[1.0, 2.0], [1.0, 2.0]]),
+    ],
+)
+def test_degenerate_swarms_keep_their_extreme_points(X) -> None:
+    h = set(hull_vertices(X).tolist())
+    # every point is a convex combination of the hull's points: the max of a convex function
+    # (here a few random linear ones) over the swarm is reached on the hull
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        w = rng.normal(size=X.shape[1])
+        assert max(X[list(h)] @ w) == pytest.approx(max(X @ w))
