@@ -3,7 +3,8 @@
 Each agent knows only the map (from :class:`firmware_sim.zlink.MapReceiver`) and its own
 reference position X_i.  Every control tick (50 Hz by default) it
 
-1. advances its vehicle model from the previous tick under the previous setpoint,
+1. advances its vehicle model from the previous tick under the previous setpoint (with the
+   mean of the two ticks' map accelerations as feed-forward),
 2. evaluates its new setpoint x_i(t), v_i(t), a_i(t) with the onboard evaluator,
 3. publishes a telemetry sample: time, position, velocity, command, setpoint, tracking error,
    state.
@@ -44,6 +45,9 @@ DEFAULT_RATE_HZ = 50.0
 
 MAX_STEP_S = 0.25
 """Longest simulated step after a stall (a suspended process), s; longer gaps are clipped."""
+
+
+_MAP_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_AT_GOAL)
 
 
 class AgentConfigError(ValueError):
@@ -138,10 +142,18 @@ class AgentCore:
     def tick(self, vm: VerifiedMap | None, now_unix_s: float) -> wire.TelemetrySample:
         """Advance to now_unix_s (s since the epoch) and return this tick's telemetry sample."""
         dt = now_unix_s - self.t_unix_s
+        mode, setpoint = self.decide(vm, now_unix_s)
         if dt > 0.0:
-            self.state = self.model.step(self.state, self.setpoint, min(dt, MAX_STEP_S))
+            drive = self.setpoint
+            if self.mode in _MAP_STATES and mode in _MAP_STATES:
+                # The map is known at any time, so the tick's feed-forward is the mean of its
+                # end accelerations: this removes the jerk x dt / 2 bias a held one would have.
+                p, v, a0 = self.setpoint
+                a1 = setpoint[2]
+                drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
+            self.state = self.model.step(self.state, drive, min(dt, MAX_STEP_S))
             self.t_unix_s = now_unix_s
-        self.mode, self.setpoint = self.decide(vm, now_unix_s)
+        self.mode, self.setpoint = mode, setpoint
         pos = self.state.position
         sp_pos = tuple(self.setpoint[0])
         err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, sp_pos, strict=True)))

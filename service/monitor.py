@@ -560,7 +560,9 @@ class TelemetryChecker:
     # -- the report -----------------------------------------------------------------------
 
     def in_goal(self, position: Sequence[float]) -> bool | None:
-        """Whether a position (m) lies in the goal box; None when the goal has no size."""
+        """Whether a position (m) lies in the goal box, grown by the tracking limit (an agent
+        on the box's edge in the plan may end a tracking error outside it); None when the goal
+        has no size."""
         lim = self.limits
         if lim.goal_center is None or lim.goal_size is None:
             return None
@@ -568,7 +570,7 @@ class TelemetryChecker:
         c, s = math.cos(lim.goal_yaw_rad), math.sin(lim.goal_yaw_rad)
         local = d.copy()
         local[0], local[1] = c * d[0] + s * d[1], -s * d[0] + c * d[1]
-        return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + 1e-9))
+        return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + lim.tracking_limit_m))
 
     def report(self) -> dict[str, Any]:
         """The final JSON report (module doc)."""

@@ -1,0 +1,272 @@
+"""The telemetry checker: a clean case-study flight, planted faults caught at their first sample,
+silence and vanishing, and the Zenoh loop with its violations topic."""
+
+from __future__ import annotations
+
+import json
+import socket
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim import wire, zlink
+from firmware_sim.agent import AgentCore, AgentSpec
+from firmware_sim.vehicles import vehicle_model
+from service.monitor import CheckLimits, Monitor, TelemetryChecker
+from service.pipeline import load_plan_document, plan_document
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+T0 = 1_800_000_000.0
+
+
+@pytest.fixture(scope="module")
+def plan() -> dict:
+    return plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
+
+
+class _VM:
+    """A verified map as the agent loop sees it, built from the plan (no signature needed)."""
+
+    def __init__(self, m, start: float) -> None:
+        self.motion_map = m
+        self.mission_id = "m1"
+        self.plan_version = 1
+        self.start_time_unix_s = start
+        self.valid_until_unix_s = start + 1e6
+        self.withdrawn = False
+
+
+def simulate(plan: dict, t_from: float, t_to: float, rate_hz: float = 50.0):
+    """Fly the case study with AgentCore on a controlled clock; yields one batch per tick."""
+    lp = load_plan_document(plan)
+    lim = plan["scenario"]["limits"]
+    vm = _VM(lp.motion_map, T0)
+    cores = [
+        AgentCore(
+            AgentSpec(f"a{i:02d}", tuple(x)),
+            vehicle_model(2, plan["agents"]["mass_kg"], max_force_N=lim["max_force_N"]),
+            T0 + t_from,
+        )
+        for i, x in enumerate(lp.reference_positions.tolist())
+    ]
+    for k in range(round((t_to - t_from) * rate_hz) + 1):
+        t = T0 + t_from + k / rate_hz
+        yield t, [c.tick(vm, t) for c in cores]
+
+
+def checker(plan: dict, **kw) -> TelemetryChecker:
+    return TelemetryChecker(
+        CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=T0, **kw
+    )
+
+
+def test_the_case_study_flies_clean_and_ends_in_the_goal_box(plan) -> None:
+    c = checker(plan)
+    for t, batch in simulate(plan, -0.5, plan["duration_s"] + 1.0):
+        assert c.check(batch) == []
+        assert c.check_silence(t) == []
+    rep = c.report()
+    assert rep["violations"] == [] and rep["lost_agents"] == []
+    assert rep["agents_seen"] == 16
+    assert rep["samples_checked"] == 16 * (round((plan["duration_s"] + 1.5) * 50) + 1)
+    assert len(rep["agents_in_goal"]) == 16
+    assert rep["min_separation_m"] >= plan["scenario"]["limits"]["min_separation_m"]
+    # the contracted swarm's closest pair: spacing 2/3 m scaled by 0.45
+    assert rep["min_separation_m"] == pytest.approx(2 / 3 * 0.45, rel=0.02)
+    assert 0.0 < rep["max_force_N"] <= plan["scenario"]["limits"]["max_force_N"] * (1 + 1e-9)
+    assert rep["max_tracking_error_m"] < 0.005
+
+
+def rogue_sample(
+    t: float, pos, *, cmd_N: float = 0.1, err: float = 0.0, state="flying", dim: int = 2, vel=None
+) -> wire.TelemetrySample:
+    z = (0.0,) * dim
+    return wire.TelemetrySample(
+        agent_id="rogue",
+        t_unix_s=t,
+        mission_id="m1",
+        plan_version=1,
+        state=state,
+        position=tuple(pos),
+        velocity=tuple(vel) if vel is not None else z,
+        command=(cmd_N,) + (0.0,) * (dim - 1),
+        command_N=cmd_N,
+        command_kind=wire.COMMAND_FORCE if dim == 2 else wire.COMMAND_THRUST,
+        setpoint_position=tuple(np.asarray(pos) + np.r_[err, np.zeros(dim - 1)]),
+        setpoint_velocity=z,
+        setpoint_acceleration=z,
+        tracking_error_m=err,
+    )
+
+
+def test_a_planted_collision_is_caught_in_its_first_sample(plan) -> None:
+    c = checker(plan)
+    min_sep = plan["scenario"]["limits"]["min_separation_m"]
+    target = None
+    caught = []
+    first_close = None
+    for k, (t, batch) in enumerate(simulate(plan, -1.0, -0.2)):
+        if target is None:
+            target = np.array(batch[5].position)  # a05, holding its reference position
+        # the rogue closes in on a05 at 0.4 m/s from 0.2 m away along x
+        p = target + np.array([0.2 - 0.4 * k / 50.0, 0.0])
+        if first_close is None and np.linalg.norm(p - target) < min_sep:
+            first_close = t
+        new = c.check([*batch, rogue_sample(t, p, vel=(-0.4, 0.0))])
+        caught += [v for v in new if v.check == "separation"]
+    assert first_close is not None
+    assert caught and caught[0].t_unix_s == pytest.approx(first_close)
+    assert caught[0].agents == ("a05", "rogue")
+    assert caught[0].value < min_sep and caught[0].limit == min_sep
+    assert len({v.agents for v in caught}) == len(caught)  # once per episode
+
+
+def test_a_force_excess_is_caught_in_its_first_sample(plan) -> None:
+    c = checker(plan)
+    limit = plan["scenario"]["limits"]["max_force_N"]
+    forces = [1.0, 1.9, 2.0, 2.05, 2.5, 1.0, 2.2]
+    caught = []
+    for k, f in enumerate(forces):
+        caught += c.check([rogue_sample(T0 + k * 0.02, (0.0, 0.5), cmd_N=f)])
+    assert [v.check for v in caught] == ["force", "force"]  # two episodes
+    assert caught[0].t_unix_s == pytest.approx(T0 + 3 * 0.02) and caught[0].value == 2.05
+    assert caught[1].t_unix_s == pytest.approx(T0 + 6 * 0.02)
+    assert caught[0].limit == limit
+    assert c.report()["max_force_N"] == 2.5
+
+
+def test_thrust_outside_its_bounds_is_caught_in_3d() -> None:
+    plan3 = {
+        "scenario": {
+            "dim": 3,
+            "limits": {
+                "min_separation_m": 0.5,
+                "min_thrust_N": 2.0,
+                "max_thrust_N": 20.0,
+                "tracking_error_m": 0.1,
+            },
+            "agents": {"radius_m": 0.1},
+        }
+    }
+    c = TelemetryChecker(CheckLimits.from_plan(plan3), mission_id="m1")
+    seq = [10.0, 19.0, 20.5, 21.0, 10.0, 1.5]
+    caught = []
+    for k, f in enumerate(seq):
+        caught += c.check([rogue_sample(T0 + k * 0.02, (0.0, 0.0, 1.0), cmd_N=f, dim=3)])
+    assert [(v.check, v.value) for v in caught] == [("thrust_max", 20.5), ("thrust_min", 1.5)]
+    rep = c.report()
+    assert rep["max_thrust_N"] == 21.0 and rep["min_thrust_N"] == 1.5
+
+
+def test_tracking_obstacle_and_domain_breaches_are_caught(plan) -> None:
+    c = checker(plan)
+    lim = CheckLimits.from_plan(plan)
+    assert c.check([rogue_sample(T0, (0.0, 0.5), err=lim.tracking_limit_m * 0.9)]) == []
+    v = c.check([rogue_sample(T0 + 0.02, (0.0, 0.5), err=lim.tracking_limit_m * 1.1)])
+    assert [x.check for x in v] == ["tracking"]
+    v = c.check([rogue_sample(T0 + 0.04, (4.0, -1.0))])  # inside obstacle O1
+    assert [(x.check, x.agents) for x in v] == [("obstacle", ("rogue", "O1"))]
+    v = c.check([rogue_sample(T0 + 0.06, (2.5 - 0.005, -1.0))])  # disc touches O1's edge
+    assert v == []  # same episode continues
+    v = c.check([rogue_sample(T0 + 0.08, (20.0, 0.0))])  # outside the domain
+    assert [x.check for x in v] == ["domain"]
+
+
+def named(aid: str, t: float, x: float) -> wire.TelemetrySample:
+    return wire.TelemetrySample(**{**rogue_sample(t, (x, 0.5)).__dict__, "agent_id": aid})
+
+
+def test_silent_and_vanished_agents_are_named_but_an_outage_is_not_a_fault(plan) -> None:
+    c = checker(plan, silent_after_s=0.5, lost_after_s=1.0)
+    for aid in ("a", "b", "c"):
+        c.agent_alive(aid, T0)
+    xs = {"a": 0.0, "b": 1.0, "c": -1.0}
+    for k in range(10):  # all three talk until T0 + 0.18
+        c.check([named(aid, T0 + k * 0.02, x) for aid, x in xs.items()])
+    c.agent_gone("a", T0 + 0.19)  # a is killed: its token vanishes
+    for k in range(10, 55):  # b and c go on talking until T0 + 1.08
+        t = T0 + k * 0.02
+        c.check([named("b", t, 1.0), named("c", t, -1.0)])
+        assert c.check_silence(t) == []  # a vanished, but only 0.9 s ago at most
+    new = c.check_silence(T0 + 1.2)
+    assert [(v.check, v.agents) for v in new] == [("vanished", ("a",))]
+    assert new[0].t_unix_s == T0 + 0.19
+    # b and c go quiet because the checker's router is down: no verdict while disconnected
+    c.set_connected(False, T0 + 1.1)
+    c.agent_gone("b", T0 + 1.1)
+    c.agent_gone("c", T0 + 1.1)
+    assert c.check_silence(T0 + 5.0) == []
+    c.set_connected(True, T0 + 5.0)
+    c.agent_alive("b", T0 + 5.1)
+    c.agent_alive("c", T0 + 5.1)
+    c.check([named("b", T0 + 5.2, 1.0)])
+    assert c.check_silence(T0 + 5.3) == []
+    new = c.check_silence(T0 + 5.55)  # c never speaks again after the outage
+    assert [(v.check, v.agents) for v in new] == [("silent", ("c",))]
+    c.check([named("b", T0 + 6.0, 1.0)])
+    c.check_silence(T0 + 6.05)
+    rep = c.report()
+    assert rep["lost_agents"] == ["a", "c"]
+    assert rep["outages"] == [{"start_unix_s": T0 + 1.1, "end_unix_s": T0 + 5.0}]
+
+
+# -- over Zenoh: a rogue agent against the Monitor loop ----------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> None:
+    from service.distribution import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    mon_session = zlink.open_client([endpoint])
+    rogue = zlink.open_client([endpoint])
+    got: list[wire.Violation] = []
+    sub = router.declare_subscriber(
+        wire.violations_key("t"), lambda s: got.append(wire.parse_violation(s.payload.to_bytes()))
+    )
+    start = time.time()
+    c = TelemetryChecker(CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start)
+    mon = Monitor(mon_session, "t", c)
+    result: dict = {}
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: result.update(mon.run(start + 5.0, stop=stop)))
+    try:
+        th.start()
+        time.sleep(0.3)
+        pubs = {a: rogue.declare_publisher(wire.telemetry_key("t", a)) for a in ("good", "rogue")}
+        tokens = [rogue.liveliness().declare_token(wire.alive_key("t", a)) for a in pubs]
+        for k in range(30):
+            t = time.time()
+            good = rogue_sample(t, (0.0, 0.5)).__dict__ | {"agent_id": "good"}
+            pubs["good"].put(wire.build_telemetry(wire.TelemetrySample(**good)))
+            x = 0.3 - 0.02 * k
+            f = 1.0 if k < 20 else 3.0
+            pubs["rogue"].put(wire.build_telemetry(rogue_sample(t, (x, 0.5), cmd_N=f)))
+            time.sleep(0.02)
+        time.sleep(0.1)
+        stop.set()
+        th.join(timeout=5.0)
+        for tok in tokens:
+            tok.undeclare()
+        time.sleep(0.1)
+    finally:
+        sub.undeclare()
+        rogue.close()
+        mon_session.close()
+        router.close()
+    assert not th.is_alive()
+    checks = sorted({v["check"] for v in result["violations"]})
+    assert checks == ["force", "separation"]
+    assert {v.check for v in got} == {"force", "separation"}
+    sep = next(v for v in result["violations"] if v["check"] == "separation")
+    assert sep["agents"] == ["good", "rogue"]
+    assert result["agents_seen"] == 2 and result["samples_checked"] == 60
