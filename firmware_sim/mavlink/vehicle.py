@@ -1,0 +1,760 @@
+"""A simulated PX4-like multirotor autopilot on a MAVLink 2 link (``fleet vehicle``).
+
+Two layers:
+
+- :class:`SimulatedPX4`: the autopilot as a state machine.  ``handle(msg, now_s)`` takes one
+  received message and returns the replies; ``tick(now_s)`` advances the physics to ``now_s``,
+  applies the offboard rules and returns the telemetry that is due.  It never reads a clock or
+  touches a socket, so tests drive it with a fake clock.
+- :func:`run_vehicle`: the thin link loop.  It opens a pymavlink connection, feeds received
+  messages to the state machine, encodes what it returns with :mod:`~firmware_sim.mavlink.packets`
+  and writes the bytes.  Time comes from an injected ``clock``.
+
+What a ground station or offboard client sees (as from PX4): HEARTBEAT at 1 Hz from component 1
+(quadrotor, PX4 autopilot, PX4 custom modes, armed flag); a COMMAND_ACK for every COMMAND_LONG
+or COMMAND_INT; arm and disarm (400); DO_SET_MODE (176) to OFFBOARD and HOLD; REQUEST_MESSAGE
+(512), REQUEST_AUTOPILOT_CAPABILITIES (520) and SET_MESSAGE_INTERVAL (511); SYS_STATUS with the
+pre-arm check passing, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_TARGET (whose
+``thrust`` is |T| / max thrust), GLOBAL_POSITION_INT, HOME_POSITION, GPS_RAW_INT; the parameter
+protocol for :data:`PARAMETERS`; TIMESYNC replies.
+
+Offboard rules (PX4's): SET_POSITION_TARGET_LOCAL_NED is stored whatever the mode; OFFBOARD is
+refused (``MAV_RESULT_DENIED``) unless setpoints have arrived at more than 2 Hz (no gap over
+0.5 s) for at least ``SIM_OF_WARMUP_T`` seconds and the last is under 0.5 s old.  In OFFBOARD, if
+no setpoint arrives for ``COM_OF_LOSS_T`` seconds (default 1.0 s), the vehicle switches to HOLD
+at its current position and says so in a STATUSTEXT.  A malformed or non-finite setpoint is
+dropped, never flown; ``SIM_SP_DROPPED`` counts them and a STATUSTEXT (at most one a second)
+names the last reason.
+
+Physics: :class:`~firmware_sim.vehicles.Multirotor3D` in ENU at 50 Hz; NED setpoints are
+converted to ENU, and a setpoint is extrapolated from its arrival with its own velocity and
+acceleration until the next one arrives.  The ground is the plane z = 0 (home altitude).  A
+disarmed vehicle on the ground does not move; one disarmed in the air (forced) falls.
+"""
+
+from __future__ import annotations
+
+import math
+import select
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any, ClassVar
+
+from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.frames import (
+    GeoPoint,
+    enu_to_ned,
+    ned_to_enu,
+    ned_to_geo,
+    rotation_to_quaternion,
+    thrust_to_attitude,
+    thrust_to_rotation,
+)
+from firmware_sim.vehicles import Multirotor3D, VehicleState, vehicle_model
+
+mav = pk.mav
+Message = pk.Message
+
+STREAM_MAX_GAP_S = 0.5
+"""Largest gap between setpoints that still counts as a stream (PX4: more than 2 Hz), s."""
+
+MAX_EXTRAPOLATION_S = 0.5
+"""A setpoint is extrapolated with its velocity/acceleration for at most this long, s."""
+
+GROUND_Z_M = 0.0
+"""Height of the ground plane in the local ENU frame, m."""
+
+DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (Zurich): deg, deg, m AMSL."""
+
+DEFAULT_RATES_HZ: tuple[tuple[int, float], ...] = (
+    (mav.MAVLINK_MSG_ID_HEARTBEAT, 1.0),
+    (mav.MAVLINK_MSG_ID_SYS_STATUS, 1.0),
+    (mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 1.0),
+    (mav.MAVLINK_MSG_ID_GPS_RAW_INT, 1.0),
+    (mav.MAVLINK_MSG_ID_HOME_POSITION, 0.5),
+    (mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 30.0),
+    (mav.MAVLINK_MSG_ID_ATTITUDE, 20.0),
+    (mav.MAVLINK_MSG_ID_ATTITUDE_TARGET, 10.0),
+    (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, 10.0),
+)
+"""Telemetry stream rates, (message id, Hz); SET_MESSAGE_INTERVAL changes all but HEARTBEAT."""
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter of the simulated autopilot."""
+
+    name: str
+    """Parameter id (PX4 style, up to 16 characters)."""
+    param_type: int
+    """MAV_PARAM_TYPE: INT32 or REAL32."""
+    default: float
+    """Default value (unit in :attr:`doc`)."""
+    doc: str
+    """What it means, with its unit."""
+    minimum: float = -math.inf
+    """Smallest accepted value."""
+    maximum: float = math.inf
+    """Largest accepted value."""
+    writable: bool = True
+    """False for read-only values (counters); a PARAM_SET is answered with the current value."""
+
+
+PARAMETERS: tuple[ParamSpec, ...] = (
+    ParamSpec("COM_OF_LOSS_T", pk.PARAM_REAL32, 1.0,
+              "offboard loss timeout, s: no setpoint for this long in OFFBOARD -> HOLD",
+              0.1, 60.0),
+    ParamSpec("MAV_SYS_ID", pk.PARAM_INT32, 1, "this vehicle's MAVLink system id",
+              1, 255, writable=False),
+    ParamSpec("MPC_TILTMAX_AIR", pk.PARAM_REAL32, 45.0,
+              "largest tilt of the thrust from vertical, deg (read-only, from the model)",
+              writable=False),
+    ParamSpec("SIM_OF_WARMUP_T", pk.PARAM_REAL32, 0.5,
+              "setpoints must stream this long before OFFBOARD is accepted, s", 0.0, 10.0),
+    ParamSpec("SIM_ARM_REFUSE", pk.PARAM_INT32, 0,
+              "refuse this many arming requests (-1: refuse all), for tests", -1, 1_000_000),
+    ParamSpec("SIM_SP_DROPPED", pk.PARAM_INT32, 0,
+              "malformed or non-finite setpoints dropped (counter)", writable=False),
+    ParamSpec("SIM_SP_RECEIVED", pk.PARAM_INT32, 0,
+              "setpoints accepted (counter)", writable=False),
+    ParamSpec("SIM_MASS_KG", pk.PARAM_REAL32, 1.5, "vehicle mass, kg (read-only)",
+              writable=False),
+    ParamSpec("SIM_THR_MAX_N", pk.PARAM_REAL32, 0.0,
+              "maximum thrust, N (read-only); ATTITUDE_TARGET.thrust is |T| / this",
+              writable=False),
+)  # fmt: skip
+"""The vehicle's parameters, in PARAM_VALUE index order."""
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """How to build a simulated vehicle."""
+
+    system_id: int = 1
+    """MAVLink system id, 1..255."""
+    mass_kg: float = 1.5
+    """Mass, kg."""
+    min_thrust_N: float | None = None
+    """Minimum thrust, N (default 0.1 m g)."""
+    max_thrust_N: float | None = None
+    """Maximum thrust, N (default 2 m g)."""
+    home: GeoPoint = DEFAULT_HOME
+    """Global position of the local frame's origin (home)."""
+    start_enu: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Start position in the local frame, m, ENU; z >= 0 (the ground is z = 0)."""
+    physics_rate_hz: float = 50.0
+    """Physics and controller tick, Hz."""
+    loss_timeout_s: float = 1.0
+    """Initial COM_OF_LOSS_T, s."""
+    warmup_s: float = 0.5
+    """Initial SIM_OF_WARMUP_T, s."""
+    refuse_arming: int = 0
+    """Initial SIM_ARM_REFUSE: arming requests to refuse (-1 all)."""
+    rates_hz: tuple[tuple[int, float], ...] = DEFAULT_RATES_HZ
+    """Telemetry stream rates, (message id, Hz)."""
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.system_id <= 255:
+            raise ValueError(f"system_id: must be 1..255, got {self.system_id}")
+        if len(self.start_enu) != 3 or not all(math.isfinite(v) for v in self.start_enu):
+            raise ValueError(f"start_enu: expected 3 finite numbers (m, ENU), got {self.start_enu}")
+        if self.start_enu[2] < GROUND_Z_M:
+            raise ValueError(f"start_enu: z must be >= 0 (the ground), got {self.start_enu[2]}")
+        if not self.physics_rate_hz > 0:
+            raise ValueError(f"physics_rate_hz: must be > 0, got {self.physics_rate_hz}")
+
+
+@dataclass
+class VehicleCounters:
+    """What the vehicle counted (mutable, for reports and tests)."""
+
+    setpoints_received: int = 0
+    """SET_POSITION_TARGET_LOCAL_NED accepted."""
+    setpoints_dropped: int = 0
+    """SET_POSITION_TARGET_LOCAL_NED dropped as malformed or non-finite."""
+    last_drop_reason: str = ""
+    """Why the last one was dropped."""
+    commands: int = 0
+    """COMMAND_LONG/COMMAND_INT handled."""
+    offboard_losses: int = 0
+    """Times OFFBOARD was left for HOLD because setpoints stopped."""
+    physics_steps: int = 0
+    """Physics ticks run."""
+    physics_skipped_s: float = 0.0
+    """Simulated time skipped because the process fell more than 1 s behind, s."""
+    setpoint_gaps_s: list[float] = field(default_factory=list)
+    """Gaps between consecutive accepted setpoints, s (the last 10 000)."""
+
+
+class SimulatedPX4:
+    """The simulated autopilot's state machine (no I/O, no clock reads).
+
+    config: the vehicle.  now_s: the clock's time at boot, s (any monotonic clock).
+    """
+
+    def __init__(self, config: VehicleConfig, now_s: float) -> None:
+        self.config = config
+        self.system_id = config.system_id
+        self.component_id = mav.MAV_COMP_ID_AUTOPILOT1
+        model = vehicle_model(
+            3, config.mass_kg, min_thrust_N=config.min_thrust_N, max_thrust_N=config.max_thrust_N
+        )
+        assert isinstance(model, Multirotor3D)
+        self.model: Multirotor3D = model
+        self.boot_s = now_s
+        self.state: VehicleState = model.at_rest(config.start_enu)
+        self.armed = False
+        self.mode: pk.Px4Mode = pk.HOLD
+        self.counters = VehicleCounters()
+        self._specs = {p.name: p for p in PARAMETERS}
+        self._params: dict[str, float] = {p.name: p.default for p in PARAMETERS}
+        self._params.update(
+            COM_OF_LOSS_T=config.loss_timeout_s,
+            MAV_SYS_ID=config.system_id,
+            MPC_TILTMAX_AIR=math.degrees(model.max_tilt_rad),
+            SIM_OF_WARMUP_T=config.warmup_s,
+            SIM_ARM_REFUSE=config.refuse_arming,
+            SIM_MASS_KG=model.mass_kg,
+            SIM_THR_MAX_N=model.max_thrust_N,
+        )
+        self._hold_enu: tuple[float, ...] = self.state.position
+        self._target: pk.PositionTarget | None = None
+        self._target_rx_s = -math.inf
+        self._stream_start_s = -math.inf
+        self._ref_pos: list[float] = list(self.state.position)
+        self._ref_vel: list[float] = [0.0, 0.0, 0.0]
+        self._yaw_ned = 0.0
+        self._in_air = False
+        self._sim_s: float | None = None
+        self._dt = 1.0 / config.physics_rate_hz
+        self._rates: dict[int, float] = dict(config.rates_hz)
+        self._default_rates = dict(config.rates_hz)
+        self._due: dict[int, float] = dict.fromkeys(self._rates, now_s)
+        self._drop_notice_due = now_s
+        self._drop_notice_pending = False
+        self._outbox: list[Message] = []
+
+    # -- queries ------------------------------------------------------------------------------
+
+    def param(self, name: str) -> float:
+        """Current value of a parameter (see :data:`PARAMETERS`)."""
+        return self._params[name]
+
+    def set_param(self, name: str, value: float) -> None:
+        """Set a parameter as PARAM_SET would (range-checked; read-only ones refused)."""
+        spec = self._specs.get(name)
+        if spec is None:
+            raise KeyError(f"{name}: no such parameter; known: {', '.join(self._specs)}")
+        if not spec.writable:
+            raise ValueError(f"{name}: read-only")
+        v = float(value)
+        if spec.param_type == pk.PARAM_INT32:
+            v = float(int(v))
+        if not (math.isfinite(v) and spec.minimum <= v <= spec.maximum):
+            raise ValueError(f"{name}: must be in [{spec.minimum}, {spec.maximum}], got {value}")
+        self._params[name] = v
+
+    def time_boot_ms(self, now_s: float) -> int:
+        """Milliseconds since boot at now_s (s)."""
+        return int((now_s - self.boot_s) * 1000.0) & 0xFFFFFFFF
+
+    def stream_ok(self, now_s: float) -> bool:
+        """True when setpoints stream fast enough, long enough, for OFFBOARD to be accepted."""
+        return (
+            now_s - self._target_rx_s <= STREAM_MAX_GAP_S
+            and self._target_rx_s - self._stream_start_s >= self._params["SIM_OF_WARMUP_T"]
+        )
+
+    @property
+    def in_air(self) -> bool:
+        """True once the vehicle has left the ground (landed detector)."""
+        return self._in_air
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float) -> list[Message]:
+        """React to one received message; returns the replies (in send order)."""
+        kind = msg.get_type()
+        handler = self._HANDLERS.get(kind)
+        if handler is None:
+            return []
+        return handler(self, msg, now_s)
+
+    def set_mode(self, mode: pk.Px4Mode, now_s: float) -> None:
+        """Switch mode as a pilot or the failsafe would (no checks): OFFBOARD or HOLD."""
+        if mode == pk.HOLD:
+            self._hold_enu = self.state.position
+        self.mode = mode
+
+    def _on_setpoint(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.target_system not in (0, self.system_id):
+            return []
+        try:
+            target = pk.parse_set_position_target_local_ned(msg)
+        except pk.PacketError as exc:
+            c = self.counters
+            c.setpoints_dropped += 1
+            c.last_drop_reason = str(exc)
+            self._params["SIM_SP_DROPPED"] = c.setpoints_dropped
+            self._drop_notice_pending = True
+            return []
+        c = self.counters
+        c.setpoints_received += 1
+        self._params["SIM_SP_RECEIVED"] = c.setpoints_received
+        gap = now_s - self._target_rx_s
+        if math.isfinite(gap):
+            if len(c.setpoint_gaps_s) >= 10_000:
+                del c.setpoint_gaps_s[:5_000]
+            c.setpoint_gaps_s.append(gap)
+        if gap > STREAM_MAX_GAP_S:
+            self._stream_start_s = now_s
+        if target.position is None and (self._target is None or self._target.position is not None):
+            self._ref_pos = list(self.state.position)
+        if (target.velocity is None and target.position is None) and (
+            self._target is None or self._target.velocity is not None
+        ):
+            self._ref_vel = list(self.state.velocity)
+        self._target = target
+        self._target_rx_s = now_s
+        if target.yaw is not None:
+            self._yaw_ned = target.yaw
+        return []
+
+    def _on_command(self, msg: Message, now_s: float) -> list[Message]:
+        cmd = pk.parse_command(msg)
+        if cmd.target_system not in (0, self.system_id) or cmd.target_component not in (
+            0,
+            self.component_id,
+        ):
+            return []
+        self.counters.commands += 1
+        src_sys, src_comp = msg.get_srcSystem(), msg.get_srcComponent()
+
+        def ack(result: int, *extra: Message) -> list[Message]:
+            return [pk.build_command_ack(cmd.command, result, src_sys, src_comp), *extra]
+
+        c = cmd.command
+        p = cmd.params
+        if c == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm_disarm(p[0] > 0.5, p[1] == pk.FORCE_DISARM_MAGIC, now_s, ack)
+        if c == mav.MAV_CMD_DO_SET_MODE:
+            return self._do_set_mode(p, now_s, ack)
+        if c == mav.MAV_CMD_REQUEST_MESSAGE:
+            reply = self._message(int(p[0]), now_s)
+            if reply is None:
+                return ack(mav.MAV_RESULT_UNSUPPORTED)
+            return ack(mav.MAV_RESULT_ACCEPTED, reply)
+        if c == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            return ack(mav.MAV_RESULT_ACCEPTED, pk.build_autopilot_version(self.system_id))
+        if c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
+            return ack(self._set_interval(int(p[0]), p[1], now_s))
+        return ack(mav.MAV_RESULT_UNSUPPORTED)
+
+    def _arm_disarm(
+        self, arm: bool, force: bool, now_s: float, ack: Callable[..., list[Message]]
+    ) -> list[Message]:
+        if arm:
+            if self.armed:
+                return ack(mav.MAV_RESULT_ACCEPTED)
+            refuse = int(self._params["SIM_ARM_REFUSE"])
+            if refuse != 0:
+                if refuse > 0:
+                    self._params["SIM_ARM_REFUSE"] = refuse - 1
+                return ack(
+                    mav.MAV_RESULT_DENIED,
+                    self._text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: SIM_ARM_REFUSE is set"),
+                )
+            if self.mode == pk.OFFBOARD and not self.stream_ok(now_s):
+                return ack(
+                    mav.MAV_RESULT_DENIED,
+                    self._text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: no offboard setpoints"),
+                )
+            self.armed = True
+            if self.mode == pk.HOLD:
+                self._hold_enu = self.state.position
+            return ack(mav.MAV_RESULT_ACCEPTED, self._text(mav.MAV_SEVERITY_INFO, "Armed"))
+        if not self.armed:
+            return ack(mav.MAV_RESULT_ACCEPTED)
+        if self._in_air and not force:
+            return ack(
+                mav.MAV_RESULT_DENIED,
+                self._text(mav.MAV_SEVERITY_CRITICAL, "Disarming denied: vehicle in air"),
+            )
+        self.armed = False
+        return ack(mav.MAV_RESULT_ACCEPTED, self._text(mav.MAV_SEVERITY_INFO, "Disarmed"))
+
+    def _do_set_mode(
+        self, p: tuple[float, ...], now_s: float, ack: Callable[..., list[Message]]
+    ) -> list[Message]:
+        if not int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return ack(
+                mav.MAV_RESULT_DENIED,
+                self._text(mav.MAV_SEVERITY_WARNING, "Set mode: param1 needs CUSTOM_MODE_ENABLED"),
+            )
+        main, sub = int(p[1]), int(p[2])
+        if main == pk.PX4_MAIN_MODE_OFFBOARD:
+            if not self.stream_ok(now_s):
+                return ack(
+                    mav.MAV_RESULT_DENIED,
+                    self._text(
+                        mav.MAV_SEVERITY_CRITICAL, "Switching to Offboard denied: no setpoints"
+                    ),
+                )
+            self.set_mode(pk.OFFBOARD, now_s)
+            return ack(mav.MAV_RESULT_ACCEPTED)
+        if (main, sub) == (pk.HOLD.main, pk.HOLD.sub):
+            if self.mode != pk.HOLD:
+                self.set_mode(pk.HOLD, now_s)
+            return ack(mav.MAV_RESULT_ACCEPTED)
+        name = pk.Px4Mode(main, sub).name
+        return ack(
+            mav.MAV_RESULT_DENIED,
+            self._text(mav.MAV_SEVERITY_WARNING, f"Mode {name} not simulated; OFFBOARD, HOLD only"),
+        )
+
+    def _set_interval(self, msg_id: int, interval_us: float, now_s: float) -> int:
+        if msg_id not in self._default_rates or msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            return mav.MAV_RESULT_DENIED
+        if interval_us == 0:
+            rate = self._default_rates[msg_id]
+        elif interval_us < 0:
+            rate = 0.0
+        else:
+            rate = min(1e6 / interval_us, self.config.physics_rate_hz)
+        self._rates[msg_id] = rate
+        self._due[msg_id] = now_s
+        return mav.MAV_RESULT_ACCEPTED
+
+    def _on_param_request_list(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.target_system not in (0, self.system_id):
+            return []
+        return [self._param_value(i) for i in range(len(PARAMETERS))]
+
+    def _on_param_request_read(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.target_system not in (0, self.system_id):
+            return []
+        if msg.param_index >= 0:
+            if msg.param_index < len(PARAMETERS):
+                return [self._param_value(msg.param_index)]
+            return []
+        for i, spec in enumerate(PARAMETERS):
+            if spec.name == msg.param_id:
+                return [self._param_value(i)]
+        return []
+
+    def _on_param_set(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.target_system not in (0, self.system_id):
+            return []
+        req = pk.parse_param_set(msg)
+        for i, spec in enumerate(PARAMETERS):
+            if spec.name == req.name:
+                if req.param_type == spec.param_type:
+                    try:
+                        self.set_param(spec.name, req.value)
+                    except ValueError as exc:
+                        return [
+                            self._param_value(i),
+                            self._text(mav.MAV_SEVERITY_WARNING, str(exc)),
+                        ]
+                return [self._param_value(i)]
+        return []
+
+    def _on_timesync(self, msg: Message, now_s: float) -> list[Message]:
+        if msg.tc1 != 0:
+            return []
+        return [pk.build_timesync(int((now_s - self.boot_s) * 1e9), msg.ts1)]
+
+    _HANDLERS: ClassVar[dict[str, Callable[[SimulatedPX4, Message, float], list[Message]]]] = {
+        "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
+        "COMMAND_LONG": _on_command,
+        "COMMAND_INT": _on_command,
+        "PARAM_REQUEST_LIST": _on_param_request_list,
+        "PARAM_REQUEST_READ": _on_param_request_read,
+        "PARAM_SET": _on_param_set,
+        "TIMESYNC": _on_timesync,
+    }
+
+    # -- time ---------------------------------------------------------------------------------
+
+    def tick(self, now_s: float) -> list[Message]:
+        """Advance physics to now_s (s), apply the offboard rules, return the telemetry due."""
+        if self._sim_s is None:
+            self._sim_s = now_s
+        behind = now_s - self._sim_s
+        if behind > 1.0:  # the process stalled: do not try to catch up a long backlog
+            self.counters.physics_skipped_s += behind - self._dt
+            self._sim_s = now_s - self._dt
+        while self._sim_s + self._dt <= now_s + 1e-9:
+            self._sim_s += self._dt
+            self._failsafe(self._sim_s)
+            self._physics_step(self._sim_s)
+        out = self._outbox
+        self._outbox = []
+        for msg_id, rate in self._rates.items():
+            if rate <= 0.0 or now_s < self._due[msg_id]:
+                continue
+            period = 1.0 / rate
+            self._due[msg_id] += period
+            if self._due[msg_id] < now_s:
+                self._due[msg_id] = now_s + period
+            m = self._message(msg_id, now_s)
+            if m is not None:
+                out.append(m)
+        if self._drop_notice_pending and now_s >= self._drop_notice_due:
+            self._drop_notice_pending = False
+            self._drop_notice_due = now_s + 1.0
+            c = self.counters
+            out.append(
+                self._text(
+                    mav.MAV_SEVERITY_WARNING,
+                    f"Setpoint dropped ({c.setpoints_dropped}): {c.last_drop_reason}",
+                )
+            )
+        return out
+
+    def _failsafe(self, now_s: float) -> None:
+        if self.mode != pk.OFFBOARD:
+            return
+        if now_s - self._target_rx_s > self._params["COM_OF_LOSS_T"]:
+            self.counters.offboard_losses += 1
+            self.set_mode(pk.HOLD, now_s)
+            self._outbox.append(
+                self._text(
+                    mav.MAV_SEVERITY_CRITICAL, "Failsafe: offboard signal lost, holding position"
+                )
+            )
+
+    def _setpoint_enu(self, now_s: float) -> tuple[tuple[float, ...], ...]:
+        zero = (0.0, 0.0, 0.0)
+        if self.mode != pk.OFFBOARD or self._target is None:
+            return self._hold_enu, zero, zero
+        t = self._target
+        age = min(max(now_s - self._target_rx_s, 0.0), MAX_EXTRAPOLATION_S)
+        a = ned_to_enu(t.acceleration) if t.acceleration is not None else zero
+        if t.velocity is not None:
+            v0 = ned_to_enu(t.velocity)
+            v = tuple(v0[i] + a[i] * age for i in range(3))
+        elif t.position is not None:
+            v0 = zero
+            v = zero
+        else:
+            for i in range(3):
+                self._ref_vel[i] += a[i] * self._dt
+            v0 = v = tuple(self._ref_vel)
+        if t.position is not None:
+            p0 = ned_to_enu(t.position)
+            p = tuple(p0[i] + v0[i] * age + 0.5 * a[i] * age * age for i in range(3))
+        else:
+            for i in range(3):
+                self._ref_pos[i] += v[i] * self._dt
+            p = tuple(self._ref_pos)
+        return p, v, a
+
+    def _physics_step(self, now_s: float) -> None:
+        self.counters.physics_steps += 1
+        s = self.state
+        if self.armed:
+            s = self.model.step(s, self._setpoint_enu(now_s), self._dt)
+        elif s.position[2] > GROUND_Z_M or s.velocity[2] > 0.0:  # disarmed in the air: falls
+            g = self.model.gravity_mps2
+            dt = self._dt
+            vel = (s.velocity[0], s.velocity[1], s.velocity[2] - g * dt)
+            pos = (
+                s.position[0] + s.velocity[0] * dt,
+                s.position[1] + s.velocity[1] * dt,
+                s.position[2] + s.velocity[2] * dt - 0.5 * g * dt * dt,
+            )
+            s = VehicleState(pos, vel, (0.0, 0.0, 0.0))
+        else:
+            if s.command != (0.0, 0.0, 0.0):
+                s = replace(s, command=(0.0, 0.0, 0.0))
+            self.state = s
+            self._in_air = False
+            return
+        if s.position[2] < GROUND_Z_M:  # touched the ground: stop there
+            s = VehicleState((s.position[0], s.position[1], GROUND_Z_M), (0.0, 0.0, 0.0), s.command)
+        self.state = s
+        self._in_air = s.position[2] > GROUND_Z_M + 0.05 or (
+            self._in_air and s.position[2] > GROUND_Z_M
+        )
+
+    # -- telemetry ----------------------------------------------------------------------------
+
+    def _text(self, severity: int, text: str) -> Message:
+        return pk.build_statustext(severity, text)
+
+    def _param_value(self, index: int) -> Message:
+        spec = PARAMETERS[index]
+        value = self._params[spec.name]
+        if spec.param_type == pk.PARAM_INT32:
+            value = int(value)
+        return pk.build_param_value(
+            pk.ParamValue(spec.name, value, spec.param_type, len(PARAMETERS), index)
+        )
+
+    def _message(self, msg_id: int, now_s: float) -> Message | None:
+        """The message with this id as it reads now, or None if we do not send it."""
+        tb = self.time_boot_ms(now_s)
+        s = self.state
+        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
+            return pk.build_heartbeat_px4(armed=self.armed, mode=self.mode, system_status=status)
+        if msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            return pk.build_sys_status()
+        if msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
+            return pk.build_extended_sys_state(self._in_air)
+        if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
+            return pk.build_local_position_ned(tb, enu_to_ned(s.position), enu_to_ned(s.velocity))
+        if msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:
+            roll, pitch, yaw = thrust_to_attitude(s.command, self._yaw_ned)
+            return pk.build_attitude(tb, roll, pitch, yaw)
+        if msg_id == mav.MAVLINK_MSG_ID_ATTITUDE_TARGET:
+            q = rotation_to_quaternion(thrust_to_rotation(s.command, self._yaw_ned))
+            thrust = self.model.command_magnitude_N(s) / self.model.max_thrust_N
+            return pk.build_attitude_target(tb, q, thrust)
+        home = self.config.home
+        if msg_id in (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_GPS_RAW_INT):
+            ned = enu_to_ned(s.position)
+            geo = ned_to_geo(home, ned)
+            vel = enu_to_ned(s.velocity)
+            if msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
+                return pk.build_gps_raw_int(
+                    int((now_s - self.boot_s) * 1e6),
+                    geo.lat_deg,
+                    geo.lon_deg,
+                    geo.alt_m,
+                    math.hypot(vel[0], vel[1]),
+                )
+            return pk.build_global_position_int(
+                tb,
+                geo.lat_deg,
+                geo.lon_deg,
+                geo.alt_m,
+                -ned[2],
+                vel,
+                math.degrees(self._yaw_ned) % 360.0,
+            )
+        if msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
+            return pk.build_home_position(
+                home.lat_deg,
+                home.lon_deg,
+                home.alt_m,
+                (0.0, 0.0, 0.0),
+                int((now_s - self.boot_s) * 1e6),
+            )
+        if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+            return pk.build_autopilot_version(self.system_id)
+        return None
+
+
+# -- the link loop ------------------------------------------------------------------------------
+
+
+@dataclass
+class LinkStats:
+    """What a link loop did (mutable; returned when it stops)."""
+
+    packets_sent: int = 0
+    """Packets written."""
+    packets_received: int = 0
+    """Packets parsed."""
+    bad_packets: int = 0
+    """Bytes that did not parse (bad CRC, garbage)."""
+    cpu_s: float = 0.0
+    """CPU time of the loop's thread, s."""
+    wall_s: float = 0.0
+    """Wall time the loop ran, s."""
+
+
+class Outbox:
+    """Encodes messages for one link under one sender header, keeping the sequence number."""
+
+    def __init__(self, system_id: int, component_id: int, write: Callable[[bytes], object]):
+        self.system_id = system_id
+        self.component_id = component_id
+        self.seq = 0
+        self._write = write
+        self.sent = 0
+
+    def send(self, msgs: Iterable[Message]) -> None:
+        """Encode and write each message in order."""
+        for m in msgs:
+            self._write(pk.encode(m, pk.LinkHeader(self.system_id, self.component_id, self.seq)))
+            self.seq = (self.seq + 1) & 0xFF
+            self.sent += 1
+
+
+def open_link(url: str, system_id: int, component_id: int) -> Any:
+    """A pymavlink connection for ``url`` (``udpin:``, ``udpout:``, ``tcp:``, serial ...)."""
+    from pymavlink import mavutil  # imported late: it reads MAVLINK20 at import
+
+    return mavutil.mavlink_connection(
+        url, source_system=system_id, source_component=component_id, dialect="common"
+    )
+
+
+def wait_readable(conn: Any, timeout_s: float) -> None:
+    """Block until the connection has bytes or timeout_s (s) passes."""
+    fd = getattr(conn, "fd", None)
+    if fd is None:
+        time.sleep(max(timeout_s, 0.0))
+        return
+    select.select([fd], [], [], max(timeout_s, 0.0))
+
+
+def run_vehicle(
+    url: str,
+    config: VehicleConfig,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    duration_s: float | None = None,
+    should_stop: Callable[[], bool] | None = None,
+    on_ready: Callable[[SimulatedPX4], None] | None = None,
+    calls: Callable[[SimulatedPX4, float], None] | None = None,
+) -> tuple[SimulatedPX4, LinkStats]:
+    """Run a simulated vehicle on a MAVLink link until duration_s (s) passes or should_stop().
+
+    url: pymavlink connection string (``udpout:127.0.0.1:14540`` sends to a listening client).
+    clock: monotonic time source, s.  on_ready: called once with the state machine.
+    calls: called every loop turn with (vehicle, now_s), for tests that play a pilot.
+    Returns the state machine and the link's statistics.
+    """
+    conn = open_link(url, config.system_id, mav.MAV_COMP_ID_AUTOPILOT1)
+    stats = LinkStats()
+    cpu0 = time.thread_time()
+    start = clock()
+    px4 = SimulatedPX4(config, start)
+    out = Outbox(config.system_id, mav.MAV_COMP_ID_AUTOPILOT1, conn.write)
+    if on_ready is not None:
+        on_ready(px4)
+    period = 1.0 / config.physics_rate_hz
+    try:
+        while True:
+            now = clock()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            if should_stop is not None and should_stop():
+                break
+            while True:
+                m = conn.recv_msg()
+                if m is None:
+                    break
+                if m.get_type() == "BAD_DATA":
+                    stats.bad_packets += 1
+                    continue
+                stats.packets_received += 1
+                out.send(px4.handle(m, clock()))
+            now = clock()
+            if calls is not None:
+                calls(px4, now)
+            out.send(px4.tick(now))
+            next_tick = (px4._sim_s or now) + period
+            wait_readable(conn, min(next_tick - clock(), period))
+    finally:
+        conn.close()
+        stats.packets_sent = out.sent
+        stats.cpu_s = time.thread_time() - cpu0
+        stats.wall_s = clock() - start
+    return px4, stats
