@@ -1,0 +1,173 @@
+"""The server's Zenoh side: signing key, hosted or external router, publish, queryable, withdraw."""
+
+from __future__ import annotations
+
+import copy
+import json
+import socket
+import stat
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_sim import wire, zlink
+from service.distribution import (
+    KEY_FILE,
+    PUBLIC_KEY_FILE,
+    DistributionSettings,
+    Distributor,
+    PlanDocumentError,
+    ZenohPublisher,
+    load_or_create_signing_key,
+    open_router,
+)
+from service.pipeline import plan_document
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def plan() -> dict:
+    return plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
+
+
+def wait_for(cond, timeout_s: float = 3.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.01)
+    return bool(cond())
+
+
+def test_signing_key_is_made_once_kept_private_and_its_public_half_published(tmp_path) -> None:
+    k1 = load_or_create_signing_key(tmp_path)
+    mode = stat.S_IMODE((tmp_path / KEY_FILE).stat().st_mode)
+    assert mode == 0o600
+    k2 = load_or_create_signing_key(tmp_path)
+    assert wire.key_id(k1) == wire.key_id(k2)
+    pub = (tmp_path / PUBLIC_KEY_FILE).read_text().strip()
+    assert wire.key_id(wire.decode_public_key(pub)) == wire.key_id(k1)
+
+
+def test_a_corrupt_key_file_names_the_fix(tmp_path) -> None:
+    (tmp_path / KEY_FILE).write_text("nonsense")
+    with pytest.raises(Exception, match="move it away"):
+        load_or_create_signing_key(tmp_path)
+
+
+def test_hosted_router_publishes_and_serves_the_current_map_to_late_agents(tmp_path, plan):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings) as dist:
+        assert dist.hosts_router and dist.endpoints == (endpoint,)
+        start = time.time() + 10.0
+        early = zlink.open_client([endpoint])
+        try:
+            r_early = zlink.MapReceiver(early, "t", wire.decode_public_key(dist.public_key_text))
+            assert r_early.start(query_timeout_s=0.5) is None  # nothing published yet
+            res = dist.publish("m1", plan, start)
+            assert res["plan_version"] >= 1 and res["valid_until_unix_s"] > start + 6.5
+            assert res["key_expr"] == "fleet/t/missions/m1/map"
+            assert wait_for(lambda: r_early.current() is not None)  # by subscription
+            late = zlink.open_client([endpoint])
+            try:
+                r_late = zlink.MapReceiver(late, "t", wire.decode_public_key(res["public_key"]))
+                vm = r_late.start(query_timeout_s=2.0)  # by the queryable
+                assert vm is not None and vm.plan_version == res["plan_version"]
+                assert vm.start_time_unix_s == start
+                assert vm.motion_map.to_dict() == plan["motion_map"]
+                w = dist.withdraw("m1")
+                assert w["plan_version"] > res["plan_version"]
+                assert wait_for(lambda: r_late.current().withdrawn)
+                assert wait_for(lambda: r_early.current().withdrawn)
+                r_late.close()
+            finally:
+                late.close()
+            r_early.close()
+        finally:
+            early.close()
+
+
+def test_plan_versions_increase_even_when_the_clock_steps_back(tmp_path, plan) -> None:
+    times = iter([2000.0, 1000.0, 1000.0, 3000.0])
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings, clock=lambda: next(times)) as dist:
+        versions = [dist.publish("m1", plan, 5000.0)["plan_version"] for _ in range(3)]
+        versions.append(dist.renew("m1", 9000.0)["plan_version"])
+    assert versions == sorted(set(versions)) and versions[0] == 2_000_000
+
+
+def test_external_router_setting_makes_the_server_a_client(tmp_path, plan) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    try:
+        settings = DistributionSettings(data_dir=tmp_path, fleet="t", connect=(endpoint,))
+        with Distributor(settings) as dist:
+            assert not dist.hosts_router
+            dist.publish("m7", plan, time.time() + 5)
+            agent = zlink.open_client([endpoint])
+            try:
+                r = zlink.MapReceiver(agent, "t", wire.decode_public_key(dist.public_key_text))
+                vm = r.start(query_timeout_s=2.0)
+                assert vm is not None and vm.mission_id == "m7"
+                r.close()
+            finally:
+                agent.close()
+    finally:
+        router.close()
+
+
+def test_map_message_size_does_not_depend_on_the_number_of_agents(tmp_path, plan) -> None:
+    raw = json.loads((EXAMPLES / "paper_case_study.json").read_text())
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    sizes, phases = {}, {}
+    with Distributor(DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))) as d:
+        for n in (16, 64, 400):
+            sc = copy.deepcopy(raw)
+            sc["agents"] = {
+                "generate": {"count": n, "layout": "grid", "min_spacing_m": 0.1},
+                "radius_m": 0.01,
+                "mass_kg": 0.2,
+            }
+            doc = plan_document(sc)
+            assert doc["agents"]["count"] == n
+            sizes[n] = d.publish(f"n{n:05d}", doc, 1_800_000_000.0)["map_bytes"]
+            phases[n] = len(doc["motion_map"]["phases"])
+            assert len(d.current_envelope(f"n{n:05d}")) == sizes[n]
+    # The same route gives the same phases for any N; the envelope holds those and nothing per
+    # agent.  Only the planner's floating-point digits may differ (a repr is 1 to 24 chars).
+    assert len(set(phases.values())) == 1
+    assert max(sizes.values()) - min(sizes.values()) <= 24, sizes
+
+
+def test_bad_plan_documents_name_the_field(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    pub = ZenohPublisher(
+        Distributor(DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,)))
+    )
+    try:
+        with pytest.raises(PlanDocumentError, match="motion_map"):
+            pub.publish("m1", {"motion_map": {"format": "x"}}, time.time())
+        with pytest.raises(PlanDocumentError, match="motion_map"):
+            pub.publish("m1", {}, time.time())
+    finally:
+        pub.close()
+
+
+def test_a_taken_port_names_the_fix(tmp_path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    first = open_router([endpoint])
+    try:
+        with pytest.raises(Exception, match="free port"):
+            open_router([endpoint])
+    finally:
+        first.close()
