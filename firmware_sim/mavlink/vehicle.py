@@ -713,12 +713,14 @@ def run_vehicle(
     should_stop: Callable[[], bool] | None = None,
     on_ready: Callable[[SimulatedPX4], None] | None = None,
     calls: Callable[[SimulatedPX4, float], None] | None = None,
+    on_message: Callable[[Message, float], None] | None = None,
 ) -> tuple[SimulatedPX4, LinkStats]:
     """Run a simulated vehicle on a MAVLink link until duration_s (s) passes or should_stop().
 
     url: pymavlink connection string (``udpout:127.0.0.1:14540`` sends to a listening client).
     clock: monotonic time source, s.  on_ready: called once with the state machine.
     calls: called every loop turn with (vehicle, now_s), for tests that play a pilot.
+    on_message: called with every received message and its arrival time (s), a tap for logs.
     Returns the state machine and the link's statistics.
     """
     conn = open_link(url, config.system_id, mav.MAV_COMP_ID_AUTOPILOT1)
@@ -745,7 +747,10 @@ def run_vehicle(
                     stats.bad_packets += 1
                     continue
                 stats.packets_received += 1
-                out.send(px4.handle(m, clock()))
+                t = clock()
+                if on_message is not None:
+                    on_message(m, t)
+                out.send(px4.handle(m, t))
             now = clock()
             if calls is not None:
                 calls(px4, now)

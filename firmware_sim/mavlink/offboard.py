@@ -1,0 +1,685 @@
+"""The bridge's MAVLink side: an offboard client that flies a PX4 from any setpoint source.
+
+A setpoint source is any callable ``setpoints(t_s) -> (position, velocity, acceleration) | None``
+in ENU (m, m/s, m/s^2; length 3, or length 2 with ``planar_altitude_m`` set), where ``t_s`` is
+the client's clock.  ``None`` means the source has ended (the map is over): from then on the
+client never streams again.  The Zenoh map receiver, a test trajectory or a fixed hover point all
+fit; for example ``lambda t: ((0, 0, 5), (0, 0, 0), (0, 0, 0))``.
+
+Two layers, as for the vehicle:
+
+- :class:`OffboardClient`: the state machine.  ``handle(msg, now_s)`` takes a received message;
+  ``tick(now_s)`` returns what to send now.  No clock reads, no sockets.
+- :func:`run_offboard`: the thin link loop around it, with an injected ``clock``.
+
+The sequence is the one PX4 requires: wait for the vehicle's HEARTBEAT; stream
+SET_POSITION_TARGET_LOCAL_NED (type_mask 3072, MAV_FRAME_LOCAL_NED) at ``rate_hz`` for
+``prestream_s``; request OFFBOARD (DO_SET_MODE); then arm; then keep streaming.  Every command
+is retried within bounds (``max_attempts`` sends, ``ack_timeout_s`` apart when unanswered,
+``retry_interval_s`` apart when refused).  If the vehicle leaves OFFBOARD (pilot, failsafe) the
+client asks for it again up to ``max_reengagements`` times; if it is disarmed by someone else it
+stops.  When the source ends it stops streaming and asks for HOLD.  Every change of state is
+reported as a :class:`ClientStatus` (``on_status``); each LOCAL_POSITION_NED becomes a
+:class:`VehicleTelemetry` in ENU (``on_telemetry``), ready to relay.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.frames import enu_to_ned, ned_to_enu
+from firmware_sim.mavlink.vehicle import LinkStats, Outbox, open_link, wait_readable
+
+mav = pk.mav
+Message = pk.Message
+Vector3 = tuple[float, float, float]
+SetpointSource = Callable[[float], tuple[Sequence[float], Sequence[float], Sequence[float]] | None]
+"""``setpoints(t_s) -> (position m, velocity m/s, acceleration m/s^2) in ENU, or None (ended)``."""
+
+
+class ClientState(StrEnum):
+    """Where the offboard sequence stands."""
+
+    CONNECTING = "connecting"
+    """Waiting for the vehicle's first HEARTBEAT."""
+    PRESTREAM = "prestream"
+    """Streaming setpoints before asking for OFFBOARD."""
+    SET_OFFBOARD = "set_offboard"
+    """DO_SET_MODE OFFBOARD sent (or about to be resent)."""
+    ARMING = "arming"
+    """In OFFBOARD; arm command sent (or about to be resent)."""
+    ACTIVE = "active"
+    """Armed, in OFFBOARD, streaming."""
+    RECOVERING = "recovering"
+    """The vehicle left OFFBOARD; asking for it again."""
+    ENDING = "ending"
+    """The source ended; streaming stopped; asking for HOLD."""
+    DONE = "done"
+    """Finished normally (the source ended)."""
+    FAILED = "failed"
+    """Gave up; :attr:`ClientStatus.reason` says why.  Nothing more is sent."""
+
+
+_STREAMING = {
+    ClientState.PRESTREAM,
+    ClientState.SET_OFFBOARD,
+    ClientState.ARMING,
+    ClientState.ACTIVE,
+    ClientState.RECOVERING,
+}
+_TERMINAL = {ClientState.DONE, ClientState.FAILED}
+
+
+class OffboardConfigError(ValueError):
+    """An offboard client option is invalid; the message names it."""
+
+
+@dataclass(frozen=True)
+class OffboardConfig:
+    """Options of an offboard client (times in s, rates in Hz)."""
+
+    target_system: int = 1
+    """The vehicle's system id."""
+    target_component: int = 1
+    """The autopilot's component id."""
+    system_id: int = 245
+    """Our system id."""
+    component_id: int = mav.MAV_COMP_ID_ONBOARD_COMPUTER
+    """Our component id (191, onboard computer)."""
+    rate_hz: float = 25.0
+    """Setpoint stream rate, Hz (PX4 needs > 2; the fleet asks for >= 20)."""
+    prestream_s: float = 1.0
+    """How long to stream before asking for OFFBOARD, s."""
+    connect_timeout_s: float = 5.0
+    """Give up when no HEARTBEAT arrives within this, s."""
+    ack_timeout_s: float = 0.5
+    """Resend a command not acknowledged within this, s."""
+    retry_interval_s: float = 0.5
+    """Wait this long before resending a refused command, s."""
+    max_attempts: int = 5
+    """Sends of one command before giving up."""
+    max_reengagements: int = 3
+    """Times to ask for OFFBOARD again after the vehicle leaves it."""
+    link_timeout_s: float = 3.0
+    """No HEARTBEAT for this long: the link is reported lost, s."""
+    give_up_s: float = 10.0
+    """Link lost for this long: give up, s."""
+    hold_on_end: bool = True
+    """Ask for HOLD when the source ends (else PX4's loss failsafe does it)."""
+    planar_altitude_m: float | None = None
+    """Altitude (ENU z, m) for 2-D sources; None refuses 2-D setpoints."""
+    max_thrust_N: float | None = None
+    """The vehicle's maximum thrust, N, to turn ATTITUDE_TARGET.thrust into newtons."""
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "connect_timeout_s", "ack_timeout_s", "link_timeout_s",
+                     "give_up_s"):  # fmt: skip
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise OffboardConfigError(f"{name}: must be a finite number > 0, got {v}")
+        if self.rate_hz <= 2.0:
+            raise OffboardConfigError(
+                f"rate_hz: PX4 needs more than 2 Hz, got {self.rate_hz}; use 20 or more"
+            )
+        for name in ("prestream_s", "retry_interval_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise OffboardConfigError(f"{name}: must be a finite number >= 0, got {v}")
+        if self.max_attempts < 1 or self.max_reengagements < 0:
+            raise OffboardConfigError(
+                "max_attempts must be >= 1 and max_reengagements >= 0, got "
+                f"{self.max_attempts} and {self.max_reengagements}"
+            )
+
+
+@dataclass(frozen=True)
+class ClientStatus:
+    """A report of the client's state (sent on every change)."""
+
+    state: ClientState
+    """Where the sequence stands."""
+    reason: str
+    """Why it is there, in words."""
+    since_s: float
+    """Client clock when this state began, s."""
+    setpoints_sent: int
+    """Setpoints streamed so far."""
+    vehicle_mode: str | None
+    """The vehicle's mode from its last HEARTBEAT (``OFFBOARD``, ``HOLD``), None before one."""
+    vehicle_armed: bool | None
+    """The vehicle's armed flag from its last HEARTBEAT."""
+    link_ok: bool
+    """False while the vehicle's HEARTBEAT has been missing for ``link_timeout_s``."""
+    reengagements: int
+    """Times OFFBOARD was asked for again after the vehicle left it."""
+
+
+@dataclass(frozen=True)
+class VehicleTelemetry:
+    """One telemetry sample of the vehicle, in the plan's frame, ready to relay."""
+
+    time_s: float
+    """Client clock at reception, s."""
+    time_boot_ms: int
+    """Vehicle time since boot, ms."""
+    position: Vector3
+    """Position, m, ENU (local frame)."""
+    velocity: Vector3
+    """Velocity, m/s, ENU."""
+    thrust_normalized: float | None
+    """Commanded collective thrust / maximum thrust, 1 (ATTITUDE_TARGET), None before one."""
+    thrust_N: float | None
+    """Commanded thrust, N, when ``max_thrust_N`` is known, else None."""
+    armed: bool | None
+    """Armed flag from the last HEARTBEAT."""
+    mode: str | None
+    """Mode from the last HEARTBEAT."""
+
+
+@dataclass
+class StreamStats:
+    """How the setpoint stream went (mutable)."""
+
+    sent: int = 0
+    """Setpoints sent."""
+    first_s: float | None = None
+    """Client clock of the first, s."""
+    last_s: float | None = None
+    """Client clock of the last, s."""
+    late: int = 0
+    """Setpoints sent more than half a period after their deadline."""
+    skipped: int = 0
+    """Deadlines missed by more than a whole period (the schedule was reset)."""
+    max_lateness_s: float = 0.0
+    """Worst lateness, s."""
+    source_errors: int = 0
+    """Source results refused (wrong shape, non-finite, 2-D without planar_altitude_m)."""
+    last_source_error: str = ""
+    """Why the last one was refused."""
+
+    @property
+    def rate_hz(self) -> float:
+        """Mean rate over the stream, Hz (0 before two setpoints)."""
+        if self.sent < 2 or self.first_s is None or self.last_s is None:
+            return 0.0
+        span = self.last_s - self.first_s
+        return (self.sent - 1) / span if span > 0 else 0.0
+
+
+@dataclass
+class _Pending:
+    name: str
+    command: int
+    build: Callable[[int], Message]
+    on_accept: Callable[[float], None]
+    attempts: int = 0
+    next_send_s: float = -math.inf
+    awaiting_ack: bool = False
+    last_result: str = "no answer"
+
+
+@dataclass
+class _Vehicle:
+    heartbeat: pk.Heartbeat | None = None
+    last_heartbeat_s: float = -math.inf
+    thrust: float | None = None
+    last_text: str = ""
+    texts: list[str] = field(default_factory=list)
+
+
+class OffboardClient:
+    """The offboard sequence as a state machine.
+
+    setpoints: the source (see :data:`SetpointSource`).  config: options.
+    now_s: the clock's time at creation, s.  on_status / on_telemetry: optional callbacks.
+    """
+
+    def __init__(
+        self,
+        setpoints: SetpointSource,
+        config: OffboardConfig | None = None,
+        *,
+        now_s: float,
+        on_status: Callable[[ClientStatus], None] | None = None,
+        on_telemetry: Callable[[VehicleTelemetry], None] | None = None,
+    ) -> None:
+        self.config = config or OffboardConfig()
+        self.setpoints = setpoints
+        self.on_status = on_status
+        self.on_telemetry = on_telemetry
+        self.stream = StreamStats()
+        self.vehicle = _Vehicle()
+        self.history: list[ClientStatus] = []
+        self._start_s = now_s
+        self._state = ClientState.CONNECTING
+        self._reason = "waiting for the vehicle's HEARTBEAT"
+        self._since_s = now_s
+        self._period = 1.0 / self.config.rate_hz
+        self._next_sp_s = now_s
+        self._source_ended = False
+        self._pending: _Pending | None = None
+        self._reengagements = 0
+        self._link_ok = True
+        self._next_heartbeat_s = now_s
+        self._report()
+
+    # -- reporting ----------------------------------------------------------------------------
+
+    @property
+    def state(self) -> ClientState:
+        """The current state."""
+        return self._state
+
+    @property
+    def finished(self) -> bool:
+        """True in DONE or FAILED."""
+        return self._state in _TERMINAL
+
+    @property
+    def status(self) -> ClientStatus:
+        """The current report."""
+        hb = self.vehicle.heartbeat
+        return ClientStatus(
+            self._state,
+            self._reason,
+            self._since_s,
+            self.stream.sent,
+            hb.mode.name if hb else None,
+            hb.armed if hb else None,
+            self._link_ok,
+            self._reengagements,
+        )
+
+    def _report(self) -> None:
+        s = self.status
+        self.history.append(s)
+        if self.on_status is not None:
+            self.on_status(s)
+
+    def _goto(self, state: ClientState, reason: str, now_s: float) -> None:
+        if state == self._state and reason == self._reason:
+            return
+        if state != self._state:
+            self._since_s = now_s
+        self._state = state
+        self._reason = reason
+        if state in _TERMINAL:
+            self._pending = None
+        self._report()
+
+    def _fail(self, reason: str, now_s: float) -> None:
+        self._goto(ClientState.FAILED, reason, now_s)
+
+    # -- input --------------------------------------------------------------------------------
+
+    def handle(self, msg: Message, now_s: float) -> None:
+        """Take one received message (only the target vehicle's are used)."""
+        if msg.get_srcSystem() != self.config.target_system:
+            return
+        kind = msg.get_type()
+        if kind == "HEARTBEAT":
+            if msg.get_srcComponent() != self.config.target_component:
+                return
+            hb = pk.parse_heartbeat(msg)
+            if hb.is_autopilot:
+                self._on_heartbeat(hb, now_s)
+        elif kind == "COMMAND_ACK":
+            ack = pk.parse_command_ack(msg)
+            if ack.target_system in (0, self.config.system_id):
+                self._on_ack(ack, now_s)
+        elif kind == "LOCAL_POSITION_NED":
+            self._on_position(msg, now_s)
+        elif kind == "ATTITUDE_TARGET":
+            with contextlib.suppress(pk.PacketError):
+                self.vehicle.thrust = pk.parse_attitude_target(msg).thrust
+        elif kind == "STATUSTEXT":
+            text = pk.parse_statustext(msg).text
+            self.vehicle.last_text = text
+            self.vehicle.texts.append(text)
+            del self.vehicle.texts[:-50]
+
+    def _on_heartbeat(self, hb: pk.Heartbeat, now_s: float) -> None:
+        v = self.vehicle
+        v.heartbeat = hb
+        v.last_heartbeat_s = now_s
+        if not self._link_ok:
+            self._link_ok = True
+            self._report()
+        st = self._state
+        if st == ClientState.CONNECTING:
+            self._next_sp_s = now_s
+            self._goto(ClientState.PRESTREAM, "streaming setpoints before OFFBOARD", now_s)
+            return
+        if st in (ClientState.ACTIVE, ClientState.ARMING) and self._pending is None:
+            if st == ClientState.ACTIVE and not hb.armed:
+                self._fail(
+                    "vehicle disarmed by someone else (pilot, ground station or failsafe); "
+                    "not re-arming it",
+                    now_s,
+                )
+                return
+            if hb.mode != pk.OFFBOARD:
+                self._reengage(hb, now_s)
+
+    def _reengage(self, hb: pk.Heartbeat, now_s: float) -> None:
+        if self._reengagements >= self.config.max_reengagements:
+            self._fail(
+                f"vehicle left OFFBOARD {self._reengagements + 1} times (now {hb.mode.name}); "
+                f"gave up after {self.config.max_reengagements} re-engagements",
+                now_s,
+            )
+            return
+        self._reengagements += 1
+        self._goto(
+            ClientState.RECOVERING,
+            f"vehicle left OFFBOARD (now {hb.mode.name}); asking again "
+            f"({self._reengagements}/{self.config.max_reengagements})",
+            now_s,
+        )
+        self._request_offboard(now_s + self.config.retry_interval_s)
+
+    def _on_ack(self, ack: pk.CommandAck, now_s: float) -> None:
+        p = self._pending
+        if p is None or ack.command != p.command or not p.awaiting_ack:
+            return
+        if ack.result == mav.MAV_RESULT_IN_PROGRESS:
+            p.next_send_s = now_s + self.config.ack_timeout_s
+            return
+        p.awaiting_ack = False
+        if ack.accepted:
+            self._pending = None
+            p.on_accept(now_s)
+            return
+        p.last_result = pk.result_name(ack.result)
+        if self.vehicle.last_text:
+            p.last_result += f" ({self.vehicle.last_text})"
+        p.next_send_s = now_s + self.config.retry_interval_s
+
+    def _on_position(self, msg: Message, now_s: float) -> None:
+        try:
+            lp = pk.parse_local_position_ned(msg)
+        except pk.PacketError:
+            return
+        if self.on_telemetry is None:
+            return
+        thrust = self.vehicle.thrust
+        max_n = self.config.max_thrust_N
+        hb = self.vehicle.heartbeat
+        self.on_telemetry(
+            VehicleTelemetry(
+                now_s,
+                lp.time_boot_ms,
+                ned_to_enu(lp.position),
+                ned_to_enu(lp.velocity),
+                thrust,
+                thrust * max_n if thrust is not None and max_n is not None else None,
+                hb.armed if hb else None,
+                hb.mode.name if hb else None,
+            )
+        )
+
+    # -- commands -----------------------------------------------------------------------------
+
+    def _request_offboard(self, at_s: float) -> None:
+        c = self.config
+
+        def accepted(now_s: float) -> None:
+            hb = self.vehicle.heartbeat
+            if hb is not None and hb.armed:
+                self._goto(ClientState.ACTIVE, "armed and in OFFBOARD, streaming", now_s)
+            else:
+                self._goto(ClientState.ARMING, "in OFFBOARD; arming", now_s)
+                self._request_arm(now_s)
+
+        self._pending = _Pending(
+            "DO_SET_MODE OFFBOARD",
+            mav.MAV_CMD_DO_SET_MODE,
+            lambda k: pk.build_set_mode(c.target_system, c.target_component, pk.OFFBOARD, k),
+            accepted,
+            next_send_s=at_s,
+        )
+
+    def _request_arm(self, at_s: float) -> None:
+        c = self.config
+        self._pending = _Pending(
+            "arm",
+            mav.MAV_CMD_COMPONENT_ARM_DISARM,
+            lambda k: pk.build_arm(c.target_system, c.target_component, True, confirmation=k),
+            lambda now: self._goto(ClientState.ACTIVE, "armed and in OFFBOARD, streaming", now),
+            next_send_s=at_s,
+        )
+
+    def _request_hold(self, at_s: float) -> None:
+        c = self.config
+        self._pending = _Pending(
+            "DO_SET_MODE HOLD",
+            mav.MAV_CMD_DO_SET_MODE,
+            lambda k: pk.build_set_mode(c.target_system, c.target_component, pk.HOLD, k),
+            lambda now: self._goto(ClientState.DONE, "source ended; vehicle holding", now),
+            next_send_s=at_s,
+        )
+
+    def _command_tick(self, now_s: float) -> list[Message]:
+        p = self._pending
+        if p is None:
+            return []
+        if p.awaiting_ack and now_s >= p.next_send_s:
+            p.awaiting_ack = False  # timed out
+            p.last_result = "no COMMAND_ACK"
+        if p.awaiting_ack or now_s < p.next_send_s:
+            return []
+        if p.attempts >= self.config.max_attempts:
+            self._pending = None
+            why = f"{p.name} failed after {p.attempts} attempts: {p.last_result}"
+            if self._state == ClientState.ENDING:
+                self._goto(ClientState.DONE, f"source ended; {why}", now_s)
+            else:
+                self._fail(why, now_s)
+            return []
+        msg = p.build(min(p.attempts, 255))
+        p.attempts += 1
+        p.awaiting_ack = True
+        p.next_send_s = now_s + self.config.ack_timeout_s
+        return [msg]
+
+    # -- time ---------------------------------------------------------------------------------
+
+    def tick(self, now_s: float) -> list[Message]:
+        """What to send at now_s (s): heartbeat, setpoint, command, in that order."""
+        if self.finished:
+            return []
+        c = self.config
+        out: list[Message] = []
+        v = self.vehicle
+        if self._state == ClientState.CONNECTING:
+            if now_s - self._start_s > c.connect_timeout_s:
+                self._fail(
+                    f"no HEARTBEAT from system {c.target_system} within {c.connect_timeout_s} s; "
+                    "is the vehicle running, and is the --mavlink URL right?",
+                    now_s,
+                )
+            return []
+        if now_s - v.last_heartbeat_s > c.link_timeout_s:
+            if self._link_ok:
+                self._link_ok = False
+                self._report()
+            if now_s - v.last_heartbeat_s > c.give_up_s:
+                self._fail(f"no HEARTBEAT from the vehicle for {c.give_up_s} s; link lost", now_s)
+                return []
+        if now_s >= self._next_heartbeat_s:
+            out.append(pk.build_heartbeat_companion())
+            self._next_heartbeat_s = now_s + 1.0
+        if self._state in _STREAMING:
+            sp = self._stream_tick(now_s)
+            if sp is not None:
+                out.append(sp)
+        if self._state == ClientState.PRESTREAM and (
+            now_s - self._since_s >= c.prestream_s and self.stream.sent > 0
+        ):
+            hb = v.heartbeat
+            if hb is not None and hb.mode == pk.OFFBOARD:
+                if hb.armed:
+                    self._goto(ClientState.ACTIVE, "vehicle already armed in OFFBOARD", now_s)
+                else:
+                    self._goto(ClientState.ARMING, "vehicle already in OFFBOARD; arming", now_s)
+                    self._request_arm(now_s)
+            else:
+                self._goto(ClientState.SET_OFFBOARD, "requesting OFFBOARD", now_s)
+                self._request_offboard(now_s)
+        out += self._command_tick(now_s)
+        return out
+
+    def next_wakeup_s(self, now_s: float) -> float:
+        """Seconds until the client next has something to do (at most 0.1 s), s."""
+        if self._state == ClientState.CONNECTING or self.finished:
+            return 0.05
+        nxt = min(self._next_heartbeat_s, now_s + 0.1)
+        if self._state in _STREAMING:
+            nxt = min(nxt, self._next_sp_s)
+        if self._pending is not None:
+            nxt = min(nxt, self._pending.next_send_s)
+        return max(0.0, nxt - now_s)
+
+    def _stream_tick(self, now_s: float) -> Message | None:
+        if self._source_ended or now_s < self._next_sp_s:
+            return None
+        st = self.stream
+        lateness = now_s - self._next_sp_s
+        if lateness > 0.5 * self._period:
+            st.late += 1
+        st.max_lateness_s = max(st.max_lateness_s, lateness)
+        self._next_sp_s += self._period
+        if now_s - self._next_sp_s > self._period:
+            st.skipped += 1
+            self._next_sp_s = now_s + self._period
+        sp = self.setpoints(now_s)
+        if sp is None:
+            self._end_source(now_s)
+            return None
+        try:
+            p, v, a = self._to_ned(sp)
+        except (TypeError, ValueError) as exc:
+            st.source_errors += 1
+            st.last_source_error = str(exc)
+            return None
+        c = self.config
+        msg = pk.build_set_position_target_local_ned(
+            int((now_s - self._start_s) * 1000.0), c.target_system, c.target_component, p, v, a
+        )
+        st.sent += 1
+        if st.first_s is None:
+            st.first_s = now_s
+        st.last_s = now_s
+        return msg
+
+    def _to_ned(self, sp: object) -> tuple[Vector3, Vector3, Vector3]:
+        try:
+            parts = tuple(sp)  # type: ignore[arg-type]
+        except TypeError:
+            raise ValueError(
+                f"setpoint: expected (position, velocity, acceleration), got {sp!r}"
+            ) from None
+        if len(parts) != 3:
+            raise ValueError(f"setpoint: expected 3 parts (position, velocity, acceleration), "
+                             f"got {len(parts)}")  # fmt: skip
+        out = []
+        for part, name in zip(parts, ("position", "velocity", "acceleration"), strict=True):
+            vec = [float(x) for x in part]
+            if len(vec) == 2:
+                alt = self.config.planar_altitude_m
+                if alt is None:
+                    raise ValueError(f"setpoint.{name}: 2-D setpoint but no planar_altitude_m")
+                vec.append(alt if name == "position" else 0.0)
+            if len(vec) != 3:
+                raise ValueError(f"setpoint.{name}: expected 3 numbers (ENU), got {len(vec)}")
+            for k, x in enumerate(vec):
+                if not math.isfinite(x):
+                    raise ValueError(f"setpoint.{name}[{k}]: must be finite, got {x}")
+            out.append(enu_to_ned(vec))
+        return out[0], out[1], out[2]
+
+    def _end_source(self, now_s: float) -> None:
+        self._source_ended = True
+        self._pending = None
+        hb = self.vehicle.heartbeat
+        if self.config.hold_on_end and hb is not None and hb.mode == pk.OFFBOARD:
+            self._goto(ClientState.ENDING, "source ended; streaming stopped; requesting HOLD",
+                       now_s)  # fmt: skip
+            self._request_hold(now_s)
+        else:
+            self._goto(ClientState.DONE, "source ended; streaming stopped", now_s)
+
+
+# -- the link loop ------------------------------------------------------------------------------
+
+
+def run_offboard(
+    url: str,
+    client_or_source: OffboardClient | SetpointSource,
+    config: OffboardConfig | None = None,
+    *,
+    clock: Callable[[], float] = time.monotonic,
+    duration_s: float | None = None,
+    linger_s: float = 0.0,
+    should_stop: Callable[[], bool] | None = None,
+    on_status: Callable[[ClientStatus], None] | None = None,
+    on_telemetry: Callable[[VehicleTelemetry], None] | None = None,
+) -> tuple[OffboardClient, LinkStats]:
+    """Run an offboard client on a MAVLink link until it finishes, duration_s passes or
+    should_stop().
+
+    url: pymavlink connection string (``udpin:127.0.0.1:14540`` listens for the vehicle).
+    client_or_source: an :class:`OffboardClient`, or a setpoint source to build one with
+        ``config``, ``on_status`` and ``on_telemetry``.
+    clock: monotonic time source, s.  duration_s: bound on the run, s.
+    linger_s: keep receiving (telemetry) this long after the client finishes, s.
+    Returns the client (its ``status``, ``stream`` and ``history``) and the link statistics.
+    """
+    start = clock()
+    if isinstance(client_or_source, OffboardClient):
+        client = client_or_source
+    else:
+        client = OffboardClient(
+            client_or_source, config, now_s=start, on_status=on_status, on_telemetry=on_telemetry
+        )
+    c = client.config
+    conn = open_link(url, c.system_id, c.component_id)
+    stats = LinkStats()
+    out = Outbox(c.system_id, c.component_id, conn.write)
+    cpu0 = time.thread_time()
+    finished_at: float | None = None
+    try:
+        while True:
+            now = clock()
+            if duration_s is not None and now - start >= duration_s:
+                break
+            if should_stop is not None and should_stop():
+                break
+            if client.finished:
+                finished_at = now if finished_at is None else finished_at
+                if now - finished_at >= linger_s:
+                    break
+            while True:
+                m = conn.recv_msg()
+                if m is None:
+                    break
+                if m.get_type() == "BAD_DATA":
+                    stats.bad_packets += 1
+                    continue
+                stats.packets_received += 1
+                client.handle(m, clock())
+            now = clock()
+            out.send(client.tick(now))
+            wait_readable(conn, client.next_wakeup_s(clock()))
+    finally:
+        conn.close()
+        stats.packets_sent = out.sent
+        stats.cpu_s = time.thread_time() - cpu0
+        stats.wall_s = clock() - start
+    return client, stats
