@@ -137,9 +137,9 @@ class VehicleModel:
     """Velocity gain, 1/s."""
     max_substep_s: float = DEFAULT_MAX_SUBSTEP_S
     """Longest internal integration substep, s."""
-    min_command_N: float = 0.0  # noqa: N815 (unit suffix)
+    min_command_N: float = 0.0
     """Smallest command magnitude the model ever applies, N."""
-    max_command_N: float = math.inf  # noqa: N815 (unit suffix)
+    max_command_N: float = math.inf
     """Largest command magnitude the model ever applies, N."""
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
