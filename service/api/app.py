@@ -27,6 +27,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from starlette.exceptions import HTTPException as StarletteHTTPException
+from starlette.routing import Match
 
 from service.api.deps import Publisher
 from service.api.routes import API_VERSION, PublisherError, router
@@ -75,9 +76,23 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return _error(422, detail, reasons)
 
 
+def _allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path (FastAPI splits them into several routes,
+    and Starlette's own 405 names only the first route's)."""
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches(request.scope)
+        if match != Match.NONE:
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     assert isinstance(exc, StarletteHTTPException)
-    return _error(exc.status_code, str(exc.detail), [], headers=exc.headers)
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        headers["Allow"] = _allowed_methods(request)
+    return _error(exc.status_code, str(exc.detail), [], headers=headers or None)
 
 
 def _openapi_with_scenario(app: FastAPI) -> dict[str, Any]:
@@ -133,6 +148,7 @@ def create_app(
             "the body `{detail, reasons: [{field, message, fix}]}`."
         ),
         lifespan=lifespan,
+        generate_unique_id_function=lambda route: route.name,  # operationId = function name
     )
     app.state.settings = settings
     app.state.publisher = publisher

@@ -8,11 +8,13 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Callable
-from typing import Annotated, Any, Protocol
+from typing import Annotated, Any, Protocol, TypeVar
 
 from fastapi import Depends, HTTPException, Request
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from pydantic import BaseModel, ValidationError
 
+from service.errors import FleetError, Reason
 from service.settings import Settings
 from service.storage import MissionStore
 
@@ -118,3 +120,19 @@ async def read_body_limited(request: Request, limit_bytes: int) -> bytes:
             raise HTTPException(413, f"body exceeds the limit of {limit_bytes} bytes")
         chunks.append(chunk)
     return b"".join(chunks)
+
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
+
+
+def parse_json_model(model: type[ModelT], data: bytes) -> ModelT:
+    """Validate a JSON body against a strict model; FleetError (a 422) with one reason per
+    failed field (``body.<field>``), or one for bytes that are not JSON at all."""
+    try:
+        return model.model_validate_json(data)
+    except ValidationError as exc:
+        reasons = []
+        for err in exc.errors():
+            loc = ".".join(str(p) for p in ("body", *err["loc"]))
+            reasons.append(Reason(loc, str(err["msg"])))
+        raise FleetError(reasons) from None

@@ -8,11 +8,10 @@ body ``{"detail": ..., "reasons": [...]}`` (:class:`service.schemas.api.ErrorOut
 from __future__ import annotations
 
 import io
-import math
 from typing import Annotated, Any
 
 import numpy as np
-from fastapi import APIRouter, Body, HTTPException, Path, Query, Request, Response
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
@@ -22,6 +21,7 @@ from service.api.deps import (
     SettingsDep,
     StoreDep,
     WriteAuth,
+    parse_json_model,
     read_body_limited,
 )
 from service.errors import FleetError, Reason, ScenarioError
@@ -41,6 +41,9 @@ from service.schemas.api import (
 API_VERSION = 1
 """Version of this HTTP API (``GET /version``)."""
 
+MAX_START_BODY_BYTES = 4096
+"""Largest body of ``POST /missions/{id}/start``, bytes."""
+
 MAX_PAGE_SIZE = 200
 """Largest ``limit`` of ``GET /missions``, missions."""
 
@@ -51,7 +54,7 @@ _DESCRIPTIONS = {
     401: "Missing or wrong bearer token.",
     404: "No such mission (or no report yet).",
     409: "The mission's state does not allow this action.",
-    413: f"Body larger than {MAX_SCENARIO_BYTES} bytes.",
+    413: f"Body too large (scenario: {MAX_SCENARIO_BYTES} bytes; start: 4096 bytes).",
     422: "Invalid request, scenario or unsafe plan; `reasons` lists every failure.",
     503: "The publisher failed; the mission's state is as it was (start) or recorded (abort).",
 }
@@ -59,6 +62,14 @@ _DESCRIPTIONS = {
 
 def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
     return {c: {"model": ErrorOut, "description": _DESCRIPTIONS[c]} for c in codes}
+
+
+def _links_from_id(*operation_ids: str) -> dict[str, Any]:
+    """OpenAPI links: the response's ``id`` is the ``mission_id`` of these operations."""
+    return {
+        op: {"operationId": op, "parameters": {"mission_id": "$response.body#/id"}}
+        for op in operation_ids
+    }
 
 
 class PublisherError(FleetError):
@@ -102,7 +113,20 @@ def _plan_bytes(data: bytes, max_agents: int) -> dict[str, Any]:
     status_code=201,
     response_model=MissionCreatedOut,
     dependencies=[WriteAuth],
-    responses=_errors(401, 413, 422),
+    responses={
+        201: {
+            "links": _links_from_id(
+                "get_mission",
+                "get_plan",
+                "get_certificate",
+                "get_samples",
+                "get_report",
+                "start_mission",
+                "delete_mission",
+            )
+        }
+    }
+    | _errors(401, 413, 422),
     summary="Submit a scenario; plan and certify it",
     openapi_extra={
         "requestBody": {
@@ -226,21 +250,19 @@ def get_samples(
         float,
         Query(gt=0.0, le=3600.0, allow_inf_nan=False, description="Sampling step, s."),
     ],
-    format: Annotated[
-        str, Query(pattern="^(json|npz)$", description="`json` or `npz`.")
-    ] = "json",
+    format: Annotated[str, Query(pattern="^(json|npz)$", description="`json` or `npz`.")] = "json",
 ) -> Response:
     """Samples t (T,), x, v, a (T, N, dim) from t = 0 to the plan's end.  T x N is bounded by
     the settings ``max_sample_points_json`` / ``max_sample_points_npz`` (422 beyond)."""
     rec = store.get(mission_id)
     limit = settings.max_sample_points_npz if format == "npz" else settings.max_sample_points_json
-    n_times = math.floor(rec.duration_s / dt) + 2
+    n_times = rec.duration_s / dt + 2.0  # an upper bound on the sample count; may be huge
     if n_times * max(rec.n_agents, 1) > limit:
         shortest = rec.duration_s * max(rec.n_agents, 1) / max(limit - 2 * rec.n_agents, 1)
         raise FleetError(
             Reason(
                 "dt",
-                f"{n_times} samples x {rec.n_agents} agents exceeds the {format} limit of "
+                f"{n_times:.4g} samples x {rec.n_agents} agents exceeds the {format} limit of "
                 f"{limit} agent-samples",
                 f"use dt >= {shortest:.6g} s" + ("" if format == "npz" else " or format=npz"),
             )
@@ -268,16 +290,23 @@ def get_samples(
     "/missions/{mission_id}/start",
     response_model=MissionOut,
     dependencies=[WriteAuth],
-    responses=_errors(401, 404, 409, 422, 503),
+    responses={200: {"links": _links_from_id("abort_mission", "get_mission")}}
+    | _errors(401, 404, 409, 413, 422, 503),
     summary="Start a planned mission (publishes its map when a publisher is configured)",
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "description": "Optional; an empty body starts the map now.",
+            "content": {"application/json": {"schema": StartIn.model_json_schema()}},
+        }
+    },
 )
-def start_mission(
-    mission_id: MissionId,
-    store: StoreDep,
-    publisher: PublisherDep,
-    body: Annotated[StartIn | None, Body()] = None,
+async def start_mission(
+    mission_id: MissionId, request: Request, store: StoreDep, publisher: PublisherDep
 ) -> dict[str, Any]:
     """planned -> started, with the map's t = 0 at ``start_time_unix_s`` (default now)."""
+    data = await read_body_limited(request, MAX_START_BODY_BYTES)
+    body = parse_json_model(StartIn, data) if data.strip() else None
     publish = None
     if publisher is not None:
 
@@ -290,7 +319,8 @@ def start_mission(
                 ) from exc
 
     start = None if body is None else body.start_time_unix_s
-    return store.start(mission_id, start, publish=publish).to_dict()
+    rec = await run_in_threadpool(store.start, mission_id, start, publish=publish)
+    return rec.to_dict()
 
 
 @router.post(

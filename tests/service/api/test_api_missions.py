@@ -278,7 +278,15 @@ def test_samples_json_and_npz(client: TestClient, scenario: dict[str, Any]) -> N
 
 @pytest.mark.parametrize(
     "params",
-    [{"dt": 0}, {"dt": -1}, {"dt": "nan"}, {"dt": "inf"}, {"dt": 0.1, "format": "xml"}, {}],
+    [
+        {"dt": 0},
+        {"dt": -1},
+        {"dt": "nan"},
+        {"dt": "inf"},
+        {"dt": 5e-324},
+        {"dt": 0.1, "format": "xml"},
+        {},
+    ],
 )
 def test_bad_sample_requests(client: TestClient, scenario: dict[str, Any], params: dict) -> None:
     mid = submit(client, scenario)["id"]
