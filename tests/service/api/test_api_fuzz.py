@@ -1,9 +1,9 @@
 """Schemathesis 4 against a live ``fleet serve`` on loopback: no 5xx, responses conform to the spec.
 
 Seeded and bounded: ``--max-examples`` per operation (not ``--max-time``, which keeps fuzzing
-until the budget is spent), ``--request-timeout`` per request, and a timeout on the run.  The server is seeded with missions (some started) whose ids schemathesis
-draws for ``mission_id`` most of the time, so the id-taking operations reach their real logic
-rather than only the 404 path.
+until the budget is spent), ``--request-timeout`` per request, and a timeout on the run.  The
+server is seeded with missions (some started) whose ids schemathesis draws for ``mission_id``
+most of the time, so the id-taking operations reach their real logic, not only the 404 path.
 
 One check is excluded, with reason: ``positive_data_acceptance`` expects every schema-valid
 scenario to be planned, but a scenario also has rules JSON Schema cannot state (agents inside the
