@@ -1,0 +1,223 @@
+"""``fleet vehicle``: a simulated PX4 multirotor on a MAVLink 2 link.
+
+Exit status: 0 after ``--duration-s`` or on SIGTERM / Ctrl-C, 2 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+from typing import Any
+
+EXIT_OK = 0
+EXIT_BAD_INPUT = 2
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``vehicle`` to the ``fleet`` parser."""
+    p = sub.add_parser(
+        "vehicle",
+        help="run a simulated PX4 multirotor on a MAVLink link",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+        description=(
+            "Run a simulated PX4-like quadrotor that speaks MAVLink 2 (common dialect) on one\n"
+            "link, as far as a ground station or an offboard client can tell: HEARTBEAT at 1 Hz,\n"
+            "COMMAND_ACK for every command, arm/disarm, OFFBOARD and HOLD, the usual telemetry\n"
+            "and the parameter protocol.  It flies SET_POSITION_TARGET_LOCAL_NED setpoints with\n"
+            "the fleet's thrust-limited multirotor model.  PX4's offboard rules apply: OFFBOARD\n"
+            "is refused until setpoints have streamed at > 2 Hz for SIM_OF_WARMUP_T (0.5 s),\n"
+            "and when they stop for COM_OF_LOSS_T (1.0 s) the vehicle switches to HOLD.\n"
+            "\n"
+            "The local frame's origin is --home (on the ground, z = 0); --start places the\n"
+            "vehicle in it.  See docs/mavlink.md."
+        ),
+        epilog=(
+            "examples:\n"
+            "  fleet vehicle --mavlink udpout:127.0.0.1:14540 --sysid 1\n"
+            "      send to a client listening on UDP 14540 (MAVSDK udpin://0.0.0.0:14540,\n"
+            "      QGroundControl, or a fleet bridge)\n"
+            "  fleet vehicle --mavlink udpout:127.0.0.1:14541 --sysid 2 --start 4,0,0 \\\n"
+            "      --mass-kg 1.2 --max-thrust-N 30\n"
+        ),
+    )
+    p.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="URL",
+        help="pymavlink connection string, e.g. udpout:127.0.0.1:14540 (send to a "
+        "listening client), udpin:0.0.0.0:14550 (listen), tcp:HOST:PORT",
+    )
+    p.add_argument(
+        "--sysid",
+        type=int,
+        default=1,
+        metavar="N",
+        help="MAVLink system id, 1..255 (default 1); the autopilot is component 1",
+    )
+    p.add_argument(
+        "--dim",
+        type=int,
+        default=3,
+        choices=(3,),
+        help="space dimension; MAVLink vehicles are 3-D multirotors (default 3)",
+    )
+    p.add_argument(
+        "--mass-kg", type=float, default=1.5, metavar="KG", help="vehicle mass, kg (default 1.5)"
+    )
+    p.add_argument(
+        "--min-thrust-N",
+        type=float,
+        default=None,
+        metavar="N",
+        help="minimum thrust, N (default 0.1 m g)",
+    )
+    p.add_argument(
+        "--max-thrust-N",
+        type=float,
+        default=None,
+        metavar="N",
+        help="maximum thrust, N (default 2 m g); must exceed the hover thrust m g",
+    )
+    p.add_argument(
+        "--home",
+        default=None,
+        metavar="LAT,LON,ALT",
+        help="home: latitude deg, longitude deg, altitude m AMSL "
+        "(default PX4 SITL's 47.397742,8.545594,488)",
+    )
+    p.add_argument(
+        "--start",
+        default="0,0,0",
+        metavar="E,N,U",
+        help="start position in the local frame, m, ENU, U >= 0 (default 0,0,0)",
+    )
+    p.add_argument(
+        "--loss-timeout-s",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="COM_OF_LOSS_T: offboard loss timeout, s (default 1.0)",
+    )
+    p.add_argument(
+        "--refuse-arming",
+        type=int,
+        default=0,
+        metavar="N",
+        help="SIM_ARM_REFUSE: refuse the first N arming requests, -1 all (testing)",
+    )
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="stop after this many seconds (default: run until SIGTERM / Ctrl-C)",
+    )
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=cmd_vehicle)
+
+
+def _numbers(text: str, count: int, option: str, meaning: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{option}: expected {meaning}, got {text!r}")
+    return values
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from firmware_sim.mavlink.frames import GeoPoint
+    from firmware_sim.mavlink.vehicle import DEFAULT_HOME, VehicleConfig
+
+    home = DEFAULT_HOME
+    if args.home is not None:
+        lat, lon, alt = _numbers(args.home, 3, "--home", "LAT,LON,ALT (deg, deg, m)")
+        try:
+            home = GeoPoint(lat, lon, alt)
+        except ValueError as exc:
+            raise ValueError(f"--home: {exc}") from None
+    e, n, u = _numbers(args.start, 3, "--start", "E,N,U in metres")
+    if u < 0:
+        raise ValueError(f"--start: U must be >= 0 (the ground is 0), got {u}")
+    if not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid: must be 1..255, got {args.sysid}")
+    if not (math.isfinite(args.loss_timeout_s) and 0.1 <= args.loss_timeout_s <= 60):
+        raise ValueError(f"--loss-timeout-s: must be in [0.1, 60] s, got {args.loss_timeout_s}")
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise ValueError(f"--duration-s: must be > 0, got {args.duration_s}")
+    return VehicleConfig(
+        system_id=args.sysid,
+        mass_kg=args.mass_kg,
+        min_thrust_N=args.min_thrust_N,
+        max_thrust_N=args.max_thrust_N,
+        home=home,
+        start_enu=(e, n, u),
+        loss_timeout_s=args.loss_timeout_s,
+        refuse_arming=args.refuse_arming,
+    )
+
+
+def cmd_vehicle(args: argparse.Namespace) -> int:
+    """Run ``fleet vehicle``."""
+    from firmware_sim.mavlink.vehicle import SimulatedPX4, run_vehicle
+    from firmware_sim.vehicles import VehicleConfigError
+
+    try:
+        config = _config(args)
+        SimulatedPX4(config, 0.0)  # builds the model: checks mass and thrust limits
+    except VehicleConfigError as exc:
+        print(
+            f"fleet vehicle: {exc} (set by --mass-kg, --min-thrust-N, --max-thrust-N)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    except ValueError as exc:
+        print(f"fleet vehicle: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    previous = signal.signal(signal.SIGTERM, on_signal)
+
+    def ready(px4: SimulatedPX4) -> None:
+        if not args.quiet:
+            m = px4.model
+            print(
+                f"fleet vehicle: system {config.system_id} on {args.mavlink}; mass {m.mass_kg} kg, "
+                f"thrust {m.min_thrust_N:.2f}..{m.max_thrust_N:.2f} N; home "
+                f"{config.home.lat_deg},{config.home.lon_deg},{config.home.alt_m}",
+                file=sys.stderr,
+                flush=True,
+            )
+
+    try:
+        px4, stats = run_vehicle(
+            args.mavlink,
+            config,
+            duration_s=args.duration_s,
+            should_stop=stop.is_set,
+            on_ready=ready,
+        )
+    except KeyboardInterrupt:
+        return EXIT_OK
+    except OSError as exc:
+        print(f"fleet vehicle: --mavlink {args.mavlink}: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    if not args.quiet:
+        c = px4.counters
+        print(
+            f"fleet vehicle: stopped after {stats.wall_s:.1f} s; setpoints {c.setpoints_received} "
+            f"flown, {c.setpoints_dropped} dropped; offboard losses {c.offboard_losses}; "
+            f"CPU {stats.cpu_s:.2f} s",
+            file=sys.stderr,
+        )
+    return EXIT_OK
