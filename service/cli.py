@@ -14,6 +14,7 @@ import sys
 COMMANDS: list[str] = [
     "service.commands.planning",  # plan, sample, check
     "service.commands.server",  # serve, openapi
+    "service.commands.plot",  # plot
     "service.commands.mavlink",  # vehicle
 ]
 """Modules that register subcommands, in the order they appear in ``fleet --help``."""

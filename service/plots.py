@@ -1,0 +1,701 @@
+"""Figures of a plan, like the paper's, and of a flight over its plan (matplotlib, headless).
+
+Nothing else in the project imports this module; ``fleet plot`` imports it lazily.  It uses
+matplotlib's object API with the Agg canvas (no pyplot, no display, no global backend switch).
+
+:func:`write_plan_figures` writes, for a plan document (``fleet plan``'s output):
+
+- ``route.png``: the route of the box's centre with the domain, obstacles, start and goal boxes
+  and the box at every phase boundary (the paper's figures 3 and 5); 3-D: top view plus the
+  altitude of the box against time;
+- ``swarm.png``: the agents and their box at chosen times (figures 6 and 7);
+- ``eigenvalues.png``: the singular values of Q(t) (figure 8; Q = R U, so they are U's
+  eigenvalues);
+- ``force.png`` (2-D) or ``thrust.png`` (3-D): |m a| (2-D) or |m (a + g e_z)| (3-D) against time
+  for each phase's binding agent and chosen agents, with the limits (figures 9 and 10);
+- ``margins.png``: the separation (smallest pairwise distance and the certificate's bound) and
+  the obstacle and domain clearances of the inflated box against time, with the limits, and the
+  certificate's worst points marked.
+
+:func:`write_telemetry_overlay` draws flown telemetry over the plan (``flight.png``).  Telemetry
+is read by :func:`load_telemetry` from any of:
+
+- a list of samples ``{"agent": id, "t_s": seconds since the map's start, "position": [...]}``
+  (or an object with such a list under ``"samples"``);
+- wire telemetry messages (``{"kind": "telemetry", "agent", "t" (Unix s), "pos", ...}``, see
+  :mod:`firmware_sim.wire`), as a list, an object with ``"samples"``, or JSON lines, with the
+  mission's start time given (``start_time_unix_s``, or in the object);
+- the telemetry checker's report (:meth:`service.monitor.TelemetryChecker.report`): its final
+  positions (at the map's end) and the violations, drawn as markers.
+
+Agents are matched to the plan's agents by an ``index`` field, else by the trailing number of
+their id (``a07`` is agent 7), else in order of first appearance.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+from matplotlib.patches import Polygon as PolygonPatch
+from scipy.spatial import cKDTree
+
+from firmware_sim.evaluator import affine_state
+from service.certificate import box_pose_at
+from service.geometry import box_corners_xy
+from service.pipeline import LoadedPlan, load_plan_document
+from service.scenario import GRAVITY_MPS2
+
+__all__ = [
+    "FIGURE_NAMES",
+    "FlightTrace",
+    "PlanSeries",
+    "TelemetryFormatError",
+    "compute_series",
+    "load_telemetry",
+    "write_plan_figures",
+    "write_telemetry_overlay",
+]
+
+FIGURE_NAMES = ("route", "swarm", "eigenvalues", "actuator", "margins")
+"""The figures :func:`write_plan_figures` writes (``actuator`` is ``force`` or ``thrust``)."""
+
+DEFAULT_SAMPLES = 600
+"""Time samples over the whole plan for the curves."""
+MAX_PAIRWISE_AGENT_SAMPLES = 2_000_000
+"""Largest samples x agents for which the exact smallest pairwise distance is computed."""
+DPI = 110
+"""Resolution of the written PNGs, dots per inch."""
+
+_OBSTACLE = dict(facecolor="#c8c8c8", edgecolor="#555555", lw=1.0, zorder=1)
+_DOMAIN = dict(fill=False, edgecolor="#222222", lw=1.2, ls="--", zorder=1)
+_BOX = dict(fill=False, edgecolor="#1f77b4", lw=0.9, zorder=3)
+_START = dict(fill=False, edgecolor="#2ca02c", lw=1.8, zorder=4)
+_GOAL = dict(fill=False, edgecolor="#d62728", lw=1.8, ls="-.", zorder=4)
+
+
+class TelemetryFormatError(ValueError):
+    """A telemetry file is not in one of the accepted forms; the message says what is wrong."""
+
+
+@dataclass(frozen=True, eq=False)
+class PlanSeries:
+    """Everything the figures draw, computed once from a plan (numpy only)."""
+
+    plan: LoadedPlan
+    """The plan."""
+    t: np.ndarray
+    """Times, s, shape (K,), phase boundaries included."""
+    center: np.ndarray
+    """Box centre, m, shape (K, dim)."""
+    yaw: np.ndarray
+    """Box yaw, rad, shape (K,)."""
+    half: np.ndarray
+    """Box half sizes, m, shape (K, dim)."""
+    sigma: np.ndarray
+    """Singular values of Q, 1, shape (K, dim), descending."""
+    obstacle_clearance: np.ndarray | None
+    """Clearance of the inflated box to the nearest obstacle, m, shape (K,); None: none."""
+    domain_clearance: np.ndarray | None
+    """Margin of the inflated box inside the domain, m, shape (K,); None: no domain."""
+    separation_bound: np.ndarray | None
+    """Certificate's separation bound sigma_min d_min - 2 e, m, shape (K,); None: one agent."""
+    separation: np.ndarray | None
+    """Smallest pairwise distance between agent centres, m, shape (K,); None: not computed."""
+    boundaries: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    """Phase boundary times, s, shape (P + 1,)."""
+
+    @property
+    def dim(self) -> int:
+        """Space dimension, 2 or 3."""
+        return self.plan.scenario.dim
+
+
+def _times(lp: LoadedPlan, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
+    m = lp.motion_map
+    bounds = np.array([0.0] + [ph.t1_s for ph in m.phases])
+    t = np.unique(np.concatenate([np.linspace(0.0, m.duration_s, n_samples), bounds]))
+    return t, bounds
+
+
+def compute_series(
+    doc: dict[str, Any] | LoadedPlan, n_samples: int = DEFAULT_SAMPLES
+) -> PlanSeries:
+    """The curves of a plan document.
+
+    doc: a plan document (or one already loaded); n_samples: time samples, 1, >= 2.
+    Raises PlanFileError for a malformed plan.
+    """
+    lp = doc if isinstance(doc, LoadedPlan) else load_plan_document(doc)
+    sc = lp.scenario
+    m = lp.motion_map
+    t, bounds = _times(lp, max(int(n_samples), 2))
+    center, yaw, half = box_pose_at(m, sc.start.size, t)
+    st = affine_state(m, t)
+    sigma = np.linalg.svd(st.Q, compute_uv=False)
+    infl = sc.inflation_m
+    ob = dom = None
+    if sc.world.obstacles:
+        ob = sc.world.obstacle_clearance(center, yaw, half)[0] - infl
+    if sc.world.domain is not None:
+        dom = sc.world.domain_clearance(center, yaw, half) - infl
+    bound = sep = None
+    stats = sc.stats
+    if stats.closest_pair is not None:
+        bound = sigma[:, -1] * stats.min_spacing_m - 2.0 * sc.limits.tracking_error_m
+        X = lp.reference_positions
+        if len(X) * len(t) <= MAX_PAIRWISE_AGENT_SAMPLES:
+            x, _, _ = st.apply(X)
+            sep = np.empty(len(t))
+            for k in range(len(t)):
+                d, _ = cKDTree(x[k]).query(x[k], k=2)
+                sep[k] = float(d[:, 1].min())
+    return PlanSeries(lp, t, center, yaw, half, sigma, ob, dom, bound, sep, bounds)
+
+
+def actuator_series(series: PlanSeries, agents: Sequence[int]) -> np.ndarray:
+    """|m a| (2-D) or |m (a + g e_z)| (3-D) of the given agents, N, shape (K, len(agents)).
+
+    agents: indices into the plan's agents.
+    """
+    lp = series.plan
+    X = lp.reference_positions[list(agents)]
+    _, _, a = affine_state(lp.motion_map, series.t).apply(X)
+    if series.dim == 3:
+        a[..., 2] += GRAVITY_MPS2
+    return lp.scenario.mass_kg * np.linalg.norm(a, axis=-1)
+
+
+# -- drawing helpers ---------------------------------------------------------------------------
+
+
+def _new_figure(width_in: float, height_in: float) -> Figure:
+    fig = Figure(figsize=(width_in, height_in), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig
+
+
+def _save(fig: Figure, path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=DPI)
+    return path
+
+
+def _poly_xy(polygon: Any) -> np.ndarray:
+    return np.asarray(polygon.exterior.coords)[:, :2]
+
+
+def _draw_world(ax: Any, lp: LoadedPlan) -> None:
+    sc = lp.scenario
+    world = sc.world
+    if world.domain is not None:
+        ax.add_patch(PolygonPatch(_poly_xy(world.domain.polygon), closed=True, **_DOMAIN,
+                                  label="domain"))
+    labels: dict[Any, list[str]] = {}
+    for k, ob in enumerate(world.obstacles):
+        xy = _poly_xy(ob.polygon)
+        ax.add_patch(PolygonPatch(xy, closed=True, **_OBSTACLE,
+                                  label="obstacle" if k == 0 else None))
+        label = ob.name
+        if ob.z_range is not None:
+            label += f" (z {ob.z_range[0]:g} to {ob.z_range[1]:g} m)"
+        # stacked prisms share a footprint: one label lists them all
+        key = ob.polygon.normalize().wkb
+        labels.setdefault(key, [])
+        if not labels[key]:
+            labels[key].append(str(k))
+        labels[key].append(label)
+    for lines in labels.values():
+        ob = world.obstacles[int(lines[0])]
+        c = ob.polygon.representative_point()
+        ax.annotate("\n".join(lines[1:]), (c.x, c.y), ha="center", va="center", fontsize=7,
+                    color="#333333", zorder=2)
+    _draw_box(ax, sc.start.center, sc.start.yaw_rad, sc.start.size / 2, _START, "start")
+    goal = sc.goal
+    if goal.size is not None:
+        _draw_box(ax, goal.center, goal.yaw_rad or 0.0, goal.size / 2, _GOAL, "goal")
+    else:
+        ax.plot([goal.center[0]], [goal.center[1]], "x", color="#d62728", ms=9, mew=2,
+                label="goal", zorder=4)
+
+
+def _draw_box(ax: Any, center: np.ndarray, yaw: float, half: np.ndarray, style: dict,
+              label: str | None = None) -> None:
+    corners = box_corners_xy(np.atleast_2d(center), np.array([yaw]), np.atleast_2d(half))[0]
+    ax.add_patch(PolygonPatch(corners, closed=True, **style, label=label))
+
+
+def _frame(ax: Any, lp: LoadedPlan, extra: np.ndarray | None = None) -> None:
+    """Equal axes spanning the domain, obstacles, start, goal and extra points (m, (P, 2))."""
+    sc = lp.scenario
+    pts = [sc.start.center[None, :2], sc.goal.center[None, :2]]
+    if sc.world.domain is not None:
+        pts.append(_poly_xy(sc.world.domain.polygon))
+    for ob in sc.world.obstacles:
+        pts.append(_poly_xy(ob.polygon))
+    if extra is not None:
+        pts.append(np.asarray(extra)[:, :2])
+    P = np.concatenate(pts)
+    lo, hi = P.min(axis=0), P.max(axis=0)
+    pad = 0.04 * float(max(hi - lo)) + 0.1
+    ax.set_xlim(lo[0] - pad, hi[0] + pad)
+    ax.set_ylim(lo[1] - pad, hi[1] + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x (m, east)" if sc.dim == 3 else "x (m)")
+    ax.set_ylabel("y (m, north)" if sc.dim == 3 else "y (m)")
+    ax.grid(True, lw=0.3, alpha=0.5)
+
+
+def _phase_lines(ax: Any, series: PlanSeries) -> None:
+    for tb in series.boundaries[1:-1]:
+        ax.axvline(tb, color="#999999", lw=0.6, ls=":", zorder=0)
+
+
+def _title(lp: LoadedPlan, what: str) -> str:
+    return f"{lp.scenario.name}: {what}"
+
+
+def _legend(ax: Any, **kw: Any) -> None:
+    handles, labels = ax.get_legend_handles_labels()
+    seen: dict[str, Any] = {}
+    for h, label in zip(handles, labels, strict=True):
+        seen.setdefault(label, h)
+    if seen:
+        ax.legend(list(seen.values()), list(seen.keys()), fontsize=7, **kw)
+
+
+# -- the figures ------------------------------------------------------------------------------
+
+
+def plot_route(series: PlanSeries, path: Path) -> Path:
+    """The box centre's route with the world (figures 3, 5); 3-D adds altitude against time."""
+    lp = series.plan
+    three = series.dim == 3
+    fig = _new_figure(9.0, 7.5 if three else 5.6)
+    if three:
+        ax, az = fig.subplots(2, 1, height_ratios=[2.6, 1])
+    else:
+        ax = fig.subplots()
+    _draw_world(ax, lp)
+    ax.plot(series.center[:, 0], series.center[:, 1], color="#1f77b4", lw=1.6,
+            label="route of the box's centre", zorder=5)
+    idx = np.searchsorted(series.t, series.boundaries)
+    idx = np.clip(idx, 0, len(series.t) - 1)
+    at: dict[tuple[float, ...], list[str]] = {}
+    for j, k in enumerate(idx):
+        _draw_box(ax, series.center[k], series.yaw[k], series.half[k], _BOX,
+                  "box at phase ends" if j == 1 else None)
+        ax.plot(*series.center[k, :2], "o", color="#1f77b4", ms=3, zorder=5)
+        key = tuple(np.round(series.center[k, :2], 6))
+        at.setdefault(key, []).append(f"{series.t[k]:.2f}")
+    for xy, ts in at.items():
+        ax.annotate("t = " + ", ".join(ts) + " s", xy, textcoords="offset points",
+                    xytext=(4, -10), fontsize=7, color="#1f77b4", zorder=6)
+    corners = box_corners_xy(series.center, series.yaw, series.half).reshape(-1, 2)
+    _frame(ax, lp, corners)
+    _legend(ax, loc="best")
+    ax.set_title(_title(lp, "route of the containment box" + (" (top view)" if three else "")))
+    if three:
+        z = series.center[:, 2]
+        h = series.half[:, 2]
+        az.fill_between(series.t, z - h, z + h, color="#1f77b4", alpha=0.2, label="box extent")
+        az.plot(series.t, z, color="#1f77b4", lw=1.5, label="box centre altitude")
+        dom = lp.scenario.world.domain
+        if dom is not None and dom.z_range is not None:
+            for zz in dom.z_range:
+                az.axhline(zz, color="#222222", ls="--", lw=1.0)
+        _phase_lines(az, series)
+        az.set_xlabel("t (s)")
+        az.set_ylabel("altitude z (m)")
+        az.grid(True, lw=0.3, alpha=0.5)
+        _legend(az, loc="best")
+    return _save(fig, path)
+
+
+def default_times(series: PlanSeries) -> list[float]:
+    """Snapshot times when none are chosen: the phase boundaries, s."""
+    return [float(t) for t in series.boundaries]
+
+
+def plot_swarm(series: PlanSeries, path: Path, times: Sequence[float] | None = None,
+               agents: Sequence[int] = ()) -> Path:
+    """The agents and their box at the given times (figures 6, 7).
+
+    times: s since the map's start (default: the phase boundaries); agents: indices to label.
+    """
+    lp = series.plan
+    times = list(times) if times else default_times(series)
+    fig = _new_figure(9.0, 5.8)
+    ax = fig.subplots()
+    _draw_world(ax, lp)
+    tt = np.asarray(times, dtype=float)
+    c, y, h = box_pose_at(lp.motion_map, lp.scenario.start.size, tt)
+    x, _, _ = affine_state(lp.motion_map, tt).apply(lp.reference_positions)
+    cmap = _cmap(len(tt))
+    pts = []
+    ms = float(np.clip(60.0 / math.sqrt(max(len(lp.reference_positions), 1)), 0.5, 5.0))
+    for k, tk in enumerate(tt):
+        col = cmap[k]
+        _draw_box(ax, c[k], y[k], h[k], dict(fill=False, edgecolor=col, lw=1.0, zorder=3))
+        ax.plot(x[k, :, 0], x[k, :, 1], "o", color=col, ms=ms, zorder=5,
+                label=f"t = {tk:.2f} s")
+        for i in agents:
+            ax.annotate(str(i), x[k, i, :2], fontsize=6, xytext=(2, 2),
+                        textcoords="offset points", zorder=6)
+        pts.append(box_corners_xy(c[k:k + 1], y[k:k + 1], h[k:k + 1])[0])
+    _frame(ax, lp, np.concatenate(pts))
+    _legend(ax, loc="best")
+    ax.set_title(_title(lp, f"{len(lp.reference_positions)} agents and their box"))
+    return _save(fig, path)
+
+
+def _cmap(n: int) -> list[Any]:
+    from matplotlib import colormaps
+
+    cm = colormaps["viridis"]
+    return [cm(v) for v in np.linspace(0.0, 0.9, max(n, 1))]
+
+
+def plot_eigenvalues(series: PlanSeries, path: Path) -> Path:
+    """The singular values of Q(t) against time (figure 8)."""
+    lp = series.plan
+    fig = _new_figure(8.0, 4.0)
+    ax = fig.subplots()
+    names = ["sigma_1 (largest)", "sigma_2", "sigma_3"]
+    for j in range(series.dim):
+        label = names[j] if j < series.dim - 1 else f"sigma_{series.dim} (smallest)"
+        ax.plot(series.t, series.sigma[:, j], lw=1.6, label=label)
+    cert = lp.document.get("certificate") or {}
+    if cert.get("min_sigma_Q") is not None:
+        k = int(np.argmin(series.sigma[:, -1]))
+        ax.plot(series.t[k], series.sigma[k, -1], "v", color="#d62728", ms=7,
+                label=f"min sigma = {cert['min_sigma_Q']:.4g}")
+    _phase_lines(ax, series)
+    ax.axhline(0.0, color="#d62728", lw=0.8, ls="--", label="fold (0)")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("singular values of Q (1)")
+    ax.set_ylim(bottom=-0.05)
+    ax.grid(True, lw=0.3, alpha=0.5)
+    _legend(ax, loc="best")
+    ax.set_title(_title(lp, "eigenvalues of the stretch U (singular values of Q)"))
+    return _save(fig, path)
+
+
+def binding_agents(lp: LoadedPlan) -> list[int]:
+    """Each phase's binding agent (the actuator peak), without repeats, in phase order."""
+    out: list[int] = []
+    for ph in lp.document.get("phases", []):
+        a = ph.get("binding_agent")
+        if isinstance(a, int) and 0 <= a < len(lp.reference_positions) and a not in out:
+            out.append(a)
+    return out
+
+
+def plot_actuator(series: PlanSeries, path: Path, agents: Sequence[int] = ()) -> Path:
+    """Force (2-D) or thrust (3-D) against time, binding and chosen agents (figures 9, 10)."""
+    lp = series.plan
+    lim = lp.scenario.limits
+    chosen = binding_agents(lp) + [a for a in agents if a not in binding_agents(lp)]
+    if not chosen:
+        chosen = [0]
+    f = actuator_series(series, chosen)
+    fig = _new_figure(8.0, 4.2)
+    ax = fig.subplots()
+    bind = set(binding_agents(lp))
+    for j, a in enumerate(chosen):
+        kind = "binding agent" if a in bind else "agent"
+        ax.plot(series.t, f[:, j], lw=1.8 if a in bind else 1.1, label=f"{kind} {a}")
+    if series.dim == 2:
+        ax.axhline(lim.max_force_N, color="#d62728", ls="--", lw=1.2,
+                   label=f"max force {lim.max_force_N:g} N")
+        what, unit = "force |m a|", "force (N)"
+    else:
+        ax.axhline(lim.max_thrust_N, color="#d62728", ls="--", lw=1.2,
+                   label=f"max thrust {lim.max_thrust_N:g} N")
+        ax.axhline(lim.min_thrust_N, color="#9467bd", ls="--", lw=1.2,
+                   label=f"min thrust {lim.min_thrust_N:g} N")
+        what, unit = "thrust |m (a + g)|", "thrust (N)"
+    for ph in lp.document.get("phases", []):
+        peak = ph.get("peak_force_N", ph.get("peak_thrust_N"))
+        if peak is not None and ph.get("peak_t_s") is not None:
+            ax.plot(ph["peak_t_s"], peak, "v", color="#d62728", ms=6)
+    _phase_lines(ax, series)
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel(unit)
+    ax.set_ylim(bottom=0.0)
+    ax.grid(True, lw=0.3, alpha=0.5)
+    _legend(ax, loc="best")
+    ax.set_title(_title(lp, what + " (markers: each phase's proven peak)"))
+    return _save(fig, path)
+
+
+def plot_margins(series: PlanSeries, path: Path) -> Path:
+    """Separation and clearances against time, with the limits and worst points."""
+    lp = series.plan
+    lim = lp.scenario.limits
+    cert = lp.document.get("certificate") or {}
+    fig = _new_figure(8.0, 6.4)
+    ax_s, ax_c = fig.subplots(2, 1, sharex=True)
+    if series.separation is not None:
+        ax_s.plot(series.t, series.separation, lw=1.6, label="smallest pairwise distance")
+    if series.separation_bound is not None:
+        ax_s.plot(series.t, series.separation_bound, lw=1.2, ls="-.",
+                  label="certified bound sigma_min d_min - 2e")
+    ax_s.axhline(lim.min_separation_m, color="#d62728", ls="--", lw=1.2,
+                 label=f"min separation {lim.min_separation_m:g} m")
+    if lim.max_separation_m is not None:
+        ax_s.axhline(lim.max_separation_m, color="#9467bd", ls="--", lw=1.0,
+                     label=f"max separation {lim.max_separation_m:g} m")
+    if cert.get("min_separation_m") is not None:
+        ax_s.plot(cert["min_separation_t_s"], cert["min_separation_m"], "v", color="#d62728",
+                  ms=7, label=f"worst {cert['min_separation_m']:.4g} m")
+    ax_s.set_ylabel("distance (m)")
+    ax_s.set_ylim(bottom=0.0)
+    ax_s.grid(True, lw=0.3, alpha=0.5)
+    _legend(ax_s, loc="best")
+    ax_s.set_title(_title(lp, "separation and clearances"))
+    if series.obstacle_clearance is not None:
+        ax_c.plot(series.t, series.obstacle_clearance, lw=1.6, label="obstacle clearance")
+        if cert.get("min_obstacle_clearance_m") is not None:
+            ax_c.plot(cert["min_obstacle_clearance_t_s"], cert["min_obstacle_clearance_m"], "v",
+                      color="#d62728", ms=7,
+                      label=f"worst {cert['min_obstacle_clearance_m']:.3g} m "
+                            f"({cert.get('closest_obstacle')})")
+    if series.domain_clearance is not None:
+        ax_c.plot(series.t, series.domain_clearance, lw=1.3, label="domain clearance")
+        if cert.get("min_domain_clearance_m") is not None:
+            ax_c.plot(cert["min_domain_clearance_t_s"], cert["min_domain_clearance_m"], "^",
+                      color="#ff7f0e", ms=7,
+                      label=f"worst domain {cert['min_domain_clearance_m']:.3g} m")
+    ax_c.axhline(0.0, color="#d62728", ls="--", lw=1.2, label="limit 0 m (inflated box)")
+    for ax in (ax_s, ax_c):
+        _phase_lines(ax, series)
+    ax_c.set_xlabel("t (s)")
+    ax_c.set_ylabel("clearance (m)")
+    ax_c.grid(True, lw=0.3, alpha=0.5)
+    _legend(ax_c, loc="best")
+    return _save(fig, path)
+
+
+def write_plan_figures(
+    doc: dict[str, Any],
+    out_dir: Path | str,
+    *,
+    times: Sequence[float] | None = None,
+    agents: Sequence[int] = (),
+    n_samples: int = DEFAULT_SAMPLES,
+) -> list[Path]:
+    """Write every plan figure (module doc) into out_dir; returns the paths written.
+
+    doc: a plan document; out_dir: directory (created if missing);
+    times: snapshot times for ``swarm.png``, s (default: the phase boundaries);
+    agents: agent indices to add to the force/thrust figure and label in the snapshots;
+    n_samples: time samples for the curves, 1.
+    Raises PlanFileError for a bad plan, ValueError for an agent index out of range.
+    """
+    series = compute_series(doc, n_samples)
+    n = len(series.plan.reference_positions)
+    bad = [a for a in agents if not 0 <= a < n]
+    if bad:
+        raise ValueError(f"agents {bad} out of range: the plan has agents 0 to {n - 1}")
+    out = Path(out_dir)
+    act = "force" if series.dim == 2 else "thrust"
+    return [
+        plot_route(series, out / "route.png"),
+        plot_swarm(series, out / "swarm.png", times, agents),
+        plot_eigenvalues(series, out / "eigenvalues.png"),
+        plot_actuator(series, out / f"{act}.png", agents),
+        plot_margins(series, out / "margins.png"),
+    ]
+
+
+# -- telemetry ---------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FlightTrace:
+    """Flown telemetry, per agent, on the plan's clock."""
+
+    tracks: dict[int, tuple[np.ndarray, np.ndarray]]
+    """Agent index -> (t_s shape (K,) s since the map's start, positions shape (K, dim) m)."""
+    violations: list[dict[str, Any]] = field(default_factory=list)
+    """Violations (the checker's dicts), when the source had them."""
+    lost_agents: list[str] = field(default_factory=list)
+    """Agent ids reported lost."""
+    final_only: bool = False
+    """The source gave final positions only (a checker report)."""
+
+
+_TRAILING = re.compile(r"(\d+)$")
+
+
+def _index_of(agent: Any, sample: dict[str, Any], order: dict[str, int], n: int) -> int:
+    idx = sample.get("index")
+    if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < n:
+        return idx
+    key = str(agent)
+    if key in order:
+        return order[key]
+    m = _TRAILING.search(key)
+    if m and int(m.group(1)) < n and int(m.group(1)) not in order.values():
+        order[key] = int(m.group(1))
+    else:
+        free = [i for i in range(n) if i not in order.values()]
+        if not free:
+            raise TelemetryFormatError(f"more agents in the telemetry than the plan's {n}")
+        order[key] = free[0]
+    return order[key]
+
+
+def _vec(v: Any, dim: int, what: str) -> list[float]:
+    if (not isinstance(v, list) or len(v) != dim
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)):
+        raise TelemetryFormatError(f"{what}: expected a list of {dim} numbers, got {v!r}")
+    return [float(x) for x in v]
+
+
+def load_telemetry(
+    source: Any, lp: LoadedPlan, *, start_time_unix_s: float | None = None
+) -> FlightTrace:
+    """Read telemetry in any accepted form (module doc) onto the plan's clock.
+
+    source: a path to a JSON (or JSON lines) file, or the decoded JSON value;
+    lp: the plan; start_time_unix_s: the map's t = 0 as Unix time, s (for wire messages).
+    Raises :class:`TelemetryFormatError` saying what is wrong.
+    """
+    if isinstance(source, str | Path):
+        text = Path(source).read_text(encoding="utf-8")
+        try:
+            data: Any = json.loads(text)
+        except json.JSONDecodeError:
+            try:
+                data = [json.loads(line) for line in text.splitlines() if line.strip()]
+            except json.JSONDecodeError as exc:
+                raise TelemetryFormatError(f"{source}: not JSON or JSON lines ({exc})") from None
+    else:
+        data = source
+    dim = lp.scenario.dim
+    n = len(lp.reference_positions)
+    T = lp.motion_map.duration_s
+    if isinstance(data, dict) and "final_positions" in data and "violations" in data:
+        order: dict[str, int] = {}
+        tracks = {}
+        for aid, pos in sorted(data["final_positions"].items()):
+            i = _index_of(aid, {}, order, n)
+            tracks[i] = (np.array([T]), np.array([_vec(pos, dim, f"final_positions.{aid}")]))
+        return FlightTrace(tracks, list(data.get("violations") or []),
+                           list(data.get("lost_agents") or []), final_only=True)
+    if isinstance(data, dict):
+        if start_time_unix_s is None and isinstance(data.get("start_time_unix_s"), int | float):
+            start_time_unix_s = float(data["start_time_unix_s"])
+        samples = data.get("samples")
+    else:
+        samples = data
+    if not isinstance(samples, list):
+        raise TelemetryFormatError(
+            "expected a list of {agent, t_s, position} samples, an object with 'samples', "
+            "wire telemetry messages, or a checker report"
+        )
+    order = {}
+    per: dict[int, list[tuple[float, list[float]]]] = {}
+    for k, s in enumerate(samples):
+        if not isinstance(s, dict):
+            raise TelemetryFormatError(f"samples[{k}]: expected an object")
+        if s.get("kind") == "map_rejected":
+            continue
+        if "t_s" in s:
+            agent, t, pos = s.get("agent"), s.get("t_s"), s.get("position")
+        elif s.get("kind") == "telemetry":
+            if start_time_unix_s is None:
+                raise TelemetryFormatError(
+                    "wire telemetry has Unix times: give the mission's start time "
+                    "(--start-time, or start_time_unix_s in the file)"
+                )
+            agent, t, pos = s.get("agent"), s.get("t"), s.get("pos")
+            if isinstance(t, int | float):
+                t = float(t) - start_time_unix_s
+        else:
+            raise TelemetryFormatError(
+                f"samples[{k}]: expected keys agent, t_s and position (or a wire telemetry "
+                f"message), got {sorted(s)}"
+            )
+        if agent is None or not isinstance(t, int | float) or isinstance(t, bool):
+            raise TelemetryFormatError(f"samples[{k}]: needs an agent and a numeric time")
+        i = _index_of(agent, s, order, n)
+        per.setdefault(i, []).append((float(t), _vec(pos, dim, f"samples[{k}].position")))
+    if not per:
+        raise TelemetryFormatError("the telemetry holds no samples")
+    tracks = {}
+    for i, rows in per.items():
+        rows.sort(key=lambda r: r[0])
+        tracks[i] = (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]))
+    return FlightTrace(tracks)
+
+
+def write_telemetry_overlay(
+    doc: dict[str, Any], telemetry: Any, path: Path | str, *,
+    start_time_unix_s: float | None = None,
+) -> Path:
+    """Draw flown telemetry over the plan (``flight.png``): planned paths thin, flown paths
+    thick, violations marked; a second panel shows each agent's distance from its plan.
+
+    doc: a plan document; telemetry: a :class:`FlightTrace`, a path, or decoded JSON
+    (:func:`load_telemetry`); path: the PNG to write; start_time_unix_s: the map's t = 0 as
+    Unix time, s, for wire messages.
+    """
+    lp = load_plan_document(doc)
+    trace = telemetry if isinstance(telemetry, FlightTrace) else load_telemetry(
+        telemetry, lp, start_time_unix_s=start_time_unix_s)
+    m = lp.motion_map
+    X = lp.reference_positions
+    fig = _new_figure(9.0, 8.0)
+    ax, ae = fig.subplots(2, 1, height_ratios=[2.4, 1])
+    _draw_world(ax, lp)
+    tp = np.linspace(0.0, m.duration_s, 300)
+    xs, _, _ = affine_state(m, tp).apply(X)
+    idx = sorted(trace.tracks)
+    for j, i in enumerate(idx):
+        ax.plot(xs[:, i, 0], xs[:, i, 1], color="#7f7f7f", lw=0.6,
+                label="planned" if j == 0 else None, zorder=4)
+    cmap = _cmap(len(idx))
+    pts = [xs.reshape(-1, lp.scenario.dim)]
+    for j, i in enumerate(idx):
+        t, p = trace.tracks[i]
+        pts.append(p)
+        style = "o" if trace.final_only or len(t) == 1 else "-"
+        ax.plot(p[:, 0], p[:, 1], style, color=cmap[j], lw=1.5, ms=4,
+                label="flown" if j == 0 else None, zorder=5)
+        planned, _, _ = affine_state(m, t).apply(X[i:i + 1])
+        err = np.linalg.norm(p - planned[:, 0, :], axis=-1)
+        ae.plot(t, err, style, color=cmap[j], lw=1.0, ms=4)
+    for v in trace.violations:
+        tm = v.get("t_mission_s")
+        for aid in v.get("agents") or []:
+            m_ = _TRAILING.search(str(aid))
+            if tm is None or not m_ or int(m_.group(1)) >= len(X):
+                continue
+            x, _, _ = affine_state(m, [tm]).apply(X[int(m_.group(1)):int(m_.group(1)) + 1])
+            ax.plot(x[0, 0, 0], x[0, 0, 1], "X", color="#d62728", ms=9, zorder=7,
+                    label="violation")
+        if tm is not None:
+            ae.axvline(tm, color="#d62728", lw=0.8, ls="--")
+    budget = lp.scenario.limits.tracking_error_m
+    ae.axhline(budget, color="#d62728", ls="--", lw=1.0,
+               label=f"tracking budget {budget:g} m")
+    _frame(ax, lp, np.concatenate(pts))
+    _legend(ax, loc="best")
+    lost = f"; lost: {', '.join(trace.lost_agents)}" if trace.lost_agents else ""
+    ax.set_title(_title(lp, f"flown telemetry of {len(idx)} agents over the plan{lost}"))
+    ae.set_xlabel("t (s since the map's start)")
+    ae.set_ylabel("distance from plan (m)")
+    ae.grid(True, lw=0.3, alpha=0.5)
+    _legend(ae, loc="best")
+    return _save(fig, Path(path))
