@@ -139,6 +139,21 @@ class AgentCore:
             return wire.STATE_FLYING, sp
         return wire.STATE_AT_GOAL, sp
 
+    def place_on_map(self, vm: VerifiedMap, now_unix_s: float) -> None:
+        """Put the simulated vehicle on its setpoint at now_unix_s (s since the epoch).
+
+        For a late start: a restarted process whose vehicle is already flying the map.
+        """
+        if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
+            return
+        t = now_unix_s - vm.start_time_unix_s
+        p, v, a = evaluate(vm.motion_map, t, self.spec.reference_position)
+        rest = self.model.at_rest(p)
+        self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)
+        self.setpoint = (p, v, a)
+        self.mode = wire.STATE_FLYING
+        self.t_unix_s = now_unix_s
+
     def tick(self, vm: VerifiedMap | None, now_unix_s: float) -> wire.TelemetrySample:
         """Advance to now_unix_s (s since the epoch) and return this tick's telemetry sample."""
         dt = now_unix_s - self.t_unix_s
@@ -186,6 +201,7 @@ class AgentRunner:
     rate_hz: control and telemetry rate, Hz (default 50).
     clock: wall clock, s since the Unix epoch.
     sleep: sleeps for a number of seconds.
+    join_on_map: place each vehicle on its setpoint when the first map arrives (late start).
     """
 
     def __init__(
@@ -199,6 +215,7 @@ class AgentRunner:
         rate_hz: float = DEFAULT_RATE_HZ,
         clock: Callable[[], float] = time.time,
         sleep: Callable[[float], None] = time.sleep,
+        join_on_map: bool = False,
     ) -> None:
         if not specs:
             raise AgentConfigError("specs: host at least one agent")
@@ -228,6 +245,8 @@ class AgentRunner:
         receiver.on_reject = on_reject
         self.ticks = 0
         """Ticks run so far."""
+        self.join_on_map = join_on_map
+        self._joined = False
 
     def run(
         self,
@@ -283,6 +302,10 @@ class AgentRunner:
 
     def _tick(self, pubs: list[Any], now: float) -> None:
         vm = self.receiver.current()
+        if self.join_on_map and not self._joined and vm is not None and not vm.withdrawn:
+            self._joined = True
+            for core in self.cores:
+                core.place_on_map(vm, now)
         with self._rej_lock:
             rejections, self._rejections = self._rejections, []
         for core, pub in zip(self.cores, pubs, strict=True):

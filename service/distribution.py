@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -395,24 +396,156 @@ class ZenohPublisher:
     """The publisher object the REST server's start/abort routes call.
 
     ``publish(mission_id, plan_doc, start_time_unix_s) -> dict`` and ``withdraw(mission_id)``;
-    wraps a :class:`Distributor` (opened on first use, closed by :meth:`close`).
+    wraps a :class:`Distributor` (opened on first use, closed by :meth:`close`).  With a
+    ``report_sink`` it also runs the telemetry checker for each started mission, on the
+    distributor's own session, until the map's end plus ``settle_s``, and hands the final report
+    to ``report_sink(mission_id, report)`` (the server stores it for ``GET /missions/{id}/report``).
+
+    settle_s: how long after the map's end the checker keeps watching, s.
+    checker_options: extra keyword arguments for :class:`service.monitor.TelemetryChecker`.
     """
 
-    def __init__(self, distributor: Distributor) -> None:
+    def __init__(
+        self,
+        distributor: Distributor,
+        *,
+        report_sink: Callable[[str, dict[str, Any]], None] | None = None,
+        settle_s: float = 1.0,
+        checker_options: dict[str, Any] | None = None,
+    ) -> None:
         self.distributor = distributor
+        self.report_sink = report_sink
+        self.settle_s = float(settle_s)
+        self.checker_options = dict(checker_options or {})
+        self._checkers: dict[str, tuple[threading.Thread, threading.Event]] = {}
+        self.reports: dict[str, dict[str, Any]] = {}
+        """The final report of each mission checked here."""
 
     def publish(
         self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
     ) -> dict[str, Any]:
         """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch)."""
         self.distributor.open()
-        return self.distributor.publish(mission_id, plan_doc, start_time_unix_s)
+        if self.report_sink is not None:
+            from service.monitor import CheckLimits
+
+            CheckLimits.from_plan(plan_doc)  # refuse before publishing if it cannot be checked
+        result = self.distributor.publish(mission_id, plan_doc, start_time_unix_s)
+        if self.report_sink is not None:
+            self._start_checker(mission_id, plan_doc, result)
+        return result
 
     def withdraw(self, mission_id: str) -> dict[str, Any]:
-        """See :meth:`Distributor.withdraw`."""
+        """See :meth:`Distributor.withdraw`; also ends that mission's checker early."""
         self.distributor.open()
-        return self.distributor.withdraw(mission_id)
+        result = self.distributor.withdraw(mission_id)
+        entry = self._checkers.get(mission_id)
+        if entry is not None:
+            entry[1].set()
+        return result
+
+    def _start_checker(
+        self, mission_id: str, plan_doc: dict[str, Any], result: dict[str, Any]
+    ) -> None:
+        from service.monitor import CheckLimits, Monitor, TelemetryChecker
+
+        old = self._checkers.pop(mission_id, None)
+        if old is not None:
+            old[1].set()
+        checker = TelemetryChecker(
+            CheckLimits.from_plan(plan_doc),
+            mission_id=mission_id,
+            start_time_unix_s=result["start_time_unix_s"],
+            **self.checker_options,
+        )
+        session = self.distributor.session
+        assert session is not None
+        monitor = Monitor(
+            session,
+            self.distributor.settings.fleet,
+            checker,
+            clock=self.distributor.clock,
+            watch_router=not self.distributor.hosts_router,
+        )
+        stop = threading.Event()
+        until = result["start_time_unix_s"] + result["duration_s"] + self.settle_s
+
+        def run() -> None:
+            try:
+                report = monitor.run(until, stop=stop)
+            except Exception:  # the checker must never take the server down
+                log.exception("telemetry checker of mission %s failed", mission_id)
+                return
+            report["plan_version"] = result["plan_version"]
+            self.reports[mission_id] = report
+            log.info(
+                "mission %s checked: %d agents, %d samples, %d violations, lost %s",
+                mission_id,
+                report["agents_seen"],
+                report["samples_checked"],
+                len(report["violations"]),
+                report["lost_agents"],
+            )
+            if self.report_sink is not None:
+                try:
+                    self.report_sink(mission_id, report)
+                except Exception:
+                    log.exception("could not store the report of mission %s", mission_id)
+
+        thread = threading.Thread(target=run, name=f"checker-{mission_id}", daemon=True)
+        self._checkers[mission_id] = (thread, stop)
+        thread.start()
+
+    def join_checkers(self, timeout_s: float = 30.0) -> None:
+        """Wait (at most timeout_s seconds each) for the running checkers to finish."""
+        for thread, _stop in list(self._checkers.values()):
+            thread.join(timeout_s)
 
     def close(self) -> None:
-        """Close the distributor (and the hosted router)."""
+        """Stop the checkers (each writes its report so far) and close the distributor."""
+        for _thread, stop in self._checkers.values():
+            stop.set()
+        self.join_checkers(5.0)
         self.distributor.close()
+
+
+# -- fleet serve integration ---------------------------------------------------------------------
+
+
+def _endpoints(flag: list[str] | None, env: str) -> tuple[str, ...]:
+    if flag:
+        return tuple(e for f in flag for e in f.split(",") if e.strip())
+    text = os.environ.get(env, "")
+    return tuple(e.strip() for e in text.split(",") if e.strip())
+
+
+def publisher_from_args(args: Any, data_dir: Path, db_path: Path) -> ZenohPublisher | None:
+    """The ``fleet serve`` publisher from its flags (or ``FLEET_ZENOH_*``), opened; None with
+    ``--no-zenoh``.  Reports go into the mission store at db_path."""
+    if getattr(args, "no_zenoh", False):
+        return None
+    listen = _endpoints(getattr(args, "zenoh_listen", None), "FLEET_ZENOH_LISTEN") or DEFAULT_LISTEN
+    connect = _endpoints(getattr(args, "zenoh_connect", None), "FLEET_ZENOH_CONNECT")
+    fleet = getattr(args, "fleet", None) or os.environ.get("FLEET_FLEET") or "default"
+    settings = DistributionSettings(data_dir=data_dir, fleet=fleet, listen=listen, connect=connect)
+
+    def save_report(mission_id: str, report: dict[str, Any]) -> None:
+        from service.storage import MissionStore
+
+        store = MissionStore(db_path, clock=time.time)
+        try:
+            store.save_report(mission_id, report)
+        finally:
+            store.close()
+
+    sink = None if getattr(args, "no_checker", False) else save_report
+    pub = ZenohPublisher(Distributor(settings), report_sink=sink)
+    dist = pub.distributor.open()
+    print(
+        f"fleet serve: zenoh {'router on' if dist.hosts_router else 'client of'} "
+        f"{','.join(dist.endpoints)}, fleet {fleet}; agents need --public-key "
+        f"{dist.public_key_text} (also in {data_dir / PUBLIC_KEY_FILE})",
+        file=sys.stderr,
+        flush=True,
+    )
+    return pub

@@ -98,15 +98,22 @@ def _serve(args: argparse.Namespace) -> int:
             f"fleet serve: listening on {settings.host}, reachable from other machines",
             file=sys.stderr,
         )
-    app = create_app(settings)
-    uvicorn.run(
-        app,
-        host=settings.host,
-        port=settings.port,
-        log_level=settings.log_level,
-        server_header=False,
-        timeout_graceful_shutdown=5,
-    )
+    from service.distribution import publisher_from_args  # Zenoh router, maps, checker
+
+    publisher = publisher_from_args(args, settings.data_dir, settings.db_path)
+    app = create_app(settings, publisher=publisher)
+    try:
+        uvicorn.run(
+            app,
+            host=settings.host,
+            port=settings.port,
+            log_level=settings.log_level,
+            server_header=False,
+            timeout_graceful_shutdown=5,
+        )
+    finally:
+        if publisher is not None:
+            publisher.close()
     return 0
 
 
@@ -151,6 +158,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_settings_flags(serve)
+    from service.commands.fleet_ops import add_zenoh_flags
+
+    add_zenoh_flags(serve)
     serve.set_defaults(func=_serve)
 
     spec = sub.add_parser(
