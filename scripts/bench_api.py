@@ -67,7 +67,10 @@ def start_server(data_dir: Path, port: int) -> subprocess.Popen[bytes]:
     cmd = [str(fleet) if fleet.exists() else sys.executable]
     if not fleet.exists():
         cmd += ["-m", "service.cli"]
+    helptext = subprocess.run([*cmd, "serve", "--help"], capture_output=True, text=True)
     cmd += ["serve", "--data-dir", str(data_dir), "--port", str(port), "--log-level", "warning"]
+    if "--no-zenoh" in helptext.stdout:  # measure the REST layer alone; keep port 7447 free
+        cmd.append("--no-zenoh")
     env = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_")}
     env["FLEET_TOKEN"] = TOKEN
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

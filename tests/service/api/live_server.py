@@ -32,6 +32,17 @@ def fleet_command() -> list[str]:
     return [str(script)] if script.exists() else [sys.executable, "-m", "service.cli"]
 
 
+def isolation_flags() -> list[str]:
+    """Flags that keep the server to itself: ``--no-zenoh`` when ``fleet serve`` has it (the
+    hosted Zenoh router would otherwise take the fixed port 7447 shared by every test run)."""
+    from service.cli import build_parser
+
+    parser = build_parser()
+    sub = next(a for a in parser._actions if a.dest == "command")
+    serve = sub.choices["serve"]
+    return ["--no-zenoh"] if "--no-zenoh" in serve._option_string_actions else []
+
+
 @dataclass
 class LiveServer:
     """A running server process."""
@@ -63,7 +74,7 @@ def live_server(
     environ |= env or {}
     log = data_dir.parent / f"server-{port}-{time.monotonic_ns()}.log"
     cmd = [*fleet_command(), "serve", "--data-dir", str(data_dir), "--port", str(port)]
-    cmd += ["--log-level", "warning", *extra]
+    cmd += ["--log-level", "warning", *isolation_flags(), *extra]
     with log.open("wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=environ)
     server = LiveServer(proc, f"http://127.0.0.1:{port}", log)
