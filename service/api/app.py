@@ -77,13 +77,13 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
 
 
 def _allowed_methods(request: Request) -> str:
-    """Every method some route serves at this path (FastAPI splits them into several routes,
-    and Starlette's own 405 names only the first route's)."""
+    """Every method some route serves at this path: FastAPI makes one route per method, and
+    Starlette's own 405 names only the first route's (or none, behind an included router)."""
     methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches(request.scope)
-        if match != Match.NONE:
-            methods |= set(getattr(route, "methods", None) or ())
+    for route in (*request.app.router.routes, *router.routes):
+        route_methods = getattr(route, "methods", None)
+        if route_methods and route.matches(request.scope)[0] != Match.NONE:
+            methods |= set(route_methods)
     return ", ".join(sorted(methods))
 
 

@@ -333,3 +333,24 @@ def test_missions_persist_across_app_restarts(make_client, scenario: dict[str, A
     second = make_client()
     assert second.get(f"/missions/{mid}").json()["id"] == mid
     assert json.loads(second.get(f"/missions/{mid}/plan").text)["name"] == "square4"
+
+
+def test_start_body_limits_and_bytes(client: TestClient, scenario: dict[str, Any]) -> None:
+    mid = submit(client, scenario)["id"]
+    url = f"/missions/{mid}/start"
+    big = json.dumps({"start_time_unix_s": 1.0, "pad": "x" * 5000}).encode()
+    assert client.post(url, content=big, headers=AUTH).status_code == 413
+    for raw in (b"\xff\xfe", b"{not json", b"[]", b"null"):
+        r = client.post(url, content=raw, headers=AUTH | {"Content-Type": "application/json"})
+        assert r.status_code == 422, raw
+        assert r.json()["reasons"][0]["field"].startswith("body"), r.json()
+    assert client.get(f"/missions/{mid}").json()["state"] == "planned"
+
+
+def test_405_lists_every_method_of_the_path(client: TestClient) -> None:
+    r = client.request("PUT", "/missions")
+    assert r.status_code == 405
+    assert {m.strip() for m in r.headers["allow"].split(",")} >= {"GET", "POST"}
+    r = client.request("PATCH", "/missions/some-id")
+    assert {m.strip() for m in r.headers["allow"].split(",")} >= {"GET", "DELETE"}
+    assert r.json() == {"detail": "Method Not Allowed", "reasons": []}
