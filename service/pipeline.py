@@ -15,7 +15,9 @@ A *plan document* is the JSON object ``fleet plan`` writes and the server stores
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -33,6 +35,7 @@ __all__ = [
     "PLAN_FORMAT",
     "LoadedPlan",
     "certify_document",
+    "deadline",
     "load_plan_document",
     "parse_scenario_bytes",
     "plan_document",
@@ -49,12 +52,28 @@ MAX_SAMPLE_VALUES = 50_000_000
 """Largest samples x agents x dim a sampling request may produce (about 1.2 GB of float64)."""
 
 
-def plan_scenario(raw: dict[str, Any]) -> Plan:
+def deadline(budget_s: float, clock: Callable[[], float] = time.monotonic) -> Callable[[], bool]:
+    """A route-search budget: a callable that turns True ``budget_s`` seconds from now."""
+    end = clock() + budget_s
+    return lambda: clock() > end
+
+
+def plan_scenario(
+    raw: dict[str, Any],
+    *,
+    expired: Callable[[], bool] | None = None,
+    auto_route: bool = False,
+) -> Plan:
     """Validate, plan and certify; returns the :class:`~service.planner.Plan` (safe or not).
 
-    Raises ScenarioError for a malformed scenario.
+    expired: the route search's budget (see :func:`deadline`); auto_route: ignore a hand-made
+    route and search one.  Raises ScenarioError for a malformed scenario, NoRouteError when no
+    route can be found.
     """
-    return plan(load_scenario(raw))
+    sc = load_scenario(raw)
+    if auto_route:
+        sc = replace(sc, route=None)
+    return plan(sc, expired=expired or (lambda: False))
 
 
 def plan_to_document(p: Plan) -> dict[str, Any]:
@@ -99,6 +118,19 @@ def plan_to_document(p: Plan) -> dict[str, Any]:
             "hull_vertices": [int(i) for i in p.stats.hull],
         },
         "certificate": cert,
+        **({"route_planner": _route_summary(p)} if p.route_search is not None else {}),
+    }
+
+
+def _route_summary(p: Plan) -> dict[str, Any]:
+    rs = p.route_search
+    assert rs is not None
+    return {
+        "automatic": True,
+        "shape": {"scale": list(rs.shape.scale), "yaw_deg": math.degrees(rs.shape.yaw_rad)},
+        "min_time_s": rs.min_time_s,
+        "candidates_tried": rs.candidates_tried,
+        "candidates_with_route": rs.candidates_with_route,
     }
 
 
@@ -109,12 +141,16 @@ def unsafe_reasons(cert: Certificate) -> list[Reason]:
     ]
 
 
-def plan_document(raw: dict[str, Any]) -> dict[str, Any]:
+def plan_document(
+    raw: dict[str, Any], *, expired: Callable[[], bool] | None = None
+) -> dict[str, Any]:
     """Validate, plan and certify; the plan document of a safe plan.
 
-    Raises ScenarioError (malformed) or UnsafePlanError (the certificate lists violations).
+    expired: the route search's budget (see :func:`deadline`).
+    Raises ScenarioError (malformed, or no route) or UnsafePlanError (the certificate lists
+    violations).
     """
-    p = plan_scenario(raw)
+    p = plan_scenario(raw, expired=expired)
     if not p.certificate.ok:
         raise UnsafePlanError(unsafe_reasons(p.certificate))
     return plan_to_document(p)

@@ -9,13 +9,15 @@ lengthened slightly and certified again.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
+from service.route_planner import RouteResult, plan_route
 from service.scenario import GRAVITY_MPS2, Scenario
 from service.swarm import ReferenceStats
 from service.timing import (
@@ -55,6 +57,8 @@ class Plan:
     """Timing of each phase."""
     certificate: Certificate
     """What was proven."""
+    route_search: RouteResult | None = None
+    """How the route was found, when the planner searched it."""
 
 
 def route_poses(scenario: Scenario) -> list[BoxPose]:
@@ -77,16 +81,17 @@ def route_poses(scenario: Scenario) -> list[BoxPose]:
     return poses
 
 
-def build_map(scenario: Scenario, poses: list[BoxPose], durations: list[float]) -> MotionMap:
-    """The motion map through ``poses`` with the given phase durations (s, one per phase)."""
-    assert scenario.route is not None
+def build_map(
+    dim: int, poses: list[BoxPose], durations: list[float], profiles: list[str]
+) -> MotionMap:
+    """The motion map through ``poses`` with phase durations (s) and profile names, one each."""
     phases = []
     t = 0.0
-    for k, T in enumerate(durations):
-        phases.append(Phase(t, T, scenario.route[k].profile, poses[k], poses[k + 1]))
+    for k, (T, prof) in enumerate(zip(durations, profiles, strict=True)):
+        phases.append(Phase(t, T, prof, poses[k], poses[k + 1]))
         t += T
     return MotionMap(
-        dim=scenario.dim,
+        dim=dim,
         reference_center=poses[0].center,
         reference_yaw_rad=poses[0].yaw_rad,
         phases=tuple(phases),
@@ -94,13 +99,14 @@ def build_map(scenario: Scenario, poses: list[BoxPose], durations: list[float]) 
 
 
 def phase_timings(
-    scenario: Scenario, poses: list[BoxPose], hull_X: np.ndarray
+    scenario: Scenario, poses: list[BoxPose], profiles: list[str], hull_X: np.ndarray
 ) -> list[PhaseTiming]:
     """Minimum durations of every phase (see :mod:`service.timing`).
 
+    poses: start pose then each phase's end pose; profiles: one name per phase;
     hull_X: the hull vertices' reference positions, m, shape (H, dim).
     """
-    unit = build_map(scenario, poses, [1.0] * (len(poses) - 1))
+    unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
     A = unit_accelerations(unit, hull_X)
     lim = scenario.limits
     out = []
@@ -118,12 +124,24 @@ def phase_timings(
     return out
 
 
-def plan(scenario: Scenario) -> Plan:
-    """Time and certify a scenario's route.  Raises ScenarioError for an untimeable route."""
+def plan(
+    scenario: Scenario, *, expired: Callable[[], bool] = lambda: False
+) -> Plan:
+    """Time and certify a scenario's route, searching one first when it has none.
+
+    expired: the route search's budget (called between candidates; see
+    :func:`service.route_planner.plan_route`).  Raises ScenarioError for an untimeable route,
+    NoRouteError when no route can be found.
+    """
+    search = None
+    if scenario.route is None:
+        search = plan_route(scenario, expired=expired)
+        scenario = replace(scenario, route=search.steps)
     poses = route_poses(scenario)
     assert scenario.route is not None
     stats = scenario.stats
-    timings = phase_timings(scenario, poses, scenario.positions[stats.hull])
+    profiles = [step.profile for step in scenario.route]
+    timings = phase_timings(scenario, poses, profiles, scenario.positions[stats.hull])
     durations: list[float] = []
     kinds: list[str] = []
     reasons = []
@@ -149,7 +167,7 @@ def plan(scenario: Scenario) -> Plan:
     mins = [tm.min_duration_s for tm in timings]
     actuator = {"force", "max_thrust", "min_thrust"}
     for attempt in range(_RETRIES + 1):
-        m = build_map(scenario, poses, durations)
+        m = build_map(scenario.dim, poses, durations, profiles)
         cert = certify(scenario, m, stats, mins)
         stretch = {
             v.phase
@@ -164,4 +182,4 @@ def plan(scenario: Scenario) -> Plan:
         PhasePlan(step.name, kind, tm.min_duration_s)
         for step, kind, tm in zip(scenario.route, kinds, timings, strict=True)
     )
-    return Plan(scenario, m, stats, phases, cert)
+    return Plan(scenario, m, stats, phases, cert, search)

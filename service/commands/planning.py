@@ -41,6 +41,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.add_argument("--write-unsafe", action="store_true",
                    help="write the plan even when the certificate refuses it")
+    p.add_argument("--auto", action="store_true",
+                   help="search a route even when the scenario gives one, and report both "
+                        "total times (the automatic plan is the one written)")
+    p.add_argument("--budget-s", type=float, default=60.0,
+                   help="wall-clock budget of the route search, s (default 60)")
     p.set_defaults(func=cmd_plan)
 
     s = sub.add_parser(
@@ -147,17 +152,36 @@ def print_certificate(cert: dict[str, Any], dim: int, file: Any = sys.stdout) ->
 
 def cmd_plan(args: argparse.Namespace) -> int:
     """``fleet plan``."""
-    from service.pipeline import plan_scenario, plan_to_document
+    from service.pipeline import deadline, plan_scenario, plan_to_document
 
+    if not args.budget_s > 0:
+        print("fleet: --budget-s must be > 0", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    out = sys.stderr if args.json else sys.stdout
     try:
         raw = read_json_file(args.scenario, "scenario", ScenarioError)
-        p = plan_scenario(raw)
+        if "route" not in raw and not args.quiet:
+            print("no route given: searching one (budget "
+                  f"{args.budget_s:g} s) ...", file=out, flush=True)
+        p = plan_scenario(raw, expired=deadline(args.budget_s), auto_route=args.auto)
+        hand = plan_scenario(raw) if args.auto and "route" in raw else None
     except FleetError as e:
         return _fail(e)
     doc = plan_to_document(p)
-    out = sys.stderr if args.json else sys.stdout
+    if hand is not None:
+        doc["route_planner"]["hand_made_total_s"] = hand.motion_map.duration_s
     if not args.quiet:
         print_plan_table(doc, file=out)
+        rp = doc.get("route_planner")
+        if rp:
+            line = (f"route found automatically: {len(doc['phases'])} phases, travelling scale "
+                    f"{[round(x, 3) for x in rp['shape']['scale']]}, yaw "
+                    f"{rp['shape']['yaw_deg']:.1f} deg ({rp['candidates_with_route']} of "
+                    f"{rp['candidates_tried']} candidate shapes had a route)")
+            print(line, file=out)
+            if hand is not None:
+                print(f"total time: automatic {doc['duration_s']:.4f} s, hand-made route "
+                      f"{hand.motion_map.duration_s:.4f} s", file=out)
     elif not p.certificate.ok:
         print_certificate(doc["certificate"], doc["dim"], file=sys.stderr)
     if args.output and (p.certificate.ok or args.write_unsafe):

@@ -1,0 +1,124 @@
+"""The route planner solves what it must, refuses what it cannot, and every plan it returns
+passes the brute-force sampling check."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from service.errors import ScenarioError
+from service.pipeline import plan_scenario, plan_to_document
+from service.route_planner import NoRouteError, narrowest_passage_m, plan_route
+from service.scenario import load_scenario
+from tests.service import route_scenarios as rs
+from tests.service.scenarios import paper
+from tests.service.test_certificate import brute_force_violations
+
+
+def solved(raw: dict):
+    p = plan_scenario(raw)
+    assert p.route_search is not None
+    assert p.certificate.ok, [v.message() for v in p.certificate.violations]
+    assert brute_force_violations(p, 600) == []
+    return p
+
+
+def test_paper_case_study_without_its_route_beats_both_hand_made_times() -> None:
+    raw = paper()
+    del raw["route"]
+    p = solved(raw)
+    assert p.motion_map.duration_s <= 6.5
+    assert p.motion_map.duration_s < 5.47
+    # it ends in the goal box, contracted to the goal's size
+    np.testing.assert_allclose(p.motion_map.final_pose.center, [9.0, -4.0], atol=1e-12)
+    np.testing.assert_allclose(p.motion_map.final_pose.scale, [0.5, 0.45], atol=1e-12)
+    doc = plan_to_document(p)
+    assert doc["route_planner"]["automatic"] is True
+
+
+def test_a_passage_narrower_than_the_swarm_needs_a_contraction() -> None:
+    p = solved(rs.narrow_passage(1.0))
+    assert min(p.route_search.shape.scale) * 2.0 < 1.0  # the 2 m swarm fits a 1 m gap
+
+
+def test_a_long_thin_swarm_turns_through_a_diagonal_slot() -> None:
+    p = solved(rs.diagonal_slot())
+    yaw = p.route_search.shape.yaw_rad
+    assert abs(math.remainder(yaw - math.pi / 4, math.pi)) < math.radians(3)
+
+
+def test_3d_gaps_at_different_heights() -> None:
+    p = solved(rs.gaps_at_two_heights())
+    z = [ph.end.center[2] for ph in p.motion_map.phases]
+    assert max(z) > 6.0 and min(z[:-1]) < 4.5  # up through the first window, down for the second
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 10_000), count=st.sampled_from([10, 30]))
+def test_random_fields_with_a_passage_are_solved(seed: int, count: int) -> None:
+    solved(rs.random_field(seed, count, corridor=True))
+
+
+def test_no_route_says_why_in_words_a_user_can_act_on() -> None:
+    with pytest.raises(NoRouteError) as e:
+        plan_scenario(rs.blocked())
+    msg = str(e.value)
+    assert "narrowest passage" in msg and "0 m wide" in msg and "needs" in msg
+    with pytest.raises(NoRouteError) as e:
+        plan_scenario(rs.narrow_passage(1.0, spacing_ok=False))  # may contract only to 0.9
+    assert "is 1 m wide" in str(e.value) and "needs 1.84 m" in str(e.value)
+
+
+def test_narrowest_passage_is_measured() -> None:
+    assert narrowest_passage_m(load_scenario(rs.narrow_passage(1.3))) == pytest.approx(1.3,
+                                                                                        abs=1e-6)
+
+
+def test_the_budget_bounds_the_search_with_a_clear_message() -> None:
+    raw = paper()
+    del raw["route"]
+    sc = load_scenario(raw)
+    with pytest.raises(NoRouteError, match="budget"):
+        plan_route(sc, expired=lambda: True)
+    with pytest.raises(NoRouteError, match="budget"):
+        plan_route(sc, max_candidates=0)
+
+
+def test_the_search_is_deterministic() -> None:
+    raw = rs.random_field(7, 20)
+    a, b = plan_scenario(raw), plan_scenario(raw)
+    assert a.motion_map == b.motion_map
+
+
+def test_planning_does_not_depend_on_the_number_of_agents() -> None:
+    raw = paper()
+    del raw["route"]
+    raw["agents"]["radius_m"] = 0.0005
+    small = plan_scenario(raw)
+    # 2500 agents on a grid with the same corners and the same contraction limit (the required
+    # separation scaled with the spacing): the hull, the shapes and the route are the same
+    raw["agents"] = {"generate": {"count": 2500, "layout": "grid", "min_spacing_m": 0.04},
+                     "radius_m": 0.0005, "mass_kg": 0.2}
+    raw["limits"]["min_separation_m"] = 0.02 * (2 / 49) / (2 / 3)
+    big = plan_scenario(raw)
+    assert big.route_search.candidates_tried == small.route_search.candidates_tried
+    assert big.route_search.shape == small.route_search.shape
+    assert big.motion_map.duration_s == pytest.approx(small.motion_map.duration_s, rel=1e-9)
+
+
+def test_a_hand_made_route_is_kept_unless_asked() -> None:
+    p = plan_scenario(paper())
+    assert p.route_search is None and p.motion_map.duration_s == 6.5
+    auto = plan_scenario(paper(), auto_route=True)
+    assert auto.route_search is not None and auto.motion_map.duration_s < 6.5
+
+
+def test_scenario_errors_still_come_first() -> None:
+    raw = rs.blocked()
+    raw["limits"]["max_forse_N"] = 1
+    with pytest.raises(ScenarioError, match="unknown key"):
+        plan_scenario(raw)
