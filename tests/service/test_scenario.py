@@ -204,10 +204,11 @@ def test_the_generated_swarm_fills_the_start_box() -> None:
     one_reason_matching(raw, "agents.generate", "do not fit")
 
 
-def test_no_route_is_explained() -> None:
+def test_no_route_means_the_planner_searches_one() -> None:
     raw = paper()
     del raw["route"]
-    one_reason_matching(raw, "route", "no route")
+    doc = plan_document(raw)
+    assert doc["route_planner"]["automatic"] and doc["certificate"]["ok"]
 
 
 def test_scenario_round_trips_through_the_plan_document() -> None:
