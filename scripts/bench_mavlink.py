@@ -1,6 +1,6 @@
 """Benchmark: MAVLink setpoint streaming and how many vehicle + bridge pairs this machine carries.
 
-    .venv/bin/python scripts/bench_mavlink.py [--budget-s 60] [--pairs 1,4,8,16,24,32,48]
+    .venv/bin/python scripts/bench_mavlink.py [--budget-s 60] [--pairs 1,16,32,40,48]
 
 Each pair is one worker process holding a simulated vehicle (:func:`run_vehicle`, its own
 thread) and an offboard client (:func:`run_offboard`) streaming a moving setpoint at 20 Hz over
@@ -169,9 +169,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--budget-s", type=float, default=60.0, help="total time bound, s")
     ap.add_argument("--window-s", type=float, default=5.0, help="measured window per round, s")
-    ap.add_argument("--pairs", default="1,4,8,16,24,32,48", help="pair counts to try, in order")
+    ap.add_argument("--pairs", default="1,16,32,40,48", help="pair counts to try, in order")
     args = ap.parse_args()
     t0 = time.monotonic()
+    from pymavlink import mavutil  # import once here, so forked workers do not each import it
+
+    mavutil.set_dialect("common")
     print(f"# MAVLink benchmark on {os.cpu_count()} cores, load {os.getloadavg()[0]:.2f}, "
           f"{RATE_HZ:.0f} Hz setpoints")  # fmt: skip
     best = clean = 0
