@@ -54,7 +54,10 @@ _DESCRIPTIONS = {
     401: "Missing or wrong bearer token.",
     404: "No such mission (or no report yet).",
     409: "The mission's state does not allow this action.",
-    413: f"Body too large (scenario: {MAX_SCENARIO_BYTES} bytes; start: 4096 bytes).",
+    413: (
+        f"Body too large (scenario: {MAX_SCENARIO_BYTES} bytes; start: "
+        f"{MAX_START_BODY_BYTES} bytes)."
+    ),
     422: "Invalid request, scenario or unsafe plan; `reasons` lists every failure.",
     503: "The publisher failed; the mission's state is as it was (start) or recorded (abort).",
 }
