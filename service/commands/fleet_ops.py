@@ -131,20 +131,31 @@ def cmd_agent(args: argparse.Namespace) -> int:
             print("fleet agent: --count needs --index and --plan, not --reference", file=sys.stderr)
             return 2
         refs = [(args.index if args.index is not None else 0, tuple(args.reference))]
-    elif args.index is not None and args.plan:
+    elif (args.index is not None or args.indices) and args.plan:
         from service.pipeline import load_plan_document
 
-        doc = load_plan(args.plan)
-        X = load_plan_document(doc).reference_positions
-        end = args.index + args.count
-        if args.index < 0 or end > len(X):
+        try:
+            doc = load_plan(args.plan)
+            X = load_plan_document(doc).reference_positions
+        except (OSError, ValueError, urllib.error.URLError) as exc:
+            print(f"fleet agent: --plan {args.plan}: {exc}", file=sys.stderr)
+            return 2
+        if args.indices:
+            try:
+                wanted = [int(i) for i in args.indices.split(",") if i.strip()]
+            except ValueError:
+                print("fleet agent: --indices: expected integers like 0,1,5", file=sys.stderr)
+                return 2
+        else:
+            wanted = list(range(args.index, args.index + args.count))
+        if not wanted or min(wanted) < 0 or max(wanted) >= len(X):
             print(
-                f"fleet agent: --index {args.index} --count {args.count}: the plan has "
-                f"{len(X)} agents (indices 0..{len(X) - 1})",
+                f"fleet agent: indices {wanted}: the plan has {len(X)} agents (indices 0.."
+                f"{len(X) - 1})",
                 file=sys.stderr,
             )
             return 2
-        refs = [(i, tuple(X[i].tolist())) for i in range(args.index, end)]
+        refs = [(i, tuple(X[i].tolist())) for i in wanted]
         lim = doc["scenario"]["limits"]
         mass = mass if mass is not None else doc["agents"]["mass_kg"]
         max_force = max_force if max_force is not None else lim.get("max_force_N")
@@ -154,7 +165,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         print("fleet agent: give --reference X Y [Z], or --index I with --plan", file=sys.stderr)
         return 2
     dim = len(refs[0][1])
-    if args.count == 1 and args.id:
+    if len(refs) == 1 and args.id:
         ids = [args.id]
     else:
         prefix = args.id or "a"
@@ -488,10 +499,8 @@ class DemoRun:
             group = idx[k : k + self.per_process]
             cmd = _fleet_cmd(
                 "agent",
-                "--index",
-                str(group[0]),
-                "--count",
-                str(len(group)),
+                "--indices",
+                ",".join(str(i) for i in group),
                 "--plan",
                 str(self.data_dir / "demo-plan.json"),
                 "--router",
@@ -785,6 +794,11 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--plan",
         default=None,
         help="plan document (file, or URL such as http://HOST/missions/ID/plan)",
+    )
+    a.add_argument(
+        "--indices",
+        default=None,
+        help="comma-separated plan indices to host (instead of --index and --count)",
     )
     a.add_argument(
         "--count",

@@ -1,0 +1,171 @@
+"""End to end: fleet serve (router, checker), real agent processes, the paper's case study.
+
+Each flight is the case study (6.5 s) plus a second of lead and a second of settling.  Where a
+test is not about separate processes, agents share processes (``fleet agent --count K``).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from firmware_sim import wire, zlink
+from service.commands.fleet_ops import AliveWatch, DemoRun
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+SCENARIO = json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
+
+
+def sleep_until(t_unix_s: float) -> None:
+    time.sleep(max(0.0, t_unix_s - time.time()))
+
+
+def check_clean_flight(report: dict, n: int) -> None:
+    assert report["agents_seen"] == n
+    assert report["violations"] == []
+    assert report["lost_agents"] == []
+    assert len(report["agents_in_goal"]) == n
+    assert report["min_separation_m"] >= SCENARIO["limits"]["min_separation_m"]
+    assert 0 < report["max_force_N"] <= SCENARIO["limits"]["max_force_N"] * (1 + 1e-9)
+
+
+def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
+    """`fleet demo --json`: 16 separate agent processes, zero violations, all in the goal box."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "demo", "--json", "--quiet",
+         "--data-dir", str(tmp_path)],
+        cwd=ROOT, capture_output=True, text=True, timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    check_clean_flight(report, 16)
+    # every agent sampled at about 50 Hz for the whole flight (8.5 s of checking)
+    assert report["samples_checked"] >= 16 * 50 * 7
+    assert report["max_tracking_error_m"] < 0.005
+    ids = report["agent_ids"]
+    assert ids == [f"a{i:02d}" for i in range(16)]
+
+
+@pytest.fixture()
+def run(tmp_path):
+    r = DemoRun(SCENARIO, tmp_path / "data", fleet="e2e")
+    try:
+        yield r
+    finally:
+        r.stop()
+
+
+def fly(run: DemoRun, watch: AliveWatch, n_up: int, lead_s: float = 1.0) -> float:
+    assert watch.wait_alive(n_up, 60.0), f"{watch.count()} of {n_up} agents came up"
+    run.start(lead_s)
+    return run.start_time_unix_s
+
+
+def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named(run) -> None:
+    run.start_server()
+    run.submit()
+    run.per_process = 1
+    victims = run.spawn_agents([3, 7, 12])  # three separate processes to kill
+    run.per_process = 13
+    run.spawn_agents([i for i in range(16) if i not in (3, 7, 12)])
+    watch = AliveWatch(run.endpoint, run.fleet)
+    try:
+        t0 = fly(run, watch, 16)
+        sleep_until(t0 + 3.0)  # mid-mission, in leg 2
+        for p in victims:
+            os.kill(p.pid, signal.SIGKILL)
+        report = run.wait_report(30.0)
+    finally:
+        watch.close()
+    lost = ["a03", "a07", "a12"]
+    assert report["lost_agents"] == lost
+    assert {v["check"] for v in report["violations"]} == {"vanished"}
+    assert sorted(a for v in report["violations"] for a in v["agents"]) == lost
+    for v in report["violations"]:
+        assert 2.9 < v["t_mission_s"] < 3.3  # when the token vanished, not when judged
+    others = [f"a{i:02d}" for i in range(16) if f"a{i:02d}" not in lost]
+    assert report["agents_in_goal"] == others  # the others flew on and arrived
+    assert report["min_separation_m"] >= SCENARIO["limits"]["min_separation_m"]
+
+
+def test_router_restart_mid_mission_agents_keep_flying_and_the_checker_recovers(tmp_path):
+    run = DemoRun(SCENARIO, tmp_path / "data", fleet="e2e", external_router=True,
+                  per_process=8)
+    try:
+        run.start_server()
+        run.submit()
+        run.spawn_agents()
+        watch = AliveWatch(run.endpoint, run.fleet)
+        try:
+            t0 = fly(run, watch, 16)
+        finally:
+            watch.close()
+        sleep_until(t0 + 2.0)
+        run.router.send_signal(signal.SIGKILL)
+        run.router.wait(5.0)
+        time.sleep(1.0)
+        run.start_router()  # same endpoint, a new router process
+        report = run.wait_report(40.0)
+    finally:
+        run.stop()
+    assert report["outages"], "the checker noticed that it lost its router"
+    assert report["outages"][0]["end_unix_s"] is not None
+    out_start = report["outages"][0]["start_unix_s"] - t0
+    assert 1.9 < out_start < 2.5
+    # after the outage the checker saw the agents again, at their goals: they flew the map
+    # they held, with no router
+    assert report["lost_agents"] == []
+    assert report["violations"] == []
+    assert len(report["agents_in_goal"]) == 16
+
+
+def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_rejected(run):
+    run.start_server()
+    old = run.submit()
+    run.per_process = 15
+    run.spawn_agents(list(range(15)))
+    watch = AliveWatch(run.endpoint, run.fleet)
+    rogue = zlink.open_client([run.endpoint])
+    try:
+        assert watch.wait_alive(15, 60.0)
+        # an earlier mission: started, then aborted; its signed map is kept for a replay
+        old_id = old["id"]
+        run.http("POST", f"/missions/{old_id}/start", {"start_time_unix_s": time.time() + 100})
+        replies = [r.ok.payload.to_bytes() for r in rogue.get(wire.all_maps_key(run.fleet),
+                                                              timeout=2.0) if r.ok]
+        old_map = next(d for d in replies if wire.parse_map_envelope(d).mission_id == old_id)
+        run.http("POST", f"/missions/{old_id}/abort")
+        run.submit()
+        t0 = fly(run, watch, 15)
+        sleep_until(t0 + 1.5)
+        run.per_process = 1
+        run.spawn_agents([15], join_on_map=True)  # a late start, mid-flight
+        sleep_until(t0 + 2.5)
+        rogue.put(wire.map_key(run.fleet, old_id), old_map)  # replay of an old version
+        from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+        forged = wire.build_map_envelope(
+            wire.parse_map_envelope(old_map).motion_map(), fleet=run.fleet,
+            mission_id=run.mission_id, plan_version=2**40, start_time_unix_s=t0 - 3.0,
+            valid_until_unix_s=t0 + 100, private_key=Ed25519PrivateKey.generate(),
+        )
+        rogue.put(wire.map_key(run.fleet, run.mission_id), forged)
+        report = run.wait_report(30.0)
+    finally:
+        rogue.close()
+        watch.close()
+    check_clean_flight(report, 16)
+    reasons: dict[str, set[str]] = {}
+    for r in report["map_rejections"]:
+        reasons.setdefault(r["agent"], set()).add(r["reason"])
+    assert set(reasons) == {f"a{i:02d}" for i in range(16)}
+    assert all(v == {"stale_version", "wrong_key"} for v in reasons.values()), reasons
