@@ -76,15 +76,18 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return _error(422, detail, reasons)
 
 
+_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
 def _allowed_methods(request: Request) -> str:
     """Every method some route serves at this path: FastAPI makes one route per method, and
     Starlette's own 405 names only the first route's (or none, behind an included router)."""
-    methods: set[str] = set()
-    for route in (*request.app.router.routes, *router.routes):
-        route_methods = getattr(route, "methods", None)
-        if route_methods and route.matches(request.scope)[0] != Match.NONE:
-            methods |= set(route_methods)
-    return ", ".join(sorted(methods))
+    allowed = []
+    for method in _METHODS:
+        scope = {**request.scope, "method": method}
+        if any(r.matches(scope)[0] == Match.FULL for r in request.app.router.routes):
+            allowed.append(method)
+    return ", ".join(allowed)
 
 
 async def _http_error(request: Request, exc: Exception) -> JSONResponse:
