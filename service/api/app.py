@@ -31,6 +31,7 @@ from starlette.routing import Match
 
 from service.api.deps import Publisher
 from service.api.routes import API_VERSION, PublisherError, router
+from service.api.viewer import viewer_router
 from service.errors import FleetError, PlanFileError, ScenarioError, UnsafePlanError
 from service.schemas.scenario import ScenarioModel
 from service.settings import Settings, ensure_token
@@ -157,6 +158,7 @@ def create_app(
     app.state.publisher = publisher
     app.state.clock = clock
     app.include_router(router)
+    app.include_router(viewer_router)  # the web viewer at / (not in the OpenAPI document)
     app.openapi = lambda: _openapi_with_scenario(app)  # type: ignore[method-assign]
     app.add_exception_handler(FleetError, _fleet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
