@@ -39,17 +39,24 @@ RATE_HZ = 20.0
 WARMUP_S = 3.0  # connect, prestream 1 s, OFFBOARD, arm, settle
 
 
-def _free_port() -> int:
+def _free_ports(n: int) -> list[int]:
+    """n distinct UDP ports on 127.0.0.1 that were free a moment ago (held open while chosen)."""
     import socket
 
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    socks = []
+    try:
+        for _ in range(n):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.bind(("127.0.0.1", 0))
+            socks.append(s)
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
 
 
-def _pair(t_start: float, window_s: float, rate_hz: float, out: mp.Queue) -> None:
-    """One vehicle + one bridge; puts a dict of figures on out."""
-    port = _free_port()
+def _pair(port: int, t_start: float, window_s: float, rate_hz: float, out: mp.Queue) -> None:
+    """One vehicle + one bridge on a UDP port; puts a dict of figures on out."""
     stop = threading.Event()
     arrivals: list[float] = []
     result: dict = {}
@@ -112,7 +119,10 @@ def run_round(n: int, window_s: float, rate_hz: float = RATE_HZ) -> dict:
     ctx = mp.get_context("fork")
     q: mp.Queue = ctx.Queue()
     t_start = time.monotonic() + 0.5 + 0.02 * n
-    procs = [ctx.Process(target=_pair, args=(t_start, window_s, rate_hz, q)) for _ in range(n)]
+    procs = [
+        ctx.Process(target=_pair, args=(port, t_start, window_s, rate_hz, q))
+        for port in _free_ports(n)
+    ]
     for p in procs:
         p.start()
     results = []
@@ -154,7 +164,8 @@ def max_stream_rate(seconds: float = 3.0) -> float:
     """Highest setpoint rate one bridge reaches when asked for 1000 Hz, Hz (at the vehicle)."""
     ctx = mp.get_context("fork")
     q: mp.Queue = ctx.Queue()
-    p = ctx.Process(target=_pair, args=(time.monotonic() + 0.2, seconds, 1000.0, q))
+    (port,) = _free_ports(1)
+    p = ctx.Process(target=_pair, args=(port, time.monotonic() + 0.2, seconds, 1000.0, q))
     p.start()
     try:
         r = q.get(timeout=WARMUP_S + seconds + 15.0)
