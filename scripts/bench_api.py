@@ -8,6 +8,7 @@ temporary data directory, then measures:
 
 - ``POST /missions`` latency for the paper's case study (p50, p99, in ms), sequential requests;
 - ``POST /missions`` latency for a 10^5-agent scenario (agents from ``generate``), in ms;
+- ``GET /healthz`` latency while one such POST is planning (planning must not block the loop);
 - ``GET /missions/{id}/plan`` requests per second with ``--clients`` concurrent keep-alive
   clients (threads in this process, so the client's own CPU cost is included).
 
@@ -97,6 +98,34 @@ def post_latencies(client: httpx.Client, body: bytes, count: int) -> list[float]
     return out
 
 
+def healthz_during(url: str, body: bytes) -> tuple[float, float, int]:
+    """(POST wall time s, worst /healthz latency s, /healthz answers) while one big POST plans:
+    shows that planning runs off the event loop."""
+    done = threading.Event()
+    post_s = [0.0]
+
+    def post() -> None:
+        with httpx.Client(base_url=url, timeout=120.0) as c:
+            t0 = time.perf_counter()
+            r = c.post("/missions", content=body, headers=AUTH)
+            post_s[0] = time.perf_counter() - t0
+            if r.status_code != 201:
+                raise RuntimeError(f"POST /missions: {r.status_code}")
+        done.set()
+
+    worst, answers = 0.0, 0
+    thread = threading.Thread(target=post)
+    with httpx.Client(base_url=url, timeout=30.0) as c:
+        thread.start()
+        while not done.is_set():
+            t0 = time.perf_counter()
+            c.get("/healthz").raise_for_status()
+            worst = max(worst, time.perf_counter() - t0)
+            answers += 1
+    thread.join()
+    return post_s[0], worst, answers
+
+
 def plan_rps(url: str, mission_id: str, clients: int, seconds: float) -> tuple[float, int]:
     """(requests per second, bytes per response) of GET /missions/{id}/plan under load."""
     stop = time.monotonic() + seconds
@@ -158,6 +187,11 @@ def main() -> int:
                     f"max {blat.max():.0f} ms |"
                 )
                 mid = c.get("/missions", params={"limit": 1}).json()["items"][0]["id"]
+            post_s, worst, answers = healthz_during(url, big)
+            print(
+                f"| GET /healthz while one {args.big_n}-agent POST plans ({post_s * 1e3:.0f} ms) | "
+                f"{answers} answers, worst {worst * 1e3:.1f} ms |"
+            )
             rps, size = plan_rps(url, mid, args.clients, args.seconds)
             print(
                 f"| GET /missions/{{id}}/plan ({size} bytes), {args.clients} concurrent clients, "
