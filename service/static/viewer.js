@@ -155,6 +155,7 @@
     state.playing = false;
     $("play").textContent = "play";
     state.id = id;
+    if (location.hash !== "#" + id) history.replaceState(null, "", "#" + id);
     for (const li of $("missions").children) li.classList.toggle("selected", li.dataset.id === id);
     $("empty").hidden = true;
     $("mission").hidden = false;
@@ -734,6 +735,10 @@
     window.addEventListener("resize", () => state.mission && placeWorstMarks());
     const hash = location.hash.replace(/^#/, "");
     loadMissions().then(() => { if (hash) openMission(hash); });
+    window.addEventListener("hashchange", () => {
+      const id = location.hash.replace(/^#/, "");
+      if (id && id !== state.id) loadMissions().then(() => openMission(id));
+    });
     requestAnimationFrame(frame);
   });
 

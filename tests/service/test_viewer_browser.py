@@ -1,0 +1,325 @@
+"""The web viewer in a real headless Chromium against a real ``fleet serve`` process.
+
+The server hosts its Zenoh router on a free port; the live test publishes real wire telemetry
+(and liveliness tokens) to it from a Zenoh client, the server's own telemetry checker judges it,
+and the page must show it.  Screenshots are kept under pytest's temp dir (paths printed) and
+copied to ``tests/artifacts/`` (git-ignored).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import zenoh
+
+from firmware_sim import wire
+from firmware_sim.evaluator import affine_state
+from service.pipeline import load_plan_document
+from tests.service.browser import Page, chromium
+
+pytestmark = pytest.mark.slow
+
+ROOT = Path(__file__).resolve().parents[2]
+CASE_STUDY = ROOT / "examples" / "paper_case_study.json"
+ARTIFACTS = ROOT / "tests" / "artifacts"
+TOKEN = "browser-test-token-0123456789abcdef"
+FLEET = "viewertest"
+BLUE = (31, 119, 180)  # planned agents
+ORANGE = (255, 127, 14)  # reported positions
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Server:
+    url: str
+    zenoh_endpoint: str
+    proc: subprocess.Popen
+    log: Path
+
+    def http(self, method: str, path: str, body: Any = None) -> Any:
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        req.add_header("Authorization", f"Bearer {TOKEN}")
+        req.add_header("Content-Type", "application/json")
+        with urllib.request.urlopen(req, timeout=30) as r:
+            return json.loads(r.read() or b"null")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory) -> Iterator[Server]:
+    tmp = tmp_path_factory.mktemp("viewer-server")
+    port, zport = _free_port(), _free_port()
+    endpoint = f"tcp/127.0.0.1:{zport}"
+    env = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_")}
+    log = tmp / "server.log"
+    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port",
+           str(port), "--data-dir", str(tmp / "data"), "--token", TOKEN, "--log-level",
+           "warning", "--zenoh-listen", endpoint, "--fleet", FLEET]
+    with log.open("wb") as out:
+        proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
+    srv = Server(f"http://127.0.0.1:{port}", endpoint, proc, log)
+    try:
+        deadline = time.monotonic() + 40
+        while True:
+            if proc.poll() is not None:
+                pytest.fail(f"fleet serve exited ({proc.returncode}):\n{log.read_text()}")
+            try:
+                srv.http("GET", "/healthz")
+                break
+            except (OSError, urllib.error.URLError):
+                if time.monotonic() > deadline:
+                    pytest.fail(f"fleet serve did not answer:\n{log.read_text()}")
+                time.sleep(0.1)
+        yield srv
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+@pytest.fixture(scope="module")
+def page(tmp_path_factory) -> Iterator[Page]:
+    with chromium(tmp_path_factory.mktemp("chromium") / "profile") as p:
+        yield p
+
+
+def _keep(page: Page, tmp_path: Path, name: str) -> Path:
+    shot = page.screenshot(tmp_path / name)
+    ARTIFACTS.mkdir(exist_ok=True)
+    shutil.copy(shot, ARTIFACTS / name)
+    print(f"screenshot: {shot} (copied to {ARTIFACTS / name})")
+    return shot
+
+
+def _pixel(page: Page, x: float, y: float) -> list[int]:
+    """RGB of the map canvas at world point (x, y), m."""
+    return page.js(
+        f"(() => {{ const [u, w] = viewer.toPixel({x}, {y});"
+        " const d = document.getElementById('map').getContext('2d')"
+        ".getImageData(Math.round(u), Math.round(w), 1, 1).data; return [d[0], d[1], d[2]]; })()"
+    )
+
+
+def _near(rgb: list[int], ref: tuple[int, int, int], tol: int = 12) -> bool:
+    return all(abs(a - b) <= tol for a, b in zip(rgb, ref, strict=True))
+
+
+def _open(page: Page, server: Server, mission_id: str | None = None) -> None:
+    page.navigate(server.url + "/" + (f"#{mission_id}" if mission_id else ""))
+    page.wait_for("window.viewer !== undefined", what="the viewer script")
+
+
+def _fill_form(page: Page, text: str, token: str) -> None:
+    page.js(
+        f"document.getElementById('scenario-text').value = {json.dumps(text)};"
+        f"document.getElementById('token').value = {json.dumps(token)};"
+        "document.getElementById('submit').click(); true"
+    )
+
+
+def test_submit_the_case_study_then_the_animation_draws_and_the_slider_moves_agents(
+    server, page, tmp_path
+):
+    _open(page, server)
+    _fill_form(page, CASE_STUDY.read_text(), TOKEN)
+    page.wait_for("document.getElementById('submit-result').className === 'ok'",
+                  timeout_s=60, what="the submission to be planned")
+    page.wait_for("viewer.state.samples !== null && viewer.state.box !== null",
+                  what="the mission's samples")
+    assert "paper_case_study" in page.js("document.getElementById('missions').textContent")
+    assert page.js("document.getElementById('cert-verdict').textContent") == "safe for all t"
+    rows = page.js("[...document.querySelectorAll('#cert-table tr')].map(r => r.textContent)")
+    assert any("min obstacle clearance" in r and "O1" in r for r in rows), rows
+    assert page.js("document.querySelectorAll('#worst-marks span').length") >= 4
+
+    # the planned positions the page draws are the server's evaluator's
+    mission_id = page.js("viewer.state.id")
+    plan = server.http("GET", f"/missions/{mission_id}/plan")
+    lp = load_plan_document(plan)
+    X = lp.reference_positions
+    for t in (0.0, 3.25):
+        page.js(f"viewer.setTime({t}); true")
+        js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
+        x, _, _ = affine_state(lp.motion_map, [t]).apply(X)
+        assert np.abs(js_pos - x[0]).max() < 2e-3, t  # linear interpolation between samples
+
+    # agents are drawn where they are: canvas pixels at t = 0 ...
+    page.js("viewer.setTime(0); true")
+    p0 = X[5]
+    assert _near(_pixel(page, *p0), BLUE)
+    # ... and the slider (a real input event) moves them
+    page.js("const s = document.getElementById('time'); s.value = '500';"
+            "s.dispatchEvent(new Event('input')); true")
+    t_mid = page.js("viewer.state.t")
+    assert t_mid == pytest.approx(lp.motion_map.duration_s / 2, abs=0.01)
+    x_mid, _, _ = affine_state(lp.motion_map, [t_mid]).apply(X)
+    assert _near(_pixel(page, *x_mid[0, 5]), BLUE)
+    assert not _near(_pixel(page, *p0), BLUE)
+    assert "3.25" in page.js("document.getElementById('time-label').textContent")
+
+    # play runs the clock, pause stops it
+    page.js("viewer.setTime(0); document.getElementById('play').click(); true")
+    page.wait_for("viewer.state.t > 0.3", what="the animation to advance")
+    page.js("document.getElementById('play').click(); true")
+    t1 = page.js("viewer.state.t")
+    time.sleep(0.3)
+    assert page.js("viewer.state.t") == t1
+    page.js("viewer.setTime(2.875); true")  # where the obstacle clearance is smallest
+    shot = _keep(page, tmp_path, "viewer-plan.png")
+    assert shot.stat().st_size > 20_000
+
+
+def test_a_bad_scenario_and_a_wrong_token_are_explained_in_plain_words(server, page):
+    _open(page, server)
+    bad = json.loads(CASE_STUDY.read_text())
+    bad["limits"]["min_separation_m"] = 5.0
+    bad["route"][0]["scale"] = [0.0, 0.45]
+    _fill_form(page, json.dumps(bad), TOKEN)
+    page.wait_for("document.getElementById('submit-result').className === 'error'",
+                  timeout_s=60, what="the refusal")
+    text = page.js("document.getElementById('submit-result').textContent")
+    items = page.js("[...document.querySelectorAll('#submit-result li')].map(l => l.textContent)")
+    assert text.startswith("The scenario was refused."), text
+    assert items and any("separation" in i for i in items), items
+    assert all(": " in i for i in items), items  # "field: message"
+    _fill_form(page, CASE_STUDY.read_text(), "not-the-token-at-all")
+    page.wait_for("document.getElementById('submit-result').textContent.includes('token')",
+                  timeout_s=30, what="the token error")
+    _fill_form(page, "{not json", TOKEN)
+    page.wait_for("document.getElementById('submit-result').textContent.includes('not valid "
+                  "JSON')", what="the JSON error")
+
+
+class Fleet:
+    """Publishes real wire telemetry and liveliness tokens for a plan's agents (a Zenoh client),
+    flying them exactly on the plan except for planted faults."""
+
+    def __init__(self, endpoint: str, plan: dict[str, Any], mission_id: str, start: float):
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"client"')
+        conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        self.session = zenoh.open(conf)
+        self.lp = load_plan_document(plan)
+        self.mission_id = mission_id
+        self.start = start
+        self.ids = [f"a{i:02d}" for i in range(len(self.lp.reference_positions))]
+        self.tokens = {a: self.session.liveliness().declare_token(wire.alive_key(FLEET, a))
+                       for a in self.ids}
+        self.pubs = {a: self.session.declare_publisher(wire.telemetry_key(FLEET, a))
+                     for a in self.ids}
+        self.off_track = {"a03": 0.4}  # m east of its setpoint (outward): a tracking violation
+        self.silent_after = {"a05": 1.0}  # s of mission time: then it goes quiet and vanishes
+        self.stop = threading.Event()
+        self.sent = 0
+
+    def fly(self, until_s: float, rate_hz: float = 20.0) -> None:
+        X = self.lp.reference_positions
+        m = self.lp.motion_map
+        while not self.stop.is_set():
+            now = time.time()
+            tm = now - self.start
+            if tm > until_s:
+                break
+            x, v, a = affine_state(m, [tm]).apply(X)
+            for i, aid in enumerate(self.ids):
+                if aid in self.silent_after and tm > self.silent_after[aid]:
+                    tok = self.tokens.pop(aid, None)
+                    if tok is not None:
+                        tok.undeclare()
+                    continue
+                sp = x[0, i]
+                pos = sp + np.array([self.off_track.get(aid, 0.0), 0.0])
+                f = self.lp.scenario.mass_kg * a[0, i]
+                sample = wire.TelemetrySample(
+                    agent_id=aid, t_unix_s=now, mission_id=self.mission_id, plan_version=1,
+                    state=wire.STATE_FLYING if tm >= 0 else wire.STATE_WAITING,
+                    position=tuple(pos), velocity=tuple(v[0, i]), command=tuple(f),
+                    command_N=float(np.linalg.norm(f)), command_kind=wire.COMMAND_FORCE,
+                    setpoint_position=tuple(sp), setpoint_velocity=tuple(v[0, i]),
+                    setpoint_acceleration=tuple(a[0, i]),
+                    tracking_error_m=float(np.linalg.norm(pos - sp)),
+                )
+                self.pubs[aid].put(wire.build_telemetry(sample))
+                self.sent += 1
+            time.sleep(max(0.0, 1.0 / rate_hz - (time.time() - now)))
+
+    def close(self) -> None:
+        self.stop.set()
+        self.session.close()
+
+
+def test_the_live_view_shows_reported_positions_violations_and_lost_agents(
+    server, page, tmp_path
+):
+    created = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
+    mission_id = created["id"]
+    start = time.time() + 1.5
+    server.http("POST", f"/missions/{mission_id}/start", {"start_time_unix_s": start})
+    _open(page, server, mission_id)
+    page.wait_for(f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.samples",
+                  what="the started mission")
+    page.wait_for("document.getElementById('live-toggle').checked && viewer.state.live "
+                  "&& viewer.state.live.connected", what="the live stream to connect")
+    fleet = Fleet(server.zenoh_endpoint, created["plan"], mission_id, start)
+    flyer = threading.Thread(target=fleet.fly, args=(5.0,), daemon=True)
+    flyer.start()
+    try:
+        page.wait_for("document.querySelectorAll('#live-table tbody tr').length === 16",
+                      timeout_s=20, what="16 agents in the live table")
+        # the server's checker saw a03 off track and the page shows its violation
+        page.wait_for("[...document.querySelectorAll('#violations li.v')]"
+                      ".some(l => l.textContent.startsWith('tracking') "
+                      "&& l.textContent.includes('a03'))", timeout_s=20,
+                      what="a03's tracking violation")
+        # a05 went quiet and its token vanished: the page marks it lost
+        page.wait_for("document.querySelector('#live-table tr[data-agent=\"a05\"]')"
+                      ".classList.contains('lost')", timeout_s=20, what="a05 lost")
+        row = page.js("[...document.querySelectorAll('#live-table tr[data-agent=\"a07\"] td')]"
+                      ".map(td => td.textContent)")
+        violations = page.js("viewer.state.live.violations.map(v => v.message)")
+        assert row[1] == "flying" and row[5] == "ok", (row, violations)
+        assert all("a07" not in v for v in violations), violations
+        reported = np.array(json.loads("[" + row[2].strip("()") + "]"))
+        planned = np.array(json.loads("[" + row[3].strip("()") + "]"))
+        assert np.abs(reported - planned).max() < 0.011  # on its plan (shown to 0.01 m)
+        # the reported position is drawn: an orange ring around the agent, and the planned
+        # swarm follows the mission's clock
+        t_live = page.js("viewer.state.t")
+        assert 0.0 < t_live <= 6.5
+        a07 = page.js("viewer.state.live.agents.a07.pos")
+        r = page.js("Math.max(2, Math.min(6, 120 / Math.sqrt(16)))") + 3
+        ring = [_pixel(page, a07[0] + dx * r / page.js("viewer.state.view.scale"),
+                       a07[1] + dy * r / page.js("viewer.state.view.scale"))
+                for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        assert sum(_near(c, ORANGE, 40) for c in ring) >= 2, ring
+        status = page.js("document.getElementById('live-status').textContent")
+        assert "16 agents reporting" in status and "1 lost" in status, status
+        _keep(page, tmp_path, "viewer-live.png")
+    finally:
+        fleet.close()
+        flyer.join(10)
+    assert fleet.sent > 100
