@@ -298,7 +298,8 @@ def plot_route(series: PlanSeries, path: Path) -> Path:
         at.setdefault(key, []).append(f"{series.t[k]:.2f}")
     for xy, ts in at.items():
         ax.annotate("t = " + ", ".join(ts) + " s", xy, textcoords="offset points",
-                    xytext=(4, -10), fontsize=7, color="#1f77b4", zorder=6)
+                    xytext=(4, -10), fontsize=7, color="#1f77b4", zorder=6,
+                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
     corners = box_corners_xy(series.center, series.yaw, series.half).reshape(-1, 2)
     _frame(ax, lp, corners)
     _legend(ax, loc="best")

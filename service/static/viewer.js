@@ -666,8 +666,7 @@
     if (L.violations.length === 1) ul.innerHTML = "";
     const li = document.createElement("li");
     li.className = "v";
-    const when = v.t_mission_s === null || v.t_mission_s === undefined ? "" : ` at t = ${Number(v.t_mission_s).toFixed(2)} s`;
-    li.textContent = `${v.check}${when}: ${v.message}`;
+    li.textContent = `${v.check}: ${v.message}`;
     ul.prepend(li);
     scheduleTable();
   }
@@ -687,14 +686,13 @@
     const tb = $("live-table").querySelector("tbody");
     const now = performance.now();
     const ids = Object.keys(L.agents).sort();
-    let lost = 0, viol = 0;
+    let lost = 0;
     tb.innerHTML = "";
     for (const id of ids) {
       const a = L.agents[id];
       const isL = isLost(a, now);
       const isV = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS;
       lost += isL ? 1 : 0;
-      viol += isV ? 1 : 0;
       const tr = document.createElement("tr");
       tr.dataset.agent = id;
       tr.className = isL ? "lost" : isV ? "violation" : "";
@@ -704,7 +702,8 @@
       }
       tb.appendChild(tr);
     }
-    $("live-status").textContent = `live: ${ids.length} agents reporting, ${lost} lost, ${L.violations.length} violations`;
+    const nv = L.violations.length;
+    $("live-status").textContent = `live: ${ids.length} agents reporting, ${lost} lost, ${nv} violation${nv === 1 ? "" : "s"}`;
   }
 
   // ---- wiring ------------------------------------------------------------------------------
