@@ -190,6 +190,7 @@ def test_submit_the_case_study_then_the_animation_draws_and_the_slider_moves_age
     page.js("viewer.setTime(2.875); true")  # where the obstacle clearance is smallest
     shot = _keep(page, tmp_path, "viewer-plan.png")
     assert shot.stat().st_size > 20_000
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
 
 
 def test_a_bad_scenario_and_a_wrong_token_are_explained_in_plain_words(server, page):
@@ -323,3 +324,4 @@ def test_the_live_view_shows_reported_positions_violations_and_lost_agents(
         fleet.close()
         flyer.join(10)
     assert fleet.sent > 100
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
