@@ -74,11 +74,11 @@ class Violation:
     """A suggested fix."""
 
     def message(self) -> str:
-        """One line for people."""
+        """One line for people (the fix is in :attr:`fix`)."""
         where = f"phase {self.phase}, " if self.phase is not None else ""
         return (
             f"{self.constraint} {self.status}: {self.value:.6g} against limit {self.limit:.6g} "
-            f"({where}t = {self.t_s:.4f} s, {self.binding}); fix: {self.fix}"
+            f"({where}t = {self.t_s:.4f} s, {self.binding})"
         )
 
 
