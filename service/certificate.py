@@ -286,8 +286,9 @@ def certify(
 
     # --- homeomorphism, separation, staying together (analytic: extremes at boundaries) ---
     grid = np.unique(np.concatenate([boundaries, np.linspace(0.0, m.duration_s, 257)]))
-    sv = np.linalg.svd(affine_state(m, grid).Q, compute_uv=False)  # (K, dim), descending
-    dets = np.prod(sv, axis=1) * np.sign(np.linalg.det(affine_state(m, grid).Q))
+    Qs = affine_state(m, grid).Q
+    sv = np.linalg.svd(Qs, compute_uv=False)  # (K, dim), descending
+    dets = np.prod(sv, axis=1) * np.sign(np.linalg.det(Qs))
     k_det = int(np.argmin(dets))
     k_min = int(np.argmin(sv[:, -1]))
     k_max = int(np.argmax(sv[:, 0]))
