@@ -83,7 +83,7 @@ def test_sequence_order_flight_and_no_setpoints_after_end() -> None:
     # stream rate at the vehicle: >= 20 Hz, no gap PX4 would call a loss
     gaps = [b - a for a, b in itertools.pairwise(sps)]
     assert len(sps) / (sps[-1] - sps[0]) >= 20.0
-    assert max(gaps) < 0.25
+    assert max(gaps) < 0.5  # PX4's "more than 2 Hz"; typically 40 ms here
     # nothing streamed once the source ended (a packet already in flight may land)
     assert all(t <= ended_at + 0.05 for t in sps)
     assert client.stream.sent == len(sps)
@@ -218,6 +218,27 @@ def test_drop_out_of_offboard_beyond_bound_fails_and_stops_streaming() -> None:
     assert client.state == ClientState.FAILED
     assert "left OFFBOARD 2 times" in client.status.reason
     assert sps and max(sps) <= failed_at + 0.05
+
+
+def test_vehicle_that_goes_silent_is_reported_then_given_up() -> None:
+    port = free_udp_port()
+    cfg = OffboardConfig(link_timeout_s=1.0, give_up_s=2.5)
+    start = time.monotonic()
+    client = OffboardClient(hover_for(60.0, start), cfg, now_s=start)
+    with VehicleThread(port):
+
+        def stop_when_active() -> bool:  # leave the with-block once flying
+            return client.state == ClientState.ACTIVE and time.monotonic() - start > 3.0
+
+        run_offboard(f"udpin:127.0.0.1:{port}", client, duration_s=10.0,
+                     should_stop=stop_when_active)  # fmt: skip
+    t_silent = time.monotonic()  # the vehicle thread has stopped: nothing answers any more
+    run_offboard(f"udpin:127.0.0.1:{port}", client, duration_s=10.0)
+    took = time.monotonic() - t_silent
+    assert client.state == ClientState.FAILED
+    assert "no HEARTBEAT from the vehicle for 2.5 s" in client.status.reason
+    assert any(not s.link_ok and s.state == ClientState.ACTIVE for s in client.history)
+    assert took < 2.5 + 1.0
 
 
 def test_source_errors_are_counted_not_sent() -> None:
