@@ -239,7 +239,12 @@
         sep.push(best);
       }
     }
-    state.series = { act, sep: pairwise ? sep : null };
+    let zlo = null, zhi = null;
+    if (dim === 3) {
+      zlo = S.x.map((xk) => Math.min(...xk.map((p) => p[2])));
+      zhi = S.x.map((xk) => Math.max(...xk.map((p) => p[2])));
+    }
+    state.series = { act, sep: pairwise ? sep : null, zlo, zhi };
     state.view = fitView();
     placeWorstMarks();
   }
@@ -379,16 +384,22 @@
       pathPoly(ctx, sc.domain.polygon);
       ctx.setLineDash([8, 5]); ctx.strokeStyle = "#222"; ctx.lineWidth = 1.5; ctx.stroke(); ctx.setLineDash([]);
     }
+    const labels = new Map(); // stacked prisms share a footprint: one label lists them all
     for (const ob of sc.obstacles || []) {
       pathPoly(ctx, ob.polygon);
       ctx.fillStyle = "#c8c8c8"; ctx.fill();
       const hot = ob.name === c.closest_obstacle && near(c.min_obstacle_clearance_t_s);
       ctx.strokeStyle = hot ? "#d62728" : "#555"; ctx.lineWidth = hot ? 3 : 1; ctx.stroke();
-      const cx = ob.polygon.reduce((s, p) => s + p[0], 0) / ob.polygon.length;
-      const cy = ob.polygon.reduce((s, p) => s + p[1], 0) / ob.polygon.length;
+      const key = JSON.stringify(ob.polygon);
+      if (!labels.has(key)) labels.set(key, { polygon: ob.polygon, lines: [] });
+      labels.get(key).lines.push(ob.name + (ob.z_range ? ` (z ${ob.z_range[0]}-${ob.z_range[1]} m)` : ""));
+    }
+    for (const { polygon, lines } of labels.values()) {
+      const cx = polygon.reduce((s, p) => s + p[0], 0) / polygon.length;
+      const cy = polygon.reduce((s, p) => s + p[1], 0) / polygon.length;
       const [u, w] = toPixel(cx, cy);
       ctx.fillStyle = "#333"; ctx.font = "12px sans-serif"; ctx.textAlign = "center";
-      ctx.fillText(ob.name + (ob.z_range ? ` (z ${ob.z_range[0]}-${ob.z_range[1]} m)` : ""), u, w);
+      lines.forEach((text, i) => ctx.fillText(text, u, w + (i - (lines.length - 1) / 2) * 14));
     }
     pathPoly(ctx, boxCorners(sc.start.center, sc.start.size, deg(sc.start.yaw_deg || 0)));
     ctx.strokeStyle = "#2ca02c"; ctx.lineWidth = 2; ctx.stroke();
@@ -473,6 +484,8 @@
 
   function drawChart() {
     const cv = $("chart");
+    const wantH = state.series && state.series.zlo ? 450 : 300;
+    if (cv.height !== wantH) cv.height = wantH;
     const ctx = cv.getContext("2d");
     ctx.clearRect(0, 0, cv.width, cv.height);
     ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, cv.width, cv.height);
@@ -491,6 +504,11 @@
       panels.push({ top: 160, h: 110, ys: state.series.sep, lines: [[lim.min_separation_m, "min separation"]], label: "closest pair (m)",
         worst: [[plan.certificate.min_separation_t_s, plan.certificate.min_separation_m]] });
     }
+    if (state.series.zlo) {
+      const zr = plan.scenario.domain && plan.scenario.domain.z_range;
+      panels.push({ top: panels[panels.length - 1].top + 150, h: 110, ys: state.series.zhi, ys2: state.series.zlo,
+        lines: zr ? [[zr[1], "domain top"]] : [], label: "altitude of the swarm, lowest and highest (m)", worst: [] });
+    }
     const X = (t) => left + (t / T) * (right - left);
     for (const p of panels) {
       const vals = p.ys.concat(p.lines.map((l) => l[0]).filter((v) => v !== null && v !== undefined));
@@ -507,9 +525,12 @@
         ctx.beginPath(); ctx.moveTo(left, Y(v)); ctx.lineTo(right, Y(v)); ctx.stroke(); ctx.setLineDash([]);
         ctx.fillStyle = "#d62728"; ctx.textAlign = "right"; ctx.fillText(`${name} ${v}`, right - 4, Y(v) - 3);
       }
-      ctx.strokeStyle = "#1f77b4"; ctx.lineWidth = 1.5; ctx.beginPath();
-      p.ys.forEach((v, k) => { if (k) ctx.lineTo(X(ts[k]), Y(v)); else ctx.moveTo(X(ts[k]), Y(v)); });
-      ctx.stroke();
+      for (const ys of [p.ys, p.ys2]) {
+        if (!ys) continue;
+        ctx.strokeStyle = "#1f77b4"; ctx.lineWidth = 1.5; ctx.beginPath();
+        ys.forEach((v, k) => { if (k) ctx.lineTo(X(ts[k]), Y(v)); else ctx.moveTo(X(ts[k]), Y(v)); });
+        ctx.stroke();
+      }
       for (const [tw, vw] of p.worst) {
         if (tw === null || tw === undefined || vw === null || vw === undefined) continue;
         ctx.fillStyle = "#d62728"; ctx.beginPath();

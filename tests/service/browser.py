@@ -143,6 +143,7 @@ def chromium(user_data_dir: Path) -> Iterator[Page]:
     """A headless Chromium with one blank tab; always terminated at the end."""
     binary = chromium_path()
     user_data_dir.mkdir(parents=True, exist_ok=True)
+    (user_data_dir / "DevToolsActivePort").unlink(missing_ok=True)  # a stale one misleads
     log = user_data_dir.parent / "chromium.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(

@@ -325,3 +325,23 @@ def test_the_live_view_shows_reported_positions_violations_and_lost_agents(
         flyer.join(10)
     assert fleet.sent > 100
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+
+
+def test_a_3d_mission_is_drawn_as_a_top_view_with_altitude(server, page, tmp_path):
+    scenario = json.loads((ROOT / "examples" / "quadcopter_gap_3d.json").read_text())
+    created = server.http("POST", "/missions", scenario)
+    _open(page, server, created["id"])
+    page.wait_for(f"viewer.state.id === {json.dumps(created['id'])} && viewer.state.box",
+                  what="the 3-D mission")
+    lp = load_plan_document(created["plan"])
+    t = 3.0
+    page.js(f"viewer.setTime({t}); true")
+    x, _, _ = affine_state(lp.motion_map, [t]).apply(lp.reference_positions)
+    js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
+    assert js_pos.shape == (32, 3) and np.abs(js_pos - x[0]).max() < 5e-3
+    hits = sum(_near(_pixel(page, *p[:2]), BLUE) for p in x[0])
+    assert hits >= 28, hits  # every agent drawn (a few may sit under a label or the box line)
+    # the chart grows a third panel: the swarm's altitude
+    assert page.js("document.getElementById('chart').height") == 450
+    _keep(page, tmp_path, "viewer-3d.png")
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
