@@ -1,0 +1,397 @@
+#!/usr/bin/env python3
+"""Benchmark the Zenoh side: map size vs N, publish-to-all latency, checker throughput, agent cost.
+
+Usage: ``.venv/bin/python scripts/bench_zenoh.py [--quick] [--json]``.  Prints a Markdown table
+per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
+
+1. Map envelope bytes for N agents (constant), beside a per-agent trajectory upload: every
+   agent's setpoint (position, velocity, acceleration, float64) at 50 Hz for the whole plan.
+2. Publish-to-all-agents latency: the server (hosted router) signs and puts a map; S client
+   sessions (one per simulated agent, spread over worker processes) each verify and adopt it.
+   Latency per publish = the last session's adoption time minus the put time, same clock.
+3. Checker throughput with >= 1000 simulated agents: telemetry bytes parsed and checked in
+   batches of one tick, agent-samples per second.
+4. One agent process (``fleet agent``, 50 Hz) flying the case study: resident memory and CPU
+   share of one core, from /proc.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CASE_STUDY = ROOT / "examples" / "paper_case_study.json"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def scenario_with(n: int) -> dict:
+    sc = json.loads(CASE_STUDY.read_text())
+    if n != 16:
+        sc = copy.deepcopy(sc)
+        sc["agents"] = {
+            "generate": {"count": n, "layout": "grid", "min_spacing_m": 2.0 / (n**0.5 + 1)},
+            "radius_m": 0.01 if n <= 400 else 0.001,
+            "mass_kg": 0.2,
+        }
+    return sc
+
+
+def plan_for(n: int) -> dict:
+    from service.pipeline import plan_document
+
+    return plan_document(scenario_with(n))
+
+
+# -- 1. map size -----------------------------------------------------------------------------
+
+
+def bench_map_size(ns: list[int]) -> list[dict]:
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from firmware_sim import wire
+    from firmware_sim.motion_map import MotionMap
+
+    key = Ed25519PrivateKey.generate()
+    rows = []
+    for n in ns:
+        doc = plan_for(n)
+        m = MotionMap.from_dict(doc["motion_map"])
+        env = wire.build_map_envelope(
+            m,
+            fleet="demo",
+            mission_id="00000000-0000-4000-8000-000000000000",
+            plan_version=1_800_000_000_000,
+            start_time_unix_s=1_800_000_000.0,
+            valid_until_unix_s=1_800_000_606.5,
+            private_key=key,
+        )
+        samples = int(m.duration_s * 50) + 1
+        per_agent = samples * 3 * m.dim * 8
+        rows.append({"agents": n, "map_bytes": len(env), "per_agent_upload_bytes": per_agent * n})
+    return rows
+
+
+# -- 2. publish-to-all latency -----------------------------------------------------------------
+
+
+def worker(endpoint: str, sessions: int, publishes: int, pubkey: str, timeout_s: float) -> None:
+    """Worker process: S client sessions, each a MapReceiver; prints adoption times as JSON."""
+    from firmware_sim import wire, zlink
+
+    key = wire.decode_public_key(pubkey)
+    got: list[tuple[int, int, float]] = []
+    opened = []
+    receivers = []
+    for s in range(sessions):
+        sess = zlink.open_client([endpoint], retry_for_s=10)
+        opened.append(sess)
+
+        def on_change(vm, s=s) -> None:
+            got.append((s, vm.plan_version, time.time()))
+
+        r = zlink.MapReceiver(sess, "bench", key, on_change=on_change)
+        r.start(query_timeout_s=0.2)
+        receivers.append(r)
+    print("ready", flush=True)
+    deadline = time.time() + timeout_s
+    while len(got) < sessions * publishes and time.time() < deadline:
+        time.sleep(0.01)
+    for r in receivers:
+        r.close()
+    for sess in opened:
+        sess.close()
+    print(json.dumps(got), flush=True)
+
+
+def bench_latency(n_agents: int, publishes: int, per_worker: int = 16) -> dict:
+    from service.distribution import DistributionSettings, Distributor
+
+    doc = plan_for(16)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory() as tmp:
+        dist = Distributor(
+            DistributionSettings(data_dir=Path(tmp), fleet="bench", listen=(endpoint,))
+        )
+        dist.open()
+        procs = []
+        try:
+            left = n_agents
+            while left > 0:
+                k = min(per_worker, left)
+                left -= k
+                procs.append(
+                    subprocess.Popen(
+                        [
+                            sys.executable,
+                            __file__,
+                            "--worker",
+                            endpoint,
+                            str(k),
+                            str(publishes),
+                            dist.public_key_text,
+                        ],
+                        stdout=subprocess.PIPE,
+                        text=True,
+                    )
+                )
+            for p in procs:
+                assert p.stdout.readline().strip() == "ready"
+            time.sleep(0.5)
+            put_at: dict[int, float] = {}
+            for _ in range(publishes):
+                t = time.time()
+                res = dist.publish("lat", doc, t + 60.0)
+                put_at[res["plan_version"]] = t
+                time.sleep(0.1)
+            results = []
+            for p in procs:
+                out = p.stdout.readline()
+                p.wait(30)
+                results.extend(json.loads(out))
+        finally:
+            for p in procs:
+                if p.poll() is None:
+                    p.kill()
+            dist.close()
+    per_publish: dict[int, list[float]] = {}
+    for _s, version, t in results:
+        if version in put_at:
+            per_publish.setdefault(version, []).append(t - put_at[version])
+    complete = [max(v) for v in per_publish.values() if len(v) == n_agents]
+    each = sorted(x for v in per_publish.values() for x in v)
+    complete.sort()
+
+    def pct(xs: list[float], q: float) -> float:
+        return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))] * 1000.0
+
+    return {
+        "agents": n_agents,
+        "processes": len(procs),
+        "publishes": publishes,
+        "complete": len(complete),
+        "all_p50_ms": pct(complete, 0.5),
+        "all_p99_ms": pct(complete, 0.99),
+        "each_p50_ms": pct(each, 0.5),
+        "each_p99_ms": pct(each, 0.99),
+    }
+
+
+# -- 3. checker throughput ----------------------------------------------------------------------
+
+
+def bench_checker(n: int, ticks: int) -> dict:
+    from firmware_sim import wire
+    from firmware_sim.evaluator import affine_state
+    from service.monitor import CheckLimits, TelemetryChecker
+    from service.pipeline import load_plan_document
+
+    doc = plan_for(n)
+    lp = load_plan_document(doc)
+    T = doc["duration_s"]
+    t0 = 1_800_000_000.0
+    ts = [T * k / (ticks - 1) for k in range(ticks)]
+    st = affine_state(lp.motion_map, ts)
+    x, v, a = st.apply(lp.reference_positions)
+    payloads = []
+    for k, t in enumerate(ts):
+        tick = []
+        for i in range(n):
+            p = tuple(x[k, i].tolist())
+            tick.append(
+                wire.build_telemetry(
+                    wire.TelemetrySample(
+                        agent_id=f"a{i:04d}",
+                        t_unix_s=t0 + t,
+                        mission_id="m",
+                        plan_version=1,
+                        state="flying",
+                        position=p,
+                        velocity=tuple(v[k, i].tolist()),
+                        command=tuple((0.2 * a[k, i]).tolist()),
+                        command_N=float(0.2 * (a[k, i] ** 2).sum() ** 0.5),
+                        command_kind="force",
+                        setpoint_position=p,
+                        setpoint_velocity=tuple(v[k, i].tolist()),
+                        setpoint_acceleration=tuple(a[k, i].tolist()),
+                        tracking_error_m=0.0,
+                    )
+                )
+            )
+        payloads.append(tick)
+    checker = TelemetryChecker(CheckLimits.from_plan(doc), mission_id="m", start_time_unix_s=t0)
+    t_parse = t_check = 0.0
+    violations = 0
+    for tick in payloads:
+        a0 = time.perf_counter()
+        batch = [wire.parse_agent_message(b) for b in tick]
+        a1 = time.perf_counter()
+        violations += len(checker.check(batch))
+        a2 = time.perf_counter()
+        t_parse += a1 - a0
+        t_check += a2 - a1
+    samples = n * ticks
+    return {
+        "agents": n,
+        "ticks": ticks,
+        "samples": samples,
+        "violations": violations,
+        "samples_per_s_parse_and_check": samples / (t_parse + t_check),
+        "samples_per_s_check_only": samples / t_check,
+    }
+
+
+# -- 4. one agent process --------------------------------------------------------------------------
+
+
+def _proc_cpu_s(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _proc_rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024.0
+    return float("nan")
+
+
+def bench_agent(window_s: float, entry: str = "service.cli", env: dict | None = None) -> dict:
+    from firmware_sim import wire
+    from service.distribution import DistributionSettings, Distributor
+    from service.pipeline import load_plan_document
+
+    doc = plan_for(16)
+    X = load_plan_document(doc).reference_positions[0].tolist()
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with tempfile.TemporaryDirectory() as tmp:
+        dist = Distributor(
+            DistributionSettings(data_dir=Path(tmp), fleet="bench", listen=(endpoint,))
+        )
+        dist.open()
+        got = []
+        sub = dist.session.declare_subscriber(
+            wire.all_telemetry_key("bench"), lambda s: got.append(1)
+        )
+        agent = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                entry,
+                "agent",
+                "--id",
+                "a00",
+                "--reference",
+                *map(str, X),
+                "--mass-kg",
+                "0.2",
+                "--max-force-N",
+                "2.0",
+                "--router",
+                endpoint,
+                "--public-key",
+                dist.public_key_text,
+                "--fleet",
+                "bench",
+                "--rate",
+                "50",
+                "--log-level",
+                "warning",
+            ],
+            cwd=ROOT,
+            env={**os.environ, **(env or {})},
+        )
+        try:
+            time.sleep(2.0)
+            # keep the agent flying for the whole window: repeat the case study
+            dist.publish("cost", doc, time.time() + 0.2)
+            time.sleep(0.5)
+            c0, w0, n0 = _proc_cpu_s(agent.pid), time.monotonic(), len(got)
+            time.sleep(window_s)
+            c1, w1, n1 = _proc_cpu_s(agent.pid), time.monotonic(), len(got)
+            rss = _proc_rss_mb(agent.pid)
+        finally:
+            agent.terminate()
+            agent.wait(10)
+            sub.undeclare()
+            dist.close()
+    return {
+        "rss_mb": rss,
+        "cpu_percent_of_one_core": 100.0 * (c1 - c0) / (w1 - w0),
+        "telemetry_hz": (n1 - n0) / (w1 - w0),
+        "window_s": window_s,
+    }
+
+
+# -- main ------------------------------------------------------------------------------------------
+
+
+def main() -> int:
+    if len(sys.argv) > 1 and sys.argv[1] == "--worker":
+        worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], 60.0)
+        return 0
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions")
+    ap.add_argument("--json", action="store_true", help="print all figures as one JSON object")
+    args = ap.parse_args()
+    q = args.quick
+    out = {
+        "map_size": bench_map_size([16, 64, 256, 1024] if q else [16, 64, 256, 1024, 4096]),
+        "latency": [bench_latency(16, 20 if q else 100), bench_latency(64, 20 if q else 100)],
+        "checker": bench_checker(1024, 20 if q else 60),
+        "agent": bench_agent(5.0 if q else 20.0, "service.commands.fleet_ops"),
+        "agent_via_fleet_cli": bench_agent(5.0 if q else 20.0, "service.cli"),
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    print(
+        "| agents N | map envelope, bytes | per-agent upload (x, v, a at 50 Hz, float64), bytes |"
+    )
+    print("|---:|---:|---:|")
+    for r in out["map_size"]:
+        print(f"| {r['agents']} | {r['map_bytes']} | {r['per_agent_upload_bytes']:,} |")
+    print()
+    print(
+        "| agents | processes | publishes | all agents have it, p50 / p99 ms | "
+        "each agent, p50 / p99 ms |"
+    )
+    print("|---:|---:|---:|---:|---:|")
+    for r in out["latency"]:
+        print(
+            f"| {r['agents']} | {r['processes']} | {r['publishes']} ({r['complete']} complete)"
+            f" | {r['all_p50_ms']:.2f} / {r['all_p99_ms']:.2f} | "
+            f"{r['each_p50_ms']:.2f} / {r['each_p99_ms']:.2f} |"
+        )
+    print()
+    c = out["checker"]
+    print(
+        f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples, "
+        f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
+        f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations)"
+    )
+    a = out["agent"]
+    print(
+        f"agent process: RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % "
+        f"of one core, telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
+    )
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
