@@ -643,6 +643,8 @@ def build_map_rejected(notice: MapRejected) -> bytes:
 
 def _tuple(data: dict[str, Any], key: str, dim: int | None) -> tuple[float, ...]:
     v = data.get(key)
+    if type(v) is list and (dim is None or len(v) == dim) and all(type(x) is float for x in v):
+        return tuple(v)  # the fast path: what build_telemetry writes
     if not isinstance(v, list) or (dim is not None and len(v) != dim):
         raise WireFormatError(f"telemetry.{key}: expected a list of {dim or 2} or 3 numbers")
     out = []

@@ -119,7 +119,7 @@ def worker(endpoint: str, sessions: int, publishes: int, pubkey: str, timeout_s:
     print(json.dumps(got), flush=True)
 
 
-def bench_latency(n_agents: int, publishes: int, per_worker: int = 16) -> dict:
+def bench_latency(n_agents: int, publishes: int, per_worker: int = 4) -> dict:
     from service.distribution import DistributionSettings, Distributor
 
     doc = plan_for(16)

@@ -250,7 +250,7 @@ class TelemetryChecker:
         value: float,
         limit: float,
         unit: str,
-        message: str,
+        message: str | Callable[[], str],
         out: list[wire.Violation],
     ) -> None:
         key = (check, agents)
@@ -271,7 +271,7 @@ class TelemetryChecker:
             limit=float(limit),
             unit=unit,
             mission_id=self.mission_id,
-            message=f"{when}: {message}",
+            message=f"{when}: {message() if callable(message) else message}",
         )
         self.violations.append(v)
         out.append(v)
@@ -314,67 +314,101 @@ class TelemetryChecker:
         aid = (s.agent_id,)
         following = s.state in FLYING_STATES
         c = s.command_N
+        t = s.t_unix_s
+        err = s.tracking_error_m
         if following:
             if c > self._max_cmd.value:
-                self._max_cmd = _Worst(c, s.t_unix_s, aid)
+                self._max_cmd = _Worst(c, t, aid)
             if c < self._min_cmd.value:
-                self._min_cmd = _Worst(c, s.t_unix_s, aid)
-            if s.tracking_error_m > self._max_err.value:
-                self._max_err = _Worst(s.tracking_error_m, s.t_unix_s, aid)
+                self._min_cmd = _Worst(c, t, aid)
+            if err > self._max_err.value:
+                self._max_err = _Worst(err, t, aid)
         if lim.dim == 2 and lim.max_force_N is not None:
-            bad = following and c > lim.max_force_N * (1 + _REL_TOL)
             self._episode(
                 "force",
                 aid,
-                bad,
-                s.t_unix_s,
+                following and c > lim.max_force_N * (1 + _REL_TOL),
+                t,
                 c,
                 lim.max_force_N,
                 "N",
-                f"{s.agent_id} commands {c:.4g} N, above max_force_N {lim.max_force_N:.4g} N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N, above max_force_N {lim.max_force_N:.4g} N"
+                ),
                 out,
             )
         if lim.dim == 3 and lim.max_thrust_N is not None:
-            bad = following and c > lim.max_thrust_N * (1 + _REL_TOL)
             self._episode(
                 "thrust_max",
                 aid,
-                bad,
-                s.t_unix_s,
+                following and c > lim.max_thrust_N * (1 + _REL_TOL),
+                t,
                 c,
                 lim.max_thrust_N,
                 "N",
-                f"{s.agent_id} commands {c:.4g} N of thrust, above max_thrust_N "
-                f"{lim.max_thrust_N:.4g} N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N of thrust, above max_thrust_N "
+                    f"{lim.max_thrust_N:.4g} N"
+                ),
                 out,
             )
         if lim.dim == 3 and lim.min_thrust_N is not None:
-            bad = following and c < lim.min_thrust_N * (1 - _REL_TOL)
             self._episode(
                 "thrust_min",
                 aid,
-                bad,
-                s.t_unix_s,
+                following and c < lim.min_thrust_N * (1 - _REL_TOL),
+                t,
                 c,
                 lim.min_thrust_N,
                 "N",
-                f"{s.agent_id} commands {c:.4g} N of thrust, below min_thrust_N "
-                f"{lim.min_thrust_N:.4g} N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N of thrust, below min_thrust_N "
+                    f"{lim.min_thrust_N:.4g} N"
+                ),
                 out,
             )
-        bad = following and s.tracking_error_m > lim.tracking_limit_m
         self._episode(
             "tracking",
             aid,
-            bad,
-            s.t_unix_s,
-            s.tracking_error_m,
+            following and err > lim.tracking_limit_m,
+            t,
+            err,
             lim.tracking_limit_m,
             "m",
-            f"{s.agent_id} is {s.tracking_error_m:.4g} m off its setpoint, above the budget "
-            f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m",
+            lambda: (
+                f"{s.agent_id} is {err:.4g} m off its setpoint, above the budget "
+                f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m"
+            ),
             out,
         )
+
+    def _flag(
+        self,
+        check: str,
+        batch: list[wire.TelemetrySample],
+        bad: np.ndarray,
+        key: Callable[[wire.TelemetrySample], tuple[str, ...]],
+        text: Callable[[wire.TelemetrySample], str],
+        out: list[wire.Violation],
+    ) -> None:
+        """Episodes of a vectorised per-sample check: open the bad ones, close the good ones."""
+        lim = self.limits
+        for i in np.flatnonzero(bad):
+            s = batch[int(i)]
+            self._episode(
+                check,
+                key(s),
+                True,
+                s.t_unix_s,
+                0.0,
+                lim.radius_m,
+                "m",
+                lambda s=s: text(s),
+                out,
+            )
+        if any(k[0] == check for k in self._open):
+            for i in np.flatnonzero(~bad):
+                self._open.pop((check, key(batch[int(i)])), None)
 
     def _check_world(
         self, batch: list[wire.TelemetrySample], pos: np.ndarray, out: list[wire.Violation]
@@ -382,42 +416,38 @@ class TelemetryChecker:
         lim = self.limits
         x, y = pos[:, 0], pos[:, 1]
         z = pos[:, 2] if lim.dim == 3 else None
+        r = lim.radius_m
         if self._domain is not None:
             inside = shapely.contains_xy(self._domain, x, y)
             if z is not None and lim.domain_z is not None:
                 lo, hi = lim.domain_z
-                inside &= (z - lim.radius_m >= lo) & (z + lim.radius_m <= hi)
-            for s, ok in zip(batch, inside, strict=True):
-                self._episode(
-                    "domain",
-                    (s.agent_id,),
-                    not ok,
-                    s.t_unix_s,
-                    0.0,
-                    lim.radius_m,
-                    "m",
-                    f"{s.agent_id} at {_fmt(s.position)} is outside the domain "
-                    f"(radius {lim.radius_m:.3g} m)",
-                    out,
-                )
+                inside &= (z - r >= lo) & (z + r <= hi)
+            self._flag(
+                "domain",
+                batch,
+                ~inside,
+                lambda s: (s.agent_id,),
+                lambda s: (
+                    f"{s.agent_id} at {_fmt(s.position)} is outside the domain (radius {r:.3g} m)"
+                ),
+                out,
+            )
         for ob, p in self._obstacles:
             hit = shapely.contains_xy(p, x, y) | shapely.intersects_xy(p.boundary, x, y)
             if z is not None and ob.z_range is not None:
                 lo, hi = ob.z_range
-                hit &= (z + lim.radius_m >= lo) & (z - lim.radius_m <= hi)
-            for s, h in zip(batch, hit, strict=True):
-                self._episode(
-                    "obstacle",
-                    (s.agent_id, ob.name),
-                    bool(h),
-                    s.t_unix_s,
-                    0.0,
-                    lim.radius_m,
-                    "m",
-                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle {ob.name} "
-                    f"(radius {lim.radius_m:.3g} m)",
-                    out,
-                )
+                hit &= (z + r >= lo) & (z - r <= hi)
+            self._flag(
+                "obstacle",
+                batch,
+                hit,
+                lambda s, ob=ob: (s.agent_id, ob.name),
+                lambda s, ob=ob: (
+                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle "
+                    f"{ob.name} (radius {r:.3g} m)"
+                ),
+                out,
+            )
 
     def _check_separation(
         self, batch: list[wire.TelemetrySample], out: list[wire.Violation]
