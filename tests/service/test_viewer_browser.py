@@ -345,3 +345,46 @@ def test_a_3d_mission_is_drawn_as_a_top_view_with_altitude(server, page, tmp_pat
     assert page.js("document.getElementById('chart').height") == 450
     _keep(page, tmp_path, "viewer-3d.png")
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+
+
+def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_killed(
+    page, tmp_path
+):
+    """The demo's own processes: fleet serve with its router, and real simulated agents (one
+    process hosting all 16) flying the signed map; the agent process is killed mid-flight."""
+    from service.commands.fleet_ops import AliveWatch, DemoRun
+
+    run = DemoRun(json.loads(CASE_STUDY.read_text()), tmp_path / "demo", fleet="viewerdemo",
+                  per_process=16, rate_hz=20.0)
+    watch = None
+    try:
+        run.start_server()
+        run.submit()
+        watch = AliveWatch(run.endpoint, run.fleet)
+        run.spawn_agents()
+        assert watch.wait_alive(16, 30.0), f"only {watch.count()} agents came up"
+        run.start(lead_s=2.0)
+        srv = Server(run.url, run.endpoint, run.server, tmp_path / "unused.log")
+        _open(page, srv, run.mission_id)
+        page.wait_for("viewer.state.live && viewer.state.live.connected", timeout_s=20,
+                      what="the live stream")
+        page.wait_for("[...document.querySelectorAll('#live-table tbody tr')].filter("
+                      "r => r.children[1].textContent === 'flying').length === 16",
+                      timeout_s=20, what="16 flying agents")
+        page.wait_for(f"viewer.state.t > 1.0 && viewer.state.t < {6.5}", timeout_s=10,
+                      what="the mission clock")
+        errs = page.js("Object.values(viewer.state.live.agents).map(a => a.err)")
+        assert len(errs) == 16 and max(errs) < 0.05, errs  # real agents track their setpoints
+        assert page.js("viewer.state.live.violations.length") == 0, page.js(
+            "viewer.state.live.violations.map(v => v.message)")
+        _keep(page, tmp_path, "viewer-demo.png")
+        for p in run.agents:
+            p.kill()
+        page.wait_for("document.querySelectorAll('#live-table tr.lost').length === 16",
+                      timeout_s=20, what="all 16 agents lost after the kill")
+        assert "16 lost" in page.js("document.getElementById('live-status').textContent")
+        assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+    finally:
+        if watch is not None:
+            watch.close()
+        run.stop()
