@@ -160,7 +160,9 @@
     $("empty").hidden = true;
     $("mission").hidden = false;
     $("mission-title").textContent = "loading...";
-    state.samples = null;
+    state.samples = null; // until the new mission's samples arrive, nothing old is drawn
+    state.box = null;
+    state.series = null;
     try {
       const [mission, plan] = await Promise.all([
         api("GET", `/missions/${id}`),
@@ -489,7 +491,7 @@
     const ctx = cv.getContext("2d");
     ctx.clearRect(0, 0, cv.width, cv.height);
     ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, cv.width, cv.height);
-    if (!state.series) return;
+    if (!state.series || !state.samples) return;
     const plan = state.plan;
     const lim = plan.scenario.limits;
     const ts = state.samples.t;
@@ -589,7 +591,7 @@
   // ---- time --------------------------------------------------------------------------------
 
   function setTime(t) {
-    if (!state.mission) return;
+    if (!state.mission || !state.samples) return;
     const T = state.mission.duration_s;
     state.t = Math.min(Math.max(t, 0), T);
     $("time").value = String(Math.round((state.t / T) * 1000));
