@@ -49,6 +49,8 @@ def scenario_with(n: int) -> dict:
             "radius_m": 0.01 if n <= 400 else 0.001,
             "mass_kg": 0.2,
         }
+        if n > 400:  # a denser grid: scale the spacing rule with it (case-study route kept)
+            sc["limits"]["min_separation_m"] = 0.3 * 2.0 / n**0.5
     return sc
 
 
@@ -385,11 +387,15 @@ def main() -> int:
         f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
         f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations)"
     )
-    a = out["agent"]
-    print(
-        f"agent process: RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % "
-        f"of one core, telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
-    )
+    for name, label in (
+        ("agent", "python -m service.commands.fleet_ops agent"),
+        ("agent_via_fleet_cli", "fleet agent (through service.cli)"),
+    ):
+        a = out[name]
+        print(
+            f"{label}: RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % "
+            f"of one core, telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
+        )
     return 0
 
 
