@@ -41,9 +41,20 @@ def check_clean_flight(report: dict, n: int) -> None:
 def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
     """`fleet demo --json`: 16 separate agent processes, zero violations, all in the goal box."""
     proc = subprocess.run(
-        [sys.executable, "-m", "service.cli", "demo", "--json", "--quiet",
-         "--data-dir", str(tmp_path)],
-        cwd=ROOT, capture_output=True, text=True, timeout=150,
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "demo",
+            "--json",
+            "--quiet",
+            "--data-dir",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=150,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
@@ -78,15 +89,48 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
     run.per_process = 13
     run.spawn_agents([i for i in range(16) if i not in (3, 7, 12)])
     watch = AliveWatch(run.endpoint, run.fleet)
+    # a standalone checker too (`fleet monitor`), which learns the start time from the map
+    monitor = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "monitor",
+            "--plan",
+            str(run.data_dir / "demo-plan.json"),
+            "--public-key",
+            str(run.public_key_path),
+            "--router",
+            run.endpoint,
+            "--fleet",
+            run.fleet,
+            "--json",
+            "--log-level",
+            "error",
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         t0 = fly(run, watch, 16)
         sleep_until(t0 + 3.0)  # mid-mission, in leg 2
         for p in victims:
             os.kill(p.pid, signal.SIGKILL)
         report = run.wait_report(30.0)
+        out, err = monitor.communicate(timeout=30)
     finally:
         watch.close()
+        if monitor.poll() is None:
+            monitor.kill()
+            monitor.wait(5)
     lost = ["a03", "a07", "a12"]
+    assert monitor.returncode == 1, err[-2000:]  # it found violations
+    standalone = json.loads(out)
+    assert standalone["lost_agents"] == lost
+    assert standalone["mission_id"] == run.mission_id
+    assert {v["check"] for v in standalone["violations"]} == {"vanished"}
     assert report["lost_agents"] == lost
     assert {v["check"] for v in report["violations"]} == {"vanished"}
     assert sorted(a for v in report["violations"] for a in v["agents"]) == lost
@@ -98,8 +142,7 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
 
 
 def test_router_restart_mid_mission_agents_keep_flying_and_the_checker_recovers(tmp_path):
-    run = DemoRun(SCENARIO, tmp_path / "data", fleet="e2e", external_router=True,
-                  per_process=8)
+    run = DemoRun(SCENARIO, tmp_path / "data", fleet="e2e", external_router=True, per_process=8)
     try:
         run.start_server()
         run.submit()
@@ -140,8 +183,11 @@ def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_re
         # an earlier mission: started, then aborted; its signed map is kept for a replay
         old_id = old["id"]
         run.http("POST", f"/missions/{old_id}/start", {"start_time_unix_s": time.time() + 100})
-        replies = [r.ok.payload.to_bytes() for r in rogue.get(wire.all_maps_key(run.fleet),
-                                                              timeout=2.0) if r.ok]
+        replies = [
+            r.ok.payload.to_bytes()
+            for r in rogue.get(wire.all_maps_key(run.fleet), timeout=2.0)
+            if r.ok
+        ]
         old_map = next(d for d in replies if wire.parse_map_envelope(d).mission_id == old_id)
         run.http("POST", f"/missions/{old_id}/abort")
         run.submit()
@@ -154,9 +200,13 @@ def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_re
         from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
         forged = wire.build_map_envelope(
-            wire.parse_map_envelope(old_map).motion_map(), fleet=run.fleet,
-            mission_id=run.mission_id, plan_version=2**40, start_time_unix_s=t0 - 3.0,
-            valid_until_unix_s=t0 + 100, private_key=Ed25519PrivateKey.generate(),
+            wire.parse_map_envelope(old_map).motion_map(),
+            fleet=run.fleet,
+            mission_id=run.mission_id,
+            plan_version=2**40,
+            start_time_unix_s=t0 - 3.0,
+            valid_until_unix_s=t0 + 100,
+            private_key=Ed25519PrivateKey.generate(),
         )
         rogue.put(wire.map_key(run.fleet, run.mission_id), forged)
         report = run.wait_report(30.0)
