@@ -173,6 +173,8 @@ class MapReceiver:
         self._lock = threading.Lock()
         self._current: VerifiedMap | None = None
         self._subscriber: Any = None
+        self._watcher: threading.Thread | None = None
+        self._stop = threading.Event()
         self.accepted = 0
         """How many envelopes were accepted."""
         self.rejected = 0
@@ -182,10 +184,19 @@ class MapReceiver:
         """The newest verified map (or withdraw), or None before the first one."""
         return self._current
 
-    def start(self, query_timeout_s: float = 2.0) -> VerifiedMap | None:
+    def start(
+        self,
+        query_timeout_s: float = 2.0,
+        *,
+        refresh_on_reconnect: bool = True,
+        link_poll_s: float = 0.25,
+    ) -> VerifiedMap | None:
         """Subscribe to the fleet's map key, then fetch the current map from the queryable.
 
         query_timeout_s: how long to wait for queryable replies, s.
+        refresh_on_reconnect: watch the link (every link_poll_s seconds) and ask the queryable
+            again whenever the router comes back, so a map published during an outage is not
+            missed.
         Returns the current map after the query (None when no server answered with one).
         """
         if self.session is None:
@@ -195,7 +206,36 @@ class MapReceiver:
             key, lambda sample: self.offer(sample.payload.to_bytes(), source="subscriber")
         )
         self.refresh(query_timeout_s)
+        if refresh_on_reconnect and self._watcher is None:
+            self._stop.clear()
+            self._watcher = threading.Thread(
+                target=self._watch_link,
+                args=(float(link_poll_s), float(query_timeout_s)),
+                name="map-link-watch",
+                daemon=True,
+            )
+            self._watcher.start()
         return self.current()
+
+    def _watch_link(self, poll_s: float, query_timeout_s: float) -> None:
+        was_up = True
+        while not self._stop.wait(poll_s):
+            session = self.session
+            if session is None:
+                return
+            try:
+                up = bool(list(session.info.routers_zid()))
+            except zenoh.ZError:
+                return
+            if up and not was_up:
+                log.info("router is back; asking for the current map")
+                try:
+                    self.refresh(query_timeout_s)
+                except zenoh.ZError:
+                    up = False
+            if not up and was_up:
+                log.warning("lost the router; flying the map held")
+            was_up = up
 
     def refresh(self, query_timeout_s: float = 2.0) -> None:
         """Ask the queryable for the current map(s) and offer the replies, oldest version first.
@@ -218,7 +258,11 @@ class MapReceiver:
             self.offer(data, source="query")
 
     def close(self) -> None:
-        """Undeclare the subscriber (the session stays open: the caller owns it)."""
+        """Stop the link watch and undeclare the subscriber (the caller owns the session)."""
+        self._stop.set()
+        if self._watcher is not None:
+            self._watcher.join(5.0)
+            self._watcher = None
         if self._subscriber is not None:
             with contextlib.suppress(zenoh.ZError):
                 self._subscriber.undeclare()

@@ -188,3 +188,36 @@ def test_open_client_without_a_router_names_the_endpoint() -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     with pytest.raises(zlink.LinkError, match=endpoint.replace(".", r"\.")):
         zlink.open_client([endpoint], retry_for_s=0.0)
+
+
+def test_receiver_asks_again_when_its_router_comes_back(router) -> None:
+    """A map published while the agent was cut off arrives through the queryable on reconnect."""
+    rsession, endpoint = router
+    q = rsession.declare_queryable(
+        wire.all_maps_key("t"), lambda query: query.reply(wire.map_key("t", "m1"), envelope(10))
+    )
+    client = zlink.open_client([endpoint])
+    try:
+        r = zlink.MapReceiver(client, "t", KEY.public_key())
+        assert r.start(query_timeout_s=1.0, link_poll_s=0.05).plan_version == 10
+        q.undeclare()
+        rsession.close()  # the router goes away ...
+        assert wait_for(lambda: not list(client.info.routers_zid()), 5.0)
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"router"')
+        conf.insert_json5("listen/endpoints", json.dumps([endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/delay", "0")
+        second = zenoh.open(conf)  # ... and a new one serves a newer map, never put
+        try:
+            q2 = second.declare_queryable(
+                wire.all_maps_key("t"),
+                lambda query: query.reply(wire.map_key("t", "m1"), envelope(11, dx=4.0)),
+            )
+            assert wait_for(lambda: r.current().plan_version == 11, 10.0)
+            r.close()
+            q2.undeclare()
+        finally:
+            second.close()
+    finally:
+        client.close()
