@@ -19,6 +19,7 @@ import argparse
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
 import socket
@@ -195,13 +196,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
         ]
 
         def model() -> Any:
+            m = mass if mass is not None else 1.0
             if dim == 2:
-                return vehicle_model(2, mass if mass is not None else 1.0, max_force_N=max_force)
-            return vehicle_model(
-                3,
-                mass if mass is not None else 1.0,
-                min_thrust_N=min_thrust,
-                max_thrust_N=max_thrust,
+                return vehicle_model(2, m, max_force_N=max_force)
+            from firmware_sim.vehicles import STANDARD_GRAVITY_MPS2, Multirotor3D
+
+            mg = m * STANDARD_GRAVITY_MPS2
+            return Multirotor3D(
+                m,
+                0.1 * mg if min_thrust is None else min_thrust,
+                2.0 * mg if max_thrust is None else max_thrust,
+                max_tilt_rad=math.radians(args.max_tilt_deg),
             )
 
         model()
@@ -409,6 +414,7 @@ class DemoRun:
     external_router: bool = False
     rate_hz: float = 50.0
     quiet: bool = True
+    agent_args: tuple[str, ...] = ()
     http_port: int = field(default_factory=free_port)
     zenoh_port: int = field(default_factory=free_port)
     token: str = field(default_factory=lambda: os.urandom(24).hex())
@@ -540,6 +546,7 @@ class DemoRun:
                 "--connect-timeout-s",
                 "10",
             )
+            cmd.extend(self.agent_args)
             if join_on_map:
                 cmd.append("--join-on-map")
             procs.append(subprocess.Popen(cmd, stdout=self._out(), stderr=self._out()))
@@ -702,6 +709,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             per_process=args.per_process,
             rate_hz=args.rate,
             quiet=True,
+            agent_args=("--max-tilt-deg", str(args.max_tilt_deg)),
         )
         if args.router_port:
             run.zenoh_port = args.router_port
@@ -869,6 +877,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="where the simulated vehicle starts, m (default: its reference)",
     )
     a.add_argument(
+        "--max-tilt-deg",
+        type=float,
+        default=45.0,
+        help="3-D: largest thrust tilt from vertical, deg (default 45, PX4's MPC_TILTMAX_AIR)",
+    )
+    a.add_argument(
         "--join-on-map",
         action="store_true",
         help="a late start: place the simulated vehicle on its setpoint when the "
@@ -982,6 +996,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="agents per agent process (default 1: one process each)",
     )
     d.add_argument("--rate", type=float, default=50.0, help="agent rate, Hz (default 50)")
+    d.add_argument(
+        "--max-tilt-deg",
+        type=float,
+        default=45.0,
+        help="3-D agents' largest thrust tilt, deg (default 45)",
+    )
     d.add_argument(
         "--lead-s",
         type=float,

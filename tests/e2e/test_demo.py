@@ -219,3 +219,42 @@ def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_re
         reasons.setdefault(r["agent"], set()).add(r["reason"])
     assert set(reasons) == {f"a{i:02d}" for i in range(16)}
     assert all(v == {"stale_version", "wrong_key"} for v in reasons.values()), reasons
+
+
+def test_3d_quadcopter_scenario_flies_within_its_thrust_bounds(tmp_path) -> None:
+    """3-D multirotors (thrust with gravity) through `fleet demo`, 32 agents in 2 processes.
+
+    The planner does not bound the thrust's tilt; its minimum-time phases need more than the
+    vehicle model's default 45 degrees, hence --max-tilt-deg 80 (see docs/zenoh.md).
+    """
+    scenario = ROOT / "examples" / "quadcopter_gap_3d.json"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "demo",
+            "--json",
+            "--quiet",
+            "--scenario",
+            str(scenario),
+            "--per-process",
+            "16",
+            "--max-tilt-deg",
+            "80",
+            "--data-dir",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    limits = json.loads(scenario.read_text())["limits"]
+    assert report["violations"] == [] and report["lost_agents"] == []
+    assert report["agents_seen"] == 32 and len(report["agents_in_goal"]) == 32
+    assert limits["min_thrust_N"] * (1 - 1e-9) <= report["min_thrust_N"]
+    assert report["max_thrust_N"] <= limits["max_thrust_N"] * (1 + 1e-9)
+    assert "max_force_N" not in report
