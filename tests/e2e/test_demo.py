@@ -82,12 +82,14 @@ def fly(run: DemoRun, watch: AliveWatch, n_up: int, lead_s: float = 1.0) -> floa
 
 
 def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named(run) -> None:
+    """Three agents SIGKILLed and one frozen (SIGSTOP) mid-mission; the checker names all four."""
     run.start_server()
     run.submit()
     run.per_process = 1
     victims = run.spawn_agents([3, 7, 12])  # three separate processes to kill
-    run.per_process = 13
-    run.spawn_agents([i for i in range(16) if i not in (3, 7, 12)])
+    frozen = run.spawn_agents([5])[0]  # and one to freeze
+    run.per_process = 12
+    run.spawn_agents([i for i in range(16) if i not in (3, 5, 7, 12)])
     watch = AliveWatch(run.endpoint, run.fleet)
     # a standalone checker too (`fleet monitor`), which learns the start time from the map
     monitor = subprocess.Popen(
@@ -118,24 +120,28 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
         sleep_until(t0 + 3.0)  # mid-mission, in leg 2
         for p in victims:
             os.kill(p.pid, signal.SIGKILL)
+        os.kill(frozen.pid, signal.SIGSTOP)
         report = run.wait_report(30.0)
         out, err = monitor.communicate(timeout=30)
     finally:
+        os.kill(frozen.pid, signal.SIGKILL)
         watch.close()
         if monitor.poll() is None:
             monitor.kill()
             monitor.wait(5)
-    lost = ["a03", "a07", "a12"]
+    killed = ["a03", "a07", "a12"]
+    lost = ["a03", "a05", "a07", "a12"]
+    for rep in (report, json.loads(out)):
+        assert rep["lost_agents"] == lost
+        by = {(v["check"], v["agents"][0]): v for v in rep["violations"]}
+        assert set(by) == {("vanished", a) for a in lost} | {("silent", "a05")}
+        for a in killed:  # the token went with the process: the time is the kill's
+            assert 2.9 < by[("vanished", a)]["t_mission_s"] < 3.3
+        # the frozen one: silent from its last sample, its token gone after its 1 s lease
+        assert 2.9 < by[("silent", "a05")]["t_mission_s"] < 3.3
+        assert 3.5 < by[("vanished", "a05")]["t_mission_s"] < 5.0
     assert monitor.returncode == 1, err[-2000:]  # it found violations
-    standalone = json.loads(out)
-    assert standalone["lost_agents"] == lost
-    assert standalone["mission_id"] == run.mission_id
-    assert {v["check"] for v in standalone["violations"]} == {"vanished"}
-    assert report["lost_agents"] == lost
-    assert {v["check"] for v in report["violations"]} == {"vanished"}
-    assert sorted(a for v in report["violations"] for a in v["agents"]) == lost
-    for v in report["violations"]:
-        assert 2.9 < v["t_mission_s"] < 3.3  # when the token vanished, not when judged
+    assert json.loads(out)["mission_id"] == run.mission_id
     others = [f"a{i:02d}" for i in range(16) if f"a{i:02d}" not in lost]
     assert report["agents_in_goal"] == others  # the others flew on and arrived
     assert report["min_separation_m"] >= SCENARIO["limits"]["min_separation_m"]
