@@ -16,6 +16,7 @@ COMMANDS: list[str] = [
     "service.commands.server",  # serve, openapi
     "service.commands.plot",  # plot
     "service.commands.mavlink",  # vehicle
+    "service.commands.bridge",  # bridge
     "service.commands.fleet_ops",  # agent, monitor, router, demo
 ]
 """Modules that register subcommands, in the order they appear in ``fleet --help``."""

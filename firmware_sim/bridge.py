@@ -1,0 +1,621 @@
+"""The MAVLink bridge: one autopilot flies the fleet's verified map, and is watched like an agent.
+
+A bridge stands where an agent process would: it holds the fleet's map through
+:class:`firmware_sim.zlink.MapReceiver` (signature, key, fleet and version checked exactly as an
+agent does), derives its own vehicle's setpoints locally from its reference position X_i with the
+onboard evaluator, and hands them to an :class:`~firmware_sim.mavlink.offboard.OffboardClient`,
+which converts ENU to LOCAL_NED, streams SET_POSITION_TARGET_LOCAL_NED at ``rate_hz`` (>= 20) and
+runs PX4's sequence (stream first, then OFFBOARD, then arm).  Each LOCAL_POSITION_NED the vehicle
+sends is relayed to ``fleet/<fleet>/agents/<agent>/telemetry`` as a
+:class:`firmware_sim.wire.TelemetrySample`, and the bridge holds the agent's liveliness token, so
+the telemetry checker watches a MAVLink vehicle exactly as it watches an agent process.
+
+States follow :meth:`firmware_sim.agent.AgentCore.decide`:
+
+- ``idle`` (no map) and ``waiting`` (before t = 0): hold the reference position.  An agent's
+  simulated vehicle starts there; a real one starts on the ground, so once the client is
+  active (armed, OFFBOARD) the bridge first flies an *approach*: a minimum-jerk straight line
+  from where the vehicle is to the reference, peak acceleration ``approach_acc_mps2``.  Its
+  setpoints are the ones reported (and the tracking error is measured against them).
+- ``flying``: the map's setpoint x_i(t), v_i(t), a_i(t).
+- ``at_goal`` (after the end, once ``end_settle_s`` has passed), ``expired`` (validity over) and
+  ``withdrawn`` (aborted): the stream ends for good (the source returns None), the client asks
+  for HOLD and PX4 holds where the vehicle is.  Stale setpoints are never streamed.  Telemetry
+  goes on: ``at_goal`` reports the map's final pose as its setpoint, ``expired`` and
+  ``withdrawn`` the position where the vehicle was when it began to hold.
+
+Frames: the plan's frame and the vehicle's local frame are both ENU; ``origin_enu`` is the plan
+position of the local frame's origin (the vehicle's home), so ``plan = local + origin``.
+
+Failures: a vehicle that does not answer, refuses arming or OFFBOARD fails the client (after its
+own bounded retries); the bridge then starts a new client up to ``max_restarts`` times, but only
+when the vehicle never became active: a vehicle that was flying and was disarmed or taken out of
+OFFBOARD by someone else beyond the client's re-engagements is left alone (never re-armed).  When
+the restarts are used up the bridge stops (its liveliness token goes, the checker reports the
+agent vanished).  Every change is logged and kept in :attr:`BridgeRunner.history`.
+
+:class:`BridgeCore` is the logic without I/O (tests drive it with a fake clock);
+:func:`run_bridge` is the link loop (MAVLink link, Zenoh publisher and token).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from firmware_sim import wire
+from firmware_sim.evaluator import evaluate
+from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.frames import ned_to_enu
+from firmware_sim.mavlink.offboard import (
+    ClientState,
+    ClientStatus,
+    OffboardClient,
+    OffboardConfig,
+    VehicleTelemetry,
+)
+from firmware_sim.mavlink.vehicle import Outbox, open_link, wait_readable
+from firmware_sim.zlink import MapReceiver, Rejection, VerifiedMap
+
+log = logging.getLogger("continuum_fleet.bridge")
+
+Vector3 = tuple[float, float, float]
+Setpoint = tuple[Vector3, Vector3, Vector3]
+"""(position m, velocity m/s, acceleration m/s^2), each ENU, length 3."""
+
+MIN_RATE_HZ = 20.0
+"""The fleet's lowest setpoint stream rate, Hz."""
+
+_ZERO: Vector3 = (0.0, 0.0, 0.0)
+_MINJERK_PEAK_ACC = 10.0 / math.sqrt(3.0)
+"""Peak of |s''| of the minimum-jerk profile 10 u^3 - 15 u^4 + 6 u^5 on [0, 1], 1."""
+
+EXIT_OK = 0
+"""The bridge ran until stopped."""
+EXIT_VEHICLE_FAILED = 4
+"""The vehicle could not be flown within the retry bounds."""
+
+
+class BridgeConfigError(ValueError):
+    """A bridge option is invalid; the message names it and the fix."""
+
+
+def _vec3(values: Sequence[float], what: str) -> Vector3:
+    try:
+        v = tuple(float(x) for x in values)
+    except (TypeError, ValueError):
+        raise BridgeConfigError(f"{what}: expected 3 numbers (m, ENU), got {values!r}") from None
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise BridgeConfigError(f"{what}: expected 3 finite numbers (m, ENU), got {values!r}")
+    return v  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class BridgeConfig:
+    """Who the bridge's vehicle is and how it is flown (times s, rates Hz, lengths m)."""
+
+    agent_id: str
+    """The agent id the vehicle flies and reports as (one key-expression chunk)."""
+    reference_position: Vector3
+    """Its reference position X_i, m, ENU in the plan's frame, length 3."""
+    origin_enu: Vector3 = _ZERO
+    """Plan-frame position of the vehicle's local-frame origin (its home), m, ENU, length 3."""
+    rate_hz: float = MIN_RATE_HZ
+    """Setpoint stream rate, Hz (>= 20)."""
+    approach_acc_mps2: float = 1.5
+    """Peak acceleration of the approach to the reference position, m/s^2 (> 0)."""
+    approach_min_s: float = 1.0
+    """Shortest approach, s (>= 0)."""
+    end_settle_s: float = 0.0
+    """Keep streaming the map's final pose this long after its end before holding, s (>= 0)."""
+    max_restarts: int = 2
+    """New offboard clients after a failure before the vehicle never became active (>= 0)."""
+    restart_delay_s: float = 1.0
+    """Pause before such a restart, s (>= 0)."""
+    offboard: OffboardConfig = field(default_factory=OffboardConfig)
+    """The offboard client's options (its ``rate_hz`` is replaced by :attr:`rate_hz`)."""
+
+    def __post_init__(self) -> None:
+        wire.check_name(self.agent_id, "agent_id")
+        object.__setattr__(
+            self, "reference_position", _vec3(self.reference_position, "reference_position")
+        )
+        object.__setattr__(self, "origin_enu", _vec3(self.origin_enu, "origin_enu"))
+        if not (math.isfinite(self.rate_hz) and self.rate_hz >= MIN_RATE_HZ):
+            raise BridgeConfigError(
+                f"rate_hz: the fleet streams at {MIN_RATE_HZ:g} Hz or more, got {self.rate_hz}"
+            )
+        if not (math.isfinite(self.approach_acc_mps2) and self.approach_acc_mps2 > 0):
+            raise BridgeConfigError(
+                f"approach_acc_mps2: must be a finite number > 0 (m/s^2), got "
+                f"{self.approach_acc_mps2}"
+            )
+        for name in ("approach_min_s", "end_settle_s", "restart_delay_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise BridgeConfigError(f"{name}: must be a finite number >= 0 (s), got {v}")
+        if self.max_restarts < 0:
+            raise BridgeConfigError(f"max_restarts: must be >= 0, got {self.max_restarts}")
+        if self.offboard.rate_hz != self.rate_hz:
+            object.__setattr__(self, "offboard", replace(self.offboard, rate_hz=self.rate_hz))
+
+
+# -- pure helpers ----------------------------------------------------------------------------------
+
+
+def plan_to_local(p: Sequence[float], origin_enu: Sequence[float]) -> Vector3:
+    """A plan-frame position (m, ENU, length 3) in the vehicle's local frame (m, ENU)."""
+    return (p[0] - origin_enu[0], p[1] - origin_enu[1], p[2] - origin_enu[2])
+
+
+def local_to_plan(p: Sequence[float], origin_enu: Sequence[float]) -> Vector3:
+    """A local-frame position (m, ENU, length 3) in the plan's frame (m, ENU)."""
+    return (p[0] + origin_enu[0], p[1] + origin_enu[1], p[2] + origin_enu[2])
+
+
+def thrust_vector_enu(q: Sequence[float], thrust_N: float) -> Vector3:
+    """The thrust vector, N, ENU, length 3, from an attitude and a collective thrust.
+
+    q: attitude quaternion (w, x, y, z), 1, body FRD to NED (ATTITUDE_TARGET.q).
+    thrust_N: collective thrust, N, >= 0; it acts along body -z.
+    """
+    w, x, y, z = (float(c) for c in q)
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    if not (math.isfinite(n) and n > 0):
+        raise ValueError(f"q: expected a non-zero finite quaternion, got {tuple(q)!r}")
+    w, x, y, z = w / n, x / n, y / n, z / n
+    body_z_ned = (2 * (x * z + w * y), 2 * (y * z - w * x), 1 - 2 * (x * x + y * y))
+    return ned_to_enu(tuple(-thrust_N * c for c in body_z_ned))
+
+
+@dataclass(frozen=True)
+class Approach:
+    """A minimum-jerk straight line from ``start`` to ``end``, at rest at both ends."""
+
+    start: Vector3
+    """Where it begins, m, ENU (plan frame)."""
+    end: Vector3
+    """Where it ends, m, ENU (plan frame)."""
+    t0_s: float
+    """When it begins, s (the bridge's clock)."""
+    duration_s: float
+    """How long it takes, s (> 0)."""
+
+    @classmethod
+    def plan(
+        cls, start: Sequence[float], end: Sequence[float], t0_s: float, acc_mps2: float,
+        min_s: float,
+    ) -> Approach:  # fmt: skip
+        """The approach from start to end (m) beginning at t0_s (s) whose peak acceleration is
+        at most acc_mps2 (m/s^2) and which lasts at least min_s (s)."""
+        s, e = _vec3(start, "start"), _vec3(end, "end")
+        d = math.dist(s, e)
+        duration = max(min_s, math.sqrt(_MINJERK_PEAK_ACC * d / acc_mps2), 1e-3)
+        return cls(s, e, float(t0_s), duration)
+
+    def done(self, t_s: float) -> bool:
+        """True once the approach has ended at t_s (s)."""
+        return t_s >= self.t0_s + self.duration_s
+
+    def at(self, t_s: float) -> Setpoint:
+        """Position m, velocity m/s, acceleration m/s^2 (ENU, length 3 each) at t_s (s)."""
+        T = self.duration_s
+        u = min(max((t_s - self.t0_s) / T, 0.0), 1.0)
+        s = u**3 * (10 - 15 * u + 6 * u * u)
+        s1 = 30 * u * u * (1 - u) ** 2 / T
+        s2 = 60 * u * (1 - u) * (1 - 2 * u) / (T * T)
+        dv = tuple(b - a for a, b in zip(self.start, self.end, strict=True))
+        p = tuple(a + s * d for a, d in zip(self.start, dv, strict=True))
+        return p, tuple(s1 * d for d in dv), tuple(s2 * d for d in dv)  # type: ignore[return-value]
+
+
+class BootClock:
+    """Maps a vehicle's time since boot to the bridge's clock.
+
+    The offset is the smallest (arrival time - boot time) seen: the sample that travelled
+    fastest.  A boot time that goes backwards (the vehicle rebooted) starts afresh.
+    """
+
+    def __init__(self) -> None:
+        self.offset_s: float | None = None
+        """Bridge clock minus vehicle boot time, s; None before the first sample."""
+        self._last_boot_ms: int | None = None
+
+    def to_local(self, rx_s: float, time_boot_ms: int) -> float:
+        """The bridge-clock time (s) at which a sample stamped time_boot_ms (ms) was taken,
+        given that it arrived at rx_s (s)."""
+        boot_s = time_boot_ms / 1000.0
+        if self._last_boot_ms is not None and time_boot_ms < self._last_boot_ms:
+            self.offset_s = None
+        self._last_boot_ms = time_boot_ms
+        o = rx_s - boot_s
+        if self.offset_s is None or o < self.offset_s:
+            self.offset_s = o
+        return boot_s + self.offset_s
+
+
+class BridgeCore:
+    """The bridge's decisions without I/O: state, setpoint (plan frame) and telemetry.
+
+    config: the bridge's options.
+    """
+
+    def __init__(self, config: BridgeConfig) -> None:
+        self.config = config
+        self.reference: Vector3 = config.reference_position
+        self.approach: Approach | None = None
+        """The approach flown (None before the client became active)."""
+        self.vehicle_position: Vector3 | None = None
+        """The vehicle's last position, m, ENU, plan frame (None before one)."""
+        self._hold: Vector3 | None = None
+        self._hold_for: tuple[str, int, str] | None = None
+        self.ended: tuple[str, int] | None = None
+        """(mission, plan version) whose stream ended (the vehicle holds)."""
+
+    # -- states and setpoints ---------------------------------------------------------------
+
+    def _hold_here(self, key: tuple[str, int, str]) -> Vector3:
+        if self._hold_for != key or self._hold is None:
+            self._hold = self.vehicle_position or self.reference
+            self._hold_for = key
+        return self._hold
+
+    def _before_map(self, t_s: float) -> Setpoint:
+        a = self.approach
+        if a is not None and not a.done(t_s):
+            return a.at(t_s)
+        return self.reference, _ZERO, _ZERO
+
+    def decide(self, vm: VerifiedMap | None, now_s: float) -> tuple[str, Setpoint, bool]:
+        """(state, setpoint in the plan frame, stream) at now_s (s since the epoch).
+
+        stream is False when the vehicle must not be sent this setpoint: the map has ended (and
+        ``end_settle_s`` has passed), expired or was withdrawn; the vehicle holds instead.
+        """
+        if vm is None:
+            return wire.STATE_IDLE, self._before_map(now_s), True
+        if vm.withdrawn:
+            hold = self._hold_here((vm.mission_id, vm.plan_version, "withdrawn"))
+            return wire.STATE_WITHDRAWN, (hold, _ZERO, _ZERO), False
+        if now_s > vm.valid_until_unix_s:
+            hold = self._hold_here((vm.mission_id, vm.plan_version, "expired"))
+            return wire.STATE_EXPIRED, (hold, _ZERO, _ZERO), False
+        m = vm.motion_map
+        assert m is not None
+        if m.dim != 3:
+            return wire.STATE_IDLE, self._before_map(now_s), True
+        t = now_s - vm.start_time_unix_s
+        self._hold_for = None
+        if t < 0.0:
+            a = self.approach
+            if a is not None and not a.done(now_s):
+                return wire.STATE_WAITING, a.at(now_s), True
+            return wire.STATE_WAITING, _as_setpoint(evaluate(m, t, self.reference)), True
+        sp = _as_setpoint(evaluate(m, t, self.reference))
+        if t < m.duration_s:
+            return wire.STATE_FLYING, sp, True
+        return wire.STATE_AT_GOAL, sp, t < m.duration_s + self.config.end_settle_s
+
+    def source(self, vm: VerifiedMap | None, now_s: float) -> Setpoint | None:
+        """The setpoint to stream at now_s (s), in the vehicle's local frame; None ends the
+        stream (the client then asks for HOLD)."""
+        state, sp, stream = self.decide(vm, now_s)
+        if not stream:
+            if vm is not None:
+                self.ended = (vm.mission_id, vm.plan_version)
+            return None
+        if self.approach is None and state in (wire.STATE_IDLE, wire.STATE_WAITING):
+            # not active yet: the setpoints only prime the stream; hold where the vehicle is
+            pos = self.vehicle_position or self.reference
+            sp = (pos, _ZERO, _ZERO)
+        o = self.config.origin_enu
+        return plan_to_local(sp[0], o), sp[1], sp[2]
+
+    def engaged(self, now_s: float) -> None:
+        """The client became active at now_s (s): plan the approach from the vehicle's position."""
+        if self.approach is not None:
+            return
+        start = self.vehicle_position or self.reference
+        c = self.config
+        self.approach = Approach.plan(
+            start, self.reference, now_s, c.approach_acc_mps2, c.approach_min_s
+        )
+        log.info(
+            "%s: approach from %s to the reference %s in %.2f s",
+            c.agent_id,
+            _fmt(start),
+            _fmt(self.reference),
+            self.approach.duration_s,
+        )
+
+    def has_work(self, vm: VerifiedMap | None, now_s: float) -> bool:
+        """True when a (new) client should fly: something to stream that has not ended."""
+        _state, _sp, stream = self.decide(vm, now_s)
+        if not stream:
+            return False
+        return vm is None or self.ended != (vm.mission_id, vm.plan_version)
+
+    # -- telemetry ------------------------------------------------------------------------------
+
+    def telemetry(
+        self,
+        vt: VehicleTelemetry,
+        t_sample_s: float,
+        thrust_enu: Vector3 | None,
+        vm: VerifiedMap | None,
+    ) -> wire.TelemetrySample | None:
+        """The relayed sample for one LOCAL_POSITION_NED; None until the thrust is known.
+
+        vt: the client's telemetry (local frame, ENU).
+        t_sample_s: when the vehicle took it, s since the epoch (bridge clock).
+        thrust_enu: the commanded thrust vector, N, ENU, length 3 (None before one).
+        """
+        pos = local_to_plan(vt.position, self.config.origin_enu)
+        self.vehicle_position = pos
+        if thrust_enu is None:
+            return None
+        state, sp, _stream = self.decide(vm, t_sample_s)
+        err = math.dist(pos, sp[0])
+        return wire.TelemetrySample(
+            agent_id=self.config.agent_id,
+            t_unix_s=t_sample_s,
+            mission_id=None if vm is None else vm.mission_id,
+            plan_version=None if vm is None else vm.plan_version,
+            state=state,
+            position=pos,
+            velocity=tuple(vt.velocity),
+            command=thrust_enu,
+            command_N=math.sqrt(sum(c * c for c in thrust_enu)),
+            command_kind=wire.COMMAND_THRUST,
+            setpoint_position=tuple(sp[0]),
+            setpoint_velocity=tuple(sp[1]),
+            setpoint_acceleration=tuple(sp[2]),
+            tracking_error_m=err,
+        )
+
+
+def _as_setpoint(sp: tuple[Sequence[float], Sequence[float], Sequence[float]]) -> Setpoint:
+    p, v, a = sp
+    return tuple(p), tuple(v), tuple(a)  # type: ignore[return-value]
+
+
+def _fmt(p: Sequence[float]) -> str:
+    return "(" + ", ".join(f"{x:.3f}" for x in p) + ")"
+
+
+# -- the link loop -------------------------------------------------------------------------------
+
+
+@dataclass
+class BridgeStats:
+    """What a bridge run did (mutable; returned when it stops)."""
+
+    samples_published: int = 0
+    """Telemetry samples relayed."""
+    rejections_published: int = 0
+    """Rejected-map notices published."""
+    clients: int = 0
+    """Offboard clients started (engagements)."""
+    restarts: int = 0
+    """Of which restarts after a failure."""
+    setpoints_sent: int = 0
+    """Setpoints streamed, all clients."""
+    exit_status: int = EXIT_OK
+    """:data:`EXIT_OK` or :data:`EXIT_VEHICLE_FAILED`."""
+    reason: str = ""
+    """Why the bridge stopped."""
+    cpu_s: float = 0.0
+    """CPU time of the loop's thread, s."""
+    wall_s: float = 0.0
+    """Wall time, s."""
+
+
+class BridgeRunner:
+    """One bridge: a MAVLink link, a map receiver and a Zenoh publisher.
+
+    session: an open Zenoh session (client mode), or None to publish nothing (tests of the
+        MAVLink side only).
+    fleet: the fleet name.
+    config: the bridge's options.
+    receiver: the map receiver (not yet started; :meth:`run` starts it).
+    clock: wall clock, s since the Unix epoch (setpoints are evaluated on it).
+    on_status: called with each client status change.
+    """
+
+    def __init__(
+        self,
+        session: Any,
+        fleet: str,
+        config: BridgeConfig,
+        receiver: MapReceiver,
+        *,
+        clock: Callable[[], float] = time.time,
+        on_status: Callable[[ClientStatus], None] | None = None,
+    ) -> None:
+        self.session = session
+        self.fleet = wire.check_name(fleet, "fleet")
+        self.config = config
+        self.core = BridgeCore(config)
+        self.receiver = receiver
+        self.clock = clock
+        self.on_status = on_status
+        self.stats = BridgeStats()
+        self.history: list[ClientStatus] = []
+        """Every status of every client, in order."""
+        self.client: OffboardClient | None = None
+        self.boot_clock = BootClock()
+        self._q: tuple[float, float, float, float] | None = None
+        self._thrust_norm: float | None = None
+        self._pending_rejections: list[Rejection] = []
+        previous = receiver.on_reject
+
+        def on_reject(r: Rejection) -> None:
+            self._pending_rejections.append(r)
+            if previous is not None:
+                previous(r)
+
+        receiver.on_reject = on_reject
+        self._pub: Any = None
+        self._was_active = False
+        self._sent_before = 0
+
+    # -- callbacks ------------------------------------------------------------------------------
+
+    def _status(self, s: ClientStatus) -> None:
+        self.history.append(s)
+        level = logging.WARNING if s.state == ClientState.FAILED else logging.INFO
+        log.log(level, "%s: vehicle link %s: %s", self.config.agent_id, s.state.value, s.reason)
+        if s.state == ClientState.ACTIVE:
+            self._was_active = True
+            self.core.engaged(self.clock())
+        if self.on_status is not None:
+            self.on_status(s)
+
+    def _telemetry(self, vt: VehicleTelemetry) -> None:
+        t = self.boot_clock.to_local(vt.time_s, vt.time_boot_ms)
+        thrust = None
+        if self._q is not None and vt.thrust_N is not None:
+            thrust = thrust_vector_enu(self._q, vt.thrust_N)
+        sample = self.core.telemetry(vt, t, thrust, self.receiver.current())
+        if sample is not None and self._pub is not None:
+            self._pub.put(wire.build_telemetry(sample))
+            self.stats.samples_published += 1
+
+    def _new_client(self, now_s: float) -> OffboardClient:
+        if self.client is not None:
+            self._sent_before += self.client.stream.sent
+        self.stats.clients += 1
+        self._was_active = False
+        client = OffboardClient(
+            lambda t: self.core.source(self.receiver.current(), t),
+            self.config.offboard,
+            now_s=now_s,
+            on_status=self._status,
+            on_telemetry=self._telemetry,
+        )
+        self.client = client
+        return client
+
+    def _publish_rejections(self) -> None:
+        while self._pending_rejections:
+            r = self._pending_rejections.pop(0)
+            if self._pub is None:
+                continue
+            self._pub.put(
+                wire.build_map_rejected(
+                    wire.MapRejected(
+                        agent_id=self.config.agent_id,
+                        t_unix_s=r.t_unix_s,
+                        mission_id=r.mission_id,
+                        plan_version=r.plan_version,
+                        reason=r.reason,
+                        detail=r.detail,
+                    )
+                )
+            )
+            self.stats.rejections_published += 1
+
+    # -- the loop -------------------------------------------------------------------------------
+
+    def run(
+        self,
+        url: str,
+        *,
+        should_stop: Callable[[], bool] | None = None,
+        duration_s: float | None = None,
+        query_timeout_s: float = 2.0,
+    ) -> BridgeStats:
+        """Fly until should_stop(), duration_s (s) passes, or the vehicle is given up on.
+
+        url: pymavlink connection string (``udpin:127.0.0.1:14540`` listens for a vehicle that
+            sends there).  At least one of should_stop and duration_s is required.
+        """
+        if should_stop is None and duration_s is None:
+            raise BridgeConfigError("run: give should_stop or duration_s so the loop ends")
+        c = self.config
+        oc = c.offboard
+        token: Any = None
+        cpu0 = time.thread_time()
+        start = self.clock()
+        conn = open_link(url, oc.system_id, oc.component_id)
+        out = Outbox(oc.system_id, oc.component_id, conn.write)
+        try:
+            if self.session is not None:
+                self._pub = self.session.declare_publisher(
+                    wire.telemetry_key(self.fleet, c.agent_id)
+                )
+                token = self.session.liveliness().declare_token(
+                    wire.alive_key(self.fleet, c.agent_id)
+                )
+                self.receiver.start(query_timeout_s)
+            client = self._new_client(self.clock())
+            restart_at: float | None = None
+            while True:
+                now = self.clock()
+                if duration_s is not None and now - start >= duration_s:
+                    self.stats.reason = f"ran for {duration_s} s"
+                    break
+                if should_stop is not None and should_stop():
+                    self.stats.reason = "stopped"
+                    break
+                while True:
+                    m = conn.recv_msg()
+                    if m is None:
+                        break
+                    if m.get_type() == "BAD_DATA":
+                        continue
+                    t = self.clock()
+                    if m.get_type() == "ATTITUDE_TARGET" and m.get_srcSystem() == oc.target_system:
+                        with contextlib.suppress(pk.PacketError):
+                            self._q = pk.parse_attitude_target(m).q
+                    client.handle(m, t)
+                self._publish_rejections()
+                now = self.clock()
+                out.send(client.tick(now))
+                if client.finished:
+                    vm = self.receiver.current()
+                    if client.state == ClientState.FAILED:
+                        if self._was_active or self.stats.restarts >= c.max_restarts:
+                            why = client.status.reason
+                            if self._was_active:
+                                why += " (the vehicle had been flying: not taking it over again)"
+                            self.stats.exit_status = EXIT_VEHICLE_FAILED
+                            self.stats.reason = f"gave up on the vehicle: {why}"
+                            log.error("%s: %s", c.agent_id, self.stats.reason)
+                            break
+                        if restart_at is None:
+                            restart_at = now + c.restart_delay_s
+                        if now >= restart_at:
+                            restart_at = None
+                            self.stats.restarts += 1
+                            log.warning(
+                                "%s: restarting the offboard sequence (%d/%d)",
+                                c.agent_id,
+                                self.stats.restarts,
+                                c.max_restarts,
+                            )
+                            client = self._new_client(now)
+                    elif self.core.has_work(vm, now):
+                        log.info("%s: new map to fly; engaging again", c.agent_id)
+                        self.core.approach = None
+                        client = self._new_client(now)
+                wait_readable(conn, min(client.next_wakeup_s(self.clock()), 0.05))
+        finally:
+            if self.client is not None:
+                self.stats.setpoints_sent = self._sent_before + self.client.stream.sent
+            conn.close()
+            if token is not None:
+                with contextlib.suppress(Exception):
+                    token.undeclare()
+            if self._pub is not None:
+                with contextlib.suppress(Exception):
+                    self._pub.undeclare()
+            self.receiver.close()
+            self.stats.cpu_s = time.thread_time() - cpu0
+            self.stats.wall_s = self.clock() - start
+        return self.stats

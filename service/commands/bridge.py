@@ -1,0 +1,311 @@
+"""``fleet bridge``: fly one MAVLink autopilot from the fleet's signed map.
+
+Exit status: 0 when stopped (SIGTERM, Ctrl-C, ``--duration-s``), 2 on bad options, 3 when no
+router could be reached, 4 when the vehicle could not be flown within the retry bounds.
+
+Imports stay inside the functions: the bridge runs on an onboard computer next to the autopilot,
+and needs only the firmware side (pymavlink, zenoh, numpy, cryptography).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import signal
+import sys
+import threading
+from typing import Any
+
+EXIT_BAD_INPUT = 2
+EXIT_NO_ROUTER = 3
+
+_DESCRIPTION = """\
+Fly one PX4-style autopilot from the fleet's motion map, as an agent process would.
+
+The bridge gets the fleet's signed map over Zenoh (queryable, then subscription), checks its
+signature against --public-key, and derives its vehicle's setpoints locally from its reference
+position X_i with the onboard evaluator.  It streams SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED,
+position + velocity + acceleration, type_mask 3072) at --rate Hz over MAVLink 2, in PX4's order:
+stream first, then OFFBOARD, then arm.  The vehicle's telemetry is relayed to
+fleet/<fleet>/agents/<agent-id>/telemetry with a liveliness token, so the fleet's telemetry
+checker watches it exactly like an agent.
+
+States: idle (no map) and waiting (before t = 0) hold the reference position; once armed the
+vehicle first approaches it along a minimum-jerk line (a take-off from the ground); flying
+follows the map; after the map's end (at_goal), on expiry and on withdrawal the stream stops
+and the vehicle is put in HOLD: stale setpoints are never sent.
+
+Frames: the plan is ENU; --origin is the plan position of the vehicle's local-frame origin
+(its home), so plan = local + origin.  See docs/mavlink.md."""
+
+_EPILOG = """\
+examples:
+  fleet vehicle --mavlink udpout:127.0.0.1:14540 --sysid 1 --start -1,-1,0 --mass-kg 0.5 \\
+      --min-thrust-N 2 --max-thrust-N 15 &
+  fleet bridge --mavlink udpin:127.0.0.1:14540 --agent-id a00 --index 0 --plan plan.json \\
+      --router tcp/127.0.0.1:7447 --public-key data/fleet_ed25519.pub --fleet demo
+  fleet bridge --mavlink udpin:0.0.0.0:14540 --agent-id uav7 --reference 3,1,5 \\
+      --origin 2,0,0 --router tcp/HUB:7447 --public-key fleet_ed25519.pub --fleet field
+
+exit status: 0 stopped, 2 bad options, 3 no router, 4 vehicle given up on"""
+
+
+def _numbers(text: str, option: str) -> tuple[float, float, float]:
+    try:
+        values = tuple(float(x) for x in text.replace(" ", "").split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3 or not all(math.isfinite(v) for v in values):
+        raise ValueError(f"{option}: expected three numbers E,N,U in metres, got {text!r}")
+    return values  # type: ignore[return-value]
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``bridge`` to the ``fleet`` parser."""
+    p = sub.add_parser(
+        "bridge",
+        help="fly one MAVLink autopilot (PX4 offboard) from the fleet's signed map",
+        description=_DESCRIPTION,
+        epilog=_EPILOG,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--mavlink",
+        required=True,
+        metavar="URL",
+        help="pymavlink connection string to the autopilot: udpin:127.0.0.1:14540 listens for "
+        "a vehicle sending there (fleet vehicle --mavlink udpout:...:14540, PX4 SITL), "
+        "udpout:HOST:PORT, tcp:HOST:PORT or a serial device",
+    )
+    p.add_argument(
+        "--agent-id", required=True, metavar="ID", help="the agent id this vehicle flies as"
+    )
+    p.add_argument(
+        "--reference",
+        default=None,
+        metavar="X,Y,Z",
+        help="reference position X_i in the plan's frame, m, ENU (or --index with --plan)",
+    )
+    p.add_argument(
+        "--index", type=int, default=None, metavar="K", help="the agent's index in --plan"
+    )
+    p.add_argument(
+        "--plan",
+        default=None,
+        metavar="PLAN",
+        help="plan document (file, or URL such as http://HOST/missions/ID/plan) to read "
+        "X_K and the thrust limit from",
+    )
+    p.add_argument(
+        "--origin",
+        default="0,0,0",
+        metavar="E,N,U",
+        help="plan position of the vehicle's local-frame origin (home), m (default 0,0,0)",
+    )
+    p.add_argument(
+        "--router",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="Zenoh router endpoint (repeatable; default tcp/127.0.0.1:7447)",
+    )
+    p.add_argument(
+        "--public-key",
+        required=True,
+        metavar="KEY",
+        help="the fleet server's public key (base64) or its file fleet_ed25519.pub",
+    )
+    p.add_argument("--fleet", default="default", help="fleet name (default: default)")
+    p.add_argument(
+        "--rate",
+        type=float,
+        default=20.0,
+        metavar="HZ",
+        help="setpoint rate, Hz, >= 20 (default 20)",
+    )
+    p.add_argument(
+        "--sysid",
+        type=int,
+        default=1,
+        metavar="N",
+        help="the autopilot's MAVLink system id (default 1)",
+    )
+    p.add_argument(
+        "--max-thrust-N",
+        dest="max_thrust_N",
+        type=float,
+        default=None,
+        metavar="N",
+        help="the vehicle's maximum thrust, N: turns ATTITUDE_TARGET.thrust into newtons "
+        "(default: read from --plan; needed for thrust in the telemetry)",
+    )
+    p.add_argument(
+        "--approach-acc",
+        type=float,
+        default=1.5,
+        metavar="MPS2",
+        help="peak acceleration of the approach to the reference position, m/s^2 (default 1.5)",
+    )
+    p.add_argument(
+        "--end-settle-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="keep streaming the final pose this long after the map's end, s (default 0)",
+    )
+    p.add_argument(
+        "--vehicle-timeout-s",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="give up one attempt when the vehicle sends no HEARTBEAT for this long, s (default 5)",
+    )
+    p.add_argument(
+        "--max-restarts",
+        type=int,
+        default=2,
+        metavar="N",
+        help="restart the offboard sequence this many times after a failure before the vehicle "
+        "ever flew (default 2)",
+    )
+    p.add_argument(
+        "--connect-timeout-s",
+        type=float,
+        default=10.0,
+        metavar="S",
+        help="keep retrying the router for this long, s (default 10)",
+    )
+    p.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="exit after this many seconds (default: run until stopped)",
+    )
+    p.add_argument(
+        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"]
+    )
+    p.set_defaults(func=cmd_bridge)
+
+
+def _config(args: argparse.Namespace) -> Any:
+    from firmware_sim.bridge import BridgeConfig
+    from firmware_sim.mavlink.offboard import OffboardConfig
+
+    max_thrust = args.max_thrust_N
+    if args.reference is not None:
+        if args.index is not None:
+            raise ValueError("--reference and --index: give one of them, not both")
+        ref = _numbers(args.reference, "--reference")
+    elif args.index is not None and args.plan:
+        from service.commands.fleet_ops import load_plan, reference_positions
+
+        doc = load_plan(args.plan)
+        X = reference_positions(doc)
+        if X.shape[1] != 3:
+            raise ValueError(f"--plan: the plan is {X.shape[1]}-D; MAVLink vehicles fly 3-D plans")
+        if not 0 <= args.index < len(X):
+            raise ValueError(
+                f"--index: the plan has {len(X)} agents (indices 0..{len(X) - 1}), got {args.index}"
+            )
+        ref = tuple(float(v) for v in X[args.index])
+        if max_thrust is None:
+            max_thrust = (doc.get("scenario") or {}).get("limits", {}).get("max_thrust_N")
+    else:
+        raise ValueError("give --reference X,Y,Z, or --index K with --plan PLAN")
+    if args.duration_s is not None and not args.duration_s > 0:
+        raise ValueError(f"--duration-s: must be > 0, got {args.duration_s}")
+    if not 1 <= args.sysid <= 255:
+        raise ValueError(f"--sysid: must be 1..255, got {args.sysid}")
+    return BridgeConfig(
+        agent_id=args.agent_id,
+        reference_position=ref,
+        origin_enu=_numbers(args.origin, "--origin"),
+        rate_hz=args.rate,
+        approach_acc_mps2=args.approach_acc,
+        end_settle_s=args.end_settle_s,
+        max_restarts=args.max_restarts,
+        offboard=OffboardConfig(
+            target_system=args.sysid,
+            rate_hz=args.rate,
+            connect_timeout_s=args.vehicle_timeout_s,
+            max_thrust_N=None if max_thrust is None else float(max_thrust),
+        ),
+    )
+
+
+def cmd_bridge(args: argparse.Namespace) -> int:
+    """Run ``fleet bridge``; returns the exit status."""
+    from service.commands.fleet_ops import _setup_logging, read_public_key
+
+    _setup_logging(args.log_level)
+    from firmware_sim import wire, zlink
+    from firmware_sim.bridge import BridgeRunner
+    from firmware_sim.mavlink.offboard import OffboardConfigError
+
+    log = logging.getLogger("continuum_fleet.bridge")
+    router = args.router or ["tcp/127.0.0.1:7447"]
+    try:
+        config = _config(args)
+        public_key = read_public_key(args.public_key)
+        wire.check_name(args.fleet, "--fleet")
+    except (OffboardConfigError, ValueError, OSError) as exc:
+        print(f"fleet bridge: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if config.offboard.max_thrust_N is None:
+        log.warning("no --max-thrust-N and no plan to read it from: no thrust in the telemetry")
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        session = zlink.open_client(router, retry_for_s=args.connect_timeout_s)
+    except zlink.LinkError as exc:
+        print(f"fleet bridge: {exc}", file=sys.stderr)
+        return EXIT_NO_ROUTER
+    try:
+        receiver = zlink.MapReceiver(session, args.fleet, public_key)
+        runner = BridgeRunner(session, args.fleet, config, receiver)
+        log.info(
+            "bridge %s: vehicle %d on %s, reference %s, origin %s, %g Hz; fleet %s on %s, "
+            "trusting key %s",
+            config.agent_id,
+            config.offboard.target_system,
+            args.mavlink,
+            config.reference_position,
+            config.origin_enu,
+            config.rate_hz,
+            args.fleet,
+            ",".join(router),
+            wire.key_id(public_key),
+        )
+        try:
+            stats = runner.run(args.mavlink, should_stop=stop.is_set, duration_s=args.duration_s)
+        except OSError as exc:
+            print(f"fleet bridge: --mavlink {args.mavlink}: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+    finally:
+        session.close()
+    print(
+        f"fleet bridge: {config.agent_id} stopped after {stats.wall_s:.1f} s ({stats.reason}); "
+        f"{stats.setpoints_sent} setpoints sent, {stats.samples_published} samples relayed, "
+        f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s",
+        file=sys.stderr,
+    )
+    return stats.exit_status
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m service.commands.bridge ...``: the bridge without the rest of ``fleet``."""
+    parser = argparse.ArgumentParser(prog="fleet")
+    register(parser.add_subparsers(dest="command", metavar="COMMAND"))
+    args = parser.parse_args(["bridge", *(sys.argv[1:] if argv is None else argv)])
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

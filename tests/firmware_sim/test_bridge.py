@@ -1,0 +1,440 @@
+"""The MAVLink bridge: `fleet bridge` and `fleet vehicle` as real processes, a real Zenoh router.
+
+The router is hosted by this test process (router mode, multicast scouting off, a free port);
+maps are signed here with a test key and put on the fleet's map key, as the server does.  Each
+bridge listens on a free UDP port on 127.0.0.1; its vehicle sends there.  Where the test must see
+what reaches the vehicle, a small UDP relay in this process sits between the two and records
+every packet the bridge sends, with its arrival time.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from firmware_sim import wire
+from firmware_sim.bridge import (
+    Approach,
+    BootClock,
+    BridgeConfig,
+    BridgeConfigError,
+    BridgeCore,
+    local_to_plan,
+    plan_to_local,
+    thrust_vector_enu,
+)
+from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
+from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from firmware_sim.zlink import VerifiedMap
+
+ROOT = Path(__file__).resolve().parents[2]
+KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
+FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
+FLEET = "bt"
+ALT = 1.0  # flight altitude, m (low, so the take-off approach is short)
+SET_POSITION_TARGET_LOCAL_NED = 84
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def line_map(dx: float = 1.5, duration_s: float = 2.0) -> MotionMap:
+    a = BoxPose(center=(0.0, 0.0, ALT), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    b = BoxPose(center=(dx, 0.0, ALT), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    return MotionMap(
+        dim=3,
+        reference_center=(0.0, 0.0, ALT),
+        reference_yaw_rad=0.0,
+        phases=(Phase(t0_s=0.0, duration_s=duration_s, profile="min_jerk", start=a, end=b),),
+    )
+
+
+def envelope(start: float, *, key=KEY, version: int = 1, mission: str = "m1", m=None) -> bytes:
+    return wire.build_map_envelope(
+        m or line_map(),
+        fleet=FLEET,
+        mission_id=mission,
+        plan_version=version,
+        start_time_unix_s=start,
+        valid_until_unix_s=start + 600.0,
+        private_key=key,
+    )
+
+
+class Router:
+    """A router session in this process, with a telemetry and liveliness tap."""
+
+    def __init__(self) -> None:
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        conf = zenoh.Config()
+        conf.insert_json5("mode", '"router"')
+        conf.insert_json5("listen/endpoints", json.dumps([self.endpoint]))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("scouting/delay", "0")
+        self.session = zenoh.open(conf)
+        self.samples: list[wire.TelemetrySample] = []
+        self.rejections: list[wire.MapRejected] = []
+        self.alive: dict[str, bool] = {}
+        self._lock = threading.Lock()
+
+        def on_telemetry(sample) -> None:
+            msg = wire.parse_agent_message(sample.payload.to_bytes())
+            with self._lock:
+                if isinstance(msg, wire.MapRejected):
+                    self.rejections.append(msg)
+                else:
+                    self.samples.append(msg)
+
+        def on_live(sample) -> None:
+            aid = wire.agent_from_key(str(sample.key_expr))
+            with self._lock:
+                self.alive[aid] = sample.kind == zenoh.SampleKind.PUT
+
+        self._subs = [
+            self.session.declare_subscriber(wire.all_telemetry_key(FLEET), on_telemetry),
+            self.session.liveliness().declare_subscriber(
+                wire.all_alive_key(FLEET), on_live, history=True
+            ),
+        ]
+        self._stored: bytes | None = None
+
+        def on_query(query) -> None:
+            if self._stored is not None:
+                query.reply(wire.map_key(FLEET, "m1"), self._stored)
+
+        self._subs.append(self.session.declare_queryable(wire.all_maps_key(FLEET), on_query))
+
+    def publish(self, payload: bytes, mission: str = "m1", *, store: bool = True) -> None:
+        if store:
+            self._stored = payload
+        self.session.put(wire.map_key(FLEET, mission), payload)
+
+    def telemetry(self) -> list[wire.TelemetrySample]:
+        with self._lock:
+            return list(self.samples)
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self.session.close()
+
+
+class Relay:
+    """UDP between vehicle and bridge; records what the bridge sends to the vehicle.
+
+    The vehicle sends to ``vehicle_port`` (``--mavlink udpout:127.0.0.1:<vehicle_port>``); the
+    relay forwards to the bridge on ``bridge_port`` and sends the bridge's replies back to the
+    vehicle's address.  ``to_vehicle`` holds (arrival time s, MAVLink message id) per packet.
+    """
+
+    def __init__(self, bridge_port: int) -> None:
+        self.front = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.front.bind(("127.0.0.1", 0))
+        self.vehicle_port = self.front.getsockname()[1]
+        self.back = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.back.bind(("127.0.0.1", 0))
+        self.bridge = ("127.0.0.1", bridge_port)
+        self.vehicle_addr = None
+        self.to_vehicle: list[tuple[float, int]] = []
+        self.cut = False  # True: drop everything (the vehicle "disappears")
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        import select
+
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.front, self.back], [], [], 0.05)
+            for s in ready:
+                data, addr = s.recvfrom(65536)
+                if self.cut:
+                    continue
+                if s is self.front:
+                    self.vehicle_addr = addr
+                    self.back.sendto(data, self.bridge)
+                elif self.vehicle_addr is not None:
+                    if data[:1] == b"\xfd" and len(data) >= 10:
+                        msg_id = int.from_bytes(data[7:10], "little")
+                        self.to_vehicle.append((time.time(), msg_id))
+                    self.front.sendto(data, self.vehicle_addr)
+
+    def setpoint_times(self) -> list[float]:
+        return [t for t, m in self.to_vehicle if m == SET_POSITION_TARGET_LOCAL_NED]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.front.close()
+        self.back.close()
+
+
+def fleet(*args: str) -> list[str]:
+    return [sys.executable, "-m", "service.cli", *args]
+
+
+def start_vehicle(port: int, start: str = "0,0,0", *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        fleet("vehicle", "--mavlink", f"udpout:127.0.0.1:{port}", "--sysid", "1",
+              "--start", start, "--mass-kg", "0.5", "--min-thrust-N", "2",
+              "--max-thrust-N", "15", "--duration-s", "60", "-q", *extra),
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def start_bridge(port: int, router: Router, key_file: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen(
+        fleet("bridge", "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", "b00",
+              "--reference", f"0,0,{ALT}", "--router", router.endpoint,
+              "--public-key", str(key_file), "--fleet", FLEET, "--max-thrust-N", "15",
+              "--duration-s", "60", "--log-level", "info", *extra),
+        cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+    )  # fmt: skip
+
+
+def stop(*procs: subprocess.Popen) -> list[str]:
+    errs = []
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            _out, err = p.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            _out, err = p.communicate(timeout=5)
+        errs.append(err or "")
+    return errs
+
+
+def wait_for(cond, timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(0.05)
+    return bool(cond())
+
+
+@pytest.fixture()
+def router():
+    r = Router()
+    try:
+        yield r
+    finally:
+        r.close()
+
+
+@pytest.fixture()
+def key_file(tmp_path) -> Path:
+    p = tmp_path / "fleet_ed25519.pub"
+    p.write_text(wire.encode_public_key(KEY) + "\n")
+    return p
+
+
+def settled_at_reference(router: Router) -> bool:
+    s = router.telemetry()
+    return (
+        bool(s)
+        and s[-1].state == wire.STATE_IDLE
+        and math.dist(s[-1].position, (0.0, 0.0, ALT)) < 0.01
+        and abs(s[-1].velocity[2]) < 0.01
+    )
+
+
+# -- pure parts -----------------------------------------------------------------------------------
+
+
+def test_frames_thrust_and_approach_are_consistent() -> None:
+    o = (2.0, -1.0, 0.5)
+    p = (3.0, 4.0, 5.0)
+    assert local_to_plan(plan_to_local(p, o), o) == pytest.approx(p)
+    assert plan_to_local(p, o) == pytest.approx((1.0, 5.0, 4.5))
+    # a thrust vector -> attitude quaternion (as the vehicle sends it) -> thrust vector
+    for t_enu in [(0.0, 0.0, 4.9), (1.0, -2.0, 6.0), (-3.0, 0.5, 3.0)]:
+        q = rotation_to_quaternion(thrust_to_rotation(t_enu, 0.3))
+        back = thrust_vector_enu(q, math.dist(t_enu, (0, 0, 0)))
+        assert back == pytest.approx(t_enu, abs=1e-9)
+    a = Approach.plan((0, 0, 0), (0, 0, 5), 10.0, 1.5, 1.0)
+    assert a.at(10.0) == ((0, 0, 0), (0, 0, 0), (0, 0, 0))
+    assert a.at(a.t0_s + a.duration_s)[0] == pytest.approx((0, 0, 5))
+    peak = max(abs(a.at(10.0 + a.duration_s * k / 1000)[2][2]) for k in range(1001))
+    assert peak == pytest.approx(1.5, rel=1e-3)
+
+
+def test_core_follows_the_agent_state_rules_and_ends_the_stream() -> None:
+    core = BridgeCore(BridgeConfig("b0", (0.0, 0.0, ALT), origin_enu=(0.0, 0.0, 0.5)))
+    env = wire.parse_map_envelope(envelope(100.0))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    core.vehicle_position = (0.0, 0.0, 0.5)
+    assert core.decide(None, 50.0)[0] == wire.STATE_IDLE
+    # not yet active: the stream holds where the vehicle is, in the local frame
+    assert core.source(None, 50.0)[0] == pytest.approx((0.0, 0.0, 0.0))
+    core.engaged(50.0)
+    assert core.approach is not None and core.approach.end == (0.0, 0.0, ALT)
+    state, sp, stream = core.decide(vm, 99.0)
+    assert (state, stream) == (wire.STATE_WAITING, True)
+    assert sp[0] == pytest.approx((0.0, 0.0, ALT))
+    state, sp, _ = core.decide(vm, 101.0)
+    assert state == wire.STATE_FLYING and sp[0][0] == pytest.approx(0.75)
+    assert core.source(vm, 101.0)[0] == pytest.approx((0.75, 0.0, ALT - 0.5))
+    assert core.decide(vm, 102.0 + 1e-6)[0] == wire.STATE_AT_GOAL
+    assert core.source(vm, 102.0 + 1e-6) is None
+    assert not core.has_work(vm, 103.0)
+    withdraw = wire.parse_map_envelope(
+        wire.build_withdraw_envelope(
+            fleet=FLEET, mission_id="m1", plan_version=2, issued_unix_s=101.0, private_key=KEY
+        )
+    )
+    wvm = VerifiedMap(withdraw, None, 0.0)
+    core.vehicle_position = (0.7, 0.0, ALT)
+    state, sp, stream = core.decide(wvm, 101.0)
+    assert (state, stream, sp[0]) == (wire.STATE_WITHDRAWN, False, (0.7, 0.0, ALT))
+    expired = core.decide(vm, 100.0 + 601.0)
+    assert expired[0] == wire.STATE_EXPIRED and expired[2] is False
+    with pytest.raises(BridgeConfigError, match="rate_hz"):
+        BridgeConfig("b0", (0, 0, 1), rate_hz=10.0)
+    with pytest.raises(BridgeConfigError, match="reference_position"):
+        BridgeConfig("b0", (0, 0))
+
+
+def test_boot_clock_takes_the_fastest_sample_and_restarts_on_reboot() -> None:
+    bc = BootClock()
+    assert bc.to_local(100.004, 1000) == pytest.approx(100.004)
+    assert bc.to_local(100.0525, 1050) == pytest.approx(100.0525)  # faster: the offset moves
+    assert bc.to_local(100.2, 1100) == pytest.approx(100.1025)  # slower: offset kept
+    assert bc.to_local(200.0, 10) == pytest.approx(200.0)  # rebooted
+
+
+# -- against real processes -----------------------------------------------------------------------
+
+
+def test_vehicle_takes_off_and_follows_the_map_and_the_telemetry_reads_like_an_agent(
+    router, key_file
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    bridge = start_bridge(port, router, key_file)
+    vehicle = start_vehicle(port)
+    try:
+        assert wait_for(lambda: router.alive.get("b00"), 15.0), "bridge token"
+        assert wait_for(lambda: settled_at_reference(router), 20.0), "took off to the reference"
+        start = time.time() + 1.0
+        router.publish(envelope(start))
+        assert wait_for(lambda: time.time() > start + 3.0, 10.0)
+    finally:
+        errs = stop(bridge, vehicle)
+    assert bridge.returncode == 0, errs[0][-2000:]
+    s = [x for x in router.telemetry() if x.mission_id == "m1"]
+    states = [x.state for x in s]
+    assert states[0] == wire.STATE_WAITING and states[-1] == wire.STATE_AT_GOAL
+    assert wire.STATE_FLYING in states
+    flying = [x for x in s if x.state == wire.STATE_FLYING]
+    t = [x.t_unix_s for x in flying]
+    assert t[0] - start < 0.1 and start + 2.0 - t[-1] < 0.1
+    assert len(flying) > 2.0 * 25  # the vehicle's 30 Hz position stream, relayed
+    # the simulated autopilot flies up to about 45 ms ahead of its setpoints (docs/mavlink.md):
+    # 6.3 cm at this map's peak speed, 1.875 * 1.5 m / 2 s = 1.4 m/s
+    assert max(x.tracking_error_m for x in flying) < 0.08
+    for x in s:
+        assert x.command_kind == wire.COMMAND_THRUST and 2.0 <= x.command_N <= 15.0
+        assert x.tracking_error_m == pytest.approx(math.dist(x.position, x.setpoint_position))
+    mid = min(flying, key=lambda x: abs(x.t_unix_s - (start + 1.0)))
+    assert mid.position == pytest.approx((0.75, 0.0, ALT), abs=0.08)
+    assert mid.velocity[0] == pytest.approx(1.40625, abs=0.05)
+    assert s[-1].position == pytest.approx((1.5, 0.0, ALT), abs=0.02)
+    assert "approach from" in errs[0]
+
+
+def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    bridge = start_bridge(port, router, key_file)
+    vehicle = start_vehicle(port)
+    try:
+        assert wait_for(lambda: settled_at_reference(router), 25.0)
+        router.publish(envelope(time.time() + 0.2, key=FORGER), store=False)
+        assert wait_for(lambda: router.rejections, 5.0)
+        time.sleep(2.5)
+    finally:
+        errs = stop(bridge, vehicle)
+    assert bridge.returncode == 0, errs[0][-2000:]
+    assert [r.reason for r in router.rejections] == ["wrong_key"]
+    assert router.rejections[0].agent_id == "b00"
+    after = [x for x in router.telemetry() if x.t_unix_s > router.rejections[0].t_unix_s]
+    assert after and all(x.state == wire.STATE_IDLE and x.mission_id is None for x in after)
+    assert all(math.dist(x.position, (0, 0, ALT)) < 0.01 for x in after)  # did not move
+
+
+def test_no_setpoint_reaches_the_vehicle_after_the_map_ends_and_it_holds(router, key_file) -> None:
+    bridge_port = free_port(socket.SOCK_DGRAM)
+    relay = Relay(bridge_port)
+    bridge = start_bridge(bridge_port, router, key_file)
+    vehicle = start_vehicle(relay.vehicle_port)
+    try:
+        assert wait_for(lambda: settled_at_reference(router), 25.0)
+        start = time.time() + 0.5
+        router.publish(envelope(start, m=line_map(dx=1.0, duration_s=1.0)))
+        end = start + 1.0
+        assert wait_for(lambda: time.time() > end + 2.0, 10.0)
+    finally:
+        errs = stop(bridge, vehicle)
+        relay.close()
+    assert bridge.returncode == 0, errs[0][-2000:]
+    sp = relay.setpoint_times()
+    assert len(sp) > 20
+    before = [t for t in sp if t < end]
+    gaps = [b - a for a, b in itertools.pairwise(before)]
+    assert max(gaps) < 0.075  # 20 Hz, no deadline missed by half a period
+    assert sp[-1] < end + 0.06, f"a setpoint reached the vehicle {sp[-1] - end:.3f} s after the end"
+    late = [x for x in router.telemetry() if x.t_unix_s > end + 1.2]  # past the 1 s loss timeout
+    assert late and all(x.state == wire.STATE_AT_GOAL for x in late)
+    assert all(math.dist(x.position, (1.0, 0.0, ALT)) < 0.02 for x in late)  # holding there
+    assert "source ended" in errs[0] and "done" in errs[0]
+
+
+def test_vehicle_that_does_not_answer_is_retried_within_bounds_then_reported(
+    router, key_file
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)  # nobody sends here
+    t0 = time.monotonic()
+    bridge = start_bridge(port, router, key_file, "--vehicle-timeout-s", "1",
+                          "--max-restarts", "1")  # fmt: skip
+    try:
+        assert wait_for(lambda: router.alive.get("b00"), 15.0)
+        bridge.wait(20.0)
+    finally:
+        (err,) = stop(bridge)
+    took = time.monotonic() - t0
+    assert bridge.returncode == 4, err[-2000:]
+    # the first try and one retry, each logged when it failed
+    assert err.count("vehicle link failed: no HEARTBEAT from system 1 within 1.0 s") == 2
+    assert "restarting the offboard sequence (1/1)" in err
+    assert "gave up on the vehicle" in err
+    assert took < 15.0
+    assert wait_for(lambda: router.alive.get("b00") is False, 3.0)  # its token is gone
+    assert router.telemetry() == []  # nothing invented without a vehicle
+
+
+def test_arming_refused_is_retried_then_the_vehicle_flies(router, key_file) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    bridge = start_bridge(port, router, key_file)
+    vehicle = start_vehicle(port, "0,0,0", "--refuse-arming", "2")
+    try:
+        assert wait_for(lambda: settled_at_reference(router), 25.0)
+    finally:
+        errs = stop(bridge, vehicle)
+    assert "arming" in errs[0] and "active" in errs[0]
