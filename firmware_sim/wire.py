@@ -595,34 +595,86 @@ class MapRejected:
     """Human-readable explanation."""
 
 
+def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
+    """The JSON object of a telemetry sample (what :func:`build_telemetry` encodes)."""
+    return {
+        "kind": "telemetry",
+        "v": TELEMETRY_VERSION,
+        "agent": sample.agent_id,
+        "t": float(sample.t_unix_s),
+        "mission": sample.mission_id,
+        "plan_version": sample.plan_version,
+        "state": sample.state,
+        "pos": _vec(sample.position, "position"),
+        "vel": _vec(sample.velocity, "velocity"),
+        "cmd": _vec(sample.command, "command"),
+        "cmd_N": float(sample.command_N),
+        "cmd_kind": sample.command_kind,
+        "sp_pos": _vec(sample.setpoint_position, "setpoint_position"),
+        "sp_vel": _vec(sample.setpoint_velocity, "setpoint_velocity"),
+        "sp_acc": _vec(sample.setpoint_acceleration, "setpoint_acceleration"),
+        "err_m": float(sample.tracking_error_m),
+    }
+
+
+_esc = json.encoder.encode_basestring_ascii  # the C encoder json.dumps uses for strings
+_frepr = float.__repr__  # json.dumps writes finite floats with float.__repr__
+_isfinite = math.isfinite
+
+
+def _fvec(values: Sequence[float], what: str) -> str:
+    out = [float(v) for v in values]
+    if not all(map(_isfinite, out)):
+        raise WireFormatError(f"{what}: every value must be finite, got {out}")
+    return ",".join(map(_frepr, out))
+
+
+def _fnum(value: float, what: str) -> str:
+    v = float(value)
+    if not _isfinite(v):
+        raise WireFormatError(f"{what}: must be finite, got {v}")
+    return _frepr(v)
+
+
+def _opt_str(value: str | None) -> str:
+    return "null" if value is None else _esc(value)
+
+
 def build_telemetry(sample: TelemetrySample) -> bytes:
-    """A telemetry sample's payload bytes (canonical JSON, ``"kind": "telemetry"``)."""
+    """A telemetry sample's payload bytes: ``canonical_json(telemetry_dict(sample))``.
+
+    Written out by hand in the canonical key order, because an agent sends one every tick:
+    about 4 times cheaper than the generic encoder, and byte-identical to it
+    (``tests/firmware_sim/test_wire.py`` checks both against each other and a golden file).
+    """
     if sample.state not in AGENT_STATES:
         raise WireFormatError(f"state: expected one of {AGENT_STATES}, got {sample.state!r}")
     if sample.command_kind not in (COMMAND_FORCE, COMMAND_THRUST):
         raise WireFormatError(
             f"command_kind: expected 'force' or 'thrust', got {sample.command_kind!r}"
         )
-    return canonical_json(
-        {
-            "kind": "telemetry",
-            "v": TELEMETRY_VERSION,
-            "agent": sample.agent_id,
-            "t": float(sample.t_unix_s),
-            "mission": sample.mission_id,
-            "plan_version": sample.plan_version,
-            "state": sample.state,
-            "pos": _vec(sample.position, "position"),
-            "vel": _vec(sample.velocity, "velocity"),
-            "cmd": _vec(sample.command, "command"),
-            "cmd_N": float(sample.command_N),
-            "cmd_kind": sample.command_kind,
-            "sp_pos": _vec(sample.setpoint_position, "setpoint_position"),
-            "sp_vel": _vec(sample.setpoint_velocity, "setpoint_velocity"),
-            "sp_acc": _vec(sample.setpoint_acceleration, "setpoint_acceleration"),
-            "err_m": float(sample.tracking_error_m),
-        }
+    pv = sample.plan_version
+    if pv is not None and (isinstance(pv, bool) or not isinstance(pv, int)):
+        raise WireFormatError(f"plan_version: expected an integer or None, got {pv!r}")
+    text = (
+        f'{{"agent":{_esc(sample.agent_id)},'
+        f'"cmd":[{_fvec(sample.command, "command")}],'
+        f'"cmd_N":{_fnum(sample.command_N, "command_N")},'
+        f'"cmd_kind":"{sample.command_kind}",'
+        f'"err_m":{_fnum(sample.tracking_error_m, "tracking_error_m")},'
+        f'"kind":"telemetry",'
+        f'"mission":{_opt_str(sample.mission_id)},'
+        f'"plan_version":{"null" if pv is None else int.__repr__(pv)},'
+        f'"pos":[{_fvec(sample.position, "position")}],'
+        f'"sp_acc":[{_fvec(sample.setpoint_acceleration, "setpoint_acceleration")}],'
+        f'"sp_pos":[{_fvec(sample.setpoint_position, "setpoint_position")}],'
+        f'"sp_vel":[{_fvec(sample.setpoint_velocity, "setpoint_velocity")}],'
+        f'"state":"{sample.state}",'
+        f'"t":{_fnum(sample.t_unix_s, "t_unix_s")},'
+        f'"v":{TELEMETRY_VERSION},'
+        f'"vel":[{_fvec(sample.velocity, "velocity")}]}}'
     )
+    return text.encode("ascii")
 
 
 def build_map_rejected(notice: MapRejected) -> bytes:

@@ -13,6 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from firmware_sim import wire
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
@@ -264,3 +266,39 @@ def test_telemetry_refuses_non_finite_values() -> None:
     bad = wire.TelemetrySample(**{**s.__dict__, "position": (float("nan"), 0.0)})
     with pytest.raises(wire.WireFormatError, match="position"):
         wire.build_telemetry(bad)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    dim=st.sampled_from([2, 3]),
+    data=st.data(),
+    agent=st.text(
+        alphabet=st.characters(blacklist_characters="/*$?#@ \t\r\n", min_codepoint=33),
+        min_size=1,
+        max_size=12,
+    ),
+    mission=st.none() | st.text(max_size=10),
+    version=st.none() | st.integers(1, 2**60),
+)
+def test_fast_telemetry_encoder_equals_canonical_json(dim, data, agent, mission, version):
+    f = st.floats(allow_nan=False, allow_infinity=False, width=64)
+    vec = st.tuples(*[f] * dim)
+    s = wire.TelemetrySample(
+        agent_id=agent,
+        t_unix_s=data.draw(f),
+        mission_id=mission,
+        plan_version=version,
+        state=data.draw(st.sampled_from(wire.AGENT_STATES)),
+        position=data.draw(vec),
+        velocity=data.draw(vec),
+        command=data.draw(vec),
+        command_N=data.draw(f),
+        command_kind=data.draw(st.sampled_from([wire.COMMAND_FORCE, wire.COMMAND_THRUST])),
+        setpoint_position=data.draw(vec),
+        setpoint_velocity=data.draw(vec),
+        setpoint_acceleration=data.draw(vec),
+        tracking_error_m=data.draw(f),
+    )
+    fast = wire.build_telemetry(s)
+    assert fast == wire.canonical_json(wire.telemetry_dict(s))
+    assert wire.parse_agent_message(fast) == s
