@@ -218,24 +218,36 @@ class MapReceiver:
         return self.current()
 
     def _watch_link(self, poll_s: float, query_timeout_s: float) -> None:
-        was_up = True
+        """Refresh when the router comes back, or when another router (a restart, which has a
+        new Zenoh id) answers between two polls; and once more a second later."""
+        last: set[str] = set()
+        again_at: float | None = None
+        session = self.session
+        if session is not None:
+            with contextlib.suppress(zenoh.ZError):
+                last = {str(z) for z in session.info.routers_zid()}
         while not self._stop.wait(poll_s):
             session = self.session
             if session is None:
                 return
             try:
-                up = bool(list(session.info.routers_zid()))
+                now = {str(z) for z in session.info.routers_zid()}
             except zenoh.ZError:
                 return
-            if up and not was_up:
-                log.info("router is back; asking for the current map")
+            again = again_at is not None and time.monotonic() >= again_at
+            if now and (now != last or again):
+                if not again:
+                    log.info("router %s; asking for the current map", "changed" if last else "back")
+                # ask once more a second later: the server may declare its queryable after
+                # its router is up
+                again_at = None if again else time.monotonic() + 1.0
                 try:
                     self.refresh(query_timeout_s)
                 except zenoh.ZError:
-                    up = False
-            if not up and was_up:
+                    now = set()
+            elif last and not now:
                 log.warning("lost the router; flying the map held")
-            was_up = up
+            last = now
 
     def refresh(self, query_timeout_s: float = 2.0) -> None:
         """Ask the queryable for the current map(s) and offer the replies, oldest version first.
