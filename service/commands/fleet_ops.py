@@ -685,6 +685,10 @@ def _demo_scenario(args: argparse.Namespace) -> dict[str, Any]:
 def cmd_demo(args: argparse.Namespace) -> int:
     """Run ``fleet demo``; exit 0 when the report has no violation and every agent is in the
     goal box, 1 otherwise, 2 when a step failed."""
+    if getattr(args, "mavlink", False):
+        from service.commands.demo_mavlink import cmd_demo_mavlink
+
+        return cmd_demo_mavlink(args)
     import tempfile
 
     def say(text: str) -> None:
@@ -1027,6 +1031,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--json", action="store_true", help="print the final report as one JSON object on stdout"
     )
     d.add_argument("-q", "--quiet", action="store_true", help="print no progress")
+    d.add_argument(
+        "--mavlink",
+        action="store_true",
+        help="fly simulated PX4 autopilots instead: a fleet vehicle and a fleet bridge process "
+        "per agent, the 3-D case study (examples/paper_case_study_3d.json), 4 agents unless "
+        "--agents says otherwise (see docs/mavlink.md)",
+    )
     d.set_defaults(func=cmd_demo)
 
 

@@ -1,0 +1,308 @@
+"""``fleet demo --mavlink``: the 3-D case study flown by simulated PX4 autopilots through bridges.
+
+The same path as a real MAVLink fleet: ``fleet serve`` (REST, SQLite, Zenoh router, telemetry
+checker), one ``fleet vehicle`` process per agent (a simulated PX4 multirotor on the ground under
+its reference position) and one ``fleet bridge`` process per vehicle (Zenoh map in, MAVLink
+setpoints out, telemetry relayed).  The demo submits the scenario, waits until every bridge has
+armed its vehicle and flown it up to its reference position, starts the mission, shows progress
+and prints the checker's report.
+
+It reuses :class:`service.commands.fleet_ops.DemoRun` (server, submit, start, report, stop) and
+:class:`~service.commands.fleet_ops.AliveWatch`; the vehicles and bridges are added to the run's
+processes, so :meth:`DemoRun.stop` ends them too.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from service.commands.fleet_ops import (
+    DEFAULT_SCENARIO,
+    AliveWatch,
+    DemoError,
+    DemoRun,
+    summary_text,
+)
+
+DEFAULT_SCENARIO_3D = Path("examples/paper_case_study_3d.json")
+"""The scenario ``fleet demo --mavlink`` flies by default (relative to the working directory)."""
+
+SETTLED_M = 0.02
+"""A vehicle this close (m) to its reference, idle and nearly still, is ready to start."""
+
+DEFAULT_PAIRS = 4
+"""Vehicle + bridge pairs the MAVLink demo flies by default (8 processes on a small machine)."""
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def subset_scenario(scenario: dict[str, Any], n: int | None) -> dict[str, Any]:
+    """The scenario with n of its listed agents, spread evenly over the list (first and last
+    included); the geometry, route and limits are unchanged.  n None: all of them."""
+    positions = (scenario.get("agents") or {}).get("positions")
+    if not isinstance(positions, list) or not positions:
+        raise DemoError("--scenario: the MAVLink demo needs listed agents.positions (3-D)")
+    if any(len(p) != 3 for p in positions):
+        raise DemoError("--scenario: MAVLink vehicles are 3-D multirotors; give a 3-D scenario")
+    total = len(positions)
+    if n is None or n == total:
+        return scenario
+    if not 2 <= n <= total:
+        raise DemoError(f"--agents: the scenario lists {total} agents; pick 2..{total}")
+    picks = sorted({round(k * (total - 1) / (n - 1)) for k in range(n)})
+    out = json.loads(json.dumps(scenario))
+    out["agents"]["positions"] = [positions[i] for i in picks]
+    out["name"] = f"{scenario.get('name', 'scenario')}_{n}"
+    return out
+
+
+class SettleWatch:
+    """The latest telemetry of each agent, to tell when every vehicle holds its reference."""
+
+    def __init__(self, endpoint: str, fleet: str) -> None:
+        from firmware_sim import wire, zlink
+
+        self._wire = wire
+        self.session = zlink.open_client([endpoint], retry_for_s=10.0)
+        self.latest: dict[str, Any] = {}
+        self._lock = threading.Lock()
+
+        def on_sample(sample: Any) -> None:
+            try:
+                msg = wire.parse_agent_message(sample.payload.to_bytes())
+            except wire.WireFormatError:
+                return
+            if isinstance(msg, wire.TelemetrySample):
+                with self._lock:
+                    self.latest[msg.agent_id] = msg
+
+        self._sub = self.session.declare_subscriber(wire.all_telemetry_key(fleet), on_sample)
+
+    def settled(
+        self, references: dict[str, Any], tolerance_m: float, speed_mps: float = 0.05
+    ) -> list[str]:
+        """The agents (of references: id -> X_i, m) holding their reference position: idle,
+        within tolerance_m (m) of it, slower than speed_mps (m/s)."""
+        with self._lock:
+            latest = dict(self.latest)
+        ok = []
+        for aid, ref in references.items():
+            s = latest.get(aid)
+            if s is None or s.state != self._wire.STATE_IDLE:
+                continue
+            speed = sum(v * v for v in s.velocity) ** 0.5
+            if math.dist(s.position, ref) <= tolerance_m and speed <= speed_mps:
+                ok.append(aid)
+        return ok
+
+    def wait_settled(
+        self, references: dict[str, Any], tolerance_m: float, timeout_s: float
+    ) -> list[str]:
+        """Wait (at most timeout_s, s) until every agent holds its reference position; returns
+        the ones that do not."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if len(self.settled(references, tolerance_m)) == len(references):
+                return []
+            time.sleep(0.1)
+        done = set(self.settled(references, tolerance_m))
+        return [a for a in references if a not in done]
+
+    def close(self) -> None:
+        """Undeclare and close the session."""
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+        self.session.close()
+
+
+class MavlinkDemo:
+    """Vehicle and bridge processes for a :class:`DemoRun` whose plan is 3-D.
+
+    run: the demo run (server started, scenario submitted).
+    log_level: the bridges' log level.
+    """
+
+    def __init__(self, run: DemoRun, *, log_level: str = "warning") -> None:
+        if run.plan is None:
+            raise DemoError("submit the scenario before starting vehicles")
+        self.run = run
+        self.log_level = log_level
+        self.vehicles: list[subprocess.Popen] = []
+        self.bridges: list[subprocess.Popen] = []
+        self.ports: list[int] = []
+
+    def plan_doc(self) -> dict[str, Any]:
+        """The stored plan document (as the bridges read it)."""
+        return json.loads((self.run.data_dir / "demo-plan.json").read_text())
+
+    def spawn(self) -> None:
+        """One ``fleet vehicle`` (on the ground under X_i) and one ``fleet bridge`` per agent."""
+        doc = self.plan_doc()
+        sc = doc["scenario"]
+        lim = sc["limits"]
+        mass = sc["agents"]["mass_kg"]
+        out = subprocess.DEVNULL if self.run.quiet else None
+        for i, x in enumerate(sc["agents"]["positions"]):
+            port = free_udp_port()
+            self.ports.append(port)
+            vehicle = [
+                sys.executable, "-m", "service.cli", "vehicle",
+                "--mavlink", f"udpout:127.0.0.1:{port}", "--sysid", "1",
+                f"--start={x[0]},{x[1]},0", "--mass-kg", str(mass), "-q",
+            ]  # fmt: skip
+            if lim.get("min_thrust_N") is not None:
+                vehicle += ["--min-thrust-N", str(lim["min_thrust_N"])]
+            if lim.get("max_thrust_N") is not None:
+                vehicle += ["--max-thrust-N", str(lim["max_thrust_N"])]
+            bridge = [
+                sys.executable, "-m", "service.commands.bridge",
+                "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", f"a{i:02d}",
+                "--index", str(i), "--plan", str(self.run.data_dir / "demo-plan.json"),
+                "--router", self.run.endpoint, "--public-key", str(self.run.public_key_path),
+                "--fleet", self.run.fleet, "--log-level", self.log_level,
+            ]  # fmt: skip
+            b = subprocess.Popen(bridge, stdout=out, stderr=out)
+            v = subprocess.Popen(vehicle, stdout=out, stderr=out)
+            self.bridges.append(b)
+            self.vehicles.append(v)
+            self.run.agents.extend([b, v])
+
+    def failed(self) -> list[str]:
+        """Processes that have exited (they should run until stopped)."""
+        return [
+            f"{kind} {k} (status {p.returncode})"
+            for kind, procs in (("bridge", self.bridges), ("vehicle", self.vehicles))
+            for k, p in enumerate(procs)
+            if p.poll() is not None
+        ]
+
+
+def _scenario(args: argparse.Namespace) -> dict[str, Any]:
+    path = Path(args.scenario)
+    if str(path) == str(DEFAULT_SCENARIO):
+        path = DEFAULT_SCENARIO_3D
+    if not path.is_file():
+        raise DemoError(
+            f"--scenario: {path} not found; run from the repository root or pass a 3-D scenario"
+        )
+    sc = json.loads(path.read_text())
+    return subset_scenario(sc, args.agents if args.agents is not None else DEFAULT_PAIRS)
+
+
+def fly(
+    run: DemoRun,
+    *,
+    lead_s: float = 1.0,
+    spawn_timeout_s: float = 60.0,
+    say: Any = None,
+) -> dict[str, Any]:
+    """Spawn the pairs of a submitted run, take off, fly, and return the checker's report.
+
+    lead_s: the mission starts this long after every vehicle holds its reference, s.
+    spawn_timeout_s: how long the pairs may take to come up and reach their references, s.
+    """
+    say = say or (lambda text: None)
+    assert run.plan is not None
+    fleet = MavlinkDemo(run)
+    watch = AliveWatch(run.endpoint, run.fleet)
+    settle = SettleWatch(run.endpoint, run.fleet)
+    try:
+        fleet.spawn()
+        n = run.n_agents()
+        refs = dict(zip(run.agent_ids(), fleet.plan_doc()["scenario"]["agents"]["positions"],
+                        strict=True))  # fmt: skip
+        say(f"demo: started {n} fleet vehicle and {n} fleet bridge processes")
+        if not watch.wait_alive(n, spawn_timeout_s):
+            raise DemoError(
+                f"only {watch.count()} of {n} bridges came up within {spawn_timeout_s} s; "
+                f"exited: {', '.join(fleet.failed()) or 'none'}"
+            )
+        say(f"demo: all {n} bridges alive; vehicles arming and taking off to their references")
+        missing = settle.wait_settled(refs, SETTLED_M, spawn_timeout_s)
+        if missing:
+            raise DemoError(
+                f"vehicles {', '.join(missing)} did not reach their reference positions within "
+                f"{spawn_timeout_s} s; exited: {', '.join(fleet.failed()) or 'none'}"
+            )
+        run.start(lead_s)
+        duration = float(run.plan["duration_s"])
+        say(f"demo: all {n} vehicles hold their references; mission starts in {lead_s:g} s")
+        assert run.start_time_unix_s is not None
+        end = run.start_time_unix_s + duration + 1.0
+        shown = 0
+        while time.time() < end:
+            t = time.time() - run.start_time_unix_s
+            new = watch.violations[shown:]
+            shown += len(new)
+            for v in new:
+                say(f"demo: VIOLATION {v.check} {','.join(v.agents)}: {v.message}")
+            say(
+                f"demo: t = {t:5.2f} s of {duration:.2f} s, {watch.count()} bridges alive, "
+                f"{len(watch.violations)} violations"
+            )
+            time.sleep(min(2.0, max(0.05, end - time.time())))
+        return run.wait_report(30.0)
+    finally:
+        settle.close()
+        watch.close()
+
+
+def cmd_demo_mavlink(args: argparse.Namespace) -> int:
+    """Run ``fleet demo --mavlink``; exit 0 when the report has no violation and every vehicle
+    is in the goal box, 1 otherwise, 2 when a step failed."""
+    import tempfile
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    tmp = None
+    if args.data_dir:
+        data_dir = Path(args.data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.TemporaryDirectory(prefix="fleet-demo-mavlink-")
+        data_dir = Path(tmp.name)
+    run: DemoRun | None = None
+    try:
+        sc = _scenario(args)
+        run = DemoRun(sc, data_dir, fleet=args.fleet, quiet=True)
+        if args.router_port:
+            run.zenoh_port = args.router_port
+        say(f"demo: starting fleet serve on {run.url} with its Zenoh router on {run.endpoint}")
+        run.start_server()
+        created = run.submit()
+        say(
+            f"demo: mission {run.mission_id} planned: {run.n_agents()} MAVLink vehicles, "
+            f"{created['plan']['duration_s']:.2f} s, certificate ok"
+        )
+        report = fly(run, lead_s=args.lead_s, spawn_timeout_s=args.spawn_timeout_s, say=say)
+    except (DemoError, OSError, ValueError) as exc:
+        print(f"fleet demo: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        if run is not None:
+            run.stop()
+        if tmp is not None:
+            tmp.cleanup()
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    elif not args.quiet:
+        print(summary_text(report))
+    bad = report["violations"] or report["lost_agents"] or report.get("agents_not_in_goal")
+    return 1 if bad else 0
