@@ -121,15 +121,18 @@ class AgentCore:
         zero = tuple(0.0 for _ in range(dim))
         if vm is None:
             return wire.STATE_IDLE, (self._hold_here(("", 0, "idle")), zero, zero)
-        key = (vm.mission_id, vm.plan_version, "")
+        mission, version = vm.mission_id, vm.plan_version
         if vm.withdrawn:
-            return wire.STATE_WITHDRAWN, (self._hold_here((*key[:2], "withdrawn")), zero, zero)
+            return wire.STATE_WITHDRAWN, (
+                self._hold_here((mission, version, "withdrawn")),
+                zero,
+                zero,
+            )
         if now_unix_s > vm.valid_until_unix_s:
-            return wire.STATE_EXPIRED, (self._hold_here((*key[:2], "expired")), zero, zero)
+            return wire.STATE_EXPIRED, (self._hold_here((mission, version, "expired")), zero, zero)
         m = vm.motion_map
-        assert m is not None
-        if m.dim != dim:
-            return wire.STATE_IDLE, (self._hold_here((*key[:2], "dim")), zero, zero)
+        if m is None or m.dim != dim:  # a map for another dimension is never flown
+            return wire.STATE_IDLE, (self._hold_here((mission, version, "dim")), zero, zero)
         t = now_unix_s - vm.start_time_unix_s
         sp = evaluate(m, t, self.spec.reference_position)
         self._hold_for = None
