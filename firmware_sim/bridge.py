@@ -44,6 +44,7 @@ import contextlib
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
@@ -451,7 +452,7 @@ class BridgeRunner:
         self.boot_clock = BootClock()
         self._q: tuple[float, float, float, float] | None = None
         self._thrust_norm: float | None = None
-        self._pending_rejections: list[Rejection] = []
+        self._pending_rejections: deque[Rejection] = deque()  # filled on a Zenoh thread
         previous = receiver.on_reject
 
         def on_reject(r: Rejection) -> None:
@@ -503,7 +504,7 @@ class BridgeRunner:
 
     def _publish_rejections(self) -> None:
         while self._pending_rejections:
-            r = self._pending_rejections.pop(0)
+            r = self._pending_rejections.popleft()
             if self._pub is None:
                 continue
             self._pub.put(

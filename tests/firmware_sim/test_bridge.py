@@ -429,7 +429,7 @@ def test_vehicle_that_does_not_answer_is_retried_within_bounds_then_reported(
     assert router.telemetry() == []  # nothing invented without a vehicle
 
 
-def test_arming_refused_is_retried_then_the_vehicle_flies(router, key_file) -> None:
+def test_arming_refused_twice_is_retried_then_the_vehicle_flies(router, key_file) -> None:
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
     vehicle = start_vehicle(port, "0,0,0", "--refuse-arming", "2")
@@ -437,4 +437,25 @@ def test_arming_refused_is_retried_then_the_vehicle_flies(router, key_file) -> N
         assert wait_for(lambda: settled_at_reference(router), 25.0)
     finally:
         errs = stop(bridge, vehicle)
-    assert "arming" in errs[0] and "active" in errs[0]
+    assert "vehicle link active: armed and in OFFBOARD" in errs[0]
+    assert "restarting" not in errs[0]  # the client's own retries were enough
+
+
+def test_arming_refused_for_good_is_retried_within_bounds_and_the_vehicle_stays_put(
+    router, key_file
+) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    bridge = start_bridge(port, router, key_file, "--max-restarts", "1")
+    vehicle = start_vehicle(port, "0,0,0", "--refuse-arming", "-1")
+    try:
+        bridge.wait(30.0)
+    finally:
+        errs = stop(bridge, vehicle)
+    assert bridge.returncode == 4, errs[0][-2000:]
+    assert errs[0].count("vehicle link failed: arm failed after 5 attempts: DENIED") == 2
+    assert "gave up on the vehicle" in errs[0]
+    s = router.telemetry()
+    assert s, "the telemetry of a vehicle that is there is relayed"
+    # it never left the ground, and the telemetry says how far it is from where it should be
+    assert all(x.state == wire.STATE_IDLE and x.position[2] < 0.01 for x in s)
+    assert all(x.tracking_error_m == pytest.approx(ALT, abs=0.01) for x in s)
