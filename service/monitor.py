@@ -478,11 +478,12 @@ class TelemetryChecker:
                 continue
             pair = tuple(sorted((ids[i], ids[j])))
             now_close.add(pair)
+            # when: the newer of the pair's two samples, the one that brought them too close
             self._episode(
                 "separation",
                 pair,
                 True,
-                t_ref,
+                max(agents[i].t, agents[j].t),
                 d,
                 lim_sep,
                 "m",

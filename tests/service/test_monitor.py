@@ -244,8 +244,10 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
         time.sleep(0.3)
         pubs = {a: rogue.declare_publisher(wire.telemetry_key("t", a)) for a in ("good", "rogue")}
         tokens = [rogue.liveliness().declare_token(wire.alive_key("t", a)) for a in pubs]
+        sent = []
         for k in range(30):
             t = time.time()
+            sent.append(t)
             good = rogue_sample(t, (0.0, 0.5)).__dict__ | {"agent_id": "good"}
             pubs["good"].put(wire.build_telemetry(wire.TelemetrySample(**good)))
             x = 0.3 - 0.02 * k
@@ -269,4 +271,10 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
     assert {v.check for v in got} == {"force", "separation"}
     sep = next(v for v in result["violations"] if v["check"] == "separation")
     assert sep["agents"] == ["good", "rogue"]
+    # caught in the first sample where they happen
+    min_sep = plan["scenario"]["limits"]["min_separation_m"]
+    first_close = next(k for k in range(30) if abs(0.3 - 0.02 * k) < min_sep)
+    assert sep["t_unix_s"] == sent[first_close]
+    force = next(v for v in result["violations"] if v["check"] == "force")
+    assert force["t_unix_s"] == sent[20] and force["value"] == 3.0
     assert result["agents_seen"] == 2 and result["samples_checked"] == 60
