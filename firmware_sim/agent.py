@@ -43,8 +43,12 @@ log = logging.getLogger("continuum_fleet.agent")
 DEFAULT_RATE_HZ = 50.0
 """Default control and telemetry rate, Hz."""
 
-MAX_STEP_S = 0.25
-"""Longest simulated step after a stall (a suspended process), s; longer gaps are clipped."""
+MAX_STEP_S = 1.0
+"""Longest gap simulated after a stall (a descheduled or suspended process), s; longer gaps are
+clipped (the simulated vehicle loses that time)."""
+
+SUBSTEP_S = 0.025
+"""Longest piece a late tick is simulated in, s (a 50 Hz tick is one piece)."""
 
 
 _MAP_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_AT_GOAL)
@@ -160,18 +164,28 @@ class AgentCore:
     def tick(self, vm: VerifiedMap | None, now_unix_s: float) -> wire.TelemetrySample:
         """Advance to now_unix_s (s since the epoch) and return this tick's telemetry sample."""
         dt = now_unix_s - self.t_unix_s
-        mode, setpoint = self.decide(vm, now_unix_s)
         if dt > 0.0:
-            drive = self.setpoint
-            if self.mode in _MAP_STATES and mode in _MAP_STATES:
-                # The map is known at any time, so the tick's feed-forward is the mean of its
-                # end accelerations: this removes the jerk x dt / 2 bias a held one would have.
-                p, v, a0 = self.setpoint
-                a1 = setpoint[2]
-                drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
-            self.state = self.model.step(self.state, drive, min(dt, MAX_STEP_S))
+            # A late tick (the process was descheduled) is simulated in pieces of at most
+            # SUBSTEP_S, each driven by the map at its own time, as a controller that had kept
+            # running would have; gaps beyond MAX_STEP_S are clipped.
+            dt_sim = min(dt, MAX_STEP_S)
+            n = max(1, math.ceil(dt_sim / SUBSTEP_S - 1e-9))
+            t_from = now_unix_s - dt_sim
+            for k in range(1, n + 1):
+                t_k = now_unix_s if k == n else t_from + dt_sim * k / n
+                mode, setpoint = self.decide(vm, t_k)
+                drive = self.setpoint
+                if self.mode in _MAP_STATES and mode in _MAP_STATES:
+                    # The map is known at any time, so the piece's feed-forward is the mean of
+                    # its end accelerations: no jerk x dt / 2 bias, as a held one would have.
+                    p, v, a0 = self.setpoint
+                    a1 = setpoint[2]
+                    drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
+                self.state = self.model.step(self.state, drive, dt_sim / n)
+                self.mode, self.setpoint = mode, setpoint
             self.t_unix_s = now_unix_s
-        self.mode, self.setpoint = mode, setpoint
+        else:
+            self.mode, self.setpoint = self.decide(vm, now_unix_s)
         pos = self.state.position
         sp_pos = tuple(self.setpoint[0])
         err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, sp_pos, strict=True)))

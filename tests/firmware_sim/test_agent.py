@@ -252,3 +252,17 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
     puts = {a for a, k in alive if "PUT" in k}
     deletes = {a for a, k in alive if "DELETE" in k}
     assert puts == deletes == {s.agent_id for s in specs}
+
+
+def test_a_stalled_process_does_not_throw_the_vehicle_off_its_map() -> None:
+    """Ticks 20 ms apart, then a 300 ms stall: the gap is simulated against the map."""
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    smooth = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    stalled = AgentCore(AgentSpec("a2", X), PointMass2D(1.0, 30.0), T0)
+    times = [T0 + k * 0.02 for k in range(101)]
+    late = [t for t in times if not (T0 + 0.7 < t < T0 + 1.0)]  # mid-flight, at full speed
+    worst = max(s.tracking_error_m for s in (stalled.tick(vm, t) for t in late))
+    ref = max(s.tracking_error_m for s in (smooth.tick(vm, t) for t in times))
+    assert worst < 2 * ref + 1e-4
+    assert math.dist(stalled.state.position, smooth.state.position) < 1e-4
