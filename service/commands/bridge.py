@@ -15,6 +15,7 @@ import math
 import signal
 import sys
 import threading
+import time
 from typing import Any
 
 EXIT_BAD_INPUT = 2
@@ -256,6 +257,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     if config.offboard.max_thrust_N is None:
         log.warning("no --max-thrust-N and no plan to read it from: no thrust in the telemetry")
     stop = threading.Event()
+    cpu0 = time.process_time()
 
     def on_signal(signum: int, frame: object) -> None:
         stop.set()
@@ -293,7 +295,8 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     print(
         f"fleet bridge: {config.agent_id} stopped after {stats.wall_s:.1f} s ({stats.reason}); "
         f"{stats.setpoints_sent} setpoints sent, {stats.samples_published} samples relayed, "
-        f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s",
+        f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s in "
+        f"the link loop, {time.process_time() - cpu0:.2f} s in all",
         file=sys.stderr,
     )
     return stats.exit_status
