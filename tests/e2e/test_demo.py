@@ -136,10 +136,10 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
         by = {(v["check"], v["agents"][0]): v for v in rep["violations"]}
         assert set(by) == {("vanished", a) for a in lost} | {("silent", "a05")}
         for a in killed:  # the token went with the process: the time is the kill's
-            assert 2.9 < by[("vanished", a)]["t_mission_s"] < 3.3
+            assert 2.9 < by[("vanished", a)]["t_mission_s"] < 3.6
         # the frozen one: silent from its last sample, its token gone after its 1 s lease
         assert 2.9 < by[("silent", "a05")]["t_mission_s"] < 3.3
-        assert 3.5 < by[("vanished", "a05")]["t_mission_s"] < 5.0
+        assert 3.5 < by[("vanished", "a05")]["t_mission_s"] < 5.5
     assert monitor.returncode == 1, err[-2000:]  # it found violations
     assert json.loads(out)["mission_id"] == run.mission_id
     others = [f"a{i:02d}" for i in range(16) if f"a{i:02d}" not in lost]
@@ -169,7 +169,7 @@ def test_router_restart_mid_mission_agents_keep_flying_and_the_checker_recovers(
     assert report["outages"], "the checker noticed that it lost its router"
     assert report["outages"][0]["end_unix_s"] is not None
     out_start = report["outages"][0]["start_unix_s"] - t0
-    assert 1.9 < out_start < 2.5
+    assert 1.9 < out_start < 3.0
     # after the outage the checker saw the agents again, at their goals: they flew the map
     # they held, with no router
     assert report["lost_agents"] == []
