@@ -360,6 +360,33 @@ def test_vehicle_takes_off_and_follows_the_map_and_the_telemetry_reads_like_an_a
     assert "approach from" in errs[0]
 
 
+def test_a_newer_mission_after_the_end_is_flown_with_a_new_engagement(router, key_file) -> None:
+    port = free_port(socket.SOCK_DGRAM)
+    bridge = start_bridge(port, router, key_file)
+    vehicle = start_vehicle(port)
+    try:
+        assert wait_for(lambda: settled_at_reference(router), 25.0)
+        start1 = time.time() + 0.5
+        router.publish(envelope(start1, m=line_map(dx=1.0, duration_s=1.0)))
+        assert wait_for(lambda: time.time() > start1 + 1.5, 10.0)
+        # the vehicle holds at (1, 0, ALT); the next mission starts from X_i = (0, 0, ALT)
+        start2 = time.time() + 4.5
+        router.publish(envelope(start2, version=2, mission="m2", m=line_map(dx=1.0,
+                                duration_s=1.0)), "m2")  # fmt: skip
+        assert wait_for(lambda: time.time() > start2 + 1.5, 12.0)
+    finally:
+        errs = stop(bridge, vehicle)
+    assert bridge.returncode == 0, errs[0][-2000:]
+    assert errs[0].count("new map to fly; engaging again") == 1
+    assert errs[0].count("vehicle link done: source ended; vehicle holding") == 2
+    s2 = [x for x in router.telemetry() if x.mission_id == "m2"]
+    first_flying = next(x for x in s2 if x.state == wire.STATE_FLYING)
+    assert first_flying.position == pytest.approx((0.0, 0.0, ALT), abs=0.03)  # back at X_i
+    assert max(x.tracking_error_m for x in s2 if x.state == wire.STATE_FLYING) < 0.08
+    assert s2[-1].state == wire.STATE_AT_GOAL
+    assert s2[-1].position == pytest.approx((1.0, 0.0, ALT), abs=0.02)
+
+
 def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
