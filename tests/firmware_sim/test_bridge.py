@@ -174,6 +174,11 @@ class Relay:
                         self.to_vehicle.append((time.time(), msg_id))
                     self.front.sendto(data, self.vehicle_addr)
 
+    def inject(self, data: bytes) -> None:
+        """Send bytes to the vehicle as another MAVLink peer on its link would (a pilot)."""
+        assert self.vehicle_addr is not None
+        self.front.sendto(data, self.vehicle_addr)
+
     def setpoint_times(self) -> list[float]:
         return [t for t, m in self.to_vehicle if m == SET_POSITION_TARGET_LOCAL_NED]
 
@@ -431,6 +436,40 @@ def test_no_setpoint_reaches_the_vehicle_after_the_map_ends_and_it_holds(router,
     assert late and all(x.state == wire.STATE_AT_GOAL for x in late)
     assert all(math.dist(x.position, (1.0, 0.0, ALT)) < 0.02 for x in late)  # holding there
     assert "source ended" in errs[0] and "done" in errs[0]
+
+
+def test_vehicle_taken_out_of_offboard_mid_flight_is_reengaged_and_flies_on(
+    router, key_file
+) -> None:
+    from firmware_sim.mavlink import packets as pk
+
+    bridge_port = free_port(socket.SOCK_DGRAM)
+    relay = Relay(bridge_port)
+    bridge = start_bridge(bridge_port, router, key_file)
+    vehicle = start_vehicle(relay.vehicle_port)
+    try:
+        assert wait_for(lambda: settled_at_reference(router), 25.0)
+        start = time.time() + 0.5
+        router.publish(envelope(start, m=line_map(dx=3.0, duration_s=4.0)))
+        assert wait_for(lambda: time.time() > start + 1.0, 5.0)
+        # a pilot (system 255, a ground station) switches the vehicle to HOLD in flight
+        hold = pk.build_set_mode(1, 1, pk.HOLD)
+        relay.inject(pk.encode(hold, pk.LinkHeader(255, 190, 0)))
+        t_hold = time.time()
+        assert wait_for(lambda: time.time() > start + 5.5, 10.0)
+    finally:
+        errs = stop(bridge, vehicle)
+        relay.close()
+    assert bridge.returncode == 0, errs[0][-2000:]
+    assert "recovering: vehicle left OFFBOARD (now HOLD); asking again (1/3)" in errs[0]
+    after = errs[0].split("recovering:", 1)[1]
+    assert "vehicle link active: armed and in OFFBOARD" in after
+    s = [x for x in router.telemetry() if x.mission_id == "m1"]
+    # while it held, the map moved on: the telemetry shows it, then the vehicle catches up
+    during = [x for x in s if t_hold < x.t_unix_s < t_hold + 2.0]
+    assert max(x.tracking_error_m for x in during) > 0.2
+    assert s[-1].state == wire.STATE_AT_GOAL
+    assert s[-1].position == pytest.approx((3.0, 0.0, ALT), abs=0.02)
 
 
 def test_vehicle_that_does_not_answer_is_retried_within_bounds_then_reported(
