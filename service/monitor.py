@@ -505,8 +505,8 @@ class TelemetryChecker:
             )
             a.t = -math.inf
         a.alive, a.gone_since = True, None
-        if a.lost:
-            a.lost = False
+        a.lost = False
+        self._open.pop(("vanished", (agent_id,)), None)
 
     def agent_gone(self, agent_id: str, t_unix_s: float) -> None:
         """The agent's liveliness token disappeared at t_unix_s (s)."""
@@ -536,9 +536,13 @@ class TelemetryChecker:
         if not self._connected:
             return out
         for aid, a in self.agents.items():
-            if a.lost:
-                continue
-            if a.alive is False and a.gone_since is not None:
+            if (
+                a.alive is False
+                and a.gone_since is not None
+                and ("vanished", (aid,)) not in self._open
+            ):
+                # (also for an agent already lost to silence: a frozen one goes quiet first,
+                # and its token follows after its lease)
                 since = max(a.gone_since, self._reconnected_at)
                 if now_unix_s - since >= self.lost_after_s:
                     a.lost = True
@@ -555,7 +559,7 @@ class TelemetryChecker:
                         out,
                     )
                     continue
-            if not math.isfinite(a.t) or a.alive is False:
+            if a.lost or not math.isfinite(a.t) or a.alive is False:
                 continue
             quiet = now_unix_s - max(a.t, self._reconnected_at)
             if quiet >= self.silent_after_s and not a.silent_reported:

@@ -278,3 +278,19 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
     force = next(v for v in result["violations"] if v["check"] == "force")
     assert force["t_unix_s"] == sent[20] and force["value"] == 3.0
     assert result["agents_seen"] == 2 and result["samples_checked"] == 60
+
+
+def test_a_frozen_agent_is_silent_then_vanished_whichever_comes_first(plan) -> None:
+    """Silence makes it lost after lost_after_s; its token may vanish later: still reported."""
+    c = checker(plan, silent_after_s=0.5, lost_after_s=1.0)
+    c.agent_alive("f", T0)
+    for k in range(10):
+        c.check([named("f", T0 + k * 0.02, 0.0)])
+    got = []
+    for k in range(1, 400):  # 4 s of checks at 100 Hz; the token vanishes 1.3 s after freezing
+        t = T0 + 0.18 + k * 0.01
+        if abs(t - (T0 + 1.48)) < 0.005:
+            c.agent_gone("f", t)
+        got += [(v.check, round(v.t_unix_s - T0, 2)) for v in c.check_silence(t)]
+    assert got == [("silent", 0.18), ("vanished", 1.48)]
+    assert c.report()["lost_agents"] == ["f"]
