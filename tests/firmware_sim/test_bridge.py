@@ -151,6 +151,7 @@ class Relay:
         self.bridge = ("127.0.0.1", bridge_port)
         self.vehicle_addr = None
         self.to_vehicle: list[tuple[float, int]] = []
+        self.from_vehicle: list[bytes] = []
         self.cut = False  # True: drop everything (the vehicle "disappears")
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -167,6 +168,7 @@ class Relay:
                     continue
                 if s is self.front:
                     self.vehicle_addr = addr
+                    self.from_vehicle.append(data)
                     self.back.sendto(data, self.bridge)
                 elif self.vehicle_addr is not None:
                     if data[:1] == b"\xfd" and len(data) >= 10:
@@ -252,12 +254,12 @@ def key_file(tmp_path) -> Path:
     return p
 
 
-def settled_at_reference(router: Router) -> bool:
+def settled_at_reference(router: Router, reference=(0.0, 0.0, ALT)) -> bool:
     s = router.telemetry()
     return (
         bool(s)
         and s[-1].state == wire.STATE_IDLE
-        and math.dist(s[-1].position, (0.0, 0.0, ALT)) < 0.01
+        and math.dist(s[-1].position, reference) < 0.01
         and abs(s[-1].velocity[2]) < 0.01
     )
 
@@ -390,6 +392,31 @@ def test_a_newer_mission_after_the_end_is_flown_with_a_new_engagement(router, ke
     assert max(x.tracking_error_m for x in s2 if x.state == wire.STATE_FLYING) < 0.08
     assert s2[-1].state == wire.STATE_AT_GOAL
     assert s2[-1].position == pytest.approx((1.0, 0.0, ALT), abs=0.02)
+
+
+def test_origin_maps_the_vehicle_local_frame_into_the_plan_frame(router, key_file) -> None:
+    from firmware_sim.mavlink import packets as pk
+
+    bridge_port = free_port(socket.SOCK_DGRAM)
+    relay = Relay(bridge_port)
+    # the vehicle's home lies at (2, 1, 0) in the plan's frame; it boots there (local 0, 0, 0)
+    bridge = start_bridge(bridge_port, router, key_file, f"--reference=2,1,{ALT}",
+                          "--origin=2,1,0")  # fmt: skip
+    vehicle = start_vehicle(relay.vehicle_port)
+    try:
+        assert wait_for(lambda: settled_at_reference(router, (2.0, 1.0, ALT)), 25.0)
+    finally:
+        stop(bridge, vehicle)
+        relay.close()
+    local = [
+        m for data in relay.from_vehicle[-60:] for m in pk.decode(data)
+        if m.get_type() == "LOCAL_POSITION_NED"
+    ]  # fmt: skip
+    ned = pk.parse_local_position_ned(local[-1]).position
+    assert ned == pytest.approx((0.0, 0.0, -ALT), abs=0.01)  # what the autopilot says (NED)
+    last = router.telemetry()[-1]
+    assert last.position == pytest.approx((2.0, 1.0, ALT), abs=0.01)  # what the fleet sees
+    assert last.setpoint_position == pytest.approx((2.0, 1.0, ALT))
 
 
 def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:
