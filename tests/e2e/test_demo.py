@@ -264,3 +264,30 @@ def test_3d_quadcopter_scenario_flies_within_its_thrust_bounds(tmp_path) -> None
     assert limits["min_thrust_N"] * (1 - 1e-9) <= report["min_thrust_N"]
     assert report["max_thrust_N"] <= limits["max_thrust_N"] * (1 + 1e-9)
     assert "max_force_N" not in report
+
+
+def test_demo_agents_flag_sets_the_fleet_size(tmp_path) -> None:
+    """`fleet demo --agents 36`: the case study's route for a generated fleet of 36."""
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "demo",
+            "--json",
+            "--quiet",
+            "--agents",
+            "36",
+            "--per-process",
+            "12",
+            "--data-dir",
+            str(tmp_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    check_clean_flight(report, 36)
