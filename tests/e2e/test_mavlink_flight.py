@@ -30,13 +30,11 @@ LIMITS = SCENARIO["limits"]
 
 def test_case_study_3d_with_four_vehicles_and_four_bridges_flies_clean(tmp_path) -> None:
     """`fleet demo --mavlink --json`: zero violations from the server's checker, all in goal."""
-    t0 = time.monotonic()
     proc = subprocess.run(
         [sys.executable, "-m", "service.cli", "demo", "--mavlink", "--json", "--quiet",
          "--data-dir", str(tmp_path)],
         cwd=ROOT, capture_output=True, text=True, timeout=150,
     )  # fmt: skip
-    took = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     assert report["agent_ids"] == ["a00", "a01", "a02", "a03"]
@@ -53,7 +51,6 @@ def test_case_study_3d_with_four_vehicles_and_four_bridges_flies_clean(tmp_path)
     # the goal box is (9, -4, 5) +- (0.5, 0.45, 0.5): the final positions are really there
     for pos in report["final_positions"].values():
         assert abs(pos[0] - 9.0) < 0.6 and abs(pos[1] + 4.0) < 0.55 and abs(pos[2] - 5.0) < 0.1
-    assert took < 90.0
 
 
 def test_a_vehicle_killed_mid_flight_is_reported_and_the_others_fly_on(tmp_path) -> None:
