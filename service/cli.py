@@ -11,19 +11,24 @@ import argparse
 import importlib
 import sys
 
-COMMANDS: list[str] = [
-    "service.commands.planning",  # plan, sample, check
-    "service.commands.server",  # serve, openapi
-    "service.commands.plot",  # plot
-    "service.commands.mavlink",  # vehicle
-    "service.commands.bridge",  # bridge
-    "service.commands.fleet_ops",  # agent, monitor, router, demo
-]
-"""Modules that register subcommands, in the order they appear in ``fleet --help``."""
+COMMANDS: dict[str, tuple[str, ...]] = {
+    "service.commands.planning": ("plan", "sample", "check"),
+    "service.commands.server": ("serve", "openapi"),
+    "service.commands.plot": ("plot",),
+    "service.commands.mavlink": ("vehicle",),
+    "service.commands.bridge": ("bridge",),
+    "service.commands.fleet_ops": ("agent", "monitor", "router", "demo"),
+}
+"""Modules that register subcommands, with the subcommands each registers, in the order they
+appear in ``fleet --help``."""
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The ``fleet`` argument parser with every registered subcommand."""
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``fleet`` argument parser.
+
+    only: a subcommand's name; when given, only the module that registers it is imported (so
+    ``fleet agent`` on an onboard computer never imports the web stack or its settings).
+    """
     parser = argparse.ArgumentParser(
         prog="fleet",
         description=(
@@ -32,14 +37,17 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for name in COMMANDS:
-        importlib.import_module(name).register(sub)
+    for name, commands in COMMANDS.items():
+        if only is None or only in commands:
+            importlib.import_module(name).register(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run ``fleet``; returns the exit status (also used as the console script)."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    known = {c for cmds in COMMANDS.values() for c in cmds}
+    parser = build_parser(argv[0] if argv and argv[0] in known else None)
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help(sys.stderr)
