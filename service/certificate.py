@@ -18,7 +18,9 @@ Method, constraint by constraint (see also ``docs/certificate.md``):
   crosses the limit are subdivided until the bound clears it; what is still within the slack
   after the refinement budget is reported as ``unproven``, never as safe.
 - Force (2-D) and upper thrust (3-D) are convex in X, so their maximum over the swarm is at the
-  hull's vertices (exact, independent of N).  The lower thrust bound uses the vertical component:
+  hull's vertices (exact, independent of N).  So is the tilt condition (3-D),
+  |a_xy| - tan(theta_max) (a_z + g) <= 0: a norm of an affine function minus an affine one.
+  The lower thrust bound uses the vertical component:
   |m (a + g e_z)| >= m (a_z + g), affine in X, so its minimum is also at a vertex; it is exact
   when the horizontal acceleration of the worst agent is zero, conservative otherwise.
 - Obstacles and domain: by the paper's Observation 1, the image of the start box (a rotated
@@ -94,6 +96,8 @@ class PhaseFigures:
     """3-D: largest thrust, N."""
     min_thrust_N: float | None
     """3-D: proven lower bound of the thrust, N."""
+    max_tilt_deg: float | None
+    """3-D: largest thrust tilt from the vertical found, deg (the limit itself is proven)."""
     binding_agent: int
     """Index of the agent with the peak."""
     peak_t_s: float
@@ -121,6 +125,8 @@ class Certificate:
     min_thrust_N: float | None
     max_thrust_t_s: float | None
     min_thrust_t_s: float | None
+    max_tilt_deg: float | None
+    max_tilt_t_s: float | None
     min_obstacle_clearance_m: float | None
     min_obstacle_clearance_t_s: float | None
     closest_obstacle: str | None
@@ -345,6 +351,7 @@ def certify(
     worst_lo = (math.inf, 0.0, -1)
     worst_ob = (math.inf, 0.0, -1)
     worst_dom = (math.inf, 0.0)
+    worst_tilt = (-math.inf, 0.0)
     for k, ph in enumerate(m.phases):
         a, b = ph.t0_s, ph.t1_s
         _, jerk = _phase_bounds(m, ph, Y_hull)
@@ -367,7 +374,7 @@ def certify(
             p = prove_bound(force, a, b, mass * jerk, lim.max_force_N, upper=True)
             evaluations += p.evaluations
             agent = int(hull[p.arg_extreme])
-            phases.append(PhaseFigures(k, p.extreme, None, None, agent, p.t_extreme))
+            phases.append(PhaseFigures(k, p.extreme, None, None, None, agent, p.t_extreme))
             if p.extreme > worst_force[0]:
                 worst_force = (p.extreme, p.t_extreme, agent)
             if p.status != "ok":
@@ -390,11 +397,34 @@ def certify(
                 i = np.argmin(f, axis=1)
                 return f[np.arange(len(t)), i], i
 
+            assert lim.max_tilt_rad is not None
+            tan_t = math.tan(lim.max_tilt_rad)
+
+            def tilt_excess(t: np.ndarray, tan_t: float = tan_t) -> tuple[np.ndarray, np.ndarray]:
+                w = accel(t)
+                f = np.linalg.norm(w[..., :2], axis=-1) - tan_t * (w[..., 2] + g)
+                i = np.argmax(f, axis=1)
+                return f[np.arange(len(t)), i], i
+
             pu = prove_bound(thrust_up, a, b, mass * jerk, lim.max_thrust_N, upper=True)
             pl = prove_bound(thrust_lo, a, b, mass * jerk, lim.min_thrust_N, upper=False)
-            evaluations += pu.evaluations + pl.evaluations
+            # |d/dt (|a_xy| - tan (a_z + g))| <= (1 + tan) |jerk|
+            pt = prove_bound(tilt_excess, a, b, (1.0 + tan_t) * jerk, 0.0, upper=True)
+            evaluations += pu.evaluations + pl.evaluations + pt.evaluations
             au, al = int(hull[pu.arg_extreme]), int(hull[pl.arg_extreme])
-            phases.append(PhaseFigures(k, None, pu.extreme, pl.bound, au, pu.t_extreme))
+            tilt_deg, tilt_t = _max_tilt_deg(accel, a, b, g)
+            phases.append(
+                PhaseFigures(k, None, pu.extreme, pl.bound, tilt_deg, au, pu.t_extreme)
+            )
+            if tilt_deg > worst_tilt[0]:
+                worst_tilt = (tilt_deg, tilt_t)
+            if pt.status != "ok":
+                at = int(hull[pt.arg_extreme])
+                violations.append(
+                    Violation("tilt", pt.status, max(tilt_deg, math.degrees(lim.max_tilt_rad)),
+                              math.degrees(lim.max_tilt_rad), pt.t_extreme, k, f"agent {at}",
+                              dur_fix + " (or raise limits.max_tilt_deg)")
+                )
             if pu.extreme > worst_up[0]:
                 worst_up = (pu.extreme, pu.t_extreme, au)
             if pl.bound < worst_lo[0]:
@@ -496,6 +526,8 @@ def certify(
         min_thrust_N=worst_lo[0] if dim == 3 else None,
         max_thrust_t_s=worst_up[1] if dim == 3 else None,
         min_thrust_t_s=worst_lo[1] if dim == 3 else None,
+        max_tilt_deg=worst_tilt[0] if dim == 3 else None,
+        max_tilt_t_s=worst_tilt[1] if dim == 3 else None,
         min_obstacle_clearance_m=worst_ob[0] if scenario.world.obstacles else None,
         min_obstacle_clearance_t_s=worst_ob[1] if scenario.world.obstacles else None,
         closest_obstacle=(
@@ -508,6 +540,21 @@ def certify(
         phases=phases,
         violations=violations,
     )
+
+
+def _max_tilt_deg(
+    accel: Callable[[np.ndarray], np.ndarray], a: float, b: float, g: float
+) -> tuple[float, float]:
+    """Largest thrust tilt from the vertical on a grid of the phase [a, b] (s), deg, and when.
+
+    accel: times (K,) -> hull vertices' accelerations (K, H, 3), m/s^2.  A reported figure; the
+    tilt limit itself is proven by the Lipschitz bound in :func:`certify`.
+    """
+    t = np.linspace(a, b, 4 * INITIAL_INTERVALS + 1)
+    w = accel(t)
+    ang = np.degrees(np.arctan2(np.linalg.norm(w[..., :2], axis=-1), w[..., 2] + g))
+    k, _ = np.unravel_index(int(np.argmax(ang)), ang.shape)
+    return float(ang.max()), float(t[k])
 
 
 def _phase_of(m: MotionMap, t: float) -> int:

@@ -97,6 +97,7 @@ def plan_to_document(p: Plan) -> dict[str, Any]:
         else:
             entry["peak_thrust_N"] = fig["peak_thrust_N"]
             entry["min_thrust_N"] = fig["min_thrust_N"]
+            entry["max_tilt_deg"] = fig["max_tilt_deg"]
         entry["binding_agent"] = fig["binding_agent"]
         entry["peak_t_s"] = fig["peak_t_s"]
         phases.append(entry)

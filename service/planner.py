@@ -118,7 +118,8 @@ def phase_timings(
             assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
             out.append(
                 minimum_duration_3d(
-                    A[k], scenario.mass_kg, lim.min_thrust_N, lim.max_thrust_N, GRAVITY_MPS2
+                    A[k], scenario.mass_kg, lim.min_thrust_N, lim.max_thrust_N, GRAVITY_MPS2,
+                    lim.max_tilt_rad,
                 )
             )
     return out
@@ -165,7 +166,7 @@ def plan(
     if reasons:
         raise ScenarioError(reasons)
     mins = [tm.min_duration_s for tm in timings]
-    actuator = {"force", "max_thrust", "min_thrust"}
+    actuator = {"force", "max_thrust", "min_thrust", "tilt"}
     for attempt in range(_RETRIES + 1):
         m = build_map(scenario.dim, poses, durations, profiles)
         cert = certify(scenario, m, stats, mins)

@@ -23,6 +23,9 @@ from service.swarm import ReferenceStats, box_frame, generate_agents, reference_
 GRAVITY_MPS2 = 9.80665
 """Standard gravity, m/s^2 (3-D thrust includes it)."""
 
+DEFAULT_MAX_TILT_DEG = 45.0
+"""Default 3-D thrust tilt limit, deg: PX4's MPC_TILTMAX_AIR default, what the agents fly with."""
+
 MAX_SCENARIO_BYTES = 64 * 1024 * 1024
 """Largest scenario file accepted, bytes (64 MiB: about 10^6 listed 3-D positions)."""
 
@@ -39,6 +42,8 @@ class Limits:
     """3-D: smallest thrust magnitude, N."""
     max_thrust_N: float | None
     """3-D: largest thrust magnitude, N."""
+    max_tilt_rad: float | None
+    """3-D: largest tilt of the thrust from the vertical, rad (default 45 deg); None in 2-D."""
     min_separation_m: float
     """Smallest allowed distance between agent centres, m."""
     max_separation_m: float | None
@@ -229,7 +234,7 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
     if dim == 2:
         if lim.max_force_N is None:
             reasons.append(Reason("limits.max_force_N", "required in 2-D", "give the force limit"))
-        for key in ("max_thrust_N", "min_thrust_N"):
+        for key in ("max_thrust_N", "min_thrust_N", "max_tilt_deg"):
             if getattr(lim, key) is not None:
                 reasons.append(
                     Reason(f"limits.{key}", "thrust limits are for dim 3", "use max_force_N")
@@ -262,6 +267,10 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
         max_force_N=lim.max_force_N,
         min_thrust_N=lim.min_thrust_N,
         max_thrust_N=lim.max_thrust_N,
+        max_tilt_rad=(
+            math.radians(lim.max_tilt_deg if lim.max_tilt_deg is not None
+                         else DEFAULT_MAX_TILT_DEG) if dim == 3 else None
+        ),
         min_separation_m=min_sep,
         max_separation_m=lim.max_separation_m,
         tracking_error_m=lim.tracking_error_m,

@@ -10,6 +10,9 @@ So the limits give closed forms once the peak of A over the phase and the swarm 
   to g^2 at u = 0, so the upper limit holds exactly for u up to its positive root; the lower
   limit is kept through the vertical component, m (A_z u + g) >= f_min (the certificate proves
   the lower bound through the same supporting direction), which holds for u <= (g - f_min/m)/(-A_z).
+  The thrust's tilt from the vertical stays within theta_max when
+  |A_xy| u <= tan(theta_max) (A_z u + g), i.e. for
+  u <= tan(theta_max) g / (|A_xy| - tan(theta_max) A_z) where that denominator is positive.
 
 The peak over the swarm is taken at the convex hull's vertices (|A_i| is convex in X_i, so this
 is exact and independent of N) and over tau on a fine grid; the certificate then proves the
@@ -79,11 +82,17 @@ def minimum_duration_2d(A: np.ndarray, mass_kg: float, max_force_N: float) -> Ph
 
 
 def minimum_duration_3d(
-    A: np.ndarray, mass_kg: float, min_thrust_N: float, max_thrust_N: float, g: float
+    A: np.ndarray,
+    mass_kg: float,
+    min_thrust_N: float,
+    max_thrust_N: float,
+    g: float,
+    max_tilt_rad: float | None = None,
 ) -> PhaseTiming:
     """T* for a 3-D phase (ENU, thrust includes gravity g m/s^2).
 
-    A: unit-duration accelerations, m/s^2, shape (K, H, 3); mass_kg: kg; thrust limits: N.
+    A: unit-duration accelerations, m/s^2, shape (K, H, 3); mass_kg: kg; thrust limits: N;
+    max_tilt_rad: largest thrust tilt from the vertical, rad, or None for no tilt limit.
     """
     fmax = max_thrust_N / mass_kg
     fmin = min_thrust_N / mass_kg
@@ -97,6 +106,11 @@ def minimum_duration_3d(
         # vertical component g + A_z u >= fmin
         u_lo = np.where(az < 0, (g - fmin) / (-az), np.inf)
     u = np.minimum(u_up, u_lo)
+    if max_tilt_rad is not None:
+        tan_t = math.tan(max_tilt_rad)
+        den = np.linalg.norm(A[..., :2], axis=-1) - tan_t * az
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.minimum(u, np.where(den > 0, tan_t * g / den, np.inf))
     k, h = np.unravel_index(int(np.argmin(u)), u.shape)
     umin = float(u[k, h])
     if not math.isfinite(umin):

@@ -146,6 +146,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     log = logging.getLogger("continuum_fleet.agent")
     mass = args.mass_kg
     max_force, min_thrust, max_thrust = args.max_force_N, args.min_thrust_N, args.max_thrust_N
+    tilt_deg = args.max_tilt_deg
     if args.reference is not None:
         if args.count != 1:
             print("fleet agent: --count needs --index and --plan, not --reference", file=sys.stderr)
@@ -179,6 +180,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         max_force = max_force if max_force is not None else lim.get("max_force_N")
         min_thrust = min_thrust if min_thrust is not None else lim.get("min_thrust_N")
         max_thrust = max_thrust if max_thrust is not None else lim.get("max_thrust_N")
+        if tilt_deg is None:
+            tilt_deg = lim.get("max_tilt_deg")
     else:
         print("fleet agent: give --reference X Y [Z], or --index I with --plan", file=sys.stderr)
         return 2
@@ -199,14 +202,18 @@ def cmd_agent(args: argparse.Namespace) -> int:
             m = mass if mass is not None else 1.0
             if dim == 2:
                 return vehicle_model(2, m, max_force_N=max_force)
-            from firmware_sim.vehicles import STANDARD_GRAVITY_MPS2, Multirotor3D
+            from firmware_sim.vehicles import (
+                DEFAULT_MAX_TILT_RAD,
+                STANDARD_GRAVITY_MPS2,
+                Multirotor3D,
+            )
 
             mg = m * STANDARD_GRAVITY_MPS2
             return Multirotor3D(
                 m,
                 0.1 * mg if min_thrust is None else min_thrust,
                 2.0 * mg if max_thrust is None else max_thrust,
-                max_tilt_rad=math.radians(args.max_tilt_deg),
+                max_tilt_rad=DEFAULT_MAX_TILT_RAD if tilt_deg is None else math.radians(tilt_deg),
             )
 
         model()
@@ -713,7 +720,9 @@ def cmd_demo(args: argparse.Namespace) -> int:
             per_process=args.per_process,
             rate_hz=args.rate,
             quiet=True,
-            agent_args=("--max-tilt-deg", str(args.max_tilt_deg)),
+            agent_args=(
+                ("--max-tilt-deg", str(args.max_tilt_deg)) if args.max_tilt_deg is not None else ()
+            ),
         )
         if args.router_port:
             run.zenoh_port = args.router_port
@@ -883,8 +892,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     a.add_argument(
         "--max-tilt-deg",
         type=float,
-        default=45.0,
-        help="3-D: largest thrust tilt from vertical, deg (default 45, PX4's MPC_TILTMAX_AIR)",
+        default=None,
+        help="3-D: largest thrust tilt from vertical, deg (default: the plan's "
+        "limits.max_tilt_deg, else 45, PX4's MPC_TILTMAX_AIR)",
     )
     a.add_argument(
         "--join-on-map",
@@ -1003,8 +1013,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument(
         "--max-tilt-deg",
         type=float,
-        default=45.0,
-        help="3-D agents' largest thrust tilt, deg (default 45)",
+        default=None,
+        help="3-D agents' largest thrust tilt, deg (default: the plan's limits.max_tilt_deg, "
+        "else 45)",
     )
     d.add_argument(
         "--lead-s",

@@ -138,8 +138,8 @@ def print_certificate(cert: dict[str, Any], dim: int, file: Any = sys.stdout) ->
         print(f"  max force {_fmt(cert['max_force_N'])} N at t = {_fmt(cert['max_force_t_s'])} s "
               f"(agent {cert['max_force_agent']})", file=file)
     else:
-        print(f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N",
-              file=file)
+        print(f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N, "
+              f"max tilt {_fmt(cert.get('max_tilt_deg'), '.1f')} deg", file=file)
     print(f"  min obstacle clearance {_fmt(cert['min_obstacle_clearance_m'])} m "
           f"({cert['closest_obstacle']}), min domain clearance "
           f"{_fmt(cert['min_domain_clearance_m'])} m", file=file)

@@ -56,6 +56,7 @@ class Limits(_Strict):
     max_force_N: Positive | None = None
     max_thrust_N: Positive | None = None
     min_thrust_N: NonNegative | None = None
+    max_tilt_deg: Annotated[float, Field(gt=0.0, lt=90.0, allow_inf_nan=False)] | None = None
     min_separation_m: Positive | None = None
     max_separation_m: Positive | None = None
     tracking_error_m: NonNegative = 0.0

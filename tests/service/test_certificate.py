@@ -101,6 +101,9 @@ def brute_force_violations(p: Plan, steps_per_phase: int = 1500) -> list[str]:
         f = sc.mass_kg * np.linalg.norm(w, axis=-1)
         if f.max() > lim.max_thrust_N * (1 + 1e-9) or f.min() < lim.min_thrust_N * (1 - 1e-9):
             out.append(f"thrust [{f.min()}, {f.max()}]")
+        tilt = np.arctan2(np.linalg.norm(w[..., :2], axis=-1), w[..., 2])
+        if tilt.max() > lim.max_tilt_rad + 1e-9:
+            out.append(f"tilt {np.degrees(tilt.max())}")
     pts = x.reshape(-1, sc.dim)
     sp = shapely.points(pts[:, :2])
     r = sc.inflation_m
@@ -142,6 +145,7 @@ def test_whenever_the_certificate_says_safe_brute_force_finds_nothing(dim, data)
             name = f.split()[0]
             expect = {"force": {"force"}, "thrust": {"max_thrust", "min_thrust"},
                       "separation": {"separation"}, "obstacle": {"obstacle"},
+                      "tilt": {"tilt"},
                       "domain": {"domain"}}[name]
             assert kinds & expect, (f, kinds)
 
@@ -158,7 +162,7 @@ def test_a_duration_shorter_than_the_minimum_is_always_reported(dim, data, facto
     raw["route"][k]["duration_s"] = p.phases[k].min_duration_s * factor
     bad = plan_scenario(raw)
     kinds = {(v.constraint, v.phase) for v in bad.certificate.violations}
-    actuator = {"force", "max_thrust", "min_thrust"}
+    actuator = {"force", "max_thrust", "min_thrust", "tilt"}
     assert any(c in actuator and ph == k for c, ph in kinds), kinds
 
 

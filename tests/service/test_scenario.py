@@ -171,6 +171,15 @@ def test_a_self_intersecting_polygon() -> None:
     one_reason_matching(raw, "obstacles[0].polygon", "self-intersects")
 
 
+def test_tilt_limit_is_3d_only_and_below_90_degrees() -> None:
+    raw = paper()
+    raw["limits"]["max_tilt_deg"] = 30
+    one_reason_matching(raw, "limits.max_tilt_deg", "dim 3")
+    raw = example("quadcopter_gap_3d")
+    raw["limits"]["max_tilt_deg"] = 95
+    one_reason_matching(raw, "limits.max_tilt_deg")
+
+
 def test_3d_needs_z_ranges_and_2d_refuses_them() -> None:
     raw = example("quadcopter_gap_3d")
     del raw["obstacles"][0]["z_range"]

@@ -50,7 +50,19 @@ def test_3d_example_meets_thrust_bounds_tightly() -> None:
     for fig in p.certificate.phases:
         assert fig.peak_thrust_N <= lim.max_thrust_N
         assert fig.min_thrust_N >= lim.min_thrust_N
-    # every minimum-time phase is bound by one of the two thrust limits within 1 %
+    # every minimum-time phase is bound by a thrust limit or the tilt limit within 1 %
+    tilt = math.degrees(lim.max_tilt_rad)
+    assert tilt == pytest.approx(45.0)  # the default: PX4's MPC_TILTMAX_AIR
     for fig in p.certificate.phases:
+        assert fig.max_tilt_deg <= tilt + 1e-9
         assert (fig.peak_thrust_N >= 0.99 * lim.max_thrust_N
-                or fig.min_thrust_N <= 1.01 * lim.min_thrust_N)
+                or fig.min_thrust_N <= 1.01 * lim.min_thrust_N
+                or fig.max_tilt_deg >= 0.99 * tilt)
+
+
+def test_a_larger_tilt_limit_gives_a_faster_3d_plan() -> None:
+    raw = example("quadcopter_gap_3d")
+    slow = plan_scenario(raw).motion_map.duration_s
+    raw["limits"]["max_tilt_deg"] = 70.0
+    fast = plan_scenario(raw)
+    assert fast.certificate.ok and fast.motion_map.duration_s < slow
