@@ -613,6 +613,72 @@ def _wait_port(port: int, timeout_s: float, what: str) -> None:
     raise DemoError(f"{what} is not listening on port {port} after {timeout_s} s")
 
 
+class TelemetryRecorder:
+    """Keeps every agent's telemetry at a reduced rate (for the flight figure), from Zenoh.
+
+    endpoint: the router; fleet: the fleet name; every_s: keep one sample per agent per this
+    many seconds of the agent's clock.
+    """
+
+    def __init__(self, endpoint: str, fleet: str, every_s: float = 0.1) -> None:
+        from firmware_sim import wire, zlink
+
+        self.session = zlink.open_client([endpoint], retry_for_s=10.0)
+        self.lines: list[bytes] = []
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+
+        def on_sample(sample: Any) -> None:
+            payload = sample.payload.to_bytes()
+            try:
+                msg = wire.parse_agent_message(payload)
+            except ValueError:
+                return
+            if not isinstance(msg, wire.TelemetrySample):
+                return
+            with self._lock:
+                if msg.t_unix_s - self._last.get(msg.agent_id, -math.inf) >= every_s:
+                    self._last[msg.agent_id] = msg.t_unix_s
+                    self.lines.append(payload)
+
+        self._sub = self.session.declare_subscriber(wire.all_telemetry_key(fleet), on_sample)
+
+    def write(self, path: Path) -> int:
+        """Write the kept samples as JSON lines; returns how many."""
+        with self._lock:
+            lines = list(self.lines)
+        path.write_bytes(b"\n".join(lines) + (b"\n" if lines else b""))
+        return len(lines)
+
+    def close(self) -> None:
+        """Undeclare and close the session."""
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+        self.session.close()
+
+
+def write_demo_outputs(
+    out_dir: Path, plan: dict[str, Any], report: dict[str, Any],
+    recorder: TelemetryRecorder | None, start_time_unix_s: float,
+) -> list[Path]:
+    """Write the demo's report, plan, the plan's figures and the flown-telemetry figure."""
+    from service.plots import write_plan_figures, write_telemetry_overlay
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, obj in (("report.json", report), ("plan.json", plan)):
+        (out_dir / name).write_text(json.dumps(obj, indent=1, sort_keys=True))
+        written.append(out_dir / name)
+    written += write_plan_figures(plan, out_dir)
+    if recorder is not None:
+        trace = out_dir / "telemetry.jsonl"
+        if recorder.write(trace):
+            written.append(trace)
+            written.append(write_telemetry_overlay(plan, trace, out_dir / "flight.png",
+                                                   start_time_unix_s=start_time_unix_s))
+    return written
+
+
 class AliveWatch:
     """Counts live agents (liveliness) and collects violations, from a client session."""
 
@@ -711,6 +777,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         data_dir = Path(tmp.name)
     run: DemoRun | None = None
     watch: AliveWatch | None = None
+    recorder: TelemetryRecorder | None = None
     try:
         sc = _demo_scenario(args)
         run = DemoRun(
@@ -735,6 +802,8 @@ def cmd_demo(args: argparse.Namespace) -> int:
             f"{created['plan']['duration_s']:.2f} s, certificate ok"
         )
         watch = AliveWatch(run.endpoint, args.fleet)
+        if args.out:
+            recorder = TelemetryRecorder(run.endpoint, args.fleet)
         run.spawn_agents()
         procs = len(run.agents)
         say(f"demo: started {procs} agent process(es) ({args.per_process} agent(s) each)")
@@ -759,10 +828,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
             )
             time.sleep(min(1.0, max(0.05, end - time.time())))
         report = run.wait_report(30.0)
+        if args.out:
+            say(f"demo: writing the report, the plan's figures and the flight to {args.out}")
+            assert run.plan is not None and run.start_time_unix_s is not None
+            write_demo_outputs(Path(args.out), run.plan, report, recorder,
+                               run.start_time_unix_s)
     except (DemoError, OSError, ValueError) as exc:
         print(f"fleet demo: {exc}", file=sys.stderr)
         return 2
     finally:
+        if recorder is not None:
+            recorder.close()
         if watch is not None:
             watch.close()
         if run is not None:
@@ -1042,6 +1118,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "--json", action="store_true", help="print the final report as one JSON object on stdout"
     )
     d.add_argument("-q", "--quiet", action="store_true", help="print no progress")
+    d.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="also write report.json, plan.json, the plan's figures (route, swarm, eigenvalues, "
+        "force or thrust, margins) and flight.png (flown telemetry over the plan) into DIR",
+    )
     d.add_argument(
         "--mavlink",
         action="store_true",

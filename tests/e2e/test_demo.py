@@ -49,7 +49,9 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
             "--json",
             "--quiet",
             "--data-dir",
-            str(tmp_path),
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "out"),
         ],
         cwd=ROOT,
         capture_output=True,
@@ -59,6 +61,14 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     check_clean_flight(report, 16)
+    # --out: the report, the plan, its figures and the flight drawn over the plan
+    out = tmp_path / "out"
+    assert json.loads((out / "report.json").read_text()) == report
+    assert json.loads((out / "plan.json").read_text())["certificate"]["ok"]
+    for png in ("route", "swarm", "eigenvalues", "force", "margins", "flight"):
+        assert (out / f"{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    lines = (out / "telemetry.jsonl").read_text().splitlines()
+    assert len(lines) >= 16 * 10 * 6  # about 10 Hz per agent over the flight
     # every agent sampled at about 50 Hz for the whole flight (8.5 s of checking)
     assert report["samples_checked"] >= 16 * 50 * 7
     assert report["max_tracking_error_m"] < 0.005
