@@ -487,9 +487,17 @@ class SimulatedPX4:
             self.counters.physics_skipped_s += behind - self._dt
             self._sim_s = now_s - self._dt
         while self._sim_s + self._dt <= now_s + 1e-9:
+            step_start = self._sim_s
             self._sim_s += self._dt
             self._failsafe(self._sim_s)
-            self._physics_step(self._sim_s)
+            # the model integrates one step from its state under the setpoint of the step's
+            # start (as an agent does); taking the step's end would fly about one step ahead
+            self._physics_step(step_start, self._dt)
+        if now_s - self._sim_s > 1e-6:
+            # a partial step to now, so that telemetry sent now reports the state at now
+            step_start = self._sim_s
+            self._sim_s = now_s
+            self._physics_step(step_start, now_s - step_start)
         out = self._outbox
         self._outbox = []
         for msg_id, rate in self._rates.items():
@@ -526,12 +534,14 @@ class SimulatedPX4:
                 )
             )
 
-    def _setpoint_enu(self, now_s: float) -> tuple[tuple[float, ...], ...]:
+    def _setpoint_enu(self, now_s: float, dt: float) -> tuple[tuple[float, ...], ...]:
         zero = (0.0, 0.0, 0.0)
         if self.mode != pk.OFFBOARD or self._target is None:
             return self._hold_enu, zero, zero
         t = self._target
-        age = min(max(now_s - self._target_rx_s, 0.0), MAX_EXTRAPOLATION_S)
+        # extrapolate the setpoint to the step's time, backwards too: a setpoint received after
+        # the step's start is dated back rather than flown early
+        age = min(max(now_s - self._target_rx_s, -MAX_EXTRAPOLATION_S), MAX_EXTRAPOLATION_S)
         a = ned_to_enu(t.acceleration) if t.acceleration is not None else zero
         if t.velocity is not None:
             v0 = ned_to_enu(t.velocity)
@@ -541,25 +551,25 @@ class SimulatedPX4:
             v = zero
         else:
             for i in range(3):
-                self._ref_vel[i] += a[i] * self._dt
+                self._ref_vel[i] += a[i] * dt
             v0 = v = tuple(self._ref_vel)
         if t.position is not None:
             p0 = ned_to_enu(t.position)
             p = tuple(p0[i] + v0[i] * age + 0.5 * a[i] * age * age for i in range(3))
         else:
             for i in range(3):
-                self._ref_pos[i] += v[i] * self._dt
+                self._ref_pos[i] += v[i] * dt
             p = tuple(self._ref_pos)
         return p, v, a
 
-    def _physics_step(self, now_s: float) -> None:
+    def _physics_step(self, now_s: float, dt: float) -> None:
+        """Advance the vehicle from now_s (s) by dt (s) under the setpoint of now_s."""
         self.counters.physics_steps += 1
         s = self.state
         if self.armed:
-            s = self.model.step(s, self._setpoint_enu(now_s), self._dt)
+            s = self.model.step(s, self._setpoint_enu(now_s, dt), dt)
         elif s.position[2] > GROUND_Z_M or s.velocity[2] > 0.0:  # disarmed in the air: falls
             g = self.model.gravity_mps2
-            dt = self._dt
             vel = (s.velocity[0], s.velocity[1], s.velocity[2] - g * dt)
             pos = (
                 s.position[0] + s.velocity[0] * dt,

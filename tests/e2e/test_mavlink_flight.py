@@ -3,7 +3,7 @@
 
 Each vehicle boots disarmed on the ground under its reference position; its bridge arms it and
 flies it up to the reference; the mission starts once all four hold there.  The flight is the
-3-D case study (19.5 s) plus a second of lead and a second of settling; about 35 s in all.
+3-D case study (6.5 s, the paper's durations) plus a second of lead and a second of settling.
 """
 
 from __future__ import annotations
@@ -45,8 +45,8 @@ def test_case_study_3d_with_four_vehicles_and_four_bridges_flies_clean(tmp_path)
     assert report["min_separation_m"] >= LIMITS["min_separation_m"]
     assert LIMITS["min_thrust_N"] <= report["min_thrust_N"] <= report["max_thrust_N"]
     assert report["max_thrust_N"] <= LIMITS["max_thrust_N"]
-    # relayed at the vehicles' 30 Hz LOCAL_POSITION_NED rate for the 21.5 s checked
-    assert report["samples_checked"] >= 4 * 30 * 20
+    # relayed at the vehicles' 30 Hz LOCAL_POSITION_NED rate for the 8.5 s checked (6.5 s of flight)
+    assert report["samples_checked"] >= 4 * 30 * 7
     assert 0 < report["max_tracking_error_m"] <= LIMITS["tracking_error_m"]
     # the goal box is (9, -4, 5) +- (0.5, 0.45, 0.5): the final positions are really there
     for pos in report["final_positions"].values():
@@ -60,9 +60,9 @@ def test_a_vehicle_killed_mid_flight_is_reported_and_the_others_fly_on(tmp_path)
     victim: list[subprocess.Popen] = []
 
     def say(text: str) -> None:
-        # the progress line after the start: kill vehicle 2 about 5 s into the flight
+        # the progress line after the start: kill vehicle 2 about 2 s into the flight (leg 1)
         started = run.start_time_unix_s is not None and "t = " in text
-        if started and not victim and time.time() - run.start_time_unix_s > 4.5:
+        if started and not victim and time.time() - run.start_time_unix_s > 1.5:
             vehicle = run.agents[5]  # spawned in pairs: bridge 2 is [4], vehicle 2 is [5]
             os.kill(vehicle.pid, signal.SIGKILL)
             victim.append(vehicle)
@@ -78,6 +78,6 @@ def test_a_vehicle_killed_mid_flight_is_reported_and_the_others_fly_on(tmp_path)
     assert ("silent", ("a02",)) in checks
     assert all(agents == ("a02",) for _check, agents in checks), checks
     silent = next(v for v in report["violations"] if v["check"] == "silent")
-    assert 4.0 < silent["t_mission_s"] < 7.5  # its last relayed sample, when it was killed
+    assert 1.0 < silent["t_mission_s"] < 4.0  # its last relayed sample, when it was killed
     assert report["lost_agents"] == ["a02"]
     assert report["agents_in_goal"] == ["a00", "a01", "a03"]

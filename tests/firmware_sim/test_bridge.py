@@ -416,7 +416,8 @@ def test_origin_maps_the_vehicle_local_frame_into_the_plan_frame(router, key_fil
     assert ned == pytest.approx((0.0, 0.0, -ALT), abs=0.01)  # what the autopilot says (NED)
     last = router.telemetry()[-1]
     assert last.position == pytest.approx((2.0, 1.0, ALT), abs=0.01)  # what the fleet sees
-    assert last.setpoint_position == pytest.approx((2.0, 1.0, ALT))
+    # (the take-off approach may still be within a millimetre of its end)
+    assert last.setpoint_position == pytest.approx((2.0, 1.0, ALT), abs=0.005)
 
 
 def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:

@@ -227,7 +227,7 @@ def test_feed_forward_trajectory_tracked_through_ned() -> None:
     worst = 0.0
     for _ in range(400):  # then 8 s of steady tracking
         b.run(TICK_S, traj, rate_hz=25.0)
-        s = b.now - t0
+        s = b.now - TICK_S - t0  # the vehicle's state is as of its last tick
         worst = max(worst, enu_distance(b, (3 * math.cos(w * s) - 3, 3 * math.sin(w * s), -4.0)))
     assert worst < 0.005
 
