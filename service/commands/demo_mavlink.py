@@ -31,7 +31,7 @@ from service.commands.fleet_ops import (
     AliveWatch,
     DemoError,
     DemoRun,
-    summary_text,
+    finish_demo,
 )
 
 DEFAULT_SCENARIO_3D = Path("examples/paper_case_study_3d.json")
@@ -300,9 +300,4 @@ def cmd_demo_mavlink(args: argparse.Namespace) -> int:
             run.stop()
         if tmp is not None:
             tmp.cleanup()
-    if args.json:
-        print(json.dumps(report, sort_keys=True))
-    elif not args.quiet:
-        print(summary_text(report))
-    bad = report["violations"] or report["lost_agents"] or report.get("agents_not_in_goal")
-    return 1 if bad else 0
+    return finish_demo(args, report)

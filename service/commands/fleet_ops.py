@@ -845,6 +845,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
             run.stop()
         if tmp is not None:
             tmp.cleanup()
+    return finish_demo(args, report)
+
+
+def finish_demo(args: argparse.Namespace, report: dict[str, Any]) -> int:
+    """Print a demo's report (JSON with --json, a summary unless --quiet); its exit status:
+    1 on any violation, lost agent or agent outside the goal box, else 0."""
     if args.json:
         print(json.dumps(report, sort_keys=True))
     elif not args.quiet:
