@@ -34,7 +34,13 @@ from enum import StrEnum
 
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import enu_to_ned, ned_to_enu
-from firmware_sim.mavlink.vehicle import LinkStats, Outbox, open_link, wait_readable
+from firmware_sim.mavlink.vehicle import (
+    LinkStats,
+    Outbox,
+    open_link,
+    receive_all,
+    wait_readable,
+)
 
 mav = pk.mav
 Message = pk.Message
@@ -665,14 +671,7 @@ def run_offboard(
                 finished_at = now if finished_at is None else finished_at
                 if now - finished_at >= linger_s:
                     break
-            while True:
-                m = conn.recv_msg()
-                if m is None:
-                    break
-                if m.get_type() == "BAD_DATA":
-                    stats.bad_packets += 1
-                    continue
-                stats.packets_received += 1
+            for m in receive_all(conn, stats):
                 client.handle(m, clock())
             now = clock()
             out.send(client.tick(now))

@@ -37,7 +37,7 @@ from __future__ import annotations
 import math
 import select
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field, replace
 from typing import Any, ClassVar
 
@@ -705,6 +705,19 @@ def open_link(url: str, system_id: int, component_id: int) -> Any:
     )
 
 
+def receive_all(conn: Any, stats: LinkStats) -> Iterator[Message]:
+    """Every message waiting on the connection, now; malformed packets are counted, not given."""
+    while True:
+        m = conn.recv_msg()
+        if m is None:
+            return
+        if m.get_type() == "BAD_DATA":
+            stats.bad_packets += 1
+            continue
+        stats.packets_received += 1
+        yield m
+
+
 def wait_readable(conn: Any, timeout_s: float) -> None:
     """Block until the connection has bytes or timeout_s (s) passes."""
     fd = getattr(conn, "fd", None)
@@ -749,14 +762,7 @@ def run_vehicle(
                 break
             if should_stop is not None and should_stop():
                 break
-            while True:
-                m = conn.recv_msg()
-                if m is None:
-                    break
-                if m.get_type() == "BAD_DATA":
-                    stats.bad_packets += 1
-                    continue
-                stats.packets_received += 1
+            for m in receive_all(conn, stats):
                 t = clock()
                 if on_message is not None:
                     on_message(m, t)

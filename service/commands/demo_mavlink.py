@@ -32,6 +32,7 @@ from service.commands.fleet_ops import (
     DemoError,
     DemoRun,
     finish_demo,
+    follow_flight,
 )
 
 DEFAULT_SCENARIO_3D = Path("examples/paper_case_study_3d.json")
@@ -243,19 +244,7 @@ def fly(
         duration = float(run.plan["duration_s"])
         say(f"demo: all {n} vehicles hold their references; mission starts in {lead_s:g} s")
         assert run.start_time_unix_s is not None
-        end = run.start_time_unix_s + duration + 1.0
-        shown = 0
-        while time.time() < end:
-            t = time.time() - run.start_time_unix_s
-            new = watch.violations[shown:]
-            shown += len(new)
-            for v in new:
-                say(f"demo: VIOLATION {v.check} {','.join(v.agents)}: {v.message}")
-            say(
-                f"demo: t = {t:5.2f} s of {duration:.2f} s, {watch.count()} bridges alive, "
-                f"{len(watch.violations)} violations"
-            )
-            time.sleep(min(2.0, max(0.05, end - time.time())))
+        follow_flight(run.start_time_unix_s, duration, watch, say, "bridges", 2.0)
         return run.wait_report(30.0)
     finally:
         settle.close()

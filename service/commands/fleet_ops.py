@@ -27,6 +27,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -814,19 +815,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
         run.start(args.lead_s)
         duration = float(created["plan"]["duration_s"])
         say(f"demo: all {n} agents alive; mission starts in {args.lead_s:g} s")
-        end = run.start_time_unix_s + duration + 1.0
-        shown = 0
-        while time.time() < end:
-            t = time.time() - run.start_time_unix_s
-            new = watch.violations[shown:]
-            shown += len(new)
-            for v in new:
-                say(f"demo: VIOLATION {v.check} {','.join(v.agents)}: {v.message}")
-            say(
-                f"demo: t = {t:5.2f} s of {duration:.2f} s, {watch.count()} agents alive, "
-                f"{len(watch.violations)} violations"
-            )
-            time.sleep(min(1.0, max(0.05, end - time.time())))
+        follow_flight(run.start_time_unix_s, duration, watch, say, "agents", 1.0)
         report = run.wait_report(30.0)
         if args.out:
             say(f"demo: writing the report, the plan's figures and the flight to {args.out}")
@@ -846,6 +835,31 @@ def cmd_demo(args: argparse.Namespace) -> int:
         if tmp is not None:
             tmp.cleanup()
     return finish_demo(args, report)
+
+
+def follow_flight(
+    start_time_unix_s: float,
+    duration_s: float,
+    watch: AliveWatch,
+    say: Callable[[str], None],
+    noun: str,
+    period_s: float,
+) -> None:
+    """Print progress (time, live count, new violations) every period_s (s) until a second
+    after the mission's end (start_time_unix_s + duration_s, s)."""
+    end = start_time_unix_s + duration_s + 1.0
+    shown = 0
+    while time.time() < end:
+        t = time.time() - start_time_unix_s
+        new = watch.violations[shown:]
+        shown += len(new)
+        for v in new:
+            say(f"demo: VIOLATION {v.check} {','.join(v.agents)}: {v.message}")
+        say(
+            f"demo: t = {t:5.2f} s of {duration_s:.2f} s, {watch.count()} {noun} alive, "
+            f"{len(watch.violations)} violations"
+        )
+        time.sleep(min(period_s, max(0.05, end - time.time())))
 
 
 def finish_demo(args: argparse.Namespace, report: dict[str, Any]) -> int:
