@@ -12,21 +12,14 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-import numpy as np
-
-from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from firmware_sim.motion_map import MotionMap
 from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
-from service.scenario import GRAVITY_MPS2, Scenario
+from service.route_timing import build_map, phase_timings, route_poses
+from service.scenario import Scenario
 from service.swarm import ReferenceStats
-from service.timing import (
-    TIMING_MARGIN,
-    PhaseTiming,
-    minimum_duration_2d,
-    minimum_duration_3d,
-    unit_accelerations,
-)
+from service.timing import TIMING_MARGIN
 
 _RETRIES = 3
 
@@ -59,70 +52,6 @@ class Plan:
     """What was proven."""
     route_search: RouteResult | None = None
     """How the route was found, when the planner searched it."""
-
-
-def route_poses(scenario: Scenario) -> list[BoxPose]:
-    """Box poses: the start pose, then the end pose of every route phase."""
-    if scenario.route is None:
-        raise ScenarioError(
-            Reason(
-                "route",
-                "the scenario has no route, and automatic route planning is not available yet",
-                "add a route: a list of phases with move_to, scale and/or yaw_deg",
-            )
-        )
-    poses = [
-        BoxPose(tuple(scenario.start.center.tolist()), scenario.start.yaw_rad,
-                (1.0,) * scenario.dim)
-    ]
-    for step in scenario.route:
-        poses.append(BoxPose(tuple(step.center.tolist()), step.yaw_rad,
-                             tuple(step.scale.tolist())))
-    return poses
-
-
-def build_map(
-    dim: int, poses: list[BoxPose], durations: list[float], profiles: list[str]
-) -> MotionMap:
-    """The motion map through ``poses`` with phase durations (s) and profile names, one each."""
-    phases = []
-    t = 0.0
-    for k, (T, prof) in enumerate(zip(durations, profiles, strict=True)):
-        phases.append(Phase(t, T, prof, poses[k], poses[k + 1]))
-        t += T
-    return MotionMap(
-        dim=dim,
-        reference_center=poses[0].center,
-        reference_yaw_rad=poses[0].yaw_rad,
-        phases=tuple(phases),
-    )
-
-
-def phase_timings(
-    scenario: Scenario, poses: list[BoxPose], profiles: list[str], hull_X: np.ndarray
-) -> list[PhaseTiming]:
-    """Minimum durations of every phase (see :mod:`service.timing`).
-
-    poses: start pose then each phase's end pose; profiles: one name per phase;
-    hull_X: the hull vertices' reference positions, m, shape (H, dim).
-    """
-    unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
-    A = unit_accelerations(unit, hull_X)
-    lim = scenario.limits
-    out = []
-    for k in range(len(poses) - 1):
-        if scenario.dim == 2:
-            assert lim.max_force_N is not None
-            out.append(minimum_duration_2d(A[k], scenario.mass_kg, lim.max_force_N))
-        else:
-            assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
-            out.append(
-                minimum_duration_3d(
-                    A[k], scenario.mass_kg, lim.min_thrust_N, lim.max_thrust_N, GRAVITY_MPS2,
-                    lim.max_tilt_rad,
-                )
-            )
-    return out
 
 
 def plan(

@@ -52,6 +52,7 @@ from firmware_sim.motion_map import BoxPose
 from service.certificate import prove_bound
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World
+from service.route_timing import phase_timings
 from service.scenario import RouteStep, Scenario
 
 MAX_CANDIDATES = 48
@@ -453,8 +454,6 @@ def plan_route(
     search (the CLI and server pass a wall-clock budget here; the math reads no clock).
     Raises NoRouteError with an actionable reason when no route is found.
     """
-    from service.planner import phase_timings  # the planner imports this module
-
     s_lo, s_hi = contraction_limits(scenario)
     grow = scenario.inflation_m + planning_margin(scenario)
     need = scenario.inflation_m + 0.5 * planning_margin(scenario)

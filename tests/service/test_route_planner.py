@@ -122,3 +122,26 @@ def test_scenario_errors_still_come_first() -> None:
     raw["limits"]["max_forse_N"] = 1
     with pytest.raises(ScenarioError, match="unknown key"):
         plan_scenario(raw)
+
+
+def _imported_modules(module: str) -> set[str]:
+    import ast
+    import importlib.util
+
+    spec = importlib.util.find_spec(module)
+    assert spec is not None and spec.origin is not None
+    tree = ast.parse(open(spec.origin, encoding="utf-8").read())
+    out = set()
+    for node in ast.walk(tree):  # late imports inside functions count too
+        if isinstance(node, ast.ImportFrom) and node.module:
+            out.add(node.module)
+        elif isinstance(node, ast.Import):
+            out.update(a.name for a in node.names)
+    return out
+
+
+def test_planner_and_route_planner_do_not_import_each_other() -> None:
+    assert "service.route_planner" in _imported_modules("service.planner")
+    assert "service.planner" not in _imported_modules("service.route_planner")
+    shared = _imported_modules("service.route_timing")
+    assert not {"service.planner", "service.route_planner"} & shared

@@ -1,0 +1,84 @@
+"""Route poses, the motion map through them, and their minimum-time phase durations.
+
+Shared by the planner (:mod:`service.planner`, which times and certifies a route) and the route
+planner (:mod:`service.route_planner`, which times candidate routes to pick the fastest); kept
+here so that neither imports the other.  Pure: no I/O, no clocks.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from service.errors import Reason, ScenarioError
+from service.scenario import GRAVITY_MPS2, Scenario
+from service.timing import (
+    PhaseTiming,
+    minimum_duration_2d,
+    minimum_duration_3d,
+    unit_accelerations,
+)
+
+
+def route_poses(scenario: Scenario) -> list[BoxPose]:
+    """Box poses: the start pose, then the end pose of every route phase."""
+    if scenario.route is None:
+        raise ScenarioError(
+            Reason(
+                "route",
+                "the scenario has no route to take poses from",
+                "add a route (phases with move_to, scale, yaw_deg) or plan it with plan()",
+            )
+        )
+    poses = [
+        BoxPose(tuple(scenario.start.center.tolist()), scenario.start.yaw_rad,
+                (1.0,) * scenario.dim)
+    ]
+    for step in scenario.route:
+        poses.append(BoxPose(tuple(step.center.tolist()), step.yaw_rad,
+                             tuple(step.scale.tolist())))
+    return poses
+
+
+def build_map(
+    dim: int, poses: list[BoxPose], durations: list[float], profiles: list[str]
+) -> MotionMap:
+    """The motion map through ``poses`` with phase durations (s) and profile names, one each."""
+    phases = []
+    t = 0.0
+    for k, (T, prof) in enumerate(zip(durations, profiles, strict=True)):
+        phases.append(Phase(t, T, prof, poses[k], poses[k + 1]))
+        t += T
+    return MotionMap(
+        dim=dim,
+        reference_center=poses[0].center,
+        reference_yaw_rad=poses[0].yaw_rad,
+        phases=tuple(phases),
+    )
+
+
+def phase_timings(
+    scenario: Scenario, poses: list[BoxPose], profiles: list[str], hull_X: np.ndarray
+) -> list[PhaseTiming]:
+    """Minimum durations of every phase (see :mod:`service.timing`).
+
+    poses: start pose then each phase's end pose; profiles: one name per phase;
+    hull_X: the hull vertices' reference positions, m, shape (H, dim).
+    """
+    unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
+    A = unit_accelerations(unit, hull_X)
+    lim = scenario.limits
+    out = []
+    for k in range(len(poses) - 1):
+        if scenario.dim == 2:
+            assert lim.max_force_N is not None
+            out.append(minimum_duration_2d(A[k], scenario.mass_kg, lim.max_force_N))
+        else:
+            assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
+            out.append(
+                minimum_duration_3d(
+                    A[k], scenario.mass_kg, lim.min_thrust_N, lim.max_thrust_N, GRAVITY_MPS2,
+                    lim.max_tilt_rad,
+                )
+            )
+    return out
