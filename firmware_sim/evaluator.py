@@ -21,6 +21,7 @@ pose.  Velocities and accelerations are zero at both (the profiles start and sto
 from __future__ import annotations
 
 import bisect
+import itertools
 from dataclasses import dataclass
 from math import cos, sin
 from typing import TYPE_CHECKING
@@ -101,9 +102,14 @@ def evaluate(m: MotionMap, t: float, X: Sequence[float]) -> tuple[Vector, Vector
 
 @dataclass(frozen=True)
 class AffineState:
-    """Q(t), D(t) and their first two time derivatives at K times.
+    """Q(t), D(t) and their first two time derivatives at K times, with the local frame.
 
     x_i(t) = Q X_i + D,  x_i' = Q' X_i + D',  x_i'' = Q'' X_i + D''.
+
+    The same motion in the start box's local frame, which is how :meth:`apply` computes it:
+    x_i(t) = c(t) + Q (X_i - Xbar), with c the box's centre.  The map is affine, so both are
+    exact in real arithmetic; in floating point the local form avoids the cancellation of
+    D = c - Q Xbar when the coordinates are large (at 1e12 m the global form loses 1e-4 m).
     """
 
     t: np.ndarray
@@ -120,18 +126,34 @@ class AffineState:
     """D'(t), m/s, shape (K, dim)."""
     ddD: np.ndarray
     """D''(t), m/s^2, shape (K, dim)."""
+    c: np.ndarray
+    """c(t), the containment box's centre, m, shape (K, dim)."""
+    dc: np.ndarray
+    """c'(t), m/s, shape (K, dim)."""
+    ddc: np.ndarray
+    """c''(t), m/s^2, shape (K, dim)."""
+    xbar: np.ndarray
+    """Xbar, the reference centre, m, shape (dim,)."""
 
     def apply(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Positions, velocities, accelerations of agents X at every time.
+        """Positions, velocities, accelerations of agents X at every time (local frame).
 
         X: reference positions, m, shape (N, dim).
         Returns three arrays of shape (K, N, dim): m, m/s, m/s^2.
         """
-        X = np.asarray(X, dtype=float)
-        x = np.einsum("kij,nj->kni", self.Q, X) + self.D[:, None, :]
-        v = np.einsum("kij,nj->kni", self.dQ, X) + self.dD[:, None, :]
-        a = np.einsum("kij,nj->kni", self.ddQ, X) + self.ddD[:, None, :]
+        Y = np.asarray(X, dtype=float) - self.xbar
+        x = np.einsum("kij,nj->kni", self.Q, Y) + self.c[:, None, :]
+        v = np.einsum("kij,nj->kni", self.dQ, Y) + self.dc[:, None, :]
+        a = np.einsum("kij,nj->kni", self.ddQ, Y) + self.ddc[:, None, :]
         return x, v, a
+
+    def accelerations(self, X: np.ndarray) -> np.ndarray:
+        """Accelerations of agents X at every time, m/s^2, shape (K, N, dim) (local frame).
+
+        X: reference positions, m, shape (N, dim).
+        """
+        Y = np.asarray(X, dtype=float) - self.xbar
+        return np.einsum("kij,nj->kni", self.ddQ, Y) + self.ddc[:, None, :]
 
 
 def affine_state(m: MotionMap, t: np.ndarray | Sequence[float] | float) -> AffineState:
@@ -139,35 +161,51 @@ def affine_state(m: MotionMap, t: np.ndarray | Sequence[float] | float) -> Affin
 
     m: the motion map.
     t: times since the map's start, s, scalar or shape (K,).
-    Returns an :class:`AffineState` with K = t.size.
+    Returns an :class:`AffineState` with K = t.size.  The cost is O(K log P + P_hit) for P
+    phases of which P_hit hold a time: only the phases that hold a time are read.
+    """
+    t = np.atleast_1d(np.asarray(t, dtype=float)).ravel()
+    P = len(m.phases)
+    k = np.clip(np.searchsorted(m._starts, t, side="right") - 1, 0, P - 1)
+    if k.size == 0 or bool(np.all(k == k[0])):  # one phase: no grouping
+        return phase_state(m, int(k[0]) if k.size else 0, t)
+    order = np.argsort(k, kind="stable")
+    ks = k[order]
+    cuts = np.flatnonzero(np.diff(ks)) + 1
+    bounds = np.concatenate([[0], cuts, [ks.size]])
+    parts = [phase_state(m, int(ks[lo]), t[order[lo:hi]]) for lo, hi in itertools.pairwise(bounds)]
+    inv = np.empty_like(order)
+    inv[order] = np.arange(order.size)
+    fields = ("Q", "dQ", "ddQ", "D", "dD", "ddD", "c", "dc", "ddc")
+    cat = {f: np.concatenate([getattr(p, f) for p in parts])[inv] for f in fields}
+    return AffineState(t=t, xbar=parts[0].xbar, **cat)
+
+
+def phase_state(m: MotionMap, k: int, t: np.ndarray | Sequence[float] | float) -> AffineState:
+    """Q, D, c and their derivatives at times t, evaluated with phase k's pose and profile.
+
+    m: the motion map; k: the phase's index; t: times since the map's start, s, shape (K,).
+    Times outside the map hold its reference or final pose, as in :func:`affine_state`; times
+    outside phase k but inside the map are clamped to phase k's ends (callers pass times of
+    phase k).  Costs O(K), independent of the number of phases.
     """
     t = np.atleast_1d(np.asarray(t, dtype=float)).ravel()
     n = m.dim
-    K = t.size
-    starts = np.asarray(m._starts)
-    k = np.clip(np.searchsorted(starts, t, side="right") - 1, 0, len(m.phases) - 1)
-    T = np.array([p.duration_s for p in m.phases])[k]
-    t0 = starts[k]
-    tau = np.clip((t - t0) / T, 0.0, 1.0)
+    ph = m.phases[k]
+    T = ph.duration_s
+    tau = np.clip((t - ph.t0_s) / T, 0.0, 1.0)
     moving = (t > 0.0) & (t < m.duration_s)
-    s = np.empty(K)
-    s1 = np.empty(K)
-    s2 = np.empty(K)
-    for j, ph in enumerate(m.phases):
-        sel = k == j
-        if sel.any():
-            a0, a1, a2, _ = ph.timing.derivatives_array(tau[sel])
-            s[sel], s1[sel], s2[sel] = a0, a1, a2
+    s, s1, s2, _ = ph.timing.derivatives_array(tau)
     s = np.where(t <= 0.0, 0.0, np.where(t >= m.duration_s, 1.0, s))
     sd = np.where(moving, s1 / T, 0.0)
     sdd = np.where(moving, s2 / (T * T), 0.0)
 
-    c0 = np.array([p.start.center for p in m.phases])[k]
-    dc = np.array([np.subtract(p.end.center, p.start.center) for p in m.phases])[k]
-    psi0 = np.array([p.start.yaw_rad for p in m.phases])[k]
-    dpsi = np.array([p.end.yaw_rad - p.start.yaw_rad for p in m.phases])[k]
-    S0 = np.array([p.start.scale for p in m.phases])[k]
-    dS = np.array([np.subtract(p.end.scale, p.start.scale) for p in m.phases])[k]
+    c0 = np.asarray(ph.start.center, dtype=float)
+    dc = np.asarray(ph.end.center, dtype=float) - c0
+    psi0 = ph.start.yaw_rad
+    dpsi = ph.end.yaw_rad - psi0
+    S0 = np.asarray(ph.start.scale, dtype=float)
+    dS = np.asarray(ph.end.scale, dtype=float) - S0
 
     psi = psi0 + s * dpsi
     wd = sd * dpsi
@@ -194,10 +232,12 @@ def affine_state(m: MotionMap, t: np.ndarray | Sequence[float] | float) -> Affin
     ) @ R0T
     xbar = np.asarray(m.reference_center, dtype=float)
     c = c0 + s[:, None] * dc
+    vc = sd[:, None] * dc
+    ac = sdd[:, None] * dc
     D = c - Q @ xbar
-    dD = sd[:, None] * dc - dQ @ xbar
-    ddD = sdd[:, None] * dc - ddQ @ xbar
-    return AffineState(t=t, Q=Q, dQ=dQ, ddQ=ddQ, D=D, dD=dD, ddD=ddD)
+    dD = vc - dQ @ xbar
+    ddD = ac - ddQ @ xbar
+    return AffineState(t=t, Q=Q, dQ=dQ, ddQ=ddQ, D=D, dD=dD, ddD=ddD, c=c, dc=vc, ddc=ac, xbar=xbar)
 
 
 def evaluate_swarm(
@@ -213,11 +253,13 @@ def evaluate_swarm(
     st = affine_state(m, t)
     X = np.asarray(X, dtype=float)
     N, n = X.shape
-    cols = [X[:, j] for j in range(n)]
+    # the local frame, x = c + Q (X - Xbar): exact for an affine map, and free of the
+    # cancellation of D = c - Q Xbar at large coordinates
+    cols = [X[:, j] - st.xbar[j] for j in range(n)]
     out = []
     # column by column with in-place multiply-adds: for dim 2 or 3 this is several times faster
     # than ``X @ Q.T + D`` (numpy's matmul is slow for a tiny inner dimension)
-    for M, off in ((st.Q[0], st.D[0]), (st.dQ[0], st.dD[0]), (st.ddQ[0], st.ddD[0])):
+    for M, off in ((st.Q[0], st.c[0]), (st.dQ[0], st.dc[0]), (st.ddQ[0], st.ddc[0])):
         y = np.empty((N, n))
         tmp = np.empty(N)
         for i in range(n):

@@ -1,8 +1,9 @@
 """The swarm's reference configuration: generating agents and the figures the certificate needs.
 
 Everything here is O(N log N) at most: the nearest pair comes from a k-d tree (scipy), the
-actuator checks need only the convex hull's vertices (qhull), and the reference diameter is the
-largest distance between hull vertices.
+actuator checks need only a superset of the convex hull's vertices (qhull, re-checked, every
+point when the swarm is degenerate to qhull's precision), and the reference diameter is the
+largest distance between those points.
 """
 
 from __future__ import annotations
@@ -76,8 +77,10 @@ def generate_agents(
                 f"{count} agents on a grid in a {size.tolist()} m box are "
                 f"{np.min(step[n > 1]):.4g} m apart, below min_spacing_m {min_spacing_m}"
             )
-        axes = [np.linspace(-size[k] / 2, size[k] / 2, n[k]) if n[k] > 1 else np.zeros(1)
-                for k in range(dim)]
+        axes = [
+            np.linspace(-size[k] / 2, size[k] / 2, n[k]) if n[k] > 1 else np.zeros(1)
+            for k in range(dim)
+        ]
         mesh = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, dim)[:count]
         return from_box_frame(mesh, center, yaw_rad)
     cell = size / n
@@ -88,47 +91,89 @@ def generate_agents(
         )
     rng = np.random.default_rng(seed)
     total = int(np.prod(n))
-    chosen = np.sort(rng.choice(total, size=count, replace=False)) if total > count else \
-        np.arange(total)
+    chosen = (
+        np.sort(rng.choice(total, size=count, replace=False)) if total > count else np.arange(total)
+    )
     idx = np.stack(np.unravel_index(chosen, tuple(n)), axis=-1)
     jitter = (cell - min_spacing_m) / 2.0
     local = -size / 2 + (idx + 0.5) * cell + rng.uniform(-1.0, 1.0, (count, dim)) * jitter
     return from_box_frame(local, center, yaw_rad)
 
 
-def hull_vertices(X: np.ndarray) -> np.ndarray:
-    """Indices of the vertices of the convex hull of X (shape (N, dim)), degenerate sets included.
+CHECK_DIRECTIONS = 2
+"""Random linear functionals (besides the axes and principal axes) a hull is re-checked with,
+each both ways."""
 
-    The maximum of a convex function of X over the swarm is attained at one of these.  Collinear
-    and coplanar swarms are handled by working in their affine span.
+DIAMETER_EXACT_MAX = 4096
+"""Above this many hull points the reference diameter is bounded (2 x the largest distance from
+the centroid) instead of computed pair by pair (O(H^2))."""
+
+
+def hull_vertices(X: np.ndarray) -> np.ndarray:
+    """Indices of a set of points of X (shape (N, dim)) that holds every extreme point.
+
+    The maximum of a convex function of X over the swarm is attained at one of these, whatever
+    the swarm's shape (flat, collinear, coincident within rounding): the result is a superset of
+    the convex hull's vertices, never a subset.
+
+    Method: axes on which every point has exactly the same coordinate are dropped (exact); qhull
+    runs on the rest with ``Qc`` and the points it calls coplanar (within its rounding of a facet)
+    are kept with the vertices.  The candidate set is then re-checked: for the coordinate axes,
+    the principal axes and :data:`CHECK_DIRECTIONS` random directions (both signs), the largest
+    value over all points must be reached by a candidate.  When qhull refuses the set (flat to its
+    precision, fewer points than dim + 1) or the check fails, every point is returned: slower,
+    never wrong.  O(N log N) plus O(N x directions).
     """
     X = np.asarray(X, dtype=float)
-    N = len(X)
-    if N <= 2:
-        return np.arange(N)
-    mean = X.mean(axis=0)
-    centred = X - mean
-    # the affine rank from the covariance's eigenvalues (cheap: a dim x dim matrix); eigh is
-    # accurate to about eps x the largest eigenvalue, hence the 1e-12 relative threshold
-    evals, evecs = np.linalg.eigh(centred.T @ centred)
-    top = max(float(evals[-1]), 1e-300)
-    rank = int(np.sum(evals > 1e-12 * top))
-    if rank == X.shape[1] and rank < N:
-        try:
-            return np.sort(ConvexHull(X).vertices)
-        except QhullError:  # flat to qhull's precision: work in the span of the others
-            rank -= 1
-    if rank == 0:
+    count, dim = X.shape
+    if count <= dim + 1:
+        return np.arange(count)
+    free = np.flatnonzero(X.max(axis=0) > X.min(axis=0))  # constant axes: exactly degenerate
+    if free.size == 0:
         return np.array([0])
-    Y = centred @ evecs[:, -rank:]
-    if rank == 1:
-        return np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))])
-    if rank >= N:
-        return np.arange(N)
+    Y = X[:, free]
+    if free.size == 1:
+        cand = np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))])
+        return cand  # exact: a max over one coordinate
+    if count <= free.size + 1:
+        return np.arange(count)
     try:
-        return np.sort(ConvexHull(Y).vertices)
-    except QhullError:  # pragma: no cover - degenerate beyond the rank test: keep every point
-        return np.arange(N)
+        hull = ConvexHull(Y, qhull_options="Qc")
+    except (QhullError, ValueError):  # flat to qhull's precision: keep every point
+        return np.arange(count)
+    cand = np.unique(np.concatenate([hull.vertices, hull.coplanar[:, 0]]).astype(int))
+    if not _supports_every_direction(Y, cand):
+        return np.arange(count)
+    return cand
+
+
+def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
+    """Whether, for a fixed set of directions u, max_i u . Y_i and min_i u . Y_i are reached by
+    a candidate.
+
+    Y: points, m, shape (N, d); cand: candidate indices.  Directions: the axes, the principal
+    axes (where a thin swarm's extreme points hide) and seeded random ones.
+    """
+    d = Y.shape[1]
+    mean = Y.mean(axis=0)
+    cols = [np.ascontiguousarray(Y[:, j]) - mean[j] for j in range(d)]
+    cov = np.array([[float(a @ b) for b in cols] for a in cols])
+    _, evecs = np.linalg.eigh(cov)
+    rng = np.random.default_rng(0)
+    U = np.concatenate([np.eye(d), evecs.T, rng.normal(size=(CHECK_DIRECTIONS, d))])
+    proj = np.empty(len(Y))
+    tmp = np.empty(len(Y))
+    for u in U:
+        # column by column (a matmul with an inner dimension of 2 or 3 is slow); candidates and
+        # all points are compared on the same numbers
+        np.multiply(cols[0], u[0], out=proj)
+        for j in range(1, d):
+            np.multiply(cols[j], u[j], out=tmp)
+            proj += tmp
+        pc = proj[cand]
+        if pc.max() < proj.max() or pc.min() > proj.min():
+            return False
+    return True
 
 
 @dataclass(frozen=True, eq=False)
@@ -142,9 +187,10 @@ class ReferenceStats:
     closest_pair: tuple[int, int] | None
     """Indices of that pair."""
     hull: np.ndarray
-    """Indices of the convex hull's vertices, shape (H,)."""
+    """Indices of a superset of the convex hull's vertices, shape (H,) (:func:`hull_vertices`)."""
     diameter_m: float
-    """Largest distance between two agents, m."""
+    """Largest distance between two agents, m (an upper bound, 2 x the largest distance from the
+    hull's centroid, when the hull has more than :data:`DIAMETER_EXACT_MAX` points)."""
     diameter_pair: tuple[int, int] | None
     """Indices of that pair."""
 
@@ -162,13 +208,22 @@ def reference_stats(X: np.ndarray) -> ReferenceStats:
     i = int(np.argmin(dist[:, 1]))
     j = int(nn[i, 1])
     H = X[hull]
-    dd = np.linalg.norm(H[:, None, :] - H[None, :, :], axis=-1)
-    a, b = np.unravel_index(int(np.argmax(dd)), dd.shape)
+    if len(H) <= DIAMETER_EXACT_MAX:
+        dd = np.linalg.norm(H[:, None, :] - H[None, :, :], axis=-1)
+        a, b = np.unravel_index(int(np.argmax(dd)), dd.shape)
+        diameter = float(dd[a, b])
+        pair = (int(hull[min(a, b)]), int(hull[max(a, b)]))
+    else:  # an upper bound (the constraint it feeds is a maximum): 2 x the largest radius
+        r = np.linalg.norm(H - H.mean(axis=0), axis=1)
+        a = int(np.argmax(r))
+        b = int(np.argmax(np.linalg.norm(H - H[a], axis=1)))
+        diameter = 2.0 * float(r[a])
+        pair = (int(hull[min(a, b)]), int(hull[max(a, b)]))
     return ReferenceStats(
         count=N,
         min_spacing_m=float(dist[i, 1]),
         closest_pair=(min(i, j), max(i, j)),
         hull=hull,
-        diameter_m=float(dd[a, b]),
-        diameter_pair=(int(hull[min(a, b)]), int(hull[max(a, b)])),
+        diameter_m=diameter,
+        diameter_pair=pair,
     )
