@@ -53,6 +53,7 @@ from firmware_sim import wire
 from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import ned_to_enu
+from firmware_sim.mavlink.link import Outbox, open_link, wait_readable
 from firmware_sim.mavlink.offboard import (
     ClientState,
     ClientStatus,
@@ -60,7 +61,6 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     VehicleTelemetry,
 )
-from firmware_sim.mavlink.vehicle import Outbox, open_link, wait_readable
 from firmware_sim.zlink import MapReceiver, Rejection, VerifiedMap
 
 log = logging.getLogger("continuum_fleet.bridge")

@@ -34,13 +34,7 @@ from enum import StrEnum
 
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import enu_to_ned, ned_to_enu
-from firmware_sim.mavlink.vehicle import (
-    LinkStats,
-    Outbox,
-    open_link,
-    receive_all,
-    wait_readable,
-)
+from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
 
 mav = pk.mav
 Message = pk.Message

@@ -10,6 +10,7 @@ import time
 import pytest
 
 from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.link import Outbox, open_link
 from firmware_sim.mavlink.offboard import (
     ClientState,
     OffboardClient,
@@ -17,7 +18,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfigError,
     run_offboard,
 )
-from firmware_sim.mavlink.vehicle import Outbox, VehicleConfig, open_link
+from firmware_sim.mavlink.vehicle import VehicleConfig
 from tests.firmware_sim.mavlink.helpers import VehicleThread, free_udp_port
 
 mav = pk.mav
