@@ -100,14 +100,12 @@ def test_sequence_order_flight_and_no_setpoints_after_end() -> None:
 def test_vehicle_that_does_not_answer_gives_up_within_bounds() -> None:
     port = free_udp_port()  # nobody sends from here
     source = hover_for(60.0, time.monotonic())
-    t0 = time.monotonic()
     client, _ = run_offboard(
         f"udpin:127.0.0.1:{port}", source, OffboardConfig(connect_timeout_s=1.0), duration_s=10.0
     )
-    took = time.monotonic() - t0
+    # when it gives up is checked on a simulated clock (test_offboard_timing.py)
     assert client.state == ClientState.FAILED
     assert "no HEARTBEAT" in client.status.reason
-    assert 1.0 <= took < 2.0
     assert client.stream.sent == 0 and source.calls == []
 
 
@@ -131,17 +129,15 @@ def test_mute_autopilot_commands_retried_then_given_up() -> None:
     th.start()
     try:
         cfg = OffboardConfig(prestream_s=0.5, ack_timeout_s=0.3, max_attempts=4)
-        t0 = time.monotonic()
         client, _ = run_offboard(
-            f"udpin:127.0.0.1:{port}", hover_for(60.0, t0), cfg, duration_s=10.0
+            f"udpin:127.0.0.1:{port}", hover_for(60.0, time.monotonic()), cfg, duration_s=10.0
         )
-        took = time.monotonic() - t0
     finally:
         stop.set()
         th.join(5.0)
     assert client.state == ClientState.FAILED
     assert client.status.reason == ("DO_SET_MODE OFFBOARD failed after 4 attempts: no COMMAND_ACK")
-    assert took < 0.5 + 4 * 0.3 + 1.0
+    # the retry times and the give-up time: test_offboard_timing.py, on a simulated clock
 
 
 def test_arming_refused_for_good_fails_with_vehicle_reason() -> None:
@@ -233,13 +229,12 @@ def test_vehicle_that_goes_silent_is_reported_then_given_up() -> None:
 
         run_offboard(f"udpin:127.0.0.1:{port}", client, duration_s=10.0,
                      should_stop=stop_when_active)  # fmt: skip
-    t_silent = time.monotonic()  # the vehicle thread has stopped: nothing answers any more
+    # the vehicle thread has stopped: nothing answers any more
     run_offboard(f"udpin:127.0.0.1:{port}", client, duration_s=10.0)
-    took = time.monotonic() - t_silent
     assert client.state == ClientState.FAILED
     assert "no HEARTBEAT from the vehicle for 2.5 s" in client.status.reason
     assert any(not s.link_ok and s.state == ClientState.ACTIVE for s in client.history)
-    assert took < 2.5 + 1.0
+    # when the loss is reported and when it gives up: test_offboard_timing.py
 
 
 def test_source_errors_are_counted_not_sent() -> None:
