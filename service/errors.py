@@ -52,3 +52,8 @@ class UnsafePlanError(ScenarioError):
 
 class PlanFileError(FleetError, ValueError):
     """A plan file (``fleet check``, ``fleet sample``) is malformed."""
+
+
+class RequestError(FleetError, ValueError):
+    """A request's parameter (a command-line flag, a query parameter) is out of range; the
+    reason's field names the parameter (``dt``)."""

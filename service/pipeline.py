@@ -17,7 +17,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -25,15 +25,24 @@ import numpy as np
 from firmware_sim.evaluator import affine_state
 from firmware_sim.motion_map import MapFormatError, MotionMap
 from service.certificate import Certificate, certify
-from service.errors import PlanFileError, Reason, ScenarioError, UnsafePlanError
+from service.errors import PlanFileError, Reason, RequestError, ScenarioError, UnsafePlanError
 from service.planner import Plan, plan
-from service.scenario import MAX_SCENARIO_BYTES, Scenario, load_scenario, parse_scenario_bytes
+from service.scenario import (
+    DEFAULT_CAPS,
+    MAX_SCENARIO_BYTES,
+    Scenario,
+    ScenarioCaps,
+    load_scenario,
+    parse_scenario_bytes,
+)
+from service.schemas.scenario import COORDINATE_MAX_M, RANGES
 
 __all__ = [
     "MAX_SAMPLE_VALUES",
     "MAX_SCENARIO_BYTES",
     "PLAN_FORMAT",
     "LoadedPlan",
+    "ScenarioCaps",
     "certify_document",
     "deadline",
     "load_plan_document",
@@ -51,6 +60,14 @@ PLAN_VERSION = 1
 MAX_SAMPLE_VALUES = 50_000_000
 """Largest samples x agents x dim a sampling request may produce (about 1.2 GB of float64)."""
 
+PLAN_DURATION_RANGE_S = (1e-15, 1e15)
+"""Phase durations a plan file may hold, s: wider than a scenario's given durations (the planner's
+minimum times can be shorter or longer), narrow enough that 1/T^3 and T^3 stay finite."""
+
+MAX_PLAN_PHASES = 10_000
+"""Most phases a plan file may hold (a hand route has at most the scenario caps' phases; a
+searched one a few per obstacle vertex it passes)."""
+
 
 def deadline(budget_s: float, clock: Callable[[], float] = time.monotonic) -> Callable[[], bool]:
     """A route-search budget: a callable that turns True ``budget_s`` seconds from now."""
@@ -63,16 +80,15 @@ def plan_scenario(
     *,
     expired: Callable[[], bool] | None = None,
     auto_route: bool = False,
+    caps: ScenarioCaps = DEFAULT_CAPS,
 ) -> Plan:
     """Validate, plan and certify; returns the :class:`~service.planner.Plan` (safe or not).
 
     expired: the route search's budget (see :func:`deadline`); auto_route: ignore a hand-made
-    route and search one.  Raises ScenarioError for a malformed scenario, NoRouteError when no
-    route can be found.
+    route and search one; caps: the largest scenario accepted.  Raises ScenarioError for a
+    malformed scenario, NoRouteError when no route can be found.
     """
-    sc = load_scenario(raw)
-    if auto_route:
-        sc = replace(sc, route=None)
+    sc = load_scenario(raw, caps=caps, ignore_route=auto_route)
     return plan(sc, expired=expired or (lambda: False))
 
 
@@ -114,7 +130,8 @@ def plan_to_document(p: Plan) -> dict[str, Any]:
             "count": p.stats.count,
             "radius_m": p.scenario.radius_m,
             "mass_kg": p.scenario.mass_kg,
-            "min_spacing_m": p.stats.min_spacing_m if math.isfinite(p.stats.min_spacing_m)
+            "min_spacing_m": p.stats.min_spacing_m
+            if math.isfinite(p.stats.min_spacing_m)
             else None,
             "hull_vertices": [int(i) for i in p.stats.hull],
         },
@@ -137,21 +154,22 @@ def _route_summary(p: Plan) -> dict[str, Any]:
 
 def unsafe_reasons(cert: Certificate) -> list[Reason]:
     """One reason per violation of a certificate."""
-    return [
-        Reason(f"certificate.{v.constraint}", v.message(), v.fix) for v in cert.violations
-    ]
+    return [Reason(f"certificate.{v.constraint}", v.message(), v.fix) for v in cert.violations]
 
 
 def plan_document(
-    raw: dict[str, Any], *, expired: Callable[[], bool] | None = None
+    raw: dict[str, Any],
+    *,
+    expired: Callable[[], bool] | None = None,
+    caps: ScenarioCaps = DEFAULT_CAPS,
 ) -> dict[str, Any]:
     """Validate, plan and certify; the plan document of a safe plan.
 
-    expired: the route search's budget (see :func:`deadline`).
-    Raises ScenarioError (malformed, or no route) or UnsafePlanError (the certificate lists
-    violations).
+    expired: the route search's budget (see :func:`deadline`); caps: the largest scenario
+    accepted.  Raises ScenarioError (malformed, or no route) or UnsafePlanError (the certificate
+    lists violations).
     """
-    p = plan_scenario(raw, expired=expired)
+    p = plan_scenario(raw, expired=expired, caps=caps)
     if not p.certificate.ok:
         raise UnsafePlanError(unsafe_reasons(p.certificate))
     return plan_to_document(p)
@@ -180,8 +198,11 @@ def load_plan_document(doc: Any) -> LoadedPlan:
         raise PlanFileError(Reason("plan", "a plan must be a JSON object"))
     if doc.get("format") != PLAN_FORMAT:
         raise PlanFileError(
-            Reason("format", f"expected {PLAN_FORMAT!r}, got {doc.get('format')!r}",
-                   "pass a file written by `fleet plan`")
+            Reason(
+                "format",
+                f"expected {PLAN_FORMAT!r}, got {doc.get('format')!r}",
+                "pass a file written by `fleet plan`",
+            )
         )
     try:
         m = MotionMap.from_dict(doc.get("motion_map"))
@@ -195,7 +216,62 @@ def load_plan_document(doc: Any) -> LoadedPlan:
         ) from None
     if m.dim != sc.dim:
         raise PlanFileError(Reason("motion_map.dim", "differs from scenario.dim"))
+    reasons = _map_range_reasons(m)
+    if reasons:
+        raise PlanFileError(reasons)
     return LoadedPlan(doc, m, sc)
+
+
+def _map_range_reasons(m: MotionMap) -> list[Reason]:
+    """A hand-edited map's numbers outside the ranges its scenario's are held to (so that
+    re-certifying or sampling it cannot overflow); the first offending phase is named."""
+    if len(m.phases) > MAX_PLAN_PHASES:
+        return [
+            Reason(
+                "motion_map.phases",
+                f"{len(m.phases)} phases, more than the {MAX_PLAN_PHASES} a plan may hold",
+                "plan it again with `fleet plan`",
+            )
+        ]
+    lo_t, hi_t = PLAN_DURATION_RANGE_S
+    yaw_max = math.radians(RANGES["yaw"].high)
+    scale = RANGES["scale"]
+    for k, ph in enumerate(m.phases):
+        field = f"motion_map.phases[{k}]"
+        if not lo_t <= ph.duration_s <= hi_t:
+            return [
+                Reason(
+                    f"{field}.duration_s",
+                    f"{ph.duration_s!r} s is outside [{lo_t:g}, {hi_t:g}] s",
+                    "plan it again with `fleet plan`",
+                )
+            ]
+        pose = ph.end
+        if max(abs(c) for c in pose.center) > COORDINATE_MAX_M:
+            return [
+                Reason(
+                    f"{field}.to.center",
+                    f"{list(pose.center)} m lies beyond +-{COORDINATE_MAX_M:g} m",
+                    RANGES["coordinate"].fix,
+                )
+            ]
+        if abs(pose.yaw_rad) > yaw_max:
+            return [
+                Reason(
+                    f"{field}.to.yaw_rad",
+                    f"{pose.yaw_rad!r} rad is beyond +-{yaw_max:.6g} rad",
+                    RANGES["yaw"].fix,
+                )
+            ]
+        if not all(scale.low <= s <= scale.high for s in pose.scale):
+            return [
+                Reason(
+                    f"{field}.to.scale",
+                    f"{list(pose.scale)} is outside [{scale.low:g}, {scale.high:g}]",
+                    scale.fix,
+                )
+            ]
+    return []
 
 
 def certify_document(doc: Any) -> Certificate:
@@ -210,21 +286,35 @@ def sample_plan(doc: Any, dt_s: float) -> dict[str, np.ndarray]:
     dt_s: time step, s, > 0.
     Returns ``t`` shape (K,) s, and ``x``, ``v``, ``a`` shape (K, N, dim) in m, m/s, m/s^2;
     K = floor(T / dt) + 1 (the end time is always included).
-    Raises ValueError for a bad dt or an oversized request, PlanFileError for a bad plan.
+    Raises RequestError (field ``dt``) for a bad dt or an oversized request, before anything is
+    allocated; PlanFileError for a bad plan.
     """
     if not (isinstance(dt_s, int | float) and math.isfinite(dt_s) and dt_s > 0):
-        raise ValueError(f"dt must be a finite number > 0 s, got {dt_s!r}")
+        raise RequestError(
+            Reason(
+                "dt",
+                f"must be a finite number > 0 s, got {dt_s!r}",
+                "give a positive step such as 0.01",
+            )
+        )
     lp = load_plan_document(doc)
     T = lp.motion_map.duration_s
+    X = lp.reference_positions
+    # The count in floating point first: T / dt may be far beyond any integer array size.
+    n_times = math.floor(T / dt_s) + 2.0 if T / dt_s < 1e300 else math.inf
+    values = n_times * X.size  # per array; x, v and a each hold this many
+    if values > MAX_SAMPLE_VALUES:
+        shortest = T * X.size / max(MAX_SAMPLE_VALUES - 2 * X.size, 1)
+        raise RequestError(
+            Reason(
+                "dt",
+                f"sampling {len(X)} agents every {dt_s:g} s over {T:.4g} s gives {n_times:.4g} "
+                f"times and {values:.4g} values, above the limit of {MAX_SAMPLE_VALUES}",
+                f"use dt >= {shortest:.6g} s",
+            )
+        )
     t = np.arange(0.0, T, dt_s)
     t = np.append(t, T) if t.size == 0 or t[-1] < T else t
-    X = lp.reference_positions
-    size = t.size * X.size
-    if size > MAX_SAMPLE_VALUES:
-        raise ValueError(
-            f"sampling {len(X)} agents every {dt_s} s over {T:.4g} s gives {size} values, "
-            f"above the limit of {MAX_SAMPLE_VALUES}; use a larger dt"
-        )
     st = affine_state(lp.motion_map, t)
     x, v, a = st.apply(X)
     return {"t": t, "x": x, "v": v, "a": a}

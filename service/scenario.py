@@ -3,12 +3,18 @@
 :func:`load_scenario` is the one place the wire model (:mod:`service.schemas.scenario`) becomes
 the frozen :class:`Scenario`.  It collects every problem it finds, each as a
 :class:`~service.errors.Reason` naming the field and the fix, and raises them together.
+
+Nothing absurd reaches the planner: :func:`parse_scenario_bytes` bounds the JSON (size, nesting,
+duplicate keys), the schema bounds every number to a physical range, and :class:`ScenarioCaps`
+bounds the sizes (agents, route phases, obstacles, polygon vertices) that the planner's time and
+memory grow with.  ``docs/scenario.md`` derives the ranges and states what the caps give.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -17,7 +23,7 @@ from pydantic import ValidationError
 
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
-from service.schemas.scenario import ScenarioModel
+from service.schemas.scenario import FIELD_RANGE, MAX_GENERATED_AGENTS, RANGES, ScenarioModel
 from service.swarm import ReferenceStats, box_frame, generate_agents, reference_stats
 
 GRAVITY_MPS2 = 9.80665
@@ -131,11 +137,148 @@ class Scenario:
         return self.radius_m + self.limits.tracking_error_m
 
 
+MAX_JSON_DEPTH = 64
+"""Deepest nesting of arrays and objects accepted in a JSON file (a scenario needs 5)."""
+
+_ESCAPE = re.compile(rb"\\.", re.DOTALL)
+_SURROGATE_ESCAPE = re.compile(rb"\\u[dD][89a-fA-F]")
+_DEPTH_CHUNK = 1 << 22
+_STRUCTURE_BYTES = b'"[]{}'
+_OTHER_BYTES = bytes(b for b in range(256) if b not in _STRUCTURE_BYTES)
+
+
+@dataclass(frozen=True)
+class ScenarioCaps:
+    """How large a scenario may be: each cap bounds the planner's time and memory.
+
+    The defaults are what ``fleet plan`` accepts; the mission server takes its own from its
+    settings (:meth:`service.settings.Settings.scenario_caps`).
+    """
+
+    max_agents: int = MAX_GENERATED_AGENTS
+    """Most agents, listed or generated."""
+    max_route_phases: int = 200
+    """Most phases in a hand-made route."""
+    max_obstacles: int = 100
+    """Most obstacles."""
+    max_polygon_vertices: int = 256
+    """Most vertices of one polygon (an obstacle's or the domain's)."""
+
+
+DEFAULT_CAPS = ScenarioCaps()
+"""The caps ``fleet plan``, ``fleet check`` and ``fleet sample`` apply."""
+
+MIN_PHASE_MOTION_M = 1e-6
+"""Smallest motion of a phase timed by the planner, m: any slighter (but nonzero) motion would get
+a minimum duration too short to mean anything (the rounding of a coordinate, timed)."""
+
+
+def json_nesting_depth(data: bytes) -> int:
+    """How deeply arrays and objects nest in JSON text, brackets inside strings ignored.
+
+    data: UTF-8 JSON bytes.  Linear time, memory bounded by a fixed chunk (never recursive), so
+    it can run before :func:`json.loads` recurses.  For invalid JSON it may overestimate, never
+    underestimate, the depth the decoder would reach.
+    """
+    # Escapes first (each backslash takes the next byte), so quotes left alternate open/close.
+    kept = _ESCAPE.sub(b"", data).translate(None, _OTHER_BYTES)
+    inside = np.uint8(0)
+    depth = 0
+    deepest = 0
+    for lo in range(0, len(kept), _DEPTH_CHUNK):
+        chunk = np.frombuffer(
+            kept, dtype=np.uint8, count=min(_DEPTH_CHUNK, len(kept) - lo), offset=lo
+        )
+        quote = (chunk == ord('"')).astype(np.uint8)
+        in_string = np.bitwise_xor.accumulate(quote) ^ inside
+        opening = (chunk == ord("[")) | (chunk == ord("{"))
+        closing = (chunk == ord("]")) | (chunk == ord("}"))
+        step = np.where(in_string == 1, 0, opening.astype(np.int32) - closing.astype(np.int32))
+        levels = depth + np.cumsum(step, dtype=np.int64)
+        if levels.size:
+            deepest = max(deepest, int(levels.max()))
+            depth = int(levels[-1])
+        inside = np.uint8(in_string[-1]) if in_string.size else inside
+    return deepest
+
+
+class _DuplicatedKeys(dict):  # type: ignore[type-arg]
+    """A decoded object in which a key occurred twice (only the last value is kept)."""
+
+    duplicate: str = ""
+
+
+def _object_without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) == len(pairs):
+        return out
+    seen: set[str] = set()
+    flagged = _DuplicatedKeys(out)
+    flagged.duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
+    return flagged
+
+
+def _walk(node: Any) -> Any:
+    """Every (path, value) of a decoded JSON tree, parents first; iterative (depth is bounded
+    by :data:`MAX_JSON_DEPTH` already, but a stack costs nothing)."""
+    stack: list[tuple[tuple[Any, ...], Any]] = [((), node)]
+    while stack:
+        path, value = stack.pop()
+        yield path, value
+        if isinstance(value, dict):
+            stack.extend(((*path, k), v) for k, v in value.items())
+        elif isinstance(value, list):
+            stack.extend(
+                ((*path, i), v) for i, v in enumerate(value) if isinstance(v, dict | list | str)
+            )
+
+
+def _tree_reasons(raw: Any, data: bytes) -> list[Reason]:
+    """Duplicate keys and unencodable strings (lone surrogates) anywhere in a decoded tree."""
+    reasons = []
+    check_text = _SURROGATE_ESCAPE.search(data) is not None
+    for path, value in _walk(raw):
+        if isinstance(value, _DuplicatedKeys):
+            reasons.append(
+                Reason(
+                    _loc((*path, value.duplicate)),
+                    "the key occurs twice in one object (JSON would keep only the last value)",
+                    "give each key once",
+                )
+            )
+        if check_text and isinstance(value, dict):
+            for key in value:
+                if not _encodable(key):
+                    reasons.append(
+                        Reason(
+                            _loc(path),
+                            "a key holds a lone UTF-16 surrogate",
+                            "write the key as valid Unicode",
+                        )
+                    )
+        if check_text and isinstance(value, str) and not _encodable(value):
+            reasons.append(
+                Reason(_loc(path), "the text holds a lone UTF-16 surrogate", "write valid Unicode")
+            )
+    return reasons
+
+
+def _encodable(text: str) -> bool:
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def parse_scenario_bytes(data: bytes) -> dict[str, Any]:
-    """Decode a scenario file's bytes to a JSON object.
+    """Decode a scenario (or plan) file's bytes to a JSON object, refusing what JSON lets by.
 
     data: the file's bytes (UTF-8 JSON), at most :data:`MAX_SCENARIO_BYTES`.
-    Raises ScenarioError for an empty, oversized, non-UTF-8 or non-JSON file, or a non-object.
+    Raises ScenarioError for an empty, oversized, non-UTF-8 or non-JSON file, a non-object,
+    nesting deeper than :data:`MAX_JSON_DEPTH` (checked before decoding, so the decoder never
+    recurses that deep), a key given twice in one object (the path is named), NaN or infinity,
+    or a lone surrogate.  Time and memory are linear in the size.
     """
     if len(data) > MAX_SCENARIO_BYTES:
         raise ScenarioError(
@@ -147,8 +290,21 @@ def parse_scenario_bytes(data: bytes) -> dict[str, Any]:
         )
     if not data.strip():
         raise ScenarioError(Reason("file", "the scenario file is empty", "write a JSON object"))
+    depth = json_nesting_depth(data)
+    if depth > MAX_JSON_DEPTH:
+        raise ScenarioError(
+            Reason(
+                "file",
+                f"arrays and objects nest {depth} deep, deeper than the {MAX_JSON_DEPTH} accepted",
+                "write a scenario object (it nests 5 deep)",
+            )
+        )
     try:
-        raw = json.loads(data.decode("utf-8"), parse_constant=_refuse_constant)
+        raw = json.loads(
+            data.decode("utf-8"),
+            parse_constant=_refuse_constant,
+            object_pairs_hook=_object_without_duplicates,
+        )
     except UnicodeDecodeError as e:
         raise ScenarioError(Reason("file", f"not UTF-8 text ({e.reason})")) from None
     except json.JSONDecodeError as e:
@@ -159,6 +315,9 @@ def parse_scenario_bytes(data: bytes) -> dict[str, Any]:
         raise ScenarioError(Reason("file", str(e), "use finite numbers")) from None
     if not isinstance(raw, dict):
         raise ScenarioError(Reason("file", "the scenario must be a JSON object"))
+    reasons = _tree_reasons(raw, data)
+    if reasons:
+        raise ScenarioError(reasons)
     return raw
 
 
@@ -176,6 +335,24 @@ def _loc(loc: tuple[Any, ...]) -> str:
     return out or "scenario"
 
 
+_RANGE_ERRORS = ("less_than_equal", "greater_than_equal", "less_than", "greater_than")
+
+
+def _range_reason(field: str, loc: tuple[Any, ...], value: Any, fallback: str) -> Reason:
+    """A reason for a number outside its family's range (see schemas.scenario.RANGES)."""
+    keys = [p for p in loc if isinstance(p, str)]
+    family = FIELD_RANGE.get(keys[-1]) if keys else None
+    if family is None:
+        return Reason(field, fallback)
+    r = RANGES[family]
+    unit = f" {r.unit}" if r.unit not in ("", "1") else ""
+    return Reason(
+        field,
+        f"{value!r}{unit} is outside the accepted range [{r.low:g}, {r.high:g}]{unit}",
+        r.fix,
+    )
+
+
 def _pydantic_reasons(err: ValidationError) -> list[Reason]:
     reasons = []
     for e in err.errors(include_url=False):
@@ -183,55 +360,150 @@ def _pydantic_reasons(err: ValidationError) -> list[Reason]:
         field = _loc(loc)
         msg = e["msg"]
         fix = None
+        if e["type"] in _RANGE_ERRORS:
+            reasons.append(_range_reason(field, loc, e.get("input"), msg))
+            continue
         if e["type"] == "extra_forbidden":
             msg = "unknown key (a typo?)"
             fix = "remove it or correct its spelling"
         elif e["type"] in ("float_type", "int_type", "finite_number", "float_parsing"):
             fix = "give a finite number"
+        elif e["type"] == "value_error" and "printable" in msg:
+            msg = msg.removeprefix("Value error, ")
+            fix = "remove control characters (NUL, newlines, escapes) from the name"
         reasons.append(Reason(field, msg, fix))
     return reasons
 
 
-def load_scenario(raw: dict[str, Any]) -> Scenario:
-    """Validate a scenario object and convert it to a :class:`Scenario`.
+def _count(node: Any, *keys: str | int) -> int | None:
+    """len() of the list at node[keys...], or None when the path is not there or not a list."""
+    for key in keys:
+        if isinstance(key, int):
+            if not isinstance(node, list) or key >= len(node):
+                return None
+        elif not isinstance(node, dict):
+            return None
+        node = node[key] if isinstance(key, int) else node.get(key)
+    return len(node) if isinstance(node, list) else None
 
-    raw: the decoded scenario JSON.
-    Raises ScenarioError with every reason found.
-    """
+
+def _cap_reasons(raw: Any, caps: ScenarioCaps) -> list[Reason]:
+    """Sizes over the caps, read off the raw object before any validation work is spent."""
+    if not isinstance(raw, dict):
+        return []
+    reasons = []
+    agents = raw.get("agents")
+    n_agents = _count(raw, "agents", "positions")
+    if n_agents is None and isinstance(agents, dict) and isinstance(agents.get("generate"), dict):
+        count = agents["generate"].get("count")
+        n_agents = count if isinstance(count, int) and not isinstance(count, bool) else None
+    if n_agents is not None and n_agents > caps.max_agents:
+        reasons.append(
+            Reason(
+                "agents",
+                f"{n_agents} agents, more than the {caps.max_agents} accepted",
+                "plan fewer agents, or raise the cap: setting max_agents (fleet serve "
+                "--max-agents, FLEET_MAX_AGENTS)",
+            )
+        )
+    n_route = _count(raw, "route")
+    if n_route is not None and n_route > caps.max_route_phases:
+        reasons.append(
+            Reason(
+                "route",
+                f"{n_route} phases, more than the {caps.max_route_phases} accepted",
+                "split the route into several missions, or raise the cap: setting "
+                "max_route_phases (fleet serve --max-route-phases, FLEET_MAX_ROUTE_PHASES)",
+            )
+        )
+    n_obstacles = _count(raw, "obstacles")
+    if n_obstacles is not None and n_obstacles > caps.max_obstacles:
+        reasons.append(
+            Reason(
+                "obstacles",
+                f"{n_obstacles} obstacles, more than the {caps.max_obstacles} accepted",
+                "merge neighbouring obstacles, or raise the cap: setting max_obstacles (fleet "
+                "serve --max-obstacles, FLEET_MAX_OBSTACLES)",
+            )
+        )
+    polygons = [("domain.polygon", _count(raw, "domain", "polygon"))]
+    polygons += [
+        (f"obstacles[{k}].polygon", _count(raw, "obstacles", k, "polygon"))
+        for k in range(min(n_obstacles or 0, caps.max_obstacles))
+    ]
+    for field, n in polygons:
+        if n is not None and n > caps.max_polygon_vertices:
+            reasons.append(
+                Reason(
+                    field,
+                    f"{n} vertices, more than the {caps.max_polygon_vertices} accepted",
+                    "simplify the polygon (fewer vertices, e.g. shapely's simplify), or raise the "
+                    "cap: setting max_polygon_vertices (fleet serve --max-polygon-vertices, "
+                    "FLEET_MAX_POLYGON_VERTICES)",
+                )
+            )
+    return reasons
+
+
+def _validated_model(raw: Any, caps: ScenarioCaps) -> ScenarioModel:
+    reasons = _cap_reasons(raw, caps)
+    if reasons:
+        raise ScenarioError(reasons)
     try:
-        model = ScenarioModel.model_validate(raw)
+        return ScenarioModel.model_validate(raw)
     except ValidationError as e:
         raise ScenarioError(_pydantic_reasons(e)) from None
-    reasons: list[Reason] = []
+
+
+def _vector(
+    values: list[float] | None, dim: int, field: str, reasons: list[Reason]
+) -> np.ndarray | None:
+    """values as an array of shape (dim,), or None (with a reason when the length is wrong)."""
+    if values is None:
+        return None
+    if len(values) != dim:
+        reasons.append(
+            Reason(field, f"has {len(values)} components, expected {dim} (dim is {dim})")
+        )
+        return None
+    return np.asarray(values, dtype=float)
+
+
+@dataclass(frozen=True, eq=False)
+class _Boxes:
+    """The start and goal boxes as far as they validated (None where they did not)."""
+
+    start_center: np.ndarray | None
+    start_size: np.ndarray | None
+    start_yaw: float
+    goal_center: np.ndarray | None
+    goal_size: np.ndarray | None
+    goal_yaw: float | None
+
+    @property
+    def start_ok(self) -> bool:
+        return self.start_center is not None and self.start_size is not None
+
+
+def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
     dim = model.dim
+    return _Boxes(
+        start_center=_vector(model.start.center, dim, "start.center", reasons),
+        start_size=_vector(model.start.size, dim, "start.size", reasons),
+        start_yaw=math.radians(model.start.yaw_deg),
+        goal_center=_vector(model.goal.center, dim, "goal.center", reasons),
+        goal_size=_vector(model.goal.size, dim, "goal.size", reasons),
+        goal_yaw=None if model.goal.yaw_deg is None else math.radians(model.goal.yaw_deg),
+    )
 
-    def vec(values: list[float] | None, field: str) -> np.ndarray | None:
-        if values is None:
-            return None
-        if len(values) != dim:
-            reasons.append(
-                Reason(field, f"has {len(values)} components, expected {dim} (dim is {dim})")
-            )
-            return None
-        return np.asarray(values, dtype=float)
 
-    start_center = vec(model.start.center, "start.center")
-    start_size = vec(model.start.size, "start.size")
-    if start_size is not None and np.any(start_size <= 0):
-        reasons.append(Reason("start.size", "every edge must be > 0 m", "give a positive size"))
-        start_size = None
-    goal_center = vec(model.goal.center, "goal.center")
-    goal_size = vec(model.goal.size, "goal.size")
-    if goal_size is not None and np.any(goal_size <= 0):
-        reasons.append(Reason("goal.size", "every edge must be > 0 m", "give a positive size"))
-    start_yaw = math.radians(model.start.yaw_deg)
-
+def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:
+    """The actuator and spacing limits; force in 2-D, thrust (able to hover) in 3-D."""
     lim = model.limits
-    min_sep = lim.min_separation_m
-    if min_sep is None:
-        min_sep = 2 * model.agents.radius_m
-    mass = model.agents.mass_kg
-    if dim == 2:
+    min_sep = (
+        lim.min_separation_m if lim.min_separation_m is not None else (2 * model.agents.radius_m)
+    )
+    if model.dim == 2:
         if lim.max_force_N is None:
             reasons.append(Reason("limits.max_force_N", "required in 2-D", "give the force limit"))
         for key in ("max_thrust_N", "min_thrust_N", "max_tilt_deg"):
@@ -241,10 +513,9 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
                 )
     else:
         if lim.max_thrust_N is None or lim.min_thrust_N is None:
-            reasons.append(
-                Reason("limits", "3-D needs max_thrust_N and min_thrust_N", "give both")
-            )
+            reasons.append(Reason("limits", "3-D needs max_thrust_N and min_thrust_N", "give both"))
         else:
+            mass = model.agents.mass_kg
             hover = mass * GRAVITY_MPS2
             if not lim.min_thrust_N < hover < lim.max_thrust_N:
                 reasons.append(
@@ -263,27 +534,33 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
         reasons.append(
             Reason("limits.max_separation_m", "must exceed min_separation_m", "raise it")
         )
-    limits = Limits(
+    tilt_deg = lim.max_tilt_deg if lim.max_tilt_deg is not None else DEFAULT_MAX_TILT_DEG
+    return Limits(
         max_force_N=lim.max_force_N,
         min_thrust_N=lim.min_thrust_N,
         max_thrust_N=lim.max_thrust_N,
-        max_tilt_rad=(
-            math.radians(lim.max_tilt_deg if lim.max_tilt_deg is not None
-                         else DEFAULT_MAX_TILT_DEG) if dim == 3 else None
-        ),
+        max_tilt_rad=math.radians(tilt_deg) if model.dim == 3 else None,
         min_separation_m=min_sep,
         max_separation_m=lim.max_separation_m,
         tracking_error_m=lim.tracking_error_m,
     )
 
-    # world
+
+def _world(model: ScenarioModel, reasons: list[Reason]) -> World:
+    """Obstacles (simple polygons, unique names) and the domain."""
+    dim = model.dim
     obstacles = []
     for k, ob in enumerate(model.obstacles):
         field = f"obstacles[{k}]"
         poly, why = make_polygon(ob.polygon, f"{field}.polygon")
         if why:
-            reasons.append(Reason(f"{field}.polygon", why.split(": ", 1)[1], "list the vertices "
-                                  "of a simple polygon in order"))
+            reasons.append(
+                Reason(
+                    f"{field}.polygon",
+                    why.split(": ", 1)[1],
+                    "list the vertices of a simple polygon in order",
+                )
+            )
         z = _z_range(ob.z_range, dim, f"{field}.z_range", reasons)
         if poly is not None:
             obstacles.append(Prism(ob.name, poly, z))
@@ -298,126 +575,225 @@ def load_scenario(raw: dict[str, Any]) -> Scenario:
         z = _z_range(model.domain.z_range, dim, "domain.z_range", reasons)
         if poly is not None:
             domain = Prism("domain", poly, z)
-    world = World(dim=dim, obstacles=tuple(obstacles), domain=domain)
+    return World(dim=dim, obstacles=tuple(obstacles), domain=domain)
 
-    # agents
-    positions = None
-    stats = None
+
+def _agents(
+    model: ScenarioModel, boxes: _Boxes, limits: Limits, reasons: list[Reason]
+) -> tuple[np.ndarray | None, ReferenceStats | None]:
+    """Reference positions (listed or generated) inside the start box and spaced apart."""
+    dim = model.dim
     ag = model.agents
+    positions = None
     if ag.positions is not None:
         bad = [k for k, p in enumerate(ag.positions) if len(p) != dim]
         if bad:
             reasons.append(
-                Reason(f"agents.positions[{bad[0]}]", f"expected {dim} components "
-                       f"({len(bad)} positions have the wrong length)")
+                Reason(
+                    f"agents.positions[{bad[0]}]",
+                    f"expected {dim} components ({len(bad)} positions have the wrong length)",
+                )
             )
         else:
             positions = np.asarray(ag.positions, dtype=float).reshape(-1, dim)
-    elif start_center is not None and start_size is not None:
+    elif boxes.start_ok:
         gen = ag.generate
-        assert gen is not None
+        assert gen is not None and boxes.start_center is not None and boxes.start_size is not None
         try:
             positions = generate_agents(
-                gen.count, gen.layout, gen.min_spacing_m, gen.seed, start_center, start_size,
-                start_yaw,
+                gen.count,
+                gen.layout,
+                gen.min_spacing_m,
+                gen.seed,
+                boxes.start_center,
+                boxes.start_size,
+                boxes.start_yaw,
             )
         except ValueError as e:
-            reasons.append(Reason("agents.generate", str(e), "enlarge the start box or lower "
-                                  "count or min_spacing_m"))
+            reasons.append(
+                Reason(
+                    "agents.generate",
+                    str(e),
+                    "enlarge the start box or lower count or min_spacing_m",
+                )
+            )
     if positions is not None and len(positions) == 0:
         reasons.append(Reason("agents", "the swarm is empty", "give at least one agent"))
         positions = None
+    if positions is None or not boxes.start_ok:
+        return None, None
+    assert boxes.start_center is not None and boxes.start_size is not None
+    local = box_frame(positions, boxes.start_center, boxes.start_yaw)
+    outside = np.flatnonzero(np.any(np.abs(local) > boxes.start_size / 2 + _BOX_TOL_M, axis=1))
+    if outside.size:
+        i = int(outside[0])
+        reasons.append(
+            Reason(
+                f"agents.positions[{i}]",
+                f"{positions[i].tolist()} lies outside the start box ({outside.size} agents do)",
+                "enlarge start.size or move the agents inside",
+            )
+        )
+    stats = reference_stats(positions)
+    need = limits.min_separation_m + 2 * limits.tracking_error_m
+    if stats.closest_pair is not None and stats.min_spacing_m < need:
+        i, j = stats.closest_pair
+        reasons.append(
+            Reason(
+                "agents.positions",
+                f"agents {i} and {j} are {stats.min_spacing_m:.6g} m apart, closer than "
+                f"min_separation_m + 2 x tracking_error_m = {need:.6g} m",
+                "space the agents further apart",
+            )
+        )
+    return positions, stats
 
-    if positions is not None and start_center is not None and start_size is not None:
-        local = box_frame(positions, start_center, start_yaw)
-        outside = np.flatnonzero(np.any(np.abs(local) > start_size / 2 + _BOX_TOL_M, axis=1))
-        if outside.size:
-            i = int(outside[0])
+
+def _route(model: ScenarioModel, boxes: _Boxes, reasons: list[Reason]) -> tuple[RouteStep, ...]:
+    """The hand-made route's poses: each phase keeps the features it does not set."""
+    assert model.route is not None
+    dim = model.dim
+    if not model.route:
+        reasons.append(Reason("route", "is empty", "list at least one phase"))
+    steps = []
+    center, scale, yaw = boxes.start_center, np.ones(dim), boxes.start_yaw
+    for k, ph in enumerate(model.route):
+        field = f"route[{k}]"
+        label = ph.name or field
+        if ph.move_to is not None:
+            c = _vector(ph.move_to, dim, f"{field}.move_to", reasons)
+            center = c if c is not None else center
+        if ph.scale is not None:
+            s = _vector(ph.scale, dim, f"{field}.scale", reasons)
+            scale = s if s is not None else scale
+        if ph.yaw_deg is not None:
+            yaw = math.radians(ph.yaw_deg)
+        if center is None:
+            continue
+        steps.append(
+            RouteStep(label, center, scale, yaw, ph.duration_s, ph.profile or model.profile)
+        )
+    return tuple(steps)
+
+
+def _route_reasons(route: tuple[RouteStep, ...], boxes: _Boxes, reasons: list[Reason]) -> None:
+    """Boxes the route's scales make larger than the frame, and phases moving too slightly to
+    be timed (a minimum duration for a motion of 1e-300 m would be about 1e-150 s)."""
+    if not boxes.start_ok:
+        return
+    assert boxes.start_center is not None and boxes.start_size is not None
+    edge_max = RANGES["length"].high
+    reach = float(np.linalg.norm(boxes.start_size)) / 2  # farthest agent from the box centre
+    prev_center, prev_scale, prev_yaw = (
+        boxes.start_center,
+        np.ones(len(boxes.start_size)),
+        boxes.start_yaw,
+    )
+    for k, step in enumerate(route):
+        edges = step.scale * boxes.start_size
+        if np.any(edges > edge_max):
             reasons.append(
                 Reason(
-                    f"agents.positions[{i}]",
-                    f"{positions[i].tolist()} lies outside the start box "
-                    f"({outside.size} agents do)",
-                    "enlarge start.size or move the agents inside",
+                    f"route[{k}].scale",
+                    f"makes the box {edges.tolist()} m, larger than {edge_max:g} m on an axis",
+                    "give a smaller scale (the box must stay within the frame's 2000 km)",
                 )
             )
-        stats = reference_stats(positions)
-        need = min_sep + 2 * lim.tracking_error_m
-        if stats.closest_pair is not None and stats.min_spacing_m < need:
-            i, j = stats.closest_pair
+        motion = float(np.linalg.norm(step.center - prev_center)) + reach * (
+            abs(step.yaw_rad - prev_yaw) + float(np.max(np.abs(step.scale - prev_scale)))
+        )
+        if step.duration_s is None and 0.0 < motion < MIN_PHASE_MOTION_M:
             reasons.append(
                 Reason(
-                    "agents.positions",
-                    f"agents {i} and {j} are {stats.min_spacing_m:.6g} m apart, closer than "
-                    f"min_separation_m + 2 x tracking_error_m = {need:.6g} m",
-                    "space the agents further apart",
+                    f"route[{k}]",
+                    f"phase {step.name!r} moves the agents by at most {motion:.3g} m, less than "
+                    f"{MIN_PHASE_MOTION_M:g} m: too slight to time",
+                    "give it a duration_s, or remove it (or make it a real motion)",
                 )
             )
+        prev_center, prev_scale, prev_yaw = step.center, step.scale, step.yaw_rad
 
-    # start and goal against the world
-    infl = ag.radius_m + lim.tracking_error_m
-    if start_center is not None and start_size is not None:
-        _box_in_world(world, start_center, start_size, start_yaw, infl, "start", reasons)
-    if goal_center is not None:
-        gsize = goal_size if goal_size is not None and np.all(goal_size > 0) else None
-        gyaw = math.radians(model.goal.yaw_deg) if model.goal.yaw_deg is not None else 0.0
-        if gsize is not None:
-            _box_in_world(world, goal_center, gsize, gyaw, infl, "goal", reasons)
-        else:
-            _box_in_world(world, goal_center, np.zeros(dim), gyaw, infl, "goal", reasons)
 
-    # route
+def _goal_check_box(
+    boxes: _Boxes, route: tuple[RouteStep, ...] | None, dim: int
+) -> tuple[np.ndarray, float]:
+    """The goal box to check against the world: half sizes (m, shape (dim,)) and yaw (rad).
+
+    With goal.yaw_deg absent the route decides the yaw: a hand-made route's final yaw; for the
+    route planner (any yaw) a box inside the goal box at every yaw (a square inscribed in the
+    disc of the smallest horizontal half edge), so that only an impossible goal is refused.
+    """
+    if boxes.goal_size is None:
+        return np.zeros(dim), boxes.goal_yaw or 0.0
+    if boxes.goal_yaw is not None:
+        return boxes.goal_size / 2, boxes.goal_yaw
+    if route:
+        return boxes.goal_size / 2, route[-1].yaw_rad
+    if route is not None:  # an empty route (already refused): the start's yaw
+        return boxes.goal_size / 2, boxes.start_yaw
+    half = boxes.goal_size / 2
+    inscribed = float(np.min(half[:2])) / math.sqrt(2.0)
+    return np.concatenate([[inscribed, inscribed], half[2:]]), 0.0
+
+
+def _boxes_in_world(
+    world: World,
+    boxes: _Boxes,
+    route: tuple[RouteStep, ...] | None,
+    inflation_m: float,
+    reasons: list[Reason],
+) -> None:
+    """The start and goal boxes, inflated, clear of the obstacles and inside the domain."""
+    if boxes.start_ok:
+        assert boxes.start_center is not None and boxes.start_size is not None
+        _box_in_world(
+            world,
+            boxes.start_center,
+            boxes.start_size / 2,
+            boxes.start_yaw,
+            inflation_m,
+            "start",
+            reasons,
+        )
+    if boxes.goal_center is not None:
+        half, yaw = _goal_check_box(boxes, route, world.dim)
+        _box_in_world(world, boxes.goal_center, half, yaw, inflation_m, "goal", reasons)
+
+
+def load_scenario(
+    raw: dict[str, Any], *, caps: ScenarioCaps = DEFAULT_CAPS, ignore_route: bool = False
+) -> Scenario:
+    """Validate a scenario object and convert it to a :class:`Scenario`.
+
+    raw: the decoded scenario JSON; caps: the largest sizes accepted; ignore_route: drop a
+    hand-made route (the route planner will search one), so the goal is checked as the route
+    planner will approach it.  Raises ScenarioError with every reason found.
+    """
+    model = _validated_model(raw, caps)
+    reasons: list[Reason] = []
+    boxes = _boxes(model, reasons)
+    limits = _limits(model, reasons)
+    world = _world(model, reasons)
+    positions, stats = _agents(model, boxes, limits, reasons)
     route = None
-    if model.route is not None:
-        if not model.route:
-            reasons.append(Reason("route", "is empty", "list at least one phase"))
-        steps = []
-        center, scale, yaw = start_center, np.ones(dim), start_yaw
-        for k, ph in enumerate(model.route):
-            field = f"route[{k}]"
-            label = ph.name or field
-            if ph.move_to is not None:
-                c = vec(ph.move_to, f"{field}.move_to")
-                center = c if c is not None else center
-            if ph.scale is not None:
-                s = vec(ph.scale, f"{field}.scale")
-                if s is not None and np.any(s <= 0):
-                    reasons.append(
-                        Reason(
-                            f"{field}.scale",
-                            f"phase {label!r} would fold the swarm (scale {s.tolist()} has a "
-                            f"zero or negative axis; det Q must stay > 0)",
-                            "give every axis a scale > 0",
-                        )
-                    )
-                elif s is not None:
-                    scale = s
-            if ph.yaw_deg is not None:
-                yaw = math.radians(ph.yaw_deg)
-            if center is None:
-                continue
-            steps.append(
-                RouteStep(label, center, scale, yaw, ph.duration_s, ph.profile or model.profile)
-            )
-        route = tuple(steps)
-
+    if model.route is not None and not ignore_route:
+        route = _route(model, boxes, reasons)
+        _route_reasons(route, boxes, reasons)
+    _boxes_in_world(world, boxes, route, model.agents.radius_m + limits.tracking_error_m, reasons)
     if reasons:
         raise ScenarioError(reasons)
-    assert positions is not None and start_center is not None and start_size is not None
-    assert goal_center is not None and stats is not None
+    assert positions is not None and stats is not None and boxes.start_ok
+    assert boxes.start_center is not None and boxes.start_size is not None
+    assert boxes.goal_center is not None
     return Scenario(
         name=model.name,
-        dim=dim,
+        dim=model.dim,
         positions=positions,
-        radius_m=ag.radius_m,
-        mass_kg=mass,
+        radius_m=model.agents.radius_m,
+        mass_kg=model.agents.mass_kg,
         limits=limits,
-        start=BoxSpec(start_center, start_size, start_yaw),
-        goal=GoalSpec(
-            goal_center,
-            goal_size,
-            math.radians(model.goal.yaw_deg) if model.goal.yaw_deg is not None else None,
-        ),
+        start=BoxSpec(boxes.start_center, boxes.start_size, boxes.start_yaw),
+        goal=GoalSpec(boxes.goal_center, boxes.goal_size, boxes.goal_yaw),
         world=world,
         profile=model.profile,
         route=route,
@@ -445,15 +821,16 @@ def _z_range(
 def _box_in_world(
     world: World,
     center: np.ndarray,
-    size: np.ndarray,
+    half: np.ndarray,
     yaw: float,
     inflation_m: float,
     field: str,
     reasons: list[Reason],
 ) -> None:
+    """center: m, shape (dim,); half: half edges, m, shape (dim,); yaw: rad."""
     c = center[None, :]
     y = np.array([yaw])
-    h = (size / 2)[None, :]
+    h = half[None, :]
     d, idx = world.obstacle_clearance(c, y, h)
     if d[0] - inflation_m < 0:
         name = world.obstacles[int(idx[0])].name

@@ -15,10 +15,13 @@ import os
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
 
 from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+if TYPE_CHECKING:
+    from service.scenario import ScenarioCaps
 
 TOKEN_FILE_NAME = "token"
 """Name of the generated token's file inside the data directory."""
@@ -69,6 +72,37 @@ class Settings(BaseSettings):
         ge=1,
         description="Largest swarm POST /missions plans, agents (listed or generated; 422 beyond).",
     )
+    max_route_phases: int = Field(
+        200,
+        ge=1,
+        le=100_000,
+        description="Most phases of a hand-made route POST /missions plans (422 beyond).",
+    )
+    max_obstacles: int = Field(
+        100,
+        ge=0,
+        le=100_000,
+        description="Most obstacles of a scenario POST /missions plans (422 beyond).",
+    )
+    max_polygon_vertices: int = Field(
+        256,
+        ge=3,
+        le=1_000_000,
+        description=(
+            "Most vertices of one polygon (an obstacle's or the domain's) POST /missions plans "
+            "(422 beyond)."
+        ),
+    )
+    route_budget_s: float = Field(
+        60.0,
+        gt=0.0,
+        le=3600.0,
+        allow_inf_nan=False,
+        description=(
+            "Wall-clock budget of the route search of a scenario without a route, s "
+            "(as `fleet plan --budget-s`)."
+        ),
+    )
     max_sample_points_json: int = Field(
         200_000,
         ge=1,
@@ -109,6 +143,17 @@ class Settings(BaseSettings):
         if self.token is None and self.token_file is not None and not self.token_file.is_file():
             raise ValueError(f"token_file {self.token_file} does not exist or is not a file")
         return self
+
+    def scenario_caps(self) -> ScenarioCaps:
+        """The largest scenario ``POST /missions`` plans (agents, route, obstacles, vertices)."""
+        from service.scenario import ScenarioCaps
+
+        return ScenarioCaps(
+            max_agents=self.max_agents,
+            max_route_phases=self.max_route_phases,
+            max_obstacles=self.max_obstacles,
+            max_polygon_vertices=self.max_polygon_vertices,
+        )
 
     @property
     def loopback_only(self) -> bool:

@@ -24,8 +24,14 @@ from service.api.deps import (
     parse_json_model,
     read_body_limited,
 )
-from service.errors import FleetError, Reason, ScenarioError
-from service.pipeline import MAX_SCENARIO_BYTES, parse_scenario_bytes, plan_document, sample_plan
+from service.errors import FleetError, Reason
+from service.pipeline import (
+    MAX_SCENARIO_BYTES,
+    deadline,
+    parse_scenario_bytes,
+    plan_document,
+    sample_plan,
+)
 from service.schemas.api import (
     ErrorOut,
     HealthOut,
@@ -37,6 +43,7 @@ from service.schemas.api import (
     StartIn,
     VersionOut,
 )
+from service.settings import Settings
 
 API_VERSION = 1
 """Version of this HTTP API (``GET /version``)."""
@@ -84,31 +91,12 @@ MissionId = Annotated[str, Path(description="The mission's id.")]
 router = APIRouter()
 
 
-def _declared_agents(raw: dict[str, Any]) -> int | None:
-    """How many agents a raw scenario asks for (listed or generated), if it says clearly."""
-    agents = raw.get("agents")
-    if not isinstance(agents, dict):
-        return None
-    if isinstance(agents.get("positions"), list):
-        return len(agents["positions"])
-    gen = agents.get("generate")
-    if isinstance(gen, dict) and isinstance(gen.get("count"), int):
-        return int(gen["count"])
-    return None
-
-
-def _plan_bytes(data: bytes, max_agents: int) -> dict[str, Any]:
+def _plan_bytes(data: bytes, settings: Settings) -> dict[str, Any]:
+    """Parse (depth, duplicate keys, ...), validate within the server's caps, plan, certify."""
     raw = parse_scenario_bytes(data)
-    n = _declared_agents(raw)
-    if n is not None and n > max_agents:
-        raise ScenarioError(
-            Reason(
-                "agents",
-                f"{n} agents; this server plans at most {max_agents}",
-                "plan it with `fleet plan`, or raise the server's --max-agents",
-            )
-        )
-    return plan_document(raw)
+    return plan_document(
+        raw, expired=deadline(settings.route_budget_s), caps=settings.scenario_caps()
+    )
 
 
 @router.post(
@@ -146,7 +134,7 @@ def _plan_bytes(data: bytes, max_agents: int) -> dict[str, Any]:
 async def submit_mission(request: Request, store: StoreDep, settings: SettingsDep) -> Response:
     """Plan and certify the scenario in the body; the mission is committed before the 201."""
     data = await read_body_limited(request, MAX_SCENARIO_BYTES)
-    plan = await run_in_threadpool(_plan_bytes, data, settings.max_agents)
+    plan = await run_in_threadpool(_plan_bytes, data, settings)
     rec = await run_in_threadpool(store.create, plan)
     body = {"id": rec.id, "state": rec.state, "plan": plan, "certificate": plan["certificate"]}
     return JSONResponse(body, status_code=201, headers={"Location": f"/missions/{rec.id}"})

@@ -76,7 +76,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
-    """Read and decode a JSON file with the scenario size limit; raises ``error`` on failure."""
+    """Read and decode a JSON file as :func:`service.scenario.parse_scenario_bytes` does (size,
+    nesting depth, duplicate keys, finite numbers); raises ``error`` naming the file."""
     from service.scenario import MAX_SCENARIO_BYTES, parse_scenario_bytes
 
     try:
@@ -90,7 +91,11 @@ def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
     try:
         return parse_scenario_bytes(data)
     except ScenarioError as e:
-        raise error([Reason(str(path), r.message, r.fix) for r in e.reasons]) from None
+        # a reason about the whole file names the file; one inside it (a duplicated key) both
+        raise error([
+            Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
+            for r in e.reasons
+        ]) from None
 
 
 def _fail(e: FleetError) -> int:

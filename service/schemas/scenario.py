@@ -2,24 +2,143 @@
 
 Strict mode refuses ``false`` for a number and ``"1"`` for a float; ``extra="forbid"`` refuses
 unknown keys, so a typo such as ``max_forse_N`` is an error, never silently ignored; NaN and
-infinities are refused.  Cross-field rules (vector lengths against ``dim``, agents inside the
-start box, ...) are checked where the model is converted to the planner's value objects, in
-:mod:`service.scenario`.
+infinities are refused.  Every number has a physical range (:data:`RANGES`, derived in
+``docs/scenario.md``) so that no quantity the planner derives from it can overflow or lose its
+meaning to rounding; names refuse control characters.  Cross-field rules (vector lengths against
+``dim``, agents inside the start box, caps on list lengths, ...) are checked where the model is
+converted to the planner's value objects, in :mod:`service.scenario`.
 """
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+import unicodedata
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
-Positive = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
-NonNegative = Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
-Vector = Annotated[list[Finite], Field(min_length=2, max_length=3)]
-Point2 = Annotated[list[Finite], Field(min_length=2, max_length=2)]
-Interval = Annotated[list[Finite], Field(min_length=2, max_length=2)]
+
+@dataclass(frozen=True)
+class Range:
+    """The accepted closed interval of one family of numbers, and what to do outside it."""
+
+    low: float
+    """Smallest accepted value, in ``unit``."""
+    high: float
+    """Largest accepted value, in ``unit``."""
+    unit: str
+    """The unit, for messages (``m``, ``s``, ...)."""
+    fix: str
+    """What a user outside the range should do."""
+
+
+COORDINATE_MAX_M = 1e6
+"""Largest |coordinate| accepted, m: a swarm's local frame (1000 km), where float64 rounding is
+about 1e-10 m."""
+
+RANGES: dict[str, Range] = {
+    "coordinate": Range(
+        -COORDINATE_MAX_M,
+        COORDINATE_MAX_M,
+        "m",
+        "give coordinates in the swarm's local frame, within +-1e6 m of its origin (not "
+        "geocentric or projected coordinates)",
+    ),
+    "length": Range(1e-6, 2e6, "m", "give a length between 1 micrometre and 2000 km"),
+    "tracking": Range(0.0, 1e6, "m", "give a tracking budget between 0 and 1e6 m"),
+    "mass": Range(1e-3, 1e4, "kg", "give a vehicle mass between 1 g and 10 t"),
+    "force": Range(1e-3, 1e7, "N", "give a force or thrust between 1 mN and 10 MN"),
+    "min_thrust": Range(0.0, 1e7, "N", "give a thrust between 0 and 10 MN"),
+    "duration": Range(
+        1e-3,
+        1e6,
+        "s",
+        "give a duration between 1 ms and 1e6 s (11.6 days), or omit it for the minimum time",
+    ),
+    "yaw": Range(-3600.0, 3600.0, "deg", "give a yaw within +-3600 deg (ten turns)"),
+    "scale": Range(
+        1e-6,
+        1e6,
+        "1",
+        "give every axis a scale between 1e-6 and 1e6 of the start box (a zero or negative "
+        "scale would fold the swarm: det Q must stay > 0)",
+    ),
+    "seed": Range(0, 2**63 - 1, "", "give a seed between 0 and 2^63 - 1"),
+}
+"""Every number's accepted range by family; :data:`FIELD_RANGE` says which family a key is."""
+
+FIELD_RANGE: dict[str, str] = {
+    "positions": "coordinate",
+    "center": "coordinate",
+    "move_to": "coordinate",
+    "polygon": "coordinate",
+    "z_range": "coordinate",
+    "size": "length",
+    "radius_m": "length",
+    "min_spacing_m": "length",
+    "min_separation_m": "length",
+    "max_separation_m": "length",
+    "tracking_error_m": "tracking",
+    "mass_kg": "mass",
+    "max_force_N": "force",
+    "max_thrust_N": "force",
+    "min_thrust_N": "min_thrust",
+    "duration_s": "duration",
+    "yaw_deg": "yaw",
+    "scale": "scale",
+    "seed": "seed",
+}
+"""Which :data:`RANGES` family each scenario key's numbers belong to."""
+
+MAX_NAME_CHARS = 200
+"""Longest name (scenario, obstacle, route phase), characters."""
+
+MAX_DESCRIPTION_CHARS = 10_000
+"""Longest description, characters."""
+
+
+def _bounded(family: str) -> Any:
+    r = RANGES[family]
+    return Field(ge=r.low, le=r.high, allow_inf_nan=False)
+
+
+def _refuse_controls(value: str, allowed: str) -> str:
+    for k, ch in enumerate(value):
+        if ch not in allowed and unicodedata.category(ch) in ("Cc", "Cs"):
+            raise ValueError(
+                f"character {k} is the control or surrogate character U+{ord(ch):04X}; "
+                "names must be printable text"
+            )
+    return value
+
+
+def _name_text(value: str) -> str:
+    return _refuse_controls(value, "")
+
+
+def _description_text(value: str) -> str:
+    return _refuse_controls(value, "\n\t")
+
+
+Name = Annotated[str, Field(min_length=1, max_length=MAX_NAME_CHARS), AfterValidator(_name_text)]
+Description = Annotated[
+    str, Field(max_length=MAX_DESCRIPTION_CHARS), AfterValidator(_description_text)
+]
+Coordinate = Annotated[float, _bounded("coordinate")]
+Length = Annotated[float, _bounded("length")]
+Duration = Annotated[float, _bounded("duration")]
+Force = Annotated[float, _bounded("force")]
+Yaw = Annotated[float, _bounded("yaw")]
+ScaleFactor = Annotated[float, _bounded("scale")]
+Vector = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
+SizeVector = Annotated[list[Length], Field(min_length=2, max_length=3)]
+ScaleVector = Annotated[list[ScaleFactor], Field(min_length=2, max_length=3)]
+Point2 = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
+Interval = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 ProfileName = Literal["cycloid", "min_jerk"]
+
+MAX_GENERATED_AGENTS = 10_000_000
+"""Largest ``agents.generate.count`` (a server may cap lower: its ``max_agents`` setting)."""
 
 
 class _Strict(BaseModel):
@@ -29,10 +148,10 @@ class _Strict(BaseModel):
 class AgentGeneration(_Strict):
     """Fill the start box with ``count`` agents instead of listing them."""
 
-    count: Annotated[int, Field(ge=0, le=10_000_000)]
+    count: Annotated[int, Field(ge=0, le=MAX_GENERATED_AGENTS)]
     layout: Literal["grid", "random"] = "grid"
-    min_spacing_m: Positive
-    seed: int = 0
+    min_spacing_m: Length
+    seed: Annotated[int, _bounded("seed")] = 0
 
 
 class Agents(_Strict):
@@ -40,8 +159,8 @@ class Agents(_Strict):
 
     positions: list[Vector] | None = None
     generate: AgentGeneration | None = None
-    radius_m: Positive
-    mass_kg: Positive
+    radius_m: Length
+    mass_kg: Annotated[float, _bounded("mass")]
 
     @model_validator(mode="after")
     def _one_source(self) -> Agents:
@@ -53,35 +172,35 @@ class Agents(_Strict):
 class Limits(_Strict):
     """Actuator and spacing limits.  2-D: max_force_N; 3-D: min_thrust_N and max_thrust_N."""
 
-    max_force_N: Positive | None = None
-    max_thrust_N: Positive | None = None
-    min_thrust_N: NonNegative | None = None
+    max_force_N: Force | None = None
+    max_thrust_N: Force | None = None
+    min_thrust_N: Annotated[float, _bounded("min_thrust")] | None = None
     max_tilt_deg: Annotated[float, Field(gt=0.0, lt=90.0, allow_inf_nan=False)] | None = None
-    min_separation_m: Positive | None = None
-    max_separation_m: Positive | None = None
-    tracking_error_m: NonNegative = 0.0
+    min_separation_m: Length | None = None
+    max_separation_m: Length | None = None
+    tracking_error_m: Annotated[float, _bounded("tracking")] = 0.0
 
 
 class Box(_Strict):
     """A containment box: centre (m), size per axis (m), yaw about the up axis (deg)."""
 
     center: Vector
-    size: Vector
-    yaw_deg: Finite = 0.0
+    size: SizeVector
+    yaw_deg: Yaw = 0.0
 
 
 class GoalBox(_Strict):
     """The goal box; size and yaw are optional (then any size and yaw are accepted)."""
 
     center: Vector
-    size: Vector | None = None
-    yaw_deg: Finite | None = None
+    size: SizeVector | None = None
+    yaw_deg: Yaw | None = None
 
 
 class Obstacle(_Strict):
     """A solid obstacle: a simple polygon (m); in 3-D a vertical prism over z_range (m)."""
 
-    name: Annotated[str, Field(min_length=1, max_length=200)]
+    name: Name
     polygon: Annotated[list[Point2], Field(min_length=3)]
     z_range: Interval | None = None
 
@@ -96,19 +215,19 @@ class Domain(_Strict):
 class RoutePhase(_Strict):
     """One phase: the box pose reached at its end.  Unset features keep their previous value."""
 
-    name: str | None = None
+    name: Name | None = None
     move_to: Vector | None = None
-    scale: Vector | None = None
-    yaw_deg: Finite | None = None
-    duration_s: Positive | None = None
+    scale: ScaleVector | None = None
+    yaw_deg: Yaw | None = None
+    duration_s: Duration | None = None
     profile: ProfileName | None = None
 
 
 class ScenarioModel(_Strict):
     """A whole scenario file."""
 
-    name: Annotated[str, Field(min_length=1, max_length=200)]
-    description: str | None = None
+    name: Name
+    description: Description | None = None
     dim: Literal[2, 3]
     agents: Agents
     limits: Limits

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import socket
 import threading
 import time
 
@@ -17,6 +16,7 @@ from firmware_sim.agent import AgentConfigError, AgentCore, AgentRunner, AgentSp
 from firmware_sim.evaluator import evaluate
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from firmware_sim.vehicles import Multirotor3D, PointMass2D
+from tests.helpers import free_port
 
 KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
 FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
@@ -149,12 +149,6 @@ def test_bad_agent_arguments_name_the_field() -> None:
 
 
 # -- over Zenoh: K agents in one process -------------------------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture()

@@ -38,6 +38,7 @@ from firmware_sim.bridge import (
 from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from firmware_sim.zlink import VerifiedMap
+from tests.helpers import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
 KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
@@ -45,12 +46,6 @@ FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
 FLEET = "bt"
 ALT = 1.0  # flight altitude, m (low, so the take-off approach is short)
 SET_POSITION_TARGET_LOCAL_NED = 84
-
-
-def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def line_map(dx: float = 1.5, duration_s: float = 2.0) -> MotionMap:
@@ -228,15 +223,6 @@ def stop(*procs: subprocess.Popen) -> list[str]:
             _out, err = p.communicate(timeout=5)
         errs.append(err or "")
     return errs
-
-
-def wait_for(cond, timeout_s: float) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.05)
-    return bool(cond())
 
 
 @pytest.fixture()

@@ -7,8 +7,6 @@ uses a client session, as an agent does.
 from __future__ import annotations
 
 import json
-import socket
-import time
 
 import pytest
 import zenoh
@@ -16,15 +14,10 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from firmware_sim import wire, zlink
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from tests.helpers import free_port, wait_for
 
 KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
 FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def line_map(dx: float = 10.0) -> MotionMap:
@@ -70,15 +63,6 @@ def router():
         yield session, f"tcp/127.0.0.1:{port}"
     finally:
         session.close()
-
-
-def wait_for(cond, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return cond()
 
 
 # -- offer(): the checks, without a network ------------------------------------------------------

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import copy
 import json
-import socket
 import stat
 import time
 from pathlib import Path
@@ -23,28 +22,14 @@ from service.distribution import (
     open_router,
 )
 from service.pipeline import plan_document
+from tests.helpers import free_port, wait_for
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
 def plan() -> dict:
     return plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
-
-
-def wait_for(cond, timeout_s: float = 3.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if cond():
-            return True
-        time.sleep(0.01)
-    return bool(cond())
 
 
 def test_signing_key_is_made_once_kept_private_and_its_public_half_published(tmp_path) -> None:

@@ -4,7 +4,6 @@ silence and vanishing, and the Zenoh loop with its violations topic."""
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -17,6 +16,7 @@ from firmware_sim.agent import AgentCore, AgentSpec
 from firmware_sim.vehicles import vehicle_model
 from service.monitor import CheckLimits, Monitor, TelemetryChecker
 from service.pipeline import load_plan_document, plan_document
+from tests.helpers import free_port
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 T0 = 1_800_000_000.0
@@ -214,12 +214,6 @@ def test_silent_and_vanished_agents_are_named_but_an_outage_is_not_a_fault(plan)
 
 
 # -- over Zenoh: a rogue agent against the Monitor loop ----------------------------------------
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> None:

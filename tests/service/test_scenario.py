@@ -119,7 +119,7 @@ def test_agents_outside_the_start_box() -> None:
 def test_zero_size_boxes(box: str) -> None:
     raw = small_2d()
     raw[box]["size"] = [2.0, 0.0]
-    one_reason_matching(raw, f"{box}.size", "> 0")
+    one_reason_matching(raw, f"{box}.size[1]", "0.0 m is outside the accepted range")
 
 
 def test_start_and_goal_inside_an_obstacle_or_outside_the_domain() -> None:
@@ -198,8 +198,13 @@ def test_many_problems_are_reported_together() -> None:
     assert any("max_forse_N" in r for r in rs) and any("goal.center" in r for r in rs)
     raw = paper()
     raw["start"]["size"] = [2.0, 0.0]
-    raw["goal"]["center"] = [9.0, -4.0, 1.0]
+    raw["goal"]["center"] = [9.0]
     raw["route"][0]["scale"] = [0.5, 0.0]
+    assert len(reasons_of(raw)) >= 3
+    raw = paper()  # cross-field problems are collected together too
+    raw["goal"]["center"] = [9.0, -4.0, 1.0]
+    raw["route"][1]["move_to"] = [1.8, 1.0, 0.0]
+    raw["agents"]["positions"][1] = [5.0, 5.0]
     assert len(reasons_of(raw)) >= 3
 
 

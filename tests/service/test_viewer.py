@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import socket
 import threading
 import time
 from pathlib import Path
@@ -22,6 +21,7 @@ from service.distribution import (
     open_router,
 )
 from service.settings import Settings
+from tests.helpers import free_port, wait_for
 
 TOKEN = "viewer-test-token-0123456789"
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -80,12 +80,6 @@ def test_hub_routes_messages_by_mission_and_drops_the_oldest_when_full(monkeypat
     assert [m["n"] for m in iter(lambda: c.get(0.0), None)] == [2, 3, 4] and c.dropped == 2
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _client(endpoint: str) -> zenoh.Session:
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
@@ -114,7 +108,7 @@ def _wait(sub, n: int, timeout_s: float = 10.0) -> list[dict]:
 
 
 def test_zenoh_source_relays_real_telemetry_violations_and_liveliness():
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = open_router([endpoint])
     agent = _client(endpoint)
     try:
@@ -138,7 +132,8 @@ def test_zenoh_source_relays_real_telemetry_violations_and_liveliness():
         token.undeclare()
         gone = _wait(sub, 1)
         assert gone and gone[0] == {**gone[0], "kind": "alive", "agent": "a07", "alive": False}
-        assert source.malformed == 1
+        # counted on Zenoh's callback thread, in no set order with the other keys' deliveries
+        assert wait_for(lambda: source.malformed == 1, 10.0), source.malformed
         source.close()
     finally:
         agent.close()
@@ -146,7 +141,7 @@ def test_zenoh_source_relays_real_telemetry_violations_and_liveliness():
 
 
 def test_app_builds_a_zenoh_source_from_its_publisher_session(tmp_path):
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = DistributionSettings(data_dir=tmp_path / "z", fleet="viewtest", listen=(endpoint,))
     publisher = ZenohPublisher(Distributor(settings))
     publisher.distributor.open()

@@ -11,7 +11,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -30,6 +29,7 @@ import zenoh
 from firmware_sim import wire
 from firmware_sim.evaluator import affine_state
 from service.pipeline import load_plan_document
+from tests.helpers import free_port
 from tests.service.browser import Page, chromium
 
 pytestmark = pytest.mark.slow
@@ -41,12 +41,6 @@ TOKEN = "browser-test-token-0123456789abcdef"
 FLEET = "viewertest"
 BLUE = (31, 119, 180)  # planned agents
 ORANGE = (255, 127, 14)  # reported positions
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @dataclass
@@ -68,7 +62,7 @@ class Server:
 @pytest.fixture(scope="module")
 def server(tmp_path_factory) -> Iterator[Server]:
     tmp = tmp_path_factory.mktemp("viewer-server")
-    port, zport = _free_port(), _free_port()
+    port, zport = free_port(), free_port()
     endpoint = f"tcp/127.0.0.1:{zport}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_")}
     log = tmp / "server.log"

@@ -1,21 +1,12 @@
-"""Shared helpers for the MAVLink tests: free UDP ports and a vehicle on a thread."""
+"""Shared helpers for the MAVLink tests: a vehicle on a thread (ports: ``tests.helpers``)."""
 
 from __future__ import annotations
 
-import socket
 import threading
-import time
 from collections.abc import Callable
 
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.vehicle import SimulatedPX4, VehicleConfig, run_vehicle
-
-
-def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that was free a moment ago."""
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class VehicleThread:
@@ -76,13 +67,3 @@ class VehicleThread:
         self._stop.set()
         self._thread.join(5.0)
         assert not self._thread.is_alive(), "vehicle thread did not stop"
-
-
-def wait_until(pred: Callable[[], bool], timeout_s: float, step_s: float = 0.02) -> bool:
-    """Poll pred until true or timeout_s passes; returns its last value."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(step_s)
-    return pred()

@@ -9,7 +9,7 @@ import time
 
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
-from tests.firmware_sim.mavlink.helpers import free_udp_port
+from tests.helpers import free_udp_port
 
 
 def _heartbeat() -> pk.Message:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.firmware_sim.mavlink.helpers import free_udp_port
+from tests.helpers import free_udp_port
 
 pytest.importorskip("mavsdk")
 

@@ -19,7 +19,8 @@ from firmware_sim.mavlink.offboard import (
     run_offboard,
 )
 from firmware_sim.mavlink.vehicle import VehicleConfig
-from tests.firmware_sim.mavlink.helpers import VehicleThread, free_udp_port
+from tests.firmware_sim.mavlink.helpers import VehicleThread
+from tests.helpers import free_udp_port
 
 mav = pk.mav
 TARGET_ENU = (1.0, 2.0, 3.0)
