@@ -41,3 +41,165 @@ def motion_maps(draw, dim: int | None = None, max_phases: int = 4) -> MotionMap:
 def reference_points(draw, dim: int, n: int) -> np.ndarray:
     """n random reference points, m, shape (n, dim)."""
     return np.array([[draw(finite) for _ in range(dim)] for _ in range(n)])
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenario dictionaries for the brute-force property tests (tests/service/
+# test_certificate_bruteforce.py): near-degenerate swarms, extreme but finite magnitudes, tiny
+# and huge durations.  Each draws a whole scenario file's dictionary (docs/scenario.md); some are
+# refused by validation, which the tests count and skip.
+
+SWARM_KINDS = ("generic", "flat", "collinear", "near_coincident")
+"""The swarm shapes :func:`brute_force_scenarios` draws."""
+
+OFFSETS_M = (0.0, 10.0, 1e3, 1e5, 1e6, 1e7)
+"""Magnitudes of the scenario's distance from the origin, m (up to the validation cap)."""
+
+LENGTH_SCALES_M = (1e-2, 1.0, 30.0, 1e3)
+"""Sizes of the start box, m."""
+
+
+def _log_uniform(draw, lo: float, hi: float) -> float:
+    """A float between lo and hi, uniform in log (lo, hi > 0)."""
+    return math.exp(draw(st.floats(math.log(lo), math.log(hi))))
+
+
+def _swarm_local(draw, kind: str, dim: int, size: np.ndarray) -> np.ndarray:
+    """Agents in the start box's own axes, m, shape (n, dim): the long axis' two ends, then
+    random points (exactly on the thin axes' mid-plane or line for flat and collinear swarms,
+    except one off-plane agent for flat)."""
+    n = draw(st.integers(3, 9))
+    half = size / 2.0
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    local = rng.uniform(-1.0, 1.0, (n, dim)) * half
+    local[:2] = 0.0
+    local[0, 0], local[1, 0] = -half[0], half[0]
+    if kind in ("flat", "collinear"):
+        thin = list(range(1, dim)) if kind == "collinear" else [dim - 1]
+        local[:, thin] = 0.0
+        if kind == "flat":
+            local[draw(st.integers(2, n - 1)), thin] = half[thin] * draw(st.floats(-1.0, 1.0))
+    return local
+
+
+@st.composite
+def brute_force_scenarios(draw, dim: int) -> dict:
+    """A scenario dictionary for the brute-force property tests (docs/scenario.md).
+
+    Draws the swarm's kind (:data:`SWARM_KINDS`; flat: thickness 1e-9..1e-6 relative; near
+    coincident: one pair within 1e-9 m of min_separation_m + 2 x tracking_error_m), its size
+    (:data:`LENGTH_SCALES_M`) and distance from the origin (:data:`OFFSETS_M`), a route of 1..3
+    phases moving, scaling (on a flat swarm's thin axis up to 1/thickness) and turning the box,
+    each with a duration from 1e-3 s to 1e3 s or the minimum time, limits, up to two box
+    obstacles near the route and an optional domain around it all.
+    """
+    kind = draw(st.sampled_from(SWARM_KINDS))
+    L = draw(st.sampled_from(LENGTH_SCALES_M))
+    size = np.array([L * draw(st.floats(0.3, 1.0)) for _ in range(dim)])
+    size[0] = L
+    thickness = _log_uniform(draw, 1e-9, 1e-6) if kind in ("flat", "collinear") else 1.0
+    if kind in ("flat", "collinear"):
+        size[1 if kind == "collinear" else dim - 1 :] = L * thickness
+    local = _swarm_local(draw, kind, dim, size)
+    offset = draw(st.sampled_from(OFFSETS_M)) * np.array(
+        [draw(st.sampled_from([-1.0, 1.0])) for _ in range(dim)]
+    )
+    start_yaw = draw(st.sampled_from([0.0, 30.0, -135.0]))
+    c, s = math.cos(math.radians(start_yaw)), math.sin(math.radians(start_yaw))
+    world = local.copy()
+    world[:, 0] = c * local[:, 0] - s * local[:, 1]
+    world[:, 1] = s * local[:, 0] + c * local[:, 1]
+    center = offset.copy()
+    if dim == 3:
+        center[2] = abs(center[2]) + 2.0 * L  # above the ground
+    pos = world + center
+    gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
+    spacing = float(np.min(gaps[np.triu_indices(len(pos), 1)]))
+    tracking = draw(st.sampled_from([0.0, 0.0, 0.01])) * spacing
+    if kind == "near_coincident":
+        min_sep = spacing - 2.0 * tracking - draw(st.sampled_from([0.0, 1e-12, 1e-10, 1e-9]))
+    else:
+        min_sep = spacing * draw(st.floats(0.05, 0.9)) - 2.0 * tracking
+    radius = min_sep * draw(st.floats(0.1, 0.5))
+
+    route = []
+    prev = center.copy()
+    for _ in range(draw(st.integers(1, 3))):
+        step: dict = {}
+        if draw(st.booleans()):
+            move = np.array([draw(st.floats(-3.0, 3.0)) for _ in range(dim)]) * L
+            if dim == 3:
+                move[2] = abs(move[2]) * 0.3
+            prev = prev + move
+            step["move_to"] = prev.tolist()
+        if draw(st.booleans()) or not step:
+            sc = [draw(st.floats(0.3, 2.0)) for _ in range(dim)]
+            if kind in ("flat", "collinear") and draw(st.booleans()):
+                # blow the thin axes up to a normal size: the off-plane agent accelerates most
+                for ax in range(1, dim) if kind == "collinear" else [dim - 1]:
+                    sc[ax] = min(1e6, draw(st.floats(0.1, 1.0)) / thickness)
+            step["scale"] = sc
+        if draw(st.booleans()):
+            step["yaw_deg"] = draw(st.floats(-180.0, 180.0))
+        if draw(st.booleans()):
+            step["duration_s"] = draw(
+                st.one_of(st.sampled_from([1e-3, 1e3]), st.floats(0.05, 20.0))
+            )
+        if draw(st.booleans()):
+            step["profile"] = draw(st.sampled_from(sorted(PROFILES)))
+        route.append(step)
+
+    mass = draw(st.floats(0.05, 3.0))
+    limits: dict = {"min_separation_m": min_sep, "tracking_error_m": tracking}
+    if dim == 2:
+        limits["max_force_N"] = _log_uniform(draw, 0.05, 500.0)
+    else:
+        hover = mass * 9.80665
+        limits["min_thrust_N"] = hover * draw(st.floats(0.0, 0.9))
+        limits["max_thrust_N"] = hover * draw(st.floats(1.1, 4.0))
+        if draw(st.booleans()):
+            limits["max_tilt_deg"] = draw(st.floats(10.0, 85.0))
+    raw: dict = {
+        "name": f"brute-{kind}",
+        "dim": dim,
+        "agents": {"positions": pos.tolist(), "radius_m": radius, "mass_kg": mass},
+        "limits": limits,
+        "start": {
+            "center": center.tolist(),
+            "size": (size * (1 + 1e-9)).tolist(),
+            "yaw_deg": start_yaw,
+        },
+        "goal": {"center": prev.tolist()},
+        "route": route,
+    }
+    # obstacles near the route's corners, a domain around everything (each optional)
+    corners = np.array([center, *[np.asarray(r["move_to"]) for r in route if "move_to" in r]])
+    obstacles = []
+    for k in range(draw(st.integers(0, 2))):
+        at = (
+            corners[draw(st.integers(0, len(corners) - 1))][:2]
+            + np.array([draw(st.floats(-3.0, 3.0)), draw(st.floats(-3.0, 3.0))]) * L
+        )
+        w, h = draw(st.floats(0.05, 1.0)) * L, draw(st.floats(0.05, 1.0)) * L
+        ob: dict = {
+            "name": f"B{k}",
+            "polygon": [
+                [at[0] - w, at[1] - h],
+                [at[0] + w, at[1] - h],
+                [at[0] + w, at[1] + h],
+                [at[0] - w, at[1] + h],
+            ],
+        }
+        if dim == 3:
+            ob["z_range"] = [0.0, float(np.max(corners[:, 2])) + draw(st.floats(-1.0, 1.0)) * L]
+        obstacles.append(ob)
+    raw["obstacles"] = obstacles
+    if draw(st.booleans()):
+        lo = corners[:, :2].min(axis=0) - draw(st.floats(1.5, 6.0)) * L
+        hi = corners[:, :2].max(axis=0) + draw(st.floats(1.5, 6.0)) * L
+        raw["domain"] = {
+            "polygon": [[lo[0], lo[1]], [hi[0], lo[1]], [hi[0], hi[1]], [lo[0], hi[1]]]
+        }
+        if dim == 3:
+            raw["domain"]["z_range"] = [0.0, float(np.max(corners[:, 2])) + 4.0 * L]
+    return raw
