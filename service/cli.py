@@ -15,9 +15,12 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "service.commands.planning": ("plan", "sample", "check"),
     "service.commands.server": ("serve", "openapi"),
     "service.commands.plot": ("plot",),
-    "service.commands.mavlink": ("vehicle",),
+    "service.commands.vehicle": ("vehicle",),
     "service.commands.bridge": ("bridge",),
-    "service.commands.fleet_ops": ("agent", "monitor", "router", "demo"),
+    "service.commands.agent": ("agent",),
+    "service.commands.monitor": ("monitor",),
+    "service.commands.router": ("router",),
+    "service.commands.demo": ("demo",),
 }
 """Modules that register subcommands, with the subcommands each registers, in the order they
 appear in ``fleet --help``."""

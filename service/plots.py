@@ -1,7 +1,8 @@
 """Figures of a plan, like the paper's, and of a flight over its plan (matplotlib, headless).
 
-Nothing else in the project imports this module; ``fleet plot`` imports it lazily.  It uses
-matplotlib's object API with the Agg canvas (no pyplot, no display, no global backend switch).
+Only the commands that write figures import this module, lazily: ``fleet plot`` and
+``fleet demo --out``; no computing module does.  It uses matplotlib's object API with the Agg
+canvas (no pyplot, no display, no global backend switch).
 
 :func:`write_plan_figures` writes, for a plan document (``fleet plan``'s output):
 
@@ -17,26 +18,14 @@ matplotlib's object API with the Agg canvas (no pyplot, no display, no global ba
   the obstacle and domain clearances of the inflated box against time, with the limits, and the
   certificate's worst points marked.
 
-:func:`write_telemetry_overlay` draws flown telemetry over the plan (``flight.png``).  Telemetry
-is read by :func:`load_telemetry` from any of:
-
-- a list of samples ``{"agent": id, "t_s": seconds since the map's start, "position": [...]}``
-  (or an object with such a list under ``"samples"``);
-- wire telemetry messages (``{"kind": "telemetry", "agent", "t" (Unix s), "pos", ...}``, see
-  :mod:`firmware_sim.wire`), as a list, an object with ``"samples"``, or JSON lines, with the
-  mission's start time given (``start_time_unix_s``, or in the object);
-- the telemetry checker's report (:meth:`service.monitor.TelemetryChecker.report`): its final
-  positions (at the map's end) and the violations, drawn as markers.
-
-Agents are matched to the plan's agents by an ``index`` field, else by the trailing number of
-their id (``a07`` is agent 7), else in order of first appearance.
+:func:`write_telemetry_overlay` draws flown telemetry over the plan (``flight.png``), read by
+:func:`service.flight_trace.load_telemetry` (samples on the map's clock, wire telemetry
+messages, or the checker's report).
 """
 
 from __future__ import annotations
 
-import json
 import math
-import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,17 +39,19 @@ from scipy.spatial import cKDTree
 
 from firmware_sim.evaluator import affine_state
 from service.certificate import box_pose_at
+from service.flight_trace import (
+    FlightTrace,
+    agent_index_from_id,
+    load_telemetry,
+)
 from service.geometry import box_corners_xy
 from service.pipeline import LoadedPlan, load_plan_document
 from service.scenario import GRAVITY_MPS2
 
 __all__ = [
     "FIGURE_NAMES",
-    "FlightTrace",
     "PlanSeries",
-    "TelemetryFormatError",
     "compute_series",
-    "load_telemetry",
     "write_plan_figures",
     "write_telemetry_overlay",
 ]
@@ -80,10 +71,6 @@ _DOMAIN = dict(fill=False, edgecolor="#222222", lw=1.2, ls="--", zorder=1)
 _BOX = dict(fill=False, edgecolor="#1f77b4", lw=0.9, zorder=3)
 _START = dict(fill=False, edgecolor="#2ca02c", lw=1.8, zorder=4)
 _GOAL = dict(fill=False, edgecolor="#d62728", lw=1.8, ls="-.", zorder=4)
-
-
-class TelemetryFormatError(ValueError):
-    """A telemetry file is not in one of the accepted forms; the message says what is wrong."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -197,13 +184,15 @@ def _draw_world(ax: Any, lp: LoadedPlan) -> None:
     sc = lp.scenario
     world = sc.world
     if world.domain is not None:
-        ax.add_patch(PolygonPatch(_poly_xy(world.domain.polygon), closed=True, **_DOMAIN,
-                                  label="domain"))
+        ax.add_patch(
+            PolygonPatch(_poly_xy(world.domain.polygon), closed=True, **_DOMAIN, label="domain")
+        )
     labels: dict[Any, list[str]] = {}
     for k, ob in enumerate(world.obstacles):
         xy = _poly_xy(ob.polygon)
-        ax.add_patch(PolygonPatch(xy, closed=True, **_OBSTACLE,
-                                  label="obstacle" if k == 0 else None))
+        ax.add_patch(
+            PolygonPatch(xy, closed=True, **_OBSTACLE, label="obstacle" if k == 0 else None)
+        )
         label = ob.name
         if ob.z_range is not None:
             label += f" (z {ob.z_range[0]:g} to {ob.z_range[1]:g} m)"
@@ -216,19 +205,35 @@ def _draw_world(ax: Any, lp: LoadedPlan) -> None:
     for lines in labels.values():
         ob = world.obstacles[int(lines[0])]
         c = ob.polygon.representative_point()
-        ax.annotate("\n".join(lines[1:]), (c.x, c.y), ha="center", va="center", fontsize=7,
-                    color="#333333", zorder=2)
+        ax.annotate(
+            "\n".join(lines[1:]),
+            (c.x, c.y),
+            ha="center",
+            va="center",
+            fontsize=7,
+            color="#333333",
+            zorder=2,
+        )
     _draw_box(ax, sc.start.center, sc.start.yaw_rad, sc.start.size / 2, _START, "start")
     goal = sc.goal
     if goal.size is not None:
         _draw_box(ax, goal.center, goal.yaw_rad or 0.0, goal.size / 2, _GOAL, "goal")
     else:
-        ax.plot([goal.center[0]], [goal.center[1]], "x", color="#d62728", ms=9, mew=2,
-                label="goal", zorder=4)
+        ax.plot(
+            [goal.center[0]],
+            [goal.center[1]],
+            "x",
+            color="#d62728",
+            ms=9,
+            mew=2,
+            label="goal",
+            zorder=4,
+        )
 
 
-def _draw_box(ax: Any, center: np.ndarray, yaw: float, half: np.ndarray, style: dict,
-              label: str | None = None) -> None:
+def _draw_box(
+    ax: Any, center: np.ndarray, yaw: float, half: np.ndarray, style: dict, label: str | None = None
+) -> None:
     corners = box_corners_xy(np.atleast_2d(center), np.array([yaw]), np.atleast_2d(half))[0]
     ax.add_patch(PolygonPatch(corners, closed=True, **style, label=label))
 
@@ -285,21 +290,40 @@ def plot_route(series: PlanSeries, path: Path) -> Path:
     else:
         ax = fig.subplots()
     _draw_world(ax, lp)
-    ax.plot(series.center[:, 0], series.center[:, 1], color="#1f77b4", lw=1.6,
-            label="route of the box's centre", zorder=5)
+    ax.plot(
+        series.center[:, 0],
+        series.center[:, 1],
+        color="#1f77b4",
+        lw=1.6,
+        label="route of the box's centre",
+        zorder=5,
+    )
     idx = np.searchsorted(series.t, series.boundaries)
     idx = np.clip(idx, 0, len(series.t) - 1)
     at: dict[tuple[float, ...], list[str]] = {}
     for j, k in enumerate(idx):
-        _draw_box(ax, series.center[k], series.yaw[k], series.half[k], _BOX,
-                  "box at phase ends" if j == 1 else None)
+        _draw_box(
+            ax,
+            series.center[k],
+            series.yaw[k],
+            series.half[k],
+            _BOX,
+            "box at phase ends" if j == 1 else None,
+        )
         ax.plot(*series.center[k, :2], "o", color="#1f77b4", ms=3, zorder=5)
         key = tuple(np.round(series.center[k, :2], 6))
         at.setdefault(key, []).append(f"{series.t[k]:.2f}")
     for xy, ts in at.items():
-        ax.annotate("t = " + ", ".join(ts) + " s", xy, textcoords="offset points",
-                    xytext=(4, -10), fontsize=7, color="#1f77b4", zorder=6,
-                    bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8))
+        ax.annotate(
+            "t = " + ", ".join(ts) + " s",
+            xy,
+            textcoords="offset points",
+            xytext=(4, -10),
+            fontsize=7,
+            color="#1f77b4",
+            zorder=6,
+            bbox=dict(boxstyle="round,pad=0.15", fc="white", ec="none", alpha=0.8),
+        )
     corners = box_corners_xy(series.center, series.yaw, series.half).reshape(-1, 2)
     _frame(ax, lp, corners)
     _legend(ax, loc="best")
@@ -326,8 +350,9 @@ def default_times(series: PlanSeries) -> list[float]:
     return [float(t) for t in series.boundaries]
 
 
-def plot_swarm(series: PlanSeries, path: Path, times: Sequence[float] | None = None,
-               agents: Sequence[int] = ()) -> Path:
+def plot_swarm(
+    series: PlanSeries, path: Path, times: Sequence[float] | None = None, agents: Sequence[int] = ()
+) -> Path:
     """The agents and their box at the given times (figures 6, 7).
 
     times: s since the map's start (default: the phase boundaries); agents: indices to label.
@@ -346,12 +371,12 @@ def plot_swarm(series: PlanSeries, path: Path, times: Sequence[float] | None = N
     for k, tk in enumerate(tt):
         col = cmap[k]
         _draw_box(ax, c[k], y[k], h[k], dict(fill=False, edgecolor=col, lw=1.0, zorder=3))
-        ax.plot(x[k, :, 0], x[k, :, 1], "o", color=col, ms=ms, zorder=5,
-                label=f"t = {tk:.2f} s")
+        ax.plot(x[k, :, 0], x[k, :, 1], "o", color=col, ms=ms, zorder=5, label=f"t = {tk:.2f} s")
         for i in agents:
-            ax.annotate(str(i), x[k, i, :2], fontsize=6, xytext=(2, 2),
-                        textcoords="offset points", zorder=6)
-        pts.append(box_corners_xy(c[k:k + 1], y[k:k + 1], h[k:k + 1])[0])
+            ax.annotate(
+                str(i), x[k, i, :2], fontsize=6, xytext=(2, 2), textcoords="offset points", zorder=6
+            )
+        pts.append(box_corners_xy(c[k : k + 1], y[k : k + 1], h[k : k + 1])[0])
     _frame(ax, lp, np.concatenate(pts))
     _legend(ax, loc="best")
     ax.set_title(_title(lp, f"{len(lp.reference_positions)} agents and their box"))
@@ -377,8 +402,14 @@ def plot_eigenvalues(series: PlanSeries, path: Path) -> Path:
     cert = lp.document.get("certificate") or {}
     if cert.get("min_sigma_Q") is not None:
         k = int(np.argmin(series.sigma[:, -1]))
-        ax.plot(series.t[k], series.sigma[k, -1], "v", color="#d62728", ms=7,
-                label=f"min sigma = {cert['min_sigma_Q']:.4g}")
+        ax.plot(
+            series.t[k],
+            series.sigma[k, -1],
+            "v",
+            color="#d62728",
+            ms=7,
+            label=f"min sigma = {cert['min_sigma_Q']:.4g}",
+        )
     _phase_lines(ax, series)
     ax.axhline(0.0, color="#d62728", lw=0.8, ls="--", label="fold (0)")
     ax.set_xlabel("t (s)")
@@ -415,14 +446,29 @@ def plot_actuator(series: PlanSeries, path: Path, agents: Sequence[int] = ()) ->
         kind = "binding agent" if a in bind else "agent"
         ax.plot(series.t, f[:, j], lw=1.8 if a in bind else 1.1, label=f"{kind} {a}")
     if series.dim == 2:
-        ax.axhline(lim.max_force_N, color="#d62728", ls="--", lw=1.2,
-                   label=f"max force {lim.max_force_N:g} N")
+        ax.axhline(
+            lim.max_force_N,
+            color="#d62728",
+            ls="--",
+            lw=1.2,
+            label=f"max force {lim.max_force_N:g} N",
+        )
         what, unit = "force |m a|", "force (N)"
     else:
-        ax.axhline(lim.max_thrust_N, color="#d62728", ls="--", lw=1.2,
-                   label=f"max thrust {lim.max_thrust_N:g} N")
-        ax.axhline(lim.min_thrust_N, color="#9467bd", ls="--", lw=1.2,
-                   label=f"min thrust {lim.min_thrust_N:g} N")
+        ax.axhline(
+            lim.max_thrust_N,
+            color="#d62728",
+            ls="--",
+            lw=1.2,
+            label=f"max thrust {lim.max_thrust_N:g} N",
+        )
+        ax.axhline(
+            lim.min_thrust_N,
+            color="#9467bd",
+            ls="--",
+            lw=1.2,
+            label=f"min thrust {lim.min_thrust_N:g} N",
+        )
         what, unit = "thrust |m (a + g)|", "thrust (N)"
     for ph in lp.document.get("phases", []):
         peak = ph.get("peak_force_N", ph.get("peak_thrust_N"))
@@ -448,16 +494,37 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
     if series.separation is not None:
         ax_s.plot(series.t, series.separation, lw=1.6, label="smallest pairwise distance")
     if series.separation_bound is not None:
-        ax_s.plot(series.t, series.separation_bound, lw=1.2, ls="-.",
-                  label="certified bound sigma_min d_min - 2e")
-    ax_s.axhline(lim.min_separation_m, color="#d62728", ls="--", lw=1.2,
-                 label=f"min separation {lim.min_separation_m:g} m")
+        ax_s.plot(
+            series.t,
+            series.separation_bound,
+            lw=1.2,
+            ls="-.",
+            label="certified bound sigma_min d_min - 2e",
+        )
+    ax_s.axhline(
+        lim.min_separation_m,
+        color="#d62728",
+        ls="--",
+        lw=1.2,
+        label=f"min separation {lim.min_separation_m:g} m",
+    )
     if lim.max_separation_m is not None:
-        ax_s.axhline(lim.max_separation_m, color="#9467bd", ls="--", lw=1.0,
-                     label=f"max separation {lim.max_separation_m:g} m")
+        ax_s.axhline(
+            lim.max_separation_m,
+            color="#9467bd",
+            ls="--",
+            lw=1.0,
+            label=f"max separation {lim.max_separation_m:g} m",
+        )
     if cert.get("min_separation_m") is not None:
-        ax_s.plot(cert["min_separation_t_s"], cert["min_separation_m"], "v", color="#d62728",
-                  ms=7, label=f"worst {cert['min_separation_m']:.4g} m")
+        ax_s.plot(
+            cert["min_separation_t_s"],
+            cert["min_separation_m"],
+            "v",
+            color="#d62728",
+            ms=7,
+            label=f"worst {cert['min_separation_m']:.4g} m",
+        )
     ax_s.set_ylabel("distance (m)")
     ax_s.set_ylim(bottom=0.0)
     ax_s.grid(True, lw=0.3, alpha=0.5)
@@ -466,16 +533,26 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
     if series.obstacle_clearance is not None:
         ax_c.plot(series.t, series.obstacle_clearance, lw=1.6, label="obstacle clearance")
         if cert.get("min_obstacle_clearance_m") is not None:
-            ax_c.plot(cert["min_obstacle_clearance_t_s"], cert["min_obstacle_clearance_m"], "v",
-                      color="#d62728", ms=7,
-                      label=f"worst {cert['min_obstacle_clearance_m']:.3g} m "
-                            f"({cert.get('closest_obstacle')})")
+            ax_c.plot(
+                cert["min_obstacle_clearance_t_s"],
+                cert["min_obstacle_clearance_m"],
+                "v",
+                color="#d62728",
+                ms=7,
+                label=f"worst {cert['min_obstacle_clearance_m']:.3g} m "
+                f"({cert.get('closest_obstacle')})",
+            )
     if series.domain_clearance is not None:
         ax_c.plot(series.t, series.domain_clearance, lw=1.3, label="domain clearance")
         if cert.get("min_domain_clearance_m") is not None:
-            ax_c.plot(cert["min_domain_clearance_t_s"], cert["min_domain_clearance_m"], "^",
-                      color="#ff7f0e", ms=7,
-                      label=f"worst domain {cert['min_domain_clearance_m']:.3g} m")
+            ax_c.plot(
+                cert["min_domain_clearance_t_s"],
+                cert["min_domain_clearance_m"],
+                "^",
+                color="#ff7f0e",
+                ms=7,
+                label=f"worst domain {cert['min_domain_clearance_m']:.3g} m",
+            )
     ax_c.axhline(0.0, color="#d62728", ls="--", lw=1.2, label="limit 0 m (inflated box)")
     for ax in (ax_s, ax_c):
         _phase_lines(ax, series)
@@ -518,131 +595,11 @@ def write_plan_figures(
     ]
 
 
-# -- telemetry ---------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FlightTrace:
-    """Flown telemetry, per agent, on the plan's clock."""
-
-    tracks: dict[int, tuple[np.ndarray, np.ndarray]]
-    """Agent index -> (t_s shape (K,) s since the map's start, positions shape (K, dim) m)."""
-    violations: list[dict[str, Any]] = field(default_factory=list)
-    """Violations (the checker's dicts), when the source had them."""
-    lost_agents: list[str] = field(default_factory=list)
-    """Agent ids reported lost."""
-    final_only: bool = False
-    """The source gave final positions only (a checker report)."""
-
-
-_TRAILING = re.compile(r"(\d+)$")
-
-
-def _index_of(agent: Any, sample: dict[str, Any], order: dict[str, int], n: int) -> int:
-    idx = sample.get("index")
-    if isinstance(idx, int) and not isinstance(idx, bool) and 0 <= idx < n:
-        return idx
-    key = str(agent)
-    if key in order:
-        return order[key]
-    m = _TRAILING.search(key)
-    if m and int(m.group(1)) < n and int(m.group(1)) not in order.values():
-        order[key] = int(m.group(1))
-    else:
-        free = [i for i in range(n) if i not in order.values()]
-        if not free:
-            raise TelemetryFormatError(f"more agents in the telemetry than the plan's {n}")
-        order[key] = free[0]
-    return order[key]
-
-
-def _vec(v: Any, dim: int, what: str) -> list[float]:
-    if (not isinstance(v, list) or len(v) != dim
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) for x in v)):
-        raise TelemetryFormatError(f"{what}: expected a list of {dim} numbers, got {v!r}")
-    return [float(x) for x in v]
-
-
-def load_telemetry(
-    source: Any, lp: LoadedPlan, *, start_time_unix_s: float | None = None
-) -> FlightTrace:
-    """Read telemetry in any accepted form (module doc) onto the plan's clock.
-
-    source: a path to a JSON (or JSON lines) file, or the decoded JSON value;
-    lp: the plan; start_time_unix_s: the map's t = 0 as Unix time, s (for wire messages).
-    Raises :class:`TelemetryFormatError` saying what is wrong.
-    """
-    if isinstance(source, str | Path):
-        text = Path(source).read_text(encoding="utf-8")
-        try:
-            data: Any = json.loads(text)
-        except json.JSONDecodeError:
-            try:
-                data = [json.loads(line) for line in text.splitlines() if line.strip()]
-            except json.JSONDecodeError as exc:
-                raise TelemetryFormatError(f"{source}: not JSON or JSON lines ({exc})") from None
-    else:
-        data = source
-    dim = lp.scenario.dim
-    n = len(lp.reference_positions)
-    T = lp.motion_map.duration_s
-    if isinstance(data, dict) and "final_positions" in data and "violations" in data:
-        order: dict[str, int] = {}
-        tracks = {}
-        for aid, pos in sorted(data["final_positions"].items()):
-            i = _index_of(aid, {}, order, n)
-            tracks[i] = (np.array([T]), np.array([_vec(pos, dim, f"final_positions.{aid}")]))
-        return FlightTrace(tracks, list(data.get("violations") or []),
-                           list(data.get("lost_agents") or []), final_only=True)
-    if isinstance(data, dict):
-        if start_time_unix_s is None and isinstance(data.get("start_time_unix_s"), int | float):
-            start_time_unix_s = float(data["start_time_unix_s"])
-        samples = data.get("samples")
-    else:
-        samples = data
-    if not isinstance(samples, list):
-        raise TelemetryFormatError(
-            "expected a list of {agent, t_s, position} samples, an object with 'samples', "
-            "wire telemetry messages, or a checker report"
-        )
-    order = {}
-    per: dict[int, list[tuple[float, list[float]]]] = {}
-    for k, s in enumerate(samples):
-        if not isinstance(s, dict):
-            raise TelemetryFormatError(f"samples[{k}]: expected an object")
-        if s.get("kind") == "map_rejected":
-            continue
-        if "t_s" in s:
-            agent, t, pos = s.get("agent"), s.get("t_s"), s.get("position")
-        elif s.get("kind") == "telemetry":
-            if start_time_unix_s is None:
-                raise TelemetryFormatError(
-                    "wire telemetry has Unix times: give the mission's start time "
-                    "(--start-time, or start_time_unix_s in the file)"
-                )
-            agent, t, pos = s.get("agent"), s.get("t"), s.get("pos")
-            if isinstance(t, int | float):
-                t = float(t) - start_time_unix_s
-        else:
-            raise TelemetryFormatError(
-                f"samples[{k}]: expected keys agent, t_s and position (or a wire telemetry "
-                f"message), got {sorted(s)}"
-            )
-        if agent is None or not isinstance(t, int | float) or isinstance(t, bool):
-            raise TelemetryFormatError(f"samples[{k}]: needs an agent and a numeric time")
-        i = _index_of(agent, s, order, n)
-        per.setdefault(i, []).append((float(t), _vec(pos, dim, f"samples[{k}].position")))
-    if not per:
-        raise TelemetryFormatError("the telemetry holds no samples")
-    tracks = {}
-    for i, rows in per.items():
-        rows.sort(key=lambda r: r[0])
-        tracks[i] = (np.array([r[0] for r in rows]), np.array([r[1] for r in rows]))
-    return FlightTrace(tracks)
-
-
 def write_telemetry_overlay(
-    doc: dict[str, Any], telemetry: Any, path: Path | str, *,
+    doc: dict[str, Any],
+    telemetry: Any,
+    path: Path | str,
+    *,
     start_time_unix_s: float | None = None,
 ) -> Path:
     """Draw flown telemetry over the plan (``flight.png``): planned paths thin, flown paths
@@ -653,8 +610,11 @@ def write_telemetry_overlay(
     Unix time, s, for wire messages.
     """
     lp = load_plan_document(doc)
-    trace = telemetry if isinstance(telemetry, FlightTrace) else load_telemetry(
-        telemetry, lp, start_time_unix_s=start_time_unix_s)
+    trace = (
+        telemetry
+        if isinstance(telemetry, FlightTrace)
+        else load_telemetry(telemetry, lp, start_time_unix_s=start_time_unix_s)
+    )
     m = lp.motion_map
     X = lp.reference_positions
     fig = _new_figure(9.0, 8.0)
@@ -664,33 +624,45 @@ def write_telemetry_overlay(
     xs, _, _ = affine_state(m, tp).apply(X)
     idx = sorted(trace.tracks)
     for j, i in enumerate(idx):
-        ax.plot(xs[:, i, 0], xs[:, i, 1], color="#7f7f7f", lw=0.6,
-                label="planned" if j == 0 else None, zorder=4)
+        ax.plot(
+            xs[:, i, 0],
+            xs[:, i, 1],
+            color="#7f7f7f",
+            lw=0.6,
+            label="planned" if j == 0 else None,
+            zorder=4,
+        )
     cmap = _cmap(len(idx))
     pts = [xs.reshape(-1, lp.scenario.dim)]
     for j, i in enumerate(idx):
         t, p = trace.tracks[i]
         pts.append(p)
         style = "o" if trace.final_only or len(t) == 1 else "-"
-        ax.plot(p[:, 0], p[:, 1], style, color=cmap[j], lw=1.5, ms=4,
-                label="flown" if j == 0 else None, zorder=5)
-        planned, _, _ = affine_state(m, t).apply(X[i:i + 1])
+        ax.plot(
+            p[:, 0],
+            p[:, 1],
+            style,
+            color=cmap[j],
+            lw=1.5,
+            ms=4,
+            label="flown" if j == 0 else None,
+            zorder=5,
+        )
+        planned, _, _ = affine_state(m, t).apply(X[i : i + 1])
         err = np.linalg.norm(p - planned[:, 0, :], axis=-1)
         ae.plot(t, err, style, color=cmap[j], lw=1.0, ms=4)
     for v in trace.violations:
         tm = v.get("t_mission_s")
         for aid in v.get("agents") or []:
-            m_ = _TRAILING.search(str(aid))
-            if tm is None or not m_ or int(m_.group(1)) >= len(X):
+            i = agent_index_from_id(aid, len(X))
+            if tm is None or i is None:
                 continue
-            x, _, _ = affine_state(m, [tm]).apply(X[int(m_.group(1)):int(m_.group(1)) + 1])
-            ax.plot(x[0, 0, 0], x[0, 0, 1], "X", color="#d62728", ms=9, zorder=7,
-                    label="violation")
+            x, _, _ = affine_state(m, [tm]).apply(X[i : i + 1])
+            ax.plot(x[0, 0, 0], x[0, 0, 1], "X", color="#d62728", ms=9, zorder=7, label="violation")
         if tm is not None:
             ae.axvline(tm, color="#d62728", lw=0.8, ls="--")
     budget = lp.scenario.limits.tracking_error_m
-    ae.axhline(budget, color="#d62728", ls="--", lw=1.0,
-               label=f"tracking budget {budget:g} m")
+    ae.axhline(budget, color="#d62728", ls="--", lw=1.0, label=f"tracking budget {budget:g} m")
     _frame(ax, lp, np.concatenate(pts))
     _legend(ax, loc="best")
     lost = f"; lost: {', '.join(trace.lost_agents)}" if trace.lost_agents else ""

@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 import logging
 import math
-import signal
 import sys
-import threading
 import time
 from typing import Any
+
+from service.commands import common
 
 EXIT_BAD_INPUT = 2
 EXIT_NO_ROUTER = 3
@@ -109,7 +109,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         action="append",
         default=None,
         metavar="ENDPOINT",
-        help="Zenoh router endpoint (repeatable; default tcp/127.0.0.1:7447)",
+        help=f"Zenoh router endpoint (repeatable; default {common.DEFAULT_ROUTER})",
     )
     p.add_argument(
         "--public-key",
@@ -184,9 +184,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="exit after this many seconds (default: run until stopped)",
     )
-    p.add_argument(
-        "--log-level", default="info", choices=["critical", "error", "warning", "info", "debug"]
-    )
+    common.add_log_level_flag(p)
     p.set_defaults(func=cmd_bridge)
 
 
@@ -200,10 +198,8 @@ def _config(args: argparse.Namespace) -> Any:
             raise ValueError("--reference and --index: give one of them, not both")
         ref = _numbers(args.reference, "--reference")
     elif args.index is not None and args.plan:
-        from service.commands.fleet_ops import load_plan, reference_positions
-
-        doc = load_plan(args.plan)
-        X = reference_positions(doc)
+        doc = common.load_plan(args.plan)
+        X = common.reference_positions(doc)
         if X.shape[1] != 3:
             raise ValueError(f"--plan: the plan is {X.shape[1]}-D; MAVLink vehicles fly 3-D plans")
         if not 0 <= args.index < len(X):
@@ -238,36 +234,26 @@ def _config(args: argparse.Namespace) -> Any:
 
 def cmd_bridge(args: argparse.Namespace) -> int:
     """Run ``fleet bridge``; returns the exit status."""
-    from service.commands.fleet_ops import _setup_logging, read_public_key
-
-    _setup_logging(args.log_level)
+    common.setup_logging(args.log_level)
     from firmware_sim import wire, zlink
     from firmware_sim.bridge import BridgeRunner
     from firmware_sim.mavlink.offboard import OffboardConfigError
 
     log = logging.getLogger("continuum_fleet.bridge")
-    router = args.router or ["tcp/127.0.0.1:7447"]
+    router = common.router_endpoints(args)
     try:
         config = _config(args)
-        public_key = read_public_key(args.public_key)
+        public_key = common.read_public_key(args.public_key)
         wire.check_name(args.fleet, "--fleet")
     except (OffboardConfigError, ValueError, OSError) as exc:
         print(f"fleet bridge: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if config.offboard.max_thrust_N is None:
         log.warning("no --max-thrust-N and no plan to read it from: no thrust in the telemetry")
-    stop = threading.Event()
+    stop = common.stop_on_signals()
     cpu0 = time.process_time()
-
-    def on_signal(signum: int, frame: object) -> None:
-        stop.set()
-
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
-    try:
-        session = zlink.open_client(router, retry_for_s=args.connect_timeout_s)
-    except zlink.LinkError as exc:
-        print(f"fleet bridge: {exc}", file=sys.stderr)
+    session = common.open_fleet_session("fleet bridge", router, args.connect_timeout_s)
+    if session is None:
         return EXIT_NO_ROUTER
     try:
         receiver = zlink.MapReceiver(session, args.fleet, public_key)
@@ -300,15 +286,3 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return stats.exit_status
-
-
-def main(argv: list[str] | None = None) -> int:
-    """``python -m service.commands.bridge ...``: the bridge without the rest of ``fleet``."""
-    parser = argparse.ArgumentParser(prog="fleet")
-    register(parser.add_subparsers(dest="command", metavar="COMMAND"))
-    args = parser.parse_args(["bridge", *(sys.argv[1:] if argv is None else argv)])
-    return int(args.func(args) or 0)
-
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -7,33 +7,31 @@ setpoints out, telemetry relayed).  The demo submits the scenario, waits until e
 armed its vehicle and flown it up to its reference position, starts the mission, shows progress
 and prints the checker's report.
 
-It reuses :class:`service.commands.fleet_ops.DemoRun` (server, submit, start, report, stop) and
-:class:`~service.commands.fleet_ops.AliveWatch`; the vehicles and bridges are added to the run's
+It uses the demo harness (:class:`service.commands.demo_harness.DemoRun`: server, submit,
+start, report, stop; :func:`~service.commands.demo_harness.run_demo`) and the fleet listeners
+(:mod:`service.commands.fleet_listeners`); the vehicles and bridges are added to the run's
 processes, so :meth:`DemoRun.stop` ends them too.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import math
 import socket
 import subprocess
 import sys
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
-from service.commands.fleet_ops import (
+from service.commands.demo_harness import (
     DEFAULT_SCENARIO,
-    AliveWatch,
     DemoError,
     DemoRun,
-    finish_demo,
+    Say,
     follow_flight,
+    run_demo,
 )
+from service.commands.fleet_listeners import AliveWatch, SettleWatch
 
 DEFAULT_SCENARIO_3D = Path("examples/paper_case_study_3d.json")
 """The scenario ``fleet demo --mavlink`` flies by default (relative to the working directory)."""
@@ -70,65 +68,6 @@ def subset_scenario(scenario: dict[str, Any], n: int | None) -> dict[str, Any]:
     out["agents"]["positions"] = [positions[i] for i in picks]
     out["name"] = f"{scenario.get('name', 'scenario')}_{n}"
     return out
-
-
-class SettleWatch:
-    """The latest telemetry of each agent, to tell when every vehicle holds its reference."""
-
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        from firmware_sim import wire, zlink
-
-        self._wire = wire
-        self.session = zlink.open_client([endpoint], retry_for_s=10.0)
-        self.latest: dict[str, Any] = {}
-        self._lock = threading.Lock()
-
-        def on_sample(sample: Any) -> None:
-            try:
-                msg = wire.parse_agent_message(sample.payload.to_bytes())
-            except wire.WireFormatError:
-                return
-            if isinstance(msg, wire.TelemetrySample):
-                with self._lock:
-                    self.latest[msg.agent_id] = msg
-
-        self._sub = self.session.declare_subscriber(wire.all_telemetry_key(fleet), on_sample)
-
-    def settled(
-        self, references: dict[str, Any], tolerance_m: float, speed_mps: float = 0.05
-    ) -> list[str]:
-        """The agents (of references: id -> X_i, m) holding their reference position: idle,
-        within tolerance_m (m) of it, slower than speed_mps (m/s)."""
-        with self._lock:
-            latest = dict(self.latest)
-        ok = []
-        for aid, ref in references.items():
-            s = latest.get(aid)
-            if s is None or s.state != self._wire.STATE_IDLE:
-                continue
-            speed = sum(v * v for v in s.velocity) ** 0.5
-            if math.dist(s.position, ref) <= tolerance_m and speed <= speed_mps:
-                ok.append(aid)
-        return ok
-
-    def wait_settled(
-        self, references: dict[str, Any], tolerance_m: float, timeout_s: float
-    ) -> list[str]:
-        """Wait (at most timeout_s, s) until every agent holds its reference position; returns
-        the ones that do not."""
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if len(self.settled(references, tolerance_m)) == len(references):
-                return []
-            time.sleep(0.1)
-        done = set(self.settled(references, tolerance_m))
-        return [a for a in references if a not in done]
-
-    def close(self) -> None:
-        """Undeclare and close the session."""
-        with contextlib.suppress(Exception):
-            self._sub.undeclare()
-        self.session.close()
 
 
 class MavlinkDemo:
@@ -171,7 +110,7 @@ class MavlinkDemo:
             if lim.get("max_thrust_N") is not None:
                 vehicle += ["--max-thrust-N", str(lim["max_thrust_N"])]
             bridge = [
-                sys.executable, "-m", "service.commands.bridge",
+                sys.executable, "-m", "service.cli", "bridge",
                 "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", f"a{i:02d}",
                 "--index", str(i), "--plan", str(self.run.data_dir / "demo-plan.json"),
                 "--router", self.run.endpoint, "--public-key", str(self.run.public_key_path),
@@ -210,7 +149,7 @@ def fly(
     *,
     lead_s: float = 1.0,
     spawn_timeout_s: float = 60.0,
-    say: Any = None,
+    say: Say | None = None,
 ) -> dict[str, Any]:
     """Spawn the pairs of a submitted run, take off, fly, and return the checker's report.
 
@@ -254,39 +193,11 @@ def fly(
 def cmd_demo_mavlink(args: argparse.Namespace) -> int:
     """Run ``fleet demo --mavlink``; exit 0 when the report has no violation and every vehicle
     is in the goal box, 1 otherwise, 2 when a step failed."""
-    import tempfile
 
-    def say(text: str) -> None:
-        if not args.quiet:
-            print(text, file=sys.stderr, flush=True)
+    def new_run(data_dir: Path) -> DemoRun:
+        return DemoRun(_scenario(args), data_dir, fleet=args.fleet, quiet=True)
 
-    tmp = None
-    if args.data_dir:
-        data_dir = Path(args.data_dir)
-        data_dir.mkdir(parents=True, exist_ok=True)
-    else:
-        tmp = tempfile.TemporaryDirectory(prefix="fleet-demo-mavlink-")
-        data_dir = Path(tmp.name)
-    run: DemoRun | None = None
-    try:
-        sc = _scenario(args)
-        run = DemoRun(sc, data_dir, fleet=args.fleet, quiet=True)
-        if args.router_port:
-            run.zenoh_port = args.router_port
-        say(f"demo: starting fleet serve on {run.url} with its Zenoh router on {run.endpoint}")
-        run.start_server()
-        created = run.submit()
-        say(
-            f"demo: mission {run.mission_id} planned: {run.n_agents()} MAVLink vehicles, "
-            f"{created['plan']['duration_s']:.2f} s, certificate ok"
-        )
-        report = fly(run, lead_s=args.lead_s, spawn_timeout_s=args.spawn_timeout_s, say=say)
-    except (DemoError, OSError, ValueError) as exc:
-        print(f"fleet demo: {exc}", file=sys.stderr)
-        return 2
-    finally:
-        if run is not None:
-            run.stop()
-        if tmp is not None:
-            tmp.cleanup()
-    return finish_demo(args, report)
+    def fly_run(run: DemoRun, say: Say) -> dict[str, Any]:
+        return fly(run, lead_s=args.lead_s, spawn_timeout_s=args.spawn_timeout_s, say=say)
+
+    return run_demo(args, new_run, fly_run, what="MAVLink vehicles", prefix="fleet-demo-mavlink-")

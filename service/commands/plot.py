@@ -44,17 +44,42 @@ def register(sub: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("plan", type=Path, help="plan JSON written by `fleet plan`")
-    p.add_argument("-o", "--output", type=Path, default=Path("figures"),
-                   help="directory for the PNG files (default: figures)")
-    p.add_argument("--times", type=_floats, default=None, metavar="T1,T2,...",
-                   help="snapshot times for swarm.png, s (default: the phase boundaries)")
-    p.add_argument("--agents", type=_ints, default=[], metavar="I,J,...",
-                   help="agent indices to add to the force/thrust figure")
-    p.add_argument("--telemetry", type=Path, default=None, metavar="FILE",
-                   help="flown telemetry (JSON list of {agent, t_s, position}, wire telemetry "
-                        "messages, or the checker's report) to overlay in flight.png")
-    p.add_argument("--start-time", type=float, default=None, metavar="UNIX_S",
-                   help="the map's t = 0 as Unix time, s (for wire telemetry with Unix times)")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=Path("figures"),
+        help="directory for the PNG files (default: figures)",
+    )
+    p.add_argument(
+        "--times",
+        type=_floats,
+        default=None,
+        metavar="T1,T2,...",
+        help="snapshot times for swarm.png, s (default: the phase boundaries)",
+    )
+    p.add_argument(
+        "--agents",
+        type=_ints,
+        default=[],
+        metavar="I,J,...",
+        help="agent indices to add to the force/thrust figure",
+    )
+    p.add_argument(
+        "--telemetry",
+        type=Path,
+        default=None,
+        metavar="FILE",
+        help="flown telemetry (JSON list of {agent, t_s, position}, wire telemetry "
+        "messages, or the checker's report) to overlay in flight.png",
+    )
+    p.add_argument(
+        "--start-time",
+        type=float,
+        default=None,
+        metavar="UNIX_S",
+        help="the map's t = 0 as Unix time, s (for wire telemetry with Unix times)",
+    )
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=cmd_plot)
 
@@ -62,15 +87,20 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_plot(args: argparse.Namespace) -> int:
     """``fleet plot``."""
     from service.commands.planning import read_json_file
-    from service.plots import TelemetryFormatError, write_plan_figures, write_telemetry_overlay
+    from service.flight_trace import TelemetryFormatError
+    from service.plots import write_plan_figures, write_telemetry_overlay
 
     try:
         doc = read_json_file(args.plan, "plan", PlanFileError)
         paths = write_plan_figures(doc, args.output, times=args.times, agents=args.agents)
         if args.telemetry is not None:
             paths.append(
-                write_telemetry_overlay(doc, args.telemetry, args.output / "flight.png",
-                                        start_time_unix_s=args.start_time)
+                write_telemetry_overlay(
+                    doc,
+                    args.telemetry,
+                    args.output / "flight.png",
+                    start_time_unix_s=args.start_time,
+                )
             )
     except FleetError as e:
         for r in e.reasons:

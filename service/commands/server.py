@@ -158,7 +158,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_settings_flags(serve)
-    from service.commands.fleet_ops import add_zenoh_flags
+    from service.commands.common import add_zenoh_flags
 
     add_zenoh_flags(serve)
     serve.set_defaults(func=_serve)

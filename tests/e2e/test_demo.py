@@ -17,7 +17,8 @@ from pathlib import Path
 import pytest
 
 from firmware_sim import wire, zlink
-from service.commands.fleet_ops import AliveWatch, DemoRun
+from service.commands.demo_harness import DemoRun
+from service.commands.fleet_listeners import AliveWatch
 
 pytestmark = pytest.mark.slow
 

@@ -18,8 +18,8 @@ from pathlib import Path
 
 import pytest
 
+from service.commands.demo_harness import DemoRun
 from service.commands.demo_mavlink import fly, subset_scenario
-from service.commands.fleet_ops import DemoRun
 
 pytestmark = pytest.mark.slow
 

@@ -11,14 +11,9 @@ from PIL import Image
 
 from firmware_sim.evaluator import affine_state
 from service.cli import main
+from service.flight_trace import TelemetryFormatError, load_telemetry
 from service.pipeline import load_plan_document, plan_document
-from service.plots import (
-    TelemetryFormatError,
-    compute_series,
-    load_telemetry,
-    write_plan_figures,
-    write_telemetry_overlay,
-)
+from service.plots import compute_series, write_plan_figures, write_telemetry_overlay
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

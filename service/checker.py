@@ -1,0 +1,701 @@
+"""The telemetry checker's logic: every broken rule of a flying fleet, from its telemetry.
+
+:class:`TelemetryChecker` has no I/O (no Zenoh, no clock): it takes batches of telemetry samples
+(as :class:`service.monitor.Monitor`, the Zenoh loop, drains them every 20 ms by default) and
+checks, at every sample,
+
+- pairwise separation >= ``min_separation_m`` (a scipy cKDTree over the fleet's latest
+  positions, each extrapolated to the batch's newest sample time with its own velocity);
+- the commanded force (2-D) <= ``max_force_N``, or the thrust (3-D) within
+  [``min_thrust_N``, ``max_thrust_N``];
+- the tracking error <= the plan's budget ``tracking_error_m`` plus a small checker slack
+  (``tracking_slack_m``, default 5 mm: a budget of 0 means "perfect tracking" to the planner,
+  and no real loop is perfect);
+- the agent's disc (``radius_m``) inside the domain and clear of every obstacle (shapely,
+  vectorised over the batch; z ranges in 3-D);
+
+and notices agents that go silent (no sample for ``silent_after_s`` while the checker is
+connected) or vanish (liveliness token gone for ``lost_after_s``).  A router outage is not an
+agent fault: while the checker is disconnected nothing is judged silent or lost, and after it
+reconnects the agents get ``lost_after_s`` to reappear.
+
+Each violation is reported once per episode (from its first sample until the rule holds again),
+at the time of that first sample.  :meth:`TelemetryChecker.report` is the final JSON report and
+:func:`summary_text` its headline figures for people.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import shapely
+from scipy.spatial import cKDTree
+from shapely.geometry import Polygon
+
+from firmware_sim import wire
+
+# the logger keeps the monitor's name: operators filter the checker's lines by it
+log = logging.getLogger("continuum_fleet.monitor")
+
+FLYING_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_AT_GOAL)
+"""States in which an agent follows the map (tracking and actuator limits apply)."""
+
+_REL_TOL = 1e-9
+
+
+class MonitorConfigError(ValueError):
+    """The checker's inputs (scenario, plan) are malformed; the message names the field."""
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """One obstacle as the checker sees it."""
+
+    name: str
+    """Its name."""
+    polygon: Polygon
+    """Footprint, m (ENU x, y)."""
+    z_range: tuple[float, float] | None
+    """(bottom, top), m, in 3-D; None: unbounded in z."""
+
+
+@dataclass(frozen=True)
+class CheckLimits:
+    """What the checker enforces (built from a plan document by :meth:`from_plan`)."""
+
+    dim: int
+    """Space dimension, 2 or 3."""
+    min_separation_m: float
+    """Smallest allowed distance between agent centres, m."""
+    max_force_N: float | None = None
+    """2-D force limit, N."""
+    min_thrust_N: float | None = None
+    """3-D minimum thrust, N."""
+    max_thrust_N: float | None = None
+    """3-D maximum thrust, N."""
+    tracking_error_m: float = 0.0
+    """The plan's tracking budget, m."""
+    tracking_slack_m: float = 0.005
+    """Checker slack on top of the budget, m."""
+    radius_m: float = 0.0
+    """Agent radius, m (the disc must clear obstacles and stay inside the domain)."""
+    domain: Polygon | None = None
+    """The region to stay inside, m; None: unbounded."""
+    domain_z: tuple[float, float] | None = None
+    """Domain's (bottom, top), m, in 3-D."""
+    obstacles: tuple[Obstacle, ...] = ()
+    """Obstacles."""
+    goal_center: tuple[float, ...] | None = None
+    """Goal box centre, m."""
+    goal_size: tuple[float, ...] | None = None
+    """Goal box edge lengths, m (None: no box to end in)."""
+    goal_yaw_rad: float = 0.0
+    """Goal box yaw, rad."""
+
+    @property
+    def tracking_limit_m(self) -> float:
+        """The tracking error that counts as a violation when exceeded, m."""
+        return self.tracking_error_m + self.tracking_slack_m
+
+    @classmethod
+    def from_plan(cls, plan_doc: dict[str, Any], *, tracking_slack_m: float = 0.005) -> CheckLimits:
+        """Limits from a plan document (its ``scenario``) as the pipeline writes it.
+
+        tracking_slack_m: slack on the tracking budget, m, >= 0.
+        Raises :class:`MonitorConfigError` naming the field.
+        """
+        sc = plan_doc.get("scenario") if isinstance(plan_doc, dict) else None
+        if not isinstance(sc, dict):
+            raise MonitorConfigError("plan.scenario: expected the validated scenario object")
+        dim = sc.get("dim")
+        if dim not in (2, 3):
+            raise MonitorConfigError(f"scenario.dim: expected 2 or 3, got {dim!r}")
+        lim = sc.get("limits") or {}
+        if "min_separation_m" not in lim:
+            raise MonitorConfigError("scenario.limits.min_separation_m: missing")
+        agents = sc.get("agents") or {}
+
+        def poly(points: Any, what: str) -> Polygon:
+            try:
+                p = Polygon([tuple(map(float, q[:2])) for q in points])
+            except (TypeError, ValueError):
+                raise MonitorConfigError(f"{what}: expected a list of [x, y] points") from None
+            if not p.is_valid or p.area <= 0:
+                raise MonitorConfigError(f"{what}: not a valid polygon")
+            return p
+
+        def zr(value: Any) -> tuple[float, float] | None:
+            return None if value is None else (float(value[0]), float(value[1]))
+
+        obstacles = tuple(
+            Obstacle(
+                str(ob.get("name", f"obstacle {k}")),
+                poly(ob.get("polygon"), f"scenario.obstacles[{k}].polygon"),
+                zr(ob.get("z_range")),
+            )
+            for k, ob in enumerate(sc.get("obstacles") or [])
+        )
+        dom = sc.get("domain")
+        goal = sc.get("goal") or {}
+        size = goal.get("size")
+        yaw = goal.get("yaw_deg")
+        return cls(
+            dim=int(dim),
+            min_separation_m=float(lim["min_separation_m"]),
+            max_force_N=_opt(lim.get("max_force_N")),
+            min_thrust_N=_opt(lim.get("min_thrust_N")),
+            max_thrust_N=_opt(lim.get("max_thrust_N")),
+            tracking_error_m=float(lim.get("tracking_error_m") or 0.0),
+            tracking_slack_m=float(tracking_slack_m),
+            radius_m=float(agents.get("radius_m") or 0.0),
+            domain=None if not dom else poly(dom.get("polygon"), "scenario.domain.polygon"),
+            domain_z=None if not dom else zr(dom.get("z_range")),
+            obstacles=obstacles,
+            goal_center=None if goal.get("center") is None else tuple(map(float, goal["center"])),
+            goal_size=None if size is None else tuple(map(float, size)),
+            goal_yaw_rad=0.0 if yaw is None else math.radians(float(yaw)),
+        )
+
+
+def _opt(v: Any) -> float | None:
+    return None if v is None else float(v)
+
+
+@dataclass
+class _Agent:
+    t: float
+    pos: np.ndarray
+    vel: np.ndarray
+    state: str
+    samples: int = 0
+    alive: bool | None = None
+    gone_since: float | None = None
+    silent_reported: bool = False
+    lost: bool = False
+
+
+@dataclass
+class _Worst:
+    value: float
+    t_unix_s: float | None = None
+    agents: tuple[str, ...] = ()
+
+
+@dataclass
+class TelemetryChecker:
+    """Checks telemetry batches against :class:`CheckLimits`; keeps the report's figures.
+
+    limits: what to enforce.
+    mission_id: only samples of this mission (and idle agents with no mission) are checked;
+        None checks everything.
+    start_time_unix_s: the mission's t = 0, s since the epoch (for mission-relative times).
+    silent_after_s: no sample for this long (s) while connected is a ``silent`` violation.
+    lost_after_s: a liveliness token gone (or no sample) this long (s) makes the agent lost.
+    stale_after_s: positions older than this (s) leave the separation check.
+    """
+
+    limits: CheckLimits
+    mission_id: str | None = None
+    start_time_unix_s: float | None = None
+    silent_after_s: float = 0.5
+    lost_after_s: float = 1.0
+    stale_after_s: float = 0.25
+    agents: dict[str, _Agent] = field(default_factory=dict)
+    violations: list[wire.Violation] = field(default_factory=list)
+    samples_checked: int = 0
+    rejections: list[dict[str, Any]] = field(default_factory=list)
+    outages: list[dict[str, float | None]] = field(default_factory=list)
+    _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
+    _min_sep: _Worst = field(default_factory=lambda: _Worst(math.inf))
+    _max_cmd: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    _min_cmd: _Worst = field(default_factory=lambda: _Worst(math.inf))
+    _max_err: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    _connected: bool = True
+    _reconnected_at: float = -math.inf
+
+    def __post_init__(self) -> None:
+        lim = self.limits
+        r = lim.radius_m
+        self._domain = None
+        if lim.domain is not None:
+            d = lim.domain.buffer(-r) if r > 0 else lim.domain
+            self._domain = d
+            shapely.prepare(d)
+        self._obstacles = []
+        for ob in lim.obstacles:
+            p = ob.polygon.buffer(r) if r > 0 else ob.polygon
+            shapely.prepare(p)
+            self._obstacles.append((ob, p))
+
+    # -- helpers --------------------------------------------------------------------------
+
+    def _t_mission(self, t: float) -> float | None:
+        return None if self.start_time_unix_s is None else t - self.start_time_unix_s
+
+    def _episode(
+        self,
+        check: str,
+        agents: tuple[str, ...],
+        active: bool,
+        t: float,
+        value: float,
+        limit: float,
+        unit: str,
+        message: str | Callable[[], str],
+        out: list[wire.Violation],
+    ) -> None:
+        key = (check, agents)
+        if not active:
+            self._open.pop(key, None)
+            return
+        if self._open.get(key):
+            return
+        self._open[key] = True
+        tm = self._t_mission(t)
+        when = f"t = {tm:.3f} s" if tm is not None else f"t = {t:.3f}"
+        v = wire.Violation(
+            check=check,
+            agents=agents,
+            t_unix_s=t,
+            t_mission_s=tm,
+            value=float(value),
+            limit=float(limit),
+            unit=unit,
+            mission_id=self.mission_id,
+            message=f"{when}: {message() if callable(message) else message}",
+        )
+        self.violations.append(v)
+        out.append(v)
+
+    # -- samples --------------------------------------------------------------------------
+
+    def check(self, samples: Sequence[wire.TelemetrySample]) -> list[wire.Violation]:
+        """Check one batch of samples (any order, any agents); returns the new violations."""
+        lim = self.limits
+        out: list[wire.Violation] = []
+        batch = [
+            s
+            for s in samples
+            if (self.mission_id is None or s.mission_id in (None, self.mission_id))
+            and s.dim == lim.dim
+        ]
+        if not batch:
+            return out
+        batch.sort(key=lambda s: s.t_unix_s)
+        self.samples_checked += len(batch)
+        pos = np.array([s.position for s in batch], dtype=float)
+        for s, p in zip(batch, pos, strict=True):
+            a = self.agents.get(s.agent_id)
+            if a is None:
+                a = self.agents[s.agent_id] = _Agent(s.t_unix_s, p, np.array(s.velocity), s.state)
+            elif s.t_unix_s >= a.t:
+                a.t, a.pos, a.vel, a.state = s.t_unix_s, p, np.array(s.velocity), s.state
+            a.samples += 1
+            a.lost = False
+            if a.silent_reported:
+                a.silent_reported = False
+                self._open.pop(("silent", (s.agent_id,)), None)
+            self._check_sample(s, out)
+        self._check_world(batch, pos, out)
+        self._check_separation(batch, out)
+        return out
+
+    def _check_sample(self, s: wire.TelemetrySample, out: list[wire.Violation]) -> None:
+        lim = self.limits
+        aid = (s.agent_id,)
+        following = s.state in FLYING_STATES
+        c = s.command_N
+        t = s.t_unix_s
+        err = s.tracking_error_m
+        if following:
+            if c > self._max_cmd.value:
+                self._max_cmd = _Worst(c, t, aid)
+            if c < self._min_cmd.value:
+                self._min_cmd = _Worst(c, t, aid)
+            if err > self._max_err.value:
+                self._max_err = _Worst(err, t, aid)
+        if lim.dim == 2 and lim.max_force_N is not None:
+            self._episode(
+                "force",
+                aid,
+                following and c > lim.max_force_N * (1 + _REL_TOL),
+                t,
+                c,
+                lim.max_force_N,
+                "N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N, above max_force_N {lim.max_force_N:.4g} N"
+                ),
+                out,
+            )
+        if lim.dim == 3 and lim.max_thrust_N is not None:
+            self._episode(
+                "thrust_max",
+                aid,
+                following and c > lim.max_thrust_N * (1 + _REL_TOL),
+                t,
+                c,
+                lim.max_thrust_N,
+                "N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N of thrust, above max_thrust_N "
+                    f"{lim.max_thrust_N:.4g} N"
+                ),
+                out,
+            )
+        if lim.dim == 3 and lim.min_thrust_N is not None:
+            self._episode(
+                "thrust_min",
+                aid,
+                following and c < lim.min_thrust_N * (1 - _REL_TOL),
+                t,
+                c,
+                lim.min_thrust_N,
+                "N",
+                lambda: (
+                    f"{s.agent_id} commands {c:.4g} N of thrust, below min_thrust_N "
+                    f"{lim.min_thrust_N:.4g} N"
+                ),
+                out,
+            )
+        self._episode(
+            "tracking",
+            aid,
+            following and err > lim.tracking_limit_m,
+            t,
+            err,
+            lim.tracking_limit_m,
+            "m",
+            lambda: (
+                f"{s.agent_id} is {err:.4g} m off its setpoint, above the budget "
+                f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m"
+            ),
+            out,
+        )
+
+    def _flag(
+        self,
+        check: str,
+        batch: list[wire.TelemetrySample],
+        bad: np.ndarray,
+        key: Callable[[wire.TelemetrySample], tuple[str, ...]],
+        text: Callable[[wire.TelemetrySample], str],
+        out: list[wire.Violation],
+    ) -> None:
+        """Episodes of a vectorised per-sample check: open the bad ones, close the good ones."""
+        lim = self.limits
+        for i in np.flatnonzero(bad):
+            s = batch[int(i)]
+            self._episode(
+                check,
+                key(s),
+                True,
+                s.t_unix_s,
+                0.0,
+                lim.radius_m,
+                "m",
+                lambda s=s: text(s),
+                out,
+            )
+        if any(k[0] == check for k in self._open):
+            for i in np.flatnonzero(~bad):
+                self._open.pop((check, key(batch[int(i)])), None)
+
+    def _check_world(
+        self, batch: list[wire.TelemetrySample], pos: np.ndarray, out: list[wire.Violation]
+    ) -> None:
+        lim = self.limits
+        x, y = pos[:, 0], pos[:, 1]
+        z = pos[:, 2] if lim.dim == 3 else None
+        r = lim.radius_m
+        if self._domain is not None:
+            inside = shapely.contains_xy(self._domain, x, y)
+            if z is not None and lim.domain_z is not None:
+                lo, hi = lim.domain_z
+                inside &= (z - r >= lo) & (z + r <= hi)
+            self._flag(
+                "domain",
+                batch,
+                ~inside,
+                lambda s: (s.agent_id,),
+                lambda s: (
+                    f"{s.agent_id} at {_fmt(s.position)} is outside the domain (radius {r:.3g} m)"
+                ),
+                out,
+            )
+        for ob, p in self._obstacles:
+            hit = shapely.contains_xy(p, x, y) | shapely.intersects_xy(p.boundary, x, y)
+            if z is not None and ob.z_range is not None:
+                lo, hi = ob.z_range
+                hit &= (z + r >= lo) & (z - r <= hi)
+            self._flag(
+                "obstacle",
+                batch,
+                hit,
+                lambda s, ob=ob: (s.agent_id, ob.name),
+                lambda s, ob=ob: (
+                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle "
+                    f"{ob.name} (radius {r:.3g} m)"
+                ),
+                out,
+            )
+
+    def _check_separation(
+        self, batch: list[wire.TelemetrySample], out: list[wire.Violation]
+    ) -> None:
+        t_ref = batch[-1].t_unix_s
+        ids = [
+            aid
+            for aid, a in self.agents.items()
+            if t_ref - a.t <= self.stale_after_s and not a.lost
+        ]
+        if len(ids) < 2:
+            return
+        agents = [self.agents[i] for i in ids]
+        dt = np.array([t_ref - a.t for a in agents])
+        pts = np.array([a.pos for a in agents]) + np.array([a.vel for a in agents]) * dt[:, None]
+        tree = cKDTree(pts)
+        dist, nn = tree.query(pts, k=2)
+        k = int(np.argmin(dist[:, 1]))
+        dmin = float(dist[k, 1])
+        if dmin < self._min_sep.value:
+            self._min_sep = _Worst(dmin, t_ref, tuple(sorted((ids[k], ids[int(nn[k, 1])]))))
+        lim_sep = self.limits.min_separation_m
+        close = tree.query_pairs(r=lim_sep, output_type="ndarray")
+        now_close: set[tuple[str, ...]] = set()
+        for i, j in close:
+            d = float(np.linalg.norm(pts[i] - pts[j]))
+            if d >= lim_sep:
+                continue
+            pair = tuple(sorted((ids[i], ids[j])))
+            now_close.add(pair)
+            # when: the newer of the pair's two samples, the one that brought them too close
+            self._episode(
+                "separation",
+                pair,
+                True,
+                max(agents[i].t, agents[j].t),
+                d,
+                lim_sep,
+                "m",
+                f"{pair[0]} and {pair[1]} are {d:.4g} m apart, below min_separation_m "
+                f"{lim_sep:.4g} m",
+                out,
+            )
+        for key in [k for k in self._open if k[0] == "separation" and k[1] not in now_close]:
+            self._open.pop(key, None)
+
+    # -- liveliness, silence, rejections ------------------------------------------------------
+
+    def agent_alive(self, agent_id: str, t_unix_s: float) -> None:
+        """The agent's liveliness token appeared (or came back) at t_unix_s (s)."""
+        a = self.agents.get(agent_id)
+        if a is None:
+            a = self.agents[agent_id] = _Agent(
+                t_unix_s, np.full(self.limits.dim, np.nan), np.zeros(self.limits.dim), "idle"
+            )
+            a.t = -math.inf
+        a.alive, a.gone_since = True, None
+        a.lost = False
+        self._open.pop(("vanished", (agent_id,)), None)
+
+    def agent_gone(self, agent_id: str, t_unix_s: float) -> None:
+        """The agent's liveliness token disappeared at t_unix_s (s)."""
+        a = self.agents.get(agent_id)
+        if a is not None and a.alive is not False:
+            a.alive, a.gone_since = False, t_unix_s
+
+    def set_connected(self, connected: bool, t_unix_s: float) -> None:
+        """Whether the checker's own session reaches a router, as seen at t_unix_s (s)."""
+        if connected == self._connected:
+            return
+        self._connected = connected
+        if connected:
+            self._reconnected_at = t_unix_s
+            if self.outages and self.outages[-1]["end_unix_s"] is None:
+                self.outages[-1]["end_unix_s"] = t_unix_s
+            log.warning("checker reconnected to the router at %.3f", t_unix_s)
+        else:
+            self.outages.append({"start_unix_s": t_unix_s, "end_unix_s": None})
+            log.warning(
+                "checker lost its router at %.3f; judging no agent until it is back", t_unix_s
+            )
+
+    def check_silence(self, now_unix_s: float) -> list[wire.Violation]:
+        """Silent and vanished agents at now_unix_s (s); returns the new violations."""
+        out: list[wire.Violation] = []
+        if not self._connected:
+            return out
+        for aid, a in self.agents.items():
+            if (
+                a.alive is False
+                and a.gone_since is not None
+                and ("vanished", (aid,)) not in self._open
+            ):
+                # (also for an agent already lost to silence: a frozen one goes quiet first,
+                # and its token follows after its lease)
+                since = max(a.gone_since, self._reconnected_at)
+                if now_unix_s - since >= self.lost_after_s:
+                    a.lost = True
+                    self._episode(
+                        "vanished",
+                        (aid,),
+                        True,
+                        a.gone_since,
+                        now_unix_s - a.gone_since,
+                        self.lost_after_s,
+                        "s",
+                        f"{aid} vanished (liveliness token gone) and did not come back within "
+                        f"{self.lost_after_s:.3g} s",
+                        out,
+                    )
+                    continue
+            if a.lost or not math.isfinite(a.t) or a.alive is False:
+                continue
+            quiet = now_unix_s - max(a.t, self._reconnected_at)
+            if quiet >= self.silent_after_s and not a.silent_reported:
+                a.silent_reported = True
+                self._episode(
+                    "silent",
+                    (aid,),
+                    True,
+                    a.t,
+                    quiet,
+                    self.silent_after_s,
+                    "s",
+                    f"{aid} sent no telemetry for {quiet:.3g} s (limit "
+                    f"{self.silent_after_s:.3g} s)",
+                    out,
+                )
+            if quiet >= self.lost_after_s:
+                a.lost = True
+        return out
+
+    def note_rejection(self, notice: wire.MapRejected) -> None:
+        """Record an agent's rejected-map notice (reported, not a safety violation)."""
+        self.rejections.append(
+            {
+                "agent": notice.agent_id,
+                "t_unix_s": notice.t_unix_s,
+                "mission_id": notice.mission_id,
+                "plan_version": notice.plan_version,
+                "reason": notice.reason,
+            }
+        )
+
+    # -- the report -----------------------------------------------------------------------
+
+    def in_goal(self, position: Sequence[float]) -> bool | None:
+        """Whether a position (m) lies in the goal box, grown by the tracking limit (an agent
+        on the box's edge in the plan may end a tracking error outside it); None when the goal
+        has no size."""
+        lim = self.limits
+        if lim.goal_center is None or lim.goal_size is None:
+            return None
+        d = np.asarray(position, dtype=float) - np.asarray(lim.goal_center)
+        c, s = math.cos(lim.goal_yaw_rad), math.sin(lim.goal_yaw_rad)
+        local = d.copy()
+        local[0], local[1] = c * d[0] + s * d[1], -s * d[0] + c * d[1]
+        return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + lim.tracking_limit_m))
+
+    def report(self) -> dict[str, Any]:
+        """The final JSON report (module doc)."""
+        lim = self.limits
+        seen = sorted(aid for aid, a in self.agents.items() if a.samples > 0)
+        final = {aid: self.agents[aid].pos.tolist() for aid in seen}
+        goal = {aid: self.in_goal(p) for aid, p in final.items()}
+
+        def worst(w: _Worst) -> dict[str, Any]:
+            ok = math.isfinite(w.value)
+            return {
+                "value": w.value if ok else None,
+                "t_unix_s": w.t_unix_s,
+                "t_mission_s": None if w.t_unix_s is None else self._t_mission(w.t_unix_s),
+                "agents": list(w.agents),
+            }
+
+        rep: dict[str, Any] = {
+            "mission_id": self.mission_id,
+            "start_time_unix_s": self.start_time_unix_s,
+            "agents_seen": len(seen),
+            "agent_ids": seen,
+            "samples_checked": self.samples_checked,
+            "min_separation_m": worst(self._min_sep)["value"],
+            "min_separation": worst(self._min_sep),
+            "max_tracking_error_m": worst(self._max_err)["value"],
+            "max_tracking_error": worst(self._max_err),
+            "limits": {
+                "min_separation_m": lim.min_separation_m,
+                "tracking_budget_m": lim.tracking_error_m,
+                "tracking_slack_m": lim.tracking_slack_m,
+            },
+            "violations": [v.to_dict() for v in self.violations],
+            "violation_count": len(self.violations),
+            "lost_agents": sorted(aid for aid, a in self.agents.items() if a.lost),
+            "map_rejections": self.rejections,
+            "outages": self.outages,
+            "final_positions": final,
+            "agents_in_goal": sorted(a for a, g in goal.items() if g),
+            "agents_not_in_goal": sorted(a for a, g in goal.items() if g is False),
+        }
+        if lim.dim == 2:
+            rep["max_force_N"] = worst(self._max_cmd)["value"]
+            rep["max_force"] = worst(self._max_cmd)
+            rep["limits"]["max_force_N"] = lim.max_force_N
+        else:
+            rep["max_thrust_N"] = worst(self._max_cmd)["value"]
+            rep["max_thrust"] = worst(self._max_cmd)
+            rep["min_thrust_N"] = worst(self._min_cmd)["value"]
+            rep["min_thrust"] = worst(self._min_cmd)
+            rep["limits"]["min_thrust_N"] = lim.min_thrust_N
+            rep["limits"]["max_thrust_N"] = lim.max_thrust_N
+        return rep
+
+
+def _fmt(p: Iterable[float]) -> str:
+    return "(" + ", ".join(f"{v:.3f}" for v in p) + ")"
+
+
+def summary_text(report: dict[str, Any]) -> str:
+    """A few lines for people: the report's headline figures."""
+    lines = [
+        f"agents seen      {report['agents_seen']}",
+        f"samples checked  {report['samples_checked']}",
+    ]
+    sep = report.get("min_separation") or {}
+    if report.get("min_separation_m") is not None:
+        tm = sep.get("t_mission_s")
+        lines.append(
+            f"min separation   {report['min_separation_m']:.4f} m"
+            + (f" at t = {tm:.2f} s" if tm is not None else "")
+            + (f" ({' / '.join(sep.get('agents', []))})" if sep.get("agents") else "")
+            + f"  (limit {report['limits']['min_separation_m']:g} m)"
+        )
+    if "max_force_N" in report and report["max_force_N"] is not None:
+        lines.append(
+            f"max force        {report['max_force_N']:.4f} N  "
+            f"(limit {report['limits'].get('max_force_N')} N)"
+        )
+    if report.get("max_thrust_N") is not None:
+        lines.append(
+            f"thrust           {report['min_thrust_N']:.4f} .. {report['max_thrust_N']:.4f} N  "
+            f"(limits {report['limits'].get('min_thrust_N')} .. "
+            f"{report['limits'].get('max_thrust_N')} N)"
+        )
+    if report.get("max_tracking_error_m") is not None:
+        lines.append(f"max tracking err {report['max_tracking_error_m'] * 1000:.2f} mm")
+    lines.append(
+        f"in goal box      {len(report.get('agents_in_goal', []))} of {report['agents_seen']}"
+    )
+    lines.append(f"lost agents      {', '.join(report['lost_agents']) or 'none'}")
+    if report.get("map_rejections"):
+        lines.append(f"maps rejected    {len(report['map_rejections'])} notices")
+    lines.append(f"violations       {len(report['violations'])}")
+    for v in report["violations"][:20]:
+        lines.append(f"  {v['check']:<10} {','.join(v['agents'])}: {v['message']}")
+    return "\n".join(lines)

@@ -1,0 +1,166 @@
+"""What several ``fleet`` subcommands share: flags, logging, signals, and reading a plan or key.
+
+Every command module imports from here and from no other command module, so commands stay
+independent of each other.  Only the standard library is imported at the top: ``fleet agent``
+and ``fleet bridge`` run on onboard computers, and their imports stay light (numpy, zenoh and
+cryptography are imported by the functions that need them).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
+"""The Zenoh router endpoint a fleet process connects to (or listens on) unless told otherwise."""
+
+LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
+"""The values ``--log-level`` accepts."""
+
+
+def add_log_level_flag(parser: argparse.ArgumentParser) -> None:
+    """Add ``--log-level`` (default info) to a subcommand's parser."""
+    parser.add_argument("--log-level", default="info", choices=list(LOG_LEVELS))
+
+
+def add_link_flags(parser: argparse.ArgumentParser) -> None:
+    """Add the flags of a process that joins a fleet as a Zenoh client: ``--router``,
+    ``--fleet``, ``--connect-timeout-s`` and ``--log-level``; :func:`router_endpoints` reads
+    ``--router``."""
+    parser.add_argument(
+        "--router",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help=f"router endpoint to connect to (repeatable; default {DEFAULT_ROUTER})",
+    )
+    parser.add_argument("--fleet", default="default", help="fleet name (default: default)")
+    parser.add_argument(
+        "--connect-timeout-s",
+        type=float,
+        default=10.0,
+        help="keep retrying the router for this long, s (default 10)",
+    )
+    add_log_level_flag(parser)
+
+
+def router_endpoints(args: argparse.Namespace) -> list[str]:
+    """The ``--router`` endpoints given, or the default router."""
+    return list(args.router) if args.router else [DEFAULT_ROUTER]
+
+
+def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
+    """Add the Zenoh flags to ``fleet serve`` (router, external routers, fleet, checker)."""
+    g = parser.add_argument_group("zenoh (map distribution and the telemetry checker)")
+    g.add_argument(
+        "--zenoh-listen",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="endpoint the hosted router listens on (repeatable) [FLEET_ZENOH_LISTEN, "
+        f"comma-separated; default {DEFAULT_ROUTER}]",
+    )
+    g.add_argument(
+        "--zenoh-connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="connect to these external routers instead of hosting one (repeatable) "
+        "[FLEET_ZENOH_CONNECT]",
+    )
+    g.add_argument("--fleet", default=None, help="fleet name [FLEET_FLEET; default: default]")
+    g.add_argument(
+        "--no-zenoh",
+        action="store_true",
+        help="publish nothing (start and abort only change the stored state)",
+    )
+    g.add_argument(
+        "--no-checker",
+        action="store_true",
+        help="do not run the telemetry checker (no GET /missions/{id}/report)",
+    )
+
+
+def setup_logging(level: str) -> None:
+    """Log to stderr at level (one of :data:`LOG_LEVELS`), with time and logger name."""
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+        stream=sys.stderr,
+    )
+
+
+def stop_on_signals() -> threading.Event:
+    """An event that SIGTERM and SIGINT (Ctrl-C) set, for a loop to stop at cleanly."""
+    stop = threading.Event()
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGINT, handler)
+    return stop
+
+
+def open_fleet_session(command: str, router: list[str], connect_timeout_s: float) -> Any | None:
+    """A Zenoh client session on the first reachable router (retried for connect_timeout_s,
+    s), or None after printing why on stderr as ``command`` (e.g. ``fleet agent``)."""
+    from firmware_sim import zlink
+
+    try:
+        return zlink.open_client(router, retry_for_s=connect_timeout_s)
+    except zlink.LinkError as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
+        return None
+
+
+def read_public_key(text_or_path: str) -> Any:
+    """An Ed25519 public key from its base64/hex text or from a file holding it."""
+    from firmware_sim import wire
+
+    path = Path(text_or_path)
+    text = text_or_path
+    if len(text_or_path) not in (44, 64) or path.is_file():
+        try:
+            text = path.read_text().strip()
+        except OSError:
+            raise wire.WireFormatError(
+                f"--public-key: {text_or_path!r} is neither a key nor a readable file; pass "
+                "the server's fleet_ed25519.pub or its contents"
+            ) from None
+    return wire.decode_public_key(text)
+
+
+def load_plan(source: str) -> dict[str, Any]:
+    """A plan document from a file or an http(s) URL (e.g. ``.../missions/<id>/plan``)."""
+    if source.startswith(("http://", "https://")):
+        import urllib.request
+
+        with urllib.request.urlopen(source, timeout=10) as resp:
+            return json.loads(resp.read())
+    return json.loads(Path(source).read_text())
+
+
+def reference_positions(doc: dict[str, Any]) -> Any:
+    """X_i, m, shape (N, dim), of a plan document.
+
+    Listed positions are read as they are (light: no planner imports on an agent); generated
+    ones are regenerated by :func:`service.pipeline.load_plan_document`.
+    """
+    import numpy as np
+
+    agents = (doc.get("scenario") or {}).get("agents") or {} if isinstance(doc, dict) else {}
+    listed = agents.get("positions") if isinstance(agents, dict) else None
+    if isinstance(listed, list) and listed:
+        X = np.asarray(listed, dtype=float)
+        if X.ndim == 2 and X.shape[1] in (2, 3) and np.isfinite(X).all():
+            return X
+    from service.pipeline import load_plan_document
+
+    return load_plan_document(doc).reference_positions

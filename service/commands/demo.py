@@ -1,0 +1,188 @@
+"""``fleet demo``: the whole thing on one machine: ``fleet serve`` with its router and checker,
+N agent processes, the paper's case study submitted and started, progress, the report.
+
+``--mavlink`` flies simulated PX4 autopilots through bridges instead
+(:mod:`service.commands.demo_mavlink`).  The processes and steps are the demo harness's
+(:mod:`service.commands.demo_harness`).
+
+Exit status: 0 when the report has no violation and every agent ends in the goal box, 1
+otherwise, 2 when a step failed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``demo`` to the ``fleet`` parser."""
+    from service.commands.demo_harness import DEFAULT_SCENARIO
+
+    d = sub.add_parser(
+        "demo",
+        help="run the paper's case study end to end on this machine",
+        description=(
+            "Start fleet serve (REST, SQLite, Zenoh router, telemetry checker), N agent "
+            "processes, submit and start the case study, show progress, print the checker's "
+            "report.  Exit 0 when there is no violation and every agent ends in the goal box."
+        ),
+    )
+    d.add_argument(
+        "--scenario",
+        default=str(DEFAULT_SCENARIO),
+        help=f"scenario file (default {DEFAULT_SCENARIO})",
+    )
+    d.add_argument(
+        "--agents",
+        type=int,
+        default=None,
+        help="fleet size N (default: the scenario's, 16 for the case study)",
+    )
+    d.add_argument(
+        "--min-spacing-m",
+        type=float,
+        default=0.1,
+        help="grid spacing floor when --agents regenerates the fleet, m",
+    )
+    d.add_argument(
+        "--per-process",
+        type=int,
+        default=1,
+        help="agents per agent process (default 1: one process each)",
+    )
+    d.add_argument("--rate", type=float, default=50.0, help="agent rate, Hz (default 50)")
+    d.add_argument(
+        "--max-tilt-deg",
+        type=float,
+        default=None,
+        help="3-D agents' largest thrust tilt, deg (default: the plan's limits.max_tilt_deg, "
+        "else 45)",
+    )
+    d.add_argument(
+        "--lead-s",
+        type=float,
+        default=1.0,
+        help="start the map this long after every agent is up, s (default 1)",
+    )
+    d.add_argument(
+        "--spawn-timeout-s",
+        type=float,
+        default=60.0,
+        help="how long the agents may take to come up, s (default 60)",
+    )
+    d.add_argument(
+        "--router-port", type=int, default=None, help="Zenoh router port (default: a free one)"
+    )
+    d.add_argument("--fleet", default="demo", help="fleet name (default demo)")
+    d.add_argument(
+        "--data-dir",
+        default=None,
+        help="server data dir (default: a temporary one, removed afterwards)",
+    )
+    d.add_argument(
+        "--json", action="store_true", help="print the final report as one JSON object on stdout"
+    )
+    d.add_argument("-q", "--quiet", action="store_true", help="print no progress")
+    d.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="also write report.json, plan.json, the plan's figures (route, swarm, eigenvalues, "
+        "force or thrust, margins) and flight.png (flown telemetry over the plan) into DIR",
+    )
+    d.add_argument(
+        "--mavlink",
+        action="store_true",
+        help="fly simulated PX4 autopilots instead: a fleet vehicle and a fleet bridge process "
+        "per agent, the 3-D case study (examples/paper_case_study_3d.json), 4 agents unless "
+        "--agents says otherwise (see docs/mavlink.md)",
+    )
+    d.set_defaults(func=cmd_demo)
+
+
+def demo_scenario(path: Path, agents: int | None, min_spacing_m: float) -> dict[str, Any]:
+    """The scenario file at path; with agents (a fleet size other than the file's), its agents
+    regenerated as a grid of that many with min_spacing_m (m) between them."""
+    from service.commands.demo_harness import DemoError
+
+    if not path.is_file():
+        raise DemoError(
+            f"--scenario: {path} not found; run from the repository root or pass a scenario file"
+        )
+    sc = json.loads(path.read_text())
+    if agents is not None:
+        ag = sc.get("agents", {})
+        count = len(ag.get("positions") or []) or (ag.get("generate") or {}).get("count")
+        if agents != count:
+            sc["agents"] = {
+                "generate": {"count": agents, "layout": "grid", "min_spacing_m": min_spacing_m},
+                "radius_m": ag.get("radius_m", 0.01),
+                "mass_kg": ag.get("mass_kg", 0.2),
+            }
+    return sc
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    """Run ``fleet demo``; exit 0 when the report has no violation and every agent is in the
+    goal box, 1 otherwise, 2 when a step failed."""
+    if args.mavlink:
+        from service.commands.demo_mavlink import cmd_demo_mavlink
+
+        return cmd_demo_mavlink(args)
+    from service.commands.demo_harness import (
+        DemoError,
+        DemoRun,
+        Say,
+        follow_flight,
+        run_demo,
+        write_demo_outputs,
+    )
+    from service.commands.fleet_listeners import AliveWatch, TelemetryRecorder
+
+    def new_run(data_dir: Path) -> DemoRun:
+        tilt = () if args.max_tilt_deg is None else ("--max-tilt-deg", str(args.max_tilt_deg))
+        return DemoRun(
+            demo_scenario(Path(args.scenario), args.agents, args.min_spacing_m),
+            data_dir,
+            fleet=args.fleet,
+            per_process=args.per_process,
+            rate_hz=args.rate,
+            quiet=True,
+            agent_args=tilt,
+        )
+
+    def fly(run: DemoRun, say: Say) -> dict[str, Any]:
+        n = run.n_agents()
+        watch = AliveWatch(run.endpoint, run.fleet)
+        recorder = TelemetryRecorder(run.endpoint, run.fleet) if args.out else None
+        try:
+            run.spawn_agents()
+            say(
+                f"demo: started {len(run.agents)} agent process(es) ({args.per_process} "
+                "agent(s) each)"
+            )
+            if not watch.wait_alive(n, args.spawn_timeout_s):
+                raise DemoError(
+                    f"only {watch.count()} of {n} agents came up within {args.spawn_timeout_s} s"
+                )
+            run.start(args.lead_s)
+            assert run.plan is not None and run.start_time_unix_s is not None
+            duration = float(run.plan["duration_s"])
+            say(f"demo: all {n} agents alive; mission starts in {args.lead_s:g} s")
+            follow_flight(run.start_time_unix_s, duration, watch, say, "agents", 1.0)
+            report = run.wait_report(30.0)
+            if args.out:
+                say(f"demo: writing the report, the plan's figures and the flight to {args.out}")
+                write_demo_outputs(
+                    Path(args.out), run.plan, report, recorder, run.start_time_unix_s
+                )
+            return report
+        finally:
+            if recorder is not None:
+                recorder.close()
+            watch.close()
+
+    return run_demo(args, new_run, fly, what="agents", prefix="fleet-demo-")

@@ -1,0 +1,395 @@
+"""The demo harness: a mission server, its fleet processes and the steps of a demo flight.
+
+:class:`DemoRun` starts ``fleet serve`` (with its Zenoh router, or an external ``fleet router``),
+submits a scenario, starts agent processes, starts the mission, fetches the checker's report
+and stops every process it started; each step is bounded in time.  ``fleet demo``
+(:mod:`service.commands.demo`), ``fleet demo --mavlink`` (:mod:`service.commands.demo_mavlink`)
+and the end-to-end tests use it.  :func:`run_demo` is the frame both demos share: a data
+directory, the server, the submitted scenario, a flight, the report and its exit status.
+
+Processes are started as ``python -m service.cli <command>``: the CLI imports only the module of
+the command being run, so an agent process stays off the web stack.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the listeners import zenoh; fleet demo --help does not need it
+    from service.commands.fleet_listeners import AliveWatch, TelemetryRecorder
+
+DEFAULT_SCENARIO = Path("examples/paper_case_study.json")
+"""The scenario ``fleet demo`` flies by default (relative to the working directory)."""
+
+Say = Callable[[str], None]
+"""Prints one progress line (or nothing, with ``--quiet``)."""
+
+
+class DemoError(RuntimeError):
+    """The demo could not run a step; the message says which and why."""
+
+
+def free_port() -> int:
+    """A TCP port on 127.0.0.1 that was free a moment ago."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _fleet_cmd(*args: str) -> list[str]:
+    """The command line of one ``fleet`` subcommand, run by this interpreter."""
+    return [sys.executable, "-m", "service.cli", *args]
+
+
+@dataclass
+class DemoRun:
+    """The demo's processes and its steps, reusable by tests (each step bounded in time).
+
+    scenario: the scenario dict to fly.
+    data_dir: the server's data dir (key, token, SQLite).
+    fleet: the fleet name.
+    per_process: agents hosted per agent process (1: one process per agent).
+    external_router: run ``fleet router`` separately and have the server and agents connect to
+        it (as a multi-machine fleet would), instead of the server hosting the router.
+    """
+
+    scenario: dict[str, Any]
+    data_dir: Path
+    fleet: str = "demo"
+    per_process: int = 1
+    external_router: bool = False
+    rate_hz: float = 50.0
+    quiet: bool = True
+    agent_args: tuple[str, ...] = ()
+    http_port: int = field(default_factory=free_port)
+    zenoh_port: int = field(default_factory=free_port)
+    token: str = field(default_factory=lambda: os.urandom(24).hex())
+    server: subprocess.Popen | None = None
+    router: subprocess.Popen | None = None
+    agents: list[subprocess.Popen] = field(default_factory=list)
+    mission_id: str | None = None
+    plan: dict[str, Any] | None = None
+    start_time_unix_s: float | None = None
+
+    @property
+    def endpoint(self) -> str:
+        """The fleet's router endpoint."""
+        return f"tcp/127.0.0.1:{self.zenoh_port}"
+
+    @property
+    def url(self) -> str:
+        """The mission server's base URL."""
+        return f"http://127.0.0.1:{self.http_port}"
+
+    def _out(self) -> Any:
+        return subprocess.DEVNULL if self.quiet else None
+
+    def start_router(self) -> None:
+        """Start (or restart) ``fleet router`` on the fleet's endpoint."""
+        self.router = subprocess.Popen(
+            _fleet_cmd("router", "--listen", self.endpoint, "--log-level", "warning"),
+            stdout=self._out(),
+            stderr=self._out(),
+        )
+        _wait_port(self.zenoh_port, 15.0, "fleet router")
+
+    def start_server(self, timeout_s: float = 30.0) -> None:
+        """Start ``fleet serve`` (hosting the router unless external_router) and wait for it."""
+        if self.external_router and self.router is None:
+            self.start_router()
+        zenoh_flag = "--zenoh-connect" if self.external_router else "--zenoh-listen"
+        self.server = subprocess.Popen(
+            _fleet_cmd(
+                "serve",
+                "--host",
+                "127.0.0.1",
+                "--port",
+                str(self.http_port),
+                "--data-dir",
+                str(self.data_dir),
+                "--token",
+                self.token,
+                "--log-level",
+                "warning",
+                zenoh_flag,
+                self.endpoint,
+                "--fleet",
+                self.fleet,
+            ),
+            stdout=self._out(),
+            stderr=self._out(),
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.server.poll() is not None:
+                raise DemoError(f"fleet serve exited with status {self.server.returncode}")
+            try:
+                self.http("GET", "/healthz")
+                return
+            except (OSError, DemoError):
+                time.sleep(0.1)
+        raise DemoError(f"fleet serve did not answer on {self.url} within {timeout_s} s")
+
+    def http(self, method: str, path: str, body: Any = None) -> Any:
+        """One JSON request to the server (with the token); raises DemoError on an error."""
+        import urllib.error
+        import urllib.request
+
+        data = None if body is None else json.dumps(body).encode()
+        req = urllib.request.Request(self.url + path, data=data, method=method)
+        req.add_header("Authorization", f"Bearer {self.token}")
+        if data is not None:
+            req.add_header("Content-Type", "application/json")
+        try:
+            with urllib.request.urlopen(req, timeout=30) as resp:
+                return json.loads(resp.read() or b"null")
+        except urllib.error.HTTPError as exc:
+            detail = exc.read().decode(errors="replace")[:500]
+            raise DemoError(f"{method} {path}: HTTP {exc.code}: {detail}") from None
+
+    def submit(self) -> dict[str, Any]:
+        """POST the scenario; keeps the mission id and its plan."""
+        created = self.http("POST", "/missions", self.scenario)
+        self.mission_id = created["id"]
+        self.plan = created["plan"]
+        (self.data_dir / "demo-plan.json").write_text(json.dumps(self.plan))
+        return created
+
+    @property
+    def public_key_path(self) -> Path:
+        """The server's public key file."""
+        return self.data_dir / "fleet_ed25519.pub"
+
+    def n_agents(self) -> int:
+        """How many agents the plan has."""
+        assert self.plan is not None
+        return int(self.plan["agents"]["count"])
+
+    def spawn_agents(
+        self, indices: list[int] | None = None, *, join_on_map: bool = False
+    ) -> list[subprocess.Popen]:
+        """Start agent processes for these plan indices (default: all), per_process each."""
+        assert self.plan is not None
+        idx = list(range(self.n_agents())) if indices is None else list(indices)
+        procs = []
+        for k in range(0, len(idx), self.per_process):
+            group = idx[k : k + self.per_process]
+            cmd = _fleet_cmd(
+                "agent",
+                "--indices",
+                ",".join(str(i) for i in group),
+                "--plan",
+                str(self.data_dir / "demo-plan.json"),
+                "--router",
+                self.endpoint,
+                "--public-key",
+                str(self.public_key_path),
+                "--fleet",
+                self.fleet,
+                "--rate",
+                str(self.rate_hz),
+                "--log-level",
+                "warning",
+                "--connect-timeout-s",
+                "10",
+            )
+            cmd.extend(self.agent_args)
+            if join_on_map:
+                cmd.append("--join-on-map")
+            procs.append(subprocess.Popen(cmd, stdout=self._out(), stderr=self._out()))
+        self.agents.extend(procs)
+        return procs
+
+    def agent_ids(self, indices: list[int] | None = None) -> list[str]:
+        """The ids the agent processes use for these plan indices."""
+        idx = list(range(self.n_agents())) if indices is None else indices
+        return [f"a{i:02d}" for i in idx]
+
+    def start(self, lead_s: float = 1.0) -> dict[str, Any]:
+        """POST start with t = 0 lead_s seconds from now."""
+        self.start_time_unix_s = time.time() + lead_s
+        return self.http(
+            "POST",
+            f"/missions/{self.mission_id}/start",
+            {"start_time_unix_s": self.start_time_unix_s},
+        )
+
+    def wait_report(self, timeout_s: float) -> dict[str, Any]:
+        """Poll ``GET /missions/{id}/report`` until the checker stored it."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            try:
+                return self.http("GET", f"/missions/{self.mission_id}/report")
+            except DemoError as exc:
+                if "HTTP 404" not in str(exc):
+                    raise
+            time.sleep(0.2)
+        raise DemoError(f"no report for mission {self.mission_id} within {timeout_s} s")
+
+    def stop(self) -> None:
+        """Stop every process this run started (SIGTERM, then SIGKILL after 5 s)."""
+        procs = [*self.agents, self.server, self.router]
+        for p in procs:
+            if p is not None and p.poll() is None:
+                p.terminate()
+        deadline = time.monotonic() + 5.0
+        for p in procs:
+            if p is None:
+                continue
+            try:
+                p.wait(max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5.0)
+
+
+def _wait_port(port: int, timeout_s: float, what: str) -> None:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return
+        time.sleep(0.05)
+    raise DemoError(f"{what} is not listening on port {port} after {timeout_s} s")
+
+
+def write_demo_outputs(
+    out_dir: Path,
+    plan: dict[str, Any],
+    report: dict[str, Any],
+    recorder: TelemetryRecorder | None,
+    start_time_unix_s: float,
+) -> list[Path]:
+    """Write the demo's report, plan, the plan's figures and the flown-telemetry figure."""
+    from service.plots import write_plan_figures, write_telemetry_overlay
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = []
+    for name, obj in (("report.json", report), ("plan.json", plan)):
+        (out_dir / name).write_text(json.dumps(obj, indent=1, sort_keys=True))
+        written.append(out_dir / name)
+    written += write_plan_figures(plan, out_dir)
+    if recorder is not None:
+        trace = out_dir / "telemetry.jsonl"
+        if recorder.write(trace):
+            written.append(trace)
+            written.append(
+                write_telemetry_overlay(
+                    plan, trace, out_dir / "flight.png", start_time_unix_s=start_time_unix_s
+                )
+            )
+    return written
+
+
+def follow_flight(
+    start_time_unix_s: float,
+    duration_s: float,
+    watch: AliveWatch,
+    say: Callable[[str], None],
+    noun: str,
+    period_s: float,
+) -> None:
+    """Print progress (time, live count, new violations) every period_s (s) until a second
+    after the mission's end (start_time_unix_s + duration_s, s)."""
+    end = start_time_unix_s + duration_s + 1.0
+    shown = 0
+    while time.time() < end:
+        t = time.time() - start_time_unix_s
+        new = watch.violations[shown:]
+        shown += len(new)
+        for v in new:
+            say(f"demo: VIOLATION {v.check} {','.join(v.agents)}: {v.message}")
+        say(
+            f"demo: t = {t:5.2f} s of {duration_s:.2f} s, {watch.count()} {noun} alive, "
+            f"{len(watch.violations)} violations"
+        )
+        time.sleep(min(period_s, max(0.05, end - time.time())))
+
+
+def finish_demo(args: argparse.Namespace, report: dict[str, Any]) -> int:
+    """Print a demo's report (JSON with --json, a summary unless --quiet); its exit status:
+    1 on any violation, lost agent or agent outside the goal box, else 0."""
+    from service.checker import summary_text
+
+    if args.json:
+        print(json.dumps(report, sort_keys=True))
+    elif not args.quiet:
+        print(summary_text(report))
+    bad = report["violations"] or report["lost_agents"] or report.get("agents_not_in_goal")
+    return 1 if bad else 0
+
+
+@contextmanager
+def demo_data_dir(data_dir: str | None, prefix: str) -> Iterator[Path]:
+    """The server's data directory: data_dir (created if missing), or a temporary one named
+    with prefix that is removed afterwards."""
+    if data_dir:
+        path = Path(data_dir)
+        path.mkdir(parents=True, exist_ok=True)
+        yield path
+        return
+    with tempfile.TemporaryDirectory(prefix=prefix) as tmp:
+        yield Path(tmp)
+
+
+def progress_printer(quiet: bool) -> Say:
+    """Prints progress lines on stderr, or nothing when quiet."""
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(text, file=sys.stderr, flush=True)
+
+    return say
+
+
+def run_demo(
+    args: argparse.Namespace,
+    new_run: Callable[[Path], DemoRun],
+    fly: Callable[[DemoRun, Say], dict[str, Any]],
+    *,
+    what: str,
+    prefix: str,
+) -> int:
+    """The frame of a demo: start the server, submit the scenario, fly, report.
+
+    args: ``fleet demo``'s options (``data_dir``, ``router_port``, ``quiet``, ``json``).
+    new_run: builds the run on a data directory; fly: flies a submitted run and returns the
+    checker's report; what: how the plan's agents are named in the progress ("agents");
+    prefix: the temporary data directory's name prefix.
+    Returns the exit status: 0 clean, 1 on a violation (:func:`finish_demo`), 2 when a step
+    failed.
+    """
+    say = progress_printer(args.quiet)
+    with demo_data_dir(args.data_dir, prefix) as data_dir:
+        run: DemoRun | None = None
+        try:
+            run = new_run(data_dir)
+            if args.router_port:
+                run.zenoh_port = args.router_port
+            say(f"demo: starting fleet serve on {run.url} with its Zenoh router on {run.endpoint}")
+            run.start_server()
+            created = run.submit()
+            say(
+                f"demo: mission {run.mission_id} planned: {run.n_agents()} {what}, "
+                f"{created['plan']['duration_s']:.2f} s, certificate ok"
+            )
+            report = fly(run, say)
+        except (DemoError, OSError, ValueError) as exc:
+            print(f"fleet demo: {exc}", file=sys.stderr)
+            return 2
+        finally:
+            if run is not None:
+                run.stop()
+    return finish_demo(args, report)

@@ -1,0 +1,80 @@
+"""service.commands.common, and the rule it serves: no command module imports another one."""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import socket
+from pathlib import Path
+
+import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from firmware_sim import wire
+from service.cli import COMMANDS
+from service.commands import common
+
+COMMANDS_DIR = Path(common.__file__).parent
+SHARED = {"service.commands.common", "service.commands.demo_harness",
+          "service.commands.fleet_listeners"}  # fmt: skip
+ALLOWED = {
+    # --mavlink is the MAVLink flavour of fleet demo
+    ("service.commands.demo", "service.commands.demo_mavlink"),
+    # read_json_file (plan files with their size limit and reasons) is to move to common
+    ("service.commands.plot", "service.commands.planning"),
+}
+
+
+def _imported_modules(path: Path) -> set[str]:
+    found = set()
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.ImportFrom) and node.module == "service.commands":
+            found.update(f"service.commands.{a.name}" for a in node.names)
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            found.add(node.module)
+        elif isinstance(node, ast.Import):
+            found.update(a.name for a in node.names)
+    return found
+
+
+def test_no_command_module_imports_another_command_module() -> None:
+    command_modules = set(COMMANDS) | {"service.commands.demo_mavlink"}
+    for module in command_modules:
+        path = COMMANDS_DIR / f"{module.rsplit('.', 1)[1]}.py"
+        others = {m for m in _imported_modules(path) if m.startswith("service.commands.")}
+        wrong = {m for m in others - SHARED - {module} if (module, m) not in ALLOWED}
+        assert not wrong, f"{module} imports {sorted(wrong)}"
+    for module in SHARED:
+        path = COMMANDS_DIR / f"{module.rsplit('.', 1)[1]}.py"
+        assert not (_imported_modules(path) & command_modules), module
+
+
+def test_router_endpoints_default_to_the_local_router() -> None:
+    assert common.router_endpoints(argparse.Namespace(router=None)) == ["tcp/127.0.0.1:7447"]
+    given = ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
+    assert common.router_endpoints(argparse.Namespace(router=given)) == given
+
+
+def test_a_public_key_is_read_from_its_text_or_its_file(tmp_path: Path) -> None:
+    key = Ed25519PrivateKey.generate().public_key()
+    text = wire.encode_public_key(key)
+    (tmp_path / "fleet_ed25519.pub").write_text(text + "\n")
+    for source in (text, str(tmp_path / "fleet_ed25519.pub")):
+        assert wire.key_id(common.read_public_key(source)) == wire.key_id(key)
+    with pytest.raises(ValueError, match="--public-key"):
+        common.read_public_key(str(tmp_path / "missing.pub"))
+
+
+def test_listed_reference_positions_are_read_as_they_are() -> None:
+    doc = {"scenario": {"agents": {"positions": [[0, 0, 1], [1, 0, 1]]}}}
+    assert common.reference_positions(doc).tolist() == [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]
+
+
+def test_an_unreachable_router_is_reported_as_the_command(capsys) -> None:
+    with socket.socket() as s:  # a port nobody listens on
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    session = common.open_fleet_session("fleet agent", [f"tcp/127.0.0.1:{port}"], 0.0)
+    assert session is None
+    err = capsys.readouterr().err
+    assert err.startswith("fleet agent: router: cannot connect to") and str(port) in err

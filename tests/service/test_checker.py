@@ -1,0 +1,52 @@
+"""service.checker on its own: the rules without Zenoh, and the report's summary for people."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+from firmware_sim import wire
+from service.checker import CheckLimits, TelemetryChecker, summary_text
+
+T0 = 1_800_000_000.0
+
+
+def _sample(agent: str, t: float, x: float, y: float) -> wire.TelemetrySample:
+    return wire.TelemetrySample(
+        agent_id=agent,
+        t_unix_s=t,
+        mission_id="m1",
+        plan_version=1,
+        state=wire.STATE_FLYING,
+        position=(x, y),
+        velocity=(0.0, 0.0),
+        command=(0.5, 0.0),
+        command_N=0.5,
+        command_kind="force",
+        setpoint_position=(x, y),
+        setpoint_velocity=(0.0, 0.0),
+        setpoint_acceleration=(0.0, 0.0),
+        tracking_error_m=0.0,
+    )
+
+
+def test_the_checker_imports_no_zenoh() -> None:
+    code = "import sys, service.checker\nprint('zenoh' in sys.modules)\n"
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip() == "False"
+
+
+def test_summary_text_gives_the_headline_figures_and_each_violation() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    new = checker.check([_sample("a00", T0 + 1.0, 0.0, 0.0), _sample("a01", T0 + 1.0, 0.05, 0.0)])
+    assert [v.check for v in new] == ["separation"]
+    text = summary_text(checker.report())
+    lines = text.splitlines()
+    assert lines[0] == "agents seen      2"
+    assert lines[1] == "samples checked  2"
+    assert "min separation   0.0500 m at t = 1.00 s (a00 / a01)  (limit 0.1 m)" in lines
+    assert "max force        0.5000 N  (limit 2.0 N)" in lines
+    assert "violations       1" in lines
+    assert lines[-1].startswith("  separation a00,a01: t = 1.000 s: a00 and a01 are 0.05 m")
