@@ -52,8 +52,12 @@ def reference_points(draw, dim: int, n: int) -> np.ndarray:
 SWARM_KINDS = ("generic", "flat", "collinear", "near_coincident")
 """The swarm shapes :func:`brute_force_scenarios` draws."""
 
-OFFSETS_M = (0.0, 10.0, 1e3, 1e5, 1e6, 1e7)
-"""Magnitudes of the scenario's distance from the origin, m (up to the validation cap)."""
+OFFSETS_M = (0.0, 10.0, 1e3, 1e5, 1e6)
+"""Distances of the scenario from the origin, m, up to the validation cap on coordinates (1e6 m;
+the scenario is pulled in by 20 start-box lengths so that every coordinate it draws is inside)."""
+
+MIN_LENGTH_M = 1e-6
+"""The smallest box edge validation accepts, m; a thinner swarm sits in a box this thick."""
 
 LENGTH_SCALES_M = (1e-2, 1.0, 30.0, 1e3)
 """Sizes of the start box, m."""
@@ -101,9 +105,9 @@ def brute_force_scenarios(draw, dim: int) -> dict:
     if kind in ("flat", "collinear"):
         size[1 if kind == "collinear" else dim - 1 :] = L * thickness
     local = _swarm_local(draw, kind, dim, size)
-    offset = draw(st.sampled_from(OFFSETS_M)) * np.array(
-        [draw(st.sampled_from([-1.0, 1.0])) for _ in range(dim)]
-    )
+    size = np.maximum(size, MIN_LENGTH_M)  # the box may be thicker than the swarm, not thinner
+    reach = max(0.0, draw(st.sampled_from(OFFSETS_M)) - 20.0 * L)
+    offset = reach * np.array([draw(st.sampled_from([-1.0, 1.0])) for _ in range(dim)])
     start_yaw = draw(st.sampled_from([0.0, 30.0, -135.0]))
     c, s = math.cos(math.radians(start_yaw)), math.sin(math.radians(start_yaw))
     world = local.copy()
@@ -111,7 +115,7 @@ def brute_force_scenarios(draw, dim: int) -> dict:
     world[:, 1] = s * local[:, 0] + c * local[:, 1]
     center = offset.copy()
     if dim == 3:
-        center[2] = abs(center[2]) + 2.0 * L  # above the ground
+        center[2] = abs(center[2]) + 2.0 * L  # above the ground, still inside the cap
     pos = world + center
     gaps = np.linalg.norm(pos[:, None, :] - pos[None, :, :], axis=-1)
     spacing = float(np.min(gaps[np.triu_indices(len(pos), 1)]))
@@ -133,7 +137,9 @@ def brute_force_scenarios(draw, dim: int) -> dict:
             prev = prev + move
             step["move_to"] = prev.tolist()
         if draw(st.booleans()) or not step:
-            sc = [draw(st.floats(0.3, 2.0)) for _ in range(dim)]
+            # a near-coincident pair survives expansions only: contracting it is a sure failure
+            low = 1.0 if kind == "near_coincident" else 0.3
+            sc = [draw(st.floats(low, 2.0)) for _ in range(dim)]
             if kind in ("flat", "collinear") and draw(st.booleans()):
                 # blow the thin axes up to a normal size: the off-plane agent accelerates most
                 for ax in range(1, dim) if kind == "collinear" else [dim - 1]:
@@ -176,9 +182,11 @@ def brute_force_scenarios(draw, dim: int) -> dict:
     corners = np.array([center, *[np.asarray(r["move_to"]) for r in route if "move_to" in r]])
     obstacles = []
     for k in range(draw(st.integers(0, 2))):
-        at = (
-            corners[draw(st.integers(0, len(corners) - 1))][:2]
-            + np.array([draw(st.floats(-3.0, 3.0)), draw(st.floats(-3.0, 3.0))]) * L
+        # beside a corner of the route (1.5..4 box lengths away): near the path, rarely on the
+        # start or the goal, which validation would refuse
+        bearing, away = draw(st.floats(-math.pi, math.pi)), draw(st.floats(1.5, 4.0)) * L
+        at = corners[draw(st.integers(0, len(corners) - 1))][:2] + away * np.array(
+            [math.cos(bearing), math.sin(bearing)]
         )
         w, h = draw(st.floats(0.05, 1.0)) * L, draw(st.floats(0.05, 1.0)) * L
         ob: dict = {
