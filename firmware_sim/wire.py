@@ -5,33 +5,46 @@ Everything that crosses Zenoh is defined here, once, and both sides import it:
 - key expressions under one fleet prefix (:func:`map_key`, :func:`telemetry_key`, ...);
 - the signed map envelope: the motion map's wire dictionary plus the fleet, the mission id, the
   absolute start time, the plan version and the validity end, signed with Ed25519
-  (:func:`build_map_envelope`, :func:`parse_map_envelope`, :func:`verify_map_envelope`);
+  (:func:`build_map_envelope`, :func:`open_map_envelope`, or :func:`parse_map_envelope` then
+  :func:`verify_map_envelope`);
 - telemetry samples and rejected-map notices, published by agents
   (:func:`build_telemetry`, :func:`build_map_rejected`, :func:`parse_agent_message`);
 - violations, published by the checker (:func:`build_violation`, :func:`parse_violation`).
 
-Every message is compact canonical JSON (keys sorted, no spaces, ASCII, no NaN), so one value
-has exactly one byte string; ``tests/firmware_sim/golden/`` pins those bytes.
+Each message's layout is one strict ``msgspec.Struct`` (unknown keys refused, no coercion: a
+bool is not a number, a float is not an integer; JSON cannot carry NaN and numbers beyond the
+float range are refused), used to decode it and to encode it; decoding errors name the field
+(``telemetry.pos[1]: Expected `float`, got `str```).  The public value objects
+(:class:`TelemetrySample`, :class:`MapRejected`, :class:`Violation`, :class:`MapEnvelope`) stay
+frozen dataclasses.  Messages are written as compact canonical JSON (keys sorted, no spaces,
+UTF-8, shortest round-trip floats, no NaN), so one value has one byte string;
+``tests/firmware_sim/golden/`` pins those bytes.
 
-Signature scheme: the signed bytes are ``SIGNING_DOMAIN + canonical_json(body)``, where ``body``
-is the envelope's ``body`` object; the signature is Ed25519 (RFC 8032, deterministic) by the
-server's key, sent base64-encoded, together with ``key_id`` (the first 16 hex digits of the
-SHA-256 of the raw 32-byte public key) so that a receiver can tell a wrongly keyed map from a
-tampered one.  The map envelope's size depends on the number of phases, never on the number of
-agents: agents derive their own setpoints from the map and their reference positions.
+Signature scheme (envelope version 2): the envelope carries the body's bytes as sent, base64
+encoded, and a detached Ed25519 signature (RFC 8032, deterministic) over exactly
+``SIGNING_DOMAIN + body bytes``.  A verifier checks the signature over the bytes it received,
+then parses them; nobody re-serialises anything, so the signer's JSON writer need not be
+reproduced byte for byte.  ``key_id`` (the first 16 hex digits of the SHA-256 of the raw 32-byte
+public key) lets a receiver tell a wrongly keyed map from a tampered one.  Version 1 envelopes
+(a signature over a re-serialised body) are refused.  The map envelope's size depends on the
+number of phases, never on the number of agents: agents derive their own setpoints from the map
+and their reference positions.
 """
 
 from __future__ import annotations
 
 import base64
 import binascii
+import dataclasses
 import hashlib
-import json
 import math
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from itertools import chain
+from typing import Annotated, Any, Literal, get_args
 
+import msgspec
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
@@ -41,11 +54,13 @@ from firmware_sim.motion_map import MapFormatError, MotionMap
 ENVELOPE_FORMAT = "continuum-fleet/map-envelope"
 """The ``format`` tag of a map envelope."""
 
-ENVELOPE_VERSION = 1
-"""The version of the envelope's layout."""
+ENVELOPE_VERSION = 2
+"""The version of the envelope's layout: 2 signs the body's bytes as sent (1, retired, signed a
+re-serialisation of the body)."""
 
-SIGNING_DOMAIN = b"continuum-fleet/map-envelope/v1\n"
-"""Prefix of the signed bytes, so a signature over a map can never be replayed as anything else."""
+SIGNING_DOMAIN = b"continuum-fleet/map-envelope/v2\n"
+"""Prefix of the signed bytes, so a signature over a map can never be replayed as anything else
+(nor as another envelope version)."""
 
 TELEMETRY_VERSION = 1
 """The version of the telemetry, rejected-map and violation layouts."""
@@ -77,10 +92,32 @@ AGENT_STATES = (
     STATE_WITHDRAWN,
 )
 
+AgentState = Literal["idle", "waiting", "flying", "at_goal", "expired", "withdrawn"]
+"""The type of a telemetry ``state``: one of :data:`AGENT_STATES`."""
+
 COMMAND_FORCE = "force"
 """Telemetry ``cmd_kind`` of a 2-D point mass: the command is a force, N."""
 COMMAND_THRUST = "thrust"
 """Telemetry ``cmd_kind`` of a 3-D multirotor: the command is a thrust vector, N."""
+
+CommandKind = Literal["force", "thrust"]
+"""The type of a telemetry ``cmd_kind``."""
+
+ViolationCheck = Literal[
+    "separation",
+    "force",
+    "thrust_max",
+    "thrust_min",
+    "tracking",
+    "domain",
+    "obstacle",
+    "silent",
+    "vanished",
+]
+"""The type of a violation's ``check``."""
+
+VIOLATION_CHECKS: tuple[str, ...] = get_args(ViolationCheck)
+"""The checker's violation kinds (a refused map is an agent's notice, not a violation)."""
 
 
 class WireFormatError(ValueError):
@@ -102,30 +139,73 @@ class SignatureError(ValueError):
         self.reason = reason
 
 
+# -- field types and the codec ------------------------------------------------------------------
+
+_FLOAT_MAX = sys.float_info.max
+
+FiniteFloat = Annotated[float, msgspec.Meta(ge=-_FLOAT_MAX, le=_FLOAT_MAX)]
+"""A finite number (an integer is accepted and read as a float; a bool is not a number)."""
+Vector = Annotated[tuple[FiniteFloat, ...], msgspec.Meta(min_length=2, max_length=3)]
+"""2 or 3 finite numbers."""
+Name = Annotated[str, msgspec.Meta(min_length=1)]
+"""A non-empty string."""
+
+_ENCODER = msgspec.json.Encoder(order="sorted")
+"""Writes canonical JSON: every object's keys sorted (struct fields and tags included)."""
+
+
+def _schema_error(exc: msgspec.MsgspecError, what: str) -> WireFormatError:
+    """A msgspec decoding error as a :class:`WireFormatError` whose text starts with the field:
+    ``telemetry.pos[1]: Expected `float`, got `str```."""
+    detail, sep, path = str(exc).partition(" - at `")
+    where = what + path.rstrip("`")[1:] if sep else what
+    if not isinstance(exc, msgspec.ValidationError):
+        return WireFormatError(f"{what}: payload is not JSON ({detail}); expected a {what} object")
+    if detail.startswith("Object contains unknown field "):
+        name = detail.removeprefix("Object contains unknown field ")
+        return WireFormatError(
+            f"{where}: unknown keys [{name}]; this build reads no such field (remove it, or "
+            "upgrade the receiver)"
+        )
+    return WireFormatError(f"{where}: {detail}")
+
+
+def _refuse_non_finite(value: Any, path: str) -> None:
+    """Raise :class:`WireFormatError` naming the first NaN or infinity in a JSON-like value."""
+    if isinstance(value, float):
+        if not math.isfinite(value):
+            raise WireFormatError(f"{path}: {value} is not a finite number; JSON cannot carry it")
+    elif isinstance(value, dict):
+        for k, v in value.items():
+            _refuse_non_finite(v, f"{path}.{k}")
+    elif isinstance(value, list | tuple):
+        for i, v in enumerate(value):
+            _refuse_non_finite(v, f"{path}[{i}]")
+
+
+def _encode(message: msgspec.Struct, what: str) -> bytes:
+    """A message struct's canonical JSON; a string that is not valid Unicode (a lone surrogate,
+    which UTF-8 cannot hold) is a :class:`WireFormatError` naming the fields it may be in."""
+    try:
+        return _ENCODER.encode(message)
+    except UnicodeEncodeError:
+        raise WireFormatError(f"{what}: a string is not valid Unicode (lone surrogate)") from None
+
+
 # -- canonical JSON -----------------------------------------------------------------------------
 
 
 def canonical_json(value: Any) -> bytes:
-    """The one byte string of a JSON value: sorted keys, no spaces, ASCII, no NaN/inf.
+    """The one byte string of a JSON value: sorted keys, no spaces, UTF-8, no NaN/inf.
 
-    Raises :class:`WireFormatError` for values JSON cannot hold (NaN, inf, non-string keys).
+    Raises :class:`WireFormatError` naming the field for values JSON cannot hold (NaN, inf,
+    non-string keys, objects that are not JSON).
     """
+    _refuse_non_finite(value, "$")
     try:
-        return json.dumps(
-            value, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False
-        ).encode("ascii")
+        return _ENCODER.encode(value)
     except (TypeError, ValueError) as exc:
-        raise WireFormatError(f"value is not canonical JSON ({exc}); use finite numbers") from None
-
-
-def _loads(payload: bytes | bytearray | memoryview, what: str) -> dict[str, Any]:
-    try:
-        data = json.loads(bytes(payload))
-    except (UnicodeDecodeError, ValueError):
-        raise WireFormatError(f"{what}: payload is not JSON; expected a {what} object") from None
-    if not isinstance(data, dict):
-        raise WireFormatError(f"{what}: expected a JSON object, got {type(data).__name__}")
-    return data
+        raise WireFormatError(f"value is not JSON ({exc}); use numbers, strings, lists") from None
 
 
 # -- key expressions ----------------------------------------------------------------------------
@@ -246,9 +326,53 @@ def decode_public_key(text: str) -> Ed25519PublicKey:
 # -- the map envelope ---------------------------------------------------------------------------
 
 
+class _EnvelopeHead(msgspec.Struct):
+    """The two keys read before anything else, so a foreign or retired layout is named as such
+    rather than as its first unexpected field."""
+
+    format: Any = None
+    version: Any = None
+
+
+class _EnvelopeFrame(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The envelope as sent: the body's bytes (base64) and the detached signature over them."""
+
+    format: str
+    version: int
+    body: Name
+    key_id: str | None = None
+    signature: str | None = None
+
+
+class _EnvelopeBody(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The signed body, parsed only after its bytes verified (or by :func:`parse_map_envelope`,
+    which says it does not verify)."""
+
+    kind: Literal["map", "withdraw"]
+    fleet: str
+    mission_id: str
+    plan_version: Annotated[int, msgspec.Meta(ge=1)]
+    start_time_unix_s: FiniteFloat
+    valid_until_unix_s: FiniteFloat
+    map: dict[str, Any] | None
+
+
+class _EnvelopeIds(msgspec.Struct):
+    """What a refused envelope claims to be, for the refusal notice (never trusted)."""
+
+    mission_id: Any = None
+    plan_version: Any = None
+
+
+_FRAME_DECODER = msgspec.json.Decoder(_EnvelopeFrame)
+_HEAD_DECODER = msgspec.json.Decoder(_EnvelopeHead)
+_BODY_DECODER = msgspec.json.Decoder(_EnvelopeBody)
+_IDS_DECODER = msgspec.json.Decoder(_EnvelopeIds)
+
+
 @dataclass(frozen=True)
 class MapEnvelope:
-    """A parsed (not yet verified) map envelope."""
+    """A parsed map envelope (verified only if it came from :func:`open_map_envelope`)."""
 
     kind: str
     """``"map"`` (fly it) or ``"withdraw"`` (abort; hold where you are)."""
@@ -270,9 +394,11 @@ class MapEnvelope:
     """The signer's key id (see :func:`key_id`); None when unsigned."""
     signature: bytes | None
     """The 64-byte Ed25519 signature over :attr:`signed_bytes`; None when unsigned."""
+    body_bytes: bytes
+    """The body's JSON bytes exactly as sent (the fields above were read from them)."""
 
     def body(self) -> dict[str, Any]:
-        """The signed body object."""
+        """The body object (what :attr:`body_bytes` holds)."""
         return {
             "kind": self.kind,
             "fleet": self.fleet,
@@ -285,8 +411,8 @@ class MapEnvelope:
 
     @property
     def signed_bytes(self) -> bytes:
-        """``SIGNING_DOMAIN + canonical_json(body)``: what the signature covers."""
-        return SIGNING_DOMAIN + canonical_json(self.body())
+        """``SIGNING_DOMAIN + body_bytes``: what the signature covers."""
+        return SIGNING_DOMAIN + self.body_bytes
 
     def motion_map(self) -> MotionMap:
         """The map as a :class:`MotionMap`; raises :class:`WireFormatError` for a withdraw or a
@@ -306,14 +432,7 @@ def _number(data: dict[str, Any], key: str, what: str) -> float:
     return float(v)
 
 
-def _string(data: dict[str, Any], key: str, what: str) -> str:
-    v = data.get(key)
-    if not isinstance(v, str) or not v:
-        raise WireFormatError(f"{what}.{key}: expected a non-empty string, got {v!r}")
-    return v
-
-
-def envelope_body(
+def _checked_body(
     *,
     kind: str,
     fleet: str,
@@ -322,23 +441,19 @@ def envelope_body(
     start_time_unix_s: float,
     valid_until_unix_s: float,
     map_dict: dict[str, Any] | None,
+    body_bytes: bytes | None,
 ) -> MapEnvelope:
-    """An unsigned envelope, its fields checked (raises :class:`WireFormatError` or
-    :class:`KeyExprError` naming the field).
-
-    plan_version: >= 1.  start_time_unix_s, valid_until_unix_s: s since the Unix epoch, with
-    valid_until_unix_s >= start_time_unix_s.  map_dict: ``MotionMap.to_dict()``, or None for a
-    withdraw.
-    """
+    """The unsigned envelope of these fields, checked (raises :class:`WireFormatError` or
+    :class:`KeyExprError` naming the field); body_bytes None: write them (canonical JSON)."""
     if kind not in ENVELOPE_KINDS:
         raise WireFormatError(f"kind: expected one of {ENVELOPE_KINDS}, got {kind!r}")
     check_name(fleet, "fleet")
     check_name(mission_id, "mission_id")
     if isinstance(plan_version, bool) or not isinstance(plan_version, int) or plan_version < 1:
         raise WireFormatError(f"plan_version: expected an integer >= 1, got {plan_version!r}")
-    body = {"start_time_unix_s": start_time_unix_s, "valid_until_unix_s": valid_until_unix_s}
-    start = _number(body, "start_time_unix_s", "envelope")
-    until = _number(body, "valid_until_unix_s", "envelope")
+    times = {"start_time_unix_s": start_time_unix_s, "valid_until_unix_s": valid_until_unix_s}
+    start = _number(times, "start_time_unix_s", "envelope")
+    until = _number(times, "valid_until_unix_s", "envelope")
     if until < start:
         raise WireFormatError(
             f"valid_until_unix_s ({until}) is before start_time_unix_s ({start}); "
@@ -353,7 +468,7 @@ def envelope_body(
             raise WireFormatError(f"map: {exc}") from None
     elif map_dict is not None:
         raise WireFormatError("map: a withdraw envelope carries no map; pass None")
-    return MapEnvelope(
+    env = MapEnvelope(
         kind=kind,
         fleet=fleet,
         mission_id=mission_id,
@@ -363,23 +478,56 @@ def envelope_body(
         map_dict=map_dict,
         key_id=None,
         signature=None,
+        body_bytes=b"" if body_bytes is None else body_bytes,
+    )
+    if body_bytes is None:
+        env = dataclasses.replace(env, body_bytes=canonical_json(env.body()))
+    return env
+
+
+def envelope_body(
+    *,
+    kind: str,
+    fleet: str,
+    mission_id: str,
+    plan_version: int,
+    start_time_unix_s: float,
+    valid_until_unix_s: float,
+    map_dict: dict[str, Any] | None,
+) -> MapEnvelope:
+    """An unsigned envelope, its fields checked (raises :class:`WireFormatError` or
+    :class:`KeyExprError` naming the field), its body bytes written as canonical JSON.
+
+    plan_version: >= 1.  start_time_unix_s, valid_until_unix_s: s since the Unix epoch, with
+    valid_until_unix_s >= start_time_unix_s.  map_dict: ``MotionMap.to_dict()``, or None for a
+    withdraw.
+    """
+    return _checked_body(
+        kind=kind,
+        fleet=fleet,
+        mission_id=mission_id,
+        plan_version=plan_version,
+        start_time_unix_s=start_time_unix_s,
+        valid_until_unix_s=valid_until_unix_s,
+        map_dict=map_dict,
+        body_bytes=None,
     )
 
 
 def sign_envelope(envelope: MapEnvelope, private_key: Ed25519PrivateKey) -> MapEnvelope:
-    """The envelope signed with private_key (Ed25519 is deterministic: same key, same bytes)."""
+    """The envelope signed with private_key: an Ed25519 signature over ``SIGNING_DOMAIN`` and
+    the body's bytes (deterministic: same key, same bytes)."""
     signature = private_key.sign(envelope.signed_bytes)
-    return MapEnvelope(
-        **{**envelope.__dict__, "key_id": key_id(private_key), "signature": signature}
-    )
+    return dataclasses.replace(envelope, key_id=key_id(private_key), signature=signature)
 
 
 def encode_envelope(envelope: MapEnvelope) -> bytes:
-    """The envelope's payload bytes (canonical JSON)."""
+    """The envelope's payload bytes: canonical JSON of ``format``, ``version``, ``body`` (the
+    body bytes, base64) and, when signed, ``key_id`` and ``signature`` (base64)."""
     msg: dict[str, Any] = {
         "format": ENVELOPE_FORMAT,
         "version": ENVELOPE_VERSION,
-        "body": envelope.body(),
+        "body": base64.b64encode(envelope.body_bytes).decode("ascii"),
     }
     if envelope.signature is not None:
         msg["key_id"] = envelope.key_id
@@ -403,7 +551,8 @@ def build_map_envelope(
     start_time_unix_s: the map's t = 0, s since the Unix epoch.
     valid_until_unix_s: validity end, s since the Unix epoch (>= start).
     plan_version: >= 1, strictly increasing per fleet.
-    Returns canonical JSON of about 300 + 250 * phases bytes, independent of the agent count.
+    Returns JSON of about 350 + 330 * phases bytes (the body is base64), independent of the
+    agent count.
     """
     env = envelope_body(
         kind=KIND_MAP,
@@ -442,89 +591,144 @@ def build_withdraw_envelope(
     return encode_envelope(sign_envelope(env, private_key))
 
 
-def parse_map_envelope(payload: bytes | bytearray | memoryview) -> MapEnvelope:
-    """Parse an envelope's bytes, checking its structure and map but NOT its signature.
+@dataclass(frozen=True)
+class _Frame:
+    body_bytes: bytes
+    key_id: str | None
+    signature: bytes | None
 
-    Call :func:`verify_map_envelope` before trusting it.  Raises :class:`WireFormatError` naming
-    the field.
-    """
-    data = _loads(payload, "map envelope")
-    if data.get("format") != ENVELOPE_FORMAT:
-        raise WireFormatError(f"format: expected {ENVELOPE_FORMAT!r}, got {data.get('format')!r}")
-    if data.get("version") != ENVELOPE_VERSION:
+
+def _read_frame(payload: bytes | bytearray | memoryview) -> _Frame:
+    """The envelope's outer layer: the body bytes and the signature, nothing parsed inside."""
+    try:
+        head = _HEAD_DECODER.decode(payload)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "map envelope") from None
+    if head.format != ENVELOPE_FORMAT:
+        raise WireFormatError(f"format: expected {ENVELOPE_FORMAT!r}, got {head.format!r}")
+    if head.version != ENVELOPE_VERSION:
+        if head.version == 1:
+            raise WireFormatError(
+                "version: 1 (a signature over a re-serialised body) is no longer accepted; "
+                f"this build reads version {ENVELOPE_VERSION} only: upgrade the fleet server"
+            )
         raise WireFormatError(
-            f"version: {data.get('version')!r} is not supported (this build reads "
+            f"version: {head.version!r} is not supported (this build reads "
             f"{ENVELOPE_VERSION}); upgrade the agent"
         )
-    extra = set(data) - {"format", "version", "body", "key_id", "signature"}
-    if extra:
-        raise WireFormatError(f"unknown keys in map envelope: {sorted(extra)}")
-    body = data.get("body")
-    if not isinstance(body, dict):
-        raise WireFormatError("body: expected an object")
-    keys = {
-        "kind",
-        "fleet",
-        "mission_id",
-        "plan_version",
-        "start_time_unix_s",
-        "valid_until_unix_s",
-        "map",
-    }
-    if set(body) != keys:
-        raise WireFormatError(f"body: expected exactly the keys {sorted(keys)}, got {sorted(body)}")
     try:
-        env = envelope_body(
-            kind=_string(body, "kind", "body"),
-            fleet=_string(body, "fleet", "body"),
-            mission_id=_string(body, "mission_id", "body"),
-            plan_version=body["plan_version"],
-            start_time_unix_s=body["start_time_unix_s"],
-            valid_until_unix_s=body["valid_until_unix_s"],
-            map_dict=body["map"],
-        )
-    except KeyExprError as exc:
-        raise WireFormatError(f"body.{exc}") from None
-    sig_text = data.get("signature")
-    kid = data.get("key_id")
-    if sig_text is None and kid is None:
-        return env
-    if not isinstance(sig_text, str) or not isinstance(kid, str):
+        frame = _FRAME_DECODER.decode(payload)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "map envelope") from None
+    try:
+        body_bytes = base64.b64decode(frame.body, validate=True)
+    except (binascii.Error, ValueError):
+        raise WireFormatError("body: expected the base64 of the body's JSON bytes") from None
+    if frame.signature is None and frame.key_id is None:
+        return _Frame(body_bytes, None, None)
+    if frame.signature is None or frame.key_id is None:
         raise WireFormatError("signature, key_id: expected both as strings, or neither")
     try:
-        sig = base64.b64decode(sig_text, validate=True)
+        sig = base64.b64decode(frame.signature, validate=True)
     except (binascii.Error, ValueError):
         raise WireFormatError("signature: expected base64") from None
     if len(sig) != 64:
         raise WireFormatError(f"signature: expected 64 bytes, got {len(sig)}")
-    return MapEnvelope(**{**env.__dict__, "key_id": kid, "signature": sig})
+    return _Frame(body_bytes, frame.key_id, sig)
 
 
-def verify_map_envelope(envelope: MapEnvelope, public_key: Ed25519PublicKey) -> None:
-    """Raise :class:`SignatureError` unless envelope is signed by public_key's private key.
+def _read_body(frame: _Frame) -> MapEnvelope:
+    """Parse and check the body bytes of a frame (the signature is not looked at)."""
+    try:
+        body = _BODY_DECODER.decode(frame.body_bytes)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "body") from None
+    try:
+        env = _checked_body(
+            kind=body.kind,
+            fleet=body.fleet,
+            mission_id=body.mission_id,
+            plan_version=body.plan_version,
+            start_time_unix_s=body.start_time_unix_s,
+            valid_until_unix_s=body.valid_until_unix_s,
+            map_dict=body.map,
+            body_bytes=frame.body_bytes,
+        )
+    except KeyExprError as exc:
+        raise WireFormatError(f"body.{exc}") from None
+    return dataclasses.replace(env, key_id=frame.key_id, signature=frame.signature)
 
-    Reasons: ``unsigned`` (no signature), ``wrong_key`` (signed by another key id),
-    ``bad_signature`` (the signature does not verify: tampered or forged).
-    """
+
+def _verify(frame: _Frame | MapEnvelope, public_key: Ed25519PublicKey) -> None:
     expected = key_id(public_key)
-    if envelope.signature is None:
+    if frame.signature is None:
         raise SignatureError(
             "unsigned", "map is unsigned; only maps signed by the fleet server are flown"
         )
-    if envelope.key_id != expected:
+    if frame.key_id != expected:
         raise SignatureError(
             "wrong_key",
-            f"map is signed by key {envelope.key_id}, this agent trusts key {expected}; "
+            f"map is signed by key {frame.key_id}, this agent trusts key {expected}; "
             "give the agent the server's public key (fleet_ed25519.pub)",
         )
     try:
-        public_key.verify(envelope.signature, envelope.signed_bytes)
+        public_key.verify(frame.signature, SIGNING_DOMAIN + frame.body_bytes)
     except InvalidSignature:
         raise SignatureError(
             "bad_signature",
             f"map signature does not verify under key {expected}: the map was tampered with or "
             "forged",
         ) from None
+
+
+def open_map_envelope(
+    payload: bytes | bytearray | memoryview, public_key: Ed25519PublicKey
+) -> MapEnvelope:
+    """Verify an envelope's body bytes under public_key, then parse them: what an agent calls.
+
+    The outer layer is read first (format, version, base64); then the signature is checked over
+    the body bytes exactly as received; only a verified body is parsed.  Raises
+    :class:`SignatureError` (``unsigned``, ``wrong_key``, ``bad_signature``) or
+    :class:`WireFormatError` naming the field.
+    """
+    frame = _read_frame(payload)
+    _verify(frame, public_key)
+    return _read_body(frame)
+
+
+def parse_map_envelope(payload: bytes | bytearray | memoryview) -> MapEnvelope:
+    """Parse an envelope's bytes, checking its structure and map but NOT its signature.
+
+    Call :func:`verify_map_envelope` before trusting it (or use :func:`open_map_envelope`,
+    which verifies before it parses).  Raises :class:`WireFormatError` naming the field.
+    """
+    return _read_body(_read_frame(payload))
+
+
+def verify_map_envelope(envelope: MapEnvelope, public_key: Ed25519PublicKey) -> None:
+    """Raise :class:`SignatureError` unless envelope's body bytes are signed by public_key's
+    private key.
+
+    Reasons: ``unsigned`` (no signature), ``wrong_key`` (signed by another key id),
+    ``bad_signature`` (the signature does not verify: tampered or forged).
+    """
+    _verify(envelope, public_key)
+
+
+def envelope_ids(payload: bytes | bytearray | memoryview) -> tuple[str | None, int | None]:
+    """The mission id and plan version an envelope claims, UNVERIFIED, or None where unreadable.
+
+    For ordering query replies and naming a refused envelope in its notice only; never raises.
+    """
+    try:
+        ids = _IDS_DECODER.decode(_read_frame(payload).body_bytes)
+    except (WireFormatError, msgspec.MsgspecError):
+        return None, None
+    mission = ids.mission_id if isinstance(ids.mission_id, str) else None
+    version = ids.plan_version
+    if isinstance(version, bool) or not isinstance(version, int):
+        version = None
+    return mission, version
 
 
 # -- agent messages: telemetry and rejected-map notices -----------------------------------------
@@ -585,14 +789,70 @@ class MapRejected:
     t_unix_s: float
     """When, s since the Unix epoch."""
     mission_id: str | None
-    """The refused envelope's mission id, when it could be read."""
+    """The refused envelope's mission id, when it could be read (unverified)."""
     plan_version: int | None
-    """The refused envelope's plan version, when it could be read."""
+    """The refused envelope's plan version, when it could be read (unverified)."""
     reason: str
     """Short code: ``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``,
     ``wrong_fleet``, ``malformed``."""
     detail: str
     """Human-readable explanation."""
+
+
+class _TelemetryWire(
+    msgspec.Struct, tag_field="kind", tag="telemetry", forbid_unknown_fields=True, kw_only=True
+):
+    """A telemetry sample on the wire (short keys: one is sent per agent per tick)."""
+
+    v: Literal[1]
+    agent: Name
+    t: FiniteFloat
+    mission: str | None
+    plan_version: int | None
+    state: AgentState
+    pos: Vector
+    vel: Vector
+    cmd: Vector
+    cmd_N: FiniteFloat
+    cmd_kind: CommandKind
+    sp_pos: Vector
+    sp_vel: Vector
+    sp_acc: Vector
+    err_m: FiniteFloat
+
+    def __post_init__(self) -> None:
+        dim = len(self.pos)
+        for key in ("vel", "cmd", "sp_pos", "sp_vel", "sp_acc"):
+            n = len(getattr(self, key))
+            if n != dim:
+                raise ValueError(f"telemetry.{key}: expected {dim} numbers (as pos), got {n}")
+
+
+class _MapRejectedWire(
+    msgspec.Struct, tag_field="kind", tag="map_rejected", forbid_unknown_fields=True, kw_only=True
+):
+    """A rejected-map notice on the wire (the agent's telemetry key)."""
+
+    v: Literal[1]
+    agent: Name
+    t: FiniteFloat
+    mission: str | None
+    plan_version: int | None
+    reason: Name
+    detail: str = ""
+
+
+_AGENT_DECODER = msgspec.json.Decoder(_TelemetryWire | _MapRejectedWire)
+
+_TELEMETRY_VECTORS = (
+    ("position", "pos"),
+    ("velocity", "vel"),
+    ("command", "cmd"),
+    ("setpoint_position", "sp_pos"),
+    ("setpoint_velocity", "sp_vel"),
+    ("setpoint_acceleration", "sp_acc"),
+)
+_TELEMETRY_NUMBERS = (("t_unix_s", "t"), ("command_N", "cmd_N"), ("tracking_error_m", "err_m"))
 
 
 def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
@@ -617,35 +877,38 @@ def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
     }
 
 
-_esc = json.encoder.encode_basestring_ascii  # the C encoder json.dumps uses for strings
-_frepr = float.__repr__  # json.dumps writes finite floats with float.__repr__
-_isfinite = math.isfinite
-
-
-def _fvec(values: Sequence[float], what: str) -> str:
-    out = [float(v) for v in values]
-    if not all(map(_isfinite, out)):
-        raise WireFormatError(f"{what}: every value must be finite, got {out}")
-    return ",".join(map(_frepr, out))
-
-
-def _fnum(value: float, what: str) -> str:
-    v = float(value)
-    if not _isfinite(v):
-        raise WireFormatError(f"{what}: must be finite, got {v}")
-    return _frepr(v)
-
-
-def _opt_str(value: str | None) -> str:
-    return "null" if value is None else _esc(value)
+def _telemetry_values(sample: TelemetrySample) -> dict[str, Any]:
+    """The sample's numbers as floats under their wire keys; raises :class:`WireFormatError`
+    naming the first field a receiver would refuse."""
+    out: dict[str, Any] = {}
+    try:
+        for name, key in _TELEMETRY_VECTORS:
+            out[key] = tuple(map(float, getattr(sample, name)))
+        for name, key in _TELEMETRY_NUMBERS:
+            out[key] = float(getattr(sample, name))
+    except (TypeError, ValueError):
+        raise WireFormatError(f"{name}: expected numbers, got {getattr(sample, name)!r}") from None
+    if not all(map(math.isfinite, chain(*(out[k] for _n, k in _TELEMETRY_VECTORS)))) or not all(
+        map(math.isfinite, (out[k] for _n, k in _TELEMETRY_NUMBERS))
+    ):
+        for name, key in chain(_TELEMETRY_VECTORS, _TELEMETRY_NUMBERS):
+            if not all(map(math.isfinite, out[key] if isinstance(out[key], tuple) else [out[key]])):
+                raise WireFormatError(f"{name}: every value must be finite, got {out[key]}")
+    dim = len(out["pos"])
+    for name, key in _TELEMETRY_VECTORS:
+        if len(out[key]) != dim or dim not in (2, 3):
+            raise WireFormatError(
+                f"{name}: expected 2 or 3 numbers, as many as position ({dim}), got {len(out[key])}"
+            )
+    return out
 
 
 def build_telemetry(sample: TelemetrySample) -> bytes:
     """A telemetry sample's payload bytes: ``canonical_json(telemetry_dict(sample))``.
 
-    Written out by hand in the canonical key order, because an agent sends one every tick:
-    about 4 times cheaper than the generic encoder, and byte-identical to it
-    (``tests/firmware_sim/test_wire.py`` checks both against each other and a golden file).
+    Encoded by msgspec from the same struct that decodes it; refuses (:class:`WireFormatError`
+    naming the field) what a receiver would refuse: NaN or infinite numbers, vectors of
+    different lengths, an unknown state or command kind.
     """
     if sample.state not in AGENT_STATES:
         raise WireFormatError(f"state: expected one of {AGENT_STATES}, got {sample.state!r}")
@@ -653,145 +916,91 @@ def build_telemetry(sample: TelemetrySample) -> bytes:
         raise WireFormatError(
             f"command_kind: expected 'force' or 'thrust', got {sample.command_kind!r}"
         )
+    if not isinstance(sample.agent_id, str) or not sample.agent_id:
+        raise WireFormatError(f"agent_id: expected a non-empty string, got {sample.agent_id!r}")
+    if sample.mission_id is not None and not isinstance(sample.mission_id, str):
+        raise WireFormatError(f"mission_id: expected a string or None, got {sample.mission_id!r}")
     pv = sample.plan_version
     if pv is not None and (isinstance(pv, bool) or not isinstance(pv, int)):
         raise WireFormatError(f"plan_version: expected an integer or None, got {pv!r}")
-    text = (
-        f'{{"agent":{_esc(sample.agent_id)},'
-        f'"cmd":[{_fvec(sample.command, "command")}],'
-        f'"cmd_N":{_fnum(sample.command_N, "command_N")},'
-        f'"cmd_kind":"{sample.command_kind}",'
-        f'"err_m":{_fnum(sample.tracking_error_m, "tracking_error_m")},'
-        f'"kind":"telemetry",'
-        f'"mission":{_opt_str(sample.mission_id)},'
-        f'"plan_version":{"null" if pv is None else int.__repr__(pv)},'
-        f'"pos":[{_fvec(sample.position, "position")}],'
-        f'"sp_acc":[{_fvec(sample.setpoint_acceleration, "setpoint_acceleration")}],'
-        f'"sp_pos":[{_fvec(sample.setpoint_position, "setpoint_position")}],'
-        f'"sp_vel":[{_fvec(sample.setpoint_velocity, "setpoint_velocity")}],'
-        f'"state":"{sample.state}",'
-        f'"t":{_fnum(sample.t_unix_s, "t_unix_s")},'
-        f'"v":{TELEMETRY_VERSION},'
-        f'"vel":[{_fvec(sample.velocity, "velocity")}]}}'
+    wire_form = _TelemetryWire(
+        v=TELEMETRY_VERSION,
+        agent=sample.agent_id,
+        mission=sample.mission_id,
+        plan_version=pv,
+        state=sample.state,  # type: ignore[arg-type]  # checked above
+        cmd_kind=sample.command_kind,  # type: ignore[arg-type]  # checked above
+        **_telemetry_values(sample),
     )
-    return text.encode("ascii")
+    return _encode(wire_form, "telemetry (agent_id, mission_id)")
 
 
 def build_map_rejected(notice: MapRejected) -> bytes:
     """A rejected-map notice's payload bytes (``"kind": "map_rejected"``, telemetry topic)."""
-    return canonical_json(
-        {
-            "kind": "map_rejected",
-            "v": TELEMETRY_VERSION,
-            "agent": notice.agent_id,
-            "t": float(notice.t_unix_s),
-            "mission": notice.mission_id,
-            "plan_version": notice.plan_version,
-            "reason": notice.reason,
-            "detail": notice.detail,
-        }
+    if not math.isfinite(float(notice.t_unix_s)):
+        raise WireFormatError(f"t_unix_s: must be finite, got {notice.t_unix_s}")
+    return _encode(
+        _MapRejectedWire(
+            v=TELEMETRY_VERSION,
+            agent=notice.agent_id,
+            t=float(notice.t_unix_s),
+            mission=notice.mission_id,
+            plan_version=notice.plan_version,
+            reason=notice.reason,
+            detail=notice.detail,
+        ),
+        "map_rejected (agent_id, mission_id, reason, detail)",
     )
 
 
-def _tuple(data: dict[str, Any], key: str, dim: int | None) -> tuple[float, ...]:
-    v = data.get(key)
-    if type(v) is list and (dim is None or len(v) == dim) and all(type(x) is float for x in v):
-        return tuple(v)  # the fast path: what build_telemetry writes
-    if not isinstance(v, list) or (dim is not None and len(v) != dim):
-        raise WireFormatError(f"telemetry.{key}: expected a list of {dim or 2} or 3 numbers")
-    out = []
-    for x in v:
-        if isinstance(x, bool) or not isinstance(x, int | float):
-            raise WireFormatError(f"telemetry.{key}: expected numbers, got {x!r}")
-        out.append(float(x))
-    return tuple(out)
+_new_object = object.__new__
 
 
-def _optional_int(data: dict[str, Any], key: str, what: str) -> int | None:
-    v = data.get(key)
-    if v is None:
-        return None
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise WireFormatError(f"{what}.{key}: expected an integer or null, got {v!r}")
-    return v
-
-
-def _optional_str(data: dict[str, Any], key: str, what: str) -> str | None:
-    v = data.get(key)
-    if v is not None and not isinstance(v, str):
-        raise WireFormatError(f"{what}.{key}: expected a string or null, got {v!r}")
-    return v
+def _sample_from_wire(m: _TelemetryWire) -> TelemetrySample:
+    # The struct has checked every field, so the frozen dataclass's __init__ (one
+    # object.__setattr__ per field, about 1 us of the 2.5 us a decode costs) is skipped.
+    sample = _new_object(TelemetrySample)
+    sample.__dict__.update(
+        agent_id=m.agent,
+        t_unix_s=m.t,
+        mission_id=m.mission,
+        plan_version=m.plan_version,
+        state=m.state,
+        position=m.pos,
+        velocity=m.vel,
+        command=m.cmd,
+        command_N=m.cmd_N,
+        command_kind=m.cmd_kind,
+        setpoint_position=m.sp_pos,
+        setpoint_velocity=m.sp_vel,
+        setpoint_acceleration=m.sp_acc,
+        tracking_error_m=m.err_m,
+    )
+    return sample
 
 
 def parse_agent_message(payload: bytes | bytearray | memoryview) -> TelemetrySample | MapRejected:
     """Parse a message from an agent's telemetry key: a sample or a rejected-map notice.
 
-    Raises :class:`WireFormatError` naming the field.
+    Raises :class:`WireFormatError` naming the field (``telemetry.pos[1]: ...``).
     """
-    data = _loads(payload, "telemetry")
-    if data.get("v") != TELEMETRY_VERSION:
-        raise WireFormatError(f"telemetry.v: expected {TELEMETRY_VERSION}, got {data.get('v')!r}")
-    kind = data.get("kind")
-    agent = _string(data, "agent", "telemetry")
-    t = _number(data, "t", "telemetry")
-    mission = _optional_str(data, "mission", "telemetry")
-    version = _optional_int(data, "plan_version", "telemetry")
-    if kind == "map_rejected":
-        return MapRejected(
-            agent_id=agent,
-            t_unix_s=t,
-            mission_id=mission,
-            plan_version=version,
-            reason=_string(data, "reason", "map_rejected"),
-            detail=str(data.get("detail", "")),
-        )
-    if kind != "telemetry":
-        raise WireFormatError(
-            f"telemetry.kind: expected 'telemetry' or 'map_rejected', got {kind!r}"
-        )
-    state = data.get("state")
-    if state not in AGENT_STATES:
-        raise WireFormatError(f"telemetry.state: expected one of {AGENT_STATES}, got {state!r}")
-    pos = _tuple(data, "pos", None)
-    if len(pos) not in (2, 3):
-        raise WireFormatError(f"telemetry.pos: expected 2 or 3 numbers, got {len(pos)}")
-    dim = len(pos)
-    cmd_kind = data.get("cmd_kind")
-    if cmd_kind not in (COMMAND_FORCE, COMMAND_THRUST):
-        raise WireFormatError(f"telemetry.cmd_kind: expected 'force' or 'thrust', got {cmd_kind!r}")
-    return TelemetrySample(
-        agent_id=agent,
-        t_unix_s=t,
-        mission_id=mission,
-        plan_version=version,
-        state=state,
-        position=pos,
-        velocity=_tuple(data, "vel", dim),
-        command=_tuple(data, "cmd", dim),
-        command_N=_number(data, "cmd_N", "telemetry"),
-        command_kind=cmd_kind,
-        setpoint_position=_tuple(data, "sp_pos", dim),
-        setpoint_velocity=_tuple(data, "sp_vel", dim),
-        setpoint_acceleration=_tuple(data, "sp_acc", dim),
-        tracking_error_m=_number(data, "err_m", "telemetry"),
+    try:
+        msg = _AGENT_DECODER.decode(payload)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "telemetry") from None
+    if type(msg) is _TelemetryWire:
+        return _sample_from_wire(msg)
+    return MapRejected(
+        agent_id=msg.agent,
+        t_unix_s=msg.t,
+        mission_id=msg.mission,
+        plan_version=msg.plan_version,
+        reason=msg.reason,
+        detail=msg.detail,
     )
 
 
 # -- violations ---------------------------------------------------------------------------------
-
-VIOLATION_CHECKS = (
-    "separation",
-    "force",
-    "thrust_max",
-    "thrust_min",
-    "tracking",
-    "domain",
-    "obstacle",
-    "silent",
-    "vanished",
-    "map_rejected",
-)
-"""The checker's violation kinds."""
 
 
 @dataclass(frozen=True)
@@ -832,33 +1041,69 @@ class Violation:
         }
 
 
+class _ViolationWire(
+    msgspec.Struct, tag_field="kind", tag="violation", forbid_unknown_fields=True, kw_only=True
+):
+    """A violation on the violations topic."""
+
+    v: Literal[1]
+    check: ViolationCheck
+    agents: tuple[str, ...]
+    t_unix_s: FiniteFloat
+    t_mission_s: FiniteFloat | None
+    value: FiniteFloat
+    limit: FiniteFloat
+    unit: Name
+    mission_id: str | None
+    message: str = ""
+
+
+_VIOLATION_DECODER = msgspec.json.Decoder(_ViolationWire)
+
+
 def build_violation(violation: Violation) -> bytes:
     """A violation's payload bytes on the violations topic (``"kind": "violation"``)."""
     if violation.check not in VIOLATION_CHECKS:
         raise WireFormatError(f"check: expected one of {VIOLATION_CHECKS}, got {violation.check!r}")
-    return canonical_json({"kind": "violation", "v": TELEMETRY_VERSION, **violation.to_dict()})
+    try:
+        wire_form = _ViolationWire(
+            v=TELEMETRY_VERSION,
+            check=violation.check,  # type: ignore[arg-type]  # checked above
+            agents=tuple(violation.agents),
+            t_unix_s=float(violation.t_unix_s),
+            t_mission_s=None if violation.t_mission_s is None else float(violation.t_mission_s),
+            value=float(violation.value),
+            limit=float(violation.limit),
+            unit=violation.unit,
+            mission_id=violation.mission_id,
+            message=violation.message,
+        )
+    except (TypeError, ValueError) as exc:
+        raise WireFormatError(
+            f"violation: expected numbers in t, value and limit ({exc})"
+        ) from None
+    _refuse_non_finite(
+        [wire_form.t_unix_s, wire_form.t_mission_s, wire_form.value, wire_form.limit],
+        "violation (t_unix_s, t_mission_s, value, limit)",
+    )
+    return _encode(wire_form, "violation (agents, unit, mission_id, message)")
 
 
 def parse_violation(payload: bytes | bytearray | memoryview) -> Violation:
-    """Parse :func:`build_violation`'s output; raises :class:`WireFormatError`."""
-    data = _loads(payload, "violation")
-    if data.get("kind") != "violation" or data.get("v") != TELEMETRY_VERSION:
-        raise WireFormatError("violation: expected kind 'violation' and v 1")
-    check = data.get("check")
-    if check not in VIOLATION_CHECKS:
-        raise WireFormatError(f"violation.check: expected one of {VIOLATION_CHECKS}")
-    agents = data.get("agents")
-    if not isinstance(agents, list) or not all(isinstance(a, str) for a in agents):
-        raise WireFormatError("violation.agents: expected a list of agent ids")
-    tm = data.get("t_mission_s")
+    """Parse :func:`build_violation`'s output; raises :class:`WireFormatError` naming the
+    field."""
+    try:
+        m = _VIOLATION_DECODER.decode(payload)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "violation") from None
     return Violation(
-        check=check,
-        agents=tuple(agents),
-        t_unix_s=_number(data, "t_unix_s", "violation"),
-        t_mission_s=None if tm is None else _number(data, "t_mission_s", "violation"),
-        value=_number(data, "value", "violation"),
-        limit=_number(data, "limit", "violation"),
-        unit=_string(data, "unit", "violation"),
-        mission_id=_optional_str(data, "mission_id", "violation"),
-        message=str(data.get("message", "")),
+        check=m.check,
+        agents=m.agents,
+        t_unix_s=m.t_unix_s,
+        t_mission_s=m.t_mission_s,
+        value=m.value,
+        limit=m.limit,
+        unit=m.unit,
+        mission_id=m.mission_id,
+        message=m.message,
     )

@@ -4,9 +4,11 @@ An agent is a Zenoh *client*: it connects to one or more routers (the fleet serv
 default) and never talks to other agents.  :class:`MapReceiver` keeps the one map the agent may
 fly: at start it asks the fleet's queryable for the current map (so an agent that starts or
 restarts late gets it at once), then follows the map key expression.  Every envelope is checked
-before it is used: structure, Ed25519 signature under the fleet's public key, fleet name, and a
-plan version strictly newer than the one held.  A refused envelope is logged and handed to
-``on_reject`` (the agent loop publishes it in its telemetry); the map held so far stays.
+before it is used, in this order: its outer layer (format, version 2), the Ed25519 signature
+over the body's bytes as received (under the fleet's public key), and only then the body
+itself, the fleet name, and a plan version strictly newer than the one held.  A refused
+envelope is logged and handed to ``on_reject`` (the agent loop publishes it in its telemetry);
+the map held so far stays.
 
 The MAVLink bridge reuses :class:`MapReceiver` unchanged.
 """
@@ -133,9 +135,9 @@ class Rejection:
     t_unix_s: float
     """When, s since the Unix epoch."""
     mission_id: str | None
-    """The refused envelope's mission, when readable."""
+    """The mission the refused envelope claims (unverified), when readable."""
     plan_version: int | None
-    """The refused envelope's plan version, when readable."""
+    """The plan version the refused envelope claims (unverified), when readable."""
     reason: str
     """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``, ``wrong_fleet`` or
     ``malformed``."""
@@ -261,11 +263,8 @@ class MapReceiver:
             if reply.ok is None:
                 continue
             data = reply.ok.payload.to_bytes()
-            try:
-                version = wire.parse_map_envelope(data).plan_version
-            except wire.WireFormatError:
-                version = 0
-            payloads.append((version, data))
+            # the claimed (unverified) version only orders the offers; offer() verifies each
+            payloads.append((wire.envelope_ids(data)[1] or 0, data))
         for _version, data in sorted(payloads, key=lambda p: p[0]):
             self.offer(data, source="query")
 
@@ -290,15 +289,12 @@ class MapReceiver:
         """
         now = self.clock()
         try:
-            env = wire.parse_map_envelope(payload)
-        except wire.WireFormatError as exc:
-            return self._reject(Rejection(now, None, None, "malformed", str(exc)), source)
-        try:
-            wire.verify_map_envelope(env, self.public_key)
-        except wire.SignatureError as exc:
-            return self._reject(
-                Rejection(now, env.mission_id, env.plan_version, exc.reason, str(exc)), source
-            )
+            env = wire.open_map_envelope(payload, self.public_key)
+        except (wire.SignatureError, wire.WireFormatError) as exc:
+            # the notice names what the envelope claims to be, read without trusting it
+            mission_id, plan_version = wire.envelope_ids(payload)
+            reason = exc.reason if isinstance(exc, wire.SignatureError) else "malformed"
+            return self._reject(Rejection(now, mission_id, plan_version, reason, str(exc)), source)
         if env.fleet != self.fleet:
             return self._reject(
                 Rejection(

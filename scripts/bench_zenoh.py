@@ -13,6 +13,9 @@ per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
    batches of one tick, agent-samples per second.
 4. One agent process (``fleet agent``, 50 Hz) flying the case study: resident memory and CPU
    share of one core, from /proc.
+5. Wire codecs, per message (``--wire-only`` runs just this): telemetry encode and decode, the
+   same through the standard library's generic ``json`` (the baseline), and the case study's map
+   envelope built (signed) and opened (parsed and verified).  Best of 5 repetitions.
 """
 
 from __future__ import annotations
@@ -340,6 +343,99 @@ def bench_agent(window_s: float, entry: str = "service.cli", env: dict | None = 
     }
 
 
+# -- 5. wire codecs ------------------------------------------------------------------------------
+
+
+def _per_call_us(fn, number: int, repeat: int = 5) -> float:
+    """Best-of-repeat time of one call of fn, us."""
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        for _ in range(number):
+            fn()
+        best = min(best, time.perf_counter() - t0)
+    return best / number * 1e6
+
+
+def bench_wire(number: int) -> dict:
+    """Per-message cost of the wire codecs, us (number: calls per repetition)."""
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    from firmware_sim import wire
+    from firmware_sim.motion_map import MotionMap
+
+    sample = wire.TelemetrySample(
+        agent_id="a0003",
+        t_unix_s=1_800_000_001.52,
+        mission_id="0b6f2f4e-3c1d-4a8e-9d2b-5f7a1c9e0d42",
+        plan_version=1_800_000_000_000,
+        state=wire.STATE_FLYING,
+        position=(1.2512345678901, -0.5034567890123),
+        velocity=(0.7512345678901, 0.0123456789012),
+        command=(0.3012345678901, -0.0125678901234),
+        command_N=0.3014967890123,
+        command_kind=wire.COMMAND_FORCE,
+        setpoint_position=(1.2523456789012, -0.5045678901234),
+        setpoint_velocity=(0.7523456789012, 0.0134567890123),
+        setpoint_acceleration=(1.5012345678901, -0.0625678901234),
+        tracking_error_m=0.0015678901234,
+    )
+    data = wire.build_telemetry(sample)
+    assert wire.parse_agent_message(data) == sample
+    m = MotionMap.from_dict(plan_for(16)["motion_map"])
+    key = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
+
+    def build_env() -> bytes:
+        return wire.build_map_envelope(
+            m,
+            fleet="demo",
+            mission_id="0b6f2f4e-3c1d-4a8e-9d2b-5f7a1c9e0d42",
+            plan_version=1_800_000_000_000,
+            start_time_unix_s=1_800_000_000.0,
+            valid_until_unix_s=1_800_000_606.5,
+            private_key=key,
+        )
+
+    env = build_env()
+    public = key.public_key()
+
+    def open_env() -> None:
+        wire.verify_map_envelope(wire.parse_map_envelope(env), public)
+
+    return {
+        "telemetry_bytes": len(data),
+        "telemetry_encode_us": _per_call_us(lambda: wire.build_telemetry(sample), number),
+        "telemetry_decode_us": _per_call_us(lambda: wire.parse_agent_message(data), number),
+        "stdlib_json_dumps_us": _per_call_us(
+            lambda: json.dumps(
+                wire.telemetry_dict(sample), sort_keys=True, separators=(",", ":")
+            ).encode(),
+            number,
+        ),
+        "stdlib_json_loads_us": _per_call_us(lambda: json.loads(data), number),
+        "envelope_bytes": len(env),
+        "envelope_build_us": _per_call_us(build_env, max(1, number // 20)),
+        "envelope_open_us": _per_call_us(open_env, max(1, number // 20)),
+    }
+
+
+def print_wire(w: dict) -> None:
+    print("| message | bytes | encode, us | decode, us |")
+    print("|---|---:|---:|---:|")
+    print(
+        f"| telemetry sample (wire.py) | {w['telemetry_bytes']} | "
+        f"{w['telemetry_encode_us']:.2f} | {w['telemetry_decode_us']:.2f} |"
+    )
+    print(
+        f"| telemetry sample, stdlib json.dumps / json.loads, no checks | {w['telemetry_bytes']} | "
+        f"{w['stdlib_json_dumps_us']:.2f} | {w['stdlib_json_loads_us']:.2f} |"
+    )
+    print(
+        f"| case-study map envelope: build and sign / parse and verify | {w['envelope_bytes']} | "
+        f"{w['envelope_build_us']:.1f} | {w['envelope_open_us']:.1f} |"
+    )
+
+
 # -- main ------------------------------------------------------------------------------------------
 
 
@@ -350,14 +446,23 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--json", action="store_true", help="print all figures as one JSON object")
+    ap.add_argument("--wire-only", action="store_true", help="only the wire codecs (section 5)")
     args = ap.parse_args()
     q = args.quick
+    if args.wire_only:
+        w = bench_wire(2000 if q else 20000)
+        if args.json:
+            print(json.dumps({"wire": w}, indent=2))
+        else:
+            print_wire(w)
+        return 0
     out = {
         "map_size": bench_map_size([16, 64, 256, 1024] if q else [16, 64, 256, 1024, 4096]),
         "latency": [bench_latency(16, 20 if q else 100), bench_latency(64, 20 if q else 100)],
         "checker": bench_checker(1024, 20 if q else 60),
         "agent": bench_agent(5.0 if q else 20.0, "service.commands.fleet_ops"),
         "agent_via_fleet_cli": bench_agent(5.0 if q else 20.0, "service.cli"),
+        "wire": bench_wire(2000 if q else 20000),
     }
     if args.json:
         print(json.dumps(out, indent=2))
@@ -396,6 +501,8 @@ def main() -> int:
             f"{label}: RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % "
             f"of one core, telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
         )
+    print()
+    print_wire(out["wire"])
     return 0
 
 

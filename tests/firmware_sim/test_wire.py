@@ -6,9 +6,11 @@ Regenerate the golden files (after a deliberate format change only) with
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 from pathlib import Path
+from typing import get_args
 
 import numpy as np
 import pytest
@@ -71,6 +73,32 @@ def sample() -> wire.TelemetrySample:
     )
 
 
+def edited(data: bytes, mutate) -> bytes:
+    """The envelope with mutate(frame, body) applied to its outer object and its decoded body,
+    the body re-encoded (base64 of canonical JSON) and the signature kept as it was."""
+    frame = json.loads(data)
+    sent = frame["body"]
+    body = json.loads(base64.b64decode(sent))
+    mutate(frame, body)
+    if frame.get("body") == sent:  # mutate edited the body, not the frame's body field
+        frame["body"] = base64.b64encode(wire.canonical_json(body)).decode("ascii")
+    return wire.canonical_json(frame)
+
+
+def signed_frame(body_bytes: bytes, key: Ed25519PrivateKey = KEY) -> bytes:
+    """A version-2 envelope around body_bytes exactly as given, signed by key."""
+    signature = key.sign(wire.SIGNING_DOMAIN + body_bytes)
+    return wire.canonical_json(
+        {
+            "format": wire.ENVELOPE_FORMAT,
+            "version": wire.ENVELOPE_VERSION,
+            "body": base64.b64encode(body_bytes).decode("ascii"),
+            "key_id": wire.key_id(key),
+            "signature": base64.b64encode(signature).decode("ascii"),
+        }
+    )
+
+
 def golden(name: str, data: bytes) -> bytes:
     path = GOLDEN / name
     if os.environ.get("UPDATE_GOLDEN"):
@@ -81,6 +109,10 @@ def golden(name: str, data: bytes) -> bytes:
 def test_map_envelope_matches_golden_bytes() -> None:
     data = envelope_bytes()
     assert data == golden("map_envelope.json", data)
+    # the body, readable: canonical JSON, what the signature covers after the domain prefix
+    body = wire.parse_map_envelope(data).body_bytes
+    assert body == golden("map_envelope_body.json", body)
+    assert wire.parse_map_envelope(data).signed_bytes == wire.SIGNING_DOMAIN + body
 
 
 def test_withdraw_envelope_matches_golden_bytes() -> None:
@@ -154,19 +186,21 @@ def test_unsigned_envelope_is_rejected_as_unsigned() -> None:
 
 
 def test_tampered_envelope_is_rejected_as_bad_signature() -> None:
-    msg = json.loads(envelope_bytes())
-    msg["body"]["start_time_unix_s"] += 1.0
-    env = wire.parse_map_envelope(wire.canonical_json(msg))
+    data = edited(
+        envelope_bytes(), lambda f, b: b.update(start_time_unix_s=b["start_time_unix_s"] + 1)
+    )
+    env = wire.parse_map_envelope(data)
     with pytest.raises(wire.SignatureError) as err:
         wire.verify_map_envelope(env, KEY.public_key())
     assert err.value.reason == "bad_signature"
 
 
 def test_tampered_map_phase_is_rejected() -> None:
-    msg = json.loads(envelope_bytes())
-    msg["body"]["map"]["phases"][0]["to"]["center"][0] = 11.0
-    msg["body"]["map"]["phases"][1]["from"]["center"][0] = 11.0
-    env = wire.parse_map_envelope(wire.canonical_json(msg))
+    def move_phase_end(frame: dict, body: dict) -> None:
+        body["map"]["phases"][0]["to"]["center"][0] = 11.0
+        body["map"]["phases"][1]["from"]["center"][0] = 11.0
+
+    env = wire.parse_map_envelope(edited(envelope_bytes(), move_phase_end))
     with pytest.raises(wire.SignatureError) as err:
         wire.verify_map_envelope(env, KEY.public_key())
     assert err.value.reason == "bad_signature"
@@ -192,23 +226,91 @@ def test_forged_key_id_is_caught_by_the_signature() -> None:
 @pytest.mark.parametrize(
     "mutate, field",
     [
-        (lambda m: m.update(format="other"), "format"),
-        (lambda m: m.update(version=2), "version"),
-        (lambda m: m["body"].update(plan_version=0), "plan_version"),
-        (lambda m: m["body"].update(plan_version=True), "plan_version"),
-        (lambda m: m["body"].update(start_time_unix_s="now"), "start_time_unix_s"),
-        (lambda m: m["body"].update(valid_until_unix_s=1.0), "valid_until_unix_s"),
-        (lambda m: m["body"].update(fleet="a/b"), "fleet"),
-        (lambda m: m["body"]["map"].update(dim=4), "map"),
-        (lambda m: m.update(signature="!!"), "signature"),
-        (lambda m: m.update(extra=1), "unknown keys"),
+        (lambda f, b: f.update(format="other"), "format"),
+        (lambda f, b: f.update(version=3), "version"),
+        (lambda f, b: b.update(plan_version=0), "plan_version"),
+        (lambda f, b: b.update(plan_version=True), "plan_version"),
+        (lambda f, b: b.update(start_time_unix_s="now"), "start_time_unix_s"),
+        (lambda f, b: b.update(valid_until_unix_s=1.0), "valid_until_unix_s"),
+        (lambda f, b: b.update(fleet="a/b"), "fleet"),
+        (lambda f, b: b["map"].update(dim=4), "map"),
+        (lambda f, b: f.update(signature="!!"), "signature"),
+        (lambda f, b: f.update(extra=1), "unknown keys"),
+        (lambda f, b: b.update(extra=1), r"body: unknown keys \[`extra`\]"),
+        (lambda f, b: b.pop("map"), r"body: .*missing required field `map`"),
+        (lambda f, b: f.update(body="not base64!"), "body: expected the base64"),
+        (lambda f, b: f.pop("key_id"), "signature, key_id"),
     ],
 )
 def test_malformed_envelopes_name_the_field(mutate, field: str) -> None:
-    msg = json.loads(envelope_bytes())
-    mutate(msg)
     with pytest.raises(wire.WireFormatError, match=field):
-        wire.parse_map_envelope(wire.canonical_json(msg))
+        wire.parse_map_envelope(edited(envelope_bytes(), mutate))
+
+
+def test_a_version_1_envelope_is_refused_naming_the_upgrade() -> None:
+    """Version 1 signed a re-serialisation of the body; agents refuse it (a replayed or
+    downgraded v1 map is never flown), even when its v1 signature is valid."""
+    v1 = (GOLDEN / "map_envelope_v1.json").read_bytes()
+    old = json.loads(v1)
+    assert old["version"] == 1  # and its signature is valid under the version-1 rule:
+    v1_signed = b"continuum-fleet/map-envelope/v1\n" + json.dumps(
+        old["body"], sort_keys=True, separators=(",", ":")
+    ).encode("ascii")
+    KEY.public_key().verify(base64.b64decode(old["signature"]), v1_signed)
+    with pytest.raises(wire.WireFormatError, match=r"version: 1 .*upgrade the fleet server"):
+        wire.parse_map_envelope(v1)
+    with pytest.raises(wire.WireFormatError, match="version"):
+        wire.open_map_envelope(v1, KEY.public_key())
+
+
+def test_the_signature_covers_the_body_bytes_as_sent_not_a_reserialisation() -> None:
+    body = wire.parse_map_envelope(envelope_bytes()).body()
+    # a body no canonical writer would produce: indented, keys in reverse order
+    loose = json.dumps(dict(reversed(list(body.items()))), indent=2).encode()
+    assert loose != wire.canonical_json(body)
+    env = wire.open_map_envelope(signed_frame(loose), KEY.public_key())
+    assert env.body_bytes == loose and env.body() == body
+    assert env.motion_map() == two_phase_map()
+    # the same values in other bytes (the canonical form) under that signature: refused
+    frame = json.loads(signed_frame(loose))
+    frame["body"] = base64.b64encode(wire.canonical_json(body)).decode("ascii")
+    with pytest.raises(wire.SignatureError) as err:
+        wire.open_map_envelope(wire.canonical_json(frame), KEY.public_key())
+    assert err.value.reason == "bad_signature"
+
+
+def test_open_verifies_the_bytes_before_it_parses_them() -> None:
+    garbage = b'{"kind": "map", "fleet": "demo", "map": {"dim": 4}'  # truncated, unsigned JSON
+    with pytest.raises(wire.SignatureError) as err:
+        wire.open_map_envelope(signed_frame(garbage, OTHER_KEY), KEY.public_key())
+    assert err.value.reason == "wrong_key"
+    forged = json.loads(signed_frame(garbage, OTHER_KEY))
+    forged["key_id"] = wire.key_id(KEY)
+    with pytest.raises(wire.SignatureError) as err:
+        wire.open_map_envelope(wire.canonical_json(forged), KEY.public_key())
+    assert err.value.reason == "bad_signature"
+    # correctly signed but malformed: only now is it parsed, and refused naming the problem
+    with pytest.raises(wire.WireFormatError, match="body: payload is not JSON"):
+        wire.open_map_envelope(signed_frame(garbage), KEY.public_key())
+
+
+def test_a_withdraw_is_signed_over_its_bytes_too() -> None:
+    data = wire.build_withdraw_envelope(
+        fleet="demo", mission_id="m-0001", plan_version=8, issued_unix_s=5.0, private_key=KEY
+    )
+    assert wire.open_map_envelope(data, KEY.public_key()).kind == wire.KIND_WITHDRAW
+    with pytest.raises(wire.SignatureError) as err:
+        wire.open_map_envelope(
+            edited(data, lambda f, b: b.update(mission_id="m-0002")), KEY.public_key()
+        )
+    assert err.value.reason == "bad_signature"
+
+
+def test_envelope_ids_read_what_a_refused_envelope_claims() -> None:
+    tampered = edited(envelope_bytes(), lambda f, b: b.update(plan_version=99))
+    assert wire.envelope_ids(tampered) == ("m-0001", 99)
+    assert wire.envelope_ids(b"garbage") == (None, None)
+    assert wire.envelope_ids(signed_frame(b"[1]")) == (None, None)
 
 
 def test_garbage_payload_is_a_wire_format_error() -> None:
@@ -273,11 +375,13 @@ def test_telemetry_refuses_non_finite_values() -> None:
     dim=st.sampled_from([2, 3]),
     data=st.data(),
     agent=st.text(
-        alphabet=st.characters(blacklist_characters="/*$?#@ \t\r\n", min_codepoint=33),
+        alphabet=st.characters(
+            blacklist_characters="/*$?#@ \t\r\n", blacklist_categories=("Cs",), min_codepoint=33
+        ),
         min_size=1,
         max_size=12,
     ),
-    mission=st.none() | st.text(max_size=10),
+    mission=st.none() | st.text(st.characters(blacklist_categories=("Cs",)), max_size=10),
     version=st.none() | st.integers(1, 2**60),
 )
 def test_fast_telemetry_encoder_equals_canonical_json(dim, data, agent, mission, version):
@@ -302,3 +406,108 @@ def test_fast_telemetry_encoder_equals_canonical_json(dim, data, agent, mission,
     fast = wire.build_telemetry(s)
     assert fast == wire.canonical_json(wire.telemetry_dict(s))
     assert wire.parse_agent_message(fast) == s
+
+
+def telemetry_with(**changes) -> bytes:
+    msg = json.loads(wire.build_telemetry(sample()))
+    for key, value in changes.items():
+        if value is None and key != "mission":
+            del msg[key]
+        else:
+            msg[key] = value
+    return json.dumps(msg).encode()
+
+
+@pytest.mark.parametrize(
+    "changes, field",
+    [
+        ({"extra": 1}, r"telemetry: unknown keys \[`extra`\]"),
+        ({"t": True}, r"telemetry\.t: Expected `float`, got `bool`"),
+        ({"pos": [1.0, "a"]}, r"telemetry\.pos\[1\]: Expected `float`, got `str`"),
+        ({"pos": [1.0]}, r"telemetry\.pos: Expected `array` of length >= 2"),
+        ({"vel": [1.0, 2.0, 3.0]}, r"telemetry\.vel: expected 2 numbers \(as pos\), got 3"),
+        ({"plan_version": 7.0}, r"telemetry\.plan_version: Expected `int \| null`, got `float`"),
+        ({"state": "dancing"}, r"telemetry\.state"),
+        ({"cmd_kind": "torque"}, r"telemetry\.cmd_kind"),
+        ({"err_m": None}, r"telemetry: Object missing required field `err_m`"),
+        ({"v": 2}, r"telemetry\.v"),
+        ({"kind": "selfie"}, r"telemetry\.kind"),
+        ({"agent": ""}, r"telemetry\.agent"),
+    ],
+)
+def test_telemetry_decoding_is_strict_and_names_the_field(changes, field: str) -> None:
+    with pytest.raises(wire.WireFormatError, match=field):
+        wire.parse_agent_message(telemetry_with(**changes))
+
+
+def test_telemetry_refuses_numbers_beyond_the_float_range_and_reads_integers_as_floats() -> None:
+    data = wire.build_telemetry(sample())
+    with pytest.raises(wire.WireFormatError, match=r"telemetry\.cmd_N: Number out of range"):
+        wire.parse_agent_message(data.replace(b'"cmd_N":3.002602', b'"cmd_N":1e400'))
+    got = wire.parse_agent_message(data.replace(b'"t":1797000001.5', b'"t":1797000001'))
+    assert got.t_unix_s == 1797000001.0 and type(got.t_unix_s) is float
+
+
+def test_telemetry_builder_refuses_what_a_receiver_would_refuse() -> None:
+    s = sample()
+    with pytest.raises(wire.WireFormatError, match="velocity: expected 2 or 3 numbers"):
+        wire.build_telemetry(wire.TelemetrySample(**{**s.__dict__, "velocity": (1.0, 2.0, 3.0)}))
+    with pytest.raises(wire.WireFormatError, match="tracking_error_m: every value must be finite"):
+        wire.build_telemetry(
+            wire.TelemetrySample(**{**s.__dict__, "tracking_error_m": float("inf")})
+        )
+    with pytest.raises(wire.WireFormatError, match="not valid Unicode"):
+        wire.build_telemetry(wire.TelemetrySample(**{**s.__dict__, "mission_id": "m\ud800"}))
+    # numbers of other float types are written as floats
+    np_sample = wire.TelemetrySample(**{**s.__dict__, "position": tuple(np.array(s.position))})
+    assert wire.build_telemetry(np_sample) == wire.build_telemetry(s)
+
+
+def test_agent_state_and_check_types_match_their_tuples() -> None:
+    assert get_args(wire.AgentState) == wire.AGENT_STATES
+    assert get_args(wire.CommandKind) == (wire.COMMAND_FORCE, wire.COMMAND_THRUST)
+    assert "map_rejected" not in wire.VIOLATION_CHECKS  # an agent notice, never a violation
+
+
+def violation() -> wire.Violation:
+    return wire.Violation(
+        check="tracking",
+        agents=("a01",),
+        t_unix_s=1_797_000_003.0,
+        t_mission_s=None,
+        value=0.31,
+        limit=0.05,
+        unit="m",
+        mission_id=None,
+        message="",
+    )
+
+
+def test_violations_are_strict_both_ways() -> None:
+    v = violation()
+    assert wire.parse_violation(wire.build_violation(v)) == v
+    with pytest.raises(wire.WireFormatError, match="check"):
+        wire.build_violation(wire.Violation(**{**v.__dict__, "check": "map_rejected"}))
+    with pytest.raises(wire.WireFormatError, match="value"):
+        wire.build_violation(wire.Violation(**{**v.__dict__, "value": float("nan")}))
+    msg = json.loads(wire.build_violation(v))
+    for change, field in (
+        ({"check": "map_rejected"}, r"violation\.check"),
+        ({"value": True}, r"violation\.value: Expected `float`, got `bool`"),
+        ({"agents": ["a01", 3]}, r"violation\.agents\[1\]"),
+        ({"extra": 1}, r"violation: unknown keys"),
+        ({"kind": "telemetry"}, r"violation\.kind"),
+    ):
+        with pytest.raises(wire.WireFormatError, match=field):
+            wire.parse_violation(json.dumps({**msg, **change}).encode())
+
+
+def test_map_rejected_notices_are_strict() -> None:
+    notice = wire.MapRejected("a03", 1.5, None, None, "malformed", "bad")
+    data = wire.build_map_rejected(notice)
+    assert wire.parse_agent_message(data) == notice
+    msg = json.loads(data)
+    with pytest.raises(wire.WireFormatError, match=r"telemetry\.reason"):
+        wire.parse_agent_message(json.dumps({**msg, "reason": ""}).encode())
+    with pytest.raises(wire.WireFormatError, match="unknown keys"):
+        wire.parse_agent_message(json.dumps({**msg, "pos": [1, 2]}).encode())

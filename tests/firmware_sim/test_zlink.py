@@ -6,7 +6,9 @@ uses a client session, as an agent does.
 
 from __future__ import annotations
 
+import base64
 import json
+from pathlib import Path
 
 import pytest
 import zenoh
@@ -105,8 +107,47 @@ def _strip_signature(data: bytes) -> bytes:
 
 def _tamper(data: bytes) -> bytes:
     msg = json.loads(data)
-    msg["body"]["valid_until_unix_s"] = 9e9
+    body = json.loads(base64.b64decode(msg["body"]))
+    body["valid_until_unix_s"] = 9e9
+    msg["body"] = base64.b64encode(wire.canonical_json(body)).decode("ascii")
     return wire.canonical_json(msg)
+
+
+def _signed_frame(body_bytes: bytes, key: Ed25519PrivateKey) -> bytes:
+    sig = key.sign(wire.SIGNING_DOMAIN + body_bytes)
+    return wire.canonical_json(
+        {
+            "format": wire.ENVELOPE_FORMAT,
+            "version": wire.ENVELOPE_VERSION,
+            "body": base64.b64encode(body_bytes).decode("ascii"),
+            "key_id": wire.key_id(key),
+            "signature": base64.b64encode(sig).decode("ascii"),
+        }
+    )
+
+
+def test_the_signature_is_checked_before_the_body_is_parsed() -> None:
+    """A forged envelope is refused for its signature, whatever its body holds."""
+    r = receiver()
+    junk = b'{"kind": "map", "mission_id": "m1", "plan_version": 5, "map": {"dim": 4}}'
+    forged = r.offer(_signed_frame(junk, FORGER))
+    assert forged.reason == "wrong_key"
+    assert (forged.mission_id, forged.plan_version) == ("m1", 5)  # as claimed, for the notice
+    assert r.offer(_signed_frame(junk, KEY)).reason == "malformed"  # signed, then parsed
+    assert r.current() is None
+
+
+def test_a_rejection_names_the_mission_and_version_the_envelope_claims() -> None:
+    out = receiver().offer(_tamper(envelope(5, mission="m9")))
+    assert out.reason == "bad_signature" and (out.mission_id, out.plan_version) == ("m9", 5)
+
+
+def test_a_version_1_envelope_is_refused_even_when_its_signature_is_valid() -> None:
+    v1 = (Path(__file__).parent / "golden" / "map_envelope_v1.json").read_bytes()
+    r = zlink.MapReceiver(None, "demo", KEY.public_key(), clock=lambda: 1500.0)
+    out = r.offer(v1)
+    assert isinstance(out, zlink.Rejection) and out.reason == "malformed"
+    assert "version: 1" in out.detail and r.current() is None
 
 
 def test_an_older_or_equal_version_is_rejected_and_the_newer_map_kept() -> None:
