@@ -31,13 +31,14 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
-from firmware_sim.evaluator import affine_state
+from firmware_sim.evaluator import AffineState, affine_state, phase_state
 from firmware_sim.motion_map import MotionMap, Phase
+from service.geometry import translation_domain_clearance, translation_obstacle_clearance
 from service.scenario import GRAVITY_MPS2, Scenario
 from service.swarm import ReferenceStats, box_frame
 
@@ -45,12 +46,30 @@ INITIAL_INTERVALS = 64
 """Samples per phase before refinement."""
 REFINE_FACTOR = 8
 """Each refinement round splits a pending interval into this many."""
-REFINE_ROUNDS = 7
+REFINE_ROUNDS = 24
 """Refinement rounds before a bound still within its slack is declared unproven."""
-MAX_EVALUATIONS = 400_000
-"""Evaluation budget per constraint per phase (bounded cost whatever the plan)."""
+MAX_EVALUATIONS = 200_000
+"""Sample budget per constraint per phase (bounded cost whatever the plan)."""
+ROUND_EVALUATIONS = 50_000
+"""Most samples one refinement round may add (bounds memory): the worst intervals go first."""
+POINT_EVALUATIONS = 40_000_000
+"""Budget of agent-samples (times x agents) per actuator proof: the time budget shrinks when the
+swarm's extreme-point set is large, so that a degenerate swarm of 10^6 stays bounded."""
+TIGHT_REL = 2e-5
+"""A reported figure is refined until its proven bound is within this fraction of the best
+sample (or :data:`TIGHT_ABS`), within :data:`TIGHT_EVALUATIONS`."""
+TIGHT_ABS = 1e-6
+"""Absolute tightness of reported figures, in the figure's unit."""
+TIGHT_EVALUATIONS = 4_000
+"""Samples per figure spent on tightening it (the proof of the limit has its own budget)."""
+CHUNK_VALUES = 2_000_000
+"""Largest times x agents x dim array one evaluation builds (bounds memory)."""
 GOAL_TOL = 1e-9
-"""Goal pose tolerance (m for centre and size, rad for yaw)."""
+"""Goal pose tolerance (m for centre and size, rad for yaw), also used for the map's reference
+pose against the start box."""
+ROUNDING_ULPS = 16
+"""Units in the last place of the largest coordinate that the flown positions may be off by:
+the evaluator's c + Q (X - Xbar) costs a handful of roundings per coordinate (docs)."""
 
 
 @dataclass(frozen=True)
@@ -172,80 +191,134 @@ def prove_bound(
     lipschitz: float,
     limit: float,
     upper: bool,
+    *,
+    tight: bool = False,
+    tight_abs: float = TIGHT_ABS,
+    max_evaluations: int = MAX_EVALUATIONS,
+    measure: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> _Proof:
     """Prove f(t) <= limit (upper) or f(t) >= limit (not upper) for all t in [a, b].
 
     fun: times, s, shape (K,) -> (values shape (K,), binding index shape (K,)).
     a, b: the interval, s; lipschitz: a bound on |f'|, unit of f per s; limit: unit of f.
-    Returns the extreme sample, its time and binding index, the proven bound and a status
-    (``ok``, ``violated`` or ``unproven``).
+    tight: also refine around the extreme until the proven bound is within
+    :data:`TIGHT_REL` (or :data:`TIGHT_ABS`) of the best sample, so that the bound can be
+    reported as the figure (tight_abs: the absolute tolerance, unit of f);
+    max_evaluations: sample budget of the proof of the limit;
+    measure: a non-decreasing u(t) in which ``lipschitz`` is stated instead (|df/du| <= L, e.g.
+    the phase's progress s, so that the bound is local where the motion is slow); default u = t.
+    Returns the extreme sample, its time and binding index, the proven bound (an upper bound of
+    f when upper, a lower bound otherwise) and a status: ``ok``, ``violated`` (a sample is across
+    the limit, or not finite) or ``unproven`` (the budget ran out, or the Lipschitz constant is
+    not finite).  Memory and time are bounded by the budgets whatever f is.
     """
     sign = 1.0 if upper else -1.0
-    t = np.linspace(a, b, INITIAL_INTERVALS + 1)
-    f, arg = fun(t)
-    g = sign * f
     lim = sign * limit
+    t = np.linspace(a, b, INITIAL_INTERVALS + 1)
+    u_of = measure if measure is not None else (lambda x: x)
+    u = u_of(t)
+    f, arg = fun(t)
+    g = sign * np.asarray(f, dtype=float)
     evals = len(t)
+    if not np.all(np.isfinite(g)):  # what flies would be NaN or infinite: never a proof
+        k = int(np.flatnonzero(~np.isfinite(g))[0])
+        return _Proof(float(f[k]), float(t[k]), int(arg[k]), sign * math.inf, "violated", evals)
     k = int(np.argmax(g))
     best, t_best, arg_best = float(g[k]), float(t[k]), int(arg[k])
+    if not (math.isfinite(lipschitz) and lipschitz >= 0.0):
+        return _Proof(sign * best, t_best, arg_best, sign * math.inf, "unproven", evals)
     lo, hi, glo, ghi = t[:-1], t[1:], g[:-1], g[1:]
-    done_bound = -math.inf
+    ulo, uhi = u[:-1], u[1:]
+    tight_budget = None  # set once the limit is proven: tightening gets its own budget
     for _ in range(REFINE_ROUNDS):
-        ub = 0.5 * (glo + ghi) + 0.5 * lipschitz * (hi - lo)
-        pend = ub > lim
-        if not pend.any() or best > lim or evals > MAX_EVALUATIONS:
+        ub = 0.5 * (glo + ghi) + 0.5 * lipschitz * (uhi - ulo)
+        if best > lim:
             break
-        if (~pend).any():
-            done_bound = max(done_bound, float(ub[~pend].max()))
-        lo, hi, glo, ghi = lo[pend], hi[pend], glo[pend], ghi[pend]
+        # the proof of the limit first, with its whole budget; then, with a budget of its own,
+        # tightening the bound around the extreme
+        pend = ub > lim
+        if pend.any():
+            room = max_evaluations - evals
+        elif tight:
+            pend = ub > best + max(tight_abs, TIGHT_REL * abs(best))
+            tight_budget = tight_budget or evals + TIGHT_EVALUATIONS
+            room = tight_budget - evals
+        if not pend.any():
+            break
+        n_split = min(
+            int(pend.sum()), room // (REFINE_FACTOR - 1), ROUND_EVALUATIONS // (REFINE_FACTOR - 1)
+        )
+        if n_split <= 0:
+            break
+        idx = np.flatnonzero(pend)
+        if n_split < idx.size:  # the worst intervals first
+            idx = idx[np.argpartition(-ub[idx], n_split - 1)[:n_split]]
+        keep = np.ones(len(lo), dtype=bool)
+        keep[idx] = False  # intervals not split stay, so that tightening can come back to them
+        old = (lo[keep], hi[keep], glo[keep], ghi[keep], ulo[keep], uhi[keep])
+        lo, hi, glo, ghi = lo[idx], hi[idx], glo[idx], ghi[idx]
+        ulo, uhi = ulo[idx], uhi[idx]
         frac = np.arange(1, REFINE_FACTOR) / REFINE_FACTOR
         tn = (lo[:, None] + (hi - lo)[:, None] * frac[None, :]).ravel()
+        un = u_of(tn)
         fn, an = fun(tn)
-        gn = sign * fn
+        gn = sign * np.asarray(fn, dtype=float)
         evals += len(tn)
+        if not np.all(np.isfinite(gn)):
+            j = int(np.flatnonzero(~np.isfinite(gn))[0])
+            return _Proof(
+                float(fn[j]), float(tn[j]), int(an[j]), sign * math.inf, "violated", evals
+            )
         j = int(np.argmax(gn))
         if gn[j] > best:
             best, t_best, arg_best = float(gn[j]), float(tn[j]), int(an[j])
         gm = gn.reshape(len(lo), REFINE_FACTOR - 1)
         tm = tn.reshape(len(lo), REFINE_FACTOR - 1)
+        um = un.reshape(len(lo), REFINE_FACTOR - 1)
         pts_t = np.concatenate([lo[:, None], tm, hi[:, None]], axis=1)
         pts_g = np.concatenate([glo[:, None], gm, ghi[:, None]], axis=1)
+        pts_u = np.concatenate([ulo[:, None], um, uhi[:, None]], axis=1)
         lo, hi = pts_t[:, :-1].ravel(), pts_t[:, 1:].ravel()
         glo, ghi = pts_g[:, :-1].ravel(), pts_g[:, 1:].ravel()
-    ub = 0.5 * (glo + ghi) + 0.5 * lipschitz * (hi - lo)
-    bound = max(done_bound, float(ub.max()) if ub.size else -math.inf, best)
+        ulo, uhi = pts_u[:, :-1].ravel(), pts_u[:, 1:].ravel()
+        lo, hi, glo, ghi, ulo, uhi = (
+            np.concatenate([o, n]) for o, n in zip(old, (lo, hi, glo, ghi, ulo, uhi), strict=True)
+        )
+    ub = 0.5 * (glo + ghi) + 0.5 * lipschitz * (uhi - ulo)
+    bound = max(float(ub.max()), best)
     if best > lim:
         status = "violated"
-    elif bound <= lim:
+    elif bound <= lim and math.isfinite(bound):
         status = "ok"
     else:
         status = "unproven"
     return _Proof(sign * best, t_best, arg_best, sign * bound, status, evals)
 
 
-def _phase_bounds(
-    m: MotionMap, ph: Phase, Y0: np.ndarray
-) -> tuple[float, float]:
+def _phase_bounds(m: MotionMap, ph: Phase, Y0: np.ndarray) -> tuple[float, float]:
     """Speed and jerk bounds over one phase for points with body coordinates Y0.
 
     Y0: R(psi0)^T (X - Xbar), m, shape (P, dim).  Returns (max speed m/s, max jerk m/s^3), each
-    the largest over the points, from the closed-form expansions of x' and x''' (module doc).
+    the largest over the points, from the closed-form expansions of the velocity and the jerk
+    (module doc).  Either may be inf or NaN for absurd phases; the proofs then refuse them.
     """
     b1, b2, b3 = ph.timing.derivative_bounds
     T = ph.duration_s
-    s1, s2, s3 = b1 / T, b2 / T**2, b3 / T**3
-    Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
-    B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
-    e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
-    dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
-    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-    speed = s1 * (dc + dp * B + e)
-    jerk = (
-        s3 * (dc + dp * B + e)
-        + 3.0 * s1 * s2 * (dp * dp * B + 2.0 * dp * e)
-        + s1**3 * (dp**3 * B + 3.0 * dp * dp * e)
-    )
-    return float(speed.max()), float(jerk.max())
+    with np.errstate(over="ignore", invalid="ignore"):
+        s1, s2, s3 = b1 / T, b2 / T**2, b3 / T**3
+        Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
+        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
+        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
+        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
+        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+        speed = s1 * (dc + dp * B + e)
+        jerk = (
+            s3 * (dc + dp * B + e)
+            + 3.0 * s1 * s2 * (dp * dp * B + 2.0 * dp * e)
+            + s1**3 * (dp**3 * B + 3.0 * dp * dp * e)
+        )
+    # np.max propagates NaN, so a NaN constant reaches the proof (which refuses it)
+    return float(np.max(speed, initial=0.0)), float(np.max(jerk, initial=0.0))
 
 
 def box_pose_at(
@@ -253,19 +326,69 @@ def box_pose_at(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The containment box's centre (K, dim) m, yaw (K,) rad and half sizes (K, dim) m at t.
 
-    Derived from the evaluator's Q and D: the centre is Q Xbar + D, and since
-    Q R(psi0) = R(psi) diag(S), the yaw and stretch follow from Q's first columns.
+    Derived from the evaluator: the centre is its c(t) (exactly Q Xbar + D, without the
+    cancellation), and since Q R(psi0) = R(psi) diag(S), the yaw and stretch follow from Q's
+    first columns.
     """
-    st = affine_state(m, t)
-    xbar = np.asarray(m.reference_center)
-    center = st.Q @ xbar + st.D
+    return _box_pose(affine_state(m, t), m, start_size)
+
+
+def _box_pose(
+    st: AffineState, m: MotionMap, start_size: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     c0, s0 = math.cos(m.reference_yaw_rad), math.sin(m.reference_yaw_rad)
     R0 = np.eye(m.dim)
     R0[0, 0], R0[0, 1], R0[1, 0], R0[1, 1] = c0, -s0, s0, c0
     M = st.Q @ R0  # = R(psi) diag(S): column k is S_k times the box's k-th axis
     S = np.linalg.norm(M, axis=1)
     yaw = np.arctan2(M[:, 1, 0], M[:, 0, 0])
-    return center, yaw, S * start_size[None, :] / 2.0
+    return st.c, yaw, S * start_size[None, :] / 2.0
+
+
+@dataclass
+class _Worst:
+    """The worst figure of one family over the phases so far (a proven bound), when, and what.
+
+    A NaN, once seen, stays: it must reach the certificate (which then is not ok).
+    """
+
+    value: float
+    t_s: float = 0.0
+    arg: int = -1
+
+    def update(self, value: float, t_s: float, arg: int, lower: bool) -> None:
+        if math.isnan(self.value):
+            return
+        if math.isnan(value) or (value < self.value if lower else value > self.value):
+            self.value, self.t_s, self.arg = value, t_s, arg
+
+
+@dataclass
+class _Run:
+    """What :func:`certify` accumulates: violations, evaluations and worst figures."""
+
+    violations: list[Violation] = field(default_factory=list)
+    evaluations: int = 0
+    phases: list[PhaseFigures] = field(default_factory=list)
+    force: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    thrust_up: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    thrust_lo: _Worst = field(default_factory=lambda: _Worst(math.inf))
+    tilt: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    obstacle: _Worst = field(default_factory=lambda: _Worst(math.inf))
+    domain: _Worst = field(default_factory=lambda: _Worst(math.inf))
+
+
+@dataclass(frozen=True)
+class _Analytic:
+    """Figures of the analytic step (exact extremes at phase boundaries, rounding included)."""
+
+    min_det: float
+    min_det_t: float
+    min_sigma: float
+    min_sep: float | None
+    min_sep_t: float | None
+    max_sep: float | None
+    max_sep_t: float | None
 
 
 def certify(
@@ -278,283 +401,585 @@ def certify(
 
     scenario: the validated scenario; m: its motion map; stats: reference figures of its agents;
     min_durations: per phase, the shortest feasible duration, s (for the suggested fixes).
+    Everything is derived from the scenario and the map themselves (nothing is trusted because a
+    plan file states it); every reported figure is a proven bound.
     """
-    lim = scenario.limits
-    dim = m.dim
-    X = scenario.positions
-    hull = stats.hull
-    HX = X[hull]
-    violations: list[Violation] = []
-    evaluations = 0
-    mass = scenario.mass_kg
-    g = GRAVITY_MPS2
-    boundaries = np.array([0.0] + [ph.t1_s for ph in m.phases])
+    run = _Run()
+    rounding = rounding_error_m(scenario, m, stats)
+    _check_consistency(run, scenario, m, stats, rounding)
+    analytic = _prove_analytic(run, scenario, m, stats, rounding)
+    for k in range(len(m.phases)):
+        tmin = min_durations[k] if min_durations else None
+        _prove_actuators(run, scenario, m, stats, k, tmin)
+        _prove_clearances(run, scenario, m, k, rounding)
+    goal_err = _check_goal(run, scenario, m)
+    cert = _assemble(scenario, m, stats, run, analytic, goal_err)
+    bad = _non_finite_figures(cert)
+    if bad:
+        run.violations.append(
+            Violation(
+                "numerics",
+                "unproven",
+                math.nan,
+                0.0,
+                0.0,
+                None,
+                ", ".join(bad),
+                "a figure of the proof is not finite: check the route's durations and poses "
+                "for absurd values",
+            )
+        )
+        cert = replace(cert, ok=False, violations=list(run.violations))
+    return cert
 
-    # --- homeomorphism, separation, staying together (analytic: extremes at boundaries) ---
+
+def rounding_error_m(scenario: Scenario, m: MotionMap, stats: ReferenceStats) -> float:
+    """A bound on the floating-point error of a flown position, m.
+
+    The evaluator computes x = c + Q (X - Xbar) with a handful of roundings per coordinate, each
+    at most eps x the magnitude of what it rounds; every magnitude is at most M, the largest of
+    |X|, |Xbar| and |c| + max S x |X - Xbar| over the plan's poses.  Returns
+    :data:`ROUNDING_ULPS` x eps x M (docs/certificate.md).
+    """
+    X = scenario.positions[stats.hull]
+    if len(X) == 0:
+        return 0.0
+    xbar = np.asarray(m.reference_center, dtype=float)
+    poses = [m.phases[0].start] + [ph.end for ph in m.phases]
+    reach = float(np.max(np.linalg.norm(X - xbar, axis=1)))
+    stretch = max(max(p.scale) for p in poses)
+    centre = max(float(np.max(np.abs(p.center))) for p in poses)
+    mag = max(float(np.max(np.abs(X))), float(np.max(np.abs(xbar))), centre + stretch * reach)
+    return ROUNDING_ULPS * float(np.finfo(float).eps) * mag
+
+
+def _check_consistency(
+    run: _Run, scenario: Scenario, m: MotionMap, stats: ReferenceStats, rounding: float
+) -> None:
+    """The map's reference pose is the start box's, and every agent is inside the start box.
+
+    The clearance proofs rest on both (the box's image contains every agent): a plan file whose
+    map or agents were edited apart is refused here, not trusted.
+    """
+    start = scenario.start
+    tol = GOAL_TOL + rounding
+    problems = []
+    dc = float(np.max(np.abs(np.asarray(m.reference_center) - start.center)))
+    if not dc <= tol:
+        problems.append(
+            f"the map's reference centre {list(m.reference_center)} is not the start box's "
+            f"centre {start.center.tolist()} (off by {dc:.6g} m)"
+        )
+    dyaw = abs(math.remainder(m.reference_yaw_rad - start.yaw_rad, 2 * math.pi))
+    if not dyaw <= GOAL_TOL:
+        problems.append(
+            f"the map's reference yaw differs from the start box's by {math.degrees(dyaw):.6g} deg"
+        )
+    # containment in a box is convex: the extreme points decide it for the whole swarm
+    HX = scenario.positions[stats.hull]
+    Y = box_frame(HX, start.center, start.yaw_rad)
+    out = np.max(np.abs(Y) - start.size / 2.0, axis=1)
+    worst = float(out.max()) if out.size else 0.0
+    if not worst <= tol:
+        i = int(stats.hull[int(np.argmax(out))])
+        problems.append(f"agent {i} is {worst:.6g} m outside the start box")
+    if problems:
+        run.violations.append(
+            Violation(
+                "consistency",
+                "violated",
+                max(dc, dyaw, worst),
+                tol,
+                0.0,
+                0,
+                "plan",
+                "; ".join(problems) + ": plan the scenario again (fleet plan) rather than "
+                "editing a plan file",
+            )
+        )
+
+
+def _prove_analytic(
+    run: _Run, scenario: Scenario, m: MotionMap, stats: ReferenceStats, rounding: float
+) -> _Analytic:
+    """Homeomorphism, separation and staying together: exact extremes at phase boundaries."""
+    lim = scenario.limits
+    boundaries = np.array([0.0] + [ph.t1_s for ph in m.phases])
     grid = np.unique(np.concatenate([boundaries, np.linspace(0.0, m.duration_s, 257)]))
-    Qs = affine_state(m, grid).Q
+    with np.errstate(over="ignore", invalid="ignore"):
+        Qs = affine_state(m, grid).Q
+    if not np.all(np.isfinite(Qs)):
+        k = int(np.flatnonzero(~np.isfinite(Qs).all(axis=(1, 2)))[0])
+        run.violations.append(
+            Violation(
+                "fold",
+                "violated",
+                math.nan,
+                0.0,
+                float(grid[k]),
+                _phase_of(m, grid[k]),
+                "det Q",
+                "Q is not finite: check the route's poses",
+            )
+        )
+        nan = math.nan
+        sep = nan if stats.closest_pair is not None else None
+        return _Analytic(nan, float(grid[k]), nan, sep, None, sep, None)
     sv = np.linalg.svd(Qs, compute_uv=False)  # (K, dim), descending
     dets = np.prod(sv, axis=1) * np.sign(np.linalg.det(Qs))
     k_det = int(np.argmin(dets))
     k_min = int(np.argmin(sv[:, -1]))
     k_max = int(np.argmax(sv[:, 0]))
     if dets[k_det] <= 0:
-        violations.append(
-            Violation("fold", "violated", float(dets[k_det]), 0.0, float(grid[k_det]),
-                      _phase_of(m, grid[k_det]), "det Q", "keep every scale > 0")
+        run.violations.append(
+            Violation(
+                "fold",
+                "violated",
+                float(dets[k_det]),
+                0.0,
+                float(grid[k_det]),
+                _phase_of(m, grid[k_det]),
+                "det Q",
+                "keep every scale > 0",
+            )
         )
-    min_sep = max_sep = None
-    min_sep_t = max_sep_t = None
+    min_sep = max_sep = min_sep_t = max_sep_t = None
     if stats.closest_pair is not None:
-        min_sep = float(sv[k_min, -1]) * stats.min_spacing_m - 2 * lim.tracking_error_m
+        # two flown positions may each be off by the rounding bound
+        exact = float(sv[k_min, -1]) * stats.min_spacing_m - 2 * lim.tracking_error_m
+        min_sep = exact - 2.0 * rounding
         min_sep_t = float(grid[k_min])
         if min_sep < lim.min_separation_m:
             i, j = stats.closest_pair
             gap = lim.min_separation_m + 2 * lim.tracking_error_m
             need = gap / stats.min_spacing_m
-            violations.append(
+            status = "violated" if exact < lim.min_separation_m else "unproven"
+            fix = (
+                f"contract less (every scale >= {need:.4g}) or space the agents further apart "
+                f"(at least {gap / sv[k_min, -1]:.4g} m)"
+            )
+            if status == "unproven":
+                fix += (
+                    f"; the flown positions' rounding error at these coordinates is "
+                    f"{rounding:.3g} m: place the scenario nearer the origin"
+                )
+            run.violations.append(
                 Violation(
-                    "separation", "violated", min_sep, lim.min_separation_m, min_sep_t,
-                    _phase_of(m, min_sep_t), f"agents {i} and {j}",
-                    f"contract less (every scale >= {need:.4g}) or space the agents further "
-                    f"apart (at least {gap / sv[k_min, -1]:.4g} m)",
+                    "separation",
+                    status,
+                    min_sep,
+                    lim.min_separation_m,
+                    min_sep_t,
+                    _phase_of(m, min_sep_t),
+                    f"agents {i} and {j}",
+                    fix,
                 )
             )
         max_sep = float(sv[k_max, 0]) * stats.diameter_m + 2 * lim.tracking_error_m
+        max_sep += 2.0 * rounding
         max_sep_t = float(grid[k_max])
         if lim.max_separation_m is not None and max_sep > lim.max_separation_m:
             a, b = stats.diameter_pair or (0, 0)
-            violations.append(
+            run.violations.append(
                 Violation(
-                    "max_separation", "violated", max_sep, lim.max_separation_m, max_sep_t,
-                    _phase_of(m, max_sep_t), f"agents {a} and {b}",
+                    "max_separation",
+                    "violated",
+                    max_sep,
+                    lim.max_separation_m,
+                    max_sep_t,
+                    _phase_of(m, max_sep_t),
+                    f"agents {a} and {b}",
                     "stretch the swarm less or raise limits.max_separation_m",
                 )
             )
+    return _Analytic(
+        float(dets[k_det]),
+        float(grid[k_det]),
+        float(sv[k_min, -1]),
+        min_sep,
+        min_sep_t,
+        max_sep,
+        max_sep_t,
+    )
 
-    # --- actuators and clearances, phase by phase ---
-    xbar = np.asarray(m.reference_center)
-    Y_hull = box_frame(HX, xbar, m.reference_yaw_rad)
-    half0 = scenario.start.size / 2.0
-    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
-    Y_corners = signs * half0
-    infl = scenario.inflation_m
+
+def _accelerations(m: MotionMap, k: int, HX: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
+    """times (K,) in phase k -> accelerations of the points HX, m/s^2, shape (K, H, dim).
+
+    Evaluated in the local frame and in chunks of times, so that memory stays bounded.
+    """
+    chunk = max(1, CHUNK_VALUES // max(1, HX.size))
 
     def accel(t: np.ndarray) -> np.ndarray:
-        st = affine_state(m, t)
-        return np.einsum("kij,hj->khi", st.ddQ, HX) + st.ddD[:, None, :]
-
-    world = scenario.world
-    phases: list[PhaseFigures] = []
-    worst_force = (-math.inf, 0.0, -1)
-    worst_up = (-math.inf, 0.0, -1)
-    worst_lo = (math.inf, 0.0, -1)
-    worst_ob = (math.inf, 0.0, -1)
-    worst_dom = (math.inf, 0.0)
-    worst_tilt = (-math.inf, 0.0)
-    for k, ph in enumerate(m.phases):
-        a, b = ph.t0_s, ph.t1_s
-        _, jerk = _phase_bounds(m, ph, Y_hull)
-        speed, _ = _phase_bounds(m, ph, Y_corners)
-        tmin = min_durations[k] if min_durations else None
-        dur_fix = (
-            f"lengthen phase {k} to at least {tmin:.4f} s (its shortest feasible duration), "
-            f"or omit duration_s to get it"
-            if tmin
-            else f"lengthen phase {k}"
-        )
-        if dim == 2:
-            assert lim.max_force_N is not None
-
-            def force(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                f = mass * np.linalg.norm(accel(t), axis=-1)
-                i = np.argmax(f, axis=1)
-                return f[np.arange(len(t)), i], i
-
-            p = prove_bound(force, a, b, mass * jerk, lim.max_force_N, upper=True)
-            evaluations += p.evaluations
-            agent = int(hull[p.arg_extreme])
-            phases.append(PhaseFigures(k, p.extreme, None, None, None, agent, p.t_extreme))
-            if p.extreme > worst_force[0]:
-                worst_force = (p.extreme, p.t_extreme, agent)
-            if p.status != "ok":
-                violations.append(
-                    Violation("force", p.status, p.extreme if p.status == "violated" else p.bound,
-                              lim.max_force_N, p.t_extreme, k, f"agent {agent}", dur_fix)
-                )
-        else:
-            assert lim.max_thrust_N is not None and lim.min_thrust_N is not None
-
-            def thrust_up(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                w = accel(t)
-                w[..., 2] += g
-                f = mass * np.linalg.norm(w, axis=-1)
-                i = np.argmax(f, axis=1)
-                return f[np.arange(len(t)), i], i
-
-            def thrust_lo(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                f = mass * (accel(t)[..., 2] + g)
-                i = np.argmin(f, axis=1)
-                return f[np.arange(len(t)), i], i
-
-            assert lim.max_tilt_rad is not None
-            tan_t = math.tan(lim.max_tilt_rad)
-
-            def tilt_excess(t: np.ndarray, tan_t: float = tan_t) -> tuple[np.ndarray, np.ndarray]:
-                w = accel(t)
-                f = np.linalg.norm(w[..., :2], axis=-1) - tan_t * (w[..., 2] + g)
-                i = np.argmax(f, axis=1)
-                return f[np.arange(len(t)), i], i
-
-            pu = prove_bound(thrust_up, a, b, mass * jerk, lim.max_thrust_N, upper=True)
-            pl = prove_bound(thrust_lo, a, b, mass * jerk, lim.min_thrust_N, upper=False)
-            # |d/dt (|a_xy| - tan (a_z + g))| <= (1 + tan) |jerk|
-            pt = prove_bound(tilt_excess, a, b, (1.0 + tan_t) * jerk, 0.0, upper=True)
-            evaluations += pu.evaluations + pl.evaluations + pt.evaluations
-            au, al = int(hull[pu.arg_extreme]), int(hull[pl.arg_extreme])
-            tilt_deg, tilt_t = _max_tilt_deg(accel, a, b, g)
-            phases.append(
-                PhaseFigures(k, None, pu.extreme, pl.bound, tilt_deg, au, pu.t_extreme)
+        with np.errstate(over="ignore", invalid="ignore"):
+            if len(t) <= chunk:
+                return phase_state(m, k, t).accelerations(HX)
+            return np.concatenate(
+                [
+                    phase_state(m, k, t[i : i + chunk]).accelerations(HX)
+                    for i in range(0, len(t), chunk)
+                ]
             )
-            if tilt_deg > worst_tilt[0]:
-                worst_tilt = (tilt_deg, tilt_t)
-            if pt.status != "ok":
-                at = int(hull[pt.arg_extreme])
-                violations.append(
-                    Violation("tilt", pt.status, max(tilt_deg, math.degrees(lim.max_tilt_rad)),
-                              math.degrees(lim.max_tilt_rad), pt.t_extreme, k, f"agent {at}",
-                              dur_fix + " (or raise limits.max_tilt_deg)")
-                )
-            if pu.extreme > worst_up[0]:
-                worst_up = (pu.extreme, pu.t_extreme, au)
-            if pl.bound < worst_lo[0]:
-                worst_lo = (pl.bound, pl.t_extreme, al)
-            for name, pr, agent, limit in (
-                ("max_thrust", pu, au, lim.max_thrust_N),
-                ("min_thrust", pl, al, lim.min_thrust_N),
-            ):
-                if pr.status != "ok":
-                    violations.append(
-                        Violation(name, pr.status,
-                                  pr.extreme if pr.status == "violated" else pr.bound,
-                                  limit, pr.t_extreme, k, f"agent {agent}", dur_fix)
-                    )
 
-        if world.obstacles:
+    return accel
 
-            def clearance(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                c, y, h = box_pose_at(m, scenario.start.size, t)
-                d, idx = world.obstacle_clearance(c, y, h)
-                return d - infl, idx
 
-            po = prove_bound(clearance, a, b, speed, 0.0, upper=False)
-            evaluations += po.evaluations
-            name = world.obstacles[po.arg_extreme].name
-            if po.extreme < worst_ob[0]:
-                worst_ob = (po.extreme, po.t_extreme, po.arg_extreme)
-            if po.status != "ok":
-                violations.append(
-                    Violation(
-                        "obstacle", po.status, po.extreme if po.status == "violated" else po.bound,
-                        0.0, po.t_extreme, k, f"obstacle {name!r}",
-                        f"route phase {k} around {name!r}, or contract the swarm more before it",
-                    )
-                )
-        if world.domain is not None:
+def _reduce(
+    values: Callable[[np.ndarray], np.ndarray], largest: bool
+) -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """Turn per-point values (K, H) into (extreme over the points (K,), which point (K,)).
 
-            def dom(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-                c, y, h = box_pose_at(m, scenario.start.size, t)
-                return world.domain_clearance(c, y, h) - infl, np.zeros(len(t), dtype=int)
+    A NaN at any point makes the time's value NaN (so that the proof sees it).
+    """
 
-            pd = prove_bound(dom, a, b, speed, 0.0, upper=False)
-            evaluations += pd.evaluations
-            if pd.extreme < worst_dom[0]:
-                worst_dom = (pd.extreme, pd.t_extreme)
-            if pd.status != "ok":
-                violations.append(
-                    Violation(
-                        "domain", pd.status, pd.extreme if pd.status == "violated" else pd.bound,
-                        0.0, pd.t_extreme, k, "domain boundary",
-                        f"keep phase {k}'s box inside the domain",
-                    )
-                )
+    def fun(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            f = values(t)
+        i = np.argmax(f, axis=1) if largest else np.argmin(f, axis=1)
+        out = f[np.arange(len(t)), i]
+        out[np.isnan(f).any(axis=1)] = np.nan
+        return out, i
 
-    # --- goal ---
+    return fun
+
+
+def _prove_actuators(
+    run: _Run,
+    scenario: Scenario,
+    m: MotionMap,
+    stats: ReferenceStats,
+    k: int,
+    tmin: float | None,
+) -> None:
+    """Force (2-D) or thrust and tilt (3-D) over phase k, at the swarm's extreme points."""
+    lim = scenario.limits
+    hull = stats.hull
+    HX = scenario.positions[hull]
+    ph = m.phases[k]
+    a, b = ph.t0_s, ph.t1_s
+    mass = scenario.mass_kg
+    g = GRAVITY_MPS2
+    Y_hull = box_frame(HX, np.asarray(m.reference_center), m.reference_yaw_rad)
+    _, jerk = _phase_bounds(m, ph, Y_hull)
+    accel = _accelerations(m, k, HX)
+    budget = int(
+        min(MAX_EVALUATIONS, max(2 * INITIAL_INTERVALS, POINT_EVALUATIONS // max(1, len(HX))))
+    )
+    dur_fix = (
+        f"lengthen phase {k} to at least {tmin:.4f} s (its shortest feasible duration), "
+        f"or omit duration_s to get it"
+        if tmin
+        else f"lengthen phase {k}"
+    )
+
+    def prove(
+        fun: Callable,
+        lip: float,
+        limit: float,
+        upper: bool,
+        tight_abs: float = TIGHT_ABS,
+        tight: bool = True,
+    ) -> _Proof:
+        p = prove_bound(
+            fun, a, b, lip, limit, upper, tight=tight, tight_abs=tight_abs, max_evaluations=budget
+        )
+        run.evaluations += p.evaluations
+        return p
+
+    def report(name: str, p: _Proof, limit: float, fix: str) -> None:
+        if p.status != "ok":
+            value = p.extreme if p.status == "violated" else p.bound
+            agent = f"agent {int(hull[p.arg_extreme])}"
+            run.violations.append(
+                Violation(name, p.status, value, limit, p.t_extreme, k, agent, fix)
+            )
+
+    if scenario.dim == 2:
+        assert lim.max_force_N is not None
+        force = _reduce(lambda t: mass * np.linalg.norm(accel(t), axis=-1), largest=True)
+        p = prove(force, mass * jerk, lim.max_force_N, upper=True)
+        agent = int(hull[p.arg_extreme])
+        run.phases.append(PhaseFigures(k, p.bound, None, None, None, agent, p.t_extreme))
+        run.force.update(p.bound, p.t_extreme, agent, lower=False)
+        report("force", p, lim.max_force_N, dur_fix)
+        return
+
+    assert lim.max_thrust_N is not None and lim.min_thrust_N is not None
+    assert lim.max_tilt_rad is not None
+    tan_t = math.tan(lim.max_tilt_rad)
+
+    def lifted(t: np.ndarray) -> np.ndarray:
+        w = accel(t)
+        w[..., 2] += g
+        return w
+
+    def tilt_excess(t: np.ndarray) -> np.ndarray:
+        w = lifted(t)
+        return np.linalg.norm(w[..., :2], axis=-1) - tan_t * w[..., 2]
+
+    def tilt_deg(t: np.ndarray) -> np.ndarray:
+        w = lifted(t)
+        return np.degrees(np.arctan2(np.linalg.norm(w[..., :2], axis=-1), w[..., 2]))
+
+    thrust_up = _reduce(lambda t: mass * np.linalg.norm(lifted(t), axis=-1), largest=True)
+    thrust_lo = _reduce(lambda t: mass * lifted(t)[..., 2], largest=False)
+    pu = prove(thrust_up, mass * jerk, lim.max_thrust_N, upper=True)
+    pl = prove(thrust_lo, mass * jerk, lim.min_thrust_N, upper=False)
+    # |d/dt (|a_xy| - tan (a_z + g))| <= (1 + tan) |jerk|
+    pt = prove(_reduce(tilt_excess, largest=True), (1.0 + tan_t) * jerk, 0.0, True, tight=False)
+    # the reported tilt: |d/dt angle(w)| <= |w'| / |w| <= jerk / min (a_z + g)
+    w_min = pl.bound / mass
+    lip_deg = math.degrees(jerk / w_min) if w_min > 0 else math.inf
+    tilt_limit = math.degrees(lim.max_tilt_rad)
+    pa = prove(_reduce(tilt_deg, largest=True), lip_deg, tilt_limit, upper=True, tight_abs=1e-3)
+    au, al = int(hull[pu.arg_extreme]), int(hull[pl.arg_extreme])
+    run.phases.append(PhaseFigures(k, None, pu.bound, pl.bound, pa.bound, au, pu.t_extreme))
+    run.thrust_up.update(pu.bound, pu.t_extreme, au, lower=False)
+    run.thrust_lo.update(pl.bound, pl.t_extreme, al, lower=True)
+    run.tilt.update(pa.bound, pa.t_extreme, int(hull[pa.arg_extreme]), lower=False)
+    if pt.status != "ok":
+        run.violations.append(
+            Violation(
+                "tilt",
+                pt.status,
+                max(pa.extreme, tilt_limit),
+                tilt_limit,
+                pt.t_extreme,
+                k,
+                f"agent {int(hull[pt.arg_extreme])}",
+                dur_fix + " (or raise limits.max_tilt_deg)",
+            )
+        )
+    report("max_thrust", pu, lim.max_thrust_N, dur_fix)
+    report("min_thrust", pl, lim.min_thrust_N, dur_fix)
+
+
+def _path_rate(ph: Phase, Y0: np.ndarray) -> float:
+    """max |dx/ds| over a phase for points with body coordinates Y0 (m, shape (P, dim)), m.
+
+    x(s) = c_a + s dc + R(psi_a + s dpsi) diag(S_a + s dS) y0, so
+    |dx/ds| <= |dc| + |dpsi| max(|S_a y0|, |S_b y0|) + |dS y0| (the middle term is convex in s).
+    """
+    Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
+    with np.errstate(over="ignore", invalid="ignore"):
+        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
+        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
+        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
+        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+        return float(np.max(dc + dp * B + e, initial=0.0))
+
+
+def _prove_clearances(run: _Run, scenario: Scenario, m: MotionMap, k: int, rounding: float) -> None:
+    """Obstacle and domain clearance of the swarm's containment box over phase k.
+
+    The box is inflated by radius + tracking budget, and the proof asks for a further
+    ``rounding`` m (the flown positions' floating-point error): a clearance short of it only
+    because of rounding is ``unproven``, not ``violated``.  Reported figures have the rounding
+    subtracted.  A pure translation is exact (the swept region); otherwise samples plus the
+    Lipschitz bound in the phase's progress s (every corner moves at most ``rate`` m per unit s).
+    """
+    world = scenario.world
+    if not world.obstacles and world.domain is None:
+        return
+    ph = m.phases[k]
+    a, b = ph.t0_s, ph.t1_s
+    dim = m.dim
+    size = scenario.start.size
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
+    rate = _path_rate(ph, signs * size / 2.0)
+    infl = scenario.inflation_m
+    translation = ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
+    ca, cb = np.asarray(ph.start.center, dtype=float), np.asarray(ph.end.center, dtype=float)
+    half = np.asarray(ph.start.scale) * size / 2.0
+
+    def progress(t: np.ndarray) -> np.ndarray:
+        return ph.timing.derivatives_array(np.clip((t - a) / ph.duration_s, 0.0, 1.0))[0]
+
+    def boxes(t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            c, y, h = _box_pose(phase_state(m, k, t), m, size)
+        ok = np.isfinite(c).all(axis=1) & np.isfinite(y) & np.isfinite(h).all(axis=1)
+        return c, y, h, ok
+
+    def prove(
+        name: str,
+        fun: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]],
+        exact: float | None,
+        binding: Callable[[int], str],
+        fix: str,
+    ) -> tuple[float, float, int]:
+        if exact is not None and exact - infl >= rounding:  # exact minimum, proven clear
+            t = np.linspace(a, b, INITIAL_INTERVALS + 1)
+            f, arg = fun(t)
+            run.evaluations += len(t)
+            i = int(np.nanargmin(f)) if np.isfinite(f).any() else 0
+            return exact - infl - rounding, float(t[i]), int(arg[i])
+        p = prove_bound(fun, a, b, rate, rounding, upper=False, tight=True, measure=progress)
+        run.evaluations += p.evaluations
+        status = p.status
+        if status == "violated" and math.isfinite(p.extreme) and p.extreme >= 0.0:
+            status = "unproven"  # short of the rounding bound only
+        if status != "ok":
+            value = p.extreme if status == "violated" else p.bound - rounding
+            run.violations.append(
+                Violation(name, status, value, 0.0, p.t_extreme, k, binding(p.arg_extreme), fix)
+            )
+        return p.bound - rounding, p.t_extreme, p.arg_extreme
+
+    if world.obstacles:
+
+        def clearance(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            c, y, h, ok = boxes(t)
+            d = np.full(len(t), np.nan)
+            idx = np.zeros(len(t), dtype=int)
+            if ok.any():
+                d[ok], idx[ok] = world.obstacle_clearance(c[ok], y[ok], h[ok])
+            return d - infl, idx
+
+        exact = None
+        if translation:
+            res = translation_obstacle_clearance(world, ca, cb, ph.start.yaw_rad, half)
+            exact = None if res is None else res[0]
+        value, t_s, arg = prove(
+            "obstacle",
+            clearance,
+            exact,
+            lambda i: f"obstacle {world.obstacles[i].name!r}",
+            f"route phase {k} around the obstacle, or contract the swarm more before it",
+        )
+        if exact is not None and res is not None and exact - infl >= rounding:
+            arg = res[1]
+        run.obstacle.update(value, t_s, arg, lower=True)
+    if world.domain is not None:
+
+        def dom(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            c, y, h, ok = boxes(t)
+            d = np.full(len(t), np.nan)
+            if ok.any():
+                d[ok] = world.domain_clearance(c[ok], y[ok], h[ok])
+            return d - infl, np.zeros(len(t), dtype=int)
+
+        exact = None
+        if translation:
+            exact = translation_domain_clearance(world, ca, cb, ph.start.yaw_rad, half)
+        value, t_s, _ = prove(
+            "domain",
+            dom,
+            exact,
+            lambda i: "domain boundary",
+            f"keep phase {k}'s box inside the domain",
+        )
+        run.domain.update(value, t_s, 0, lower=True)
+
+
+def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
+    """The final box (final pose x start size) is the goal box; returns the error, m."""
     fin = m.final_pose
     goal = scenario.goal
     err = float(np.linalg.norm(np.asarray(fin.center) - goal.center))
     problems = []
-    if err > GOAL_TOL:
+    if not err <= GOAL_TOL:
         problems.append(f"the final centre {list(fin.center)} is {err:.6g} m from the goal centre")
     if goal.size is not None:
         final_size = np.asarray(fin.scale) * scenario.start.size
         size_err = float(np.max(np.abs(final_size - goal.size)))
         err = max(err, size_err)
-        if size_err > GOAL_TOL:
+        if not size_err <= GOAL_TOL:
             problems.append(f"the final size {final_size.tolist()} differs from goal.size")
     if goal.yaw_rad is not None:
         yaw_err = abs(math.remainder(fin.yaw_rad - goal.yaw_rad, 2 * math.pi))
-        if yaw_err > GOAL_TOL:
+        if not yaw_err <= GOAL_TOL:
             problems.append(
                 f"the final yaw differs from goal.yaw_deg by {math.degrees(yaw_err):.4g} deg"
             )
     if problems:
-        violations.append(
-            Violation("goal", "violated", err, GOAL_TOL, m.duration_s, len(m.phases) - 1,
-                      "final box", "; ".join(problems) + ": end the route at the goal box")
+        run.violations.append(
+            Violation(
+                "goal",
+                "violated",
+                err,
+                GOAL_TOL,
+                m.duration_s,
+                len(m.phases) - 1,
+                "final box",
+                "; ".join(problems) + ": end the route at the goal box",
+            )
         )
+    return err
 
+
+def _assemble(
+    scenario: Scenario,
+    m: MotionMap,
+    stats: ReferenceStats,
+    run: _Run,
+    an: _Analytic,
+    goal_err: float,
+) -> Certificate:
+    """The certificate from the steps' figures."""
+    two, three = m.dim == 2, m.dim == 3
+    obstacles, domain = scenario.world.obstacles, scenario.world.domain is not None
     return Certificate(
-        ok=not violations,
+        ok=not run.violations,
         method=(
             "analytic extrema for det Q and singular values (phase boundaries); samples plus "
             "Lipschitz bounds from closed-form jerk and speed bounds, refined adaptively, for "
-            "actuators and clearances"
+            "actuators and clearances; every figure a proven bound, with a floating-point "
+            "rounding bound on the flown positions"
         ),
-        min_det_Q=float(dets[k_det]),
-        min_det_Q_t_s=float(grid[k_det]),
-        min_sigma_Q=float(sv[k_min, -1]),
-        min_separation_m=min_sep,
-        min_separation_t_s=min_sep_t,
+        min_det_Q=an.min_det,
+        min_det_Q_t_s=an.min_det_t,
+        min_sigma_Q=an.min_sigma,
+        min_separation_m=an.min_sep,
+        min_separation_t_s=an.min_sep_t,
         closest_pair=list(stats.closest_pair) if stats.closest_pair else None,
-        max_separation_m=max_sep,
-        max_separation_t_s=max_sep_t,
-        max_force_N=worst_force[0] if dim == 2 else None,
-        max_force_t_s=worst_force[1] if dim == 2 else None,
-        max_force_agent=worst_force[2] if dim == 2 else None,
-        max_thrust_N=worst_up[0] if dim == 3 else None,
-        min_thrust_N=worst_lo[0] if dim == 3 else None,
-        max_thrust_t_s=worst_up[1] if dim == 3 else None,
-        min_thrust_t_s=worst_lo[1] if dim == 3 else None,
-        max_tilt_deg=worst_tilt[0] if dim == 3 else None,
-        max_tilt_t_s=worst_tilt[1] if dim == 3 else None,
-        min_obstacle_clearance_m=worst_ob[0] if scenario.world.obstacles else None,
-        min_obstacle_clearance_t_s=worst_ob[1] if scenario.world.obstacles else None,
-        closest_obstacle=(
-            scenario.world.obstacles[worst_ob[2]].name if scenario.world.obstacles else None
-        ),
-        min_domain_clearance_m=worst_dom[0] if scenario.world.domain is not None else None,
-        min_domain_clearance_t_s=worst_dom[1] if scenario.world.domain is not None else None,
-        goal_error_m=err,
-        evaluations=evaluations,
-        phases=phases,
-        violations=violations,
+        max_separation_m=an.max_sep,
+        max_separation_t_s=an.max_sep_t,
+        max_force_N=run.force.value if two else None,
+        max_force_t_s=run.force.t_s if two else None,
+        max_force_agent=run.force.arg if two else None,
+        max_thrust_N=run.thrust_up.value if three else None,
+        min_thrust_N=run.thrust_lo.value if three else None,
+        max_thrust_t_s=run.thrust_up.t_s if three else None,
+        min_thrust_t_s=run.thrust_lo.t_s if three else None,
+        max_tilt_deg=run.tilt.value if three else None,
+        max_tilt_t_s=run.tilt.t_s if three else None,
+        min_obstacle_clearance_m=run.obstacle.value if obstacles else None,
+        min_obstacle_clearance_t_s=run.obstacle.t_s if obstacles else None,
+        closest_obstacle=obstacles[max(run.obstacle.arg, 0)].name if obstacles else None,
+        min_domain_clearance_m=run.domain.value if domain else None,
+        min_domain_clearance_t_s=run.domain.t_s if domain else None,
+        goal_error_m=goal_err,
+        evaluations=run.evaluations,
+        phases=run.phases,
+        violations=run.violations,
     )
 
 
-def _max_tilt_deg(
-    accel: Callable[[np.ndarray], np.ndarray], a: float, b: float, g: float
-) -> tuple[float, float]:
-    """Largest thrust tilt from the vertical on a grid of the phase [a, b] (s), deg, and when.
+_FIGURES = (
+    "min_det_Q",
+    "min_sigma_Q",
+    "min_separation_m",
+    "max_separation_m",
+    "max_force_N",
+    "max_thrust_N",
+    "min_thrust_N",
+    "max_tilt_deg",
+    "min_obstacle_clearance_m",
+    "min_domain_clearance_m",
+    "goal_error_m",
+)
 
-    accel: times (K,) -> hull vertices' accelerations (K, H, 3), m/s^2.  A reported figure; the
-    tilt limit itself is proven by the Lipschitz bound in :func:`certify`.
-    """
-    t = np.linspace(a, b, 4 * INITIAL_INTERVALS + 1)
-    w = accel(t)
-    ang = np.degrees(np.arctan2(np.linalg.norm(w[..., :2], axis=-1), w[..., 2] + g))
-    k, _ = np.unravel_index(int(np.argmax(ang)), ang.shape)
-    return float(ang.max()), float(t[k])
+
+def _non_finite_figures(cert: Certificate) -> list[str]:
+    """Names of the reported figures that are NaN or infinite (None means not applicable)."""
+    bad = [f for f in _FIGURES if (v := getattr(cert, f)) is not None and not math.isfinite(v)]
+    for ph in cert.phases:
+        for name in ("peak_force_N", "peak_thrust_N", "min_thrust_N", "max_tilt_deg"):
+            v = getattr(ph, name)
+            if v is not None and not math.isfinite(v):
+                bad.append(f"phases[{ph.index}].{name}")
+    return bad
 
 
 def _phase_of(m: MotionMap, t: float) -> int:

@@ -124,3 +124,70 @@ class World:
             dz = np.minimum(lo - self.domain.z_range[0], self.domain.z_range[1] - hi)
             d = np.minimum(d, dz)
         return d
+
+
+def swept_box(
+    center_a: np.ndarray, center_b: np.ndarray, yaw_rad: float, half: np.ndarray
+) -> Polygon:
+    """The horizontal region a box covers while it translates from centre a to centre b, m.
+
+    A convex set translated along a segment covers exactly the convex hull of its two end copies
+    (their Minkowski sum with the segment), so a clearance of this region is the exact minimum
+    over the motion.  center_a, center_b: m, shape (dim,); yaw_rad: rad; half: half sizes, m.
+    """
+    corners = box_corners_xy(
+        np.array([center_a, center_b], dtype=float),
+        np.array([yaw_rad, yaw_rad]),
+        np.array([half, half], dtype=float),
+    )
+    return shapely.MultiPoint(corners.reshape(-1, 2)).convex_hull
+
+
+def translation_obstacle_clearance(
+    world: World, center_a: np.ndarray, center_b: np.ndarray, yaw_rad: float, half: np.ndarray
+) -> tuple[float, int] | None:
+    """Exact smallest obstacle distance of a box translating from centre a to b, and which.
+
+    Arguments as :func:`swept_box`.  Returns None where the minimum is not exact from the swept
+    region alone: in 3-D when a prism's vertical gap and horizontal gap both change.
+    """
+    if not world.obstacles:
+        return None
+    swept = swept_box(center_a, center_b, yaw_rad, half)
+    moves_xy = bool(np.any(center_a[:2] != center_b[:2]))
+    d = np.empty(len(world.obstacles))
+    for j, ob in enumerate(world.obstacles):
+        dxy = float(shapely.distance(swept, ob.polygon))
+        if world.dim == 3 and ob.z_range is not None:
+            lo = min(center_a[2], center_b[2]) - half[2]
+            hi = max(center_a[2], center_b[2]) + half[2]
+            if moves_xy and center_a[2] != center_b[2]:
+                return None
+            # one of the two gaps is constant, so the closest instant is the other's: the
+            # swept z interval gives the vertical gap's minimum, the swept footprint the xy one
+            dz = max(0.0, ob.z_range[0] - hi, lo - ob.z_range[1])
+            dxy = float(np.hypot(dxy, dz))
+        d[j] = dxy
+    j = int(np.argmin(d))
+    return float(d[j]), j
+
+
+def translation_domain_clearance(
+    world: World, center_a: np.ndarray, center_b: np.ndarray, yaw_rad: float, half: np.ndarray
+) -> float | None:
+    """Exact smallest inside-margin to the domain of a box translating from centre a to b, m.
+
+    Arguments as :func:`swept_box`.  Returns None when the swept region is not inside the domain
+    (the caller then samples, to find when and by how much the box leaves it).
+    """
+    if world.domain is None:
+        return None
+    swept = swept_box(center_a, center_b, yaw_rad, half)
+    if not shapely.contains(world.domain.polygon, swept):
+        return None
+    d = float(shapely.distance(swept, world.domain.polygon.exterior))
+    if world.dim == 3 and world.domain.z_range is not None:
+        lo = min(center_a[2], center_b[2]) - half[2]
+        hi = max(center_a[2], center_b[2]) + half[2]
+        d = min(d, lo - world.domain.z_range[0], world.domain.z_range[1] - hi)
+    return d
