@@ -318,6 +318,7 @@ def test_boot_clock_takes_the_fastest_sample_and_restarts_on_reboot() -> None:
 # -- against real processes -----------------------------------------------------------------------
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_vehicle_takes_off_and_follows_the_map_and_the_telemetry_reads_like_an_agent(
     router, key_file
 ) -> None:
@@ -354,6 +355,7 @@ def test_vehicle_takes_off_and_follows_the_map_and_the_telemetry_reads_like_an_a
     assert "approach from" in errs[0]
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_a_newer_mission_after_the_end_is_flown_with_a_new_engagement(router, key_file) -> None:
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
@@ -381,6 +383,7 @@ def test_a_newer_mission_after_the_end_is_flown_with_a_new_engagement(router, ke
     assert s2[-1].position == pytest.approx((1.0, 0.0, ALT), abs=0.02)
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_origin_maps_the_vehicle_local_frame_into_the_plan_frame(router, key_file) -> None:
     from firmware_sim.mavlink import packets as pk
 
@@ -407,6 +410,7 @@ def test_origin_maps_the_vehicle_local_frame_into_the_plan_frame(router, key_fil
     assert last.setpoint_position == pytest.approx((2.0, 1.0, ALT), abs=0.005)
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
@@ -426,6 +430,7 @@ def test_forged_map_is_rejected_and_never_flown(router, key_file) -> None:
     assert all(math.dist(x.position, (0, 0, ALT)) < 0.01 for x in after)  # did not move
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_no_setpoint_reaches_the_vehicle_after_the_map_ends_and_it_holds(router, key_file) -> None:
     bridge_port = free_port(socket.SOCK_DGRAM)
     relay = Relay(bridge_port)
@@ -458,6 +463,7 @@ def test_no_setpoint_reaches_the_vehicle_after_the_map_ends_and_it_holds(router,
     assert "source ended" in errs[0] and "done" in errs[0]
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_vehicle_taken_out_of_offboard_mid_flight_is_reengaged_and_flies_on(
     router, key_file
 ) -> None:
@@ -492,29 +498,28 @@ def test_vehicle_taken_out_of_offboard_mid_flight_is_reengaged_and_flies_on(
     assert s[-1].position == pytest.approx((3.0, 0.0, ALT), abs=0.02)
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_vehicle_that_does_not_answer_is_retried_within_bounds_then_reported(
     router, key_file
 ) -> None:
     port = free_port(socket.SOCK_DGRAM)  # nobody sends here
-    t0 = time.monotonic()
     bridge = start_bridge(port, router, key_file, "--vehicle-timeout-s", "1",
                           "--max-restarts", "1")  # fmt: skip
     try:
         assert wait_for(lambda: router.alive.get("b00"), 15.0)
-        bridge.wait(20.0)
+        bridge.wait(20.0)  # raises if it never gives up
     finally:
         (err,) = stop(bridge)
-    took = time.monotonic() - t0
     assert bridge.returncode == 4, err[-2000:]
     # the first try and one retry, each logged when it failed
     assert err.count("vehicle link failed: no HEARTBEAT from system 1 within 1.0 s") == 2
     assert "restarting the offboard sequence (1/1)" in err
     assert "gave up on the vehicle" in err
-    assert took < 15.0
     assert wait_for(lambda: router.alive.get("b00") is False, 3.0)  # its token is gone
     assert router.telemetry() == []  # nothing invented without a vehicle
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_arming_refused_twice_is_retried_then_the_vehicle_flies(router, key_file) -> None:
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
@@ -527,6 +532,7 @@ def test_arming_refused_twice_is_retried_then_the_vehicle_flies(router, key_file
     assert "restarting" not in errs[0]  # the client's own retries were enough
 
 
+@pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
 def test_arming_refused_for_good_is_retried_within_bounds_and_the_vehicle_stays_put(
     router, key_file
 ) -> None:

@@ -48,6 +48,7 @@ def states(client: OffboardClient) -> list[ClientState]:
     return out
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_sequence_order_flight_and_no_setpoints_after_end() -> None:
     port = free_udp_port()
     telemetry = []
@@ -98,6 +99,7 @@ def test_sequence_order_flight_and_no_setpoints_after_end() -> None:
     assert link.packets_received > 100
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_vehicle_that_does_not_answer_gives_up_within_bounds() -> None:
     port = free_udp_port()  # nobody sends from here
     source = hover_for(60.0, time.monotonic())
@@ -110,6 +112,7 @@ def test_vehicle_that_does_not_answer_gives_up_within_bounds() -> None:
     assert client.stream.sent == 0 and source.calls == []
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_mute_autopilot_commands_retried_then_given_up() -> None:
     """An autopilot that sends HEARTBEATs but never acknowledges a command."""
     port = free_udp_port()
@@ -141,6 +144,7 @@ def test_mute_autopilot_commands_retried_then_given_up() -> None:
     # the retry times and the give-up time: test_offboard_timing.py, on a simulated clock
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_arming_refused_for_good_fails_with_vehicle_reason() -> None:
     port = free_udp_port()
     with VehicleThread(port, VehicleConfig(refuse_arming=-1)) as veh:
@@ -157,6 +161,7 @@ def test_arming_refused_for_good_fails_with_vehicle_reason() -> None:
     assert [m.confirmation for m in arms] == [0, 1, 2]
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_arming_refused_twice_then_flies() -> None:
     port = free_udp_port()
     with VehicleThread(port, VehicleConfig(refuse_arming=2)) as veh:
@@ -184,6 +189,7 @@ def _switch_to_hold_at(times: list[float]):
     return pilot
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_drop_out_of_offboard_is_recovered() -> None:
     port = free_udp_port()
     with VehicleThread(port, calls=_switch_to_hold_at([3.5])) as veh:
@@ -201,6 +207,7 @@ def test_drop_out_of_offboard_is_recovered() -> None:
     assert client.status.reengagements == 1
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_drop_out_of_offboard_beyond_bound_fails_and_stops_streaming() -> None:
     port = free_udp_port()
     with VehicleThread(port, calls=_switch_to_hold_at([3.0, 4.0])) as veh:
@@ -218,6 +225,7 @@ def test_drop_out_of_offboard_beyond_bound_fails_and_stops_streaming() -> None:
     assert sps and max(sps) <= failed_at + 0.05
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_vehicle_that_goes_silent_is_reported_then_given_up() -> None:
     port = free_udp_port()
     cfg = OffboardConfig(link_timeout_s=1.0, give_up_s=2.5)
@@ -238,6 +246,7 @@ def test_vehicle_that_goes_silent_is_reported_then_given_up() -> None:
     # when the loss is reported and when it gives up: test_offboard_timing.py
 
 
+@pytest.mark.slow  # real UDP, a vehicle thread, wall-clock waits
 def test_source_errors_are_counted_not_sent() -> None:
     port = free_udp_port()
     start = time.monotonic()
