@@ -353,9 +353,20 @@ def _range_reason(field: str, loc: tuple[Any, ...], value: Any, fallback: str) -
     )
 
 
+MAX_LISTED_REASONS = 50
+"""Most schema reasons listed one by one; the rest are counted (a million agents each out of
+range would otherwise make a million reasons)."""
+
+
 def _pydantic_reasons(err: ValidationError) -> list[Reason]:
     reasons = []
-    for e in err.errors(include_url=False):
+    errors = err.errors(include_url=False)
+    if len(errors) > MAX_LISTED_REASONS:
+        rest = len(errors) - MAX_LISTED_REASONS
+        errors = errors[:MAX_LISTED_REASONS]
+        reasons.append(Reason("scenario", f"{rest} more problems like those below are not listed",
+                              "correct these and submit again"))
+    for e in errors:
         loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
         field = _loc(loc)
         msg = e["msg"]

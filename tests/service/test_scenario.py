@@ -210,8 +210,11 @@ def test_many_problems_are_reported_together() -> None:
 
 def test_the_generated_swarm_fills_the_start_box() -> None:
     raw = small_2d()
-    raw["agents"] = {"generate": {"count": 100, "layout": "random", "min_spacing_m": 0.1,
-                                  "seed": 3}, "radius_m": 0.02, "mass_kg": 0.5}
+    raw["agents"] = {
+        "generate": {"count": 100, "layout": "random", "min_spacing_m": 0.1, "seed": 3},
+        "radius_m": 0.02,
+        "mass_kg": 0.5,
+    }
     sc = load_scenario(raw)
     assert sc.positions.shape == (100, 2)
     raw["agents"]["generate"]["count"] = 10_000

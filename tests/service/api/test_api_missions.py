@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -354,3 +355,67 @@ def test_405_lists_every_method_of_the_path(client: TestClient) -> None:
     r = client.request("PATCH", "/missions/some-id")
     assert {m.strip() for m in r.headers["allow"].split(",")} >= {"GET", "DELETE"}
     assert r.json() == {"detail": "Method Not Allowed", "reasons": []}
+
+
+def _post(client: TestClient, body: bytes):
+    return client.post(
+        "/missions", content=body, headers=AUTH | {"Content-Type": "application/json"}
+    )
+
+
+def _fields(r) -> str:
+    assert r.status_code == 422, r.text
+    body = r.json()
+    assert body["reasons"] and all(x["fix"] for x in body["reasons"]), body
+    return " ".join(x["field"] for x in body["reasons"])
+
+
+def test_deep_nesting_is_422_not_a_recursion_error(client: TestClient) -> None:
+    r = _post(client, b"[" * 100_000 + b"]" * 100_000)
+    assert "file" in _fields(r) and "nest 100000 deep" in r.json()["detail"]
+    r = _post(client, b'{"name": ' + b"[" * 100_000)
+    assert "nest" in r.json()["detail"]
+    assert client.get("/missions").json()["total"] == 0
+
+
+def test_duplicate_keys_nul_names_and_extreme_numbers_are_422(
+    client: TestClient, scenario: dict[str, Any]
+) -> None:
+    text = json.dumps(scenario).replace(
+        '"max_force_N": 2.0', '"max_force_N": 2.0, "max_force_N": 2000'
+    )
+    assert _fields(_post(client, text.encode())) == "limits.max_force_N"
+    assert _fields(_post(client, variant(scenario, _set("name", "a\x00b")))) == "name"
+    far = variant(scenario, _set("agents.positions", [[1e300, 0.0], [0.0, 1e300]]))
+    assert "agents.positions[0][0]" in _fields(_post(client, far))
+    short = variant(scenario, lambda s: s["route"][0].update(duration_s=1e-160))
+    assert _fields(_post(client, short)) == "route[0].duration_s"
+    spin = variant(scenario, lambda s: s["route"][0].update(yaw_deg=1e308))
+    assert _fields(_post(client, spin)) == "route[0].yaw_deg"
+    weak = variant(scenario, _set("limits.max_force_N", 1e-300))
+    assert _fields(_post(client, weak)) == "limits.max_force_N"
+    assert client.get("/missions").json()["total"] == 0
+
+
+def test_the_servers_caps_are_its_settings(make_client, scenario: dict[str, Any]) -> None:
+    client = make_client(max_route_phases=2, max_polygon_vertices=5, max_obstacles=1)
+
+    def route(s: dict[str, Any]) -> None:
+        s["route"] = [{"move_to": [3.0, 0.0]}, {"move_to": [0.0, 0.0]}, {"move_to": [3.0, 0.0]}]
+
+    r = _post(client, variant(scenario, route))
+    assert _fields(r) == "route" and "max_route_phases" in r.json()["reasons"][0]["fix"]
+    hexagon = [[20 + math.cos(k), math.sin(k)] for k in range(6)]
+    r = _post(client, variant(scenario, _set("domain", {"polygon": hexagon})))
+    assert _fields(r) == "domain.polygon"
+    two = [
+        {"name": f"o{k}", "polygon": [[10 + k, 10], [10.5 + k, 10], [10.5 + k, 11]]}
+        for k in range(2)
+    ]
+    assert _fields(_post(client, variant(scenario, _set("obstacles", two)))) == "obstacles"
+    r = _post(make_client(max_agents=3), json.dumps(scenario).encode())
+    assert _fields(r) == "agents" and "max-agents" in r.json()["reasons"][0]["fix"]
+    small = make_client(max_agents=4, max_route_phases=3)
+    assert (
+        small.post("/missions", content=variant(scenario, route), headers=AUTH).status_code == 201
+    )
