@@ -845,14 +845,14 @@ class _MapRejectedWire(
 _AGENT_DECODER = msgspec.json.Decoder(_TelemetryWire | _MapRejectedWire)
 
 _TELEMETRY_VECTORS = (
-    ("position", "pos"),
-    ("velocity", "vel"),
-    ("command", "cmd"),
-    ("setpoint_position", "sp_pos"),
-    ("setpoint_velocity", "sp_vel"),
-    ("setpoint_acceleration", "sp_acc"),
+    "position",
+    "velocity",
+    "command",
+    "setpoint_position",
+    "setpoint_velocity",
+    "setpoint_acceleration",
 )
-_TELEMETRY_NUMBERS = (("t_unix_s", "t"), ("command_N", "cmd_N"), ("tracking_error_m", "err_m"))
+_TELEMETRY_NUMBERS = ("t_unix_s", "command_N", "tracking_error_m")
 
 
 def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
@@ -877,30 +877,30 @@ def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
     }
 
 
-def _telemetry_values(sample: TelemetrySample) -> dict[str, Any]:
-    """The sample's numbers as floats under their wire keys; raises :class:`WireFormatError`
-    naming the first field a receiver would refuse."""
-    out: dict[str, Any] = {}
-    try:
-        for name, key in _TELEMETRY_VECTORS:
-            out[key] = tuple(map(float, getattr(sample, name)))
-        for name, key in _TELEMETRY_NUMBERS:
-            out[key] = float(getattr(sample, name))
-    except (TypeError, ValueError):
-        raise WireFormatError(f"{name}: expected numbers, got {getattr(sample, name)!r}") from None
-    if not all(map(math.isfinite, chain(*(out[k] for _n, k in _TELEMETRY_VECTORS)))) or not all(
-        map(math.isfinite, (out[k] for _n, k in _TELEMETRY_NUMBERS))
-    ):
-        for name, key in chain(_TELEMETRY_VECTORS, _TELEMETRY_NUMBERS):
-            if not all(map(math.isfinite, out[key] if isinstance(out[key], tuple) else [out[key]])):
-                raise WireFormatError(f"{name}: every value must be finite, got {out[key]}")
-    dim = len(out["pos"])
-    for name, key in _TELEMETRY_VECTORS:
-        if len(out[key]) != dim or dim not in (2, 3):
+def _refuse_bad_telemetry(sample: TelemetrySample) -> None:
+    """Raise :class:`WireFormatError` naming the first field of sample a receiver would refuse:
+    a vector of 2 or 3 numbers (all as long as the position), or a number, that is not finite."""
+    dim = len(sample.position)
+    for name in _TELEMETRY_VECTORS:
+        values = getattr(sample, name)
+        try:
+            floats = [float(v) for v in values]
+        except (TypeError, ValueError):
+            raise WireFormatError(f"{name}: expected numbers, got {values!r}") from None
+        if not all(map(math.isfinite, floats)):
+            raise WireFormatError(f"{name}: every value must be finite, got {floats}")
+        if len(floats) != dim or dim not in (2, 3):
             raise WireFormatError(
-                f"{name}: expected 2 or 3 numbers, as many as position ({dim}), got {len(out[key])}"
+                f"{name}: expected 2 or 3 numbers, as many as position ({dim}), got {len(floats)}"
             )
-    return out
+    for name in _TELEMETRY_NUMBERS:
+        value = getattr(sample, name)
+        try:
+            finite = math.isfinite(float(value))
+        except (TypeError, ValueError):
+            raise WireFormatError(f"{name}: expected a number, got {value!r}") from None
+        if not finite:
+            raise WireFormatError(f"{name}: every value must be finite, got {value}")
 
 
 def build_telemetry(sample: TelemetrySample) -> bytes:
@@ -923,14 +923,46 @@ def build_telemetry(sample: TelemetrySample) -> bytes:
     pv = sample.plan_version
     if pv is not None and (isinstance(pv, bool) or not isinstance(pv, int)):
         raise WireFormatError(f"plan_version: expected an integer or None, got {pv!r}")
+    try:
+        pos = tuple(map(float, sample.position))
+        vel = tuple(map(float, sample.velocity))
+        cmd = tuple(map(float, sample.command))
+        sp_pos = tuple(map(float, sample.setpoint_position))
+        sp_vel = tuple(map(float, sample.setpoint_velocity))
+        sp_acc = tuple(map(float, sample.setpoint_acceleration))
+        t, cmd_n, err = (
+            float(sample.t_unix_s),
+            float(sample.command_N),
+            float(sample.tracking_error_m),
+        )
+    except (TypeError, ValueError):
+        _refuse_bad_telemetry(sample)
+        raise
+    dim = len(pos)
+    # One sum stands for 15 finiteness tests (a NaN or an infinity makes it non-finite); only
+    # when it is not finite (possibly an overflow of huge finite values) is each field looked at.
+    if (
+        not math.isfinite(sum(chain(pos, vel, cmd, sp_pos, sp_vel, sp_acc, (t, cmd_n, err))))
+        or not 2 <= dim <= 3
+        or not dim == len(vel) == len(cmd) == len(sp_pos) == len(sp_vel) == len(sp_acc)
+    ):
+        _refuse_bad_telemetry(sample)
     wire_form = _TelemetryWire(
         v=TELEMETRY_VERSION,
         agent=sample.agent_id,
+        t=t,
         mission=sample.mission_id,
         plan_version=pv,
         state=sample.state,  # type: ignore[arg-type]  # checked above
+        pos=pos,
+        vel=vel,
+        cmd=cmd,
+        cmd_N=cmd_n,
         cmd_kind=sample.command_kind,  # type: ignore[arg-type]  # checked above
-        **_telemetry_values(sample),
+        sp_pos=sp_pos,
+        sp_vel=sp_vel,
+        sp_acc=sp_acc,
+        err_m=err,
     )
     return _encode(wire_form, "telemetry (agent_id, mission_id)")
 

@@ -7,8 +7,10 @@ routers instead: the server then opens a client session to them and hosts no rou
 
 Maps are signed with the server's Ed25519 key, generated on first run and kept in the data dir
 (``fleet_ed25519.key``, mode 0600; the public half in ``fleet_ed25519.pub``, which agents are
-given).  :meth:`Distributor.publish` is what ``POST /missions/{id}/start`` calls;
-:meth:`Distributor.withdraw` is what abort calls.  A queryable on
+given); each envelope (``firmware_sim.wire``, version 2) carries the body's bytes as sent and
+a detached signature over exactly those bytes.  :meth:`Distributor.publish` is what
+``POST /missions/{id}/start`` calls; :meth:`Distributor.withdraw` is what abort calls (a
+withdraw is signed the same way).  A queryable on
 ``fleet/<fleet>/missions/*/map`` serves each mission's newest envelope, so a late agent gets the
 current map at once.
 """

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import copy
 import json
 import stat
@@ -114,7 +115,7 @@ def test_external_router_setting_makes_the_server_a_client(tmp_path, plan) -> No
 def test_map_message_size_does_not_depend_on_the_number_of_agents(tmp_path, plan) -> None:
     raw = json.loads((EXAMPLES / "paper_case_study.json").read_text())
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    sizes, phases = {}, {}
+    sizes, body_sizes, phases = {}, {}, {}
     with Distributor(DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))) as d:
         for n in (16, 64, 400):
             sc = copy.deepcopy(raw)
@@ -128,10 +129,30 @@ def test_map_message_size_does_not_depend_on_the_number_of_agents(tmp_path, plan
             sizes[n] = d.publish(f"n{n:05d}", doc, 1_800_000_000.0)["map_bytes"]
             phases[n] = len(doc["motion_map"]["phases"])
             assert len(d.current_envelope(f"n{n:05d}")) == sizes[n]
+            body_sizes[n] = len(wire.parse_map_envelope(d.current_envelope(f"n{n:05d}")).body_bytes)
     # The same route gives the same phases for any N; the envelope holds those and nothing per
     # agent.  Only the planner's floating-point digits may differ (a repr is 1 to 24 chars).
     assert len(set(phases.values())) == 1
-    assert max(sizes.values()) - min(sizes.values()) <= 24, sizes
+    assert max(body_sizes.values()) - min(body_sizes.values()) <= 24, body_sizes
+    # the envelope carries the body in base64: 4 characters per 3 bytes, in whole quads
+    assert max(sizes.values()) - min(sizes.values()) <= 4 * (24 // 3 + 1), sizes
+
+
+def test_published_maps_and_withdraws_are_signed_over_their_body_bytes(tmp_path, plan) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    with Distributor(DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))) as d:
+        public = wire.decode_public_key(d.public_key_text)
+        res = d.publish("m1", plan, 1_800_000_000.0)
+        data = d.current_envelope("m1")
+        frame = json.loads(data)
+        assert frame["version"] == wire.ENVELOPE_VERSION == 2
+        env = wire.open_map_envelope(data, public)
+        assert env.body_bytes == base64.b64decode(frame["body"])
+        assert env.plan_version == res["plan_version"]
+        assert env.motion_map().to_dict() == plan["motion_map"]
+        w = d.withdraw("m1")
+        withdraw = wire.open_map_envelope(d.current_envelope("m1"), public)
+        assert withdraw.kind == wire.KIND_WITHDRAW and withdraw.plan_version == w["plan_version"]
 
 
 def test_bad_plan_documents_name_the_field(tmp_path) -> None:
