@@ -297,7 +297,7 @@ def follow_flight(
     start_time_unix_s: float,
     duration_s: float,
     watch: AliveWatch,
-    say: Callable[[str], None],
+    say: Say,
     noun: str,
     period_s: float,
 ) -> None:
