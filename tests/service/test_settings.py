@@ -92,3 +92,37 @@ def test_unusable_token_file(tmp_path: Path) -> None:
     f.write_text("\n")
     with pytest.raises(ValueError, match="holds no token"):
         ensure_token(Settings(data_dir=tmp_path, token_file=f))
+
+
+def test_scenario_caps_come_from_the_settings(monkeypatch: pytest.MonkeyPatch) -> None:
+    from service.scenario import DEFAULT_CAPS, ScenarioCaps
+
+    s = Settings()
+    assert s.scenario_caps() == ScenarioCaps(
+        max_agents=1_000_000, max_route_phases=200, max_obstacles=100, max_polygon_vertices=256
+    )
+    assert DEFAULT_CAPS.max_route_phases == s.max_route_phases  # the server and the CLI agree
+    assert s.route_budget_s == 60.0
+    monkeypatch.setenv("FLEET_MAX_ROUTE_PHASES", "12")
+    monkeypatch.setenv("FLEET_MAX_POLYGON_VERTICES", "8")
+    monkeypatch.setenv("FLEET_MAX_OBSTACLES", "0")
+    monkeypatch.setenv("FLEET_ROUTE_BUDGET_S", "5")
+    s = Settings()
+    caps = s.scenario_caps()
+    assert (caps.max_route_phases, caps.max_polygon_vertices, caps.max_obstacles) == (12, 8, 0)
+    assert s.route_budget_s == 5.0
+
+
+@pytest.mark.parametrize(
+    ("field", "value"),
+    [
+        ("max_route_phases", 0),
+        ("max_polygon_vertices", 2),
+        ("max_obstacles", -1),
+        ("route_budget_s", 0.0),
+        ("route_budget_s", float("inf")),
+    ],
+)
+def test_refused_caps(field: str, value: object) -> None:
+    with pytest.raises(ValidationError, match=field):
+        Settings(**{field: value})
