@@ -346,7 +346,8 @@ def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_kil
 ):
     """The demo's own processes: fleet serve with its router, and real simulated agents (one
     process hosting all 16) flying the signed map; the agent process is killed mid-flight."""
-    from service.commands.fleet_ops import AliveWatch, DemoRun
+    from service.commands.demo_harness import DemoRun
+    from service.commands.fleet_listeners import AliveWatch
 
     run = DemoRun(json.loads(CASE_STUDY.read_text()), tmp_path / "demo", fleet="viewerdemo",
                   per_process=16, rate_hz=20.0)
