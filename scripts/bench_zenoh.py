@@ -460,8 +460,7 @@ def main() -> int:
         "map_size": bench_map_size([16, 64, 256, 1024] if q else [16, 64, 256, 1024, 4096]),
         "latency": [bench_latency(16, 20 if q else 100), bench_latency(64, 20 if q else 100)],
         "checker": bench_checker(1024, 20 if q else 60),
-        "agent": bench_agent(5.0 if q else 20.0, "service.commands.fleet_ops"),
-        "agent_via_fleet_cli": bench_agent(5.0 if q else 20.0, "service.cli"),
+        "agent": bench_agent(5.0 if q else 20.0, "service.cli"),
         "wire": bench_wire(2000 if q else 20000),
     }
     if args.json:
@@ -492,15 +491,12 @@ def main() -> int:
         f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
         f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations)"
     )
-    for name, label in (
-        ("agent", "python -m service.commands.fleet_ops agent"),
-        ("agent_via_fleet_cli", "fleet agent (through service.cli)"),
-    ):
-        a = out[name]
-        print(
-            f"{label}: RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % "
-            f"of one core, telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
-        )
+    a = out["agent"]
+    print(
+        f"fleet agent (python -m service.cli agent, as fleet demo starts it): RSS "
+        f"{a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % of one core, "
+        f"telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
+    )
     print()
     print_wire(out["wire"])
     return 0
