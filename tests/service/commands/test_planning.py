@@ -16,7 +16,10 @@ from tests.service.scenarios import EXAMPLES, paper
 def fleet(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
         [sys.executable, "-m", "service.cli", *args],
-        capture_output=True, text=True, timeout=120, cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=cwd,
     )
 
 
@@ -32,8 +35,15 @@ def test_plan_prints_the_table_and_writes_the_plan(tmp_path: Path) -> None:
     assert doc["phases"][0]["peak_force_N"] == pytest.approx(0.9341, rel=1e-3)
     assert {"duration_s", "phases", "motion_map", "scenario", "certificate"} <= set(doc)
     cert = doc["certificate"]
-    for key in ("ok", "min_separation_m", "min_separation_t_s", "max_force_N",
-                "min_obstacle_clearance_m", "min_det_Q", "violations"):
+    for key in (
+        "ok",
+        "min_separation_m",
+        "min_separation_t_s",
+        "max_force_N",
+        "min_obstacle_clearance_m",
+        "min_det_Q",
+        "violations",
+    ):
         assert key in cert
 
 
@@ -47,8 +57,10 @@ def test_plan_json_output_is_one_object(tmp_path: Path) -> None:
 
 def test_sample_writes_the_arrays(tmp_path: Path) -> None:
     plan = tmp_path / "plan.json"
-    assert fleet("plan", str(EXAMPLES / "paper_case_study.json"), "-o", str(plan),
-                 "-q").returncode == 0
+    assert (
+        fleet("plan", str(EXAMPLES / "paper_case_study.json"), "-o", str(plan), "-q").returncode
+        == 0
+    )
     npz = tmp_path / "s.npz"
     r = fleet("sample", str(plan), "--dt", "0.01", "-o", str(npz))
     assert r.returncode == 0, r.stderr
@@ -126,3 +138,46 @@ def test_help_lists_every_planning_command() -> None:
         assert cmd in r.stdout
     r = fleet("plan", "--help")
     assert "minimum time" in r.stdout
+
+
+def _far_away() -> str:
+    raw = paper()
+    raw["agents"]["positions"] = [[x * 1e300, y * 1e300] for x, y in raw["agents"]["positions"]]
+    return json.dumps(raw)
+
+
+@pytest.mark.parametrize(
+    ("content", "needle"),
+    [
+        ("[" * 100_000 + "]" * 100_000, "nest 100000 deep"),
+        (
+            json.dumps(paper()).replace(
+                '"max_force_N": 2.0', '"max_force_N": 2, "max_force_N": 2000'
+            ),
+            "limits.max_force_N: the key occurs twice",
+        ),
+        (_far_away(), "agents.positions[0][0]: -1e+300 m is outside the accepted range"),
+    ],
+)
+def test_absurd_input_exits_2_naming_the_field_without_a_traceback(
+    tmp_path: Path, content: str, needle: str
+) -> None:
+    src = tmp_path / "bad.json"
+    src.write_text(content)
+    for argv in (("plan", str(src)), ("check", str(src))):
+        r = fleet(*argv)
+        assert r.returncode == 2, r.stderr
+        assert "Traceback" not in r.stderr
+        if argv[0] == "plan" or "nest" in needle or "twice" in needle:
+            assert needle in r.stderr, r.stderr
+
+
+def test_sample_refuses_a_tiny_dt_before_allocating(tmp_path: Path) -> None:
+    plan = tmp_path / "plan.json"
+    assert (
+        fleet("plan", str(EXAMPLES / "paper_case_study.json"), "-o", str(plan), "-q").returncode
+        == 0
+    )
+    r = fleet("sample", str(plan), "--dt", "1e-12", "-o", str(tmp_path / "s.npz"))
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "fleet: dt:" in r.stderr and "6.5e+12 times" in r.stderr and "use dt >=" in r.stderr
