@@ -12,6 +12,9 @@ import pytest
 
 from tests.service.scenarios import EXAMPLES, paper
 
+# every test runs `fleet` as a real subprocess (each one imports the planning stack afresh)
+pytestmark = pytest.mark.slow
+
 
 def fleet(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
