@@ -410,19 +410,28 @@ def pair_extremes(x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np
 def agent_obstacle_clearance(spec: ScenarioSpec, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Clearance of every agent's disc or sphere from the nearest obstacle, and which obstacle.
 
-    x: positions, m, shape (K, N, dim).  Returns (min over agents of distance - inflation, m,
-    shape (K,), obstacle index shape (K,)); a centre inside an obstacle has distance 0.
+    x: positions, m, shape (K, N, dim).  Returns (min over agents of the signed distance minus
+    the inflation, m, shape (K,), obstacle index shape (K,)).  The signed distance of a centre
+    inside an obstacle is minus its depth (the distance to the nearest face, side, top or
+    bottom), so a penetration reads as such.
     """
     K, N, dim = x.shape
     pts = x.reshape(-1, dim)
     best = np.full(K, np.inf)
     which = np.full(K, -1)
     for j, ob in enumerate(spec.obstacles):
-        d = shapely.distance(shapely.points(pts[:, 0], pts[:, 1]), ob.polygon)
+        px, py = pts[:, 0], pts[:, 1]
+        d_out = shapely.distance(shapely.points(px, py), ob.polygon)  # 0 inside
+        inside = shapely.contains_xy(ob.polygon, px, py)
+        depth = np.where(inside, shapely.distance(shapely.points(px, py), ob.polygon.exterior), 0.0)
         if dim == 3 and ob.z_range is not None:
             z = pts[:, 2]
             dz = np.maximum(0.0, np.maximum(ob.z_range[0] - z, z - ob.z_range[1]))
-            d = np.hypot(d, dz)
+            depth_z = np.minimum(z - ob.z_range[0], ob.z_range[1] - z)  # > 0 within the range
+            inside &= dz == 0.0
+            d = np.where(inside, -np.minimum(depth, depth_z), np.hypot(d_out, dz))
+        else:
+            d = np.where(inside, -depth, d_out)
         dk = d.reshape(K, N).min(axis=1) - spec.inflation_m
         better = dk < best
         best[better], which[better] = dk[better], j

@@ -14,19 +14,20 @@ onboard evaluator at ordinary magnitudes, and planted faults.
 from __future__ import annotations
 
 import copy
+import json
 import math
 from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, assume, event, example, given, settings
+from hypothesis import HealthCheck, assume, event, example, given, note, settings
 from hypothesis import strategies as st
 from scipy.spatial.distance import pdist
 
 from firmware_sim.evaluator import affine_state
 from firmware_sim.profiles import MinJerk
-from service.errors import ScenarioError
-from service.pipeline import plan_scenario
+from service.errors import PlanFileError, ScenarioError
+from service.pipeline import certify_document, plan_scenario, plan_to_document
 from service.planner import Plan
 from tests.bruteforce import (
     EXACT_PAIRS_MAX_N,
@@ -109,6 +110,37 @@ FLAT_2D_MIN_TIME: dict[str, Any] = {
 """The minimum-time version: timed on the hull's ends, the middle agent reached 2.0173 N."""
 
 
+FOUND_CLEARANCE_FAR_OUT: dict[str, Any] = {
+    "name": "found-clearance-1e5",
+    "dim": 2,
+    "agents": {
+        "positions": [[99999.5, 100000.0], [100000.5, 100000.0], [100000.3, 100000.0]],
+        "radius_m": 0.02,
+        "mass_kg": 1.0,
+    },
+    "limits": {"max_force_N": 1.0},
+    "start": {"center": [100000.0, 100000.0], "size": [1.0, 0.0001]},
+    "goal": {"center": [100000.0, 100000.0]},
+    "route": [{"scale": [0.5, 1.0]}],
+    "obstacles": [
+        {
+            "name": "B0",
+            "polygon": [
+                [100001.0, 99999.75],
+                [100003.0, 99999.75],
+                [100003.0, 100000.25],
+                [100001.0, 100000.25],
+            ],
+        }
+    ],
+}
+"""Found by the property test (shrunk by hand): the start box is 0.5 m from B0 (0.48 m after the
+radius); the certificate once reported 0.539 m at t = 0, while at the origin it reports 0.48 m."""
+
+FOUND = {"clearance-far-out": FOUND_CLEARANCE_FAR_OUT}
+"""Scenarios the property tests found, kept as plain tests (the hypothesis database is local)."""
+
+
 def _plan_or_skip(raw: dict[str, Any]) -> Plan:
     """The plan of a scenario; a scenario refused by validation is skipped (assume)."""
     try:
@@ -123,8 +155,7 @@ def _brute(p: Plan, raw: dict[str, Any]) -> BruteForce:
     return check_plan(p.motion_map.to_dict(), raw, p.scenario.positions)
 
 
-def _summary(p: Plan, bf: BruteForce) -> str:
-    c = p.certificate
+def _summary(c: Any, bf: BruteForce) -> str:
     claim = {
         k: getattr(c, k)
         for k in (
@@ -155,22 +186,26 @@ def _summary(p: Plan, bf: BruteForce) -> str:
     return f"certificate {claim}\nviolations {viol}\nbrute force {truth}"
 
 
-def assert_certificate_holds(p: Plan, bf: BruteForce) -> None:
+def assert_certificate_holds(cert: Any, bf: BruteForce) -> None:
     """SAFE: brute force finds nothing and every margin bounds its brute-force value.
-    Not SAFE: every brute-force finding is among the reported violations."""
-    cert = p.certificate
+    Not SAFE: every brute-force finding is among the reported violations (or the certificate
+    reports that the map does not match its scenario).
+
+    cert: a :class:`service.certificate.Certificate`."""
     problems: list[str] = []
     if cert.ok:
         problems += [f"SAFE but {v}" for v in violations(bf)]
         problems += [f"SAFE but {d}" for d in certificate_discrepancies(cert, bf)]
-    else:
+    elif "consistency" not in {v.constraint for v in cert.violations}:
+        # (a map that does not match its scenario voids every box-based figure: reporting the
+        # mismatch accounts for whatever the agents then do)
         kinds = {v.constraint for v in cert.violations}
         for line in violations(bf):
             name = line.split(":")[0]
             expected = EXPECTED_KINDS.get(name)
             if (expected is None and not kinds) or (expected is not None and not kinds & expected):
                 problems.append(f"not reported: {line}")
-    assert not problems, "\n".join(problems) + "\n" + _summary(p, bf)
+    assert not problems, "\n".join(problems) + "\n" + _summary(cert, bf)
 
 
 # --- the checker, validated on known truths ------------------------------------------------------
@@ -309,8 +344,8 @@ def test_issue_flat_swarm_is_not_certified(raw: dict[str, Any]) -> None:
     p = plan_scenario(copy.deepcopy(raw))
     bf = _brute(p, raw)
     assert violations(bf), "the checker must see the violation"
-    assert not p.certificate.ok, _summary(p, bf)
-    assert_certificate_holds(p, bf)
+    assert not p.certificate.ok, _summary(p.certificate, bf)
+    assert_certificate_holds(p.certificate, bf)
 
 
 def test_issue_flat_swarm_minimum_time_holds() -> None:
@@ -318,18 +353,26 @@ def test_issue_flat_swarm_minimum_time_holds() -> None:
     it peaked at 2.0173 N, which a SAFE certificate must not allow."""
     p = plan_scenario(copy.deepcopy(FLAT_2D_MIN_TIME))
     bf = _brute(p, FLAT_2D_MIN_TIME)
-    assert_certificate_holds(p, bf)
-    assert p.certificate.ok, _summary(p, bf)
+    assert_certificate_holds(p.certificate, bf)
+    assert p.certificate.ok, _summary(p.certificate, bf)
 
 
 # --- the property tests --------------------------------------------------------------------------
 
 
 def _property(raw: dict[str, Any]) -> None:
+    note(f"scenario: {json.dumps(raw)}")  # printed with a failure: replay it with fleet plan
     p = _plan_or_skip(raw)
     event(f"{raw['name']}: {'SAFE' if p.certificate.ok else 'not safe'}")
     bf = _brute(p, raw)
-    assert_certificate_holds(p, bf)
+    assert_certificate_holds(p.certificate, bf)
+
+
+@pytest.mark.parametrize("name", sorted(FOUND))
+def test_found_cases_hold(name: str) -> None:
+    raw = FOUND[name]
+    p = plan_scenario(copy.deepcopy(raw))
+    assert_certificate_holds(p.certificate, _brute(p, raw))
 
 
 @FAST
@@ -352,3 +395,109 @@ def test_3d_certified_plans_survive_brute_force(raw: dict[str, Any]) -> None:
 @given(raw=st.sampled_from([2, 3]).flatmap(lambda d: brute_force_scenarios(dim=d)))
 def test_many_certified_plans_survive_brute_force(raw: dict[str, Any]) -> None:
     _property(raw)
+
+
+# --- edited plan documents (issue 11, item 4): nothing is trusted because a file states it ------
+
+
+def _shift_scenario(doc: dict[str, Any], d: list[float]) -> None:
+    """Move the scenario's start box and agents by d (m); the map is left as it was."""
+    sc = doc["scenario"]
+    sc["start"]["center"] = [c + e for c, e in zip(sc["start"]["center"], d, strict=True)]
+    sc["agents"]["positions"] = [
+        [c + e for c, e in zip(p, d, strict=True)] for p in sc["agents"]["positions"]
+    ]
+
+
+def _turn_reference(doc: dict[str, Any], rad: float) -> None:
+    """Turn the map's reference yaw (and phase 0's start pose, which must equal it) by rad."""
+    mm = doc["motion_map"]
+    mm["reference"]["yaw_rad"] += rad
+    mm["phases"][0]["from"]["yaw_rad"] += rad
+
+
+def _shift_map(doc: dict[str, Any], d: list[float]) -> None:
+    """Move every pose of the map by d (m); the scenario is left as it was."""
+    mm = doc["motion_map"]
+    mm["reference"]["center"] = [c + e for c, e in zip(mm["reference"]["center"], d, strict=True)]
+    for ph in mm["phases"]:
+        for end in ("from", "to"):
+            ph[end]["center"] = [c + e for c, e in zip(ph[end]["center"], d, strict=True)]
+
+
+def _shorten_phase(doc: dict[str, Any], k: int, factor: float) -> None:
+    """Scale phase k's duration by factor, keeping the phases contiguous."""
+    phases = doc["motion_map"]["phases"]
+    phases[k]["duration_s"] *= factor
+    t = 0.0
+    for ph in phases:
+        ph["t0_s"] = t
+        t += ph["duration_s"]
+
+
+def _recheck(doc: dict[str, Any]) -> tuple[Any, BruteForce]:
+    """certify_document's certificate of an edited document, and the brute force of the same
+    document (its map flown by its scenario's agents)."""
+    cert = certify_document(copy.deepcopy(doc))
+    return cert, check_plan(doc["motion_map"], doc["scenario"])
+
+
+def test_edited_plan_with_the_swarm_shifted_is_not_certified() -> None:
+    """The issue: start box and agents moved 0.7 m (here down): an agent enters O1 (-0.075 m
+    at t = 2.907 s) and the swarm misses the goal by 0.315 m = 0.45 x 0.7."""
+    doc = plan_to_document(plan_scenario(example_file("paper_case_study")))
+    _shift_scenario(doc, [0.0, -0.7])
+    cert, bf = _recheck(doc)
+    assert bf.min_obstacle_clearance is not None
+    assert bf.min_obstacle_clearance.value == pytest.approx(-0.075, abs=1e-6)
+    assert bf.min_obstacle_clearance.t_s == pytest.approx(2.907, abs=2e-3)
+    assert bf.goal_excess_m == pytest.approx(0.315, abs=1e-6)
+    assert not cert.ok, _summary(cert, bf)
+    assert_certificate_holds(cert, bf)
+
+
+def test_edited_plan_with_the_reference_yaw_turned_is_not_certified() -> None:
+    doc = plan_to_document(plan_scenario(example_file("paper_case_study")))
+    _turn_reference(doc, math.radians(30.0))
+    cert, bf = _recheck(doc)
+    assert bf.goal_excess_m > 0.1
+    assert not cert.ok, _summary(cert, bf)
+    assert_certificate_holds(cert, bf)
+
+
+EDITS = ("shift scenario", "turn reference", "shift map", "shorten phase")
+
+
+@FAST
+@given(
+    raw=st.sampled_from([2, 3]).flatmap(lambda d: brute_force_scenarios(dim=d)),
+    edit=st.sampled_from(EDITS),
+    amount=st.floats(1e-3, 1.0),
+    sign=st.sampled_from([-1.0, 1.0]),
+)
+def test_edited_plans_are_certified_only_when_brute_force_agrees(
+    raw: dict[str, Any], edit: str, amount: float, sign: float
+) -> None:
+    """A plan document edited by hand (scenario or map moved, the reference turned, a phase
+    shortened) and re-certified as ``fleet check`` does: the verdict must hold under brute force."""
+    note(f"scenario: {json.dumps(raw)}")
+    p = _plan_or_skip(raw)
+    doc = plan_to_document(p)
+    dim = raw["dim"]
+    amount *= sign
+    length = float(max(raw["start"]["size"]))
+    if edit == "shift scenario":
+        _shift_scenario(doc, [amount * length] + [0.0] * (dim - 1))
+    elif edit == "turn reference":
+        _turn_reference(doc, amount)
+    elif edit == "shift map":
+        _shift_map(doc, [0.0] * (dim - 1) + [amount * length])
+    else:
+        _shorten_phase(doc, len(doc["motion_map"]["phases"]) - 1, 0.5 + 0.49 * abs(amount))
+    try:
+        cert, bf = _recheck(doc)
+    except (ScenarioError, PlanFileError) as e:  # e.g. agents moved out of the domain
+        event(f"edited document refused: {e.reasons[0].field}")
+        return
+    event(f"{edit}: {'SAFE' if cert.ok else 'not safe'}")
+    assert_certificate_holds(cert, bf)
