@@ -28,7 +28,7 @@ from __future__ import annotations
 import contextlib
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -578,9 +578,11 @@ class OffboardClient:
         st.last_s = now_s
         return msg
 
-    def _to_ned(self, sp: object) -> tuple[Vector3, Vector3, Vector3]:
+    def _to_ned(self, sp: Iterable[Iterable[float]]) -> tuple[Vector3, Vector3, Vector3]:
+        # typed as the source promises; checked as if it promised nothing, since a source is
+        # user code and a bad setpoint must be counted and skipped, not crash the stream
         try:
-            parts = tuple(sp)  # type: ignore[arg-type]
+            parts = tuple(sp)
         except TypeError:
             raise ValueError(
                 f"setpoint: expected (position, velocity, acceleration), got {sp!r}"

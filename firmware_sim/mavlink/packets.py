@@ -23,13 +23,47 @@ import struct
 import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any, Protocol
 
 os.environ["MAVLINK20"] = "1"
 
 from pymavlink.dialects.v20 import common as mav
 
-Message = mav.MAVLink_message
-"""A pymavlink message object (the builders' result, :func:`decode`'s items)."""
+
+class Message(Protocol):
+    """A pymavlink message object (the builders' result, :func:`decode`'s items).
+
+    The one typed boundary to pymavlink, which ships no type information (no ``py.typed``): the
+    methods every ``MAVLink_message`` has are typed as pymavlink 2.4 defines them; a message's
+    own fields (``msg.param1``, ``msg.type_mask`` ...) differ per message type and are generated
+    at runtime, so they read as ``Any`` through ``__getattr__``.  The ``parse_*`` functions are
+    where those fields get checked and turned into typed value objects.
+    """
+
+    def get_type(self) -> str:
+        """The message name, e.g. ``"HEARTBEAT"`` (``"BAD_DATA"`` for unparsable bytes)."""
+        ...
+
+    def get_srcSystem(self) -> int:
+        """Sender system id from the received header, 0..255."""
+        ...
+
+    def get_srcComponent(self) -> int:
+        """Sender component id from the received header, 0..255."""
+        ...
+
+    def get_seq(self) -> int:
+        """Sequence number from the received header, 0..255."""
+        ...
+
+    def pack(self, mav: Any, force_mavlink1: bool = False) -> bytes:
+        """Wire bytes under the header state of the ``mav.MAVLink`` packer ``mav``."""
+        ...
+
+    def __getattr__(self, name: str) -> Any:
+        """A message field by name (its type is the message definition's, unknown here)."""
+        ...
+
 
 Vector3 = tuple[float, float, float]
 
@@ -189,6 +223,12 @@ def _finite(value: float, field: str) -> float:
     if not math.isfinite(v):
         raise PacketError(f"{field}: must be finite, got {v}")
     return v
+
+
+def _vector3(msg: Message, fields: tuple[str, str, str]) -> Vector3:
+    """Three finite fields of a message, in order, as a vector (unit per message)."""
+    x, y, z = (_finite(getattr(msg, f), f) for f in fields)
+    return x, y, z
 
 
 def _text(value: str, field: str, size: int) -> bytes:
@@ -496,7 +536,7 @@ def parse_set_position_target_local_ned(msg: Message) -> PositionTarget:
         if group == bits:
             parts.append(None)
         elif group == 0:
-            parts.append(tuple(_finite(getattr(msg, f), f) for f in fields))  # type: ignore[arg-type]
+            parts.append(_vector3(msg, fields))
         else:
             raise PacketError(
                 f"type_mask: the {name} bits must be all set or all clear, got "
@@ -546,9 +586,9 @@ def build_local_position_ned(
 def parse_local_position_ned(msg: Message) -> LocalPosition:
     """A LOCAL_POSITION_NED as a :class:`LocalPosition`; non-finite values are refused."""
     _expect(msg, "LOCAL_POSITION_NED")
-    pos = tuple(_finite(getattr(msg, f), f) for f in ("x", "y", "z"))
-    vel = tuple(_finite(getattr(msg, f), f) for f in ("vx", "vy", "vz"))
-    return LocalPosition(msg.time_boot_ms, pos, vel)  # type: ignore[arg-type]
+    pos = _vector3(msg, ("x", "y", "z"))
+    vel = _vector3(msg, ("vx", "vy", "vz"))
+    return LocalPosition(msg.time_boot_ms, pos, vel)
 
 
 def build_attitude(
@@ -596,8 +636,8 @@ def build_attitude_target(
 def parse_attitude_target(msg: Message) -> AttitudeTarget:
     """An ATTITUDE_TARGET as an :class:`AttitudeTarget`; non-finite thrust is refused."""
     _expect(msg, "ATTITUDE_TARGET")
-    q = tuple(float(c) for c in msg.q)
-    return AttitudeTarget(msg.time_boot_ms, q, _finite(msg.thrust, "thrust"))  # type: ignore[arg-type]
+    w, x, y, z = (float(c) for c in msg.q)
+    return AttitudeTarget(msg.time_boot_ms, (w, x, y, z), _finite(msg.thrust, "thrust"))
 
 
 def build_global_position_int(

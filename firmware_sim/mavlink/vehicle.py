@@ -36,7 +36,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import ClassVar
 
@@ -51,7 +51,7 @@ from firmware_sim.mavlink.frames import (
     thrust_to_rotation,
 )
 from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
-from firmware_sim.vehicles import Multirotor3D, VehicleState, vehicle_model
+from firmware_sim.vehicles import Multirotor3D, Setpoint, VehicleState, vehicle_model
 
 mav = pk.mav
 Message = pk.Message
@@ -534,7 +534,8 @@ class SimulatedPX4:
                 )
             )
 
-    def _setpoint_enu(self, now_s: float, dt: float) -> tuple[tuple[float, ...], ...]:
+    def _setpoint_enu(self, now_s: float, dt: float) -> Setpoint:
+        """The (position m, velocity m/s, acceleration m/s^2) ENU setpoint flown at now_s (s)."""
         zero = (0.0, 0.0, 0.0)
         if self.mode != pk.OFFBOARD or self._target is None:
             return self._hold_enu, zero, zero
@@ -543,6 +544,8 @@ class SimulatedPX4:
         # the step's start is dated back rather than flown early
         age = min(max(now_s - self._target_rx_s, -MAX_EXTRAPOLATION_S), MAX_EXTRAPOLATION_S)
         a = ned_to_enu(t.acceleration) if t.acceleration is not None else zero
+        v0: Sequence[float]
+        v: Sequence[float]
         if t.velocity is not None:
             v0 = ned_to_enu(t.velocity)
             v = tuple(v0[i] + a[i] * age for i in range(3))
