@@ -68,3 +68,44 @@ def test_degenerate_swarms_keep_their_extreme_points(X) -> None:
     for _ in range(20):
         w = rng.normal(size=X.shape[1])
         assert max(X[list(h)] @ w) == pytest.approx(max(X @ w))
+
+
+@st.composite
+def near_degenerate_sets(draw) -> np.ndarray:
+    """Flat, collinear or coincident-within-1e-9 point sets, rotated and moved anywhere."""
+    dim = draw(st.sampled_from([2, 3]))
+    n = draw(st.integers(3, 40))
+    rng = np.random.default_rng(draw(st.integers(0, 2**31)))
+    kind = draw(st.sampled_from(["flat", "collinear", "coincident"]))
+    X = rng.uniform(-2, 2, (n, dim))
+    thin = draw(st.sampled_from([0.0, 1e-12, 1e-9, 4e-7, 1e-6]))
+    if kind == "flat":
+        X[:, -1] = rng.uniform(-thin, thin, n)
+    elif kind == "collinear":
+        X[:, 1:] = rng.uniform(-thin, thin, (n, dim - 1))
+    else:
+        X = X[rng.integers(0, max(1, n // 4), n)] + rng.uniform(-1e-9, 1e-9, (n, dim))
+    Qr, _ = np.linalg.qr(rng.normal(size=(dim, dim)))
+    if draw(st.booleans()):
+        X = X @ Qr.T
+    return X + rng.uniform(-100, 100, dim) * draw(st.sampled_from([0.0, 1.0]))
+
+
+@settings(max_examples=200, deadline=None)
+@given(X=near_degenerate_sets(), seed=st.integers(0, 2**31))
+def test_peak_over_the_hull_is_the_peak_over_every_point(X, seed) -> None:
+    """For convex functions |A X + b| (what force and thrust are), hull max == all-points max."""
+    h = hull_vertices(X)
+    rng = np.random.default_rng(seed)
+    for _ in range(10):
+        A = rng.normal(size=(X.shape[1], X.shape[1])) * rng.choice([1.0, 1e6, 1e9], X.shape[1])
+        b = rng.normal(size=X.shape[1])
+        f = np.linalg.norm((X - X.mean(axis=0)) @ A.T + b, axis=1)
+        assert f[h].max() == f.max()
+    w = rng.normal(size=X.shape[1])
+    assert (X[h] @ w).max() == (X @ w).max()
+
+
+def test_the_near_flat_swarm_of_issue_11_keeps_its_middle_agent() -> None:
+    X = np.array([(-2, 0), (-1, 0), (0, 4e-7), (1, 0), (2, 0)], dtype=float)
+    assert 2 in hull_vertices(X).tolist()
