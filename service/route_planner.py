@@ -17,16 +17,25 @@ Method (deterministic: no random sampling, so a scenario always gives the same p
    is handled the same way through its complement.  In 3-D a vertical prism only matters at
    altitudes where the box's vertical extent meets its z range, so the search runs on a few
    altitude levels (the start's, the goal's and the middles of the gaps between obstacle
-   heights) joined by vertical moves where the transition is free at every altitude in between.
+   heights) joined by vertical moves wherever the move is free at every altitude in between: at
+   the levels' vertices, at the start and goal, and at one point of every free region of the
+   move (so a plain gap between two walls is a place to change height).
 3. **Shortest path.**  A visibility graph over the free space's reflex vertices (plus start and
    goal, on every level), searched with Dijkstra (scipy).
 4. **Fewer, faster phases.**  The path's corners become box poses; the first leg also deforms from
-   the start box to the candidate shape and the last leg to the goal box.  A greedy shortcut
-   then joins poses as far ahead as the swept box stays clear (exact swept-box clearance, proven
-   between samples with a Lipschitz bound in the phase's progress), which merges collinear legs
-   and lets a phase translate and deform at once where that is safe.
+   the start box to the travelling shape and the last leg to the goal box.  A greedy shortcut
+   then joins poses as far ahead as the swept box stays clear (exact for translations, whose
+   swept region is the convex hull of the two boxes; otherwise proven between samples with a
+   Lipschitz bound in the phase's progress), which merges collinear legs, lets a phase translate
+   and deform at once where that is safe, and in 3-D turns a climb at one spot into a slope.
 5. **Pick the fastest.**  Each candidate's route is timed with the minimum-time rules; the fastest
    is returned.  Timing depends only on the hull's vertices, so the search does not depend on N.
+6. **Shapes that change along the route.**  When no single travelling shape has a route (a turn
+   for one slot and back for the next corridor), one graph holds a layer per shape (the start's,
+   the goal's, and the most contracted shape at every candidate yaw) and joins two layers where
+   the box can change between their shapes in place: where a disc enclosing both boxes is clear
+   (or, for two shapes of the same yaw, the box of their larger extents).  Dijkstra then picks
+   where to change shape; the deformation becomes its own phase unless the shortcut merges it.
 
 When no candidate has a route, :class:`NoRouteError` says why: the narrowest passage between start
 and goal (the widest disc that can travel from one to the other) against the width the swarm needs
@@ -37,8 +46,8 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable
-from dataclasses import dataclass
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
 
 import numpy as np
 import shapely
@@ -56,9 +65,12 @@ from service.route_timing import phase_timings
 from service.scenario import RouteStep, Scenario
 
 MAX_CANDIDATES = 48
-"""Shapes tried at most (each costs one configuration space per altitude level)."""
+"""Shapes tried at most one at a time (each costs one configuration space per altitude level)."""
 _EPS_M = 1e-7
 _BIG = 1e6
+_ARC_SEGMENTS = 8
+"""Segments per quarter circle when a disc's configuration space is a buffer; the buffer distance
+is divided by cos(pi / (4 * _ARC_SEGMENTS)) so that the polygon encloses the true circle."""
 
 
 class NoRouteError(ScenarioError):
@@ -82,13 +94,15 @@ class RouteResult:
     steps: tuple[RouteStep, ...]
     """The route, as ordinary route steps (durations left to the minimum-time rules)."""
     shape: Shape
-    """The travelling shape chosen."""
+    """The travelling shape chosen; with several, the most deformed one."""
     min_time_s: float
     """Total of the phases' minimum durations, s."""
     candidates_tried: int
-    """Shapes whose configuration space was searched."""
+    """Shapes whose configuration space was searched one at a time."""
     candidates_with_route: int
     """Of those, how many had a route."""
+    shapes: tuple[Shape, ...] = field(default=())
+    """The travelling shapes in the order the route takes them (one unless the shape changes)."""
 
 
 def _box_points(half: np.ndarray, yaw: float) -> np.ndarray:
@@ -111,53 +125,6 @@ def _minkowski(poly: Polygon, pts: np.ndarray) -> Polygon:
     return unary_union(sums)
 
 
-def _relevant(ob: Prism, z_lo: float | None, z_hi: float | None, grow: float) -> bool:
-    if ob.z_range is None or z_lo is None or z_hi is None:
-        return True
-    return z_hi + grow > ob.z_range[0] and z_lo - grow < ob.z_range[1]
-
-
-def free_space(
-    world: World,
-    half: np.ndarray,
-    yaw: float,
-    grow: float,
-    z_span: tuple[float, float] | None,
-    frame: Polygon,
-) -> Polygon:
-    """Centres where a box of half sizes ``half`` (m) and yaw (rad) keeps ``grow`` m clear.
-
-    z_span: in 3-D, the lowest and highest altitude of the box's centre on this level (or across a
-    vertical move), m; None in 2-D.  frame: a polygon bounding the search without a domain.
-    Returns a (Multi)Polygon, possibly empty.
-    """
-    pts = _box_points(half, yaw)
-    z_lo = z_hi = None
-    if z_span is not None:
-        z_lo, z_hi = z_span[0] - half[2], z_span[1] + half[2]
-    blocked = [
-        _minkowski(ob.polygon, pts)
-        for ob in world.obstacles
-        if _relevant(ob, z_lo, z_hi, grow)
-    ]
-    region = frame
-    if world.domain is not None:
-        dom = world.domain
-        if dom.z_range is not None and z_lo is not None and z_hi is not None and (
-            z_lo - grow < dom.z_range[0] or z_hi + grow > dom.z_range[1]
-        ):
-            return Polygon()
-        region = dom.polygon
-        minx, miny, maxx, maxy = dom.polygon.bounds
-        span = max(maxx - minx, maxy - miny)
-        band = box(minx - span, miny - span, maxx + span, maxy + span).difference(dom.polygon)
-        blocked.append(_minkowski_multi(band, pts))
-    if not blocked:
-        return region
-    grown = unary_union(blocked).buffer(grow, join_style="mitre", mitre_limit=10.0)
-    return region.difference(grown)
-
-
 def _minkowski_multi(geom, pts: np.ndarray):
     polys = geom.geoms if hasattr(geom, "geoms") else [geom]
     out = []
@@ -166,6 +133,12 @@ def _minkowski_multi(geom, pts: np.ndarray):
             v = np.asarray(tri.exterior.coords)[:-1]
             out.append(MultiPoint((v[:, None, :] + pts[None, :, :]).reshape(-1, 2)).convex_hull)
     return unary_union(out)
+
+
+def _relevant(ob: Prism, z_lo: float | None, z_hi: float | None, grow: float) -> bool:
+    if ob.z_range is None or z_lo is None or z_hi is None:
+        return True
+    return z_hi + grow > ob.z_range[0] and z_lo - grow < ob.z_range[1]
 
 
 def reflex_vertices(region) -> np.ndarray:
@@ -188,6 +161,20 @@ def reflex_vertices(region) -> np.ndarray:
     return np.concatenate(out) if out else np.zeros((0, 2))
 
 
+def _inner_points(region) -> np.ndarray:
+    """One point inside every part of a (Multi)Polygon: shape (K, 2), m."""
+    polys = region.geoms if hasattr(region, "geoms") else [region]
+    pts = [np.asarray(p.point_on_surface().coords[0]) for p in polys if not p.is_empty]
+    return np.array(pts) if pts else np.zeros((0, 2))
+
+
+def _unique(points: Sequence[np.ndarray]) -> np.ndarray:
+    """Distinct points (to 1 nm): shape (K, 2), m."""
+    if not len(points):
+        return np.zeros((0, 2))
+    return np.unique(np.round(np.asarray(points, dtype=float).reshape(-1, 2), 9), axis=0)
+
+
 def _visible_pairs(region_test, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs (i, j) of pts (K, 2) whose segment stays in region_test; with their lengths."""
     K = len(pts)
@@ -199,32 +186,220 @@ def _visible_pairs(region_test, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return i[ok], j[ok], np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1)
 
 
-def swept_clear(
-    world: World, start_size: np.ndarray, a: BoxPose, b: BoxPose, need_m: float
-) -> bool:
-    """Whether the box keeps ``need_m`` m from obstacles and the domain while it moves a -> b.
+@dataclass(frozen=True, eq=False)
+class _Free:
+    """A free region of box centres (shapely (Multi)Polygon, m) and its prepared, slightly grown
+    copy for covers tests."""
 
-    The box's features are interpolated linearly in the phase's progress s in [0, 1], as the
-    evaluator does (the profile changes when, not where).  Proven between samples with the
-    Lipschitz bound |d corner / ds| <= |dc| + |dpsi| r_max + |dS * L / 2|.
+    region: object
+    test: object
+
+    @property
+    def empty(self) -> bool:
+        return bool(self.region.is_empty)
+
+
+def _free(region) -> _Free:
+    test = region.buffer(_EPS_M) if not region.is_empty else region
+    shapely.prepare(test)
+    return _Free(region, test)
+
+
+class _Space:
+    """Configuration-space queries for one scenario, cached for one search.
+
+    Pure: it only memoises geometry computed from the scenario.
     """
-    half0 = np.asarray(start_size) / 2.0
-    ca, cb = np.asarray(a.center), np.asarray(b.center)
-    Sa, Sb = np.asarray(a.scale), np.asarray(b.scale)
-    dpsi = b.yaw_rad - a.yaw_rad
 
-    def clearance(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        c = ca[None, :] + s[:, None] * (cb - ca)[None, :]
-        yaw = a.yaw_rad + s * dpsi
-        half = (Sa[None, :] + s[:, None] * (Sb - Sa)[None, :]) * half0[None, :]
-        d, _ = world.obstacle_clearance(c, yaw, half)
-        d = np.minimum(d, world.domain_clearance(c, yaw, half))
-        return d - need_m, np.zeros(len(s), dtype=int)
+    def __init__(self, scenario: Scenario) -> None:
+        self.sc = scenario
+        self.world = scenario.world
+        self.dim = scenario.dim
+        self.half0 = np.asarray(scenario.start.size, dtype=float) / 2.0
+        self.grow = scenario.inflation_m + planning_margin(scenario)
+        self.need = scenario.inflation_m + 0.5 * planning_margin(scenario)
+        self.frame = _frame(scenario)
+        obs = self.world.obstacles
+        self.polys = [ob.polygon for ob in obs]
+        self.bounds = np.array([p.bounds for p in self.polys]) if obs else np.zeros((0, 4))
+        self.zr = np.array(
+            [ob.z_range if ob.z_range is not None else (-_BIG, _BIG) for ob in obs]
+        ).reshape(-1, 2)
+        for p in self.polys:
+            shapely.prepare(p)
+        dom = self.world.domain
+        self.band = None
+        if dom is not None:
+            minx, miny, maxx, maxy = dom.polygon.bounds
+            span = max(maxx - minx, maxy - miny)
+            self.band = box(minx - span, miny - span, maxx + span, maxy + span).difference(
+                dom.polygon
+            )
+        self._sums: dict[tuple, list] = {}
+        self._band_sums: dict[tuple, object] = {}
+        self._regions: dict[tuple, _Free] = {}
 
-    r_max = max(float(np.linalg.norm(Sa * half0)), float(np.linalg.norm(Sb * half0)))
-    lip = float(np.linalg.norm(cb - ca)) + abs(dpsi) * r_max + float(np.linalg.norm((Sb - Sa)
-                                                                                   * half0))
-    return prove_bound(clearance, 0.0, 1.0, max(lip, 1e-12), 0.0, upper=False).status == "ok"
+    # -- configuration spaces ---------------------------------------------------------------
+
+    def _z_limits(self, half_z: float, z_span: tuple[float, float] | None):
+        if z_span is None:
+            return None, None
+        return z_span[0] - half_z, z_span[1] + half_z
+
+    def _relevant_idx(self, z_lo: float | None, z_hi: float | None, grow: float) -> tuple:
+        return tuple(
+            i for i, ob in enumerate(self.world.obstacles) if _relevant(ob, z_lo, z_hi, grow)
+        )
+
+    def _domain_z_ok(self, z_lo: float | None, z_hi: float | None, grow: float) -> bool:
+        dom = self.world.domain
+        if dom is None or dom.z_range is None or z_lo is None or z_hi is None:
+            return True
+        return z_lo - grow >= dom.z_range[0] and z_hi + grow <= dom.z_range[1]
+
+    def free(self, shape: Shape, z_span: tuple[float, float] | None) -> _Free:
+        """Centres where the box of ``shape`` keeps ``grow`` m clear at every altitude of its
+        centre in z_span (m, 3-D; None in 2-D)."""
+        half = np.asarray(shape.scale) * self.half0
+        z_lo, z_hi = self._z_limits(float(half[2]) if self.dim == 3 else 0.0, z_span)
+        if not self._domain_z_ok(z_lo, z_hi, self.grow):
+            return _free(Polygon())
+        key_shape = (round(shape.yaw_rad, 12), round(float(half[0]), 12), round(float(half[1]), 12))
+        rel = self._relevant_idx(z_lo, z_hi, self.grow)
+        key = ("box", key_shape, rel)
+        if key in self._regions:
+            return self._regions[key]
+        pts = _box_points(half, shape.yaw_rad)
+        if key_shape not in self._sums:
+            self._sums[key_shape] = [None] * len(self.polys)
+        sums = self._sums[key_shape]
+        blocked = []
+        for i in rel:
+            if sums[i] is None:
+                sums[i] = _minkowski(self.polys[i], pts)
+            blocked.append(sums[i])
+        region = self.frame
+        if self.band is not None:
+            if key_shape not in self._band_sums:
+                self._band_sums[key_shape] = _minkowski_multi(self.band, pts)
+            blocked.append(self._band_sums[key_shape])
+            region = self.world.domain.polygon
+        if blocked:
+            grown = unary_union(blocked).buffer(self.grow, join_style="mitre", mitre_limit=10.0)
+            region = region.difference(grown)
+        out = _free(region)
+        self._regions[key] = out
+        return out
+
+    def free_disc(self, radius: float, half_z: float, z: float | None) -> _Free:
+        """Centres where a disc of ``radius`` m (in 3-D a cylinder of half height half_z m at
+        altitude z m) keeps ``grow`` m clear: where a box inside it may turn freely."""
+        z_lo, z_hi = self._z_limits(half_z, None if z is None else (z, z))
+        if not self._domain_z_ok(z_lo, z_hi, self.grow):
+            return _free(Polygon())
+        rel = self._relevant_idx(z_lo, z_hi, self.grow)
+        key = ("disc", round(radius, 12), rel)
+        if key in self._regions:
+            return self._regions[key]
+        d = (radius + self.grow) / math.cos(math.pi / (4 * _ARC_SEGMENTS))
+        region = self.frame
+        if self.world.domain is not None:
+            region = self.world.domain.polygon.buffer(-d, quad_segs=_ARC_SEGMENTS)
+        if rel:
+            blocked = unary_union([self.polys[i] for i in rel]).buffer(d, quad_segs=_ARC_SEGMENTS)
+            region = region.difference(blocked)
+        out = _free(region)
+        self._regions[key] = out
+        return out
+
+    def morph_region(self, a: Shape, b: Shape, z: float | None) -> _Free:
+        """Centres (at altitude z m in 3-D) where the box may change from shape a to shape b in
+        place while keeping ``grow`` m clear."""
+        ha, hb = np.asarray(a.scale) * self.half0, np.asarray(b.scale) * self.half0
+        zspan = None if z is None else (z, z)
+        if abs(math.remainder(a.yaw_rad - b.yaw_rad, 2 * math.pi)) < 1e-12:
+            # same yaw: each half size moves monotonically, so the box of the larger extents
+            # contains every intermediate box
+            env = Shape(tuple(np.maximum(a.scale, b.scale).tolist()), a.yaw_rad)
+            return self.free(env, zspan)
+        r = max(float(np.linalg.norm(ha[:2])), float(np.linalg.norm(hb[:2])))
+        hz = max(float(ha[2]), float(hb[2])) if self.dim == 3 else 0.0
+        return self.free_disc(r, hz, z)
+
+    def morph_cost(self, a: Shape, b: Shape) -> float:
+        """How far a corner moves when the box changes from shape a to b in place, m (the graph's
+        price of a shape change)."""
+        ha, hb = np.asarray(a.scale) * self.half0, np.asarray(b.scale) * self.half0
+        r = max(float(np.linalg.norm(ha[:2])), float(np.linalg.norm(hb[:2])))
+        return abs(b.yaw_rad - a.yaw_rad) * r + float(np.linalg.norm(hb - ha))
+
+    # -- swept boxes ------------------------------------------------------------------------
+
+    def swept_clear(self, a: BoxPose, b: BoxPose) -> bool:
+        """Whether the box keeps ``need`` m from obstacles and the domain while it moves a -> b.
+
+        The box's features are interpolated linearly in the phase's progress s in [0, 1], as the
+        evaluator does (the profile changes when, not where).  A translation's swept region is
+        the convex hull of its two boxes, tested exactly (in 3-D over the whole altitude span:
+        exact at constant altitude, conservative on a slope); anything else is proven between
+        samples with the Lipschitz bound |d corner / ds| <= |dc| + |dpsi| r_max + |dS * L / 2|.
+        Only the obstacles near the swept region are looked at.
+        """
+        need = self.need
+        ca, cb = np.asarray(a.center, dtype=float), np.asarray(b.center, dtype=float)
+        Sa, Sb = np.asarray(a.scale, dtype=float), np.asarray(b.scale, dtype=float)
+        dpsi = b.yaw_rad - a.yaw_rad
+        ha, hb = Sa * self.half0, Sb * self.half0
+        r = max(float(np.linalg.norm(ha[:2])), float(np.linalg.norm(hb[:2])))
+        lo = np.minimum(ca[:2], cb[:2]) - r - need
+        hi = np.maximum(ca[:2], cb[:2]) + r + need
+        near = (
+            (self.bounds[:, 0] <= hi[0])
+            & (self.bounds[:, 2] >= lo[0])
+            & (self.bounds[:, 1] <= hi[1])
+            & (self.bounds[:, 3] >= lo[1])
+        )
+        z_lo = z_hi = None
+        if self.dim == 3:
+            z_lo = min(ca[2] - ha[2], cb[2] - hb[2])
+            z_hi = max(ca[2] + ha[2], cb[2] + hb[2])
+            near &= (self.zr[:, 0] < z_hi + need) & (self.zr[:, 1] > z_lo - need)
+        idx = np.flatnonzero(near)
+        dom = self.world.domain
+        if dpsi == 0.0 and np.array_equal(Sa, Sb):
+            hull = MultiPoint(
+                np.concatenate(
+                    [_box_points(ha, a.yaw_rad) + ca[:2], _box_points(hb, b.yaw_rad) + cb[:2]]
+                )
+            ).convex_hull
+            ok = True
+            if len(idx):
+                dxy = shapely.distance(hull, [self.polys[i] for i in idx])
+                if self.dim == 3:
+                    dz = np.maximum(0.0, np.maximum(self.zr[idx, 0] - z_hi, z_lo - self.zr[idx, 1]))
+                    dxy = np.hypot(dxy, dz)
+                ok = bool(np.all(dxy >= need))
+            if ok and dom is not None:
+                ok = bool(dom.polygon.contains(hull)) and (
+                    dom.polygon.exterior.distance(hull) >= need
+                )
+                if ok and self.dim == 3 and dom.z_range is not None:
+                    ok = z_lo - dom.z_range[0] >= need and dom.z_range[1] - z_hi >= need
+            if ok or self.dim == 2 or ca[2] == cb[2]:
+                return ok
+        world = World(self.dim, tuple(self.world.obstacles[i] for i in idx), dom)
+
+        def clearance(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            c = ca[None, :] + s[:, None] * (cb - ca)[None, :]
+            yaw = a.yaw_rad + s * dpsi
+            half = (Sa[None, :] + s[:, None] * (Sb - Sa)[None, :]) * self.half0[None, :]
+            d, _ = world.obstacle_clearance(c, yaw, half)
+            d = np.minimum(d, world.domain_clearance(c, yaw, half))
+            return d - need, np.zeros(len(s), dtype=int)
+
+        r_max = max(float(np.linalg.norm(ha)), float(np.linalg.norm(hb)))
+        lip = float(np.linalg.norm(cb - ca)) + abs(dpsi) * r_max + float(np.linalg.norm(hb - ha))
+        return prove_bound(clearance, 0.0, 1.0, max(lip, 1e-12), 0.0, upper=False).status == "ok"
 
 
 def contraction_limits(scenario: Scenario) -> tuple[float, float]:
@@ -240,7 +415,7 @@ def contraction_limits(scenario: Scenario) -> tuple[float, float]:
     return s_lo, s_hi
 
 
-def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
+def _candidate_scales(scenario: Scenario, s_lo: float, s_hi: float) -> list[tuple[float, ...]]:
     dim = scenario.dim
     top = min(1.0, s_hi)
     scales: list[tuple[float, ...]] = []
@@ -260,7 +435,10 @@ def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shap
         scales.append((lo, lo, top))
     scales = [s for s in dict.fromkeys(scales) if min(s) >= s_lo * 0.999 and max(s) <= s_hi]
     scales.sort(key=lambda s: sum(abs(math.log(x)) for x in s))
+    return scales
 
+
+def _candidate_yaws(scenario: Scenario) -> list[float]:
     psi0 = scenario.start.yaw_rad
     yaws = [psi0]
     if scenario.goal.yaw_rad is not None:
@@ -278,8 +456,42 @@ def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shap
     for y in yaws:
         if all(abs(math.remainder(y - u, math.pi)) > math.radians(2.0) for u in uniq):
             uniq.append(y)
-    uniq = uniq[:2] + sorted(uniq[2:], key=lambda y: abs(y - psi0))[:6]
-    return [Shape(s, y) for y in uniq for s in scales]
+    return uniq[:2] + sorted(uniq[2:], key=lambda y: abs(y - psi0))[:6]
+
+
+def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
+    scales = _candidate_scales(scenario, s_lo, s_hi)
+    return [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+
+
+def _mixed_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
+    """The layers of the search with shape changes: the start's shape, the goal's, and at every
+    candidate yaw the most contracted isotropic shape and the one-axis squashes."""
+    dim = scenario.dim
+    scales = _candidate_scales(scenario, s_lo, s_hi)
+    start = Shape((1.0,) * dim, scenario.start.yaw_rad)
+    out = [start]
+    if scenario.goal.size is not None or scenario.goal.yaw_rad is not None:
+        out.append(_goal_shape(scenario, start))
+    lo = max(s_lo, 1e-3)
+    tight = [s for s in scales if min(s) <= lo * 1.0001]
+    for y in _candidate_yaws(scenario):
+        out += [Shape(s, y) for s in tight]
+    uniq: list[Shape] = []
+    for s in out:
+        if s not in uniq:
+            uniq.append(s)
+    return uniq
+
+
+def _goal_shape(scenario: Scenario, last: Shape) -> Shape:
+    scale = (
+        tuple((scenario.goal.size / scenario.start.size).tolist())
+        if scenario.goal.size is not None
+        else last.scale
+    )
+    yaw = scenario.goal.yaw_rad if scenario.goal.yaw_rad is not None else last.yaw_rad
+    return Shape(scale, yaw)
 
 
 def _levels(scenario: Scenario, half_z: float, grow: float) -> list[float | None]:
@@ -296,150 +508,206 @@ def _levels(scenario: Scenario, half_z: float, grow: float) -> list[float | None
     return sorted(zs)
 
 
-@dataclass
-class _Level:
-    z: float | None
-    region: object
-    test: object
-    nodes: list
+@dataclass(frozen=True)
+class _Waypoint:
+    """A node of a found path: which layer (shape) and where the box's centre is."""
+
+    layer: int
+    center: np.ndarray = field(compare=False)
+    """m, shape (dim,)."""
 
 
-def _search_shape(
-    scenario: Scenario, shape: Shape, grow: float, frame: Polygon
-) -> list[np.ndarray] | None:
-    """Shortest path of the box's centre for one travelling shape: a list of points, or None."""
-    dim = scenario.dim
-    half = np.asarray(shape.scale) * scenario.start.size / 2.0
-    start_xy = scenario.start.center[:2]
-    goal_xy = scenario.goal.center[:2]
-    zs = _levels(scenario, float(half[2]) if dim == 3 else 0.0, grow)
-    levels = []
-    for z in zs:
-        region = free_space(scenario.world, half, shape.yaw_rad, grow,
-                            None if z is None else (z, z), frame)
-        test = region.buffer(_EPS_M) if not region.is_empty else region
-        shapely.prepare(test)
-        levels.append(_Level(z, region, test, []))
-    z_start = None if dim == 2 else float(scenario.start.center[2])
-    z_goal = None if dim == 2 else float(scenario.goal.center[2])
-    i_start = zs.index(z_start)
-    i_goal = zs.index(z_goal)
-    if levels[i_start].region.is_empty or levels[i_goal].region.is_empty:
+def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
+    """Shortest path of the box's centre through the layers of ``shapes`` (one layer: one
+    travelling shape; several: the box may change shape where :meth:`_Space.morph_region`
+    allows).  Returns the waypoints from start to goal, or None."""
+    sc = space.sc
+    dim = sc.dim
+    L = len(shapes)
+    half_z = min(float(s.scale[2]) * space.half0[2] for s in shapes) if dim == 3 else 0.0
+    zs = _levels(sc, half_z, space.grow)
+    start_xy = np.asarray(sc.start.center[:2], dtype=float)
+    goal_xy = np.asarray(sc.goal.center[:2], dtype=float)
+    i_start = zs.index(None if dim == 2 else float(sc.start.center[2]))
+    i_goal = zs.index(None if dim == 2 else float(sc.goal.center[2]))
+    free = [[space.free(s, None if z is None else (z, z)) for z in zs] for s in shapes]
+    start_box = Shape((1.0,) * dim, sc.start.yaw_rad)
+    start_pose = BoxPose(tuple(sc.start.center.tolist()), sc.start.yaw_rad, (1.0,) * dim)
+
+    def covers(f: _Free, p: np.ndarray) -> bool:
+        return not f.empty and bool(f.test.covers(Point(p)))
+
+    starts = [ly for ly in range(L) if covers(free[ly][i_start], start_xy)]
+    goals = [ly for ly in range(L) if covers(free[ly][i_goal], goal_xy)]
+    if L > 1:
+        # with several layers, enter only those the start box can deform into in place (or
+        # the start's own shape); one layer keeps the deformation to the first leg's shortcut
+        starts = [
+            ly
+            for ly in starts
+            if shapes[ly] == start_box
+            or space.swept_clear(
+                start_pose, BoxPose(start_pose.center, shapes[ly].yaw_rad, shapes[ly].scale)
+            )
+        ]
+    if not starts or not goals:
         return None
-    if not levels[i_start].test.covers(Point(start_xy)) or not levels[i_goal].test.covers(
-        Point(goal_xy)
-    ):
-        return None
-    base = [reflex_vertices(lv.region) for lv in levels]
-    pts_per_level: list[list[np.ndarray]] = [list(b) for b in base]
-    pts_per_level[i_start].append(np.asarray(start_xy))
-    pts_per_level[i_goal].append(np.asarray(goal_xy))
-    vertical: list[tuple[int, int, np.ndarray]] = []  # (level, level + 1, point)
-    for k in range(len(levels) - 1):
-        lo, hi = levels[k], levels[k + 1]
-        if lo.region.is_empty or hi.region.is_empty:
-            continue
-        trans = free_space(scenario.world, half, shape.yaw_rad, grow, (lo.z, hi.z), frame)
-        if trans.is_empty:
-            continue
-        ttest = trans.buffer(_EPS_M)
-        shapely.prepare(ttest)
-        cand = np.array(pts_per_level[k] + pts_per_level[k + 1] + list(reflex_vertices(trans)))
-        ok = shapely.covers(ttest, shapely.points(cand))
-        for p in cand[ok]:
-            vertical.append((k, k + 1, p))
-            pts_per_level[k].append(p)
-            pts_per_level[k + 1].append(p)
-    index: dict[tuple[int, float, float], int] = {}
-    coords: list[tuple[float, float, float]] = []
+    pts: list[list[list[np.ndarray]]] = [
+        [list(reflex_vertices(f.region)) if not f.empty else [] for f in row] for row in free
+    ]
+    for ly in starts:
+        pts[ly][i_start].append(start_xy)
+    for ly in goals:
+        pts[ly][i_goal].append(goal_xy)
+    # vertical moves: wherever the move is free at every altitude in between
+    vertical: list[tuple[int, int, np.ndarray]] = []  # (layer, level, point): level -> level+1
+    for ly, s in enumerate(shapes):
+        for k in range(len(zs) - 1):
+            if free[ly][k].empty or free[ly][k + 1].empty:
+                continue
+            trans = space.free(s, (zs[k], zs[k + 1]))
+            if trans.empty:
+                continue
+            cand = _unique(
+                pts[ly][k]
+                + pts[ly][k + 1]
+                + list(reflex_vertices(trans.region))
+                + list(_inner_points(trans.region))
+            )
+            ok = shapely.covers(trans.test, shapely.points(cand))
+            for p in cand[ok]:
+                vertical.append((ly, k, p))
+            pts[ly][k] += list(cand[ok])
+            pts[ly][k + 1] += list(cand[ok])
+    # shape changes in place: where the change is free
+    morphs: list[tuple[int, int, int, np.ndarray]] = []  # (layer a, layer b, level, point)
+    base = [[_unique(row) for row in layer] for layer in pts]  # before any shape change
+    for a, b in itertools.combinations(range(L), 2):
+        for k, z in enumerate(zs):
+            if free[a][k].empty or free[b][k].empty:
+                continue
+            reg = space.morph_region(shapes[a], shapes[b], z)
+            if reg.empty:
+                continue
+            cand = _unique([*base[a][k], *base[b][k], *_inner_points(reg.region)])
+            ok = shapely.covers(reg.test, shapely.points(cand))
+            for p in cand[ok]:
+                morphs.append((a, b, k, p))
+            pts[a][k] += list(cand[ok])
+            pts[b][k] += list(cand[ok])
+    index: dict[tuple[int, int, float, float], int] = {}
+    nodes: list[tuple[int, int, np.ndarray]] = []
 
-    def node(k: int, p: np.ndarray) -> int:
-        key = (k, round(float(p[0]), 9), round(float(p[1]), 9))
+    def node(ly: int, k: int, p: np.ndarray) -> int:
+        key = (ly, k, round(float(p[0]), 9), round(float(p[1]), 9))
         if key not in index:
-            index[key] = len(coords)
-            coords.append((float(p[0]), float(p[1]), 0.0 if zs[k] is None else zs[k]))
+            index[key] = len(nodes)
+            nodes.append((ly, k, np.asarray(p, dtype=float)))
         return index[key]
 
-    rows, cols, wts = [], [], []
-    for k, lv in enumerate(levels):
-        if lv.region.is_empty or not pts_per_level[k]:
-            continue
-        pts = np.unique(np.round(np.array(pts_per_level[k]), 9), axis=0)
-        ids = [node(k, p) for p in pts]
-        i, j, w = _visible_pairs(lv.test, pts)
-        rows += [ids[a] for a in i]
-        cols += [ids[b] for b in j]
-        wts += w.tolist()
-    for k0, k1, p in vertical:
-        a, b = node(k0, p), node(k1, p)
-        rows.append(a)
-        cols.append(b)
-        wts.append(abs((zs[k1] or 0.0) - (zs[k0] or 0.0)))
-    s_id = node(i_start, np.asarray(start_xy))
-    g_id = node(i_goal, np.asarray(goal_xy))
-    n = len(coords)
-    if s_id == g_id:
-        return [np.asarray(scenario.start.center), np.asarray(scenario.goal.center)]
+    rows: list[int] = []
+    cols: list[int] = []
+    wts: list[float] = []
+    for ly in range(L):
+        for k in range(len(zs)):
+            if free[ly][k].empty or not pts[ly][k]:
+                continue
+            p = np.unique(np.round(np.array(pts[ly][k]), 9), axis=0)
+            ids = [node(ly, k, q) for q in p]
+            i, j, w = _visible_pairs(free[ly][k].test, p)
+            rows += [ids[x] for x in i]
+            cols += [ids[y] for y in j]
+            wts += w.tolist()
+    for ly, k, p in vertical:
+        rows.append(node(ly, k, p))
+        cols.append(node(ly, k + 1, p))
+        wts.append(abs(zs[k + 1] - zs[k]))
+    for a, b, k, p in morphs:
+        rows.append(node(a, k, p))
+        cols.append(node(b, k, p))
+        wts.append(space.morph_cost(shapes[a], shapes[b]))
+    source, sink = len(nodes), len(nodes) + 1
+    for ly in starts:
+        rows.append(source)
+        cols.append(node(ly, i_start, start_xy))
+        wts.append(space.morph_cost(start_box, shapes[ly]))
+    for ly in goals:
+        rows.append(node(ly, i_goal, goal_xy))
+        cols.append(sink)
+        wts.append(space.morph_cost(shapes[ly], _goal_shape(sc, shapes[ly])))
+    n = len(nodes) + 2
     g = csr_matrix((np.maximum(np.array(wts), 1e-12), (rows, cols)), shape=(n, n))
-    dist, pred = dijkstra(g, directed=False, indices=s_id, return_predecessors=True)
-    if not math.isfinite(dist[g_id]):
+    dist, pred = dijkstra(g, directed=False, indices=source, return_predecessors=True)
+    if not math.isfinite(dist[sink]):
         return None
-    path = [g_id]
-    while path[-1] != s_id:
+    path = [int(pred[sink])]
+    while int(pred[path[-1]]) != source:
         path.append(int(pred[path[-1]]))
     path.reverse()
     out = []
     for idx in path:
-        x, y, z = coords[idx]
-        out.append(np.array([x, y] if dim == 2 else [x, y, z]))
-    out[0] = np.asarray(scenario.start.center, dtype=float)
-    out[-1] = np.asarray(scenario.goal.center, dtype=float)
+        ly, k, p = nodes[idx]
+        out.append(_Waypoint(ly, np.array([*p] if dim == 2 else [*p, zs[k]], dtype=float)))
     return out
 
 
-def _poses_for(scenario: Scenario, shape: Shape, path: list[np.ndarray]) -> list[BoxPose]:
+def _poses_for(scenario: Scenario, shapes: Sequence[Shape], path: list[_Waypoint]) -> list[BoxPose]:
     dim = scenario.dim
     start = BoxPose(tuple(scenario.start.center.tolist()), scenario.start.yaw_rad, (1.0,) * dim)
-    goal_scale = (
-        tuple((scenario.goal.size / scenario.start.size).tolist())
-        if scenario.goal.size is not None
-        else shape.scale
-    )
-    goal_yaw = scenario.goal.yaw_rad if scenario.goal.yaw_rad is not None else shape.yaw_rad
-    goal = BoxPose(tuple(scenario.goal.center.tolist()), goal_yaw, goal_scale)
-    mids = [BoxPose(tuple(p.tolist()), shape.yaw_rad, shape.scale) for p in path[1:-1]]
+    g = _goal_shape(scenario, shapes[path[-1].layer])
+    goal = BoxPose(tuple(scenario.goal.center.tolist()), g.yaw_rad, g.scale)
+    mids = [
+        BoxPose(tuple(w.center.tolist()), shapes[w.layer].yaw_rad, shapes[w.layer].scale)
+        for w in path[1:-1]
+    ]
+    if len(path) >= 2 and path[0].layer != path[1].layer:
+        # the path changes shape at the start: go through the first layer's shape in place
+        s = shapes[path[0].layer]
+        mids.insert(0, BoxPose(start.center, s.yaw_rad, s.scale))
+    if len(path) >= 2 and path[-1].layer != path[-2].layer:
+        s = shapes[path[-1].layer]
+        mids.append(BoxPose(goal.center, s.yaw_rad, s.scale))
     return [start, *mids, goal]
 
 
 def _shortcut(
-    scenario: Scenario, poses: list[BoxPose], shape: Shape, need: float
+    space: _Space, poses: list[BoxPose], first: Shape, last: Shape
 ) -> list[BoxPose] | None:
     """Join poses greedily as far ahead as the swept box stays clear; None if even the
     original legs (with the deformations at the ends) cannot be made safe."""
-    w, size = scenario.world, scenario.start.size
+    clear = space.swept_clear
     # the deforming first and last legs may need the deformation done in place
     seq = list(poses)
-    if not swept_clear(w, size, seq[0], seq[1], need):
-        inplace = BoxPose(seq[0].center, shape.yaw_rad, shape.scale)
-        if not swept_clear(w, size, seq[0], inplace, need):
+    if not clear(seq[0], seq[1]):
+        inplace = BoxPose(seq[0].center, first.yaw_rad, first.scale)
+        if not clear(seq[0], inplace):
             return None
         seq.insert(1, inplace)
-    if not swept_clear(w, size, seq[-2], seq[-1], need):
-        inplace = BoxPose(seq[-1].center, shape.yaw_rad, shape.scale)
-        if not swept_clear(w, size, inplace, seq[-1], need):
+    if not clear(seq[-2], seq[-1]):
+        inplace = BoxPose(seq[-1].center, last.yaw_rad, last.scale)
+        if not clear(inplace, seq[-1]):
             return None
         seq.insert(len(seq) - 1, inplace)
+    seq = [p for k, p in enumerate(seq) if k == 0 or p != seq[k - 1]]  # no empty phases
     out = [seq[0]]
     i = 0
     while i < len(seq) - 1:
         j = len(seq) - 1
-        while j > i + 1 and not swept_clear(w, size, seq[i], seq[j], need):
+        while j > i + 1 and not clear(seq[i], seq[j]):
             j -= 1
-        if j == i + 1 and not swept_clear(w, size, seq[i], seq[j], need):
+        if j == i + 1 and not clear(seq[i], seq[j]):
             return None
         out.append(seq[j])
         i = j
     return out
+
+
+def _route_shapes(shapes: Sequence[Shape], path: list[_Waypoint]) -> tuple[Shape, ...]:
+    out: list[Shape] = []
+    for w in path:
+        if not out or out[-1] != shapes[w.layer]:
+            out.append(shapes[w.layer])
+    return tuple(out)
 
 
 def plan_route(
@@ -450,37 +718,45 @@ def plan_route(
 ) -> RouteResult:
     """Search a route for a scenario without one (module doc).
 
-    max_candidates: shapes tried at most; expired: called between candidates, True stops the
-    search (the CLI and server pass a wall-clock budget here; the math reads no clock).
-    Raises NoRouteError with an actionable reason when no route is found.
+    max_candidates: shapes tried one at a time at most; expired: called between candidates,
+    True stops the search (the CLI and server pass a wall-clock budget here; the math reads no
+    clock).  Raises NoRouteError with an actionable reason when no route is found.
     """
     s_lo, s_hi = contraction_limits(scenario)
-    grow = scenario.inflation_m + planning_margin(scenario)
-    need = scenario.inflation_m + 0.5 * planning_margin(scenario)
-    frame = _frame(scenario)
+    space = _Space(scenario)
     hull_X = scenario.positions[scenario.stats.hull]
-    best: tuple[float, list[BoxPose], Shape] | None = None
+    best: tuple[float, list[BoxPose], tuple[Shape, ...]] | None = None
     tried = found = 0
     ran_out = False
+
+    def consider(shapes: Sequence[Shape], path: list[_Waypoint] | None) -> bool:
+        nonlocal best
+        if path is None:
+            return False
+        route_shapes = _route_shapes(shapes, path)
+        first, last = shapes[path[0].layer], shapes[path[-1].layer]
+        poses = _shortcut(space, _poses_for(scenario, shapes, path), first, last)
+        if poses is None:
+            return False
+        profiles = [scenario.profile] * (len(poses) - 1)
+        total = sum(t.min_duration_s for t in phase_timings(scenario, poses, profiles, hull_X))
+        if best is None or total < best[0] - 1e-9:
+            best = (total, poses, route_shapes)
+        return True
+
     for shape in _candidate_shapes(scenario, s_lo, s_hi):
         if tried >= max_candidates or expired():
             ran_out = True
             break
         tried += 1
-        path = _search_shape(scenario, shape, grow, frame)
-        if path is None:
-            continue
-        poses = _shortcut(scenario, _poses_for(scenario, shape, path), shape, need)
-        if poses is None:
-            continue
-        found += 1
-        profiles = [scenario.profile] * (len(poses) - 1)
-        total = sum(t.min_duration_s for t in phase_timings(scenario, poses, profiles, hull_X))
-        if best is None or total < best[0] - 1e-9:
-            best = (total, poses, shape)
+        found += consider([shape], _search(space, [shape]))
+    if best is None and not ran_out and not expired():
+        # no single travelling shape works: let the shape change along the route
+        layers = _mixed_shapes(scenario, s_lo, s_hi)
+        consider(layers, _search(space, layers))
     if best is None:
         raise NoRouteError(_why_no_route(scenario, s_lo, tried, ran_out))
-    total, poses, shape = best
+    total, poses, route_shapes = best
     steps = tuple(
         RouteStep(
             name=f"auto {k}",
@@ -492,7 +768,13 @@ def plan_route(
         )
         for k, p in enumerate(poses[1:])
     )
-    return RouteResult(steps, shape, total, tried, found)
+    tightest = max(
+        route_shapes,
+        key=lambda s: (
+            sum(abs(math.log(x)) for x in s.scale) + abs(s.yaw_rad - scenario.start.yaw_rad)
+        ),
+    )
+    return RouteResult(steps, tightest, total, tried, found, route_shapes)
 
 
 def planning_margin(scenario: Scenario) -> float:
@@ -517,8 +799,11 @@ def narrowest_passage_m(scenario: Scenario) -> float:
     altitude in 3-D): twice the largest disc radius that can travel from one to the other."""
     w = scenario.world
     z = None if scenario.dim == 2 else float(scenario.start.center[2])
-    obs = [ob.polygon for ob in w.obstacles if z is None or ob.z_range is None
-           or ob.z_range[0] <= z <= ob.z_range[1]]
+    obs = [
+        ob.polygon
+        for ob in w.obstacles
+        if z is None or ob.z_range is None or ob.z_range[0] <= z <= ob.z_range[1]
+    ]
     start, goal = Point(scenario.start.center[:2]), Point(scenario.goal.center[:2])
     region = w.domain.polygon if w.domain is not None else _frame(scenario)
     blocked = unary_union(obs) if obs else None
@@ -548,21 +833,29 @@ def narrowest_passage_m(scenario: Scenario) -> float:
 def _why_no_route(scenario: Scenario, s_lo: float, tried: int, ran_out: bool) -> Reason:
     width = narrowest_passage_m(scenario)
     need = float(np.min(scenario.start.size[:2])) * s_lo + 2 * scenario.inflation_m
-    fix = ("widen the passage, move the obstacles, space the agents further apart (so they may "
-           "contract more), or lower limits.min_separation_m")
+    fix = (
+        "widen the passage, move the obstacles, space the agents further apart (so they may "
+        "contract more), or lower limits.min_separation_m"
+    )
     if width < need:
-        msg = (f"no safe route: the narrowest passage between start and goal is {width:.3g} m "
-               f"wide and the swarm, contracted as far as its spacing allows (scale {s_lo:.3g}), "
-               f"needs {need:.3g} m")
+        msg = (
+            f"no safe route: the narrowest passage between start and goal is {width:.3g} m "
+            f"wide and the swarm, contracted as far as its spacing allows (scale {s_lo:.3g}), "
+            f"needs {need:.3g} m"
+        )
     elif ran_out:
-        msg = (f"the route search stopped after {tried} candidate shapes (its budget) without a "
-               f"safe route; the narrowest passage is {width:.3g} m and the contracted swarm "
-               f"needs {need:.3g} m")
+        msg = (
+            f"the route search stopped after {tried} candidate shapes (its budget) without a "
+            f"safe route; the narrowest passage is {width:.3g} m and the contracted swarm "
+            f"needs {need:.3g} m"
+        )
         fix = "raise the planning budget or give a route by hand"
     else:
-        msg = (f"no safe route among {tried} candidate shapes (scales and yaws), although the "
-               f"narrowest passage ({width:.3g} m) is wider than the contracted swarm "
-               f"({need:.3g} m): the way may need a rotation or a deformation the planner does "
-               f"not try")
+        msg = (
+            f"no safe route among {tried} candidate shapes (scales and yaws), although the "
+            f"narrowest passage ({width:.3g} m) is wider than the contracted swarm "
+            f"({need:.3g} m): the way may need a rotation or a deformation the planner does "
+            f"not try"
+        )
         fix = "give a route by hand (see docs/scenario.md)"
     return Reason("route", msg, fix)

@@ -158,7 +158,7 @@ def turn_slot_turn_back_route() -> list[dict[str, Any]]:
     return [
         {"move_to": [-5.5, 0.0]},
         {"move_to": [-5.5, -5.5]},
-        {"yaw_deg": 45.0, "scale": [0.8, 0.8]},
+        {"yaw_deg": 45.0, "scale": [0.82, 0.82]},
         {"move_to": [5.5, 5.5]},
         {"yaw_deg": 0.0, "scale": [1.0, 1.0]},
         {"move_to": [5.5, 0.0]},
@@ -204,3 +204,41 @@ def two_windows_3d_route() -> list[dict[str, Any]]:
         {"move_to": [7.5, 0.0, 3.0]},
         {"move_to": [16.0, 0.0, 3.0], "scale": [1.0, 1.0, 1.0]},
     ]
+
+
+def random_field_3d(seed: int, count: int, corridor: bool = True) -> dict[str, Any]:
+    """3-D: random boxes (vertical prisms over random height ranges) between start and goal in a
+    12 m tall domain; with ``corridor`` the band y in [-0.8, 0.8] is kept clear at every
+    height, so a route exists (for the contracted swarm)."""
+    rng = np.random.default_rng(seed)
+    obstacles = []
+    k = 0
+    while len(obstacles) < count and k < 50 * count:
+        k += 1
+        cx, cy = rng.uniform(3, 17), rng.uniform(-7, 7)
+        w, h = rng.uniform(0.2, 1.2), rng.uniform(0.2, 1.2)
+        z0 = float(rng.choice([0.0, rng.uniform(0.0, 8.0)]))
+        z1 = float(min(12.0, z0 + rng.uniform(2.0, 12.0)))
+        if corridor and abs(cy) - h < 0.8:
+            continue
+        obstacles.append(
+            {
+                "name": f"B{len(obstacles)}",
+                "polygon": [[cx - w, cy - h], [cx + w, cy - h], [cx + w, cy + h], [cx - w, cy + h]],
+                "z_range": [z0, z1],
+            }
+        )
+    return {
+        "name": f"random field 3-D {seed}",
+        "dim": 3,
+        "agents": {
+            "generate": {"count": 18, "layout": "grid", "min_spacing_m": 0.5, "seed": 0},
+            "radius_m": 0.05,
+            "mass_kg": 0.5,
+        },
+        "limits": {"min_thrust_N": 2.0, "max_thrust_N": 15.0, "min_separation_m": 0.2},
+        "start": {"center": [0.0, 0.0, 3.0], "size": [2.0, 2.0, 1.0]},
+        "goal": {"center": [20.0, 0.0, 4.0]},
+        "obstacles": obstacles,
+        "domain": {"polygon": [[-2, -8], [22, -8], [22, 8], [-2, 8]], "z_range": [0.0, 12.0]},
+    }

@@ -4,6 +4,7 @@ passes the brute-force sampling check."""
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -57,6 +58,45 @@ def test_3d_gaps_at_different_heights() -> None:
     assert max(z) > 6.0 and min(z[:-1]) < 4.5  # up through the first window, down for the second
 
 
+def test_the_hand_routes_of_the_shape_changing_scenarios_certify() -> None:
+    for raw, route in (
+        (rs.turn_slot_turn_back(), rs.turn_slot_turn_back_route()),
+        (rs.two_windows_3d(), rs.two_windows_3d_route()),
+    ):
+        raw["route"] = route
+        p = plan_scenario(raw)
+        assert p.certificate.ok, [v.message() for v in p.certificate.violations]
+
+
+def test_the_shape_changes_along_the_route_to_turn_through_a_slot_and_back() -> None:
+    p = solved(rs.turn_slot_turn_back())
+    rsr = p.route_search
+    assert rsr.candidates_with_route == 0  # no single travelling shape passes
+    yaws = [math.degrees(s.yaw_rad) for s in rsr.shapes]
+    assert yaws[0] == pytest.approx(0.0) and yaws[-1] == pytest.approx(0.0)
+    assert any(abs(y - 45.0) < 3.0 for y in yaws)
+    # the box files through both corridors unturned and passes the slot turned
+    for ph in p.motion_map.phases:
+        for s in np.linspace(0.0, 1.0, 41):
+            c = (1 - s) * np.asarray(ph.start.center) + s * np.asarray(ph.end.center)
+            yaw = math.degrees((1 - s) * ph.start.yaw_rad + s * ph.end.yaw_rad)
+            if 8.0 <= abs(c[0]) <= 14.0:
+                assert abs(yaw) < 1e-9
+            if abs(c[0]) <= 3.0:
+                assert abs(yaw - 45.0) < 3.0
+
+
+def test_3d_height_changes_in_the_plain_gap_between_two_walls() -> None:
+    p = solved(rs.two_windows_3d())
+    for ph in p.motion_map.phases:
+        for s in np.linspace(0.0, 1.0, 41):
+            c = (1 - s) * np.asarray(ph.start.center) + s * np.asarray(ph.end.center)
+            if 4.0 <= c[0] <= 5.0:
+                assert 5.0 < c[2] < 7.0  # through the high window
+            if 10.0 <= c[0] <= 11.0:
+                assert 2.0 < c[2] < 4.0  # through the low window
+
+
 @settings(max_examples=6, deadline=None)
 @given(seed=st.integers(0, 10_000), count=st.sampled_from([10, 30]))
 def test_random_fields_with_a_passage_are_solved(seed: int, count: int) -> None:
@@ -74,8 +114,9 @@ def test_no_route_says_why_in_words_a_user_can_act_on() -> None:
 
 
 def test_narrowest_passage_is_measured() -> None:
-    assert narrowest_passage_m(load_scenario(rs.narrow_passage(1.3))) == pytest.approx(1.3,
-                                                                                        abs=1e-6)
+    assert narrowest_passage_m(load_scenario(rs.narrow_passage(1.3))) == pytest.approx(
+        1.3, abs=1e-6
+    )
 
 
 def test_the_budget_bounds_the_search_with_a_clear_message() -> None:
@@ -101,8 +142,11 @@ def test_planning_does_not_depend_on_the_number_of_agents() -> None:
     small = plan_scenario(raw)
     # 2500 agents on a grid with the same corners and the same contraction limit (the required
     # separation scaled with the spacing): the hull, the shapes and the route are the same
-    raw["agents"] = {"generate": {"count": 2500, "layout": "grid", "min_spacing_m": 0.04},
-                     "radius_m": 0.0005, "mass_kg": 0.2}
+    raw["agents"] = {
+        "generate": {"count": 2500, "layout": "grid", "min_spacing_m": 0.04},
+        "radius_m": 0.0005,
+        "mass_kg": 0.2,
+    }
     raw["limits"]["min_separation_m"] = 0.02 * (2 / 49) / (2 / 3)
     big = plan_scenario(raw)
     assert big.route_search.candidates_tried == small.route_search.candidates_tried
@@ -130,7 +174,7 @@ def _imported_modules(module: str) -> set[str]:
 
     spec = importlib.util.find_spec(module)
     assert spec is not None and spec.origin is not None
-    tree = ast.parse(open(spec.origin, encoding="utf-8").read())
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
     out = set()
     for node in ast.walk(tree):  # late imports inside functions count too
         if isinstance(node, ast.ImportFrom) and node.module:
