@@ -98,3 +98,41 @@ def test_affine_state_apply_matches_evaluate_swarm() -> None:
         np.testing.assert_allclose(x[k], xs, atol=1e-13)
         np.testing.assert_allclose(v[k], vs, atol=1e-13)
         np.testing.assert_allclose(a[k], as_, atol=1e-13)
+
+
+def test_vectorised_path_is_exact_in_the_local_frame_at_large_coordinates() -> None:
+    """At 1e12 m, Q X + D loses ~1e-4 m to cancellation; c + Q (X - Xbar) agrees with evaluate."""
+    c0 = (1e12, -3e11)
+    ref = BoxPose(c0, 0.3, (1.0, 1.0))
+    end = BoxPose((c0[0] + 5.0, c0[1] - 2.0), 1.1, (0.5, 1.5))
+    m = MotionMap(2, c0, 0.3, (Phase(0.0, 2.0, "cycloid", ref, end),))
+    X = np.array(c0) + np.random.default_rng(2).uniform(-1, 1, (5, 2))
+    for tk in np.linspace(0.0, 2.0, 9):
+        x, v, a = affine_state(m, tk).apply(X)
+        xs, _, _ = evaluate_swarm(m, float(tk), X)
+        for i, Xi in enumerate(X):
+            px, pv, pa = evaluate(m, float(tk), tuple(Xi))
+            # a few ulps of 1e12 (1.2e-4 m per ulp); the global form is off by far more
+            np.testing.assert_allclose(x[0, i], px, rtol=0, atol=2.5e-4)
+            np.testing.assert_allclose(xs[i], px, rtol=0, atol=2.5e-4)
+            np.testing.assert_allclose(v[0, i], pv, rtol=0, atol=1e-9)
+            np.testing.assert_allclose(a[0, i], pa, rtol=0, atol=1e-9)
+        # distances between agents are kept as the map says (rigid rotation, stretch)
+        d = np.linalg.norm(x[0, 0] - x[0, 1])
+        assert abs(d - np.linalg.norm(xs[0] - xs[1])) < 2.5e-4
+
+
+def test_many_phases_are_evaluated_per_phase() -> None:
+    """affine_state over a map of many phases equals phase-by-phase evaluation, in any order."""
+    poses = [BoxPose((float(k), 0.5 * k), 0.1 * k, (1.0 + 0.01 * k, 1.0)) for k in range(41)]
+    poses[0] = BoxPose((0.0, 0.0), 0.0, (1.0, 1.0))
+    phases = tuple(Phase(float(k), 1.0, "min_jerk", poses[k], poses[k + 1]) for k in range(40))
+    m = MotionMap(2, (0.0, 0.0), 0.0, phases)
+    t = np.random.default_rng(3).uniform(-1.0, 41.0, 500)
+    st_ = affine_state(m, t)
+    X = np.array([[0.3, -0.2], [1.0, 1.0]])
+    x, _, a = st_.apply(X)
+    for k in range(0, 500, 37):
+        px, _, pa = evaluate(m, float(t[k]), tuple(X[1]))
+        np.testing.assert_allclose(x[k, 1], px, atol=1e-12)
+        np.testing.assert_allclose(a[k, 1], pa, atol=1e-9)
