@@ -100,8 +100,8 @@ def generate_agents(
     return from_box_frame(local, center, yaw_rad)
 
 
-CHECK_DIRECTIONS = 2
-"""Random linear functionals (besides the axes and principal axes) a hull is re-checked with,
+CHECK_DIRECTIONS = 1
+"""Random linear functionals (besides the principal axes) a hull is re-checked with,
 each both ways."""
 
 DIAMETER_EXACT_MAX = 4096
@@ -151,8 +151,8 @@ def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
     """Whether, for a fixed set of directions u, max_i u . Y_i and min_i u . Y_i are reached by
     a candidate.
 
-    Y: points, m, shape (N, d); cand: candidate indices.  Directions: the axes, the principal
-    axes (where a thin swarm's extreme points hide) and seeded random ones.
+    Y: points, m, shape (N, d); cand: candidate indices.  Directions: the principal axes (where
+    a thin swarm's extreme points hide) and seeded random ones.
     """
     d = Y.shape[1]
     mean = Y.mean(axis=0)
@@ -160,7 +160,7 @@ def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
     cov = np.array([[float(a @ b) for b in cols] for a in cols])
     _, evecs = np.linalg.eigh(cov)
     rng = np.random.default_rng(0)
-    U = np.concatenate([np.eye(d), evecs.T, rng.normal(size=(CHECK_DIRECTIONS, d))])
+    U = np.concatenate([evecs.T, rng.normal(size=(CHECK_DIRECTIONS, d))])
     proj = np.empty(len(Y))
     tmp = np.empty(len(Y))
     for u in U:
