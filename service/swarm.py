@@ -118,9 +118,9 @@ def hull_vertices(X: np.ndarray) -> np.ndarray:
 
     Method: axes on which every point has exactly the same coordinate are dropped (exact); qhull
     runs on the rest with ``Qc`` and the points it calls coplanar (within its rounding of a facet)
-    are kept with the vertices.  The candidate set is then re-checked: for the coordinate axes,
-    the principal axes and :data:`CHECK_DIRECTIONS` random directions (both signs), the largest
-    value over all points must be reached by a candidate.  When qhull refuses the set (flat to its
+    are kept with the vertices.  The candidate set is then re-checked: for the principal axes and
+    :data:`CHECK_DIRECTIONS` random directions (both signs), the largest value over all points
+    must be reached by a candidate.  When qhull refuses the set (flat to its
     precision, fewer points than dim + 1) or the check fails, every point is returned: slower,
     never wrong.  O(N log N) plus O(N x directions).
     """
