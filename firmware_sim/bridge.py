@@ -45,7 +45,7 @@ import logging
 import math
 import time
 from collections import deque
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -93,7 +93,7 @@ def _vec3(values: Sequence[float], what: str) -> Vector3:
         raise BridgeConfigError(f"{what}: expected 3 numbers (m, ENU), got {values!r}") from None
     if len(v) != 3 or not all(math.isfinite(x) for x in v):
         raise BridgeConfigError(f"{what}: expected 3 finite numbers (m, ENU), got {values!r}")
-    return v  # type: ignore[return-value]
+    return v
 
 
 @dataclass(frozen=True)
@@ -210,9 +210,9 @@ class Approach:
         s = u**3 * (10 - 15 * u + 6 * u * u)
         s1 = 30 * u * u * (1 - u) ** 2 / T
         s2 = 60 * u * (1 - u) * (1 - 2 * u) / (T * T)
-        dv = tuple(b - a for a, b in zip(self.start, self.end, strict=True))
-        p = tuple(a + s * d for a, d in zip(self.start, dv, strict=True))
-        return p, tuple(s1 * d for d in dv), tuple(s2 * d for d in dv)  # type: ignore[return-value]
+        dv = _triple(b - a for a, b in zip(self.start, self.end, strict=True))
+        p = _triple(a + s * d for a, d in zip(self.start, dv, strict=True))
+        return p, _triple(s1 * d for d in dv), _triple(s2 * d for d in dv)
 
 
 class BootClock:
@@ -380,9 +380,16 @@ class BridgeCore:
         )
 
 
+def _triple(values: Iterable[float]) -> Vector3:
+    """Exactly three numbers as a vector (unit kept); ValueError for any other count."""
+    x, y, z = values
+    return x, y, z
+
+
 def _as_setpoint(sp: tuple[Sequence[float], Sequence[float], Sequence[float]]) -> Setpoint:
+    """A 3-D map's evaluated (position m, velocity m/s, acceleration m/s^2) as a Setpoint."""
     p, v, a = sp
-    return tuple(p), tuple(v), tuple(a)  # type: ignore[return-value]
+    return _triple(p), _triple(v), _triple(a)
 
 
 def _fmt(p: Sequence[float]) -> str:

@@ -26,6 +26,7 @@ at the time of that first sample.  :meth:`TelemetryChecker.report` is the final 
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Callable, Iterable, Sequence
@@ -399,7 +400,7 @@ class TelemetryChecker:
                 0.0,
                 lim.radius_m,
                 "m",
-                lambda s=s: text(s),
+                functools.partial(text, s),
                 out,
             )
         if any(k[0] == check for k in self._open):
@@ -433,17 +434,18 @@ class TelemetryChecker:
             if z is not None and ob.z_range is not None:
                 lo, hi = ob.z_range
                 hit &= (z + r >= lo) & (z - r <= hi)
-            self._flag(
-                "obstacle",
-                batch,
-                hit,
-                lambda s, ob=ob: (s.agent_id, ob.name),
-                lambda s, ob=ob: (
-                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle "
-                    f"{ob.name} (radius {r:.3g} m)"
-                ),
-                out,
-            )
+
+            # the obstacle's name is bound as a default: a closure over the loop variable would
+            # read whichever obstacle the loop is on when the function runs
+            def obstacle_key(s: wire.TelemetrySample, name: str = ob.name) -> tuple[str, ...]:
+                return (s.agent_id, name)
+
+            def obstacle_text(s: wire.TelemetrySample, name: str = ob.name) -> str:
+                return (
+                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle {name} (radius {r:.3g} m)"
+                )
+
+            self._flag("obstacle", batch, hit, obstacle_key, obstacle_text, out)
 
     def _check_separation(
         self, batch: list[wire.TelemetrySample], out: list[wire.Violation]

@@ -374,7 +374,12 @@ def plot_swarm(
         ax.plot(x[k, :, 0], x[k, :, 1], "o", color=col, ms=ms, zorder=5, label=f"t = {tk:.2f} s")
         for i in agents:
             ax.annotate(
-                str(i), x[k, i, :2], fontsize=6, xytext=(2, 2), textcoords="offset points", zorder=6
+                str(i),
+                (x[k, i, 0], x[k, i, 1]),
+                fontsize=6,
+                xytext=(2, 2),
+                textcoords="offset points",
+                zorder=6,
             )
         pts.append(box_corners_xy(c[k : k + 1], y[k : k + 1], h[k : k + 1])[0])
     _frame(ax, lp, np.concatenate(pts))
@@ -431,6 +436,17 @@ def binding_agents(lp: LoadedPlan) -> list[int]:
     return out
 
 
+def _drawn_limit(value: float | None, field: str, dim: int) -> float:
+    """An actuator limit the figure draws, N; the scenario validator requires it in this dim,
+    so None means a scenario object built past the validator: refused, naming the field."""
+    if value is None:
+        raise ValueError(
+            f"limits.{field}: missing, and the {dim}-D actuator figure draws it; give "
+            f"{field} in the scenario (load_scenario requires it in {dim}-D)"
+        )
+    return value
+
+
 def plot_actuator(series: PlanSeries, path: Path, agents: Sequence[int] = ()) -> Path:
     """Force (2-D) or thrust (3-D) against time, binding and chosen agents (figures 9, 10)."""
     lp = series.plan
@@ -446,28 +462,17 @@ def plot_actuator(series: PlanSeries, path: Path, agents: Sequence[int] = ()) ->
         kind = "binding agent" if a in bind else "agent"
         ax.plot(series.t, f[:, j], lw=1.8 if a in bind else 1.1, label=f"{kind} {a}")
     if series.dim == 2:
-        ax.axhline(
-            lim.max_force_N,
-            color="#d62728",
-            ls="--",
-            lw=1.2,
-            label=f"max force {lim.max_force_N:g} N",
-        )
+        max_force = _drawn_limit(lim.max_force_N, "max_force_N", series.dim)
+        ax.axhline(max_force, color="#d62728", ls="--", lw=1.2, label=f"max force {max_force:g} N")
         what, unit = "force |m a|", "force (N)"
     else:
+        max_thrust = _drawn_limit(lim.max_thrust_N, "max_thrust_N", series.dim)
+        min_thrust = _drawn_limit(lim.min_thrust_N, "min_thrust_N", series.dim)
         ax.axhline(
-            lim.max_thrust_N,
-            color="#d62728",
-            ls="--",
-            lw=1.2,
-            label=f"max thrust {lim.max_thrust_N:g} N",
+            max_thrust, color="#d62728", ls="--", lw=1.2, label=f"max thrust {max_thrust:g} N"
         )
         ax.axhline(
-            lim.min_thrust_N,
-            color="#9467bd",
-            ls="--",
-            lw=1.2,
-            label=f"min thrust {lim.min_thrust_N:g} N",
+            min_thrust, color="#9467bd", ls="--", lw=1.2, label=f"min thrust {min_thrust:g} N"
         )
         what, unit = "thrust |m (a + g)|", "thrust (N)"
     for ph in lp.document.get("phases", []):
@@ -654,10 +659,10 @@ def write_telemetry_overlay(
     for v in trace.violations:
         tm = v.get("t_mission_s")
         for aid in v.get("agents") or []:
-            i = agent_index_from_id(aid, len(X))
-            if tm is None or i is None:
+            agent = agent_index_from_id(aid, len(X))
+            if tm is None or agent is None:
                 continue
-            x, _, _ = affine_state(m, [tm]).apply(X[i : i + 1])
+            x, _, _ = affine_state(m, [tm]).apply(X[agent : agent + 1])
             ax.plot(x[0, 0, 0], x[0, 0, 1], "X", color="#d62728", ms=9, zorder=7, label="violation")
         if tm is not None:
             ae.axvline(tm, color="#d62728", lw=0.8, ls="--")

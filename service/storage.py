@@ -512,7 +512,8 @@ class MissionStore:
             raise ValueError(f"offset must be >= 0 and limit >= 1, got {offset}, {limit}")
         with self._lock:
             now = self._clock()
-            where, params = "", ()
+            where = ""
+            params: tuple[float | str, ...] = ()
             if state is not None:
                 # Effective state: a started mission past its end counts as completed.
                 ends = "start_unix_s + duration_s"

@@ -29,8 +29,9 @@ class Publisher(Protocol):
         facts to store with the mission (plan version, validity end, ...)."""
         ...
 
-    def withdraw(self, mission_id: str) -> None:
-        """Withdraw the mission's map (the mission was aborted)."""
+    def withdraw(self, mission_id: str) -> dict[str, Any]:
+        """Withdraw the mission's map (the mission was aborted); returns JSON-able facts of the
+        withdrawal (plan version, time), as ``publish`` does for a publication."""
         ...
 
 

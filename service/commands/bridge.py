@@ -14,9 +14,12 @@ import logging
 import math
 import sys
 import time
-from typing import Any
+from typing import TYPE_CHECKING
 
 from service.commands import common
+
+if TYPE_CHECKING:  # imported at run time inside the command: pymavlink loads only when used
+    from firmware_sim.bridge import BridgeConfig
 
 EXIT_BAD_INPUT = 2
 EXIT_NO_ROUTER = 3
@@ -59,7 +62,7 @@ def _numbers(text: str, option: str) -> tuple[float, float, float]:
         values = ()
     if len(values) != 3 or not all(math.isfinite(v) for v in values):
         raise ValueError(f"{option}: expected three numbers E,N,U in metres, got {text!r}")
-    return values  # type: ignore[return-value]
+    return values
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -188,7 +191,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_bridge)
 
 
-def _config(args: argparse.Namespace) -> Any:
+def _config(args: argparse.Namespace) -> BridgeConfig:
     from firmware_sim.bridge import BridgeConfig
     from firmware_sim.mavlink.offboard import OffboardConfig
 
@@ -206,7 +209,8 @@ def _config(args: argparse.Namespace) -> Any:
             raise ValueError(
                 f"--index: the plan has {len(X)} agents (indices 0..{len(X) - 1}), got {args.index}"
             )
-        ref = tuple(float(v) for v in X[args.index])
+        x, y, z = (float(v) for v in X[args.index])  # 3 columns, checked above
+        ref = (x, y, z)
         if max_thrust is None:
             max_thrust = (doc.get("scenario") or {}).get("limits", {}).get("max_thrust_N")
     else:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +14,12 @@ from firmware_sim.evaluator import affine_state
 from service.cli import main
 from service.flight_trace import TelemetryFormatError, load_telemetry
 from service.pipeline import load_plan_document, plan_document
-from service.plots import compute_series, write_plan_figures, write_telemetry_overlay
+from service.plots import (
+    compute_series,
+    plot_actuator,
+    write_plan_figures,
+    write_telemetry_overlay,
+)
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -200,3 +206,19 @@ def test_telemetry_overlay_from_wire_messages_and_a_report(case_study, tmp_path)
 def test_bad_telemetry_is_refused_in_plain_words(case_study, data, match):
     with pytest.raises(TelemetryFormatError, match=match):
         load_telemetry(data, load_plan_document(case_study))
+
+
+@pytest.mark.parametrize(
+    ("doc_name", "field"),
+    [("case_study", "max_force_N"), ("gap3d", "max_thrust_N"), ("gap3d", "min_thrust_N")],
+)
+def test_actuator_figure_refuses_a_missing_limit_by_name(doc_name, field, request, tmp_path):
+    # load_scenario never lets these be None; a scenario built past it is refused by name
+    # rather than handed to matplotlib as None
+    series = compute_series(request.getfixturevalue(doc_name), 50)
+    lp = series.plan
+    limits = replace(lp.scenario.limits, **{field: None})
+    broken = replace(series, plan=replace(lp, scenario=replace(lp.scenario, limits=limits)))
+    with pytest.raises(ValueError, match=f"limits.{field}: missing"):
+        plot_actuator(broken, tmp_path / "actuator.png")
+    assert not (tmp_path / "actuator.png").exists()
