@@ -61,7 +61,7 @@ from firmware_sim.motion_map import BoxPose
 from service.certificate import prove_bound
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World
-from service.route_timing import phase_timings
+from service.route_timing import minimum_time_lower_bound_s, phase_timings
 from service.scenario import RouteStep, Scenario
 
 MAX_CANDIDATES = 48
@@ -141,10 +141,11 @@ def _relevant(ob: Prism, z_lo: float | None, z_hi: float | None, grow: float) ->
     return z_hi + grow > ob.z_range[0] and z_lo - grow < ob.z_range[1]
 
 
-def reflex_vertices(region) -> np.ndarray:
-    """Vertices of a free region where a shortest path may bend: shape (K, 2), m."""
+def _reflex(region) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Reflex vertices of a free region with their neighbours on the boundary: three arrays of
+    shape (K, 2), m (vertex, previous vertex, next vertex)."""
     polys = region.geoms if hasattr(region, "geoms") else [region]
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
     for p in polys:
         if p.is_empty:
             continue
@@ -157,8 +158,17 @@ def reflex_vertices(region) -> np.ndarray:
             nxt = np.roll(v, -1, axis=0)
             a, b = v - prev, nxt - v
             cross = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-            out.append(v[cross < 0])
-    return np.concatenate(out) if out else np.zeros((0, 2))
+            keep = cross < 0
+            out.append((v[keep], prev[keep], nxt[keep]))
+    if not out:
+        empty = np.zeros((0, 2))
+        return empty, empty, empty
+    return tuple(np.concatenate(x) for x in zip(*out, strict=True))  # type: ignore[return-value]
+
+
+def reflex_vertices(region) -> np.ndarray:
+    """Vertices of a free region where a shortest path may bend: shape (K, 2), m."""
+    return _reflex(region)[0]
 
 
 def _inner_points(region) -> np.ndarray:
@@ -175,12 +185,49 @@ def _unique(points: Sequence[np.ndarray]) -> np.ndarray:
     return np.unique(np.round(np.asarray(points, dtype=float).reshape(-1, 2), 9), axis=0)
 
 
-def _visible_pairs(region_test, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pairs (i, j) of pts (K, 2) whose segment stays in region_test; with their lengths."""
+def _key(p: np.ndarray) -> tuple[float, float]:
+    return (round(float(p[0]), 9), round(float(p[1]), 9))
+
+
+def _visible_pairs(
+    region_test, pts: np.ndarray, prev: np.ndarray, nxt: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs (i, j) of pts (K, 2), m, whose segment stays in region_test; with their lengths, m.
+
+    prev, nxt: each point's neighbours on the free region's boundary when it is a reflex vertex
+    there, NaN otherwise, shape (K, 2).  A shortest path only leaves a reflex vertex along a
+    tangent (both neighbours on one side of the segment), so other segments are not tested;
+    nor are segments between different parts of the region.
+    """
     K = len(pts)
     if K < 2:
         return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    parts = list(region_test.geoms) if hasattr(region_test, "geoms") else [region_test]
+    part = np.full(K, -1)
+    if len(parts) > 1:
+        tree = shapely.STRtree(parts)
+        ip, jp = tree.query(shapely.points(pts), predicate="within")
+        part[ip] = jp
+    else:
+        part[:] = 0
     i, j = np.triu_indices(K, 1)
+    keep = (part[i] == part[j]) & (part[i] >= 0)
+    d = pts[j] - pts[i]
+
+    def tangent(at: np.ndarray) -> np.ndarray:
+        a, b = prev[at] - pts[at], nxt[at] - pts[at]
+        ca = d[:, 0] * a[:, 1] - d[:, 1] * a[:, 0]
+        cb = d[:, 0] * b[:, 1] - d[:, 1] * b[:, 0]
+        tol = (
+            1e-9
+            * np.linalg.norm(d, axis=1)
+            * np.maximum(np.linalg.norm(a, axis=1), np.linalg.norm(b, axis=1))
+        )
+        crossing = ((ca > tol) & (cb < -tol)) | ((ca < -tol) & (cb > tol))
+        return ~crossing | np.isnan(a[:, 0])  # NaN: not a reflex vertex, no constraint
+
+    keep &= tangent(i) & tangent(j)
+    i, j = i[keep], j[keep]
     segs = np.stack([pts[i], pts[j]], axis=1)
     ok = shapely.covers(region_test, shapely.linestrings(segs))
     return i[ok], j[ok], np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1)
@@ -366,7 +413,9 @@ class _Space:
             near &= (self.zr[:, 0] < z_hi + need) & (self.zr[:, 1] > z_lo - need)
         idx = np.flatnonzero(near)
         dom = self.world.domain
-        if dpsi == 0.0 and np.array_equal(Sa, Sb):
+        if dpsi == 0.0:
+            # without a turn every corner moves on a straight line, so every intermediate box
+            # lies in the hull of the two end boxes (which a translation sweeps exactly)
             hull = MultiPoint(
                 np.concatenate(
                     [_box_points(ha, a.yaw_rad) + ca[:2], _box_points(hb, b.yaw_rad) + cb[:2]]
@@ -385,7 +434,7 @@ class _Space:
                 )
                 if ok and self.dim == 3 and dom.z_range is not None:
                     ok = z_lo - dom.z_range[0] >= need and dom.z_range[1] - z_hi >= need
-            if ok or self.dim == 2 or ca[2] == cb[2]:
+            if ok or (np.array_equal(Sa, Sb) and (self.dim == 2 or ca[2] == cb[2])):
                 return ok
         world = World(self.dim, tuple(self.world.obstacles[i] for i in idx), dom)
 
@@ -552,9 +601,8 @@ def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
         ]
     if not starts or not goals:
         return None
-    pts: list[list[list[np.ndarray]]] = [
-        [list(reflex_vertices(f.region)) if not f.empty else [] for f in row] for row in free
-    ]
+    reflex = [[_reflex(f.region) for f in row] for row in free]
+    pts: list[list[list[np.ndarray]]] = [[list(r[0]) for r in row] for row in reflex]
     for ly in starts:
         pts[ly][i_start].append(start_xy)
     for ly in goals:
@@ -599,7 +647,7 @@ def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
     nodes: list[tuple[int, int, np.ndarray]] = []
 
     def node(ly: int, k: int, p: np.ndarray) -> int:
-        key = (ly, k, round(float(p[0]), 9), round(float(p[1]), 9))
+        key = (ly, k, *_key(p))
         if key not in index:
             index[key] = len(nodes)
             nodes.append((ly, k, np.asarray(p, dtype=float)))
@@ -612,9 +660,15 @@ def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
         for k in range(len(zs)):
             if free[ly][k].empty or not pts[ly][k]:
                 continue
-            p = np.unique(np.round(np.array(pts[ly][k]), 9), axis=0)
+            p = _unique(pts[ly][k])
             ids = [node(ly, k, q) for q in p]
-            i, j, w = _visible_pairs(free[ly][k].test, p)
+            v, pv, nv = reflex[ly][k]
+            around = {_key(q): m for m, q in enumerate(v)}
+            at = np.array([around.get(_key(q), -1) for q in p])
+            nan = np.full((len(p), 2), np.nan)
+            prev = np.where((at >= 0)[:, None], pv[np.maximum(at, 0)] if len(v) else nan, nan)
+            nxt = np.where((at >= 0)[:, None], nv[np.maximum(at, 0)] if len(v) else nan, nan)
+            i, j, w = _visible_pairs(free[ly][k].test, p, prev, nxt)
             rows += [ids[x] for x in i]
             cols += [ids[y] for y in j]
             wts += w.tolist()
@@ -739,6 +793,11 @@ def plan_route(
         if poses is None:
             return False
         profiles = [scenario.profile] * (len(poses) - 1)
+        if (
+            best is not None
+            and minimum_time_lower_bound_s(scenario, poses, profiles, hull_X) >= best[0] - 1e-9
+        ):
+            return True  # a route, but it cannot be faster than the best one
         total = sum(t.min_duration_s for t in phase_timings(scenario, poses, profiles, hull_X))
         if best is None or total < best[0] - 1e-9:
             best = (total, poses, route_shapes)

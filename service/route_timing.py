@@ -9,10 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from firmware_sim.evaluator import affine_state
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from service.errors import Reason, ScenarioError
 from service.scenario import GRAVITY_MPS2, Scenario
 from service.timing import (
+    TAU_SAMPLES,
     PhaseTiming,
     minimum_duration_2d,
     minimum_duration_3d,
@@ -31,12 +33,12 @@ def route_poses(scenario: Scenario) -> list[BoxPose]:
             )
         )
     poses = [
-        BoxPose(tuple(scenario.start.center.tolist()), scenario.start.yaw_rad,
-                (1.0,) * scenario.dim)
+        BoxPose(
+            tuple(scenario.start.center.tolist()), scenario.start.yaw_rad, (1.0,) * scenario.dim
+        )
     ]
     for step in scenario.route:
-        poses.append(BoxPose(tuple(step.center.tolist()), step.yaw_rad,
-                             tuple(step.scale.tolist())))
+        poses.append(BoxPose(tuple(step.center.tolist()), step.yaw_rad, tuple(step.scale.tolist())))
     return poses
 
 
@@ -58,15 +60,25 @@ def build_map(
 
 
 def phase_timings(
-    scenario: Scenario, poses: list[BoxPose], profiles: list[str], hull_X: np.ndarray
+    scenario: Scenario,
+    poses: list[BoxPose],
+    profiles: list[str],
+    hull_X: np.ndarray,
+    *,
+    stride: int = 1,
 ) -> list[PhaseTiming]:
     """Minimum durations of every phase (see :mod:`service.timing`).
 
     poses: start pose then each phase's end pose; profiles: one name per phase;
-    hull_X: the hull vertices' reference positions, m, shape (H, dim).
+    hull_X: the hull vertices' reference positions, m, shape (H, dim); stride: use every
+    stride-th sample of the timing's tau grid (1: all; a larger stride looks at a subset of the
+    same samples, so every duration is at most the full grid's).
     """
     unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
-    A = unit_accelerations(unit, hull_X)
+    if stride == 1:
+        A = unit_accelerations(unit, hull_X)
+    else:
+        A = _unit_accelerations_subset(unit, hull_X, stride)
     lim = scenario.limits
     out = []
     for k in range(len(poses) - 1):
@@ -77,8 +89,40 @@ def phase_timings(
             assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
             out.append(
                 minimum_duration_3d(
-                    A[k], scenario.mass_kg, lim.min_thrust_N, lim.max_thrust_N, GRAVITY_MPS2,
+                    A[k],
+                    scenario.mass_kg,
+                    lim.min_thrust_N,
+                    lim.max_thrust_N,
+                    GRAVITY_MPS2,
                     lim.max_tilt_rad,
                 )
             )
     return out
+
+
+def minimum_time_lower_bound_s(
+    scenario: Scenario, poses: list[BoxPose], profiles: list[str], hull_X: np.ndarray
+) -> float:
+    """A cheap lower bound of the sum of :func:`phase_timings`' durations, s (one sample in 16
+    of the same tau grid: the peaks it sees are among the full grid's)."""
+    return sum(
+        t.min_duration_s
+        for t in phase_timings(scenario, poses, profiles, hull_X, stride=_BOUND_STRIDE)
+    )
+
+
+_BOUND_STRIDE = 16
+
+
+def _unit_accelerations_subset(unit_map: MotionMap, hull_X: np.ndarray, stride: int) -> np.ndarray:
+    """:func:`service.timing.unit_accelerations` on every stride-th sample of its tau grid:
+    m/s^2 at T = 1 s, shape (P, TAU_SAMPLES // stride + 1, H, dim)."""
+    if TAU_SAMPLES % stride:
+        raise ValueError(f"stride {stride} must divide TAU_SAMPLES ({TAU_SAMPLES})")
+    tau = np.linspace(0.0, 1.0, TAU_SAMPLES + 1)[::stride]
+    P = len(unit_map.phases)
+    inner = np.clip(tau, 1e-12, 1.0 - 1e-12)  # as unit_accelerations: strictly inside a phase
+    t = (np.arange(P)[:, None] + inner[None, :]).ravel()
+    st = affine_state(unit_map, t)
+    a = np.einsum("kij,hj->khi", st.ddQ, hull_X) + st.ddD[:, None, :]
+    return a.reshape(P, len(tau), len(hull_X), unit_map.dim)

@@ -189,3 +189,18 @@ def test_planner_and_route_planner_do_not_import_each_other() -> None:
     assert "service.planner" not in _imported_modules("service.route_planner")
     shared = _imported_modules("service.route_timing")
     assert not {"service.planner", "service.route_planner"} & shared
+
+
+def test_the_cheap_timing_bound_never_exceeds_the_minimum_time() -> None:
+    from service.route_timing import minimum_time_lower_bound_s, phase_timings, route_poses
+
+    for raw, route in ((paper(), None), (rs.two_windows_3d(), rs.two_windows_3d_route())):
+        if route is not None:
+            raw["route"] = route
+        sc = load_scenario(raw)
+        poses = route_poses(sc)
+        profiles = [step.profile for step in sc.route]
+        hull_X = sc.positions[sc.stats.hull]
+        exact = sum(t.min_duration_s for t in phase_timings(sc, poses, profiles, hull_X))
+        bound = minimum_time_lower_bound_s(sc, poses, profiles, hull_X)
+        assert exact * 0.95 < bound <= exact
