@@ -5,8 +5,10 @@ from __future__ import annotations
 import subprocess
 import sys
 
+from shapely.geometry import box
+
 from firmware_sim import wire
-from service.checker import CheckLimits, TelemetryChecker, summary_text
+from service.checker import CheckLimits, Obstacle, TelemetryChecker, summary_text
 
 T0 = 1_800_000_000.0
 
@@ -50,3 +52,27 @@ def test_summary_text_gives_the_headline_figures_and_each_violation() -> None:
     assert "max force        0.5000 N  (limit 2.0 N)" in lines
     assert "violations       1" in lines
     assert lines[-1].startswith("  separation a00,a01: t = 1.000 s: a00 and a01 are 0.05 m")
+
+
+def test_each_obstacle_violation_names_the_obstacle_that_was_touched() -> None:
+    # two agents in two different obstacles in one batch: each episode's key and message carry
+    # the obstacle that agent touched
+    limits = CheckLimits(
+        dim=2,
+        min_separation_m=0.01,
+        max_force_N=2.0,
+        radius_m=0.1,
+        obstacles=(
+            Obstacle("west", box(-3.0, -1.0, -1.0, 1.0), None),
+            Obstacle("east", box(1.0, -1.0, 3.0, 1.0), None),
+        ),
+    )
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    new = checker.check([_sample("a00", T0, -2.0, 0.0), _sample("a01", T0, 0.95, 0.0)])
+    got = sorted((v.check, v.agents, v.message) for v in new)
+    assert got == [
+        ("obstacle", ("a00", "west"), "t = 0.000 s: a00 at (-2.000, 0.000) touches obstacle west "
+         "(radius 0.1 m)"),
+        ("obstacle", ("a01", "east"), "t = 0.000 s: a01 at (0.950, 0.000) touches obstacle east "
+         "(radius 0.1 m)"),
+    ]  # fmt: skip
