@@ -42,7 +42,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass
 from itertools import chain
-from typing import Annotated, Any, Literal, get_args
+from typing import Annotated, Any, Final, Literal, get_args
 
 import msgspec
 from cryptography.exceptions import InvalidSignature
@@ -54,7 +54,7 @@ from firmware_sim.motion_map import MapFormatError, MotionMap
 ENVELOPE_FORMAT = "continuum-fleet/map-envelope"
 """The ``format`` tag of a map envelope."""
 
-ENVELOPE_VERSION = 2
+ENVELOPE_VERSION: Final = 2
 """The version of the envelope's layout: 2 signs the body's bytes as sent (1, retired, signed a
 re-serialisation of the body)."""
 
@@ -62,7 +62,7 @@ SIGNING_DOMAIN = b"continuum-fleet/map-envelope/v2\n"
 """Prefix of the signed bytes, so a signature over a map can never be replayed as anything else
 (nor as another envelope version)."""
 
-TELEMETRY_VERSION = 1
+TELEMETRY_VERSION: Final = 1
 """The version of the telemetry, rejected-map and violation layouts."""
 
 KIND_MAP = "map"
@@ -1020,7 +1020,7 @@ def parse_agent_message(payload: bytes | bytearray | memoryview) -> TelemetrySam
         msg = _AGENT_DECODER.decode(payload)
     except msgspec.MsgspecError as exc:
         raise _schema_error(exc, "telemetry") from None
-    if type(msg) is _TelemetryWire:
+    if isinstance(msg, _TelemetryWire):
         return _sample_from_wire(msg)
     return MapRejected(
         agent_id=msg.agent,
