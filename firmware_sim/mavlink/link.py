@@ -13,11 +13,32 @@ import select
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
-from typing import Any
+from typing import Protocol
 
 from firmware_sim.mavlink import packets as pk
 
 Message = pk.Message
+
+
+class Connection(Protocol):
+    """The part of a pymavlink connection (``mavutil.mavfile``) the link loops use.
+
+    pymavlink ships no type information; this is the typed boundary for its connection objects,
+    as :class:`~firmware_sim.mavlink.packets.Message` is for its messages.  A connection may
+    also have an ``fd`` (a selectable file descriptor): :func:`wait_readable` looks it up.
+    """
+
+    def recv_msg(self) -> Message | None:
+        """The next whole message that has arrived (``BAD_DATA`` for garbage), or None."""
+        ...
+
+    def write(self, buf: bytes) -> object:
+        """Write encoded bytes to the link (the result is pymavlink's, unused)."""
+        ...
+
+    def close(self) -> None:
+        """Close the link."""
+        ...
 
 
 @dataclass
@@ -54,7 +75,7 @@ class Outbox:
             self.sent += 1
 
 
-def open_link(url: str, system_id: int, component_id: int) -> Any:
+def open_link(url: str, system_id: int, component_id: int) -> Connection:
     """A pymavlink connection for ``url`` (``udpin:``, ``udpout:``, ``tcp:``, serial ...)."""
     from pymavlink import mavutil  # imported late: it reads MAVLINK20 at import
 
@@ -63,7 +84,7 @@ def open_link(url: str, system_id: int, component_id: int) -> Any:
     )
 
 
-def receive_all(conn: Any, stats: LinkStats) -> Iterator[Message]:
+def receive_all(conn: Connection, stats: LinkStats) -> Iterator[Message]:
     """Every message waiting on the connection, now; malformed packets are counted, not given."""
     while True:
         m = conn.recv_msg()
@@ -76,7 +97,7 @@ def receive_all(conn: Any, stats: LinkStats) -> Iterator[Message]:
         yield m
 
 
-def wait_readable(conn: Any, timeout_s: float) -> None:
+def wait_readable(conn: Connection, timeout_s: float) -> None:
     """Block until the connection has bytes or timeout_s (s) passes."""
     fd = getattr(conn, "fd", None)
     if fd is None:
