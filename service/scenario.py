@@ -15,6 +15,7 @@ from __future__ import annotations
 import json
 import math
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -208,14 +209,29 @@ class _DuplicatedKeys(dict):  # type: ignore[type-arg]
     duplicate: str = ""
 
 
-def _object_without_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out = dict(pairs)
-    if len(out) == len(pairs):
-        return out
+def _duplicate_key(pairs: list[tuple[str, Any]]) -> str:
     seen: set[str] = set()
-    flagged = _DuplicatedKeys(out)
-    flagged.duplicate = next(k for k, _ in pairs if k in seen or seen.add(k))  # type: ignore[func-returns-value]
-    return flagged
+    for key, _ in pairs:
+        if key in seen:
+            return key
+        seen.add(key)
+    raise AssertionError("no duplicate")  # pragma: no cover - only called when there is one
+
+
+def _objects_flagging_duplicates(found: list[str]) -> Callable[[list[tuple[str, Any]]], dict]:
+    """An ``object_pairs_hook`` that flags (and counts in ``found``) objects with a key twice;
+    the paths are found afterwards, only when there is one (the hook cannot see its parents)."""
+
+    def build(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+        out = dict(pairs)
+        if len(out) == len(pairs):
+            return out
+        flagged = _DuplicatedKeys(out)
+        flagged.duplicate = _duplicate_key(pairs)
+        found.append(flagged.duplicate)
+        return flagged
+
+    return build
 
 
 def _walk(node: Any) -> Any:
@@ -233,10 +249,15 @@ def _walk(node: Any) -> Any:
             )
 
 
-def _tree_reasons(raw: Any, data: bytes) -> list[Reason]:
-    """Duplicate keys and unencodable strings (lone surrogates) anywhere in a decoded tree."""
-    reasons = []
+def _tree_reasons(raw: Any, data: bytes, duplicates: bool) -> list[Reason]:
+    """Duplicate keys and unencodable strings (lone surrogates) anywhere in a decoded tree.
+
+    The tree is walked only when there is something to find: a duplicate was flagged while
+    decoding, or the bytes hold a surrogate escape (``\\ud800``-``\\udfff``)."""
+    reasons: list[Reason] = []
     check_text = _SURROGATE_ESCAPE.search(data) is not None
+    if not (duplicates or check_text):
+        return reasons
     for path, value in _walk(raw):
         if isinstance(value, _DuplicatedKeys):
             reasons.append(
@@ -299,11 +320,12 @@ def parse_scenario_bytes(data: bytes) -> dict[str, Any]:
                 "write a scenario object (it nests 5 deep)",
             )
         )
+    duplicates: list[str] = []
     try:
         raw = json.loads(
             data.decode("utf-8"),
             parse_constant=_refuse_constant,
-            object_pairs_hook=_object_without_duplicates,
+            object_pairs_hook=_objects_flagging_duplicates(duplicates),
         )
     except UnicodeDecodeError as e:
         raise ScenarioError(Reason("file", f"not UTF-8 text ({e.reason})")) from None
@@ -315,7 +337,7 @@ def parse_scenario_bytes(data: bytes) -> dict[str, Any]:
         raise ScenarioError(Reason("file", str(e), "use finite numbers")) from None
     if not isinstance(raw, dict):
         raise ScenarioError(Reason("file", "the scenario must be a JSON object"))
-    reasons = _tree_reasons(raw, data)
+    reasons = _tree_reasons(raw, data, bool(duplicates))
     if reasons:
         raise ScenarioError(reasons)
     return raw
@@ -364,8 +386,13 @@ def _pydantic_reasons(err: ValidationError) -> list[Reason]:
     if len(errors) > MAX_LISTED_REASONS:
         rest = len(errors) - MAX_LISTED_REASONS
         errors = errors[:MAX_LISTED_REASONS]
-        reasons.append(Reason("scenario", f"{rest} more problems like those below are not listed",
-                              "correct these and submit again"))
+        reasons.append(
+            Reason(
+                "scenario",
+                f"{rest} more problems like those below are not listed",
+                "correct these and submit again",
+            )
+        )
     for e in errors:
         loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
         field = _loc(loc)
