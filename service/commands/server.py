@@ -11,9 +11,12 @@ import json
 import sys
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
+
+if TYPE_CHECKING:  # imported inside the commands at run time, keeping `fleet --help` light
+    from service.settings import Settings
 
 _SERVE_EPILOG = """\
 Every flag can also be set by its environment variable (shown in brackets); a flag wins.
@@ -57,7 +60,7 @@ def _add_settings_flags(parser: argparse.ArgumentParser) -> None:
         )
 
 
-def settings_from_args(args: argparse.Namespace) -> Any:
+def settings_from_args(args: argparse.Namespace) -> Settings:
     """Settings from the environment, overridden by the flags that were given."""
     from service.settings import Settings
 

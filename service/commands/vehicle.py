@@ -10,7 +10,10 @@ import math
 import signal
 import sys
 import threading
-from typing import Any
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # imported inside the command at run time: pymavlink loads only when used
+    from firmware_sim.mavlink.vehicle import VehicleConfig
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -129,7 +132,7 @@ def _numbers(text: str, count: int, option: str, meaning: str) -> tuple[float, .
     return values
 
 
-def _config(args: argparse.Namespace) -> Any:
+def _config(args: argparse.Namespace) -> VehicleConfig:
     from firmware_sim.mavlink.frames import GeoPoint
     from firmware_sim.mavlink.vehicle import DEFAULT_HOME, VehicleConfig
 
