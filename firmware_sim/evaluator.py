@@ -142,9 +142,9 @@ class AffineState:
         Returns three arrays of shape (K, N, dim): m, m/s, m/s^2.
         """
         Y = np.asarray(X, dtype=float) - self.xbar
-        x = np.einsum("kij,nj->kni", self.Q, Y) + self.c[:, None, :]
-        v = np.einsum("kij,nj->kni", self.dQ, Y) + self.dc[:, None, :]
-        a = np.einsum("kij,nj->kni", self.ddQ, Y) + self.ddc[:, None, :]
+        x = _affine_apply(self.Q, self.c, Y)
+        v = _affine_apply(self.dQ, self.dc, Y)
+        a = _affine_apply(self.ddQ, self.ddc, Y)
         return x, v, a
 
     def accelerations(self, X: np.ndarray) -> np.ndarray:
@@ -153,7 +153,26 @@ class AffineState:
         X: reference positions, m, shape (N, dim).
         """
         Y = np.asarray(X, dtype=float) - self.xbar
-        return np.einsum("kij,nj->kni", self.ddQ, Y) + self.ddc[:, None, :]
+        return _affine_apply(self.ddQ, self.ddc, Y)
+
+
+def _affine_apply(M: np.ndarray, off: np.ndarray, Y: np.ndarray) -> np.ndarray:
+    """M Y_n + off at every time: M (K, dim, dim), off (K, dim), Y (N, dim) -> (K, N, dim).
+
+    Column by column with in-place multiply-adds: for dim 2 or 3 this is several times faster
+    than einsum or matmul (tiny inner dimension), and gives the same numbers as einsum.
+    """
+    K, n = off.shape
+    out = np.empty((K, len(Y), n))
+    tmp = np.empty((K, len(Y)))
+    for i in range(n):
+        o = out[..., i]
+        np.multiply(M[:, i, 0, None], Y[None, :, 0], out=o)
+        for j in range(1, n):
+            np.multiply(M[:, i, j, None], Y[None, :, j], out=tmp)
+            o += tmp
+        o += off[:, i, None]
+    return out
 
 
 def affine_state(m: MotionMap, t: np.ndarray | Sequence[float] | float) -> AffineState:

@@ -14,10 +14,11 @@ So the limits give closed forms once the peak of A over the phase and the swarm 
   |A_xy| u <= tan(theta_max) (A_z u + g), i.e. for
   u <= tan(theta_max) g / (|A_xy| - tan(theta_max) A_z) where that denominator is positive.
 
-The peak over the swarm is taken at the convex hull's vertices (|A_i| is convex in X_i, so this
-is exact and independent of N) and over tau on a fine grid; the certificate then proves the
-result between samples, and the planner adds a small margin (:data:`TIMING_MARGIN`) so that the
-proof's slack fits.
+The peak over the swarm is taken at a superset of the convex hull's vertices
+(:func:`service.swarm.hull_vertices`; |A_i| is convex in X_i, so this is exact whatever the
+swarm's shape, flat or not, and independent of N) and over tau on a fine grid; the certificate
+then proves the result between samples, and the planner adds a small margin
+(:data:`TIMING_MARGIN`) so that the proof's slack fits.
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.evaluator import affine_state
+from firmware_sim.evaluator import phase_state
 from firmware_sim.motion_map import MotionMap
 
 TAU_SAMPLES = 2048
@@ -54,16 +55,28 @@ def unit_accelerations(unit_map: MotionMap, hull_X: np.ndarray) -> np.ndarray:
 
     unit_map: the map with every phase's duration set to 1 s.
     hull_X: hull vertices' reference positions, m, shape (H, dim).
-    Returns accelerations, m/s^2 (at T = 1 s), shape (P, TAU_SAMPLES + 1, H, dim).
+    Returns accelerations, m/s^2 (at T = 1 s), shape (P, TAU_SAMPLES + 1, H, dim).  Memory grows
+    with P; :func:`unit_phase_accelerations` gives one phase at a time.
+    """
+    P = len(unit_map.phases)
+    out = np.empty((P, TAU_SAMPLES + 1, len(hull_X), unit_map.dim))
+    for k in range(P):  # phase by phase: O(P) in all
+        out[k] = unit_phase_accelerations(unit_map, k, hull_X)
+    return out
+
+
+def unit_phase_accelerations(unit_map: MotionMap, k: int, hull_X: np.ndarray) -> np.ndarray:
+    """A_k(tau) of phase k at unit duration, at the hull vertices (local frame).
+
+    unit_map: the map with every phase's duration set to 1 s; k: the phase's index.
+    hull_X: hull vertices' reference positions, m, shape (H, dim).
+    Returns accelerations, m/s^2 (at T = 1 s), shape (TAU_SAMPLES + 1, H, dim).
     """
     tau = np.linspace(0.0, 1.0, TAU_SAMPLES + 1)
-    P = len(unit_map.phases)
     # sample each phase strictly inside its own interval so phase boundaries are not ambiguous
     inner = np.clip(tau, 1e-12, 1.0 - 1e-12)
-    t = (np.arange(P)[:, None] + inner[None, :]).ravel()
-    st = affine_state(unit_map, t)
-    a = np.einsum("kij,hj->khi", st.ddQ, hull_X) + st.ddD[:, None, :]
-    return a.reshape(P, TAU_SAMPLES + 1, len(hull_X), unit_map.dim)
+    t0 = unit_map.phases[k].t0_s
+    return phase_state(unit_map, k, t0 + inner).accelerations(hull_X)
 
 
 def minimum_duration_2d(A: np.ndarray, mass_kg: float, max_force_N: float) -> PhaseTiming:
@@ -76,9 +89,7 @@ def minimum_duration_2d(A: np.ndarray, mass_kg: float, max_force_N: float) -> Ph
     peak = float(mag[k, h])
     if peak <= 0.0:
         return PhaseTiming(0.0, -1, 0.0)
-    return PhaseTiming(
-        math.sqrt(mass_kg * peak / max_force_N), int(h), k / (mag.shape[0] - 1)
-    )
+    return PhaseTiming(math.sqrt(mass_kg * peak / max_force_N), int(h), k / (mag.shape[0] - 1))
 
 
 def minimum_duration_3d(
