@@ -60,7 +60,7 @@ from shapely.ops import unary_union
 from firmware_sim.motion_map import BoxPose
 from service.certificate import prove_bound
 from service.errors import Reason, ScenarioError
-from service.geometry import Prism, World
+from service.geometry import Prism, World, box_corners_xy
 from service.route_timing import minimum_time_lower_bound_s, phase_timings
 from service.scenario import RouteStep, Scenario
 
@@ -414,28 +414,7 @@ class _Space:
         idx = np.flatnonzero(near)
         dom = self.world.domain
         if dpsi == 0.0:
-            # without a turn every corner moves on a straight line, so every intermediate box
-            # lies in the hull of the two end boxes (which a translation sweeps exactly)
-            hull = MultiPoint(
-                np.concatenate(
-                    [_box_points(ha, a.yaw_rad) + ca[:2], _box_points(hb, b.yaw_rad) + cb[:2]]
-                )
-            ).convex_hull
-            ok = True
-            if len(idx):
-                dxy = shapely.distance(hull, [self.polys[i] for i in idx])
-                if self.dim == 3:
-                    dz = np.maximum(0.0, np.maximum(self.zr[idx, 0] - z_hi, z_lo - self.zr[idx, 1]))
-                    dxy = np.hypot(dxy, dz)
-                ok = bool(np.all(dxy >= need))
-            if ok and dom is not None:
-                ok = bool(dom.polygon.contains(hull)) and (
-                    dom.polygon.exterior.distance(hull) >= need
-                )
-                if ok and self.dim == 3 and dom.z_range is not None:
-                    ok = z_lo - dom.z_range[0] >= need and dom.z_range[1] - z_hi >= need
-            if ok or (np.array_equal(Sa, Sb) and (self.dim == 2 or ca[2] == cb[2])):
-                return ok
+            return self._swept_clear_no_turn(a, b, idx)
         world = World(self.dim, tuple(self.world.obstacles[i] for i in idx), dom)
 
         def clearance(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -449,6 +428,88 @@ class _Space:
         r_max = max(float(np.linalg.norm(ha)), float(np.linalg.norm(hb)))
         lip = float(np.linalg.norm(cb - ca)) + abs(dpsi) * r_max + float(np.linalg.norm(hb - ha))
         return prove_bound(clearance, 0.0, 1.0, max(lip, 1e-12), 0.0, upper=False).status == "ok"
+
+    def _swept_clear_no_turn(self, a: BoxPose, b: BoxPose, idx: np.ndarray) -> bool:
+        """swept_clear for a phase without a turn, among the obstacles idx.
+
+        Every bound of the box (x, y in its own axes, and z) is linear in the progress s, so
+        the region swept over any s-interval is the projection of a convex set: the convex hull
+        of the boxes at the interval's ends.  Each obstacle is tested against the hull over the
+        s-interval where the box's altitude span comes within ``need`` of its z range (all of
+        [0, 1] in 2-D), with the smallest vertical gap in that interval combined: exact in 2-D
+        and at constant altitude, conservative only on a slope.
+        """
+        need = self.need
+        ca, cb = np.asarray(a.center, dtype=float), np.asarray(b.center, dtype=float)
+        ha = np.asarray(a.scale, dtype=float) * self.half0
+        hb = np.asarray(b.scale, dtype=float) * self.half0
+        yaw = a.yaw_rad
+        n = len(idx)
+        s0, s1 = np.zeros(n), np.ones(n)
+        gap = np.zeros(n)
+        if self.dim == 3 and n:
+            bot = np.array([ca[2] - ha[2], cb[2] - hb[2]])  # at s = 0 and s = 1
+            top = np.array([ca[2] + ha[2], cb[2] + hb[2]])
+            o0, o1 = self.zr[idx, 0], self.zr[idx, 1]
+            # threatened where top(s) > o0 - need and bot(s) < o1 + need: two half-lines in s
+            s0, s1 = _interval_where_below(bot, o1 + need, s0, s1)
+            s0, s1 = _interval_where_below(-top, -(o0 - need), s0, s1)
+            live = s0 <= s1
+
+            def g(s: np.ndarray) -> np.ndarray:
+                b_s = bot[0] + s * (bot[1] - bot[0])
+                t_s = top[0] + s * (top[1] - top[0])
+                return np.maximum(o0 - t_s, b_s - o1)
+
+            # g is convex in s: its least value on [s0, s1] is at an end or where its two
+            # pieces cross
+            dz = (bot[1] - bot[0]) + (top[1] - top[0])
+            with np.errstate(divide="ignore", invalid="ignore"):
+                sx = np.where(dz != 0.0, (o0 + o1 - bot[0] - top[0]) / dz, s0)
+            sx = np.clip(sx, s0, np.maximum(s0, s1))
+            gap = np.maximum(0.0, np.minimum(np.minimum(g(s0), g(np.maximum(s0, s1))), g(sx)))
+            idx, s0, s1, gap = idx[live], s0[live], s1[live], gap[live]
+        if len(idx):
+            c0 = ca[None, :2] + s0[:, None] * (cb - ca)[None, :2]
+            c1 = ca[None, :2] + s1[:, None] * (cb - ca)[None, :2]
+            h0 = ha[None, :] + s0[:, None] * (hb - ha)[None, :]
+            h1 = ha[None, :] + s1[:, None] * (hb - ha)[None, :]
+            yaws = np.full(len(idx), yaw)
+            corners = np.concatenate(
+                [box_corners_xy(c0, yaws, h0), box_corners_xy(c1, yaws, h1)], axis=1
+            )
+            hulls = shapely.convex_hull(shapely.multipoints(corners))
+            d = shapely.distance(hulls, np.array(self.polys, dtype=object)[idx])
+            if not bool(np.all(np.hypot(d, gap) >= need)):
+                return False
+        dom = self.world.domain
+        if dom is None:
+            return True
+        hull = MultiPoint(
+            np.concatenate([_box_points(ha, yaw) + ca[:2], _box_points(hb, yaw) + cb[:2]])
+        ).convex_hull
+        if not (dom.polygon.contains(hull) and dom.polygon.exterior.distance(hull) >= need):
+            return False
+        if self.dim == 3 and dom.z_range is not None:
+            lo = min(ca[2] - ha[2], cb[2] - hb[2])
+            hi = max(ca[2] + ha[2], cb[2] + hb[2])
+            return lo - dom.z_range[0] >= need and dom.z_range[1] - hi >= need
+        return True
+
+
+def _interval_where_below(
+    f: np.ndarray, limit: np.ndarray, s0: np.ndarray, s1: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Narrow [s0, s1] (shape (n,)) to where the linear f(s) = f[0] + s (f[1] - f[0]) is below
+    limit (shape (n,)); an empty result has s0 > s1."""
+    df = f[1] - f[0]
+    if df == 0.0:
+        empty = f[0] >= limit
+        return np.where(empty, 1.0, s0), np.where(empty, 0.0, s1)
+    s_eq = (limit - f[0]) / df
+    if df > 0:
+        return s0, np.minimum(s1, np.nextafter(s_eq, -np.inf))
+    return np.maximum(s0, np.nextafter(s_eq, np.inf)), s1
 
 
 def contraction_limits(scenario: Scenario) -> tuple[float, float]:
@@ -510,7 +571,26 @@ def _candidate_yaws(scenario: Scenario) -> list[float]:
 
 def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
     scales = _candidate_scales(scenario, s_lo, s_hi)
-    return [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+    return _distinct_boxes(
+        scenario, [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+    )
+
+
+def _distinct_boxes(scenario: Scenario, shapes: list[Shape]) -> list[Shape]:
+    """shapes without those whose box covers the same space as an earlier one (a square box
+    turned by a quarter turn): they have the same configuration space, and the earlier one
+    (less turned) is never slower."""
+    half0 = np.asarray(scenario.start.size, dtype=float) / 2.0
+    seen: set = set()
+    out = []
+    for s in shapes:
+        half = np.asarray(s.scale) * half0
+        corners = np.round(_box_points(half, s.yaw_rad), 9) + 0.0  # + 0.0: no negative zero
+        key = (frozenset(map(tuple, corners.tolist())), round(float(half[-1]), 9))
+        if key not in seen:
+            seen.add(key)
+            out.append(s)
+    return out
 
 
 def _mixed_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
@@ -526,11 +606,7 @@ def _mixed_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
     tight = [s for s in scales if min(s) <= lo * 1.0001]
     for y in _candidate_yaws(scenario):
         out += [Shape(s, y) for s in tight]
-    uniq: list[Shape] = []
-    for s in out:
-        if s not in uniq:
-            uniq.append(s)
-    return uniq
+    return _distinct_boxes(scenario, out)
 
 
 def _goal_shape(scenario: Scenario, last: Shape) -> Shape:
