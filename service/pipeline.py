@@ -64,6 +64,14 @@ PLAN_DURATION_RANGE_S = (1e-15, 1e15)
 """Phase durations a plan file may hold, s: wider than a scenario's given durations (the planner's
 minimum times can be shorter or longer), narrow enough that 1/T^3 and T^3 stay finite."""
 
+PLAN_SCALE_RANGE = (1e-12, 1e12)
+"""Box scales a plan file may hold, 1: wider than a route phase's (the route planner's candidate
+shapes may contract further), narrow enough that det Q and 1/det Q stay finite."""
+
+PLAN_YAW_MAX_DEG = 7200.0
+"""Largest |yaw| a plan file may hold, deg: twice a scenario's (the route planner turns the box
+by up to a quarter turn from the start's yaw)."""
+
 MAX_PLAN_PHASES = 10_000
 """Most phases a plan file may hold (a hand route has at most the scenario caps' phases; a
 searched one a few per obstacle vertex it passes)."""
@@ -234,8 +242,8 @@ def _map_range_reasons(m: MotionMap) -> list[Reason]:
             )
         ]
     lo_t, hi_t = PLAN_DURATION_RANGE_S
-    yaw_max = math.radians(RANGES["yaw"].high)
-    scale = RANGES["scale"]
+    yaw_max = math.radians(PLAN_YAW_MAX_DEG)
+    scale_lo, scale_hi = PLAN_SCALE_RANGE
     for k, ph in enumerate(m.phases):
         field = f"motion_map.phases[{k}]"
         if not lo_t <= ph.duration_s <= hi_t:
@@ -260,15 +268,15 @@ def _map_range_reasons(m: MotionMap) -> list[Reason]:
                 Reason(
                     f"{field}.to.yaw_rad",
                     f"{pose.yaw_rad!r} rad is beyond +-{yaw_max:.6g} rad",
-                    RANGES["yaw"].fix,
+                    "plan it again with `fleet plan`",
                 )
             ]
-        if not all(scale.low <= s <= scale.high for s in pose.scale):
+        if not all(scale_lo <= s <= scale_hi for s in pose.scale):
             return [
                 Reason(
                     f"{field}.to.scale",
-                    f"{list(pose.scale)} is outside [{scale.low:g}, {scale.high:g}]",
-                    scale.fix,
+                    f"{list(pose.scale)} is outside [{scale_lo:g}, {scale_hi:g}]",
+                    "plan it again with `fleet plan`",
                 )
             ]
     return []

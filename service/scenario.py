@@ -524,8 +524,10 @@ class _Boxes:
 
 
 def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
+    """The start and goal boxes; the goal's size must be a valid scale of the start's, since
+    the route ends with the box stretched to it."""
     dim = model.dim
-    return _Boxes(
+    boxes = _Boxes(
         start_center=_vector(model.start.center, dim, "start.center", reasons),
         start_size=_vector(model.start.size, dim, "start.size", reasons),
         start_yaw=math.radians(model.start.yaw_deg),
@@ -533,6 +535,19 @@ def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
         goal_size=_vector(model.goal.size, dim, "goal.size", reasons),
         goal_yaw=None if model.goal.yaw_deg is None else math.radians(model.goal.yaw_deg),
     )
+    if boxes.start_size is not None and boxes.goal_size is not None:
+        ratio = boxes.goal_size / boxes.start_size
+        scale = RANGES["scale"]
+        if np.any(ratio < scale.low) or np.any(ratio > scale.high):
+            reasons.append(
+                Reason(
+                    "goal.size",
+                    f"is {ratio.tolist()} times start.size, outside the scale range "
+                    f"[{scale.low:g}, {scale.high:g}] a route can stretch the box by",
+                    "give a goal size nearer the start box's",
+                )
+            )
+    return boxes
 
 
 def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:

@@ -137,6 +137,12 @@ def test_a_route_scale_making_the_box_larger_than_the_frame() -> None:
     reason_with(d, "route[0].scale", "larger than 2e+06 m")
 
 
+def test_a_goal_size_no_route_can_stretch_the_start_box_to() -> None:
+    d = edited("goal.size", [1e-6, 1.0], scaled(1e5))  # 5e-12 times the 2e5 m start box
+    reason_with(d, "goal.size", "times start.size", "scale range")
+    load_scenario(edited("goal.size", [1.0, 1.0], scaled(1.0)))
+
+
 def test_a_phase_too_slight_to_time_but_not_still() -> None:
     d = small_2d()
     d["route"] = [{"move_to": [1e-12, 0.0]}]

@@ -419,3 +419,15 @@ def test_the_servers_caps_are_its_settings(make_client, scenario: dict[str, Any]
     assert (
         small.post("/missions", content=variant(scenario, route), headers=AUTH).status_code == 201
     )
+
+
+def test_the_route_search_has_the_servers_budget(make_client, scenario: dict[str, Any]) -> None:
+    client = make_client(route_budget_s=1e-9)  # spent before the first candidate shape
+    r = _post(client, variant(scenario, lambda s: s.pop("route")))
+    assert r.status_code == 422 and "budget" in r.json()["detail"], r.text
+    assert (
+        make_client()
+        .post("/missions", content=variant(scenario, lambda s: s.pop("route")), headers=AUTH)
+        .status_code
+        == 201
+    )
