@@ -501,3 +501,35 @@ def test_edited_plans_are_certified_only_when_brute_force_agrees(
         return
     event(f"{edit}: {'SAFE' if cert.ok else 'not safe'}")
     assert_certificate_holds(cert, bf)
+
+
+@pytest.mark.slow
+@settings(max_examples=3, deadline=None)
+@given(
+    dim=st.sampled_from([2, 3]),
+    seed=st.integers(0, 2**16),
+    layout=st.sampled_from(["grid", "random"]),
+    scale=st.lists(st.floats(0.3, 2.0), min_size=3, max_size=3),
+    yaw=st.floats(-180.0, 180.0),
+)
+def test_large_swarms_survive_brute_force(
+    dim: int, seed: int, layout: str, scale: list[float], yaw: float
+) -> None:
+    """400 generated agents: the nearest pair by k-d tree, the actuators over every agent."""
+    raw = example_file("paper_case_study" if dim == 2 else "paper_case_study_3d")
+    raw["agents"] = {
+        "generate": {"count": 400, "layout": layout, "min_spacing_m": 0.05, "seed": seed},
+        "radius_m": raw["agents"]["radius_m"],
+        "mass_kg": raw["agents"]["mass_kg"],
+    }
+    raw["route"][0]["scale"] = scale[:dim]
+    raw["route"][0]["yaw_deg"] = yaw
+    raw["goal"].pop("size", None)
+    raw["goal"].pop("yaw_deg", None)
+    raw["limits"]["min_separation_m"] = 0.01
+    raw["limits"]["tracking_error_m"] = 0.0
+    note(f"scenario: {json.dumps(raw)}")
+    p = _plan_or_skip(raw)
+    assert len(p.scenario.positions) > EXACT_PAIRS_MAX_N
+    bf = check_plan(p.motion_map.to_dict(), raw, p.scenario.positions)
+    assert_certificate_holds(p.certificate, bf)
