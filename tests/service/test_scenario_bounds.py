@@ -553,3 +553,14 @@ def test_random_finite_extremes_give_a_plan_or_a_clean_refusal(edits) -> None:
         return
     assert math.isfinite(p.motion_map.duration_s)
     assert all(math.isfinite(ph.duration_s) and ph.duration_s > 0 for ph in p.motion_map.phases)
+
+
+def test_many_schema_reasons_are_listed_up_to_a_bound() -> None:
+    from service.scenario import MAX_LISTED_REASONS
+
+    d = small_2d()
+    d["agents"]["positions"] = [[1e300 + k, 0.0] for k in range(1000)]
+    rs = reasons(d)
+    assert len(rs) == MAX_LISTED_REASONS + 1
+    assert rs[0].startswith("scenario: 950 more problems")
+    assert rs[1].startswith("agents.positions[0][0]")
