@@ -39,13 +39,23 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("-o", "--output", type=Path, help="write the plan JSON here")
     p.add_argument("--json", action="store_true", help="print the plan JSON on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
-    p.add_argument("--write-unsafe", action="store_true",
-                   help="write the plan even when the certificate refuses it")
-    p.add_argument("--auto", action="store_true",
-                   help="search a route even when the scenario gives one, and report both "
-                        "total times (the automatic plan is the one written)")
-    p.add_argument("--budget-s", type=float, default=60.0,
-                   help="wall-clock budget of the route search, s (default 60)")
+    p.add_argument(
+        "--write-unsafe",
+        action="store_true",
+        help="write the plan even when the certificate refuses it",
+    )
+    p.add_argument(
+        "--auto",
+        action="store_true",
+        help="search a route even when the scenario gives one, and report both "
+        "total times (the automatic plan is the one written)",
+    )
+    p.add_argument(
+        "--budget-s",
+        type=float,
+        default=60.0,
+        help="wall-clock budget of the route search, s (default 60)",
+    )
     p.set_defaults(func=cmd_plan)
 
     s = sub.add_parser(
@@ -58,8 +68,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     s.add_argument("plan", type=Path, help="plan JSON written by `fleet plan`")
     s.add_argument("--dt", type=float, default=0.01, help="time step, s (default 0.01)")
-    s.add_argument("-o", "--output", type=Path, default=Path("samples.npz"),
-                   help="output .npz file (default samples.npz)")
+    s.add_argument(
+        "-o",
+        "--output",
+        type=Path,
+        default=Path("samples.npz"),
+        help="output .npz file (default samples.npz)",
+    )
     s.set_defaults(func=cmd_sample)
 
     c = sub.add_parser(
@@ -83,8 +98,12 @@ def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
     try:
         size = os.stat(path).st_size
         if size > MAX_SCENARIO_BYTES:
-            raise error(Reason(str(path), f"the {what} is {size} bytes, above the "
-                               f"{MAX_SCENARIO_BYTES} byte limit"))
+            raise error(
+                Reason(
+                    str(path),
+                    f"the {what} is {size} bytes, above the {MAX_SCENARIO_BYTES} byte limit",
+                )
+            )
         data = path.read_bytes()
     except OSError as e:
         raise error(Reason(str(path), f"cannot read the {what}: {e.strerror}")) from None
@@ -92,10 +111,12 @@ def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
         return parse_scenario_bytes(data)
     except ScenarioError as e:
         # a reason about the whole file names the file; one inside it (a duplicated key) both
-        raise error([
-            Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
-            for r in e.reasons
-        ]) from None
+        raise error(
+            [
+                Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
+                for r in e.reasons
+            ]
+        ) from None
 
 
 def _fail(e: FleetError) -> int:
@@ -112,18 +133,27 @@ def print_plan_table(doc: dict[str, Any], file: Any = sys.stdout) -> None:
     """A readable table of a plan document's phases and certificate."""
     dim = doc["dim"]
     cert = doc["certificate"]
-    print(f"plan {doc['name']!r}: {doc['agents']['count']} agents, {dim}-D, "
-          f"{doc['duration_s']:.4f} s", file=file)
+    print(
+        f"plan {doc['name']!r}: {doc['agents']['count']} agents, {dim}-D, "
+        f"{doc['duration_s']:.4f} s",
+        file=file,
+    )
     if dim == 2:
-        head = f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} " \
-               f"{'T min s':>8} {'peak F N':>9} {'agent':>6}"
+        head = (
+            f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} "
+            f"{'T min s':>8} {'peak F N':>9} {'agent':>6}"
+        )
     else:
-        head = f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} " \
-               f"{'T min s':>8} {'max thr N':>9} {'min thr N':>9} {'agent':>6}"
+        head = (
+            f"{'phase':>5}  {'name':<16} {'timing':<8} {'t0 s':>8} {'T s':>8} "
+            f"{'T min s':>8} {'max thr N':>9} {'min thr N':>9} {'agent':>6}"
+        )
     print(head, file=file)
     for ph in doc["phases"]:
-        row = (f"{ph['index']:>5}  {ph['name'][:16]:<16} {ph['timing']:<8} {ph['t0_s']:>8.4f} "
-               f"{ph['duration_s']:>8.4f} {ph['min_duration_s']:>8.4f} ")
+        row = (
+            f"{ph['index']:>5}  {ph['name'][:16]:<16} {ph['timing']:<8} {ph['t0_s']:>8.4f} "
+            f"{ph['duration_s']:>8.4f} {ph['min_duration_s']:>8.4f} "
+        )
         if dim == 2:
             row += f"{_fmt(ph['peak_force_N']):>9} "
         else:
@@ -136,23 +166,37 @@ def print_certificate(cert: dict[str, Any], dim: int, file: Any = sys.stdout) ->
     """A few lines summarising a certificate dictionary."""
     verdict = "SAFE (proven for all t)" if cert["ok"] else "NOT SAFE"
     print(f"certificate: {verdict}", file=file)
-    print(f"  min separation {_fmt(cert['min_separation_m'])} m at t = "
-          f"{_fmt(cert['min_separation_t_s'])} s (pair {cert['closest_pair']}); "
-          f"min det Q {cert['min_det_Q']:.4f}", file=file)
+    print(
+        f"  min separation {_fmt(cert['min_separation_m'])} m at t = "
+        f"{_fmt(cert['min_separation_t_s'])} s (pair {cert['closest_pair']}); "
+        f"min det Q {cert['min_det_Q']:.4f}",
+        file=file,
+    )
     if dim == 2:
-        print(f"  max force {_fmt(cert['max_force_N'])} N at t = {_fmt(cert['max_force_t_s'])} s "
-              f"(agent {cert['max_force_agent']})", file=file)
+        print(
+            f"  max force {_fmt(cert['max_force_N'])} N at t = {_fmt(cert['max_force_t_s'])} s "
+            f"(agent {cert['max_force_agent']})",
+            file=file,
+        )
     else:
-        print(f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N, "
-              f"max tilt {_fmt(cert.get('max_tilt_deg'), '.1f')} deg", file=file)
-    print(f"  min obstacle clearance {_fmt(cert['min_obstacle_clearance_m'])} m "
-          f"({cert['closest_obstacle']}), min domain clearance "
-          f"{_fmt(cert['min_domain_clearance_m'])} m", file=file)
+        print(
+            f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N, "
+            f"max tilt {_fmt(cert.get('max_tilt_deg'), '.1f')} deg",
+            file=file,
+        )
+    print(
+        f"  min obstacle clearance {_fmt(cert['min_obstacle_clearance_m'])} m "
+        f"({cert['closest_obstacle']}), min domain clearance "
+        f"{_fmt(cert['min_domain_clearance_m'])} m",
+        file=file,
+    )
     for v in cert["violations"]:
         where = f"phase {v['phase']}, " if v["phase"] is not None else ""
-        print(f"  VIOLATION {v['constraint']} ({v['status']}): {v['value']:.6g} vs limit "
-              f"{v['limit']:.6g} ({where}t = {v['t_s']:.4f} s, {v['binding']}); fix: {v['fix']}",
-              file=file)
+        print(
+            f"  VIOLATION {v['constraint']} ({v['status']}): {v['value']:.6g} vs limit "
+            f"{v['limit']:.6g} ({where}t = {v['t_s']:.4f} s, {v['binding']}); fix: {v['fix']}",
+            file=file,
+        )
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
@@ -166,8 +210,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     try:
         raw = read_json_file(args.scenario, "scenario", ScenarioError)
         if "route" not in raw and not args.quiet:
-            print("no route given: searching one (budget "
-                  f"{args.budget_s:g} s) ...", file=out, flush=True)
+            print(
+                f"no route given: searching one (budget {args.budget_s:g} s) ...",
+                file=out,
+                flush=True,
+            )
         p = plan_scenario(raw, expired=deadline(args.budget_s), auto_route=args.auto)
         hand = plan_scenario(raw) if args.auto and "route" in raw else None
     except FleetError as e:
@@ -179,14 +226,19 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print_plan_table(doc, file=out)
         rp = doc.get("route_planner")
         if rp:
-            line = (f"route found automatically: {len(doc['phases'])} phases, travelling scale "
-                    f"{[round(x, 3) for x in rp['shape']['scale']]}, yaw "
-                    f"{rp['shape']['yaw_deg']:.1f} deg ({rp['candidates_with_route']} of "
-                    f"{rp['candidates_tried']} candidate shapes had a route)")
+            line = (
+                f"route found automatically: {len(doc['phases'])} phases, travelling scale "
+                f"{[round(x, 3) for x in rp['shape']['scale']]}, yaw "
+                f"{rp['shape']['yaw_deg']:.1f} deg ({rp['candidates_with_route']} of "
+                f"{rp['candidates_tried']} candidate shapes had a route)"
+            )
             print(line, file=out)
             if hand is not None:
-                print(f"total time: automatic {doc['duration_s']:.4f} s, hand-made route "
-                      f"{hand.motion_map.duration_s:.4f} s", file=out)
+                print(
+                    f"total time: automatic {doc['duration_s']:.4f} s, hand-made route "
+                    f"{hand.motion_map.duration_s:.4f} s",
+                    file=out,
+                )
     elif not p.certificate.ok:
         print_certificate(doc["certificate"], doc["dim"], file=sys.stderr)
     if args.output and (p.certificate.ok or args.write_unsafe):

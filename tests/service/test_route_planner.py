@@ -135,6 +135,7 @@ def test_the_search_is_deterministic() -> None:
     assert a.motion_map == b.motion_map
 
 
+@pytest.mark.slow  # two route searches, one with 2500 agents: ~12 s CPU
 def test_planning_does_not_depend_on_the_number_of_agents() -> None:
     raw = paper()
     del raw["route"]
