@@ -131,10 +131,12 @@ def _plan_or_skip(raw: dict) -> Plan:
         raise
 
 
+# hypothesis against the brute-force checker, ~20 s of CPU for both dims; the fast loop
+# keeps the FAST variants in test_certificate_bruteforce.py
+@pytest.mark.slow
 @pytest.mark.parametrize("dim", [2, 3])
 @SETTINGS
 @given(data=st.data())
-@pytest.mark.slow  # hypothesis vs the brute-force checker, ~20 s CPU; fast variants: test_certificate_bruteforce.py
 def test_whenever_the_certificate_says_safe_brute_force_finds_nothing(dim, data) -> None:
     p = _plan_or_skip(data.draw(scenarios(dim)))
     if p.certificate.ok:
