@@ -55,10 +55,10 @@ ROUND_EVALUATIONS = 50_000
 POINT_EVALUATIONS = 40_000_000
 """Budget of agent-samples (times x agents) per actuator proof: the time budget shrinks when the
 swarm's extreme-point set is large, so that a degenerate swarm of 10^6 stays bounded."""
-TIGHT_REL = 2e-5
+TIGHT_REL = 1e-5
 """A reported figure is refined until its proven bound is within this fraction of the best
-sample or of the limit, whichever is larger (or :data:`TIGHT_ABS`), within
-:data:`TIGHT_EVALUATIONS`."""
+sample (or :data:`TIGHT_ABS`), within :data:`TIGHT_EVALUATIONS`: figures printed to 4 decimals
+then show the true extreme's digits."""
 TIGHT_ABS = 1e-6
 """Absolute tightness of reported figures, in the figure's unit."""
 TIGHT_EVALUATIONS = 4_000
@@ -203,7 +203,7 @@ def prove_bound(
     fun: times, s, shape (K,) -> (values shape (K,), binding index shape (K,)).
     a, b: the interval, s; lipschitz: a bound on |f'|, unit of f per s; limit: unit of f.
     tight: also refine around the extreme until the proven bound is within
-    :data:`TIGHT_REL` of the best sample or the limit (or :data:`TIGHT_ABS`), so that it can be
+    :data:`TIGHT_REL` of the best sample (or :data:`TIGHT_ABS`), so that it can be
     reported as the figure (tight_abs: the absolute tolerance, unit of f);
     max_evaluations: sample budget of the proof of the limit;
     measure: a non-decreasing u(t) in which ``lipschitz`` is stated instead (|df/du| <= L, e.g.
@@ -241,7 +241,7 @@ def prove_bound(
         if pend.any():
             room = max_evaluations - evals
         elif tight:
-            pend = ub > best + max(tight_abs, TIGHT_REL * max(abs(best), abs(lim)))
+            pend = ub > best + max(tight_abs, TIGHT_REL * abs(best))
             tight_budget = tight_budget or evals + TIGHT_EVALUATIONS
             room = tight_budget - evals
         if not pend.any():
