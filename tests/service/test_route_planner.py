@@ -205,3 +205,66 @@ def test_the_cheap_timing_bound_never_exceeds_the_minimum_time() -> None:
         exact = sum(t.min_duration_s for t in phase_timings(sc, poses, profiles, hull_X))
         bound = minimum_time_lower_bound_s(sc, poses, profiles, hull_X)
         assert exact * 0.95 < bound <= exact
+
+
+def _sampled_clearance(space, a, b, samples: int = 801) -> float:
+    """Least clearance of the box over a dense grid of the phase's progress, m."""
+    s = np.linspace(0.0, 1.0, samples)
+    ca, cb = np.asarray(a.center), np.asarray(b.center)
+    c = ca[None, :] + s[:, None] * (cb - ca)[None, :]
+    yaw = a.yaw_rad + s * (b.yaw_rad - a.yaw_rad)
+    sa, sb = np.asarray(a.scale), np.asarray(b.scale)
+    half = (sa[None, :] + s[:, None] * (sb - sa)[None, :]) * space.half0[None, :]
+    d, _ = space.world.obstacle_clearance(c, yaw, half)
+    return float(np.min(np.minimum(d, space.world.domain_clearance(c, yaw, half))))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_swept_box_test_is_sound_and_exact_without_slopes(dim: int) -> None:
+    from firmware_sim.motion_map import BoxPose
+    from service.route_planner import _Space
+
+    raw = rs.random_field(3, 40, corridor=False) if dim == 2 else rs.random_field_3d(3, 40)
+    space = _Space(load_scenario(raw))
+    rng = np.random.default_rng(1)
+    said_clear = said_blocked = 0
+    for _ in range(100):
+        ca = [rng.uniform(0, 20), rng.uniform(-6, 6)] + ([rng.uniform(2, 9)] if dim == 3 else [])
+        cb = [x + rng.uniform(-4, 4) for x in ca]
+        if dim == 3 and rng.random() < 0.5:
+            cb[2] = ca[2]  # level legs: the test is exact there
+        yaw = float(rng.uniform(-1, 1))
+        turn = float(rng.choice([0.0, rng.uniform(-1, 1)]))
+        sa = tuple(rng.uniform(0.2, 1.0, dim))
+        sb = tuple(rng.uniform(0.2, 1.0, dim))
+        a, b = BoxPose(tuple(ca), yaw, sa), BoxPose(tuple(cb), yaw + turn, sb)
+        clear = space.swept_clear(a, b)
+        d = _sampled_clearance(space, a, b)
+        if clear:
+            said_clear += 1
+            assert d >= space.need - 1e-9  # sound: never clear when a box comes too close
+        else:
+            said_blocked += 1
+            if turn == 0.0 and (dim == 2 or ca[2] == cb[2]):
+                assert d < space.need + 0.02  # exact: blocked only when it really is
+    assert said_clear >= 5 and said_blocked >= 5
+
+
+def test_a_shape_change_where_the_planner_allows_it_is_clear() -> None:
+    from firmware_sim.motion_map import BoxPose
+    from service.route_planner import Shape, _inner_points, _Space
+
+    sc = load_scenario(rs.turn_slot_turn_back())
+    space = _Space(sc)
+    a = Shape((1.0, 1.0), 0.0)
+    b = Shape((0.81, 0.81), math.pi / 4)
+    c = Shape((0.81, 1.0), 0.0)
+    for x, y in ((a, b), (a, c), (b, c)):
+        reg = space.morph_region(x, y, None)
+        pts = _inner_points(reg.region)
+        assert len(pts) >= 2  # both rooms (and the start and goal areas)
+        for p in pts:
+            pa = BoxPose(tuple(p), x.yaw_rad, x.scale)
+            pb = BoxPose(tuple(p), y.yaw_rad, y.scale)
+            assert space.swept_clear(pa, pb)
+            assert _sampled_clearance(space, pa, pb) >= space.need
