@@ -929,33 +929,82 @@ def _frame(scenario: Scenario) -> Polygon:
     return box(lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
 
 
-def narrowest_passage_m(scenario: Scenario) -> float:
-    """Width, m, of the narrowest passage on the widest way from start to goal (at the start's
-    altitude in 3-D): twice the largest disc radius that can travel from one to the other."""
+def _passage_levels(scenario: Scenario) -> list[float | None]:
+    """Altitudes, m, at which a flat disc may travel: the start's, the goal's and the middle of
+    every gap between obstacle heights inside the domain's z range (None in 2-D)."""
+    if scenario.dim == 2:
+        return [None]
     w = scenario.world
-    z = None if scenario.dim == 2 else float(scenario.start.center[2])
-    obs = [
-        ob.polygon
-        for ob in w.obstacles
-        if z is None or ob.z_range is None or ob.z_range[0] <= z <= ob.z_range[1]
-    ]
+    bounds = {z for ob in w.obstacles if ob.z_range for z in ob.z_range}
+    z_lo, z_hi = -_BIG, _BIG
+    if w.domain is not None and w.domain.z_range is not None:
+        z_lo, z_hi = w.domain.z_range
+        bounds |= {z_lo, z_hi}
+    zs = {float(scenario.start.center[2]), float(scenario.goal.center[2])}
+    zs |= {0.5 * (a + b) for a, b in itertools.pairwise(sorted(bounds)) if z_lo <= a < b <= z_hi}
+    return sorted(zs)
+
+
+def narrowest_passage_m(scenario: Scenario) -> float:
+    """Width, m, of the narrowest passage on the widest way from start to goal: twice the
+    largest radius of a disc that can travel from one to the other (in 3-D a flat disc that may
+    also change altitude wherever that is clear, so a window above or below counts)."""
+    w = scenario.world
     start, goal = Point(scenario.start.center[:2]), Point(scenario.goal.center[:2])
     region = w.domain.polygon if w.domain is not None else _frame(scenario)
-    blocked = unary_union(obs) if obs else None
+    zs = _passage_levels(scenario)
+
+    def within(ob: Prism, z0: float | None, z1: float | None) -> bool:
+        return (
+            ob.z_range is None
+            or z0 is None
+            or z1 is None
+            or (ob.z_range[0] <= z1 and z0 <= ob.z_range[1])
+        )
+
+    def blocking(z0: float | None, z1: float | None) -> list[Polygon]:
+        return [ob.polygon for ob in w.obstacles if within(ob, z0, z1)]
+
+    level_obs = [blocking(z, z) for z in zs]
+    trans_obs = [blocking(z0, z1) for z0, z1 in itertools.pairwise(zs)]
+    i_start = zs.index(None if scenario.dim == 2 else float(scenario.start.center[2]))
+    i_goal = zs.index(None if scenario.dim == 2 else float(scenario.goal.center[2]))
+
+    def free_parts(obs: list[Polygon], r: float) -> list[Polygon]:
+        free = region.buffer(-r) if w.domain is not None else region
+        if obs:
+            free = free.difference(unary_union(obs).buffer(r))
+        return [p for p in (free.geoms if hasattr(free, "geoms") else [free]) if not p.is_empty]
 
     def connected(r: float) -> bool:
-        free = region.buffer(-r) if w.domain is not None else region
-        if blocked is not None:
-            free = free.difference(blocked.buffer(r))
-        parts = free.geoms if hasattr(free, "geoms") else [free]
-        return any(p.covers(start) and p.covers(goal) for p in parts)
+        parts = [free_parts(obs, r) for obs in level_obs]
+        keys = [(k, j) for k in range(len(zs)) for j in range(len(parts[k]))]
+        ids = {key: n for n, key in enumerate(keys)}
+        root = list(range(len(ids)))
 
-    def clearance(p: Point) -> float:
+        def find(x: int) -> int:
+            while root[x] != x:
+                root[x] = root[root[x]]
+                x = root[x]
+            return x
+
+        for k, obs in enumerate(trans_obs):  # a climb from level k to k + 1 where it is clear
+            for tp in free_parts(obs, r):
+                q = tp.point_on_surface()
+                here = [j for j, p in enumerate(parts[k]) if p.covers(q)]
+                there = [j for j, p in enumerate(parts[k + 1]) if p.covers(q)]
+                if here and there:
+                    root[find(ids[(k, here[0])])] = find(ids[(k + 1, there[0])])
+        s = [j for j, p in enumerate(parts[i_start]) if p.covers(start)]
+        g = [j for j, p in enumerate(parts[i_goal]) if p.covers(goal)]
+        return bool(s and g) and find(ids[(i_start, s[0])]) == find(ids[(i_goal, g[0])])
+
+    def clearance(p: Point, obs: list[Polygon]) -> float:
         d = [region.exterior.distance(p)] if w.domain is not None else []
         d += [o.distance(p) for o in obs]
         return min(d) if d else _BIG
 
-    hi = min(clearance(start), clearance(goal))
+    hi = min(clearance(start, level_obs[i_start]), clearance(goal, level_obs[i_goal]))
     if connected(hi):
         return 2 * hi
     lo = 0.0

@@ -268,3 +268,13 @@ def test_a_shape_change_where_the_planner_allows_it_is_clear() -> None:
             pb = BoxPose(tuple(p), y.yaw_rad, y.scale)
             assert space.swept_clear(pa, pb)
             assert _sampled_clearance(space, pa, pb) >= space.need
+
+
+def test_the_3d_narrowest_passage_counts_windows_at_other_heights() -> None:
+    # the way goes over the first wall, down between the walls (5 m apart) and under the
+    # second: the start's altitude alone would say 0 m
+    assert narrowest_passage_m(load_scenario(rs.two_windows_3d())) == pytest.approx(5.0, abs=1e-6)
+    closed = rs.two_windows_3d()
+    closed["obstacles"][3]["z_range"] = [2.0, 10.0]  # the second wall's window shut
+    with pytest.raises(NoRouteError, match="is 0 m wide"):
+        plan_scenario(closed)
