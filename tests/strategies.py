@@ -94,8 +94,9 @@ def brute_force_scenarios(draw, dim: int) -> dict:
     coincident: one pair within 1e-9 m of min_separation_m + 2 x tracking_error_m), its size
     (:data:`LENGTH_SCALES_M`) and distance from the origin (:data:`OFFSETS_M`), a route of 1..3
     phases moving, scaling (on a flat swarm's thin axis up to 1/thickness) and turning the box,
-    each with a duration from 1e-3 s to 1e3 s or the minimum time, limits, up to two box
-    obstacles near the route and an optional domain around it all.
+    each with a duration from 1e-3 s to 1e5 s or the minimum time, limits, up to two box
+    obstacles near the route, sometimes a wall touching the start box's inflated side (to within
+    0 to 1e-6 box lengths), and an optional domain around it all.
     """
     kind = draw(st.sampled_from(SWARM_KINDS))
     L = draw(st.sampled_from(LENGTH_SCALES_M))
@@ -146,10 +147,12 @@ def brute_force_scenarios(draw, dim: int) -> dict:
                     sc[ax] = min(1e6, draw(st.floats(0.1, 1.0)) / thickness)
             step["scale"] = sc
         if draw(st.booleans()):
-            step["yaw_deg"] = draw(st.floats(-180.0, 180.0))
+            step["yaw_deg"] = draw(
+                st.one_of(st.floats(-180.0, 180.0), st.sampled_from([-720.0, 3600.0]))
+            )
         if draw(st.booleans()):
             step["duration_s"] = draw(
-                st.one_of(st.sampled_from([1e-3, 1e3]), st.floats(0.05, 20.0))
+                st.one_of(st.sampled_from([1e-3, 1e3, 1e5]), st.floats(0.05, 20.0))
             )
         if draw(st.booleans()):
             step["profile"] = draw(st.sampled_from(sorted(PROFILES)))
@@ -200,6 +203,28 @@ def brute_force_scenarios(draw, dim: int) -> dict:
         }
         if dim == 3:
             ob["z_range"] = [0.0, float(np.max(corners[:, 2])) + draw(st.floats(-1.0, 1.0)) * L]
+        obstacles.append(ob)
+    if draw(st.integers(0, 3)) == 0:
+        # a wall touching the start box's +x side inflated by radius + tracking budget, to within
+        # delta: a clearance margin of exactly delta at t = 0 (validation may refuse delta 0)
+        infl = radius + tracking
+        delta = draw(st.sampled_from([0.0, 1e-12, 1e-9, 1e-6])) * L
+        x0 = size[0] / 2.0 * (1 + 1e-9) + infl + delta
+        w, h = draw(st.floats(0.05, 1.0)) * L, size[1] * draw(st.floats(0.5, 3.0))
+        local_wall = np.array([[x0, -h], [x0 + w, -h], [x0 + w, h], [x0, h]])
+        wall = (
+            np.stack(
+                [
+                    c * local_wall[:, 0] - s * local_wall[:, 1],
+                    s * local_wall[:, 0] + c * local_wall[:, 1],
+                ],
+                axis=-1,
+            )
+            + center[:2]
+        )
+        ob = {"name": "touching", "polygon": wall.tolist()}
+        if dim == 3:
+            ob["z_range"] = [0.0, float(center[2] + size[2])]
         obstacles.append(ob)
     raw["obstacles"] = obstacles
     if draw(st.booleans()):

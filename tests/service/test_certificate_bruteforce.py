@@ -137,7 +137,39 @@ FOUND_CLEARANCE_FAR_OUT: dict[str, Any] = {
 """Found by the property test (shrunk by hand): the start box is 0.5 m from B0 (0.48 m after the
 radius); the certificate once reported 0.539 m at t = 0, while at the origin it reports 0.48 m."""
 
-FOUND = {"clearance-far-out": FOUND_CLEARANCE_FAR_OUT}
+FOUND_DROPPED_VERTEX: dict[str, Any] = {
+    "name": "found-dropped-vertex",
+    "dim": 2,
+    "agents": {
+        "positions": [[99999.8, 100000.4], [100000.0, 100000.4]],
+        "radius_m": 0.01,
+        "mass_kg": 0.5,
+    },
+    "limits": {"max_force_N": 10.0},
+    "start": {"center": [99999.9, 100000.4], "size": [0.2, 0.01]},
+    "goal": {"center": [100001.4, 100000.4]},
+    "route": [{"move_to": [100001.4, 100000.4], "duration_s": 5.0}],
+    "obstacles": [
+        {
+            "name": "wall",
+            "polygon": [
+                [100001.0, 100000.0],
+                [100003.0, 100000.0],
+                [100003.0, 100000.5],
+                [100001.0, 100000.5],
+            ],
+        }
+    ],
+}
+"""Built from the two found cases' cause: the wall's last vertex lies 0.5 m from its first, within
+np.allclose's relative tolerance at 1e5 m, so validation took the ring for closed and dropped it
+(the wall became a triangle).  Certified SAFE with 0.252 m clearance while the agents fly 0.11 m
+deep into the wall (t = 3.113 s)."""
+
+FOUND = {
+    "clearance-far-out": FOUND_CLEARANCE_FAR_OUT,
+    "dropped-vertex": FOUND_DROPPED_VERTEX,
+}
 """Scenarios the property tests found, kept as plain tests (the hypothesis database is local)."""
 
 
