@@ -32,8 +32,10 @@ class Prism:
 def make_polygon(points: list[list[float]], field: str) -> tuple[Polygon | None, str | None]:
     """A valid simple polygon from points (m, shape (K, 2)), or (None, reason) naming ``field``."""
     pts = np.asarray(points, dtype=float)
-    if len(pts) >= 2 and np.allclose(pts[0], pts[-1]):
-        pts = pts[:-1]  # accept an explicitly closed ring
+    if len(pts) >= 2 and np.array_equal(pts[0], pts[-1]):
+        # accept an explicitly closed ring; exact equality, because a relative tolerance would
+        # drop a real vertex of a small polygon far from the origin (issue 11's brute force)
+        pts = pts[:-1]
     if len(pts) < 3:
         return None, f"{field}: a polygon needs at least 3 distinct vertices"
     poly = Polygon(pts)

@@ -290,3 +290,23 @@ def test_a_lane_without_slack_ends_unproven_within_the_budget() -> None:
     ob = [v for v in c.violations if v.constraint == "obstacle"]
     assert ob and ob[0].status in ("unproven", "violated")
     assert c.evaluations <= 4 * MAX_EVALUATIONS * max(1, len(p.motion_map.phases))
+
+
+def test_a_small_polygon_far_from_the_origin_keeps_every_vertex() -> None:
+    """A closing-ring test with a relative tolerance dropped the 4th vertex of a 1 cm square at
+    1 km (found by the brute-force suite): the obstacle became a triangle and the box's clearance
+    was overstated by 1 mm."""
+    from service.geometry import make_polygon
+
+    sq = [
+        [-999.794, -999.80375],
+        [-999.784, -999.80375],
+        [-999.784, -999.79625],
+        [-999.794, -999.79625],
+    ]
+    poly, why = make_polygon(sq, "obstacles[0].polygon")
+    assert why is None and poly is not None
+    assert len(poly.exterior.coords) == 5  # four vertices and the closing point
+    assert poly.area == pytest.approx(0.01 * 0.0075, rel=1e-6)
+    closed, _ = make_polygon([*sq, sq[0]], "obstacles[0].polygon")
+    assert closed is not None and closed.equals(poly)
