@@ -571,22 +571,23 @@ def _candidate_yaws(scenario: Scenario) -> list[float]:
 
 def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
     scales = _candidate_scales(scenario, s_lo, s_hi)
-    return _distinct_boxes(
-        scenario, [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
-    )
+    return [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+
+
+def _footprint(scenario: Scenario, shape: Shape) -> tuple:
+    """A key equal for shapes whose boxes cover the same space (a square box and the same box
+    turned by a quarter turn): they have the same configuration space and the same paths."""
+    half = np.asarray(shape.scale) * np.asarray(scenario.start.size, dtype=float) / 2.0
+    corners = np.round(_box_points(half, shape.yaw_rad), 9) + 0.0  # + 0.0: no negative zero
+    return (frozenset(map(tuple, corners.tolist())), round(float(half[-1]), 9))
 
 
 def _distinct_boxes(scenario: Scenario, shapes: list[Shape]) -> list[Shape]:
-    """shapes without those whose box covers the same space as an earlier one (a square box
-    turned by a quarter turn): they have the same configuration space, and the earlier one
-    (less turned) is never slower."""
-    half0 = np.asarray(scenario.start.size, dtype=float) / 2.0
+    """shapes without those whose box covers the same space as an earlier one."""
     seen: set = set()
     out = []
     for s in shapes:
-        half = np.asarray(s.scale) * half0
-        corners = np.round(_box_points(half, s.yaw_rad), 9) + 0.0  # + 0.0: no negative zero
-        key = (frozenset(map(tuple, corners.tolist())), round(float(half[-1]), 9))
+        key = _footprint(scenario, s)
         if key not in seen:
             seen.add(key)
             out.append(s)
@@ -879,12 +880,16 @@ def plan_route(
             best = (total, poses, route_shapes)
         return True
 
+    paths: dict[tuple, list[_Waypoint] | None] = {}
     for shape in _candidate_shapes(scenario, s_lo, s_hi):
         if tried >= max_candidates or expired():
             ran_out = True
             break
         tried += 1
-        found += consider([shape], _search(space, [shape]))
+        key = _footprint(scenario, shape)
+        if key not in paths:  # a quarter-turned square box follows the same path
+            paths[key] = _search(space, [shape])
+        found += consider([shape], paths[key])
     if best is None and not ran_out and not expired():
         # no single travelling shape works: let the shape change along the route
         layers = _mixed_shapes(scenario, s_lo, s_hi)
