@@ -334,6 +334,7 @@ def test_nearest_pair_by_kd_tree_is_exact_above_the_pair_limit() -> None:
         assert 0.9 * d.max() <= dmax[k] <= d.max() * (1 + 1e-12)  # an actual pair
 
 
+@pytest.mark.slow  # plans and brute-forces one scenario per planted fault: ~20 s
 def test_checker_reports_planted_faults() -> None:
     """Each check fires: an obstacle on the path, a domain too small, a wrong goal, agents too
     close for the contraction, a phase too short for the force limit."""
@@ -415,6 +416,8 @@ def test_2d_certified_plans_survive_brute_force(raw: dict[str, Any]) -> None:
     _property(raw)
 
 
+# 3-D plans and their brute-force check: ~25 s of the fast loop; the 2-D variant stays in it
+@pytest.mark.slow
 @FAST
 @given(raw=brute_force_scenarios(dim=3))
 @example(raw=FLAT_3D)
