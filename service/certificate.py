@@ -61,6 +61,9 @@ sample (or :data:`TIGHT_ABS`), within :data:`TIGHT_EVALUATIONS`: figures printed
 then show the true extreme's digits."""
 TIGHT_ABS = 1e-6
 """Absolute tightness of reported figures, in the figure's unit."""
+TIGHT_LIMIT_REL = 2e-6
+"""... or this fraction of the limit, whichever is largest: small figures far below their limit
+(a short move's force) need no more digits than the limit's."""
 TIGHT_EVALUATIONS = 4_000
 """Samples per figure spent on tightening it (the proof of the limit has its own budget)."""
 CHUNK_VALUES = 2_000_000
@@ -241,7 +244,7 @@ def prove_bound(
         if pend.any():
             room = max_evaluations - evals
         elif tight:
-            pend = ub > best + max(tight_abs, TIGHT_REL * abs(best))
+            pend = ub > best + max(tight_abs, TIGHT_REL * abs(best), TIGHT_LIMIT_REL * abs(lim))
             tight_budget = tight_budget or evals + TIGHT_EVALUATIONS
             room = tight_budget - evals
         if not pend.any():
