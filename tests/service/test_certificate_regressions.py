@@ -19,7 +19,6 @@ from firmware_sim.evaluator import affine_state, evaluate
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from service.certificate import MAX_EVALUATIONS, certify, prove_bound
 from service.errors import PlanFileError, ScenarioError
-from service.geometry import box_corners_xy
 from service.pipeline import certify_document, plan_scenario, plan_to_document
 from service.scenario import GRAVITY_MPS2, load_scenario
 from service.swarm import reference_stats
@@ -260,15 +259,24 @@ def test_reported_figures_are_proven_bounds(raw: dict) -> None:
     t, _, _, a = brute(m, sc.positions, steps=4000)
     force = float((sc.mass_kg * np.linalg.norm(a, axis=-1)).max())
     assert c.max_force_N >= force - 1e-12
-    st = affine_state(m, t)
-    from service.certificate import box_pose_at
+    # the box: the images of the start box's corners, by the evaluator (not the certificate's
+    # own box_pose_at), in counter-clockwise order
+    half = sc.start.size / 2
+    local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half
+    cy, sy = math.cos(sc.start.yaw_rad), math.sin(sc.start.yaw_rad)
+    corners0 = local @ np.array([[cy, -sy], [sy, cy]]).T + sc.start.center
+    corners, _, _ = affine_state(m, t).apply(corners0)
+    boxes = shapely.polygons(corners)
 
-    cen, yaw, half = box_pose_at(m, sc.start.size, t)
-    boxes = shapely.polygons(box_corners_xy(cen, yaw, half))
     for ob in sc.world.obstacles:
         true_min = float(shapely.distance(boxes, ob.polygon).min()) - sc.inflation_m
         assert c.min_obstacle_clearance_m <= true_min + 1e-12
-    assert st.Q.shape[0] == len(t)
+    if sc.world.domain is not None:
+        inside = shapely.contains(sc.world.domain.polygon, boxes)
+        assert inside.all() or c.min_domain_clearance_m < 0
+        if inside.all():
+            d = float(shapely.distance(boxes, sc.world.domain.polygon.exterior).min())
+            assert c.min_domain_clearance_m <= d - sc.inflation_m + 1e-12
 
 
 def test_a_lane_without_slack_ends_unproven_within_the_budget() -> None:
