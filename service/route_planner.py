@@ -77,6 +77,14 @@ class NoRouteError(ScenarioError):
     """No safe route exists among the shapes the method allows, or the budget ran out."""
 
 
+class _BudgetSpentError(Exception):
+    """The search's budget ran out in the middle of a candidate."""
+
+
+_PAIRS_PER_BLOCK = 1 << 20
+"""Visibility pairs tested per block (bounds the search's memory for many vertices)."""
+
+
 @dataclass(frozen=True)
 class Shape:
     """The box's shape while it travels: per-axis scale and yaw."""
@@ -135,6 +143,22 @@ def _minkowski_multi(geom, pts: np.ndarray):
     return unary_union(out)
 
 
+_FEW_VERTICES = 24
+"""Obstacles with more vertices are searched with a slightly grown, simpler polygon."""
+
+
+def _fewer_vertices(poly: Polygon, grow_m: float) -> Polygon:
+    """poly itself when it has at most _FEW_VERTICES vertices; otherwise a polygon with fewer
+    that contains it and lies within 1.5 grow_m (m) of it: poly grown by grow_m, then simplified
+    by half that (Douglas-Peucker moves the boundary by at most its tolerance)."""
+    if len(poly.exterior.coords) - 1 <= _FEW_VERTICES or grow_m <= 0.0:
+        return poly
+    simple = poly.buffer(grow_m, join_style="mitre", mitre_limit=2.0).simplify(0.5 * grow_m)
+    if not isinstance(simple, Polygon) or simple.is_empty or not simple.covers(poly):
+        return poly
+    return Polygon(simple.exterior)  # no holes: a hole in a solid obstacle is not reachable
+
+
 def _relevant(ob: Prism, z_lo: float | None, z_hi: float | None, grow: float) -> bool:
     if ob.z_range is None or z_lo is None or z_hi is None:
         return True
@@ -190,14 +214,19 @@ def _key(p: np.ndarray) -> tuple[float, float]:
 
 
 def _visible_pairs(
-    region_test, pts: np.ndarray, prev: np.ndarray, nxt: np.ndarray
+    region_test,
+    pts: np.ndarray,
+    prev: np.ndarray,
+    nxt: np.ndarray,
+    expired: Callable[[], bool] = lambda: False,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pairs (i, j) of pts (K, 2), m, whose segment stays in region_test; with their lengths, m.
 
     prev, nxt: each point's neighbours on the free region's boundary when it is a reflex vertex
     there, NaN otherwise, shape (K, 2).  A shortest path only leaves a reflex vertex along a
     tangent (both neighbours on one side of the segment), so other segments are not tested;
-    nor are segments between different parts of the region.
+    nor are segments between different parts of the region.  expired: the search's budget,
+    asked between blocks of pairs (raises _BudgetSpentError).
     """
     K = len(pts)
     if K < 2:
@@ -210,11 +239,8 @@ def _visible_pairs(
         part[ip] = jp
     else:
         part[:] = 0
-    i, j = np.triu_indices(K, 1)
-    keep = (part[i] == part[j]) & (part[i] >= 0)
-    d = pts[j] - pts[i]
 
-    def tangent(at: np.ndarray) -> np.ndarray:
+    def tangent(at: np.ndarray, d: np.ndarray) -> np.ndarray:
         a, b = prev[at] - pts[at], nxt[at] - pts[at]
         ca = d[:, 0] * a[:, 1] - d[:, 1] * a[:, 0]
         cb = d[:, 0] * b[:, 1] - d[:, 1] * b[:, 0]
@@ -226,11 +252,24 @@ def _visible_pairs(
         crossing = ((ca > tol) & (cb < -tol)) | ((ca < -tol) & (cb > tol))
         return ~crossing | np.isnan(a[:, 0])  # NaN: not a reflex vertex, no constraint
 
-    keep &= tangent(i) & tangent(j)
-    i, j = i[keep], j[keep]
-    segs = np.stack([pts[i], pts[j]], axis=1)
-    ok = shapely.covers(region_test, shapely.linestrings(segs))
-    return i[ok], j[ok], np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1)
+    out_i, out_j = [], []
+    rows = max(1, _PAIRS_PER_BLOCK // K)  # pairs in blocks of rows: memory O(K), not O(K^2)
+    for r0 in range(0, K - 1, rows):
+        if expired():
+            raise _BudgetSpentError
+        i, j = np.nonzero(np.arange(K)[None, :] > np.arange(r0, min(K, r0 + rows))[:, None])
+        i = i + r0
+        keep = (part[i] == part[j]) & (part[i] >= 0)
+        i, j = i[keep], j[keep]
+        d = pts[j] - pts[i]
+        keep = tangent(i, d) & tangent(j, d)
+        i, j = i[keep], j[keep]
+        segs = np.stack([pts[i], pts[j]], axis=1)
+        ok = shapely.covers(region_test, shapely.linestrings(segs))
+        out_i.append(i[ok])
+        out_j.append(j[ok])
+    i, j = np.concatenate(out_i), np.concatenate(out_j)
+    return i, j, np.linalg.norm(pts[i] - pts[j], axis=1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -268,6 +307,11 @@ class _Space:
         self.frame = _frame(scenario)
         obs = self.world.obstacles
         self.polys = [ob.polygon for ob in obs]
+        # configuration spaces use each obstacle with few vertices, grown (never shrunk) by at
+        # most 0.3 of the margin the swept-box tests keep, which use the true polygons
+        self.search_polys = [
+            _fewer_vertices(p, 0.2 * planning_margin(scenario)) for p in self.polys
+        ]
         self.bounds = np.array([p.bounds for p in self.polys]) if obs else np.zeros((0, 4))
         self.zr = np.array(
             [ob.z_range if ob.z_range is not None else (-_BIG, _BIG) for ob in obs]
@@ -323,7 +367,7 @@ class _Space:
         blocked = []
         for i in rel:
             if sums[i] is None:
-                sums[i] = _minkowski(self.polys[i], pts)
+                sums[i] = _minkowski(self.search_polys[i], pts)
             blocked.append(sums[i])
         region = self.frame
         if self.band is not None:
@@ -353,7 +397,9 @@ class _Space:
         if self.world.domain is not None:
             region = self.world.domain.polygon.buffer(-d, quad_segs=_ARC_SEGMENTS)
         if rel:
-            blocked = unary_union([self.polys[i] for i in rel]).buffer(d, quad_segs=_ARC_SEGMENTS)
+            blocked = unary_union([self.search_polys[i] for i in rel]).buffer(
+                d, quad_segs=_ARC_SEGMENTS
+            )
             region = region.difference(blocked)
         out = _free(region)
         self._regions[key] = out
@@ -643,10 +689,13 @@ class _Waypoint:
     """m, shape (dim,)."""
 
 
-def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
+def _search(
+    space: _Space, shapes: Sequence[Shape], expired: Callable[[], bool] = lambda: False
+) -> list[_Waypoint] | None:
     """Shortest path of the box's centre through the layers of ``shapes`` (one layer: one
     travelling shape; several: the box may change shape where :meth:`_Space.morph_region`
-    allows).  Returns the waypoints from start to goal, or None."""
+    allows).  Returns the waypoints from start to goal, or None.  Raises _BudgetSpentError when
+    expired() says so."""
     sc = space.sc
     dim = sc.dim
     L = len(shapes)
@@ -745,7 +794,7 @@ def _search(space: _Space, shapes: Sequence[Shape]) -> list[_Waypoint] | None:
             nan = np.full((len(p), 2), np.nan)
             prev = np.where((at >= 0)[:, None], pv[np.maximum(at, 0)] if len(v) else nan, nan)
             nxt = np.where((at >= 0)[:, None], nv[np.maximum(at, 0)] if len(v) else nan, nan)
-            i, j, w = _visible_pairs(free[ly][k].test, p, prev, nxt)
+            i, j, w = _visible_pairs(free[ly][k].test, p, prev, nxt, expired)
             rows += [ids[x] for x in i]
             cols += [ids[y] for y in j]
             wts += w.tolist()
@@ -888,12 +937,19 @@ def plan_route(
         tried += 1
         key = _footprint(scenario, shape)
         if key not in paths:  # a quarter-turned square box follows the same path
-            paths[key] = _search(space, [shape])
+            try:
+                paths[key] = _search(space, [shape], expired)
+            except _BudgetSpentError:
+                ran_out = True
+                break
         found += consider([shape], paths[key])
     if best is None and not ran_out and not expired():
         # no single travelling shape works: let the shape change along the route
         layers = _mixed_shapes(scenario, s_lo, s_hi)
-        consider(layers, _search(space, layers))
+        try:
+            consider(layers, _search(space, layers, expired))
+        except _BudgetSpentError:
+            ran_out = True
     if best is None:
         raise NoRouteError(_why_no_route(scenario, s_lo, tried, ran_out))
     total, poses, route_shapes = best

@@ -278,3 +278,34 @@ def test_the_3d_narrowest_passage_counts_windows_at_other_heights() -> None:
     closed["obstacles"][3]["z_range"] = [2.0, 10.0]  # the second wall's window shut
     with pytest.raises(NoRouteError, match="is 0 m wide"):
         plan_scenario(closed)
+
+
+def test_the_budget_is_asked_inside_a_candidate_too() -> None:
+    raw = paper()
+    del raw["route"]
+    sc = load_scenario(raw)
+    plan_route(sc)  # the first candidate alone has a route
+    calls: list[int] = []
+
+    def expired() -> bool:  # the budget runs out just after the first candidate has started
+        calls.append(1)
+        return len(calls) > 1
+
+    with pytest.raises(NoRouteError, match="budget"):
+        plan_route(sc, expired=expired)
+
+
+def test_obstacles_with_many_vertices_are_searched_with_fewer_never_smaller() -> None:
+    from shapely.geometry import Polygon
+
+    from service.route_planner import _fewer_vertices
+
+    circle = Polygon(
+        [[math.cos(2 * math.pi * k / 256), math.sin(2 * math.pi * k / 256)] for k in range(256)]
+    )
+    simple = _fewer_vertices(circle, 0.008)
+    assert len(simple.exterior.coords) < 100
+    assert simple.covers(circle)
+    assert simple.hausdorff_distance(circle) <= 1.5 * 0.008
+    square = Polygon([[0, 0], [1, 0], [1, 1], [0, 1]])
+    assert _fewer_vertices(square, 0.008) is square
