@@ -281,10 +281,8 @@ def test_the_3d_narrowest_passage_counts_windows_at_other_heights() -> None:
 
 
 def test_the_budget_is_asked_inside_a_candidate_too() -> None:
-    raw = paper()
-    del raw["route"]
-    sc = load_scenario(raw)
-    plan_route(sc)  # the first candidate alone has a route
+    sc = load_scenario(rs.narrow_passage(3.0))
+    assert plan_route(sc, max_candidates=1).candidates_with_route == 1  # the first one has
     calls: list[int] = []
 
     def expired() -> bool:  # the budget runs out just after the first candidate has started
