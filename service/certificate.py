@@ -65,7 +65,12 @@ TIGHT_LIMIT_REL = 2e-6
 """... or this fraction of the limit, whichever is largest: small figures far below their limit
 (a short move's force) need no more digits than the limit's."""
 TIGHT_EVALUATIONS = 4_000
-"""Samples per figure spent on tightening it (the proof of the limit has its own budget)."""
+"""Samples per figure spent on tightening it, at most (the proof of the limit has its own
+budget)."""
+TIGHT_TOTAL = 100_000
+"""Tightening samples per figure over a whole plan, shared by its phases."""
+TIGHT_MIN = 300
+"""Tightening samples per figure and phase, at least."""
 CHUNK_VALUES = 2_000_000
 """Largest times x agents x dim array one evaluation builds (bounds memory)."""
 GOAL_TOL = 1e-9
@@ -198,6 +203,7 @@ def prove_bound(
     *,
     tight: bool = False,
     tight_abs: float = TIGHT_ABS,
+    tight_evaluations: int = TIGHT_EVALUATIONS,
     max_evaluations: int = MAX_EVALUATIONS,
     measure: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> _Proof:
@@ -207,7 +213,8 @@ def prove_bound(
     a, b: the interval, s; lipschitz: a bound on |f'|, unit of f per s; limit: unit of f.
     tight: also refine around the extreme until the proven bound is within
     :data:`TIGHT_REL` of the best sample (or :data:`TIGHT_ABS`), so that it can be
-    reported as the figure (tight_abs: the absolute tolerance, unit of f);
+    reported as the figure (tight_abs: the absolute tolerance, unit of f; tight_evaluations:
+    the samples tightening may add once the limit is proven);
     max_evaluations: sample budget of the proof of the limit;
     measure: a non-decreasing u(t) in which ``lipschitz`` is stated instead (|df/du| <= L, e.g.
     the phase's progress s, so that the bound is local where the motion is slow); default u = t.
@@ -245,7 +252,7 @@ def prove_bound(
             room = max_evaluations - evals
         elif tight:
             pend = ub > best + max(tight_abs, TIGHT_REL * abs(best), TIGHT_LIMIT_REL * abs(lim))
-            tight_budget = tight_budget or evals + TIGHT_EVALUATIONS
+            tight_budget = tight_budget or evals + tight_evaluations
             room = tight_budget - evals
         if not pend.any():
             break
@@ -371,6 +378,7 @@ class _Worst:
 class _Run:
     """What :func:`certify` accumulates: violations, evaluations and worst figures."""
 
+    tight_evaluations: int = TIGHT_EVALUATIONS
     violations: list[Violation] = field(default_factory=list)
     evaluations: int = 0
     phases: list[PhaseFigures] = field(default_factory=list)
@@ -408,7 +416,7 @@ def certify(
     Everything is derived from the scenario and the map themselves (nothing is trusted because a
     plan file states it); every reported figure is a proven bound.
     """
-    run = _Run()
+    run = _Run(tight_evaluations=_tight_share(len(m.phases)))
     rounding = rounding_error_m(scenario, m, stats)
     _check_consistency(run, scenario, m, stats, rounding)
     analytic = _prove_analytic(run, scenario, m, stats, rounding)
@@ -435,6 +443,13 @@ def certify(
         )
         cert = replace(cert, ok=False, violations=list(run.violations))
     return cert
+
+
+def _tight_share(phases: int) -> int:
+    """Samples each figure of each phase may spend on tightening: :data:`TIGHT_EVALUATIONS`,
+    less for long routes (a plan-wide :data:`TIGHT_TOTAL`, at least :data:`TIGHT_MIN`), so that
+    the cost stays linear with a small constant; looser figures are still proven bounds."""
+    return int(min(TIGHT_EVALUATIONS, max(TIGHT_MIN, TIGHT_TOTAL // max(1, phases))))
 
 
 def rounding_error_m(scenario: Scenario, m: MotionMap, stats: ReferenceStats) -> float:
@@ -685,7 +700,16 @@ def _prove_actuators(
         tight: bool = True,
     ) -> _Proof:
         p = prove_bound(
-            fun, a, b, lip, limit, upper, tight=tight, tight_abs=tight_abs, max_evaluations=budget
+            fun,
+            a,
+            b,
+            lip,
+            limit,
+            upper,
+            tight=tight,
+            tight_abs=tight_abs,
+            tight_evaluations=run.tight_evaluations,
+            max_evaluations=budget,
         )
         run.evaluations += p.evaluations
         return p
@@ -818,7 +842,17 @@ def _prove_clearances(run: _Run, scenario: Scenario, m: MotionMap, k: int, round
             run.evaluations += len(t)
             i = int(np.nanargmin(f)) if np.isfinite(f).any() else 0
             return exact - infl - rounding, float(t[i]), int(arg[i])
-        p = prove_bound(fun, a, b, rate, rounding, upper=False, tight=True, measure=progress)
+        p = prove_bound(
+            fun,
+            a,
+            b,
+            rate,
+            rounding,
+            upper=False,
+            tight=True,
+            measure=progress,
+            tight_evaluations=run.tight_evaluations,
+        )
         run.evaluations += p.evaluations
         status = p.status
         if status == "violated" and math.isfinite(p.extreme) and p.extreme >= 0.0:
