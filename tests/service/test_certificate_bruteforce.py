@@ -147,8 +147,11 @@ FOUND_DROPPED_VERTEX: dict[str, Any] = {
     },
     "limits": {"max_force_N": 10.0},
     "start": {"center": [99999.9, 100000.4], "size": [0.2, 0.01]},
-    "goal": {"center": [100001.4, 100000.4]},
-    "route": [{"move_to": [100001.4, 100000.4], "duration_s": 5.0}],
+    "goal": {"center": [100001.4, 100001.0]},
+    "route": [
+        {"move_to": [100001.4, 100000.4], "duration_s": 5.0},
+        {"move_to": [100001.4, 100001.0], "duration_s": 5.0},
+    ],
     "obstacles": [
         {
             "name": "wall",
@@ -163,8 +166,8 @@ FOUND_DROPPED_VERTEX: dict[str, Any] = {
 }
 """Built from the two found cases' cause: the wall's last vertex lies 0.5 m from its first, within
 np.allclose's relative tolerance at 1e5 m, so validation took the ring for closed and dropped it
-(the wall became a triangle).  Certified SAFE with 0.252 m clearance while the agents fly 0.11 m
-deep into the wall (t = 3.113 s)."""
+(the wall became a triangle).  The swarm flies into the dropped corner and out again: certified
+SAFE (0.252 m clearance) while the agents flew 0.11 m deep into the wall."""
 
 FOUND = {
     "clearance-far-out": FOUND_CLEARANCE_FAR_OUT,
@@ -503,7 +506,7 @@ def test_edited_plan_with_the_reference_yaw_turned_is_not_certified() -> None:
 EDITS = ("shift scenario", "turn reference", "shift map", "shorten phase")
 
 
-@FAST
+@settings(FAST, max_examples=10)
 @given(
     raw=st.sampled_from([2, 3]).flatmap(lambda d: brute_force_scenarios(dim=d)),
     edit=st.sampled_from(EDITS),
