@@ -53,6 +53,7 @@ import numpy as np
 import shapely
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import ConvexHull, QhullError
 from shapely.geometry import MultiPoint, Point, Polygon, box
 from shapely.geometry.polygon import orient
 from shapely.ops import unary_union
@@ -904,7 +905,7 @@ def plan_route(
     """
     s_lo, s_hi = contraction_limits(scenario)
     space = _Space(scenario)
-    hull_X = scenario.positions[scenario.stats.hull]
+    hull_X = _extreme_points(scenario.positions[scenario.stats.hull])
     best: tuple[float, list[BoxPose], tuple[Shape, ...]] | None = None
     tried = found = 0
     ran_out = False
@@ -971,6 +972,16 @@ def plan_route(
         ),
     )
     return RouteResult(steps, tightest, total, tried, found, route_shapes)
+
+
+def _extreme_points(H: np.ndarray) -> np.ndarray:
+    """The extreme points of hull points H (m, shape (H, dim)), for ranking candidates: a grid's
+    hull keeps the points along its edges (the certificate wants a superset), but a convex
+    function's maximum over them is reached at the corners, so the ranking is the same."""
+    try:
+        return H[ConvexHull(H).vertices]
+    except (QhullError, ValueError):  # flat: keep them all
+        return H
 
 
 def planning_margin(scenario: Scenario) -> float:

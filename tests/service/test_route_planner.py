@@ -307,3 +307,17 @@ def test_obstacles_with_many_vertices_are_searched_with_fewer_never_smaller() ->
     assert simple.hausdorff_distance(circle) <= 1.5 * 0.008
     square = Polygon([[0, 0], [1, 0], [1, 1], [0, 1]])
     assert _fewer_vertices(square, 0.008) is square
+
+
+def test_candidates_are_ranked_at_the_hull_corners_only() -> None:
+    from service.route_planner import _extreme_points
+
+    edge = np.linspace(-1.0, 1.0, 50)
+    ring = np.concatenate(
+        [np.stack([edge, np.full(50, s)], axis=1) for s in (-1.0, 1.0)]
+        + [np.stack([np.full(50, s), edge], axis=1) for s in (-1.0, 1.0)]
+    )
+    corners = _extreme_points(ring)
+    assert sorted(map(tuple, corners.tolist())) == [(-1, -1), (-1, 1), (1, -1), (1, 1)]
+    flat = np.stack([edge, np.zeros(50)], axis=1)  # qhull refuses a segment: all are kept
+    assert len(_extreme_points(flat)) == 50
