@@ -203,7 +203,7 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4) -> dict:
 def bench_checker(n: int, ticks: int) -> dict:
     from firmware_sim import wire
     from firmware_sim.evaluator import affine_state
-    from service.monitor import CheckLimits, TelemetryChecker
+    from service.checker import CheckLimits, TelemetryChecker
     from service.pipeline import load_plan_document
 
     doc = plan_for(n)

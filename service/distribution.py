@@ -404,7 +404,7 @@ class ZenohPublisher:
     to ``report_sink(mission_id, report)`` (the server stores it for ``GET /missions/{id}/report``).
 
     settle_s: how long after the map's end the checker keeps watching, s.
-    checker_options: extra keyword arguments for :class:`service.monitor.TelemetryChecker`.
+    checker_options: extra keyword arguments for :class:`service.checker.TelemetryChecker`.
     """
 
     def __init__(
@@ -429,7 +429,7 @@ class ZenohPublisher:
         """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch)."""
         self.distributor.open()
         if self.report_sink is not None:
-            from service.monitor import CheckLimits
+            from service.checker import CheckLimits
 
             CheckLimits.from_plan(plan_doc)  # refuse before publishing if it cannot be checked
         result = self.distributor.publish(mission_id, plan_doc, start_time_unix_s)
@@ -449,7 +449,8 @@ class ZenohPublisher:
     def _start_checker(
         self, mission_id: str, plan_doc: dict[str, Any], result: dict[str, Any]
     ) -> None:
-        from service.monitor import CheckLimits, Monitor, TelemetryChecker
+        from service.checker import CheckLimits, TelemetryChecker
+        from service.monitor import Monitor
 
         old = self._checkers.pop(mission_id, None)
         if old is not None:

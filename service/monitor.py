@@ -19,10 +19,10 @@ from typing import Any
 import zenoh
 
 from firmware_sim import wire
-from service.checker import CheckLimits, MonitorConfigError, TelemetryChecker
+from service.checker import TelemetryChecker
 
-__all__ = ["CheckLimits", "Monitor", "MonitorConfigError", "TelemetryChecker"]
-"""The loop, and the checker's types a caller needs to build one (from :mod:`service.checker`)."""
+__all__ = ["Monitor"]
+"""The Zenoh loop; the checker and its types live in :mod:`service.checker`."""
 
 log = logging.getLogger("continuum_fleet.monitor")
 

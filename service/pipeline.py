@@ -216,8 +216,13 @@ def load_plan_document(doc: Any) -> LoadedPlan:
         m = MotionMap.from_dict(doc.get("motion_map"))
     except MapFormatError as e:
         raise PlanFileError(Reason("motion_map", str(e))) from None
+    raw_scenario = doc.get("scenario")
+    if not isinstance(raw_scenario, dict):
+        raise PlanFileError(
+            Reason("scenario", "missing or not an object", "pass a file written by `fleet plan`")
+        )
     try:
-        sc = load_scenario(doc.get("scenario"))
+        sc = load_scenario(raw_scenario)
     except ScenarioError as e:
         raise PlanFileError(
             [Reason(f"scenario.{r.field}", r.message, r.fix) for r in e.reasons]

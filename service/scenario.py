@@ -203,7 +203,7 @@ def json_nesting_depth(data: bytes) -> int:
     return deepest
 
 
-class _DuplicatedKeys(dict):  # type: ignore[type-arg]
+class _DuplicatedKeys(dict[str, Any]):
     """A decoded object in which a key occurred twice (only the last value is kept)."""
 
     duplicate: str = ""

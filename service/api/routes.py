@@ -70,7 +70,9 @@ _DESCRIPTIONS = {
 }
 
 
-def _errors(*codes: int) -> dict[int | str, dict[str, Any]]:
+def _errors(*codes: int) -> dict[Any, Any]:
+    """The documented error responses of a route by status code, to merge into ``responses``
+    (typed loosely so that ``{200: ...} | _errors(...)`` type-checks whatever the left keys)."""
     return {c: {"model": ErrorOut, "description": _DESCRIPTIONS[c]} for c in codes}
 
 
@@ -266,7 +268,7 @@ def get_samples(
         raise FleetError(Reason("dt", str(exc))) from exc
     if format == "npz":
         buf = io.BytesIO()
-        np.savez(buf, **{k: np.asarray(v) for k, v in arrays.items()})
+        np.savez(buf, allow_pickle=False, **{k: np.asarray(v) for k, v in arrays.items()})
         return Response(
             buf.getvalue(),
             media_type=NPZ_MEDIA_TYPE,

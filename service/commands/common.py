@@ -15,7 +15,10 @@ import signal
 import sys
 import threading
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from service.errors import FleetError
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 """The Zenoh router endpoint a fleet process connects to (or listens on) unless told otherwise."""
@@ -164,3 +167,35 @@ def reference_positions(doc: dict[str, Any]) -> Any:
     from service.pipeline import load_plan_document
 
     return load_plan_document(doc).reference_positions
+
+
+def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
+    """Read and decode a JSON file as :func:`service.scenario.parse_scenario_bytes` does (size,
+    nesting depth, duplicate keys, finite numbers); raises ``error`` naming the file."""
+    import os
+
+    from service.errors import Reason, ScenarioError
+    from service.scenario import MAX_SCENARIO_BYTES, parse_scenario_bytes
+
+    try:
+        size = os.stat(path).st_size
+        if size > MAX_SCENARIO_BYTES:
+            raise error(
+                Reason(
+                    str(path),
+                    f"the {what} is {size} bytes, above the {MAX_SCENARIO_BYTES} byte limit",
+                )
+            )
+        data = path.read_bytes()
+    except OSError as e:
+        raise error(Reason(str(path), f"cannot read the {what}: {e.strerror}")) from None
+    try:
+        return parse_scenario_bytes(data)
+    except ScenarioError as e:
+        # a reason about the whole file names the file; one inside it (a duplicated key) both
+        raise error(
+            [
+                Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
+                for r in e.reasons
+            ]
+        ) from None

@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from service.errors import FleetError, PlanFileError, Reason, ScenarioError
+from service.commands.common import read_json_file
+from service.errors import FleetError, PlanFileError, ScenarioError
 
 EXIT_OK = 0
 EXIT_UNSAFE = 1
@@ -88,35 +89,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("plan", type=Path, help="plan JSON file")
     c.add_argument("--json", action="store_true", help="print the certificate JSON on stdout")
     c.set_defaults(func=cmd_check)
-
-
-def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
-    """Read and decode a JSON file as :func:`service.scenario.parse_scenario_bytes` does (size,
-    nesting depth, duplicate keys, finite numbers); raises ``error`` naming the file."""
-    from service.scenario import MAX_SCENARIO_BYTES, parse_scenario_bytes
-
-    try:
-        size = os.stat(path).st_size
-        if size > MAX_SCENARIO_BYTES:
-            raise error(
-                Reason(
-                    str(path),
-                    f"the {what} is {size} bytes, above the {MAX_SCENARIO_BYTES} byte limit",
-                )
-            )
-        data = path.read_bytes()
-    except OSError as e:
-        raise error(Reason(str(path), f"cannot read the {what}: {e.strerror}")) from None
-    try:
-        return parse_scenario_bytes(data)
-    except ScenarioError as e:
-        # a reason about the whole file names the file; one inside it (a duplicated key) both
-        raise error(
-            [
-                Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
-                for r in e.reasons
-            ]
-        ) from None
 
 
 def _fail(e: FleetError) -> int:
@@ -268,7 +240,7 @@ def cmd_sample(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     args.output.parent.mkdir(parents=True, exist_ok=True)
     with open(args.output, "wb") as f:
-        np.savez(f, **arrays)
+        np.savez(f, allow_pickle=False, **arrays)
     t, x = arrays["t"], arrays["x"]
     print(f"wrote {args.output}: {t.size} times x {x.shape[1]} agents x {x.shape[2]} axes")
     return EXIT_OK

@@ -86,7 +86,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_plot(args: argparse.Namespace) -> int:
     """``fleet plot``."""
-    from service.commands.planning import read_json_file
+    from service.commands.common import read_json_file
     from service.flight_trace import TelemetryFormatError
     from service.plots import write_plan_figures, write_telemetry_overlay
 

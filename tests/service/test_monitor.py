@@ -14,7 +14,8 @@ import pytest
 from firmware_sim import wire, zlink
 from firmware_sim.agent import AgentCore, AgentSpec
 from firmware_sim.vehicles import vehicle_model
-from service.monitor import CheckLimits, Monitor, TelemetryChecker
+from service.checker import CheckLimits, TelemetryChecker
+from service.monitor import Monitor
 from service.pipeline import load_plan_document, plan_document
 from tests.helpers import free_port
 

@@ -202,10 +202,11 @@ class RecordingPublisher:
         self.published.append((mission_id, plan_doc["name"], start_time_unix_s))
         return {"version": len(self.published), "valid_until_unix_s": start_time_unix_s + 3600}
 
-    def withdraw(self, mission_id: str) -> None:
+    def withdraw(self, mission_id: str) -> dict:
         if self.fail:
             raise ConnectionError("no router")
         self.withdrawn.append(mission_id)
+        return {"mission_id": mission_id, "plan_version": len(self.withdrawn)}
 
 
 def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> None:

@@ -20,8 +20,6 @@ SHARED = {"service.commands.common", "service.commands.demo_harness",
 ALLOWED = {
     # --mavlink is the MAVLink flavour of fleet demo
     ("service.commands.demo", "service.commands.demo_mavlink"),
-    # read_json_file (plan files with their size limit and reasons) is to move to common
-    ("service.commands.plot", "service.commands.planning"),
 }
 
 
