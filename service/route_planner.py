@@ -851,36 +851,85 @@ def _poses_for(scenario: Scenario, shapes: Sequence[Shape], path: list[_Waypoint
     return [start, *mids, goal]
 
 
-def _shortcut(
+def _shortcuts(
     space: _Space, poses: list[BoxPose], first: Shape, last: Shape
-) -> list[BoxPose] | None:
-    """Join poses greedily as far ahead as the swept box stays clear; None if even the
-    original legs (with the deformations at the ends) cannot be made safe."""
-    clear = space.swept_clear
+) -> list[list[BoxPose]]:
+    """Fewer phases through the same poses, where the swept box stays clear: the greedy join
+    (as far ahead as clear, from the start) and the join of least estimated time (a shortest
+    path over all clear joins, a phase costing the square root of its largest corner move, as a
+    minimum-time phase does); one or two distinct routes, none if even the original legs (with
+    the deformations at the ends) cannot be made safe."""
     # the deforming first and last legs may need the deformation done in place
     seq = list(poses)
-    if not clear(seq[0], seq[1]):
+    if not space.swept_clear(seq[0], seq[1]):
         inplace = BoxPose(seq[0].center, first.yaw_rad, first.scale)
-        if not clear(seq[0], inplace):
-            return None
+        if not space.swept_clear(seq[0], inplace):
+            return []
         seq.insert(1, inplace)
-    if not clear(seq[-2], seq[-1]):
+    if not space.swept_clear(seq[-2], seq[-1]):
         inplace = BoxPose(seq[-1].center, last.yaw_rad, last.scale)
-        if not clear(inplace, seq[-1]):
-            return None
+        if not space.swept_clear(inplace, seq[-1]):
+            return []
         seq.insert(len(seq) - 1, inplace)
     seq = [p for k, p in enumerate(seq) if k == 0 or p != seq[k - 1]]  # no empty phases
-    out = [seq[0]]
+    return _joins(space, seq)
+
+
+def _joins(space: _Space, seq: list[BoxPose]) -> list[list[BoxPose]]:
+    """The greedy join of seq's poses and the join of least estimated time (see
+    :func:`_shortcuts`); none when some leg of seq itself is not clear."""
+    clear_cache: dict[tuple[int, int], bool] = {}
+    n = len(seq)
+
+    def clear(i: int, j: int) -> bool:
+        if (i, j) not in clear_cache:
+            clear_cache[(i, j)] = space.swept_clear(seq[i], seq[j])
+        return clear_cache[(i, j)]
+
+    greedy = [0]
     i = 0
-    while i < len(seq) - 1:
-        j = len(seq) - 1
-        while j > i + 1 and not clear(seq[i], seq[j]):
+    while i < n - 1:
+        j = n - 1
+        while j > i + 1 and not clear(i, j):
             j -= 1
-        if j == i + 1 and not clear(seq[i], seq[j]):
-            return None
-        out.append(seq[j])
+        if j == i + 1 and not clear(i, j):
+            return []
+        greedy.append(j)
         i = j
-    return out
+    corners = [_pose_corners(space, p) for p in seq]
+    cost = [math.inf] * n
+    prev = [-1] * n
+    cost[0] = 0.0
+    for j in range(1, n):
+        for i in range(j):
+            if cost[i] == math.inf or not clear(i, j):
+                continue
+            c = cost[i] + math.sqrt(float(np.max(np.linalg.norm(corners[j] - corners[i], axis=1))))
+            if c < cost[j] - 1e-12:
+                cost[j], prev[j] = c, i
+    quick = [n - 1]
+    while quick[-1] != 0:
+        quick.append(prev[quick[-1]])
+    quick.reverse()
+    routes = [[seq[k] for k in greedy]]
+    if quick != greedy:
+        routes.append([seq[k] for k in quick])
+    return routes
+
+
+def _pose_corners(space: _Space, pose: BoxPose) -> np.ndarray:
+    """The box's corners at a pose, m, shape (4, 2) in 2-D, (8, 3) in 3-D."""
+    half = np.asarray(pose.scale) * space.half0
+    xy = _box_points(half, pose.yaw_rad) + np.asarray(pose.center[:2])
+    if space.dim == 2:
+        return xy
+    z = pose.center[2]
+    return np.concatenate(
+        [
+            np.column_stack([xy, np.full(4, z - half[2])]),
+            np.column_stack([xy, np.full(4, z + half[2])]),
+        ]
+    )
 
 
 def _route_shapes(shapes: Sequence[Shape], path: list[_Waypoint]) -> tuple[Shape, ...]:
@@ -916,19 +965,18 @@ def plan_route(
             return False
         route_shapes = _route_shapes(shapes, path)
         first, last = shapes[path[0].layer], shapes[path[-1].layer]
-        poses = _shortcut(space, _poses_for(scenario, shapes, path), first, last)
-        if poses is None:
-            return False
-        profiles = [scenario.profile] * (len(poses) - 1)
-        if (
-            best is not None
-            and minimum_time_lower_bound_s(scenario, poses, profiles, hull_X) >= best[0] - 1e-9
-        ):
-            return True  # a route, but it cannot be faster than the best one
-        total = sum(t.min_duration_s for t in phase_timings(scenario, poses, profiles, hull_X))
-        if best is None or total < best[0] - 1e-9:
-            best = (total, poses, route_shapes)
-        return True
+        routes = _shortcuts(space, _poses_for(scenario, shapes, path), first, last)
+        for poses in routes:
+            profiles = [scenario.profile] * (len(poses) - 1)
+            if (
+                best is not None
+                and minimum_time_lower_bound_s(scenario, poses, profiles, hull_X) >= best[0] - 1e-9
+            ):
+                continue  # a route, but it cannot be faster than the best one
+            total = sum(t.min_duration_s for t in phase_timings(scenario, poses, profiles, hull_X))
+            if best is None or total < best[0] - 1e-9:
+                best = (total, poses, route_shapes)
+        return bool(routes)
 
     paths: dict[tuple, list[_Waypoint] | None] = {}
     for shape in _candidate_shapes(scenario, s_lo, s_hi):

@@ -321,3 +321,43 @@ def test_candidates_are_ranked_at_the_hull_corners_only() -> None:
     assert sorted(map(tuple, corners.tolist())) == [(-1, -1), (-1, 1), (1, -1), (1, 1)]
     flat = np.stack([edge, np.zeros(50)], axis=1)  # qhull refuses a segment: all are kept
     assert len(_extreme_points(flat)) == 50
+
+
+def test_the_joins_include_the_one_of_least_estimated_time() -> None:
+    import itertools
+
+    import service.route_planner as rp
+
+    seqs = []
+    original = rp._joins
+
+    def spy(space, seq):
+        seqs.append((space, list(seq)))
+        return original(space, seq)
+
+    rp._joins = spy
+    try:
+        rp.plan_route(load_scenario(rs.random_field_3d(0, 25, corridor=False)))
+    finally:
+        rp._joins = original
+
+    def cost(space, route) -> float:
+        c = [rp._pose_corners(space, p) for p in route]
+        return sum(
+            math.sqrt(float(np.max(np.linalg.norm(b - a, axis=1))))
+            for a, b in itertools.pairwise(c)
+        )
+
+    greedy_was_worse = 0
+    for space, seq in seqs[:6]:
+        routes = original(space, seq)
+        n = len(seq)
+        best = math.inf
+        for k in range(n - 1):  # every subsequence from first to last whose joins are clear
+            for mid in itertools.combinations(range(1, n - 1), k):
+                idx = [0, *mid, n - 1]
+                if all(space.swept_clear(seq[i], seq[j]) for i, j in itertools.pairwise(idx)):
+                    best = min(best, cost(space, [seq[i] for i in idx]))
+        assert min(cost(space, r) for r in routes) == pytest.approx(best, rel=1e-12)
+        greedy_was_worse += cost(space, routes[0]) > best + 1e-9
+    assert greedy_was_worse >= 1
