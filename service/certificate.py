@@ -494,13 +494,13 @@ def _check_consistency(
         problems.append(
             f"the map's reference yaw differs from the start box's by {math.degrees(dyaw):.6g} deg"
         )
-    # containment in a box is convex: the extreme points decide it for the whole swarm
-    HX = scenario.positions[stats.hull]
+    # containment in a box is convex: the extreme points decide it (every point with a slack)
+    HX = scenario.positions if stats.hull_slack_m > 0 else scenario.positions[stats.hull]
     Y = box_frame(HX, start.center, start.yaw_rad)
     out = np.max(np.abs(Y) - start.size / 2.0, axis=1)
     worst = float(out.max()) if out.size else 0.0
     if not worst <= tol:
-        i = int(stats.hull[int(np.argmax(out))])
+        i = int(np.argmax(out)) if stats.hull_slack_m > 0 else int(stats.hull[int(np.argmax(out))])
         problems.append(f"agent {i} is {worst:.6g} m outside the start box")
     if problems:
         run.violations.append(
@@ -622,6 +622,22 @@ def _prove_analytic(
     )
 
 
+def _ddq_bound(ph: Phase) -> float:
+    """A bound on |Q''(t)| (spectral norm) over a phase, 1/s^2.
+
+    Q'' u is the acceleration of a body offset u (|u| = 1) relative to the centre: with
+    B = max S, e = max |dS|, the closed form of :func:`_phase_bounds` without the centre's term
+    gives s_2 (dpsi B + e) + s_1^2 (dpsi^2 B + 2 dpsi e).
+    """
+    b1, b2, _ = ph.timing.derivative_bounds
+    T = ph.duration_s
+    s1, s2 = b1 / T, b2 / T**2
+    B = max(max(ph.start.scale), max(ph.end.scale))
+    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
+    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+    return s2 * (dp * B + e) + s1 * s1 * (dp * dp * B + 2.0 * dp * e)
+
+
 def _accelerations(m: MotionMap, k: int, HX: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
     """times (K,) in phase k -> accelerations of the points HX, m/s^2, shape (K, H, dim).
 
@@ -678,9 +694,17 @@ def _prove_actuators(
     a, b = ph.t0_s, ph.t1_s
     mass = scenario.mass_kg
     g = GRAVITY_MPS2
-    Y_hull = box_frame(HX, np.asarray(m.reference_center), m.reference_yaw_rad)
-    _, jerk = _phase_bounds(m, ph, Y_hull)
+    slack = stats.hull_slack_m
+    # the jerk bound is convex in the point: the extreme points suffice, every point with a slack
+    Y_jerk = box_frame(
+        scenario.positions if slack > 0 else HX,
+        np.asarray(m.reference_center),
+        m.reference_yaw_rad,
+    )
+    _, jerk = _phase_bounds(m, ph, Y_jerk)
     accel = _accelerations(m, k, HX)
+    # a point up to ``slack`` beyond the kept ones accelerates at most |Q''| slack differently
+    pad = slack * _ddq_bound(ph) if slack > 0 else 0.0
     budget = int(
         min(MAX_EVALUATIONS, max(2 * INITIAL_INTERVALS, POINT_EVALUATIONS // max(1, len(HX))))
     )
@@ -724,7 +748,7 @@ def _prove_actuators(
 
     if scenario.dim == 2:
         assert lim.max_force_N is not None
-        force = _reduce(lambda t: mass * np.linalg.norm(accel(t), axis=-1), largest=True)
+        force = _reduce(lambda t: mass * (np.linalg.norm(accel(t), axis=-1) + pad), largest=True)
         p = prove(force, mass * jerk, lim.max_force_N, upper=True)
         agent = int(hull[p.arg_extreme])
         run.phases.append(PhaseFigures(k, p.bound, None, None, None, agent, p.t_extreme))
@@ -743,14 +767,14 @@ def _prove_actuators(
 
     def tilt_excess(t: np.ndarray) -> np.ndarray:
         w = lifted(t)
-        return np.linalg.norm(w[..., :2], axis=-1) - tan_t * w[..., 2]
+        return np.linalg.norm(w[..., :2], axis=-1) - tan_t * w[..., 2] + (1.0 + tan_t) * pad
 
     def tilt_deg(t: np.ndarray) -> np.ndarray:
         w = lifted(t)
         return np.degrees(np.arctan2(np.linalg.norm(w[..., :2], axis=-1), w[..., 2]))
 
-    thrust_up = _reduce(lambda t: mass * np.linalg.norm(lifted(t), axis=-1), largest=True)
-    thrust_lo = _reduce(lambda t: mass * lifted(t)[..., 2], largest=False)
+    thrust_up = _reduce(lambda t: mass * (np.linalg.norm(lifted(t), axis=-1) + pad), largest=True)
+    thrust_lo = _reduce(lambda t: mass * (lifted(t)[..., 2] - pad), largest=False)
     pu = prove(thrust_up, mass * jerk, lim.max_thrust_N, upper=True)
     pl = prove(thrust_lo, mass * jerk, lim.min_thrust_N, upper=False)
     # |d/dt (|a_xy| - tan (a_z + g))| <= (1 + tan) |jerk|
@@ -758,8 +782,16 @@ def _prove_actuators(
     # the reported tilt: |d/dt angle(w)| <= |w'| / |w| <= jerk / min (a_z + g)
     w_min = pl.bound / mass
     lip_deg = math.degrees(jerk / w_min) if w_min > 0 else math.inf
+    # the angle between w and w + d is at most asin(|d| / |w|) <= (pi / 2) |d| / |w|
+    pad_deg = math.degrees(0.5 * math.pi * pad / w_min) if w_min > 0 else math.inf
     tilt_limit = math.degrees(lim.max_tilt_rad)
-    pa = prove(_reduce(tilt_deg, largest=True), lip_deg, tilt_limit, upper=True, tight_abs=1e-3)
+    pa = prove(
+        _reduce(lambda t: tilt_deg(t) + pad_deg, largest=True),
+        lip_deg,
+        tilt_limit,
+        upper=True,
+        tight_abs=1e-3,
+    )
     au, al = int(hull[pu.arg_extreme]), int(hull[pl.arg_extreme])
     run.phases.append(PhaseFigures(k, None, pu.bound, pl.bound, pa.bound, au, pu.t_extreme))
     run.thrust_up.update(pu.bound, pu.t_extreme, au, lower=False)

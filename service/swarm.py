@@ -109,42 +109,81 @@ DIAMETER_EXACT_MAX = 4096
 the centroid) instead of computed pair by pair (O(H^2))."""
 
 
+THIN_RATIO = 1e-9
+"""A principal direction whose spread is at most this fraction of the widest one is thin: the
+swarm is flat along it to (nearly) its coordinates' rounding, and qhull would refuse it."""
+
+
 def hull_vertices(X: np.ndarray) -> np.ndarray:
     """Indices of a set of points of X (shape (N, dim)) that holds every extreme point.
 
-    The maximum of a convex function of X over the swarm is attained at one of these, whatever
-    the swarm's shape (flat, collinear, coincident within rounding): the result is a superset of
-    the convex hull's vertices, never a subset.
+    See :func:`extreme_points` (this drops its slack, which is 0 unless the swarm is thin to
+    within :data:`THIN_RATIO` along some direction).
+    """
+    return extreme_points(X)[0]
+
+
+def extreme_points(X: np.ndarray) -> tuple[np.ndarray, float]:
+    """Indices of points of X (shape (N, dim)) at which every convex function peaks, and a slack.
+
+    Returns (indices shape (H,), slack m): for any function f of X that is L-Lipschitz and
+    convex, max over all points of f <= max over the returned points of f + L x slack.  The slack
+    is 0 (the result is a superset of the convex hull's vertices, never a subset) unless the
+    swarm is thin along some principal direction to within :data:`THIN_RATIO` of its widest
+    spread; then the hull is taken in the other directions and the slack is twice the largest
+    distance of a point from that flat subspace (a few rounding units for a tilted row of
+    agents), which the certificate adds through the Lipschitz constant.
 
     Method: axes on which every point has exactly the same coordinate are dropped (exact); qhull
     runs on the rest with ``Qc`` and the points it calls coplanar (within its rounding of a facet)
     are kept with the vertices.  The candidate set is then re-checked: for the principal axes and
     :data:`CHECK_DIRECTIONS` random directions (both signs), the largest value over all points
-    must be reached by a candidate.  When qhull refuses the set (flat to its
-    precision, fewer points than dim + 1) or the check fails, every point is returned: slower,
-    never wrong.  O(N log N) plus O(N x directions).
+    must be reached by a candidate.  When qhull refuses the set or the check fails, every point is
+    returned: slower, never wrong.  O(N log N) plus O(N x directions).
     """
     X = np.asarray(X, dtype=float)
     count, dim = X.shape
+    everything = np.arange(count), 0.0
     if count <= dim + 1:
-        return np.arange(count)
+        return everything
     free = np.flatnonzero(X.max(axis=0) > X.min(axis=0))  # constant axes: exactly degenerate
     if free.size == 0:
-        return np.array([0])
+        return np.array([0]), 0.0
     Y = X[:, free]
-    if free.size == 1:
-        cand = np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))])
-        return cand  # exact: a max over one coordinate
+    if free.size == 1:  # exact: a max over one coordinate
+        return np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))]), 0.0
     if count <= free.size + 1:
-        return np.arange(count)
+        return everything
+    centred = Y - Y.mean(axis=0)
+    _, evecs = np.linalg.eigh(centred.T @ centred)
+    proj = centred @ evecs  # (N, d): coordinates along the principal axes
+    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    spread = hi - lo
+    thin = spread <= THIN_RATIO * spread.max()
+    slack = 0.0
+    if thin.any():
+        # distance from the flat subspace through the thin axes' mid-range, plus its rounding
+        eps = float(np.finfo(float).eps)
+        reach = float(np.sqrt(np.sum((spread[thin] / 2.0) ** 2)))
+        slack = 2.0 * (reach + 8.0 * eps * float(np.max(np.abs(centred))))
+        Y = proj[:, ~thin]
+        extra = [np.argmin(proj[:, k]) for k in np.flatnonzero(thin)]
+        extra += [np.argmax(proj[:, k]) for k in np.flatnonzero(thin)]
+        if Y.shape[1] == 1:
+            cand = np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0])), *extra])
+            return cand, slack
+        if count <= Y.shape[1] + 1:
+            return everything
     try:
         hull = ConvexHull(Y, qhull_options="Qc")
     except (QhullError, ValueError):  # flat to qhull's precision: keep every point
-        return np.arange(count)
+        return everything
     cand = np.unique(np.concatenate([hull.vertices, hull.coplanar[:, 0]]).astype(int))
     if not _supports_every_direction(Y, cand):
-        return np.arange(count)
-    return cand
+        return everything
+    if slack > 0.0:
+        cand = np.unique(np.concatenate([cand, np.asarray(extra, dtype=int)]))
+    return cand, slack
 
 
 def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
@@ -193,15 +232,19 @@ class ReferenceStats:
     hull's centroid, when the hull has more than :data:`DIAMETER_EXACT_MAX` points)."""
     diameter_pair: tuple[int, int] | None
     """Indices of that pair."""
+    hull_slack_m: float = 0.0
+    """How far, m, the swarm's extremes may lie beyond :attr:`hull` (0 unless the swarm is
+    thin along some direction; see :func:`extreme_points`): a convex L-Lipschitz function's
+    maximum over the swarm is at most its maximum over :attr:`hull` + L x this."""
 
 
 def reference_stats(X: np.ndarray) -> ReferenceStats:
     """Nearest pair (k-d tree), hull vertices and diameter of X, m, shape (N, dim)."""
     X = np.asarray(X, dtype=float)
     N = len(X)
-    hull = hull_vertices(X)
+    hull, slack = extreme_points(X)
     if N < 2:
-        return ReferenceStats(N, math.inf, None, hull, 0.0, None)
+        return ReferenceStats(N, math.inf, None, hull, 0.0, None, slack)
     # an unbalanced, non-compact tree builds 3x faster and queries as fast for these layouts
     tree = cKDTree(X, balanced_tree=False, compact_nodes=False)
     dist, nn = tree.query(X, k=2, workers=-1)
@@ -224,6 +267,7 @@ def reference_stats(X: np.ndarray) -> ReferenceStats:
         min_spacing_m=float(dist[i, 1]),
         closest_pair=(min(i, j), max(i, j)),
         hull=hull,
-        diameter_m=diameter,
+        diameter_m=diameter + 2.0 * slack,  # each end may lie up to the slack beyond the hull
         diameter_pair=pair,
+        hull_slack_m=slack,
     )

@@ -318,3 +318,28 @@ def test_a_small_polygon_far_from_the_origin_keeps_every_vertex() -> None:
     assert poly.area == pytest.approx(0.01 * 0.0075, rel=1e-6)
     closed, _ = make_polygon([*sq, sq[0]], "obstacles[0].polygon")
     assert closed is not None and closed.equals(poly)
+
+
+def test_a_tilted_row_of_agents_is_certified_over_every_agent() -> None:
+    """A row at 30 deg is collinear up to rounding: a few kept points and a slack, not all N."""
+    n = 2000
+    u = np.linspace(-1.0, 1.0, n)
+    c, s_ = math.cos(math.radians(30)), math.sin(math.radians(30))
+    pts = np.stack([u * c, u * s_], axis=1)
+    raw = {
+        "name": "row",
+        "dim": 2,
+        "agents": {"positions": pts.tolist(), "radius_m": 1e-4, "mass_kg": 0.2},
+        "limits": {"max_force_N": 2.0, "min_separation_m": 2e-4},
+        "start": {"center": [0.0, 0.0], "size": [2.0, 1e-3], "yaw_deg": 30.0},
+        "goal": {"center": [3.0, 1.0]},
+        "route": [{"move_to": [3.0, 1.0], "scale": [0.8, 1.0], "yaw_deg": 60.0}],
+    }
+    p = plan_or_refused(raw)
+    if p is None:
+        return
+    assert len(p.stats.hull) <= 8 and p.stats.hull_slack_m < 1e-12
+    _, _, _, a = brute(p.motion_map, p.scenario.positions, steps=4000)
+    force = float((p.scenario.mass_kg * np.linalg.norm(a, axis=-1)).max())
+    assert p.certificate.max_force_N >= force
+    assert p.certificate.ok and force <= 2.0  # minimum time, proven over all 2000 agents

@@ -7,7 +7,13 @@ from hypothesis import strategies as st
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 
-from service.swarm import box_frame, generate_agents, hull_vertices, reference_stats
+from service.swarm import (
+    box_frame,
+    extreme_points,
+    generate_agents,
+    hull_vertices,
+    reference_stats,
+)
 
 
 @settings(max_examples=60, deadline=None)
@@ -94,16 +100,35 @@ def near_degenerate_sets(draw) -> np.ndarray:
 @settings(max_examples=200, deadline=None)
 @given(X=near_degenerate_sets(), seed=st.integers(0, 2**31))
 def test_peak_over_the_hull_is_the_peak_over_every_point(X, seed) -> None:
-    """For convex functions |A X + b| (what force and thrust are), hull max == all-points max."""
-    h = hull_vertices(X)
+    """For convex functions |A X + b| (what force and thrust are), hull max == all-points max,
+    or, for a swarm thin to rounding, within the stated slack times the Lipschitz constant."""
+    h, slack = extreme_points(X)
+    spread = float(np.ptp(X, axis=0).max())
+    assert slack <= 1e-8 * spread + 1e-300  # only sets thin to THIN_RATIO get a slack
     rng = np.random.default_rng(seed)
     for _ in range(10):
         A = rng.normal(size=(X.shape[1], X.shape[1])) * rng.choice([1.0, 1e6, 1e9], X.shape[1])
         b = rng.normal(size=X.shape[1])
         f = np.linalg.norm((X - X.mean(axis=0)) @ A.T + b, axis=1)
-        assert f[h].max() == f.max()
+        if slack == 0.0:
+            assert f[h].max() == f.max()
+        else:
+            assert f.max() <= f[h].max() + np.linalg.norm(A, 2) * slack * (1 + 1e-9)
     w = rng.normal(size=X.shape[1])
-    assert (X[h] @ w).max() == (X @ w).max()
+    if slack == 0.0:
+        assert (X[h] @ w).max() == (X @ w).max()
+
+
+def test_a_tilted_row_of_agents_keeps_few_points_and_a_rounding_slack() -> None:
+    """A row at 28.6 deg is collinear up to rounding: qhull refuses it, and keeping every agent
+    would make timing and the certificate O(N) per sample; the slack keeps the bound sound."""
+    t = np.linspace(0.0, 100.0, 10**5)
+    X = np.stack([t * np.cos(0.5), t * np.sin(0.5)], axis=1) + 5.0
+    h, slack = extreme_points(X)
+    assert len(h) <= 8 and {0, len(X) - 1} <= set(h.tolist())
+    assert 0.0 < slack < 1e-11
+    st_ = reference_stats(X)
+    assert st_.hull_slack_m == slack and st_.diameter_m >= 100.0
 
 
 def test_the_near_flat_swarm_of_issue_11_keeps_its_middle_agent() -> None:
