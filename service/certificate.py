@@ -17,14 +17,25 @@ Method, constraint by constraint (see also ``docs/certificate.md``):
   profile's derivative bounds (``TimingProfile.derivative_bounds``).  Intervals whose bound
   crosses the limit are subdivided until the bound clears it; what is still within the slack
   after the refinement budget is reported as ``unproven``, never as safe.
-- Force (2-D) and upper thrust (3-D) are convex in X, so their maximum over the swarm is at the
-  hull's vertices (exact, independent of N).  So is the tilt condition (3-D),
+- Force (2-D) and upper thrust (3-D) are convex in X, so their maximum over the swarm is at its
+  extreme points (:func:`service.swarm.extreme_points`: exact whatever the swarm's shape, with a
+  stated slack for swarms thin to rounding).  So is the tilt condition (3-D),
   |a_xy| - tan(theta_max) (a_z + g) <= 0: a norm of an affine function minus an affine one.
   The lower thrust bound uses the vertical component:
   |m (a + g e_z)| >= m (a_z + g), affine in X, so its minimum is also at a vertex; it is exact
   when the horizontal acceleration of the worst agent is zero, conservative otherwise.
 - Obstacles and domain: by the paper's Observation 1, the image of the start box (a rotated
   rectangle, a prism in 3-D) contains every agent; it is inflated by radius + tracking budget.
+  A translation's clearance is exact (its swept box); otherwise samples plus a Lipschitz bound in
+  the phase's progress s.
+- Soundness beyond the mathematics: every reported figure is a proven bound (not the best sample);
+  any non-finite value fails the proof; the flown positions' floating-point error
+  (:func:`rounding_error_m`) is kept as a margin; and the map is checked against the scenario it
+  claims to plan (reference pose = start box, agents inside it, goal reached), so a plan file is
+  never trusted for what it states.
+
+:func:`certify` is a short sequence of named steps: consistency, the analytic step, actuators and
+clearances phase by phase, the goal, and the finiteness of every figure.
 """
 
 from __future__ import annotations
