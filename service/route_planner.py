@@ -1082,22 +1082,35 @@ def narrowest_passage_m(scenario: Scenario) -> float:
             or (ob.z_range[0] <= z1 and z0 <= ob.z_range[1])
         )
 
-    def blocking(z0: float | None, z1: float | None) -> list[Polygon]:
-        return [ob.polygon for ob in w.obstacles if within(ob, z0, z1)]
+    unions: dict[tuple[int, ...], object] = {}
+
+    def blocking(z0: float | None, z1: float | None):
+        """The union of the obstacles met between altitudes z0 and z1 (one per set, cached)."""
+        key = tuple(i for i, ob in enumerate(w.obstacles) if within(ob, z0, z1))
+        if key not in unions:
+            unions[key] = unary_union([w.obstacles[i].polygon for i in key]) if key else None
+        return unions[key]
 
     level_obs = [blocking(z, z) for z in zs]
     trans_obs = [blocking(z0, z1) for z0, z1 in itertools.pairwise(zs)]
     i_start = zs.index(None if scenario.dim == 2 else float(scenario.start.center[2]))
     i_goal = zs.index(None if scenario.dim == 2 else float(scenario.goal.center[2]))
 
-    def free_parts(obs: list[Polygon], r: float) -> list[Polygon]:
+    def free_parts(obs, r: float) -> list[Polygon]:
         free = region.buffer(-r) if w.domain is not None else region
-        if obs:
-            free = free.difference(unary_union(obs).buffer(r))
+        if obs is not None:
+            free = free.difference(obs.buffer(r))
         return [p for p in (free.geoms if hasattr(free, "geoms") else [free]) if not p.is_empty]
 
     def connected(r: float) -> bool:
-        parts = [free_parts(obs, r) for obs in level_obs]
+        memo: dict[int, list[Polygon]] = {}
+
+        def parts_of(obs) -> list[Polygon]:  # levels and climbs often meet the same obstacles
+            if id(obs) not in memo:
+                memo[id(obs)] = free_parts(obs, r)
+            return memo[id(obs)]
+
+        parts = [parts_of(obs) for obs in level_obs]
         keys = [(k, j) for k in range(len(zs)) for j in range(len(parts[k]))]
         ids = {key: n for n, key in enumerate(keys)}
         root = list(range(len(ids)))
@@ -1109,7 +1122,7 @@ def narrowest_passage_m(scenario: Scenario) -> float:
             return x
 
         for k, obs in enumerate(trans_obs):  # a climb from level k to k + 1 where it is clear
-            for tp in free_parts(obs, r):
+            for tp in parts_of(obs):
                 q = tp.point_on_surface()
                 here = [j for j, p in enumerate(parts[k]) if p.covers(q)]
                 there = [j for j, p in enumerate(parts[k + 1]) if p.covers(q)]
@@ -1119,16 +1132,19 @@ def narrowest_passage_m(scenario: Scenario) -> float:
         g = [j for j, p in enumerate(parts[i_goal]) if p.covers(goal)]
         return bool(s and g) and find(ids[(i_start, s[0])]) == find(ids[(i_goal, g[0])])
 
-    def clearance(p: Point, obs: list[Polygon]) -> float:
+    def clearance(p: Point, obs) -> float:
         d = [region.exterior.distance(p)] if w.domain is not None else []
-        d += [o.distance(p) for o in obs]
+        if obs is not None:
+            d.append(obs.distance(p))
         return min(d) if d else _BIG
 
     hi = min(clearance(start, level_obs[i_start]), clearance(goal, level_obs[i_goal]))
     if connected(hi):
         return 2 * hi
+    if not connected(_EPS_M):
+        return 0.0  # shut: no bisection needed
     lo = 0.0
-    for _ in range(40):
+    for _ in range(32):
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if connected(mid) else (lo, mid)
     return 2 * lo
