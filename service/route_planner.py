@@ -82,6 +82,9 @@ class _BudgetSpentError(Exception):
     """The search's budget ran out in the middle of a candidate."""
 
 
+_MORPH_SPOTS = 20_000
+"""Layers x vertices up to which every vertex of two layers inside a clear region is a spot to
+change shape (beyond it, one spot per clear region, plus the start and goal)."""
 _PAIRS_PER_BLOCK = 1 << 20
 """Visibility pairs tested per block (bounds the search's memory for many vertices)."""
 
@@ -756,7 +759,11 @@ def _search(
             pts[ly][k + 1] += list(cand[ok])
     # shape changes in place: where the change is free
     morphs: list[tuple[int, int, int, np.ndarray]] = []  # (layer a, layer b, level, point)
+    ends = [
+        [q for q, i in ((start_xy, i_start), (goal_xy, i_goal)) if i == k] for k in range(len(zs))
+    ]
     base = [[_unique(row) for row in layer] for layer in pts]  # before any shape change
+    rich = L * sum(len(row) for layer in base for row in layer) <= _MORPH_SPOTS
     for a, b in itertools.combinations(range(L), 2):
         for k, z in enumerate(zs):
             if free[a][k].empty or free[b][k].empty:
@@ -764,7 +771,11 @@ def _search(
             reg = space.morph_region(shapes[a], shapes[b], z)
             if reg.empty:
                 continue
-            cand = _unique([*base[a][k], *base[b][k], *_inner_points(reg.region)])
+            # one spot per clear region (and the start and goal) connects the layers; the
+            # layers' own vertices add better spots, unless they would make the layers' point
+            # sets (each layer gets its partners' spots) too large to search
+            spots = [*base[a][k], *base[b][k]] if rich else ends[k]
+            cand = _unique([*spots, *_inner_points(reg.region)])
             ok = shapely.covers(reg.test, shapely.points(cand))
             for p in cand[ok]:
                 morphs.append((a, b, k, p))

@@ -361,3 +361,11 @@ def test_the_joins_include_the_one_of_least_estimated_time() -> None:
         assert min(cost(space, r) for r in routes) == pytest.approx(best, rel=1e-12)
         greedy_was_worse += cost(space, routes[0]) > best + 1e-9
     assert greedy_was_worse >= 1
+
+
+def test_shape_changes_are_found_with_one_spot_per_clear_region_too(monkeypatch) -> None:
+    import service.route_planner as rp
+
+    monkeypatch.setattr(rp, "_MORPH_SPOTS", 0)  # as for many layers of many vertices
+    p = solved(rs.turn_slot_turn_back())
+    assert len(p.route_search.shapes) >= 3
