@@ -72,7 +72,7 @@ def _swarm_local(draw, kind: str, dim: int, size: np.ndarray) -> np.ndarray:
     """Agents in the start box's own axes, m, shape (n, dim): the long axis' two ends, then
     random points (exactly on the thin axes' mid-plane or line for flat and collinear swarms,
     except one off-plane agent for flat)."""
-    n = draw(st.integers(3, 9))
+    n = draw(st.integers(3 if kind == "flat" else 2, 9))
     half = size / 2.0
     rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
     local = rng.uniform(-1.0, 1.0, (n, dim)) * half
