@@ -54,9 +54,7 @@ class Plan:
     """How the route was found, when the planner searched it."""
 
 
-def plan(
-    scenario: Scenario, *, expired: Callable[[], bool] = lambda: False
-) -> Plan:
+def plan(scenario: Scenario, *, expired: Callable[[], bool] = lambda: False) -> Plan:
     """Time and certify a scenario's route, searching one first when it has none.
 
     expired: the route search's budget (called between candidates; see
@@ -94,7 +92,7 @@ def plan(
             kinds.append("minimum")
     if reasons:
         raise ScenarioError(reasons)
-    mins = [tm.min_duration_s for tm in timings]
+    mins: list[float | None] = [tm.min_duration_s for tm in timings]
     actuator = {"force", "max_thrust", "min_thrust", "tilt"}
     for attempt in range(_RETRIES + 1):
         m = build_map(scenario.dim, poses, durations, profiles)

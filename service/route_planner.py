@@ -48,6 +48,7 @@ import itertools
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import shapely
@@ -281,8 +282,8 @@ class _Free:
     """A free region of box centres (shapely (Multi)Polygon, m) and its prepared, slightly grown
     copy for covers tests."""
 
-    region: object
-    test: object
+    region: Any
+    test: Any
 
     @property
     def empty(self) -> bool:
@@ -374,11 +375,12 @@ class _Space:
                 sums[i] = _minkowski(self.search_polys[i], pts)
             blocked.append(sums[i])
         region = self.frame
-        if self.band is not None:
+        dom = self.world.domain
+        if self.band is not None and dom is not None:
             if key_shape not in self._band_sums:
                 self._band_sums[key_shape] = _minkowski_multi(self.band, pts)
             blocked.append(self._band_sums[key_shape])
-            region = self.world.domain.polygon
+            region = dom.polygon
         if blocked:
             grown = unary_union(blocked).buffer(self.grow, join_style="mitre", mitre_limit=10.0)
             region = region.difference(grown)
@@ -681,7 +683,13 @@ def _levels(scenario: Scenario, half_z: float, grow: float) -> list[float | None
     for lo, hi in itertools.pairwise(bounds):
         if hi - lo >= 2 * (half_z + grow):
             zs.add(0.5 * (lo + hi))
-    return sorted(zs)
+    out: list[float | None] = [*sorted(zs)]
+    return out
+
+
+def _span(z0: float | None, z1: float | None) -> tuple[float, float] | None:
+    """The altitude span (z0, z1), m, of a vertical move; None in 2-D."""
+    return None if z0 is None or z1 is None else (z0, z1)
 
 
 @dataclass(frozen=True)
@@ -743,7 +751,7 @@ def _search(
         for k in range(len(zs) - 1):
             if free[ly][k].empty or free[ly][k + 1].empty:
                 continue
-            trans = space.free(s, (zs[k], zs[k + 1]))
+            trans = space.free(s, _span(zs[k], zs[k + 1]))
             if trans.empty:
                 continue
             cand = _unique(
@@ -813,7 +821,7 @@ def _search(
     for ly, k, p in vertical:
         rows.append(node(ly, k, p))
         cols.append(node(ly, k + 1, p))
-        wts.append(abs(zs[k + 1] - zs[k]))
+        wts.append(abs(float(zs[k + 1] or 0.0) - float(zs[k] or 0.0)))  # 3-D only
     for a, b, k, p in morphs:
         rows.append(node(a, k, p))
         cols.append(node(b, k, p))
@@ -1073,7 +1081,8 @@ def _passage_levels(scenario: Scenario) -> list[float | None]:
         bounds |= {z_lo, z_hi}
     zs = {float(scenario.start.center[2]), float(scenario.goal.center[2])}
     zs |= {0.5 * (a + b) for a, b in itertools.pairwise(sorted(bounds)) if z_lo <= a < b <= z_hi}
-    return sorted(zs)
+    out: list[float | None] = [*sorted(zs)]
+    return out
 
 
 def narrowest_passage_m(scenario: Scenario) -> float:
