@@ -154,6 +154,7 @@ def _route_summary(p: Plan) -> dict[str, Any]:
     return {
         "automatic": True,
         "shape": {"scale": list(rs.shape.scale), "yaw_deg": math.degrees(rs.shape.yaw_rad)},
+        "shapes": [{"scale": list(s.scale), "yaw_deg": math.degrees(s.yaw_rad)} for s in rs.shapes],
         "min_time_s": rs.min_time_s,
         "candidates_tried": rs.candidates_tried,
         "candidates_with_route": rs.candidates_with_route,

@@ -205,6 +205,15 @@ def cmd_plan(args: argparse.Namespace) -> int:
                 f"{rp['candidates_tried']} candidate shapes had a route)"
             )
             print(line, file=out)
+            if len(rp["shapes"]) > 1:
+                print(
+                    "  the shape changes along the route: "
+                    + ", ".join(
+                        f"scale {[round(x, 3) for x in s['scale']]} yaw {s['yaw_deg']:.1f} deg"
+                        for s in rp["shapes"]
+                    ),
+                    file=out,
+                )
             if hand is not None:
                 print(
                     f"total time: automatic {doc['duration_s']:.4f} s, hand-made route "
