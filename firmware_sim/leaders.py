@@ -16,9 +16,7 @@ from firmware_sim.evaluator import affine_state
 from firmware_sim.motion_map import MotionMap
 
 
-def leader_references(
-    center: np.ndarray, size: np.ndarray, yaw_rad: float
-) -> np.ndarray:
+def leader_references(center: np.ndarray, size: np.ndarray, yaw_rad: float) -> np.ndarray:
     """Leaders' reference positions: corners A, B, C (and D in 3-D) of a box.
 
     center: box centre, m, shape (dim,); size: edges, m, shape (dim,); yaw_rad: box yaw, rad.

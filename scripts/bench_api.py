@@ -164,8 +164,7 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=5.0, help="duration of the GET plan load, s")
     args = ap.parse_args()
     print(
-        f"machine: {platform.machine()}, {os.cpu_count()} cores, "
-        f"python {platform.python_version()}"
+        f"machine: {platform.machine()}, {os.cpu_count()} cores, python {platform.python_version()}"
     )
     with tempfile.TemporaryDirectory() as tmp:
         port = free_port()

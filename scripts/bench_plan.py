@@ -55,8 +55,10 @@ def main() -> int:
     ap.add_argument("--max-exp", type=int, default=6, help="largest N is 10^max-exp")
     ap.add_argument("--repeat", type=int, default=3, help="repeats per figure (best is kept)")
     args = ap.parse_args()
-    print(f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
-          f"python {platform.python_version()}, numpy {np.__version__}")
+    print(
+        f"machine: {platform.machine()}, {platform.processor() or 'cpu'}, "
+        f"python {platform.python_version()}, numpy {np.__version__}"
+    )
     print(f"{'N':>9} {'plan+certify s':>15} {'ok':>4} {'hull':>5} {'cert evals':>10}")
     for e in range(2, args.max_exp + 1):
         n = 10**e
@@ -68,8 +70,10 @@ def main() -> int:
 
         dt = best_of(run, args.repeat if n < 10**6 else max(1, args.repeat - 1))
         p = result["p"]
-        print(f"{n:>9} {dt:>15.3f} {p.certificate.ok!s:>4} {len(p.stats.hull):>5} "
-              f"{p.certificate.evaluations:>10}")
+        print(
+            f"{n:>9} {dt:>15.3f} {p.certificate.ok!s:>4} {len(p.stats.hull):>5} "
+            f"{p.certificate.evaluations:>10}"
+        )
     p = plan_scenario(json.loads((ROOT / "examples" / "paper_case_study.json").read_text()))
     m = p.motion_map
     X = (0.3, -0.7)
@@ -90,8 +94,10 @@ def main() -> int:
             evaluate_swarm(m, 0.37 * k + 0.1, XN)
 
     dt = best_of(vector, args.repeat)
-    print(f"vectorised evaluation: {reps * len(XN) / dt:.3g} agent-states per second "
-          f"(N = {len(XN)}, position + velocity + acceleration)")
+    print(
+        f"vectorised evaluation: {reps * len(XN) / dt:.3g} agent-states per second "
+        f"(N = {len(XN)}, position + velocity + acceleration)"
+    )
     return 0
 
 

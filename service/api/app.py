@@ -59,8 +59,10 @@ async def _fleet_error(request: Request, exc: Exception) -> JSONResponse:
             status, summary = code, text
             break
     reasons = [r.to_dict() for r in exc.reasons]
-    detail = f"{summary}: {exc.reasons[0]}" if len(exc.reasons) == 1 else (
-        f"{summary}: {len(exc.reasons)} reasons"
+    detail = (
+        f"{summary}: {exc.reasons[0]}"
+        if len(exc.reasons) == 1
+        else (f"{summary}: {len(exc.reasons)} reasons")
     )
     return _error(status, detail, reasons)
 
@@ -71,8 +73,10 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     for err in exc.errors():
         loc = ".".join(str(p) for p in err.get("loc", ()))
         reasons.append({"field": loc or "request", "message": str(err.get("msg")), "fix": None})
-    detail = f"invalid request: {reasons[0]['field']}: {reasons[0]['message']}" if reasons else (
-        "invalid request"
+    detail = (
+        f"invalid request: {reasons[0]['field']}: {reasons[0]['message']}"
+        if reasons
+        else ("invalid request")
     )
     return _error(422, detail, reasons)
 

@@ -217,8 +217,16 @@ class ZenohTelemetrySource(TelemetryHub):
         if isinstance(msg, wire.TelemetrySample):
             self.publish(telemetry_message(msg))
         else:
-            self.publish({"kind": "map_rejected", "agent": msg.agent_id, "t_unix_s": msg.t_unix_s,
-                          "mission": msg.mission_id, "reason": msg.reason, "detail": msg.detail})
+            self.publish(
+                {
+                    "kind": "map_rejected",
+                    "agent": msg.agent_id,
+                    "t_unix_s": msg.t_unix_s,
+                    "mission": msg.mission_id,
+                    "reason": msg.reason,
+                    "detail": msg.detail,
+                }
+            )
 
     def _on_violation(self, sample: Any) -> None:
         from firmware_sim import wire
@@ -273,20 +281,26 @@ viewer_router = APIRouter(include_in_schema=False)
 @viewer_router.get("/")
 def index() -> FileResponse:
     """The viewer's page."""
-    return FileResponse(STATIC_DIR / "index.html", media_type=_MEDIA_TYPES[".html"],
-                        headers={"Cache-Control": "no-cache"})
+    return FileResponse(
+        STATIC_DIR / "index.html",
+        media_type=_MEDIA_TYPES[".html"],
+        headers={"Cache-Control": "no-cache"},
+    )
 
 
 @viewer_router.get("/static/{name:path}")
 def static_file(name: str) -> FileResponse:
     """One of the viewer's files; 404 for anything outside ``service/static``."""
     path = (STATIC_DIR / name).resolve()
-    if not path.is_relative_to(STATIC_DIR) or not path.is_file() or path.suffix not in (
-        _MEDIA_TYPES
+    if (
+        not path.is_relative_to(STATIC_DIR)
+        or not path.is_file()
+        or path.suffix not in (_MEDIA_TYPES)
     ):
         raise HTTPException(404, f"no viewer file {name!r}")
-    return FileResponse(path, media_type=_MEDIA_TYPES[path.suffix],
-                        headers={"Cache-Control": "no-cache"})
+    return FileResponse(
+        path, media_type=_MEDIA_TYPES[path.suffix], headers={"Cache-Control": "no-cache"}
+    )
 
 
 def _event(message: dict[str, Any]) -> str:
@@ -301,8 +315,10 @@ async def live(mission_id: str, request: Request, store: StoreDep) -> StreamingR
     source = telemetry_source(request.app)
     if source is None:
         raise HTTPException(
-            503, "no telemetry source: this server runs without Zenoh (start it with its "
-                 "router, or give the app a telemetry_source)")
+            503,
+            "no telemetry source: this server runs without Zenoh (start it with its "
+            "router, or give the app a telemetry_source)",
+        )
     sub = source.subscribe(mission_id)
 
     async def events() -> AsyncIterator[str]:

@@ -46,7 +46,9 @@ def chromium_path() -> str:
         return found
     run = subprocess.run(
         ["bash", str(ROOT / "scripts" / "ensure_chromium.sh")],
-        capture_output=True, text=True, timeout=900,
+        capture_output=True,
+        text=True,
+        timeout=900,
     )
     found = shutil.which("chromium") or shutil.which("chromium-browser")
     if not found:
@@ -70,8 +72,9 @@ class Page:
         self.call("Runtime.enable")
         self.call("Page.enable")
 
-    def call(self, method: str, params: dict[str, Any] | None = None,
-             timeout_s: float = 30.0) -> dict[str, Any]:
+    def call(
+        self, method: str, params: dict[str, Any] | None = None, timeout_s: float = 30.0
+    ) -> dict[str, Any]:
         """Send one CDP command and return its result (events meanwhile are recorded)."""
         self._id += 1
         my = self._id
@@ -99,9 +102,15 @@ class Page:
 
     def js(self, expression: str, timeout_s: float = 30.0) -> Any:
         """Evaluate JavaScript (promises awaited) and return its JSON value."""
-        r = self.call("Runtime.evaluate", {
-            "expression": expression, "returnByValue": True, "awaitPromise": True,
-        }, timeout_s)
+        r = self.call(
+            "Runtime.evaluate",
+            {
+                "expression": expression,
+                "returnByValue": True,
+                "awaitPromise": True,
+            },
+            timeout_s,
+        )
         if "exceptionDetails" in r:
             raise RuntimeError(f"JavaScript failed: {r['exceptionDetails']}\n{expression}")
         return r["result"].get("value")
@@ -147,9 +156,16 @@ def chromium(user_data_dir: Path) -> Iterator[Page]:
     log = user_data_dir.parent / "chromium.log"
     with log.open("wb") as out:
         proc = subprocess.Popen(
-            [binary, *FLAGS, f"--user-data-dir={user_data_dir}", "--remote-debugging-port=0",
-             "--remote-allow-origins=*", "about:blank"],
-            stdout=out, stderr=subprocess.STDOUT,
+            [
+                binary,
+                *FLAGS,
+                f"--user-data-dir={user_data_dir}",
+                "--remote-debugging-port=0",
+                "--remote-allow-origins=*",
+                "about:blank",
+            ],
+            stdout=out,
+            stderr=subprocess.STDOUT,
         )
     page = None
     try:
@@ -157,8 +173,11 @@ def chromium(user_data_dir: Path) -> Iterator[Page]:
         deadline = time.monotonic() + 30.0
         while not (port_file.exists() and port_file.read_text().strip()):
             if proc.poll() is not None or time.monotonic() > deadline:
-                pytest.fail(f"chromium did not start (exit {proc.poll()}):\n"
-                            f"{log.read_text(errors='replace')[-3000:]}", pytrace=False)
+                pytest.fail(
+                    f"chromium did not start (exit {proc.poll()}):\n"
+                    f"{log.read_text(errors='replace')[-3000:]}",
+                    pytrace=False,
+                )
             time.sleep(0.05)
         port = int(port_file.read_text().split()[0])
         with urllib.request.urlopen(f"http://127.0.0.1:{port}/json/list", timeout=10) as r:

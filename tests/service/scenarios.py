@@ -25,8 +25,11 @@ def small_2d(**overrides: Any) -> dict[str, Any]:
     d: dict[str, Any] = {
         "name": "small",
         "dim": 2,
-        "agents": {"positions": [[-1, -1], [1, -1], [-1, 1], [1, 1]], "radius_m": 0.05,
-                   "mass_kg": 0.5},
+        "agents": {
+            "positions": [[-1, -1], [1, -1], [-1, 1], [1, 1]],
+            "radius_m": 0.05,
+            "mass_kg": 0.5,
+        },
         "limits": {"max_force_N": 3.0},
         "start": {"center": [0, 0], "size": [2, 2]},
         "goal": {"center": [5, 0]},

@@ -35,6 +35,7 @@ def test_onboard_commands_do_not_import_the_web_stack() -> None:
 
 
 def test_no_subcommand_prints_help_and_exits_2() -> None:
-    r = subprocess.run([sys.executable, "-m", "service.cli"], capture_output=True, text=True,
-                       timeout=60)
+    r = subprocess.run(
+        [sys.executable, "-m", "service.cli"], capture_output=True, text=True, timeout=60
+    )
     assert r.returncode == 2 and "plan" in r.stderr and "demo" in r.stderr

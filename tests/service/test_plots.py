@@ -64,7 +64,11 @@ def _check_png(path: Path) -> np.ndarray:
 def test_2d_figures_are_written_as_sensible_pngs(case_study, tmp_path):
     paths = write_plan_figures(case_study, tmp_path)
     assert [p.name for p in paths] == [
-        "route.png", "swarm.png", "eigenvalues.png", "force.png", "margins.png"
+        "route.png",
+        "swarm.png",
+        "eigenvalues.png",
+        "force.png",
+        "margins.png",
     ]
     for p in paths:
         _check_png(p)
@@ -113,9 +117,9 @@ def test_series_agree_with_the_certificate(case_study, gap3d):
         assert s.separation.min() >= s.separation_bound.min() - 1e-9
         assert s.obstacle_clearance.min() >= cert["min_obstacle_clearance_m"] - 1e-9
         assert s.obstacle_clearance.min() == pytest.approx(
-            cert["min_obstacle_clearance_m"], abs=0.02)
-        assert s.domain_clearance.min() == pytest.approx(
-            cert["min_domain_clearance_m"], abs=0.02)
+            cert["min_obstacle_clearance_m"], abs=0.02
+        )
+        assert s.domain_clearance.min() == pytest.approx(cert["min_domain_clearance_m"], abs=0.02)
         assert s.sigma[:, -1].min() == pytest.approx(cert["min_sigma_Q"], abs=1e-9)
         assert np.all(np.diff(s.t) > 0)
 
@@ -126,7 +130,11 @@ def test_fleet_plot_command(case_study, tmp_path, capsys):
     out = tmp_path / "figs"
     assert main(["plot", str(plan), "-o", str(out), "--times", "0,2.5", "--agents", "5,6"]) == 0
     assert sorted(p.name for p in out.iterdir()) == [
-        "eigenvalues.png", "force.png", "margins.png", "route.png", "swarm.png"
+        "eigenvalues.png",
+        "force.png",
+        "margins.png",
+        "route.png",
+        "swarm.png",
     ]
     assert "wrote" in capsys.readouterr().out
     assert main(["plot", str(plan), "-o", str(out), "--agents", "99"]) == 2
@@ -143,7 +151,8 @@ def _flown(doc: dict, offset_m: float, agents: list[int]) -> list[dict]:
     x, _, _ = affine_state(lp.motion_map, t).apply(lp.reference_positions)
     return [
         {"agent": f"a{i:02d}", "t_s": float(tk), "position": (x[k, i] + offset_m).tolist()}
-        for k, tk in enumerate(t) for i in agents
+        for k, tk in enumerate(t)
+        for i in agents
     ]
 
 
@@ -162,8 +171,11 @@ def test_telemetry_overlay_from_simple_samples(case_study, tmp_path, capsys):
     out = tmp_path / "figs"
     assert main(["plot", str(plan), "-o", str(out), "--telemetry", str(tel), "-q"]) == 0
     near = _check_png(out / "flight.png")
-    far = _pixels(write_telemetry_overlay(case_study, _flown(case_study, 0.6, [0, 5, 15]),
-                                          tmp_path / "far.png"))
+    far = _pixels(
+        write_telemetry_overlay(
+            case_study, _flown(case_study, 0.6, [0, 5, 15]), tmp_path / "far.png"
+        )
+    )
     assert near.shape == far.shape and np.abs(near - far).sum() > 1000
 
 
@@ -171,8 +183,13 @@ def test_telemetry_overlay_from_wire_messages_and_a_report(case_study, tmp_path)
     lp = load_plan_document(case_study)
     start = 1_800_000_000.0
     wire_msgs = [
-        {"kind": "telemetry", "v": 1, "agent": s["agent"], "t": start + s["t_s"],
-         "pos": s["position"]}
+        {
+            "kind": "telemetry",
+            "v": 1,
+            "agent": s["agent"],
+            "t": start + s["t_s"],
+            "pos": s["position"],
+        }
         for s in _flown(case_study, 0.0, [3])
     ]
     with pytest.raises(TelemetryFormatError, match="start time"):
@@ -183,10 +200,12 @@ def test_telemetry_overlay_from_wire_messages_and_a_report(case_study, tmp_path)
     lines.write_text("\n".join(json.dumps(m) for m in wire_msgs))
     assert load_telemetry(lines, lp, start_time_unix_s=start).tracks[3][1].shape == (40, 2)
     report = {
-        "mission_id": "m1", "start_time_unix_s": start,
+        "mission_id": "m1",
+        "start_time_unix_s": start,
         "final_positions": {"a01": [9.0, -4.0], "a02": [9.2, -4.1]},
-        "violations": [{"check": "tracking", "agents": ["a01"], "t_mission_s": 3.0,
-                        "message": "too far"}],
+        "violations": [
+            {"check": "tracking", "agents": ["a01"], "t_mission_s": 3.0, "message": "too far"}
+        ],
         "lost_agents": ["a02"],
     }
     trace = load_telemetry(report, lp)

@@ -57,8 +57,9 @@ def test_viewer_routes_stay_out_of_the_openapi_document(client):
 def test_live_needs_a_mission_and_a_source(client):
     assert client.get("/missions/nope/live").status_code == 404
     body = (EXAMPLES / "paper_case_study.json").read_bytes()
-    created = client.post("/missions", content=body,
-                          headers={"Authorization": f"Bearer {TOKEN}"}).json()
+    created = client.post(
+        "/missions", content=body, headers={"Authorization": f"Bearer {TOKEN}"}
+    ).json()
     r = client.get(f"/missions/{created['id']}/live")
     assert r.status_code == 503 and "telemetry source" in r.json()["detail"]
 
@@ -90,10 +91,20 @@ def _client(endpoint: str) -> zenoh.Session:
 
 def _sample(agent: str, mission: str, x: float) -> wire.TelemetrySample:
     return wire.TelemetrySample(
-        agent_id=agent, t_unix_s=1_800_000_000.0, mission_id=mission, plan_version=1,
-        state=wire.STATE_FLYING, position=(x, 1.0), velocity=(0.0, 0.0), command=(0.1, 0.0),
-        command_N=0.1, command_kind=wire.COMMAND_FORCE, setpoint_position=(x - 0.1, 1.0),
-        setpoint_velocity=(0.0, 0.0), setpoint_acceleration=(0.0, 0.0), tracking_error_m=0.1,
+        agent_id=agent,
+        t_unix_s=1_800_000_000.0,
+        mission_id=mission,
+        plan_version=1,
+        state=wire.STATE_FLYING,
+        position=(x, 1.0),
+        velocity=(0.0, 0.0),
+        command=(0.1, 0.0),
+        command_N=0.1,
+        command_kind=wire.COMMAND_FORCE,
+        setpoint_position=(x - 0.1, 1.0),
+        setpoint_velocity=(0.0, 0.0),
+        setpoint_acceleration=(0.0, 0.0),
+        tracking_error_m=0.1,
     )
 
 
@@ -120,8 +131,17 @@ def test_zenoh_source_relays_real_telemetry_violations_and_liveliness():
         pub.put(wire.build_telemetry(_sample("a07", "m1", 2.0)))
         pub.put(wire.build_telemetry(_sample("a07", "other", 3.0)))  # another mission
         pub.put(b"not json")
-        v = wire.Violation("tracking", ("a07",), 1_800_000_000.0, 0.5, 0.1, 0.005, "m", "m1",
-                           "a07 is 0.1 m from its setpoint")
+        v = wire.Violation(
+            "tracking",
+            ("a07",),
+            1_800_000_000.0,
+            0.5,
+            0.1,
+            0.005,
+            "m",
+            "m1",
+            "a07 is 0.1 m from its setpoint",
+        )
         agent.put(wire.violations_key("viewtest"), wire.build_violation(v))
         got = _wait(sub, 3)
         kinds = sorted(m["kind"] for m in got)

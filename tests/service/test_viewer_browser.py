@@ -66,9 +66,26 @@ def server(tmp_path_factory) -> Iterator[Server]:
     endpoint = f"tcp/127.0.0.1:{zport}"
     env = {k: v for k, v in os.environ.items() if not k.startswith("FLEET_")}
     log = tmp / "server.log"
-    cmd = [sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port",
-           str(port), "--data-dir", str(tmp / "data"), "--token", TOKEN, "--log-level",
-           "warning", "--zenoh-listen", endpoint, "--fleet", FLEET]
+    cmd = [
+        sys.executable,
+        "-m",
+        "service.cli",
+        "serve",
+        "--host",
+        "127.0.0.1",
+        "--port",
+        str(port),
+        "--data-dir",
+        str(tmp / "data"),
+        "--token",
+        TOKEN,
+        "--log-level",
+        "warning",
+        "--zenoh-listen",
+        endpoint,
+        "--fleet",
+        FLEET,
+    ]
     with log.open("wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
     srv = Server(f"http://127.0.0.1:{port}", endpoint, proc, log)
@@ -139,10 +156,14 @@ def test_submit_the_case_study_then_the_animation_draws_and_the_slider_moves_age
 ):
     _open(page, server)
     _fill_form(page, CASE_STUDY.read_text(), TOKEN)
-    page.wait_for("document.getElementById('submit-result').className === 'ok'",
-                  timeout_s=60, what="the submission to be planned")
-    page.wait_for("viewer.state.samples !== null && viewer.state.box !== null",
-                  what="the mission's samples")
+    page.wait_for(
+        "document.getElementById('submit-result').className === 'ok'",
+        timeout_s=60,
+        what="the submission to be planned",
+    )
+    page.wait_for(
+        "viewer.state.samples !== null && viewer.state.box !== null", what="the mission's samples"
+    )
     assert "paper_case_study" in page.js("document.getElementById('missions').textContent")
     assert page.js("document.getElementById('cert-verdict').textContent") == "safe for all t"
     rows = page.js("[...document.querySelectorAll('#cert-table tr')].map(r => r.textContent)")
@@ -165,8 +186,10 @@ def test_submit_the_case_study_then_the_animation_draws_and_the_slider_moves_age
     p0 = X[5]
     assert _near(_pixel(page, *p0), BLUE)
     # ... and the slider (a real input event) moves them
-    page.js("const s = document.getElementById('time'); s.value = '500';"
-            "s.dispatchEvent(new Event('input')); true")
+    page.js(
+        "const s = document.getElementById('time'); s.value = '500';"
+        "s.dispatchEvent(new Event('input')); true"
+    )
     t_mid = page.js("viewer.state.t")
     assert t_mid == pytest.approx(lp.motion_map.duration_s / 2, abs=0.01)
     x_mid, _, _ = affine_state(lp.motion_map, [t_mid]).apply(X)
@@ -193,19 +216,27 @@ def test_a_bad_scenario_and_a_wrong_token_are_explained_in_plain_words(server, p
     bad["limits"]["min_separation_m"] = 5.0
     bad["route"][0]["scale"] = [0.0, 0.45]
     _fill_form(page, json.dumps(bad), TOKEN)
-    page.wait_for("document.getElementById('submit-result').className === 'error'",
-                  timeout_s=60, what="the refusal")
+    page.wait_for(
+        "document.getElementById('submit-result').className === 'error'",
+        timeout_s=60,
+        what="the refusal",
+    )
     text = page.js("document.getElementById('submit-result').textContent")
     items = page.js("[...document.querySelectorAll('#submit-result li')].map(l => l.textContent)")
     assert text.startswith("The scenario was refused."), text
     assert items and any("separation" in i for i in items), items
     assert all(": " in i for i in items), items  # "field: message"
     _fill_form(page, CASE_STUDY.read_text(), "not-the-token-at-all")
-    page.wait_for("document.getElementById('submit-result').textContent.includes('token')",
-                  timeout_s=30, what="the token error")
+    page.wait_for(
+        "document.getElementById('submit-result').textContent.includes('token')",
+        timeout_s=30,
+        what="the token error",
+    )
     _fill_form(page, "{not json", TOKEN)
-    page.wait_for("document.getElementById('submit-result').textContent.includes('not valid "
-                  "JSON')", what="the JSON error")
+    page.wait_for(
+        "document.getElementById('submit-result').textContent.includes('not valid JSON')",
+        what="the JSON error",
+    )
 
 
 class Fleet:
@@ -222,10 +253,12 @@ class Fleet:
         self.mission_id = mission_id
         self.start = start
         self.ids = [f"a{i:02d}" for i in range(len(self.lp.reference_positions))]
-        self.tokens = {a: self.session.liveliness().declare_token(wire.alive_key(FLEET, a))
-                       for a in self.ids}
-        self.pubs = {a: self.session.declare_publisher(wire.telemetry_key(FLEET, a))
-                     for a in self.ids}
+        self.tokens = {
+            a: self.session.liveliness().declare_token(wire.alive_key(FLEET, a)) for a in self.ids
+        }
+        self.pubs = {
+            a: self.session.declare_publisher(wire.telemetry_key(FLEET, a)) for a in self.ids
+        }
         self.off_track = {"a03": 0.4}  # m east of its setpoint (outward): a tracking violation
         self.silent_after = {"a05": 1.0}  # s of mission time: then it goes quiet and vanishes
         self.stop = threading.Event()
@@ -250,11 +283,18 @@ class Fleet:
                 pos = sp + np.array([self.off_track.get(aid, 0.0), 0.0])
                 f = self.lp.scenario.mass_kg * a[0, i]
                 sample = wire.TelemetrySample(
-                    agent_id=aid, t_unix_s=now, mission_id=self.mission_id, plan_version=1,
+                    agent_id=aid,
+                    t_unix_s=now,
+                    mission_id=self.mission_id,
+                    plan_version=1,
                     state=wire.STATE_FLYING if tm >= 0 else wire.STATE_WAITING,
-                    position=tuple(pos), velocity=tuple(v[0, i]), command=tuple(f),
-                    command_N=float(np.linalg.norm(f)), command_kind=wire.COMMAND_FORCE,
-                    setpoint_position=tuple(sp), setpoint_velocity=tuple(v[0, i]),
+                    position=tuple(pos),
+                    velocity=tuple(v[0, i]),
+                    command=tuple(f),
+                    command_N=float(np.linalg.norm(f)),
+                    command_kind=wire.COMMAND_FORCE,
+                    setpoint_position=tuple(sp),
+                    setpoint_velocity=tuple(v[0, i]),
                     setpoint_acceleration=tuple(a[0, i]),
                     tracking_error_m=float(np.linalg.norm(pos - sp)),
                 )
@@ -267,34 +307,49 @@ class Fleet:
         self.session.close()
 
 
-def test_the_live_view_shows_reported_positions_violations_and_lost_agents(
-    server, page, tmp_path
-):
+def test_the_live_view_shows_reported_positions_violations_and_lost_agents(server, page, tmp_path):
     created = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
     mission_id = created["id"]
     start = time.time() + 1.5
     server.http("POST", f"/missions/{mission_id}/start", {"start_time_unix_s": start})
     _open(page, server, mission_id)
-    page.wait_for(f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.samples",
-                  what="the started mission")
-    page.wait_for("document.getElementById('live-toggle').checked && viewer.state.live "
-                  "&& viewer.state.live.connected", what="the live stream to connect")
+    page.wait_for(
+        f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.samples",
+        what="the started mission",
+    )
+    page.wait_for(
+        "document.getElementById('live-toggle').checked && viewer.state.live "
+        "&& viewer.state.live.connected",
+        what="the live stream to connect",
+    )
     fleet = Fleet(server.zenoh_endpoint, created["plan"], mission_id, start)
     flyer = threading.Thread(target=fleet.fly, args=(5.0,), daemon=True)
     flyer.start()
     try:
-        page.wait_for("document.querySelectorAll('#live-table tbody tr').length === 16",
-                      timeout_s=20, what="16 agents in the live table")
+        page.wait_for(
+            "document.querySelectorAll('#live-table tbody tr').length === 16",
+            timeout_s=20,
+            what="16 agents in the live table",
+        )
         # the server's checker saw a03 off track and the page shows its violation
-        page.wait_for("[...document.querySelectorAll('#violations li.v')]"
-                      ".some(l => l.textContent.startsWith('tracking') "
-                      "&& l.textContent.includes('a03'))", timeout_s=20,
-                      what="a03's tracking violation")
+        page.wait_for(
+            "[...document.querySelectorAll('#violations li.v')]"
+            ".some(l => l.textContent.startsWith('tracking') "
+            "&& l.textContent.includes('a03'))",
+            timeout_s=20,
+            what="a03's tracking violation",
+        )
         # a05 went quiet and its token vanished: the page marks it lost
-        page.wait_for("document.querySelector('#live-table tr[data-agent=\"a05\"]')"
-                      ".classList.contains('lost')", timeout_s=20, what="a05 lost")
-        row = page.js("[...document.querySelectorAll('#live-table tr[data-agent=\"a07\"] td')]"
-                      ".map(td => td.textContent)")
+        page.wait_for(
+            "document.querySelector('#live-table tr[data-agent=\"a05\"]')"
+            ".classList.contains('lost')",
+            timeout_s=20,
+            what="a05 lost",
+        )
+        row = page.js(
+            "[...document.querySelectorAll('#live-table tr[data-agent=\"a07\"] td')]"
+            ".map(td => td.textContent)"
+        )
         violations = page.js("viewer.state.live.violations.map(v => v.message)")
         assert row[1] == "flying" and row[5] == "ok", (row, violations)
         assert all("a07" not in v for v in violations), violations
@@ -307,9 +362,14 @@ def test_the_live_view_shows_reported_positions_violations_and_lost_agents(
         assert 0.0 < t_live <= 6.5
         a07 = page.js("viewer.state.live.agents.a07.pos")
         r = page.js("Math.max(2, Math.min(6, 120 / Math.sqrt(16)))") + 3
-        ring = [_pixel(page, a07[0] + dx * r / page.js("viewer.state.view.scale"),
-                       a07[1] + dy * r / page.js("viewer.state.view.scale"))
-                for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))]
+        ring = [
+            _pixel(
+                page,
+                a07[0] + dx * r / page.js("viewer.state.view.scale"),
+                a07[1] + dy * r / page.js("viewer.state.view.scale"),
+            )
+            for dx, dy in ((1, 0), (-1, 0), (0, 1), (0, -1))
+        ]
         assert sum(_near(c, ORANGE, 40) for c in ring) >= 2, ring
         status = page.js("document.getElementById('live-status').textContent")
         assert "16 agents reporting" in status and "1 lost" in status, status
@@ -325,8 +385,10 @@ def test_a_3d_mission_is_drawn_as_a_top_view_with_altitude(server, page, tmp_pat
     scenario = json.loads((ROOT / "examples" / "quadcopter_gap_3d.json").read_text())
     created = server.http("POST", "/missions", scenario)
     _open(page, server, created["id"])
-    page.wait_for(f"viewer.state.id === {json.dumps(created['id'])} && viewer.state.box",
-                  what="the 3-D mission")
+    page.wait_for(
+        f"viewer.state.id === {json.dumps(created['id'])} && viewer.state.box",
+        what="the 3-D mission",
+    )
     lp = load_plan_document(created["plan"])
     t = 3.0
     page.js(f"viewer.setTime({t}); true")
@@ -341,16 +403,19 @@ def test_a_3d_mission_is_drawn_as_a_top_view_with_altitude(server, page, tmp_pat
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
 
 
-def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_killed(
-    page, tmp_path
-):
+def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_killed(page, tmp_path):
     """The demo's own processes: fleet serve with its router, and real simulated agents (one
     process hosting all 16) flying the signed map; the agent process is killed mid-flight."""
     from service.commands.demo_harness import DemoRun
     from service.commands.fleet_listeners import AliveWatch
 
-    run = DemoRun(json.loads(CASE_STUDY.read_text()), tmp_path / "demo", fleet="viewerdemo",
-                  per_process=16, rate_hz=20.0)
+    run = DemoRun(
+        json.loads(CASE_STUDY.read_text()),
+        tmp_path / "demo",
+        fleet="viewerdemo",
+        per_process=16,
+        rate_hz=20.0,
+    )
     watch = None
     try:
         run.start_server()
@@ -361,22 +426,33 @@ def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_kil
         run.start(lead_s=2.0)
         srv = Server(run.url, run.endpoint, run.server, tmp_path / "unused.log")
         _open(page, srv, run.mission_id)
-        page.wait_for("viewer.state.live && viewer.state.live.connected", timeout_s=20,
-                      what="the live stream")
-        page.wait_for("[...document.querySelectorAll('#live-table tbody tr')].filter("
-                      "r => r.children[1].textContent === 'flying').length === 16",
-                      timeout_s=20, what="16 flying agents")
-        page.wait_for(f"viewer.state.t > 1.0 && viewer.state.t < {6.5}", timeout_s=10,
-                      what="the mission clock")
+        page.wait_for(
+            "viewer.state.live && viewer.state.live.connected", timeout_s=20, what="the live stream"
+        )
+        page.wait_for(
+            "[...document.querySelectorAll('#live-table tbody tr')].filter("
+            "r => r.children[1].textContent === 'flying').length === 16",
+            timeout_s=20,
+            what="16 flying agents",
+        )
+        page.wait_for(
+            f"viewer.state.t > 1.0 && viewer.state.t < {6.5}",
+            timeout_s=10,
+            what="the mission clock",
+        )
         errs = page.js("Object.values(viewer.state.live.agents).map(a => a.err)")
         assert len(errs) == 16 and max(errs) < 0.05, errs  # real agents track their setpoints
         assert page.js("viewer.state.live.violations.length") == 0, page.js(
-            "viewer.state.live.violations.map(v => v.message)")
+            "viewer.state.live.violations.map(v => v.message)"
+        )
         _keep(page, tmp_path, "viewer-demo.png")
         for p in run.agents:
             p.kill()
-        page.wait_for("document.querySelectorAll('#live-table tr.lost').length === 16",
-                      timeout_s=20, what="all 16 agents lost after the kill")
+        page.wait_for(
+            "document.querySelectorAll('#live-table tr.lost').length === 16",
+            timeout_s=20,
+            what="all 16 agents lost after the kill",
+        )
         assert "16 lost" in page.js("document.getElementById('live-status').textContent")
         assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
     finally:

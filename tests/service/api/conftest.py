@@ -25,9 +25,7 @@ def clock() -> Clock:
 
 
 @pytest.fixture
-def make_client(
-    tmp_path: Path, clock: Clock
-) -> Iterator[Callable[..., TestClient]]:
+def make_client(tmp_path: Path, clock: Clock) -> Iterator[Callable[..., TestClient]]:
     """make_client(publisher=None, **settings) -> a started TestClient on a fresh data dir."""
     clients: list[TestClient] = []
 
