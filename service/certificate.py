@@ -429,12 +429,13 @@ def certify(
     """
     run = _Run(tight_evaluations=_tight_share(len(m.phases)))
     rounding = rounding_error_m(scenario, m, stats)
-    _check_consistency(run, scenario, m, stats, rounding)
+    outside = _check_consistency(run, scenario, m, stats, rounding)
     analytic = _prove_analytic(run, scenario, m, stats, rounding)
     for k in range(len(m.phases)):
         tmin = min_durations[k] if min_durations else None
         _prove_actuators(run, scenario, m, stats, k, tmin)
-        _prove_clearances(run, scenario, m, k, rounding)
+        # an agent a hair outside the start box (within the tolerance) costs that much clearance
+        _prove_clearances(run, scenario, m, k, rounding + outside)
     goal_err = _check_goal(run, scenario, m)
     cert = _assemble(scenario, m, stats, run, analytic, goal_err)
     bad = _non_finite_figures(cert)
@@ -485,14 +486,16 @@ def rounding_error_m(scenario: Scenario, m: MotionMap, stats: ReferenceStats) ->
 
 def _check_consistency(
     run: _Run, scenario: Scenario, m: MotionMap, stats: ReferenceStats, rounding: float
-) -> None:
+) -> float:
     """The map's reference pose is the start box's, and every agent is inside the start box.
 
     The clearance proofs rest on both (the box's image contains every agent): a plan file whose
-    map or agents were edited apart is refused here, not trusted.
+    map or agents were edited apart is refused here, not trusted.  Returns how far, m, an agent
+    may lie outside the start box within the tolerance (the clearances keep it as a margin: the
+    box's image is scaled by at most max S, which is folded in).
     """
     start = scenario.start
-    tol = GOAL_TOL + rounding
+    tol = GOAL_TOL + rounding + stats.hull_slack_m
     problems = []
     dc = float(np.max(np.abs(np.asarray(m.reference_center) - start.center)))
     if not dc <= tol:
@@ -505,14 +508,15 @@ def _check_consistency(
         problems.append(
             f"the map's reference yaw differs from the start box's by {math.degrees(dyaw):.6g} deg"
         )
-    # containment in a box is convex: the extreme points decide it (every point with a slack)
-    HX = scenario.positions if stats.hull_slack_m > 0 else scenario.positions[stats.hull]
+    # containment in a box is convex: the extreme points decide it, to within their slack
+    HX = scenario.positions[stats.hull]
     Y = box_frame(HX, start.center, start.yaw_rad)
-    out = np.max(np.abs(Y) - start.size / 2.0, axis=1)
+    out = np.max(np.abs(Y) - start.size / 2.0, axis=1) + stats.hull_slack_m
     worst = float(out.max()) if out.size else 0.0
     if not worst <= tol:
-        i = int(np.argmax(out)) if stats.hull_slack_m > 0 else int(stats.hull[int(np.argmax(out))])
+        i = int(stats.hull[int(np.argmax(out))])
         problems.append(f"agent {i} is {worst:.6g} m outside the start box")
+    stretch = max(max(ph.end.scale) for ph in m.phases)
     if problems:
         run.violations.append(
             Violation(
@@ -527,6 +531,7 @@ def _check_consistency(
                 "editing a plan file",
             )
         )
+    return max(0.0, worst) * max(1.0, stretch)
 
 
 def _prove_analytic(
@@ -633,6 +638,26 @@ def _prove_analytic(
     )
 
 
+def _offset_jerk_bound(ph: Phase) -> float:
+    """A bound on |Q'''(t)| over a phase, 1/s^3: the jerk of a unit body offset.
+
+    The closed form of :func:`_phase_bounds` without the centre's term, with B = max S and
+    e = max |dS| (both are subadditive in the offset, so a point's jerk grows by at most this
+    times its distance).
+    """
+    b1, b2, b3 = ph.timing.derivative_bounds
+    T = ph.duration_s
+    s1, s2, s3 = b1 / T, b2 / T**2, b3 / T**3
+    B = max(max(ph.start.scale), max(ph.end.scale))
+    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
+    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+    return (
+        s3 * (dp * B + e)
+        + 3.0 * s1 * s2 * (dp * dp * B + 2.0 * dp * e)
+        + s1**3 * (dp**3 * B + 3.0 * dp * dp * e)
+    )
+
+
 def _ddq_bound(ph: Phase) -> float:
     """A bound on |Q''(t)| (spectral norm) over a phase, 1/s^2.
 
@@ -706,13 +731,12 @@ def _prove_actuators(
     mass = scenario.mass_kg
     g = GRAVITY_MPS2
     slack = stats.hull_slack_m
-    # the jerk bound is convex in the point: the extreme points suffice, every point with a slack
-    Y_jerk = box_frame(
-        scenario.positions if slack > 0 else HX,
-        np.asarray(m.reference_center),
-        m.reference_yaw_rad,
-    )
-    _, jerk = _phase_bounds(m, ph, Y_jerk)
+    # the jerk bound is convex in the point, so the extreme points give it; a point up to
+    # ``slack`` beyond them adds at most the jerk of a body offset of that length
+    Y_hull = box_frame(HX, np.asarray(m.reference_center), m.reference_yaw_rad)
+    _, jerk = _phase_bounds(m, ph, Y_hull)
+    if slack > 0:
+        jerk += slack * _offset_jerk_bound(ph)
     accel = _accelerations(m, k, HX)
     # a point up to ``slack`` beyond the kept ones accelerates at most |Q''| slack differently
     pad = slack * _ddq_bound(ph) if slack > 0 else 0.0

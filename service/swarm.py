@@ -178,20 +178,51 @@ def extreme_points(X: np.ndarray) -> tuple[np.ndarray, float]:
         hull = ConvexHull(Y, qhull_options="Qc")
     except (QhullError, ValueError):  # flat to qhull's precision: keep every point
         return everything
-    cand = np.unique(np.concatenate([hull.vertices, hull.coplanar[:, 0]]).astype(int))
-    if not _supports_every_direction(Y, cand):
+    cand, inside_slack = _drop_points_on_facets(Y, hull)
+    slack = max(slack, inside_slack)
+    if not _supports_every_direction(Y, cand, slack):
         return everything
-    if slack > 0.0:
+    if thin.any():
         cand = np.unique(np.concatenate([cand, np.asarray(extra, dtype=int)]))
     return cand, slack
 
 
-def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
-    """Whether, for a fixed set of directions u, max_i u . Y_i and min_i u . Y_i are reached by
-    a candidate.
+def _drop_points_on_facets(Y: np.ndarray, hull: ConvexHull) -> tuple[np.ndarray, float]:
+    """The hull's vertices, plus the coplanar points qhull found that are not inside every facet.
 
-    Y: points, m, shape (N, d); cand: candidate indices.  Directions: the principal axes (where
-    a thin swarm's extreme points hide) and seeded random ones.
+    A coplanar point (within qhull's rounding of a facet) that is on the inner side of every
+    facet's plane, as computed, is a convex combination of the vertices up to that computation's
+    rounding (a grid's edge points: 396 for a 100 x 100 grid, which would multiply the proofs'
+    cost): it is dropped when no more than 16 eps x the largest coordinate outside, and the slack
+    returned, 80 eps x the largest coordinate, covers that and the facets' own rounding.
+    Y: points, m, shape (N, d).  Returns (indices, slack m).
+    """
+    cop = np.unique(hull.coplanar[:, 0]).astype(int)
+    verts = np.asarray(hull.vertices, dtype=int)
+    if cop.size == 0:
+        return np.sort(verts), 0.0
+    eq = hull.equations  # (F, d + 1): n . y + offset <= 0 inside, n of unit length
+    if cop.size * len(eq) > 20_000_000:  # too many to test: keep them all (exact)
+        return np.unique(np.concatenate([verts, cop])), 0.0
+    height = (Y[cop] @ eq[:, :-1].T + eq[:, -1]).max(axis=1)  # > 0: outside some facet
+    eps = float(np.finfo(float).eps)
+    rounding = 16.0 * eps * float(np.max(np.abs(Y)))
+    kept = cop[height > rounding]
+    if kept.size == cop.size:
+        return np.unique(np.concatenate([verts, kept])), 0.0
+    # a dropped point is at most ``rounding`` outside a facet as computed, and the facets
+    # themselves are off by a few rounding units of the coordinates
+    return np.unique(np.concatenate([verts, kept])), rounding + 64.0 * eps * float(
+        np.max(np.abs(Y))
+    )
+
+
+def _supports_every_direction(Y: np.ndarray, cand: np.ndarray, slack: float = 0.0) -> bool:
+    """Whether, for a fixed set of directions u, max_i u . Y_i and min_i u . Y_i are reached by
+    a candidate, to within slack x |u|.
+
+    Y: points, m, shape (N, d); cand: candidate indices; slack: m.  Directions: the principal
+    axes (where a thin swarm's extreme points hide) and seeded random ones.
     """
     d = Y.shape[1]
     mean = Y.mean(axis=0)
@@ -210,7 +241,8 @@ def _supports_every_direction(Y: np.ndarray, cand: np.ndarray) -> bool:
             np.multiply(cols[j], u[j], out=tmp)
             proj += tmp
         pc = proj[cand]
-        if pc.max() < proj.max() or pc.min() > proj.min():
+        give = slack * float(np.linalg.norm(u))
+        if pc.max() + give < proj.max() or pc.min() - give > proj.min():
             return False
     return True
 

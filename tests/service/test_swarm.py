@@ -134,3 +134,15 @@ def test_a_tilted_row_of_agents_keeps_few_points_and_a_rounding_slack() -> None:
 def test_the_near_flat_swarm_of_issue_11_keeps_its_middle_agent() -> None:
     X = np.array([(-2, 0), (-1, 0), (0, 4e-7), (1, 0), (2, 0)], dtype=float)
     assert 2 in hull_vertices(X).tolist()
+
+
+def test_a_grid_keeps_its_corners_not_its_edges() -> None:
+    """Edge points are convex combinations of the corners: kept, they would multiply the proofs'
+    cost (396 points for a 100 x 100 grid); dropped, they leave a rounding-sized slack."""
+    g = np.linspace(-1.0, 1.0, 100)
+    X = np.stack(np.meshgrid(g, g), axis=-1).reshape(-1, 2)
+    c, s = np.cos(0.3), np.sin(0.3)
+    for Y in (X, X @ np.array([[c, -s], [s, c]]).T + [1e5, 3.0]):
+        h, slack = extreme_points(Y)
+        assert len(h) == 4
+        assert slack <= 1e-13 * max(1.0, float(np.abs(Y).max()))
