@@ -146,18 +146,27 @@ def extreme_points(X: np.ndarray) -> tuple[np.ndarray, float]:
     everything = np.arange(count), 0.0
     if count <= dim + 1:
         return everything
-    free = np.flatnonzero(X.max(axis=0) > X.min(axis=0))  # constant axes: exactly degenerate
-    if free.size == 0:
+    # contiguous columns: reductions along a (N, 2) array's first axis are several times slower
+    cols = [np.ascontiguousarray(X[:, j]) for j in range(dim)]
+    free = [j for j in range(dim) if cols[j].max() > cols[j].min()]  # constant axes: exact
+    if not free:
         return np.array([0]), 0.0
-    Y = X[:, free]
-    if free.size == 1:  # exact: a max over one coordinate
-        return np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0]))]), 0.0
-    if count <= free.size + 1:
+    if len(free) == 1:  # exact: a max over one coordinate
+        c = cols[free[0]]
+        return np.unique([int(np.argmin(c)), int(np.argmax(c))]), 0.0
+    if count <= len(free) + 1:
         return everything
-    centred = Y - Y.mean(axis=0)
-    _, evecs = np.linalg.eigh(centred.T @ centred)
-    proj = centred @ evecs  # (N, d): coordinates along the principal axes
-    lo, hi = proj.min(axis=0), proj.max(axis=0)
+    centred = [cols[j] - cols[j].mean() for j in free]
+    cov = np.array([[float(u @ v) for v in centred] for u in centred])
+    _, evecs = np.linalg.eigh(cov)
+    proj = []  # coordinates along the principal axes, column by column
+    for k in range(len(free)):
+        col = centred[0] * evecs[0, k]
+        for j in range(1, len(free)):
+            col += centred[j] * evecs[j, k]
+        proj.append(col)
+    lo = np.array([c.min() for c in proj])
+    hi = np.array([c.max() for c in proj])
     spread = hi - lo
     thin = spread <= THIN_RATIO * spread.max()
     slack = 0.0
@@ -165,15 +174,18 @@ def extreme_points(X: np.ndarray) -> tuple[np.ndarray, float]:
         # distance from the flat subspace through the thin axes' mid-range, plus its rounding
         eps = float(np.finfo(float).eps)
         reach = float(np.sqrt(np.sum((spread[thin] / 2.0) ** 2)))
-        slack = 2.0 * (reach + 8.0 * eps * float(np.max(np.abs(centred))))
-        Y = proj[:, ~thin]
-        extra = [np.argmin(proj[:, k]) for k in np.flatnonzero(thin)]
-        extra += [np.argmax(proj[:, k]) for k in np.flatnonzero(thin)]
+        biggest = max(float(np.max(np.abs(c))) for c in centred)
+        slack = 2.0 * (reach + 8.0 * eps * biggest)
+        extra = [int(np.argmin(proj[k])) for k in np.flatnonzero(thin)]
+        extra += [int(np.argmax(proj[k])) for k in np.flatnonzero(thin)]
+        Y = np.stack([proj[k] for k in np.flatnonzero(~thin)], axis=1)
         if Y.shape[1] == 1:
             cand = np.unique([int(np.argmin(Y[:, 0])), int(np.argmax(Y[:, 0])), *extra])
             return cand, slack
         if count <= Y.shape[1] + 1:
             return everything
+    else:
+        Y = X[:, free] if len(free) < dim else X
     try:
         hull = ConvexHull(Y, qhull_options="Qc")
     except (QhullError, ValueError):  # flat to qhull's precision: keep every point
