@@ -48,8 +48,10 @@ def scenarios(draw, dim: int) -> dict:
     for k in range(draw(st.integers(0, 3))):
         cx, cy = draw(st.floats(-8, 8)), draw(st.floats(-8, 8))
         w, h = draw(st.floats(0.2, 2)), draw(st.floats(0.2, 2))
-        ob = {"name": f"B{k}", "polygon": [[cx - w, cy - h], [cx + w, cy - h], [cx + w, cy + h],
-                                           [cx - w, cy + h]]}
+        ob = {
+            "name": f"B{k}",
+            "polygon": [[cx - w, cy - h], [cx + w, cy - h], [cx + w, cy + h], [cx - w, cy + h]],
+        }
         if dim == 3:
             ob["z_range"] = [0.0, draw(st.floats(1.0, 12.0))]
         obstacles.append(ob)
@@ -81,9 +83,7 @@ def scenarios(draw, dim: int) -> dict:
 def brute_force_violations(p: Plan, steps_per_phase: int = 1500) -> list[str]:
     """Check every agent at a fine step: separation, actuators, obstacles, domain."""
     sc, m = p.scenario, p.motion_map
-    t = np.concatenate(
-        [np.linspace(ph.t0_s, ph.t1_s, steps_per_phase) for ph in m.phases]
-    )
+    t = np.concatenate([np.linspace(ph.t0_s, ph.t1_s, steps_per_phase) for ph in m.phases])
     x, _, a = affine_state(m, t).apply(sc.positions)
     out = []
     lim = sc.limits
@@ -146,10 +146,14 @@ def test_whenever_the_certificate_says_safe_brute_force_finds_nothing(dim, data)
         kinds = {v.constraint for v in p.certificate.violations}
         for f in found:
             name = f.split()[0]
-            expect = {"force": {"force"}, "thrust": {"max_thrust", "min_thrust"},
-                      "separation": {"separation"}, "obstacle": {"obstacle"},
-                      "tilt": {"tilt"},
-                      "domain": {"domain"}}[name]
+            expect = {
+                "force": {"force"},
+                "thrust": {"max_thrust", "min_thrust"},
+                "separation": {"separation"},
+                "obstacle": {"obstacle"},
+                "tilt": {"tilt"},
+                "domain": {"domain"},
+            }[name]
             assert kinds & expect, (f, kinds)
 
 
@@ -182,10 +186,15 @@ def test_an_obstacle_across_the_path_is_always_reported(dim, data, where) -> Non
     c = affine_state(p.motion_map, ph.t0_s + where * ph.duration_s)
     centre = c.Q[0] @ np.array(p.motion_map.reference_center) + c.D[0]
     assume(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)[:2]) > 0.5)
-    ob = {"name": "planted", "polygon": [[centre[0] - 0.05, centre[1] - 0.05],
-                                          [centre[0] + 0.05, centre[1] - 0.05],
-                                          [centre[0] + 0.05, centre[1] + 0.05],
-                                          [centre[0] - 0.05, centre[1] + 0.05]]}
+    ob = {
+        "name": "planted",
+        "polygon": [
+            [centre[0] - 0.05, centre[1] - 0.05],
+            [centre[0] + 0.05, centre[1] - 0.05],
+            [centre[0] + 0.05, centre[1] + 0.05],
+            [centre[0] - 0.05, centre[1] + 0.05],
+        ],
+    }
     if dim == 3:
         ob["z_range"] = [0.0, 14.0]
     raw["obstacles"] = [ob]
@@ -194,8 +203,9 @@ def test_an_obstacle_across_the_path_is_always_reported(dim, data, where) -> Non
     except ScenarioError as e:  # the planted box may also cover the start or the goal
         assert any("planted" in str(r) for r in e.reasons)
         return
-    assert any(v.constraint == "obstacle" and "planted" in v.binding
-               for v in bad.certificate.violations)
+    assert any(
+        v.constraint == "obstacle" and "planted" in v.binding for v in bad.certificate.violations
+    )
 
 
 def test_agents_too_close_for_the_contraction_are_reported() -> None:

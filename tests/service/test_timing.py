@@ -55,9 +55,11 @@ def test_3d_example_meets_thrust_bounds_tightly() -> None:
     assert tilt == pytest.approx(45.0)  # the default: PX4's MPC_TILTMAX_AIR
     for fig in p.certificate.phases:
         assert fig.max_tilt_deg <= tilt + 1e-9
-        assert (fig.peak_thrust_N >= 0.99 * lim.max_thrust_N
-                or fig.min_thrust_N <= 1.01 * lim.min_thrust_N
-                or fig.max_tilt_deg >= 0.99 * tilt)
+        assert (
+            fig.peak_thrust_N >= 0.99 * lim.max_thrust_N
+            or fig.min_thrust_N <= 1.01 * lim.min_thrust_N
+            or fig.max_tilt_deg >= 0.99 * tilt
+        )
 
 
 def test_a_larger_tilt_limit_gives_a_faster_3d_plan() -> None:
