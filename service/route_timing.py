@@ -18,7 +18,7 @@ from service.timing import (
     PhaseTiming,
     minimum_duration_2d,
     minimum_duration_3d,
-    unit_accelerations,
+    unit_phase_accelerations,
 )
 
 
@@ -75,21 +75,20 @@ def phase_timings(
     same samples, so every duration is at most the full grid's).
     """
     unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
-    if stride == 1:
-        A = unit_accelerations(unit, hull_X)
-    else:
-        A = _unit_accelerations_subset(unit, hull_X, stride)
+    # the full grid phase by phase (about 0.5 MB per phase at once, not per route)
+    subset = _unit_accelerations_subset(unit, hull_X, stride) if stride != 1 else None
     lim = scenario.limits
     out = []
     for k in range(len(poses) - 1):
+        A_k = subset[k] if subset is not None else unit_phase_accelerations(unit, k, hull_X)
         if scenario.dim == 2:
             assert lim.max_force_N is not None
-            out.append(minimum_duration_2d(A[k], scenario.mass_kg, lim.max_force_N))
+            out.append(minimum_duration_2d(A_k, scenario.mass_kg, lim.max_force_N))
         else:
             assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
             out.append(
                 minimum_duration_3d(
-                    A[k],
+                    A_k,
                     scenario.mass_kg,
                     lim.min_thrust_N,
                     lim.max_thrust_N,
