@@ -9,7 +9,14 @@ A *plan document* is the JSON object ``fleet plan`` writes and the server stores
 - ``motion_map``: what agents receive (:meth:`firmware_sim.motion_map.MotionMap.to_dict`);
 - ``scenario``: the validated scenario (agents' reference positions are regenerated from it);
 - ``agents``: ``count``, ``radius_m``, ``mass_kg``, ``min_spacing_m``, ``hull_vertices``;
-- ``certificate``: see :class:`service.certificate.Certificate`.
+- ``certificate``: see :class:`service.certificate.Certificate`;
+- ``route_planner`` (only when the route was searched): the search's summary.
+
+Its schema is :class:`service.schemas.plan.PlanDocument`.  This module converts in one place:
+:func:`plan_document_of` builds it from a :class:`~service.planner.Plan`, and
+:func:`load_plan_document` parses a plan file through it (``parse_plan_document``) into value
+objects.  :func:`plan_to_document` and :func:`plan_document` give its JSON form, what
+``fleet plan -o`` writes.
 """
 
 from __future__ import annotations
@@ -35,28 +42,40 @@ from service.scenario import (
     load_scenario,
     parse_scenario_bytes,
 )
-from service.schemas.scenario import COORDINATE_MAX_M, RANGES
+from service.schemas.plan import (
+    PLAN_FORMAT,
+    PLAN_VERSION,
+    CertificateDoc,
+    MotionMapDoc,
+    PlanAgents,
+    PlanDocument,
+    PlanPhase,
+    RouteShape,
+    RouteSummary,
+    parse_plan_document,
+)
+from service.schemas.scenario import COORDINATE_MAX_M, RANGES, ScenarioModel
 
 __all__ = [
     "MAX_SAMPLE_VALUES",
     "MAX_SCENARIO_BYTES",
     "PLAN_FORMAT",
+    "PLAN_VERSION",
     "LoadedPlan",
+    "PlanDocument",
     "ScenarioCaps",
+    "certificate_document",
     "certify_document",
     "deadline",
     "load_plan_document",
     "parse_scenario_bytes",
     "plan_document",
+    "plan_document_of",
     "plan_scenario",
     "plan_to_document",
+    "safe_plan_document",
     "sample_plan",
 ]
-
-PLAN_FORMAT = "continuum-fleet/plan"
-"""The ``format`` tag of plan documents."""
-PLAN_VERSION = 1
-"""Plan document layout version."""
 MAX_SAMPLE_VALUES = 50_000_000
 """Largest samples x agents x dim a sampling request may produce (about 1.2 GB of float64)."""
 
@@ -100,12 +119,21 @@ def plan_scenario(
     return plan(sc, expired=expired or (lambda: False))
 
 
-def plan_to_document(p: Plan) -> dict[str, Any]:
-    """The plan document (module doc) of a plan."""
-    cert = p.certificate.to_dict()
+def certificate_document(cert: Certificate) -> CertificateDoc:
+    """The certificate's wire model (infinities become null, as :meth:`Certificate.to_dict`)."""
+    return CertificateDoc.model_validate(cert.to_dict())
+
+
+def plan_document_of(p: Plan) -> PlanDocument:
+    """The plan document (module doc) of a plan: the one conversion from a Plan.
+
+    Validated by the model like a file read back (a planner figure that JSON cannot carry is
+    refused here, not written).
+    """
+    cert = certificate_document(p.certificate)
     phases = []
     for k, (ph, info, fig) in enumerate(
-        zip(p.motion_map.phases, p.phases, cert["phases"], strict=True)
+        zip(p.motion_map.phases, p.phases, cert.phases, strict=True)
     ):
         entry: dict[str, Any] = {
             "index": k,
@@ -116,49 +144,58 @@ def plan_to_document(p: Plan) -> dict[str, Any]:
             "timing": info.timing,
             "min_duration_s": info.min_duration_s,
         }
+        # a 2-D phase carries its force, a 3-D one its thrust and tilt (the others are absent)
         if p.scenario.dim == 2:
-            entry["peak_force_N"] = fig["peak_force_N"]
+            entry["peak_force_N"] = fig.peak_force_N
         else:
-            entry["peak_thrust_N"] = fig["peak_thrust_N"]
-            entry["min_thrust_N"] = fig["min_thrust_N"]
-            entry["max_tilt_deg"] = fig["max_tilt_deg"]
-        entry["binding_agent"] = fig["binding_agent"]
-        entry["peak_t_s"] = fig["peak_t_s"]
-        phases.append(entry)
-    return {
+            entry["peak_thrust_N"] = fig.peak_thrust_N
+            entry["min_thrust_N"] = fig.min_thrust_N
+            entry["max_tilt_deg"] = fig.max_tilt_deg
+        entry["binding_agent"] = fig.binding_agent
+        entry["peak_t_s"] = fig.peak_t_s
+        phases.append(PlanPhase.model_validate(entry))
+    doc: dict[str, Any] = {
         "format": PLAN_FORMAT,
         "version": PLAN_VERSION,
         "name": p.scenario.name,
         "dim": p.scenario.dim,
         "duration_s": p.motion_map.duration_s,
         "phases": phases,
-        "motion_map": p.motion_map.to_dict(),
-        "scenario": p.scenario.document,
-        "agents": {
-            "count": p.stats.count,
-            "radius_m": p.scenario.radius_m,
-            "mass_kg": p.scenario.mass_kg,
-            "min_spacing_m": p.stats.min_spacing_m
-            if math.isfinite(p.stats.min_spacing_m)
-            else None,
-            "hull_vertices": [int(i) for i in p.stats.hull],
-        },
+        "motion_map": MotionMapDoc.model_validate(p.motion_map.to_dict()),
+        # validated from its document, so the keys the document omits stay omitted
+        "scenario": ScenarioModel.model_validate(p.scenario.document),
+        "agents": PlanAgents(
+            count=p.stats.count,
+            radius_m=p.scenario.radius_m,
+            mass_kg=p.scenario.mass_kg,
+            min_spacing_m=p.stats.min_spacing_m if math.isfinite(p.stats.min_spacing_m) else None,
+            hull_vertices=[int(i) for i in p.stats.hull],
+        ),
         "certificate": cert,
-        **({"route_planner": _route_summary(p)} if p.route_search is not None else {}),
     }
+    if p.route_search is not None:
+        doc["route_planner"] = _route_summary(p)
+    return PlanDocument.model_validate(doc)
 
 
-def _route_summary(p: Plan) -> dict[str, Any]:
+def plan_to_document(p: Plan) -> dict[str, Any]:
+    """The JSON form of :func:`plan_document_of` (what ``fleet plan -o`` writes)."""
+    return plan_document_of(p).to_json_dict()
+
+
+def _route_summary(p: Plan) -> RouteSummary:
     rs = p.route_search
     assert rs is not None
-    return {
-        "automatic": True,
-        "shape": {"scale": list(rs.shape.scale), "yaw_deg": math.degrees(rs.shape.yaw_rad)},
-        "shapes": [{"scale": list(s.scale), "yaw_deg": math.degrees(s.yaw_rad)} for s in rs.shapes],
-        "min_time_s": rs.min_time_s,
-        "candidates_tried": rs.candidates_tried,
-        "candidates_with_route": rs.candidates_with_route,
-    }
+    return RouteSummary(
+        automatic=True,
+        shape=RouteShape(scale=list(rs.shape.scale), yaw_deg=math.degrees(rs.shape.yaw_rad)),
+        shapes=[
+            RouteShape(scale=list(s.scale), yaw_deg=math.degrees(s.yaw_rad)) for s in rs.shapes
+        ],
+        min_time_s=rs.min_time_s,
+        candidates_tried=rs.candidates_tried,
+        candidates_with_route=rs.candidates_with_route,
+    )
 
 
 def unsafe_reasons(cert: Certificate) -> list[Reason]:
@@ -166,12 +203,12 @@ def unsafe_reasons(cert: Certificate) -> list[Reason]:
     return [Reason(f"certificate.{v.constraint}", v.message(), v.fix) for v in cert.violations]
 
 
-def plan_document(
+def safe_plan_document(
     raw: dict[str, Any],
     *,
     expired: Callable[[], bool] | None = None,
     caps: ScenarioCaps = DEFAULT_CAPS,
-) -> dict[str, Any]:
+) -> PlanDocument:
     """Validate, plan and certify; the plan document of a safe plan.
 
     expired: the route search's budget (see :func:`deadline`); caps: the largest scenario
@@ -181,14 +218,24 @@ def plan_document(
     p = plan_scenario(raw, expired=expired, caps=caps)
     if not p.certificate.ok:
         raise UnsafePlanError(unsafe_reasons(p.certificate))
-    return plan_to_document(p)
+    return plan_document_of(p)
+
+
+def plan_document(
+    raw: dict[str, Any],
+    *,
+    expired: Callable[[], bool] | None = None,
+    caps: ScenarioCaps = DEFAULT_CAPS,
+) -> dict[str, Any]:
+    """The JSON form of :func:`safe_plan_document` (same arguments and errors)."""
+    return safe_plan_document(raw, expired=expired, caps=caps).to_json_dict()
 
 
 @dataclass(frozen=True, eq=False)
 class LoadedPlan:
     """A plan document parsed back into value objects."""
 
-    document: dict[str, Any]
+    document: PlanDocument
     """The document as read."""
     motion_map: MotionMap
     """The map it carries."""
@@ -202,28 +249,18 @@ class LoadedPlan:
 
 
 def load_plan_document(doc: Any) -> LoadedPlan:
-    """Parse a plan document.  Raises PlanFileError naming what is wrong."""
-    if not isinstance(doc, dict):
-        raise PlanFileError(Reason("plan", "a plan must be a JSON object"))
-    if doc.get("format") != PLAN_FORMAT:
-        raise PlanFileError(
-            Reason(
-                "format",
-                f"expected {PLAN_FORMAT!r}, got {doc.get('format')!r}",
-                "pass a file written by `fleet plan`",
-            )
-        )
+    """Parse a plan document (a decoded JSON object, or the model) into value objects.
+
+    Raises PlanFileError naming what is wrong: the schema's field path, the map's rules, the
+    scenario's (``scenario.<field>``), or a number outside what a plan may hold.
+    """
+    model = parse_plan_document(doc)
     try:
-        m = MotionMap.from_dict(doc.get("motion_map"))
+        m = MotionMap.from_dict(model.motion_map.to_wire())
     except MapFormatError as e:
         raise PlanFileError(Reason("motion_map", str(e))) from None
-    raw_scenario = doc.get("scenario")
-    if not isinstance(raw_scenario, dict):
-        raise PlanFileError(
-            Reason("scenario", "missing or not an object", "pass a file written by `fleet plan`")
-        )
     try:
-        sc = load_scenario(raw_scenario)
+        sc = load_scenario(model.scenario.model_dump(mode="json", exclude_unset=True))
     except ScenarioError as e:
         raise PlanFileError(
             [Reason(f"scenario.{r.field}", r.message, r.fix) for r in e.reasons]
@@ -233,7 +270,7 @@ def load_plan_document(doc: Any) -> LoadedPlan:
     reasons = _map_range_reasons(m)
     if reasons:
         raise PlanFileError(reasons)
-    return LoadedPlan(doc, m, sc)
+    return LoadedPlan(model, m, sc)
 
 
 def _map_range_reasons(m: MotionMap) -> list[Reason]:

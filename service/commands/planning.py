@@ -17,6 +17,7 @@ import numpy as np
 
 from service.commands.common import read_json_file
 from service.errors import FleetError, PlanFileError, ScenarioError
+from service.schemas.plan import CertificateDoc, PlanDocument, parse_plan_document
 
 EXIT_OK = 0
 EXIT_UNSAFE = 1
@@ -101,13 +102,11 @@ def _fmt(x: float | None, spec: str = ".4f") -> str:
     return "-" if x is None else format(x, spec)
 
 
-def print_plan_table(doc: dict[str, Any], file: Any = sys.stdout) -> None:
+def print_plan_table(doc: PlanDocument, file: Any = sys.stdout) -> None:
     """A readable table of a plan document's phases and certificate."""
-    dim = doc["dim"]
-    cert = doc["certificate"]
+    dim = doc.dim
     print(
-        f"plan {doc['name']!r}: {doc['agents']['count']} agents, {dim}-D, "
-        f"{doc['duration_s']:.4f} s",
+        f"plan {doc.name!r}: {doc.agents.count} agents, {dim}-D, {doc.duration_s:.4f} s",
         file=file,
     )
     if dim == 2:
@@ -121,59 +120,60 @@ def print_plan_table(doc: dict[str, Any], file: Any = sys.stdout) -> None:
             f"{'T min s':>8} {'max thr N':>9} {'min thr N':>9} {'agent':>6}"
         )
     print(head, file=file)
-    for ph in doc["phases"]:
+    for ph in doc.phases:
         row = (
-            f"{ph['index']:>5}  {ph['name'][:16]:<16} {ph['timing']:<8} {ph['t0_s']:>8.4f} "
-            f"{ph['duration_s']:>8.4f} {ph['min_duration_s']:>8.4f} "
+            f"{ph.index:>5}  {ph.name[:16]:<16} {ph.timing:<8} {ph.t0_s:>8.4f} "
+            f"{ph.duration_s:>8.4f} {ph.min_duration_s:>8.4f} "
         )
         if dim == 2:
-            row += f"{_fmt(ph['peak_force_N']):>9} "
+            row += f"{_fmt(ph.peak_force_N):>9} "
         else:
-            row += f"{_fmt(ph['peak_thrust_N']):>9} {_fmt(ph['min_thrust_N']):>9} "
-        print(row + f"{ph['binding_agent']:>6}", file=file)
-    print_certificate(cert, dim, file=file)
+            row += f"{_fmt(ph.peak_thrust_N):>9} {_fmt(ph.min_thrust_N):>9} "
+        print(row + f"{ph.binding_agent:>6}", file=file)
+    print_certificate(doc.certificate, dim, file=file)
 
 
-def print_certificate(cert: dict[str, Any], dim: int, file: Any = sys.stdout) -> None:
-    """A few lines summarising a certificate dictionary."""
-    verdict = "SAFE (proven for all t)" if cert["ok"] else "NOT SAFE"
+def print_certificate(cert: CertificateDoc, dim: int, file: Any = sys.stdout) -> None:
+    """A few lines summarising a certificate."""
+    verdict = "SAFE (proven for all t)" if cert.ok else "NOT SAFE"
     print(f"certificate: {verdict}", file=file)
+    pair = None if cert.closest_pair is None else list(cert.closest_pair)
     print(
-        f"  min separation {_fmt(cert['min_separation_m'])} m at t = "
-        f"{_fmt(cert['min_separation_t_s'])} s (pair {cert['closest_pair']}); "
-        f"min det Q {cert['min_det_Q']:.4f}",
+        f"  min separation {_fmt(cert.min_separation_m)} m at t = "
+        f"{_fmt(cert.min_separation_t_s)} s (pair {pair}); "
+        f"min det Q {_fmt(cert.min_det_Q)}",
         file=file,
     )
     if dim == 2:
         print(
-            f"  max force {_fmt(cert['max_force_N'])} N at t = {_fmt(cert['max_force_t_s'])} s "
-            f"(agent {cert['max_force_agent']})",
+            f"  max force {_fmt(cert.max_force_N)} N at t = {_fmt(cert.max_force_t_s)} s "
+            f"(agent {cert.max_force_agent})",
             file=file,
         )
     else:
         print(
-            f"  thrust in [{_fmt(cert['min_thrust_N'])}, {_fmt(cert['max_thrust_N'])}] N, "
-            f"max tilt {_fmt(cert.get('max_tilt_deg'), '.1f')} deg",
+            f"  thrust in [{_fmt(cert.min_thrust_N)}, {_fmt(cert.max_thrust_N)}] N, "
+            f"max tilt {_fmt(cert.max_tilt_deg, '.1f')} deg",
             file=file,
         )
     print(
-        f"  min obstacle clearance {_fmt(cert['min_obstacle_clearance_m'])} m "
-        f"({cert['closest_obstacle']}), min domain clearance "
-        f"{_fmt(cert['min_domain_clearance_m'])} m",
+        f"  min obstacle clearance {_fmt(cert.min_obstacle_clearance_m)} m "
+        f"({cert.closest_obstacle}), min domain clearance "
+        f"{_fmt(cert.min_domain_clearance_m)} m",
         file=file,
     )
-    for v in cert["violations"]:
-        where = f"phase {v['phase']}, " if v["phase"] is not None else ""
+    for v in cert.violations:
+        where = f"phase {v.phase}, " if v.phase is not None else ""
         print(
-            f"  VIOLATION {v['constraint']} ({v['status']}): {v['value']:.6g} vs limit "
-            f"{v['limit']:.6g} ({where}t = {v['t_s']:.4f} s, {v['binding']}); fix: {v['fix']}",
+            f"  VIOLATION {v.constraint} ({v.status}): {_fmt(v.value, '.6g')} vs limit "
+            f"{_fmt(v.limit, '.6g')} ({where}t = {_fmt(v.t_s)} s, {v.binding}); fix: {v.fix}",
             file=file,
         )
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
     """``fleet plan``."""
-    from service.pipeline import deadline, plan_scenario, plan_to_document
+    from service.pipeline import deadline, plan_document_of, plan_scenario
 
     if not args.budget_s > 0:
         print("fleet: --budget-s must be > 0", file=sys.stderr)
@@ -191,46 +191,47 @@ def cmd_plan(args: argparse.Namespace) -> int:
         hand = plan_scenario(raw) if args.auto and "route" in raw else None
     except FleetError as e:
         return _fail(e)
-    doc = plan_to_document(p)
-    if hand is not None:
-        doc["route_planner"]["hand_made_total_s"] = hand.motion_map.duration_s
+    doc = plan_document_of(p)
+    if hand is not None and doc.route_planner is not None:
+        rp = doc.route_planner.model_copy(update={"hand_made_total_s": hand.motion_map.duration_s})
+        doc = doc.model_copy(update={"route_planner": rp})
     if not args.quiet:
         print_plan_table(doc, file=out)
-        rp = doc.get("route_planner")
-        if rp:
+        rp = doc.route_planner
+        if rp is not None:
             line = (
-                f"route found automatically: {len(doc['phases'])} phases, travelling scale "
-                f"{[round(x, 3) for x in rp['shape']['scale']]}, yaw "
-                f"{rp['shape']['yaw_deg']:.1f} deg ({rp['candidates_with_route']} of "
-                f"{rp['candidates_tried']} candidate shapes had a route)"
+                f"route found automatically: {len(doc.phases)} phases, travelling scale "
+                f"{[round(x, 3) for x in rp.shape.scale]}, yaw "
+                f"{rp.shape.yaw_deg:.1f} deg ({rp.candidates_with_route} of "
+                f"{rp.candidates_tried} candidate shapes had a route)"
             )
             print(line, file=out)
-            if len(rp["shapes"]) > 1:
+            if len(rp.shapes) > 1:
                 print(
                     "  the shape changes along the route: "
                     + ", ".join(
-                        f"scale {[round(x, 3) for x in s['scale']]} yaw {s['yaw_deg']:.1f} deg"
-                        for s in rp["shapes"]
+                        f"scale {[round(x, 3) for x in s.scale]} yaw {s.yaw_deg:.1f} deg"
+                        for s in rp.shapes
                     ),
                     file=out,
                 )
             if hand is not None:
                 print(
-                    f"total time: automatic {doc['duration_s']:.4f} s, hand-made route "
+                    f"total time: automatic {doc.duration_s:.4f} s, hand-made route "
                     f"{hand.motion_map.duration_s:.4f} s",
                     file=out,
                 )
     elif not p.certificate.ok:
-        print_certificate(doc["certificate"], doc["dim"], file=sys.stderr)
+        print_certificate(doc.certificate, doc.dim, file=sys.stderr)
     if args.output and (p.certificate.ok or args.write_unsafe):
         args.output.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.output.with_suffix(args.output.suffix + ".tmp")
-        tmp.write_text(json.dumps(doc, indent=1))
+        tmp.write_text(json.dumps(doc.to_json_dict(), indent=1))
         os.replace(tmp, args.output)  # never leave a half-written plan behind
         if not args.quiet:
             print(f"wrote {args.output}", file=out)
     if args.json:
-        json.dump(doc, sys.stdout)
+        json.dump(doc.to_json_dict(), sys.stdout)
         print()
     return EXIT_OK if p.certificate.ok else EXIT_UNSAFE
 
@@ -257,16 +258,16 @@ def cmd_sample(args: argparse.Namespace) -> int:
 
 def cmd_check(args: argparse.Namespace) -> int:
     """``fleet check``."""
-    from service.pipeline import certify_document
+    from service.pipeline import certificate_document, certify_document
 
     try:
-        doc = read_json_file(args.plan, "plan", PlanFileError)
-        cert = certify_document(doc).to_dict()
+        doc = parse_plan_document(read_json_file(args.plan, "plan", PlanFileError))
+        cert = certificate_document(certify_document(doc))
     except FleetError as e:
         return _fail(e)
     if args.json:
-        json.dump(cert, sys.stdout)
+        json.dump(cert.model_dump(mode="json"), sys.stdout)
         print()
     else:
-        print_certificate(cert, doc.get("dim", 2))
-    return EXIT_OK if cert["ok"] else EXIT_UNSAFE
+        print_certificate(cert, doc.dim)
+    return EXIT_OK if cert.ok else EXIT_UNSAFE
