@@ -9,7 +9,9 @@ Everything that crosses Zenoh is defined here, once, and both sides import it:
   :func:`verify_map_envelope`);
 - telemetry samples and rejected-map notices, published by agents
   (:func:`build_telemetry`, :func:`build_map_rejected`, :func:`parse_agent_message`);
-- violations, published by the checker (:func:`build_violation`, :func:`parse_violation`).
+- violations, published by the checker (:func:`build_violation`, :func:`parse_violation`);
+- the server's time answers (:func:`build_time_reply`, :func:`parse_time_reply`), from which
+  agents estimate their clock offset (:mod:`firmware_sim.clock`).
 
 Each message's layout is one strict ``msgspec.Struct`` (unknown keys refused, no coercion: a
 bool is not a number, a float is not an integer; JSON cannot carry NaN and numbers beyond the
@@ -62,8 +64,10 @@ SIGNING_DOMAIN = b"continuum-fleet/map-envelope/v2\n"
 """Prefix of the signed bytes, so a signature over a map can never be replayed as anything else
 (nor as another envelope version)."""
 
-TELEMETRY_VERSION: Final = 1
-"""The version of the telemetry, rejected-map and violation layouts."""
+TELEMETRY_VERSION: Final = 2
+"""The version of the telemetry, rejected-map and violation layouts: 2 added the telemetry's
+``clock_offset_s`` and ``clock_unc_s``, the states ``unsynced`` and ``missed_start`` and the
+violation check ``clock`` (1, retired, had none of them)."""
 
 KIND_MAP = "map"
 """Envelope kind: fly this map."""
@@ -72,9 +76,10 @@ KIND_WITHDRAW = "withdraw"
 ENVELOPE_KINDS = (KIND_MAP, KIND_WITHDRAW)
 
 STATE_IDLE = "idle"
-"""No verified map yet: the agent holds its initial position."""
+"""No verified map yet: the agent holds where it is."""
 STATE_WAITING = "waiting"
-"""Map held, before its start time: the agent holds its reference position."""
+"""Map held, before its start time: the agent holds where it is (it never flies to its
+reference on its own)."""
 STATE_FLYING = "flying"
 """Between the map's start and end: the agent tracks its setpoint."""
 STATE_AT_GOAL = "at_goal"
@@ -83,6 +88,12 @@ STATE_EXPIRED = "expired"
 """The map's validity ended with no renewal: the agent holds where it was."""
 STATE_WITHDRAWN = "withdrawn"
 """The mission was withdrawn (aborted): the agent holds where it was."""
+STATE_UNSYNCED = "unsynced"
+"""The agent's offset to the server's clock is unknown, or beyond its bound: it does not join
+a mission and holds where it is."""
+STATE_MISSED_START = "missed_start"
+"""At the mission's t = 0 (or at its first map after t = 0) the agent was farther than its
+tracking budget from its setpoint: it does not join this mission and holds where it is."""
 AGENT_STATES = (
     STATE_IDLE,
     STATE_WAITING,
@@ -90,9 +101,13 @@ AGENT_STATES = (
     STATE_AT_GOAL,
     STATE_EXPIRED,
     STATE_WITHDRAWN,
+    STATE_UNSYNCED,
+    STATE_MISSED_START,
 )
 
-AgentState = Literal["idle", "waiting", "flying", "at_goal", "expired", "withdrawn"]
+AgentState = Literal[
+    "idle", "waiting", "flying", "at_goal", "expired", "withdrawn", "unsynced", "missed_start"
+]
 """The type of a telemetry ``state``: one of :data:`AGENT_STATES`."""
 
 COMMAND_FORCE = "force"
@@ -113,6 +128,7 @@ ViolationCheck = Literal[
     "obstacle",
     "silent",
     "vanished",
+    "clock",
 ]
 """The type of a violation's ``check``."""
 
@@ -267,6 +283,12 @@ def all_alive_key(fleet: str) -> str:
 def violations_key(fleet: str) -> str:
     """``fleet/<fleet>/violations``: the checker publishes every violation here."""
     return f"{fleet_prefix(fleet)}/violations"
+
+
+def time_key(fleet: str) -> str:
+    """``fleet/<fleet>/time``: the server's time queryable (agents estimate their clock offset
+    from its answers)."""
+    return f"{fleet_prefix(fleet)}/time"
 
 
 def agent_from_key(key: str) -> str:
@@ -773,6 +795,10 @@ class TelemetrySample:
     """Setpoint acceleration feed-forward, m/s^2, length dim."""
     tracking_error_m: float
     """|position - setpoint_position|, m."""
+    clock_offset_s: float | None = None
+    """The agent's estimate of the server's clock minus its own, s; None when unknown."""
+    clock_uncertainty_s: float | None = None
+    """Bound on that estimate's error, s (>= 0); None when unknown."""
 
     @property
     def dim(self) -> int:
@@ -804,12 +830,14 @@ class _TelemetryWire(
 ):
     """A telemetry sample on the wire (short keys: one is sent per agent per tick)."""
 
-    v: Literal[1]
+    v: Literal[2]
     agent: Name
     t: FiniteFloat
     mission: str | None
     plan_version: int | None
     state: AgentState
+    clock_offset_s: FiniteFloat | None
+    clock_unc_s: Annotated[float, msgspec.Meta(ge=0.0, le=_FLOAT_MAX)] | None
     pos: Vector
     vel: Vector
     cmd: Vector
@@ -833,7 +861,7 @@ class _MapRejectedWire(
 ):
     """A rejected-map notice on the wire (the agent's telemetry key)."""
 
-    v: Literal[1]
+    v: Literal[2]
     agent: Name
     t: FiniteFloat
     mission: str | None
@@ -865,6 +893,8 @@ def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
         "mission": sample.mission_id,
         "plan_version": sample.plan_version,
         "state": sample.state,
+        "clock_offset_s": _opt_float(sample.clock_offset_s),
+        "clock_unc_s": _opt_float(sample.clock_uncertainty_s),
         "pos": _vec(sample.position, "position"),
         "vel": _vec(sample.velocity, "velocity"),
         "cmd": _vec(sample.command, "command"),
@@ -875,6 +905,10 @@ def telemetry_dict(sample: TelemetrySample) -> dict[str, Any]:
         "sp_acc": _vec(sample.setpoint_acceleration, "setpoint_acceleration"),
         "err_m": float(sample.tracking_error_m),
     }
+
+
+def _opt_float(value: float | None) -> float | None:
+    return None if value is None else float(value)
 
 
 def _refuse_bad_telemetry(sample: TelemetrySample) -> None:
@@ -903,6 +937,31 @@ def _refuse_bad_telemetry(sample: TelemetrySample) -> None:
             raise WireFormatError(f"{name}: every value must be finite, got {value}")
 
 
+def _clock_fields(sample: TelemetrySample) -> tuple[float | None, float | None]:
+    """The sample's clock offset and uncertainty (s, each a finite float or None; the
+    uncertainty >= 0); :class:`WireFormatError` naming the field otherwise."""
+    out: list[float | None] = []
+    for name in ("clock_offset_s", "clock_uncertainty_s"):
+        value = getattr(sample, name)
+        if value is None:
+            out.append(None)
+            continue
+        if isinstance(value, bool):
+            raise WireFormatError(f"{name}: expected a number of seconds or None, got {value!r}")
+        try:
+            f = float(value)
+        except (TypeError, ValueError):
+            raise WireFormatError(
+                f"{name}: expected a number of seconds or None, got {value!r}"
+            ) from None
+        if not math.isfinite(f):
+            raise WireFormatError(f"{name}: must be finite, got {f}")
+        if name == "clock_uncertainty_s" and f < 0:
+            raise WireFormatError(f"{name}: an uncertainty is >= 0 s, got {f}")
+        out.append(f)
+    return out[0], out[1]
+
+
 def build_telemetry(sample: TelemetrySample) -> bytes:
     """A telemetry sample's payload bytes: ``canonical_json(telemetry_dict(sample))``.
 
@@ -923,6 +982,7 @@ def build_telemetry(sample: TelemetrySample) -> bytes:
     pv = sample.plan_version
     if pv is not None and (isinstance(pv, bool) or not isinstance(pv, int)):
         raise WireFormatError(f"plan_version: expected an integer or None, got {pv!r}")
+    offset, unc = _clock_fields(sample)
     try:
         pos = tuple(map(float, sample.position))
         vel = tuple(map(float, sample.velocity))
@@ -954,6 +1014,8 @@ def build_telemetry(sample: TelemetrySample) -> bytes:
         mission=sample.mission_id,
         plan_version=pv,
         state=sample.state,  # type: ignore[arg-type]  # checked above
+        clock_offset_s=offset,
+        clock_unc_s=unc,
         pos=pos,
         vel=vel,
         cmd=cmd,
@@ -1007,6 +1069,8 @@ def _sample_from_wire(m: _TelemetryWire) -> TelemetrySample:
         setpoint_velocity=m.sp_vel,
         setpoint_acceleration=m.sp_acc,
         tracking_error_m=m.err_m,
+        clock_offset_s=m.clock_offset_s,
+        clock_uncertainty_s=m.clock_unc_s,
     )
     return sample
 
@@ -1078,7 +1142,7 @@ class _ViolationWire(
 ):
     """A violation on the violations topic."""
 
-    v: Literal[1]
+    v: Literal[2]
     check: ViolationCheck
     agents: tuple[str, ...]
     t_unix_s: FiniteFloat
@@ -1139,3 +1203,35 @@ def parse_violation(payload: bytes | bytearray | memoryview) -> Violation:
         mission_id=m.mission_id,
         message=m.message,
     )
+
+
+# -- the server's time ----------------------------------------------------------------------------
+
+
+class _TimeReplyWire(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """The time queryable's answer: the server's clock when it answered."""
+
+    t_unix_s: Annotated[float, msgspec.Meta(gt=0.0, le=_FLOAT_MAX)]
+
+
+_TIME_DECODER = msgspec.json.Decoder(_TimeReplyWire)
+
+
+def build_time_reply(t_unix_s: float) -> bytes:
+    """The time queryable's answer bytes, ``{"t_unix_s": ...}``.
+
+    t_unix_s: the server's clock, s since the Unix epoch (finite, > 0).
+    """
+    t = float(t_unix_s)
+    if not (math.isfinite(t) and t > 0):
+        raise WireFormatError(f"t_unix_s: expected a finite time > 0 s since the epoch, got {t}")
+    return _encode(_TimeReplyWire(t_unix_s=t), "time")
+
+
+def parse_time_reply(payload: bytes | bytearray | memoryview) -> float:
+    """The server's time (s since the Unix epoch) in a time answer; raises
+    :class:`WireFormatError` naming the field."""
+    try:
+        return _TIME_DECODER.decode(payload).t_unix_s
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "time") from None

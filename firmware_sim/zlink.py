@@ -11,6 +11,10 @@ envelope is logged and handed to ``on_reject`` (the agent loop publishes it in i
 the map held so far stays.
 
 The MAVLink bridge reuses :class:`MapReceiver` unchanged.
+
+:class:`ClockSync` is the agent's side of the fleet's one clock: a thread that asks the server's
+time queryable (``fleet/<fleet>/time``) what time it is, a burst at start and then every
+``refresh_s``, and keeps a :class:`firmware_sim.clock.ClockEstimator` of the offset.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 
 from firmware_sim import wire
+from firmware_sim.clock import ClockEstimate, ClockEstimator, ClockSample, ClockSampleError
 from firmware_sim.motion_map import MotionMap
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
@@ -361,3 +366,112 @@ class MapReceiver:
         if self.on_reject is not None:
             self.on_reject(rejection)
         return rejection
+
+
+class ClockSync:
+    """The agent's clock offset to the server's, kept fresh by a thread; thread-safe.
+
+    session: an open Zenoh session (None: no exchanges; the estimate stays unknown).
+    fleet: the fleet name.
+    clock: the agent's wall clock, s since the Unix epoch (the one its control loop reads).
+    estimator: where exchanges go (default: a :class:`ClockEstimator` with its defaults).
+    burst: exchanges at start (and after a failed one), spaced burst_gap_s (s) apart.
+    query_timeout_s: how long one exchange may wait for its answer, s.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session | None,
+        fleet: str,
+        *,
+        clock: Callable[[], float] = time.time,
+        estimator: ClockEstimator | None = None,
+        burst: int = 4,
+        burst_gap_s: float = 0.05,
+        query_timeout_s: float = 0.5,
+    ) -> None:
+        self.session = session
+        self.fleet = wire.check_name(fleet, "fleet")
+        self.clock = clock
+        self.estimator = estimator or ClockEstimator()
+        self.burst = max(1, int(burst))
+        self.burst_gap_s = float(burst_gap_s)
+        self.query_timeout_s = float(query_timeout_s)
+        self._lock = threading.Lock()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.exchanges = 0
+        """Exchanges answered."""
+        self.failures = 0
+        """Exchanges not answered (timeout, malformed answer, backwards clock)."""
+
+    def exchange(self) -> ClockSample | None:
+        """One request/answer with the time queryable; the sample is also kept.
+
+        Returns None (and counts a failure) when nobody answered in time, the answer was
+        malformed, or the agent's clock went backwards meanwhile.
+        """
+        session = self.session
+        if session is None:
+            return None
+        t_send = self.clock()
+        sample: ClockSample | None = None
+        try:
+            for reply in session.get(wire.time_key(self.fleet), timeout=self.query_timeout_s):
+                t_recv = self.clock()
+                if reply.ok is None:
+                    continue
+                t_server = wire.parse_time_reply(reply.ok.payload.to_bytes())
+                sample = ClockSample(t_send, t_server, t_recv)
+                break
+        except (zenoh.ZError, wire.WireFormatError, ClockSampleError) as exc:
+            log.warning("time exchange with %s failed: %s", wire.time_key(self.fleet), exc)
+            sample = None
+        with self._lock:
+            self.estimator.attempted(t_send)
+            if sample is None:
+                self.failures += 1
+            else:
+                self.estimator.add(sample)
+                self.exchanges += 1
+        return sample
+
+    def estimate(self, now_local_s: float | None = None) -> ClockEstimate | None:
+        """The offset estimate at agent time now_local_s (s; default: now), or None."""
+        now = self.clock() if now_local_s is None else now_local_s
+        with self._lock:
+            return self.estimator.estimate(now)
+
+    def start(self) -> None:
+        """Start the refresh thread (a burst first)."""
+        if self._thread is not None or self.session is None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name="clock-sync", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        # a burst first; until an answer comes, ask again every burst gap (a server that is
+        # not up yet); then one exchange every refresh_s
+        pending = self.burst
+        while not self._stop.is_set():
+            with self._lock:
+                due = self.estimator.due(self.clock())
+            if pending > 0 or due:
+                if self.exchange() is not None:
+                    pending -= 1
+                elif self.exchanges == 0:
+                    pending = max(pending, 1)
+                else:
+                    pending = 0
+                if pending > 0:
+                    self._stop.wait(self.burst_gap_s)
+                    continue
+            self._stop.wait(0.05)
+
+    def close(self) -> None:
+        """Stop the refresh thread (the caller owns the session)."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(5.0)
+            self._thread = None

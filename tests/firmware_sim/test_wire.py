@@ -70,6 +70,8 @@ def sample() -> wire.TelemetrySample:
         setpoint_velocity=(0.8, 0.0),
         setpoint_acceleration=(0.1, 0.0),
         tracking_error_m=0.05,
+        clock_offset_s=-0.0015,
+        clock_uncertainty_s=0.0004,
     )
 
 
@@ -402,6 +404,8 @@ def test_fast_telemetry_encoder_equals_canonical_json(dim, data, agent, mission,
         setpoint_velocity=data.draw(vec),
         setpoint_acceleration=data.draw(vec),
         tracking_error_m=data.draw(f),
+        clock_offset_s=data.draw(st.none() | f),
+        clock_uncertainty_s=data.draw(st.none() | st.floats(0.0, 1e300)),
     )
     fast = wire.build_telemetry(s)
     assert fast == wire.canonical_json(wire.telemetry_dict(s))
@@ -430,7 +434,11 @@ def telemetry_with(**changes) -> bytes:
         ({"state": "dancing"}, r"telemetry\.state"),
         ({"cmd_kind": "torque"}, r"telemetry\.cmd_kind"),
         ({"err_m": None}, r"telemetry: Object missing required field `err_m`"),
-        ({"v": 2}, r"telemetry\.v"),
+        ({"v": 1}, r"telemetry\.v"),  # the retired layout, without the clock fields
+        ({"clock_unc_s": -0.001}, r"telemetry\.clock_unc_s"),
+        ({"clock_offset_s": "0.1"}, r"telemetry\.clock_offset_s"),
+        ({"clock_offset_s": None}, r"missing required field `clock_offset_s`"),
+        ({"state": "Unsynced"}, r"telemetry\.state"),
         ({"kind": "selfie"}, r"telemetry\.kind"),
         ({"agent": ""}, r"telemetry\.agent"),
     ],
@@ -461,6 +469,31 @@ def test_telemetry_builder_refuses_what_a_receiver_would_refuse() -> None:
     # numbers of other float types are written as floats
     np_sample = wire.TelemetrySample(**{**s.__dict__, "position": tuple(np.array(s.position))})
     assert wire.build_telemetry(np_sample) == wire.build_telemetry(s)
+    with pytest.raises(wire.WireFormatError, match="clock_uncertainty_s: an uncertainty is >= 0"):
+        wire.build_telemetry(wire.TelemetrySample(**{**s.__dict__, "clock_uncertainty_s": -1.0}))
+    with pytest.raises(wire.WireFormatError, match="clock_offset_s: must be finite"):
+        wire.build_telemetry(wire.TelemetrySample(**{**s.__dict__, "clock_offset_s": float("nan")}))
+    with pytest.raises(wire.WireFormatError, match="clock_offset_s: expected a number"):
+        wire.build_telemetry(wire.TelemetrySample(**{**s.__dict__, "clock_offset_s": True}))
+
+
+def test_clock_fields_and_the_new_states_round_trip() -> None:
+    for state in (wire.STATE_UNSYNCED, wire.STATE_MISSED_START):
+        for offset, unc in ((None, None), (0.25, 0.001), (-0.003, 0.0)):
+            s = wire.TelemetrySample(
+                **{
+                    **sample().__dict__,
+                    "state": state,
+                    "clock_offset_s": offset,
+                    "clock_uncertainty_s": unc,
+                }
+            )
+            got = wire.parse_agent_message(wire.build_telemetry(s))
+            assert got == s and got.state == state and got.clock_offset_s == offset
+    # a sample made without the clock fields says "unknown"
+    bare = {k: v for k, v in sample().__dict__.items() if not k.startswith("clock_")}
+    assert wire.TelemetrySample(**bare).clock_offset_s is None
+    assert json.loads(wire.build_telemetry(wire.TelemetrySample(**bare)))["clock_unc_s"] is None
 
 
 def test_agent_state_and_check_types_match_their_tuples() -> None:

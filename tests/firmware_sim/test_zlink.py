@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import json
+import time
 from pathlib import Path
 
 import pytest
@@ -246,3 +247,40 @@ def test_receiver_asks_again_when_its_router_comes_back(router) -> None:
             second.close()
     finally:
         client.close()
+
+
+def test_clock_sync_measures_an_injected_offset_through_the_time_queryable(router) -> None:
+    """The server's time service on the router; an agent whose clock is 0.25 s ahead."""
+    from service.time_service import declare_time_queryable
+
+    rsession, endpoint = router
+    q = declare_time_queryable(rsession, "t")
+    client = zlink.open_client([endpoint])
+    try:
+        sync = zlink.ClockSync(client, "t", clock=lambda: time.time() + 0.25)
+        assert sync.estimate() is None
+        sync.start()
+        assert wait_for(lambda: sync.exchanges >= 4, 5.0)
+        e = sync.estimate()
+        assert e is not None
+        assert e.offset_s == pytest.approx(-0.25, abs=e.uncertainty_s + 1e-3)
+        assert e.uncertainty_s < 0.05
+        sync.close()
+        # nobody answers on another fleet's key: the estimate stays unknown
+        lonely = zlink.ClockSync(client, "other", query_timeout_s=0.2)
+        assert lonely.exchange() is None and lonely.failures == 1
+        assert lonely.estimate() is None
+    finally:
+        q.undeclare()
+        client.close()
+
+
+def test_time_replies_are_strict() -> None:
+    assert wire.parse_time_reply(wire.build_time_reply(1_797_000_000.5)) == 1_797_000_000.5
+    with pytest.raises(wire.WireFormatError, match="unknown keys"):
+        wire.parse_time_reply(b'{"t_unix_s": 1.0, "extra": 1}')
+    with pytest.raises(wire.WireFormatError, match=r"time\.t_unix_s"):
+        wire.parse_time_reply(b'{"t_unix_s": "now"}')
+    with pytest.raises(wire.WireFormatError, match="t_unix_s"):
+        wire.build_time_reply(float("inf"))
+    assert wire.time_key("f1") == "fleet/f1/time"
