@@ -34,6 +34,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from service.errors import FleetError, Reason
+from service.schemas.plan import PlanDocument, parse_plan_document
 
 MissionState = Literal["planned", "started", "completed", "aborted"]
 """A mission's state."""
@@ -176,22 +177,12 @@ def _dumps(obj: Any) -> str:
     return json.dumps(obj, separators=(",", ":"), allow_nan=False)
 
 
-def _plan_facts(plan: dict[str, Any]) -> tuple[str, float, int, int, dict[str, Any]]:
-    """(name, duration_s, n_agents, dim, certificate) of a plan document; ValueError if absent."""
-    try:
-        name = str(plan.get("name") or "")
-        duration_s = float(plan["duration_s"])
-        dim = int(plan["dim"])
-        agents = plan["agents"]
-        n_agents = int(agents["count"]) if isinstance(agents, dict) else len(agents)
-        certificate = plan["certificate"]
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"not a plan document: {exc!r}") from None
-    if not isinstance(certificate, dict):
-        raise ValueError("not a plan document: certificate is not an object")
-    if not math.isfinite(duration_s) or duration_s < 0.0:
-        raise ValueError(f"not a plan document: duration_s = {duration_s}")
-    return name, duration_s, n_agents, dim, certificate
+def _plan_duration_s(plan: PlanDocument) -> float:
+    """The plan's duration T, s; ValueError when it is not finite and >= 0 (a model copied with
+    an update is not validated again)."""
+    if not (math.isfinite(plan.duration_s) and plan.duration_s >= 0.0):
+        raise ValueError(f"not a plan document: duration_s = {plan.duration_s}")
+    return plan.duration_s
 
 
 class MissionStore:
@@ -306,17 +297,15 @@ class MissionStore:
 
     # -- writes -----------------------------------------------------------------------------
 
-    def create(self, plan: dict[str, Any]) -> MissionRecord:
+    def create(self, plan: PlanDocument) -> MissionRecord:
         """Store a certified plan document as a new ``planned`` mission; committed on return.
 
-        plan: the plan JSON document (keys ``name``, ``dim``, ``duration_s`` in s, ``agents``
-        (an object with ``count`` N, or a list of N entries), ``certificate``, ...).
-        Raises ValueError if it lacks those keys or holds non-finite numbers (which JSON cannot
-        carry).
+        plan: the plan document (:mod:`service.schemas.plan`); its JSON form is stored as it is.
+        Raises ValueError if its duration is not finite.
         """
-        name, duration_s, n_agents, dim, certificate = _plan_facts(plan)
-        plan_json = _dumps(plan)
-        cert_json = _dumps(certificate)
+        duration_s = _plan_duration_s(plan)
+        plan_json = plan.to_json()
+        cert_json = plan.certificate.model_dump_json()
         mid = str(uuid.uuid4())
         with self._write() as c:
             now = self._clock()
@@ -326,14 +315,14 @@ class MissionStore:
                 "certificate_json) VALUES (?,?,?,?,?,NULL,?,?,?,?,?,?)",
                 (
                     mid,
-                    name,
+                    plan.name,
                     "planned",
                     now,
                     now,
                     duration_s,
-                    n_agents,
-                    dim,
-                    int(bool(certificate.get("ok"))),
+                    plan.agents.count,
+                    plan.dim,
+                    int(plan.certificate.ok),
                     plan_json,
                     cert_json,
                 ),
@@ -346,12 +335,13 @@ class MissionStore:
         mission_id: str,
         start_unix_s: float | None = None,
         *,
-        publish: Callable[[dict[str, Any], float], dict[str, Any]] | None = None,
+        publish: Callable[[PlanDocument, float], dict[str, Any]] | None = None,
     ) -> MissionRecord:
         """planned -> started, with the map's t = 0 at start_unix_s (Unix s; default now).
 
-        publish: called as ``publish(plan_doc, start_unix_s)`` while the mission is held; what it
-        returns (JSON-able) is stored as the mission's publication.  If it raises, the mission
+        publish: called as ``publish(plan, start_unix_s)`` with the stored plan document
+        (validated) while the mission is held; what it returns (JSON-able) is stored as the
+        mission's publication.  If it raises, the mission
         stays planned and the error propagates.
         Raises MissionNotFoundError, MissionStateError (not planned), or FleetError (start time
         not finite, or so far in the past that the whole plan would already be over).
@@ -382,11 +372,10 @@ class MissionStore:
                 )
             publication = None
             if publish is not None:
-                plan = json.loads(
-                    c.execute(
-                        "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
-                    ).fetchone()[0]
-                )
+                text = c.execute(
+                    "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
+                ).fetchone()[0]
+                plan = parse_plan_document(json.loads(text))
                 publication = _dumps(publish(plan, start))
             c.execute(
                 "UPDATE missions SET state='started', start_unix_s=?, updated_unix_s=?, "
@@ -474,9 +463,10 @@ class MissionStore:
         """The stored plan document as JSON text; raises MissionNotFoundError."""
         return str(self._text(mission_id, "plan_json"))
 
-    def plan(self, mission_id: str) -> dict[str, Any]:
-        """The stored plan document; raises MissionNotFoundError."""
-        return json.loads(self.plan_json(mission_id))
+    def plan(self, mission_id: str) -> PlanDocument:
+        """The stored plan document, validated; raises MissionNotFoundError, or PlanFileError
+        naming the field if the stored text is not a plan document (an edited file)."""
+        return parse_plan_document(json.loads(self.plan_json(mission_id)))
 
     def certificate_json(self, mission_id: str) -> str:
         """The stored certificate as JSON text; raises MissionNotFoundError."""

@@ -29,7 +29,7 @@ from service.pipeline import (
     MAX_SCENARIO_BYTES,
     deadline,
     parse_scenario_bytes,
-    plan_document,
+    safe_plan_document,
     sample_plan,
 )
 from service.schemas.api import (
@@ -43,6 +43,7 @@ from service.schemas.api import (
     StartIn,
     VersionOut,
 )
+from service.schemas.plan import CertificateDoc, PlanDocument
 from service.settings import Settings
 
 API_VERSION = 1
@@ -93,10 +94,10 @@ MissionId = Annotated[str, Path(description="The mission's id.")]
 router = APIRouter()
 
 
-def _plan_bytes(data: bytes, settings: Settings) -> dict[str, Any]:
+def _plan_bytes(data: bytes, settings: Settings) -> PlanDocument:
     """Parse (depth, duplicate keys, ...), validate within the server's caps, plan, certify."""
     raw = parse_scenario_bytes(data)
-    return plan_document(
+    return safe_plan_document(
         raw, expired=deadline(settings.route_budget_s), caps=settings.scenario_caps()
     )
 
@@ -138,7 +139,9 @@ async def submit_mission(request: Request, store: StoreDep, settings: SettingsDe
     data = await read_body_limited(request, MAX_SCENARIO_BYTES)
     plan = await run_in_threadpool(_plan_bytes, data, settings)
     rec = await run_in_threadpool(store.create, plan)
-    body = {"id": rec.id, "state": rec.state, "plan": plan, "certificate": plan["certificate"]}
+    plan_json = plan.to_json_dict()  # the JSON form, as stored (MissionCreatedOut documents it)
+    body = {"id": rec.id, "state": rec.state, "plan": plan_json}
+    body["certificate"] = plan_json["certificate"]
     return JSONResponse(body, status_code=201, headers={"Location": f"/missions/{rec.id}"})
 
 
@@ -183,25 +186,27 @@ _OBJECT = {"application/json": {"schema": {"type": "object"}}}
 
 @router.get(
     "/missions/{mission_id}/plan",
+    response_model=PlanDocument,
     dependencies=[ReadAuth],
-    responses={200: {"content": _OBJECT, "description": "The plan document."}}
-    | _errors(401, 404, 422),
+    responses={200: {"description": "The plan document."}} | _errors(401, 404, 422),
     summary="The plan document: motion map, agents, certificate",
 )
 def get_plan(mission_id: MissionId, store: StoreDep) -> Response:
-    """The stored plan JSON, byte for byte as stored."""
+    """The stored plan JSON, byte for byte as stored: a :class:`PlanDocument`'s JSON form,
+    written once when the mission was created (its null certificate figures stay null, its
+    absent keys absent), so it is not validated and serialized again on each read."""
     return Response(store.plan_json(mission_id), media_type="application/json")
 
 
 @router.get(
     "/missions/{mission_id}/certificate",
+    response_model=CertificateDoc,
     dependencies=[ReadAuth],
-    responses={200: {"content": _OBJECT, "description": "The certificate."}}
-    | _errors(401, 404, 422),
+    responses={200: {"description": "The certificate."}} | _errors(401, 404, 422),
     summary="The plan's safety certificate",
 )
 def get_certificate(mission_id: MissionId, store: StoreDep) -> Response:
-    """The stored certificate JSON."""
+    """The stored certificate JSON (a :class:`CertificateDoc`), as stored."""
     return Response(store.certificate_json(mission_id), media_type="application/json")
 
 
@@ -303,7 +308,7 @@ async def start_mission(
     publish = None
     if publisher is not None:
 
-        def publish(plan: dict[str, Any], start_unix_s: float) -> dict[str, Any]:
+        def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any]:
             try:
                 return publisher.publish(mission_id, plan, start_unix_s)
             except Exception as exc:

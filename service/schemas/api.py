@@ -1,8 +1,8 @@
 """The mission server's request and response models, in one place.
 
 Requests are strict (no ``false`` for a number, no ``"1"`` for a float) and refuse unknown keys.
-Plans, certificates and reports are the planner's and the checker's JSON documents; the API
-passes them through as objects and does not restate their schema here.
+Plans and certificates are typed by :mod:`service.schemas.plan` (the planner's document, stored
+and served as written); reports are the checker's JSON documents, passed through as objects.
 """
 
 from __future__ import annotations
@@ -10,6 +10,8 @@ from __future__ import annotations
 from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
+
+from service.schemas.plan import CertificateDoc, PlanDocument
 
 MissionStateName = Literal["planned", "started", "completed", "aborted"]
 """A mission's state (see :mod:`service.storage`)."""
@@ -71,8 +73,8 @@ class MissionCreatedOut(_Strict):
 
     id: str = Field(description="The mission's id.")
     state: MissionStateName = Field(description="Always ``planned``.")
-    plan: dict[str, Any] = Field(description="The plan document (motion map, agents, ...).")
-    certificate: dict[str, Any] = Field(description="The plan's safety certificate.")
+    plan: PlanDocument = Field(description="The plan document (motion map, agents, ...).")
+    certificate: CertificateDoc = Field(description="The plan's safety certificate.")
 
 
 class MissionPageOut(_Strict):

@@ -2,19 +2,24 @@
 
 from __future__ import annotations
 
+import functools
+import json
 import sqlite3
 import threading
 from pathlib import Path
 
 import pytest
 
-from service.errors import FleetError
+from service.errors import FleetError, PlanFileError
+from service.pipeline import safe_plan_document
+from service.schemas.plan import PlanDocument
 from service.storage import (
     MissionNotFoundError,
     MissionStateError,
     MissionStore,
     effective_state,
 )
+from tests.service.scenarios import small_2d
 
 
 class Clock:
@@ -27,20 +32,21 @@ class Clock:
         return self.t
 
 
-def plan_doc(name: str = "demo", n: int = 3, duration_s: float = 10.0) -> dict:
-    """A plan document with the keys the store reads (the planner's real output has more)."""
-    return {
-        "format": "continuum-fleet/plan",
-        "version": 1,
-        "name": name,
-        "dim": 2,
-        "duration_s": duration_s,
-        "phases": [],
-        "motion_map": {},
-        "scenario": {},
-        "agents": [[float(i), 0.0] for i in range(n)],
-        "certificate": {"ok": True, "min_separation_m": 1.0},
-    }
+@functools.cache
+def _planned() -> PlanDocument:
+    return safe_plan_document(small_2d())
+
+
+def plan_doc(name: str = "demo", n: int = 3, duration_s: float = 10.0) -> PlanDocument:
+    """A real plan document (four agents) with the facts the store records set as given."""
+    real = _planned()
+    return real.model_copy(
+        update={
+            "name": name,
+            "duration_s": duration_s,
+            "agents": real.agents.model_copy(update={"count": n}),
+        }
+    )
 
 
 @pytest.fixture
@@ -66,14 +72,36 @@ def test_wal_mode_and_roundtrip(store: MissionStore, clock: Clock) -> None:
     assert store.events(rec.id) == [{"at_unix_s": clock.t, "from": None, "to": "planned"}]
 
 
-def test_create_refuses_a_non_plan(store: MissionStore) -> None:
+def test_stored_plan_round_trips_exactly_and_null_figures_stay_null(store: MissionStore) -> None:
+    doc = _planned()
+    assert doc.certificate.max_thrust_N is None  # a 2-D plan: thrust does not apply
+    rec = store.create(doc)
+    assert json.loads(store.plan_json(rec.id)) == doc.to_json_dict()
+    assert store.plan(rec.id) == doc
+    stored = json.loads(store.plan_json(rec.id))
+    assert (
+        stored["certificate"]["max_thrust_N"] is None and "peak_thrust_N" not in stored["phases"][0]
+    )
+    assert json.loads(store.certificate_json(rec.id)) == doc.certificate.model_dump(mode="json")
+
+
+def test_create_refuses_a_non_finite_duration(store: MissionStore) -> None:
     with pytest.raises(ValueError, match="not a plan document"):
-        store.create({"name": "x"})
-    bad = plan_doc()
-    bad["certificate"]["min_separation_m"] = float("nan")
-    with pytest.raises(ValueError):
-        store.create(bad)
+        store.create(plan_doc(duration_s=float("nan")))
     assert store.count() == 0
+
+
+def test_a_stored_plan_that_is_not_a_plan_document_is_refused_naming_the_field(
+    store: MissionStore,
+) -> None:
+    rec = store.create(plan_doc())
+    doc = json.loads(store.plan_json(rec.id))
+    doc["certificate"]["min_det_Q"] = "big"
+    with sqlite3.connect(store.path) as conn:  # an edit behind the server's back
+        conn.execute("UPDATE missions SET plan_json=? WHERE id=?", (json.dumps(doc), rec.id))
+    with pytest.raises(PlanFileError) as e:
+        store.plan(rec.id)
+    assert [r.field for r in e.value.reasons] == ["certificate.min_det_Q"]
 
 
 def test_state_machine_planned_started_completed(store: MissionStore, clock: Clock) -> None:
@@ -129,15 +157,15 @@ def test_publish_hook_result_is_stored_and_failure_keeps_planned(
     rec = store.create(plan_doc("pub"))
     seen: list[tuple[str, float]] = []
 
-    def failing(plan: dict, start: float) -> dict:
+    def failing(plan: PlanDocument, start: float) -> dict:
         raise RuntimeError("router down")
 
     with pytest.raises(RuntimeError):
         store.start(rec.id, publish=failing)
     assert store.get(rec.id).state == "planned"
 
-    def publish(plan: dict, start: float) -> dict:
-        seen.append((plan["name"], start))
+    def publish(plan: PlanDocument, start: float) -> dict:
+        seen.append((plan.name, start))
         return {"version": 7, "valid_until_unix_s": start + 60.0}
 
     out = store.start(rec.id, clock.t + 1.0, publish=publish)

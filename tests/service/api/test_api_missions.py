@@ -12,6 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.pipeline import MAX_SCENARIO_BYTES
+from service.schemas.plan import CertificateDoc, PlanDocument
 from tests.service.api.api_helpers import AUTH, TOKEN, Clock, small_scenario, submit, variant
 
 
@@ -29,6 +30,20 @@ def test_submit_then_read_back(client: TestClient, scenario: dict[str, Any]) -> 
     assert summary["duration_s"] == body["plan"]["duration_s"] > 0
     assert client.get(f"/missions/{mid}/plan").json() == body["plan"]
     assert client.get(f"/missions/{mid}/certificate").json() == body["certificate"]
+
+
+def test_the_served_plan_is_a_plan_document_with_null_figures_kept(
+    client: TestClient, scenario: dict[str, Any]
+) -> None:
+    body = submit(client, scenario)
+    served = client.get(f"/missions/{body['id']}/plan").json()
+    doc = PlanDocument.model_validate(served)  # what the OpenAPI document promises
+    assert doc.to_json_dict() == served == body["plan"]
+    assert CertificateDoc.model_validate(body["certificate"]) == doc.certificate
+    # a 2-D plan: thrust figures do not apply and are null, not dropped; no thrust per phase
+    assert "max_thrust_N" in served["certificate"] and served["certificate"]["max_thrust_N"] is None
+    assert all("peak_thrust_N" not in ph and "peak_force_N" in ph for ph in served["phases"])
+    assert "route_planner" not in served
 
 
 def test_writes_need_the_token(client: TestClient, scenario: dict[str, Any]) -> None:
@@ -196,10 +211,10 @@ class RecordingPublisher:
         self.published: list[tuple[str, str, float]] = []
         self.withdrawn: list[str] = []
 
-    def publish(self, mission_id: str, plan_doc: dict, start_time_unix_s: float) -> dict:
+    def publish(self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float) -> dict:
         if self.fail:
             raise ConnectionError("no router")
-        self.published.append((mission_id, plan_doc["name"], start_time_unix_s))
+        self.published.append((mission_id, plan_doc.name, start_time_unix_s))
         return {"version": len(self.published), "valid_until_unix_s": start_time_unix_s + 3600}
 
     def withdraw(self, mission_id: str) -> dict:
