@@ -9,11 +9,26 @@ reference position X_i.  Every control tick (50 Hz by default) it
 3. publishes a telemetry sample: time, position, velocity, command, setpoint, tracking error,
    state.
 
-States (:data:`firmware_sim.wire.AGENT_STATES`): ``idle`` (no map: hold the initial position),
-``waiting`` (before the start time: hold the reference position, which the evaluator gives for
-t < 0), ``flying``, ``at_goal`` (after the end: the evaluator holds the final pose),
-``expired`` (the map's validity ended with no renewal: hold where it was) and ``withdrawn``
-(the mission was aborted: hold where it was).
+The rule: **no agent ever moves except along a certified map.**  States
+(:data:`firmware_sim.wire.AGENT_STATES`):
+
+- ``idle`` (no map) and ``waiting`` (a map whose start is ahead): hold where it is.  The map is
+  not evaluated before t = 0, and the agent never flies to its reference on its own.
+- At the first tick at or after t = 0 (or at the first map seen after t = 0) the agent *joins*
+  only if it is within its tracking budget (``tracking_budget_m`` plus ``join_slack_m``) of its
+  setpoint x_i(t); otherwise it is ``missed_start`` for the rest of that mission: it holds where
+  it is and the mission goes on without it (dropout invariance).
+- ``flying``, then ``at_goal`` (after the end: the evaluator holds the final pose); a later plan
+  version of a joined mission is flown on.
+- ``expired`` (the map's validity ended with no renewal) and ``withdrawn`` (aborted): hold where
+  it was.
+- ``unsynced``: the agent's offset to the server's clock is unknown, or its offset or
+  uncertainty is beyond ``max_clock_offset_s`` (:func:`firmware_sim.clock.clock_refusal`): it
+  does not join and holds where it is, and says why in its log.  Mission time is
+  t = (local clock + offset) - start time, and telemetry is stamped on the server's clock
+  (local + offset; the local clock while the offset is unknown).  An agent already flying a
+  mission keeps flying it on its last estimate (the checker's ``clock`` check watches it):
+  stopping mid-flight would be an uncertified move of its own.
 
 :class:`AgentCore` is one agent's logic without I/O (tests drive it with a fake clock);
 :class:`AgentRunner` runs K cores in one process against one Zenoh session, each with its own
@@ -34,9 +49,10 @@ from typing import Any
 import zenoh
 
 from firmware_sim import wire
+from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal
 from firmware_sim.evaluator import evaluate
 from firmware_sim.vehicles import VehicleModel, VehicleState
-from firmware_sim.zlink import MapReceiver, Rejection, VerifiedMap
+from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
 
 log = logging.getLogger("continuum_fleet.agent")
 
@@ -51,7 +67,13 @@ SUBSTEP_S = 0.025
 """Longest piece a late tick is simulated in, s (a 50 Hz tick is one piece)."""
 
 
-_MAP_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_AT_GOAL)
+_MAP_STATES = (wire.STATE_FLYING, wire.STATE_AT_GOAL)
+"""States whose setpoints come from the map (pieces between two of them get a mean
+feed-forward)."""
+
+DEFAULT_JOIN_SLACK_M = 0.005
+"""Slack on the tracking budget when deciding whether an agent joins at t = 0, m (the
+checker's tracking slack: a budget of 0 means perfect tracking to the planner)."""
 
 
 class AgentConfigError(ValueError):
@@ -87,17 +109,51 @@ class AgentCore:
 
     spec: the agent's id and reference position.
     model: its vehicle model (dimension must match the reference position).
-    start_time_unix_s: when the simulated vehicle's state is first valid, s since the epoch.
+    start_time_unix_s: when the simulated vehicle's state is first valid, s since the epoch
+        (agent clock).
+    tracking_budget_m: the plan's tracking budget (scenario limits.tracking_error_m), m, >= 0:
+        how far from its setpoint the agent may be at t = 0 and still join.
+    join_slack_m: slack added to that budget, m, >= 0.
+    max_clock_offset_s: the bound on the clock offset and its uncertainty, s, > 0.
     """
 
-    def __init__(self, spec: AgentSpec, model: VehicleModel, start_time_unix_s: float) -> None:
+    def __init__(
+        self,
+        spec: AgentSpec,
+        model: VehicleModel,
+        start_time_unix_s: float,
+        *,
+        tracking_budget_m: float = 0.0,
+        join_slack_m: float = DEFAULT_JOIN_SLACK_M,
+        max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
+    ) -> None:
         if model.dim != len(spec.reference_position):
             raise AgentConfigError(
                 f"reference_position: length {len(spec.reference_position)} does not match the "
                 f"{model.dim}-D vehicle model; give {model.dim} coordinates"
             )
+        for name, value in (
+            ("tracking_budget_m", tracking_budget_m),
+            ("join_slack_m", join_slack_m),
+        ):
+            if not (math.isfinite(value) and value >= 0):
+                raise AgentConfigError(f"{name}: must be a finite number >= 0 (m), got {value!r}")
+        if not (math.isfinite(max_clock_offset_s) and max_clock_offset_s > 0):
+            raise AgentConfigError(
+                f"max_clock_offset_s: must be a finite number > 0 (s), got {max_clock_offset_s!r}"
+            )
         self.spec = spec
         self.model = model
+        self.tracking_budget_m = float(tracking_budget_m)
+        self.join_slack_m = float(join_slack_m)
+        self.max_clock_offset_s = float(max_clock_offset_s)
+        self.joined: str | None = None
+        """The mission this agent joined (flies), or None."""
+        self.missed: set[str] = set()
+        """Missions whose start this agent missed (it never joins them)."""
+        self.refusal: str | None = None
+        """Why the agent may not join now (its clock), or None."""
+        self._state_t: float | None = None
         self.command_kind = wire.COMMAND_THRUST if model.dim == 3 else wire.COMMAND_FORCE
         self.state: VehicleState = model.at_rest(spec.initial_position or spec.reference_position)
         self.t_unix_s = float(start_time_unix_s)
@@ -118,38 +174,73 @@ class AgentCore:
         return self._hold
 
     def decide(
-        self, vm: VerifiedMap | None, now_unix_s: float
+        self, vm: VerifiedMap | None, now_unix_s: float, refusal: str | None = None
     ) -> tuple[str, tuple[Sequence[float], Sequence[float], Sequence[float]]]:
-        """The state name and setpoint (m, m/s, m/s^2, each length dim) at now_unix_s (s)."""
+        """The state name and setpoint (m, m/s, m/s^2, each length dim) at now_unix_s (s,
+        the server's clock).
+
+        refusal: why the agent's clock does not allow it to join (None: it does).  Deciding
+        may join the agent to vm's mission, or mark that mission missed (module doc).
+        """
         dim = self.model.dim
         zero = tuple(0.0 for _ in range(dim))
+
+        def hold(state: str, key: tuple[str, int, str]) -> tuple[str, Any]:
+            return state, (self._hold_here(key), zero, zero)
+
         if vm is None:
-            return wire.STATE_IDLE, (self._hold_here(("", 0, "idle")), zero, zero)
+            if refusal is not None:
+                return hold(wire.STATE_UNSYNCED, ("", 0, "unsynced"))
+            return hold(wire.STATE_IDLE, ("", 0, "idle"))
         mission, version = vm.mission_id, vm.plan_version
         if vm.withdrawn:
-            return wire.STATE_WITHDRAWN, (
-                self._hold_here((mission, version, "withdrawn")),
-                zero,
-                zero,
-            )
+            return hold(wire.STATE_WITHDRAWN, (mission, version, "withdrawn"))
         if now_unix_s > vm.valid_until_unix_s:
-            return wire.STATE_EXPIRED, (self._hold_here((mission, version, "expired")), zero, zero)
+            return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
         m = vm.motion_map
         if m is None or m.dim != dim:  # a map for another dimension is never flown
-            return wire.STATE_IDLE, (self._hold_here((mission, version, "dim")), zero, zero)
+            return hold(wire.STATE_IDLE, (mission, version, "dim"))
         t = now_unix_s - vm.start_time_unix_s
-        sp = evaluate(m, t, self.spec.reference_position)
+        if self.joined != mission:
+            if mission in self.missed:
+                return hold(wire.STATE_MISSED_START, (mission, 0, "missed"))
+            if refusal is not None:
+                return hold(wire.STATE_UNSYNCED, (mission, 0, "unsynced"))
+            if t < 0.0:
+                return hold(wire.STATE_WAITING, (mission, 0, "waiting"))
+            sp = evaluate(m, t, self.spec.reference_position)
+            # the vehicle's position is compared with its setpoint at the same instant (within
+            # a late tick, the state is one piece behind the time decided for)
+            t_pos = t if self._state_t is None else self._state_t - vm.start_time_unix_s
+            then = sp[0] if t_pos == t else evaluate(m, t_pos, self.spec.reference_position)[0]
+            off = math.dist(self.state.position, then)
+            if off > self.tracking_budget_m + self.join_slack_m:
+                self.missed.add(mission)
+                log.warning(
+                    "%s: missed the start of mission %s: %.3f m from its setpoint at t = %.3f s "
+                    "(budget %.3g m + slack %.3g m); holding, the mission goes on without it",
+                    self.spec.agent_id,
+                    mission,
+                    off,
+                    t,
+                    self.tracking_budget_m,
+                    self.join_slack_m,
+                )
+                return hold(wire.STATE_MISSED_START, (mission, 0, "missed"))
+            self.joined = mission
+            log.info("%s: joined mission %s at t = %.3f s", self.spec.agent_id, mission, t)
+        else:
+            sp = evaluate(m, t, self.spec.reference_position)
         self._hold_for = None
-        if t < 0.0:
-            return wire.STATE_WAITING, sp
         if t < m.duration_s:
             return wire.STATE_FLYING, sp
         return wire.STATE_AT_GOAL, sp
 
     def place_on_map(self, vm: VerifiedMap, now_unix_s: float) -> None:
-        """Put the simulated vehicle on its setpoint at now_unix_s (s since the epoch).
+        """Put the simulated vehicle on its setpoint at now_unix_s (s, the server's clock).
 
-        For a late start: a restarted process whose vehicle is already flying the map.
+        For a late start: a restarted process whose vehicle is already flying the map (the
+        vehicle then joins at its next tick, being on its setpoint).
         """
         if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
             return
@@ -161,8 +252,29 @@ class AgentCore:
         self.mode = wire.STATE_FLYING
         self.t_unix_s = now_unix_s
 
-    def tick(self, vm: VerifiedMap | None, now_unix_s: float) -> wire.TelemetrySample:
-        """Advance to now_unix_s (s since the epoch) and return this tick's telemetry sample."""
+    def tick(
+        self,
+        vm: VerifiedMap | None,
+        now_unix_s: float,
+        clock: ClockEstimate | None = EXACT,
+    ) -> wire.TelemetrySample:
+        """Advance to now_unix_s (s since the epoch, agent clock) and return this tick's
+        telemetry sample.
+
+        clock: the agent's estimate of the server's clock (None: unknown, so the agent does not
+            join); the default :data:`firmware_sim.clock.EXACT` says now_unix_s already is the
+            server's time (a simulation on one clock).
+        """
+        offset = 0.0 if clock is None else clock.offset_s
+        refusal = clock_refusal(clock, self.max_clock_offset_s)
+        if refusal != self.refusal:
+            if refusal is not None:
+                log.warning("%s: not flying: %s", self.spec.agent_id, refusal)
+            elif self.refusal is not None:
+                log.info(
+                    "%s: clock synchronised (offset %+.1f ms)", self.spec.agent_id, offset * 1e3
+                )
+            self.refusal = refusal
         dt = now_unix_s - self.t_unix_s
         if dt > 0.0:
             # A late tick (the process was descheduled) is simulated in pieces of at most
@@ -173,7 +285,8 @@ class AgentCore:
             t_from = now_unix_s - dt_sim
             for k in range(1, n + 1):
                 t_k = now_unix_s if k == n else t_from + dt_sim * k / n
-                mode, setpoint = self.decide(vm, t_k)
+                self._state_t = t_from + dt_sim * (k - 1) / n + offset
+                mode, setpoint = self.decide(vm, t_k + offset, refusal)
                 drive = self.setpoint
                 if self.mode in _MAP_STATES and mode in _MAP_STATES:
                     # The map is known at any time, so the piece's feed-forward is the mean of
@@ -185,13 +298,16 @@ class AgentCore:
                 self.mode, self.setpoint = mode, setpoint
             self.t_unix_s = now_unix_s
         else:
-            self.mode, self.setpoint = self.decide(vm, now_unix_s)
+            self._state_t = now_unix_s + offset
+            self.mode, self.setpoint = self.decide(vm, now_unix_s + offset, refusal)
+        self._state_t = None
+
         pos = self.state.position
         sp_pos = tuple(self.setpoint[0])
         err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, sp_pos, strict=True)))
         return wire.TelemetrySample(
             agent_id=self.spec.agent_id,
-            t_unix_s=now_unix_s,
+            t_unix_s=now_unix_s + offset,
             mission_id=None if vm is None else vm.mission_id,
             plan_version=None if vm is None else vm.plan_version,
             state=self.mode,
@@ -204,6 +320,8 @@ class AgentCore:
             setpoint_velocity=tuple(self.setpoint[1]),
             setpoint_acceleration=tuple(self.setpoint[2]),
             tracking_error_m=err,
+            clock_offset_s=None if clock is None else clock.offset_s,
+            clock_uncertainty_s=None if clock is None else clock.uncertainty_s,
         )
 
 
@@ -216,9 +334,14 @@ class AgentRunner:
     model_factory: makes one vehicle model per agent.
     receiver: the map receiver (not yet started; :meth:`run` starts it).
     rate_hz: control and telemetry rate, Hz (default 50).
-    clock: wall clock, s since the Unix epoch.
+    clock: wall clock, s since the Unix epoch (the agent's own; the offset to the server's is
+        estimated by clock_sync).
     sleep: sleeps for a number of seconds.
     join_on_map: place each vehicle on its setpoint when the first map arrives (late start).
+    clock_sync: the clock offset estimate (default: a :class:`firmware_sim.zlink.ClockSync` on
+        session, reading clock; :meth:`run` starts and closes it).
+    tracking_budget_m: the plan's tracking budget, m (see :class:`AgentCore`).
+    max_clock_offset_s: the bound on the clock offset and its uncertainty, s.
     """
 
     def __init__(
@@ -233,6 +356,9 @@ class AgentRunner:
         clock: Callable[[], float] = time.time,
         sleep: Callable[[float], None] = time.sleep,
         join_on_map: bool = False,
+        clock_sync: ClockSync | None = None,
+        tracking_budget_m: float = 0.0,
+        max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
     ) -> None:
         if not specs:
             raise AgentConfigError("specs: host at least one agent")
@@ -247,7 +373,17 @@ class AgentRunner:
         self.clock = clock
         self.sleep = sleep
         now = clock()
-        self.cores = [AgentCore(s, model_factory(), now) for s in specs]
+        self.cores = [
+            AgentCore(
+                s,
+                model_factory(),
+                now,
+                tracking_budget_m=tracking_budget_m,
+                max_clock_offset_s=max_clock_offset_s,
+            )
+            for s in specs
+        ]
+        self.clock_sync = clock_sync or ClockSync(session, self.fleet, clock=clock)
         self.receiver = receiver
         self._rejections: list[Rejection] = []
         self._rej_lock = threading.Lock()
@@ -288,6 +424,7 @@ class AgentRunner:
                 tokens.append(
                     self.session.liveliness().declare_token(wire.alive_key(self.fleet, aid))
                 )
+            self.clock_sync.start()
             self.receiver.start(query_timeout_s)
             period = 1.0 / self.rate_hz
             t_begin = self.clock()
@@ -315,14 +452,22 @@ class AgentRunner:
             for pub in pubs:
                 _undeclare(pub)
             self.receiver.close()
+            self.clock_sync.close()
         return self.ticks
 
     def _tick(self, pubs: list[Any], now: float) -> None:
         vm = self.receiver.current()
-        if self.join_on_map and not self._joined and vm is not None and not vm.withdrawn:
+        estimate = self.clock_sync.estimate(now)
+        if (
+            self.join_on_map
+            and not self._joined
+            and vm is not None
+            and not vm.withdrawn
+            and estimate is not None
+        ):
             self._joined = True
             for core in self.cores:
-                core.place_on_map(vm, now)
+                core.place_on_map(vm, estimate.server_time(now))
         with self._rej_lock:
             rejections, self._rejections = self._rejections, []
         for core, pub in zip(self.cores, pubs, strict=True):
@@ -339,7 +484,7 @@ class AgentRunner:
                         )
                     )
                 )
-            pub.put(wire.build_telemetry(core.tick(vm, now)))
+            pub.put(wire.build_telemetry(core.tick(vm, now, estimate)))
 
 
 def _undeclare(entity: Any) -> None:

@@ -13,9 +13,11 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from firmware_sim import wire, zlink
 from firmware_sim.agent import AgentConfigError, AgentCore, AgentRunner, AgentSpec
+from firmware_sim.clock import EXACT, ClockEstimate
 from firmware_sim.evaluator import evaluate
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from firmware_sim.vehicles import Multirotor3D, PointMass2D
+from service.time_service import declare_time_queryable
 from tests.helpers import free_port
 
 KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
@@ -36,11 +38,13 @@ def move_map(dim: int = 2) -> MotionMap:
     )
 
 
-def verified(start: float, until: float, dim: int = 2, version: int = 1) -> zlink.VerifiedMap:
+def verified(
+    start: float, until: float, dim: int = 2, version: int = 1, mission: str = "m1"
+) -> zlink.VerifiedMap:
     data = wire.build_map_envelope(
         move_map(dim),
         fleet="t",
-        mission_id="m1",
+        mission_id=mission,
         plan_version=version,
         start_time_unix_s=start,
         valid_until_unix_s=until,
@@ -52,11 +56,11 @@ def verified(start: float, until: float, dim: int = 2, version: int = 1) -> zlin
     return vm
 
 
-def fly(core: AgentCore, vm, t_from: float, t_to: float, rate_hz: float = 50.0):
+def fly(core: AgentCore, vm, t_from: float, t_to: float, rate_hz: float = 50.0, clock=EXACT):
     samples = []
     n = round((t_to - t_from) * rate_hz)
     for k in range(n + 1):
-        samples.append(core.tick(vm, t_from + k / rate_hz))
+        samples.append(core.tick(vm, t_from + k / rate_hz, clock))
     return samples
 
 
@@ -189,6 +193,7 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
         with lock:
             got.setdefault(msg.agent_id, []).append(msg)
 
+    clock_q = declare_time_queryable(rsession, "t")
     sub = rsession.declare_subscriber(wire.all_telemetry_key("t"), on_sample)
     alive: list[tuple[str, str]] = []
     live = rsession.liveliness().declare_subscriber(
@@ -226,6 +231,7 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
         live.undeclare()
         sub.undeclare()
         q.undeclare()
+        clock_q.undeclare()
         client.close()
     assert sorted(got) == [s.agent_id for s in specs]
     assert 40 <= runner.ticks <= 80  # 1.5 s at 50 Hz
@@ -236,6 +242,11 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
         assert len(samples) >= 40
         assert {s.state for s in samples} >= {wire.STATE_WAITING, wire.STATE_FLYING}
         assert all(s.plan_version == 5 for s in samples)  # the forged map was never flown
+        # the clock was measured through the server's time queryable (one machine: ~0)
+        synced = [s for s in samples if s.clock_offset_s is not None]
+        assert synced and all(abs(s.clock_offset_s) < 0.02 for s in synced)
+        assert all(0 <= s.clock_uncertainty_s < 0.02 for s in synced)
+
         assert [r.reason for r in rejected] == ["wrong_key"]
         # each agent flew its own part of the map, from its own reference position
         last = samples[-1]
@@ -260,3 +271,142 @@ def test_a_stalled_process_does_not_throw_the_vehicle_off_its_map() -> None:
     ref = max(s.tracking_error_m for s in (smooth.tick(vm, t) for t in times))
     assert worst < 2 * ref + 1e-4
     assert math.dist(stalled.state.position, smooth.state.position) < 1e-4
+
+
+# -- hold unless certified ---------------------------------------------------------------------
+
+
+def test_waiting_holds_where_it_is_and_a_start_off_the_setpoint_is_missed(caplog) -> None:
+    """1 m from its reference: it never flies there on its own, and does not join at t = 0."""
+    X = (1.0, -1.0)
+    core = AgentCore(
+        AgentSpec("a1", X, initial_position=(0.0, -1.0)),
+        PointMass2D(1.0, 30.0),
+        T0 - 1.0,
+        tracking_budget_m=0.05,
+    )
+    vm = verified(T0, T0 + 100.0)
+    before = fly(core, vm, T0 - 1.0, T0 - 0.02)
+    assert {s.state for s in before} == {wire.STATE_WAITING}
+    assert all(s.position == pytest.approx((0.0, -1.0), abs=1e-12) for s in before)
+    assert all(s.setpoint_position == pytest.approx((0.0, -1.0)) for s in before)
+    after = fly(core, vm, T0, T0 + 3.0)
+    assert {s.state for s in after} == {wire.STATE_MISSED_START}
+    assert all(s.position == pytest.approx((0.0, -1.0), abs=1e-12) for s in after)
+    assert core.missed == {"m1"} and core.joined is None
+    assert "missed the start of mission m1: 1.000 m" in caplog.text
+
+
+def test_within_the_tracking_budget_at_t0_the_agent_joins() -> None:
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    near = (1.03, -1.0)  # 3 cm off
+    ok = AgentCore(
+        AgentSpec("a1", X, near), PointMass2D(1.0, 30.0), T0 - 0.5, tracking_budget_m=0.05
+    )
+    tight = AgentCore(AgentSpec("a2", X, near), PointMass2D(1.0, 30.0), T0 - 0.5)
+    for core in (ok, tight):
+        fly(core, vm, T0 - 0.5, T0 - 0.02)
+    assert {s.state for s in fly(ok, vm, T0, T0 + 1.0)} == {wire.STATE_FLYING}
+    # a budget of 0 (plus the 5 mm slack) does not admit 3 cm
+    assert {s.state for s in fly(tight, vm, T0, T0 + 1.0)} == {wire.STATE_MISSED_START}
+
+
+def test_a_first_map_after_the_start_is_missed_unless_the_vehicle_is_on_its_setpoint() -> None:
+    """The late agent of issue 13: at its reference, 1 s into a 2 s map, does not join."""
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    late = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    fly(late, None, T0, T0 + 1.0)
+    s = fly(late, vm, T0 + 1.02, T0 + 3.0)
+    assert {x.state for x in s} == {wire.STATE_MISSED_START}
+    assert all(math.dist(x.position, X) < 1e-12 for x in s)
+    # a restarted process whose vehicle is in flight on its setpoint joins at once
+    placed = AgentCore(AgentSpec("a2", X), PointMass2D(1.0, 30.0), T0)
+    placed.place_on_map(vm, T0 + 1.0)
+    s = fly(placed, vm, T0 + 1.02, T0 + 1.9)
+    assert {x.state for x in s} == {wire.STATE_FLYING} and placed.joined == "m1"
+
+
+def test_a_second_mission_is_not_flown_to_from_the_first_ones_goal() -> None:
+    """Two missions in a row: after m1, the agent holds at m1's goal; m2 starts at X_i, far
+    from there, so the agent misses m2's start instead of flying an unchecked line back."""
+    X = (1.0, -1.0)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    m1 = verified(T0, T0 + 100.0)
+    fly(core, m1, T0, T0 + 3.0)
+    goal = core.state.position
+    m2 = verified(T0 + 5.0, T0 + 100.0, version=2, mission="m2")
+    waiting = fly(core, m2, T0 + 3.02, T0 + 4.98)
+    assert {s.state for s in waiting} == {wire.STATE_WAITING}
+    assert len({s.setpoint_position for s in waiting}) == 1  # one hold point: where it was
+    after = fly(core, m2, T0 + 5.0, T0 + 7.5)
+    assert {s.state for s in after} == {wire.STATE_MISSED_START}
+    for s in waiting + after:
+        assert math.dist(s.position, goal) < 1e-3 and math.dist(s.position, X) > 4.0
+
+
+def test_a_new_plan_version_of_the_joined_mission_is_flown_on() -> None:
+    X = (1.0, -1.0)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    fly(core, verified(T0, T0 + 100.0), T0, T0 + 1.0)
+    s = fly(core, verified(T0, T0 + 200.0, version=2), T0 + 1.02, T0 + 1.5)
+    assert {x.state for x in s} == {wire.STATE_FLYING}
+    assert max(x.tracking_error_m for x in s) < 0.02
+
+
+def test_an_unsynced_agent_does_not_fly_and_says_why(caplog) -> None:
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    for clock, why in (
+        (None, "clock offset unknown"),
+        (ClockEstimate(0.25, 0.001), "clock offset +250.0 ms is beyond the bound 20 ms"),
+        (ClockEstimate(0.0, 0.05), "uncertainty 50.0 ms"),
+    ):
+        caplog.clear()
+        core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0 - 0.5)
+        s = fly(core, vm, T0 - 0.5, T0 + 1.5, clock=clock)
+        assert {x.state for x in s} == {wire.STATE_UNSYNCED}
+        assert all(x.position == pytest.approx(X, abs=1e-12) for x in s)
+        assert why in caplog.text
+        assert s[-1].clock_offset_s == (None if clock is None else clock.offset_s)
+        assert s[-1].clock_uncertainty_s == (None if clock is None else clock.uncertainty_s)
+    # without a map it is unsynced too (a readiness check sees it is not ready)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    assert core.tick(None, T0, None).state == wire.STATE_UNSYNCED
+    # the bound is a setting
+    loose = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0, max_clock_offset_s=0.3)
+    assert loose.tick(vm, T0 - 0.5, ClockEstimate(0.25, 0.001)).state == wire.STATE_WAITING
+
+
+def test_mission_time_and_timestamps_are_on_the_servers_clock() -> None:
+    """An agent whose clock is 15 ms ahead (within the bound) flies the map on server time."""
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    ahead = ClockEstimate(-0.015, 0.001)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0 - 0.5 + 0.015)
+    s = fly(core, vm, T0 - 0.5 + 0.015, T0 + 1.0 + 0.015, clock=ahead)
+    at_start = next(x for x in s if x.state == wire.STATE_FLYING)
+    assert at_start.t_unix_s == pytest.approx(T0, abs=1e-9)  # local T0 + 15 ms
+    for x in s:
+        assert x.clock_offset_s == -0.015
+        if x.state == wire.STATE_FLYING:
+            sp = evaluate(vm.motion_map, x.t_unix_s - T0, X)[0]
+            assert x.setpoint_position == pytest.approx(sp, abs=1e-9)
+
+
+def test_an_agent_in_flight_keeps_flying_when_its_estimate_lapses() -> None:
+    """A mid-flight hold would be an uncertified stop: the agent flies on its last estimate."""
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    fly(core, vm, T0, T0 + 0.5)
+    s = fly(core, vm, T0 + 0.52, T0 + 1.5, clock=None)
+    assert {x.state for x in s} == {wire.STATE_FLYING}
+
+
+def test_bad_budget_and_clock_bound_name_the_field() -> None:
+    with pytest.raises(AgentConfigError, match="tracking_budget_m"):
+        AgentCore(AgentSpec("a1", (0.0, 0.0)), PointMass2D(1.0, 30.0), T0, tracking_budget_m=-1)
+    with pytest.raises(AgentConfigError, match="max_clock_offset_s"):
+        AgentCore(AgentSpec("a1", (0.0, 0.0)), PointMass2D(1.0, 30.0), T0, max_clock_offset_s=0)
