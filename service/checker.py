@@ -14,6 +14,12 @@ checks, at every sample,
 - the agent's disc (``radius_m``) inside the domain and clear of every obstacle (shapely,
   vectorised over the batch; z ranges in 3-D);
 
+and, given each sample's receive time (the Zenoh loop passes it), that the agent's clock agrees
+with the checker's: a sample stamped more than ``clock_ahead_s`` after it arrived, or an agent
+whose every one of its last ``clock_window`` samples arrived more than ``clock_latency_s`` after
+its stamp (the fastest of them bounds its clock's lag; transport jitter does not delay them
+all), is a ``clock`` violation, so a skewed or lying clock is caught;
+
 and notices agents that go silent (no sample for ``silent_after_s`` while the checker is
 connected) or vanish (liveliness token gone for ``lost_after_s``).  A router outage is not an
 agent fault: while the checker is disconnected nothing is judged silent or lost, and after it
@@ -29,6 +35,7 @@ from __future__ import annotations
 import functools
 import logging
 import math
+from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -198,6 +205,11 @@ class TelemetryChecker:
     silent_after_s: no sample for this long (s) while connected is a ``silent`` violation.
     lost_after_s: a liveliness token gone (or no sample) this long (s) makes the agent lost.
     stale_after_s: positions older than this (s) leave the separation check.
+    clock_latency_s: the latency bound, s: an agent whose last clock_window samples all
+        arrived later than this after their stamps has a clock behind the checker's.
+    clock_ahead_s: a sample stamped more than this (s) after the checker received it comes
+        from a clock ahead of the checker's.
+    clock_window: how many of an agent's latest samples the latency bound looks at (>= 1).
     """
 
     limits: CheckLimits
@@ -206,6 +218,9 @@ class TelemetryChecker:
     silent_after_s: float = 0.5
     lost_after_s: float = 1.0
     stale_after_s: float = 0.25
+    clock_latency_s: float = 0.1
+    clock_ahead_s: float = 0.05
+    clock_window: int = 10
     agents: dict[str, _Agent] = field(default_factory=dict)
     violations: list[wire.Violation] = field(default_factory=list)
     samples_checked: int = 0
@@ -218,6 +233,7 @@ class TelemetryChecker:
     _max_err: _Worst = field(default_factory=lambda: _Worst(-math.inf))
     _connected: bool = True
     _reconnected_at: float = -math.inf
+    _lags: dict[str, deque[float]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         lim = self.limits
@@ -275,8 +291,16 @@ class TelemetryChecker:
 
     # -- samples --------------------------------------------------------------------------
 
-    def check(self, samples: Sequence[wire.TelemetrySample]) -> list[wire.Violation]:
-        """Check one batch of samples (any order, any agents); returns the new violations."""
+    def check(
+        self,
+        samples: Sequence[wire.TelemetrySample],
+        received_unix_s: Sequence[float] | None = None,
+    ) -> list[wire.Violation]:
+        """Check one batch of samples (any order, any agents); returns the new violations.
+
+        received_unix_s: when the checker received each sample, s since the epoch (its own
+            clock), one per sample; None skips the clock check.
+        """
         lim = self.limits
         out: list[wire.Violation] = []
         batch = [
@@ -285,6 +309,12 @@ class TelemetryChecker:
             if (self.mission_id is None or s.mission_id in (None, self.mission_id))
             and s.dim == lim.dim
         ]
+        if received_unix_s is not None:
+            for s, rx in zip(samples, received_unix_s, strict=True):
+                if (self.mission_id is None or s.mission_id in (None, self.mission_id)) and (
+                    s.dim == lim.dim
+                ):
+                    self._check_clock(s, float(rx), out)
         if not batch:
             return out
         batch.sort(key=lambda s: s.t_unix_s)
@@ -375,6 +405,47 @@ class TelemetryChecker:
             lambda: (
                 f"{s.agent_id} is {err:.4g} m off its setpoint, above the budget "
                 f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m"
+            ),
+            out,
+        )
+
+    def _check_clock(self, s: wire.TelemetrySample, rx: float, out: list[wire.Violation]) -> None:
+        """The ``clock`` rule for one sample received at rx (s, the checker's clock)."""
+        lag = rx - s.t_unix_s
+        lags = self._lags.get(s.agent_id)
+        if lags is None:
+            lags = self._lags[s.agent_id] = deque(maxlen=max(1, int(self.clock_window)))
+        lags.append(lag)
+        aid = (s.agent_id,)
+        if lag < -self.clock_ahead_s:
+            self._episode(
+                "clock",
+                aid,
+                True,
+                s.t_unix_s,
+                lag,
+                -self.clock_ahead_s,
+                "s",
+                lambda: (
+                    f"{s.agent_id}'s sample is stamped {-lag:.3f} s after the checker received "
+                    f"it (tolerance {self.clock_ahead_s:.3g} s): its clock is ahead"
+                ),
+                out,
+            )
+            return
+        fastest = min(lags)
+        self._episode(
+            "clock",
+            aid,
+            len(lags) == lags.maxlen and fastest > self.clock_latency_s,
+            s.t_unix_s,
+            fastest,
+            self.clock_latency_s,
+            "s",
+            lambda: (
+                f"{s.agent_id}'s last {len(lags)} samples all arrived at least {fastest:.3f} s "
+                f"after their stamps (latency bound {self.clock_latency_s:.3g} s): its clock is "
+                "behind"
             ),
             out,
         )
@@ -635,6 +706,7 @@ class TelemetryChecker:
                 "min_separation_m": lim.min_separation_m,
                 "tracking_budget_m": lim.tracking_error_m,
                 "tracking_slack_m": lim.tracking_slack_m,
+                "clock_latency_s": self.clock_latency_s,
             },
             "violations": [v.to_dict() for v in self.violations],
             "violation_count": len(self.violations),

@@ -59,7 +59,8 @@ class Monitor:
         self.publish_violations = publish_violations
         self.on_violation = on_violation
         self.watch_router = watch_router
-        self._inbox: deque[bytes] = deque()
+        self._inbox: deque[tuple[bytes, float]] = deque()
+        """(payload, receive time s on self.clock) per telemetry message."""
         self._live: deque[tuple[str, bool, float]] = deque()
         self.malformed = 0
         """Telemetry messages that did not parse."""
@@ -79,7 +80,7 @@ class Monitor:
         """
         sub = self.session.declare_subscriber(
             wire.all_telemetry_key(self.fleet),
-            lambda s: self._inbox.append(s.payload.to_bytes()),
+            lambda s: self._inbox.append((s.payload.to_bytes(), self.clock())),
         )
         live = self.session.liveliness().declare_subscriber(
             wire.all_alive_key(self.fleet), self._on_live, history=True
@@ -125,8 +126,9 @@ class Monitor:
             else:
                 self.checker.agent_gone(aid, t)
         batch: list[wire.TelemetrySample] = []
+        received: list[float] = []
         while self._inbox:
-            data = self._inbox.popleft()
+            data, rx = self._inbox.popleft()
             try:
                 msg = wire.parse_agent_message(data)
             except wire.WireFormatError:
@@ -136,7 +138,9 @@ class Monitor:
                 self.checker.note_rejection(msg)
             else:
                 batch.append(msg)
-        new = self.checker.check(batch) + self.checker.check_silence(now)
+                received.append(rx)
+        new = self.checker.check(batch, received) + self.checker.check_silence(now)
+
         for v in new:
             log.warning("violation: %s %s: %s", v.check, ",".join(v.agents), v.message)
             if pub is not None and self.publish_violations:

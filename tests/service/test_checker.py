@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 from shapely.geometry import box
 
 from firmware_sim import wire
@@ -76,3 +77,46 @@ def test_each_obstacle_violation_names_the_obstacle_that_was_touched() -> None:
         ("obstacle", ("a01", "east"), "t = 0.000 s: a01 at (0.950, 0.000) touches obstacle east "
          "(radius 0.1 m)"),
     ]  # fmt: skip
+
+
+def _stream(checker: TelemetryChecker, agent: str, t0: float, lag_s, n: int, x: float = 0.0):
+    """n samples of one agent at 50 Hz from t0, each received lag_s(k) s after its stamp."""
+    out = []
+    for k in range(n):
+        t = t0 + k * 0.02
+        out += checker.check([_sample(agent, t, x, 0.0)], [t + lag_s(k)])
+    return out
+
+
+def test_a_clock_behind_is_a_clock_violation_and_jitter_is_not() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    # an honest agent: 1 ms latency with stalls of up to 0.4 s in every third sample
+    assert _stream(checker, "good", T0, lambda k: 0.4 if k % 3 == 0 else 0.001, 60) == []
+    # a clock 0.25 s behind: every sample looks 0.25 s old when it arrives
+    new = _stream(checker, "skewed", T0, lambda k: 0.251, 30, x=5.0)
+    assert [(v.check, v.agents) for v in new] == [("clock", ("skewed",))]
+    v = new[0]
+    assert v.value == pytest.approx(0.251) and v.limit == 0.1 and v.unit == "s"
+    assert v.t_unix_s == pytest.approx(T0 + 9 * 0.02)  # the tenth sample fills the window
+    assert "clock is behind" in v.message
+    assert checker.report()["limits"]["clock_latency_s"] == 0.1
+
+
+def test_a_clock_ahead_is_caught_at_its_first_sample_and_the_episode_ends_when_it_agrees() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    new = _stream(checker, "fast", T0, lambda k: -0.25, 5)
+    assert len(new) == 1 and new[0].check == "clock" and new[0].value == pytest.approx(-0.25)
+    assert "ahead" in new[0].message and new[0].t_unix_s == T0
+    assert _stream(checker, "fast", T0 + 1.0, lambda k: 0.001, 5) == []  # fixed: episode closed
+    again = _stream(checker, "fast", T0 + 2.0, lambda k: -0.25, 2)
+    assert len(again) == 1  # a new episode
+
+
+def test_without_receive_times_there_is_no_clock_check() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    assert checker.check([_sample("a00", T0 + 100.0, 0.0, 0.0)]) == []
+    with pytest.raises(ValueError):
+        checker.check([_sample("a00", T0, 0.0, 0.0)], [])  # one receive time per sample
