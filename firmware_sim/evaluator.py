@@ -57,13 +57,28 @@ def evaluate(m: MotionMap, t: float, X: Sequence[float]) -> tuple[Vector, Vector
     Returns (x, v, a): position m, velocity m/s, acceleration m/s^2, each a tuple of length dim.
     """
     ph, tau, moving = _phase_at(m, t)
-    _t0, T, deriv, c0, dc, psi0, dpsi, S0, dS = ph
-    s, s1, s2, _ = deriv(tau)
+    T = ph[1]
+    s, s1, s2, _ = ph[2](tau)
     if moving:
         sd = s1 / T
         sdd = s2 / (T * T)
     else:
         sd = sdd = 0.0
+    return evaluate_on_path(m, ph, s, sd, sdd, X)
+
+
+def evaluate_on_path(
+    m: MotionMap, ph: tuple, s: float, sd: float, sdd: float, X: Sequence[float]
+) -> tuple[Vector, Vector, Vector]:
+    """Setpoint of one agent at path parameter s of a phase, moving along it at given rates.
+
+    m: the motion map; ph: the phase's packed constants (``m._packed[k]``).
+    s: path parameter, 1, in [0, 1]; sd: ds/dt, 1/s; sdd: d2s/dt2, 1/s^2.
+    X: the agent's reference position X_i, m, length dim.
+    Returns (x, v, a): m, m/s, m/s^2, each a tuple of length dim.  :func:`evaluate` calls it with
+    the phase's own profile, :mod:`firmware_sim.stop` with a brake's: one code path for both.
+    """
+    _t0, _T, _deriv, c0, dc, psi0, dpsi, S0, dS = ph
     xbar, cr, sr = m._ref
     dx = X[0] - xbar[0]
     dy = X[1] - xbar[1]
@@ -209,7 +224,6 @@ def phase_state(m: MotionMap, k: int, t: np.ndarray | Sequence[float] | float) -
     phase k).  Costs O(K), independent of the number of phases.
     """
     t = np.atleast_1d(np.asarray(t, dtype=float)).ravel()
-    n = m.dim
     ph = m.phases[k]
     T = ph.duration_s
     tau = np.clip((t - ph.t0_s) / T, 0.0, 1.0)
@@ -218,6 +232,25 @@ def phase_state(m: MotionMap, k: int, t: np.ndarray | Sequence[float] | float) -
     s = np.where(t <= 0.0, 0.0, np.where(t >= m.duration_s, 1.0, s))
     sd = np.where(moving, s1 / T, 0.0)
     sdd = np.where(moving, s2 / (T * T), 0.0)
+    return path_state(m, k, t, s, sd, sdd)
+
+
+def path_state(
+    m: MotionMap, k: int, t: np.ndarray, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray
+) -> AffineState:
+    """Q, D, c and their time derivatives on phase k's path at parameters s, moving at rates sd.
+
+    m: the motion map; k: the phase's index; t: the times they stand for, s, shape (K,) (stored
+    only); s: path parameters, 1, shape (K,), in [0, 1]; sd: ds/dt, 1/s, shape (K,);
+    sdd: d2s/dt2, 1/s^2, shape (K,).  :func:`phase_state` calls it with the phase's own
+    profile, :mod:`firmware_sim.stop` with a brake's, and the stop certificate with constant
+    rates: one code path for all.
+    """
+    n = m.dim
+    ph = m.phases[k]
+    s = np.asarray(s, dtype=float)
+    sd = np.asarray(sd, dtype=float)
+    sdd = np.asarray(sdd, dtype=float)
 
     c0 = np.asarray(ph.start.center, dtype=float)
     dc = np.asarray(ph.end.center, dtype=float) - c0

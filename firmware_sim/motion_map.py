@@ -29,7 +29,16 @@ MAP_FORMAT = "continuum-fleet/motion-map"
 """The ``format`` tag of a map dictionary."""
 
 MAP_FORMAT_VERSION = 1
-"""The version of the map dictionary's layout."""
+"""The version of the layout a map without brake figures is written in (every build reads it)."""
+
+MAP_FORMAT_VERSION_BRAKES = 2
+"""The version of the layout a map with brake figures is written in: version 1 plus a per-phase
+``brake_s2`` (see :attr:`Phase.brake_s2`).  A map is written in the lowest version that holds
+it, so a map without brakes stays byte-identical to version 1; both versions are read, and a
+version-1 map reads with every brake 0 (its stops fall back to finishing the phase)."""
+
+MAP_FORMAT_VERSIONS = (MAP_FORMAT_VERSION, MAP_FORMAT_VERSION_BRAKES)
+"""Every version :meth:`MotionMap.from_dict` reads."""
 
 _CONTIGUITY_TOL_S = 1e-9
 
@@ -108,6 +117,13 @@ class Phase:
     """Box pose at t0_s."""
     end: BoxPose
     """Box pose at t0_s + duration_s."""
+    brake_s2: float = 0.0
+    """beta, the largest certified path deceleration of a stop in this phase, 1/s^2, >= 0.
+
+    A stop from inside the phase slows the path parameter s to rest with |d2s/dt2| <= beta
+    (:mod:`firmware_sim.stop`); the stop certificate (:mod:`service.stop_certificate`) proves
+    the actuator limits for every such stop.  0: no brake certified, a stop finishes the phase.
+    """
 
     @property
     def t1_s(self) -> float:
@@ -119,15 +135,18 @@ class Phase:
         """The profile object named by :attr:`profile`."""
         return PROFILES[self.profile]
 
-    def to_dict(self) -> dict[str, Any]:
-        """Wire form of the phase."""
-        return {
+    def to_dict(self, brakes: bool = False) -> dict[str, Any]:
+        """Wire form of the phase; ``brakes``: include ``brake_s2`` (the version-2 layout)."""
+        out = {
             "t0_s": self.t0_s,
             "duration_s": self.duration_s,
             "profile": self.profile,
             "from": self.start.to_dict(),
             "to": self.end.to_dict(),
         }
+        if brakes:
+            out["brake_s2"] = self.brake_s2
+        return out
 
 
 @dataclass(frozen=True)
@@ -177,6 +196,15 @@ class MotionMap:
             ph.end.validate(self.dim, f"{what}.to")
             if k > 0 and ph.start != self.phases[k - 1].end:
                 raise MapFormatError(f"{what}.from must equal phases[{k - 1}].to")
+            if (
+                isinstance(ph.brake_s2, bool)
+                or not isinstance(ph.brake_s2, int | float)
+                or not (math.isfinite(ph.brake_s2) and ph.brake_s2 >= 0.0)
+            ):
+                raise MapFormatError(
+                    f"{what}.brake_s2 must be a finite number >= 0 (0: no brake certified), "
+                    f"got {ph.brake_s2!r}"
+                )
             t_expected = ph.t1_s
         first = self.phases[0].start
         if (
@@ -208,17 +236,27 @@ class MotionMap:
         """The box pose held after the last phase."""
         return self.phases[-1].end
 
+    @property
+    def has_brakes(self) -> bool:
+        """Whether any phase has a certified brake (the map is then written as version 2)."""
+        return any(ph.brake_s2 > 0.0 for ph in self.phases)
+
     def to_dict(self) -> dict[str, Any]:
-        """The wire dictionary agents receive (JSON-serialisable, independent of N)."""
+        """The wire dictionary agents receive (JSON-serialisable, independent of N).
+
+        Version 1 when no phase has a brake (byte-identical to maps before brakes existed),
+        version 2 with every phase's ``brake_s2`` otherwise.
+        """
+        brakes = self.has_brakes
         return {
             "format": MAP_FORMAT,
-            "version": MAP_FORMAT_VERSION,
+            "version": MAP_FORMAT_VERSION_BRAKES if brakes else MAP_FORMAT_VERSION,
             "dim": self.dim,
             "reference": {
                 "center": list(self.reference_center),
                 "yaw_rad": self.reference_yaw_rad,
             },
-            "phases": [ph.to_dict() for ph in self.phases],
+            "phases": [ph.to_dict(brakes) for ph in self.phases],
         }
 
     @classmethod
@@ -228,10 +266,11 @@ class MotionMap:
             raise MapFormatError("a motion map must be a JSON object")
         if data.get("format") != MAP_FORMAT:
             raise MapFormatError(f"format must be {MAP_FORMAT!r}, got {data.get('format')!r}")
-        if data.get("version") != MAP_FORMAT_VERSION:
+        version = data.get("version")
+        if isinstance(version, bool) or version not in MAP_FORMAT_VERSIONS:
             raise MapFormatError(
-                f"version {data.get('version')!r} is not supported (this build reads "
-                f"{MAP_FORMAT_VERSION})"
+                f"version {version!r} is not supported (this build reads "
+                f"{', '.join(map(str, MAP_FORMAT_VERSIONS))})"
             )
         extra = set(data) - {"format", "version", "dim", "reference", "phases"}
         if extra:
@@ -249,9 +288,16 @@ class MotionMap:
         for k, raw in enumerate(raw_phases):
             what = f"phases[{k}]"
             keys = {"t0_s", "duration_s", "profile", "from", "to"}
+            if version == MAP_FORMAT_VERSION_BRAKES:
+                keys.add("brake_s2")
             if not isinstance(raw, dict) or set(raw) != keys:
-                raise MapFormatError(f"{what}: expected an object with keys {sorted(keys)}")
-            for key in ("t0_s", "duration_s"):
+                raise MapFormatError(
+                    f"{what}: expected an object with keys {sorted(keys)} (map version {version})"
+                )
+            numbers = (
+                ("t0_s", "duration_s", "brake_s2") if "brake_s2" in keys else ("t0_s", "duration_s")
+            )
+            for key in numbers:
                 if isinstance(raw[key], bool) or not isinstance(raw[key], int | float):
                     raise MapFormatError(f"{what}.{key}: expected a number")
             if not isinstance(raw["profile"], str):
@@ -263,6 +309,7 @@ class MotionMap:
                     profile=raw["profile"],
                     start=BoxPose.from_dict(raw["from"], dim, f"{what}.from"),
                     end=BoxPose.from_dict(raw["to"], dim, f"{what}.to"),
+                    brake_s2=float(raw.get("brake_s2", 0.0)),
                 )
             )
         yaw = ref["yaw_rad"]

@@ -4,7 +4,9 @@ A hand-made route is a list of box poses; phase k moves the box from pose k-1 (p
 start box) to pose k.  A phase with ``duration_s`` keeps it; one without gets the minimum time
 under the actuator limits (:mod:`service.timing`).  The plan is then certified
 (:mod:`service.certificate`); minimum-time phases whose proof is left within its slack are
-lengthened slightly and certified again.
+lengthened slightly and certified again.  Last, each phase gets its certified brake rate
+(:mod:`service.stop_certificate`) when ``brakes`` is on, and the plan the worst stopping time and
+distance from any instant.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
 from service.scenario import Scenario
+from service.stop_certificate import StopFigures, brake_rates, stop_figures
 from service.swarm import ReferenceStats
 from service.timing import TIMING_MARGIN
 
@@ -52,13 +55,19 @@ class Plan:
     """What was proven."""
     route_search: RouteResult | None = None
     """How the route was found, when the planner searched it."""
+    stop: StopFigures | None = None
+    """What is proven about a stop from any instant (with the map's own brake rates)."""
 
 
-def plan(scenario: Scenario, *, expired: Callable[[], bool] = lambda: False) -> Plan:
+def plan(
+    scenario: Scenario, *, expired: Callable[[], bool] = lambda: False, brakes: bool = False
+) -> Plan:
     """Time and certify a scenario's route, searching one first when it has none.
 
     expired: the route search's budget (called between candidates; see
-    :func:`service.route_planner.plan_route`).  Raises ScenarioError for an untimeable route,
+    :func:`service.route_planner.plan_route`).  brakes: attach each phase's certified brake
+    rate to the map (a map with brakes is written as map version 2, which the plan document must
+    accept; without, every stop finishes its phase).  Raises ScenarioError for an untimeable route,
     NoRouteError when no route can be found.
     """
     search = None
@@ -110,4 +119,6 @@ def plan(scenario: Scenario, *, expired: Callable[[], bool] = lambda: False) -> 
         PhasePlan(step.name, kind, tm.min_duration_s)
         for step, kind, tm in zip(scenario.route, kinds, timings, strict=True)
     )
-    return Plan(scenario, m, stats, phases, cert, search)
+    if brakes:  # a stop keeps to the certified path, so the certificate above still holds
+        m = build_map(scenario.dim, poses, durations, profiles, brake_rates(scenario, m, stats))
+    return Plan(scenario, m, stats, phases, cert, search, stop_figures(scenario, m, stats))

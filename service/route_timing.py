@@ -7,6 +7,8 @@ here so that neither imports the other.  Pure: no I/O, no clocks.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from firmware_sim.evaluator import affine_state
@@ -43,13 +45,22 @@ def route_poses(scenario: Scenario) -> list[BoxPose]:
 
 
 def build_map(
-    dim: int, poses: list[BoxPose], durations: list[float], profiles: list[str]
+    dim: int,
+    poses: list[BoxPose],
+    durations: list[float],
+    profiles: list[str],
+    brakes: Sequence[float] | None = None,
 ) -> MotionMap:
-    """The motion map through ``poses`` with phase durations (s) and profile names, one each."""
+    """The motion map through ``poses`` with phase durations (s) and profile names, one each.
+
+    brakes: each phase's certified brake rate, 1/s^2 (:func:`service.stop_certificate.brake_rates`),
+    or None for none (every stop then finishes its phase).
+    """
     phases = []
     t = 0.0
-    for k, (T, prof) in enumerate(zip(durations, profiles, strict=True)):
-        phases.append(Phase(t, T, prof, poses[k], poses[k + 1]))
+    rates = brakes if brakes is not None else [0.0] * len(durations)
+    for k, (T, prof, beta) in enumerate(zip(durations, profiles, rates, strict=True)):
+        phases.append(Phase(t, T, prof, poses[k], poses[k + 1], brake_s2=float(beta)))
         t += T
     return MotionMap(
         dim=dim,
