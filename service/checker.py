@@ -46,6 +46,7 @@ from scipy.spatial import cKDTree
 from shapely.geometry import Polygon
 
 from firmware_sim import wire
+from service.schemas.plan import PlanDocument
 
 # the logger keeps the monitor's name: operators filter the checker's lines by it
 log = logging.getLogger("continuum_fleet.monitor")
@@ -111,67 +112,48 @@ class CheckLimits:
         return self.tracking_error_m + self.tracking_slack_m
 
     @classmethod
-    def from_plan(cls, plan_doc: dict[str, Any], *, tracking_slack_m: float = 0.005) -> CheckLimits:
-        """Limits from a plan document (its ``scenario``) as the pipeline writes it.
+    def from_plan(cls, plan: PlanDocument, *, tracking_slack_m: float = 0.005) -> CheckLimits:
+        """Limits from a plan document's scenario.
 
         tracking_slack_m: slack on the tracking budget, m, >= 0.
         Raises :class:`MonitorConfigError` naming the field.
         """
-        sc = plan_doc.get("scenario") if isinstance(plan_doc, dict) else None
-        if not isinstance(sc, dict):
-            raise MonitorConfigError("plan.scenario: expected the validated scenario object")
-        dim = sc.get("dim")
-        if dim not in (2, 3):
-            raise MonitorConfigError(f"scenario.dim: expected 2 or 3, got {dim!r}")
-        lim = sc.get("limits") or {}
-        if "min_separation_m" not in lim:
+        sc = plan.scenario
+        lim = sc.limits
+        if lim.min_separation_m is None:
             raise MonitorConfigError("scenario.limits.min_separation_m: missing")
-        agents = sc.get("agents") or {}
 
-        def poly(points: Any, what: str) -> Polygon:
-            try:
-                p = Polygon([tuple(map(float, q[:2])) for q in points])
-            except (TypeError, ValueError):
-                raise MonitorConfigError(f"{what}: expected a list of [x, y] points") from None
+        def poly(points: list[list[float]], what: str) -> Polygon:
+            p = Polygon([(q[0], q[1]) for q in points])
             if not p.is_valid or p.area <= 0:
                 raise MonitorConfigError(f"{what}: not a valid polygon")
             return p
 
-        def zr(value: Any) -> tuple[float, float] | None:
-            return None if value is None else (float(value[0]), float(value[1]))
+        def zr(value: list[float] | None) -> tuple[float, float] | None:
+            return None if value is None else (value[0], value[1])
 
         obstacles = tuple(
-            Obstacle(
-                str(ob.get("name", f"obstacle {k}")),
-                poly(ob.get("polygon"), f"scenario.obstacles[{k}].polygon"),
-                zr(ob.get("z_range")),
-            )
-            for k, ob in enumerate(sc.get("obstacles") or [])
+            Obstacle(ob.name, poly(ob.polygon, f"scenario.obstacles[{k}].polygon"), zr(ob.z_range))
+            for k, ob in enumerate(sc.obstacles)
         )
-        dom = sc.get("domain")
-        goal = sc.get("goal") or {}
-        size = goal.get("size")
-        yaw = goal.get("yaw_deg")
+        dom = sc.domain
+        goal = sc.goal
         return cls(
-            dim=int(dim),
-            min_separation_m=float(lim["min_separation_m"]),
-            max_force_N=_opt(lim.get("max_force_N")),
-            min_thrust_N=_opt(lim.get("min_thrust_N")),
-            max_thrust_N=_opt(lim.get("max_thrust_N")),
-            tracking_error_m=float(lim.get("tracking_error_m") or 0.0),
+            dim=sc.dim,
+            min_separation_m=lim.min_separation_m,
+            max_force_N=lim.max_force_N,
+            min_thrust_N=lim.min_thrust_N,
+            max_thrust_N=lim.max_thrust_N,
+            tracking_error_m=lim.tracking_error_m,
             tracking_slack_m=float(tracking_slack_m),
-            radius_m=float(agents.get("radius_m") or 0.0),
-            domain=None if not dom else poly(dom.get("polygon"), "scenario.domain.polygon"),
-            domain_z=None if not dom else zr(dom.get("z_range")),
+            radius_m=sc.agents.radius_m,
+            domain=None if dom is None else poly(dom.polygon, "scenario.domain.polygon"),
+            domain_z=None if dom is None else zr(dom.z_range),
             obstacles=obstacles,
-            goal_center=None if goal.get("center") is None else tuple(map(float, goal["center"])),
-            goal_size=None if size is None else tuple(map(float, size)),
-            goal_yaw_rad=0.0 if yaw is None else math.radians(float(yaw)),
+            goal_center=tuple(goal.center),
+            goal_size=None if goal.size is None else tuple(goal.size),
+            goal_yaw_rad=0.0 if goal.yaw_deg is None else math.radians(goal.yaw_deg),
         )
-
-
-def _opt(v: Any) -> float | None:
-    return None if v is None else float(v)
 
 
 @dataclass

@@ -39,6 +39,7 @@ from cryptography.hazmat.primitives.serialization import (
 
 from firmware_sim import wire, zlink
 from firmware_sim.motion_map import MapFormatError, MotionMap
+from service.schemas.plan import PlanDocument
 
 log = logging.getLogger("continuum_fleet.distribution")
 
@@ -147,20 +148,16 @@ def load_or_create_signing_key(data_dir: Path) -> Ed25519PrivateKey:
     return key
 
 
-def motion_map_of(plan_doc: dict[str, Any]) -> MotionMap:
-    """The :class:`MotionMap` in a plan document (its ``motion_map`` wire dict).
+def motion_map_of(plan: PlanDocument) -> MotionMap:
+    """The :class:`MotionMap` a plan document carries (its ``motion_map``).
 
-    Raises :class:`PlanDocumentError` naming the field.
+    Raises :class:`PlanDocumentError` naming the field when the map breaks a rule the schema
+    does not state (contiguous phases, poses of the right length, a known profile, ...).
     """
-    if not isinstance(plan_doc, dict) or not isinstance(plan_doc.get("motion_map"), dict):
-        raise PlanDocumentError(
-            "plan_doc.motion_map: expected the motion map's wire dictionary; pass the plan "
-            "document made by service.pipeline.plan_document"
-        )
     try:
-        return MotionMap.from_dict(plan_doc["motion_map"])
+        return MotionMap.from_dict(plan.motion_map.to_wire())
     except MapFormatError as exc:
-        raise PlanDocumentError(f"plan_doc.motion_map: {exc}") from None
+        raise PlanDocumentError(f"plan.motion_map: {exc}") from None
 
 
 @dataclass
@@ -170,7 +167,7 @@ class _Mission:
     motion_map: MotionMap | None
     start_time_unix_s: float
     valid_until_unix_s: float
-    plan_doc: dict[str, Any] | None = field(default=None, repr=False)
+    plan_doc: PlanDocument | None = field(default=None, repr=False)
 
 
 class Distributor:
@@ -191,7 +188,7 @@ class Distributor:
         *,
         clock: Callable[[], float] = time.time,
         private_key: Ed25519PrivateKey | None = None,
-        on_publish: Callable[[str, dict[str, Any], dict[str, Any]], None] | None = None,
+        on_publish: Callable[[str, PlanDocument, dict[str, Any]], None] | None = None,
     ) -> None:
         self.settings = settings
         self.clock = clock
@@ -267,7 +264,7 @@ class Distributor:
         return self._last_version
 
     def publish(
-        self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
+        self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
     ) -> dict[str, Any]:
         """Sign and publish a mission's map; the queryable serves it from now on.
 
@@ -308,7 +305,7 @@ class Distributor:
         m: MotionMap,
         start: float,
         until: float,
-        plan_doc: dict[str, Any] | None,
+        plan_doc: PlanDocument | None,
     ) -> dict[str, Any]:
         session = self._require_session()
         with self._lock:
@@ -424,7 +421,7 @@ class ZenohPublisher:
         """The final report of each mission checked here."""
 
     def publish(
-        self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
+        self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
     ) -> dict[str, Any]:
         """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch)."""
         self.distributor.open()
@@ -447,7 +444,7 @@ class ZenohPublisher:
         return result
 
     def _start_checker(
-        self, mission_id: str, plan_doc: dict[str, Any], result: dict[str, Any]
+        self, mission_id: str, plan_doc: PlanDocument, result: dict[str, Any]
     ) -> None:
         from service.checker import CheckLimits, TelemetryChecker
         from service.monitor import Monitor

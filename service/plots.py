@@ -47,6 +47,7 @@ from service.flight_trace import (
 from service.geometry import box_corners_xy
 from service.pipeline import LoadedPlan, load_plan_document
 from service.scenario import GRAVITY_MPS2
+from service.schemas.plan import PlanDocument
 
 __all__ = [
     "FIGURE_NAMES",
@@ -114,7 +115,7 @@ def _times(lp: LoadedPlan, n_samples: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def compute_series(
-    doc: dict[str, Any] | LoadedPlan, n_samples: int = DEFAULT_SAMPLES
+    doc: dict[str, Any] | PlanDocument | LoadedPlan, n_samples: int = DEFAULT_SAMPLES
 ) -> PlanSeries:
     """The curves of a plan document.
 
@@ -404,8 +405,8 @@ def plot_eigenvalues(series: PlanSeries, path: Path) -> Path:
     for j in range(series.dim):
         label = names[j] if j < series.dim - 1 else f"sigma_{series.dim} (smallest)"
         ax.plot(series.t, series.sigma[:, j], lw=1.6, label=label)
-    cert = lp.document.get("certificate") or {}
-    if cert.get("min_sigma_Q") is not None:
+    cert = lp.document.certificate
+    if cert.min_sigma_Q is not None:
         k = int(np.argmin(series.sigma[:, -1]))
         ax.plot(
             series.t[k],
@@ -413,7 +414,7 @@ def plot_eigenvalues(series: PlanSeries, path: Path) -> Path:
             "v",
             color="#d62728",
             ms=7,
-            label=f"min sigma = {cert['min_sigma_Q']:.4g}",
+            label=f"min sigma = {cert.min_sigma_Q:.4g}",
         )
     _phase_lines(ax, series)
     ax.axhline(0.0, color="#d62728", lw=0.8, ls="--", label="fold (0)")
@@ -429,9 +430,9 @@ def plot_eigenvalues(series: PlanSeries, path: Path) -> Path:
 def binding_agents(lp: LoadedPlan) -> list[int]:
     """Each phase's binding agent (the actuator peak), without repeats, in phase order."""
     out: list[int] = []
-    for ph in lp.document.get("phases", []):
-        a = ph.get("binding_agent")
-        if isinstance(a, int) and 0 <= a < len(lp.reference_positions) and a not in out:
+    for ph in lp.document.phases:
+        a = ph.binding_agent
+        if 0 <= a < len(lp.reference_positions) and a not in out:
             out.append(a)
     return out
 
@@ -475,10 +476,10 @@ def plot_actuator(series: PlanSeries, path: Path, agents: Sequence[int] = ()) ->
             min_thrust, color="#9467bd", ls="--", lw=1.2, label=f"min thrust {min_thrust:g} N"
         )
         what, unit = "thrust |m (a + g)|", "thrust (N)"
-    for ph in lp.document.get("phases", []):
-        peak = ph.get("peak_force_N", ph.get("peak_thrust_N"))
-        if peak is not None and ph.get("peak_t_s") is not None:
-            ax.plot(ph["peak_t_s"], peak, "v", color="#d62728", ms=6)
+    for ph in lp.document.phases:
+        peak = ph.peak_force_N if series.dim == 2 else ph.peak_thrust_N
+        if peak is not None and ph.peak_t_s is not None:
+            ax.plot(ph.peak_t_s, peak, "v", color="#d62728", ms=6)
     _phase_lines(ax, series)
     ax.set_xlabel("t (s)")
     ax.set_ylabel(unit)
@@ -493,7 +494,7 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
     """Separation and clearances against time, with the limits and worst points."""
     lp = series.plan
     lim = lp.scenario.limits
-    cert = lp.document.get("certificate") or {}
+    cert = lp.document.certificate
     fig = _new_figure(8.0, 6.4)
     ax_s, ax_c = fig.subplots(2, 1, sharex=True)
     if series.separation is not None:
@@ -521,14 +522,14 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
             lw=1.0,
             label=f"max separation {lim.max_separation_m:g} m",
         )
-    if cert.get("min_separation_m") is not None:
+    if cert.min_separation_m is not None:
         ax_s.plot(
-            cert["min_separation_t_s"],
-            cert["min_separation_m"],
+            cert.min_separation_t_s,
+            cert.min_separation_m,
             "v",
             color="#d62728",
             ms=7,
-            label=f"worst {cert['min_separation_m']:.4g} m",
+            label=f"worst {cert.min_separation_m:.4g} m",
         )
     ax_s.set_ylabel("distance (m)")
     ax_s.set_ylim(bottom=0.0)
@@ -537,26 +538,25 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
     ax_s.set_title(_title(lp, "separation and clearances"))
     if series.obstacle_clearance is not None:
         ax_c.plot(series.t, series.obstacle_clearance, lw=1.6, label="obstacle clearance")
-        if cert.get("min_obstacle_clearance_m") is not None:
+        if cert.min_obstacle_clearance_m is not None:
             ax_c.plot(
-                cert["min_obstacle_clearance_t_s"],
-                cert["min_obstacle_clearance_m"],
+                cert.min_obstacle_clearance_t_s,
+                cert.min_obstacle_clearance_m,
                 "v",
                 color="#d62728",
                 ms=7,
-                label=f"worst {cert['min_obstacle_clearance_m']:.3g} m "
-                f"({cert.get('closest_obstacle')})",
+                label=f"worst {cert.min_obstacle_clearance_m:.3g} m ({cert.closest_obstacle})",
             )
     if series.domain_clearance is not None:
         ax_c.plot(series.t, series.domain_clearance, lw=1.3, label="domain clearance")
-        if cert.get("min_domain_clearance_m") is not None:
+        if cert.min_domain_clearance_m is not None:
             ax_c.plot(
-                cert["min_domain_clearance_t_s"],
-                cert["min_domain_clearance_m"],
+                cert.min_domain_clearance_t_s,
+                cert.min_domain_clearance_m,
                 "^",
                 color="#ff7f0e",
                 ms=7,
-                label=f"worst domain {cert['min_domain_clearance_m']:.3g} m",
+                label=f"worst domain {cert.min_domain_clearance_m:.3g} m",
             )
     ax_c.axhline(0.0, color="#d62728", ls="--", lw=1.2, label="limit 0 m (inflated box)")
     for ax in (ax_s, ax_c):
@@ -569,7 +569,7 @@ def plot_margins(series: PlanSeries, path: Path) -> Path:
 
 
 def write_plan_figures(
-    doc: dict[str, Any],
+    doc: dict[str, Any] | PlanDocument,
     out_dir: Path | str,
     *,
     times: Sequence[float] | None = None,
@@ -601,7 +601,7 @@ def write_plan_figures(
 
 
 def write_telemetry_overlay(
-    doc: dict[str, Any],
+    doc: dict[str, Any] | PlanDocument,
     telemetry: Any,
     path: Path | str,
     *,

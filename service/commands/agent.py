@@ -3,7 +3,8 @@ map from their own reference positions and publish telemetry (see :mod:`firmware
 
 Exit status: 0 when stopped (SIGTERM, Ctrl-C, ``--duration-s``), 2 on bad options, 3 when no
 router could be reached.  Imports stay inside the functions: the command imports only the
-firmware side (numpy, zenoh, cryptography) unless ``--plan`` holds generated positions.
+firmware side (numpy, zenoh, cryptography) and, with ``--plan``, the plan document's schema
+(pydantic); the planner only when ``--plan`` holds generated positions.
 """
 
 from __future__ import annotations
@@ -164,13 +165,13 @@ def cmd_agent(args: argparse.Namespace) -> int:
             )
             return 2
         refs = [(i, tuple(X[i].tolist())) for i in wanted]
-        lim = doc["scenario"]["limits"]
-        mass = mass if mass is not None else doc["agents"]["mass_kg"]
-        max_force = max_force if max_force is not None else lim.get("max_force_N")
-        min_thrust = min_thrust if min_thrust is not None else lim.get("min_thrust_N")
-        max_thrust = max_thrust if max_thrust is not None else lim.get("max_thrust_N")
+        lim = doc.scenario.limits
+        mass = mass if mass is not None else doc.agents.mass_kg
+        max_force = max_force if max_force is not None else lim.max_force_N
+        min_thrust = min_thrust if min_thrust is not None else lim.min_thrust_N
+        max_thrust = max_thrust if max_thrust is not None else lim.max_thrust_N
         if tilt_deg is None:
-            tilt_deg = lim.get("max_tilt_deg")
+            tilt_deg = lim.max_tilt_deg
     else:
         print("fleet agent: give --reference X Y [Z], or --index I with --plan", file=sys.stderr)
         return 2

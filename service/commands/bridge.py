@@ -4,7 +4,8 @@ Exit status: 0 when stopped (SIGTERM, Ctrl-C, ``--duration-s``), 2 on bad option
 router could be reached, 4 when the vehicle could not be flown within the retry bounds.
 
 Imports stay inside the functions: the bridge runs on an onboard computer next to the autopilot,
-and needs only the firmware side (pymavlink, zenoh, numpy, cryptography).
+and needs only the firmware side (pymavlink, zenoh, numpy, cryptography) and, with ``--plan``,
+the plan document's schema (pydantic).
 """
 
 from __future__ import annotations
@@ -212,7 +213,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         x, y, z = (float(v) for v in X[args.index])  # 3 columns, checked above
         ref = (x, y, z)
         if max_thrust is None:
-            max_thrust = (doc.get("scenario") or {}).get("limits", {}).get("max_thrust_N")
+            max_thrust = doc.scenario.limits.max_thrust_N
     else:
         raise ValueError("give --reference X,Y,Z, or --index K with --plan PLAN")
     if args.duration_s is not None and not args.duration_s > 0:

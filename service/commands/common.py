@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from service.errors import FleetError
+    from service.schemas.plan import PlanDocument
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 """The Zenoh router endpoint a fleet process connects to (or listens on) unless told otherwise."""
@@ -140,17 +141,24 @@ def read_public_key(text_or_path: str) -> Any:
     return wire.decode_public_key(text)
 
 
-def load_plan(source: str) -> dict[str, Any]:
-    """A plan document from a file or an http(s) URL (e.g. ``.../missions/<id>/plan``)."""
+def load_plan(source: str) -> PlanDocument:
+    """A plan document from a file or an http(s) URL (e.g. ``.../missions/<id>/plan``),
+    validated (:func:`service.schemas.plan.parse_plan_document`).
+
+    Raises OSError when it cannot be read, ValueError (PlanFileError naming the field) when it
+    is not a plan document.
+    """
+    from service.schemas.plan import parse_plan_document
+
     if source.startswith(("http://", "https://")):
         import urllib.request
 
         with urllib.request.urlopen(source, timeout=10) as resp:
-            return json.loads(resp.read())
-    return json.loads(Path(source).read_text())
+            return parse_plan_document(json.loads(resp.read()))
+    return parse_plan_document(json.loads(Path(source).read_text()))
 
 
-def reference_positions(doc: dict[str, Any]) -> Any:
+def reference_positions(doc: PlanDocument) -> Any:
     """X_i, m, shape (N, dim), of a plan document.
 
     Listed positions are read as they are (light: no planner imports on an agent); generated
@@ -158,11 +166,10 @@ def reference_positions(doc: dict[str, Any]) -> Any:
     """
     import numpy as np
 
-    agents = (doc.get("scenario") or {}).get("agents") or {} if isinstance(doc, dict) else {}
-    listed = agents.get("positions") if isinstance(agents, dict) else None
-    if isinstance(listed, list) and listed:
+    listed = doc.scenario.agents.positions
+    if listed:
         X = np.asarray(listed, dtype=float)
-        if X.ndim == 2 and X.shape[1] in (2, 3) and np.isfinite(X).all():
+        if X.ndim == 2 and X.shape[1] == doc.dim:
             return X
     from service.pipeline import load_plan_document
 

@@ -170,7 +170,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 )
             run.start(args.lead_s)
             assert run.plan is not None and run.start_time_unix_s is not None
-            duration = float(run.plan["duration_s"])
+            duration = run.plan.duration_s
             say(f"demo: all {n} agents alive; mission starts in {args.lead_s:g} s")
             follow_flight(run.start_time_unix_s, duration, watch, say, "agents", 1.0)
             report = run.wait_report(30.0)

@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from service.schemas.plan import PlanDocument, parse_plan_document
+
 if TYPE_CHECKING:  # the listeners import zenoh; fleet demo --help does not need it
     from service.commands.fleet_listeners import AliveWatch, TelemetryRecorder
 
@@ -80,7 +82,7 @@ class DemoRun:
     router: subprocess.Popen | None = None
     agents: list[subprocess.Popen] = field(default_factory=list)
     mission_id: str | None = None
-    plan: dict[str, Any] | None = None
+    plan: PlanDocument | None = None
     start_time_unix_s: float | None = None
 
     @property
@@ -160,12 +162,19 @@ class DemoRun:
             raise DemoError(f"{method} {path}: HTTP {exc.code}: {detail}") from None
 
     def submit(self) -> dict[str, Any]:
-        """POST the scenario; keeps the mission id and its plan."""
+        """POST the scenario; keeps the mission id and its plan (validated, :attr:`plan`);
+        returns the server's answer (``id``, ``state``, ``plan``, ``certificate``)."""
         created = self.http("POST", "/missions", self.scenario)
         self.mission_id = created["id"]
-        self.plan = created["plan"]
-        (self.data_dir / "demo-plan.json").write_text(json.dumps(self.plan))
+        self.plan = parse_plan_document(created["plan"])  # the server's answer, checked once
+        (self.data_dir / "demo-plan.json").write_text(self.plan.to_json())
         return created
+
+    def submit_plan(self) -> PlanDocument:
+        """:meth:`submit`, returning the plan document."""
+        self.submit()
+        assert self.plan is not None
+        return self.plan
 
     @property
     def public_key_path(self) -> Path:
@@ -175,7 +184,7 @@ class DemoRun:
     def n_agents(self) -> int:
         """How many agents the plan has."""
         assert self.plan is not None
-        return int(self.plan["agents"]["count"])
+        return self.plan.agents.count
 
     def spawn_agents(
         self, indices: list[int] | None = None, *, join_on_map: bool = False
@@ -267,7 +276,7 @@ def _wait_port(port: int, timeout_s: float, what: str) -> None:
 
 def write_demo_outputs(
     out_dir: Path,
-    plan: dict[str, Any],
+    plan: PlanDocument,
     report: dict[str, Any],
     recorder: TelemetryRecorder | None,
     start_time_unix_s: float,
@@ -277,7 +286,7 @@ def write_demo_outputs(
 
     out_dir.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, obj in (("report.json", report), ("plan.json", plan)):
+    for name, obj in (("report.json", report), ("plan.json", plan.to_json_dict())):
         (out_dir / name).write_text(json.dumps(obj, indent=1, sort_keys=True))
         written.append(out_dir / name)
     written += write_plan_figures(plan, out_dir)
@@ -380,10 +389,10 @@ def run_demo(
                 run.zenoh_port = args.router_port
             say(f"demo: starting fleet serve on {run.url} with its Zenoh router on {run.endpoint}")
             run.start_server()
-            created = run.submit()
+            plan = run.submit_plan()
             say(
                 f"demo: mission {run.mission_id} planned: {run.n_agents()} {what}, "
-                f"{created['plan']['duration_s']:.2f} s, certificate ok"
+                f"{plan.duration_s:.2f} s, certificate ok"
             )
             report = fly(run, say)
         except (DemoError, OSError, ValueError) as exc:

@@ -23,6 +23,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from service.commands.common import reference_positions
 from service.commands.demo_harness import (
     DEFAULT_SCENARIO,
     DemoError,
@@ -32,6 +33,7 @@ from service.commands.demo_harness import (
     run_demo,
 )
 from service.commands.fleet_listeners import AliveWatch, SettleWatch
+from service.schemas.plan import PlanDocument, parse_plan_document
 
 DEFAULT_SCENARIO_3D = Path("examples/paper_case_study_3d.json")
 """The scenario ``fleet demo --mavlink`` flies by default (relative to the working directory)."""
@@ -86,18 +88,17 @@ class MavlinkDemo:
         self.bridges: list[subprocess.Popen] = []
         self.ports: list[int] = []
 
-    def plan_doc(self) -> dict[str, Any]:
+    def plan_doc(self) -> PlanDocument:
         """The stored plan document (as the bridges read it)."""
-        return json.loads((self.run.data_dir / "demo-plan.json").read_text())
+        return parse_plan_document(json.loads((self.run.data_dir / "demo-plan.json").read_text()))
 
     def spawn(self) -> None:
         """One ``fleet vehicle`` (on the ground under X_i) and one ``fleet bridge`` per agent."""
         doc = self.plan_doc()
-        sc = doc["scenario"]
-        lim = sc["limits"]
-        mass = sc["agents"]["mass_kg"]
+        lim = doc.scenario.limits
+        mass = doc.agents.mass_kg
         out = subprocess.DEVNULL if self.run.quiet else None
-        for i, x in enumerate(sc["agents"]["positions"]):
+        for i, x in enumerate(reference_positions(doc).tolist()):
             port = free_udp_port()
             self.ports.append(port)
             vehicle = [
@@ -105,10 +106,10 @@ class MavlinkDemo:
                 "--mavlink", f"udpout:127.0.0.1:{port}", "--sysid", "1",
                 f"--start={x[0]},{x[1]},0", "--mass-kg", str(mass), "-q",
             ]  # fmt: skip
-            if lim.get("min_thrust_N") is not None:
-                vehicle += ["--min-thrust-N", str(lim["min_thrust_N"])]
-            if lim.get("max_thrust_N") is not None:
-                vehicle += ["--max-thrust-N", str(lim["max_thrust_N"])]
+            if lim.min_thrust_N is not None:
+                vehicle += ["--min-thrust-N", str(lim.min_thrust_N)]
+            if lim.max_thrust_N is not None:
+                vehicle += ["--max-thrust-N", str(lim.max_thrust_N)]
             bridge = [
                 sys.executable, "-m", "service.cli", "bridge",
                 "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", f"a{i:02d}",
@@ -164,7 +165,7 @@ def fly(
     try:
         fleet.spawn()
         n = run.n_agents()
-        refs = dict(zip(run.agent_ids(), fleet.plan_doc()["scenario"]["agents"]["positions"],
+        refs = dict(zip(run.agent_ids(), reference_positions(fleet.plan_doc()).tolist(),
                         strict=True))  # fmt: skip
         say(f"demo: started {n} fleet vehicle and {n} fleet bridge processes")
         if not watch.wait_alive(n, spawn_timeout_s):
@@ -180,7 +181,7 @@ def fly(
                 f"{spawn_timeout_s} s; exited: {', '.join(fleet.failed()) or 'none'}"
             )
         run.start(lead_s)
-        duration = float(run.plan["duration_s"])
+        duration = run.plan.duration_s
         say(f"demo: all {n} vehicles hold their references; mission starts in {lead_s:g} s")
         assert run.start_time_unix_s is not None
         follow_flight(run.start_time_unix_s, duration, watch, say, "bridges", 2.0)

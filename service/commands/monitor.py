@@ -110,7 +110,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         except MonitorConfigError as exc:
             print(f"fleet monitor: {exc}", file=sys.stderr)
             return 2
-        until = start + float(plan["duration_s"]) + args.settle_s
+        until = start + plan.duration_s + args.settle_s
         report = Monitor(session, args.fleet, checker).run(until, stop=stop)
     finally:
         session.close()

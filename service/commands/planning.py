@@ -193,8 +193,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
         return _fail(e)
     doc = plan_document_of(p)
     if hand is not None and doc.route_planner is not None:
-        rp = doc.route_planner.model_copy(update={"hand_made_total_s": hand.motion_map.duration_s})
-        doc = doc.model_copy(update={"route_planner": rp})
+        summary = doc.route_planner.model_copy(
+            update={"hand_made_total_s": hand.motion_map.duration_s}
+        )
+        doc = doc.model_copy(update={"route_planner": summary})
     if not args.quiet:
         print_plan_table(doc, file=out)
         rp = doc.route_planner

@@ -96,6 +96,12 @@ class MapPhaseDoc(_Wire):
     profile: ProfileName = Field(description="Timing profile name.")
     from_: BoxPoseDoc = Field(alias="from", description="Box pose at t0_s.")
     to: BoxPoseDoc = Field(description="Box pose at t0_s + duration_s.")
+    brake_s2: float = Field(
+        0.0,
+        ge=0.0,
+        description="Map version 2 only: the largest certified path deceleration of a stop in "
+        "this phase, 1/s^2 (0: no brake certified, a stop finishes the phase).",
+    )
 
 
 class MotionMapDoc(_Wire):
@@ -106,7 +112,9 @@ class MotionMapDoc(_Wire):
     """
 
     format: Literal["continuum-fleet/motion-map"] = Field(description="Always " + MAP_FORMAT)
-    version: Literal[1] = Field(description="Map layout version.")
+    version: Literal[1, 2] = Field(
+        description="Map layout version: 1, or 2 when a phase carries a brake (``brake_s2``)."
+    )
     dim: Literal[2, 3] = Field(description="Spatial dimension.")
     reference: MapReferenceDoc = Field(description="The reference box pose.")
     phases: list[MapPhaseDoc] = Field(description="The phases in time order, contiguous.")

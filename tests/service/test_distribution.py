@@ -22,15 +22,16 @@ from service.distribution import (
     load_or_create_signing_key,
     open_router,
 )
-from service.pipeline import plan_document
+from service.pipeline import safe_plan_document
+from service.schemas.plan import PlanDocument
 from tests.helpers import free_port, wait_for
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
 @pytest.fixture(scope="module")
-def plan() -> dict:
-    return plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
+def plan() -> PlanDocument:
+    return safe_plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
 
 
 def test_signing_key_is_made_once_kept_private_and_its_public_half_published(tmp_path) -> None:
@@ -69,7 +70,7 @@ def test_hosted_router_publishes_and_serves_the_current_map_to_late_agents(tmp_p
                 vm = r_late.start(query_timeout_s=2.0)  # by the queryable
                 assert vm is not None and vm.plan_version == res["plan_version"]
                 assert vm.start_time_unix_s == start
-                assert vm.motion_map.to_dict() == plan["motion_map"]
+                assert vm.motion_map.to_dict() == plan.motion_map.to_wire()
                 w = dist.withdraw("m1")
                 assert w["plan_version"] > res["plan_version"]
                 assert wait_for(lambda: r_late.current().withdrawn)
@@ -124,10 +125,10 @@ def test_map_message_size_does_not_depend_on_the_number_of_agents(tmp_path, plan
                 "radius_m": 0.01,
                 "mass_kg": 0.2,
             }
-            doc = plan_document(sc)
-            assert doc["agents"]["count"] == n
+            doc = safe_plan_document(sc)
+            assert doc.agents.count == n
             sizes[n] = d.publish(f"n{n:05d}", doc, 1_800_000_000.0)["map_bytes"]
-            phases[n] = len(doc["motion_map"]["phases"])
+            phases[n] = len(doc.motion_map.phases)
             assert len(d.current_envelope(f"n{n:05d}")) == sizes[n]
             body_sizes[n] = len(wire.parse_map_envelope(d.current_envelope(f"n{n:05d}")).body_bytes)
     # The same route gives the same phases for any N; the envelope holds those and nothing per
@@ -149,22 +150,28 @@ def test_published_maps_and_withdraws_are_signed_over_their_body_bytes(tmp_path,
         env = wire.open_map_envelope(data, public)
         assert env.body_bytes == base64.b64decode(frame["body"])
         assert env.plan_version == res["plan_version"]
-        assert env.motion_map().to_dict() == plan["motion_map"]
+        assert env.motion_map().to_dict() == plan.motion_map.to_wire()
         w = d.withdraw("m1")
         withdraw = wire.open_map_envelope(d.current_envelope("m1"), public)
         assert withdraw.kind == wire.KIND_WITHDRAW and withdraw.plan_version == w["plan_version"]
 
 
-def test_bad_plan_documents_name_the_field(tmp_path) -> None:
+def test_bad_plan_documents_name_the_field(tmp_path, plan: PlanDocument) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     pub = ZenohPublisher(
         Distributor(DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,)))
     )
+    # maps the schema accepts but the map's rules refuse: a gap between phases, no phases
+    gap = [*plan.motion_map.phases]
+    gap[1] = gap[1].model_copy(update={"t0_s": gap[1].t0_s + 0.5})
     try:
-        with pytest.raises(PlanDocumentError, match="motion_map"):
-            pub.publish("m1", {"motion_map": {"format": "x"}}, time.time())
-        with pytest.raises(PlanDocumentError, match="motion_map"):
-            pub.publish("m1", {}, time.time())
+        for phases, what in ((gap, "phases\\[1\\].t0_s"), ([], "at least one phase")):
+            bad = plan.model_copy(
+                update={"motion_map": plan.motion_map.model_copy(update={"phases": phases})}
+            )
+            with pytest.raises(PlanDocumentError, match=f"plan.motion_map: .*{what}"):
+                pub.publish("m1", bad, time.time())
+        assert pub.distributor.current_envelope("m1") is None  # nothing was published
     finally:
         pub.close()
 

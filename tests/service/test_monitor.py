@@ -16,7 +16,8 @@ from firmware_sim.agent import AgentCore, AgentSpec
 from firmware_sim.vehicles import vehicle_model
 from service.checker import CheckLimits, TelemetryChecker
 from service.monitor import Monitor
-from service.pipeline import load_plan_document, plan_document
+from service.pipeline import load_plan_document, safe_plan_document
+from service.schemas.plan import PlanDocument
 from tests.helpers import free_port
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -24,8 +25,8 @@ T0 = 1_800_000_000.0
 
 
 @pytest.fixture(scope="module")
-def plan() -> dict:
-    return plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
+def plan() -> PlanDocument:
+    return safe_plan_document(json.loads((EXAMPLES / "paper_case_study.json").read_text()))
 
 
 class _VM:
@@ -40,15 +41,15 @@ class _VM:
         self.withdrawn = False
 
 
-def simulate(plan: dict, t_from: float, t_to: float, rate_hz: float = 50.0):
+def simulate(plan: PlanDocument, t_from: float, t_to: float, rate_hz: float = 50.0):
     """Fly the case study with AgentCore on a controlled clock; yields one batch per tick."""
     lp = load_plan_document(plan)
-    lim = plan["scenario"]["limits"]
+    lim = plan.scenario.limits
     vm = _VM(lp.motion_map, T0)
     cores = [
         AgentCore(
             AgentSpec(f"a{i:02d}", tuple(x)),
-            vehicle_model(2, plan["agents"]["mass_kg"], max_force_N=lim["max_force_N"]),
+            vehicle_model(2, plan.agents.mass_kg, max_force_N=lim.max_force_N),
             T0 + t_from,
         )
         for i, x in enumerate(lp.reference_positions.tolist())
@@ -58,7 +59,7 @@ def simulate(plan: dict, t_from: float, t_to: float, rate_hz: float = 50.0):
         yield t, [c.tick(vm, t) for c in cores]
 
 
-def checker(plan: dict, **kw) -> TelemetryChecker:
+def checker(plan: PlanDocument, **kw) -> TelemetryChecker:
     return TelemetryChecker(
         CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=T0, **kw
     )
@@ -66,18 +67,18 @@ def checker(plan: dict, **kw) -> TelemetryChecker:
 
 def test_the_case_study_flies_clean_and_ends_in_the_goal_box(plan) -> None:
     c = checker(plan)
-    for t, batch in simulate(plan, -0.5, plan["duration_s"] + 1.0):
+    for t, batch in simulate(plan, -0.5, plan.duration_s + 1.0):
         assert c.check(batch) == []
         assert c.check_silence(t) == []
     rep = c.report()
     assert rep["violations"] == [] and rep["lost_agents"] == []
     assert rep["agents_seen"] == 16
-    assert rep["samples_checked"] == 16 * (round((plan["duration_s"] + 1.5) * 50) + 1)
+    assert rep["samples_checked"] == 16 * (round((plan.duration_s + 1.5) * 50) + 1)
     assert len(rep["agents_in_goal"]) == 16
-    assert rep["min_separation_m"] >= plan["scenario"]["limits"]["min_separation_m"]
+    assert rep["min_separation_m"] >= plan.scenario.limits.min_separation_m
     # the contracted swarm's closest pair: spacing 2/3 m scaled by 0.45
     assert rep["min_separation_m"] == pytest.approx(2 / 3 * 0.45, rel=0.02)
-    assert 0.0 < rep["max_force_N"] <= plan["scenario"]["limits"]["max_force_N"] * (1 + 1e-9)
+    assert 0.0 < rep["max_force_N"] <= plan.scenario.limits.max_force_N * (1 + 1e-9)
     assert rep["max_tracking_error_m"] < 0.005
 
 
@@ -105,7 +106,7 @@ def rogue_sample(
 
 def test_a_planted_collision_is_caught_in_its_first_sample(plan) -> None:
     c = checker(plan)
-    min_sep = plan["scenario"]["limits"]["min_separation_m"]
+    min_sep = plan.scenario.limits.min_separation_m
     target = None
     caught = []
     first_close = None
@@ -127,7 +128,7 @@ def test_a_planted_collision_is_caught_in_its_first_sample(plan) -> None:
 
 def test_a_force_excess_is_caught_in_its_first_sample(plan) -> None:
     c = checker(plan)
-    limit = plan["scenario"]["limits"]["max_force_N"]
+    limit = plan.scenario.limits.max_force_N
     forces = [1.0, 1.9, 2.0, 2.05, 2.5, 1.0, 2.2]
     caught = []
     for k, f in enumerate(forces):
@@ -140,18 +141,18 @@ def test_a_force_excess_is_caught_in_its_first_sample(plan) -> None:
 
 
 def test_thrust_outside_its_bounds_is_caught_in_3d() -> None:
-    plan3 = {
-        "scenario": {
-            "dim": 3,
-            "limits": {
-                "min_separation_m": 0.5,
-                "min_thrust_N": 2.0,
-                "max_thrust_N": 20.0,
-                "tracking_error_m": 0.1,
-            },
-            "agents": {"radius_m": 0.1},
+    real = safe_plan_document(json.loads((EXAMPLES / "quadcopter_gap_3d.json").read_text()))
+    limits = real.scenario.limits.model_copy(
+        update={
+            "min_separation_m": 0.5,
+            "min_thrust_N": 2.0,
+            "max_thrust_N": 20.0,
+            "tracking_error_m": 0.1,
         }
-    }
+    )
+    plan3 = real.model_copy(
+        update={"scenario": real.scenario.model_copy(update={"limits": limits})}
+    )
     c = TelemetryChecker(CheckLimits.from_plan(plan3), mission_id="m1")
     seq = [10.0, 19.0, 20.5, 21.0, 10.0, 1.5]
     caught = []
@@ -267,7 +268,7 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
     sep = next(v for v in result["violations"] if v["check"] == "separation")
     assert sep["agents"] == ["good", "rogue"]
     # caught in the first sample where they happen
-    min_sep = plan["scenario"]["limits"]["min_separation_m"]
+    min_sep = plan.scenario.limits.min_separation_m
     first_close = next(k for k in range(30) if abs(0.3 - 0.02 * k) < min_sep)
     assert sep["t_unix_s"] == sent[first_close]
     force = next(v for v in result["violations"] if v["check"] == "force")

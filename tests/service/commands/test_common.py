@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import json
 import socket
 from pathlib import Path
 
@@ -13,6 +14,9 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from firmware_sim import wire
 from service.cli import COMMANDS
 from service.commands import common
+from service.errors import PlanFileError
+from service.pipeline import safe_plan_document
+from tests.service.scenarios import small_2d
 
 COMMANDS_DIR = Path(common.__file__).parent
 SHARED = {"service.commands.common", "service.commands.demo_harness",
@@ -63,9 +67,37 @@ def test_a_public_key_is_read_from_its_text_or_its_file(tmp_path: Path) -> None:
         common.read_public_key(str(tmp_path / "missing.pub"))
 
 
-def test_listed_reference_positions_are_read_as_they_are() -> None:
-    doc = {"scenario": {"agents": {"positions": [[0, 0, 1], [1, 0, 1]]}}}
-    assert common.reference_positions(doc).tolist() == [[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]
+def test_a_plan_file_is_read_validated_and_its_positions_listed_or_regenerated(
+    tmp_path: Path,
+) -> None:
+    listed = safe_plan_document(small_2d())
+    path = tmp_path / "plan.json"
+    path.write_text(listed.to_json())
+    doc = common.load_plan(str(path))
+    assert doc == listed
+    assert common.reference_positions(doc).tolist() == [[-1, -1], [1, -1], [-1, 1], [1, 1]]
+    generated = safe_plan_document(
+        small_2d(
+            agents={
+                "generate": {"count": 6, "min_spacing_m": 0.5},
+                "radius_m": 0.05,
+                "mass_kg": 0.5,
+            }
+        )
+    )
+    assert generated.scenario.agents.positions is None
+    X = common.reference_positions(generated)
+    assert X.shape == (6, 2) and (abs(X) <= 1.0).all()  # inside the 2 m start box
+
+
+def test_a_plan_file_that_is_not_a_plan_is_refused_naming_the_field(tmp_path: Path) -> None:
+    doc = safe_plan_document(small_2d()).to_json_dict()
+    doc["agents"]["count"] = "four"
+    path = tmp_path / "plan.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(PlanFileError) as e:
+        common.load_plan(str(path))
+    assert [r.field for r in e.value.reasons] == ["agents.count"]
 
 
 def test_an_unreachable_router_is_reported_as_the_command(capsys) -> None:
