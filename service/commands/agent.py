@@ -13,6 +13,7 @@ import argparse
 import logging
 import math
 import sys
+import time
 from typing import Any
 
 from service.commands import common
@@ -121,6 +122,28 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="exit after this many seconds (default: run until stopped)",
     )
+    a.add_argument(
+        "--tracking-budget-m",
+        type=float,
+        default=None,
+        help="how far from its setpoint an agent may be at the mission's t = 0 and still join, "
+        "m (default: the plan's limits.tracking_error_m, else 0; 5 mm of slack is added); "
+        "farther, it reports missed_start and holds where it is",
+    )
+    a.add_argument(
+        "--max-clock-offset-ms",
+        type=float,
+        default=20.0,
+        help="an agent whose clock offset to the server's (or its uncertainty) is beyond this, "
+        "ms, or unknown, does not join a mission: it reports unsynced and holds (default 20)",
+    )
+    a.add_argument(
+        "--clock-offset-s",
+        type=float,
+        default=0.0,
+        help="TEST AID: add this many seconds to the agent's own clock (a skewed machine), to "
+        "see it refused (default 0)",
+    )
     common.add_link_flags(a)
     a.set_defaults(func=cmd_agent)
 
@@ -137,6 +160,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     mass = args.mass_kg
     max_force, min_thrust, max_thrust = args.max_force_N, args.min_thrust_N, args.max_thrust_N
     tilt_deg = args.max_tilt_deg
+    budget = args.tracking_budget_m
     if args.reference is not None:
         if args.count != 1:
             print("fleet agent: --count needs --index and --plan, not --reference", file=sys.stderr)
@@ -172,6 +196,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
         max_thrust = max_thrust if max_thrust is not None else lim.max_thrust_N
         if tilt_deg is None:
             tilt_deg = lim.max_tilt_deg
+        if budget is None:
+            budget = lim.tracking_error_m
     else:
         print("fleet agent: give --reference X Y [Z], or --index I with --plan", file=sys.stderr)
         return 2
@@ -207,9 +233,24 @@ def cmd_agent(args: argparse.Namespace) -> int:
             )
 
         model()
+        if budget is not None and not (math.isfinite(budget) and budget >= 0):
+            raise ValueError(f"--tracking-budget-m: must be a finite number >= 0 (m), got {budget}")
+        if not (math.isfinite(args.max_clock_offset_ms) and args.max_clock_offset_ms > 0):
+            raise ValueError(
+                "--max-clock-offset-ms: must be a finite number > 0, got "
+                f"{args.max_clock_offset_ms}"
+            )
+        if not math.isfinite(args.clock_offset_s):
+            raise ValueError(f"--clock-offset-s: must be finite, got {args.clock_offset_s}")
     except (ValueError, OSError) as exc:
         print(f"fleet agent: {exc}", file=sys.stderr)
         return 2
+    skew = float(args.clock_offset_s)
+
+    def agent_clock() -> float:
+        # the test aid's skewed clock; the agent's whole loop reads it
+        return time.time() + skew
+
     stop = common.stop_on_signals()
     session = common.open_fleet_session("fleet agent", router, args.connect_timeout_s)
     if session is None:
@@ -224,7 +265,12 @@ def cmd_agent(args: argparse.Namespace) -> int:
             receiver,
             rate_hz=args.rate,
             join_on_map=args.join_on_map,
+            clock=agent_clock,
+            tracking_budget_m=budget or 0.0,
+            max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
         )
+        if skew:
+            log.warning("test aid: this agent's clock is skewed by %+.3f s", skew)
         log.info(
             "%d agent(s) %s on %s, fleet %s, %g Hz, trusting key %s",
             len(specs),
