@@ -20,7 +20,7 @@ depends on the number of phases only, never on the number of agents.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_sim.profiles import PROFILES, TimingProfile
@@ -235,6 +235,17 @@ class MotionMap:
     def final_pose(self) -> BoxPose:
         """The box pose held after the last phase."""
         return self.phases[-1].end
+
+    def with_brakes(self, brakes: tuple[float, ...] | list[float]) -> MotionMap:
+        """The same map with each phase's brake rate (1/s^2, one per phase) replaced."""
+        if len(brakes) != len(self.phases):
+            raise MapFormatError(
+                f"brakes: expected one rate per phase ({len(self.phases)}), got {len(brakes)}"
+            )
+        phases = tuple(
+            replace(ph, brake_s2=float(b)) for ph, b in zip(self.phases, brakes, strict=True)
+        )
+        return MotionMap(self.dim, self.reference_center, self.reference_yaw_rad, phases)
 
     @property
     def has_brakes(self) -> bool:

@@ -91,10 +91,9 @@ class Stop:
 
     def path_rates(self, t: float) -> tuple[float, float, float]:
         """(s, ds/dt 1/s, d2s/dt2 1/s^2) of a brake at time t > t_h, s (a :data:`BRAKE` only)."""
-        u = (t - self.t_h_s) / self.duration_s
-        if u >= 1.0:
+        if t >= self.t_rest_s:  # not u >= 1: t_h + T_b - t_h may round to just below T_b
             return self.s_h + self.delta_s, 0.0, 0.0
-        w = 1.0 - u
+        w = 1.0 - (t - self.t_h_s) / self.duration_s
         return (
             self.s_h + self.delta_s * (1.0 - w * w * w),
             self.rate_h * w * w,
@@ -125,8 +124,8 @@ class Stop:
             return affine_state(m, t)
         ta = t[after]
         if self.kind == BRAKE:
-            u = np.minimum((ta - self.t_h_s) / self.duration_s, 1.0)
-            w = 1.0 - u
+            u = (ta - self.t_h_s) / self.duration_s
+            w = np.where(ta >= self.t_rest_s, 0.0, 1.0 - np.minimum(u, 1.0))
             s = self.s_h + self.delta_s * (1.0 - w * w * w)
             sd = self.rate_h * w * w
             sdd = -2.0 * self.rate_h * w / self.duration_s

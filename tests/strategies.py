@@ -236,3 +236,52 @@ def brute_force_scenarios(draw, dim: int) -> dict:
         if dim == 3:
             raw["domain"]["z_range"] = [0.0, float(np.max(corners[:, 2])) + 4.0 * L]
     return raw
+
+
+# ---------------------------------------------------------------------------------------------
+# Maps with certified brakes for the stop's property tests (tests/firmware_sim/test_stop.py):
+# a random map and swarm, actuator limits drawn relative to the map's own path derivatives (so
+# that some phases get a brake and some do not), and each phase's brake rate from
+# service.stop_certificate.
+
+
+@st.composite
+def braked_swarms(draw, dim: int | None = None):
+    """(map with certified brake rates, reference points m shape (n, dim), Actuators).
+
+    The limits: a_max = f1 x (largest R_k^2 |P2| over the phases and points) + f2 x (largest
+    |P1|) with f1 in [0.5, 3] (below 1 some phases cannot brake at all) and f2 in [0.05, 20]
+    1/s^2; 3-D adds gravity and a tilt limit of 30 to 85 degrees.
+    """
+    from firmware_sim.evaluator import path_state
+    from service.scenario import GRAVITY_MPS2, Limits
+    from service.stop_certificate import Actuators, brake_rate, max_path_rate
+
+    m = draw(motion_maps(dim=dim, max_phases=3))
+    X = reference_points(draw, m.dim, draw(st.integers(1, 6)))
+    s = np.linspace(0.0, 1.0, 65)
+    p1 = p2 = 0.0
+    for k, ph in enumerate(m.phases):
+        one, zero = np.ones_like(s), np.zeros_like(s)
+        a1 = path_state(m, k, s, s, zero, one).accelerations(X)
+        a2 = path_state(m, k, s, s, one, zero).accelerations(X)
+        p1 = max(p1, float(np.linalg.norm(a1, axis=-1).max()))
+        p2 = max(p2, max_path_rate(ph) ** 2 * float(np.linalg.norm(a2, axis=-1).max()))
+    a_max = draw(st.floats(0.5, 3.0)) * p2 + draw(st.floats(0.05, 20.0)) * p1 + 1e-3
+    mass = draw(st.floats(0.1, 3.0))
+    if m.dim == 2:
+        limits = Limits(mass * a_max, None, None, None, 0.02, None, 0.0)
+    else:
+        g = GRAVITY_MPS2
+        limits = Limits(
+            None,
+            mass * max(0.0, g - a_max),
+            mass * (g + a_max),
+            math.radians(draw(st.floats(30.0, 85.0))),
+            0.02,
+            None,
+            0.0,
+        )
+    act = Actuators(m.dim, mass, limits)
+    betas = [brake_rate(m, k, X, act)[0] for k in range(len(m.phases))]
+    return m.with_brakes(betas), X, act
