@@ -40,6 +40,7 @@ from cryptography.hazmat.primitives.serialization import (
 from firmware_sim import wire, zlink
 from firmware_sim.motion_map import MapFormatError, MotionMap
 from service.schemas.plan import PlanDocument
+from service.time_service import declare_time_queryable
 
 log = logging.getLogger("continuum_fleet.distribution")
 
@@ -196,6 +197,7 @@ class Distributor:
         self.on_publish = on_publish
         self.session: zenoh.Session | None = None
         self._queryable: Any = None
+        self._time_queryable: Any = None
         self._lock = threading.Lock()
         self._missions: dict[str, _Mission] = {}
         self._last_version = 0
@@ -218,7 +220,8 @@ class Distributor:
         return wire.encode_public_key(self.private_key)
 
     def open(self) -> Distributor:
-        """Host the router (or connect to the external ones) and declare the map queryable."""
+        """Host the router (or connect to the external ones) and declare the map and time
+        queryables."""
         if self.session is not None:
             return self
         if self.hosts_router:
@@ -228,6 +231,8 @@ class Distributor:
         self._queryable = self.session.declare_queryable(
             wire.all_maps_key(self.settings.fleet), self._on_query
         )
+        # the fleet's one clock: agents estimate their offset to this session's clock
+        self._time_queryable = declare_time_queryable(self.session, self.settings.fleet, self.clock)
         log.info(
             "zenoh %s on %s, fleet %s, key id %s",
             "router" if self.hosts_router else "client",
@@ -238,16 +243,17 @@ class Distributor:
         return self
 
     def close(self) -> None:
-        """Undeclare the queryable and close the session (stops the hosted router)."""
+        """Undeclare the queryables and close the session (stops the hosted router)."""
         session, self.session = self.session, None
         if session is None:
             return
-        try:
-            if self._queryable is not None:
-                self._queryable.undeclare()
-        except zenoh.ZError:
-            pass
-        self._queryable = None
+        for entity in (self._queryable, self._time_queryable):
+            try:
+                if entity is not None:
+                    entity.undeclare()
+            except zenoh.ZError:
+                pass
+        self._queryable = self._time_queryable = None
         session.close()
 
     def __enter__(self) -> Distributor:
