@@ -10,13 +10,24 @@ sends is relayed to ``fleet/<fleet>/agents/<agent>/telemetry`` as a
 :class:`firmware_sim.wire.TelemetrySample`, and the bridge holds the agent's liveliness token, so
 the telemetry checker watches a MAVLink vehicle exactly as it watches an agent process.
 
-States follow :meth:`firmware_sim.agent.AgentCore.decide`:
+States follow :meth:`firmware_sim.agent.AgentCore.decide` (no vehicle moves except along a
+certified map):
 
-- ``idle`` (no map) and ``waiting`` (before t = 0): hold the reference position.  An agent's
-  simulated vehicle starts there; a real one starts on the ground, so once the client is
-  active (armed, OFFBOARD) the bridge first flies an *approach*: a minimum-jerk straight line
-  from where the vehicle is to the reference, peak acceleration ``approach_acc_mps2``.  Its
-  setpoints are the ones reported (and the tracking error is measured against them).
+- ``idle`` (no map) and ``waiting`` (before t = 0): hold where the vehicle is.  The one
+  exception is the *take-off*: a real vehicle starts on the ground, so at the bridge's first
+  engagement (armed, OFFBOARD) it flies an *approach*, a minimum-jerk straight line from where
+  the vehicle is to the reference, peak acceleration ``approach_acc_mps2``, and only before the
+  mission's start: with a map held, the approach is flown only if it ends before t = 0 (else the
+  vehicle stays where it is).  A later engagement (a new mission after the end of one, a
+  restarted client) never approaches: the vehicle holds where it is.  The approach's setpoints
+  are the ones reported (and the tracking error is measured against them).  (Issue 14 makes the
+  take-off a certified leg.)
+- At the first instant at or after t = 0 the vehicle joins only within ``tracking_budget_m``
+  (plus ``join_slack_m``) of its setpoint; otherwise it is ``missed_start`` for that mission:
+  the stream ends and PX4 holds where the vehicle is.
+- ``unsynced``: the clock offset to the server's (:class:`firmware_sim.zlink.ClockSync`) is
+  unknown or beyond ``max_clock_offset_s``: no take-off, no joining; hold.  Setpoints are
+  evaluated, and telemetry stamped, on the server's clock (local + offset).
 - ``flying``: the map's setpoint x_i(t), v_i(t), a_i(t).
 - ``at_goal`` (after the end, once ``end_settle_s`` has passed), ``expired`` (validity over) and
   ``withdrawn`` (aborted): the stream ends for good (the source returns None), the client asks
@@ -50,6 +61,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_sim import wire
+from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal
 from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import ned_to_enu
@@ -61,7 +73,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     VehicleTelemetry,
 )
-from firmware_sim.zlink import MapReceiver, Rejection, VerifiedMap
+from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
 
 log = logging.getLogger("continuum_fleet.bridge")
 
@@ -120,6 +132,13 @@ class BridgeConfig:
     """Pause before such a restart, s (>= 0)."""
     offboard: OffboardConfig = field(default_factory=OffboardConfig)
     """The offboard client's options (its ``rate_hz`` is replaced by :attr:`rate_hz`)."""
+    tracking_budget_m: float = 0.0
+    """The plan's tracking budget, m (>= 0): how far from its setpoint the vehicle may be at
+    the mission's t = 0 and still join."""
+    join_slack_m: float = 0.005
+    """Slack on that budget, m (>= 0)."""
+    max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S
+    """The bound on the clock offset to the server's and its uncertainty, s (> 0)."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.agent_id, "agent_id")
@@ -140,6 +159,15 @@ class BridgeConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise BridgeConfigError(f"{name}: must be a finite number >= 0 (s), got {v}")
+        for name in ("tracking_budget_m", "join_slack_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise BridgeConfigError(f"{name}: must be a finite number >= 0 (m), got {v}")
+        if not (math.isfinite(self.max_clock_offset_s) and self.max_clock_offset_s > 0):
+            raise BridgeConfigError(
+                f"max_clock_offset_s: must be a finite number > 0 (s), got "
+                f"{self.max_clock_offset_s}"
+            )
         if self.max_restarts < 0:
             raise BridgeConfigError(f"max_restarts: must be >= 0, got {self.max_restarts}")
         if self.offboard.rate_hz != self.rate_hz:
@@ -257,6 +285,16 @@ class BridgeCore:
         self._hold_for: tuple[str, int, str] | None = None
         self.ended: tuple[str, int] | None = None
         """(mission, plan version) whose stream ended (the vehicle holds)."""
+        self.clock: ClockEstimate | None = EXACT
+        """The estimate of the server's clock (the runner keeps it current; None: unknown).
+        The default says the times given are the server's."""
+        self.joined: str | None = None
+        """The mission the vehicle joined, or None."""
+        self.missed: set[str] = set()
+        """Missions whose start the vehicle missed."""
+        self.took_off = False
+        """Whether the take-off was decided (flown or not: it is flown at most once)."""
+        self._waiting_for_clock: str | None = None
 
     # -- states and setpoints ---------------------------------------------------------------
 
@@ -266,11 +304,18 @@ class BridgeCore:
             self._hold_for = key
         return self._hold
 
-    def _before_map(self, t_s: float) -> Setpoint:
+    def _before_map(self, t_s: float, key: tuple[str, int, str]) -> Setpoint:
+        """Before joining: the take-off approach while it lasts, its end after it, else hold
+        where the vehicle is."""
         a = self.approach
-        if a is not None and not a.done(t_s):
-            return a.at(t_s)
-        return self.reference, _ZERO, _ZERO
+        if a is not None:
+            return a.at(t_s) if not a.done(t_s) else (a.end, _ZERO, _ZERO)
+        return self._hold_here(key), _ZERO, _ZERO
+
+    @property
+    def refusal(self) -> str | None:
+        """Why the clock does not allow a take-off or joining now, or None."""
+        return clock_refusal(self.clock, self.config.max_clock_offset_s)
 
     def decide(self, vm: VerifiedMap | None, now_s: float) -> tuple[str, Setpoint, bool]:
         """(state, setpoint in the plan frame, stream) at now_s (s since the epoch).
@@ -278,8 +323,11 @@ class BridgeCore:
         stream is False when the vehicle must not be sent this setpoint: the map has ended (and
         ``end_settle_s`` has passed), expired or was withdrawn; the vehicle holds instead.
         """
+        refusal = self.refusal
         if vm is None:
-            return wire.STATE_IDLE, self._before_map(now_s), True
+            if refusal is not None:
+                return wire.STATE_UNSYNCED, self._before_map(now_s, ("", 0, "unsynced")), True
+            return wire.STATE_IDLE, self._before_map(now_s, ("", 0, "idle")), True
         if vm.withdrawn:
             hold = self._hold_here((vm.mission_id, vm.plan_version, "withdrawn"))
             return wire.STATE_WITHDRAWN, (hold, _ZERO, _ZERO), False
@@ -288,15 +336,40 @@ class BridgeCore:
             return wire.STATE_EXPIRED, (hold, _ZERO, _ZERO), False
         m = vm.motion_map
         assert m is not None
+        mission = vm.mission_id
         if m.dim != 3:
-            return wire.STATE_IDLE, self._before_map(now_s), True
+            return wire.STATE_IDLE, self._before_map(now_s, (mission, 0, "dim")), True
         t = now_s - vm.start_time_unix_s
+        if self.joined != mission:
+            if mission in self.missed:
+                hold = self._hold_here((mission, 0, "missed"))
+                return wire.STATE_MISSED_START, (hold, _ZERO, _ZERO), False
+            if refusal is not None:
+                return wire.STATE_UNSYNCED, self._before_map(now_s, (mission, 0, "unsynced")), True
+            if t < 0.0:
+                return wire.STATE_WAITING, self._before_map(now_s, (mission, 0, "waiting")), True
+            sp = _as_setpoint(evaluate(m, t, self.reference))
+            pos = self.vehicle_position
+            off = math.inf if pos is None else math.dist(pos, sp[0])
+            limit = self.config.tracking_budget_m + self.config.join_slack_m
+            if off > limit:
+                self.missed.add(mission)
+                log.warning(
+                    "%s: missed the start of mission %s: %.3f m from its setpoint at t = %.3f s "
+                    "(budget %.3g m + slack %.3g m); holding, the mission goes on without it",
+                    self.config.agent_id,
+                    mission,
+                    off,
+                    t,
+                    self.config.tracking_budget_m,
+                    self.config.join_slack_m,
+                )
+                hold = self._hold_here((mission, 0, "missed"))
+                return wire.STATE_MISSED_START, (hold, _ZERO, _ZERO), False
+            self.joined = mission
+            self.took_off = True  # no take-off approach after a mission was joined
+            log.info("%s: joined mission %s at t = %.3f s", self.config.agent_id, mission, t)
         self._hold_for = None
-        if t < 0.0:
-            a = self.approach
-            if a is not None and not a.done(now_s):
-                return wire.STATE_WAITING, a.at(now_s), True
-            return wire.STATE_WAITING, _as_setpoint(evaluate(m, t, self.reference)), True
         sp = _as_setpoint(evaluate(m, t, self.reference))
         if t < m.duration_s:
             return wire.STATE_FLYING, sp, True
@@ -310,22 +383,44 @@ class BridgeCore:
             if vm is not None:
                 self.ended = (vm.mission_id, vm.plan_version)
             return None
-        if self.approach is None and state in (wire.STATE_IDLE, wire.STATE_WAITING):
+        if self.approach is None and state in _HOLD_STATES:
             # not active yet: the setpoints only prime the stream; hold where the vehicle is
             pos = self.vehicle_position or self.reference
             sp = (pos, _ZERO, _ZERO)
         o = self.config.origin_enu
         return plan_to_local(sp[0], o), sp[1], sp[2]
 
-    def engaged(self, now_s: float) -> None:
-        """The client became active at now_s (s): plan the approach from the vehicle's position."""
-        if self.approach is not None:
+    def engaged(self, now_s: float, vm: VerifiedMap | None = None) -> None:
+        """The client became active at now_s (s, the server's clock): at the first engagement
+        only, plan the take-off approach from the vehicle's position, if it ends before the
+        start of the map held (vm) and the clock is good (module doc)."""
+        if self.approach is not None or self.took_off:
             return
-        start = self.vehicle_position or self.reference
         c = self.config
-        self.approach = Approach.plan(
+        why = self.refusal
+        if why is not None:
+            # asked again while the client is active: the clock may become good
+            if self._waiting_for_clock != why:
+                self._waiting_for_clock = why
+                log.warning("%s: no take-off yet: %s", c.agent_id, why)
+            return
+        self.took_off = True
+        start = self.vehicle_position or self.reference
+        approach = Approach.plan(
             start, self.reference, now_s, c.approach_acc_mps2, c.approach_min_s
         )
+        if vm is not None and not vm.withdrawn:
+            end = approach.t0_s + approach.duration_s
+            if end >= vm.start_time_unix_s:
+                log.warning(
+                    "%s: no take-off approach: it would end %.2f s after the start of mission "
+                    "%s; holding where it is",
+                    c.agent_id,
+                    end - vm.start_time_unix_s,
+                    vm.mission_id,
+                )
+                return
+        self.approach = approach
         log.info(
             "%s: approach from %s to the reference %s in %.2f s",
             c.agent_id,
@@ -362,6 +457,7 @@ class BridgeCore:
             return None
         state, sp, _stream = self.decide(vm, t_sample_s)
         err = math.dist(pos, sp[0])
+        clock = self.clock
         return wire.TelemetrySample(
             agent_id=self.config.agent_id,
             t_unix_s=t_sample_s,
@@ -377,7 +473,13 @@ class BridgeCore:
             setpoint_velocity=tuple(sp[1]),
             setpoint_acceleration=tuple(sp[2]),
             tracking_error_m=err,
+            clock_offset_s=None if clock is None else clock.offset_s,
+            clock_uncertainty_s=None if clock is None else clock.uncertainty_s,
         )
+
+
+_HOLD_STATES = (wire.STATE_IDLE, wire.STATE_WAITING, wire.STATE_UNSYNCED)
+"""States that hold (or take off) before a map is joined."""
 
 
 def _triple(values: Iterable[float]) -> Vector3:
@@ -431,8 +533,11 @@ class BridgeRunner:
     fleet: the fleet name.
     config: the bridge's options.
     receiver: the map receiver (not yet started; :meth:`run` starts it).
-    clock: wall clock, s since the Unix epoch (setpoints are evaluated on it).
+    clock: wall clock, s since the Unix epoch (the bridge's own; setpoints are evaluated on it
+        plus the offset clock_sync estimates).
     on_status: called with each client status change.
+    clock_sync: the clock offset estimate (default: a :class:`firmware_sim.zlink.ClockSync` on
+        session, reading clock; :meth:`run` starts and closes it).
     """
 
     def __init__(
@@ -444,11 +549,14 @@ class BridgeRunner:
         *,
         clock: Callable[[], float] = time.time,
         on_status: Callable[[ClientStatus], None] | None = None,
+        clock_sync: ClockSync | None = None,
     ) -> None:
         self.session = session
         self.fleet = wire.check_name(fleet, "fleet")
         self.config = config
         self.core = BridgeCore(config)
+        self.clock_sync = clock_sync or ClockSync(session, self.fleet, clock=clock)
+        self.core.clock = None  # unknown until the first exchange
         self.receiver = receiver
         self.clock = clock
         self.on_status = on_status
@@ -480,12 +588,17 @@ class BridgeRunner:
         log.log(level, "%s: vehicle link %s: %s", self.config.agent_id, s.state.value, s.reason)
         if s.state == ClientState.ACTIVE:
             self._was_active = True
-            self.core.engaged(self.clock())
+            self.core.engaged(self._fleet_time(self.clock()), self.receiver.current())
         if self.on_status is not None:
             self.on_status(s)
 
+    def _fleet_time(self, local_s: float) -> float:
+        """The server's time (s) at bridge time local_s (s): local + the estimated offset."""
+        c = self.core.clock
+        return local_s if c is None else local_s + c.offset_s
+
     def _telemetry(self, vt: VehicleTelemetry) -> None:
-        t = self.boot_clock.to_local(vt.time_s, vt.time_boot_ms)
+        t = self._fleet_time(self.boot_clock.to_local(vt.time_s, vt.time_boot_ms))
         thrust = None
         if self._q is not None and vt.thrust_N is not None:
             thrust = thrust_vector_enu(self._q, vt.thrust_N)
@@ -500,7 +613,7 @@ class BridgeRunner:
         self.stats.clients += 1
         self._was_active = False
         client = OffboardClient(
-            lambda t: self.core.source(self.receiver.current(), t),
+            lambda t: self.core.source(self.receiver.current(), self._fleet_time(t)),
             self.config.offboard,
             now_s=now_s,
             on_status=self._status,
@@ -560,6 +673,7 @@ class BridgeRunner:
                 token = self.session.liveliness().declare_token(
                     wire.alive_key(self.fleet, c.agent_id)
                 )
+                self.clock_sync.start()
                 self.receiver.start(query_timeout_s)
             client = self._new_client(self.clock())
             restart_at: float | None = None
@@ -584,6 +698,9 @@ class BridgeRunner:
                     client.handle(m, t)
                 self._publish_rejections()
                 now = self.clock()
+                self.core.clock = self.clock_sync.estimate(now)
+                if client.state == ClientState.ACTIVE:
+                    self.core.engaged(self._fleet_time(now), self.receiver.current())
                 out.send(client.tick(now))
                 if client.finished:
                     vm = self.receiver.current()
@@ -608,7 +725,7 @@ class BridgeRunner:
                                 c.max_restarts,
                             )
                             client = self._new_client(now)
-                    elif self.core.has_work(vm, now):
+                    elif self.core.has_work(vm, self._fleet_time(now)):
                         log.info("%s: new map to fly; engaging again", c.agent_id)
                         self.core.approach = None
                         client = self._new_client(now)
@@ -624,6 +741,8 @@ class BridgeRunner:
                 with contextlib.suppress(Exception):
                     self._pub.undeclare()
             self.receiver.close()
+            self.clock_sync.close()
             self.stats.cpu_s = time.thread_time() - cpu0
+
             self.stats.wall_s = self.clock() - start
         return self.stats

@@ -36,10 +36,15 @@ stream first, then OFFBOARD, then arm.  The vehicle's telemetry is relayed to
 fleet/<fleet>/agents/<agent-id>/telemetry with a liveliness token, so the fleet's telemetry
 checker watches it exactly like an agent.
 
-States: idle (no map) and waiting (before t = 0) hold the reference position; once armed the
-vehicle first approaches it along a minimum-jerk line (a take-off from the ground); flying
-follows the map; after the map's end (at_goal), on expiry and on withdrawal the stream stops
-and the vehicle is put in HOLD: stale setpoints are never sent.
+States: idle (no map) and waiting (before t = 0) hold where the vehicle is, except the
+take-off: at the first engagement the vehicle approaches its reference along a minimum-jerk
+line, only if that ends before the mission's start.  At t = 0 it joins only within
+--tracking-budget-m of its setpoint, else it reports missed_start and holds; with its clock
+offset to the server's unknown or beyond --max-clock-offset-ms it reports unsynced and neither
+takes off nor joins.  flying follows the map; after the map's end (at_goal), on expiry and on
+withdrawal (and on missed_start) the stream stops and the vehicle is put in HOLD: stale
+setpoints are never sent.
+
 
 Frames: the plan is ENU; --origin is the plan position of the vehicle's local-frame origin
 (its home), so plan = local + origin.  See docs/mavlink.md."""
@@ -188,6 +193,31 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="S",
         help="exit after this many seconds (default: run until stopped)",
     )
+    p.add_argument(
+        "--tracking-budget-m",
+        type=float,
+        default=None,
+        metavar="M",
+        help="how far from its setpoint the vehicle may be at the mission's t = 0 and still "
+        "join, m (default: the plan's limits.tracking_error_m, else 0; 5 mm of slack is added); "
+        "farther, it reports missed_start and holds",
+    )
+    p.add_argument(
+        "--max-clock-offset-ms",
+        type=float,
+        default=20.0,
+        metavar="MS",
+        help="with a clock offset to the server's (or its uncertainty) beyond this, ms, or "
+        "unknown, the vehicle neither takes off nor joins: it reports unsynced (default 20)",
+    )
+    p.add_argument(
+        "--clock-offset-s",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="TEST AID: add this many seconds to the bridge's own clock (a skewed machine), to "
+        "see it refused (default 0)",
+    )
     common.add_log_level_flag(p)
     p.set_defaults(func=cmd_bridge)
 
@@ -197,6 +227,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
     from firmware_sim.mavlink.offboard import OffboardConfig
 
     max_thrust = args.max_thrust_N
+    budget = args.tracking_budget_m
     if args.reference is not None:
         if args.index is not None:
             raise ValueError("--reference and --index: give one of them, not both")
@@ -214,12 +245,16 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         ref = (x, y, z)
         if max_thrust is None:
             max_thrust = doc.scenario.limits.max_thrust_N
+        if budget is None:
+            budget = doc.scenario.limits.tracking_error_m
     else:
         raise ValueError("give --reference X,Y,Z, or --index K with --plan PLAN")
     if args.duration_s is not None and not args.duration_s > 0:
         raise ValueError(f"--duration-s: must be > 0, got {args.duration_s}")
     if not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid: must be 1..255, got {args.sysid}")
+    if not math.isfinite(args.clock_offset_s):
+        raise ValueError(f"--clock-offset-s: must be finite, got {args.clock_offset_s}")
     return BridgeConfig(
         agent_id=args.agent_id,
         reference_position=ref,
@@ -228,6 +263,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         approach_acc_mps2=args.approach_acc,
         end_settle_s=args.end_settle_s,
         max_restarts=args.max_restarts,
+        tracking_budget_m=0.0 if budget is None else float(budget),
+        max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
         offboard=OffboardConfig(
             target_system=args.sysid,
             rate_hz=args.rate,
@@ -241,7 +278,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     """Run ``fleet bridge``; returns the exit status."""
     common.setup_logging(args.log_level)
     from firmware_sim import wire, zlink
-    from firmware_sim.bridge import BridgeRunner
+    from firmware_sim.bridge import BridgeConfigError, BridgeRunner
     from firmware_sim.mavlink.offboard import OffboardConfigError
 
     log = logging.getLogger("continuum_fleet.bridge")
@@ -250,7 +287,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         config = _config(args)
         public_key = common.read_public_key(args.public_key)
         wire.check_name(args.fleet, "--fleet")
-    except (OffboardConfigError, ValueError, OSError) as exc:
+    except (BridgeConfigError, OffboardConfigError, ValueError, OSError) as exc:
         print(f"fleet bridge: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     if config.offboard.max_thrust_N is None:
@@ -262,7 +299,16 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         return EXIT_NO_ROUTER
     try:
         receiver = zlink.MapReceiver(session, args.fleet, public_key)
-        runner = BridgeRunner(session, args.fleet, config, receiver)
+        skew = float(args.clock_offset_s)
+
+        def bridge_clock() -> float:
+            # the test aid's skewed clock; the whole link loop reads it
+            return time.time() + skew
+
+        if skew:
+            log.warning("test aid: this bridge's clock is skewed by %+.3f s", skew)
+        runner = BridgeRunner(session, args.fleet, config, receiver, clock=bridge_clock)
+
         log.info(
             "bridge %s: vehicle %d on %s, reference %s, origin %s, %g Hz; fleet %s on %s, "
             "trusting key %s",

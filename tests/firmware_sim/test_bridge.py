@@ -38,6 +38,7 @@ from firmware_sim.bridge import (
 from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from firmware_sim.zlink import VerifiedMap
+from service.time_service import declare_time_queryable
 from tests.helpers import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -56,6 +57,21 @@ def line_map(dx: float = 1.5, duration_s: float = 2.0) -> MotionMap:
         reference_center=(0.0, 0.0, ALT),
         reference_yaw_rad=0.0,
         phases=(Phase(t0_s=0.0, duration_s=duration_s, profile="min_jerk", start=a, end=b),),
+    )
+
+
+def round_trip_map(dx: float = 1.0, leg_s: float = 1.0) -> MotionMap:
+    """Out to (dx, 0, ALT) and back: it ends where it began, at the reference positions."""
+    a = BoxPose(center=(0.0, 0.0, ALT), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    b = BoxPose(center=(dx, 0.0, ALT), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    return MotionMap(
+        dim=3,
+        reference_center=(0.0, 0.0, ALT),
+        reference_yaw_rad=0.0,
+        phases=(
+            Phase(t0_s=0.0, duration_s=leg_s, profile="min_jerk", start=a, end=b),
+            Phase(t0_s=leg_s, duration_s=leg_s, profile="min_jerk", start=b, end=a),
+        ),
     )
 
 
@@ -114,6 +130,7 @@ class Router:
                 query.reply(wire.map_key(FLEET, "m1"), self._stored)
 
         self._subs.append(self.session.declare_queryable(wire.all_maps_key(FLEET), on_query))
+        self._subs.append(declare_time_queryable(self.session, FLEET))  # the server's clock
 
     def publish(self, payload: bytes, mission: str = "m1", *, store: bool = True) -> None:
         if store:
@@ -205,7 +222,8 @@ def start_bridge(port: int, router: Router, key_file: Path, *extra: str) -> subp
         fleet("bridge", "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", "b00",
               "--reference", f"0,0,{ALT}", "--router", router.endpoint,
               "--public-key", str(key_file), "--fleet", FLEET, "--max-thrust-N", "15",
-              "--duration-s", "60", "--log-level", "info", *extra),
+              "--tracking-budget-m", "0.05", "--duration-s", "60", "--log-level", "info",
+              *extra),
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
 
@@ -283,8 +301,11 @@ def test_core_follows_the_agent_state_rules_and_ends_the_stream() -> None:
     assert core.approach is not None and core.approach.end == (0.0, 0.0, ALT)
     state, sp, stream = core.decide(vm, 99.0)
     assert (state, stream) == (wire.STATE_WAITING, True)
-    assert sp[0] == pytest.approx((0.0, 0.0, ALT))
+    assert sp[0] == pytest.approx((0.0, 0.0, ALT))  # the take-off's end
+    core.vehicle_position = (0.0, 0.0, ALT)  # it got there
+    assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING  # joined at t = 0
     state, sp, _ = core.decide(vm, 101.0)
+
     assert state == wire.STATE_FLYING and sp[0][0] == pytest.approx(0.75)
     assert core.source(vm, 101.0)[0] == pytest.approx((0.75, 0.0, ALT - 0.5))
     assert core.decide(vm, 102.0 + 1e-6)[0] == wire.STATE_AT_GOAL
@@ -307,7 +328,91 @@ def test_core_follows_the_agent_state_rules_and_ends_the_stream() -> None:
         BridgeConfig("b0", (0, 0))
 
 
+def test_core_off_its_setpoint_at_t0_misses_the_start_and_holds() -> None:
+    """On the ground at t = 0 (no take-off): missed_start, the stream ends, PX4 holds there."""
+    core = BridgeCore(BridgeConfig("b0", (0.0, 0.0, ALT), tracking_budget_m=0.05))
+    env = wire.parse_map_envelope(envelope(100.0))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    core.vehicle_position = (0.0, 0.0, 0.0)
+    state, sp, stream = core.decide(vm, 99.0)
+    assert (state, sp[0], stream) == (wire.STATE_WAITING, (0.0, 0.0, 0.0), True)  # holds
+    state, sp, stream = core.decide(vm, 100.02)
+    assert (state, sp[0], stream) == (wire.STATE_MISSED_START, (0.0, 0.0, 0.0), False)
+    assert core.decide(vm, 101.0)[0] == wire.STATE_MISSED_START  # for the rest of the mission
+    assert core.source(vm, 101.0) is None and not core.has_work(vm, 101.0)
+    # within the budget (4 cm off the setpoint) it joins
+    near = BridgeCore(BridgeConfig("b1", (0.0, 0.0, ALT), tracking_budget_m=0.05))
+    near.vehicle_position = (0.04, 0.0, ALT)
+    assert near.decide(vm, 100.0)[0] == wire.STATE_FLYING and near.joined == "m1"
+
+
+def test_core_takes_off_once_only_before_the_start_and_never_flies_back() -> None:
+    env = wire.parse_map_envelope(envelope(100.0))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    # a take-off that would end after the start is not flown
+    late = BridgeCore(BridgeConfig("b0", (0.0, 0.0, ALT)))
+    late.vehicle_position = (0.0, 0.0, 0.0)
+    late.engaged(99.5, vm)
+    assert late.approach is None and late.took_off
+    assert late.decide(vm, 99.8)[1][0] == (0.0, 0.0, 0.0)  # holds on the ground
+    # one that ends before it is
+    core = BridgeCore(BridgeConfig("b1", (0.0, 0.0, ALT)))
+    core.vehicle_position = (0.0, 0.0, 0.0)
+    core.engaged(90.0, vm)
+    assert core.approach is not None and core.approach.t0_s + core.approach.duration_s < 100.0
+    core.vehicle_position = (0.0, 0.0, ALT)
+    assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING
+    assert core.decide(vm, 103.0)[0] == wire.STATE_AT_GOAL
+    # after the mission, at (1.5, 0, ALT): a new engagement for mission m2 plans no approach
+    # back to the reference, and the vehicle holds where it is while waiting
+    core.vehicle_position = (1.5, 0.0, ALT)
+    core.approach = None
+    env2 = wire.parse_map_envelope(envelope(200.0, version=2, mission="m2"))
+    vm2 = VerifiedMap(env2, env2.motion_map(), 0.0)
+    core.engaged(150.0, vm2)
+    assert core.approach is None
+    state, sp, stream = core.decide(vm2, 199.0)
+    assert (state, sp[0], stream) == (wire.STATE_WAITING, (1.5, 0.0, ALT), True)
+    assert core.decide(vm2, 200.0)[0] == wire.STATE_MISSED_START  # X_i is 1.5 m away
+
+
+def test_core_without_a_good_clock_neither_takes_off_nor_joins() -> None:
+    from firmware_sim.clock import EXACT, ClockEstimate
+
+    env = wire.parse_map_envelope(envelope(100.0))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    core = BridgeCore(BridgeConfig("b0", (0.0, 0.0, ALT)))
+    core.vehicle_position = (0.0, 0.0, 0.0)
+    core.clock = None
+    assert core.decide(None, 50.0)[0] == wire.STATE_UNSYNCED
+    core.engaged(50.0, vm)
+    assert core.approach is None and not core.took_off  # asked again once the clock is good
+    core.clock = ClockEstimate(0.25, 0.001)
+    assert core.decide(vm, 99.0)[0] == wire.STATE_UNSYNCED
+    assert "+250.0 ms" in core.refusal
+    core.clock = EXACT
+    core.engaged(60.0, vm)
+    assert core.approach is not None
+    # the telemetry reports the clock it flew on
+    from firmware_sim.mavlink.offboard import VehicleTelemetry
+
+    core.clock = ClockEstimate(-0.002, 0.0005)
+    vt = VehicleTelemetry(
+        time_s=61.0,
+        time_boot_ms=1000,
+        position=(0.0, 0.0, 0.0),
+        velocity=(0.0, 0.0, 0.0),
+        thrust_normalized=0.3,
+        thrust_N=4.9,
+        armed=True,
+        mode="OFFBOARD",
+    )
+    s = core.telemetry(vt, 61.0, (0.0, 0.0, 4.9), vm)
+    assert (s.clock_offset_s, s.clock_uncertainty_s) == (-0.002, 0.0005)
+
+
 def test_boot_clock_takes_the_fastest_sample_and_restarts_on_reboot() -> None:
+
     bc = BootClock()
     assert bc.to_local(100.004, 1000) == pytest.approx(100.004)
     assert bc.to_local(100.0525, 1050) == pytest.approx(100.0525)  # faster: the offset moves
@@ -356,31 +461,47 @@ def test_vehicle_takes_off_and_follows_the_map_and_the_telemetry_reads_like_an_a
 
 
 @pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
-def test_a_newer_mission_after_the_end_is_flown_with_a_new_engagement(router, key_file) -> None:
+def test_a_newer_mission_from_where_the_vehicle_is_is_flown_and_one_from_elsewhere_missed(
+    router, key_file
+) -> None:
+    """m1 goes out and back, so the vehicle ends at X_i; m2 starts at X_i: a new engagement
+    flies it, to (1, 0, ALT).  m3 starts at X_i again, 1 m away: the vehicle does not fly back
+    on its own (the old bridge did, in a straight unchecked line); it misses the start and holds.
+    """
     port = free_port(socket.SOCK_DGRAM)
     bridge = start_bridge(port, router, key_file)
     vehicle = start_vehicle(port)
     try:
         assert wait_for(lambda: settled_at_reference(router), 25.0)
         start1 = time.time() + 0.5
-        router.publish(envelope(start1, m=line_map(dx=1.0, duration_s=1.0)))
-        assert wait_for(lambda: time.time() > start1 + 1.5, 10.0)
-        # the vehicle holds at (1, 0, ALT); the next mission starts from X_i = (0, 0, ALT)
-        start2 = time.time() + 4.5
+        router.publish(envelope(start1, m=round_trip_map(dx=1.0, leg_s=1.0)))
+        assert wait_for(lambda: time.time() > start1 + 2.5, 10.0)
+        start2 = time.time() + 2.0
         router.publish(envelope(start2, version=2, mission="m2", m=line_map(dx=1.0,
                                 duration_s=1.0)), "m2")  # fmt: skip
         assert wait_for(lambda: time.time() > start2 + 1.5, 12.0)
+        start3 = time.time() + 1.5
+        router.publish(envelope(start3, version=3, mission="m3", m=line_map(dx=1.0,
+                                duration_s=1.0)), "m3")  # fmt: skip
+        assert wait_for(lambda: time.time() > start3 + 1.5, 12.0)
     finally:
         errs = stop(bridge, vehicle)
     assert bridge.returncode == 0, errs[0][-2000:]
-    assert errs[0].count("new map to fly; engaging again") == 1
-    assert errs[0].count("vehicle link done: source ended; vehicle holding") == 2
+    assert errs[0].count("new map to fly; engaging again") == 2
+    # (m3 is missed before the new client is active: its stream ends before OFFBOARD, and
+    # the vehicle stays in the HOLD it was left in after m2)
+    assert errs[0].count("vehicle link done: source ended") == 3
+    assert errs[0].count("approach from") == 1  # the take-off only
     s2 = [x for x in router.telemetry() if x.mission_id == "m2"]
     first_flying = next(x for x in s2 if x.state == wire.STATE_FLYING)
-    assert first_flying.position == pytest.approx((0.0, 0.0, ALT), abs=0.03)  # back at X_i
+    assert first_flying.position == pytest.approx((0.0, 0.0, ALT), abs=0.03)
     assert max(x.tracking_error_m for x in s2 if x.state == wire.STATE_FLYING) < 0.08
     assert s2[-1].state == wire.STATE_AT_GOAL
     assert s2[-1].position == pytest.approx((1.0, 0.0, ALT), abs=0.02)
+    s3 = [x for x in router.telemetry() if x.mission_id == "m3"]
+    assert {x.state for x in s3} == {wire.STATE_WAITING, wire.STATE_MISSED_START}
+    assert all(x.position == pytest.approx((1.0, 0.0, ALT), abs=0.03) for x in s3)  # held
+    assert "missed the start of mission m3" in errs[0]
 
 
 @pytest.mark.slow  # starts fleet bridge and fleet vehicle processes
@@ -549,5 +670,9 @@ def test_arming_refused_for_good_is_retried_within_bounds_and_the_vehicle_stays_
     s = router.telemetry()
     assert s, "the telemetry of a vehicle that is there is relayed"
     # it never left the ground, and the telemetry says how far it is from where it should be
-    assert all(x.state == wire.STATE_IDLE and x.position[2] < 0.01 for x in s)
-    assert all(x.tracking_error_m == pytest.approx(ALT, abs=0.01) for x in s)
+    # (unsynced only for as long as its first clock exchange takes)
+    assert all(x.state in (wire.STATE_IDLE, wire.STATE_UNSYNCED) for x in s)
+    assert all(x.position[2] < 0.01 for x in s)
+    # and it holds where it is: its setpoint is the ground, not the reference it cannot reach
+    assert all(x.tracking_error_m < 0.01 for x in s)
+    assert all(x.setpoint_position[2] < 0.01 for x in s)
