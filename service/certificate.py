@@ -534,6 +534,18 @@ def _check_consistency(
     return max(0.0, worst) * max(1.0, stretch)
 
 
+def _closest_flown_pair_m(Q: np.ndarray, X: np.ndarray) -> float:
+    """Distance of the closest pair of agents under the linear part Q (shape (dim, dim)) of the
+    map, m (D cancels in a difference); X: reference positions, m, shape (N, dim)."""
+    from scipy.spatial import cKDTree
+
+    if len(X) < 2:
+        return math.inf
+    Y = (np.asarray(X, dtype=float) - X.mean(axis=0)) @ np.asarray(Q, dtype=float).T
+    dist, _ = cKDTree(Y).query(Y, k=2)
+    return float(dist[:, 1].min())
+
+
 def _prove_analytic(
     run: _Run, scenario: Scenario, m: MotionMap, stats: ReferenceStats, rounding: float
 ) -> _Analytic:
@@ -588,12 +600,18 @@ def _prove_analytic(
             i, j = stats.closest_pair
             gap = lim.min_separation_m + 2 * lim.tracking_error_m
             need = gap / stats.min_spacing_m
-            status = "violated" if exact < lim.min_separation_m else "unproven"
+            # sigma_min(Q) x (closest reference pair) is only a sufficient bound: call it
+            # violated only with a witness, a real pair closer than the limit at that instant
+            witness = exact < lim.min_separation_m and (
+                _closest_flown_pair_m(Qs[k_min], scenario.positions) - 2 * lim.tracking_error_m
+                < lim.min_separation_m
+            )
+            status = "violated" if witness else "unproven"
             fix = (
                 f"contract less (every scale >= {need:.4g}) or space the agents further apart "
                 f"(at least {gap / sv[k_min, -1]:.4g} m)"
             )
-            if status == "unproven":
+            if exact >= lim.min_separation_m:
                 fix += (
                     f"; the flown positions' rounding error at these coordinates is "
                     f"{rounding:.3g} m: place the scenario nearer the origin"

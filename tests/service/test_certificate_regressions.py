@@ -343,3 +343,36 @@ def test_a_tilted_row_of_agents_is_certified_over_every_agent() -> None:
     force = float((p.scenario.mass_kg * np.linalg.norm(a, axis=-1)).max())
     assert p.certificate.max_force_N >= force
     assert p.certificate.ok and force <= 2.0  # minimum time, proven over all 2000 agents
+
+
+def _contracted_pair(pair_along_y: bool) -> dict:
+    """Two agents 0.1 m apart (along x or y) and a column of agents 1 m apart along y, the box
+    squeezed to 5 % along y: sigma_min(Q) x 0.1 m = 5 mm is below the 20 mm limit either way."""
+    pair = [[0.0, 0.0], [0.0, 0.1]] if pair_along_y else [[0.0, 0.0], [0.1, 0.0]]
+    column = [[1.0, y] for y in (-2.0, -1.0, 0.0, 1.0, 2.0)]
+    return {
+        "name": "contracted_pair",
+        "dim": 2,
+        "agents": {"positions": pair + column, "radius_m": 0.001, "mass_kg": 0.2},
+        "limits": {"max_force_N": 20.0, "min_separation_m": 0.02},
+        "start": {"center": [0.5, 0.0], "size": [1.2, 4.4]},
+        "goal": {"center": [0.5, 0.0], "size": [1.2, 0.22]},
+        "route": [{"scale": [1.0, 0.05], "duration_s": 2.0}],
+    }
+
+
+@pytest.mark.parametrize("pair_along_y", [True, False])
+def test_separation_is_violated_only_with_a_witness_pair(pair_along_y: bool) -> None:
+    """sigma_min(Q) x (closest reference pair) is a sufficient bound: when it fails but every
+    real pair stays apart, the verdict is unproven (never SAFE, never a false 'violated')."""
+    p = plan_scenario(_contracted_pair(pair_along_y))
+    sep = [v for v in p.certificate.violations if v.constraint == "separation"]
+    assert not p.certificate.ok and len(sep) == 1
+    t, x, _, _ = brute(p.motion_map, p.scenario.positions, steps=2000)
+    d = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1)
+    d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
+    real_min = float(d.min()) - 2 * p.scenario.limits.tracking_error_m
+    if pair_along_y:
+        assert real_min < 0.02 and sep[0].status == "violated"
+    else:
+        assert real_min >= 0.02 and sep[0].status == "unproven"
