@@ -297,7 +297,7 @@ def reference_stats(X: np.ndarray) -> ReferenceStats:
     H = X[hull]
     if len(H) <= DIAMETER_EXACT_MAX:
         dd = np.linalg.norm(H[:, None, :] - H[None, :, :], axis=-1)
-        a, b = np.unravel_index(int(np.argmax(dd)), dd.shape)
+        a, b = (int(k) for k in np.unravel_index(int(np.argmax(dd)), dd.shape))
         diameter = float(dd[a, b])
         pair = (int(hull[min(a, b)]), int(hull[max(a, b)]))
     else:  # an upper bound (the constraint it feeds is a maximum): 2 x the largest radius

@@ -15,6 +15,7 @@ from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from pydantic import BaseModel, ValidationError
 
 from service.errors import FleetError, Reason
+from service.schemas.plan import PlanDocument
 from service.settings import Settings
 from service.storage import MissionStore
 
@@ -23,7 +24,7 @@ class Publisher(Protocol):
     """What ``POST /missions/{id}/start`` and ``/abort`` call, when the app is given one."""
 
     def publish(
-        self, mission_id: str, plan_doc: dict[str, Any], start_time_unix_s: float
+        self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
     ) -> dict[str, Any]:
         """Publish the plan's map with its absolute start time (Unix s); returns JSON-able
         facts to store with the mission (plan version, validity end, ...)."""
