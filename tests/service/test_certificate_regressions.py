@@ -368,7 +368,7 @@ def test_separation_is_violated_only_with_a_witness_pair(pair_along_y: bool) -> 
     p = plan_scenario(_contracted_pair(pair_along_y))
     sep = [v for v in p.certificate.violations if v.constraint == "separation"]
     assert not p.certificate.ok and len(sep) == 1
-    t, x, _, _ = brute(p.motion_map, p.scenario.positions, steps=2000)
+    _, x, _, _ = brute(p.motion_map, p.scenario.positions, steps=2000)
     d = np.linalg.norm(x[:, :, None, :] - x[:, None, :, :], axis=-1)
     d[:, np.arange(d.shape[1]), np.arange(d.shape[1])] = np.inf
     real_min = float(d.min()) - 2 * p.scenario.limits.tracking_error_m
