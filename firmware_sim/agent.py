@@ -236,15 +236,18 @@ class AgentCore:
             return wire.STATE_FLYING, sp
         return wire.STATE_AT_GOAL, sp
 
-    def place_on_map(self, vm: VerifiedMap, now_unix_s: float) -> None:
-        """Put the simulated vehicle on its setpoint at now_unix_s (s, the server's clock).
+    def place_on_map(
+        self, vm: VerifiedMap, now_unix_s: float, clock: ClockEstimate = EXACT
+    ) -> None:
+        """Put the simulated vehicle on its setpoint at now_unix_s (s, agent clock; the map is
+        evaluated on the server's, now_unix_s + clock.offset_s).
 
         For a late start: a restarted process whose vehicle is already flying the map (the
         vehicle then joins at its next tick, being on its setpoint).
         """
         if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
             return
-        t = now_unix_s - vm.start_time_unix_s
+        t = now_unix_s + clock.offset_s - vm.start_time_unix_s
         p, v, a = evaluate(vm.motion_map, t, self.spec.reference_position)
         rest = self.model.at_rest(p)
         self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)
@@ -467,7 +470,8 @@ class AgentRunner:
         ):
             self._joined = True
             for core in self.cores:
-                core.place_on_map(vm, estimate.server_time(now))
+                core.place_on_map(vm, now, estimate)
+
         with self._rej_lock:
             rejections, self._rejections = self._rejections, []
         for core, pub in zip(self.cores, pubs, strict=True):

@@ -410,3 +410,13 @@ def test_bad_budget_and_clock_bound_name_the_field() -> None:
         AgentCore(AgentSpec("a1", (0.0, 0.0)), PointMass2D(1.0, 30.0), T0, tracking_budget_m=-1)
     with pytest.raises(AgentConfigError, match="max_clock_offset_s"):
         AgentCore(AgentSpec("a1", (0.0, 0.0)), PointMass2D(1.0, 30.0), T0, max_clock_offset_s=0)
+
+
+def test_place_on_map_evaluates_the_map_on_the_servers_clock() -> None:
+    X = (1.0, -1.0)
+    vm = verified(T0, T0 + 100.0)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    ahead = ClockEstimate(-0.25, 0.001)  # this agent's clock is 0.25 s ahead
+    core.place_on_map(vm, T0 + 1.25, ahead)
+    assert core.state.position == pytest.approx(evaluate(vm.motion_map, 1.0, X)[0])
+    assert core.t_unix_s == T0 + 1.25  # the simulation runs on the agent's clock
