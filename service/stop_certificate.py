@@ -22,8 +22,10 @@ certificate and only the actuator limits during the deceleration need a proof.  
   |d/ds (p P1 + q P2)| <= |p| |P2| + q |P3| with, for body offset y0 (B = max(|S_a y0|, |S_b y0|),
   e = |dS y0|, dpsi the phase's yaw change), |P1| <= |dc| + dpsi B + e,
   |P2| <= dpsi^2 B + 2 dpsi e, |P3| <= dpsi^3 B + 3 dpsi^2 e.
-- beta_k is the largest value so proven: a bisection on samples (bounded: 10^-6 to
-  :data:`BRAKE_MAX_S2`), then proven at that value less a small back-off; 0 if nothing is proven.
+- beta_k is the largest value so proven: the largest meeting every limit on a grid of s (closed
+  forms per sample: a root of a quadratic in beta, or of a linear one; bounded by
+  :data:`BRAKE_MAX_S2`), then proven for all s at that value less a small back-off; 0 if none of
+  at least :data:`BRAKE_MIN_S2` is proven.
 
 Stopping time and distance from an instant of phase k (proven bounds, per phase and worst):
 
@@ -56,9 +58,7 @@ BRAKE_MAX_S2 = 1e6
 BRAKE_MIN_S2 = 1e-6
 """Smallest brake rate searched, 1/s^2: below it the phase's stops finish the phase instead."""
 SEARCH_SAMPLES = 512
-"""Intervals of the s grid on which the bisection looks for the largest brake rate."""
-SEARCH_STEPS = 48
-"""Bisection steps (in log beta) of the search."""
+"""Intervals of the s grid on which the search looks for the largest brake rate."""
 BACKOFFS = (1e-3, 1e-2, 1e-1, 0.5)
 """Relative reductions of the searched brake rate tried, in turn, until one is proven."""
 FINISH_GRID = 8192
@@ -232,20 +232,75 @@ def _constraints(
     return out
 
 
-def _feasible_on_samples(
-    act: Actuators, A1: np.ndarray, A2: np.ndarray, R2: float, beta: float
-) -> bool:
-    """The four corners of [-beta, 0] x [0, R2] meet every limit at the samples (no slack)."""
-    for sdd, sd2 in ((0.0, 0.0), (0.0, R2), (-beta, 0.0), (-beta, R2)):
-        a = sdd * A1 + sd2 * A2
-        for _, value, limit, upper, _ in _constraints(act, 0.0):
-            with np.errstate(over="ignore", invalid="ignore"):
-                v = value(a)
-            if not np.all(np.isfinite(v)):
-                return False
-            if (upper and v.max() > limit) or (not upper and v.min() < limit):
-                return False
-    return True
+def _norm_root(p: np.ndarray, h: np.ndarray, r: float) -> np.ndarray:
+    """Largest beta >= 0 with |h - beta p| <= r, per sample (inf when p = 0; NaN when even
+    beta = 0 fails).  p, h: (..., d); r: the bound."""
+    pp = np.einsum("...i,...i->...", p, p)
+    hp = np.einsum("...i,...i->...", h, p)
+    c = np.einsum("...i,...i->...", h, h) - r * r
+    sq = np.sqrt(np.maximum(hp * hp - pp * c, 0.0))
+    # the larger root of pp b^2 - 2 hp b + c, in the form that does not cancel
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = np.where(hp >= 0.0, (hp + sq) / pp, c / (hp - sq))
+    root = np.where(pp > 0.0, root, np.inf)
+    return np.where(c <= 0.0, np.maximum(root, 0.0), np.nan)
+
+
+def _tilt_root(p: np.ndarray, W: np.ndarray, tan_t: float) -> np.ndarray:
+    """Largest beta >= 0 with |W_xy - beta p_xy| <= tan_t (W_z - beta p_z), per sample.
+
+    The set of such beta is an interval containing 0 (a convex cone's section), whose end is
+    where f(beta) = |W_xy - beta p_xy|^2 - tan_t^2 (W_z - beta p_z)^2 = A b^2 - 2 B b + C first
+    turns positive: the larger root when A > 0; when A < 0 the direction -p is inside the cone
+    (p_z < 0: no end) or inside the opposite one (p_z > 0: the smaller positive root, at most the
+    apex W_z / p_z); when A = 0 the linear root.
+    """
+    t2 = tan_t * tan_t
+    pxy, Wxy, pz, Wz = p[..., :2], W[..., :2], p[..., 2], W[..., 2]
+    A = np.einsum("...i,...i->...", pxy, pxy) - t2 * pz * pz
+    B = np.einsum("...i,...i->...", Wxy, pxy) - t2 * Wz * pz
+    C = np.einsum("...i,...i->...", Wxy, Wxy) - t2 * Wz * Wz
+    sq = np.sqrt(np.maximum(B * B - A * C, 0.0))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        big = np.where(B >= 0.0, (B + sq) / A, C / (B - sq))  # A > 0: the larger root
+        r1, r2 = (B + sq) / A, (B - sq) / A  # A < 0: both roots
+        small = np.where((r1 > 0) & (r2 > 0), np.minimum(r1, r2), np.maximum(r1, r2))
+        apex = np.where(pz > 0.0, Wz / pz, np.inf)
+        lin = np.where(B < 0.0, C / (2.0 * B), np.inf)
+    out = np.where(A > 0.0, big, np.where(A < 0.0, np.where(pz > 0.0, small, np.inf), lin))
+    out = np.minimum(np.where(np.isnan(out), apex, out), apex)
+    return np.where((C <= 0.0) & (Wz >= 0.0), np.maximum(out, 0.0), np.nan)
+
+
+def _largest_on_samples(act: Actuators, A1: np.ndarray, A2: np.ndarray, R2: float) -> float:
+    """The largest beta whose four corners of [-beta, 0] x [0, R2] meet every limit at the
+    samples, 1/s^2 (closed forms per sample: a corner's acceleration is q A2 - beta A1); 0 when
+    a corner with beta = 0 already fails.  A1, A2: P1 and P2 at the samples, m, (K, H, dim)."""
+    lim, mass, g = act.limits, act.mass_kg, act.gravity_mps2
+    best = math.inf
+    for q in (0.0, R2):
+        h = q * A2
+        with np.errstate(over="ignore", invalid="ignore"):
+            if act.dim == 2:
+                assert lim.max_force_N is not None
+                roots = [_norm_root(A1, h, lim.max_force_N / mass)]
+            else:
+                assert lim.max_thrust_N is not None and lim.min_thrust_N is not None
+                W = h + np.array([0.0, 0.0, g])
+                pz = A1[..., 2]
+                spare = W[..., 2] - lim.min_thrust_N / mass
+                lo = np.where(pz > 0.0, spare / np.where(pz > 0.0, pz, 1.0), np.inf)
+                roots = [
+                    _norm_root(A1, W, lim.max_thrust_N / mass),
+                    np.where(spare >= 0, lo, np.nan),
+                ]
+                if lim.max_tilt_rad is not None:
+                    roots.append(_tilt_root(A1, W, math.tan(lim.max_tilt_rad)))
+        for r in roots:
+            if not np.all(np.isfinite(r) | (r == np.inf)):
+                return 0.0  # a corner fails even without braking (or a value is not finite)
+            best = min(best, float(r.min()))
+    return best
 
 
 def prove_brake(
@@ -300,19 +355,7 @@ def brake_rate(
     A1 = _corner_accelerations(m, k, HX, 1.0, 0.0)(s)  # P1 at the points, m
     A2 = _corner_accelerations(m, k, HX, 0.0, 1.0)(s)  # P2 at the points, m
     evals = 2 * len(s)
-    if _feasible_on_samples(act, A1, A2, R2, BRAKE_MAX_S2):
-        found = BRAKE_MAX_S2
-    elif not _feasible_on_samples(act, A1, A2, R2, BRAKE_MIN_S2):
-        return 0.0, evals
-    else:
-        lo, hi = math.log(BRAKE_MIN_S2), math.log(BRAKE_MAX_S2)
-        for _ in range(SEARCH_STEPS):
-            mid = 0.5 * (lo + hi)
-            if _feasible_on_samples(act, A1, A2, R2, math.exp(mid)):
-                lo = mid
-            else:
-                hi = mid
-        found = math.exp(lo)
+    found = min(_largest_on_samples(act, A1, A2, R2), BRAKE_MAX_S2)
     for back in BACKOFFS:
         beta = found * (1.0 - back)
         if beta < BRAKE_MIN_S2:

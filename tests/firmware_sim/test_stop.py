@@ -133,7 +133,9 @@ def test_position_and_velocity_are_continuous_at_the_switch(data: st.DataObject)
             xs, vs, _ = stop_setpoint(m, t_h, t_h, Xi)
             assert xs == x0 and vs == v0  # before and at t_h the map itself
             x1, v1, a1 = stop_setpoint(m, t_h, t_h + h, Xi)
-            amax = 1.0 + max(map(abs, a0)) + max(map(abs, a1))
+            # a brake decelerates hardest right after t_h (and may end within h)
+            _, _, a_switch = stop_setpoint(m, t_h, math.nextafter(t_h, math.inf), Xi)
+            amax = 1.0 + max(map(abs, a0)) + max(map(abs, a1)) + max(map(abs, a_switch))
             np.testing.assert_allclose(x1, np.add(x0, np.multiply(v0, h)), atol=2 * amax * h * h)
             np.testing.assert_allclose(v1, v0, atol=2 * amax * h)
 

@@ -149,3 +149,51 @@ def test_a_phase_that_cannot_brake_gets_0_and_finishes() -> None:
     ps, _ = phase_stop(m, 2, HX, weak)
     assert ps.brake_s2 == 0.0 and ps.finish_from_tau == 0.0
     assert ps.worst_stop_time_s == pytest.approx(m.phases[2].duration_s)
+
+
+def _feasible(act: Actuators, a: np.ndarray) -> bool:
+    """Every limit at accelerations a (..., dim), m/s^2, checked directly."""
+    lim, mass, g = act.limits, act.mass_kg, act.gravity_mps2
+    if act.dim == 2:
+        return bool((mass * np.linalg.norm(a, axis=-1)).max() <= lim.max_force_N)
+    w = a + np.array([0.0, 0.0, g])
+    tilt = np.linalg.norm(w[..., :2], axis=-1) - math.tan(lim.max_tilt_rad) * w[..., 2]
+    return bool(
+        (mass * np.linalg.norm(w, axis=-1)).max() <= lim.max_thrust_N
+        and (mass * w[..., 2]).min() >= lim.min_thrust_N
+        and tilt.max() <= 0.0
+    )
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_closed_form_search_finds_the_largest_feasible_brake_on_the_samples(dim: int) -> None:
+    # against a plain bisection over beta of the four corners' direct check
+    from service.scenario import Limits
+    from service.stop_certificate import _largest_on_samples
+
+    rng = np.random.default_rng(7)
+    found = 0
+    for _ in range(60):
+        A1 = rng.normal(size=(9, 3, dim)) * rng.uniform(0.1, 5.0)
+        A2 = rng.normal(size=(9, 3, dim)) * rng.uniform(0.0, 1.0)
+        R2 = float(rng.uniform(0.1, 4.0))
+        if dim == 2:
+            limits = Limits(float(rng.uniform(1.0, 20.0)), None, None, None, 0.02, None, 0.0)
+        else:
+            up = float(rng.uniform(10.5, 40.0))
+            tilt = math.radians(float(rng.uniform(20.0, 80.0)))
+            limits = Limits(None, float(rng.uniform(0.0, 9.0)), up, tilt, 0.02, None, 0.0)
+        act = Actuators(dim, 1.0, limits)
+
+        def ok(beta: float, A1=A1, A2=A2, R2=R2, act=act) -> bool:
+            corners = ((0.0, 0.0), (0.0, R2), (-beta, 0.0), (-beta, R2))
+            return all(_feasible(act, sdd * A1 + sd2 * A2) for sdd, sd2 in corners)
+
+        beta = _largest_on_samples(act, A1, A2, R2)
+        if not ok(0.0):
+            assert beta == 0.0
+            continue
+        found += 1
+        assert ok(beta * (1 - 1e-9))
+        assert not ok(beta * (1 + 1e-6) + 1e-12)
+    assert found > 10
