@@ -12,9 +12,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
 
 from firmware_sim.motion_map import MotionMap
 from firmware_sim.stop import BRAKE, plan_stop
+from service.errors import ScenarioError
 from service.planner import Plan, plan
 from service.scenario import GRAVITY_MPS2, load_scenario
 from service.stop_certificate import (
@@ -25,6 +28,7 @@ from service.stop_certificate import (
     prove_brake,
     stop_figures,
 )
+from tests.strategies import brute_force_scenarios
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -197,3 +201,47 @@ def test_the_closed_form_search_finds_the_largest_feasible_brake_on_the_samples(
         assert ok(beta * (1 - 1e-9))
         assert not ok(beta * (1 + 1e-6) + 1e-12)
     assert found > 10
+
+
+@settings(
+    max_examples=25,
+    deadline=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
+)
+@given(raw=st.sampled_from([2, 3]).flatmap(lambda d: brute_force_scenarios(dim=d)), data=st.data())
+def test_brakes_of_extreme_scenarios_keep_the_limits_at_every_agent(
+    raw: dict, data: st.DataObject
+) -> None:
+    # near-degenerate swarms (flat to rounding: the hull's slack), tiny and huge durations and
+    # coordinates: every agent, not only the extreme points, at fine steps of every brake
+    try:
+        p = plan(load_scenario(raw), brakes=True)
+    except ScenarioError:
+        event("refused by validation")
+        return
+    fig = p.stop
+    assert fig is not None and fig.ok
+    m, X, sc = p.motion_map, p.scenario.positions, p.scenario
+    act = Actuators.of(sc)
+    for ph in m.phases:
+        t_h = ph.t0_s + data.draw(st.floats(0.0, 1.0)) * ph.duration_s
+        stop = plan_stop(m, t_h)
+        assert stop.duration_s <= fig.phases[stop.phase].worst_stop_time_s * (1 + 1e-12)
+        event(f"stop: {stop.kind}")
+        if stop.kind != BRAKE:
+            continue
+        t = stop.t_h_s + np.linspace(0.0, 1.0, 201)[1:] * stop.duration_s
+        _, _, a = stop.state(m, t).apply(X)
+        assert _excess(act, a) <= 1e-9
+
+
+def _excess(act: Actuators, a: np.ndarray) -> float:
+    """Largest excess of any limit at accelerations a (..., dim), relative to the limit."""
+    lim, mass, g = act.limits, act.mass_kg, act.gravity_mps2
+    if act.dim == 2:
+        return float((mass * np.linalg.norm(a, axis=-1)).max() / lim.max_force_N - 1.0)
+    w = a + np.array([0.0, 0.0, g])
+    up = (mass * np.linalg.norm(w, axis=-1)).max() / lim.max_thrust_N - 1.0
+    lo = (lim.min_thrust_N - (mass * w[..., 2]).min()) / lim.max_thrust_N
+    tilt = np.linalg.norm(w[..., :2], axis=-1) - math.tan(lim.max_tilt_rad) * w[..., 2]
+    return float(max(up, lo, tilt.max() / g))
