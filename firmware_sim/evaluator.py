@@ -302,7 +302,16 @@ def evaluate_swarm(
     X: reference positions, m, shape (N, dim).
     Returns (x, v, a), each shape (N, dim): m, m/s, m/s^2.
     """
-    st = affine_state(m, t)
+    return swarm_setpoints(affine_state(m, t), X)
+
+
+def swarm_setpoints(st: AffineState, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Setpoints of N agents at the first time of an :class:`AffineState` (local frame).
+
+    st: the state (its time 0 is used); X: reference positions, m, shape (N, dim).
+    Returns (x, v, a), each shape (N, dim): m, m/s, m/s^2.  :func:`evaluate_swarm` calls it for
+    the map, :func:`firmware_sim.stop.stop_swarm` for a stop.
+    """
     X = np.asarray(X, dtype=float)
     N, n = X.shape
     # the local frame, x = c + Q (X - Xbar): exact for an affine map, and free of the

@@ -39,7 +39,14 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from firmware_sim.evaluator import AffineState, affine_state, evaluate, evaluate_on_path, path_state
+from firmware_sim.evaluator import (
+    AffineState,
+    affine_state,
+    evaluate,
+    evaluate_on_path,
+    path_state,
+    swarm_setpoints,
+)
 from firmware_sim.motion_map import BoxPose
 
 if TYPE_CHECKING:
@@ -202,8 +209,7 @@ def stop_swarm(
     m: the motion map; t_h, t: s since the map's start; X: reference positions, m, shape (N, dim).
     Returns (x m, v m/s, a m/s^2), each shape (N, dim).
     """
-    x, v, a = plan_stop(m, t_h).state(m, t).apply(np.asarray(X, dtype=float))
-    return x[0], v[0], a[0]
+    return swarm_setpoints(plan_stop(m, t_h).state(m, t), X)
 
 
 def stop_time(m: MotionMap, t_h: float) -> float:
