@@ -465,8 +465,10 @@ class ClockSync:
                 else:
                     pending = 0
                 if pending > 0:
-                    self._stop.wait(self.burst_gap_s)
+                    # no answer yet: a server that is not up; ask a little less often
+                    self._stop.wait(self.burst_gap_s if self.exchanges else 0.2)
                     continue
+
             self._stop.wait(0.05)
 
     def close(self) -> None:
