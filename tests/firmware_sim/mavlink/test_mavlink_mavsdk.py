@@ -68,7 +68,9 @@ def test_mavsdk_arms_flies_offboard_and_failsafe_holds() -> None:
     # through a 1 Hz heartbeat, and stayed armed
     fs = steps["failsafe"]
     assert fs["mode"] == "HOLD" and fs["armed"] is True
-    assert 0.9 <= fs["after_s"] <= 3.0
+    # never before the timeout; how soon after it is a matter of load (the exact timing is
+    # tested on a simulated clock in test_mavlink_vehicle.py)
+    assert fs["after_s"] >= 0.9
     # the vehicle's own account: it dropped nothing MAVSDK sent, and lost offboard once
     assert vehicle.returncode == 0, v_err
     assert "0 dropped" in v_err and "offboard losses 1" in v_err, v_err
