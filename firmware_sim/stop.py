@@ -14,7 +14,8 @@ slows to rest at s_f <= 1 with the brake profile b(u) = 1 - (1 - u)^3, u in [0, 
     ds/dt  = r0 (1 - u)^2                 (r0 at t_h: velocity continuous; 0 at rest)
     d2s/dt2 = -2 r0 (1 - u) / T_b         (|d2s/dt2| <= 2 r0 / T_b)
 
-with s_f - s_h = r0 T_b / 3.  The agents never leave their certified path (s stays in
+with s_f - s_h = r0 T_b / 3 (position and velocity continuous at t_h; the acceleration steps
+there, within the limits on both sides).  The agents never leave their certified path (s stays in
 [s_h, s_f], a sub-segment of phase k's), so separation, obstacle and domain clearance are the
 plan certificate's; only the actuator limits during the deceleration need a proof.  The phase's
 ``brake_s2`` (beta, 1/s^2) is the largest |d2s/dt2| the stop certificate

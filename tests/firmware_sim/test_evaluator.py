@@ -136,3 +136,39 @@ def test_many_phases_are_evaluated_per_phase() -> None:
         px, _, pa = evaluate(m, float(t[k]), tuple(X[1]))
         np.testing.assert_allclose(x[k, 1], px, atol=1e-12)
         np.testing.assert_allclose(a[k, 1], pa, atol=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(data=st.data())
+def test_path_state_is_p1_sdd_plus_p2_sd_squared(data: st.DataObject) -> None:
+    """On a phase's path, x'' = P1(s) s'' + P2(s) s'^2 with P1 = dx/ds, P2 = d2x/ds2 (the stop
+    and its certificate rely on it), and the scalar path agrees with the vectorised one."""
+    from firmware_sim.evaluator import evaluate_on_path, path_state
+
+    m = data.draw(motion_maps())
+    X = reference_points(data.draw, m.dim, 3)
+    k = data.draw(st.integers(0, len(m.phases) - 1))
+    s = np.array([data.draw(st.floats(0.01, 0.99)) for _ in range(3)])
+    sd = np.array([data.draw(st.floats(0.0, 3.0)) for _ in range(3)])
+    sdd = np.array([data.draw(st.floats(-3.0, 3.0)) for _ in range(3)])
+    h = 1e-5
+    x0, _, _ = path_state(m, k, s, s, 0 * s, 0 * s).apply(X)
+    xp, _, _ = path_state(m, k, s + h, s + h, 0 * s, 0 * s).apply(X)
+    xm, _, _ = path_state(m, k, s - h, s - h, 0 * s, 0 * s).apply(X)
+    P1 = (xp - xm) / (2 * h)
+    P2 = (xp - 2 * x0 + xm) / (h * h)
+    x, v, a = path_state(m, k, s, s, sd, sdd).apply(X)
+    scale = 1.0 + float(np.max(np.abs(P1))) + float(np.max(np.abs(P2)))
+    np.testing.assert_allclose(x, x0, rtol=0, atol=1e-12 * scale)
+    np.testing.assert_allclose(v, P1 * sd[:, None, None], rtol=0, atol=1e-6 * scale)
+    expected = P1 * sdd[:, None, None] + P2 * (sd * sd)[:, None, None]
+    np.testing.assert_allclose(a, expected, rtol=0, atol=1e-3 * scale)
+    for j in range(3):
+        for i in range(len(X)):
+            px, pv, pa = evaluate_on_path(
+                m, m._packed[k], float(s[j]), float(sd[j]), float(sdd[j]), X[i]
+            )
+            big = 1.0 + float(np.max(np.abs(X)))
+            np.testing.assert_allclose(px, x[j, i], rtol=0, atol=1e-12 * big)
+            np.testing.assert_allclose(pv, v[j, i], rtol=0, atol=1e-12 * big * 10)
+            np.testing.assert_allclose(pa, a[j, i], rtol=0, atol=1e-11 * big * 10)

@@ -9,7 +9,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import event, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.evaluator import evaluate
@@ -181,6 +181,7 @@ def test_a_certified_brake_never_exceeds_the_actuator_limits(data: st.DataObject
     m, X, act = data.draw(braked_swarms())
     for t_h in _instants(data, m):
         stop = plan_stop(m, t_h)
+        event(f"stop: {stop.kind}")
         if stop.kind != BRAKE:  # a finished phase is the plan certificate's, rest is a = 0
             continue
         assert m.phases[stop.phase].brake_s2 > 0.0

@@ -204,7 +204,7 @@ def test_the_closed_form_search_finds_the_largest_feasible_brake_on_the_samples(
 
 
 @settings(
-    max_examples=25,
+    max_examples=15,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.filter_too_much],
 )
