@@ -389,7 +389,8 @@ def _finish_from_tau(ph: Phase, beta: float) -> float:
     with np.errstate(over="ignore", invalid="ignore"):
         g = s + 2.0 * (s1 / T) ** 2 / (3.0 * beta) - 1.0
         lip = b1 + 4.0 * b1 * b2 / (3.0 * beta * T * T)
-        ub = 0.5 * (g[:-1] + g[1:]) + 0.5 * lip / FINISH_GRID
+        # + 1e-12: the rule's own test s_h + delta <= 1 rounds; near g = 0 it may go either way
+        ub = 0.5 * (g[:-1] + g[1:]) + 0.5 * lip / FINISH_GRID + 1e-12
     bad = np.flatnonzero(~(ub <= 0.0))
     return float(tau[bad[0]]) if bad.size else 1.0
 
