@@ -153,13 +153,16 @@ def test_the_stop_velocity_and_acceleration_are_derivatives_of_its_position(
     h = 1e-6 * stop.duration_s
     for f in (0.2, 0.5, 0.8):
         t = t_h + f * stop.duration_s
-        _, v0, a0 = stop_setpoint(m, t_h, t, X[0])
+        x0, v0, a0 = stop_setpoint(m, t_h, t, X[0])
         xp, vp, _ = stop_setpoint(m, t_h, t + h, X[0])
         xm, vm, _ = stop_setpoint(m, t_h, t - h, X[0])
         tol = 1e-5 * (1 + max(map(abs, v0)) + max(map(abs, a0)) * stop.duration_s)
-        np.testing.assert_allclose(np.subtract(xp, xm) / (2 * h), v0, atol=tol * 10)
+        # a short brake needs a tiny h: the differences' rounding, eps |x| / h, then dominates
+        rounding_v = 1e-14 * (1 + max(map(abs, x0))) / h
+        rounding_a = 1e-14 * (1 + max(map(abs, v0))) / h
+        np.testing.assert_allclose(np.subtract(xp, xm) / (2 * h), v0, atol=tol * 10 + rounding_v)
         np.testing.assert_allclose(
-            np.subtract(vp, vm) / (2 * h), a0, atol=tol * 1e3 / stop.duration_s
+            np.subtract(vp, vm) / (2 * h), a0, atol=tol * 1e3 / stop.duration_s + rounding_a
         )
 
 
