@@ -755,3 +755,123 @@ def summary_text(report: dict[str, Any]) -> str:
     for v in report["violations"][:20]:
         lines.append(f"  {v['check']:<10} {','.join(v['agents'])}: {v['message']}")
     return "\n".join(lines)
+
+
+# -- readiness before a start ----------------------------------------------------------------
+
+HOLDING_STATES = (
+    wire.STATE_IDLE,
+    wire.STATE_WAITING,
+    wire.STATE_AT_GOAL,
+    wire.STATE_WITHDRAWN,
+    wire.STATE_EXPIRED,
+)
+"""States in which an agent holds where it is and takes a new map (a start may include it)."""
+
+_BUSY_STATES = (wire.STATE_WAITING, wire.STATE_FLYING)
+"""States in which an agent is engaged in the mission it names."""
+
+
+@dataclass(frozen=True)
+class AgentNotReady:
+    """One agent a start cannot count on, and why."""
+
+    agent_id: str
+    """The agent's id."""
+    problem: str
+    """``missing`` (no token, no telemetry), ``silent`` (token but no fresh telemetry),
+    ``other_mission``, ``not_holding`` (flying, unsynced, missed_start, ...), ``out_of_place``."""
+    message: str
+    """The same, for people."""
+    distance_m: float | None = None
+    """Distance from its position to its setpoint at t = 0, m (``out_of_place``)."""
+    budget_m: float | None = None
+    """The tracking budget it must be within, m (``out_of_place``)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON form (``AgentNotReadyOut``)."""
+        return {
+            "agent_id": self.agent_id,
+            "problem": self.problem,
+            "message": self.message,
+            "distance_m": self.distance_m,
+            "budget_m": self.budget_m,
+        }
+
+
+def readiness_problems(
+    agent_ids: Sequence[str],
+    setpoints_m: np.ndarray,
+    latest: dict[str, tuple[wire.TelemetrySample, float]],
+    alive: set[str],
+    *,
+    mission_id: str,
+    now_unix_s: float,
+    budget_m: float,
+    fresh_s: float,
+) -> list[AgentNotReady]:
+    """Every agent of a mission that a start now could not count on (empty: all ready).
+
+    An agent is ready when its telemetry is fresh, it holds (idle, waiting, at_goal,
+    withdrawn or expired: it takes a new map), it is not waiting for or flying another
+    mission, and its position is within budget_m of its setpoint at t = 0.
+
+    agent_ids: the mission's agents by plan index, length N.
+    setpoints_m: each agent's setpoint at the map's t = 0, m, shape (N, dim).
+    latest: each agent's newest sample and when it was received (s, the checker's clock).
+    alive: the agents whose liveliness token is present.
+    mission_id: the mission to start.
+    now_unix_s: now, s since the epoch.
+    budget_m: the tracking budget an agent must be within, m.
+    fresh_s: telemetry older than this (s) does not count.
+    """
+    out: list[AgentNotReady] = []
+    for aid, sp in zip(agent_ids, np.asarray(setpoints_m, dtype=float), strict=True):
+        got = latest.get(aid)
+        age = None if got is None else now_unix_s - got[1]
+        if got is None or age is None or age > fresh_s:
+            if aid in alive:
+                quiet = "no telemetry" if age is None else f"no telemetry for {age:.3g} s"
+                out.append(
+                    AgentNotReady(
+                        aid, "silent", f"{aid} is alive but sent {quiet} (limit {fresh_s:.3g} s)"
+                    )
+                )
+            else:
+                out.append(
+                    AgentNotReady(
+                        aid,
+                        "missing",
+                        f"{aid} is missing (no liveliness token, no fresh telemetry)",
+                    )
+                )
+            continue
+        s = got[0]
+        if s.mission_id not in (None, mission_id) and s.state in _BUSY_STATES:
+            out.append(
+                AgentNotReady(aid, "other_mission", f"{aid} is {s.state} on mission {s.mission_id}")
+            )
+            continue
+        if s.state not in HOLDING_STATES:
+            out.append(
+                AgentNotReady(
+                    aid,
+                    "not_holding",
+                    f"{aid} is {s.state}, not holding for a start (needs one of "
+                    f"{', '.join(HOLDING_STATES)})",
+                )
+            )
+            continue
+        d = float(np.linalg.norm(np.asarray(s.position, dtype=float) - sp))
+        if not d <= budget_m:
+            out.append(
+                AgentNotReady(
+                    aid,
+                    "out_of_place",
+                    f"{aid} is out of place by {d:.4g} m against a budget of {budget_m:.4g} m "
+                    f"(at {_fmt(s.position)}, its setpoint at t = 0 is {_fmt(sp)})",
+                    distance_m=d,
+                    budget_m=budget_m,
+                )
+            )
+    return out

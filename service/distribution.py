@@ -17,6 +17,7 @@ current map at once.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -26,7 +27,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -42,6 +43,10 @@ from firmware_sim.motion_map import MapFormatError, MotionMap
 from service.schemas.plan import PlanDocument
 from service.time_service import declare_time_queryable
 
+if TYPE_CHECKING:
+    from service.checker import AgentNotReady
+    from service.storage import ServedMap, ServedMission
+
 log = logging.getLogger("continuum_fleet.distribution")
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
@@ -52,6 +57,15 @@ KEY_FILE = "fleet_ed25519.key"
 
 PUBLIC_KEY_FILE = "fleet_ed25519.pub"
 """The public key's file name in the data dir (base64 of the raw 32 bytes, one line)."""
+
+AGENT_ID_PREFIX = "a"
+"""Agents are named by plan index: ``a00``, ``a01``, ... (as ``fleet agent`` and ``fleet
+bridge`` name them), so the server knows a mission's agents before its start."""
+
+
+def mission_agent_ids(n_agents: int) -> list[str]:
+    """The ids of a mission's agents by plan index (n_agents: N, count)."""
+    return [f"{AGENT_ID_PREFIX}{i:02d}" for i in range(n_agents)]
 
 
 class DistributionError(RuntimeError):
@@ -161,6 +175,70 @@ def motion_map_of(plan: PlanDocument) -> MotionMap:
         raise PlanDocumentError(f"plan.motion_map: {exc}") from None
 
 
+class ReadinessWatch:
+    """The newest telemetry and the liveliness of every agent of the fleet, kept from the
+    server's start-up on, so a start can check that the mission's agents are ready.
+
+    Only the raw payload of each agent's newest message is kept (parsed when asked), so the
+    cost per telemetry message is one dictionary store.
+
+    session: an open Zenoh session; fleet: the fleet name; clock: wall clock, s since the epoch.
+    """
+
+    def __init__(self, session: zenoh.Session, fleet: str, clock: Callable[[], float]) -> None:
+        self.clock = clock
+        self._lock = threading.Lock()
+        self._latest: dict[str, tuple[bytes, float]] = {}
+        self._last_sample: dict[str, tuple[wire.TelemetrySample, float]] = {}
+        self._alive: set[str] = set()
+        self._sub = session.declare_subscriber(wire.all_telemetry_key(fleet), self._on_sample)
+        self._live = session.liveliness().declare_subscriber(
+            wire.all_alive_key(fleet), self._on_live, history=True
+        )
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        try:
+            aid = wire.agent_from_key(str(sample.key_expr))
+        except wire.KeyExprError:
+            return
+        self._latest[aid] = (sample.payload.to_bytes(), self.clock())
+
+    def _on_live(self, sample: zenoh.Sample) -> None:
+        try:
+            aid = wire.agent_from_key(str(sample.key_expr))
+        except wire.KeyExprError:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self._alive.add(aid)
+            else:
+                self._alive.discard(aid)
+
+    def snapshot(self) -> tuple[dict[str, tuple[wire.TelemetrySample, float]], set[str]]:
+        """Each agent's newest telemetry sample with its receive time (s), and the agents
+        whose liveliness token is present."""
+        raw = dict(self._latest)
+        for aid, (data, rx) in raw.items():
+            have = self._last_sample.get(aid)
+            if have is not None and have[1] >= rx:
+                continue
+            try:
+                msg = wire.parse_agent_message(data)
+            except wire.WireFormatError:
+                continue
+            if isinstance(msg, wire.TelemetrySample):  # a map-rejected notice keeps the last
+                self._last_sample[aid] = (msg, rx)
+        with self._lock:
+            alive = set(self._alive)
+        return dict(self._last_sample), alive
+
+    def close(self) -> None:
+        """Undeclare the subscriptions."""
+        for entity in (self._sub, self._live):
+            with contextlib.suppress(zenoh.ZError):
+                entity.undeclare()
+
+
 @dataclass
 class _Mission:
     envelope: bytes
@@ -198,6 +276,8 @@ class Distributor:
         self.session: zenoh.Session | None = None
         self._queryable: Any = None
         self._time_queryable: Any = None
+        self._watch: ReadinessWatch | None = None
+        self._setpoints: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._missions: dict[str, _Mission] = {}
         self._last_version = 0
@@ -233,6 +313,8 @@ class Distributor:
         )
         # the fleet's one clock: agents estimate their offset to this session's clock
         self._time_queryable = declare_time_queryable(self.session, self.settings.fleet, self.clock)
+        # from start-up on, so a start's readiness check sees every agent's newest state
+        self._watch = ReadinessWatch(self.session, self.settings.fleet, self.clock)
         log.info(
             "zenoh %s on %s, fleet %s, key id %s",
             "router" if self.hosts_router else "client",
@@ -254,6 +336,9 @@ class Distributor:
             except zenoh.ZError:
                 pass
         self._queryable = self._time_queryable = None
+        watch, self._watch = self._watch, None
+        if watch is not None:
+            watch.close()
         session.close()
 
     def __enter__(self) -> Distributor:
@@ -377,6 +462,86 @@ class Distributor:
             "withdrawn_unix_s": now,
         }
 
+    def readiness(
+        self, mission_id: str, plan_doc: PlanDocument, *, fresh_s: float = 1.0
+    ) -> list[AgentNotReady]:
+        """Every agent of the mission a start now could not count on (empty: all ready):
+        see :func:`service.checker.readiness_problems`.
+
+        fresh_s: telemetry older than this (s) does not count.
+        """
+        from firmware_sim.evaluator import evaluate_swarm
+        from service.checker import CheckLimits, readiness_problems
+        from service.commands.common import reference_positions
+
+        self._require_session()
+        assert self._watch is not None
+        setpoints = self._setpoints.get(mission_id)
+        if setpoints is None:
+            X = reference_positions(plan_doc)
+            setpoints = evaluate_swarm(motion_map_of(plan_doc), 0.0, X)[0]
+            self._setpoints[mission_id] = setpoints
+        latest, alive = self._watch.snapshot()
+        return readiness_problems(
+            mission_agent_ids(len(setpoints)),
+            setpoints,
+            latest,
+            alive,
+            mission_id=mission_id,
+            now_unix_s=self.clock(),
+            budget_m=CheckLimits.from_plan(plan_doc).tracking_limit_m,
+            fresh_s=fresh_s,
+        )
+
+    def restore(
+        self,
+        mission_id: str,
+        envelope: bytes,
+        *,
+        plan_version: int,
+        start_time_unix_s: float,
+        valid_until_unix_s: float,
+        plan_doc: PlanDocument | None = None,
+    ) -> None:
+        """Serve an envelope signed by an earlier run again (a restart): the queryable answers
+        with it and it is put once more on the mission's key; later versions stay above it.
+
+        envelope: the signed bytes as published; plan_version: its version;
+        start_time_unix_s, valid_until_unix_s: its start and validity end, s since the epoch;
+        plan_doc: the mission's plan (None for a withdraw).
+        """
+        session = self._require_session()
+        m = None if plan_doc is None else motion_map_of(plan_doc)
+        with self._lock:
+            self._last_version = max(self._last_version, int(plan_version))
+            self._missions[mission_id] = _Mission(
+                bytes(envelope),
+                int(plan_version),
+                m,
+                float(start_time_unix_s),
+                float(valid_until_unix_s),
+                plan_doc,
+            )
+        session.put(wire.map_key(self.settings.fleet, mission_id), bytes(envelope))
+        log.info("serving mission %s again, plan version %d", mission_id, plan_version)
+
+    def served_map(self, mission_id: str) -> ServedMap | None:
+        """What the queryable serves for a mission (to store for a restart), or None."""
+        from service.storage import ServedMap
+
+        with self._lock:
+            cur = self._missions.get(mission_id)
+        if cur is None:
+            return None
+        return ServedMap(
+            mission_id,
+            cur.envelope,
+            cur.plan_version,
+            cur.start_time_unix_s,
+            cur.valid_until_unix_s,
+            cur.motion_map is None,
+        )
+
     def current_envelope(self, mission_id: str) -> bytes | None:
         """The newest envelope bytes of a mission, or None."""
         with self._lock:
@@ -439,6 +604,17 @@ class ZenohPublisher:
         if self.report_sink is not None:
             self._start_checker(mission_id, plan_doc, result)
         return result
+
+    def readiness(
+        self, mission_id: str, plan_doc: PlanDocument, *, fresh_s: float = 1.0
+    ) -> list[AgentNotReady]:
+        """See :meth:`Distributor.readiness` (fresh_s: telemetry age limit, s)."""
+        self.distributor.open()
+        return self.distributor.readiness(mission_id, plan_doc, fresh_s=fresh_s)
+
+    def served_map(self, mission_id: str) -> ServedMap | None:
+        """See :meth:`Distributor.served_map`."""
+        return self.distributor.served_map(mission_id)
 
     def withdraw(self, mission_id: str) -> dict[str, Any]:
         """See :meth:`Distributor.withdraw`; also ends that mission's checker early."""

@@ -117,6 +117,26 @@ class Settings(BaseSettings):
             "Largest samples x agents answered by GET .../samples?format=npz (422 beyond)."
         ),
     )
+    start_lead_s: float = Field(
+        3.0,
+        ge=0.0,
+        le=3600.0,
+        allow_inf_nan=False,
+        description=(
+            "Shortest lead of a start: POST /missions/{id}/start refuses (422) a start time "
+            "earlier than now + this, s; a start without a time starts at now + this."
+        ),
+    )
+    readiness_fresh_s: float = Field(
+        1.0,
+        gt=0.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description=(
+            "An agent counts as present for the start's readiness check only with telemetry "
+            "newer than this, s."
+        ),
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
         "info", description="uvicorn's log level."
     )

@@ -71,6 +71,14 @@ CREATE TABLE IF NOT EXISTS events (
     to_state    TEXT NOT NULL
 );
 CREATE INDEX IF NOT EXISTS events_by_mission ON events (mission_id, seq);
+CREATE TABLE IF NOT EXISTS served (
+    mission_id         TEXT PRIMARY KEY,
+    envelope           BLOB NOT NULL,
+    plan_version       INTEGER NOT NULL,
+    start_unix_s       REAL NOT NULL,
+    valid_until_unix_s REAL NOT NULL,
+    withdrawn          INTEGER NOT NULL
+);
 """
 
 _SUMMARY_COLUMNS = (
@@ -138,6 +146,37 @@ class MissionRecord:
             "publication": self.publication,
             "has_report": self.has_report,
         }
+
+
+@dataclass(frozen=True)
+class ServedMap:
+    """The signed envelope a mission's agents are served (its map, or its withdraw), kept so
+    that a restarted server serves it again."""
+
+    mission_id: str
+    """The mission's id."""
+    envelope: bytes
+    """The signed envelope, as published."""
+    plan_version: int
+    """Its plan version."""
+    start_unix_s: float
+    """The map's t = 0 (a withdraw: when it was issued), Unix time, s."""
+    valid_until_unix_s: float
+    """The map's validity end (a withdraw: when it was issued), Unix time, s."""
+    withdrawn: bool
+    """True for a withdraw (an aborted mission): never its map again."""
+
+
+@dataclass(frozen=True)
+class ServedMission:
+    """A mission to serve again on start-up: its record, its envelope and its stored report."""
+
+    record: MissionRecord
+    """The mission (state as of now)."""
+    served: ServedMap
+    """What its agents are served."""
+    report: dict[str, Any] | None
+    """Its stored report so far (None: none yet)."""
 
 
 @dataclass(frozen=True)
@@ -335,14 +374,17 @@ class MissionStore:
         mission_id: str,
         start_unix_s: float | None = None,
         *,
-        publish: Callable[[PlanDocument, float], dict[str, Any]] | None = None,
+        publish: Callable[[PlanDocument, float], dict[str, Any] | None] | None = None,
+        served: Callable[[], ServedMap | None] | None = None,
     ) -> MissionRecord:
         """planned -> started, with the map's t = 0 at start_unix_s (Unix s; default now).
 
         publish: called as ``publish(plan, start_unix_s)`` with the stored plan document
         (validated) while the mission is held; what it returns (JSON-able) is stored as the
-        mission's publication.  If it raises, the mission
+        mission's publication (None: none).  If it raises, the mission
         stays planned and the error propagates.
+        served: called after publish, in the same transaction; the envelope it returns is
+        stored for :meth:`served_missions` (a restarted server serves it again).
         Raises MissionNotFoundError, MissionStateError (not planned), or FleetError (start time
         not finite, or so far in the past that the whole plan would already be over).
         """
@@ -376,7 +418,11 @@ class MissionStore:
                     "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
                 ).fetchone()[0]
                 plan = parse_plan_document(json.loads(text))
-                publication = _dumps(publish(plan, start))
+                result = publish(plan, start)
+                publication = None if result is None else _dumps(result)
+            served_map = None if served is None else served()
+            if served_map is not None:
+                self._put_served(c, served_map)
             c.execute(
                 "UPDATE missions SET state='started', start_unix_s=?, updated_unix_s=?, "
                 "publication_json=? WHERE id=?",
@@ -432,6 +478,51 @@ class MissionStore:
                 )
             c.execute("DELETE FROM missions WHERE id=?", (mission_id,))
             c.execute("DELETE FROM events WHERE mission_id=?", (mission_id,))
+            c.execute("DELETE FROM served WHERE mission_id=?", (mission_id,))
+
+    def _put_served(self, c: sqlite3.Connection, m: ServedMap) -> None:
+        c.execute(
+            "INSERT OR REPLACE INTO served (mission_id, envelope, plan_version, start_unix_s, "
+            "valid_until_unix_s, withdrawn) VALUES (?,?,?,?,?,?)",
+            (
+                m.mission_id,
+                bytes(m.envelope),
+                int(m.plan_version),
+                float(m.start_unix_s),
+                float(m.valid_until_unix_s),
+                int(m.withdrawn),
+            ),
+        )
+
+    def save_served(self, served: ServedMap) -> None:
+        """Store (or replace) the envelope a mission's agents are served; raises
+        MissionNotFoundError."""
+        with self._write() as c:
+            now = self._clock()
+            self._get(c, served.mission_id, now)
+            self._put_served(c, served)
+
+    def served_missions(self) -> list[ServedMission]:
+        """The missions a restarted server serves again, oldest first: every started one
+        (its map) and every aborted one (its withdraw); a completed mission is not served."""
+        with self._lock:
+            now = self._clock()
+            rows = self._conn.execute(
+                "SELECT s.mission_id, s.envelope, s.plan_version, s.start_unix_s, "
+                "s.valid_until_unix_s, s.withdrawn, m.report_json FROM served s JOIN missions m "
+                "ON m.id = s.mission_id ORDER BY m.seq"
+            ).fetchall()
+            out = []
+            for mid, env, version, start, until, withdrawn, rep in rows:
+                rec = self._get(self._conn, mid, now)
+                if rec.state not in ("started", "aborted"):
+                    continue
+                served = ServedMap(mid, bytes(env), int(version), start, until, bool(withdrawn))
+                if rec.state == "started" and served.withdrawn:
+                    continue  # not possible through the API; never serve a started mission's
+                    # withdraw as if it were its map
+                out.append(ServedMission(rec, served, None if rep is None else json.loads(rep)))
+        return out
 
     def save_report(self, mission_id: str, report: dict[str, Any]) -> None:
         """Store (or replace) the monitoring report of a mission; raises MissionNotFoundError."""

@@ -64,7 +64,12 @@ async def _fleet_error(request: Request, exc: Exception) -> JSONResponse:
         if len(exc.reasons) == 1
         else (f"{summary}: {len(exc.reasons)} reasons")
     )
-    return _error(status, detail, reasons)
+    response = _error(status, detail, reasons)
+    extra = getattr(exc, "extra_body", None)
+    if extra is not None:  # a refused start: the earliest allowed time, or the agents not ready
+        body = {"detail": detail, "reasons": reasons} | extra()
+        response = JSONResponse(body, status_code=status)
+    return response
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -16,6 +16,7 @@ from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
 from service.api.deps import (
+    ClockDep,
     PublisherDep,
     ReadAuth,
     SettingsDep,
@@ -41,10 +42,12 @@ from service.schemas.api import (
     MissionStateName,
     SamplesOut,
     StartIn,
+    StartRefusedOut,
     VersionOut,
 )
 from service.schemas.plan import CertificateDoc, PlanDocument
 from service.settings import Settings
+from service.storage import MissionStateError
 
 API_VERSION = 1
 """Version of this HTTP API (``GET /version``)."""
@@ -87,6 +90,65 @@ def _links_from_id(*operation_ids: str) -> dict[str, Any]:
 
 class PublisherError(FleetError):
     """The publisher raised; mapped to 503."""
+
+
+class StartTooSoonError(FleetError):
+    """A start time earlier than now plus the lead (``start_lead_s``); mapped to 422 with
+    ``earliest_start_unix_s`` in the body."""
+
+    def __init__(self, reason: Reason, earliest_start_unix_s: float) -> None:
+        super().__init__(reason)
+        self.earliest_start_unix_s = float(earliest_start_unix_s)
+        """The earliest start the server accepted when it refused, Unix time, s."""
+
+    def extra_body(self) -> dict[str, Any]:
+        """What the error body carries besides ``detail`` and ``reasons``."""
+        return {"earliest_start_unix_s": self.earliest_start_unix_s}
+
+
+class NotReadyError(MissionStateError):
+    """Some agent of the mission is not ready for its start; mapped to 409 with ``not_ready``
+    (one entry per agent) in the body."""
+
+    def __init__(self, reasons: list[Reason], not_ready: list[dict[str, Any]]) -> None:
+        super().__init__(reasons)
+        self.not_ready = not_ready
+        """Each agent that is not ready (``AgentNotReadyOut``)."""
+
+    def extra_body(self) -> dict[str, Any]:
+        """What the error body carries besides ``detail`` and ``reasons``."""
+        return {"not_ready": self.not_ready}
+
+
+_FORCE_FIX = 'bring the agent up and in place, or send "force": true to start without it'
+
+
+def check_readiness(publisher: Any, mission_id: str, plan: PlanDocument, fresh_s: float) -> None:
+    """Raise :class:`NotReadyError` unless every agent of the mission is ready (alive, with
+    fresh telemetry, holding, not on another mission, within its budget of its setpoint at
+    t = 0).  Without a publisher that can tell (no Zenoh), readiness is unknown: refused too.
+
+    fresh_s: telemetry older than this (s) does not count.
+    """
+    readiness = getattr(publisher, "readiness", None)
+    if readiness is None:
+        raise NotReadyError(
+            [
+                Reason(
+                    "readiness",
+                    "this server has no Zenoh session watching the fleet, so the readiness of "
+                    "the mission's agents is unknown",
+                    'send "force": true to start without the readiness check',
+                )
+            ],
+            [],
+        )
+    problems = readiness(mission_id, plan, fresh_s=fresh_s)
+    if problems:
+        raise NotReadyError(
+            [Reason(f"agents.{p.agent_id}", p.message, _FORCE_FIX) for p in problems],
+            [p.to_dict() for p in problems],
+        )
 
 
 MissionId = Annotated[str, Path(description="The mission's id.")]
@@ -289,35 +351,80 @@ def get_samples(
     response_model=MissionOut,
     dependencies=[WriteAuth],
     responses={200: {"links": _links_from_id("abort_mission", "get_mission")}}
-    | _errors(401, 404, 409, 413, 422, 503),
-    summary="Start a planned mission (publishes its map when a publisher is configured)",
+    | _errors(401, 404, 413, 503)
+    | {
+        409: {
+            "model": StartRefusedOut,
+            "description": (
+                "The mission is not planned, or an agent is not ready (`not_ready` names each: "
+                'missing, silent, on another mission, not holding, out of place); `"force": '
+                "true` skips the readiness check."
+            ),
+        },
+        422: {
+            "model": StartRefusedOut,
+            "description": (
+                "Invalid body, or a start time in the past or sooner than the lead "
+                "(`start_lead_s`); `earliest_start_unix_s` is the earliest allowed."
+            ),
+        },
+    },
+    summary="Start a planned mission: guarded by the lead and the agents' readiness",
     openapi_extra={
         "requestBody": {
             "required": False,
-            "description": "Optional; an empty body starts the map now.",
+            "description": (
+                "Optional; an empty body starts the map at now + the lead (`start_lead_s`), "
+                "with the readiness check."
+            ),
             "content": {"application/json": {"schema": StartIn.model_json_schema()}},
         }
     },
 )
 async def start_mission(
-    mission_id: MissionId, request: Request, store: StoreDep, publisher: PublisherDep
+    mission_id: MissionId,
+    request: Request,
+    store: StoreDep,
+    publisher: PublisherDep,
+    settings: SettingsDep,
+    clock: ClockDep,
 ) -> dict[str, Any]:
-    """planned -> started, with the map's t = 0 at ``start_time_unix_s`` (default now)."""
+    """planned -> started, with the map's t = 0 at ``start_time_unix_s`` (default now + the
+    lead), once every agent is ready (unless ``force``)."""
     data = await read_body_limited(request, MAX_START_BODY_BYTES)
-    body = parse_json_model(StartIn, data) if data.strip() else None
-    publish = None
-    if publisher is not None:
+    body = parse_json_model(StartIn, data) if data.strip() else StartIn()
+    now = clock()
+    lead = settings.start_lead_s
+    earliest = now + lead
+    start = earliest if body.start_time_unix_s is None else body.start_time_unix_s
+    if start < earliest:
+        when = "in the past" if start < now else "too soon"
+        raise StartTooSoonError(
+            Reason(
+                "start_time_unix_s",
+                f"{start:.3f} is {when}: the earliest allowed start is now ({now:.3f}) + the "
+                f"lead of {lead:g} s = {earliest:.3f}",
+                f"start at or after {earliest:.3f} (or omit the time to start at now + {lead:g} s)",
+            ),
+            earliest,
+        )
 
-        def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any]:
-            try:
-                return publisher.publish(mission_id, plan, start_unix_s)
-            except Exception as exc:
-                raise PublisherError(
-                    Reason("publisher", f"publishing failed: {exc}", "retry the start")
-                ) from exc
+    def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
+        # checked while the store holds the mission: a refused start leaves it planned
+        if not body.force:
+            check_readiness(publisher, mission_id, plan, settings.readiness_fresh_s)
+        if publisher is None:
+            return None
+        try:
+            return publisher.publish(mission_id, plan, start_unix_s)
+        except Exception as exc:
+            raise PublisherError(
+                Reason("publisher", f"publishing failed: {exc}", "retry the start")
+            ) from exc
 
-    start = None if body is None else body.start_time_unix_s
-    rec = await run_in_threadpool(store.start, mission_id, start, publish=publish)
+    served_map = getattr(publisher, "served_map", None)
+    served = None if served_map is None else (lambda: served_map(mission_id))
+    rec = await run_in_threadpool(store.start, mission_id, start, publish=publish, served=served)
     return rec.to_dict()
 
 
@@ -344,6 +451,11 @@ def abort_mission(
                     "repeat the abort to retry the withdrawal",
                 )
             ) from exc
+        served_map = getattr(publisher, "served_map", None)
+        if served_map is not None:  # a restarted server serves the withdraw, not the map
+            withdrawn = served_map(mission_id)
+            if withdrawn is not None:
+                store.save_served(withdrawn)
     return rec.to_dict()
 
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import time
 from pathlib import Path
 from typing import Any
 
@@ -64,8 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.add_argument(
         "--lead-s",
         type=float,
-        default=1.0,
-        help="start the map this long after every agent is up, s (default 1)",
+        default=None,
+        help="start the map this long after every agent is ready, s (default: the server's "
+        "lead, start_lead_s, 3 s; a shorter one is refused)",
     )
     d.add_argument(
         "--spawn-timeout-s",
@@ -168,10 +170,12 @@ def cmd_demo(args: argparse.Namespace) -> int:
                 raise DemoError(
                     f"only {watch.count()} of {n} agents came up within {args.spawn_timeout_s} s"
                 )
+            say(f"demo: all {n} agents alive; starting once the server finds them ready")
             run.start(args.lead_s)
             assert run.plan is not None and run.start_time_unix_s is not None
             duration = run.plan.duration_s
-            say(f"demo: all {n} agents alive; mission starts in {args.lead_s:g} s")
+            lead = run.start_time_unix_s - time.time()
+            say(f"demo: all {n} agents ready; mission starts in {lead:.2f} s")
             follow_flight(run.start_time_unix_s, duration, watch, say, "agents", 1.0)
             report = run.wait_report(30.0)
             if args.out:

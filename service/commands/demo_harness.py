@@ -43,6 +43,15 @@ class DemoError(RuntimeError):
     """The demo could not run a step; the message says which and why."""
 
 
+class DemoHttpError(DemoError):
+    """The server answered an error: its status code and JSON body (None if not JSON)."""
+
+    def __init__(self, message: str, status: int, body: Any) -> None:
+        super().__init__(message)
+        self.status = status
+        self.body = body
+
+
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
     with socket.socket() as s:
@@ -158,8 +167,15 @@ class DemoRun:
             with urllib.request.urlopen(req, timeout=30) as resp:
                 return json.loads(resp.read() or b"null")
         except urllib.error.HTTPError as exc:
-            detail = exc.read().decode(errors="replace")[:500]
-            raise DemoError(f"{method} {path}: HTTP {exc.code}: {detail}") from None
+            raw = exc.read()
+            try:
+                body = json.loads(raw)
+            except ValueError:
+                body = None
+            detail = raw.decode(errors="replace")[:500]
+            raise DemoHttpError(
+                f"{method} {path}: HTTP {exc.code}: {detail}", exc.code, body
+            ) from None
 
     def submit(self) -> dict[str, Any]:
         """POST the scenario; keeps the mission id and its plan (validated, :attr:`plan`);
@@ -226,26 +242,56 @@ class DemoRun:
         idx = list(range(self.n_agents())) if indices is None else indices
         return [f"a{i:02d}" for i in idx]
 
-    def start(self, lead_s: float = 1.0) -> dict[str, Any]:
-        """POST start with t = 0 lead_s seconds from now."""
-        self.start_time_unix_s = time.time() + lead_s
-        return self.http(
-            "POST",
-            f"/missions/{self.mission_id}/start",
-            {"start_time_unix_s": self.start_time_unix_s},
-        )
+    def start(
+        self,
+        lead_s: float | None = None,
+        *,
+        force: bool = False,
+        ready_timeout_s: float = 30.0,
+    ) -> dict[str, Any]:
+        """The guarded start: POST start, repeated while the server answers 409 with agents not
+        ready (every 0.2 s, at most ready_timeout_s seconds), then the mission's summary.
+
+        lead_s: t = 0 this long from now, s (None: the server's lead, ``start_lead_s``; a
+            shorter one is refused with 422).
+        force: skip the server's readiness check (never its lead).
+        Raises :class:`DemoHttpError` naming each agent still not ready after ready_timeout_s.
+        """
+        deadline = time.monotonic() + ready_timeout_s
+        while True:
+            body: dict[str, Any] = {"force": force}
+            if lead_s is not None:
+                body["start_time_unix_s"] = time.time() + lead_s
+            try:
+                started = self.http("POST", f"/missions/{self.mission_id}/start", body)
+            except DemoHttpError as exc:
+                waiting = exc.status == 409 and isinstance(exc.body, dict)
+                if not waiting or not exc.body.get("not_ready"):
+                    raise
+                if time.monotonic() >= deadline:
+                    names = "; ".join(a["message"] for a in exc.body["not_ready"][:8])
+                    raise DemoHttpError(
+                        f"agents not ready after {ready_timeout_s} s: {names}", 409, exc.body
+                    ) from None
+                time.sleep(0.2)
+                continue
+            self.start_time_unix_s = float(started["start_time_unix_s"])
+            return started
 
     def wait_report(self, timeout_s: float) -> dict[str, Any]:
-        """Poll ``GET /missions/{id}/report`` until the checker stored it."""
+        """Poll ``GET /missions/{id}/report`` until the checker stored its final report (a
+        report stored during the flight has ``"final": false``)."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
-                return self.http("GET", f"/missions/{self.mission_id}/report")
+                report = self.http("GET", f"/missions/{self.mission_id}/report")
+                if report.get("final", True):
+                    return report
             except DemoError as exc:
                 if "HTTP 404" not in str(exc):
                     raise
             time.sleep(0.2)
-        raise DemoError(f"no report for mission {self.mission_id} within {timeout_s} s")
+        raise DemoError(f"no final report for mission {self.mission_id} within {timeout_s} s")
 
     def stop(self) -> None:
         """Stop every process this run started (SIGTERM, then SIGKILL after 5 s)."""

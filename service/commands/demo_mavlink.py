@@ -20,6 +20,7 @@ import json
 import socket
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -148,13 +149,14 @@ def _scenario(args: argparse.Namespace) -> dict[str, Any]:
 def fly(
     run: DemoRun,
     *,
-    lead_s: float = 1.0,
+    lead_s: float | None = None,
     spawn_timeout_s: float = 60.0,
     say: Say | None = None,
 ) -> dict[str, Any]:
     """Spawn the pairs of a submitted run, take off, fly, and return the checker's report.
 
-    lead_s: the mission starts this long after every vehicle holds its reference, s.
+    lead_s: the mission starts this long after the server finds every vehicle ready, s (None:
+        the server's lead).
     spawn_timeout_s: how long the pairs may take to come up and reach their references, s.
     """
     say = say or (lambda text: None)
@@ -180,10 +182,11 @@ def fly(
                 f"vehicles {', '.join(missing)} did not reach their reference positions within "
                 f"{spawn_timeout_s} s; exited: {', '.join(fleet.failed()) or 'none'}"
             )
-        run.start(lead_s)
+        run.start(lead_s)  # the guarded start: waits until the server finds them ready
         duration = run.plan.duration_s
-        say(f"demo: all {n} vehicles hold their references; mission starts in {lead_s:g} s")
         assert run.start_time_unix_s is not None
+        lead = run.start_time_unix_s - time.time()
+        say(f"demo: all {n} vehicles hold their references; mission starts in {lead:.2f} s")
         follow_flight(run.start_time_unix_s, duration, watch, say, "bridges", 2.0)
         return run.wait_report(30.0)
     finally:

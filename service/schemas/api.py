@@ -42,9 +42,47 @@ class StartIn(_Strict):
     start_time_unix_s: Annotated[float, Field(allow_inf_nan=False)] | None = Field(
         None,
         description=(
-            "Unix time, s, at which the map's t = 0 falls; default now. May be in the past as "
-            "long as the plan is not already over."
+            "Unix time, s, at which the map's t = 0 falls; at least the server's lead "
+            "(setting `start_lead_s`, default 3 s) after now, else 422 with the earliest allowed "
+            "time. Default: now + the lead."
         ),
+    )
+    force: bool = Field(
+        False,
+        description=(
+            "Start even if the readiness check fails (an agent missing, on another mission, "
+            "not holding, or out of place). Never overrides the lead."
+        ),
+    )
+
+
+class AgentNotReadyOut(_Strict):
+    """One agent of the mission that is not ready for the start."""
+
+    agent_id: str = Field(description="The agent's id (``a00``, ``a01``, ... by plan index).")
+    problem: Literal["missing", "silent", "other_mission", "not_holding", "out_of_place"] = Field(
+        description="What is wrong."
+    )
+    message: str = Field(description="The same, for people.")
+    distance_m: float | None = Field(
+        None, description="Distance from its position to its setpoint at t = 0, m (out_of_place)."
+    )
+    budget_m: float | None = Field(
+        None, description="The tracking budget it must be within, m (out_of_place)."
+    )
+
+
+class StartRefusedOut(_Strict):
+    """A refused start: the error body, plus the earliest allowed start (422, too soon) or
+    the agents that are not ready (409)."""
+
+    detail: str = Field(description="One-line summary.")
+    reasons: list[ReasonOut] = Field(description="Each failed field or constraint.")
+    earliest_start_unix_s: float | None = Field(
+        None, description="422: the earliest start the server accepts now, Unix time, s."
+    )
+    not_ready: list[AgentNotReadyOut] | None = Field(
+        None, description="409: each agent that is missing or out of place."
     )
 
 

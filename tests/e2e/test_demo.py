@@ -1,6 +1,7 @@
 """End to end: fleet serve (router, checker), real agent processes, the paper's case study.
 
-Each flight is the case study (6.5 s) plus a second of lead and a second of settling.  Where a
+Each flight is the case study (6.5 s) plus the server's start lead (3 s, after the agents are
+found ready) and a second of settling.  Where a
 test is not about separate processes, agents share processes (``fleet agent --count K``).
 """
 
@@ -86,9 +87,11 @@ def run(tmp_path):
         r.stop()
 
 
-def fly(run: DemoRun, watch: AliveWatch, n_up: int, lead_s: float = 1.0) -> float:
+def fly(run: DemoRun, watch: AliveWatch, n_up: int) -> float:
+    """The guarded start once n_up agents are alive (forced when some agent of the plan is
+    meant to be missing at the start); returns the start time, s since the epoch."""
     assert watch.wait_alive(n_up, 60.0), f"{watch.count()} of {n_up} agents came up"
-    run.start(lead_s)
+    run.start(force=n_up < run.n_agents())
     return run.start_time_unix_s
 
 
@@ -199,7 +202,11 @@ def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_re
         assert watch.wait_alive(15, 60.0)
         # an earlier mission: started, then aborted; its signed map is kept for a replay
         old_id = old["id"]
-        run.http("POST", f"/missions/{old_id}/start", {"start_time_unix_s": time.time() + 100})
+        run.http(
+            "POST",
+            f"/missions/{old_id}/start",
+            {"start_time_unix_s": time.time() + 100, "force": True},
+        )
         replies = [
             r.ok.payload.to_bytes()
             for r in rogue.get(wire.all_maps_key(run.fleet), timeout=2.0)

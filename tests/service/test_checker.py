@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 from shapely.geometry import box
 
@@ -120,3 +121,61 @@ def test_without_receive_times_there_is_no_clock_check() -> None:
     assert checker.check([_sample("a00", T0 + 100.0, 0.0, 0.0)]) == []
     with pytest.raises(ValueError):
         checker.check([_sample("a00", T0, 0.0, 0.0)], [])  # one receive time per sample
+
+
+def _state(agent: str, state: str, mission: str | None, x: float) -> wire.TelemetrySample:
+    s = _sample(agent, T0, x, 0.0)
+    return wire.TelemetrySample(**{**s.__dict__, "state": state, "mission_id": mission})
+
+
+def test_readiness_names_each_agent_that_is_missing_busy_not_holding_or_out_of_place() -> None:
+    from service.checker import readiness_problems
+
+    ids = [f"a{i:02d}" for i in range(7)]
+    setpoints = np.array([[float(i), 0.0] for i in range(7)])
+    now = T0 + 0.1
+    latest = {
+        "a00": (_state("a00", wire.STATE_IDLE, None, 0.001), now),  # ready: idle, in place
+        "a01": (_state("a01", wire.STATE_WAITING, "m1", 1.0), now),  # ready: waiting for m1
+        # a02: nothing at all (missing); a03: a token but its telemetry is stale (silent)
+        "a03": (_state("a03", wire.STATE_IDLE, None, 3.0), now - 5.0),
+        "a04": (_state("a04", wire.STATE_FLYING, "other", 4.0), now),
+        "a05": (_state("a05", wire.STATE_MISSED_START, "m1", 5.0), now),
+        "a06": (_state("a06", wire.STATE_AT_GOAL, "old", 6.5), now),  # 0.5 m off
+    }
+    out = readiness_problems(
+        ids,
+        setpoints,
+        latest,
+        {"a00", "a01", "a03"},
+        mission_id="m1",
+        now_unix_s=now,
+        budget_m=0.02,
+        fresh_s=1.0,
+    )
+    got = {p.agent_id: p.problem for p in out}
+    assert got == {
+        "a02": "missing",
+        "a03": "silent",
+        "a04": "other_mission",
+        "a05": "not_holding",
+        "a06": "out_of_place",
+    }
+    off = next(p for p in out if p.agent_id == "a06")
+    assert off.distance_m == pytest.approx(0.5) and off.budget_m == 0.02
+    assert "out of place by 0.5 m against a budget of 0.02 m" in off.message
+    # all in place: nothing to say
+    ready = {k: v for k, v in latest.items() if k in ("a00", "a01")}
+    assert (
+        readiness_problems(
+            ids[:2],
+            setpoints[:2],
+            ready,
+            set(),
+            mission_id="m1",
+            now_unix_s=now,
+            budget_m=0.02,
+            fresh_s=1.0,
+        )
+        == []
+    )

@@ -184,3 +184,101 @@ def test_a_taken_port_names_the_fix(tmp_path) -> None:
             open_router([endpoint])
     finally:
         first.close()
+
+
+def _telemetry(aid: str, state: str, mission: str | None, pos) -> bytes:
+    p = tuple(float(v) for v in pos)
+    return wire.build_telemetry(
+        wire.TelemetrySample(
+            agent_id=aid,
+            t_unix_s=time.time(),
+            mission_id=mission,
+            plan_version=None,
+            state=state,
+            position=p,
+            velocity=(0.0, 0.0),
+            command=(0.0, 0.0),
+            command_N=0.0,
+            command_kind="force",
+            setpoint_position=p,
+            setpoint_velocity=(0.0, 0.0),
+            setpoint_acceleration=(0.0, 0.0),
+            tracking_error_m=0.0,
+        )
+    )
+
+
+def test_readiness_sees_the_fleet_through_zenoh_before_any_publish(tmp_path, plan) -> None:
+    """Real tokens and telemetry from a client session: the server names the agent with
+    nothing (missing), with a token only (silent), flying another mission, and out of place."""
+    from firmware_sim.evaluator import evaluate_swarm
+    from service.commands.common import reference_positions
+    from service.distribution import mission_agent_ids, motion_map_of
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    sp = evaluate_swarm(motion_map_of(plan), 0.0, reference_positions(plan))[0]
+    ids = mission_agent_ids(len(sp))
+    with Distributor(settings) as dist:
+        fleet = zlink.open_client([endpoint])
+        try:
+            tokens = [fleet.liveliness().declare_token(wire.alive_key("t", a)) for a in ids[1:]]
+
+            def send() -> None:
+                for i, aid in enumerate(ids):
+                    if aid in ("a00", "a01"):
+                        continue  # a00: nothing at all; a01: a token only
+                    state, mission, pos = wire.STATE_IDLE, None, sp[i]
+                    if aid == "a04":
+                        state, mission = wire.STATE_FLYING, "other"
+                    if aid == "a05":
+                        pos = sp[i] + [0.3, 0.4]
+                    fleet.put(wire.telemetry_key("t", aid), _telemetry(aid, state, mission, pos))
+
+            def problems() -> dict[str, str]:
+                send()
+                return {p.agent_id: p.problem for p in dist.readiness("m1", plan)}
+
+            want = {
+                "a00": "missing",
+                "a01": "silent",
+                "a04": "other_mission",
+                "a05": "out_of_place",
+            }
+            assert wait_for(lambda: problems() == want, timeout_s=10.0), problems()
+            off = next(p for p in dist.readiness("m1", plan) if p.agent_id == "a05")
+            assert off.distance_m == pytest.approx(0.5, abs=1e-6)
+            for t in tokens:
+                t.undeclare()
+        finally:
+            fleet.close()
+
+
+def test_a_restarted_distributor_serves_the_stored_envelope_again(tmp_path, plan) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    start = time.time() + 30.0
+    with Distributor(settings) as first:
+        res = first.publish("m1", plan, start)
+        kept = first.served_map("m1")
+    assert kept is not None and not kept.withdrawn and kept.plan_version == res["plan_version"]
+    with Distributor(settings) as again:  # a new process: nothing published by it yet
+        again.restore(
+            "m1",
+            kept.envelope,
+            plan_version=kept.plan_version,
+            start_time_unix_s=kept.start_unix_s,
+            valid_until_unix_s=kept.valid_until_unix_s,
+            plan_doc=plan,
+        )
+        late = zlink.open_client([endpoint])
+        try:
+            r = zlink.MapReceiver(late, "t", wire.decode_public_key(again.public_key_text))
+            vm = r.start(query_timeout_s=2.0)
+            assert vm is not None and vm.plan_version == res["plan_version"]
+            assert vm.start_time_unix_s == start
+            # later versions stay above the restored one, and renew works on it
+            assert again.renew("m1", start + 100.0)["plan_version"] > res["plan_version"]
+            r.close()
+        finally:
+            late.close()

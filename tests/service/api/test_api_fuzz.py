@@ -27,6 +27,8 @@ from tests.service.api.live_server import live_server
 pytestmark = pytest.mark.slow
 
 SEED = 20261213
+FORCE = {"force": True}
+"""No Zenoh here, so no readiness check can pass: the fuzzed missions start forced."""
 MAX_EXAMPLES = 60
 """Per operation; 12 operations and several phases give well over 500 cases."""
 MIN_CASES = 500
@@ -44,7 +46,10 @@ def test_schemathesis_fuzz(tmp_path: Path) -> None:
             assert r.status_code == 201, r.text
             ids.append(r.json()["id"])
         for mid in ids[:2]:
-            assert httpx.post(f"{srv.url}/missions/{mid}/start", headers=auth).status_code == 200
+            assert (
+                httpx.post(f"{srv.url}/missions/{mid}/start", json=FORCE, headers=auth).status_code
+                == 200
+            )
         config = tmp_path / "schemathesis.toml"
         config.write_text(
             f"[dictionaries.missions]\nvalues = {json.dumps(ids)}\n\n"

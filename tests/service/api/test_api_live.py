@@ -39,7 +39,9 @@ def test_case_study_survives_sigkill(tmp_path: Path) -> None:
             n = created["plan"]["agents"]["count"]
             assert npz["x"].shape == (len(npz["t"]), n, 2)
             np.testing.assert_allclose(npz["x"][-1].mean(axis=0), [9.0, -4.0], atol=1e-6)
-        started = httpx.post(f"{srv.url}/missions/{mid}/start", headers=auth).json()
+        started = httpx.post(
+            f"{srv.url}/missions/{mid}/start", json={"force": True}, headers=auth
+        ).json()
         assert started["state"] == "started"
         srv.sigkill()
     with live_server(data) as srv:

@@ -15,6 +15,9 @@ from service.pipeline import MAX_SCENARIO_BYTES
 from service.schemas.plan import CertificateDoc, PlanDocument
 from tests.service.api.api_helpers import AUTH, TOKEN, Clock, small_scenario, submit, variant
 
+FORCE = {"force": True}
+"""These apps have no Zenoh session, so readiness is unknown: their starts are forced."""
+
 
 def test_submit_then_read_back(client: TestClient, scenario: dict[str, Any]) -> None:
     body = submit(client, scenario)
@@ -161,7 +164,7 @@ def test_request_validation_errors_share_the_shape(client: TestClient) -> None:
 def test_state_machine(client: TestClient, scenario: dict[str, Any], clock: Clock) -> None:
     mid = submit(client, scenario)["id"]
     duration = client.get(f"/missions/{mid}").json()["duration_s"]
-    start = {"start_time_unix_s": clock.t + 10.0}
+    start = {"start_time_unix_s": clock.t + 10.0, "force": True}
     r = client.post(f"/missions/{mid}/start", json=start, headers=AUTH)
     assert r.status_code == 200, r.text
     assert r.json()["state"] == "started"
@@ -194,8 +197,8 @@ def test_abort_and_start_body_validation(
     )
     assert past.status_code == 422
     assert past.json()["reasons"][0]["field"] == "start_time_unix_s"
-    now = client.post(f"/missions/{mid}/start", headers=AUTH)
-    assert now.json()["start_time_unix_s"] == clock.t
+    now = client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
+    assert now.json()["start_time_unix_s"] == clock.t + 3.0  # no time: now + the lead
     r = client.post(f"/missions/{mid}/abort", headers=AUTH)
     assert (r.status_code, r.json()["state"]) == (200, "aborted")
     assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 200
@@ -228,7 +231,9 @@ def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> 
     pub = RecordingPublisher()
     client = make_client(publisher=pub)
     mid = submit(client, scenario)["id"]
-    r = client.post(f"/missions/{mid}/start", json={"start_time_unix_s": clock.t + 5}, headers=AUTH)
+    r = client.post(
+        f"/missions/{mid}/start", json={"start_time_unix_s": clock.t + 5} | FORCE, headers=AUTH
+    )
     assert r.json()["publication"] == {"version": 1, "valid_until_unix_s": clock.t + 3605}
     assert pub.published == [(mid, "square4", clock.t + 5)]
     assert client.get(f"/missions/{mid}").json()["publication"]["version"] == 1
@@ -242,12 +247,12 @@ def test_failing_publisher_is_503_and_start_is_not_recorded(
     pub = RecordingPublisher(fail=True)
     client = make_client(publisher=pub)
     mid = submit(client, scenario)["id"]
-    r = client.post(f"/missions/{mid}/start", headers=AUTH)
+    r = client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
     assert r.status_code == 503
     assert "no router" in r.json()["reasons"][0]["message"]
     assert client.get(f"/missions/{mid}").json()["state"] == "planned"
     pub.fail = False
-    assert client.post(f"/missions/{mid}/start", headers=AUTH).status_code == 200
+    assert client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH).status_code == 200
     pub.fail = True
     r = client.post(f"/missions/{mid}/abort", headers=AUTH)
     assert r.status_code == 503
@@ -268,7 +273,7 @@ def test_paging(client: TestClient) -> None:
         seen += [m["id"] for m in page["items"]]
         offset = page["next_offset"]
     assert seen == ids
-    client.post(f"/missions/{ids[3]}/start", headers=AUTH)
+    client.post(f"/missions/{ids[3]}/start", json=FORCE, headers=AUTH)
     started = client.get("/missions", params={"state": "started"}).json()
     assert [m["id"] for m in started["items"]] == [ids[3]]
 

@@ -57,7 +57,10 @@ def test_error_responses_are_declared() -> None:
         assert set(ops[key]["responses"]) == codes, key
         for code in codes - {"200", "201", "204"}:
             ref = ops[key]["responses"][code]["content"]["application/json"]["schema"]["$ref"]
-            assert ref == "#/components/schemas/ErrorOut", (key, code)
+            # a refused start also carries the earliest time (422) or the agents not ready (409)
+            refused = key[1].endswith("/start") and code in ("409", "422")
+            model = "StartRefusedOut" if refused else "ErrorOut"
+            assert ref == f"#/components/schemas/{model}", (key, code)
     assert "HTTPValidationError" not in doc["components"]["schemas"]
     body = ops[("POST", "/missions")]["requestBody"]["content"]["application/json"]["schema"]
     assert body == {"$ref": "#/components/schemas/Scenario"}
