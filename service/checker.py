@@ -207,7 +207,9 @@ class TelemetryChecker:
     violations: list[wire.Violation] = field(default_factory=list)
     samples_checked: int = 0
     rejections: list[dict[str, Any]] = field(default_factory=list)
-    outages: list[dict[str, float | None]] = field(default_factory=list)
+    outages: list[dict[str, Any]] = field(default_factory=list)
+    previous: dict[str, Any] | None = None
+    """The report an earlier run of the server stored for this mission (see :meth:`resume`)."""
     _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
     _min_sep: _Worst = field(default_factory=lambda: _Worst(math.inf))
     _max_cmd: _Worst = field(default_factory=lambda: _Worst(-math.inf))
@@ -643,6 +645,62 @@ class TelemetryChecker:
             }
         )
 
+    # -- resuming after a server restart ---------------------------------------------------
+
+    def resume(
+        self, previous: dict[str, Any], gap_start_unix_s: float, gap_end_unix_s: float
+    ) -> None:
+        """Carry on from the report an earlier run stored (the server was restarted).
+
+        Its violations, figures, outages and final positions stay in :meth:`report`, merged
+        with what this checker sees; the time nothing was checked, from the stored report's
+        last save (gap_start_unix_s, s) to this checker's start (gap_end_unix_s, s), is an
+        outage with ``"cause": "server"``.
+        """
+        self.previous = previous
+        gap = {"start_unix_s": gap_start_unix_s, "end_unix_s": gap_end_unix_s, "cause": "server"}
+        self.outages = [*previous.get("outages", []), gap, *self.outages]
+
+    def _merged(self, rep: dict[str, Any]) -> dict[str, Any]:
+        """rep (this run's figures) merged with :attr:`previous` (an earlier run's)."""
+        prev = self.previous
+        assert prev is not None
+
+        def pick(key: str, better: Callable[[float, float], bool]) -> None:
+            name = key.removesuffix("_m").removesuffix("_N")
+            old = prev.get(name)
+            if not isinstance(old, dict) or old.get("value") is None:
+                return
+            cur = rep.get(name)
+            if cur is None or cur.get("value") is None or better(old["value"], cur["value"]):
+                rep[name] = old
+                rep[key] = old["value"]
+
+        pick("min_separation_m", lambda a, b: a < b)
+        pick("max_tracking_error_m", lambda a, b: a > b)
+        for key in ("max_force_N", "max_thrust_N"):
+            if key in rep:
+                pick(key, lambda a, b: a > b)
+        if "min_thrust_N" in rep:
+            pick("min_thrust_N", lambda a, b: a < b)
+        rep["violations"] = [*prev.get("violations", []), *rep["violations"]]
+        rep["violation_count"] = len(rep["violations"])
+        rep["samples_checked"] += int(prev.get("samples_checked", 0))
+        rep["map_rejections"] = [*prev.get("map_rejections", []), *rep["map_rejections"]]
+        final = dict(prev.get("final_positions", {})) | rep["final_positions"]
+        rep["final_positions"] = final
+        rep["agent_ids"] = sorted(set(prev.get("agent_ids", [])) | set(rep["agent_ids"]))
+        rep["agents_seen"] = len(rep["agent_ids"])
+        # an agent lost before the restart stays lost unless it was seen again since
+        seen_now = {aid for aid, a in self.agents.items() if a.samples > 0}
+        lost_before = set(prev.get("lost_agents", [])) - seen_now
+        rep["lost_agents"] = sorted(lost_before | set(rep["lost_agents"]))
+        goal = {aid: self.in_goal(p) for aid, p in final.items()}
+        rep["agents_in_goal"] = sorted(a for a, g in goal.items() if g)
+        rep["agents_not_in_goal"] = sorted(a for a, g in goal.items() if g is False)
+        rep["server_restarts"] = int(prev.get("server_restarts", 0)) + 1
+        return rep
+
     # -- the report -----------------------------------------------------------------------
 
     def in_goal(self, position: Sequence[float]) -> bool | None:
@@ -710,6 +768,8 @@ class TelemetryChecker:
             rep["min_thrust"] = worst(self._min_cmd)
             rep["limits"]["min_thrust_N"] = lim.min_thrust_N
             rep["limits"]["max_thrust_N"] = lim.max_thrust_N
+        if self.previous is not None:
+            rep = self._merged(rep)
         return rep
 
 

@@ -20,6 +20,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import math
 import os
 import sys
 import threading
@@ -573,6 +574,9 @@ class ZenohPublisher:
 
     settle_s: how long after the map's end the checker keeps watching, s.
     checker_options: extra keyword arguments for :class:`service.checker.TelemetryChecker`.
+    report_every_s: how often a flying mission's report so far is stored (``"final": false``,
+        ``"checked_until_unix_s"``), s, so that a restarted server resumes it
+        (:meth:`resume`).
     """
 
     def __init__(
@@ -582,12 +586,15 @@ class ZenohPublisher:
         report_sink: Callable[[str, dict[str, Any]], None] | None = None,
         settle_s: float = 1.0,
         checker_options: dict[str, Any] | None = None,
+        report_every_s: float = 1.0,
     ) -> None:
         self.distributor = distributor
         self.report_sink = report_sink
         self.settle_s = float(settle_s)
+        self.report_every_s = float(report_every_s)
         self.checker_options = dict(checker_options or {})
         self._checkers: dict[str, tuple[threading.Thread, threading.Event]] = {}
+        self._closing = False
         self.reports: dict[str, dict[str, Any]] = {}
         """The final report of each mission checked here."""
 
@@ -625,8 +632,68 @@ class ZenohPublisher:
             entry[1].set()
         return result
 
+    def resume(self, missions: Sequence[ServedMission]) -> None:
+        """On start-up: serve every started mission's map and every aborted one's withdraw
+        again (as stored by the earlier run), and resume the started missions' checkers from
+        their stored reports (the time in between is an outage of the report)."""
+        from service.checker import CheckLimits, TelemetryChecker
+        from service.storage import ServedMission
+
+        self.distributor.open()
+        for sm in missions:
+            assert isinstance(sm, ServedMission)
+            served, state, plan_doc = sm.served, sm.record.state, sm.plan
+            if state in ("started", "aborted"):
+                self.distributor.restore(
+                    sm.record.id,
+                    served.envelope,
+                    plan_version=served.plan_version,
+                    start_time_unix_s=served.start_unix_s,
+                    valid_until_unix_s=served.valid_until_unix_s,
+                    plan_doc=plan_doc if state == "started" else None,
+                )
+            previous = sm.report
+            if plan_doc is None or self.report_sink is None or state == "aborted":
+                continue
+            if previous is not None and previous.get("final", True):
+                continue  # its checker finished before the restart
+            now = self.distributor.clock()
+            gap_start = served.start_unix_s
+            if previous is not None:
+                gap_start = float(previous.get("checked_until_unix_s", gap_start))
+            resume_from = (previous or {}, gap_start, now)
+            log.warning(
+                "mission %s: taking up its checker after a restart (nothing checked from %.3f "
+                "to %.3f)",
+                sm.record.id,
+                gap_start,
+                now,
+            )
+            if state == "completed":  # it ended while the server was down: finish its report
+                checker = TelemetryChecker(
+                    CheckLimits.from_plan(plan_doc),
+                    mission_id=sm.record.id,
+                    start_time_unix_s=served.start_unix_s,
+                    **self.checker_options,
+                )
+                checker.resume(*resume_from)
+                report = checker.report() | {"final": True, "plan_version": served.plan_version}
+                self.reports[sm.record.id] = report
+                self.report_sink(sm.record.id, report)
+                continue
+            result = {
+                "start_time_unix_s": served.start_unix_s,
+                "duration_s": plan_doc.duration_s,
+                "plan_version": served.plan_version,
+            }
+            self._start_checker(sm.record.id, plan_doc, result, resume_from=resume_from)
+
     def _start_checker(
-        self, mission_id: str, plan_doc: PlanDocument, result: dict[str, Any]
+        self,
+        mission_id: str,
+        plan_doc: PlanDocument,
+        result: dict[str, Any],
+        resume_from: tuple[dict[str, Any], float, float] | None = None,
     ) -> None:
         from service.checker import CheckLimits, TelemetryChecker
         from service.monitor import Monitor
@@ -640,6 +707,8 @@ class ZenohPublisher:
             start_time_unix_s=result["start_time_unix_s"],
             **self.checker_options,
         )
+        if resume_from is not None:
+            checker.resume(*resume_from)
         session = self.distributor.session
         assert session is not None
         monitor = Monitor(
@@ -652,12 +721,35 @@ class ZenohPublisher:
         stop = threading.Event()
         until = result["start_time_unix_s"] + result["duration_s"] + self.settle_s
 
+        saved_at = [-math.inf]
+
+        def save_so_far(chk: TelemetryChecker, now: float) -> None:
+            # the report so far, stored now and then: a restarted server resumes from it
+            if self.report_sink is None or now - saved_at[0] < self.report_every_s:
+                return
+            saved_at[0] = now
+            report = chk.report() | {
+                "plan_version": result["plan_version"],
+                "final": False,
+                "checked_until_unix_s": now,
+            }
+            try:
+                self.report_sink(mission_id, report)
+            except Exception:
+                log.exception("could not store the report so far of mission %s", mission_id)
+
         def run() -> None:
             try:
-                report = monitor.run(until, stop=stop)
+                report = monitor.run(until, stop=stop, on_tick=save_so_far)
             except Exception:  # the checker must never take the server down
                 log.exception("telemetry checker of mission %s failed", mission_id)
                 return
+            if stop.is_set() and self._closing:
+                # the server is shutting down mid-flight: what was checked so far, to resume
+                report["final"] = False
+                report["checked_until_unix_s"] = self.distributor.clock()
+            else:
+                report["final"] = True
             report["plan_version"] = result["plan_version"]
             self.reports[mission_id] = report
             log.info(
@@ -684,7 +776,9 @@ class ZenohPublisher:
             thread.join(timeout_s)
 
     def close(self) -> None:
-        """Stop the checkers (each writes its report so far) and close the distributor."""
+        """Stop the checkers (each writes its report so far, ``"final": false`` for a mission
+        still flying, so the next start-up resumes it) and close the distributor."""
+        self._closing = True
         for _thread, stop in self._checkers.values():
             stop.set()
         self.join_checkers(5.0)

@@ -177,6 +177,8 @@ class ServedMission:
     """What its agents are served."""
     report: dict[str, Any] | None
     """Its stored report so far (None: none yet)."""
+    plan: PlanDocument | None
+    """Its plan document (a started or completed mission; None for an aborted one)."""
 
 
 @dataclass(frozen=True)
@@ -503,8 +505,10 @@ class MissionStore:
             self._put_served(c, served)
 
     def served_missions(self) -> list[ServedMission]:
-        """The missions a restarted server serves again, oldest first: every started one
-        (its map) and every aborted one (its withdraw); a completed mission is not served."""
+        """The missions a restarted server takes up again, oldest first: every started one
+        (its map is served again and its checker resumed), every aborted one (its withdraw
+        is served, never its map) and every completed one (nothing is served; a report
+        left unfinished is finished)."""
         with self._lock:
             now = self._clock()
             rows = self._conn.execute(
@@ -515,13 +519,19 @@ class MissionStore:
             out = []
             for mid, env, version, start, until, withdrawn, rep in rows:
                 rec = self._get(self._conn, mid, now)
-                if rec.state not in ("started", "aborted"):
+                if rec.state == "planned":
                     continue
                 served = ServedMap(mid, bytes(env), int(version), start, until, bool(withdrawn))
-                if rec.state == "started" and served.withdrawn:
-                    continue  # not possible through the API; never serve a started mission's
-                    # withdraw as if it were its map
-                out.append(ServedMission(rec, served, None if rep is None else json.loads(rep)))
+                if rec.state != "aborted" and served.withdrawn:
+                    continue  # not possible through the API: a withdraw belongs to an abort
+                plan = None
+                if rec.state != "aborted":
+                    text = self._conn.execute(
+                        "SELECT plan_json FROM missions WHERE id=?", (mid,)
+                    ).fetchone()[0]
+                    plan = parse_plan_document(json.loads(text))
+                report = None if rep is None else json.loads(rep)
+                out.append(ServedMission(rec, served, report, plan))
         return out
 
     def save_report(self, mission_id: str, report: dict[str, Any]) -> None:

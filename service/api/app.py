@@ -147,6 +147,11 @@ def create_app(
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         app.state.token = ensure_token(settings).token
         app.state.store = MissionStore(settings.db_path, clock=clock)
+        resume = getattr(publisher, "resume", None)
+        if resume is not None:
+            # a restart: serve the started missions' maps (aborted: withdraws) again and
+            # resume their checkers from the stored reports
+            resume(app.state.store.served_missions())
         try:
             yield
         finally:

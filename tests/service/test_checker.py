@@ -179,3 +179,24 @@ def test_readiness_names_each_agent_that_is_missing_busy_not_holding_or_out_of_p
         )
         == []
     )
+
+
+def test_a_resumed_checker_keeps_the_stored_report_and_shows_the_outage() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    first = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    first.check([_sample("a00", T0 + 1.0, 0.0, 0.0), _sample("a01", T0 + 1.0, 0.05, 0.0)])
+    stored = first.report() | {"final": False, "checked_until_unix_s": T0 + 1.5}
+    again = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    again.resume(stored, T0 + 1.5, T0 + 4.0)
+    again.check([_sample("a00", T0 + 4.1, 0.0, 0.0), _sample("a01", T0 + 4.1, 0.5, 0.0)])
+    rep = again.report()
+    assert [v["check"] for v in rep["violations"]] == ["separation"]  # the stored one
+    assert rep["violation_count"] == 1
+    assert rep["samples_checked"] == 4
+    assert rep["min_separation_m"] == pytest.approx(0.05)  # the stored figure is the worst
+    assert rep["outages"] == [{"start_unix_s": T0 + 1.5, "end_unix_s": T0 + 4.0, "cause": "server"}]
+    assert rep["final_positions"]["a01"] == [0.5, 0.0]  # the newest
+    assert rep["agent_ids"] == ["a00", "a01"] and rep["server_restarts"] == 1
+    # a later, worse figure replaces the stored one
+    again.check([_sample("a00", T0 + 4.2, 0.0, 0.0), _sample("a01", T0 + 4.2, 0.01, 0.0)])
+    assert again.report()["min_separation_m"] == pytest.approx(0.01)
