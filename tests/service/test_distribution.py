@@ -282,3 +282,49 @@ def test_a_restarted_distributor_serves_the_stored_envelope_again(tmp_path, plan
             r.close()
         finally:
             late.close()
+
+
+def test_resume_serves_again_finishes_an_ended_report_and_resumes_a_flying_one(tmp_path, plan):
+    from service.storage import MissionStore
+
+    t = [time.time()]
+    store = MissionStore(tmp_path / "m.sqlite3", clock=lambda: t[0])
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    sink: dict[str, list[dict]] = {}
+
+    def save(mid: str, report: dict) -> None:
+        sink.setdefault(mid, []).append(report)
+
+    try:
+        with Distributor(settings) as first:
+            ended, flying = store.create(plan).id, store.create(plan).id
+            t0 = t[0]
+            for mid, start in ((ended, t0 - 5.0), (flying, t0 + 30.0)):
+                store.start(
+                    mid,
+                    start,
+                    publish=lambda p, s, mid=mid: first.publish(mid, p, s),
+                    served=lambda mid=mid: first.served_map(mid),
+                )
+            store.save_report(ended, {"final": False, "checked_until_unix_s": t0 - 4.0})
+        t[0] += 3.0  # the first mission's end (t0 + 1.5) passes while the server is down
+        pub = ZenohPublisher(Distributor(settings), report_sink=save)
+        try:
+            pub.resume(store.served_missions())
+            (done,) = sink[ended]
+            assert done["final"] is True and done["server_restarts"] == 1
+            assert done["outages"][0]["cause"] == "server"
+            assert done["outages"][0]["start_unix_s"] == t0 - 4.0
+            # the flying one: its map is served again, its checker runs
+            assert pub.distributor.current_envelope(flying) == first.current_envelope(flying)
+            assert pub.distributor.current_envelope(ended) is None  # never served again
+            assert wait_for(lambda: flying in sink, timeout_s=5.0)
+            assert sink[flying][0]["final"] is False
+        finally:
+            pub.close()
+        last = sink[flying][-1]  # shut down before its end: resumable, not final
+        assert last["final"] is False and "checked_until_unix_s" in last
+        assert last["outages"][0]["cause"] == "server"
+    finally:
+        store.close()

@@ -240,3 +240,43 @@ def test_effective_state() -> None:
     assert effective_state("started", 100.0, 10.0, 110.0) == "completed"
     assert effective_state("planned", None, 10.0, 1e12) == "planned"
     assert effective_state("aborted", 100.0, 10.0, 1e12) == "aborted"
+
+
+def test_served_missions_a_restart_takes_up_started_aborted_and_completed_ones(
+    store: MissionStore, clock: Clock
+) -> None:
+    from service.storage import ServedMap
+
+    def served(mid: str, env: bytes, withdrawn: bool = False) -> ServedMap:
+        return ServedMap(mid, env, 5, clock.t + 1.0, clock.t + 100.0, withdrawn)
+
+    flying, aborted, done, planned, gone = (store.create(plan_doc(f"p{i}")).id for i in range(5))
+    store.start(flying, clock.t + 1.0, served=lambda: served(flying, b"map-f"))
+    store.start(aborted, clock.t + 1.0, served=lambda: served(aborted, b"map-a"))
+    store.abort(aborted)
+    store.save_served(served(aborted, b"withdraw-a", withdrawn=True))
+    store.start(done, clock.t - 9.5, served=lambda: served(done, b"map-d"))  # 10 s plan
+    store.save_report(done, {"final": False, "checked_until_unix_s": clock.t - 5.0})
+    store.start(gone, clock.t + 1.0, served=lambda: served(gone, b"map-g"))
+    store.abort(gone)
+    store.delete(gone)  # its envelope goes with it
+    with pytest.raises(MissionNotFoundError):
+        store.save_served(served(gone, b"x"))
+    clock.t += 1.0  # done's end passes
+    out = {m.record.id: m for m in store.served_missions()}
+    assert set(out) == {flying, aborted, done} and planned not in out
+    assert (out[flying].record.state, out[flying].served.envelope) == ("started", b"map-f")
+    assert out[flying].plan is not None and out[flying].report is None
+    assert (out[aborted].served.envelope, out[aborted].served.withdrawn) == (b"withdraw-a", True)
+    assert out[aborted].plan is None  # never its map again
+    assert out[done].record.state == "completed" and out[done].report == {
+        "final": False,
+        "checked_until_unix_s": clock.t - 6.0,
+    }
+    # the envelope and the state survive the process
+    store.close()
+    again = MissionStore(store.path, clock=clock)
+    try:
+        assert {m.record.id for m in again.served_missions()} == {flying, aborted, done}
+    finally:
+        again.close()
