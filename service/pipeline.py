@@ -55,6 +55,7 @@ from service.schemas.plan import (
     parse_plan_document,
 )
 from service.schemas.scenario import COORDINATE_MAX_M, RANGES, ScenarioModel
+from service.stop_certificate import stop_figures, with_stop_proof
 
 __all__ = [
     "MAX_SAMPLE_VALUES",
@@ -116,7 +117,7 @@ def plan_scenario(
     malformed scenario, NoRouteError when no route can be found.
     """
     sc = load_scenario(raw, caps=caps, ignore_route=auto_route)
-    return plan(sc, expired=expired or (lambda: False))
+    return plan(sc, expired=expired or (lambda: False), brakes=True)
 
 
 def certificate_document(cert: Certificate) -> CertificateDoc:
@@ -175,6 +176,8 @@ def plan_document_of(p: Plan) -> PlanDocument:
     }
     if p.route_search is not None:
         doc["route_planner"] = _route_summary(p)
+    if p.stop is not None:
+        doc["stop"] = p.stop.to_dict()
     return PlanDocument.model_validate(doc)
 
 
@@ -326,9 +329,12 @@ def _map_range_reasons(m: MotionMap) -> list[Reason]:
 
 
 def certify_document(doc: Any) -> Certificate:
-    """Re-certify a plan document's map against its scenario (catches hand edits)."""
+    """Re-certify a plan document's map against its scenario (catches hand edits), its stop's
+    brake rates included (each re-proven, never trusted)."""
     lp = load_plan_document(doc)
-    return certify(lp.scenario, lp.motion_map, lp.scenario.stats)
+    stats = lp.scenario.stats
+    cert = certify(lp.scenario, lp.motion_map, stats)
+    return with_stop_proof(cert, stop_figures(lp.scenario, lp.motion_map, stats))
 
 
 def sample_plan(doc: Any, dt_s: float) -> dict[str, np.ndarray]:

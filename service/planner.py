@@ -20,7 +20,7 @@ from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
 from service.scenario import Scenario
-from service.stop_certificate import StopFigures, brake_rates, stop_figures
+from service.stop_certificate import StopFigures, brake_rates, stop_figures, with_stop_proof
 from service.swarm import ReferenceStats
 from service.timing import TIMING_MARGIN
 
@@ -121,4 +121,5 @@ def plan(
     )
     if brakes:  # a stop keeps to the certified path, so the certificate above still holds
         m = build_map(scenario.dim, poses, durations, profiles, brake_rates(scenario, m, stats))
-    return Plan(scenario, m, stats, phases, cert, search, stop_figures(scenario, m, stats))
+    stop = stop_figures(scenario, m, stats)
+    return Plan(scenario, m, stats, phases, with_stop_proof(cert, stop), search, stop)

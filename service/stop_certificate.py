@@ -43,13 +43,19 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 
 from firmware_sim.evaluator import path_state
 from firmware_sim.motion_map import MotionMap, Phase
-from service.certificate import MAX_EVALUATIONS, POINT_EVALUATIONS, prove_bound
+from service.certificate import (
+    MAX_EVALUATIONS,
+    POINT_EVALUATIONS,
+    Certificate,
+    Violation,
+    prove_bound,
+)
 from service.scenario import GRAVITY_MPS2, Limits, Scenario
 from service.swarm import ReferenceStats, box_frame
 
@@ -446,3 +452,31 @@ def stop_figures(scenario: Scenario, m: MotionMap, stats: ReferenceStats) -> Sto
         evaluations=evals,
         phases=tuple(phases),
     )
+
+
+def stop_violations(stop: StopFigures) -> list[Violation]:
+    """One ``stop`` violation per phase whose stored brake rate is not proven (an agent told to
+    stop there would brake harder than the actuator limits allow)."""
+    return [
+        Violation(
+            "stop",
+            "unproven",
+            ps.brake_s2,
+            0.0,
+            0.0,
+            ps.index,
+            f"phase {ps.index}'s brake_s2",
+            "replan (fleet plan computes certified brake rates), or set brake_s2 to 0 so that a "
+            "stop finishes the phase",
+        )
+        for ps in stop.phases
+        if not ps.proven
+    ]
+
+
+def with_stop_proof(cert: Certificate, stop: StopFigures) -> Certificate:
+    """The certificate with the stop's unproven brakes added as violations (not ok then)."""
+    extra = stop_violations(stop)
+    if not extra:
+        return cert
+    return replace(cert, ok=False, violations=[*cert.violations, *extra])

@@ -131,6 +131,13 @@ def print_plan_table(doc: PlanDocument, file: Any = sys.stdout) -> None:
             row += f"{_fmt(ph.peak_thrust_N):>9} {_fmt(ph.min_thrust_N):>9} "
         print(row + f"{ph.binding_agent:>6}", file=file)
     print_certificate(doc.certificate, dim, file=file)
+    if doc.stop is not None:
+        print(
+            f"  a stop from any instant: at rest within {doc.stop.worst_stop_time_s:.4f} s and "
+            f"{doc.stop.worst_stop_distance_m:.4f} m (phase {doc.stop.worst_stop_time_phase}), "
+            f"on the certified path",
+            file=file,
+        )
 
 
 def print_certificate(cert: CertificateDoc, dim: int, file: Any = sys.stdout) -> None:

@@ -255,6 +255,39 @@ class RouteSummary(_Wire):
     )
 
 
+class PhaseStopDoc(_Wire):
+    """Stop figures of one phase (every stop whose t_h lies in it): see docs/certificate.md,
+    "Certified stop"."""
+
+    index: int = Field(description="Phase index k.")
+    brake_s2: float = Field(
+        description="beta, the map's brake rate for the phase, 1/s^2 (0: its stops finish it)."
+    )
+    proven: bool = Field(description="Every brake with |s''| <= beta is within the limits.")
+    max_path_rate_per_s: float = Field(description="R_k, the phase's largest path rate, 1/s.")
+    finish_from_tau: float = Field(
+        description="A lower bound of the earliest tau_h from which a stop finishes the phase, 1."
+    )
+    worst_stop_time_s: float = Field(description="A proven bound of the time to rest, s.")
+    worst_stop_distance_m: float = Field(
+        description="A proven bound of the path length any agent travels to rest, m."
+    )
+
+
+class StopDoc(_Wire):
+    """What is proven about a stop (pause, abort, expiry) from any instant of the plan."""
+
+    ok: bool = Field(description="Every phase's brake is proven.")
+    worst_stop_time_s: float = Field(description="Longest time from t_h to rest, s (bound).")
+    worst_stop_time_phase: int = Field(description="The phase where it occurs.")
+    worst_stop_distance_m: float = Field(
+        description="Longest path travelled by any agent from t_h to rest, m (bound)."
+    )
+    worst_stop_distance_phase: int = Field(description="The phase where it occurs.")
+    evaluations: int = Field(description="Samples the proofs evaluated.")
+    phases: list[PhaseStopDoc] = Field(description="Per-phase figures.")
+
+
 class PlanDocument(_Wire):
     """A certified plan: the motion map agents fly, the scenario it was planned for, and what
     the certificate proves about it.  ``fleet plan -o`` writes it; ``GET
@@ -275,6 +308,9 @@ class PlanDocument(_Wire):
     certificate: CertificateDoc = Field(description="The safety certificate.")
     route_planner: RouteSummary | None = Field(
         None, description="Present when the route planner searched the route."
+    )
+    stop: StopDoc | None = Field(
+        None, description="The certified stop from any instant (plans made with brakes)."
     )
 
     def to_json_dict(self) -> dict[str, Any]:

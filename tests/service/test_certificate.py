@@ -166,7 +166,9 @@ def test_a_duration_shorter_than_the_minimum_is_always_reported(dim, data, facto
         step.pop("duration_s", None)
     p = _plan_or_skip(raw)
     k = data.draw(st.integers(0, len(p.phases) - 1))
-    raw["route"][k]["duration_s"] = p.phases[k].min_duration_s * factor
+    planted = p.phases[k].min_duration_s * factor
+    assume(planted >= 1e-3)  # shorter durations are refused at validation (docs/scenario.md)
+    raw["route"][k]["duration_s"] = planted
     bad = plan_scenario(raw)
     kinds = {(v.constraint, v.phase) for v in bad.certificate.violations}
     actuator = {"force", "max_thrust", "min_thrust", "tilt"}
