@@ -245,3 +245,25 @@ def _excess(act: Actuators, a: np.ndarray) -> float:
     lo = (lim.min_thrust_N - (mass * w[..., 2]).min()) / lim.max_thrust_N
     tilt = np.linalg.norm(w[..., :2], axis=-1) - math.tan(lim.max_tilt_rad) * w[..., 2]
     return float(max(up, lo, tilt.max() / g))
+
+
+def test_plans_carry_their_brakes_and_fleet_check_reproves_them() -> None:
+    """The pipeline plans with brakes (map version 2, the document's stop figures); a stored
+    brake edited to three times its certified rate is a `stop` violation, never trusted."""
+    import copy
+    import json
+    from pathlib import Path
+
+    from service.pipeline import certify_document, plan_document
+
+    raw = json.loads(Path("examples/paper_case_study.json").read_text())
+    doc = plan_document(raw)
+    assert doc["motion_map"]["version"] == 2
+    assert all(ph["brake_s2"] > 0 for ph in doc["motion_map"]["phases"])
+    assert doc["stop"]["ok"] and 0 < doc["stop"]["worst_stop_time_s"] < 2.0
+    assert certify_document(doc).ok
+    edited = copy.deepcopy(doc)
+    edited["motion_map"]["phases"][2]["brake_s2"] *= 3.0
+    cert = certify_document(edited)
+    assert not cert.ok
+    assert [(v.constraint, v.phase) for v in cert.violations] == [("stop", 2)]
