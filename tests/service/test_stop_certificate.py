@@ -251,8 +251,6 @@ def test_plans_carry_their_brakes_and_fleet_check_reproves_them() -> None:
     """The pipeline plans with brakes (map version 2, the document's stop figures); a stored
     brake edited to three times its certified rate is a `stop` violation, never trusted."""
     import copy
-    import json
-    from pathlib import Path
 
     from service.pipeline import certify_document, plan_document
 
