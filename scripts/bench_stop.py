@@ -17,13 +17,14 @@ import argparse
 import json
 import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+
+from bench_plan import best_of, scenario  # noqa: E402  (the same N-agent case study)
 
 from firmware_sim.evaluator import evaluate  # noqa: E402
 from firmware_sim.stop import plan_stop, stop_setpoint, stop_swarm  # noqa: E402
@@ -34,28 +35,6 @@ from service.stop_certificate import brake_rates, stop_figures  # noqa: E402
 
 def case_study() -> dict:
     return json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
-
-
-def scenario(n: int) -> dict:
-    """The case study's route with N generated agents (as scripts/bench_plan.py)."""
-    raw = case_study()
-    spacing = min(2.0 / (np.sqrt(n) - 1) * 0.999, 0.5) if n > 1 else 1.0
-    raw["agents"] = {
-        "generate": {"count": n, "layout": "random", "min_spacing_m": spacing * 0.5, "seed": 1},
-        "radius_m": 0.0001 if n > 10**4 else 0.01,
-        "mass_kg": 0.2,
-    }
-    raw["limits"]["min_separation_m"] = spacing * 0.5 * 0.45 * 0.99
-    return raw
-
-
-def best_of(fn, repeat: int) -> float:
-    times = []
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return min(times)
 
 
 def main() -> int:
