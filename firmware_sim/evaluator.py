@@ -14,8 +14,10 @@ Meaning of a phase with profile s(tau), tau = (t - t0) / T, and end poses a -> b
     S(t)   = S_a + s (S_b - S_a)                  per-axis stretch, 1
     x_i(t) = c(t) + R(psi(t)) diag(S(t)) R(psi0)^T (X_i - Xbar)
 
-Before t = 0 every agent holds its reference position; after the map's end it holds the final
-pose.  Velocities and accelerations are zero at both (the profiles start and stop at rest).
+Before t = 0 every agent holds the map's first pose (its reference position, unless the map
+starts elsewhere: :attr:`firmware_sim.motion_map.MotionMap.start`); after the map's end it holds
+the final pose.  Velocities and accelerations are zero at both (the profiles start and stop at
+rest).
 """
 
 from __future__ import annotations

@@ -37,7 +37,13 @@ MAP_FORMAT_VERSION_BRAKES = 2
 it, so a map without brakes stays byte-identical to version 1; both versions are read, and a
 version-1 map reads with every brake 0 (its stops fall back to finishing the phase)."""
 
-MAP_FORMAT_VERSIONS = (MAP_FORMAT_VERSION, MAP_FORMAT_VERSION_BRAKES)
+MAP_FORMAT_VERSION_START = 3
+"""The version of the layout a map that does not start at its reference pose is written in:
+version 2 (every phase's ``brake_s2``) plus a top-level ``start``, the first pose (see
+:attr:`MotionMap.start`).  A map that starts at the reference pose never uses it, so such maps
+stay byte-identical to versions 1 and 2."""
+
+MAP_FORMAT_VERSIONS = (MAP_FORMAT_VERSION, MAP_FORMAT_VERSION_BRAKES, MAP_FORMAT_VERSION_START)
 """Every version :meth:`MotionMap.from_dict` reads."""
 
 _CONTIGUITY_TOL_S = 1e-9
@@ -153,8 +159,14 @@ class Phase:
 class MotionMap:
     """A whole plan's map: reference box and contiguous phases starting at t = 0.
 
-    Agents evaluate it with :func:`firmware_sim.evaluator.evaluate`; before t = 0 they hold their
-    reference positions, after the last phase they hold the final pose.
+    Agents evaluate it with :func:`firmware_sim.evaluator.evaluate`; before t = 0 they hold the
+    first pose (``phases[0].from``), after the last phase they hold the final pose.
+
+    Two rules for the first pose: by default (``start`` None) it is the reference pose (the
+    reference centre and yaw, scale 1), as for every map of a first mission.  A map that starts
+    where an earlier map left the fleet (a chained mission, or a resume from a stop) gives that
+    pose explicitly as ``start``: the reference box (in which the agents' X_i are given) stays the
+    first mission's, the first pose is any valid pose, any scale.
     """
 
     dim: int
@@ -165,6 +177,9 @@ class MotionMap:
     """psi0: the start box's yaw, rad."""
     phases: tuple[Phase, ...]
     """The phases in time order; phase k starts where phase k-1 ends."""
+    start: BoxPose | None = None
+    """The first pose when it is not the reference pose (then ``phases[0].from`` equals it
+    exactly, and the map is written as version 3); None: the map starts at the reference pose."""
     _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _packed: tuple[tuple[Any, ...], ...] = field(init=False, repr=False, compare=False)
     _ref: tuple[Any, ...] = field(init=False, repr=False, compare=False)
@@ -207,13 +222,24 @@ class MotionMap:
                 )
             t_expected = ph.t1_s
         first = self.phases[0].start
-        if (
+        if self.start is not None:
+            if not isinstance(self.start, BoxPose):
+                raise MapFormatError(f"start must be a BoxPose or None, got {self.start!r}")
+            self.start.validate(self.dim, "start")
+            if first != self.start:
+                raise MapFormatError(
+                    "phases[0].from must equal start (the map's first pose) exactly"
+                )
+        elif (
             max(abs(a - b) for a, b in zip(first.center, self.reference_center, strict=True))
             > 1e-12
             or abs(first.yaw_rad - self.reference_yaw_rad) > 1e-12
             or max(abs(s - 1.0) for s in first.scale) > 1e-12
         ):
-            raise MapFormatError("phases[0].from must be the reference pose (scale 1)")
+            raise MapFormatError(
+                "phases[0].from must be the reference pose (scale 1), or the map must give its "
+                "first pose as start (map version 3)"
+            )
         object.__setattr__(self, "_starts", tuple(ph.t0_s for ph in self.phases))
         object.__setattr__(self, "_packed", tuple(_pack(ph) for ph in self.phases))
         object.__setattr__(
@@ -232,6 +258,11 @@ class MotionMap:
         return self.phases[-1].t1_s
 
     @property
+    def initial_pose(self) -> BoxPose:
+        """The box pose held before t = 0 (``phases[0].from``)."""
+        return self.phases[0].start
+
+    @property
     def final_pose(self) -> BoxPose:
         """The box pose held after the last phase."""
         return self.phases[-1].end
@@ -245,7 +276,9 @@ class MotionMap:
         phases = tuple(
             replace(ph, brake_s2=float(b)) for ph, b in zip(self.phases, brakes, strict=True)
         )
-        return MotionMap(self.dim, self.reference_center, self.reference_yaw_rad, phases)
+        return MotionMap(
+            self.dim, self.reference_center, self.reference_yaw_rad, phases, start=self.start
+        )
 
     @property
     def has_brakes(self) -> bool:
@@ -256,19 +289,27 @@ class MotionMap:
         """The wire dictionary agents receive (JSON-serialisable, independent of N).
 
         Version 1 when no phase has a brake (byte-identical to maps before brakes existed),
-        version 2 with every phase's ``brake_s2`` otherwise.
+        version 2 with every phase's ``brake_s2`` otherwise; version 3 (version 2 plus
+        ``start``, the first pose) only for a map with an explicit :attr:`start`.
         """
-        brakes = self.has_brakes
-        return {
+        if self.start is not None:
+            version, brakes = MAP_FORMAT_VERSION_START, True
+        else:
+            brakes = self.has_brakes
+            version = MAP_FORMAT_VERSION_BRAKES if brakes else MAP_FORMAT_VERSION
+        out: dict[str, Any] = {
             "format": MAP_FORMAT,
-            "version": MAP_FORMAT_VERSION_BRAKES if brakes else MAP_FORMAT_VERSION,
+            "version": version,
             "dim": self.dim,
             "reference": {
                 "center": list(self.reference_center),
                 "yaw_rad": self.reference_yaw_rad,
             },
-            "phases": [ph.to_dict(brakes) for ph in self.phases],
         }
+        if self.start is not None:
+            out["start"] = self.start.to_dict()
+        out["phases"] = [ph.to_dict(brakes) for ph in self.phases]
+        return out
 
     @classmethod
     def from_dict(cls, data: Any) -> MotionMap:
@@ -283,9 +324,17 @@ class MotionMap:
                 f"version {version!r} is not supported (this build reads "
                 f"{', '.join(map(str, MAP_FORMAT_VERSIONS))})"
             )
-        extra = set(data) - {"format", "version", "dim", "reference", "phases"}
+        known = {"format", "version", "dim", "reference", "phases"}
+        if version == MAP_FORMAT_VERSION_START:
+            known.add("start")
+            if "start" not in data:
+                raise MapFormatError("start: a version-3 map gives its first pose as start")
+        extra = set(data) - known
         if extra:
-            raise MapFormatError(f"unknown keys in motion map: {sorted(extra)}")
+            raise MapFormatError(
+                f"unknown keys in motion map: {sorted(extra)} (map version {version}; only "
+                "version 3 has start)"
+            )
         dim = data.get("dim")
         if dim not in (2, 3) or isinstance(dim, bool):
             raise MapFormatError(f"dim must be 2 or 3, got {dim!r}")
@@ -299,7 +348,7 @@ class MotionMap:
         for k, raw in enumerate(raw_phases):
             what = f"phases[{k}]"
             keys = {"t0_s", "duration_s", "profile", "from", "to"}
-            if version == MAP_FORMAT_VERSION_BRAKES:
+            if version in (MAP_FORMAT_VERSION_BRAKES, MAP_FORMAT_VERSION_START):
                 keys.add("brake_s2")
             if not isinstance(raw, dict) or set(raw) != keys:
                 raise MapFormatError(
@@ -326,11 +375,15 @@ class MotionMap:
         yaw = ref["yaw_rad"]
         if isinstance(yaw, bool) or not isinstance(yaw, int | float):
             raise MapFormatError("reference.yaw_rad: expected a number")
+        start = None
+        if version == MAP_FORMAT_VERSION_START:
+            start = BoxPose.from_dict(data["start"], dim, "start")
         return cls(
             dim=dim,
             reference_center=_finite_tuple(ref["center"], dim, "reference.center"),
             reference_yaw_rad=float(yaw),
             phases=tuple(phases),
+            start=start,
         )
 
 

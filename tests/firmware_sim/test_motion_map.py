@@ -129,3 +129,91 @@ def test_a_non_finite_brake_is_refused_when_the_map_is_built() -> None:
         paper_map().with_brakes([float("inf"), 0.0, 0.0, 0.0])
     with pytest.raises(MapFormatError, match="one rate per phase"):
         paper_map().with_brakes([1.0])
+
+
+# -- maps that start where the fleet is (map version 3) ---------------------------------------
+
+
+def _chained_map() -> MotionMap:
+    """A map over the paper map's reference box that starts at its final pose and goes back."""
+    fin = paper_map().final_pose
+    mid = BoxPose((7.0, 1.0), 0.25, (0.5, 0.45))
+    back = BoxPose((0.0, 0.0), 0.0, (1.0, 1.0))
+    return MotionMap(
+        2,
+        (0.0, 0.0),
+        0.0,
+        (
+            Phase(0.0, 2.0, "cycloid", fin, mid, brake_s2=0.5),
+            Phase(2.0, 3.0, "min_jerk", mid, back),
+        ),
+        start=fin,
+    )
+
+
+def test_a_map_with_an_explicit_start_is_version_3_and_round_trips() -> None:
+    m = _chained_map()
+    d = m.to_dict()
+    assert d["version"] == 3
+    assert d["start"] == paper_map().final_pose.to_dict()
+    assert [ph["brake_s2"] for ph in d["phases"]] == [0.5, 0.0]
+    back = MotionMap.from_dict(json.loads(json.dumps(d)))
+    assert back == m and back.start == paper_map().final_pose
+    assert back.initial_pose == paper_map().final_pose
+    # with_brakes keeps the explicit start
+    assert m.with_brakes([0.0, 0.0]).start == m.start
+    assert m.with_brakes([0.0, 0.0]).to_dict()["version"] == 3
+
+
+def test_maps_starting_at_the_reference_keep_versions_1_and_2() -> None:
+    m = paper_map()
+    assert m.start is None and "start" not in m.to_dict()
+    assert m.to_dict()["version"] == 1
+    assert m.with_brakes([1.0] * 4).to_dict()["version"] == 2
+
+
+def test_a_first_pose_off_the_reference_needs_an_explicit_start() -> None:
+    m = _chained_map()
+    with pytest.raises(MapFormatError, match=r"reference pose.*start"):
+        MotionMap(m.dim, m.reference_center, m.reference_yaw_rad, m.phases)
+
+
+def test_an_explicit_start_must_be_the_first_pose_exactly() -> None:
+    m = _chained_map()
+    off = BoxPose((9.0, -4.0 + 1e-9), 0.0, (0.5, 0.45))
+    with pytest.raises(MapFormatError, match=r"phases\[0\].from must equal start"):
+        MotionMap(m.dim, m.reference_center, m.reference_yaw_rad, m.phases, start=off)
+
+
+def _v3() -> dict:
+    return copy.deepcopy(_chained_map().to_dict())
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: d.pop("start"), "start: a version-3 map"),
+        (lambda d: d["start"].update(scale=[0.0, 1.0]), r"start.scale must be > 0"),
+        (lambda d: d["start"].update(center=[1.0]), r"start.center"),
+        (lambda d: d["phases"][0]["from"].update(center=[9.0, -3.0]), "must equal start"),
+        (lambda d: d.update(version=2), r"only version 3 has start"),
+        (lambda d: d["phases"][1].pop("brake_s2"), r"phases\[1\]"),
+    ],
+)
+def test_malformed_version_3_maps_are_refused_with_the_field_named(mutate, message: str) -> None:
+    d = _v3()
+    mutate(d)
+    with pytest.raises(MapFormatError, match=message):
+        MotionMap.from_dict(d)
+
+
+def test_before_t0_an_agent_holds_the_explicit_first_pose() -> None:
+    from firmware_sim.evaluator import evaluate
+
+    m = _chained_map()
+    X = (0.5, -0.5)
+    x, v, a = evaluate(m, -3.0, X)
+    x0, _, _ = evaluate(m, 0.0, X)
+    # the final pose of the paper map: centre (9, -4), scale (0.5, 0.45), yaw 0
+    assert x == pytest.approx((9.0 + 0.25, -4.0 - 0.225), abs=1e-12)
+    assert x == x0 and v == (0.0, 0.0) and a == (0.0, 0.0)
