@@ -55,6 +55,9 @@ API_VERSION = 1
 MAX_START_BODY_BYTES = 4096
 """Largest body of ``POST /missions/{id}/start``, bytes."""
 
+MAX_NOT_READY_LISTED = 100
+"""Most agents a readiness refusal (409) lists one by one; the rest are counted."""
+
 MAX_PAGE_SIZE = 200
 """Largest ``limit`` of ``GET /missions``, missions."""
 
@@ -110,14 +113,19 @@ class NotReadyError(MissionStateError):
     """Some agent of the mission is not ready for its start; mapped to 409 with ``not_ready``
     (one entry per agent) in the body."""
 
-    def __init__(self, reasons: list[Reason], not_ready: list[dict[str, Any]]) -> None:
+    def __init__(
+        self, reasons: list[Reason], not_ready: list[dict[str, Any]], count: int = 0
+    ) -> None:
         super().__init__(reasons)
         self.not_ready = not_ready
-        """Each agent that is not ready (``AgentNotReadyOut``)."""
+        """Each agent that is not ready (``AgentNotReadyOut``), at most
+        :data:`MAX_NOT_READY_LISTED`."""
+        self.count = count
+        """How many agents are not ready in all."""
 
     def extra_body(self) -> dict[str, Any]:
         """What the error body carries besides ``detail`` and ``reasons``."""
-        return {"not_ready": self.not_ready}
+        return {"not_ready": self.not_ready, "not_ready_count": self.count}
 
 
 _FORCE_FIX = 'bring the agent up and in place, or send "force": true to start without it'
@@ -145,10 +153,18 @@ def check_readiness(publisher: Any, mission_id: str, plan: PlanDocument, fresh_s
         )
     problems = readiness(mission_id, plan, fresh_s=fresh_s)
     if problems:
-        raise NotReadyError(
-            [Reason(f"agents.{p.agent_id}", p.message, _FORCE_FIX) for p in problems],
-            [p.to_dict() for p in problems],
-        )
+        listed = problems[:MAX_NOT_READY_LISTED]
+        reasons = [Reason(f"agents.{p.agent_id}", p.message, _FORCE_FIX) for p in listed]
+        if len(problems) > len(listed):
+            reasons.append(
+                Reason(
+                    "agents",
+                    f"{len(problems) - len(listed)} more agents are not ready (of "
+                    f"{len(problems)}; the first {len(listed)} are listed)",
+                    _FORCE_FIX,
+                )
+            )
+        raise NotReadyError(reasons, [p.to_dict() for p in listed], len(problems))
 
 
 MissionId = Annotated[str, Path(description="The mission's id.")]

@@ -82,7 +82,11 @@ class StartRefusedOut(_Strict):
         None, description="422: the earliest start the server accepts now, Unix time, s."
     )
     not_ready: list[AgentNotReadyOut] | None = Field(
-        None, description="409: each agent that is missing or out of place."
+        None,
+        description="409: each agent that is missing or out of place (the first 100).",
+    )
+    not_ready_count: int | None = Field(
+        None, description="409: how many agents are not ready in all."
     )
 
 

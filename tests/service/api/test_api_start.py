@@ -108,6 +108,7 @@ def test_agents_not_ready_are_409_naming_each_and_force_overrides(
         "budget_m": 0.02,
     }
     assert [x["field"] for x in body["reasons"]] == ["agents.a01", "agents.a03"]
+    assert body["not_ready_count"] == 2
     assert "force" in body["reasons"][0]["fix"]
     assert pub.published == []
     assert client.get(f"/missions/{mid}").json()["state"] == "planned"
@@ -157,3 +158,21 @@ def test_the_served_envelope_is_stored_then_replaced_by_the_withdraw(
     finally:
         store.close()
     assert np.isfinite(clock.t)
+
+
+def test_a_huge_fleet_not_ready_is_listed_up_to_a_cap_and_counted(
+    make_client, scenario: dict[str, Any]
+) -> None:
+    from service.api.routes import MAX_NOT_READY_LISTED
+
+    pub = ReadinessPublisher()
+    n = MAX_NOT_READY_LISTED + 23
+    pub.not_ready = [
+        AgentNotReady(f"a{i:02d}", "missing", f"a{i:02d} is missing") for i in range(n)
+    ]
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    body = client.post(f"/missions/{mid}/start", headers=AUTH).json()
+    assert len(body["not_ready"]) == MAX_NOT_READY_LISTED and body["not_ready_count"] == n
+    assert len(body["reasons"]) == MAX_NOT_READY_LISTED + 1
+    assert body["reasons"][-1]["message"].startswith("23 more agents are not ready")
