@@ -7,6 +7,10 @@ Everything that crosses Zenoh is defined here, once, and both sides import it:
   absolute start time, the plan version and the validity end, signed with Ed25519
   (:func:`build_map_envelope`, :func:`open_map_envelope`, or :func:`parse_map_envelope` then
   :func:`verify_map_envelope`);
+- the signed stop envelope (pause, abort): the tiny (mission, version, t_h) from which every
+  agent computes the same certified stop, :func:`firmware_sim.stop.plan_stop`
+  (:func:`build_stop_envelope`, :func:`open_stop_envelope`); it travels on the map key, as the
+  withdraw does;
 - telemetry samples and rejected-map notices, published by agents
   (:func:`build_telemetry`, :func:`build_map_rejected`, :func:`parse_agent_message`);
 - violations, published by the checker (:func:`build_violation`, :func:`parse_violation`);
@@ -75,6 +79,19 @@ KIND_WITHDRAW = "withdraw"
 """Envelope kind: the mission is aborted; hold where you are."""
 ENVELOPE_KINDS = (KIND_MAP, KIND_WITHDRAW)
 
+STOP_ENVELOPE_FORMAT = "continuum-fleet/stop-envelope"
+"""The ``format`` tag of a stop envelope (same frame as a map envelope, version 2)."""
+
+STOP_SIGNING_DOMAIN = b"continuum-fleet/stop-envelope/v2\n"
+"""Prefix of a stop's signed bytes: a signature over a map (or anything else) can never be
+replayed as a stop, nor a stop's as a map."""
+
+STOP_PAUSE = "pause"
+"""Stop kind: stop and hold at rest (``paused``); a later map version (resume) flies on."""
+STOP_ABORT = "abort"
+"""Stop kind: stop and hold at rest (``stopped``); the mission is over."""
+STOP_KINDS = (STOP_PAUSE, STOP_ABORT)
+
 STATE_IDLE = "idle"
 """No verified map yet: the agent holds where it is."""
 STATE_WAITING = "waiting"
@@ -85,7 +102,9 @@ STATE_FLYING = "flying"
 STATE_AT_GOAL = "at_goal"
 """After the map's end: the agent holds the final pose (its goal)."""
 STATE_EXPIRED = "expired"
-"""The map's validity ended with no renewal: the agent holds where it was."""
+"""The map's validity ended with no renewal: the agent performs the certified stop
+``plan_stop(map, t_expiry)`` by itself (t_expiry: the validity end in mission time), flying its
+stop setpoints to rest on its own path, then holds there."""
 STATE_WITHDRAWN = "withdrawn"
 """The mission was withdrawn (aborted): the agent holds where it was."""
 STATE_UNSYNCED = "unsynced"
@@ -94,6 +113,15 @@ a mission and holds where it is."""
 STATE_MISSED_START = "missed_start"
 """At the mission's t = 0 (or at its first map after t = 0) the agent was farther than its
 tracking budget from its setpoint: it does not join this mission and holds where it is."""
+STATE_STOPPING = "stopping"
+"""A signed stop (pause or abort) of the map held: from its common mission time t_h on, the agent
+flies the stop's setpoints (:func:`firmware_sim.stop.stop_setpoint`), slowing to rest on its own
+certified path."""
+STATE_PAUSED = "paused"
+"""A pause's stop has come to rest: the agent holds the stop's rest pose (its setpoint) and takes
+a newer map version (a resume, a chained mission)."""
+STATE_STOPPED = "stopped"
+"""An abort's stop has come to rest: the agent holds the stop's rest pose (its setpoint)."""
 AGENT_STATES = (
     STATE_IDLE,
     STATE_WAITING,
@@ -103,10 +131,23 @@ AGENT_STATES = (
     STATE_WITHDRAWN,
     STATE_UNSYNCED,
     STATE_MISSED_START,
+    STATE_STOPPING,
+    STATE_PAUSED,
+    STATE_STOPPED,
 )
 
 AgentState = Literal[
-    "idle", "waiting", "flying", "at_goal", "expired", "withdrawn", "unsynced", "missed_start"
+    "idle",
+    "waiting",
+    "flying",
+    "at_goal",
+    "expired",
+    "withdrawn",
+    "unsynced",
+    "missed_start",
+    "stopping",
+    "paused",
+    "stopped",
 ]
 """The type of a telemetry ``state``: one of :data:`AGENT_STATES`."""
 
@@ -618,16 +659,24 @@ class _Frame:
     body_bytes: bytes
     key_id: str | None
     signature: bytes | None
+    format: str = ENVELOPE_FORMAT
 
 
-def _read_frame(payload: bytes | bytearray | memoryview) -> _Frame:
-    """The envelope's outer layer: the body bytes and the signature, nothing parsed inside."""
+def _read_frame(
+    payload: bytes | bytearray | memoryview,
+    formats: tuple[str, ...] = (ENVELOPE_FORMAT,),
+    what: str = "map envelope",
+) -> _Frame:
+    """The envelope's outer layer: the body bytes and the signature, nothing parsed inside.
+
+    formats: the ``format`` tags accepted (the frame is the same for maps and stops)."""
     try:
         head = _HEAD_DECODER.decode(payload)
     except msgspec.MsgspecError as exc:
-        raise _schema_error(exc, "map envelope") from None
-    if head.format != ENVELOPE_FORMAT:
-        raise WireFormatError(f"format: expected {ENVELOPE_FORMAT!r}, got {head.format!r}")
+        raise _schema_error(exc, what) from None
+    if head.format not in formats:
+        want = " or ".join(repr(f) for f in formats)
+        raise WireFormatError(f"format: expected {want}, got {head.format!r}")
     if head.version != ENVELOPE_VERSION:
         if head.version == 1:
             raise WireFormatError(
@@ -641,13 +690,13 @@ def _read_frame(payload: bytes | bytearray | memoryview) -> _Frame:
     try:
         frame = _FRAME_DECODER.decode(payload)
     except msgspec.MsgspecError as exc:
-        raise _schema_error(exc, "map envelope") from None
+        raise _schema_error(exc, what) from None
     try:
         body_bytes = base64.b64decode(frame.body, validate=True)
     except (binascii.Error, ValueError):
         raise WireFormatError("body: expected the base64 of the body's JSON bytes") from None
     if frame.signature is None and frame.key_id is None:
-        return _Frame(body_bytes, None, None)
+        return _Frame(body_bytes, None, None, head.format)
     if frame.signature is None or frame.key_id is None:
         raise WireFormatError("signature, key_id: expected both as strings, or neither")
     try:
@@ -656,7 +705,7 @@ def _read_frame(payload: bytes | bytearray | memoryview) -> _Frame:
         raise WireFormatError("signature: expected base64") from None
     if len(sig) != 64:
         raise WireFormatError(f"signature: expected 64 bytes, got {len(sig)}")
-    return _Frame(body_bytes, frame.key_id, sig)
+    return _Frame(body_bytes, frame.key_id, sig, head.format)
 
 
 def _read_body(frame: _Frame) -> MapEnvelope:
@@ -681,25 +730,30 @@ def _read_body(frame: _Frame) -> MapEnvelope:
     return dataclasses.replace(env, key_id=frame.key_id, signature=frame.signature)
 
 
-def _verify(frame: _Frame | MapEnvelope, public_key: Ed25519PublicKey) -> None:
+def _verify(
+    frame: _Frame | MapEnvelope | StopEnvelope,
+    public_key: Ed25519PublicKey,
+    domain: bytes = SIGNING_DOMAIN,
+    what: str = "map",
+) -> None:
     expected = key_id(public_key)
     if frame.signature is None:
         raise SignatureError(
-            "unsigned", "map is unsigned; only maps signed by the fleet server are flown"
+            "unsigned", f"{what} is unsigned; only {what}s signed by the fleet server are obeyed"
         )
     if frame.key_id != expected:
         raise SignatureError(
             "wrong_key",
-            f"map is signed by key {frame.key_id}, this agent trusts key {expected}; "
+            f"{what} is signed by key {frame.key_id}, this agent trusts key {expected}; "
             "give the agent the server's public key (fleet_ed25519.pub)",
         )
     try:
-        public_key.verify(frame.signature, SIGNING_DOMAIN + frame.body_bytes)
+        public_key.verify(frame.signature, domain + frame.body_bytes)
     except InvalidSignature:
         raise SignatureError(
             "bad_signature",
-            f"map signature does not verify under key {expected}: the map was tampered with or "
-            "forged",
+            f"{what} signature does not verify under key {expected}: the {what} was tampered "
+            "with or forged",
         ) from None
 
 
@@ -738,12 +792,15 @@ def verify_map_envelope(envelope: MapEnvelope, public_key: Ed25519PublicKey) -> 
 
 
 def envelope_ids(payload: bytes | bytearray | memoryview) -> tuple[str | None, int | None]:
-    """The mission id and plan version an envelope claims, UNVERIFIED, or None where unreadable.
+    """The mission id and plan version a map or stop envelope claims, UNVERIFIED, or None where
+    unreadable.
 
     For ordering query replies and naming a refused envelope in its notice only; never raises.
     """
     try:
-        ids = _IDS_DECODER.decode(_read_frame(payload).body_bytes)
+        ids = _IDS_DECODER.decode(
+            _read_frame(payload, (ENVELOPE_FORMAT, STOP_ENVELOPE_FORMAT)).body_bytes
+        )
     except (WireFormatError, msgspec.MsgspecError):
         return None, None
     mission = ids.mission_id if isinstance(ids.mission_id, str) else None
@@ -751,6 +808,211 @@ def envelope_ids(payload: bytes | bytearray | memoryview) -> tuple[str | None, i
     if isinstance(version, bool) or not isinstance(version, int):
         version = None
     return mission, version
+
+
+# -- the stop envelope --------------------------------------------------------------------------
+
+
+class _StopBody(msgspec.Struct, forbid_unknown_fields=True, kw_only=True):
+    """A stop envelope's signed body, parsed only after its bytes verified."""
+
+    kind: Literal["pause", "abort"]
+    fleet: str
+    mission_id: str
+    plan_version: Annotated[int, msgspec.Meta(ge=2)]
+    stops_plan_version: Annotated[int, msgspec.Meta(ge=1)]
+    t_h_s: FiniteFloat
+    issued_unix_s: FiniteFloat
+
+
+_STOP_BODY_DECODER = msgspec.json.Decoder(_StopBody)
+
+
+@dataclass(frozen=True)
+class StopEnvelope:
+    """A parsed stop envelope (verified only if it came from :func:`open_stop_envelope`).
+
+    The stop itself is :func:`firmware_sim.stop.plan_stop` of the stopped map and
+    :attr:`t_h_s`: a deterministic function of the two, so the message names them and nothing
+    else.
+    """
+
+    kind: str
+    """``"pause"`` (stop, hold, a resume may follow) or ``"abort"`` (stop, hold)."""
+    fleet: str
+    """The fleet name."""
+    mission_id: str
+    """The mission whose map is stopped."""
+    plan_version: int
+    """The stop's own plan version, > :attr:`stops_plan_version` (per fleet, strictly
+    increasing: a resume or any later map comes above it)."""
+    stops_plan_version: int
+    """The plan version of the map it stops, >= 1."""
+    t_h_s: float
+    """The common switching time t_h, s of mission time (since the stopped map's t = 0)."""
+    issued_unix_s: float
+    """When the server issued it, s since the Unix epoch."""
+    key_id: str | None
+    """The signer's key id; None when unsigned."""
+    signature: bytes | None
+    """The 64-byte Ed25519 signature over :attr:`signed_bytes`; None when unsigned."""
+    body_bytes: bytes
+    """The body's JSON bytes exactly as sent."""
+
+    def body(self) -> dict[str, Any]:
+        """The body object (what :attr:`body_bytes` holds)."""
+        return {
+            "kind": self.kind,
+            "fleet": self.fleet,
+            "mission_id": self.mission_id,
+            "plan_version": self.plan_version,
+            "stops_plan_version": self.stops_plan_version,
+            "t_h_s": self.t_h_s,
+            "issued_unix_s": self.issued_unix_s,
+        }
+
+    @property
+    def signed_bytes(self) -> bytes:
+        """``STOP_SIGNING_DOMAIN + body_bytes``: what the signature covers."""
+        return STOP_SIGNING_DOMAIN + self.body_bytes
+
+
+def _checked_stop(
+    *,
+    kind: str,
+    fleet: str,
+    mission_id: str,
+    plan_version: int,
+    stops_plan_version: int,
+    t_h_s: float,
+    issued_unix_s: float,
+    body_bytes: bytes | None,
+) -> StopEnvelope:
+    """The unsigned stop envelope of these fields, checked (:class:`WireFormatError` or
+    :class:`KeyExprError` naming the field); body_bytes None: write them (canonical JSON)."""
+    if kind not in STOP_KINDS:
+        raise WireFormatError(f"kind: expected one of {STOP_KINDS}, got {kind!r}")
+    check_name(fleet, "fleet")
+    check_name(mission_id, "mission_id")
+    for name, v in (("plan_version", plan_version), ("stops_plan_version", stops_plan_version)):
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise WireFormatError(f"{name}: expected an integer >= 1, got {v!r}")
+    if plan_version <= stops_plan_version:
+        raise WireFormatError(
+            f"plan_version: the stop's own version ({plan_version}) must be above the version "
+            f"of the map it stops (stops_plan_version {stops_plan_version}); take the fleet's "
+            "next plan version"
+        )
+    times = {"t_h_s": t_h_s, "issued_unix_s": issued_unix_s}
+    t_h = _number(times, "t_h_s", "stop")
+    issued = _number(times, "issued_unix_s", "stop")
+    env = StopEnvelope(
+        kind=kind,
+        fleet=fleet,
+        mission_id=mission_id,
+        plan_version=plan_version,
+        stops_plan_version=stops_plan_version,
+        t_h_s=t_h,
+        issued_unix_s=issued,
+        key_id=None,
+        signature=None,
+        body_bytes=b"" if body_bytes is None else body_bytes,
+    )
+    if body_bytes is None:
+        env = dataclasses.replace(env, body_bytes=canonical_json(env.body()))
+    return env
+
+
+def build_stop_envelope(
+    *,
+    kind: str,
+    fleet: str,
+    mission_id: str,
+    plan_version: int,
+    stops_plan_version: int,
+    t_h_s: float,
+    issued_unix_s: float,
+    private_key: Ed25519PrivateKey,
+) -> bytes:
+    """The signed stop envelope's payload bytes (about 380 bytes, whatever the map or fleet).
+
+    kind: ``"pause"`` or ``"abort"``.
+    plan_version: the stop's own version, above stops_plan_version (the fleet's next version).
+    stops_plan_version: the version of the map it stops (the one the agents hold).
+    t_h_s: the common switching time, s of mission time (since the map's t = 0); choose it at
+        least the fan-out latency ahead of now, so every agent has it before t_h.
+    issued_unix_s: when it is issued, s since the Unix epoch.
+    Publish it on the mission's map key (:func:`map_key`), as a withdraw is, and have the map
+    queryable answer with the map envelope and this stop, so a late agent gets both.
+    """
+    env = _checked_stop(
+        kind=kind,
+        fleet=fleet,
+        mission_id=mission_id,
+        plan_version=plan_version,
+        stops_plan_version=stops_plan_version,
+        t_h_s=t_h_s,
+        issued_unix_s=issued_unix_s,
+        body_bytes=None,
+    )
+    signed = dataclasses.replace(
+        env, key_id=key_id(private_key), signature=private_key.sign(env.signed_bytes)
+    )
+    return encode_stop_envelope(signed)
+
+
+def encode_stop_envelope(envelope: StopEnvelope) -> bytes:
+    """A stop envelope's payload bytes: canonical JSON of ``format``, ``version``, ``body``
+    (base64 of the body bytes) and, when signed, ``key_id`` and ``signature`` (base64)."""
+    msg: dict[str, Any] = {
+        "format": STOP_ENVELOPE_FORMAT,
+        "version": ENVELOPE_VERSION,
+        "body": base64.b64encode(envelope.body_bytes).decode("ascii"),
+    }
+    if envelope.signature is not None:
+        msg["key_id"] = envelope.key_id
+        msg["signature"] = base64.b64encode(envelope.signature).decode("ascii")
+    return canonical_json(msg)
+
+
+def open_stop_envelope(
+    payload: bytes | bytearray | memoryview, public_key: Ed25519PublicKey
+) -> StopEnvelope:
+    """Verify a stop envelope's body bytes under public_key, then parse them.
+
+    Raises :class:`SignatureError` (``unsigned``, ``wrong_key``, ``bad_signature``) or
+    :class:`WireFormatError` naming the field.
+    """
+    frame = _read_frame(payload, (STOP_ENVELOPE_FORMAT,), "stop envelope")
+    _verify(frame, public_key, STOP_SIGNING_DOMAIN, "stop")
+    try:
+        body = _STOP_BODY_DECODER.decode(frame.body_bytes)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "body") from None
+    try:
+        env = _checked_stop(
+            kind=body.kind,
+            fleet=body.fleet,
+            mission_id=body.mission_id,
+            plan_version=body.plan_version,
+            stops_plan_version=body.stops_plan_version,
+            t_h_s=body.t_h_s,
+            issued_unix_s=body.issued_unix_s,
+            body_bytes=frame.body_bytes,
+        )
+    except KeyExprError as exc:
+        raise WireFormatError(f"body.{exc}") from None
+    return dataclasses.replace(env, key_id=frame.key_id, signature=frame.signature)
+
+
+def envelope_format(payload: bytes | bytearray | memoryview) -> str | None:
+    """The ``format`` tag an envelope claims (:data:`ENVELOPE_FORMAT`,
+    :data:`STOP_ENVELOPE_FORMAT`, anything else), or None when unreadable; never raises."""
+    try:
+        head = _HEAD_DECODER.decode(payload)
+    except msgspec.MsgspecError:
+        return None
+    return head.format if isinstance(head.format, str) else None
 
 
 # -- agent messages: telemetry and rejected-map notices -----------------------------------------
