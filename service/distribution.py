@@ -370,6 +370,7 @@ class Distributor:
         start = float(start_time_unix_s)
         until = start + m.duration_s + self.settings.validity_margin_s
         result = self._put(mission_id, m, start, until, plan_doc)
+        self._setpoints.pop(mission_id, None)  # its readiness check is over
         if self.on_publish is not None:
             self.on_publish(mission_id, plan_doc, result)
         return result
