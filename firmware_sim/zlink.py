@@ -10,6 +10,16 @@ itself, the fleet name, and a plan version strictly newer than the one held.  A 
 envelope is logged and handed to ``on_reject`` (the agent loop publishes it in its telemetry);
 the map held so far stays.
 
+A signed stop (:func:`firmware_sim.wire.build_stop_envelope`: pause or abort, (mission, version,
+t_h)) travels on the same key and queryable as maps and withdraws.  It is accepted only for the
+map held: same mission, ``stops_plan_version`` equal to the held map's version, its own version
+newer than anything held; then :attr:`VerifiedMap.stop` carries it and the agent flies
+``plan_stop(map, t_h)`` from t_h on.  A stop for another mission or map version (a replay of an
+ended mission, say) is refused as ``wrong_plan``, an older or equal one as ``stale_version``; a
+stop while no map is held is ignored (there is nothing to stop).  A later stop of a stopped map
+(a pause, then an abort) changes the kind and version but keeps the earlier t_h: the agents are
+already on its braking curve.  A map version newer than the stop (a resume) replaces both.
+
 The MAVLink bridge reuses :class:`MapReceiver` unchanged.
 
 :class:`ClockSync` is the agent's side of the fleet's one clock: a thread that asks the server's
@@ -25,7 +35,7 @@ import logging
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import zenoh
@@ -106,6 +116,16 @@ class VerifiedMap:
     """The parsed map; None for a withdraw."""
     received_unix_s: float
     """When it was accepted, s since the Unix epoch (agent clock)."""
+    stop: wire.StopEnvelope | None = None
+    """The signed stop (pause or abort) of this map the agent must obey, or None."""
+    stop_t_h_s: float | None = None
+    """The stop's switching time t_h, s of mission time (the earliest of the stops of this map
+    accepted), or None without a stop."""
+
+    @property
+    def held_version(self) -> int:
+        """The newest plan version held: the stop's when stopped, else the map's."""
+        return self.plan_version if self.stop is None else self.stop.plan_version
 
     @property
     def mission_id(self) -> str:
@@ -144,8 +164,8 @@ class Rejection:
     plan_version: int | None
     """The plan version the refused envelope claims (unverified), when readable."""
     reason: str
-    """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``, ``wrong_fleet`` or
-    ``malformed``."""
+    """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``, ``wrong_fleet``,
+    ``wrong_plan`` (a stop of a map not held) or ``malformed``."""
     detail: str
     """Explanation for people."""
 
@@ -264,7 +284,13 @@ class MapReceiver:
         if self.session is None:
             return
         payloads: list[tuple[int, bytes]] = []
-        for reply in self.session.get(wire.all_maps_key(self.fleet), timeout=query_timeout_s):
+        # no consolidation: a stopped mission's key answers with two envelopes (the map and its
+        # stop), and the default (latest per key) would drop one of them
+        for reply in self.session.get(
+            wire.all_maps_key(self.fleet),
+            timeout=query_timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        ):
             if reply.ok is None:
                 continue
             data = reply.ok.payload.to_bytes()
@@ -293,6 +319,8 @@ class MapReceiver:
         the map held (or an old reply to a query).
         """
         now = self.clock()
+        if wire.envelope_format(payload) == wire.STOP_ENVELOPE_FORMAT:
+            return self._offer_stop(payload, now, source)
         try:
             env = wire.open_map_envelope(payload, self.public_key)
         except (wire.SignatureError, wire.WireFormatError) as exc:
@@ -313,7 +341,7 @@ class MapReceiver:
             )
         with self._lock:
             cur = self._current
-            if cur is not None and env.plan_version <= cur.plan_version:
+            if cur is not None and env.plan_version <= cur.held_version:
                 if env.plan_version == cur.plan_version and env == cur.envelope:
                     return None
                 if source == "query":
@@ -324,7 +352,7 @@ class MapReceiver:
                     env.plan_version,
                     "stale_version",
                     f"plan version {env.plan_version} (mission {env.mission_id}) is not newer "
-                    f"than the version held, {cur.plan_version} (mission {cur.mission_id}); "
+                    f"than the version held, {cur.held_version} (mission {cur.mission_id}); "
                     "a replayed or out-of-date map is never flown",
                 )
             else:
@@ -347,6 +375,80 @@ class MapReceiver:
             env.kind,
             env.mission_id,
             env.plan_version,
+            source,
+        )
+        if self.on_change is not None:
+            self.on_change(vm)
+        return vm
+
+    def _offer_stop(
+        self, payload: bytes, now: float, source: str
+    ) -> VerifiedMap | Rejection | None:
+        """Check one stop envelope and attach it to the map held if it stops that map."""
+        try:
+            stop = wire.open_stop_envelope(payload, self.public_key)
+        except (wire.SignatureError, wire.WireFormatError) as exc:
+            mission_id, plan_version = wire.envelope_ids(payload)
+            reason = exc.reason if isinstance(exc, wire.SignatureError) else "malformed"
+            return self._reject(Rejection(now, mission_id, plan_version, reason, str(exc)), source)
+        if stop.fleet != self.fleet:
+            return self._reject(
+                Rejection(
+                    now,
+                    stop.mission_id,
+                    stop.plan_version,
+                    "wrong_fleet",
+                    f"stop is for fleet {stop.fleet!r}, this agent flies in {self.fleet!r}",
+                ),
+                source,
+            )
+        refusal: Rejection | None = None
+        with self._lock:
+            cur = self._current
+            if cur is None:
+                return None  # no map held: nothing to stop, the agent holds anyway
+            if cur.stop == stop:
+                return None
+            if stop.plan_version <= cur.held_version:
+                if source == "query":
+                    return None
+                refusal = Rejection(
+                    now,
+                    stop.mission_id,
+                    stop.plan_version,
+                    "stale_version",
+                    f"stop version {stop.plan_version} (mission {stop.mission_id}) is not newer "
+                    f"than the version held, {cur.held_version} (mission {cur.mission_id}); a "
+                    "replayed or out-of-date stop is never obeyed",
+                )
+            elif (
+                cur.withdrawn
+                or stop.mission_id != cur.mission_id
+                or stop.stops_plan_version != cur.plan_version
+            ):
+                refusal = Rejection(
+                    now,
+                    stop.mission_id,
+                    stop.plan_version,
+                    "wrong_plan",
+                    f"stop of mission {stop.mission_id} plan version {stop.stops_plan_version} "
+                    f"does not stop the map held (mission {cur.mission_id}, plan version "
+                    f"{cur.plan_version}{', withdrawn' if cur.withdrawn else ''})",
+                )
+            else:
+                t_h = stop.t_h_s if cur.stop_t_h_s is None else min(cur.stop_t_h_s, stop.t_h_s)
+                vm = replace(cur, stop=stop, stop_t_h_s=t_h)
+                self._current = vm
+                self.accepted += 1
+        if refusal is not None:
+            return self._reject(refusal, source)
+        log.info(
+            "accepted %s of mission %s plan version %d at t_h = %.3f s (stop version %d, from %s)",
+            stop.kind,
+            stop.mission_id,
+            stop.stops_plan_version,
+            t_h,
+            stop.plan_version,
             source,
         )
         if self.on_change is not None:

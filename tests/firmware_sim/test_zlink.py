@@ -284,3 +284,108 @@ def test_time_replies_are_strict() -> None:
     with pytest.raises(wire.WireFormatError, match="t_unix_s"):
         wire.build_time_reply(float("inf"))
     assert wire.time_key("f1") == "fleet/f1/time"
+
+
+# -- stops -------------------------------------------------------------------------------------
+
+
+def stop_envelope(
+    version: int,
+    stops: int,
+    *,
+    t_h: float = 1.0,
+    kind: str = "pause",
+    mission: str = "m1",
+    key: Ed25519PrivateKey = KEY,
+    fleet: str = "t",
+) -> bytes:
+    return wire.build_stop_envelope(
+        kind=kind,
+        fleet=fleet,
+        mission_id=mission,
+        plan_version=version,
+        stops_plan_version=stops,
+        t_h_s=t_h,
+        issued_unix_s=1400.0,
+        private_key=key,
+    )
+
+
+def test_a_stop_of_the_map_held_is_attached_to_it() -> None:
+    changes: list[zlink.VerifiedMap] = []
+    r = receiver(on_change=changes.append)
+    r.offer(envelope(3))
+    vm = r.offer(stop_envelope(4, 3, t_h=0.75))
+    assert isinstance(vm, zlink.VerifiedMap)
+    assert vm.stop is not None and vm.stop.kind == "pause" and vm.stop_t_h_s == 0.75
+    assert vm.plan_version == 3 and vm.held_version == 4 and vm.motion_map == line_map()
+    assert r.current() is vm and changes[-1] is vm
+    assert r.offer(stop_envelope(4, 3, t_h=0.75)) is None  # a duplicate
+
+
+def test_stops_for_another_map_old_ones_and_forgeries_are_refused() -> None:
+    r = receiver()
+    assert r.offer(stop_envelope(4, 3)) is None  # no map held: nothing to stop
+    r.offer(envelope(5))
+    cases = {
+        "wrong_plan": stop_envelope(7, 4),  # stops another version of the mission
+        "wrong_plan ": stop_envelope(7, 5, mission="old"),  # a replay of an ended mission's
+        "stale_version": stop_envelope(5, 4),  # older than the map held
+        "wrong_key": stop_envelope(6, 5, key=FORGER),
+        "wrong_fleet": stop_envelope(6, 5, fleet="other"),
+    }
+    for reason, payload in cases.items():
+        got = r.offer(payload)
+        assert isinstance(got, zlink.Rejection) and got.reason == reason.strip(), reason
+    tampered = json.loads(stop_envelope(6, 5))
+    tampered["body"] = base64.b64encode(
+        base64.b64decode(tampered["body"]).replace(b'"t_h_s":1.0', b'"t_h_s":9.0')
+    ).decode()
+    got = r.offer(wire.canonical_json(tampered))
+    assert isinstance(got, zlink.Rejection) and got.reason == "bad_signature"
+    assert r.current().stop is None and r.current().plan_version == 5
+    # a stop after a withdraw of the same mission stops nothing
+    r.offer(
+        wire.build_withdraw_envelope(
+            fleet="t", mission_id="m1", plan_version=6, issued_unix_s=1.0, private_key=KEY
+        )
+    )
+    got = r.offer(stop_envelope(7, 6))
+    assert isinstance(got, zlink.Rejection) and got.reason == "wrong_plan"
+
+
+def test_a_later_stop_keeps_the_earlier_t_h_and_a_newer_map_replaces_the_stop() -> None:
+    r = receiver()
+    r.offer(envelope(3))
+    r.offer(stop_envelope(4, 3, t_h=0.5))
+    vm = r.offer(stop_envelope(5, 3, t_h=1.5, kind="abort"))
+    assert vm.stop.kind == "abort" and vm.stop.plan_version == 5 and vm.stop_t_h_s == 0.5
+    again = r.offer(stop_envelope(4, 3, t_h=0.5))
+    assert isinstance(again, zlink.Rejection) and again.reason == "stale_version"
+    # the stopped map again (its version is below the stop's) is history, refused
+    assert isinstance(r.offer(envelope(3, dx=2.0)), zlink.Rejection)
+    resumed = r.offer(envelope(6, dx=4.0))
+    assert resumed.stop is None and resumed.stop_t_h_s is None and resumed.plan_version == 6
+
+
+def test_a_late_receiver_gets_the_map_and_its_stop_from_the_queryable(router) -> None:
+    rsession, endpoint = router
+    served = [stop_envelope(11, 10, t_h=0.8), envelope(10)]  # any order: versions sort them
+
+    def on_query(query) -> None:
+        for data in served:
+            query.reply(wire.map_key("t", "m1"), data)
+
+    q = rsession.declare_queryable(wire.all_maps_key("t"), on_query)
+    client = zlink.open_client([endpoint])
+    try:
+        r = zlink.MapReceiver(client, "t", KEY.public_key())
+        vm = r.start(query_timeout_s=2.0, refresh_on_reconnect=False)
+        assert vm is not None and vm.plan_version == 10 and vm.stop_t_h_s == 0.8
+        rsession.put(wire.map_key("t", "m1"), stop_envelope(12, 10, t_h=0.9, kind="abort"))
+        assert wait_for(lambda: r.current().stop.kind == "abort")
+        assert r.current().stop_t_h_s == 0.8
+        r.close()
+    finally:
+        q.undeclare()
+        client.close()
