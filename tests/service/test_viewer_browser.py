@@ -214,7 +214,7 @@ def test_a_bad_scenario_and_a_wrong_token_are_explained_in_plain_words(server, p
     _open(page, server)
     bad = json.loads(CASE_STUDY.read_text())
     bad["limits"]["min_separation_m"] = 5.0
-    bad["route"][0]["scale"] = [0.0, 0.45]
+    bad["route"][0]["scale"] = [0.001, 0.45]  # valid, but agents closer than the limit
     _fill_form(page, json.dumps(bad), TOKEN)
     page.wait_for(
         "document.getElementById('submit-result').className === 'error'",
@@ -310,8 +310,10 @@ class Fleet:
 def test_the_live_view_shows_reported_positions_violations_and_lost_agents(server, page, tmp_path):
     created = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
     mission_id = created["id"]
-    start = time.time() + 1.5
-    server.http("POST", f"/missions/{mission_id}/start", {"start_time_unix_s": start})
+    start = time.time() + 3.5  # the server's lead (3 s); the agents are this test's own
+    server.http(
+        "POST", f"/missions/{mission_id}/start", {"start_time_unix_s": start, "force": True}
+    )
     _open(page, server, mission_id)
     page.wait_for(
         f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.samples",
@@ -423,7 +425,7 @@ def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_kil
         watch = AliveWatch(run.endpoint, run.fleet)
         run.spawn_agents()
         assert watch.wait_alive(16, 30.0), f"only {watch.count()} agents came up"
-        run.start(lead_s=2.0)
+        run.start()
         srv = Server(run.url, run.endpoint, run.server, tmp_path / "unused.log")
         _open(page, srv, run.mission_id)
         page.wait_for(
