@@ -31,8 +31,10 @@ Method, constraint by constraint (see also ``docs/certificate.md``):
 - Soundness beyond the mathematics: every reported figure is a proven bound (not the best sample);
   any non-finite value fails the proof; the flown positions' floating-point error
   (:func:`rounding_error_m`) is kept as a margin; and the map is checked against the scenario it
-  claims to plan (reference pose = start box, agents inside it, goal reached), so a plan file is
-  never trusted for what it states.
+  claims to plan (reference pose = start box, first pose = where the scenario starts, agents
+  inside the start box, goal reached), so a plan file is never trusted for what it states.  A
+  chained scenario's start box is its reference box (the first mission's) and its first pose is
+  where the fleet is; the clearances are the map's own from that first pose on.
 
 :func:`certify` is a short sequence of named steps: consistency, the analytic step, actuators and
 clearances phase by phase, the goal, and the finiteness of every figure.
@@ -487,7 +489,8 @@ def rounding_error_m(scenario: Scenario, m: MotionMap, stats: ReferenceStats) ->
 def _check_consistency(
     run: _Run, scenario: Scenario, m: MotionMap, stats: ReferenceStats, rounding: float
 ) -> float:
-    """The map's reference pose is the start box's, and every agent is inside the start box.
+    """The map's reference pose is the start box's, its first pose is the scenario's start pose
+    (the reference box, or a chained start's pose), and every agent is inside the start box.
 
     The clearance proofs rest on both (the box's image contains every agent): a plan file whose
     map or agents were edited apart is refused here, not trusted.  Returns how far, m, an agent
@@ -508,6 +511,17 @@ def _check_consistency(
         problems.append(
             f"the map's reference yaw differs from the start box's by {math.degrees(dyaw):.6g} deg"
         )
+    first, want = m.initial_pose, scenario.initial_pose
+    d_first = max(
+        float(np.max(np.abs(np.subtract(first.center, want.center)))),
+        abs(math.remainder(first.yaw_rad - want.yaw_rad, 2 * math.pi)),
+        float(np.max(np.abs(np.subtract(first.scale, want.scale)))),
+    )
+    if not d_first <= tol:
+        problems.append(
+            f"the map's first pose {first.to_dict()} is not the scenario's start pose "
+            f"{want.to_dict()} (off by {d_first:.6g})"
+        )
     # containment in a box is convex: the extreme points decide it, to within their slack
     HX = scenario.positions[stats.hull]
     Y = box_frame(HX, start.center, start.yaw_rad)
@@ -522,7 +536,7 @@ def _check_consistency(
             Violation(
                 "consistency",
                 "violated",
-                max(dc, dyaw, worst),
+                max(dc, dyaw, worst, d_first),
                 tol,
                 0.0,
                 0,

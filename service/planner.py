@@ -1,12 +1,13 @@
 """From a validated scenario to a timed, certified motion map.  Pure: no I/O, no clocks.
 
 A hand-made route is a list of box poses; phase k moves the box from pose k-1 (pose -1 is the
-start box) to pose k.  A phase with ``duration_s`` keeps it; one without gets the minimum time
-under the actuator limits (:mod:`service.timing`).  The plan is then certified
-(:mod:`service.certificate`); minimum-time phases whose proof is left within its slack are
-lengthened slightly and certified again.  Last, each phase gets its certified brake rate
-(:mod:`service.stop_certificate`) when ``brakes`` is on, and the plan the worst stopping time and
-distance from any instant.
+start pose: the start box, or for a chained scenario where the fleet is) to pose k.  Scales are
+relative to the reference box (the first mission's start box) throughout.  A phase with
+``duration_s`` keeps it; one without gets the minimum time under the actuator limits
+(:mod:`service.timing`).  The plan is then certified (:mod:`service.certificate`); minimum-time
+phases whose proof is left within its slack are lengthened slightly and certified again.  Last,
+each phase gets its certified brake rate (:mod:`service.stop_certificate`) when ``brakes`` is on,
+and the plan the worst stopping time and distance from any instant.
 """
 
 from __future__ import annotations
@@ -71,10 +72,20 @@ def plan(
     NoRouteError when no route can be found.
     """
     search = None
+    if scenario.route is None and scenario.chained:
+        raise ScenarioError(
+            Reason(
+                "route",
+                "the route planner searches from the reference box only, and this scenario "
+                "starts where an earlier mission left the fleet",
+                "give the chained scenario a route (move_to, scale, yaw_deg phases)",
+            )
+        )
     if scenario.route is None:
         search = plan_route(scenario, expired=expired)
         scenario = replace(scenario, route=search.steps)
     poses = route_poses(scenario)
+    ref = scenario.reference_pose
     assert scenario.route is not None
     stats = scenario.stats
     profiles = [step.profile for step in scenario.route]
@@ -104,7 +115,7 @@ def plan(
     mins: list[float | None] = [tm.min_duration_s for tm in timings]
     actuator = {"force", "max_thrust", "min_thrust", "tilt"}
     for attempt in range(_RETRIES + 1):
-        m = build_map(scenario.dim, poses, durations, profiles)
+        m = build_map(scenario.dim, poses, durations, profiles, reference=ref)
         cert = certify(scenario, m, stats, mins)
         stretch = {
             v.phase
@@ -120,6 +131,8 @@ def plan(
         for step, kind, tm in zip(scenario.route, kinds, timings, strict=True)
     )
     if brakes:  # a stop keeps to the certified path, so the certificate above still holds
-        m = build_map(scenario.dim, poses, durations, profiles, brake_rates(scenario, m, stats))
+        m = build_map(
+            scenario.dim, poses, durations, profiles, brake_rates(scenario, m, stats), reference=ref
+        )
     stop = stop_figures(scenario, m, stats)
     return Plan(scenario, m, stats, phases, with_stop_proof(cert, stop), search, stop)

@@ -25,7 +25,12 @@ from service.timing import (
 
 
 def route_poses(scenario: Scenario) -> list[BoxPose]:
-    """Box poses: the start pose, then the end pose of every route phase."""
+    """Box poses: the start pose, then the end pose of every route phase.
+
+    The start pose is :attr:`Scenario.initial_pose`: the reference box (scale 1) for a first
+    mission, where the fleet is for a chained one.  Every pose's scale is relative to the
+    reference box (the start box of the first mission), as the route's ``scale`` is.
+    """
     if scenario.route is None:
         raise ScenarioError(
             Reason(
@@ -34,11 +39,7 @@ def route_poses(scenario: Scenario) -> list[BoxPose]:
                 "add a route (phases with move_to, scale, yaw_deg) or plan it with plan()",
             )
         )
-    poses = [
-        BoxPose(
-            tuple(scenario.start.center.tolist()), scenario.start.yaw_rad, (1.0,) * scenario.dim
-        )
-    ]
+    poses = [scenario.initial_pose]
     for step in scenario.route:
         poses.append(BoxPose(tuple(step.center.tolist()), step.yaw_rad, tuple(step.scale.tolist())))
     return poses
@@ -50,11 +51,15 @@ def build_map(
     durations: list[float],
     profiles: list[str],
     brakes: Sequence[float] | None = None,
+    *,
+    reference: BoxPose | None = None,
 ) -> MotionMap:
     """The motion map through ``poses`` with phase durations (s) and profile names, one each.
 
     brakes: each phase's certified brake rate, 1/s^2 (:func:`service.stop_certificate.brake_rates`),
-    or None for none (every stop then finishes its phase).
+    or None for none (every stop then finishes its phase).  reference: the reference box's pose
+    (:attr:`Scenario.reference_pose`; None: ``poses[0]``, a first mission's).  A map whose first
+    pose is not the reference pose gives it as its explicit start (map version 3).
     """
     phases = []
     t = 0.0
@@ -62,11 +67,17 @@ def build_map(
     for k, (T, prof, beta) in enumerate(zip(durations, profiles, rates, strict=True)):
         phases.append(Phase(t, T, prof, poses[k], poses[k + 1], brake_s2=float(beta)))
         t += T
+    ref = poses[0] if reference is None else reference
+    first = poses[0]
+    at_reference = (
+        first.center == ref.center and first.yaw_rad == ref.yaw_rad and set(first.scale) == {1.0}
+    )
     return MotionMap(
         dim=dim,
-        reference_center=poses[0].center,
-        reference_yaw_rad=poses[0].yaw_rad,
+        reference_center=ref.center,
+        reference_yaw_rad=ref.yaw_rad,
         phases=tuple(phases),
+        start=None if at_reference else first,
     )
 
 
@@ -85,7 +96,13 @@ def phase_timings(
     stride-th sample of the timing's tau grid (1: all; a larger stride looks at a subset of the
     same samples, so every duration is at most the full grid's).
     """
-    unit = build_map(scenario.dim, poses, [1.0] * (len(poses) - 1), profiles)
+    unit = build_map(
+        scenario.dim,
+        poses,
+        [1.0] * (len(poses) - 1),
+        profiles,
+        reference=scenario.reference_pose,
+    )
     # the full grid phase by phase (about 0.5 MB per phase at once, not per route)
     subset = _unit_accelerations_subset(unit, hull_X, stride) if stride != 1 else None
     lim = scenario.limits

@@ -22,9 +22,19 @@ from typing import Any
 import numpy as np
 from pydantic import ValidationError
 
+from firmware_sim.motion_map import BoxPose
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
-from service.schemas.scenario import FIELD_RANGE, MAX_GENERATED_AGENTS, RANGES, ScenarioModel
+from service.schemas.scenario import (
+    FIELD_RANGE,
+    MAX_GENERATED_AGENTS,
+    RANGES,
+    START_TAGS,
+    Agents,
+    Box,
+    ChainedStart,
+    ScenarioModel,
+)
 from service.swarm import ReferenceStats, box_frame, generate_agents, reference_stats
 
 GRAVITY_MPS2 = 9.80665
@@ -118,7 +128,8 @@ class Scenario:
     limits: Limits
     """Limits."""
     start: BoxSpec
-    """Start box (the reference configuration's containment box)."""
+    """The reference box: the reference configuration's containment box, in which the X_i are
+    given (a first mission's start box; a chained mission keeps the first mission's)."""
     goal: GoalSpec
     """Goal box."""
     world: World
@@ -131,11 +142,47 @@ class Scenario:
     """The scenario as validated (JSON-ready), stored in plans."""
     stats: ReferenceStats
     """Nearest pair, hull and diameter of the reference positions (computed once)."""
+    initial: BoxPose | None = None
+    """Where the fleet starts when not at the reference box (a chained start: centre m, yaw rad,
+    scale relative to the reference box); None: it starts at the reference box."""
+
+    @property
+    def reference_pose(self) -> BoxPose:
+        """The reference box's pose: its centre and yaw, scale 1."""
+        return BoxPose(tuple(self.start.center.tolist()), self.start.yaw_rad, (1.0,) * self.dim)
+
+    @property
+    def initial_pose(self) -> BoxPose:
+        """The pose the plan starts at: :attr:`initial`, or the reference pose."""
+        return self.initial if self.initial is not None else self.reference_pose
+
+    @property
+    def chained(self) -> bool:
+        """Whether the plan starts away from the reference box (a chained start)."""
+        return self.initial is not None
 
     @property
     def inflation_m(self) -> float:
         """How far the box must stay from obstacles and the domain boundary, m."""
         return self.radius_m + self.limits.tracking_error_m
+
+
+@dataclass(frozen=True)
+class MissionEnd:
+    """Where a finished or paused mission left the fleet: what ``{"from_mission": id}`` resolves
+    to (the server's resolver reads it off the stored plan: :func:`service.resume.mission_end`)."""
+
+    reference: dict[str, Any]
+    """The reference box in scenario form (``center`` m, ``size`` m, ``yaw_deg``): the first
+    mission's start box, in which the agents' X_i are given."""
+    agents: dict[str, Any]
+    """The mission's ``agents`` object in scenario form (the same X_i fly on)."""
+    pose: BoxPose
+    """The box pose the fleet rests at (centre m, yaw rad, scale relative to the reference)."""
+
+
+MissionResolver = Callable[[str], MissionEnd]
+"""Looks a mission id up (raises ScenarioError, or LookupError for an unknown id)."""
 
 
 MAX_JSON_DEPTH = 64
@@ -394,7 +441,11 @@ def _pydantic_reasons(err: ValidationError) -> list[Reason]:
             )
         )
     for e in errors:
-        loc = tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+        loc = tuple(
+            p
+            for p in e["loc"]
+            if not (isinstance(p, str) and (p.startswith("function-") or p in START_TAGS))
+        )
         field = _loc(loc)
         msg = e["msg"]
         fix = None
@@ -517,23 +568,56 @@ class _Boxes:
     goal_center: np.ndarray | None
     goal_size: np.ndarray | None
     goal_yaw: float | None
+    initial: BoxPose | None = None
+    """A chained start's first pose (None: the reference box)."""
 
     @property
     def start_ok(self) -> bool:
         return self.start_center is not None and self.start_size is not None
+
+    def first_pose(self) -> tuple[np.ndarray | None, np.ndarray, float]:
+        """(centre m, scale, yaw rad) the route starts from."""
+        if self.initial is not None:
+            return (
+                np.asarray(self.initial.center, dtype=float),
+                np.asarray(self.initial.scale, dtype=float),
+                self.initial.yaw_rad,
+            )
+        n = len(self.start_size) if self.start_size is not None else 0
+        return self.start_center, np.ones(n), self.start_yaw
 
 
 def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
     """The start and goal boxes; the goal's size must be a valid scale of the start's, since
     the route ends with the box stretched to it."""
     dim = model.dim
+    ref, key, initial = model.start, "start", None
+    if isinstance(ref, ChainedStart):
+        if ref.pose is None or ref.reference is None:
+            reasons.append(
+                Reason(
+                    "start.from_mission",
+                    f"names mission {ref.from_mission!r}, which only the mission server can "
+                    "resolve to where it left the fleet",
+                    "submit the scenario to the mission server, or give start.pose and "
+                    "start.reference",
+                )
+            )
+            ref = None
+        else:
+            c = _vector(ref.pose.center, dim, "start.pose.center", reasons)
+            sc = _vector(ref.pose.scale, dim, "start.pose.scale", reasons)
+            if c is not None and sc is not None:
+                initial = BoxPose(tuple(c.tolist()), float(ref.pose.yaw_rad), tuple(sc.tolist()))
+            ref, key = ref.reference, "start.reference"
     boxes = _Boxes(
-        start_center=_vector(model.start.center, dim, "start.center", reasons),
-        start_size=_vector(model.start.size, dim, "start.size", reasons),
-        start_yaw=math.radians(model.start.yaw_deg),
+        start_center=None if ref is None else _vector(ref.center, dim, f"{key}.center", reasons),
+        start_size=None if ref is None else _vector(ref.size, dim, f"{key}.size", reasons),
+        start_yaw=0.0 if ref is None else math.radians(ref.yaw_deg),
         goal_center=_vector(model.goal.center, dim, "goal.center", reasons),
         goal_size=_vector(model.goal.size, dim, "goal.size", reasons),
         goal_yaw=None if model.goal.yaw_deg is None else math.radians(model.goal.yaw_deg),
+        initial=initial,
     )
     if boxes.start_size is not None and boxes.goal_size is not None:
         ratio = boxes.goal_size / boxes.start_size
@@ -709,7 +793,9 @@ def _route(model: ScenarioModel, boxes: _Boxes, reasons: list[Reason]) -> tuple[
     if not model.route:
         reasons.append(Reason("route", "is empty", "list at least one phase"))
     steps = []
-    center, scale, yaw = boxes.start_center, np.ones(dim), boxes.start_yaw
+    center, scale, yaw = boxes.first_pose()
+    if len(scale) != dim:
+        scale = np.ones(dim)
     for k, ph in enumerate(model.route):
         field = f"route[{k}]"
         label = ph.name or field
@@ -737,11 +823,8 @@ def _route_reasons(route: tuple[RouteStep, ...], boxes: _Boxes, reasons: list[Re
     assert boxes.start_center is not None and boxes.start_size is not None
     edge_max = RANGES["length"].high
     reach = float(np.linalg.norm(boxes.start_size)) / 2  # farthest agent from the box centre
-    prev_center, prev_scale, prev_yaw = (
-        boxes.start_center,
-        np.ones(len(boxes.start_size)),
-        boxes.start_yaw,
-    )
+    prev_center, prev_scale, prev_yaw = boxes.first_pose()
+    assert prev_center is not None
     for k, step in enumerate(route):
         edges = step.scale * boxes.start_size
         if np.any(edges > edge_max):
@@ -796,16 +879,21 @@ def _boxes_in_world(
     inflation_m: float,
     reasons: list[Reason],
 ) -> None:
-    """The start and goal boxes, inflated, clear of the obstacles and inside the domain."""
+    """The start and goal boxes, inflated, clear of the obstacles and inside the domain.
+
+    A chained start is checked where the fleet is (its pose's box), not at the reference box,
+    which it does not fly through."""
     if boxes.start_ok:
         assert boxes.start_center is not None and boxes.start_size is not None
+        center, scale, yaw = boxes.first_pose()
+        assert center is not None
         _box_in_world(
             world,
-            boxes.start_center,
-            boxes.start_size / 2,
-            boxes.start_yaw,
+            center,
+            scale * boxes.start_size / 2,
+            yaw,
             inflation_m,
-            "start",
+            "start" if boxes.initial is None else "start.pose",
             reasons,
         )
     if boxes.goal_center is not None:
@@ -814,14 +902,24 @@ def _boxes_in_world(
 
 
 def load_scenario(
-    raw: dict[str, Any], *, caps: ScenarioCaps = DEFAULT_CAPS, ignore_route: bool = False
+    raw: dict[str, Any],
+    *,
+    caps: ScenarioCaps = DEFAULT_CAPS,
+    ignore_route: bool = False,
+    resolve_mission: MissionResolver | None = None,
 ) -> Scenario:
     """Validate a scenario object and convert it to a :class:`Scenario`.
 
     raw: the decoded scenario JSON; caps: the largest sizes accepted; ignore_route: drop a
     hand-made route (the route planner will search one), so the goal is checked as the route
-    planner will approach it.  Raises ScenarioError with every reason found.
+    planner will approach it; resolve_mission: looks up ``start.from_mission`` (the server's,
+    reading its stored plans): the start's pose and reference and the agents are then filled
+    from it, and refused where given otherwise.  Without it a ``from_mission`` start must carry
+    its resolved ``pose`` and ``reference`` (as a stored plan's scenario does).  Pure: the
+    resolver is the only way out.  Raises ScenarioError with every reason found.
     """
+    if resolve_mission is not None:
+        raw = resolve_chained_start(raw, resolve_mission)
     model = _validated_model(raw, caps)
     reasons: list[Reason] = []
     boxes = _boxes(model, reasons)
@@ -852,7 +950,86 @@ def load_scenario(
         route=route,
         document=model.model_dump(mode="json", exclude_none=True),
         stats=stats,
+        initial=boxes.initial,
     )
+
+
+def _same_model(model: type[Agents] | type[Box], given: Any, stored: Any) -> bool:
+    """Whether two wire objects validate to the same model (defaults filled in)."""
+    try:
+        return model.model_validate(given) == model.model_validate(stored)
+    except ValidationError:
+        return False
+
+
+def resolve_chained_start(raw: dict[str, Any], resolve_mission: MissionResolver) -> dict[str, Any]:
+    """raw with a ``{"from_mission": id}`` start resolved: ``start.pose`` and
+    ``start.reference`` and ``agents`` filled from where mission id left the fleet.
+
+    Given ones must match it (a scenario whose start is not where the fleet is cannot start):
+    each mismatch is a reason naming its field.  Other scenarios are returned unchanged.
+    """
+    start = raw.get("start") if isinstance(raw, dict) else None
+    if not isinstance(start, dict) or not isinstance(start.get("from_mission"), str):
+        return raw
+    mission = start["from_mission"]
+    try:
+        end = resolve_mission(mission)
+    except LookupError:
+        raise ScenarioError(
+            Reason(
+                "start.from_mission",
+                f"no mission {mission!r} to start from",
+                "name a finished or paused mission",
+            )
+        ) from None
+    pose = end.pose.to_dict()
+    reasons = []
+    if "pose" in start and not _same_pose(start["pose"], end.pose):
+        reasons.append(
+            Reason(
+                "start.pose",
+                f"is not where mission {mission!r} left the fleet ({pose})",
+                "omit start.pose (it is filled from the mission) or give that pose",
+            )
+        )
+    if "reference" in start and not _same_model(Box, start["reference"], end.reference):
+        reasons.append(
+            Reason(
+                "start.reference",
+                f"is not mission {mission!r}'s reference box ({end.reference})",
+                "omit start.reference (it is filled from the mission)",
+            )
+        )
+    if "agents" in raw and not _same_model(Agents, raw["agents"], end.agents):
+        reasons.append(
+            Reason(
+                "agents",
+                f"are not mission {mission!r}'s agents: a chained mission flies the same agents "
+                "from where they are",
+                "omit agents (they are filled from the mission)",
+            )
+        )
+    if reasons:
+        raise ScenarioError(reasons)
+    out = dict(raw)
+    out["start"] = {"from_mission": mission, "pose": pose, "reference": dict(end.reference)}
+    out["agents"] = end.agents
+    return out
+
+
+def _same_pose(given: Any, pose: BoxPose) -> bool:
+    """Whether a wire pose is exactly ``pose`` (numbers compared as floats)."""
+    if not isinstance(given, dict) or set(given) != {"center", "yaw_rad", "scale"}:
+        return False
+    try:
+        return (
+            tuple(float(v) for v in given["center"]) == pose.center
+            and float(given["yaw_rad"]) == pose.yaw_rad
+            and tuple(float(v) for v in given["scale"]) == pose.scale
+        )
+    except (TypeError, ValueError):
+        return False
 
 
 def _z_range(

@@ -11,11 +11,20 @@ converted to the planner's value objects, in :mod:`service.scenario`.
 
 from __future__ import annotations
 
+import math
 import unicodedata
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Discriminator,
+    Field,
+    Tag,
+    model_validator,
+)
 
 
 @dataclass(frozen=True)
@@ -64,6 +73,12 @@ RANGES: dict[str, Range] = {
         "scale would fold the swarm: det Q must stay > 0)",
     ),
     "seed": Range(0, 2**63 - 1, "", "give a seed between 0 and 2^63 - 1"),
+    "yaw_rad": Range(
+        -math.radians(7200.0),
+        math.radians(7200.0),
+        "rad",
+        "give a yaw within +-7200 deg, in rad (a plan's poses turn at most that far)",
+    ),
 }
 """Every number's accepted range by family; :data:`FIELD_RANGE` says which family a key is."""
 
@@ -87,6 +102,7 @@ FIELD_RANGE: dict[str, str] = {
     "yaw_deg": "yaw",
     "scale": "scale",
     "seed": "seed",
+    "yaw_rad": "yaw_rad",
 }
 """Which :data:`RANGES` family each scenario key's numbers belong to."""
 
@@ -189,6 +205,66 @@ class Box(_Strict):
     yaw_deg: Yaw = 0.0
 
 
+class StartPose(_Strict):
+    """Where the fleet is: the containment box's pose, as a motion map's pose (exact in JSON).
+
+    center m; yaw_rad absolute, rad; scale per axis relative to the reference box, 1.
+    """
+
+    center: Vector
+    yaw_rad: Annotated[float, _bounded("yaw_rad")]
+    scale: ScaleVector
+
+
+START_FORM_KEYS = frozenset({"from_mission", "pose", "reference"})
+"""Keys that make ``start`` a chained start (any one of them); otherwise it is a box."""
+
+
+class ChainedStart(_Strict):
+    """A start where an earlier mission left the fleet (docs/scenario.md, "Chained missions").
+
+    ``reference`` is the first mission's start box, in which the agents' X_i are given (it
+    stays the reference of every chained mission); ``pose`` is where the fleet rests, relative
+    to it.  ``from_mission`` names the mission; the mission server fills ``pose`` and
+    ``reference`` from it (and checks them when given), so a plan stores the resolved form.
+    """
+
+    from_mission: Name | None = None
+    pose: StartPose | None = None
+    reference: Box | None = None
+
+    @model_validator(mode="after")
+    def _resolvable(self) -> ChainedStart:
+        if (self.pose is None) != (self.reference is None):
+            raise ValueError(
+                "give both start.pose and start.reference, or neither (the mission server "
+                "fills them from start.from_mission)"
+            )
+        if self.from_mission is None and self.pose is None:
+            raise ValueError("give start.from_mission, or start.pose and start.reference")
+        return self
+
+
+START_TAGS = ("box-form", "chained-form")
+"""The tags of :data:`StartSpec`'s two forms (dropped from error locations)."""
+
+
+def _start_form(value: Any) -> str:
+    if isinstance(value, ChainedStart) or (
+        isinstance(value, dict) and START_FORM_KEYS.intersection(value)
+    ):
+        return START_TAGS[1]
+    return START_TAGS[0]
+
+
+StartSpec = Annotated[
+    Annotated[Box, Tag(START_TAGS[0])] | Annotated[ChainedStart, Tag(START_TAGS[1])],
+    Discriminator(_start_form),
+]
+"""``start``: a box (the reference configuration's, where a first mission starts), or a
+:class:`ChainedStart`."""
+
+
 class GoalBox(_Strict):
     """The goal box; size and yaw are optional (then any size and yaw are accepted)."""
 
@@ -231,7 +307,7 @@ class ScenarioModel(_Strict):
     dim: Literal[2, 3]
     agents: Agents
     limits: Limits
-    start: Box
+    start: StartSpec
     goal: GoalBox
     obstacles: list[Obstacle] = []
     domain: Domain | None = None
