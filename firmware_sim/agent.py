@@ -20,8 +20,19 @@ The rule: **no agent ever moves except along a certified map.**  States
   it is and the mission goes on without it (dropout invariance).
 - ``flying``, then ``at_goal`` (after the end: the evaluator holds the final pose); a later plan
   version of a joined mission is flown on.
-- ``expired`` (the map's validity ended with no renewal) and ``withdrawn`` (aborted): hold where
-  it was.
+- ``stopping``, then ``paused`` (a pause) or ``stopped`` (an abort): a signed stop of the map
+  held (:attr:`firmware_sim.zlink.VerifiedMap.stop`).  From its common mission time t_h on, a
+  joined agent flies the stop's setpoints, ``plan_stop(map, t_h).setpoint(t, X_i)``
+  (:mod:`firmware_sim.stop`): it slows to rest on its own certified path, then holds the stop's
+  rest pose.  The stop is a function of time, so an agent that receives it late (after t_h)
+  flies it at the current time: it is already on the braking curve the server certified.  A
+  later map version of the mission (a resume) is joined again as at a start (within its budget
+  of the new setpoint, else ``missed_start``).
+- ``expired`` (the map's validity ended with no renewal): the agent performs the same certified
+  stop by itself, ``plan_stop(map, t_expiry)`` with t_expiry the validity end in mission time
+  (or the signed stop's t_h, if earlier), flying its stop setpoints to rest on its path instead
+  of holding where it was (an unproven step from speed).
+- ``withdrawn`` (aborted): hold where it was.
 - ``unsynced``: the agent's offset to the server's clock is unknown, or its offset or
   uncertainty is beyond ``max_clock_offset_s`` (:func:`firmware_sim.clock.clock_refusal`): it
   does not join and holds where it is, and says why in its log.  Mission time is
@@ -51,6 +62,7 @@ import zenoh
 from firmware_sim import wire
 from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal
 from firmware_sim.evaluator import evaluate
+from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.vehicles import VehicleModel, VehicleState
 from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
 
@@ -67,9 +79,31 @@ SUBSTEP_S = 0.025
 """Longest piece a late tick is simulated in, s (a 50 Hz tick is one piece)."""
 
 
-_MAP_STATES = (wire.STATE_FLYING, wire.STATE_AT_GOAL)
-"""States whose setpoints come from the map (pieces between two of them get a mean
-feed-forward)."""
+_MAP_STATES = (
+    wire.STATE_FLYING,
+    wire.STATE_AT_GOAL,
+    wire.STATE_STOPPING,
+    wire.STATE_PAUSED,
+    wire.STATE_STOPPED,
+    wire.STATE_EXPIRED,
+)
+"""States whose setpoints come from the map or its stop, known at any time (pieces between two
+of them get a mean feed-forward)."""
+
+
+def stop_in_force(vm: VerifiedMap, now_unix_s: float) -> tuple[float | None, bool]:
+    """The stop an agent holding vm obeys at now_unix_s (s, the server's clock).
+
+    Returns (t_h, expired): t_h the stop's switching time, s of mission time, or None when the
+    map is flown as it is; expired True when the map's validity has ended (t_h is then the
+    validity end in mission time, or the signed stop's t_h if earlier).
+    """
+    t_h = vm.stop_t_h_s
+    if now_unix_s > vm.valid_until_unix_s:
+        t_exp = vm.valid_until_unix_s - vm.start_time_unix_s
+        return (t_exp if t_h is None else min(t_h, t_exp)), True
+    return t_h, False
+
 
 DEFAULT_JOIN_SLACK_M = 0.005
 """Slack on the tracking budget when deciding whether an agent joins at t = 0, m (the
@@ -166,6 +200,48 @@ class AgentCore:
         self.mode = wire.STATE_IDLE
         self._hold: tuple[float, ...] | None = self.state.position
         self._hold_for: tuple[str, int, str] | None = None
+        self._stop: tuple[tuple[str, int, float], Stop] | None = None
+        self._decided: tuple[float, float | None] | None = None
+        """(mission time t s, t_h s or None) of the last setpoint taken from the map or its
+        stop; None when the last decision was a hold."""
+        self._stopped: tuple[str, int] | None = None
+        """(mission, map version) of the last stop this agent flew: a later map version of
+        that mission (a resume) is joined again as at a start."""
+
+    def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
+        """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
+        key = (vm.mission_id, vm.plan_version, t_h)
+        if self._stop is None or self._stop[0] != key:
+            assert vm.motion_map is not None
+            self._stop = (key, plan_stop(vm.motion_map, t_h))
+        return self._stop[1]
+
+    def _right_limit(
+        self,
+        vm: VerifiedMap | None,
+        before: tuple[float, float | None] | None,
+        a0: Sequence[float],
+    ) -> Sequence[float]:
+        """The acceleration a piece starts from: a0, the previous setpoint's, unless the stop
+        switched on between that setpoint (at mission time before[0]) and this one; then the
+        stop's at t_h from the right (its acceleration steps there, within the limits; the
+        mean with the left value would bias the feed-forward by half the step)."""
+        now = self._decided
+        if vm is None or before is None or now is None or now[1] is None:
+            return a0
+        t_prev, t_h = before[0], now[1]
+        if not t_prev <= t_h < now[0]:
+            return a0
+        return self._setpoint(vm, math.nextafter(t_h, math.inf), t_h)[2]
+
+    def _setpoint(
+        self, vm: VerifiedMap, t: float, t_h: float | None
+    ) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
+        """The setpoint at mission time t, s: the map's, or its stop's from t_h (s) on."""
+        assert vm.motion_map is not None
+        if t_h is None:
+            return evaluate(vm.motion_map, t, self.spec.reference_position)
+        return self._plan_stop(vm, t_h).setpoint(vm.motion_map, t, self.spec.reference_position)
 
     def _hold_here(self, key: tuple[str, int, str]) -> tuple[float, ...]:
         if self._hold_for != key or self._hold is None:
@@ -195,24 +271,37 @@ class AgentCore:
         mission, version = vm.mission_id, vm.plan_version
         if vm.withdrawn:
             return hold(wire.STATE_WITHDRAWN, (mission, version, "withdrawn"))
-        if now_unix_s > vm.valid_until_unix_s:
-            return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
+        t_h, expired = stop_in_force(vm, now_unix_s)
         m = vm.motion_map
         if m is None or m.dim != dim:  # a map for another dimension is never flown
+            if expired:
+                return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
             return hold(wire.STATE_IDLE, (mission, version, "dim"))
         t = now_unix_s - vm.start_time_unix_s
+        if (
+            self.joined == mission
+            and self._stopped is not None
+            and self._stopped[0] == mission
+            and version > self._stopped[1]
+        ):
+            # a newer map after a stop (a resume): joined again only from where the stop left
+            # the vehicle, within its budget of the new map's setpoint
+            self.joined = None
+            self._stopped = None
         if self.joined != mission:
+            if expired:
+                return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
             if mission in self.missed:
                 return hold(wire.STATE_MISSED_START, (mission, 0, "missed"))
             if refusal is not None:
                 return hold(wire.STATE_UNSYNCED, (mission, 0, "unsynced"))
             if t < 0.0:
                 return hold(wire.STATE_WAITING, (mission, 0, "waiting"))
-            sp = evaluate(m, t, self.spec.reference_position)
+            sp = self._setpoint(vm, t, t_h)
             # the vehicle's position is compared with its setpoint at the same instant (within
             # a late tick, the state is one piece behind the time decided for)
             t_pos = t if self._state_t is None else self._state_t - vm.start_time_unix_s
-            then = sp[0] if t_pos == t else evaluate(m, t_pos, self.spec.reference_position)[0]
+            then = sp[0] if t_pos == t else self._setpoint(vm, t_pos, t_h)[0]
             off = math.dist(self.state.position, then)
             if off > self.tracking_budget_m + self.join_slack_m:
                 self.missed.add(mission)
@@ -230,8 +319,28 @@ class AgentCore:
             self.joined = mission
             log.info("%s: joined mission %s at t = %.3f s", self.spec.agent_id, mission, t)
         else:
-            sp = evaluate(m, t, self.spec.reference_position)
+            sp = self._setpoint(vm, t, t_h)
         self._hold_for = None
+        self._decided = (t, t_h)
+        if t_h is not None and t > t_h:
+            if self._stopped != (mission, version):
+                self._stopped = (mission, version)
+                log.info(
+                    "%s: %s mission %s at t_h = %.3f s (now t = %.3f s)",
+                    self.spec.agent_id,
+                    "expired: stopping" if expired else "stopping",
+                    mission,
+                    t_h,
+                    t,
+                )
+            if expired:
+                return wire.STATE_EXPIRED, sp
+            if t < self._plan_stop(vm, t_h).t_rest_s:
+                return wire.STATE_STOPPING, sp
+            assert vm.stop is not None
+            return (
+                wire.STATE_PAUSED if vm.stop.kind == wire.STOP_PAUSE else wire.STATE_STOPPED
+            ), sp
         if t < m.duration_s:
             return wire.STATE_FLYING, sp
         return wire.STATE_AT_GOAL, sp
@@ -243,12 +352,14 @@ class AgentCore:
         evaluated on the server's, now_unix_s + clock.offset_s).
 
         For a late start: a restarted process whose vehicle is already flying the map (the
-        vehicle then joins at its next tick, being on its setpoint).
+        vehicle then joins at its next tick, being on its setpoint); a stopped or expired map
+        places it on its stop's setpoint.
         """
         if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
             return
         t = now_unix_s + clock.offset_s - vm.start_time_unix_s
-        p, v, a = evaluate(vm.motion_map, t, self.spec.reference_position)
+        t_h, _ = stop_in_force(vm, now_unix_s + clock.offset_s)
+        p, v, a = self._setpoint(vm, t, t_h)
         rest = self.model.at_rest(p)
         self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)
         self.setpoint = (p, v, a)
@@ -289,6 +400,8 @@ class AgentCore:
             for k in range(1, n + 1):
                 t_k = now_unix_s if k == n else t_from + dt_sim * k / n
                 self._state_t = t_from + dt_sim * (k - 1) / n + offset
+                before = self._decided
+                self._decided = None
                 mode, setpoint = self.decide(vm, t_k + offset, refusal)
                 drive = self.setpoint
                 if self.mode in _MAP_STATES and mode in _MAP_STATES:
@@ -296,12 +409,14 @@ class AgentCore:
                     # its end accelerations: no jerk x dt / 2 bias, as a held one would have.
                     p, v, a0 = self.setpoint
                     a1 = setpoint[2]
+                    a0 = self._right_limit(vm, before, a0)
                     drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
                 self.state = self.model.step(self.state, drive, dt_sim / n)
                 self.mode, self.setpoint = mode, setpoint
             self.t_unix_s = now_unix_s
         else:
             self._state_t = now_unix_s + offset
+            self._decided = None
             self.mode, self.setpoint = self.decide(vm, now_unix_s + offset, refusal)
         self._state_t = None
 

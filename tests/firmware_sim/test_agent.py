@@ -6,7 +6,9 @@ import json
 import math
 import threading
 import time
+from dataclasses import replace
 
+import numpy as np
 import pytest
 import zenoh
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
@@ -14,10 +16,13 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from firmware_sim import wire, zlink
 from firmware_sim.agent import AgentConfigError, AgentCore, AgentRunner, AgentSpec
 from firmware_sim.clock import EXACT, ClockEstimate
-from firmware_sim.evaluator import evaluate
+from firmware_sim.evaluator import evaluate, evaluate_swarm
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from firmware_sim.stop import plan_stop, stop_pose
 from firmware_sim.vehicles import Multirotor3D, PointMass2D
+from service.checker import CheckLimits
 from service.time_service import declare_time_queryable
+from tests.firmware_sim.stop_case import case_study, map_bytes, received, stop_bytes
 from tests.helpers import free_port
 
 KEY = Ed25519PrivateKey.from_private_bytes(bytes(range(32)))
@@ -88,16 +93,38 @@ def test_agent_holds_reference_flies_the_map_and_holds_the_goal(dim: int) -> Non
         assert after[-1].command_N == pytest.approx(9.80665, rel=1e-3)  # hovering
 
 
-def test_agent_holds_where_it_is_when_validity_ends_mid_flight() -> None:
-    core = AgentCore(AgentSpec("a1", (0.5, 0.5)), PointMass2D(1.0, 30.0), T0)
-    vm = verified(T0, T0 + 1.0)  # valid for one second of a two-second map
+def test_agent_stops_on_its_path_when_validity_ends_mid_flight() -> None:
+    """Expiry mid-flight: the certified stop from the validity end, not a hold where it was."""
+    X = (0.5, 0.5)
+    core = AgentCore(AgentSpec("a1", X), PointMass2D(1.0, 30.0), T0)
+    braked = MotionMap(
+        dim=2,
+        reference_center=(0.0, 0.0),
+        reference_yaw_rad=0.0,
+        phases=(replace(move_map().phases[0], brake_s2=3.0),),
+    )
+    data = wire.build_map_envelope(
+        braked,
+        fleet="t",
+        mission_id="m1",
+        plan_version=1,
+        start_time_unix_s=T0,
+        valid_until_unix_s=T0 + 1.0,  # valid for one second of a two-second map
+        private_key=KEY,
+    )
+    vm = zlink.MapReceiver(None, "t", KEY.public_key()).offer(data)
     samples = fly(core, vm, T0, T0 + 3.0)
     expired = [s for s in samples if s.state == wire.STATE_EXPIRED]
     assert expired and expired[0].t_unix_s == pytest.approx(T0 + 1.02)
-    hold = expired[0].setpoint_position
-    assert all(s.setpoint_position == hold for s in expired)
-    assert math.dist(samples[-1].position, hold) < 1e-2
-    goal = evaluate(vm.motion_map, 5.0, (0.5, 0.5))[0]
+    stop = plan_stop(braked, 1.0)
+    assert stop.kind == "brake"
+    for s in expired:
+        want = stop.setpoint(braked, s.t_unix_s - T0, X)[0]
+        assert s.setpoint_position == pytest.approx(want, abs=1e-12)
+    rest = stop.setpoint(braked, 9.0, X)[0]
+    assert math.dist(samples[-1].position, rest) < 1e-2
+    assert max(s.tracking_error_m for s in samples) < 0.02
+    goal = evaluate(braked, 5.0, X)[0]
     assert math.dist(samples[-1].position, goal) > 1.0  # it did not go on to the goal
 
 
@@ -420,3 +447,158 @@ def test_place_on_map_evaluates_the_map_on_the_servers_clock() -> None:
     core.place_on_map(vm, T0 + 1.25, ahead)
     assert core.state.position == pytest.approx(evaluate(vm.motion_map, 1.0, X)[0])
     assert core.t_unix_s == T0 + 1.25  # the simulation runs on the agent's clock
+
+
+# -- the certified stop: pause, abort, expiry ---------------------------------------------------
+
+
+def _case_agents(cs) -> list[AgentCore]:
+    return [
+        AgentCore(AgentSpec(f"a{i:02d}", tuple(x)), PointMass2D(0.2, 2.0), T0)
+        for i, x in enumerate(cs.X)
+    ]
+
+
+def _planned_paths(cs, t_from: float, t_to: float) -> np.ndarray:
+    """Every agent's planned path from t_from to t_to (s), densely sampled: m, shape
+    (K, N, dim)."""
+    ts = np.linspace(t_from, t_to, 4001)
+    return np.array([evaluate_swarm(cs.motion_map, t, cs.X)[0] for t in ts])
+
+
+def _fly_all(cores, vm_at, t_from: float, t_to: float) -> list[list[wire.TelemetrySample]]:
+    """Every core from t_from to t_to (mission time, s) at 50 Hz; vm_at(t) is what it holds."""
+    out: list[list[wire.TelemetrySample]] = [[] for _ in cores]
+    n = round((t_to - t_from) * 50)
+    for k in range(n + 1):
+        t = t_from + k / 50
+        vm = vm_at(t)
+        for core, samples in zip(cores, out, strict=True):
+            samples.append(core.tick(vm, T0 + t))
+    return out
+
+
+def test_a_pause_at_the_peak_of_leg_2_brings_every_agent_to_rest_on_its_path() -> None:
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    stop_doc = cs.doc.stop
+    flying = received(map_bytes(T0, T0 + 100.0))
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    cores = _case_agents(cs)
+    # the stop arrives 0.5 s before t_h (the server's lead)
+    runs = _fly_all(cores, lambda t: stopped if t >= t_h - 0.5 else flying, 0.0, t_h + 2.5)
+    stop = plan_stop(cs.motion_map, t_h)
+    assert stop.kind == "brake" and stop.duration_s <= stop_doc.worst_stop_time_s
+    budget = CheckLimits.from_plan(cs.doc).tracking_limit_m
+    leg_2 = cs.motion_map.phases[2]
+    paths = _planned_paths(cs, t_h, leg_2.t0_s + leg_2.duration_s)
+    for i, samples in enumerate(runs):
+        mt = [s.t_unix_s - T0 for s in samples]
+        states = [s.state for s, t in zip(samples, mt, strict=True) if t > t_h + 1e-9]
+        assert states[0] == wire.STATE_STOPPING and states[-1] == wire.STATE_PAUSED
+        assert {s.state for s, t in zip(samples, mt, strict=True) if 0 < t <= t_h} == {
+            wire.STATE_FLYING
+        }
+        for s, t in zip(samples, mt, strict=True):
+            want = stop.setpoint(cs.motion_map, t, tuple(cs.X[i]))
+            assert s.setpoint_position == pytest.approx(want[0], abs=1e-12)
+            assert s.tracking_error_m <= budget, (i, t, s.tracking_error_m)
+        # setpoints continuous through t_h: no step larger than the peak speed allows
+        sp = np.array([s.setpoint_position for s in samples])
+        steps = np.linalg.norm(np.diff(sp, axis=0), axis=1)
+        v_peak = max(math.hypot(*s.setpoint_velocity) for s in samples)
+        assert steps.max() <= v_peak / 50 * 1.01
+        # at rest within the certificate's worst stop time, within its worst stop distance
+        at_h = next(s for s, t in zip(samples, mt, strict=True) if t >= t_h - 1e-9)
+        rest = [
+            s for s, t in zip(samples, mt, strict=True) if t >= t_h + stop_doc.worst_stop_time_s
+        ]
+        assert rest and all(s.setpoint_velocity == (0.0, 0.0) for s in rest)
+        assert math.hypot(*rest[-1].velocity) < 1e-3
+        travelled = math.dist(rest[-1].position, at_h.position)
+        assert travelled <= stop_doc.worst_stop_distance_m
+        # on its own certified path, all the way
+        after = np.array([s.setpoint_position for s, t in zip(samples, mt, strict=True) if t > t_h])
+        off = np.linalg.norm(paths[:, i, None, :] - after[None, :, :], axis=2).min(axis=0)
+        assert off.max() < 1e-3
+
+
+def test_a_stop_received_after_t_h_is_flown_at_the_current_time() -> None:
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    flying = received(map_bytes(T0, T0 + 100.0))
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h, kind="abort"))
+    late_by = 0.2
+    cores = _case_agents(cs)[:4]
+    runs = _fly_all(cores, lambda t: stopped if t >= t_h + late_by else flying, 0.0, t_h + 2.5)
+    stop = plan_stop(cs.motion_map, t_h)
+    for i, samples in enumerate(runs):
+        after = [s for s in samples if s.t_unix_s - T0 >= t_h + late_by - 1e-9]
+        assert after[0].state == wire.STATE_STOPPING and after[-1].state == wire.STATE_STOPPED
+        for s in after:  # already on the braking curve: the stop's setpoint at this time
+            want = stop.setpoint(cs.motion_map, s.t_unix_s - T0, tuple(cs.X[i]))
+            assert s.setpoint_position == pytest.approx(want[0], abs=1e-12)
+        # the late switch is a step onto the braking curve; the vehicle settles on it
+        assert math.hypot(*after[-1].velocity) < 0.02
+        final = stop.setpoint(cs.motion_map, t_h + 10.0, tuple(cs.X[i]))[0]
+        assert math.dist(after[-1].position, final) < 0.01
+
+
+def test_an_expired_map_performs_the_same_stop_by_itself() -> None:
+    cs = case_study()
+    t_exp = cs.peak_of_leg_2_s
+    vm = received(map_bytes(T0, T0 + t_exp))  # validity ends at leg 2's peak, no renewal
+    cores = _case_agents(cs)[:4]
+    runs = _fly_all(cores, lambda t: vm, 0.0, t_exp + 2.5)
+    stop = plan_stop(cs.motion_map, t_exp)
+    for i, samples in enumerate(runs):
+        after = [s for s in samples if s.t_unix_s - T0 > t_exp + 1e-9]
+        assert {s.state for s in after} == {wire.STATE_EXPIRED}
+        for s in after:
+            want = stop.setpoint(cs.motion_map, s.t_unix_s - T0, tuple(cs.X[i]))
+            assert s.setpoint_position == pytest.approx(want[0], abs=1e-12)
+        assert math.hypot(*after[-1].velocity) < 1e-3
+        goal = evaluate(cs.motion_map, 99.0, tuple(cs.X[i]))[0]
+        assert math.dist(after[-1].position, goal) > 0.5  # it stopped; it did not fly on
+
+
+def test_after_a_stop_a_newer_map_is_joined_only_from_where_the_stop_left_the_agent() -> None:
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    X = tuple(cs.X[0])
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    renewed = received(
+        map_bytes(T0, T0 + 100.0), stop_bytes(t_h), map_bytes(T0, T0 + 200.0, version=3)
+    )
+    core = _case_agents(cs)[0]
+    _fly_all([core], lambda t: stopped, 0.0, t_h + 2.0)
+    rest = core.state.position
+    # the original map again as a newer version: its setpoint is far ahead; never flown to
+    s = _fly_all([core], lambda t: renewed, t_h + 2.02, t_h + 3.0)[0]
+    assert {x.state for x in s} == {wire.STATE_MISSED_START}
+    assert all(math.dist(x.position, rest) < 1e-3 for x in s)
+    # a resume that starts at rest where the stop left the swarm is joined
+    core2 = _case_agents(cs)[0]
+    _fly_all([core2], lambda t: stopped, 0.0, t_h + 2.0)
+    pose = stop_pose(cs.motion_map, t_h)
+    last = cs.motion_map.phases[-1].end
+    resume_map = MotionMap(
+        dim=2,
+        reference_center=cs.motion_map.reference_center,
+        reference_yaw_rad=cs.motion_map.reference_yaw_rad,
+        phases=(Phase(t0_s=0.0, duration_s=3.0, profile="min_jerk", start=pose, end=last),),
+        start=pose,
+    )
+    resume_at = T0 + t_h + 3.0
+    resumed = received(
+        map_bytes(T0, T0 + 100.0),
+        stop_bytes(t_h),
+        map_bytes(resume_at, resume_at + 100.0, version=3, m=resume_map),
+    )
+    s = [core2.tick(resumed, T0 + t_h + 2.0 + k / 50) for k in range(1, 50)]
+    assert {x.state for x in s} == {wire.STATE_WAITING}
+    s = [core2.tick(resumed, resume_at + k / 50) for k in range(0, 200)]
+    assert s[1].state == wire.STATE_FLYING and core2.joined == "m1"
+    assert {x.state for x in s[1:]} <= {wire.STATE_FLYING, wire.STATE_AT_GOAL}
+    assert max(x.tracking_error_m for x in s) < 0.02
+    assert math.dist(s[-1].position, evaluate(resume_map, 5.0, X)[0]) < 0.05
