@@ -594,15 +594,7 @@ def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
     ref, key, initial = model.start, "start", None
     if isinstance(ref, ChainedStart):
         if ref.pose is None or ref.reference is None:
-            reasons.append(
-                Reason(
-                    "start.from_mission",
-                    f"names mission {ref.from_mission!r}, which only the mission server can "
-                    "resolve to where it left the fleet",
-                    "submit the scenario to the mission server, or give start.pose and "
-                    "start.reference",
-                )
-            )
+            reasons.append(_unresolved_reason(ref.from_mission))
             ref = None
         else:
             c = _vector(ref.pose.center, dim, "start.pose.center", reasons)
@@ -920,6 +912,8 @@ def load_scenario(
     """
     if resolve_mission is not None:
         raw = resolve_chained_start(raw, resolve_mission)
+    else:
+        _refuse_unresolved(raw)
     model = _validated_model(raw, caps)
     reasons: list[Reason] = []
     boxes = _boxes(model, reasons)
@@ -952,6 +946,23 @@ def load_scenario(
         stats=stats,
         initial=boxes.initial,
     )
+
+
+def _unresolved_reason(mission: Any) -> Reason:
+    return Reason(
+        "start.from_mission",
+        f"names mission {mission!r}, which only the mission server can resolve to where it left "
+        "the fleet",
+        "submit the scenario to the mission server, or give start.pose and start.reference",
+    )
+
+
+def _refuse_unresolved(raw: Any) -> None:
+    """A ``from_mission`` start without its pose, with no resolver: refused before the schema
+    (which would only miss the agents the server fills in)."""
+    start = raw.get("start") if isinstance(raw, dict) else None
+    if isinstance(start, dict) and "from_mission" in start and "pose" not in start:
+        raise ScenarioError(_unresolved_reason(start["from_mission"]))
 
 
 def _same_model(model: type[Agents] | type[Box], given: Any, stored: Any) -> bool:

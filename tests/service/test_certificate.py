@@ -263,3 +263,46 @@ def test_unproven_is_never_reported_as_safe() -> None:
     assert pr.status == "ok" and pr.bound <= 1.1
     pr = prove_bound(f, 0.0, 1.0, 1.0, 0.9, upper=True)
     assert pr.status == "violated"
+
+
+# -- maps that start where the fleet is ----------------------------------------------------
+
+
+def _chained_pair() -> tuple[Plan, Plan]:
+    from service.resume import chained_plan
+
+    first = plan_scenario(paper())
+    raw = {k: v for k, v in paper().items() if k not in ("agents", "start", "goal", "route")}
+    raw.update(
+        name="back",
+        start={"from_mission": "first"},
+        goal={"center": [0.0, 0.0], "size": [2.0, 2.0], "yaw_deg": 0.0},
+        route=[{"move_to": [7.0, 1.0]}, {"move_to": [1.8, 1.0]}, {"move_to": [0.0, 0.0]}],
+    )
+    raw["route"].append({"scale": [1.0, 1.0]})
+    return first, chained_plan(first, raw)
+
+
+def test_a_chained_map_is_certified_from_its_first_pose() -> None:
+    from service.certificate import certify
+
+    _, second = _chained_pair()
+    cert = certify(second.scenario, second.motion_map, second.stats)
+    assert cert.ok, [v.message() for v in cert.violations]
+    # the box is the contracted one from the first pose on: the corridor above O1 is passed with
+    # the case study's own margin (0.25 m gap less the radius)
+    assert cert.min_obstacle_clearance_m == pytest.approx(0.24, abs=1e-9)
+
+
+def test_a_map_not_starting_at_the_scenarios_start_pose_fails_consistency() -> None:
+    from service.certificate import certify
+
+    first, second = _chained_pair()
+    # the chained map against the first mission's scenario (which starts at the reference box)
+    cert = certify(first.scenario, second.motion_map, first.stats)
+    bad = [v for v in cert.violations if v.constraint == "consistency"]
+    assert bad and "first pose" in bad[0].fix
+    # the first map against the chained scenario (which starts at the goal pose)
+    cert = certify(second.scenario, first.motion_map, second.stats)
+    bad = [v for v in cert.violations if v.constraint == "consistency"]
+    assert bad and "first pose" in bad[0].fix

@@ -232,3 +232,101 @@ def test_scenario_round_trips_through_the_plan_document() -> None:
     doc = plan_document(paper())
     again = plan_scenario(json.loads(json.dumps(doc["scenario"])))
     assert again.motion_map == plan_scenario(paper()).motion_map
+
+
+# -- chained starts (docs/scenario.md, "Chained missions") ------------------------------------
+
+_FINAL_POSE = {"center": [9.0, -4.0], "yaw_rad": 0.0, "scale": [0.5, 0.45]}
+
+
+def chained(**start) -> dict:
+    """The case study's obstacles and agents, starting at its final pose, going back."""
+    raw = paper()
+    raw["start"] = start or {"pose": dict(_FINAL_POSE), "reference": paper()["start"]}
+    raw["goal"] = {"center": [0.0, 0.0], "size": [2.0, 2.0], "yaw_deg": 0.0}
+    raw["route"] = [{"move_to": [7.0, 1.0]}, {"move_to": [1.8, 1.0]}, {"move_to": [0.0, 0.0]}]
+    raw["route"].append({"scale": [1.0, 1.0]})
+    return raw
+
+
+def test_a_resolved_chained_start_loads_with_the_reference_box_kept() -> None:
+    sc = load_scenario(chained())
+    assert sc.chained
+    assert sc.initial_pose.center == (9.0, -4.0) and sc.initial_pose.scale == (0.5, 0.45)
+    assert sc.start.center.tolist() == [0.0, 0.0] and sc.start.size.tolist() == [2.0, 2.0]
+    # route scales stay relative to the reference box, and unset ones inherit the start pose's
+    assert sc.route is not None
+    assert sc.route[0].scale.tolist() == [0.5, 0.45] and sc.route[-1].scale.tolist() == [1, 1]
+    # its document loads again to the same scenario
+    again = load_scenario(sc.document)
+    assert again.initial_pose == sc.initial_pose
+    # a first mission's scenario is not chained and starts at the reference box
+    first = load_scenario(paper())
+    assert not first.chained and first.initial_pose == first.reference_pose
+
+
+def test_from_mission_is_resolved_by_the_callback_only() -> None:
+    from firmware_sim.motion_map import BoxPose
+    from service.scenario import MissionEnd
+
+    raw = chained(from_mission="m1")
+    raw.pop("agents")
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(raw)
+    assert "start.from_mission" in [r.field for r in e.value.reasons]
+    asked = []
+
+    def resolve(mission: str) -> MissionEnd:
+        asked.append(mission)
+        return MissionEnd(
+            paper()["start"], paper()["agents"], BoxPose((9.0, -4.0), 0.0, (0.5, 0.45))
+        )
+
+    sc = load_scenario(raw, resolve_mission=resolve)
+    assert asked == ["m1"]
+    assert sc.initial_pose == BoxPose((9.0, -4.0), 0.0, (0.5, 0.45))
+    assert sc.document["start"]["from_mission"] == "m1"
+
+    def unknown(mission: str) -> MissionEnd:
+        raise KeyError(mission)
+
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(raw, resolve_mission=unknown)
+    assert [(r.field, "no mission" in r.message) for r in e.value.reasons] == [
+        ("start.from_mission", True)
+    ]
+
+
+@pytest.mark.parametrize(
+    ("start", "field"),
+    [
+        ({"pose": _FINAL_POSE}, "start"),  # a pose without its reference box
+        ({"reference": {"center": [0.0, 0.0], "size": [2.0, 2.0]}}, "start"),
+        ({"pose": {**_FINAL_POSE, "scale": [0.0, 0.45]}, "reference": None}, "start.pose.scale"),
+        ({"pose": {**_FINAL_POSE, "yaw_deg": 0.0}, "reference": None}, "start.pose.yaw_deg"),
+        ({"pose": {**_FINAL_POSE, "center": [9.0]}, "reference": None}, "start.pose.center"),
+    ],
+)
+def test_malformed_chained_starts_name_the_field(start, field) -> None:
+    if start.get("reference", 0) is None:
+        start["reference"] = paper()["start"]
+    rs = reasons_of(chained(**start))
+    assert any(r.startswith(field) for r in rs), rs
+
+
+def test_a_chained_start_inside_an_obstacle_is_refused_at_its_pose() -> None:
+    raw = chained(pose={**_FINAL_POSE, "center": [4.0, -1.0]}, reference=paper()["start"])
+    one_reason_matching(raw, "start.pose", "O1")
+
+
+def test_a_box_start_keeps_its_field_names_through_the_two_forms() -> None:
+    raw = paper()
+    del raw["start"]["size"]
+    rs = reasons_of(raw)
+    assert any(r.startswith("start.size") for r in rs), rs
+
+
+def test_a_chained_scenario_without_a_route_is_refused_naming_route() -> None:
+    raw = chained()
+    raw.pop("route")
+    one_reason_matching(raw, "route", "reference box")
