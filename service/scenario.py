@@ -591,17 +591,20 @@ def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
     """The start and goal boxes; the goal's size must be a valid scale of the start's, since
     the route ends with the box stretched to it."""
     dim = model.dim
-    ref, key, initial = model.start, "start", None
-    if isinstance(ref, ChainedStart):
-        if ref.pose is None or ref.reference is None:
-            reasons.append(_unresolved_reason(ref.from_mission))
-            ref = None
+    start = model.start
+    ref: Box | None = None
+    key, initial = "start", None
+    if isinstance(start, ChainedStart):
+        if start.pose is None or start.reference is None:
+            reasons.append(_unresolved_reason(start.from_mission))
         else:
-            c = _vector(ref.pose.center, dim, "start.pose.center", reasons)
-            sc = _vector(ref.pose.scale, dim, "start.pose.scale", reasons)
+            c = _vector(start.pose.center, dim, "start.pose.center", reasons)
+            sc = _vector(start.pose.scale, dim, "start.pose.scale", reasons)
             if c is not None and sc is not None:
-                initial = BoxPose(tuple(c.tolist()), float(ref.pose.yaw_rad), tuple(sc.tolist()))
-            ref, key = ref.reference, "start.reference"
+                initial = BoxPose(tuple(c.tolist()), float(start.pose.yaw_rad), tuple(sc.tolist()))
+            ref, key = start.reference, "start.reference"
+    else:
+        ref = start
     boxes = _Boxes(
         start_center=None if ref is None else _vector(ref.center, dim, f"{key}.center", reasons),
         start_size=None if ref is None else _vector(ref.size, dim, f"{key}.size", reasons),

@@ -125,3 +125,14 @@ def test_a_plan_document_resumes_like_its_plan() -> None:
     resumed = resume_plan(doc, LEG_2_PEAK_S)
     assert resumed.certificate.ok
     assert resumed.motion_map == resume_plan(plan_scenario(paper()), LEG_2_PEAK_S).motion_map
+
+
+def test_a_resumed_plan_paused_again_resumes_on_the_first_missions_reference(first) -> None:
+    resumed = resume_plan(first, LEG_2_PEAK_S)
+    t_h = resumed.motion_map.duration_s * 0.6  # inside leg 3, moving
+    again = resume_plan(resumed, t_h)
+    assert again.certificate.ok
+    assert again.motion_map.initial_pose == stop_pose(resumed.motion_map, t_h)
+    assert again.motion_map.final_pose == first.motion_map.final_pose
+    assert again.motion_map.reference_center == first.motion_map.reference_center
+    assert again.scenario.document["start"]["reference"] == paper()["start"]
