@@ -91,20 +91,6 @@ _MAP_STATES = (
 of them get a mean feed-forward)."""
 
 
-def stop_in_force(vm: VerifiedMap, now_unix_s: float) -> tuple[float | None, bool]:
-    """The stop an agent holding vm obeys at now_unix_s (s, the server's clock).
-
-    Returns (t_h, expired): t_h the stop's switching time, s of mission time, or None when the
-    map is flown as it is; expired True when the map's validity has ended (t_h is then the
-    validity end in mission time, or the signed stop's t_h if earlier).
-    """
-    t_h = vm.stop_t_h_s
-    if now_unix_s > vm.valid_until_unix_s:
-        t_exp = vm.valid_until_unix_s - vm.start_time_unix_s
-        return (t_exp if t_h is None else min(t_h, t_exp)), True
-    return t_h, False
-
-
 DEFAULT_JOIN_SLACK_M = 0.005
 """Slack on the tracking budget when deciding whether an agent joins at t = 0, m (the
 checker's tracking slack: a budget of 0 means perfect tracking to the planner)."""
@@ -271,7 +257,7 @@ class AgentCore:
         mission, version = vm.mission_id, vm.plan_version
         if vm.withdrawn:
             return hold(wire.STATE_WITHDRAWN, (mission, version, "withdrawn"))
-        t_h, expired = stop_in_force(vm, now_unix_s)
+        t_h, expired = vm.stop_in_force(now_unix_s)
         m = vm.motion_map
         if m is None or m.dim != dim:  # a map for another dimension is never flown
             if expired:
@@ -358,7 +344,7 @@ class AgentCore:
         if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
             return
         t = now_unix_s + clock.offset_s - vm.start_time_unix_s
-        t_h, _ = stop_in_force(vm, now_unix_s + clock.offset_s)
+        t_h, _ = vm.stop_in_force(now_unix_s + clock.offset_s)
         p, v, a = self._setpoint(vm, t, t_h)
         rest = self.model.at_rest(p)
         self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)

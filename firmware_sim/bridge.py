@@ -29,11 +29,19 @@ certified map):
   unknown or beyond ``max_clock_offset_s``: no take-off, no joining; hold.  Setpoints are
   evaluated, and telemetry stamped, on the server's clock (local + offset).
 - ``flying``: the map's setpoint x_i(t), v_i(t), a_i(t).
-- ``at_goal`` (after the end, once ``end_settle_s`` has passed), ``expired`` (validity over) and
-  ``withdrawn`` (aborted): the stream ends for good (the source returns None), the client asks
-  for HOLD and PX4 holds where the vehicle is.  Stale setpoints are never streamed.  Telemetry
-  goes on: ``at_goal`` reports the map's final pose as its setpoint, ``expired`` and
-  ``withdrawn`` the position where the vehicle was when it began to hold.
+- ``stopping``, then ``paused`` or ``stopped``: a signed stop (pause, abort) of the map held.
+  From its t_h on the stream carries the stop's setpoints, ``plan_stop(map, t_h)``
+  (:mod:`firmware_sim.stop`), to rest on the vehicle's own certified path (a stop received late
+  is flown at the current time: it is a function of time); ``end_settle_s`` after rest the
+  stream ends and PX4 holds there.  A later map version of the mission (a resume) is joined
+  again as at a start.
+- ``expired`` (validity over, no renewal): the same certified stop, performed by the bridge
+  itself from the validity end (``plan_stop(map, t_expiry)``), then the stream ends as above.
+- ``at_goal`` (after the end, once ``end_settle_s`` has passed) and ``withdrawn`` (aborted):
+  the stream ends for good (the source returns None), the client asks for HOLD and PX4 holds
+  where the vehicle is.  Stale setpoints are never streamed.  Telemetry goes on: ``at_goal``
+  reports the map's final pose as its setpoint, a stop its rest pose, ``withdrawn`` the
+  position where the vehicle was when it began to hold.
 
 Frames: the plan's frame and the vehicle's local frame are both ENU; ``origin_enu`` is the plan
 position of the local frame's origin (the vehicle's home), so ``plan = local + origin``.
@@ -73,6 +81,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     VehicleTelemetry,
 )
+from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
 
 log = logging.getLogger("continuum_fleet.bridge")
@@ -295,6 +304,26 @@ class BridgeCore:
         self.took_off = False
         """Whether the take-off was decided (flown or not: it is flown at most once)."""
         self._waiting_for_clock: str | None = None
+        self._stop: tuple[tuple[str, int, float], Stop] | None = None
+        self._stopped: tuple[str, int] | None = None
+        """(mission, map version) of the last stop flown: a later map version of that mission
+        (a resume) is joined again as at a start."""
+
+    def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
+        """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
+        key = (vm.mission_id, vm.plan_version, t_h)
+        if self._stop is None or self._stop[0] != key:
+            assert vm.motion_map is not None
+            self._stop = (key, plan_stop(vm.motion_map, t_h))
+        return self._stop[1]
+
+    def _setpoint(self, vm: VerifiedMap, t: float, t_h: float | None) -> Setpoint:
+        """The setpoint at mission time t, s: the map's, or its stop's from t_h (s) on."""
+        m = vm.motion_map
+        assert m is not None
+        if t_h is None:
+            return _as_setpoint(evaluate(m, t, self.reference))
+        return _as_setpoint(self._plan_stop(vm, t_h).setpoint(m, t, self.reference))
 
     # -- states and setpoints ---------------------------------------------------------------
 
@@ -320,8 +349,9 @@ class BridgeCore:
     def decide(self, vm: VerifiedMap | None, now_s: float) -> tuple[str, Setpoint, bool]:
         """(state, setpoint in the plan frame, stream) at now_s (s since the epoch).
 
-        stream is False when the vehicle must not be sent this setpoint: the map has ended (and
-        ``end_settle_s`` has passed), expired or was withdrawn; the vehicle holds instead.
+        stream is False when the vehicle must not be sent this setpoint: the map, or its stop,
+        has ended (and ``end_settle_s`` has passed), or was withdrawn; the vehicle holds
+        instead.
         """
         refusal = self.refusal
         if vm is None:
@@ -331,15 +361,26 @@ class BridgeCore:
         if vm.withdrawn:
             hold = self._hold_here((vm.mission_id, vm.plan_version, "withdrawn"))
             return wire.STATE_WITHDRAWN, (hold, _ZERO, _ZERO), False
-        if now_s > vm.valid_until_unix_s:
-            hold = self._hold_here((vm.mission_id, vm.plan_version, "expired"))
-            return wire.STATE_EXPIRED, (hold, _ZERO, _ZERO), False
+        t_h, expired = vm.stop_in_force(now_s)
         m = vm.motion_map
         assert m is not None
         mission = vm.mission_id
+        if expired and (m.dim != 3 or self.joined != mission):
+            hold = self._hold_here((vm.mission_id, vm.plan_version, "expired"))
+            return wire.STATE_EXPIRED, (hold, _ZERO, _ZERO), False
         if m.dim != 3:
             return wire.STATE_IDLE, self._before_map(now_s, (mission, 0, "dim")), True
         t = now_s - vm.start_time_unix_s
+        stopped = self._stopped
+        if (
+            self.joined == mission
+            and stopped is not None
+            and stopped[0] == mission
+            and vm.plan_version > stopped[1]
+        ):
+            # a newer map after a stop (a resume): joined again only from where the vehicle is
+            self.joined = None
+            self._stopped = None
         if self.joined != mission:
             if mission in self.missed:
                 hold = self._hold_here((mission, 0, "missed"))
@@ -348,7 +389,7 @@ class BridgeCore:
                 return wire.STATE_UNSYNCED, self._before_map(now_s, (mission, 0, "unsynced")), True
             if t < 0.0:
                 return wire.STATE_WAITING, self._before_map(now_s, (mission, 0, "waiting")), True
-            sp = _as_setpoint(evaluate(m, t, self.reference))
+            sp = self._setpoint(vm, t, t_h)
             pos = self.vehicle_position
             off = math.inf if pos is None else math.dist(pos, sp[0])
             limit = self.config.tracking_budget_m + self.config.join_slack_m
@@ -370,7 +411,27 @@ class BridgeCore:
             self.took_off = True  # no take-off approach after a mission was joined
             log.info("%s: joined mission %s at t = %.3f s", self.config.agent_id, mission, t)
         self._hold_for = None
-        sp = _as_setpoint(evaluate(m, t, self.reference))
+        sp = self._setpoint(vm, t, t_h)
+        if t_h is not None and t > t_h:
+            if self._stopped != (mission, vm.plan_version):
+                self._stopped = (mission, vm.plan_version)
+                log.info(
+                    "%s: %s mission %s at t_h = %.3f s (now t = %.3f s)",
+                    self.config.agent_id,
+                    "expired: stopping" if expired else "stopping",
+                    mission,
+                    t_h,
+                    t,
+                )
+            rest = self._plan_stop(vm, t_h).t_rest_s
+            stream = t < rest + self.config.end_settle_s
+            if expired:
+                return wire.STATE_EXPIRED, sp, stream
+            if t < rest:
+                return wire.STATE_STOPPING, sp, True
+            assert vm.stop is not None
+            kind = wire.STATE_PAUSED if vm.stop.kind == wire.STOP_PAUSE else wire.STATE_STOPPED
+            return kind, sp, stream
         if t < m.duration_s:
             return wire.STATE_FLYING, sp, True
         return wire.STATE_AT_GOAL, sp, t < m.duration_s + self.config.end_settle_s

@@ -38,20 +38,27 @@ class CaseStudy:
 
 
 @functools.cache
-def case_study() -> CaseStudy:
+def case_study(example: str = "paper_case_study") -> CaseStudy:
+    """examples/<example>.json planned with brakes (``paper_case_study_3d``: the 3-D one)."""
     from service.commands.common import reference_positions
     from service.pipeline import plan_document_of, plan_scenario
 
-    raw = json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
+    raw = json.loads((ROOT / "examples" / f"{example}.json").read_text())
     doc = plan_document_of(plan_scenario(raw))
     assert doc.phases[LEG_2].name == "leg 2" and doc.stop is not None and doc.stop.ok
     m = MotionMap.from_dict(doc.motion_map.to_wire())
     return CaseStudy(doc, m, np.asarray(reference_positions(doc), dtype=float))
 
 
-def map_bytes(start: float, until: float, version: int = 1, m: MotionMap | None = None) -> bytes:
+def map_bytes(
+    start: float,
+    until: float,
+    version: int = 1,
+    m: MotionMap | None = None,
+    example: str = "paper_case_study",
+) -> bytes:
     return wire.build_map_envelope(
-        case_study().motion_map if m is None else m,
+        case_study(example).motion_map if m is None else m,
         fleet=FLEET,
         mission_id=MISSION,
         plan_version=version,

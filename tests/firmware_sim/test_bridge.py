@@ -35,10 +35,13 @@ from firmware_sim.bridge import (
     plan_to_local,
     thrust_vector_enu,
 )
+from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
+from firmware_sim.stop import plan_stop
 from firmware_sim.zlink import VerifiedMap
 from service.time_service import declare_time_queryable
+from tests.firmware_sim.stop_case import case_study, map_bytes, received, stop_bytes
 from tests.helpers import free_port, wait_for
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -676,3 +679,69 @@ def test_arming_refused_for_good_is_retried_within_bounds_and_the_vehicle_stays_
     # and it holds where it is: its setpoint is the ground, not the reference it cannot reach
     assert all(x.tracking_error_m < 0.01 for x in s)
     assert all(x.setpoint_position[2] < 0.01 for x in s)
+
+
+# -- the certified stop over the bridge (fake clock) --------------------------------------------
+
+
+def _flown(core: BridgeCore, vm_at, t_from: float, t_to: float, start: float):
+    """(mission time, state, setpoint, stream) at 50 Hz; the vehicle is where it was told."""
+    out = []
+    for k in range(round((t_to - t_from) * 50) + 1):
+        t = t_from + k / 50
+        state, sp, stream = core.decide(vm_at(t), start + t)
+        if stream:
+            core.vehicle_position = sp[0]
+        out.append((t, state, sp, stream))
+    return out
+
+
+@pytest.mark.parametrize("late_by", [-0.5, 0.2])
+def test_core_flies_a_signed_stop_to_rest_on_its_path_then_ends_the_stream(late_by) -> None:
+    cs = case_study("paper_case_study_3d")
+    t_h = cs.peak_of_leg_2_s
+    start = 1000.0
+    flying = received(map_bytes(start, start + 100.0, example="paper_case_study_3d"))
+    stopped = received(
+        map_bytes(start, start + 100.0, example="paper_case_study_3d"), stop_bytes(t_h)
+    )
+    stop = plan_stop(cs.motion_map, t_h)
+    assert stop.kind == "brake" and stop.duration_s <= cs.doc.stop.worst_stop_time_s
+    X = tuple(cs.X[5])
+    core = BridgeCore(BridgeConfig("b5", X))
+    core.vehicle_position = X
+    runs = _flown(core, lambda t: stopped if t >= t_h + late_by else flying, 0.0, t_h + 3.0, start)
+    settle = core.config.end_settle_s
+    for t, state, sp, stream in runs:
+        if t <= t_h or t < t_h + late_by:
+            assert state == wire.STATE_FLYING and stream
+            continue
+        want = stop.setpoint(cs.motion_map, t, X)
+        assert sp[0] == pytest.approx(want[0], abs=1e-12)
+        assert sp[1] == pytest.approx(want[1], abs=1e-12)
+        if t < stop.t_rest_s:
+            assert state == wire.STATE_STOPPING and stream
+        else:
+            assert state == wire.STATE_PAUSED and sp[1] == (0.0, 0.0, 0.0)
+            assert stream == (t < stop.t_rest_s + settle)
+    assert not runs[-1][3] and core.source(stopped, start + t_h + 3.0) is None
+    assert not core.has_work(stopped, start + t_h + 3.0)
+
+
+def test_core_performs_the_stop_itself_when_its_map_expires() -> None:
+    cs = case_study("paper_case_study_3d")
+    t_exp = cs.peak_of_leg_2_s
+    start = 1000.0
+    vm = received(map_bytes(start, start + t_exp, example="paper_case_study_3d"))
+    X = tuple(cs.X[0])
+    core = BridgeCore(BridgeConfig("b0", X))
+    core.vehicle_position = X
+    runs = _flown(core, lambda t: vm, 0.0, t_exp + 3.0, start)
+    stop = plan_stop(cs.motion_map, t_exp)
+    after = [r for r in runs if r[0] > t_exp + 1e-9]
+    assert {r[1] for r in after} == {wire.STATE_EXPIRED}
+    for t, _state, sp, stream in after:
+        assert sp[0] == pytest.approx(stop.setpoint(cs.motion_map, t, X)[0], abs=1e-12)
+        assert stream == (t < stop.t_rest_s + core.config.end_settle_s)
+    goal = evaluate(cs.motion_map, 99.0, X)[0]
+    assert math.dist(after[-1][2][0], goal) > 0.5  # stopped on its path, not at the goal
