@@ -20,6 +20,12 @@ whose every one of its last ``clock_window`` samples arrived more than ``clock_l
 its stamp (the fastest of them bounds its clock's lag; transport jitter does not delay them
 all), is a ``clock`` violation, so a skewed or lying clock is caught;
 
+and, after the server published a stop (:meth:`TelemetryChecker.stop`, a pause or an abort
+at mission time t_h), judges the tracking of every sample of the mission at t > t_h against the
+stop's setpoint, ``plan_stop(map, t_h).setpoint(t, X_i)`` (:mod:`firmware_sim.stop`), computed
+here from the plan, not against the original map nor the agent's own word: an agent that keeps
+flying the map after t_h is off the stop's setpoint by a tracking violation;
+
 and notices agents that go silent (no sample for ``silent_after_s`` while the checker is
 connected) or vanish (liveliness token gone for ``lost_after_s``).  A router outage is not an
 agent fault: while the checker is disconnected nothing is judged silent or lost, and after it
@@ -46,15 +52,34 @@ from scipy.spatial import cKDTree
 from shapely.geometry import Polygon
 
 from firmware_sim import wire
+from firmware_sim.motion_map import MotionMap
+from firmware_sim.stop import Stop, plan_stop
 from service.schemas.plan import PlanDocument
 
 # the logger keeps the monitor's name: operators filter the checker's lines by it
 log = logging.getLogger("continuum_fleet.monitor")
 
-FLYING_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_AT_GOAL)
-"""States in which an agent follows the map (tracking and actuator limits apply)."""
+FLYING_STATES = (
+    wire.STATE_WAITING,
+    wire.STATE_FLYING,
+    wire.STATE_AT_GOAL,
+    wire.STATE_STOPPING,
+    wire.STATE_PAUSED,
+    wire.STATE_STOPPED,
+    wire.STATE_EXPIRED,
+)
+"""States in which an agent follows the map or its certified stop (tracking and actuator limits
+apply; an expired agent flies the stop from its validity end)."""
 
 _REL_TOL = 1e-9
+
+_NOT_JOINED_STATES = (
+    wire.STATE_IDLE,
+    wire.STATE_UNSYNCED,
+    wire.STATE_MISSED_START,
+    wire.STATE_WITHDRAWN,
+)
+"""States of an agent that does not fly the mission (a stop does not govern it)."""
 
 
 class MonitorConfigError(ValueError):
@@ -192,6 +217,9 @@ class TelemetryChecker:
     clock_ahead_s: a sample stamped more than this (s) after the checker received it comes
         from a clock ahead of the checker's.
     clock_window: how many of an agent's latest samples the latency bound looks at (>= 1).
+    motion_map: the mission's map (needed by :meth:`stop`).
+    references: each agent's reference position X_i by agent id, m, each length dim (needed by
+        :meth:`stop`; the plan's agents by index, ``a00``, ``a01``, ...).
     """
 
     limits: CheckLimits
@@ -210,6 +238,10 @@ class TelemetryChecker:
     outages: list[dict[str, Any]] = field(default_factory=list)
     previous: dict[str, Any] | None = None
     """The report an earlier run of the server stored for this mission (see :meth:`resume`)."""
+    motion_map: MotionMap | None = None
+    references: dict[str, tuple[float, ...]] | None = None
+    stopped: Stop | None = None
+    """The stop the mission obeys (see :meth:`stop`), or None."""
     _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
     _min_sep: _Worst = field(default_factory=lambda: _Worst(math.inf))
     _max_cmd: _Worst = field(default_factory=lambda: _Worst(-math.inf))
@@ -273,6 +305,62 @@ class TelemetryChecker:
         self.violations.append(v)
         out.append(v)
 
+    # -- the stop ----------------------------------------------------------------------------
+
+    def stop(self, t_h_s: float) -> Stop:
+        """The server published a stop (pause or abort) of the mission's map at mission time
+        t_h_s (s since the map's t = 0): from then on, samples at t > t_h are judged against
+        the stop's setpoints.  Call it when the stop is published (before t_h); a later stop of
+        a stopped map keeps the earlier t_h, as the agents do.
+
+        Returns the stop (:func:`firmware_sim.stop.plan_stop` of the map and t_h).  Raises
+        :class:`MonitorConfigError` when the checker was not given ``motion_map``,
+        ``references`` and ``start_time_unix_s``, or t_h_s is not finite.
+        """
+        missing = [
+            name
+            for name in ("motion_map", "references", "start_time_unix_s")
+            if getattr(self, name) is None
+        ]
+        if missing:
+            raise MonitorConfigError(
+                f"{', '.join(missing)}: a checker judges a stop only with the mission's map, "
+                "its agents' reference positions and its start time; pass them to "
+                "TelemetryChecker"
+            )
+        t_h = float(t_h_s)
+        if not math.isfinite(t_h):
+            raise MonitorConfigError(f"t_h_s: must be a finite mission time (s), got {t_h_s!r}")
+        if self.stopped is not None and self.stopped.t_h_s <= t_h:
+            return self.stopped
+        assert self.motion_map is not None
+        self.stopped = plan_stop(self.motion_map, t_h)
+        log.info(
+            "mission %s: judging samples after t_h = %.3f s against its stop (%s, at rest at "
+            "t = %.3f s)",
+            self.mission_id,
+            t_h,
+            self.stopped.kind,
+            self.stopped.t_rest_s,
+        )
+        return self.stopped
+
+    def _stop_error(self, s: wire.TelemetrySample) -> float | None:
+        """The sample's distance from its stop setpoint, m, when the stop governs it (a sample
+        of the mission at t > t_h of an agent with a known reference); else None."""
+        stop = self.stopped
+        if stop is None or self.start_time_unix_s is None or self.references is None:
+            return None
+        if self.mission_id is not None and s.mission_id != self.mission_id:
+            return None
+        t = s.t_unix_s - self.start_time_unix_s
+        X = self.references.get(s.agent_id)
+        if not t > stop.t_h_s or X is None or len(X) != len(s.position):
+            return None
+        assert self.motion_map is not None
+        sp = stop.setpoint(self.motion_map, t, X)[0]
+        return math.dist(s.position, sp)
+
     # -- samples --------------------------------------------------------------------------
 
     def check(
@@ -327,6 +415,11 @@ class TelemetryChecker:
         c = s.command_N
         t = s.t_unix_s
         err = s.tracking_error_m
+        stop_err = self._stop_error(s)
+        if stop_err is not None and s.state not in _NOT_JOINED_STATES:
+            # after t_h the stop is the plan: judged here from the plan, whatever the agent says
+            following = True
+            err = stop_err
         if following:
             if c > self._max_cmd.value:
                 self._max_cmd = _Worst(c, t, aid)
@@ -387,7 +480,8 @@ class TelemetryChecker:
             lim.tracking_limit_m,
             "m",
             lambda: (
-                f"{s.agent_id} is {err:.4g} m off its setpoint, above the budget "
+                f"{s.agent_id} is {err:.4g} m off its "
+                f"{'stop ' if stop_err is not None else ''}setpoint, above the budget "
                 f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m"
             ),
             out,
@@ -825,10 +919,12 @@ HOLDING_STATES = (
     wire.STATE_AT_GOAL,
     wire.STATE_WITHDRAWN,
     wire.STATE_EXPIRED,
+    wire.STATE_PAUSED,
+    wire.STATE_STOPPED,
 )
 """States in which an agent holds where it is and takes a new map (a start may include it)."""
 
-_BUSY_STATES = (wire.STATE_WAITING, wire.STATE_FLYING)
+_BUSY_STATES = (wire.STATE_WAITING, wire.STATE_FLYING, wire.STATE_STOPPING)
 """States in which an agent is engaged in the mission it names."""
 
 

@@ -10,7 +10,16 @@ import pytest
 from shapely.geometry import box
 
 from firmware_sim import wire
-from service.checker import CheckLimits, Obstacle, TelemetryChecker, summary_text
+from firmware_sim.agent import AgentCore, AgentSpec
+from firmware_sim.vehicles import PointMass2D
+from service.checker import (
+    CheckLimits,
+    MonitorConfigError,
+    Obstacle,
+    TelemetryChecker,
+    summary_text,
+)
+from tests.firmware_sim.stop_case import case_study, map_bytes, received, stop_bytes
 
 T0 = 1_800_000_000.0
 
@@ -200,3 +209,66 @@ def test_a_resumed_checker_keeps_the_stored_report_and_shows_the_outage() -> Non
     # a later, worse figure replaces the stored one
     again.check([_sample("a00", T0 + 4.2, 0.0, 0.0), _sample("a01", T0 + 4.2, 0.01, 0.0)])
     assert again.report()["min_separation_m"] == pytest.approx(0.01)
+
+
+# -- a stopped mission is judged against its stop ----------------------------------------------
+
+
+def _stopped_mission_checker(cs, t_h: float) -> TelemetryChecker:
+    checker = TelemetryChecker(
+        CheckLimits.from_plan(cs.doc),
+        mission_id="m1",
+        start_time_unix_s=T0,
+        motion_map=cs.motion_map,
+        references={f"a{i:02d}": tuple(x) for i, x in enumerate(cs.X)},
+    )
+    stop = checker.stop(t_h)
+    assert stop.t_h_s == t_h and checker.stopped is stop
+    return checker
+
+
+def _fly_case_study(cs, vms, t_to: float, checker: TelemetryChecker) -> None:
+    """The case study's agents (each holding vms[i]) at 50 Hz from t = 0 to t_to, each tick's
+    samples checked as one batch."""
+    cores = [
+        AgentCore(AgentSpec(f"a{i:02d}", tuple(x)), PointMass2D(0.2, 2.0), T0)
+        for i, x in enumerate(cs.X)
+    ]
+    for k in range(round(t_to * 50) + 1):
+        t = T0 + k / 50
+        checker.check([core.tick(vm, t) for core, vm in zip(cores, vms, strict=True)])
+
+
+def test_a_stopped_mission_that_follows_its_stop_has_no_violation() -> None:
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    checker = _stopped_mission_checker(cs, t_h)
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    _fly_case_study(cs, [stopped] * len(cs.X), t_h + 2.0, checker)
+    assert checker.violations == []
+    assert checker.report()["samples_checked"] == 16 * round((t_h + 2.0) * 50 + 1)
+
+
+def test_an_agent_that_keeps_flying_the_map_after_a_stop_is_a_tracking_violation() -> None:
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    checker = _stopped_mission_checker(cs, t_h)
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    rogue = received(map_bytes(T0, T0 + 100.0))  # never got the stop: flies on, says "flying"
+    vms = [rogue if i == 3 else stopped for i in range(len(cs.X))]
+    _fly_case_study(cs, vms, t_h + 2.0, checker)
+    tracking = [v for v in checker.violations if v.check == "tracking"]
+    assert [v.agents for v in tracking] == [("a03",)]
+    assert "off its stop setpoint" in tracking[0].message
+    assert t_h < tracking[0].t_mission_s < t_h + 0.2
+    assert all("a03" in v.agents for v in checker.violations)
+
+
+def test_a_checker_without_the_map_cannot_judge_a_stop() -> None:
+    cs = case_study()
+    checker = TelemetryChecker(CheckLimits.from_plan(cs.doc), mission_id="m1")
+    with pytest.raises(MonitorConfigError, match="motion_map, references, start_time_unix_s"):
+        checker.stop(1.0)
+    full = _stopped_mission_checker(cs, 3.0)
+    assert full.stop(3.5).t_h_s == 3.0  # a later stop keeps the earlier t_h
+    assert full.stop(2.0).t_h_s == 2.0
