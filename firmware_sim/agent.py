@@ -64,7 +64,7 @@ from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock
 from firmware_sim.evaluator import evaluate
 from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.vehicles import VehicleModel, VehicleState
-from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
+from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, stop_in_force
 
 log = logging.getLogger("continuum_fleet.agent")
 
@@ -257,7 +257,7 @@ class AgentCore:
         mission, version = vm.mission_id, vm.plan_version
         if vm.withdrawn:
             return hold(wire.STATE_WITHDRAWN, (mission, version, "withdrawn"))
-        t_h, expired = vm.stop_in_force(now_unix_s)
+        t_h, expired = stop_in_force(vm, now_unix_s)
         m = vm.motion_map
         if m is None or m.dim != dim:  # a map for another dimension is never flown
             if expired:
@@ -344,7 +344,7 @@ class AgentCore:
         if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
             return
         t = now_unix_s + clock.offset_s - vm.start_time_unix_s
-        t_h, _ = vm.stop_in_force(now_unix_s + clock.offset_s)
+        t_h, _ = stop_in_force(vm, now_unix_s + clock.offset_s)
         p, v, a = self._setpoint(vm, t, t_h)
         rest = self.model.at_rest(p)
         self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)

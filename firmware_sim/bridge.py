@@ -82,7 +82,7 @@ from firmware_sim.mavlink.offboard import (
     VehicleTelemetry,
 )
 from firmware_sim.stop import Stop, plan_stop
-from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap
+from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, stop_in_force
 
 log = logging.getLogger("continuum_fleet.bridge")
 
@@ -361,7 +361,7 @@ class BridgeCore:
         if vm.withdrawn:
             hold = self._hold_here((vm.mission_id, vm.plan_version, "withdrawn"))
             return wire.STATE_WITHDRAWN, (hold, _ZERO, _ZERO), False
-        t_h, expired = vm.stop_in_force(now_s)
+        t_h, expired = stop_in_force(vm, now_s)
         m = vm.motion_map
         assert m is not None
         mission = vm.mission_id

@@ -122,20 +122,6 @@ class VerifiedMap:
     """The stop's switching time t_h, s of mission time (the earliest of the stops of this map
     accepted), or None without a stop."""
 
-    def stop_in_force(self, now_unix_s: float) -> tuple[float | None, bool]:
-        """The stop an agent holding this map obeys at now_unix_s (s, the server's clock).
-
-        Returns (t_h, expired): t_h the stop's switching time, s of mission time, or None when
-        the map is flown as it is; expired True once the validity has ended, t_h then being the
-        validity end in mission time (or the signed stop's t_h, if earlier): an agent whose map
-        expires performs the same certified stop by itself.
-        """
-        t_h = self.stop_t_h_s
-        if now_unix_s > self.valid_until_unix_s:
-            t_exp = self.valid_until_unix_s - self.start_time_unix_s
-            return (t_exp if t_h is None else min(t_h, t_exp)), True
-        return t_h, False
-
     @property
     def held_version(self) -> int:
         """The newest plan version held: the stop's when stopped, else the map's."""
@@ -165,6 +151,22 @@ class VerifiedMap:
     def withdrawn(self) -> bool:
         """True when this is a withdraw (abort) notice."""
         return self.envelope.kind == wire.KIND_WITHDRAW
+
+
+def stop_in_force(vm: VerifiedMap, now_unix_s: float) -> tuple[float | None, bool]:
+    """The stop an agent holding vm obeys at now_unix_s (s, the server's clock).
+
+    Returns (t_h, expired): t_h the stop's switching time, s of mission time, or None when the
+    map is flown as it is; expired True once the validity has ended, t_h then being the validity
+    end in mission time (or the signed stop's t_h, if earlier): an agent whose map expires
+    performs the same certified stop by itself.  The agent and the bridge both decide by it.
+    """
+    # a map-like object without the stop fields (a simulation's plain map) has no signed stop
+    t_h = getattr(vm, "stop_t_h_s", None)
+    if now_unix_s > vm.valid_until_unix_s:
+        t_exp = vm.valid_until_unix_s - vm.start_time_unix_s
+        return (t_exp if t_h is None else min(t_h, t_exp)), True
+    return t_h, False
 
 
 @dataclass(frozen=True)
