@@ -72,7 +72,7 @@ def plan(
     NoRouteError when no route can be found.
     """
     search = None
-    if scenario.route is None and scenario.chained:
+    if scenario.route is None and scenario.initial_pose != scenario.reference_pose:
         raise ScenarioError(
             Reason(
                 "route",

@@ -136,3 +136,15 @@ def test_a_resumed_plan_paused_again_resumes_on_the_first_missions_reference(fir
     assert again.motion_map.final_pose == first.motion_map.final_pose
     assert again.motion_map.reference_center == first.motion_map.reference_center
     assert again.scenario.document["start"]["reference"] == paper()["start"]
+
+
+@pytest.mark.parametrize("name", ["quadcopter_gap_3d", "turn_slot_turn_back"])
+def test_resume_in_3d_and_through_turns_ends_at_the_same_final_pose(name: str) -> None:
+    from tests.service.scenarios import example
+
+    p = plan_scenario(example(name))
+    t_h = p.motion_map.duration_s * 0.5
+    resumed = resume_plan(p, t_h)
+    assert resumed.certificate.ok, [v.message() for v in resumed.certificate.violations]
+    assert resumed.motion_map.initial_pose == stop_pose(p.motion_map, t_h)
+    assert resumed.motion_map.final_pose == p.motion_map.final_pose  # yaw_deg kept exactly

@@ -330,3 +330,15 @@ def test_a_chained_scenario_without_a_route_is_refused_naming_route() -> None:
     raw = chained()
     raw.pop("route")
     one_reason_matching(raw, "route", "reference box")
+
+
+def test_a_chained_start_at_the_reference_pose_may_leave_the_route_to_the_planner() -> None:
+    raw = paper()
+    raw.pop("route")
+    raw["start"] = {
+        "pose": {"center": [0.0, 0.0], "yaw_rad": 0.0, "scale": [1.0, 1.0]},
+        "reference": paper()["start"],
+    }
+    p = plan_scenario(raw)
+    assert p.route_search is not None and p.certificate.ok
+    assert p.motion_map.start is None  # it starts at the reference pose: an ordinary map
