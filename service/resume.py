@@ -29,10 +29,23 @@ from firmware_sim.motion_map import BoxPose, MotionMap
 from firmware_sim.stop import plan_stop, stop_pose
 from service.errors import Reason, ScenarioError
 from service.planner import Plan, plan
-from service.scenario import DEFAULT_CAPS, MissionEnd, Scenario, ScenarioCaps, load_scenario
+from service.scenario import (
+    DEFAULT_CAPS,
+    MIN_PHASE_MOTION_M,
+    MissionEnd,
+    Scenario,
+    ScenarioCaps,
+    load_scenario,
+)
 
 PlanLike = Plan | dict[str, Any]
 """A :class:`~service.planner.Plan`, or a plan document (what the server stores)."""
+
+SLIGHT_REMAINDER_S = 0.1
+"""Duration given to the rest of a stopped phase that moves the agents by less than
+:data:`service.scenario.MIN_PHASE_MOTION_M` (a stop just before a phase's end), s: too slight to
+be timed at minimum time, it accelerates the agents by at most about 2 pi x 1e-6 m / (0.1 s)^2 =
+6e-4 m/s^2 (and is certified with the rest)."""
 
 
 def _parts(plan_or_doc: PlanLike) -> tuple[Scenario, MotionMap]:
@@ -141,8 +154,10 @@ def resume_plan(plan_or_doc: PlanLike, t_h: float, *, caps: ScenarioCaps = DEFAU
     map's start.  The swarm rests at ``stop_pose(m, t_h)`` on phase k at path parameter s_f; the
     new plan flies the rest of phase k (a straight segment of the same certified poses, from the
     rest pose to phase k's end pose), then every later phase unchanged in shape, each re-timed at
-    minimum time, certified as one map starting at the rest pose, with brakes.  Its t = 0 is
-    whenever the server resumes.  Raises ScenarioError (field ``t_h``) when nothing is left.
+    minimum time (a hold keeps its duration; a remainder too slight to time gets
+    :data:`SLIGHT_REMAINDER_S`), certified as one map starting at the rest pose, with brakes.
+    Its t = 0 is whenever the server resumes.  Raises ScenarioError (field ``t_h``) when nothing
+    is left.
     """
     scenario, m = _parts(plan_or_doc)
     stop = plan_stop(m, t_h)
@@ -178,12 +193,18 @@ def _route_from(
         else [f"phases[{k}]" for k in range(len(m.phases))]
     )
     given_yaws = _given_yaws_deg(scenario.document.get("route"), len(m.phases))
+    reach = float(np.linalg.norm(scenario.start.size)) / 2.0  # farthest agent from the centre
     entries = []
     prev = rest
     for k in range(first, len(m.phases)):
         ph = m.phases[k]
         end = ph.end
         entry: dict[str, Any] = {"name": names[k], "profile": ph.profile}
+        motion = _motion_m(prev, end, reach)
+        if motion == 0.0:  # a hold keeps its duration (it has no minimum time)
+            entry["duration_s"] = ph.duration_s
+        elif motion < MIN_PHASE_MOTION_M:  # a sliver of the stopped phase: too slight to time
+            entry["duration_s"] = SLIGHT_REMAINDER_S
         if end.center != prev.center:
             entry["move_to"] = list(end.center)
         if end.scale != prev.scale:
@@ -195,6 +216,14 @@ def _route_from(
         entries.append(entry)
         prev = end
     return entries
+
+
+def _motion_m(a: BoxPose, b: BoxPose, reach_m: float) -> float:
+    """How far a phase a -> b moves an agent at most, m, estimated as the scenario's check does
+    (:data:`service.scenario.MIN_PHASE_MOTION_M`): |delta c| + r (|delta psi| + max |delta S|)."""
+    dc = float(np.linalg.norm(np.subtract(b.center, a.center)))
+    ds = float(np.max(np.abs(np.subtract(b.scale, a.scale))))
+    return dc + reach_m * (abs(b.yaw_rad - a.yaw_rad) + ds)
 
 
 def _given_yaws_deg(route: Any, phases: int) -> list[float | None]:

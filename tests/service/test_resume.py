@@ -148,3 +148,21 @@ def test_resume_in_3d_and_through_turns_ends_at_the_same_final_pose(name: str) -
     assert resumed.certificate.ok, [v.message() for v in resumed.certificate.violations]
     assert resumed.motion_map.initial_pose == stop_pose(p.motion_map, t_h)
     assert resumed.motion_map.final_pose == p.motion_map.final_pose  # yaw_deg kept exactly
+
+
+def test_a_stop_just_before_a_phase_end_and_a_hold_resume_certified() -> None:
+    from service.resume import SLIGHT_REMAINDER_S
+
+    raw = paper()
+    raw["route"].insert(2, {"name": "hold", "duration_s": 0.5})
+    p = plan_scenario(raw)
+    t_h = 2.4999  # 0.1 ms before leg 1 ends: the brake rests a sliver before its end pose
+    stop = plan_stop(p.motion_map, t_h)
+    assert stop.kind == BRAKE and stop.phase == 1 and 0.999 < stop.s_f < 1.0
+    resumed = resume_plan(p, t_h)
+    assert resumed.certificate.ok
+    durations = [ph.duration_s for ph in resumed.motion_map.phases]
+    # the sliver gets a fixed short duration, the hold keeps its own, the legs minimum time
+    assert durations[:2] == [SLIGHT_REMAINDER_S, 0.5]
+    assert [x.timing for x in resumed.phases] == ["given", "given", "minimum", "minimum"]
+    assert resumed.motion_map.final_pose == p.motion_map.final_pose
