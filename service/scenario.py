@@ -614,6 +614,17 @@ def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
         goal_yaw=None if model.goal.yaw_deg is None else math.radians(model.goal.yaw_deg),
         initial=initial,
     )
+    if initial is not None and boxes.start_size is not None:
+        edges = np.asarray(initial.scale) * boxes.start_size
+        if np.any(edges > RANGES["length"].high):
+            reasons.append(
+                Reason(
+                    "start.pose.scale",
+                    f"makes the box {edges.tolist()} m, larger than {RANGES['length'].high:g} m "
+                    "on an axis",
+                    "give the pose the fleet is at (the box must stay within the frame's 2000 km)",
+                )
+            )
     if boxes.start_size is not None and boxes.goal_size is not None:
         ratio = boxes.goal_size / boxes.start_size
         scale = RANGES["scale"]

@@ -305,6 +305,13 @@ def test_from_mission_is_resolved_by_the_callback_only() -> None:
         ({"pose": {**_FINAL_POSE, "scale": [0.0, 0.45]}, "reference": None}, "start.pose.scale"),
         ({"pose": {**_FINAL_POSE, "yaw_deg": 0.0}, "reference": None}, "start.pose.yaw_deg"),
         ({"pose": {**_FINAL_POSE, "center": [9.0]}, "reference": None}, "start.pose.center"),
+        (
+            {
+                "pose": {**_FINAL_POSE, "scale": [1e6, 1.0]},
+                "reference": {"center": [0.0, 0.0], "size": [3.0, 3.0]},
+            },
+            "start.pose.scale: makes the box [3000000.0, 3.0] m, larger than",
+        ),
     ],
 )
 def test_malformed_chained_starts_name_the_field(start, field) -> None:
