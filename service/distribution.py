@@ -9,10 +9,11 @@ Maps are signed with the server's Ed25519 key, generated on first run and kept i
 (``fleet_ed25519.key``, mode 0600; the public half in ``fleet_ed25519.pub``, which agents are
 given); each envelope (``firmware_sim.wire``, version 2) carries the body's bytes as sent and
 a detached signature over exactly those bytes.  :meth:`Distributor.publish` is what
-``POST /missions/{id}/start`` calls; :meth:`Distributor.withdraw` is what abort calls (a
-withdraw is signed the same way).  A queryable on
-``fleet/<fleet>/missions/*/map`` serves each mission's newest envelope, so a late agent gets the
-current map at once.
+``POST /missions/{id}/start`` calls; :meth:`Distributor.stop` is what pause and abort call (a
+signed stop of the held map at a common mission time t_h, flown by every agent as the certified
+``plan_stop(map, t_h)``); :meth:`Distributor.withdraw` signs a withdraw the same way.  A
+queryable on ``fleet/<fleet>/missions/*/map`` serves each mission's newest map envelope and,
+once stopped, its stop (two replies on one key), so a late agent gets both at once.
 """
 
 from __future__ import annotations
@@ -93,6 +94,10 @@ class DistributionSettings:
     validity_margin_s: float = 600.0
     """How long after the map's end its validity lasts, s (agents hold where they are after
     that unless the map is renewed)."""
+    stop_lead_s: float = 0.3
+    """How far ahead of now a pause or abort puts its switching time t_h, s: at least the
+    fan-out latency (its p99, see docs/benchmarks.md) plus a margin, so every agent holds the
+    stop before t_h."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.fleet, "fleet")
@@ -104,6 +109,10 @@ class DistributionSettings:
         if not self.validity_margin_s >= 0.0:
             raise DistributionError(
                 f"validity_margin_s: must be >= 0 s, got {self.validity_margin_s!r}"
+            )
+        if not (math.isfinite(self.stop_lead_s) and self.stop_lead_s > 0.0):
+            raise DistributionError(
+                f"stop_lead_s: must be a finite lead > 0 s (e.g. 0.3), got {self.stop_lead_s!r}"
             )
 
 
@@ -248,6 +257,11 @@ class _Mission:
     start_time_unix_s: float
     valid_until_unix_s: float
     plan_doc: PlanDocument | None = field(default=None, repr=False)
+    stop: bytes | None = None
+    """The signed stop of this map (a paused or aborted mission), or None."""
+    stop_t_h_s: float | None = None
+    """Its switching time t_h, s of mission time."""
+    stop_kind: str | None = None
 
 
 class Distributor:
@@ -384,6 +398,12 @@ class Distributor:
             cur = self._missions.get(mission_id)
         if cur is None or cur.motion_map is None:
             raise DistributionError(f"mission_id: {mission_id!r} has no published map to renew")
+        if cur.stop is not None:
+            # a renewed map would be a new version its stop does not name: agents would fly on
+            raise DistributionError(
+                f"mission_id: {mission_id!r} is stopped ({cur.stop_kind}); a stopped mission's "
+                "map is not renewed"
+            )
         return self._put(
             mission_id,
             cur.motion_map,
@@ -434,6 +454,76 @@ class Distributor:
             "map_bytes": len(data),
             "key_id": wire.key_id(self.private_key),
             "public_key": self.public_key_text,
+        }
+
+    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
+        """Publish a signed stop (``"pause"`` or ``"abort"``) of the mission's held map: every
+        agent switches at the common mission time t_h = now + ``stop_lead_s`` - start to the
+        certified stop ``plan_stop(map, t_h)``, comes to rest on its path, and holds.
+
+        A second stop of the same map (a pause, then an abort) is published with the new kind
+        and a new version but keeps the earlier t_h, as the agents do.
+        Returns ``{"fleet", "mission_id", "key_expr", "kind", "plan_version",
+        "stops_plan_version", "t_h_s", "t_h_unix_s", "issued_unix_s", "t_rest_s",
+        "t_rest_unix_s", "stop_kind", "rest_pose", "stop_bytes"}`` (times: t_h_s and t_rest_s
+        s of mission time, the others s since the Unix epoch; rest_pose the containment box's
+        pose at rest: center m, yaw rad, scale).
+        Raises :class:`DistributionError` naming mission_id when it has no published map.
+        """
+        from firmware_sim.stop import plan_stop, stop_pose
+
+        session = self._require_session()
+        now = float(self.clock())
+        with self._lock:
+            cur = self._missions.get(mission_id)
+            if cur is None or cur.motion_map is None:
+                raise DistributionError(
+                    f"mission_id: {mission_id!r} has no published map to stop; start it first"
+                )
+            t_h = now + self.settings.stop_lead_s - cur.start_time_unix_s
+            if cur.stop_t_h_s is not None:
+                t_h = min(t_h, cur.stop_t_h_s)
+            version = self._next_version()
+            data = wire.build_stop_envelope(
+                kind=kind,
+                fleet=self.settings.fleet,
+                mission_id=mission_id,
+                plan_version=version,
+                stops_plan_version=cur.plan_version,
+                t_h_s=t_h,
+                issued_unix_s=now,
+                private_key=self.private_key,
+            )
+            cur.stop, cur.stop_t_h_s, cur.stop_kind = data, t_h, kind
+            m, start, map_version = cur.motion_map, cur.start_time_unix_s, cur.plan_version
+        key = wire.map_key(self.settings.fleet, mission_id)
+        session.put(key, data)
+        stop = plan_stop(m, t_h)
+        log.info(
+            "%s of mission %s (map version %d) published as version %d: t_h = %.3f s, at rest "
+            "at t = %.3f s",
+            kind,
+            mission_id,
+            map_version,
+            version,
+            t_h,
+            stop.t_rest_s,
+        )
+        return {
+            "fleet": self.settings.fleet,
+            "mission_id": mission_id,
+            "key_expr": key,
+            "kind": kind,
+            "plan_version": version,
+            "stops_plan_version": map_version,
+            "t_h_s": t_h,
+            "t_h_unix_s": start + t_h,
+            "issued_unix_s": now,
+            "t_rest_s": stop.t_rest_s,
+            "t_rest_unix_s": start + stop.t_rest_s,
+            "stop_kind": stop.kind,
+            "rest_pose": stop_pose(m, t_h).to_dict(),
+            "stop_bytes": len(data),
         }
 
     def withdraw(self, mission_id: str) -> dict[str, Any]:
@@ -504,18 +594,27 @@ class Distributor:
         start_time_unix_s: float,
         valid_until_unix_s: float,
         plan_doc: PlanDocument | None = None,
+        stop: bytes | None = None,
+        stop_t_h_s: float | None = None,
     ) -> None:
         """Serve an envelope signed by an earlier run again (a restart): the queryable answers
         with it and it is put once more on the mission's key; later versions stay above it.
 
         envelope: the signed bytes as published; plan_version: its version;
         start_time_unix_s, valid_until_unix_s: its start and validity end, s since the epoch;
-        plan_doc: the mission's plan (None for a withdraw).
+        plan_doc: the mission's plan (None for a withdraw);
+        stop: the map's signed stop, if it was stopped (served and put after the map);
+        stop_t_h_s: that stop's switching time t_h, s of mission time.
         """
         session = self._require_session()
         m = None if plan_doc is None else motion_map_of(plan_doc)
+        opened = (
+            None if stop is None else wire.open_stop_envelope(stop, self.private_key.public_key())
+        )
         with self._lock:
             self._last_version = max(self._last_version, int(plan_version))
+            if opened is not None:
+                self._last_version = max(self._last_version, opened.plan_version)
             self._missions[mission_id] = _Mission(
                 bytes(envelope),
                 int(plan_version),
@@ -523,8 +622,14 @@ class Distributor:
                 float(start_time_unix_s),
                 float(valid_until_unix_s),
                 plan_doc,
+                None if stop is None else bytes(stop),
+                None if stop_t_h_s is None else float(stop_t_h_s),
+                None if opened is None else opened.kind,
             )
-        session.put(wire.map_key(self.settings.fleet, mission_id), bytes(envelope))
+        key = wire.map_key(self.settings.fleet, mission_id)
+        session.put(key, bytes(envelope))
+        if stop is not None:
+            session.put(key, bytes(stop))
         log.info("serving mission %s again, plan version %d", mission_id, plan_version)
 
     def served_map(self, mission_id: str) -> ServedMap | None:
@@ -542,6 +647,8 @@ class Distributor:
             cur.start_time_unix_s,
             cur.valid_until_unix_s,
             cur.motion_map is None,
+            cur.stop,
+            cur.stop_t_h_s,
         )
 
     def current_envelope(self, mission_id: str) -> bytes | None:
@@ -557,11 +664,13 @@ class Distributor:
 
     def _on_query(self, query: zenoh.Query) -> None:
         with self._lock:
-            items = [(mid, m.envelope) for mid, m in self._missions.items()]
-        for mission_id, data in items:
+            items = [(mid, m.envelope, m.stop) for mid, m in self._missions.items()]
+        for mission_id, data, stop in items:
             key = wire.map_key(self.settings.fleet, mission_id)
             if zenoh.KeyExpr(key).intersects(query.key_expr):
                 query.reply(key, data)
+                if stop is not None:  # after its map, on the same key
+                    query.reply(key, stop)
 
 
 class ZenohPublisher:
@@ -595,6 +704,7 @@ class ZenohPublisher:
         self.report_every_s = float(report_every_s)
         self.checker_options = dict(checker_options or {})
         self._checkers: dict[str, tuple[threading.Thread, threading.Event]] = {}
+        self._checker_objs: dict[str, Any] = {}
         self._closing = False
         self.reports: dict[str, dict[str, Any]] = {}
         """The final report of each mission checked here."""
@@ -624,6 +734,29 @@ class ZenohPublisher:
         """See :meth:`Distributor.served_map`."""
         return self.distributor.served_map(mission_id)
 
+    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
+        """See :meth:`Distributor.stop` (kind: ``"pause"`` or ``"abort"``); the mission's
+        checker judges every sample after t_h against the stop from then on, and finishes its
+        report once the fleet is at rest plus ``settle_s``."""
+        self.distributor.open()
+        result = self.distributor.stop(mission_id, kind)
+        self._checker_stop(mission_id, result["t_h_s"], result["t_rest_unix_s"])
+        return result
+
+    def _checker_stop(self, mission_id: str, t_h_s: float, t_rest_unix_s: float) -> None:
+        checker = self._checker_objs.get(mission_id)
+        entry = self._checkers.get(mission_id)
+        if checker is None or entry is None:
+            return
+        try:
+            checker.stop(t_h_s)
+        except Exception:  # the stop is published: judging it must not undo the reply
+            log.exception("mission %s: the checker could not take up its stop", mission_id)
+        delay = max(0.0, t_rest_unix_s + self.settle_s - self.distributor.clock())
+        timer = threading.Timer(delay, entry[1].set)  # the run ends once the fleet rests
+        timer.daemon = True
+        timer.start()
+
     def withdraw(self, mission_id: str) -> dict[str, Any]:
         """See :meth:`Distributor.withdraw`; also ends that mission's checker early."""
         self.distributor.open()
@@ -634,9 +767,10 @@ class ZenohPublisher:
         return result
 
     def resume(self, missions: Sequence[ServedMission]) -> None:
-        """On start-up: serve every started mission's map and every aborted one's withdraw
-        again (as stored by the earlier run), and resume the started missions' checkers from
-        their stored reports (the time in between is an outage of the report)."""
+        """On start-up: serve every started mission's map, every paused or aborted one's map
+        and stop (or an aborted one's withdraw) again (as stored by the earlier run), and resume
+        their checkers from their stored reports (the time in between is an outage of the
+        report)."""
         from service.checker import CheckLimits, TelemetryChecker
         from service.storage import ServedMission
 
@@ -644,17 +778,21 @@ class ZenohPublisher:
         for sm in missions:
             assert isinstance(sm, ServedMission)
             served, state, plan_doc = sm.served, sm.record.state, sm.plan
-            if state in ("started", "aborted"):
+            if state in ("started", "paused", "aborted"):
                 self.distributor.restore(
                     sm.record.id,
                     served.envelope,
                     plan_version=served.plan_version,
                     start_time_unix_s=served.start_unix_s,
                     valid_until_unix_s=served.valid_until_unix_s,
-                    plan_doc=plan_doc if state == "started" else None,
+                    plan_doc=None if served.withdrawn else plan_doc,
+                    stop=served.stop_envelope,
+                    stop_t_h_s=served.stop_t_h_s,
                 )
             previous = sm.report
-            if plan_doc is None or self.report_sink is None or state == "aborted":
+            if plan_doc is None or served.withdrawn or self.report_sink is None:
+                continue
+            if state == "aborted" and served.stop_envelope is None:
                 continue
             if previous is not None and previous.get("final", True):
                 continue  # its checker finished before the restart
@@ -688,6 +826,11 @@ class ZenohPublisher:
                 "plan_version": served.plan_version,
             }
             self._start_checker(sm.record.id, plan_doc, result, resume_from=resume_from)
+            if served.stop_t_h_s is not None:
+                from firmware_sim.stop import plan_stop
+
+                t_rest = plan_stop(motion_map_of(plan_doc), served.stop_t_h_s).t_rest_s
+                self._checker_stop(sm.record.id, served.stop_t_h_s, served.start_unix_s + t_rest)
 
     def _start_checker(
         self,
@@ -697,15 +840,20 @@ class ZenohPublisher:
         resume_from: tuple[dict[str, Any], float, float] | None = None,
     ) -> None:
         from service.checker import CheckLimits, TelemetryChecker
+        from service.commands.common import reference_positions
         from service.monitor import Monitor
 
         old = self._checkers.pop(mission_id, None)
         if old is not None:
             old[1].set()
+        X = reference_positions(plan_doc)
         checker = TelemetryChecker(
             CheckLimits.from_plan(plan_doc),
             mission_id=mission_id,
             start_time_unix_s=result["start_time_unix_s"],
+            # so that a stop is judged against plan_stop(map, t_h) (see TelemetryChecker.stop)
+            motion_map=motion_map_of(plan_doc),
+            references=dict(zip(mission_agent_ids(len(X)), map(tuple, X.tolist()), strict=True)),
             **self.checker_options,
         )
         if resume_from is not None:
@@ -769,6 +917,7 @@ class ZenohPublisher:
 
         thread = threading.Thread(target=run, name=f"checker-{mission_id}", daemon=True)
         self._checkers[mission_id] = (thread, stop)
+        self._checker_objs[mission_id] = checker
         thread.start()
 
     def join_checkers(self, timeout_s: float = 30.0) -> None:

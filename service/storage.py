@@ -3,12 +3,14 @@
 States and transitions (times are Unix seconds from the injected clock)::
 
     planned --start--> started --(clock passes start + duration)--> completed
-                          \\--abort--> aborted
+                          |\\--abort--> aborted
+                          \\--pause--> paused --abort--> aborted
 
 ``completed`` is not an action: a started mission is completed as soon as the clock reaches its
 start time plus its plan's duration.  Reads report that state at once (:func:`effective_state`);
-the next write settles it into the file.  ``delete`` refuses a started mission (it may be flying
-or counting down to take-off): abort it first.
+the next write settles it into the file.  A paused mission flies its certified stop and then
+holds; it is never completed by the clock.  ``delete`` refuses a started or paused mission (it
+may be flying, holding in the air or counting down to take-off): abort it first.
 
 Durability: every write is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` with ``synchronous=FULL``, so a
 call that returned has reached the file and survives SIGKILL of the process (and power loss, as
@@ -36,21 +38,23 @@ from typing import Any, Literal
 from service.errors import FleetError, Reason
 from service.schemas.plan import PlanDocument, parse_plan_document
 
-MissionState = Literal["planned", "started", "completed", "aborted"]
+MissionState = Literal["planned", "started", "paused", "completed", "aborted"]
 """A mission's state."""
 
-STATES: tuple[MissionState, ...] = ("planned", "started", "completed", "aborted")
+STATES: tuple[MissionState, ...] = ("planned", "started", "paused", "completed", "aborted")
 """Every state, in the order a mission passes through them."""
 
-SCHEMA_VERSION = 1
-"""Layout version of the SQLite file (``PRAGMA user_version``)."""
+SCHEMA_VERSION = 2
+"""Layout version of the SQLite file (``PRAGMA user_version``); a version 1 file (no
+``paused`` state, no stop in ``served``) is migrated on open."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS missions (
     seq              INTEGER PRIMARY KEY AUTOINCREMENT,
     id               TEXT NOT NULL UNIQUE,
     name             TEXT NOT NULL,
-    state            TEXT NOT NULL CHECK (state IN ('planned','started','completed','aborted')),
+    state            TEXT NOT NULL
+                     CHECK (state IN ('planned','started','paused','completed','aborted')),
     created_unix_s   REAL NOT NULL,
     updated_unix_s   REAL NOT NULL,
     start_unix_s     REAL,
@@ -77,9 +81,25 @@ CREATE TABLE IF NOT EXISTS served (
     plan_version       INTEGER NOT NULL,
     start_unix_s       REAL NOT NULL,
     valid_until_unix_s REAL NOT NULL,
-    withdrawn          INTEGER NOT NULL
+    withdrawn          INTEGER NOT NULL,
+    stop_envelope      BLOB,
+    stop_t_h_s         REAL
 );
 """
+
+_MIGRATE_1_TO_2 = (
+    # SQLite cannot alter a CHECK constraint: the missions table is copied into the new layout
+    "ALTER TABLE missions RENAME TO missions_v1",
+    _SCHEMA.split("CREATE TABLE IF NOT EXISTS events")[0]
+    .replace(" IF NOT EXISTS", "")
+    .strip()
+    .rstrip(";"),
+    "INSERT INTO missions SELECT * FROM missions_v1",
+    "DROP TABLE missions_v1",
+    "ALTER TABLE served ADD COLUMN stop_envelope BLOB",
+    "ALTER TABLE served ADD COLUMN stop_t_h_s REAL",
+)
+
 
 _SUMMARY_COLUMNS = (
     "id, name, state, created_unix_s, updated_unix_s, start_unix_s, duration_s, n_agents, dim, "
@@ -150,8 +170,9 @@ class MissionRecord:
 
 @dataclass(frozen=True)
 class ServedMap:
-    """The signed envelope a mission's agents are served (its map, or its withdraw), kept so
-    that a restarted server serves it again."""
+    """The signed envelope a mission's agents are served (its map, or its withdraw), and the
+    signed stop of that map once it is paused or aborted, kept so that a restarted server
+    serves them again."""
 
     mission_id: str
     """The mission's id."""
@@ -164,7 +185,11 @@ class ServedMap:
     valid_until_unix_s: float
     """The map's validity end (a withdraw: when it was issued), Unix time, s."""
     withdrawn: bool
-    """True for a withdraw (an aborted mission): never its map again."""
+    """True for a withdraw: never its map again."""
+    stop_envelope: bytes | None = None
+    """The signed stop of the map (a paused or aborted mission), as published; None: none."""
+    stop_t_h_s: float | None = None
+    """The stop's switching time t_h, s of mission time (since the map's t = 0); None: none."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +203,7 @@ class ServedMission:
     report: dict[str, Any] | None
     """Its stored report so far (None: none yet)."""
     plan: PlanDocument | None
-    """Its plan document (a started or completed mission; None for an aborted one)."""
+    """Its plan document (None when it is served a withdraw)."""
 
 
 @dataclass(frozen=True)
@@ -245,10 +270,15 @@ class MissionStore:
         self._conn.execute("PRAGMA synchronous=FULL")
         self._conn.execute("PRAGMA foreign_keys=ON")
         with self._write() as c:
+            (version,) = c.execute("PRAGMA user_version").fetchone()
+            if version == 1:
+                for stmt in _MIGRATE_1_TO_2:
+                    c.execute(stmt)
+                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                version = SCHEMA_VERSION
             for stmt in _SCHEMA.strip().split(";"):
                 if stmt.strip():
                     c.execute(stmt)
-            (version,) = c.execute("PRAGMA user_version").fetchone()
             if version == 0:
                 c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
             elif version != SCHEMA_VERSION:
@@ -433,48 +463,102 @@ class MissionStore:
             self._event(c, mission_id, now, "planned", "started")
             return self._get(c, mission_id, now)
 
-    def abort(self, mission_id: str) -> MissionRecord:
-        """started -> aborted; an already aborted mission is returned unchanged (idempotent).
-
-        Raises MissionNotFoundError, or MissionStateError for a planned or completed mission.
-        """
+    def _stop(
+        self,
+        mission_id: str,
+        to: MissionState,
+        allowed: tuple[MissionState, ...],
+        publish: Callable[[PlanDocument], dict[str, Any] | None] | None,
+        served: Callable[[], ServedMap | None] | None,
+    ) -> tuple[MissionRecord, dict[str, Any] | None]:
         with self._write() as c:
             now = self._clock()
             self._settle(c, now)
             rec = self._get(c, mission_id, now)
-            if rec.state == "aborted":
-                return rec
-            if rec.state != "started":
+            if rec.state == to:
+                return rec, None
+            if rec.state not in allowed:
+                action = "pause" if to == "paused" else "abort"
                 raise MissionStateError(
                     Reason(
                         "state",
-                        f"mission {mission_id} is {rec.state}; only a started mission can abort",
-                        "delete a planned mission instead" if rec.state == "planned" else None,
+                        f"mission {mission_id} is {rec.state}; only a "
+                        f"{' or '.join(allowed)} mission can {action}",
+                        (
+                            "delete a planned mission instead"
+                            if to == "aborted"
+                            else "start it first (POST /missions/{id}/start)"
+                        )
+                        if rec.state == "planned"
+                        else None,
                     )
                 )
+            result = None
+            if publish is not None:
+                text = c.execute(
+                    "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
+                ).fetchone()[0]
+                result = publish(parse_plan_document(json.loads(text)))
+            served_map = None if served is None else served()
+            if served_map is not None:
+                self._put_served(c, served_map)
             c.execute(
-                "UPDATE missions SET state='aborted', updated_unix_s=? WHERE id=?",
+                f"UPDATE missions SET state='{to}', updated_unix_s=? WHERE id=?",
                 (now, mission_id),
             )
-            self._event(c, mission_id, now, "started", "aborted")
-            return self._get(c, mission_id, now)
+            self._event(c, mission_id, now, rec.state, to)
+            return self._get(c, mission_id, now), result
+
+    def pause(
+        self,
+        mission_id: str,
+        *,
+        publish: Callable[[PlanDocument], dict[str, Any] | None] | None = None,
+        served: Callable[[], ServedMap | None] | None = None,
+    ) -> tuple[MissionRecord, dict[str, Any] | None]:
+        """started -> paused (the fleet flies its certified stop, then holds); an already
+        paused mission is returned unchanged with no result (idempotent).
+
+        publish: called as ``publish(plan)`` while the mission is held (it publishes the stop);
+        if it raises, the mission stays started and the error propagates.
+        served: called after publish in the same transaction; what it returns is stored for
+        :meth:`served_missions`.
+        Returns (the record, what publish returned or None).  Raises MissionNotFoundError, or
+        MissionStateError for a mission that is not started.
+        """
+        return self._stop(mission_id, "paused", ("started",), publish, served)
+
+    def abort(
+        self,
+        mission_id: str,
+        *,
+        publish: Callable[[PlanDocument], dict[str, Any] | None] | None = None,
+        served: Callable[[], ServedMap | None] | None = None,
+    ) -> MissionRecord:
+        """started or paused -> aborted; an already aborted mission is returned unchanged
+        (idempotent).
+
+        publish, served: as for :meth:`pause` (a failing publish leaves the state as it was).
+        Raises MissionNotFoundError, or MissionStateError for a planned or completed mission.
+        """
+        return self._stop(mission_id, "aborted", ("started", "paused"), publish, served)[0]
 
     def delete(self, mission_id: str) -> None:
-        """Remove a mission that is not started (planned, completed or aborted).
+        """Remove a mission that is not started or paused (planned, completed or aborted).
 
         Raises MissionNotFoundError, or MissionStateError while it is started (flying or about
-        to take off).
+        to take off) or paused (holding where its stop left it).
         """
         with self._write() as c:
             now = self._clock()
             self._settle(c, now)
             rec = self._get(c, mission_id, now)
-            if rec.state == "started":
+            if rec.state in ("started", "paused"):
                 raise MissionStateError(
                     Reason(
                         "state",
-                        f"mission {mission_id} is started (flying or about to); refusing to "
-                        "delete it",
+                        f"mission {mission_id} is {rec.state} (flying, holding or about to); "
+                        "refusing to delete it",
                         f"abort it first (POST /missions/{mission_id}/abort)",
                     )
                 )
@@ -485,7 +569,7 @@ class MissionStore:
     def _put_served(self, c: sqlite3.Connection, m: ServedMap) -> None:
         c.execute(
             "INSERT OR REPLACE INTO served (mission_id, envelope, plan_version, start_unix_s, "
-            "valid_until_unix_s, withdrawn) VALUES (?,?,?,?,?,?)",
+            "valid_until_unix_s, withdrawn, stop_envelope, stop_t_h_s) VALUES (?,?,?,?,?,?,?,?)",
             (
                 m.mission_id,
                 bytes(m.envelope),
@@ -493,6 +577,8 @@ class MissionStore:
                 float(m.start_unix_s),
                 float(m.valid_until_unix_s),
                 int(m.withdrawn),
+                None if m.stop_envelope is None else bytes(m.stop_envelope),
+                None if m.stop_t_h_s is None else float(m.stop_t_h_s),
             ),
         )
 
@@ -506,26 +592,36 @@ class MissionStore:
 
     def served_missions(self) -> list[ServedMission]:
         """The missions a restarted server takes up again, oldest first: every started one
-        (its map is served again and its checker resumed), every aborted one (its withdraw
-        is served, never its map) and every completed one (nothing is served; a report
-        left unfinished is finished)."""
+        (its map is served again and its checker resumed), every paused or aborted one (its
+        map and its stop are served again; an aborted one from an earlier server, its
+        withdraw) and every completed one (nothing is served; a report left unfinished is
+        finished)."""
         with self._lock:
             now = self._clock()
             rows = self._conn.execute(
                 "SELECT s.mission_id, s.envelope, s.plan_version, s.start_unix_s, "
-                "s.valid_until_unix_s, s.withdrawn, m.report_json FROM served s JOIN missions m "
-                "ON m.id = s.mission_id ORDER BY m.seq"
+                "s.valid_until_unix_s, s.withdrawn, s.stop_envelope, s.stop_t_h_s, m.report_json "
+                "FROM served s JOIN missions m ON m.id = s.mission_id ORDER BY m.seq"
             ).fetchall()
             out = []
-            for mid, env, version, start, until, withdrawn, rep in rows:
+            for mid, env, version, start, until, withdrawn, stop_env, t_h, rep in rows:
                 rec = self._get(self._conn, mid, now)
                 if rec.state == "planned":
                     continue
-                served = ServedMap(mid, bytes(env), int(version), start, until, bool(withdrawn))
+                served = ServedMap(
+                    mid,
+                    bytes(env),
+                    int(version),
+                    start,
+                    until,
+                    bool(withdrawn),
+                    None if stop_env is None else bytes(stop_env),
+                    t_h,
+                )
                 if rec.state != "aborted" and served.withdrawn:
                     continue  # not possible through the API: a withdraw belongs to an abort
                 plan = None
-                if rec.state != "aborted":
+                if not served.withdrawn:
                     text = self._conn.execute(
                         "SELECT plan_json FROM missions WHERE id=?", (mid,)
                     ).fetchone()[0]

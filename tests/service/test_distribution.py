@@ -328,3 +328,101 @@ def test_resume_serves_again_finishes_an_ended_report_and_resumes_a_flying_one(t
         assert last["outages"][0]["cause"] == "server"
     finally:
         store.close()
+
+
+def test_a_pause_is_a_signed_stop_served_with_its_map_and_kept_over_a_restart(tmp_path, plan):
+    from firmware_sim.stop import plan_stop
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings) as dist:
+        start = time.time() - 0.5 * plan.duration_s  # mid-flight
+        res = dist.publish("m1", plan, start)
+        before = time.time()
+        p = dist.stop("m1", "pause")
+        after = time.time()
+        assert p["kind"] == "pause" and p["stops_plan_version"] == res["plan_version"]
+        assert p["plan_version"] > res["plan_version"]
+        # t_h is the stop lead ahead of now, in mission time
+        lead = settings.stop_lead_s
+        assert before + lead - start <= p["t_h_s"] <= after + lead - start
+        assert p["t_h_unix_s"] == pytest.approx(start + p["t_h_s"])
+        stop = plan_stop(dist._missions["m1"].motion_map, p["t_h_s"])
+        assert p["t_rest_s"] == stop.t_rest_s >= p["t_h_s"]
+        assert len(p["rest_pose"]["center"]) == plan.dim
+        with pytest.raises(Exception, match="is stopped"):
+            dist.renew("m1", start + 1e4)
+        late = zlink.open_client([endpoint])
+        try:
+            r = zlink.MapReceiver(late, "t", wire.decode_public_key(dist.public_key_text))
+            vm = r.start(query_timeout_s=2.0)  # the queryable: the map, then its stop
+            assert vm is not None and vm.plan_version == res["plan_version"]
+            assert vm.stop_t_h_s == p["t_h_s"]
+            # an abort after the pause: a new kind and version, the earlier t_h
+            time.sleep(0.05)
+            a = dist.stop("m1", "abort")
+            assert (a["kind"], a["t_h_s"]) == ("abort", p["t_h_s"])
+            assert a["plan_version"] > p["plan_version"]
+            assert wait_for(
+                lambda: r.current().stop is not None and r.current().stop.kind == "abort"
+            )
+            r.close()
+        finally:
+            late.close()
+        kept = dist.served_map("m1")
+    assert kept is not None and kept.stop_envelope is not None
+    assert kept.stop_t_h_s == p["t_h_s"]
+    with Distributor(settings) as again:
+        again.restore(
+            "m1",
+            kept.envelope,
+            plan_version=kept.plan_version,
+            start_time_unix_s=kept.start_unix_s,
+            valid_until_unix_s=kept.valid_until_unix_s,
+            plan_doc=plan,
+            stop=kept.stop_envelope,
+            stop_t_h_s=kept.stop_t_h_s,
+        )
+        late = zlink.open_client([endpoint])
+        try:
+            r = zlink.MapReceiver(late, "t", wire.decode_public_key(again.public_key_text))
+            vm = r.start(query_timeout_s=2.0)
+            assert vm is not None and vm.stop_t_h_s == p["t_h_s"] and vm.stop.kind == "abort"
+            r.close()
+        finally:
+            late.close()
+        # later versions stay above the restored stop's
+        assert again.stop("m1", "abort")["plan_version"] > a["plan_version"]
+
+
+def test_a_stop_needs_a_published_map_and_a_positive_lead(tmp_path, plan) -> None:
+    with pytest.raises(Exception, match="stop_lead_s"):
+        DistributionSettings(data_dir=tmp_path, stop_lead_s=0.0)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings) as dist, pytest.raises(Exception, match="no published map"):
+        dist.stop("m1", "pause")
+
+
+def test_the_publisher_hands_the_stop_to_the_mission_checker(tmp_path, plan) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    reports: dict = {}
+    pub = ZenohPublisher(
+        Distributor(settings), report_sink=lambda mid, rep: reports.update({mid: rep})
+    )
+    try:
+        start = time.time() - 0.5 * plan.duration_s
+        pub.publish("m1", plan, start)
+        checker = pub._checker_objs["m1"]
+        assert checker.motion_map is not None and set(checker.references) == {
+            f"a{i:02d}" for i in range(plan.agents.count)
+        }
+        p = pub.stop("m1", "pause")
+        assert checker.stopped is not None and checker.stopped.t_h_s == p["t_h_s"]
+        # the run ends at rest plus settle_s, long before the map's end
+        assert wait_for(
+            lambda: reports.get("m1", {}).get("final") is True, 10.0 + p["t_rest_s"] - p["t_h_s"]
+        )
+    finally:
+        pub.close()

@@ -118,7 +118,7 @@ def test_state_machine_planned_started_completed(store: MissionStore, clock: Clo
     done = store.get(rec.id)
     assert done.state == "completed"
     assert done.updated_unix_s == started.end_unix_s
-    with pytest.raises(MissionStateError, match="only a started mission can abort"):
+    with pytest.raises(MissionStateError, match="only a started or paused mission can abort"):
         store.abort(rec.id)
     assert [e["to"] for e in store.events(rec.id)] == ["planned", "started", "completed"]
     with pytest.raises(MissionStateError, match="only a planned mission can start"):
@@ -280,3 +280,86 @@ def test_served_missions_a_restart_takes_up_started_aborted_and_completed_ones(
         assert {m.record.id for m in again.served_missions()} == {flying, aborted, done}
     finally:
         again.close()
+
+
+def test_pause_holds_the_mission_and_only_abort_leaves_it(
+    store: MissionStore, clock: Clock
+) -> None:
+    rec = store.create(plan_doc(duration_s=10.0))
+    with pytest.raises(MissionStateError, match="only a started mission can pause"):
+        store.pause(rec.id)
+    store.start(rec.id, clock.t + 1.0)
+    seen: list[str] = []
+    paused, result = store.pause(rec.id, publish=lambda plan: seen.append(plan.name) or {"v": 1})
+    assert (paused.state, result, seen) == ("paused", {"v": 1}, ["demo"])
+    assert store.pause(rec.id) == (paused, None)  # idempotent, nothing published again
+    clock.t += 1000.0  # a paused mission holds: the clock never completes it
+    assert store.get(rec.id).state == "paused"
+    assert [m.id for m in store.list(state="paused").items] == [rec.id]
+    with pytest.raises(MissionStateError, match="abort it first"):
+        store.delete(rec.id)
+    assert store.abort(rec.id).state == "aborted"
+    assert [e["to"] for e in store.events(rec.id)] == ["planned", "started", "paused", "aborted"]
+    store.delete(rec.id)
+
+
+def test_a_failing_stop_publish_leaves_the_state_as_it_was(store: MissionStore) -> None:
+    rec = store.create(plan_doc())
+    store.start(rec.id)
+
+    def fail(plan: PlanDocument) -> dict:
+        raise RuntimeError("zenoh down")
+
+    with pytest.raises(RuntimeError):
+        store.pause(rec.id, publish=fail)
+    with pytest.raises(RuntimeError):
+        store.abort(rec.id, publish=fail)
+    assert store.get(rec.id).state == "started"
+
+
+def test_the_stop_is_served_again_after_a_restart(store: MissionStore, clock: Clock) -> None:
+    from service.storage import ServedMap
+
+    rec = store.create(plan_doc())
+    store.start(rec.id, clock.t + 1.0)
+    with_stop = ServedMap(rec.id, b"map", 5, clock.t + 1.0, clock.t + 100.0, False, b"stop", 2.5)
+    store.pause(rec.id, served=lambda: with_stop)
+    store.close()
+    again = MissionStore(store.path, clock=clock)
+    try:
+        (sm,) = again.served_missions()
+        assert (sm.record.state, sm.served, sm.plan is not None) == ("paused", with_stop, True)
+    finally:
+        again.close()
+
+
+def test_a_version_1_file_is_migrated_keeping_its_missions(tmp_path: Path, clock: Clock) -> None:
+    import service.storage as storage
+
+    path = tmp_path / "v1.sqlite"
+    v1_schema = storage._SCHEMA.replace("'started','paused'", "'started'").replace(
+        ",\n    stop_envelope      BLOB,\n    stop_t_h_s         REAL", ""
+    )
+    assert "paused" not in v1_schema and "stop_t_h_s" not in v1_schema
+    with sqlite3.connect(path) as conn:
+        conn.executescript(v1_schema)
+        conn.execute("PRAGMA user_version=1")
+    # a v1 store's rows, written through SQL as the old server would
+    with sqlite3.connect(path) as conn:
+        conn.execute(
+            "INSERT INTO missions (id, name, state, created_unix_s, updated_unix_s, start_unix_s, "
+            "duration_s, n_agents, dim, certificate_ok, plan_json, certificate_json) VALUES "
+            "(?,?,?,?,?,?,?,?,?,?,?,?)",
+            ("m1", "old", "started", 1.0, 1.0, clock.t + 1.0, 10.0, 3, 2, 1, "{}", "{}"),
+        )
+        conn.execute("INSERT INTO served VALUES (?,?,?,?,?,?)", ("m1", b"map", 3, 1.0, 100.0, 0))
+    store = MissionStore(path, clock=clock)
+    try:
+        assert store.get("m1").state == "started"
+        assert store.pause("m1")[0].state == "paused"  # the new CHECK accepts it
+        with sqlite3.connect(path) as conn:
+            assert conn.execute("PRAGMA user_version").fetchone()[0] == storage.SCHEMA_VERSION
+            row = conn.execute("SELECT stop_envelope, stop_t_h_s FROM served").fetchone()
+        assert row == (None, None)
+    finally:
+        store.close()
