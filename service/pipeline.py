@@ -37,6 +37,7 @@ from service.planner import Plan, plan
 from service.scenario import (
     DEFAULT_CAPS,
     MAX_SCENARIO_BYTES,
+    MissionResolver,
     Scenario,
     ScenarioCaps,
     load_scenario,
@@ -109,14 +110,17 @@ def plan_scenario(
     expired: Callable[[], bool] | None = None,
     auto_route: bool = False,
     caps: ScenarioCaps = DEFAULT_CAPS,
+    resolve_mission: MissionResolver | None = None,
 ) -> Plan:
     """Validate, plan and certify; returns the :class:`~service.planner.Plan` (safe or not).
 
     expired: the route search's budget (see :func:`deadline`); auto_route: ignore a hand-made
-    route and search one; caps: the largest scenario accepted.  Raises ScenarioError for a
-    malformed scenario, NoRouteError when no route can be found.
+    route and search one; caps: the largest scenario accepted; resolve_mission: where a chained
+    scenario's ``start.from_mission`` left the fleet (:func:`service.resume.mission_end` of the
+    stored plan).  Raises ScenarioError for a malformed scenario, NoRouteError when no route can
+    be found.
     """
-    sc = load_scenario(raw, caps=caps, ignore_route=auto_route)
+    sc = load_scenario(raw, caps=caps, ignore_route=auto_route, resolve_mission=resolve_mission)
     return plan(sc, expired=expired or (lambda: False), brakes=True)
 
 

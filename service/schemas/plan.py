@@ -112,11 +112,18 @@ class MotionMapDoc(_Wire):
     """
 
     format: Literal["continuum-fleet/motion-map"] = Field(description="Always " + MAP_FORMAT)
-    version: Literal[1, 2] = Field(
-        description="Map layout version: 1, or 2 when a phase carries a brake (``brake_s2``)."
+    version: Literal[1, 2, 3] = Field(
+        description="Map layout version: 1, or 2 when a phase carries a brake (``brake_s2``), or "
+        "3 when the map starts away from its reference pose (``start``; every phase then carries "
+        "``brake_s2``)."
     )
     dim: Literal[2, 3] = Field(description="Spatial dimension.")
     reference: MapReferenceDoc = Field(description="The reference box pose.")
+    start: BoxPoseDoc | None = Field(
+        None,
+        description="Map version 3 only: the first pose (phases[0].from), where the fleet is when "
+        "the map starts (a chained mission, or a resume after a stop).",
+    )
     phases: list[MapPhaseDoc] = Field(description="The phases in time order, contiguous.")
 
     def to_wire(self) -> dict[str, Any]:

@@ -166,3 +166,20 @@ def test_a_stop_just_before_a_phase_end_and_a_hold_resume_certified() -> None:
     assert durations[:2] == [SLIGHT_REMAINDER_S, 0.5]
     assert [x.timing for x in resumed.phases] == ["given", "given", "minimum", "minimum"]
     assert resumed.motion_map.final_pose == p.motion_map.final_pose
+
+
+def test_a_resumed_plan_is_a_valid_plan_document_that_certifies_again() -> None:
+    """Map version 3 (a first pose away from the reference) through the typed plan document:
+    written, read back unchanged, and re-certified by `fleet check`'s path."""
+    import json as _json
+    from pathlib import Path
+
+    from service.pipeline import certify_document, plan_document_of
+    from service.schemas.plan import parse_plan_document
+
+    raw = _json.loads(Path("examples/paper_case_study.json").read_text())
+    resumed = resume_plan(plan_scenario(raw), 3.5)
+    doc = plan_document_of(resumed).to_json_dict()
+    assert doc["motion_map"]["version"] == 3 and "start" in doc["motion_map"]
+    assert parse_plan_document(_json.loads(_json.dumps(doc))).to_json_dict() == doc
+    assert certify_document(doc).ok
