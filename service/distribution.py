@@ -945,15 +945,22 @@ def _endpoints(flag: list[str] | None, env: str) -> tuple[str, ...]:
     return tuple(e.strip() for e in text.split(",") if e.strip())
 
 
-def publisher_from_args(args: Any, data_dir: Path, db_path: Path) -> ZenohPublisher | None:
+def publisher_from_args(
+    args: Any, data_dir: Path, db_path: Path, *, stop_lead_s: float = 0.3
+) -> ZenohPublisher | None:
     """The ``fleet serve`` publisher from its flags (or ``FLEET_ZENOH_*``), opened; None with
-    ``--no-zenoh``.  Reports go into the mission store at db_path."""
+    ``--no-zenoh``.  Reports go into the mission store at db_path.
+
+    stop_lead_s: how far ahead of now a pause or abort puts its t_h, s.
+    """
     if getattr(args, "no_zenoh", False):
         return None
     listen = _endpoints(getattr(args, "zenoh_listen", None), "FLEET_ZENOH_LISTEN") or DEFAULT_LISTEN
     connect = _endpoints(getattr(args, "zenoh_connect", None), "FLEET_ZENOH_CONNECT")
     fleet = getattr(args, "fleet", None) or os.environ.get("FLEET_FLEET") or "default"
-    settings = DistributionSettings(data_dir=data_dir, fleet=fleet, listen=listen, connect=connect)
+    settings = DistributionSettings(
+        data_dir=data_dir, fleet=fleet, listen=listen, connect=connect, stop_lead_s=stop_lead_s
+    )
 
     def save_report(mission_id: str, report: dict[str, Any]) -> None:
         from service.storage import MissionStore

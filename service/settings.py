@@ -127,6 +127,16 @@ class Settings(BaseSettings):
             "earlier than now + this, s; a start without a time starts at now + this."
         ),
     )
+    stop_lead_s: float = Field(
+        0.3,
+        gt=0.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description=(
+            "How far ahead of now a pause or abort puts the stop's switching time t_h, s: at "
+            "least the fan-out latency of a stop to every agent (its p99) plus a margin."
+        ),
+    )
     readiness_fresh_s: float = Field(
         1.0,
         gt=0.0,

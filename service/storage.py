@@ -502,6 +502,13 @@ class MissionStore:
             served_map = None if served is None else served()
             if served_map is not None:
                 self._put_served(c, served_map)
+            if result is not None:  # the stop's facts, with the publication (GET shows them)
+                publication = dict(rec.publication or {})
+                publication["stop"] = result
+                c.execute(
+                    "UPDATE missions SET publication_json=? WHERE id=?",
+                    (_dumps(publication), mission_id),
+                )
             c.execute(
                 f"UPDATE missions SET state='{to}', updated_unix_s=? WHERE id=?",
                 (now, mission_id),
@@ -520,7 +527,8 @@ class MissionStore:
         paused mission is returned unchanged with no result (idempotent).
 
         publish: called as ``publish(plan)`` while the mission is held (it publishes the stop);
-        if it raises, the mission stays started and the error propagates.
+        what it returns (JSON-able) is stored as the publication's ``"stop"``; if it raises,
+        the mission stays started and the error propagates.
         served: called after publish in the same transaction; what it returns is stored for
         :meth:`served_missions`.
         Returns (the record, what publish returned or None).  Raises MissionNotFoundError, or

@@ -21,7 +21,8 @@ from service.storage import MissionStore
 
 
 class Publisher(Protocol):
-    """What ``POST /missions/{id}/start`` and ``/abort`` call, when the app is given one."""
+    """What ``POST /missions/{id}/start``, ``/pause`` and ``/abort`` call, when the app is
+    given one."""
 
     def publish(
         self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
@@ -30,9 +31,10 @@ class Publisher(Protocol):
         facts to store with the mission (plan version, validity end, ...)."""
         ...
 
-    def withdraw(self, mission_id: str) -> dict[str, Any]:
-        """Withdraw the mission's map (the mission was aborted); returns JSON-able facts of the
-        withdrawal (plan version, time), as ``publish`` does for a publication."""
+    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
+        """Publish a signed stop (kind ``"pause"`` or ``"abort"``) of the mission's map at
+        t_h = now + the stop lead; returns JSON-able facts of the stop (``StopOut``: t_h,
+        versions, when at rest, the rest pose)."""
         ...
 
 

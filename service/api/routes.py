@@ -40,6 +40,7 @@ from service.schemas.api import (
     MissionOut,
     MissionPageOut,
     MissionStateName,
+    MissionStoppedOut,
     SamplesOut,
     StartIn,
     StartRefusedOut,
@@ -73,7 +74,7 @@ _DESCRIPTIONS = {
         f"{MAX_START_BODY_BYTES} bytes)."
     ),
     422: "Invalid request, scenario or unsafe plan; `reasons` lists every failure.",
-    503: "The publisher failed; the mission's state is as it was (start) or recorded (abort).",
+    503: "The publisher failed; the mission's state is as it was.",
 }
 
 
@@ -444,35 +445,78 @@ async def start_mission(
     return rec.to_dict()
 
 
-@router.post(
-    "/missions/{mission_id}/abort",
-    response_model=MissionOut,
-    dependencies=[WriteAuth],
-    responses=_errors(401, 404, 409, 422, 503),
-    summary="Abort a started mission (withdraws its map); repeating it retries the withdrawal",
+_STOP_DESCRIPTION = (
+    "A certified stop: every agent switches at the common mission time t_h (now + the setting "
+    "`stop_lead_s`) to `plan_stop(map, t_h)`, slows to rest on its own certified path, and "
+    "holds. The reply names t_h, the stop's kind, when the swarm is at rest and its rest pose."
 )
-def abort_mission(
-    mission_id: MissionId, store: StoreDep, publisher: PublisherDep
-) -> dict[str, Any]:
-    """started -> aborted; the abort is recorded before the map is withdrawn."""
-    rec = store.abort(mission_id)
-    if publisher is not None:
+
+
+def stop_mission(store: Any, publisher: Any, mission_id: str, kind: str) -> dict[str, Any]:
+    """Publish a signed stop (kind ``"pause"`` or ``"abort"``) of a started (or, for an
+    abort, paused) mission and record the new state in one store transaction; a failing
+    publish leaves the state as it was (503).  Repeating it on a mission already in that
+    state publishes nothing and answers with the stop already published.
+
+    Returns the mission's summary with ``"stop"`` (the publisher's stop facts, or None
+    without a publisher).
+    """
+
+    def publish(plan: PlanDocument) -> dict[str, Any] | None:
+        if publisher is None:
+            return None
         try:
-            publisher.withdraw(mission_id)
+            return publisher.stop(mission_id, kind)
         except Exception as exc:
             raise PublisherError(
                 Reason(
                     "publisher",
-                    f"the abort is recorded but withdrawing the map failed: {exc}",
-                    "repeat the abort to retry the withdrawal",
+                    f"publishing the {kind} failed: {exc}",
+                    f"repeat the {kind}; the mission's state is unchanged",
                 )
             ) from exc
-        served_map = getattr(publisher, "served_map", None)
-        if served_map is not None:  # a restarted server serves the withdraw, not the map
-            withdrawn = served_map(mission_id)
-            if withdrawn is not None:
-                store.save_served(withdrawn)
-    return rec.to_dict()
+
+    served_map = getattr(publisher, "served_map", None)
+    served = None if served_map is None else (lambda: served_map(mission_id))
+    method = store.pause if kind == "pause" else store.abort
+    out = method(mission_id, publish=publish, served=served)
+    rec = out[0] if isinstance(out, tuple) else out
+    body = rec.to_dict()
+    body["stop"] = (rec.publication or {}).get("stop")
+    return body
+
+
+@router.post(
+    "/missions/{mission_id}/pause",
+    response_model=MissionStoppedOut,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 404, 409, 422, 503),
+    summary="Pause a started mission: a certified stop, then hold",
+    description=_STOP_DESCRIPTION + " started -> paused; 409 unless started (or paused).",
+)
+def pause_mission(
+    mission_id: MissionId, store: StoreDep, publisher: PublisherDep
+) -> dict[str, Any]:
+    """started -> paused: the fleet flies its certified stop from t_h and holds at rest."""
+    return stop_mission(store, publisher, mission_id, "pause")
+
+
+@router.post(
+    "/missions/{mission_id}/abort",
+    response_model=MissionStoppedOut,
+    dependencies=[WriteAuth],
+    responses=_errors(401, 404, 409, 422, 503),
+    summary="Abort a started or paused mission: a certified stop, then hold",
+    description=_STOP_DESCRIPTION
+    + " started or paused -> aborted (a paused mission keeps its earlier t_h); 409 unless "
+    "started, paused (or aborted). In 3-D the issue's vertical landing after the stop is not "
+    "done yet: the fleet holds at its rest pose.",
+)
+def abort_mission(
+    mission_id: MissionId, store: StoreDep, publisher: PublisherDep
+) -> dict[str, Any]:
+    """started or paused -> aborted: the fleet flies its certified stop and holds at rest."""
+    return stop_mission(store, publisher, mission_id, "abort")
 
 
 @router.delete(
@@ -481,10 +525,10 @@ def abort_mission(
     response_class=Response,
     dependencies=[WriteAuth],
     responses=_errors(401, 404, 409, 422),
-    summary="Delete a mission that is not started",
+    summary="Delete a mission that is not started or paused",
 )
 def delete_mission(mission_id: MissionId, store: StoreDep) -> Response:
-    """Remove a planned, completed or aborted mission (409 while started)."""
+    """Remove a planned, completed or aborted mission (409 while started or paused)."""
     store.delete(mission_id)
     return Response(status_code=204)
 

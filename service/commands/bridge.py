@@ -41,9 +41,11 @@ take-off: at the first engagement the vehicle approaches its reference along a m
 line, only if that ends before the mission's start.  At t = 0 it joins only within
 --tracking-budget-m of its setpoint, else it reports missed_start and holds; with its clock
 offset to the server's unknown or beyond --max-clock-offset-ms it reports unsynced and neither
-takes off nor joins.  flying follows the map; after the map's end (at_goal), on expiry and on
-withdrawal (and on missed_start) the stream stops and the vehicle is put in HOLD: stale
-setpoints are never sent.
+takes off nor joins.  flying follows the map; a signed stop (pause or abort) is flown from its
+t_h (stopping, then paused or stopped) along the certified stop to rest; on expiry the bridge
+flies the certified stop plan_stop(map, t_expiry) to rest, then the stream stops.  After the
+map's end (at_goal), after a stop's rest, on withdrawal (and on missed_start) the stream stops
+and the vehicle is put in HOLD: stale setpoints are never sent.
 
 
 Frames: the plan is ENU; --origin is the plan position of the vehicle's local-frame origin

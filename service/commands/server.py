@@ -103,7 +103,9 @@ def _serve(args: argparse.Namespace) -> int:
         )
     from service.distribution import publisher_from_args  # Zenoh router, maps, checker
 
-    publisher = publisher_from_args(args, settings.data_dir, settings.db_path)
+    publisher = publisher_from_args(
+        args, settings.data_dir, settings.db_path, stop_lead_s=settings.stop_lead_s
+    )
     app = create_app(settings, publisher=publisher)
     try:
         uvicorn.run(

@@ -13,7 +13,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from service.schemas.plan import CertificateDoc, PlanDocument
 
-MissionStateName = Literal["planned", "started", "completed", "aborted"]
+MissionStateName = Literal["planned", "started", "paused", "completed", "aborted"]
 """A mission's state (see :mod:`service.storage`)."""
 
 
@@ -108,6 +108,48 @@ class MissionOut(_Strict):
         description="What the publisher reported at start (plan version, validity), if any."
     )
     has_report: bool = Field(description="Whether GET /missions/{id}/report has a report.")
+
+
+class RestPoseOut(_Strict):
+    """The containment box's pose where the swarm comes to rest."""
+
+    center: list[float] = Field(description="Box center, m, length dim.")
+    yaw_rad: float = Field(description="Box yaw, rad.")
+    scale: list[float] = Field(description="Box scale per axis (dimensionless), length dim.")
+
+
+class StopOut(_Strict):
+    """A published stop: the signed stop of the held map, flown by every agent from t_h."""
+
+    fleet: str = Field(description="The fleet name.")
+    mission_id: str = Field(description="The mission's id.")
+    key_expr: str = Field(description="The Zenoh key it was put on (the mission's map key).")
+    kind: Literal["pause", "abort"] = Field(description="What was asked.")
+    plan_version: int = Field(description="The stop's own plan version.")
+    stops_plan_version: int = Field(description="The version of the map it stops.")
+    t_h_s: float = Field(description="The common switching time t_h, s of mission time.")
+    t_h_unix_s: float = Field(description="The same, Unix time, s.")
+    issued_unix_s: float = Field(description="When it was published, Unix time, s.")
+    t_rest_s: float = Field(
+        description="When the swarm is at rest (plan_stop(map, t_h).t_rest), s of mission time."
+    )
+    t_rest_unix_s: float = Field(description="The same, Unix time, s.")
+    stop_kind: Literal["rest", "brake", "finish"] = Field(
+        description=(
+            "How it stops: already at rest, brakes along its path, or finishes its current "
+            "rest-to-rest phase."
+        )
+    )
+    rest_pose: RestPoseOut = Field(description="The containment box's pose at rest.")
+    stop_bytes: int = Field(description="The signed stop's size, bytes.")
+
+
+class MissionStoppedOut(MissionOut):
+    """Answer to pause and abort: the mission's summary and the stop it flies."""
+
+    stop: StopOut | None = Field(
+        description="The published stop; null when the server publishes nothing (no Zenoh)."
+    )
 
 
 class MissionCreatedOut(_Strict):

@@ -59,3 +59,31 @@ def variant(scenario: dict[str, Any], edit: Callable[[dict[str, Any]], None]) ->
     s = copy.deepcopy(scenario)
     edit(s)
     return json.dumps(s).encode()
+
+
+def stop_facts(
+    mission_id: str, kind: str, plan_doc: Any, start_unix_s: float, t_h_s: float, version: int
+) -> dict[str, Any]:
+    """What a publisher's ``stop`` reports (``StopOut``), computed with the real certified stop
+    of the plan's map at mission time t_h_s (s); start_unix_s: the map's t = 0, Unix s."""
+    from firmware_sim.stop import plan_stop, stop_pose
+    from service.distribution import motion_map_of
+
+    m = motion_map_of(plan_doc)
+    stop = plan_stop(m, t_h_s)
+    return {
+        "fleet": "default",
+        "mission_id": mission_id,
+        "key_expr": f"fleet/default/missions/{mission_id}/map",
+        "kind": kind,
+        "plan_version": version,
+        "stops_plan_version": 1,
+        "t_h_s": t_h_s,
+        "t_h_unix_s": start_unix_s + t_h_s,
+        "issued_unix_s": start_unix_s + t_h_s - 0.3,
+        "t_rest_s": stop.t_rest_s,
+        "t_rest_unix_s": start_unix_s + stop.t_rest_s,
+        "stop_kind": stop.kind,
+        "rest_pose": stop_pose(m, t_h_s).to_dict(),
+        "stop_bytes": 380,
+    }

@@ -13,7 +13,15 @@ from fastapi.testclient import TestClient
 
 from service.pipeline import MAX_SCENARIO_BYTES
 from service.schemas.plan import CertificateDoc, PlanDocument
-from tests.service.api.api_helpers import AUTH, TOKEN, Clock, small_scenario, submit, variant
+from tests.service.api.api_helpers import (
+    AUTH,
+    TOKEN,
+    Clock,
+    small_scenario,
+    stop_facts,
+    submit,
+    variant,
+)
 
 FORCE = {"force": True}
 """These apps have no Zenoh session, so readiness is unknown: their starts are forced."""
@@ -207,24 +215,28 @@ def test_abort_and_start_body_validation(
 
 
 class RecordingPublisher:
-    """A real, in-memory publisher: remembers what it published and withdrew."""
+    """A real, in-memory publisher: remembers what it published and stopped; its stops are
+    the plan's certified stops 1 s after the start."""
 
     def __init__(self, fail: bool = False) -> None:
         self.fail = fail
         self.published: list[tuple[str, str, float]] = []
-        self.withdrawn: list[str] = []
+        self.stopped: list[tuple[str, str]] = []
+        self.plans: dict[str, tuple[PlanDocument, float]] = {}
 
     def publish(self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float) -> dict:
         if self.fail:
             raise ConnectionError("no router")
         self.published.append((mission_id, plan_doc.name, start_time_unix_s))
+        self.plans[mission_id] = (plan_doc, start_time_unix_s)
         return {"version": len(self.published), "valid_until_unix_s": start_time_unix_s + 3600}
 
-    def withdraw(self, mission_id: str) -> dict:
+    def stop(self, mission_id: str, kind: str) -> dict:
         if self.fail:
             raise ConnectionError("no router")
-        self.withdrawn.append(mission_id)
-        return {"mission_id": mission_id, "plan_version": len(self.withdrawn)}
+        self.stopped.append((mission_id, kind))
+        plan, start = self.plans[mission_id]
+        return stop_facts(mission_id, kind, plan, start, 1.0, 1 + len(self.stopped))
 
 
 def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> None:
@@ -238,7 +250,46 @@ def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> 
     assert pub.published == [(mid, "square4", clock.t + 5)]
     assert client.get(f"/missions/{mid}").json()["publication"]["version"] == 1
     client.post(f"/missions/{mid}/abort", headers=AUTH)
-    assert pub.withdrawn == [mid]
+    assert pub.stopped == [(mid, "abort")]
+
+
+def test_pause_then_abort_publish_stops_and_name_t_h_the_rest_time_and_pose(
+    make_client, scenario: dict[str, Any], clock: Clock
+) -> None:
+    pub = RecordingPublisher()
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    assert client.post(f"/missions/{mid}/pause", headers=AUTH).status_code == 409  # planned
+    client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
+    r = client.post(f"/missions/{mid}/pause", headers=AUTH)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["state"] == "paused"
+    stop = body["stop"]
+    assert (stop["kind"], stop["t_h_s"]) == ("pause", 1.0)
+    assert stop["t_h_unix_s"] == body["start_time_unix_s"] + 1.0
+    assert stop["t_rest_s"] >= stop["t_h_s"] and len(stop["rest_pose"]["center"]) == 2
+    assert client.get(f"/missions/{mid}").json()["publication"]["stop"] == stop  # stored
+    # repeating it publishes nothing and answers with the same stop
+    again = client.post(f"/missions/{mid}/pause", headers=AUTH).json()
+    assert again["stop"] == stop and pub.stopped == [(mid, "pause")]
+    clock.t += 1e5  # a paused mission holds: never completed by the clock
+    assert client.get(f"/missions/{mid}").json()["state"] == "paused"
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 409
+    r = client.post(f"/missions/{mid}/abort", headers=AUTH)
+    assert (r.status_code, r.json()["state"], r.json()["stop"]["kind"]) == (200, "aborted", "abort")
+    assert pub.stopped == [(mid, "pause"), (mid, "abort")]
+    assert client.post(f"/missions/{mid}/pause", headers=AUTH).status_code == 409
+    assert client.delete(f"/missions/{mid}", headers=AUTH).status_code == 204
+
+
+def test_without_a_publisher_a_pause_is_recorded_with_no_stop(
+    client: TestClient, scenario: dict[str, Any]
+) -> None:
+    mid = submit(client, scenario)["id"]
+    client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
+    r = client.post(f"/missions/{mid}/pause", headers=AUTH)
+    assert (r.status_code, r.json()["state"], r.json()["stop"]) == (200, "paused", None)
 
 
 def test_failing_publisher_is_503_and_start_is_not_recorded(
@@ -254,12 +305,17 @@ def test_failing_publisher_is_503_and_start_is_not_recorded(
     pub.fail = False
     assert client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH).status_code == 200
     pub.fail = True
-    r = client.post(f"/missions/{mid}/abort", headers=AUTH)
-    assert r.status_code == 503
-    assert client.get(f"/missions/{mid}").json()["state"] == "aborted"  # recorded first
+    for action in ("pause", "abort"):
+        r = client.post(f"/missions/{mid}/{action}", headers=AUTH)
+        assert r.status_code == 503
+        assert (
+            r.json()["reasons"][0]["fix"]
+            == f"repeat the {action}; the mission's state is unchanged"
+        )
+        assert client.get(f"/missions/{mid}").json()["state"] == "started"  # nothing stopped
     pub.fail = False
     assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 200
-    assert pub.withdrawn == [mid]
+    assert pub.stopped == [(mid, "abort")]
 
 
 def test_paging(client: TestClient) -> None:

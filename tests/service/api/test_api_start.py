@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Any
 
 import numpy as np
@@ -11,7 +12,7 @@ from fastapi.testclient import TestClient
 from service.checker import AgentNotReady
 from service.schemas.plan import PlanDocument
 from service.storage import MissionStore, ServedMap
-from tests.service.api.api_helpers import AUTH, Clock, submit
+from tests.service.api.api_helpers import AUTH, Clock, stop_facts, submit
 
 
 class ReadinessPublisher:
@@ -22,6 +23,7 @@ class ReadinessPublisher:
         self.asked: list[tuple[str, int, float]] = []
         self.published: list[tuple[str, float]] = []
         self.envelopes: dict[str, ServedMap] = {}
+        self.plans: dict[str, PlanDocument] = {}
 
     def readiness(
         self, mission_id: str, plan_doc: PlanDocument, *, fresh_s: float
@@ -31,14 +33,16 @@ class ReadinessPublisher:
 
     def publish(self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float) -> dict:
         self.published.append((mission_id, start_time_unix_s))
+        self.plans[mission_id] = plan_doc
         self.envelopes[mission_id] = ServedMap(
             mission_id, b"signed-map", 7, start_time_unix_s, start_time_unix_s + 60, False
         )
         return {"plan_version": 7}
 
-    def withdraw(self, mission_id: str) -> dict:
-        self.envelopes[mission_id] = ServedMap(mission_id, b"signed-withdraw", 8, 1.0, 1.0, True)
-        return {"plan_version": 8}
+    def stop(self, mission_id: str, kind: str) -> dict:
+        cur = self.envelopes[mission_id]
+        self.envelopes[mission_id] = replace(cur, stop_envelope=b"signed-stop", stop_t_h_s=1.0)
+        return stop_facts(mission_id, kind, self.plans[mission_id], cur.start_unix_s, 1.0, 8)
 
     def served_map(self, mission_id: str) -> ServedMap | None:
         return self.envelopes.get(mission_id)
@@ -136,7 +140,7 @@ def test_without_zenoh_readiness_is_unknown_so_409_unless_forced(
     assert (r.status_code, r.json()["state"]) == (200, "started")
 
 
-def test_the_served_envelope_is_stored_then_replaced_by_the_withdraw(
+def test_the_served_envelope_is_stored_then_joined_by_its_stop(
     make_client, scenario: dict[str, Any], clock: Clock, tmp_path
 ) -> None:
     pub = ReadinessPublisher()
@@ -153,8 +157,9 @@ def test_the_served_envelope_is_stored_then_replaced_by_the_withdraw(
         )
         assert client.post(f"/missions/{mid}/abort", headers=AUTH).status_code == 200
         (served,) = store.served_missions()
-        assert (served.served.envelope, served.served.withdrawn) == (b"signed-withdraw", True)
-        assert served.record.state == "aborted"
+        assert (served.served.envelope, served.served.withdrawn) == (b"signed-map", False)
+        assert (served.served.stop_envelope, served.served.stop_t_h_s) == (b"signed-stop", 1.0)
+        assert served.record.state == "aborted" and served.plan is not None
     finally:
         store.close()
     assert np.isfinite(clock.t)

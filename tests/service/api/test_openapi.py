@@ -48,6 +48,7 @@ def test_error_responses_are_declared() -> None:
         ("GET", "/missions/{mission_id}/samples"): {"200", "401", "404", "422"},
         ("GET", "/missions/{mission_id}/report"): {"200", "401", "404", "422"},
         ("POST", "/missions/{mission_id}/start"): {"200", "401", "404", "409", "413", "422", "503"},
+        ("POST", "/missions/{mission_id}/pause"): {"200", "401", "404", "409", "422", "503"},
         ("POST", "/missions/{mission_id}/abort"): {"200", "401", "404", "409", "422", "503"},
         ("GET", "/healthz"): {"200"},
         ("GET", "/version"): {"200"},
