@@ -8,11 +8,16 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from service.commands import common
+
+log = logging.getLogger("continuum_fleet.monitor")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -111,7 +116,12 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             print(f"fleet monitor: {exc}", file=sys.stderr)
             return 2
         until = start + plan.duration_s + args.settle_s
-        report = Monitor(session, args.fleet, checker).run(until, stop=stop)
+        sync = zlink.ClockSync(session, args.fleet)
+        sync.start()
+        report = Monitor(session, args.fleet, checker, clock=_server_clock(sync, stop)).run(
+            until, stop=stop
+        )
+        sync.close()
     finally:
         session.close()
     text = json.dumps(report, indent=None if args.json else 2, sort_keys=True)
@@ -122,3 +132,24 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     else:
         print(summary_text(report))
     return 1 if report["violations"] else 0
+
+
+def _server_clock(sync: Any, stop: Any, wait_s: float = 3.0) -> Callable[[], float]:
+    """The server's clock as this process sees it (the fleet's one clock, so receive times are
+    comparable with the agents' server-stamped samples and the checker's `clock` check holds on
+    another machine): local time plus the offset the time queryable gives, kept fresh by sync.
+    Waits up to wait_s (s) for a first estimate; without one (no server answering, e.g. a bare
+    router), the local clock, with a warning."""
+    deadline = time.time() + wait_s
+    while sync.estimate() is None and time.time() < deadline:
+        if stop.wait(0.05):
+            break
+    if sync.estimate() is None:
+        log.warning("no answer from the fleet's time queryable: checking on the local clock")
+
+    def now() -> float:
+        local = time.time()
+        est = sync.estimate(local)
+        return local if est is None else est.server_time(local)
+
+    return now

@@ -108,3 +108,25 @@ def test_an_unreachable_router_is_reported_as_the_command(capsys) -> None:
     assert session is None
     err = capsys.readouterr().err
     assert err.startswith("fleet agent: router: cannot connect to") and str(port) in err
+
+
+def test_fleet_monitor_checks_on_the_local_clock_when_no_server_answers() -> None:
+    """Without a time queryable (a bare router, no server) `fleet monitor` warns and keeps the
+    local clock; with an estimate it reads the server's clock (local + offset)."""
+    import threading
+    import time
+
+    from firmware_sim import zlink
+    from firmware_sim.clock import ClockEstimate
+    from service.commands.monitor import _server_clock
+
+    sync = zlink.ClockSync(None, "f")
+    now = _server_clock(sync, threading.Event(), wait_s=0.0)
+    assert abs(now() - time.time()) < 0.5
+
+    class Synced:
+        def estimate(self, now_local_s: float | None = None) -> ClockEstimate:
+            return ClockEstimate(offset_s=-0.25, uncertainty_s=0.001)
+
+    shifted = _server_clock(Synced(), threading.Event(), wait_s=0.0)
+    assert abs(shifted() - (time.time() - 0.25)) < 0.05
