@@ -5,6 +5,7 @@ States and transitions (times are Unix seconds from the injected clock)::
     planned --start--> started --(clock passes start + duration)--> completed
                           |\\--abort--> aborted
                           \\--pause--> paused --abort--> aborted
+                                        \\--resume--> started (the rest of the mission)
 
 ``completed`` is not an action: a started mission is completed as soon as the clock reaches its
 start time plus its plan's duration.  Reads report that state at once (:func:`effective_state`);
@@ -550,6 +551,84 @@ class MissionStore:
         Raises MissionNotFoundError, or MissionStateError for a planned or completed mission.
         """
         return self._stop(mission_id, "aborted", ("started", "paused"), publish, served)[0]
+
+    def resume(
+        self,
+        mission_id: str,
+        plan: PlanDocument,
+        start_unix_s: float,
+        *,
+        t_h_s: float,
+        publish: Callable[[PlanDocument, float], dict[str, Any] | None] | None = None,
+        served: Callable[[], ServedMap | None] | None = None,
+    ) -> MissionRecord:
+        """paused -> started again with the resumed plan (the rest of the mission from where
+        its stop left the fleet), its map's t = 0 at start_unix_s (Unix s).
+
+        plan: the resumed plan document (certified), stored in place of the paused one (the
+        publication keeps the stop it resumed after, ``"resumed_after"``, and the summary of the
+        report up to then, ``"report_before_resume"``; the report starts anew); t_h_s: the stop's
+        t_h (s of mission time) it was planned from: a mission whose stop is not that one any
+        more is refused.  publish: called as ``publish(plan, start_unix_s)`` while the mission
+        is held; if it raises, the mission stays paused.  served: as for :meth:`start`.
+        Raises MissionNotFoundError, MissionStateError (not paused, or another stop), or
+        ValueError for a plan whose duration is not finite.
+        """
+        duration_s = _plan_duration_s(plan)
+        with self._write() as c:
+            now = self._clock()
+            self._settle(c, now)
+            rec = self._get(c, mission_id, now)
+            if rec.state != "paused":
+                raise MissionStateError(
+                    Reason(
+                        "state",
+                        f"mission {mission_id} is {rec.state}; only a paused mission can resume",
+                        f"pause it first (POST /missions/{mission_id}/pause)"
+                        if rec.state == "started"
+                        else None,
+                    )
+                )
+            stop = (rec.publication or {}).get("stop")
+            if stop is None or stop.get("t_h_s") != t_h_s:
+                raise MissionStateError(
+                    Reason(
+                        "stop",
+                        f"mission {mission_id}'s stop is not the one (t_h = {t_h_s!r} s) its "
+                        "resume was planned from",
+                        "repeat the resume",
+                    )
+                )
+            result = None if publish is None else publish(plan, float(start_unix_s))
+            publication = dict(result or {})
+            publication["resumed_after"] = stop
+            (old_report,) = c.execute(
+                "SELECT report_json FROM missions WHERE id=?", (mission_id,)
+            ).fetchone()
+            if old_report is not None:  # the flight up to the stop: its verdict stays on record
+                rep = json.loads(old_report)
+                publication["report_before_resume"] = {
+                    k: rep.get(k) for k in ("violation_count", "samples_checked", "lost_agents")
+                }
+            served_map = None if served is None else served()
+            if served_map is not None:
+                self._put_served(c, served_map)
+            c.execute(
+                "UPDATE missions SET state='started', start_unix_s=?, updated_unix_s=?, "
+                "duration_s=?, plan_json=?, certificate_json=?, publication_json=?, "
+                "report_json=NULL WHERE id=?",
+                (
+                    float(start_unix_s),
+                    now,
+                    duration_s,
+                    plan.to_json(),
+                    plan.certificate.model_dump_json(),
+                    _dumps(publication),
+                    mission_id,
+                ),
+            )
+            self._event(c, mission_id, now, "paused", "started")
+            return self._get(c, mission_id, now)
 
     def delete(self, mission_id: str) -> None:
         """Remove a mission that is not started or paused (planned, completed or aborted).

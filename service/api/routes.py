@@ -41,6 +41,7 @@ from service.schemas.api import (
     MissionPageOut,
     MissionStateName,
     MissionStoppedOut,
+    ResumeIn,
     SamplesOut,
     StartIn,
     StartRefusedOut,
@@ -517,6 +518,124 @@ def abort_mission(
 ) -> dict[str, Any]:
     """started or paused -> aborted: the fleet flies its certified stop and holds at rest."""
     return stop_mission(store, publisher, mission_id, "abort")
+
+
+def _resume_document(plan: PlanDocument, t_h_s: float, settings: Settings) -> PlanDocument:
+    """The certified rest of a paused mission's plan after its stop at t_h_s (s of mission
+    time), from rest; a plan already at its goal by then is a 409 (nothing to resume)."""
+    from service.errors import ScenarioError, UnsafePlanError
+    from service.pipeline import plan_document_of, unsafe_reasons
+    from service.resume import resume_plan
+
+    try:
+        p = resume_plan(plan, t_h_s, caps=settings.scenario_caps())
+    except ScenarioError as exc:
+        if [r.field for r in exc.reasons] == ["t_h"]:
+            raise MissionStateError(exc.reasons) from None
+        raise
+    if not p.certificate.ok:
+        raise UnsafePlanError(unsafe_reasons(p.certificate))
+    return plan_document_of(p)
+
+
+@router.post(
+    "/missions/{mission_id}/resume",
+    response_model=MissionOut,
+    dependencies=[WriteAuth],
+    responses={200: {"links": _links_from_id("pause_mission", "abort_mission", "get_plan")}}
+    | _errors(401, 404, 413, 503)
+    | {
+        409: {
+            "model": StartRefusedOut,
+            "description": (
+                "The mission is not paused (or was paused without a publisher, or is at its "
+                "goal), or an agent is not ready (`not_ready`)."
+            ),
+        },
+        422: {
+            "model": StartRefusedOut,
+            "description": (
+                "Invalid body, or a start time sooner than the lead or than the swarm's rest "
+                "(`earliest_start_unix_s`)."
+            ),
+        },
+    },
+    summary="Resume a paused mission: the rest of its plan, from rest, certified",
+    description=(
+        "paused -> started: plans and certifies the rest of the mission from where its stop "
+        "left the fleet (`service.resume.resume_plan`) and publishes it as the mission's next "
+        "plan version, its t = 0 at least the lead (`start_lead_s`) ahead and not before the "
+        "swarm is at rest. The mission's plan (GET .../plan) is the resumed one from then on."
+    ),
+    openapi_extra={
+        "requestBody": {
+            "required": False,
+            "description": "Optional; an empty body resumes at the earliest allowed time.",
+            "content": {"application/json": {"schema": ResumeIn.model_json_schema()}},
+        }
+    },
+)
+async def resume_mission(
+    mission_id: MissionId,
+    request: Request,
+    store: StoreDep,
+    publisher: PublisherDep,
+    settings: SettingsDep,
+    clock: ClockDep,
+) -> dict[str, Any]:
+    """paused -> started with the resumed plan, once every agent is ready (unless ``force``)."""
+    data = await read_body_limited(request, MAX_START_BODY_BYTES)
+    body = parse_json_model(ResumeIn, data) if data.strip() else ResumeIn()
+    rec = store.get(mission_id)
+    stop = (rec.publication or {}).get("stop")
+    if rec.state != "paused" or stop is None:
+        raise MissionStateError(
+            Reason(
+                "state",
+                f"mission {mission_id} is {rec.state}"
+                + ("" if rec.state != "paused" else ", with no published stop (no Zenoh)")
+                + "; only a mission paused by a published stop can resume",
+                f"pause it first (POST /missions/{mission_id}/pause)"
+                if rec.state == "started"
+                else None,
+            )
+        )
+    t_h = float(stop["t_h_s"])
+    plan = await run_in_threadpool(_resume_document, store.plan(mission_id), t_h, settings)
+    now = clock()
+    lead = settings.start_lead_s
+    earliest = max(now + lead, float(stop["t_rest_unix_s"]))
+    start = earliest if body.start_time_unix_s is None else body.start_time_unix_s
+    if start < earliest:
+        raise StartTooSoonError(
+            Reason(
+                "start_time_unix_s",
+                f"{start:.3f} is too soon: the earliest allowed resume is {earliest:.3f} (now "
+                f"{now:.3f} + the lead of {lead:g} s, and not before the swarm rests at "
+                f"{float(stop['t_rest_unix_s']):.3f})",
+                f"resume at or after {earliest:.3f} (or omit the time)",
+            ),
+            earliest,
+        )
+
+    def publish(resumed: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
+        if not body.force:
+            check_readiness(publisher, mission_id, resumed, settings.readiness_fresh_s)
+        if publisher is None:
+            return None
+        try:
+            return publisher.publish(mission_id, resumed, start_unix_s)
+        except Exception as exc:
+            raise PublisherError(
+                Reason("publisher", f"publishing failed: {exc}", "retry the resume")
+            ) from exc
+
+    served_map = getattr(publisher, "served_map", None)
+    served = None if served_map is None else (lambda: served_map(mission_id))
+    rec = await run_in_threadpool(
+        store.resume, mission_id, plan, start, t_h_s=t_h, publish=publish, served=served
+    )
+    return rec.to_dict()
 
 
 @router.delete(

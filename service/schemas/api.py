@@ -56,6 +56,22 @@ class StartIn(_Strict):
     )
 
 
+class ResumeIn(_Strict):
+    """Body of ``POST /missions/{id}/resume`` (optional)."""
+
+    start_time_unix_s: Annotated[float, Field(allow_inf_nan=False)] | None = Field(
+        None,
+        description=(
+            "Unix time, s, at which the resumed map's t = 0 falls; at least the server's lead "
+            "(`start_lead_s`) after now and not before the swarm is at rest, else 422 with the "
+            "earliest allowed time. Default: the earliest allowed."
+        ),
+    )
+    force: bool = Field(
+        False, description="Resume even if the readiness check fails. Never overrides the lead."
+    )
+
+
 class AgentNotReadyOut(_Strict):
     """One agent of the mission that is not ready for the start."""
 

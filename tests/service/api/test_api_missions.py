@@ -508,3 +508,52 @@ def test_the_route_search_has_the_servers_budget(make_client, scenario: dict[str
         .status_code
         == 201
     )
+
+
+def test_a_paused_mission_resumes_with_the_certified_rest_of_its_plan(
+    make_client, scenario: dict[str, Any], clock: Clock
+) -> None:
+    from firmware_sim.stop import stop_pose
+    from service.distribution import motion_map_of
+
+    pub = RecordingPublisher()
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    assert client.post(f"/missions/{mid}/resume", headers=AUTH).status_code == 409  # planned
+    client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
+    r = client.post(f"/missions/{mid}/resume", json=FORCE, headers=AUTH)
+    assert r.status_code == 409 and "pause it first" in r.json()["reasons"][0]["fix"]
+    old_plan = PlanDocument.model_validate(client.get(f"/missions/{mid}/plan").json())
+    stop = client.post(f"/missions/{mid}/pause", headers=AUTH).json()["stop"]
+    clock.t = stop["t_rest_unix_s"] - 5.0  # not at rest by now + the lead: the start waits
+    r = client.post(
+        f"/missions/{mid}/resume",
+        json={"start_time_unix_s": clock.t + 3.5} | FORCE,
+        headers=AUTH,
+    )
+    assert r.status_code == 422
+    assert r.json()["earliest_start_unix_s"] == stop["t_rest_unix_s"]
+    clock.t = stop["t_rest_unix_s"] + 10.0
+    r = client.post(f"/missions/{mid}/resume", json=FORCE, headers=AUTH)
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["state"] == "started" and body["start_time_unix_s"] == clock.t + 3.0
+    assert body["publication"]["resumed_after"] == stop
+    assert [p[2] for p in pub.published][1:] == [clock.t + 3.0]
+    # the mission's plan is the resumed one: it starts where the stop left the fleet
+    resumed = PlanDocument.model_validate(client.get(f"/missions/{mid}/plan").json())
+    assert body["duration_s"] == resumed.duration_s < old_plan.duration_s
+    first = motion_map_of(resumed).phases[0].start
+    assert first == stop_pose(motion_map_of(old_plan), stop["t_h_s"])
+    # and it can be paused again
+    assert client.post(f"/missions/{mid}/pause", headers=AUTH).json()["state"] == "paused"
+
+
+def test_a_pause_without_a_publisher_cannot_resume(
+    client: TestClient, scenario: dict[str, Any]
+) -> None:
+    mid = submit(client, scenario)["id"]
+    client.post(f"/missions/{mid}/start", json=FORCE, headers=AUTH)
+    client.post(f"/missions/{mid}/pause", headers=AUTH)
+    r = client.post(f"/missions/{mid}/resume", json=FORCE, headers=AUTH)
+    assert r.status_code == 409 and "no published stop" in r.json()["reasons"][0]["message"]

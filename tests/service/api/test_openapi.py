@@ -49,6 +49,15 @@ def test_error_responses_are_declared() -> None:
         ("GET", "/missions/{mission_id}/report"): {"200", "401", "404", "422"},
         ("POST", "/missions/{mission_id}/start"): {"200", "401", "404", "409", "413", "422", "503"},
         ("POST", "/missions/{mission_id}/pause"): {"200", "401", "404", "409", "422", "503"},
+        ("POST", "/missions/{mission_id}/resume"): {
+            "200",
+            "401",
+            "404",
+            "409",
+            "413",
+            "422",
+            "503",
+        },
         ("POST", "/missions/{mission_id}/abort"): {"200", "401", "404", "409", "422", "503"},
         ("GET", "/healthz"): {"200"},
         ("GET", "/version"): {"200"},
@@ -58,8 +67,9 @@ def test_error_responses_are_declared() -> None:
         assert set(ops[key]["responses"]) == codes, key
         for code in codes - {"200", "201", "204"}:
             ref = ops[key]["responses"][code]["content"]["application/json"]["schema"]["$ref"]
-            # a refused start also carries the earliest time (422) or the agents not ready (409)
-            refused = key[1].endswith("/start") and code in ("409", "422")
+            # a refused start or resume also carries the earliest time (422) or the agents not
+            # ready (409)
+            refused = key[1].endswith(("/start", "/resume")) and code in ("409", "422")
             model = "StartRefusedOut" if refused else "ErrorOut"
             assert ref == f"#/components/schemas/{model}", (key, code)
     assert "HTTPValidationError" not in doc["components"]["schemas"]
