@@ -86,6 +86,11 @@ class MonitorConfigError(ValueError):
     """The checker's inputs (scenario, plan) are malformed; the message names the field."""
 
 
+AGENT_LOST_CHECKS = frozenset({"vanished", "silent"})
+"""Checks that mean an agent is lost (the reaction policy's ``on_agent_lost``); every other
+check is a violation (``on_violation``)."""
+
+
 @dataclass(frozen=True)
 class Obstacle:
     """One obstacle as the checker sees it."""
@@ -220,6 +225,10 @@ class TelemetryChecker:
     motion_map: the mission's map (needed by :meth:`stop`).
     references: each agent's reference position X_i by agent id, m, each length dim (needed by
         :meth:`stop`; the plan's agents by index, ``a00``, ``a01``, ...).
+    on_reaction: called as ``on_reaction(event, violation)`` on the first violation of each
+        event, ``"agent_lost"`` (a :data:`AGENT_LOST_CHECKS` check) or ``"violation"`` (any
+        other), once per checker: the server applies the mission's reaction policy there.  It
+        runs on the checker's thread and must return quickly; what it raises is logged.
     """
 
     limits: CheckLimits
@@ -242,6 +251,9 @@ class TelemetryChecker:
     references: dict[str, tuple[float, ...]] | None = None
     stopped: Stop | None = None
     """The stop the mission obeys (see :meth:`stop`), or None."""
+    on_reaction: Callable[[str, wire.Violation], None] | None = None
+    reacted: set[str] = field(default_factory=set)
+    """The events :attr:`on_reaction` was called for."""
     _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
     _min_sep: _Worst = field(default_factory=lambda: _Worst(math.inf))
     _max_cmd: _Worst = field(default_factory=lambda: _Worst(-math.inf))
@@ -304,6 +316,13 @@ class TelemetryChecker:
         )
         self.violations.append(v)
         out.append(v)
+        event = "agent_lost" if check in AGENT_LOST_CHECKS else "violation"
+        if self.on_reaction is not None and event not in self.reacted:
+            self.reacted.add(event)
+            try:
+                self.on_reaction(event, v)
+            except Exception:  # the reaction must never stop the checking
+                log.exception("mission %s: the %s reaction failed", self.mission_id, event)
 
     # -- the stop ----------------------------------------------------------------------------
 

@@ -70,6 +70,11 @@ def mission_agent_ids(n_agents: int) -> list[str]:
     return [f"{AGENT_ID_PREFIX}{i:02d}" for i in range(n_agents)]
 
 
+DEFAULT_REACTION = {"on_violation": "pause", "on_agent_lost": "report"}
+"""A mission's reaction policy unless its start says otherwise: a violation pauses the fleet;
+a lost agent is reported only (the others are unaffected)."""
+
+
 class DistributionError(RuntimeError):
     """Publishing failed; the message names the field or setting and the fix."""
 
@@ -687,6 +692,14 @@ class ZenohPublisher:
     report_every_s: how often a flying mission's report so far is stored (``"final": false``,
         ``"checked_until_unix_s"``), s, so that a restarted server resumes it
         (:meth:`resume`).
+    stop_sink: called as ``stop_sink(mission_id, kind, stop result, served map)`` after the
+        reaction policy published a stop, so the server records the mission as paused or
+        aborted (as ``POST /missions/{id}/pause`` would).
+
+    The reaction policy of each mission (``publish(..., reaction=...)``): ``on_violation``
+    (``report``, ``pause`` or ``abort``) and ``on_agent_lost`` (``report`` or ``pause``).  The
+    mission's checker calls it on the first violation (or lost agent); a policy other than
+    ``report`` publishes the stop at once, once per mission.
     """
 
     def __init__(
@@ -697,8 +710,10 @@ class ZenohPublisher:
         settle_s: float = 1.0,
         checker_options: dict[str, Any] | None = None,
         report_every_s: float = 1.0,
+        stop_sink: Callable[[str, str, dict[str, Any], ServedMap | None], None] | None = None,
     ) -> None:
         self.distributor = distributor
+        self.stop_sink = stop_sink
         self.report_sink = report_sink
         self.settle_s = float(settle_s)
         self.report_every_s = float(report_every_s)
@@ -708,12 +723,28 @@ class ZenohPublisher:
         self._closing = False
         self.reports: dict[str, dict[str, Any]] = {}
         """The final report of each mission checked here."""
+        self._policies: dict[str, dict[str, str]] = {}
+        self.reactions: dict[str, list[dict[str, Any]]] = {}
+        """What the reaction policy did per mission, one entry per event (see :meth:`_react`):
+        ``event``, ``check``, ``agents``, ``policy``, ``detected_unix_s``, ``stop`` (the stop
+        published, or None) and ``published_unix_s``."""
 
     def publish(
-        self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
+        self,
+        mission_id: str,
+        plan_doc: PlanDocument,
+        start_time_unix_s: float,
+        *,
+        reaction: dict[str, str] | None = None,
     ) -> dict[str, Any]:
-        """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch)."""
+        """See :meth:`Distributor.publish` (start_time_unix_s: s since the Unix epoch).
+
+        reaction: the mission's reaction policy, ``{"on_violation": ..., "on_agent_lost":
+        ...}`` (default :data:`DEFAULT_REACTION`).
+        """
         self.distributor.open()
+        self._policies[mission_id] = DEFAULT_REACTION | dict(reaction or {})
+        self.reactions.pop(mission_id, None)
         if self.report_sink is not None:
             from service.checker import CheckLimits
 
@@ -742,6 +773,44 @@ class ZenohPublisher:
         result = self.distributor.stop(mission_id, kind)
         self._checker_stop(mission_id, result["t_h_s"], result["t_rest_unix_s"])
         return result
+
+    def _react(self, mission_id: str, event: str, violation: Any) -> None:
+        """The checker's first violation (event ``"violation"``) or lost agent
+        (``"agent_lost"``): apply the mission's policy (see the class doc)."""
+        detected = self.distributor.clock()
+        policy = self._policies.get(mission_id, DEFAULT_REACTION)
+        kind = policy["on_violation" if event == "violation" else "on_agent_lost"]
+        record: dict[str, Any] = {
+            "event": event,
+            "check": violation.check,
+            "agents": list(violation.agents),
+            "policy": kind,
+            "detected_unix_s": detected,
+        }
+        with self.distributor._lock:
+            cur = self.distributor._missions.get(mission_id)
+            already = cur is not None and cur.stop is not None
+        self.reactions.setdefault(mission_id, []).append(record)
+        record["stop"] = None
+        if kind == "report" or already:  # reported only (or the mission is stopped already)
+            return
+        result = self.stop(mission_id, kind)
+        record["published_unix_s"] = result["issued_unix_s"]
+        record["stop"] = result
+        log.warning(
+            "mission %s: %s (%s) -> %s published %.1f ms after detection, t_h = %.3f s",
+            mission_id,
+            event,
+            violation.check,
+            kind,
+            1000.0 * (self.distributor.clock() - detected),
+            result["t_h_s"],
+        )
+        if self.stop_sink is not None:
+            try:
+                self.stop_sink(mission_id, kind, result, self.served_map(mission_id))
+            except Exception:
+                log.exception("mission %s: could not record the %s", mission_id, kind)
 
     def _checker_stop(self, mission_id: str, t_h_s: float, t_rest_unix_s: float) -> None:
         checker = self._checker_objs.get(mission_id)
@@ -778,6 +847,8 @@ class ZenohPublisher:
         for sm in missions:
             assert isinstance(sm, ServedMission)
             served, state, plan_doc = sm.served, sm.record.state, sm.plan
+            reaction = (sm.record.publication or {}).get("reaction")
+            self._policies[sm.record.id] = DEFAULT_REACTION | dict(reaction or {})
             if state in ("started", "paused", "aborted"):
                 self.distributor.restore(
                     sm.record.id,
@@ -854,6 +925,7 @@ class ZenohPublisher:
             # so that a stop is judged against plan_stop(map, t_h) (see TelemetryChecker.stop)
             motion_map=motion_map_of(plan_doc),
             references=dict(zip(mission_agent_ids(len(X)), map(tuple, X.tolist()), strict=True)),
+            on_reaction=lambda event, v: self._react(mission_id, event, v),
             **self.checker_options,
         )
         if resume_from is not None:
@@ -900,6 +972,8 @@ class ZenohPublisher:
             else:
                 report["final"] = True
             report["plan_version"] = result["plan_version"]
+            if mission_id in self.reactions:
+                report["reactions"] = self.reactions[mission_id]
             self.reports[mission_id] = report
             log.info(
                 "mission %s checked: %d agents, %d samples, %d violations, lost %s",
@@ -971,8 +1045,21 @@ def publisher_from_args(
         finally:
             store.close()
 
+    def record_stop(
+        mission_id: str, kind: str, result: dict[str, Any], served: ServedMap | None
+    ) -> None:
+        # the reaction policy's stop is published already: record it as the route would
+        from service.storage import MissionStore
+
+        store = MissionStore(db_path, clock=time.time)
+        try:
+            method = store.pause if kind == "pause" else store.abort
+            method(mission_id, publish=lambda _plan: result, served=lambda: served)
+        finally:
+            store.close()
+
     sink = None if getattr(args, "no_checker", False) else save_report
-    pub = ZenohPublisher(Distributor(settings), report_sink=sink)
+    pub = ZenohPublisher(Distributor(settings), report_sink=sink, stop_sink=record_stop)
     dist = pub.distributor.open()
     print(
         f"fleet serve: zenoh {'router on' if dist.hosts_router else 'client of'} "

@@ -25,10 +25,17 @@ class Publisher(Protocol):
     given one."""
 
     def publish(
-        self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float
+        self,
+        mission_id: str,
+        plan_doc: PlanDocument,
+        start_time_unix_s: float,
+        *,
+        reaction: dict[str, str] | None = None,
     ) -> dict[str, Any]:
         """Publish the plan's map with its absolute start time (Unix s); returns JSON-able
-        facts to store with the mission (plan version, validity end, ...)."""
+        facts to store with the mission (plan version, validity end, ...).  reaction: the
+        mission's reaction policy (``on_violation``, ``on_agent_lost``), applied by its
+        checker."""
         ...
 
     def stop(self, mission_id: str, kind: str) -> dict[str, Any]:

@@ -427,6 +427,8 @@ async def start_mission(
             earliest,
         )
 
+    reaction = {"on_violation": body.on_violation, "on_agent_lost": body.on_agent_lost}
+
     def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
         # checked while the store holds the mission: a refused start leaves it planned
         if not body.force:
@@ -434,11 +436,12 @@ async def start_mission(
         if publisher is None:
             return None
         try:
-            return publisher.publish(mission_id, plan, start_unix_s)
+            result = publisher.publish(mission_id, plan, start_unix_s, reaction=reaction)
         except Exception as exc:
             raise PublisherError(
                 Reason("publisher", f"publishing failed: {exc}", "retry the start")
             ) from exc
+        return dict(result) | {"reaction": reaction}
 
     served_map = getattr(publisher, "served_map", None)
     served = None if served_map is None else (lambda: served_map(mission_id))
@@ -601,6 +604,7 @@ async def resume_mission(
             )
         )
     t_h = float(stop["t_h_s"])
+    reaction = (rec.publication or {}).get("reaction")  # the mission's policy carries over
     plan = await run_in_threadpool(_resume_document, store.plan(mission_id), t_h, settings)
     now = clock()
     lead = settings.start_lead_s
@@ -624,11 +628,12 @@ async def resume_mission(
         if publisher is None:
             return None
         try:
-            return publisher.publish(mission_id, resumed, start_unix_s)
+            result = publisher.publish(mission_id, resumed, start_unix_s, reaction=reaction)
         except Exception as exc:
             raise PublisherError(
                 Reason("publisher", f"publishing failed: {exc}", "retry the resume")
             ) from exc
+        return dict(result) | {"reaction": reaction}
 
     served_map = getattr(publisher, "served_map", None)
     served = None if served_map is None else (lambda: served_map(mission_id))

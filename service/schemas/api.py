@@ -54,6 +54,20 @@ class StartIn(_Strict):
             "not holding, or out of place). Never overrides the lead."
         ),
     )
+    on_violation: Literal["report", "pause", "abort"] = Field(
+        "pause",
+        description=(
+            "What the server's checker does on the mission's first safety violation: report "
+            "it only, or publish a certified stop (pause: state paused; abort: aborted)."
+        ),
+    )
+    on_agent_lost: Literal["report", "pause"] = Field(
+        "report",
+        description=(
+            "What the checker does when an agent is lost (silent or vanished): report it only "
+            "(the others are unaffected), or pause the fleet."
+        ),
+    )
 
 
 class ResumeIn(_Strict):

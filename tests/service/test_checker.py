@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -272,3 +273,40 @@ def test_a_checker_without_the_map_cannot_judge_a_stop() -> None:
     full = _stopped_mission_checker(cs, 3.0)
     assert full.stop(3.5).t_h_s == 3.0  # a later stop keeps the earlier t_h
     assert full.stop(2.0).t_h_s == 2.0
+
+
+def test_the_reaction_is_called_once_on_the_first_violation_and_once_on_a_lost_agent() -> None:
+    calls: list[tuple[str, str]] = []
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(
+        limits,
+        mission_id="m1",
+        start_time_unix_s=T0,
+        on_reaction=lambda event, v: calls.append((event, v.check)),
+    )
+    assert checker.check([_sample("a", T0, 0.0, 0.0), _sample("b", T0, 1.0, 0.0)]) == []
+    assert calls == []
+    # too close: a separation violation, and the reaction is called with it
+    new = checker.check([_sample("a", T0 + 0.02, 0.0, 0.0), _sample("b", T0 + 0.02, 0.05, 0.0)])
+    assert [v.check for v in new] == ["separation"] and calls == [("violation", "separation")]
+    # a second violation (too much force) is reported, the reaction is not called again
+    forceful = replace(_sample("c", T0 + 0.04, 5.0, 5.0), command=(3.0, 0.0), command_N=3.0)
+    assert [v.check for v in checker.check([forceful])] == ["force"]
+    assert calls == [("violation", "separation")]
+    # a lost agent is its own event: once
+    checker.check([_sample("a", T0 + 1.0, 0.0, 0.0), _sample("c", T0 + 1.0, 5.0, 5.0)])
+    assert {v.check for v in checker.check_silence(T0 + 1.1)} == {"silent"}  # b went quiet
+    checker.check_silence(T0 + 3.0)
+    assert calls == [("violation", "separation"), ("agent_lost", "silent")]
+    assert checker.reacted == {"violation", "agent_lost"}
+
+
+def test_a_failing_reaction_does_not_stop_the_checking() -> None:
+    def boom(event: str, v: wire.Violation) -> None:
+        raise RuntimeError("publisher down")
+
+    checker = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0), on_reaction=boom
+    )
+    new = checker.check([_sample("a", T0, 0.0, 0.0), _sample("b", T0, 0.05, 0.0)])
+    assert [v.check for v in new] == ["separation"] and len(checker.violations) == 1

@@ -426,3 +426,56 @@ def test_the_publisher_hands_the_stop_to_the_mission_checker(tmp_path, plan) -> 
         )
     finally:
         pub.close()
+
+
+@pytest.mark.parametrize(
+    ("policy", "expected"),
+    [({}, "pause"), ({"on_violation": "abort"}, "abort"), ({"on_violation": "report"}, None)],
+)
+def test_the_reaction_policy_turns_the_first_violation_into_one_stop(
+    tmp_path, plan, policy, expected
+) -> None:
+    """Real telemetry through Zenoh: two agents of a flying mission at one point (a separation
+    violation) make the checker publish the policy's stop once, and the sink record it."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    recorded: list[tuple[str, str, float]] = []
+    pub = ZenohPublisher(
+        Distributor(settings),
+        report_sink=lambda mid, rep: None,
+        stop_sink=lambda mid, kind, res, served: recorded.append((mid, kind, res["t_h_s"])),
+    )
+    pub.distributor.open()
+    client = zlink.open_client([endpoint])
+    try:
+        pub.publish("m1", plan, time.time() - 0.5 * plan.duration_s, reaction=policy)
+        r = zlink.MapReceiver(client, "t", wire.decode_public_key(pub.distributor.public_key_text))
+        assert r.start(query_timeout_s=2.0) is not None
+        for _ in range(3):  # the same point, twice
+            for aid in ("a00", "a01"):
+                client.put(
+                    wire.telemetry_key("t", aid),
+                    _telemetry(aid, wire.STATE_FLYING, "m1", (1.0, 1.0)),
+                )
+            time.sleep(0.05)
+        assert wait_for(lambda: pub.reactions.get("m1"), 5.0)
+        (reaction,) = pub.reactions["m1"]
+        assert (reaction["event"], reaction["check"], reaction["policy"]) == (
+            "violation",
+            "separation",
+            expected or "report",
+        )
+        if expected is None:
+            time.sleep(0.3)
+            assert reaction["stop"] is None and recorded == [] and r.current().stop is None
+        else:
+            stop = reaction["stop"]
+            assert stop["kind"] == expected
+            assert reaction["detected_unix_s"] <= reaction["published_unix_s"]
+            assert recorded == [("m1", expected, stop["t_h_s"])]
+            assert wait_for(lambda: r.current().stop is not None)  # the agents get it
+            assert r.current().stop.kind == expected
+        r.close()
+    finally:
+        client.close()
+        pub.close()

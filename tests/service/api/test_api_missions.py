@@ -220,11 +220,20 @@ class RecordingPublisher:
 
     def __init__(self, fail: bool = False) -> None:
         self.fail = fail
+        self.reactions: list[dict | None] = []
         self.published: list[tuple[str, str, float]] = []
         self.stopped: list[tuple[str, str]] = []
         self.plans: dict[str, tuple[PlanDocument, float]] = {}
 
-    def publish(self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float) -> dict:
+    def publish(
+        self,
+        mission_id: str,
+        plan_doc: PlanDocument,
+        start_time_unix_s: float,
+        *,
+        reaction: dict | None = None,
+    ) -> dict:
+        self.reactions.append(reaction)
         if self.fail:
             raise ConnectionError("no router")
         self.published.append((mission_id, plan_doc.name, start_time_unix_s))
@@ -246,7 +255,12 @@ def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> 
     r = client.post(
         f"/missions/{mid}/start", json={"start_time_unix_s": clock.t + 5} | FORCE, headers=AUTH
     )
-    assert r.json()["publication"] == {"version": 1, "valid_until_unix_s": clock.t + 3605}
+    assert r.json()["publication"] == {
+        "version": 1,
+        "valid_until_unix_s": clock.t + 3605,
+        "reaction": {"on_violation": "pause", "on_agent_lost": "report"},  # the defaults
+    }
+    assert pub.reactions == [{"on_violation": "pause", "on_agent_lost": "report"}]
     assert pub.published == [(mid, "square4", clock.t + 5)]
     assert client.get(f"/missions/{mid}").json()["publication"]["version"] == 1
     client.post(f"/missions/{mid}/abort", headers=AUTH)
@@ -557,3 +571,22 @@ def test_a_pause_without_a_publisher_cannot_resume(
     client.post(f"/missions/{mid}/pause", headers=AUTH)
     r = client.post(f"/missions/{mid}/resume", json=FORCE, headers=AUTH)
     assert r.status_code == 409 and "no published stop" in r.json()["reasons"][0]["message"]
+
+
+def test_the_reaction_policy_is_validated_handed_to_the_publisher_and_kept_on_resume(
+    make_client, scenario: dict[str, Any], clock: Clock
+) -> None:
+    pub = RecordingPublisher()
+    client = make_client(publisher=pub)
+    mid = submit(client, scenario)["id"]
+    for bad in ({"on_violation": "land"}, {"on_agent_lost": "abort"}, {"on_violation": None}):
+        r = client.post(f"/missions/{mid}/start", json=FORCE | bad, headers=AUTH)
+        assert r.status_code == 422
+        assert r.json()["reasons"][0]["field"] == f"body.{next(iter(bad))}"
+    policy = {"on_violation": "abort", "on_agent_lost": "pause"}
+    r = client.post(f"/missions/{mid}/start", json=FORCE | policy, headers=AUTH)
+    assert r.json()["publication"]["reaction"] == policy and pub.reactions == [policy]
+    stop = client.post(f"/missions/{mid}/pause", headers=AUTH).json()["stop"]
+    clock.t = stop["t_rest_unix_s"]
+    r = client.post(f"/missions/{mid}/resume", json=FORCE, headers=AUTH)
+    assert r.json()["publication"]["reaction"] == policy and pub.reactions == [policy, policy]

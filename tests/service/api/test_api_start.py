@@ -21,6 +21,7 @@ class ReadinessPublisher:
     def __init__(self) -> None:
         self.not_ready: list[AgentNotReady] = []
         self.asked: list[tuple[str, int, float]] = []
+        self.reactions: list[dict | None] = []
         self.published: list[tuple[str, float]] = []
         self.envelopes: dict[str, ServedMap] = {}
         self.plans: dict[str, PlanDocument] = {}
@@ -31,7 +32,15 @@ class ReadinessPublisher:
         self.asked.append((mission_id, plan_doc.agents.count, fresh_s))
         return list(self.not_ready)
 
-    def publish(self, mission_id: str, plan_doc: PlanDocument, start_time_unix_s: float) -> dict:
+    def publish(
+        self,
+        mission_id: str,
+        plan_doc: PlanDocument,
+        start_time_unix_s: float,
+        *,
+        reaction: dict | None = None,
+    ) -> dict:
+        self.reactions.append(reaction)
         self.published.append((mission_id, start_time_unix_s))
         self.plans[mission_id] = plan_doc
         self.envelopes[mission_id] = ServedMap(
