@@ -103,6 +103,10 @@ class DistributionSettings:
     """How far ahead of now a pause or abort puts its switching time t_h, s: at least the
     fan-out latency (its p99, see docs/benchmarks.md) plus a margin, so every agent holds the
     stop before t_h."""
+    reaction_lead_s: float = 0.1
+    """The same for a stop the reaction policy publishes on a violation, s: shorter, since
+    every 10 ms counts there; still above the fan-out p99 of 16 to 64 agents on loopback
+    (10 to 60 ms, docs/benchmarks.md)."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.fleet, "fleet")
@@ -115,10 +119,12 @@ class DistributionSettings:
             raise DistributionError(
                 f"validity_margin_s: must be >= 0 s, got {self.validity_margin_s!r}"
             )
-        if not (math.isfinite(self.stop_lead_s) and self.stop_lead_s > 0.0):
-            raise DistributionError(
-                f"stop_lead_s: must be a finite lead > 0 s (e.g. 0.3), got {self.stop_lead_s!r}"
-            )
+        for name in ("stop_lead_s", "reaction_lead_s"):
+            lead = getattr(self, name)
+            if not (math.isfinite(lead) and lead > 0.0):
+                raise DistributionError(
+                    f"{name}: must be a finite lead > 0 s (e.g. 0.3), got {lead!r}"
+                )
 
 
 def router_config(listen: Sequence[str] = DEFAULT_LISTEN) -> zenoh.Config:
@@ -461,10 +467,12 @@ class Distributor:
             "public_key": self.public_key_text,
         }
 
-    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
+    def stop(self, mission_id: str, kind: str, *, lead_s: float | None = None) -> dict[str, Any]:
         """Publish a signed stop (``"pause"`` or ``"abort"``) of the mission's held map: every
-        agent switches at the common mission time t_h = now + ``stop_lead_s`` - start to the
+        agent switches at the common mission time t_h = now + lead_s - start to the
         certified stop ``plan_stop(map, t_h)``, comes to rest on its path, and holds.
+
+        lead_s: how far ahead of now t_h is, s (default ``stop_lead_s``).
 
         A second stop of the same map (a pause, then an abort) is published with the new kind
         and a new version but keeps the earlier t_h, as the agents do.
@@ -485,7 +493,8 @@ class Distributor:
                 raise DistributionError(
                     f"mission_id: {mission_id!r} has no published map to stop; start it first"
                 )
-            t_h = now + self.settings.stop_lead_s - cur.start_time_unix_s
+            lead = self.settings.stop_lead_s if lead_s is None else float(lead_s)
+            t_h = now + lead - cur.start_time_unix_s
             if cur.stop_t_h_s is not None:
                 t_h = min(t_h, cur.stop_t_h_s)
             version = self._next_version()
@@ -765,12 +774,12 @@ class ZenohPublisher:
         """See :meth:`Distributor.served_map`."""
         return self.distributor.served_map(mission_id)
 
-    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
-        """See :meth:`Distributor.stop` (kind: ``"pause"`` or ``"abort"``); the mission's
-        checker judges every sample after t_h against the stop from then on, and finishes its
-        report once the fleet is at rest plus ``settle_s``."""
+    def stop(self, mission_id: str, kind: str, *, lead_s: float | None = None) -> dict[str, Any]:
+        """See :meth:`Distributor.stop` (kind: ``"pause"`` or ``"abort"``; lead_s: t_h's lead,
+        s); the mission's checker judges every sample after t_h against the stop from then
+        on, and finishes its report once the fleet is at rest plus ``settle_s``."""
         self.distributor.open()
-        result = self.distributor.stop(mission_id, kind)
+        result = self.distributor.stop(mission_id, kind, lead_s=lead_s)
         self._checker_stop(mission_id, result["t_h_s"], result["t_rest_unix_s"])
         return result
 
@@ -794,7 +803,7 @@ class ZenohPublisher:
         record["stop"] = None
         if kind == "report" or already:  # reported only (or the mission is stopped already)
             return
-        result = self.stop(mission_id, kind)
+        result = self.stop(mission_id, kind, lead_s=self.distributor.settings.reaction_lead_s)
         record["published_unix_s"] = result["issued_unix_s"]
         record["stop"] = result
         log.warning(
@@ -1020,12 +1029,18 @@ def _endpoints(flag: list[str] | None, env: str) -> tuple[str, ...]:
 
 
 def publisher_from_args(
-    args: Any, data_dir: Path, db_path: Path, *, stop_lead_s: float = 0.3
+    args: Any,
+    data_dir: Path,
+    db_path: Path,
+    *,
+    stop_lead_s: float = 0.3,
+    reaction_lead_s: float = 0.1,
 ) -> ZenohPublisher | None:
     """The ``fleet serve`` publisher from its flags (or ``FLEET_ZENOH_*``), opened; None with
     ``--no-zenoh``.  Reports go into the mission store at db_path.
 
-    stop_lead_s: how far ahead of now a pause or abort puts its t_h, s.
+    stop_lead_s: how far ahead of now a pause or abort puts its t_h, s;
+    reaction_lead_s: the same for the reaction policy's stops, s.
     """
     if getattr(args, "no_zenoh", False):
         return None
@@ -1033,7 +1048,12 @@ def publisher_from_args(
     connect = _endpoints(getattr(args, "zenoh_connect", None), "FLEET_ZENOH_CONNECT")
     fleet = getattr(args, "fleet", None) or os.environ.get("FLEET_FLEET") or "default"
     settings = DistributionSettings(
-        data_dir=data_dir, fleet=fleet, listen=listen, connect=connect, stop_lead_s=stop_lead_s
+        data_dir=data_dir,
+        fleet=fleet,
+        listen=listen,
+        connect=connect,
+        stop_lead_s=stop_lead_s,
+        reaction_lead_s=reaction_lead_s,
     )
 
     def save_report(mission_id: str, report: dict[str, Any]) -> None:

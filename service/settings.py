@@ -137,6 +137,16 @@ class Settings(BaseSettings):
             "least the fan-out latency of a stop to every agent (its p99) plus a margin."
         ),
     )
+    reaction_lead_s: float = Field(
+        0.1,
+        gt=0.0,
+        le=60.0,
+        allow_inf_nan=False,
+        description=(
+            "The same lead for a stop the reaction policy publishes on a violation, s "
+            "(shorter: every 10 ms counts there; still above the fan-out p99)."
+        ),
+    )
     readiness_fresh_s: float = Field(
         1.0,
         gt=0.0,

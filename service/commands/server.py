@@ -104,7 +104,11 @@ def _serve(args: argparse.Namespace) -> int:
     from service.distribution import publisher_from_args  # Zenoh router, maps, checker
 
     publisher = publisher_from_args(
-        args, settings.data_dir, settings.db_path, stop_lead_s=settings.stop_lead_s
+        args,
+        settings.data_dir,
+        settings.db_path,
+        stop_lead_s=settings.stop_lead_s,
+        reaction_lead_s=settings.reaction_lead_s,
     )
     app = create_app(settings, publisher=publisher)
     try:

@@ -472,6 +472,9 @@ def test_the_reaction_policy_turns_the_first_violation_into_one_stop(
             stop = reaction["stop"]
             assert stop["kind"] == expected
             assert reaction["detected_unix_s"] <= reaction["published_unix_s"]
+            # its t_h is the reaction's shorter lead ahead of its publishing
+            lead = stop["t_h_unix_s"] - stop["issued_unix_s"]
+            assert lead == pytest.approx(settings.reaction_lead_s, abs=1e-6)
             assert recorded == [("m1", expected, stop["t_h_s"])]
             assert wait_for(lambda: r.current().stop is not None)  # the agents get it
             assert r.current().stop.kind == expected
