@@ -804,7 +804,7 @@ class ZenohPublisher:
         if kind == "report" or already:  # reported only (or the mission is stopped already)
             return
         result = self.stop(mission_id, kind, lead_s=self.distributor.settings.reaction_lead_s)
-        record["published_unix_s"] = result["issued_unix_s"]
+        record["published_unix_s"] = self.distributor.clock()  # signed and put by now
         record["stop"] = result
         log.warning(
             "mission %s: %s (%s) -> %s published %.1f ms after detection, t_h = %.3f s",
