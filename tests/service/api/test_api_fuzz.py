@@ -30,7 +30,7 @@ SEED = 20261213
 FORCE = {"force": True}
 """No Zenoh here, so no readiness check can pass: the fuzzed missions start forced."""
 MAX_EXAMPLES = 60
-"""Per operation; 12 operations and several phases give well over 500 cases."""
+"""Per operation; 14 operations and several phases give well over 500 cases."""
 MIN_CASES = 500
 RUN_TIMEOUT_S = 240.0
 
@@ -90,7 +90,7 @@ def test_schemathesis_fuzz(tmp_path: Path) -> None:
         assert "Traceback" not in srv.output(), srv.output()[-4000:]
     summary = json.loads(report.read_text())
     assert summary["seed"] == SEED
-    assert summary["operations"]["tested"] == summary["operations"]["total"] == 12
+    assert summary["operations"]["tested"] == summary["operations"]["total"] == 14
     assert summary["operations"]["errored"] == 0
     assert summary["test_cases"]["errored"] == 0
     assert summary["test_cases"]["with_failures"] == 0
