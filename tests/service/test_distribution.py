@@ -482,3 +482,51 @@ def test_the_reaction_policy_turns_the_first_violation_into_one_stop(
     finally:
         client.close()
         pub.close()
+
+
+def test_a_restart_serves_a_paused_mission_with_its_stop_and_judges_the_stop(tmp_path, plan):
+    from service.storage import MissionStore
+
+    store = MissionStore(tmp_path / "m.sqlite3", clock=time.time)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    policy = {"on_violation": "abort", "on_agent_lost": "pause"}
+    try:
+        with Distributor(settings) as first:
+            mid = store.create(plan).id
+            store.start(
+                mid,
+                time.time() - 0.5 * plan.duration_s,
+                publish=lambda p, s: first.publish(mid, p, s) | {"reaction": policy},
+                served=lambda: first.served_map(mid),
+            )
+            _, stop = store.pause(
+                mid,
+                publish=lambda p: first.stop(mid, "pause"),
+                served=lambda: first.served_map(mid),
+            )
+            assert stop is not None
+            kept = first.current_envelope(mid)
+        pub = ZenohPublisher(Distributor(settings), report_sink=lambda m, r: None)
+        try:
+            pub.resume(store.served_missions())
+            cur = pub.distributor._missions[mid]
+            assert cur.envelope == kept and cur.stop is not None
+            assert (cur.stop_t_h_s, cur.stop_kind) == (stop["t_h_s"], "pause")
+            checker = pub._checker_objs[mid]  # resumed, judging against the stop
+            assert checker.stopped is not None and checker.stopped.t_h_s == stop["t_h_s"]
+            assert pub._policies[mid] == policy
+            late = zlink.open_client([endpoint])
+            try:
+                r = zlink.MapReceiver(
+                    late, "t", wire.decode_public_key(pub.distributor.public_key_text)
+                )
+                vm = r.start(query_timeout_s=2.0)
+                assert vm is not None and vm.stop_t_h_s == stop["t_h_s"]
+                r.close()
+            finally:
+                late.close()
+        finally:
+            pub.close()
+    finally:
+        store.close()
