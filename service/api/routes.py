@@ -427,7 +427,10 @@ async def start_mission(
             earliest,
         )
 
-    reaction = {"on_violation": body.on_violation, "on_agent_lost": body.on_agent_lost}
+    reaction: dict[str, str] = {
+        "on_violation": body.on_violation,
+        "on_agent_lost": body.on_agent_lost,
+    }
 
     def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
         # checked while the store holds the mission: a refused start leaves it planned
@@ -531,7 +534,7 @@ def _resume_document(plan: PlanDocument, t_h_s: float, settings: Settings) -> Pl
     from service.resume import resume_plan
 
     try:
-        p = resume_plan(plan, t_h_s, caps=settings.scenario_caps())
+        p = resume_plan(plan.to_json_dict(), t_h_s, caps=settings.scenario_caps())
     except ScenarioError as exc:
         if [r.field for r in exc.reasons] == ["t_h"]:
             raise MissionStateError(exc.reasons) from None
