@@ -65,6 +65,10 @@ BRAKE_MIN_S2 = 1e-6
 """Smallest brake rate searched, 1/s^2: below it the phase's stops finish the phase instead."""
 SEARCH_SAMPLES = 512
 """Intervals of the s grid on which the search looks for the largest brake rate."""
+BRAKE_HEADROOM = 0.8
+"""The fraction of the largest proven brake rate a map carries, 1: the deceleration steps in at
+t_h, and a vehicle's feedback needs actuator room on top of the feed-forward to follow the step
+(at the full rate the case study's agents saturated at 2 N and fell 5 to 13 mm behind)."""
 BACKOFFS = (1e-3, 1e-2, 1e-1, 0.5)
 """Relative reductions of the searched brake rate tried, in turn, until one is proven."""
 FINISH_GRID = 8192
@@ -349,7 +353,8 @@ def prove_brake(
 def brake_rate(
     m: MotionMap, k: int, HX: np.ndarray, act: Actuators, slack_m: float = 0.0
 ) -> tuple[float, int]:
-    """beta_k: the largest brake rate of phase k proven within the actuator limits, 1/s^2.
+    """beta_k: :data:`BRAKE_HEADROOM` times the largest brake rate of phase k proven within the
+    actuator limits, 1/s^2 (itself proven).
 
     HX: the swarm's extreme points, m, shape (H, dim); slack_m: m, their slack.  Returns
     (beta, samples evaluated); beta is 0 when no brake rate of at least :data:`BRAKE_MIN_S2`
@@ -361,7 +366,7 @@ def brake_rate(
     A1 = _corner_accelerations(m, k, HX, 1.0, 0.0)(s)  # P1 at the points, m
     A2 = _corner_accelerations(m, k, HX, 0.0, 1.0)(s)  # P2 at the points, m
     evals = 2 * len(s)
-    found = min(_largest_on_samples(act, A1, A2, R2), BRAKE_MAX_S2)
+    found = min(BRAKE_HEADROOM * _largest_on_samples(act, A1, A2, R2), BRAKE_MAX_S2)
     for back in BACKOFFS:
         beta = found * (1.0 - back)
         if beta < BRAKE_MIN_S2:

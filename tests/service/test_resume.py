@@ -129,7 +129,8 @@ def test_a_plan_document_resumes_like_its_plan() -> None:
 
 def test_a_resumed_plan_paused_again_resumes_on_the_first_missions_reference(first) -> None:
     resumed = resume_plan(first, LEG_2_PEAK_S)
-    t_h = resumed.motion_map.duration_s * 0.6  # inside leg 3, moving
+    last = resumed.motion_map.phases[-1]
+    t_h = last.t0_s + 0.3 * last.duration_s  # early in leg 3, moving: the brake fits
     again = resume_plan(resumed, t_h)
     assert again.certificate.ok
     assert again.motion_map.initial_pose == stop_pose(resumed.motion_map, t_h)

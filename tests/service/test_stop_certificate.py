@@ -22,6 +22,7 @@ from service.planner import Plan, plan
 from service.scenario import GRAVITY_MPS2, load_scenario
 from service.stop_certificate import (
     BACKOFFS,
+    BRAKE_HEADROOM,
     Actuators,
     brake_rate,
     phase_stop,
@@ -51,7 +52,9 @@ def test_the_case_study_gets_a_proven_brake_in_every_phase(case_study: Plan) -> 
     # leg 2 is a translation of 5.2 m: a = -beta P1 at the corner (-beta, 0), so the largest
     # brake rate is (F / m) / 5.2 m = 1.923 / s^2, less the first back-off that proves
     beta = m.phases[2].brake_s2
-    assert beta == pytest.approx(10.0 / 5.2 * (1.0 - BACKOFFS[0]), rel=1e-6)
+    # leg 2 is a pure translation of 5.2 m: the full rate is 2 N / 0.2 kg / 5.2 m, the map
+    # carries BRAKE_HEADROOM of it
+    assert beta == pytest.approx(BRAKE_HEADROOM * 10.0 / 5.2 * (1.0 - BACKOFFS[0]), rel=1e-6)
     print(
         f"\ncase study: worst stopping time {fig.worst_stop_time_s:.4f} s (phase "
         f"{fig.worst_stop_time_phase}), worst stopping distance {fig.worst_stop_distance_m:.4f} m "
@@ -81,7 +84,8 @@ def test_a_pause_at_the_peak_of_leg_2_stops_every_agent_within_the_limits(
     x, v, a = stop.state(m, t).apply(X)
     force = case_study.scenario.mass_kg * np.linalg.norm(a, axis=-1)
     assert force.max() <= case_study.scenario.limits.max_force_N
-    assert force.max() > 0.99 * case_study.scenario.limits.max_force_N  # and uses them
+    # and uses them, less the headroom left for the vehicle's feedback
+    assert force.max() > 0.99 * BRAKE_HEADROOM * case_study.scenario.limits.max_force_N
     assert np.abs(v[-1]).max() == 0.0
     travelled = np.linalg.norm(np.diff(x, axis=0), axis=-1).sum(axis=0)
     assert travelled.max() <= fig.worst_stop_distance_m
