@@ -138,7 +138,8 @@ def create_app(
     """The mission server as an ASGI app.
 
     settings: validated settings (data directory, token, read access, sample bounds).
-    publisher: called on start (``publish``) and abort (``withdraw``); None publishes nothing.
+    publisher: called on start and resume (``publish``), pause and abort (``stop``); None
+        publishes nothing.
     clock: returns the current Unix time, s; drives ``completed`` and default start times.
     The store (``app.state.store``, a :class:`MissionStore`) opens when the app starts.
     """
@@ -149,7 +150,7 @@ def create_app(
         app.state.store = MissionStore(settings.db_path, clock=clock)
         resume = getattr(publisher, "resume", None)
         if resume is not None:
-            # a restart: serve the started missions' maps (aborted: withdraws) again and
+            # a restart: serve the started missions' maps (paused/aborted: map and stop) again and
             # resume their checkers from the stored reports
             resume(app.state.store.served_missions())
         try:
