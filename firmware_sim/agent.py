@@ -220,6 +220,19 @@ class AgentCore:
             return a0
         return self._setpoint(vm, math.nextafter(t_h, math.inf), t_h)[2]
 
+    def _switch_local(
+        self, vm: VerifiedMap | None, now_server_s: float, offset_s: float
+    ) -> float | None:
+        """Just before the stop in force switches on (its t_h), on the agent's clock, s; None
+        without a stop.  1 us early, so that deciding there (server time = agent time +
+        offset_s) still reads the map's setpoint and acceleration (the left limit)."""
+        if vm is None or vm.motion_map is None:
+            return None
+        t_h, _ = stop_in_force(vm, now_server_s)
+        if t_h is None:
+            return None
+        return vm.start_time_unix_s + t_h - 1e-6 - offset_s
+
     def _setpoint(
         self, vm: VerifiedMap, t: float, t_h: float | None
     ) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
@@ -383,9 +396,15 @@ class AgentCore:
             dt_sim = min(dt, MAX_STEP_S)
             n = max(1, math.ceil(dt_sim / SUBSTEP_S - 1e-9))
             t_from = now_unix_s - dt_sim
-            for k in range(1, n + 1):
-                t_k = now_unix_s if k == n else t_from + dt_sim * k / n
-                self._state_t = t_from + dt_sim * (k - 1) / n + offset
+            ends = [t_from + dt_sim * k / n for k in range(1, n)] + [now_unix_s]
+            # a stop's acceleration steps in at t_h: a piece straddling it is split there, so
+            # the vehicle flies the map's feed-forward up to t_h and the stop's after it
+            switch = self._switch_local(vm, now_unix_s + offset, offset)
+            if switch is not None and t_from < switch < now_unix_s:
+                ends = sorted([*ends, switch])
+            t_prev = t_from
+            for t_k in ends:
+                self._state_t = t_prev + offset
                 before = self._decided
                 self._decided = None
                 mode, setpoint = self.decide(vm, t_k + offset, refusal)
@@ -397,8 +416,9 @@ class AgentCore:
                     a1 = setpoint[2]
                     a0 = self._right_limit(vm, before, a0)
                     drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
-                self.state = self.model.step(self.state, drive, dt_sim / n)
+                self.state = self.model.step(self.state, drive, t_k - t_prev)
                 self.mode, self.setpoint = mode, setpoint
+                t_prev = t_k
             self.t_unix_s = now_unix_s
         else:
             self._state_t = now_unix_s + offset

@@ -134,16 +134,9 @@ def test_c_pause_at_the_peak_of_leg_2_then_resume_to_the_goal_with_no_violation(
     # the pause itself, judged by the server's checker against the stop (checked last, so
     # that the resume is flown and judged whatever this says)
     assert paused_report["lost_agents"] == [] and paused_report["agents_seen"] == 16
-    # KNOWN DEFECT (open, issue 13): in real time the agents' positions trail the stop setpoint
-    # that the checker computes from the plan by about 5 to 7 mm for some 50 ms after t_h (the
-    # same in every agent of a process: a systematic lag of about one control tick that the
-    # fake-clock tests, 0.33 mm, do not show).  Until it is fixed this asserts what holds: only
-    # tracking violations, right after t_h, below 2 cm, and every agent at rest where it must be
-    # (_check_stopped above).  Replace it with `== []` once fixed.
-    details = "\n".join([json.dumps(stop)] + [v["message"] for v in paused_report["violations"]])
-    for v in paused_report["violations"]:
-        assert v["check"] == "tracking" and v["value"] < 0.02, details
-        assert stop["t_h_s"] < v["t_mission_s"] < stop["t_h_s"] + 0.2, details
+    assert paused_report["violations"] == [], "\n".join(
+        [json.dumps(stop)] + [v["message"] for v in paused_report["violations"]]
+    )
 
 
 def test_a_planted_violation_pauses_the_fleet_by_the_default_reaction(tmp_path) -> None:

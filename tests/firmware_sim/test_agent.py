@@ -602,3 +602,18 @@ def test_after_a_stop_a_newer_map_is_joined_only_from_where_the_stop_left_the_ag
     assert {x.state for x in s[1:]} <= {wire.STATE_FLYING, wire.STATE_AT_GOAL}
     assert max(x.tracking_error_m for x in s) < 0.02
     assert math.dist(s[-1].position, evaluate(resume_map, 5.0, X)[0]) < 0.05
+
+
+def test_a_stop_between_two_ticks_is_flown_from_t_h_not_from_the_tick_before() -> None:
+    """t_h half a tick after a control tick: the vehicle must not start braking at the tick
+    before t_h (it would trail its setpoint by a x dt x t, about 6 mm in the case study)."""
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s + 0.0101  # between the 50 Hz ticks at 3.500 and 3.520 s
+    flying = received(map_bytes(T0, T0 + 100.0))
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    cores = _case_agents(cs)
+    runs = _fly_all(cores, lambda t: stopped if t >= t_h - 0.5 else flying, 0.0, t_h + 1.0)
+    worst = max(
+        s.tracking_error_m for samples in runs for s in samples if s.t_unix_s - T0 > t_h - 0.1
+    )
+    assert worst < 1e-3, worst
