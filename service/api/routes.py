@@ -8,6 +8,7 @@ body ``{"detail": ..., "reasons": [...]}`` (:class:`service.schemas.api.ErrorOut
 from __future__ import annotations
 
 import io
+from collections.abc import Callable
 from typing import Annotated, Any
 
 import numpy as np
@@ -364,6 +365,34 @@ def get_samples(
     return JSONResponse(body)
 
 
+def _guarded_publish(
+    publisher: Any,
+    mission_id: str,
+    force: bool,
+    settings: Settings,
+    reaction: dict[str, str] | None,
+    what: str,
+) -> Callable[[PlanDocument, float], dict[str, Any] | None]:
+    """The store's publish callback of a start or a resume (what): readiness checked while the
+    store holds the mission (a refused call leaves it as it was; force skips it), then the map
+    published with the reaction policy; None without a publisher."""
+
+    def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
+        if not force:
+            check_readiness(publisher, mission_id, plan, settings.readiness_fresh_s)
+        if publisher is None:
+            return None
+        try:
+            result = publisher.publish(mission_id, plan, start_unix_s, reaction=reaction)
+        except Exception as exc:
+            raise PublisherError(
+                Reason("publisher", f"publishing failed: {exc}", f"retry the {what}")
+            ) from exc
+        return dict(result) | {"reaction": reaction}
+
+    return publish
+
+
 @router.post(
     "/missions/{mission_id}/start",
     response_model=MissionOut,
@@ -432,20 +461,7 @@ async def start_mission(
         "on_agent_lost": body.on_agent_lost,
     }
 
-    def publish(plan: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
-        # checked while the store holds the mission: a refused start leaves it planned
-        if not body.force:
-            check_readiness(publisher, mission_id, plan, settings.readiness_fresh_s)
-        if publisher is None:
-            return None
-        try:
-            result = publisher.publish(mission_id, plan, start_unix_s, reaction=reaction)
-        except Exception as exc:
-            raise PublisherError(
-                Reason("publisher", f"publishing failed: {exc}", "retry the start")
-            ) from exc
-        return dict(result) | {"reaction": reaction}
-
+    publish = _guarded_publish(publisher, mission_id, body.force, settings, reaction, "start")
     served_map = getattr(publisher, "served_map", None)
     served = None if served_map is None else (lambda: served_map(mission_id))
     rec = await run_in_threadpool(store.start, mission_id, start, publish=publish, served=served)
@@ -625,18 +641,7 @@ async def resume_mission(
             earliest,
         )
 
-    def publish(resumed: PlanDocument, start_unix_s: float) -> dict[str, Any] | None:
-        if not body.force:
-            check_readiness(publisher, mission_id, resumed, settings.readiness_fresh_s)
-        if publisher is None:
-            return None
-        try:
-            result = publisher.publish(mission_id, resumed, start_unix_s, reaction=reaction)
-        except Exception as exc:
-            raise PublisherError(
-                Reason("publisher", f"publishing failed: {exc}", "retry the resume")
-            ) from exc
-        return dict(result) | {"reaction": reaction}
+    publish = _guarded_publish(publisher, mission_id, body.force, settings, reaction, "resume")
 
     served_map = getattr(publisher, "served_map", None)
     served = None if served_map is None else (lambda: served_map(mission_id))
