@@ -72,16 +72,7 @@ def plan(
     NoRouteError when no route can be found.
     """
     search = None
-    if scenario.route is None and scenario.initial_pose != scenario.reference_pose:
-        raise ScenarioError(
-            Reason(
-                "route",
-                "the route planner searches from the reference box only, and this scenario "
-                "starts where an earlier mission left the fleet",
-                "give the chained scenario a route (move_to, scale, yaw_deg phases)",
-            )
-        )
-    if scenario.route is None:
+    if scenario.route is None:  # searched from where the fleet is (scenario.initial_pose)
         search = plan_route(scenario, expired=expired)
         scenario = replace(scenario, route=search.steps)
     poses = route_poses(scenario)

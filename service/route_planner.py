@@ -95,7 +95,7 @@ class Shape:
     """The box's shape while it travels: per-axis scale and yaw."""
 
     scale: tuple[float, ...]
-    """Per-axis stretch relative to the start box, 1."""
+    """Per-axis stretch relative to the reference box (``scenario.start.size``), 1."""
     yaw_rad: float
     """Yaw, rad."""
 
@@ -116,6 +116,13 @@ class RouteResult:
     """Of those, how many had a route."""
     shapes: tuple[Shape, ...] = field(default=())
     """The travelling shapes in the order the route takes them (one unless the shape changes)."""
+
+
+def _start_shape(scenario: Scenario) -> Shape:
+    """The shape the fleet starts in: the initial pose's scale (relative to the reference box)
+    and yaw; scale 1 at the reference yaw for a first mission."""
+    origin = scenario.initial_pose
+    return Shape(tuple(origin.scale), origin.yaw_rad)
 
 
 def _box_points(half: np.ndarray, yaw: float) -> np.ndarray:
@@ -432,6 +439,27 @@ class _Space:
         r = max(float(np.linalg.norm(ha[:2])), float(np.linalg.norm(hb[:2])))
         return abs(b.yaw_rad - a.yaw_rad) * r + float(np.linalg.norm(hb - ha))
 
+    # -- boxes ------------------------------------------------------------------------------
+
+    def box_clearance(self, pose: BoxPose) -> tuple[float, str]:
+        """How far the box at ``pose`` is from the obstacles and the domain's boundary, m
+        (negative: a corner is outside the domain), and what is nearest (an obstacle's name, or
+        ``the domain's boundary``); exact."""
+        c = np.asarray(pose.center, dtype=float)[None, :]
+        y = np.array([pose.yaw_rad])
+        h = (np.asarray(pose.scale, dtype=float) * self.half0)[None, :]
+        d, idx = self.world.obstacle_clearance(c, y, h)
+        dd = self.world.domain_clearance(c, y, h)
+        if dd[0] < d[0]:
+            return float(dd[0]), "the domain's boundary"
+        if not self.world.obstacles:
+            return math.inf, "nothing"
+        return float(d[0]), f"obstacle {self.world.obstacles[int(idx[0])].name!r}"
+
+    def box_clear(self, pose: BoxPose) -> bool:
+        """Whether the box at ``pose`` keeps ``need`` m from obstacles and the domain."""
+        return self.box_clearance(pose)[0] >= self.need
+
     # -- swept boxes ------------------------------------------------------------------------
 
     def swept_clear(self, a: BoxPose, b: BoxPose) -> bool:
@@ -601,7 +629,7 @@ def _candidate_scales(scenario: Scenario, s_lo: float, s_hi: float) -> list[tupl
 
 
 def _candidate_yaws(scenario: Scenario) -> list[float]:
-    psi0 = scenario.start.yaw_rad
+    psi0 = scenario.initial_pose.yaw_rad
     yaws = [psi0]
     if scenario.goal.yaw_rad is not None:
         yaws.append(scenario.goal.yaw_rad)
@@ -622,8 +650,14 @@ def _candidate_yaws(scenario: Scenario) -> list[float]:
 
 
 def _candidate_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
+    """Travelling shapes to try one at a time; a chained start tries the shape the fleet is in
+    first (a fleet already contracted may keep that shape)."""
     scales = _candidate_scales(scenario, s_lo, s_hi)
-    return [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+    shapes = [Shape(s, y) for y in _candidate_yaws(scenario) for s in scales]
+    if scenario.initial_pose != scenario.reference_pose:
+        start = _start_shape(scenario)
+        shapes = [start, *(s for s in shapes if s != start)]
+    return shapes
 
 
 def _footprint(scenario: Scenario, shape: Shape) -> tuple:
@@ -649,9 +683,8 @@ def _distinct_boxes(scenario: Scenario, shapes: list[Shape]) -> list[Shape]:
 def _mixed_shapes(scenario: Scenario, s_lo: float, s_hi: float) -> list[Shape]:
     """The layers of the search with shape changes: the start's shape, the goal's, and at every
     candidate yaw the most contracted isotropic shape and the one-axis squashes."""
-    dim = scenario.dim
     scales = _candidate_scales(scenario, s_lo, s_hi)
-    start = Shape((1.0,) * dim, scenario.start.yaw_rad)
+    start = _start_shape(scenario)
     out = [start]
     if scenario.goal.size is not None or scenario.goal.yaw_rad is not None:
         out.append(_goal_shape(scenario, start))
@@ -675,7 +708,7 @@ def _goal_shape(scenario: Scenario, last: Shape) -> Shape:
 def _levels(scenario: Scenario, half_z: float, grow: float) -> list[float | None]:
     if scenario.dim == 2:
         return [None]
-    zs = {float(scenario.start.center[2]), float(scenario.goal.center[2])}
+    zs = {float(scenario.initial_pose.center[2]), float(scenario.goal.center[2])}
     bounds = sorted({z for ob in scenario.world.obstacles if ob.z_range for z in ob.z_range})
     dom = scenario.world.domain
     if dom is not None and dom.z_range is not None:
@@ -713,31 +746,40 @@ def _search(
     L = len(shapes)
     half_z = min(float(s.scale[2]) * space.half0[2] for s in shapes) if dim == 3 else 0.0
     zs = _levels(sc, half_z, space.grow)
-    start_xy = np.asarray(sc.start.center[:2], dtype=float)
+    start_pose = sc.initial_pose  # where the fleet is: the reference box for a first mission
+    start_box = _start_shape(sc)
+    start_xy = np.asarray(start_pose.center[:2], dtype=float)
     goal_xy = np.asarray(sc.goal.center[:2], dtype=float)
-    i_start = zs.index(None if dim == 2 else float(sc.start.center[2]))
+    i_start = zs.index(None if dim == 2 else float(start_pose.center[2]))
     i_goal = zs.index(None if dim == 2 else float(sc.goal.center[2]))
     free = [[space.free(s, None if z is None else (z, z)) for z in zs] for s in shapes]
-    start_box = Shape((1.0,) * dim, sc.start.yaw_rad)
-    start_pose = BoxPose(tuple(sc.start.center.tolist()), sc.start.yaw_rad, (1.0,) * dim)
 
     def covers(f: _Free, p: np.ndarray) -> bool:
         return not f.empty and bool(f.test.covers(Point(p)))
 
     starts = [ly for ly in range(L) if covers(free[ly][i_start], start_xy)]
+    # a chained start may rest closer to an obstacle than the configuration space's margin
+    # (a stop on a shortcut leg keeps only the swept-box margin): its box, checked exactly, is
+    # joined to the vertices it can translate to in a clear straight line
+    loose = [
+        ly
+        for ly in range(L)
+        if ly not in starts
+        and not free[ly][i_start].empty
+        and space.box_clear(BoxPose(start_pose.center, shapes[ly].yaw_rad, shapes[ly].scale))
+    ]
     goals = [ly for ly in range(L) if covers(free[ly][i_goal], goal_xy)]
     if L > 1:
         # with several layers, enter only those the start box can deform into in place (or
         # the start's own shape); one layer keeps the deformation to the first leg's shortcut
-        starts = [
-            ly
-            for ly in starts
-            if shapes[ly] == start_box
-            or space.swept_clear(
+        def enter(ly: int) -> bool:
+            return shapes[ly] == start_box or space.swept_clear(
                 start_pose, BoxPose(start_pose.center, shapes[ly].yaw_rad, shapes[ly].scale)
             )
-        ]
-    if not starts or not goals:
+
+        starts = [ly for ly in starts if enter(ly)]
+        loose = [ly for ly in loose if enter(ly)]
+    if not (starts or loose) or not goals:
         return None
     reflex = [[_reflex(f.region) for f in row] for row in free]
     pts: list[list[list[np.ndarray]]] = [[list(r[0]) for r in row] for row in reflex]
@@ -826,8 +868,20 @@ def _search(
         rows.append(node(a, k, p))
         cols.append(node(b, k, p))
         wts.append(space.morph_cost(shapes[a], shapes[b]))
+    for ly in loose:  # the start joined to what it reaches in a clear translation
+        s = shapes[ly]
+        here = BoxPose(start_pose.center, s.yaw_rad, s.scale)
+        targets = [i for i, (ly2, k, _) in enumerate(nodes) if ly2 == ly and k == i_start]
+        entry = node(ly, i_start, start_xy)
+        for idx in targets:
+            q = nodes[idx][2]
+            there = BoxPose((*q.tolist(), *start_pose.center[2:]), s.yaw_rad, s.scale)
+            if space.swept_clear(here, there):
+                rows.append(entry)
+                cols.append(idx)
+                wts.append(float(np.linalg.norm(q - start_xy)))
     source, sink = len(nodes), len(nodes) + 1
-    for ly in starts:
+    for ly in [*starts, *loose]:
         rows.append(source)
         cols.append(node(ly, i_start, start_xy))
         wts.append(space.morph_cost(start_box, shapes[ly]))
@@ -852,8 +906,7 @@ def _search(
 
 
 def _poses_for(scenario: Scenario, shapes: Sequence[Shape], path: list[_Waypoint]) -> list[BoxPose]:
-    dim = scenario.dim
-    start = BoxPose(tuple(scenario.start.center.tolist()), scenario.start.yaw_rad, (1.0,) * dim)
+    start = scenario.initial_pose
     g = _goal_shape(scenario, shapes[path[-1].layer])
     goal = BoxPose(tuple(scenario.goal.center.tolist()), g.yaw_rad, g.scale)
     mids = [
@@ -973,6 +1026,20 @@ def plan_route(
     """
     s_lo, s_hi = contraction_limits(scenario)
     space = _Space(scenario)
+    origin = scenario.initial_pose
+    g = _goal_shape(scenario, _start_shape(scenario))
+    if BoxPose(tuple(scenario.goal.center.tolist()), g.yaw_rad, g.scale) == origin:
+        raise ScenarioError(
+            Reason(
+                "goal",
+                f"the fleet is already at the goal (its pose {origin.to_dict()} is the goal "
+                "box's): there is no route to plan",
+                "give a goal elsewhere, or fly nothing",
+            )
+        )
+    unclear = _start_not_clear(scenario, space)
+    if unclear is not None:
+        raise NoRouteError(unclear)
     hull_X = _extreme_points(scenario.positions[scenario.stats.hull])
     best: tuple[float, list[BoxPose], tuple[Shape, ...]] | None = None
     tried = found = 0
@@ -1058,13 +1125,15 @@ def planning_margin(scenario: Scenario) -> float:
 
 
 def _frame(scenario: Scenario) -> Polygon:
-    pts = [scenario.start.center[:2], scenario.goal.center[:2]]
+    origin = scenario.initial_pose
+    pts = [np.asarray(origin.center[:2], dtype=float), scenario.goal.center[:2]]
     for ob in scenario.world.obstacles:
         b = ob.polygon.bounds
         pts += [np.array(b[:2]), np.array(b[2:])]
     pts_a = np.array(pts)
     lo, hi = pts_a.min(axis=0), pts_a.max(axis=0)
-    pad = float(np.max(hi - lo)) + 2 * float(np.max(scenario.start.size)) + 1.0
+    reach = float(np.max(scenario.start.size)) * max(1.0, *origin.scale)  # the start box's size
+    pad = float(np.max(hi - lo)) + 2 * reach + 1.0
     return box(lo[0] - pad, lo[1] - pad, hi[0] + pad, hi[1] + pad)
 
 
@@ -1079,7 +1148,7 @@ def _passage_levels(scenario: Scenario) -> list[float | None]:
     if w.domain is not None and w.domain.z_range is not None:
         z_lo, z_hi = w.domain.z_range
         bounds |= {z_lo, z_hi}
-    zs = {float(scenario.start.center[2]), float(scenario.goal.center[2])}
+    zs = {float(scenario.initial_pose.center[2]), float(scenario.goal.center[2])}
     zs |= {0.5 * (a + b) for a, b in itertools.pairwise(sorted(bounds)) if z_lo <= a < b <= z_hi}
     out: list[float | None] = [*sorted(zs)]
     return out
@@ -1090,7 +1159,8 @@ def narrowest_passage_m(scenario: Scenario) -> float:
     largest radius of a disc that can travel from one to the other (in 3-D a flat disc that may
     also change altitude wherever that is clear, so a window above or below counts)."""
     w = scenario.world
-    start, goal = Point(scenario.start.center[:2]), Point(scenario.goal.center[:2])
+    origin = scenario.initial_pose.center
+    start, goal = Point(origin[:2]), Point(scenario.goal.center[:2])
     region = w.domain.polygon if w.domain is not None else _frame(scenario)
     zs = _passage_levels(scenario)
 
@@ -1113,7 +1183,7 @@ def narrowest_passage_m(scenario: Scenario) -> float:
 
     level_obs = [blocking(z, z) for z in zs]
     trans_obs = [blocking(z0, z1) for z0, z1 in itertools.pairwise(zs)]
-    i_start = zs.index(None if scenario.dim == 2 else float(scenario.start.center[2]))
+    i_start = zs.index(None if scenario.dim == 2 else float(origin[2]))
     i_goal = zs.index(None if scenario.dim == 2 else float(scenario.goal.center[2]))
 
     def free_parts(obs, r: float) -> list[Polygon]:
@@ -1168,6 +1238,25 @@ def narrowest_passage_m(scenario: Scenario) -> float:
         mid = 0.5 * (lo + hi)
         lo, hi = (mid, hi) if connected(mid) else (lo, mid)
     return 2 * lo
+
+
+def _start_not_clear(scenario: Scenario, space: _Space) -> Reason | None:
+    """Why the route cannot start where the fleet is, or None: its box (at the initial pose)
+    must keep the swept-box margin (radius + tracking budget + half the planning margin) from
+    every obstacle and inside the domain, as every leg the planner returns does."""
+    d, what = space.box_clearance(scenario.initial_pose)
+    if d >= space.need:
+        return None
+    chained = scenario.initial_pose != scenario.reference_pose
+    pose = scenario.initial_pose.to_dict() if chained else None
+    who = f"the fleet's current pose {pose}" if chained else "the start box"
+    return Reason(
+        "start.pose" if scenario.chained else "start",
+        f"{who} is not clear: its box is {d:.4g} m from {what}, and the route planner keeps "
+        f"{space.need:.4g} m (radius + tracking budget + half its planning margin): short by "
+        f"{space.need - d:.3g} m",
+        f"move {what} away from the fleet, plan from a pose clear of it, or give a route by hand",
+    )
 
 
 def _why_no_route(scenario: Scenario, s_lo: float, tried: int, ran_out: bool) -> Reason:
