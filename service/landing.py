@@ -12,9 +12,9 @@ The landing altitude.  The swarm is an affine image of the agents' reference pos
 (x_i = Q X_i + D, with Q's vertical row S_z e_z: the yaw is about z), so the lowest agent's
 height under a pose with centre c and scale S is c_z + S_z min_i (X_iz - Xbar_z), Xbar the
 reference box's centre.  The landing puts the lowest agent ``clearance_m`` above the floor (the
-domain's lower z bound when the domain has a z range, else 0 m; by default the clearance is the
-agent radius plus the tracking budget, :attr:`service.scenario.Scenario.inflation_m`, which is
-what the certificate asks of the domain).
+domain's lower z bound when the domain has a z range, else 0 m, which then no certificate check
+backs; by default the clearance is the agent radius plus the tracking budget,
+:attr:`service.scenario.Scenario.inflation_m`, which is what the certificate asks of the domain).
 
 The certificate proves obstacle and domain clearance for the containment box (the image of the
 reference box), not for the agents, so a box whose agents do not fill it vertically (the case
@@ -27,13 +27,14 @@ ends at floor + clearance + e, with e = S_z (h_z + min_i (X_iz - Xbar_z)) + the 
 h_z the tightened half edge: e = 0 to rounding for a swarm symmetric about the centre height,
 at most 1e-6 m x max(1, S_z) for a flat layer (the thinnest box a scenario may have), and more
 only when the agents are not symmetric about the reference centre height (the box's lower face is
-then what decides).  :func:`landed_lowest_agent_z_m` gives the exact figure.
+then what decides).  :func:`landing_geometry` gives the exact figure (``lowest_landed_z_m``).
 
 When the descent is not certifiable (an obstacle below the rest pose, the domain), the returned
 plan's certificate is not ok: the caller checks ``certificate.ok`` and, if not, holds at the rest
 pose, reporting the certificate's reasons.  A landed box that itself meets an obstacle or leaves
-the domain is refused before planning (ScenarioError, field ``t_h``).  A 2-D fleet holds after an
-abort (ScenarioError, field ``dim``), and so does one already down (field ``t_h``).
+the domain is refused before planning (ScenarioError, field ``t_h``; so is a ``clearance_m``
+below the inflation over a domain floor, which the landed box could not keep).  A 2-D fleet
+holds after an abort (ScenarioError, field ``dim``), and so does one already down (``t_h``).
 
 Pure: no I/O, no clocks.
 """

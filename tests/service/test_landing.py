@@ -191,3 +191,22 @@ def test_a_negative_clearance_is_refused_naming_it(first) -> None:
         with pytest.raises(ScenarioError) as e:
             landing_plan(first, 0.0, clearance_m=bad)
         assert [r.field for r in e.value.reasons] == ["clearance_m"]
+
+
+def test_a_clearance_below_the_inflation_over_a_domain_floor_is_refused_naming_t_h(first) -> None:
+    with pytest.raises(ScenarioError) as e:
+        landing_plan(first, 0.0, clearance_m=first.scenario.inflation_m - 0.01)
+    assert [r.field for r in e.value.reasons] == ["t_h"]
+    assert "not inside the domain" in e.value.reasons[0].message
+
+
+def test_without_a_domain_the_floor_is_0_m() -> None:
+    raw = example(CASE_3D)
+    del raw["domain"]
+    p = plan_scenario(raw)
+    landing = landing_plan(p, LEG_2_PEAK_S)
+    assert landing.certificate.ok
+    assert landing.certificate.min_domain_clearance_m is None  # nothing to prove it against
+    _, x = _flight(landing)
+    lowest = float(np.min(x[-1, :, 2]))
+    assert lowest == pytest.approx(p.scenario.inflation_m + _excess_m(p, landing), abs=1e-9)
