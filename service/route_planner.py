@@ -37,6 +37,11 @@ Method (deterministic: no random sampling, so a scenario always gives the same p
    (or, for two shapes of the same yaw, the box of their larger extents).  Dijkstra then picks
    where to change shape; the deformation becomes its own phase unless the shortcut merges it.
 
+The search starts where the fleet is, :attr:`Scenario.initial_pose`: the reference box for a first
+mission, the rest pose for a chained one (shapes stay relative to the reference box; the fleet's
+own shape is then the first candidate, and a start inside the configuration space's margin but
+clear by the swept-box margin joins the graph by exact clear translations).
+
 When no candidate has a route, :class:`NoRouteError` says why: the narrowest passage between start
 and goal (the widest disc that can travel from one to the other) against the width the swarm needs
 contracted as far as its spacing allows.

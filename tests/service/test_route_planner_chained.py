@@ -149,6 +149,21 @@ def test_a_contracted_fleet_may_keep_its_shape(auto_2d) -> None:
     assert q.route_search.shapes[0].yaw_rad == rest.yaw_rad
 
 
+def test_the_way_back_from_the_goal_is_searched_from_the_final_pose(hand_2d) -> None:
+    """A chained mission from where the case study ends (contracted at the goal) back to its
+    start box, with no route: it used to be refused (the planner searched from the reference
+    box only)."""
+    doc = copy.deepcopy(hand_2d.scenario.document)
+    del doc["route"]
+    end = hand_2d.motion_map.final_pose
+    doc["start"] = {"pose": end.to_dict(), "reference": reference_box_document(hand_2d.scenario)}
+    doc["goal"] = {"center": [0.0, 0.0], "size": [2.0, 2.0], "yaw_deg": 0.0}
+    q = plan(load_scenario(doc), brakes=True)
+    assert_certified_from_rest(q, end)
+    assert q.motion_map.final_pose == q.scenario.reference_pose
+    assert q.motion_map.to_dict()["version"] == 3  # its first pose is away from the reference
+
+
 POP_UP = {  # across the way from above O1 down to the goal; the gap at x 10-11 stays open
     "name": "pop-up",
     "polygon": [[6.3, -1.3], [10.0, -1.3], [10.0, -0.9], [6.3, -0.9]],
