@@ -43,6 +43,16 @@ certified map):
   reports the map's final pose as its setpoint, a stop its rest pose, ``withdrawn`` the
   position where the vehicle was when it began to hold.
 
+Clocks: setpoints are evaluated, and telemetry stamped, on the fleet's clock (the bridge's clock
+plus the offset to the server's, as an agent's).  The vehicle stamps its samples with its own
+clock (``time_boot_ms``), which neither starts at the epoch nor runs at wall rate (PX4 SITL's
+ran 1.5 % slow): the bridge answers the vehicle's TIMESYNC and PING requests, sends TIMESYNC
+requests of its own and fits the vehicle's clock, offset and rate, against its own
+(:mod:`firmware_sim.mavlink.timesync`); each sample's time is its ``time_boot_ms`` mapped
+through that fit (:func:`sample_time`), never later than its arrival, or its arrival time while
+no fit is good to ``max_clock_offset_s``.  Setpoints carry the vehicle's clock of their instant
+in ``time_boot_ms`` once the fit is known.
+
 Frames: the plan's frame and the vehicle's local frame are both ENU; ``origin_enu`` is the plan
 position of the local frame's origin (the vehicle's home), so ``plan = local + origin``.
 
@@ -81,6 +91,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     VehicleTelemetry,
 )
+from firmware_sim.mavlink.timesync import LinkClock, LinkClockCounters, VehicleClockFit
 from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, stop_in_force
 
@@ -252,29 +263,21 @@ class Approach:
         return p, _triple(s1 * d for d in dv), _triple(s2 * d for d in dv)
 
 
-class BootClock:
-    """Maps a vehicle's time since boot to the bridge's clock.
+def sample_time(
+    fit: VehicleClockFit | None, rx_s: float, time_boot_ms: int, max_uncertainty_s: float
+) -> float:
+    """The bridge-clock time (s) at which a vehicle sample stamped time_boot_ms (ms, the
+    vehicle's clock) was taken, given that it arrived at rx_s (s, the bridge's clock).
 
-    The offset is the smallest (arrival time - boot time) seen: the sample that travelled
-    fastest.  A boot time that goes backwards (the vehicle rebooted) starts afresh.
+    fit: the fit of the vehicle's clock (:mod:`firmware_sim.mavlink.timesync`), or None.
+    max_uncertainty_s: a fit less certain than this (s) is not used.
+    With a usable fit the stamp is mapped through it (offset and drift), and never put after
+    the arrival (a sample is not taken after it arrived); without one it is the arrival time,
+    an upper bound that errs by the link's latency only (never by the vehicle's drift).
     """
-
-    def __init__(self) -> None:
-        self.offset_s: float | None = None
-        """Bridge clock minus vehicle boot time, s; None before the first sample."""
-        self._last_boot_ms: int | None = None
-
-    def to_local(self, rx_s: float, time_boot_ms: int) -> float:
-        """The bridge-clock time (s) at which a sample stamped time_boot_ms (ms) was taken,
-        given that it arrived at rx_s (s)."""
-        boot_s = time_boot_ms / 1000.0
-        if self._last_boot_ms is not None and time_boot_ms < self._last_boot_ms:
-            self.offset_s = None
-        self._last_boot_ms = time_boot_ms
-        o = rx_s - boot_s
-        if self.offset_s is None or o < self.offset_s:
-            self.offset_s = o
-        return boot_s + self.offset_s
+    if fit is None or fit.uncertainty_s > max_uncertainty_s:
+        return rx_s
+    return min(fit.to_local(time_boot_ms / 1000.0), rx_s)
 
 
 class BridgeCore:
@@ -584,6 +587,13 @@ class BridgeStats:
     """CPU time of the loop's thread, s."""
     wall_s: float = 0.0
     """Wall time, s."""
+    vehicle_clock: VehicleClockFit | None = None
+    """The last fit of the vehicle's clock against the bridge's (None: no TIMESYNC answer)."""
+    link_clock: LinkClockCounters = field(default_factory=LinkClockCounters)
+    """TIMESYNC and PING answered and asked."""
+    samples_stamped_by_arrival: int = 0
+    """Samples stamped with their arrival time: no usable fit of the vehicle's clock yet, or
+    the fit put them after their arrival."""
 
 
 class BridgeRunner:
@@ -625,7 +635,12 @@ class BridgeRunner:
         self.history: list[ClientStatus] = []
         """Every status of every client, in order."""
         self.client: OffboardClient | None = None
-        self.boot_clock = BootClock()
+        self.link_clock = LinkClock(config.offboard.target_system, config.offboard.target_component)
+        """TIMESYNC and PING with the vehicle, and the fit of its clock (module doc of
+        :mod:`firmware_sim.mavlink.timesync`)."""
+        self.stats.link_clock = self.link_clock.counters
+        self._fit: VehicleClockFit | None = None
+        self._next_clock_log_s: float | None = None
         self._q: tuple[float, float, float, float] | None = None
         self._thrust_norm: float | None = None
         self._pending_rejections: deque[Rejection] = deque()  # filled on a Zenoh thread
@@ -659,7 +674,10 @@ class BridgeRunner:
         return local_s if c is None else local_s + c.offset_s
 
     def _telemetry(self, vt: VehicleTelemetry) -> None:
-        t = self._fleet_time(self.boot_clock.to_local(vt.time_s, vt.time_boot_ms))
+        t_local = sample_time(self._fit, vt.time_s, vt.time_boot_ms, self.config.max_clock_offset_s)
+        if t_local == vt.time_s:
+            self.stats.samples_stamped_by_arrival += 1
+        t = self._fleet_time(t_local)
         thrust = None
         if self._q is not None and vt.thrust_N is not None:
             thrust = thrust_vector_enu(self._q, vt.thrust_N)
@@ -679,9 +697,28 @@ class BridgeRunner:
             now_s=now_s,
             on_status=self._status,
             on_telemetry=self._telemetry,
+            vehicle_time_ms=self._vehicle_time_ms,
         )
         self.client = client
         return client
+
+    def _vehicle_time_ms(self, local_s: float) -> int | None:
+        """The vehicle's clock (ms since its boot) at bridge time local_s (s), None unknown."""
+        fit = self._fit
+        if fit is None or fit.uncertainty_s > self.config.max_clock_offset_s:
+            return None
+        return max(0, int(fit.to_vehicle(local_s) * 1000.0)) & 0xFFFFFFFF
+
+    def _update_clock(self, now_s: float) -> None:
+        self._fit = fit = self.link_clock.fit(now_s)
+        self.stats.vehicle_clock = fit
+        if fit is None:
+            return
+        if self._next_clock_log_s is None:
+            self._next_clock_log_s = now_s + 2.0  # the first report after the fast exchanges
+        if now_s >= self._next_clock_log_s:
+            self._next_clock_log_s = now_s + 10.0
+            log.info("%s: %s", self.config.agent_id, describe_fit(fit, self.link_clock.counters))
 
     def _publish_rejections(self) -> None:
         while self._pending_rejections:
@@ -756,12 +793,15 @@ class BridgeRunner:
                     if m.get_type() == "ATTITUDE_TARGET" and m.get_srcSystem() == oc.target_system:
                         with contextlib.suppress(pk.PacketError):
                             self._q = pk.parse_attitude_target(m).q
+                    out.send(self.link_clock.handle(m, t))
                     client.handle(m, t)
                 self._publish_rejections()
                 now = self.clock()
                 self.core.clock = self.clock_sync.estimate(now)
+                self._update_clock(now)
                 if client.state == ClientState.ACTIVE:
                     self.core.engaged(self._fleet_time(now), self.receiver.current())
+                out.send(self.link_clock.tick(now))
                 out.send(client.tick(now))
                 if client.finished:
                     vm = self.receiver.current()
@@ -790,7 +830,11 @@ class BridgeRunner:
                         log.info("%s: new map to fly; engaging again", c.agent_id)
                         self.core.approach = None
                         client = self._new_client(now)
-                wait_readable(conn, min(client.next_wakeup_s(self.clock()), 0.05))
+                now = self.clock()
+                wait_readable(
+                    conn,
+                    min(client.next_wakeup_s(now), self.link_clock.next_wakeup_s(now), 0.05),
+                )
         finally:
             if self.client is not None:
                 self.stats.setpoints_sent = self._sent_before + self.client.stream.sent
@@ -804,6 +848,32 @@ class BridgeRunner:
             self.receiver.close()
             self.clock_sync.close()
             self.stats.cpu_s = time.thread_time() - cpu0
+            if self.stats.vehicle_clock is not None:
+                log.info(
+                    "%s: %s",
+                    c.agent_id,
+                    describe_fit(self.stats.vehicle_clock, self.link_clock.counters),
+                )
 
             self.stats.wall_s = self.clock() - start
         return self.stats
+
+
+def describe_fit(fit: VehicleClockFit, counters: LinkClockCounters | None = None) -> str:
+    """One line on the vehicle's clock, for logs (``vehicle clock: rate ...``)."""
+    rate = (
+        f"rate {fit.rate:.5f} of ours (+-{fit.rate_stderr:.1e})"
+        if fit.rate_known
+        else "rate not yet fitted (taken as 1)"
+    )
+    text = (
+        f"vehicle clock: {rate}, offset uncertainty {fit.uncertainty_s * 1000:.2f} ms from "
+        f"{fit.exchanges} TIMESYNC exchanges over {fit.span_s:.1f} s ({fit.rejected} rejected "
+        f"for slow round trips; median round trip {fit.median_rtt_s * 1000:.2f} ms)"
+    )
+    if counters is not None:
+        text += (
+            f"; answered {counters.timesync_answered} TIMESYNC and {counters.pings_answered} "
+            "PING requests"
+        )
+    return text

@@ -16,10 +16,12 @@ The sequence is the one PX4 requires: wait for the vehicle's HEARTBEAT; stream
 SET_POSITION_TARGET_LOCAL_NED (type_mask 3072, MAV_FRAME_LOCAL_NED) at ``rate_hz`` for
 ``prestream_s``; request OFFBOARD (DO_SET_MODE); then arm; then keep streaming.  Every command
 is retried within bounds (``max_attempts`` sends, ``ack_timeout_s`` apart when unanswered,
-``retry_interval_s`` apart when refused).  If the vehicle leaves OFFBOARD (pilot, failsafe) the
-client asks for it again up to ``max_reengagements`` times; if it is disarmed by someone else it
-stops.  When the source ends it stops streaming and asks for HOLD.  Every change of state is
-reported as a :class:`ClientStatus` (``on_status``); each LOCAL_POSITION_NED becomes a
+``retry_interval_s`` apart when refused; arming answered TEMPORARILY_REJECTED, PX4's answer
+while its health checks settle, is retried for ``arm_settle_s`` from the first arm request).
+If the vehicle leaves OFFBOARD (pilot, failsafe) the client asks for it again up to
+``max_reengagements`` times; if it is disarmed by someone else it stops.  When the source ends
+it stops streaming and asks for HOLD.  Every change of state is reported as a
+:class:`ClientStatus` (``on_status``); each LOCAL_POSITION_NED becomes a
 :class:`VehicleTelemetry` in ENU (``on_telemetry``), ready to relay.
 """
 
@@ -116,6 +118,10 @@ class OffboardConfig:
     """Altitude (ENU z, m) for 2-D sources; None refuses 2-D setpoints."""
     max_thrust_N: float | None = None
     """The vehicle's maximum thrust, N, to turn ATTITUDE_TARGET.thrust into newtons."""
+    arm_settle_s: float = 30.0
+    """How long arming answered TEMPORARILY_REJECTED is retried, s, from the first arm request,
+    beyond ``max_attempts`` (PX4 refuses so until EKF2 and its health checks settle, 5 to 10 s
+    after boot); a DENIED or unanswered arm still fails after ``max_attempts``."""
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "connect_timeout_s", "ack_timeout_s", "link_timeout_s",
@@ -127,7 +133,7 @@ class OffboardConfig:
             raise OffboardConfigError(
                 f"rate_hz: PX4 needs more than 2 Hz, got {self.rate_hz}; use 20 or more"
             )
-        for name in ("prestream_s", "retry_interval_s"):
+        for name in ("prestream_s", "retry_interval_s", "arm_settle_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise OffboardConfigError(f"{name}: must be a finite number >= 0, got {v}")
@@ -222,6 +228,10 @@ class _Pending:
     next_send_s: float = -math.inf
     awaiting_ack: bool = False
     last_result: str = "no answer"
+    first_send_s: float | None = None
+    patience_s: float = 0.0
+    """TEMPORARILY_REJECTED answers are retried this long from first_send_s, s."""
+    temporarily_rejected: bool = False
 
 
 @dataclass
@@ -248,8 +258,12 @@ class OffboardClient:
         now_s: float,
         on_status: Callable[[ClientStatus], None] | None = None,
         on_telemetry: Callable[[VehicleTelemetry], None] | None = None,
+        vehicle_time_ms: Callable[[float], int | None] | None = None,
     ) -> None:
         self.config = config or OffboardConfig()
+        self.vehicle_time_ms = vehicle_time_ms
+        """Maps the client's clock (s) to the vehicle's (ms since boot) for the setpoints'
+        time_boot_ms; None, or a None answer: ms since this client started."""
         self.setpoints = setpoints
         self.on_status = on_status
         self.on_telemetry = on_telemetry
@@ -396,6 +410,7 @@ class OffboardClient:
             self._pending = None
             p.on_accept(now_s)
             return
+        p.temporarily_rejected = ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
         p.last_result = pk.result_name(ack.result)
         if self.vehicle.last_text:
             p.last_result += f" ({self.vehicle.last_text})"
@@ -453,6 +468,7 @@ class OffboardClient:
             lambda k: pk.build_arm(c.target_system, c.target_component, True, confirmation=k),
             lambda now: self._goto(ClientState.ACTIVE, "armed and in OFFBOARD, streaming", now),
             next_send_s=at_s,
+            patience_s=c.arm_settle_s,
         )
 
     def _request_hold(self, at_s: float) -> None:
@@ -474,15 +490,24 @@ class OffboardClient:
             p.last_result = "no COMMAND_ACK"
         if p.awaiting_ack or now_s < p.next_send_s:
             return []
-        if p.attempts >= self.config.max_attempts:
+        patient = (
+            p.temporarily_rejected
+            and p.first_send_s is not None
+            and now_s - p.first_send_s < p.patience_s
+        )
+        if p.attempts >= self.config.max_attempts and not patient:
             self._pending = None
             why = f"{p.name} failed after {p.attempts} attempts: {p.last_result}"
+            if p.temporarily_rejected and p.patience_s > 0:
+                why += f" (retried for {p.patience_s:g} s)"
             if self._state == ClientState.ENDING:
                 self._goto(ClientState.DONE, f"source ended; {why}", now_s)
             else:
                 self._fail(why, now_s)
             return []
         msg = p.build(min(p.attempts, 255))
+        if p.first_send_s is None:
+            p.first_send_s = now_s
         p.attempts += 1
         p.awaiting_ack = True
         p.next_send_s = now_s + self.config.ack_timeout_s
@@ -569,8 +594,11 @@ class OffboardClient:
             st.last_source_error = str(exc)
             return None
         c = self.config
+        boot_ms = None if self.vehicle_time_ms is None else self.vehicle_time_ms(now_s)
+        if boot_ms is None:
+            boot_ms = int((now_s - self._start_s) * 1000.0)
         msg = pk.build_set_position_target_local_ned(
-            int((now_s - self._start_s) * 1000.0), c.target_system, c.target_component, p, v, a
+            boot_ms, c.target_system, c.target_component, p, v, a
         )
         st.sent += 1
         if st.first_s is None:

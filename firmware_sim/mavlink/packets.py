@@ -767,9 +767,97 @@ def parse_statustext(msg: Message) -> StatusText:
     return StatusText(msg.severity, msg.text)
 
 
+_INT64 = (-(1 << 63), (1 << 63) - 1)
+
+
 def build_timesync(tc1: int, ts1: int) -> Message:
-    """TIMESYNC: tc1 and ts1, ns (a reply carries the request's ts1 and our time in tc1)."""
+    """TIMESYNC: tc1 and ts1, ns (a reply carries the request's ts1 and our time in tc1).
+
+    A request is ``build_timesync(0, our_time_ns)``; the answer to a request whose ts1 is
+    theirs is ``build_timesync(our_time_ns, their_ts1)``.  Both are signed 64-bit integers.
+    """
+    for name, value in (("tc1", tc1), ("ts1", ts1)):
+        if not _INT64[0] <= int(value) <= _INT64[1]:
+            raise PacketError(f"TIMESYNC.{name}: must fit a signed 64-bit integer (ns)")
     return mav.MAVLink_timesync_message(int(tc1), int(ts1))
+
+
+@dataclass(frozen=True)
+class Timesync:
+    """A received TIMESYNC (MAVLink's time synchronisation protocol)."""
+
+    tc1_ns: int
+    """0 in a request; in a reply, the answerer's time when it answered, ns."""
+    ts1_ns: int
+    """In a request, the asker's time when it asked, ns; a reply echoes it."""
+
+    @property
+    def is_request(self) -> bool:
+        """True for a request (tc1 == 0): it wants an answer."""
+        return self.tc1_ns == 0
+
+
+def parse_timesync(msg: Message) -> Timesync:
+    """A TIMESYNC as a :class:`Timesync`; a negative time is refused (:class:`PacketError`)."""
+    _expect(msg, "TIMESYNC")
+    tc1, ts1 = int(msg.tc1), int(msg.ts1)
+    if tc1 < 0 or ts1 < 0:
+        raise PacketError(f"TIMESYNC: times must be >= 0 ns, got tc1={tc1}, ts1={ts1}")
+    return Timesync(tc1, ts1)
+
+
+def build_timesync_reply(request: Timesync, now_ns: int) -> Message:
+    """The answer to a TIMESYNC request: tc1 = now_ns (our time, ns, > 0), ts1 = theirs."""
+    if not request.is_request:
+        raise PacketError("TIMESYNC: only a request (tc1 == 0) is answered")
+    if now_ns <= 0:
+        raise PacketError(f"TIMESYNC.tc1: our time must be > 0 ns, got {now_ns}")
+    return build_timesync(now_ns, request.ts1_ns)
+
+
+@dataclass(frozen=True)
+class Ping:
+    """A received PING (MAVLink's ping protocol)."""
+
+    time_usec: int
+    """The pinger's timestamp, us (echoed by the answer)."""
+    seq: int
+    """The ping's sequence number, 0..2^32-1 (echoed)."""
+    target_system: int
+    """0 in a request (to everyone); in an answer, the pinger's system id."""
+    target_component: int
+    """0 in a request; in an answer, the pinger's component id."""
+
+    @property
+    def is_request(self) -> bool:
+        """True for a request (target system and component 0): it wants an answer."""
+        return self.target_system == 0 and self.target_component == 0
+
+
+def build_ping(
+    time_usec: int, seq: int, target_system: int = 0, target_component: int = 0
+) -> Message:
+    """PING: time_usec (us), seq; targets 0 for a request, the pinger's ids for an answer."""
+    if not 0 <= time_usec < 1 << 64:
+        raise PacketError(f"PING.time_usec: must be in 0..2^64-1 us, got {time_usec}")
+    if not 0 <= seq < 1 << 32:
+        raise PacketError(f"PING.seq: must be in 0..2^32-1, got {seq}")
+    return mav.MAVLink_ping_message(int(time_usec), int(seq), target_system, target_component)
+
+
+def parse_ping(msg: Message) -> Ping:
+    """A PING as a :class:`Ping`."""
+    _expect(msg, "PING")
+    return Ping(int(msg.time_usec), int(msg.seq), int(msg.target_system),
+                int(msg.target_component))  # fmt: skip
+
+
+def build_ping_reply(request: Ping, sender_system: int, sender_component: int) -> Message:
+    """The answer to a PING request from (sender_system, sender_component): the same
+    time_usec and seq, targeted at the sender (MAVLink's ping protocol)."""
+    if not request.is_request:
+        raise PacketError("PING: only a request (targets 0) is answered")
+    return build_ping(request.time_usec, request.seq, sender_system, sender_component)
 
 
 # -- parameters ---------------------------------------------------------------------------------

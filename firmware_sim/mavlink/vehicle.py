@@ -16,7 +16,13 @@ or COMMAND_INT; arm and disarm (400); DO_SET_MODE (176) to OFFBOARD and HOLD; RE
 (512), REQUEST_AUTOPILOT_CAPABILITIES (520) and SET_MESSAGE_INTERVAL (511); SYS_STATUS with the
 pre-arm check passing, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_TARGET (whose
 ``thrust`` is |T| / max thrust), GLOBAL_POSITION_INT, HOME_POSITION, GPS_RAW_INT; the parameter
-protocol for :data:`PARAMETERS`; TIMESYNC replies.
+protocol for :data:`PARAMETERS`; TIMESYNC replies; and, as PX4 does, TIMESYNC requests of its own
+(``timesync_rate_hz``, default 10 Hz) and PING requests (``ping_rate_hz``, 1 Hz).
+
+Clock: the vehicle's clock (``time_boot_ms`` and every other stamp it sends, its TIMESYNC
+replies and requests) runs at ``clock_rate`` times the clock it is driven with (default 1.0;
+PX4 SITL's lockstep clock ran at about 0.985 of wall time), as a real vehicle's clock drifts;
+the physics runs on the driving clock.
 
 Offboard rules (PX4's): SET_POSITION_TARGET_LOCAL_NED is stored whatever the mode; OFFBOARD is
 refused (``MAV_RESULT_DENIED``) unless setpoints have arrived at more than 2 Hz (no gap over
@@ -154,6 +160,13 @@ class VehicleConfig:
     """Initial SIM_ARM_REFUSE: arming requests to refuse (-1 all)."""
     rates_hz: tuple[tuple[int, float], ...] = DEFAULT_RATES_HZ
     """Telemetry stream rates, (message id, Hz)."""
+    clock_rate: float = 1.0
+    """The vehicle's clock runs this many seconds per second of the driving clock, 1
+    (0.5..2; 0.985 imitates PX4 SITL's lockstep clock)."""
+    timesync_rate_hz: float = 10.0
+    """Its own TIMESYNC requests, Hz (0: none; PX4 sends about 10)."""
+    ping_rate_hz: float = 1.0
+    """Its own PING requests, Hz (0: none; PX4 sends 1)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
@@ -164,6 +177,12 @@ class VehicleConfig:
             raise ValueError(f"start_enu: z must be >= 0 (the ground), got {self.start_enu[2]}")
         if not self.physics_rate_hz > 0:
             raise ValueError(f"physics_rate_hz: must be > 0, got {self.physics_rate_hz}")
+        if not (math.isfinite(self.clock_rate) and 0.5 <= self.clock_rate <= 2.0):
+            raise ValueError(f"clock_rate: must be in [0.5, 2] (1 = exact), got {self.clock_rate}")
+        for name in ("timesync_rate_hz", "ping_rate_hz"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 100.0):
+                raise ValueError(f"{name}: must be in [0, 100] Hz (0: none), got {v}")
 
 
 @dataclass
@@ -235,6 +254,11 @@ class SimulatedPX4:
         self._drop_notice_due = now_s
         self._drop_notice_pending = False
         self._outbox: list[Message] = []
+        self._timesync_due = now_s
+        self._ping_due = now_s
+        self._ping_seq = 0
+        self.timesync_replies: list[tuple[float, int, int]] = []
+        """Answers to its TIMESYNC requests: (arrival s, tc1 ns, ts1 ns), the last 1000."""
 
     # -- queries ------------------------------------------------------------------------------
 
@@ -256,9 +280,17 @@ class SimulatedPX4:
             raise ValueError(f"{name}: must be in [{spec.minimum}, {spec.maximum}], got {value}")
         self._params[name] = v
 
+    def vehicle_time_s(self, now_s: float) -> float:
+        """The vehicle's own clock, s since boot, at now_s (s of the driving clock): it runs at
+        ``clock_rate``."""
+        return (now_s - self.boot_s) * self.config.clock_rate
+
     def time_boot_ms(self, now_s: float) -> int:
-        """Milliseconds since boot at now_s (s)."""
-        return int((now_s - self.boot_s) * 1000.0) & 0xFFFFFFFF
+        """Milliseconds since boot on the vehicle's clock at now_s (s)."""
+        return int(self.vehicle_time_s(now_s) * 1000.0) & 0xFFFFFFFF
+
+    def _usec(self, now_s: float) -> int:
+        return int(self.vehicle_time_s(now_s) * 1e6)
 
     def stream_ok(self, now_s: float) -> bool:
         """True when setpoints stream fast enough, long enough, for OFFBOARD to be accepted."""
@@ -462,9 +494,16 @@ class SimulatedPX4:
         return []
 
     def _on_timesync(self, msg: Message, now_s: float) -> list[Message]:
-        if msg.tc1 != 0:
+        try:
+            ts = pk.parse_timesync(msg)
+        except pk.PacketError:
             return []
-        return [pk.build_timesync(int((now_s - self.boot_s) * 1e9), msg.ts1)]
+        if not ts.is_request:
+            if len(self.timesync_replies) >= 1000:
+                del self.timesync_replies[:500]
+            self.timesync_replies.append((now_s, ts.tc1_ns, ts.ts1_ns))
+            return []
+        return [pk.build_timesync_reply(ts, max(1, int(self.vehicle_time_s(now_s) * 1e9)))]
 
     _HANDLERS: ClassVar[dict[str, Callable[[SimulatedPX4, Message, float], list[Message]]]] = {
         "SET_POSITION_TARGET_LOCAL_NED": _on_setpoint,
@@ -500,6 +539,14 @@ class SimulatedPX4:
             self._physics_step(step_start, now_s - step_start)
         out = self._outbox
         self._outbox = []
+        cfg = self.config
+        if cfg.timesync_rate_hz > 0 and now_s >= self._timesync_due:
+            self._timesync_due = _next_due(self._timesync_due, now_s, 1.0 / cfg.timesync_rate_hz)
+            out.append(pk.build_timesync(0, max(1, int(self.vehicle_time_s(now_s) * 1e9))))
+        if cfg.ping_rate_hz > 0 and now_s >= self._ping_due:
+            self._ping_due = _next_due(self._ping_due, now_s, 1.0 / cfg.ping_rate_hz)
+            out.append(pk.build_ping(self._usec(now_s), self._ping_seq))
+            self._ping_seq = (self._ping_seq + 1) & 0xFFFFFFFF
         for msg_id, rate in self._rates.items():
             if rate <= 0.0 or now_s < self._due[msg_id]:
                 continue
@@ -634,7 +681,7 @@ class SimulatedPX4:
             vel = enu_to_ned(s.velocity)
             if msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
                 return pk.build_gps_raw_int(
-                    int((now_s - self.boot_s) * 1e6),
+                    self._usec(now_s),
                     geo.lat_deg,
                     geo.lon_deg,
                     geo.alt_m,
@@ -655,11 +702,18 @@ class SimulatedPX4:
                 home.lon_deg,
                 home.alt_m,
                 (0.0, 0.0, 0.0),
-                int((now_s - self.boot_s) * 1e6),
+                self._usec(now_s),
             )
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             return pk.build_autopilot_version(self.system_id)
         return None
+
+
+def _next_due(due_s: float, now_s: float, period_s: float) -> float:
+    """The next deadline of a periodic message after the one at due_s (s), sent at now_s (s):
+    one period later, or a period after now when that is already past (no burst to catch up)."""
+    nxt = due_s + period_s
+    return nxt if nxt >= now_s else now_s + period_s
 
 
 # -- the link loop ------------------------------------------------------------------------------

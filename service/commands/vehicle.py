@@ -33,6 +33,8 @@ def register(sub: argparse._SubParsersAction) -> None:
             "the fleet's thrust-limited multirotor model.  PX4's offboard rules apply: OFFBOARD\n"
             "is refused until setpoints have streamed at > 2 Hz for SIM_OF_WARMUP_T (0.5 s),\n"
             "and when they stop for COM_OF_LOSS_T (1.0 s) the vehicle switches to HOLD.\n"
+            "As PX4 does, it answers TIMESYNC and sends TIMESYNC (10 Hz) and PING (1 Hz)\n"
+            "requests of its own; --clock-rate makes its clock drift from wall time.\n"
             "\n"
             "The local frame's origin is --home (on the ground, z = 0); --start places the\n"
             "vehicle in it.  See docs/mavlink.md."
@@ -112,6 +114,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="SIM_ARM_REFUSE: refuse the first N arming requests, -1 all (testing)",
     )
     p.add_argument(
+        "--clock-rate",
+        type=float,
+        default=1.0,
+        metavar="R",
+        help="the vehicle's clock (time_boot_ms, TIMESYNC) runs R seconds per wall second, "
+        "0.5..2 (default 1; PX4 SITL's lockstep clock ran at about 0.985)",
+    )
+    p.add_argument(
         "--duration-s",
         type=float,
         default=None,
@@ -152,6 +162,8 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
         raise ValueError(f"--loss-timeout-s: must be in [0.1, 60] s, got {args.loss_timeout_s}")
     if args.duration_s is not None and not args.duration_s > 0:
         raise ValueError(f"--duration-s: must be > 0, got {args.duration_s}")
+    if not (math.isfinite(args.clock_rate) and 0.5 <= args.clock_rate <= 2.0):
+        raise ValueError(f"--clock-rate: must be in [0.5, 2] (1 = exact), got {args.clock_rate}")
     return VehicleConfig(
         system_id=args.sysid,
         mass_kg=args.mass_kg,
@@ -161,6 +173,7 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
         start_enu=(e, n, u),
         loss_timeout_s=args.loss_timeout_s,
         refuse_arming=args.refuse_arming,
+        clock_rate=args.clock_rate,
     )
 
 

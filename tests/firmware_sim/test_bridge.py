@@ -18,6 +18,7 @@ import subprocess
 import sys
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -27,19 +28,23 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from firmware_sim import wire
 from firmware_sim.bridge import (
     Approach,
-    BootClock,
     BridgeConfig,
     BridgeConfigError,
     BridgeCore,
+    BridgeRunner,
     local_to_plan,
     plan_to_local,
+    sample_time,
     thrust_vector_enu,
 )
 from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
+from firmware_sim.mavlink.offboard import OffboardConfig
+from firmware_sim.mavlink.timesync import VehicleClockFit
+from firmware_sim.mavlink.vehicle import VehicleConfig, run_vehicle
 from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from firmware_sim.stop import plan_stop
-from firmware_sim.zlink import VerifiedMap
+from firmware_sim.zlink import MapReceiver, VerifiedMap, open_client
 from service.time_service import declare_time_queryable
 from tests.firmware_sim.stop_case import case_study, map_bytes, received, stop_bytes
 from tests.helpers import free_port, wait_for
@@ -103,17 +108,21 @@ class Router:
         conf.insert_json5("scouting/delay", "0")
         self.session = zenoh.open(conf)
         self.samples: list[wire.TelemetrySample] = []
+        self.arrivals: list[tuple[float, wire.TelemetrySample]] = []
+        """(arrival s since the epoch, sample) of each telemetry sample."""
         self.rejections: list[wire.MapRejected] = []
         self.alive: dict[str, bool] = {}
         self._lock = threading.Lock()
 
         def on_telemetry(sample) -> None:
+            rx = time.time()
             msg = wire.parse_agent_message(sample.payload.to_bytes())
             with self._lock:
                 if isinstance(msg, wire.MapRejected):
                     self.rejections.append(msg)
                 else:
                     self.samples.append(msg)
+                    self.arrivals.append((rx, msg))
 
         def on_live(sample) -> None:
             aid = wire.agent_from_key(str(sample.key_expr))
@@ -414,13 +423,71 @@ def test_core_without_a_good_clock_neither_takes_off_nor_joins() -> None:
     assert (s.clock_offset_s, s.clock_uncertainty_s) == (-0.002, 0.0005)
 
 
-def test_boot_clock_takes_the_fastest_sample_and_restarts_on_reboot() -> None:
+def test_sample_time_maps_the_vehicle_clock_through_the_fit_never_after_arrival() -> None:
+    # the vehicle's clock runs at 0.985 of ours and read 10 s at our 1000 s
+    fit = VehicleClockFit(
+        t0_s=1000.0, v0_s=10.0, rate=0.985, rate_known=True, uncertainty_s=0.001,
+        rate_stderr=1e-5, exchanges=20, rejected=0, span_s=5.0, median_rtt_s=0.001,
+    )  # fmt: skip
+    # a sample taken at our 1100 s reads 10 + 0.985 * 100 = 108.5 s on the vehicle; it arrived
+    # 3 ms later: it is stamped when it was taken, not 1.5 s late as at wall rate
+    assert sample_time(fit, 1100.003, 108_500, 0.02) == pytest.approx(1100.0, abs=1e-9)
+    # a stamp the fit puts after the arrival is clamped to the arrival
+    assert sample_time(fit, 1099.9, 108_500, 0.02) == 1099.9
+    # without a fit, or with one beyond the bound: the arrival time
+    assert sample_time(None, 1100.003, 108_500, 0.02) == 1100.003
+    assert sample_time(replace(fit, uncertainty_s=0.05), 1100.003, 108_500, 0.02) == 1100.003
 
-    bc = BootClock()
-    assert bc.to_local(100.004, 1000) == pytest.approx(100.004)
-    assert bc.to_local(100.0525, 1050) == pytest.approx(100.0525)  # faster: the offset moves
-    assert bc.to_local(100.2, 1100) == pytest.approx(100.1025)  # slower: offset kept
-    assert bc.to_local(200.0, 10) == pytest.approx(200.0)  # rebooted
+
+def test_a_vehicle_whose_clock_runs_slow_is_stamped_on_the_fleets_clock(router) -> None:
+    """The simulated autopilot's clock runs at 0.95 of wall time (PX4 SITL's ran at 0.985).
+    Its samples reach the fleet stamped when they were taken: within a few ms of their arrival
+    for the whole run, where a stamp that trusts time_boot_ms to run at wall rate falls 50 ms
+    further behind every second (0.5 s behind is a false `silent`).  Real UDP MAVLink, a real
+    Zenoh router and time service, the bridge's and the vehicle's real link loops."""
+    port = free_port(socket.SOCK_DGRAM)
+    stop_vehicle = threading.Event()
+    done: dict[str, object] = {}
+
+    def vehicle() -> None:
+        cfg = VehicleConfig(mass_kg=0.5, min_thrust_N=2.0, max_thrust_N=15.0, clock_rate=0.95)
+        done["px4"], _ = run_vehicle(
+            f"udpout:127.0.0.1:{port}", cfg, clock=time.time, duration_s=10.0,
+            should_stop=stop_vehicle.is_set,
+        )  # fmt: skip
+
+    session = open_client([router.endpoint], retry_for_s=2.0)
+    try:
+        receiver = MapReceiver(session, FLEET, KEY.public_key())
+        config = BridgeConfig(
+            "b00", (0.0, 0.0, ALT), offboard=OffboardConfig(max_thrust_N=15.0),
+        )  # fmt: skip
+        runner = BridgeRunner(session, FLEET, config, receiver, clock=time.time)
+        t = threading.Thread(target=vehicle, daemon=True)
+        t.start()
+        try:
+            stats = runner.run(f"udpin:127.0.0.1:{port}", duration_s=2.5)
+        finally:
+            stop_vehicle.set()
+            t.join(5.0)
+    finally:
+        session.close()
+    assert not t.is_alive()
+    fit = stats.vehicle_clock
+    assert fit is not None and fit.rate_known
+    assert fit.rate == pytest.approx(0.95, abs=0.003)
+    assert fit.uncertainty_s < 0.005
+    assert stats.link_clock.timesync_answered >= 15  # the vehicle asked at 10 Hz
+    assert stats.link_clock.pings_answered >= 2
+    with router._lock:
+        arrivals = list(router.arrivals)
+    assert len(arrivals) > 30
+    lags = [rx - s.t_unix_s for rx, s in arrivals]
+    # never stamped after its arrival, and never more than the link's latency before it
+    assert min(lags) > -0.002
+    assert max(lags) < 0.02, max(lags)
+    # the run lasted long enough for the wall-rate assumption to have been 50+ ms off
+    assert arrivals[-1][0] - arrivals[0][0] > 1.5
 
 
 # -- against real processes -----------------------------------------------------------------------

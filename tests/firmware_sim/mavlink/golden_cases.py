@@ -83,6 +83,19 @@ CASES: dict[str, tuple[pk.LinkHeader, Callable[[], pk.Message]]] = {
         lambda: pk.build_statustext(2, "Failsafe: offboard signal lost, holding position"),
     ),
     "timesync_reply": (VEHICLE, lambda: pk.build_timesync(1_500_000_000, 123_456_789)),
+    "timesync_request_client": (
+        CLIENT,
+        lambda: pk.build_timesync(0, 1_797_365_541_676_397_800),
+    ),
+    "timesync_reply_client": (
+        CLIENT,
+        lambda: pk.build_timesync_reply(pk.Timesync(0, 4_160_000_000), 1_797_365_541_677_404_400),
+    ),
+    "ping_request": (VEHICLE, lambda: pk.build_ping(4_160_000, 3)),
+    "ping_reply_client": (
+        CLIENT,
+        lambda: pk.build_ping_reply(pk.Ping(4_160_000, 3, 0, 0), 10, 1),
+    ),
     "param_value_real": (
         VEHICLE,
         lambda: pk.build_param_value(pk.ParamValue("COM_OF_LOSS_T", 1.0, pk.PARAM_REAL32, 9, 0)),

@@ -238,3 +238,49 @@ def test_px4_mode_word() -> None:
 
 def test_header_of_received() -> None:
     assert pk.header_of(_one("local_position_ned")) == VEHICLE
+
+
+def test_timesync_and_ping_payloads_by_hand() -> None:
+    # TIMESYNC: tc1 int64, ts1 int64; PING: time_usec uint64, seq uint32, target sys, comp
+    # (MAVLink 2 trims trailing zero bytes)
+    assert golden("timesync_request_client")[10:-2] == struct.pack(
+        "<qq", 0, 1_797_365_541_676_397_800
+    )
+    assert golden("timesync_reply_client")[10:-2] == struct.pack(
+        "<qq", 1_797_365_541_677_404_400, 4_160_000_000
+    ).rstrip(b"\x00")
+    assert golden("ping_request")[10:-2] == struct.pack("<QIBB", 4_160_000, 3, 0, 0).rstrip(
+        b"\x00"
+    )
+    assert golden("ping_reply_client")[10:-2] == struct.pack("<QIBB", 4_160_000, 3, 10, 1)
+
+
+def test_parse_timesync_and_ping_and_answer_them() -> None:
+    req = pk.parse_timesync(_one("timesync_request_client"))
+    assert req == pk.Timesync(0, 1_797_365_541_676_397_800) and req.is_request
+    reply = pk.parse_timesync(_one("timesync_reply_client"))
+    assert not reply.is_request
+    assert (reply.tc1_ns, reply.ts1_ns) == (1_797_365_541_677_404_400, 4_160_000_000)
+    ping = pk.parse_ping(_one("ping_request"))
+    assert ping == pk.Ping(4_160_000, 3, 0, 0) and ping.is_request
+    answer = pk.parse_ping(_one("ping_reply_client"))
+    assert not answer.is_request
+    assert (answer.time_usec, answer.seq, answer.target_system, answer.target_component) == (
+        4_160_000,
+        3,
+        10,
+        1,
+    )
+    # only requests are answered; a reply is not answered again (no ping-pong between peers)
+    with pytest.raises(pk.PacketError, match="only a request"):
+        pk.build_timesync_reply(reply, 5)
+    with pytest.raises(pk.PacketError, match="only a request"):
+        pk.build_ping_reply(answer, 1, 1)
+    with pytest.raises(pk.PacketError, match="tc1"):
+        pk.build_timesync_reply(req, 0)
+    with pytest.raises(pk.PacketError, match="ts1"):
+        pk.build_timesync(0, 1 << 63)
+    with pytest.raises(pk.PacketError, match="seq"):
+        pk.build_ping(0, 1 << 32)
+    with pytest.raises(pk.PacketError, match="TIMESYNC"):
+        pk.parse_timesync(_one("ping_request"))
