@@ -9,6 +9,7 @@ messages a PX4 would send (HEARTBEATs, no ACKs), encoded and decoded as on the w
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 
 import pytest
@@ -152,3 +153,52 @@ def test_heartbeat_back_before_give_up_restores_the_link() -> None:
     assert client.state == ClientState.ACTIVE, client.status
     flags = [s.link_ok for s in client.history]
     assert False in flags and flags[-1] is True
+
+
+def _settling_px4(client: OffboardClient, until_s: float, armable_at_s: float) -> list[float]:
+    """A PX4 in OFFBOARD, disarmed, that answers arming TEMPORARILY_REJECTED before
+    armable_at_s (s), as while its health checks settle, and ACCEPTED from then on.  Runs
+    until until_s (s) or the client finishes; returns the times of the arm requests."""
+    arms: list[float] = []
+    armed = False
+    for k in range(round(until_s / STEP_S) + 1):
+        t = k * STEP_S
+        if k % 50 == 0:
+            hb = pk.build_heartbeat_px4(armed=armed, mode=pk.OFFBOARD, system_status=3)
+            client.handle(as_received(hb), t)
+        for m in client.tick(t):
+            if m.get_type() == "COMMAND_LONG" and m.command == 400:
+                arms.append(t)
+                armed = t >= armable_at_s
+                result = (
+                    pk.mav.MAV_RESULT_ACCEPTED if armed else pk.mav.MAV_RESULT_TEMPORARILY_REJECTED
+                )
+                client.handle(as_received(pk.build_command_ack(400, result, 245, 191)), t)
+        if client.finished or client.state == ClientState.ACTIVE:
+            break
+    return arms
+
+
+def test_arming_temporarily_rejected_is_retried_until_the_vehicle_settles() -> None:
+    """PX4 refuses arming (TEMPORARILY_REJECTED) for 5 to 10 s after boot: the client keeps
+    asking, retry_interval_s apart, beyond max_attempts, for up to arm_settle_s."""
+    cfg = OffboardConfig(prestream_s=0.5, retry_interval_s=0.5, max_attempts=5, arm_settle_s=10.0)
+    client = OffboardClient(hold_at(), cfg, now_s=0.0)
+    arms = _settling_px4(client, 20.0, armable_at_s=6.0)
+    assert client.state == ClientState.ACTIVE
+    assert len(arms) > cfg.max_attempts  # more than the attempts a DENIED arm gets
+    assert 6.0 <= arms[-1] <= 6.0 + cfg.retry_interval_s + STEP_S
+    gaps = [b - a for a, b in itertools.pairwise(arms)]
+    assert all(g == pytest.approx(0.5, abs=STEP_S + 1e-9) for g in gaps)
+
+
+def test_arming_temporarily_rejected_for_good_fails_after_arm_settle_s() -> None:
+    cfg = OffboardConfig(prestream_s=0.5, retry_interval_s=0.5, max_attempts=5, arm_settle_s=4.0)
+    client = OffboardClient(hold_at(), cfg, now_s=0.0)
+    arms = _settling_px4(client, 20.0, armable_at_s=1e9)
+    assert client.state == ClientState.FAILED
+    assert client.status.reason.startswith("arm failed after")
+    assert "TEMPORARILY_REJECTED (retried for 4 s)" in client.status.reason
+    # the last request within 4 s of the first, and the give-up one retry interval after it
+    assert arms[-1] - arms[0] < 4.0
+    assert client.status.since_s - arms[0] == pytest.approx(4.0, abs=0.5 + STEP_S)
