@@ -51,7 +51,11 @@ import numpy as np
 
 from firmware_sim.evaluator import AffineState, affine_state, phase_state
 from firmware_sim.motion_map import MotionMap, Phase
-from service.geometry import translation_domain_clearance, translation_obstacle_clearance
+from service.geometry import (
+    World,
+    translation_domain_clearance,
+    translation_obstacle_clearance,
+)
 from service.scenario import GRAVITY_MPS2, Scenario
 from service.swarm import ReferenceStats, box_frame
 
@@ -457,6 +461,53 @@ def certify(
         )
         cert = replace(cert, ok=False, violations=list(run.violations))
     return cert
+
+
+@dataclass(frozen=True)
+class ClearanceProof:
+    """The clearance proof of a part of a map against a world (:func:`clearance_violations`)."""
+
+    violations: list[Violation]
+    """What is violated or unproven (empty: clear, proven)."""
+    min_obstacle_clearance_m: float | None
+    """Proven lower bound of the box's clearance to the world's obstacles beyond the
+    inflation, m (None: no obstacle, or nothing to prove)."""
+    closest_obstacle: str | None
+    """The obstacle it binds on."""
+
+    @property
+    def clear(self) -> bool:
+        """Whether the part is proven clear."""
+        return not self.violations
+
+
+def clearance_violations(
+    scenario: Scenario, m: MotionMap, world: World, t_from_s: float, t_to_s: float | None = None
+) -> ClearanceProof:
+    """Obstacle and domain clearance of map m's box over [t_from_s, t_to_s] (s since the map's
+    start; None: to its end) against ``world`` in place of the scenario's, proven as
+    :func:`certify` proves it (inflation: radius + tracking budget; the rounding margin).
+
+    Used for an obstacle that appears while a mission flies (:mod:`service.popup`): the rest
+    of the path, or the part a stop flies, is clear when this returns no violation.
+    """
+    sc = replace(scenario, world=world)
+    run = _Run(tight_evaluations=_tight_share(len(m.phases)))
+    rounding = rounding_error_m(sc, m, sc.stats)
+    t_to = m.duration_s if t_to_s is None else min(t_to_s, m.duration_s)
+    for k, ph in enumerate(m.phases):
+        a, b = max(ph.t0_s, t_from_s), min(ph.t1_s, t_to)
+        if b <= a:  # outside [t_from_s, t_to]
+            continue
+        whole = a == ph.t0_s and b == ph.t1_s
+        _prove_clearances(run, sc, m, k, rounding, None if whole else (a, b))
+    worst = run.obstacle
+    found = math.isfinite(worst.value) and 0 <= worst.arg < len(world.obstacles)
+    return ClearanceProof(
+        list(run.violations),
+        float(worst.value) if found else None,
+        world.obstacles[worst.arg].name if found else None,
+    )
 
 
 def _tight_share(phases: int) -> int:
@@ -896,8 +947,16 @@ def _path_rate(ph: Phase, Y0: np.ndarray) -> float:
         return float(np.max(dc + dp * B + e, initial=0.0))
 
 
-def _prove_clearances(run: _Run, scenario: Scenario, m: MotionMap, k: int, rounding: float) -> None:
-    """Obstacle and domain clearance of the swarm's containment box over phase k.
+def _prove_clearances(
+    run: _Run,
+    scenario: Scenario,
+    m: MotionMap,
+    k: int,
+    rounding: float,
+    interval: tuple[float, float] | None = None,
+) -> None:
+    """Obstacle and domain clearance of the swarm's containment box over phase k (or over the
+    part ``interval`` = (a, b), s of mission time, of it).
 
     The box is inflated by radius + tracking budget, and the proof asks for a further
     ``rounding`` m (the flown positions' floating-point error): a clearance short of it only
@@ -909,7 +968,7 @@ def _prove_clearances(run: _Run, scenario: Scenario, m: MotionMap, k: int, round
     if not world.obstacles and world.domain is None:
         return
     ph = m.phases[k]
-    a, b = ph.t0_s, ph.t1_s
+    a, b = (ph.t0_s, ph.t1_s) if interval is None else interval
     dim = m.dim
     size = scenario.start.size
     signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
@@ -917,6 +976,8 @@ def _prove_clearances(run: _Run, scenario: Scenario, m: MotionMap, k: int, round
     infl = scenario.inflation_m
     translation = ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
     ca, cb = np.asarray(ph.start.center, dtype=float), np.asarray(ph.end.center, dtype=float)
+    if interval is not None and translation:  # the part of the segment flown in [a, b]
+        ca, cb = _box_pose(phase_state(m, k, np.array([a, b])), m, size)[0]
     half = np.asarray(ph.start.scale) * size / 2.0
 
     def progress(t: np.ndarray) -> np.ndarray:

@@ -215,14 +215,15 @@ def safe_plan_document(
     *,
     expired: Callable[[], bool] | None = None,
     caps: ScenarioCaps = DEFAULT_CAPS,
+    resolve_mission: MissionResolver | None = None,
 ) -> PlanDocument:
     """Validate, plan and certify; the plan document of a safe plan.
 
     expired: the route search's budget (see :func:`deadline`); caps: the largest scenario
-    accepted.  Raises ScenarioError (malformed, or no route) or UnsafePlanError (the certificate
-    lists violations).
+    accepted; resolve_mission: as for :func:`plan_scenario`.  Raises ScenarioError (malformed,
+    or no route) or UnsafePlanError (the certificate lists violations).
     """
-    p = plan_scenario(raw, expired=expired, caps=caps)
+    p = plan_scenario(raw, expired=expired, caps=caps, resolve_mission=resolve_mission)
     if not p.certificate.ok:
         raise UnsafePlanError(unsafe_reasons(p.certificate))
     return plan_document_of(p)

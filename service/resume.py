@@ -48,7 +48,7 @@ be timed at minimum time, it accelerates the agents by at most about 2 pi x 1e-6
 6e-4 m/s^2 (and is certified with the rest)."""
 
 
-def _parts(plan_or_doc: PlanLike) -> tuple[Scenario, MotionMap]:
+def plan_parts(plan_or_doc: PlanLike) -> tuple[Scenario, MotionMap]:
     """The scenario and the map of a plan or of a plan document (parsed and validated)."""
     if isinstance(plan_or_doc, Plan):
         return plan_or_doc.scenario, plan_or_doc.motion_map
@@ -56,6 +56,9 @@ def _parts(plan_or_doc: PlanLike) -> tuple[Scenario, MotionMap]:
 
     lp = load_plan_document(plan_or_doc)
     return lp.scenario, lp.motion_map
+
+
+_parts = plan_parts
 
 
 def reference_box_document(scenario: Scenario) -> dict[str, Any]:
@@ -147,7 +150,23 @@ def chained_plan(
     return plan(scenario, brakes=True)
 
 
-def resume_plan(plan_or_doc: PlanLike, t_h: float, *, caps: ScenarioCaps = DEFAULT_CAPS) -> Plan:
+def with_obstacles(document: dict[str, Any], obstacles: list[dict[str, Any]]) -> dict[str, Any]:
+    """A scenario document with pop-up ``obstacles`` (scenario form) added; one with the name
+    of an obstacle already there replaces it."""
+    doc = copy.deepcopy(document)
+    names = {ob["name"] for ob in obstacles}
+    doc["obstacles"] = [ob for ob in doc.get("obstacles", []) if ob["name"] not in names]
+    doc["obstacles"] += copy.deepcopy(obstacles)
+    return doc
+
+
+def resume_plan(
+    plan_or_doc: PlanLike,
+    t_h: float,
+    *,
+    caps: ScenarioCaps = DEFAULT_CAPS,
+    obstacles: list[dict[str, Any]] | None = None,
+) -> Plan:
     """The rest of a plan after a stop at t_h, from rest, at minimum time, certified.
 
     plan_or_doc: the stopped plan (or its document); t_h: the stop's switching time, s since its
@@ -156,8 +175,9 @@ def resume_plan(plan_or_doc: PlanLike, t_h: float, *, caps: ScenarioCaps = DEFAU
     rest pose to phase k's end pose), then every later phase unchanged in shape, each re-timed at
     minimum time (a hold keeps its duration; a remainder too slight to time gets
     :data:`SLIGHT_REMAINDER_S`), certified as one map starting at the rest pose, with brakes.
-    Its t = 0 is whenever the server resumes.  Raises ScenarioError (field ``t_h``) when nothing
-    is left.
+    Its t = 0 is whenever the server resumes.  obstacles: pop-up obstacles (scenario form) the
+    mission has gained since it was planned, added to the scenario (so the resumed plan is
+    certified clear of them too).  Raises ScenarioError (field ``t_h``) when nothing is left.
     """
     scenario, m = _parts(plan_or_doc)
     stop = plan_stop(m, t_h)
@@ -171,7 +191,7 @@ def resume_plan(plan_or_doc: PlanLike, t_h: float, *, caps: ScenarioCaps = DEFAU
                 'plan a new mission from its final pose ({"start": {"from_mission": id}})',
             )
         )
-    doc = copy.deepcopy(scenario.document)
+    doc = with_obstacles(scenario.document, obstacles or [])
     start: dict[str, Any] = {"pose": rest.to_dict(), "reference": reference_box_document(scenario)}
     if "from_mission" in doc["start"]:
         start["from_mission"] = doc["start"]["from_mission"]

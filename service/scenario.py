@@ -33,6 +33,7 @@ from service.schemas.scenario import (
     Agents,
     Box,
     ChainedStart,
+    Obstacle,
     ScenarioModel,
 )
 from service.swarm import ReferenceStats, box_frame, generate_agents, reference_stats
@@ -719,6 +720,35 @@ def _world(model: ScenarioModel, reasons: list[Reason]) -> World:
         if poly is not None:
             domain = Prism("domain", poly, z)
     return World(dim=dim, obstacles=tuple(obstacles), domain=domain)
+
+
+def parse_obstacle(raw: Any, dim: int, field: str = "obstacle") -> Prism:
+    """One obstacle in the scenario's form (``name``, ``polygon`` m, in 3-D ``z_range`` m),
+    checked as a scenario's obstacles are; dim: 2 or 3.  Raises ScenarioError naming the field
+    (prefixed by ``field``) that fails."""
+    try:
+        ob = Obstacle.model_validate(raw)
+    except ValidationError as e:
+        raise ScenarioError(
+            [
+                Reason(f"{field}.{r.field}" if r.field else field, r.message, r.fix)
+                for r in _pydantic_reasons(e)
+            ]
+        ) from None
+    reasons: list[Reason] = []
+    poly, why = make_polygon(ob.polygon, f"{field}.polygon")
+    if why:
+        reasons.append(
+            Reason(
+                f"{field}.polygon",
+                why.split(": ", 1)[1],
+                "list the vertices of a simple polygon in order",
+            )
+        )
+    z = _z_range(ob.z_range, dim, f"{field}.z_range", reasons)
+    if reasons or poly is None:
+        raise ScenarioError(reasons)
+    return Prism(ob.name, poly, z)
 
 
 def _agents(

@@ -45,9 +45,15 @@ MissionState = Literal["planned", "started", "paused", "completed", "aborted"]
 STATES: tuple[MissionState, ...] = ("planned", "started", "paused", "completed", "aborted")
 """Every state, in the order a mission passes through them."""
 
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 """Layout version of the SQLite file (``PRAGMA user_version``); a version 1 file (no
-``paused`` state, no stop in ``served``) is migrated on open."""
+``paused`` state, no stop in ``served``) and a version 2 file (no ``history``) are migrated on
+open."""
+
+HistoryKind = Literal["state", "plan", "stop", "obstacle"]
+"""What a history entry records: a state change (``state``: ``from``, ``to``; also kept in
+``events``), a plan version published (``plan``: the start, a resume, a replan, a landing), a
+stop published (``stop``), a pop-up obstacle and what was done about it (``obstacle``)."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS missions (
@@ -76,6 +82,15 @@ CREATE TABLE IF NOT EXISTS events (
     to_state    TEXT NOT NULL
 );
 CREATE INDEX IF NOT EXISTS events_by_mission ON events (mission_id, seq);
+CREATE TABLE IF NOT EXISTS history (
+    seq         INTEGER PRIMARY KEY AUTOINCREMENT,
+    mission_id  TEXT NOT NULL,
+    at_unix_s   REAL NOT NULL,
+    kind        TEXT NOT NULL CHECK (kind IN ('state','plan','stop','obstacle')),
+    detail_json TEXT NOT NULL,
+    plan_json   TEXT
+);
+CREATE INDEX IF NOT EXISTS history_by_mission ON history (mission_id, seq);
 CREATE TABLE IF NOT EXISTS served (
     mission_id         TEXT PRIMARY KEY,
     envelope           BLOB NOT NULL,
@@ -252,6 +267,20 @@ def _plan_duration_s(plan: PlanDocument) -> float:
     return plan.duration_s
 
 
+def _plan_entry(
+    cause: str, plan: PlanDocument, start_unix_s: float, publication: dict[str, Any] | None
+) -> dict[str, Any]:
+    """The history entry of a plan version: why (cause), its map's t = 0 (Unix s), duration
+    (s), its signed version (None without a publisher) and whether it is certified."""
+    return {
+        "cause": cause,
+        "start_unix_s": start_unix_s,
+        "duration_s": plan.duration_s,
+        "plan_version": None if publication is None else publication.get("plan_version"),
+        "certificate_ok": plan.certificate.ok,
+    }
+
+
 class MissionStore:
     """Missions in one SQLite file; thread-safe; every method commits before it returns.
 
@@ -275,13 +304,13 @@ class MissionStore:
             if version == 1:
                 for stmt in _MIGRATE_1_TO_2:
                     c.execute(stmt)
-                c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
-                version = SCHEMA_VERSION
+                version = 2
             for stmt in _SCHEMA.strip().split(";"):
                 if stmt.strip():
                     c.execute(stmt)
-            if version == 0:
+            if version in (0, 2):  # version 2 gains the history table (created just above)
                 c.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+                version = SCHEMA_VERSION
             elif version != SCHEMA_VERSION:
                 raise RuntimeError(
                     f"{self.path}: store layout version {version}, this server reads "
@@ -366,6 +395,22 @@ class MissionStore:
             "INSERT INTO events (mission_id, at_unix_s, from_state, to_state) VALUES (?,?,?,?)",
             (mid, now, frm, to),
         )
+        self._history(c, mid, now, "state", {"from": frm, "to": to})
+
+    def _history(
+        self,
+        c: sqlite3.Connection,
+        mid: str,
+        now: float,
+        kind: HistoryKind,
+        detail: dict[str, Any],
+        plan: PlanDocument | None = None,
+    ) -> None:
+        c.execute(
+            "INSERT INTO history (mission_id, at_unix_s, kind, detail_json, plan_json) "
+            "VALUES (?,?,?,?,?)",
+            (mid, now, kind, _dumps(detail), None if plan is None else plan.to_json()),
+        )
 
     # -- writes -----------------------------------------------------------------------------
 
@@ -446,11 +491,12 @@ class MissionStore:
                     )
                 )
             publication = None
+            text = c.execute("SELECT plan_json FROM missions WHERE id=?", (mission_id,)).fetchone()[
+                0
+            ]
+            plan = parse_plan_document(json.loads(text))
+            result = None
             if publish is not None:
-                text = c.execute(
-                    "SELECT plan_json FROM missions WHERE id=?", (mission_id,)
-                ).fetchone()[0]
-                plan = parse_plan_document(json.loads(text))
                 result = publish(plan, start)
                 publication = None if result is None else _dumps(result)
             served_map = None if served is None else served()
@@ -462,6 +508,9 @@ class MissionStore:
                 (start, now, publication, mission_id),
             )
             self._event(c, mission_id, now, "planned", "started")
+            self._history(
+                c, mission_id, now, "plan", _plan_entry("start", plan, start, result), plan
+            )
             return self._get(c, mission_id, now)
 
     def _stop(
@@ -510,6 +559,8 @@ class MissionStore:
                     "UPDATE missions SET publication_json=? WHERE id=?",
                     (_dumps(publication), mission_id),
                 )
+                facts = {k: v for k, v in result.items() if k != "kind"}
+                self._history(c, mission_id, now, "stop", facts | {"action": result.get("kind")})
             c.execute(
                 f"UPDATE missions SET state='{to}', updated_unix_s=? WHERE id=?",
                 (now, mission_id),
@@ -561,6 +612,8 @@ class MissionStore:
         t_h_s: float,
         publish: Callable[[PlanDocument, float], dict[str, Any] | None] | None = None,
         served: Callable[[], ServedMap | None] | None = None,
+        cause: str = "resume",
+        detail: dict[str, Any] | None = None,
     ) -> MissionRecord:
         """paused -> started again with the resumed plan (the rest of the mission from where
         its stop left the fleet), its map's t = 0 at start_unix_s (Unix s).
@@ -571,6 +624,8 @@ class MissionStore:
         t_h (s of mission time) it was planned from: a mission whose stop is not that one any
         more is refused.  publish: called as ``publish(plan, start_unix_s)`` while the mission
         is held; if it raises, the mission stays paused.  served: as for :meth:`start`.
+        cause: why the plan changes, for the history (``"resume"``; ``"replan"`` after a pop-up
+        obstacle); detail: more facts for its history entry (JSON-able).
         Raises MissionNotFoundError, MissionStateError (not paused, or another stop), or
         ValueError for a plan whose duration is not finite.
         """
@@ -628,6 +683,8 @@ class MissionStore:
                 ),
             )
             self._event(c, mission_id, now, "paused", "started")
+            entry = _plan_entry(cause, plan, float(start_unix_s), result) | {"t_h_s": t_h_s}
+            self._history(c, mission_id, now, "plan", entry | dict(detail or {}), plan)
             return self._get(c, mission_id, now)
 
     def delete(self, mission_id: str) -> None:
@@ -651,6 +708,7 @@ class MissionStore:
                 )
             c.execute("DELETE FROM missions WHERE id=?", (mission_id,))
             c.execute("DELETE FROM events WHERE mission_id=?", (mission_id,))
+            c.execute("DELETE FROM history WHERE mission_id=?", (mission_id,))
             c.execute("DELETE FROM served WHERE mission_id=?", (mission_id,))
 
     def _put_served(self, c: sqlite3.Connection, m: ServedMap) -> None:
@@ -716,6 +774,85 @@ class MissionStore:
                 report = None if rep is None else json.loads(rep)
                 out.append(ServedMission(rec, served, report, plan))
         return out
+
+    def record(self, mission_id: str, kind: HistoryKind, detail: dict[str, Any]) -> None:
+        """Add an entry to a mission's history (a pop-up obstacle and what was done about it);
+        raises MissionNotFoundError."""
+        with self._write() as c:
+            now = self._clock()
+            self._get(c, mission_id, now)
+            self._history(c, mission_id, now, kind, dict(detail))
+
+    def history(self, mission_id: str) -> list[dict[str, Any]]:
+        """A mission's history, oldest first: ``{"seq", "at_unix_s", "kind", ...detail}``, the
+        plan versions with ``"plan_index"`` (0 for the first, see :meth:`plan_at`), a stop's
+        ``"action"`` (pause or abort) with the stop's facts; raises MissionNotFoundError."""
+        self.get(mission_id)
+        with self._lock:
+            rows = self._conn.execute(
+                "SELECT seq, at_unix_s, kind, detail_json FROM history WHERE mission_id=? "
+                "ORDER BY seq",
+                (mission_id,),
+            ).fetchall()
+        out = []
+        plans = 0
+        for seq, at, kind, detail in rows:
+            entry = json.loads(detail) | {"seq": seq, "at_unix_s": at, "kind": kind}
+            if kind == "plan":
+                entry["plan_index"] = plans
+                plans += 1
+            out.append(entry)
+        return out
+
+    def plan_at(self, mission_id: str, index: int) -> str:
+        """The JSON text of a mission's plan version ``index`` (0: the first flown); raises
+        MissionNotFoundError (also for an index it does not have)."""
+        self.get(mission_id)
+        with self._lock:
+            row = self._conn.execute(
+                "SELECT plan_json FROM history WHERE mission_id=? AND kind='plan' "
+                "ORDER BY seq LIMIT 1 OFFSET ?",
+                (mission_id, max(int(index), 0)),
+            ).fetchone()
+        if row is None or index < 0:
+            raise MissionNotFoundError(
+                Reason(
+                    "index",
+                    f"mission {mission_id} has no plan version {index}",
+                    f"list them with GET /missions/{mission_id}/timeline",
+                )
+            )
+        return str(row[0])
+
+    def timeline(self, mission_id: str) -> list[dict[str, Any]]:
+        """Everything that happened to a mission, in the order it happened: its history
+        (:meth:`history`, without ``seq``), a completion the clock made (not written until the
+        next write) at its end; a mission from an older store (no history) gets its state
+        changes from ``events``.  Raises MissionNotFoundError."""
+        entries = [{k: v for k, v in e.items() if k != "seq"} for e in self.history(mission_id)]
+        states = [e for e in entries if e["kind"] == "state"]
+        events = self.events(mission_id)
+        if not states:  # an older store's mission
+            entries = [
+                {"at_unix_s": e["at_unix_s"], "kind": "state", "from": e["from"], "to": e["to"]}
+                for e in events
+            ] + entries
+        elif events and events[-1]["to"] == "completed" and states[-1]["to"] != "completed":
+            last = events[-1]
+            entries.append(
+                {
+                    "at_unix_s": last["at_unix_s"],
+                    "kind": "state",
+                    "from": last["from"],
+                    "to": "completed",
+                }
+            )
+        return entries
+
+    def popup_obstacles(self, mission_id: str) -> list[dict[str, Any]]:
+        """The pop-up obstacles added to a mission (scenario form), oldest first; raises
+        MissionNotFoundError."""
+        return [e["obstacle"] for e in self.history(mission_id) if e["kind"] == "obstacle"]
 
     def save_report(self, mission_id: str, report: dict[str, Any]) -> None:
         """Store (or replace) the monitoring report of a mission; raises MissionNotFoundError."""

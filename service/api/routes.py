@@ -8,6 +8,7 @@ body ``{"detail": ..., "reasons": [...]}`` (:class:`service.schemas.api.ErrorOut
 from __future__ import annotations
 
 import io
+import time
 from collections.abc import Callable
 from typing import Annotated, Any
 
@@ -42,13 +43,16 @@ from service.schemas.api import (
     MissionPageOut,
     MissionStateName,
     MissionStoppedOut,
+    ObstacleAddedOut,
     ResumeIn,
     SamplesOut,
     StartIn,
     StartRefusedOut,
+    TimelineOut,
     VersionOut,
 )
 from service.schemas.plan import CertificateDoc, PlanDocument
+from service.schemas.scenario import Obstacle
 from service.settings import Settings
 from service.storage import MissionStateError
 
@@ -57,6 +61,9 @@ API_VERSION = 1
 
 MAX_START_BODY_BYTES = 4096
 """Largest body of ``POST /missions/{id}/start``, bytes."""
+
+MAX_OBSTACLE_BODY_BYTES = 65536
+"""Largest body of ``POST /missions/{id}/obstacles`` (one obstacle), bytes."""
 
 MAX_NOT_READY_LISTED = 100
 """Most agents a readiness refusal (409) lists one by one; the rest are counted."""
@@ -175,12 +182,45 @@ MissionId = Annotated[str, Path(description="The mission's id.")]
 router = APIRouter()
 
 
-def _plan_bytes(data: bytes, settings: Settings) -> PlanDocument:
-    """Parse (depth, duplicate keys, ...), validate within the server's caps, plan, certify."""
+def _plan_bytes(data: bytes, settings: Settings, store: Any = None) -> PlanDocument:
+    """Parse (depth, duplicate keys, ...), validate within the server's caps, plan, certify; a
+    chained start (``{"from_mission": id}``) resolved from the store."""
     raw = parse_scenario_bytes(data)
     return safe_plan_document(
-        raw, expired=deadline(settings.route_budget_s), caps=settings.scenario_caps()
+        raw,
+        expired=deadline(settings.route_budget_s),
+        caps=settings.scenario_caps(),
+        resolve_mission=None if store is None else (lambda mid: mission_end_of(store, mid)),
     )
+
+
+def mission_end_of(store: Any, mission_id: str) -> Any:
+    """Where mission mission_id left the fleet (what ``start.from_mission`` resolves to): a
+    completed mission's final pose, a paused one's stop's rest pose, an aborted one's stop (or
+    its landing's end).  Raises MissionNotFoundError (a LookupError) or ScenarioError for a
+    mission still flying or never flown."""
+    from service.errors import ScenarioError
+    from service.resume import mission_end
+
+    rec = store.get(mission_id)
+    if rec.state in ("planned", "started"):
+        raise ScenarioError(
+            Reason(
+                "start.from_mission",
+                f"mission {mission_id} is {rec.state}: the fleet is not at rest where it ends",
+                "chain onto a completed or paused mission (wait for it, or pause it first)",
+            )
+        )
+    history = store.history(mission_id)
+    last_plan = max((e["seq"] for e in history if e["kind"] == "plan"), default=-1)
+    stops = [e for e in history if e["kind"] == "stop" and e["seq"] > last_plan]
+    stop = (rec.publication or {}).get("stop")
+    t_stop = None
+    if rec.state != "completed" and stops:  # held where the stop of its current plan left it
+        t_stop = float(stops[-1]["t_h_s"])
+    elif rec.state != "completed" and last_plan < 0 and stop is not None:  # an older store
+        t_stop = float(stop["t_h_s"])
+    return mission_end(store.plan(mission_id).to_json_dict(), t_stop)
 
 
 @router.post(
@@ -218,7 +258,7 @@ def _plan_bytes(data: bytes, settings: Settings) -> PlanDocument:
 async def submit_mission(request: Request, store: StoreDep, settings: SettingsDep) -> Response:
     """Plan and certify the scenario in the body; the mission is committed before the 201."""
     data = await read_body_limited(request, MAX_SCENARIO_BYTES)
-    plan = await run_in_threadpool(_plan_bytes, data, settings)
+    plan = await run_in_threadpool(_plan_bytes, data, settings, store)
     rec = await run_in_threadpool(store.create, plan)
     plan_json = plan.to_json_dict()  # the JSON form, as stored (MissionCreatedOut documents it)
     body = {"id": rec.id, "state": rec.state, "plan": plan_json}
@@ -542,15 +582,20 @@ def abort_mission(
     return stop_mission(store, publisher, mission_id, "abort")
 
 
-def _resume_document(plan: PlanDocument, t_h_s: float, settings: Settings) -> PlanDocument:
+def _resume_document(
+    plan: PlanDocument, t_h_s: float, settings: Settings, obstacles: list[dict[str, Any]]
+) -> PlanDocument:
     """The certified rest of a paused mission's plan after its stop at t_h_s (s of mission
-    time), from rest; a plan already at its goal by then is a 409 (nothing to resume)."""
+    time), from rest, clear of its pop-up obstacles too; a plan already at its goal by then is a
+    409 (nothing to resume)."""
     from service.errors import ScenarioError, UnsafePlanError
     from service.pipeline import plan_document_of, unsafe_reasons
     from service.resume import resume_plan
 
     try:
-        p = resume_plan(plan.to_json_dict(), t_h_s, caps=settings.scenario_caps())
+        p = resume_plan(
+            plan.to_json_dict(), t_h_s, caps=settings.scenario_caps(), obstacles=obstacles
+        )
     except ScenarioError as exc:
         if [r.field for r in exc.reasons] == ["t_h"]:
             raise MissionStateError(exc.reasons) from None
@@ -624,7 +669,9 @@ async def resume_mission(
         )
     t_h = float(stop["t_h_s"])
     reaction = (rec.publication or {}).get("reaction")  # the mission's policy carries over
-    plan = await run_in_threadpool(_resume_document, store.plan(mission_id), t_h, settings)
+    plan = await run_in_threadpool(
+        _resume_document, store.plan(mission_id), t_h, settings, store.popup_obstacles(mission_id)
+    )
     now = clock()
     lead = settings.start_lead_s
     earliest = max(now + lead, float(stop["t_rest_unix_s"]))
@@ -649,6 +696,236 @@ async def resume_mission(
         store.resume, mission_id, plan, start, t_h_s=t_h, publish=publish, served=served
     )
     return rec.to_dict()
+
+
+def _popup_obstacle(raw: Any, plan: PlanDocument, earlier: list[dict[str, Any]]) -> dict[str, Any]:
+    """The body of ``POST .../obstacles`` checked (the scenario's obstacle schema; a name not
+    taken by the scenario's obstacles nor an earlier pop-up); its JSON form."""
+    from service.errors import ScenarioError
+    from service.scenario import parse_obstacle
+
+    parse_obstacle(raw, plan.dim, "obstacle")
+    taken = {ob.name for ob in plan.scenario.obstacles} | {ob["name"] for ob in earlier}
+    if raw["name"] in taken:
+        raise ScenarioError(
+            Reason(
+                "obstacle.name",
+                f"{raw['name']!r} is taken by an obstacle the mission already has",
+                "give the new obstacle a name of its own",
+            )
+        )
+    return {k: raw[k] for k in ("name", "polygon", "z_range") if k in raw}
+
+
+def _replan_document(
+    plan: PlanDocument, t_h_s: float, obstacles: list[dict[str, Any]], settings: Settings
+) -> tuple[PlanDocument | None, list[Reason]]:
+    """The certified plan around the obstacles from where the stop at t_h_s rests, or None
+    with the reasons there is none (no route, not certifiable, the rest pose not clear)."""
+    from service.errors import ScenarioError
+    from service.pipeline import plan_document_of, unsafe_reasons
+    from service.popup import replan_after_stop
+
+    try:
+        p = replan_after_stop(
+            plan.to_json_dict(),
+            t_h_s,
+            obstacles,
+            caps=settings.scenario_caps(),
+            expired=deadline(settings.route_budget_s),
+        )
+    except ScenarioError as exc:  # NoRouteError included
+        return None, list(exc.reasons)
+    if not p.certificate.ok:
+        return None, unsafe_reasons(p.certificate)
+    return plan_document_of(p), []
+
+
+@router.post(
+    "/missions/{mission_id}/obstacles",
+    response_model=ObstacleAddedOut,
+    dependencies=[WriteAuth],
+    responses={200: {"links": _links_from_id("get_timeline", "get_plan", "resume_mission")}}
+    | _errors(401, 404, 409, 413, 422, 503),
+    summary="Add a pop-up obstacle to a flying mission: fly on, or stop and fly around it",
+    description=(
+        "The body is one obstacle in the scenario's schema (`name`, `polygon`, in 3-D "
+        "`z_range`). If the rest of the swept path, from now, is proven clear of it by the "
+        "certificate's margin, nothing changes (`accepted`). Otherwise the fleet flies a "
+        "certified stop from t_h (now + `stop_lead_s`), and the route planner plans from the "
+        "stop's rest pose to the goal around every obstacle; the certified plan is published as "
+        "the mission's next plan version, its t = 0 once the swarm is at rest (`replanned`). "
+        "No route: the fleet holds where its stop left it (`stopped`, with the reasons; the "
+        "mission is paused). A paused mission keeps the obstacle for its resume (`recorded`). "
+        "409 unless started or paused."
+    ),
+    openapi_extra={
+        "requestBody": {
+            "required": True,
+            "content": {"application/json": {"schema": Obstacle.model_json_schema()}},
+        }
+    },
+)
+async def add_obstacle(
+    mission_id: MissionId,
+    request: Request,
+    store: StoreDep,
+    publisher: PublisherDep,
+    settings: SettingsDep,
+    clock: ClockDep,
+) -> dict[str, Any]:
+    """started: accepted (clear), replanned or stopped; paused: recorded for the resume."""
+    t_received = time.perf_counter()  # the reply's own latency, not mission time
+    data = await read_body_limited(request, MAX_OBSTACLE_BODY_BYTES)
+    raw = parse_json_model(Obstacle, data).model_dump(exclude_none=True)
+    out = await run_in_threadpool(
+        decide_obstacle, store, publisher, settings, clock, mission_id, raw
+    )
+    out["decided_in_s"] = time.perf_counter() - t_received
+    return out
+
+
+def decide_obstacle(
+    store: Any,
+    publisher: Any,
+    settings: Settings,
+    clock: Callable[[], float],
+    mission_id: str,
+    raw: dict[str, Any],
+) -> dict[str, Any]:
+    """What ``POST /missions/{id}/obstacles`` does (its description): check the rest of the
+    path, and if it is not clear, stop, replan from rest and hand over; recorded in the
+    mission's history.  Returns the reply without ``decided_in_s``."""
+    from service.popup import assess, obstacle_reasons
+
+    rec = store.get(mission_id)
+    if rec.state not in ("started", "paused"):
+        raise MissionStateError(
+            Reason(
+                "state",
+                f"mission {mission_id} is {rec.state}; obstacles are added to a started or "
+                "paused mission (a new scenario takes them in its own list)",
+            )
+        )
+    plan = store.plan(mission_id)
+    earlier = store.popup_obstacles(mission_id)
+    obstacle = _popup_obstacle(raw, plan, earlier)
+    now = clock()
+    t_now = now - float(rec.start_unix_s if rec.start_unix_s is not None else now)
+    doc = plan.to_json_dict()
+    a = assess(doc, [obstacle], t_now)
+    out: dict[str, Any] = {
+        "obstacle": obstacle["name"],
+        "assessed_from_s": t_now,
+        "clearance_m": a.min_clearance_m,
+        "reasons": obstacle_reasons(a, "the rest of the path"),
+        "action": "accepted" if rec.state == "started" else "recorded",
+    }
+    detail: dict[str, Any] = {"obstacle": obstacle, "assessed_from_s": t_now}
+    if rec.state == "started" and not a.clear:
+        more = _stop_and_replan(
+            store, publisher, settings, clock, mission_id, plan, doc, earlier, obstacle
+        )
+        out["reasons"] += more.pop("reasons")
+        out |= more
+        detail["t_h_s"] = None if out["stop"] is None else out["stop"]["t_h_s"]
+    detail |= {k: out[k] for k in ("action", "clearance_m", "reasons")}
+    store.record(mission_id, "obstacle", detail)
+    out["mission"] = store.get(mission_id).to_dict()
+    return out
+
+
+def _stop_and_replan(
+    store: Any,
+    publisher: Any,
+    settings: Settings,
+    clock: Callable[[], float],
+    mission_id: str,
+    plan: PlanDocument,
+    doc: dict[str, Any],
+    earlier: list[dict[str, Any]],
+    obstacle: dict[str, Any],
+) -> dict[str, Any]:
+    """The fleet stops (certified, at t_h = now + the stop lead); the route planner plans
+    from the rest pose around every obstacle; a certified plan is handed over once the swarm is
+    at rest.  Returns the reply's fields: ``action`` (replanned or stopped), ``stop``,
+    ``stop_path_clear``, ``handover_unix_s``, ``plan_version``, ``plan_duration_s`` and the
+    ``reasons`` added to the path's."""
+    from service.popup import assess, obstacle_reasons, stop_path_end_s
+    from service.resume import plan_parts
+
+    reasons: list[dict[str, Any]] = []
+    stop = stop_mission(store, publisher, mission_id, "pause").get("stop")
+    out: dict[str, Any] = {"action": "stopped", "stop": stop}
+    if stop is None:
+        reasons.append(
+            {
+                "field": "publisher",
+                "message": "the server publishes nothing (no Zenoh): no plan can be handed "
+                "over; the mission is paused",
+                "fix": None,
+            }
+        )
+        return out | {"reasons": reasons}
+    t_h = float(stop["t_h_s"])
+    _, m = plan_parts(doc)
+    on_stop = assess(doc, [obstacle], t_h, stop_path_end_s(m, t_h))
+    out["stop_path_clear"] = on_stop.clear
+    reasons += obstacle_reasons(
+        on_stop, "the obstacle lies within the stopping distance: the stop's own path"
+    )
+    new, why = _replan_document(plan, t_h, [*earlier, obstacle], settings)
+    reasons += [{"field": r.field, "message": r.message, "fix": r.fix} for r in why]
+    if new is not None:
+        handover = max(float(stop["t_rest_unix_s"]), clock() + settings.stop_lead_s)
+        reaction = (store.get(mission_id).publication or {}).get("reaction")
+        publish = _guarded_publish(publisher, mission_id, True, settings, reaction, "replan")
+        served_map = getattr(publisher, "served_map", None)
+        resumed = store.resume(
+            mission_id,
+            new,
+            handover,
+            t_h_s=t_h,
+            publish=publish,
+            served=None if served_map is None else (lambda: served_map(mission_id)),
+            cause="replan",
+            detail={"obstacle": obstacle["name"]},
+        )
+        out |= {
+            "action": "replanned",
+            "handover_unix_s": handover,
+            "plan_version": (resumed.publication or {}).get("plan_version"),
+            "plan_duration_s": new.duration_s,
+        }
+    return out | {"reasons": reasons}
+
+
+@router.get(
+    "/missions/{mission_id}/timeline",
+    response_model=TimelineOut,
+    dependencies=[ReadAuth],
+    responses=_errors(401, 404, 422),
+    summary="What happened to a mission: state changes, plan versions, stops, pop-up obstacles",
+)
+def get_timeline(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
+    """Everything that happened, in the order it happened (:meth:`MissionStore.timeline`)."""
+    rec = store.get(mission_id)
+    entries = store.timeline(mission_id)
+    return {"mission_id": mission_id, "state": rec.state, "entries": entries}
+
+
+@router.get(
+    "/missions/{mission_id}/plans/{index}",
+    response_model=PlanDocument,
+    dependencies=[ReadAuth],
+    responses=_errors(401, 404, 422),
+    summary="One plan version a mission flew (0: the first; see the timeline's plan_index)",
+)
+def get_plan_version(
+    mission_id: MissionId, index: Annotated[int, Path(ge=0, le=10**6)], store: StoreDep
+) -> Response:
+    """The plan document of version ``index``, as stored."""
+    return Response(store.plan_at(mission_id, index), media_type="application/json")
 
 
 @router.delete(

@@ -228,3 +228,68 @@ class VersionOut(_Strict):
     version: str = Field(description="Package version.")
     api_version: int = Field(description="Version of this HTTP API.")
     max_scenario_bytes: int = Field(description="Largest accepted scenario body, bytes.")
+
+
+class ObstacleAddedOut(_Strict):
+    """Answer to ``POST /missions/{id}/obstacles``: what the fleet does about the obstacle."""
+
+    mission: MissionOut = Field(description="The mission's summary after the decision.")
+    obstacle: str = Field(description="The obstacle's name.")
+    action: Literal["accepted", "replanned", "stopped", "recorded"] = Field(
+        description=(
+            "accepted: the rest of the swept path is proven clear of it by the certificate's "
+            "margin, nothing changes; replanned: the fleet stops (certified) and flies a new "
+            "certified plan around it from rest (`handover_unix_s`); stopped: the fleet stops "
+            "and holds (no route, or nothing to publish with; `reasons` says why); recorded: "
+            "the mission is paused, the obstacle is kept for its resume."
+        )
+    )
+    assessed_from_s: float = Field(
+        description="Mission time, s, from which the rest of the path was checked (now)."
+    )
+    clearance_m: float | None = Field(
+        description=(
+            "Proven clearance of the rest of the path to the obstacle beyond the margin (agent "
+            "radius + tracking budget), m; negative: it crosses the margin."
+        )
+    )
+    stop: StopOut | None = Field(None, description="The stop published, if any.")
+    stop_path_clear: bool | None = Field(
+        None,
+        description=(
+            "Whether the part of the path the stop still flies is clear of the obstacle (false: "
+            "it lies within the stopping distance, nothing certified can avoid it)."
+        ),
+    )
+    handover_unix_s: float | None = Field(
+        None, description="replanned: the new plan's t = 0 (the swarm is at rest), Unix time, s."
+    )
+    plan_version: int | None = Field(None, description="replanned: the new map's plan version.")
+    plan_duration_s: float | None = Field(None, description="replanned: its duration, s.")
+    decided_in_s: float = Field(description="Server time from receipt to the reply, s.")
+    reasons: list[ReasonOut] = Field(description="Why the path is not clear, or no route.")
+
+
+class TimelineEntryOut(BaseModel):
+    """One entry of a mission's timeline (fields beyond these depend on ``kind``)."""
+
+    model_config = ConfigDict(extra="allow")
+
+    at_unix_s: float = Field(description="When the server recorded it, Unix time, s.")
+    kind: Literal["state", "plan", "stop", "obstacle"] = Field(
+        description=(
+            "state: a state change (`from`, `to`); plan: a plan version published (`cause`: "
+            "start, resume, replan, land; `start_unix_s`, `duration_s`, `plan_version`, "
+            "`plan_index` for GET .../plans/{index}); stop: a stop published (the stop's facts: "
+            "`kind`, `t_h_s`, `t_h_unix_s`, `t_rest_unix_s`, `rest_pose`); obstacle: a pop-up "
+            "obstacle (`obstacle`, `action`)."
+        )
+    )
+
+
+class TimelineOut(_Strict):
+    """``GET /missions/{id}/timeline``: everything that happened to a mission, oldest first."""
+
+    mission_id: str = Field(description="The mission's id.")
+    state: MissionStateName = Field(description="Current state.")
+    entries: list[TimelineEntryOut] = Field(description="Oldest first.")

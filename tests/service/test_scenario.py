@@ -333,10 +333,12 @@ def test_a_box_start_keeps_its_field_names_through_the_two_forms() -> None:
     assert any(r.startswith("start.size") for r in rs), rs
 
 
-def test_a_chained_scenario_without_a_route_is_refused_naming_route() -> None:
+def test_a_chained_scenario_without_a_route_is_searched_from_where_the_fleet_is() -> None:
     raw = chained()
     raw.pop("route")
-    one_reason_matching(raw, "route", "reference box")
+    p = plan_scenario(raw)
+    assert p.route_search is not None and p.certificate.ok
+    assert p.motion_map.phases[0].start == load_scenario(chained()).initial_pose
 
 
 def test_a_chained_start_at_the_reference_pose_may_leave_the_route_to_the_planner() -> None:

@@ -59,6 +59,17 @@ def test_error_responses_are_declared() -> None:
             "503",
         },
         ("POST", "/missions/{mission_id}/abort"): {"200", "401", "404", "409", "422", "503"},
+        ("POST", "/missions/{mission_id}/obstacles"): {
+            "200",
+            "401",
+            "404",
+            "409",
+            "413",
+            "422",
+            "503",
+        },
+        ("GET", "/missions/{mission_id}/timeline"): {"200", "401", "404", "422"},
+        ("GET", "/missions/{mission_id}/plans/{index}"): {"200", "401", "404", "422"},
         ("GET", "/healthz"): {"200"},
         ("GET", "/version"): {"200"},
     }
