@@ -1075,6 +1075,14 @@ def publisher_from_args(
         try:
             method = store.pause if kind == "pause" else store.abort
             method(mission_id, publish=lambda _plan: result, served=lambda: served)
+            if kind == "abort":  # a 3-D fleet lands, as after the API's abort
+                from service.mission_flow import land_after_abort
+
+                landing, why = land_after_abort(
+                    store, pub, mission_id, clock=time.time, lead_s=stop_lead_s
+                )
+                if landing is None and why:
+                    log.warning("mission %s holds: %s", mission_id, "; ".join(map(str, why)))
         finally:
             store.close()
 

@@ -687,6 +687,65 @@ class MissionStore:
             self._history(c, mission_id, now, "plan", entry | dict(detail or {}), plan)
             return self._get(c, mission_id, now)
 
+    def land(
+        self,
+        mission_id: str,
+        plan: PlanDocument,
+        start_unix_s: float,
+        *,
+        publish: Callable[[PlanDocument, float], dict[str, Any] | None] | None = None,
+        served: Callable[[], ServedMap | None] | None = None,
+    ) -> MissionRecord:
+        """An aborted 3-D mission's certified landing (:func:`service.landing.landing_plan`):
+        its plan becomes the landing, its map's t = 0 at start_unix_s (Unix s, once the swarm
+        rests); the state stays ``aborted``.  The publication keeps the abort's stop and gains
+        ``"landing"`` (what publish returned) and ``"report_before_landing"``.
+
+        publish, served: as for :meth:`resume`.  Raises MissionNotFoundError, MissionStateError
+        (not aborted, or landed already), or ValueError for a plan whose duration is not finite.
+        """
+        _plan_duration_s(plan)
+        with self._write() as c:
+            now = self._clock()
+            rec = self._get(c, mission_id, now)
+            pub = dict(rec.publication or {})
+            if rec.state != "aborted" or "landing" in pub:
+                raise MissionStateError(
+                    Reason(
+                        "state",
+                        f"mission {mission_id} is {rec.state}"
+                        + (", landed already" if "landing" in pub else "")
+                        + "; only an aborted mission lands, once",
+                    )
+                )
+            result = None if publish is None else publish(plan, float(start_unix_s))
+            pub["landing"] = dict(result or {}) | {"start_unix_s": float(start_unix_s)}
+            (old_report,) = c.execute(
+                "SELECT report_json FROM missions WHERE id=?", (mission_id,)
+            ).fetchone()
+            if old_report is not None:  # the flight up to the abort's rest stays on record
+                rep = json.loads(old_report)
+                pub["report_before_landing"] = {
+                    k: rep.get(k) for k in ("violation_count", "samples_checked", "lost_agents")
+                }
+            served_map = None if served is None else served()
+            if served_map is not None:
+                self._put_served(c, served_map)
+            c.execute(
+                "UPDATE missions SET updated_unix_s=?, plan_json=?, certificate_json=?, "
+                "publication_json=?, report_json=NULL WHERE id=?",
+                (
+                    now,
+                    plan.to_json(),
+                    plan.certificate.model_dump_json(),
+                    _dumps(pub),
+                    mission_id,
+                ),
+            )
+            entry = _plan_entry("land", plan, float(start_unix_s), result)
+            self._history(c, mission_id, now, "plan", entry, plan)
+            return self._get(c, mission_id, now)
+
     def delete(self, mission_id: str) -> None:
         """Remove a mission that is not started or paused (planned, completed or aborted).
 

@@ -515,14 +515,23 @@ _STOP_DESCRIPTION = (
 )
 
 
-def stop_mission(store: Any, publisher: Any, mission_id: str, kind: str) -> dict[str, Any]:
+def stop_mission(
+    store: Any,
+    publisher: Any,
+    mission_id: str,
+    kind: str,
+    settings: Settings | None = None,
+    clock: Callable[[], float] | None = None,
+) -> dict[str, Any]:
     """Publish a signed stop (kind ``"pause"`` or ``"abort"``) of a started (or, for an
     abort, paused) mission and record the new state in one store transaction; a failing
     publish leaves the state as it was (503).  Repeating it on a mission already in that
     state publishes nothing and answers with the stop already published.
 
     Returns the mission's summary with ``"stop"`` (the publisher's stop facts, or None
-    without a publisher).
+    without a publisher).  An abort of a 3-D mission then lands
+    (:func:`service.mission_flow.land_after_abort`, with settings and clock):
+    ``"landing"`` and ``"landing_reasons"``.
     """
 
     def publish(plan: PlanDocument) -> dict[str, Any] | None:
@@ -544,8 +553,24 @@ def stop_mission(store: Any, publisher: Any, mission_id: str, kind: str) -> dict
     method = store.pause if kind == "pause" else store.abort
     out = method(mission_id, publish=publish, served=served)
     rec = out[0] if isinstance(out, tuple) else out
+    landing: dict[str, Any] | None = None
+    why: list[Reason] = []
+    if kind == "abort" and settings is not None and clock is not None:
+        from service.mission_flow import land_after_abort
+
+        landing, why = land_after_abort(
+            store,
+            publisher,
+            mission_id,
+            clock=clock,
+            lead_s=settings.stop_lead_s,
+            caps=settings.scenario_caps(),
+        )
+        rec = store.get(mission_id)
     body = rec.to_dict()
     body["stop"] = (rec.publication or {}).get("stop")
+    body["landing"] = landing
+    body["landing_reasons"] = [{"field": r.field, "message": r.message, "fix": r.fix} for r in why]
     return body
 
 
@@ -572,14 +597,21 @@ def pause_mission(
     summary="Abort a started or paused mission: a certified stop, then hold",
     description=_STOP_DESCRIPTION
     + " started or paused -> aborted (a paused mission keeps its earlier t_h); 409 unless "
-    "started, paused (or aborted). In 3-D the issue's vertical landing after the stop is not "
-    "done yet: the fleet holds at its rest pose.",
+    "started, paused (or aborted). In 3-D the fleet then lands: a certified vertical descent "
+    "from the rest pose until its lowest agent is its radius + tracking budget above the floor "
+    "(the domain's lower z, else 0), published as the mission's next plan version once the "
+    "swarm rests (`landing`); when it cannot be certified the fleet holds (`landing_reasons`).",
 )
 def abort_mission(
-    mission_id: MissionId, store: StoreDep, publisher: PublisherDep
+    mission_id: MissionId,
+    store: StoreDep,
+    publisher: PublisherDep,
+    settings: SettingsDep,
+    clock: ClockDep,
 ) -> dict[str, Any]:
-    """started or paused -> aborted: the fleet flies its certified stop and holds at rest."""
-    return stop_mission(store, publisher, mission_id, "abort")
+    """started or paused -> aborted: the fleet flies its certified stop; in 3-D it then lands
+    on a certified vertical descent, in 2-D it holds at rest."""
+    return stop_mission(store, publisher, mission_id, "abort", settings, clock)
 
 
 def _resume_document(

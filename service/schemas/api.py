@@ -174,11 +174,31 @@ class StopOut(_Strict):
     stop_bytes: int = Field(description="The signed stop's size, bytes.")
 
 
+class LandingOut(_Strict):
+    """An aborted 3-D mission's certified vertical landing, published as its next plan."""
+
+    start_unix_s: float = Field(description="The landing map's t = 0 (the swarm rests), Unix s.")
+    duration_s: float | None = Field(None, description="Its duration, s.")
+    plan_version: int | None = Field(None, description="Its plan version.")
+    landed_pose: RestPoseOut | None = Field(None, description="The box's pose when landed.")
+    model_config = ConfigDict(strict=True, extra="allow", allow_inf_nan=False)
+
+
 class MissionStoppedOut(MissionOut):
     """Answer to pause and abort: the mission's summary and the stop it flies."""
 
     stop: StopOut | None = Field(
         description="The published stop; null when the server publishes nothing (no Zenoh)."
+    )
+    landing: LandingOut | None = Field(
+        None,
+        description=(
+            "abort in 3-D: the certified vertical landing flown once the swarm rests (null: "
+            "2-D, a pause, no Zenoh, or not certifiable: see `landing_reasons`)."
+        ),
+    )
+    landing_reasons: list[ReasonOut] = Field(
+        [], description="Why a 3-D abort does not land (the fleet holds where it rests)."
     )
 
 

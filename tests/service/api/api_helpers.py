@@ -10,6 +10,8 @@ from typing import Any
 
 from fastapi.testclient import TestClient
 
+from service.schemas.plan import PlanDocument
+
 TOKEN = "test-token-0123456789abcdef"
 """The bearer token the unit tests configure."""
 
@@ -87,3 +89,26 @@ def stop_facts(
         "rest_pose": stop_pose(m, t_h_s).to_dict(),
         "stop_bytes": 380,
     }
+
+
+class StoppingPublisher:
+    """A real, in-memory publisher: remembers what it published; a stop is the map's certified
+    stop at t_h = now + lead (mission time of the map it stops), as the Zenoh publisher's."""
+
+    def __init__(self, clock: Clock, lead_s: float = 0.3) -> None:
+        self.clock, self.lead_s = clock, lead_s
+        self.published: list[tuple[str, PlanDocument, float]] = []
+        self.stopped: list[tuple[str, str, float]] = []
+
+    def publish(
+        self, mission_id: str, plan_doc: PlanDocument, start: float, *, reaction: Any = None
+    ) -> dict[str, Any]:
+        self.published.append((mission_id, plan_doc, start))
+        return {"plan_version": len(self.published) + len(self.stopped)}
+
+    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
+        _, plan, start = [p for p in self.published if p[0] == mission_id][-1]
+        t_h = self.clock() - start + self.lead_s
+        self.stopped.append((mission_id, kind, t_h))
+        version = len(self.published) + len(self.stopped)
+        return stop_facts(mission_id, kind, plan, start, t_h, version)

@@ -16,7 +16,7 @@ from fastapi.testclient import TestClient
 from firmware_sim.stop import stop_pose
 from service.distribution import motion_map_of
 from service.schemas.plan import PlanDocument
-from tests.service.api.api_helpers import AUTH, CASE_STUDY, Clock, stop_facts, submit
+from tests.service.api.api_helpers import AUTH, CASE_STUDY, Clock, StoppingPublisher, submit
 
 FORCE = {"force": True}
 """These apps have no Zenoh session, so readiness is unknown: their starts are forced."""
@@ -32,29 +32,6 @@ WALL_AROUND_GOAL = {
     "polygon": [[8.0, -5.2], [10.2, -5.2], [10.2, -2.8], [8.0, -2.8]],
 }
 """A block over the whole goal box: no route can reach it."""
-
-
-class StoppingPublisher:
-    """A real, in-memory publisher: remembers what it published; a stop is the map's certified
-    stop at t_h = now + lead (mission time of the map it stops), as the Zenoh publisher's."""
-
-    def __init__(self, clock: Clock, lead_s: float = 0.3) -> None:
-        self.clock, self.lead_s = clock, lead_s
-        self.published: list[tuple[str, PlanDocument, float]] = []
-        self.stopped: list[tuple[str, str, float]] = []
-
-    def publish(
-        self, mission_id: str, plan_doc: PlanDocument, start: float, *, reaction: Any = None
-    ) -> dict[str, Any]:
-        self.published.append((mission_id, plan_doc, start))
-        return {"plan_version": len(self.published) + len(self.stopped)}
-
-    def stop(self, mission_id: str, kind: str) -> dict[str, Any]:
-        _, plan, start = [p for p in self.published if p[0] == mission_id][-1]
-        t_h = self.clock() - start + self.lead_s
-        self.stopped.append((mission_id, kind, t_h))
-        version = len(self.published) + len(self.stopped)
-        return stop_facts(mission_id, kind, plan, start, t_h, version)
 
 
 def _case_study() -> dict[str, Any]:
