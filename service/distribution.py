@@ -957,6 +957,9 @@ class ZenohPublisher:
             # the report so far, stored now and then: a restarted server resumes from it
             if self.report_sink is None or now - saved_at[0] < self.report_every_s:
                 return
+            current = self._checkers.get(mission_id)
+            if current is not None and current[0] is not threading.current_thread():
+                return  # superseded (see run)
             saved_at[0] = now
             report = chk.report() | {
                 "plan_version": result["plan_version"],
@@ -981,6 +984,23 @@ class ZenohPublisher:
             else:
                 report["final"] = True
             report["plan_version"] = result["plan_version"]
+            current = self._checkers.get(mission_id)
+            if current is not None and current[0] is not threading.current_thread():
+                # superseded by the checker of a later plan version (a resume, a replan, a
+                # landing), which reports from now on: this one's final report would
+                # overwrite it (the store keeps the report up to the hand-over)
+                log.info(
+                    "mission %s: checker of plan version %d superseded (%d violations)",
+                    mission_id,
+                    result["plan_version"],
+                    len(report["violations"]),
+                )
+                if self.report_sink is not None:
+                    try:  # kept in the mission's history, not as its report
+                        self.report_sink(mission_id, report | {"superseded": True})
+                    except Exception:
+                        log.exception("could not store the superseded report of %s", mission_id)
+                return
             if mission_id in self.reactions:
                 report["reactions"] = self.reactions[mission_id]
             self.reports[mission_id] = report

@@ -50,10 +50,14 @@ SCHEMA_VERSION = 3
 ``paused`` state, no stop in ``served``) and a version 2 file (no ``history``) are migrated on
 open."""
 
-HistoryKind = Literal["state", "plan", "stop", "obstacle"]
+HistoryKind = Literal["state", "plan", "stop", "obstacle", "report"]
 """What a history entry records: a state change (``state``: ``from``, ``to``; also kept in
 ``events``), a plan version published (``plan``: the start, a resume, a replan, a landing), a
-stop published (``stop``), a pop-up obstacle and what was done about it (``obstacle``)."""
+stop published (``stop``), a pop-up obstacle and what was done about it (``obstacle``), the
+final report of a plan version's checker once a later version took over (``report``)."""
+
+MAX_HISTORY_VIOLATIONS = 20
+"""Violations a superseded report keeps in the history (its count is kept whole)."""
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS missions (
@@ -86,7 +90,7 @@ CREATE TABLE IF NOT EXISTS history (
     seq         INTEGER PRIMARY KEY AUTOINCREMENT,
     mission_id  TEXT NOT NULL,
     at_unix_s   REAL NOT NULL,
-    kind        TEXT NOT NULL CHECK (kind IN ('state','plan','stop','obstacle')),
+    kind        TEXT NOT NULL CHECK (kind IN ('state','plan','stop','obstacle','report')),
     detail_json TEXT NOT NULL,
     plan_json   TEXT
 );
@@ -914,7 +918,26 @@ class MissionStore:
         return [e["obstacle"] for e in self.history(mission_id) if e["kind"] == "obstacle"]
 
     def save_report(self, mission_id: str, report: dict[str, Any]) -> None:
-        """Store (or replace) the monitoring report of a mission; raises MissionNotFoundError."""
+        """Store (or replace) the monitoring report of a mission; raises MissionNotFoundError.
+
+        A report marked ``"superseded"`` (the checker of an earlier plan version, finished
+        after a later version took over) goes into the history instead (kind ``report``: its
+        plan version, counts and first violations), so it never replaces the current one.
+        """
+        if report.get("superseded"):
+            violations = list(report.get("violations") or [])
+            self.record(
+                mission_id,
+                "report",
+                {
+                    "plan_version": report.get("plan_version"),
+                    "violation_count": len(violations),
+                    "violations": violations[:MAX_HISTORY_VIOLATIONS],
+                    "samples_checked": report.get("samples_checked"),
+                    "lost_agents": report.get("lost_agents"),
+                },
+            )
+            return
         text = _dumps(report)
         with self._write() as c:
             cur = c.execute("UPDATE missions SET report_json=? WHERE id=?", (text, mission_id))

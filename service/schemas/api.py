@@ -296,13 +296,15 @@ class TimelineEntryOut(BaseModel):
     model_config = ConfigDict(extra="allow")
 
     at_unix_s: float = Field(description="When the server recorded it, Unix time, s.")
-    kind: Literal["state", "plan", "stop", "obstacle"] = Field(
+    kind: Literal["state", "plan", "stop", "obstacle", "report"] = Field(
         description=(
             "state: a state change (`from`, `to`); plan: a plan version published (`cause`: "
             "start, resume, replan, land; `start_unix_s`, `duration_s`, `plan_version`, "
             "`plan_index` for GET .../plans/{index}); stop: a stop published (the stop's facts: "
-            "`kind`, `t_h_s`, `t_h_unix_s`, `t_rest_unix_s`, `rest_pose`); obstacle: a pop-up "
-            "obstacle (`obstacle`, `action`)."
+            "`action` (pause or abort), `t_h_s`, `t_h_unix_s`, `t_rest_unix_s`, `rest_pose`); "
+            "obstacle: a pop-up obstacle (`obstacle`, `action`); report: the final report of an "
+            "earlier plan version's checker, once a later version took over (`plan_version`, "
+            "`violation_count`, `violations`)."
         )
     )
 

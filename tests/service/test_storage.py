@@ -363,3 +363,107 @@ def test_a_version_1_file_is_migrated_keeping_its_missions(tmp_path: Path, clock
         assert row == (None, None)
     finally:
         store.close()
+
+
+def test_the_history_keeps_every_plan_version_stop_and_obstacle_in_order(
+    store: MissionStore, clock: Clock
+) -> None:
+    first, second = plan_doc("first"), plan_doc("second", duration_s=4.0)
+    mid = store.create(first).id
+    store.start(
+        mission_id=mid, start_unix_s=clock.t + 1.0, publish=lambda p, s: {"plan_version": 7}
+    )
+    clock.t += 2.0
+    stop = {"kind": "pause", "t_h_s": 1.3, "t_rest_unix_s": clock.t + 1.0}
+    store.pause(mid, publish=lambda p: stop)
+    store.record(mid, "obstacle", {"obstacle": {"name": "P", "polygon": [[0, 0], [1, 0], [1, 1]]}})
+    store.resume(
+        mid,
+        second,
+        clock.t + 5.0,
+        t_h_s=1.3,
+        publish=lambda p, s: {"plan_version": 9},
+        cause="replan",
+        detail={"obstacle": "P"},
+    )
+    tl = store.timeline(mid)
+    assert [(e["kind"], e.get("to") or e.get("cause") or e.get("action")) for e in tl] == [
+        ("state", "planned"),
+        ("state", "started"),
+        ("plan", "start"),
+        ("stop", "pause"),
+        ("state", "paused"),
+        ("obstacle", None),
+        ("state", "started"),
+        ("plan", "replan"),
+    ]
+    plans = [e for e in tl if e["kind"] == "plan"]
+    assert [(p["plan_version"], p["plan_index"], p["start_unix_s"]) for p in plans] == [
+        (7, 0, clock.t - 1.0),
+        (9, 1, clock.t + 5.0),
+    ]
+    assert plans[1]["t_h_s"] == 1.3 and plans[1]["obstacle"] == "P"
+    assert json.loads(store.plan_at(mid, 0))["name"] == "first"
+    assert json.loads(store.plan_at(mid, 1))["name"] == "second"
+    with pytest.raises(MissionNotFoundError):
+        store.plan_at(mid, 2)
+    assert store.popup_obstacles(mid) == [{"name": "P", "polygon": [[0, 0], [1, 0], [1, 1]]}]
+    clock.t += 100.0  # the replan ends: completed by the clock, shown at its end
+    assert store.timeline(mid)[-1] == {
+        "at_unix_s": clock.t - 100.0 + 5.0 + 4.0,
+        "kind": "state",
+        "from": "started",
+        "to": "completed",
+    }
+
+
+def test_a_superseded_report_goes_to_the_history_not_over_the_report(
+    store: MissionStore, clock: Clock
+) -> None:
+    mid = store.create(plan_doc()).id
+    store.save_report(mid, {"final": False, "violations": [], "plan_version": 2})
+    old = {"final": True, "superseded": True, "plan_version": 1, "violations": [{"check": "x"}]}
+    store.save_report(mid, old)
+    assert store.report(mid) == {"final": False, "violations": [], "plan_version": 2}
+    (entry,) = [e for e in store.history(mid) if e["kind"] == "report"]
+    assert (entry["plan_version"], entry["violation_count"]) == (1, 1)
+
+
+def test_an_aborted_mission_lands_once_and_stays_aborted(store: MissionStore, clock: Clock) -> None:
+    mid = store.create(plan_doc()).id
+    with pytest.raises(MissionStateError):
+        store.land(mid, plan_doc("landing"), clock.t)
+    store.start(mission_id=mid, start_unix_s=clock.t + 1.0)
+    store.abort(mid, publish=lambda p: {"kind": "abort", "t_h_s": 0.5, "t_rest_unix_s": clock.t})
+    rec = store.land(mid, plan_doc("landing"), clock.t + 2.0, publish=lambda p, s: {"v": 3})
+    assert rec.state == "aborted" and rec.publication["landing"] == {
+        "v": 3,
+        "start_unix_s": clock.t + 2.0,
+    }
+    assert store.plan(mid).name == "landing"
+    with pytest.raises(MissionStateError):
+        store.land(mid, plan_doc("landing"), clock.t + 2.0)
+    assert [e.get("cause") for e in store.history(mid) if e["kind"] == "plan"] == [
+        "start",
+        "land",
+    ]
+
+
+def test_a_version_2_file_gains_the_history(tmp_path: Path, clock: Clock) -> None:
+    path = tmp_path / "v2.sqlite"
+    s = MissionStore(path, clock=clock)
+    mid = s.create(plan_doc()).id
+    s.close()
+    with sqlite3.connect(path) as conn:  # as a version 2 server left it
+        conn.execute("DROP TABLE history")
+        conn.execute("PRAGMA user_version=2")
+    s = MissionStore(path, clock=clock)
+    try:
+        assert s.get(mid).state == "planned"
+        assert [e["to"] for e in s.timeline(mid)] == ["planned"]  # from the events
+        s.start(mission_id=mid, start_unix_s=clock.t + 1.0)
+        assert [e["kind"] for e in s.history(mid)] == ["state", "plan"]
+    finally:
+        s.close()
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("PRAGMA user_version").fetchone()[0] == 3
