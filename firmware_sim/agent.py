@@ -26,8 +26,10 @@ The rule: **no agent ever moves except along a certified map.**  States
   (:mod:`firmware_sim.stop`): it slows to rest on its own certified path, then holds the stop's
   rest pose.  The stop is a function of time, so an agent that receives it late (after t_h)
   flies it at the current time: it is already on the braking curve the server certified.  A
-  later map version of the mission (a resume) is joined again as at a start (within its budget
-  of the new setpoint, else ``missed_start``).
+  later map version of the mission (a resume, a replan around a pop-up obstacle, a landing) is
+  joined again as at a start (within its budget of the new setpoint, else ``missed_start``);
+  until that version's t = 0 (its hand-over, once the swarm rests) the agent keeps flying the
+  stop of the map it joined, even when the new version arrives mid-brake.
 - ``expired`` (the map's validity ended with no renewal): the agent performs the same certified
   stop by itself, ``plan_stop(map, t_expiry)`` with t_expiry the validity end in mission time
   (or the signed stop's t_h, if earlier), flying its stop setpoints to rest on its path instead
@@ -193,6 +195,9 @@ class AgentCore:
         self._stopped: tuple[str, int] | None = None
         """(mission, map version) of the last stop this agent flew: a later map version of
         that mission (a resume) is joined again as at a start."""
+        self._flown: VerifiedMap | None = None
+        """The map whose setpoints this agent last flew (kept while a later version of the
+        same mission waits for its t = 0)."""
 
     def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
         """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
@@ -277,6 +282,21 @@ class AgentCore:
                 return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
             return hold(wire.STATE_IDLE, (mission, version, "dim"))
         t = now_unix_s - vm.start_time_unix_s
+        prev = self._flown
+        if (
+            prev is not None
+            and prev is not vm
+            and prev.mission_id == mission
+            and version > prev.plan_version
+            and prev.stop is not None
+            and self.joined == mission
+            and t < 0.0
+        ):
+            # a later plan version handed over at its t = 0 (a replan around a pop-up
+            # obstacle, a landing): until then this agent flies the certified stop of the map
+            # it joined, which comes to rest where the new map starts; holding "here" instead
+            # would be an uncertified step from speed
+            return self.decide(prev, now_unix_s, refusal)
         if (
             self.joined == mission
             and self._stopped is not None
@@ -321,6 +341,7 @@ class AgentCore:
             sp = self._setpoint(vm, t, t_h)
         self._hold_for = None
         self._decided = (t, t_h)
+        self._flown = vm
         if t_h is not None and t > t_h:
             if self._stopped != (mission, version):
                 self._stopped = (mission, version)

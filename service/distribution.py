@@ -728,6 +728,9 @@ class ZenohPublisher:
         self.report_every_s = float(report_every_s)
         self.checker_options = dict(checker_options or {})
         self._checkers: dict[str, tuple[threading.Thread, threading.Event]] = {}
+        self._superseded: set[threading.Thread] = set()
+        """Checker threads a later plan version's checker replaced (they report to the
+        history, not as the mission's report)."""
         self._checker_objs: dict[str, Any] = {}
         self._closing = False
         self.reports: dict[str, dict[str, Any]] = {}
@@ -925,6 +928,7 @@ class ZenohPublisher:
 
         old = self._checkers.pop(mission_id, None)
         if old is not None:
+            self._superseded.add(old[0])  # before it can end: it must not report as current
             old[1].set()
         X = reference_positions(plan_doc)
         checker = TelemetryChecker(
@@ -957,8 +961,7 @@ class ZenohPublisher:
             # the report so far, stored now and then: a restarted server resumes from it
             if self.report_sink is None or now - saved_at[0] < self.report_every_s:
                 return
-            current = self._checkers.get(mission_id)
-            if current is not None and current[0] is not threading.current_thread():
+            if threading.current_thread() in self._superseded:
                 return  # superseded (see run)
             saved_at[0] = now
             report = chk.report() | {
@@ -984,8 +987,8 @@ class ZenohPublisher:
             else:
                 report["final"] = True
             report["plan_version"] = result["plan_version"]
-            current = self._checkers.get(mission_id)
-            if current is not None and current[0] is not threading.current_thread():
+            if threading.current_thread() in self._superseded:
+                self._superseded.discard(threading.current_thread())
                 # superseded by the checker of a later plan version (a resume, a replan, a
                 # landing), which reports from now on: this one's final report would
                 # overwrite it (the store keeps the report up to the hand-over)

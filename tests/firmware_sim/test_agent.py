@@ -596,7 +596,8 @@ def test_after_a_stop_a_newer_map_is_joined_only_from_where_the_stop_left_the_ag
         map_bytes(resume_at, resume_at + 100.0, version=3, m=resume_map),
     )
     s = [core2.tick(resumed, T0 + t_h + 2.0 + k / 50) for k in range(1, 50)]
-    assert {x.state for x in s} == {wire.STATE_WAITING}
+    # until the resume's t = 0 the agent keeps to its stop (at rest there)
+    assert {x.state for x in s} == {wire.STATE_PAUSED}
     s = [core2.tick(resumed, resume_at + k / 50) for k in range(0, 200)]
     assert s[1].state == wire.STATE_FLYING and core2.joined == "m1"
     assert {x.state for x in s[1:]} <= {wire.STATE_FLYING, wire.STATE_AT_GOAL}
@@ -617,3 +618,45 @@ def test_a_stop_between_two_ticks_is_flown_from_t_h_not_from_the_tick_before() -
         s.tracking_error_m for samples in runs for s in samples if s.t_unix_s - T0 > t_h - 0.1
     )
     assert worst < 1e-3, worst
+
+
+def test_a_plan_handed_over_mid_stop_is_waited_for_on_the_stop_itself() -> None:
+    """A replan (pop-up obstacle) is published while the swarm still brakes: until its t = 0
+    the agent flies the old map's certified stop (never a hold "here" from speed), then joins
+    the new map from the stop's rest pose."""
+    cs = case_study()
+    t_h = cs.peak_of_leg_2_s
+    X = tuple(cs.X[0])
+    stop = plan_stop(cs.motion_map, t_h)
+    pose = stop_pose(cs.motion_map, t_h)
+    last = cs.motion_map.phases[-1].end
+    replan = MotionMap(
+        dim=2,
+        reference_center=cs.motion_map.reference_center,
+        reference_yaw_rad=cs.motion_map.reference_yaw_rad,
+        phases=(Phase(t0_s=0.0, duration_s=3.0, profile="min_jerk", start=pose, end=last),),
+        start=pose,
+    )
+    handover = T0 + stop.t_rest_s + 0.2
+    stopped = received(map_bytes(T0, T0 + 100.0), stop_bytes(t_h))
+    both = received(
+        map_bytes(T0, T0 + 100.0),
+        stop_bytes(t_h),
+        map_bytes(handover, handover + 100.0, version=3, m=replan),
+    )
+    core = _case_agents(cs)[0]
+    arrives = t_h + 0.2  # mid-brake
+    early = _fly_all([core], lambda t: stopped, 0.0, arrives)[0]
+    late = [
+        core.tick(both, T0 + arrives + k / 50)
+        for k in range(1, int((handover - T0 - arrives) * 50))
+    ]
+    assert {x.state for x in late} <= {wire.STATE_STOPPING, wire.STATE_PAUSED}
+    for x in late:  # the stop's own setpoints, not a hold
+        want = stop.setpoint(cs.motion_map, x.t_unix_s - T0, X)[0]
+        assert x.setpoint_position == pytest.approx(want, abs=1e-12)
+    assert max(x.tracking_error_m for x in early[-5:] + late) < 0.01
+    after = [core.tick(both, handover + k / 50) for k in range(0, 200)]
+    assert after[1].state == wire.STATE_FLYING and core.joined == "m1"
+    assert max(x.tracking_error_m for x in after) < 0.02
+    assert math.dist(after[-1].position, evaluate(replan, 5.0, X)[0]) < 0.05
