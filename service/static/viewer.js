@@ -3,8 +3,12 @@
 // Reads the mission server's API (same origin): GET /missions, /missions/{id}, /plan and
 // /samples?format=json (positions come from the server's onboard evaluator; between two samples
 // they are interpolated linearly), POST /missions and /missions/{id}/start with the token, and
-// the live stream GET /missions/{id}/live (server-sent events).  State for tests and the curious
-// is in window.viewer.
+// the live stream GET /missions/{id}/live (server-sent events), and the mission's history
+// GET /missions/{id}/timeline with each plan version it flew (GET /missions/{id}/plans/{index}).
+// The map animation covers the whole flight: each version's motion map is evaluated here from its
+// own plan document (a port of firmware_sim/evaluator.py), and a stop with the rule of
+// firmware_sim/stop.py (plan_stop), switching at the hand-overs.  State for tests and the curious
+// is in window.viewer (the flight's timeline in viewer.state.timeline).
 "use strict";
 
 (function () {
@@ -14,6 +18,11 @@
   const MAX_AGENT_SAMPLES = 150000; // samples x agents fetched (the server's JSON limit is 200000)
   const LOST_AFTER_MS = 2000; // an agent silent this long while the stream is up is lost
   const VIOLATION_HIGHLIGHT_MS = 3000;
+  const TIMELINE_POLL_MS = 2000; // the timeline is polled this often while started or paused
+  const MAX_TIMELINE_POLLS = 1800; // ... at most this many times per opened mission (1 h)
+  const MAX_PLAN_VERSIONS = 50; // plan versions fetched for one flight
+  const VERSION_COLOURS = ["#1f77b4", "#2ca02c", "#8c564b", "#17becf", "#bcbd22", "#e377c2"];
+  const POPUP = "#9467bd"; // pop-up obstacles
 
   const state = {
     missions: [],
@@ -28,6 +37,8 @@
     lastFrame: null,
     view: null, // world -> canvas transform
     live: null, // {source, agents: {id: {...}}, violations: [], connected, lastT}
+    flight: null, // {origin_unix_s, T, versions: [...], ref, X}: the whole flight (flight time t)
+    timeline: null, // {entries, bands, stops, obstacles, states, polls}: what the strip shows
     error: null,
   };
 
@@ -152,6 +163,7 @@
 
   async function openMission(id) {
     stopLive();
+    stopPoll();
     state.playing = false;
     $("play").textContent = "play";
     state.id = id;
@@ -163,25 +175,56 @@
     state.samples = null; // until the new mission's samples arrive, nothing old is drawn
     state.box = null;
     state.series = null;
+    state.flight = null;
+    state.timeline = null;
+    state.planCache = { id, docs: new Map() };
     try {
-      const [mission, plan] = await Promise.all([
-        api("GET", `/missions/${id}`),
-        api("GET", `/missions/${id}/plan`),
-      ]);
-      state.mission = mission;
-      state.plan = plan;
+      if (!(await loadMissionData(id))) return;
+      setTime(0);
+      if (state.mission.state === "started") { $("live-toggle").checked = true; startLive(); }
+      startPoll(id);
+    } catch (e) {
+      $("mission-title").textContent = "cannot show this mission: " + plainError(e);
+    }
+  }
+
+  // The mission, its current plan and samples (certificate, chart), its timeline and every plan
+  // version it flew (the flight).  False when another mission was opened meanwhile.
+  async function loadMissionData(id) {
+    const [mission, plan, tl] = await Promise.all([
+      api("GET", `/missions/${id}`),
+      api("GET", `/missions/${id}/plan`),
+      api("GET", `/missions/${id}/timeline`).catch(() => null),
+    ]);
+    let samples = state.plan && state.samples && state.id === id && JSON.stringify(state.plan) === JSON.stringify(plan) ? state.samples : null;
+    if (!samples) {
       const T = mission.duration_s;
       const n = Math.max(mission.n_agents, 1);
       const K = Math.max(2, Math.min(TARGET_SAMPLES, Math.floor(MAX_AGENT_SAMPLES / n)));
       const dt = T / (K - 1);
-      state.samples = await api("GET", `/missions/${id}/samples?dt=${dt}&format=json`);
-      prepare();
-      showMission();
-      setTime(0);
-      if (mission.state === "started") { $("live-toggle").checked = true; startLive(); }
-    } catch (e) {
-      $("mission-title").textContent = "cannot show this mission: " + plainError(e);
+      samples = await api("GET", `/missions/${id}/samples?dt=${dt}&format=json`);
     }
+    const docs = await loadVersions(id, tl);
+    if (state.id !== id) return false;
+    state.mission = mission;
+    state.plan = plan;
+    state.samples = samples;
+    buildFlight(tl, docs);
+    buildTimeline(tl);
+    prepare();
+    showMission();
+    return true;
+  }
+
+  // Plan documents of the timeline's plan versions, by plan_index (cached per mission).
+  async function loadVersions(id, tl) {
+    const cache = state.planCache && state.planCache.id === id ? state.planCache.docs : new Map();
+    const wanted = ((tl && tl.entries) || []).filter((e) => e.kind === "plan" && Number.isInteger(e.plan_index))
+      .map((e) => e.plan_index).slice(0, MAX_PLAN_VERSIONS);
+    const missing = wanted.filter((i) => !cache.has(i));
+    const docs = await Promise.all(missing.map((i) => api("GET", `/missions/${id}/plans/${i}`)));
+    missing.forEach((i, n) => cache.set(i, docs[n]));
+    return cache;
   }
 
   function showMission() {
@@ -191,30 +234,337 @@
     st.textContent = m.state;
     st.className = "badge " + m.state;
     $("start").disabled = m.state !== "planned";
+    const nv = state.flight.versions.length;
+    $("chart-title").textContent = nv > 1 ? `Over time: plan version ${nv} (the current one), its own t` : "Over time";
     fillCertificate();
     drawChart();
+    renderTimeline();
   }
 
-  // Solve the affine map x = Q X + D in the horizontal plane from three agents' samples (exact
-  // for a motion map; x(0) = X), then carry the start box's corners with it.
+  // ---- the flight: every plan version's map, evaluated here ----------------------------------
+
+  const TWO_PI = 2 * Math.PI;
+  const PROFILES = { // s(tau) and ds/dtau, as firmware_sim/profiles.py
+    cycloid: (tau) => [tau - Math.sin(TWO_PI * tau) / TWO_PI, 1 - Math.cos(TWO_PI * tau)],
+    min_jerk: (tau) => { const t2 = tau * tau; return [t2 * tau * (10 - 15 * tau + 6 * t2), 30 * t2 * (1 - tau) * (1 - tau)]; },
+  };
+
+  // a plan document's motion_map, packed as firmware_sim/motion_map.py packs it
+  function parseMap(doc) {
+    const phases = doc.phases.map((p) => {
+      const prof = PROFILES[p.profile];
+      if (!prof) throw new Error(`unknown timing profile ${p.profile}`);
+      return { t0: p.t0_s, T: p.duration_s, prof, beta: p.brake_s2 || 0, c0: p.from.center, psi0: p.from.yaw_rad, S0: p.from.scale,
+        dc: p.to.center.map((v, i) => v - p.from.center[i]), dpsi: p.to.yaw_rad - p.from.yaw_rad, dS: p.to.scale.map((v, i) => v - p.from.scale[i]) };
+    });
+    const last = phases[phases.length - 1];
+    const psi0 = doc.reference.yaw_rad;
+    return { dim: doc.dim, xbar: doc.reference.center, cr: Math.cos(psi0), sr: Math.sin(psi0), phases, duration: last.t0 + last.T };
+  }
+
+  function phaseIndex(m, t) { // bisect_right(starts, t) - 1
+    let lo = 0, hi = m.phases.length;
+    while (hi - lo > 1) { const mid = (lo + hi) >> 1; if (m.phases[mid].t0 <= t) lo = mid; else hi = mid; }
+    return lo;
+  }
+
+  // (phase, path parameter s, path rate ds/dt 1/s) of map m at its time t, s (evaluator.evaluate)
+  function mapPath(m, t) {
+    if (t <= 0) return { k: 0, s: m.phases[0].prof(0)[0], sd: 0 };
+    if (t >= m.duration) return { k: m.phases.length - 1, s: m.phases[m.phases.length - 1].prof(1)[0], sd: 0 };
+    const k = phaseIndex(m, t);
+    const ph = m.phases[k];
+    const [s, s1] = ph.prof((t - ph.t0) / ph.T);
+    return { k, s, sd: s1 / ph.T };
+  }
+
+  // the certified stop of map m from its time t_h, s: firmware_sim/stop.py plan_stop, ported
+  function planStop(m, t_h) {
+    const P = m.phases.length;
+    const rest = (k, s_h) => ({ t_h, phase: k, kind: "rest", s_h, rate: 0, delta: 0, duration: 0 });
+    let out;
+    if (t_h <= 0) out = rest(0, 0);
+    else if (t_h >= m.duration) out = rest(P - 1, 1);
+    else {
+      const k = phaseIndex(m, t_h);
+      const ph = m.phases[k];
+      const [s_h, s1] = ph.prof((t_h - ph.t0) / ph.T);
+      const r0 = s1 / ph.T;
+      if (!(r0 > 0)) out = rest(k, s_h);
+      else {
+        if (ph.beta > 0) {
+          const Tb = (2 * r0) / ph.beta;
+          const delta = (r0 * Tb) / 3;
+          if (s_h + delta <= 1) out = { t_h, phase: k, kind: "brake", s_h, rate: r0, delta, duration: Tb };
+        }
+        if (!out) out = { t_h, phase: k, kind: "finish", s_h, rate: r0, delta: 1 - s_h, duration: ph.t0 + ph.T - t_h };
+      }
+    }
+    out.t_rest = out.t_h + out.duration;
+    out.s_f = out.kind === "finish" ? 1 : out.s_h + out.delta;
+    return out;
+  }
+
+  // (phase, s, ds/dt) of map m stopped at stop.t_h, at its time t, s (Stop.setpoint's rule)
+  function stopPath(m, stop, t) {
+    if (t <= stop.t_h) return mapPath(m, t);
+    const k = stop.phase;
+    if (stop.kind === "brake") {
+      if (t >= stop.t_rest) return { k, s: stop.s_h + stop.delta, sd: 0 };
+      const w = 1 - (t - stop.t_h) / stop.duration;
+      return { k, s: stop.s_h + stop.delta * (1 - w * w * w), sd: stop.rate * w * w };
+    }
+    if (stop.kind === "finish" && t < stop.t_rest) {
+      const ph = m.phases[k];
+      const [s, s1] = ph.prof((t - ph.t0) / ph.T);
+      return { k, s, sd: s1 / ph.T };
+    }
+    return { k, s: stop.s_f, sd: 0 };
+  }
+
+  // the box's pose at path parameter s of phase k: {center, yaw, scale}
+  function pathPose(m, k, s) {
+    const ph = m.phases[k];
+    return { center: ph.c0.map((v, i) => v + s * ph.dc[i]), yaw: ph.psi0 + s * ph.dpsi, scale: ph.S0.map((v, i) => v + s * ph.dS[i]) };
+  }
+
+  // positions of reference points X ([N][dim], m) at path parameter s of phase k (evaluate_on_path)
+  function pathPositions(m, k, s, X) {
+    const ph = m.phases[k];
+    const { xbar, cr, sr } = m;
+    const psi = ph.psi0 + s * ph.dpsi;
+    const cp = Math.cos(psi), sp = Math.sin(psi);
+    const Sx = ph.S0[0] + s * ph.dS[0], Sy = ph.S0[1] + s * ph.dS[1];
+    const cx = ph.c0[0] + s * ph.dc[0], cy = ph.c0[1] + s * ph.dc[1];
+    return X.map((P) => {
+      const dx = P[0] - xbar[0], dy = P[1] - xbar[1];
+      const bx = Sx * (cr * dx + sr * dy), by = Sy * (-sr * dx + cr * dy);
+      const out = [cx + cp * bx - sp * by, cy + sp * bx + cp * by];
+      if (m.dim === 3) out.push(ph.c0[2] + s * ph.dc[2] + (ph.S0[2] + s * ph.dS[2]) * (P[2] - xbar[2]));
+      return out;
+    });
+  }
+
+  // reference positions from positions x0 ([N][dim], m) at map m's t = 0 (the map inverted)
+  function recoverReference(m, x0) {
+    const ph = m.phases[0];
+    const { xbar, cr, sr } = m;
+    const cp = Math.cos(ph.psi0), sp = Math.sin(ph.psi0);
+    return x0.map((p) => {
+      const rx = p[0] - ph.c0[0], ry = p[1] - ph.c0[1];
+      const bx = (cp * rx + sp * ry) / ph.S0[0], by = (-sp * rx + cp * ry) / ph.S0[1];
+      const out = [xbar[0] + cr * bx - sr * by, xbar[1] + sr * bx + cr * by];
+      if (m.dim === 3) out.push(xbar[2] + (p[2] - ph.c0[2]) / ph.S0[2]);
+      return out;
+    });
+  }
+
+  // The flight from the timeline: version i flies its map from its hand-over (start_unix_s) until
+  // the next version's; a stop after it (the next stop entry) switches its map to the stop at t_h.
+  // Flight time t is s since the first version's start (0 for a mission not started yet).
+  function buildFlight(tl, docs) {
+    const versions = [];
+    let last = null;
+    for (const e of (tl && tl.entries) || []) {
+      if (e.kind === "plan" && docs.has(e.plan_index)) {
+        last = { index: e.plan_index, cause: e.cause, plan_version: e.plan_version, start_unix_s: e.start_unix_s,
+          duration_s: e.duration_s, certificate_ok: e.certificate_ok, plan: docs.get(e.plan_index), stop: null, stopEntry: null };
+        versions.push(last);
+      } else if (e.kind === "stop" && last && !last.stopEntry) { // a later abort keeps the pause's t_h
+        last.stopEntry = e;
+      }
+    }
+    if (!versions.length) {
+      versions.push({ index: null, cause: "planned", plan_version: null, start_unix_s: null, duration_s: state.plan.duration_s,
+        certificate_ok: state.plan.certificate.ok, plan: state.plan, stop: null, stopEntry: null });
+    }
+    const origin = versions[0].start_unix_s;
+    versions.forEach((v, i) => {
+      v.map = parseMap(v.plan.motion_map);
+      v.off = origin === null ? 0 : v.start_unix_s - origin;
+      if (v.stopEntry) v.stop = planStop(v.map, v.stopEntry.t_h_s);
+      v.end = v.off + (v.stop ? v.stop.t_rest : v.map.duration);
+      v.colour = VERSION_COLOURS[i % VERSION_COLOURS.length];
+    });
+    versions.forEach((v, i) => { v.until = i + 1 < versions.length ? versions[i + 1].off : Infinity; });
+    let T = 0;
+    for (const v of versions) T = Math.max(T, Math.min(v.end, v.until));
+    const sc0 = versions[0].plan.scenario;
+    const agents = sc0.agents || {};
+    const current = versions[versions.length - 1];
+    const X = Array.isArray(agents.positions) && agents.positions.length === state.samples.x[0].length
+      ? agents.positions : recoverReference(parseMap(state.plan.motion_map), state.samples.x[0]);
+    const ref = sc0.start.reference || sc0.start;
+    state.flight = { origin_unix_s: origin, T: T > 0 ? T : 1e-3, versions, current, X,
+      ref: { center: ref.center, size: ref.size, yaw: deg(ref.yaw_deg || 0) } };
+    for (const v of versions) { // each version's centre path: flown, and as planned
+      const t1 = Math.min(v.until, v.end);
+      v.flown = centrePath(v, v.off, t1);
+      v.planned = centrePath(v, v.off, v.off + v.map.duration, true);
+    }
+  }
+
+  function centrePath(v, t0, t1, planned) {
+    const out = [];
+    const K = 120;
+    for (let j = 0; j <= K; j++) {
+      const tm = t0 + ((t1 - t0) * j) / K - v.off;
+      const p = planned || !v.stop ? mapPath(v.map, tm) : stopPath(v.map, v.stop, tm);
+      out.push(pathPose(v.map, p.k, p.s).center);
+    }
+    return out;
+  }
+
+  // version, phase, s and ds/dt at flight time t, s
+  function flightAt(t) {
+    const F = state.flight;
+    let v = F.versions[0];
+    for (const w of F.versions) if (t >= w.off) v = w;
+    const tm = t - v.off;
+    const p = v.stop ? stopPath(v.map, v.stop, tm) : mapPath(v.map, tm);
+    return { v, tm, ...p };
+  }
+
+  function poseAt(t) {
+    const f = flightAt(t);
+    return Object.assign(pathPose(f.v.map, f.k, f.s), { version: f.v.index, s: f.s, phase: f.k });
+  }
+
+  // offset of the current plan version on the flight's time axis, s
+  const planOffset = () => (state.flight ? state.flight.current.off : 0);
+
+  // ---- the timeline strip --------------------------------------------------------------------
+
+  function buildTimeline(tl) {
+    const F = state.flight;
+    const o = F.origin_unix_s;
+    const rel = (u) => (o === null || u === null || u === undefined ? null : u - o);
+    const entries = (tl && tl.entries) || [];
+    const bands = o === null ? [] : F.versions.map((v, i) => ({ n: i + 1, index: v.index, cause: v.cause, plan_version: v.plan_version,
+      t0: v.off, t1: Math.min(v.off + v.duration_s, v.until), planned_end: v.off + v.duration_s, certificate_ok: v.certificate_ok, colour: v.colour }));
+    const stops = entries.filter((e) => e.kind === "stop").map((e) => ({ action: e.action, stop_kind: e.stop_kind, t_h: rel(e.t_h_unix_s),
+      t_rest: rel(e.t_rest_unix_s), t_h_s: e.t_h_s, t_rest_s: e.t_rest_s, rest_pose: e.rest_pose, plan_version: e.plan_version }));
+    const obstacles = [];
+    entries.forEach((e, n) => {
+      if (e.kind !== "obstacle") return;
+      // added when assessed: assessed_from_s on the clock of the version then flying (the last plan
+      // entry before it that this obstacle did not cause)
+      let start = null;
+      for (let j = n - 1; j >= 0; j--) {
+        const p = entries[j];
+        if (p.kind === "plan" && p.obstacle !== e.obstacle.name) { start = p.start_unix_s; break; }
+      }
+      const added = start === null ? e.at_unix_s : start + e.assessed_from_s;
+      obstacles.push({ name: e.obstacle.name, polygon: e.obstacle.polygon, z_range: e.obstacle.z_range || null, action: e.action,
+        t: o === null ? 0 : Math.max(0, rel(added)), clearance_m: e.clearance_m, reasons: e.reasons || [] });
+    });
+    const states = entries.filter((e) => e.kind === "state").map((e) => ({ from: e.from, to: e.to, t: rel(e.at_unix_s) }));
+    const handovers = o === null ? [] : F.versions.slice(1).map((v, i) => ({ n: i + 2, t: v.off, cause: v.cause, plan_version: v.plan_version }));
+    const polls = state.timeline ? state.timeline.polls : 0;
+    state.timeline = { state: tl ? tl.state : null, entries, bands, stops, obstacles, states, handovers, polls };
+  }
+
+  function renderTimeline() {
+    const box = $("timeline");
+    const TL = state.timeline;
+    const F = state.flight;
+    box.innerHTML = "";
+    const list = $("tl-events");
+    list.innerHTML = "";
+    if (!TL || !F) return;
+    const slider = $("time");
+    const w = slider.offsetWidth || 600;
+    const left = slider.offsetLeft + 7, width = w - 14;
+    const X = (t) => left + (Math.min(Math.max(t, 0), F.T) / F.T) * width;
+    const add = (cls, x0, x1, title, text) => {
+      const d = document.createElement("div");
+      d.className = cls;
+      d.style.left = `${x0}px`;
+      if (x1 !== null) d.style.width = `${Math.max(2, x1 - x0)}px`;
+      d.title = title;
+      if (text) d.textContent = text;
+      box.appendChild(d);
+      return d;
+    };
+    if (!TL.bands.length) {
+      add("tl-empty muted", left, left + width, "", "not flown yet: the plan on its own clock");
+    }
+    for (const b of TL.bands) {
+      const d = add("tl-band", X(b.t0), X(b.t1), `plan version ${b.n} (${b.cause}; published as ${b.plan_version}): ${b.t0.toFixed(2)} s to ${b.planned_end.toFixed(2)} s as planned`, b.cause);
+      d.style.background = b.colour;
+      d.dataset.cause = b.cause;
+      d.dataset.index = b.index;
+      d.addEventListener("click", () => setTime(b.t0));
+    }
+    for (const h of TL.handovers) add("tl-handover", X(h.t), null, `hand-over to plan version ${h.n} (${h.cause}) at ${h.t.toFixed(2)} s`);
+    for (const s of TL.stops) {
+      if (s.t_h === null) continue;
+      if (s.t_rest !== null) add("tl-rest", X(s.t_h), X(s.t_rest), `stopping: at rest at ${s.t_rest.toFixed(2)} s`);
+      const d = add("tl-stop", X(s.t_h), null, `${s.action} (${s.stop_kind}) at t_h = ${s.t_h.toFixed(2)} s, at rest at ${s.t_rest.toFixed(2)} s`, "");
+      d.dataset.action = s.action;
+      d.addEventListener("click", () => setTime(s.t_h));
+    }
+    for (const ob of TL.obstacles) {
+      const d = add("tl-obstacle", X(ob.t), null, `pop-up obstacle ${ob.name} at ${ob.t.toFixed(2)} s: ${ob.action}`, "");
+      d.dataset.action = ob.action;
+      d.addEventListener("click", () => setTime(ob.t));
+    }
+    add("tl-cursor", X(state.t), null, "");
+    // the same history in words
+    const items = [];
+    for (const b of TL.bands) items.push([b.t0, `plan version ${b.n} (${b.cause}) from t = ${b.t0.toFixed(2)} s, ${(b.planned_end - b.t0).toFixed(2)} s long${b.certificate_ok ? ", certified" : ", NOT certified"}`]);
+    for (const s of TL.stops) if (s.t_h !== null) items.push([s.t_h, `${s.action}: a certified stop (${s.stop_kind}) at t = ${s.t_h.toFixed(2)} s, at rest at ${s.t_rest.toFixed(2)} s`]);
+    for (const ob of TL.obstacles) items.push([ob.t, `pop-up obstacle ${ob.name} at t = ${ob.t.toFixed(2)} s: ${ob.action}` + (ob.clearance_m === null || ob.clearance_m === undefined ? "" : ` (clearance ${ob.clearance_m.toFixed(3)} m)`)]);
+    for (const st of TL.states) if (st.t !== null && st.from) items.push([st.t, `${st.from} -> ${st.to}`]);
+    items.sort((a, b) => a[0] - b[0]);
+    for (const [, text] of items) { const li = document.createElement("li"); li.textContent = text; list.appendChild(li); }
+  }
+
+  function moveTimelineCursor() {
+    const c = document.querySelector("#timeline .tl-cursor");
+    if (!c || !state.flight) return;
+    const slider = $("time");
+    const w = slider.offsetWidth || 600;
+    c.style.left = `${slider.offsetLeft + 7 + (state.t / state.flight.T) * (w - 14)}px`;
+  }
+
+  // while the mission is started or paused, its timeline is polled; a change reloads the flight
+  let pollTimer = null;
+  function stopPoll() { if (pollTimer !== null) clearTimeout(pollTimer); pollTimer = null; }
+  function startPoll(id) {
+    stopPoll();
+    let n = 0;
+    const active = () => state.id === id && state.mission && ["started", "paused"].includes(state.mission.state);
+    const tick = async () => {
+      pollTimer = null;
+      if (!active() || n >= MAX_TIMELINE_POLLS) return;
+      n++;
+      if (state.timeline) state.timeline.polls = n;
+      try {
+        const tl = await api("GET", `/missions/${id}/timeline`);
+        if (state.id !== id) return;
+        if (tl.state !== state.mission.state || tl.entries.length !== state.timeline.entries.length) {
+          const t = state.t;
+          if (await loadMissionData(id)) { state.timeline.polls = n; setTime(t); loadMissions(); }
+        }
+      } catch (e) {
+        $("live-status").textContent = "cannot read the timeline: " + plainError(e);
+      }
+      if (active() && pollTimer === null) pollTimer = setTimeout(tick, TIMELINE_POLL_MS);
+    };
+    if (active()) pollTimer = setTimeout(tick, TIMELINE_POLL_MS);
+  }
+
+  // The box over the flight (from the maps), and from the current plan's samples the largest
+  // actuator value and the closest pair at each sample (the chart).
   function prepare() {
     const S = state.samples;
     const x0 = S.x[0];
     const N = x0.length;
     const dim = state.plan.dim;
-    const idx = pickAffineBasis(x0);
-    const sc = state.plan.scenario;
-    const corners0 = boxCorners(sc.start.center, sc.start.size, deg(sc.start.yaw_deg || 0));
-    state.box = S.x.map((xk) => {
-      if (!idx) return null;
-      const [i, j, k] = idx;
-      const A = [[x0[j][0] - x0[i][0], x0[k][0] - x0[i][0]], [x0[j][1] - x0[i][1], x0[k][1] - x0[i][1]]];
-      const B = [[xk[j][0] - xk[i][0], xk[k][0] - xk[i][0]], [xk[j][1] - xk[i][1], xk[k][1] - xk[i][1]]];
-      const Q = mul2(B, inv2(A));
-      const D = [xk[i][0] - Q[0][0] * x0[i][0] - Q[0][1] * x0[i][1],
-                 xk[i][1] - Q[1][0] * x0[i][0] - Q[1][1] * x0[i][1]];
-      return corners0.map(([px, py]) => [Q[0][0] * px + Q[0][1] * py + D[0], Q[1][0] * px + Q[1][1] * py + D[1]]);
-    });
+    const F = state.flight;
+    state.box = [];
+    for (let j = 0; j < TARGET_SAMPLES; j++) state.box.push(boxAt((F.T * j) / (TARGET_SAMPLES - 1)));
     // per-sample actuator peak over the swarm and the smallest pairwise distance
     const mass = state.plan.agents.mass_kg;
     const act = [];
@@ -251,29 +601,6 @@
     placeWorstMarks();
   }
 
-  function pickAffineBasis(x0) {
-    const N = x0.length;
-    if (N < 3) return null;
-    let best = null;
-    let bestArea = 0;
-    const limit = Math.min(N, 64);
-    for (let j = 1; j < limit; j++) {
-      for (let k = j + 1; k < limit; k++) {
-        const area = Math.abs((x0[j][0] - x0[0][0]) * (x0[k][1] - x0[0][1]) - (x0[k][0] - x0[0][0]) * (x0[j][1] - x0[0][1]));
-        if (area > bestArea) { bestArea = area; best = [0, j, k]; }
-      }
-    }
-    return bestArea > 1e-9 ? best : null;
-  }
-
-  const inv2 = (A) => {
-    const d = A[0][0] * A[1][1] - A[0][1] * A[1][0];
-    return [[A[1][1] / d, -A[0][1] / d], [-A[1][0] / d, A[0][0] / d]];
-  };
-  const mul2 = (A, B) => [
-    [A[0][0] * B[0][0] + A[0][1] * B[1][0], A[0][0] * B[0][1] + A[0][1] * B[1][1]],
-    [A[1][0] * B[0][0] + A[1][1] * B[1][0], A[1][0] * B[0][1] + A[1][1] * B[1][1]],
-  ];
   const deg = (d) => (d * Math.PI) / 180;
 
   function boxCorners(center, size, yaw) {
@@ -282,51 +609,40 @@
     return [[-hx, -hy], [hx, -hy], [hx, hy], [-hx, hy]].map(([u, v]) => [center[0] + c * u - s * v, center[1] + s * u + c * v]);
   }
 
-  // sample index and fraction for time t (s)
-  function locate(t) {
-    const ts = state.samples.t;
-    if (t <= ts[0]) return [0, 0];
-    const K = ts.length;
-    if (t >= ts[K - 1]) return [K - 2, 1];
-    let lo = 0, hi = K - 1;
-    while (hi - lo > 1) {
-      const mid = (lo + hi) >> 1;
-      if (ts[mid] <= t) lo = mid; else hi = mid;
-    }
-    return [lo, (t - ts[lo]) / (ts[lo + 1] - ts[lo])];
-  }
-
-  function lerp(a, b, f) {
-    return a.map((v, i) => v + f * (b[i] - v));
-  }
-
-  // every agent's planned position at t (s): [N][dim], m
+  // every agent's planned position at flight time t (s): [N][dim], m
   function positionsAt(t) {
-    const S = state.samples;
-    if (S.t.length < 2) return S.x[0];
-    const [k, f] = locate(t);
-    return S.x[k].map((p, n) => lerp(p, S.x[k + 1][n], f));
+    const f = flightAt(t);
+    return pathPositions(f.v.map, f.k, f.s, state.flight.X);
   }
 
+  // the containment box's corners at flight time t (s): [[x, y] x 4], m
   function boxAt(t) {
-    if (!state.box || !state.box[0]) return null;
-    if (state.box.length < 2) return state.box[0];
-    const [k, f] = locate(t);
-    return state.box[k].map((p, i) => lerp(p, state.box[k + 1][i], f));
+    const F = state.flight;
+    const f = flightAt(t);
+    const c = boxCorners(F.ref.center, F.ref.size, F.ref.yaw).map((p) => (f.v.map.dim === 3 ? [p[0], p[1], F.ref.center[2]] : p));
+    return pathPositions(f.v.map, f.k, f.s, c).map((p) => [p[0], p[1]]);
   }
 
   // ---- drawing -----------------------------------------------------------------------------
+
+  // the flight's start box (the first version's scenario start: a box, or a chained start pose)
+  function firstBox() {
+    const sc = state.flight.versions[0].plan.scenario;
+    if (sc.start.center && sc.start.size) return boxCorners(sc.start.center, sc.start.size, deg(sc.start.yaw_deg || 0));
+    return boxAt(0);
+  }
 
   function fitView() {
     const sc = state.plan.scenario;
     const pts = [];
     if (sc.domain) pts.push(...sc.domain.polygon);
     for (const ob of sc.obstacles || []) pts.push(...ob.polygon);
-    pts.push(...boxCorners(sc.start.center, sc.start.size, deg(sc.start.yaw_deg || 0)));
+    for (const ob of state.timeline.obstacles) pts.push(...ob.polygon);
+    pts.push(...firstBox());
     if (sc.goal.size) pts.push(...boxCorners(sc.goal.center, sc.goal.size, deg(sc.goal.yaw_deg || 0)));
     else pts.push(sc.goal.center);
     for (const b of state.box || []) if (b) pts.push(...b);
-    for (const xk of [state.samples.x[0], state.samples.x[state.samples.x.length - 1]]) pts.push(...xk);
+    for (const t of [0, state.flight.T]) pts.push(...positionsAt(t));
     let x0 = Infinity, y0 = Infinity, x1 = -Infinity, y1 = -Infinity;
     for (const p of pts) { x0 = Math.min(x0, p[0]); x1 = Math.max(x1, p[0]); y0 = Math.min(y0, p[1]); y1 = Math.max(y1, p[1]); }
     const pad = 0.05 * Math.max(x1 - x0, y1 - y0, 1e-3);
@@ -371,6 +687,20 @@
     return rows;
   }
 
+  let hatchPattern = null;
+  function hatch(ctx) { // diagonal purple hatching: a pop-up obstacle
+    if (!hatchPattern) {
+      const c = document.createElement("canvas");
+      c.width = c.height = 8;
+      const g = c.getContext("2d");
+      g.fillStyle = "rgba(148,103,189,0.18)"; g.fillRect(0, 0, 8, 8);
+      g.strokeStyle = POPUP; g.lineWidth = 1.5;
+      g.beginPath(); g.moveTo(0, 8); g.lineTo(8, 0); g.moveTo(-2, 2); g.lineTo(2, -2); g.moveTo(6, 10); g.lineTo(10, 6); g.stroke();
+      hatchPattern = ctx.createPattern(c, "repeat");
+    }
+    return hatchPattern;
+  }
+
   function draw() {
     const cv = $("map");
     const ctx = cv.getContext("2d");
@@ -381,13 +711,17 @@
     const sc = state.plan.scenario;
     const c = state.plan.certificate;
     const t = state.t;
-    const near = (tw) => tw !== null && tw !== undefined && Math.abs(t - tw) <= Math.max(0.02, state.mission.duration_s / 200);
+    const F = state.flight;
+    const off = planOffset(); // the current plan's certificate is on its own clock
+    const near = (tw) => tw !== null && tw !== undefined && Math.abs(t - off - tw) <= Math.max(0.02, state.mission.duration_s / 200);
+    const popups = new Set(state.timeline.obstacles.map((ob) => ob.name));
     if (sc.domain) {
       pathPoly(ctx, sc.domain.polygon);
       ctx.setLineDash([8, 5]); ctx.strokeStyle = "#222"; ctx.lineWidth = 1.5; ctx.stroke(); ctx.setLineDash([]);
     }
     const labels = new Map(); // stacked prisms share a footprint: one label lists them all
     for (const ob of sc.obstacles || []) {
+      if (popups.has(ob.name)) continue; // drawn below, from the moment it was added
       pathPoly(ctx, ob.polygon);
       ctx.fillStyle = "#c8c8c8"; ctx.fill();
       const hot = ob.name === c.closest_obstacle && near(c.min_obstacle_clearance_t_s);
@@ -403,7 +737,18 @@
       ctx.fillStyle = "#333"; ctx.font = "12px sans-serif"; ctx.textAlign = "center";
       lines.forEach((text, i) => ctx.fillText(text, u, w + (i - (lines.length - 1) / 2) * 14));
     }
-    pathPoly(ctx, boxCorners(sc.start.center, sc.start.size, deg(sc.start.yaw_deg || 0)));
+    for (const ob of state.timeline.obstacles) {
+      if (t < ob.t) continue;
+      pathPoly(ctx, ob.polygon);
+      ctx.fillStyle = hatch(ctx); ctx.fill();
+      ctx.strokeStyle = POPUP; ctx.lineWidth = 2; ctx.stroke();
+      const cx = ob.polygon.reduce((a, p) => a + p[0], 0) / ob.polygon.length;
+      const cy = ob.polygon.reduce((a, p) => a + p[1], 0) / ob.polygon.length;
+      const [u, w] = toPixel(cx, cy);
+      ctx.fillStyle = POPUP; ctx.font = "bold 12px sans-serif"; ctx.textAlign = "center";
+      ctx.fillText(`${ob.name} (${ob.action})`, u, w - 4 - 0.5 * Math.abs(toPixel(cx, Math.max(...ob.polygon.map((q) => q[1])))[1] - w));
+    }
+    pathPoly(ctx, firstBox());
     ctx.strokeStyle = "#2ca02c"; ctx.lineWidth = 2; ctx.stroke();
     if (sc.goal.size) {
       pathPoly(ctx, boxCorners(sc.goal.center, sc.goal.size, deg(sc.goal.yaw_deg || 0)));
@@ -413,19 +758,33 @@
       ctx.strokeStyle = "#d62728"; ctx.lineWidth = 2;
       ctx.beginPath(); ctx.moveTo(u - 6, w - 6); ctx.lineTo(u + 6, w + 6); ctx.moveTo(u + 6, w - 6); ctx.lineTo(u - 6, w + 6); ctx.stroke();
     }
-    // the route of the box's centre
-    if (state.box && state.box[0]) {
-      ctx.beginPath();
-      state.box.forEach((b, k) => {
-        const cx = (b[0][0] + b[2][0]) / 2, cy = (b[0][1] + b[2][1]) / 2;
-        const [u, w] = toPixel(cx, cy);
-        if (k) ctx.lineTo(u, w); else ctx.moveTo(u, w);
-      });
-      ctx.strokeStyle = "rgba(31,119,180,0.45)"; ctx.lineWidth = 1.5; ctx.stroke();
+    // the route of the box's centre: each plan version's in its own colour, as flown (solid) and
+    // as it was planned (dotted, where a stop cut it short)
+    {
+      const line = (pts, dash, colour, width) => {
+        ctx.beginPath();
+        pts.forEach((p, k) => { const [u, w] = toPixel(p[0], p[1]); if (k) ctx.lineTo(u, w); else ctx.moveTo(u, w); });
+        ctx.setLineDash(dash); ctx.strokeStyle = colour; ctx.lineWidth = width; ctx.stroke(); ctx.setLineDash([]);
+      };
+      const multi = F.versions.length > 1 || F.versions.some((v) => v.stop);
+      for (const v of F.versions) {
+        if (multi) line(v.planned, [2, 4], v.colour, 1);
+        line(v.flown, [], multi ? v.colour : "rgba(31,119,180,0.45)", multi ? 2 : 1.5);
+      }
+      // the stops: the switch at t_h (a cross) and the rest pose (dotted box), once reached
+      for (const v of F.versions) {
+        if (!v.stop || t < v.off + v.stop.t_h) continue;
+        const ph = pathPose(v.map, mapPath(v.map, v.stop.t_h).k, mapPath(v.map, v.stop.t_h).s).center;
+        const [u, w] = toPixel(ph[0], ph[1]);
+        ctx.strokeStyle = "#d62728"; ctx.lineWidth = 2;
+        ctx.beginPath(); ctx.moveTo(u - 6, w - 6); ctx.lineTo(u + 6, w + 6); ctx.moveTo(u + 6, w - 6); ctx.lineTo(u - 6, w + 6); ctx.stroke();
+        pathPoly(ctx, boxAt(v.off + v.stop.t_rest));
+        ctx.setLineDash([2, 3]); ctx.strokeStyle = "#d62728"; ctx.lineWidth = 1.2; ctx.stroke(); ctx.setLineDash([]);
+      }
       // where the worst clearance occurs: the box then, dashed red
       for (const tw of [c.min_obstacle_clearance_t_s, c.min_domain_clearance_t_s]) {
         if (tw === null || tw === undefined) continue;
-        pathPoly(ctx, boxAt(tw));
+        pathPoly(ctx, boxAt(tw + off));
         ctx.setLineDash([4, 3]); ctx.strokeStyle = "rgba(214,39,40,0.8)"; ctx.lineWidth = 1.2; ctx.stroke(); ctx.setLineDash([]);
       }
       pathPoly(ctx, boxAt(t));
@@ -452,7 +811,9 @@
     }
     drawLive(ctx, r);
     ctx.fillStyle = "#333"; ctx.font = "13px sans-serif"; ctx.textAlign = "left";
-    ctx.fillText(`t = ${t.toFixed(2)} s` + (state.plan.dim === 3 ? "   (top view, x east, y north)" : ""), 8, 18);
+    const fv = flightAt(t).v;
+    const which = F.versions.length > 1 ? `   plan version ${F.versions.indexOf(fv) + 1} (${fv.cause})` : "";
+    ctx.fillText(`t = ${t.toFixed(2)} s` + which + (state.plan.dim === 3 ? "   (top view, x east, y north)" : ""), 8, 18);
   }
 
   function drawLive(ctx, r) {
@@ -543,7 +904,8 @@
     ctx.fillText("t (s)", (left + right) / 2, cv.height - 4);
     ctx.fillText("0", left, cv.height - 16); ctx.fillText(T.toFixed(2), right - 10, cv.height - 16);
     ctx.strokeStyle = "#333"; ctx.lineWidth = 1;
-    ctx.beginPath(); ctx.moveTo(X(state.t), 8); ctx.lineTo(X(state.t), cv.height - 24); ctx.stroke();
+    const tc = Math.min(Math.max(state.t - planOffset(), 0), T);
+    ctx.beginPath(); ctx.moveTo(X(tc), 8); ctx.lineTo(X(tc), cv.height - 24); ctx.stroke();
   }
 
   function fillCertificate() {
@@ -559,7 +921,7 @@
       const cells = [row.label, `${Number(row.value).toPrecision(4)} ${row.unit}`,
         row.t === null || row.t === undefined ? "" : `t = ${Number(row.t).toFixed(3)} s`, row.extra ? row.extra.text || "" : ""];
       for (const text of cells) { const td = document.createElement("td"); td.textContent = text; tr.appendChild(td); }
-      if (row.t !== null && row.t !== undefined) tr.addEventListener("click", () => setTime(Number(row.t)));
+      if (row.t !== null && row.t !== undefined) tr.addEventListener("click", () => setTime(Number(row.t) + planOffset()));
       tb.appendChild(tr);
     }
     for (const viol of c.violations || []) {
@@ -575,29 +937,33 @@
     const marks = $("worst-marks");
     marks.innerHTML = "";
     const slider = $("time");
-    const T = state.mission.duration_s || 1;
+    const T = state.flight.T || 1;
+    const off = planOffset();
     const w = slider.offsetWidth || 600;
     const left = slider.offsetLeft;
     for (const row of worst()) {
       if (row.t === null || row.t === undefined) continue;
+      if (row.t + off < 0 || row.t + off > T) continue; // not flown (a stop cut the plan short)
       const s = document.createElement("span");
       s.title = `${row.label} ${Number(row.value).toPrecision(4)} ${row.unit} at t = ${Number(row.t).toFixed(3)} s`;
-      s.style.left = `${left + 7 + (row.t / T) * (w - 14)}px`;
-      s.addEventListener("click", () => setTime(Number(row.t)));
+      s.style.left = `${left + 7 + ((row.t + off) / T) * (w - 14)}px`;
+      s.addEventListener("click", () => setTime(Number(row.t) + off));
       marks.appendChild(s);
     }
   }
 
   // ---- time --------------------------------------------------------------------------------
 
+  // t: flight time, s (since the first plan version's start; the plan's own t before a start)
   function setTime(t) {
-    if (!state.mission || !state.samples) return;
-    const T = state.mission.duration_s;
+    if (!state.mission || !state.samples || !state.flight) return;
+    const T = state.flight.T;
     state.t = Math.min(Math.max(t, 0), T);
     $("time").value = String(Math.round((state.t / T) * 1000));
     $("time-label").textContent = `t = ${state.t.toFixed(2)} s`;
     draw();
     drawChart();
+    moveTimelineCursor();
   }
 
   function frame(now) {
@@ -605,7 +971,7 @@
       const dt = state.lastFrame === null ? 0 : (now - state.lastFrame) / 1000;
       state.lastFrame = now;
       let t = state.t + dt;
-      if (t >= state.mission.duration_s) { t = state.mission.duration_s; state.playing = false; $("play").textContent = "play"; }
+      if (t >= state.flight.T) { t = state.flight.T; state.playing = false; $("play").textContent = "play"; }
       setTime(t);
     } else if (state.live) {
       draw(); // keeps lost/violation highlights current
@@ -614,9 +980,9 @@
   }
 
   function togglePlay() {
-    if (!state.mission) return;
+    if (!state.mission || !state.flight) return;
     state.playing = !state.playing;
-    if (state.playing && state.t >= state.mission.duration_s) state.t = 0;
+    if (state.playing && state.t >= state.flight.T) state.t = 0;
     state.lastFrame = null;
     $("play").textContent = state.playing ? "pause" : "play";
   }
@@ -672,7 +1038,7 @@
     L.messages++;
     const a = agentRow(m.agent);
     Object.assign(a, { pos: m.pos, sp_pos: m.sp_pos, err: m.err_m, state: m.state, t_unix_s: m.t_unix_s, seen: performance.now(), alive: true });
-    const start = state.mission.start_time_unix_s;
+    const start = state.flight && state.flight.origin_unix_s !== null ? state.flight.origin_unix_s : state.mission.start_time_unix_s;
     if (start !== null && start !== undefined && (L.lastT === null || m.t_unix_s > L.lastT)) {
       L.lastT = m.t_unix_s;
       if (!state.playing) setTime(m.t_unix_s - start);
@@ -750,11 +1116,11 @@
     $("play").addEventListener("click", togglePlay);
     $("time").addEventListener("input", (ev) => {
       state.playing = false; $("play").textContent = "play";
-      setTime((Number(ev.target.value) / 1000) * state.mission.duration_s);
+      setTime((Number(ev.target.value) / 1000) * state.flight.T);
     });
     $("start").addEventListener("click", startMission);
     $("live-toggle").addEventListener("change", (ev) => (ev.target.checked ? startLive() : stopLive()));
-    window.addEventListener("resize", () => state.mission && placeWorstMarks());
+    window.addEventListener("resize", () => { if (state.mission && state.flight) { placeWorstMarks(); renderTimeline(); } });
     const hash = location.hash.replace(/^#/, "");
     loadMissions().then(() => { if (hash) openMission(hash); });
     window.addEventListener("hashchange", () => {
@@ -764,5 +1130,5 @@
     requestAnimationFrame(frame);
   });
 
-  window.viewer = { state, positionsAt, boxAt, toPixel, setTime, openMission, loadMissions, togglePlay };
+  window.viewer = { state, positionsAt, boxAt, poseAt, flightAt, planStop, toPixel, setTime, openMission, loadMissions, togglePlay };
 })();

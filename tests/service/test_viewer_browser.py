@@ -461,3 +461,108 @@ def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_kil
         if watch is not None:
             watch.close()
         run.stop()
+
+
+ACROSS_LEG_3 = {"name": "P1", "polygon": [[7.9, -2.3], [8.5, -2.3], [8.5, -1.7], [7.9, -1.7]]}
+"""A 0.6 m square on leg 3 of the case study ((7, 1) to (9, -4), t = 4.5 to 6.5 s), as in
+tests/service/api/test_api_obstacles.py."""
+POPUP_FILL = (234, 225, 242)  # the hatching's light purple over white
+POPUP_LINE = (148, 103, 189)
+
+
+def _purple(rgb: list[int]) -> bool:
+    return _near(rgb, POPUP_FILL, 14) or _near(rgb, POPUP_LINE, 45)
+
+
+def test_the_timeline_shows_a_stop_and_a_replan_around_a_popup_obstacle(server, page, tmp_path):
+    """The real server (its Zenoh publisher publishes the stop and the replan): the case study
+    started, a pop-up obstacle across leg 3 posted mid flight; the open page polls the timeline
+    and shows two plan bands, the stop and the obstacle, and animates the whole flight."""
+    from firmware_sim.stop import stop_swarm
+
+    created = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
+    mission_id = created["id"]
+    start = time.time() + 3.5
+    server.http(
+        "POST", f"/missions/{mission_id}/start", {"start_time_unix_s": start, "force": True}
+    )
+    _open(page, server, mission_id)
+    page.wait_for(
+        f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.flight "
+        "&& viewer.state.timeline",
+        what="the started mission",
+    )
+    assert page.js("viewer.state.timeline.bands.map(b => b.cause)") == ["start"]
+    assert page.js("document.querySelectorAll('#timeline .tl-band').length") == 1
+    time.sleep(max(0.0, start + 4.6 - time.time()))  # leg 3 has begun
+    body = server.http("POST", f"/missions/{mission_id}/obstacles", ACROSS_LEG_3)
+    assert body["action"] == "replanned", body["reasons"]
+    # the page's poll sees the new entries and reloads the flight
+    page.wait_for(
+        "viewer.state.timeline.bands.length === 2", timeout_s=20, what="the replan's band"
+    )
+    tl = page.js(
+        "(() => { const T = viewer.state.timeline; return {bands: T.bands, stops: T.stops,"
+        " obstacles: T.obstacles, handovers: T.handovers, polls: T.polls,"
+        " T: viewer.state.flight.T, origin: viewer.state.flight.origin_unix_s}; })()"
+    )
+    assert [b["cause"] for b in tl["bands"]] == ["start", "replan"]
+    assert len(tl["stops"]) == 1 and tl["stops"][0]["action"] == "pause"
+    assert [(o["name"], o["action"]) for o in tl["obstacles"]] == [("P1", "replanned")]
+    assert tl["polls"] >= 1
+    stop = body["stop"]
+    assert tl["origin"] == pytest.approx(start)
+    assert tl["stops"][0]["t_h"] == pytest.approx(stop["t_h_s"], abs=1e-6)
+    assert tl["handovers"][0]["t"] == pytest.approx(body["handover_unix_s"] - start, abs=1e-6)
+    assert tl["bands"][1]["t0"] == pytest.approx(body["handover_unix_s"] - start, abs=1e-6)
+    assert tl["T"] == pytest.approx(body["handover_unix_s"] - start + body["plan_duration_s"])
+    # the obstacle was added when it was assessed (just before the stop's t_h)
+    assert tl["obstacles"][0]["t"] == pytest.approx(body["assessed_from_s"], abs=1e-6)
+    assert tl["obstacles"][0]["t"] < tl["stops"][0]["t_h"]
+    dom = page.js(
+        "['tl-band', 'tl-stop', 'tl-obstacle', 'tl-handover']"
+        ".map(c => document.querySelectorAll('#timeline .' + c).length)"
+    )
+    assert dom == [2, 1, 1, 1], dom
+    words = page.js("document.getElementById('tl-events').textContent")
+    assert "pop-up obstacle P1" in words and "replan" in words and "pause" in words, words
+
+    # the animation covers the whole flight, each version's map evaluated from its own plan
+    # document and the stop by firmware_sim.stop's rule: the page's positions are the evaluator's
+    p0 = load_plan_document(server.http("GET", f"/missions/{mission_id}/plans/0"))
+    p1 = load_plan_document(server.http("GET", f"/missions/{mission_id}/plans/1"))
+    X = p0.reference_positions
+    t_h, off = stop["t_h_s"], body["handover_unix_s"] - start
+    checks = [
+        (3.0, affine_state(p0.motion_map, [3.0]).apply(X)[0][0]),
+        (t_h + 0.25, stop_swarm(p0.motion_map, t_h, t_h + 0.25, X)[0]),
+        (off - 0.01, stop_swarm(p0.motion_map, t_h, off - 0.01, X)[0]),
+        (off + 1.0, affine_state(p1.motion_map, [1.0]).apply(X)[0][0]),
+    ]
+    for t, want in checks:
+        got = np.array(page.js(f"viewer.positionsAt({t})"))
+        assert np.abs(got - want).max() < 1e-9, t
+    assert page.js(f"viewer.flightAt({off + 1.0}).v.cause") == "replan"
+    assert page.js(f"viewer.flightAt({t_h + 0.25}).v.stop.kind") == stop["stop_kind"]
+
+    # the pop-up obstacle is drawn (hatched purple) from the moment it was added, not before
+    poly = np.array(ACROSS_LEG_3["polygon"])
+    inside = [
+        (x, y)
+        for x in np.linspace(poly[:, 0].min() + 0.05, poly[:, 0].max() - 0.05, 6)
+        for y in np.linspace(poly[:, 1].min() + 0.05, poly[:, 1].max() - 0.2, 5)
+    ]
+    page.js("viewer.setTime(1.0); true")
+    before = sum(_purple(_pixel(page, x, y)) for x, y in inside)
+    page.js(f"viewer.setTime({off + 1.0}); true")
+    after = sum(_purple(_pixel(page, x, y)) for x, y in inside)
+    assert before == 0 and after >= len(inside) // 2, (before, after)
+    # the slider spans the flight: its middle is the flight's middle
+    page.js(
+        "(() => { const s = document.getElementById('time'); s.value = '500';"
+        "s.dispatchEvent(new Event('input')); return true; })()"
+    )
+    assert page.js("viewer.state.t") == pytest.approx(tl["T"] / 2, abs=0.01)
+    page.js(f"viewer.setTime({t_h + 0.4}); true")  # braking towards the rest pose
+    _keep(page, tmp_path, "viewer-timeline.png")
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
