@@ -34,8 +34,9 @@ from firmware_sim.mavlink import packets as pk
 
 Message = pk.Message
 
-DEFAULT_WINDOW = 64
-"""Exchanges the fit keeps (at the slow interval, 32 s of them)."""
+DEFAULT_WINDOW = 32
+"""Exchanges the fit keeps (at the slow interval, 16 s of them: PX4 SITL's lockstep clock
+changes its rate with the machine's load, so a longer line fits the recent past worse)."""
 
 DEFAULT_FAST_INTERVAL_S = 0.1
 """Our TIMESYNC request interval while the fit is young, s."""

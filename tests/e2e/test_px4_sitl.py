@@ -8,8 +8,9 @@ TEMPORARILY_REJECTED until EKF2 settles: retried for the offboard client's ``arm
 single-agent hover-and-translate at PX4-friendly speed, then flies.
 
 What is asserted: the bridge's fit of PX4's clock converges (offset uncertainty under the
-bridge's 20 ms bound, rate within 0.9..1.1 of ours); every relayed sample arrives within the
-checker's latency bound of its stamp and none after it; the checker reports no ``silent``, no
+bridge's 20 ms bound, rate within 0.9..1.1 of ours); the relayed samples arrive within the
+checker's latency bound of their stamps (median under 20 ms, 99 % under 100 ms, the checker's
+rule over every 10 in a row) and none before them; the checker reports no ``silent``, no
 ``clock`` violation and no lost agent.  The tracking error is recorded, not asserted against the
 plan's budget: calibrating a budget PX4 meets is another part of issue 14.
 """
@@ -64,6 +65,10 @@ SCENARIO: dict[str, Any] = {
 
 CHECKER_LATENCY_S = 0.1
 """The checker's clock latency bound (service.checker.TelemetryChecker.clock_latency_s)."""
+
+CHECKER_CLOCK_WINDOW = 10
+"""The samples the checker's latency rule looks at (TelemetryChecker.clock_window): a clock
+is behind when every one of them arrived later than the bound."""
 
 FIT = re.compile(
     r"vehicle clock: rate (?P<rate>[0-9.]+) of ours \(\+-(?P<se>[0-9.e+-]+)\), offset "
@@ -162,13 +167,29 @@ def test_the_real_px4_flies_a_certified_plan_on_one_clock(tmp_path, px4_sitl) ->
     assert unc_ms < 20.0
     assert int(fit["ts"]) > 0 and int(fit["ping"]) > 0  # PX4 asked, the bridge answered
 
-    # every relayed sample arrived within the checker's latency bound, never before its stamp
+    # the relayed samples arrive within the checker's latency bound of their stamps, never
+    # before them.  A stamp that trusted PX4's clock to run at wall rate would fall 13 ms
+    # further behind every second (1.3 % slow): the median lag of this run would be ~150 ms.
+    # Single samples may arrive late when a process is descheduled (transport, not clock; the
+    # checker's rule looks at the fastest of 10, so it does not count them).
     mission = [(rx, s) for rx, s in samples if s.mission_id == run.mission_id]
     assert len(mission) > 30 * run.plan.duration_s * 0.8  # PX4's ~30 Hz LOCAL_POSITION_NED
-    lags = [rx - s.t_unix_s for rx, s in samples]
-    print(f"sample lag: min {min(lags) * 1000:.1f} ms, max {max(lags) * 1000:.1f} ms")
-    assert min(lags) > -0.005
-    assert max(lags) < CHECKER_LATENCY_S
+    lags = sorted(rx - s.t_unix_s for rx, s in samples)
+    n = len(lags)
+    median, p99 = lags[n // 2], lags[min(n - 1, int(0.99 * n))]
+    print(
+        f"sample lag over {n} samples: min {lags[0] * 1000:.1f} ms, median {median * 1000:.1f} "
+        f"ms, p99 {p99 * 1000:.1f} ms, max {lags[-1] * 1000:.1f} ms"
+    )
+    assert lags[0] > -0.005
+    assert median < 0.02
+    assert p99 < CHECKER_LATENCY_S
+    in_order = [rx - s.t_unix_s for rx, s in samples]
+    fastest_of_window = max(
+        min(in_order[k : k + CHECKER_CLOCK_WINDOW])
+        for k in range(len(in_order) - CHECKER_CLOCK_WINDOW + 1)
+    )
+    assert fastest_of_window < CHECKER_LATENCY_S
 
     checks = sorted({v["check"] for v in report["violations"]})
     worst = report["max_tracking_error_m"]

@@ -45,14 +45,14 @@ def exchanges(rate: float, v_at_0: float, n: int, gap_s: float, seed: int = 1):
 
 def test_fit_finds_rate_and_offset_of_a_drifting_clock() -> None:
     vc = VehicleClock()
-    for ex in exchanges(0.985, -980.0, 40, 0.25):
+    for ex in exchanges(0.985, -980.0, 32, 0.5):
         vc.add(ex)
     fit = vc.fit()
     assert fit is not None and fit.rate_known
     assert fit.rate == pytest.approx(0.985, abs=2e-4)
-    assert fit.exchanges == 40 and fit.rejected == 0
+    assert fit.exchanges == 32 and fit.rejected == 0
     # an instant 5 s after the last exchange maps to within a millisecond
-    t = 1000.0 + 40 * 0.25 + 5.0
+    t = 1000.0 + 32 * 0.5 + 5.0
     v = -980.0 + 0.985 * t
     assert fit.to_local(v) == pytest.approx(t, abs=1e-3)
     assert fit.to_vehicle(t) == pytest.approx(v, abs=1e-3)
