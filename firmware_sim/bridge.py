@@ -311,6 +311,9 @@ class BridgeCore:
         self._stopped: tuple[str, int] | None = None
         """(mission, map version) of the last stop flown: a later map version of that mission
         (a resume) is joined again as at a start."""
+        self._flown: VerifiedMap | None = None
+        """The map whose setpoints the vehicle last flew (kept while a later version of the
+        same mission waits for its t = 0)."""
 
     def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
         """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
@@ -374,6 +377,20 @@ class BridgeCore:
         if m.dim != 3:
             return wire.STATE_IDLE, self._before_map(now_s, (mission, 0, "dim")), True
         t = now_s - vm.start_time_unix_s
+        prev = self._flown
+        if (
+            prev is not None
+            and prev is not vm
+            and prev.mission_id == mission
+            and vm.plan_version > prev.plan_version
+            and prev.stop is not None
+            and self.joined == mission
+            and t < 0.0
+        ):
+            # a later plan version handed over at its t = 0 (a replan, a landing): until then
+            # the vehicle flies the certified stop of the map it joined, which rests where the
+            # new map starts (as firmware_sim.agent.AgentCore.decide)
+            return self.decide(prev, now_s)
         stopped = self._stopped
         if (
             self.joined == mission
@@ -414,6 +431,7 @@ class BridgeCore:
             self.took_off = True  # no take-off approach after a mission was joined
             log.info("%s: joined mission %s at t = %.3f s", self.config.agent_id, mission, t)
         self._hold_for = None
+        self._flown = vm
         sp = self._setpoint(vm, t, t_h)
         if t_h is not None and t > t_h:
             if self._stopped != (mission, vm.plan_version):
