@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 from service.commands import common
 
 if TYPE_CHECKING:  # imported at run time inside the command: pymavlink loads only when used
-    from firmware_sim.bridge import BridgeConfig
+    from firmware_sim.bridge import BridgeConfig, BridgeStats
 
 EXIT_BAD_INPUT = 2
 EXIT_NO_ROUTER = 3
@@ -335,7 +335,19 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         f"fleet bridge: {config.agent_id} stopped after {stats.wall_s:.1f} s ({stats.reason}); "
         f"{stats.setpoints_sent} setpoints sent, {stats.samples_published} samples relayed, "
         f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s in "
-        f"the link loop, {time.process_time() - cpu0:.2f} s in all",
+        f"the link loop, {time.process_time() - cpu0:.2f} s in all{_clock_summary(stats)}",
         file=sys.stderr,
     )
     return stats.exit_status
+
+
+def _clock_summary(stats: BridgeStats) -> str:
+    """``; vehicle clock ...`` for the last line, or "" without a fit."""
+    fit = stats.vehicle_clock
+    if fit is None:
+        return "; no TIMESYNC answer from the vehicle (telemetry stamped on arrival)"
+    rate = f"rate {fit.rate:.5f}" if fit.rate_known else "rate not fitted"
+    return (
+        f"; vehicle clock {rate}, +-{fit.uncertainty_s * 1000:.1f} ms; answered "
+        f"{stats.link_clock.timesync_answered} TIMESYNC, {stats.link_clock.pings_answered} PING"
+    )

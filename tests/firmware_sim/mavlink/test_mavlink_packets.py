@@ -249,9 +249,7 @@ def test_timesync_and_ping_payloads_by_hand() -> None:
     assert golden("timesync_reply_client")[10:-2] == struct.pack(
         "<qq", 1_797_365_541_677_404_400, 4_160_000_000
     ).rstrip(b"\x00")
-    assert golden("ping_request")[10:-2] == struct.pack("<QIBB", 4_160_000, 3, 0, 0).rstrip(
-        b"\x00"
-    )
+    assert golden("ping_request")[10:-2] == struct.pack("<QIBB", 4_160_000, 3, 0, 0).rstrip(b"\x00")
     assert golden("ping_reply_client")[10:-2] == struct.pack("<QIBB", 4_160_000, 3, 10, 1)
 
 
