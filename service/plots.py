@@ -21,6 +21,10 @@ canvas (no pyplot, no display, no global backend switch).
 :func:`write_telemetry_overlay` draws flown telemetry over the plan (``flight.png``), read by
 :func:`service.flight_trace.load_telemetry` (samples on the map's clock, wire telemetry
 messages, or the checker's report).
+
+:func:`write_flight_history` draws a whole flight from a mission's timeline and its plan
+versions (``flight-history.png``): each version's path, the stops, the hand-overs and the pop-up
+obstacles, and the box centre's speed across versions.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ from scipy.spatial import cKDTree
 
 from firmware_sim.evaluator import affine_state
 from service.certificate import box_pose_at
+from service.errors import PlanFileError
 from service.flight_trace import (
     FlightTrace,
     agent_index_from_id,
@@ -53,6 +58,8 @@ __all__ = [
     "FIGURE_NAMES",
     "PlanSeries",
     "compute_series",
+    "flight_versions",
+    "write_flight_history",
     "write_plan_figures",
     "write_telemetry_overlay",
 ]
@@ -676,4 +683,268 @@ def write_telemetry_overlay(
     ae.set_ylabel("distance from plan (m)")
     ae.grid(True, lw=0.3, alpha=0.5)
     _legend(ae, loc="best")
+    return _save(fig, Path(path))
+
+
+# -- a flight's history: plan versions, stops, hand-overs, pop-up obstacles -------------------
+
+HISTORY_SAMPLES = 300
+"""Time samples per plan version in ``flight-history.png``."""
+_VERSION_COLOURS = ("#1f77b4", "#2ca02c", "#8c564b", "#17becf", "#bcbd22", "#e377c2")
+_POPUP = "#9467bd"
+
+
+@dataclass(frozen=True, eq=False)
+class FlownVersion:
+    """One plan version of a flight as flown: its map from its hand-over, until the next
+    version's hand-over, stopped at its stop's t_h if it has one."""
+
+    entry: dict[str, Any]
+    """Its timeline entry (``kind`` plan: ``cause``, ``start_unix_s``, ``plan_index``, ...)."""
+    plan: LoadedPlan
+    """Its plan document, loaded."""
+    offset_s: float
+    """Its map's t = 0 on the flight's clock (s since the first version's start)."""
+    until_s: float
+    """Flight time of the next version's hand-over, s (inf for the last)."""
+    stop: dict[str, Any] | None
+    """The stop entry that stopped it (``t_h_s``, ``t_rest_s``, ``rest_pose``, ...), if any."""
+    t: np.ndarray
+    """Flight times flown, s, shape (K,)."""
+    center: np.ndarray
+    """The box centre then, m, shape (K, dim)."""
+    speed: np.ndarray
+    """The box centre's speed then, m/s, shape (K,)."""
+    planned: np.ndarray
+    """The centre over the whole map as planned, m, shape (K, dim)."""
+
+    @property
+    def end_s(self) -> float:
+        """The flight time this version's flying ends: the next hand-over, or its own end (the
+        stop's rest, or the map's end), s."""
+        m = self.plan.motion_map
+        own = self.offset_s + (
+            float(self.stop["t_rest_s"]) if self.stop is not None else m.duration_s
+        )
+        return min(own, self.until_s)
+
+
+def _history_error(problem: str, fix: str | None = None) -> PlanFileError:
+    from service.errors import Reason
+
+    return PlanFileError(Reason("timeline", problem, fix))
+
+
+def flight_versions(
+    timeline: dict[str, Any], plans: Sequence[dict[str, Any] | PlanDocument]
+) -> list[FlownVersion]:
+    """The plan versions of a mission's timeline (``GET /missions/{id}/timeline``) as flown.
+
+    timeline: the timeline's JSON; plans: the plan documents of its plan entries, in
+    ``plan_index`` order (``GET /missions/{id}/plans/{index}``).  A stop entry belongs to the
+    plan version before it; each version is evaluated with the onboard evaluator, a stopped one
+    with :func:`firmware_sim.stop.plan_stop`'s rule from its t_h.
+    Raises PlanFileError saying what does not fit (no plan entries, a count that differs, a
+    malformed plan).
+    """
+    from firmware_sim.stop import plan_stop
+
+    entries = timeline.get("entries") if isinstance(timeline, dict) else None
+    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
+        raise _history_error(
+            "not a mission timeline: expected an object with a list of entries",
+            "save GET /missions/{id}/timeline's answer",
+        )
+    plan_entries = [e for e in entries if e.get("kind") == "plan"]
+    if not plan_entries:
+        raise _history_error(
+            "the timeline has no plan version: the mission has not flown",
+            "start the mission first, or plot its plan without --timeline",
+        )
+    if len(plans) != len(plan_entries):
+        raise _history_error(
+            f"the timeline has {len(plan_entries)} plan versions but {len(plans)} plan files "
+            "were given",
+            "give every version, in order: GET /missions/{id}/plans/0, /1, ...",
+        )
+    stops: dict[int, dict[str, Any]] = {}
+    k = -1
+    for e in entries:
+        if e.get("kind") == "plan":
+            k += 1
+        elif e.get("kind") == "stop" and k >= 0 and k not in stops:
+            stops[k] = e
+    try:
+        origin = float(plan_entries[0]["start_unix_s"])
+        offsets = [float(e["start_unix_s"]) - origin for e in plan_entries]
+    except (KeyError, TypeError, ValueError):
+        raise _history_error("a plan entry has no start_unix_s") from None
+    out = []
+    for i, (e, doc) in enumerate(zip(plan_entries, plans, strict=True)):
+        lp = load_plan_document(doc)
+        m = lp.motion_map
+        if abs(m.duration_s - float(e.get("duration_s", m.duration_s))) > 1e-6:
+            raise _history_error(
+                f"plan file {i + 1} lasts {m.duration_s:.3f} s but version {i} of the timeline "
+                f"lasts {float(e['duration_s']):.3f} s",
+                "give the plan files in the timeline's order",
+            )
+        until = offsets[i + 1] if i + 1 < len(offsets) else math.inf
+        stop = stops.get(i)
+        rule = None if stop is None else plan_stop(m, float(stop["t_h_s"]))
+        own_end = m.duration_s if rule is None else rule.t_rest_s
+        t_end = min(offsets[i] + own_end, until)
+        tm = np.linspace(0.0, max(t_end - offsets[i], 0.0), HISTORY_SAMPLES)
+        st = affine_state(m, tm) if rule is None else rule.state(m, tm)
+        planned = affine_state(m, np.linspace(0.0, m.duration_s, HISTORY_SAMPLES)).c
+        out.append(
+            FlownVersion(
+                entry=e,
+                plan=lp,
+                offset_s=offsets[i],
+                until_s=until,
+                stop=stop,
+                t=tm + offsets[i],
+                center=st.c,
+                speed=np.linalg.norm(st.dc, axis=-1),
+                planned=planned,
+            )
+        )
+    return out
+
+
+def write_flight_history(
+    timeline: dict[str, Any],
+    plans: Sequence[dict[str, Any] | PlanDocument],
+    path: Path | str,
+    *,
+    telemetry: Any = None,
+) -> Path:
+    """Draw a flight with its stops and replans (``flight-history.png``): the route view with
+    each plan version's path in its own colour (flown solid, the rest as planned dotted), the
+    stops (the switch at t_h, the rest pose's box), the pop-up obstacles (hatched, labelled with
+    what was done); below, the speed of the box's centre against the flight's time with the
+    versions as bands, the stops, the time to rest and the hand-overs marked.
+
+    timeline, plans: as for :func:`flight_versions`; path: the PNG to write; telemetry: flown
+    telemetry (as ``--telemetry``: a path or decoded JSON, wire messages with Unix times are put
+    on the flight's clock), drawn thin over the route.  Raises PlanFileError (module doc of
+    ``fleet plot``), TelemetryFormatError for bad telemetry.
+    """
+    versions = flight_versions(timeline, plans)
+    first = versions[0].plan
+    origin = float(versions[0].entry["start_unix_s"])
+    entries = timeline["entries"]
+    fig = _new_figure(9.0, 8.4)
+    ax, av = fig.subplots(2, 1, height_ratios=[2.3, 1])
+    _draw_world(ax, first)
+    pts = []
+    half = np.asarray(first.scenario.start.size, dtype=float) / 2
+    for i, v in enumerate(versions):
+        colour = _VERSION_COLOURS[i % len(_VERSION_COLOURS)]
+        name = f"version {i + 1} ({v.entry.get('cause')})"
+        ax.plot(v.planned[:, 0], v.planned[:, 1], ":", color=colour, lw=1.0, zorder=4)
+        ax.plot(v.center[:, 0], v.center[:, 1], color=colour, lw=2.0, label=name, zorder=5)
+        pts += [v.center, v.planned]
+        av.axvspan(v.offset_s, v.end_s, color=colour, alpha=0.12, lw=0)
+        av.plot(v.t, v.speed, color=colour, lw=1.6, label=name)
+        av.annotate(
+            str(v.entry.get("cause")),
+            (v.offset_s, 1.0),
+            xycoords=("data", "axes fraction"),
+            xytext=(3, -10),
+            textcoords="offset points",
+            fontsize=7,
+            color=colour,
+        )
+        if i > 0:
+            av.axvline(v.offset_s, color="#333333", ls="--", lw=1.0, label="hand-over")
+        if v.stop is not None:
+            th = float(v.stop["t_h_s"])
+            c_h = affine_state(v.plan.motion_map, [th]).c[0]
+            ax.plot(c_h[0], c_h[1], "X", color="#d62728", ms=9, zorder=7, label="stop at t_h")
+            pose = v.stop.get("rest_pose") or {}
+            if "center" in pose:
+                _draw_box(
+                    ax,
+                    np.asarray(pose["center"], dtype=float),
+                    float(pose.get("yaw_rad", 0.0)),
+                    half * np.asarray(pose.get("scale", [1.0] * len(half)), dtype=float),
+                    dict(fill=False, edgecolor="#d62728", lw=1.2, ls="--", zorder=6),
+                    "rest pose",
+                )
+            t_h = v.offset_s + th
+            t_rest = v.offset_s + float(v.stop["t_rest_s"])
+            av.axvline(t_h, color="#d62728", lw=1.4, label=f"{v.stop.get('action')} at t_h")
+            av.axvspan(t_h, t_rest, facecolor="none", edgecolor="#d62728", hatch="///", lw=0)
+    for n, e in enumerate(entries):
+        if e.get("kind") != "obstacle" or not isinstance(e.get("obstacle"), dict):
+            continue
+        ob = e["obstacle"]
+        xy = np.asarray(ob["polygon"], dtype=float)
+        ax.add_patch(
+            PolygonPatch(
+                xy,
+                closed=True,
+                facecolor="none",
+                edgecolor=_POPUP,
+                hatch="////",
+                lw=1.6,
+                zorder=3,
+                label="pop-up obstacle",
+            )
+        )
+        ax.annotate(
+            f"{ob['name']} ({e.get('action')})",
+            (xy[:, 0].mean(), xy[:, 1].max()),
+            xytext=(0, 4),
+            textcoords="offset points",
+            ha="center",
+            fontsize=7,
+            color=_POPUP,
+            zorder=8,
+        )
+        pts.append(xy)
+        # when it was assessed, on the clock of the version then flying
+        start = next(
+            (
+                float(p["start_unix_s"])
+                for p in reversed(entries[:n])
+                if p.get("kind") == "plan" and p.get("obstacle") != ob["name"]
+            ),
+            None,
+        )
+        at = (
+            start + float(e["assessed_from_s"])
+            if start is not None and "assessed_from_s" in e
+            else float(e["at_unix_s"])
+        )
+        av.plot(
+            [at - origin],
+            [0.0],
+            "^",
+            color=_POPUP,
+            ms=9,
+            clip_on=False,
+            zorder=6,
+            label="pop-up obstacle",
+        )
+    if telemetry is not None:
+        trace = load_telemetry(telemetry, first, start_time_unix_s=origin)
+        for j, i in enumerate(sorted(trace.tracks)):
+            _, p = trace.tracks[i]
+            ax.plot(p[:, 0], p[:, 1], color="#ff7f0e", lw=0.7, label="flown" if j == 0 else None)
+            pts.append(p)
+    _frame(ax, first, np.concatenate([np.asarray(p)[:, :2] for p in pts]))
+    _legend(ax, loc="best")
+    n_stops = sum(v.stop is not None for v in versions)
+    nv = len(versions)
+    what = f"the flight: {nv} plan version{'s' if nv != 1 else ''}, "
+    what += f"{n_stops} stop{'s' if n_stops != 1 else ''}"
+    ax.set_title(_title(first, what))
+    av.set_xlabel("t (s since the first version's start)")
+    av.set_ylabel("speed of the box's centre (m/s)")
+    av.set_ylim(bottom=0.0)
+    av.grid(True, lw=0.3, alpha=0.5)
+    _legend(av, loc="upper right")
     return _save(fig, Path(path))

@@ -241,3 +241,180 @@ def test_actuator_figure_refuses_a_missing_limit_by_name(doc_name, field, reques
     with pytest.raises(ValueError, match=f"limits.{field}: missing"):
         plot_actuator(broken, tmp_path / "actuator.png")
     assert not (tmp_path / "actuator.png").exists()
+
+
+# -- a flight's history: a stop and a replan, from the server's own timeline ------------------
+
+
+def _flown_mission(tmp_path: Path, obstacle: dict | None) -> tuple[dict, list[dict]]:
+    """The case study started on a real app (TestClient, the in-memory stopping publisher of
+    tests/service/api/test_api_obstacles.py) and, with obstacle, a pop-up obstacle across leg 3
+    at t = 4.7 s (the server stops and replans); its timeline and plan versions."""
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from service.settings import Settings
+    from tests.service.api.api_helpers import AUTH, CASE_STUDY, TOKEN, Clock
+    from tests.service.api.test_api_obstacles import StoppingPublisher
+
+    clock = Clock()
+    app = create_app(
+        Settings(data_dir=tmp_path / "data", token=TOKEN),
+        publisher=StoppingPublisher(clock),
+        clock=clock,
+    )
+    with TestClient(app) as c:
+        mid = c.post("/missions", json=json.loads(CASE_STUDY.read_text()), headers=AUTH).json()
+        mid = mid["id"]
+        r = c.post(f"/missions/{mid}/start", json={"force": True}, headers=AUTH)
+        start = r.json()["start_time_unix_s"]
+        if obstacle is not None:
+            clock.t = start + 4.7
+            r = c.post(f"/missions/{mid}/obstacles", json=obstacle, headers=AUTH)
+            assert r.json()["action"] == "replanned", r.text
+        tl = c.get(f"/missions/{mid}/timeline").json()
+        n = sum(e["kind"] == "plan" for e in tl["entries"])
+        plans = [c.get(f"/missions/{mid}/plans/{i}").json() for i in range(n)]
+    return tl, plans
+
+
+ACROSS_LEG_3 = {"name": "P1", "polygon": [[7.9, -2.3], [8.5, -2.3], [8.5, -1.7], [7.9, -1.7]]}
+
+
+@pytest.fixture(scope="module")
+def replanned(tmp_path_factory) -> tuple[dict, list[dict]]:
+    return _flown_mission(tmp_path_factory.mktemp("replanned"), ACROSS_LEG_3)
+
+
+def _write(path: Path, data) -> Path:
+    path.write_text(json.dumps(data))
+    return path
+
+
+def test_the_flight_of_a_stop_and_a_replan_is_evaluated_across_versions(replanned):
+    from firmware_sim.stop import plan_stop
+    from service.plots import flight_versions
+
+    tl, plans = replanned
+    v0, v1 = flight_versions(tl, plans)
+    stop = next(e for e in tl["entries"] if e["kind"] == "stop")
+    assert v0.stop == stop and v1.stop is None
+    assert [v0.entry["cause"], v1.entry["cause"]] == ["start", "replan"]
+    assert v1.offset_s == pytest.approx(stop["t_rest_unix_s"] - v0.entry["start_unix_s"])
+    # version 0 is flown to its stop's rest (before the hand-over), then version 1 to its end
+    assert v0.t[-1] == pytest.approx(stop["t_rest_s"])
+    assert v0.speed[-1] == pytest.approx(0.0, abs=1e-9)
+    assert v0.center[-1] == pytest.approx(np.array(stop["rest_pose"]["center"]), abs=1e-9)
+    assert v1.center[0] == pytest.approx(v0.center[-1], abs=1e-9)  # it starts where v0 rests
+    assert v1.t[-1] == pytest.approx(v1.offset_s + plans[1]["duration_s"])
+    # the stop's own rule, not the plan: at t_h + 0.2 s the box is short of the planned centre
+    m0 = load_plan_document(plans[0]).motion_map
+    th = stop["t_h_s"]
+    rule = plan_stop(m0, th)
+    k = int(np.argmin(np.abs(v0.t - (th + 0.2))))
+    assert v0.center[k] == pytest.approx(rule.state(m0, [v0.t[k]]).c[0], abs=1e-12)
+    assert np.linalg.norm(v0.center[k] - affine_state(m0, [v0.t[k]]).c[0]) > 1e-3
+
+
+def test_fleet_plot_timeline_writes_the_flight_history(replanned, tmp_path, capsys):
+    tl, plans = replanned
+    timeline = _write(tmp_path / "timeline.json", tl)
+    files = [str(_write(tmp_path / f"p{i}.json", p)) for i, p in enumerate(plans)]
+    out = tmp_path / "figs"
+    assert main(["plot", "--timeline", str(timeline), "--plans", *files, "-o", str(out)]) == 0
+    path = out / "flight-history.png"
+    assert f"wrote {path}" in capsys.readouterr().out
+    px = _check_png(path)
+    # the pop-up obstacle's hatching is drawn in its own colour (#9467bd)
+    purple = (np.abs(px - np.array([148, 103, 189])).max(axis=-1) < 30).sum()
+    assert purple > 200, purple
+    # a flight without the stop and the replan (the same mission, one version) looks different
+    plain_tl, plain_plans = _flown_mission(tmp_path / "plain", None)
+    t2 = _write(tmp_path / "plain.json", plain_tl)
+    f2 = [str(_write(tmp_path / "plain-p0.json", plain_plans[0]))]
+    out2 = tmp_path / "plain-figs"
+    assert main(["plot", "--timeline", str(t2), "--plans", *f2, "-o", str(out2), "-q"]) == 0
+    px2 = _pixels(out2 / "flight-history.png")
+    assert (np.abs(px2 - np.array([148, 103, 189])).max(axis=-1) < 30).sum() < 20
+    assert px.shape != px2.shape or np.abs(px - px2).sum(axis=-1).astype(bool).mean() > 0.01
+
+
+def test_fleet_plot_mission_fetches_the_history_over_http(replanned, tmp_path, capsys):
+    """--mission against a real HTTP server (uvicorn on a free port) serving the same flight."""
+    import threading
+
+    import uvicorn
+
+    from service.api.app import create_app
+    from service.settings import Settings
+    from tests.helpers import free_port
+    from tests.service.api.api_helpers import AUTH, CASE_STUDY, TOKEN, Clock
+    from tests.service.api.test_api_obstacles import StoppingPublisher
+
+    clock = Clock()
+    app = create_app(
+        Settings(data_dir=tmp_path / "data", token=TOKEN),
+        publisher=StoppingPublisher(clock),
+        clock=clock,
+    )
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    url = f"http://127.0.0.1:{port}"
+    try:
+        import httpx
+
+        for _ in range(200):
+            if server.started:
+                break
+            thread.join(0.05)
+        assert server.started
+        with httpx.Client(base_url=url, headers=AUTH, timeout=30) as c:
+            mid = c.post("/missions", json=json.loads(CASE_STUDY.read_text())).json()["id"]
+            start = c.post(f"/missions/{mid}/start", json={"force": True}).json()
+            clock.t = start["start_time_unix_s"] + 4.7
+            assert c.post(f"/missions/{mid}/obstacles", json=ACROSS_LEG_3).json()["action"] == (
+                "replanned"
+            )
+        out = tmp_path / "figs"
+        args = ["plot", "--mission", mid, "--server", url, "--token", TOKEN, "-o", str(out)]
+        assert main(args) == 0
+        _check_png(out / "flight-history.png")
+        capsys.readouterr()
+        # refused in plain words: an unknown mission, a wrong token (reads are open by default,
+        # so the unknown mission it is), nothing listening
+        assert main(["plot", "--mission", "nope", "--server", url, "-o", str(out)]) == 2
+        assert "404" in capsys.readouterr().err
+        dead = f"http://127.0.0.1:{free_port()}"
+        assert main(["plot", "--mission", mid, "--server", dead, "-o", str(out)]) == 2
+        assert "cannot reach" in capsys.readouterr().err
+    finally:
+        server.should_exit = True
+        thread.join(10)
+    assert not thread.is_alive()
+
+
+def test_bad_history_input_is_refused_in_plain_words(replanned, tmp_path, capsys):
+    tl, plans = replanned
+    timeline = _write(tmp_path / "timeline.json", tl)
+    p0 = str(_write(tmp_path / "p0.json", plans[0]))
+    p1 = str(_write(tmp_path / "p1.json", plans[1]))
+    planned = _write(tmp_path / "planned.json", tl | {"entries": tl["entries"][:1]})
+    out = str(tmp_path / "figs")
+    cases = [
+        (["--timeline", str(timeline), "--plans", p0], "2 plan versions but 1 plan files"),
+        (["--timeline", str(timeline), "--plans", p1, p0], "give the plan files in the"),
+        (["--timeline", str(timeline)], "needs the mission's plan versions"),
+        (["--timeline", str(planned), "--plans", p0], "no plan version"),
+        (["--timeline", p0, "--plans", p0], "not a mission timeline"),
+        (["--timeline", str(_write(tmp_path / "x.json", [1])), "--plans", p0], "a JSON object"),
+        (["--plans", p0], "--plans goes with --timeline"),
+        ([], "give a plan file"),
+        ([p0, "--timeline", str(timeline), "--plans", p0], "either a plan"),
+    ]
+    for extra, words in cases:
+        assert main(["plot", *extra, "-o", out]) == 2, extra
+        err = capsys.readouterr().err
+        assert words in err and "Traceback" not in err, (extra, err)
+    assert not (tmp_path / "figs" / "flight-history.png").exists()
