@@ -389,8 +389,10 @@ class BridgeCore:
         ):
             # a later plan version handed over at its t = 0 (a replan, a landing): until then
             # the vehicle flies the certified stop of the map it joined, which rests where the
-            # new map starts (as firmware_sim.agent.AgentCore.decide)
-            return self.decide(prev, now_s)
+            # new map starts (as firmware_sim.agent.AgentCore.decide); the stream goes on
+            # through the rest, so that the vehicle stays in OFFBOARD for the hand-over
+            state, sp, _stream = self.decide(prev, now_s)
+            return state, sp, True
         stopped = self._stopped
         if (
             self.joined == mission
