@@ -86,7 +86,8 @@ def test_d_an_obstacle_across_leg_3_is_flown_around_with_no_violation(tmp_path) 
             rec.close()
         run.stop()
     print(f"decided in {reply['decided_in_s']:.3f} s")
-    assert report["final"] is True and report["violations"] == [], [v["message"] for v in report["violations"]][:4]
+    messages = [v["message"] for v in report["violations"]]
+    assert report["final"] is True and messages == [], messages[:4]
     assert report["lost_agents"] == [] and len(report["agents_in_goal"]) == 16
     assert "P1" in [ob["name"] for ob in new_plan["scenario"]["obstacles"]]
     # the first version's checker, up to the hand-over, is in the history: 0 violations
