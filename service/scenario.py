@@ -695,19 +695,9 @@ def _world(model: ScenarioModel, reasons: list[Reason]) -> World:
     dim = model.dim
     obstacles = []
     for k, ob in enumerate(model.obstacles):
-        field = f"obstacles[{k}]"
-        poly, why = make_polygon(ob.polygon, f"{field}.polygon")
-        if why:
-            reasons.append(
-                Reason(
-                    f"{field}.polygon",
-                    why.split(": ", 1)[1],
-                    "list the vertices of a simple polygon in order",
-                )
-            )
-        z = _z_range(ob.z_range, dim, f"{field}.z_range", reasons)
-        if poly is not None:
-            obstacles.append(Prism(ob.name, poly, z))
+        prism = _prism(ob, dim, f"obstacles[{k}]", reasons)
+        if prism is not None:
+            obstacles.append(prism)
     names = [ob.name for ob in model.obstacles]
     if len(set(names)) != len(names):
         reasons.append(Reason("obstacles", "obstacle names must be unique", "rename duplicates"))
@@ -736,6 +726,15 @@ def parse_obstacle(raw: Any, dim: int, field: str = "obstacle") -> Prism:
             ]
         ) from None
     reasons: list[Reason] = []
+    prism = _prism(ob, dim, field, reasons)
+    if reasons or prism is None:
+        raise ScenarioError(reasons)
+    return prism
+
+
+def _prism(ob: Obstacle, dim: int, field: str, reasons: list[Reason]) -> Prism | None:
+    """The obstacle's prism (a simple polygon, m; a z range, m, in 3-D), or None with the
+    reasons naming ``field``'s parts."""
     poly, why = make_polygon(ob.polygon, f"{field}.polygon")
     if why:
         reasons.append(
@@ -746,9 +745,7 @@ def parse_obstacle(raw: Any, dim: int, field: str = "obstacle") -> Prism:
             )
         )
     z = _z_range(ob.z_range, dim, f"{field}.z_range", reasons)
-    if reasons or poly is None:
-        raise ScenarioError(reasons)
-    return Prism(ob.name, poly, z)
+    return None if poly is None else Prism(ob.name, poly, z)
 
 
 def _agents(

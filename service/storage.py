@@ -401,6 +401,14 @@ class MissionStore:
         )
         self._history(c, mid, now, "state", {"from": frm, "to": to})
 
+    def _report_summary(self, c: sqlite3.Connection, mid: str) -> dict[str, Any] | None:
+        """The stored report's verdict (violation count, samples, lost agents), or None."""
+        (text,) = c.execute("SELECT report_json FROM missions WHERE id=?", (mid,)).fetchone()
+        if text is None:
+            return None
+        rep = json.loads(text)
+        return {k: rep.get(k) for k in ("violation_count", "samples_checked", "lost_agents")}
+
     def _history(
         self,
         c: sqlite3.Connection,
@@ -661,14 +669,9 @@ class MissionStore:
             result = None if publish is None else publish(plan, float(start_unix_s))
             publication = dict(result or {})
             publication["resumed_after"] = stop
-            (old_report,) = c.execute(
-                "SELECT report_json FROM missions WHERE id=?", (mission_id,)
-            ).fetchone()
-            if old_report is not None:  # the flight up to the stop: its verdict stays on record
-                rep = json.loads(old_report)
-                publication["report_before_resume"] = {
-                    k: rep.get(k) for k in ("violation_count", "samples_checked", "lost_agents")
-                }
+            before = self._report_summary(c, mission_id)
+            if before is not None:  # the flight up to the stop: its verdict stays on record
+                publication["report_before_resume"] = before
             served_map = None if served is None else served()
             if served_map is not None:
                 self._put_served(c, served_map)
@@ -724,14 +727,9 @@ class MissionStore:
                 )
             result = None if publish is None else publish(plan, float(start_unix_s))
             pub["landing"] = dict(result or {}) | {"start_unix_s": float(start_unix_s)}
-            (old_report,) = c.execute(
-                "SELECT report_json FROM missions WHERE id=?", (mission_id,)
-            ).fetchone()
-            if old_report is not None:  # the flight up to the abort's rest stays on record
-                rep = json.loads(old_report)
-                pub["report_before_landing"] = {
-                    k: rep.get(k) for k in ("violation_count", "samples_checked", "lost_agents")
-                }
+            before = self._report_summary(c, mission_id)
+            if before is not None:  # the flight up to the abort's rest stays on record
+                pub["report_before_landing"] = before
             served_map = None if served is None else served()
             if served_map is not None:
                 self._put_served(c, served_map)

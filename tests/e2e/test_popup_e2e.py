@@ -22,9 +22,8 @@ import shapely
 
 from firmware_sim import wire
 from service.commands.demo_harness import DemoRun
-from service.commands.fleet_listeners import AliveWatch
 from service.distribution import motion_map_of
-from tests.e2e.test_pause_e2e import Recorder, _check_stopped
+from tests.e2e.test_pause_e2e import _check_stopped, _fleet_up
 
 pytestmark = pytest.mark.slow
 
@@ -36,18 +35,6 @@ WALL_AROUND_GOAL = {
     "name": "wall",
     "polygon": [[8.0, -5.2], [10.2, -5.2], [10.2, -2.8], [8.0, -2.8]],
 }
-
-
-def _fleet_up(run: DemoRun) -> Recorder:
-    run.start_server()
-    run.submit()
-    watch = AliveWatch(run.endpoint, run.fleet)
-    try:
-        run.spawn_agents()
-        assert watch.wait_alive(16, 90.0), f"only {watch.count()} agents came up"
-    finally:
-        watch.close()
-    return Recorder(run.endpoint, run.fleet)
 
 
 def _add_at(run: DemoRun, t_mission_s: float, obstacle: dict[str, Any]) -> dict[str, Any]:
