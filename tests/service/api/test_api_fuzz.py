@@ -90,7 +90,7 @@ def test_schemathesis_fuzz(tmp_path: Path) -> None:
         assert "Traceback" not in srv.output(), srv.output()[-4000:]
     summary = json.loads(report.read_text())
     assert summary["seed"] == SEED
-    assert summary["operations"]["tested"] == summary["operations"]["total"] == 14
+    assert summary["operations"]["tested"] == summary["operations"]["total"] == 17
     assert summary["operations"]["errored"] == 0
     assert summary["test_cases"]["errored"] == 0
     assert summary["test_cases"]["with_failures"] == 0
