@@ -875,8 +875,9 @@ class ZenohPublisher:
             previous = sm.report
             if plan_doc is None or served.withdrawn or self.report_sink is None:
                 continue
-            if state == "aborted" and served.stop_envelope is None:
-                continue
+            landing = "landing" in (sm.record.publication or {})
+            if state == "aborted" and served.stop_envelope is None and not landing:
+                continue  # an old abort's withdraw: nothing flies
             if previous is not None and previous.get("final", True):
                 continue  # its checker finished before the restart
             now = self.distributor.clock()

@@ -530,3 +530,43 @@ def test_a_restart_serves_a_paused_mission_with_its_stop_and_judges_the_stop(tmp
             pub.close()
     finally:
         store.close()
+
+
+def test_a_restart_resumes_the_checker_of_an_aborted_missions_landing(tmp_path, plan) -> None:
+    from service.storage import MissionStore
+
+    store = MissionStore(tmp_path / "m.sqlite3", clock=time.time)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    try:
+        with Distributor(settings) as first:
+            mid = store.create(plan).id
+            store.start(
+                mid,
+                time.time() - 0.5 * plan.duration_s,
+                publish=lambda p, s: first.publish(mid, p, s),
+                served=lambda: first.served_map(mid),
+            )
+            store.abort(
+                mid,
+                publish=lambda p: first.stop(mid, "abort"),
+                served=lambda: first.served_map(mid),
+            )
+            # its landing (any certified plan serves here) is published as the next version
+            store.land(
+                mid,
+                plan,
+                time.time() + 5.0,
+                publish=lambda p, s: first.publish(mid, p, s),
+                served=lambda: first.served_map(mid),
+            )
+            landing = first.current_envelope(mid)
+        pub = ZenohPublisher(Distributor(settings), report_sink=lambda m, r: None)
+        try:
+            pub.resume(store.served_missions())
+            assert pub.distributor.current_envelope(mid) == landing  # served again
+            assert mid in pub._checker_objs  # and judged again
+        finally:
+            pub.close()
+    finally:
+        store.close()
