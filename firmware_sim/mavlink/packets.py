@@ -366,6 +366,20 @@ def build_set_mode(
     )
 
 
+def build_nav_land(target_system: int, target_component: int, confirmation: int = 0) -> Message:
+    """MAV_CMD_NAV_LAND (21) where the vehicle is: param4 yaw NaN (keep), param5..7 latitude,
+    longitude and altitude NaN (here, as MAVSDK's ``action.land()``); PX4 descends at its
+    landing speed, detects the ground and disarms (COM_DISARM_LAND)."""
+    nan = math.nan
+    return build_command_long(
+        target_system,
+        target_component,
+        mav.MAV_CMD_NAV_LAND,
+        (0.0, 0.0, 0.0, nan, nan, nan, nan),
+        confirmation,
+    )
+
+
 def build_request_message(target_system: int, target_component: int, message_id: int) -> Message:
     """MAV_CMD_REQUEST_MESSAGE (512): param1 the wanted message id."""
     return build_command_long(
@@ -721,10 +735,57 @@ def build_sys_status(load_permille: int = 100, voltage_mv: int = 16200) -> Messa
     )
 
 
-def build_extended_sys_state(in_air: bool) -> Message:
-    """EXTENDED_SYS_STATE: landed state IN_AIR or ON_GROUND, VTOL state undefined."""
+def build_extended_sys_state(in_air: bool, landed_state: int | None = None) -> Message:
+    """EXTENDED_SYS_STATE: landed state IN_AIR or ON_GROUND (or landed_state, a
+    MAV_LANDED_STATE: TAKEOFF 3, LANDING 4), VTOL state undefined."""
     landed = mav.MAV_LANDED_STATE_IN_AIR if in_air else mav.MAV_LANDED_STATE_ON_GROUND
+    if landed_state is not None:
+        landed = int(landed_state)
     return mav.MAVLink_extended_sys_state_message(mav.MAV_VTOL_STATE_UNDEFINED, landed)
+
+
+LANDED_STATE_NAMES = {
+    mav.MAV_LANDED_STATE_UNDEFINED: "undefined",
+    mav.MAV_LANDED_STATE_ON_GROUND: "on_ground",
+    mav.MAV_LANDED_STATE_IN_AIR: "in_air",
+    mav.MAV_LANDED_STATE_TAKEOFF: "takeoff",
+    mav.MAV_LANDED_STATE_LANDING: "landing",
+}
+"""MAV_LANDED_STATE values by name."""
+
+
+def parse_extended_sys_state(msg: Message) -> int:
+    """The landed state (MAV_LANDED_STATE, 0..4) of an EXTENDED_SYS_STATE; others refused."""
+    _expect(msg, "EXTENDED_SYS_STATE")
+    landed = int(msg.landed_state)
+    if landed not in LANDED_STATE_NAMES:
+        raise PacketError(f"landed_state: expected 0..4 (MAV_LANDED_STATE), got {landed}")
+    return landed
+
+
+@dataclass(frozen=True)
+class HomePosition:
+    """A received HOME_POSITION."""
+
+    lat_deg: float
+    """Latitude, deg (WGS84)."""
+    lon_deg: float
+    """Longitude, deg."""
+    alt_m: float
+    """Altitude, m AMSL."""
+    local_ned: Vector3
+    """Home in the vehicle's local frame, m, LOCAL_NED (PX4: where it was when home was set)."""
+
+
+def parse_home_position(msg: Message) -> HomePosition:
+    """A HOME_POSITION as a :class:`HomePosition`; non-finite local positions are refused."""
+    _expect(msg, "HOME_POSITION")
+    return HomePosition(
+        msg.latitude / 1e7,
+        msg.longitude / 1e7,
+        msg.altitude / 1000.0,
+        _vector3(msg, ("x", "y", "z")),
+    )
 
 
 def build_autopilot_version(system_id: int) -> Message:

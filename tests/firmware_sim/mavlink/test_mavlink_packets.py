@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -13,6 +14,33 @@ from tests.firmware_sim.mavlink.golden_cases import CASES, CLIENT, VEHICLE
 
 GOLDEN = Path(__file__).resolve().parent / "golden"
 mav = pk.mav
+
+LANDING_CASES: dict[str, tuple[pk.LinkHeader, Callable[[], pk.Message]]] = {
+    "command_long_nav_land": (CLIENT, lambda: pk.build_nav_land(1, 1)),
+    "extended_sys_state_landing": (
+        VEHICLE,
+        lambda: pk.build_extended_sys_state(True, mav.MAV_LANDED_STATE_LANDING),
+    ),
+    "extended_sys_state_on_ground": (VEHICLE, lambda: pk.build_extended_sys_state(False)),
+    "param_request_read_sih_t_max": (
+        CLIENT,
+        lambda: pk.build_param_request_read(1, 1, "SIH_T_MAX"),
+    ),
+    "param_value_sih_t_max": (
+        VEHICLE,
+        lambda: pk.build_param_value(pk.ParamValue("SIH_T_MAX", 5.0, pk.PARAM_REAL32, 1234, 17)),
+    ),
+}
+"""The take-off/landing and honest-thrust packets of the bridge (issue 14), pinned by golden files
+like :data:`CASES`; written with ``write_landing_goldens`` below, run by hand."""
+
+ALL_CASES = {**CASES, **LANDING_CASES}
+
+
+def write_landing_goldens() -> None:
+    """Write the golden files of :data:`LANDING_CASES` (by hand, only on purpose)."""
+    for name, (header, build) in LANDING_CASES.items():
+        (GOLDEN / f"{name}.hex").write_text(pk.encode(build(), header).hex() + "\n")
 
 
 def golden(name: str) -> bytes:
@@ -30,19 +58,19 @@ def x25(data: bytes) -> int:
 
 
 def test_every_golden_file_has_a_case_and_back() -> None:
-    assert {p.stem for p in GOLDEN.glob("*.hex")} == set(CASES)
+    assert {p.stem for p in GOLDEN.glob("*.hex")} == set(ALL_CASES)
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", sorted(ALL_CASES))
 def test_builder_bytes_match_golden(name: str) -> None:
-    header, build = CASES[name]
+    header, build = ALL_CASES[name]
     assert pk.encode(build(), header) == golden(name)
 
 
-@pytest.mark.parametrize("name", sorted(CASES))
+@pytest.mark.parametrize("name", sorted(ALL_CASES))
 def test_golden_is_well_formed_mavlink2(name: str) -> None:
     """Frame layout and checksum checked by hand, without pymavlink's packer."""
-    header, build = CASES[name]
+    header, build = ALL_CASES[name]
     raw = golden(name)
     magic, length, incompat, compat, seq, sysid, compid = struct.unpack_from("<7B", raw)
     msgid = int.from_bytes(raw[7:10], "little")
@@ -282,3 +310,35 @@ def test_parse_timesync_and_ping_and_answer_them() -> None:
         pk.build_ping(0, 1 << 32)
     with pytest.raises(pk.PacketError, match="TIMESYNC"):
         pk.parse_timesync(_one("ping_request"))
+
+
+def test_landing_and_thrust_packets_by_hand_and_parsed() -> None:
+    # COMMAND_LONG: param1..7 float, command uint16, target sys, comp, confirmation
+    nan = struct.pack("<f", math.nan)
+    raw = golden("command_long_nav_land")[10:-2]
+    assert raw[:28] == struct.pack("<3f", 0, 0, 0) + nan * 4
+    assert raw[28:] == struct.pack("<HBB", 21, 1, 1)  # confirmation 0 trimmed
+    cmd = pk.parse_command(_one("command_long_nav_land"))
+    assert cmd.command == mav.MAV_CMD_NAV_LAND and cmd.params[:3] == (0.0, 0.0, 0.0)
+    assert all(math.isnan(p) for p in cmd.params[3:])
+    # EXTENDED_SYS_STATE: vtol_state, landed_state
+    assert golden("extended_sys_state_landing")[10:-2] == bytes([0, 4])
+    assert pk.parse_extended_sys_state(_one("extended_sys_state_landing")) == 4
+    assert pk.parse_extended_sys_state(_one("extended_sys_state_on_ground")) == 1
+    assert pk.parse_extended_sys_state(_one("extended_sys_state_in_air")) == 2
+    assert pk.LANDED_STATE_NAMES[1] == "on_ground"
+    bad = mav.MAVLink_extended_sys_state_message(0, 9)
+    (back,) = pk.decode(pk.encode(bad, VEHICLE))
+    with pytest.raises(pk.PacketError, match=r"^landed_state:"):
+        pk.parse_extended_sys_state(back)
+    # PARAM_REQUEST_READ: param_index int16, target sys, comp, param_id char[16]
+    assert golden("param_request_read_sih_t_max")[10:-2] == struct.pack(
+        "<hBB16s", -1, 1, 1, b"SIH_T_MAX"
+    ).rstrip(b"\x00")
+    pv = pk.parse_param_value(_one("param_value_sih_t_max"))
+    assert pv == pk.ParamValue("SIH_T_MAX", 5.0, pk.PARAM_REAL32, 1234, 17)
+    home = pk.parse_home_position(_one("home_position"))
+    assert (home.lat_deg, home.lon_deg, home.alt_m) == pytest.approx((47.397742, 8.545594, 488.0))
+    assert home.local_ned == (0.0, 0.0, 0.0)
+    with pytest.raises(pk.PacketError, match="HOME_POSITION"):
+        pk.parse_home_position(_one("local_position_ned"))
