@@ -17,6 +17,13 @@ and differ in what the vehicle can do with it:
   vertical limited to ``max_tilt_rad`` and its magnitude clamped to
   ``[min_thrust_N, max_thrust_N]`` keeping its direction; gravity ``-g e_z`` acts on the body.
 
+A third member, :class:`Px4Multirotor3D`, flies the same airframe with PX4's cascaded
+multicopter position controller instead of the PD law (``mc_pos_control``'s ``PositionControl``:
+position P to a velocity setpoint, limited; velocity PID to an acceleration; acceleration to a
+tilt-limited thrust) and a first-order lag of the thrust's direction for the attitude loop, so
+that it lags a setpoint as PX4 does (see its docstring and docs/mavlink.md, "fleet vehicle
+against PX4").
+
 Integration.  A call to :meth:`VehicleModel.step` covers ``dt_s`` (typically 0.02 s, the agent's
 50 Hz tick) in internal substeps of at most ``max_substep_s``.  The controller runs at every
 substep, and the setpoint is held as a constant-acceleration trajectory over the call
@@ -371,6 +378,249 @@ class Multirotor3D(VehicleModel):
         return (
             f"Multirotor3D(mass_kg={self.mass_kg}, min_thrust_N={self.min_thrust_N}, "
             f"max_thrust_N={self.max_thrust_N})"
+        )
+
+
+@dataclass(frozen=True)
+class CascadeState(VehicleState):
+    """A :class:`Px4Multirotor3D`'s state: a :class:`VehicleState` and its controller's memory."""
+
+    integral: tuple[float, ...] = (0.0, 0.0, 0.0)
+    """The velocity controller's integral term, m/s^2, ENU, length 3."""
+
+
+@dataclass(frozen=True)
+class Px4Gains:
+    """PX4's multicopter position-controller parameters (``mc_pos_control``), with PX4's defaults
+    (the values PX4 SITL's SIH quadrotor, airframe 10040, runs with)."""
+
+    xy_p: float = 0.95
+    """MPC_XY_P: horizontal position gain, 1/s."""
+    z_p: float = 1.0
+    """MPC_Z_P: vertical position gain, 1/s."""
+    xy_vel_p: float = 1.8
+    """MPC_XY_VEL_P_ACC: horizontal velocity P gain, 1/s."""
+    xy_vel_i: float = 0.4
+    """MPC_XY_VEL_I_ACC: horizontal velocity I gain, 1/s^2."""
+    xy_vel_d: float = 0.2
+    """MPC_XY_VEL_D_ACC: horizontal velocity D gain (on the measured acceleration), 1."""
+    z_vel_p: float = 4.0
+    """MPC_Z_VEL_P_ACC: vertical velocity P gain, 1/s."""
+    z_vel_i: float = 2.0
+    """MPC_Z_VEL_I_ACC: vertical velocity I gain, 1/s^2."""
+    z_vel_d: float = 0.0
+    """MPC_Z_VEL_D_ACC: vertical velocity D gain, 1."""
+    xy_vel_max: float = 12.0
+    """MPC_XY_VEL_MAX: horizontal velocity limit, m/s."""
+    z_vel_max_up: float = 3.0
+    """MPC_Z_VEL_MAX_UP: climb rate limit, m/s."""
+    z_vel_max_dn: float = 1.5
+    """MPC_Z_VEL_MAX_DN: descent rate limit, m/s."""
+    attitude_tau_s: float = 0.1
+    """Time constant of the thrust direction's first-order lag behind its setpoint (PX4's
+    attitude and rate loops, MC_ROLL_P 6.5 and the rate controller, with the airframe's
+    inertia), s."""
+
+    def __post_init__(self) -> None:
+        for name in (
+            "xy_p", "z_p", "xy_vel_p", "z_vel_p", "xy_vel_max", "z_vel_max_up", "z_vel_max_dn",
+        ):  # fmt: skip
+            _check_positive(getattr(self, name), f"gains.{name}")
+        for name in ("xy_vel_i", "xy_vel_d", "z_vel_i", "z_vel_d", "attitude_tau_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0.0):
+                raise VehicleConfigError(f"gains.{name}: must be a finite number >= 0, got {v!r}")
+
+    def as_params(self) -> dict[str, float]:
+        """The gains under their PX4 parameter names (attitude_tau_s has none)."""
+        return {
+            "MPC_XY_P": self.xy_p,
+            "MPC_Z_P": self.z_p,
+            "MPC_XY_VEL_P_ACC": self.xy_vel_p,
+            "MPC_XY_VEL_I_ACC": self.xy_vel_i,
+            "MPC_XY_VEL_D_ACC": self.xy_vel_d,
+            "MPC_Z_VEL_P_ACC": self.z_vel_p,
+            "MPC_Z_VEL_I_ACC": self.z_vel_i,
+            "MPC_Z_VEL_D_ACC": self.z_vel_d,
+            "MPC_XY_VEL_MAX": self.xy_vel_max,
+            "MPC_Z_VEL_MAX_UP": self.z_vel_max_up,
+            "MPC_Z_VEL_MAX_DN": self.z_vel_max_dn,
+        }
+
+
+def _constrain_xy(
+    v0: tuple[float, float], v1: tuple[float, float], v_max: float
+) -> tuple[float, float]:
+    """PX4's ``ControlMath::constrainXY``: v0 + s v1 limited to v_max (m/s), v0 (the position
+    term) kept first and the feed-forward v1 shortened (s in [0, 1]) before v0 is."""
+    sx, sy = v0[0] + v1[0], v0[1] + v1[1]
+    if math.hypot(sx, sy) <= v_max:
+        return sx, sy
+    n0 = math.hypot(*v0)
+    if n0 >= v_max:
+        return (v0[0] / n0 * v_max, v0[1] / n0 * v_max) if n0 > 0.0 else (0.0, 0.0)
+    # largest s in [0, 1] with |v0 + s v1| = v_max: a s^2 + b s + c = 0
+    a = v1[0] * v1[0] + v1[1] * v1[1]
+    b = 2.0 * (v0[0] * v1[0] + v0[1] * v1[1])
+    c = n0 * n0 - v_max * v_max
+    s = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+    return v0[0] + s * v1[0], v0[1] + s * v1[1]
+
+
+class Px4Multirotor3D(Multirotor3D):
+    """A multirotor flown by PX4's cascaded position controller (ENU, z up).
+
+    The airframe is :class:`Multirotor3D`'s (a thrust-vectored point mass under gravity, thrust
+    tilt at most max_tilt_rad, magnitude in [min_thrust_N, max_thrust_N]); the controller is
+    PX4's ``PositionControl`` (``src/modules/mc_pos_control/PositionControl``), run at every
+    substep:
+
+    1. position: ``v_sp = v_ff + K_p (p_sp - p)`` (MPC_XY_P, MPC_Z_P); horizontally limited to
+       MPC_XY_VEL_MAX keeping the position term first (``constrainXY``), vertically to
+       MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN;
+    2. velocity: ``a_sp = a_ff + K_v (v_sp - v) + I - K_d a`` (MPC_*_VEL_P/I/D_ACC; the D term on
+       the measured acceleration ``a``), the integral limited vertically to +-g, with PX4's
+       anti-windup (vertical: frozen while the thrust saturates; horizontal: tracking, gain
+       2 / K_v);
+    3. acceleration: the thrust's direction ``(a_x, a_y, g)`` normalised, its tilt limited, the
+       collective thrust ``m (a_z + g) / cos(tilt)`` and at least min_thrust_N; the vertical
+       thrust at most max_thrust_N, the horizontal at most what the maximum leaves (vertical
+       first).
+
+    The applied thrust has the setpoint's magnitude at once (motors) and its direction follows
+    the setpoint's with a first-order lag of ``attitude_tau_s`` (attitude loop).  So a position
+    step is flown at up to the velocity limit and the tilt limit, a position-only ramp lags by
+    ``v / K_p`` (about 1.05 s at MPC_XY_P 0.95), and a feed-forward trajectory is followed to
+    within what the attitude lag and the tilt limit allow.  The controller's integral travels in
+    the state (:class:`CascadeState`).
+    """
+
+    def __init__(
+        self,
+        mass_kg: float,
+        min_thrust_N: float,
+        max_thrust_N: float,
+        *,
+        gains: Px4Gains | None = None,
+        gravity_mps2: float = STANDARD_GRAVITY_MPS2,
+        max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
+        max_substep_s: float = DEFAULT_MAX_SUBSTEP_S,
+    ) -> None:
+        """mass_kg: kg.  min_thrust_N, max_thrust_N: thrust limits, N, 0 <= min < m g < max.
+        gains: PX4's controller parameters (default :class:`Px4Gains`, PX4's defaults).
+        gravity_mps2: m/s^2.  max_tilt_rad: MPC_TILTMAX_AIR, rad, in (0, pi/2).
+        max_substep_s: s."""
+        super().__init__(
+            mass_kg,
+            min_thrust_N,
+            max_thrust_N,
+            gravity_mps2=gravity_mps2,
+            max_tilt_rad=max_tilt_rad,
+            max_substep_s=max_substep_s,
+        )
+        self.gains = gains if gains is not None else Px4Gains()
+
+    @_InstanceOrClassMethod
+    def at_rest(cls, self: VehicleModel | None, position: Sequence[float]) -> VehicleState:  # noqa: N805
+        """A vehicle at rest at position (m, ENU): hover thrust, an empty integral."""
+        base = VehicleModel.__dict__["at_rest"].func(cls, self, position)
+        return CascadeState(base.position, base.velocity, base.command)
+
+    def reset_integral(self, state: VehicleState) -> VehicleState:
+        """The state with the controller's integral emptied (PX4 does so while landed)."""
+        return CascadeState(state.position, state.velocity, state.command)
+
+    def _thrust_setpoint(
+        self,
+        p: list[float],
+        v: list[float],
+        acc: list[float],
+        integral: list[float],
+        p_sp: Sequence[float],
+        v_ff: Sequence[float],
+        a_ff: Sequence[float],
+        h: float,
+    ) -> list[float]:
+        """One run of the controller: the thrust setpoint, N; updates integral (m/s^2) by h (s)."""
+        k = self.gains
+        m, g = self.mass_kg, self.gravity_mps2
+        kp = (k.xy_p, k.xy_p, k.z_p)
+        v_pos = [kp[i] * (p_sp[i] - p[i]) for i in range(3)]
+        vx, vy = _constrain_xy((v_pos[0], v_pos[1]), (v_ff[0], v_ff[1]), k.xy_vel_max)
+        vz = min(max(v_pos[2] + v_ff[2], -k.z_vel_max_dn), k.z_vel_max_up)
+        e_v = [vx - v[0], vy - v[1], vz - v[2]]
+        kv = (k.xy_vel_p, k.xy_vel_p, k.z_vel_p)
+        kd = (k.xy_vel_d, k.xy_vel_d, k.z_vel_d)
+        integral[2] = min(max(integral[2], -g), g)
+        a_sp = [a_ff[i] + kv[i] * e_v[i] + integral[i] - kd[i] * acc[i] for i in range(3)]
+        # acceleration -> thrust: direction from the horizontal demand and gravity, tilt-limited
+        bx, by, bz = a_sp[0], a_sp[1], g
+        hn = math.hypot(bx, by)
+        if hn > bz * self._tan_tilt:
+            s = bz * self._tan_tilt / hn
+            bx, by = bx * s, by * s
+        norm = math.sqrt(bx * bx + by * by + bz * bz)
+        cos_tilt = bz / norm
+        # at least the minimum along the tilt-limited direction (rotors cannot pull)
+        collective = max(m * (a_sp[2] + g) / cos_tilt, self.min_thrust_N)
+        t = [bx / norm * collective, by / norm * collective, bz / norm * collective]
+        # vertical first, then what the maximum leaves for the horizontal
+        tz_unsat = m * (a_sp[2] + g)
+        t[2] = min(t[2], self.max_thrust_N)
+        xy_max = math.sqrt(max(self.max_thrust_N**2 - t[2] ** 2, 0.0))
+        txy = math.hypot(t[0], t[1])
+        ux, uy = t[0], t[1]
+        if txy > xy_max:
+            s = xy_max / txy
+            t[0], t[1] = t[0] * s, t[1] * s
+        if (tz_unsat <= self.min_thrust_N and e_v[2] <= 0.0) or (
+            tz_unsat >= self.max_thrust_N and e_v[2] >= 0.0
+        ):
+            e_v[2] = 0.0  # vertical anti-windup
+        arw = 2.0 / k.xy_vel_p  # tracking anti-windup, on the acceleration the saturation took
+        e_v[0] -= arw * (ux - t[0]) / m
+        e_v[1] -= arw * (uy - t[1]) / m
+        ki = (k.xy_vel_i, k.xy_vel_i, k.z_vel_i)
+        for i in range(3):
+            integral[i] += ki[i] * e_v[i] * h
+        return t
+
+    def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
+        """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 3, ENU)."""
+        p_sp, v_sp, a_ff, dt = self._parse(state, setpoint, dt_s)
+        steps = max(1, math.ceil(dt / self.max_substep_s - 1e-9))
+        h = dt / steps
+        m, g = self.mass_kg, self.gravity_mps2
+        tau = self.gains.attitude_tau_s
+        alpha = 1.0 - math.exp(-h / tau) if tau > 0.0 else 1.0
+        p = list(state.position)
+        v = list(state.velocity)
+        cmd = list(state.command)
+        if len(cmd) != 3 or cmd == [0.0, 0.0, 0.0]:
+            cmd = [0.0, 0.0, m * g]
+        integral = list(state.integral) if isinstance(state, CascadeState) else [0.0, 0.0, 0.0]
+        for k in range(steps):
+            t_k = k * h
+            ps = [p_sp[i] + v_sp[i] * t_k + 0.5 * a_ff[i] * t_k * t_k for i in range(3)]
+            vs = [v_sp[i] + a_ff[i] * t_k for i in range(3)]
+            acc = [cmd[0] / m, cmd[1] / m, cmd[2] / m - g]
+            t = self._thrust_setpoint(p, v, acc, integral, ps, vs, a_ff, h)
+            mag = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
+            # the direction lags (attitude loop), the magnitude does not (motors)
+            cn = math.sqrt(cmd[0] * cmd[0] + cmd[1] * cmd[1] + cmd[2] * cmd[2])
+            d = [(1.0 - alpha) * cmd[i] / cn + alpha * t[i] / mag for i in range(3)]
+            dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            cmd = [d[i] / dn * mag for i in range(3)]
+            a = [cmd[0] / m, cmd[1] / m, cmd[2] / m - g]
+            for i in range(3):
+                p[i] += v[i] * h + 0.5 * a[i] * h * h
+                v[i] += a[i] * h
+        return CascadeState(tuple(p), tuple(v), tuple(cmd), tuple(integral))
+
+    def __repr__(self) -> str:
+        return (
+            f"Px4Multirotor3D(mass_kg={self.mass_kg}, min_thrust_N={self.min_thrust_N}, "
+            f"max_thrust_N={self.max_thrust_N}, gains={self.gains})"
         )
 
 

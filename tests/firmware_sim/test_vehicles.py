@@ -8,8 +8,11 @@ import numpy as np
 import pytest
 
 from firmware_sim.vehicles import (
+    CascadeState,
     Multirotor3D,
     PointMass2D,
+    Px4Gains,
+    Px4Multirotor3D,
     SetpointError,
     VehicleConfigError,
     VehicleModel,
@@ -24,7 +27,16 @@ MEMBERS = [
     pytest.param(lambda: Multirotor3D(1.5, 2.0, 30.0), id="Multirotor3D"),
     pytest.param(lambda: vehicle_model(2, 0.8), id="factory-2d"),
     pytest.param(lambda: vehicle_model(3, 2.0, min_thrust_N=0.0), id="factory-3d-min0"),
+    pytest.param(lambda: Px4Multirotor3D(1.5, 2.0, 30.0), id="Px4Multirotor3D"),
 ]
+
+SETTLE_S = {Px4Multirotor3D: 20.0}
+"""Time to settle a step within 1 cm, s, where a member needs more than 8 s (PX4's gains are
+soft: MPC_XY_P 0.95 and a velocity integral that overshoots)."""
+
+FEED_FORWARD_TRACKING_M = {Px4Multirotor3D: 0.25}
+"""Worst error on the feed-forward trajectory, m, where a member is not within millimetres:
+PX4's D term acts on the measured acceleration and its attitude lags by about 0.1 s."""
 
 
 def _zero(n: int) -> tuple[float, ...]:
@@ -71,7 +83,8 @@ def test_holds_still_at_hover_setpoint(model: VehicleModel) -> None:
 def test_converges_to_step_setpoint(model: VehicleModel) -> None:
     start = (0.0, 0.0, 0.0)[: model.dim]
     goal = (3.0, -2.0, 1.5)[: model.dim]
-    state = _fly(model, model.at_rest(start), (goal, _zero(model.dim), _zero(model.dim)), 8.0)
+    settle_s = SETTLE_S.get(type(model), 8.0)
+    state = _fly(model, model.at_rest(start), (goal, _zero(model.dim), _zero(model.dim)), settle_s)
     assert _dist(state.position, goal) < 0.01
     assert math.hypot(*state.velocity) < 0.01
 
@@ -137,7 +150,7 @@ def test_tracks_feasible_trajectory_with_feed_forward(model: VehicleModel) -> No
     for k in range(500):  # 10 s at 50 Hz
         state = model.step(state, _trajectory(k * DT_S, model.dim), DT_S)
         worst = max(worst, _dist(state.position, _trajectory((k + 1) * DT_S, model.dim)[0]))
-    assert worst < 0.003  # m: a few millimetres at most
+    assert worst < FEED_FORWARD_TRACKING_M.get(type(model), 0.003)  # m: millimetres for the PD law
     # and without feed-forward the same gains lag by centimetres: the test can tell the difference
     state = VehicleState(position=p0, velocity=v0, command=model.at_rest(p0).command)
     lag = 0.0
@@ -145,7 +158,7 @@ def test_tracks_feasible_trajectory_with_feed_forward(model: VehicleModel) -> No
         p, v, _ = _trajectory(k * DT_S, model.dim)
         state = model.step(state, (p, v, _zero(model.dim)), DT_S)
         lag = max(lag, _dist(state.position, _trajectory((k + 1) * DT_S, model.dim)[0]))
-    assert lag > 10 * worst
+    assert lag > (4 if type(model) in FEED_FORWARD_TRACKING_M else 10) * worst
 
 
 # -- member specifics -----------------------------------------------------------------------
@@ -225,3 +238,86 @@ def test_factory_members() -> None:
     m3 = vehicle_model(3, 1.0, min_thrust_N=1.0, max_thrust_N=25.0)
     assert isinstance(m3, Multirotor3D)
     assert (m3.min_thrust_N, m3.max_thrust_N) == (1.0, 25.0)
+
+
+# -- PX4's cascaded controller ---------------------------------------------------------------
+
+
+def _step_response(model: VehicleModel, goal_x: float, seconds: float) -> list[VehicleState]:
+    state = model.at_rest((0.0, 0.0, 5.0))
+    out = []
+    for _ in range(round(seconds / DT_S)):
+        state = model.step(state, ((goal_x, 0.0, 5.0), (0.0,) * 3, (0.0,) * 3), DT_S)
+        out.append(state)
+    return out
+
+
+def test_px4_step_lags_as_the_cascade_says() -> None:
+    """A 2 m position-only step: the PD law is there in about a second, PX4's cascade (MPC_XY_P
+    0.95, MPC_XY_VEL_P_ACC 1.8: about 1.3 rad/s, damping 0.7) takes about 1.8 s to 90 %."""
+    simple = _step_response(Multirotor3D(1.5, 2.0, 30.0), 2.0, 6.0)
+    px4 = _step_response(Px4Multirotor3D(1.5, 2.0, 30.0), 2.0, 6.0)
+
+    def t90(states: list[VehicleState]) -> float:
+        return next((k + 1) * DT_S for k, s in enumerate(states) if s.position[0] >= 1.8)
+
+    assert t90(simple) < 1.2
+    assert 1.5 < t90(px4) < 2.6
+    # the velocity setpoint (0.95 m/s per m of error) bounds how fast it goes, and its
+    # velocity integral overshoots (about 0.25 m) where the PD law does not
+    assert max(s.velocity[0] for s in px4) < 0.95 * 2.0 < max(s.velocity[0] for s in simple)
+    assert max(s.position[0] for s in simple) < 2.0 + 1e-6
+    assert 2.1 < max(s.position[0] for s in px4) < 2.4
+
+
+def test_px4_velocity_and_tilt_limits() -> None:
+    gains = Px4Gains(xy_vel_max=3.0, z_vel_max_up=1.0, z_vel_max_dn=0.5)
+    m = Px4Multirotor3D(1.5, 2.0, 40.0, gains=gains, max_tilt_rad=math.radians(35.0))
+    far = _step_response(m, 200.0, 20.0)
+    # cruise at the limit; on the way the velocity integral overshoots it (unwinding over
+    # about MPC_XY_VEL_P_ACC / MPC_XY_VEL_I_ACC = 4.5 s), as PX4 does
+    assert far[-1].velocity[0] == pytest.approx(3.0, abs=0.05)
+    assert max(s.velocity[0] for s in far) < 3.0 * 1.15
+    # the velocity limit leaves the tilt below its limit; PX4's own 12 m/s does not
+    assert max(m.tilt_rad(s) for s in far) < math.radians(30.0)
+    fast = Px4Multirotor3D(1.5, 2.0, 40.0, max_tilt_rad=math.radians(35.0))
+    tilts = [fast.tilt_rad(s) for s in _step_response(fast, 200.0, 3.0)]
+    assert max(tilts) == pytest.approx(math.radians(35.0), abs=1e-6)
+    up = _fly(m, m.at_rest((0.0, 0.0, 0.0)), ((0.0, 0.0, 50.0), (0.0,) * 3, (0.0,) * 3), 6.0)
+    assert up.velocity[2] == pytest.approx(1.0, abs=0.02)
+    down = _fly(m, m.at_rest((0.0, 0.0, 50.0)), ((0.0, 0.0, 0.0), (0.0,) * 3, (0.0,) * 3), 6.0)
+    assert down.velocity[2] == pytest.approx(-0.5, abs=0.02)
+
+
+def test_px4_ramp_without_feed_forward_lags_v_over_kp() -> None:
+    """A position-only ramp at 1 m/s is followed 1 / MPC_XY_P (1.05) s behind; with its velocity
+    as feed-forward the lag goes."""
+    m = Px4Multirotor3D(1.5, 2.0, 30.0)
+    state = m.at_rest((0.0, 0.0, 5.0))
+    fed = m.at_rest((0.0, 0.0, 5.0))
+    for k in range(750):  # 15 s
+        t = k * DT_S
+        state = m.step(state, ((t, 0.0, 5.0), (0.0,) * 3, (0.0,) * 3), DT_S)
+        fed = m.step(fed, ((t, 0.0, 5.0), (1.0, 0.0, 0.0), (0.0,) * 3), DT_S)
+    t_end = 750 * DT_S
+    assert t_end - state.position[0] == pytest.approx(1.0 / 0.95, abs=0.02)
+    assert abs(t_end - fed.position[0]) < 0.02
+
+
+def test_px4_attitude_lags_behind_its_setpoint() -> None:
+    """The thrust's direction follows with attitude_tau_s: one tau into a tilt it is behind."""
+    m = Px4Multirotor3D(1.5, 2.0, 30.0, gains=Px4Gains(attitude_tau_s=0.2))
+    instant = Px4Multirotor3D(1.5, 2.0, 30.0, gains=Px4Gains(attitude_tau_s=0.0))
+    sp = ((0.0, 0.0, 5.0), (0.0,) * 3, (3.0, 0.0, 0.0))  # 3 m/s^2 east: tilt atan(3 / g)
+    a = m.step(m.at_rest((0.0, 0.0, 5.0)), sp, 0.2)
+    b = instant.step(instant.at_rest((0.0, 0.0, 5.0)), sp, 0.2)
+    assert 0.5 < m.tilt_rad(a) / instant.tilt_rad(b) < 0.9
+    assert isinstance(a, CascadeState) and a.integral[0] > 0.0
+
+
+def test_px4_gains_checked() -> None:
+    with pytest.raises(VehicleConfigError, match=r"gains\.xy_p"):
+        Px4Gains(xy_p=0.0)
+    with pytest.raises(VehicleConfigError, match=r"gains\.attitude_tau_s"):
+        Px4Gains(attitude_tau_s=-1.0)
+    assert Px4Gains().as_params()["MPC_XY_VEL_P_ACC"] == 1.8
