@@ -159,6 +159,19 @@ class BridgeConfig:
     """Slack on that budget, m (>= 0)."""
     max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S
     """The bound on the clock offset to the server's and its uncertainty, s (> 0)."""
+    learn_origin: bool = False
+    """Learn the local frame's plan position from the vehicle standing on the ground (a
+    *ground start*, module doc) instead of ``origin_enu``; ``fleet bridge`` sets it unless
+    ``--origin`` is given."""
+    ground_z_m: float = 0.0
+    """The ground's height in the plan's frame, m (ENU z)."""
+    ground_tolerance_m: float = 0.5
+    """A reference position within this of the ground's height starts on the ground, m (> 0)."""
+    arm_lead_s: float = 3.0
+    """A ground start arms this long before the map's t = 0, s (> 0; PX4 disarms a vehicle
+    that does not take off within COM_DISARM_PRFLT, 10 s by default)."""
+    ground_window: int = 30
+    """Disarmed samples averaged for the vehicle's ground position (about 1 s of PX4's)."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.agent_id, "agent_id")
@@ -190,6 +203,14 @@ class BridgeConfig:
             )
         if self.max_restarts < 0:
             raise BridgeConfigError(f"max_restarts: must be >= 0, got {self.max_restarts}")
+        for name in ("ground_tolerance_m", "arm_lead_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise BridgeConfigError(f"{name}: must be a finite number > 0, got {v}")
+        if not math.isfinite(self.ground_z_m):
+            raise BridgeConfigError(f"ground_z_m: must be finite (m), got {self.ground_z_m}")
+        if self.ground_window < 1:
+            raise BridgeConfigError(f"ground_window: must be >= 1, got {self.ground_window}")
         if self.offboard.rate_hz != self.rate_hz:
             object.__setattr__(self, "offboard", replace(self.offboard, rate_hz=self.rate_hz))
 
@@ -314,6 +335,23 @@ class BridgeCore:
         self._flown: VerifiedMap | None = None
         """The map whose setpoints the vehicle last flew (kept while a later version of the
         same mission waits for its t = 0)."""
+        self.ground_start = abs(self.reference[2] - config.ground_z_m) <= config.ground_tolerance_m
+        """The reference is at ground height: the vehicle starts on the ground, disarmed, is
+        armed ``arm_lead_s`` before the map's t = 0 and flies the map from there (its first
+        phase climbs); no approach of the bridge's own."""
+        if self.ground_start:
+            self.took_off = True
+        self.origin: Vector3 = config.origin_enu
+        """Plan position of the local frame's origin, m, ENU: ``origin_enu``, or, learned on a
+        ground start, the reference minus the vehicle's ground position (local)."""
+        self.ground_local: Vector3 | None = None
+        """The vehicle's ground position in its local frame, m, ENU (the mean of its disarmed
+        samples; frozen once armed), None before one or when not learned."""
+        self._ground_samples: deque[Vector3] = deque(maxlen=config.ground_window)
+        self.armed_once = False
+        """Whether the vehicle has been seen armed (the ground position is frozen then)."""
+        self.landed: Vector3 | None = None
+        """Where the vehicle landed after the map's end, m, ENU, plan frame (None: not)."""
 
     def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
         """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
@@ -471,8 +509,7 @@ class BridgeCore:
             # not active yet: the setpoints only prime the stream; hold where the vehicle is
             pos = self.vehicle_position or self.reference
             sp = (pos, _ZERO, _ZERO)
-        o = self.config.origin_enu
-        return plan_to_local(sp[0], o), sp[1], sp[2]
+        return plan_to_local(sp[0], self.origin), sp[1], sp[2]
 
     def engaged(self, now_s: float, vm: VerifiedMap | None = None) -> None:
         """The client became active at now_s (s, the server's clock): at the first engagement
@@ -513,6 +550,57 @@ class BridgeCore:
             self.approach.duration_s,
         )
 
+    def _learn_ground(self, vt: VehicleTelemetry) -> None:
+        """On a ground start with ``learn_origin``: while the vehicle is disarmed, its ground
+        position is the mean of its last ``ground_window`` samples and the origin puts it at
+        its reference; once it is armed both stay as they were."""
+        if vt.armed:
+            self.armed_once = True
+        if not (self.ground_start and self.config.learn_origin) or self.armed_once:
+            return
+        if vt.armed is None:
+            return  # no HEARTBEAT yet: armed or not is unknown
+        self._ground_samples.append(vt.position)
+        n = len(self._ground_samples)
+        g = _triple(sum(p[k] for p in self._ground_samples) / n for k in range(3))
+        first = self.ground_local is None
+        self.ground_local = g
+        self.origin = _triple(
+            r - x + o for r, x, o in zip(self.reference, g, self.config.origin_enu, strict=True)
+        )
+        if first:
+            log.info(
+                "%s: on the ground at %s (local frame); its reference %s is at ground height: "
+                "the local origin is the plan's %s",
+                self.config.agent_id,
+                _fmt(g),
+                _fmt(self.reference),
+                _fmt(self.origin),
+            )
+
+    def may_engage(self, vm: VerifiedMap | None, now_s: float) -> bool:
+        """Whether the offboard client may ask for OFFBOARD and arm at now_s (s, the server's
+        clock): always, unless a ground start, which waits for a map that starts within
+        ``arm_lead_s`` (and a good clock)."""
+        if not self.ground_start:
+            return True
+        if vm is None or vm.withdrawn or vm.motion_map is None or self.refusal is not None:
+            return False
+        if vm.mission_id in self.missed or self.ended == (vm.mission_id, vm.plan_version):
+            return False
+        t = now_s - vm.start_time_unix_s
+        return -self.config.arm_lead_s <= t < vm.motion_map.duration_s
+
+    def end_action(self, vm: VerifiedMap | None, now_s: float) -> str:
+        """``"land"`` when the stream ends at the end of a map whose ``end`` is ``"land"``,
+        else ``"hold"``."""
+        if vm is None or vm.motion_map is None or vm.withdrawn:
+            return "hold"
+        state, _sp, _stream = self.decide(vm, now_s)
+        if state == wire.STATE_AT_GOAL and getattr(vm.motion_map, "end", "hold") == "land":
+            return "land"
+        return "hold"
+
     def has_work(self, vm: VerifiedMap | None, now_s: float) -> bool:
         """True when a (new) client should fly: something to stream that has not ended."""
         _state, _sp, stream = self.decide(vm, now_s)
@@ -535,7 +623,8 @@ class BridgeCore:
         t_sample_s: when the vehicle took it, s since the epoch (bridge clock).
         thrust_enu: the commanded thrust vector, N, ENU, length 3 (None before one).
         """
-        pos = local_to_plan(vt.position, self.config.origin_enu)
+        self._learn_ground(vt)
+        pos = local_to_plan(vt.position, self.origin)
         self.vehicle_position = pos
         if thrust_enu is None:
             return None
@@ -614,6 +703,12 @@ class BridgeStats:
     samples_stamped_by_arrival: int = 0
     """Samples stamped with their arrival time: no usable fit of the vehicle's clock yet, or
     the fit put them after their arrival."""
+    landed_position: Vector3 | None = None
+    """Where the vehicle landed after a map whose end is ``land``, m, ENU, plan frame."""
+    landed: str = ""
+    """How the landing went, in words ("" when none was asked for)."""
+    max_thrust: str = ""
+    """Where the maximum thrust behind the relayed thrust came from, in words."""
 
 
 class BridgeRunner:
@@ -680,6 +775,16 @@ class BridgeRunner:
 
     def _status(self, s: ClientStatus) -> None:
         self.history.append(s)
+        client = self.client
+        if s.state == ClientState.DONE and client is not None and client.landed is not None:
+            _t, local = client.landed
+            if local is not None and self.core.landed is None:
+                self.core.landed = pos = local_to_plan(local, self.core.origin)
+                self.stats.landed_position = pos
+                self.stats.landed = f"landed at {_fmt(pos)} (plan frame), {s.reason}"
+                log.info("%s: %s", self.config.agent_id, self.stats.landed)
+        elif s.state == ClientState.DONE and "LAND" in s.reason:
+            self.stats.landed = s.reason
         level = logging.WARNING if s.state == ClientState.FAILED else logging.INFO
         log.log(level, "%s: vehicle link %s: %s", self.config.agent_id, s.state.value, s.reason)
         if s.state == ClientState.ACTIVE:
@@ -693,7 +798,24 @@ class BridgeRunner:
         c = self.core.clock
         return local_s if c is None else local_s + c.offset_s
 
+    def _note_max_thrust(self) -> None:
+        client = self.client
+        if client is None or self.stats.max_thrust:
+            return
+        oc = self.config.offboard
+        if oc.max_thrust_N is not None:
+            self.stats.max_thrust = f"max thrust {oc.max_thrust_N:g} N (given)"
+        elif client.vehicle.max_thrust_N is not None:
+            self.stats.max_thrust = (
+                f"max thrust {client.vehicle.max_thrust_N:g} N from the vehicle's "
+                f"{client.vehicle.max_thrust_source}"
+            )
+        else:
+            return
+        log.info("%s: %s", self.config.agent_id, self.stats.max_thrust)
+
     def _telemetry(self, vt: VehicleTelemetry) -> None:
+        self._note_max_thrust()
         t_local = sample_time(self._fit, vt.time_s, vt.time_boot_ms, self.config.max_clock_offset_s)
         if t_local == vt.time_s:
             self.stats.samples_stamped_by_arrival += 1
@@ -718,6 +840,12 @@ class BridgeRunner:
             on_status=self._status,
             on_telemetry=self._telemetry,
             vehicle_time_ms=self._vehicle_time_ms,
+            engage_when=lambda t: self.core.may_engage(
+                self.receiver.current(), self._fleet_time(t)
+            ),
+            end_action=lambda: self.core.end_action(
+                self.receiver.current(), self._fleet_time(self.clock())
+            ),
         )
         self.client = client
         return client

@@ -20,7 +20,16 @@ is retried within bounds (``max_attempts`` sends, ``ack_timeout_s`` apart when u
 while its health checks settle, is retried for ``arm_settle_s`` from the first arm request).
 If the vehicle leaves OFFBOARD (pilot, failsafe) the client asks for it again up to
 ``max_reengagements`` times; if it is disarmed by someone else it stops.  When the source ends
-it stops streaming and asks for HOLD.  Every change of state is reported as a
+it stops streaming and asks for HOLD, or, when ``end_action`` says ``"land"``, sends
+MAV_CMD_NAV_LAND, waits (``land_timeout_s``) for EXTENDED_SYS_STATE's landed state ON_GROUND and
+disarms if PX4 has not already (COM_DISARM_LAND).  With ``engage_when`` the client streams
+(PRESTREAM) until it answers True before it asks for OFFBOARD and arms: a vehicle on the ground
+is armed only shortly before its take-off (PX4 disarms one that does not take off within
+COM_DISARM_PRFLT).  The airframe's maximum thrust, which turns ATTITUDE_TARGET's normalised
+thrust into newtons, is ``max_thrust_N`` when given (a vehicle profile), else read from the
+vehicle's parameters (``thrust_params``, PARAM_REQUEST_READ: PX4 SIH's per-rotor SIH_T_MAX
+times the rotors; the imitation's SIM_THR_MAX_N), else ``fallback_max_thrust_N``.  Every change
+of state is reported as a
 :class:`ClientStatus` (``on_status``); each LOCAL_POSITION_NED becomes a
 :class:`VehicleTelemetry` in ENU (``on_telemetry``), ready to relay.
 """
@@ -61,7 +70,9 @@ class ClientState(StrEnum):
     RECOVERING = "recovering"
     """The vehicle left OFFBOARD; asking for it again."""
     ENDING = "ending"
-    """The source ended; streaming stopped; asking for HOLD."""
+    """The source ended; streaming stopped; asking for HOLD (or LAND)."""
+    LANDING = "landing"
+    """LAND accepted: waiting for the vehicle to report it is on the ground, then disarming."""
     DONE = "done"
     """Finished normally (the source ended)."""
     FAILED = "failed"
@@ -118,6 +129,19 @@ class OffboardConfig:
     """Altitude (ENU z, m) for 2-D sources; None refuses 2-D setpoints."""
     max_thrust_N: float | None = None
     """The vehicle's maximum thrust, N, to turn ATTITUDE_TARGET.thrust into newtons."""
+    fallback_max_thrust_N: float | None = None
+    """The maximum thrust used while neither ``max_thrust_N`` nor a parameter gave one, N (the
+    plan's limit: honest only for a vehicle built to it, such as ``fleet vehicle``)."""
+    thrust_params: tuple[tuple[str, float], ...] = (("SIH_T_MAX", 4.0), ("SIM_THR_MAX_N", 1.0))
+    """Parameters asked for (PARAM_REQUEST_READ) when ``max_thrust_N`` is None, each with the
+    factor that turns its value into the airframe's maximum thrust, N: PX4 SIH's per-rotor
+    maximum times 4 rotors (quadx), the imitation's total.  The first answered is used."""
+    param_retry_s: float = 1.0
+    """Ask again for unanswered parameters this often, s."""
+    param_attempts: int = 5
+    """Requests per parameter before it is taken as absent."""
+    land_timeout_s: float = 60.0
+    """After LAND is accepted, wait at most this long for the vehicle to be on the ground, s."""
     arm_settle_s: float = 30.0
     """How long arming answered TEMPORARILY_REJECTED is retried, s, from the first arm request,
     beyond ``max_attempts`` (PX4 refuses so until EKF2 and its health checks settle, 5 to 10 s
@@ -133,7 +157,8 @@ class OffboardConfig:
             raise OffboardConfigError(
                 f"rate_hz: PX4 needs more than 2 Hz, got {self.rate_hz}; use 20 or more"
             )
-        for name in ("prestream_s", "retry_interval_s", "arm_settle_s"):
+        for name in ("prestream_s", "retry_interval_s", "arm_settle_s", "land_timeout_s",
+                     "param_retry_s"):  # fmt: skip
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise OffboardConfigError(f"{name}: must be a finite number >= 0, got {v}")
@@ -186,6 +211,9 @@ class VehicleTelemetry:
     """Armed flag from the last HEARTBEAT."""
     mode: str | None
     """Mode from the last HEARTBEAT."""
+    landed_state: int | None = None
+    """MAV_LANDED_STATE from the last EXTENDED_SYS_STATE (1 on ground, 2 in air, 3 take-off,
+    4 landing), None before one."""
 
 
 @dataclass
@@ -241,6 +269,12 @@ class _Vehicle:
     thrust: float | None = None
     last_text: str = ""
     texts: list[str] = field(default_factory=list)
+    landed_state: int | None = None
+    home: pk.HomePosition | None = None
+    max_thrust_N: float | None = None
+    """From a parameter (``thrust_params``), N."""
+    max_thrust_source: str = ""
+    params: dict[str, float] = field(default_factory=dict)
 
 
 class OffboardClient:
@@ -259,8 +293,21 @@ class OffboardClient:
         on_status: Callable[[ClientStatus], None] | None = None,
         on_telemetry: Callable[[VehicleTelemetry], None] | None = None,
         vehicle_time_ms: Callable[[float], int | None] | None = None,
+        engage_when: Callable[[float], bool] | None = None,
+        end_action: Callable[[], str] | None = None,
     ) -> None:
         self.config = config or OffboardConfig()
+        self.engage_when = engage_when
+        """Asked with the client's clock (s) in PRESTREAM: OFFBOARD and arming wait until it
+        answers True (None: at once after ``prestream_s``)."""
+        self.end_action = end_action
+        """Asked when the source ends: ``"land"`` lands the vehicle, anything else holds."""
+        self.landed: tuple[float, Vector3 | None] | None = None
+        """(client time s, local position m ENU or None) when the vehicle reported being on the
+        ground after LAND."""
+        self._position: Vector3 | None = None
+        self._param_asks: dict[str, int] = {}
+        self._next_param_s = now_s
         self.vehicle_time_ms = vehicle_time_ms
         """Maps the client's clock (s) to the vehicle's (ms since boot) for the setpoints'
         time_boot_ms; None, or a None answer: ms since this client started."""
@@ -281,6 +328,7 @@ class OffboardClient:
         self._reengagements = 0
         self._link_ok = True
         self._next_heartbeat_s = now_s
+        self._land_since_s = math.inf
         self._report()
 
     # -- reporting ----------------------------------------------------------------------------
@@ -352,11 +400,66 @@ class OffboardClient:
         elif kind == "ATTITUDE_TARGET":
             with contextlib.suppress(pk.PacketError):
                 self.vehicle.thrust = pk.parse_attitude_target(msg).thrust
+        elif kind == "EXTENDED_SYS_STATE":
+            with contextlib.suppress(pk.PacketError):
+                self._on_landed_state(pk.parse_extended_sys_state(msg), now_s)
+        elif kind == "HOME_POSITION":
+            with contextlib.suppress(pk.PacketError):
+                self.vehicle.home = pk.parse_home_position(msg)
+        elif kind == "PARAM_VALUE":
+            with contextlib.suppress(pk.PacketError):
+                self._on_param(pk.parse_param_value(msg))
         elif kind == "STATUSTEXT":
             text = pk.parse_statustext(msg).text
             self.vehicle.last_text = text
             self.vehicle.texts.append(text)
             del self.vehicle.texts[:-50]
+
+    def _on_landed_state(self, landed: int, now_s: float) -> None:
+        self.vehicle.landed_state = landed
+        if self._state == ClientState.LANDING and landed == mav.MAV_LANDED_STATE_ON_GROUND:
+            self.landed = (now_s, self._position)
+            hb = self.vehicle.heartbeat
+            if hb is not None and hb.armed:
+                self._goto(ClientState.LANDING, "on the ground; disarming", now_s)
+                self._request_disarm(now_s)
+            else:
+                self._goto(ClientState.DONE, "landed; disarmed by the vehicle", now_s)
+
+    def _on_param(self, pv: pk.ParamValue) -> None:
+        v = self.vehicle
+        v.params[pv.name] = float(pv.value)
+        if v.max_thrust_N is not None:
+            return
+        for name, factor in self.config.thrust_params:
+            if pv.name == name and math.isfinite(float(pv.value)) and float(pv.value) > 0:
+                v.max_thrust_N = float(pv.value) * factor
+                v.max_thrust_source = f"parameter {name} = {float(pv.value):g} x {factor:g}"
+
+    @property
+    def max_thrust_N(self) -> float | None:
+        """The airframe's maximum thrust in use, N (module doc), None unknown."""
+        c = self.config
+        if c.max_thrust_N is not None:
+            return c.max_thrust_N
+        if self.vehicle.max_thrust_N is not None:
+            return self.vehicle.max_thrust_N
+        return c.fallback_max_thrust_N
+
+    def _param_tick(self, now_s: float) -> list[Message]:
+        c = self.config
+        if c.max_thrust_N is not None or self.vehicle.max_thrust_N is not None:
+            return []
+        if now_s < self._next_param_s:
+            return []
+        self._next_param_s = now_s + c.param_retry_s
+        out = []
+        for name, _factor in c.thrust_params:
+            k = self._param_asks.get(name, 0)
+            if k < c.param_attempts and name not in self.vehicle.params:
+                self._param_asks[name] = k + 1
+                out.append(pk.build_param_request_read(c.target_system, c.target_component, name))
+        return out
 
     def _on_heartbeat(self, hb: pk.Heartbeat, now_s: float) -> None:
         v = self.vehicle
@@ -421,10 +524,11 @@ class OffboardClient:
             lp = pk.parse_local_position_ned(msg)
         except pk.PacketError:
             return
+        self._position = ned_to_enu(lp.position)
         if self.on_telemetry is None:
             return
         thrust = self.vehicle.thrust
-        max_n = self.config.max_thrust_N
+        max_n = self.max_thrust_N
         hb = self.vehicle.heartbeat
         self.on_telemetry(
             VehicleTelemetry(
@@ -436,6 +540,7 @@ class OffboardClient:
                 thrust * max_n if thrust is not None and max_n is not None else None,
                 hb.armed if hb else None,
                 hb.mode.name if hb else None,
+                self.vehicle.landed_state,
             )
         )
 
@@ -481,6 +586,34 @@ class OffboardClient:
             next_send_s=at_s,
         )
 
+    def _request_land(self, at_s: float) -> None:
+        c = self.config
+
+        def accepted(now_s: float) -> None:
+            self._land_since_s = now_s
+            if self.vehicle.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+                self._on_landed_state(mav.MAV_LANDED_STATE_ON_GROUND, now_s)
+                return
+            self._goto(ClientState.LANDING, "LAND accepted; descending", now_s)
+
+        self._pending = _Pending(
+            "NAV_LAND",
+            mav.MAV_CMD_NAV_LAND,
+            lambda k: pk.build_nav_land(c.target_system, c.target_component, k),
+            accepted,
+            next_send_s=at_s,
+        )
+
+    def _request_disarm(self, at_s: float) -> None:
+        c = self.config
+        self._pending = _Pending(
+            "disarm",
+            mav.MAV_CMD_COMPONENT_ARM_DISARM,
+            lambda k: pk.build_arm(c.target_system, c.target_component, False, confirmation=k),
+            lambda now: self._goto(ClientState.DONE, "landed and disarmed", now),
+            next_send_s=at_s,
+        )
+
     def _command_tick(self, now_s: float) -> list[Message]:
         p = self._pending
         if p is None:
@@ -500,7 +633,7 @@ class OffboardClient:
             why = f"{p.name} failed after {p.attempts} attempts: {p.last_result}"
             if p.temporarily_rejected and p.patience_s > 0:
                 why += f" (retried for {p.patience_s:g} s)"
-            if self._state == ClientState.ENDING:
+            if self._state in (ClientState.ENDING, ClientState.LANDING):
                 self._goto(ClientState.DONE, f"source ended; {why}", now_s)
             else:
                 self._fail(why, now_s)
@@ -540,12 +673,29 @@ class OffboardClient:
         if now_s >= self._next_heartbeat_s:
             out.append(pk.build_heartbeat_companion())
             self._next_heartbeat_s = now_s + 1.0
+        out += self._param_tick(now_s)
+        if (
+            self._state == ClientState.LANDING
+            and self._pending is None
+            and now_s - self._land_since_s > c.land_timeout_s
+        ):
+            self._goto(
+                ClientState.DONE,
+                f"LAND accepted but the vehicle did not report being on the ground within "
+                f"{c.land_timeout_s:g} s (landed state "
+                f"{pk.LANDED_STATE_NAMES.get(v.landed_state or 0, v.landed_state)})",
+                now_s,
+            )
+            return out
         if self._state in _STREAMING:
             sp = self._stream_tick(now_s)
             if sp is not None:
                 out.append(sp)
-        if self._state == ClientState.PRESTREAM and (
-            now_s - self._since_s >= c.prestream_s and self.stream.sent > 0
+        if (
+            self._state == ClientState.PRESTREAM
+            and now_s - self._since_s >= c.prestream_s
+            and self.stream.sent > 0
+            and (self.engage_when is None or self.engage_when(now_s))
         ):
             hb = v.heartbeat
             if hb is not None and hb.mode == pk.OFFBOARD:
@@ -638,7 +788,12 @@ class OffboardClient:
         self._source_ended = True
         self._pending = None
         hb = self.vehicle.heartbeat
-        if self.config.hold_on_end and hb is not None and hb.mode == pk.OFFBOARD:
+        land = self.end_action is not None and self.end_action() == "land"
+        if land and hb is not None and hb.armed:
+            self._goto(ClientState.ENDING, "source ended; streaming stopped; requesting LAND",
+                       now_s)  # fmt: skip
+            self._request_land(now_s)
+        elif self.config.hold_on_end and hb is not None and hb.mode == pk.OFFBOARD:
             self._goto(ClientState.ENDING, "source ended; streaming stopped; requesting HOLD",
                        now_s)  # fmt: skip
             self._request_hold(now_s)

@@ -111,9 +111,28 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--origin",
-        default="0,0,0",
+        default=None,
         metavar="E,N,U",
-        help="plan position of the vehicle's local-frame origin (home), m (default 0,0,0)",
+        help="plan position of the vehicle's local-frame origin, m: a deliberate offset "
+        "(default: learned on a ground start, where the vehicle's reference is at ground "
+        "height: the vehicle stands at its reference; else 0,0,0)",
+    )
+    p.add_argument(
+        "--ground-z-m",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="the ground's height in the plan's frame, m (default 0); a reference within "
+        "0.5 m of it starts on the ground: armed --arm-lead-s before the map's t = 0, the map "
+        "flown from there (its first phase climbs), no approach",
+    )
+    p.add_argument(
+        "--arm-lead-s",
+        type=float,
+        default=3.0,
+        metavar="S",
+        help="a ground start arms this long before the map's t = 0, s (default 3; PX4 "
+        "disarms a vehicle that does not take off within COM_DISARM_PRFLT, 10 s)",
     )
     p.add_argument(
         "--router",
@@ -149,8 +168,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         type=float,
         default=None,
         metavar="N",
-        help="the vehicle's maximum thrust, N: turns ATTITUDE_TARGET.thrust into newtons "
-        "(default: read from --plan; needed for thrust in the telemetry)",
+        help="the airframe's maximum thrust, N: turns ATTITUDE_TARGET.thrust into newtons "
+        "(default: the vehicle profile the plan names, else the vehicle's parameters "
+        "SIH_T_MAX x 4 (PX4 SIH) or SIM_THR_MAX_N (fleet vehicle), read over MAVLink, and the "
+        "plan's max_thrust_N until they answer)",
     )
     p.add_argument(
         "--approach-acc",
@@ -229,6 +250,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
     from firmware_sim.mavlink.offboard import OffboardConfig
 
     max_thrust = args.max_thrust_N
+    fallback_thrust = None
     budget = args.tracking_budget_m
     if args.reference is not None:
         if args.index is not None:
@@ -246,7 +268,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         x, y, z = (float(v) for v in X[args.index])  # 3 columns, checked above
         ref = (x, y, z)
         if max_thrust is None:
-            max_thrust = doc.scenario.limits.max_thrust_N
+            max_thrust = _profile_max_thrust(doc)
+        fallback_thrust = doc.scenario.limits.max_thrust_N
         if budget is None:
             budget = doc.scenario.limits.tracking_error_m
     else:
@@ -260,7 +283,10 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
     return BridgeConfig(
         agent_id=args.agent_id,
         reference_position=ref,
-        origin_enu=_numbers(args.origin, "--origin"),
+        origin_enu=(0.0, 0.0, 0.0) if args.origin is None else _numbers(args.origin, "--origin"),
+        learn_origin=args.origin is None,
+        ground_z_m=args.ground_z_m,
+        arm_lead_s=args.arm_lead_s,
         rate_hz=args.rate,
         approach_acc_mps2=args.approach_acc,
         end_settle_s=args.end_settle_s,
@@ -272,8 +298,23 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             rate_hz=args.rate,
             connect_timeout_s=args.vehicle_timeout_s,
             max_thrust_N=None if max_thrust is None else float(max_thrust),
+            fallback_max_thrust_N=None if fallback_thrust is None else float(fallback_thrust),
         ),
     )
+
+
+def _profile_max_thrust(doc: object) -> float | None:
+    """The airframe's maximum thrust, N, from the vehicle profile the plan's scenario names
+    (``"vehicle"``), or None (no profile named, or the profile module not installed)."""
+    scenario = getattr(doc, "scenario", None)
+    name = getattr(scenario, "vehicle", None)
+    if not name:
+        return None
+    try:
+        from firmware_sim.vehicle_profile import load_profile
+    except ImportError:
+        return None
+    return float(load_profile(name).max_thrust_N)
 
 
 def cmd_bridge(args: argparse.Namespace) -> int:
@@ -292,8 +333,11 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     except (BridgeConfigError, OffboardConfigError, ValueError, OSError) as exc:
         print(f"fleet bridge: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    if config.offboard.max_thrust_N is None:
-        log.warning("no --max-thrust-N and no plan to read it from: no thrust in the telemetry")
+    if config.offboard.max_thrust_N is None and config.offboard.fallback_max_thrust_N is None:
+        log.warning(
+            "no --max-thrust-N, no profile and no plan: thrust in the telemetry only once the "
+            "vehicle's parameters give the airframe's maximum"
+        )
     stop = common.stop_on_signals()
     cpu0 = time.process_time()
     session = common.open_fleet_session("fleet bridge", router, args.connect_timeout_s)
@@ -335,10 +379,21 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         f"fleet bridge: {config.agent_id} stopped after {stats.wall_s:.1f} s ({stats.reason}); "
         f"{stats.setpoints_sent} setpoints sent, {stats.samples_published} samples relayed, "
         f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s in "
-        f"the link loop, {time.process_time() - cpu0:.2f} s in all{_clock_summary(stats)}",
+        f"the link loop, {time.process_time() - cpu0:.2f} s in all{_clock_summary(stats)}"
+        f"{_landing_summary(stats)}",
         file=sys.stderr,
     )
     return stats.exit_status
+
+
+def _landing_summary(stats: BridgeStats) -> str:
+    """``; landed at (x, y, z) ...`` for the last line, or "" when no landing was asked."""
+    if stats.landed_position is not None:
+        x, y, z = stats.landed_position
+        return f"; landed at ({x:.3f}, {y:.3f}, {z:.3f}) m (plan frame)"
+    if stats.landed:
+        return f"; landing: {stats.landed}"
+    return ""
 
 
 def _clock_summary(stats: BridgeStats) -> str:

@@ -38,6 +38,7 @@ from firmware_sim.bridge import (
     thrust_vector_enu,
 )
 from firmware_sim.evaluator import evaluate
+from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import rotation_to_quaternion, thrust_to_rotation
 from firmware_sim.mavlink.offboard import OffboardConfig
 from firmware_sim.mavlink.timesync import VehicleClockFit
@@ -55,6 +56,7 @@ FORGER = Ed25519PrivateKey.from_private_bytes(bytes(range(1, 33)))
 FLEET = "bt"
 ALT = 1.0  # flight altitude, m (low, so the take-off approach is short)
 SET_POSITION_TARGET_LOCAL_NED = 84
+mav = pk.mav
 
 
 def line_map(dx: float = 1.5, duration_s: float = 2.0) -> MotionMap:
@@ -812,3 +814,228 @@ def test_core_performs_the_stop_itself_when_its_map_expires() -> None:
         assert stream == (t < stop.t_rest_s + core.config.end_settle_s)
     goal = evaluate(cs.motion_map, 99.0, X)[0]
     assert math.dist(after[-1][2][0], goal) > 0.5  # stopped on its path, not at the goal
+
+
+# -- take-off from the ground, landing, honest thrust (issue 14; fake clock) ----------------------
+
+GROUND = 0.0
+
+
+def climb_map(height: float = 3.0, duration_s: float = 4.0) -> MotionMap:
+    """A vertical climb from a start box at ground height (the take-off's first phase)."""
+    a = BoxPose(center=(0.0, 0.0, GROUND), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    b = BoxPose(center=(0.0, 0.0, GROUND + height), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    return MotionMap(
+        dim=3,
+        reference_center=(0.0, 0.0, GROUND),
+        reference_yaw_rad=0.0,
+        phases=(Phase(t0_s=0.0, duration_s=duration_s, profile="min_jerk", start=a, end=b),),
+    )
+
+
+def _vt(position, *, armed: bool | None, t: float = 0.0, thrust_N: float | None = 9.8):
+    from firmware_sim.mavlink.offboard import VehicleTelemetry
+
+    return VehicleTelemetry(
+        time_s=t,
+        time_boot_ms=int(t * 1000),
+        position=position,
+        velocity=(0.0, 0.0, 0.0),
+        thrust_normalized=None if thrust_N is None else thrust_N / 20.0,
+        thrust_N=thrust_N,
+        armed=armed,
+        mode="HOLD",
+    )
+
+
+def test_a_ground_start_learns_its_origin_arms_late_and_flies_the_map_from_t0() -> None:
+    X = (2.0, -1.0, GROUND)
+    env = wire.parse_map_envelope(envelope(100.0, m=climb_map()))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    core = BridgeCore(BridgeConfig("g0", X, learn_origin=True, tracking_budget_m=0.5))
+    assert core.ground_start and core.took_off  # no approach of its own
+    # PX4 on the ground: local z 0.4 m, xy 0.2 m off its origin, EKF noise of +-1 cm
+    local = [(0.2 + 0.01 * (-1) ** k, -0.1, 0.4 - 0.01 * (-1) ** k) for k in range(40)]
+    core.telemetry(_vt(local[0], armed=None), 50.0, (0.0, 0.0, 9.8), None)
+    assert core.ground_local is None  # armed or not unknown before a HEARTBEAT
+    for p in local:
+        core.telemetry(_vt(p, armed=False), 50.0, (0.0, 0.0, 0.0), None)
+    assert core.ground_local == pytest.approx((0.2, -0.1, 0.4), abs=1e-9)
+    assert core.vehicle_position == pytest.approx(X, abs=0.011)
+    assert core.origin == pytest.approx((1.8, -0.9, -0.4), abs=1e-9)
+    # no arming without a map, nor before arm_lead_s ahead of its t = 0
+    assert not core.may_engage(None, 50.0)
+    assert not core.may_engage(vm, 100.0 - core.config.arm_lead_s - 0.01)
+    assert core.may_engage(vm, 100.0 - core.config.arm_lead_s + 0.01)
+    core.engaged(97.5, vm)
+    assert core.approach is None
+    # armed: the origin is frozen, whatever the EKF says next
+    core.telemetry(_vt((0.5, 0.5, 0.4), armed=True), 98.0, (0.0, 0.0, 9.8), vm)
+    assert core.origin == pytest.approx((1.8, -0.9, -0.4), abs=1e-9)
+    assert core.vehicle_position == pytest.approx((2.3, -0.4, GROUND), abs=1e-9)
+    state, sp, stream = core.decide(vm, 99.0)
+    assert (state, stream) == (wire.STATE_WAITING, True)
+    assert sp[0] == pytest.approx((2.3, -0.4, GROUND), abs=1e-9)  # holds where it stands
+    core.telemetry(_vt((0.2, -0.1, 0.4), armed=True), 99.0, (0.0, 0.0, 9.8), vm)
+    assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING  # joined at t = 0
+    # the stream carries the map from t = 0 in the local frame: 1 s into the climb
+    want = evaluate(vm.motion_map, 1.0, X)[0]
+    assert core.source(vm, 101.0)[0] == pytest.approx(plan_to_local(want, core.origin))
+    assert core.end_action(vm, 104.5) == "hold"  # the map says hold (the default)
+    # a reference in the air is no ground start: it arms at once and approaches
+    air = BridgeCore(BridgeConfig("a0", (0.0, 0.0, 3.0), learn_origin=True))
+    assert not air.ground_start and air.may_engage(None, 0.0)
+    air.telemetry(_vt((0.2, 0.0, 0.4), armed=False), 1.0, (0.0, 0.0, 0.0), None)
+    assert air.origin == (0.0, 0.0, 0.0) and air.ground_local is None
+
+
+def test_the_end_of_a_landing_map_lands_and_a_hold_map_holds() -> None:
+    m = climb_map()
+    if "end" not in {f.name for f in __import__("dataclasses").fields(MotionMap)}:
+        pytest.skip("MotionMap.end is not in this tree yet")
+    land = replace(m, end="land")
+    X = (0.0, 0.0, GROUND)
+    for mm, want in ((m, "hold"), (land, "land")):
+        env = wire.parse_map_envelope(envelope(100.0, m=mm))
+        vm = VerifiedMap(env, env.motion_map(), 0.0)
+        core = BridgeCore(BridgeConfig("g0", X, learn_origin=True))
+        core.vehicle_position = X
+        assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING
+        assert core.end_action(vm, 102.0) == "hold"  # not at its end yet
+        assert core.end_action(vm, 104.0 + 1e-6) == want
+        assert core.source(vm, 104.0 + 1e-6) is None  # the stream ends; the client lands
+
+
+class ScriptedPx4:
+    """PX4's answers to the offboard client, as real MAVLink 2 bytes from system 1 (a fake
+    clock drives both; the real PX4 is flown in tests/e2e/test_px4_*.py)."""
+
+    def __init__(self) -> None:
+        self.armed = False
+        self.mode = pk.HOLD
+        self.landed = mav.MAV_LANDED_STATE_ON_GROUND
+        self.seq = 0
+        self.commands: list[int] = []
+        self.param_requests: list[str] = []
+
+    def _wire(self, msg):
+        self.seq = (self.seq + 1) % 256
+        (back,) = pk.decode(pk.encode(msg, pk.LinkHeader(1, 1, self.seq)))
+        return back
+
+    def heartbeat(self):
+        return self._wire(pk.build_heartbeat_px4(armed=self.armed, mode=self.mode, system_status=3))
+
+    def sys_state(self):
+        return self._wire(pk.build_extended_sys_state(False, self.landed))
+
+    def answer(self, sent) -> list:
+        out = []
+        for m in sent:
+            (m,) = pk.decode(pk.encode(m, pk.LinkHeader(245, 191, 0)))
+            kind = m.get_type()
+            if kind == "PARAM_REQUEST_READ":
+                self.param_requests.append(m.param_id)
+                if m.param_id == "SIH_T_MAX":
+                    out.append(self._wire(pk.build_param_value(
+                        pk.ParamValue("SIH_T_MAX", 5.0, pk.PARAM_REAL32, 900, 12))))  # fmt: skip
+            if kind != "COMMAND_LONG":
+                continue
+            cmd = pk.parse_command(m)
+            self.commands.append(cmd.command)
+            if cmd.command == mav.MAV_CMD_DO_SET_MODE:
+                self.mode = pk.Px4Mode(int(cmd.params[1]), int(cmd.params[2]))
+            elif cmd.command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
+                self.armed = cmd.params[0] == 1.0
+            elif cmd.command == mav.MAV_CMD_NAV_LAND:
+                self.mode = pk.Px4Mode(4, 6)  # AUTO.LAND
+                self.landed = mav.MAV_LANDED_STATE_LANDING
+            out.append(self._wire(pk.build_command_ack(cmd.command, 0, 245, 191)))
+        return out
+
+
+def test_the_client_arms_only_when_let_lands_at_the_end_and_reads_the_thrust_parameter() -> None:
+    from firmware_sim.mavlink.offboard import ClientState, OffboardClient
+
+    px4 = ScriptedPx4()
+    gate = {"open": False, "end": False}
+    telemetry = []
+
+    def source(t):
+        return None if gate["end"] else ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    client = OffboardClient(
+        source,
+        OffboardConfig(fallback_max_thrust_N=15.0),
+        now_s=0.0,
+        engage_when=lambda t: gate["open"],
+        end_action=lambda: "land",
+        on_telemetry=telemetry.append,
+    )
+    t = 0.0
+
+    def run(seconds: float) -> None:
+        nonlocal t
+        for _ in range(round(seconds / 0.02)):
+            t += 0.02
+            inbox = [px4.heartbeat(), px4.sys_state()] if round(t * 50) % 25 == 0 else []
+            for m in inbox + px4.answer(client.tick(t)):
+                client.handle(m, t)
+
+    assert client.max_thrust_N == 15.0  # the plan's, until the vehicle answers
+    run(5.0)
+    assert client.state == ClientState.PRESTREAM and not px4.armed  # on the ground, waiting
+    assert px4.commands == [] and client.stream.sent > 50
+    # the airframe's maximum from PX4 SIH's per-rotor parameter: 4 x 5 N
+    assert px4.param_requests[0] == "SIH_T_MAX" and client.max_thrust_N == 20.0
+    at = pk.build_attitude_target(1, (1.0, 0.0, 0.0, 0.0), 0.49)
+    client.handle(px4._wire(at), t)
+    client.handle(px4._wire(pk.build_local_position_ned(1, (0.0, 0.0, -0.3), (0, 0, 0))), t)
+    assert telemetry[-1].thrust_N == pytest.approx(0.49 * 20.0)
+    assert telemetry[-1].landed_state == mav.MAV_LANDED_STATE_ON_GROUND
+    gate["open"] = True
+    run(2.0)
+    assert client.state == ClientState.ACTIVE and px4.armed and px4.mode == pk.OFFBOARD
+    px4.landed = mav.MAV_LANDED_STATE_IN_AIR
+    run(1.0)
+    gate["end"] = True
+    run(1.0)
+    assert client.state == ClientState.LANDING and px4.commands[-1] == mav.MAV_CMD_NAV_LAND
+    sent = client.stream.sent
+    run(3.0)
+    assert client.state == ClientState.LANDING and client.stream.sent == sent  # no setpoints
+    client.handle(px4._wire(pk.build_local_position_ned(2, (0.1, 0.2, 0.05), (0, 0, 0))), t)
+    px4.landed = mav.MAV_LANDED_STATE_ON_GROUND  # PX4's land detector
+    run(1.0)
+    assert client.state == ClientState.DONE and not px4.armed, client.status
+    assert px4.commands[-1] == mav.MAV_CMD_COMPONENT_ARM_DISARM
+    assert client.landed is not None and client.landed[1] == pytest.approx((0.2, 0.1, -0.05))
+    assert client.status.reason == "landed and disarmed"
+
+
+def test_a_landing_that_never_touches_down_ends_within_its_bound() -> None:
+    from firmware_sim.mavlink.offboard import ClientState, OffboardClient
+
+    px4 = ScriptedPx4()
+    px4.armed, px4.mode, px4.landed = True, pk.OFFBOARD, mav.MAV_LANDED_STATE_IN_AIR
+    ended = {"v": False}
+    client = OffboardClient(
+        lambda t: None if ended["v"] else ((0.0, 0.0, 3.0), (0.0,) * 3, (0.0,) * 3),
+        OffboardConfig(land_timeout_s=5.0, max_thrust_N=20.0),
+        now_s=0.0,
+        end_action=lambda: "land",
+    )
+    t = 0.0
+    for k in range(1000):
+        t = k * 0.02
+        if t > 3.0:
+            ended["v"] = True
+        inbox = [px4.heartbeat(), px4.sys_state()] if k % 25 == 0 else []
+        for m in inbox + px4.answer(client.tick(t)):
+            client.handle(m, t)
+        if client.finished:
+            break
+    assert client.state == ClientState.DONE and px4.armed
+    assert "did not report being on the ground within 5 s" in client.status.reason
+    assert px4.param_requests == []  # the maximum thrust was given: nothing asked
+    assert t < 3.0 + 5.0 + 1.0
