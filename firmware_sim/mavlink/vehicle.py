@@ -12,7 +12,8 @@ Two layers:
 
 What a ground station or offboard client sees (as from PX4): HEARTBEAT at 1 Hz from component 1
 (quadrotor, PX4 autopilot, PX4 custom modes, armed flag); a COMMAND_ACK for every COMMAND_LONG
-or COMMAND_INT; arm and disarm (400); DO_SET_MODE (176) to OFFBOARD and HOLD; REQUEST_MESSAGE
+or COMMAND_INT; arm and disarm (400); DO_SET_MODE (176) to OFFBOARD, HOLD and LAND; take-off
+(22) and land (21); REQUEST_MESSAGE
 (512), REQUEST_AUTOPILOT_CAPABILITIES (520) and SET_MESSAGE_INTERVAL (511); SYS_STATUS with the
 pre-arm check passing, EXTENDED_SYS_STATE, LOCAL_POSITION_NED, ATTITUDE, ATTITUDE_TARGET (whose
 ``thrust`` is |T| / max thrust), GLOBAL_POSITION_INT, HOME_POSITION, GPS_RAW_INT; the parameter
@@ -32,19 +33,33 @@ at its current position and says so in a STATUSTEXT.  A malformed or non-finite 
 dropped, never flown; ``SIM_SP_DROPPED`` counts them and a STATUSTEXT (at most one a second)
 names the last reason.
 
-Physics: :class:`~firmware_sim.vehicles.Multirotor3D` in ENU at 50 Hz; NED setpoints are
-converted to ENU, and a setpoint is extrapolated from its arrival with its own velocity and
-acceleration until the next one arrives.  The ground is the plane z = 0 (home altitude).  A
+Physics: :class:`~firmware_sim.vehicles.Multirotor3D` in ENU at 50 Hz (``controller="simple"``,
+the fleet's PD law) or :class:`~firmware_sim.vehicles.Px4Multirotor3D` (``controller="px4"``,
+PX4's cascaded position controller, which lags as PX4 does); NED setpoints are converted to ENU,
+and a setpoint is extrapolated from its arrival with its own velocity and acceleration until the
+next one arrives.  The ground is the plane z = ``ground_z_m`` (default 0, home altitude).  A
 disarmed vehicle on the ground does not move; one disarmed in the air (forced) falls.
+
+What else PX4 showed (issue 14; docs/mavlink.md, "fleet vehicle against PX4"), each optional so
+that the defaults fly as before: arming answered TEMPORARILY_REJECTED for ``health_settle_s``
+after boot (SYS_STATUS's pre-arm bit unhealthy until then); MAV_CMD_NAV_TAKEOFF (AUTO.TAKEOFF:
+climb at MPC_TKO_SPEED to param7 m AMSL or MIS_TAKEOFF_ALT above the ground, then HOLD) and
+MAV_CMD_NAV_LAND (AUTO.LAND: descend at MPC_LAND_SPEED); a land detector (on the ground, slow,
+thrust below hover, for :data:`LAND_DETECT_S`: "Landing detected") and EXTENDED_SYS_STATE's
+landed state ON_GROUND / TAKEOFF / IN_AIR / LANDING; auto-disarm COM_DISARM_LAND after landing
+and COM_DISARM_PRFLT after arming without take-off (< 0: never, the defaults here; PX4's are 2
+and 10 s); a wandering position estimate (``position_noise_m``) and a ground that is not at
+local z = 0 (``ground_z_m``).
 """
 
 from __future__ import annotations
 
 import math
+import random
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
-from typing import ClassVar
+from typing import Any, ClassVar, cast
 
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import (
@@ -57,7 +72,14 @@ from firmware_sim.mavlink.frames import (
     thrust_to_rotation,
 )
 from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
-from firmware_sim.vehicles import Multirotor3D, Setpoint, VehicleState, vehicle_model
+from firmware_sim.vehicles import (
+    Multirotor3D,
+    Px4Gains,
+    Px4Multirotor3D,
+    Setpoint,
+    VehicleState,
+    vehicle_model,
+)
 
 mav = pk.mav
 Message = pk.Message
@@ -69,7 +91,37 @@ MAX_EXTRAPOLATION_S = 0.5
 """A setpoint is extrapolated with its velocity/acceleration for at most this long, s."""
 
 GROUND_Z_M = 0.0
-"""Height of the ground plane in the local ENU frame, m."""
+"""Default height of the ground plane in the local ENU frame, m (``VehicleConfig.ground_z_m``)."""
+
+CONTROLLERS = ("simple", "px4")
+"""``VehicleConfig.controller``: the fleet's PD law (:class:`~firmware_sim.vehicles.Multirotor3D`)
+or PX4's cascaded position controller (:class:`~firmware_sim.vehicles.Px4Multirotor3D`)."""
+
+AUTO_TAKEOFF = pk.Px4Mode(pk.PX4_MAIN_MODE_AUTO, 2)
+"""PX4's AUTO.TAKEOFF mode (MAV_CMD_NAV_TAKEOFF)."""
+
+AUTO_LAND = pk.Px4Mode(pk.PX4_MAIN_MODE_AUTO, 6)
+"""PX4's AUTO.LAND mode (MAV_CMD_NAV_LAND)."""
+
+NOISE_SMOOTH_S = 1.0
+"""Time constant of the low-pass that smooths the position error (an EKF's estimate moves
+smoothly), s."""
+
+ON_GROUND_M = 0.05
+"""The vehicle counts as on the ground within this height above it, m."""
+
+LAND_DETECT_S = 1.0
+"""The landed detector's time: on the ground, slower than :data:`LAND_DETECT_SPEED_MPS` and
+with the thrust below :data:`LAND_DETECT_THRUST` of hover (or touching it) this long, s."""
+
+LAND_DETECT_SPEED_MPS = 0.3
+"""Largest speed of a landed vehicle, m/s."""
+
+LAND_DETECT_THRUST = 0.95
+"""A landed vehicle's thrust is below this fraction of the hover thrust (it is pushed down)."""
+
+TAKEOFF_REACHED_M = 0.3
+"""A take-off is over (HOLD at the take-off point) within this height of its altitude, m."""
 
 DEFAULT_HOME = GeoPoint(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (Zurich): deg, deg, m AMSL."""
@@ -130,6 +182,17 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_THR_MAX_N", pk.PARAM_REAL32, 0.0,
               "maximum thrust, N (read-only); ATTITUDE_TARGET.thrust is |T| / this",
               writable=False),
+    ParamSpec("COM_DISARM_LAND", pk.PARAM_REAL32, -1.0,
+              "disarm this long after landing is detected, s (< 0: never; PX4's default 2)",
+              -1.0, 60.0),
+    ParamSpec("COM_DISARM_PRFLT", pk.PARAM_REAL32, -1.0,
+              "disarm this long after arming when it has not taken off, s (< 0: never; "
+              "PX4's default 10)", -1.0, 600.0),
+    ParamSpec("MIS_TAKEOFF_ALT", pk.PARAM_REAL32, 2.5,
+              "MAV_CMD_NAV_TAKEOFF's height above home when its altitude is not given, m",
+              0.5, 100.0),
+    ParamSpec("MPC_TKO_SPEED", pk.PARAM_REAL32, 1.5, "take-off climb rate, m/s", 0.2, 5.0),
+    ParamSpec("MPC_LAND_SPEED", pk.PARAM_REAL32, 0.7, "landing descent rate, m/s", 0.2, 3.0),
 )  # fmt: skip
 """The vehicle's parameters, in PARAM_VALUE index order."""
 
@@ -167,14 +230,60 @@ class VehicleConfig:
     """Its own TIMESYNC requests, Hz (0: none; PX4 sends about 10)."""
     ping_rate_hz: float = 1.0
     """Its own PING requests, Hz (0: none; PX4 sends 1)."""
+    controller: str = "simple"
+    """Position controller: ``"simple"`` (the fleet's PD law, tight tracking) or ``"px4"``
+    (PX4's cascaded controller with velocity and tilt limits: lags as PX4 does)."""
+    gains: Px4Gains | None = None
+    """PX4's controller parameters for ``controller="px4"`` (default: PX4's defaults)."""
+    position_noise_m: float = 0.0
+    """Standard deviation of the error of the reported position, m, per axis (0: exact).  A
+    first-order Gauss-Markov process with time constant ``position_noise_tau_s`` smoothed over
+    :data:`NOISE_SMOOTH_S`, as an EKF's GPS-driven estimate wanders; the vehicle flies its true
+    position, so the report wanders around the setpoint."""
+    position_noise_tau_s: float = 5.0
+    """Correlation time of the position error, s."""
+    noise_seed: int | None = None
+    """Seed of the position error's random numbers (default: the system id)."""
+    ground_z_m: float = GROUND_Z_M
+    """Height of the ground in the local frame, m, ENU (PX4's EKF put it between -0.66 and
+    +0.55 m): a vehicle on the ground reports this local z, and HOME_POSITION says so."""
+    health_settle_s: float = 0.0
+    """Arming is refused (TEMPORARILY_REJECTED, as PX4's health checks do until EKF2 settles)
+    this long after boot, s; SYS_STATUS's pre-arm bit is unhealthy until then."""
+    disarm_land_s: float = -1.0
+    """Initial COM_DISARM_LAND, s: disarm this long after landing is detected (< 0: never)."""
+    disarm_preflight_s: float = -1.0
+    """Initial COM_DISARM_PRFLT, s: disarm this long after arming without take-off (< 0:
+    never)."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
             raise ValueError(f"system_id: must be 1..255, got {self.system_id}")
         if len(self.start_enu) != 3 or not all(math.isfinite(v) for v in self.start_enu):
             raise ValueError(f"start_enu: expected 3 finite numbers (m, ENU), got {self.start_enu}")
-        if self.start_enu[2] < GROUND_Z_M:
-            raise ValueError(f"start_enu: z must be >= 0 (the ground), got {self.start_enu[2]}")
+        if not (math.isfinite(self.ground_z_m) and abs(self.ground_z_m) <= 100.0):
+            raise ValueError(f"ground_z_m: must be in [-100, 100] m, got {self.ground_z_m}")
+        if self.start_enu[2] < self.ground_z_m:
+            raise ValueError(
+                f"start_enu: z must be >= ground_z_m ({self.ground_z_m} m, the ground), got "
+                f"{self.start_enu[2]}"
+            )
+        if self.controller not in CONTROLLERS:
+            raise ValueError(
+                f"controller: one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
+            )
+        if not (math.isfinite(self.position_noise_m) and 0.0 <= self.position_noise_m <= 10.0):
+            raise ValueError(f"position_noise_m: must be in [0, 10] m, got {self.position_noise_m}")
+        if not (math.isfinite(self.position_noise_tau_s) and self.position_noise_tau_s > 0.0):
+            raise ValueError(
+                f"position_noise_tau_s: must be > 0 s, got {self.position_noise_tau_s}"
+            )
+        if not (math.isfinite(self.health_settle_s) and 0.0 <= self.health_settle_s <= 600.0):
+            raise ValueError(f"health_settle_s: must be in [0, 600] s, got {self.health_settle_s}")
+        for name, hi in (("disarm_land_s", 60.0), ("disarm_preflight_s", 600.0)):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and -1.0 <= v <= hi):
+                raise ValueError(f"{name}: must be in [-1, {hi:g}] s (< 0: never), got {v}")
         if not self.physics_rate_hz > 0:
             raise ValueError(f"physics_rate_hz: must be > 0, got {self.physics_rate_hz}")
         if not (math.isfinite(self.clock_rate) and 0.5 <= self.clock_rate <= 2.0):
@@ -221,7 +330,12 @@ class SimulatedPX4:
             3, config.mass_kg, min_thrust_N=config.min_thrust_N, max_thrust_N=config.max_thrust_N
         )
         assert isinstance(model, Multirotor3D)
+        if config.controller == "px4":
+            model = Px4Multirotor3D(
+                model.mass_kg, model.min_thrust_N, model.max_thrust_N, gains=config.gains
+            )
         self.model: Multirotor3D = model
+        self.ground_z = config.ground_z_m
         self.boot_s = now_s
         self.state: VehicleState = model.at_rest(config.start_enu)
         self.armed = False
@@ -237,6 +351,8 @@ class SimulatedPX4:
             SIM_ARM_REFUSE=config.refuse_arming,
             SIM_MASS_KG=model.mass_kg,
             SIM_THR_MAX_N=model.max_thrust_N,
+            COM_DISARM_LAND=config.disarm_land_s,
+            COM_DISARM_PRFLT=config.disarm_preflight_s,
         )
         self._hold_enu: tuple[float, ...] = self.state.position
         self._target: pk.PositionTarget | None = None
@@ -259,6 +375,21 @@ class SimulatedPX4:
         self._ping_seq = 0
         self.timesync_replies: list[tuple[float, int, int]] = []
         """Answers to its TIMESYNC requests: (arrival s, tc1 ns, ts1 ns), the last 1000."""
+        self._rng = random.Random(
+            config.system_id if config.noise_seed is None else config.noise_seed
+        )
+        self._noise = [0.0, 0.0, 0.0]
+        self._walk = [0.0, 0.0, 0.0]
+        self._armed_s = -math.inf
+        self._took_off = False
+        self._landed_since: float | None = None
+        self._ground_since: float | None = None
+        self._takeoff: tuple[float, float] | None = None  # (start z, target z), m ENU
+        self._land_z: float | None = None  # the landing descent's setpoint height, m ENU
+        self._takeoff_t0: float | None = None  # when the take-off climb started, s
+        self.events: list[tuple[float, str]] = []
+        """What the vehicle did on its own: (s of the driving clock, "landed" / "disarmed by
+        landing" / "disarmed preflight" / "takeoff reached"), the last 1000."""
 
     # -- queries ------------------------------------------------------------------------------
 
@@ -301,8 +432,31 @@ class SimulatedPX4:
 
     @property
     def in_air(self) -> bool:
-        """True once the vehicle has left the ground (landed detector)."""
+        """True once the vehicle has left the ground, until the landed detector says it landed."""
         return self._in_air
+
+    def health_ok(self, now_s: float) -> bool:
+        """True once the simulated health checks have settled (``health_settle_s`` after boot)."""
+        return now_s - self.boot_s >= self.config.health_settle_s
+
+    def landed_state(self) -> int:
+        """MAV_LANDED_STATE: ON_GROUND, TAKEOFF, IN_AIR or LANDING (as EXTENDED_SYS_STATE)."""
+        if not self._in_air:
+            if self.armed and self.mode == AUTO_TAKEOFF and self._takeoff is not None:
+                return mav.MAV_LANDED_STATE_TAKEOFF
+            return mav.MAV_LANDED_STATE_ON_GROUND
+        if self.mode == AUTO_TAKEOFF:
+            return mav.MAV_LANDED_STATE_TAKEOFF
+        if self.mode == AUTO_LAND:
+            return mav.MAV_LANDED_STATE_LANDING
+        return mav.MAV_LANDED_STATE_IN_AIR
+
+    def reported_position_enu(self) -> tuple[float, float, float]:
+        """The position the vehicle reports (its estimate): true position plus the position
+        error (``position_noise_m``), m, ENU."""
+        p = self.state.position
+        n = self._noise
+        return (p[0] + n[0], p[1] + n[1], p[2] + n[2])
 
     # -- inputs -------------------------------------------------------------------------------
 
@@ -315,10 +469,25 @@ class SimulatedPX4:
         return handler(self, msg, now_s)
 
     def set_mode(self, mode: pk.Px4Mode, now_s: float) -> None:
-        """Switch mode as a pilot or the failsafe would (no checks): OFFBOARD or HOLD."""
-        if mode == pk.HOLD:
+        """Switch mode as a pilot or the failsafe would (no checks): OFFBOARD, HOLD,
+        AUTO_TAKEOFF or AUTO_LAND."""
+        if mode in (pk.HOLD, AUTO_LAND):
             self._hold_enu = self.state.position
+        if mode != AUTO_LAND:
+            self._land_z = None
+        if mode != AUTO_TAKEOFF:
+            self._takeoff = None
         self.mode = mode
+
+    def _event(self, now_s: float, what: str, text: str) -> None:
+        if len(self.events) >= 1000:
+            del self.events[:500]
+        self.events.append((now_s, what))
+        self._outbox.append(self._text(mav.MAV_SEVERITY_INFO, text))
+
+    def _disarm(self, now_s: float, what: str, text: str) -> None:
+        self.armed = False
+        self._event(now_s, what, text)
 
     def _on_setpoint(self, msg: Message, now_s: float) -> list[Message]:
         if msg.target_system not in (0, self.system_id):
@@ -382,7 +551,38 @@ class SimulatedPX4:
             return ack(mav.MAV_RESULT_ACCEPTED, pk.build_autopilot_version(self.system_id))
         if c == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             return ack(self._set_interval(int(p[0]), p[1], now_s))
+        if c == mav.MAV_CMD_NAV_TAKEOFF:
+            return self._nav_takeoff(p[6], now_s, ack)
+        if c == mav.MAV_CMD_NAV_LAND:
+            self.set_mode(AUTO_LAND, now_s)
+            self._land_z = self.state.position[2]
+            return ack(mav.MAV_RESULT_ACCEPTED)
         return ack(mav.MAV_RESULT_UNSUPPORTED)
+
+    def _nav_takeoff(
+        self, alt_amsl_m: float, now_s: float, ack: Callable[..., list[Message]]
+    ) -> list[Message]:
+        """MAV_CMD_NAV_TAKEOFF: climb from where it is to param7 (m AMSL) or MIS_TAKEOFF_ALT
+        above the ground, then HOLD there.  Refused in the air, as PX4 refuses it there."""
+        if self._in_air:
+            return ack(
+                mav.MAV_RESULT_DENIED,
+                self._text(mav.MAV_SEVERITY_CRITICAL, "Takeoff denied: already in air"),
+            )
+        if math.isfinite(alt_amsl_m):
+            target = alt_amsl_m - self.config.home.alt_m
+        else:
+            target = self.ground_z + self._params["MIS_TAKEOFF_ALT"]
+        if not target > self.state.position[2] + ON_GROUND_M:
+            return ack(
+                mav.MAV_RESULT_DENIED,
+                self._text(mav.MAV_SEVERITY_CRITICAL, "Takeoff denied: altitude below vehicle"),
+            )
+        self.set_mode(AUTO_TAKEOFF, now_s)
+        self._hold_enu = (self.state.position[0], self.state.position[1], target)
+        self._takeoff = (self.state.position[2], target)
+        self._takeoff_t0 = now_s if self.armed else None
+        return ack(mav.MAV_RESULT_ACCEPTED)
 
     def _arm_disarm(
         self, arm: bool, force: bool, now_s: float, ack: Callable[..., list[Message]]
@@ -390,6 +590,14 @@ class SimulatedPX4:
         if arm:
             if self.armed:
                 return ack(mav.MAV_RESULT_ACCEPTED)
+            if not self.health_ok(now_s):
+                return ack(
+                    mav.MAV_RESULT_TEMPORARILY_REJECTED,
+                    self._text(
+                        mav.MAV_SEVERITY_CRITICAL,
+                        "Arming denied: health checks not settled (estimator)",
+                    ),
+                )
             refuse = int(self._params["SIM_ARM_REFUSE"])
             if refuse != 0:
                 if refuse > 0:
@@ -404,8 +612,13 @@ class SimulatedPX4:
                     self._text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: no offboard setpoints"),
                 )
             self.armed = True
+            self._armed_s = now_s
+            self._took_off = self._in_air
+            self._landed_since = None
             if self.mode == pk.HOLD:
                 self._hold_enu = self.state.position
+            if self.mode == AUTO_TAKEOFF:
+                self._takeoff_t0 = now_s
             return ack(mav.MAV_RESULT_ACCEPTED, self._text(mav.MAV_SEVERITY_INFO, "Armed"))
         if not self.armed:
             return ack(mav.MAV_RESULT_ACCEPTED)
@@ -440,10 +653,16 @@ class SimulatedPX4:
             if self.mode != pk.HOLD:
                 self.set_mode(pk.HOLD, now_s)
             return ack(mav.MAV_RESULT_ACCEPTED)
+        if (main, sub) == (AUTO_LAND.main, AUTO_LAND.sub):
+            self.set_mode(AUTO_LAND, now_s)
+            self._land_z = self.state.position[2]
+            return ack(mav.MAV_RESULT_ACCEPTED)
         name = pk.Px4Mode(main, sub).name
         return ack(
             mav.MAV_RESULT_DENIED,
-            self._text(mav.MAV_SEVERITY_WARNING, f"Mode {name} not simulated; OFFBOARD, HOLD only"),
+            self._text(
+                mav.MAV_SEVERITY_WARNING, f"Mode {name} not simulated; OFFBOARD, HOLD, LAND only"
+            ),
         )
 
     def _set_interval(self, msg_id: int, interval_us: float, now_s: float) -> int:
@@ -532,6 +751,7 @@ class SimulatedPX4:
             # the model integrates one step from its state under the setpoint of the step's
             # start (as an agent does); taking the step's end would fly about one step ahead
             self._physics_step(step_start, self._dt)
+            self._land_detector(self._sim_s)
         if now_s - self._sim_s > 1e-6:
             # a partial step to now, so that telemetry sent now reports the state at now
             step_start = self._sim_s
@@ -581,9 +801,82 @@ class SimulatedPX4:
                 )
             )
 
+    def _land_detector(self, now_s: float) -> None:
+        """PX4's land detector and auto-disarm (COM_DISARM_LAND, COM_DISARM_PRFLT), and the end
+        of a take-off, after a physics step ending at now_s (s)."""
+        s = self.state
+        height = s.position[2] - self.ground_z
+        if height > ON_GROUND_M:
+            if not self._in_air:
+                self._in_air = True
+            self._took_off = self._took_off or self.armed
+            self._ground_since = None
+        elif not self.armed:
+            self._in_air = False
+            self._ground_since = None
+        elif self._in_air:
+            hover = self.model.mass_kg * self.model.gravity_mps2
+            low = self.model.command_magnitude_N(s) < LAND_DETECT_THRUST * hover or height <= 1e-9
+            if math.hypot(*s.velocity) < LAND_DETECT_SPEED_MPS and low:
+                if self._ground_since is None:
+                    self._ground_since = now_s
+                elif now_s - self._ground_since >= LAND_DETECT_S - 1e-9:
+                    self._in_air = False
+                    self._ground_since = None
+                    self._landed_since = now_s
+                    self._event(now_s, "landed", "Landing detected")
+            else:
+                self._ground_since = None
+        if (
+            self.mode == AUTO_TAKEOFF
+            and self._takeoff is not None
+            and s.position[2] >= self._takeoff[1] - TAKEOFF_REACHED_M
+        ):
+            target = self._takeoff[1]
+            self.set_mode(pk.HOLD, now_s)
+            self._hold_enu = (s.position[0], s.position[1], target)
+            self._event(now_s, "takeoff reached", "Takeoff reached, holding")
+        if not self.armed:
+            return
+        disarm_land = self._params["COM_DISARM_LAND"]
+        if (
+            not self._in_air
+            and self._landed_since is not None
+            and disarm_land >= 0.0
+            and now_s - self._landed_since >= disarm_land - 1e-9
+        ):
+            self._disarm(now_s, "disarmed by landing", "Disarmed by landing")
+            return
+        preflight = self._params["COM_DISARM_PRFLT"]
+        if (
+            not self._took_off
+            and not self._in_air
+            and preflight >= 0.0
+            and now_s - self._armed_s >= preflight - 1e-9
+        ):
+            self._disarm(now_s, "disarmed preflight", "Disarmed by auto preflight disarming")
+
     def _setpoint_enu(self, now_s: float, dt: float) -> Setpoint:
         """The (position m, velocity m/s, acceleration m/s^2) ENU setpoint flown at now_s (s)."""
         zero = (0.0, 0.0, 0.0)
+        if self.mode == AUTO_TAKEOFF and self._takeoff is not None:
+            hx, hy, _ = self._hold_enu
+            z0, target = self._takeoff
+            if self._takeoff_t0 is None:
+                return (hx, hy, z0), zero, zero
+            speed = self._params["MPC_TKO_SPEED"]
+            z = z0 + speed * (now_s - self._takeoff_t0)
+            if z >= target:
+                return (hx, hy, target), zero, zero
+            return (hx, hy, z), (0.0, 0.0, speed), zero
+        if self.mode == AUTO_LAND and self._land_z is not None:
+            speed = self._params["MPC_LAND_SPEED"]
+            # the descent's setpoint goes on below the ground (by at most 1 m), so that the
+            # controller pushes the vehicle down there and the land detector sees low thrust
+            self._land_z = max(self._land_z - speed * dt, self.ground_z - 1.0)
+            hx, hy, _ = self._hold_enu
+            down = (0.0, 0.0, -speed) if self._land_z > self.ground_z - 1.0 else zero
+            return (hx, hy, self._land_z), down, zero
         if self.mode != pk.OFFBOARD or self._target is None:
             return self._hold_enu, zero, zero
         t = self._target
@@ -615,10 +908,23 @@ class SimulatedPX4:
     def _physics_step(self, now_s: float, dt: float) -> None:
         """Advance the vehicle from now_s (s) by dt (s) under the setpoint of now_s."""
         self.counters.physics_steps += 1
+        sigma = self.config.position_noise_m
+        if sigma > 0.0:
+            # a first-order Gauss-Markov process (time constant tau), smoothed by a first-order
+            # low-pass (NOISE_SMOOTH_S), scaled so that the output's deviation is sigma
+            tau = self.config.position_noise_tau_s
+            k = math.sqrt(2.0 * dt / tau * (tau + NOISE_SMOOTH_S) / tau) * sigma
+            a = dt / NOISE_SMOOTH_S
+            for i in range(3):
+                self._walk[i] += -self._walk[i] * dt / tau + k * self._rng.gauss(0.0, 1.0)
+                self._noise[i] += (self._walk[i] - self._noise[i]) * a
         s = self.state
+        ground = self.ground_z
         if self.armed:
+            if not self._in_air and isinstance(self.model, Px4Multirotor3D):
+                s = self.model.reset_integral(s)  # PX4 empties its integrals while landed
             s = self.model.step(s, self._setpoint_enu(now_s, dt), dt)
-        elif s.position[2] > GROUND_Z_M or s.velocity[2] > 0.0:  # disarmed in the air: falls
+        elif s.position[2] > ground or s.velocity[2] > 0.0:  # disarmed in the air: falls
             g = self.model.gravity_mps2
             vel = (s.velocity[0], s.velocity[1], s.velocity[2] - g * dt)
             pos = (
@@ -633,12 +939,11 @@ class SimulatedPX4:
             self.state = s
             self._in_air = False
             return
-        if s.position[2] < GROUND_Z_M:  # touched the ground: stop there
-            s = VehicleState((s.position[0], s.position[1], GROUND_Z_M), (0.0, 0.0, 0.0), s.command)
+        if s.position[2] < ground:  # touched the ground: stop there
+            s = replace(
+                s, position=(s.position[0], s.position[1], ground), velocity=(0.0, 0.0, 0.0)
+            )
         self.state = s
-        self._in_air = s.position[2] > GROUND_Z_M + 0.05 or (
-            self._in_air and s.position[2] > GROUND_Z_M
-        )
 
     # -- telemetry ----------------------------------------------------------------------------
 
@@ -658,15 +963,21 @@ class SimulatedPX4:
         """The message with this id as it reads now, or None if we do not send it."""
         tb = self.time_boot_ms(now_s)
         s = self.state
+        reported = self.reported_position_enu()
         if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
             status = mav.MAV_STATE_ACTIVE if self.armed else mav.MAV_STATE_STANDBY
             return pk.build_heartbeat_px4(armed=self.armed, mode=self.mode, system_status=status)
         if msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
-            return pk.build_sys_status()
+            sys_status: Any = pk.build_sys_status()
+            if not self.health_ok(now_s):  # pre-arm checks failing until health settles
+                sys_status.onboard_control_sensors_health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
+            return cast(Message, sys_status)
         if msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
-            return pk.build_extended_sys_state(self._in_air)
+            return mav.MAVLink_extended_sys_state_message(
+                mav.MAV_VTOL_STATE_UNDEFINED, self.landed_state()
+            )
         if msg_id == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
-            return pk.build_local_position_ned(tb, enu_to_ned(s.position), enu_to_ned(s.velocity))
+            return pk.build_local_position_ned(tb, enu_to_ned(reported), enu_to_ned(s.velocity))
         if msg_id == mav.MAVLINK_MSG_ID_ATTITUDE:
             roll, pitch, yaw = thrust_to_attitude(s.command, self._yaw_ned)
             return pk.build_attitude(tb, roll, pitch, yaw)
@@ -676,7 +987,7 @@ class SimulatedPX4:
             return pk.build_attitude_target(tb, q, thrust)
         home = self.config.home
         if msg_id in (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_GPS_RAW_INT):
-            ned = enu_to_ned(s.position)
+            ned = enu_to_ned(reported)
             geo = ned_to_geo(home, ned)
             vel = enu_to_ned(s.velocity)
             if msg_id == mav.MAVLINK_MSG_ID_GPS_RAW_INT:
@@ -692,7 +1003,7 @@ class SimulatedPX4:
                 geo.lat_deg,
                 geo.lon_deg,
                 geo.alt_m,
-                -ned[2],
+                -ned[2] - self.ground_z,
                 vel,
                 math.degrees(self._yaw_ned) % 360.0,
             )
@@ -700,8 +1011,8 @@ class SimulatedPX4:
             return pk.build_home_position(
                 home.lat_deg,
                 home.lon_deg,
-                home.alt_m,
-                (0.0, 0.0, 0.0),
+                home.alt_m + self.ground_z,
+                (0.0, 0.0, -self.ground_z),
                 self._usec(now_s),
             )
         if msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:

@@ -18,6 +18,29 @@ if TYPE_CHECKING:  # imported inside the command at run time: pymavlink loads on
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
+DEFAULTS: dict[str, object] = {
+    "controller": "simple",
+    "position_noise_m": 0.0,
+    "ground_z_m": 0.0,
+    "health_settle_s": 0.0,
+    "disarm_land_s": -1.0,
+    "disarm_preflight_s": -1.0,
+    "clock_rate": 1.0,
+}
+"""The options' values when neither they nor --like-px4 are given."""
+
+LIKE_PX4: dict[str, object] = {
+    "controller": "px4",
+    "position_noise_m": 0.3,
+    "ground_z_m": 0.0,
+    "health_settle_s": 6.0,
+    "disarm_land_s": 2.0,
+    "disarm_preflight_s": 10.0,
+    "clock_rate": 0.985,
+}
+"""--like-px4: PX4 SITL's values (COM_DISARM_LAND and COM_DISARM_PRFLT are PX4's defaults; the
+noise, the settling time and the clock rate as measured, docs/mavlink.md)."""
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``vehicle`` to the ``fleet`` parser."""
@@ -35,6 +58,14 @@ def register(sub: argparse._SubParsersAction) -> None:
             "and when they stop for COM_OF_LOSS_T (1.0 s) the vehicle switches to HOLD.\n"
             "As PX4 does, it answers TIMESYNC and sends TIMESYNC (10 Hz) and PING (1 Hz)\n"
             "requests of its own; --clock-rate makes its clock drift from wall time.\n"
+            "MAV_CMD_NAV_TAKEOFF climbs to MIS_TAKEOFF_ALT (2.5 m) and holds; MAV_CMD_NAV_LAND\n"
+            "descends at MPC_LAND_SPEED; EXTENDED_SYS_STATE reports the landed state.\n"
+            "\n"
+            "To imitate PX4 SITL more closely (docs/mavlink.md, 'fleet vehicle against PX4'):\n"
+            "--controller px4 (PX4's cascaded position controller: velocity and tilt limits,\n"
+            "lag), --position-noise-m, --ground-z-m, --health-settle-s (arming\n"
+            "TEMPORARILY_REJECTED until then), --disarm-land-s and --disarm-preflight-s\n"
+            "(COM_DISARM_LAND, COM_DISARM_PRFLT), or --like-px4 for all of PX4's values.\n"
             "\n"
             "The local frame's origin is --home (on the ground, z = 0); --start places the\n"
             "vehicle in it.  See docs/mavlink.md."
@@ -95,9 +126,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--start",
-        default="0,0,0",
+        default=None,
         metavar="E,N,U",
-        help="start position in the local frame, m, ENU, U >= 0 (default 0,0,0)",
+        help="start position in the local frame, m, ENU, U >= the ground (default 0,0 on the "
+        "ground: 0,0,0 unless --ground-z-m)",
     )
     p.add_argument(
         "--loss-timeout-s",
@@ -116,10 +148,66 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--clock-rate",
         type=float,
-        default=1.0,
+        default=None,
         metavar="R",
         help="the vehicle's clock (time_boot_ms, TIMESYNC) runs R seconds per wall second, "
         "0.5..2 (default 1; PX4 SITL's lockstep clock ran at about 0.985)",
+    )
+    p.add_argument(
+        "--controller",
+        choices=("simple", "px4"),
+        default=None,
+        help="position controller: simple (the fleet's PD law, tight tracking; default) or px4 "
+        "(PX4's cascaded mc_pos_control with its default gains, velocity and tilt limits)",
+    )
+    p.add_argument(
+        "--position-noise-m",
+        type=float,
+        default=None,
+        metavar="M",
+        help="standard deviation of the reported position's error, m per axis, a slow "
+        "random walk (time constant 5 s) as an EKF on GPS wanders (default 0)",
+    )
+    p.add_argument(
+        "--ground-z-m",
+        type=float,
+        default=None,
+        metavar="M",
+        help="local z (ENU, up) of the ground, m: a vehicle on the ground reports it, and "
+        "HOME_POSITION says so (default 0; PX4's EKF put it between -0.66 and +0.55)",
+    )
+    p.add_argument(
+        "--health-settle-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="arming answered TEMPORARILY_REJECTED for this long after start, s, as PX4's "
+        "health checks do until EKF2 settles (default 0)",
+    )
+    p.add_argument(
+        "--disarm-land-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="COM_DISARM_LAND: disarm this long after landing is detected, s; < 0 never "
+        "(default -1; PX4's 2)",
+    )
+    p.add_argument(
+        "--disarm-preflight-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="COM_DISARM_PRFLT: disarm this long after arming without taking off, s; < 0 "
+        "never (default -1; PX4's 10)",
+    )
+    p.add_argument(
+        "--like-px4",
+        action="store_true",
+        help="PX4 SITL's measured behaviour for every option not given: --controller px4 "
+        f"--position-noise-m {LIKE_PX4['position_noise_m']} --health-settle-s "
+        f"{LIKE_PX4['health_settle_s']} --disarm-land-s {LIKE_PX4['disarm_land_s']} "
+        f"--disarm-preflight-s {LIKE_PX4['disarm_preflight_s']} --clock-rate "
+        f"{LIKE_PX4['clock_rate']}",
     )
     p.add_argument(
         "--duration-s",
@@ -153,17 +241,36 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
             home = GeoPoint(lat, lon, alt)
         except ValueError as exc:
             raise ValueError(f"--home: {exc}") from None
-    e, n, u = _numbers(args.start, 3, "--start", "E,N,U in metres")
-    if u < 0:
-        raise ValueError(f"--start: U must be >= 0 (the ground is 0), got {u}")
+    chosen = LIKE_PX4 if args.like_px4 else DEFAULTS
+    opt = {k: (getattr(args, k) if getattr(args, k) is not None else v) for k, v in chosen.items()}
+    ground = float(opt["ground_z_m"])  # type: ignore[arg-type]
+    if not (math.isfinite(ground) and abs(ground) <= 100):
+        raise ValueError(f"--ground-z-m: must be in [-100, 100] m, got {ground}")
+    if args.start is None:
+        e, n, u = 0.0, 0.0, ground
+    else:
+        e, n, u = _numbers(args.start, 3, "--start", "E,N,U in metres")
+    if u < ground:
+        raise ValueError(f"--start: U must be >= the ground ({ground} m, --ground-z-m), got {u}")
     if not 1 <= args.sysid <= 255:
         raise ValueError(f"--sysid: must be 1..255, got {args.sysid}")
     if not (math.isfinite(args.loss_timeout_s) and 0.1 <= args.loss_timeout_s <= 60):
         raise ValueError(f"--loss-timeout-s: must be in [0.1, 60] s, got {args.loss_timeout_s}")
     if args.duration_s is not None and not args.duration_s > 0:
         raise ValueError(f"--duration-s: must be > 0, got {args.duration_s}")
-    if not (math.isfinite(args.clock_rate) and 0.5 <= args.clock_rate <= 2.0):
-        raise ValueError(f"--clock-rate: must be in [0.5, 2] (1 = exact), got {args.clock_rate}")
+    clock_rate = float(opt["clock_rate"])  # type: ignore[arg-type]
+    if not (math.isfinite(clock_rate) and 0.5 <= clock_rate <= 2.0):
+        raise ValueError(f"--clock-rate: must be in [0.5, 2] (1 = exact), got {clock_rate}")
+    checks = (
+        ("position_noise_m", "--position-noise-m", 0.0, 10.0),
+        ("health_settle_s", "--health-settle-s", 0.0, 600.0),
+        ("disarm_land_s", "--disarm-land-s", -1.0, 60.0),
+        ("disarm_preflight_s", "--disarm-preflight-s", -1.0, 600.0),
+    )
+    for key, option, lo, hi in checks:
+        v = float(opt[key])  # type: ignore[arg-type]
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise ValueError(f"{option}: must be in [{lo:g}, {hi:g}], got {v}")
     return VehicleConfig(
         system_id=args.sysid,
         mass_kg=args.mass_kg,
@@ -173,7 +280,13 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
         start_enu=(e, n, u),
         loss_timeout_s=args.loss_timeout_s,
         refuse_arming=args.refuse_arming,
-        clock_rate=args.clock_rate,
+        clock_rate=clock_rate,
+        controller=str(opt["controller"]),
+        position_noise_m=float(opt["position_noise_m"]),  # type: ignore[arg-type]
+        ground_z_m=ground,
+        health_settle_s=float(opt["health_settle_s"]),  # type: ignore[arg-type]
+        disarm_land_s=float(opt["disarm_land_s"]),  # type: ignore[arg-type]
+        disarm_preflight_s=float(opt["disarm_preflight_s"]),  # type: ignore[arg-type]
     )
 
 
@@ -207,7 +320,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
             m = px4.model
             print(
                 f"fleet vehicle: system {config.system_id} on {args.mavlink}; mass {m.mass_kg} kg, "
-                f"thrust {m.min_thrust_N:.2f}..{m.max_thrust_N:.2f} N; home "
+                f"thrust {m.min_thrust_N:.2f}..{m.max_thrust_N:.2f} N; controller "
+                f"{config.controller}; home "
                 f"{config.home.lat_deg},{config.home.lon_deg},{config.home.alt_m}",
                 file=sys.stderr,
                 flush=True,

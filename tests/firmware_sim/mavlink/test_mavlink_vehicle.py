@@ -2,13 +2,20 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable
 
 import pytest
 
 from firmware_sim.mavlink import packets as pk
-from firmware_sim.mavlink.vehicle import PARAMETERS, SimulatedPX4, VehicleConfig
+from firmware_sim.mavlink.vehicle import (
+    AUTO_LAND,
+    AUTO_TAKEOFF,
+    PARAMETERS,
+    SimulatedPX4,
+    VehicleConfig,
+)
 
 mav = pk.mav
 GCS = pk.LinkHeader(245, 191, 0)
@@ -306,3 +313,174 @@ def test_timesync_answered() -> None:
     b = Bench()
     (reply,) = b.send(pk.build_timesync(0, 777))
     assert reply.ts1 == 777 and reply.tc1 >= 0
+
+
+# -- what PX4 showed (issue 14): health, take-off, landing, auto-disarm, ground, noise ---------
+
+
+def landed_states(b: Bench, since: float = -math.inf) -> list[int]:
+    return [m.landed_state for m in b.of_type("EXTENDED_SYS_STATE", since)]
+
+
+def texts(b: Bench) -> list[str]:
+    return [m.text for m in b.of_type("STATUSTEXT")]
+
+
+def test_arming_temporarily_rejected_until_health_settles() -> None:
+    b = Bench(health_settle_s=5.0)
+    b.run(4.5)
+    assert b.ack(pk.build_arm(1, 1, True)) == mav.MAV_RESULT_TEMPORARILY_REJECTED
+    s = b.of_type("SYS_STATUS")[-1]
+    assert not s.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
+    b.run(0.6)
+    s = b.of_type("SYS_STATUS")[-1]
+    assert s.onboard_control_sensors_health & mav.MAV_SYS_STATUS_PREARM_CHECK
+    assert b.ack(pk.build_arm(1, 1, True)) == mav.MAV_RESULT_ACCEPTED
+    assert any("health" in t for t in texts(b))
+
+
+def test_takeoff_climbs_to_mis_takeoff_alt_then_holds() -> None:
+    b = Bench()
+    assert b.ack(pk.build_arm(1, 1, True)) == mav.MAV_RESULT_ACCEPTED
+    t0 = b.now
+    assert b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (math.nan,))) == (
+        mav.MAV_RESULT_ACCEPTED
+    )
+    assert b.px4.mode == AUTO_TAKEOFF
+    b.run(0.5)
+    assert landed_states(b, t0)[-1] == mav.MAV_LANDED_STATE_TAKEOFF
+    b.run(4.5)
+    assert b.px4.mode == pk.HOLD and ("takeoff reached" in [e for _, e in b.px4.events])
+    assert b.px4.state.position[2] == pytest.approx(2.5, abs=0.3)  # MIS_TAKEOFF_ALT
+    b.run(3.0)
+    assert b.px4.state.position[2] == pytest.approx(2.5, abs=0.02)
+    assert landed_states(b)[-1] == mav.MAV_LANDED_STATE_IN_AIR
+    # the climb is at MPC_TKO_SPEED (1.5 m/s): 2.2 m (within 0.3 m of 2.5) in about 1.5 s
+    reached = next(t for t, e in b.px4.events if e == "takeoff reached")
+    assert reached - t0 > 2.2 / 1.5 - 0.05
+    # in the air it is refused
+    assert b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF)) == mav.MAV_RESULT_DENIED
+
+
+def test_takeoff_to_an_altitude_amsl() -> None:
+    b = Bench()
+    b.ack(pk.build_arm(1, 1, True))
+    alt = 488.0 + 4.0  # param7: m AMSL, home at 488 m
+    b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (alt,)))
+    b.run(8.0)
+    assert b.px4.state.position[2] == pytest.approx(4.0, abs=0.05)
+
+
+def test_land_detects_landing_and_disarms_after_com_disarm_land() -> None:
+    b = Bench(disarm_land_s=2.0)
+    flying(b, (1.0, 2.0, -3.0))
+    t0 = b.now
+    assert b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_LAND)) == mav.MAV_RESULT_ACCEPTED
+    assert b.px4.mode == AUTO_LAND
+    b.run(1.0)
+    assert landed_states(b, t0)[-1] == mav.MAV_LANDED_STATE_LANDING
+    b.run(9.0)
+    events = dict((e, t) for t, e in b.px4.events)
+    assert "landed" in events and "disarmed by landing" in events
+    # 3 m at MPC_LAND_SPEED (0.7 m/s) takes over 4 s, then the land detector, then 2 s
+    assert events["landed"] - t0 > 3.0 / 0.7
+    assert events["disarmed by landing"] - events["landed"] == pytest.approx(2.0, abs=0.05)
+    assert not b.px4.armed and not b.px4.in_air
+    assert b.px4.state.position == pytest.approx((2.0, 1.0, 0.0), abs=0.05)  # ENU: e, n, u
+    assert landed_states(b)[-1] == mav.MAV_LANDED_STATE_ON_GROUND
+    assert "Landing detected" in texts(b)
+
+
+def test_land_without_auto_disarm_stays_armed_on_the_ground() -> None:
+    b = Bench()  # COM_DISARM_LAND -1: never
+    flying(b, (0.0, 0.0, -2.0))
+    b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_LAND))
+    b.run(10.0)
+    assert b.px4.armed and not b.px4.in_air and b.px4.state.position[2] == 0.0
+    # landed, so an ordinary disarm is accepted
+    assert b.ack(pk.build_arm(1, 1, False)) == mav.MAV_RESULT_ACCEPTED
+
+
+def test_preflight_disarm_when_it_does_not_take_off() -> None:
+    b = Bench(disarm_preflight_s=10.0)
+    b.ack(pk.build_arm(1, 1, True))
+    b.run(9.9)
+    assert b.px4.armed
+    b.run(0.2)
+    assert not b.px4.armed and b.px4.events[-1][1] == "disarmed preflight"
+    # one that takes off in time is not disarmed
+    b.ack(pk.build_arm(1, 1, True))
+    b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (math.nan,)))
+    b.run(12.0)
+    assert b.px4.armed and b.px4.in_air
+    # and the parameter turns it off
+    b2 = Bench(disarm_preflight_s=10.0)
+    (v,) = b2.send(pk.build_param_set(1, 1, "COM_DISARM_PRFLT", -1.0, pk.PARAM_REAL32))
+    assert pk.parse_param_value(v).value == -1.0
+    b2.ack(pk.build_arm(1, 1, True))
+    b2.run(12.0)
+    assert b2.px4.armed
+
+
+def test_ground_offset_is_reported_and_flown_relative_to() -> None:
+    b = Bench(ground_z_m=0.4, start_enu=(0.0, 0.0, 0.4))
+    b.run(1.0)
+    lp = pk.parse_local_position_ned(b.of_type("LOCAL_POSITION_NED")[-1])
+    assert lp.position[2] == pytest.approx(-0.4)
+    (_, home) = b.send(pk.build_request_message(1, 1, 242))
+    assert home.z == pytest.approx(-0.4) and home.altitude == pytest.approx(488_400, abs=1)
+    assert b.of_type("GLOBAL_POSITION_INT")[-1].relative_alt == 0
+    b.ack(pk.build_arm(1, 1, True))
+    b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (math.nan,)))
+    b.run(8.0)
+    assert b.px4.state.position[2] == pytest.approx(0.4 + 2.5, abs=0.05)
+    b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_LAND))
+    b.run(10.0)
+    assert b.px4.state.position[2] == pytest.approx(0.4) and not b.px4.in_air
+    with pytest.raises(ValueError, match="ground_z_m"):
+        VehicleConfig(ground_z_m=0.4)  # the default start is below that ground
+
+
+def test_position_noise_wanders_the_report_not_the_vehicle() -> None:
+    b = Bench(position_noise_m=0.3)
+    b.run(60.0)
+    reports = [pk.parse_local_position_ned(m).position for m in b.of_type("LOCAL_POSITION_NED")]
+    north = [p[0] for p in reports]
+    rms = math.sqrt(sum(x * x for x in north) / len(north))
+    assert 0.1 < rms < 0.6  # about 0.3 m
+    assert b.px4.state.position == (0.0, 0.0, 0.0)
+    # slow, as an EKF's estimate wanders: neighbouring reports differ by millimetres
+    assert max(abs(a - c) for a, c in itertools.pairwise(north)) < 0.05
+    # the same seed gives the same error; no noise gives the exact position
+    again = Bench(position_noise_m=0.3)
+    again.run(2.0)
+    first = [pk.parse_local_position_ned(m).position for m in again.of_type("LOCAL_POSITION_NED")]
+    assert first == reports[: len(first)]
+    exact = Bench()
+    exact.run(2.0)
+    assert {
+        pk.parse_local_position_ned(m).position for m in exact.of_type("LOCAL_POSITION_NED")
+    } == {(0.0, 0.0, 0.0)}
+
+
+def test_px4_controller_lags_a_step_the_simple_one_does_not() -> None:
+    def rise(controller: str) -> float:
+        b = Bench(controller=controller)
+        flying(b, (0.0, 0.0, -3.0))
+        t0 = b.now
+        target = (2.0, 0.0, -3.0)
+        b.run(6.0, hold_at(target))
+        north = [
+            (t, pk.parse_local_position_ned(m).position[0])
+            for t, m in b.out
+            if t >= t0 and m.get_type() == "LOCAL_POSITION_NED"
+        ]
+        return next(t for t, x in north if x >= 1.8) - t0
+
+    assert rise("simple") < 1.2
+    assert 1.5 < rise("px4") < 2.6
+    assert SimulatedPX4(VehicleConfig(controller="px4"), 0.0).model.__class__.__name__ == (
+        "Px4Multirotor3D"
+    )
+    with pytest.raises(ValueError, match="controller"):
+        VehicleConfig(controller="ardupilot")
