@@ -172,6 +172,9 @@ class BridgeConfig:
     that does not take off within COM_DISARM_PRFLT, 10 s by default)."""
     ground_window: int = 30
     """Disarmed samples averaged for the vehicle's ground position (about 1 s of PX4's)."""
+    start_position: Vector3 | None = None
+    """The agent's first setpoint (the map's t = 0), m, ENU, plan frame, when known before the
+    map arrives (``fleet bridge --plan``); None: the reference position until a map says."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.agent_id, "agent_id")
@@ -211,6 +214,8 @@ class BridgeConfig:
             raise BridgeConfigError(f"ground_z_m: must be finite (m), got {self.ground_z_m}")
         if self.ground_window < 1:
             raise BridgeConfigError(f"ground_window: must be >= 1, got {self.ground_window}")
+        if self.start_position is not None:
+            object.__setattr__(self, "start_position", _vec3(self.start_position, "start_position"))
         if self.offboard.rate_hz != self.rate_hz:
             object.__setattr__(self, "offboard", replace(self.offboard, rate_hz=self.rate_hz))
 
@@ -335,15 +340,18 @@ class BridgeCore:
         self._flown: VerifiedMap | None = None
         """The map whose setpoints the vehicle last flew (kept while a later version of the
         same mission waits for its t = 0)."""
-        self.ground_start = abs(self.reference[2] - config.ground_z_m) <= config.ground_tolerance_m
-        """The reference is at ground height: the vehicle starts on the ground, disarmed, is
-        armed ``arm_lead_s`` before the map's t = 0 and flies the map from there (its first
+        self.start_point: Vector3 = config.start_position or self.reference
+        """The agent's first setpoint, m, ENU, plan frame (``start_position``, else the
+        reference, until a map held before arming says otherwise)."""
+        self.ground_start = False
+        """The first setpoint is at ground height: the vehicle starts on the ground, disarmed,
+        is armed ``arm_lead_s`` before the map's t = 0 and flies the map from there (its first
         phase climbs); no approach of the bridge's own."""
-        if self.ground_start:
-            self.took_off = True
+        self._maps_seen: tuple[str, int] | None = None
         self.origin: Vector3 = config.origin_enu
         """Plan position of the local frame's origin, m, ENU: ``origin_enu``, or, learned on a
-        ground start, the reference minus the vehicle's ground position (local)."""
+        ground start, the first setpoint minus the vehicle's ground position (local), plus
+        ``origin_enu``."""
         self.ground_local: Vector3 | None = None
         """The vehicle's ground position in its local frame, m, ENU (the mean of its disarmed
         samples; frozen once armed), None before one or when not learned."""
@@ -352,6 +360,42 @@ class BridgeCore:
         """Whether the vehicle has been seen armed (the ground position is frozen then)."""
         self.landed: Vector3 | None = None
         """Where the vehicle landed after the map's end, m, ENU, plan frame (None: not)."""
+        self._set_start(self.start_point)
+
+    def _set_start(self, p: Vector3) -> None:
+        c = self.config
+        self.start_point = p
+        was = self.ground_start
+        self.ground_start = abs(p[2] - c.ground_z_m) <= c.ground_tolerance_m
+        if self.ground_start:
+            self.took_off = True
+        elif was:
+            self.took_off = False
+        if self.ground_local is not None:
+            self._anchor()
+
+    def _note_map(self, vm: VerifiedMap | None) -> None:
+        """Before the vehicle was armed, a map held gives the first setpoint (it may start
+        elsewhere than the reference: a take-off starts at the ground configuration)."""
+        if vm is None or vm.withdrawn or vm.motion_map is None or vm.motion_map.dim != 3:
+            return
+        key = (vm.mission_id, vm.plan_version)
+        if self._maps_seen == key or self.armed_once or self.joined is not None:
+            return
+        self._maps_seen = key
+        p0 = _triple(evaluate(vm.motion_map, 0.0, self.reference)[0])
+        if math.dist(p0, self.start_point) > 1e-9:
+            log.info(
+                "%s: mission %s's first setpoint is %s", self.config.agent_id, vm.mission_id,
+                _fmt(p0),
+            )  # fmt: skip
+            self._set_start(p0)
+
+    def _anchor(self) -> None:
+        g = self.ground_local
+        assert g is not None
+        o = self.config.origin_enu
+        self.origin = _triple(a - x + b for a, x, b in zip(self.start_point, g, o, strict=True))
 
     def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
         """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
@@ -565,16 +609,14 @@ class BridgeCore:
         g = _triple(sum(p[k] for p in self._ground_samples) / n for k in range(3))
         first = self.ground_local is None
         self.ground_local = g
-        self.origin = _triple(
-            r - x + o for r, x, o in zip(self.reference, g, self.config.origin_enu, strict=True)
-        )
+        self._anchor()
         if first:
             log.info(
-                "%s: on the ground at %s (local frame); its reference %s is at ground height: "
-                "the local origin is the plan's %s",
+                "%s: on the ground at %s (local frame); its first setpoint %s is at ground "
+                "height: the local origin is the plan's %s",
                 self.config.agent_id,
                 _fmt(g),
-                _fmt(self.reference),
+                _fmt(self.start_point),
                 _fmt(self.origin),
             )
 
@@ -582,6 +624,7 @@ class BridgeCore:
         """Whether the offboard client may ask for OFFBOARD and arm at now_s (s, the server's
         clock): always, unless a ground start, which waits for a map that starts within
         ``arm_lead_s`` (and a good clock)."""
+        self._note_map(vm)
         if not self.ground_start:
             return True
         if vm is None or vm.withdrawn or vm.motion_map is None or self.refusal is not None:
@@ -626,6 +669,7 @@ class BridgeCore:
         self._learn_ground(vt)
         pos = local_to_plan(vt.position, self.origin)
         self.vehicle_position = pos
+        self._note_map(vm)
         if thrust_enu is None:
             return None
         state, sp, _stream = self.decide(vm, t_sample_s)

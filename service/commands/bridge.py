@@ -21,6 +21,7 @@ from service.commands import common
 
 if TYPE_CHECKING:  # imported at run time inside the command: pymavlink loads only when used
     from firmware_sim.bridge import BridgeConfig, BridgeStats
+    from service.schemas.plan import PlanDocument
 
 EXIT_BAD_INPUT = 2
 EXIT_NO_ROUTER = 3
@@ -120,11 +121,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--ground-z-m",
         type=float,
-        default=0.0,
+        default=None,
         metavar="M",
-        help="the ground's height in the plan's frame, m (default 0); a reference within "
-        "0.5 m of it starts on the ground: armed --arm-lead-s before the map's t = 0, the map "
-        "flown from there (its first phase climbs), no approach",
+        help="the ground's height in the plan's frame, m (default: the --plan's take-off "
+        "ground_z_m, else its domain's floor, else 0); an agent whose first setpoint is within "
+        "0.5 m of it starts on the ground: it stands there disarmed, is armed --arm-lead-s "
+        "before the map's t = 0 and flies the map from there (its first phase climbs), no "
+        "approach",
     )
     p.add_argument(
         "--arm-lead-s",
@@ -251,6 +254,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
 
     max_thrust = args.max_thrust_N
     fallback_thrust = None
+    start_position = None
+    ground_z = args.ground_z_m
     budget = args.tracking_budget_m
     if args.reference is not None:
         if args.index is not None:
@@ -270,6 +275,9 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         if max_thrust is None:
             max_thrust = _profile_max_thrust(doc)
         fallback_thrust = doc.scenario.limits.max_thrust_N
+        start_position = _first_setpoint(doc, ref)
+        if ground_z is None:
+            ground_z = _ground_z(doc)
         if budget is None:
             budget = doc.scenario.limits.tracking_error_m
     else:
@@ -285,7 +293,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         reference_position=ref,
         origin_enu=(0.0, 0.0, 0.0) if args.origin is None else _numbers(args.origin, "--origin"),
         learn_origin=args.origin is None,
-        ground_z_m=args.ground_z_m,
+        ground_z_m=0.0 if ground_z is None else float(ground_z),
+        start_position=start_position,
         arm_lead_s=args.arm_lead_s,
         rate_hz=args.rate,
         approach_acc_mps2=args.approach_acc,
@@ -301,6 +310,33 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             fallback_max_thrust_N=None if fallback_thrust is None else float(fallback_thrust),
         ),
     )
+
+
+def _first_setpoint(
+    doc: PlanDocument, reference: tuple[float, float, float]
+) -> tuple[float, float, float]:
+    """The agent's setpoint at the plan's t = 0, m, ENU (its map evaluated at its reference)."""
+    from firmware_sim.evaluator import evaluate
+    from firmware_sim.motion_map import MotionMap
+
+    m = MotionMap.from_dict(doc.motion_map.to_wire())
+    x, y, z = (float(v) for v in evaluate(m, 0.0, reference)[0])
+    return x, y, z
+
+
+def _ground_z(doc: object) -> float | None:
+    """The ground's height in the plan's frame, m: the scenario's take-off ``ground_z_m``, else
+    its domain's floor (``z_range[0]``), else None."""
+    scenario = getattr(doc, "scenario", None)
+    takeoff = getattr(scenario, "takeoff", None)
+    z = getattr(takeoff, "ground_z_m", None)
+    if z is not None:
+        return float(z)
+    domain = getattr(scenario, "domain", None)
+    z_range = getattr(domain, "z_range", None)
+    if z_range:
+        return float(z_range[0])
+    return None
 
 
 def _profile_max_thrust(doc: object) -> float | None:

@@ -1039,3 +1039,30 @@ def test_a_landing_that_never_touches_down_ends_within_its_bound() -> None:
     assert "did not report being on the ground within 5 s" in client.status.reason
     assert px4.param_requests == []  # the maximum thrust was given: nothing asked
     assert t < 3.0 + 5.0 + 1.0
+
+
+def test_a_map_that_starts_below_its_reference_is_a_ground_start_once_it_is_held() -> None:
+    """The take-off form of a plan: the reference configuration at 3 m, the map's first pose
+    (its ``start``) the same configuration translated down to the ground."""
+    up = BoxPose(center=(0.0, 0.0, 3.0), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    ground = BoxPose(center=(0.0, 0.0, GROUND), yaw_rad=0.0, scale=(1.0, 1.0, 1.0))
+    m = MotionMap(
+        dim=3,
+        reference_center=(0.0, 0.0, 3.0),
+        reference_yaw_rad=0.0,
+        phases=(Phase(t0_s=0.0, duration_s=4.0, profile="min_jerk", start=ground, end=up),),
+        start=ground,
+    )
+    env = wire.parse_map_envelope(envelope(100.0, m=m))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    X = (1.0, 0.5, 3.0)
+    core = BridgeCore(BridgeConfig("g1", X, learn_origin=True))
+    assert not core.ground_start  # nothing says where the map starts yet
+    known = BridgeCore(BridgeConfig("g2", X, learn_origin=True, start_position=(1.0, 0.5, 0.0)))
+    assert known.ground_start and known.took_off  # fleet bridge --plan knows it ahead
+    core.telemetry(_vt((0.0, 0.0, -0.3), armed=False), 97.0, (0.0, 0.0, 0.0), vm)
+    assert core.ground_start and core.start_point == pytest.approx((1.0, 0.5, GROUND))
+    core.telemetry(_vt((0.0, 0.0, -0.3), armed=False), 97.1, (0.0, 0.0, 0.0), vm)
+    assert core.vehicle_position == pytest.approx((1.0, 0.5, GROUND))
+    assert core.may_engage(vm, 97.5) and not core.may_engage(vm, 96.0)
+    assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING
