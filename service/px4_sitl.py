@@ -141,6 +141,12 @@ class Px4Instance:
     """Its console output (stdout and stderr)."""
     bin_dir: Path | None = None
     """The directory of ``px4`` and its command links this run started it through."""
+    ready_at_s: float | None = None
+    """When its log first said it was ready, s (``time.monotonic``), None before."""
+
+    def ready_for_s(self) -> float:
+        """How long it has been ready, s (0 before)."""
+        return 0.0 if self.ready_at_s is None else time.monotonic() - self.ready_at_s
 
     @property
     def system_id(self) -> int:
@@ -320,6 +326,7 @@ def start_px4(
                         f"{inst.log_text()[-3000:]}"
                     )
                 if inst.ready():
+                    inst.ready_at_s = time.monotonic()
                     pending.remove(inst)
             time.sleep(0.1)
         if pending:

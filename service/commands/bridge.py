@@ -115,8 +115,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="E,N,U",
         help="plan position of the vehicle's local-frame origin, m: a deliberate offset "
-        "(default: learned on a ground start, where the vehicle's reference is at ground "
-        "height: the vehicle stands at its reference; else 0,0,0)",
+        "(default: learned on a ground start, where the agent's first setpoint is at ground "
+        "height: the vehicle stands at its first setpoint; else 0,0,0)",
     )
     p.add_argument(
         "--ground-z-m",
@@ -124,10 +124,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="M",
         help="the ground's height in the plan's frame, m (default: the --plan's take-off "
-        "ground_z_m, else its domain's floor, else 0); an agent whose first setpoint is within "
-        "0.5 m of it starts on the ground: it stands there disarmed, is armed --arm-lead-s "
-        "before the map's t = 0 and flies the map from there (its first phase climbs), no "
-        "approach",
+        "ground_z_m, else its domain's floor; 0 without a take-off); an agent whose first "
+        "setpoint is within 0.5 m of it starts on the ground: it stands there disarmed, is "
+        "armed --arm-lead-s before the map's t = 0 and flies the map from there (its first "
+        "phase climbs), no approach",
     )
     p.add_argument(
         "--arm-lead-s",
@@ -325,18 +325,18 @@ def _first_setpoint(
 
 
 def _ground_z(doc: object) -> float | None:
-    """The ground's height in the plan's frame, m: the scenario's take-off ``ground_z_m``, else
-    its domain's floor (``z_range[0]``), else None."""
+    """The ground's height in the plan's frame, m: with a take-off, its ``ground_z_m``, else
+    the domain's floor (``z_range[0]``), else 0 (the planner's rule); without one, None (the
+    bridge's default, z = 0)."""
     scenario = getattr(doc, "scenario", None)
     takeoff = getattr(scenario, "takeoff", None)
+    if takeoff is None:
+        return None
     z = getattr(takeoff, "ground_z_m", None)
     if z is not None:
         return float(z)
-    domain = getattr(scenario, "domain", None)
-    z_range = getattr(domain, "z_range", None)
-    if z_range:
-        return float(z_range[0])
-    return None
+    z_range = getattr(getattr(scenario, "domain", None), "z_range", None)
+    return float(z_range[0]) if z_range else 0.0
 
 
 def _profile_max_thrust(doc: object) -> float | None:

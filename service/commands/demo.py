@@ -2,8 +2,9 @@
 N agent processes, the paper's case study submitted and started, progress, the report.
 
 ``--mavlink`` flies simulated PX4 autopilots through bridges instead
-(:mod:`service.commands.demo_mavlink`).  The processes and steps are the demo harness's
-(:mod:`service.commands.demo_harness`).
+(:mod:`service.commands.demo_mavlink`); ``--px4`` flies real PX4 autopilots, PX4 SITL, from
+the ground to landing (:mod:`service.commands.demo_px4`).  The processes and steps are the demo
+harness's (:mod:`service.commands.demo_harness`).
 
 Exit status: 0 when the report has no violation and every agent ends in the goal box, 1
 otherwise, 2 when a step failed.
@@ -102,6 +103,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         "per agent, the 3-D case study (examples/paper_case_study_3d.json), 4 agents unless "
         "--agents says otherwise (see docs/mavlink.md)",
     )
+    d.add_argument(
+        "--px4",
+        action="store_true",
+        help="fly real PX4 autopilots: N PX4 SITL instances (FLEET_PX4_SITL, default "
+        "../shared/px4-sitl/bin/px4) and a fleet bridge each, the 3-D case study for PX4 "
+        "(examples/paper_case_study_3d_px4.json) from the ground to landing",
+    )
+    d.add_argument(
+        "--count",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with --px4: how many PX4 instances (vehicles) to fly, 2..10 (default 4)",
+    )
     d.set_defaults(func=cmd_demo)
 
 
@@ -130,6 +145,10 @@ def demo_scenario(path: Path, agents: int | None, min_spacing_m: float) -> dict[
 def cmd_demo(args: argparse.Namespace) -> int:
     """Run ``fleet demo``; exit 0 when the report has no violation and every agent is in the
     goal box, 1 otherwise, 2 when a step failed."""
+    if args.px4:
+        from service.commands.demo_px4 import cmd_demo_px4
+
+        return cmd_demo_px4(args)
     if args.mavlink:
         from service.commands.demo_mavlink import cmd_demo_mavlink
 

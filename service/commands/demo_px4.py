@@ -1,0 +1,304 @@
+"""``fleet demo --px4``: the 3-D case study flown by real PX4 autopilots (PX4 SITL), end to end.
+
+The same path as a real fleet: ``fleet serve`` (REST, SQLite, Zenoh router, telemetry checker),
+N PX4 SITL instances (:mod:`service.px4_sitl`: the real PX4 flight stack with its SIH quadrotor,
+found through ``FLEET_PX4_SITL``, default ``../shared/px4-sitl/bin/px4``), and one
+``fleet bridge`` per instance.  The vehicles boot disarmed on the ground; each bridge learns
+where its vehicle stands (its ground position is the agent's first setpoint, the take-off's
+ground configuration); the demo waits until PX4 is armable, starts the mission (the guarded
+start: the server checks every vehicle is within budget of its first setpoint), each bridge arms
+its vehicle shortly before t = 0 and streams the map from t = 0: take-off, the mission, and,
+when the plan ends with ``"end": "land"``, PX4's own landing (MAV_CMD_NAV_LAND) and disarm.
+It prints the checker's report, as the other demos do, and each vehicle's landed position.
+
+The scenario is ``examples/paper_case_study_3d_px4.json`` (the case study for the PX4 SIH
+profile, with its take-off and landing) unless ``--scenario`` names another; ``--count N``
+(default 4) flies N of its agents, spread over the list.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import re
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from firmware_sim import wire
+from service.commands.demo_harness import (
+    DemoError,
+    DemoRun,
+    Say,
+    follow_flight,
+    run_demo,
+)
+from service.commands.demo_mavlink import subset_scenario
+from service.commands.fleet_listeners import AliveWatch, FleetListener
+from service.px4_sitl import Px4Instance, Px4UnavailableError, find_px4, start_px4
+
+DEFAULT_SCENARIO_PX4 = Path("examples/paper_case_study_3d_px4.json")
+"""The scenario ``fleet demo --px4`` flies by default (relative to the working directory)."""
+
+DEFAULT_COUNT = 4
+"""PX4 instances (vehicles) the demo flies by default."""
+
+ARMABLE_AFTER_S = 12.0
+"""PX4 SITL answers arming TEMPORARILY_REJECTED until EKF2 and its health checks settle, 5 to
+10 s after it is ready ('Ready for takeoff!'); the demo starts no sooner than this after, s."""
+
+LAND_TIMEOUT_S = 60.0
+"""How long after the map's end the demo waits for every vehicle to land, s."""
+
+LANDED = re.compile(r"landed at \((?P<x>[-0-9.e]+), (?P<y>[-0-9.e]+), (?P<z>[-0-9.e]+)\)")
+"""The bridge's log line naming where its vehicle landed (plan frame)."""
+
+
+class LatestWatch(FleetListener):
+    """Every agent's newest telemetry sample."""
+
+    def __init__(self, endpoint: str, fleet: str) -> None:
+        super().__init__(endpoint, fleet)
+        self.latest: dict[str, wire.TelemetrySample] = {}
+
+        def keep(msg: wire.TelemetrySample, _payload: bytes) -> None:
+            self.latest[msg.agent_id] = msg
+
+        self._subscribe_telemetry(keep)
+
+    def snapshot(self) -> dict[str, wire.TelemetrySample]:
+        """A copy of the newest sample of each agent."""
+        with self._lock:
+            return dict(self.latest)
+
+
+@dataclass
+class Px4Bridge:
+    """One ``fleet bridge`` flying one PX4 instance."""
+
+    agent_id: str
+    """The agent it flies as."""
+    instance: Px4Instance
+    """The PX4 instance."""
+    process: subprocess.Popen[bytes]
+    """The bridge process."""
+    log_path: Path
+    """Its log (stderr)."""
+
+    def log_text(self) -> str:
+        """Its log so far."""
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def landed_at(self) -> tuple[float, float, float] | None:
+        """Where the bridge says its vehicle landed (plan frame, m), None before."""
+        m = LANDED.search(self.log_text())
+        if m is None:
+            return None
+        return float(m["x"]), float(m["y"]), float(m["z"])
+
+
+def spawn_bridges(
+    run: DemoRun, instances: list[Px4Instance], log_dir: Path, *, log_level: str = "info"
+) -> list[Px4Bridge]:
+    """One ``fleet bridge`` per PX4 instance, agent k on instance k; added to the run's
+    processes (:meth:`DemoRun.stop` ends them)."""
+    n = run.n_agents()
+    if len(instances) != n:
+        raise DemoError(f"{len(instances)} PX4 instances for {n} agents")
+    bridges = []
+    for k, inst in enumerate(instances):
+        aid = run.agent_ids()[k]
+        log_path = log_dir / f"bridge_{aid}.log"
+        cmd = [
+            sys.executable, "-m", "service.cli", "bridge",
+            "--mavlink", inst.url, "--sysid", str(inst.system_id),
+            "--agent-id", aid, "--index", str(k),
+            "--plan", str(run.data_dir / "demo-plan.json"),
+            "--router", run.endpoint, "--public-key", str(run.public_key_path),
+            "--fleet", run.fleet, "--log-level", log_level,
+        ]  # fmt: skip
+        with log_path.open("wb") as log:
+            proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log)
+        run.agents.append(proc)
+        bridges.append(Px4Bridge(aid, inst, proc, log_path))
+    return bridges
+
+
+def stop_bridges(bridges: list[Px4Bridge], timeout_s: float = 10.0) -> None:
+    """Stop each bridge by its process id (SIGTERM, then SIGKILL after timeout_s, s), so that
+    its last line (clock fit, landed position) is written."""
+    for b in bridges:
+        if b.process.poll() is None:
+            b.process.terminate()
+    for b in bridges:
+        try:
+            b.process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            b.process.kill()
+            b.process.wait(5.0)
+
+
+def wait_landed(
+    bridges: list[Px4Bridge], watch: LatestWatch, timeout_s: float, say: Say
+) -> dict[str, list[float] | None]:
+    """Wait (at most timeout_s, s) until every bridge says its vehicle landed; each agent's
+    landed position (plan frame, m), None for one that did not."""
+    deadline = time.monotonic() + timeout_s
+    landed: dict[str, list[float] | None] = {b.agent_id: None for b in bridges}
+    while time.monotonic() < deadline:
+        for b in bridges:
+            if landed[b.agent_id] is None:
+                p = b.landed_at()
+                if p is not None:
+                    landed[b.agent_id] = list(p)
+                    say(f"demo: {b.agent_id} landed at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
+        if all(v is not None for v in landed.values()):
+            break
+        time.sleep(0.2)
+    return landed
+
+
+def _map_end(run: DemoRun) -> str:
+    """The plan's map's ``end``: ``hold`` or ``land``."""
+    doc = json.loads((run.data_dir / "demo-plan.json").read_text())
+    end = doc.get("motion_map", {}).get("end", "hold")
+    return str(end)
+
+
+def fly(
+    run: DemoRun,
+    instances: list[Px4Instance],
+    *,
+    lead_s: float | None = None,
+    spawn_timeout_s: float = 60.0,
+    ready_timeout_s: float = 60.0,
+    say: Say | None = None,
+    log_dir: Path | None = None,
+) -> dict[str, Any]:
+    """Fly a submitted run with one bridge per PX4 instance: take-off, mission, landing.
+
+    instances: running PX4 SITL instances, one per agent (:func:`service.px4_sitl.start_px4`).
+    lead_s: the mission's t = 0 this long after the server finds every vehicle ready, s (None:
+        6 s, so that each bridge arms 3 s before it).
+    spawn_timeout_s: how long the bridges may take to come up, s.
+    ready_timeout_s: how long the server's readiness check may take to pass, s.
+    log_dir: where the bridges' logs go (default the run's data directory).
+    Returns the checker's report with ``landed`` (each agent's landed position, plan frame, m,
+    or None) and ``bridge_logs`` (their paths) added.
+    """
+    say = say or (lambda text: None)
+    assert run.plan is not None
+    log_dir = log_dir or run.data_dir
+    watch = AliveWatch(run.endpoint, run.fleet)
+    latest = LatestWatch(run.endpoint, run.fleet)
+    bridges: list[Px4Bridge] = []
+    try:
+        bridges = spawn_bridges(run, instances, log_dir)
+        n = run.n_agents()
+        say(f"demo: {n} PX4 SITL instances up; started {n} fleet bridge processes")
+        if not watch.wait_alive(n, spawn_timeout_s):
+            exited = [f"{b.agent_id} ({b.process.returncode})" for b in bridges
+                      if b.process.poll() is not None]  # fmt: skip
+            raise DemoError(
+                f"only {watch.count()} of {n} bridges came up within {spawn_timeout_s} s; "
+                f"exited: {', '.join(exited) or 'none'}"
+            )
+        armable = ARMABLE_AFTER_S - min(i.ready_for_s() for i in instances)
+        if armable > 0:
+            say(f"demo: waiting {armable:.1f} s for PX4's EKF2 and health checks to settle")
+            time.sleep(armable)
+        say("demo: all bridges alive; vehicles on the ground, disarmed, at their start points")
+        run.start(6.0 if lead_s is None else lead_s, ready_timeout_s=ready_timeout_s)
+        assert run.start_time_unix_s is not None
+        duration = run.plan.duration_s
+        lead = run.start_time_unix_s - time.time()
+        say(f"demo: mission starts in {lead:.2f} s; each bridge arms its vehicle 3 s before")
+        follow_flight(run.start_time_unix_s, duration, watch, say, "bridges", 2.0)
+        report = run.wait_report(30.0)
+        landed: dict[str, list[float] | None] = {}
+        if _map_end(run) == "land":
+            say("demo: the map ends with a landing: PX4 lands each vehicle (MAV_CMD_NAV_LAND)")
+            landed = wait_landed(bridges, latest, LAND_TIMEOUT_S, say)
+        stop_bridges(bridges)
+        report = dict(report)
+        report["landed"] = landed
+        report["bridge_logs"] = [str(b.log_path) for b in bridges]
+        return report
+    finally:
+        stop_bridges(bridges)
+        latest.close()
+        watch.close()
+
+
+def _scenario(args: argparse.Namespace) -> dict[str, Any]:
+    from service.commands.demo_harness import DEFAULT_SCENARIO
+
+    path = Path(args.scenario)
+    if str(path) == str(DEFAULT_SCENARIO):
+        path = DEFAULT_SCENARIO_PX4
+    if not path.is_file():
+        raise DemoError(
+            f"--scenario: {path} not found; run from the repository root or pass a 3-D "
+            'scenario for PX4 (a take-off from the ground and "end": "land")'
+        )
+    sc = json.loads(path.read_text())
+    count = args.count if args.count is not None else DEFAULT_COUNT
+    return subset_scenario(sc, count)
+
+
+@contextlib.contextmanager
+def _instances(count: int, base: Path) -> Iterator[list[Px4Instance]]:
+    with start_px4(count, base) as instances:
+        yield instances
+
+
+def cmd_demo_px4(args: argparse.Namespace) -> int:
+    """Run ``fleet demo --px4``; exit 0 when the report has no violation and every vehicle is
+    in the goal box, 1 otherwise, 2 when a step failed (PX4 SITL missing included)."""
+    build, why = find_px4()
+    if build is None:
+        print(f"fleet demo --px4: {why}", file=sys.stderr)
+        return 2
+    say_landed: dict[str, Any] = {}
+
+    def new_run(data_dir: Path) -> DemoRun:
+        return DemoRun(_scenario(args), data_dir, fleet=args.fleet, quiet=True)
+
+    def fly_run(run: DemoRun, say: Say) -> dict[str, Any]:
+        n = run.n_agents()
+        say(f"demo: starting {n} PX4 SITL instances ({build.binary})")
+        try:
+            with _instances(n, run.data_dir / "px4") as instances:
+                report = fly(
+                    run,
+                    instances,
+                    lead_s=args.lead_s,
+                    spawn_timeout_s=args.spawn_timeout_s,
+                    say=say,
+                )
+        except Px4UnavailableError as exc:
+            raise DemoError(str(exc)) from exc
+        say_landed.update(report.get("landed") or {})
+        for aid, p in sorted((report.get("landed") or {}).items()):
+            where = "did not land" if p is None else f"landed at {_fmt(p)} m"
+            say(f"demo: {aid} {where}")
+        return report
+
+    status = run_demo(args, new_run, fly_run, what="PX4 vehicles", prefix="fleet-demo-px4-")
+    if status == 0 and say_landed and any(p is None for p in say_landed.values()):
+        print("fleet demo --px4: not every vehicle landed", file=sys.stderr)
+        return 1
+    return status
+
+
+def _fmt(p: list[float]) -> str:
+    return "(" + ", ".join(f"{x:.2f}" for x in p) + ")" if all(map(math.isfinite, p)) else str(p)
