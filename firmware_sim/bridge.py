@@ -13,15 +13,31 @@ the telemetry checker watches a MAVLink vehicle exactly as it watches an agent p
 States follow :meth:`firmware_sim.agent.AgentCore.decide` (no vehicle moves except along a
 certified map):
 
-- ``idle`` (no map) and ``waiting`` (before t = 0): hold where the vehicle is.  The one
-  exception is the *take-off*: a real vehicle starts on the ground, so at the bridge's first
-  engagement (armed, OFFBOARD) it flies an *approach*, a minimum-jerk straight line from where
-  the vehicle is to the reference, peak acceleration ``approach_acc_mps2``, and only before the
+- *Ground start* (issue 14): when the agent's first setpoint (the map's t = 0, known from
+  ``start_position`` or from the map held before arming) is within ``ground_tolerance_m`` of the
+  ground's height ``ground_z_m``, the plan takes off itself (its first phase climbs from the
+  ground configuration).  The vehicle stands disarmed on the ground where the EKF puts it; with
+  ``learn_origin`` the bridge takes the mean of its last ``ground_window`` disarmed
+  LOCAL_POSITION_NED samples as its ground position (frozen once it is armed) and puts the
+  local frame's origin so that the vehicle stands at its first setpoint (plus ``origin_enu``):
+  the EKF's ground offset (PX4 SITL: local z -0.66 to +0.55 m, xy 0.2 m off) is learned, not
+  flown.  The offboard client streams on the ground and asks for OFFBOARD and arms only
+  ``arm_lead_s`` before t = 0 (:meth:`BridgeCore.may_engage`: PX4 disarms a vehicle that does
+  not take off within COM_DISARM_PRFLT), and the map is streamed from t = 0; no approach.
+- *Landing*: when the stream ends after the end of a map whose ``end`` is ``"land"``
+  (:meth:`BridgeCore.end_action`), the client sends MAV_CMD_NAV_LAND instead of HOLD, waits for
+  EXTENDED_SYS_STATE ON_GROUND and disarms if PX4 has not; the state stays ``at_goal`` (the
+  wire has no ``landed`` state), the landed position (plan frame) is logged, kept in
+  :attr:`BridgeStats.landed_position` and named on ``fleet bridge``'s last line.
+- ``idle`` (no map) and ``waiting`` (before t = 0): hold where the vehicle is.  The one exception
+  is the *take-off* of a vehicle whose map does not start on the ground: at the bridge's first
+  engagement (armed, OFFBOARD) it flies an *approach*, a minimum-jerk straight line from where the
+  vehicle is to the reference, peak acceleration ``approach_acc_mps2``, and only before the
   mission's start: with a map held, the approach is flown only if it ends before t = 0 (else the
-  vehicle stays where it is).  A later engagement (a new mission after the end of one, a
-  restarted client) never approaches: the vehicle holds where it is.  The approach's setpoints
-  are the ones reported (and the tracking error is measured against them).  (Issue 14 makes the
-  take-off a certified leg.)
+  vehicle stays where it is).  A later engagement (a new mission after the end of one, a restarted
+  client) never approaches: the vehicle holds where it is.  The approach's setpoints are the ones
+  reported (and the tracking error is measured against them).  (Issue 14 makes the take-off a
+  certified leg.)
 - At the first instant at or after t = 0 the vehicle joins only within ``tracking_budget_m``
   (plus ``join_slack_m``) of its setpoint; otherwise it is ``missed_start`` for that mission:
   the stream ends and PX4 holds where the vehicle is.
@@ -54,7 +70,12 @@ no fit is good to ``max_clock_offset_s``.  Setpoints carry the vehicle's clock o
 in ``time_boot_ms`` once the fit is known.
 
 Frames: the plan's frame and the vehicle's local frame are both ENU; ``origin_enu`` is the plan
-position of the local frame's origin (the vehicle's home), so ``plan = local + origin``.
+position of the local frame's origin (the vehicle's home), so ``plan = local + origin``
+(:attr:`BridgeCore.origin`, learned on a ground start, above).
+
+Thrust: the relayed thrust is ATTITUDE_TARGET's normalised thrust times the airframe's maximum
+(:attr:`firmware_sim.mavlink.offboard.OffboardClient.max_thrust_N`: a vehicle profile's, else
+the vehicle's own parameters read with PARAM_REQUEST_READ, PX4 SIH's SIH_T_MAX x 4 rotors).
 
 Failures: a vehicle that does not answer, refuses arming or OFFBOARD fails the client (after its
 own bounded retries); the bridge then starts a new client up to ``max_restarts`` times, but only
