@@ -43,8 +43,23 @@ version 2 (every phase's ``brake_s2``) plus a top-level ``start``, the first pos
 :attr:`MotionMap.start`).  A map that starts at the reference pose never uses it, so such maps
 stay byte-identical to versions 1 and 2."""
 
-MAP_FORMAT_VERSIONS = (MAP_FORMAT_VERSION, MAP_FORMAT_VERSION_BRAKES, MAP_FORMAT_VERSION_START)
+MAP_FORMAT_VERSION_END = 4
+"""The version of the layout a map that ends with a landing is written in: version 2 (every
+phase's ``brake_s2``), an optional top-level ``start`` (as version 3), plus a top-level ``end``
+(see :attr:`MotionMap.end`).  A map that holds at its end never uses it, so such maps stay
+byte-identical to versions 1 to 3; a map of an earlier version reads as ``"hold"``."""
+
+MAP_FORMAT_VERSIONS = (
+    MAP_FORMAT_VERSION,
+    MAP_FORMAT_VERSION_BRAKES,
+    MAP_FORMAT_VERSION_START,
+    MAP_FORMAT_VERSION_END,
+)
 """Every version :meth:`MotionMap.from_dict` reads."""
+
+MAP_ENDS = ("hold", "land")
+"""What a map says happens after its last phase: the fleet holds its final pose, or each vehicle
+lands from there with its own autopilot (the bridge sends MAV_CMD_NAV_LAND)."""
 
 _CONTIGUITY_TOL_S = 1e-9
 
@@ -180,6 +195,10 @@ class MotionMap:
     start: BoxPose | None = None
     """The first pose when it is not the reference pose (then ``phases[0].from`` equals it
     exactly, and the map is written as version 3); None: the map starts at the reference pose."""
+    end: str = "hold"
+    """What happens after the last phase (:data:`MAP_ENDS`): ``"hold"`` the final pose, or
+    ``"land"``: the plan's last phase is a certified descent to just above the ground, and each
+    vehicle's autopilot lands from there (the map is then written as version 4)."""
     _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _packed: tuple[tuple[Any, ...], ...] = field(init=False, repr=False, compare=False)
     _ref: tuple[Any, ...] = field(init=False, repr=False, compare=False)
@@ -192,6 +211,8 @@ class MotionMap:
             raise MapFormatError("reference.yaw_rad must be finite")
         if not self.phases:
             raise MapFormatError("phases: a map needs at least one phase")
+        if not isinstance(self.end, str) or self.end not in MAP_ENDS:
+            raise MapFormatError(f"end must be one of {list(MAP_ENDS)}, got {self.end!r}")
         t_expected = 0.0
         for k, ph in enumerate(self.phases):
             what = f"phases[{k}]"
@@ -277,7 +298,12 @@ class MotionMap:
             replace(ph, brake_s2=float(b)) for ph, b in zip(self.phases, brakes, strict=True)
         )
         return MotionMap(
-            self.dim, self.reference_center, self.reference_yaw_rad, phases, start=self.start
+            self.dim,
+            self.reference_center,
+            self.reference_yaw_rad,
+            phases,
+            start=self.start,
+            end=self.end,
         )
 
     @property
@@ -290,9 +316,12 @@ class MotionMap:
 
         Version 1 when no phase has a brake (byte-identical to maps before brakes existed),
         version 2 with every phase's ``brake_s2`` otherwise; version 3 (version 2 plus
-        ``start``, the first pose) only for a map with an explicit :attr:`start`.
+        ``start``, the first pose) only for a map with an explicit :attr:`start`; version 4
+        (version 2, ``start`` when there is one, and ``end``) only for a map that lands.
         """
-        if self.start is not None:
+        if self.end != "hold":
+            version, brakes = MAP_FORMAT_VERSION_END, True
+        elif self.start is not None:
             version, brakes = MAP_FORMAT_VERSION_START, True
         else:
             brakes = self.has_brakes
@@ -308,6 +337,8 @@ class MotionMap:
         }
         if self.start is not None:
             out["start"] = self.start.to_dict()
+        if version == MAP_FORMAT_VERSION_END:
+            out["end"] = self.end
         out["phases"] = [ph.to_dict(brakes) for ph in self.phases]
         return out
 
@@ -329,12 +360,19 @@ class MotionMap:
             known.add("start")
             if "start" not in data:
                 raise MapFormatError("start: a version-3 map gives its first pose as start")
+        if version == MAP_FORMAT_VERSION_END:
+            known.update(("start", "end"))
+            if "end" not in data:
+                raise MapFormatError("end: a version-4 map says what happens at its end")
         extra = set(data) - known
         if extra:
             raise MapFormatError(
                 f"unknown keys in motion map: {sorted(extra)} (map version {version}; only "
-                "version 3 has start)"
+                "version 3 has start (and version 4, the only one with end))"
             )
+        end = data.get("end", "hold")
+        if not isinstance(end, str) or end not in MAP_ENDS:
+            raise MapFormatError(f"end must be one of {list(MAP_ENDS)}, got {end!r}")
         dim = data.get("dim")
         if dim not in (2, 3) or isinstance(dim, bool):
             raise MapFormatError(f"dim must be 2 or 3, got {dim!r}")
@@ -348,7 +386,11 @@ class MotionMap:
         for k, raw in enumerate(raw_phases):
             what = f"phases[{k}]"
             keys = {"t0_s", "duration_s", "profile", "from", "to"}
-            if version in (MAP_FORMAT_VERSION_BRAKES, MAP_FORMAT_VERSION_START):
+            if version in (
+                MAP_FORMAT_VERSION_BRAKES,
+                MAP_FORMAT_VERSION_START,
+                MAP_FORMAT_VERSION_END,
+            ):
                 keys.add("brake_s2")
             if not isinstance(raw, dict) or set(raw) != keys:
                 raise MapFormatError(
@@ -376,7 +418,7 @@ class MotionMap:
         if isinstance(yaw, bool) or not isinstance(yaw, int | float):
             raise MapFormatError("reference.yaw_rad: expected a number")
         start = None
-        if version == MAP_FORMAT_VERSION_START:
+        if "start" in data:
             start = BoxPose.from_dict(data["start"], dim, "start")
         return cls(
             dim=dim,
@@ -384,6 +426,7 @@ class MotionMap:
             reference_yaw_rad=float(yaw),
             phases=tuple(phases),
             start=start,
+            end=end,
         )
 
 

@@ -50,8 +50,9 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.evaluator import AffineState, affine_state, phase_state
-from firmware_sim.motion_map import MotionMap, Phase
+from firmware_sim.motion_map import BoxPose, MotionMap, Phase
 from service.geometry import (
+    Prism,
     World,
     translation_domain_clearance,
     translation_obstacle_clearance,
@@ -181,11 +182,27 @@ class Certificate:
     evaluations: int
     phases: list[PhaseFigures] = field(default_factory=list)
     violations: list[Violation] = field(default_factory=list)
+    max_speed_xy_mps: float | None = None
+    """Proven largest horizontal speed of any agent, m/s (None: no speed limit was set)."""
+    max_speed_up_mps: float | None = None
+    """Proven largest climb rate, m/s (None: no climb limit)."""
+    max_speed_down_mps: float | None = None
+    """Proven largest descent rate, m/s (None: no descent limit)."""
+    max_acc_xy_mps2: float | None = None
+    """Proven largest horizontal acceleration, m/s^2 (None: no acceleration limit)."""
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON form (infinities become None)."""
-        out = asdict(self)
-        return _clean(out)
+        """JSON form (infinities become None; a kinematic figure without its limit is None)."""
+        return _clean(asdict(self))
+
+
+_KINEMATIC_FIGURES = (
+    "max_speed_xy_mps",
+    "max_speed_up_mps",
+    "max_speed_down_mps",
+    "max_acc_xy_mps2",
+)
+"""The certificate's figures of the speed and acceleration limits (None where not set)."""
 
 
 def _clean(x: Any) -> Any:
@@ -403,6 +420,10 @@ class _Run:
     thrust_up: _Worst = field(default_factory=lambda: _Worst(-math.inf))
     thrust_lo: _Worst = field(default_factory=lambda: _Worst(math.inf))
     tilt: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    speed_xy: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    speed_up: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    speed_down: _Worst = field(default_factory=lambda: _Worst(-math.inf))
+    acc_xy: _Worst = field(default_factory=lambda: _Worst(-math.inf))
     obstacle: _Worst = field(default_factory=lambda: _Worst(math.inf))
     domain: _Worst = field(default_factory=lambda: _Worst(math.inf))
 
@@ -440,8 +461,10 @@ def certify(
     for k in range(len(m.phases)):
         tmin = min_durations[k] if min_durations else None
         _prove_actuators(run, scenario, m, stats, k, tmin)
+        if scenario.limits.kinematic:
+            _prove_kinematics(run, scenario, m, stats, k, tmin)
         # an agent a hair outside the start box (within the tolerance) costs that much clearance
-        _prove_clearances(run, scenario, m, k, rounding + outside)
+        _prove_clearances(run, _ground_phase_scenario(scenario, k), m, k, rounding + outside)
     goal_err = _check_goal(run, scenario, m)
     cert = _assemble(scenario, m, stats, run, analytic, goal_err)
     bad = _non_finite_figures(cert)
@@ -461,6 +484,64 @@ def certify(
         )
         cert = replace(cert, ok=False, violations=list(run.violations))
     return cert
+
+
+def _ground_phase_scenario(scenario: Scenario, k: int) -> Scenario:
+    """The scenario phase k's clearances are proven against: a take-off's climb (phase 0 of a
+    scenario with ``takeoff``) starts on the ground, so the domain's floor is no constraint there
+    (its walls, its ceiling and every obstacle are); every other phase, the scenario itself."""
+    if k != 0 or scenario.takeoff is None:
+        return scenario
+    dom = scenario.world.domain
+    if dom is None or dom.z_range is None:
+        return scenario
+    floorless = Prism(dom.name, dom.polygon, (-math.inf, dom.z_range[1]))
+    return replace(scenario, world=replace(scenario.world, domain=floorless))
+
+
+def _vertical(a: BoxPose, b: BoxPose) -> bool:
+    """Whether a -> b moves the box straight up or down only (x, y, yaw and scale exactly kept)."""
+    return (
+        a.center[:2] == b.center[:2]
+        and a.yaw_rad == b.yaw_rad
+        and a.scale == b.scale
+        and a.center[2] != b.center[2]
+    )
+
+
+def _ground_legs_problems(scenario: Scenario, m: MotionMap, tol: float) -> list[str]:
+    """Why the map's take-off and landing legs are not what the scenario asks (none: they are).
+
+    The take-off (``takeoff``): phase 0 climbs straight up from the ground pose (checked with the
+    first pose) to the reference pose (the route's start).  The landing (``"end": "land"``): the
+    map says so, and its last phase descends straight down from the goal pose (checked by the
+    goal step).  A map that lands without the scenario asking, or the reverse, is refused."""
+    problems = []
+    end = getattr(m, "end", "hold")
+    if end != scenario.end:
+        problems.append(f"the map's end is {end!r}, the scenario's {scenario.end!r}")
+    if scenario.takeoff is not None:
+        ph = m.phases[0]
+        want = scenario.initial_pose
+        off = max(
+            float(np.max(np.abs(np.subtract(ph.end.center, want.center)))),
+            abs(ph.end.yaw_rad - want.yaw_rad),
+            float(np.max(np.abs(np.subtract(ph.end.scale, want.scale)))),
+        )
+        if not (_vertical(ph.start, ph.end) and ph.end.center[2] > ph.start.center[2]):
+            problems.append("the map's phase 0 is not a vertical climb (the take-off)")
+        elif not off <= tol:
+            problems.append(
+                f"the take-off does not climb to the start box's pose {want.to_dict()} "
+                f"(off by {off:.6g})"
+            )
+    if scenario.end == "land":
+        ph = m.phases[-1]
+        if len(m.phases) < 2 or not (
+            _vertical(ph.start, ph.end) and ph.end.center[2] < ph.start.center[2]
+        ):
+            problems.append("the map's last phase is not a vertical descent (the landing)")
+    return problems
 
 
 @dataclass(frozen=True)
@@ -562,7 +643,7 @@ def _check_consistency(
         problems.append(
             f"the map's reference yaw differs from the start box's by {math.degrees(dyaw):.6g} deg"
         )
-    first, want = m.initial_pose, scenario.initial_pose
+    first, want = m.initial_pose, scenario.map_start_pose
     d_first = max(
         float(np.max(np.abs(np.subtract(first.center, want.center)))),
         abs(math.remainder(first.yaw_rad - want.yaw_rad, 2 * math.pi)),
@@ -581,6 +662,7 @@ def _check_consistency(
     if not worst <= tol:
         i = int(stats.hull[int(np.argmax(out))])
         problems.append(f"agent {i} is {worst:.6g} m outside the start box")
+    problems += _ground_legs_problems(scenario, m, tol)
     stretch = max(max(ph.end.scale) for ph in m.phases)
     if problems:
         run.violations.append(
@@ -932,6 +1014,159 @@ def _prove_actuators(
     report("min_thrust", pl, lim.min_thrust_N, dur_fix)
 
 
+def _phase_accel_bound(ph: Phase, Y0: np.ndarray) -> float:
+    """A bound on |x''(t)| over a phase for points with body coordinates Y0 (m, shape (P, dim)),
+    m/s^2: with x(s) as in :func:`_path_rate`, |x_ss| <= dpsi^2 B + 2 dpsi e, and
+    x'' = x_ss s'^2 + x_s s'' (the closed forms of :func:`_phase_bounds`)."""
+    b1, b2, _ = ph.timing.derivative_bounds
+    T = ph.duration_s
+    with np.errstate(over="ignore", invalid="ignore"):
+        s1, s2 = b1 / T, b2 / T**2
+        Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
+        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
+        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
+        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
+        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+        acc = s2 * (dc + dp * B + e) + s1 * s1 * (dp * dp * B + 2.0 * dp * e)
+    return float(np.max(acc, initial=0.0))
+
+
+def _dq_bound(ph: Phase) -> float:
+    """A bound on |Q'(t)| (spectral norm) over a phase, 1/s: the speed of a unit body offset
+    relative to the centre, s_1 (dpsi B + e) with B = max S, e = max |dS|."""
+    b1 = ph.timing.derivative_bounds[0]
+    B = max(max(ph.start.scale), max(ph.end.scale))
+    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
+    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
+    return b1 / ph.duration_s * (dp * B + e)
+
+
+def _prove_kinematics(
+    run: _Run,
+    scenario: Scenario,
+    m: MotionMap,
+    stats: ReferenceStats,
+    k: int,
+    tmin: float | None,
+) -> None:
+    """Horizontal speed, climb and descent rates and horizontal acceleration over phase k.
+
+    Each is convex (|v_xy|, |a_xy|: a norm of an affine function of X) or affine (v_z) in the
+    reference position, so the swarm's extreme points give its maximum over every agent, the
+    box centre included (it is a convex combination of them).  Between samples:
+    |d/dt |v_xy||, |d/dt v_z| <= |a| (bounded by :func:`_phase_accel_bound`) and
+    |d/dt |a_xy|| <= |jerk| (:func:`_phase_bounds`); a point up to the hull's slack beyond the
+    kept ones moves at most |Q'| slack faster and accelerates at most |Q''| slack more.
+    """
+    lim = scenario.limits
+    hull = stats.hull
+    HX = scenario.positions[hull]
+    ph = m.phases[k]
+    a, b = ph.t0_s, ph.t1_s
+    slack = stats.hull_slack_m
+    Y_hull = box_frame(HX, np.asarray(m.reference_center), m.reference_yaw_rad)
+    _, jerk = _phase_bounds(m, ph, Y_hull)
+    acc = _phase_accel_bound(ph, Y_hull)
+    # the vertical part is linear in s (the yaw is about z): x_z = c_z(s) + S_z(s) y_z, so
+    # |a_z| <= max|s''| (|dc_z| + |dS_z y_z|), far tighter for level flight
+    acc_z = acc
+    if m.dim == 3:
+        b2 = ph.timing.derivative_bounds[1]
+        dS_z = ph.end.scale[2] - ph.start.scale[2]
+        dc_z = ph.end.center[2] - ph.start.center[2]
+        with np.errstate(over="ignore", invalid="ignore"):
+            reach = float(np.max(np.abs(dS_z * Y_hull[:, 2]), initial=0.0))
+            acc_z = b2 / ph.duration_s**2 * (abs(dc_z) + reach)
+    if slack > 0:
+        jerk += slack * _offset_jerk_bound(ph)
+        acc += slack * _ddq_bound(ph)
+        acc_z += slack * _ddq_bound(ph)
+    v_pad = slack * _dq_bound(ph) if slack > 0 else 0.0
+    a_pad = slack * _ddq_bound(ph) if slack > 0 else 0.0
+    budget = int(
+        min(MAX_EVALUATIONS, max(2 * INITIAL_INTERVALS, POINT_EVALUATIONS // max(1, len(HX))))
+    )
+    chunk = max(1, CHUNK_VALUES // max(1, HX.size))
+
+    def states(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        with np.errstate(over="ignore", invalid="ignore"):
+            parts = [
+                phase_state(m, k, t[i : i + chunk]).apply(HX)[1:] for i in range(0, len(t), chunk)
+            ]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+    dur = (
+        f"lengthen phase {k} to at least {tmin:.4f} s (its shortest feasible duration), "
+        "or omit duration_s to get it"
+        if tmin
+        else f"lengthen phase {k}"
+    )
+    checks: list[tuple[str, str, float | None, Callable[[np.ndarray], np.ndarray], float]] = [
+        (
+            "speed_xy",
+            "max_speed_xy_mps",
+            lim.max_speed_xy_mps,
+            lambda t: np.linalg.norm(states(t)[0][..., :2], axis=-1) + v_pad,
+            acc,
+        ),
+        (
+            "acc_xy",
+            "max_acc_xy_mps2",
+            lim.max_acc_xy_mps2,
+            lambda t: np.linalg.norm(states(t)[1][..., :2], axis=-1) + a_pad,
+            jerk,
+        ),
+    ]
+    if m.dim == 3:
+        checks += [
+            (
+                "speed_up",
+                "max_speed_up_mps",
+                lim.max_speed_up_mps,
+                lambda t: states(t)[0][..., 2] + v_pad,
+                acc_z,
+            ),
+            (
+                "speed_down",
+                "max_speed_down_mps",
+                lim.max_speed_down_mps,
+                lambda t: -states(t)[0][..., 2] + v_pad,
+                acc_z,
+            ),
+        ]
+    for name, key, limit, values, lip in checks:
+        if limit is None:
+            continue
+        p = prove_bound(
+            _reduce(values, largest=True),
+            a,
+            b,
+            lip,
+            limit,
+            upper=True,
+            tight=True,
+            tight_evaluations=run.tight_evaluations,
+            max_evaluations=budget,
+        )
+        run.evaluations += p.evaluations
+        agent = int(hull[p.arg_extreme])
+        getattr(run, name).update(p.bound, p.t_extreme, agent, lower=False)
+        if p.status != "ok":
+            value = p.extreme if p.status == "violated" else p.bound
+            run.violations.append(
+                Violation(
+                    name,
+                    p.status,
+                    value,
+                    limit,
+                    p.t_extreme,
+                    k,
+                    f"agent {agent}",
+                    f"{dur} (the limit is limits.{key}, {limit:g})",
+                )
+            )
+
+
 def _path_rate(ph: Phase, Y0: np.ndarray) -> float:
     """max |dx/ds| over a phase for points with body coordinates Y0 (m, shape (P, dim)), m.
 
@@ -1071,8 +1306,12 @@ def _prove_clearances(
 
 
 def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
-    """The final box (final pose x start size) is the goal box; returns the error, m."""
-    fin = m.final_pose
+    """The final box (final pose x start size) is the goal box; returns the error, m.
+
+    With ``"end": "land"`` the goal is the pose the landing descends from (the last phase's
+    start): the fleet reaches the goal box, then lands straight below it."""
+    landing = scenario.end == "land" and len(m.phases) >= 2
+    fin = m.phases[-1].start if landing else m.final_pose
     goal = scenario.goal
     err = float(np.linalg.norm(np.asarray(fin.center) - goal.center))
     problems = []
@@ -1097,8 +1336,8 @@ def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
                 "violated",
                 err,
                 GOAL_TOL,
-                m.duration_s,
-                len(m.phases) - 1,
+                m.phases[-1].t0_s if landing else m.duration_s,
+                len(m.phases) - (2 if landing else 1),
                 "final box",
                 "; ".join(problems) + ": end the route at the goal box",
             )
@@ -1116,6 +1355,7 @@ def _assemble(
 ) -> Certificate:
     """The certificate from the steps' figures."""
     two, three = m.dim == 2, m.dim == 3
+    lim = scenario.limits
     obstacles, domain = scenario.world.obstacles, scenario.world.domain is not None
     return Certificate(
         ok=not run.violations,
@@ -1151,7 +1391,18 @@ def _assemble(
         evaluations=run.evaluations,
         phases=run.phases,
         violations=run.violations,
+        max_speed_xy_mps=_figure(run.speed_xy, lim.max_speed_xy_mps),
+        max_speed_up_mps=_figure(run.speed_up, lim.max_speed_up_mps),
+        max_speed_down_mps=_figure(run.speed_down, lim.max_speed_down_mps),
+        max_acc_xy_mps2=_figure(run.acc_xy, lim.max_acc_xy_mps2),
     )
+
+
+def _figure(worst: _Worst, limit: float | None) -> float | None:
+    """A kinematic figure: the proven worst (0 when nothing moved), or None without a limit."""
+    if limit is None:
+        return None
+    return max(worst.value, 0.0) if not math.isnan(worst.value) else worst.value
 
 
 _FIGURES = (
@@ -1166,6 +1417,7 @@ _FIGURES = (
     "min_obstacle_clearance_m",
     "min_domain_clearance_m",
     "goal_error_m",
+    *_KINEMATIC_FIGURES,
 )
 
 

@@ -15,17 +15,23 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 
-from firmware_sim.motion_map import MotionMap
+from firmware_sim.motion_map import BoxPose, MotionMap
 from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
-from service.scenario import Scenario
+from service.scenario import LAND_PHASE, TAKEOFF_PHASE, Scenario
 from service.stop_certificate import StopFigures, brake_rates, stop_figures, with_stop_proof
 from service.swarm import ReferenceStats
 from service.timing import TIMING_MARGIN
 
 _RETRIES = 3
+
+TIMED_CONSTRAINTS = frozenset(
+    {"force", "max_thrust", "min_thrust", "tilt", "speed_xy", "speed_up", "speed_down", "acc_xy"}
+)
+"""The constraints a phase's minimum time is chosen for: a minimum-time phase whose proof of one
+of them is left within its slack is lengthened slightly and proven again."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -68,31 +74,65 @@ def plan(
     expired: the route search's budget (called between candidates; see
     :func:`service.route_planner.plan_route`).  brakes: attach each phase's certified brake
     rate to the map (a map with brakes is written as map version 2, which the plan document must
-    accept; without, every stop finishes its phase).  Raises ScenarioError for an untimeable route,
-    NoRouteError when no route can be found.
+    accept; without, every stop finishes its phase).  A scenario with ``takeoff`` gets a first
+    phase climbing from the ground pose to the route's start; one with ``"end": "land"`` a last
+    phase descending from the goal to just above the ground (:func:`_landing_pose`).  Raises
+    ScenarioError for an untimeable route, NoRouteError when no route can be found.
     """
     search = None
     if scenario.route is None:  # searched from where the fleet is (scenario.initial_pose)
         search = plan_route(scenario, expired=expired)
         scenario = replace(scenario, route=search.steps)
-    poses = route_poses(scenario)
-    ref = scenario.reference_pose
     assert scenario.route is not None
+    legs = [
+        _Leg(step.name, step.profile, step.duration_s, f"route[{k}]")
+        for k, step in enumerate(scenario.route)
+    ]
+    poses = route_poses(scenario)
+    if scenario.takeoff is not None:
+        ground = scenario.ground_pose
+        assert ground is not None
+        tk = scenario.takeoff
+        legs.insert(0, _Leg(TAKEOFF_PHASE, tk.profile, tk.duration_s, "takeoff"))
+        poses.insert(0, ground)
+    if scenario.end == "land":
+        before = _timed(replace(scenario, end="hold"), poses, legs, brakes=False)
+        landed = _landing_pose(before)
+        legs.append(_Leg(LAND_PHASE, scenario.profile, None, "end"))
+        poses.append(landed)
+    p = _timed(scenario, poses, legs, brakes)
+    return replace(p, route_search=search)
+
+
+@dataclass(frozen=True)
+class _Leg:
+    """One phase to time: its label, profile, given duration (s, or None) and scenario field."""
+
+    name: str
+    profile: str
+    duration_s: float | None
+    field: str
+
+
+def _timed(scenario: Scenario, poses: list[BoxPose], legs: list[_Leg], brakes: bool) -> Plan:
+    """The certified plan through ``poses`` (the map's first pose, then each leg's end pose),
+    each leg at its given duration or at minimum time."""
+    ref = scenario.reference_pose
     stats = scenario.stats
-    profiles = [step.profile for step in scenario.route]
+    profiles = [leg.profile for leg in legs]
     timings = phase_timings(scenario, poses, profiles, scenario.positions[stats.hull])
     durations: list[float] = []
     kinds: list[str] = []
     reasons = []
-    for k, (step, tm) in enumerate(zip(scenario.route, timings, strict=True)):
-        if step.duration_s is not None:
-            durations.append(step.duration_s)
+    for leg, tm in zip(legs, timings, strict=True):
+        if leg.duration_s is not None:
+            durations.append(leg.duration_s)
             kinds.append("given")
         elif tm.min_duration_s <= 0.0:
             reasons.append(
                 Reason(
-                    f"route[{k}]",
-                    f"phase {step.name!r} does not move the box, so it has no minimum time",
+                    leg.field,
+                    f"phase {leg.name!r} does not move the box, so it has no minimum time",
                     "give it a duration_s (to hold) or remove it",
                 )
             )
@@ -104,26 +144,56 @@ def plan(
     if reasons:
         raise ScenarioError(reasons)
     mins: list[float | None] = [tm.min_duration_s for tm in timings]
-    actuator = {"force", "max_thrust", "min_thrust", "tilt"}
+    end = scenario.end
     for attempt in range(_RETRIES + 1):
-        m = build_map(scenario.dim, poses, durations, profiles, reference=ref)
+        m = build_map(scenario.dim, poses, durations, profiles, reference=ref, end=end)
         cert = certify(scenario, m, stats, mins)
         stretch = {
             v.phase
             for v in cert.violations
-            if v.constraint in actuator and v.phase is not None and kinds[v.phase] == "minimum"
+            if v.constraint in TIMED_CONSTRAINTS
+            and v.phase is not None
+            and kinds[v.phase] == "minimum"
         }
         if not stretch or attempt == _RETRIES:
             break
         for k in stretch:  # the proof's slack did not fit: lengthen a little and prove again
             durations[k] *= 1.0 + TIMING_MARGIN * 10.0 ** (attempt + 1)
     phases = tuple(
-        PhasePlan(step.name, kind, tm.min_duration_s)
-        for step, kind, tm in zip(scenario.route, kinds, timings, strict=True)
+        PhasePlan(leg.name, kind, tm.min_duration_s)
+        for leg, kind, tm in zip(legs, kinds, timings, strict=True)
     )
     if brakes:  # a stop keeps to the certified path, so the certificate above still holds
         m = build_map(
-            scenario.dim, poses, durations, profiles, brake_rates(scenario, m, stats), reference=ref
+            scenario.dim,
+            poses,
+            durations,
+            profiles,
+            brake_rates(scenario, m, stats),
+            reference=ref,
+            end=end,
         )
     stop = stop_figures(scenario, m, stats)
-    return Plan(scenario, m, stats, phases, with_stop_proof(cert, stop), search, stop)
+    return Plan(scenario, m, stats, phases, with_stop_proof(cert, stop), None, stop)
+
+
+def _landing_pose(before: Plan) -> BoxPose:
+    """Where ``"end": "land"`` descends to from the goal: :func:`service.landing.landing_geometry`
+    of the plan up to the goal (the lowest agent ``radius + tracking budget`` above the floor,
+    with the landing's rounding margin), raised by the part of the scenario's own box below the
+    vertically tightened box that geometry assumes (so the certificate's box keeps that clearance
+    to the floor; nothing is raised for a start box as tight as the agents).  Raises
+    ScenarioError (field ``end``) when the goal is already at or below that altitude."""
+    from service.landing import landing_geometry  # the landing module plans with this one
+
+    scenario = before.scenario
+    try:
+        g = landing_geometry(before, before.motion_map.duration_s)
+    except ScenarioError as e:
+        raise ScenarioError(
+            [Reason("end", r.message, 'give "end": "hold"') for r in e.reasons]
+        ) from None
+    s_z = float(g.landed.scale[2])
+    extra = s_z * (float(scenario.start.size[2]) - float(g.reference["size"][2])) / 2.0
+    c = g.landed.center
+    return BoxPose((c[0], c[1], c[2] + max(extra, 0.0)), g.landed.yaw_rad, g.landed.scale)

@@ -20,7 +20,10 @@ from service.timing import (
     PhaseTiming,
     minimum_duration_2d,
     minimum_duration_3d,
+    minimum_duration_kinematic,
+    slowest,
     unit_phase_accelerations,
+    unit_phase_velocities,
 )
 
 
@@ -53,13 +56,15 @@ def build_map(
     brakes: Sequence[float] | None = None,
     *,
     reference: BoxPose | None = None,
+    end: str = "hold",
 ) -> MotionMap:
     """The motion map through ``poses`` with phase durations (s) and profile names, one each.
 
     brakes: each phase's certified brake rate, 1/s^2 (:func:`service.stop_certificate.brake_rates`),
     or None for none (every stop then finishes its phase).  reference: the reference box's pose
     (:attr:`Scenario.reference_pose`; None: ``poses[0]``, a first mission's).  A map whose first
-    pose is not the reference pose gives it as its explicit start (map version 3).
+    pose is not the reference pose gives it as its explicit start (map version 3).  end: what
+    happens after the last phase (:attr:`firmware_sim.motion_map.MotionMap.end`).
     """
     phases = []
     t = 0.0
@@ -78,6 +83,7 @@ def build_map(
         reference_yaw_rad=ref.yaw_rad,
         phases=tuple(phases),
         start=None if at_reference else first,
+        end=end,
     )
 
 
@@ -104,26 +110,36 @@ def phase_timings(
         reference=scenario.reference_pose,
     )
     # the full grid phase by phase (about 0.5 MB per phase at once, not per route)
-    subset = _unit_accelerations_subset(unit, hull_X, stride) if stride != 1 else None
+    subset = _unit_states_subset(unit, hull_X, stride) if stride != 1 else None
     lim = scenario.limits
     out = []
     for k in range(len(poses) - 1):
-        A_k = subset[k] if subset is not None else unit_phase_accelerations(unit, k, hull_X)
+        A_k = subset[1][k] if subset is not None else unit_phase_accelerations(unit, k, hull_X)
         if scenario.dim == 2:
             assert lim.max_force_N is not None
-            out.append(minimum_duration_2d(A_k, scenario.mass_kg, lim.max_force_N))
+            timing = minimum_duration_2d(A_k, scenario.mass_kg, lim.max_force_N)
         else:
             assert lim.min_thrust_N is not None and lim.max_thrust_N is not None
-            out.append(
-                minimum_duration_3d(
-                    A_k,
-                    scenario.mass_kg,
-                    lim.min_thrust_N,
-                    lim.max_thrust_N,
-                    GRAVITY_MPS2,
-                    lim.max_tilt_rad,
-                )
+            timing = minimum_duration_3d(
+                A_k,
+                scenario.mass_kg,
+                lim.min_thrust_N,
+                lim.max_thrust_N,
+                GRAVITY_MPS2,
+                lim.max_tilt_rad,
             )
+        if lim.kinematic:
+            V_k = subset[0][k] if subset is not None else unit_phase_velocities(unit, k, hull_X)
+            kin = minimum_duration_kinematic(
+                V_k,
+                A_k,
+                max_speed_xy_mps=lim.max_speed_xy_mps,
+                max_speed_up_mps=lim.max_speed_up_mps,
+                max_speed_down_mps=lim.max_speed_down_mps,
+                max_acc_xy_mps2=lim.max_acc_xy_mps2,
+            )
+            timing = slowest(timing, kin)
+        out.append(timing)
     return out
 
 
@@ -141,9 +157,12 @@ def minimum_time_lower_bound_s(
 _BOUND_STRIDE = 16
 
 
-def _unit_accelerations_subset(unit_map: MotionMap, hull_X: np.ndarray, stride: int) -> np.ndarray:
-    """:func:`service.timing.unit_accelerations` on every stride-th sample of its tau grid:
-    m/s^2 at T = 1 s, shape (P, TAU_SAMPLES // stride + 1, H, dim)."""
+def _unit_states_subset(
+    unit_map: MotionMap, hull_X: np.ndarray, stride: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-duration velocities (m/s) and accelerations (m/s^2) of the hull vertices on every
+    stride-th sample of the timing's tau grid (:func:`service.timing.unit_accelerations`), each
+    of shape (P, TAU_SAMPLES // stride + 1, H, dim)."""
     if TAU_SAMPLES % stride:
         raise ValueError(f"stride {stride} must divide TAU_SAMPLES ({TAU_SAMPLES})")
     tau = np.linspace(0.0, 1.0, TAU_SAMPLES + 1)[::stride]
@@ -152,4 +171,6 @@ def _unit_accelerations_subset(unit_map: MotionMap, hull_X: np.ndarray, stride: 
     t = (np.arange(P)[:, None] + inner[None, :]).ravel()
     st = affine_state(unit_map, t)
     a = np.einsum("kij,hj->khi", st.ddQ, hull_X) + st.ddD[:, None, :]
-    return a.reshape(P, len(tau), len(hull_X), unit_map.dim)
+    v = np.einsum("kij,hj->khi", st.dQ, hull_X) + st.dD[:, None, :]
+    shape = (P, len(tau), len(hull_X), unit_map.dim)
+    return v.reshape(shape), a.reshape(shape)

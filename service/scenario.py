@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import ValidationError
 
 from firmware_sim.motion_map import BoxPose
+from firmware_sim.vehicle_profile import VehicleProfile, VehicleProfileError, load_profile
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
 from service.schemas.scenario import (
@@ -36,6 +37,7 @@ from service.schemas.scenario import (
     Obstacle,
     ScenarioModel,
 )
+from service.schemas.scenario import Limits as LimitsModel
 from service.swarm import ReferenceStats, box_frame, generate_agents, reference_stats
 
 GRAVITY_MPS2 = 9.80665
@@ -68,6 +70,47 @@ class Limits:
     """Largest allowed distance between any two agents (communication range), m."""
     tracking_error_m: float
     """How far a real vehicle may stray from its setpoint, m."""
+    max_speed_xy_mps: float | None = None
+    """Largest horizontal speed of every agent (and so of the box centre), m/s; None: any."""
+    max_speed_up_mps: float | None = None
+    """3-D: largest climb rate of every agent, m/s; None: any."""
+    max_speed_down_mps: float | None = None
+    """3-D: largest descent rate of every agent, m/s; None: any."""
+    max_acc_xy_mps2: float | None = None
+    """Largest horizontal acceleration of every agent, m/s^2; None: any."""
+
+    @property
+    def kinematic(self) -> bool:
+        """Whether any speed or acceleration limit is set."""
+        return any(
+            v is not None
+            for v in (
+                self.max_speed_xy_mps,
+                self.max_speed_up_mps,
+                self.max_speed_down_mps,
+                self.max_acc_xy_mps2,
+            )
+        )
+
+
+@dataclass(frozen=True)
+class TakeoffSpec:
+    """A take-off from the ground: the map's first phase climbs straight up from the ground
+    configuration to the reference configuration (docs/scenario.md, "Take-off and landing")."""
+
+    ground_z_m: float
+    """The ground's height, m: the lowest agent's z in the ground configuration."""
+    duration_s: float | None
+    """The climb's given duration, s, or None for the minimum time."""
+    profile: str
+    """Its timing profile."""
+
+
+TAKEOFF_PHASE = "takeoff"
+"""The name of a take-off's phase."""
+
+LAND_PHASE = "land"
+"""The name of the final descent of a scenario with ``"end": "land"``."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -146,6 +189,12 @@ class Scenario:
     initial: BoxPose | None = None
     """Where the fleet starts when not at the reference box (a chained start: centre m, yaw rad,
     scale relative to the reference box); None: it starts at the reference box."""
+    vehicle: VehicleProfile | None = None
+    """The vehicle profile the limits come from (``"vehicle"``), or None."""
+    takeoff: TakeoffSpec | None = None
+    """The take-off from the ground before the route, or None (the map starts in the air)."""
+    end: str = "hold"
+    """``hold`` the goal pose after the route, or ``land``: descend to just above the ground."""
 
     @property
     def reference_pose(self) -> BoxPose:
@@ -156,6 +205,24 @@ class Scenario:
     def initial_pose(self) -> BoxPose:
         """The pose the plan starts at: :attr:`initial`, or the reference pose."""
         return self.initial if self.initial is not None else self.reference_pose
+
+    @property
+    def ground_pose(self) -> BoxPose | None:
+        """The ground configuration's pose with a take-off (the reference pose translated
+        straight down until the lowest agent is at the ground), else None."""
+        if self.takeoff is None:
+            return None
+        lowest = float(np.min(self.positions[:, 2]))
+        c = self.start.center
+        z = float(c[2]) - (lowest - self.takeoff.ground_z_m)
+        return BoxPose((float(c[0]), float(c[1]), z), self.start.yaw_rad, (1.0,) * self.dim)
+
+    @property
+    def map_start_pose(self) -> BoxPose:
+        """The pose the map starts at: the ground pose with a take-off, else
+        :attr:`initial_pose` (where the route starts)."""
+        ground = self.ground_pose
+        return ground if ground is not None else self.initial_pose
 
     @property
     def chained(self) -> bool:
@@ -641,6 +708,84 @@ def _boxes(model: ScenarioModel, reasons: list[Reason]) -> _Boxes:
     return boxes
 
 
+_PROFILE_CAPS = (
+    # (limits key, profile attribute, the given value may not be above (True) / below (False))
+    ("max_thrust_N", "max_thrust_N", True),
+    ("min_thrust_N", "min_thrust_N", False),
+    ("max_tilt_deg", "max_tilt_deg", True),
+    ("max_speed_xy_mps", "max_speed_xy_mps", True),
+    ("max_speed_up_mps", "max_speed_up_mps", True),
+    ("max_speed_down_mps", "max_speed_down_mps", True),
+    ("max_acc_xy_mps2", "max_acc_xy_mps2", True),
+    ("tracking_error_m", "tracking_error_m", False),
+)
+"""The limits a vehicle profile gives, and which way a scenario may tighten each."""
+
+_MASS_REL_TOL = 1e-9
+
+
+def _apply_vehicle(
+    model: ScenarioModel, reasons: list[Reason]
+) -> tuple[ScenarioModel, VehicleProfile | None]:
+    """The model with the named vehicle profile's mass and limits filled in where not given.
+
+    A given limit may be tighter than the profile's, never beyond it (a larger thrust, tilt,
+    speed or acceleration, a smaller minimum thrust or tracking budget): each is a reason naming
+    the field and the profile's value.  A given mass must be the profile's.  The returned model
+    is what the plan stores, so that a stored scenario carries its effective limits.
+    """
+    if model.vehicle is None:
+        return model, None
+    try:
+        profile = load_profile(model.vehicle)
+    except VehicleProfileError as e:
+        field = "vehicle" if e.field in ("file", "name") else f"vehicle ({e.field})"
+        reasons.append(Reason(field, e.problem, "name a profile in firmware_sim/vehicle_profiles/"))
+        return model, None
+    if model.dim != 3:
+        reasons.append(
+            Reason("vehicle", "vehicle profiles are 3-D multirotors", "use dim 3, or omit vehicle")
+        )
+        return model, profile
+    lim = model.limits
+    given = lim.model_fields_set
+    update: dict[str, Any] = {}
+    for key, attr, cap_above in _PROFILE_CAPS:
+        mine = float(getattr(profile, attr))
+        if key not in given:
+            update[key] = mine
+            continue
+        value = float(getattr(lim, key))
+        beyond = value > mine if cap_above else value < mine
+        if beyond:
+            word = "above" if cap_above else "below"
+            reasons.append(
+                Reason(
+                    f"limits.{key}",
+                    f"{value:g} is {word} vehicle {profile.name!r}'s {mine:g}: the vehicle cannot "
+                    "follow a plan beyond its profile",
+                    f"give at most {mine:g}" if cap_above else f"give at least {mine:g}",
+                )
+            )
+    if lim.max_force_N is not None:
+        reasons.append(Reason("limits.max_force_N", "is for dim 2", "omit it (3-D uses thrust)"))
+    agents_update: dict[str, Any] = {}
+    if model.agents.mass_kg is None:
+        agents_update["mass_kg"] = profile.mass_kg
+    elif abs(model.agents.mass_kg - profile.mass_kg) > _MASS_REL_TOL * profile.mass_kg:
+        reasons.append(
+            Reason(
+                "agents.mass_kg",
+                f"{model.agents.mass_kg:g} kg is not vehicle {profile.name!r}'s mass "
+                f"{profile.mass_kg:g} kg",
+                "omit agents.mass_kg (the profile gives it)",
+            )
+        )
+    new_limits = LimitsModel.model_validate({**lim.model_dump(exclude_none=True), **update})
+    new_agents = model.agents.model_copy(update=agents_update)
+    return model.model_copy(update={"limits": new_limits, "agents": new_agents}), profile
+
+
 def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:
     """The actuator and spacing limits; force in 2-D, thrust (able to hover) in 3-D."""
     lim = model.limits
@@ -658,7 +803,7 @@ def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:
     else:
         if lim.max_thrust_N is None or lim.min_thrust_N is None:
             reasons.append(Reason("limits", "3-D needs max_thrust_N and min_thrust_N", "give both"))
-        else:
+        elif model.agents.mass_kg is not None:
             mass = model.agents.mass_kg
             hover = mass * GRAVITY_MPS2
             if not lim.min_thrust_N < hover < lim.max_thrust_N:
@@ -674,6 +819,12 @@ def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:
             reasons.append(
                 Reason("limits.max_force_N", "is for dim 2", "use max_thrust_N and min_thrust_N")
             )
+    if model.dim == 2:
+        for key in ("max_speed_up_mps", "max_speed_down_mps"):
+            if getattr(lim, key) is not None:
+                reasons.append(
+                    Reason(f"limits.{key}", "vertical speed limits are for dim 3", "remove it")
+                )
     if lim.max_separation_m is not None and lim.max_separation_m <= min_sep:
         reasons.append(
             Reason("limits.max_separation_m", "must exceed min_separation_m", "raise it")
@@ -687,6 +838,10 @@ def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:
         min_separation_m=min_sep,
         max_separation_m=lim.max_separation_m,
         tracking_error_m=lim.tracking_error_m,
+        max_speed_xy_mps=lim.max_speed_xy_mps,
+        max_speed_up_mps=lim.max_speed_up_mps if model.dim == 3 else None,
+        max_speed_down_mps=lim.max_speed_down_mps if model.dim == 3 else None,
+        max_acc_xy_mps2=lim.max_acc_xy_mps2,
     )
 
 
@@ -957,6 +1112,11 @@ def load_scenario(
         _refuse_unresolved(raw)
     model = _validated_model(raw, caps)
     reasons: list[Reason] = []
+    model, vehicle = _apply_vehicle(model, reasons)
+    if model.agents.mass_kg is None and model.vehicle is None:
+        reasons.append(
+            Reason("agents.mass_kg", "required", "give the agents' mass, or name a vehicle profile")
+        )
     boxes = _boxes(model, reasons)
     limits = _limits(model, reasons)
     world = _world(model, reasons)
@@ -966,11 +1126,17 @@ def load_scenario(
         route = _route(model, boxes, reasons)
         _route_reasons(route, boxes, reasons)
     _boxes_in_world(world, boxes, route, model.agents.radius_m + limits.tracking_error_m, reasons)
+    takeoff = _takeoff(model, boxes, positions, world, reasons)
+    end = model.end or "hold"
+    if end != "hold" and model.dim != 3:
+        reasons.append(
+            Reason("end", f"{model.end!r} is for dim 3 (a 2-D fleet holds)", 'give "hold"')
+        )
     if reasons:
         raise ScenarioError(reasons)
     assert positions is not None and stats is not None and boxes.start_ok
     assert boxes.start_center is not None and boxes.start_size is not None
-    assert boxes.goal_center is not None
+    assert boxes.goal_center is not None and model.agents.mass_kg is not None
     return Scenario(
         name=model.name,
         dim=model.dim,
@@ -986,7 +1152,68 @@ def load_scenario(
         document=model.model_dump(mode="json", exclude_none=True),
         stats=stats,
         initial=boxes.initial,
+        vehicle=vehicle,
+        takeoff=takeoff,
+        end=end,
     )
+
+
+def floor_z_m(world: World) -> float | None:
+    """The domain's floor (its lower z bound), m, or None without one (2-D, no domain, or no
+    z range)."""
+    dom = world.domain
+    if world.dim != 3 or dom is None or dom.z_range is None:
+        return None
+    return float(dom.z_range[0])
+
+
+def _takeoff(
+    model: ScenarioModel,
+    boxes: _Boxes,
+    positions: np.ndarray | None,
+    world: World,
+    reasons: list[Reason],
+) -> TakeoffSpec | None:
+    """The take-off's ground and timing: a first mission in 3-D, its ground not below the
+    domain's floor, every agent of the reference configuration above it."""
+    tk = model.takeoff
+    if tk is None:
+        return None
+    if model.dim != 3:
+        reasons.append(Reason("takeoff", "is for dim 3", "remove it"))
+        return None
+    if boxes.initial is not None or isinstance(model.start, ChainedStart):
+        reasons.append(
+            Reason(
+                "takeoff",
+                "a chained mission starts where the fleet is, in the air: a take-off is the "
+                "first mission's",
+                "remove takeoff",
+            )
+        )
+        return None
+    floor = floor_z_m(world)
+    ground = tk.ground_z_m if tk.ground_z_m is not None else (floor or 0.0)
+    if floor is not None and ground < floor:
+        reasons.append(
+            Reason(
+                "takeoff.ground_z_m",
+                f"{ground:g} m is below the domain's floor {floor:g} m",
+                "give the ground's height, at or above domain.z_range[0]",
+            )
+        )
+    if positions is not None and len(positions):
+        lowest = float(np.min(positions[:, 2]))
+        if lowest - ground < MIN_PHASE_MOTION_M:
+            reasons.append(
+                Reason(
+                    "takeoff.ground_z_m",
+                    f"the lowest agent's reference height {lowest:g} m is not above the ground "
+                    f"{ground:g} m: there is nothing to climb",
+                    "give the start box (the configuration after take-off) above the ground",
+                )
+            )
+    return TakeoffSpec(ground, tk.duration_s, tk.profile or model.profile)
 
 
 def _unresolved_reason(mission: Any) -> Reason:

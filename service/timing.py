@@ -14,6 +14,14 @@ So the limits give closed forms once the peak of A over the phase and the swarm 
   |A_xy| u <= tan(theta_max) (A_z u + g), i.e. for
   u <= tan(theta_max) g / (|A_xy| - tan(theta_max) A_z) where that denominator is positive.
 
+Speed and acceleration limits (a vehicle's controller's, :class:`service.scenario.Limits`)
+follow the same scaling: velocities scale as 1/T, so with V(tau) the unit-duration velocity,
+horizontal speed |V_xy| / T <= v_xy gives T >= max |V_xy| / v_xy, the climb rate V_z / T <= v_up
+gives T >= max V_z / v_up, the descent rate T >= max (-V_z) / v_down, and the horizontal
+acceleration |A_xy| / T^2 <= a_xy gives T >= sqrt(max |A_xy| / a_xy).  Each of these quantities
+is convex (a norm of an affine function of X) or affine in X, so the hull vertices give its
+maximum over the swarm; the phase's T* is the largest of all.
+
 The peak over the swarm is taken at a superset of the convex hull's vertices
 (:func:`service.swarm.hull_vertices`; |A_i| is convex in X_i, so this is exact whatever the
 swarm's shape, flat or not, and independent of N) and over tau on a fine grid; the certificate
@@ -48,6 +56,9 @@ class PhaseTiming:
     """Index into the hull vertices of the agent that sets T*, or -1."""
     binding_tau: float
     """Normalised time of the binding peak, 1."""
+    binding: str = ""
+    """Which limit sets T*: ``force``, ``thrust`` (upper, lower or tilt), ``speed_xy``,
+    ``speed_up``, ``speed_down`` or ``acc_xy``; empty when the phase does not move."""
 
 
 def unit_accelerations(unit_map: MotionMap, hull_X: np.ndarray) -> np.ndarray:
@@ -89,7 +100,8 @@ def minimum_duration_2d(A: np.ndarray, mass_kg: float, max_force_N: float) -> Ph
     peak = float(mag[k, h])
     if peak <= 0.0:
         return PhaseTiming(0.0, -1, 0.0)
-    return PhaseTiming(math.sqrt(mass_kg * peak / max_force_N), int(h), k / (mag.shape[0] - 1))
+    T = math.sqrt(mass_kg * peak / max_force_N)
+    return PhaseTiming(T, int(h), k / (mag.shape[0] - 1), "force")
 
 
 def minimum_duration_3d(
@@ -126,4 +138,61 @@ def minimum_duration_3d(
     umin = float(u[k, h])
     if not math.isfinite(umin):
         return PhaseTiming(0.0, -1, 0.0)
-    return PhaseTiming(1.0 / math.sqrt(umin), int(h), k / (u.shape[0] - 1))
+    return PhaseTiming(1.0 / math.sqrt(umin), int(h), k / (u.shape[0] - 1), "thrust")
+
+
+def unit_phase_velocities(unit_map: MotionMap, k: int, hull_X: np.ndarray) -> np.ndarray:
+    """V_k(tau) of phase k at unit duration, at the hull vertices, on the timing's tau grid.
+
+    unit_map: the map with every phase's duration set to 1 s; k: the phase's index.
+    hull_X: hull vertices' reference positions, m, shape (H, dim).
+    Returns velocities, m/s (at T = 1 s), shape (TAU_SAMPLES + 1, H, dim).
+    """
+    tau = np.linspace(0.0, 1.0, TAU_SAMPLES + 1)
+    inner = np.clip(tau, 1e-12, 1.0 - 1e-12)
+    t0 = unit_map.phases[k].t0_s
+    return phase_state(unit_map, k, t0 + inner).apply(hull_X)[1]
+
+
+def minimum_duration_kinematic(
+    V: np.ndarray,
+    A: np.ndarray,
+    *,
+    max_speed_xy_mps: float | None,
+    max_speed_up_mps: float | None,
+    max_speed_down_mps: float | None,
+    max_acc_xy_mps2: float | None,
+) -> PhaseTiming:
+    """T* of a phase under the speed and acceleration limits (module doc).
+
+    V: unit-duration velocities, m/s, shape (K, H, dim); A: unit-duration accelerations, m/s^2,
+    shape (K, H, dim); the limits in m/s and m/s^2, None for none (vertical ones: 3-D only).
+    Returns the largest of the limits' minimum durations, with what binds it.
+    """
+    best = PhaseTiming(0.0, -1, 0.0)
+    K = V.shape[0]
+    candidates: list[tuple[str, np.ndarray, float | None, bool]] = [
+        ("speed_xy", np.linalg.norm(V[..., :2], axis=-1), max_speed_xy_mps, False),
+        ("acc_xy", np.linalg.norm(A[..., :2], axis=-1), max_acc_xy_mps2, True),
+    ]
+    if V.shape[-1] == 3:
+        candidates += [
+            ("speed_up", V[..., 2], max_speed_up_mps, False),
+            ("speed_down", -V[..., 2], max_speed_down_mps, False),
+        ]
+    for name, values, limit, squared in candidates:
+        if limit is None or values.size == 0:
+            continue
+        k, h = np.unravel_index(int(np.argmax(values)), values.shape)
+        peak = float(values[k, h])
+        if peak <= 0.0:
+            continue
+        duration = math.sqrt(peak / limit) if squared else peak / limit
+        if duration > best.min_duration_s:
+            best = PhaseTiming(duration, int(h), k / (K - 1), name)
+    return best
+
+
+def slowest(a: PhaseTiming, b: PhaseTiming) -> PhaseTiming:
+    """The timing with the longer minimum duration (a on ties)."""
+    return b if b.min_duration_s > a.min_duration_s else a

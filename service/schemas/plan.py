@@ -112,17 +112,25 @@ class MotionMapDoc(_Wire):
     """
 
     format: Literal["continuum-fleet/motion-map"] = Field(description="Always " + MAP_FORMAT)
-    version: Literal[1, 2, 3] = Field(
+    version: Literal[1, 2, 3, 4] = Field(
         description="Map layout version: 1, or 2 when a phase carries a brake (``brake_s2``), or "
         "3 when the map starts away from its reference pose (``start``; every phase then carries "
-        "``brake_s2``)."
+        "``brake_s2``), or 4 when the map ends with a landing (``end``; ``start`` optional, every "
+        "phase carries ``brake_s2``)."
     )
     dim: Literal[2, 3] = Field(description="Spatial dimension.")
     reference: MapReferenceDoc = Field(description="The reference box pose.")
     start: BoxPoseDoc | None = Field(
         None,
-        description="Map version 3 only: the first pose (phases[0].from), where the fleet is when "
-        "the map starts (a chained mission, or a resume after a stop).",
+        description="Map versions 3 and 4 only: the first pose (phases[0].from), where the fleet "
+        "is when the map starts (a chained mission, a resume after a stop, or a take-off from the "
+        "ground).",
+    )
+    end: Literal["hold", "land"] | None = Field(
+        None,
+        description="Map version 4 only: what happens after the last phase, ``land`` (each "
+        "vehicle's autopilot lands from the map's final pose, a certified descent to just above "
+        "the ground); absent: ``hold`` the final pose.",
     )
     phases: list[MapPhaseDoc] = Field(description="The phases in time order, contiguous.")
 
@@ -144,7 +152,8 @@ class ViolationDoc(_Wire):
 
     constraint: str = Field(
         description="Which: separation, max_separation, fold, force, max_thrust, min_thrust, "
-        "tilt, obstacle, domain, goal, consistency, finite, ..."
+        "tilt, speed_xy, speed_up, speed_down, acc_xy, obstacle, domain, goal, consistency, "
+        "finite, ..."
     )
     status: Literal["violated", "unproven"] = Field(description="``violated`` or ``unproven``.")
     value: Figure = Field(description="The worst value found, unit of the constraint (m, N, 1).")
@@ -200,6 +209,21 @@ class CertificateDoc(_Wire):
     evaluations: int = Field(description="Samples the proofs used, count.")
     phases: list[PhaseFiguresDoc] = Field(description="Per-phase actuator figures.")
     violations: list[ViolationDoc] = Field(description="Empty when ok.")
+    max_speed_xy_mps: Figure = Field(
+        None,
+        description="Proven largest horizontal speed, m/s (only with limits.max_speed_xy_mps).",
+    )
+    max_speed_up_mps: Figure = Field(
+        None, description="Proven largest climb rate, m/s (only with limits.max_speed_up_mps)."
+    )
+    max_speed_down_mps: Figure = Field(
+        None, description="Proven largest descent rate, m/s (only with limits.max_speed_down_mps)."
+    )
+    max_acc_xy_mps2: Figure = Field(
+        None,
+        description="Proven largest horizontal acceleration, m/s^2 (only with "
+        "limits.max_acc_xy_mps2).",
+    )
 
 
 # -- the plan document ------------------------------------------------------------------------

@@ -58,6 +58,10 @@ RANGES: dict[str, Range] = {
     "mass": Range(1e-3, 1e4, "kg", "give a vehicle mass between 1 g and 10 t"),
     "force": Range(1e-3, 1e7, "N", "give a force or thrust between 1 mN and 10 MN"),
     "min_thrust": Range(0.0, 1e7, "N", "give a thrust between 0 and 10 MN"),
+    "speed": Range(1e-3, 1e6, "m/s", "give a speed limit between 1 mm/s and 1000 km/s"),
+    "acceleration": Range(
+        1e-3, 1e10, "m/s^2", "give an acceleration limit between 1e-3 and 1e10 m/s^2"
+    ),
     "duration": Range(
         1e-3,
         1e6,
@@ -98,6 +102,11 @@ FIELD_RANGE: dict[str, str] = {
     "max_force_N": "force",
     "max_thrust_N": "force",
     "min_thrust_N": "min_thrust",
+    "max_speed_xy_mps": "speed",
+    "max_speed_up_mps": "speed",
+    "max_speed_down_mps": "speed",
+    "max_acc_xy_mps2": "acceleration",
+    "ground_z_m": "coordinate",
     "duration_s": "duration",
     "yaw_deg": "yaw",
     "scale": "scale",
@@ -152,6 +161,8 @@ ScaleVector = Annotated[list[ScaleFactor], Field(min_length=2, max_length=3)]
 Point2 = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 Interval = Annotated[list[Coordinate], Field(min_length=2, max_length=2)]
 ProfileName = Literal["cycloid", "min_jerk"]
+VehicleName = Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[a-z0-9][a-z0-9_]*$")]
+"""A vehicle profile's name (``firmware_sim/vehicle_profiles/<name>.json``)."""
 
 MAX_GENERATED_AGENTS = 10_000_000
 """Largest ``agents.generate.count`` (a server may cap lower: its ``max_agents`` setting)."""
@@ -176,7 +187,7 @@ class Agents(_Strict):
     positions: list[Vector] | None = None
     generate: AgentGeneration | None = None
     radius_m: Length
-    mass_kg: Annotated[float, _bounded("mass")]
+    mass_kg: Annotated[float, _bounded("mass")] | None = None
 
     @model_validator(mode="after")
     def _one_source(self) -> Agents:
@@ -186,7 +197,9 @@ class Agents(_Strict):
 
 
 class Limits(_Strict):
-    """Actuator and spacing limits.  2-D: max_force_N; 3-D: min_thrust_N and max_thrust_N."""
+    """Actuator, kinematic and spacing limits.  2-D: max_force_N; 3-D: min_thrust_N and
+    max_thrust_N (or a ``vehicle`` profile's).  The speed and acceleration limits are optional
+    (none: unlimited); ``max_speed_up_mps`` and ``max_speed_down_mps`` are 3-D only."""
 
     max_force_N: Force | None = None
     max_thrust_N: Force | None = None
@@ -195,6 +208,21 @@ class Limits(_Strict):
     min_separation_m: Length | None = None
     max_separation_m: Length | None = None
     tracking_error_m: Annotated[float, _bounded("tracking")] = 0.0
+    max_speed_xy_mps: Annotated[float, _bounded("speed")] | None = None
+    max_speed_up_mps: Annotated[float, _bounded("speed")] | None = None
+    max_speed_down_mps: Annotated[float, _bounded("speed")] | None = None
+    max_acc_xy_mps2: Annotated[float, _bounded("acceleration")] | None = None
+
+
+class Takeoff(_Strict):
+    """A take-off from the ground (docs/scenario.md, "Take-off and landing"): the map starts at
+    the ground configuration (the reference configuration translated straight down until its
+    lowest agent is at ``ground_z_m``, m; default the domain's floor, or 0) and climbs to the
+    start box, at minimum time unless ``duration_s`` (s) is given."""
+
+    ground_z_m: Coordinate | None = None
+    duration_s: Duration | None = None
+    profile: ProfileName | None = None
 
 
 class Box(_Strict):
@@ -313,3 +341,7 @@ class ScenarioModel(_Strict):
     domain: Domain | None = None
     profile: ProfileName = "cycloid"
     route: list[RoutePhase] | None = None
+    vehicle: VehicleName | None = None
+    takeoff: Takeoff | None = None
+    end: Literal["hold", "land"] | None = None
+    """What happens after the route: ``hold`` (the default, also when absent) or ``land``."""

@@ -1,0 +1,224 @@
+"""Vehicle profiles: what a real vehicle type's controller can follow, and how well it tracks.
+
+A profile is a JSON file per vehicle type, ``firmware_sim/vehicle_profiles/<name>.json``, named
+by a scenario's ``"vehicle": "<name>"``.  It holds the airframe's mass and total thrust, its
+autopilot's limits (PX4's tilt, velocity and acceleration limits), the tracking budget that the
+certificate inflates every clearance and separation by, the autopilot parameters the figures come
+from, and how the budget was measured.  The planner takes a scenario's limits from it where the
+scenario does not give them, and refuses limits beyond it (:mod:`service.scenario`); the bridge
+reads the thrust from it.
+
+The file (``format`` ``continuum-fleet/vehicle-profile``, ``version`` 1)::
+
+    {"format": "continuum-fleet/vehicle-profile", "version": 1,
+     "name": "px4_sih_quadx", "description": "...",
+     "mass_kg": 1.0, "max_thrust_N": 20.0, "min_thrust_N": 2.4, "max_tilt_deg": 45.0,
+     "max_speed_xy_mps": 12.0, "max_speed_up_mps": 3.0, "max_speed_down_mps": 1.5,
+     "max_acc_xy_mps2": 3.0, "tracking_error_m": 1.0,
+     "params": {"SIH_MASS": 1.0, ...}, "budget_source": "..."}
+
+Every key is required except ``description``; unknown keys are refused.  Numbers are finite,
+lengths and limits > 0, the tilt in (0, 90) deg, the thrust range must hover the mass
+(min < m g < max), the budget >= 0.  This module is numpy-free and imports nothing of the
+server, so that a bridge or vehicle process can load a profile.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+PROFILE_FORMAT = "continuum-fleet/vehicle-profile"
+"""The ``format`` tag of a profile file."""
+
+PROFILE_VERSION = 1
+"""The profile file layout version."""
+
+PROFILES_DIR = Path(__file__).resolve().parent / "vehicle_profiles"
+"""Where named profiles live: ``<name>.json``."""
+
+GRAVITY_MPS2 = 9.80665
+"""Standard gravity, m/s^2 (the thrust range must hover the mass)."""
+
+NAME_PATTERN = re.compile(r"^[a-z0-9][a-z0-9_]{0,63}$")
+"""A profile's name: lower-case letters, digits and underscores (it is a file name)."""
+
+_NUMBERS = (
+    "mass_kg",
+    "max_thrust_N",
+    "min_thrust_N",
+    "max_tilt_deg",
+    "max_speed_xy_mps",
+    "max_speed_up_mps",
+    "max_speed_down_mps",
+    "max_acc_xy_mps2",
+    "tracking_error_m",
+)
+_REQUIRED = frozenset({"format", "version", "name", "params", "budget_source", *_NUMBERS})
+_OPTIONAL = frozenset({"description"})
+
+
+class VehicleProfileError(ValueError):
+    """A profile cannot be found or is malformed; :attr:`field` names the offending key."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"{field}: {problem}")
+        self.field = field
+        """The key at fault (``file`` for the file itself)."""
+        self.problem = problem
+        """What is wrong with it."""
+
+
+@dataclass(frozen=True)
+class VehicleProfile:
+    """What one vehicle type can follow (SI units)."""
+
+    name: str
+    """The profile's name (its file's stem)."""
+    mass_kg: float
+    """The airframe's mass, kg."""
+    max_thrust_N: float
+    """The airframe's total maximum thrust (every rotor at full thrust), N."""
+    min_thrust_N: float
+    """The smallest total thrust the controller commands in flight, N."""
+    max_tilt_deg: float
+    """Largest tilt of the thrust from the vertical the controller allows, deg."""
+    max_speed_xy_mps: float
+    """Largest horizontal speed the position controller commands, m/s."""
+    max_speed_up_mps: float
+    """Largest climb rate, m/s."""
+    max_speed_down_mps: float
+    """Largest descent rate, m/s."""
+    max_acc_xy_mps2: float
+    """Largest horizontal acceleration the position controller commands, m/s^2."""
+    tracking_error_m: float
+    """The tracking budget: how far the vehicle may stray from a plan within these limits, m."""
+    params: dict[str, float]
+    """The autopilot parameters (name: value) the figures come from."""
+    budget_source: str
+    """How the tracking budget was found (measured, provisional, by what)."""
+    description: str = ""
+    """What the profile is for."""
+
+    @property
+    def hover_thrust_N(self) -> float:
+        """m g, N."""
+        return self.mass_kg * GRAVITY_MPS2
+
+
+def profile_path(name: str) -> Path:
+    """The file of the named profile (raises :class:`VehicleProfileError` for a bad name)."""
+    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+        raise VehicleProfileError(
+            "name",
+            f"{name!r} is not a profile name (lower-case letters, digits and underscores)",
+        )
+    return PROFILES_DIR / f"{name}.json"
+
+
+def profile_names() -> list[str]:
+    """The names of the profiles shipped in :data:`PROFILES_DIR`, sorted."""
+    return sorted(p.stem for p in PROFILES_DIR.glob("*.json"))
+
+
+def load_profile(name_or_path: str | Path) -> VehicleProfile:
+    """A profile by name (``px4_sih_quadx``: :data:`PROFILES_DIR`) or by file path.
+
+    A string without a path separator and without a ``.json`` suffix is a name; anything else a
+    path.  Raises :class:`VehicleProfileError` naming the field: ``file`` when it cannot be read
+    or is not JSON (an unknown name lists the known ones), the key otherwise.
+    """
+    text = str(name_or_path)
+    by_name = isinstance(name_or_path, str) and "/" not in text and not text.endswith(".json")
+    path = profile_path(text) if by_name else Path(name_or_path)
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"), parse_constant=_refuse_constant)
+    except FileNotFoundError:
+        known = ", ".join(profile_names()) or "none"
+        what = f"no vehicle profile {text!r}" if by_name else f"no profile file {text}"
+        raise VehicleProfileError("file", f"{what} (known profiles: {known})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise VehicleProfileError("file", f"cannot read {path.name}: {e}") from None
+    except ValueError as e:  # JSONDecodeError, or NaN/Infinity
+        raise VehicleProfileError("file", f"{path.name} is not valid JSON: {e}") from None
+    profile = profile_from_dict(raw)
+    if by_name and profile.name != text:
+        raise VehicleProfileError(
+            "name", f"the file {path.name} names the profile {profile.name!r}, not {text!r}"
+        )
+    return profile
+
+
+def _refuse_constant(name: str) -> float:
+    raise ValueError(f"{name} is not a finite number")
+
+
+def _number(raw: dict[str, Any], key: str) -> float:
+    v = raw[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+        raise VehicleProfileError(key, f"expected a finite number, got {v!r}")
+    return float(v)
+
+
+def profile_from_dict(raw: Any) -> VehicleProfile:
+    """Validate a decoded profile file (module doc); raises :class:`VehicleProfileError`."""
+    if not isinstance(raw, dict):
+        raise VehicleProfileError("file", "a vehicle profile must be a JSON object")
+    missing = sorted(_REQUIRED - set(raw))
+    if missing:
+        raise VehicleProfileError(missing[0], "required (missing: " + ", ".join(missing) + ")")
+    extra = sorted(set(raw) - _REQUIRED - _OPTIONAL)
+    if extra:
+        raise VehicleProfileError(extra[0], "unknown key (a typo?)")
+    if raw["format"] != PROFILE_FORMAT:
+        raise VehicleProfileError("format", f"expected {PROFILE_FORMAT!r}, got {raw['format']!r}")
+    if raw["version"] != PROFILE_VERSION or isinstance(raw["version"], bool):
+        raise VehicleProfileError(
+            "version", f"version {raw['version']!r} is not supported (this build reads 1)"
+        )
+    name = raw["name"]
+    if not isinstance(name, str) or not NAME_PATTERN.match(name):
+        raise VehicleProfileError(
+            "name", f"{name!r} is not a profile name (lower-case letters, digits, underscores)"
+        )
+    nums = {key: _number(raw, key) for key in _NUMBERS}
+    for key in _NUMBERS:
+        if key in ("tracking_error_m", "min_thrust_N"):
+            if nums[key] < 0.0:
+                raise VehicleProfileError(key, f"must be >= 0, got {nums[key]!r}")
+        elif nums[key] <= 0.0:
+            raise VehicleProfileError(key, f"must be > 0, got {nums[key]!r}")
+    if not nums["max_tilt_deg"] < 90.0:
+        raise VehicleProfileError(
+            "max_tilt_deg", f"must be below 90 deg, got {nums['max_tilt_deg']}"
+        )
+    hover = nums["mass_kg"] * GRAVITY_MPS2
+    if not nums["min_thrust_N"] < hover < nums["max_thrust_N"]:
+        raise VehicleProfileError(
+            "max_thrust_N",
+            f"the thrust range [{nums['min_thrust_N']:g}, {nums['max_thrust_N']:g}] N cannot "
+            f"hover {nums['mass_kg']:g} kg (needs {hover:.4g} N strictly inside)",
+        )
+    params = raw["params"]
+    if not isinstance(params, dict) or not params:
+        raise VehicleProfileError("params", "expected an object of parameter names and values")
+    for key, v in params.items():
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise VehicleProfileError(f"params.{key}", f"expected a finite number, got {v!r}")
+    source = raw["budget_source"]
+    if not isinstance(source, str) or not source.strip():
+        raise VehicleProfileError("budget_source", "say how the tracking budget was found")
+    description = raw.get("description", "")
+    if not isinstance(description, str):
+        raise VehicleProfileError("description", "expected text")
+    return VehicleProfile(
+        name=name,
+        params={str(k): float(v) for k, v in params.items()},
+        budget_source=source,
+        description=description,
+        **nums,
+    )

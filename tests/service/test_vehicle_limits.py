@@ -1,0 +1,263 @@
+"""A scenario's ``vehicle``: limits from its profile, refused beyond it; speed and acceleration
+limits in the minimum-time timing and in the certificate."""
+
+import copy
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from firmware_sim.evaluator import affine_state
+from firmware_sim.vehicle_profile import load_profile
+from service.certificate import certify
+from service.errors import ScenarioError
+from service.planner import plan
+from service.route_timing import build_map, route_poses
+from service.scenario import load_scenario
+
+PX4 = load_profile("px4_sih_quadx")
+
+
+def scenario(**limits: Any) -> dict[str, Any]:
+    """Four PX4 quadcopters 5 m apart at 10 m, flown 40 m east (minimum time)."""
+    return {
+        "name": "vehicle",
+        "dim": 3,
+        "vehicle": "px4_sih_quadx",
+        "agents": {
+            "positions": [[-2.5, -2.5, 10.0], [2.5, -2.5, 10.0], [-2.5, 2.5, 10.0], [2.5, 2.5, 10]],
+            "radius_m": 0.25,
+        },
+        "limits": {"min_separation_m": 0.5, **limits},
+        "start": {"center": [0.0, 0.0, 10.0], "size": [6.0, 6.0, 0.5]},
+        "goal": {"center": [40.0, 0.0, 10.0]},
+        "domain": {"polygon": [[-20, -20], [80, -20], [80, 20], [-20, 20]], "z_range": [0, 50]},
+        "route": [{"name": "east", "move_to": [40.0, 0.0, 10.0]}],
+    }
+
+
+def test_the_profile_fills_the_limits_and_the_mass_and_the_document_keeps_them() -> None:
+    sc = load_scenario(scenario())
+    lim = sc.limits
+    assert sc.vehicle == PX4 and sc.mass_kg == PX4.mass_kg
+    assert (lim.max_thrust_N, lim.min_thrust_N) == (PX4.max_thrust_N, PX4.min_thrust_N)
+    assert lim.max_tilt_rad == pytest.approx(math.radians(PX4.max_tilt_deg))
+    assert lim.max_speed_xy_mps == PX4.max_speed_xy_mps
+    assert (lim.max_speed_up_mps, lim.max_speed_down_mps) == (
+        PX4.max_speed_up_mps,
+        PX4.max_speed_down_mps,
+    )
+    assert lim.max_acc_xy_mps2 == PX4.max_acc_xy_mps2
+    assert lim.tracking_error_m == PX4.tracking_error_m
+    doc = sc.document
+    assert doc["agents"]["mass_kg"] == PX4.mass_kg
+    assert doc["limits"]["max_speed_xy_mps"] == PX4.max_speed_xy_mps
+    again = load_scenario(doc)  # a stored plan's scenario reads back to the same limits
+    assert again.limits == lim and again.document == doc
+
+
+CAPS = [
+    ("max_thrust_N", PX4.max_thrust_N * 1.01, PX4.max_thrust_N * 0.9, "at most"),
+    ("min_thrust_N", PX4.min_thrust_N * 0.5, PX4.min_thrust_N * 1.5, "at least"),
+    ("max_tilt_deg", PX4.max_tilt_deg + 1.0, PX4.max_tilt_deg - 10.0, "at most"),
+    ("max_speed_xy_mps", PX4.max_speed_xy_mps + 0.5, 2.0, "at most"),
+    ("max_speed_up_mps", PX4.max_speed_up_mps + 0.5, 1.0, "at most"),
+    ("max_speed_down_mps", PX4.max_speed_down_mps + 0.5, 0.5, "at most"),
+    ("max_acc_xy_mps2", PX4.max_acc_xy_mps2 + 0.5, 1.0, "at most"),
+    ("tracking_error_m", PX4.tracking_error_m / 2, PX4.tracking_error_m * 1.2, "at least"),
+]
+
+
+@pytest.mark.parametrize(("key", "beyond", "within", "fix"), CAPS, ids=[c[0] for c in CAPS])
+def test_a_limit_beyond_the_profile_is_refused_naming_the_field_and_its_value(
+    key: str, beyond: float, within: float, fix: str
+) -> None:
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(scenario(**{key: beyond}))
+    (r,) = [r for r in e.value.reasons if r.field == f"limits.{key}"]
+    mine = getattr(PX4, key)
+    assert f"{mine:g}" in r.message and "px4_sih_quadx" in r.message
+    assert r.fix == f"give {fix} {mine:g}"
+    tighter = load_scenario(scenario(**{key: within}))  # tighter than the profile: accepted
+    got = getattr(tighter.limits, key if key != "max_tilt_deg" else "max_tilt_rad")
+    assert got == pytest.approx(within if key != "max_tilt_deg" else math.radians(within))
+
+
+def test_a_mass_other_than_the_profile_s_is_refused() -> None:
+    raw = scenario()
+    raw["agents"]["mass_kg"] = PX4.mass_kg * 1.5
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(raw)
+    assert [r.field for r in e.value.reasons] == ["agents.mass_kg"]
+    raw["agents"]["mass_kg"] = PX4.mass_kg
+    assert load_scenario(raw).mass_kg == PX4.mass_kg
+
+
+def test_an_unknown_vehicle_and_a_2d_vehicle_are_refused() -> None:
+    raw = scenario()
+    raw["vehicle"] = "no_such_vehicle"
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(raw)
+    assert "vehicle" in [r.field for r in e.value.reasons]
+    assert any("px4_sih_quadx" in r.message for r in e.value.reasons)
+    flat = {
+        "name": "flat",
+        "dim": 2,
+        "vehicle": "px4_sih_quadx",
+        "agents": {"positions": [[0, 0]], "radius_m": 0.1},
+        "limits": {"max_force_N": 2.0},
+        "start": {"center": [0, 0], "size": [1, 1]},
+        "goal": {"center": [5, 0]},
+        "route": [{"move_to": [5, 0]}],
+    }
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(flat)
+    assert "vehicle" in [r.field for r in e.value.reasons]
+
+
+def test_without_a_vehicle_the_mass_is_required() -> None:
+    raw = scenario()
+    del raw["vehicle"]
+    raw["limits"].update(min_thrust_N=2.0, max_thrust_N=20.0)
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(raw)
+    assert [r.field for r in e.value.reasons] == ["agents.mass_kg"]
+
+
+def test_vertical_speed_limits_are_3d_only() -> None:
+    flat = {
+        "name": "flat",
+        "dim": 2,
+        "agents": {"positions": [[0, 0]], "radius_m": 0.1, "mass_kg": 0.2},
+        "limits": {"max_force_N": 2.0, "max_speed_up_mps": 1.0, "max_speed_xy_mps": 1.0},
+        "start": {"center": [0, 0], "size": [1, 1]},
+        "goal": {"center": [5, 0]},
+        "route": [{"move_to": [5, 0]}],
+    }
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(flat)
+    assert [r.field for r in e.value.reasons] == ["limits.max_speed_up_mps"]
+
+
+def _peaks(p) -> dict[str, float]:
+    """The flown peaks of a plan on a fine grid: horizontal speed, climb, descent, acc_xy."""
+    m = p.motion_map
+    t = np.linspace(0.0, m.duration_s, 20001)
+    _, v, a = affine_state(m, t).apply(p.scenario.positions)
+    vxy = np.linalg.norm(v[..., :2], axis=-1)
+    return {
+        "speed_xy": float(vxy.max()),
+        "speed_up": float(v[..., 2].max()),
+        "speed_down": float((-v[..., 2]).max()),
+        "acc_xy": float(np.linalg.norm(a[..., :2], axis=-1).max()),
+    }
+
+
+def test_a_cycloid_translation_at_minimum_time_meets_the_speed_limit_exactly() -> None:
+    # a cycloid's s' peaks at 2: T* = 2 l / v (speed binds: its T* exceeds the thrust's and
+    # the acceleration's, 2 pi l / T^2 <= a_max)
+    p = plan(load_scenario(scenario(max_speed_xy_mps=4.0)))
+    assert p.certificate.ok, [v.message() for v in p.certificate.violations]
+    (ph,) = p.phases
+    assert ph.timing == "minimum"
+    assert ph.min_duration_s == pytest.approx(2 * 40.0 / 4.0, rel=1e-6)
+    peaks = _peaks(p)
+    assert peaks["speed_xy"] <= 4.0
+    assert peaks["speed_xy"] == pytest.approx(4.0, rel=1e-3)
+    c = p.certificate
+    assert peaks["speed_xy"] <= c.max_speed_xy_mps <= 4.0
+    assert peaks["acc_xy"] <= c.max_acc_xy_mps2 <= PX4.max_acc_xy_mps2
+    assert c.to_dict()["max_speed_xy_mps"] == c.max_speed_xy_mps
+
+
+def test_the_acceleration_limit_binds_a_short_hop() -> None:
+    # a 2 m hop: T* = sqrt(2 pi l / a) = 2.05 s for a = 3, longer than speed's 2 l / 12
+    raw = scenario(max_acc_xy_mps2=3.0)
+    raw["route"] = [{"move_to": [2.0, 0.0, 10.0]}]
+    raw["goal"] = {"center": [2.0, 0.0, 10.0]}
+    p = plan(load_scenario(raw))
+    assert p.certificate.ok
+    assert p.phases[0].min_duration_s == pytest.approx(math.sqrt(2 * math.pi * 2.0 / 3.0), rel=1e-4)
+    assert _peaks(p)["acc_xy"] <= 3.0
+
+
+@pytest.mark.parametrize(
+    ("limit", "value", "route", "constraint"),
+    [
+        ("max_speed_xy_mps", 4.0, {"move_to": [40.0, 0.0, 10.0], "duration_s": 10.0}, "speed_xy"),
+        ("max_acc_xy_mps2", 3.0, {"move_to": [40.0, 0.0, 10.0], "duration_s": 7.0}, "acc_xy"),
+        ("max_speed_up_mps", 1.0, {"move_to": [0.0, 0.0, 30.0], "duration_s": 20.0}, "speed_up"),
+        (
+            "max_speed_down_mps",
+            0.5,
+            {"move_to": [0.0, 0.0, 5.0], "duration_s": 10.0},
+            "speed_down",
+        ),
+    ],
+)
+def test_a_hand_made_duration_too_short_is_a_violation_naming_the_limit(
+    limit: str, value: float, route: dict, constraint: str
+) -> None:
+    raw = scenario(**{limit: value})
+    raw["route"] = [route]
+    raw["goal"] = {"center": route["move_to"]}
+    p = plan(load_scenario(raw))
+    assert not p.certificate.ok
+    found = [v for v in p.certificate.violations if v.constraint == constraint]
+    assert found and found[0].status == "violated"
+    assert found[0].limit == value and found[0].value > value
+    assert f"limits.{limit}" in found[0].fix
+    # at the planner's minimum time the same route is safe
+    del raw["route"][0]["duration_s"]
+    assert plan(load_scenario(raw)).certificate.ok
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    dx=st.floats(-30.0, 30.0),
+    dy=st.floats(-15.0, 15.0),
+    dz=st.floats(-4.0, 20.0),
+    yaw=st.floats(-90.0, 90.0),
+    vxy=st.floats(0.5, 12.0),
+    vup=st.floats(0.3, 3.0),
+    vdn=st.floats(0.3, 1.5),
+    acc=st.floats(0.3, 3.0),
+)
+def test_minimum_time_meets_every_kinematic_limit_and_a_tenth_less_breaks_one(
+    dx, dy, dz, yaw, vxy, vup, vdn, acc
+) -> None:
+    if math.hypot(dx, dy) + abs(dz) + abs(yaw) < 1.0:
+        return
+    target = [dx + 20.0, dy, 10.0 + dz]
+    raw = scenario(
+        max_speed_xy_mps=vxy, max_speed_up_mps=vup, max_speed_down_mps=vdn, max_acc_xy_mps2=acc
+    )
+    raw["route"] = [{"move_to": target, "yaw_deg": yaw}]
+    raw["goal"] = {"center": target}
+    sc = load_scenario(raw)
+    p = plan(sc)
+    assert p.certificate.ok, [v.message() for v in p.certificate.violations]
+    peaks = _peaks(p)
+    limits = {"speed_xy": vxy, "speed_up": vup, "speed_down": vdn, "acc_xy": acc}
+    for name, lim in limits.items():
+        assert peaks[name] <= lim * (1 + 1e-9), name
+    # 10 % faster than the minimum time breaks a limit (kinematic or thrust)
+    T = p.motion_map.duration_s
+    m = build_map(3, route_poses(sc), [0.9 * T], ["cycloid"], reference=sc.reference_pose)
+    cert = certify(sc, m, sc.stats)
+    assert not cert.ok
+    assert {v.constraint for v in cert.violations} & {*limits, "max_thrust", "min_thrust", "tilt"}
+
+
+def test_the_kinematic_figures_are_null_without_limits() -> None:
+    raw = copy.deepcopy(scenario())
+    del raw["vehicle"]
+    raw["agents"]["mass_kg"] = 1.0
+    raw["limits"].update(min_thrust_N=2.0, max_thrust_N=20.0)
+    p = plan(load_scenario(raw))
+    d = p.certificate.to_dict()
+    assert d["max_speed_xy_mps"] is None and d["max_acc_xy_mps2"] is None
+    assert d["max_speed_up_mps"] is None and d["max_speed_down_mps"] is None
