@@ -886,7 +886,9 @@ class BridgeRunner:
             self.stats.samples_stamped_by_arrival += 1
         t = self._fleet_time(t_local)
         thrust = None
-        if self._q is not None and vt.thrust_N is not None:
+        if vt.armed is False:
+            thrust = _ZERO  # disarmed: the motors are stopped, whatever was last commanded
+        elif self._q is not None and vt.thrust_N is not None:
             thrust = thrust_vector_enu(self._q, vt.thrust_N)
         sample = self.core.telemetry(vt, t, thrust, self.receiver.current())
         if sample is not None and self._pub is not None:
