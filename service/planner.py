@@ -20,7 +20,7 @@ from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
-from service.scenario import LAND_PHASE, TAKEOFF_PHASE, Scenario
+from service.scenario import LAND_PHASE, MIN_PHASE_MOTION_M, TAKEOFF_PHASE, Scenario
 from service.stop_certificate import StopFigures, brake_rates, stop_figures, with_stop_proof
 from service.swarm import ReferenceStats
 from service.timing import TIMING_MARGIN
@@ -196,4 +196,15 @@ def _landing_pose(before: Plan) -> BoxPose:
     s_z = float(g.landed.scale[2])
     extra = s_z * (float(scenario.start.size[2]) - float(g.reference["size"][2])) / 2.0
     c = g.landed.center
-    return BoxPose((c[0], c[1], c[2] + max(extra, 0.0)), g.landed.yaw_rad, g.landed.scale)
+    z = c[2] + max(extra, 0.0)
+    if g.rest.center[2] - z < MIN_PHASE_MOTION_M:
+        raise ScenarioError(
+            Reason(
+                "end",
+                f"the goal box's lower face is already {g.floor_m:g} m floor + "
+                f"{g.clearance_m:g} m clearance (radius + tracking budget) above the ground or "
+                "lower: there is nothing to descend",
+                'give "end": "hold", or a higher goal',
+            )
+        )
+    return BoxPose((c[0], c[1], z), g.landed.yaw_rad, g.landed.scale)

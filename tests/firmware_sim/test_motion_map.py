@@ -217,3 +217,82 @@ def test_before_t0_an_agent_holds_the_explicit_first_pose() -> None:
     # the final pose of the paper map: centre (9, -4), scale (0.5, 0.45), yaw 0
     assert x == pytest.approx((9.0 + 0.25, -4.0 - 0.225), abs=1e-12)
     assert x == x0 and v == (0.0, 0.0) and a == (0.0, 0.0)
+
+
+GOLDEN_V4 = Path(__file__).parent / "golden" / "takeoff_land_map_v4.json"
+
+
+def takeoff_land_map() -> MotionMap:
+    """A 3-D map from the ground (a take-off: explicit start) to a landing (end "land")."""
+    ground = BoxPose((0.0, 0.0, 0.0), 0.0, (1.0, 1.0, 1.0))
+    ref = BoxPose((0.0, 0.0, 5.0), 0.0, (1.0, 1.0, 1.0))
+    goal = BoxPose((9.0, -4.0, 5.0), 0.0, (0.5, 0.45, 1.0))
+    landed = BoxPose((9.0, -4.0, 1.25), 0.0, (0.5, 0.45, 1.0))
+    return MotionMap(
+        3,
+        (0.0, 0.0, 5.0),
+        0.0,
+        (
+            Phase(0.0, 4.0, "cycloid", ground, ref, brake_s2=0.5),
+            Phase(4.0, 6.0, "cycloid", ref, goal, brake_s2=0.25),
+            Phase(10.0, 5.0, "min_jerk", goal, landed),
+        ),
+        start=ground,
+        end="land",
+    )
+
+
+def test_golden_wire_form_of_a_map_that_takes_off_and_lands() -> None:
+    d = takeoff_land_map().to_dict()
+    assert d["version"] == 4 and d["end"] == "land" and d["start"]["center"] == [0.0, 0.0, 0.0]
+    assert canonical(d) == GOLDEN_V4.read_bytes().strip()
+    assert MotionMap.from_dict(json.loads(GOLDEN_V4.read_bytes())) == takeoff_land_map()
+
+
+def test_a_landing_map_needs_no_start_and_a_holding_map_stays_as_before() -> None:
+    m = paper_map()
+    landing = MotionMap(m.dim, m.reference_center, m.reference_yaw_rad, m.phases, end="land")
+    d = landing.to_dict()
+    assert d["version"] == 4 and "start" not in d and d["end"] == "land"
+    assert all("brake_s2" in ph for ph in d["phases"])
+    assert MotionMap.from_dict(d) == landing
+    assert canonical(m.to_dict()) == GOLDEN.read_bytes().strip()  # hold: version 1, no end
+
+
+@settings(max_examples=50, deadline=None)
+@given(m=motion_maps())
+def test_any_map_with_end_land_round_trips(m: MotionMap) -> None:
+    import dataclasses
+
+    landing = dataclasses.replace(m, end="land")
+    back = MotionMap.from_dict(json.loads(json.dumps(landing.to_dict())))
+    assert back == landing and back.end == "land"
+    assert MotionMap.from_dict(m.to_dict()).end == "hold"
+
+
+def _v4() -> dict:
+    return copy.deepcopy(takeoff_land_map().to_dict())
+
+
+@pytest.mark.parametrize(
+    ("mutate", "message"),
+    [
+        (lambda d: d.pop("end"), "end: a version-4 map"),
+        (lambda d: d.update(end="fly"), r"end must be one of \['hold', 'land'\]"),
+        (lambda d: d.update(end=True), "end must be one of"),
+        (lambda d: d.update(version=3), r"only version 4.*end|the only one with end"),
+        (lambda d: d["phases"][2].pop("brake_s2"), r"phases\[2\]"),
+        (lambda d: d.pop("start"), r"reference pose"),
+    ],
+)
+def test_malformed_version_4_maps_are_refused_with_the_field_named(mutate, message: str) -> None:
+    d = _v4()
+    mutate(d)
+    with pytest.raises(MapFormatError, match=message):
+        MotionMap.from_dict(d)
+
+
+def test_an_unknown_end_is_refused_when_building_a_map() -> None:
+    m = paper_map()
+    with pytest.raises(MapFormatError, match="end must be one of"):
+        MotionMap(m.dim, m.reference_center, m.reference_yaw_rad, m.phases, end="crash")
