@@ -261,3 +261,28 @@ def test_the_kinematic_figures_are_null_without_limits() -> None:
     d = p.certificate.to_dict()
     assert d["max_speed_xy_mps"] is None and d["max_acc_xy_mps2"] is None
     assert d["max_speed_up_mps"] is None and d["max_speed_down_mps"] is None
+
+
+def test_the_px4_case_study_takes_off_flies_at_minimum_time_within_its_limits_and_lands() -> None:
+    from pathlib import Path
+
+    from service.commands.planning import read_json_file
+
+    path = Path(__file__).resolve().parents[2] / "examples" / "paper_case_study_3d_px4.json"
+    sc = load_scenario(read_json_file(path, "scenario", ScenarioError))
+    assert sc.vehicle == PX4 and sc.limits.tracking_error_m == PX4.tracking_error_m
+    assert sc.takeoff is not None and sc.end == "land"
+    p = plan(sc)
+    c = p.certificate
+    assert c.ok, [v.message() for v in c.violations]
+    assert all(ph.timing == "minimum" for ph in p.phases)
+    m = p.motion_map
+    assert m.end == "land" and m.phases[0].start.center[2] == 0.0  # from the ground
+    # metres, not centimetres: at least 2 budgets plus the separation between any two agents
+    assert c.min_separation_m >= sc.limits.min_separation_m
+    assert sc.stats.min_spacing_m * 0.45 >= 2 * PX4.tracking_error_m + 1.0
+    peaks = _peaks(p)
+    assert peaks["speed_xy"] <= sc.limits.max_speed_xy_mps
+    assert peaks["speed_up"] <= sc.limits.max_speed_up_mps
+    assert peaks["speed_down"] <= sc.limits.max_speed_down_mps
+    assert peaks["acc_xy"] <= sc.limits.max_acc_xy_mps2
