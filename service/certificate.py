@@ -514,8 +514,8 @@ def _ground_legs_problems(scenario: Scenario, m: MotionMap, tol: float) -> list[
 
     The take-off (``takeoff``): phase 0 climbs straight up from the ground pose (checked with the
     first pose) to the reference pose (the route's start).  The landing (``"end": "land"``): the
-    map says so, and its last phase descends straight down from the goal pose (checked by the
-    goal step).  A map that lands without the scenario asking, or the reverse, is refused."""
+    map says so (its descent from the goal is checked by the goal step).  A map that lands
+    without the scenario asking, or the reverse, is refused."""
     problems = []
     end = getattr(m, "end", "hold")
     if end != scenario.end:
@@ -535,12 +535,6 @@ def _ground_legs_problems(scenario: Scenario, m: MotionMap, tol: float) -> list[
                 f"the take-off does not climb to the start box's pose {want.to_dict()} "
                 f"(off by {off:.6g})"
             )
-    if scenario.end == "land":
-        ph = m.phases[-1]
-        if len(m.phases) < 2 or not (
-            _vertical(ph.start, ph.end) and ph.end.center[2] < ph.start.center[2]
-        ):
-            problems.append("the map's last phase is not a vertical descent (the landing)")
     return problems
 
 
@@ -1305,30 +1299,55 @@ def _prove_clearances(
         run.domain.update(value, t_s, 0, lower=True)
 
 
-def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
-    """The final box (final pose x start size) is the goal box; returns the error, m.
-
-    With ``"end": "land"`` the goal is the pose the landing descends from (the last phase's
-    start): the fleet reaches the goal box, then lands straight below it."""
-    landing = scenario.end == "land" and len(m.phases) >= 2
-    fin = m.phases[-1].start if landing else m.final_pose
+def _goal_error(scenario: Scenario, pose: BoxPose, below: bool = False) -> tuple[float, list[str]]:
+    """How far ``pose``'s box is from the goal box (m; and what differs).  below: the box may
+    lie straight below the goal (its centre's z lower), as a fleet that has begun its landing."""
     goal = scenario.goal
-    err = float(np.linalg.norm(np.asarray(fin.center) - goal.center))
+    d = np.asarray(pose.center) - goal.center
+    if below and d[-1] < 0.0:
+        d[-1] = 0.0
+    err = float(np.linalg.norm(d))
     problems = []
     if not err <= GOAL_TOL:
-        problems.append(f"the final centre {list(fin.center)} is {err:.6g} m from the goal centre")
+        problems.append(f"the final centre {list(pose.center)} is {err:.6g} m from the goal centre")
     if goal.size is not None:
-        final_size = np.asarray(fin.scale) * scenario.start.size
+        final_size = np.asarray(pose.scale) * scenario.start.size
         size_err = float(np.max(np.abs(final_size - goal.size)))
         err = max(err, size_err)
         if not size_err <= GOAL_TOL:
             problems.append(f"the final size {final_size.tolist()} differs from goal.size")
     if goal.yaw_rad is not None:
-        yaw_err = abs(math.remainder(fin.yaw_rad - goal.yaw_rad, 2 * math.pi))
+        yaw_err = abs(math.remainder(pose.yaw_rad - goal.yaw_rad, 2 * math.pi))
         if not yaw_err <= GOAL_TOL:
             problems.append(
                 f"the final yaw differs from goal.yaw_deg by {math.degrees(yaw_err):.4g} deg"
             )
+    return err, problems
+
+
+def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
+    """The final box (final pose x start size) is the goal box; returns the error, m.
+
+    With ``"end": "land"`` the map may end with vertical descents (the landing): the goal must be
+    the pose they start from, the fleet reaching the goal box and landing straight below it; a
+    map whose first pose already lies straight below the goal (a resume during the landing) may
+    descend from there."""
+    poses = [m.initial_pose] + [ph.end for ph in m.phases]
+    j = len(poses) - 1
+    if scenario.end == "land":
+        while (
+            j > 0
+            and _vertical(m.phases[j - 1].start, m.phases[j - 1].end)
+            and (m.phases[j - 1].end.center[2] < m.phases[j - 1].start.center[2])
+        ):
+            j -= 1
+    best: tuple[float, list[str], int] | None = None
+    for i in range(j, len(poses)):
+        err, problems = _goal_error(scenario, poses[i], below=i == 0 and scenario.end == "land")
+        if best is None or err < best[0]:
+            best = (err, problems, i)
+    assert best is not None
+    err, problems, i = best
     if problems:
         run.violations.append(
             Violation(
@@ -1336,8 +1355,8 @@ def _check_goal(run: _Run, scenario: Scenario, m: MotionMap) -> float:
                 "violated",
                 err,
                 GOAL_TOL,
-                m.phases[-1].t0_s if landing else m.duration_s,
-                len(m.phases) - (2 if landing else 1),
+                m.phases[i - 1].t1_s if i > 0 else 0.0,
+                max(i - 1, 0),
                 "final box",
                 "; ".join(problems) + ": end the route at the goal box",
             )

@@ -98,8 +98,9 @@ def plan(
     if scenario.end == "land":
         before = _timed(replace(scenario, end="hold"), poses, legs, brakes=False)
         landed = _landing_pose(before)
-        legs.append(_Leg(LAND_PHASE, scenario.profile, None, "end"))
-        poses.append(landed)
+        if landed is not None:
+            legs.append(_Leg(LAND_PHASE, scenario.profile, None, "end"))
+            poses.append(landed)
     p = _timed(scenario, poses, legs, brakes)
     return replace(p, route_search=search)
 
@@ -177,34 +178,28 @@ def _timed(scenario: Scenario, poses: list[BoxPose], legs: list[_Leg], brakes: b
     return Plan(scenario, m, stats, phases, with_stop_proof(cert, stop), None, stop)
 
 
-def _landing_pose(before: Plan) -> BoxPose:
+def _landing_pose(before: Plan) -> BoxPose | None:
     """Where ``"end": "land"`` descends to from the goal: :func:`service.landing.landing_geometry`
     of the plan up to the goal (the lowest agent ``radius + tracking budget`` above the floor,
     with the landing's rounding margin), raised by the part of the scenario's own box below the
     vertically tightened box that geometry assumes (so the certificate's box keeps that clearance
     to the floor; nothing is raised for a start box as tight as the agents).  Raises
-    ScenarioError (field ``end``) when the goal is already at or below that altitude."""
+    None when the route already ends at or below that altitude (within
+    :data:`service.scenario.MIN_PHASE_MOTION_M`: a resumed or an aborted plan's landing, which
+    carries its own descent): the autopilots land from there."""
     from service.landing import landing_geometry  # the landing module plans with this one
 
     scenario = before.scenario
     try:
         g = landing_geometry(before, before.motion_map.duration_s)
     except ScenarioError as e:
-        raise ScenarioError(
-            [Reason("end", r.message, 'give "end": "hold"') for r in e.reasons]
-        ) from None
+        if [r.field for r in e.reasons] == ["t_h"]:  # already down
+            return None
+        raise
     s_z = float(g.landed.scale[2])
     extra = s_z * (float(scenario.start.size[2]) - float(g.reference["size"][2])) / 2.0
     c = g.landed.center
     z = c[2] + max(extra, 0.0)
     if g.rest.center[2] - z < MIN_PHASE_MOTION_M:
-        raise ScenarioError(
-            Reason(
-                "end",
-                f"the goal box's lower face is already {g.floor_m:g} m floor + "
-                f"{g.clearance_m:g} m clearance (radius + tracking budget) above the ground or "
-                "lower: there is nothing to descend",
-                'give "end": "hold", or a higher goal',
-            )
-        )
+        return None  # already there (a resumed or aborted plan's own landing): land from it
     return BoxPose((c[0], c[1], z), g.landed.yaw_rad, g.landed.scale)

@@ -1175,22 +1175,17 @@ def _takeoff(
     reasons: list[Reason],
 ) -> TakeoffSpec | None:
     """The take-off's ground and timing: a first mission in 3-D, its ground not below the
-    domain's floor, every agent of the reference configuration above it."""
+    domain's floor, every agent of the reference configuration above it.  A chained start has
+    none (it flies from where the fleet is: the first mission took off)."""
     tk = model.takeoff
     if tk is None:
         return None
     if model.dim != 3:
         reasons.append(Reason("takeoff", "is for dim 3", "remove it"))
         return None
-    if boxes.initial is not None or isinstance(model.start, ChainedStart):
-        reasons.append(
-            Reason(
-                "takeoff",
-                "a chained mission starts where the fleet is, in the air: a take-off is the "
-                "first mission's",
-                "remove takeoff",
-            )
-        )
+    if isinstance(model.start, ChainedStart):
+        # a chained mission starts where the fleet is, in the air: a resume's or a landing's
+        # scenario keeps the first mission's takeoff, which was flown then, not again
         return None
     floor = floor_z_m(world)
     ground = tk.ground_z_m if tk.ground_z_m is not None else (floor or 0.0)

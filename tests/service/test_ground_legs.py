@@ -91,15 +91,15 @@ def test_a_takeoff_that_cannot_be_flown_is_refused(extra: dict, field: str) -> N
     assert field in [r.field for r in e.value.reasons]
 
 
-def test_a_takeoff_is_3d_and_first_missions_only() -> None:
-    chained = scenario(takeoff={})
+def test_a_takeoff_is_3d_and_a_chained_start_does_not_fly_it_again() -> None:
+    chained = scenario(takeoff={}, end="land")
     chained["start"] = {
         "pose": {"center": [0.0, 0.0, 6.0], "yaw_rad": 0.0, "scale": [1.0, 1.0, 1.0]},
         "reference": {"center": [0.0, 0.0, 6.0], "size": [4.0, 4.0, 1.0]},
     }
-    with pytest.raises(ScenarioError) as e:
-        load_scenario(chained)
-    assert "takeoff" in [r.field for r in e.value.reasons]
+    sc = load_scenario(chained)  # a resume's or a landing's scenario keeps the first's takeoff
+    assert sc.takeoff is None and sc.ground_pose is None
+    assert [ph.name for ph in plan(sc).phases] == ["east", LAND_PHASE]
     flat = {
         "name": "flat",
         "dim": 2,
@@ -182,16 +182,36 @@ def test_a_map_whose_legs_do_not_match_the_scenario_fails_its_consistency() -> N
     assert ph1.start == sc.reference_pose
 
 
-def test_a_goal_already_down_cannot_land() -> None:
+def test_a_goal_already_at_the_landing_altitude_lands_from_the_goal() -> None:
     raw = scenario(end="land")
-    raw["start"]["center"] = [0.0, 0.0, 1.2]
+    raw["start"]["center"] = [0.0, 0.0, 1.2000005]  # lower face 0.7 m (radius + budget) + 0.5 um
     for a in raw["agents"]["positions"]:
-        a[2] = 1.2
-    raw["goal"]["center"] = [20.0, 0.0, 1.2]
-    raw["route"][0]["move_to"] = [20.0, 0.0, 1.2]
-    with pytest.raises(ScenarioError) as e:
-        plan(load_scenario(raw))
-    assert [r.field for r in e.value.reasons] == ["end"]
+        a[2] = 1.2000005
+    raw["goal"]["center"] = [20.0, 0.0, 1.2000005]
+    raw["route"][0]["move_to"] = [20.0, 0.0, 1.2000005]
+    p = plan(load_scenario(raw))
+    assert p.certificate.ok
+    assert [ph.name for ph in p.phases] == ["east"] and p.motion_map.end == "land"
+
+
+def test_a_pause_resumes_into_the_landing_and_an_abort_lands_certified() -> None:
+    from service.landing import landing_plan
+    from service.resume import resume_plan
+
+    p = plan(load_scenario(scenario(end="land", takeoff={})), brakes=True)
+    m = p.motion_map
+    t_climb = m.phases[0].t0_s + 0.6 * m.phases[0].duration_s
+    for t_h in (m.phases[1].t0_s + 0.5 * m.phases[1].duration_s, m.phases[2].t0_s + 1.0):
+        r = resume_plan(p, t_h)  # mid-route, then mid-descent
+        assert r.certificate.ok, (t_h, [v.message() for v in r.certificate.violations])
+        assert r.motion_map.end == "land"
+        assert r.motion_map.final_pose.center == pytest.approx(m.final_pose.center, abs=1e-9)
+        assert r.scenario.takeoff is None
+    # an abort during the route lands where the stop rests, certified, and says so in its map
+    lp = landing_plan(p, m.phases[1].t0_s + 0.5 * m.phases[1].duration_s)
+    assert lp.certificate.ok, [v.message() for v in lp.certificate.violations]
+    assert lp.motion_map.end == "land" and len(lp.motion_map.phases) == 1
+    assert t_climb > 0.0
 
 
 @settings(max_examples=12, deadline=None)

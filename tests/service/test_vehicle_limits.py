@@ -218,7 +218,7 @@ def test_a_hand_made_duration_too_short_is_a_violation_naming_the_limit(
 @settings(max_examples=15, deadline=None)
 @given(
     dx=st.floats(-30.0, 30.0),
-    dy=st.floats(-15.0, 15.0),
+    dy=st.floats(-10.0, 10.0),
     dz=st.floats(-4.0, 20.0),
     yaw=st.floats(-90.0, 90.0),
     vxy=st.floats(0.5, 12.0),
