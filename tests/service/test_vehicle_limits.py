@@ -286,3 +286,24 @@ def test_the_px4_case_study_takes_off_flies_at_minimum_time_within_its_limits_an
     assert peaks["speed_up"] <= sc.limits.max_speed_up_mps
     assert peaks["speed_down"] <= sc.limits.max_speed_down_mps
     assert peaks["acc_xy"] <= sc.limits.max_acc_xy_mps2
+
+
+@settings(max_examples=60, deadline=None)
+@given(k=st.integers(0, len(CAPS) - 1), factor=st.floats(0.5, 1.5))
+def test_a_given_limit_is_accepted_exactly_when_it_is_within_the_profile(
+    k: int, factor: float
+) -> None:
+    key, _, _, fix = CAPS[k]
+    mine = getattr(PX4, key)
+    value = mine * factor
+    if key == "max_tilt_deg":
+        value = min(value, 89.0)
+    within = value <= mine if fix == "at most" else value >= mine
+    try:
+        sc = load_scenario(scenario(**{key: value}))
+    except ScenarioError as e:
+        assert not within, [r.message for r in e.reasons]
+        assert f"limits.{key}" in [r.field for r in e.reasons]
+    else:
+        assert within
+        assert sc.limits.tracking_error_m >= PX4.tracking_error_m
