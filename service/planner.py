@@ -3,8 +3,12 @@
 A hand-made route is a list of box poses; phase k moves the box from pose k-1 (pose -1 is the
 start pose: the start box, or for a chained scenario where the fleet is) to pose k.  Scales are
 relative to the reference box (the first mission's start box) throughout.  A phase with
-``duration_s`` keeps it; one without gets the minimum time under the actuator limits
-(:mod:`service.timing`).  The plan is then certified (:mod:`service.certificate`); minimum-time
+``duration_s`` keeps it; one without gets the minimum time under the actuator limits and the
+speed and acceleration limits (:mod:`service.timing`).  A scenario with ``takeoff`` gets a first
+phase climbing straight up from the ground pose to the start pose; one with ``"end": "land"`` a
+last phase descending straight down from the goal to the landing altitude of
+:func:`service.landing.landing_geometry` (found on the plan up to the goal, planned first).  The
+plan is then certified (:mod:`service.certificate`); minimum-time
 phases whose proof is left within its slack are lengthened slightly and certified again.  Last,
 each phase gets its certified brake rate (:mod:`service.stop_certificate`) when ``brakes`` is on,
 and the plan the worst stopping time and distance from any instant.
