@@ -853,7 +853,11 @@ def decide_obstacle(
         "reasons": obstacle_reasons(a, "the rest of the path"),
         "action": "accepted" if rec.state == "started" else "recorded",
     }
-    detail: dict[str, Any] = {"obstacle": obstacle, "assessed_from_s": t_now}
+    detail: dict[str, Any] = {
+        "obstacle": obstacle,
+        "assessed_from_s": t_now,
+        "assessed_from_unix_s": now,
+    }
     if rec.state == "started" and not a.clear:
         more = _stop_and_replan(
             store, publisher, settings, clock, mission_id, plan, doc, earlier, obstacle

@@ -202,7 +202,11 @@ def read_json_file(path: Path, what: str, error: type[FleetError]) -> Any:
         # a reason about the whole file names the file; one inside it (a duplicated key) both
         raise error(
             [
-                Reason(str(path) if r.field == "file" else f"{path}: {r.field}", r.message, r.fix)
+                Reason(
+                    str(path) if r.field == "file" else f"{path}: {r.field}",
+                    r.message.replace("the scenario", f"the {what}"),
+                    r.fix,
+                )
                 for r in e.reasons
             ]
         ) from None
