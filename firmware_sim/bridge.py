@@ -75,7 +75,7 @@ position of the local frame's origin (the vehicle's home), so ``plan = local + o
 
 Thrust: the relayed thrust is ATTITUDE_TARGET's normalised thrust times the airframe's maximum
 (:attr:`firmware_sim.mavlink.offboard.OffboardClient.max_thrust_N`: a vehicle profile's, else
-the vehicle's own parameters read with PARAM_REQUEST_READ, PX4 SIH's SIH_T_MAX x 4 rotors).
+the vehicle's own parameters read with PARAM_REQUEST_READ, PX4 SIH: SIH_T_MAX x CA_ROTOR_COUNT).
 
 Failures: a vehicle that does not answer, refuses arming or OFFBOARD fails the client (after its
 own bounded retries); the bridge then starts a new client up to ``max_restarts`` times, but only

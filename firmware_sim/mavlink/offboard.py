@@ -28,7 +28,7 @@ is armed only shortly before its take-off (PX4 disarms one that does not take of
 COM_DISARM_PRFLT).  The airframe's maximum thrust, which turns ATTITUDE_TARGET's normalised
 thrust into newtons, is ``max_thrust_N`` when given (a vehicle profile), else read from the
 vehicle's parameters (``thrust_params``, PARAM_REQUEST_READ: PX4 SIH's per-rotor SIH_T_MAX
-times the rotors; the imitation's SIM_THR_MAX_N), else ``fallback_max_thrust_N``.  Every change
+times CA_ROTOR_COUNT; the imitation's SIM_THR_MAX_N), else ``fallback_max_thrust_N``.  Every change
 of state is reported as a
 :class:`ClientStatus` (``on_status``); each LOCAL_POSITION_NED becomes a
 :class:`VehicleTelemetry` in ENU (``on_telemetry``), ready to relay.
@@ -132,10 +132,15 @@ class OffboardConfig:
     fallback_max_thrust_N: float | None = None
     """The maximum thrust used while neither ``max_thrust_N`` nor a parameter gave one, N (the
     plan's limit: honest only for a vehicle built to it, such as ``fleet vehicle``)."""
-    thrust_params: tuple[tuple[str, float], ...] = (("SIH_T_MAX", 4.0), ("SIM_THR_MAX_N", 1.0))
-    """Parameters asked for (PARAM_REQUEST_READ) when ``max_thrust_N`` is None, each with the
-    factor that turns its value into the airframe's maximum thrust, N: PX4 SIH's per-rotor
-    maximum times 4 rotors (quadx), the imitation's total.  The first answered is used."""
+    thrust_params: tuple[tuple[str, str | None], ...] = (
+        ("SIH_T_MAX", "CA_ROTOR_COUNT"),
+        ("SIM_THR_MAX_N", None),
+    )
+    """Parameters asked for (PARAM_REQUEST_READ) when ``max_thrust_N`` is None: each a thrust
+    parameter, N, and the parameter counting how many of it the airframe has (None: it is the
+    total already): PX4 SIH's per-rotor maximum SIH_T_MAX times its control allocator's
+    CA_ROTOR_COUNT (5 N x 4 on the SIH quadx), the imitation's total SIM_THR_MAX_N.  The first
+    pair answered is used."""
     param_retry_s: float = 1.0
     """Ask again for unanswered parameters this often, s."""
     param_attempts: int = 5
@@ -431,10 +436,19 @@ class OffboardClient:
         v.params[pv.name] = float(pv.value)
         if v.max_thrust_N is not None:
             return
-        for name, factor in self.config.thrust_params:
-            if pv.name == name and math.isfinite(float(pv.value)) and float(pv.value) > 0:
-                v.max_thrust_N = float(pv.value) * factor
-                v.max_thrust_source = f"parameter {name} = {float(pv.value):g} x {factor:g}"
+        for name, count in self.config.thrust_params:
+            value = v.params.get(name)
+            n = 1.0 if count is None else v.params.get(count)
+            if value is None or n is None:
+                continue
+            if math.isfinite(value * n) and value > 0 and n >= 1:
+                v.max_thrust_N = value * n
+                v.max_thrust_source = (
+                    f"parameter {name} = {value:g} N"
+                    if count is None
+                    else f"parameters {name} = {value:g} N x {count} = {n:g}"
+                )
+                return
 
     @property
     def max_thrust_N(self) -> float | None:
@@ -454,11 +468,16 @@ class OffboardClient:
             return []
         self._next_param_s = now_s + c.param_retry_s
         out = []
-        for name, _factor in c.thrust_params:
-            k = self._param_asks.get(name, 0)
-            if k < c.param_attempts and name not in self.vehicle.params:
-                self._param_asks[name] = k + 1
-                out.append(pk.build_param_request_read(c.target_system, c.target_component, name))
+        for pair in c.thrust_params:
+            for name in pair:
+                if name is None:
+                    continue
+                k = self._param_asks.get(name, 0)
+                if k < c.param_attempts and name not in self.vehicle.params:
+                    self._param_asks[name] = k + 1
+                    out.append(
+                        pk.build_param_request_read(c.target_system, c.target_component, name)
+                    )
         return out
 
     def _on_heartbeat(self, hb: pk.Heartbeat, now_s: float) -> None:

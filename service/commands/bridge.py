@@ -173,8 +173,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="N",
         help="the airframe's maximum thrust, N: turns ATTITUDE_TARGET.thrust into newtons "
         "(default: the vehicle profile the plan names, else the vehicle's parameters "
-        "SIH_T_MAX x 4 (PX4 SIH) or SIM_THR_MAX_N (fleet vehicle), read over MAVLink, and the "
-        "plan's max_thrust_N until they answer)",
+        "SIH_T_MAX x CA_ROTOR_COUNT (PX4 SIH) or SIM_THR_MAX_N (fleet vehicle), read over "
+        "MAVLink, and the plan's max_thrust_N until they answer)",
     )
     p.add_argument(
         "--approach-acc",

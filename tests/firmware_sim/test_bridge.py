@@ -936,9 +936,12 @@ class ScriptedPx4:
             kind = m.get_type()
             if kind == "PARAM_REQUEST_READ":
                 self.param_requests.append(m.param_id)
-                if m.param_id == "SIH_T_MAX":
+                # PX4 SITL's values (px4-param show): 5 N per rotor, 4 rotors
+                known = {"SIH_T_MAX": (5.0, pk.PARAM_REAL32), "CA_ROTOR_COUNT": (4, pk.PARAM_INT32)}
+                if m.param_id in known:
+                    value, kind_ = known[m.param_id]
                     out.append(self._wire(pk.build_param_value(
-                        pk.ParamValue("SIH_T_MAX", 5.0, pk.PARAM_REAL32, 900, 12))))  # fmt: skip
+                        pk.ParamValue(m.param_id, value, kind_, 900, 12))))  # fmt: skip
             if kind != "COMMAND_LONG":
                 continue
             cmd = pk.parse_command(m)
@@ -986,8 +989,10 @@ def test_the_client_arms_only_when_let_lands_at_the_end_and_reads_the_thrust_par
     run(5.0)
     assert client.state == ClientState.PRESTREAM and not px4.armed  # on the ground, waiting
     assert px4.commands == [] and client.stream.sent > 50
-    # the airframe's maximum from PX4 SIH's per-rotor parameter: 4 x 5 N
-    assert px4.param_requests[0] == "SIH_T_MAX" and client.max_thrust_N == 20.0
+    # the airframe's maximum from PX4 SIH's per-rotor parameter times its rotors: 5 N x 4
+    assert px4.param_requests[:2] == ["SIH_T_MAX", "CA_ROTOR_COUNT"]
+    assert client.max_thrust_N == 20.0
+    assert client.vehicle.max_thrust_source == "parameters SIH_T_MAX = 5 N x CA_ROTOR_COUNT = 4"
     at = pk.build_attitude_target(1, (1.0, 0.0, 0.0, 0.0), 0.49)
     client.handle(px4._wire(at), t)
     client.handle(px4._wire(pk.build_local_position_ned(1, (0.0, 0.0, -0.3), (0, 0, 0))), t)
