@@ -307,3 +307,39 @@ def test_a_given_limit_is_accepted_exactly_when_it_is_within_the_profile(
     else:
         assert within
         assert sc.limits.tracking_error_m >= PX4.tracking_error_m
+
+
+@settings(max_examples=20, deadline=None)
+@given(
+    dx=st.floats(-30.0, 30.0),
+    dz=st.floats(-4.0, 20.0),
+    yaw=st.floats(-120.0, 120.0),
+    sx=st.floats(0.6, 1.4),
+    T=st.floats(2.0, 60.0),
+    profile=st.sampled_from(["cycloid", "min_jerk"]),
+)
+def test_every_kinematic_figure_bounds_the_flown_peak_and_a_safe_verdict_holds(
+    dx, dz, yaw, sx, T, profile
+) -> None:
+    target = [dx + 20.0, 0.0, 10.0 + dz]
+    raw = scenario(max_speed_xy_mps=3.0, max_speed_up_mps=1.0, max_speed_down_mps=0.8)
+    raw["route"] = [{"move_to": target, "yaw_deg": yaw, "scale": [sx, 1.0, 1.0], "duration_s": T}]
+    raw["goal"] = {"center": target}
+    raw["profile"] = profile
+    p = plan(load_scenario(raw))
+    c = p.certificate
+    peaks = _peaks(p)
+    figures = {
+        "speed_xy": c.max_speed_xy_mps,
+        "speed_up": c.max_speed_up_mps,
+        "speed_down": c.max_speed_down_mps,
+        "acc_xy": c.max_acc_xy_mps2,
+    }
+    limits = {"speed_xy": 3.0, "speed_up": 1.0, "speed_down": 0.8, "acc_xy": PX4.max_acc_xy_mps2}
+    named = {v.constraint for v in c.violations}
+    for name, fig in figures.items():
+        assert fig is not None and fig >= peaks[name] - 1e-9, name  # a proven upper bound
+        if peaks[name] > limits[name] * (1 + 1e-9):
+            assert name in named  # a flown excess is always reported
+    if c.ok:
+        assert all(peaks[n] <= limits[n] * (1 + 1e-9) for n in limits)
