@@ -762,8 +762,8 @@ def _apply_vehicle(
             reasons.append(
                 Reason(
                     f"limits.{key}",
-                    f"{value:g} is {word} vehicle {profile.name!r}'s {mine:g}: the vehicle cannot "
-                    "follow a plan beyond its profile",
+                    f"{value:g} is {word} the {profile.name} profile's {mine:g}: the vehicle "
+                    "cannot follow a plan beyond its profile",
                     f"give at most {mine:g}" if cap_above else f"give at least {mine:g}",
                 )
             )
@@ -776,7 +776,7 @@ def _apply_vehicle(
         reasons.append(
             Reason(
                 "agents.mass_kg",
-                f"{model.agents.mass_kg:g} kg is not vehicle {profile.name!r}'s mass "
+                f"{model.agents.mass_kg:g} kg is not the {profile.name} profile's mass "
                 f"{profile.mass_kg:g} kg",
                 "omit agents.mass_kg (the profile gives it)",
             )
