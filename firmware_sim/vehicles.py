@@ -416,10 +416,10 @@ class Px4Gains:
     """MPC_Z_VEL_MAX_UP: climb rate limit, m/s."""
     z_vel_max_dn: float = 1.5
     """MPC_Z_VEL_MAX_DN: descent rate limit, m/s."""
-    attitude_tau_s: float = 0.1
-    """Time constant of the thrust direction's first-order lag behind its setpoint (PX4's
-    attitude and rate loops, MC_ROLL_P 6.5 and the rate controller, with the airframe's
-    inertia), s."""
+    attitude_tau_s: float = 0.25
+    """Time constant of the thrust direction's first-order lag behind its setpoint, s: PX4's
+    attitude loop, 1 / MC_ROLL_P (4 in PX4 SITL's SIH quadrotor); with SIH's drag this flies
+    PX4 SITL's measured 3 m step (docs/mavlink.md, "fleet vehicle against PX4")."""
 
     def __post_init__(self) -> None:
         for name in (
@@ -502,12 +502,16 @@ class Px4Multirotor3D(Multirotor3D):
         max_thrust_N: float,
         *,
         gains: Px4Gains | None = None,
+        drag_N_per_mps: float = 0.0,
         gravity_mps2: float = STANDARD_GRAVITY_MPS2,
         max_tilt_rad: float = DEFAULT_MAX_TILT_RAD,
         max_substep_s: float = DEFAULT_MAX_SUBSTEP_S,
     ) -> None:
         """mass_kg: kg.  min_thrust_N, max_thrust_N: thrust limits, N, 0 <= min < m g < max.
         gains: PX4's controller parameters (default :class:`Px4Gains`, PX4's defaults).
+        drag_N_per_mps: linear air drag on the body, -drag v, N/(m/s), >= 0 (PX4 SITL's SIH
+        quadrotor has SIH_KDV 1.0 on its 1 kg); the controller does not know it (its integral
+        and feedback make up for it, as PX4's do).
         gravity_mps2: m/s^2.  max_tilt_rad: MPC_TILTMAX_AIR, rad, in (0, pi/2).
         max_substep_s: s."""
         super().__init__(
@@ -519,6 +523,10 @@ class Px4Multirotor3D(Multirotor3D):
             max_substep_s=max_substep_s,
         )
         self.gains = gains if gains is not None else Px4Gains()
+        drag = float(drag_N_per_mps)
+        if not (math.isfinite(drag) and drag >= 0.0):
+            raise VehicleConfigError(f"drag_N_per_mps: must be a finite number >= 0, got {drag}")
+        self.drag_N_per_mps = drag
 
     @_InstanceOrClassMethod
     def at_rest(cls, self: VehicleModel | None, position: Sequence[float]) -> VehicleState:  # noqa: N805
@@ -603,7 +611,8 @@ class Px4Multirotor3D(Multirotor3D):
             t_k = k * h
             ps = [p_sp[i] + v_sp[i] * t_k + 0.5 * a_ff[i] * t_k * t_k for i in range(3)]
             vs = [v_sp[i] + a_ff[i] * t_k for i in range(3)]
-            acc = [cmd[0] / m, cmd[1] / m, cmd[2] / m - g]
+            drag = self.drag_N_per_mps / m
+            acc = [cmd[0] / m - drag * v[0], cmd[1] / m - drag * v[1], cmd[2] / m - g - drag * v[2]]
             t = self._thrust_setpoint(p, v, acc, integral, ps, vs, a_ff, h)
             mag = math.sqrt(t[0] * t[0] + t[1] * t[1] + t[2] * t[2])
             # the direction lags (attitude loop), the magnitude does not (motors)
@@ -611,7 +620,8 @@ class Px4Multirotor3D(Multirotor3D):
             d = [(1.0 - alpha) * cmd[i] / cn + alpha * t[i] / mag for i in range(3)]
             dn = math.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             cmd = [d[i] / dn * mag for i in range(3)]
-            a = [cmd[0] / m, cmd[1] / m, cmd[2] / m - g]
+            kd = self.drag_N_per_mps / m
+            a = [cmd[0] / m - kd * v[0], cmd[1] / m - kd * v[1], cmd[2] / m - g - kd * v[2]]
             for i in range(3):
                 p[i] += v[i] * h + 0.5 * a[i] * h * h
                 v[i] += a[i] * h

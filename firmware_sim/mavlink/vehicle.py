@@ -110,15 +110,28 @@ smoothly), s."""
 ON_GROUND_M = 0.05
 """The vehicle counts as on the ground within this height above it, m."""
 
-LAND_DETECT_S = 1.0
+LAND_DETECT_S = 3.0
 """The landed detector's time: on the ground, slower than :data:`LAND_DETECT_SPEED_MPS` and
-with the thrust below :data:`LAND_DETECT_THRUST` of hover (or touching it) this long, s."""
+with the thrust below :data:`LAND_DETECT_THRUST` of hover (or touching it) this long, s (PX4
+SITL reported ON_GROUND 3.5 to 4.5 s after touching down)."""
 
 LAND_DETECT_SPEED_MPS = 0.3
 """Largest speed of a landed vehicle, m/s."""
 
 LAND_DETECT_THRUST = 0.95
 """A landed vehicle's thrust is below this fraction of the hover thrust (it is pushed down)."""
+
+SPOOLUP_S = 1.0
+"""COM_SPOOLUP_TIME: after arming, the motors spool up this long before a take-off, s."""
+
+TAKEOFF_RAMP_S = 3.0
+"""MPC_TKO_RAMP_T: PX4 ramps its thrust up from zero over this long before the vehicle leaves
+the ground, and here the climb rate then ramps to MPC_TKO_SPEED over as long again, s.  With
+the approach at MPC_Z_P (1/s) this flies PX4 SITL's measured take-off to 2.5 m within 0.3 m
+(off the ground after 4.2 to 4.5 s, 90 % after 8.2 to 8.4 s; here 4 s and 7.9 s)."""
+
+TAKEOFF_APPROACH_P = 1.0
+"""MPC_Z_P: the take-off's climb rate is at most this times the height left, 1/s."""
 
 TAKEOFF_REACHED_M = 0.3
 """A take-off is over (HOLD at the take-off point) within this height of its altitude, m."""
@@ -235,6 +248,9 @@ class VehicleConfig:
     (PX4's cascaded controller with velocity and tilt limits: lags as PX4 does)."""
     gains: Px4Gains | None = None
     """PX4's controller parameters for ``controller="px4"`` (default: PX4's defaults)."""
+    drag_N_per_mps: float = 0.0
+    """Linear air drag on the body, N/(m/s), for ``controller="px4"`` (PX4 SITL's SIH
+    quadrotor: SIH_KDV 1.0 on 1 kg)."""
     position_noise_m: float = 0.0
     """Standard deviation of the error of the reported position, m, per axis (0: exact).  A
     first-order Gauss-Markov process with time constant ``position_noise_tau_s`` smoothed over
@@ -272,6 +288,12 @@ class VehicleConfig:
             raise ValueError(
                 f"controller: one of {', '.join(CONTROLLERS)}, got {self.controller!r}"
             )
+        if not (math.isfinite(self.drag_N_per_mps) and 0.0 <= self.drag_N_per_mps <= 100.0):
+            raise ValueError(
+                f"drag_N_per_mps: must be in [0, 100] N/(m/s), got {self.drag_N_per_mps}"
+            )
+        if self.drag_N_per_mps > 0.0 and self.controller != "px4":
+            raise ValueError('drag_N_per_mps: needs controller="px4" (the PD law has no drag)')
         if not (math.isfinite(self.position_noise_m) and 0.0 <= self.position_noise_m <= 10.0):
             raise ValueError(f"position_noise_m: must be in [0, 10] m, got {self.position_noise_m}")
         if not (math.isfinite(self.position_noise_tau_s) and self.position_noise_tau_s > 0.0):
@@ -332,7 +354,11 @@ class SimulatedPX4:
         assert isinstance(model, Multirotor3D)
         if config.controller == "px4":
             model = Px4Multirotor3D(
-                model.mass_kg, model.min_thrust_N, model.max_thrust_N, gains=config.gains
+                model.mass_kg,
+                model.min_thrust_N,
+                model.max_thrust_N,
+                gains=config.gains,
+                drag_N_per_mps=config.drag_N_per_mps,
             )
         self.model: Multirotor3D = model
         self.ground_z = config.ground_z_m
@@ -387,6 +413,7 @@ class SimulatedPX4:
         self._takeoff: tuple[float, float] | None = None  # (start z, target z), m ENU
         self._land_z: float | None = None  # the landing descent's setpoint height, m ENU
         self._takeoff_t0: float | None = None  # when the take-off climb started, s
+        self._takeoff_z = 0.0  # the take-off's reference height, m ENU
         self.events: list[tuple[float, str]] = []
         """What the vehicle did on its own: (s of the driving clock, "landed" / "disarmed by
         landing" / "disarmed preflight" / "takeoff reached"), the last 1000."""
@@ -440,10 +467,9 @@ class SimulatedPX4:
         return now_s - self.boot_s >= self.config.health_settle_s
 
     def landed_state(self) -> int:
-        """MAV_LANDED_STATE: ON_GROUND, TAKEOFF, IN_AIR or LANDING (as EXTENDED_SYS_STATE)."""
+        """MAV_LANDED_STATE as PX4's EXTENDED_SYS_STATE gives it: ON_GROUND while landed, else
+        TAKEOFF or LANDING in those modes and IN_AIR otherwise."""
         if not self._in_air:
-            if self.armed and self.mode == AUTO_TAKEOFF and self._takeoff is not None:
-                return mav.MAV_LANDED_STATE_TAKEOFF
             return mav.MAV_LANDED_STATE_ON_GROUND
         if self.mode == AUTO_TAKEOFF:
             return mav.MAV_LANDED_STATE_TAKEOFF
@@ -581,6 +607,7 @@ class SimulatedPX4:
         self.set_mode(AUTO_TAKEOFF, now_s)
         self._hold_enu = (self.state.position[0], self.state.position[1], target)
         self._takeoff = (self.state.position[2], target)
+        self._takeoff_z = self.state.position[2]
         self._takeoff_t0 = now_s if self.armed else None
         return ack(mav.MAV_RESULT_ACCEPTED)
 
@@ -864,11 +891,18 @@ class SimulatedPX4:
             z0, target = self._takeoff
             if self._takeoff_t0 is None:
                 return (hx, hy, z0), zero, zero
+            # PX4's take-off: spool-up, thrust ramp, then a climb rate ramping to MPC_TKO_SPEED,
+            # at most MPC_Z_P times the height left
+            climbing = now_s - self._takeoff_t0 - SPOOLUP_S - TAKEOFF_RAMP_S
+            if climbing <= 0.0:
+                return (hx, hy, z0), zero, zero
             speed = self._params["MPC_TKO_SPEED"]
-            z = z0 + speed * (now_s - self._takeoff_t0)
-            if z >= target:
-                return (hx, hy, target), zero, zero
-            return (hx, hy, z), (0.0, 0.0, speed), zero
+            rate = min(
+                speed * min(climbing / TAKEOFF_RAMP_S, 1.0),
+                TAKEOFF_APPROACH_P * max(target - self._takeoff_z, 0.0),
+            )
+            self._takeoff_z += rate * dt
+            return (hx, hy, self._takeoff_z), (0.0, 0.0, rate), zero
         if self.mode == AUTO_LAND and self._land_z is not None:
             speed = self._params["MPC_LAND_SPEED"]
             # the descent's setpoint goes on below the ground (by at most 1 m), so that the

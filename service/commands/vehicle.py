@@ -19,6 +19,10 @@ EXIT_OK = 0
 EXIT_BAD_INPUT = 2
 
 DEFAULTS: dict[str, object] = {
+    "mass_kg": 1.5,
+    "min_thrust_N": None,
+    "max_thrust_N": None,
+    "drag_N_per_mps": 0.0,
     "controller": "simple",
     "position_noise_m": 0.0,
     "ground_z_m": 0.0,
@@ -30,6 +34,10 @@ DEFAULTS: dict[str, object] = {
 """The options' values when neither they nor --like-px4 are given."""
 
 LIKE_PX4: dict[str, object] = {
+    "mass_kg": 1.0,
+    "min_thrust_N": 2.4,
+    "max_thrust_N": 20.0,
+    "drag_N_per_mps": 1.0,
     "controller": "px4",
     "position_noise_m": 0.3,
     "ground_z_m": 0.0,
@@ -38,8 +46,9 @@ LIKE_PX4: dict[str, object] = {
     "disarm_preflight_s": 10.0,
     "clock_rate": 0.985,
 }
-"""--like-px4: PX4 SITL's values (COM_DISARM_LAND and COM_DISARM_PRFLT are PX4's defaults; the
-noise, the settling time and the clock rate as measured, docs/mavlink.md)."""
+"""--like-px4: PX4 SITL's values: its SIH quadrotor (SIH_MASS 1 kg, 4 x SIH_T_MAX 5 N, MPC_THR_MIN
+0.12 of it, SIH_KDV 1 N/(m/s)), COM_DISARM_LAND and COM_DISARM_PRFLT as PX4 sets them; the
+noise, the settling time and the clock rate as measured (docs/mavlink.md)."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -101,21 +110,26 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="space dimension; MAVLink vehicles are 3-D multirotors (default 3)",
     )
     p.add_argument(
-        "--mass-kg", type=float, default=1.5, metavar="KG", help="vehicle mass, kg (default 1.5)"
+        "--mass-kg",
+        type=float,
+        default=None,
+        metavar="KG",
+        help="vehicle mass, kg (default 1.5; 1 with --like-px4)",
     )
     p.add_argument(
         "--min-thrust-N",
         type=float,
         default=None,
         metavar="N",
-        help="minimum thrust, N (default 0.1 m g)",
+        help="minimum thrust, N (default 0.1 m g; 2.4 with --like-px4)",
     )
     p.add_argument(
         "--max-thrust-N",
         type=float,
         default=None,
         metavar="N",
-        help="maximum thrust, N (default 2 m g); must exceed the hover thrust m g",
+        help="maximum thrust, N (default 2 m g; 20 with --like-px4); must exceed the hover "
+        "thrust m g",
     )
     p.add_argument(
         "--home",
@@ -161,6 +175,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(PX4's cascaded mc_pos_control with its default gains, velocity and tilt limits)",
     )
     p.add_argument(
+        "--drag",
+        dest="drag_N_per_mps",
+        type=float,
+        default=None,
+        metavar="N_PER_MPS",
+        help="linear air drag, N per m/s, with --controller px4 (default 0; PX4 SITL's SIH: 1)",
+    )
+    p.add_argument(
         "--position-noise-m",
         type=float,
         default=None,
@@ -203,7 +225,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--like-px4",
         action="store_true",
-        help="PX4 SITL's measured behaviour for every option not given: --controller px4 "
+        help="PX4 SITL's measured behaviour for every option not given: --mass-kg 1 "
+        "--min-thrust-N 2.4 --max-thrust-N 20 --drag 1 --controller px4 "
         f"--position-noise-m {LIKE_PX4['position_noise_m']} --health-settle-s "
         f"{LIKE_PX4['health_settle_s']} --disarm-land-s {LIKE_PX4['disarm_land_s']} "
         f"--disarm-preflight-s {LIKE_PX4['disarm_preflight_s']} --clock-rate "
@@ -228,6 +251,10 @@ def _numbers(text: str, count: int, option: str, meaning: str) -> tuple[float, .
     if len(values) != count or not all(math.isfinite(v) for v in values):
         raise ValueError(f"{option}: expected {meaning}, got {text!r}")
     return values
+
+
+def _maybe(value: object) -> float | None:
+    return None if value is None else float(value)  # type: ignore[arg-type]
 
 
 def _config(args: argparse.Namespace) -> VehicleConfig:
@@ -273,9 +300,10 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
             raise ValueError(f"{option}: must be in [{lo:g}, {hi:g}], got {v}")
     return VehicleConfig(
         system_id=args.sysid,
-        mass_kg=args.mass_kg,
-        min_thrust_N=args.min_thrust_N,
-        max_thrust_N=args.max_thrust_N,
+        mass_kg=float(opt["mass_kg"]),  # type: ignore[arg-type]
+        min_thrust_N=_maybe(opt["min_thrust_N"]),
+        max_thrust_N=_maybe(opt["max_thrust_N"]),
+        drag_N_per_mps=float(opt["drag_N_per_mps"]),  # type: ignore[arg-type]
         home=home,
         start_enu=(e, n, u),
         loss_timeout_s=args.loss_timeout_s,

@@ -347,17 +347,24 @@ def test_takeoff_climbs_to_mis_takeoff_alt_then_holds() -> None:
         mav.MAV_RESULT_ACCEPTED
     )
     assert b.px4.mode == AUTO_TAKEOFF
-    b.run(0.5)
-    assert landed_states(b, t0)[-1] == mav.MAV_LANDED_STATE_TAKEOFF
-    b.run(4.5)
+    b.run(4.0)  # spool-up and thrust ramp: still on the ground
+    assert b.px4.state.position[2] == 0.0
+    b.run(8.0)
+    states = sorted(set(landed_states(b, t0)), key=landed_states(b, t0).index)
+    assert states == [
+        mav.MAV_LANDED_STATE_ON_GROUND,  # spooling up
+        mav.MAV_LANDED_STATE_TAKEOFF,  # climbing
+        mav.MAV_LANDED_STATE_IN_AIR,  # holding at the take-off altitude
+    ]
     assert b.px4.mode == pk.HOLD and ("takeoff reached" in [e for _, e in b.px4.events])
     assert b.px4.state.position[2] == pytest.approx(2.5, abs=0.3)  # MIS_TAKEOFF_ALT
     b.run(3.0)
     assert b.px4.state.position[2] == pytest.approx(2.5, abs=0.02)
     assert landed_states(b)[-1] == mav.MAV_LANDED_STATE_IN_AIR
-    # the climb is at MPC_TKO_SPEED (1.5 m/s): 2.2 m (within 0.3 m of 2.5) in about 1.5 s
+    # 4 s of spool-up and ramp, then the climb (ramping to MPC_TKO_SPEED, slowing at MPC_Z_P):
+    # within 0.3 m of 2.5 m about 7 s after the command (PX4 SITL: 90 % after 8.2 to 8.4 s)
     reached = next(t for t, e in b.px4.events if e == "takeoff reached")
-    assert reached - t0 > 2.2 / 1.5 - 0.05
+    assert 6.0 < reached - t0 < 8.5
     # in the air it is refused
     assert b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF)) == mav.MAV_RESULT_DENIED
 
@@ -367,7 +374,7 @@ def test_takeoff_to_an_altitude_amsl() -> None:
     b.ack(pk.build_arm(1, 1, True))
     alt = 488.0 + 4.0  # param7: m AMSL, home at 488 m
     b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (alt,)))
-    b.run(8.0)
+    b.run(16.0)
     assert b.px4.state.position[2] == pytest.approx(4.0, abs=0.05)
 
 
@@ -379,7 +386,7 @@ def test_land_detects_landing_and_disarms_after_com_disarm_land() -> None:
     assert b.px4.mode == AUTO_LAND
     b.run(1.0)
     assert landed_states(b, t0)[-1] == mav.MAV_LANDED_STATE_LANDING
-    b.run(9.0)
+    b.run(12.0)
     events = dict((e, t) for t, e in b.px4.events)
     assert "landed" in events and "disarmed by landing" in events
     # 3 m at MPC_LAND_SPEED (0.7 m/s) takes over 4 s, then the land detector, then 2 s
@@ -395,7 +402,7 @@ def test_land_without_auto_disarm_stays_armed_on_the_ground() -> None:
     b = Bench()  # COM_DISARM_LAND -1: never
     flying(b, (0.0, 0.0, -2.0))
     b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_LAND))
-    b.run(10.0)
+    b.run(12.0)
     assert b.px4.armed and not b.px4.in_air and b.px4.state.position[2] == 0.0
     # landed, so an ordinary disarm is accepted
     assert b.ack(pk.build_arm(1, 1, False)) == mav.MAV_RESULT_ACCEPTED
@@ -432,10 +439,10 @@ def test_ground_offset_is_reported_and_flown_relative_to() -> None:
     assert b.of_type("GLOBAL_POSITION_INT")[-1].relative_alt == 0
     b.ack(pk.build_arm(1, 1, True))
     b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_TAKEOFF, (0,) * 6 + (math.nan,)))
-    b.run(8.0)
+    b.run(14.0)
     assert b.px4.state.position[2] == pytest.approx(0.4 + 2.5, abs=0.05)
     b.ack(pk.build_command_long(1, 1, mav.MAV_CMD_NAV_LAND))
-    b.run(10.0)
+    b.run(12.0)
     assert b.px4.state.position[2] == pytest.approx(0.4) and not b.px4.in_air
     with pytest.raises(ValueError, match="ground_z_m"):
         VehicleConfig(ground_z_m=0.4)  # the default start is below that ground
