@@ -54,6 +54,7 @@ from shapely.geometry import Polygon
 from firmware_sim import wire
 from firmware_sim.motion_map import MotionMap
 from firmware_sim.stop import Stop, plan_stop
+from service.scenario import LAND_PHASE
 from service.schemas.plan import PlanDocument
 
 # the logger keeps the monitor's name: operators filter the checker's lines by it
@@ -135,6 +136,10 @@ class CheckLimits:
     """Goal box edge lengths, m (None: no box to end in)."""
     goal_yaw_rad: float = 0.0
     """Goal box yaw, rad."""
+    goal_at_s: float | None = None
+    """Mission time, s, at which the fleet is in its goal box: the start of the final descent of
+    a map that lands (``"end": "land"``: it ends on the ground below the goal); None: at the
+    map's end."""
 
     @property
     def tracking_limit_m(self) -> float:
@@ -168,6 +173,9 @@ class CheckLimits:
         )
         dom = sc.domain
         goal = sc.goal
+        goal_at = None
+        if plan.motion_map.end == "land" and plan.phases and plan.phases[-1].name == LAND_PHASE:
+            goal_at = plan.phases[-1].t0_s  # the descent below the goal starts there
         return cls(
             dim=sc.dim,
             min_separation_m=lim.min_separation_m,
@@ -183,6 +191,7 @@ class CheckLimits:
             goal_center=tuple(goal.center),
             goal_size=None if goal.size is None else tuple(goal.size),
             goal_yaw_rad=0.0 if goal.yaw_deg is None else math.radians(goal.yaw_deg),
+            goal_at_s=goal_at,
         )
 
 
@@ -197,6 +206,9 @@ class _Agent:
     gone_since: float | None = None
     silent_reported: bool = False
     lost: bool = False
+    at_goal_time: np.ndarray | None = None
+    """Position, m, of the first sample at or after the limits' ``goal_at_s`` (a map that
+    lands: where the agent was when the descent began)."""
 
 
 @dataclass
@@ -419,6 +431,10 @@ class TelemetryChecker:
                 a.t, a.pos, a.vel, a.state = s.t_unix_s, p, np.array(s.velocity), s.state
             a.samples += 1
             a.lost = False
+            if a.at_goal_time is None and lim.goal_at_s is not None:
+                t_m = self._t_mission(s.t_unix_s)
+                if t_m is not None and t_m >= lim.goal_at_s:
+                    a.at_goal_time = p
             if a.silent_reported:
                 a.silent_reported = False
                 self._open.pop(("silent", (s.agent_id,)), None)
@@ -802,19 +818,29 @@ class TelemetryChecker:
         rep["map_rejections"] = [*prev.get("map_rejections", []), *rep["map_rejections"]]
         final = dict(prev.get("final_positions", {})) | rep["final_positions"]
         rep["final_positions"] = final
+        at_goal = dict(prev.get("goal_positions", prev.get("final_positions", {})))
+        at_goal |= rep["goal_positions"]
+        rep["goal_positions"] = at_goal
         rep["agent_ids"] = sorted(set(prev.get("agent_ids", [])) | set(rep["agent_ids"]))
         rep["agents_seen"] = len(rep["agent_ids"])
         # an agent lost before the restart stays lost unless it was seen again since
         seen_now = {aid for aid, a in self.agents.items() if a.samples > 0}
         lost_before = set(prev.get("lost_agents", [])) - seen_now
         rep["lost_agents"] = sorted(lost_before | set(rep["lost_agents"]))
-        goal = {aid: self.in_goal(p) for aid, p in final.items()}
+        goal = {aid: self.in_goal(p) for aid, p in at_goal.items()}
         rep["agents_in_goal"] = sorted(a for a, g in goal.items() if g)
         rep["agents_not_in_goal"] = sorted(a for a, g in goal.items() if g is False)
         rep["server_restarts"] = int(prev.get("server_restarts", 0)) + 1
         return rep
 
     # -- the report -----------------------------------------------------------------------
+
+    def _goal_position(self, agent_id: str) -> list[float]:
+        """Where an agent is judged against the goal box: its position when a landing map's
+        descent began (if it got that far), else its last position, m."""
+        a = self.agents[agent_id]
+        pos = a.at_goal_time if a.at_goal_time is not None else a.pos
+        return [float(v) for v in pos]
 
     def in_goal(self, position: Sequence[float]) -> bool | None:
         """Whether a position (m) lies in the goal box, grown by the tracking limit (an agent
@@ -834,7 +860,7 @@ class TelemetryChecker:
         lim = self.limits
         seen = sorted(aid for aid, a in self.agents.items() if a.samples > 0)
         final = {aid: self.agents[aid].pos.tolist() for aid in seen}
-        goal = {aid: self.in_goal(p) for aid, p in final.items()}
+        goal = {aid: self.in_goal(self._goal_position(aid)) for aid in seen}
 
         def worst(w: _Worst) -> dict[str, Any]:
             ok = math.isfinite(w.value)
@@ -867,6 +893,7 @@ class TelemetryChecker:
             "map_rejections": self.rejections,
             "outages": self.outages,
             "final_positions": final,
+            "goal_positions": {aid: self._goal_position(aid) for aid in seen},
             "agents_in_goal": sorted(a for a, g in goal.items() if g),
             "agents_not_in_goal": sorted(a for a, g in goal.items() if g is False),
         }

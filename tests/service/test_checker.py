@@ -310,3 +310,50 @@ def test_a_failing_reaction_does_not_stop_the_checking() -> None:
     )
     new = checker.check([_sample("a", T0, 0.0, 0.0), _sample("b", T0, 0.05, 0.0)])
     assert [v.check for v in new] == ["separation"] and len(checker.violations) == 1
+
+
+def test_a_map_that_lands_is_judged_in_the_goal_where_its_descent_begins() -> None:
+    import json
+    from pathlib import Path
+
+    from firmware_sim.evaluator import evaluate
+    from service.commands.common import reference_positions
+    from service.distribution import motion_map_of
+    from service.pipeline import safe_plan_document
+    from service.scenario import LAND_PHASE
+
+    root = Path(__file__).resolve().parents[2]
+    raw = json.loads((root / "examples" / "paper_case_study_3d_px4.json").read_text())
+    plan = safe_plan_document(raw)
+    limits = CheckLimits.from_plan(plan)
+    assert plan.phases[-1].name == LAND_PHASE and limits.goal_at_s == plan.phases[-1].t0_s
+    m = motion_map_of(plan)
+    X = [tuple(p) for p in reference_positions(plan).tolist()]
+
+    def flown(t_end: float) -> TelemetryChecker:
+        checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+        for k in range(0, int(t_end * 10) + 1):
+            t = k / 10
+            samples = []
+            for i, Xi in enumerate(X):
+                x, v, _ = evaluate(m, t, Xi)
+                samples.append(
+                    wire.TelemetrySample(
+                        agent_id=f"a{i:02d}", t_unix_s=T0 + t, mission_id="m1", plan_version=1,
+                        state=wire.STATE_FLYING, position=tuple(x), velocity=tuple(v),
+                        command=(0.0, 0.0, 10.0), command_N=10.0, command_kind="thrust",
+                        setpoint_position=tuple(x), setpoint_velocity=tuple(v),
+                        setpoint_acceleration=(0.0, 0.0, 0.0), tracking_error_m=0.0,
+                    )
+                )  # fmt: skip
+            checker.check(samples)
+        return checker
+
+    landed = flown(m.duration_s).report()
+    assert landed["agents_in_goal"] == [f"a{i:02d}" for i in range(len(X))]
+    # on the ground, below the goal box: judged where the descent began, not there
+    low = max(p[2] for p in landed["final_positions"].values())
+    assert low < raw["goal"]["center"][2] - raw["goal"]["size"][2] / 2
+    # a flight that never reached the descent is judged where it is
+    short = flown(0.5 * limits.goal_at_s).report()
+    assert short["agents_in_goal"] == []
