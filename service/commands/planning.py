@@ -163,6 +163,21 @@ def print_certificate(cert: CertificateDoc, dim: int, file: Any = sys.stdout) ->
             f"max tilt {_fmt(cert.max_tilt_deg, '.1f')} deg",
             file=file,
         )
+    kinematic = [
+        (name, value, unit)
+        for name, value, unit in (
+            ("speed xy", cert.max_speed_xy_mps, "m/s"),
+            ("climb", cert.max_speed_up_mps, "m/s"),
+            ("descent", cert.max_speed_down_mps, "m/s"),
+            ("acc xy", cert.max_acc_xy_mps2, "m/s^2"),
+        )
+        if value is not None
+    ]
+    if kinematic:  # only with a vehicle profile's (or the scenario's) speed limits
+        print(
+            "  max " + ", ".join(f"{n} {_fmt(v)} {u}" for n, v, u in kinematic),
+            file=file,
+        )
     print(
         f"  min obstacle clearance {_fmt(cert.min_obstacle_clearance_m)} m "
         f"({cert.closest_obstacle}), min domain clearance "

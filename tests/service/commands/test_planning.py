@@ -184,3 +184,12 @@ def test_sample_refuses_a_tiny_dt_before_allocating(tmp_path: Path) -> None:
     r = fleet("sample", str(plan), "--dt", "1e-12", "-o", str(tmp_path / "s.npz"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "fleet: dt:" in r.stderr and "6.5e+12 times" in r.stderr and "use dt >=" in r.stderr
+
+
+def test_plan_prints_the_proven_speed_and_acceleration_of_a_profiled_plan() -> None:
+    r = fleet("plan", str(EXAMPLES / "paper_case_study_3d_px4.json"))
+    assert r.returncode == 0, r.stderr
+    (line,) = [x for x in r.stdout.splitlines() if x.strip().startswith("max speed xy")]
+    assert "climb" in line and "descent" in line and "acc xy" in line
+    plain = fleet("plan", str(EXAMPLES / "paper_case_study.json"))
+    assert "max speed xy" not in plain.stdout
