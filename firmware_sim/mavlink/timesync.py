@@ -16,6 +16,8 @@ passed in, s on the bridge's own clock):
   the last ``window`` exchanges (at the middle of each round trip), after rejecting the
   exchanges whose round trip is far above the median (``rtt > reject_factor x median +
   reject_floor_s``: a delayed reply says little about when the vehicle read its clock).  Its
+  The line is then moved to pass through the latest :data:`ANCHOR_EXCHANGES` exchanges (its
+  rate kept): a clock whose rate changes is extrapolated from its latest reading.  Its
   :class:`VehicleClockFit` maps a vehicle time to the bridge's clock and back, and says how well
   (``uncertainty_s``: half the median round trip plus twice the fit's residual spread).
 
@@ -33,6 +35,10 @@ from dataclasses import dataclass
 from firmware_sim.mavlink import packets as pk
 
 Message = pk.Message
+
+ANCHOR_EXCHANGES = 4
+"""The fitted line passes through the mean of this many latest exchanges (at the window's
+rate), so its offset follows a rate change within about 2 s at the slow interval."""
 
 DEFAULT_WINDOW = 32
 """Exchanges the fit keeps (at the slow interval, 16 s of them: PX4 SITL's lockstep clock
@@ -199,6 +205,16 @@ class VehicleClock:
             spread = math.sqrt(s2)
             rate_se = math.sqrt(s2 / sxx)
             known = rate > 0
+            if known:
+                # the line through the latest exchanges, at the window's rate: a clock whose rate
+                # changes (PX4 SITL's lockstep rate follows the machine's load) is extrapolated
+                # from its latest reading, not from the window's centre (at 1 % off the rate, 8 s
+                # of extrapolation put the samples 0.1 s behind: false 'clock' reports)
+                recent = used[-ANCHOR_EXCHANGES:]
+                t0 = math.fsum(e.t_mid_s for e in recent) / len(recent)
+                v0 = math.fsum(e.t_vehicle_s - rate * (e.t_mid_s - t0) for e in recent) / len(
+                    recent
+                )
         else:
             known = False
         if not known:

@@ -1071,3 +1071,24 @@ def test_a_map_that_starts_below_its_reference_is_a_ground_start_once_it_is_held
     assert core.vehicle_position == pytest.approx((1.0, 0.5, GROUND))
     assert core.may_engage(vm, 97.5) and not core.may_engage(vm, 96.0)
     assert core.decide(vm, 100.0)[0] == wire.STATE_FLYING
+
+
+def test_a_vehicle_clock_whose_rate_changes_is_stamped_from_its_latest_reading() -> None:
+    """PX4 SITL's lockstep clock slows when the machine is loaded: 0.988 of ours for 8 s, then
+    0.970.  The least-squares line through the window's centre stamps the samples of the slow
+    stretch 33 to 38 ms too early (against 4 PX4 on a loaded machine such drift reached 0.103 s:
+    false 'clock' reports); through the latest readings, 7 to 11 ms."""
+    from firmware_sim.mavlink.timesync import TimesyncExchange, VehicleClock
+
+    def vehicle(t: float) -> float:  # the vehicle's clock at our t, s
+        return 100.0 + 0.988 * min(t, 8.0) + 0.970 * max(t - 8.0, 0.0)
+
+    clock = VehicleClock()
+    for k in range(33):
+        t = 0.5 * k
+        clock.add(TimesyncExchange(t, vehicle(t + 0.0005), t + 0.001))
+    fit = clock.fit(16.0)
+    assert fit is not None and fit.rate_known
+    for t in (16.0, 16.3, 16.5):  # a sample taken at our t, stamped through the fit
+        assert abs(fit.to_local(vehicle(t)) - t) < 0.015
+    assert fit.uncertainty_s < 0.1
