@@ -110,10 +110,10 @@ smoothly), s."""
 ON_GROUND_M = 0.05
 """The vehicle counts as on the ground within this height above it, m."""
 
-LAND_DETECT_S = 3.0
+LAND_DETECT_S = 4.0
 """The landed detector's time: on the ground, slower than :data:`LAND_DETECT_SPEED_MPS` and
 with the thrust below :data:`LAND_DETECT_THRUST` of hover (or touching it) this long, s (PX4
-SITL reported ON_GROUND 3.5 to 4.5 s after touching down)."""
+SITL reported ON_GROUND 4 to 5 s after touching down, in 1 Hz EXTENDED_SYS_STATE)."""
 
 LAND_DETECT_SPEED_MPS = 0.3
 """Largest speed of a landed vehicle, m/s."""

@@ -41,7 +41,7 @@ LIKE_PX4: dict[str, object] = {
     "controller": "px4",
     "position_noise_m": 0.3,
     "ground_z_m": 0.0,
-    "health_settle_s": 6.0,
+    "health_settle_s": 5.0,
     "disarm_land_s": 2.0,
     "disarm_preflight_s": 10.0,
     "clock_rate": 0.985,
