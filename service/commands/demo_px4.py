@@ -34,6 +34,7 @@ from typing import Any
 from firmware_sim import wire
 from service.commands.demo_harness import (
     DemoError,
+    DemoHttpError,
     DemoRun,
     Say,
     follow_flight,
@@ -55,6 +56,9 @@ ARMABLE_AFTER_S = 12.0
 
 LAND_TIMEOUT_S = 60.0
 """How long after the map's end the demo waits for every vehicle to land, s."""
+
+NOT_LANDING = "vehicle link done: source ended; vehicle holding"
+"""The bridge's log line of a stream that ended in HOLD (no landing will follow)."""
 
 LANDED = re.compile(r"landed at \((?P<x>[-0-9.e]+), (?P<y>[-0-9.e]+), (?P<z>[-0-9.e]+)\)")
 """The bridge's log line naming where its vehicle landed (plan frame)."""
@@ -161,10 +165,36 @@ def wait_landed(
                 if p is not None:
                     landed[b.agent_id] = list(p)
                     say(f"demo: {b.agent_id} landed at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-        if all(v is not None for v in landed.values()):
-            break
+        pending = [b for b in bridges if landed[b.agent_id] is None]
+        if all(NOT_LANDING in b.log_text() or b.process.poll() is not None for b in pending):
+            break  # landed, or will not: held (a stop, a missed start) or gone
         time.sleep(0.2)
     return landed
+
+
+def start_mission(
+    run: DemoRun, lead_s: float, *, on_violation: str, ready_timeout_s: float
+) -> dict[str, Any]:
+    """The guarded start (as :meth:`DemoRun.start`) with the checker's reaction policy
+    on_violation (``report``, ``pause`` or ``abort``): POST start, repeated every 0.2 s while the
+    server answers 409 with agents not ready, at most ready_timeout_s (s); lead_s: t = 0 this
+    long from now, s."""
+    deadline = time.monotonic() + ready_timeout_s
+    while True:
+        body = {"start_time_unix_s": time.time() + lead_s, "on_violation": on_violation}
+        try:
+            started = run.http("POST", f"/missions/{run.mission_id}/start", body)
+        except DemoHttpError as exc:
+            waiting = exc.status == 409 and isinstance(exc.body, dict)
+            if not waiting or not exc.body.get("not_ready"):
+                raise
+            if time.monotonic() >= deadline:
+                names = "; ".join(a["message"] for a in exc.body["not_ready"][:8])
+                raise DemoError(f"vehicles not ready after {ready_timeout_s} s: {names}") from None
+            time.sleep(0.2)
+            continue
+        run.start_time_unix_s = float(started["start_time_unix_s"])
+        return dict(started)
 
 
 def _map_end(run: DemoRun) -> str:
@@ -183,6 +213,7 @@ def fly(
     ready_timeout_s: float = 60.0,
     say: Say | None = None,
     log_dir: Path | None = None,
+    on_violation: str = "report",
 ) -> dict[str, Any]:
     """Fly a submitted run with one bridge per PX4 instance: take-off, mission, landing.
 
@@ -192,6 +223,9 @@ def fly(
     spawn_timeout_s: how long the bridges may take to come up, s.
     ready_timeout_s: how long the server's readiness check may take to pass, s.
     log_dir: where the bridges' logs go (default the run's data directory).
+    on_violation: the checker's reaction to a violation (``report``: the flight goes on to its
+        landing and the report lists every violation; ``pause``, the server's default, stops
+        the fleet at the first one).
     Returns the checker's report with ``landed`` (each agent's landed position, plan frame, m,
     or None) and ``bridge_logs`` (their paths) added.
     """
@@ -217,7 +251,12 @@ def fly(
             say(f"demo: waiting {armable:.1f} s for PX4's EKF2 and health checks to settle")
             time.sleep(armable)
         say("demo: all bridges alive; vehicles on the ground, disarmed, at their start points")
-        run.start(6.0 if lead_s is None else lead_s, ready_timeout_s=ready_timeout_s)
+        start_mission(
+            run,
+            6.0 if lead_s is None else lead_s,
+            on_violation=on_violation,
+            ready_timeout_s=ready_timeout_s,
+        )
         assert run.start_time_unix_s is not None
         duration = run.plan.duration_s
         lead = run.start_time_unix_s - time.time()
