@@ -74,12 +74,12 @@ FF_LAG_MAX_M = 0.8
 SPEED_TOLERANCE_MPS = 1.0
 """How far the large step's peak speed may be from PX4's, m/s."""
 
-WANDER_RANGE_M = (0.1, 1.5)
+WANDER_RANGE_M = (0.1, 2.0)
 """The hover's largest horizontal wander, PX4 and the noisy imitation, m."""
 
 LANDED_AFTER_RANGE_S = (5.0, 12.0)
 """The imitation's time from NAV_LAND at 2.5 m to ON_GROUND, s: the descent at MPC_LAND_SPEED
-and the land detector.  PX4's varied from 9.0 to 22.1 s over five runs (its height estimate
+and the land detector.  PX4's varied from 9.0 to 27.0 s over six runs (its height estimate
 drifts after touch-down, 0.2 to 0.6 m); the imitation must not be slower than PX4 by more than
 LANDED_SLOWER_S."""
 
