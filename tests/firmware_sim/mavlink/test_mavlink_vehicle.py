@@ -491,3 +491,33 @@ def test_px4_controller_lags_a_step_the_simple_one_does_not() -> None:
     )
     with pytest.raises(ValueError, match="controller"):
         VehicleConfig(controller="ardupilot")
+
+
+def _cli_config(*argv: str) -> VehicleConfig:
+    from service.cli import build_parser
+    from service.commands.vehicle import _config
+
+    args = build_parser().parse_args(["vehicle", "--mavlink", "udpout:127.0.0.1:9", *argv])
+    return _config(args)
+
+
+def test_cli_defaults_fly_as_before_and_like_px4_takes_px4s_values() -> None:
+    plain = _cli_config()
+    assert (plain.controller, plain.position_noise_m, plain.health_settle_s) == ("simple", 0, 0)
+    assert (plain.disarm_land_s, plain.disarm_preflight_s, plain.clock_rate) == (-1, -1, 1.0)
+    assert (plain.mass_kg, plain.max_thrust_N, plain.start_enu) == (1.5, None, (0, 0, 0))
+    like = _cli_config("--like-px4")
+    assert (like.controller, like.drag_N_per_mps, like.mass_kg) == ("px4", 1.0, 1.0)
+    assert (like.min_thrust_N, like.max_thrust_N) == (2.4, 20.0)
+    assert (like.disarm_land_s, like.disarm_preflight_s, like.clock_rate) == (2.0, 10.0, 0.985)
+    assert like.position_noise_m == 0.3 and like.health_settle_s == 5.0
+    # an option given wins over --like-px4
+    quiet = _cli_config("--like-px4", "--position-noise-m", "0", "--controller", "simple",
+                        "--drag", "0")  # fmt: skip
+    assert (quiet.position_noise_m, quiet.controller) == (0.0, "simple")
+    grounded = _cli_config("--ground-z-m", "0.4")
+    assert grounded.start_enu == (0.0, 0.0, 0.4) and grounded.ground_z_m == 0.4
+    with pytest.raises(ValueError, match="--start"):
+        _cli_config("--ground-z-m", "0.4", "--start", "0,0,0")
+    with pytest.raises(ValueError, match="--disarm-land-s"):
+        _cli_config("--disarm-land-s", "100")
