@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import re
 import subprocess
 import sys
@@ -328,8 +327,8 @@ def cmd_demo_px4(args: argparse.Namespace) -> int:
             raise DemoError(str(exc)) from exc
         say_landed.update(report.get("landed") or {})
         for aid, p in sorted((report.get("landed") or {}).items()):
-            where = "did not land" if p is None else f"landed at {_fmt(p)} m"
-            say(f"demo: {aid} {where}")
+            if p is None:
+                say(f"demo: {aid} did not land")
         return report
 
     status = run_demo(args, new_run, fly_run, what="PX4 vehicles", prefix="fleet-demo-px4-")
@@ -337,7 +336,3 @@ def cmd_demo_px4(args: argparse.Namespace) -> int:
         print("fleet demo --px4: not every vehicle landed", file=sys.stderr)
         return 1
     return status
-
-
-def _fmt(p: list[float]) -> str:
-    return "(" + ", ".join(f"{x:.2f}" for x in p) + ")" if all(map(math.isfinite, p)) else str(p)
