@@ -37,16 +37,23 @@ stream first, then OFFBOARD, then arm.  The vehicle's telemetry is relayed to
 fleet/<fleet>/agents/<agent-id>/telemetry with a liveliness token, so the fleet's telemetry
 checker watches it exactly like an agent.
 
-States: idle (no map) and waiting (before t = 0) hold where the vehicle is, except the
-take-off: at the first engagement the vehicle approaches its reference along a minimum-jerk
-line, only if that ends before the mission's start.  At t = 0 it joins only within
---tracking-budget-m of its setpoint, else it reports missed_start and holds; with its clock
-offset to the server's unknown or beyond --max-clock-offset-ms it reports unsynced and neither
-takes off nor joins.  flying follows the map; a signed stop (pause or abort) is flown from its
-t_h (stopping, then paused or stopped) along the certified stop to rest; on expiry the bridge
-flies the certified stop plan_stop(map, t_expiry) to rest, then the stream stops.  After the
-map's end (at_goal), after a stop's rest, on withdrawal (and on missed_start) the stream stops
-and the vehicle is put in HOLD: stale setpoints are never sent.
+Take-off and landing: when the agent's first setpoint is at ground height (a plan that takes
+off: see --ground-z-m) the vehicle stands disarmed where its EKF puts it, the bridge learns that
+ground position as the first setpoint's (unless --origin is given), arms --arm-lead-s before
+t = 0 and streams the map from t = 0.  After a map whose end is "land" it sends
+MAV_CMD_NAV_LAND, waits for the vehicle to be on the ground and disarms it; its last line names
+where it landed.
+
+States: idle (no map) and waiting (before t = 0) hold where the vehicle is, except the take-off
+of a map that starts in the air: at the first engagement the vehicle approaches its reference
+along a minimum-jerk line, only if that ends before the mission's start.  At t = 0 it joins only
+within --tracking-budget-m of its setpoint, else it reports missed_start and holds; with its
+clock offset to the server's unknown or beyond --max-clock-offset-ms it reports unsynced and
+neither takes off nor joins.  flying follows the map; a signed stop (pause or abort) is flown
+from its t_h (stopping, then paused or stopped) along the certified stop to rest; on expiry the
+bridge flies the certified stop plan_stop(map, t_expiry) to rest, then the stream stops.  After
+the map's end (at_goal), after a stop's rest, on withdrawal (and on missed_start) the stream
+stops and the vehicle is put in HOLD: stale setpoints are never sent.
 
 
 Frames: the plan is ENU; --origin is the plan position of the vehicle's local-frame origin
