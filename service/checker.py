@@ -54,7 +54,7 @@ from shapely.geometry import Polygon
 from firmware_sim import wire
 from firmware_sim.motion_map import MotionMap
 from firmware_sim.stop import Stop, plan_stop
-from service.scenario import LAND_PHASE
+from service.scenario import LAND_PHASE, TAKEOFF_PHASE
 from service.schemas.plan import PlanDocument
 
 # the logger keeps the monitor's name: operators filter the checker's lines by it
@@ -136,6 +136,13 @@ class CheckLimits:
     """Goal box edge lengths, m (None: no box to end in)."""
     goal_yaw_rad: float = 0.0
     """Goal box yaw, rad."""
+    floor_free_until_s: float | None = None
+    """Mission time, s, until which the domain's floor is not a constraint: the end of a
+    take-off climb from the ground (vehicles stand on the ground before and during it, as the
+    certificate allows); None: the floor always applies."""
+    floor_free_after_s: float | None = None
+    """Mission time, s, after which the floor is no constraint: the end of a map that lands
+    (the autopilot lands from its final pose); None: the floor applies to the end."""
     goal_at_s: float | None = None
     """Mission time, s, at which the fleet is in its goal box: the start of the final descent of
     a map that lands (``"end": "land"``: it ends on the ground below the goal); None: at the
@@ -173,9 +180,13 @@ class CheckLimits:
         )
         dom = sc.domain
         goal = sc.goal
+        floor_free = None
+        if plan.phases and plan.phases[0].name == TAKEOFF_PHASE:
+            floor_free = plan.phases[0].t0_s + plan.phases[0].duration_s
         goal_at = None
         if plan.motion_map.end == "land" and plan.phases and plan.phases[-1].name == LAND_PHASE:
             goal_at = plan.phases[-1].t0_s  # the descent below the goal starts there
+        floor_after = plan.duration_s if plan.motion_map.end == "land" else None
         return cls(
             dim=sc.dim,
             min_separation_m=lim.min_separation_m,
@@ -192,6 +203,8 @@ class CheckLimits:
             goal_size=None if goal.size is None else tuple(goal.size),
             goal_yaw_rad=0.0 if goal.yaw_deg is None else math.radians(goal.yaw_deg),
             goal_at_s=goal_at,
+            floor_free_until_s=floor_free,
+            floor_free_after_s=floor_after,
         )
 
 
@@ -495,7 +508,11 @@ class TelemetryChecker:
             self._episode(
                 "thrust_min",
                 aid,
-                following and c < lim.min_thrust_N * (1 - _REL_TOL),
+                # a waiting vehicle holds under its own controller before t = 0, possibly
+                # standing disarmed on the ground (0 N): the thrust floor is the map's, not its
+                following
+                and s.state != wire.STATE_WAITING
+                and c < lim.min_thrust_N * (1 - _REL_TOL),
                 t,
                 c,
                 lim.min_thrust_N,
@@ -602,7 +619,17 @@ class TelemetryChecker:
             inside = shapely.contains_xy(self._domain, x, y)
             if z is not None and lim.domain_z is not None:
                 lo, hi = lim.domain_z
-                inside &= (z - r >= lo) & (z + r <= hi)
+                floor_ok = z - r >= lo
+                free = (lim.floor_free_until_s, lim.floor_free_after_s)
+                if free != (None, None) and self.start_time_unix_s is not None:
+                    # on the ground before and during the take-off, and once the autopilot
+                    # lands after the map's end: the floor is no constraint then
+                    t_m = np.array([s.t_unix_s for s in batch]) - self.start_time_unix_s
+                    if lim.floor_free_until_s is not None:
+                        floor_ok |= t_m <= lim.floor_free_until_s
+                    if lim.floor_free_after_s is not None:
+                        floor_ok |= t_m >= lim.floor_free_after_s
+                inside &= floor_ok & (z + r <= hi)
             self._flag(
                 "domain",
                 batch,

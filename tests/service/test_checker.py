@@ -357,3 +357,36 @@ def test_a_map_that_lands_is_judged_in_the_goal_where_its_descent_begins() -> No
     # a flight that never reached the descent is judged where it is
     short = flown(0.5 * limits.goal_at_s).report()
     assert short["agents_in_goal"] == []
+
+
+def test_vehicles_on_the_ground_before_take_off_and_after_landing_are_no_violation() -> None:
+    import json
+    from pathlib import Path
+
+    from service.pipeline import safe_plan_document
+
+    root = Path(__file__).resolve().parents[2]
+    raw = json.loads((root / "examples" / "paper_case_study_3d_px4.json").read_text())
+    plan = safe_plan_document(raw)
+    limits = CheckLimits.from_plan(plan)
+    assert limits.floor_free_until_s == plan.phases[0].duration_s
+    assert limits.floor_free_after_s == plan.duration_s
+    ground = (0.0, 0.0, 0.0)  # a vehicle standing on the floor: its disc reaches below it
+
+    def sample(t: float, state: str, thrust: float) -> wire.TelemetrySample:
+        return wire.TelemetrySample(
+            agent_id="a00", t_unix_s=T0 + t, mission_id="m1", plan_version=1, state=state,
+            position=ground, velocity=(0.0, 0.0, 0.0), command=(0.0, 0.0, thrust),
+            command_N=thrust, command_kind="thrust", setpoint_position=ground,
+            setpoint_velocity=(0.0, 0.0, 0.0), setpoint_acceleration=(0.0, 0.0, 0.0),
+            tracking_error_m=0.0,
+        )  # fmt: skip
+
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    out = checker.check([sample(-6.0, wire.STATE_WAITING, 0.0)])  # disarmed, before t = 0
+    out += checker.check([sample(plan.duration_s + 3.0, wire.STATE_AT_GOAL, 9.0)])  # landed
+    assert out == []
+    # in the middle of the mission the floor and the thrust floor apply
+    mid = plan.duration_s / 2
+    bad = checker.check([sample(mid, wire.STATE_FLYING, 0.0)])
+    assert {v.check for v in bad} >= {"domain", "thrust_min"}
