@@ -22,8 +22,11 @@ COMMANDS_DIR = Path(common.__file__).parent
 SHARED = {"service.commands.common", "service.commands.demo_harness",
           "service.commands.fleet_listeners"}  # fmt: skip
 ALLOWED = {
-    # --mavlink is the MAVLink flavour of fleet demo
+    # --mavlink and --px4 are the MAVLink and the PX4 SITL flavours of fleet demo
     ("service.commands.demo", "service.commands.demo_mavlink"),
+    ("service.commands.demo", "service.commands.demo_px4"),
+    # the PX4 demo is the MAVLink demo's flight against PX4 SITL instances
+    ("service.commands.demo_px4", "service.commands.demo_mavlink"),
 }
 
 
@@ -40,7 +43,7 @@ def _imported_modules(path: Path) -> set[str]:
 
 
 def test_no_command_module_imports_another_command_module() -> None:
-    command_modules = set(COMMANDS) | {"service.commands.demo_mavlink"}
+    command_modules = set(COMMANDS) | {"service.commands.demo_mavlink", "service.commands.demo_px4"}
     for module in command_modules:
         path = COMMANDS_DIR / f"{module.rsplit('.', 1)[1]}.py"
         others = {m for m in _imported_modules(path) if m.startswith("service.commands.")}
