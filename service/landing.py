@@ -101,7 +101,11 @@ class LandingGeometry:
 
 
 def _floor_m(scenario: Scenario) -> float:
-    """The domain's lower z bound, m, when it has a z range; else 0 m."""
+    """The ground the fleet lands on, m: the take-off's ground when the scenario took off
+    from one (it lands where it stood), else the domain's lower z bound when it has a z range,
+    else 0 m."""
+    if scenario.takeoff is not None:
+        return float(scenario.takeoff.ground_z_m)
     dom = scenario.world.domain
     if dom is not None and dom.z_range is not None:
         return float(dom.z_range[0])

@@ -238,7 +238,10 @@ def _compare(real: ProbeResult, imit: ProbeResult, clean: ProbeResult) -> None:
         # the tilt limit holds and the large step reaches it
         assert r.big_step_max_tilt_deg <= TILT_LIMIT_DEG + TILT_MARGIN_DEG, r.name
         assert r.big_step_max_tilt_deg >= TILT_LIMIT_DEG - 5.0, r.name
-        assert abs(r.ramp_ff_lag_m) < FF_LAG_MAX_M, (r.name, r.ramp_ff_lag_m)
+        # the feed-forward cuts the lag; a wandering position (PX4's, the noisy imitation's)
+        # adds to what is measured
+        bound = FF_LAG_MAX_M if r.name == "clean" else FF_LAG_MAX_M + WANDER_RANGE_M[1] / 2
+        assert abs(r.ramp_ff_lag_m) < bound, (r.name, r.ramp_ff_lag_m)
         # landing: LANDING, then ON_GROUND, then the disarm COM_DISARM_LAND (2 s) after
         assert r.land_ack == "ACCEPTED", r.name
         assert r.land_landed_states[-2:] == ["LANDING", "ON_GROUND"], (

@@ -7,7 +7,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.evaluator import affine_state
@@ -221,6 +221,7 @@ def test_a_pause_resumes_into_the_landing_and_an_abort_lands_certified() -> None
     thick=st.floats(0.01, 1.5),
     dx=st.floats(1.0, 25.0) | st.floats(-5.0, -1.0),
 )
+@example(height=2.0, ground=1.0, thick=0.5, dx=1.0)  # found by CI: lands on raised ground
 def test_takeoff_and_landing_are_certified_for_any_height_and_box(
     height, ground, thick, dx
 ) -> None:
@@ -238,7 +239,11 @@ def test_takeoff_and_landing_are_certified_for_any_height_and_box(
     X = sc.positions
     assert lowest_z(m, X, 0.0) == pytest.approx(ground, abs=1e-9)
     end_z = lowest_z(m, X, m.duration_s)
-    assert sc.inflation_m + thick / 2 - 1e-9 <= end_z <= sc.inflation_m + thick / 2 + 1e-6
+    low = ground + sc.inflation_m + thick / 2  # it lands on the ground it took off from
+    if height > low + 1e-3:
+        assert low - 1e-9 <= end_z <= low + 1e-6
+    else:  # already at or below the landing altitude: no descent
+        assert end_z == pytest.approx(height, abs=1e-9)
     # every agent stays above the ground throughout (the climb starts on it)
     t = np.linspace(0.0, m.duration_s, 2001)
     assert affine_state(m, t).apply(X)[0][..., 2].min() >= ground - 1e-9
