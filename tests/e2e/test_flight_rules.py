@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import subprocess
 import sys
 import threading
@@ -211,7 +212,9 @@ def test_e_an_agent_with_a_skewed_clock_is_refused_and_a_lying_clock_is_caught(f
     assert all(math.dist(s.position, X[skewed]) < 1e-9 for s in mine)
     synced = [s for s in mine if s.clock_offset_s is not None]
     assert all(s.clock_offset_s == pytest.approx(-0.25, abs=0.02) for s in synced)
-    assert "clock offset -250" in errs[1] and "beyond the bound 20 ms" in errs[1]
+    # the offset as measured (round trip / 2: within a few ms of the 250 ms injected)
+    assert re.search(r"clock offset -2[34]\d|clock offset -25\d|clock offset -26\d", errs[1])
+    assert "beyond the bound 20 ms" in errs[1]
     # the same skew, allowed: it flies on the server's clock, on its setpoint
     a_corr = ids([corrected])[0]
     flying = [s for s in fleet.all(a_corr) if s.state == wire.STATE_FLYING]
