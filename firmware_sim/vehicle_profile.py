@@ -59,7 +59,16 @@ _NUMBERS = (
     "tracking_error_m",
 )
 _REQUIRED = frozenset({"format", "version", "name", "params", "budget_source", *_NUMBERS})
-_OPTIONAL = frozenset({"description"})
+_OPTIONAL = frozenset({"description", "tracking_budgets", "calibration"})
+
+BUDGET_LIMIT_KEYS = (
+    "max_acc_xy_mps2",
+    "max_tilt_deg",
+    "max_speed_xy_mps",
+    "max_speed_up_mps",
+    "max_speed_down_mps",
+)
+"""The scenario limits a ``tracking_budgets`` entry covers (a calibration level sets them)."""
 
 
 class VehicleProfileError(ValueError):
@@ -71,6 +80,36 @@ class VehicleProfileError(ValueError):
         """The key at fault (``file`` for the file itself)."""
         self.problem = problem
         """What is wrong with it."""
+
+
+@dataclass(frozen=True)
+class TrackingBudget:
+    """A measured tracking budget and the limits it holds within (one calibration level)."""
+
+    level: str
+    """The calibration level's name."""
+    limits: dict[str, float]
+    """The limits the plans of that level stayed within: :data:`BUDGET_LIMIT_KEYS`, m/s, m/s^2,
+    deg."""
+    tracking_error_m: float
+    """The budget: the worst error measured at that level with its margin, m."""
+
+    def covers(self, limits: dict[str, float]) -> bool:
+        """Whether a plan within limits (same keys and units; a key missing is unbounded) stays
+        within this entry's limits."""
+        return limits_cover(self.limits, limits)
+
+
+def limits_cover(outer: dict[str, float], inner: dict[str, float]) -> bool:
+    """Whether the limits outer contain inner: each :data:`BUDGET_LIMIT_KEYS` value of outer
+    bounds inner's (inner missing it is unbounded, so not contained; outer missing it bounds
+    nothing)."""
+    for key in BUDGET_LIMIT_KEYS:
+        if key not in outer:
+            continue
+        if key not in inner or inner[key] > outer[key] * (1.0 + 1e-12):
+            return False
+    return True
 
 
 @dataclass(frozen=True)
@@ -103,6 +142,19 @@ class VehicleProfile:
     """How the tracking budget was found (measured, provisional, by what)."""
     description: str = ""
     """What the profile is for."""
+    tracking_budgets: tuple[TrackingBudget, ...] = ()
+    """Measured budgets by the limits they hold within (``fleet calibrate``); empty: the single
+    :attr:`tracking_error_m` for every plan within the profile's limits."""
+    calibration: str = ""
+    """The calibration data behind :attr:`tracking_budgets` (a path relative to
+    :data:`PROFILES_DIR`), "" when none."""
+
+    def budget_for(self, limits: dict[str, float]) -> TrackingBudget | None:
+        """The smallest measured budget whose limits contain limits (m/s, m/s^2, deg; keys of
+        :data:`BUDGET_LIMIT_KEYS`), or None when no calibrated level does (then a plan within
+        those limits was never measured: :attr:`tracking_error_m` is all there is)."""
+        fits = [b for b in self.tracking_budgets if b.covers(limits)]
+        return min(fits, key=lambda b: b.tracking_error_m, default=None)
 
     @property
     def hover_thrust_N(self) -> float:
@@ -215,10 +267,60 @@ def profile_from_dict(raw: Any) -> VehicleProfile:
     description = raw.get("description", "")
     if not isinstance(description, str):
         raise VehicleProfileError("description", "expected text")
+    calibration = raw.get("calibration", "")
+    if not isinstance(calibration, str):
+        raise VehicleProfileError("calibration", "expected a file name (relative to the profile)")
+    budgets = _budgets(raw.get("tracking_budgets", []), nums)
     return VehicleProfile(
         name=name,
         params={str(k): float(v) for k, v in params.items()},
         budget_source=source,
         description=description,
+        tracking_budgets=budgets,
+        calibration=calibration,
         **nums,
     )
+
+
+def _budgets(raw: Any, nums: dict[str, float]) -> tuple[TrackingBudget, ...]:
+    """The ``tracking_budgets`` entries, validated: each a level name, limits (known keys,
+    finite, > 0, within the profile's own) and a budget >= 0; the entry at the profile's own
+    limits, if any, must not claim less than ``tracking_error_m``."""
+    if not isinstance(raw, list):
+        raise VehicleProfileError("tracking_budgets", "expected a list of entries")
+    out = []
+    for k, entry in enumerate(raw):
+        where = f"tracking_budgets[{k}]"
+        if not isinstance(entry, dict) or set(entry) != {"level", "limits", "tracking_error_m"}:
+            raise VehicleProfileError(where, "expected {level, limits, tracking_error_m}")
+        level, limits = entry["level"], entry["limits"]
+        if not isinstance(level, str) or not level:
+            raise VehicleProfileError(f"{where}.level", "expected a name")
+        if not isinstance(limits, dict) or not limits or set(limits) - set(BUDGET_LIMIT_KEYS):
+            raise VehicleProfileError(
+                f"{where}.limits", f"expected some of {', '.join(BUDGET_LIMIT_KEYS)}"
+            )
+        checked: dict[str, float] = {}
+        for key, v in limits.items():
+            if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+                raise VehicleProfileError(f"{where}.limits.{key}", f"expected a number, got {v!r}")
+            if not 0.0 < v <= nums[key] * (1.0 + 1e-12):
+                raise VehicleProfileError(
+                    f"{where}.limits.{key}", f"must be in (0, {nums[key]:g}] (the profile's)"
+                )
+            checked[key] = float(v)
+        budget = entry["tracking_error_m"]
+        if isinstance(budget, bool) or not isinstance(budget, int | float) or not budget >= 0.0:
+            raise VehicleProfileError(f"{where}.tracking_error_m", "expected a number >= 0")
+        if not math.isfinite(budget):
+            raise VehicleProfileError(f"{where}.tracking_error_m", "expected a finite number")
+        out.append(TrackingBudget(level, checked, float(budget)))
+    own = {key: nums[key] for key in BUDGET_LIMIT_KEYS}
+    for k, b in enumerate(out):
+        if limits_cover(b.limits, own) and b.tracking_error_m > nums["tracking_error_m"]:
+            raise VehicleProfileError(
+                f"tracking_budgets[{k}]",
+                f"covers the profile's own limits with {b.tracking_error_m:g} m, more than its "
+                f"tracking_error_m {nums['tracking_error_m']:g} m: raise tracking_error_m",
+            )
+    return tuple(out)

@@ -21,6 +21,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "service.commands.monitor": ("monitor",),
     "service.commands.router": ("router",),
     "service.commands.demo": ("demo",),
+    "service.commands.calibrate": ("calibrate",),
 }
 """Modules that register subcommands, with the subcommands each registers, in the order they
 appear in ``fleet --help``."""

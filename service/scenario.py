@@ -23,7 +23,12 @@ import numpy as np
 from pydantic import ValidationError
 
 from firmware_sim.motion_map import BoxPose
-from firmware_sim.vehicle_profile import VehicleProfile, VehicleProfileError, load_profile
+from firmware_sim.vehicle_profile import (
+    BUDGET_LIMIT_KEYS,
+    VehicleProfile,
+    VehicleProfileError,
+    load_profile,
+)
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
 from service.schemas.scenario import (
@@ -717,9 +722,9 @@ _PROFILE_CAPS = (
     ("max_speed_up_mps", "max_speed_up_mps", True),
     ("max_speed_down_mps", "max_speed_down_mps", True),
     ("max_acc_xy_mps2", "max_acc_xy_mps2", True),
-    ("tracking_error_m", "tracking_error_m", False),
 )
-"""The limits a vehicle profile gives, and which way a scenario may tighten each."""
+"""The limits a vehicle profile gives, and which way a scenario may tighten each (the tracking
+budget is :func:`_profile_budget`'s)."""
 
 _MASS_REL_TOL = 1e-9
 
@@ -781,9 +786,34 @@ def _apply_vehicle(
                 "omit agents.mass_kg (the profile gives it)",
             )
         )
-    new_limits = LimitsModel.model_validate({**lim.model_dump(exclude_none=True), **update})
+    merged = {**lim.model_dump(exclude_none=True), **update}
+    budget, why = _profile_budget(profile, merged)
+    if "tracking_error_m" not in given:
+        merged["tracking_error_m"] = budget
+    elif float(lim.tracking_error_m) < budget:
+        reasons.append(
+            Reason(
+                "limits.tracking_error_m",
+                f"{lim.tracking_error_m:g} m is below the {profile.name} profile's budget "
+                f"{budget:g} m for these limits ({why})",
+                f"give at least {budget:g}",
+            )
+        )
+    new_limits = LimitsModel.model_validate(merged)
     new_agents = model.agents.model_copy(update=agents_update)
     return model.model_copy(update={"limits": new_limits, "agents": new_agents}), profile
+
+
+def _profile_budget(profile: VehicleProfile, limits: dict[str, Any]) -> tuple[float, str]:
+    """The profile's tracking budget for a plan within limits (the scenario's effective limits,
+    as the limits model's fields), m, and where it comes from in words: the smallest calibrated
+    level (``fleet calibrate``) whose limits contain these, else the profile's own budget (which
+    holds for every plan within the profile's limits)."""
+    wanted = {k: float(limits[k]) for k in BUDGET_LIMIT_KEYS if limits.get(k) is not None}
+    entry = profile.budget_for(wanted)
+    if entry is None:
+        return profile.tracking_error_m, "its budget for plans up to its own limits"
+    return entry.tracking_error_m, f"measured at its calibration level {entry.level!r}"
 
 
 def _limits(model: ScenarioModel, reasons: list[Reason]) -> Limits:

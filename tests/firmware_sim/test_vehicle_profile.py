@@ -170,3 +170,73 @@ def test_any_consistent_profile_reads_back_exactly(
     assert (p.max_speed_xy_mps, p.max_speed_up_mps, p.max_speed_down_mps) == (vxy, vup, vdn)
     assert (p.max_acc_xy_mps2, p.tracking_error_m, p.max_tilt_deg) == (acc, budget, tilt)
     assert math.isclose(p.hover_thrust_N, hover)
+
+
+def _with_budgets(*entries: dict) -> dict:
+    raw = copy.deepcopy(_raw())
+    raw["tracking_budgets"] = list(entries)
+    return raw
+
+
+def _entry(level: str, fraction: float, budget: float) -> dict:
+    keys = ("max_acc_xy_mps2", "max_tilt_deg", "max_speed_xy_mps", "max_speed_up_mps",
+            "max_speed_down_mps")  # fmt: skip
+    raw = _raw()
+    return {
+        "level": level,
+        "limits": {k: raw[k] * fraction for k in keys},
+        "tracking_error_m": budget,
+    }
+
+
+def test_the_smallest_calibrated_budget_whose_limits_contain_the_plan_s_is_picked() -> None:
+    raw = _with_budgets(_entry("half", 0.5, 0.8), _entry("most", 0.75, 1.1))
+    raw["tracking_error_m"] = max(raw["tracking_error_m"], 1.1)
+    p = profile_from_dict(raw)
+    half = raw["tracking_budgets"][0]["limits"]
+    assert p.budget_for(half).level == "half"
+    assert p.budget_for({k: v * 0.9 for k, v in half.items()}).tracking_error_m == 0.8
+    assert p.budget_for({**half, "max_tilt_deg": half["max_tilt_deg"] * 1.2}).level == "most"
+    own = {k: raw[k] for k in half}
+    assert p.budget_for(own) is None  # beyond every level: the profile's own budget holds
+    assert p.budget_for({k: v for k, v in half.items() if k != "max_tilt_deg"}) is None
+
+
+@pytest.mark.parametrize(
+    ("entry", "field"),
+    [
+        ({"level": "x", "limits": {}, "tracking_error_m": 1.0}, "tracking_budgets[0].limits"),
+        ({"level": "", "limits": {"max_tilt_deg": 10.0}, "tracking_error_m": 1.0},
+         "tracking_budgets[0].level"),
+        ({"level": "x", "limits": {"max_jerk": 1.0}, "tracking_error_m": 1.0},
+         "tracking_budgets[0].limits"),
+        ({"level": "x", "limits": {"max_tilt_deg": 50.0}, "tracking_error_m": 1.0},
+         "tracking_budgets[0].limits.max_tilt_deg"),  # beyond the profile's 45
+        ({"level": "x", "limits": {"max_tilt_deg": math.nan}, "tracking_error_m": 1.0},
+         "tracking_budgets[0].limits.max_tilt_deg"),
+        ({"level": "x", "limits": {"max_tilt_deg": 10.0}, "tracking_error_m": -1.0},
+         "tracking_budgets[0].tracking_error_m"),
+        ({"level": "x", "limits": {"max_tilt_deg": 10.0}, "tracking_error_m": math.inf},
+         "tracking_budgets[0].tracking_error_m"),
+        ({"level": "x", "limits": {"max_tilt_deg": 10.0}}, "tracking_budgets[0]"),
+        ("half", "tracking_budgets[0]"),
+    ],
+)  # fmt: skip
+def test_a_malformed_budget_entry_is_refused_naming_it(entry, field: str) -> None:
+    with pytest.raises(VehicleProfileError) as e:
+        profile_from_dict(_with_budgets(entry))
+    assert e.value.field == field
+
+
+def test_the_profile_s_own_budget_is_at_least_its_calibrated_one_at_its_own_limits() -> None:
+    raw = _with_budgets(_entry("profile", 1.0, 9.0))
+    with pytest.raises(VehicleProfileError, match="raise tracking_error_m") as e:
+        profile_from_dict(raw)
+    assert e.value.field == "tracking_budgets[0]"
+    raw["tracking_error_m"] = 9.0
+    assert (
+        profile_from_dict(raw)
+        .budget_for({k: raw[k] for k in raw["tracking_budgets"][0]["limits"]})
+        .tracking_error_m
+        == 9.0
+    )

@@ -343,3 +343,31 @@ def test_every_kinematic_figure_bounds_the_flown_peak_and_a_safe_verdict_holds(
             assert name in named  # a flown excess is always reported
     if c.ok:
         assert all(peaks[n] <= limits[n] * (1 + 1e-9) for n in limits)
+
+
+def test_a_calibrated_profile_gives_a_plan_the_budget_measured_for_its_limits(
+    tmp_path, monkeypatch
+) -> None:
+    import json
+    from pathlib import Path
+
+    import firmware_sim.vehicle_profile as vp
+
+    raw = json.loads((Path(vp.PROFILES_DIR) / "px4_sih_quadx.json").read_text())
+    half = {k: raw[k] * 0.5 for k in vp.BUDGET_LIMIT_KEYS}
+    raw["tracking_budgets"] = [{"level": "half", "limits": half, "tracking_error_m": 0.8}]
+    raw["tracking_error_m"] = 1.5
+    (tmp_path / "px4_sih_quadx.json").write_text(json.dumps(raw))
+    monkeypatch.setattr(vp, "PROFILES_DIR", tmp_path)
+    assert load_scenario(scenario(**half)).limits.tracking_error_m == 0.8
+    gentler = {k: v * 0.9 for k, v in half.items()}
+    assert load_scenario(scenario(**gentler)).limits.tracking_error_m == 0.8
+    faster = {**half, "max_speed_xy_mps": half["max_speed_xy_mps"] * 1.1}
+    assert load_scenario(scenario(**faster)).limits.tracking_error_m == 1.5  # beyond the level
+    with pytest.raises(ScenarioError) as e:
+        load_scenario(scenario(**half, tracking_error_m=0.7))
+    (r,) = e.value.reasons
+    assert r.field == "limits.tracking_error_m"
+    assert "0.8" in r.message and "calibration level 'half'" in r.message
+    assert r.fix == "give at least 0.8"
+    assert load_scenario(scenario(**half, tracking_error_m=0.9)).limits.tracking_error_m == 0.9
