@@ -26,8 +26,9 @@ certified map):
   not take off within COM_DISARM_PRFLT), and the map is streamed from t = 0; no approach.
 - *Landing*: when the stream ends after the end of a map whose ``end`` is ``"land"``
   (:meth:`BridgeCore.end_action`), the client sends MAV_CMD_NAV_LAND instead of HOLD, waits for
-  EXTENDED_SYS_STATE ON_GROUND and disarms if PX4 has not; the state stays ``at_goal`` (the
-  wire has no ``landed`` state), the landed position (plan frame) is logged, kept in
+  EXTENDED_SYS_STATE ON_GROUND and disarms if PX4 has not; from the LAND's acceptance the
+  telemetry says ``landing``, then ``landed`` (setpoint: the final pose's xy on the ground;
+  the tracking error horizontal); the landed position (plan frame) is logged, kept in
   :attr:`BridgeStats.landed_position` and named on ``fleet bridge``'s last line.
 - ``idle`` (no map) and ``waiting`` (before t = 0): hold where the vehicle is.  The one exception
   is the *take-off* of a vehicle whose map does not start on the ground: at the bridge's first
@@ -381,6 +382,9 @@ class BridgeCore:
         """Whether the vehicle has been seen armed (the ground position is frozen then)."""
         self.landed: Vector3 | None = None
         """Where the vehicle landed after the map's end, m, ENU, plan frame (None: not)."""
+        self.landing_of: tuple[str, int] | None = None
+        """(mission, plan version) whose map's end the autopilot is landing (LAND accepted),
+        None before: from then on telemetry says ``landing``, then ``landed``."""
         self._set_start(self.start_point)
 
     def _set_start(self, p: Vector3) -> None:
@@ -695,6 +699,17 @@ class BridgeCore:
             return None
         state, sp, _stream = self.decide(vm, t_sample_s)
         err = math.dist(pos, sp[0])
+        if (
+            state == wire.STATE_AT_GOAL
+            and vm is not None
+            and self.landing_of == (vm.mission_id, vm.plan_version)
+        ):
+            # the autopilot lands straight down from the final pose: the setpoint is that
+            # pose's xy on the ground, and only the horizontal error is the vehicle's
+            state = wire.STATE_LANDED if self.landed is not None else wire.STATE_LANDING
+            ground_z = self.start_point[2] if self.ground_start else sp[0][2]
+            sp = ((sp[0][0], sp[0][1], ground_z), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            err = math.hypot(pos[0] - sp[0][0], pos[1] - sp[0][1])
         clock = self.clock
         return wire.TelemetrySample(
             agent_id=self.config.agent_id,
@@ -850,6 +865,10 @@ class BridgeRunner:
                 log.info("%s: %s", self.config.agent_id, self.stats.landed)
         elif s.state == ClientState.DONE and "LAND" in s.reason:
             self.stats.landed = s.reason
+        if s.state == ClientState.LANDING:
+            vm = self.receiver.current()
+            if vm is not None:
+                self.core.landing_of = (vm.mission_id, vm.plan_version)
         level = logging.WARNING if s.state == ClientState.FAILED else logging.INFO
         log.log(level, "%s: vehicle link %s: %s", self.config.agent_id, s.state.value, s.reason)
         if s.state == ClientState.ACTIVE:

@@ -122,6 +122,14 @@ STATE_PAUSED = "paused"
 a newer map version (a resume, a chained mission)."""
 STATE_STOPPED = "stopped"
 """An abort's stop has come to rest: the agent holds the stop's rest pose (its setpoint)."""
+STATE_LANDING = "landing"
+"""After the end of a map whose ``end`` is ``"land"``: the autopilot lands the vehicle straight
+down from the map's final pose (PX4: MAV_CMD_NAV_LAND).  The setpoint is the final pose's xy
+on the ground; the tracking error is horizontal (the descent is the autopilot's, not the
+map's)."""
+STATE_LANDED = "landed"
+"""Such a landing has ended: the vehicle is on the ground (disarmed, or disarming); setpoint
+and tracking error as in ``landing``."""
 AGENT_STATES = (
     STATE_IDLE,
     STATE_WAITING,
@@ -134,6 +142,8 @@ AGENT_STATES = (
     STATE_STOPPING,
     STATE_PAUSED,
     STATE_STOPPED,
+    STATE_LANDING,
+    STATE_LANDED,
 )
 
 AgentState = Literal[
@@ -148,6 +158,8 @@ AgentState = Literal[
     "stopping",
     "paused",
     "stopped",
+    "landing",
+    "landed",
 ]
 """The type of a telemetry ``state``: one of :data:`AGENT_STATES`."""
 

@@ -31,6 +31,11 @@ connected) or vanish (liveliness token gone for ``lost_after_s``).  A router out
 agent fault: while the checker is disconnected nothing is judged silent or lost, and after it
 reconnects the agents get ``lost_after_s`` to reappear.
 
+After a map that lands, ``landing`` and ``landed`` samples are judged by the tracking rule (their
+error is horizontal: the autopilot descends straight down) and by separation, not by the thrust
+rules; the report's ``landed`` gives each landed agent's first position on the ground, and
+``final_states`` each agent's last state.
+
 Each violation is reported once per episode (from its first sample until the rule holds again),
 at the time of that first sample.  :meth:`TelemetryChecker.report` is the final JSON report and
 :func:`summary_text` its headline figures for people.
@@ -71,6 +76,11 @@ FLYING_STATES = (
 )
 """States in which an agent follows the map or its certified stop (tracking and actuator limits
 apply; an expired agent flies the stop from its validity end)."""
+
+LANDING_STATES = (wire.STATE_LANDING, wire.STATE_LANDED)
+"""States after the end of a map that lands: the autopilot descends straight down from the final
+pose.  The tracking rule applies (the agent's error is horizontal there), the thrust rules do
+not (a landing vehicle throttles down, a landed one is disarmed)."""
 
 _REL_TOL = 1e-9
 
@@ -222,6 +232,8 @@ class _Agent:
     at_goal_time: np.ndarray | None = None
     """Position, m, of the first sample at or after the limits' ``goal_at_s`` (a map that
     lands: where the agent was when the descent began)."""
+    landed_pos: np.ndarray | None = None
+    """Position, m, of the agent's first ``landed`` sample (None: not landed)."""
 
 
 @dataclass
@@ -444,6 +456,8 @@ class TelemetryChecker:
                 a.t, a.pos, a.vel, a.state = s.t_unix_s, p, np.array(s.velocity), s.state
             a.samples += 1
             a.lost = False
+            if s.state == wire.STATE_LANDED and a.landed_pos is None:
+                a.landed_pos = p
             if a.at_goal_time is None and lim.goal_at_s is not None:
                 t_m = self._t_mission(s.t_unix_s)
                 if t_m is not None and t_m >= lim.goal_at_s:
@@ -523,10 +537,13 @@ class TelemetryChecker:
                 ),
                 out,
             )
+        tracked = following or s.state in LANDING_STATES
+        if tracked and not following and err > self._max_err.value:
+            self._max_err = _Worst(err, t, aid)
         self._episode(
             "tracking",
             aid,
-            following and err > lim.tracking_limit_m,
+            tracked and err > lim.tracking_limit_m,
             t,
             err,
             lim.tracking_limit_m,
@@ -882,6 +899,11 @@ class TelemetryChecker:
         local[0], local[1] = c * d[0] + s * d[1], -s * d[0] + c * d[1]
         return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + lim.tracking_limit_m))
 
+    def all_landed(self) -> bool:
+        """Whether every agent seen has sent a ``landed`` sample (False before any is seen)."""
+        seen = [a for a in self.agents.values() if a.samples > 0]
+        return bool(seen) and all(a.landed_pos is not None for a in seen)
+
     def report(self) -> dict[str, Any]:
         """The final JSON report (module doc)."""
         lim = self.limits
@@ -923,6 +945,12 @@ class TelemetryChecker:
             "goal_positions": {aid: self._goal_position(aid) for aid in seen},
             "agents_in_goal": sorted(a for a, g in goal.items() if g),
             "agents_not_in_goal": sorted(a for a, g in goal.items() if g is False),
+            "final_states": {aid: self.agents[aid].state for aid in seen},
+            "landed": {
+                aid: self.agents[aid].landed_pos.tolist()  # type: ignore[union-attr]
+                for aid in seen
+                if self.agents[aid].landed_pos is not None
+            },
         }
         if lim.dim == 2:
             rep["max_force_N"] = worst(self._max_cmd)["value"]

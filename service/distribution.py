@@ -697,6 +697,9 @@ class ZenohPublisher:
     to ``report_sink(mission_id, report)`` (the server stores it for ``GET /missions/{id}/report``).
 
     settle_s: how long after the map's end the checker keeps watching, s.
+    land_window_s: after a map whose ``end`` is ``"land"``, how much longer it watches, at most,
+        for every vehicle the autopilot lands (``landing``, then ``landed``), s; it stops as soon
+        as every agent it has seen is ``landed``.
     checker_options: extra keyword arguments for :class:`service.checker.TelemetryChecker`.
     report_every_s: how often a flying mission's report so far is stored (``"final": false``,
         ``"checked_until_unix_s"``), s, so that a restarted server resumes it
@@ -720,8 +723,10 @@ class ZenohPublisher:
         checker_options: dict[str, Any] | None = None,
         report_every_s: float = 1.0,
         stop_sink: Callable[[str, str, dict[str, Any], ServedMap | None], None] | None = None,
+        land_window_s: float = 30.0,
     ) -> None:
         self.distributor = distributor
+        self.land_window_s = float(land_window_s)
         self.stop_sink = stop_sink
         self.report_sink = report_sink
         self.settle_s = float(settle_s)
@@ -954,11 +959,15 @@ class ZenohPublisher:
             watch_router=not self.distributor.hosts_router,
         )
         stop = threading.Event()
-        until = result["start_time_unix_s"] + result["duration_s"] + self.settle_s
+        map_end = result["start_time_unix_s"] + result["duration_s"] + self.settle_s
+        lands = plan_doc.motion_map.end == "land"
+        until = map_end + (self.land_window_s if lands else 0.0)
 
         saved_at = [-math.inf]
 
         def save_so_far(chk: TelemetryChecker, now: float) -> None:
+            if lands and now >= map_end and chk.all_landed():
+                stop.set()  # every vehicle is down: the report is complete
             # the report so far, stored now and then: a restarted server resumes from it
             if self.report_sink is None or now - saved_at[0] < self.report_every_s:
                 return

@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import re
 import subprocess
 import sys
 import time
@@ -30,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from firmware_sim import wire
 from service.commands.demo_harness import (
     DemoError,
     DemoHttpError,
@@ -40,7 +38,7 @@ from service.commands.demo_harness import (
     run_demo,
 )
 from service.commands.demo_mavlink import subset_scenario
-from service.commands.fleet_listeners import AliveWatch, FleetListener
+from service.commands.fleet_listeners import AliveWatch
 from service.px4_sitl import Px4Instance, Px4UnavailableError, find_px4, start_px4
 
 DEFAULT_SCENARIO_PX4 = Path("examples/paper_case_study_3d_px4.json")
@@ -53,32 +51,9 @@ ARMABLE_AFTER_S = 12.0
 """PX4 SITL answers arming TEMPORARILY_REJECTED until EKF2 and its health checks settle, 5 to
 10 s after it is ready ('Ready for takeoff!'); the demo starts no sooner than this after, s."""
 
-LAND_TIMEOUT_S = 60.0
-"""How long after the map's end the demo waits for every vehicle to land, s."""
-
-NOT_LANDING = "vehicle link done: source ended; vehicle holding"
-"""The bridge's log line of a stream that ended in HOLD (no landing will follow)."""
-
-LANDED = re.compile(r"landed at \((?P<x>[-0-9.e]+), (?P<y>[-0-9.e]+), (?P<z>[-0-9.e]+)\)")
-"""The bridge's log line naming where its vehicle landed (plan frame)."""
-
-
-class LatestWatch(FleetListener):
-    """Every agent's newest telemetry sample."""
-
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
-        self.latest: dict[str, wire.TelemetrySample] = {}
-
-        def keep(msg: wire.TelemetrySample, _payload: bytes) -> None:
-            self.latest[msg.agent_id] = msg
-
-        self._subscribe_telemetry(keep)
-
-    def snapshot(self) -> dict[str, wire.TelemetrySample]:
-        """A copy of the newest sample of each agent."""
-        with self._lock:
-            return dict(self.latest)
+LAND_WAIT_S = 45.0
+"""How long after the map's end the demo waits for the report of a map that lands (the server's
+checker watches up to 30 s more for every vehicle to report ``landed``), s."""
 
 
 @dataclass
@@ -100,13 +75,6 @@ class Px4Bridge:
             return self.log_path.read_text(errors="replace")
         except OSError:
             return ""
-
-    def landed_at(self) -> tuple[float, float, float] | None:
-        """Where the bridge says its vehicle landed (plan frame, m), None before."""
-        m = LANDED.search(self.log_text())
-        if m is None:
-            return None
-        return float(m["x"]), float(m["y"]), float(m["z"])
 
 
 def spawn_bridges(
@@ -148,27 +116,6 @@ def stop_bridges(bridges: list[Px4Bridge], timeout_s: float = 10.0) -> None:
         except subprocess.TimeoutExpired:
             b.process.kill()
             b.process.wait(5.0)
-
-
-def wait_landed(
-    bridges: list[Px4Bridge], watch: LatestWatch, timeout_s: float, say: Say
-) -> dict[str, list[float] | None]:
-    """Wait (at most timeout_s, s) until every bridge says its vehicle landed; each agent's
-    landed position (plan frame, m), None for one that did not."""
-    deadline = time.monotonic() + timeout_s
-    landed: dict[str, list[float] | None] = {b.agent_id: None for b in bridges}
-    while time.monotonic() < deadline:
-        for b in bridges:
-            if landed[b.agent_id] is None:
-                p = b.landed_at()
-                if p is not None:
-                    landed[b.agent_id] = list(p)
-                    say(f"demo: {b.agent_id} landed at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
-        pending = [b for b in bridges if landed[b.agent_id] is None]
-        if all(NOT_LANDING in b.log_text() or b.process.poll() is not None for b in pending):
-            break  # landed, or will not: held (a stop, a missed start) or gone
-        time.sleep(0.2)
-    return landed
 
 
 def start_mission(
@@ -225,14 +172,13 @@ def fly(
     on_violation: the checker's reaction to a violation (``report``: the flight goes on to its
         landing and the report lists every violation; ``pause``, the server's default, stops
         the fleet at the first one).
-    Returns the checker's report with ``landed`` (each agent's landed position, plan frame, m,
-    or None) and ``bridge_logs`` (their paths) added.
+    Returns the checker's report (with a landing map: its ``landed`` has every agent, None for
+    one that did not land) with ``bridge_logs`` (their paths) added.
     """
     say = say or (lambda text: None)
     assert run.plan is not None
     log_dir = log_dir or run.data_dir
     watch = AliveWatch(run.endpoint, run.fleet)
-    latest = LatestWatch(run.endpoint, run.fleet)
     bridges: list[Px4Bridge] = []
     try:
         bridges = spawn_bridges(run, instances, log_dir)
@@ -261,19 +207,19 @@ def fly(
         lead = run.start_time_unix_s - time.time()
         say(f"demo: mission starts in {lead:.2f} s; each bridge arms its vehicle 3 s before")
         follow_flight(run.start_time_unix_s, duration, watch, say, "bridges", 2.0)
-        report = run.wait_report(30.0)
-        landed: dict[str, list[float] | None] = {}
-        if _map_end(run) == "land":
+        lands = _map_end(run) == "land"
+        if lands:
             say("demo: the map ends with a landing: PX4 lands each vehicle (MAV_CMD_NAV_LAND)")
-            landed = wait_landed(bridges, latest, LAND_TIMEOUT_S, say)
+        report = dict(run.wait_report(LAND_WAIT_S if lands else 30.0))
+        for aid, p in sorted((report.get("landed") or {}).items()):
+            say(f"demo: {aid} landed at ({p[0]:.2f}, {p[1]:.2f}, {p[2]:.2f}) m")
+        if lands:
+            report["landed"] = {a: (report.get("landed") or {}).get(a) for a in run.agent_ids()}
         stop_bridges(bridges)
-        report = dict(report)
-        report["landed"] = landed
         report["bridge_logs"] = [str(b.log_path) for b in bridges]
         return report
     finally:
         stop_bridges(bridges)
-        latest.close()
         watch.close()
 
 

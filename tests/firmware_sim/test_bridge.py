@@ -891,8 +891,6 @@ def test_a_ground_start_learns_its_origin_arms_late_and_flies_the_map_from_t0() 
 
 def test_the_end_of_a_landing_map_lands_and_a_hold_map_holds() -> None:
     m = climb_map()
-    if "end" not in {f.name for f in __import__("dataclasses").fields(MotionMap)}:
-        pytest.skip("MotionMap.end is not in this tree yet")
     land = replace(m, end="land")
     X = (0.0, 0.0, GROUND)
     for mm, want in ((m, "hold"), (land, "land")):
@@ -904,6 +902,35 @@ def test_the_end_of_a_landing_map_lands_and_a_hold_map_holds() -> None:
         assert core.end_action(vm, 102.0) == "hold"  # not at its end yet
         assert core.end_action(vm, 104.0 + 1e-6) == want
         assert core.source(vm, 104.0 + 1e-6) is None  # the stream ends; the client lands
+
+
+def test_after_a_landing_map_s_end_telemetry_says_landing_then_landed_with_a_horizontal_error(
+) -> None:
+    land = replace(climb_map(), end="land")
+    X = (0.0, 0.0, GROUND)
+    env = wire.parse_map_envelope(envelope(100.0, m=land))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    core = BridgeCore(BridgeConfig("g0", X, learn_origin=False))
+    final = evaluate(land, land.duration_s, X)[0]
+    above = (final[0] + 0.3, final[1] - 0.4, final[2] - 1.0)  # 1 m down, 0.5 m aside
+    s = core.telemetry(_vt(X, armed=True), 100.0, (0.0, 0.0, 9.8), vm)
+    assert s is not None and s.state == wire.STATE_FLYING  # joined at t = 0
+    s = core.telemetry(_vt(above, armed=True), 110.0, (0.0, 0.0, 9.0), vm)
+    assert s is not None and s.state == wire.STATE_AT_GOAL  # LAND not accepted yet
+    assert s.tracking_error_m == pytest.approx(math.dist(above, final))
+    core.landing_of = (vm.mission_id, vm.plan_version)
+    s = core.telemetry(_vt(above, armed=True), 111.0, (0.0, 0.0, 6.0), vm)
+    assert s is not None and s.state == wire.STATE_LANDING
+    assert s.tracking_error_m == pytest.approx(0.5)  # horizontal: the descent is PX4's
+    assert s.setpoint_position == pytest.approx((final[0], final[1], GROUND))
+    assert s.setpoint_velocity == (0.0, 0.0, 0.0)
+    core.landed = (final[0], final[1], GROUND)
+    s = core.telemetry(_vt((final[0], final[1], GROUND), armed=False), 115.0, (0, 0, 0.0), vm)
+    assert s is not None and s.state == wire.STATE_LANDED and s.tracking_error_m == 0.0
+    # a later plan version is not the one that landed: no landing state for it
+    core.landing_of = (vm.mission_id, vm.plan_version - 1)
+    s = core.telemetry(_vt(above, armed=True), 116.0, (0.0, 0.0, 9.0), vm)
+    assert s is not None and s.state == wire.STATE_AT_GOAL
 
 
 class ScriptedPx4:

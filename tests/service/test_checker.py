@@ -390,3 +390,36 @@ def test_vehicles_on_the_ground_before_take_off_and_after_landing_are_no_violati
     mid = plan.duration_s / 2
     bad = checker.check([sample(mid, wire.STATE_FLYING, 0.0)])
     assert {v.check for v in bad} >= {"domain", "thrust_min"}
+
+
+def test_a_landing_is_judged_by_its_horizontal_error_and_not_by_thrust_and_reports_where() -> None:
+    limits = CheckLimits(
+        dim=3, min_separation_m=0.5, min_thrust_N=2.4, max_thrust_N=20.0, tracking_error_m=1.0
+    )
+
+    def sample(aid: str, t: float, state: str, z: float, err: float, thrust: float):
+        p = (0.0 if aid == "a" else 5.0, 0.0, z)
+        return wire.TelemetrySample(
+            agent_id=aid, t_unix_s=T0 + t, mission_id="m1", plan_version=1, state=state,
+            position=p, velocity=(0.0, 0.0, -0.7), command=(0.0, 0.0, thrust),
+            command_N=thrust, command_kind="thrust", setpoint_position=(p[0], 0.0, 0.0),
+            setpoint_velocity=(0.0, 0.0, 0.0), setpoint_acceleration=(0.0, 0.0, 0.0),
+            tracking_error_m=err,
+        )  # fmt: skip
+
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    # throttled down while landing, then disarmed: no thrust violation; on its xy: no tracking
+    out = checker.check([sample("a", 10.0, wire.STATE_LANDING, 1.5, 0.2, 1.0)])
+    out += checker.check([sample("b", 10.0, wire.STATE_LANDING, 1.5, 0.3, 1.0)])
+    out += checker.check([sample("a", 13.0, wire.STATE_LANDED, 0.0, 0.25, 0.0)])
+    assert out == []
+    assert not checker.all_landed()  # b is still landing
+    drift = checker.check([sample("b", 12.0, wire.STATE_LANDING, 0.5, 1.4, 1.0)])
+    assert [v.check for v in drift] == ["tracking"]  # blown 1.4 m aside while landing
+    checker.check([sample("b", 14.0, wire.STATE_LANDED, 0.0, 0.9, 0.0)])
+    assert checker.all_landed()
+    rep = checker.report()
+    assert rep["landed"] == {"a": [0.0, 0.0, 0.0], "b": [5.0, 0.0, 0.0]}
+    assert rep["final_states"] == {"a": "landed", "b": "landed"}
+    assert rep["max_tracking_error_m"] == 1.4
+    assert TelemetryChecker(limits).all_landed() is False  # nobody seen: not landed
