@@ -904,8 +904,9 @@ def test_the_end_of_a_landing_map_lands_and_a_hold_map_holds() -> None:
         assert core.source(vm, 104.0 + 1e-6) is None  # the stream ends; the client lands
 
 
-def test_after_a_landing_map_s_end_telemetry_says_landing_then_landed_with_a_horizontal_error(
-) -> None:
+def test_after_a_landing_map_s_end_telemetry_says_landing_then_landed_with_a_horizontal_error() -> (
+    None
+):
     land = replace(climb_map(), end="land")
     X = (0.0, 0.0, GROUND)
     env = wire.parse_map_envelope(envelope(100.0, m=land))
