@@ -523,9 +523,13 @@ class TelemetryChecker:
                 "thrust_min",
                 aid,
                 # a waiting vehicle holds under its own controller before t = 0, possibly
-                # standing disarmed on the ground (0 N): the thrust floor is the map's, not its
+                # standing disarmed on the ground (0 N): the thrust floor is the map's, not its;
+                # during a take-off from the ground the vehicle stands there until the climb
+                # lifts it (PX4 idles near 0 N at t = 0, its spool-up and take-off ramp): the
+                # floor is a limit of flight, the climb's own thrust is the certificate's
                 following
                 and s.state != wire.STATE_WAITING
+                and not self._in_takeoff(t)
                 and c < lim.min_thrust_N * (1 - _REL_TOL),
                 t,
                 c,
@@ -898,6 +902,12 @@ class TelemetryChecker:
         local = d.copy()
         local[0], local[1] = c * d[0] + s * d[1], -s * d[0] + c * d[1]
         return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + lim.tracking_limit_m))
+
+    def _in_takeoff(self, t_unix_s: float) -> bool:
+        """Whether t_unix_s (s) is within the map's take-off climb from the ground."""
+        until = self.limits.floor_free_until_s
+        t_m = self._t_mission(t_unix_s)
+        return until is not None and t_m is not None and t_m <= until
 
     def all_landed(self) -> bool:
         """Whether every agent seen has sent a ``landed`` sample (False before any is seen)."""

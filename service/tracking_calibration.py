@@ -11,7 +11,7 @@ forward) and the tracking error ``|position - setpoint|``; this module turns tho
   the thrust the plan needs (``atan(|a_xy| / (g + a_z))``), jerk (the finite difference of the
   acceleration feed-forward between an agent's consecutive samples) and speed;
 - per level: the worst error, its quantiles, where it happened, the error binned by tilt, by
-  acceleration and by jerk, and the budget: the worst error times (1 + margin), rounded up to
+  acceleration, by jerk and by speed, and the budget: the worst error times (1 + margin), rounded up to
   a step;
 - the profile's ``tracking_budgets``: one entry per level, the limits it covers and its budget,
   made monotone (a level whose limits contain another's gets at least that one's budget, since a
@@ -40,6 +40,8 @@ ACC_BIN_MPS2 = 0.5
 """Width of the horizontal-acceleration bins, m/s^2."""
 JERK_BIN_MPS3 = 0.5
 """Width of the jerk bins, m/s^3."""
+SPEED_BIN_MPS = 1.0
+"""Width of the speed bins, m/s (PX4's lag along the track grows with the speed)."""
 MAX_JERK_DT_S = 0.5
 """Consecutive samples of one agent farther apart than this give no jerk (a gap), s."""
 
@@ -133,7 +135,8 @@ def quantile(values: Sequence[float], q: float) -> float:
 
 
 def binned(points: Sequence[TrackingPoint], key: str, width: float) -> list[dict[str, float]]:
-    """The error binned by one demand (``tilt_deg``, ``acc_xy_mps2`` or ``jerk_mps3``): per
+    """The error binned by one demand (``tilt_deg``, ``acc_xy_mps2``, ``jerk_mps3`` or
+    ``speed_mps``): per
     non-empty bin of that width, its range, the sample count, the worst and the 95 % error (m)."""
     bins: dict[int, list[float]] = {}
     for p in points:
@@ -197,6 +200,7 @@ def level_summary(
         "by_tilt_deg": binned(points, "tilt_deg", TILT_BIN_DEG),
         "by_acc_xy_mps2": binned(points, "acc_xy_mps2", ACC_BIN_MPS2),
         "by_jerk_mps3": binned(points, "jerk_mps3", JERK_BIN_MPS3),
+        "by_speed_mps": binned(points, "speed_mps", SPEED_BIN_MPS),
         "margin": margin,
         "budget_m": round_up(worst.error_m * (1.0 + margin), step_m),
     }

@@ -50,7 +50,9 @@ FAST = settings(
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
 SLOW = settings(
-    max_examples=150,
+    # 75 new random plans per run (about 0.9 s each here): the suite stays within its 15 minutes
+    # on 2 cores with the PX4 SITL flights; every CI run draws new ones
+    max_examples=75,
     deadline=None,
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
@@ -542,7 +544,7 @@ def test_edited_plans_are_certified_only_when_brute_force_agrees(
 
 
 @pytest.mark.slow
-@settings(max_examples=3, deadline=None)
+@settings(max_examples=2, deadline=None)
 @given(
     dim=st.sampled_from([2, 3]),
     seed=st.integers(0, 2**16),

@@ -385,6 +385,8 @@ def test_vehicles_on_the_ground_before_take_off_and_after_landing_are_no_violati
     checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
     out = checker.check([sample(-6.0, wire.STATE_WAITING, 0.0)])  # disarmed, before t = 0
     out += checker.check([sample(plan.duration_s + 3.0, wire.STATE_AT_GOAL, 9.0)])  # landed
+    # armed at t = 0 and still idling on the ground as the climb begins (PX4's take-off ramp)
+    out += checker.check([sample(0.03, wire.STATE_FLYING, 0.02)])
     assert out == []
     # in the middle of the mission the floor and the thrust floor apply
     mid = plan.duration_s / 2

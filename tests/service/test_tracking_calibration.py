@@ -82,6 +82,7 @@ def test_a_level_s_budget_is_its_worst_error_with_the_margin_rounded_up() -> Non
     assert sum(b["samples"] for b in s["by_acc_xy_mps2"]) == 50
     assert sum(b["samples"] for b in s["by_tilt_deg"]) == 50
     assert sum(b["samples"] for b in s["by_jerk_mps3"]) == 49  # the first has none
+    assert sum(b["samples"] for b in s["by_speed_mps"]) == 50
 
 
 def test_no_flying_sample_or_a_bad_margin_is_refused() -> None:
