@@ -115,6 +115,7 @@ from firmware_sim.mavlink.offboard import (
 )
 from firmware_sim.mavlink.timesync import LinkClock, LinkClockCounters, VehicleClockFit
 from firmware_sim.stop import Stop, plan_stop
+from firmware_sim.vehicle_profile import controller_limit_problems
 from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, stop_in_force
 
 log = logging.getLogger("continuum_fleet.bridge")
@@ -197,6 +198,11 @@ class BridgeConfig:
     start_position: Vector3 | None = None
     """The agent's first setpoint (the map's t = 0), m, ENU, plan frame, when known before the
     map arrives (``fleet bridge --plan``); None: the reference position until a map says."""
+    controller_needs: tuple[tuple[str, float], ...] = ()
+    """The plan's proven peaks the vehicle's controller must allow, as (PX4 parameter, peak in
+    its unit): :data:`firmware_sim.vehicle_profile.CONTROLLER_LIMIT_PARAMS` (``fleet bridge
+    --plan`` fills them from the certificate).  A vehicle that reports one below its peak is
+    not armed, and misses the mission's start, saying which."""
 
     def __post_init__(self) -> None:
         wire.check_name(self.agent_id, "agent_id")
@@ -382,6 +388,10 @@ class BridgeCore:
         """Whether the vehicle has been seen armed (the ground position is frozen then)."""
         self.landed: Vector3 | None = None
         """Where the vehicle landed after the map's end, m, ENU, plan frame (None: not)."""
+        self.vehicle_problems: list[str] = []
+        """Why the vehicle's controller cannot follow the plan (its reported limits below the
+        plan's peaks: :func:`firmware_sim.vehicle_profile.controller_limit_problems`); empty:
+        none known."""
         self.landing_of: tuple[str, int] | None = None
         """(mission, plan version) whose map's end the autopilot is landing (LAND accepted),
         None before: from then on telemetry says ``landing``, then ``landed``."""
@@ -518,6 +528,16 @@ class BridgeCore:
                 return wire.STATE_UNSYNCED, self._before_map(now_s, (mission, 0, "unsynced")), True
             if t < 0.0:
                 return wire.STATE_WAITING, self._before_map(now_s, (mission, 0, "waiting")), True
+            if self.vehicle_problems:
+                self.missed.add(mission)
+                log.warning(
+                    "%s: not joining mission %s: %s; holding, the mission goes on without it",
+                    self.config.agent_id,
+                    mission,
+                    "; ".join(self.vehicle_problems),
+                )
+                hold = self._hold_here((mission, 0, "missed"))
+                return wire.STATE_MISSED_START, (hold, _ZERO, _ZERO), False
             sp = self._setpoint(vm, t, t_h)
             pos = self.vehicle_position
             off = math.inf if pos is None else math.dist(pos, sp[0])
@@ -654,6 +674,8 @@ class BridgeCore:
             return True
         if vm is None or vm.withdrawn or vm.motion_map is None or self.refusal is not None:
             return False
+        if self.vehicle_problems:
+            return False  # its controller would clamp what the plan asks: never armed for it
         if vm.mission_id in self.missed or self.ended == (vm.mission_id, vm.plan_version):
             return False
         t = now_s - vm.start_time_unix_s
@@ -909,10 +931,24 @@ class BridgeRunner:
             thrust = _ZERO  # disarmed: the motors are stopped, whatever was last commanded
         elif self._q is not None and vt.thrust_N is not None:
             thrust = thrust_vector_enu(self._q, vt.thrust_N)
+        self._check_controller_limits()
         sample = self.core.telemetry(vt, t, thrust, self.receiver.current())
         if sample is not None and self._pub is not None:
             self._pub.put(wire.build_telemetry(sample))
             self.stats.samples_published += 1
+
+    def _check_controller_limits(self) -> None:
+        """Compare the controller limits the vehicle reported with the plan's peaks (once each
+        is known; logged when a problem is first found)."""
+        needs = dict(self.config.controller_needs)
+        client = self.client
+        if not needs or client is None:
+            return
+        problems = controller_limit_problems(client.vehicle.params, needs)
+        if problems != self.core.vehicle_problems:
+            self.core.vehicle_problems = problems
+            for why in problems:
+                log.warning("%s: %s", self.config.agent_id, why)
 
     def _new_client(self, now_s: float) -> OffboardClient:
         if self.client is not None:

@@ -100,6 +100,38 @@ class TrackingBudget:
         return limits_cover(self.limits, limits)
 
 
+CONTROLLER_LIMIT_PARAMS = (
+    ("MPC_TILTMAX_AIR", "tilt", "deg"),
+    ("MPC_XY_VEL_MAX", "horizontal speed", "m/s"),
+    ("MPC_Z_VEL_MAX_UP", "climb rate", "m/s"),
+    ("MPC_Z_VEL_MAX_DN", "descent rate", "m/s"),
+)
+"""PX4's position-controller limits a plan must stay within, each (parameter, what it limits,
+unit): mc_pos_control clamps its velocity setpoint and its tilt to them in offboard too, so a
+plan beyond them is flown late, metres off.  The bridge reads them from the vehicle
+(PARAM_REQUEST_READ) and compares them with the plan's proven peaks."""
+
+
+def controller_limit_problems(
+    params: dict[str, float], needs: dict[str, float], rel_tol: float = 1e-6
+) -> list[str]:
+    """Why the vehicle's controller cannot follow the plan: one line per parameter of
+    :data:`CONTROLLER_LIMIT_PARAMS` that the vehicle reported (params: name -> value, the
+    parameter's unit) below the plan's proven peak (needs: name -> peak, same unit); a parameter
+    not reported, or not needed, is no problem (a vehicle that is not PX4 may not have it)."""
+    out = []
+    for name, what, unit in CONTROLLER_LIMIT_PARAMS:
+        have, need = params.get(name), needs.get(name)
+        if have is None or need is None or not math.isfinite(have):
+            continue
+        if have < need * (1.0 - rel_tol):
+            out.append(
+                f"the vehicle's {name} is {have:g} {unit}, below the plan's {what} of "
+                f"{need:.4g} {unit}: raise {name} to at least {need:.4g}, or plan within it"
+            )
+    return out
+
+
 def limits_cover(outer: dict[str, float], inner: dict[str, float]) -> bool:
     """Whether the limits outer contain inner: each :data:`BUDGET_LIMIT_KEYS` value of outer
     bounds inner's (inner missing it is unbounded, so not contained; outer missing it bounds

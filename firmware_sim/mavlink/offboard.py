@@ -141,6 +141,9 @@ class OffboardConfig:
     total already): PX4 SIH's per-rotor maximum SIH_T_MAX times its control allocator's
     CA_ROTOR_COUNT (5 N x 4 on the SIH quadx), the imitation's total SIM_THR_MAX_N.  The first
     pair answered is used."""
+    limit_params: tuple[str, ...] = ()
+    """More parameters to read (PARAM_REQUEST_READ) whatever the thrust: the controller's
+    limits the bridge compares with the plan (:attr:`VehicleState.params` keeps the answers)."""
     param_retry_s: float = 1.0
     """Ask again for unanswered parameters this often, s."""
     param_attempts: int = 5
@@ -462,22 +465,18 @@ class OffboardClient:
 
     def _param_tick(self, now_s: float) -> list[Message]:
         c = self.config
-        if c.max_thrust_N is not None or self.vehicle.max_thrust_N is not None:
-            return []
-        if now_s < self._next_param_s:
+        names = list(c.limit_params)
+        if c.max_thrust_N is None and self.vehicle.max_thrust_N is None:
+            names += [name for pair in c.thrust_params for name in pair if name is not None]
+        if not names or now_s < self._next_param_s:
             return []
         self._next_param_s = now_s + c.param_retry_s
         out = []
-        for pair in c.thrust_params:
-            for name in pair:
-                if name is None:
-                    continue
-                k = self._param_asks.get(name, 0)
-                if k < c.param_attempts and name not in self.vehicle.params:
-                    self._param_asks[name] = k + 1
-                    out.append(
-                        pk.build_param_request_read(c.target_system, c.target_component, name)
-                    )
+        for name in dict.fromkeys(names):
+            k = self._param_asks.get(name, 0)
+            if k < c.param_attempts and name not in self.vehicle.params:
+                self._param_asks[name] = k + 1
+                out.append(pk.build_param_request_read(c.target_system, c.target_component, name))
         return out
 
     def _on_heartbeat(self, hb: pk.Heartbeat, now_s: float) -> None:

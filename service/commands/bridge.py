@@ -264,6 +264,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
     start_position = None
     ground_z = args.ground_z_m
     budget = args.tracking_budget_m
+    needs: tuple[tuple[str, float], ...] = ()
     if args.reference is not None:
         if args.index is not None:
             raise ValueError("--reference and --index: give one of them, not both")
@@ -287,6 +288,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             ground_z = _ground_z(doc)
         if budget is None:
             budget = doc.scenario.limits.tracking_error_m
+        needs = controller_needs(doc)
     else:
         raise ValueError("give --reference X,Y,Z, or --index K with --plan PLAN")
     if args.duration_s is not None and not args.duration_s > 0:
@@ -309,7 +311,9 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         max_restarts=args.max_restarts,
         tracking_budget_m=0.0 if budget is None else float(budget),
         max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
+        controller_needs=needs,
         offboard=OffboardConfig(
+            limit_params=tuple(name for name, _peak in needs),
             target_system=args.sysid,
             rate_hz=args.rate,
             connect_timeout_s=args.vehicle_timeout_s,
@@ -317,6 +321,20 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             fallback_max_thrust_N=None if fallback_thrust is None else float(fallback_thrust),
         ),
     )
+
+
+def controller_needs(doc: PlanDocument) -> tuple[tuple[str, float], ...]:
+    """The plan's proven peaks that PX4's position controller must allow, as (parameter, peak):
+    the tilt (deg) and the horizontal, climb and descent speeds (m/s) its certificate proves
+    (each only where the certificate gives it)."""
+    cert = doc.certificate
+    peaks = (
+        ("MPC_TILTMAX_AIR", cert.max_tilt_deg),
+        ("MPC_XY_VEL_MAX", cert.max_speed_xy_mps),
+        ("MPC_Z_VEL_MAX_UP", cert.max_speed_up_mps),
+        ("MPC_Z_VEL_MAX_DN", cert.max_speed_down_mps),
+    )
+    return tuple((name, float(v)) for name, v in peaks if v is not None and math.isfinite(v))
 
 
 def _first_setpoint(

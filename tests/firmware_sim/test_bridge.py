@@ -945,6 +945,7 @@ class ScriptedPx4:
         self.seq = 0
         self.commands: list[int] = []
         self.param_requests: list[str] = []
+        self.xy_vel_max = 12.0
 
     def _wire(self, msg):
         self.seq = (self.seq + 1) % 256
@@ -965,7 +966,9 @@ class ScriptedPx4:
             if kind == "PARAM_REQUEST_READ":
                 self.param_requests.append(m.param_id)
                 # PX4 SITL's values (px4-param show): 5 N per rotor, 4 rotors
-                known = {"SIH_T_MAX": (5.0, pk.PARAM_REAL32), "CA_ROTOR_COUNT": (4, pk.PARAM_INT32)}
+                known = {"SIH_T_MAX": (5.0, pk.PARAM_REAL32), "CA_ROTOR_COUNT": (4, pk.PARAM_INT32),
+                         "MPC_XY_VEL_MAX": (self.xy_vel_max, pk.PARAM_REAL32),
+                         "MPC_TILTMAX_AIR": (45.0, pk.PARAM_REAL32)}  # fmt: skip
                 if m.param_id in known:
                     value, kind_ = known[m.param_id]
                     out.append(self._wire(pk.build_param_value(
@@ -1120,3 +1123,55 @@ def test_a_vehicle_clock_whose_rate_changes_is_stamped_from_its_latest_reading()
     for t in (16.0, 16.3, 16.5):  # a sample taken at our t, stamped through the fit
         assert abs(fit.to_local(vehicle(t)) - t) < 0.015
     assert fit.uncertainty_s < 0.1
+
+
+def test_the_client_reads_the_controller_limits_it_is_asked_for_whatever_the_thrust() -> None:
+    from firmware_sim.mavlink.offboard import OffboardClient
+
+    px4 = ScriptedPx4()
+    px4.xy_vel_max = 3.0
+    names = ("MPC_TILTMAX_AIR", "MPC_XY_VEL_MAX", "MPC_Z_VEL_MAX_UP")
+    client = OffboardClient(
+        lambda t: ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        OffboardConfig(max_thrust_N=20.0, limit_params=names, param_attempts=3),
+        now_s=0.0,
+        engage_when=lambda t: False,
+    )
+    t = 0.0
+    for _ in range(round(6.0 / 0.02)):
+        t += 0.02
+        inbox = [px4.heartbeat()] if round(t * 50) % 25 == 0 else []
+        for m in inbox + px4.answer(client.tick(t)):
+            client.handle(m, t)
+    assert client.vehicle.params["MPC_XY_VEL_MAX"] == 3.0
+    assert client.vehicle.params["MPC_TILTMAX_AIR"] == 45.0
+    assert "MPC_Z_VEL_MAX_UP" not in client.vehicle.params  # this vehicle has none
+    # the thrust was given: only the limits are asked, each answered one once, the absent one
+    # at most param_attempts times
+    assert px4.param_requests.count("MPC_XY_VEL_MAX") == 1
+    assert px4.param_requests.count("MPC_Z_VEL_MAX_UP") == 3
+    assert "SIH_T_MAX" not in px4.param_requests
+
+
+def test_a_vehicle_whose_controller_cannot_follow_the_plan_is_not_armed_and_misses_the_start() -> (
+    None
+):
+    from firmware_sim.vehicle_profile import controller_limit_problems
+
+    needs = {"MPC_XY_VEL_MAX": 4.0, "MPC_TILTMAX_AIR": 8.7}
+    assert controller_limit_problems({"MPC_XY_VEL_MAX": 12.0, "MPC_TILTMAX_AIR": 45.0}, needs) == []
+    assert controller_limit_problems({}, needs) == []  # not reported: not PX4, no problem
+    (why,) = controller_limit_problems({"MPC_XY_VEL_MAX": 3.0, "MPC_TILTMAX_AIR": 45.0}, needs)
+    assert "MPC_XY_VEL_MAX is 3 m/s" in why and "4 m/s" in why and "raise MPC_XY_VEL_MAX" in why
+    assert controller_limit_problems({"MPC_XY_VEL_MAX": 4.0 * (1 - 1e-9)}, needs) == []
+    env = wire.parse_map_envelope(envelope(100.0, m=climb_map()))
+    vm = VerifiedMap(env, env.motion_map(), 0.0)
+    X = (0.0, 0.0, GROUND)
+    core = BridgeCore(BridgeConfig("g0", X, learn_origin=False))
+    core.vehicle_position = X
+    assert core.may_engage(vm, 100.0 - 1.0)
+    core.vehicle_problems = [why]
+    assert not core.may_engage(vm, 100.0 - 1.0)  # never armed for this plan
+    assert core.decide(vm, 99.0)[0] == wire.STATE_WAITING
+    state, _sp, stream = core.decide(vm, 100.0)
+    assert (state, stream) == (wire.STATE_MISSED_START, False)
