@@ -157,6 +157,53 @@ class Settings(BaseSettings):
             "newer than this, s."
         ),
     )
+    keep_alive_timeout_s: int = Field(
+        5,
+        ge=1,
+        le=600,
+        description=(
+            "An idle keep-alive connection is closed after this long without a new request, s "
+            "(uvicorn's timeout_keep_alive)."
+        ),
+    )
+    header_timeout_s: float = Field(
+        10.0,
+        gt=0.0,
+        le=600.0,
+        allow_inf_nan=False,
+        description=(
+            "A connection whose request headers are not all in this long after it opened (or "
+            "after its previous response) is answered 408 and closed, s."
+        ),
+    )
+    body_timeout_s: float = Field(
+        60.0,
+        gt=0.0,
+        le=3600.0,
+        allow_inf_nan=False,
+        description=(
+            "A request whose body is not all in this long after its headers is answered 408 "
+            "and closed, s."
+        ),
+    )
+    max_connections: int = Field(
+        256,
+        ge=1,
+        le=100_000,
+        description=(
+            "Most client connections open at once; one more is answered 503 and closed "
+            "(uvicorn's limit_concurrency), connections. Keep it below the open-files limit."
+        ),
+    )
+    max_requests: int = Field(
+        64,
+        ge=1,
+        le=100_000,
+        description=(
+            "Most requests handled at once (GET /healthz aside); one more is answered 503 "
+            "with Retry-After, requests."
+        ),
+    )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = Field(
         "info", description="uvicorn's log level."
     )

@@ -108,6 +108,36 @@ async def _http_error(request: Request, exc: Exception) -> JSONResponse:
     return _error(exc.status_code, str(exc.detail), [], headers=headers or None)
 
 
+class RequestLimit:
+    """ASGI middleware: at most ``limit`` HTTP requests handled at once; one more is answered
+    503 with ``Retry-After: 1`` and the API's error body.  ``exempt`` paths (the liveness
+    probe) are never refused.  The count lives on the event loop's thread: no lock needed."""
+
+    def __init__(self, app: Any, limit: int, exempt: frozenset[str] = frozenset()) -> None:
+        self.app, self.limit, self.exempt = app, int(limit), exempt
+        self.in_flight = 0
+        """Requests being handled now."""
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope["type"] != "http" or scope.get("path") in self.exempt:
+            await self.app(scope, receive, send)
+            return
+        if self.in_flight >= self.limit:
+            response = _error(
+                503,
+                f"the server is handling its limit of {self.limit} requests at once; retry",
+                [{"field": "request", "message": "too many requests at once", "fix": "retry"}],
+                headers={"Retry-After": "1"},
+            )
+            await response(scope, receive, send)
+            return
+        self.in_flight += 1
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            self.in_flight -= 1
+
+
 def _openapi_with_scenario(app: FastAPI) -> dict[str, Any]:
     """FastAPI's document, with ``POST /missions``' body given the scenario's schema.
 
@@ -178,4 +208,5 @@ def create_app(
     app.add_exception_handler(FleetError, _fleet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_middleware(RequestLimit, limit=settings.max_requests, exempt=frozenset({"/healthz"}))
     return app

@@ -72,6 +72,46 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
     return Settings(**given)
 
 
+FD_RESERVE = 64
+"""File descriptors kept free of client connections (the store, Zenoh, logs), descriptors."""
+
+
+def uvicorn_options(settings: Settings) -> dict[str, Any]:
+    """Keyword arguments of ``uvicorn.run`` for these settings: the bind address, the keep-alive
+    timeout, the connection cap (``limit_concurrency``) and the h11 protocol with the header
+    and body read deadlines (:func:`service.api.http_server.limited_protocol`)."""
+    from service.api.http_server import limited_protocol
+
+    return {
+        "host": settings.host,
+        "port": settings.port,
+        "log_level": settings.log_level,
+        "server_header": False,
+        "timeout_graceful_shutdown": 5,
+        "timeout_keep_alive": settings.keep_alive_timeout_s,
+        # uvicorn's own cap answers a request 503 once this many connections or requests are
+        # open; the protocol refuses the connection beyond it outright (its socket freed)
+        "limit_concurrency": settings.max_connections + 1,
+        "http": limited_protocol(
+            settings.header_timeout_s, settings.body_timeout_s, settings.max_connections
+        ),
+    }
+
+
+def _open_files_problem(max_connections: int) -> str | None:
+    """Why max_connections cannot be held under this process's open-files limit, or None."""
+    import resource
+
+    soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    if soft == resource.RLIM_INFINITY or max_connections + FD_RESERVE <= soft:
+        return None
+    return (
+        f"--max-connections {max_connections} plus {FD_RESERVE} descriptors for the store exceeds "
+        f"the open-files limit of {soft} (ulimit -n): lower --max-connections to at most "
+        f"{max(soft - FD_RESERVE, 1)} or raise the limit"
+    )
+
+
 def _serve(args: argparse.Namespace) -> int:
     import uvicorn
 
@@ -84,6 +124,10 @@ def _serve(args: argparse.Namespace) -> int:
         for err in exc.errors():
             where = ".".join(str(p) for p in err["loc"]) or "settings"
             print(f"fleet serve: {_flag(where)}: {err['msg']}", file=sys.stderr)
+        return 2
+    problem = _open_files_problem(settings.max_connections)
+    if problem is not None:
+        print(f"fleet serve: {problem}", file=sys.stderr)
         return 2
     try:
         source = ensure_token(settings)
@@ -112,14 +156,7 @@ def _serve(args: argparse.Namespace) -> int:
     )
     app = create_app(settings, publisher=publisher)
     try:
-        uvicorn.run(
-            app,
-            host=settings.host,
-            port=settings.port,
-            log_level=settings.log_level,
-            server_header=False,
-            timeout_graceful_shutdown=5,
-        )
+        uvicorn.run(app, **uvicorn_options(settings))
     finally:
         if publisher is not None:
             publisher.close()

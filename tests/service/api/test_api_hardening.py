@@ -1,0 +1,153 @@
+"""The mission server under attack (issue 15, item 6): slow and idle clients, too many of them,
+deep nesting, bad paths, a full disk, oversized sample requests, exposed reads, the docs UI."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import resource
+import socket
+import subprocess
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from urllib.parse import urlparse
+
+import httpx
+import pytest
+
+from tests.service.api.live_server import fleet_command, isolation_flags, live_server
+
+TOKEN = "hardening-token-0123456789"
+AUTH_LINE = f"Authorization: Bearer {TOKEN}\r\n"
+READ_LIMIT_S = 20.0
+"""Longest wait for the server to answer or close one socket, s (its limits are ~1 s)."""
+
+LOW_LIMITS = (
+    "--token", TOKEN,
+    "--header-timeout-s", "1",
+    "--body-timeout-s", "1",
+    "--keep-alive-timeout-s", "1",
+    "--max-connections", "8",
+)  # fmt: skip
+
+
+def _address(url: str) -> tuple[str, int]:
+    u = urlparse(url)
+    assert u.hostname is not None and u.port is not None
+    return u.hostname, u.port
+
+
+def _read_until_closed(sock: socket.socket) -> bytes:
+    """Everything the server sends until it closes the socket (bounded by READ_LIMIT_S and by
+    1,000 reads); raises TimeoutError if it keeps the socket open."""
+    sock.settimeout(READ_LIMIT_S)
+    data = b""
+    for _ in range(1000):
+        chunk = sock.recv(65536)
+        if not chunk:
+            return data
+        data += chunk
+    raise AssertionError(f"the server sent more than expected: {data[:200]!r}")
+
+
+def _status(response: bytes) -> int:
+    return int(response.split(b" ", 2)[1])
+
+
+def _body(response: bytes) -> dict:
+    return json.loads(response.partition(b"\r\n\r\n")[2])
+
+
+@contextlib.contextmanager
+def _sockets(url: str, n: int) -> Iterator[list[socket.socket]]:
+    socks = []
+    try:
+        for _ in range(n):
+            socks.append(socket.create_connection(_address(url), timeout=READ_LIMIT_S))
+        yield socks
+    finally:
+        for s in socks:
+            s.close()
+
+
+@pytest.mark.slow
+def test_idle_connections_are_timed_out_and_capped(tmp_path: Path) -> None:
+    """12 connections that send nothing against a cap of 8: the 4 beyond the cap are refused at
+    once (503), the 8 others answered 408 and closed by the header deadline; then the server
+    answers as before.  Before the fix every socket stayed open for ever."""
+    with live_server(tmp_path / "data", *LOW_LIMITS) as srv, _sockets(srv.url, 12) as socks:
+        answers = [_read_until_closed(s) for s in socks]
+        statuses = sorted(_status(a) for a in answers)
+        assert statuses == [408] * 8 + [503] * 4, answers
+        for a in answers:
+            body = _body(a)
+            assert set(body) == {"detail", "reasons"}
+            assert b"connection: close" in a.lower()
+        assert b"retry-after: 1" in next(a for a in answers if _status(a) == 503).lower()
+        assert httpx.get(srv.url + "/healthz", timeout=10).status_code == 200
+
+
+@pytest.mark.slow
+def test_headers_sent_a_byte_at_a_time_are_cut_off(tmp_path: Path) -> None:
+    """A slowloris: a header byte every 0.2 s never finishes its request; the header deadline
+    (1 s, from the connection's start, not its last byte) closes it with a 408."""
+    with live_server(tmp_path / "data", *LOW_LIMITS) as srv, _sockets(srv.url, 1) as (sock,):
+        sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n")
+        closed = False
+        for _ in range(200):  # 40 s of trickling at most
+            try:
+                sock.sendall(b"X")
+            except OSError:  # reset: the server closed it
+                closed = True
+                break
+            sock.settimeout(0.2)
+            try:
+                data = sock.recv(65536)
+            except TimeoutError:
+                continue
+            assert _status(data) == 408, data
+            assert "headers" in _body(data)["detail"]
+            closed = True
+            break
+        assert closed, "the server kept a trickling connection open"
+
+
+@pytest.mark.slow
+def test_a_slow_body_is_cut_off_and_holds_no_request_slot(tmp_path: Path) -> None:
+    """A body that stops after 10 of its 1,000 bytes is answered 408 and closed; while it is
+    pending it holds the one request slot (--max-requests 1), so another request is a JSON 503
+    with Retry-After, and /healthz is still answered."""
+    with (
+        live_server(tmp_path / "data", *LOW_LIMITS, "--max-requests", "1") as srv,
+        _sockets(srv.url, 1) as (sock,),
+    ):
+        head = f"POST /missions HTTP/1.1\r\nHost: x\r\n{AUTH_LINE}Content-Length: 1000\r\n\r\n"
+        sock.sendall(head.encode() + b'{"name": "')
+        busy = None
+        for _ in range(50):  # the server has the request once it answers others 503
+            busy = httpx.get(srv.url + "/missions", timeout=10)
+            if busy.status_code == 503:
+                break
+            time.sleep(0.02)
+        assert busy is not None and busy.status_code == 503, busy.text
+        assert busy.headers["retry-after"] == "1"
+        assert set(busy.json()) == {"detail", "reasons"}
+        assert httpx.get(srv.url + "/healthz", timeout=10).status_code == 200
+        answer = _read_until_closed(sock)
+        assert _status(answer) == 408, answer
+        assert "body" in _body(answer)["detail"]
+        assert httpx.get(srv.url + "/missions", timeout=10).status_code == 200
+
+
+def test_serve_refuses_more_connections_than_open_files(tmp_path: Path) -> None:
+    """--max-connections above the open-files limit (ulimit -n 1024) is refused at start."""
+
+    def low_limit() -> None:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (1024, 1024))
+
+    cmd = [*fleet_command(), "serve", "--data-dir", str(tmp_path / "data"), "--port", "1"]
+    cmd += [*isolation_flags(), "--max-connections", "1100"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, preexec_fn=low_limit)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "--max-connections" in r.stderr and "ulimit -n" in r.stderr
