@@ -86,6 +86,22 @@ async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
     return _error(422, detail, reasons)
 
 
+async def _too_deep(request: Request, exc: Exception) -> JSONResponse:
+    """A RecursionError anywhere in a request (a parser or validator that recursed into a
+    deeply nested body) is the client's input, not the server's fault: 422, never a 500."""
+    return _error(
+        422,
+        "invalid request: nested too deep to process",
+        [
+            {
+                "field": "body",
+                "message": "arrays or objects nest too deep to process",
+                "fix": "send a flatter document (a scenario nests 5 deep)",
+            }
+        ],
+    )
+
+
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
 
 
@@ -208,5 +224,6 @@ def create_app(
     app.add_exception_handler(FleetError, _fleet_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
+    app.add_exception_handler(RecursionError, _too_deep)
     app.add_middleware(RequestLimit, limit=settings.max_requests, exempt=frozenset({"/healthz"}))
     return app

@@ -9,13 +9,17 @@ import resource
 import socket
 import subprocess
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any
 from urllib.parse import urlparse
 
 import httpx
 import pytest
+from fastapi.testclient import TestClient
 
+from service.api.routes import MAX_OBSTACLE_BODY_BYTES, MAX_START_BODY_BYTES
+from tests.service.api.api_helpers import AUTH, small_scenario, submit
 from tests.service.api.live_server import fleet_command, isolation_flags, live_server
 
 TOKEN = "hardening-token-0123456789"
@@ -151,3 +155,58 @@ def test_serve_refuses_more_connections_than_open_files(tmp_path: Path) -> None:
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=60, preexec_fn=low_limit)
     assert r.returncode == 2, r.stdout + r.stderr
     assert "--max-connections" in r.stderr and "ulimit -n" in r.stderr
+
+
+# --- deep nesting -------------------------------------------------------------------------
+
+
+def _nested(opening: bytes, n: int, prefix: bytes = b"") -> bytes:
+    return prefix + opening * n
+
+
+@pytest.mark.parametrize(
+    "body",
+    [
+        _nested(b"[", 100_000),
+        _nested(b'{"a":', 100_000),
+        _nested(b"[", 100_000, b'{"name": "x", "agents": '),
+        _nested(b"[", 1_000_000),
+    ],
+    ids=["brackets", "objects", "inside-a-key", "a-million"],
+)
+def test_deeply_nested_scenario_is_422(client: TestClient, body: bytes) -> None:
+    r = client.post("/missions", content=body, headers=AUTH)
+    assert r.status_code == 422, r.text
+    assert r.json()["reasons"][0]["field"] == "file"
+    assert "deep" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("route", ["start", "resume", "obstacles"])
+def test_deeply_nested_small_bodies_are_422_or_413(
+    client: TestClient, scenario: dict, route: str
+) -> None:
+    """Each body route, at its byte limit (as deep as fits) and above it: 422 or 413, JSON."""
+    mid = submit(client, scenario)["id"]
+    limit = MAX_OBSTACLE_BODY_BYTES if route == "obstacles" else MAX_START_BODY_BYTES
+    for body in (b"[" * limit, b'{"force": ' + b"[" * (limit - 20), b"[" * 100_000):
+        r = client.post(f"/missions/{mid}/{route}", content=body, headers=AUTH)
+        assert r.status_code == (413 if len(body) > limit else 422), r.text
+        assert set(r.json()) >= {"detail", "reasons"}
+
+
+def test_recursion_anywhere_in_a_request_is_422(
+    make_client: Callable[..., TestClient], tmp_path: Path
+) -> None:
+    """A RecursionError raised while handling a request (here: a telemetry source that recurses
+    without end on subscribe) is answered 422 with the error body, not a plain-text 500."""
+
+    class Recursing:
+        def subscribe(self, mission_id: str) -> Any:
+            return self.subscribe(mission_id)
+
+    c = make_client()
+    c.app.state.telemetry_source = Recursing()  # type: ignore[attr-defined]
+    mid = submit(c, small_scenario())["id"]
+    r = c.get(f"/missions/{mid}/live")
+    assert r.status_code == 422, r.text
+    assert r.json()["reasons"][0]["field"] == "body"
