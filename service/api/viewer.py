@@ -288,16 +288,30 @@ def index() -> FileResponse:
     )
 
 
+def static_files(root: Path = STATIC_DIR) -> dict[str, Path]:
+    """The files served under ``/static/``: every file below root with a known suffix, by its
+    path relative to root (``/``-separated)."""
+    return {
+        p.relative_to(root).as_posix(): p
+        for p in sorted(root.rglob("*"))
+        if p.is_file() and p.suffix in _MEDIA_TYPES
+    }
+
+
+_STATIC_FILES = static_files()
+
+
 @viewer_router.get("/static/{name:path}")
 def static_file(name: str) -> FileResponse:
-    """One of the viewer's files; 404 for anything outside ``service/static``."""
-    path = (STATIC_DIR / name).resolve()
-    if (
-        not path.is_relative_to(STATIC_DIR)
-        or not path.is_file()
-        or path.suffix not in (_MEDIA_TYPES)
-    ):
-        raise HTTPException(404, f"no viewer file {name!r}")
+    """One of the viewer's files; 404 for any other name.
+
+    The name is looked up among the files listed when the server started, never joined to a
+    path: a NUL byte, a name too long for the file system, ``..`` or an absolute path cannot
+    reach the file system (each was a 500 or a risk)."""
+    path = _STATIC_FILES.get(name)
+    if path is None:
+        shown = name if len(name) <= 80 else name[:80] + "..."
+        raise HTTPException(404, f"no viewer file {shown!r}")
     return FileResponse(
         path, media_type=_MEDIA_TYPES[path.suffix], headers={"Cache-Control": "no-cache"}
     )

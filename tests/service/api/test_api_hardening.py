@@ -210,3 +210,48 @@ def test_recursion_anywhere_in_a_request_is_422(
     r = c.get(f"/missions/{mid}/live")
     assert r.status_code == 422, r.text
     assert r.json()["reasons"][0]["field"] == "body"
+
+
+# --- bad paths ----------------------------------------------------------------------------
+
+BAD_PATHS = [
+    "/static/%00.js",
+    "/static/a%00b/c.js",
+    "/static/viewer.js%00.txt",
+    "/static/" + "a" * 5000 + ".js",  # longer than a file name may be
+    "/static/" + "a/" * 3000 + "x.js",  # longer than a path may be
+    "/static/..%2f..%2fsettings.py",
+    "/static/%2e%2e/api/app.py",
+    "/static//etc/passwd",
+    "/static/%ff.js",
+    "/static/",
+    "/missions/%00",
+    "/missions/%00/plan",
+    "/missions/%00/samples?dt=1",
+    "/missions/%00/live",
+    "/missions/" + "a" * 5000,
+    "/%00",
+]
+
+
+@pytest.mark.parametrize("path", BAD_PATHS, ids=lambda p: p[:40])
+def test_bad_paths_are_404(client: TestClient, path: str) -> None:
+    r = client.get(path)
+    assert r.status_code == 404, r.text
+    assert set(r.json()) == {"detail", "reasons"}
+
+
+def test_viewer_files_are_still_served(client: TestClient) -> None:
+    for name, media in (("viewer.js", "text/javascript"), ("viewer.css", "text/css")):
+        r = client.get(f"/static/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith(media)
+    assert client.get("/").status_code == 200
+
+
+@pytest.mark.slow
+def test_nul_in_a_static_path_is_404_on_a_live_server(tmp_path: Path) -> None:
+    with live_server(tmp_path / "data", "--token", TOKEN) as srv:
+        for path in ("/static/%00.js", "/static/" + "b" * 5000 + ".js", "/missions/%00"):
+            r = httpx.get(srv.url + path, timeout=10)
+            assert r.status_code == 404, (path, r.text)
+            assert set(r.json()) == {"detail", "reasons"}
