@@ -25,6 +25,7 @@ plain :class:`service.errors.FleetError` for a bad argument (a start time alread
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import sqlite3
@@ -340,10 +341,14 @@ class MissionStore:
             self._conn.execute("BEGIN IMMEDIATE")
             try:
                 yield self._conn
+                self._conn.execute("COMMIT")  # a failed commit (disk full) is rolled back too
             except BaseException:
-                self._conn.execute("ROLLBACK")
+                # SQLite may have rolled back already (SQLITE_FULL, SQLITE_IOERR): a ROLLBACK
+                # then fails and would hide the error that matters
+                if self._conn.in_transaction:
+                    with contextlib.suppress(sqlite3.Error):
+                        self._conn.execute("ROLLBACK")
                 raise
-            self._conn.execute("COMMIT")
 
     def _settle(self, c: sqlite3.Connection, now: float) -> None:
         """Persist ``completed`` for every started mission whose end has passed."""

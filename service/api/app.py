@@ -12,11 +12,18 @@ PlanFileError, bad parameters    422
 MissionNotFoundError             404
 MissionStateError                409
 the publisher failed             503
+the store's disk is full         507
+the store failed (busy, I/O...)  503
+nested too deep (RecursionError) 422
+anything else                    500
 ===============================  =====
 """
 
 from __future__ import annotations
 
+import errno
+import logging
+import sqlite3
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -36,6 +43,8 @@ from service.errors import FleetError, PlanFileError, ScenarioError, UnsafePlanE
 from service.schemas.scenario import ScenarioModel
 from service.settings import Settings, ensure_token
 from service.storage import MissionNotFoundError, MissionStateError, MissionStore
+
+log = logging.getLogger("continuum_fleet.api")
 
 _SUMMARIES: list[tuple[type[FleetError], int, str]] = [
     (UnsafePlanError, 422, "the plan is unsafe"),
@@ -100,6 +109,52 @@ async def _too_deep(request: Request, exc: Exception) -> JSONResponse:
             }
         ],
     )
+
+
+_FULL_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG})
+_SQLITE_FULL = {"SQLITE_FULL"}
+_SQLITE_BUSY = {"SQLITE_BUSY", "SQLITE_LOCKED"}
+
+
+def storage_error_status(exc: BaseException) -> tuple[int, str, str]:
+    """The status, reason and fix of a storage failure (an ``sqlite3.Error`` or an OSError
+    from the data directory): 507 when the disk (or a quota) is full, 503 otherwise (busy,
+    read-only, I/O error, damaged file: the server cannot store now; retry or repair)."""
+    name = str(getattr(exc, "sqlite_errorname", "") or "")
+    base = "_".join(name.split("_")[:2])  # SQLITE_IOERR_WRITE -> SQLITE_IOERR
+    if base in _SQLITE_FULL or (isinstance(exc, OSError) and exc.errno in _FULL_ERRNOS):
+        return (
+            507,
+            "the store's disk is full",
+            "free space in the server's data directory (or raise its quota), then retry",
+        )
+    if base in _SQLITE_BUSY:
+        return 503, "the store is busy", "retry in a moment"
+    return (
+        503,
+        f"the store failed ({name or type(exc).__name__})",
+        "check the server's data directory (permissions, disk) and its log, then retry",
+    )
+
+
+async def _storage_error(request: Request, exc: Exception) -> JSONResponse:
+    """A storage failure: 507 (disk full) or 503, with the error body; the request's write, if
+    any, was rolled back by the store.  The cause is logged, not sent (it may name paths)."""
+    status, message, fix = storage_error_status(exc)
+    log.error("storage failure on %s %s: %r", request.method, request.url.path, exc)
+    headers = {"Retry-After": "5"} if status == 503 else None
+    return _error(
+        status,
+        f"storage failure: {message}",
+        [{"field": "store", "message": message, "fix": fix}],
+        headers=headers,
+    )
+
+
+async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+    """Anything else unexpected: a 500, still with the error body (the cause is logged)."""
+    log.exception("unexpected error on %s %s", request.method, request.url.path)
+    return _error(500, "internal server error (logged by the server)", [])
 
 
 _METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
@@ -210,7 +265,10 @@ def create_app(
         description=(
             "Plan, certify, store and start swarm missions. Writes need `Authorization: Bearer "
             "<token>`; reads too when the server runs with `--no-open-reads`. Every error has "
-            "the body `{detail, reasons: [{field, message, fix}]}`."
+            "the body `{detail, reasons: [{field, message, fix}]}`. Any route may also answer 507 "
+            "(the store's disk is full), 503 with `Retry-After` (the store failed, or the "
+            "server is at its limit of connections or requests at once), 408 (a request's "
+            "headers or body too slow) or 500 (unexpected, logged)."
         ),
         lifespan=lifespan,
         generate_unique_id_function=lambda route: route.name,  # operationId = function name
@@ -225,5 +283,8 @@ def create_app(
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.add_exception_handler(StarletteHTTPException, _http_error)
     app.add_exception_handler(RecursionError, _too_deep)
+    app.add_exception_handler(sqlite3.Error, _storage_error)
+    app.add_exception_handler(OSError, _storage_error)
+    app.add_exception_handler(Exception, _internal_error)
     app.add_middleware(RequestLimit, limit=settings.max_requests, exempt=frozenset({"/healthz"}))
     return app

@@ -255,3 +255,124 @@ def test_nul_in_a_static_path_is_404_on_a_live_server(tmp_path: Path) -> None:
             r = httpx.get(srv.url + path, timeout=10)
             assert r.status_code == 404, (path, r.text)
             assert set(r.json()) == {"detail", "reasons"}
+
+
+# --- storage errors -----------------------------------------------------------------------
+
+
+def _assert_storage_error(r: httpx.Response, status: int) -> None:
+    assert r.status_code == status, r.text
+    body = r.json()
+    assert set(body) == {"detail", "reasons"}
+    assert body["reasons"][0]["field"] == "store"
+
+
+def test_a_full_store_is_507_and_recovers(client: TestClient, scenario: dict) -> None:
+    """SQLite's own SQLITE_FULL (the file capped at its current pages by ``max_page_count``):
+    a submission is 507 with the error body, reads still answer, and once there is room again
+    the next submission is stored."""
+    submit(client, scenario)
+    store = client.app.state.store  # type: ignore[attr-defined]
+    (pages,) = store._conn.execute("PRAGMA page_count").fetchone()
+    store._conn.execute(f"PRAGMA max_page_count = {pages}")
+    r = client.post("/missions", json=small_scenario("big"), headers=AUTH)
+    _assert_storage_error(r, 507)  # type: ignore[arg-type]
+    assert "full" in r.json()["detail"]
+    assert client.get("/missions").json()["total"] == 1
+    store._conn.execute("PRAGMA max_page_count = 1073741823")
+    submit(client, small_scenario("after"))
+    assert client.get("/missions").json()["total"] == 2
+
+
+def test_a_failing_store_is_503(client: TestClient, scenario: dict) -> None:
+    """A store whose connection is gone (closed under the server): 503 with the error body and
+    Retry-After, not a plain-text 500."""
+    client.app.state.store._conn.close()  # type: ignore[attr-defined]
+    for r in (client.get("/missions"), client.post("/missions", json=scenario, headers=AUTH)):
+        _assert_storage_error(r, 503)  # type: ignore[arg-type]
+        assert r.headers["retry-after"] == "5"
+
+
+@contextlib.contextmanager
+def _tmpfs(where: Path, size_kib: int) -> Iterator[Path]:
+    """A tmpfs of size_kib KiB mounted at where (root only; skips the test otherwise)."""
+    import os
+
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root (id -u is not 0)")
+    where.mkdir(parents=True)
+    r = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", f"size={size_kib}k", "tmpfs", str(where)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    if r.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], capture_output=True, timeout=30)
+
+
+def _fill(directory: Path) -> Path:
+    """A file that takes every free byte of directory's file system (bounded by count)."""
+    import os
+
+    filler = directory / "filler"
+    fd = os.open(filler, os.O_WRONLY | os.O_CREAT, 0o600)
+    try:
+        for _ in range(100_000):
+            try:
+                os.write(fd, b"\0" * 4096)
+            except OSError:
+                break
+    finally:
+        os.close(fd)
+    return filler
+
+
+@pytest.mark.slow
+def test_a_full_disk_is_507_on_a_live_server(tmp_path: Path) -> None:
+    """The data directory on a 2 MiB tmpfs, filled: a submission is 507 with the JSON error
+    body (it was a plain-text 500), reads still answer, and after space is freed the server
+    stores again without a restart."""
+    with _tmpfs(tmp_path / "disk", 2048) as disk:
+        data = disk / "data"
+        with live_server(data, "--token", TOKEN) as srv:
+            auth = {"Authorization": f"Bearer {TOKEN}"}
+            first = httpx.post(srv.url + "/missions", json=small_scenario(), headers=auth)
+            assert first.status_code == 201, first.text
+            filler = _fill(disk)
+            full = None
+            for i in range(20):  # the store may have a few free pages left
+                full = httpx.post(srv.url + "/missions", json=small_scenario(f"m{i}"), headers=auth)
+                if full.status_code != 201:
+                    break
+            assert full is not None
+            _assert_storage_error(full, 507)
+            assert httpx.get(srv.url + "/missions").status_code == 200
+            assert httpx.get(srv.url + "/healthz").status_code == 200
+            filler.unlink()
+            again = httpx.post(srv.url + "/missions", json=small_scenario("again"), headers=auth)
+            assert again.status_code == 201, again.text
+
+
+def test_an_unexpected_error_is_a_json_500(tmp_path: Path) -> None:
+    """Whatever else goes wrong is still answered with the error body (a 500), never plain
+    text: here a telemetry source that raises."""
+    from service.api.app import create_app
+    from service.settings import Settings
+    from tests.service.api.api_helpers import TOKEN as UNIT_TOKEN
+
+    class Broken:
+        def subscribe(self, mission_id: str) -> Any:
+            raise RuntimeError("the source broke")
+
+    app = create_app(Settings(data_dir=tmp_path / "data", token=UNIT_TOKEN))
+    with TestClient(app, raise_server_exceptions=False) as c:
+        app.state.telemetry_source = Broken()
+        mid = submit(c, small_scenario())["id"]
+        r = c.get(f"/missions/{mid}/live")
+        assert r.status_code == 500
+        assert r.json() == {"detail": "internal server error (logged by the server)", "reasons": []}
