@@ -117,6 +117,24 @@ class Settings(BaseSettings):
             "Largest samples x agents answered by GET .../samples?format=npz (422 beyond)."
         ),
     )
+    max_sample_bytes: int = Field(
+        64 * 1024 * 1024,
+        ge=1024,
+        description=(
+            "Largest answer of GET .../samples, bytes, estimated before any work (npz: 8 bytes "
+            "a number; json: 26; 422 beyond). The server holds about 2 (npz) to 3 (json) times "
+            "this per sample request."
+        ),
+    )
+    max_sample_requests: int = Field(
+        2,
+        ge=1,
+        le=1000,
+        description=(
+            "Most GET .../samples handled at once; one more is answered 503 with Retry-After, "
+            "requests."
+        ),
+    )
     start_lead_s: float = Field(
         3.0,
         ge=0.0,

@@ -24,6 +24,7 @@ from __future__ import annotations
 import errno
 import logging
 import sqlite3
+import threading
 import time
 from collections.abc import AsyncIterator, Callable
 from contextlib import asynccontextmanager
@@ -37,7 +38,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import Match
 
 from service.api.deps import Publisher
-from service.api.routes import API_VERSION, PublisherError, router
+from service.api.routes import API_VERSION, PublisherError, SamplesBusyError, router
 from service.api.viewer import viewer_router
 from service.errors import FleetError, PlanFileError, ScenarioError, UnsafePlanError
 from service.schemas.scenario import ScenarioModel
@@ -53,6 +54,7 @@ _SUMMARIES: list[tuple[type[FleetError], int, str]] = [
     (MissionNotFoundError, 404, "no such mission"),
     (MissionStateError, 409, "not allowed in the mission's state"),
     (PublisherError, 503, "the publisher failed"),
+    (SamplesBusyError, 503, "too many sample requests at once"),
 ]
 
 
@@ -73,7 +75,10 @@ async def _fleet_error(request: Request, exc: Exception) -> JSONResponse:
         if len(exc.reasons) == 1
         else (f"{summary}: {len(exc.reasons)} reasons")
     )
-    response = _error(status, detail, reasons)
+    retry = getattr(exc, "retry_after_s", None)
+    response = _error(
+        status, detail, reasons, headers=None if retry is None else {"Retry-After": str(retry)}
+    )
     extra = getattr(exc, "extra_body", None)
     if extra is not None:  # a refused start: the earliest allowed time, or the agents not ready
         body = {"detail": detail, "reasons": reasons} | extra()
@@ -276,6 +281,7 @@ def create_app(
     app.state.settings = settings
     app.state.publisher = publisher
     app.state.clock = clock
+    app.state.sample_slots = threading.BoundedSemaphore(settings.max_sample_requests)
     app.include_router(router)
     app.include_router(viewer_router)  # the web viewer at / (not in the OpenAPI document)
     app.openapi = lambda: _openapi_with_scenario(app)  # type: ignore[method-assign]

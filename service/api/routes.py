@@ -8,6 +8,8 @@ body ``{"detail": ..., "reasons": [...]}`` (:class:`service.schemas.api.ErrorOut
 from __future__ import annotations
 
 import io
+import math
+import threading
 import time
 from collections.abc import Callable
 from typing import Annotated, Any
@@ -363,6 +365,7 @@ def get_report(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
 )
 def get_samples(
     mission_id: MissionId,
+    request: Request,
     store: StoreDep,
     settings: SettingsDep,
     dt: Annotated[
@@ -372,12 +375,15 @@ def get_samples(
     format: Annotated[str, Query(pattern="^(json|npz)$", description="`json` or `npz`.")] = "json",
 ) -> Response:
     """Samples t (T,), x, v, a (T, N, dim) from t = 0 to the plan's end.  T x N is bounded by
-    the settings ``max_sample_points_json`` / ``max_sample_points_npz`` (422 beyond)."""
+    the settings ``max_sample_points_json`` / ``max_sample_points_npz``, the answer's size in
+    bytes by ``max_sample_bytes`` (422 beyond, checked before the plan is loaded), and the
+    requests answered at once by ``max_sample_requests`` (503 with Retry-After beyond)."""
     rec = store.get(mission_id)
     limit = settings.max_sample_points_npz if format == "npz" else settings.max_sample_points_json
     n_times = rec.duration_s / dt + 2.0  # an upper bound on the sample count; may be huge
-    if n_times * max(rec.n_agents, 1) > limit:
-        shortest = rec.duration_s * max(rec.n_agents, 1) / max(limit - 2 * rec.n_agents, 1)
+    n = max(rec.n_agents, 1)
+    if n_times * n > limit:
+        shortest = rec.duration_s * n / max(limit - 2 * n, 1)
         raise FleetError(
             Reason(
                 "dt",
@@ -386,6 +392,59 @@ def get_samples(
                 f"use dt >= {shortest:.6g} s" + ("" if format == "npz" else " or format=npz"),
             )
         )
+    per_number = SAMPLE_BYTES_PER_NUMBER[format]
+    per_time = per_number * (1 + 3 * n * max(rec.dim, 1))  # t, and x, v, a of every agent
+    estimate = n_times * per_time + SAMPLE_OVERHEAD_BYTES
+    cap = settings.max_sample_bytes
+    if estimate > cap:
+        fits = math.floor((cap - SAMPLE_OVERHEAD_BYTES) / per_time) - 2  # times that fit
+        fix = (
+            f"use dt >= {rec.duration_s / fits:.6g} s"
+            if fits >= 1
+            else "even two times exceed it: fetch the plan (GET .../plan) and sample it locally"
+        )
+        raise FleetError(
+            Reason(
+                "dt",
+                f"the answer would be about {estimate:.4g} bytes ({n_times:.4g} times x "
+                f"{rec.n_agents} agents as {format}), above the limit of {cap} bytes "
+                "(setting max_sample_bytes)",
+                fix + ("" if format == "npz" else " (format=npz is 3 times smaller)"),
+            )
+        )
+    slots: threading.BoundedSemaphore = request.app.state.sample_slots
+    if not slots.acquire(blocking=False):
+        raise SamplesBusyError(
+            Reason(
+                "request",
+                f"the server is answering its limit of {settings.max_sample_requests} sample "
+                "requests at once (setting max_sample_requests)",
+                "retry in a moment",
+            )
+        )
+    try:
+        return _samples_response(store, rec, mission_id, dt, format)
+    finally:
+        slots.release()
+
+
+SAMPLE_BYTES_PER_NUMBER = {"npz": 8, "json": 26}
+"""Bytes one sampled number takes in an answer, at most: float64 in npz; in JSON the longest
+repr of a float64 (24 characters) and its separator."""
+
+SAMPLE_OVERHEAD_BYTES = 4096
+"""Bytes of an answer besides its numbers (npz headers and zip directory, JSON keys), at most."""
+
+
+class SamplesBusyError(FleetError):
+    """Too many sample requests at once (``max_sample_requests``); mapped to 503 with
+    ``Retry-After``."""
+
+    retry_after_s = 1
+    """Seconds the client is told to wait (``Retry-After``)."""
+
+
+def _samples_response(store: Any, rec: Any, mission_id: str, dt: float, format: str) -> Response:
     try:
         arrays = sample_plan(store.plan(mission_id), dt)
     except ValueError as exc:  # PlanFileError is a ValueError too
@@ -395,8 +454,9 @@ def get_samples(
     if format == "npz":
         buf = io.BytesIO()
         np.savez(buf, allow_pickle=False, **{k: np.asarray(v) for k, v in arrays.items()})
+        del arrays
         return Response(
-            buf.getvalue(),
+            buf.getbuffer(),  # no copy of the archive
             media_type=NPZ_MEDIA_TYPE,
             headers={"Content-Disposition": f'attachment; filename="{mission_id}.npz"'},
         )

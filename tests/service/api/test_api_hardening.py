@@ -376,3 +376,62 @@ def test_an_unexpected_error_is_a_json_500(tmp_path: Path) -> None:
         r = c.get(f"/missions/{mid}/live")
         assert r.status_code == 500
         assert r.json() == {"detail": "internal server error (logged by the server)", "reasons": []}
+
+
+# --- sample requests ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("fmt", ["npz", "json"])
+def test_sample_answers_are_bounded_in_bytes(
+    make_client: Callable[..., TestClient], scenario: dict, fmt: str
+) -> None:
+    """An answer estimated above max_sample_bytes is refused (422, before the plan is loaded)
+    with the step that fits; at that step the answer is within the cap."""
+    import re
+
+    cap = 40_000
+    c = make_client(max_sample_bytes=cap)
+    mid = submit(c, scenario)["id"]
+    r = c.get(f"/missions/{mid}/samples", params={"dt": 0.001, "format": fmt})
+    assert r.status_code == 422, r.text
+    reason = r.json()["reasons"][0]
+    assert reason["field"] == "dt" and "max_sample_bytes" in reason["message"]
+    m = re.search(r"dt >= ([0-9.e+-]+) s", reason["fix"])
+    assert m is not None, reason
+    dt = float(m.group(1)) * 1.0001
+    ok = c.get(f"/missions/{mid}/samples", params={"dt": dt, "format": fmt})
+    assert ok.status_code == 200, ok.text
+    assert cap / 4 < len(ok.content) <= cap  # near the cap, never above it
+
+
+def test_a_mission_too_large_to_sample_names_the_plan(
+    make_client: Callable[..., TestClient], scenario: dict
+) -> None:
+    """When even the first and last times exceed the cap, the fix says to sample the plan."""
+    c = make_client(max_sample_bytes=1024)
+    mid = submit(c, scenario)["id"]
+    r = c.get(f"/missions/{mid}/samples", params={"dt": 3600, "format": "npz"})
+    assert r.status_code == 422
+    assert "GET .../plan" in r.json()["reasons"][0]["fix"]
+
+
+def test_sample_requests_at_once_are_bounded(
+    make_client: Callable[..., TestClient], scenario: dict
+) -> None:
+    """With max_sample_requests=1 and that one slot taken, a sample request is a 503 with
+    Retry-After (not queued, not computed); once it is free the request is answered."""
+    c = make_client(max_sample_requests=1)
+    mid = submit(c, scenario)["id"]
+    slots = c.app.state.sample_slots  # type: ignore[attr-defined]
+    assert slots.acquire(blocking=False)  # a sample request in progress holds it
+    try:
+        r = c.get(f"/missions/{mid}/samples", params={"dt": 0.5, "format": "npz"})
+        assert r.status_code == 503, r.text
+        assert r.headers["retry-after"] == "1"
+        assert r.json()["reasons"][0]["field"] == "request"
+        assert c.get(f"/missions/{mid}").status_code == 200  # other reads are not held
+    finally:
+        slots.release()
+    assert c.get(f"/missions/{mid}/samples", params={"dt": 0.5}).status_code == 200
+    r = c.get(f"/missions/{mid}/samples", params={"dt": 0.5})  # the slot was given back
+    assert r.status_code == 200
