@@ -285,7 +285,14 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     failed = 0
     for level in levels:
         limits = level_limits(level, profile)
-        entry: dict[str, Any] = {"level": level.name, "limits": limits, "runs": []}
+        entry: dict[str, Any] = {
+            "level": level.name,
+            "limits": limits,
+            "scenario": base.get("name", path.stem),
+            "vehicles": args.count,
+            "margin": args.margin,
+            "runs": [],
+        }
         for k in range(args.repeats):
             say(f"calibrate: level {level.name} ({_fmt_limits(limits)}), flight {k + 1}")
             t0 = time.monotonic()
@@ -313,6 +320,11 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         if measured:
             entry["budget_m"] = max(measured)
         results.append(entry)
+    out = Path(args.out) if args.out else PROFILES_DIR / "calibration" / f"{profile.name}.json"
+    kept = kept_levels(out, profile, {e["level"] for e in results})
+    for e in kept:
+        say(f"calibrate: keeping level {e['level']} from {out.name} (not flown this time)")
+    results = kept + results
     table = budget_table(
         [(e["level"], e["limits"], e["budget_m"]) for e in results if "budget_m" in e]
     )
@@ -329,7 +341,6 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         "levels": results,
         "tracking_budgets": table,
     }
-    out = Path(args.out) if args.out else PROFILES_DIR / "calibration" / f"{profile.name}.json"
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(data, indent=1) + "\n")
     say(f"calibrate: wrote {out}")
@@ -343,6 +354,31 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         write_budgets(target, table, data, out)
         say(f"calibrate: wrote the budgets into {target}")
     return 1 if failed or not table else 0
+
+
+def kept_levels(out: Path, profile: Any, flown: set[str]) -> list[dict[str, Any]]:
+    """The levels of an earlier calibration data file out (same profile) that this run did not
+    fly again and that are still within the profile's own limits: a run of one level updates
+    that level and keeps the others.  [] when out is absent or not such a file."""
+    from firmware_sim.vehicle_profile import BUDGET_LIMIT_KEYS, limits_cover
+
+    try:
+        old = json.loads(out.read_text())
+    except (OSError, ValueError):
+        return []
+    if not isinstance(old, dict) or old.get("format") != CALIBRATION_FORMAT:
+        return []
+    if old.get("profile") != profile.name:
+        return []
+    own = {k: float(getattr(profile, k)) for k in BUDGET_LIMIT_KEYS}
+    return [
+        e
+        for e in old.get("levels", [])
+        if isinstance(e, dict)
+        and e.get("level") not in flown
+        and "budget_m" in e
+        and limits_cover(own, e.get("limits", {}))
+    ]
 
 
 def write_budgets(
@@ -369,10 +405,11 @@ def write_budgets(
         for e in data["levels"]
         if "budget_m" in e
     }
+    flights = {e["level"]: sum(1 for r in e["runs"] if "error_m" in r) for e in data["levels"]}
     raw["budget_source"] = (
-        f"measured by fleet calibrate against {data['against']}: {data['vehicles']} vehicles, "
-        f"{data['repeats']} flight(s) per level of {data['scenario']}; worst error per level "
-        + ", ".join(f"{k} {v:.2f} m" for k, v in worst.items())
+        f"measured by fleet calibrate against {data['against']}: {data['vehicles']} vehicles "
+        f"flying {data['scenario']}; worst error per level (flights) "
+        + ", ".join(f"{k} {v:.2f} m ({flights[k]})" for k, v in worst.items())
         + f"; budget = worst x {1 + data['margin']:g}, rounded up to {data['budget_step_m']} m"
     )
     profile_from_dict(raw)  # refuse to write a profile that would not load

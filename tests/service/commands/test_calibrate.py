@@ -18,6 +18,7 @@ from service.commands.calibrate import (
     parse_level,
     write_budgets,
 )
+from service.errors import ScenarioError
 from service.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parents[3]
@@ -55,7 +56,13 @@ def test_each_level_flies_the_scenario_within_its_limits_and_the_profile_s_budge
         sc = level_scenario(base, limits)
         assert "tracking_error_m" not in sc["limits"]
         assert base["limits"]["tracking_error_m"] == 9.0  # the base is not changed
-        loaded = load_scenario(sc)
+        try:
+            loaded = load_scenario(sc)
+        except ScenarioError as e:
+            # a budget the geometry cannot hold is refused, naming the box it inflates
+            assert level.name == "profile", [r.message for r in e.reasons]
+            assert all("inflated by" in r.message for r in e.reasons), e.reasons
+            continue
         assert loaded.limits.max_acc_xy_mps2 == limits["max_acc_xy_mps2"]
         wanted = PX4.budget_for(limits)
         assert loaded.limits.tracking_error_m == (
@@ -94,7 +101,7 @@ def test_writing_the_budgets_gives_the_profile_its_table_and_its_own_budget(tmp_
     assert p.budget_for(level_limits(Level("half", 0.5), PX4)).tracking_error_m == 1.2
     assert p.calibration == "calibration/px4_sih_quadx.json"
     assert p.budget_source.startswith("measured by fleet calibrate")
-    assert "half 0.96 m" in p.budget_source and "profile 2.48 m" in p.budget_source
+    assert "half 0.96 m (1)" in p.budget_source and "profile 2.48 m (1)" in p.budget_source
     # a gentler level never gets less than a gentler one inside it measured
     table, data = _data([("half", 0.5, 2.0), ("most", 0.75, 1.0)])
     write_budgets(target, table, data, tmp_path / "c.json")
@@ -118,3 +125,26 @@ def test_fleet_calibrate_help_names_what_it_measures_and_a_missing_px4_exits_2(t
     )  # fmt: skip
     assert done.returncode == 2
     assert "FLEET_PX4_SITL" in done.stderr
+
+
+def test_a_run_of_some_levels_keeps_the_others_measured_before(tmp_path) -> None:
+    from service.commands.calibrate import CALIBRATION_FORMAT, kept_levels
+
+    out = tmp_path / "cal.json"
+    assert kept_levels(out, PX4, {"x"}) == []  # no earlier file
+    half = level_limits(Level("half", 0.5), PX4)
+    beyond = {**half, "max_speed_xy_mps": PX4.max_speed_xy_mps * 2}
+    levels = [
+        {"level": "half", "limits": half, "budget_m": 1.0, "runs": []},
+        {"level": "profile", "limits": half, "budget_m": 2.0, "runs": []},
+        {"level": "old_fast", "limits": beyond, "budget_m": 5.0, "runs": []},  # now beyond
+        {"level": "failed", "limits": half, "runs": [{"error": "no samples"}]},
+    ]
+    out.write_text(json.dumps({"format": CALIBRATION_FORMAT, "profile": PX4.name,
+                               "levels": levels}))  # fmt: skip
+    assert [e["level"] for e in kept_levels(out, PX4, {"profile"})] == ["half"]
+    other = load_profile("px4_sih_quadx")
+    object.__setattr__(other, "name", "another")
+    assert kept_levels(out, other, set()) == []  # another profile's data
+    out.write_text("not json")
+    assert kept_levels(out, PX4, set()) == []
