@@ -322,8 +322,8 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         results.append(entry)
     out = Path(args.out) if args.out else PROFILES_DIR / "calibration" / f"{profile.name}.json"
     kept = kept_levels(out, profile, {e["level"] for e in results})
-    for e in kept:
-        say(f"calibrate: keeping level {e['level']} from {out.name} (not flown this time)")
+    for old_level in kept:
+        say(f"calibrate: keeping level {old_level['level']} from {out.name} (not flown now)")
     results = kept + results
     table = budget_table(
         [(e["level"], e["limits"], e["budget_m"]) for e in results if "budget_m" in e]
