@@ -573,6 +573,25 @@ def parse_set_position_target_local_ned(msg: Message) -> PositionTarget:
     )
 
 
+def nonfinite_setpoint_groups(msg: Message) -> tuple[str, ...]:
+    """The vector groups of a SET_POSITION_TARGET_LOCAL_NED that its type_mask uses (all three
+    bits of the group clear) and that hold a non-finite value (NaN or infinity): a subset of
+    ``("position", "velocity", "acceleration")``, in that order; () when every used group is
+    finite.  Pure: it reads the message only (the fields in m, m/s, m/s^2, NED)."""
+    _expect(msg, "SET_POSITION_TARGET_LOCAL_NED")
+    bad: list[str] = []
+    for bits, name, fields in (
+        (IGNORE_POSITION, "position", ("x", "y", "z")),
+        (IGNORE_VELOCITY, "velocity", ("vx", "vy", "vz")),
+        (IGNORE_ACCELERATION, "acceleration", ("afx", "afy", "afz")),
+    ):
+        if msg.type_mask & bits == 0 and not all(
+            math.isfinite(float(getattr(msg, f))) for f in fields
+        ):
+            bad.append(name)
+    return tuple(bad)
+
+
 # -- telemetry ----------------------------------------------------------------------------------
 
 

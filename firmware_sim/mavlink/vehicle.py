@@ -152,6 +152,237 @@ DEFAULT_RATES_HZ: tuple[tuple[int, float], ...] = (
 )
 """Telemetry stream rates, (message id, Hz); SET_MESSAGE_INTERVAL changes all but HEARTBEAT."""
 
+SIMPLE_SPEED_LIMITS_MPS = (12.0, 12.0, 12.0)
+"""The speed limits of ``controller="simple"`` when none are given, m/s: (horizontal, climb,
+descent).  12 m/s is PX4's MPC_XY_VEL_MAX, over twice the 5.4 m/s the case study flies, and the
+simple law's flights never commanded more (it was bounded only by thrust before).  PX4's own
+vertical limits (3 / 1.5 m/s) would slow the simple law's climbs, so it keeps 12 there too;
+``controller="px4"`` takes its :class:`~firmware_sim.vehicles.Px4Gains`' (PX4's 12 / 3 / 1.5)."""
+
+PX4_SPEED_LIMITS_MPS = (12.0, 3.0, 1.5)
+"""PX4's MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN defaults, m/s."""
+
+ABSURD_POSITION_M = 1.0e5
+"""A setpoint position farther than this from home on any axis is refused as absurd, fence or
+no fence, m: MAVLink's local frame is float32, whose resolution is 1/128 m at 1e5 m, and a
+multirotor's local frame (around its EKF origin) spans kilometres, not hundreds of them."""
+
+ABSURD_SPEED_FACTOR = 2.0
+"""A velocity feed-forward above this many times the speed limit (horizontal, climb or descent)
+is refused: up to the limit it is flown, up to twice it is clamped as PX4 clamps it (a planner's
+overshoot), beyond that it is no plan this vehicle can fly (a unit error, or garbage)."""
+
+ABSURD_ACCEL_FACTOR = 2.0
+"""An acceleration feed-forward above this many times the largest acceleration the thrust gives
+(max thrust / mass) is refused: the controller saturates a feed-forward up to that, which is a
+plan's peak; twice what the motors can do is not a plan."""
+
+GF_ACTION_WARN = 1
+"""GF_ACTION 1 (PX4's "Warning"): a refused setpoint is dropped and reported; the vehicle flies
+on under its last accepted setpoint."""
+
+GF_ACTION_HOLD = 2
+"""GF_ACTION 2 (PX4's default, "Hold mode"): a refused setpoint or a fence breach switches the
+vehicle to HOLD where it is (it brakes to rest there)."""
+
+
+@dataclass(frozen=True)
+class SpeedLimits:
+    """The velocity the position controller may command (PX4's MPC_XY_VEL_MAX,
+    MPC_Z_VEL_MAX_UP, MPC_Z_VEL_MAX_DN), m/s, each > 0."""
+
+    xy_mps: float
+    """Horizontal speed limit, m/s."""
+    up_mps: float
+    """Climb rate limit, m/s."""
+    down_mps: float
+    """Descent rate limit, m/s."""
+
+    def __post_init__(self) -> None:
+        for name in ("xy_mps", "up_mps", "down_mps"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.1 <= v <= 100.0):
+                raise ValueError(f"speed limit {name}: must be in [0.1, 100] m/s, got {v}")
+
+
+@dataclass(frozen=True)
+class Geofence:
+    """Where the vehicle may be sent, in its local frame (ENU, m, home at the origin).
+
+    Every part is optional; a fence with none is off.  ``polygon``: the horizontal boundary,
+    (east, north) vertices in order (a box is four), at least 3; ``min_z_m`` / ``max_z_m``: the
+    floor and ceiling, local z (ENU, up), m; ``max_hor_dist_m`` / ``max_ver_dist_m``: PX4's
+    GF_MAX_HOR_DIST (horizontal distance from home) and GF_MAX_VER_DIST (height above home, the
+    ground at ``ground_z_m``), m, 0 = off, as in PX4.
+    """
+
+    polygon: tuple[tuple[float, float], ...] = ()
+    """Horizontal boundary: (east m, north m) vertices, () for none."""
+    min_z_m: float | None = None
+    """Floor, local z (ENU, up), m; None for none.  Setpoints are checked against it; a vehicle
+    below it (taking off, landing) is not a breach."""
+    max_z_m: float | None = None
+    """Ceiling, local z (ENU, up), m; None for none."""
+    max_hor_dist_m: float = 0.0
+    """GF_MAX_HOR_DIST: largest horizontal distance from home, m (0: off)."""
+    max_ver_dist_m: float = 0.0
+    """GF_MAX_VER_DIST: largest height above home, m (0: off)."""
+
+    def __post_init__(self) -> None:
+        if self.polygon:
+            if len(self.polygon) < 3:
+                raise ValueError(
+                    f"geofence polygon: needs at least 3 vertices (E,N), got {len(self.polygon)}"
+                )
+            for vertex in self.polygon:
+                if len(vertex) != 2 or not all(math.isfinite(c) for c in vertex):
+                    raise ValueError(f"geofence polygon: vertex {vertex}: expected 2 finite m")
+            if abs(_polygon_area(self.polygon)) < 1e-6:
+                raise ValueError("geofence polygon: its area is zero; give the vertices in order")
+        for name in ("min_z_m", "max_z_m"):
+            v = getattr(self, name)
+            if v is not None and not (math.isfinite(v) and abs(v) <= ABSURD_POSITION_M):
+                raise ValueError(f"geofence {name}: must be finite, |z| <= 1e5 m, got {v}")
+        if self.min_z_m is not None and self.max_z_m is not None and self.min_z_m >= self.max_z_m:
+            raise ValueError(
+                f"geofence: floor {self.min_z_m} m must be below ceiling {self.max_z_m} m"
+            )
+        for name in ("max_hor_dist_m", "max_ver_dist_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 10_000.0):
+                raise ValueError(f"geofence {name}: must be in [0, 10000] m (0: off), got {v}")
+
+    @property
+    def active(self) -> bool:
+        """True when any part of the fence is set."""
+        return bool(
+            self.polygon
+            or self.min_z_m is not None
+            or self.max_z_m is not None
+            or self.max_hor_dist_m > 0.0
+            or self.max_ver_dist_m > 0.0
+        )
+
+    def violation(
+        self, enu: Sequence[float], home_z_m: float = 0.0, *, floor: bool = True
+    ) -> str | None:
+        """Why the point enu (m, ENU, local frame) is outside the fence, or None if inside.
+
+        home_z_m: local z of home (the ground), m, for GF_MAX_VER_DIST.  floor: check the
+        floor too (setpoints: yes; the vehicle's own position: no)."""
+        x, y, z = enu[0], enu[1], enu[2]
+        if self.polygon and not _inside_polygon(self.polygon, x, y):
+            return f"outside the fence polygon at E {x:.1f} N {y:.1f} m"
+        if self.max_hor_dist_m > 0.0 and math.hypot(x, y) > self.max_hor_dist_m:
+            return f"{math.hypot(x, y):.1f} m from home > GF_MAX_HOR_DIST {self.max_hor_dist_m:g}"
+        if self.max_z_m is not None and z > self.max_z_m:
+            return f"z {z:.1f} m above the fence ceiling {self.max_z_m:g} m"
+        if self.max_ver_dist_m > 0.0 and z - home_z_m > self.max_ver_dist_m:
+            return f"{z - home_z_m:.1f} m above home > GF_MAX_VER_DIST {self.max_ver_dist_m:g}"
+        if floor and self.min_z_m is not None and z < self.min_z_m:
+            return f"z {z:.1f} m below the fence floor {self.min_z_m:g} m"
+        return None
+
+
+def _polygon_area(poly: Sequence[tuple[float, float]]) -> float:
+    """Signed area of a polygon (shoelace), m^2."""
+    n = len(poly)
+    return 0.5 * sum(
+        poly[i][0] * poly[(i + 1) % n][1] - poly[(i + 1) % n][0] * poly[i][1] for i in range(n)
+    )
+
+
+def _inside_polygon(poly: Sequence[tuple[float, float]], x: float, y: float) -> bool:
+    """True when (x, y) (m) is inside the polygon or on its boundary (even-odd rule)."""
+    n = len(poly)
+    inside = False
+    for i in range(n):
+        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % n]
+        # on an edge: inside
+        cross = (x1 - x0) * (y - y0) - (y1 - y0) * (x - x0)
+        if (
+            abs(cross) <= 1e-9
+            and min(x0, x1) - 1e-9 <= x <= max(x0, x1) + 1e-9
+            and min(y0, y1) - 1e-9 <= y <= max(y0, y1) + 1e-9
+        ):
+            return True
+        if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside
+
+
+def check_setpoint(
+    target: pk.PositionTarget,
+    fence: Geofence,
+    limits: SpeedLimits,
+    max_accel_mps2: float,
+    home_z_m: float = 0.0,
+) -> tuple[str, str] | None:
+    """Why a parsed setpoint is unsafe to fly, or None when it may be flown.  Pure.
+
+    target: as parsed (NED, m, m/s, m/s^2, every used field finite).  fence: where it may go
+    (checked on its position, when it has one).  limits: the speed limits, m/s; a velocity
+    feed-forward over :data:`ABSURD_SPEED_FACTOR` times them is absurd.  max_accel_mps2: the
+    largest acceleration the thrust gives, m/s^2; a feed-forward over
+    :data:`ABSURD_ACCEL_FACTOR` times it is absurd.  home_z_m: local z of home, m (ENU).
+    Returns (short reason for a STATUSTEXT, full reason).
+    """
+    if target.position is not None:
+        enu = ned_to_enu(target.position)
+        if max(abs(c) for c in enu) > ABSURD_POSITION_M:
+            n, e, d = target.position
+            return "absurd position", (
+                f"position N {n:.3g} E {e:.3g} D {d:.3g} m: beyond {ABSURD_POSITION_M:g} m"
+            )
+        why = fence.violation(enu, home_z_m)
+        if why is not None:
+            return "outside geofence", why
+    if target.velocity is not None:
+        vn, ve, vd = target.velocity
+        f = ABSURD_SPEED_FACTOR
+        for what, speed, limit in (
+            ("horizontal", math.hypot(vn, ve), limits.xy_mps),
+            ("climb", -vd, limits.up_mps),
+            ("descent", vd, limits.down_mps),
+        ):
+            if speed > f * limit:
+                return "absurd velocity", (
+                    f"velocity: {what} {speed:.3g} m/s > {f:g} x the limit {limit:g} m/s"
+                )
+    if target.acceleration is not None:
+        a = math.sqrt(sum(c * c for c in target.acceleration))
+        if a > ABSURD_ACCEL_FACTOR * max_accel_mps2:
+            return "absurd acceleration", (
+                f"acceleration {a:.3g} m/s^2 > {ABSURD_ACCEL_FACTOR:g} x the thrust's "
+                f"{max_accel_mps2:.3g} m/s^2"
+            )
+    return None
+
+
+def clamp_velocity(
+    v_pos: Sequence[float], v_ff: Sequence[float], limits: SpeedLimits
+) -> tuple[tuple[float, float, float], bool, bool]:
+    """PX4's velocity setpoint limit: v_pos + v_ff (m/s, ENU; the position term and the
+    feed-forward) horizontally limited to ``limits.xy_mps`` keeping the position term first (PX4's
+    ``constrainXY``), vertically to [-down, up].  Returns (velocity m/s ENU, horizontal clamped,
+    vertical clamped)."""
+    sx, sy = v_pos[0] + v_ff[0], v_pos[1] + v_ff[1]
+    xy_clamped = math.hypot(sx, sy) > limits.xy_mps
+    if xy_clamped:
+        n0 = math.hypot(v_pos[0], v_pos[1])
+        if n0 >= limits.xy_mps:
+            sx, sy = v_pos[0] / n0 * limits.xy_mps, v_pos[1] / n0 * limits.xy_mps
+        else:
+            a = v_ff[0] ** 2 + v_ff[1] ** 2
+            b = 2.0 * (v_pos[0] * v_ff[0] + v_pos[1] * v_ff[1])
+            c = n0 * n0 - limits.xy_mps**2
+            s = (-b + math.sqrt(max(b * b - 4.0 * a * c, 0.0))) / (2.0 * a)
+            sx, sy = v_pos[0] + s * v_ff[0], v_pos[1] + s * v_ff[1]
+    vz = v_pos[2] + v_ff[2]
+    z_clamped = not -limits.down_mps <= vz <= limits.up_mps
+    vz = min(max(vz, -limits.down_mps), limits.up_mps)
+    return (sx, sy, vz), xy_clamped, z_clamped
+
 
 @dataclass(frozen=True)
 class ParamSpec:
@@ -206,6 +437,32 @@ PARAMETERS: tuple[ParamSpec, ...] = (
               0.5, 100.0),
     ParamSpec("MPC_TKO_SPEED", pk.PARAM_REAL32, 1.5, "take-off climb rate, m/s", 0.2, 5.0),
     ParamSpec("MPC_LAND_SPEED", pk.PARAM_REAL32, 0.7, "landing descent rate, m/s", 0.2, 3.0),
+    ParamSpec("MPC_XY_VEL_MAX", pk.PARAM_REAL32, 12.0,
+              "horizontal velocity the position controller may command, m/s", 0.1, 100.0),
+    ParamSpec("MPC_Z_VEL_MAX_UP", pk.PARAM_REAL32, 12.0,
+              "climb rate the position controller may command, m/s", 0.1, 100.0),
+    ParamSpec("MPC_Z_VEL_MAX_DN", pk.PARAM_REAL32, 12.0,
+              "descent rate the position controller may command, m/s", 0.1, 100.0),
+    ParamSpec("GF_ACTION", pk.PARAM_INT32, GF_ACTION_HOLD,
+              "on a refused setpoint or a fence breach: 1 warn only, 2 HOLD (PX4's default)",
+              GF_ACTION_WARN, GF_ACTION_HOLD),
+    ParamSpec("GF_MAX_HOR_DIST", pk.PARAM_REAL32, 0.0,
+              "largest horizontal distance from home, m (0: off)", 0.0, 10_000.0),
+    ParamSpec("GF_MAX_VER_DIST", pk.PARAM_REAL32, 0.0,
+              "largest height above home, m (0: off)", 0.0, 10_000.0),
+    ParamSpec("SIM_GF_POLY_N", pk.PARAM_INT32, 0,
+              "vertices of the fence polygon (0: none; read-only, set by flags)",
+              writable=False),
+    ParamSpec("SIM_GF_Z_MIN", pk.PARAM_REAL32, -ABSURD_POSITION_M,
+              "fence floor, local z (ENU), m (-1e5: none; read-only)", writable=False),
+    ParamSpec("SIM_GF_Z_MAX", pk.PARAM_REAL32, ABSURD_POSITION_M,
+              "fence ceiling, local z (ENU), m (1e5: none; read-only)", writable=False),
+    ParamSpec("SIM_SP_REFUSED", pk.PARAM_INT32, 0,
+              "setpoints refused as unsafe: outside the fence, non-finite or absurd (counter)",
+              writable=False),
+    ParamSpec("SIM_GF_BREACHES", pk.PARAM_INT32, 0,
+              "times the vehicle's position left the fence in OFFBOARD (counter)",
+              writable=False),
 )  # fmt: skip
 """The vehicle's parameters, in PARAM_VALUE index order."""
 
@@ -271,6 +528,14 @@ class VehicleConfig:
     disarm_preflight_s: float = -1.0
     """Initial COM_DISARM_PRFLT, s: disarm this long after arming without take-off (< 0:
     never)."""
+    speed_limits: SpeedLimits | None = None
+    """Initial MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN, m/s (default: the
+    controller's: :data:`SIMPLE_SPEED_LIMITS_MPS` for ``"simple"``, the gains' for ``"px4"``)."""
+    geofence: Geofence = field(default_factory=Geofence)
+    """Where setpoints may send the vehicle (default: no fence); its GF_MAX_HOR_DIST and
+    GF_MAX_VER_DIST are the initial parameters."""
+    gf_action: int = GF_ACTION_HOLD
+    """Initial GF_ACTION: :data:`GF_ACTION_HOLD` (PX4's default) or :data:`GF_ACTION_WARN`."""
 
     def __post_init__(self) -> None:
         if not 1 <= self.system_id <= 255:
@@ -308,6 +573,14 @@ class VehicleConfig:
                 raise ValueError(f"{name}: must be in [-1, {hi:g}] s (< 0: never), got {v}")
         if not self.physics_rate_hz > 0:
             raise ValueError(f"physics_rate_hz: must be > 0, got {self.physics_rate_hz}")
+        if self.gf_action not in (GF_ACTION_WARN, GF_ACTION_HOLD):
+            raise ValueError(
+                f"gf_action: {GF_ACTION_WARN} (warn) or {GF_ACTION_HOLD} (hold), got "
+                f"{self.gf_action}"
+            )
+        start_why = self.geofence.violation(self.start_enu, self.ground_z_m, floor=False)
+        if start_why is not None:
+            raise ValueError(f"start_enu: outside the geofence ({start_why})")
         if not (math.isfinite(self.clock_rate) and 0.5 <= self.clock_rate <= 2.0):
             raise ValueError(f"clock_rate: must be in [0.5, 2] (1 = exact), got {self.clock_rate}")
         for name in ("timesync_rate_hz", "ping_rate_hz"):
@@ -336,6 +609,15 @@ class VehicleCounters:
     """Simulated time skipped because the process fell more than 1 s behind, s."""
     setpoint_gaps_s: list[float] = field(default_factory=list)
     """Gaps between consecutive accepted setpoints, s (the last 10 000)."""
+    setpoints_refused: int = 0
+    """SET_POSITION_TARGET_LOCAL_NED refused as unsafe (outside the fence, non-finite or
+    absurd); a non-finite one counts in :attr:`setpoints_dropped` too (the parser drops it)."""
+    last_refusal_reason: str = ""
+    """Why the last one was refused."""
+    refusal_episodes: int = 0
+    """Runs of refused setpoints (each ended by an accepted one): one STATUSTEXT each."""
+    fence_breaches: int = 0
+    """Times the vehicle's position left the fence in OFFBOARD."""
 
 
 class SimulatedPX4:
@@ -353,13 +635,22 @@ class SimulatedPX4:
         )
         assert isinstance(model, Multirotor3D)
         if config.controller == "px4":
+            gains = config.gains if config.gains is not None else Px4Gains()
+            if config.speed_limits is not None:
+                lim = config.speed_limits
+                gains = replace(
+                    gains, xy_vel_max=lim.xy_mps, z_vel_max_up=lim.up_mps, z_vel_max_dn=lim.down_mps
+                )
             model = Px4Multirotor3D(
                 model.mass_kg,
                 model.min_thrust_N,
                 model.max_thrust_N,
-                gains=config.gains,
+                gains=gains,
                 drag_N_per_mps=config.drag_N_per_mps,
             )
+            limits = SpeedLimits(gains.xy_vel_max, gains.z_vel_max_up, gains.z_vel_max_dn)
+        else:
+            limits = config.speed_limits or SpeedLimits(*SIMPLE_SPEED_LIMITS_MPS)
         self.model: Multirotor3D = model
         self.ground_z = config.ground_z_m
         self.boot_s = now_s
@@ -379,7 +670,24 @@ class SimulatedPX4:
             SIM_THR_MAX_N=model.max_thrust_N,
             COM_DISARM_LAND=config.disarm_land_s,
             COM_DISARM_PRFLT=config.disarm_preflight_s,
+            MPC_XY_VEL_MAX=limits.xy_mps,
+            MPC_Z_VEL_MAX_UP=limits.up_mps,
+            MPC_Z_VEL_MAX_DN=limits.down_mps,
+            GF_ACTION=config.gf_action,
+            GF_MAX_HOR_DIST=config.geofence.max_hor_dist_m,
+            GF_MAX_VER_DIST=config.geofence.max_ver_dist_m,
+            SIM_GF_POLY_N=len(config.geofence.polygon),
         )
+        fence = config.geofence
+        if fence.min_z_m is not None:
+            self._params["SIM_GF_Z_MIN"] = fence.min_z_m
+        if fence.max_z_m is not None:
+            self._params["SIM_GF_Z_MAX"] = fence.max_z_m
+        self._limits = limits
+        self._fence = fence
+        self._max_accel_mps2 = model.max_thrust_N / model.mass_kg
+        self._refusing = False  # in a run of refused setpoints (one STATUSTEXT per run)
+        self._breached = False  # the position is outside the fence (one STATUSTEXT per breach)
         self._hold_enu: tuple[float, ...] = self.state.position
         self._target: pk.PositionTarget | None = None
         self._target_rx_s = -math.inf
@@ -437,6 +745,34 @@ class SimulatedPX4:
         if not (math.isfinite(v) and spec.minimum <= v <= spec.maximum):
             raise ValueError(f"{name}: must be in [{spec.minimum}, {spec.maximum}], got {value}")
         self._params[name] = v
+        if name.startswith("MPC_") and "_VEL_MAX" in name:
+            p = self._params
+            self._limits = SpeedLimits(
+                p["MPC_XY_VEL_MAX"], p["MPC_Z_VEL_MAX_UP"], p["MPC_Z_VEL_MAX_DN"]
+            )
+            if isinstance(self.model, Px4Multirotor3D):
+                self.model.gains = replace(
+                    self.model.gains,
+                    xy_vel_max=self._limits.xy_mps,
+                    z_vel_max_up=self._limits.up_mps,
+                    z_vel_max_dn=self._limits.down_mps,
+                )
+        elif name.startswith("GF_MAX_"):
+            self._fence = replace(
+                self._fence,
+                max_hor_dist_m=self._params["GF_MAX_HOR_DIST"],
+                max_ver_dist_m=self._params["GF_MAX_VER_DIST"],
+            )
+
+    @property
+    def speed_limits(self) -> SpeedLimits:
+        """The speed limits flown now (the MPC_*_VEL_MAX parameters), m/s."""
+        return self._limits
+
+    @property
+    def geofence(self) -> Geofence:
+        """The fence checked now (the flags' polygon and floor/ceiling, GF_MAX_* parameters)."""
+        return self._fence
 
     def vehicle_time_s(self, now_s: float) -> float:
         """The vehicle's own clock, s since boot, at now_s (s of the driving clock): it runs at
@@ -515,6 +851,23 @@ class SimulatedPX4:
         self.armed = False
         self._event(now_s, what, text)
 
+    def _refuse(self, now_s: float, short: str, reason: str) -> list[Message]:
+        """Refuse an unsafe setpoint: count it, hold (GF_ACTION 2, in OFFBOARD) and say so once
+        per run of refusals.  Returns the STATUSTEXT to send, if any."""
+        c = self.counters
+        c.setpoints_refused += 1
+        c.last_refusal_reason = reason
+        self._params["SIM_SP_REFUSED"] = c.setpoints_refused
+        hold = self._params["GF_ACTION"] == GF_ACTION_HOLD and self.mode == pk.OFFBOARD
+        if hold:
+            self.set_mode(pk.HOLD, now_s)
+        if self._refusing:
+            return []
+        self._refusing = True
+        c.refusal_episodes += 1
+        text = f"Setpoint refused: {short}" + (", holding" if hold else "")
+        return [self._text(mav.MAV_SEVERITY_WARNING, text)]
+
     def _on_setpoint(self, msg: Message, now_s: float) -> list[Message]:
         if msg.target_system not in (0, self.system_id):
             return []
@@ -526,7 +879,16 @@ class SimulatedPX4:
             c.last_drop_reason = str(exc)
             self._params["SIM_SP_DROPPED"] = c.setpoints_dropped
             self._drop_notice_pending = True
+            bad = pk.nonfinite_setpoint_groups(msg)
+            if bad:  # NaN or infinity where it would be flown: unsafe, not only malformed
+                return self._refuse(now_s, f"non-finite {bad[0]}", f"{', '.join(bad)}: {exc}")
             return []
+        unsafe = check_setpoint(
+            target, self._fence, self._limits, self._max_accel_mps2, self.ground_z
+        )
+        if unsafe is not None:
+            return self._refuse(now_s, *unsafe)
+        self._refusing = False
         c = self.counters
         c.setpoints_received += 1
         self._params["SIM_SP_RECEIVED"] = c.setpoints_received
@@ -779,6 +1141,7 @@ class SimulatedPX4:
             # start (as an agent does); taking the step's end would fly about one step ahead
             self._physics_step(step_start, self._dt)
             self._land_detector(self._sim_s)
+            self._fence_monitor(self._sim_s)
         if now_s - self._sim_s > 1e-6:
             # a partial step to now, so that telemetry sent now reports the state at now
             step_start = self._sim_s
@@ -957,7 +1320,10 @@ class SimulatedPX4:
         if self.armed:
             if not self._in_air and isinstance(self.model, Px4Multirotor3D):
                 s = self.model.reset_integral(s)  # PX4 empties its integrals while landed
-            s = self.model.step(s, self._setpoint_enu(now_s, dt), dt)
+            setpoint = self._setpoint_enu(now_s, dt)
+            if not isinstance(self.model, Px4Multirotor3D):  # PX4's model limits it itself
+                setpoint = self._speed_limited(setpoint)
+            s = self.model.step(s, setpoint, dt)
         elif s.position[2] > ground or s.velocity[2] > 0.0:  # disarmed in the air: falls
             g = self.model.gravity_mps2
             vel = (s.velocity[0], s.velocity[1], s.velocity[2] - g * dt)
@@ -978,6 +1344,53 @@ class SimulatedPX4:
                 s, position=(s.position[0], s.position[1], ground), velocity=(0.0, 0.0, 0.0)
             )
         self.state = s
+
+    def _speed_limited(self, setpoint: Setpoint) -> Setpoint:
+        """The simple PD law's setpoint (ENU, m, m/s, m/s^2) with the velocity it commands
+        limited as PX4's position controller limits it.
+
+        The PD law's ``a_ff + kp e_p + kd (v_sp - v)`` is ``a_ff + kd (v_cmd - v)`` with the
+        commanded velocity ``v_cmd = v_sp + (kp / kd) e_p``; where :func:`clamp_velocity` shortens
+        that, those axes fly a velocity setpoint (position error 0, the clamped velocity, no
+        acceleration feed-forward, which would push past the limit).  Unclamped, the setpoint is
+        returned as it is, so that flights under the limits fly exactly as before."""
+        p_sp, v_sp, a_ff = (tuple(part) for part in setpoint)
+        pos = self.state.position
+        k = self.model.kp / self.model.kd
+        v_pos = [k * (p_sp[i] - pos[i]) for i in range(3)]
+        v, xy, z = clamp_velocity(v_pos, v_sp, self._limits)
+        if not (xy or z):
+            return setpoint
+        p, vv, a = list(p_sp), list(v_sp), list(a_ff)
+        for i in (*((0, 1) if xy else ()), *((2,) if z else ())):
+            p[i], vv[i], a[i] = pos[i], v[i], 0.0
+        return tuple(p), tuple(vv), tuple(a)
+
+    def _fence_monitor(self, now_s: float) -> None:
+        """PX4's geofence check on the vehicle's own (estimated) position, after a physics step
+        ending at now_s (s): leaving the fence in OFFBOARD is a breach (counted; HOLD there under
+        GF_ACTION 2; one STATUSTEXT until it is back inside).  The floor is not checked (a
+        vehicle taking off or landing passes below it)."""
+        if not self._fence.active:
+            return
+        why = self._fence.violation(self.reported_position_enu(), self.ground_z, floor=False)
+        if why is None:
+            self._breached = False
+            return
+        if self._breached or self.mode != pk.OFFBOARD or not self.armed:
+            return
+        self._breached = True
+        c = self.counters
+        c.fence_breaches += 1
+        self._params["SIM_GF_BREACHES"] = c.fence_breaches
+        hold = self._params["GF_ACTION"] == GF_ACTION_HOLD
+        if hold:
+            self.set_mode(pk.HOLD, now_s)
+        self._outbox.append(
+            self._text(
+                mav.MAV_SEVERITY_WARNING, "Geofence breached" + (", holding" if hold else "")
+            )
+        )
 
     # -- telemetry ----------------------------------------------------------------------------
 
@@ -1005,6 +1418,8 @@ class SimulatedPX4:
             sys_status: Any = pk.build_sys_status()
             if not self.health_ok(now_s):  # pre-arm checks failing until health settles
                 sys_status.onboard_control_sensors_health &= ~mav.MAV_SYS_STATUS_PREARM_CHECK
+            # errors_count1 (autopilot-specific): the setpoints refused as unsafe, so far
+            sys_status.errors_count1 = min(self.counters.setpoints_refused, 0xFFFF)
             return cast(Message, sys_status)
         if msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             return mav.MAVLink_extended_sys_state_message(

@@ -10,10 +10,10 @@ import math
 import signal
 import sys
 import threading
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, cast
 
 if TYPE_CHECKING:  # imported inside the command at run time: pymavlink loads only when used
-    from firmware_sim.mavlink.vehicle import VehicleConfig
+    from firmware_sim.mavlink.vehicle import Geofence, VehicleConfig
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -30,8 +30,12 @@ DEFAULTS: dict[str, object] = {
     "disarm_land_s": -1.0,
     "disarm_preflight_s": -1.0,
     "clock_rate": 1.0,
+    "max_speed_xy": None,
+    "max_climb": None,
+    "max_descent": None,
 }
-"""The options' values when neither they nor --like-px4 are given."""
+"""The options' values when neither they nor --like-px4 are given (speed limits None: the
+controller's, 12 / 12 / 12 m/s for simple, PX4's 12 / 3 / 1.5 for px4)."""
 
 LIKE_PX4: dict[str, object] = {
     "mass_kg": 1.0,
@@ -45,10 +49,14 @@ LIKE_PX4: dict[str, object] = {
     "disarm_land_s": 2.0,
     "disarm_preflight_s": 10.0,
     "clock_rate": 0.985,
+    "max_speed_xy": 12.0,
+    "max_climb": 3.0,
+    "max_descent": 1.5,
 }
 """--like-px4: PX4 SITL's values: its SIH quadrotor (SIH_MASS 1 kg, 4 x SIH_T_MAX 5 N, MPC_THR_MIN
 0.12 of it, SIH_KDV 1 N/(m/s)), COM_DISARM_LAND and COM_DISARM_PRFLT as PX4 sets them; the
-noise, the settling time and the clock rate as measured (docs/mavlink.md)."""
+noise, the settling time and the clock rate as measured (docs/mavlink.md); PX4's MPC_XY_VEL_MAX,
+MPC_Z_VEL_MAX_UP and MPC_Z_VEL_MAX_DN defaults."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -75,6 +83,15 @@ def register(sub: argparse._SubParsersAction) -> None:
             "lag), --position-noise-m, --ground-z-m, --health-settle-s (arming\n"
             "TEMPORARILY_REJECTED until then), --disarm-land-s and --disarm-preflight-s\n"
             "(COM_DISARM_LAND, COM_DISARM_PRFLT), or --like-px4 for all of PX4's values.\n"
+            "\n"
+            "Unsafe setpoints are refused (docs/vehicle_safety.md): outside the geofence\n"
+            "(--geofence-box / --geofence-polygon, --geofence-floor-m / --geofence-ceiling-m,\n"
+            "--gf-max-hor-dist / --gf-max-ver-dist; no fence unless given), non-finite, or\n"
+            "absurd (position beyond 1e5 m, velocity over twice the speed limit, acceleration\n"
+            "over twice what the thrust gives); the vehicle then switches to HOLD where it is\n"
+            "(GF_ACTION 2, PX4's default) and says so in one STATUSTEXT.  The velocity the\n"
+            "position controller commands is limited to --max-speed-xy / --max-climb /\n"
+            "--max-descent (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN).\n"
             "\n"
             "The local frame's origin is --home (on the ground, z = 0); --start places the\n"
             "vehicle in it.  See docs/mavlink.md."
@@ -223,6 +240,78 @@ def register(sub: argparse._SubParsersAction) -> None:
         "never (default -1; PX4's 10)",
     )
     p.add_argument(
+        "--max-speed-xy",
+        type=float,
+        default=None,
+        metavar="MPS",
+        help="MPC_XY_VEL_MAX: horizontal velocity the position controller may command, m/s "
+        "(default 12; PX4's 12)",
+    )
+    p.add_argument(
+        "--max-climb",
+        type=float,
+        default=None,
+        metavar="MPS",
+        help="MPC_Z_VEL_MAX_UP: climb rate it may command, m/s (default 12 with --controller "
+        "simple, 3 with px4; PX4's 3)",
+    )
+    p.add_argument(
+        "--max-descent",
+        type=float,
+        default=None,
+        metavar="MPS",
+        help="MPC_Z_VEL_MAX_DN: descent rate it may command, m/s (default 12 with --controller "
+        "simple, 1.5 with px4; PX4's 1.5)",
+    )
+    p.add_argument(
+        "--geofence-box",
+        default=None,
+        metavar="E0,N0,E1,N1",
+        help="geofence: the box between these corners, m in the local frame (ENU)",
+    )
+    p.add_argument(
+        "--geofence-polygon",
+        default=None,
+        metavar="E,N;E,N;...",
+        help="geofence: this polygon (at least 3 vertices in order), m in the local frame",
+    )
+    p.add_argument(
+        "--geofence-floor-m",
+        type=float,
+        default=None,
+        metavar="Z",
+        help="geofence floor, local z (ENU, up), m: setpoints below it are refused",
+    )
+    p.add_argument(
+        "--geofence-ceiling-m",
+        type=float,
+        default=None,
+        metavar="Z",
+        help="geofence ceiling, local z (ENU, up), m",
+    )
+    p.add_argument(
+        "--gf-max-hor-dist",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="GF_MAX_HOR_DIST: largest horizontal distance from home, m (default 0: off)",
+    )
+    p.add_argument(
+        "--gf-max-ver-dist",
+        type=float,
+        default=0.0,
+        metavar="M",
+        help="GF_MAX_VER_DIST: largest height above home, m (default 0: off)",
+    )
+    p.add_argument(
+        "--gf-action",
+        type=int,
+        choices=(1, 2),
+        default=2,
+        help="GF_ACTION on a refused setpoint or a breach: 1 warn only, 2 switch to HOLD "
+        "(default 2, PX4's)",
+    )
+    p.add_argument(
         "--like-px4",
         action="store_true",
         help="PX4 SITL's measured behaviour for every option not given: --mass-kg 1 "
@@ -230,7 +319,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         f"--position-noise-m {LIKE_PX4['position_noise_m']} --health-settle-s "
         f"{LIKE_PX4['health_settle_s']} --disarm-land-s {LIKE_PX4['disarm_land_s']} "
         f"--disarm-preflight-s {LIKE_PX4['disarm_preflight_s']} --clock-rate "
-        f"{LIKE_PX4['clock_rate']}",
+        f"{LIKE_PX4['clock_rate']} --max-speed-xy 12 --max-climb 3 --max-descent 1.5",
     )
     p.add_argument(
         "--duration-s",
@@ -257,9 +346,46 @@ def _maybe(value: object) -> float | None:
     return None if value is None else float(value)  # type: ignore[arg-type]
 
 
+def _geofence(args: argparse.Namespace) -> Geofence:
+    """The fence the flags give (no fence when none is given)."""
+    from firmware_sim.mavlink.vehicle import Geofence
+
+    if args.geofence_box is not None and args.geofence_polygon is not None:
+        raise ValueError("--geofence-box, --geofence-polygon: give one of them, not both")
+    polygon: tuple[tuple[float, float], ...] = ()
+    if args.geofence_box is not None:
+        e0, n0, e1, n1 = _numbers(args.geofence_box, 4, "--geofence-box", "E0,N0,E1,N1 (m)")
+        if e0 == e1 or n0 == n1:
+            raise ValueError(f"--geofence-box: the corners must differ in E and N, got "
+                             f"{args.geofence_box!r}")  # fmt: skip
+        lo_e, hi_e, lo_n, hi_n = min(e0, e1), max(e0, e1), min(n0, n1), max(n0, n1)
+        polygon = ((lo_e, lo_n), (hi_e, lo_n), (hi_e, hi_n), (lo_e, hi_n))
+    if args.geofence_polygon is not None:
+        polygon = tuple(
+            cast(tuple[float, float], _numbers(v, 2, "--geofence-polygon", "E,N;E,N;... (m)"))
+            for v in args.geofence_polygon.split(";")
+        )
+    try:
+        return Geofence(
+            polygon=polygon,
+            min_z_m=args.geofence_floor_m,
+            max_z_m=args.geofence_ceiling_m,
+            max_hor_dist_m=args.gf_max_hor_dist,
+            max_ver_dist_m=args.gf_max_ver_dist,
+        )
+    except ValueError as exc:
+        raise ValueError(f"--geofence-*/--gf-*: {exc}") from None
+
+
 def _config(args: argparse.Namespace) -> VehicleConfig:
     from firmware_sim.mavlink.frames import GeoPoint
-    from firmware_sim.mavlink.vehicle import DEFAULT_HOME, VehicleConfig
+    from firmware_sim.mavlink.vehicle import (
+        DEFAULT_HOME,
+        PX4_SPEED_LIMITS_MPS,
+        SIMPLE_SPEED_LIMITS_MPS,
+        SpeedLimits,
+        VehicleConfig,
+    )
 
     home = DEFAULT_HOME
     if args.home is not None:
@@ -298,6 +424,24 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
         v = float(opt[key])  # type: ignore[arg-type]
         if not (math.isfinite(v) and lo <= v <= hi):
             raise ValueError(f"{option}: must be in [{lo:g}, {hi:g}], got {v}")
+    speeds = ("max_speed_xy", "max_climb", "max_descent")
+    limits = None
+    if any(opt[k] is not None for k in speeds):
+        base = PX4_SPEED_LIMITS_MPS if opt["controller"] == "px4" else SIMPLE_SPEED_LIMITS_MPS
+        values: list[float] = []
+        for k, default in zip(speeds, base, strict=True):
+            given = opt[k]
+            v = default if given is None else float(given)  # type: ignore[arg-type]
+            if not (math.isfinite(v) and 0.1 <= v <= 100.0):
+                raise ValueError(f"--{k.replace('_', '-')}: must be in [0.1, 100] m/s, got {v}")
+            values.append(v)
+        limits = SpeedLimits(*values)
+    fence = _geofence(args)
+    if fence.violation((e, n, u), ground, floor=False) is not None:
+        raise ValueError(
+            f"--start: {e:g},{n:g},{u:g} is outside the geofence "
+            f"({fence.violation((e, n, u), ground, floor=False)})"
+        )
     return VehicleConfig(
         system_id=args.sysid,
         mass_kg=float(opt["mass_kg"]),  # type: ignore[arg-type]
@@ -315,6 +459,9 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
         health_settle_s=float(opt["health_settle_s"]),  # type: ignore[arg-type]
         disarm_land_s=float(opt["disarm_land_s"]),  # type: ignore[arg-type]
         disarm_preflight_s=float(opt["disarm_preflight_s"]),  # type: ignore[arg-type]
+        speed_limits=limits,
+        geofence=fence,
+        gf_action=args.gf_action,
     )
 
 
@@ -346,11 +493,14 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
     def ready(px4: SimulatedPX4) -> None:
         if not args.quiet:
             m = px4.model
+            lim = px4.speed_limits
             print(
                 f"fleet vehicle: system {config.system_id} on {args.mavlink}; mass {m.mass_kg} kg, "
                 f"thrust {m.min_thrust_N:.2f}..{m.max_thrust_N:.2f} N; controller "
                 f"{config.controller}; home "
-                f"{config.home.lat_deg},{config.home.lon_deg},{config.home.alt_m}",
+                f"{config.home.lat_deg},{config.home.lon_deg},{config.home.alt_m}; speed limits "
+                f"{lim.xy_mps:g} / {lim.up_mps:g} / {lim.down_mps:g} m/s; geofence "
+                f"{'on' if px4.geofence.active else 'off'}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -374,7 +524,9 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
         c = px4.counters
         print(
             f"fleet vehicle: stopped after {stats.wall_s:.1f} s; setpoints {c.setpoints_received} "
-            f"flown, {c.setpoints_dropped} dropped; offboard losses {c.offboard_losses}; "
+            f"flown, {c.setpoints_dropped} dropped, {c.setpoints_refused} refused as unsafe"
+            f"{' (last: ' + c.last_refusal_reason + ')' if c.setpoints_refused else ''}; "
+            f"geofence breaches {c.fence_breaches}; offboard losses {c.offboard_losses}; "
             f"CPU {stats.cpu_s:.2f} s",
             file=sys.stderr,
         )
