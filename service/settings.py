@@ -11,6 +11,7 @@ these exists, :func:`ensure_token` generates a random token, stores it in ``<dat
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import secrets
 from dataclasses import dataclass
@@ -33,6 +34,17 @@ MIN_TOKEN_CHARS = 16
 """Shortest bearer token accepted, characters (a generated one has 43)."""
 
 _LOOPBACK_HOSTS = frozenset({"127.0.0.1", "::1", "localhost"})
+
+
+def is_loopback(host: str) -> bool:
+    """Whether host (an address or ``localhost``) is a loopback address (127.0.0.0/8, ::1)."""
+    host = host.strip().strip("[]")
+    if host.lower() in _LOOPBACK_HOSTS:
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:  # a name: not known to be loopback
+        return False
 
 
 class Settings(BaseSettings):
@@ -65,7 +77,11 @@ class Settings(BaseSettings):
         None, description="File holding the bearer token (first line; used when no token is set)."
     )
     open_reads: bool = Field(
-        True, description="Serve GET requests without a token (writes always need one)."
+        True,
+        description=(
+            "Serve GET requests without a token (writes always need one). When not given: "
+            "open if the host is a loopback address, closed otherwise."
+        ),
     )
     max_agents: int = Field(
         1_000_000,
@@ -226,6 +242,18 @@ class Settings(BaseSettings):
         "info", description="uvicorn's log level."
     )
 
+    @model_validator(mode="before")
+    @classmethod
+    def _reads_closed_off_loopback(cls, data: object) -> object:
+        """open_reads, when not given, follows the bind address: open on loopback only."""
+        if isinstance(data, dict):
+            given = {str(k).lower(): v for k, v in data.items()}
+            if given.get("open_reads") is None:
+                host = str(given.get("host") or "127.0.0.1")
+                data = {k: v for k, v in data.items() if str(k).lower() != "open_reads"}
+                data["open_reads"] = is_loopback(host)
+        return data
+
     @field_validator("host")
     @classmethod
     def _host_not_empty(cls, value: str) -> str:
@@ -263,7 +291,7 @@ class Settings(BaseSettings):
     @property
     def loopback_only(self) -> bool:
         """Whether the server binds only a loopback address."""
-        return self.host in _LOOPBACK_HOSTS
+        return is_loopback(self.host)
 
     @property
     def db_path(self) -> Path:

@@ -269,7 +269,8 @@ def create_app(
         version=str(API_VERSION),
         description=(
             "Plan, certify, store and start swarm missions. Writes need `Authorization: Bearer "
-            "<token>`; reads too when the server runs with `--no-open-reads`. Every error has "
+            "<token>`; reads too when they are closed (`--no-open-reads`, the default when the "
+            "server binds beyond loopback). Every error has "
             "the body `{detail, reasons: [{field, message, fix}]}`. Any route may also answer 507 "
             "(the store's disk is full), 503 with `Retry-After` (the store failed, or the "
             "server is at its limit of connections or requests at once), 408 (a request's "

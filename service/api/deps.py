@@ -1,7 +1,8 @@
 """Dependencies of the routes, as ``Annotated`` aliases: the store, the clock, the publisher, auth.
 
 Writes always need ``Authorization: Bearer <token>``; reads need it only when the setting
-``open_reads`` is false.  A wrong or missing token is a 401 with ``WWW-Authenticate: Bearer``.
+``open_reads`` is false (its default beyond a loopback bind address).  A wrong or missing
+token is a 401 with ``WWW-Authenticate: Bearer``.
 """
 
 from __future__ import annotations
@@ -96,8 +97,9 @@ def require_write(
 def require_read(request: Request) -> None:
     """Refuse (401) a read without the right bearer token, unless reads are open.
 
-    Not declared as a security scheme in the OpenAPI document, because with the default
-    ``open_reads`` a read needs no token; the 401 is declared as a possible response.
+    Not declared as a security scheme in the OpenAPI document, because on a loopback bind
+    address (``open_reads`` by default) a read needs no token; the 401 is declared as a
+    possible response.
     """
     if request.app.state.settings.open_reads:
         return

@@ -37,6 +37,8 @@ def _add_settings_flags(parser: argparse.ArgumentParser) -> None:
         default = "none" if field.default is None else field.default
         if name == "token":
             default = "none: token file or generated"
+        if name == "open_reads":
+            default = "open on a loopback host, closed otherwise"
         help_text = f"{field.description} [{env}; default: {default}]"
         if field.annotation is bool:
             parser.add_argument(
@@ -141,8 +143,13 @@ def _serve(args: argparse.Namespace) -> int:
             flush=True,
         )
     if not settings.loopback_only:
+        reads = (
+            "reads need no token (--open-reads): anyone who reaches it can read every mission"
+            if settings.open_reads
+            else "reads need the token too"
+        )
         print(
-            f"fleet serve: listening on {settings.host}, reachable from other machines",
+            f"fleet serve: listening on {settings.host}, reachable from other machines; {reads}",
             file=sys.stderr,
         )
     from service.distribution import publisher_from_args  # Zenoh router, maps, checker

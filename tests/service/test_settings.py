@@ -126,3 +126,41 @@ def test_scenario_caps_come_from_the_settings(monkeypatch: pytest.MonkeyPatch) -
 def test_refused_caps(field: str, value: object) -> None:
     with pytest.raises(ValidationError, match=field):
         Settings(**{field: value})
+
+
+@pytest.mark.parametrize(
+    ("host", "open_reads"),
+    [
+        ("127.0.0.1", True),
+        ("localhost", True),
+        ("::1", True),
+        ("127.0.0.2", True),
+        ("0.0.0.0", False),
+        ("::", False),
+        ("192.168.1.20", False),
+        ("fleet.example", False),
+    ],
+)
+def test_reads_are_closed_off_loopback_unless_opened(host: str, open_reads: bool) -> None:
+    assert Settings(host=host).open_reads is open_reads
+    assert Settings(host=host, open_reads=True).open_reads is True  # said explicitly: kept
+    assert Settings(host=host, open_reads=False).open_reads is False
+
+
+def test_reads_follow_the_host_from_the_environment(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("FLEET_HOST", "0.0.0.0")
+    assert Settings().open_reads is False
+    monkeypatch.setenv("FLEET_OPEN_READS", "true")
+    assert Settings().open_reads is True
+
+
+def test_limit_settings_have_units_and_bounds() -> None:
+    s = Settings()
+    assert (s.keep_alive_timeout_s, s.header_timeout_s, s.body_timeout_s) == (5, 10.0, 60.0)
+    assert (s.max_connections, s.max_requests) == (256, 64)
+    assert (s.max_sample_bytes, s.max_sample_requests) == (64 * 1024 * 1024, 2)
+    for name in ("header_timeout_s", "body_timeout_s", "max_connections", "max_sample_bytes"):
+        with pytest.raises(ValidationError, match=name):
+            Settings(**{name: 0})
+    for name in ("keep_alive_timeout_s", "header_timeout_s", "body_timeout_s"):
+        assert ", s" in (Settings.model_fields[name].description or "")

@@ -435,3 +435,33 @@ def test_sample_requests_at_once_are_bounded(
     assert c.get(f"/missions/{mid}/samples", params={"dt": 0.5}).status_code == 200
     r = c.get(f"/missions/{mid}/samples", params={"dt": 0.5})  # the slot was given back
     assert r.status_code == 200
+
+
+# --- reads off loopback -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("host", ["0.0.0.0", "192.168.1.20", "::"])
+def test_reads_need_the_token_when_bound_beyond_loopback(
+    make_client: Callable[..., TestClient], scenario: dict, host: str
+) -> None:
+    """Settings for a bind beyond loopback, without open_reads: a read without the token is a
+    401 (it was open to anyone on the network, samples included); with the token it is
+    answered; /healthz and /version stay open.  (In-process: tests bind loopback only.)"""
+    c = make_client(host=host)
+    mid = submit(c, scenario)["id"]
+    for path in ("/missions", f"/missions/{mid}/plan", f"/missions/{mid}/samples?dt=1"):
+        assert c.get(path).status_code == 401, path
+        assert c.get(path, headers=AUTH).status_code == 200, path
+    assert c.get("/healthz").status_code == 200
+    assert c.get("/version").status_code == 200
+
+
+def test_reads_stay_open_on_loopback_and_when_asked(
+    make_client: Callable[..., TestClient], scenario: dict
+) -> None:
+    c = make_client()
+    mid = submit(c, scenario)["id"]
+    assert c.get(f"/missions/{mid}").status_code == 200
+    data_dir = c.app.state.settings.data_dir  # type: ignore[attr-defined]
+    c2 = make_client(host="0.0.0.0", open_reads=True, data_dir=data_dir)
+    assert c2.get(f"/missions/{mid}").status_code == 200
