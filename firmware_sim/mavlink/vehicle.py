@@ -40,6 +40,15 @@ and a setpoint is extrapolated from its arrival with its own velocity and accele
 next one arrives.  The ground is the plane z = ``ground_z_m`` (default 0, home altitude).  A
 disarmed vehicle on the ground does not move; one disarmed in the air (forced) falls.
 
+Unsafe setpoints (issue 15; docs/vehicle_safety.md): a setpoint outside the geofence
+(:class:`Geofence`: a polygon or box, floor and ceiling, PX4's GF_MAX_HOR_DIST / GF_MAX_VER_DIST;
+off unless given), non-finite where flown, or absurd (:func:`check_setpoint`) is refused: counted
+(``SIM_SP_REFUSED``, SYS_STATUS ``errors_count1``), the vehicle switches to HOLD where it is
+(GF_ACTION 2, PX4's default) and says so in one STATUSTEXT per run of refusals; the vehicle's own
+position leaving the fence in OFFBOARD is a breach (HOLD).  The velocity the position controller
+commands is limited to MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN
+(:class:`SpeedLimits`, :func:`clamp_velocity`).
+
 What else PX4 showed (issue 14; docs/mavlink.md, "fleet vehicle against PX4"), each optional so
 that the defaults fly as before: arming answered TEMPORARILY_REJECTED for ``health_settle_s``
 after boot (SYS_STATUS's pre-arm bit unhealthy until then); MAV_CMD_NAV_TAKEOFF (AUTO.TAKEOFF:
