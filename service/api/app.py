@@ -277,6 +277,11 @@ def create_app(
             "headers or body too slow) or 500 (unexpected, logged)."
         ),
         lifespan=lifespan,
+        # FastAPI's /docs and /redoc pages load Swagger UI and ReDoc from a public CDN, which a
+        # field laptop may not reach: switched off. The contract is GET /openapi.json (and
+        # openapi/openapi.json), readable by any OpenAPI tool offline.
+        docs_url=None,
+        redoc_url=None,
         generate_unique_id_function=lambda route: route.name,  # operationId = function name
     )
     app.state.settings = settings

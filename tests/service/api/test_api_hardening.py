@@ -465,3 +465,26 @@ def test_reads_stay_open_on_loopback_and_when_asked(
     data_dir = c.app.state.settings.data_dir  # type: ignore[attr-defined]
     c2 = make_client(host="0.0.0.0", open_reads=True, data_dir=data_dir)
     assert c2.get(f"/missions/{mid}").status_code == 200
+
+
+# --- docs UI ------------------------------------------------------------------------------
+
+
+def test_no_page_loads_anything_from_outside(client: TestClient) -> None:
+    """/docs and /redoc (Swagger UI and ReDoc from a public CDN) are off: 404; the contract is
+    still served at /openapi.json, and no page or file the server serves names an outside
+    http(s) address to load."""
+    import re
+
+    from service.api.viewer import static_files
+
+    for path in ("/docs", "/redoc", "/docs/oauth2-redirect"):
+        assert client.get(path).status_code == 404, path
+    assert client.get("/openapi.json").json()["info"]["title"]
+    pages = ["/", *(f"/static/{name}" for name in static_files())]
+    for path in pages:
+        r = client.get(path)
+        assert r.status_code == 200, path
+        outside = re.findall(r"(?:src|href)\s*=\s*[\"']?(https?:)?//", r.text)
+        outside += re.findall(r"(?:import|fetch)\s*\(?\s*[\"']https?://", r.text)
+        assert not outside, (path, outside)
