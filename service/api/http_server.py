@@ -10,8 +10,11 @@ class that:
   opened or after its previous response (answering 408 with the API's JSON error body);
 - closes a connection whose request body is not complete ``body_timeout_s`` after its headers
   (408 unless the app already answered; the app's ``receive`` then sees a disconnect);
-- refuses a connection beyond ``max_connections`` open ones at once (503 with ``Retry-After``),
-  so the file descriptors the server holds for clients stay bounded.
+- holds at most ``max_connections`` connections at once, so the file descriptors it holds for
+  clients stay bounded: one more closes the connection that has waited longest for a request
+  (never sent its headers, or idle between requests) with a 503 (``Retry-After: 1``), or, when
+  every other connection has a request in progress, the new one.  Idle connections thus cannot
+  crowd out a client that sends its request at once.
 """
 
 from __future__ import annotations
@@ -51,21 +54,36 @@ class _LimitedH11Protocol(H11Protocol):
         super().__init__(*args, **kwargs)
         self._read_timer: asyncio.TimerHandle | None = None
         self._phase: str | None = None  # "headers", "body" or "done" (the app has the request)
+        self._phase_since = 0.0  # the event loop's time when the phase began, s
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         if len(self.connections) > self.max_connections:
-            transport.write(
-                raw_error(
-                    503,
-                    "Service Unavailable",
-                    f"the server holds its limit of {self.max_connections} connections; retry",
-                    retry_after_s=1,
-                )
-            )
-            transport.close()
-            return
+            idle = self._oldest_idle()
+            (idle or self)._refuse()
+            if idle is None:
+                return
         self._follow()
+
+    def _oldest_idle(self) -> _LimitedH11Protocol | None:
+        """The connection that has waited longest for a request (one that never sent its
+        headers, or an idle keep-alive one), other than this one; None when every other
+        connection has a request in progress."""
+        idle = [
+            c
+            for c in self.connections
+            if c is not self and isinstance(c, _LimitedH11Protocol) and c._phase == "headers"
+        ]
+        return min(idle, key=lambda c: c._phase_since, default=None)
+
+    def _refuse(self) -> None:
+        """Answer 503 (Retry-After: 1) and close: the connection cap is reached."""
+        self._cancel_read_timer()
+        self._phase = "refused"
+        if not self.transport.is_closing():
+            detail = f"the server holds its limit of {self.max_connections} connections; retry"
+            self.transport.write(raw_error(503, "Service Unavailable", detail, retry_after_s=1))
+            self.transport.close()
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._cancel_read_timer()
@@ -89,9 +107,9 @@ class _LimitedH11Protocol(H11Protocol):
         enters it (waiting for headers, or for the body); none while the app has the request."""
         state = self.conn.their_state
         phase = "headers" if state is h11.IDLE else "body" if state is h11.SEND_BODY else "done"
-        if phase == self._phase or self.transport.is_closing():
+        if phase == self._phase or self._phase == "refused" or self.transport.is_closing():
             return
-        self._phase = phase
+        self._phase, self._phase_since = phase, self.loop.time()
         self._cancel_read_timer()
         if phase == "headers":
             self._read_timer = self.loop.call_later(self.header_timeout_s, self._read_timed_out)

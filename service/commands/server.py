@@ -77,6 +77,10 @@ def settings_from_args(args: argparse.Namespace) -> Settings:
 FD_RESERVE = 64
 """File descriptors kept free of client connections (the store, Zenoh, logs), descriptors."""
 
+LISTEN_BACKLOG = 128
+"""Connections the kernel queues before the server accepts them; also how many the event loop
+accepts at once before the connection cap can close any, so the open-files check counts it."""
+
 
 def uvicorn_options(settings: Settings) -> dict[str, Any]:
     """Keyword arguments of ``uvicorn.run`` for these settings: the bind address, the keep-alive
@@ -91,6 +95,7 @@ def uvicorn_options(settings: Settings) -> dict[str, Any]:
         "server_header": False,
         "timeout_graceful_shutdown": 5,
         "timeout_keep_alive": settings.keep_alive_timeout_s,
+        "backlog": LISTEN_BACKLOG,
         # uvicorn's own cap answers a request 503 once this many connections or requests are
         # open; the protocol refuses the connection beyond it outright (its socket freed)
         "limit_concurrency": settings.max_connections + 1,
@@ -105,12 +110,13 @@ def _open_files_problem(max_connections: int) -> str | None:
     import resource
 
     soft, _hard = resource.getrlimit(resource.RLIMIT_NOFILE)
-    if soft == resource.RLIM_INFINITY or max_connections + FD_RESERVE <= soft:
+    extra = FD_RESERVE + LISTEN_BACKLOG
+    if soft == resource.RLIM_INFINITY or max_connections + extra <= soft:
         return None
     return (
-        f"--max-connections {max_connections} plus {FD_RESERVE} descriptors for the store exceeds "
-        f"the open-files limit of {soft} (ulimit -n): lower --max-connections to at most "
-        f"{max(soft - FD_RESERVE, 1)} or raise the limit"
+        f"--max-connections {max_connections} plus {extra} descriptors (the store, and "
+        f"connections accepted at once) exceeds the open-files limit of {soft} (ulimit -n): "
+        f"lower --max-connections to at most {max(soft - extra, 1)} or raise the limit"
     )
 
 

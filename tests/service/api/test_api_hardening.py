@@ -77,19 +77,43 @@ def _sockets(url: str, n: int) -> Iterator[list[socket.socket]]:
 
 @pytest.mark.slow
 def test_idle_connections_are_timed_out_and_capped(tmp_path: Path) -> None:
-    """12 connections that send nothing against a cap of 8: the 4 beyond the cap are refused at
-    once (503), the 8 others answered 408 and closed by the header deadline; then the server
-    answers as before.  Before the fix every socket stayed open for ever."""
+    """12 connections that send nothing against a cap of 8: each one beyond the cap closes the
+    oldest idle one (503), so the first 4 are closed at once; the last 8 are answered 408 and
+    closed by the header deadline; then the server answers as before.  Before the fix every
+    socket stayed open for ever."""
     with live_server(tmp_path / "data", *LOW_LIMITS) as srv, _sockets(srv.url, 12) as socks:
         answers = [_read_until_closed(s) for s in socks]
-        statuses = sorted(_status(a) for a in answers)
-        assert statuses == [408] * 8 + [503] * 4, answers
+        assert [_status(a) for a in answers] == [503] * 4 + [408] * 8, answers
         for a in answers:
             body = _body(a)
             assert set(body) == {"detail", "reasons"}
             assert b"connection: close" in a.lower()
         assert b"retry-after: 1" in next(a for a in answers if _status(a) == 503).lower()
         assert httpx.get(srv.url + "/healthz", timeout=10).status_code == 200
+
+
+@pytest.mark.slow
+def test_idle_connections_cannot_crowd_out_a_request(tmp_path: Path) -> None:
+    """With the cap of 8 held by idle connections (a longer header deadline, so they stay), a
+    client that sends its request at once is answered (200): its connection closes the oldest
+    idle one (503) instead of being refused.  A connection with a request in progress is never
+    closed for it."""
+    limits = [*LOW_LIMITS, "--header-timeout-s", "30", "--body-timeout-s", "30"]
+    with live_server(tmp_path / "data", *limits) as srv, _sockets(srv.url, 7) as idle:
+        with _sockets(srv.url, 1) as (busy,):  # a request in progress: its body is pending
+            head = "POST /missions HTTP/1.1\r\nHost: x\r\n" + AUTH_LINE
+            busy.sendall((head + "Content-Length: 100\r\n\r\n{").encode())
+            time.sleep(0.2)  # let the server read the headers (not asserted on)
+            for _ in range(3):
+                r = httpx.get(srv.url + "/healthz", timeout=10)
+                assert r.status_code == 200, r.text
+            # the first request took the 9th place and closed the oldest idle connection;
+            # the later ones found a place free again
+            assert _status(_read_until_closed(idle[0])) == 503
+            for still_open in (idle[1], busy):
+                still_open.settimeout(0.5)
+                with pytest.raises(TimeoutError):
+                    still_open.recv(1)
 
 
 @pytest.mark.slow
