@@ -84,6 +84,11 @@ not (a landing vehicle throttles down, a landed one is disarmed)."""
 
 _REL_TOL = 1e-9
 
+_THRUST_REL_TOL = 1e-6
+"""Relative tolerance of the 3-D thrust limits: MAVLink relays the normalised thrust as a
+float32 (ATTITUDE_TARGET.thrust, about 6e-8 of resolution), so PX4 commanding exactly its floor
+MPC_THR_MIN 0.12 reads 2.39999995 N of a 2.4 N limit."""
+
 _NOT_JOINED_STATES = (
     wire.STATE_IDLE,
     wire.STATE_UNSYNCED,
@@ -507,7 +512,7 @@ class TelemetryChecker:
             self._episode(
                 "thrust_max",
                 aid,
-                following and c > lim.max_thrust_N * (1 + _REL_TOL),
+                following and c > lim.max_thrust_N * (1 + _THRUST_REL_TOL),
                 t,
                 c,
                 lim.max_thrust_N,
@@ -530,7 +535,7 @@ class TelemetryChecker:
                 following
                 and s.state != wire.STATE_WAITING
                 and not self._in_takeoff(t)
-                and c < lim.min_thrust_N * (1 - _REL_TOL),
+                and c < lim.min_thrust_N * (1 - _THRUST_REL_TOL),
                 t,
                 c,
                 lim.min_thrust_N,

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.vehicle_profile import (
+    BUDGET_LIMIT_KEYS,
     GRAVITY_MPS2,
     PROFILE_FORMAT,
     VehicleProfileError,
@@ -20,6 +21,10 @@ from firmware_sim.vehicle_profile import (
 )
 
 PX4 = "px4_sih_quadx"
+
+
+def vp_dir() -> Path:
+    return Path(__file__).resolve().parents[2] / "firmware_sim" / "vehicle_profiles"
 
 
 def _raw(name: str = PX4) -> dict:
@@ -35,14 +40,22 @@ def test_the_px4_sih_quadx_profile_is_shipped_and_loads() -> None:
     assert p.max_thrust_N == pytest.approx(4 * p.params["SIH_T_MAX"])
     assert p.mass_kg == p.params["SIH_MASS"]
     assert p.max_tilt_deg == p.params["MPC_TILTMAX_AIR"]
-    assert p.max_speed_xy_mps == p.params["MPC_XY_VEL_MAX"]
-    assert p.max_speed_up_mps == p.params["MPC_Z_VEL_MAX_UP"]
+    # the speed the vehicle can follow (fleet calibrate: the lag grows with it), below PX4's cap
+    assert p.max_speed_xy_mps <= p.params["MPC_XY_VEL_MAX"]
+    # the climb it follows from the ground: PX4's take-off speed, below its climb cap
+    assert p.max_speed_up_mps == p.params["MPC_TKO_SPEED"] <= p.params["MPC_Z_VEL_MAX_UP"]
     assert p.max_speed_down_mps == p.params["MPC_Z_VEL_MAX_DN"]
     assert p.max_acc_xy_mps2 == p.params["MPC_ACC_HOR"]
     assert p.min_thrust_N == pytest.approx(p.params["MPC_THR_MIN"] * p.max_thrust_N)
     assert p.min_thrust_N < p.hover_thrust_N < p.max_thrust_N
-    assert p.tracking_error_m >= 0.97  # the worst error measured in the PX4 test
-    assert "provisional" in p.budget_source
+    # measured by fleet calibrate: a budget per level, the profile's own at its own limits
+    assert p.budget_source.startswith("measured by fleet calibrate")
+    assert p.calibration and (vp_dir() / p.calibration).is_file()
+    own = {k: getattr(p, k) for k in BUDGET_LIMIT_KEYS}
+    assert (
+        p.budget_for(own) is not None and p.budget_for(own).tracking_error_m == p.tracking_error_m
+    )
+    assert all(b.tracking_error_m <= p.tracking_error_m for b in p.tracking_budgets)
 
 
 @pytest.mark.parametrize("name", profile_names())

@@ -387,6 +387,11 @@ def test_vehicles_on_the_ground_before_take_off_and_after_landing_are_no_violati
     out += checker.check([sample(plan.duration_s + 3.0, wire.STATE_AT_GOAL, 9.0)])  # landed
     # armed at t = 0 and still idling on the ground as the climb begins (PX4's take-off ramp)
     out += checker.check([sample(0.03, wire.STATE_FLYING, 0.02)])
+    # PX4 at exactly its floor MPC_THR_MIN 0.12, relayed as a float32 normalised thrust
+    floor32 = float(np.float32(0.12)) * 20.0
+    assert floor32 < limits.min_thrust_N
+    aloft = replace(sample(10.0, wire.STATE_FLYING, floor32), position=(0, 0, 5.0))
+    out += checker.check([aloft])
     assert out == []
     # in the middle of the mission the floor and the thrust floor apply
     mid = plan.duration_s / 2

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware_sim.evaluator import affine_state
-from firmware_sim.vehicle_profile import load_profile
+from firmware_sim.vehicle_profile import BUDGET_LIMIT_KEYS, load_profile
 from service.certificate import certify
 from service.errors import ScenarioError
 from service.planner import plan
@@ -22,17 +22,18 @@ PX4 = load_profile("px4_sih_quadx")
 
 
 def scenario(**limits: Any) -> dict[str, Any]:
-    """Four PX4 quadcopters 5 m apart at 10 m, flown 40 m east (minimum time)."""
+    """Four PX4 quadcopters 10 m apart at 10 m (wider than 0.5 m + twice the profile's budgets
+    of metres), flown 40 m east (minimum time)."""
     return {
         "name": "vehicle",
         "dim": 3,
         "vehicle": "px4_sih_quadx",
         "agents": {
-            "positions": [[-2.5, -2.5, 10.0], [2.5, -2.5, 10.0], [-2.5, 2.5, 10.0], [2.5, 2.5, 10]],
+            "positions": [[-5.0, -5.0, 10.0], [5.0, -5.0, 10.0], [-5.0, 5.0, 10.0], [5.0, 5.0, 10]],
             "radius_m": 0.25,
         },
         "limits": {"min_separation_m": 0.5, **limits},
-        "start": {"center": [0.0, 0.0, 10.0], "size": [6.0, 6.0, 0.5]},
+        "start": {"center": [0.0, 0.0, 10.0], "size": [11.0, 11.0, 0.5]},
         "goal": {"center": [40.0, 0.0, 10.0]},
         "domain": {"polygon": [[-20, -20], [80, -20], [80, 20], [-20, 20]], "z_range": [0, 50]},
         "route": [{"name": "east", "move_to": [40.0, 0.0, 10.0]}],
@@ -221,10 +222,10 @@ def test_a_hand_made_duration_too_short_is_a_violation_naming_the_limit(
     dy=st.floats(-10.0, 10.0),
     dz=st.floats(-4.0, 20.0),
     yaw=st.floats(-90.0, 90.0),
-    vxy=st.floats(0.5, 12.0),
-    vup=st.floats(0.3, 3.0),
-    vdn=st.floats(0.3, 1.5),
-    acc=st.floats(0.3, 3.0),
+    vxy=st.floats(0.5, PX4.max_speed_xy_mps),
+    vup=st.floats(0.3, PX4.max_speed_up_mps),
+    vdn=st.floats(0.3, PX4.max_speed_down_mps),
+    acc=st.floats(0.3, PX4.max_acc_xy_mps2),
 )
 def test_minimum_time_meets_every_kinematic_limit_and_a_tenth_less_breaks_one(
     dx, dy, dz, yaw, vxy, vup, vdn, acc
@@ -269,8 +270,15 @@ def test_the_px4_case_study_takes_off_flies_at_minimum_time_within_its_limits_an
     from service.commands.planning import read_json_file
 
     path = Path(__file__).resolve().parents[2] / "examples" / "paper_case_study_3d_px4.json"
-    sc = load_scenario(read_json_file(path, "scenario", ScenarioError))
-    assert sc.vehicle == PX4 and sc.limits.tracking_error_m == PX4.tracking_error_m
+    raw = read_json_file(path, "scenario", ScenarioError)
+    raw_limits = raw["limits"]
+    sc = load_scenario(raw)
+    # the budget measured at its limits (the calibration level case_study), below the
+    # profile's own at its faster limits
+    want = PX4.budget_for({k: raw_limits[k] for k in BUDGET_LIMIT_KEYS})
+    assert want is not None and want.level == "case_study"
+    assert sc.vehicle == PX4 and sc.limits.tracking_error_m == want.tracking_error_m
+    assert want.tracking_error_m < PX4.tracking_error_m
     assert sc.takeoff is not None and sc.end == "land"
     p = plan(sc)
     c = p.certificate
@@ -280,7 +288,7 @@ def test_the_px4_case_study_takes_off_flies_at_minimum_time_within_its_limits_an
     assert m.end == "land" and m.phases[0].start.center[2] == 0.0  # from the ground
     # metres, not centimetres: at least 2 budgets plus the separation between any two agents
     assert c.min_separation_m >= sc.limits.min_separation_m
-    assert sc.stats.min_spacing_m * 0.45 >= 2 * PX4.tracking_error_m + 1.0
+    assert sc.stats.min_spacing_m * 0.45 >= 2 * sc.limits.tracking_error_m + 1.0
     peaks = _peaks(p)
     assert peaks["speed_xy"] <= sc.limits.max_speed_xy_mps
     assert peaks["speed_up"] <= sc.limits.max_speed_up_mps

@@ -27,6 +27,9 @@ ALLOWED = {
     ("service.commands.demo", "service.commands.demo_px4"),
     # the PX4 demo is the MAVLink demo's flight against PX4 SITL instances
     ("service.commands.demo_px4", "service.commands.demo_mavlink"),
+    # fleet calibrate measures the PX4 demo's own flight (the same steps, the scenario subset)
+    ("service.commands.calibrate", "service.commands.demo_px4"),
+    ("service.commands.calibrate", "service.commands.demo_mavlink"),
 }
 
 
