@@ -11,8 +11,8 @@ forward) and the tracking error ``|position - setpoint|``; this module turns tho
   the thrust the plan needs (``atan(|a_xy| / (g + a_z))``), jerk (the finite difference of the
   acceleration feed-forward between an agent's consecutive samples) and speed;
 - per level: the worst error, its quantiles, where it happened, the error binned by tilt, by
-  acceleration, by jerk and by speed, and the budget: the worst error times (1 + margin), rounded up to
-  a step;
+  acceleration, by jerk and by speed, and the budget: the worst error times (1 + margin),
+  rounded up to a step;
 - the profile's ``tracking_budgets``: one entry per level, the limits it covers and its budget,
   made monotone (a level whose limits contain another's gets at least that one's budget, since a
   gentler plan is no harder to follow).

@@ -99,21 +99,24 @@ def test_idle_connections_cannot_crowd_out_a_request(tmp_path: Path) -> None:
     idle one (503) instead of being refused.  A connection with a request in progress is never
     closed for it."""
     limits = [*LOW_LIMITS, "--header-timeout-s", "30", "--body-timeout-s", "30"]
-    with live_server(tmp_path / "data", *limits) as srv, _sockets(srv.url, 7) as idle:
-        with _sockets(srv.url, 1) as (busy,):  # a request in progress: its body is pending
-            head = "POST /missions HTTP/1.1\r\nHost: x\r\n" + AUTH_LINE
-            busy.sendall((head + "Content-Length: 100\r\n\r\n{").encode())
-            time.sleep(0.2)  # let the server read the headers (not asserted on)
-            for _ in range(3):
-                r = httpx.get(srv.url + "/healthz", timeout=10)
-                assert r.status_code == 200, r.text
-            # the first request took the 9th place and closed the oldest idle connection;
-            # the later ones found a place free again
-            assert _status(_read_until_closed(idle[0])) == 503
-            for still_open in (idle[1], busy):
-                still_open.settimeout(0.5)
-                with pytest.raises(TimeoutError):
-                    still_open.recv(1)
+    with (
+        live_server(tmp_path / "data", *limits) as srv,
+        _sockets(srv.url, 7) as idle,
+        _sockets(srv.url, 1) as (busy,),  # a request in progress: its body is pending
+    ):
+        head = "POST /missions HTTP/1.1\r\nHost: x\r\n" + AUTH_LINE
+        busy.sendall((head + "Content-Length: 100\r\n\r\n{").encode())
+        time.sleep(0.2)  # let the server read the headers (not asserted on)
+        for _ in range(3):
+            r = httpx.get(srv.url + "/healthz", timeout=10)
+            assert r.status_code == 200, r.text
+        # the first request took the 9th place and closed the oldest idle connection;
+        # the later ones found a place free again
+        assert _status(_read_until_closed(idle[0])) == 503
+        for still_open in (idle[1], busy):
+            still_open.settimeout(0.5)
+            with pytest.raises(TimeoutError):
+                still_open.recv(1)
 
 
 @pytest.mark.slow
