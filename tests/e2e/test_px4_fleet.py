@@ -19,8 +19,8 @@ the only ``thrust_min`` and ``domain`` violations are those of vehicles standing
 before t = 0 (the checker judges 'waiting' samples as flying ones: a disarmed vehicle's 0 N and
 its centre at the ground configuration's z = 0, the domain's floor).  The worst tracking error,
 overall and per phase, is recorded (printed; docs/benchmarks.md, "PX4 SITL flights") and
-asserted against the plan's own budget only when the plan's vehicle profile says its budget was
-measured (not ``provisional``).  The checker's reaction is ``report``, so the flight goes on to
+asserted against the plan's own budget, which the profile says was measured against PX4
+(``fleet calibrate``).  The checker's reaction is ``report``, so the flight goes on to
 its landing whatever it finds.
 """
 
@@ -173,6 +173,8 @@ def test_four_px4_vehicles_fly_from_the_ground_to_landing(tmp_path, px4_sitl) ->
     if plan["motion_map"].get("end") == "land":
         landed = report["landed"]
         assert sorted(landed) == sorted(run.agent_ids())
+        # every vehicle reported itself landed, and the checker watched it land
+        assert set(report["final_states"].values()) == {wire.STATE_LANDED}, report["final_states"]
         assert all(p is not None for p in landed.values()), landed
         final = report["final_positions"]
         for aid, p in landed.items():
@@ -192,8 +194,8 @@ def test_four_px4_vehicles_fly_from_the_ground_to_landing(tmp_path, px4_sitl) ->
         from firmware_sim.vehicle_profile import load_profile
 
         profile = load_profile(name)
-        if not profile.budget_source.startswith("provisional"):
-            # a budget measured against PX4: the flight must meet it
-            assert worst <= budget + report["limits"]["tracking_slack_m"], worst
-            assert "tracking" not in checks, report["violations"][:10]
+        # the budget was measured against PX4 (fleet calibrate): the flight must meet it
+        assert profile.budget_source.startswith("measured"), profile.budget_source
+        assert worst <= budget + report["limits"]["tracking_slack_m"], worst
+        assert "tracking" not in checks, report["violations"][:10]
     assert len(report["final_positions"]) == count
