@@ -93,6 +93,27 @@ class OffboardConfigError(ValueError):
     """An offboard client option is invalid; the message names it."""
 
 
+USED_MESSAGES = frozenset(
+    {
+        "HEARTBEAT",
+        "COMMAND_ACK",
+        "LOCAL_POSITION_NED",
+        "ATTITUDE_TARGET",
+        "EXTENDED_SYS_STATE",
+        "HOME_POSITION",
+        "PARAM_VALUE",
+        "STATUSTEXT",
+        "TIMESYNC",
+        "PING",
+    }
+)
+"""The message kinds a bridge reads from its vehicle (this client, and the link clock of
+:mod:`firmware_sim.mavlink.timesync`); with ``quiet_unused`` every other stream is stopped."""
+
+QUIET_ASKS = 2
+"""How many times the stop of one unused stream is asked (UDP may lose one)."""
+
+
 @dataclass(frozen=True)
 class OffboardConfig:
     """Options of an offboard client (times in s, rates in Hz)."""
@@ -141,6 +162,12 @@ class OffboardConfig:
     total already): PX4 SIH's per-rotor maximum SIH_T_MAX times its control allocator's
     CA_ROTOR_COUNT (5 N x 4 on the SIH quadx), the imitation's total SIM_THR_MAX_N.  The first
     pair answered is used."""
+    quiet_unused: bool = False
+    """Ask the vehicle to stop every stream the bridge does not read (any message kind not in
+    :data:`USED_MESSAGES` seen from the target system: MAV_CMD_SET_MESSAGE_INTERVAL, interval
+    -1; asked twice, 1 s apart, no ACK awaited): PX4 streams about 530 messages a second to an
+    offboard link, most of them unused here, and each one costs the vehicle and the bridge CPU
+    (``fleet bridge`` sets it; ``--all-streams`` keeps them)."""
     limit_params: tuple[str, ...] = ()
     """More parameters to read (PARAM_REQUEST_READ) whatever the thrust: the controller's
     limits the bridge compares with the plan (:attr:`VehicleState.params` keeps the answers)."""
@@ -315,6 +342,8 @@ class OffboardClient:
         ground after LAND."""
         self._position: Vector3 | None = None
         self._param_asks: dict[str, int] = {}
+        self._quiet_asks: dict[int, int] = {}  # message id -> times its stop was asked
+        self._next_quiet_s = now_s
         self._next_param_s = now_s
         self.vehicle_time_ms = vehicle_time_ms
         """Maps the client's clock (s) to the vehicle's (ms since boot) for the setpoints'
@@ -393,6 +422,8 @@ class OffboardClient:
         if msg.get_srcSystem() != self.config.target_system:
             return
         kind = msg.get_type()
+        if self.config.quiet_unused and kind not in USED_MESSAGES:
+            self._quiet_asks.setdefault(msg.get_msgId(), 0)
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != self.config.target_component:
                 return
@@ -462,6 +493,23 @@ class OffboardClient:
         if self.vehicle.max_thrust_N is not None:
             return self.vehicle.max_thrust_N
         return c.fallback_max_thrust_N
+
+    def _quiet_tick(self, now_s: float) -> list[Message]:
+        c = self.config
+        due = [m for m, k in self._quiet_asks.items() if k < QUIET_ASKS]
+        if not due or now_s < self._next_quiet_s:
+            return []
+        self._next_quiet_s = now_s + 1.0
+        for m in due:
+            self._quiet_asks[m] += 1
+        return [
+            pk.build_set_message_interval(c.target_system, c.target_component, m, -1) for m in due
+        ]
+
+    @property
+    def quieted(self) -> list[int]:
+        """The message ids whose streams the client asked the vehicle to stop."""
+        return sorted(self._quiet_asks)
 
     def _param_tick(self, now_s: float) -> list[Message]:
         c = self.config
@@ -692,6 +740,7 @@ class OffboardClient:
             out.append(pk.build_heartbeat_companion())
             self._next_heartbeat_s = now_s + 1.0
         out += self._param_tick(now_s)
+        out += self._quiet_tick(now_s)
         if (
             self._state == ClientState.LANDING
             and self._pending is None

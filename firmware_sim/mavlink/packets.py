@@ -387,6 +387,19 @@ def build_request_message(target_system: int, target_component: int, message_id:
     )
 
 
+def build_set_message_interval(
+    target_system: int, target_component: int, message_id: int, interval_us: float
+) -> Message:
+    """MAV_CMD_SET_MESSAGE_INTERVAL (511): param1 the message id, param2 its interval, us
+    (-1 stops the stream, 0 restores the default rate)."""
+    return build_command_long(
+        target_system,
+        target_component,
+        mav.MAV_CMD_SET_MESSAGE_INTERVAL,
+        (float(message_id), float(interval_us)),
+    )
+
+
 def parse_command(msg: Message) -> Command:
     """A COMMAND_LONG or COMMAND_INT as a :class:`Command`."""
     kind = msg.get_type()

@@ -252,6 +252,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "see it refused (default 0)",
     )
     common.add_log_level_flag(p)
+    p.add_argument(
+        "--all-streams",
+        action="store_true",
+        help="keep every stream the vehicle sends (default: ask it, with "
+        "MAV_CMD_SET_MESSAGE_INTERVAL, to stop the ones the bridge does not read: PX4 sends "
+        "about 530 messages a second, and parsing them is most of a bridge's CPU)",
+    )
     p.set_defaults(func=cmd_bridge)
 
 
@@ -314,6 +321,7 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         controller_needs=needs,
         offboard=OffboardConfig(
             limit_params=tuple(name for name, _peak in needs),
+            quiet_unused=not args.all_streams,
             target_system=args.sysid,
             rate_hz=args.rate,
             connect_timeout_s=args.vehicle_timeout_s,

@@ -1175,3 +1175,34 @@ def test_a_vehicle_whose_controller_cannot_follow_the_plan_is_not_armed_and_miss
     assert core.decide(vm, 99.0)[0] == wire.STATE_WAITING
     state, _sp, stream = core.decide(vm, 100.0)
     assert (state, stream) == (wire.STATE_MISSED_START, False)
+
+
+def test_the_client_asks_the_vehicle_to_stop_the_streams_it_does_not_use() -> None:
+    from firmware_sim.mavlink.offboard import OffboardClient
+
+    px4 = ScriptedPx4()
+    client = OffboardClient(
+        lambda t: ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)),
+        OffboardConfig(max_thrust_N=20.0, quiet_unused=True),
+        now_s=0.0,
+        engage_when=lambda t: False,
+    )
+    imu = px4._wire(mav.MAVLink_highres_imu_message(0, *([0.0] * 13), 0))
+    other = mav.MAVLink_highres_imu_message(0, *([0.0] * 13), 0)
+    (other,) = pk.decode(pk.encode(other, pk.LinkHeader(7, 1, 0)))  # another system's
+    sent = []
+    t = 0.0
+    for _ in range(round(5.0 / 0.02)):
+        t += 0.02
+        out = client.tick(t)
+        sent += [pk.parse_command(m) for m in out if m.get_type() == "COMMAND_LONG"]
+        inbox = [px4.heartbeat(), px4.sys_state(), imu, other] if round(t * 50) % 25 == 0 else []
+        for m in inbox + px4.answer(out):
+            client.handle(m, t)
+    stops = sorted((c.params[0], c.params[1]) for c in sent
+                   if c.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL)  # fmt: skip
+    # HIGHRES_IMU (not read) asked off twice (UDP); HEARTBEAT, EXTENDED_SYS_STATE and
+    # COMMAND_ACK (read) never; another system's stream is not this vehicle's to stop
+    assert stops == [(float(mav.MAVLINK_MSG_ID_HIGHRES_IMU), -1.0)] * 2
+    assert client.quieted == [mav.MAVLINK_MSG_ID_HIGHRES_IMU]
+    assert client.state.value == "prestream"  # the ACKs of those commands changed nothing

@@ -30,6 +30,10 @@ LANDING_CASES: dict[str, tuple[pk.LinkHeader, Callable[[], pk.Message]]] = {
         VEHICLE,
         lambda: pk.build_param_value(pk.ParamValue("SIH_T_MAX", 5.0, pk.PARAM_REAL32, 1234, 17)),
     ),
+    "command_long_stop_highres_imu": (
+        CLIENT,
+        lambda: pk.build_set_message_interval(1, 1, mav.MAVLINK_MSG_ID_HIGHRES_IMU, -1),
+    ),
 }
 """The take-off/landing and honest-thrust packets of the bridge (issue 14), pinned by golden files
 like :data:`CASES`; written with ``write_landing_goldens`` below, run by hand."""
@@ -310,6 +314,15 @@ def test_parse_timesync_and_ping_and_answer_them() -> None:
         pk.build_ping(0, 1 << 32)
     with pytest.raises(pk.PacketError, match="TIMESYNC"):
         pk.parse_timesync(_one("ping_request"))
+
+
+def test_a_stream_is_stopped_by_set_message_interval_minus_one_by_hand() -> None:
+    raw = golden("command_long_stop_highres_imu")[10:-2]
+    # param1 the message id (HIGHRES_IMU 105), param2 -1 us; command 511; target 1, 1
+    assert raw[:8] == struct.pack("<2f", 105.0, -1.0)
+    assert raw[28:] == struct.pack("<HBB", 511, 1, 1)
+    cmd = pk.parse_command(_one("command_long_stop_highres_imu"))
+    assert cmd.command == mav.MAV_CMD_SET_MESSAGE_INTERVAL and cmd.params[:2] == (105.0, -1.0)
 
 
 def test_landing_and_thrust_packets_by_hand_and_parsed() -> None:
