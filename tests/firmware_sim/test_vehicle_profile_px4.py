@@ -47,7 +47,10 @@ def test_the_profile_s_parameters_are_the_running_sitl_s(tmp_path: Path) -> None
     assert profile.max_thrust_N == pytest.approx(4 * p["SIH_T_MAX"])
     assert profile.min_thrust_N == pytest.approx(p["MPC_THR_MIN"] * profile.max_thrust_N)
     assert profile.max_tilt_deg == pytest.approx(p["MPC_TILTMAX_AIR"])
-    assert profile.max_speed_xy_mps == pytest.approx(p["MPC_XY_VEL_MAX"])
-    assert profile.max_speed_up_mps == pytest.approx(p["MPC_Z_VEL_MAX_UP"])
+    # the speeds it follows (fleet calibrate), within PX4's own caps: horizontally below
+    # MPC_XY_VEL_MAX, and climbing at PX4's take-off speed, below MPC_Z_VEL_MAX_UP
+    assert profile.max_speed_xy_mps <= p["MPC_XY_VEL_MAX"]
+    assert profile.max_speed_up_mps == pytest.approx(p["MPC_TKO_SPEED"])
+    assert profile.max_speed_up_mps <= p["MPC_Z_VEL_MAX_UP"]
     assert profile.max_speed_down_mps == pytest.approx(p["MPC_Z_VEL_MAX_DN"])
     assert profile.max_acc_xy_mps2 == pytest.approx(p["MPC_ACC_HOR"])
