@@ -306,6 +306,8 @@ def test_a_given_limit_is_accepted_exactly_when_it_is_within_the_profile(
     value = mine * factor
     if key == "max_tilt_deg":
         value = min(value, 89.0)
+    if key == "tracking_error_m":
+        value = min(value, 4.7)  # the scenario's agents, 10 m apart, hold 0.5 m + 2 x 4.75 m
     within = value <= mine if fix == "at most" else value >= mine
     try:
         sc = load_scenario(scenario(**{key: value}))
