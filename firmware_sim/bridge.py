@@ -796,6 +796,8 @@ class BridgeStats:
     """Why the bridge stopped."""
     cpu_s: float = 0.0
     """CPU time of the loop's thread, s."""
+    streams_stopped: tuple[str, ...] = ()
+    """The message kinds the bridge asked its vehicle to stop streaming (unused here)."""
     wall_s: float = 0.0
     """Wall time, s."""
     vehicle_clock: VehicleClockFit | None = None
@@ -1108,6 +1110,17 @@ class BridgeRunner:
         finally:
             if self.client is not None:
                 self.stats.setpoints_sent = self._sent_before + self.client.stream.sent
+                self.stats.streams_stopped = tuple(
+                    getattr(pk.mav.mavlink_map.get(m), "msgname", str(m))
+                    for m in self.client.quieted
+                )
+                if self.stats.streams_stopped:
+                    log.info(
+                        "%s: asked the vehicle to stop %d unused streams: %s",
+                        self.config.agent_id,
+                        len(self.stats.streams_stopped),
+                        ", ".join(self.stats.streams_stopped),
+                    )
             conn.close()
             if token is not None:
                 with contextlib.suppress(Exception):

@@ -110,6 +110,9 @@ USED_MESSAGES = frozenset(
 """The message kinds a bridge reads from its vehicle (this client, and the link clock of
 :mod:`firmware_sim.mavlink.timesync`); with ``quiet_unused`` every other stream is stopped."""
 
+NOT_STREAMS = frozenset({"COMMAND_LONG", "COMMAND_INT", "MISSION_ITEM_INT", "MISSION_COUNT"})
+"""Message kinds a vehicle sends now and then, not as a stream: never asked to stop."""
+
 QUIET_ASKS = 2
 """How many times the stop of one unused stream is asked (UDP may lose one)."""
 
@@ -422,7 +425,7 @@ class OffboardClient:
         if msg.get_srcSystem() != self.config.target_system:
             return
         kind = msg.get_type()
-        if self.config.quiet_unused and kind not in USED_MESSAGES:
+        if self.config.quiet_unused and kind not in USED_MESSAGES and kind not in NOT_STREAMS:
             self._quiet_asks.setdefault(msg.get_msgId(), 0)
         if kind == "HEARTBEAT":
             if msg.get_srcComponent() != self.config.target_component:

@@ -448,7 +448,8 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         f"fleet bridge: {config.agent_id} stopped after {stats.wall_s:.1f} s ({stats.reason}); "
         f"{stats.setpoints_sent} setpoints sent, {stats.samples_published} samples relayed, "
         f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s in "
-        f"the link loop, {time.process_time() - cpu0:.2f} s in all{_clock_summary(stats)}"
+        f"the link loop, {time.process_time() - cpu0:.2f} s in all; "
+        f"{len(stats.streams_stopped)} unused stream(s) stopped{_clock_summary(stats)}"
         f"{_landing_summary(stats)}",
         file=sys.stderr,
     )
