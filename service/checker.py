@@ -77,6 +77,9 @@ FLYING_STATES = (
 """States in which an agent follows the map or its certified stop (tracking and actuator limits
 apply; an expired agent flies the stop from its validity end)."""
 
+MISADDRESSED_KEPT = 20
+"""How many refused misaddressed messages the report lists (all are counted)."""
+
 LANDING_STATES = (wire.STATE_LANDING, wire.STATE_LANDED)
 """States after the end of a map that lands: the autopilot descends straight down from the final
 pose.  The tracking rule applies (the agent's error is horizontal there), the thrust rules do
@@ -286,6 +289,13 @@ class TelemetryChecker:
     violations: list[wire.Violation] = field(default_factory=list)
     samples_checked: int = 0
     rejections: list[dict[str, Any]] = field(default_factory=list)
+    misaddressed: list[dict[str, Any]] = field(default_factory=list)
+    """The first :data:`MISADDRESSED_KEPT` messages refused for naming another agent than
+    their key's (:meth:`note_misaddressed`)."""
+    misaddressed_count: int = 0
+    """How many such messages in all."""
+    misaddressed_by_key: dict[str, int] = field(default_factory=dict)
+    """Their count per key's agent (the first :data:`MISADDRESSED_KEPT` keys)."""
     outages: list[dict[str, Any]] = field(default_factory=list)
     previous: dict[str, Any] | None = None
     """The report an earlier run of the server stored for this mission (see :meth:`resume`)."""
@@ -815,6 +825,19 @@ class TelemetryChecker:
                 a.lost = True
         return out
 
+    def note_misaddressed(self, key_agent: str, body_agent: str, received_unix_s: float) -> None:
+        """Record a message refused because its body names body_agent while it arrived on
+        key_agent's key (at received_unix_s, s): it is not checked as either agent.  The report
+        counts them per key, with the first few kept."""
+        self.misaddressed_count += 1
+        per_key = self.misaddressed_by_key
+        if key_agent in per_key or len(per_key) < MISADDRESSED_KEPT:  # bounded under a flood
+            per_key[key_agent] = per_key.get(key_agent, 0) + 1
+        if len(self.misaddressed) < MISADDRESSED_KEPT:
+            self.misaddressed.append(
+                {"key_agent": key_agent, "body_agent": body_agent, "t_unix_s": received_unix_s}
+            )
+
     def note_rejection(self, notice: wire.MapRejected) -> None:
         """Record an agent's rejected-map notice (reported, not a safety violation)."""
         self.rejections.append(
@@ -955,6 +978,11 @@ class TelemetryChecker:
             "violation_count": len(self.violations),
             "lost_agents": sorted(aid for aid, a in self.agents.items() if a.lost),
             "map_rejections": self.rejections,
+            "misaddressed": {
+                "count": self.misaddressed_count,
+                "by_key": dict(sorted(self.misaddressed_by_key.items())),
+                "first": list(self.misaddressed),
+            },
             "outages": self.outages,
             "final_positions": final,
             "goal_positions": {aid: self._goal_position(aid) for aid in seen},

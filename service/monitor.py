@@ -3,7 +3,9 @@
 :class:`Monitor` subscribes to the fleet's telemetry and liveliness, drains them into a
 :class:`service.checker.TelemetryChecker` (the rules, without I/O) every ``poll_s``, logs each
 violation and publishes it on ``fleet/<fleet>/violations``, and returns the checker's final JSON
-report (:meth:`TelemetryChecker.report`).
+report (:meth:`TelemetryChecker.report`).  A message is taken only as the agent whose key it
+arrived on: one whose body names another agent is refused and counted
+(:meth:`TelemetryChecker.note_misaddressed`).
 """
 
 from __future__ import annotations
@@ -59,8 +61,8 @@ class Monitor:
         self.publish_violations = publish_violations
         self.on_violation = on_violation
         self.watch_router = watch_router
-        self._inbox: deque[tuple[bytes, float]] = deque()
-        """(payload, receive time s on self.clock) per telemetry message."""
+        self._inbox: deque[tuple[str, bytes, float]] = deque()
+        """(key, payload, receive time s on self.clock) per telemetry message."""
         self._live: deque[tuple[str, bool, float]] = deque()
         self.malformed = 0
         """Telemetry messages that did not parse."""
@@ -80,7 +82,7 @@ class Monitor:
         """
         sub = self.session.declare_subscriber(
             wire.all_telemetry_key(self.fleet),
-            lambda s: self._inbox.append((s.payload.to_bytes(), self.clock())),
+            lambda s: self._inbox.append((str(s.key_expr), s.payload.to_bytes(), self.clock())),
         )
         live = self.session.liveliness().declare_subscriber(
             wire.all_alive_key(self.fleet), self._on_live, history=True
@@ -128,11 +130,17 @@ class Monitor:
         batch: list[wire.TelemetrySample] = []
         received: list[float] = []
         while self._inbox:
-            data, rx = self._inbox.popleft()
+            key, data, rx = self._inbox.popleft()
             try:
                 msg = wire.parse_agent_message(data)
-            except wire.WireFormatError:
+                key_agent = wire.agent_from_key(key)
+            except (wire.WireFormatError, wire.KeyExprError):
                 self.malformed += 1
+                continue
+            if msg.agent_id != key_agent:
+                # an agent speaks only on its own key: a body naming another agent is refused,
+                # whoever sent it (issue 15: a sample on a04's key naming a03 was taken as a03)
+                self.checker.note_misaddressed(key_agent, msg.agent_id, rx)
                 continue
             if isinstance(msg, wire.MapRejected):
                 self.checker.note_rejection(msg)

@@ -290,3 +290,59 @@ def test_a_frozen_agent_is_silent_then_vanished_whichever_comes_first(plan) -> N
         got += [(v.check, round(v.t_unix_s - T0, 2)) for v in c.check_silence(t)]
     assert got == [("silent", 0.18), ("vanished", 1.48)]
     assert c.report()["lost_agents"] == ["f"]
+
+
+def test_a_sample_is_taken_only_as_the_agent_whose_key_it_arrived_on(plan) -> None:
+    """Issue 15: a sample published on a04's key but naming a03 was accepted as a03.  Now it
+    is refused and counted, and a03 is judged only by what arrives on its own key."""
+    from service.distribution import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    mon_session = zlink.open_client([endpoint])
+    rogue = zlink.open_client([endpoint])
+    start = time.time()
+    c = TelemetryChecker(CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start)
+    mon = Monitor(mon_session, "t", c)
+    result: dict = {}
+    stop = threading.Event()
+    th = threading.Thread(target=lambda: result.update(mon.run(start + 5.0, stop=stop)))
+    try:
+        th.start()
+        time.sleep(0.3)
+        own = rogue.declare_publisher(wire.telemetry_key("t", "a03"))
+        other = rogue.declare_publisher(wire.telemetry_key("t", "a04"))
+        for _ in range(10):
+            t = time.time()
+            honest = rogue_sample(t, (0.0, 0.5)).__dict__ | {"agent_id": "a03"}
+            own.put(wire.build_telemetry(wire.TelemetrySample(**honest)))
+            # on a04's key, naming a03, a collision with it and a force far beyond the limit
+            forged = rogue_sample(t, (0.0, 0.5), cmd_N=50.0).__dict__ | {"agent_id": "a03"}
+            other.put(wire.build_telemetry(wire.TelemetrySample(**forged)))
+            time.sleep(0.02)
+        deadline = time.monotonic() + 5.0
+        while c.samples_checked < 10 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        stop.set()
+        th.join(timeout=5.0)
+    finally:
+        rogue.close()
+        mon_session.close()
+        router.close()
+    assert not th.is_alive()
+    assert result["violations"] == []  # the forged force and collision were never checked
+    assert result["agent_ids"] == ["a03"] and result["samples_checked"] == 10
+    mis = result["misaddressed"]
+    assert mis["count"] == 10 and mis["by_key"] == {"a04": 10}
+    assert mis["first"][0]["key_agent"] == "a04" and mis["first"][0]["body_agent"] == "a03"
+
+
+def test_misaddressed_messages_are_counted_within_bounds_under_a_flood() -> None:
+    from service.checker import MISADDRESSED_KEPT
+
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    for k in range(5000):
+        c.note_misaddressed(f"ghost{k}", "a00", T0 + k * 1e-3)
+    rep = c.report()["misaddressed"]
+    assert rep["count"] == 5000
+    assert len(rep["by_key"]) == MISADDRESSED_KEPT and len(rep["first"]) == MISADDRESSED_KEPT
