@@ -78,7 +78,24 @@ FLYING_STATES = (
 apply; an expired agent flies the stop from its validity end)."""
 
 MISADDRESSED_KEPT = 20
-"""How many refused misaddressed messages the report lists (all are counted)."""
+"""How many refused misaddressed messages the report lists (all are counted); also how many
+unknown agents, refused stamps and rate-limited agents it names."""
+
+MAX_STAMP_SKEW_S = 5.0
+"""A sample stamped more than this before or after the checker received it is refused, s: a
+sample dated 10^6 s ahead would otherwise make its agent's newest time unreachable, so that it
+is never judged silent or lost (the ``clock`` rule judges smaller skews, from 0.1 s)."""
+
+MAX_RATE_HZ = 500.0
+"""Per agent, samples arriving faster than this on average (a burst of :data:`RATE_BURST`
+allowed) are dropped, Hz: agents send 50 Hz, bridges 30 to 50 Hz."""
+
+RATE_BURST = 200
+"""The burst of samples an agent may send at once before the rate limit applies."""
+
+MAX_VIOLATIONS_KEPT = 2000
+"""The report lists at most this many violations; the rest are counted (``violation_count``,
+``violations_dropped``) and still published and reacted to."""
 
 LANDING_STATES = (wire.STATE_LANDING, wire.STATE_LANDED)
 """States after the end of a map that lands: the autopilot descends straight down from the final
@@ -296,6 +313,17 @@ class TelemetryChecker:
     """How many such messages in all."""
     misaddressed_by_key: dict[str, int] = field(default_factory=dict)
     """Their count per key's agent (the first :data:`MISADDRESSED_KEPT` keys)."""
+    refused: dict[str, dict[str, Any]] = field(
+        default_factory=lambda: {
+            kind: {"count": 0, "agents": []} for kind in ("unknown_agent", "stamp", "rate")
+        }
+    )
+    """Samples not checked, by why: ``unknown_agent`` (not in the mission: :attr:`references`
+    names its agents), ``stamp`` (more than :data:`MAX_STAMP_SKEW_S` from its receive time),
+    ``rate`` (its agent above :data:`MAX_RATE_HZ`); each a count and the first agents."""
+    violations_dropped: int = 0
+    """Violations beyond :data:`MAX_VIOLATIONS_KEPT`, counted but not listed."""
+    _buckets: dict[str, tuple[float, float]] = field(default_factory=dict)
     outages: list[dict[str, Any]] = field(default_factory=list)
     previous: dict[str, Any] | None = None
     """The report an earlier run of the server stored for this mission (see :meth:`resume`)."""
@@ -366,7 +394,10 @@ class TelemetryChecker:
             mission_id=self.mission_id,
             message=f"{when}: {message() if callable(message) else message}",
         )
-        self.violations.append(v)
+        if len(self.violations) < MAX_VIOLATIONS_KEPT:
+            self.violations.append(v)
+        else:
+            self.violations_dropped += 1
         out.append(v)
         event = "agent_lost" if check in AGENT_LOST_CHECKS else "violation"
         if self.on_reaction is not None and event not in self.reacted:
@@ -446,6 +477,7 @@ class TelemetryChecker:
         """
         lim = self.limits
         out: list[wire.Violation] = []
+        samples, received_unix_s = self._admit(samples, received_unix_s)
         batch = [
             s
             for s in samples
@@ -484,6 +516,46 @@ class TelemetryChecker:
         self._check_world(batch, pos, out)
         self._check_separation(batch, out)
         return out
+
+    def _admit(
+        self,
+        samples: Sequence[wire.TelemetrySample],
+        received_unix_s: Sequence[float] | None,
+    ) -> tuple[list[wire.TelemetrySample], list[float] | None]:
+        """The samples to check (with their receive times, s): not an agent outside the
+        mission, not a stamp far from its receive time, not beyond an agent's rate; the rest
+        are counted in :attr:`refused`."""
+        kept: list[wire.TelemetrySample] = []
+        kept_rx: list[float] = []
+        roster = self.references
+        rxs = received_unix_s if received_unix_s is not None else [None] * len(samples)
+        for s, rx in zip(samples, rxs, strict=True):
+            ours = self.mission_id is None or s.mission_id in (None, self.mission_id)
+            if roster and ours and s.agent_id not in roster:
+                self._refuse("unknown_agent", s.agent_id)
+                continue
+            if rx is not None:
+                if abs(s.t_unix_s - rx) > MAX_STAMP_SKEW_S:
+                    self._refuse("stamp", s.agent_id)
+                    continue
+                level, last = self._buckets.get(s.agent_id, (float(RATE_BURST), rx))
+                level = min(float(RATE_BURST), level + (rx - last) * MAX_RATE_HZ)
+                if level < 1.0:
+                    self._buckets[s.agent_id] = (level, rx)
+                    self._refuse("rate", s.agent_id)
+                    continue
+                self._buckets[s.agent_id] = (level - 1.0, rx)
+                kept_rx.append(float(rx))
+            kept.append(s)
+        return kept, (kept_rx if received_unix_s is not None else None)
+
+    def _refuse(self, kind: str, agent_id: str) -> None:
+        r = self.refused[kind]
+        if r["count"] == 0:
+            log.warning("refusing samples (%s), the first from %s", kind, agent_id)
+        r["count"] += 1
+        if agent_id not in r["agents"] and len(r["agents"]) < MISADDRESSED_KEPT:
+            r["agents"].append(agent_id)
 
     def _check_sample(self, s: wire.TelemetrySample, out: list[wire.Violation]) -> None:
         lim = self.limits
@@ -889,7 +961,8 @@ class TelemetryChecker:
         if "min_thrust_N" in rep:
             pick("min_thrust_N", lambda a, b: a < b)
         rep["violations"] = [*prev.get("violations", []), *rep["violations"]]
-        rep["violation_count"] = len(rep["violations"])
+        rep["violations_dropped"] += int(prev.get("violations_dropped", 0))
+        rep["violation_count"] = len(rep["violations"]) + rep["violations_dropped"]
         rep["samples_checked"] += int(prev.get("samples_checked", 0))
         rep["map_rejections"] = [*prev.get("map_rejections", []), *rep["map_rejections"]]
         final = dict(prev.get("final_positions", {})) | rep["final_positions"]
@@ -975,7 +1048,12 @@ class TelemetryChecker:
                 "clock_latency_s": self.clock_latency_s,
             },
             "violations": [v.to_dict() for v in self.violations],
-            "violation_count": len(self.violations),
+            "violation_count": len(self.violations) + self.violations_dropped,
+            "violations_dropped": self.violations_dropped,
+            "refused": {
+                k: {"count": v["count"], "agents": list(v["agents"])}
+                for k, v in self.refused.items()
+            },
             "lost_agents": sorted(aid for aid, a in self.agents.items() if a.lost),
             "map_rejections": self.rejections,
             "misaddressed": {

@@ -430,3 +430,60 @@ def test_a_landing_is_judged_by_its_horizontal_error_and_not_by_thrust_and_repor
     assert rep["final_states"] == {"a": "landed", "b": "landed"}
     assert rep["max_tracking_error_m"] == 1.4
     assert TelemetryChecker(limits).all_landed() is False  # nobody seen: not landed
+
+
+def test_an_agent_outside_the_mission_is_refused_not_checked_and_named_once() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    c = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0,
+                         references={"a00": (0.0, 0.0)})  # fmt: skip
+    ghosts = [_sample(f"ghost{k}", T0 + 0.01 * k, 0.0, 0.0) for k in range(500)]
+    out = c.check([_sample("a00", T0, 0.0, 0.0), *ghosts])  # each a collision with a00
+    assert out == []
+    rep = c.report()
+    assert rep["agent_ids"] == ["a00"] and rep["samples_checked"] == 1
+    assert rep["refused"]["unknown_agent"]["count"] == 500
+    assert len(rep["refused"]["unknown_agent"]["agents"]) == 20  # named, within a bound
+    other = replace(_sample("b07", T0, 1.0, 0.0), mission_id="m0")  # another mission's agent
+    c.check([other])
+    assert c.report()["refused"]["unknown_agent"]["count"] == 500  # not this mission's to judge
+
+
+def test_a_sample_dated_far_from_its_arrival_is_refused_so_a_silence_is_still_seen() -> None:
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    c = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    c.check([_sample("a07", T0, 0.0, 0.0)], [T0 + 0.003])
+    # a hijacker's sample dated 10^6 s ahead would make a07's newest time unreachable
+    c.check([_sample("a07", T0 + 1e6, 0.0, 0.0)], [T0 + 0.1])
+    assert c.report()["refused"]["stamp"] == {"count": 1, "agents": ["a07"]}
+    silent = c.check_silence(T0 + 2.0)
+    assert [v.check for v in silent] == ["silent"] and silent[0].agents == ("a07",)
+
+
+def test_an_agent_flooding_samples_is_rate_limited() -> None:
+    from service.checker import MAX_RATE_HZ, RATE_BURST
+
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    c = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    n = 2000
+    flood = [_sample("a01", T0 + k * 5e-5, 0.0, 0.0) for k in range(n)]  # 20 kHz for 0.1 s
+    c.check(flood, [s.t_unix_s + 0.002 for s in flood])
+    kept = c.samples_checked
+    expected = RATE_BURST + 0.1 * MAX_RATE_HZ
+    assert abs(kept - expected) <= 2, kept
+    assert c.report()["refused"]["rate"]["count"] == n - kept
+    steady = [_sample("a02", T0 + k * 0.02, 1.0, 0.0) for k in range(200)]  # 50 Hz: all kept
+    c.check(steady, [s.t_unix_s + 0.002 for s in steady])
+    assert c.samples_checked == kept + 200
+
+
+def test_the_report_lists_a_bounded_number_of_violations_and_counts_them_all(monkeypatch) -> None:
+    import service.checker as checker_module
+
+    monkeypatch.setattr(checker_module, "MAX_VIOLATIONS_KEPT", 3)
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    for k in range(5):  # five force episodes: above, back within, above again ...
+        high = replace(_sample("a00", T0 + 2 * k, 0.0, 0.0), command_N=5.0, command=(5.0, 0.0))
+        c.check([high, _sample("a00", T0 + 2 * k + 1, 0.0, 0.0)])
+    rep = c.report()
+    assert rep["violation_count"] == 5 and len(rep["violations"]) == 3
+    assert rep["violations_dropped"] == 2
