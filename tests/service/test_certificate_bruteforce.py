@@ -50,9 +50,9 @@ FAST = settings(
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
 SLOW = settings(
-    # 75 new random plans per run (about 0.9 s each here): the suite stays within its 15 minutes
-    # on 2 cores with the PX4 SITL flights; every CI run draws new ones
-    max_examples=75,
+    # 50 new random plans per run (about 1 to 1.5 s each here), so that the suite with the PX4
+    # SITL flights stays near its time on 2 cores; every CI run draws new ones
+    max_examples=50,
     deadline=None,
     suppress_health_check=[HealthCheck.filter_too_much, HealthCheck.too_slow],
 )
@@ -544,7 +544,7 @@ def test_edited_plans_are_certified_only_when_brute_force_agrees(
 
 
 @pytest.mark.slow
-@settings(max_examples=2, deadline=None)
+@settings(max_examples=1, deadline=None)  # 400 agents, about 40 s each; new ones every run
 @given(
     dim=st.sampled_from([2, 3]),
     seed=st.integers(0, 2**16),

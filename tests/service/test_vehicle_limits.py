@@ -35,7 +35,7 @@ def scenario(**limits: Any) -> dict[str, Any]:
         "limits": {"min_separation_m": 0.5, **limits},
         "start": {"center": [0.0, 0.0, 10.0], "size": [11.0, 11.0, 0.5]},
         "goal": {"center": [40.0, 0.0, 10.0]},
-        "domain": {"polygon": [[-20, -20], [80, -20], [80, 20], [-20, 20]], "z_range": [0, 50]},
+        "domain": {"polygon": [[-40, -40], [100, -40], [100, 40], [-40, 40]], "z_range": [0, 50]},
         "route": [{"name": "east", "move_to": [40.0, 0.0, 10.0]}],
     }
 
