@@ -218,26 +218,56 @@ def test_silent_and_vanished_agents_are_named_but_an_outage_is_not_a_fault(plan)
 # -- over Zenoh: a rogue agent against the Monitor loop ----------------------------------------
 
 
-def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> None:
-    from service.distribution import open_router
+class MonitoredBus:
+    """A router on a free loopback port, a Monitor running on a client session of it for
+    run_s (s) with a checker of the plan, and a second client for a test's own publishers."""
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    mon_session = zlink.open_client([endpoint])
-    rogue = zlink.open_client([endpoint])
+    def __init__(self, plan: PlanDocument, fleet: str = "t", run_s: float = 5.0) -> None:
+        from service.distribution import open_router
+
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_router([endpoint])
+        self.mon_session = zlink.open_client([endpoint])
+        self.rogue = zlink.open_client([endpoint])
+        self.start = time.time()
+        self.checker = TelemetryChecker(
+            CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=self.start
+        )
+        mon = Monitor(self.mon_session, fleet, self.checker)
+        self.result: dict = {}
+        self.stop = threading.Event()
+        self.thread = threading.Thread(
+            target=lambda: self.result.update(mon.run(self.start + run_s, stop=self.stop))
+        )
+
+    def __enter__(self) -> MonitoredBus:
+        self.thread.start()
+        time.sleep(0.3)  # the monitor's subscriptions are declared
+        return self
+
+    def finish(self) -> dict:
+        """Stop the monitor and wait (5 s at most) for its report."""
+        self.stop.set()
+        self.thread.join(timeout=5.0)
+        assert not self.thread.is_alive()
+        return self.result
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop.set()
+        self.thread.join(timeout=5.0)
+        self.rogue.close()
+        self.mon_session.close()
+        self.router.close()
+
+
+def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> None:
     got: list[wire.Violation] = []
-    sub = router.declare_subscriber(
-        wire.violations_key("t"), lambda s: got.append(wire.parse_violation(s.payload.to_bytes()))
-    )
-    start = time.time()
-    c = TelemetryChecker(CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start)
-    mon = Monitor(mon_session, "t", c)
-    result: dict = {}
-    stop = threading.Event()
-    th = threading.Thread(target=lambda: result.update(mon.run(start + 5.0, stop=stop)))
-    try:
-        th.start()
-        time.sleep(0.3)
+    with MonitoredBus(plan) as bus:
+        sub = bus.router.declare_subscriber(
+            wire.violations_key("t"),
+            lambda s: got.append(wire.parse_violation(s.payload.to_bytes())),
+        )
+        rogue = bus.rogue
         pubs = {a: rogue.declare_publisher(wire.telemetry_key("t", a)) for a in ("good", "rogue")}
         tokens = [rogue.liveliness().declare_token(wire.alive_key("t", a)) for a in pubs]
         sent = []
@@ -251,17 +281,11 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
             pubs["rogue"].put(wire.build_telemetry(rogue_sample(t, (x, 0.5), cmd_N=f)))
             time.sleep(0.02)
         time.sleep(0.1)
-        stop.set()
-        th.join(timeout=5.0)
+        result = bus.finish()
         for tok in tokens:
             tok.undeclare()
         time.sleep(0.1)
-    finally:
         sub.undeclare()
-        rogue.close()
-        mon_session.close()
-        router.close()
-    assert not th.is_alive()
     checks = sorted({v["check"] for v in result["violations"]})
     assert checks == ["force", "separation"]
     assert {v.check for v in got} == {"force", "separation"}
@@ -295,23 +319,9 @@ def test_a_frozen_agent_is_silent_then_vanished_whichever_comes_first(plan) -> N
 def test_a_sample_is_taken_only_as_the_agent_whose_key_it_arrived_on(plan) -> None:
     """Issue 15: a sample published on a04's key but naming a03 was accepted as a03.  Now it
     is refused and counted, and a03 is judged only by what arrives on its own key."""
-    from service.distribution import open_router
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    mon_session = zlink.open_client([endpoint])
-    rogue = zlink.open_client([endpoint])
-    start = time.time()
-    c = TelemetryChecker(CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start)
-    mon = Monitor(mon_session, "t", c)
-    result: dict = {}
-    stop = threading.Event()
-    th = threading.Thread(target=lambda: result.update(mon.run(start + 5.0, stop=stop)))
-    try:
-        th.start()
-        time.sleep(0.3)
-        own = rogue.declare_publisher(wire.telemetry_key("t", "a03"))
-        other = rogue.declare_publisher(wire.telemetry_key("t", "a04"))
+    with MonitoredBus(plan) as bus:
+        own = bus.rogue.declare_publisher(wire.telemetry_key("t", "a03"))
+        other = bus.rogue.declare_publisher(wire.telemetry_key("t", "a04"))
         for _ in range(10):
             t = time.time()
             honest = rogue_sample(t, (0.0, 0.5)).__dict__ | {"agent_id": "a03"}
@@ -321,15 +331,9 @@ def test_a_sample_is_taken_only_as_the_agent_whose_key_it_arrived_on(plan) -> No
             other.put(wire.build_telemetry(wire.TelemetrySample(**forged)))
             time.sleep(0.02)
         deadline = time.monotonic() + 5.0
-        while c.samples_checked < 10 and time.monotonic() < deadline:
+        while bus.checker.samples_checked < 10 and time.monotonic() < deadline:
             time.sleep(0.05)
-        stop.set()
-        th.join(timeout=5.0)
-    finally:
-        rogue.close()
-        mon_session.close()
-        router.close()
-    assert not th.is_alive()
+        result = bus.finish()
     assert result["violations"] == []  # the forged force and collision were never checked
     assert result["agent_ids"] == ["a03"] and result["samples_checked"] == 10
     mis = result["misaddressed"]
