@@ -77,9 +77,31 @@ FLYING_STATES = (
 """States in which an agent follows the map or its certified stop (tracking and actuator limits
 apply; an expired agent flies the stop from its validity end)."""
 
-MISADDRESSED_KEPT = 20
-"""How many refused misaddressed messages the report lists (all are counted); also how many
-unknown agents, refused stamps and rate-limited agents it names."""
+REFUSED_NAMED = 20
+"""Per kind of refused telemetry, how many agents the report names with their counts, and how
+many misaddressed messages it lists (all are counted)."""
+
+MISADDRESSED_KEPT = REFUSED_NAMED
+"""The same bound, by the name the misaddressed accounting had before it joined ``refused``."""
+
+REFUSED_KINDS = ("misaddressed", "unknown_agent", "stamp", "rate")
+"""Why telemetry is refused before it is checked (the report's ``refused``, one entry each)."""
+
+MAX_AGENTS_UNLISTED = 1000
+"""Without a roster (no ``references``), the checker tracks at most this many agents, the first
+it hears from; the rest are refused as ``unknown_agent``.  With a roster, only its agents."""
+
+MAX_NAME_CHARS = 64
+"""Names and reasons from the wire are cut to this many characters in the report; without a
+roster, an agent id longer than this is refused as ``unknown_agent``."""
+
+MAX_REJECTIONS_KEPT = 200
+"""The report lists at most this many rejected-map notices (``map_rejections``); the rest are
+counted (``map_rejections_dropped``)."""
+
+MAX_OUTAGES_KEPT = 100
+"""The report lists at most this many outages, the newest (``outages_dropped`` counts the
+older ones it left off)."""
 
 MAX_STAMP_SKEW_S = 5.0
 """A sample stamped more than this before or after the checker received it is refused, s: a
@@ -259,6 +281,10 @@ class _Agent:
     lands: where the agent was when the descent began)."""
     landed_pos: np.ndarray | None = None
     """Position, m, of the agent's first ``landed`` sample (None: not landed)."""
+    heard: float = -math.inf
+    """When its newest admitted sample arrived, s (the checker's clock; its stamp when the
+    batch came without receive times): silence is judged from this, so that a stamp, however
+    far ahead, never keeps an agent from being silent."""
 
 
 @dataclass
@@ -306,25 +332,32 @@ class TelemetryChecker:
     violations: list[wire.Violation] = field(default_factory=list)
     samples_checked: int = 0
     rejections: list[dict[str, Any]] = field(default_factory=list)
-    misaddressed: list[dict[str, Any]] = field(default_factory=list)
-    """The first :data:`MISADDRESSED_KEPT` messages refused for naming another agent than
-    their key's (:meth:`note_misaddressed`)."""
-    misaddressed_count: int = 0
-    """How many such messages in all."""
-    misaddressed_by_key: dict[str, int] = field(default_factory=dict)
-    """Their count per key's agent (the first :data:`MISADDRESSED_KEPT` keys)."""
+    """The first :data:`MAX_REJECTIONS_KEPT` rejected-map notices (:meth:`note_rejection`)."""
+    rejections_dropped: int = 0
+    """Notices beyond those, counted but not listed."""
     refused: dict[str, dict[str, Any]] = field(
         default_factory=lambda: {
-            kind: {"count": 0, "agents": []} for kind in ("unknown_agent", "stamp", "rate")
+            kind: {"count": 0, "by_agent": {}} | ({"first": []} if kind == "misaddressed" else {})
+            for kind in REFUSED_KINDS
         }
     )
-    """Samples not checked, by why: ``unknown_agent`` (not in the mission: :attr:`references`
-    names its agents), ``stamp`` (more than :data:`MAX_STAMP_SKEW_S` from its receive time),
-    ``rate`` (its agent above :data:`MAX_RATE_HZ`); each a count and the first agents."""
+    """Telemetry not checked, by why (:data:`REFUSED_KINDS`): ``misaddressed`` (its body names
+    another agent than its key, :meth:`note_misaddressed`; by the key's agent, and ``first``
+    lists the first :data:`REFUSED_NAMED` messages), ``unknown_agent`` (a sample, token or
+    notice of an agent not in the mission: :attr:`references` names its agents; without them,
+    past :data:`MAX_AGENTS_UNLISTED` agents), ``stamp`` (more than :data:`MAX_STAMP_SKEW_S`
+    from its receive time), ``rate`` (its agent above :data:`MAX_RATE_HZ`); each a count and,
+    for the first :data:`REFUSED_NAMED` agents, their counts."""
     violations_dropped: int = 0
     """Violations beyond :data:`MAX_VIOLATIONS_KEPT`, counted but not listed."""
     _buckets: dict[str, tuple[float, float]] = field(default_factory=dict)
+    _tracked: set[str] = field(default_factory=set)
+    """Without a roster, the agents admitted so far (at most :data:`MAX_AGENTS_UNLISTED`)."""
     outages: list[dict[str, Any]] = field(default_factory=list)
+    """The newest :data:`MAX_OUTAGES_KEPT` times the checker's router was unreachable (and,
+    after a restart, the server's own gap): ``start_unix_s``, ``end_unix_s`` (None: not over)."""
+    outages_dropped: int = 0
+    """Older outages left off :attr:`outages`."""
     previous: dict[str, Any] | None = None
     """The report an earlier run of the server stored for this mission (see :meth:`resume`)."""
     motion_map: MotionMap | None = None
@@ -477,22 +510,15 @@ class TelemetryChecker:
         """
         lim = self.limits
         out: list[wire.Violation] = []
-        samples, received_unix_s = self._admit(samples, received_unix_s)
-        batch = [
-            s
-            for s in samples
-            if (self.mission_id is None or s.mission_id in (None, self.mission_id))
-            and s.dim == lim.dim
-        ]
-        if received_unix_s is not None:
-            for s, rx in zip(samples, received_unix_s, strict=True):
-                if (self.mission_id is None or s.mission_id in (None, self.mission_id)) and (
-                    s.dim == lim.dim
-                ):
-                    self._check_clock(s, float(rx), out)
-        if not batch:
+        admitted = self._admit(samples, received_unix_s)
+        if not admitted:
             return out
-        batch.sort(key=lambda s: s.t_unix_s)
+        heard: dict[str, float] = {}
+        for s, rx in admitted:
+            heard[s.agent_id] = max(heard.get(s.agent_id, -math.inf), rx)
+            if received_unix_s is not None:
+                self._check_clock(s, rx, out)
+        batch = sorted((s for s, _rx in admitted), key=lambda s: s.t_unix_s)
         self.samples_checked += len(batch)
         pos = np.array([s.position for s in batch], dtype=float)
         for s, p in zip(batch, pos, strict=True):
@@ -501,6 +527,7 @@ class TelemetryChecker:
                 a = self.agents[s.agent_id] = _Agent(s.t_unix_s, p, np.array(s.velocity), s.state)
             elif s.t_unix_s >= a.t:
                 a.t, a.pos, a.vel, a.state = s.t_unix_s, p, np.array(s.velocity), s.state
+            a.heard = max(a.heard, heard[s.agent_id])
             a.samples += 1
             a.lost = False
             if s.state == wire.STATE_LANDED and a.landed_pos is None:
@@ -521,41 +548,69 @@ class TelemetryChecker:
         self,
         samples: Sequence[wire.TelemetrySample],
         received_unix_s: Sequence[float] | None,
-    ) -> tuple[list[wire.TelemetrySample], list[float] | None]:
-        """The samples to check (with their receive times, s): not an agent outside the
-        mission, not a stamp far from its receive time, not beyond an agent's rate; the rest
-        are counted in :attr:`refused`."""
-        kept: list[wire.TelemetrySample] = []
-        kept_rx: list[float] = []
-        roster = self.references
+    ) -> list[tuple[wire.TelemetrySample, float]]:
+        """The samples to check, each with its receive time (s; its stamp when
+        received_unix_s is None): this mission's (or no mission's) in the limits' dimension,
+        of an agent in the mission (:meth:`_known`), stamped within :data:`MAX_STAMP_SKEW_S`
+        of its arrival and within its agent's rate.  Another mission's samples are not this
+        checker's to judge and are skipped; the other refusals are counted in
+        :attr:`refused`."""
+        kept: list[tuple[wire.TelemetrySample, float]] = []
+        dim, mission = self.limits.dim, self.mission_id
         rxs = received_unix_s if received_unix_s is not None else [None] * len(samples)
         for s, rx in zip(samples, rxs, strict=True):
-            ours = self.mission_id is None or s.mission_id in (None, self.mission_id)
-            if roster and ours and s.agent_id not in roster:
-                self._refuse("unknown_agent", s.agent_id)
+            if (mission is not None and s.mission_id not in (None, mission)) or s.dim != dim:
                 continue
-            if rx is not None:
-                if abs(s.t_unix_s - rx) > MAX_STAMP_SKEW_S:
-                    self._refuse("stamp", s.agent_id)
-                    continue
-                level, last = self._buckets.get(s.agent_id, (float(RATE_BURST), rx))
-                level = min(float(RATE_BURST), level + (rx - last) * MAX_RATE_HZ)
-                if level < 1.0:
-                    self._buckets[s.agent_id] = (level, rx)
-                    self._refuse("rate", s.agent_id)
-                    continue
-                self._buckets[s.agent_id] = (level - 1.0, rx)
-                kept_rx.append(float(rx))
-            kept.append(s)
-        return kept, (kept_rx if received_unix_s is not None else None)
+            if not self._known(s.agent_id):
+                continue
+            if rx is None:
+                kept.append((s, s.t_unix_s))
+                continue
+            rx = float(rx)
+            if abs(s.t_unix_s - rx) > MAX_STAMP_SKEW_S:
+                self._refuse("stamp", s.agent_id)
+                continue
+            level, last = self._buckets.get(s.agent_id, (float(RATE_BURST), rx))
+            level = min(float(RATE_BURST), level + (rx - last) * MAX_RATE_HZ)
+            if level < 1.0:
+                self._buckets[s.agent_id] = (level, rx)
+                self._refuse("rate", s.agent_id)
+                continue
+            self._buckets[s.agent_id] = (level - 1.0, rx)
+            kept.append((s, rx))
+        return kept
 
-    def _refuse(self, kind: str, agent_id: str) -> None:
+    def _known(self, agent_id: str) -> bool:
+        """Whether agent_id is one the checker tracks: in the roster (:attr:`references`)
+        when it has one; else one of the first :data:`MAX_AGENTS_UNLISTED` agents heard from,
+        with a name of at most :data:`MAX_NAME_CHARS` characters.  Otherwise the refusal is
+        counted as ``unknown_agent`` and False returned: a flood of invented agents never
+        grows what the checker keeps."""
+        roster = self.references
+        if roster:
+            ok = agent_id in roster
+        elif agent_id in self._tracked:
+            ok = True
+        else:
+            ok = len(self._tracked) < MAX_AGENTS_UNLISTED and len(agent_id) <= MAX_NAME_CHARS
+            if ok:
+                self._tracked.add(agent_id)
+        if not ok:
+            self._refuse("unknown_agent", agent_id)
+        return ok
+
+    def _refuse(self, kind: str, agent_id: str) -> dict[str, Any]:
+        """Count one refused message of kind (:data:`REFUSED_KINDS`) attributed to agent_id;
+        returns the kind's entry in :attr:`refused`."""
         r = self.refused[kind]
         if r["count"] == 0:
-            log.warning("refusing samples (%s), the first from %s", kind, agent_id)
+            log.warning("refusing telemetry (%s), the first from %s", kind, _short(agent_id))
         r["count"] += 1
-        if agent_id not in r["agents"] and len(r["agents"]) < MISADDRESSED_KEPT:
-            r["agents"].append(agent_id)
+        by = r["by_agent"]
+        name = _short(agent_id)
+        if name in by or len(by) < REFUSED_NAMED:  # bounded under a flood
+            by[name] = by.get(name, 0) + 1
+        return r
 
     def _check_sample(self, s: wire.TelemetrySample, out: list[wire.Violation]) -> None:
         lim = self.limits
@@ -814,9 +869,13 @@ class TelemetryChecker:
     # -- liveliness, silence, rejections ------------------------------------------------------
 
     def agent_alive(self, agent_id: str, t_unix_s: float) -> None:
-        """The agent's liveliness token appeared (or came back) at t_unix_s (s)."""
+        """The agent's liveliness token appeared (or came back) at t_unix_s (s).  The token of
+        an agent the checker does not track (:meth:`_known`) is counted as ``unknown_agent``
+        and otherwise ignored."""
         a = self.agents.get(agent_id)
         if a is None:
+            if not self._known(agent_id):
+                return
             a = self.agents[agent_id] = _Agent(
                 t_unix_s, np.full(self.limits.dim, np.nan), np.zeros(self.limits.dim), "idle"
             )
@@ -843,6 +902,9 @@ class TelemetryChecker:
             log.warning("checker reconnected to the router at %.3f", t_unix_s)
         else:
             self.outages.append({"start_unix_s": t_unix_s, "end_unix_s": None})
+            if len(self.outages) > MAX_OUTAGES_KEPT:  # a flapping router: keep the newest
+                del self.outages[0]
+                self.outages_dropped += 1
             log.warning(
                 "checker lost its router at %.3f; judging no agent until it is back", t_unix_s
             )
@@ -876,9 +938,11 @@ class TelemetryChecker:
                         out,
                     )
                     continue
-            if a.lost or not math.isfinite(a.t) or a.alive is False:
+            if a.lost or not math.isfinite(a.heard) or a.alive is False:
                 continue
-            quiet = now_unix_s - max(a.t, self._reconnected_at)
+            # from when its own samples last arrived, not from their stamps: a stamp ahead
+            # (a hijacker's, or a skewed clock's) must not hold off the silence
+            quiet = now_unix_s - max(a.heard, self._reconnected_at)
             if quiet >= self.silent_after_s and not a.silent_reported:
                 a.silent_reported = True
                 self._episode(
@@ -899,26 +963,35 @@ class TelemetryChecker:
 
     def note_misaddressed(self, key_agent: str, body_agent: str, received_unix_s: float) -> None:
         """Record a message refused because its body names body_agent while it arrived on
-        key_agent's key (at received_unix_s, s): it is not checked as either agent.  The report
-        counts them per key, with the first few kept."""
-        self.misaddressed_count += 1
-        per_key = self.misaddressed_by_key
-        if key_agent in per_key or len(per_key) < MISADDRESSED_KEPT:  # bounded under a flood
-            per_key[key_agent] = per_key.get(key_agent, 0) + 1
-        if len(self.misaddressed) < MISADDRESSED_KEPT:
-            self.misaddressed.append(
-                {"key_agent": key_agent, "body_agent": body_agent, "t_unix_s": received_unix_s}
+        key_agent's key (at received_unix_s, s): it is not checked as either agent.  Counted in
+        :attr:`refused` (``misaddressed``, by the key's agent), with the first
+        :data:`REFUSED_NAMED` messages listed."""
+        first = self._refuse("misaddressed", key_agent)["first"]
+        if len(first) < REFUSED_NAMED:
+            first.append(
+                {
+                    "key_agent": _short(key_agent),
+                    "body_agent": _short(body_agent),
+                    "t_unix_s": received_unix_s,
+                }
             )
 
     def note_rejection(self, notice: wire.MapRejected) -> None:
-        """Record an agent's rejected-map notice (reported, not a safety violation)."""
+        """Record an agent's rejected-map notice (reported, not a safety violation): the first
+        :data:`MAX_REJECTIONS_KEPT` are listed, the rest counted; a notice of an agent the
+        checker does not track is refused (``unknown_agent``)."""
+        if not self._known(notice.agent_id):
+            return
+        if len(self.rejections) >= MAX_REJECTIONS_KEPT:
+            self.rejections_dropped += 1
+            return
         self.rejections.append(
             {
                 "agent": notice.agent_id,
                 "t_unix_s": notice.t_unix_s,
-                "mission_id": notice.mission_id,
+                "mission_id": None if notice.mission_id is None else _short(notice.mission_id),
                 "plan_version": notice.plan_version,
-                "reason": notice.reason,
+                "reason": _short(notice.reason),
             }
         )
 
@@ -936,10 +1009,14 @@ class TelemetryChecker:
         """
         self.previous = previous
         gap = {"start_unix_s": gap_start_unix_s, "end_unix_s": gap_end_unix_s, "cause": "server"}
-        self.outages = [*previous.get("outages", []), gap, *self.outages]
+        outages = [*previous.get("outages", []), gap, *self.outages]
+        self.outages_dropped += max(0, len(outages) - MAX_OUTAGES_KEPT)
+        self.outages = outages[-MAX_OUTAGES_KEPT:]
 
     def _merged(self, rep: dict[str, Any]) -> dict[str, Any]:
-        """rep (this run's figures) merged with :attr:`previous` (an earlier run's)."""
+        """rep (this run's figures) merged with :attr:`previous` (an earlier run's), within
+        the same bounds as one run's report (violations, notices, refusals; per-agent figures
+        only of the agents this checker tracks)."""
         prev = self.previous
         assert prev is not None
 
@@ -960,21 +1037,60 @@ class TelemetryChecker:
                 pick(key, lambda a, b: a > b)
         if "min_thrust_N" in rep:
             pick("min_thrust_N", lambda a, b: a < b)
-        rep["violations"] = [*prev.get("violations", []), *rep["violations"]]
+
+        def kept(items: list[Any], cap: int, key: str) -> list[Any]:
+            """items cut to cap, the rest added to rep[key]."""
+            rep[key] = int(rep.get(key, 0)) + max(0, len(items) - cap)
+            return items[:cap]
+
         rep["violations_dropped"] += int(prev.get("violations_dropped", 0))
+        rep["violations"] = kept(
+            [*prev.get("violations", []), *rep["violations"]],
+            MAX_VIOLATIONS_KEPT,
+            "violations_dropped",
+        )
         rep["violation_count"] = len(rep["violations"]) + rep["violations_dropped"]
         rep["samples_checked"] += int(prev.get("samples_checked", 0))
-        rep["map_rejections"] = [*prev.get("map_rejections", []), *rep["map_rejections"]]
-        final = dict(prev.get("final_positions", {})) | rep["final_positions"]
+        rep["map_rejections_dropped"] += int(prev.get("map_rejections_dropped", 0))
+        rep["map_rejections"] = kept(
+            [*prev.get("map_rejections", []), *rep["map_rejections"]],
+            MAX_REJECTIONS_KEPT,
+            "map_rejections_dropped",
+        )
+        # the outages (an earlier run's and the gap, see resume) are this checker's already
+        rep["outages_dropped"] += int(prev.get("outages_dropped", 0))
+        for kind, old in (prev.get("refused") or {}).items():
+            cur = rep["refused"].get(kind)
+            if cur is None or not isinstance(old, dict):
+                continue
+            cur["count"] += int(old.get("count", 0))
+            by = dict(cur["by_agent"])
+            for name, n in dict(old.get("by_agent") or {}).items():
+                if name in by or len(by) < REFUSED_NAMED:
+                    by[name] = by.get(name, 0) + int(n)
+            cur["by_agent"] = dict(sorted(by.items()))
+            if "first" in cur:
+                cur["first"] = [*old.get("first", []), *cur["first"]][:REFUSED_NAMED]
+
+        def ours(d: dict[str, Any]) -> dict[str, Any]:
+            """d's entries of agents this checker may track (a stored report from before the
+            report was bounded may name a flood's agents)."""
+            roster = self.references
+            if roster:
+                return {k: v for k, v in d.items() if k in roster}
+            return dict(list(d.items())[:MAX_AGENTS_UNLISTED])
+
+        final = ours(dict(prev.get("final_positions", {}))) | rep["final_positions"]
         rep["final_positions"] = final
-        at_goal = dict(prev.get("goal_positions", prev.get("final_positions", {})))
+        at_goal = ours(dict(prev.get("goal_positions", prev.get("final_positions", {}))))
         at_goal |= rep["goal_positions"]
         rep["goal_positions"] = at_goal
-        rep["agent_ids"] = sorted(set(prev.get("agent_ids", [])) | set(rep["agent_ids"]))
+        old_ids = ours(dict.fromkeys(prev.get("agent_ids", [])))
+        rep["agent_ids"] = sorted(set(old_ids) | set(rep["agent_ids"]))
         rep["agents_seen"] = len(rep["agent_ids"])
         # an agent lost before the restart stays lost unless it was seen again since
         seen_now = {aid for aid, a in self.agents.items() if a.samples > 0}
-        lost_before = set(prev.get("lost_agents", [])) - seen_now
+        lost_before = set(ours(dict.fromkeys(prev.get("lost_agents", [])))) - seen_now
         rep["lost_agents"] = sorted(lost_before | set(rep["lost_agents"]))
         goal = {aid: self.in_goal(p) for aid, p in at_goal.items()}
         rep["agents_in_goal"] = sorted(a for a, g in goal.items() if g)
@@ -1051,17 +1167,15 @@ class TelemetryChecker:
             "violation_count": len(self.violations) + self.violations_dropped,
             "violations_dropped": self.violations_dropped,
             "refused": {
-                k: {"count": v["count"], "agents": list(v["agents"])}
+                k: {"count": v["count"], "by_agent": dict(sorted(v["by_agent"].items()))}
+                | ({"first": list(v["first"])} if "first" in v else {})
                 for k, v in self.refused.items()
             },
             "lost_agents": sorted(aid for aid, a in self.agents.items() if a.lost),
-            "map_rejections": self.rejections,
-            "misaddressed": {
-                "count": self.misaddressed_count,
-                "by_key": dict(sorted(self.misaddressed_by_key.items())),
-                "first": list(self.misaddressed),
-            },
-            "outages": self.outages,
+            "map_rejections": list(self.rejections),
+            "map_rejections_dropped": self.rejections_dropped,
+            "outages": [dict(o) for o in self.outages],
+            "outages_dropped": self.outages_dropped,
             "final_positions": final,
             "goal_positions": {aid: self._goal_position(aid) for aid in seen},
             "agents_in_goal": sorted(a for a, g in goal.items() if g),
@@ -1087,6 +1201,11 @@ class TelemetryChecker:
         if self.previous is not None:
             rep = self._merged(rep)
         return rep
+
+
+def _short(name: str) -> str:
+    """name cut to :data:`MAX_NAME_CHARS` characters (a hostile one may be megabytes)."""
+    return name if len(name) <= MAX_NAME_CHARS else name[: MAX_NAME_CHARS - 3] + "..."
 
 
 def _fmt(p: Iterable[float]) -> str:

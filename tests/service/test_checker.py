@@ -442,7 +442,7 @@ def test_an_agent_outside_the_mission_is_refused_not_checked_and_named_once() ->
     rep = c.report()
     assert rep["agent_ids"] == ["a00"] and rep["samples_checked"] == 1
     assert rep["refused"]["unknown_agent"]["count"] == 500
-    assert len(rep["refused"]["unknown_agent"]["agents"]) == 20  # named, within a bound
+    assert len(rep["refused"]["unknown_agent"]["by_agent"]) == 20  # named, within a bound
     other = replace(_sample("b07", T0, 1.0, 0.0), mission_id="m0")  # another mission's agent
     c.check([other])
     assert c.report()["refused"]["unknown_agent"]["count"] == 500  # not this mission's to judge
@@ -454,7 +454,7 @@ def test_a_sample_dated_far_from_its_arrival_is_refused_so_a_silence_is_still_se
     c.check([_sample("a07", T0, 0.0, 0.0)], [T0 + 0.003])
     # a hijacker's sample dated 10^6 s ahead would make a07's newest time unreachable
     c.check([_sample("a07", T0 + 1e6, 0.0, 0.0)], [T0 + 0.1])
-    assert c.report()["refused"]["stamp"] == {"count": 1, "agents": ["a07"]}
+    assert c.report()["refused"]["stamp"] == {"count": 1, "by_agent": {"a07": 1}}
     silent = c.check_silence(T0 + 2.0)
     assert [v.check for v in silent] == ["silent"] and silent[0].agents == ("a07",)
 

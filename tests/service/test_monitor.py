@@ -336,17 +336,17 @@ def test_a_sample_is_taken_only_as_the_agent_whose_key_it_arrived_on(plan) -> No
         result = bus.finish()
     assert result["violations"] == []  # the forged force and collision were never checked
     assert result["agent_ids"] == ["a03"] and result["samples_checked"] == 10
-    mis = result["misaddressed"]
-    assert mis["count"] == 10 and mis["by_key"] == {"a04": 10}
+    mis = result["refused"]["misaddressed"]  # one place for refused telemetry
+    assert mis["count"] == 10 and mis["by_agent"] == {"a04": 10}
     assert mis["first"][0]["key_agent"] == "a04" and mis["first"][0]["body_agent"] == "a03"
 
 
 def test_misaddressed_messages_are_counted_within_bounds_under_a_flood() -> None:
-    from service.checker import MISADDRESSED_KEPT
+    from service.checker import REFUSED_NAMED
 
     c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
     for k in range(5000):
         c.note_misaddressed(f"ghost{k}", "a00", T0 + k * 1e-3)
-    rep = c.report()["misaddressed"]
+    rep = c.report()["refused"]["misaddressed"]
     assert rep["count"] == 5000
-    assert len(rep["by_key"]) == MISADDRESSED_KEPT and len(rep["first"]) == MISADDRESSED_KEPT
+    assert len(rep["by_agent"]) == REFUSED_NAMED and len(rep["first"]) == REFUSED_NAMED
