@@ -1072,3 +1072,49 @@ def build_param_request_read(
 def build_param_request_list(target_system: int, target_component: int) -> Message:
     """PARAM_REQUEST_LIST."""
     return mav.MAVLink_param_request_list_message(target_system, target_component)
+
+
+@dataclass(frozen=True)
+class SetupSigning:
+    """A received SETUP_SIGNING (256): the key and timestamp a system is to sign with."""
+
+    target_system: int
+    """The system to take the key."""
+    target_component: int
+    """Its component (0: all)."""
+    secret_key: bytes
+    """The 32-byte key."""
+    initial_timestamp: int
+    """Its first signing timestamp, 10 us units since 2015-01-01 00:00:00 UTC."""
+
+
+def build_setup_signing(
+    target_system: int, target_component: int, secret_key: bytes, initial_timestamp: int
+) -> Message:
+    """SETUP_SIGNING (256): give a system its signing key (32 bytes) and its first timestamp
+    (10 us units since 2015-01-01 UTC, < 2^48).  PX4 stores the key on its SD card
+    (docs/mavlink.md, "Signing"); send it only over a link nobody else can hear (USB)."""
+    if len(secret_key) != 32:
+        raise PacketError(f"SETUP_SIGNING.secret_key: must be 32 bytes, got {len(secret_key)}")
+    if not 0 <= int(initial_timestamp) < 1 << 48:
+        raise PacketError(
+            "SETUP_SIGNING.initial_timestamp: must be in 0..2^48-1 (10 us units since 2015), "
+            f"got {initial_timestamp}"
+        )
+    for name, value in (("target_system", target_system), ("target_component", target_component)):
+        if not 0 <= value <= 255:
+            raise PacketError(f"SETUP_SIGNING.{name}: must be in 0..255, got {value}")
+    return mav.MAVLink_setup_signing_message(
+        target_system, target_component, list(secret_key), int(initial_timestamp)
+    )
+
+
+def parse_setup_signing(msg: Message) -> SetupSigning:
+    """A SETUP_SIGNING as a :class:`SetupSigning`."""
+    _expect(msg, "SETUP_SIGNING")
+    key = bytes(msg.secret_key)
+    if len(key) != 32:
+        raise PacketError(f"SETUP_SIGNING.secret_key: must be 32 bytes, got {len(key)}")
+    return SetupSigning(
+        int(msg.target_system), int(msg.target_component), key, int(msg.initial_timestamp)
+    )
