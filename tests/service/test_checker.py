@@ -487,3 +487,141 @@ def test_the_report_lists_a_bounded_number_of_violations_and_counts_them_all(mon
     rep = c.report()
     assert rep["violation_count"] == 5 and len(rep["violations"]) == 3
     assert rep["violations_dropped"] == 2
+
+
+# -- a report of bounded size under hostile input (issue 15, item 2) ------------------------------
+
+REPORT_BOUND_BYTES = 1_000_000
+"""The bound docs/zenoh.md states for a mission of up to 16 agents' report, bytes of JSON."""
+
+
+def _filled_to_every_bound(n_agents: int = 16) -> TelemetryChecker:
+    """A checker whose every bounded list is full, with the longest names the wire allows."""
+    roster = {f"a{k:02d}": (float(k), 0.0) for k in range(n_agents)}
+    c = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0),
+        mission_id="m1",
+        start_time_unix_s=T0,
+        references=roster,
+    )
+    long = "x" * 5000
+    t = T0
+    for _ in range(140):  # 16 force episodes a round: past the 2,000 violations listed
+        t += 0.01
+        high = [
+            replace(_sample(a, t, x, 0.0), command_N=9.0, command=(9.0, 0.0))
+            for a, (x, _) in roster.items()
+        ]
+        c.check(high, [t] * len(high))
+        t += 0.01
+        low = [_sample(a, t, x, 0.0) for a, (x, _) in roster.items()]
+        c.check(low, [t] * len(low))
+    ghosts = [_sample(f"{long}{k}", t, 0.0, 0.0) for k in range(100)]
+    c.check(ghosts, [t] * len(ghosts))
+    far = [_sample(a, t + 1e6, 0.0, 0.0) for a in roster]
+    c.check(far, [t] * len(far))
+    burst = [_sample("a00", t, 0.0, 0.0)] * 1000
+    c.check(burst, [t] * len(burst))
+    for k in range(100):
+        c.note_misaddressed(f"{long}{k}", long, t)
+        c.agent_alive(f"{long}token{k}", t)
+        c.note_rejection(
+            wire.MapRejected(agent_id="a01", t_unix_s=t, mission_id=long, plan_version=1,
+                             reason=long, detail=long)
+        )  # fmt: skip
+    for k in range(300):
+        c.note_rejection(wire.MapRejected("a02", t, "m1", 1, "bad_signature", ""))
+        c.set_connected(k % 2 == 1, t + k)
+    return c
+
+
+def test_the_report_stays_within_its_bound_with_every_list_full() -> None:
+    import json
+
+    from service.checker import (
+        MAX_OUTAGES_KEPT,
+        MAX_REJECTIONS_KEPT,
+        MAX_VIOLATIONS_KEPT,
+        REFUSED_NAMED,
+    )
+
+    c = _filled_to_every_bound()
+    rep = c.report()
+    size = len(json.dumps(rep))
+    assert size <= REPORT_BOUND_BYTES, size
+    assert len(rep["violations"]) == MAX_VIOLATIONS_KEPT
+    assert rep["violation_count"] == 140 * 16
+    assert len(rep["map_rejections"]) == MAX_REJECTIONS_KEPT
+    assert rep["map_rejections_dropped"] == 400 - MAX_REJECTIONS_KEPT
+    assert len(rep["outages"]) == MAX_OUTAGES_KEPT
+    assert rep["outages_dropped"] == 150 - MAX_OUTAGES_KEPT
+    assert rep["outages"][-1]["start_unix_s"] == c.outages[-1]["start_unix_s"]  # the newest
+    refused = rep["refused"]
+    assert refused["unknown_agent"]["count"] == 200  # 100 samples, 100 tokens
+    assert refused["stamp"]["count"] == 16 and refused["rate"]["count"] > 0
+    assert refused["misaddressed"]["count"] == 100
+    for entry in refused.values():
+        assert len(entry["by_agent"]) <= REFUSED_NAMED
+        assert all(len(name) <= 64 for name in entry["by_agent"])
+    assert rep["agent_ids"] == sorted(c.references or {})  # no ghost among them
+    # a restarted server's checker resumes from it: the merged report keeps the same bounds
+    again = _filled_to_every_bound()
+    again.resume(rep, T0 + 10.0, T0 + 20.0)
+    merged = again.report()
+    assert len(json.dumps(merged)) <= REPORT_BOUND_BYTES
+    assert len(merged["violations"]) == MAX_VIOLATIONS_KEPT
+    assert merged["violation_count"] == 2 * 140 * 16
+    assert merged["refused"]["unknown_agent"]["count"] == 400
+    assert len(merged["outages"]) == MAX_OUTAGES_KEPT
+
+
+def test_a_resumed_report_drops_a_stored_floods_agents() -> None:
+    """A report stored before the bounds existed named 39,072 invented agents: a resumed
+    checker with the mission's roster keeps only the mission's agents."""
+    roster = {"a00": (0.0, 0.0), "a01": (1.0, 0.0)}
+    ghosts = [f"g{k}" for k in range(5000)]
+    previous = {
+        "agent_ids": ["a00", *ghosts],
+        "final_positions": {a: [0.0, 0.0] for a in ["a00", *ghosts]},
+        "lost_agents": ghosts,
+        "violations": [],
+    }
+    c = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0), mission_id="m1",
+        start_time_unix_s=T0, references=roster,
+    )  # fmt: skip
+    c.resume(previous, T0, T0 + 1.0)
+    c.check([_sample("a01", T0 + 1.0, 1.0, 0.0)], [T0 + 1.0])
+    rep = c.report()
+    assert rep["agent_ids"] == ["a00", "a01"] and rep["lost_agents"] == []
+    assert set(rep["final_positions"]) == {"a00", "a01"}
+
+
+def test_without_a_roster_the_checker_tracks_a_bounded_number_of_agents() -> None:
+    from service.checker import MAX_AGENTS_UNLISTED
+
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.01, max_force_N=2.0))
+    flood = [_sample(f"g{k}", T0, 0.01 * k, 0.0) for k in range(MAX_AGENTS_UNLISTED + 500)]
+    c.check(flood, [T0] * len(flood))
+    c.check([_sample("y" * 65, T0, 0.0, 5.0)], [T0])  # a name too long to be tracked
+    rep = c.report()
+    assert rep["agents_seen"] == MAX_AGENTS_UNLISTED
+    assert rep["refused"]["unknown_agent"]["count"] == 501
+    assert len(c._buckets) == MAX_AGENTS_UNLISTED  # nothing kept per refused agent
+
+
+def test_silence_is_judged_from_arrival_so_a_stamp_ahead_does_not_hold_it_off() -> None:
+    """A sample stamped 4 s ahead (within the 5 s refusal bound) made the agent's newest time
+    4 s in the future; its silence is still seen 0.5 s after its samples stop arriving."""
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    c = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0,
+                         references={"a07": (0.0, 0.0)}, silent_after_s=0.5)  # fmt: skip
+    c.agent_alive("a07", T0)  # (a rogue may hold the token: it stays)
+    for k in range(10):
+        c.check([_sample("a07", T0 + 0.02 * k, 0.0, 0.0)], [T0 + 0.02 * k + 0.002])
+    c.check([_sample("a07", T0 + 4.2, 0.0, 0.0)], [T0 + 0.2])  # a clock violation
+    assert c.check_silence(T0 + 0.6) == []
+    silent = c.check_silence(T0 + 0.75)
+    assert [v.check for v in silent] == ["silent"] and silent[0].agents == ("a07",)
+    c.check_silence(T0 + 1.3)
+    assert c.report()["lost_agents"] == ["a07"]
