@@ -44,6 +44,12 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
 from firmware_sim import wire
 from firmware_sim.clock import ClockEstimate, ClockEstimator, ClockSample, ClockSampleError
 from firmware_sim.motion_map import MotionMap
+from firmware_sim.zenoh_tls import (
+    CredentialsError,
+    ZenohCredentials,
+    check_insecure_endpoints,
+    check_tls_endpoints,
+)
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 """The router endpoint a fleet server hosts by default."""
@@ -60,23 +66,37 @@ class LinkError(ConnectionError):
 
 
 def client_config(
-    connect: Sequence[str] = (DEFAULT_ROUTER,), *, lease_ms: int = DEFAULT_LEASE_MS
+    connect: Sequence[str] = (DEFAULT_ROUTER,),
+    *,
+    lease_ms: int = DEFAULT_LEASE_MS,
+    credentials: ZenohCredentials | None = None,
 ) -> zenoh.Config:
     """A client-mode session config: connect to routers, multicast scouting off.
 
-    connect: router endpoints, e.g. ``["tcp/127.0.0.1:7447"]``; at least one.
+    connect: router endpoints, e.g. ``["tls/127.0.0.1:7447"]``; at least one.
     lease_ms: transport lease, ms, > 0 (how soon a frozen client's liveliness token vanishes).
+    credentials: this client's fleet identity (mutual TLS; every endpoint must then be
+        ``tls/``), or None for a plain session (``--insecure-zenoh``: loopback ``tcp/`` only).
     """
     endpoints = [str(e) for e in connect]
     if not endpoints:
-        raise LinkError("connect: give at least one router endpoint, e.g. tcp/127.0.0.1:7447")
+        raise LinkError("connect: give at least one router endpoint, e.g. tls/127.0.0.1:7447")
     if int(lease_ms) <= 0:
         raise LinkError(f"lease_ms: must be > 0, got {lease_ms!r}")
+    try:
+        if credentials is None:
+            check_insecure_endpoints(endpoints, "--router")
+        else:
+            check_tls_endpoints(endpoints, "--router")
+    except CredentialsError as exc:
+        raise LinkError(str(exc)) from None
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps(endpoints))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    for key, value in (credentials.client_entries() if credentials else {}).items():
+        conf.insert_json5(key, value)
     return conf
 
 
@@ -84,24 +104,34 @@ def open_client(
     connect: Sequence[str] = (DEFAULT_ROUTER,),
     *,
     lease_ms: int = DEFAULT_LEASE_MS,
+    credentials: ZenohCredentials | None = None,
     retry_for_s: float = 0.0,
     clock: Callable[[], float] = time.monotonic,
     sleep: Callable[[float], None] = time.sleep,
 ) -> zenoh.Session:
     """Open a client session, retrying for up to retry_for_s seconds while no router answers.
 
+    credentials: see :func:`client_config`.
     retry_for_s: how long to keep retrying, s (0: one attempt).
-    Raises :class:`LinkError` naming the endpoints when no router could be reached.
+    Raises :class:`LinkError` naming the endpoints when no router could be reached (or, with
+    credentials, when the router refused them).
     """
+    conf = client_config(connect, lease_ms=lease_ms, credentials=credentials)
     deadline = clock() + max(0.0, float(retry_for_s))
     while True:
         try:
-            return zenoh.open(client_config(connect, lease_ms=lease_ms))
+            return zenoh.open(conf)
         except zenoh.ZError as exc:
             if clock() >= deadline:
+                hint = (
+                    "; check that these credentials were issued by this fleet's CA "
+                    "(fleet enroll on its server) and that the router is a TLS one"
+                    if credentials is not None
+                    else ""
+                )
                 raise LinkError(
                     f"router: cannot connect to {list(connect)} ({exc}); start the fleet server "
-                    "(fleet serve) or a router (fleet router), or pass the right --router"
+                    f"(fleet serve) or a router (fleet router), or pass the right --router{hint}"
                 ) from None
             sleep(0.2)
 

@@ -26,7 +26,7 @@ import os
 import sys
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -42,6 +42,12 @@ from cryptography.hazmat.primitives.serialization import (
 
 from firmware_sim import wire, zlink
 from firmware_sim.motion_map import MapFormatError, MotionMap
+from firmware_sim.zenoh_tls import (
+    CredentialsError,
+    ZenohCredentials,
+    check_insecure_endpoints,
+    check_tls_endpoints,
+)
 from service.schemas.plan import PlanDocument
 from service.time_service import declare_time_queryable
 
@@ -96,6 +102,14 @@ class DistributionSettings:
     connect: tuple[str, ...] = ()
     """External router endpoints; when non-empty, no router is hosted and the server is a
     client of these."""
+    secure: bool = False
+    """Close the bus (``fleet serve``'s default): the hosted router listens on ``tls/`` only,
+    with mutual TLS under the fleet CA of ``<data_dir>/zenoh`` and its ACL
+    (:mod:`service.zenoh_security`); False: a plain router (``--insecure-zenoh``, loopback
+    only)."""
+    credentials: ZenohCredentials | None = None
+    """The server's own identity (role server) when it connects to an external secured router;
+    None otherwise."""
     validity_margin_s: float = 600.0
     """How long after the map's end its validity lasts, s (agents hold where they are after
     that unless the map is renewed)."""
@@ -115,6 +129,18 @@ class DistributionSettings:
                 "listen: give at least one endpoint to host a router, or set connect to "
                 "external routers"
             )
+        try:
+            if self.connect:
+                if self.credentials is None:
+                    check_insecure_endpoints(self.connect, "--zenoh-connect")
+                else:
+                    check_tls_endpoints(self.connect, "--zenoh-connect")
+            elif self.secure:
+                check_tls_endpoints(self.listen, "--zenoh-listen")
+            else:
+                check_insecure_endpoints(self.listen, "--zenoh-listen")
+        except CredentialsError as exc:
+            raise DistributionError(str(exc)) from None
         if not self.validity_margin_s >= 0.0:
             raise DistributionError(
                 f"validity_margin_s: must be >= 0 s, got {self.validity_margin_s!r}"
@@ -127,24 +153,35 @@ class DistributionSettings:
                 )
 
 
-def router_config(listen: Sequence[str] = DEFAULT_LISTEN) -> zenoh.Config:
+def router_config(
+    listen: Sequence[str] = DEFAULT_LISTEN, security: Mapping[str, str] | None = None
+) -> zenoh.Config:
     """A router-mode session config: listen on the endpoints, multicast scouting off, no delay.
 
-    listen: endpoints such as ``["tcp/127.0.0.1:7447"]``.
+    listen: endpoints such as ``["tls/127.0.0.1:7447"]``.
+    security: extra config entries (key -> JSON5 value): the TLS listener and the ACL of
+        :meth:`service.zenoh_security.FleetPki.router_entries`; None for a plain router.
     """
     conf = zenoh.Config()
     conf.insert_json5("mode", '"router"')
     conf.insert_json5("listen/endpoints", json.dumps([str(e) for e in listen]))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("scouting/delay", "0")
+    for key, value in (security or {}).items():
+        conf.insert_json5(key, value)
     return conf
 
 
-def open_router(listen: Sequence[str] = DEFAULT_LISTEN) -> zenoh.Session:
+def open_router(
+    listen: Sequence[str] = DEFAULT_LISTEN, security: Mapping[str, str] | None = None
+) -> zenoh.Session:
     """Open a pure-Python Zenoh router session; raises :class:`DistributionError` naming the
-    endpoint when it cannot listen (for example, the port is taken)."""
+    endpoint when it cannot listen (for example, the port is taken).
+
+    security: see :func:`router_config`.
+    """
     try:
-        return zenoh.open(router_config(listen))
+        return zenoh.open(router_config(listen, security))
     except zenoh.ZError as exc:
         raise DistributionError(
             f"listen: cannot host a Zenoh router on {list(listen)} ({exc}); pick a free port or "
@@ -331,9 +368,17 @@ class Distributor:
         if self.session is not None:
             return self
         if self.hosts_router:
-            self.session = open_router(self.settings.listen)
+            security = None
+            if self.settings.secure:
+                from service.zenoh_security import FleetPki
+
+                pki = FleetPki(self.settings.data_dir)
+                security = pki.router_entries(self.settings.fleet, self.settings.listen)
+            self.session = open_router(self.settings.listen, security)
         else:
-            self.session = zlink.open_client(self.settings.connect, retry_for_s=5.0)
+            self.session = zlink.open_client(
+                self.settings.connect, credentials=self.settings.credentials, retry_for_s=5.0
+            )
         self._queryable = self.session.declare_queryable(
             wire.all_maps_key(self.settings.fleet), self._on_query
         )
