@@ -4,8 +4,10 @@
 :class:`service.checker.TelemetryChecker` (the rules, without I/O) every ``poll_s``, logs each
 violation and publishes it on ``fleet/<fleet>/violations``, and returns the checker's final JSON
 report (:meth:`TelemetryChecker.report`).  A message is taken only as the agent whose key it
-arrived on: one whose body names another agent is refused and counted
-(:meth:`TelemetryChecker.note_misaddressed`).
+arrived on: one whose body names another agent is refused and counted with the checker's other
+refusals (the report's ``refused.misaddressed``, :meth:`TelemetryChecker.note_misaddressed`).
+Each message is stamped with its receive time on ``clock``: the checker judges silence from
+those, never from the stamps a sender chose.
 """
 
 from __future__ import annotations
