@@ -121,6 +121,8 @@ class LinkSecurity:
     """The pinned peer, ``host:port`` ("" before one, or on a link that does not pin)."""
     last_refused: str = ""
     """The last refusal, in words (message, sender, reason)."""
+    last_refused_system: int | None = None
+    """The system id the last refused frame claimed (None before one)."""
     by_type: dict[str, int] = field(default_factory=dict)
     """Refused by signing, per message type (COMMAND_LONG, SET_POSITION_TARGET_LOCAL_NED...)."""
 
@@ -139,6 +141,7 @@ class LinkSecurity:
         else:
             self.bad_signature += 1
         kind = msg.get_type()
+        self.last_refused_system = msg.get_srcSystem()
         if kind in self.by_type or len(self.by_type) < 64:
             self.by_type[kind] = self.by_type.get(kind, 0) + 1
         self.last_refused = (

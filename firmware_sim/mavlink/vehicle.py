@@ -49,6 +49,13 @@ position leaving the fence in OFFBOARD is a breach (HOLD).  The velocity the pos
 commands is limited to MPC_XY_VEL_MAX / MPC_Z_VEL_MAX_UP / MPC_Z_VEL_MAX_DN
 (:class:`SpeedLimits`, :func:`clamp_velocity`).
 
+Signing (issue 15, item 4): :func:`run_vehicle` with a
+:class:`~firmware_sim.mavlink.signing.LinkSigning` signs everything the vehicle sends and hands
+the state machine only frames with a good signature; unsigned, badly signed and replayed ones
+(commands, setpoints, anything) are ignored, counted (:class:`VehicleCounters`, the read-only
+parameters ``SIM_SIGN_UNSIG`` and ``SIM_SIGN_BAD``) and reported in a STATUSTEXT at most once a
+second (:meth:`SimulatedPX4.note_link`).
+
 What else PX4 showed (issue 14; docs/mavlink.md, "fleet vehicle against PX4"), each optional so
 that the defaults fly as before: arming answered TEMPORARILY_REJECTED for ``health_settle_s``
 after boot (SYS_STATUS's pre-arm bit unhealthy until then); MAV_CMD_NAV_TAKEOFF (AUTO.TAKEOFF:
@@ -80,7 +87,15 @@ from firmware_sim.mavlink.frames import (
     thrust_to_attitude,
     thrust_to_rotation,
 )
-from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
+from firmware_sim.mavlink.link import (
+    LinkSecurity,
+    LinkStats,
+    Outbox,
+    open_link,
+    receive_all,
+    wait_readable,
+)
+from firmware_sim.mavlink.signing import LinkSigning
 from firmware_sim.vehicles import (
     Multirotor3D,
     Px4Gains,
@@ -472,6 +487,12 @@ PARAMETERS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_GF_BREACHES", pk.PARAM_INT32, 0,
               "times the vehicle's position left the fence in OFFBOARD (counter)",
               writable=False),
+    ParamSpec("SIM_SIGN_UNSIG", pk.PARAM_INT32, 0,
+              "frames ignored for carrying no signature, with a signing key (counter)",
+              writable=False),
+    ParamSpec("SIM_SIGN_BAD", pk.PARAM_INT32, 0,
+              "frames ignored for a bad signature or a replayed timestamp (counter)",
+              writable=False),
 )  # fmt: skip
 """The vehicle's parameters, in PARAM_VALUE index order."""
 
@@ -627,6 +648,14 @@ class VehicleCounters:
     """Runs of refused setpoints (each ended by an accepted one): one STATUSTEXT each."""
     fence_breaches: int = 0
     """Times the vehicle's position left the fence in OFFBOARD."""
+    unsigned_refused: int = 0
+    """Frames ignored for carrying no signature (signing on)."""
+    bad_signature_refused: int = 0
+    """Frames ignored for a wrong signature or an old, replayed timestamp (signing on)."""
+    last_signing_refusal: str = ""
+    """The last frame ignored by signing, in words (message, sender, reason)."""
+    signing_notices: int = 0
+    """STATUSTEXTs sent about them."""
 
 
 class SimulatedPX4:
@@ -712,6 +741,8 @@ class SimulatedPX4:
         self._due: dict[int, float] = dict.fromkeys(self._rates, now_s)
         self._drop_notice_due = now_s
         self._drop_notice_pending = False
+        self._signing_notice_due = now_s
+        self._signing_reported = 0
         self._outbox: list[Message] = []
         self._timesync_due = now_s
         self._ping_due = now_s
@@ -838,6 +869,28 @@ class SimulatedPX4:
         if handler is None:
             return []
         return handler(self, msg, now_s)
+
+    def note_link(self, security: LinkSecurity, now_s: float) -> None:
+        """Take the link's signing refusals (counted by the link, which never hands such a
+        frame to :meth:`handle`): counters and parameters follow them, and a STATUSTEXT
+        (WARNING) names the counts and the last one, at most once a second while they grow."""
+        c = self.counters
+        c.unsigned_refused = security.unsigned
+        c.bad_signature_refused = security.bad_signature + security.stale
+        c.last_signing_refusal = security.last_refused
+        self._params["SIM_SIGN_UNSIG"] = c.unsigned_refused
+        self._params["SIM_SIGN_BAD"] = c.bad_signature_refused
+        total = c.unsigned_refused + c.bad_signature_refused
+        if total == self._signing_reported or now_s < self._signing_notice_due:
+            return
+        self._signing_reported = total
+        self._signing_notice_due = now_s + 1.0
+        c.signing_notices += 1
+        # STATUSTEXT holds 50 characters: "Signing: ignored 12 unsigned, 3 bad; last sys 200"
+        text = f"Signing: ignored {c.unsigned_refused} unsigned, {c.bad_signature_refused} bad"
+        if security.last_refused_system is not None:
+            text += f"; last sys {security.last_refused_system}"
+        self._outbox.append(self._text(mav.MAV_SEVERITY_WARNING, text))
 
     def set_mode(self, mode: pk.Px4Mode, now_s: float) -> None:
         """Switch mode as a pilot or the failsafe would (no checks): OFFBOARD, HOLD,
@@ -1498,21 +1551,29 @@ def run_vehicle(
     on_ready: Callable[[SimulatedPX4], None] | None = None,
     calls: Callable[[SimulatedPX4, float], None] | None = None,
     on_message: Callable[[Message, float], None] | None = None,
+    signing: LinkSigning | None = None,
+    security: LinkSecurity | None = None,
 ) -> tuple[SimulatedPX4, LinkStats]:
     """Run a simulated vehicle on a MAVLink link until duration_s (s) passes or should_stop().
 
     url: pymavlink connection string (``udpout:127.0.0.1:14540`` sends to a listening client).
     clock: monotonic time source, s.  on_ready: called once with the state machine.
     calls: called every loop turn with (vehicle, now_s), for tests that play a pilot.
-    on_message: called with every received message and its arrival time (s), a tap for logs.
+    on_message: called with every received message and its arrival time (s), a tap for logs
+        (only the messages the vehicle takes: with signing, those with a good signature).
+    signing: sign what the vehicle sends and ignore every received frame without a good
+        signature (counted in security and by the vehicle, reported in STATUSTEXT).
+    security: the link's refusal counters (a new :class:`LinkSecurity` by default).
     Returns the state machine and the link's statistics.
     """
-    conn = open_link(url, config.system_id, mav.MAV_COMP_ID_AUTOPILOT1)
+    sec = security if security is not None else LinkSecurity()
+    conn = open_link(url, config.system_id, mav.MAV_COMP_ID_AUTOPILOT1, signing=signing,
+                     security=sec)  # fmt: skip
     stats = LinkStats()
     cpu0 = time.thread_time()
     start = clock()
     px4 = SimulatedPX4(config, start)
-    out = Outbox(config.system_id, mav.MAV_COMP_ID_AUTOPILOT1, conn.write)
+    out = Outbox(config.system_id, mav.MAV_COMP_ID_AUTOPILOT1, conn.write, signing)
     if on_ready is not None:
         on_ready(px4)
     period = 1.0 / config.physics_rate_hz
@@ -1529,6 +1590,8 @@ def run_vehicle(
                     on_message(m, t)
                 out.send(px4.handle(m, t))
             now = clock()
+            if signing is not None:
+                px4.note_link(sec, now)
             if calls is not None:
                 calls(px4, now)
             out.send(px4.tick(now))

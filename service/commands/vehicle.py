@@ -1,6 +1,7 @@
 """``fleet vehicle``: a simulated PX4 multirotor on a MAVLink 2 link.
 
-Exit status: 0 after ``--duration-s`` or on SIGTERM / Ctrl-C, 2 on bad input.
+Exit status: 0 after ``--duration-s`` or on SIGTERM / Ctrl-C (or once ``--write-signing-key``
+wrote its key), 2 on bad input.
 """
 
 from __future__ import annotations
@@ -93,6 +94,13 @@ def register(sub: argparse._SubParsersAction) -> None:
             "position controller commands is limited to --max-speed-xy / --max-climb /\n"
             "--max-descent (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/DN).\n"
             "\n"
+            "MAVLink 2 signing (docs/mavlink.md, 'Signing'): with --signing-key KEYFILE the\n"
+            "vehicle signs what it sends and ignores every frame without a good signature\n"
+            "(commands, setpoints, anything: counted in SIM_SIGN_UNSIG / SIM_SIGN_BAD and\n"
+            "reported in STATUSTEXT, at most once a second).  Without one any peer that\n"
+            "reaches the link can arm it, switch its mode and fly it (a warning says so).\n"
+            "--write-signing-key PATH makes a new key file (64 hex characters, mode 0600).\n"
+            "\n"
             "The local frame's origin is --home (on the ground, z = 0); --start places the\n"
             "vehicle in it.  See docs/mavlink.md."
         ),
@@ -103,14 +111,32 @@ def register(sub: argparse._SubParsersAction) -> None:
             "      QGroundControl, or a fleet bridge)\n"
             "  fleet vehicle --mavlink udpout:127.0.0.1:14541 --sysid 2 --start 4,0,0 \\\n"
             "      --mass-kg 1.2 --max-thrust-N 30\n"
+            "  fleet vehicle --write-signing-key uav1.key\n"
+            "      a new signing key (then --signing-key uav1.key here and on fleet bridge)\n"
         ),
     )
     p.add_argument(
         "--mavlink",
-        required=True,
+        default=None,
         metavar="URL",
         help="pymavlink connection string, e.g. udpout:127.0.0.1:14540 (send to a "
-        "listening client), udpin:0.0.0.0:14550 (listen), tcp:HOST:PORT",
+        "listening client), udpin:0.0.0.0:14550 (listen), tcp:HOST:PORT (required, but for "
+        "--write-signing-key)",
+    )
+    p.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="KEYFILE",
+        help="MAVLink 2 signing key file (64 hex characters or 32 raw bytes, mode 0600; the "
+        "same as the bridge's): sign what the vehicle sends, ignore every unsigned or badly "
+        "signed frame (default: unsigned, any peer may command the vehicle)",
+    )
+    p.add_argument(
+        "--write-signing-key",
+        default=None,
+        metavar="PATH",
+        help="write a new random signing key to PATH (a new file, mode 0600, 64 hex "
+        "characters) and exit; PATH is never overwritten",
     )
     p.add_argument(
         "--sysid",
@@ -467,10 +493,39 @@ def _config(args: argparse.Namespace) -> VehicleConfig:
 
 def cmd_vehicle(args: argparse.Namespace) -> int:
     """Run ``fleet vehicle``."""
+    from firmware_sim.mavlink.signing import (
+        LinkSigning,
+        SigningKeyError,
+        load_signing_key,
+        write_signing_key,
+    )
     from firmware_sim.mavlink.vehicle import SimulatedPX4, run_vehicle
     from firmware_sim.vehicles import VehicleConfigError
 
+    if args.write_signing_key is not None:
+        try:
+            key = write_signing_key(args.write_signing_key)
+        except SigningKeyError as exc:
+            print(f"fleet vehicle: {exc}", file=sys.stderr)
+            return EXIT_BAD_INPUT
+        print(
+            f"fleet vehicle: wrote a new signing key to {args.write_signing_key} (mode 0600, "
+            f"fingerprint {LinkSigning(key).fingerprint}); give it to fleet vehicle and fleet "
+            "bridge with --signing-key, and to the autopilot (docs/mavlink.md, 'Signing')",
+            file=sys.stderr,
+        )
+        return EXIT_OK
+    if args.mavlink is None:
+        print(
+            "fleet vehicle: --mavlink: required (e.g. udpout:127.0.0.1:14540), but with "
+            "--write-signing-key",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    signing = None
     try:
+        if args.signing_key is not None:
+            signing = LinkSigning(load_signing_key(args.signing_key))
         config = _config(args)
         SimulatedPX4(config, 0.0)  # builds the model: checks mass and thrust limits
     except VehicleConfigError as exc:
@@ -479,9 +534,17 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return EXIT_BAD_INPUT
-    except ValueError as exc:
+    except ValueError as exc:  # SigningKeyError too
         print(f"fleet vehicle: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if signing is None:
+        print(
+            "fleet vehicle: WARNING: no --signing-key: MAVLink is unsigned, so any peer that "
+            "reaches this link can arm the vehicle, change its mode and fly it; give "
+            "--signing-key KEYFILE (fleet vehicle --write-signing-key PATH makes one)",
+            file=sys.stderr,
+            flush=True,
+        )
 
     stop = threading.Event()
 
@@ -500,7 +563,8 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
                 f"{config.controller}; home "
                 f"{config.home.lat_deg},{config.home.lon_deg},{config.home.alt_m}; speed limits "
                 f"{lim.xy_mps:g} / {lim.up_mps:g} / {lim.down_mps:g} m/s; geofence "
-                f"{'on' if px4.geofence.active else 'off'}",
+                f"{'on' if px4.geofence.active else 'off'}; signing "
+                f"{'on, key ' + signing.fingerprint if signing is not None else 'OFF'}",
                 file=sys.stderr,
                 flush=True,
             )
@@ -512,6 +576,7 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
             duration_s=args.duration_s,
             should_stop=stop.is_set,
             on_ready=ready,
+            signing=signing,
         )
     except KeyboardInterrupt:
         return EXIT_OK
@@ -527,7 +592,19 @@ def cmd_vehicle(args: argparse.Namespace) -> int:
             f"flown, {c.setpoints_dropped} dropped, {c.setpoints_refused} refused as unsafe"
             f"{' (last: ' + c.last_refusal_reason + ')' if c.setpoints_refused else ''}; "
             f"geofence breaches {c.fence_breaches}; offboard losses {c.offboard_losses}; "
-            f"CPU {stats.cpu_s:.2f} s",
+            f"{_signing_summary(px4, signing is not None)}; CPU {stats.cpu_s:.2f} s",
             file=sys.stderr,
         )
     return EXIT_OK
+
+
+def _signing_summary(px4: object, signed: bool) -> str:
+    """``signing on: ignored N unsigned, M badly signed frames (last: ...)`` or ``unsigned``."""
+    if not signed:
+        return "unsigned"
+    c = px4.counters  # type: ignore[attr-defined]
+    last = f" (last: {c.last_signing_refusal})" if c.last_signing_refusal else ""
+    return (
+        f"signing on: ignored {c.unsigned_refused} unsigned and {c.bad_signature_refused} badly "
+        f"signed or replayed frames{last}"
+    )

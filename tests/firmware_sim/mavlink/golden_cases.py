@@ -110,4 +110,8 @@ CASES: dict[str, tuple[pk.LinkHeader, Callable[[], pk.Message]]] = {
     ),
     "param_request_read": (CLIENT, lambda: pk.build_param_request_read(1, 1, "COM_OF_LOSS_T")),
     "param_request_list": (CLIENT, lambda: pk.build_param_request_list(1, 1)),
+    "setup_signing": (
+        CLIENT,
+        lambda: pk.build_setup_signing(1, 1, bytes(range(32)), 0x0A0B0C0D),
+    ),
 }

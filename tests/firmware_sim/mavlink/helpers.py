@@ -6,6 +6,8 @@ import threading
 from collections.abc import Callable
 
 from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.link import LinkSecurity
+from firmware_sim.mavlink.signing import LinkSigning
 from firmware_sim.mavlink.vehicle import SimulatedPX4, VehicleConfig, run_vehicle
 
 
@@ -22,11 +24,15 @@ class VehicleThread:
         *,
         max_s: float = 30.0,
         calls: Callable[[SimulatedPX4, float], None] | None = None,
+        signing: LinkSigning | None = None,
+        security: LinkSecurity | None = None,
     ) -> None:
         self.url = f"udpout:127.0.0.1:{port}"
         self.config = config or VehicleConfig()
         self.max_s = max_s
         self.calls = calls
+        self.signing = signing
+        self.security = security
         self.received: list[tuple[float, pk.Message]] = []
         self.px4: SimulatedPX4 | None = None
         self._stop = threading.Event()
@@ -44,6 +50,8 @@ class VehicleThread:
                 on_ready=self._on_ready,
                 calls=self.calls,
                 on_message=lambda m, t: self.received.append((t, m)),
+                signing=self.signing,
+                security=self.security,
             )
         except BaseException as exc:  # reported by the test through .error
             self.error = exc

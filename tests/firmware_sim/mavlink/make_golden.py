@@ -20,3 +20,11 @@ from tests.firmware_sim.mavlink.golden_cases import CASES  # noqa: E402
 for name, (header, build) in CASES.items():
     (here / "golden" / f"{name}.hex").write_text(pk.encode(build(), header).hex() + "\n")
     print(name)
+
+# the signed frame of test_mavlink_signing.py: a heartbeat signed with key 0..31, link 1
+from firmware_sim.mavlink.signing import sign_frame  # noqa: E402
+
+frame = pk.encode(pk.build_heartbeat_companion(), pk.LinkHeader(245, 191, 3))
+signed = sign_frame(frame, bytes(range(32)), 1, 0x0000_1234_5678)
+(here / "golden_signing" / "heartbeat_signed.hex").write_text(signed.hex() + "\n")
+print("golden_signing/heartbeat_signed")
