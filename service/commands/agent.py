@@ -252,7 +252,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return time.time() + skew
 
     stop = common.stop_on_signals()
-    session = common.open_fleet_session("fleet agent", router, args.connect_timeout_s)
+    session = common.open_fleet_session("fleet agent", router, args.connect_timeout_s, args=args)
     if session is None:
         return 3
     try:

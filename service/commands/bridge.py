@@ -151,6 +151,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="ENDPOINT",
         help=f"Zenoh router endpoint (repeatable; default {common.DEFAULT_ROUTER})",
     )
+    common.add_identity_flags(p)
     p.add_argument(
         "--public-key",
         required=True,
@@ -409,7 +410,9 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         )
     stop = common.stop_on_signals()
     cpu0 = time.process_time()
-    session = common.open_fleet_session("fleet bridge", router, args.connect_timeout_s)
+    session = common.open_fleet_session(
+        "fleet bridge", router, args.connect_timeout_s, args=args
+    )
     if session is None:
         return EXIT_NO_ROUTER
     try:

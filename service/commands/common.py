@@ -21,8 +21,11 @@ if TYPE_CHECKING:
     from service.errors import FleetError
     from service.schemas.plan import PlanDocument
 
-DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
-"""The Zenoh router endpoint a fleet process connects to (or listens on) unless told otherwise."""
+DEFAULT_ROUTER = "tls/127.0.0.1:7447"
+"""The Zenoh router endpoint a fleet process connects to (or listens on) unless told otherwise:
+the fleet's bus is mutual TLS by default."""
+INSECURE_ROUTER = "tcp/127.0.0.1:7447"
+"""The default endpoint with ``--insecure-zenoh`` (plain TCP, loopback only)."""
 
 LOG_LEVELS = ("critical", "error", "warning", "info", "debug")
 """The values ``--log-level`` accepts."""
@@ -51,12 +54,62 @@ def add_link_flags(parser: argparse.ArgumentParser) -> None:
         default=10.0,
         help="keep retrying the router for this long, s (default 10)",
     )
+    add_identity_flags(parser)
     add_log_level_flag(parser)
 
 
+def add_identity_flags(parser: argparse.ArgumentParser) -> None:
+    """Add ``--zenoh-credentials`` and ``--insecure-zenoh`` (how a client proves who it is to
+    the fleet's router); :func:`zenoh_credentials` reads them."""
+    parser.add_argument(
+        "--zenoh-credentials",
+        default=None,
+        metavar="DIR",
+        help="this process's fleet identity: the directory 'fleet enroll' wrote (ca.pem, "
+        "cert.pem, key.pem) [FLEET_ZENOH_CREDENTIALS]; required unless --insecure-zenoh",
+    )
+    parser.add_argument(
+        "--insecure-zenoh",
+        action="store_true",
+        help=f"plain TCP without authentication, for development on loopback only (default "
+        f"router then {INSECURE_ROUTER}); prints a warning",
+    )
+
+
 def router_endpoints(args: argparse.Namespace) -> list[str]:
-    """The ``--router`` endpoints given, or the default router."""
-    return list(args.router) if args.router else [DEFAULT_ROUTER]
+    """The ``--router`` endpoints given, or the default router (TLS, or plain TCP with
+    ``--insecure-zenoh``)."""
+    if args.router:
+        return list(args.router)
+    return [INSECURE_ROUTER if getattr(args, "insecure_zenoh", False) else DEFAULT_ROUTER]
+
+
+def zenoh_credentials(args: argparse.Namespace) -> Any | None:
+    """The :class:`firmware_sim.zenoh_tls.ZenohCredentials` of ``--zenoh-credentials`` (or
+    ``FLEET_ZENOH_CREDENTIALS``), or None with ``--insecure-zenoh``.
+
+    Raises :class:`firmware_sim.zenoh_tls.CredentialsError` (a ValueError) naming the fix when
+    neither is given, or both.
+    """
+    import os
+
+    from firmware_sim.zenoh_tls import CredentialsError, ZenohCredentials
+
+    given = getattr(args, "zenoh_credentials", None) or os.environ.get("FLEET_ZENOH_CREDENTIALS")
+    if getattr(args, "insecure_zenoh", False):
+        if getattr(args, "zenoh_credentials", None):
+            raise CredentialsError(
+                "--insecure-zenoh and --zenoh-credentials: give one (credentials for the "
+                "fleet's TLS bus, or --insecure-zenoh for a development bus on loopback)"
+            )
+        return None
+    if not given:
+        raise CredentialsError(
+            "--zenoh-credentials: the fleet's Zenoh bus is authenticated; pass the directory "
+            "'fleet enroll' wrote for this process (on the server: fleet enroll agent a03), or "
+            "--insecure-zenoh for a development bus on loopback"
+        )
+    return ZenohCredentials.from_dir(given)
 
 
 def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
@@ -112,13 +165,24 @@ def stop_on_signals() -> threading.Event:
     return stop
 
 
-def open_fleet_session(command: str, router: list[str], connect_timeout_s: float) -> Any | None:
+def open_fleet_session(
+    command: str, router: list[str], connect_timeout_s: float, *, args: argparse.Namespace
+) -> Any | None:
     """A Zenoh client session on the first reachable router (retried for connect_timeout_s,
-    s), or None after printing why on stderr as ``command`` (e.g. ``fleet agent``)."""
+    s) with the identity of args (:func:`zenoh_credentials`), or None after printing why on
+    stderr as ``command`` (e.g. ``fleet agent``).  With ``--insecure-zenoh`` it warns first."""
     from firmware_sim import zlink
+    from firmware_sim.zenoh_tls import INSECURE_WARNING, CredentialsError
 
     try:
-        return zlink.open_client(router, retry_for_s=connect_timeout_s)
+        credentials = zenoh_credentials(args)
+    except CredentialsError as exc:
+        print(f"{command}: {exc}", file=sys.stderr)
+        return None
+    if credentials is None:
+        print(f"{command}: WARNING: {INSECURE_WARNING}", file=sys.stderr, flush=True)
+    try:
+        return zlink.open_client(router, credentials=credentials, retry_for_s=connect_timeout_s)
     except zlink.LinkError as exc:
         print(f"{command}: {exc}", file=sys.stderr)
         return None

@@ -83,7 +83,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         print(f"fleet monitor: {exc}", file=sys.stderr)
         return 2
     stop = common.stop_on_signals()
-    session = common.open_fleet_session("fleet monitor", router, args.connect_timeout_s)
+    session = common.open_fleet_session("fleet monitor", router, args.connect_timeout_s, args=args)
     if session is None:
         return 3
     try:
