@@ -117,6 +117,7 @@ class MavlinkDemo:
                 "--index", str(i), "--plan", str(self.run.data_dir / "demo-plan.json"),
                 "--router", self.run.endpoint, "--public-key", str(self.run.public_key_path),
                 "--fleet", self.run.fleet, "--log-level", self.log_level,
+                *self.run.zenoh_args([f"a{i:02d}"]),
             ]  # fmt: skip
             b = subprocess.Popen(bridge, stdout=out, stderr=out)
             v = subprocess.Popen(vehicle, stdout=out, stderr=out)
@@ -162,8 +163,8 @@ def fly(
     say = say or (lambda text: None)
     assert run.plan is not None
     fleet = MavlinkDemo(run)
-    watch = AliveWatch(run.endpoint, run.fleet)
-    settle = SettleWatch(run.endpoint, run.fleet)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
+    settle = SettleWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
     try:
         fleet.spawn()
         n = run.n_agents()
