@@ -200,7 +200,13 @@ def cmd_demo_mavlink(args: argparse.Namespace) -> int:
     is in the goal box, 1 otherwise, 2 when a step failed."""
 
     def new_run(data_dir: Path) -> DemoRun:
-        return DemoRun(_scenario(args), data_dir, fleet=args.fleet, quiet=True)
+        return DemoRun(
+            _scenario(args),
+            data_dir,
+            fleet=args.fleet,
+            quiet=True,
+            secure=not getattr(args, "insecure_zenoh", False),
+        )
 
     def fly_run(run: DemoRun, say: Say) -> dict[str, Any]:
         return fly(run, lead_s=args.lead_s, spawn_timeout_s=args.spawn_timeout_s, say=say)
