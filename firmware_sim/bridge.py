@@ -85,8 +85,24 @@ OFFBOARD by someone else beyond the client's re-engagements is left alone (never
 the restarts are used up the bridge stops (its liveliness token goes, the checker reports the
 agent vanished).  Every change is logged and kept in :attr:`BridgeRunner.history`.
 
+Sanity (issue 15, item 5): with the plan's domain known (``domain``: ``fleet bridge --plan``
+reads it from the scenario), a setpoint outside it is never streamed: the vehicle is held at the
+last setpoint streamed inside it (zero velocity and acceleration), for the rest of that map
+version, and each one held is counted (:class:`SanityCounters`).  Holding in OFFBOARD, not
+stopping the stream, keeps PX4 under the bridge's command: a stopped stream is PX4's
+offboard-loss failsafe after COM_OF_LOSS_T, whose action (COM_OBL_RC_ACT: position, hold, land
+or return) is whatever that vehicle is set to, and a return flies through the fleet's airspace.
+Telemetry is relayed only when finite, within the domain plus ``telemetry_margin_m`` and with
+a thrust within :data:`THRUST_SANITY_FACTOR` times the plan's limit; other samples are dropped
+and counted, never clamped.
+
+The link (issue 15, item 4): on a ``udpin:`` URL the bridge talks only to the peer it pinned,
+the first to send a HEARTBEAT from the configured system (signed with the key, when one is
+given: :class:`firmware_sim.mavlink.link.PinnedUdpLink`); with a key every frame sent is signed
+and every frame without a good signature is dropped and counted.
+
 :class:`BridgeCore` is the logic without I/O (tests drive it with a fake clock);
-:func:`run_bridge` is the link loop (MAVLink link, Zenoh publisher and token).
+:class:`BridgeRunner` is the link loop (MAVLink link, Zenoh publisher and token).
 """
 
 from __future__ import annotations
@@ -105,7 +121,7 @@ from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock
 from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import ned_to_enu
-from firmware_sim.mavlink.link import Outbox, open_link, wait_readable
+from firmware_sim.mavlink.link import LinkSecurity, Outbox, open_link, wait_readable
 from firmware_sim.mavlink.offboard import (
     ClientState,
     ClientStatus,
@@ -113,6 +129,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     VehicleTelemetry,
 )
+from firmware_sim.mavlink.signing import LinkSigning
 from firmware_sim.mavlink.timesync import LinkClock, LinkClockCounters, VehicleClockFit
 from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.vehicle_profile import controller_limit_problems
@@ -137,8 +154,109 @@ EXIT_VEHICLE_FAILED = 4
 """The vehicle could not be flown within the retry bounds."""
 
 
+THRUST_SANITY_FACTOR = 2.0
+"""A relayed sample's thrust is at most this many times the plan's thrust limit, 1."""
+
+DEFAULT_TELEMETRY_MARGIN_M = 50.0
+"""A relayed sample's position is at most this far outside the plan's domain, m."""
+
+
 class BridgeConfigError(ValueError):
     """A bridge option is invalid; the message names it and the fix."""
+
+
+@dataclass(frozen=True)
+class PlanDomain:
+    """The plan's domain in its frame: a polygon in x, y (m, ENU, at least 3 vertices in
+    order) and, when given, a z range (m, low <= high)."""
+
+    polygon: tuple[tuple[float, float], ...]
+    """Vertices (x, y), m."""
+    z_range: tuple[float, float] | None = None
+    """(low, high) of z, m; None: z unbounded."""
+
+    def __post_init__(self) -> None:
+        try:
+            poly = tuple((float(x), float(y)) for x, y in self.polygon)
+        except (TypeError, ValueError):
+            raise BridgeConfigError(
+                f"domain.polygon: expected (x, y) pairs in metres, got {self.polygon!r}"
+            ) from None
+        if len(poly) < 3 or not all(math.isfinite(c) for v in poly for c in v):
+            raise BridgeConfigError(
+                f"domain.polygon: expected at least 3 finite (x, y) vertices, got {poly!r}"
+            )
+        object.__setattr__(self, "polygon", poly)
+        if self.z_range is not None:
+            lo, hi = (float(v) for v in self.z_range)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                raise BridgeConfigError(
+                    f"domain.z_range: expected finite low <= high (m), got {self.z_range!r}"
+                )
+            object.__setattr__(self, "z_range", (lo, hi))
+
+    def distance_outside(self, p: Sequence[float]) -> float:
+        """How far a point (m, ENU, length 3) is outside the domain, m (0 inside or on its
+        boundary; inf for a non-finite point)."""
+        x, y, z = (float(c) for c in p)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            return math.inf
+        dxy = 0.0 if _inside(self.polygon, x, y) else _edge_distance(self.polygon, x, y)
+        dz = 0.0
+        if self.z_range is not None:
+            dz = max(self.z_range[0] - z, z - self.z_range[1], 0.0)
+        return math.hypot(dxy, dz)
+
+
+def _inside(poly: Sequence[tuple[float, float]], x: float, y: float) -> bool:
+    """Even-odd rule; a point on an edge counts as inside."""
+    if _edge_distance(poly, x, y) <= 1e-9:
+        return True
+    inside = False
+    n = len(poly)
+    for i in range(n):
+        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % n]
+        if (y0 > y) != (y1 > y) and x < x0 + (y - y0) * (x1 - x0) / (y1 - y0):
+            inside = not inside
+    return inside
+
+
+def _edge_distance(poly: Sequence[tuple[float, float]], x: float, y: float) -> float:
+    """The distance from (x, y) to the polygon's boundary, m."""
+    best = math.inf
+    n = len(poly)
+    for i in range(n):
+        (x0, y0), (x1, y1) = poly[i], poly[(i + 1) % n]
+        dx, dy = x1 - x0, y1 - y0
+        L2 = dx * dx + dy * dy
+        u = 0.0 if L2 == 0 else min(max(((x - x0) * dx + (y - y0) * dy) / L2, 0.0), 1.0)
+        best = min(best, math.hypot(x - (x0 + u * dx), y - (y0 + u * dy)))
+    return best
+
+
+@dataclass
+class SanityCounters:
+    """What the bridge refused to stream or relay (mutable; in :class:`BridgeStats`)."""
+
+    setpoints_held: int = 0
+    """Setpoints outside the plan's domain (or non-finite) replaced by a hold."""
+    hold_episodes: int = 0
+    """Map versions whose setpoints left the domain (each held from then on)."""
+    last_held: str = ""
+    """The last setpoint held, in words."""
+    samples_nonfinite: int = 0
+    """Telemetry samples dropped for a NaN or infinite position, velocity or thrust."""
+    samples_outside: int = 0
+    """Samples dropped for a position beyond the domain plus the margin."""
+    samples_thrust: int = 0
+    """Samples dropped for a thrust beyond :data:`THRUST_SANITY_FACTOR` times the limit."""
+    last_dropped: str = ""
+    """The last sample dropped, in words."""
+
+    @property
+    def samples_dropped(self) -> int:
+        """Samples dropped for any reason."""
+        return self.samples_nonfinite + self.samples_outside + self.samples_thrust
 
 
 def _vec3(values: Sequence[float], what: str) -> Vector3:
@@ -198,6 +316,15 @@ class BridgeConfig:
     start_position: Vector3 | None = None
     """The agent's first setpoint (the map's t = 0), m, ENU, plan frame, when known before the
     map arrives (``fleet bridge --plan``); None: the reference position until a map says."""
+    domain: PlanDomain | None = None
+    """The plan's domain (plan frame): setpoints outside it are never streamed, telemetry
+    beyond it plus ``telemetry_margin_m`` is not relayed.  None: unknown (not checked)."""
+    telemetry_margin_m: float = DEFAULT_TELEMETRY_MARGIN_M
+    """How far outside the domain a relayed position may be, m (>= 0)."""
+    thrust_limit_N: float | None = None
+    """The plan's thrust limit, N (> 0): a sample whose thrust is above
+    :data:`THRUST_SANITY_FACTOR` times it is not relayed; None: the airframe's maximum
+    (``offboard.max_thrust_N``) if known, else unchecked."""
     controller_needs: tuple[tuple[str, float], ...] = ()
     """The plan's proven peaks the vehicle's controller must allow, as (PX4 parameter, peak in
     its unit): :data:`firmware_sim.vehicle_profile.CONTROLLER_LIMIT_PARAMS` (``fleet bridge
@@ -246,6 +373,26 @@ class BridgeConfig:
             object.__setattr__(self, "start_position", _vec3(self.start_position, "start_position"))
         if self.offboard.rate_hz != self.rate_hz:
             object.__setattr__(self, "offboard", replace(self.offboard, rate_hz=self.rate_hz))
+        if not (math.isfinite(self.telemetry_margin_m) and self.telemetry_margin_m >= 0):
+            raise BridgeConfigError(
+                f"telemetry_margin_m: must be a finite number >= 0 (m), got "
+                f"{self.telemetry_margin_m}"
+            )
+        if self.thrust_limit_N is not None and not (
+            math.isfinite(self.thrust_limit_N) and self.thrust_limit_N > 0
+        ):
+            raise BridgeConfigError(
+                f"thrust_limit_N: must be a finite number > 0 (N), got {self.thrust_limit_N}"
+            )
+
+    @property
+    def sanity_thrust_N(self) -> float | None:
+        """The largest thrust relayed, N: :data:`THRUST_SANITY_FACTOR` times the plan's limit
+        (or the airframe's maximum), None when neither is known."""
+        limit = (
+            self.thrust_limit_N if self.thrust_limit_N is not None else (self.offboard.max_thrust_N)
+        )
+        return None if limit is None else THRUST_SANITY_FACTOR * limit
 
 
 # -- pure helpers ----------------------------------------------------------------------------------
@@ -395,6 +542,12 @@ class BridgeCore:
         self.landing_of: tuple[str, int] | None = None
         """(mission, plan version) whose map's end the autopilot is landing (LAND accepted),
         None before: from then on telemetry says ``landing``, then ``landed``."""
+        self.sanity = SanityCounters()
+        """Setpoints held and samples dropped (module doc, "Sanity")."""
+        self._last_good: Vector3 | None = None
+        self._held_for: tuple[str, int] | None = None
+        self._held_at: Vector3 | None = None
+        self._holding = False
         self._set_start(self.start_point)
 
     def _set_start(self, p: Vector3) -> None:
@@ -598,7 +751,53 @@ class BridgeCore:
             # not active yet: the setpoints only prime the stream; hold where the vehicle is
             pos = self.vehicle_position or self.reference
             sp = (pos, _ZERO, _ZERO)
+            sp = self._within_domain(sp, None, in_place=True)
+        else:
+            sp = self._within_domain(sp, vm)
         return plan_to_local(sp[0], self.origin), sp[1], sp[2]
+
+    def _within_domain(
+        self, sp: Setpoint, vm: VerifiedMap | None, *, in_place: bool = False
+    ) -> Setpoint:
+        """sp when it is finite and inside the plan's domain; else a hold at the last setpoint
+        streamed inside it (where the vehicle is, before one), counted; nothing is clamped.
+
+        A map's setpoint (or the approach's) outside the domain holds the vehicle for the rest
+        of that map version (vm).  in_place: sp holds the vehicle where it is (priming the
+        stream before it is engaged): it does not move the vehicle, so only a non-finite one is
+        refused.
+        """
+        c = self.config
+        key = None if vm is None else (vm.mission_id, vm.plan_version)
+        finite = all(math.isfinite(x) for part in sp for x in part)
+        latched = key is not None and self._held_for == key
+        if not latched:
+            outside = (
+                not in_place
+                and finite
+                and c.domain is not None
+                and c.domain.distance_outside(sp[0]) > 1e-6
+            )
+            if finite and not outside:
+                if not in_place:
+                    self._last_good = sp[0]
+                self._holding = False
+                return sp
+        s = self.sanity
+        s.setpoints_held += 1
+        if not self._holding or self._held_at is None:
+            self._holding = True
+            self._held_at = self._last_good or self.vehicle_position or self.reference
+            self._held_for = key
+            s.hold_episodes += 1
+            what = "not finite" if not finite else "outside the plan's domain"
+            mission = "no map" if key is None else f"mission {key[0]} v{key[1]}"
+            s.last_held = (
+                f"setpoint {_fmt(sp[0])} (plan frame, {mission}) is {what}; holding at "
+                f"{_fmt(self._held_at)}"
+            )
+            log.warning("%s: %s%s", c.agent_id, s.last_held, "" if key is None else " for this map")
+        return self._held_at, _ZERO, _ZERO
 
     def engaged(self, now_s: float, vm: VerifiedMap | None = None) -> None:
         """The client became active at now_s (s, the server's clock): at the first engagement
@@ -713,6 +912,30 @@ class BridgeCore:
         t_sample_s: when the vehicle took it, s since the epoch (bridge clock).
         thrust_enu: the commanded thrust vector, N, ENU, length 3 (None before one).
         """
+        s = self.sanity
+        c = self.config
+        values = (*vt.position, *vt.velocity, *(thrust_enu or ()))
+        if not all(math.isfinite(x) for x in values):
+            s.samples_nonfinite += 1
+            s.last_dropped = "a sample with a non-finite position, velocity or thrust"
+            return None
+        pos = local_to_plan(vt.position, self.origin)
+        if c.domain is not None:
+            out = c.domain.distance_outside(pos)
+            if out > c.telemetry_margin_m:
+                s.samples_outside += 1
+                s.last_dropped = (
+                    f"position {_fmt(pos)} (plan frame) is {out:.3g} m outside the domain "
+                    f"(margin {c.telemetry_margin_m:g} m)"
+                )
+                return None
+        limit = c.sanity_thrust_N
+        if thrust_enu is not None and limit is not None:
+            thrust = math.sqrt(sum(x * x for x in thrust_enu))
+            if thrust > limit:
+                s.samples_thrust += 1
+                s.last_dropped = f"thrust {thrust:.4g} N is above {limit:.4g} N"
+                return None
         self._learn_ground(vt)
         pos = local_to_plan(vt.position, self.origin)
         self.vehicle_position = pos
@@ -813,6 +1036,10 @@ class BridgeStats:
     """How the landing went, in words ("" when none was asked for)."""
     max_thrust: str = ""
     """Where the maximum thrust behind the relayed thrust came from, in words."""
+    sanity: SanityCounters = field(default_factory=SanityCounters)
+    """Setpoints held outside the domain, samples dropped (the core's counters)."""
+    link: LinkSecurity = field(default_factory=LinkSecurity)
+    """The MAVLink link's pinning and signing counters."""
 
 
 class BridgeRunner:
@@ -828,6 +1055,8 @@ class BridgeRunner:
     on_status: called with each client status change.
     clock_sync: the clock offset estimate (default: a :class:`firmware_sim.zlink.ClockSync` on
         session, reading clock; :meth:`run` starts and closes it).
+    signing: the link's MAVLink 2 signing (sign what is sent, take only frames with a good
+        signature, pin only an authenticated peer); None: unsigned.
     """
 
     def __init__(
@@ -840,8 +1069,10 @@ class BridgeRunner:
         clock: Callable[[], float] = time.time,
         on_status: Callable[[ClientStatus], None] | None = None,
         clock_sync: ClockSync | None = None,
+        signing: LinkSigning | None = None,
     ) -> None:
         self.session = session
+        self.signing = signing
         self.fleet = wire.check_name(fleet, "fleet")
         self.config = config
         self.core = BridgeCore(config)
@@ -851,6 +1082,7 @@ class BridgeRunner:
         self.clock = clock
         self.on_status = on_status
         self.stats = BridgeStats()
+        self.stats.sanity = self.core.sanity
         self.history: list[ClientStatus] = []
         """Every status of every client, in order."""
         self.client: OffboardClient | None = None
@@ -1033,8 +1265,16 @@ class BridgeRunner:
         token: Any = None
         cpu0 = time.thread_time()
         start = self.clock()
-        conn = open_link(url, oc.system_id, oc.component_id)
-        out = Outbox(oc.system_id, oc.component_id, conn.write)
+        conn = open_link(
+            url,
+            oc.system_id,
+            oc.component_id,
+            signing=self.signing,
+            pin_system=oc.target_system,
+            security=self.stats.link,
+        )
+        self.stats.link.signed = self.signing is not None
+        out = Outbox(oc.system_id, oc.component_id, conn.write, self.signing)
         try:
             if self.session is not None:
                 self._pub = self.session.declare_publisher(

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 from service.commands import common
 
 if TYPE_CHECKING:  # imported at run time inside the command: pymavlink loads only when used
-    from firmware_sim.bridge import BridgeConfig, BridgeStats
+    from firmware_sim.bridge import BridgeConfig, BridgeStats, PlanDomain
     from service.schemas.plan import PlanDocument
 
 EXIT_BAD_INPUT = 2
@@ -55,6 +55,17 @@ bridge flies the certified stop plan_stop(map, t_expiry) to rest, then the strea
 the map's end (at_goal), after a stop's rest, on withdrawal (and on missed_start) the stream
 stops and the vehicle is put in HOLD: stale setpoints are never sent.
 
+
+Sanity: a setpoint outside the plan's domain (from --plan, or --domain) is never sent: the
+vehicle is held at the last setpoint sent inside it for the rest of that map, and it is counted.
+Telemetry is relayed only when finite, within the domain plus --telemetry-margin-m and with a
+thrust within 2x the plan's limit; other samples are dropped and counted (the last line says).
+
+The MAVLink link: on udpin the bridge pins its vehicle, the first peer to send a HEARTBEAT from
+--sysid (signed, with --signing-key), and from then on reads and sends only to it.  With
+--signing-key (the same key as the autopilot's) every frame sent is MAVLink 2 signed and every
+frame without a good signature is dropped and counted; without one anybody on the network can
+pose as the vehicle before it is pinned (a warning says so).
 
 Frames: the plan is ENU; --origin is the plan position of the vehicle's local-frame origin
 (its home), so plan = local + origin.  See docs/mavlink.md."""
@@ -252,6 +263,31 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="TEST AID: add this many seconds to the bridge's own clock (a skewed machine), to "
         "see it refused (default 0)",
     )
+    p.add_argument(
+        "--signing-key",
+        default=None,
+        metavar="KEYFILE",
+        help="MAVLink 2 signing key file shared with the autopilot (64 hex characters or 32 raw "
+        "bytes, mode 0600; fleet vehicle --write-signing-key PATH makes one): sign every frame, "
+        "take only frames with a good signature, pin only an authenticated vehicle (default: "
+        "unsigned, with a warning)",
+    )
+    p.add_argument(
+        "--domain",
+        default=None,
+        metavar="X0,X1,Y0,Y1[,Z0,Z1]",
+        help="the plan's domain as a box, m, plan frame, when --plan does not give it "
+        "(--reference): setpoints outside it are never sent (default: the --plan scenario's "
+        "domain; none: unchecked, with a warning)",
+    )
+    p.add_argument(
+        "--telemetry-margin-m",
+        type=float,
+        default=50.0,
+        metavar="M",
+        help="relay only telemetry within this distance of the plan's domain, m (default 50); "
+        "farther samples are dropped and counted",
+    )
     common.add_log_level_flag(p)
     p.add_argument(
         "--all-streams",
@@ -273,6 +309,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
     ground_z = args.ground_z_m
     budget = args.tracking_budget_m
     needs: tuple[tuple[str, float], ...] = ()
+    domain = None if args.domain is None else _domain_box(args.domain)
+    thrust_limit = None
     if args.reference is not None:
         if args.index is not None:
             raise ValueError("--reference and --index: give one of them, not both")
@@ -297,6 +335,11 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         if budget is None:
             budget = doc.scenario.limits.tracking_error_m
         needs = controller_needs(doc)
+        if domain is None:
+            domain = plan_domain(doc)
+        thrust_limit = doc.scenario.limits.max_thrust_N
+        if thrust_limit is None:
+            thrust_limit = _profile_max_thrust(doc)
     else:
         raise ValueError("give --reference X,Y,Z, or --index K with --plan PLAN")
     if args.duration_s is not None and not args.duration_s > 0:
@@ -305,6 +348,8 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         raise ValueError(f"--sysid: must be 1..255, got {args.sysid}")
     if not math.isfinite(args.clock_offset_s):
         raise ValueError(f"--clock-offset-s: must be finite, got {args.clock_offset_s}")
+    if not (math.isfinite(args.telemetry_margin_m) and args.telemetry_margin_m >= 0):
+        raise ValueError(f"--telemetry-margin-m: must be >= 0 m, got {args.telemetry_margin_m}")
     return BridgeConfig(
         agent_id=args.agent_id,
         reference_position=ref,
@@ -320,6 +365,9 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
         tracking_budget_m=0.0 if budget is None else float(budget),
         max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
         controller_needs=needs,
+        domain=domain,
+        telemetry_margin_m=args.telemetry_margin_m,
+        thrust_limit_N=None if thrust_limit is None else float(thrust_limit),
         offboard=OffboardConfig(
             limit_params=tuple(name for name, _peak in needs),
             quiet_unused=not args.all_streams,
@@ -330,6 +378,35 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             fallback_max_thrust_N=None if fallback_thrust is None else float(fallback_thrust),
         ),
     )
+
+
+def _domain_box(text: str) -> PlanDomain:
+    """--domain X0,X1,Y0,Y1[,Z0,Z1] as a :class:`firmware_sim.bridge.PlanDomain`."""
+    from firmware_sim.bridge import PlanDomain
+
+    try:
+        v = [float(x) for x in text.replace(" ", "").split(",")]
+    except ValueError:
+        v = []
+    if len(v) not in (4, 6) or not all(math.isfinite(x) for x in v):
+        raise ValueError(f"--domain: expected X0,X1,Y0,Y1 or X0,X1,Y0,Y1,Z0,Z1 (m), got {text!r}")
+    x0, x1, y0, y1 = min(v[0], v[1]), max(v[0], v[1]), min(v[2], v[3]), max(v[2], v[3])
+    if x0 == x1 or y0 == y1:
+        raise ValueError(f"--domain: the box must have an area (X0 != X1, Y0 != Y1), got {text!r}")
+    z = (min(v[4], v[5]), max(v[4], v[5])) if len(v) == 6 else None
+    return PlanDomain(((x0, y0), (x1, y0), (x1, y1), (x0, y1)), z)
+
+
+def plan_domain(doc: object) -> PlanDomain | None:
+    """The plan scenario's domain (polygon and z range, m, plan frame), or None without one."""
+    from firmware_sim.bridge import PlanDomain
+
+    domain = getattr(getattr(doc, "scenario", None), "domain", None)
+    if domain is None:
+        return None
+    polygon = tuple((float(p[0]), float(p[1])) for p in domain.polygon)
+    z = domain.z_range
+    return PlanDomain(polygon, None if z is None else (float(z[0]), float(z[1])))
 
 
 def controller_needs(doc: PlanDocument) -> tuple[tuple[str, float], ...]:
@@ -393,16 +470,34 @@ def cmd_bridge(args: argparse.Namespace) -> int:
     from firmware_sim import wire, zlink
     from firmware_sim.bridge import BridgeConfigError, BridgeRunner
     from firmware_sim.mavlink.offboard import OffboardConfigError
+    from firmware_sim.mavlink.signing import LinkSigning, load_signing_key
 
     log = logging.getLogger("continuum_fleet.bridge")
     router = common.router_endpoints(args)
+    signing = None
     try:
         config = _config(args)
         public_key = common.read_public_key(args.public_key)
         wire.check_name(args.fleet, "--fleet")
+        if args.signing_key is not None:
+            signing = LinkSigning(load_signing_key(args.signing_key))
     except (BridgeConfigError, OffboardConfigError, ValueError, OSError) as exc:
         print(f"fleet bridge: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    if signing is None:
+        log.warning(
+            "no --signing-key: MAVLink to the vehicle is unsigned; any peer on its network can "
+            "pose as system %d before the link pins the vehicle, and read and forge what is "
+            "sent; give --signing-key KEYFILE (the autopilot's key: docs/mavlink.md, 'Signing')",
+            config.offboard.target_system,
+        )
+    else:
+        log.info("MAVLink 2 signing on (key %s, link id %d)", signing.fingerprint, signing.link_id)
+    if config.domain is None:
+        log.warning(
+            "no domain (neither --plan's scenario nor --domain): setpoints and telemetry are not "
+            "checked against the plan's airspace"
+        )
     if config.offboard.max_thrust_N is None and config.offboard.fallback_max_thrust_N is None:
         log.warning(
             "no --max-thrust-N, no profile and no plan: thrust in the telemetry only once the "
@@ -410,9 +505,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         )
     stop = common.stop_on_signals()
     cpu0 = time.process_time()
-    session = common.open_fleet_session(
-        "fleet bridge", router, args.connect_timeout_s, args=args
-    )
+    session = common.open_fleet_session("fleet bridge", router, args.connect_timeout_s, args=args)
     if session is None:
         return EXIT_NO_ROUTER
     try:
@@ -425,7 +518,9 @@ def cmd_bridge(args: argparse.Namespace) -> int:
 
         if skew:
             log.warning("test aid: this bridge's clock is skewed by %+.3f s", skew)
-        runner = BridgeRunner(session, args.fleet, config, receiver, clock=bridge_clock)
+        runner = BridgeRunner(
+            session, args.fleet, config, receiver, clock=bridge_clock, signing=signing
+        )
 
         log.info(
             "bridge %s: vehicle %d on %s, reference %s, origin %s, %g Hz; fleet %s on %s, "
@@ -453,7 +548,7 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         f"{stats.clients} engagement(s), {stats.restarts} restart(s); CPU {stats.cpu_s:.2f} s in "
         f"the link loop, {time.process_time() - cpu0:.2f} s in all; "
         f"{len(stats.streams_stopped)} unused stream(s) stopped{_clock_summary(stats)}"
-        f"{_landing_summary(stats)}",
+        f"{_landing_summary(stats)}; {_sanity_summary(stats)}; link: {stats.link.summary()}",
         file=sys.stderr,
     )
     return stats.exit_status
@@ -479,3 +574,16 @@ def _clock_summary(stats: BridgeStats) -> str:
         f"; vehicle clock {rate}, +-{fit.uncertainty_s * 1000:.1f} ms; answered "
         f"{stats.link_clock.timesync_answered} TIMESYNC, {stats.link_clock.pings_answered} PING"
     )
+
+
+def _sanity_summary(stats: BridgeStats) -> str:
+    """``N setpoint(s) held outside the domain, M sample(s) dropped (...)`` for the last line."""
+    s = stats.sanity
+    text = (
+        f"{s.setpoints_held} setpoint(s) held outside the domain, {s.samples_dropped} "
+        f"sample(s) dropped ({s.samples_nonfinite} non-finite, {s.samples_outside} outside the "
+        f"domain, {s.samples_thrust} thrust)"
+    )
+    if s.last_dropped:
+        text += f", last dropped: {s.last_dropped}"
+    return text

@@ -236,6 +236,7 @@ def start_bridge(port: int, router: Router, key_file: Path, *extra: str) -> subp
         fleet("bridge", "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", "b00",
               "--reference", f"0,0,{ALT}", "--router", router.endpoint,
               "--public-key", str(key_file), "--fleet", FLEET, "--max-thrust-N", "15",
+              "--insecure-zenoh",
               "--tracking-budget-m", "0.05", "--duration-s", "60", "--log-level", "info",
               *extra),
         cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
