@@ -6,9 +6,15 @@ fly: at start it asks the fleet's queryable for the current map (so an agent tha
 restarts late gets it at once), then follows the map key expression.  Every envelope is checked
 before it is used, in this order: its outer layer (format, version 2), the Ed25519 signature
 over the body's bytes as received (under the fleet's public key), and only then the body
-itself, the fleet name, and a plan version strictly newer than the one held.  A refused
-envelope is logged and handed to ``on_reject`` (the agent loop publishes it in its telemetry);
-the map held so far stays.
+itself, the fleet name, the key it arrived on (the map key of the mission it names), and a
+plan version strictly newer than the one held and than any withdraw of its mission seen (held
+or not: a withdraw is final).  A map is adopted only while its validity window is current on
+the receiver's clock: one whose ``valid_until`` has passed is refused as ``expired``, one whose
+start lies more than :data:`MAX_START_AHEAD_S` ahead as ``too_early`` (a recorded map of an
+ended mission, replayed by a rogue queryable, is never flown).  A refused envelope is logged
+and handed to ``on_reject`` (the agent loop publishes it in its telemetry); the map held so far
+stays.  The query's replies are verified, then offered oldest version first, so that
+whichever order they arrive in the newest wins.
 
 A signed stop (:func:`firmware_sim.wire.build_stop_envelope`: pause or abort, (mission, version,
 t_h)) travels on the same key and queryable as maps and withdraws.  It is accepted only for the
@@ -59,6 +65,14 @@ DEFAULT_LEASE_MS = 1000
 long (Zenoh's default is 10 s; setting it on the router has no effect)."""
 
 log = logging.getLogger("continuum_fleet.zlink")
+
+MAX_START_AHEAD_S = 3600.0
+"""A map whose t = 0 lies more than this after now (the receiver's clock) is refused as
+``too_early``, s: the server starts a mission ``start_lead_s`` (3 s) ahead by default, and a
+map signed for an hour or more ahead is a recording or a mistake, not a mission to wait for."""
+
+WITHDRAWS_KEPT = 1024
+"""How many missions' withdraw versions a receiver remembers (the oldest are forgotten)."""
 
 
 class LinkError(ConnectionError):
@@ -210,8 +224,11 @@ class Rejection:
     plan_version: int | None
     """The plan version the refused envelope claims (unverified), when readable."""
     reason: str
-    """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version``, ``wrong_fleet``,
-    ``wrong_plan`` (a stop of a map not held) or ``malformed``."""
+    """``unsigned``, ``wrong_key``, ``bad_signature``, ``stale_version`` (not newer than the
+    version held, or than its mission's withdraw), ``wrong_fleet``, ``wrong_plan`` (a stop of a
+    map not held), ``misaddressed`` (on another mission's key), ``expired`` (a map whose
+    validity has ended), ``too_early`` (a map starting more than :data:`MAX_START_AHEAD_S`
+    ahead) or ``malformed``."""
     detail: str
     """Explanation for people."""
 
@@ -222,7 +239,9 @@ class MapReceiver:
     session: an open Zenoh session (client mode for agents).
     fleet: the fleet name.
     public_key: the fleet server's Ed25519 public key.
-    clock: wall clock, s since the Unix epoch.
+    clock: wall clock, s since the Unix epoch: the fleet's clock as this agent reads it (its
+        time is synchronised to the server's within the agent's clock bound, or it does not
+        fly); a map's validity window is judged on it.
     on_change: called with the new :class:`VerifiedMap` after each accepted envelope.
     on_reject: called with a :class:`Rejection` after each refused one.
     """
@@ -245,6 +264,9 @@ class MapReceiver:
         self.on_reject = on_reject
         self._lock = threading.Lock()
         self._current: VerifiedMap | None = None
+        self._withdrawn: dict[str, int] = {}
+        """The newest verified withdraw version per mission, held or not (at most
+        :data:`WITHDRAWS_KEPT` missions)."""
         self._subscriber: Any = None
         self._watcher: threading.Thread | None = None
         self._stop = threading.Event()
@@ -276,7 +298,10 @@ class MapReceiver:
             raise LinkError("MapReceiver.start: no session; pass an open Zenoh session")
         key = wire.all_maps_key(self.fleet)
         self._subscriber = self.session.declare_subscriber(
-            key, lambda sample: self.offer(sample.payload.to_bytes(), source="subscriber")
+            key,
+            lambda sample: self.offer(
+                sample.payload.to_bytes(), source="subscriber", key_expr=str(sample.key_expr)
+            ),
         )
         self.refresh(query_timeout_s)
         if refresh_on_reconnect and self._watcher is None:
@@ -323,15 +348,17 @@ class MapReceiver:
             last = now
 
     def refresh(self, query_timeout_s: float = 2.0) -> None:
-        """Ask the queryable for the current map(s) and offer the replies, oldest version first.
+        """Ask the queryable for the current map(s) and offer the replies
+        (:meth:`offer_replies`).
 
         Replies older than the map held are skipped quietly: they are history, not replays.
         """
         if self.session is None:
             return
-        payloads: list[tuple[int, bytes]] = []
+        replies: list[tuple[bytes, str | None]] = []
         # no consolidation: a stopped mission's key answers with two envelopes (the map and its
-        # stop), and the default (latest per key) would drop one of them
+        # stop), and the default (latest per key) would drop one of them; several queryables
+        # (a rogue one among them) may answer on the same key
         for reply in self.session.get(
             wire.all_maps_key(self.fleet),
             timeout=query_timeout_s,
@@ -339,11 +366,36 @@ class MapReceiver:
         ):
             if reply.ok is None:
                 continue
-            data = reply.ok.payload.to_bytes()
-            # the claimed (unverified) version only orders the offers; offer() verifies each
-            payloads.append((wire.envelope_ids(data)[1] or 0, data))
-        for _version, data in sorted(payloads, key=lambda p: p[0]):
-            self.offer(data, source="query")
+            replies.append((reply.ok.payload.to_bytes(), str(reply.ok.key_expr)))
+        self.offer_replies(replies)
+
+    def offer_replies(self, replies: Sequence[tuple[bytes, str | None]]) -> None:
+        """Offer one query's replies, each (envelope bytes, the key it came on or None), so
+        that the newest wins whatever order they came in: every verified withdraw is noted
+        first (a map of its mission that is not newer is then refused, even while this agent
+        holds nothing), then the envelopes are offered oldest version first, each verified
+        again by :meth:`offer`."""
+        for data, _key in replies:
+            if wire.envelope_format(data) != wire.ENVELOPE_FORMAT:
+                continue
+            try:
+                env = wire.open_map_envelope(data, self.public_key)
+            except (wire.SignatureError, wire.WireFormatError):
+                continue  # offer() refuses it, naming why
+            if env.kind == wire.KIND_WITHDRAW and env.fleet == self.fleet:
+                with self._lock:
+                    self._note_withdraw(env)
+        # the claimed (unverified) version only orders the offers; offer() verifies each
+        ordered = sorted(replies, key=lambda r: wire.envelope_ids(r[0])[1] or 0)
+        for data, key in ordered:
+            self.offer(data, source="query", key_expr=key)
+
+    def _note_withdraw(self, env: wire.MapEnvelope) -> None:
+        """Remember a verified withdraw's version for its mission (caller holds the lock)."""
+        have = self._withdrawn.pop(env.mission_id, 0)
+        self._withdrawn[env.mission_id] = max(have, env.plan_version)
+        while len(self._withdrawn) > WITHDRAWS_KEPT:
+            del self._withdrawn[next(iter(self._withdrawn))]
 
     def close(self) -> None:
         """Stop the link watch and undeclare the subscriber (the caller owns the session)."""
@@ -356,17 +408,26 @@ class MapReceiver:
                 self._subscriber.undeclare()
             self._subscriber = None
 
-    def offer(self, payload: bytes, *, source: str = "direct") -> VerifiedMap | Rejection | None:
+    def offer(
+        self, payload: bytes, *, source: str = "direct", key_expr: str | None = None
+    ) -> VerifiedMap | Rejection | None:
         """Check one envelope and adopt it if it passes.
 
         payload: the envelope's bytes.
         source: where it came from (``subscriber``, ``query``), for the log.
+        key_expr: the key it arrived on; it must be the map key of the mission the envelope
+            names (None: not checked, an envelope handed over directly).
+
+        The validity window (``expired``, ``too_early``) is judged for what arrives over Zenoh
+        (source ``subscriber`` or ``query``); an envelope the program hands over itself
+        (``direct``: a simulation on its own clock, a test) is taken on its word for its
+        timing, every other check applies.
         Returns the new :class:`VerifiedMap`, a :class:`Rejection`, or None for a duplicate of
-        the map held (or an old reply to a query).
+        the map held (or an old reply to a query, or a withdraw of a mission not flown).
         """
         now = self.clock()
         if wire.envelope_format(payload) == wire.STOP_ENVELOPE_FORMAT:
-            return self._offer_stop(payload, now, source)
+            return self._offer_stop(payload, now, source, key_expr)
         try:
             env = wire.open_map_envelope(payload, self.public_key)
         except (wire.SignatureError, wire.WireFormatError) as exc:
@@ -385,8 +446,12 @@ class MapReceiver:
                 ),
                 source,
             )
+        misaddressed = self._misaddressed(env.mission_id, env.plan_version, key_expr, now)
+        if misaddressed is not None:
+            return self._reject(misaddressed, source)
         with self._lock:
             cur = self._current
+            withdrawn = self._withdrawn.get(env.mission_id, 0)
             if cur is not None and env.plan_version <= cur.held_version:
                 if env.plan_version == cur.plan_version and env == cur.envelope:
                     return None
@@ -401,12 +466,50 @@ class MapReceiver:
                     f"than the version held, {cur.held_version} (mission {cur.mission_id}); "
                     "a replayed or out-of-date map is never flown",
                 )
+            elif env.kind == wire.KIND_MAP and env.plan_version <= withdrawn:
+                if source == "query":
+                    return None
+                stale = Rejection(
+                    now,
+                    env.mission_id,
+                    env.plan_version,
+                    "stale_version",
+                    f"plan version {env.plan_version} of mission {env.mission_id} is not newer "
+                    f"than its withdraw, version {withdrawn}; a withdrawn mission's map is "
+                    "never flown",
+                )
+            elif (
+                env.kind == wire.KIND_MAP
+                and source != "direct"
+                and not (env.start_time_unix_s - MAX_START_AHEAD_S <= now <= env.valid_until_unix_s)
+            ):
+                late = now > env.valid_until_unix_s
+                stale = Rejection(
+                    now,
+                    env.mission_id,
+                    env.plan_version,
+                    "expired" if late else "too_early",
+                    (
+                        f"map of mission {env.mission_id} (plan version {env.plan_version}) "
+                        f"was valid until {env.valid_until_unix_s:.3f}, "
+                        f"{now - env.valid_until_unix_s:.3f} s ago on this agent's clock; an "
+                        "ended mission's map is never flown"
+                    )
+                    if late
+                    else (
+                        f"map of mission {env.mission_id} (plan version {env.plan_version}) "
+                        f"starts at {env.start_time_unix_s:.3f}, "
+                        f"{env.start_time_unix_s - now:.3f} s ahead on this agent's clock, "
+                        f"beyond the bound of {MAX_START_AHEAD_S:g} s; check the clocks, or "
+                        "start the mission closer to now"
+                    ),
+                )
             else:
                 stale = None
-                if env.kind == wire.KIND_WITHDRAW and (
-                    cur is None or cur.mission_id != env.mission_id
-                ):
-                    return None  # a withdraw of a mission this agent does not fly
+                if env.kind == wire.KIND_WITHDRAW:
+                    self._note_withdraw(env)
+                    if cur is None or cur.mission_id != env.mission_id:
+                        return None  # a withdraw of a mission this agent does not fly
                 vm = VerifiedMap(
                     envelope=env,
                     motion_map=env.motion_map() if env.kind == wire.KIND_MAP else None,
@@ -427,8 +530,26 @@ class MapReceiver:
             self.on_change(vm)
         return vm
 
+    def _misaddressed(
+        self, mission_id: str, plan_version: int, key_expr: str | None, now: float
+    ) -> Rejection | None:
+        """A rejection when key_expr is given and is not the map key of mission_id, else
+        None: an envelope is taken only from its own mission's map key (topic or queryable)."""
+        if key_expr is None:
+            return None
+        want = wire.map_key(self.fleet, mission_id)
+        if key_expr == want:
+            return None
+        return Rejection(
+            now,
+            mission_id,
+            plan_version,
+            "misaddressed",
+            f"envelope of mission {mission_id} arrived on {key_expr}, not on its map key {want}",
+        )
+
     def _offer_stop(
-        self, payload: bytes, now: float, source: str
+        self, payload: bytes, now: float, source: str, key_expr: str | None = None
     ) -> VerifiedMap | Rejection | None:
         """Check one stop envelope and attach it to the map held if it stops that map."""
         try:
@@ -448,6 +569,9 @@ class MapReceiver:
                 ),
                 source,
             )
+        misaddressed = self._misaddressed(stop.mission_id, stop.plan_version, key_expr, now)
+        if misaddressed is not None:
+            return self._reject(misaddressed, source)
         refusal: Rejection | None = None
         with self._lock:
             cur = self._current

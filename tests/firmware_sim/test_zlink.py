@@ -71,8 +71,13 @@ def router():
 # -- offer(): the checks, without a network ------------------------------------------------------
 
 
+def MAP_CLOCK() -> float:
+    """The receivers' clock, s: within the test maps' validity window [1000, 2000]."""
+    return 1500.0
+
+
 def receiver(**kw) -> zlink.MapReceiver:
-    return zlink.MapReceiver(None, "t", KEY.public_key(), clock=lambda: 1500.0, **kw)
+    return zlink.MapReceiver(None, "t", KEY.public_key(), clock=MAP_CLOCK, **kw)
 
 
 def test_a_signed_map_is_accepted_and_parsed() -> None:
@@ -192,8 +197,9 @@ def test_late_receiver_gets_the_current_map_from_the_queryable_then_follows(rout
     rejects: list[zlink.Rejection] = []
     try:
         r = zlink.MapReceiver(
-            client, "t", KEY.public_key(), on_change=changes.append, on_reject=rejects.append
-        )
+            client, "t", KEY.public_key(), clock=MAP_CLOCK,
+            on_change=changes.append, on_reject=rejects.append,
+        )  # fmt: skip
         vm = r.start(query_timeout_s=2.0)
         assert vm is not None and vm.plan_version == 10
         rsession.put(wire.map_key("t", "m1"), envelope(11, dx=4.0))
@@ -224,7 +230,7 @@ def test_receiver_asks_again_when_its_router_comes_back(router) -> None:
     )
     client = zlink.open_client([endpoint])
     try:
-        r = zlink.MapReceiver(client, "t", KEY.public_key())
+        r = zlink.MapReceiver(client, "t", KEY.public_key(), clock=MAP_CLOCK)
         assert r.start(query_timeout_s=1.0, link_poll_s=0.05).plan_version == 10
         q.undeclare()
         rsession.close()  # the router goes away ...
@@ -379,7 +385,7 @@ def test_a_late_receiver_gets_the_map_and_its_stop_from_the_queryable(router) ->
     q = rsession.declare_queryable(wire.all_maps_key("t"), on_query)
     client = zlink.open_client([endpoint])
     try:
-        r = zlink.MapReceiver(client, "t", KEY.public_key())
+        r = zlink.MapReceiver(client, "t", KEY.public_key(), clock=MAP_CLOCK)
         vm = r.start(query_timeout_s=2.0, refresh_on_reconnect=False)
         assert vm is not None and vm.plan_version == 10 and vm.stop_t_h_s == 0.8
         rsession.put(wire.map_key("t", "m1"), stop_envelope(12, 10, t_h=0.9, kind="abort"))
@@ -389,3 +395,89 @@ def test_a_late_receiver_gets_the_map_and_its_stop_from_the_queryable(router) ->
     finally:
         q.undeclare()
         client.close()
+
+
+# -- no replay of an ended mission (issue 15, item 3) -------------------------------------------
+
+
+def map_at(version: int, start: float, until: float, mission: str = "m1") -> bytes:
+    return wire.build_map_envelope(
+        line_map(), fleet="t", mission_id=mission, plan_version=version,
+        start_time_unix_s=start, valid_until_unix_s=until, private_key=KEY,
+    )  # fmt: skip
+
+
+def withdraw(version: int, mission: str = "m1") -> bytes:
+    return wire.build_withdraw_envelope(
+        fleet="t", mission_id=mission, plan_version=version, issued_unix_s=1200.0,
+        private_key=KEY,
+    )  # fmt: skip
+
+
+@pytest.mark.parametrize("source", ["subscriber", "query"])
+def test_a_map_outside_its_validity_window_is_refused_with_a_named_reason(source: str) -> None:
+    seen: list[zlink.Rejection] = []
+    r = receiver(on_reject=seen.append)  # its clock reads 1500 s
+    ended = r.offer(map_at(5, 900.0, 1499.0), source=source)
+    assert isinstance(ended, zlink.Rejection) and ended.reason == "expired"
+    assert "1.000 s ago" in ended.detail
+    ahead = 1500.0 + zlink.MAX_START_AHEAD_S
+    early = r.offer(map_at(6, ahead + 1.0, ahead + 100.0), source=source)
+    assert isinstance(early, zlink.Rejection) and early.reason == "too_early"
+    assert "3600" in early.detail
+    assert [x.reason for x in seen] == ["expired", "too_early"]  # published, from a query too
+    assert r.current() is None
+    # at the bounds of the window it is current
+    assert r.offer(map_at(7, ahead, ahead + 100.0), source=source).plan_version == 7
+    assert r.offer(map_at(8, 900.0, 1500.0), source=source).plan_version == 8
+    # a withdraw is dated when it was issued: no window
+    assert r.offer(withdraw(9), source=source).withdrawn
+
+
+def test_a_withdraw_is_remembered_while_no_map_is_held_so_its_mission_is_never_adopted() -> None:
+    """A fresh agent saw a completed mission's withdraw; the recorded map, replayed on the
+    topic afterwards, is refused (it used to be adopted: nothing was held to compare with)."""
+    r = receiver()
+    assert r.offer(withdraw(9), source="subscriber") is None and r.current() is None
+    replay = r.offer(map_at(5, 1000.0, 2000.0), source="subscriber")
+    assert isinstance(replay, zlink.Rejection) and replay.reason == "stale_version"
+    assert "withdraw" in replay.detail
+    assert r.offer(map_at(5, 1000.0, 2000.0), source="query") is None  # history: quiet
+    other = r.offer(map_at(6, 1000.0, 2000.0, mission="m2"), source="subscriber")
+    assert other.plan_version == 6  # another mission's map, older than the withdraw: flown
+    assert r.offer(map_at(10, 1000.0, 2000.0), source="subscriber").plan_version == 10
+
+
+def _replies(*payloads: bytes) -> list[tuple[bytes, str | None]]:
+    return [(p, wire.map_key("t", wire.envelope_ids(p)[0] or "m1")) for p in payloads]
+
+
+def test_the_newest_reply_wins_whatever_order_the_replies_come_in() -> None:
+    import itertools
+
+    replay, later = map_at(5, 1000.0, 2000.0), map_at(12, 1000.0, 2000.0, mission="m2")
+    cases = [  # (replies, (version, stop version) held at the end, m1 withdrawn)
+        ([replay, withdraw(9)], None, True),  # a completed mission: withdrawn, nothing held
+        ([replay, replay, stop_envelope(6, 5)], (5, 6), False),  # an aborted one: map and stop
+        ([replay, withdraw(9), later], (12, None), True),  # and a newer mission
+    ]
+    for payloads, want, withdrawn in cases:
+        for order in itertools.permutations(payloads):
+            adopted: list[zlink.VerifiedMap] = []
+            r = receiver(on_change=adopted.append)
+            r.offer_replies(_replies(*order))
+            vm = r.current()
+            got = None if vm is None else (vm.plan_version, vm.stop and vm.stop.plan_version)
+            assert got == want, order
+            if withdrawn:  # its map is never held, not even for a moment
+                assert all(v.mission_id != "m1" or v.withdrawn for v in adopted)
+
+
+def test_an_envelope_on_another_missions_key_is_refused() -> None:
+    r = receiver()
+    got = r.offer(envelope(5), source="subscriber", key_expr=wire.map_key("t", "m2"))
+    assert isinstance(got, zlink.Rejection) and got.reason == "misaddressed"
+    r.offer(envelope(5), source="subscriber", key_expr=wire.map_key("t", "m1"))
+    got = r.offer(stop_envelope(6, 5), source="subscriber", key_expr=wire.map_key("t", "m2"))
+    assert isinstance(got, zlink.Rejection) and got.reason == "misaddressed"
+    assert r.current().plan_version == 5 and r.current().stop is None
