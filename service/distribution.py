@@ -899,9 +899,14 @@ class ZenohPublisher:
 
     def resume(self, missions: Sequence[ServedMission]) -> None:
         """On start-up: serve every started mission's map, every paused or aborted one's map
-        and stop (or an aborted one's withdraw) again (as stored by the earlier run), and resume
-        their checkers from their stored reports (the time in between is an outage of the
-        report)."""
+        and stop (or an aborted one's withdraw) again (as stored by the earlier run), sign and
+        serve a withdraw of every completed mission whose map is still valid, and resume the
+        checkers from their stored reports (the time in between is an outage of the report).
+
+        A completed mission's map stays valid ``validity_margin_s`` (600 s) after its end and
+        nothing served it after a restart: a recording of it, replayed by a rogue queryable,
+        was adopted by a fresh agent.  The withdraw's version is newer than the map's, so an
+        agent that hears both holds the withdraw (:class:`firmware_sim.zlink.MapReceiver`)."""
         from service.checker import CheckLimits, TelemetryChecker
         from service.storage import ServedMission
 
@@ -922,6 +927,12 @@ class ZenohPublisher:
                     stop=served.stop_envelope,
                     stop_t_h_s=served.stop_t_h_s,
                 )
+            elif (
+                state == "completed"
+                and not served.withdrawn
+                and served.valid_until_unix_s > self.distributor.clock()
+            ):
+                self.distributor.withdraw(sm.record.id)  # no replay of an ended mission
             previous = sm.report
             if plan_doc is None or served.withdrawn or self.report_sink is None:
                 continue

@@ -318,7 +318,10 @@ def test_resume_serves_again_finishes_an_ended_report_and_resumes_a_flying_one(t
             assert done["outages"][0]["start_unix_s"] == t0 - 4.0
             # the flying one: its map is served again, its checker runs
             assert pub.distributor.current_envelope(flying) == first.current_envelope(flying)
-            assert pub.distributor.current_envelope(ended) is None  # never served again
+            # the ended one: never its map again, a withdraw newer than it (no replay)
+            served = pub.distributor.served_map(ended)
+            assert served is not None and served.withdrawn
+            assert served.plan_version > first.served_map(ended).plan_version
             assert wait_for(lambda: flying in sink, timeout_s=5.0)
             assert sink[flying][0]["final"] is False
         finally:
