@@ -787,7 +787,10 @@ class BridgeCore:
         s.setpoints_held += 1
         if not self._holding or self._held_at is None:
             self._holding = True
-            self._held_at = self._last_good or self.vehicle_position or self.reference
+            candidates = (self._last_good, self.vehicle_position, self.reference)
+            self._held_at = next(
+                c for c in candidates if c is not None and all(math.isfinite(x) for x in c)
+            )
             self._held_for = key
             s.hold_episodes += 1
             what = "not finite" if not finite else "outside the plan's domain"

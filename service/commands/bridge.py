@@ -278,7 +278,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         metavar="X0,X1,Y0,Y1[,Z0,Z1]",
         help="the plan's domain as a box, m, plan frame, when --plan does not give it "
         "(--reference): setpoints outside it are never sent (default: the --plan scenario's "
-        "domain; none: unchecked, with a warning)",
+        "domain; none: unchecked, with a warning); write --domain=-5,5,... (the value starts "
+        "with '-')",
     )
     p.add_argument(
         "--telemetry-margin-m",
