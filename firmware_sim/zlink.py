@@ -371,10 +371,19 @@ class MapReceiver:
 
     def offer_replies(self, replies: Sequence[tuple[bytes, str | None]]) -> None:
         """Offer one query's replies, each (envelope bytes, the key it came on or None), so
-        that the newest wins whatever order they came in: every verified withdraw is noted
-        first (a map of its mission that is not newer is then refused, even while this agent
-        holds nothing), then the envelopes are offered oldest version first, each verified
-        again by :meth:`offer`."""
+        that the newest wins whatever order they came in, and nothing in between is ever
+        held: every verified withdraw is noted first (a map of its mission that is not newer
+        is then refused, even while this agent holds nothing), then the envelopes are offered
+        oldest version first (each verified by :meth:`offer`) to a scratch copy of this
+        receiver, and only the outcome (a map with its stop, say) becomes :meth:`current`, in
+        one step, with one ``on_change``."""
+        scratch = MapReceiver(None, self.fleet, self.public_key, clock=self.clock)
+        refused: list[Rejection] = []
+        scratch.on_reject = refused.append
+        with self._lock:
+            before = self._current
+            scratch._current = before
+            scratch._withdrawn = dict(self._withdrawn)
         for data, _key in replies:
             if wire.envelope_format(data) != wire.ENVELOPE_FORMAT:
                 continue
@@ -383,12 +392,29 @@ class MapReceiver:
             except (wire.SignatureError, wire.WireFormatError):
                 continue  # offer() refuses it, naming why
             if env.kind == wire.KIND_WITHDRAW and env.fleet == self.fleet:
-                with self._lock:
-                    self._note_withdraw(env)
+                scratch._note_withdraw(env)
         # the claimed (unverified) version only orders the offers; offer() verifies each
         ordered = sorted(replies, key=lambda r: wire.envelope_ids(r[0])[1] or 0)
         for data, key in ordered:
-            self.offer(data, source="query", key_expr=key)
+            scratch.offer(data, source="query", key_expr=key)
+        after = scratch._current
+        with self._lock:
+            for mission_id, version in scratch._withdrawn.items():
+                if version > self._withdrawn.get(mission_id, 0):
+                    self._withdrawn[mission_id] = version
+            raced = self._current is not before  # an envelope on the topic meanwhile
+            if after is not before and not raced:
+                self._current = after
+                self.accepted += scratch.accepted
+        for r in [] if raced else refused:  # logged by the scratch receiver already
+            self.rejected += 1
+            if self.on_reject is not None:
+                self.on_reject(r)
+        if raced:  # rare: offer them one by one, each against what is held now
+            for data, key in ordered:
+                self.offer(data, source="query", key_expr=key)
+        elif after is not before and after is not None and self.on_change is not None:
+            self.on_change(after)
 
     def _note_withdraw(self, env: wire.MapEnvelope) -> None:
         """Remember a verified withdraw's version for its mission (caller holds the lock)."""

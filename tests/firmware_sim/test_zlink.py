@@ -469,7 +469,9 @@ def test_the_newest_reply_wins_whatever_order_the_replies_come_in() -> None:
             vm = r.current()
             got = None if vm is None else (vm.plan_version, vm.stop and vm.stop.plan_version)
             assert got == want, order
-            if withdrawn:  # its map is never held, not even for a moment
+            # one step to the outcome: nothing in between is ever held, not even for a moment
+            assert adopted == ([] if vm is None else [vm]), order
+            if withdrawn:
                 assert all(v.mission_id != "m1" or v.withdrawn for v in adopted)
 
 
