@@ -65,7 +65,7 @@ def one_run(tmp: Path, k: int, per_process: int, at_s: float) -> dict[str, float
     try:
         run.start_server()
         run.submit()
-        watch = AliveWatch(run.endpoint, run.fleet)
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
         run.spawn_agents()
         if not watch.wait_alive(16, 90.0):
             raise RuntimeError(f"only {watch.count()} agents came up")

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "service.commands.agent": ("agent",),
     "service.commands.monitor": ("monitor",),
     "service.commands.router": ("router",),
+    "service.commands.enroll": ("enroll",),
     "service.commands.demo": ("demo",),
     "service.commands.calibrate": ("calibrate",),
 }

@@ -58,6 +58,9 @@ if TYPE_CHECKING:
 log = logging.getLogger("continuum_fleet.distribution")
 
 DEFAULT_LISTEN = ("tcp/127.0.0.1:7447",)
+"""The endpoint of a plain router (``--insecure-zenoh``; the library's default)."""
+SECURE_LISTEN = ("tls/127.0.0.1:7447",)
+"""The endpoint ``fleet serve`` hosts its router on by default: mutual TLS with the ACL."""
 """Where the hosted router listens by default."""
 
 KEY_FILE = "fleet_ed25519.key"
@@ -1133,17 +1136,54 @@ def publisher_from_args(
     """
     if getattr(args, "no_zenoh", False):
         return None
-    listen = _endpoints(getattr(args, "zenoh_listen", None), "FLEET_ZENOH_LISTEN") or DEFAULT_LISTEN
+    insecure = getattr(args, "insecure_zenoh", None)
+    if insecure is None:
+        insecure = os.environ.get("FLEET_ZENOH_INSECURE", "").strip().lower() in ("1", "true")
+    listen = _endpoints(getattr(args, "zenoh_listen", None), "FLEET_ZENOH_LISTEN") or (
+        DEFAULT_LISTEN if insecure else SECURE_LISTEN
+    )
     connect = _endpoints(getattr(args, "zenoh_connect", None), "FLEET_ZENOH_CONNECT")
     fleet = getattr(args, "fleet", None) or os.environ.get("FLEET_FLEET") or "default"
+    credentials = None
+    creds_dir = getattr(args, "zenoh_credentials", None) or os.environ.get(
+        "FLEET_ZENOH_CREDENTIALS"
+    )
+    if connect and not insecure:
+        if not creds_dir:
+            raise DistributionError(
+                "--zenoh-credentials: the server connects to a secured router "
+                "(--zenoh-connect); enroll it where the router's data dir is (fleet enroll "
+                "server) and pass that directory, or --insecure-zenoh on loopback"
+            )
+        try:
+            credentials = ZenohCredentials.from_dir(creds_dir)
+        except CredentialsError as exc:
+            raise DistributionError(str(exc)) from None
     settings = DistributionSettings(
         data_dir=data_dir,
         fleet=fleet,
         listen=listen,
         connect=connect,
+        secure=not insecure,
+        credentials=credentials,
         stop_lead_s=stop_lead_s,
         reaction_lead_s=reaction_lead_s,
     )
+    if insecure:
+        from firmware_sim.zenoh_tls import INSECURE_WARNING
+
+        print(f"fleet serve: WARNING: {INSECURE_WARNING}", file=sys.stderr, flush=True)
+    elif not connect:
+        from service.zenoh_security import FleetPki
+
+        enrolled = FleetPki(data_dir).roster()
+        if not enrolled:
+            print(
+                f"fleet serve: no Zenoh identity enrolled in {data_dir}: no agent can join "
+                f"until you run 'fleet enroll agent ... --data-dir {data_dir}' and restart",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def save_report(mission_id: str, report: dict[str, Any]) -> None:
         from service.storage import MissionStore

@@ -162,12 +162,22 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "key_exprs": [maps, wire.time_key(fleet)],
         },
         {
-            # what it gets: maps, stops and withdraws (put or reply), the time (reply)
+            # what it gets: maps, stops and withdraws (put or reply), the time (reply), and
+            # word of the server's queryables
             "id": "agent-gets",
-            "messages": ["put", "reply"],
+            "messages": ["put", "reply", "declare_queryable"],
             "flows": ["egress"],
             "permission": "allow",
             "key_exprs": [maps, wire.time_key(fleet)],
+        },
+        {
+            # word that someone subscribes to telemetry: a declared publisher sends only to
+            # known subscribers (the ACL matches a declaration's whole key, the wildcard's)
+            "id": "agent-hears",
+            "messages": ["declare_subscriber"],
+            "flows": ["egress"],
+            "permission": "allow",
+            "key_exprs": [wire.all_telemetry_key(fleet)],
         },
         {
             "id": "checker-asks",
@@ -184,6 +194,14 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "id": "checker-puts",
             "messages": ["put"],
             "flows": ["ingress"],
+            "permission": "allow",
+            "key_exprs": [wire.violations_key(fleet)],
+        },
+        {
+            # (a subscriber's declaration: a publisher sends only where someone subscribes)
+            "id": "checker-hears",
+            "messages": ["declare_subscriber"],
+            "flows": ["egress"],
             "permission": "allow",
             "key_exprs": [wire.violations_key(fleet)],
         },
@@ -207,7 +225,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
         if ident.role == "server":
             names = ["server-all"]
         elif ident.role == "checker":
-            names = ["checker-asks", "checker-puts", "checker-gets"]
+            names = ["checker-asks", "checker-puts", "checker-hears", "checker-gets"]
         else:
             own = f"own-{ident.name}"
             rules.append(
@@ -228,7 +246,13 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
                     "key_exprs": [wire.alive_key(fleet, a) for a in ident.agents],
                 }
             )
-            names = ["agent-asks", "agent-gets", f"{own}-telemetry", f"{own}-alive"]
+            names = [
+                "agent-asks",
+                "agent-gets",
+                "agent-hears",
+                f"{own}-telemetry",
+                f"{own}-alive",
+            ]
         policies.append({"id": f"p-{subject}", "rules": names, "subjects": [subject]})
     return {
         "enabled": True,

@@ -216,7 +216,9 @@ def fly_level(
         run.start_server()
         plan = run.submit_plan()
         say(f"calibrate: planned {plan.duration_s:.1f} s for {run.n_agents()} vehicles")
-        recorder = TelemetryRecorder(run.endpoint, run.fleet, every_s=0.0)
+        recorder = TelemetryRecorder(
+            run.endpoint, run.fleet, every_s=0.0, credentials=run.checker_credentials
+        )
         try:
             with start_px4(run.n_agents(), work_dir / "px4") as instances:
                 report = fly(run, instances, say=say, on_violation="report")

@@ -131,6 +131,21 @@ def add_zenoh_flags(parser: argparse.ArgumentParser) -> None:
         help="connect to these external routers instead of hosting one (repeatable) "
         "[FLEET_ZENOH_CONNECT]",
     )
+    g.add_argument(
+        "--insecure-zenoh",
+        action="store_true",
+        default=None,
+        help="host a plain TCP router without authentication or access control, for "
+        "development on loopback only (prints a warning) [FLEET_ZENOH_INSECURE=1; default: "
+        "mutual TLS under the fleet CA in <data dir>/zenoh, ACL from fleet enroll]",
+    )
+    g.add_argument(
+        "--zenoh-credentials",
+        default=None,
+        metavar="DIR",
+        help="the server's identity (fleet enroll server) for --zenoh-connect to a secured "
+        "fleet router [FLEET_ZENOH_CREDENTIALS]",
+    )
     g.add_argument("--fleet", default=None, help="fleet name [FLEET_FLEET; default: default]")
     g.add_argument(
         "--no-zenoh",

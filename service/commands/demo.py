@@ -81,6 +81,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     d.add_argument("--fleet", default="demo", help="fleet name (default demo)")
     d.add_argument(
+        "--insecure-zenoh",
+        action="store_true",
+        help="fly over a plain TCP Zenoh bus on loopback (no TLS, no ACL), for development; by "
+        "default the demo enrolls every process and flies over mutual TLS with the ACL",
+    )
+    d.add_argument(
         "--data-dir",
         default=None,
         help="server data dir (default: a temporary one, removed afterwards)",
@@ -173,12 +179,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
             rate_hz=args.rate,
             quiet=True,
             agent_args=tilt,
+            secure=not args.insecure_zenoh,
         )
 
     def fly(run: DemoRun, say: Say) -> dict[str, Any]:
         n = run.n_agents()
-        watch = AliveWatch(run.endpoint, run.fleet)
-        recorder = TelemetryRecorder(run.endpoint, run.fleet) if args.out else None
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
+        recorder = (
+            TelemetryRecorder(run.endpoint, run.fleet, credentials=run.checker_credentials)
+            if args.out
+            else None
+        )
         try:
             run.spawn_agents()
             say(

@@ -74,6 +74,10 @@ class DemoRun:
     per_process: agents hosted per agent process (1: one process per agent).
     external_router: run ``fleet router`` separately and have the server and agents connect to
         it (as a multi-machine fleet would), instead of the server hosting the router.
+    secure: the fleet's bus as ``fleet serve`` runs it by default: mutual TLS under the fleet
+        CA, the ACL of the identities enrolled before the server starts (each agent's own, one
+        per process group, a checker, and the server's for an external router); False:
+        ``--insecure-zenoh`` (plain TCP on loopback).
     """
 
     scenario: dict[str, Any]
@@ -81,6 +85,7 @@ class DemoRun:
     fleet: str = "demo"
     per_process: int = 1
     external_router: bool = False
+    secure: bool = True
     rate_hz: float = 50.0
     quiet: bool = True
     agent_args: tuple[str, ...] = ()
@@ -96,8 +101,76 @@ class DemoRun:
 
     @property
     def endpoint(self) -> str:
-        """The fleet's router endpoint."""
-        return f"tcp/127.0.0.1:{self.zenoh_port}"
+        """The fleet's router endpoint (``tls/`` on a secured bus)."""
+        return f"{'tls' if self.secure else 'tcp'}/127.0.0.1:{self.zenoh_port}"
+
+    # -- the fleet's identities ----------------------------------------------------------------
+
+    def credentials_dir(self, name: str) -> Path:
+        """Where the identity ``name``'s credentials are (``fleet enroll``'s default place)."""
+        from service.zenoh_security import CREDENTIALS_DIR, ZENOH_DIR
+
+        return self.data_dir / ZENOH_DIR / CREDENTIALS_DIR / name
+
+    def _group_identity(self, ids: list[str]) -> str:
+        from service.zenoh_security import agent_identity_name
+
+        return agent_identity_name(ids[0]) if len(ids) == 1 else f"agents-{ids[0]}-{ids[-1]}"
+
+    def enroll(self) -> None:
+        """Enroll the run's identities (before the router starts: it reads the roster then):
+        every agent on its own, every group of ``per_process`` agents, a checker, and the
+        server for an external router.  Nothing on an insecure bus."""
+        if not self.secure:
+            return
+        from service.zenoh_security import SERVER_NAME, FleetPki, Identity
+
+        pki = FleetPki(self.data_dir)
+        have = {i.name for i in pki.roster()}
+        ids = [f"a{i:02d}" for i in range(_scenario_agent_count(self.scenario))]
+        wanted = [Identity("checker", "checker")]
+        if self.external_router:
+            wanted.append(Identity(SERVER_NAME, "server"))
+        for a in ids:
+            wanted.append(Identity(self._group_identity([a]), "agent", (a,)))
+        if self.per_process > 1:
+            for k in range(0, len(ids), self.per_process):
+                group = ids[k : k + self.per_process]
+                if len(group) > 1:
+                    wanted.append(Identity(self._group_identity(group), "agent", tuple(group)))
+        for ident in wanted:
+            if ident.name not in have:
+                pki.enroll(ident, self.credentials_dir(ident.name), fleet=self.fleet)
+
+    def zenoh_args(self, agent_ids: list[str] | None = None, *, role: str = "agent") -> list[str]:
+        """The identity flags of a fleet process: ``--zenoh-credentials DIR`` (the identity of
+        these agent ids, or of the checker / server role) or ``--insecure-zenoh``."""
+        if not self.secure:
+            return ["--insecure-zenoh"]
+        from service.zenoh_security import SERVER_NAME
+
+        if role == "agent":
+            if not agent_ids:
+                raise DemoError("zenoh_args: an agent process needs its agent ids")
+            name = self._group_identity(list(agent_ids))
+        else:
+            name = SERVER_NAME if role == "server" else "checker"
+        d = self.credentials_dir(name)
+        if not d.is_dir():
+            raise DemoError(
+                f"no Zenoh identity {name!r} enrolled for this run (agents {agent_ids}); a "
+                "process group must be one the run enrolled before its server started"
+            )
+        return ["--zenoh-credentials", str(d)]
+
+    @property
+    def checker_credentials(self) -> Any:
+        """The checker identity's credentials for a listener of this run, or None (insecure)."""
+        if not self.secure:
+            return None
+        from firmware_sim.zenoh_tls import ZenohCredentials
+
+        return ZenohCredentials.from_dir(self.credentials_dir("checker"))
 
     @property
     def url(self) -> str:
@@ -109,8 +182,20 @@ class DemoRun:
 
     def start_router(self) -> None:
         """Start (or restart) ``fleet router`` on the fleet's endpoint."""
+        self.enroll()
         self.router = subprocess.Popen(
-            _fleet_cmd("router", "--listen", self.endpoint, "--log-level", "warning"),
+            _fleet_cmd(
+                "router",
+                "--listen",
+                self.endpoint,
+                "--log-level",
+                "warning",
+                "--data-dir",
+                str(self.data_dir),
+                "--fleet",
+                self.fleet,
+                *([] if self.secure else ["--insecure-zenoh"]),
+            ),
             stdout=self._out(),
             stderr=self._out(),
         )
@@ -118,9 +203,16 @@ class DemoRun:
 
     def start_server(self, timeout_s: float = 30.0) -> None:
         """Start ``fleet serve`` (hosting the router unless external_router) and wait for it."""
+        self.enroll()
         if self.external_router and self.router is None:
             self.start_router()
         zenoh_flag = "--zenoh-connect" if self.external_router else "--zenoh-listen"
+        if not self.secure:
+            identity = ["--insecure-zenoh"]
+        elif self.external_router:
+            identity = self.zenoh_args(role="server")
+        else:
+            identity = []
         self.server = subprocess.Popen(
             _fleet_cmd(
                 "serve",
@@ -138,6 +230,7 @@ class DemoRun:
                 self.endpoint,
                 "--fleet",
                 self.fleet,
+                *identity,
             ),
             stdout=self._out(),
             stderr=self._out(),
@@ -229,6 +322,7 @@ class DemoRun:
                 "warning",
                 "--connect-timeout-s",
                 "10",
+                *self.zenoh_args([f"a{i:02d}" for i in group]),
             )
             cmd.extend(self.agent_args)
             if join_on_map:
@@ -308,6 +402,21 @@ class DemoRun:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5.0)
+
+
+def _scenario_agent_count(scenario: dict[str, Any]) -> int:
+    """How many agents a scenario dict has (listed positions or ``generate.count``)."""
+    agents = scenario.get("agents") if isinstance(scenario, dict) else None
+    if isinstance(agents, dict):
+        if isinstance(agents.get("positions"), list):
+            return len(agents["positions"])
+        gen = agents.get("generate")
+        if isinstance(gen, dict) and isinstance(gen.get("count"), int):
+            return int(gen["count"])
+    raise DemoError(
+        "scenario: cannot tell how many agents it has (agents.positions or "
+        "agents.generate.count), so its agents cannot be enrolled on the secured bus"
+    )
 
 
 def _wait_port(port: int, timeout_s: float, what: str) -> None:
@@ -433,7 +542,15 @@ def run_demo(
             run = new_run(data_dir)
             if args.router_port:
                 run.zenoh_port = args.router_port
-            say(f"demo: starting fleet serve on {run.url} with its Zenoh router on {run.endpoint}")
+            bus = (
+                "mutual TLS, ACL of the run's enrolled identities"
+                if run.secure
+                else "INSECURE: plain TCP, no ACL (--insecure-zenoh)"
+            )
+            say(
+                f"demo: starting fleet serve on {run.url} with its Zenoh router on "
+                f"{run.endpoint} ({bus})"
+            )
             run.start_server()
             plan = run.submit_plan()
             say(

@@ -95,7 +95,7 @@ def spawn_bridges(
             "--agent-id", aid, "--index", str(k),
             "--plan", str(run.data_dir / "demo-plan.json"),
             "--router", run.endpoint, "--public-key", str(run.public_key_path),
-            "--fleet", run.fleet, "--log-level", log_level,
+            "--fleet", run.fleet, "--log-level", log_level, *run.zenoh_args([aid]),
         ]  # fmt: skip
         with log_path.open("wb") as log:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log)
@@ -178,7 +178,7 @@ def fly(
     say = say or (lambda text: None)
     assert run.plan is not None
     log_dir = log_dir or run.data_dir
-    watch = AliveWatch(run.endpoint, run.fleet)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
     bridges: list[Px4Bridge] = []
     try:
         bridges = spawn_bridges(run, instances, log_dir)
@@ -255,7 +255,13 @@ def cmd_demo_px4(args: argparse.Namespace) -> int:
     say_landed: dict[str, Any] = {}
 
     def new_run(data_dir: Path) -> DemoRun:
-        return DemoRun(_scenario(args), data_dir, fleet=args.fleet, quiet=True)
+        return DemoRun(
+            _scenario(args),
+            data_dir,
+            fleet=args.fleet,
+            quiet=True,
+            secure=not getattr(args, "insecure_zenoh", False),
+        )
 
     def fly_run(run: DemoRun, say: Say) -> dict[str, Any]:
         n = run.n_agents()

@@ -20,18 +20,29 @@ from pathlib import Path
 from typing import Any
 
 from firmware_sim import wire, zlink
+from firmware_sim.zenoh_tls import ZenohCredentials
 
 
 class FleetListener:
     """A client session on a fleet's router and the subscriptions declared on it.
 
-    endpoint: the router; fleet: the fleet name; connect_timeout_s: how long to keep retrying
-    the router, s.
+    endpoint: the router; fleet: the fleet name; credentials: the listener's identity on a
+    secured bus (a checker's: :attr:`service.commands.demo_harness.DemoRun.checker_credentials`),
+    None on an insecure one; connect_timeout_s: how long to keep retrying the router, s.
     """
 
-    def __init__(self, endpoint: str, fleet: str, *, connect_timeout_s: float = 10.0) -> None:
+    def __init__(
+        self,
+        endpoint: str,
+        fleet: str,
+        *,
+        credentials: ZenohCredentials | None = None,
+        connect_timeout_s: float = 10.0,
+    ) -> None:
         self.fleet = fleet
-        self.session = zlink.open_client([endpoint], retry_for_s=connect_timeout_s)
+        self.session = zlink.open_client(
+            [endpoint], credentials=credentials, retry_for_s=connect_timeout_s
+        )
         self._lock = threading.Lock()
         self._subs: list[Any] = []
 
@@ -67,8 +78,10 @@ class FleetListener:
 class AliveWatch(FleetListener):
     """Counts live agents (liveliness) and collects the violations published on the fleet."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(
+        self, endpoint: str, fleet: str, *, credentials: ZenohCredentials | None = None
+    ) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.alive: set[str] = set()
         self.violations: list[wire.Violation] = []
 
@@ -113,8 +126,15 @@ class TelemetryRecorder(FleetListener):
     every_s: keep one sample per agent per this many seconds of the agent's clock, s.
     """
 
-    def __init__(self, endpoint: str, fleet: str, every_s: float = 0.1) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(
+        self,
+        endpoint: str,
+        fleet: str,
+        every_s: float = 0.1,
+        *,
+        credentials: ZenohCredentials | None = None,
+    ) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.every_s = every_s
         self.lines: list[bytes] = []
         self._last: dict[str, float] = {}
@@ -136,8 +156,10 @@ class TelemetryRecorder(FleetListener):
 class SettleWatch(FleetListener):
     """The latest telemetry of each agent, to tell when every vehicle holds its reference."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(
+        self, endpoint: str, fleet: str, *, credentials: ZenohCredentials | None = None
+    ) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.latest: dict[str, wire.TelemetrySample] = {}
         self._subscribe_telemetry(self._keep)
 

@@ -158,15 +158,20 @@ def _serve(args: argparse.Namespace) -> int:
             f"fleet serve: listening on {settings.host}, reachable from other machines; {reads}",
             file=sys.stderr,
         )
-    from service.distribution import publisher_from_args  # Zenoh router, maps, checker
+    from service.distribution import DistributionError, publisher_from_args
+    from service.zenoh_security import SecurityError
 
-    publisher = publisher_from_args(
-        args,
-        settings.data_dir,
-        settings.db_path,
-        stop_lead_s=settings.stop_lead_s,
-        reaction_lead_s=settings.reaction_lead_s,
-    )
+    try:  # the Zenoh router, maps and the checker
+        publisher = publisher_from_args(
+            args,
+            settings.data_dir,
+            settings.db_path,
+            stop_lead_s=settings.stop_lead_s,
+            reaction_lead_s=settings.reaction_lead_s,
+        )
+    except (DistributionError, SecurityError) as exc:
+        print(f"fleet serve: {exc}", file=sys.stderr)
+        return 2
     app = create_app(settings, publisher=publisher)
     try:
         uvicorn.run(app, **uvicorn_options(settings))

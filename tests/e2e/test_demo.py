@@ -104,7 +104,7 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
     frozen = run.spawn_agents([5])[0]  # and one to freeze
     run.per_process = 12
     run.spawn_agents([i for i in range(16) if i not in (3, 5, 7, 12)])
-    watch = AliveWatch(run.endpoint, run.fleet)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
     # a standalone checker too (`fleet monitor`), which learns the start time from the map
     monitor = subprocess.Popen(
         [
@@ -118,6 +118,7 @@ def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named
             str(run.public_key_path),
             "--router",
             run.endpoint,
+            *run.zenoh_args(role="checker"),
             "--fleet",
             run.fleet,
             "--json",
@@ -167,7 +168,7 @@ def test_router_restart_mid_mission_agents_keep_flying_and_the_checker_recovers(
         run.start_server()
         run.submit()
         run.spawn_agents()
-        watch = AliveWatch(run.endpoint, run.fleet)
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
         try:
             t0 = fly(run, watch, 16)
         finally:
@@ -192,11 +193,14 @@ def test_router_restart_mid_mission_agents_keep_flying_and_the_checker_recovers(
 
 
 def test_late_agent_joins_from_the_queryable_and_forged_and_replayed_maps_are_rejected(run):
+    # the agents' own checks (signature, version), so on an open bus: on the secured one the
+    # ACL stops the rogue's puts before any agent sees them (tests/service/test_zenoh_security)
+    run.secure = False
     run.start_server()
     old = run.submit()
     run.per_process = 15
     run.spawn_agents(list(range(15)))
-    watch = AliveWatch(run.endpoint, run.fleet)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
     rogue = zlink.open_client([run.endpoint])
     try:
         assert watch.wait_alive(15, 60.0)

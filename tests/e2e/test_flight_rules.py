@@ -83,7 +83,7 @@ class Fleet:
             sys.executable, "-m", "service.cli", "agent",
             "--indices", ",".join(map(str, indices)), "--plan", str(self.plan_path),
             "--router", self.endpoint, "--public-key", str(self.key_path), "--fleet", FLEET,
-            "--log-level", "info", "--duration-s", "40", *extra,
+            "--log-level", "info", "--duration-s", "40", "--insecure-zenoh", *extra,
         ]  # fmt: skip
         p = subprocess.Popen(
             cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True

@@ -34,7 +34,7 @@ def test_b_start_refused_agent_missing_in_the_past_too_soon_then_flown_clean(tmp
     try:
         run.start_server()
         run.submit()
-        watch = AliveWatch(run.endpoint, run.fleet)
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
         run.spawn_agents(list(range(15)))  # a15 is missing
         assert watch.wait_alive(15, 60.0), f"only {watch.count()} agents came up"
         for start, word in ((time.time() - 1.0, "in the past"), (time.time() + 1.0, "too soon")):
@@ -78,7 +78,7 @@ def test_f_server_sigkill_mid_flight_the_map_is_served_again_and_the_report_resu
     try:
         run.start_server()
         run.submit()
-        watch = AliveWatch(run.endpoint, run.fleet)
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
         run.spawn_agents(list(range(14)))  # a14 and a15 come only after the restart
         assert watch.wait_alive(14, 60.0), f"only {watch.count()} agents came up"
         watch.close()

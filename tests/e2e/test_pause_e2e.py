@@ -51,7 +51,7 @@ class Recorder(FleetListener):
 def _fleet_up(run: DemoRun) -> Recorder:
     run.start_server()
     run.submit()
-    watch = AliveWatch(run.endpoint, run.fleet)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
     try:
         run.spawn_agents()
         assert watch.wait_alive(16, 90.0), f"only {watch.count()} agents came up"

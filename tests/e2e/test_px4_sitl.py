@@ -80,8 +80,8 @@ FIT = re.compile(
 class Arrivals(FleetListener):
     """Every telemetry sample with its arrival time here (s since the epoch)."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(self, endpoint: str, fleet: str, credentials: Any = None) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.samples: list[tuple[float, wire.TelemetrySample]] = []
         self._subscribe_telemetry(lambda msg, _p: self.samples.append((time.time(), msg)))
 
@@ -107,13 +107,13 @@ def test_the_real_px4_flies_a_certified_plan_on_one_clock(tmp_path, px4_sitl) ->
         run.start_server()
         created = run.submit()
         assert created["certificate"]["ok"], created["certificate"]
-        arrivals = Arrivals(run.endpoint, run.fleet)
+        arrivals = Arrivals(run.endpoint, run.fleet, run.checker_credentials)
         bridge = subprocess.Popen(
             [sys.executable, "-m", "service.cli", "bridge", "--mavlink", px4.url,
              "--sysid", str(px4.system_id), "--agent-id", "a00", "--index", "0",
              "--plan", str(run.data_dir / "demo-plan.json"), "--router", run.endpoint,
              "--public-key", str(run.public_key_path), "--fleet", run.fleet,
-             "--log-level", "info", "--duration-s", "120"],
+             "--log-level", "info", "--duration-s", "120", *run.zenoh_args(["a00"])],
             cwd=ROOT, stdout=subprocess.DEVNULL, stderr=bridge_log, text=True,
         )  # fmt: skip
         run.agents.append(bridge)

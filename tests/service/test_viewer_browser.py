@@ -85,6 +85,7 @@ def server(tmp_path_factory) -> Iterator[Server]:
         endpoint,
         "--fleet",
         FLEET,
+        "--insecure-zenoh",  # the test's synthetic fleet below publishes as every agent at once
     ]
     with log.open("wb") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env, cwd=ROOT)
@@ -422,7 +423,7 @@ def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_kil
     try:
         run.start_server()
         run.submit()
-        watch = AliveWatch(run.endpoint, run.fleet)
+        watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
         run.spawn_agents()
         assert watch.wait_alive(16, 30.0), f"only {watch.count()} agents came up"
         run.start()

@@ -83,10 +83,16 @@ def test_an_enrolled_agent_gets_maps_and_time_and_puts_only_its_own_telemetry(bu
         time.sleep(0.3)
         a00.put(wire.telemetry_key(FLEET, "a00"), b"own")
         a00.put(wire.telemetry_key(FLEET, "a01"), b"spoofed")  # the spoofed key
-        assert wait_for(lambda: len(server_got) >= 1 and len(checker_got) >= 1, 5.0)
+        # as the agent loop sends: a declared publisher (it sends only to known subscribers)
+        own = a00.declare_publisher(wire.telemetry_key(FLEET, "a00"))
+        other = a00.declare_publisher(wire.telemetry_key(FLEET, "a01"))
+        time.sleep(0.3)
+        own.put(b"own, published")
+        other.put(b"spoofed, published")
+        assert wait_for(lambda: len(server_got) >= 2 and len(checker_got) >= 2, 5.0)
         time.sleep(0.5)
-        assert [p for _, p in server_got] == [b"own"]
-        assert [p for _, p in checker_got] == [b"own"]
+        assert [p for _, p in server_got] == [b"own", b"own, published"]
+        assert [p for _, p in checker_got] == [b"own", b"own, published"]
         rx.close()
         late.close()
     finally:
