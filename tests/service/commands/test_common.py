@@ -58,9 +58,24 @@ def test_no_command_module_imports_another_command_module() -> None:
 
 
 def test_router_endpoints_default_to_the_local_router() -> None:
-    assert common.router_endpoints(argparse.Namespace(router=None)) == ["tcp/127.0.0.1:7447"]
-    given = ["tcp/10.0.0.2:7447", "tcp/10.0.0.3:7447"]
+    assert common.router_endpoints(argparse.Namespace(router=None)) == ["tls/127.0.0.1:7447"]
+    insecure = argparse.Namespace(router=None, insecure_zenoh=True)
+    assert common.router_endpoints(insecure) == ["tcp/127.0.0.1:7447"]
+    given = ["tls/10.0.0.2:7447", "tls/10.0.0.3:7447"]
     assert common.router_endpoints(argparse.Namespace(router=given)) == given
+
+
+def test_a_client_without_credentials_is_told_how_to_get_them(tmp_path: Path, monkeypatch) -> None:
+    from firmware_sim.zenoh_tls import CredentialsError
+
+    monkeypatch.delenv("FLEET_ZENOH_CREDENTIALS", raising=False)
+    none = argparse.Namespace(zenoh_credentials=None, insecure_zenoh=False)
+    with pytest.raises(CredentialsError, match="fleet enroll agent"):
+        common.zenoh_credentials(none)
+    both = argparse.Namespace(zenoh_credentials=str(tmp_path), insecure_zenoh=True)
+    with pytest.raises(CredentialsError, match="give one"):
+        common.zenoh_credentials(both)
+    assert common.zenoh_credentials(argparse.Namespace(insecure_zenoh=True)) is None
 
 
 def test_a_public_key_is_read_from_its_text_or_its_file(tmp_path: Path) -> None:
@@ -110,10 +125,18 @@ def test_an_unreachable_router_is_reported_as_the_command(capsys) -> None:
     with socket.socket() as s:  # a port nobody listens on
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    session = common.open_fleet_session("fleet agent", [f"tcp/127.0.0.1:{port}"], 0.0)
+    insecure = argparse.Namespace(zenoh_credentials=None, insecure_zenoh=True)
+    session = common.open_fleet_session(
+        "fleet agent", [f"tcp/127.0.0.1:{port}"], 0.0, args=insecure
+    )
     assert session is None
-    err = capsys.readouterr().err
+    warning, err = capsys.readouterr().err.split("\n", 1)
+    assert warning.startswith("fleet agent: WARNING: Zenoh is INSECURE")
     assert err.startswith("fleet agent: router: cannot connect to") and str(port) in err
+    # no credentials and no --insecure-zenoh: told what to pass, nothing opened
+    neither = argparse.Namespace(zenoh_credentials=None, insecure_zenoh=False)
+    assert common.open_fleet_session("fleet agent", ["tls/127.0.0.1:1"], 0.0, args=neither) is None
+    assert "--zenoh-credentials" in capsys.readouterr().err
 
 
 def test_fleet_monitor_checks_on_the_local_clock_when_no_server_answers() -> None:
