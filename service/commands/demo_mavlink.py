@@ -7,6 +7,9 @@ setpoints out, telemetry relayed).  The demo submits the scenario, waits until e
 armed its vehicle and flown it up to its reference position, starts the mission, shows progress
 and prints the checker's report.
 
+MAVLink 2 signing is on: each vehicle gets its own key, written to the run's data dir
+(``a00.mavlink-key``, mode 0600) and given to that vehicle and its bridge (``--signing-key``).
+
 It uses the demo harness (:class:`service.commands.demo_harness.DemoRun`: server, submit,
 start, report, stop; :func:`~service.commands.demo_harness.run_demo`) and the fleet listeners
 (:mod:`service.commands.fleet_listeners`); the vehicles and bridges are added to the run's
@@ -78,13 +81,18 @@ class MavlinkDemo:
 
     run: the demo run (server started, scenario submitted).
     log_level: the bridges' log level.
+    signing: give each vehicle and its bridge a new signing key of its own (MAVLink 2 signing);
+        False: unsigned (both then warn).
     """
 
-    def __init__(self, run: DemoRun, *, log_level: str = "warning") -> None:
+    def __init__(self, run: DemoRun, *, log_level: str = "warning", signing: bool = True) -> None:
         if run.plan is None:
             raise DemoError("submit the scenario before starting vehicles")
         self.run = run
         self.log_level = log_level
+        self.signing = signing
+        self.keys: list[Path] = []
+        """The signing key file of each vehicle (empty when unsigned)."""
         self.vehicles: list[subprocess.Popen] = []
         self.bridges: list[subprocess.Popen] = []
         self.ports: list[int] = []
@@ -95,6 +103,8 @@ class MavlinkDemo:
 
     def spawn(self) -> None:
         """One ``fleet vehicle`` (on the ground under X_i) and one ``fleet bridge`` per agent."""
+        from firmware_sim.mavlink.signing import write_signing_key  # pymavlink: only when used
+
         doc = self.plan_doc()
         lim = doc.scenario.limits
         mass = doc.agents.mass_kg
@@ -111,13 +121,21 @@ class MavlinkDemo:
                 vehicle += ["--min-thrust-N", str(lim.min_thrust_N)]
             if lim.max_thrust_N is not None:
                 vehicle += ["--max-thrust-N", str(lim.max_thrust_N)]
+            signing: list[str] = []
+            if self.signing:
+                key = self.run.data_dir / f"a{i:02d}.mavlink-key"
+                if not key.exists():
+                    write_signing_key(key)
+                self.keys.append(key)
+                signing = ["--signing-key", str(key)]
+                vehicle += signing
             bridge = [
                 sys.executable, "-m", "service.cli", "bridge",
                 "--mavlink", f"udpin:127.0.0.1:{port}", "--agent-id", f"a{i:02d}",
                 "--index", str(i), "--plan", str(self.run.data_dir / "demo-plan.json"),
                 "--router", self.run.endpoint, "--public-key", str(self.run.public_key_path),
                 "--fleet", self.run.fleet, "--log-level", self.log_level,
-                *self.run.zenoh_args([f"a{i:02d}"]),
+                *self.run.zenoh_args([f"a{i:02d}"]), *signing,
             ]  # fmt: skip
             b = subprocess.Popen(bridge, stdout=out, stderr=out)
             v = subprocess.Popen(vehicle, stdout=out, stderr=out)
