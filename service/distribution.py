@@ -23,6 +23,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import threading
 import time
@@ -77,6 +78,13 @@ bridge`` name them), so the server knows a mission's agents before its start."""
 def mission_agent_ids(n_agents: int) -> list[str]:
     """The ids of a mission's agents by plan index (n_agents: N, count)."""
     return [f"{AGENT_ID_PREFIX}{i:02d}" for i in range(n_agents)]
+
+
+_MISSION_AGENT = re.compile(re.escape(AGENT_ID_PREFIX) + r"[0-9]{2,6}")
+"""The names :func:`mission_agent_ids` gives (up to a million agents)."""
+
+READINESS_AGENTS_KEPT = 10_000
+"""How many agents the server's readiness watch keeps the newest telemetry and token of."""
 
 
 DEFAULT_REACTION = {"on_violation": "pause", "on_agent_lost": "report"}
@@ -241,7 +249,11 @@ class ReadinessWatch:
     server's start-up on, so a start can check that the mission's agents are ready.
 
     Only the raw payload of each agent's newest message is kept (parsed when asked), so the
-    cost per telemetry message is one dictionary store.
+    cost per telemetry message is one dictionary store.  Only agents named as the server names
+    a mission's agents (:func:`mission_agent_ids`: ``a`` and 2 to 6 digits) are kept, at most
+    :data:`READINESS_AGENTS_KEPT` of them (a flood of invented agents, issue 15, grows nothing
+    else; ``ignored`` counts what was left out), and a message whose body names another agent
+    than its key is not that agent's.
 
     session: an open Zenoh session; fleet: the fleet name; clock: wall clock, s since the epoch.
     """
@@ -252,17 +264,30 @@ class ReadinessWatch:
         self._latest: dict[str, tuple[bytes, float]] = {}
         self._last_sample: dict[str, tuple[wire.TelemetrySample, float]] = {}
         self._alive: set[str] = set()
+        self.ignored = 0
+        """Telemetry messages and tokens of agents left out (not a mission agent's name, or
+        beyond :data:`READINESS_AGENTS_KEPT`)."""
         self._sub = session.declare_subscriber(wire.all_telemetry_key(fleet), self._on_sample)
         self._live = session.liveliness().declare_subscriber(
             wire.all_alive_key(fleet), self._on_live, history=True
         )
+
+    def _kept(self, aid: str, have: Any) -> bool:
+        """Whether aid is an agent this watch keeps (have: what it keeps already)."""
+        ok = _MISSION_AGENT.fullmatch(aid) is not None and (
+            aid in have or len(have) < READINESS_AGENTS_KEPT
+        )
+        if not ok:
+            self.ignored += 1
+        return ok
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         try:
             aid = wire.agent_from_key(str(sample.key_expr))
         except wire.KeyExprError:
             return
-        self._latest[aid] = (sample.payload.to_bytes(), self.clock())
+        if self._kept(aid, self._latest):
+            self._latest[aid] = (sample.payload.to_bytes(), self.clock())
 
     def _on_live(self, sample: zenoh.Sample) -> None:
         try:
@@ -270,10 +295,10 @@ class ReadinessWatch:
         except wire.KeyExprError:
             return
         with self._lock:
-            if sample.kind == zenoh.SampleKind.PUT:
-                self._alive.add(aid)
-            else:
+            if sample.kind != zenoh.SampleKind.PUT:
                 self._alive.discard(aid)
+            elif self._kept(aid, self._alive):
+                self._alive.add(aid)
 
     def snapshot(self) -> tuple[dict[str, tuple[wire.TelemetrySample, float]], set[str]]:
         """Each agent's newest telemetry sample with its receive time (s), and the agents
@@ -287,7 +312,8 @@ class ReadinessWatch:
                 msg = wire.parse_agent_message(data)
             except wire.WireFormatError:
                 continue
-            if isinstance(msg, wire.TelemetrySample):  # a map-rejected notice keeps the last
+            # a map-rejected notice keeps the last; a body naming another agent is not aid's
+            if isinstance(msg, wire.TelemetrySample) and msg.agent_id == aid:
                 self._last_sample[aid] = (msg, rx)
         with self._lock:
             alive = set(self._alive)

@@ -573,3 +573,35 @@ def test_a_restart_resumes_the_checker_of_an_aborted_missions_landing(tmp_path, 
             pub.close()
     finally:
         store.close()
+
+
+def test_the_readiness_watch_keeps_only_mission_agents_within_a_bound(tmp_path, monkeypatch):
+    """A flood of invented agents (issue 15) grows nothing in the server's readiness watch
+    beyond its bound, and a sample naming another agent than its key is not that agent's."""
+    import service.distribution as distribution
+
+    monkeypatch.setattr(distribution, "READINESS_AGENTS_KEPT", 5)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings) as dist:
+        fleet = zlink.open_client([endpoint])
+        try:
+            names = ["a00", "a01", "ghost", "a1234567", "r0f3a"] + [f"a{k:03d}" for k in range(9)]
+            tokens = [fleet.liveliness().declare_token(wire.alive_key("t", a)) for a in names]
+            for aid in names:
+                fleet.put(wire.telemetry_key("t", aid), _telemetry(aid, "idle", None, (0, 0)))
+            watch = dist._watch
+            assert watch is not None
+            kept = {"a00", "a01", "a000", "a001", "a002"}  # the first five mission names
+            assert wait_for(lambda: set(watch.snapshot()[0]) == kept and watch.ignored >= 18)
+            assert watch.snapshot()[1] == kept
+            # on a00's key, naming a01, elsewhere: neither a00's state nor a01's
+            fleet.put(wire.telemetry_key("t", "a00"), _telemetry("a01", "idle", None, (9, 9)))
+            assert wait_for(lambda: b'"a01"' in watch._latest["a00"][0])  # it arrived
+            latest, _alive = watch.snapshot()
+            assert latest["a00"][0].position == latest["a01"][0].position == (0.0, 0.0)
+            assert latest["a00"][0].agent_id == "a00"
+            for t in tokens:
+                t.undeclare()
+        finally:
+            fleet.close()
