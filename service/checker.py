@@ -1245,8 +1245,18 @@ def summary_text(report: dict[str, Any]) -> str:
     )
     lines.append(f"lost agents      {', '.join(report['lost_agents']) or 'none'}")
     if report.get("map_rejections"):
-        lines.append(f"maps rejected    {len(report['map_rejections'])} notices")
-    lines.append(f"violations       {len(report['violations'])}")
+        n = len(report["map_rejections"]) + int(report.get("map_rejections_dropped", 0))
+        lines.append(f"maps rejected    {n} notices")
+    refused = {k: v.get("count", 0) for k, v in (report.get("refused") or {}).items()}
+    if any(refused.values()):
+        lines.append(
+            f"refused          {sum(refused.values())} messages ("
+            + ", ".join(f"{k} {n}" for k, n in refused.items() if n)
+            + ")"
+        )
+    listed = len(report["violations"])
+    count = int(report.get("violation_count", listed))
+    lines.append(f"violations       {count}" + (f" ({listed} listed)" if count != listed else ""))
     for v in report["violations"][:20]:
         lines.append(f"  {v['check']:<10} {','.join(v['agents'])}: {v['message']}")
     return "\n".join(lines)

@@ -64,6 +64,13 @@ def test_summary_text_gives_the_headline_figures_and_each_violation() -> None:
     assert "max force        0.5000 N  (limit 2.0 N)" in lines
     assert "violations       1" in lines
     assert lines[-1].startswith("  separation a00,a01: t = 1.000 s: a00 and a01 are 0.05 m")
+    assert not any(line.startswith("refused") for line in lines)
+    checker.note_misaddressed("a01", "a00", T0 + 1.0)
+    checker.check([_sample("a00", T0 + 1e6, 0.0, 0.0)], [T0 + 1.1])
+    checker.violations_dropped = 4
+    lines = summary_text(checker.report()).splitlines()
+    assert "refused          2 messages (misaddressed 1, stamp 1)" in lines
+    assert "violations       5 (1 listed)" in lines
 
 
 def test_each_obstacle_violation_names_the_obstacle_that_was_touched() -> None:
