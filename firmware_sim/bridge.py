@@ -1136,6 +1136,25 @@ class BridgeRunner:
         if self.on_status is not None:
             self.on_status(s)
 
+    def link_hint(self) -> str:
+        """Why no vehicle was pinned, when the link saw one that it refused ("" otherwise)."""
+        sec = self.stats.link
+        if sec.peer:
+            return ""
+        refused = sec.by_type.get("HEARTBEAT", 0)
+        if sec.signed and refused:
+            return (
+                f"; {refused} HEARTBEAT(s) refused by signing (last: {sec.last_refused}): the "
+                "autopilot does not sign with this --signing-key (it has no key, or another: "
+                "load the same key into it, docs/mavlink.md 'Signing')"
+            )
+        if sec.before_pin:
+            return (
+                f"; {sec.before_pin} frame(s) arrived, none a HEARTBEAT from system "
+                f"{self.config.offboard.target_system}'s autopilot (check --sysid)"
+            )
+        return ""
+
     def _fleet_time(self, local_s: float) -> float:
         """The server's time (s) at bridge time local_s (s): local + the estimated offset."""
         c = self.core.clock
@@ -1322,7 +1341,7 @@ class BridgeRunner:
                     vm = self.receiver.current()
                     if client.state == ClientState.FAILED:
                         if self._was_active or self.stats.restarts >= c.max_restarts:
-                            why = client.status.reason
+                            why = client.status.reason + self.link_hint()
                             if self._was_active:
                                 why += " (the vehicle had been flying: not taking it over again)"
                             self.stats.exit_status = EXIT_VEHICLE_FAILED
