@@ -84,7 +84,7 @@ many misaddressed messages it lists (all are counted)."""
 MISADDRESSED_KEPT = REFUSED_NAMED
 """The same bound, by the name the misaddressed accounting had before it joined ``refused``."""
 
-REFUSED_KINDS = ("misaddressed", "unknown_agent", "stamp", "rate")
+REFUSED_KINDS = ("misaddressed", "unknown_agent", "stamp", "rate", "overload")
 """Why telemetry is refused before it is checked (the report's ``refused``, one entry each)."""
 
 MAX_AGENTS_UNLISTED = 1000
@@ -346,8 +346,9 @@ class TelemetryChecker:
     lists the first :data:`REFUSED_NAMED` messages), ``unknown_agent`` (a sample, token or
     notice of an agent not in the mission: :attr:`references` names its agents; without them,
     past :data:`MAX_AGENTS_UNLISTED` agents), ``stamp`` (more than :data:`MAX_STAMP_SKEW_S`
-    from its receive time), ``rate`` (its agent above :data:`MAX_RATE_HZ`); each a count and,
-    for the first :data:`REFUSED_NAMED` agents, their counts."""
+    from its receive time), ``rate`` (its agent above :data:`MAX_RATE_HZ`), ``overload`` (the
+    Zenoh loop's inbox was full: :meth:`note_overload`, not attributed to agents); each a count
+    and, for the first :data:`REFUSED_NAMED` agents, their counts."""
     violations_dropped: int = 0
     """Violations beyond :data:`MAX_VIOLATIONS_KEPT`, counted but not listed."""
     _buckets: dict[str, tuple[float, float]] = field(default_factory=dict)
@@ -579,6 +580,19 @@ class TelemetryChecker:
             self._buckets[s.agent_id] = (level - 1.0, rx)
             kept.append((s, rx))
         return kept
+
+    def knows(self, agent_id: str) -> bool:
+        """Whether telemetry on agent_id's key can be taken (:meth:`_known`); a refusal is
+        counted as ``unknown_agent``.  The Zenoh loop asks before it parses a message."""
+        return self._known(agent_id)
+
+    def note_overload(self, count: int) -> None:
+        """Count messages the Zenoh loop dropped unread because its inbox was full."""
+        if count > 0:
+            r = self.refused["overload"]
+            if r["count"] == 0:
+                log.warning("the checker's inbox is full: dropping telemetry unread")
+            r["count"] += int(count)
 
     def _known(self, agent_id: str) -> bool:
         """Whether agent_id is one the checker tracks: in the roster (:attr:`references`)

@@ -5,7 +5,10 @@
 violation and publishes it on ``fleet/<fleet>/violations``, and returns the checker's final JSON
 report (:meth:`TelemetryChecker.report`).  A message is taken only as the agent whose key it
 arrived on: one whose body names another agent is refused and counted with the checker's other
-refusals (the report's ``refused.misaddressed``, :meth:`TelemetryChecker.note_misaddressed`).
+refusals (the report's ``refused.misaddressed``, :meth:`TelemetryChecker.note_misaddressed`), and
+one on the key of an agent outside the mission is refused before its body is parsed
+(``refused.unknown_agent``).  The inbox holds at most :data:`MAX_INBOX` messages between two
+drains (``refused.overload`` counts the rest).
 Each message is stamped with its receive time on ``clock``: the checker judges silence from
 those, never from the stamps a sender chose.
 """
@@ -29,6 +32,11 @@ __all__ = ["Monitor"]
 """The Zenoh loop; the checker and its types live in :mod:`service.checker`."""
 
 log = logging.getLogger("continuum_fleet.monitor")
+
+MAX_INBOX = 100_000
+"""Messages the loop holds between two drains at most; beyond, new ones are dropped unread and
+counted (the report's ``refused.overload``): about 10 s of the measured 49,600-message flood,
+while 16 agents at 50 Hz send 16 messages per 20 ms poll."""
 
 
 class Monitor:
@@ -68,6 +76,9 @@ class Monitor:
         self._live: deque[tuple[str, bool, float]] = deque()
         self.malformed = 0
         """Telemetry messages that did not parse."""
+        self.overflow = 0
+        """Messages dropped unread because the inbox held :data:`MAX_INBOX` already."""
+        self._overflow_noted = 0
 
     def run(
         self,
@@ -82,10 +93,7 @@ class Monitor:
         poll_s: how often the inbox is drained and checked, s.
         on_tick: called after each check with (checker, now), e.g. to show progress.
         """
-        sub = self.session.declare_subscriber(
-            wire.all_telemetry_key(self.fleet),
-            lambda s: self._inbox.append((str(s.key_expr), s.payload.to_bytes(), self.clock())),
-        )
+        sub = self.session.declare_subscriber(wire.all_telemetry_key(self.fleet), self._on_sample)
         live = self.session.liveliness().declare_subscriber(
             wire.all_alive_key(self.fleet), self._on_live, history=True
         )
@@ -105,6 +113,12 @@ class Monitor:
                 with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
         return self.checker.report()
+
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        if len(self._inbox) >= MAX_INBOX:  # a flood: bounded memory, counted
+            self.overflow += 1
+            return
+        self._inbox.append((str(sample.key_expr), sample.payload.to_bytes(), self.clock()))
 
     def _on_live(self, sample: zenoh.Sample) -> None:
         try:
@@ -129,14 +143,23 @@ class Monitor:
                 self.checker.agent_alive(aid, t)
             else:
                 self.checker.agent_gone(aid, t)
+        overflow = self.overflow
+        self.checker.note_overload(overflow - self._overflow_noted)
+        self._overflow_noted = overflow
         batch: list[wire.TelemetrySample] = []
         received: list[float] = []
         while self._inbox:
             key, data, rx = self._inbox.popleft()
             try:
-                msg = wire.parse_agent_message(data)
                 key_agent = wire.agent_from_key(key)
-            except (wire.WireFormatError, wire.KeyExprError):
+            except wire.KeyExprError:
+                self.malformed += 1
+                continue
+            if not self.checker.knows(key_agent):
+                continue  # not the mission's: refused (counted) before its body is parsed
+            try:
+                msg = wire.parse_agent_message(data)
+            except wire.WireFormatError:
                 self.malformed += 1
                 continue
             if msg.agent_id != key_agent:

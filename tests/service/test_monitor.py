@@ -18,7 +18,7 @@ from service.checker import CheckLimits, TelemetryChecker
 from service.monitor import Monitor
 from service.pipeline import load_plan_document, safe_plan_document
 from service.schemas.plan import PlanDocument
-from tests.helpers import free_port
+from tests.helpers import free_port, wait_for
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 T0 = 1_800_000_000.0
@@ -350,3 +350,50 @@ def test_misaddressed_messages_are_counted_within_bounds_under_a_flood() -> None
     rep = c.report()["refused"]["misaddressed"]
     assert rep["count"] == 5000
     assert len(rep["by_agent"]) == REFUSED_NAMED and len(rep["first"]) == REFUSED_NAMED
+
+
+def test_a_full_inbox_drops_and_counts_and_unknown_keys_are_refused_unparsed(
+    plan, monkeypatch
+) -> None:
+    """Under a flood the loop's memory is bounded: beyond MAX_INBOX messages between two drains
+    the rest are dropped unread (refused.overload); and a message on the key of an agent
+    outside the mission is refused without parsing its body (it is not even telemetry)."""
+    import service.monitor as monitor_module
+    from service.distribution import open_router
+
+    monkeypatch.setattr(monitor_module, "MAX_INBOX", 50)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    sessions = [zlink.open_client([endpoint]) for _ in range(2)]
+    mon_session, sender = sessions
+    try:
+        start = time.time()
+        checker = TelemetryChecker(
+            CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start,
+            references={"good": (0.0, 0.5)},
+        )  # fmt: skip
+        mon = Monitor(mon_session, "t", checker)
+        result: dict = {}
+        stop = threading.Event()
+        thread = threading.Thread(
+            target=lambda: result.update(mon.run(start + 20.0, stop=stop, poll_s=5.0))
+        )
+        thread.start()
+        time.sleep(0.3)  # subscribed, and sleeping 5 s before its next drain
+        sender.put(wire.telemetry_key("t", "ghost"), b"not even json")
+        pub = sender.declare_publisher(wire.telemetry_key("t", "good"))
+        for _ in range(200):
+            good = rogue_sample(time.time(), (0.0, 0.5)).__dict__ | {"agent_id": "good"}
+            pub.put(wire.build_telemetry(wire.TelemetrySample(**good)))
+        assert wait_for(lambda: mon.overflow == 151, 3.0), mon.overflow  # 49 good ones kept
+        stop.set()
+        thread.join(timeout=10.0)
+        assert not thread.is_alive()
+    finally:
+        for s in sessions:
+            s.close()
+        router.close()
+    assert result["refused"]["overload"]["count"] == 151
+    assert result["samples_checked"] == 49
+    assert mon.malformed == 0  # the ghost's garbage was never parsed
+    assert result["refused"]["unknown_agent"]["by_agent"] == {"ghost": 1}

@@ -79,8 +79,9 @@ for k in range(total):
     kind = k % 8
     if kind == 6:  # a map-rejected notice of an invented agent
         body = wire.build_map_rejected(wire.MapRejected(aid, t, "m1", 1, "bad_signature", ""))
-    elif kind == 7:  # misaddressed: on one invented agent's key, naming another
-        body = sample(name(), t)
+    elif kind == 7:  # misaddressed: on a real agent's key, naming an invented one
+        body = sample(aid, t)
+        aid = "a06"
     else:  # a sample of an invented agent, a collision and a force far beyond the limit
         body = sample(aid, t)
     messages.append((aid, wire.telemetry_key(fleet, aid), body))
