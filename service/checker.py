@@ -1085,6 +1085,9 @@ class TelemetryChecker:
             cur["by_agent"] = dict(sorted(by.items()))
             if "first" in cur:
                 cur["first"] = [*old.get("first", []), *cur["first"]][:REFUSED_NAMED]
+        old_mis = prev.get("misaddressed")  # a report stored before it joined refused
+        if isinstance(old_mis, dict):
+            rep["refused"]["misaddressed"]["count"] += int(old_mis.get("count", 0))
 
         def ours(d: dict[str, Any]) -> dict[str, Any]:
             """d's entries of agents this checker may track (a stored report from before the

@@ -592,6 +592,7 @@ def test_a_resumed_report_drops_a_stored_floods_agents() -> None:
         "final_positions": {a: [0.0, 0.0] for a in ["a00", *ghosts]},
         "lost_agents": ghosts,
         "violations": [],
+        "misaddressed": {"count": 7, "by_key": {"a00": 7}, "first": []},  # before refused
     }
     c = TelemetryChecker(
         CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0), mission_id="m1",
@@ -602,6 +603,7 @@ def test_a_resumed_report_drops_a_stored_floods_agents() -> None:
     rep = c.report()
     assert rep["agent_ids"] == ["a00", "a01"] and rep["lost_agents"] == []
     assert set(rep["final_positions"]) == {"a00", "a01"}
+    assert rep["refused"]["misaddressed"]["count"] == 7 and "misaddressed" not in rep
 
 
 def test_without_a_roster_the_checker_tracks_a_bounded_number_of_agents() -> None:
