@@ -392,6 +392,7 @@ def test_absurd_telemetry_and_an_impostor_s_are_never_relayed(router, key_file) 
         assert s.position == pytest.approx((0.0, 0.0, ALT), abs=1e-6)
         assert s.command_N <= 30.0
     last = errs[0].strip().splitlines()[-1]
+    print(last)
     m = re.search(r"(\d+) sample\(s\) dropped \((\d+) non-finite, (\d+) outside the domain, "
                   r"(\d+) thrust\)", last)  # fmt: skip
     assert m, last
