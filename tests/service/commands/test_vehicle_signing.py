@@ -126,6 +126,7 @@ def test_with_a_key_the_issue_s_attack_is_ignored_counted_and_reported(tmp_path)
     assert any(t.startswith("Signing: ignored") and t.endswith("last sys 200") for t in texts)
     assert "WARNING: no --signing-key" not in err
     last = err.strip().splitlines()[-1]
+    print(last, texts[-1])
     m = re.search(r"signing on: ignored (\d+) unsigned and 0 badly signed", last)
     assert m and int(m.group(1)) >= 83, last  # heartbeats, 80 setpoints, 3 commands
     assert "setpoints 0 flown" in last
