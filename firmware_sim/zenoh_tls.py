@@ -154,8 +154,9 @@ def check_insecure_endpoints(endpoints: Sequence[str], what: str) -> None:
     for e in endpoints:
         if endpoint_protocol(e) == "tls":
             raise CredentialsError(
-                f"{what}: {e!r} is a TLS endpoint, but --insecure-zenoh was given; drop "
-                "--insecure-zenoh and pass --zenoh-credentials, or use a tcp/ endpoint"
+                f"{what}: {e!r} is a TLS endpoint and no credentials were given: pass "
+                "--zenoh-credentials (from fleet enroll), or use a tcp/ endpoint with "
+                "--insecure-zenoh"
             )
         if not is_loopback_host(endpoint_host(e)):
             raise CredentialsError(

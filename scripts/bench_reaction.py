@@ -45,8 +45,8 @@ from service.commands.fleet_listeners import AliveWatch, FleetListener  # noqa: 
 class FirstStopping(FleetListener):
     """The newest telemetry sample of each agent, and the first one in state stopping."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(self, endpoint: str, fleet: str, credentials: Any = None) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.latest: dict[str, wire.TelemetrySample] = {}
         self.first_stopping: wire.TelemetrySample | None = None
         self._subscribe_telemetry(self._keep)
@@ -69,7 +69,7 @@ def one_run(tmp: Path, k: int, per_process: int, at_s: float) -> dict[str, float
         run.spawn_agents()
         if not watch.wait_alive(16, 90.0):
             raise RuntimeError(f"only {watch.count()} agents came up")
-        listener = FirstStopping(run.endpoint, run.fleet)
+        listener = FirstStopping(run.endpoint, run.fleet, run.checker_credentials)
         run.start()
         assert run.start_time_unix_s is not None
         time.sleep(max(0.0, run.start_time_unix_s + at_s - time.time()))

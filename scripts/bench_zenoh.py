@@ -95,16 +95,22 @@ def bench_map_size(ns: list[int]) -> list[dict]:
 # -- 2. publish-to-all latency -----------------------------------------------------------------
 
 
-def worker(endpoint: str, sessions: int, publishes: int, pubkey: str, timeout_s: float) -> None:
-    """Worker process: S client sessions, each a MapReceiver; prints adoption times as JSON."""
+def worker(
+    endpoint: str, sessions: int, publishes: int, pubkey: str, timeout_s: float, creds: str
+) -> None:
+    """Worker process: S client sessions, each a MapReceiver; prints adoption times as JSON.
+
+    creds: a credentials directory (the secured bus), or "-" (plain TCP)."""
     from firmware_sim import wire, zlink
+    from firmware_sim.zenoh_tls import ZenohCredentials
 
     key = wire.decode_public_key(pubkey)
+    credentials = None if creds == "-" else ZenohCredentials.from_dir(creds)
     got: list[tuple[int, int, float]] = []
     opened = []
     receivers = []
     for s in range(sessions):
-        sess = zlink.open_client([endpoint], retry_for_s=10)
+        sess = zlink.open_client([endpoint], credentials=credentials, retry_for_s=10)
         opened.append(sess)
 
         def on_change(vm, s=s) -> None:
@@ -124,14 +130,28 @@ def worker(endpoint: str, sessions: int, publishes: int, pubkey: str, timeout_s:
     print(json.dumps(got), flush=True)
 
 
-def bench_latency(n_agents: int, publishes: int, per_worker: int = 4) -> dict:
+def _bench_bus(tmp: str, secure: bool) -> tuple[str, str]:
+    """(router endpoint, credentials dir or "-") of a bench's bus: mutual TLS with the ACL
+    (fleet serve's default; one enrolled agent identity that every session uses), or plain."""
+    endpoint = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
+    if not secure:
+        return endpoint, "-"
+    from service.zenoh_security import FleetPki, Identity
+
+    creds = FleetPki(Path(tmp)).enroll(Identity("agent-a00", "agent", ("a00",)))
+    return endpoint, str(creds)
+
+
+def bench_latency(n_agents: int, publishes: int, per_worker: int = 4, secure: bool = True) -> dict:
     from service.distribution import DistributionSettings, Distributor
 
     doc = plan_for(16)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as tmp:
+        endpoint, creds = _bench_bus(tmp, secure)
         dist = Distributor(
-            DistributionSettings(data_dir=Path(tmp), fleet="bench", listen=(endpoint,))
+            DistributionSettings(
+                data_dir=Path(tmp), fleet="bench", listen=(endpoint,), secure=secure
+            )
         )
         dist.open()
         procs = []
@@ -150,6 +170,7 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4) -> dict:
                             str(k),
                             str(publishes),
                             dist.public_key_text,
+                            creds,
                         ],
                         stdout=subprocess.PIPE,
                         text=True,
@@ -186,6 +207,7 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4) -> dict:
         return xs[min(len(xs) - 1, round(q * (len(xs) - 1)))] * 1000.0
 
     return {
+        "bus": "mutual TLS + ACL" if secure else "plain TCP",
         "agents": n_agents,
         "processes": len(procs),
         "publishes": publishes,
@@ -276,17 +298,21 @@ def _proc_rss_mb(pid: int) -> float:
     return float("nan")
 
 
-def bench_agent(window_s: float, entry: str = "service.cli", env: dict | None = None) -> dict:
+def bench_agent(
+    window_s: float, entry: str = "service.cli", env: dict | None = None, secure: bool = True
+) -> dict:
     from firmware_sim import wire
     from service.distribution import DistributionSettings, Distributor
     from service.pipeline import load_plan_document
 
     doc = plan_for(16)
     X = load_plan_document(doc).reference_positions[0].tolist()
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
     with tempfile.TemporaryDirectory() as tmp:
+        endpoint, creds = _bench_bus(tmp, secure)
         dist = Distributor(
-            DistributionSettings(data_dir=Path(tmp), fleet="bench", listen=(endpoint,))
+            DistributionSettings(
+                data_dir=Path(tmp), fleet="bench", listen=(endpoint,), secure=secure
+            )
         )
         dist.open()
         got = []
@@ -317,6 +343,7 @@ def bench_agent(window_s: float, entry: str = "service.cli", env: dict | None = 
                 "50",
                 "--log-level",
                 "warning",
+                *(["--insecure-zenoh"] if creds == "-" else ["--zenoh-credentials", creds]),
             ],
             cwd=ROOT,
             env={**os.environ, **(env or {})},
@@ -336,6 +363,7 @@ def bench_agent(window_s: float, entry: str = "service.cli", env: dict | None = 
             sub.undeclare()
             dist.close()
     return {
+        "bus": "mutual TLS + ACL" if secure else "plain TCP",
         "rss_mb": rss,
         "cpu_percent_of_one_core": 100.0 * (c1 - c0) / (w1 - w0),
         "telemetry_hz": (n1 - n0) / (w1 - w0),
@@ -441,7 +469,7 @@ def print_wire(w: dict) -> None:
 
 def main() -> int:
     if len(sys.argv) > 1 and sys.argv[1] == "--worker":
-        worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], 60.0)
+        worker(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), sys.argv[5], 60.0, sys.argv[6])
         return 0
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
@@ -458,9 +486,15 @@ def main() -> int:
         return 0
     out = {
         "map_size": bench_map_size([16, 64, 256, 1024] if q else [16, 64, 256, 1024, 4096]),
-        "latency": [bench_latency(16, 20 if q else 100), bench_latency(64, 20 if q else 100)],
+        "latency": [
+            bench_latency(n, 20 if q else 100, secure=secure)
+            for n in (16, 64)
+            for secure in (True, False)
+        ],
         "checker": bench_checker(1024, 20 if q else 60),
-        "agent": bench_agent(5.0 if q else 20.0, "service.cli"),
+        "agent": [
+            bench_agent(5.0 if q else 20.0, "service.cli", secure=sec) for sec in (True, False)
+        ],
         "wire": bench_wire(2000 if q else 20000),
     }
     if args.json:
@@ -474,13 +508,14 @@ def main() -> int:
         print(f"| {r['agents']} | {r['map_bytes']} | {r['per_agent_upload_bytes']:,} |")
     print()
     print(
-        "| agents | processes | publishes | all agents have it, p50 / p99 ms | "
+        "| bus | agents | processes | publishes | all agents have it, p50 / p99 ms | "
         "each agent, p50 / p99 ms |"
     )
-    print("|---:|---:|---:|---:|---:|")
+    print("|---|---:|---:|---:|---:|---:|")
     for r in out["latency"]:
         print(
-            f"| {r['agents']} | {r['processes']} | {r['publishes']} ({r['complete']} complete)"
+            f"| {r['bus']} | {r['agents']} | {r['processes']} | {r['publishes']} "
+            f"({r['complete']} complete)"
             f" | {r['all_p50_ms']:.2f} / {r['all_p99_ms']:.2f} | "
             f"{r['each_p50_ms']:.2f} / {r['each_p99_ms']:.2f} |"
         )
@@ -491,12 +526,12 @@ def main() -> int:
         f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
         f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations)"
     )
-    a = out["agent"]
-    print(
-        f"fleet agent (python -m service.cli agent, as fleet demo starts it): RSS "
-        f"{a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % of one core, "
-        f"telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
-    )
+    for a in out["agent"]:
+        print(
+            f"fleet agent (python -m service.cli agent, as fleet demo starts it, {a['bus']}): "
+            f"RSS {a['rss_mb']:.1f} MB, CPU {a['cpu_percent_of_one_core']:.2f} % of one core, "
+            f"telemetry {a['telemetry_hz']:.1f} Hz over {a['window_s']:g} s"
+        )
     print()
     print_wire(out["wire"])
     return 0

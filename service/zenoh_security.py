@@ -13,7 +13,8 @@ name:
   its own telemetry key(s) and declare its own liveliness token(s), nothing else; it receives
   only maps, stops, withdraws and the time;
 - a **checker** identity (``fleet monitor``, a demo's recorder): to subscribe to telemetry and
-  violations, watch liveliness tokens, and put violations.
+  violations, watch liveliness tokens, put violations, and get the maps and the time as an
+  agent does.
 
 So only the server can put maps, stops and withdraws or answer the map and time queries, and an
 agent cannot speak for another.  :func:`build_acl` is the pure part (identities in, the
@@ -225,7 +226,16 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
         if ident.role == "server":
             names = ["server-all"]
         elif ident.role == "checker":
-            names = ["checker-asks", "checker-puts", "checker-hears", "checker-gets"]
+            # (and the maps and the time, as an agent: fleet monitor learns the start from the
+            # map and checks on the server's clock)
+            names = [
+                "agent-asks",
+                "agent-gets",
+                "checker-asks",
+                "checker-puts",
+                "checker-hears",
+                "checker-gets",
+            ]
         else:
             own = f"own-{ident.name}"
             rules.append(

@@ -115,7 +115,13 @@ class DemoRun:
     def _group_identity(self, ids: list[str]) -> str:
         from service.zenoh_security import agent_identity_name
 
-        return agent_identity_name(ids[0]) if len(ids) == 1 else f"agents-{ids[0]}-{ids[-1]}"
+        if len(ids) == 1:
+            return agent_identity_name(ids[0])
+        import hashlib
+
+        # first, last and a digest of the members: two groups never share a name
+        digest = hashlib.sha256(",".join(ids).encode()).hexdigest()[:8]
+        return f"agents-{ids[0]}-{ids[-1]}-{digest}"
 
     def enroll(self) -> None:
         """Enroll the run's identities (before the router starts: it reads the roster then):
@@ -141,6 +147,19 @@ class DemoRun:
         for ident in wanted:
             if ident.name not in have:
                 pki.enroll(ident, self.credentials_dir(ident.name), fleet=self.fleet)
+
+    def enroll_groups(self, groups: list[list[int]]) -> None:
+        """Also enroll these process groups (plan indices), for :meth:`spawn_agents` calls whose
+        groups are not the ``per_process`` chunks; call it before :meth:`start_server`."""
+        if not self.secure:
+            return
+        from service.zenoh_security import FleetPki, Identity
+
+        pki = FleetPki(self.data_dir)
+        for group in groups:
+            ids = [f"a{i:02d}" for i in group]
+            name = self._group_identity(ids)
+            pki.enroll(Identity(name, "agent", tuple(ids)), self.credentials_dir(name))
 
     def zenoh_args(self, agent_ids: list[str] | None = None, *, role: str = "agent") -> list[str]:
         """The identity flags of a fleet process: ``--zenoh-credentials DIR`` (the identity of

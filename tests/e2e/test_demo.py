@@ -76,6 +76,33 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
     assert report["max_tracking_error_m"] < 0.005
     ids = report["agent_ids"]
     assert ids == [f"a{i:02d}" for i in range(16)]
+    # the default set-up flies closed: every process was enrolled under the run's fleet CA, and
+    # the agents (which refuse a tcp/ router with credentials) flew over its TLS router
+    roster = json.loads((tmp_path / "data" / "zenoh" / "enrolled.json").read_text())
+    names = {i["name"] for i in roster["identities"]}
+    assert names == {f"agent-a{i:02d}" for i in range(16)} | {"checker"}
+
+
+def test_the_demo_bus_admits_only_enrolled_processes(run) -> None:
+    """A DemoRun's server (as fleet demo starts it) hosts a TLS router: a plain TCP client, a
+    TLS client without a certificate and `fleet agent` without credentials cannot join."""
+    run.start_server()
+    assert run.endpoint.startswith("tls/")
+    port = run.endpoint.rsplit(":", 1)[1]
+    with pytest.raises(zlink.LinkError):
+        zlink.open_client([f"tcp/127.0.0.1:{port}"], retry_for_s=0.0)
+    with pytest.raises(zlink.LinkError, match="no credentials"):
+        zlink.open_client([run.endpoint], retry_for_s=0.0)
+    agent = subprocess.run(
+        [sys.executable, "-m", "service.cli", "agent", "--id", "a00", "--reference", "0", "0",
+         "--router", run.endpoint, "--public-key", str(run.public_key_path),
+         "--connect-timeout-s", "0"],
+        cwd=ROOT, capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert agent.returncode == 3 and "--zenoh-credentials" in agent.stderr
+    # with its credentials it connects (and is stopped at once: no map to fly here)
+    watch = AliveWatch(run.endpoint, run.fleet, credentials=run.checker_credentials)
+    watch.close()
 
 
 @pytest.fixture()
@@ -97,6 +124,7 @@ def fly(run: DemoRun, watch: AliveWatch, n_up: int) -> float:
 
 def test_sigkill_three_agents_mid_mission_the_rest_fly_on_and_the_lost_are_named(run) -> None:
     """Three agents SIGKILLed and one frozen (SIGSTOP) mid-mission; the checker names all four."""
+    run.enroll_groups([[i for i in range(16) if i not in (3, 5, 7, 12)]])
     run.start_server()
     run.submit()
     run.per_process = 1

@@ -22,8 +22,9 @@ from typing import Any
 
 import pytest
 
-from firmware_sim import wire
+from firmware_sim import wire, zlink
 from firmware_sim.stop import plan_stop
+from firmware_sim.zenoh_tls import ZenohCredentials
 from service.commands.common import reference_positions
 from service.commands.demo_harness import DemoHttpError, DemoRun
 from service.commands.fleet_listeners import AliveWatch, FleetListener
@@ -38,8 +39,8 @@ SCENARIO = json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
 class Recorder(FleetListener):
     """Every telemetry sample of the fleet, per agent, in arrival order."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(self, endpoint: str, fleet: str, credentials: Any = None) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.samples: dict[str, list[wire.TelemetrySample]] = defaultdict(list)
         self._subscribe_telemetry(lambda msg, payload: self.samples[msg.agent_id].append(msg))
 
@@ -57,7 +58,7 @@ def _fleet_up(run: DemoRun) -> Recorder:
         assert watch.wait_alive(16, 90.0), f"only {watch.count()} agents came up"
     finally:
         watch.close()
-    return Recorder(run.endpoint, run.fleet)
+    return Recorder(run.endpoint, run.fleet, run.checker_credentials)
 
 
 def _check_stopped(run: DemoRun, rec: Recorder, stop: dict[str, Any], state: str) -> None:
@@ -146,13 +147,20 @@ def test_a_planted_violation_pauses_the_fleet_by_the_default_reaction(tmp_path) 
         rec = _fleet_up(run)
         run.start()  # no policy given: on_violation defaults to pause
         assert run.plan is not None and run.start_time_unix_s is not None
+        # the forged sample is sent as a03 itself (its own credentials: on the closed bus
+        # nobody else may put on its key), as a faulty vehicle would report it
+        insider = zlink.open_client(
+            [run.endpoint],
+            credentials=ZenohCredentials.from_dir(run.credentials_dir("agent-a03")),
+            retry_for_s=5.0,
+        )
         time.sleep(max(0.0, run.start_time_unix_s + 2.0 - time.time()))
         real = rec.of("a03")[-1]
         assert real.state == wire.STATE_FLYING
         # a03 as if it pushed 100 N: over the force limit
         forged = replace(real, t_unix_s=time.time(), command_N=100.0)
         planted_at = time.time()
-        rec.session.put(wire.telemetry_key(run.fleet, "a03"), wire.build_telemetry(forged))
+        insider.put(wire.telemetry_key(run.fleet, "a03"), wire.build_telemetry(forged))
         deadline = time.monotonic() + 10.0
         while run.http("GET", f"/missions/{run.mission_id}")["state"] != "paused":
             assert time.monotonic() < deadline, "the reaction did not pause the mission"
@@ -162,6 +170,7 @@ def test_a_planted_violation_pauses_the_fleet_by_the_default_reaction(tmp_path) 
         assert stop["kind"] == "pause"
         assert planted_at < stop["issued_unix_s"] < stop["t_h_unix_s"]
         report = run.wait_report(30.0)
+        insider.close()
     finally:
         if rec is not None:
             rec.close()

@@ -81,8 +81,8 @@ where the scenario schema has it."""
 class Tracking(FleetListener):
     """(mission time s, agent, state, tracking error m, thrust N, z m) of every sample."""
 
-    def __init__(self, endpoint: str, fleet: str) -> None:
-        super().__init__(endpoint, fleet)
+    def __init__(self, endpoint: str, fleet: str, credentials: Any = None) -> None:
+        super().__init__(endpoint, fleet, credentials=credentials)
         self.rows: list[tuple[float, str, str, float, float, float]] = []
         self.start: float | None = None
 
@@ -133,7 +133,7 @@ def test_four_px4_vehicles_fly_from_the_ground_to_landing(tmp_path, px4_sitl) ->
         run.start_server()
         created = run.submit()
         assert created["certificate"]["ok"], created["certificate"]
-        tracking = Tracking(run.endpoint, run.fleet)
+        tracking = Tracking(run.endpoint, run.fleet, run.checker_credentials)
         report = demo_px4.fly(run, instances, say=say, log_dir=tmp_path)
     finally:
         if tracking is not None:

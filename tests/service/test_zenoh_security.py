@@ -269,3 +269,48 @@ def test_settings_refuse_mixed_endpoints(tmp_path) -> None:
             ["tcp/127.0.0.1:7447"],
             credentials=ZenohCredentials(Path("a"), Path("b"), Path("c")),
         )
+
+
+def test_an_insiders_replay_of_an_aborted_missions_signed_map_never_reaches_an_agent(
+    tmp_path, plan
+) -> None:
+    """The issue's replay: after a server restart, a rogue queryable serves an aborted mission's
+    recorded, validly signed map. The rogue here even holds an enrolled agent's credentials."""
+    pki = FleetPki(tmp_path)
+    rogue_creds = ZenohCredentials.from_dir(pki.enroll(Identity("agent-a00", "agent", ("a00",))))
+    fresh_creds = ZenohCredentials.from_dir(pki.enroll(Identity("agent-a01", "agent", ("a01",))))
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet=FLEET, listen=(endpoint,), secure=True)
+    with Distributor(settings) as dist:
+        key = wire.decode_public_key(dist.public_key_text)
+        dist.publish("m1", plan, time.time() + 30.0)
+        rogue = _client(endpoint, rogue_creds)
+        recorded = [
+            r.ok.payload.to_bytes()
+            for r in rogue.get(wire.all_maps_key(FLEET), timeout=2.0)
+            if r.ok
+        ]
+        assert len(recorded) == 1 and wire.parse_map_envelope(recorded[0]).mission_id == "m1"
+        dist.withdraw("m1")  # aborted
+        rogue.close()
+    # the server restarts (a new router on the same port and data dir)
+    with Distributor(settings):
+        rogue = _client(endpoint, rogue_creds)
+        fresh = _client(endpoint, fresh_creds)
+        try:
+            q = rogue.declare_queryable(
+                wire.all_maps_key(FLEET),
+                lambda query: query.reply(wire.map_key(FLEET, "m1"), recorded[0]),
+            )
+            time.sleep(0.3)
+            rx = zlink.MapReceiver(fresh, FLEET, key)
+            vm = rx.start(query_timeout_s=1.0)
+            time.sleep(0.3)
+            held = rx.current()
+            assert vm is None or vm.withdrawn, vm
+            assert held is None or held.withdrawn
+            rx.close()
+            q.undeclare()
+        finally:
+            fresh.close()
+            rogue.close()
