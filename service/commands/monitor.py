@@ -78,6 +78,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     try:
         plan = common.load_plan(args.plan)
         limits = CheckLimits.from_plan(plan)
+        roster = mission_roster(plan)
         public_key = common.read_public_key(args.public_key) if args.public_key else None
     except (OSError, ValueError) as exc:
         print(f"fleet monitor: {exc}", file=sys.stderr)
@@ -111,6 +112,10 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                 start_time_unix_s=start,
                 silent_after_s=args.silent_after_s,
                 lost_after_s=args.lost_after_s,
+                # the plan's roster, as the server's checker has it: an agent outside it is
+                # refused (unknown_agent) before its body is parsed, so a flood of invented
+                # agent ids never crowds the mission's own agents out of the checker
+                references=roster,
             )
         except MonitorConfigError as exc:
             print(f"fleet monitor: {exc}", file=sys.stderr)
@@ -132,6 +137,19 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     else:
         print(summary_text(report))
     return 1 if report["violations"] else 0
+
+
+def mission_roster(plan: Any) -> dict[str, tuple[float, ...]]:
+    """The agents of a plan document as the server's checker knows them: each mission agent id
+    (``a00``, ``a01``, ... by plan index, :func:`service.distribution.mission_agent_ids`) to its
+    reference position X_i, m, a tuple of length dim.
+
+    Raises ValueError (from the plan's loader) when the plan's agents cannot be read.
+    """
+    from service.distribution import mission_agent_ids
+
+    X = common.reference_positions(plan)
+    return dict(zip(mission_agent_ids(len(X)), map(tuple, X.tolist()), strict=True))
 
 
 def _server_clock(sync: Any, stop: Any, wait_s: float = 3.0) -> Callable[[], float]:
