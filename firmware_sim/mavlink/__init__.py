@@ -3,8 +3,11 @@
 - :mod:`firmware_sim.mavlink.packets`: pure builders and parsers of every message sent or received
   (``common`` dialect), tested byte for byte against golden files.
 - :mod:`firmware_sim.mavlink.frames`: pure ENU <-> NED conversions and the thrust-to-attitude map.
+- :mod:`firmware_sim.mavlink.signing`: MAVLink 2 signing (keys and key files, timestamps, signing
+  and checking frames with replay protection), pure but for reading and writing key files.
 - :mod:`firmware_sim.mavlink.link`: the link plumbing every loop shares (open a pymavlink
-  connection, drain it, encode under one sender header, wait until readable, count).
+  connection, drain it, encode and sign under one sender header, take only signed frames, pin
+  a listening UDP link to one peer, wait until readable, count).
 - :mod:`firmware_sim.mavlink.vehicle`: the simulated PX4-like autopilot (``fleet vehicle``): a
   state machine fed with messages and a clock, and a thin link loop around it.
 - :mod:`firmware_sim.mavlink.offboard`: the bridge's MAVLink side, an offboard client that streams
