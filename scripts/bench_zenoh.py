@@ -144,8 +144,9 @@ def _bench_bus(tmp: str, secure: bool) -> tuple[str, str]:
 
 def bench_latency(n_agents: int, publishes: int, per_worker: int = 4, secure: bool = True) -> dict:
     from service.distribution import DistributionSettings, Distributor
+    from service.schemas.plan import parse_plan_document
 
-    doc = plan_for(16)
+    doc = parse_plan_document(plan_for(16))  # what the server publishes: a parsed plan
     with tempfile.TemporaryDirectory() as tmp:
         endpoint, creds = _bench_bus(tmp, secure)
         dist = Distributor(
@@ -227,10 +228,11 @@ def bench_checker(n: int, ticks: int) -> dict:
     from firmware_sim.evaluator import affine_state
     from service.checker import CheckLimits, TelemetryChecker
     from service.pipeline import load_plan_document
+    from service.schemas.plan import parse_plan_document
 
-    doc = plan_for(n)
+    doc = parse_plan_document(plan_for(n))
     lp = load_plan_document(doc)
-    T = doc["duration_s"]
+    T = doc.duration_s
     t0 = 1_800_000_000.0
     ts = [T * k / (ticks - 1) for k in range(ticks)]
     st = affine_state(lp.motion_map, ts)
@@ -304,8 +306,9 @@ def bench_agent(
     from firmware_sim import wire
     from service.distribution import DistributionSettings, Distributor
     from service.pipeline import load_plan_document
+    from service.schemas.plan import parse_plan_document
 
-    doc = plan_for(16)
+    doc = parse_plan_document(plan_for(16))
     X = load_plan_document(doc).reference_positions[0].tolist()
     with tempfile.TemporaryDirectory() as tmp:
         endpoint, creds = _bench_bus(tmp, secure)
