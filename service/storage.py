@@ -11,7 +11,9 @@ States and transitions (times are Unix seconds from the injected clock)::
 start time plus its plan's duration.  Reads report that state at once (:func:`effective_state`);
 the next write settles it into the file.  A paused mission flies its certified stop and then
 holds; it is never completed by the clock.  ``delete`` refuses a started or paused mission (it
-may be flying, holding in the air or counting down to take-off): abort it first.
+may be flying, holding in the air or counting down to take-off): abort it first; and a completed
+or aborted one until every signed map it published has expired (the server serves its withdraw
+or stop until then; deleted, it would serve nothing and a recorded map could be replayed).
 
 Durability: every write is one ``BEGIN IMMEDIATE`` ... ``COMMIT`` with ``synchronous=FULL``, so a
 call that returned has reached the file and survives SIGKILL of the process (and power loss, as
@@ -19,7 +21,8 @@ far as the disk keeps its promises).  One connection serialised by a lock is sha
 server's worker threads; SQLite's own locking keeps several processes on one file consistent.
 
 Errors carry :class:`service.errors.Reason` items and no HTTP codes: :class:`MissionNotFoundError`
-for an unknown id, :class:`MissionStateError` for a transition the state machine refuses, and a
+for an unknown id, :class:`MissionStateError` for a transition the state machine refuses
+(:class:`MapStillValidError` a delete before the mission's maps expired), and a
 plain :class:`service.errors.FleetError` for a bad argument (a start time already over).
 """
 
@@ -134,6 +137,19 @@ class MissionNotFoundError(FleetError, LookupError):
 
 class MissionStateError(FleetError):
     """The state machine refuses this action in the mission's current state."""
+
+
+class MapStillValidError(MissionStateError):
+    """A completed or aborted mission whose signed map is still valid cannot be deleted yet:
+    the server serves its withdraw (or its stop) to every agent that asks until then, and a
+    deleted mission is served nothing, so a recording of its map could be replayed to a fresh
+    agent and flown."""
+
+    def __init__(self, reason: Reason, deletable_after_unix_s: float) -> None:
+        super().__init__(reason)
+        self.deletable_after_unix_s = float(deletable_after_unix_s)
+        """The newest validity end of the mission's maps, Unix time, s: it may be deleted once
+        the clock has passed it."""
 
 
 @dataclass(frozen=True)
@@ -282,8 +298,20 @@ def _plan_entry(
         "start_unix_s": start_unix_s,
         "duration_s": plan.duration_s,
         "plan_version": None if publication is None else publication.get("plan_version"),
+        "valid_until_unix_s": _valid_until_of(publication),
         "certificate_ok": plan.certificate.ok,
     }
+
+
+def _valid_until_of(publication: Any) -> float | None:
+    """The signed map's validity end a publisher's result names (``valid_until_unix_s``,
+    Unix time, s), or None (no publisher, or a result without one)."""
+    if not isinstance(publication, dict):
+        return None
+    until = publication.get("valid_until_unix_s")
+    if isinstance(until, int | float) and not isinstance(until, bool) and math.isfinite(until):
+        return float(until)
+    return None
 
 
 class MissionStore:
@@ -753,11 +781,34 @@ class MissionStore:
             self._history(c, mission_id, now, "plan", entry, plan)
             return self._get(c, mission_id, now)
 
-    def delete(self, mission_id: str) -> None:
-        """Remove a mission that is not started or paused (planned, completed or aborted).
+    def _maps_valid_until(self, c: sqlite3.Connection, rec: MissionRecord) -> float | None:
+        """The newest validity end of any map the mission published, Unix time, s (every plan
+        version in its history, its publication and landing, the envelope it is served); None
+        when it never published one (no publisher)."""
+        untils: list[float | None] = []
+        for (text,) in c.execute(
+            "SELECT detail_json FROM history WHERE mission_id=? AND kind='plan'", (rec.id,)
+        ):
+            untils.append(_valid_until_of(json.loads(text)))
+        pub = rec.publication or {}
+        untils += [_valid_until_of(pub), _valid_until_of(pub.get("landing"))]
+        row = c.execute(
+            "SELECT valid_until_unix_s, withdrawn FROM served WHERE mission_id=?", (rec.id,)
+        ).fetchone()
+        if row is not None and not row[1]:  # a withdraw's validity is its issue time
+            untils.append(float(row[0]))
+        found = [u for u in untils if u is not None]
+        return max(found) if found else None
 
-        Raises MissionNotFoundError, or MissionStateError while it is started (flying or about
-        to take off) or paused (holding where its stop left it).
+    def delete(self, mission_id: str) -> None:
+        """Remove a mission that is not started or paused (planned, completed or aborted), once
+        every map it published has expired.
+
+        Raises MissionNotFoundError; MissionStateError while it is started (flying or about to
+        take off) or paused (holding where its stop left it); :class:`MapStillValidError`
+        while a map it published is still valid (until the clock passes its
+        ``valid_until_unix_s``, by default 600 s after the plan's end): until then the server
+        serves agents its withdraw or stop, which a deleted mission would lose.
         """
         with self._write() as c:
             now = self._clock()
@@ -771,6 +822,19 @@ class MissionStore:
                         "refusing to delete it",
                         f"abort it first (POST /missions/{mission_id}/abort)",
                     )
+                )
+            until = self._maps_valid_until(c, rec)
+            if until is not None and now <= until:
+                raise MapStillValidError(
+                    Reason(
+                        "valid_until_unix_s",
+                        f"mission {mission_id} is {rec.state} but its signed map is valid until "
+                        f"{until:.3f} ({until - now:.0f} s from now); until then the server "
+                        "serves its agents the mission's withdraw or stop, and a deleted "
+                        "mission's recorded map could be replayed to a fresh agent",
+                        f"delete it after {until:.3f}",
+                    ),
+                    until,
                 )
             c.execute("DELETE FROM missions WHERE id=?", (mission_id,))
             c.execute("DELETE FROM events WHERE mission_id=?", (mission_id,))

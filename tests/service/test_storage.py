@@ -14,6 +14,7 @@ from service.errors import FleetError, PlanFileError
 from service.pipeline import safe_plan_document
 from service.schemas.plan import PlanDocument
 from service.storage import (
+    MapStillValidError,
     MissionNotFoundError,
     MissionStateError,
     MissionStore,
@@ -257,7 +258,8 @@ def test_served_missions_a_restart_takes_up_started_aborted_and_completed_ones(
     store.save_served(served(aborted, b"withdraw-a", withdrawn=True))
     store.start(done, clock.t - 9.5, served=lambda: served(done, b"map-d"))  # 10 s plan
     store.save_report(done, {"final": False, "checked_until_unix_s": clock.t - 5.0})
-    store.start(gone, clock.t + 1.0, served=lambda: served(gone, b"map-g"))
+    expired = ServedMap(gone, b"map-g", 5, clock.t - 9.0, clock.t - 0.5, False)
+    store.start(gone, clock.t - 9.0, served=lambda: expired)  # its map expired already
     store.abort(gone)
     store.delete(gone)  # its envelope goes with it
     with pytest.raises(MissionNotFoundError):
@@ -467,3 +469,69 @@ def test_a_version_2_file_gains_the_history(tmp_path: Path, clock: Clock) -> Non
         s.close()
     with sqlite3.connect(path) as conn:
         assert conn.execute("PRAGMA user_version").fetchone()[0] == 3
+
+
+def _published(start: float, margin_s: float = 600.0, duration_s: float = 10.0) -> dict:
+    """What a publisher returns for a map of a duration_s (s) plan starting at start (Unix s):
+    valid margin_s (s) after its end, as the Distributor signs it."""
+    return {"plan_version": 1, "valid_until_unix_s": start + duration_s + margin_s}
+
+
+def test_a_completed_mission_is_kept_until_its_map_expires(
+    store: MissionStore, clock: Clock
+) -> None:
+    """Deleting it would drop the withdraw a restarted server serves: a recorded map of it
+    could then be replayed to a fresh agent.  Refused until valid_until has passed."""
+    mid = store.create(plan_doc(duration_s=10.0)).id
+    start = clock.t + 1.0
+    store.start(mid, start, publish=lambda plan, s: _published(s))
+    clock.t = start + 10.0  # completed
+    assert store.get(mid).state == "completed"
+    with pytest.raises(MapStillValidError) as e:
+        store.delete(mid)
+    assert e.value.deletable_after_unix_s == start + 610.0
+    assert isinstance(e.value, MissionStateError)  # a refusal of the state machine
+    (reason,) = e.value.reasons
+    assert reason.field == "valid_until_unix_s" and f"{start + 610.0:.3f}" in reason.fix
+    clock.t = start + 610.0  # its last valid instant
+    with pytest.raises(MapStillValidError):
+        store.delete(mid)
+    clock.t += 0.001
+    store.delete(mid)
+    with pytest.raises(MissionNotFoundError):
+        store.get(mid)
+
+
+def test_an_aborted_mission_waits_for_the_newest_of_its_maps(
+    store: MissionStore, clock: Clock
+) -> None:
+    """The validity that counts is the newest of every plan version it published (here a
+    landing's, after the abort), whatever it is served now (a withdraw's validity is its issue
+    time, and does not count)."""
+    from service.storage import ServedMap
+
+    mid = store.create(plan_doc(duration_s=10.0)).id
+    start = clock.t + 1.0
+    store.start(mid, start, publish=lambda plan, s: _published(s))
+    store.abort(mid, publish=lambda p: {"kind": "abort", "t_h_s": 0.5, "t_rest_unix_s": clock.t})
+    store.land(mid, plan_doc("landing", duration_s=10.0), start + 100.0,
+               publish=lambda p, s: _published(s))  # fmt: skip
+    store.save_served(ServedMap(mid, b"withdraw", 9, clock.t, clock.t, True))
+    clock.t = start + 700.0  # the first map has expired, the landing's not
+    with pytest.raises(MapStillValidError) as e:
+        store.delete(mid)
+    assert e.value.deletable_after_unix_s == start + 710.0
+    clock.t = start + 711.0
+    store.delete(mid)
+
+
+def test_a_mission_that_never_published_a_map_is_deleted_at_once(
+    store: MissionStore, clock: Clock
+) -> None:
+    planned = store.create(plan_doc()).id
+    store.delete(planned)  # never started
+    flown = store.create(plan_doc(duration_s=10.0)).id
+    store.start(flown, clock.t + 1.0)  # no publisher: nothing signed, nothing to replay
+    store.abort(flown)
+    store.delete(flown)
+    assert store.count() == 0
