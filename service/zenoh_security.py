@@ -8,6 +8,8 @@ name:
 
 - the **server** (``fleet-server``, only needed when it connects to an external ``fleet
   router``; a hosted router's own session is not filtered) everything under ``fleet/<fleet>/``;
+  likewise a **router** identity (another ``fleet router`` meshed with this one, which applies
+  its own ACL to its own clients);
 - an **agent** identity (``agent-<id>``, one per agent id by default, or one for a group of ids
   a multi-agent process hosts): to subscribe to and query the map key, query the time, put on
   its own telemetry key(s) and declare its own liveliness token(s), nothing else; it receives
@@ -64,7 +66,7 @@ the ACL is built from it."""
 CREDENTIALS_DIR = "credentials"
 """Where ``fleet enroll`` writes an identity's credentials directory unless told otherwise."""
 
-ROLES = ("server", "agent", "checker")
+ROLES = ("server", "router", "agent", "checker")
 """The roles an identity can have."""
 SERVER_NAME = "fleet-server"
 """The common name of the server's identity (used only with an external router)."""
@@ -223,7 +225,9 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
     for k, ident in enumerate(sorted(identities, key=lambda i: i.name)):
         subject = f"s{k}-{ident.name}"
         subjects.append({"id": subject, "cert_common_names": [ident.name]})
-        if ident.role == "server":
+        if ident.role in ("server", "router"):
+            # a router meshed with this one relays for everyone: the same rights as the
+            # server, and its own ACL filters its own clients
             names = ["server-all"]
         elif ident.role == "checker":
             # (and the maps and the time, as an agent: fleet monitor learns the start from the

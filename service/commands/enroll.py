@@ -24,6 +24,7 @@ examples:
   fleet enroll agent --group rack1 a04 a05    one identity for a process hosting a04 and a05
   fleet enroll checker                        fleet monitor, a demo's recorder
   fleet enroll server                         the server, when it connects to a 'fleet router'
+  fleet enroll router site2                   a second fleet router meshed with this one
   fleet enroll list                           what is enrolled
 then: fleet agent --zenoh-credentials <the printed directory> --router tls/<server>:7447 ...
 """
@@ -41,13 +42,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         epilog=_EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    e.add_argument("role", choices=["agent", "checker", "server", "list"], help="what to enroll")
+    e.add_argument(
+        "role", choices=["agent", "checker", "server", "router", "list"], help="what to enroll"
+    )
     e.add_argument(
         "agents",
         nargs="*",
         metavar="AGENT_ID",
-        help="agent ids (role agent), e.g. a03; or the identity's name (checker, default "
-        "'checker')",
+        help="agent ids (role agent), e.g. a03; or the identity's name (checker or router, "
+        "default the role's name)",
     )
     e.add_argument(
         "--count",
@@ -87,9 +90,9 @@ def _identities(args: argparse.Namespace) -> list:
 
     if args.role == "server":
         return [Identity(SERVER_NAME, "server")]
-    if args.role == "checker":
-        names = args.agents or ["checker"]
-        return [Identity(n, "checker") for n in names]
+    if args.role in ("checker", "router"):
+        names = args.agents or [args.role]
+        return [Identity(n, args.role) for n in names]
     ids = list(args.agents)
     if args.count is not None:
         if args.count < 1:
