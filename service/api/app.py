@@ -76,14 +76,12 @@ async def _fleet_error(request: Request, exc: Exception) -> JSONResponse:
         else (f"{summary}: {len(exc.reasons)} reasons")
     )
     retry = getattr(exc, "retry_after_s", None)
-    response = _error(
-        status, detail, reasons, headers=None if retry is None else {"Retry-After": str(retry)}
-    )
+    headers = None if retry is None else {"Retry-After": str(retry)}
+    body: dict[str, Any] = {"detail": detail, "reasons": reasons}
     extra = getattr(exc, "extra_body", None)
-    if extra is not None:  # a refused start: the earliest allowed time, or the agents not ready
-        body = {"detail": detail, "reasons": reasons} | extra()
-        response = JSONResponse(body, status_code=status)
-    return response
+    if extra is not None:  # a refused start's allowed times or agents; a delete's wait
+        body |= extra()
+    return JSONResponse(body, status_code=status, headers=headers)
 
 
 async def _validation_error(request: Request, exc: Exception) -> JSONResponse:

@@ -19,6 +19,7 @@ from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import JSONResponse
 
+from firmware_sim.zlink import MAX_START_AHEAD_S
 from service.api.deps import (
     ClockDep,
     PublisherDep,
@@ -38,6 +39,7 @@ from service.pipeline import (
     sample_plan,
 )
 from service.schemas.api import (
+    DeleteRefusedOut,
     ErrorOut,
     HealthOut,
     MissionCreatedOut,
@@ -56,7 +58,7 @@ from service.schemas.api import (
 from service.schemas.plan import CertificateDoc, PlanDocument
 from service.schemas.scenario import Obstacle
 from service.settings import Settings
-from service.storage import MissionStateError
+from service.storage import MapStillValidError, MissionStateError
 
 API_VERSION = 1
 """Version of this HTTP API (``GET /version``)."""
@@ -119,6 +121,57 @@ class StartTooSoonError(FleetError):
     def extra_body(self) -> dict[str, Any]:
         """What the error body carries besides ``detail`` and ``reasons``."""
         return {"earliest_start_unix_s": self.earliest_start_unix_s}
+
+
+class StartTooFarError(FleetError):
+    """A start time further ahead than agents adopt a map (:data:`MAX_START_AHEAD_S` after
+    now, their ``too_early`` refusal); mapped to 422 with ``latest_start_unix_s`` in the body."""
+
+    def __init__(self, reason: Reason, latest_start_unix_s: float) -> None:
+        super().__init__(reason)
+        self.latest_start_unix_s = float(latest_start_unix_s)
+        """The latest start the server accepted when it refused, Unix time, s."""
+
+    def extra_body(self) -> dict[str, Any]:
+        """What the error body carries besides ``detail`` and ``reasons``."""
+        return {"latest_start_unix_s": self.latest_start_unix_s}
+
+
+def check_not_too_far(start_unix_s: float, now_unix_s: float, what: str) -> None:
+    """Raise :class:`StartTooFarError` when start_unix_s (the map's t = 0, Unix s) lies more
+    than :data:`MAX_START_AHEAD_S` after now_unix_s (Unix s): every agent would refuse the map
+    as ``too_early`` (:class:`firmware_sim.zlink.MapReceiver`), and the mission would start
+    with nobody flying it.  what: ``start`` or ``resume``, for the message."""
+    latest = now_unix_s + MAX_START_AHEAD_S
+    if start_unix_s > latest:
+        raise StartTooFarError(
+            Reason(
+                "start_time_unix_s",
+                f"{start_unix_s:.3f} is {start_unix_s - now_unix_s:.0f} s ahead: agents adopt a "
+                f"map at most {MAX_START_AHEAD_S:g} s before its start (they refuse it as "
+                f"too_early), so the latest allowed {what} is now ({now_unix_s:.3f}) + "
+                f"{MAX_START_AHEAD_S:g} s = {latest:.3f}",
+                f"{what} at or before {latest:.3f}, or {what} later (the time is taken as "
+                "given, not as an offset)",
+            ),
+            latest,
+        )
+
+
+class DeleteTooSoonError(MissionStateError):
+    """A delete of a mission whose map is still valid (:class:`MapStillValidError`); mapped to
+    409 with ``deletable_after_unix_s`` in the body and ``Retry-After``."""
+
+    def __init__(self, exc: MapStillValidError, now_unix_s: float) -> None:
+        super().__init__(exc.reasons)
+        self.deletable_after_unix_s = exc.deletable_after_unix_s
+        """When it may be deleted: once the clock has passed this, Unix time, s."""
+        self.retry_after_s = max(1, math.ceil(self.deletable_after_unix_s - now_unix_s))
+        """Whole seconds the client is told to wait (``Retry-After``), >= 1."""
+
+    def extra_body(self) -> dict[str, Any]:
+        """What the error body carries besides ``detail`` and ``reasons``."""
+        return {"deletable_after_unix_s": self.deletable_after_unix_s}
 
 
 class NotReadyError(MissionStateError):
@@ -512,7 +565,9 @@ def _guarded_publish(
             "model": StartRefusedOut,
             "description": (
                 "Invalid body, or a start time in the past or sooner than the lead "
-                "(`start_lead_s`); `earliest_start_unix_s` is the earliest allowed."
+                "(`start_lead_s`; `earliest_start_unix_s` is the earliest allowed), or more "
+                f"than {MAX_START_AHEAD_S:g} s ahead, beyond which agents refuse the map as "
+                "`too_early` (`latest_start_unix_s` is the latest allowed)."
             ),
         },
     },
@@ -555,6 +610,7 @@ async def start_mission(
             ),
             earliest,
         )
+    check_not_too_far(start, now, "start")
 
     reaction: dict[str, str] = {
         "on_violation": body.on_violation,
@@ -715,7 +771,8 @@ def _resume_document(
             "model": StartRefusedOut,
             "description": (
                 "Invalid body, or a start time sooner than the lead or than the swarm's rest "
-                "(`earliest_start_unix_s`)."
+                f"(`earliest_start_unix_s`), or more than {MAX_START_AHEAD_S:g} s ahead "
+                "(`latest_start_unix_s`: agents refuse a map starting further ahead)."
             ),
         },
     },
@@ -779,6 +836,7 @@ async def resume_mission(
             ),
             earliest,
         )
+    check_not_too_far(start, now, "resume")
 
     publish = _guarded_publish(publisher, mission_id, body.force, settings, reaction, "resume")
 
@@ -1029,12 +1087,35 @@ def get_plan_version(
     status_code=204,
     response_class=Response,
     dependencies=[WriteAuth],
-    responses=_errors(401, 404, 409, 422),
-    summary="Delete a mission that is not started or paused",
+    responses=_errors(401, 404, 422)
+    | {
+        409: {
+            "model": DeleteRefusedOut,
+            "description": (
+                "The mission is started or paused (abort it first), or it is completed or "
+                "aborted but a map it published is still valid: until its `valid_until_unix_s` "
+                "has passed the server serves its agents the mission's withdraw or stop, which "
+                "a delete would drop (a recorded map could then be replayed to a fresh agent). "
+                "`deletable_after_unix_s` says when; `Retry-After` the wait in seconds."
+            ),
+            "headers": {
+                "Retry-After": {
+                    "description": "Seconds until the mission may be deleted (a valid map).",
+                    "schema": {"type": "integer", "minimum": 1},
+                }
+            },
+        }
+    },
+    summary="Delete a mission that is not started or paused and whose maps have expired",
 )
-def delete_mission(mission_id: MissionId, store: StoreDep) -> Response:
-    """Remove a planned, completed or aborted mission (409 while started or paused)."""
-    store.delete(mission_id)
+def delete_mission(mission_id: MissionId, store: StoreDep, clock: ClockDep) -> Response:
+    """Remove a planned mission, or a completed or aborted one once every map it published has
+    expired (409 while started or paused, or while a map is valid: by default until 600 s after
+    the plan's end, the signed map's ``validity_margin_s``)."""
+    try:
+        store.delete(mission_id)
+    except MapStillValidError as exc:
+        raise DeleteTooSoonError(exc, clock()) from None
     return Response(status_code=204)
 
 

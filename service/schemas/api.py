@@ -11,6 +11,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from firmware_sim.zlink import MAX_START_AHEAD_S
 from service.schemas.plan import CertificateDoc, PlanDocument
 
 MissionStateName = Literal["planned", "started", "paused", "completed", "aborted"]
@@ -44,7 +45,9 @@ class StartIn(_Strict):
         description=(
             "Unix time, s, at which the map's t = 0 falls; at least the server's lead "
             "(setting `start_lead_s`, default 3 s) after now, else 422 with the earliest allowed "
-            "time. Default: now + the lead."
+            f"time; at most {MAX_START_AHEAD_S:g} s after now (agents refuse a map starting "
+            "further ahead as `too_early`), else 422 with the latest allowed time. Default: now "
+            "+ the lead."
         ),
     )
     force: bool = Field(
@@ -78,7 +81,9 @@ class ResumeIn(_Strict):
         description=(
             "Unix time, s, at which the resumed map's t = 0 falls; at least the server's lead "
             "(`start_lead_s`) after now and not before the swarm is at rest, else 422 with the "
-            "earliest allowed time. Default: the earliest allowed."
+            f"earliest allowed time; at most {MAX_START_AHEAD_S:g} s after now (agents refuse a "
+            "map starting further ahead), else 422 with the latest allowed time. Default: the "
+            "earliest allowed."
         ),
     )
     force: bool = Field(
@@ -103,13 +108,20 @@ class AgentNotReadyOut(_Strict):
 
 
 class StartRefusedOut(_Strict):
-    """A refused start: the error body, plus the earliest allowed start (422, too soon) or
-    the agents that are not ready (409)."""
+    """A refused start: the error body, plus the earliest allowed start (422, too soon), the
+    latest (422, too far ahead) or the agents that are not ready (409)."""
 
     detail: str = Field(description="One-line summary.")
     reasons: list[ReasonOut] = Field(description="Each failed field or constraint.")
     earliest_start_unix_s: float | None = Field(
         None, description="422: the earliest start the server accepts now, Unix time, s."
+    )
+    latest_start_unix_s: float | None = Field(
+        None,
+        description=(
+            f"422: the latest start the server accepts now (now + {MAX_START_AHEAD_S:g} s, the "
+            "furthest ahead an agent adopts a map), Unix time, s."
+        ),
     )
     not_ready: list[AgentNotReadyOut] | None = Field(
         None,
@@ -117,6 +129,23 @@ class StartRefusedOut(_Strict):
     )
     not_ready_count: int | None = Field(
         None, description="409: how many agents are not ready in all."
+    )
+
+
+class DeleteRefusedOut(_Strict):
+    """A refused delete (409): the error body, plus, for a completed or aborted mission whose
+    signed map is still valid, when it may be deleted."""
+
+    detail: str = Field(description="One-line summary.")
+    reasons: list[ReasonOut] = Field(description="Each failed field or constraint.")
+    deletable_after_unix_s: float | None = Field(
+        None,
+        description=(
+            "A completed or aborted mission: the newest validity end (`valid_until_unix_s`) of "
+            "the maps it published, Unix time, s; a delete after it succeeds, and "
+            "`Retry-After` gives the wait in whole seconds. Absent for a started or paused "
+            "mission (abort it first)."
+        ),
     )
 
 
