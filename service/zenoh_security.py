@@ -347,6 +347,7 @@ class FleetPki:
     data_dir: Path
     """The server's data dir."""
     clock: Any = field(default=None, repr=False)
+    _ca: Any = field(default=None, init=False, repr=False)
 
     @property
     def directory(self) -> Path:
@@ -417,7 +418,9 @@ class FleetPki:
     def _issue(
         self, common_name: str, sans: list[x509.GeneralName], *, server: bool
     ) -> tuple[bytes, bytes]:
-        ca_cert, ca_key = self.ensure_ca()
+        if self._ca is None:
+            self._ca = self.ensure_ca()
+        ca_cert, ca_key = self._ca
         key = _new_key()
         now = self._time()
         usage = [ExtendedKeyUsageOID.SERVER_AUTH] if server else [ExtendedKeyUsageOID.CLIENT_AUTH]
@@ -497,23 +500,42 @@ class FleetPki:
         out_dir: where to write (default ``<data dir>/zenoh/credentials/<name>``).
         fleet: the fleet name, written into the identity file for the user's benefit.
         """
+        return self.enroll_many([(identity, out_dir)], fleet=fleet)[0]
+
+    def enroll_many(
+        self, identities: Sequence[tuple[Identity, Path | None]], *, fleet: str | None = None
+    ) -> list[Path]:
+        """:meth:`enroll` for many identities at once: the CA read and the roster written once
+        (10,000 agents in one call, not 10,000 rewrites of a growing roster). Returns the
+        credentials directories, in order."""
         ca_cert, _ = self.ensure_ca()
-        out = Path(out_dir) if out_dir is not None else self.directory / CREDENTIALS_DIR
-        if out_dir is None:
-            out = out / identity.name
-        out.mkdir(parents=True, exist_ok=True)
-        os.chmod(out, 0o700)
-        cert_pem, key_pem = self._issue(identity.name, [x509.DNSName(identity.name)], server=False)
-        issued = Identity(identity.name, identity.role, identity.agents, self._time().timestamp())
-        _write_private(out / KEY_FILE, key_pem)
-        _write_public(out / CERT_FILE, cert_pem)
-        _write_public(out / CA_FILE, ca_cert.public_bytes(serialization.Encoding.PEM))
-        about = issued.to_json() | ({"fleet": fleet} if fleet else {})
-        _write_public(out / IDENTITY_FILE, (json.dumps(about, indent=1) + "\n").encode())
-        entries = [i for i in self.roster() if i.name != identity.name] + [issued]
+        ca_pem = ca_cert.public_bytes(serialization.Encoding.PEM)
+        now = self._time().timestamp()
+        issued: dict[str, Identity] = {}
+        outs: list[Path] = []
+        for identity, out_dir in identities:
+            out = Path(out_dir) if out_dir is not None else self.credentials_dir(identity.name)
+            out.mkdir(parents=True, exist_ok=True)
+            os.chmod(out, 0o700)
+            cert_pem, key_pem = self._issue(
+                identity.name, [x509.DNSName(identity.name)], server=False
+            )
+            entry = Identity(identity.name, identity.role, identity.agents, now)
+            _write_private(out / KEY_FILE, key_pem)
+            _write_public(out / CERT_FILE, cert_pem)
+            _write_public(out / CA_FILE, ca_pem)
+            about = entry.to_json() | ({"fleet": fleet} if fleet else {})
+            _write_public(out / IDENTITY_FILE, (json.dumps(about, indent=1) + "\n").encode())
+            issued[identity.name] = entry
+            outs.append(out)
+        entries = [i for i in self.roster() if i.name not in issued] + list(issued.values())
         body = {"identities": [i.to_json() for i in sorted(entries, key=lambda i: i.name)]}
         _write_public(self.directory / ROSTER_FILE, (json.dumps(body, indent=1) + "\n").encode())
-        return out
+        return outs
+
+    def credentials_dir(self, name: str) -> Path:
+        """Where :meth:`enroll` writes identity ``name``'s credentials by default."""
+        return self.directory / CREDENTIALS_DIR / name
 
     def router_entries(self, fleet: str, listen: Sequence[str]) -> dict[str, str]:
         """The Zenoh config entries (key -> JSON5 value) of the fleet's secured router:

@@ -144,9 +144,9 @@ class DemoRun:
                 group = ids[k : k + self.per_process]
                 if len(group) > 1:
                     wanted.append(Identity(self._group_identity(group), "agent", tuple(group)))
-        for ident in wanted:
-            if ident.name not in have:
-                pki.enroll(ident, self.credentials_dir(ident.name), fleet=self.fleet)
+        missing = [(i, self.credentials_dir(i.name)) for i in wanted if i.name not in have]
+        if missing:
+            pki.enroll_many(missing, fleet=self.fleet)
 
     def enroll_groups(self, groups: list[list[int]]) -> None:
         """Also enroll these process groups (plan indices), for :meth:`spawn_agents` calls whose
@@ -155,11 +155,12 @@ class DemoRun:
             return
         from service.zenoh_security import FleetPki, Identity
 
-        pki = FleetPki(self.data_dir)
+        todo = []
         for group in groups:
             ids = [f"a{i:02d}" for i in group]
             name = self._group_identity(ids)
-            pki.enroll(Identity(name, "agent", tuple(ids)), self.credentials_dir(name))
+            todo.append((Identity(name, "agent", tuple(ids)), self.credentials_dir(name)))
+        FleetPki(self.data_dir).enroll_many(todo)
 
     def zenoh_args(self, agent_ids: list[str] | None = None, *, role: str = "agent") -> list[str]:
         """The identity flags of a fleet process: ``--zenoh-credentials DIR`` (the identity of

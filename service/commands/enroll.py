@@ -130,8 +130,8 @@ def cmd_enroll(args: argparse.Namespace) -> int:
             raise ValueError(
                 f"--out: {len(identities)} identities to write; give one agent id, or --group"
             )
-        for ident in identities:
-            out = pki.enroll(ident, args.out, fleet=fleet)
+        outs = pki.enroll_many([(ident, args.out) for ident in identities], fleet=fleet)
+        for ident, out in zip(identities, outs, strict=True):
             print(f"{ident.name}\t{out}")
     except (SecurityError, ValueError, OSError) as exc:
         print(f"fleet enroll: {exc}", file=sys.stderr)
