@@ -269,10 +269,13 @@ def create_app(
             "Plan, certify, store and start swarm missions. Writes need `Authorization: Bearer "
             "<token>`; reads too when they are closed (`--no-open-reads`, the default when the "
             "server binds beyond loopback). Every error has "
-            "the body `{detail, reasons: [{field, message, fix}]}`. Any route may also answer 507 "
-            "(the store's disk is full), 503 with `Retry-After` (the store failed, or the "
-            "server is at its limit of connections or requests at once), 408 (a request's "
-            "headers or body too slow) or 500 (unexpected, logged)."
+            "the body `{detail, reasons: [{field, message, fix}]}`. Besides its own, every route "
+            "declares what the server's HTTP layer and store may answer: 408 (a request's "
+            "headers or body too slow), 503 with `Retry-After` (the server is at its limit of "
+            "connections or requests at once, or the store failed) and, on writes, 507 (the "
+            "store's disk is full); any may answer 500 (unexpected, logged). Swagger UI and "
+            "ReDoc are off (they load from a public CDN): read this document with any OpenAPI "
+            "tool."
         ),
         lifespan=lifespan,
         # FastAPI's /docs and /redoc pages load Swagger UI and ReDoc from a public CDN, which a

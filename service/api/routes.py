@@ -81,20 +81,76 @@ NPZ_MEDIA_TYPE = "application/octet-stream"
 _DESCRIPTIONS = {
     401: "Missing or wrong bearer token.",
     404: "No such mission (or no report yet).",
+    408: (
+        "The request's headers did not all arrive within `header_timeout_s` (default 10 s) of "
+        "the connection's opening or its previous response, or its body within "
+        "`body_timeout_s` (default 60 s) of its headers; the connection is then closed."
+    ),
     409: "The mission's state does not allow this action.",
     413: (
-        f"Body too large (scenario: {MAX_SCENARIO_BYTES} bytes; start: "
-        f"{MAX_START_BODY_BYTES} bytes)."
+        f"Body too large (scenario: {MAX_SCENARIO_BYTES} bytes; start and resume: "
+        f"{MAX_START_BODY_BYTES} bytes; obstacle: {MAX_OBSTACLE_BODY_BYTES} bytes)."
     ),
-    422: "Invalid request, scenario or unsafe plan; `reasons` lists every failure.",
-    503: "The publisher failed; the mission's state is as it was.",
+    422: (
+        "Invalid request: a parameter or body out of its schema or beyond a parse limit (size, "
+        "nesting depth, duplicate keys, numbers that are not finite), an invalid scenario or an "
+        "unsafe plan; `reasons` lists every failure."
+    ),
+    503: (
+        "Unavailable, retry after `Retry-After` s: the server holds its limit of connections "
+        "(`max_connections`; the connection is closed) or handles its limit of requests at once "
+        "(`max_requests`), or the store failed (busy, read-only, I/O error; nothing was "
+        "written)."
+    ),
+    507: (
+        "The store's disk (or quota) is full: nothing was written; free space in the server's "
+        "data directory, then retry."
+    ),
+}
+
+_MORE_503 = {
+    "publisher": " Or the publisher failed (no `Retry-After`); the mission's state is as it was.",
+    "samples": (
+        " Or the server answers its limit of sample requests at once (`max_sample_requests`)."
+    ),
+    "healthz": "",
+}
+
+SERVER_ERRORS = (408, 503)
+"""What any request may be answered by the HTTP layer and the store (:mod:`service.api.app`,
+:mod:`service.api.http_server`): a read deadline, a connection or request limit, a store
+failure."""
+
+WRITE_ERRORS = (*SERVER_ERRORS, 507)
+"""And a write's: the store's disk full."""
+
+_RETRY_AFTER = {
+    "Retry-After": {
+        "description": "Seconds to wait before retrying (limits and store failures).",
+        "schema": {"type": "integer", "minimum": 1},
+    }
 }
 
 
-def _errors(*codes: int) -> dict[Any, Any]:
+def _errors(*codes: int, also_503: str | None = None) -> dict[Any, Any]:
     """The documented error responses of a route by status code, to merge into ``responses``
-    (typed loosely so that ``{200: ...} | _errors(...)`` type-checks whatever the left keys)."""
-    return {c: {"model": ErrorOut, "description": _DESCRIPTIONS[c]} for c in codes}
+    (typed loosely so that ``{200: ...} | _errors(...)`` type-checks whatever the left keys).
+
+    also_503: what else answers 503 on this route (a key of ``_MORE_503``: ``publisher``,
+    ``samples``; ``healthz`` is exempt from ``max_requests``)."""
+    out: dict[Any, Any] = {}
+    for c in codes:
+        description = _DESCRIPTIONS[c]
+        if c == 503 and also_503 == "healthz":
+            description = description.replace(
+                " or handles its limit of requests at once (`max_requests`)", ""
+            )
+        elif c == 503 and also_503 is not None:
+            description += _MORE_503[also_503]
+        out[c] = {"model": ErrorOut, "description": description}
+        if c == 503:
+            out[c]["headers"] = _RETRY_AFTER
+    return out
 
 
 def _links_from_id(*operation_ids: str) -> dict[str, Any]:
@@ -296,7 +352,7 @@ def mission_end_of(store: Any, mission_id: str) -> Any:
             )
         }
     }
-    | _errors(401, 413, 422),
+    | _errors(401, 413, 422, *WRITE_ERRORS),
     summary="Submit a scenario; plan and certify it",
     openapi_extra={
         "requestBody": {
@@ -325,7 +381,7 @@ async def submit_mission(request: Request, store: StoreDep, settings: SettingsDe
     "/missions",
     response_model=MissionPageOut,
     dependencies=[ReadAuth],
-    responses=_errors(401, 422),
+    responses=_errors(401, 422, *SERVER_ERRORS),
     summary="List missions, oldest first, one page at a time",
 )
 def list_missions(
@@ -349,7 +405,7 @@ def list_missions(
     "/missions/{mission_id}",
     response_model=MissionOut,
     dependencies=[ReadAuth],
-    responses=_errors(401, 404, 422),
+    responses=_errors(401, 404, 422, *SERVER_ERRORS),
     summary="One mission's summary and state",
 )
 def get_mission(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
@@ -364,7 +420,10 @@ _OBJECT = {"application/json": {"schema": {"type": "object"}}}
     "/missions/{mission_id}/plan",
     response_model=PlanDocument,
     dependencies=[ReadAuth],
-    responses={200: {"description": "The plan document."}} | _errors(401, 404, 422),
+    responses={
+        200: {"description": "The plan document."},
+        **_errors(401, 404, 422, *SERVER_ERRORS),
+    },
     summary="The plan document: motion map, agents, certificate",
 )
 def get_plan(mission_id: MissionId, store: StoreDep) -> Response:
@@ -378,7 +437,7 @@ def get_plan(mission_id: MissionId, store: StoreDep) -> Response:
     "/missions/{mission_id}/certificate",
     response_model=CertificateDoc,
     dependencies=[ReadAuth],
-    responses={200: {"description": "The certificate."}} | _errors(401, 404, 422),
+    responses={200: {"description": "The certificate."}, **_errors(401, 404, 422, *SERVER_ERRORS)},
     summary="The plan's safety certificate",
 )
 def get_certificate(mission_id: MissionId, store: StoreDep) -> Response:
@@ -390,7 +449,7 @@ def get_certificate(mission_id: MissionId, store: StoreDep) -> Response:
     "/missions/{mission_id}/report",
     dependencies=[ReadAuth],
     responses={200: {"content": _OBJECT, "description": "The monitoring report."}}
-    | _errors(401, 404, 422),
+    | _errors(401, 404, 422, *SERVER_ERRORS),
     summary="The telemetry checker's report (404 until one exists)",
 )
 def get_report(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
@@ -413,7 +472,7 @@ def get_report(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
             },
         }
     }
-    | _errors(401, 404, 422),
+    | _errors(401, 404, 422, *SERVER_ERRORS, also_503="samples"),
     summary="Every agent's position, velocity and acceleration at a fixed step",
 )
 def get_samples(
@@ -551,7 +610,7 @@ def _guarded_publish(
     response_model=MissionOut,
     dependencies=[WriteAuth],
     responses={200: {"links": _links_from_id("abort_mission", "get_mission")}}
-    | _errors(401, 404, 413, 503)
+    | _errors(401, 404, 413, *WRITE_ERRORS, also_503="publisher")
     | {
         409: {
             "model": StartRefusedOut,
@@ -694,7 +753,7 @@ def stop_mission(
     "/missions/{mission_id}/pause",
     response_model=MissionStoppedOut,
     dependencies=[WriteAuth],
-    responses=_errors(401, 404, 409, 422, 503),
+    responses=_errors(401, 404, 409, 422, *WRITE_ERRORS, also_503="publisher"),
     summary="Pause a started mission: a certified stop, then hold",
     description=_STOP_DESCRIPTION + " started -> paused; 409 unless started (or paused).",
 )
@@ -709,7 +768,7 @@ def pause_mission(
     "/missions/{mission_id}/abort",
     response_model=MissionStoppedOut,
     dependencies=[WriteAuth],
-    responses=_errors(401, 404, 409, 422, 503),
+    responses=_errors(401, 404, 409, 422, *WRITE_ERRORS, also_503="publisher"),
     summary="Abort a started or paused mission: a certified stop, then hold",
     description=_STOP_DESCRIPTION
     + " started or paused -> aborted (a paused mission keeps its earlier t_h); 409 unless "
@@ -758,7 +817,7 @@ def _resume_document(
     response_model=MissionOut,
     dependencies=[WriteAuth],
     responses={200: {"links": _links_from_id("pause_mission", "abort_mission", "get_plan")}}
-    | _errors(401, 404, 413, 503)
+    | _errors(401, 404, 413, *WRITE_ERRORS, also_503="publisher")
     | {
         409: {
             "model": StartRefusedOut,
@@ -896,7 +955,7 @@ def _replan_document(
     response_model=ObstacleAddedOut,
     dependencies=[WriteAuth],
     responses={200: {"links": _links_from_id("get_timeline", "get_plan", "resume_mission")}}
-    | _errors(401, 404, 409, 413, 422, 503),
+    | _errors(401, 404, 409, 413, 422, *WRITE_ERRORS, also_503="publisher"),
     summary="Add a pop-up obstacle to a flying mission: fly on, or stop and fly around it",
     description=(
         "The body is one obstacle in the scenario's schema (`name`, `polygon`, in 3-D "
@@ -1058,7 +1117,7 @@ def _stop_and_replan(
     "/missions/{mission_id}/timeline",
     response_model=TimelineOut,
     dependencies=[ReadAuth],
-    responses=_errors(401, 404, 422),
+    responses=_errors(401, 404, 422, *SERVER_ERRORS),
     summary="What happened to a mission: state changes, plan versions, stops, pop-up obstacles",
 )
 def get_timeline(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
@@ -1072,7 +1131,7 @@ def get_timeline(mission_id: MissionId, store: StoreDep) -> dict[str, Any]:
     "/missions/{mission_id}/plans/{index}",
     response_model=PlanDocument,
     dependencies=[ReadAuth],
-    responses=_errors(401, 404, 422),
+    responses=_errors(401, 404, 422, *SERVER_ERRORS),
     summary="One plan version a mission flew (0: the first; see the timeline's plan_index)",
 )
 def get_plan_version(
@@ -1087,7 +1146,7 @@ def get_plan_version(
     status_code=204,
     response_class=Response,
     dependencies=[WriteAuth],
-    responses=_errors(401, 404, 422)
+    responses=_errors(401, 404, 422, *WRITE_ERRORS)
     | {
         409: {
             "model": DeleteRefusedOut,
@@ -1119,13 +1178,23 @@ def delete_mission(mission_id: MissionId, store: StoreDep, clock: ClockDep) -> R
     return Response(status_code=204)
 
 
-@router.get("/healthz", response_model=HealthOut, summary="Liveness")
+@router.get(
+    "/healthz",
+    response_model=HealthOut,
+    responses=_errors(*SERVER_ERRORS, also_503="healthz"),
+    summary="Liveness",
+)
 def healthz(store: StoreDep) -> dict[str, Any]:
     """``ok`` and the store's mission count and journal mode."""
     return {"status": "ok", "missions": store.count(), "journal_mode": store.journal_mode}
 
 
-@router.get("/version", response_model=VersionOut, summary="What is running")
+@router.get(
+    "/version",
+    response_model=VersionOut,
+    responses=_errors(*SERVER_ERRORS),
+    summary="What is running",
+)
 def version() -> dict[str, Any]:
     """Package and API versions and the scenario size limit."""
     from importlib.metadata import PackageNotFoundError

@@ -38,51 +38,49 @@ def test_error_responses_are_declared() -> None:
         for path, item in doc["paths"].items()
         for method, op in item.items()
     }
+    server = {"408", "503"}  # any request: read deadlines, connection/request limits, store
+    writes = server | {"507"}  # and a write: the disk full
     expected = {
-        ("POST", "/missions"): {"201", "401", "413", "422"},
-        ("GET", "/missions"): {"200", "401", "422"},
-        ("GET", "/missions/{mission_id}"): {"200", "401", "404", "422"},
-        ("DELETE", "/missions/{mission_id}"): {"204", "401", "404", "409", "422"},
-        ("GET", "/missions/{mission_id}/plan"): {"200", "401", "404", "422"},
-        ("GET", "/missions/{mission_id}/certificate"): {"200", "401", "404", "422"},
-        ("GET", "/missions/{mission_id}/samples"): {"200", "401", "404", "422"},
-        ("GET", "/missions/{mission_id}/report"): {"200", "401", "404", "422"},
-        ("POST", "/missions/{mission_id}/start"): {"200", "401", "404", "409", "413", "422", "503"},
-        ("POST", "/missions/{mission_id}/pause"): {"200", "401", "404", "409", "422", "503"},
-        ("POST", "/missions/{mission_id}/resume"): {
-            "200",
-            "401",
-            "404",
-            "409",
-            "413",
-            "422",
-            "503",
-        },
-        ("POST", "/missions/{mission_id}/abort"): {"200", "401", "404", "409", "422", "503"},
-        ("POST", "/missions/{mission_id}/obstacles"): {
-            "200",
-            "401",
-            "404",
-            "409",
-            "413",
-            "422",
-            "503",
-        },
-        ("GET", "/missions/{mission_id}/timeline"): {"200", "401", "404", "422"},
-        ("GET", "/missions/{mission_id}/plans/{index}"): {"200", "401", "404", "422"},
-        ("GET", "/healthz"): {"200"},
-        ("GET", "/version"): {"200"},
+        ("POST", "/missions"): {"201", "401", "413", "422"} | writes,
+        ("GET", "/missions"): {"200", "401", "422"} | server,
+        ("GET", "/missions/{mission_id}"): {"200", "401", "404", "422"} | server,
+        ("DELETE", "/missions/{mission_id}"): {"204", "401", "404", "409", "422"} | writes,
+        ("GET", "/missions/{mission_id}/plan"): {"200", "401", "404", "422"} | server,
+        ("GET", "/missions/{mission_id}/certificate"): {"200", "401", "404", "422"} | server,
+        ("GET", "/missions/{mission_id}/samples"): {"200", "401", "404", "422"} | server,
+        ("GET", "/missions/{mission_id}/report"): {"200", "401", "404", "422"} | server,
+        ("POST", "/missions/{mission_id}/start"): {"200", "401", "404", "409", "413", "422"}
+        | writes,
+        ("POST", "/missions/{mission_id}/pause"): {"200", "401", "404", "409", "422"} | writes,
+        ("POST", "/missions/{mission_id}/resume"): {"200", "401", "404", "409", "413", "422"}
+        | writes,
+        ("POST", "/missions/{mission_id}/abort"): {"200", "401", "404", "409", "422"} | writes,
+        ("POST", "/missions/{mission_id}/obstacles"): {"200", "401", "404", "409", "413", "422"}
+        | writes,
+        ("GET", "/missions/{mission_id}/timeline"): {"200", "401", "404", "422"} | server,
+        ("GET", "/missions/{mission_id}/plans/{index}"): {"200", "401", "404", "422"} | server,
+        ("GET", "/healthz"): {"200"} | server,
+        ("GET", "/version"): {"200"} | server,
     }
     assert set(ops) == set(expected)
     for key, codes in expected.items():
         assert set(ops[key]["responses"]) == codes, key
         for code in codes - {"200", "201", "204"}:
             ref = ops[key]["responses"][code]["content"]["application/json"]["schema"]["$ref"]
-            # a refused start or resume also carries the earliest time (422) or the agents not
-            # ready (409)
+            # a refused start or resume also carries the earliest or latest time (422) or the
+            # agents not ready (409); a refused delete when it may be deleted (409)
             refused = key[1].endswith(("/start", "/resume")) and code in ("409", "422")
             model = "StartRefusedOut" if refused else "ErrorOut"
+            if key == ("DELETE", "/missions/{mission_id}") and code == "409":
+                model = "DeleteRefusedOut"
             assert ref == f"#/components/schemas/{model}", (key, code)
+        assert "Retry-After" in ops[key]["responses"]["503"]["headers"], key
+    delete_409 = ops[("DELETE", "/missions/{mission_id}")]["responses"]["409"]
+    assert "Retry-After" in delete_409["headers"]
+    samples_503 = ops[("GET", "/missions/{mission_id}/samples")]["responses"]["503"]
+    assert "max_sample_requests" in samples_503["description"]
+    refused = doc["components"]["schemas"]["StartRefusedOut"]["properties"]
+    assert {"earliest_start_unix_s", "latest_start_unix_s"} <= set(refused)
     assert "HTTPValidationError" not in doc["components"]["schemas"]
     body = ops[("POST", "/missions")]["requestBody"]["content"]["application/json"]["schema"]
     assert body == {"$ref": "#/components/schemas/Scenario"}
