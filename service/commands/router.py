@@ -1,28 +1,55 @@
 """``fleet router``: a bare pure-Python Zenoh router, for fleets that span machines (the server
-then runs with ``--zenoh-connect``).
+then runs with ``--zenoh-connect``), or one router per site meshed with the others.
 
 Secured like the server's own router by default: mutual TLS under the fleet CA of its
 ``--data-dir`` and the ACL of the identities enrolled there (``fleet enroll``, including the
 server's own: ``fleet enroll server``).  ``--insecure-zenoh`` hosts a plain loopback router.
 
-Exit status: 0 when stopped (SIGTERM, Ctrl-C), 2 when the router could not listen.
+**A site router** (``--zenoh-credentials DIR``) is a second router meshed with the fleet's first
+one (the server's hosted router or a hub ``fleet router``): it connects to it (``--connect``,
+repeatable) over mutual TLS as the router identity ``fleet enroll router NAME --listen
+tls/HOST:PORT`` issued on the hub, and listens for its own site's clients with the listening
+certificate that enrollment wrote into DIR (:data:`ROUTER_CERT_FILE`, whose names are the
+``--listen`` hosts).  It holds no CA key: its ACL is built from the roster copied into DIR
+(:data:`ROSTER_FILE`, as of the enrollment) plus :data:`UPSTREAM_ROUTER_NAME`, the common name
+of every fleet router's listening certificate, so that the router it connects to has the
+server's rights on this one, as this one has on it (role router).  See docs/deployment.md.
+
+Exit status: 0 when stopped (SIGTERM, Ctrl-C), 2 when the router could not listen or its
+credentials do not fit.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
+from typing import Any
 
 from service.commands import common
+
+ROUTER_CERT_FILE = "router.pem"
+"""A site router's listening certificate in its credentials directory (server auth, named for
+its ``--listen`` hosts), as ``fleet enroll router NAME --listen ...`` writes it."""
+ROUTER_KEY_FILE = "router.key"
+"""Its private key (mode 0600)."""
+ROSTER_FILE = "enrolled.json"
+"""The hub's roster of enrolled identities, copied into a site router's credentials directory
+by ``fleet enroll router NAME --listen ...`` (the site router's ACL is built from it)."""
+UPSTREAM_ROUTER_NAME = "fleet-router"
+"""The common name of a fleet router's listening certificate (the server's hosted router, a hub
+``fleet router``, a site router): what a site router sees of the router it connects to."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     """Add ``router`` to the ``fleet`` parser."""
     r = sub.add_parser(
         "router",
-        help="host a bare Zenoh router (for fleets across machines)",
-        description="Host a pure-Python Zenoh router (multicast scouting off) until stopped.",
+        help="host a bare Zenoh router (for fleets across machines, one per site)",
+        description="Host a pure-Python Zenoh router (multicast scouting off) until stopped; "
+        "with --connect and --zenoh-credentials, a site router meshed with the fleet's first "
+        "router (docs/deployment.md).",
     )
     r.add_argument(
         "--listen",
@@ -30,7 +57,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=None,
         metavar="ENDPOINT",
         help=f"endpoint to listen on (repeatable; default {common.DEFAULT_ROUTER}, or "
-        f"{common.INSECURE_ROUTER} with --insecure-zenoh)",
+        f"{common.INSECURE_ROUTER} with --insecure-zenoh); a site router's listening "
+        "certificate must name each host",
+    )
+    r.add_argument(
+        "--connect",
+        action="append",
+        default=None,
+        metavar="ENDPOINT",
+        help="another fleet router to mesh with (repeatable), e.g. tls/10.0.1.1:7447; retried "
+        "until it answers; needs --zenoh-credentials (or --insecure-zenoh on loopback)",
+    )
+    r.add_argument(
+        "--zenoh-credentials",
+        default=None,
+        metavar="DIR",
+        help="a site router's identity: the directory 'fleet enroll router NAME --listen "
+        "tls/HOST:PORT' wrote on the hub (ca.pem, cert.pem, key.pem, router.pem, router.key, "
+        "enrolled.json); replaces --data-dir",
     )
     r.add_argument(
         "--data-dir",
@@ -49,6 +93,110 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.set_defaults(func=cmd_router)
 
 
+class RouterCredentialsError(ValueError):
+    """A site router's credentials directory does not fit; the message names it and the fix."""
+
+
+def _read_roster(path: Path) -> list[Any]:
+    """The identities of a roster file (``{"identities": [...]}``, as the hub keeps it)."""
+    from service.zenoh_security import Identity, SecurityError
+
+    try:
+        data = json.loads(path.read_text())
+        return [
+            Identity(
+                name=str(e["name"]),
+                role=str(e["role"]),
+                agents=tuple(str(a) for a in e.get("agents", ())),
+                issued_unix_s=float(e.get("issued_unix_s", 0.0)),
+            )
+            for e in data["identities"]
+        ]
+    except (OSError, ValueError, KeyError, TypeError, SecurityError):
+        raise RouterCredentialsError(
+            f"--zenoh-credentials: {path.name} in {str(path.parent)!r} is missing or cannot be "
+            f"read; copy the hub's <data dir>/zenoh/{ROSTER_FILE} there, or enroll this router "
+            "again on the hub (fleet enroll router NAME --listen tls/HOST:PORT)"
+        ) from None
+
+
+def _certificate_names(path: Path) -> set[str]:
+    """The subject alternative names (DNS names and IP addresses, as text) of a PEM cert."""
+    from cryptography import x509
+
+    cert = x509.load_pem_x509_certificate(path.read_bytes())
+    try:
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return set()
+    return {str(getattr(n, "value", n)) for n in sans}
+
+
+def site_router_entries(
+    credentials_dir: Path, fleet: str, listen: list[str], connect: list[str]
+) -> tuple[dict[str, str], str, int]:
+    """The Zenoh config entries (key -> JSON5 value) of a site router: mutual TLS under the
+    fleet CA of credentials_dir (listening with its router certificate, connecting with its
+    router identity), the connect endpoints and the ACL of the roster copied there plus the
+    upstream router (:data:`UPSTREAM_ROUTER_NAME`, role router).
+
+    Returns (entries, the router identity's name, how many identities the ACL holds).
+    Raises :class:`RouterCredentialsError` (or the credentials' ``CredentialsError``) naming
+    the missing file, a listen host the certificate does not name, or an identity that is not
+    a router, with the fix.
+    """
+    from firmware_sim.zenoh_tls import ZenohCredentials, endpoint_host
+    from service.zenoh_security import Identity, build_acl
+
+    creds = ZenohCredentials.from_dir(credentials_dir)
+    about = creds.identity()
+    name = str(about.get("name") or "?")
+    if about.get("role") != "router":
+        raise RouterCredentialsError(
+            f"--zenoh-credentials: {str(credentials_dir)!r} holds the identity {name!r} of role "
+            f"{about.get('role')!r}, not a router; on the hub: fleet enroll router NAME "
+            "--listen tls/HOST:PORT"
+        )
+    d = Path(credentials_dir)
+    cert, key = d / ROUTER_CERT_FILE, d / ROUTER_KEY_FILE
+    if not (cert.is_file() and key.is_file()):
+        raise RouterCredentialsError(
+            f"--zenoh-credentials: no listening certificate ({ROUTER_CERT_FILE}, "
+            f"{ROUTER_KEY_FILE}) in {str(d)!r}; enroll the router with the endpoints it listens "
+            f"on: fleet enroll router {name} --listen tls/HOST:PORT"
+        )
+    names = _certificate_names(cert)
+    missing = [
+        e
+        for e in listen
+        if endpoint_host(e) not in names and endpoint_host(e) not in ("0.0.0.0", "::")
+    ]
+    if missing:
+        raise RouterCredentialsError(
+            f"--listen: {missing} not named by the router's certificate (it names "
+            f"{sorted(names)}), so clients would refuse it; enroll it again on the hub with "
+            f"these endpoints: fleet enroll router {name} "
+            + " ".join(f"--listen {e}" for e in listen)
+        )
+    roster = [i for i in _read_roster(d / ROSTER_FILE) if i.name != UPSTREAM_ROUTER_NAME]
+    roster.append(Identity(UPSTREAM_ROUTER_NAME, "router"))
+    tls = {
+        "root_ca_certificate": str(creds.ca_certificate),
+        "listen_certificate": str(cert),
+        "listen_private_key": str(key),
+        "connect_certificate": str(creds.certificate),
+        "connect_private_key": str(creds.private_key),
+        "enable_mtls": True,
+    }
+    entries = {
+        "transport/link/tls": json.dumps(tls),
+        "access_control": json.dumps(build_acl(fleet, roster)),
+    }
+    if connect:
+        entries["connect/endpoints"] = json.dumps(list(connect))
+    return entries, name, len(roster)
+
+
 def cmd_router(args: argparse.Namespace) -> int:
     """Run ``fleet router``: host a pure-Python Zenoh router until SIGTERM or Ctrl-C."""
     import os
@@ -56,6 +204,7 @@ def cmd_router(args: argparse.Namespace) -> int:
     common.setup_logging(args.log_level)
     default = common.INSECURE_ROUTER if args.insecure_zenoh else common.DEFAULT_ROUTER
     listen = list(args.listen) if args.listen else [default]
+    connect = list(args.connect or [])
     from firmware_sim.zenoh_tls import (
         INSECURE_WARNING,
         CredentialsError,
@@ -67,13 +216,43 @@ def cmd_router(args: argparse.Namespace) -> int:
 
     fleet = args.fleet or os.environ.get("FLEET_FLEET") or "default"
     data_dir = args.data_dir or Path(os.environ.get("FLEET_DATA_DIR") or "fleet-data")
-    stop = common.stop_on_signals()
     try:
-        security = None
+        security: dict[str, str] | None = None
         if args.insecure_zenoh:
+            if args.zenoh_credentials:
+                raise CredentialsError(
+                    "--insecure-zenoh and --zenoh-credentials: give one (a site router's "
+                    "credentials for the fleet's TLS bus, or --insecure-zenoh on loopback)"
+                )
             check_insecure_endpoints(listen, "--listen")
+            check_insecure_endpoints(connect, "--connect")
             print(f"fleet router: WARNING: {INSECURE_WARNING}", file=sys.stderr, flush=True)
+            security = {"connect/endpoints": json.dumps(connect)} if connect else None
+        elif args.zenoh_credentials:
+            if args.data_dir is not None:
+                raise CredentialsError(
+                    "--data-dir and --zenoh-credentials: give one (--data-dir: a hub router "
+                    "holding the fleet CA; --zenoh-credentials: a site router enrolled on the "
+                    "hub)"
+                )
+            check_tls_endpoints(listen, "--listen")
+            check_tls_endpoints(connect, "--connect")
+            security, name, n = site_router_entries(
+                Path(args.zenoh_credentials), fleet, listen, connect
+            )
+            print(
+                f"fleet router: site router {name}: mutual TLS, ACL of {n} identities "
+                f"(fleet {fleet}), meshed with {','.join(connect) or 'no router yet'}",
+                file=sys.stderr,
+                flush=True,
+            )
         else:
+            if connect:
+                raise CredentialsError(
+                    "--connect: a router meshing with another one proves itself with a router "
+                    "identity; on the hub: fleet enroll router NAME --listen tls/HOST:PORT, "
+                    "then pass --zenoh-credentials <that directory> (instead of --data-dir)"
+                )
             check_tls_endpoints(listen, "--listen")
             pki = FleetPki(data_dir)
             security = pki.router_entries(fleet, listen)
@@ -83,8 +262,9 @@ def cmd_router(args: argparse.Namespace) -> int:
                 file=sys.stderr,
                 flush=True,
             )
+        stop = common.stop_on_signals()
         session = open_router(listen, security)
-    except (DistributionError, SecurityError, CredentialsError) as exc:
+    except (DistributionError, SecurityError, CredentialsError, RouterCredentialsError) as exc:
         print(f"fleet router: {exc}", file=sys.stderr)
         return 2
     print(f"fleet router: listening on {','.join(listen)}", file=sys.stderr, flush=True)
