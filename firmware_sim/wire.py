@@ -51,6 +51,7 @@ from itertools import chain
 from typing import Annotated, Any, Final, Literal, get_args
 
 import msgspec
+import numpy as np
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 from cryptography.hazmat.primitives.serialization import Encoding, PublicFormat
@@ -1367,6 +1368,455 @@ def parse_agent_message(payload: bytes | bytearray | memoryview) -> TelemetrySam
         plan_version=msg.plan_version,
         reason=msg.reason,
         detail=msg.detail,
+    )
+
+
+# -- telemetry batches: one message per agent process and telemetry tick ----------------------
+
+BATCH_VERSION: Final = 1
+"""The version of the telemetry batch layout (``"kind": "telemetry_batch"``)."""
+
+MAX_BATCH_AGENTS: Final = 100_000
+"""The most samples one batch may hold (a process hosts far fewer agents)."""
+
+_BATCH_SCALARS = ("t", "clock_offset_s", "clock_unc_s", "cmd_N", "err_m")
+_BATCH_VECTORS = ("pos", "vel", "cmd", "sp_pos", "sp_vel", "sp_acc")
+BATCH_COLUMNS: Final = (*_BATCH_SCALARS, *_BATCH_VECTORS)
+"""The rows of a batch's float64 block, in order: five scalars (``t`` Unix s,
+``clock_offset_s`` s, ``clock_unc_s`` s, ``cmd_N`` N, ``err_m`` m; the clock fields NaN when
+unknown) then six vectors of dim rows each (``pos`` m, ``vel`` m/s, ``cmd`` N, ``sp_pos`` m,
+``sp_vel`` m/s, ``sp_acc`` m/s^2): 5 + 6 dim rows of n numbers."""
+
+BATCH_INDEX_ROWS: Final = ("map", "state", "cmd_kind")
+"""The rows of a batch's int16 block: each sample's index into the batch's ``maps``,
+``states`` and ``cmd_kinds`` lists."""
+
+STATE_CODES: Final = {s: i for i, s in enumerate(AGENT_STATES)}
+"""A state's code: its index in :data:`AGENT_STATES` (:attr:`TelemetryColumns.state_codes`)."""
+
+COMMAND_KINDS: Final = (COMMAND_FORCE, COMMAND_THRUST)
+"""Command kinds by code (:attr:`TelemetryColumns.kind_codes`)."""
+
+
+def batch_rows(dim: int) -> int:
+    """How many float64 rows a batch of dimension dim (2 or 3) holds: 5 + 6 dim."""
+    return len(_BATCH_SCALARS) + len(_BATCH_VECTORS) * dim
+
+
+def batch_key(fleet: str, identity: str) -> str:
+    """``fleet/<fleet>/batches/<identity>/telemetry``: the telemetry batches of the process
+    enrolled as identity (``agent-a03``, ``agents-a00-a15-<hash>``; on an open bus, named by
+    its first agent)."""
+    return f"{fleet_prefix(fleet)}/batches/{check_name(identity, 'identity')}/telemetry"
+
+
+def all_batches_key(fleet: str) -> str:
+    """``fleet/<fleet>/batches/*/telemetry``: the checker subscribes to this."""
+    return f"{fleet_prefix(fleet)}/batches/*/telemetry"
+
+
+def identity_from_batch_key(key: str) -> str:
+    """The identity in ``fleet/<fleet>/batches/<identity>/telemetry``; raises
+    :class:`KeyExprError`."""
+    parts = str(key).split("/")
+    if len(parts) != 5 or parts[0] != "fleet" or parts[2] != "batches" or parts[4] != "telemetry":
+        raise KeyExprError(f"key {key!r}: expected fleet/<fleet>/batches/<identity>/telemetry")
+    return parts[3]
+
+
+def _ro(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+@dataclass(frozen=True, eq=False)
+class TelemetryColumns:
+    """n telemetry samples as columns (one batch, or samples gathered by a receiver).
+
+    The strings are dictionary-coded: :attr:`maps` lists the distinct (mission, plan version)
+    pairs and :attr:`map_index` gives each sample's; states and command kinds are codes.
+    Arrays are float64 unless said (read-only views of the message's bytes when parsed);
+    vectors have shape (n, dim), scalars (n,).
+    """
+
+    agent_ids: tuple[str, ...]
+    """The agents' ids, length n."""
+    maps: tuple[tuple[str | None, int | None], ...]
+    """The distinct (mission id or None, plan version or None) pairs of the samples."""
+    map_index: np.ndarray
+    """Each sample's index into :attr:`maps`, intp, (n,)."""
+    state_codes: np.ndarray
+    """Each sample's state as its index in :data:`AGENT_STATES`, int8, (n,)."""
+    kind_codes: np.ndarray
+    """Each sample's command kind as its index in :data:`COMMAND_KINDS`, int8, (n,)."""
+    t_unix_s: np.ndarray
+    """Sample times, s since the epoch (the server's clock as the agent knows it), (n,)."""
+    clock_offset_s: np.ndarray
+    """The agents' clock offset estimates, s, (n,); NaN: unknown."""
+    clock_uncertainty_s: np.ndarray
+    """Their error bounds, s (>= 0), (n,); NaN: unknown."""
+    command_N: np.ndarray
+    """|command|, N, (n,)."""
+    tracking_error_m: np.ndarray
+    """|position - setpoint position|, m, (n,)."""
+    position: np.ndarray
+    """Positions, m, ENU, (n, dim)."""
+    velocity: np.ndarray
+    """Velocities, m/s, (n, dim)."""
+    command: np.ndarray
+    """Commanded force (2-D) or thrust vector (3-D), N, (n, dim)."""
+    setpoint_position: np.ndarray
+    """Setpoint positions, m, (n, dim)."""
+    setpoint_velocity: np.ndarray
+    """Setpoint velocities, m/s, (n, dim)."""
+    setpoint_acceleration: np.ndarray
+    """Setpoint accelerations, m/s^2, (n, dim)."""
+    identity: str | None = None
+    """The identity the batch names as its sender."""
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def dim(self) -> int:
+        """Space dimension, 2 or 3."""
+        return int(self.position.shape[1])
+
+    @property
+    def mission_ids(self) -> tuple[str | None, ...]:
+        """Each sample's mission id (None: idle)."""
+        return tuple(self.maps[i][0] for i in self.map_index.tolist())
+
+    @property
+    def plan_versions(self) -> tuple[int | None, ...]:
+        """Each sample's plan version (None: no map)."""
+        return tuple(self.maps[i][1] for i in self.map_index.tolist())
+
+    @property
+    def states(self) -> tuple[str, ...]:
+        """Each sample's state."""
+        return tuple(AGENT_STATES[c] for c in self.state_codes.tolist())
+
+    @classmethod
+    def from_samples(
+        cls, samples: Sequence[TelemetrySample], identity: str | None = None
+    ) -> TelemetryColumns:
+        """Samples (all of one dimension, n >= 0) as columns; raises :class:`WireFormatError`
+        naming the field for mixed dimensions, unknown states or command kinds."""
+        dim = samples[0].dim if samples else 2
+        if any(s.dim != dim for s in samples):
+            raise WireFormatError(
+                "position: every sample of one batch must have the same dimension, got "
+                f"{sorted({s.dim for s in samples})}"
+            )
+        try:
+            codes = np.array([STATE_CODES[s.state] for s in samples], dtype=np.int8)
+        except KeyError as exc:
+            raise WireFormatError(f"state: expected one of {AGENT_STATES}, got {exc}") from None
+        try:
+            kinds = np.array([COMMAND_KINDS.index(s.command_kind) for s in samples], dtype=np.int8)
+        except ValueError:
+            raise WireFormatError(
+                f"command_kind: expected one of {COMMAND_KINDS}, got "
+                f"{sorted({str(s.command_kind) for s in samples} - set(COMMAND_KINDS))}"
+            ) from None
+        table: dict[tuple[str | None, int | None], int] = {}
+        index = np.array(
+            [table.setdefault((s.mission_id, s.plan_version), len(table)) for s in samples],
+            dtype=np.intp,
+        )
+
+        def vec(name: str) -> np.ndarray:
+            return np.array([getattr(s, name) for s in samples], dtype=float).reshape(-1, dim)
+
+        def num(name: str) -> np.ndarray:
+            return np.array(
+                [np.nan if getattr(s, name) is None else getattr(s, name) for s in samples],
+                dtype=float,
+            )
+
+        return cls(
+            agent_ids=tuple(s.agent_id for s in samples),
+            maps=tuple(table),
+            map_index=index,
+            state_codes=codes,
+            kind_codes=kinds,
+            t_unix_s=num("t_unix_s"),
+            clock_offset_s=num("clock_offset_s"),
+            clock_uncertainty_s=num("clock_uncertainty_s"),
+            command_N=num("command_N"),
+            tracking_error_m=num("tracking_error_m"),
+            position=vec("position"),
+            velocity=vec("velocity"),
+            command=vec("command"),
+            setpoint_position=vec("setpoint_position"),
+            setpoint_velocity=vec("setpoint_velocity"),
+            setpoint_acceleration=vec("setpoint_acceleration"),
+            identity=identity,
+        )
+
+    def take(self, index: np.ndarray | Sequence[int]) -> TelemetryColumns:
+        """The samples at index (integer positions, any order) as columns."""
+        idx = np.asarray(index, dtype=np.intp)
+        ids = self.agent_ids
+        return TelemetryColumns(
+            agent_ids=tuple(ids[i] for i in idx.tolist()),
+            maps=self.maps,
+            map_index=self.map_index[idx],
+            state_codes=self.state_codes[idx],
+            kind_codes=self.kind_codes[idx],
+            t_unix_s=self.t_unix_s[idx],
+            clock_offset_s=self.clock_offset_s[idx],
+            clock_uncertainty_s=self.clock_uncertainty_s[idx],
+            command_N=self.command_N[idx],
+            tracking_error_m=self.tracking_error_m[idx],
+            position=self.position[idx],
+            velocity=self.velocity[idx],
+            command=self.command[idx],
+            setpoint_position=self.setpoint_position[idx],
+            setpoint_velocity=self.setpoint_velocity[idx],
+            setpoint_acceleration=self.setpoint_acceleration[idx],
+            identity=self.identity,
+        )
+
+    def sample(self, i: int) -> TelemetrySample:
+        """Sample i as a :class:`TelemetrySample` (for consumers that keep one per agent)."""
+
+        def opt(a: np.ndarray) -> float | None:
+            v = float(a[i])
+            return None if math.isnan(v) else v
+
+        mission, version = self.maps[int(self.map_index[i])]
+        return TelemetrySample(
+            agent_id=self.agent_ids[i],
+            t_unix_s=float(self.t_unix_s[i]),
+            mission_id=mission,
+            plan_version=version,
+            state=AGENT_STATES[int(self.state_codes[i])],
+            position=tuple(self.position[i].tolist()),
+            velocity=tuple(self.velocity[i].tolist()),
+            command=tuple(self.command[i].tolist()),
+            command_N=float(self.command_N[i]),
+            command_kind=COMMAND_KINDS[int(self.kind_codes[i])],
+            setpoint_position=tuple(self.setpoint_position[i].tolist()),
+            setpoint_velocity=tuple(self.setpoint_velocity[i].tolist()),
+            setpoint_acceleration=tuple(self.setpoint_acceleration[i].tolist()),
+            tracking_error_m=float(self.tracking_error_m[i]),
+            clock_offset_s=opt(self.clock_offset_s),
+            clock_uncertainty_s=opt(self.clock_uncertainty_s),
+        )
+
+    def samples(self) -> list[TelemetrySample]:
+        """Every sample as a :class:`TelemetrySample`, in order."""
+        return [self.sample(i) for i in range(len(self))]
+
+
+class _BatchWire(
+    msgspec.Struct,
+    tag_field="kind",
+    tag="telemetry_batch",
+    forbid_unknown_fields=True,
+    kw_only=True,
+):
+    """A telemetry batch's JSON header: agent ids as a list, the other strings
+    dictionary-coded (``maps``, ``states``, ``cmd_kinds``; each sample's index in them is in the
+    int16 block after the float64 block, see :func:`build_telemetry_batch`)."""
+
+    v: Literal[1]
+    identity: Name
+    dim: Annotated[int, msgspec.Meta(ge=2, le=3)]
+    n: Annotated[int, msgspec.Meta(ge=1, le=MAX_BATCH_AGENTS)]
+    agents: tuple[Name, ...]
+    maps: tuple[tuple[str | None, int | None], ...]
+    states: tuple[AgentState, ...]
+    cmd_kinds: tuple[CommandKind, ...]
+
+
+_BATCH_DECODER = msgspec.json.Decoder(_BatchWire)
+
+BATCH_MAGIC: Final = b"continuum-fleet/telemetry-batch\n"
+"""The first bytes of a telemetry batch (then its JSON header, padded with spaces so that the
+header's closing newline ends on a multiple of 8 bytes, then the float64 block and the int16
+block, raw little-endian)."""
+
+
+def build_telemetry_batch(
+    columns: TelemetryColumns | Sequence[TelemetrySample], identity: str
+) -> bytes:
+    """One telemetry batch's payload bytes: the samples of one process's agents at one tick.
+
+    columns: the samples (n >= 1, one dimension, each agent once), as columns or samples.
+    identity: the sender's enrolled identity name (the batch goes on :func:`batch_key`).
+    Refuses (:class:`WireFormatError` naming the field) what a receiver would refuse: NaN or
+    infinite numbers (the clock fields may be NaN: unknown), a negative clock uncertainty, an
+    agent twice, an unknown state or command kind, a plan version that is not an integer.
+    """
+    cols = (
+        columns if isinstance(columns, TelemetryColumns) else TelemetryColumns.from_samples(columns)
+    )
+    check_name(identity, "identity")
+    n = len(cols)
+    if n == 0:
+        raise WireFormatError("agents: a batch holds at least one sample")
+    if len(set(cols.agent_ids)) != n:
+        raise WireFormatError(f"agents: each agent at most once per batch, got {cols.agent_ids}")
+    for aid in cols.agent_ids:
+        if not isinstance(aid, str) or not aid:
+            raise WireFormatError(f"agents: expected non-empty strings, got {aid!r}")
+    for mission, pv in cols.maps:
+        if mission is not None and not isinstance(mission, str):
+            raise WireFormatError(f"mission_id: expected a string or None, got {mission!r}")
+        if pv is not None and (isinstance(pv, bool) or not isinstance(pv, int)):
+            raise WireFormatError(f"plan_version: expected an integer or None, got {pv!r}")
+    block = _batch_block(cols)
+    used_states, state_idx = np.unique(cols.state_codes, return_inverse=True)
+    used_kinds, kind_idx = np.unique(cols.kind_codes, return_inverse=True)
+    if used_states.size and not 0 <= int(used_states[0]) <= int(used_states[-1]) < len(
+        AGENT_STATES
+    ):
+        raise WireFormatError(f"state: codes must index AGENT_STATES, got {used_states}")
+    if used_kinds.size and not 0 <= int(used_kinds[0]) <= int(used_kinds[-1]) < 2:
+        raise WireFormatError(f"cmd_kind: codes must index COMMAND_KINDS, got {used_kinds}")
+    index = np.array([cols.map_index, state_idx.ravel(), kind_idx.ravel()], dtype="<i2")
+    header = _encode(
+        _BatchWire(
+            v=BATCH_VERSION,
+            identity=identity,
+            dim=cols.dim,
+            n=n,
+            agents=tuple(cols.agent_ids),
+            maps=tuple(cols.maps),
+            states=tuple(AGENT_STATES[c] for c in used_states.tolist()),  # type: ignore[misc]
+            cmd_kinds=tuple(COMMAND_KINDS[c] for c in used_kinds.tolist()),  # type: ignore[misc]
+        ),
+        "telemetry_batch (agents, mission, identity)",
+    )
+    pad = -(len(BATCH_MAGIC) + len(header) + 1) % 8
+    return b"".join(
+        (BATCH_MAGIC, header, b" " * pad, b"\n", block.astype("<f8").tobytes(), index.tobytes())
+    )
+
+
+def _batch_block(cols: TelemetryColumns) -> np.ndarray:
+    """The (5 + 6 dim, n) float64 block of cols, checked (:func:`_check_block`)."""
+    n, dim = len(cols), cols.dim
+    if dim not in (2, 3):
+        raise WireFormatError(f"position: expected 2 or 3 numbers per sample, got {dim}")
+    rows = [
+        cols.t_unix_s,
+        cols.clock_offset_s,
+        cols.clock_uncertainty_s,
+        cols.command_N,
+        cols.tracking_error_m,
+    ]
+    vectors = {
+        "position": cols.position,
+        "velocity": cols.velocity,
+        "command": cols.command,
+        "setpoint_position": cols.setpoint_position,
+        "setpoint_velocity": cols.setpoint_velocity,
+        "setpoint_acceleration": cols.setpoint_acceleration,
+    }
+    for name, arr in vectors.items():
+        a = np.asarray(arr, dtype=float)
+        if a.shape != (n, dim):
+            raise WireFormatError(f"{name}: expected shape ({n}, {dim}), got {a.shape}")
+        rows.extend(a.T)
+    block = np.array(rows, dtype=float).reshape(batch_rows(dim), n)
+    _check_block(block, "telemetry_batch")
+    return block
+
+
+def _check_block(block: np.ndarray, what: str) -> None:
+    """Raise :class:`WireFormatError` naming the first row of a float64 block a receiver
+    refuses: a number that is not finite (the clock rows may be NaN: unknown) or a negative
+    clock uncertainty."""
+    finite = np.isfinite(block)
+    clock = block[1:3]
+    if (
+        finite[0].all()
+        and finite[3:].all()
+        and (finite[1:3] | np.isnan(clock)).all()
+        and not (clock[1] < 0).any()
+    ):
+        return
+    dim = (block.shape[0] - 5) // 6
+    names = [*_BATCH_SCALARS, *(f"{v}[{k}]" for v in _BATCH_VECTORS for k in range(dim))]
+    for r, name in enumerate(names):
+        row = block[r]
+        ok = np.isfinite(row) | (np.isnan(row) if r in (1, 2) else False)
+        if not ok.all():
+            i = int(np.flatnonzero(~ok)[0])
+            raise WireFormatError(
+                f"{what}.{name}: sample {i} is {row[i]}, not a finite number"
+                + (" (NaN: unknown, is allowed)" if r in (1, 2) else "")
+            )
+        if r == 2 and (row < 0).any():
+            i = int(np.flatnonzero(row < 0)[0])
+            raise WireFormatError(f"{what}.{name}: sample {i} is {row[i]}; an uncertainty is >= 0")
+
+
+def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryColumns:
+    """Parse a telemetry batch into columns: numpy views of its blocks, no per-sample objects
+    but the agent ids.  Raises :class:`WireFormatError` naming the field
+    (``telemetry_batch.states[0]``, ``telemetry_batch.pos[1]``)."""
+    data = bytes(payload)
+    if not data.startswith(BATCH_MAGIC):
+        raise WireFormatError(
+            f"telemetry_batch: does not start with {BATCH_MAGIC!r}; not a telemetry batch"
+        )
+    end = data.find(b"\n", len(BATCH_MAGIC))
+    if end < 0:
+        raise WireFormatError("telemetry_batch: no newline after the JSON header")
+    try:
+        m = _BATCH_DECODER.decode(data[len(BATCH_MAGIC) : end])
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "telemetry_batch") from None
+    n, dim = m.n, m.dim
+    if len(m.agents) != n:
+        raise WireFormatError(f"telemetry_batch.agents: expected n = {n} ids, got {len(m.agents)}")
+    if len(set(m.agents)) != n:
+        raise WireFormatError("telemetry_batch.agents: an agent appears twice; one sample each")
+    rows = batch_rows(dim)
+    start = end + 1
+    size = 8 * rows * n + 6 * n
+    if len(data) - start != size:
+        raise WireFormatError(
+            f"telemetry_batch: expected {rows} x {n} float64 and 3 x {n} int16 = {size} bytes "
+            f"after the header, got {len(data) - start}"
+        )
+    block = np.frombuffer(data, dtype="<f8", count=rows * n, offset=start).reshape(rows, n)
+    index = np.frombuffer(data, dtype="<i2", offset=start + 8 * rows * n).reshape(3, n)
+    index = index.astype(np.intp)
+    for row, name, count in zip(
+        index, BATCH_INDEX_ROWS, (len(m.maps), len(m.states), len(m.cmd_kinds)), strict=True
+    ):
+        if n and not (int(row.min()) >= 0 and int(row.max()) < count):
+            raise WireFormatError(
+                f"telemetry_batch: a {name} index is outside 0..{count - 1} (the {name}s list)"
+            )
+    _check_block(block, "telemetry_batch")
+    vec = [block[5 + k * dim : 5 + (k + 1) * dim].T for k in range(6)]
+    state_lut = np.array([STATE_CODES[s] for s in m.states], dtype=np.int8)
+    kind_lut = np.array([COMMAND_KINDS.index(k) for k in m.cmd_kinds], dtype=np.int8)
+    return TelemetryColumns(
+        agent_ids=m.agents,
+        maps=m.maps,
+        map_index=_ro(index[0]),
+        state_codes=_ro(state_lut[index[1]]),
+        kind_codes=_ro(kind_lut[index[2]]),
+        t_unix_s=block[0],
+        clock_offset_s=block[1],
+        clock_uncertainty_s=block[2],
+        command_N=block[3],
+        tracking_error_m=block[4],
+        position=vec[0],
+        velocity=vec[1],
+        command=vec[2],
+        setpoint_position=vec[3],
+        setpoint_velocity=vec[4],
+        setpoint_acceleration=vec[5],
+        identity=m.identity,
     )
 
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import os
 from pathlib import Path
 from typing import get_args
@@ -544,3 +545,127 @@ def test_map_rejected_notices_are_strict() -> None:
         wire.parse_agent_message(json.dumps({**msg, "reason": ""}).encode())
     with pytest.raises(wire.WireFormatError, match="unknown keys"):
         wire.parse_agent_message(json.dumps({**msg, "pos": [1, 2]}).encode())
+
+
+# -- telemetry batches ------------------------------------------------------------------------
+
+
+def batch_samples() -> list[wire.TelemetrySample]:
+    s = sample()
+    idle = wire.TelemetrySample(
+        agent_id="a04",
+        t_unix_s=1_797_000_001.52,
+        mission_id=None,
+        plan_version=None,
+        state=wire.STATE_IDLE,
+        position=(2.0, 0.5),
+        velocity=(0.0, 0.0),
+        command=(0.0, 0.0),
+        command_N=0.0,
+        command_kind=wire.COMMAND_FORCE,
+        setpoint_position=(2.0, 0.5),
+        setpoint_velocity=(0.0, 0.0),
+        setpoint_acceleration=(0.0, 0.0),
+        tracking_error_m=0.0,
+    )
+    return [s, idle]
+
+
+def test_telemetry_batch_matches_golden_bytes_and_round_trips() -> None:
+    data = wire.build_telemetry_batch(batch_samples(), "agents-a03-a04")
+    assert data == golden("telemetry_batch.bin", data)
+    cols = wire.parse_telemetry_batch(data)
+    assert cols.identity == "agents-a03-a04" and len(cols) == 2 and cols.dim == 2
+    assert cols.samples() == batch_samples()
+    assert cols.mission_ids == ("m-0001", None) and cols.states == ("flying", "idle")
+    # the header's newline ends on a multiple of 8 bytes: the float64 block is aligned
+    assert (data.index(b"\n", len(wire.BATCH_MAGIC)) + 1) % 8 == 0
+    assert cols.position.base is not None  # a view of the message, not a copy
+
+
+def test_telemetry_batch_3d_and_columns_round_trip() -> None:
+    s3 = wire.TelemetrySample(
+        agent_id="a07",
+        t_unix_s=1.0e9,
+        mission_id="m",
+        plan_version=3,
+        state=wire.STATE_LANDED,
+        position=(1.0, 2.0, 3.0),
+        velocity=(0.1, 0.2, 0.3),
+        command=(0.0, 0.0, 2.0),
+        command_N=2.0,
+        command_kind=wire.COMMAND_THRUST,
+        setpoint_position=(1.0, 2.0, 0.0),
+        setpoint_velocity=(0.0, 0.0, 0.0),
+        setpoint_acceleration=(0.0, 0.0, 0.0),
+        tracking_error_m=0.0,
+        clock_offset_s=0.001,
+        clock_uncertainty_s=None,
+    )
+    cols = wire.parse_telemetry_batch(wire.build_telemetry_batch([s3], "agent-a07"))
+    assert cols.samples() == [s3]
+    again = wire.build_telemetry_batch(cols, "agent-a07")
+    assert again == wire.build_telemetry_batch([s3], "agent-a07")
+    assert wire.TelemetryColumns.from_samples([s3]).take([0]).sample(0) == s3
+
+
+@pytest.mark.parametrize(
+    ("edit", "field"),
+    [
+        (lambda d: d.replace(b'"v":1', b'"v":2'), "telemetry_batch.v"),
+        (lambda d: d.replace(b'"n":2', b'"n":3'), "telemetry_batch.agents"),
+        (lambda d: d.replace(b'"a04"', b'"a03"'), "an agent appears twice"),
+        (lambda d: d.replace(b'"idle"', b'"dancing"'), "telemetry_batch.states"),
+        (lambda d: d[:-1], "bytes after the header"),
+        (lambda d: d[5:], "does not start with"),
+        (lambda d: d.replace(b'"v":1', b'"v":1,"extra":0'), "unknown keys"),
+    ],
+)
+def test_telemetry_batch_refuses_malformed(edit, field: str) -> None:
+    data = wire.build_telemetry_batch(batch_samples(), "agents-a03-a04")
+    with pytest.raises(wire.WireFormatError, match=field.replace("[", r"\[")):
+        wire.parse_telemetry_batch(edit(data))
+
+
+def test_telemetry_batch_refuses_non_finite_numbers_and_bad_indices() -> None:
+    data = bytearray(wire.build_telemetry_batch(batch_samples(), "agents-a03-a04"))
+    start = data.index(b"\n", len(wire.BATCH_MAGIC)) + 1
+    rows = wire.batch_rows(2)
+    pos_x_of_a04 = start + 8 * (5 * 2 + 1)  # row pos[0] (the 6th row), sample 1
+    bad = bytearray(data)
+    bad[pos_x_of_a04 : pos_x_of_a04 + 8] = np.array([np.inf]).tobytes()
+    with pytest.raises(wire.WireFormatError, match=r"telemetry_batch\.pos\[0\]: sample 1"):
+        wire.parse_telemetry_batch(bytes(bad))
+    unknown_clock = bytearray(data)  # NaN in the clock rows is "unknown", fine
+    unknown_clock[start + 16 : start + 24] = np.array([np.nan]).tobytes()
+    assert wire.parse_telemetry_batch(bytes(unknown_clock)).sample(0).clock_offset_s is None
+    wrong_index = bytearray(data)
+    at = start + 8 * rows * 2  # the map index of sample 0
+    wrong_index[at : at + 2] = np.array([5], dtype="<i2").tobytes()
+    with pytest.raises(wire.WireFormatError, match=r"map index is outside 0\.\.1"):
+        wire.parse_telemetry_batch(bytes(wrong_index))
+
+
+def test_telemetry_batch_builder_refuses_what_a_receiver_refuses() -> None:
+    s, idle = batch_samples()
+    import dataclasses
+
+    with pytest.raises(wire.WireFormatError, match="each agent at most once"):
+        wire.build_telemetry_batch([s, s], "x")
+    with pytest.raises(wire.WireFormatError, match="pos"):
+        wire.build_telemetry_batch([dataclasses.replace(s, position=(math.nan, 0.0))], "x")
+    with pytest.raises(wire.WireFormatError, match="same dimension"):
+        wire.build_telemetry_batch([s, dataclasses.replace(idle, position=(0.0, 0.0, 0.0))], "x")
+    with pytest.raises(wire.WireFormatError, match="at least one sample"):
+        wire.build_telemetry_batch([], "x")
+    with pytest.raises(wire.KeyExprError, match="identity"):
+        wire.build_telemetry_batch([s], "a/b")
+
+
+def test_batch_keys() -> None:
+    key = wire.batch_key("demo", "agents-a00-a15-0f3a")
+    assert key == "fleet/demo/batches/agents-a00-a15-0f3a/telemetry"
+    assert wire.identity_from_batch_key(key) == "agents-a00-a15-0f3a"
+    assert wire.all_batches_key("demo") == "fleet/demo/batches/*/telemetry"
+    with pytest.raises(wire.KeyExprError):
+        wire.identity_from_batch_key("fleet/demo/agents/a03/telemetry")
