@@ -37,7 +37,8 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from firmware_sim import wire  # noqa: E402
+from firmware_sim import wire, zlink  # noqa: E402
+from firmware_sim.zenoh_tls import ZenohCredentials  # noqa: E402
 from service.commands.demo_harness import DemoRun  # noqa: E402
 from service.commands.fleet_listeners import AliveWatch, FleetListener  # noqa: E402
 
@@ -70,14 +71,22 @@ def one_run(tmp: Path, k: int, per_process: int, at_s: float) -> dict[str, float
         if not watch.wait_alive(16, 90.0):
             raise RuntimeError(f"only {watch.count()} agents came up")
         listener = FirstStopping(run.endpoint, run.fleet, run.checker_credentials)
+        # the forged sample goes out as a03 itself: on the closed bus only a03's identity may
+        # put on its key (a faulty vehicle reporting 100 N)
+        insider = zlink.open_client(
+            [run.endpoint],
+            credentials=ZenohCredentials.from_dir(run.credentials_dir("agent-a03")),
+            retry_for_s=5.0,
+        )
         run.start()
         assert run.start_time_unix_s is not None
         time.sleep(max(0.0, run.start_time_unix_s + at_s - time.time()))
         with listener._lock:
             real = listener.latest["a03"]
         forged = replace(real, t_unix_s=time.time(), command_N=100.0)
-        listener.session.put(wire.telemetry_key(run.fleet, "a03"), wire.build_telemetry(forged))
+        insider.put(wire.telemetry_key(run.fleet, "a03"), wire.build_telemetry(forged))
         report = run.wait_report(30.0)
+        insider.close()
         (reaction,) = report["reactions"]
         first = listener.first_stopping
         if first is None or reaction["stop"] is None:
