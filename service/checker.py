@@ -43,11 +43,9 @@ at the time of that first sample.  :meth:`TelemetryChecker.report` is the final 
 
 from __future__ import annotations
 
-import functools
 import logging
 import math
-from collections import deque
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -265,26 +263,211 @@ class CheckLimits:
         )
 
 
-@dataclass
-class _Agent:
-    t: float
-    pos: np.ndarray
-    vel: np.ndarray
-    state: str
-    samples: int = 0
-    alive: bool | None = None
-    gone_since: float | None = None
-    silent_reported: bool = False
-    lost: bool = False
-    at_goal_time: np.ndarray | None = None
-    """Position, m, of the first sample at or after the limits' ``goal_at_s`` (a map that
-    lands: where the agent was when the descent began)."""
-    landed_pos: np.ndarray | None = None
-    """Position, m, of the agent's first ``landed`` sample (None: not landed)."""
-    heard: float = -math.inf
-    """When its newest admitted sample arrived, s (the checker's clock; its stamp when the
-    batch came without receive times): silence is judged from this, so that a stamp, however
-    far ahead, never keeps an agent from being silent."""
+class _AgentView:
+    """One agent of the checker's table, read-only (``checker.agents[aid]``)."""
+
+    __slots__ = ("_k", "_tab")
+
+    def __init__(self, table: _AgentTable, k: int) -> None:
+        self._tab, self._k = table, k
+
+    @property
+    def t(self) -> float:
+        """Its newest sample's time, s (-inf: none yet)."""
+        return float(self._tab.t[self._k])
+
+    @property
+    def pos(self) -> np.ndarray:
+        """Its newest position, m, shape (dim,) (NaN: none yet)."""
+        return self._tab.pos[self._k].copy()
+
+    @property
+    def vel(self) -> np.ndarray:
+        """Its newest velocity, m/s, shape (dim,)."""
+        return self._tab.vel[self._k].copy()
+
+    @property
+    def state(self) -> str:
+        """Its newest state."""
+        return wire.AGENT_STATES[int(self._tab.state[self._k])]
+
+    @property
+    def samples(self) -> int:
+        """Samples of it checked."""
+        return int(self._tab.samples[self._k])
+
+    @property
+    def alive(self) -> bool | None:
+        """Whether its liveliness token is present (None: never seen)."""
+        v = int(self._tab.alive[self._k])
+        return None if v < 0 else bool(v)
+
+    @property
+    def lost(self) -> bool:
+        """Whether it is lost (vanished or silent past ``lost_after_s``)."""
+        return bool(self._tab.lost[self._k])
+
+    @property
+    def heard(self) -> float:
+        """When its newest admitted sample arrived, s."""
+        return float(self._tab.heard[self._k])
+
+
+class _AgentTable(Mapping[str, _AgentView]):
+    """Every agent the checker tracks, as arrays indexed by slot (no object per agent)."""
+
+    def __init__(self, dim: int, window: int) -> None:
+        self.dim, self.window = dim, window
+        self.ids: list[str] = []
+        self.slot: dict[str, int] = {}
+        self.open: dict[Any, np.ndarray] = {}
+        """Per rule (``"force"``, ``("obstacle", name)``, ...), whose episode is open."""
+        self._cap = 0
+        self._grow(64)
+
+    def _grow(self, cap: int) -> None:
+        d, w, old = self.dim, self.window, self._cap
+
+        def ext(name: str, shape: tuple[int, ...], fill: Any, dtype: Any = float) -> None:
+            new = np.full((cap, *shape), fill, dtype=dtype)
+            if old:
+                new[:old] = getattr(self, name)
+            setattr(self, name, new)
+
+        ext("t", (), -math.inf)
+        """Newest sample time, s."""
+        ext("pos", (d,), math.nan)
+        ext("vel", (d,), 0.0)
+        ext("state", (), wire.STATE_CODES[wire.STATE_IDLE], np.int8)
+        ext("samples", (), 0, np.int64)
+        ext("alive", (), -1, np.int8)
+        """-1: no token seen, 0: gone, 1: present."""
+        ext("gone_since", (), math.nan)
+        ext("silent", (), False, bool)
+        """A ``silent`` violation is open (reported, no sample since)."""
+        ext("vanished", (), False, bool)
+        """A ``vanished`` violation is open (token gone, not back)."""
+        ext("lost", (), False, bool)
+        ext("at_goal", (d,), math.nan)
+        """Position, m, of the first sample at or after the limits' ``goal_at_s``."""
+        ext("has_at_goal", (), False, bool)
+        ext("landed", (d,), math.nan)
+        """Position, m, of the first ``landed`` sample."""
+        ext("has_landed", (), False, bool)
+        ext("heard", (), -math.inf)
+        """When its newest admitted sample arrived, s (silence is judged from this)."""
+        ext("level", (), math.nan)
+        """Rate limiter bucket level (NaN: full, not yet used)."""
+        ext("last_rx", (), math.nan)
+        ext("lags", (w,), math.nan)
+        """Ring of the last clock_window arrival lags, s."""
+        ext("nlags", (), 0, np.int64)
+        for key, arr in self.open.items():
+            grown = np.zeros(cap, dtype=bool)
+            grown[:old] = arr
+            self.open[key] = grown
+        self._cap = cap
+
+    def add(self, agent_id: str) -> int:
+        """The slot of agent_id, added (empty) when new."""
+        k = self.slot.get(agent_id)
+        if k is None:
+            k = len(self.ids)
+            if k >= self._cap:
+                self._grow(2 * self._cap)
+            self.ids.append(agent_id)
+            self.slot[agent_id] = k
+        return k
+
+    def opened(self, key: Any) -> np.ndarray:
+        """The open-episode flags of rule key, one per slot (made when first asked)."""
+        arr = self.open.get(key)
+        if arr is None:
+            arr = self.open[key] = np.zeros(self._cap, dtype=bool)
+        return arr
+
+    def __getitem__(self, agent_id: str) -> _AgentView:
+        return _AgentView(self, self.slot[agent_id])
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(list(self.ids))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def __contains__(self, agent_id: object) -> bool:
+        return agent_id in self.slot
+
+    @property
+    def n(self) -> int:
+        """Agents in the table."""
+        return len(self.ids)
+
+
+def _edges(
+    slots: np.ndarray, bad: np.ndarray, open_now: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Episodes of a per-sample rule over samples ordered by (agent, time).
+
+    slots: each sample's agent slot, non-decreasing within each agent's run, shape (n,).
+    bad: whether the rule fails at each sample, (n,).
+    open_now: per slot, whether the rule's episode was open before the batch (updated in
+        place: afterwards, whether it is open after each agent's last sample).
+    Returns (positions of the samples that open an episode, the slots written).
+    """
+    n = bad.size
+    if n == 0:
+        return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    first = np.ones(n, dtype=bool)
+    first[1:] = slots[1:] != slots[:-1]
+    prev = np.empty(n, dtype=bool)
+    prev[1:] = bad[:-1]
+    prev[first] = open_now[slots[first]]
+    last = np.ones(n, dtype=bool)
+    last[:-1] = first[1:]
+    open_now[slots[last]] = bad[last]
+    return np.flatnonzero(bad & ~prev), slots[last]
+
+
+def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Positions of the samples whose agent (slot) has only them in the batch, and of the
+    others (in order): the first are judged as arrays, the others one by one."""
+    _, inv, counts = np.unique(slots, return_inverse=True, return_counts=True)
+    once = counts[inv.ravel()] == 1
+    return np.flatnonzero(once), np.flatnonzero(~once)
+
+
+class _Batch:
+    """One checked batch in time order (internal working set of :meth:`check_columns`)."""
+
+    def __init__(
+        self,
+        cols: wire.TelemetryColumns,
+        idx: np.ndarray,
+        sl: np.ndarray,
+        tt: np.ndarray,
+        pos: np.ndarray,
+        codes: np.ndarray,
+        perm: np.ndarray,
+        tab: _AgentTable,
+    ) -> None:
+        self.cols, self.idx, self.sl, self.tt = cols, idx, sl, tt
+        """The columns, the samples' positions in them, their slots and times (s)."""
+        self.pos, self.codes, self.perm, self.tab = pos, codes, perm, tab
+        """Positions (m), state codes, the order by agent then time, the agent table."""
+        self.c = np.empty(0)
+        """Commands, N (set by the sample rules)."""
+        self.err = np.empty(0)
+        """Tracking errors as judged, m."""
+        self.on_stop = np.empty(0, dtype=bool)
+        """Whether the error is against the stop's setpoint."""
+
+
+_FLYING_CODES = np.array([wire.STATE_CODES[s] for s in FLYING_STATES], dtype=np.int8)
+_LANDING_CODES = np.array([wire.STATE_CODES[s] for s in LANDING_STATES], dtype=np.int8)
+_NOT_JOINED_CODES = frozenset(wire.STATE_CODES[s] for s in _NOT_JOINED_STATES)
+_WAITING_CODE = wire.STATE_CODES[wire.STATE_WAITING]
+_LANDED_CODE = wire.STATE_CODES[wire.STATE_LANDED]
 
 
 @dataclass
@@ -328,7 +511,6 @@ class TelemetryChecker:
     clock_latency_s: float = 0.1
     clock_ahead_s: float = 0.05
     clock_window: int = 10
-    agents: dict[str, _Agent] = field(default_factory=dict)
     violations: list[wire.Violation] = field(default_factory=list)
     samples_checked: int = 0
     rejections: list[dict[str, Any]] = field(default_factory=list)
@@ -351,7 +533,6 @@ class TelemetryChecker:
     and, for the first :data:`REFUSED_NAMED` agents, their counts."""
     violations_dropped: int = 0
     """Violations beyond :data:`MAX_VIOLATIONS_KEPT`, counted but not listed."""
-    _buckets: dict[str, tuple[float, float]] = field(default_factory=dict)
     _tracked: set[str] = field(default_factory=set)
     """Without a roster, the agents admitted so far (at most :data:`MAX_AGENTS_UNLISTED`)."""
     outages: list[dict[str, Any]] = field(default_factory=list)
@@ -375,10 +556,20 @@ class TelemetryChecker:
     _max_err: _Worst = field(default_factory=lambda: _Worst(-math.inf))
     _connected: bool = True
     _reconnected_at: float = -math.inf
-    _lags: dict[str, deque[float]] = field(default_factory=dict)
+    speed_bound_mps: float | None = None
+    """The speed bound v_max of every agent, m/s, for the separation proof between samples
+    (two agents sampled dt apart may have come at most 2 v_max dt closer than seen); None:
+    1.25 times the plan's peak speed when the checker has ``motion_map`` and ``references``
+    (sampled at 200 instants), else no proof is stated."""
+    _max_gap_s: float = 0.0
 
     def __post_init__(self) -> None:
         lim = self.limits
+        self._tab = _AgentTable(lim.dim, max(1, int(self.clock_window)))
+        self._speed_source = "given" if self.speed_bound_mps is not None else None
+        if self.speed_bound_mps is None and self.motion_map is not None and self.references:
+            self.speed_bound_mps = 1.25 * _peak_speed(self.motion_map, self.references)
+            self._speed_source = "plan"
         r = lim.radius_m
         self._domain = None
         if lim.domain is not None:
@@ -390,6 +581,11 @@ class TelemetryChecker:
             p = ob.polygon.buffer(r) if r > 0 else ob.polygon
             shapely.prepare(p)
             self._obstacles.append((ob, p))
+
+    @property
+    def agents(self) -> Mapping[str, _AgentView]:
+        """Every agent the checker tracks, by id (read-only views of its table)."""
+        return self._tab
 
     # -- helpers --------------------------------------------------------------------------
 
@@ -408,6 +604,7 @@ class TelemetryChecker:
         message: str | Callable[[], str],
         out: list[wire.Violation],
     ) -> None:
+        """An episode keyed in :attr:`_open` (separation pairs): a violation when it opens."""
         key = (check, agents)
         if not active:
             self._open.pop(key, None)
@@ -415,6 +612,20 @@ class TelemetryChecker:
         if self._open.get(key):
             return
         self._open[key] = True
+        self._emit(check, agents, t, value, limit, unit, message, out)
+
+    def _emit(
+        self,
+        check: str,
+        agents: tuple[str, ...],
+        t: float,
+        value: float,
+        limit: float,
+        unit: str,
+        message: str | Callable[[], str],
+        out: list[wire.Violation],
+    ) -> None:
+        """One violation (an episode opened at t, s): kept, returned and reacted to."""
         tm = self._t_mission(t)
         when = f"t = {tm:.3f} s" if tm is not None else f"t = {t:.3f}"
         v = wire.Violation(
@@ -481,24 +692,6 @@ class TelemetryChecker:
         )
         return self.stopped
 
-    def _stop_error(self, s: wire.TelemetrySample) -> float | None:
-        """The sample's distance from its stop setpoint, m, when the stop governs it (a sample
-        of the mission at t > t_h of an agent with a known reference); else None."""
-        stop = self.stopped
-        if stop is None or self.start_time_unix_s is None or self.references is None:
-            return None
-        if self.mission_id is not None and s.mission_id != self.mission_id:
-            return None
-        t = s.t_unix_s - self.start_time_unix_s
-        X = self.references.get(s.agent_id)
-        if not t > stop.t_h_s or X is None or len(X) != len(s.position):
-            return None
-        assert self.motion_map is not None
-        sp = stop.setpoint(self.motion_map, t, X)[0]
-        return math.dist(s.position, sp)
-
-    # -- samples --------------------------------------------------------------------------
-
     def check(
         self,
         samples: Sequence[wire.TelemetrySample],
@@ -508,78 +701,249 @@ class TelemetryChecker:
 
         received_unix_s: when the checker received each sample, s since the epoch (its own
             clock), one per sample; None skips the clock check.
+        Samples of another dimension than the limits' are skipped; the rest are checked as
+        columns (:meth:`check_columns`).
+        """
+        dim = self.limits.dim
+        if received_unix_s is not None and len(received_unix_s) != len(samples):
+            raise ValueError(
+                f"received_unix_s: one receive time per sample, got {len(received_unix_s)} "
+                f"for {len(samples)} samples"
+            )
+        keep = [i for i, s in enumerate(samples) if s.dim == dim]
+        if not keep:
+            return []
+        rx = None if received_unix_s is None else [float(received_unix_s[i]) for i in keep]
+        if len(keep) != len(samples):
+            samples = [samples[i] for i in keep]
+        return self.check_columns(wire.TelemetryColumns.from_samples(samples), rx)
+
+    def check_columns(
+        self,
+        cols: wire.TelemetryColumns,
+        received_unix_s: float | Sequence[float] | np.ndarray | None = None,
+    ) -> list[wire.Violation]:
+        """Check samples given as columns (a parsed batch, or several concatenated); returns
+        the new violations.  Every rule is an array expression over the batch; an episode
+        opens at a sample whose rule fails after a sample (of the same agent, in time order)
+        where it held.
+
+        received_unix_s: when the checker received them, s since the epoch (its own clock):
+            one time for all, or one per sample; None skips the clock check.
         """
         lim = self.limits
         out: list[wire.Violation] = []
-        admitted = self._admit(samples, received_unix_s)
-        if not admitted:
+        n0 = len(cols)
+        if n0 == 0 or cols.dim != lim.dim:
             return out
-        heard: dict[str, float] = {}
-        for s, rx in admitted:
-            heard[s.agent_id] = max(heard.get(s.agent_id, -math.inf), rx)
-            if received_unix_s is not None:
-                self._check_clock(s, rx, out)
-        batch = sorted((s for s, _rx in admitted), key=lambda s: s.t_unix_s)
-        self.samples_checked += len(batch)
-        pos = np.array([s.position for s in batch], dtype=float)
-        for s, p in zip(batch, pos, strict=True):
-            a = self.agents.get(s.agent_id)
-            if a is None:
-                a = self.agents[s.agent_id] = _Agent(s.t_unix_s, p, np.array(s.velocity), s.state)
-            elif s.t_unix_s >= a.t:
-                a.t, a.pos, a.vel, a.state = s.t_unix_s, p, np.array(s.velocity), s.state
-            a.heard = max(a.heard, heard[s.agent_id])
-            a.samples += 1
-            a.lost = False
-            if s.state == wire.STATE_LANDED and a.landed_pos is None:
-                a.landed_pos = p
-            if a.at_goal_time is None and lim.goal_at_s is not None:
-                t_m = self._t_mission(s.t_unix_s)
-                if t_m is not None and t_m >= lim.goal_at_s:
-                    a.at_goal_time = p
-            if a.silent_reported:
-                a.silent_reported = False
-                self._open.pop(("silent", (s.agent_id,)), None)
-            self._check_sample(s, out)
-        self._check_world(batch, pos, out)
-        self._check_separation(batch, out)
+        tab = self._tab
+        mission = self.mission_id
+        if mission is not None:
+            map_ok = np.array([m is None or m == mission for m, _ in cols.maps], dtype=bool)
+            ok = map_ok[cols.map_index]
+        else:
+            ok = np.ones(n0, dtype=bool)
+        ids = cols.agent_ids
+        cand = self._known_many(ids, ok)
+        if cand.size == 0:
+            return out
+        slots = np.array([tab.add(ids[i]) for i in cand.tolist()], dtype=np.intp)
+        t = cols.t_unix_s[cand]
+        if received_unix_s is None:
+            rx = t.copy()
+        else:
+            rx = np.broadcast_to(np.asarray(received_unix_s, dtype=float), (n0,))[cand]
+            skew = np.abs(t - rx) > MAX_STAMP_SKEW_S
+            for i in np.flatnonzero(skew).tolist():
+                self._refuse("stamp", ids[cand[i]])
+            keep = np.flatnonzero(~skew)
+            keep = keep[self._rate_ok(slots[keep], rx[keep], [ids[cand[i]] for i in keep])]
+            cand, slots, t, rx = cand[keep], slots[keep], t[keep], rx[keep]
+            if cand.size == 0:
+                return out
+        np.maximum.at(tab.heard, slots, rx)
+        if received_unix_s is not None:
+            self._check_clock(slots, t, rx, out)
+        # the batch in time order (stable: equal stamps keep their arrival order)
+        order = np.argsort(t, kind="stable")
+        idx, sl, tt = cand[order], slots[order], t[order]
+        n = idx.size
+        self.samples_checked += n
+        pos = cols.position[idx]
+        codes = cols.state_codes[idx]
+        t_before = tab.t[sl]
+        self._update_agents(sl, tt, pos, cols.velocity[idx], codes)
+        # by agent, then time: the order in which episodes open and close
+        perm = np.lexsort((np.arange(n), sl))
+        self._note_gaps(sl[perm], tt[perm], t_before[perm])
+        events: list[tuple[int, int, str, int]] = []
+        ctx = _Batch(cols, idx, sl, tt, pos, codes, perm, tab)
+        self._check_samples(ctx, events)
+        events.sort(key=lambda e: (e[0], e[1]))
+        for _k, _o, rule, i in events:
+            self._emit_sample_rule(ctx, rule, i, out)
+        self._check_world(ctx, out)
+        self._check_separation(float(tt[-1]), out)
         return out
 
-    def _admit(
-        self,
-        samples: Sequence[wire.TelemetrySample],
-        received_unix_s: Sequence[float] | None,
-    ) -> list[tuple[wire.TelemetrySample, float]]:
-        """The samples to check, each with its receive time (s; its stamp when
-        received_unix_s is None): this mission's (or no mission's) in the limits' dimension,
-        of an agent in the mission (:meth:`_known`), stamped within :data:`MAX_STAMP_SKEW_S`
-        of its arrival and within its agent's rate.  Another mission's samples are not this
-        checker's to judge and are skipped; the other refusals are counted in
-        :attr:`refused`."""
-        kept: list[tuple[wire.TelemetrySample, float]] = []
-        dim, mission = self.limits.dim, self.mission_id
-        rxs = received_unix_s if received_unix_s is not None else [None] * len(samples)
-        for s, rx in zip(samples, rxs, strict=True):
-            if (mission is not None and s.mission_id not in (None, mission)) or s.dim != dim:
-                continue
-            if not self._known(s.agent_id):
-                continue
-            if rx is None:
-                kept.append((s, s.t_unix_s))
-                continue
-            rx = float(rx)
-            if abs(s.t_unix_s - rx) > MAX_STAMP_SKEW_S:
-                self._refuse("stamp", s.agent_id)
-                continue
-            level, last = self._buckets.get(s.agent_id, (float(RATE_BURST), rx))
-            level = min(float(RATE_BURST), level + (rx - last) * MAX_RATE_HZ)
-            if level < 1.0:
-                self._buckets[s.agent_id] = (level, rx)
-                self._refuse("rate", s.agent_id)
-                continue
-            self._buckets[s.agent_id] = (level - 1.0, rx)
-            kept.append((s, rx))
-        return kept
+    def _known_many(self, ids: Sequence[str], ok: np.ndarray) -> np.ndarray:
+        """Positions of the samples with ok set whose agent the checker tracks
+        (:meth:`_known`, refusals counted), in order."""
+        roster = self.references
+        il = np.flatnonzero(ok).tolist()
+        if roster:
+            known = [ids[i] in roster for i in il]
+            if all(known):
+                return np.asarray(il, dtype=np.intp)
+            for i, k in zip(il, known, strict=True):
+                if not k:
+                    self._refuse("unknown_agent", ids[i])
+            return np.asarray([i for i, k in zip(il, known, strict=True) if k], dtype=np.intp)
+        return np.asarray([i for i in il if self._known(ids[i])], dtype=np.intp)
+
+    def _rate_ok(self, slots: np.ndarray, rx: np.ndarray, names: list[str]) -> np.ndarray:
+        """Which samples (slots, receive times rx s, in arrival order) pass their agent's rate
+        limit (a token bucket: :data:`MAX_RATE_HZ`, burst :data:`RATE_BURST`); the others are
+        refused (``rate``)."""
+        tab = self._tab
+        n = slots.size
+        ok = np.ones(n, dtype=bool)
+        if n == 0:
+            return ok
+        single, multi = _runs(slots)
+        burst = float(RATE_BURST)
+        if single.size:
+            s, r = slots[single], rx[single]
+            level, last = tab.level[s], tab.last_rx[s]
+            fresh = np.isnan(level)
+            level = np.where(fresh, burst, level)
+            last = np.where(fresh, r, last)
+            level = np.minimum(burst, level + (r - last) * MAX_RATE_HZ)
+            passed = level >= 1.0
+            tab.level[s] = np.where(passed, level - 1.0, level)
+            tab.last_rx[s] = r
+            ok[single] = passed
+        for i in multi.tolist():  # an agent with several samples in one drain: in order
+            k, r = int(slots[i]), float(rx[i])
+            level, last = float(tab.level[k]), float(tab.last_rx[k])
+            if math.isnan(level):
+                level, last = burst, r
+            level = min(burst, level + (r - last) * MAX_RATE_HZ)
+            passed = level >= 1.0
+            tab.level[k] = level - 1.0 if passed else level
+            tab.last_rx[k] = r
+            ok[i] = passed
+        for i in np.flatnonzero(~ok).tolist():
+            self._refuse("rate", names[i])
+        return ok
+
+    def _update_agents(
+        self, sl: np.ndarray, tt: np.ndarray, pos: np.ndarray, vel: np.ndarray, codes: np.ndarray
+    ) -> None:
+        """Each agent's newest state from samples in time order (slots sl, times tt s,
+        positions m, velocities m/s, state codes), as the samples arrive one by one would."""
+        tab, lim = self._tab, self.limits
+        n = sl.size
+        uniq, first_rev, counts = np.unique(sl[::-1], return_index=True, return_counts=True)
+        last = n - 1 - first_rev
+        newer = tt[last] >= tab.t[uniq]
+        u, lp = uniq[newer], last[newer]
+        tab.t[u] = tt[lp]
+        tab.pos[u] = pos[lp]
+        tab.vel[u] = vel[lp]
+        tab.state[u] = codes[lp]
+        tab.samples[uniq] += counts
+        tab.lost[uniq] = False
+        tab.silent[uniq] = False  # a sample ends a silence
+        landed = (codes == _LANDED_CODE) & ~tab.has_landed[sl]
+        if landed.any():
+            k, first = np.unique(sl[landed], return_index=True)
+            tab.landed[k] = pos[np.flatnonzero(landed)[first]]
+            tab.has_landed[k] = True
+        if lim.goal_at_s is not None and self.start_time_unix_s is not None:
+            there = (tt - self.start_time_unix_s >= lim.goal_at_s) & ~tab.has_at_goal[sl]
+            if there.any():
+                k, first = np.unique(sl[there], return_index=True)
+                tab.at_goal[k] = pos[np.flatnonzero(there)[first]]
+                tab.has_at_goal[k] = True
+
+    def _note_gaps(self, ss: np.ndarray, ts: np.ndarray, before: np.ndarray) -> None:
+        """The largest interval between two consecutive samples of one agent (s, at most
+        ``stale_after_s``: a longer silence leaves the separation check), for the report's
+        separation bound; ss, ts: slots and times by agent then time, before: each agent's
+        newest time before the batch."""
+        n = ss.size
+        first = np.ones(n, dtype=bool)
+        first[1:] = ss[1:] != ss[:-1]
+        prev = np.empty(n)
+        prev[1:] = ts[:-1]
+        prev[first] = before[first]
+        gap = ts - prev
+        gap = gap[np.isfinite(gap) & (gap > 0) & (gap <= self.stale_after_s)]
+        if gap.size:
+            self._max_gap_s = max(self._max_gap_s, float(gap.max()))
+
+    def _check_clock(
+        self, slots: np.ndarray, t: np.ndarray, rx: np.ndarray, out: list[wire.Violation]
+    ) -> None:
+        """The ``clock`` rule for samples (slots, stamps t s, receive times rx s, in arrival
+        order)."""
+        tab = self._tab
+        w = tab.window
+        lag = rx - t
+        n = slots.size
+        ahead = lag < -self.clock_ahead_s
+        active = np.zeros(n, dtype=bool)
+        fastest = np.full(n, math.nan)
+        rising = np.zeros(n, dtype=bool)
+        opened = tab.opened("clock")
+        single, multi = _runs(slots)
+        if single.size:
+            s = slots[single]
+            tab.lags[s, tab.nlags[s] % w] = lag[single]
+            tab.nlags[s] += 1
+            full = tab.nlags[s] >= w
+            fast = tab.lags[s].min(axis=1)
+            act = ahead[single] | (full & (fast > self.clock_latency_s))
+            rising[single] = act & ~opened[s]
+            opened[s] = act
+            active[single], fastest[single] = act, fast
+        for i in multi.tolist():
+            k = int(slots[i])
+            tab.lags[k, tab.nlags[k] % w] = lag[i]
+            tab.nlags[k] += 1
+            fast = float(tab.lags[k].min())
+            act = bool(ahead[i]) or (tab.nlags[k] >= w and fast > self.clock_latency_s)
+            rising[i] = act and not opened[k]
+            opened[k] = act
+            active[i], fastest[i] = act, fast
+        for i in np.flatnonzero(rising).tolist():
+            aid = tab.ids[int(slots[i])]
+            if ahead[i]:
+                self._emit(
+                    "clock",
+                    (aid,),
+                    float(t[i]),
+                    float(lag[i]),
+                    -self.clock_ahead_s,
+                    "s",
+                    f"{aid}'s sample is stamped {-lag[i]:.3f} s after the checker received "
+                    f"it (tolerance {self.clock_ahead_s:.3g} s): its clock is ahead",
+                    out,
+                )
+            else:
+                self._emit(
+                    "clock",
+                    (aid,),
+                    float(t[i]),
+                    float(fastest[i]),
+                    self.clock_latency_s,
+                    "s",
+                    f"{aid}'s last {w} samples all arrived at least {fastest[i]:.3f} s "
+                    f"after their stamps (latency bound {self.clock_latency_s:.3g} s): its clock "
+                    "is behind",
+                    out,
+                )
 
     def knows(self, agent_id: str) -> bool:
         """Whether telemetry on agent_id's key can be taken (:meth:`_known`); a refusal is
@@ -626,172 +990,158 @@ class TelemetryChecker:
             by[name] = by.get(name, 0) + 1
         return r
 
-    def _check_sample(self, s: wire.TelemetrySample, out: list[wire.Violation]) -> None:
+    def _check_samples(self, b: _Batch, events: list[tuple[int, int, str, int]]) -> None:
+        """The per-sample rules (force or thrust, tracking; after a stop, tracking against the
+        stop's setpoint) as array expressions; events gets (time rank, rule rank, rule, i) for
+        each sample that opens an episode; the report's worst figures are updated."""
         lim = self.limits
-        aid = (s.agent_id,)
-        following = s.state in FLYING_STATES
-        c = s.command_N
-        t = s.t_unix_s
-        err = s.tracking_error_m
-        stop_err = self._stop_error(s)
-        if stop_err is not None and s.state not in _NOT_JOINED_STATES:
+        cols, tt, codes = b.cols, b.tt, b.codes
+        c = cols.command_N[b.idx]
+        err = cols.tracking_error_m[b.idx].copy()
+        following = np.isin(codes, _FLYING_CODES)
+        on_stop = np.zeros(tt.size, dtype=bool)
+        if self.stopped is not None and self.start_time_unix_s is not None and self.references:
             # after t_h the stop is the plan: judged here from the plan, whatever the agent says
-            following = True
-            err = stop_err
-        if following:
-            if c > self._max_cmd.value:
-                self._max_cmd = _Worst(c, t, aid)
-            if c < self._min_cmd.value:
-                self._min_cmd = _Worst(c, t, aid)
-            if err > self._max_err.value:
-                self._max_err = _Worst(err, t, aid)
+            stop, m = self.stopped, self.motion_map
+            assert m is not None
+            t_m = tt - self.start_time_unix_s
+            later = t_m > stop.t_h_s
+            if self.mission_id is not None:
+                mine = np.array([mm == self.mission_id for mm, _ in cols.maps], dtype=bool)
+                later &= mine[cols.map_index[b.idx]]
+            for i in np.flatnonzero(later).tolist():
+                X = self.references.get(b.tab.ids[int(b.sl[i])])
+                if X is None or len(X) != lim.dim or int(codes[i]) in _NOT_JOINED_CODES:
+                    continue
+                sp = stop.setpoint(m, float(t_m[i]), X)[0]
+                err[i] = math.dist(b.pos[i], sp)
+                following[i] = on_stop[i] = True
+        tracked = following | np.isin(codes, _LANDING_CODES)
+        b.c, b.err, b.on_stop = c, err, on_stop
+        self._worst(following, c, tt, b, "_max_cmd", np.argmax, lambda new, old: new > old)
+        self._worst(following, c, tt, b, "_min_cmd", np.argmin, lambda new, old: new < old)
+        self._worst(tracked, err, tt, b, "_max_err", np.argmax, lambda new, old: new > old)
+        rules: list[tuple[str, np.ndarray]] = []
         if lim.dim == 2 and lim.max_force_N is not None:
-            self._episode(
-                "force",
-                aid,
-                following and c > lim.max_force_N * (1 + _REL_TOL),
-                t,
-                c,
-                lim.max_force_N,
-                "N",
-                lambda: (
-                    f"{s.agent_id} commands {c:.4g} N, above max_force_N {lim.max_force_N:.4g} N"
-                ),
-                out,
-            )
+            rules.append(("force", following & (c > lim.max_force_N * (1 + _REL_TOL))))
         if lim.dim == 3 and lim.max_thrust_N is not None:
-            self._episode(
-                "thrust_max",
-                aid,
-                following and c > lim.max_thrust_N * (1 + _THRUST_REL_TOL),
-                t,
-                c,
-                lim.max_thrust_N,
-                "N",
-                lambda: (
-                    f"{s.agent_id} commands {c:.4g} N of thrust, above max_thrust_N "
-                    f"{lim.max_thrust_N:.4g} N"
-                ),
-                out,
-            )
+            rules.append(("thrust_max", following & (c > lim.max_thrust_N * (1 + _THRUST_REL_TOL))))
         if lim.dim == 3 and lim.min_thrust_N is not None:
-            self._episode(
-                "thrust_min",
-                aid,
-                # a waiting vehicle holds under its own controller before t = 0, possibly
-                # standing disarmed on the ground (0 N): the thrust floor is the map's, not its;
-                # during a take-off from the ground the vehicle stands there until the climb
-                # lifts it (PX4 idles near 0 N at t = 0, its spool-up and take-off ramp): the
-                # floor is a limit of flight, the climb's own thrust is the certificate's
-                following
-                and s.state != wire.STATE_WAITING
-                and not self._in_takeoff(t)
-                and c < lim.min_thrust_N * (1 - _THRUST_REL_TOL),
+            # a waiting vehicle holds under its own controller before t = 0, possibly standing
+            # disarmed on the ground (0 N): the thrust floor is the map's, not its; during a
+            # take-off from the ground the vehicle stands there until the climb lifts it (PX4
+            # idles near 0 N at t = 0, its spool-up and take-off ramp): the floor is a limit
+            # of flight, the climb's own thrust is the certificate's
+            low = following & (codes != _WAITING_CODE)
+            low &= c < lim.min_thrust_N * (1 - _THRUST_REL_TOL)
+            until = lim.floor_free_until_s
+            if until is not None and self.start_time_unix_s is not None:
+                low &= ~(tt - self.start_time_unix_s <= until)
+            rules.append(("thrust_min", low))
+        rules.append(("tracking", tracked & (err > lim.tracking_limit_m)))
+        for rank, (rule, bad) in enumerate(rules):
+            opens, _ = _edges(b.sl[b.perm], bad[b.perm], b.tab.opened(rule))
+            for i in b.perm[opens].tolist():
+                events.append((i, rank, rule, i))
+
+    def _worst(
+        self,
+        mask: np.ndarray,
+        values: np.ndarray,
+        tt: np.ndarray,
+        b: _Batch,
+        name: str,
+        pick: Callable[[np.ndarray], Any],
+        better: Callable[[float, float], bool],
+    ) -> None:
+        """Update the worst figure name from values where mask (the first in time order of
+        the batch's most extreme)."""
+        f = np.flatnonzero(mask)
+        if f.size == 0:
+            return
+        k = int(f[int(pick(values[f]))])
+        v = float(values[k])
+        if better(v, getattr(self, name).value):
+            setattr(self, name, _Worst(v, float(tt[k]), (b.tab.ids[int(b.sl[k])],)))
+
+    def _emit_sample_rule(self, b: _Batch, rule: str, i: int, out: list[wire.Violation]) -> None:
+        """The violation of rule opened at batch sample i (time order)."""
+        lim = self.limits
+        aid = b.tab.ids[int(b.sl[i])]
+        c, err, t = float(b.c[i]), float(b.err[i]), float(b.tt[i])
+        if rule == "force":
+            self._emit(
+                rule,
+                (aid,),
                 t,
                 c,
-                lim.min_thrust_N,
+                lim.max_force_N,  # type: ignore[arg-type]
                 "N",
-                lambda: (
-                    f"{s.agent_id} commands {c:.4g} N of thrust, below min_thrust_N "
-                    f"{lim.min_thrust_N:.4g} N"
-                ),
+                f"{aid} commands {c:.4g} N, above max_force_N {lim.max_force_N:.4g} N",
                 out,
             )
-        tracked = following or s.state in LANDING_STATES
-        if tracked and not following and err > self._max_err.value:
-            self._max_err = _Worst(err, t, aid)
-        self._episode(
-            "tracking",
-            aid,
-            tracked and err > lim.tracking_limit_m,
-            t,
-            err,
-            lim.tracking_limit_m,
-            "m",
-            lambda: (
-                f"{s.agent_id} is {err:.4g} m off its "
-                f"{'stop ' if stop_err is not None else ''}setpoint, above the budget "
-                f"{lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m"
-            ),
-            out,
-        )
-
-    def _check_clock(self, s: wire.TelemetrySample, rx: float, out: list[wire.Violation]) -> None:
-        """The ``clock`` rule for one sample received at rx (s, the checker's clock)."""
-        lag = rx - s.t_unix_s
-        lags = self._lags.get(s.agent_id)
-        if lags is None:
-            lags = self._lags[s.agent_id] = deque(maxlen=max(1, int(self.clock_window)))
-        lags.append(lag)
-        aid = (s.agent_id,)
-        if lag < -self.clock_ahead_s:
-            self._episode(
-                "clock",
-                aid,
-                True,
-                s.t_unix_s,
-                lag,
-                -self.clock_ahead_s,
-                "s",
-                lambda: (
-                    f"{s.agent_id}'s sample is stamped {-lag:.3f} s after the checker received "
-                    f"it (tolerance {self.clock_ahead_s:.3g} s): its clock is ahead"
-                ),
+        elif rule == "thrust_max":
+            self._emit(
+                rule,
+                (aid,),
+                t,
+                c,
+                lim.max_thrust_N,  # type: ignore[arg-type]
+                "N",
+                f"{aid} commands {c:.4g} N of thrust, above max_thrust_N {lim.max_thrust_N:.4g} N",
                 out,
             )
-            return
-        fastest = min(lags)
-        self._episode(
-            "clock",
-            aid,
-            len(lags) == lags.maxlen and fastest > self.clock_latency_s,
-            s.t_unix_s,
-            fastest,
-            self.clock_latency_s,
-            "s",
-            lambda: (
-                f"{s.agent_id}'s last {len(lags)} samples all arrived at least {fastest:.3f} s "
-                f"after their stamps (latency bound {self.clock_latency_s:.3g} s): its clock is "
-                "behind"
-            ),
-            out,
-        )
-
-    def _flag(
-        self,
-        check: str,
-        batch: list[wire.TelemetrySample],
-        bad: np.ndarray,
-        key: Callable[[wire.TelemetrySample], tuple[str, ...]],
-        text: Callable[[wire.TelemetrySample], str],
-        out: list[wire.Violation],
-    ) -> None:
-        """Episodes of a vectorised per-sample check: open the bad ones, close the good ones."""
-        lim = self.limits
-        for i in np.flatnonzero(bad):
-            s = batch[int(i)]
-            self._episode(
-                check,
-                key(s),
-                True,
-                s.t_unix_s,
-                0.0,
-                lim.radius_m,
+        elif rule == "thrust_min":
+            self._emit(
+                rule,
+                (aid,),
+                t,
+                c,
+                lim.min_thrust_N,  # type: ignore[arg-type]
+                "N",
+                f"{aid} commands {c:.4g} N of thrust, below min_thrust_N {lim.min_thrust_N:.4g} N",
+                out,
+            )
+        else:
+            self._emit(
+                rule,
+                (aid,),
+                t,
+                err,
+                lim.tracking_limit_m,
                 "m",
-                functools.partial(text, s),
+                f"{aid} is {err:.4g} m off its {'stop ' if b.on_stop[i] else ''}setpoint, above "
+                f"the budget {lim.tracking_error_m:.4g} m + slack {lim.tracking_slack_m:.4g} m",
                 out,
             )
-        if any(k[0] == check for k in self._open):
-            for i in np.flatnonzero(~bad):
-                self._open.pop((check, key(batch[int(i)])), None)
 
-    def _check_world(
-        self, batch: list[wire.TelemetrySample], pos: np.ndarray, out: list[wire.Violation]
-    ) -> None:
+    def _check_world(self, b: _Batch, out: list[wire.Violation]) -> None:
+        """Domain and obstacles (shapely, vectorised over the batch; z ranges in 3-D)."""
         lim = self.limits
+        pos = b.pos
         x, y = pos[:, 0], pos[:, 1]
         z = pos[:, 2] if lim.dim == 3 else None
         r = lim.radius_m
+        ss = b.sl[b.perm]
+
+        def flag(
+            key: Any, bad: np.ndarray, agents: Callable[[str], tuple[str, ...]], text: str
+        ) -> None:
+            opens, _ = _edges(ss, bad[b.perm], b.tab.opened(key))
+            check = key if isinstance(key, str) else key[0]
+            for i in np.sort(b.perm[opens]).tolist():
+                aid = b.tab.ids[int(b.sl[i])]
+                self._emit(
+                    check,
+                    agents(aid),
+                    float(b.tt[i]),
+                    0.0,
+                    r,
+                    "m",
+                    text.format(aid=aid, at=_fmt(pos[i])),
+                    out,
+                )
+
         if self._domain is not None:
             inside = shapely.contains_xy(self._domain, x, y)
             if z is not None and lim.domain_z is not None:
@@ -801,75 +1151,67 @@ class TelemetryChecker:
                 if free != (None, None) and self.start_time_unix_s is not None:
                     # on the ground before and during the take-off, and once the autopilot
                     # lands after the map's end: the floor is no constraint then
-                    t_m = np.array([s.t_unix_s for s in batch]) - self.start_time_unix_s
+                    t_m = b.tt - self.start_time_unix_s
                     if lim.floor_free_until_s is not None:
                         floor_ok |= t_m <= lim.floor_free_until_s
                     if lim.floor_free_after_s is not None:
                         floor_ok |= t_m >= lim.floor_free_after_s
                 inside &= floor_ok & (z + r <= hi)
-            self._flag(
+            flag(
                 "domain",
-                batch,
                 ~inside,
-                lambda s: (s.agent_id,),
-                lambda s: (
-                    f"{s.agent_id} at {_fmt(s.position)} is outside the domain (radius {r:.3g} m)"
-                ),
-                out,
+                lambda aid: (aid,),
+                f"{{aid}} at {{at}} is outside the domain (radius {r:.3g} m)",
             )
         for ob, p in self._obstacles:
             hit = shapely.contains_xy(p, x, y) | shapely.intersects_xy(p.boundary, x, y)
             if z is not None and ob.z_range is not None:
                 lo, hi = ob.z_range
                 hit &= (z + r >= lo) & (z - r <= hi)
+            name = ob.name
+            flag(
+                ("obstacle", name),
+                hit,
+                lambda aid, name=name: (aid, name),  # type: ignore[misc]
+                f"{{aid}} at {{at}} touches obstacle {name.replace('{', '{{').replace('}', '}}')} "
+                f"(radius {r:.3g} m)",
+            )
 
-            # the obstacle's name is bound as a default: a closure over the loop variable would
-            # read whichever obstacle the loop is on when the function runs
-            def obstacle_key(s: wire.TelemetrySample, name: str = ob.name) -> tuple[str, ...]:
-                return (s.agent_id, name)
-
-            def obstacle_text(s: wire.TelemetrySample, name: str = ob.name) -> str:
-                return (
-                    f"{s.agent_id} at {_fmt(s.position)} touches obstacle {name} (radius {r:.3g} m)"
-                )
-
-            self._flag("obstacle", batch, hit, obstacle_key, obstacle_text, out)
-
-    def _check_separation(
-        self, batch: list[wire.TelemetrySample], out: list[wire.Violation]
-    ) -> None:
-        t_ref = batch[-1].t_unix_s
-        ids = [
-            aid
-            for aid, a in self.agents.items()
-            if t_ref - a.t <= self.stale_after_s and not a.lost
-        ]
-        if len(ids) < 2:
+    def _check_separation(self, t_ref: float, out: list[wire.Violation]) -> None:
+        """Separation at t_ref (s, the batch's newest sample time): a cKDTree over every
+        agent's newest position not older than ``stale_after_s``, each extrapolated to t_ref
+        with its own velocity."""
+        tab = self._tab
+        n = tab.n
+        live = np.flatnonzero((t_ref - tab.t[:n] <= self.stale_after_s) & ~tab.lost[:n])
+        if live.size < 2:
             return
-        agents = [self.agents[i] for i in ids]
-        dt = np.array([t_ref - a.t for a in agents])
-        pts = np.array([a.pos for a in agents]) + np.array([a.vel for a in agents]) * dt[:, None]
+        dt = t_ref - tab.t[live]
+        pts = tab.pos[live] + tab.vel[live] * dt[:, None]
         tree = cKDTree(pts)
         dist, nn = tree.query(pts, k=2)
         k = int(np.argmin(dist[:, 1]))
         dmin = float(dist[k, 1])
+        names = tab.ids
         if dmin < self._min_sep.value:
-            self._min_sep = _Worst(dmin, t_ref, tuple(sorted((ids[k], ids[int(nn[k, 1])]))))
+            pair = tuple(sorted((names[int(live[k])], names[int(live[int(nn[k, 1])])])))
+            self._min_sep = _Worst(dmin, t_ref, pair)
         lim_sep = self.limits.min_separation_m
         close = tree.query_pairs(r=lim_sep, output_type="ndarray")
         now_close: set[tuple[str, ...]] = set()
-        for i, j in close:
+        for i, j in close.tolist():
             d = float(np.linalg.norm(pts[i] - pts[j]))
             if d >= lim_sep:
                 continue
-            pair = tuple(sorted((ids[i], ids[j])))
+            a, b = int(live[i]), int(live[j])
+            pair = tuple(sorted((names[a], names[b])))
             now_close.add(pair)
             # when: the newer of the pair's two samples, the one that brought them too close
             self._episode(
                 "separation",
                 pair,
                 True,
-                max(agents[i].t, agents[j].t),
+                max(float(tab.t[a]), float(tab.t[b])),
                 d,
                 lim_sep,
                 "m",
@@ -886,23 +1228,22 @@ class TelemetryChecker:
         """The agent's liveliness token appeared (or came back) at t_unix_s (s).  The token of
         an agent the checker does not track (:meth:`_known`) is counted as ``unknown_agent``
         and otherwise ignored."""
-        a = self.agents.get(agent_id)
-        if a is None:
+        tab = self._tab
+        k = tab.slot.get(agent_id)
+        if k is None:
             if not self._known(agent_id):
                 return
-            a = self.agents[agent_id] = _Agent(
-                t_unix_s, np.full(self.limits.dim, np.nan), np.zeros(self.limits.dim), "idle"
-            )
-            a.t = -math.inf
-        a.alive, a.gone_since = True, None
-        a.lost = False
-        self._open.pop(("vanished", (agent_id,)), None)
+            k = tab.add(agent_id)
+        tab.alive[k], tab.gone_since[k] = 1, math.nan
+        tab.lost[k] = False
+        tab.vanished[k] = False
 
     def agent_gone(self, agent_id: str, t_unix_s: float) -> None:
         """The agent's liveliness token disappeared at t_unix_s (s)."""
-        a = self.agents.get(agent_id)
-        if a is not None and a.alive is not False:
-            a.alive, a.gone_since = False, t_unix_s
+        tab = self._tab
+        k = tab.slot.get(agent_id)
+        if k is not None and tab.alive[k] != 0:
+            tab.alive[k], tab.gone_since[k] = 0, t_unix_s
 
     def set_connected(self, connected: bool, t_unix_s: float) -> None:
         """Whether the checker's own session reaches a router, as seen at t_unix_s (s)."""
@@ -928,51 +1269,48 @@ class TelemetryChecker:
         out: list[wire.Violation] = []
         if not self._connected:
             return out
-        for aid, a in self.agents.items():
-            if (
-                a.alive is False
-                and a.gone_since is not None
-                and ("vanished", (aid,)) not in self._open
-            ):
-                # (also for an agent already lost to silence: a frozen one goes quiet first,
-                # and its token follows after its lease)
-                since = max(a.gone_since, self._reconnected_at)
-                if now_unix_s - since >= self.lost_after_s:
-                    a.lost = True
-                    self._episode(
-                        "vanished",
-                        (aid,),
-                        True,
-                        a.gone_since,
-                        now_unix_s - a.gone_since,
-                        self.lost_after_s,
-                        "s",
-                        f"{aid} vanished (liveliness token gone) and did not come back within "
-                        f"{self.lost_after_s:.3g} s",
-                        out,
-                    )
-                    continue
-            if a.lost or not math.isfinite(a.heard) or a.alive is False:
-                continue
-            # from when its own samples last arrived, not from their stamps: a stamp ahead
-            # (a hijacker's, or a skewed clock's) must not hold off the silence
-            quiet = now_unix_s - max(a.heard, self._reconnected_at)
-            if quiet >= self.silent_after_s and not a.silent_reported:
-                a.silent_reported = True
-                self._episode(
-                    "silent",
-                    (aid,),
-                    True,
-                    a.t,
-                    quiet,
-                    self.silent_after_s,
-                    "s",
-                    f"{aid} sent no telemetry for {quiet:.3g} s (limit "
-                    f"{self.silent_after_s:.3g} s)",
-                    out,
-                )
-            if quiet >= self.lost_after_s:
-                a.lost = True
+        tab = self._tab
+        n = tab.n
+        alive, gone = tab.alive[:n], tab.gone_since[:n]
+        # (also for an agent already lost to silence: a frozen one goes quiet first, and its
+        # token follows after its lease)
+        since = np.maximum(gone, self._reconnected_at)
+        vanished = (alive == 0) & np.isfinite(gone) & ~tab.vanished[:n]
+        vanished &= now_unix_s - since >= self.lost_after_s
+        for k in np.flatnonzero(vanished).tolist():
+            aid, g = tab.ids[k], float(gone[k])
+            tab.lost[k] = tab.vanished[k] = True
+            self._emit(
+                "vanished",
+                (aid,),
+                g,
+                now_unix_s - g,
+                self.lost_after_s,
+                "s",
+                f"{aid} vanished (liveliness token gone) and did not come back within "
+                f"{self.lost_after_s:.3g} s",
+                out,
+            )
+        heard = tab.heard[:n]
+        judged = ~tab.lost[:n] & np.isfinite(heard) & (alive != 0)
+        # from when its own samples last arrived, not from their stamps: a stamp ahead (a
+        # hijacker's, or a skewed clock's) must not hold off the silence
+        quiet = now_unix_s - np.maximum(heard, self._reconnected_at)
+        silent = judged & (quiet >= self.silent_after_s) & ~tab.silent[:n]
+        for k in np.flatnonzero(silent).tolist():
+            aid, q = tab.ids[k], float(quiet[k])
+            tab.silent[k] = True
+            self._emit(
+                "silent",
+                (aid,),
+                float(tab.t[k]),
+                q,
+                self.silent_after_s,
+                "s",
+                f"{aid} sent no telemetry for {q:.3g} s (limit {self.silent_after_s:.3g} s)",
+                out,
+            )
+        tab.lost[:n] |= judged & (quiet >= self.lost_after_s)
         return out
 
     def note_misaddressed(self, key_agent: str, body_agent: str, received_unix_s: float) -> None:
@@ -1106,7 +1444,7 @@ class TelemetryChecker:
         rep["agent_ids"] = sorted(set(old_ids) | set(rep["agent_ids"]))
         rep["agents_seen"] = len(rep["agent_ids"])
         # an agent lost before the restart stays lost unless it was seen again since
-        seen_now = {aid for aid, a in self.agents.items() if a.samples > 0}
+        seen_now = set(self._seen())
         lost_before = set(ours(dict.fromkeys(prev.get("lost_agents", [])))) - seen_now
         rep["lost_agents"] = sorted(lost_before | set(rep["lost_agents"]))
         goal = {aid: self.in_goal(p) for aid, p in at_goal.items()}
@@ -1117,11 +1455,17 @@ class TelemetryChecker:
 
     # -- the report -----------------------------------------------------------------------
 
+    def _seen(self) -> list[str]:
+        """The ids of the agents with a checked sample, sorted."""
+        tab = self._tab
+        return sorted(tab.ids[k] for k in np.flatnonzero(tab.samples[: tab.n] > 0).tolist())
+
     def _goal_position(self, agent_id: str) -> list[float]:
         """Where an agent is judged against the goal box: its position when a landing map's
         descent began (if it got that far), else its last position, m."""
-        a = self.agents[agent_id]
-        pos = a.at_goal_time if a.at_goal_time is not None else a.pos
+        tab = self._tab
+        k = tab.slot[agent_id]
+        pos = tab.at_goal[k] if tab.has_at_goal[k] else tab.pos[k]
         return [float(v) for v in pos]
 
     def in_goal(self, position: Sequence[float]) -> bool | None:
@@ -1145,14 +1489,34 @@ class TelemetryChecker:
 
     def all_landed(self) -> bool:
         """Whether every agent seen has sent a ``landed`` sample (False before any is seen)."""
-        seen = [a for a in self.agents.values() if a.samples > 0]
-        return bool(seen) and all(a.landed_pos is not None for a in seen)
+        tab = self._tab
+        seen = tab.samples[: tab.n] > 0
+        return bool(seen.any()) and bool(tab.has_landed[: tab.n][seen].all())
+
+    def separation_bound(self) -> dict[str, Any]:
+        """The separation proof between samples: with the speed bound v_max (m/s) and the
+        largest interval dt (s) between two consecutive samples of one agent, two agents may
+        have come at most 2 v_max dt (m) closer than the checker saw between its check
+        instants; ``min_separation_proven_m`` is the smallest separation seen less that."""
+        v, dt = self.speed_bound_mps, self._max_gap_s
+        margin = None if v is None else 2.0 * v * dt
+        seen = self._min_sep.value
+        proven = None if margin is None or not math.isfinite(seen) else seen - margin
+        return {
+            "v_max_mps": v,
+            "v_max_source": self._speed_source,
+            "dt_s": dt,
+            "margin_m": margin,
+            "min_separation_proven_m": proven,
+            "proven": None if proven is None else bool(proven >= self.limits.min_separation_m),
+        }
 
     def report(self) -> dict[str, Any]:
         """The final JSON report (module doc)."""
         lim = self.limits
-        seen = sorted(aid for aid, a in self.agents.items() if a.samples > 0)
-        final = {aid: self.agents[aid].pos.tolist() for aid in seen}
+        tab = self._tab
+        seen = self._seen()
+        final = {aid: tab.pos[tab.slot[aid]].tolist() for aid in seen}
         goal = {aid: self.in_goal(self._goal_position(aid)) for aid in seen}
 
         def worst(w: _Worst) -> dict[str, Any]:
@@ -1188,7 +1552,7 @@ class TelemetryChecker:
                 | ({"first": list(v["first"])} if "first" in v else {})
                 for k, v in self.refused.items()
             },
-            "lost_agents": sorted(aid for aid, a in self.agents.items() if a.lost),
+            "lost_agents": sorted(tab.ids[k] for k in np.flatnonzero(tab.lost[: tab.n]).tolist()),
             "map_rejections": list(self.rejections),
             "map_rejections_dropped": self.rejections_dropped,
             "outages": [dict(o) for o in self.outages],
@@ -1197,12 +1561,13 @@ class TelemetryChecker:
             "goal_positions": {aid: self._goal_position(aid) for aid in seen},
             "agents_in_goal": sorted(a for a, g in goal.items() if g),
             "agents_not_in_goal": sorted(a for a, g in goal.items() if g is False),
-            "final_states": {aid: self.agents[aid].state for aid in seen},
+            "final_states": {aid: wire.AGENT_STATES[int(tab.state[tab.slot[aid]])] for aid in seen},
             "landed": {
-                aid: self.agents[aid].landed_pos.tolist()  # type: ignore[union-attr]
+                aid: tab.landed[tab.slot[aid]].tolist()
                 for aid in seen
-                if self.agents[aid].landed_pos is not None
+                if tab.has_landed[tab.slot[aid]]
             },
+            "separation_bound": self.separation_bound(),
         }
         if lim.dim == 2:
             rep["max_force_N"] = worst(self._max_cmd)["value"]
@@ -1218,6 +1583,20 @@ class TelemetryChecker:
         if self.previous is not None:
             rep = self._merged(rep)
         return rep
+
+
+def _peak_speed(m: MotionMap, references: dict[str, tuple[float, ...]]) -> float:
+    """The largest speed of the map's setpoints over the references (m/s), sampled at 200
+    instants over the map."""
+    from firmware_sim.evaluator import affine_state
+
+    X = np.array(list(references.values()), dtype=float)
+    if X.ndim != 2 or X.shape[1] != m.dim or not m.phases:
+        return 0.0
+    end = m.phases[-1].t0_s + m.phases[-1].duration_s
+    st = affine_state(m, np.linspace(0.0, end, 200))
+    _, v, _ = st.apply(X)
+    return float(np.sqrt((np.asarray(v) ** 2).sum(axis=-1)).max(initial=0.0))
 
 
 def _short(name: str) -> str:

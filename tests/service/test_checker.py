@@ -616,7 +616,7 @@ def test_without_a_roster_the_checker_tracks_a_bounded_number_of_agents() -> Non
     rep = c.report()
     assert rep["agents_seen"] == MAX_AGENTS_UNLISTED
     assert rep["refused"]["unknown_agent"]["count"] == 501
-    assert len(c._buckets) == MAX_AGENTS_UNLISTED  # nothing kept per refused agent
+    assert len(c.agents) == MAX_AGENTS_UNLISTED  # nothing kept per refused agent
 
 
 def test_silence_is_judged_from_arrival_so_a_stamp_ahead_does_not_hold_it_off() -> None:
