@@ -1424,11 +1424,6 @@ def identity_from_batch_key(key: str) -> str:
     return parts[3]
 
 
-def _ro(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
-    return a
-
-
 @dataclass(frozen=True, eq=False)
 class TelemetryColumns:
     """n telemetry samples as columns (one batch, or samples gathered by a receiver).
@@ -1444,7 +1439,7 @@ class TelemetryColumns:
     maps: tuple[tuple[str | None, int | None], ...]
     """The distinct (mission id or None, plan version or None) pairs of the samples."""
     map_index: np.ndarray
-    """Each sample's index into :attr:`maps`, intp, (n,)."""
+    """Each sample's index into :attr:`maps`, an integer array (int16 when parsed), (n,)."""
     state_codes: np.ndarray
     """Each sample's state as its index in :data:`AGENT_STATES`, int8, (n,)."""
     kind_codes: np.ndarray
@@ -1553,6 +1548,44 @@ class TelemetryColumns:
             setpoint_velocity=vec("setpoint_velocity"),
             setpoint_acceleration=vec("setpoint_acceleration"),
             identity=identity,
+        )
+
+    @classmethod
+    def concat(cls, parts: Sequence[TelemetryColumns]) -> TelemetryColumns:
+        """Several column sets (of one dimension) as one, in order (the map tables merged);
+        identity None unless all parts name the same one."""
+        if len(parts) == 1:
+            return parts[0]
+        if not parts:
+            return cls.from_samples([])
+        table: dict[tuple[str | None, int | None], int] = {}
+        index = []
+        for p in parts:
+            lut = np.array([table.setdefault(m, len(table)) for m in p.maps], dtype=np.intp)
+            index.append(lut[p.map_index] if lut.size else p.map_index)
+        idents = {p.identity for p in parts}
+
+        def cat(name: str) -> np.ndarray:
+            return np.concatenate([getattr(p, name) for p in parts])
+
+        return cls(
+            agent_ids=tuple(chain.from_iterable(p.agent_ids for p in parts)),
+            maps=tuple(table),
+            map_index=np.concatenate(index),
+            state_codes=cat("state_codes"),
+            kind_codes=cat("kind_codes"),
+            t_unix_s=cat("t_unix_s"),
+            clock_offset_s=cat("clock_offset_s"),
+            clock_uncertainty_s=cat("clock_uncertainty_s"),
+            command_N=cat("command_N"),
+            tracking_error_m=cat("tracking_error_m"),
+            position=cat("position"),
+            velocity=cat("velocity"),
+            command=cat("command"),
+            setpoint_position=cat("setpoint_position"),
+            setpoint_velocity=cat("setpoint_velocity"),
+            setpoint_acceleration=cat("setpoint_acceleration"),
+            identity=idents.pop() if len(idents) == 1 else None,
         )
 
     def take(self, index: np.ndarray | Sequence[int]) -> TelemetryColumns:
@@ -1731,15 +1764,26 @@ def _check_block(block: np.ndarray, what: str) -> None:
     """Raise :class:`WireFormatError` naming the first row of a float64 block a receiver
     refuses: a number that is not finite (the clock rows may be NaN: unknown) or a negative
     clock uncertainty."""
-    finite = np.isfinite(block)
-    clock = block[1:3]
+    total = float(block.sum())  # one reduction: NaN or inf anywhere makes it non-finite
+    if math.isfinite(total) and (block.shape[1] == 0 or float(block[2].min()) >= 0):
+        return
+    # the clock rows may be NaN (unknown): the rest finite, the clock rows not infinite
     if (
-        finite[0].all()
-        and finite[3:].all()
-        and (finite[1:3] | np.isnan(clock)).all()
-        and not (clock[1] < 0).any()
+        math.isfinite(float(block[0].sum()) + float(block[3:].sum()))
+        and not np.isinf(block[1:3]).any()
+        and not (block[2] < 0).any()
     ):
         return
+    finite = np.isfinite(block)
+    if not finite.all():
+        clock = block[1:3]
+        if (
+            finite[0].all()
+            and finite[3:].all()
+            and (finite[1:3] | np.isnan(clock)).all()
+            and not (clock[1] < 0).any()
+        ):
+            return
     dim = (block.shape[0] - 5) // 6
     names = [*_BATCH_SCALARS, *(f"{v}[{k}]" for v in _BATCH_VECTORS for k in range(dim))]
     for r, name in enumerate(names):
@@ -1754,6 +1798,18 @@ def _check_block(block: np.ndarray, what: str) -> None:
         if r == 2 and (row < 0).any():
             i = int(np.flatnonzero(row < 0)[0])
             raise WireFormatError(f"{what}.{name}: sample {i} is {row[i]}; an uncertainty is >= 0")
+
+
+_STATE_LUTS: dict[tuple[str, ...], np.ndarray] = {}
+"""A batch's ``states`` list as the codes of :data:`STATE_CODES`, by list (a few thousand
+combinations at most: the lists are of distinct states, in code order)."""
+_KIND_LUTS: Final = {
+    (COMMAND_FORCE,): np.array([0], dtype=np.int8),
+    (COMMAND_THRUST,): np.array([1], dtype=np.int8),
+    (COMMAND_FORCE, COMMAND_THRUST): np.array([0, 1], dtype=np.int8),
+    (COMMAND_THRUST, COMMAND_FORCE): np.array([1, 0], dtype=np.int8),
+    (): np.array([], dtype=np.int8),
+}
 
 
 def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryColumns:
@@ -1787,37 +1843,45 @@ def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryC
         )
     block = np.frombuffer(data, dtype="<f8", count=rows * n, offset=start).reshape(rows, n)
     index = np.frombuffer(data, dtype="<i2", offset=start + 8 * rows * n).reshape(3, n)
-    index = index.astype(np.intp)
-    for row, name, count in zip(
-        index, BATCH_INDEX_ROWS, (len(m.maps), len(m.states), len(m.cmd_kinds)), strict=True
-    ):
-        if n and not (int(row.min()) >= 0 and int(row.max()) < count):
-            raise WireFormatError(
-                f"telemetry_batch: a {name} index is outside 0..{count - 1} (the {name}s list)"
-            )
+    sizes = (len(m.maps), len(m.states), len(m.cmd_kinds))
+    if n and (index.view("<u2").max(axis=1) >= sizes).any():  # a negative index is >= 2^15
+        for row, name, count in zip(index, BATCH_INDEX_ROWS, sizes, strict=True):
+            if int(row.min()) < 0 or int(row.max()) >= count:
+                raise WireFormatError(
+                    f"telemetry_batch: a {name} index is outside 0..{count - 1} (the {name}s list)"
+                )
     _check_block(block, "telemetry_batch")
-    vec = [block[5 + k * dim : 5 + (k + 1) * dim].T for k in range(6)]
-    state_lut = np.array([STATE_CODES[s] for s in m.states], dtype=np.int8)
-    kind_lut = np.array([COMMAND_KINDS.index(k) for k in m.cmd_kinds], dtype=np.int8)
-    return TelemetryColumns(
+    bt = block.T
+    state_lut = _STATE_LUTS.get(m.states)
+    if state_lut is None:
+        state_lut = np.array([STATE_CODES[s] for s in m.states], dtype=np.int8)
+        if len(_STATE_LUTS) < 4096:  # bounded: a sender chooses the lists
+            _STATE_LUTS[m.states] = state_lut
+    kind_lut = _KIND_LUTS.get(m.cmd_kinds)
+    if kind_lut is None:
+        kind_lut = np.array([COMMAND_KINDS.index(k) for k in m.cmd_kinds], dtype=np.int8)
+    cols = _new_object(TelemetryColumns)
+    # the fields are checked above: the frozen dataclass's __init__ is skipped (as for samples)
+    cols.__dict__.update(
         agent_ids=m.agents,
         maps=m.maps,
-        map_index=_ro(index[0]),
-        state_codes=_ro(state_lut[index[1]]),
-        kind_codes=_ro(kind_lut[index[2]]),
+        map_index=index[0],
+        state_codes=state_lut[index[1]],
+        kind_codes=kind_lut[index[2]],
         t_unix_s=block[0],
         clock_offset_s=block[1],
         clock_uncertainty_s=block[2],
         command_N=block[3],
         tracking_error_m=block[4],
-        position=vec[0],
-        velocity=vec[1],
-        command=vec[2],
-        setpoint_position=vec[3],
-        setpoint_velocity=vec[4],
-        setpoint_acceleration=vec[5],
+        position=bt[:, 5 : 5 + dim],
+        velocity=bt[:, 5 + dim : 5 + 2 * dim],
+        command=bt[:, 5 + 2 * dim : 5 + 3 * dim],
+        setpoint_position=bt[:, 5 + 3 * dim : 5 + 4 * dim],
+        setpoint_velocity=bt[:, 5 + 4 * dim : 5 + 5 * dim],
+        setpoint_acceleration=bt[:, 5 + 5 * dim :],
         identity=m.identity,
     )
+    return cols
 
 
 # -- violations ---------------------------------------------------------------------------------

@@ -223,7 +223,13 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4, secure: bo
 # -- 3. checker throughput ----------------------------------------------------------------------
 
 
-def bench_checker(n: int, ticks: int) -> dict:
+def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
+    """Section 3: n agents x ticks telemetry ticks, checked one tick at a time, both ways:
+    the per-sample path (n JSON messages per tick, parsed one by one into TelemetrySample and
+    given to TelemetryChecker.check) and the batched path (n / per_process telemetry batches
+    per tick, parsed into columns and given to TelemetryChecker.check_columns together)."""
+    import numpy as np
+
     from firmware_sim import wire
     from firmware_sim.evaluator import affine_state
     from service.checker import CheckLimits, TelemetryChecker
@@ -237,51 +243,86 @@ def bench_checker(n: int, ticks: int) -> dict:
     ts = [T * k / (ticks - 1) for k in range(ticks)]
     st = affine_state(lp.motion_map, ts)
     x, v, a = st.apply(lp.reference_positions)
-    payloads = []
+    ids = [f"a{i:04d}" for i in range(n)]
+    singles, batches = [], []
     for k, t in enumerate(ts):
-        tick = []
+        samples = []
         for i in range(n):
             p = tuple(x[k, i].tolist())
-            tick.append(
-                wire.build_telemetry(
-                    wire.TelemetrySample(
-                        agent_id=f"a{i:04d}",
-                        t_unix_s=t0 + t,
-                        mission_id="m",
-                        plan_version=1,
-                        state="flying",
-                        position=p,
-                        velocity=tuple(v[k, i].tolist()),
-                        command=tuple((0.2 * a[k, i]).tolist()),
-                        command_N=float(0.2 * (a[k, i] ** 2).sum() ** 0.5),
-                        command_kind="force",
-                        setpoint_position=p,
-                        setpoint_velocity=tuple(v[k, i].tolist()),
-                        setpoint_acceleration=tuple(a[k, i].tolist()),
-                        tracking_error_m=0.0,
-                    )
+            samples.append(
+                wire.TelemetrySample(
+                    agent_id=ids[i],
+                    t_unix_s=t0 + t,
+                    mission_id="m",
+                    plan_version=1,
+                    state="flying",
+                    position=p,
+                    velocity=tuple(v[k, i].tolist()),
+                    command=tuple((0.2 * a[k, i]).tolist()),
+                    command_N=float(0.2 * (a[k, i] ** 2).sum() ** 0.5),
+                    command_kind="force",
+                    setpoint_position=p,
+                    setpoint_velocity=tuple(v[k, i].tolist()),
+                    setpoint_acceleration=tuple(a[k, i].tolist()),
+                    tracking_error_m=0.0,
                 )
             )
-        payloads.append(tick)
-    checker = TelemetryChecker(CheckLimits.from_plan(doc), mission_id="m", start_time_unix_s=t0)
+        singles.append([wire.build_telemetry(s) for s in samples])
+        batches.append(
+            [
+                wire.build_telemetry_batch(samples[j : j + per_process], f"agents-{j}")
+                for j in range(0, n, per_process)
+            ]
+        )
+
+    def checker() -> TelemetryChecker:
+        # the server's checker: the plan's roster (every agent known) and its map
+        return TelemetryChecker(
+            CheckLimits.from_plan(doc),
+            mission_id="m",
+            start_time_unix_s=t0,
+            motion_map=lp.motion_map,
+            references=dict(zip(ids, map(tuple, lp.reference_positions.tolist()), strict=True)),
+        )
+
+    c1 = checker()
     t_parse = t_check = 0.0
     violations = 0
-    for tick in payloads:
+    for k, tick in enumerate(singles):
         a0 = time.perf_counter()
         batch = [wire.parse_agent_message(b) for b in tick]
         a1 = time.perf_counter()
-        violations += len(checker.check(batch))
+        violations += len(c1.check(batch, [t0 + ts[k]] * len(batch)))
         a2 = time.perf_counter()
         t_parse += a1 - a0
         t_check += a2 - a1
+    c2 = checker()
+    b_parse = b_check = 0.0
+    b_violations = 0
+    for k, tick in enumerate(batches):
+        a0 = time.perf_counter()
+        cols = [wire.parse_telemetry_batch(b) for b in tick]
+        a1 = time.perf_counter()
+        joined = wire.TelemetryColumns.concat(cols)  # as the monitor does: one check a drain
+        b_violations += len(c2.check_columns(joined, np.full(len(joined), t0 + ts[k])))
+        a2 = time.perf_counter()
+        b_parse += a1 - a0
+        b_check += a2 - a1
     samples = n * ticks
     return {
         "agents": n,
         "ticks": ticks,
         "samples": samples,
+        "per_process": per_process,
         "violations": violations,
         "samples_per_s_parse_and_check": samples / (t_parse + t_check),
         "samples_per_s_check_only": samples / t_check,
+        "batched_violations": b_violations,
+        "batched_samples_per_s_parse_and_check": samples / (b_parse + b_check),
+        "batched_samples_per_s_check_only": samples / b_check,
+        "batched_samples_per_s_parse_only": samples / b_parse,
+        "batch_bytes_per_sample": sum(map(len, batches[0])) / n,
+        "single_bytes_per_sample": sum(map(len, singles[0])) / n,
     }
 
 
@@ -527,7 +568,15 @@ def main() -> int:
     print(
         f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples, "
         f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
-        f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations)"
+        f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations; "
+        f"{c['single_bytes_per_sample']:.0f} bytes a sample)"
+    )
+    print(
+        f"checker, batched ({c['per_process']} agents a batch): "
+        f"{c['batched_samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
+        f"{c['batched_samples_per_s_check_only']:,.0f}/s checking only, "
+        f"{c['batched_samples_per_s_parse_only']:,.0f}/s parsing only "
+        f"({c['batched_violations']} violations; {c['batch_bytes_per_sample']:.0f} bytes a sample)"
     )
     for a in out["agent"]:
         print(

@@ -562,6 +562,7 @@ class TelemetryChecker:
     1.25 times the plan's peak speed when the checker has ``motion_map`` and ``references``
     (sampled at 200 instants), else no proof is stated."""
     _max_gap_s: float = 0.0
+    _slot_cache: dict[tuple[str, ...], np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         lim = self.limits
@@ -731,28 +732,90 @@ class TelemetryChecker:
         received_unix_s: when the checker received them, s since the epoch (its own clock):
             one time for all, or one per sample; None skips the clock check.
         """
-        lim = self.limits
-        out: list[wire.Violation] = []
         n0 = len(cols)
-        if n0 == 0 or cols.dim != lim.dim:
-            return out
-        tab = self._tab
+        if n0 == 0 or cols.dim != self.limits.dim:
+            return []
+        rx = None
+        if received_unix_s is not None:
+            rx = np.broadcast_to(np.asarray(received_unix_s, dtype=float), (n0,))
+        return self._check(cols, self._part_slots(cols), rx)
+
+    def check_batches(
+        self,
+        parts: Sequence[wire.TelemetryColumns],
+        received_unix_s: Sequence[float] | None = None,
+    ) -> list[wire.Violation]:
+        """Check several parsed batches at one check instant (the Zenoh loop's drain), as one:
+        one separation tree for all.  Returns the new violations.
+
+        received_unix_s: when each batch arrived, s since the epoch (the checker's clock), one
+            per batch; None skips the clock check.
+        """
+        dim = self.limits.dim
+        keep = [k for k, p in enumerate(parts) if len(p) and p.dim == dim]
+        if not keep:
+            return []
+        if received_unix_s is not None and len(received_unix_s) != len(parts):
+            raise ValueError(
+                f"received_unix_s: one receive time per batch, got {len(received_unix_s)} for "
+                f"{len(parts)} batches"
+            )
+        chosen = [parts[k] for k in keep]
+        slots = np.concatenate([self._part_slots(p) for p in chosen])
+        rx = None
+        if received_unix_s is not None:
+            rx = np.repeat(
+                np.array([float(received_unix_s[k]) for k in keep]), [len(p) for p in chosen]
+            )
+        return self._check(wire.TelemetryColumns.concat(chosen), slots, rx)
+
+    def _part_slots(self, cols: wire.TelemetryColumns) -> np.ndarray:
+        """Each sample's agent slot (added when new), or -1 for a sample not checked here: of
+        another mission (skipped) or of an agent the checker does not track (refused,
+        :meth:`_known`).  A batch whose agents are all known is looked up once per set of ids
+        (a process sends the same ids every tick)."""
         mission = self.mission_id
+        ok = None
         if mission is not None:
-            map_ok = np.array([m is None or m == mission for m, _ in cols.maps], dtype=bool)
-            ok = map_ok[cols.map_index]
-        else:
-            ok = np.ones(n0, dtype=bool)
+            map_ok = [m is None or m == mission for m, _ in cols.maps]
+            if not all(map_ok):
+                ok = np.array(map_ok, dtype=bool)[cols.map_index]
         ids = cols.agent_ids
-        cand = self._known_many(ids, ok)
+        tab = self._tab
+        if ok is None:
+            hit = self._slot_cache.get(ids)
+            if hit is not None:
+                return hit
+            slots = np.array([tab.add(a) if self._known(a) else -1 for a in ids], dtype=np.intp)
+            if slots.size and slots.min() >= 0:
+                if len(self._slot_cache) >= 4096:
+                    self._slot_cache.clear()
+                self._slot_cache[ids] = slots
+            return slots
+        slots = np.full(len(ids), -1, dtype=np.intp)
+        for i in np.flatnonzero(ok).tolist():
+            if self._known(ids[i]):
+                slots[i] = tab.add(ids[i])
+        return slots
+
+    def _check(
+        self, cols: wire.TelemetryColumns, slots_all: np.ndarray, rx_all: np.ndarray | None
+    ) -> list[wire.Violation]:
+        """Check cols (slots_all: each sample's slot or -1, :meth:`_part_slots`; rx_all: each
+        sample's receive time, s, or None)."""
+        out: list[wire.Violation] = []
+        tab = self._tab
+        ids = cols.agent_ids
+        cand = np.flatnonzero(slots_all >= 0)
         if cand.size == 0:
             return out
-        slots = np.array([tab.add(ids[i]) for i in cand.tolist()], dtype=np.intp)
+        slots = slots_all[cand]
+        received_unix_s = rx_all
         t = cols.t_unix_s[cand]
         if received_unix_s is None:
             rx = t.copy()
         else:
-            rx = np.broadcast_to(np.asarray(received_unix_s, dtype=float), (n0,))[cand]
+            rx = received_unix_s[cand]
             skew = np.abs(t - rx) > MAX_STAMP_SKEW_S
             for i in np.flatnonzero(skew).tolist():
                 self._refuse("stamp", ids[cand[i]])
@@ -785,21 +848,6 @@ class TelemetryChecker:
         self._check_world(ctx, out)
         self._check_separation(float(tt[-1]), out)
         return out
-
-    def _known_many(self, ids: Sequence[str], ok: np.ndarray) -> np.ndarray:
-        """Positions of the samples with ok set whose agent the checker tracks
-        (:meth:`_known`, refusals counted), in order."""
-        roster = self.references
-        il = np.flatnonzero(ok).tolist()
-        if roster:
-            known = [ids[i] in roster for i in il]
-            if all(known):
-                return np.asarray(il, dtype=np.intp)
-            for i, k in zip(il, known, strict=True):
-                if not k:
-                    self._refuse("unknown_agent", ids[i])
-            return np.asarray([i for i, k in zip(il, known, strict=True) if k], dtype=np.intp)
-        return np.asarray([i for i in il if self._known(ids[i])], dtype=np.intp)
 
     def _rate_ok(self, slots: np.ndarray, rx: np.ndarray, names: list[str]) -> np.ndarray:
         """Which samples (slots, receive times rx s, in arrival order) pass their agent's rate
@@ -1188,8 +1236,11 @@ class TelemetryChecker:
             return
         dt = t_ref - tab.t[live]
         pts = tab.pos[live] + tab.vel[live] * dt[:, None]
-        tree = cKDTree(pts)
-        dist, nn = tree.query(pts, k=2)
+        tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+        # only a pair closer than the smallest separation so far changes the report: the
+        # search stops at that distance (no neighbour within it: inf)
+        bound = self._min_sep.value
+        dist, nn = tree.query(pts, k=2, distance_upper_bound=bound * (1 + 1e-12) + 1e-300)
         k = int(np.argmin(dist[:, 1]))
         dmin = float(dist[k, 1])
         names = tab.ids
