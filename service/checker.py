@@ -743,13 +743,13 @@ class TelemetryChecker:
     def check_batches(
         self,
         parts: Sequence[wire.TelemetryColumns],
-        received_unix_s: Sequence[float] | None = None,
+        received_unix_s: Sequence[float | np.ndarray] | None = None,
     ) -> list[wire.Violation]:
         """Check several parsed batches at one check instant (the Zenoh loop's drain), as one:
         one separation tree for all.  Returns the new violations.
 
         received_unix_s: when each batch arrived, s since the epoch (the checker's clock), one
-            per batch; None skips the clock check.
+            per batch (a number, or an array of one per sample); None skips the clock check.
         """
         dim = self.limits.dim
         keep = [k for k, p in enumerate(parts) if len(p) and p.dim == dim]
@@ -764,8 +764,11 @@ class TelemetryChecker:
         slots = np.concatenate([self._part_slots(p) for p in chosen])
         rx = None
         if received_unix_s is not None:
-            rx = np.repeat(
-                np.array([float(received_unix_s[k]) for k in keep]), [len(p) for p in chosen]
+            rx = np.concatenate(
+                [
+                    np.broadcast_to(np.asarray(received_unix_s[k], dtype=float), (len(parts[k]),))
+                    for k in keep
+                ]
             )
         return self._check(wire.TelemetryColumns.concat(chosen), slots, rx)
 

@@ -7,8 +7,14 @@ report (:meth:`TelemetryChecker.report`).  A message is taken only as the agent 
 arrived on: one whose body names another agent is refused and counted with the checker's other
 refusals (the report's ``refused.misaddressed``, :meth:`TelemetryChecker.note_misaddressed`), and
 one on the key of an agent outside the mission is refused before its body is parsed
-(``refused.unknown_agent``).  The inbox holds at most :data:`MAX_INBOX` messages between two
-drains (``refused.overload`` counts the rest).
+(``refused.unknown_agent``).  Telemetry batches (``fleet/<fleet>/batches/<identity>/telemetry``,
+one per agent process and tick) are taken as the identity of their key: with a roster
+(identity name -> its agents, from the fleet's enrolled.json), a sample of an agent that is not
+one of that identity's is refused as ``misaddressed``, and so is a batch of an identity the
+roster does not know or whose body names another identity; without one (an open bus), a batch's
+agents are bound to nothing.  A drain's batches and single samples are checked as one
+(:meth:`TelemetryChecker.check_batches`).  The inbox holds at most :data:`MAX_INBOX` messages
+between two drains (``refused.overload`` counts the rest).
 Each message is stamped with its receive time on ``clock``: the checker judges silence from
 those, never from the stamps a sender chose.
 """
@@ -20,15 +26,16 @@ import logging
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from firmware_sim import wire
 from service.checker import TelemetryChecker
 
-__all__ = ["Monitor"]
+__all__ = ["Monitor", "agent_roster", "load_agent_roster"]
 """The Zenoh loop; the checker and its types live in :mod:`service.checker`."""
 
 log = logging.getLogger("continuum_fleet.monitor")
@@ -49,6 +56,8 @@ class Monitor:
     sleep: sleeps a number of seconds.
     publish_violations: put each violation on ``fleet/<fleet>/violations``.
     on_violation: called with each new violation (after logging), e.g. to print it.
+    roster: each enrolled agent identity's name and its agents (:func:`agent_roster`); None:
+        a batch's agents are bound to nothing (an open bus without a roster).
     """
 
     def __init__(
@@ -62,8 +71,10 @@ class Monitor:
         publish_violations: bool = True,
         on_violation: Callable[[wire.Violation], None] | None = None,
         watch_router: bool = True,
+        roster: Mapping[str, frozenset[str]] | None = None,
     ) -> None:
         self.session = session
+        self.roster = roster
         self.fleet = wire.check_name(fleet, "fleet")
         self.checker = checker
         self.clock = clock
@@ -94,6 +105,7 @@ class Monitor:
         on_tick: called after each check with (checker, now), e.g. to show progress.
         """
         sub = self.session.declare_subscriber(wire.all_telemetry_key(self.fleet), self._on_sample)
+        bsub = self.session.declare_subscriber(wire.all_batches_key(self.fleet), self._on_sample)
         live = self.session.liveliness().declare_subscriber(
             wire.all_alive_key(self.fleet), self._on_live, history=True
         )
@@ -109,7 +121,7 @@ class Monitor:
                 self.sleep(min(poll_s, max(0.0, until_unix_s - now)))
             self.step(self.clock(), pub)
         finally:
-            for entity in (sub, live, pub):
+            for entity in (sub, bsub, live, pub):
                 with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
         return self.checker.report()
@@ -148,8 +160,13 @@ class Monitor:
         self._overflow_noted = overflow
         batch: list[wire.TelemetrySample] = []
         received: list[float] = []
+        parts: list[wire.TelemetryColumns] = []
+        parts_rx: list[float | np.ndarray] = []
         while self._inbox:
             key, data, rx = self._inbox.popleft()
+            if key.count("/") == 4 and key.split("/", 3)[2] == "batches":
+                self._take_batch(key, data, rx, parts, parts_rx)
+                continue
             try:
                 key_agent = wire.agent_from_key(key)
             except wire.KeyExprError:
@@ -169,10 +186,13 @@ class Monitor:
                 continue
             if isinstance(msg, wire.MapRejected):
                 self.checker.note_rejection(msg)
-            else:
+            elif msg.dim == self.checker.limits.dim:
                 batch.append(msg)
                 received.append(rx)
-        new = self.checker.check(batch, received) + self.checker.check_silence(now)
+        if batch:
+            parts.append(wire.TelemetryColumns.from_samples(batch))
+            parts_rx.append(np.asarray(received, dtype=float))
+        new = self.checker.check_batches(parts, parts_rx) + self.checker.check_silence(now)
 
         for v in new:
             log.warning("violation: %s %s: %s", v.check, ",".join(v.agents), v.message)
@@ -181,3 +201,72 @@ class Monitor:
             if self.on_violation is not None:
                 self.on_violation(v)
         return new
+
+    def _take_batch(
+        self,
+        key: str,
+        data: bytes,
+        rx: float,
+        parts: list[wire.TelemetryColumns],
+        parts_rx: list[float | np.ndarray],
+    ) -> None:
+        """Parse one telemetry batch (received at rx, s) and keep the samples its key's
+        identity may report (the roster's binding); refusals are counted as misaddressed."""
+        try:
+            identity = wire.identity_from_batch_key(key)
+        except wire.KeyExprError:
+            self.malformed += 1
+            return
+        allowed = None
+        if self.roster is not None:
+            allowed = self.roster.get(identity)
+            if allowed is None:  # no enrolled agent identity of that name: nothing it says counts
+                self.checker.note_misaddressed(identity, "(batch)", rx)
+                return
+        try:
+            cols = wire.parse_telemetry_batch(data)
+        except wire.WireFormatError:
+            self.malformed += 1
+            return
+        if cols.identity != identity:
+            self.checker.note_misaddressed(identity, f"(batch of {cols.identity})", rx)
+            return
+        if allowed is not None:
+            ids = cols.agent_ids
+            mine = [a in allowed for a in ids]
+            if not all(mine):
+                for a, ok in zip(ids, mine, strict=True):
+                    if not ok:
+                        self.checker.note_misaddressed(identity, a, rx)
+                cols = cols.take([i for i, ok in enumerate(mine) if ok])
+        if len(cols) and cols.dim == self.checker.limits.dim:
+            parts.append(cols)
+            parts_rx.append(rx)
+
+
+def agent_roster(identities: Any) -> dict[str, frozenset[str]]:
+    """Each agent identity's name and its agents, from
+    :meth:`service.zenoh_security.FleetPki.roster` (identities of other roles are left out)."""
+    return {i.name: frozenset(i.agents) for i in identities if i.role == "agent"}
+
+
+def load_agent_roster(path: Any) -> dict[str, frozenset[str]]:
+    """:func:`agent_roster` of an enrolled.json file (``{"identities": [{"name", "role",
+    "agents", ...}]}``); raises ValueError naming the file and the field."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text())
+        entries = doc["identities"]
+        return {
+            str(e["name"]): frozenset(str(a) for a in e.get("agents", ()))
+            for e in entries
+            if e.get("role") == "agent"
+        }
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise ValueError(
+            f"{p}: not a roster ({type(exc).__name__}: {exc}); give the enrolled.json of the "
+            "fleet's data dir (<data dir>/zenoh/enrolled.json)"
+        ) from None
