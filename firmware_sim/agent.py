@@ -6,8 +6,9 @@ reference position X_i.  Every control tick (50 Hz by default) it
 1. advances its vehicle model from the previous tick under the previous setpoint (with the
    mean of the two ticks' map accelerations as feed-forward),
 2. evaluates its new setpoint x_i(t), v_i(t), a_i(t) with the onboard evaluator,
-3. publishes a telemetry sample: time, position, velocity, command, setpoint, tracking error,
-   state.
+3. makes its telemetry sample: time, position, velocity, command, setpoint, tracking error,
+   state; at each telemetry tick (20 Hz by default) the process publishes one batch of all its
+   agents' samples (:func:`firmware_sim.wire.build_telemetry_batch`).
 
 The rule: **no agent ever moves except along a certified map.**  States
 (:data:`firmware_sim.wire.AGENT_STATES`):
@@ -45,7 +46,9 @@ The rule: **no agent ever moves except along a certified map.**  States
 
 :class:`AgentCore` is one agent's logic without I/O (tests drive it with a fake clock);
 :class:`AgentRunner` runs K cores in one process against one Zenoh session, each with its own
-liveliness token and telemetry key.
+liveliness token; their telemetry goes out as one batch per telemetry tick on the process's
+identity's key (``fleet/<fleet>/batches/<identity>/telemetry``), rejected-map notices on each
+agent's own telemetry key.
 """
 
 from __future__ import annotations
@@ -71,7 +74,11 @@ from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, s
 log = logging.getLogger("continuum_fleet.agent")
 
 DEFAULT_RATE_HZ = 50.0
-"""Default control and telemetry rate, Hz."""
+"""Default control rate, Hz."""
+
+DEFAULT_TELEMETRY_RATE_HZ = 20.0
+"""Default telemetry rate, Hz: one batch of all the process's agents per telemetry tick (the
+checker's speed bound covers the time between two samples)."""
 
 MAX_STEP_S = 1.0
 """Longest gap simulated after a stall (a descheduled or suspended process), s; longer gaps are
@@ -478,7 +485,12 @@ class AgentRunner:
     specs: the agents hosted here (K >= 1), each with its own reference position.
     model_factory: makes one vehicle model per agent.
     receiver: the map receiver (not yet started; :meth:`run` starts it).
-    rate_hz: control and telemetry rate, Hz (default 50).
+    rate_hz: control rate, Hz (default 50).
+    telemetry_rate_hz: telemetry rate, Hz (default 20, at most rate_hz): at each telemetry tick
+        one batch (:func:`firmware_sim.wire.build_telemetry_batch`) of every hosted agent's
+        sample is put on :func:`firmware_sim.wire.batch_key` of identity.
+    identity: the process's enrolled identity name (its credentials' ``identity.json``);
+        None: ``agent-<first agent>`` (an open bus).
     clock: wall clock, s since the Unix epoch (the agent's own; the offset to the server's is
         estimated by clock_sync).
     sleep: sleeps for a number of seconds.
@@ -498,6 +510,8 @@ class AgentRunner:
         receiver: MapReceiver,
         *,
         rate_hz: float = DEFAULT_RATE_HZ,
+        telemetry_rate_hz: float = DEFAULT_TELEMETRY_RATE_HZ,
+        identity: str | None = None,
         clock: Callable[[], float] = time.time,
         sleep: Callable[[float], None] = time.sleep,
         join_on_map: bool = False,
@@ -509,9 +523,19 @@ class AgentRunner:
             raise AgentConfigError("specs: host at least one agent")
         if not (math.isfinite(rate_hz) and 0.0 < rate_hz <= 1000.0):
             raise AgentConfigError(f"rate_hz: must be in (0, 1000] Hz, got {rate_hz!r}")
+        if not (math.isfinite(telemetry_rate_hz) and 0.0 < telemetry_rate_hz <= rate_hz):
+            raise AgentConfigError(
+                f"telemetry_rate_hz: must be in (0, rate_hz = {rate_hz:g}] Hz, got "
+                f"{telemetry_rate_hz!r} (--telemetry-rate at most --rate)"
+            )
         ids = [s.agent_id for s in specs]
         if len(set(ids)) != len(ids):
             raise AgentConfigError(f"agent ids must be unique, got {ids}")
+        self.identity = wire.check_name(identity or f"agent-{ids[0]}", "identity")
+        self.telemetry_rate_hz = float(telemetry_rate_hz)
+        self._next_telemetry = -math.inf
+        self.batches_sent = 0
+        """Telemetry batches put so far."""
         self.session = session
         self.fleet = wire.check_name(fleet, "fleet")
         self.rate_hz = float(rate_hz)
@@ -563,9 +587,9 @@ class AgentRunner:
         pubs: list[Any] = []
         tokens: list[Any] = []
         try:
+            pubs.append(self.session.declare_publisher(wire.batch_key(self.fleet, self.identity)))
             for core in self.cores:
                 aid = core.spec.agent_id
-                pubs.append(self.session.declare_publisher(wire.telemetry_key(self.fleet, aid)))
                 tokens.append(
                     self.session.liveliness().declare_token(wire.alive_key(self.fleet, aid))
                 )
@@ -616,9 +640,10 @@ class AgentRunner:
 
         with self._rej_lock:
             rejections, self._rejections = self._rejections, []
-        for core, pub in zip(self.cores, pubs, strict=True):
-            for r in rejections:
-                pub.put(
+        for core in self.cores:
+            for r in rejections:  # rare: on each agent's own key, as a bridge sends them
+                self.session.put(
+                    wire.telemetry_key(self.fleet, core.spec.agent_id),
                     wire.build_map_rejected(
                         wire.MapRejected(
                             agent_id=core.spec.agent_id,
@@ -628,9 +653,15 @@ class AgentRunner:
                             reason=r.reason,
                             detail=r.detail,
                         )
-                    )
+                    ),
                 )
-            pub.put(wire.build_telemetry(core.tick(vm, now, estimate)))
+        samples = [core.tick(vm, now, estimate) for core in self.cores]
+        if now >= self._next_telemetry:
+            period = 1.0 / self.telemetry_rate_hz
+            # on the telemetry grid; after a stall, from now (no burst)
+            self._next_telemetry = max(self._next_telemetry + period, now + 0.5 * period)
+            pubs[0].put(wire.build_telemetry_batch(samples, self.identity))
+            self.batches_sent += 1
 
 
 def _undeclare(entity: Any) -> None:

@@ -180,7 +180,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "messages": ["declare_subscriber"],
             "flows": ["egress"],
             "permission": "allow",
-            "key_exprs": [wire.all_telemetry_key(fleet)],
+            "key_exprs": [wire.all_telemetry_key(fleet), wire.all_batches_key(fleet)],
         },
         {
             "id": "checker-asks",
@@ -189,6 +189,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "permission": "allow",
             "key_exprs": [
                 wire.all_telemetry_key(fleet),
+                wire.all_batches_key(fleet),
                 wire.all_alive_key(fleet),
                 wire.violations_key(fleet),
             ],
@@ -215,6 +216,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "permission": "allow",
             "key_exprs": [
                 wire.all_telemetry_key(fleet),
+                wire.all_batches_key(fleet),
                 wire.all_alive_key(fleet),
                 wire.violations_key(fleet),
             ],
@@ -248,7 +250,13 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
                     "messages": ["put"],
                     "flows": ["ingress"],
                     "permission": "allow",
-                    "key_exprs": [wire.telemetry_key(fleet, a) for a in ident.agents],
+                    # its agents' own keys (rejected-map notices; a bridge's telemetry) and
+                    # its own batch key (one batch of all its agents per telemetry tick; the
+                    # checker binds each sample in it to this identity's agents)
+                    "key_exprs": [
+                        *(wire.telemetry_key(fleet, a) for a in ident.agents),
+                        wire.batch_key(fleet, ident.name),
+                    ],
                 }
             )
             rules.append(

@@ -72,6 +72,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     a.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (default 50)")
     a.add_argument(
+        "--telemetry-rate",
+        type=float,
+        default=20.0,
+        help="telemetry rate, Hz (default 20, at most --rate): one batch of every hosted "
+        "agent's sample per telemetry tick, on fleet/<fleet>/batches/<identity>/telemetry",
+    )
+    a.add_argument(
         "--mass-kg", type=float, default=None, help="vehicle mass, kg (default: the plan's, else 1)"
     )
     a.add_argument(
@@ -240,6 +247,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
                 "--max-clock-offset-ms: must be a finite number > 0, got "
                 f"{args.max_clock_offset_ms}"
             )
+        if not (math.isfinite(args.telemetry_rate) and 0 < args.telemetry_rate <= args.rate):
+            raise ValueError(
+                f"--telemetry-rate: must be in (0, --rate {args.rate:g}] Hz, got "
+                f"{args.telemetry_rate}"
+            )
         if not math.isfinite(args.clock_offset_s):
             raise ValueError(f"--clock-offset-s: must be finite, got {args.clock_offset_s}")
     except (ValueError, OSError) as exc:
@@ -256,6 +268,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if session is None:
         return 3
     try:
+        identity = _identity_name(args)
         receiver = zlink.MapReceiver(session, args.fleet, public_key)
         runner = AgentRunner(
             session,
@@ -264,6 +277,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
             model,
             receiver,
             rate_hz=args.rate,
+            telemetry_rate_hz=args.telemetry_rate,
+            identity=identity,
             join_on_map=args.join_on_map,
             clock=agent_clock,
             tracking_budget_m=budget or 0.0,
@@ -272,15 +287,35 @@ def cmd_agent(args: argparse.Namespace) -> int:
         if skew:
             log.warning("test aid: this agent's clock is skewed by %+.3f s", skew)
         log.info(
-            "%d agent(s) %s on %s, fleet %s, %g Hz, trusting key %s",
+            "%d agent(s) %s on %s, fleet %s, %g Hz control, %g Hz telemetry as %s, trusting key %s",
             len(specs),
             ",".join(ids),
             ",".join(router),
             args.fleet,
             args.rate,
+            args.telemetry_rate,
+            runner.identity,
             wire.key_id(public_key),
         )
         runner.run(stop=stop, duration_s=args.duration_s)
     finally:
         session.close()
     return 0
+
+
+def _identity_name(args: argparse.Namespace) -> str | None:
+    """The enrolled identity's name of this process (its credentials' identity.json, else the
+    certificate's common name), or None on an open bus (the runner names itself by its first
+    agent)."""
+    creds = common.zenoh_credentials(args)
+    if creds is None:
+        return None
+    name = creds.identity().get("name")
+    if isinstance(name, str) and name:
+        return name
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    cert = x509.load_pem_x509_certificate(creds.certificate.read_bytes())
+    cn = cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    return str(cn[0].value) if cn else None

@@ -213,15 +213,24 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
         wire.all_maps_key("t"), lambda query: query.reply(wire.map_key("t", "m1"), data)
     )
     got: dict[str, list] = {}
+    batch_keys: list[str] = []
     lock = threading.Lock()
 
-    def on_sample(sample) -> None:
+    def on_sample(sample) -> None:  # the rejected-map notices, on each agent's key
         msg = wire.parse_agent_message(sample.payload.to_bytes())
         with lock:
             got.setdefault(msg.agent_id, []).append(msg)
 
+    def on_batch(sample) -> None:  # the telemetry: one batch of all four per telemetry tick
+        cols = wire.parse_telemetry_batch(sample.payload.to_bytes())
+        with lock:
+            batch_keys.append(str(sample.key_expr))
+            for s in cols.samples():
+                got.setdefault(s.agent_id, []).append(s)
+
     clock_q = declare_time_queryable(rsession, "t")
     sub = rsession.declare_subscriber(wire.all_telemetry_key("t"), on_sample)
+    bsub = rsession.declare_subscriber(wire.all_batches_key("t"), on_batch)
     alive: list[tuple[str, str]] = []
     live = rsession.liveliness().declare_subscriber(
         wire.all_alive_key("t"),
@@ -257,16 +266,20 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
     finally:
         live.undeclare()
         sub.undeclare()
+        bsub.undeclare()
         q.undeclare()
         clock_q.undeclare()
         client.close()
     assert sorted(got) == [s.agent_id for s in specs]
     assert 40 <= runner.ticks <= 80  # 1.5 s at 50 Hz
+    # telemetry at 20 Hz (the default), apart from the 50 Hz control: 1.5 s is about 30 batches
+    assert 20 <= runner.batches_sent <= 35
+    assert set(batch_keys) == {"fleet/t/batches/agent-a0/telemetry"}  # named by its first agent
     for spec in specs:
         msgs = got[spec.agent_id]
         samples = [m for m in msgs if isinstance(m, wire.TelemetrySample)]
         rejected = [m for m in msgs if isinstance(m, wire.MapRejected)]
-        assert len(samples) >= 40
+        assert 20 <= len(samples) <= 35
         assert {s.state for s in samples} >= {wire.STATE_WAITING, wire.STATE_FLYING}
         assert all(s.plan_version == 5 for s in samples)  # the forged map was never flown
         # the clock was measured through the server's time queryable (one machine: ~0)

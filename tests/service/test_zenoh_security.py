@@ -231,6 +231,68 @@ def test_a_bad_identity_names_its_field(name, role, agents, field) -> None:
     assert e.value.reasons[0].field == field
 
 
+def _batch(agent_ids: tuple[str, ...], identity: str) -> bytes:
+    return wire.build_telemetry_batch(
+        [
+            wire.TelemetrySample(
+                agent_id=a,
+                t_unix_s=time.time(),
+                mission_id=None,
+                plan_version=None,
+                state=wire.STATE_IDLE,
+                position=(float(k), 0.0),
+                velocity=(0.0, 0.0),
+                command=(0.0, 0.0),
+                command_N=0.0,
+                command_kind=wire.COMMAND_FORCE,
+                setpoint_position=(float(k), 0.0),
+                setpoint_velocity=(0.0, 0.0),
+                setpoint_acceleration=(0.0, 0.0),
+                tracking_error_m=0.0,
+            )
+            for k, a in enumerate(agent_ids)
+        ],
+        identity,
+    )
+
+
+def test_an_agent_puts_batches_only_on_its_own_identitys_key_and_the_checker_binds_them(
+    bus,
+) -> None:
+    from service.checker import CheckLimits, TelemetryChecker
+    from service.monitor import Monitor, agent_roster
+
+    dist, endpoint, creds, pki = bus
+    server_got, _sub = _collect(dist.session, wire.all_batches_key(FLEET))
+    checker = _client(endpoint, creds["checker"])
+    a00 = _client(endpoint, creds["a00"])
+    try:
+        checker_got, _csub = _collect(checker, wire.all_batches_key(FLEET))
+        own = a00.declare_publisher(wire.batch_key(FLEET, "agent-a00"))
+        other = a00.declare_publisher(wire.batch_key(FLEET, "agent-a01"))
+        time.sleep(0.3)
+        own.put(_batch(("a00",), "agent-a00"))
+        other.put(_batch(("a01",), "agent-a01"))  # refused by the router's ACL
+        own.put(_batch(("a00", "a01"), "agent-a00"))  # passes the ACL: the checker refuses a01
+        assert wait_for(lambda: len(server_got) >= 2 and len(checker_got) >= 2, 5.0)
+        time.sleep(0.5)
+        assert {k for k, _ in server_got} == {wire.batch_key(FLEET, "agent-a00")}
+        assert len(server_got) == len(checker_got) == 2
+        c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.01, max_force_N=1.0))
+        mon = Monitor(dist.session, FLEET, c, watch_router=False, roster=agent_roster(pki.roster()))
+        now = time.time()
+        mon._inbox.extend((k, p, now) for k, p in checker_got)
+        mon.step(now)
+        rep = c.report()
+        assert rep["agent_ids"] == ["a00"]
+        mis = rep["refused"]["misaddressed"]
+        assert mis["count"] == 1 and mis["first"][0]["body_agent"] == "a01"
+        assert mis["first"][0]["key_agent"] == "agent-a00"
+    finally:
+        a00.close()
+        checker.close()
+
+
 def test_the_acl_denies_by_default_and_names_each_agents_own_keys() -> None:
     acl = build_acl(
         "f",
@@ -245,6 +307,7 @@ def test_the_acl_denies_by_default_and_names_each_agents_own_keys() -> None:
     assert rules["own-group-telemetry"]["key_exprs"] == [
         "fleet/f/agents/a02/telemetry",
         "fleet/f/agents/a03/telemetry",
+        "fleet/f/batches/group/telemetry",  # its own batch key, no other's
     ]
     assert rules["own-agent-a01-alive"]["messages"] == ["liveliness_token"]
     # nothing an agent may do lets it put a map or declare a queryable
