@@ -253,21 +253,34 @@ class ReadinessWatch:
     a mission's agents (:func:`mission_agent_ids`: ``a`` and 2 to 6 digits) are kept, at most
     :data:`READINESS_AGENTS_KEPT` of them (a flood of invented agents, issue 15, grows nothing
     else; ``ignored`` counts what was left out), and a message whose body names another agent
-    than its key is not that agent's.
+    than its key is not that agent's.  Telemetry batches (one per agent process and tick) are
+    kept the same way, the newest per identity key, and read when asked; with a roster, a
+    batch's sample of an agent that is not its identity's is not that agent's state.
 
-    session: an open Zenoh session; fleet: the fleet name; clock: wall clock, s since the epoch.
+    session: an open Zenoh session; fleet: the fleet name; clock: wall clock, s since the epoch;
+    roster: each agent identity's name and its agents (None: batches bound to nothing).
     """
 
-    def __init__(self, session: zenoh.Session, fleet: str, clock: Callable[[], float]) -> None:
+    def __init__(
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        clock: Callable[[], float],
+        roster: Mapping[str, frozenset[str]] | None = None,
+    ) -> None:
         self.clock = clock
+        self.roster = roster
         self._lock = threading.Lock()
         self._latest: dict[str, tuple[bytes, float]] = {}
+        self._batches: dict[str, tuple[bytes, float]] = {}
+        self._batch_seen: dict[str, float] = {}
         self._last_sample: dict[str, tuple[wire.TelemetrySample, float]] = {}
         self._alive: set[str] = set()
         self.ignored = 0
         """Telemetry messages and tokens of agents left out (not a mission agent's name, or
         beyond :data:`READINESS_AGENTS_KEPT`)."""
         self._sub = session.declare_subscriber(wire.all_telemetry_key(fleet), self._on_sample)
+        self._bsub = session.declare_subscriber(wire.all_batches_key(fleet), self._on_batch)
         self._live = session.liveliness().declare_subscriber(
             wire.all_alive_key(fleet), self._on_live, history=True
         )
@@ -288,6 +301,19 @@ class ReadinessWatch:
             return
         if self._kept(aid, self._latest):
             self._latest[aid] = (sample.payload.to_bytes(), self.clock())
+
+    def _on_batch(self, sample: zenoh.Sample) -> None:
+        try:
+            identity = wire.identity_from_batch_key(str(sample.key_expr))
+        except wire.KeyExprError:
+            return
+        if self.roster is not None and identity not in self.roster:
+            self.ignored += 1
+            return
+        if identity in self._batches or len(self._batches) < READINESS_AGENTS_KEPT:
+            self._batches[identity] = (sample.payload.to_bytes(), self.clock())
+        else:
+            self.ignored += 1
 
     def _on_live(self, sample: zenoh.Sample) -> None:
         try:
@@ -315,13 +341,33 @@ class ReadinessWatch:
             # a map-rejected notice keeps the last; a body naming another agent is not aid's
             if isinstance(msg, wire.TelemetrySample) and msg.agent_id == aid:
                 self._last_sample[aid] = (msg, rx)
+        for identity, (data, rx) in dict(self._batches).items():
+            if self._batch_seen.get(identity, -math.inf) >= rx:
+                continue
+            self._batch_seen[identity] = rx
+            try:
+                cols = wire.parse_telemetry_batch(data)
+            except wire.WireFormatError:
+                continue
+            if cols.identity != identity:
+                continue
+            allowed = None if self.roster is None else self.roster.get(identity, frozenset())
+            for i, aid in enumerate(cols.agent_ids):
+                if allowed is not None and aid not in allowed:
+                    continue  # not this identity's agent
+                have = self._last_sample.get(aid)
+                if have is not None and have[1] >= rx:
+                    continue
+                if not self._kept(aid, self._last_sample):
+                    continue
+                self._last_sample[aid] = (cols.sample(i), rx)
         with self._lock:
             alive = set(self._alive)
         return dict(self._last_sample), alive
 
     def close(self) -> None:
         """Undeclare the subscriptions."""
-        for entity in (self._sub, self._live):
+        for entity in (self._sub, self._bsub, self._live):
             with contextlib.suppress(zenoh.ZError):
                 entity.undeclare()
 
@@ -369,6 +415,9 @@ class Distributor:
         self._queryable: Any = None
         self._time_queryable: Any = None
         self._watch: ReadinessWatch | None = None
+        self.roster: dict[str, frozenset[str]] | None = None
+        """Each enrolled agent identity's agents, read at :meth:`open` on a closed bus (the
+        checker binds a telemetry batch's samples to them); None: bound to nothing."""
         self._setpoints: dict[str, Any] = {}
         self._lock = threading.Lock()
         self._missions: dict[str, _Mission] = {}
@@ -396,6 +445,14 @@ class Distributor:
         queryables."""
         if self.session is not None:
             return self
+        self.roster = None
+        if self.settings.secure:
+            from service.monitor import agent_roster
+            from service.zenoh_security import FleetPki
+
+            # the enrolled agent identities: a batch's samples are bound to its identity's
+            # agents (None on an open bus, or without a roster here: bound to nothing)
+            self.roster = agent_roster(FleetPki(self.settings.data_dir).roster()) or None
         if self.hosts_router:
             security = None
             if self.settings.secure:
@@ -414,7 +471,9 @@ class Distributor:
         # the fleet's one clock: agents estimate their offset to this session's clock
         self._time_queryable = declare_time_queryable(self.session, self.settings.fleet, self.clock)
         # from start-up on, so a start's readiness check sees every agent's newest state
-        self._watch = ReadinessWatch(self.session, self.settings.fleet, self.clock)
+        self._watch = ReadinessWatch(
+            self.session, self.settings.fleet, self.clock, roster=self.roster
+        )
         log.info(
             "zenoh %s on %s, fleet %s, key id %s",
             "router" if self.hosts_router else "client",
@@ -1042,6 +1101,7 @@ class ZenohPublisher:
             checker,
             clock=self.distributor.clock,
             watch_router=not self.distributor.hosts_router,
+            roster=self.distributor.roster,
         )
         stop = threading.Event()
         map_end = result["start_time_unix_s"] + result["duration_s"] + self.settle_s

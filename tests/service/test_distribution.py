@@ -605,3 +605,39 @@ def test_the_readiness_watch_keeps_only_mission_agents_within_a_bound(tmp_path, 
                 t.undeclare()
         finally:
             fleet.close()
+
+
+def test_the_readiness_watch_reads_telemetry_batches_bound_to_their_identity(tmp_path) -> None:
+    """A process's batch gives each of its agents' state; with a roster, a sample of an agent
+    that is not the batch identity's is nobody's state."""
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
+    with Distributor(settings) as dist:
+        watch = dist._watch
+        assert watch is not None
+        fleet = zlink.open_client([endpoint])
+        try:
+
+            def batch(identity: str, agents: list[str], x: float) -> bytes:
+                samples = [
+                    wire.parse_agent_message(_telemetry(a, "idle", None, (x, float(k))))
+                    for k, a in enumerate(agents)
+                ]
+                return wire.build_telemetry_batch(samples, identity)  # type: ignore[arg-type]
+
+            fleet.put(
+                wire.batch_key("t", "agents-a00-a01"), batch("agents-a00-a01", ["a00", "a01"], 1)
+            )
+            assert wait_for(lambda: set(watch.snapshot()[0]) == {"a00", "a01"})
+            latest, _ = watch.snapshot()
+            assert latest["a01"][0].position == (1.0, 1.0)
+            # bound to its identity: with a roster, agents-a00-a01 cannot speak for a02
+            watch.roster = {"agents-a00-a01": frozenset({"a00", "a01"})}
+            fleet.put(
+                wire.batch_key("t", "agents-a00-a01"),
+                batch("agents-a00-a01", ["a00", "a02"], 2),
+            )
+            assert wait_for(lambda: watch.snapshot()[0]["a00"][0].position == (2.0, 0.0))
+            assert "a02" not in watch.snapshot()[0]
+        finally:
+            fleet.close()
