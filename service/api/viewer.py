@@ -199,6 +199,7 @@ class ZenohTelemetrySource(TelemetryHub):
             s = self.session
             self._entities = [
                 s.declare_subscriber(wire.all_telemetry_key(self.fleet), self._on_telemetry),
+                s.declare_subscriber(wire.all_batches_key(self.fleet), self._on_batch),
                 s.declare_subscriber(wire.violations_key(self.fleet), self._on_violation),
                 s.liveliness().declare_subscriber(
                     wire.all_alive_key(self.fleet), self._on_alive, history=True
@@ -227,6 +228,18 @@ class ZenohTelemetrySource(TelemetryHub):
                     "detail": msg.detail,
                 }
             )
+
+    def _on_batch(self, sample: Any) -> None:
+        """A telemetry batch: each of its samples as the viewer's telemetry message."""
+        from firmware_sim import wire
+
+        try:
+            cols = wire.parse_telemetry_batch(sample.payload.to_bytes())
+        except wire.WireFormatError:
+            self.malformed += 1
+            return
+        for msg in cols.samples():
+            self.publish(telemetry_message(msg))
 
     def _on_violation(self, sample: Any) -> None:
         from firmware_sim import wire

@@ -4,7 +4,8 @@ Each is a :class:`FleetListener`: one Zenoh client session, the subscriptions it
 for what the callbacks collect, and :meth:`FleetListener.close` that undeclares them all.
 
 - :class:`AliveWatch`: which agents are alive (liveliness tokens) and the violations published.
-- :class:`TelemetryRecorder`: every agent's telemetry at a reduced rate (for the flight figure).
+- :class:`TelemetryRecorder`: every agent's telemetry at a reduced rate (for the flight figure),
+  as one JSON line per sample whether it came alone or in a telemetry batch.
 - :class:`SettleWatch`: every agent's latest telemetry, to tell when vehicles hold their
   references (the MAVLink demo's take-off).
 """
@@ -50,10 +51,12 @@ class FleetListener:
         self._subs.append(self.session.declare_subscriber(key, callback))
 
     def _subscribe_telemetry(
-        self, on_sample: Callable[[wire.TelemetrySample, bytes], None]
+        self, on_sample: Callable[[wire.TelemetrySample, bytes | None], None]
     ) -> None:
-        """Call on_sample(sample, payload) under the lock for every agent's telemetry sample
-        (other agent messages and malformed payloads are skipped)."""
+        """Call on_sample(sample, payload) under the lock for every agent's telemetry sample,
+        from an agent's own key (payload: its message) or from a telemetry batch (payload
+        None: :func:`firmware_sim.wire.build_telemetry` gives the same sample's message);
+        other agent messages and malformed payloads are skipped."""
 
         def callback(sample: Any) -> None:
             payload = sample.payload.to_bytes()
@@ -65,7 +68,18 @@ class FleetListener:
                 with self._lock:
                     on_sample(msg, payload)
 
+        def on_batch(sample: Any) -> None:
+            try:
+                cols = wire.parse_telemetry_batch(sample.payload.to_bytes())
+            except wire.WireFormatError:
+                return
+            samples = cols.samples()
+            with self._lock:
+                for s in samples:
+                    on_sample(s, None)
+
         self._subscribe(wire.all_telemetry_key(self.fleet), callback)
+        self._subscribe(wire.all_batches_key(self.fleet), on_batch)
 
     def close(self) -> None:
         """Undeclare every subscription and close the session."""
@@ -140,10 +154,11 @@ class TelemetryRecorder(FleetListener):
         self._last: dict[str, float] = {}
         self._subscribe_telemetry(self._keep)
 
-    def _keep(self, msg: wire.TelemetrySample, payload: bytes) -> None:
+    def _keep(self, msg: wire.TelemetrySample, payload: bytes | None) -> None:
         if msg.t_unix_s - self._last.get(msg.agent_id, -math.inf) >= self.every_s:
             self._last[msg.agent_id] = msg.t_unix_s
-            self.lines.append(payload)
+            # one JSON line per sample, whether it came alone or in a batch
+            self.lines.append(wire.build_telemetry(msg) if payload is None else payload)
 
     def write(self, path: Path) -> int:
         """Write the kept samples as JSON lines; returns how many."""
@@ -163,7 +178,7 @@ class SettleWatch(FleetListener):
         self.latest: dict[str, wire.TelemetrySample] = {}
         self._subscribe_telemetry(self._keep)
 
-    def _keep(self, msg: wire.TelemetrySample, payload: bytes) -> None:
+    def _keep(self, msg: wire.TelemetrySample, payload: bytes | None) -> None:
         self.latest[msg.agent_id] = msg
 
     def settled(

@@ -154,6 +154,15 @@ def test_zenoh_source_relays_real_telemetry_violations_and_liveliness():
         assert gone and gone[0] == {**gone[0], "kind": "alive", "agent": "a07", "alive": False}
         # counted on Zenoh's callback thread, in no set order with the other keys' deliveries
         assert wait_for(lambda: source.malformed == 1, 10.0), source.malformed
+        # a telemetry batch (one agent process, two agents): each sample relayed alone
+        agent.put(
+            wire.batch_key("viewtest", "agents-a08-a09"),
+            wire.build_telemetry_batch(
+                [_sample("a08", "m1", 4.0), _sample("a09", "m1", 5.0)], "agents-a08-a09"
+            ),
+        )
+        both = _wait(sub, 2)
+        assert sorted((m["agent"], m["pos"][0]) for m in both) == [("a08", 4.0), ("a09", 5.0)]
         source.close()
     finally:
         agent.close()
