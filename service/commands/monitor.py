@@ -61,6 +61,14 @@ def register(sub: argparse._SubParsersAction) -> None:
         default=1.0,
         help="a vanished agent is lost after this long, s (default 1)",
     )
+    m.add_argument(
+        "--roster",
+        default=None,
+        metavar="PATH",
+        help="the fleet's enrolled.json (<data dir>/zenoh/enrolled.json): a telemetry batch's "
+        "samples are taken only for its identity's agents, the rest refused as misaddressed "
+        "(default: batches bound to nothing)",
+    )
     m.add_argument("--report", default=None, help="write the final JSON report here")
     m.add_argument("--json", action="store_true", help="print the report as one JSON object")
     common.add_link_flags(m)
@@ -73,8 +81,13 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     router = common.router_endpoints(args)
     from firmware_sim import zlink
     from service.checker import CheckLimits, MonitorConfigError, TelemetryChecker, summary_text
-    from service.monitor import Monitor
+    from service.monitor import Monitor, load_agent_roster
 
+    try:
+        identities = None if args.roster is None else load_agent_roster(args.roster)
+    except ValueError as exc:
+        print(f"fleet monitor: --roster {exc}", file=sys.stderr)
+        return 2
     try:
         plan = common.load_plan(args.plan)
         limits = CheckLimits.from_plan(plan)
@@ -123,9 +136,9 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         until = start + plan.duration_s + args.settle_s
         sync = zlink.ClockSync(session, args.fleet)
         sync.start()
-        report = Monitor(session, args.fleet, checker, clock=_server_clock(sync, stop)).run(
-            until, stop=stop
-        )
+        report = Monitor(
+            session, args.fleet, checker, clock=_server_clock(sync, stop), roster=identities
+        ).run(until, stop=stop)
         sync.close()
     finally:
         session.close()

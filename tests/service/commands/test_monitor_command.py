@@ -125,3 +125,91 @@ def test_a_flood_of_invented_agents_never_crowds_out_the_missions_own(tmp_path: 
     unknown = report["refused"]["unknown_agent"]
     assert unknown["count"] == ghosts
     assert all(name.startswith("ghost") for name in unknown["by_agent"])
+
+
+@pytest.mark.slow
+def test_with_a_roster_a_batch_reports_only_its_identitys_agents(tmp_path: Path) -> None:
+    """``fleet monitor --roster enrolled.json``: a process enrolled for a00 and a01 sends one
+    batch per tick naming a00, a01 and a02 (another process's agent, with a force far beyond the
+    limit); the report checks a00 and a01 and refuses every a02 sample as misaddressed."""
+    from service.zenoh_security import FleetPki, Identity
+
+    plan = _plan()
+    plan_file = tmp_path / "plan.json"
+    plan_file.write_text(plan.to_json())
+    pki = FleetPki(tmp_path / "data")
+    pki.enroll(Identity("agents-a00-a01", "agent", ("a00", "a01")))
+    pki.enroll(Identity("agent-a02", "agent", ("a02",)))
+    roster_file = tmp_path / "data" / "zenoh" / "enrolled.json"
+    assert roster_file.exists()
+    report_file = tmp_path / "report.json"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    sender = zlink.open_client([endpoint])
+    proc = None
+    try:
+        cmd = [sys.executable, "-m", "service.cli", "monitor", "--plan", str(plan_file),
+               "--mission", MISSION, "--start-time-unix-s", str(time.time()),
+               "--settle-s", "60", "--silent-after-s", "60", "--lost-after-s", "60",
+               "--router", endpoint, "--fleet", FLEET, "--insecure-zenoh",
+               "--roster", str(roster_file), "--report", str(report_file), "--json"]  # fmt: skip
+        proc = subprocess.Popen(
+            cmd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            cwd=Path(__file__).resolve().parents[3],
+            env=os.environ | {"PYTHONUNBUFFERED": "1"},
+        )
+        pub = sender.declare_publisher(wire.batch_key(FLEET, "agents-a00-a01"))
+        subscribed = wait_for(lambda: pub.matching_status.matching or proc.poll() is not None, 20.0)
+        assert subscribed and proc.poll() is None, proc.communicate(timeout=10.0)
+        roster = mission_roster(plan)
+        for _ in range(10):
+            samples = [
+                wire.parse_agent_message(_sample(a, roster[a][:2], 50.0 if a == "a02" else 0.1))
+                for a in ("a00", "a01", "a02")
+            ]
+            pub.put(wire.build_telemetry_batch(samples, "agents-a00-a01"))  # type: ignore[arg-type]
+            time.sleep(0.05)
+        time.sleep(0.5)  # delivered and drained
+        proc.send_signal(signal.SIGTERM)
+        _out, err = proc.communicate(timeout=20.0)
+    finally:
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=10.0)
+        sender.close()
+        router.close()
+    assert proc.returncode == 0, err
+    report = json.loads(report_file.read_text())
+    assert report["agent_ids"] == ["a00", "a01"]
+    assert report["samples_checked"] == 20
+    assert report["violations"] == []  # a02's 50 N, claimed by the wrong identity, never judged
+    mis = report["refused"]["misaddressed"]
+    assert mis["count"] == 10 and mis["by_agent"] == {"agents-a00-a01": 10}
+    assert {m["body_agent"] for m in mis["first"]} == {"a02"}
+
+
+def test_a_bad_roster_file_is_refused_naming_the_flag(tmp_path: Path) -> None:
+    bad = tmp_path / "enrolled.json"
+    bad.write_text('{"not": "a roster"}')
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "monitor",
+            "--plan",
+            "unused.json",
+            "--roster",
+            str(bad),
+            "--insecure-zenoh",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        cwd=Path(__file__).resolve().parents[3],
+    )
+    assert proc.returncode == 2
+    assert "--roster" in proc.stderr and "enrolled.json" in proc.stderr
