@@ -18,6 +18,9 @@
   const MAX_AGENT_SAMPLES = 150000; // samples x agents fetched (the server's JSON limit is 200000)
   const LOST_AFTER_MS = 2000; // an agent silent this long while the stream is up is lost
   const VIOLATION_HIGHLIGHT_MS = 3000;
+  // the live table lists at most this many agents (the lost and the violating first): 10,000
+  // table rows rebuilt ten times a second would freeze the page; the canvas draws every agent
+  const LIVE_TABLE_ROWS = 100;
   const TIMELINE_POLL_MS = 2000; // the timeline is polled this often while started or paused
   const MAX_TIMELINE_POLLS = 1800; // ... at most this many times per opened mission (1 h)
   const MAX_PLAN_VERSIONS = 50; // plan versions fetched for one flight
@@ -1010,7 +1013,7 @@
       const a = agentRow(m.agent);
       a.alive = m.alive;
       a.seen = performance.now();
-      renderLiveTable();
+      scheduleTable(); // (a fleet's tokens come in a burst: one table per 100 ms, not per token)
     });
     src.onerror = () => {
       L.connected = false;
@@ -1076,12 +1079,19 @@
     const now = performance.now();
     const ids = Object.keys(L.agents).sort();
     let lost = 0;
-    tb.innerHTML = "";
+    const lostIds = [], violIds = [], okIds = [];
     for (const id of ids) {
+      const a = L.agents[id];
+      if (isLost(a, now)) { lost++; lostIds.push(id); }
+      else if (now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS) violIds.push(id);
+      else okIds.push(id);
+    }
+    const shown = lostIds.concat(violIds, okIds).slice(0, LIVE_TABLE_ROWS);
+    tb.innerHTML = "";
+    for (const id of shown) {
       const a = L.agents[id];
       const isL = isLost(a, now);
       const isV = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS;
-      lost += isL ? 1 : 0;
       const tr = document.createElement("tr");
       tr.dataset.agent = id;
       tr.className = isL ? "lost" : isV ? "violation" : "";
@@ -1090,6 +1100,13 @@
         const td = document.createElement("td"); td.textContent = text; tr.appendChild(td);
       }
       tb.appendChild(tr);
+    }
+    if (ids.length > shown.length) {
+      const tr = document.createElement("tr");
+      tr.className = "more";
+      const td = document.createElement("td"); td.colSpan = 6;
+      td.textContent = `... and ${ids.length - shown.length} more agents (every agent is drawn on the map; the lost and the violating are listed first)`;
+      tr.appendChild(td); tb.appendChild(tr);
     }
     const nv = L.violations.length;
     $("live-status").textContent = `live: ${ids.length} agents reporting, ${lost} lost, ${nv} violation${nv === 1 ? "" : "s"}`;
@@ -1130,5 +1147,5 @@
     requestAnimationFrame(frame);
   });
 
-  window.viewer = { state, positionsAt, boxAt, poseAt, flightAt, planStop, toPixel, setTime, openMission, loadMissions, togglePlay };
+  window.viewer = { state, positionsAt, boxAt, poseAt, flightAt, planStop, toPixel, setTime, openMission, loadMissions, togglePlay, renderLiveTable };
 })();
