@@ -69,9 +69,16 @@ class Fleet:
                 with self._lock:
                     self.samples.setdefault(msg.agent_id, []).append(msg)
 
+        def on_batch(sample: zenoh.Sample) -> None:  # fleet agent: one batch per process
+            cols = wire.parse_telemetry_batch(sample.payload.to_bytes())
+            with self._lock:
+                for s in cols.samples():
+                    self.samples.setdefault(s.agent_id, []).append(s)
+
         self._entities = [
             declare_time_queryable(self.session, FLEET),
             self.session.declare_subscriber(wire.all_telemetry_key(FLEET), on_telemetry),
+            self.session.declare_subscriber(wire.all_batches_key(FLEET), on_batch),
         ]
         self.procs: list[subprocess.Popen] = []
         self.report: dict | None = None
@@ -218,7 +225,7 @@ def test_e_an_agent_with_a_skewed_clock_is_refused_and_a_lying_clock_is_caught(f
     # the same skew, allowed: it flies on the server's clock, on its setpoint
     a_corr = ids([corrected])[0]
     flying = [s for s in fleet.all(a_corr) if s.state == wire.STATE_FLYING]
-    assert len(flying) > 50 * 5
+    assert len(flying) > 20 * 5  # telemetry at 20 Hz (fleet agent --telemetry-rate)
     for s in flying:
         sp = evaluate(fleet.lp.motion_map, s.t_unix_s - start, tuple(X[corrected]))[0]
         assert math.dist(s.setpoint_position, sp) < 1e-9  # stamped on the server's clock
