@@ -224,7 +224,8 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4, secure: bo
 
 
 def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
-    """Section 3: n agents x ticks telemetry ticks, checked one tick at a time, both ways:
+    """Section 3 (CPU time of the benchmark's thread, one core): n agents x ticks telemetry
+    ticks, checked one tick at a time, both ways:
     the per-sample path (n JSON messages per tick, parsed one by one into TelemetrySample and
     given to TelemetryChecker.check) and the batched path (n / per_process telemetry batches
     per tick, parsed into columns and given to TelemetryChecker.check_columns together)."""
@@ -285,27 +286,28 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
             references=dict(zip(ids, map(tuple, lp.reference_positions.tolist()), strict=True)),
         )
 
+    clock = time.thread_time  # CPU time of this thread: the machine is shared, wall time is not
     c1 = checker()
     t_parse = t_check = 0.0
     violations = 0
     for k, tick in enumerate(singles):
-        a0 = time.perf_counter()
+        a0 = clock()
         batch = [wire.parse_agent_message(b) for b in tick]
-        a1 = time.perf_counter()
+        a1 = clock()
         violations += len(c1.check(batch, [t0 + ts[k]] * len(batch)))
-        a2 = time.perf_counter()
+        a2 = clock()
         t_parse += a1 - a0
         t_check += a2 - a1
     c2 = checker()
     b_parse = b_check = 0.0
     b_violations = 0
     for k, tick in enumerate(batches):
-        a0 = time.perf_counter()
+        a0 = clock()
         cols = [wire.parse_telemetry_batch(b) for b in tick]
-        a1 = time.perf_counter()
+        a1 = clock()
         joined = wire.TelemetryColumns.concat(cols)  # as the monitor does: one check a drain
         b_violations += len(c2.check_columns(joined, np.full(len(joined), t0 + ts[k])))
-        a2 = time.perf_counter()
+        a2 = clock()
         b_parse += a1 - a0
         b_check += a2 - a1
     samples = n * ticks

@@ -823,7 +823,7 @@ class TelemetryChecker:
             for i in np.flatnonzero(skew).tolist():
                 self._refuse("stamp", ids[cand[i]])
             keep = np.flatnonzero(~skew)
-            keep = keep[self._rate_ok(slots[keep], rx[keep], [ids[cand[i]] for i in keep])]
+            keep = keep[self._rate_ok(slots[keep], rx[keep])]
             cand, slots, t, rx = cand[keep], slots[keep], t[keep], rx[keep]
             if cand.size == 0:
                 return out
@@ -852,7 +852,7 @@ class TelemetryChecker:
         self._check_separation(float(tt[-1]), out)
         return out
 
-    def _rate_ok(self, slots: np.ndarray, rx: np.ndarray, names: list[str]) -> np.ndarray:
+    def _rate_ok(self, slots: np.ndarray, rx: np.ndarray) -> np.ndarray:
         """Which samples (slots, receive times rx s, in arrival order) pass their agent's rate
         limit (a token bucket: :data:`MAX_RATE_HZ`, burst :data:`RATE_BURST`); the others are
         refused (``rate``)."""
@@ -885,7 +885,7 @@ class TelemetryChecker:
             tab.last_rx[k] = r
             ok[i] = passed
         for i in np.flatnonzero(~ok).tolist():
-            self._refuse("rate", names[i])
+            self._refuse("rate", tab.ids[int(slots[i])])
         return ok
 
     def _update_agents(
@@ -1240,23 +1240,31 @@ class TelemetryChecker:
         dt = t_ref - tab.t[live]
         pts = tab.pos[live] + tab.vel[live] * dt[:, None]
         tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
-        # only a pair closer than the smallest separation so far changes the report: the
-        # search stops at that distance (no neighbour within it: inf)
-        bound = self._min_sep.value
-        dist, nn = tree.query(pts, k=2, distance_upper_bound=bound * (1 + 1e-12) + 1e-300)
-        k = int(np.argmin(dist[:, 1]))
-        dmin = float(dist[k, 1])
         names = tab.ids
-        if dmin < self._min_sep.value:
-            pair = tuple(sorted((names[int(live[k])], names[int(live[int(nn[k, 1])])])))
-            self._min_sep = _Worst(dmin, t_ref, pair)
         lim_sep = self.limits.min_separation_m
-        close = tree.query_pairs(r=lim_sep, output_type="ndarray")
+        best = self._min_sep.value
+        if math.isfinite(best):
+            # only a pair closer than the smallest separation so far changes the report, and
+            # only one closer than the limit is a violation: the pairs within the larger
+            close = tree.query_pairs(r=max(best, lim_sep), output_type="ndarray")
+            d = np.sqrt(((pts[close[:, 0]] - pts[close[:, 1]]) ** 2).sum(axis=1))
+            if d.size and float(d.min()) < best:
+                k = int(np.argmin(d))
+                i, j = int(live[close[k, 0]]), int(live[close[k, 1]])
+                self._min_sep = _Worst(float(d[k]), t_ref, tuple(sorted((names[i], names[j]))))
+            under = d < lim_sep
+            close, d = close[under], d[under]
+        else:
+            dist, nn = tree.query(pts, k=2)
+            k = int(np.argmin(dist[:, 1]))
+            pair = tuple(sorted((names[int(live[k])], names[int(live[int(nn[k, 1])])])))
+            self._min_sep = _Worst(float(dist[k, 1]), t_ref, pair)
+            close = tree.query_pairs(r=lim_sep, output_type="ndarray")
+            d = np.sqrt(((pts[close[:, 0]] - pts[close[:, 1]]) ** 2).sum(axis=1))
+            under = d < lim_sep
+            close, d = close[under], d[under]
         now_close: set[tuple[str, ...]] = set()
-        for i, j in close.tolist():
-            d = float(np.linalg.norm(pts[i] - pts[j]))
-            if d >= lim_sep:
-                continue
+        for (i, j), dd in zip(close.tolist(), d.tolist(), strict=True):
             a, b = int(live[i]), int(live[j])
             pair = tuple(sorted((names[a], names[b])))
             now_close.add(pair)
@@ -1266,10 +1274,10 @@ class TelemetryChecker:
                 pair,
                 True,
                 max(float(tab.t[a]), float(tab.t[b])),
-                d,
+                dd,
                 lim_sep,
                 "m",
-                f"{pair[0]} and {pair[1]} are {d:.4g} m apart, below min_separation_m "
+                f"{pair[0]} and {pair[1]} are {dd:.4g} m apart, below min_separation_m "
                 f"{lim_sep:.4g} m",
                 out,
             )
