@@ -432,8 +432,12 @@ def _edges(
 def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Positions of the samples whose agent (slot) has only them in the batch, and of the
     others (in order): the first are judged as arrays, the others one by one."""
-    _, inv, counts = np.unique(slots, return_inverse=True, return_counts=True)
-    once = counts[inv.ravel()] == 1
+    if slots.size == 0:
+        return slots, slots
+    counts = np.bincount(slots)
+    if int(counts.max()) == 1:
+        return np.arange(slots.size), np.empty(0, dtype=np.intp)
+    once = counts[slots] == 1
     return np.flatnonzero(once), np.flatnonzero(~once)
 
 
@@ -463,8 +467,9 @@ class _Batch:
         """Whether the error is against the stop's setpoint."""
 
 
-_FLYING_CODES = np.array([wire.STATE_CODES[s] for s in FLYING_STATES], dtype=np.int8)
-_LANDING_CODES = np.array([wire.STATE_CODES[s] for s in LANDING_STATES], dtype=np.int8)
+_FLYING_LUT = np.array([s in FLYING_STATES for s in wire.AGENT_STATES], dtype=bool)
+"""By state code: whether the state follows the map or its stop."""
+_LANDING_LUT = np.array([s in LANDING_STATES for s in wire.AGENT_STATES], dtype=bool)
 _NOT_JOINED_CODES = frozenset(wire.STATE_CODES[s] for s in _NOT_JOINED_STATES)
 _WAITING_CODE = wire.STATE_CODES[wire.STATE_WAITING]
 _LANDED_CODE = wire.STATE_CODES[wire.STATE_LANDED]
@@ -838,9 +843,11 @@ class TelemetryChecker:
         pos = cols.position[idx]
         codes = cols.state_codes[idx]
         t_before = tab.t[sl]
-        self._update_agents(sl, tt, pos, cols.velocity[idx], codes)
-        # by agent, then time: the order in which episodes open and close
-        perm = np.lexsort((np.arange(n), sl))
+        unique = int(np.bincount(sl).max()) == 1
+        self._update_agents(sl, tt, pos, cols.velocity[idx], codes, unique)
+        # by agent, then time: the order in which episodes open and close (any order when
+        # every agent has one sample here, the usual drain)
+        perm = np.arange(n) if unique else np.lexsort((np.arange(n), sl))
         self._note_gaps(sl[perm], tt[perm], t_before[perm])
         events: list[tuple[int, int, str, int]] = []
         ctx = _Batch(cols, idx, sl, tt, pos, codes, perm, tab)
@@ -889,14 +896,24 @@ class TelemetryChecker:
         return ok
 
     def _update_agents(
-        self, sl: np.ndarray, tt: np.ndarray, pos: np.ndarray, vel: np.ndarray, codes: np.ndarray
+        self,
+        sl: np.ndarray,
+        tt: np.ndarray,
+        pos: np.ndarray,
+        vel: np.ndarray,
+        codes: np.ndarray,
+        unique: bool,
     ) -> None:
         """Each agent's newest state from samples in time order (slots sl, times tt s,
-        positions m, velocities m/s, state codes), as the samples arrive one by one would."""
+        positions m, velocities m/s, state codes; unique: each slot once), as the samples
+        arriving one by one would."""
         tab, lim = self._tab, self.limits
         n = sl.size
-        uniq, first_rev, counts = np.unique(sl[::-1], return_index=True, return_counts=True)
-        last = n - 1 - first_rev
+        if unique:
+            uniq, last, counts = sl, np.arange(n), 1
+        else:
+            uniq, first_rev, cnt = np.unique(sl[::-1], return_index=True, return_counts=True)
+            last, counts = n - 1 - first_rev, cnt
         newer = tt[last] >= tab.t[uniq]
         u, lp = uniq[newer], last[newer]
         tab.t[u] = tt[lp]
@@ -1049,7 +1066,7 @@ class TelemetryChecker:
         cols, tt, codes = b.cols, b.tt, b.codes
         c = cols.command_N[b.idx]
         err = cols.tracking_error_m[b.idx].copy()
-        following = np.isin(codes, _FLYING_CODES)
+        following = _FLYING_LUT[codes]
         on_stop = np.zeros(tt.size, dtype=bool)
         if self.stopped is not None and self.start_time_unix_s is not None and self.references:
             # after t_h the stop is the plan: judged here from the plan, whatever the agent says
@@ -1067,7 +1084,7 @@ class TelemetryChecker:
                 sp = stop.setpoint(m, float(t_m[i]), X)[0]
                 err[i] = math.dist(b.pos[i], sp)
                 following[i] = on_stop[i] = True
-        tracked = following | np.isin(codes, _LANDING_CODES)
+        tracked = following | _LANDING_LUT[codes]
         b.c, b.err, b.on_stop = c, err, on_stop
         self._worst(following, c, tt, b, "_max_cmd", np.argmax, lambda new, old: new > old)
         self._worst(following, c, tt, b, "_min_cmd", np.argmin, lambda new, old: new < old)
