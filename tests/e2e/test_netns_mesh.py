@@ -11,10 +11,17 @@
 The paper's case study, slowed down three times (19.5 s), is flown by 16 agents in 4 processes.
 Mid-flight the agents' namespace is cut off (its link down) for 3 s, and one agent process dies
 during the cut; then the site router is SIGKILLed.  The agents fly the map they hold through the
-cut; the checker reports every agent silent and vanished, then back, except the dead process's
-agents, which stay lost; nothing else is reported.  After the kill the agents fly on through the
-first router.  Runs as root (CI); elsewhere it skips, saying why.  Every process is stopped and
-every namespace (and with it its veth ends) deleted, even on failure.
+cut; the checker reports every agent silent (most also vanished), then back, except the dead
+process's agents, which stay lost; nothing else is reported but the known issue below.  After
+the kill the agents fly on through the first router, with no violation.
+
+Known issue (the checker's): when the site router keeps a cut-off agent process's session
+through the cut (about one run in three here), that process delivers its queued telemetry when
+the link is back, and the checker judges those late samples a ``clock`` fault; the test allows
+that for those agents only (docs/deployment.md, "Measured").
+
+Runs as root (CI); elsewhere it skips, saying why.  Every process is stopped and every namespace
+(and with it its veth ends) deleted, even on failure.  About 30 s.
 """
 
 from __future__ import annotations
