@@ -9,8 +9,10 @@ per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
 2. Publish-to-all-agents latency: the server (hosted router) signs and puts a map; S client
    sessions (one per simulated agent, spread over worker processes) each verify and adopt it.
    Latency per publish = the last session's adoption time minus the put time, same clock.
-3. Checker throughput with >= 1000 simulated agents: telemetry bytes parsed and checked in
-   batches of one tick, agent-samples per second.
+3. Checker throughput with >= 1000 simulated agents (CPU time of one thread): telemetry bytes
+   parsed and checked one tick at a time, agent-samples per second, both as one message per
+   sample and as telemetry batches (32 agents a batch for 1024 agents, 256 for 4096), a tick's
+   batches checked together as the Zenoh loop checks a drain.
 4. One agent process (``fleet agent``, 50 Hz) flying the case study: resident memory and CPU
    share of one core, from /proc.
 5. Wire codecs, per message (``--wire-only`` runs just this): telemetry encode and decode, the
@@ -538,6 +540,7 @@ def main() -> int:
             for secure in (True, False)
         ],
         "checker": bench_checker(1024, 20 if q else 60),
+        "checker_large": bench_checker(4096, 12 if q else 30, per_process=256),
         "agent": [
             bench_agent(5.0 if q else 20.0, "service.cli", secure=sec) for sec in (True, False)
         ],
@@ -566,20 +569,22 @@ def main() -> int:
             f"{r['each_p50_ms']:.2f} / {r['each_p99_ms']:.2f} |"
         )
     print()
-    c = out["checker"]
-    print(
-        f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples, "
-        f"{c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
-        f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} violations; "
-        f"{c['single_bytes_per_sample']:.0f} bytes a sample)"
-    )
-    print(
-        f"checker, batched ({c['per_process']} agents a batch): "
-        f"{c['batched_samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and checked, "
-        f"{c['batched_samples_per_s_check_only']:,.0f}/s checking only, "
-        f"{c['batched_samples_per_s_parse_only']:,.0f}/s parsing only "
-        f"({c['batched_violations']} violations; {c['batch_bytes_per_sample']:.0f} bytes a sample)"
-    )
+    for c in (out["checker"], out["checker_large"]):
+        print(
+            f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples, "
+            f"CPU of one core: {c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed "
+            f"and checked one message per sample, {c['samples_per_s_check_only']:,.0f}/s "
+            f"checking only ({c['violations']} violations; "
+            f"{c['single_bytes_per_sample']:.0f} bytes a sample)"
+        )
+        print(
+            f"checker, batched ({c['per_process']} agents a batch): "
+            f"{c['batched_samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and "
+            f"checked, {c['batched_samples_per_s_check_only']:,.0f}/s checking only, "
+            f"{c['batched_samples_per_s_parse_only']:,.0f}/s parsing only "
+            f"({c['batched_violations']} violations; {c['batch_bytes_per_sample']:.0f} bytes a "
+            "sample)"
+        )
     for a in out["agent"]:
         print(
             f"fleet agent (python -m service.cli agent, as fleet demo starts it, {a['bus']}): "

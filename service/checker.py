@@ -583,10 +583,14 @@ class TelemetryChecker:
             self._domain = d
             shapely.prepare(d)
         self._obstacles = []
+        self._boundaries = []
         for ob in lim.obstacles:
             p = ob.polygon.buffer(r) if r > 0 else ob.polygon
             shapely.prepare(p)
+            edge = p.boundary  # (a new geometry at each access: kept)
+            shapely.prepare(edge)
             self._obstacles.append((ob, p))
+            self._boundaries.append(edge)
 
     @property
     def agents(self) -> Mapping[str, _AgentView]:
@@ -1231,8 +1235,14 @@ class TelemetryChecker:
                 lambda aid: (aid,),
                 f"{{aid}} at {{at}} is outside the domain (radius {r:.3g} m)",
             )
-        for ob, p in self._obstacles:
-            hit = shapely.contains_xy(p, x, y) | shapely.intersects_xy(p.boundary, x, y)
+        for (ob, p), edge in zip(self._obstacles, self._boundaries, strict=True):
+            # only the points within the grown obstacle's bounding box can touch it
+            x0, y0, x1, y1 = p.bounds
+            near = np.flatnonzero((x >= x0) & (x <= x1) & (y >= y0) & (y <= y1))
+            hit = np.zeros(x.size, dtype=bool)
+            if near.size:
+                xn, yn = x[near], y[near]
+                hit[near] = shapely.contains_xy(p, xn, yn) | shapely.intersects_xy(edge, xn, yn)
             if z is not None and ob.z_range is not None:
                 lo, hi = ob.z_range
                 hit &= (z + r >= lo) & (z - r <= hi)
@@ -1256,7 +1266,7 @@ class TelemetryChecker:
             return
         dt = t_ref - tab.t[live]
         pts = tab.pos[live] + tab.vel[live] * dt[:, None]
-        tree = cKDTree(pts, balanced_tree=False, compact_nodes=False)
+        tree = cKDTree(pts, leafsize=8, balanced_tree=False, compact_nodes=False)
         names = tab.ids
         lim_sep = self.limits.min_separation_m
         best = self._min_sep.value
