@@ -1844,7 +1844,8 @@ def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryC
     block = np.frombuffer(data, dtype="<f8", count=rows * n, offset=start).reshape(rows, n)
     index = np.frombuffer(data, dtype="<i2", offset=start + 8 * rows * n).reshape(3, n)
     sizes = (len(m.maps), len(m.states), len(m.cmd_kinds))
-    if n and (index.view("<u2").max(axis=1) >= sizes).any():  # a negative index is >= 2^15
+    top = index.view("<u2").max(axis=1).tolist() if n else [0, 0, 0]  # negative: >= 2^15
+    if top[0] >= sizes[0] or top[1] >= sizes[1] or top[2] >= sizes[2]:
         for row, name, count in zip(index, BATCH_INDEX_ROWS, sizes, strict=True):
             if int(row.min()) < 0 or int(row.max()) >= count:
                 raise WireFormatError(

@@ -268,6 +268,8 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
                     setpoint_velocity=tuple(v[k, i].tolist()),
                     setpoint_acceleration=tuple(a[k, i].tolist()),
                     tracking_error_m=0.0,
+                    clock_offset_s=0.0004,  # a flying agent is synchronised (else unsynced)
+                    clock_uncertainty_s=0.0002,
                 )
             )
         singles.append([wire.build_telemetry(s) for s in samples])

@@ -316,6 +316,26 @@ class _AgentView:
 class _AgentTable(Mapping[str, _AgentView]):
     """Every agent the checker tracks, as arrays indexed by slot (no object per agent)."""
 
+    t: np.ndarray
+    pos: np.ndarray
+    vel: np.ndarray
+    state: np.ndarray
+    samples: np.ndarray
+    alive: np.ndarray
+    gone_since: np.ndarray
+    silent: np.ndarray
+    vanished: np.ndarray
+    lost: np.ndarray
+    at_goal: np.ndarray
+    has_at_goal: np.ndarray
+    landed: np.ndarray
+    has_landed: np.ndarray
+    heard: np.ndarray
+    level: np.ndarray
+    last_rx: np.ndarray
+    lags: np.ndarray
+    nlags: np.ndarray
+
     def __init__(self, dim: int, window: int) -> None:
         self.dim, self.window = dim, window
         self.ids: list[str] = []
@@ -913,6 +933,7 @@ class TelemetryChecker:
         arriving one by one would."""
         tab, lim = self._tab, self.limits
         n = sl.size
+        counts: np.ndarray | int
         if unique:
             uniq, last, counts = sl, np.arange(n), 1
         else:
