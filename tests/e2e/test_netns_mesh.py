@@ -20,8 +20,12 @@ through the cut (about one run in three here), that process delivers its queued 
 the link is back, and the checker judges those late samples a ``clock`` fault; the test allows
 that for those agents only (docs/deployment.md, "Measured").
 
+A second test delays the mesh link with a userspace relay (:func:`relay_main`; this kernel has
+no netem): 10 ms each way flies clean, 30 ms puts every agent beyond its clock bound and the
+guarded start refuses.
+
 Runs as root (CI); elsewhere it skips, saying why.  Every process is stopped and every namespace
-(and with it its veth ends) deleted, even on failure.  About 30 s.
+(and with it its veth ends) deleted, even on failure.  About 30 s each.
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from typing import Any
 import pytest
 
 from service.cli import main
-from service.commands.demo_harness import DemoError, DemoRun, _fleet_cmd
+from service.commands.demo_harness import DemoError, DemoHttpError, DemoRun, _fleet_cmd
 from service.commands.fleet_listeners import AliveWatch
 
 pytestmark = pytest.mark.slow
@@ -152,11 +156,60 @@ class Netns:
         subprocess.run(["ip", "link", "delete", self.host_veth], capture_output=True, timeout=10)
 
 
+def relay_main(listen_host: str, listen_port: int, to_port: int, delay_s: float) -> None:
+    """A TCP relay that delays every byte by delay_s (s) each way (netem's delay, which this
+    kernel lacks): listens on listen_host:listen_port and connects each client to
+    listen_host:to_port.  Runs until SIGTERM; order is kept, nothing is dropped."""
+    import asyncio
+
+    async def pump(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        queue: asyncio.Queue[tuple[float, bytes]] = asyncio.Queue()
+        loop = asyncio.get_running_loop()
+
+        async def send() -> None:
+            while True:
+                due, data = await queue.get()
+                if not data:
+                    break
+                await asyncio.sleep(max(0.0, due - loop.time()))
+                writer.write(data)
+                await writer.drain()
+            writer.close()
+
+        sender = asyncio.create_task(send())
+        try:
+            while data := await reader.read(65536):
+                queue.put_nowait((loop.time() + delay_s, data))
+        except OSError:
+            pass
+        queue.put_nowait((0.0, b""))
+        await sender
+
+    async def client(reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        try:
+            up_r, up_w = await asyncio.open_connection(listen_host, to_port)
+        except OSError:
+            writer.close()
+            return
+        await asyncio.gather(pump(reader, up_w), pump(up_r, writer), return_exceptions=True)
+
+    async def serve() -> None:
+        server = await asyncio.start_server(client, listen_host, listen_port)
+        stop = asyncio.Event()
+        asyncio.get_running_loop().add_signal_handler(signal.SIGTERM, stop.set)
+        async with server:
+            await stop.wait()
+
+    asyncio.run(serve())
+
+
 class NetnsRun(DemoRun):
     """A :class:`DemoRun` whose server, site router and agents run in the namespaces."""
 
     net: Netns
     site: subprocess.Popen | None = None
+    upstream: str = f"tls/{SRV}:{PORT}"
+    """Where the site router connects (the first router, or a delaying relay in front of it)."""
 
     @property
     def url(self) -> str:
@@ -193,7 +246,7 @@ class NetnsRun(DemoRun):
 
     def start_site_router(self) -> None:
         cmd = _fleet_cmd(
-            "router", "--listen", f"tls/{R2}:{PORT}", "--connect", f"tls/{SRV}:{PORT}",
+            "router", "--listen", f"tls/{R2}:{PORT}", "--connect", self.upstream,
             "--zenoh-credentials", str(self.site_credentials()), "--fleet", self.fleet,
             "--log-level", "warning",
         )  # fmt: skip
@@ -203,7 +256,7 @@ class NetnsRun(DemoRun):
         while time.monotonic() < deadline:
             if self.site.poll() is not None:
                 raise DemoError(f"fleet router exited with status {self.site.returncode}")
-            up = f"{SRV}:{PORT}" in self.net.established(self.net.r2)
+            up = self.upstream.split("/", 1)[1] in self.net.established(self.net.r2)
             if up and f"{R2}:{PORT}" in self.net.listening(self.net.r2):
                 return
             time.sleep(0.1)
@@ -391,3 +444,57 @@ def test_a_fleet_across_three_namespaces_flies_through_a_partition_and_a_dead_si
     assert {v["check"] for v in after} <= {"silent"}, after
     assert {a for v in after for a in v["agents"]} <= set(flying), after
     assert {v.check for v in violations} <= {"silent", "vanished"}
+
+
+RELAY_PORT = 7448
+"""The delaying relay's port, on the first router's address."""
+
+
+@pytest.mark.parametrize("delay_ms", [10, 30])
+def test_a_site_behind_a_delayed_mesh_link_flies_only_within_the_clock_bound(
+    netns: Netns, tmp_path: Path, delay_ms: int
+) -> None:
+    """The mesh link delayed by a userspace relay (delay_ms each way; this kernel has no netem):
+    maps, the time queries and telemetry all cross it.  An agent's clock uncertainty is half its
+    best round trip to the time queryable, about delay_ms: at 10 ms the fleet flies clean; at 30
+    ms it is beyond the 20 ms bound, every agent is ``unsynced`` and the guarded start refuses,
+    naming each."""
+    run = NetnsRun(json.loads((ROOT / "examples" / "paper_case_study.json").read_text()),
+                   tmp_path / "data", fleet="delay", per_process=8)  # fmt: skip
+    run.net = netns
+    run.upstream = f"tls/{SRV}:{RELAY_PORT}"
+    code = (
+        "from tests.e2e.test_netns_mesh import relay_main; "
+        f"relay_main({SRV!r}, {RELAY_PORT}, {PORT}, {delay_ms / 1000.0})"
+    )
+    relay = subprocess.Popen(netns.exec(netns.srv, [sys.executable, "-c", code]), cwd=ROOT)
+    refused: DemoHttpError | None = None
+    try:
+        run.start_site_server()
+        run.start_site_router()
+        run.submit_plan()
+        run.spawn_site_agents()
+        try:
+            run.start(ready_timeout_s=40.0 if delay_ms < 20 else 10.0)
+            report = run.wait_report(40.0)
+        except DemoHttpError as exc:
+            refused = exc
+    finally:
+        run.stop()
+        relay.terminate()
+        relay.wait(10.0)
+    if delay_ms >= 20:
+        assert refused is not None and refused.status == 409
+        not_ready = refused.body["not_ready"]
+        assert len(not_ready) == 16
+        assert all("unsynced" in a["message"] for a in not_ready), not_ready
+        return
+    assert refused is None, refused
+    print(
+        f"netns mesh, {delay_ms} ms each way:",
+        json.dumps({k: report[k] for k in ("violation_count", "max_tracking_error_m",
+                                           "samples_checked", "agents_seen")}),
+    )  # fmt: skip
+    assert report["agents_seen"] == 16
+    assert report["violations"] == [] and report["lost_agents"] == []
+    assert len(report["agents_in_goal"]) == 16
