@@ -228,3 +228,28 @@ def test_fleet_enroll_router_listen_writes_a_listening_certificate_and_the_roste
     )
     assert "not a TLS endpoint" in capsys.readouterr().err
     assert "x" not in {i.name for i in FleetPki(hub).roster()}  # refused before enrolling
+
+
+@pytest.mark.slow
+def test_two_insecure_routers_mesh_on_loopback(tmp_path) -> None:
+    """--insecure-zenoh --connect: a development mesh of plain routers on loopback."""
+    hub_ep, site_ep = f"tcp/127.0.0.1:{free_port()}", f"tcp/127.0.0.1:{free_port()}"
+    hub = _router("--insecure-zenoh", "--listen", hub_ep)
+    site = _router("--insecure-zenoh", "--listen", site_ep, "--connect", hub_ep)
+    far = near = None
+    try:
+        far = zlink.open_client([hub_ep], retry_for_s=10.0)
+        near = zlink.open_client([site_ep], retry_for_s=10.0)
+        got, _sub = _collect(far, wire.telemetry_key(FLEET, "a00"))
+        pub = near.declare_publisher(wire.telemetry_key(FLEET, "a00"))
+        deadline = time.monotonic() + 10.0
+        while not got and time.monotonic() < deadline:
+            pub.put(b"through the mesh")
+            time.sleep(0.05)
+        assert got and got[0] == b"through the mesh"
+    finally:
+        for s in (near, far):
+            if s is not None:
+                s.close()
+        errs = _stop(site) + _stop(hub)
+    assert "WARNING" in errs  # each says it is insecure
