@@ -230,8 +230,7 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
     ticks, checked one tick at a time, both ways:
     the per-sample path (n JSON messages per tick, parsed one by one into TelemetrySample and
     given to TelemetryChecker.check) and the batched path (n / per_process telemetry batches
-    per tick, parsed into columns and given to TelemetryChecker.check_columns together)."""
-    import numpy as np
+    per tick, parsed into columns and given to TelemetryChecker.check_batches together, as the Zenoh loop checks a drain)."""
 
     from firmware_sim import wire
     from firmware_sim.evaluator import affine_state
@@ -309,8 +308,8 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
         a0 = clock()
         cols = [wire.parse_telemetry_batch(b) for b in tick]
         a1 = clock()
-        joined = wire.TelemetryColumns.concat(cols)  # as the monitor does: one check a drain
-        b_violations += len(c2.check_columns(joined, np.full(len(joined), t0 + ts[k])))
+        # as the Zenoh loop checks a drain: the batches together, one receive time each
+        b_violations += len(c2.check_batches(cols, [t0 + ts[k]] * len(cols)))
         a2 = clock()
         b_parse += a1 - a0
         b_check += a2 - a1

@@ -47,6 +47,7 @@ import logging
 import math
 from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import chain
 from typing import Any
 
 import numpy as np
@@ -461,12 +462,68 @@ def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.flatnonzero(once), np.flatnonzero(~once)
 
 
+class _Joined:
+    """Several batches' columns joined, only those the checker reads (agent ids, maps and map
+    index, state codes, times s, commands N, tracking errors m, positions m, velocities m/s)."""
+
+    __slots__ = (
+        "agent_ids",
+        "command_N",
+        "map_index",
+        "maps",
+        "position",
+        "state_codes",
+        "t_unix_s",
+        "tracking_error_m",
+        "velocity",
+    )
+    agent_ids: tuple[str, ...]
+    command_N: np.ndarray
+    map_index: np.ndarray
+    maps: tuple[tuple[str | None, int | None], ...]
+    position: np.ndarray
+    state_codes: np.ndarray
+    t_unix_s: np.ndarray
+    tracking_error_m: np.ndarray
+    velocity: np.ndarray
+
+    def __init__(self, **fields: Any) -> None:
+        for k, v in fields.items():
+            setattr(self, k, v)
+
+    @classmethod
+    def of(cls, parts: Sequence[wire.TelemetryColumns]) -> wire.TelemetryColumns | _Joined:
+        """The parts joined (one part: itself)."""
+        if len(parts) == 1:
+            return parts[0]
+        table: dict[tuple[str | None, int | None], int] = {}
+        index = []
+        for p in parts:
+            lut = np.array([table.setdefault(m, len(table)) for m in p.maps], dtype=np.intp)
+            index.append(lut[p.map_index])
+
+        def cat(name: str) -> np.ndarray:
+            return np.concatenate([getattr(p, name) for p in parts])
+
+        return cls(
+            agent_ids=tuple(chain.from_iterable(p.agent_ids for p in parts)),
+            maps=tuple(table),
+            map_index=np.concatenate(index),
+            state_codes=cat("state_codes"),
+            t_unix_s=cat("t_unix_s"),
+            command_N=cat("command_N"),
+            tracking_error_m=cat("tracking_error_m"),
+            position=cat("position"),
+            velocity=cat("velocity"),
+        )
+
+
 class _Batch:
     """One checked batch in time order (internal working set of :meth:`check_columns`)."""
 
     def __init__(
         self,
-        cols: wire.TelemetryColumns,
+        cols: wire.TelemetryColumns | _Joined,
         idx: np.ndarray,
         sl: np.ndarray,
         tt: np.ndarray,
@@ -790,16 +847,23 @@ class TelemetryChecker:
                 f"{len(parts)} batches"
             )
         chosen = [parts[k] for k in keep]
-        slots = np.concatenate([self._part_slots(p) for p in chosen])
+        if len(chosen) == 1:
+            slots = self._part_slots(chosen[0])
+        else:
+            slots = np.concatenate([self._part_slots(p) for p in chosen])
         rx = None
         if received_unix_s is not None:
-            rx = np.concatenate(
-                [
-                    np.broadcast_to(np.asarray(received_unix_s[k], dtype=float), (len(parts[k]),))
-                    for k in keep
-                ]
-            )
-        return self._check(wire.TelemetryColumns.concat(chosen), slots, rx)
+            given = [received_unix_s[k] for k in keep]
+            if all(isinstance(r, float | int) for r in given):
+                rx = np.repeat(np.array(given, dtype=float), [len(p) for p in chosen])
+            else:
+                rx = np.concatenate(
+                    [
+                        np.broadcast_to(np.asarray(r, dtype=float), (len(p),))
+                        for r, p in zip(given, chosen, strict=True)
+                    ]
+                )
+        return self._check(_Joined.of(chosen), slots, rx)
 
     def _part_slots(self, cols: wire.TelemetryColumns) -> np.ndarray:
         """Each sample's agent slot (added when new), or -1 for a sample not checked here: of
@@ -831,7 +895,10 @@ class TelemetryChecker:
         return slots
 
     def _check(
-        self, cols: wire.TelemetryColumns, slots_all: np.ndarray, rx_all: np.ndarray | None
+        self,
+        cols: wire.TelemetryColumns | _Joined,
+        slots_all: np.ndarray,
+        rx_all: np.ndarray | None,
     ) -> list[wire.Violation]:
         """Check cols (slots_all: each sample's slot or -1, :meth:`_part_slots`; rx_all: each
         sample's receive time, s, or None)."""
