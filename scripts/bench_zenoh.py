@@ -230,7 +230,8 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
     ticks, checked one tick at a time, both ways:
     the per-sample path (n JSON messages per tick, parsed one by one into TelemetrySample and
     given to TelemetryChecker.check) and the batched path (n / per_process telemetry batches
-    per tick, parsed into columns and given to TelemetryChecker.check_batches together, as the Zenoh loop checks a drain)."""
+    per tick, parsed into columns and given to TelemetryChecker.check_batches together, as the
+    Zenoh loop checks a drain)."""
 
     from firmware_sim import wire
     from firmware_sim.evaluator import affine_state
