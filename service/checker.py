@@ -1,8 +1,12 @@
 """The telemetry checker's logic: every broken rule of a flying fleet, from its telemetry.
 
 :class:`TelemetryChecker` has no I/O (no Zenoh, no clock): it takes batches of telemetry samples
-(as :class:`service.monitor.Monitor`, the Zenoh loop, drains them every 20 ms by default) and
-checks, at every sample,
+(as :class:`service.monitor.Monitor`, the Zenoh loop, drains them every 20 ms by default: parsed
+telemetry batches, :class:`firmware_sim.wire.TelemetryColumns`, through :meth:`check_batches`;
+samples through :meth:`check`).  It keeps its agents in a table of arrays and judges a batch as
+arrays: every rule is an array expression over the batch, and an episode opens at a sample
+whose rule fails after one of the same agent (in time order) where it held.  It checks, at
+every sample,
 
 - pairwise separation >= ``min_separation_m`` (a scipy cKDTree over the fleet's latest
   positions, each extrapolated to the batch's newest sample time with its own velocity);
@@ -35,6 +39,11 @@ After a map that lands, ``landing`` and ``landed`` samples are judged by the tra
 error is horizontal: the autopilot descends straight down) and by separation, not by the thrust
 rules; the report's ``landed`` gives each landed agent's first position on the ground, and
 ``final_states`` each agent's last state.
+
+Between check instants two agents may come closer than any instant shows: with a speed bound
+v_max (``speed_bound_mps``, else 1.25 times the plan's peak speed) and the largest interval dt
+between two samples of one agent, at most 2 v_max dt closer; the report's ``separation_bound``
+states it (a statement, not a violation).
 
 Each violation is reported once per episode (from its first sample until the rule holds again),
 at the time of that first sample.  :meth:`TelemetryChecker.report` is the final JSON report and
@@ -109,7 +118,7 @@ is never judged silent or lost (the ``clock`` rule judges smaller skews, from 0.
 
 MAX_RATE_HZ = 500.0
 """Per agent, samples arriving faster than this on average (a burst of :data:`RATE_BURST`
-allowed) are dropped, Hz: agents send 50 Hz, bridges 30 to 50 Hz."""
+allowed) are dropped, Hz: agents send 20 Hz (batches) by default, bridges 30 to 50 Hz."""
 
 RATE_BURST = 200
 """The burst of samples an agent may send at once before the rate limit applies."""
