@@ -634,3 +634,97 @@ def test_silence_is_judged_from_arrival_so_a_stamp_ahead_does_not_hold_it_off() 
     assert [v.check for v in silent] == ["silent"] and silent[0].agents == ("a07",)
     c.check_silence(T0 + 1.3)
     assert c.report()["lost_agents"] == ["a07"]
+
+
+def _flight(seed: int) -> list[list[wire.TelemetrySample]]:
+    """Eight agents, 40 drains of one to three samples each: forces above the limit, tracking
+    errors, a walk out of the domain and into an obstacle, two agents closing in."""
+    rng = np.random.default_rng(seed)
+    drains = []
+    for k in range(40):
+        drain = []
+        for rep in range(int(rng.integers(1, 4))):
+            t = T0 + 0.02 * (3 * k + rep)
+            for i in range(8):
+                x = -2.0 + 0.5 * i + (0.012 * k if i == 1 else 0.0)  # a01 closes in on a02
+                y = 0.0 + (0.1 * k if i == 5 else 0.0)  # a05 walks out of the domain
+                if i == 6 and 15 <= k < 25:
+                    x, y = 2.5, 2.5  # a06 inside the obstacle for a while
+                s = replace(
+                    _sample(f"a{i:02d}", t, x, y),
+                    command_N=float(rng.choice([0.5, 3.0], p=[0.8, 0.2])),
+                    tracking_error_m=float(rng.choice([0.0, 0.02], p=[0.85, 0.15])),
+                )
+                drain.append(s)
+        drains.append(drain)
+    return drains
+
+
+def _flight_checker() -> TelemetryChecker:
+    limits = CheckLimits(
+        dim=2,
+        min_separation_m=0.2,
+        max_force_N=2.0,
+        tracking_error_m=0.01,
+        domain=box(-3, -3, 3, 3),
+        obstacles=(Obstacle("O1", box(2, 2, 3, 3), None),),
+    )
+    return TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_batches_on_the_wire_and_single_samples_give_the_same_report(seed: int) -> None:
+    """The same flight as per-sample messages (check) and as telemetry batches of two
+    processes (parsed from their bytes, check_batches): the same violations and figures."""
+    one, many = _flight_checker(), _flight_checker()
+    for drain in _flight(seed):
+        rx = [s.t_unix_s + 0.01 for s in drain]
+        one.check(drain, rx)
+        parts, part_rx = [], []
+        # each tick's samples, split over two agent processes
+        for t in sorted({s.t_unix_s for s in drain}):
+            tick = [s for s in drain if s.t_unix_s == t]
+            for name, group in (("p0", tick[:3]), ("p1", tick[3:])):
+                parts.append(wire.parse_telemetry_batch(wire.build_telemetry_batch(group, name)))
+                part_rx.append(t + 0.01)
+        many.check_batches(parts, part_rx)
+    a, b = one.report(), many.report()
+    assert a["violation_count"] > 10
+    assert {v["check"] for v in a["violations"]} >= {"force", "tracking", "domain", "obstacle"}
+    assert sorted(map(str, a["violations"])) == sorted(map(str, b["violations"]))
+    for key in ("samples_checked", "min_separation", "max_force", "max_tracking_error"):
+        assert a[key] == b[key], key
+    assert a["final_positions"] == b["final_positions"]
+
+
+def test_several_samples_of_one_agent_in_a_drain_open_and_close_episodes_in_time_order() -> None:
+    """Bad, good, bad in one drain (given out of order): two force episodes, each at its first
+    bad sample."""
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    s = _sample("a00", T0, 0.0, 0.0)
+    drain = [
+        replace(s, t_unix_s=T0 + 0.04, command_N=3.0),
+        replace(s, t_unix_s=T0, command_N=3.0),
+        replace(s, t_unix_s=T0 + 0.02, command_N=1.0),
+        replace(s, t_unix_s=T0 + 0.06, command_N=3.5),
+    ]
+    got = c.check(drain)
+    assert [(v.check, v.t_unix_s) for v in got] == [("force", T0), ("force", T0 + 0.04)]
+    assert c.agents["a00"].t == T0 + 0.06 and c.report()["max_force_N"] == 3.5
+    # the episode is still open after the drain: a bad sample next drain is no new one
+    assert c.check([replace(s, t_unix_s=T0 + 0.08, command_N=3.0)]) == []
+
+
+def test_the_report_states_the_separation_bound_it_used() -> None:
+    c = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0), speed_bound_mps=2.0
+    )
+    for k in range(5):
+        c.check([_sample("a00", T0 + 0.05 * k, 0.0, 0.0), _sample("a01", T0 + 0.05 * k, 1.0, 0.0)])
+    sb = c.report()["separation_bound"]
+    assert sb["v_max_mps"] == 2.0 and sb["v_max_source"] == "given"
+    assert sb["dt_s"] == pytest.approx(0.05, abs=1e-6)  # (stamps near 1.8e9 s: 2.4e-7 s apart)
+    assert sb["margin_m"] == pytest.approx(0.2, abs=1e-5)  # 2 v_max dt
+    assert sb["min_separation_proven_m"] == pytest.approx(0.8, abs=1e-5) and sb["proven"] is True
+    no_bound = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    assert no_bound.report()["separation_bound"]["v_max_mps"] is None
