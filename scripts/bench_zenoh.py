@@ -367,8 +367,8 @@ def bench_agent(
         dist.open()
         got = []
         sub = dist.session.declare_subscriber(
-            wire.all_telemetry_key("bench"), lambda s: got.append(1)
-        )
+            wire.all_batches_key("bench"), lambda s: got.append(1)
+        )  # (one batch per telemetry tick; the agent hosts one agent here)
         agent = subprocess.Popen(
             [
                 sys.executable,
