@@ -893,7 +893,7 @@ class TelemetryChecker:
                 return hit
             slots = np.array([tab.add(a) if self._known(a) else -1 for a in ids], dtype=np.intp)
             if slots.size and slots.min() >= 0:
-                if len(self._slot_cache) >= 4096:
+                if len(self._slot_cache) >= 1024:  # bounded: senders choose the id sets
                     self._slot_cache.clear()
                 self._slot_cache[ids] = slots
             return slots

@@ -84,7 +84,12 @@ _MISSION_AGENT = re.compile(re.escape(AGENT_ID_PREFIX) + r"[0-9]{2,6}")
 """The names :func:`mission_agent_ids` gives (up to a million agents)."""
 
 READINESS_AGENTS_KEPT = 10_000
-"""How many agents the server's readiness watch keeps the newest telemetry and token of."""
+"""How many agents the server's readiness watch keeps the newest telemetry and token of (and
+how many identities' newest telemetry batch)."""
+
+READINESS_BATCH_BYTES = 2_000_000
+"""The largest telemetry batch the readiness watch keeps, bytes (about 13,000 agents' samples in
+2-D): what it holds stays bounded by this times the identities it keeps."""
 
 
 DEFAULT_REACTION = {"on_violation": "pause", "on_agent_lost": "report"}
@@ -310,8 +315,12 @@ class ReadinessWatch:
         if self.roster is not None and identity not in self.roster:
             self.ignored += 1
             return
+        data = sample.payload.to_bytes()
+        if len(data) > READINESS_BATCH_BYTES:
+            self.ignored += 1
+            return
         if identity in self._batches or len(self._batches) < READINESS_AGENTS_KEPT:
-            self._batches[identity] = (sample.payload.to_bytes(), self.clock())
+            self._batches[identity] = (data, self.clock())
         else:
             self.ignored += 1
 
