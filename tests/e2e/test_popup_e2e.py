@@ -29,6 +29,10 @@ pytestmark = pytest.mark.slow
 
 ROOT = Path(__file__).resolve().parents[2]
 SCENARIO = json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
+# the simulated agents track their setpoints within 2 mm (1.5 mm measured, docs/benchmarks.md):
+# a replan that squeezes the swarm to the separation limit needs that budget in its certificate,
+# or the flight is judged microns under the limit (the case study itself leaves 0.28 m spare)
+SCENARIO["limits"]["tracking_error_m"] = 0.002
 
 ACROSS_LEG_3 = {"name": "P1", "polygon": [[7.9, -2.3], [8.5, -2.3], [8.5, -1.7], [7.9, -1.7]]}
 WALL_AROUND_GOAL = {
