@@ -71,8 +71,9 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
         assert (out / f"{png}.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
     lines = (out / "telemetry.jsonl").read_text().splitlines()
     assert len(lines) >= 16 * 10 * 6  # about 10 Hz per agent over the flight
-    # every agent sampled at about 50 Hz for the whole flight (8.5 s of checking)
-    assert report["samples_checked"] >= 16 * 50 * 7
+    # every agent sampled at about 20 Hz (fleet agent's default --telemetry-rate, one batch per
+    # process) for the whole flight (8.5 s of checking)
+    assert report["samples_checked"] >= 16 * 20 * 7
     assert report["max_tracking_error_m"] < 0.005
     ids = report["agent_ids"]
     assert ids == [f"a{i:02d}" for i in range(16)]
