@@ -21,8 +21,10 @@ every sample,
 and, given each sample's receive time (the Zenoh loop passes it), that the agent's clock agrees
 with the checker's: a sample stamped more than ``clock_ahead_s`` after it arrived, or an agent
 whose every one of its last ``clock_window`` samples arrived more than ``clock_latency_s`` after
-its stamp (the fastest of them bounds its clock's lag; transport jitter does not delay them
-all), is a ``clock`` violation, so a skewed or lying clock is caught;
+its stamp with a lag that holds steady (within ``clock_latency_s``; the fastest of them bounds
+its clock's lag; transport jitter does not delay them all, and a backlog flushed after a
+partition arrives at once, its lags falling sample by sample), is a ``clock`` violation, so a
+skewed or lying clock is caught;
 
 and, after the server published a stop (:meth:`TelemetryChecker.stop`, a pause or an abort
 at mission time t_h), judges the tracking of every sample of the mission at t > t_h against the
@@ -918,6 +920,23 @@ class TelemetryChecker:
         if cand.size == 0:
             return out
         slots = slots_all[cand]
+        if cand.size > 1 and int(np.bincount(slots).max()) > 1:
+            # several ticks of one agent in this drain (a slow drain, a backlog): check them
+            # round by round (each agent's first sample, then its second, ...), so separation
+            # is judged at every tick, not only at the drain's newest
+            order = np.lexsort((cols.t_unix_s[cand], slots))
+            s_sorted = slots[order]
+            first = np.ones(order.size, dtype=bool)
+            first[1:] = s_sorted[1:] != s_sorted[:-1]
+            group_start = np.maximum.accumulate(np.where(first, np.arange(order.size), 0))
+            rank = np.empty(order.size, dtype=np.intp)
+            rank[order] = np.arange(order.size) - group_start
+            for r in range(int(rank.max()) + 1):
+                part = np.full_like(slots_all, -1)
+                pick = cand[rank == r]
+                part[pick] = slots_all[pick]
+                out += self._check(cols, part, rx_all)
+            return out
         received_unix_s = rx_all
         t = cols.t_unix_s[cand]
         if received_unix_s is None:
@@ -1056,7 +1075,12 @@ class TelemetryChecker:
         self, slots: np.ndarray, t: np.ndarray, rx: np.ndarray, out: list[wire.Violation]
     ) -> None:
         """The ``clock`` rule for samples (slots, stamps t s, receive times rx s, in arrival
-        order)."""
+        order).
+
+        A clock behind shows as a lag that holds steady over the window (within the latency
+        bound); a backlog delivered at once after a partition (a session the router kept through
+        a cut sends its queue when the link is back) shows lags that fall by one sample
+        interval per sample, and is delivery, not a clock: it is not judged behind."""
         tab = self._tab
         w = tab.window
         lag = rx - t
@@ -1073,7 +1097,8 @@ class TelemetryChecker:
             tab.nlags[s] += 1
             full = tab.nlags[s] >= w
             fast = tab.lags[s].min(axis=1)
-            act = ahead[single] | (full & (fast > self.clock_latency_s))
+            steady = tab.lags[s].max(axis=1) - fast <= self.clock_latency_s
+            act = ahead[single] | (full & (fast > self.clock_latency_s) & steady)
             rising[single] = act & ~opened[s]
             opened[s] = act
             active[single], fastest[single] = act, fast
@@ -1082,7 +1107,8 @@ class TelemetryChecker:
             tab.lags[k, tab.nlags[k] % w] = lag[i]
             tab.nlags[k] += 1
             fast = float(tab.lags[k].min())
-            act = bool(ahead[i]) or (tab.nlags[k] >= w and fast > self.clock_latency_s)
+            steady = float(tab.lags[k].max()) - fast <= self.clock_latency_s
+            act = bool(ahead[i]) or (tab.nlags[k] >= w and fast > self.clock_latency_s and steady)
             rising[i] = act and not opened[k]
             opened[k] = act
             active[i], fastest[i] = act, fast

@@ -121,6 +121,22 @@ def test_a_clock_behind_is_a_clock_violation_and_jitter_is_not() -> None:
     assert checker.report()["limits"]["clock_latency_s"] == 0.1
 
 
+def test_a_backlog_flushed_after_a_partition_is_delivery_not_a_clock_behind() -> None:
+    """A session the router kept through a 3 s cut sends its queue when the link is back: 150
+    samples stamped over 3 s arrive within 20 ms. Their lags fall by 20 ms per sample, which no
+    clock does; a clock behind by as much holds its lag steady (and is still caught)."""
+    limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    assert _stream(checker, "a00", T0, lambda k: 0.002, 20) == []
+    cut_end = T0 + 0.4 + 3.0
+    backlog = _stream(checker, "a00", T0 + 0.4, lambda k: cut_end - (T0 + 0.4 + k * 0.02), 150)
+    assert backlog == [], [v.message for v in backlog]
+    assert _stream(checker, "a00", cut_end + 0.02, lambda k: 0.002, 20) == []
+    # the same lag, held steady with up to 30 ms of jitter: a clock 0.5 s behind
+    steady = _stream(checker, "late", T0, lambda k: 0.5 + 0.03 * (k % 2), 30, x=5.0)
+    assert [(v.check, v.agents) for v in steady] == [("clock", ("late",))]
+
+
 def test_a_clock_ahead_is_caught_at_its_first_sample_and_the_episode_ends_when_it_agrees() -> None:
     limits = CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0)
     checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)

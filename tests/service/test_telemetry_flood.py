@@ -212,7 +212,12 @@ def test_a_flood_of_invented_agents_leaves_a_bounded_report_and_a_killed_agent_l
     assert size <= REPORT_BOUND_BYTES
     assert report["lost_agents"] == ["a07"]  # not buried, and a06 (alive all along) not lost
     assert report["agent_ids"] == ["a06", "a07"]
-    assert report["violations"] and all(v["agents"] == ["a07"] for v in report["violations"])
+    # a07's loss, and nothing of a06 but, at most, a clock verdict: the flood queues a06's
+    # samples behind 49,600 others, and a lag that holds above 0.1 s for ten samples is what a
+    # clock behind looks like to the checker (it cannot tell delivery from the stamp alone)
+    assert any(v["agents"] == ["a07"] for v in report["violations"])
+    others = [v for v in report["violations"] if v["agents"] != ["a07"]]
+    assert all(v["agents"] == ["a06"] and v["check"] == "clock" for v in others), others
     # the flood arrived (Zenoh may drop some under congestion) and was refused, not checked
     assert refused["unknown_agent"]["count"] >= total // 2
     assert refused["misaddressed"]["count"] > 0
