@@ -154,7 +154,12 @@ def test_a_planted_violation_pauses_the_fleet_by_the_default_reaction(tmp_path) 
             credentials=ZenohCredentials.from_dir(run.credentials_dir("agent-a03")),
             retry_for_s=5.0,
         )
-        time.sleep(max(0.0, run.start_time_unix_s + 2.0 - time.time()))
+        # at the peak of leg 2 (the fleet at full speed, so the stop has a braking curve to
+        # fly: planted at 2.0 s, late in leg 1, a loaded machine's reaction fell where the fleet
+        # was nearly at rest and its first sample after t_h was already "paused")
+        leg_2 = motion_map_of(run.plan).phases[2]
+        t_plant = leg_2.t0_s + 0.5 * leg_2.duration_s - 0.15
+        time.sleep(max(0.0, run.start_time_unix_s + t_plant - time.time()))
         real = rec.of("a03")[-1]
         assert real.state == wire.STATE_FLYING
         # a03 as if it pushed 100 N: over the force limit
