@@ -61,9 +61,25 @@ def _fleet_up(run: DemoRun) -> Recorder:
     return Recorder(run.endpoint, run.fleet, run.checker_credentials)
 
 
+def _wait_for_rest(
+    run: DemoRun, rec: Recorder, stop: dict[str, Any], timeout_s: float = 5.0
+) -> None:
+    """Until every agent has a sample from after its stop's worst stop time (telemetry comes at
+    20 Hz per process: the report can be final a few ms after that instant), at most timeout_s."""
+    assert run.plan is not None and run.plan.stop is not None
+    assert run.start_time_unix_s is not None
+    rest_from = run.start_time_unix_s + stop["t_h_s"] + run.plan.stop.worst_stop_time_s
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(any(s.t_unix_s >= rest_from for s in rec.of(a)) for a in run.agent_ids()):
+            return
+        time.sleep(0.05)
+
+
 def _check_stopped(run: DemoRun, rec: Recorder, stop: dict[str, Any], state: str) -> None:
     """Every agent switched at t_h, is at rest within the worst stop time and distance, at
     the stop's rest pose on its path, in the given state."""
+    _wait_for_rest(run, rec, stop)
     assert run.plan is not None and run.start_time_unix_s is not None
     m = motion_map_of(run.plan)
     X = reference_positions(run.plan)
@@ -176,6 +192,7 @@ def test_a_planted_violation_pauses_the_fleet_by_the_default_reaction(tmp_path) 
         assert planted_at < stop["issued_unix_s"] < stop["t_h_unix_s"]
         report = run.wait_report(30.0)
         insider.close()
+        _wait_for_rest(run, rec, stop)
     finally:
         if rec is not None:
             rec.close()
