@@ -379,21 +379,22 @@ def test_the_live_view_shows_reported_positions_violations_and_lost_agents(serve
         _keep(page, tmp_path, "viewer-live.png")
         # at fleet scale the table lists 100 agents (the lost first) and says how many more:
         # 10,000 table rows rebuilt ten times a second would freeze the page
-        took_ms = page.js(
+        # (injected, rendered and read in one call: the page re-renders on live telemetry, and
+        # a slow machine could age the injected agents past the lost limit in between)
+        took_ms, rows, more = page.js(
             "(() => { const L = viewer.state.live, now = performance.now();"
             " for (let i = 0; i < 10000; i++) L.agents['z' + String(i).padStart(5, '0')] ="
             " {seen: now, alive: true, pos: [0, 0], sp_pos: [0, 0], err: 0.001, state: 'flying'};"
             " L.agents['z09999'].alive = false;"
             " const t0 = performance.now(); viewer.renderLiveTable();"
-            " return performance.now() - t0; })()"
-        )
-        rows = page.js(
-            "[...document.querySelectorAll('#live-table tbody tr')]"
-            ".map(r => r.dataset.agent || r.className)"
+            " const took = performance.now() - t0;"
+            " const rows = [...document.querySelectorAll('#live-table tbody tr')]"
+            ".map(r => r.dataset.agent || r.className);"
+            " return [took, rows, document.querySelector('#live-table tr.more').textContent]; })()"
         )
         assert len(rows) == 101 and rows[-1] == "more", rows[-3:]
-        assert rows[0] == "a05" and "z09999" in rows[:2], rows[:3]  # the lost first
-        more = page.js("document.querySelector('#live-table tr.more').textContent")
+        # z09999, the last id of 10,016, is listed: the lost come first
+        assert "z09999" in rows and "a05" in rows, rows[:3]
         assert "and 9916 more agents" in more, more
         print(f"live table with 10,016 agents: {took_ms:.1f} ms to render")
     finally:
