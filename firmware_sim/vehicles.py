@@ -39,7 +39,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
 Vector = tuple[float, ...]
+Columns = tuple[np.ndarray, ...]
+"""K vehicles' vectors by coordinate: dim arrays of shape (K,)."""
 Setpoint = tuple[Sequence[float], Sequence[float], Sequence[float]]
 """(position m, velocity m/s, acceleration feed-forward m/s^2), each of length dim, ENU."""
 
@@ -221,15 +225,31 @@ class VehicleModel:
 
     def _integrate(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         p_sp, v_sp, a_ff, dt = self._parse(state, setpoint, dt_s)
+        p, v, cmd = self._integrate_values(
+            list(state.position), list(state.velocity), list(state.command), p_sp, v_sp, a_ff, dt
+        )
+        return VehicleState(position=tuple(p), velocity=tuple(v), command=tuple(cmd))
+
+    def _integrate_values(
+        self,
+        p: list[Any],
+        v: list[Any],
+        cmd: list[Any],
+        p_sp: Sequence[Any],
+        v_sp: Sequence[Any],
+        a_ff: Sequence[Any],
+        dt: float,
+    ) -> tuple[list[Any], list[Any], list[Any]]:
+        """The PD law integrated over dt (s), per coordinate: each value is a float (one
+        vehicle) or an array of shape (K,) (K vehicles, :meth:`step_columns`).  The same
+        arithmetic in the same order either way, so K vehicles integrated as arrays end bit for
+        bit where K calls of :meth:`step` do."""
         n = self.dim
         steps = max(1, math.ceil(dt / self.max_substep_s - 1e-9))
         h = dt / steps
-        p = list(state.position)
-        v = list(state.velocity)
         m = self.mass_kg
         kp, kd = self.kp, self.kd
         g = self.gravity_mps2
-        cmd = list(state.command)
         for k in range(steps):
             tau = k * h
             u = [
@@ -241,11 +261,81 @@ class VehicleModel:
             cmd = self._command(u)
             acc = [c / m for c in cmd]
             if n == 3:
-                acc[2] -= g
+                acc[2] = acc[2] - g
             for i in range(n):
-                p[i] += v[i] * h + 0.5 * acc[i] * h * h
-                v[i] += acc[i] * h
-        return VehicleState(position=tuple(p), velocity=tuple(v), command=tuple(cmd))
+                # rebinding, not +=: an array must not be changed under its caller
+                p[i] = p[i] + (v[i] * h + 0.5 * acc[i] * h * h)
+                v[i] = v[i] + acc[i] * h
+        return p, v, cmd
+
+    def step_columns(
+        self,
+        position: Columns,
+        velocity: Columns,
+        command: Columns,
+        setpoint: tuple[Columns, Columns, Columns],
+        dt_s: float,
+    ) -> tuple[Columns, Columns, Columns]:
+        """Advance K vehicles of this model by dt_s (s) at once, each under its own setpoint.
+
+        position, velocity, command: the vehicles' states by coordinate, dim arrays of shape
+            (K,) each: m, m/s, N (ENU).
+        setpoint: (position m, velocity m/s, acceleration feed-forward m/s^2), each dim arrays
+            of shape (K,); raises :class:`SetpointError` naming the field and the vehicle's row
+            if a value is not finite.
+        Returns (position, velocity, command) in the same form: row k is what :meth:`step` of
+        vehicle k returns, bit for bit.  The base loops over :meth:`step`; the PD members
+        integrate as arrays (one numpy expression per coordinate and substep, whatever K).
+        """
+        dt = float(dt_s)
+        if not math.isfinite(dt) or dt <= 0.0:
+            raise SetpointError(f"dt_s: must be a finite number of seconds > 0, got {dt_s!r}")
+        parts = tuple(
+            tuple(np.asarray(c, dtype=float) for c in part)
+            for part in (position, velocity, command)
+        )
+        sp = tuple(tuple(np.asarray(c, dtype=float) for c in part) for part in setpoint)
+        for name, part in zip(_SETPOINT_FIELDS, sp, strict=True):
+            if len(part) != self.dim:
+                raise SetpointError(
+                    f"setpoint.{name}: expected {self.dim} coordinates, got {len(part)}"
+                )
+            for i, col in enumerate(part):
+                bad = np.flatnonzero(~np.isfinite(col))
+                if bad.size:
+                    raise SetpointError(
+                        f"setpoint.{name}[{i}]: must be finite, got {col[bad[0]]} for vehicle "
+                        f"row {int(bad[0])}; drop this setpoint or hold the last one"
+                    )
+        if not self.array_command:
+            return self._step_rows(parts, sp, dt)
+        p, v, cmd = self._integrate_values(
+            list(parts[0]), list(parts[1]), list(parts[2]), sp[0], sp[1], sp[2], dt
+        )
+        return tuple(p), tuple(v), tuple(cmd)
+
+    def _step_rows(
+        self,
+        state: tuple[Columns, Columns, Columns],
+        sp: tuple[Columns, Columns, Columns],
+        dt: float,
+    ) -> tuple[Columns, Columns, Columns]:
+        """:meth:`step_columns` one vehicle at a time through :meth:`step` (any member)."""
+        k_n = len(state[0][0])
+        out = [np.empty((self.dim, k_n)) for _ in range(3)]
+        for k in range(k_n):
+            s = self.step(
+                VehicleState(*(tuple(float(c[k]) for c in part) for part in state)),
+                tuple(tuple(float(c[k]) for c in part) for part in sp),  # type: ignore[arg-type]
+                dt,
+            )
+            for arr, vals in zip(out, (s.position, s.velocity, s.command), strict=True):
+                arr[:, k] = vals
+        return tuple(tuple(arr) for arr in out)  # type: ignore[return-value]
+
+    array_command: bool = False
+    """True for the members whose ``_command`` also takes coordinate arrays: their
+    :meth:`step_columns` integrates K vehicles as arrays (else it loops over :meth:`step`)."""
 
 
 class PointMass2D(VehicleModel):
@@ -271,13 +361,23 @@ class PointMass2D(VehicleModel):
         self.kd = _check_positive(kd, "kd")
         self.max_substep_s = _check_positive(max_substep_s, "max_substep_s")
 
-    def _command(self, u: list[float]) -> list[float]:
+    def _command(self, u: list[Any]) -> list[Any]:
         f = [self.mass_kg * x for x in u]
-        mag = math.hypot(*f)
-        if mag > self.max_force_N:
-            s = self.max_force_N / mag
-            f = [x * s for x in f]
+        if isinstance(f[0], float):
+            mag = math.sqrt(f[0] * f[0] + f[1] * f[1])
+            if mag > self.max_force_N:
+                s = self.max_force_N / mag
+                f = [x * s for x in f]
+            return f
+        # arrays of shape (K,) (step_columns): the same arithmetic, row by row
+        mag = np.sqrt(f[0] * f[0] + f[1] * f[1])
+        over = mag > self.max_force_N
+        if over.any():
+            s = np.where(over, self.max_force_N / np.where(over, mag, 1.0), 1.0)
+            f = [np.where(over, x * s, x) for x in f]
         return f
+
+    array_command = True
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 2)."""
@@ -344,12 +444,14 @@ class Multirotor3D(VehicleModel):
         self.min_command_N = self.min_thrust_N
         self.max_command_N = self.max_thrust_N
 
-    def _command(self, u: list[float]) -> list[float]:
+    def _command(self, u: list[Any]) -> list[Any]:
         m = self.mass_kg
         tx, ty, tz = m * u[0], m * u[1], m * (u[2] + self.gravity_mps2)
+        if not isinstance(tx, float):
+            return self._command_arrays(tx, ty, tz)
         if tz <= 0.0:
             return [0.0, 0.0, self.min_thrust_N] if self.min_thrust_N > 0.0 else [0.0, 0.0, 0.0]
-        h = math.hypot(tx, ty)
+        h = math.sqrt(tx * tx + ty * ty)
         h_max = tz * self._tan_tilt
         if h > h_max:
             s = h_max / h
@@ -362,6 +464,39 @@ class Multirotor3D(VehicleModel):
         else:
             return [tx, ty, tz]
         return [tx * s, ty * s, tz * s]
+
+    def _command_arrays(self, tx: np.ndarray, ty: np.ndarray, tz: np.ndarray) -> list[Any]:
+        """:meth:`_command` for K vehicles: the desired thrust's coordinates, N, shape (K,)
+        each; the same arithmetic as the scalar branch, row by row (np.where picks each row's
+        branch, and a factor of 1.0 leaves a row unchanged)."""
+        up = tz > 0.0
+        h = np.sqrt(tx * tx + ty * ty)
+        h_max = tz * self._tan_tilt
+        tilt = up & (h > h_max)
+        if tilt.any():
+            s = np.where(tilt, h_max / np.where(tilt, h, 1.0), 1.0)
+            tx = np.where(tilt, tx * s, tx)
+            ty = np.where(tilt, ty * s, ty)
+        mag = np.sqrt(tx * tx + ty * ty + tz * tz)
+        high = up & (mag > self.max_thrust_N)
+        low = up & ~high & (mag < self.min_thrust_N)
+        clamp = high | low
+        if clamp.any():
+            safe = np.where(clamp, mag, 1.0)
+            s = np.where(
+                high, self.max_thrust_N / safe, np.where(low, self.min_thrust_N / safe, 1.0)
+            )
+            tx = np.where(clamp, tx * s, tx)
+            ty = np.where(clamp, ty * s, ty)
+            tz = np.where(clamp, tz * s, tz)
+        if not up.all():
+            floor = self.min_thrust_N if self.min_thrust_N > 0.0 else 0.0
+            tx = np.where(up, tx, 0.0)
+            ty = np.where(up, ty, 0.0)
+            tz = np.where(up, tz, floor)
+        return [tx, ty, tz]
+
+    array_command = True
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 3, ENU)."""
@@ -626,6 +761,22 @@ class Px4Multirotor3D(Multirotor3D):
                 p[i] += v[i] * h + 0.5 * a[i] * h * h
                 v[i] += a[i] * h
         return CascadeState(tuple(p), tuple(v), tuple(cmd), tuple(integral))
+
+    def step_columns(
+        self,
+        position: Columns,
+        velocity: Columns,
+        command: Columns,
+        setpoint: tuple[Columns, Columns, Columns],
+        dt_s: float,
+    ) -> tuple[Columns, Columns, Columns]:
+        """Refused: this model's state carries the velocity loop's integral, which columns of
+        position, velocity and command do not hold (fly it one vehicle at a time, as
+        ``fleet vehicle`` does)."""
+        raise VehicleConfigError(
+            "Px4Multirotor3D: step_columns cannot carry the velocity integral; step one vehicle "
+            "at a time (fleet vehicle), or fly many agents with Multirotor3D"
+        )
 
     def __repr__(self) -> str:
         return (

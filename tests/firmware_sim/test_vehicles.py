@@ -321,3 +321,78 @@ def test_px4_gains_checked() -> None:
     with pytest.raises(VehicleConfigError, match=r"gains\.attitude_tau_s"):
         Px4Gains(attitude_tau_s=-1.0)
     assert Px4Gains().as_params()["MPC_XY_VEL_P_ACC"] == 1.8
+
+
+# -- many vehicles at once: step_columns ------------------------------------------------------
+
+
+class _RowByRow(PointMass2D):
+    """A member whose command takes no arrays: its step_columns loops over step."""
+
+    array_command = False
+
+
+ARRAY_MEMBERS = [
+    pytest.param(lambda: PointMass2D(1.2, 15.0), id="PointMass2D"),
+    pytest.param(lambda: Multirotor3D(1.5, 2.0, 30.0), id="Multirotor3D"),
+    pytest.param(lambda: vehicle_model(3, 2.0, min_thrust_N=0.0), id="factory-3d-min0"),
+    pytest.param(lambda: _RowByRow(1.2, 15.0), id="row-by-row"),
+]
+
+
+def _random_fleet(model: VehicleModel, k: int, seed: int):
+    """k states and setpoints, a third of them far off (saturated, tilted, pulled down)."""
+    rng = np.random.default_rng(seed)
+    n = model.dim
+    scale = np.where(np.arange(k) % 3 == 0, 40.0, 0.5)[:, None]
+    pos = rng.normal(size=(k, n))
+    vel = rng.normal(size=(k, n)) * scale
+    sp = [pos + rng.normal(size=(k, n)) * scale, rng.normal(size=(k, n)) * scale]
+    acc = rng.normal(size=(k, n)) * scale
+    if n == 3:
+        acc[::5, 2] = -30.0  # asks for a thrust pointing down: the minimum, straight up
+    cmd = np.array([model.at_rest(p).command for p in pos])
+    return pos, vel, cmd, (sp[0], sp[1], acc)
+
+
+@pytest.mark.parametrize("make", ARRAY_MEMBERS)
+@pytest.mark.parametrize("dt", [0.02, 0.0137, 0.2])
+def test_step_columns_is_step_row_by_row_bit_for_bit(make, dt: float) -> None:
+    model = make()
+    pos, vel, cmd, sp = _random_fleet(model, 60, seed=7)
+    cols = model.step_columns(pos.T, vel.T, cmd.T, tuple(part.T for part in sp), dt)
+    for k in range(len(pos)):
+        one = model.step(
+            VehicleState(tuple(pos[k]), tuple(vel[k]), tuple(cmd[k])),
+            tuple(tuple(part[k]) for part in sp),
+            dt,
+        )
+        assert tuple(float(c[k]) for c in cols[0]) == one.position
+        assert tuple(float(c[k]) for c in cols[1]) == one.velocity
+        assert tuple(float(c[k]) for c in cols[2]) == one.command
+
+
+def test_step_columns_leaves_its_inputs_alone() -> None:
+    model = Multirotor3D(1.5, 2.0, 30.0)
+    pos, vel, cmd, sp = _random_fleet(model, 8, seed=3)
+    before = [a.copy() for a in (pos, vel, cmd)]
+    model.step_columns(tuple(pos.T), tuple(vel.T), tuple(cmd.T), tuple(p.T for p in sp), 0.02)
+    for a, b in zip((pos, vel, cmd), before, strict=True):
+        assert np.array_equal(a, b)
+
+
+@pytest.mark.parametrize("field", [0, 1, 2])
+def test_step_columns_names_the_non_finite_field_and_row(field: int) -> None:
+    model = PointMass2D(1.2, 15.0)
+    pos, vel, cmd, sp = _random_fleet(model, 5, seed=1)
+    sp[field][3, 1] = math.nan
+    names = ("position", "velocity", "acceleration")
+    with pytest.raises(SetpointError, match=rf"setpoint\.{names[field]}\[1\].*row 3"):
+        model.step_columns(pos.T, vel.T, cmd.T, tuple(p.T for p in sp), 0.02)
+
+
+def test_px4_refuses_step_columns() -> None:
+    model = Px4Multirotor3D(1.5, 2.0, 30.0)
+    pos, vel, cmd, sp = _random_fleet(model, 2, seed=1)
+    with pytest.raises(VehicleConfigError, match="integral"):
+        model.step_columns(pos.T, vel.T, cmd.T, tuple(p.T for p in sp), 0.02)
