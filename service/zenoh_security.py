@@ -57,14 +57,25 @@ ZENOH_DIR = "zenoh"
 CA_KEY_FILE = "ca.key"
 """The CA's private key (mode 0600); whoever holds it can enroll anything."""
 ROUTER_CERT_FILE = "router.pem"
-"""The router's certificate (SANs: localhost, 127.0.0.1, ::1 and the listen hosts)."""
+"""A router's listening certificate (server auth; SANs: localhost, 127.0.0.1, ::1 and the
+listen hosts): the hub's in ``<data dir>/zenoh/``, a site router's in its credentials directory
+(what ``fleet enroll router NAME --listen ...`` writes and ``fleet router --zenoh-credentials``
+reads)."""
 ROUTER_KEY_FILE = "router.key"
-"""The router's private key (mode 0600)."""
+"""Its private key (mode 0600), next to it."""
 ROSTER_FILE = "enrolled.json"
-"""The enrolled identities, ``{"identities": [{"name", "role", "agents", "issued_unix_s"}]}``;
-the ACL is built from it."""
+"""The enrolled identities, ``{"identities": [{"name", "role", "agents", "issued_unix_s"}]}``
+(:func:`read_roster`); the ACL is built from it.  The hub keeps it in ``<data dir>/zenoh/``; a
+site router's credentials directory holds a copy as of its enrollment."""
 CREDENTIALS_DIR = "credentials"
 """Where ``fleet enroll`` writes an identity's credentials directory unless told otherwise."""
+ROUTER_NAME = "fleet-router"
+"""The common name of every fleet router's listening certificate (the server's hosted router, a
+hub ``fleet router``, a site router): what a router connecting to another is told, and what a
+site router's ACL gives the router role."""
+WILDCARD_HOSTS = ("0.0.0.0", "::")
+"""Listen hosts that mean every address: no client connects to them, so no certificate names
+them."""
 
 ROLES = ("server", "router", "agent", "checker")
 """The roles an identity can have."""
@@ -134,6 +145,46 @@ class Identity:
 def agent_identity_name(agent_id: str) -> str:
     """The default identity of one agent: ``agent-<agent_id>``."""
     return f"agent-{wire.check_name(agent_id, 'agent_id')}"
+
+
+def read_roster(path: Path, *, field: str | None = None) -> list[Identity]:
+    """The identities of a roster file (:data:`ROSTER_FILE`'s format), in the file's order.
+
+    path: the file (the hub's ``<data dir>/zenoh/enrolled.json``, or a site router's copy).
+    field: how an error names the file (default: path as given).
+    Raises :class:`SecurityError` naming the file when it is missing, not JSON, or holds an
+    entry that is not a valid :class:`Identity`.
+    """
+    try:
+        data = json.loads(Path(path).read_text())
+        return [
+            Identity(
+                name=str(e["name"]),
+                role=str(e["role"]),
+                agents=tuple(str(a) for a in e.get("agents", ())),
+                issued_unix_s=float(e.get("issued_unix_s", 0.0)),
+            )
+            for e in data["identities"]
+        ]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise SecurityError(
+            Reason(
+                field or str(path),
+                "the roster of enrolled identities cannot be read",
+                "restore it from a backup, or delete it and enroll every identity again",
+            )
+        ) from None
+
+
+def certificate_names(path: Path) -> set[str]:
+    """The subject alternative names of a PEM certificate file: DNS names and IP addresses, as
+    text (empty when it has none)."""
+    cert = x509.load_pem_x509_certificate(Path(path).read_bytes())
+    try:
+        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    except x509.ExtensionNotFound:
+        return set()
+    return {str(getattr(n, "value", n)) for n in sans}
 
 
 # -- the ACL ------------------------------------------------------------------------------------
@@ -335,7 +386,7 @@ def _san_entries(hosts: Iterable[str]) -> list[x509.GeneralName]:
     names: list[x509.GeneralName] = []
     seen: set[str] = set()
     for h in ["localhost", "127.0.0.1", "::1", *hosts]:
-        if not h or h in seen or h in ("0.0.0.0", "::"):
+        if not h or h in seen or h in WILDCARD_HOSTS:
             continue
         seen.add(h)
         try:
@@ -461,42 +512,81 @@ class FleetPki:
         hosts = [endpoint_host(e) for e in listen]
         if cert_path.exists() and key_path.exists():
             cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
-            have = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-            names = {str(getattr(n, "value", n)) for n in have}
+            names = certificate_names(cert_path)
             fresh = cert.not_valid_after_utc > self._time() + datetime.timedelta(days=30)
-            if fresh and all(h in names or h in ("0.0.0.0", "::") for h in hosts):
+            if fresh and all(h in names or h in WILDCARD_HOSTS for h in hosts):
                 return cert_path, key_path
-        cert_pem, key_pem = self._issue("fleet-router", _san_entries(hosts), server=True)
+        cert_pem, key_pem = self.issue_router_certificate(listen)
         _write_private(key_path, key_pem)
         _write_public(cert_path, cert_pem)
         return cert_path, key_path
 
-    # -- identities ---------------------------------------------------------------------------
+    def issue_router_certificate(self, listen: Sequence[str] = ()) -> tuple[bytes, bytes]:
+        """A new router listening certificate under the fleet CA (made on first use), as (PEM
+        certificate, PEM PKCS#8 private key); nothing is written.
 
-    def roster(self) -> list[Identity]:
-        """The enrolled identities (none before the first enrollment)."""
-        path = self.directory / ROSTER_FILE
-        if not path.exists():
-            return []
-        try:
-            data = json.loads(path.read_text())
-            return [
-                Identity(
-                    name=str(e["name"]),
-                    role=str(e["role"]),
-                    agents=tuple(str(a) for a in e.get("agents", ())),
-                    issued_unix_s=float(e.get("issued_unix_s", 0.0)),
+        Common name :data:`ROUTER_NAME`, server auth, EC P-256, valid :data:`CERT_VALID_DAYS`
+        days; subject alternative names localhost, 127.0.0.1, ::1 and the hosts of listen
+        (``tls/HOST:PORT`` endpoints; a wildcard host, :data:`WILDCARD_HOSTS`, is skipped).
+        """
+        hosts = [endpoint_host(e) for e in listen]
+        return self._issue(ROUTER_NAME, _san_entries(hosts), server=True)
+
+    def write_site_router_credentials(
+        self, out_dir: Path, listen: Sequence[str]
+    ) -> tuple[Path, Path, Path]:
+        """Complete an enrolled router identity's credentials directory for a site router
+        (``fleet router --zenoh-credentials``): its listening certificate
+        (:meth:`issue_router_certificate`, :data:`ROUTER_CERT_FILE`), its key
+        (:data:`ROUTER_KEY_FILE`, mode 0600) and a copy of the roster as it is now
+        (:data:`ROSTER_FILE`, the site router's ACL). Returns those three paths.
+
+        out_dir: the router identity's credentials directory (:meth:`enroll`'s result).
+        listen: the ``tls/HOST:PORT`` endpoints the site router will listen on; at least one
+            must name a host clients connect to (not a wildcard).
+        Raises :class:`SecurityError` naming ``listen`` when it names no such host, or the
+        roster when nothing is enrolled yet (enroll the router identity first).
+        """
+        hosts = [endpoint_host(e) for e in listen]
+        if all(h in WILDCARD_HOSTS for h in hosts):
+            raise SecurityError(
+                Reason(
+                    "listen",
+                    f"{list(listen)} names no host a client can check the router against",
+                    "add the address the clients connect to, e.g. tls/10.0.2.1:7447",
                 )
-                for e in data["identities"]
-            ]
-        except (OSError, ValueError, KeyError, TypeError):
+            )
+        roster = self.directory / ROSTER_FILE
+        if not roster.is_file():
             raise SecurityError(
                 Reason(
                     str(Path(ZENOH_DIR) / ROSTER_FILE),
-                    "the roster of enrolled identities cannot be read",
-                    "restore it from a backup, or delete it and enroll every identity again",
+                    "nothing is enrolled yet, so there is no roster to copy",
+                    "enroll the router identity first (fleet enroll router NAME --listen "
+                    "tls/HOST:PORT does both)",
                 )
-            ) from None
+            )
+        out = Path(out_dir)
+        cert_pem, key_pem = self.issue_router_certificate(listen)
+        cert_path, key_path, roster_copy = (
+            out / ROUTER_CERT_FILE,
+            out / ROUTER_KEY_FILE,
+            out / ROSTER_FILE,
+        )
+        _write_private(key_path, key_pem)
+        _write_public(cert_path, cert_pem)
+        _write_public(roster_copy, roster.read_bytes())
+        return cert_path, key_path, roster_copy
+
+    # -- identities ---------------------------------------------------------------------------
+
+    def roster(self) -> list[Identity]:
+        """The enrolled identities (none before the first enrollment); raises
+        :class:`SecurityError` naming the roster file when it cannot be read."""
+        path = self.directory / ROSTER_FILE
+        if not path.exists():
+            return []
+        return read_roster(path, field=str(Path(ZENOH_DIR) / ROSTER_FILE))
 
     def enroll(
         self, identity: Identity, out_dir: Path | None = None, *, fleet: str | None = None

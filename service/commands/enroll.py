@@ -16,10 +16,6 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
-
-if TYPE_CHECKING:  # fleet enroll --help does not import the PKI
-    from service.zenoh_security import FleetPki
 
 _EPILOG = """\
 examples:
@@ -123,54 +119,20 @@ def _identities(args: argparse.Namespace) -> list:
     return [Identity(agent_identity_name(a), "agent", (a,)) for a in dict.fromkeys(ids)]
 
 
-SITE_ROUTER_CERT_FILE = "router.pem"
-"""A site router's listening certificate in its credentials directory (what ``fleet router
---zenoh-credentials`` reads)."""
-SITE_ROUTER_KEY_FILE = "router.key"
-"""Its private key (mode 0600)."""
-SITE_ROSTER_FILE = "enrolled.json"
-"""The copy of the roster in a site router's credentials directory (its ACL's identities)."""
-ROUTER_LISTEN_NAME = "fleet-router"
-"""The common name of every fleet router's listening certificate (what a router connecting to
-it is told; a site router's ACL gives that name the router role)."""
-
-
 def _check_site_listen(listen: list[str]) -> list[str]:
     """The hosts of a site router's ``--listen`` endpoints; raises ValueError naming the flag
     and the fix for a plain endpoint or only wildcard hosts."""
     from firmware_sim.zenoh_tls import check_tls_endpoints, endpoint_host
+    from service.zenoh_security import WILDCARD_HOSTS
 
     check_tls_endpoints(listen, "--listen")
     hosts = [endpoint_host(e) for e in listen]
-    if all(h in ("0.0.0.0", "::") for h in hosts):
+    if all(h in WILDCARD_HOSTS for h in hosts):
         raise ValueError(
             f"--listen: {listen} names no host a client can check the router against; add the "
             "address the clients connect to, e.g. --listen tls/10.0.2.1:7447"
         )
     return hosts
-
-
-def _write_site_router_files(pki: FleetPki, out: Path, listen: list[str]) -> None:
-    """Write a site router's listening certificate (server auth, under the fleet CA, naming
-    localhost, 127.0.0.1, ::1 and the hosts of listen) and a copy of the roster into out.
-
-    listen: ``tls/HOST:PORT`` endpoints (a wildcard host is skipped: name the address the
-    clients connect to).
-    """
-    from service.zenoh_security import (
-        ROSTER_FILE,
-        _san_entries,
-        _write_private,
-        _write_public,
-    )
-
-    hosts = _check_site_listen(listen)
-    # (the PKI's issuer: the same CA, key type and validity as every fleet certificate)
-    cert_pem, key_pem = pki._issue(ROUTER_LISTEN_NAME, _san_entries(hosts), server=True)
-    _write_private(out / SITE_ROUTER_KEY_FILE, key_pem)
-    _write_public(out / SITE_ROUTER_CERT_FILE, cert_pem)
-    roster = pki.directory / ROSTER_FILE
-    _write_public(out / SITE_ROSTER_FILE, roster.read_bytes())
 
 
 def cmd_enroll(args: argparse.Namespace) -> int:
@@ -206,7 +168,8 @@ def cmd_enroll(args: argparse.Namespace) -> int:
         outs = pki.enroll_many([(ident, args.out) for ident in identities], fleet=fleet)
         for ident, out in zip(identities, outs, strict=True):
             if args.listen:
-                _write_site_router_files(pki, out, list(args.listen))
+                # its listening certificate (naming the --listen hosts) and the roster's copy
+                pki.write_site_router_credentials(out, list(args.listen))
             print(f"{ident.name}\t{out}")
     except (SecurityError, ValueError, OSError) as exc:
         print(f"fleet enroll: {exc}", file=sys.stderr)

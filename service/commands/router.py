@@ -9,11 +9,13 @@ server's own: ``fleet enroll server``).  ``--insecure-zenoh`` hosts a plain loop
 one (the server's hosted router or a hub ``fleet router``): it connects to it (``--connect``,
 repeatable) over mutual TLS as the router identity ``fleet enroll router NAME --listen
 tls/HOST:PORT`` issued on the hub, and listens for its own site's clients with the listening
-certificate that enrollment wrote into DIR (:data:`ROUTER_CERT_FILE`, whose names are the
-``--listen`` hosts).  It holds no CA key: its ACL is built from the roster copied into DIR
-(:data:`ROSTER_FILE`, as of the enrollment) plus :data:`UPSTREAM_ROUTER_NAME`, the common name
-of every fleet router's listening certificate, so that the router it connects to has the
-server's rights on this one, as this one has on it (role router).  See docs/deployment.md.
+certificate that enrollment wrote into DIR (:data:`service.zenoh_security.ROUTER_CERT_FILE`,
+whose names are the ``--listen`` hosts).  It holds no CA key: its ACL is built from the roster
+copied into DIR (:data:`service.zenoh_security.ROSTER_FILE`, as of the enrollment, read by
+:func:`service.zenoh_security.read_roster`) plus :data:`service.zenoh_security.ROUTER_NAME`,
+the common name of every fleet router's listening certificate, so that the router it connects
+to has the server's rights on this one, as this one has on it (role router).  See
+docs/deployment.md.
 
 Exit status: 0 when stopped (SIGTERM, Ctrl-C), 2 when the router could not listen or its
 credentials do not fit.
@@ -25,21 +27,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import Any
 
 from service.commands import common
-
-ROUTER_CERT_FILE = "router.pem"
-"""A site router's listening certificate in its credentials directory (server auth, named for
-its ``--listen`` hosts), as ``fleet enroll router NAME --listen ...`` writes it."""
-ROUTER_KEY_FILE = "router.key"
-"""Its private key (mode 0600)."""
-ROSTER_FILE = "enrolled.json"
-"""The hub's roster of enrolled identities, copied into a site router's credentials directory
-by ``fleet enroll router NAME --listen ...`` (the site router's ACL is built from it)."""
-UPSTREAM_ROUTER_NAME = "fleet-router"
-"""The common name of a fleet router's listening certificate (the server's hosted router, a hub
-``fleet router``, a site router): what a site router sees of the router it connects to."""
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -97,48 +86,13 @@ class RouterCredentialsError(ValueError):
     """A site router's credentials directory does not fit; the message names it and the fix."""
 
 
-def _read_roster(path: Path) -> list[Any]:
-    """The identities of a roster file (``{"identities": [...]}``, as the hub keeps it)."""
-    from service.zenoh_security import Identity, SecurityError
-
-    try:
-        data = json.loads(path.read_text())
-        return [
-            Identity(
-                name=str(e["name"]),
-                role=str(e["role"]),
-                agents=tuple(str(a) for a in e.get("agents", ())),
-                issued_unix_s=float(e.get("issued_unix_s", 0.0)),
-            )
-            for e in data["identities"]
-        ]
-    except (OSError, ValueError, KeyError, TypeError, SecurityError):
-        raise RouterCredentialsError(
-            f"--zenoh-credentials: {path.name} in {str(path.parent)!r} is missing or cannot be "
-            f"read; copy the hub's <data dir>/zenoh/{ROSTER_FILE} there, or enroll this router "
-            "again on the hub (fleet enroll router NAME --listen tls/HOST:PORT)"
-        ) from None
-
-
-def _certificate_names(path: Path) -> set[str]:
-    """The subject alternative names (DNS names and IP addresses, as text) of a PEM cert."""
-    from cryptography import x509
-
-    cert = x509.load_pem_x509_certificate(path.read_bytes())
-    try:
-        sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    except x509.ExtensionNotFound:
-        return set()
-    return {str(getattr(n, "value", n)) for n in sans}
-
-
 def site_router_entries(
     credentials_dir: Path, fleet: str, listen: list[str], connect: list[str]
 ) -> tuple[dict[str, str], str, int]:
     """The Zenoh config entries (key -> JSON5 value) of a site router: mutual TLS under the
     fleet CA of credentials_dir (listening with its router certificate, connecting with its
     router identity), the connect endpoints and the ACL of the roster copied there plus the
-    upstream router (:data:`UPSTREAM_ROUTER_NAME`, role router).
+    upstream router (:data:`service.zenoh_security.ROUTER_NAME`, role router).
 
     Returns (entries, the router identity's name, how many identities the ACL holds).
     Raises :class:`RouterCredentialsError` (or the credentials' ``CredentialsError``) naming
@@ -146,7 +100,18 @@ def site_router_entries(
     a router, with the fix.
     """
     from firmware_sim.zenoh_tls import ZenohCredentials, endpoint_host
-    from service.zenoh_security import Identity, build_acl
+    from service.zenoh_security import (
+        ROSTER_FILE,
+        ROUTER_CERT_FILE,
+        ROUTER_KEY_FILE,
+        ROUTER_NAME,
+        WILDCARD_HOSTS,
+        Identity,
+        SecurityError,
+        build_acl,
+        certificate_names,
+        read_roster,
+    )
 
     creds = ZenohCredentials.from_dir(credentials_dir)
     about = creds.identity()
@@ -165,11 +130,11 @@ def site_router_entries(
             f"{ROUTER_KEY_FILE}) in {str(d)!r}; enroll the router with the endpoints it listens "
             f"on: fleet enroll router {name} --listen tls/HOST:PORT"
         )
-    names = _certificate_names(cert)
+    names = certificate_names(cert)
     missing = [
         e
         for e in listen
-        if endpoint_host(e) not in names and endpoint_host(e) not in ("0.0.0.0", "::")
+        if endpoint_host(e) not in names and endpoint_host(e) not in WILDCARD_HOSTS
     ]
     if missing:
         raise RouterCredentialsError(
@@ -178,8 +143,16 @@ def site_router_entries(
             f"these endpoints: fleet enroll router {name} "
             + " ".join(f"--listen {e}" for e in listen)
         )
-    roster = [i for i in _read_roster(d / ROSTER_FILE) if i.name != UPSTREAM_ROUTER_NAME]
-    roster.append(Identity(UPSTREAM_ROUTER_NAME, "router"))
+    try:
+        copied = read_roster(d / ROSTER_FILE)
+    except SecurityError:
+        raise RouterCredentialsError(
+            f"--zenoh-credentials: {ROSTER_FILE} in {str(d)!r} is missing or cannot be read; "
+            f"copy the hub's <data dir>/zenoh/{ROSTER_FILE} there, or enroll this router "
+            "again on the hub (fleet enroll router NAME --listen tls/HOST:PORT)"
+        ) from None
+    roster = [i for i in copied if i.name != ROUTER_NAME]
+    roster.append(Identity(ROUTER_NAME, "router"))
     tls = {
         "root_ca_certificate": str(creds.ca_certificate),
         "listen_certificate": str(cert),

@@ -20,11 +20,17 @@ from firmware_sim.zenoh_tls import CredentialsError, ZenohCredentials
 from service.distribution import DistributionError, DistributionSettings, Distributor
 from service.pipeline import safe_plan_document
 from service.zenoh_security import (
+    ROSTER_FILE,
+    ROUTER_CERT_FILE,
+    ROUTER_KEY_FILE,
+    ROUTER_NAME,
     FleetPki,
     Identity,
     SecurityError,
     agent_identity_name,
     build_acl,
+    certificate_names,
+    read_roster,
 )
 from tests.helpers import free_port, wait_for
 
@@ -229,6 +235,81 @@ def test_a_bad_identity_names_its_field(name, role, agents, field) -> None:
     with pytest.raises(SecurityError) as e:
         Identity(name, role, agents)
     assert e.value.reasons[0].field == field
+
+
+def test_read_roster_reads_what_enrollment_wrote_and_names_a_file_it_cannot_read(
+    tmp_path,
+) -> None:
+    pki = FleetPki(tmp_path)
+    assert pki.roster() == []  # nothing enrolled yet: no file, no error
+    missing = tmp_path / "site" / ROSTER_FILE
+    with pytest.raises(SecurityError) as e:
+        read_roster(missing)
+    assert e.value.reasons[0].field == str(missing)
+    pki.enroll_many(
+        [(Identity("agent-a01", "agent", ("a01",)), None), (Identity("checker", "checker"), None)]
+    )
+    hub = pki.directory / ROSTER_FILE
+    got = read_roster(hub)
+    assert [(i.name, i.role, i.agents) for i in got] == [
+        ("agent-a01", "agent", ("a01",)),
+        ("checker", "checker", ()),
+    ]
+    assert got == pki.roster() and all(i.issued_unix_s > 0 for i in got)
+    # an entry that is no valid identity, then a file that is no JSON: named, with the fix
+    hub.write_text(json.dumps({"identities": [{"name": "x", "role": "pilot"}]}))
+    with pytest.raises(SecurityError) as e:
+        pki.roster()
+    assert e.value.reasons[0].field == f"zenoh/{ROSTER_FILE}"
+    assert "enroll every identity again" in str(e.value)
+    hub.write_text("{not json")
+    with pytest.raises(SecurityError, match="cannot be read") as e:
+        read_roster(hub, field="the hub's roster")
+    assert e.value.reasons[0].field == "the hub's roster"
+
+
+def test_a_site_routers_credentials_hold_a_listening_certificate_and_the_rosters_copy(
+    tmp_path,
+) -> None:
+    from cryptography import x509
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+
+    pki = FleetPki(tmp_path)
+    out = tmp_path / "out"
+    out.mkdir()
+    with pytest.raises(SecurityError) as e:  # nothing enrolled: no roster to copy
+        pki.write_site_router_credentials(out, ["tls/10.0.2.1:7447"])
+    assert e.value.reasons[0].field == f"zenoh/{ROSTER_FILE}"
+    site = pki.enroll(Identity("site2", "router"))
+    with pytest.raises(SecurityError) as e:  # only a wildcard: no name a client can check
+        pki.write_site_router_credentials(site, ["tls/0.0.0.0:7447"])
+    assert e.value.reasons[0].field == "listen" and "e.g. tls/" in str(e.value)
+    assert not (site / ROUTER_CERT_FILE).exists()
+    cert_path, key_path, roster = pki.write_site_router_credentials(
+        site, ["tls/0.0.0.0:7447", "tls/10.0.2.1:7447", "tls/site2.example:7447"]
+    )
+    assert (cert_path, key_path, roster) == (
+        site / ROUTER_CERT_FILE,
+        site / ROUTER_KEY_FILE,
+        site / ROSTER_FILE,
+    )
+    assert certificate_names(cert_path) == {
+        "localhost", "127.0.0.1", "::1", "10.0.2.1", "site2.example",
+    }  # fmt: skip
+    cert = x509.load_pem_x509_certificate(cert_path.read_bytes())
+    assert cert.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == ROUTER_NAME
+    usage = cert.extensions.get_extension_for_class(x509.ExtendedKeyUsage).value
+    assert list(usage) == [ExtendedKeyUsageOID.SERVER_AUTH]
+    ca = x509.load_pem_x509_certificate((pki.directory / "ca.pem").read_bytes())
+    cert.verify_directly_issued_by(ca)
+    assert stat.S_IMODE(key_path.stat().st_mode) == 0o600
+    assert roster.read_bytes() == (pki.directory / ROSTER_FILE).read_bytes()
+    assert [i.name for i in read_roster(roster)] == ["site2"]
+    # the hub's own router certificate comes from the same issuer, named for its listen hosts
+    hub_cert, _ = pki.ensure_router_certificate(["tls/192.0.2.7:7447"])
+    assert "192.0.2.7" in certificate_names(hub_cert)
+    hub = x509.load_pem_x509_certificate(hub_cert.read_bytes())
+    assert hub.subject.get_attributes_for_oid(NameOID.COMMON_NAME)[0].value == ROUTER_NAME
 
 
 def _batch(agent_ids: tuple[str, ...], identity: str) -> bytes:
