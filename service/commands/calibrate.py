@@ -225,8 +225,7 @@ def fly_level(
         finally:
             recorder.close()
         assert run.start_time_unix_s is not None
-        with recorder._lock:
-            payloads = list(recorder.lines)
+        payloads = recorder.snapshot()
     finally:
         run.stop()
     samples = []

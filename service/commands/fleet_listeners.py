@@ -160,10 +160,16 @@ class TelemetryRecorder(FleetListener):
             # one JSON line per sample, whether it came alone or in a batch
             self.lines.append(wire.build_telemetry(msg) if payload is None else payload)
 
-    def write(self, path: Path) -> int:
-        """Write the kept samples as JSON lines; returns how many."""
+    def snapshot(self) -> list[bytes]:
+        """A copy, taken under the lock, of the samples kept so far: one telemetry message
+        (:func:`firmware_sim.wire.build_telemetry`'s JSON, no newline) per sample, in arrival
+        order; the recorder keeps recording into its own list."""
         with self._lock:
-            lines = list(self.lines)
+            return list(self.lines)
+
+    def write(self, path: Path) -> int:
+        """Write the kept samples (:meth:`snapshot`) as JSON lines; returns how many."""
+        lines = self.snapshot()
         path.write_bytes(b"\n".join(lines) + (b"\n" if lines else b""))
         return len(lines)
 
