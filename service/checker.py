@@ -1086,22 +1086,29 @@ class TelemetryChecker:
         lag = rx - t
         n = slots.size
         ahead = lag < -self.clock_ahead_s
-        active = np.zeros(n, dtype=bool)
         fastest = np.full(n, math.nan)
         rising = np.zeros(n, dtype=bool)
         opened = tab.opened("clock")
         single, multi = _runs(slots)
         if single.size:
             s = slots[single]
-            tab.lags[s, tab.nlags[s] % w] = lag[single]
-            tab.nlags[s] += 1
-            full = tab.nlags[s] >= w
-            fast = tab.lags[s].min(axis=1)
-            steady = tab.lags[s].max(axis=1) - fast <= self.clock_latency_s
-            act = ahead[single] | (full & (fast > self.clock_latency_s) & steady)
+            count = tab.nlags[s]
+            tab.lags[s, count % w] = lag[single]
+            count += 1
+            tab.nlags[s] = count
+            act = ahead[single]
+            # behind needs the window's fastest lag above the bound, and the sample's own lag is
+            # in the window: only samples that arrived later than the bound (or NaN) and whose
+            # window is full can be behind; the window's min and max are read for those only
+            maybe = np.flatnonzero(~(lag[single] <= self.clock_latency_s) & (count >= w))
+            if maybe.size:
+                ring = tab.lags[s[maybe]]
+                fast = ring.min(axis=1)
+                steady = ring.max(axis=1) - fast <= self.clock_latency_s
+                act[maybe] |= (fast > self.clock_latency_s) & steady
+                fastest[single[maybe]] = fast
             rising[single] = act & ~opened[s]
             opened[s] = act
-            active[single], fastest[single] = act, fast
         for i in multi.tolist():
             k = int(slots[i])
             tab.lags[k, tab.nlags[k] % w] = lag[i]
@@ -1111,7 +1118,7 @@ class TelemetryChecker:
             act = bool(ahead[i]) or (tab.nlags[k] >= w and fast > self.clock_latency_s and steady)
             rising[i] = act and not opened[k]
             opened[k] = act
-            active[i], fastest[i] = act, fast
+            fastest[i] = fast
         for i in np.flatnonzero(rising).tolist():
             aid = tab.ids[int(slots[i])]
             if ahead[i]:
