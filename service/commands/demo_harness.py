@@ -78,6 +78,11 @@ class DemoRun:
         CA, the ACL of the identities enrolled before the server starts (each agent's own, one
         per process group, a checker, and the server's for an external router); False:
         ``--insecure-zenoh`` (plain TCP on loopback).
+    command_prefix: per ``fleet`` subcommand (``serve``, ``router``, ``agent``...), the words
+        its processes' command lines start with (:meth:`fleet_command`), e.g. ``("ip",
+        "netns", "exec", "NAME")`` to run the server in a network namespace; default none.  The
+        prefix must exec the command (as ``ip netns exec``, ``env`` or ``nice`` do), so that
+        the process :meth:`stop` signals is the command itself.
     """
 
     scenario: dict[str, Any]
@@ -89,6 +94,7 @@ class DemoRun:
     rate_hz: float = 50.0
     quiet: bool = True
     agent_args: tuple[str, ...] = ()
+    command_prefix: dict[str, tuple[str, ...]] = field(default_factory=dict)
     http_port: int = field(default_factory=free_port)
     zenoh_port: int = field(default_factory=free_port)
     token: str = field(default_factory=lambda: os.urandom(24).hex())
@@ -98,6 +104,23 @@ class DemoRun:
     mission_id: str | None = None
     plan: PlanDocument | None = None
     start_time_unix_s: float | None = None
+
+    def __post_init__(self) -> None:
+        from service.cli import COMMANDS
+
+        known = {c for cmds in COMMANDS.values() for c in cmds}
+        unknown = sorted(set(self.command_prefix) - known)
+        if unknown:
+            raise DemoError(
+                f"command_prefix: {unknown} not fleet subcommands; key a prefix by one of "
+                f"{sorted(known)}"
+            )
+
+    def fleet_command(self, command: str, *args: str) -> list[str]:
+        """The command line of one ``fleet`` subcommand (command, e.g. ``agent``, then its
+        args) run by this interpreter, after :attr:`command_prefix` [command] if there is one.
+        Every process the run starts is started from it."""
+        return [*self.command_prefix.get(command, ()), *_fleet_cmd(command, *args)]
 
     @property
     def endpoint(self) -> str:
@@ -204,7 +227,7 @@ class DemoRun:
         """Start (or restart) ``fleet router`` on the fleet's endpoint."""
         self.enroll()
         self.router = subprocess.Popen(
-            _fleet_cmd(
+            self.fleet_command(
                 "router",
                 "--listen",
                 self.endpoint,
@@ -234,7 +257,7 @@ class DemoRun:
         else:
             identity = []
         self.server = subprocess.Popen(
-            _fleet_cmd(
+            self.fleet_command(
                 "serve",
                 "--host",
                 "127.0.0.1",
@@ -324,7 +347,7 @@ class DemoRun:
         procs = []
         for k in range(0, len(idx), self.per_process):
             group = idx[k : k + self.per_process]
-            cmd = _fleet_cmd(
+            cmd = self.fleet_command(
                 "agent",
                 "--indices",
                 ",".join(str(i) for i in group),

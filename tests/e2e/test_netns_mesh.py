@@ -25,7 +25,8 @@ no netem): 10 ms each way flies clean, 30 ms puts every agent beyond its clock b
 guarded start refuses.
 
 Runs as root (CI); elsewhere it skips, saying why.  Every process is stopped and every namespace
-(and with it its veth ends) deleted, even on failure.  About 30 s each.
+(and with it its veth ends) deleted, even on failure.  About 30 s each.  The processes go into
+the namespaces through the harness's ``command_prefix``, which the last test checks without root.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ from typing import Any
 import pytest
 
 from service.cli import main
-from service.commands.demo_harness import DemoError, DemoHttpError, DemoRun, _fleet_cmd
+from service.commands.demo_harness import DemoError, DemoHttpError, DemoRun
 from service.commands.fleet_listeners import AliveWatch
 
 pytestmark = pytest.mark.slow
@@ -125,9 +126,20 @@ class Netns:
         _ip("route", "add", "default", "via", R2, ns=self.ag)
         _ip("route", "add", f"{NET}.2.0/24", "via", R2_UP, ns=self.srv)
 
+    def prefix(self, ns: str) -> tuple[str, ...]:
+        """The words that run a command inside namespace ns (``ip netns exec`` execs it: the
+        pid is the command's)."""
+        return ("ip", "netns", "exec", ns)
+
     def exec(self, ns: str, cmd: list[str]) -> list[str]:
-        """cmd run inside namespace ns (``ip netns exec`` execs it: the pid is the command's)."""
-        return ["ip", "netns", "exec", ns, *cmd]
+        """cmd run inside namespace ns."""
+        return [*self.prefix(ns), *cmd]
+
+    def prefixes(self) -> dict[str, tuple[str, ...]]:
+        """A :class:`DemoRun`'s ``command_prefix``: the server in srv, the site router in r2,
+        the agents in ag."""
+        return {"serve": self.prefix(self.srv), "router": self.prefix(self.r2),
+                "agent": self.prefix(self.ag)}  # fmt: skip
 
     def set_agents_link(self, up: bool) -> None:
         """The agents' namespace's only link up or down (the partition)."""
@@ -204,7 +216,8 @@ def relay_main(listen_host: str, listen_port: int, to_port: int, delay_s: float)
 
 
 class NetnsRun(DemoRun):
-    """A :class:`DemoRun` whose server, site router and agents run in the namespaces."""
+    """A :class:`DemoRun` whose server, site router and agents run in the namespaces (its
+    ``command_prefix``: :meth:`Netns.prefixes`)."""
 
     net: Netns
     site: subprocess.Popen | None = None
@@ -226,13 +239,13 @@ class NetnsRun(DemoRun):
         )  # fmt: skip
         if rc != 0:
             raise DemoError("fleet enroll router site2 failed")
-        cmd = _fleet_cmd(
+        cmd = self.fleet_command(
             "serve", "--host", SRV_MGMT, "--port", str(self.http_port),
             "--data-dir", str(self.data_dir), "--token", self.token, "--log-level", "warning",
             "--zenoh-listen", f"tls/{SRV}:{PORT}", "--zenoh-listen", f"tls/{SRV_MGMT}:{PORT}",
             "--fleet", self.fleet,
         )  # fmt: skip
-        self.server = subprocess.Popen(self.net.exec(self.net.srv, cmd), stdout=subprocess.DEVNULL)
+        self.server = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         deadline = time.monotonic() + 30.0
         while time.monotonic() < deadline:
             if self.server.poll() is not None:
@@ -245,12 +258,12 @@ class NetnsRun(DemoRun):
         raise DemoError(f"fleet serve did not answer on {self.url} within 30 s")
 
     def start_site_router(self) -> None:
-        cmd = _fleet_cmd(
+        cmd = self.fleet_command(
             "router", "--listen", f"tls/{R2}:{PORT}", "--connect", self.upstream,
             "--zenoh-credentials", str(self.site_credentials()), "--fleet", self.fleet,
             "--log-level", "warning",
         )  # fmt: skip
-        self.site = subprocess.Popen(self.net.exec(self.net.r2, cmd), stdout=subprocess.DEVNULL)
+        self.site = subprocess.Popen(cmd, stdout=subprocess.DEVNULL)
         # listening for its site, and meshed with the first router
         deadline = time.monotonic() + 20.0
         while time.monotonic() < deadline:
@@ -267,7 +280,7 @@ class NetnsRun(DemoRun):
         idx = list(range(self.n_agents()))
         for k in range(0, len(idx), self.per_process):
             group = idx[k : k + self.per_process]
-            cmd = _fleet_cmd(
+            cmd = self.fleet_command(
                 "agent", "--indices", ",".join(str(i) for i in group),
                 "--plan", str(self.data_dir / "demo-plan.json"),
                 "--router", f"tls/{R2}:{PORT}", "--router", f"tls/{SRV}:{PORT}",
@@ -275,7 +288,7 @@ class NetnsRun(DemoRun):
                 "--rate", str(self.rate_hz), "--log-level", "warning",
                 "--connect-timeout-s", "20", *self.zenoh_args([f"a{i:02d}" for i in group]),
             )  # fmt: skip
-            self.agents.append(subprocess.Popen(self.net.exec(self.net.ag, cmd)))
+            self.agents.append(subprocess.Popen(cmd))
         return self.agents
 
     def stop(self) -> None:
@@ -314,7 +327,8 @@ def _sleep_until(t_unix_s: float) -> None:
 def test_a_fleet_across_three_namespaces_flies_through_a_partition_and_a_dead_site_router(
     netns: Netns, tmp_path: Path
 ) -> None:
-    run = NetnsRun(_scenario(), tmp_path / "data", fleet="mesh", per_process=4)
+    run = NetnsRun(_scenario(), tmp_path / "data", fleet="mesh", per_process=4,
+                   command_prefix=netns.prefixes())  # fmt: skip
     run.net = netns
     watch: AliveWatch | None = None
     alive: list[tuple[float, int]] = []  # (mission time s, agents alive) as the watcher saw
@@ -469,7 +483,8 @@ def test_a_site_behind_a_delayed_mesh_link_flies_only_within_the_clock_bound(
     ms it is beyond the 20 ms bound, every agent is ``unsynced`` and the guarded start refuses,
     naming each."""
     run = NetnsRun(json.loads((ROOT / "examples" / "paper_case_study.json").read_text()),
-                   tmp_path / "data", fleet="delay", per_process=8)  # fmt: skip
+                   tmp_path / "data", fleet="delay", per_process=8,
+                   command_prefix=netns.prefixes())  # fmt: skip
     run.net = netns
     run.upstream = f"tls/{SRV}:{RELAY_PORT}"
     code = (
@@ -507,3 +522,20 @@ def test_a_site_behind_a_delayed_mesh_link_flies_only_within_the_clock_bound(
     assert report["agents_seen"] == 16
     assert report["violations"] == [] and report["lost_agents"] == []
     assert len(report["agents_in_goal"]) == 16
+
+
+def test_a_runs_command_prefix_starts_only_its_subcommands_processes(tmp_path: Path) -> None:
+    """What the namespaced runs rely on, without root: a subcommand's prefix is exec'd ahead of
+    its command line (here ``env``, setting the data dir the command then reports), the other
+    subcommands run bare, and a prefix keyed by no subcommand is refused, naming it."""
+    data = tmp_path / "elsewhere"
+    run = DemoRun(_scenario(), tmp_path / "data",
+                  command_prefix={"enroll": ("env", f"FLEET_DATA_DIR={data}")})  # fmt: skip
+    cmd = run.fleet_command("enroll", "list")
+    assert cmd[:2] == ["env", f"FLEET_DATA_DIR={data}"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert f"nothing enrolled in {data}" in proc.stderr
+    assert run.fleet_command("router", "--help")[:3] == [sys.executable, "-m", "service.cli"]
+    with pytest.raises(DemoError, match=r"command_prefix: \['server'\]"):
+        DemoRun(_scenario(), tmp_path / "data", command_prefix={"server": ("nice",)})
