@@ -1,22 +1,35 @@
 """The web viewer: its files at ``/`` and ``/static/...``, and live telemetry (server-sent events).
 
-``GET /missions/{id}/live`` streams ``text/event-stream`` events, one per message of the
-mission's telemetry source (event name = the message's ``kind``):
+``GET /missions/{id}/live?rate_hz=R`` streams ``text/event-stream`` events (event name = the
+message's ``kind``):
 
-- ``telemetry``: ``{"kind", "agent", "t_unix_s", "mission", "state", "pos", "sp_pos", "err_m",
-  "cmd_N"}`` (one agent's reported and planned position, m, at one tick);
+- ``hello`` once at the start: ``{"kind", "mission", "source", "rate_hz", "max_agents", "dim",
+  "states"}`` (``states``: the state names that frames give by code, :data:`AGENT_STATES`);
+- ``frame``: at most ``rate_hz`` a second (default :data:`FRAME_RATE_HZ`, 0.1 to
+  :data:`MAX_FRAME_RATE_HZ`), the newest sample of every agent that reported since the previous
+  frame, as compact columns (:meth:`LatestSamples.take`); a frame is sent only when some agent
+  reported;
 - ``violation``: the checker's violation (:meth:`firmware_sim.wire.Violation.to_dict` plus
-  ``kind``);
+  ``kind``), each one as it comes (never decimated);
 - ``alive``: ``{"kind", "agent", "alive": bool, "t_unix_s"}`` (the agent's liveliness token
-  appeared or vanished);
-- ``hello`` once at the start: ``{"kind", "mission", "source"}``.
+  appeared or vanished), each one;
+- ``map_rejected``: an agent refused the mission's map, each one.
+
+Telemetry is decimated per client: each stream keeps the newest sample of each agent (a
+:class:`FrameDecimator`, at most the mission's roster size of agents, O(agents) memory) and
+sends them as one frame per period, however many telemetry messages came meanwhile.  There is
+no per-agent telemetry event: one format for every fleet size.
 
 A *telemetry source* is anything with ``subscribe(mission_id) -> subscription``, where the
-subscription has ``get(timeout_s) -> dict | None`` and ``close()`` (:class:`TelemetrySource`).
+subscription has ``get(timeout_s) -> dict | None`` and ``close()`` (:class:`TelemetrySource`);
+its ``telemetry`` messages (one agent, :func:`telemetry_message`) and ``samples`` messages
+(several, :class:`LiveSamples`) feed the stream's frames, any other message is sent as it is.
 The app's source is ``app.state.telemetry_source`` when set; otherwise, when the app's publisher
 holds an open Zenoh session (``publisher.distributor.session``, as ``fleet serve`` sets it up),
 a :class:`ZenohTelemetrySource` on that session and fleet is created on first use.  Without
-either, the live endpoint answers 503.
+either, the live endpoint answers 503.  A :class:`TelemetryHub` (and so the Zenoh source)
+hands each stream's samples to its decimator on the publishing thread, never through the
+stream's queue: a fleet's telemetry cannot fill the queue and push out its violations.
 
 The routes are left out of the OpenAPI document: they serve a browser, not API clients.
 """
@@ -31,10 +44,12 @@ import queue
 import threading
 import time
 from collections.abc import AsyncIterator, Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Annotated, Any, Protocol
 
-from fastapi import APIRouter, FastAPI, HTTPException, Request
+import numpy as np
+from fastapi import APIRouter, FastAPI, HTTPException, Query, Request
 from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import FileResponse, StreamingResponse
 
@@ -55,13 +70,300 @@ _MEDIA_TYPES = {
 }
 
 SUBSCRIBER_QUEUE = 10_000
-"""Messages buffered per live client; the oldest are dropped beyond (a slow browser)."""
+"""Messages other than telemetry (violations, liveliness, refused maps) buffered per live
+client; the oldest are dropped beyond (a slow browser).  Telemetry never enters this queue
+when the source is a :class:`TelemetryHub`: it goes to the client's :class:`FrameDecimator`."""
+FRAME_RATE_HZ = 5.0
+"""Default frames per second of a live stream (``rate_hz``)."""
+MIN_FRAME_RATE_HZ = 0.1
+"""Fewest frames per second a client may ask for."""
+MAX_FRAME_RATE_HZ = 20.0
+"""Most frames per second a client may ask for (the agents report at 20 Hz)."""
 KEEPALIVE_S = 10.0
 """Seconds between keep-alive comments on an idle live stream."""
 POLL_S = 0.25
 """How long one wait for the next message lasts, s (bounds the reaction to a disconnect)."""
 MAX_BATCH = 500
-"""Most messages sent in one write of the live stream."""
+"""Most messages taken from the queue in one write of the live stream."""
+
+AGENT_STATES: tuple[str, ...] = (
+    "idle",
+    "waiting",
+    "flying",
+    "at_goal",
+    "expired",
+    "withdrawn",
+    "unsynced",
+    "missed_start",
+    "stopping",
+    "paused",
+    "stopped",
+    "landing",
+    "landed",
+)
+"""The states a frame's ``state`` codes index: ``firmware_sim.wire.AGENT_STATES`` (checked
+equal by the tests; spelled here so that importing the app does not import the wire module)."""
+_STATE_CODES = {name: code for code, name in enumerate(AGENT_STATES)}
+
+
+@dataclass(frozen=True, eq=False)
+class LiveSamples:
+    """n agents' samples of one mission, as columns: what a stream's frames are made of.
+
+    agent_ids: n distinct ids; t_unix_s: sample times, s since the epoch, (n,); state_codes:
+    each state's index in :data:`AGENT_STATES`, (n,); position and setpoint_position: m,
+    (n, dim); tracking_error_m: m, (n,).  Arrays may be read-only views (a parsed batch's).
+    """
+
+    agent_ids: tuple[str, ...]
+    t_unix_s: np.ndarray
+    state_codes: np.ndarray
+    position: np.ndarray
+    setpoint_position: np.ndarray
+    tracking_error_m: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+
+def samples_message(mission_id: str, samples: LiveSamples) -> dict[str, Any]:
+    """The hub message of several agents' samples: ``{"kind": "samples", "mission",
+    "samples"}`` (in-process only: the samples are arrays, not JSON)."""
+    return {"kind": "samples", "mission": mission_id, "samples": samples}
+
+
+class LatestSamples:
+    """The newest sample of each agent of one live client, bounded: at most max_agents agents
+    (the mission's roster size); samples of further agents are counted in :attr:`refused`.
+
+    dim: the mission's space dimension (2 or 3); samples of another dimension are refused too.
+    Memory grows with the agents seen, to about 60 bytes an agent at dim 2 (arrays double as
+    needed, never beyond max_agents).  Thread-safe: :meth:`put` on a publisher's thread,
+    :meth:`take` on the stream's.
+    """
+
+    def __init__(self, max_agents: int, dim: int) -> None:
+        if max_agents < 1:
+            raise ValueError(f"max_agents: expected at least 1, got {max_agents}")
+        if dim not in (2, 3):
+            raise ValueError(f"dim: expected 2 or 3, got {dim}")
+        self.max_agents = int(max_agents)
+        self.dim = int(dim)
+        self.refused = 0
+        """Samples dropped: their agent beyond max_agents, or another dimension."""
+        self._lock = threading.Lock()
+        self._ids: list[str] = []
+        self._index: dict[str, int] = {}
+        self._sent_ids = 0  # ids already named in a frame
+        cap = min(self.max_agents, 64)
+        self._t = np.full(cap, -np.inf)
+        self._state = np.zeros(cap, np.int8)
+        self._pos = np.zeros((cap, dim))
+        self._sp = np.zeros((cap, dim))
+        self._err = np.zeros(cap)
+        self._fresh = np.zeros(cap, bool)
+        self._any_fresh = False
+
+    def __len__(self) -> int:
+        """Agents held."""
+        return len(self._ids)
+
+    @property
+    def capacity(self) -> int:
+        """Rows allocated (<= max_agents)."""
+        return len(self._t)
+
+    @property
+    def has_fresh(self) -> bool:
+        """Whether some agent reported since the last :meth:`take`."""
+        return self._any_fresh
+
+    def _grow(self, need: int) -> None:
+        cap = len(self._t)
+        if need <= cap:
+            return
+        new = min(self.max_agents, max(need, 2 * cap))
+
+        def grow(a: np.ndarray, fill: Any) -> np.ndarray:
+            out = np.full((new, *a.shape[1:]), fill, dtype=a.dtype)
+            out[:cap] = a
+            return out
+
+        self._t = grow(self._t, -np.inf)
+        self._state = grow(self._state, 0)
+        self._pos = grow(self._pos, 0.0)
+        self._sp = grow(self._sp, 0.0)
+        self._err = grow(self._err, 0.0)
+        self._fresh = grow(self._fresh, False)
+
+    def put(self, samples: LiveSamples) -> None:
+        """Keep each agent's sample when it is not older than the one held."""
+        n = len(samples)
+        if n == 0:
+            return
+        if samples.position.shape != (n, self.dim) or samples.setpoint_position.shape != (
+            n,
+            self.dim,
+        ):
+            with self._lock:
+                self.refused += n
+            return
+        with self._lock:
+            index, ids = self._index, self._ids
+            rows = np.empty(n, np.intp)
+            refused = 0
+            for k, aid in enumerate(samples.agent_ids):
+                i = index.get(aid)
+                if i is None:
+                    if len(ids) >= self.max_agents:
+                        rows[k] = -1
+                        refused += 1
+                        continue
+                    i = index[aid] = len(ids)
+                    ids.append(aid)
+                rows[k] = i
+            self.refused += refused
+            self._grow(len(ids))
+            t = np.asarray(samples.t_unix_s, dtype=float)
+            keep = rows >= 0
+            if refused:
+                rows, t = rows[keep], t[keep]
+            newer = t >= self._t[rows]
+            if not newer.all():
+                keep = keep.copy()
+                keep[np.flatnonzero(keep)[~newer]] = False
+                rows, t = rows[newer], t[newer]
+            if not len(rows):
+                return
+            self._t[rows] = t
+            self._state[rows] = np.asarray(samples.state_codes)[keep]
+            self._pos[rows] = samples.position[keep]
+            self._sp[rows] = samples.setpoint_position[keep]
+            self._err[rows] = np.asarray(samples.tracking_error_m)[keep]
+            self._fresh[rows] = True
+            self._any_fresh = True
+
+    def take(self) -> dict[str, Any] | None:
+        """The samples that came since the last take, as a frame's columns; None when none came.
+
+        ``{"agents": int (agents held), "new_ids": [ids not named before, in index order],
+        "i": [each sample's agent index: its place among all ids named so far], "t_unix_s":
+        the newest sample's time, s, "t_ms": [each sample's time minus t_unix_s, ms, <= 0,
+        integer], "state": [codes into AGENT_STATES], "pos_mm": [x0, y0, x1, y1, ...
+        (dim numbers an agent), mm, integer, ENU], "dsp_mm": [setpoint minus position, the
+        same way, mm], "err_mm": [tracking error, mm, integer], "refused": int}``.
+        Positions are rounded to the millimetre (``dsp_mm`` is the difference of the rounded
+        setpoint and position, so the setpoint is ``pos_mm + dsp_mm`` to the millimetre).
+        """
+        with self._lock:
+            if not self._any_fresh:
+                return None
+            n = len(self._ids)
+            sel = np.flatnonzero(self._fresh[:n])
+            self._fresh[sel] = False
+            self._any_fresh = False
+            new_ids = self._ids[self._sent_ids :]
+            self._sent_ids = n
+            t = self._t[sel]
+            pos = np.rint(self._pos[sel] * 1000.0).astype(np.int64)
+            sp = np.rint(self._sp[sel] * 1000.0).astype(np.int64)
+            err = np.rint(self._err[sel] * 1000.0).astype(np.int64)
+            state = self._state[sel]
+            refused = self.refused
+        t_ref = float(t.max())
+        return {
+            "agents": n,
+            "new_ids": new_ids,
+            "i": sel.tolist(),
+            "t_unix_s": t_ref,
+            "t_ms": np.rint((t - t_ref) * 1000.0).astype(np.int64).tolist(),
+            "state": state.tolist(),
+            "pos_mm": pos.ravel().tolist(),
+            "dsp_mm": (sp - pos).ravel().tolist(),
+            "err_mm": err.tolist(),
+            "refused": refused,
+        }
+
+
+def _samples_of_message(message: dict[str, Any]) -> LiveSamples | None:
+    """The samples of a ``samples`` or ``telemetry`` message; None when it is malformed."""
+    if message.get("kind") == "samples":
+        s = message.get("samples")
+        return s if isinstance(s, LiveSamples) else None
+    try:
+        code = _STATE_CODES[message["state"]]
+        pos = np.asarray(message["pos"], dtype=float).reshape(1, -1)
+        sp = np.asarray(message["sp_pos"], dtype=float).reshape(1, -1)
+        return LiveSamples(
+            agent_ids=(str(message["agent"]),),
+            t_unix_s=np.array([float(message["t_unix_s"])]),
+            state_codes=np.array([code], np.int8),
+            position=pos,
+            setpoint_position=sp,
+            tracking_error_m=np.array([float(message.get("err_m") or 0.0)]),
+        )
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+class FrameDecimator:
+    """One live client's frames: the newest sample of each agent (a :class:`LatestSamples`),
+    sent at most rate_hz times a second.
+
+    mission_id: the mission streamed; max_agents: its roster size (the bound on agents held);
+    dim: 2 or 3; rate_hz: most frames a second (> 0); clock: monotonic time, s (injected for
+    tests).  :meth:`put` takes ``telemetry`` and ``samples`` messages (any thread);
+    :meth:`frame` gives the next frame when one is due and some agent reported.
+    """
+
+    def __init__(
+        self,
+        mission_id: str,
+        max_agents: int,
+        dim: int,
+        rate_hz: float = FRAME_RATE_HZ,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz: expected a number of frames a second > 0, got {rate_hz}")
+        self.mission_id = mission_id
+        self.rate_hz = float(rate_hz)
+        self.period_s = 1.0 / self.rate_hz
+        """Least time between two frames, s."""
+        self.clock = clock
+        self.latest = LatestSamples(max_agents, dim)
+        self.frames = 0
+        """Frames made so far."""
+        self.malformed = 0
+        """Telemetry messages that could not be read."""
+        self._next_s = -np.inf  # the clock's time from which the next frame may go
+
+    def put(self, message: dict[str, Any]) -> None:
+        """Keep a ``telemetry`` or ``samples`` message's samples for the next frame."""
+        samples = _samples_of_message(message)
+        if samples is None:
+            self.malformed += 1
+            return
+        self.latest.put(samples)
+
+    def wait_s(self) -> float:
+        """Seconds until a frame may go (0 when one may go now), by the clock."""
+        return max(0.0, self._next_s - self.clock())
+
+    def frame(self) -> dict[str, Any] | None:
+        """The next ``frame`` message when one is due and some agent reported since the last
+        one; otherwise None.  The frame's columns are :meth:`LatestSamples.take`'s, with
+        ``kind``, ``mission`` and ``seq`` (0, 1, ... per client)."""
+        now = self.clock()
+        if now < self._next_s or not self.latest.has_fresh:
+            return None
+        cols = self.latest.take()
+        if cols is None:
+            return None
+        self._next_s = now + self.period_s
+        msg = {"kind": "frame", "mission": self.mission_id, "seq": self.frames, **cols}
+        self.frames += 1
+        return msg
 
 
 class TelemetrySubscription(Protocol):
@@ -84,15 +386,22 @@ class TelemetrySource(Protocol):
         ...
 
 
+_TELEMETRY_KINDS = frozenset({"telemetry", "samples"})
+
+
 class _QueueSubscription:
-    def __init__(self, hub: TelemetryHub, mission_id: str) -> None:
+    def __init__(self, hub: TelemetryHub, mission_id: str, sink: FrameDecimator | None) -> None:
         self.hub = hub
         self.mission_id = mission_id
+        self.sink = sink
         self.queue: queue.Queue[dict[str, Any]] = queue.Queue(SUBSCRIBER_QUEUE)
         self.dropped = 0
         """Messages dropped because the client was too slow."""
 
     def offer(self, message: dict[str, Any]) -> None:
+        if self.sink is not None and message.get("kind") in _TELEMETRY_KINDS:
+            self.sink.put(message)
+            return
         while True:
             try:
                 self.queue.put_nowait(message)
@@ -115,15 +424,17 @@ class _QueueSubscription:
 class TelemetryHub:
     """An in-process telemetry source: :meth:`publish` fans each message out to the
     subscriptions of its mission (``message["mission"]`` or ``["mission_id"]``); a message
-    without a mission (liveliness) goes to every subscription.  Thread-safe."""
+    without a mission (liveliness) goes to every subscription.  A subscription made with a
+    sink hands its ``telemetry`` and ``samples`` messages to the sink at once (on the
+    publishing thread) and queues only the others.  Thread-safe."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._subs: list[_QueueSubscription] = []
 
-    def subscribe(self, mission_id: str) -> _QueueSubscription:
-        """A new subscription to mission_id's messages."""
-        sub = _QueueSubscription(self, mission_id)
+    def subscribe(self, mission_id: str, sink: FrameDecimator | None = None) -> _QueueSubscription:
+        """A new subscription to mission_id's messages (telemetry to sink, when given)."""
+        sub = _QueueSubscription(self, mission_id, sink)
         with self._lock:
             self._subs.append(sub)
         return sub
@@ -139,7 +450,7 @@ class TelemetryHub:
             return len(self._subs)
 
     def publish(self, message: dict[str, Any]) -> None:
-        """Deliver one message (a JSON-able dict with a ``kind``)."""
+        """Deliver one message (a dict with a ``kind``: JSON-able, but for ``samples``)."""
         mission = message.get("mission", message.get("mission_id"))
         with self._lock:
             subs = list(self._subs)
@@ -184,10 +495,10 @@ class ZenohTelemetrySource(TelemetryHub):
         self._started = False
         self._start_lock = threading.Lock()
 
-    def subscribe(self, mission_id: str) -> _QueueSubscription:
+    def subscribe(self, mission_id: str, sink: FrameDecimator | None = None) -> _QueueSubscription:
         """Start listening (once), then subscribe to mission_id's messages."""
         self.start()
-        return super().subscribe(mission_id)
+        return super().subscribe(mission_id, sink)
 
     def start(self) -> None:
         """Declare the Zenoh subscribers (idempotent)."""
@@ -230,7 +541,7 @@ class ZenohTelemetrySource(TelemetryHub):
             )
 
     def _on_batch(self, sample: Any) -> None:
-        """A telemetry batch: each of its samples as the viewer's telemetry message."""
+        """A telemetry batch: one ``samples`` message per mission it holds (mostly one)."""
         from firmware_sim import wire
 
         try:
@@ -238,8 +549,23 @@ class ZenohTelemetrySource(TelemetryHub):
         except wire.WireFormatError:
             self.malformed += 1
             return
-        for msg in cols.samples():
-            self.publish(telemetry_message(msg))
+        for k, (mission, _version) in enumerate(cols.maps):
+            if mission is None:
+                continue  # an idle agent's sample: no mission's view shows it
+            if len(cols.maps) == 1:
+                ids, pick = cols.agent_ids, slice(None)
+            else:
+                pick = np.flatnonzero(cols.map_index == k)
+                ids = tuple(cols.agent_ids[i] for i in pick.tolist())
+            live = LiveSamples(
+                agent_ids=ids,
+                t_unix_s=cols.t_unix_s[pick],
+                state_codes=cols.state_codes[pick],
+                position=cols.position[pick],
+                setpoint_position=cols.setpoint_position[pick],
+                tracking_error_m=cols.tracking_error_m[pick],
+            )
+            self.publish(samples_message(mission, live))
 
     def _on_violation(self, sample: Any) -> None:
         from firmware_sim import wire
@@ -335,10 +661,62 @@ def _event(message: dict[str, Any]) -> str:
     return f"event: {kind}\ndata: {json.dumps(message, separators=(',', ':'))}\n\n"
 
 
+class LiveStream:
+    """The blocking half of one live client: its subscription and its frames.
+
+    :meth:`step` waits (at most timeout_s, s) for the next queued message or the next frame's
+    time and returns the text to send: every queued non-telemetry message as an event (up to
+    :data:`MAX_BATCH`), then a frame when one is due.  Telemetry that arrives through
+    :meth:`TelemetrySubscription.get` (a source that is not a :class:`TelemetryHub`) feeds the
+    frames like the hub's does.
+    """
+
+    def __init__(self, sub: TelemetrySubscription, frames: FrameDecimator) -> None:
+        self.sub = sub
+        self.frames = frames
+
+    def _take(self, message: dict[str, Any] | None, out: list[str]) -> None:
+        if message is None:
+            return
+        if message.get("kind") in _TELEMETRY_KINDS:
+            self.frames.put(message)
+        else:
+            out.append(_event(message))
+
+    def step(self, timeout_s: float) -> str:
+        """The next text to send ("" when nothing is due), waiting at most timeout_s."""
+        wait = self.frames.wait_s()
+        if wait <= 0.0:  # a frame may go: wait only for reports, not beyond a period
+            wait = self.frames.period_s
+        out: list[str] = []
+        self._take(self.sub.get(min(timeout_s, wait)), out)
+        for _ in range(MAX_BATCH - 1):
+            more = self.sub.get(0.0)
+            if more is None:
+                break
+            self._take(more, out)
+        frame = self.frames.frame()
+        if frame is not None:
+            out.append(_event(frame))
+        return "".join(out)
+
+
 @viewer_router.get("/missions/{mission_id}/live", dependencies=[ReadAuth])
-async def live(mission_id: str, request: Request, store: StoreDep) -> StreamingResponse:
+async def live(
+    mission_id: str,
+    request: Request,
+    store: StoreDep,
+    rate_hz: Annotated[
+        float,
+        Query(
+            ge=MIN_FRAME_RATE_HZ,
+            le=MAX_FRAME_RATE_HZ,
+            description="most frames a second (telemetry is decimated to this rate)",
+        ),
+    ] = FRAME_RATE_HZ,
+) -> StreamingResponse:
     """The mission's live telemetry as server-sent events (module doc)."""
-    store.get(mission_id)  # 404 for an unknown mission
+    record = store.get(mission_id)  # 404 for an unknown mission
     source = telemetry_source(request.app)
     if source is None:
         raise HTTPException(
@@ -346,29 +724,34 @@ async def live(mission_id: str, request: Request, store: StoreDep) -> StreamingR
             "no telemetry source: this server runs without Zenoh (start it with its "
             "router, or give the app a telemetry_source)",
         )
-    sub = source.subscribe(mission_id)
+    frames = FrameDecimator(mission_id, max(1, record.n_agents), record.dim, rate_hz)
+    if isinstance(source, TelemetryHub):
+        sub: TelemetrySubscription = source.subscribe(mission_id, sink=frames)
+    else:
+        sub = source.subscribe(mission_id)
+    stream = LiveStream(sub, frames)
 
     async def events() -> AsyncIterator[str]:
         try:
-            hello = {"kind": "hello", "mission": mission_id, "source": type(source).__name__}
+            hello = {
+                "kind": "hello",
+                "mission": mission_id,
+                "source": type(source).__name__,
+                "rate_hz": frames.rate_hz,
+                "max_agents": frames.latest.max_agents,
+                "dim": record.dim,
+                "states": list(AGENT_STATES),
+            }
             yield "retry: 2000\n\n" + _event(hello)
-            idle = 0.0
+            last_write = time.monotonic()
             while not await request.is_disconnected():
-                msg = await run_in_threadpool(sub.get, POLL_S)
-                if msg is None:
-                    idle += POLL_S
-                    if idle >= KEEPALIVE_S:
-                        idle = 0.0
-                        yield ": keep-alive\n\n"
-                    continue
-                idle = 0.0
-                chunk = [_event(msg)]
-                while len(chunk) < MAX_BATCH:
-                    more = sub.get(0.0)
-                    if more is None:
-                        break
-                    chunk.append(_event(more))
-                yield "".join(chunk)
+                text = await run_in_threadpool(stream.step, POLL_S)
+                if text:
+                    last_write = time.monotonic()
+                    yield text
+                elif time.monotonic() - last_write >= KEEPALIVE_S:
+                    last_write = time.monotonic()
+                    yield ": keep-alive\n\n"
         except asyncio.CancelledError:
             raise
         finally:
