@@ -247,7 +247,9 @@ class LatestSamples:
         """The samples that came since the last take, as a frame's columns; None when none came.
 
         ``{"agents": int (agents held), "new_ids": [ids not named before, in index order],
-        "i": [each sample's agent index: its place among all ids named so far], "t_unix_s":
+        "runs": [start, count, start, count, ...]: the samples' agent indices (an agent's index
+        is its place among all ids named so far) as runs of consecutive indices, ascending
+        (``[0, 10000]``: agents 0 to 9,999), "t_unix_s":
         the newest sample's time, s, "t_ms": [each sample's time minus t_unix_s, ms, <= 0,
         integer], "state": [codes into AGENT_STATES], "pos_mm": [x0, y0, x1, y1, ...
         (dim numbers an agent), mm, integer, ENU], "dsp_mm": [setpoint minus position, the
@@ -274,7 +276,7 @@ class LatestSamples:
         return {
             "agents": n,
             "new_ids": new_ids,
-            "i": sel.tolist(),
+            "runs": _runs(sel),
             "t_unix_s": t_ref,
             "t_ms": np.rint((t - t_ref) * 1000.0).astype(np.int64).tolist(),
             "state": state.tolist(),
@@ -283,6 +285,16 @@ class LatestSamples:
             "err_mm": err.tolist(),
             "refused": refused,
         }
+
+
+def _runs(indices: np.ndarray) -> list[int]:
+    """Ascending integers as runs of consecutive ones: ``[start, count, ...]``."""
+    if not len(indices):
+        return []
+    cuts = np.flatnonzero(np.diff(indices) != 1) + 1
+    starts = np.concatenate([[0], cuts])
+    counts = np.diff(np.concatenate([starts, [len(indices)]]))
+    return np.column_stack([indices[starts], counts]).ravel().tolist()
 
 
 def _samples_of_message(message: dict[str, Any]) -> LiveSamples | None:

@@ -3,7 +3,8 @@
 // Reads the mission server's API (same origin): GET /missions, /missions/{id}, /plan and
 // /samples?format=json (positions come from the server's onboard evaluator; between two samples
 // they are interpolated linearly), POST /missions and /missions/{id}/start with the token, and
-// the live stream GET /missions/{id}/live (server-sent events), and the mission's history
+// the live stream GET /missions/{id}/live (server-sent events: decimated frames of every agent's
+// newest sample, violations and liveliness one by one), and the mission's history
 // GET /missions/{id}/timeline with each plan version it flew (GET /missions/{id}/plans/{index}).
 // The map animation covers the whole flight: each version's motion map is evaluated here from its
 // own plan document (a port of firmware_sim/evaluator.py), and a stop with the rule of
@@ -21,6 +22,9 @@
   // the live table lists at most this many agents (the lost and the violating first): 10,000
   // table rows rebuilt ten times a second would freeze the page; the canvas draws every agent
   const LIVE_TABLE_ROWS = 100;
+  const LIVE_RATE_HZ = 5; // frames a second asked of the live stream (the server's default)
+  const LIVE_LABELS = 64; // agents' ids are written beside them up to this many agents
+  const LIVE_REDRAW_MS = 250; // without a new frame, the live map is redrawn this often
   const TIMELINE_POLL_MS = 2000; // the timeline is polled this often while started or paused
   const MAX_TIMELINE_POLLS = 1800; // ... at most this many times per opened mission (1 h)
   const MAX_PLAN_VERSIONS = 50; // plan versions fetched for one flight
@@ -798,10 +802,12 @@
     const N = xs.length;
     const r = Math.max(2, Math.min(6, 120 / Math.sqrt(N)));
     ctx.fillStyle = "#1f77b4";
+    ctx.beginPath(); // one path for the swarm: 10,000 fills would cost more than the drawing
     for (const p of xs) {
       const [u, w] = toPixel(p[0], p[1]);
-      ctx.beginPath(); ctx.arc(u, w, r, 0, 2 * Math.PI); ctx.fill();
+      ctx.moveTo(u + r, w); ctx.arc(u, w, r, 0, 2 * Math.PI);
     }
+    ctx.fill();
     // worst pair and binding agent, when the slider is at their moment
     if (c.closest_pair && near(c.min_separation_t_s)) {
       ctx.strokeStyle = "#d62728"; ctx.lineWidth = 2;
@@ -819,33 +825,49 @@
     ctx.fillText(`t = ${t.toFixed(2)} s` + which + (state.plan.dim === 3 ? "   (top view, x east, y north)" : ""), 8, 18);
   }
 
+  // the live agents: planned (blue dot) joined to reported (orange ring; red in a violation,
+  // a grey cross when lost); one path per style, so that 10,000 agents draw in a few ms
   function drawLive(ctx, r) {
     const L = state.live;
     if (!L) return;
-    const now = performance.now();
-    for (const [id, a] of Object.entries(L.agents)) {
-      const lost = isLost(a, now);
-      const viol = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS;
+    const t0 = performance.now();
+    const now = t0;
+    const dot = Math.max(2, r * 0.6);
+    const dots = new Path2D(), lines = new Path2D(), rings = new Path2D(), hot = new Path2D(), lost = new Path2D();
+    const agents = Object.entries(L.agents);
+    const labels = agents.length <= LIVE_LABELS;
+    for (const [, a] of agents) {
       if (a.sp_pos) {
         const [pu, pw] = toPixel(a.sp_pos[0], a.sp_pos[1]);
-        ctx.fillStyle = "#1f77b4"; ctx.beginPath(); ctx.arc(pu, pw, Math.max(2, r * 0.6), 0, 2 * Math.PI); ctx.fill();
+        dots.moveTo(pu + dot, pw); dots.arc(pu, pw, dot, 0, 2 * Math.PI);
         if (a.pos) {
           const [u, w] = toPixel(a.pos[0], a.pos[1]);
-          ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.beginPath(); ctx.moveTo(pu, pw); ctx.lineTo(u, w); ctx.stroke();
+          lines.moveTo(pu, pw); lines.lineTo(u, w);
         }
       }
       if (!a.pos) continue;
       const [u, w] = toPixel(a.pos[0], a.pos[1]);
-      if (lost) {
-        ctx.strokeStyle = "#888"; ctx.lineWidth = 3;
-        ctx.beginPath(); ctx.moveTo(u - 7, w - 7); ctx.lineTo(u + 7, w + 7); ctx.moveTo(u + 7, w - 7); ctx.lineTo(u - 7, w + 7); ctx.stroke();
+      if (isLost(a, now)) {
+        lost.moveTo(u - 7, w - 7); lost.lineTo(u + 7, w + 7); lost.moveTo(u + 7, w - 7); lost.lineTo(u - 7, w + 7);
       } else {
-        ctx.strokeStyle = viol ? "#d62728" : "#ff7f0e"; ctx.lineWidth = viol ? 4 : 2.5;
-        ctx.beginPath(); ctx.arc(u, w, r + 3, 0, 2 * Math.PI); ctx.stroke();
+        const ring = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? hot : rings;
+        ring.moveTo(u + r + 3, w); ring.arc(u, w, r + 3, 0, 2 * Math.PI);
       }
-      ctx.fillStyle = "#333"; ctx.font = "10px sans-serif"; ctx.textAlign = "left";
-      ctx.fillText(id, u + r + 4, w - r - 2);
     }
+    ctx.fillStyle = "#1f77b4"; ctx.fill(dots);
+    ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.stroke(lines);
+    ctx.strokeStyle = "#ff7f0e"; ctx.lineWidth = 2.5; ctx.stroke(rings);
+    ctx.strokeStyle = "#d62728"; ctx.lineWidth = 4; ctx.stroke(hot);
+    ctx.strokeStyle = "#888"; ctx.lineWidth = 3; ctx.stroke(lost);
+    if (labels) {
+      ctx.fillStyle = "#333"; ctx.font = "10px sans-serif"; ctx.textAlign = "left";
+      for (const [id, a] of agents) {
+        if (!a.pos) continue;
+        const [u, w] = toPixel(a.pos[0], a.pos[1]);
+        ctx.fillText(id, u + r + 4, w - r - 2);
+      }
+    }
+    L.liveDrawMs = performance.now() - t0;
   }
 
   function drawChart() {
@@ -958,13 +980,14 @@
   // ---- time --------------------------------------------------------------------------------
 
   // t: flight time, s (since the first plan version's start; the plan's own t before a start)
-  function setTime(t) {
+  // (map: false leaves the map's redraw to the next animation frame, as the live view does)
+  function setTime(t, map = true) {
     if (!state.mission || !state.samples || !state.flight) return;
     const T = state.flight.T;
     state.t = Math.min(Math.max(t, 0), T);
     $("time").value = String(Math.round((state.t / T) * 1000));
     $("time-label").textContent = `t = ${state.t.toFixed(2)} s`;
-    draw();
+    if (map) draw();
     drawChart();
     moveTimelineCursor();
   }
@@ -976,8 +999,8 @@
       let t = state.t + dt;
       if (t >= state.flight.T) { t = state.flight.T; state.playing = false; $("play").textContent = "play"; }
       setTime(t);
-    } else if (state.live) {
-      draw(); // keeps lost/violation highlights current
+    } else if (state.live && (state.live.dirty || now - (state.live.drawnAt || 0) >= LIVE_REDRAW_MS)) {
+      liveDraw(); // a new frame, or keeping lost/violation highlights current
     }
     requestAnimationFrame(frame);
   }
@@ -992,6 +1015,17 @@
 
   // ---- live --------------------------------------------------------------------------------
 
+  // the map redrawn for the live view, timed (viewer.state.live.drawMs: the whole map, ms)
+  function liveDraw() {
+    const L = state.live;
+    const t0 = performance.now();
+    draw();
+    if (!L) return;
+    L.drawMs = performance.now() - t0;
+    L.drawnAt = t0;
+    L.dirty = false;
+  }
+
   function isLost(a, now) {
     if (a.alive === false) return true;
     return state.live && state.live.connected && now - a.seen > LOST_AFTER_MS;
@@ -1000,13 +1034,21 @@
   function startLive() {
     stopLive();
     if (!state.id) return;
-    const L = { agents: {}, violations: [], connected: false, lastT: null, messages: 0 };
+    // ids: the stream's agent ids by index (each frame names only the ids it adds); states: the
+    // state names that frames give by code (from hello); frames, samples: counts received
+    const L = { agents: {}, ids: [], states: [], violations: [], connected: false, lastT: null, messages: 0, frames: 0, dirty: false };
     state.live = L;
     $("live-status").textContent = "connecting to live telemetry...";
-    const src = new EventSource(`/missions/${state.id}/live`);
+    const src = new EventSource(`/missions/${state.id}/live?rate_hz=${LIVE_RATE_HZ}`);
     L.source = src;
-    src.addEventListener("hello", () => { L.connected = true; $("live-status").textContent = "live: waiting for telemetry"; });
-    src.addEventListener("telemetry", (ev) => onTelemetry(JSON.parse(ev.data)));
+    src.addEventListener("hello", (ev) => {
+      const h = JSON.parse(ev.data);
+      L.ids = []; // a new stream (also after a reconnect) names its ids afresh
+      L.states = h.states || [];
+      L.connected = true;
+      $("live-status").textContent = "live: waiting for telemetry";
+    });
+    src.addEventListener("frame", (ev) => onFrame(JSON.parse(ev.data)));
     src.addEventListener("violation", (ev) => onViolation(JSON.parse(ev.data)));
     src.addEventListener("alive", (ev) => {
       const m = JSON.parse(ev.data);
@@ -1035,16 +1077,40 @@
     return L.agents[id];
   }
 
-  function onTelemetry(m) {
+  // one frame of the live stream: the newest sample of each agent that reported since the last
+  // frame, as columns (service/api/viewer.py LatestSamples.take; positions in mm)
+  function onFrame(f) {
     const L = state.live;
     if (!L) return;
-    L.messages++;
-    const a = agentRow(m.agent);
-    Object.assign(a, { pos: m.pos, sp_pos: m.sp_pos, err: m.err_m, state: m.state, t_unix_s: m.t_unix_s, seen: performance.now(), alive: true });
+    const t0 = performance.now();
+    for (const id of f.new_ids) L.ids.push(id);
+    const index = []; // the samples' agent indices, from runs [start, count, ...]
+    for (let r = 0; r < f.runs.length; r += 2) for (let i = f.runs[r]; i < f.runs[r] + f.runs[r + 1]; i++) index.push(i);
+    const n = index.length;
+    const dim = n ? f.pos_mm.length / n : 2;
+    const seen = performance.now();
+    for (let k = 0; k < n; k++) {
+      const a = agentRow(L.ids[index[k]]);
+      const pos = new Array(dim), sp = new Array(dim);
+      for (let j = 0; j < dim; j++) {
+        const mm = f.pos_mm[k * dim + j];
+        pos[j] = mm / 1000;
+        sp[j] = (mm + f.dsp_mm[k * dim + j]) / 1000;
+      }
+      a.pos = pos; a.sp_pos = sp; a.err = f.err_mm[k] / 1000;
+      a.state = L.states[f.state[k]] || String(f.state[k]);
+      a.t_unix_s = f.t_unix_s + f.t_ms[k] / 1000;
+      a.seen = seen; a.alive = true;
+    }
+    L.messages += n;
+    L.frames++;
+    L.refused = f.refused;
+    L.frameMs = performance.now() - t0; // decoding the frame, ms
+    L.dirty = true;
     const start = state.flight && state.flight.origin_unix_s !== null ? state.flight.origin_unix_s : state.mission.start_time_unix_s;
-    if (start !== null && start !== undefined && (L.lastT === null || m.t_unix_s > L.lastT)) {
-      L.lastT = m.t_unix_s;
-      if (!state.playing) setTime(m.t_unix_s - start);
+    if (n && start !== null && start !== undefined && (L.lastT === null || f.t_unix_s > L.lastT)) {
+      L.lastT = f.t_unix_s;
+      if (!state.playing) setTime(f.t_unix_s - start, false); // the map: at the next animation frame
     }
     scheduleTable();
   }
@@ -1147,5 +1213,5 @@
     requestAnimationFrame(frame);
   });
 
-  window.viewer = { state, positionsAt, boxAt, poseAt, flightAt, planStop, toPixel, setTime, openMission, loadMissions, togglePlay, renderLiveTable };
+  window.viewer = { state, positionsAt, boxAt, poseAt, flightAt, planStop, toPixel, setTime, openMission, loadMissions, togglePlay, renderLiveTable, onFrame, liveDraw };
 })();

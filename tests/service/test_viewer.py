@@ -6,6 +6,7 @@ import json
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -263,8 +264,11 @@ class Viewer:
 
     def apply(self, f: dict) -> None:
         self.ids.extend(f["new_ids"])
-        dim = len(f["pos_mm"]) // max(1, len(f["i"]))
-        for k, i in enumerate(f["i"]):
+        agents = [
+            i for a, c in zip(f["runs"][::2], f["runs"][1::2], strict=True) for i in range(a, a + c)
+        ]
+        dim = len(f["pos_mm"]) // max(1, len(agents))
+        for k, i in enumerate(agents):
             p = f["pos_mm"][dim * k : dim * (k + 1)]
             d = f["dsp_mm"][dim * k : dim * (k + 1)]
             self.agents[self.ids[i]] = {
@@ -342,7 +346,7 @@ def test_a_clients_samples_are_bounded_by_the_roster_and_never_go_back_in_time()
     latest.put(_live(["c", "a"], 11.0, np.array([30.0, 10.0])))
     latest.put(_live(["a"], 10.5, np.array([99.0])))  # older than a's 11.0
     f = latest.take()
-    assert f["new_ids"] == [] and f["i"] == [0, 2] and f["pos_mm"][::2] == [10_000, 30_000]
+    assert f["new_ids"] == [] and f["runs"] == [0, 1, 2, 1] and f["pos_mm"][::2] == [10_000, 30_000]
     assert latest.take() is None
     z = np.zeros(1)
     latest.put(
@@ -387,7 +391,7 @@ def test_violations_and_liveliness_pass_undecimated_beside_the_frames():
     events = [chunk.split("\n")[0] for chunk in text.strip().split("\n\n")]
     assert events == ["event: violation"] * 40 + ["event: alive", "event: frame"], events[-3:]
     frame = json.loads(text.strip().split("\n\n")[-1].split("data: ", 1)[1])
-    assert len(frame["i"]) == 1000 and frame["refused"] == 1  # zz: beyond the 1000 of the roster
+    assert frame["runs"] == [0, 1000] and frame["refused"] == 1  # zz: beyond the 1000 of the roster
     assert frame["pos_mm"][:2] == [39_000, 0]
     hub.publish(samples_message("m1", _live(ids, 1.8e9 + 3, np.zeros(1000))))
     hub.publish({"kind": "violation", "mission_id": "m1", "check": "separation"})
@@ -409,3 +413,207 @@ def test_live_refuses_a_nonsense_rate(client):
         r = client.get(f"/missions/{created['id']}/live?rate_hz={bad}")
         assert r.status_code == 422, (bad, r.text)
         assert "rate_hz" in r.text, r.text
+
+
+def _columns(
+    ids: tuple[str, ...], mission: str, t: float, pos: np.ndarray
+) -> wire.TelemetryColumns:
+    """A 2-D batch of len(ids) agents at one tick, flying exactly on their setpoints."""
+    n = len(ids)
+    z1, z2 = np.zeros(n), np.zeros((n, 2))
+    return wire.TelemetryColumns(
+        agent_ids=ids,
+        maps=((mission, 1),),
+        map_index=np.zeros(n, np.int16),
+        state_codes=np.full(n, wire.STATE_CODES[wire.STATE_FLYING], np.int8),
+        kind_codes=np.zeros(n, np.int8),
+        t_unix_s=np.full(n, t),
+        clock_offset_s=z1,
+        clock_uncertainty_s=z1,
+        command_N=z1,
+        tracking_error_m=z1,
+        position=pos,
+        velocity=z2,
+        command=z2,
+        setpoint_position=pos,
+        setpoint_velocity=z2,
+        setpoint_acceleration=z2,
+    )
+
+
+class SseReader:
+    """A real HTTP client of the live stream: events parsed as they come, bytes counted."""
+
+    def __init__(self, url: str, seconds: float) -> None:
+        self.url, self.seconds = url, seconds
+        self.events: list[tuple[float, str, dict]] = []  # (monotonic s, event, data)
+        self.bytes = 0
+        self.status = 0
+        self.closed = False
+        self.response: Any = None
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        import httpx
+
+        deadline = time.monotonic() + self.seconds
+        try:
+            with httpx.stream("GET", self.url, timeout=10.0) as r:
+                self.response = r
+                self.status = r.status_code
+                buf = ""
+                for chunk in r.iter_text():
+                    self.bytes += len(chunk.encode())
+                    buf += chunk
+                    while "\n\n" in buf:
+                        block, buf = buf.split("\n\n", 1)
+                        lines = dict(ln.split(": ", 1) for ln in block.split("\n") if ": " in ln)
+                        if "event" in lines:
+                            self.events.append(
+                                (time.monotonic(), lines["event"], json.loads(lines["data"]))
+                            )
+                    if time.monotonic() > deadline or self.closed:
+                        return
+        except httpx.HTTPError:
+            if not self.closed:
+                raise
+
+    def close(self) -> None:
+        """Stop reading (the stream's connection is closed) and wait for the reader."""
+        self.closed = True
+        if self.response is not None:
+            self.response.close()
+        self.thread.join(10.0)
+        assert not self.thread.is_alive()
+
+    def of(self, kind: str) -> list[tuple[float, dict]]:
+        return [(t, d) for t, e, d in self.events if e == kind]
+
+
+@pytest.mark.slow
+def test_the_live_stream_over_real_http_decimates_a_10000_agent_zenoh_fleet(tmp_path):
+    """A real uvicorn server, a real Zenoh router with the viewer's source on it, and a Zenoh
+    client publishing 10,000 agents as 10 batches of 1,000 at 20 Hz: the browser's stream gets
+    at most 5 frames a second holding every agent's newest sample, and each violation."""
+    import uvicorn
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    agent = _client(endpoint)
+    source = ZenohTelemetrySource(router, "viewtest")
+    app = create_app(Settings(data_dir=tmp_path / "data", token=TOKEN))
+    app.state.telemetry_source = source
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    thread = threading.Thread(target=server.run, daemon=True)
+    thread.start()
+    stop = threading.Event()
+    flyer = reader = None
+    try:
+        assert wait_for(lambda: server.started, 20.0)
+        url = f"http://127.0.0.1:{port}"
+        scenario = {
+            "name": "tenk",
+            "dim": 2,
+            "agents": {
+                "generate": {"count": 10_000, "layout": "grid", "min_spacing_m": 0.1},
+                "radius_m": 0.01,
+                "mass_kg": 0.2,
+            },
+            "limits": {"max_force_N": 2.0, "min_separation_m": 0.02},
+            "start": {"center": [0.0, 0.0], "size": [20.0, 20.0]},
+            "goal": {"center": [30.0, 0.0]},
+            "route": [{"name": "east", "move_to": [30.0, 0.0], "duration_s": 20.0}],
+        }
+        import httpx
+
+        created = httpx.post(
+            url + "/missions",
+            json=scenario,
+            headers={"Authorization": f"Bearer {TOKEN}"},
+            timeout=60,
+        ).json()
+        mid = created["id"]
+        n, per = 10_000, 1_000
+        ids = [f"a{i:05d}" for i in range(n)]
+        grid = np.column_stack([np.arange(n) % 100 * 0.2, np.arange(n) // 100 * 0.2])
+        t0 = 1_800_000_000.0
+        ticks: list[int] = []
+
+        def fly(seconds: float) -> None:
+            pubs = [
+                agent.declare_publisher(wire.batch_key("viewtest", f"agents-{p}"))
+                for p in range(n // per)
+            ]
+            start = time.monotonic()
+            k = 0
+            while not stop.is_set() and time.monotonic() - start < seconds:
+                for p, pub in enumerate(pubs):
+                    rows = slice(p * per, (p + 1) * per)
+                    cols = _columns(
+                        tuple(ids[rows]), mid, t0 + k * 0.05, grid[rows] + [0.01 * k, 0]
+                    )
+                    pub.put(wire.build_telemetry_batch(cols, f"agents-{p}"))
+                ticks.append(k)
+                k += 1
+                time.sleep(max(0.0, start + k * 0.05 - time.monotonic()))
+
+        reader = SseReader(f"{url}/missions/{mid}/live?rate_hz=5", seconds=7.0)
+        assert wait_for(lambda: reader.of("hello"), 10.0), reader.status
+        hello = reader.of("hello")[0][1]
+        assert hello["rate_hz"] == 5.0 and hello["max_agents"] == n and hello["dim"] == 2
+        assert tuple(hello["states"]) == wire.AGENT_STATES
+        flyer = threading.Thread(target=fly, args=(4.0,), daemon=True)
+        flyer.start()
+        time.sleep(1.0)
+        v = wire.Violation("tracking", ("a00042",), t0, 0.5, 0.1, 0.005, "m", mid, "a00042 off")
+        for _ in range(3):
+            agent.put(wire.violations_key("viewtest"), wire.build_violation(v))
+        token = agent.liveliness().declare_token(wire.alive_key("viewtest", "a00007"))
+        time.sleep(0.5)
+        token.undeclare()
+        flyer.join(10.0)
+        time.sleep(0.6)  # the last frame: at most a period (0.2 s) after the last batch
+        reader.close()
+    finally:
+        stop.set()
+        if flyer is not None:
+            flyer.join(10.0)
+        if reader is not None:
+            reader.close()
+        server.should_exit = True
+        thread.join(10.0)
+        source.close()
+        agent.close()
+        router.close()
+    frames = reader.of("frame")
+    assert frames, reader.events[:3]
+    times = np.array([t for t, _ in frames])
+    # at most 5 a second (the server spaces them by 0.2 s; the client's arrival times jitter)
+    assert len(frames) <= 5 * (times[-1] - times[0]) + 2, len(frames)
+    assert len(frames) >= 10, len(frames)  # 4 s of telemetry: about 20
+    view = Viewer()
+    for _, f in frames:
+        view.apply(f)
+    assert len(view.agents) == n and frames[-1][1]["agents"] == n
+    # each agent's newest sample: the last tick published, to the millimetre
+    last = ticks[-1]
+    for i in range(0, n, 97):
+        a = view.agents[ids[i]]
+        assert a["t"] == pytest.approx(t0 + last * 0.05, abs=1e-3), (ids[i], a, last)
+        want = grid[i] + [0.01 * last, 0.0]
+        assert np.abs(np.array(a["pos"]) - want).max() <= 0.0005 + 1e-9, (a, want)
+        assert a["sp"] == a["pos"] and a["state"] == "flying" and a["err"] == 0.0
+    # each violation is sent, none decimated; the token's appearance too
+    assert len(reader.of("violation")) == 3
+    alive = [(d["agent"], d["alive"]) for _, d in reader.of("alive")]
+    assert alive == [("a00007", True), ("a00007", False)], alive
+    span = times[-1] - times[0]
+    full = [sum(f["runs"][1::2]) for _, f in frames]
+    frame_bytes = [len(json.dumps(f, separators=(",", ":"))) for _, f in frames]
+    print(
+        f"10,000 agents at 20 Hz, 5 Hz frames: {len(frames)} frames in {span:.2f} s, "
+        f"{reader.bytes} bytes in all, {np.median(frame_bytes):.0f} bytes a frame (median, "
+        f"{np.median(full):.0f} agents), about {5 * np.median(frame_bytes) / 1e3:.0f} kB/s"
+    )
