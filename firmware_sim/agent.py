@@ -44,16 +44,21 @@ The rule: **no agent ever moves except along a certified map.**  States
   mission keeps flying it on its last estimate (the checker's ``clock`` check watches it):
   stopping mid-flight would be an uncertified move of its own.
 
-:class:`AgentCore` is one agent's logic without I/O (tests drive it with a fake clock);
-:class:`AgentRunner` runs K cores in one process against one Zenoh session, each with its own
-liveliness token; their telemetry goes out as one batch per telemetry tick on the process's
-identity's key (``fleet/<fleet>/batches/<identity>/telemetry``), rejected-map notices on each
-agent's own telemetry key.
+:class:`AgentBlock` is the logic of K agents that share their decisions, without I/O (tests
+drive it with a fake clock): one evaluation of the map for all K per tick (the onboard evaluator
+on arrays of reference coordinates, the same arithmetic as for one agent) and the K vehicle
+models integrated as arrays, so a process hosts hundreds of agents for the cost of a few.
+:class:`AgentCore` is a block of one.  :class:`AgentRunner` runs the blocks of one process
+against one Zenoh session, a liveliness token per agent; their telemetry goes out as one batch
+per telemetry tick on the process's identity's key
+(``fleet/<fleet>/batches/<identity>/telemetry``), rejected-map notices on each agent's own
+telemetry key.
 """
 
 from __future__ import annotations
 
 import contextlib
+import copy
 import logging
 import math
 import threading
@@ -62,6 +67,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import zenoh
 
 from firmware_sim import wire
@@ -133,22 +139,55 @@ class AgentSpec:
             )
 
 
-class AgentCore:
-    """One agent's decisions, no I/O: which setpoint, which state, which telemetry.
+Columns = tuple[Any, ...]
+"""K agents' vectors by coordinate: dim arrays of shape (K,), or dim floats in a block of
+one."""
 
-    spec: the agent's id and reference position.
-    model: its vehicle model (dimension must match the reference position).
-    start_time_unix_s: when the simulated vehicle's state is first valid, s since the epoch
+Setpoints = tuple[Columns, Columns, Columns]
+"""K agents' setpoints: (position m, velocity m/s, acceleration m/s^2), each :data:`Columns`."""
+
+
+class _Split(Exception):  # noqa: N818 (control flow inside AgentBlock, never raised out of it)
+    """Some agents of a block are within their budget at a join and others are not."""
+
+    def __init__(self, missed: np.ndarray) -> None:
+        super().__init__()
+        self.missed = missed
+
+
+def _names(ids: Sequence[str]) -> str:
+    """Agent ids for a log line: all of a few, the ends of many."""
+    return ",".join(ids) if len(ids) <= 4 else f"{ids[0]}..{ids[-1]} ({len(ids)} agents)"
+
+
+class AgentBlock:
+    """K agents' decisions, no I/O: one vectorised evaluation and vehicle step per tick.
+
+    The agents of a block share every decision (which map, which state, when to join, the
+    stop they fly); only their reference positions and vehicles differ.  So a tick evaluates
+    the map once for all K (:func:`firmware_sim.evaluator.evaluate` on coordinate arrays: the
+    same arithmetic as for one agent, bit for bit) and integrates the K vehicles as arrays
+    (:meth:`firmware_sim.vehicles.VehicleModel.step_columns`).  The one decision that can
+    differ is a join (each agent within its budget of its own setpoint, or not): when it does,
+    the block splits into the agents that join and those that miss the start, and each part
+    redoes the tick from where the block stood (:meth:`advance` returns the parts).  A
+    single agent is a block of one (:class:`AgentCore`).
+
+    specs: the agents (K >= 1, one dimension, ids unique).
+    model: their vehicle model (the dimension of the reference positions; it must integrate as
+        arrays, :attr:`firmware_sim.vehicles.VehicleModel.array_command`, or loop over its
+        step).
+    start_time_unix_s: when the simulated vehicles' state is first valid, s since the epoch
         (agent clock).
     tracking_budget_m: the plan's tracking budget (scenario limits.tracking_error_m), m, >= 0:
-        how far from its setpoint the agent may be at t = 0 and still join.
+        how far from its setpoint an agent may be at t = 0 and still join.
     join_slack_m: slack added to that budget, m, >= 0.
     max_clock_offset_s: the bound on the clock offset and its uncertainty, s, > 0.
     """
 
     def __init__(
         self,
-        spec: AgentSpec,
+        specs: Sequence[AgentSpec],
         model: VehicleModel,
         start_time_unix_s: float,
         *,
@@ -156,11 +195,18 @@ class AgentCore:
         join_slack_m: float = DEFAULT_JOIN_SLACK_M,
         max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
     ) -> None:
-        if model.dim != len(spec.reference_position):
-            raise AgentConfigError(
-                f"reference_position: length {len(spec.reference_position)} does not match the "
-                f"{model.dim}-D vehicle model; give {model.dim} coordinates"
-            )
+        if not specs:
+            raise AgentConfigError("specs: a block holds at least one agent")
+        ids = [s.agent_id for s in specs]
+        if len(set(ids)) != len(ids):
+            raise AgentConfigError(f"agent ids must be unique, got {ids}")
+        for s in specs:
+            if model.dim != len(s.reference_position):
+                raise AgentConfigError(
+                    f"reference_position of {s.agent_id}: length {len(s.reference_position)} "
+                    f"does not match the {model.dim}-D vehicle model; give {model.dim} "
+                    "coordinates"
+                )
         for name, value in (
             ("tracking_budget_m", tracking_budget_m),
             ("join_slack_m", join_slack_m),
@@ -171,40 +217,104 @@ class AgentCore:
             raise AgentConfigError(
                 f"max_clock_offset_s: must be a finite number > 0 (s), got {max_clock_offset_s!r}"
             )
-        self.spec = spec
+        self.agent_ids: tuple[str, ...] = tuple(ids)
+        """The agents' ids, length K."""
         self.model = model
         self.tracking_budget_m = float(tracking_budget_m)
         self.join_slack_m = float(join_slack_m)
         self.max_clock_offset_s = float(max_clock_offset_s)
+        dim = model.dim
+        ref = np.array([s.reference_position for s in specs], dtype=float).reshape(-1, dim)
+        start = np.array(
+            [s.initial_position or s.reference_position for s in specs], dtype=float
+        ).reshape(-1, dim)
+        # a block of one flies plain floats (the evaluator's and the vehicle's scalar path, a
+        # few microseconds a tick); a block of many, arrays of shape (K,): the same code and
+        # the same arithmetic either way
+        self._one = len(ids) == 1
+        self.references: Columns = self._columns(ref.T)
+        """The reference positions X_i by coordinate, m: dim arrays of shape (K,) (floats for
+        a block of one)."""
+        rest = model.at_rest(tuple(0.0 for _ in range(dim))).command
+        self.position: Columns = self._columns(start.T)
+        """The vehicles' positions, m, ENU, by coordinate, as :attr:`references`."""
+        self.velocity: Columns = self._zeros()
+        """Their velocities, m/s, by coordinate."""
+        self.command: Columns = self._columns(np.repeat([rest], len(ids), axis=0).T)
+        """Their last commands (force 2-D, thrust 3-D), N, by coordinate."""
+        self.setpoint: Setpoints = (self.position, self._zeros(), self._zeros())
+        """The setpoints of the last tick, by coordinate."""
+        self.command_kind = wire.COMMAND_THRUST if dim == 3 else wire.COMMAND_FORCE
         self.joined: str | None = None
-        """The mission this agent joined (flies), or None."""
+        """The mission these agents joined (fly), or None."""
         self.missed: set[str] = set()
-        """Missions whose start this agent missed (it never joins them)."""
+        """Missions whose start these agents missed (they never join them)."""
         self.refusal: str | None = None
-        """Why the agent may not join now (its clock), or None."""
-        self._state_t: float | None = None
-        self.command_kind = wire.COMMAND_THRUST if model.dim == 3 else wire.COMMAND_FORCE
-        self.state: VehicleState = model.at_rest(spec.initial_position or spec.reference_position)
-        self.t_unix_s = float(start_time_unix_s)
-        zero = tuple(0.0 for _ in spec.reference_position)
-        self.setpoint: tuple[Sequence[float], Sequence[float], Sequence[float]] = (
-            self.state.position,
-            zero,
-            zero,
-        )
+        """Why the agents may not join now (their clock), or None."""
         self.mode = wire.STATE_IDLE
-        self._hold: tuple[float, ...] | None = self.state.position
+        """The agents' state (:data:`firmware_sim.wire.AGENT_STATES`) at the last tick."""
+        self.t_unix_s = float(start_time_unix_s)
+        """The time the vehicles' state is at, s since the epoch (agent clock)."""
+        self._state_t: float | None = None
+        self._hold: Columns | None = self.position
         self._hold_for: tuple[str, int, str] | None = None
         self._stop: tuple[tuple[str, int, float], Stop] | None = None
         self._decided: tuple[float, float | None] | None = None
         """(mission time t s, t_h s or None) of the last setpoint taken from the map or its
         stop; None when the last decision was a hold."""
         self._stopped: tuple[str, int] | None = None
-        """(mission, map version) of the last stop this agent flew: a later map version of
+        """(mission, map version) of the last stop these agents flew: a later map version of
         that mission (a resume) is joined again as at a start."""
         self._flown: VerifiedMap | None = None
-        """The map whose setpoints this agent last flew (kept while a later version of the
+        """The map whose setpoints these agents last flew (kept while a later version of the
         same mission waits for its t = 0)."""
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+    def _columns(self, rows: Any) -> Columns:
+        """values by coordinate (dim sequences of K numbers) as this block holds them."""
+        if self._one:
+            return tuple(float(np.ravel(c)[0]) for c in rows)
+        return tuple(np.array(c, dtype=float).reshape(len(self)) for c in rows)
+
+    def _zeros(self) -> Columns:
+        return self._columns(np.zeros((self.model.dim, len(self))))
+
+    @property
+    def dim(self) -> int:
+        """Space dimension, 2 or 3."""
+        return self.model.dim
+
+    # -- splitting -------------------------------------------------------------------------
+
+    def _take(self, rows: np.ndarray) -> AgentBlock:
+        """A copy of this block holding only the agents at rows (integer positions)."""
+        part = copy.copy(self)
+        part.agent_ids = tuple(self.agent_ids[i] for i in rows.tolist())
+
+        def cols(c: Columns | None) -> Any:
+            return None if c is None else tuple(a[rows] for a in c)
+
+        part.references = cols(self.references)
+        part.position = cols(self.position)
+        part.velocity = cols(self.velocity)
+        part.command = cols(self.command)
+        part.setpoint = (cols(self.setpoint[0]), cols(self.setpoint[1]), cols(self.setpoint[2]))
+        part._hold = cols(self._hold)
+        part.missed = set(self.missed)
+        return part
+
+    def _may_join(self, vm: VerifiedMap | None) -> bool:
+        """Whether a tick on vm may decide a join (then :meth:`advance` keeps a copy to split
+        from)."""
+        return (
+            len(self) > 1
+            and vm is not None
+            and (self.joined != vm.mission_id or vm is not self._flown)
+        )
+
+    # -- the map's setpoints ---------------------------------------------------------------
 
     def _plan_stop(self, vm: VerifiedMap, t_h: float) -> Stop:
         """plan_stop(vm's map, t_h), computed once per (mission, version, t_h)."""
@@ -218,8 +328,8 @@ class AgentCore:
         self,
         vm: VerifiedMap | None,
         before: tuple[float, float | None] | None,
-        a0: Sequence[float],
-    ) -> Sequence[float]:
+        a0: Columns,
+    ) -> Columns:
         """The acceleration a piece starts from: a0, the previous setpoint's, unless the stop
         switched on between that setpoint (at mission time before[0]) and this one; then the
         stop's at t_h from the right (its acceleration steps there, within the limits; the
@@ -235,7 +345,7 @@ class AgentCore:
     def _switch_local(
         self, vm: VerifiedMap | None, now_server_s: float, offset_s: float
     ) -> float | None:
-        """Just before the stop in force switches on (its t_h), on the agent's clock, s; None
+        """Just before the stop in force switches on (its t_h), on the agents' clock, s; None
         without a stop.  1 us early, so that deciding there (server time = agent time +
         offset_s) still reads the map's setpoint and acceleration (the left limit)."""
         if vm is None or vm.motion_map is None:
@@ -245,34 +355,37 @@ class AgentCore:
             return None
         return vm.start_time_unix_s + t_h - 1e-6 - offset_s
 
-    def _setpoint(
-        self, vm: VerifiedMap, t: float, t_h: float | None
-    ) -> tuple[Sequence[float], Sequence[float], Sequence[float]]:
-        """The setpoint at mission time t, s: the map's, or its stop's from t_h (s) on."""
+    def _setpoint(self, vm: VerifiedMap, t: float, t_h: float | None) -> Setpoints:
+        """The agents' setpoints at mission time t, s: the map's, or its stop's from t_h (s)
+        on (the onboard evaluator on the reference coordinates as arrays)."""
         assert vm.motion_map is not None
+        X = self.references
         if t_h is None:
-            return evaluate(vm.motion_map, t, self.spec.reference_position)
-        return self._plan_stop(vm, t_h).setpoint(vm.motion_map, t, self.spec.reference_position)
+            out = evaluate(vm.motion_map, t, X)
+        else:
+            out = self._plan_stop(vm, t_h).setpoint(vm.motion_map, t, X)
+        return out
 
-    def _hold_here(self, key: tuple[str, int, str]) -> tuple[float, ...]:
+    def _hold_here(self, key: tuple[str, int, str]) -> Columns:
         if self._hold_for != key or self._hold is None:
-            self._hold = self.state.position
+            self._hold = self.position
             self._hold_for = key
         return self._hold
 
+    # -- deciding --------------------------------------------------------------------------
+
     def decide(
         self, vm: VerifiedMap | None, now_unix_s: float, refusal: str | None = None
-    ) -> tuple[str, tuple[Sequence[float], Sequence[float], Sequence[float]]]:
-        """The state name and setpoint (m, m/s, m/s^2, each length dim) at now_unix_s (s,
-        the server's clock).
+    ) -> tuple[str, Setpoints]:
+        """The agents' state name and setpoints (m, m/s, m/s^2, by coordinate) at now_unix_s
+        (s, the server's clock).
 
-        refusal: why the agent's clock does not allow it to join (None: it does).  Deciding
-        may join the agent to vm's mission, or mark that mission missed (module doc).
+        refusal: why the agents' clock does not allow them to join (None: it does).  Deciding
+        may join the agents to vm's mission, or mark that mission missed (module doc).
         """
-        dim = self.model.dim
-        zero = tuple(0.0 for _ in range(dim))
+        zero = self._zeros()
 
-        def hold(state: str, key: tuple[str, int, str]) -> tuple[str, Any]:
+        def hold(state: str, key: tuple[str, int, str]) -> tuple[str, Setpoints]:
             return state, (self._hold_here(key), zero, zero)
 
         if vm is None:
@@ -284,7 +397,7 @@ class AgentCore:
             return hold(wire.STATE_WITHDRAWN, (mission, version, "withdrawn"))
         t_h, expired = stop_in_force(vm, now_unix_s)
         m = vm.motion_map
-        if m is None or m.dim != dim:  # a map for another dimension is never flown
+        if m is None or m.dim != self.dim:  # a map for another dimension is never flown
             if expired:
                 return hold(wire.STATE_EXPIRED, (mission, version, "expired"))
             return hold(wire.STATE_IDLE, (mission, version, "dim"))
@@ -300,9 +413,9 @@ class AgentCore:
             and t < 0.0
         ):
             # a later plan version handed over at its t = 0 (a replan around a pop-up
-            # obstacle, a landing): until then this agent flies the certified stop of the map
-            # it joined, which comes to rest where the new map starts; holding "here" instead
-            # would be an uncertified step from speed
+            # obstacle, a landing): until then these agents fly the certified stop of the map
+            # they joined, which comes to rest where the new map starts; holding "here"
+            # instead would be an uncertified step from speed
             return self.decide(prev, now_unix_s, refusal)
         if (
             self.joined == mission
@@ -311,7 +424,7 @@ class AgentCore:
             and version > self._stopped[1]
         ):
             # a newer map after a stop (a resume): joined again only from where the stop left
-            # the vehicle, within its budget of the new map's setpoint
+            # the vehicles, each within its budget of the new map's setpoint
             self.joined = None
             self._stopped = None
         if self.joined != mission:
@@ -324,26 +437,30 @@ class AgentCore:
             if t < 0.0:
                 return hold(wire.STATE_WAITING, (mission, 0, "waiting"))
             sp = self._setpoint(vm, t, t_h)
-            # the vehicle's position is compared with its setpoint at the same instant (within
-            # a late tick, the state is one piece behind the time decided for)
+            # each vehicle's position is compared with its setpoint at the same instant
+            # (within a late tick, the state is one piece behind the time decided for)
             t_pos = t if self._state_t is None else self._state_t - vm.start_time_unix_s
             then = sp[0] if t_pos == t else self._setpoint(vm, t_pos, t_h)[0]
-            off = math.dist(self.state.position, then)
-            if off > self.tracking_budget_m + self.join_slack_m:
+            off = np.sqrt(sum((p - q) ** 2 for p, q in zip(self.position, then, strict=True)))
+            far = np.logical_not(off <= self.tracking_budget_m + self.join_slack_m)  # NaN: far
+            if far.any() and not far.all():
+                raise _Split(far)
+            if far.all():
                 self.missed.add(mission)
                 log.warning(
-                    "%s: missed the start of mission %s: %.3f m from its setpoint at t = %.3f s "
-                    "(budget %.3g m + slack %.3g m); holding, the mission goes on without it",
-                    self.spec.agent_id,
+                    "%s: missed the start of mission %s: %.3f m (worst) from the setpoint at "
+                    "t = %.3f s (budget %.3g m + slack %.3g m); holding, the mission goes on "
+                    "without them",
+                    _names(self.agent_ids),
                     mission,
-                    off,
+                    float(np.max(off)),
                     t,
                     self.tracking_budget_m,
                     self.join_slack_m,
                 )
                 return hold(wire.STATE_MISSED_START, (mission, 0, "missed"))
             self.joined = mission
-            log.info("%s: joined mission %s at t = %.3f s", self.spec.agent_id, mission, t)
+            log.info("%s: joined mission %s at t = %.3f s", _names(self.agent_ids), mission, t)
         else:
             sp = self._setpoint(vm, t, t_h)
         self._hold_for = None
@@ -354,7 +471,7 @@ class AgentCore:
                 self._stopped = (mission, version)
                 log.info(
                     "%s: %s mission %s at t_h = %.3f s (now t = %.3f s)",
-                    self.spec.agent_id,
+                    _names(self.agent_ids),
                     "expired: stopping" if expired else "stopping",
                     mission,
                     t_h,
@@ -375,45 +492,66 @@ class AgentCore:
     def place_on_map(
         self, vm: VerifiedMap, now_unix_s: float, clock: ClockEstimate = EXACT
     ) -> None:
-        """Put the simulated vehicle on its setpoint at now_unix_s (s, agent clock; the map is
-        evaluated on the server's, now_unix_s + clock.offset_s).
+        """Put the simulated vehicles on their setpoints at now_unix_s (s, agent clock; the map
+        is evaluated on the server's, now_unix_s + clock.offset_s).
 
-        For a late start: a restarted process whose vehicle is already flying the map (the
-        vehicle then joins at its next tick, being on its setpoint); a stopped or expired map
-        places it on its stop's setpoint.
+        For a late start: a restarted process whose vehicles are already flying the map (they
+        then join at the next tick, being on their setpoints); a stopped or expired map places
+        them on its stop's setpoints.
         """
-        if vm.motion_map is None or vm.motion_map.dim != self.model.dim:
+        if vm.motion_map is None or vm.motion_map.dim != self.dim:
             return
         t = now_unix_s + clock.offset_s - vm.start_time_unix_s
         t_h, _ = stop_in_force(vm, now_unix_s + clock.offset_s)
         p, v, a = self._setpoint(vm, t, t_h)
-        rest = self.model.at_rest(p)
-        self.state = VehicleState(position=tuple(p), velocity=tuple(v), command=rest.command)
-        self.setpoint = (p, v, a)
+        rest = self.model.at_rest(tuple(0.0 for _ in range(self.dim))).command
+        self.position = self._columns(p)
+        self.velocity = self._columns(v)
+        self.command = self._columns(np.repeat([rest], len(self), axis=0).T)
+        self.setpoint = (self.position, self._columns(v), self._columns(a))
         self.mode = wire.STATE_FLYING
         self.t_unix_s = now_unix_s
 
-    def tick(
+    # -- ticking ---------------------------------------------------------------------------
+
+    def advance(
         self,
         vm: VerifiedMap | None,
         now_unix_s: float,
         clock: ClockEstimate | None = EXACT,
-    ) -> wire.TelemetrySample:
-        """Advance to now_unix_s (s since the epoch, agent clock) and return this tick's
-        telemetry sample.
+    ) -> list[AgentBlock]:
+        """Advance to now_unix_s (s since the epoch, agent clock): this block, or the parts it
+        split into at a join (each advanced to now_unix_s, and in the order of its agents:
+        the ones that joined first).
 
-        clock: the agent's estimate of the server's clock (None: unknown, so the agent does not
-            join); the default :data:`firmware_sim.clock.EXACT` says now_unix_s already is the
+        clock: the agents' estimate of the server's clock (None: unknown, so they do not join);
+            the default :data:`firmware_sim.clock.EXACT` says now_unix_s already is the
             server's time (a simulation on one clock).
         """
+        before = self._take(np.arange(len(self))) if self._may_join(vm) else None
+        try:
+            self._advance(vm, now_unix_s, clock)
+        except _Split as split:
+            assert before is not None
+            parts: list[AgentBlock] = []
+            for rows in (np.flatnonzero(~split.missed), np.flatnonzero(split.missed)):
+                parts.extend(before._take(rows).advance(vm, now_unix_s, clock))
+            return parts
+        return [self]
+
+    def _advance(
+        self, vm: VerifiedMap | None, now_unix_s: float, clock: ClockEstimate | None
+    ) -> None:
         offset = 0.0 if clock is None else clock.offset_s
         refusal = clock_refusal(clock, self.max_clock_offset_s)
         if refusal != self.refusal:
             if refusal is not None:
-                log.warning("%s: not flying: %s", self.spec.agent_id, refusal)
+                log.warning("%s: not flying: %s", _names(self.agent_ids), refusal)
             elif self.refusal is not None:
                 log.info(
-                    "%s: clock synchronised (offset %+.1f ms)", self.spec.agent_id, offset * 1e3
+                    "%s: clock synchronised (offset %+.1f ms)",
+                    _names(self.agent_ids),
+                    offset * 1e3,
                 )
             self.refusal = refusal
         dt = now_unix_s - self.t_unix_s
@@ -426,7 +564,7 @@ class AgentCore:
             t_from = now_unix_s - dt_sim
             ends = [t_from + dt_sim * k / n for k in range(1, n)] + [now_unix_s]
             # a stop's acceleration steps in at t_h: a piece straddling it is split there, so
-            # the vehicle flies the map's feed-forward up to t_h and the stop's after it
+            # the vehicles fly the map's feed-forward up to t_h and the stop's after it
             switch = self._switch_local(vm, now_unix_s + offset, offset)
             if switch is not None and t_from < switch < now_unix_s:
                 ends = sorted([*ends, switch])
@@ -444,7 +582,9 @@ class AgentCore:
                     a1 = setpoint[2]
                     a0 = self._right_limit(vm, before, a0)
                     drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
-                self.state = self.model.step(self.state, drive, t_k - t_prev)
+                self.position, self.velocity, self.command = self.model.step_columns(
+                    self.position, self.velocity, self.command, drive, t_k - t_prev
+                )
                 self.mode, self.setpoint = mode, setpoint
                 t_prev = t_k
             self.t_unix_s = now_unix_s
@@ -454,27 +594,96 @@ class AgentCore:
             self.mode, self.setpoint = self.decide(vm, now_unix_s + offset, refusal)
         self._state_t = None
 
-        pos = self.state.position
-        sp_pos = tuple(self.setpoint[0])
-        err = math.sqrt(sum((a - b) ** 2 for a, b in zip(pos, sp_pos, strict=True)))
-        return wire.TelemetrySample(
-            agent_id=self.spec.agent_id,
-            t_unix_s=now_unix_s + offset,
-            mission_id=None if vm is None else vm.mission_id,
-            plan_version=None if vm is None else vm.plan_version,
-            state=self.mode,
+    def columns(
+        self,
+        vm: VerifiedMap | None,
+        now_unix_s: float,
+        clock: ClockEstimate | None = EXACT,
+    ) -> wire.TelemetryColumns:
+        """The agents' telemetry samples at the last tick (which ran at now_unix_s, s, agent
+        clock, on vm with clock) as columns: stamped on the server's clock."""
+        k_n = len(self)
+        offset = 0.0 if clock is None else clock.offset_s
+        pos = np.column_stack(self.position)
+        sp = [np.column_stack(np.broadcast_arrays(*part, subok=False)) for part in self.setpoint]
+        cmd = np.column_stack(self.command)
+        return wire.TelemetryColumns(
+            agent_ids=self.agent_ids,
+            maps=(
+                (None if vm is None else vm.mission_id, None if vm is None else vm.plan_version),
+            ),
+            map_index=np.zeros(k_n, dtype=np.intp),
+            state_codes=np.full(k_n, wire.STATE_CODES[self.mode], dtype=np.int8),
+            kind_codes=np.full(k_n, wire.COMMAND_KINDS.index(self.command_kind), dtype=np.int8),
+            t_unix_s=np.full(k_n, now_unix_s + offset),
+            clock_offset_s=np.full(k_n, np.nan if clock is None else clock.offset_s),
+            clock_uncertainty_s=np.full(k_n, np.nan if clock is None else clock.uncertainty_s),
+            command_N=np.sqrt(np.sum(cmd * cmd, axis=1)),
+            tracking_error_m=np.sqrt(np.sum((pos - sp[0]) ** 2, axis=1)),
             position=pos,
-            velocity=self.state.velocity,
-            command=self.state.command,
-            command_N=self.model.command_magnitude_N(self.state),
-            command_kind=self.command_kind,
-            setpoint_position=sp_pos,
-            setpoint_velocity=tuple(self.setpoint[1]),
-            setpoint_acceleration=tuple(self.setpoint[2]),
-            tracking_error_m=err,
-            clock_offset_s=None if clock is None else clock.offset_s,
-            clock_uncertainty_s=None if clock is None else clock.uncertainty_s,
+            velocity=np.column_stack(self.velocity),
+            command=cmd,
+            setpoint_position=sp[0],
+            setpoint_velocity=sp[1],
+            setpoint_acceleration=sp[2],
         )
+
+
+class AgentCore(AgentBlock):
+    """One agent's decisions, no I/O: a block of one (:class:`AgentBlock`), whose tick returns
+    its telemetry sample.
+
+    spec: the agent's id and reference position.
+    model: its vehicle model (dimension must match the reference position).
+    start_time_unix_s, tracking_budget_m, join_slack_m, max_clock_offset_s: as for
+        :class:`AgentBlock`.
+    """
+
+    def __init__(
+        self,
+        spec: AgentSpec,
+        model: VehicleModel,
+        start_time_unix_s: float,
+        *,
+        tracking_budget_m: float = 0.0,
+        join_slack_m: float = DEFAULT_JOIN_SLACK_M,
+        max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
+    ) -> None:
+        if model.dim != len(spec.reference_position):
+            raise AgentConfigError(
+                f"reference_position: length {len(spec.reference_position)} does not match the "
+                f"{model.dim}-D vehicle model; give {model.dim} coordinates"
+            )
+        super().__init__(
+            [spec],
+            model,
+            start_time_unix_s,
+            tracking_budget_m=tracking_budget_m,
+            join_slack_m=join_slack_m,
+            max_clock_offset_s=max_clock_offset_s,
+        )
+        self.spec = spec
+
+    @property
+    def state(self) -> VehicleState:
+        """The vehicle's state now (position m, velocity m/s, command N)."""
+        return VehicleState(
+            position=tuple(float(c) for c in self.position),
+            velocity=tuple(float(c) for c in self.velocity),
+            command=tuple(float(c) for c in self.command),
+        )
+
+    def tick(
+        self,
+        vm: VerifiedMap | None,
+        now_unix_s: float,
+        clock: ClockEstimate | None = EXACT,
+    ) -> wire.TelemetrySample:
+        """Advance to now_unix_s (s since the epoch, agent clock) and return this tick's
+        telemetry sample (see :meth:`AgentBlock.advance`; one agent never splits)."""
+        (part,) = self.advance(vm, now_unix_s, clock)
+        assert part is self
+        return self.columns(vm, now_unix_s, clock).sample(0)
 
 
 class AgentRunner:
@@ -483,7 +692,8 @@ class AgentRunner:
     session: an open Zenoh client session.
     fleet: the fleet name.
     specs: the agents hosted here (K >= 1), each with its own reference position.
-    model_factory: makes one vehicle model per agent.
+    model_factory: makes the agents' vehicle model (called once: the agents of a process share
+        one model, integrated as arrays).
     receiver: the map receiver (not yet started; :meth:`run` starts it).
     rate_hz: control rate, Hz (default 50).
     telemetry_rate_hz: telemetry rate, Hz (default 20, at most rate_hz): at each telemetry tick
@@ -541,17 +751,19 @@ class AgentRunner:
         self.rate_hz = float(rate_hz)
         self.clock = clock
         self.sleep = sleep
-        now = clock()
-        self.cores = [
-            AgentCore(
-                s,
+        self.blocks: list[AgentBlock] = [
+            AgentBlock(
+                specs,
                 model_factory(),
-                now,
+                clock(),
                 tracking_budget_m=tracking_budget_m,
                 max_clock_offset_s=max_clock_offset_s,
             )
-            for s in specs
         ]
+        """The hosted agents in blocks that share their decisions (one at first; a join that
+        some agents miss splits one, :meth:`AgentBlock.advance`)."""
+        self.agent_ids: tuple[str, ...] = tuple(ids)
+        """The hosted agents' ids, in the order given."""
         self.clock_sync = clock_sync or ClockSync(session, self.fleet, clock=clock)
         self.receiver = receiver
         self._rejections: list[Rejection] = []
@@ -588,8 +800,7 @@ class AgentRunner:
         tokens: list[Any] = []
         try:
             pubs.append(self.session.declare_publisher(wire.batch_key(self.fleet, self.identity)))
-            for core in self.cores:
-                aid = core.spec.agent_id
+            for aid in self.agent_ids:
                 tokens.append(
                     self.session.liveliness().declare_token(wire.alive_key(self.fleet, aid))
                 )
@@ -635,18 +846,18 @@ class AgentRunner:
             and estimate is not None
         ):
             self._joined = True
-            for core in self.cores:
-                core.place_on_map(vm, now, estimate)
+            for block in self.blocks:
+                block.place_on_map(vm, now, estimate)
 
         with self._rej_lock:
             rejections, self._rejections = self._rejections, []
-        for core in self.cores:
+        for aid in self.agent_ids if rejections else ():
             for r in rejections:  # rare: on each agent's own key, as a bridge sends them
                 self.session.put(
-                    wire.telemetry_key(self.fleet, core.spec.agent_id),
+                    wire.telemetry_key(self.fleet, aid),
                     wire.build_map_rejected(
                         wire.MapRejected(
-                            agent_id=core.spec.agent_id,
+                            agent_id=aid,
                             t_unix_s=r.t_unix_s,
                             mission_id=r.mission_id,
                             plan_version=r.plan_version,
@@ -655,12 +866,18 @@ class AgentRunner:
                         )
                     ),
                 )
-        samples = [core.tick(vm, now, estimate) for core in self.cores]
+        blocks: list[AgentBlock] = []
+        for block in self.blocks:
+            blocks.extend(block.advance(vm, now, estimate))
+        self.blocks = blocks
         if now >= self._next_telemetry:
             period = 1.0 / self.telemetry_rate_hz
             # on the telemetry grid; after a stall, from now (no burst)
             self._next_telemetry = max(self._next_telemetry + period, now + 0.5 * period)
-            pubs[0].put(wire.build_telemetry_batch(samples, self.identity))
+            columns = wire.TelemetryColumns.concat(
+                [block.columns(vm, now, estimate) for block in blocks]
+            )
+            pubs[0].put(wire.build_telemetry_batch(columns, self.identity))
             self.batches_sent += 1
 
 

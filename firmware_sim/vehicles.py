@@ -232,18 +232,17 @@ class VehicleModel:
 
     def _integrate_values(
         self,
-        p: list[Any],
-        v: list[Any],
-        cmd: list[Any],
-        p_sp: Sequence[Any],
-        v_sp: Sequence[Any],
-        a_ff: Sequence[Any],
+        p: list[float],
+        v: list[float],
+        cmd: list[float],
+        p_sp: Sequence[float],
+        v_sp: Sequence[float],
+        a_ff: Sequence[float],
         dt: float,
-    ) -> tuple[list[Any], list[Any], list[Any]]:
-        """The PD law integrated over dt (s), per coordinate: each value is a float (one
-        vehicle) or an array of shape (K,) (K vehicles, :meth:`step_columns`).  The same
-        arithmetic in the same order either way, so K vehicles integrated as arrays end bit for
-        bit where K calls of :meth:`step` do."""
+    ) -> tuple[list[float], list[float], list[float]]:
+        """The PD law integrated over dt (s) for one vehicle, coordinate by coordinate (m, m/s,
+        N; m, m/s, m/s^2).  :meth:`_integrate_arrays` is the same arithmetic in the same order
+        for K vehicles at once (``tests/firmware_sim/test_vehicles.py`` checks bit for bit)."""
         n = self.dim
         steps = max(1, math.ceil(dt / self.max_substep_s - 1e-9))
         h = dt / steps
@@ -261,11 +260,42 @@ class VehicleModel:
             cmd = self._command(u)
             acc = [c / m for c in cmd]
             if n == 3:
-                acc[2] = acc[2] - g
+                acc[2] -= g
             for i in range(n):
-                # rebinding, not +=: an array must not be changed under its caller
-                p[i] = p[i] + (v[i] * h + 0.5 * acc[i] * h * h)
-                v[i] = v[i] + acc[i] * h
+                p[i] += v[i] * h + 0.5 * acc[i] * h * h
+                v[i] += acc[i] * h
+        return p, v, cmd
+
+    def _integrate_arrays(
+        self,
+        p: np.ndarray,
+        v: np.ndarray,
+        cmd: np.ndarray,
+        p_sp: np.ndarray,
+        v_sp: np.ndarray,
+        a_ff: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`_integrate_values` for K vehicles: every argument shape (dim, K), the
+        coordinates as rows; one numpy expression per substep whatever K."""
+        steps = max(1, math.ceil(dt / self.max_substep_s - 1e-9))
+        h = dt / steps
+        m = self.mass_kg
+        kp, kd = self.kp, self.kd
+        g = self.gravity_mps2
+        # the setpoint's trajectory at every substep at once (it does not depend on the
+        # state): the same operations in the same order as the scalar loop's
+        tau = (np.arange(steps) * h)[:, None, None]
+        p_ref = p_sp + v_sp * tau + 0.5 * a_ff * tau * tau
+        v_ref = v_sp + a_ff * tau
+        for k in range(steps):
+            u = a_ff + kp * (p_ref[k] - p) + kd * (v_ref[k] - v)
+            cmd = np.array(self._command(list(u)))
+            acc = cmd / m
+            if self.dim == 3:
+                acc[2] -= g
+            p = p + (v * h + 0.5 * acc * h * h)
+            v = v + acc * h
         return p, v, cmd
 
     def step_columns(
@@ -279,49 +309,53 @@ class VehicleModel:
         """Advance K vehicles of this model by dt_s (s) at once, each under its own setpoint.
 
         position, velocity, command: the vehicles' states by coordinate, dim arrays of shape
-            (K,) each: m, m/s, N (ENU).
+            (K,) each: m, m/s, N (ENU); or dim floats for one vehicle (then this is
+            :meth:`step`).
         setpoint: (position m, velocity m/s, acceleration feed-forward m/s^2), each dim arrays
             of shape (K,); raises :class:`SetpointError` naming the field and the vehicle's row
             if a value is not finite.
         Returns (position, velocity, command) in the same form: row k is what :meth:`step` of
         vehicle k returns, bit for bit.  The base loops over :meth:`step`; the PD members
-        integrate as arrays (one numpy expression per coordinate and substep, whatever K).
+        integrate as arrays (:attr:`array_command`: a few numpy expressions per substep,
+        whatever K).
         """
+        if isinstance(position[0], float):  # one vehicle as plain floats: step itself
+            one = self.step(
+                VehicleState(tuple(position), tuple(velocity), tuple(command)), setpoint, dt_s
+            )
+            return one.position, one.velocity, one.command
         dt = float(dt_s)
         if not math.isfinite(dt) or dt <= 0.0:
             raise SetpointError(f"dt_s: must be a finite number of seconds > 0, got {dt_s!r}")
-        parts = tuple(
-            tuple(np.asarray(c, dtype=float) for c in part)
-            for part in (position, velocity, command)
-        )
-        sp = tuple(tuple(np.asarray(c, dtype=float) for c in part) for part in setpoint)
-        for name, part in zip(_SETPOINT_FIELDS, sp, strict=True):
+        for name, part in zip(_SETPOINT_FIELDS, setpoint, strict=True):
             if len(part) != self.dim:
                 raise SetpointError(
                     f"setpoint.{name}: expected {self.dim} coordinates, got {len(part)}"
                 )
-            for i, col in enumerate(part):
-                bad = np.flatnonzero(~np.isfinite(col))
-                if bad.size:
-                    raise SetpointError(
-                        f"setpoint.{name}[{i}]: must be finite, got {col[bad[0]]} for vehicle "
-                        f"row {int(bad[0])}; drop this setpoint or hold the last one"
-                    )
-        if not self.array_command:
-            return self._step_rows(parts, sp, dt)
-        p, v, cmd = self._integrate_values(
-            list(parts[0]), list(parts[1]), list(parts[2]), sp[0], sp[1], sp[2], dt
+        p, v, cmd, p_sp, v_sp, a_ff = (
+            np.array(part, dtype=float) for part in (position, velocity, command, *setpoint)
         )
+        for name, arr in zip(_SETPOINT_FIELDS, (p_sp, v_sp, a_ff), strict=True):
+            if not np.isfinite(arr).all():
+                i, row = np.argwhere(~np.isfinite(arr))[0]
+                raise SetpointError(
+                    f"setpoint.{name}[{i}]: must be finite, got {arr[i, row]} for vehicle "
+                    f"row {int(row)}; drop this setpoint or hold the last one"
+                )
+        if not self.array_command:
+            return self._step_rows((p, v, cmd), (p_sp, v_sp, a_ff), dt)
+        p, v, cmd = self._integrate_arrays(p, v, cmd, p_sp, v_sp, a_ff, dt)
         return tuple(p), tuple(v), tuple(cmd)
 
     def _step_rows(
         self,
-        state: tuple[Columns, Columns, Columns],
-        sp: tuple[Columns, Columns, Columns],
+        state: tuple[np.ndarray, np.ndarray, np.ndarray],
+        sp: tuple[np.ndarray, np.ndarray, np.ndarray],
         dt: float,
     ) -> tuple[Columns, Columns, Columns]:
-        """:meth:`step_columns` one vehicle at a time through :meth:`step` (any member)."""
-        k_n = len(state[0][0])
+        """:meth:`step_columns` one vehicle at a time through :meth:`step` (any member);
+        arguments shape (dim, K)."""
+        k_n = state[0].shape[1]
         out = [np.empty((self.dim, k_n)) for _ in range(3)]
         for k in range(k_n):
             s = self.step(
@@ -370,11 +404,11 @@ class PointMass2D(VehicleModel):
                 f = [x * s for x in f]
             return f
         # arrays of shape (K,) (step_columns): the same arithmetic, row by row
-        mag = np.sqrt(f[0] * f[0] + f[1] * f[1])
-        over = mag > self.max_force_N
+        mags = np.sqrt(f[0] * f[0] + f[1] * f[1])
+        over = mags > self.max_force_N
         if over.any():
-            s = np.where(over, self.max_force_N / np.where(over, mag, 1.0), 1.0)
-            f = [np.where(over, x * s, x) for x in f]
+            scale = np.where(over, self.max_force_N / np.where(over, mags, 1.0), 1.0)
+            f = [np.where(over, x * scale, x) for x in f]
         return f
 
     array_command = True
