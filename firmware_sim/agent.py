@@ -743,7 +743,7 @@ class AgentRunner:
             raise AgentConfigError(f"agent ids must be unique, got {ids}")
         self.identity = wire.check_name(identity or f"agent-{ids[0]}", "identity")
         self.telemetry_rate_hz = float(telemetry_rate_hz)
-        self._next_telemetry = -math.inf
+        self._telemetry_slot: int | None = None
         self.batches_sent = 0
         """Telemetry batches put so far."""
         self.session = session
@@ -808,7 +808,7 @@ class AgentRunner:
             self.receiver.start(query_timeout_s)
             period = 1.0 / self.rate_hz
             t_begin = self.clock()
-            next_tick = t_begin
+            due = grid_instant(t_begin, period, self._offset(t_begin), math.ceil)
             end = math.inf if duration_s is None else t_begin + float(duration_s)
             while True:
                 if stop is not None and stop.is_set():
@@ -818,14 +818,18 @@ class AgentRunner:
                 now = self.clock()
                 if now >= end:
                     break
-                if now < next_tick:
-                    self.sleep(min(next_tick - now, period))
+                if now < due:
+                    self.sleep(min(due - now, period))
                     continue
-                self._tick(pubs, now)
+                offset = self._offset(now)
+                if now - due > period:  # fell behind (a stall): the newest instant, no burst
+                    due = grid_instant(now, period, offset, math.floor)
+                # the vehicles are simulated to the grid instant (the sample goes out a little
+                # after it, as any sample does): every process of the fleet samples in step
+                self._tick(pubs, due)
                 self.ticks += 1
-                next_tick += period
-                if next_tick < now - period:  # fell behind (stall): skip, do not burst
-                    next_tick = now + period
+                following = grid_instant(due + period, period, offset, round)
+                due = following if following > due + 0.5 * period else following + period
         finally:
             for tok in tokens:
                 _undeclare(tok)
@@ -834,6 +838,11 @@ class AgentRunner:
             self.receiver.close()
             self.clock_sync.close()
         return self.ticks
+
+    def _offset(self, now: float) -> float:
+        """The server's clock minus this agent's at now (s), 0 while unknown."""
+        estimate = self.clock_sync.estimate(now)
+        return 0.0 if estimate is None else estimate.offset_s
 
     def _tick(self, pubs: list[Any], now: float) -> None:
         vm = self.receiver.current()
@@ -870,15 +879,29 @@ class AgentRunner:
         for block in self.blocks:
             blocks.extend(block.advance(vm, now, estimate))
         self.blocks = blocks
-        if now >= self._next_telemetry:
-            period = 1.0 / self.telemetry_rate_hz
-            # on the telemetry grid; after a stall, from now (no burst)
-            self._next_telemetry = max(self._next_telemetry + period, now + 0.5 * period)
+        # one batch in each telemetry period of the server's clock (the first control tick in
+        # it), so every process reports the same instants; after a stall, the current period
+        offset = 0.0 if estimate is None else estimate.offset_s
+        slot = math.floor((now + offset) * self.telemetry_rate_hz + 1e-6)
+        if slot != self._telemetry_slot:
+            self._telemetry_slot = slot
             columns = wire.TelemetryColumns.concat(
                 [block.columns(vm, now, estimate) for block in blocks]
             )
             pubs[0].put(wire.build_telemetry_batch(columns, self.identity))
             self.batches_sent += 1
+
+
+def grid_instant(
+    local_s: float, period_s: float, offset_s: float, to_int: Callable[[float], int]
+) -> float:
+    """An instant of the fleet's tick grid, on this agent's clock, s: k period_s on the
+    server's clock (local = server - offset_s), k = to_int((local_s + offset_s) / period_s)
+    (math.ceil: the first at or after local_s; math.floor: the last at or before it; round:
+    the nearest).  period_s: the control period, s, > 0; offset_s: the server's clock minus
+    the agent's, s."""
+    k = to_int((local_s + offset_s) / period_s)
+    return k * period_s - offset_s
 
 
 def _undeclare(entity: Any) -> None:

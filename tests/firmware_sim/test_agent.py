@@ -299,6 +299,57 @@ def test_k_agents_in_one_process_publish_telemetry_liveliness_and_rejections(rou
     assert puts == deletes == {s.agent_id for s in specs}
 
 
+def test_processes_sample_in_step_on_the_servers_clock(router) -> None:
+    """Two agent processes, one of them on a clock 13.7 ms fast: both tick on the fleet's grid
+    of the server's clock and report the same instants (the checker compares positions of one
+    instant, not positions up to a telemetry period apart)."""
+    rsession, endpoint = router
+    clock_q = declare_time_queryable(rsession, "t")
+    stamps: dict[str, list[float]] = {}
+    lock = threading.Lock()
+
+    def on_batch(sample) -> None:
+        cols = wire.parse_telemetry_batch(sample.payload.to_bytes())
+        synced = ~np.isnan(cols.clock_offset_s)
+        with lock:
+            stamps.setdefault(cols.identity, []).extend(cols.t_unix_s[synced][:1].tolist())
+
+    bsub = rsession.declare_subscriber(wire.all_batches_key("t"), on_batch)
+    clients, threads = [], []
+    try:
+        for k, skew in enumerate((0.0, 0.0137)):
+            client = zlink.open_client([endpoint])
+            clients.append(client)
+            runner = AgentRunner(
+                client,
+                "t",
+                [AgentSpec(f"p{k}a{i}", (float(i), float(k))) for i in range(3)],
+                lambda: PointMass2D(1.0, 30.0),
+                zlink.MapReceiver(client, "t", KEY.public_key()),
+                identity=f"proc{k}",
+                clock=lambda skew=skew: time.time() + skew,
+            )
+            threads.append(threading.Thread(target=runner.run, kwargs={"duration_s": 2.0}))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(timeout=6.0)
+        assert not any(t.is_alive() for t in threads)
+        time.sleep(0.2)
+    finally:
+        bsub.undeclare()
+        clock_q.undeclare()
+        for c in clients:
+            c.close()
+    a, b = (np.array(stamps[name]) for name in ("proc0", "proc1"))
+    assert len(a) >= 15 and len(b) >= 15  # 20 Hz over the synchronised part of 2 s
+    for t in (a, b):
+        ticks = t / 0.02  # on the 50 Hz grid of the server's clock, to the clock's accuracy
+        assert np.abs(ticks - np.round(ticks)).max() < 0.1, ticks
+    common = set(np.round(a / 0.02).astype(int)) & set(np.round(b / 0.02).astype(int))
+    assert len(common) >= 0.8 * min(len(a), len(b))
+
+
 def test_a_stalled_process_does_not_throw_the_vehicle_off_its_map() -> None:
     """Ticks 20 ms apart, then a 300 ms stall: the gap is simulated against the map."""
     X = (1.0, -1.0)
