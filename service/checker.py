@@ -1388,7 +1388,8 @@ class TelemetryChecker:
     def _check_separation(self, t_ref: float, out: list[wire.Violation]) -> None:
         """Separation at t_ref (s, the batch's newest sample time): a cKDTree over every
         agent's newest position not older than ``stale_after_s``, each extrapolated to t_ref
-        with its own velocity."""
+        with its own velocity (once a smallest separation is known, only over the agents that a
+        grid of cells puts near each other: :func:`_pairs_closer`)."""
         tab = self._tab
         n = tab.n
         live = np.flatnonzero((t_ref - tab.t[:n] <= self.stale_after_s) & ~tab.lost[:n])
@@ -1396,15 +1397,23 @@ class TelemetryChecker:
             return
         dt = t_ref - tab.t[live]
         pts = tab.pos[live] + tab.vel[live] * dt[:, None]
-        tree = cKDTree(pts, leafsize=8, balanced_tree=False, compact_nodes=False)
+        if not float(np.abs(pts).max()) <= _FAR_M:
+            # a position beyond 1e150 m, or extrapolated past the float range (the wire refuses
+            # non-finite numbers, not huge ones), is nowhere a vehicle can be, and the squares
+            # of its distances overflow: it leaves the separation check
+            fin = np.abs(pts[:, 0]) <= _FAR_M
+            for k in range(1, pts.shape[1]):
+                fin &= np.abs(pts[:, k]) <= _FAR_M
+            live, pts = live[fin], pts[fin]
+            if live.size < 2:
+                return
         names = tab.ids
         lim_sep = self.limits.min_separation_m
         best = self._min_sep.value
         if math.isfinite(best):
             # only a pair closer than the smallest separation so far changes the report, and
             # only one closer than the limit is a violation: the pairs within the larger
-            close = tree.query_pairs(r=max(best, lim_sep), output_type="ndarray")
-            d = np.sqrt(((pts[close[:, 0]] - pts[close[:, 1]]) ** 2).sum(axis=1))
+            close, d = _pairs_closer(pts, max(best, lim_sep))
             if d.size and float(d.min()) < best:
                 k = int(np.argmin(d))
                 i, j = int(live[close[k, 0]]), int(live[close[k, 1]])
@@ -1412,14 +1421,12 @@ class TelemetryChecker:
             under = d < lim_sep
             close, d = close[under], d[under]
         else:
+            tree = cKDTree(pts, leafsize=8, balanced_tree=False, compact_nodes=False)
             dist, nn = tree.query(pts, k=2)
             k = int(np.argmin(dist[:, 1]))
             pair = tuple(sorted((names[int(live[k])], names[int(live[int(nn[k, 1])])])))
             self._min_sep = _Worst(float(dist[k, 1]), t_ref, pair)
-            close = tree.query_pairs(r=lim_sep, output_type="ndarray")
-            d = np.sqrt(((pts[close[:, 0]] - pts[close[:, 1]]) ** 2).sum(axis=1))
-            under = d < lim_sep
-            close, d = close[under], d[under]
+            close, d = _pairs_closer(pts, lim_sep)
         now_close: set[tuple[str, ...]] = set()
         for (i, j), dd in zip(close.tolist(), d.tolist(), strict=True):
             a, b = int(live[i]), int(live[j])
@@ -1802,6 +1809,151 @@ class TelemetryChecker:
         if self.previous is not None:
             rep = self._merged(rep)
         return rep
+
+
+_FAR_M = 1e150
+"""A position (m, ENU) with a coordinate beyond this leaves the separation check: no vehicle is
+there, and the squares of its distances would overflow."""
+
+_GRID_MARGIN = 1e-6
+"""Relative margin of the separation grid's cell edge over the search radius: a cell of edge
+r (1 + 1e-6) keeps two points within r in the same or adjacent cells whatever the rounding of
+their cell coordinates (about 1e-16 relative, 1e-9 of a cell at 10^7 cells an axis)."""
+
+_GRID_CELLS_PER_POINT = 4
+"""The separation grid has at most this many cells a point (at least 4,096): its edge grows
+past the radius for a sparse fleet (still sound: a larger cell only proves less)."""
+
+
+def _half_stencil(dim: int) -> list[tuple[int, ...]]:
+    """The neighbour offsets of a grid cell, one of each opposite pair ((1, 0), (0, 1),
+    (1, 1), (1, -1) in 2-D; 13 in 3-D)."""
+    offs = []
+    for o in np.ndindex(*(3,) * dim):
+        off = tuple(int(v) - 1 for v in o)
+        nz = [v for v in off if v]
+        if nz and nz[0] > 0:
+            offs.append(off)
+    return offs
+
+
+_STENCILS = {d: _half_stencil(d) for d in (1, 2, 3)}
+
+
+def _norms(dx: np.ndarray) -> np.ndarray:
+    """The length of each row of dx (m, shape (m, dim)), shape (m,): the one formula of the
+    separation rule, so that every path computes a distance alike (column by column: numpy's
+    ``sum(axis=1)`` over 2 or 3 columns costs 40 times as much)."""
+    s = dx[:, 0] * dx[:, 0]
+    for k in range(1, dx.shape[1]):
+        s += dx[:, k] * dx[:, k]
+    return np.sqrt(s)
+
+
+def _distances(pts: np.ndarray, pairs: np.ndarray) -> np.ndarray:
+    """The distance of each pair (i, j) of pts, m, shape (pairs,)."""
+    return _norms(pts[pairs[:, 0]] - pts[pairs[:, 1]])
+
+
+def _canonical(pairs: np.ndarray, d: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """pairs (any order, either way round) as (i < j) in lexicographic order, with their
+    distances d along; n: how many points (i, j < n)."""
+    if pairs.shape[0] == 0:
+        return np.empty((0, 2), dtype=np.intp), np.empty(0)
+    lo, hi = np.minimum(pairs[:, 0], pairs[:, 1]), np.maximum(pairs[:, 0], pairs[:, 1])
+    order = np.argsort(lo.astype(np.int64) * n + hi)
+    return np.stack((lo[order], hi[order]), axis=1), d[order]
+
+
+def _tree_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_pairs_closer` by a cKDTree over all the points."""
+    tree = cKDTree(pts, leafsize=8, balanced_tree=False, compact_nodes=False)
+    cand = tree.query_pairs(r=r * (1.0 + 1e-9), output_type="ndarray").astype(np.intp)
+    d = _distances(pts, cand)
+    under = d < r
+    return _canonical(cand[under], d[under], pts.shape[0])
+
+
+def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair (i < j) of points pts (m, shape (n, dim)) closer than r (m) by
+    :func:`_distances`, shape (pairs, 2) in lexicographic order, and their distances (m).
+
+    By a grid of cells of edge h >= r (1 + :data:`_GRID_MARGIN`): two points within r lie in
+    the same cell or in adjacent ones (their cell coordinates differ by at most 1 on every
+    axis).  Each cell keeps one of its points; the pairs of kept points are read from
+    neighbouring cells (half of the 3^dim - 1 offsets: each pair once); a point not kept (its
+    cell holds several) is paired with the kept point of its own and of every neighbouring
+    cell, and with the other points not kept by a cKDTree over them.  Non-finite points, fewer
+    than 64, a grid above :data:`_GRID_CELLS_PER_POINT` cells a point even with larger cells,
+    or more than a quarter of the points not kept, take a cKDTree over all points.
+    """
+    n, dim = pts.shape
+    if n < 2:
+        return np.empty((0, 2), dtype=np.intp), np.empty(0)
+    cols = [pts[:, k] for k in range(dim)]  # (min and max by column: see _norms)
+    lo = np.array([float(c.min()) for c in cols])
+    hi = np.array([float(c.max()) for c in cols])
+    if n < 64 or not r > 0 or not math.isfinite(float(lo.sum() + hi.sum())) or dim > 3:
+        return _tree_closer(pts, r)
+    ext = hi - lo
+    cap = max(4096, _GRID_CELLS_PER_POINT * n)
+    h = r * (1.0 + _GRID_MARGIN)
+    for _ in range(8):  # a sparse fleet: grow the cell until the grid fits the cap
+        shape = np.floor(ext / h) + 3  # + an empty padding cell each side (float: no overflow)
+        cells_f = float(np.prod(shape))
+        if cells_f <= cap:
+            break
+        h *= (cells_f / cap) ** (1.0 / dim) * 1.01
+    else:
+        return _tree_closer(pts, r)
+    shp = tuple(int(v) for v in shape)
+    strides = np.cumprod((1, *shp[:0:-1]))[::-1]  # C order: the last axis varies fastest
+    # each point's cell, 1 .. shape - 2 on each axis (a neighbour is in the grid), as one index
+    key = ((cols[0] - lo[0]) / h).astype(np.intp) + 1
+    for k in range(1, dim):
+        key *= shp[k]
+        key += ((cols[k] - lo[k]) / h).astype(np.intp) + 1
+    everyone = np.arange(n)
+    kept = np.full(math.prod(shp), -1, dtype=np.intp)
+    kept[key] = everyone  # one point a cell (the last written)
+    is_kept = kept[key] == everyone
+    extra = np.flatnonzero(~is_kept)
+    if extra.size > n // 4:
+        return _tree_closer(pts, r)
+    src = everyone if extra.size == 0 else np.flatnonzero(is_kept)
+    src_key = key[src]
+    offsets = [int(np.array(o) @ strides) for o in _STENCILS[dim]]
+    found_i, found_j, found_d = [], [], []
+
+    def near(i: np.ndarray, k: np.ndarray, off: int) -> None:
+        """Points i (cells k) with the kept point of the cell off away, if closer than r."""
+        nb = kept[k + off]
+        have = np.flatnonzero(nb >= 0)
+        if have.size:
+            a, b = i[have], nb[have]
+            d = _norms(pts[a] - pts[b])
+            under = np.flatnonzero(d < r)
+            if under.size:
+                found_i.append(a[under])
+                found_j.append(b[under])
+                found_d.append(d[under])
+
+    for off in offsets:  # kept with kept, each neighbouring pair once
+        near(src, src_key, off)
+    if extra.size:
+        ek = key[extra]
+        for off in (0, *offsets, *(-o for o in offsets)):  # an extra with every kept neighbour
+            near(extra, ek, off)
+        if extra.size >= 2:
+            pe, de = _tree_closer(pts[extra], r)
+            if pe.size:
+                found_i.append(extra[pe[:, 0]])
+                found_j.append(extra[pe[:, 1]])
+                found_d.append(de)
+    if not found_d:
+        return np.empty((0, 2), dtype=np.intp), np.empty(0)
+    pairs = np.stack((np.concatenate(found_i), np.concatenate(found_j)), axis=1)
+    return _canonical(pairs, np.concatenate(found_d), n)
 
 
 def _peak_speed(m: MotionMap, references: dict[str, tuple[float, ...]]) -> float:

@@ -744,3 +744,108 @@ def test_the_report_states_the_separation_bound_it_used() -> None:
     assert sb["min_separation_proven_m"] == pytest.approx(0.8, abs=1e-5) and sb["proven"] is True
     no_bound = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
     assert no_bound.report()["separation_bound"]["v_max_mps"] is None
+
+
+# -- separation by a grid of cells (issue 16: the pair search at 10^6 samples a second) --------
+
+
+def _brute_pairs(pts: np.ndarray, r: float) -> dict[tuple[int, int], float]:
+    """Every pair closer than r by the checker's own distance formula, all n^2 / 2 of them."""
+    from service.checker import _norms
+
+    out = {}
+    for i in range(len(pts) - 1):
+        d = _norms(pts[i] - pts[i + 1 :])
+        for j in np.flatnonzero(d < r).tolist():
+            out[(i, i + 1 + j)] = float(d[j])
+    return out
+
+
+def _layout(kind: str, dim: int, rng: np.random.Generator) -> np.ndarray:
+    n = int(rng.integers(64, 900))
+    if kind == "random":
+        return rng.random((n, dim)) * float(rng.choice([0.2, 1.0, 30.0]))
+    if kind == "lattice":  # exact distances, pairs on cell edges, duplicates
+        return np.round(rng.random((n, dim)) * 20) * 0.05
+    if kind == "clusters":  # many points a cell: the points not kept, and their own tree
+        centres = np.repeat(rng.random((n // 8, dim)), 8, axis=0)
+        return centres + rng.normal(0.0, 1e-3, centres.shape)
+    if kind == "flat":  # a 3-D fleet at one altitude: one cell high
+        p = rng.random((n, dim))
+        p[:, -1] = 12.5
+        return p
+    if kind == "far":  # ENU coordinates far from the origin, a sparse fleet: large cells
+        return 5e4 + rng.random((n, dim)) * 3e3
+    k = int(np.ceil(n ** (1 / dim)))  # a regular formation at exactly the radius
+    grid = np.stack(np.meshgrid(*[np.arange(k)] * dim), -1).reshape(-1, dim)[:n]
+    return grid * 0.05 - 7.0
+
+
+@pytest.mark.parametrize("kind", ["random", "lattice", "clusters", "flat", "far", "formation"])
+@pytest.mark.parametrize("dim", [2, 3])
+def test_the_separation_grid_finds_exactly_the_pairs_a_search_of_all_pairs_finds(
+    kind: str, dim: int
+) -> None:
+    """The grid (cells at least the radius, one kept point a cell, the rest by a tree) against
+    every pair: the same pairs, the same distances, in order, at radii around the spacing."""
+    from service.checker import _pairs_closer
+
+    rng = np.random.default_rng(abs(hash((kind, dim))) % 2**32)
+    for _ in range(4):
+        pts = _layout(kind, dim, rng)
+        for r in (1e-3, 0.0499999, 0.05, 0.0500001, 0.1, 40.0):
+            pairs, d = _pairs_closer(pts, r)
+            want = _brute_pairs(pts, r)
+            assert dict(zip(map(tuple, pairs.tolist()), d.tolist(), strict=True)) == want
+            assert len(pairs) == len(want)
+            assert (np.lexsort((pairs[:, 1], pairs[:, 0])) == np.arange(len(pairs))).all()
+
+
+def _crowd(n_side: int, spacing: float, t: float) -> list[wire.TelemetrySample]:
+    return [
+        _sample(f"a{i * n_side + j:04d}", t, i * spacing, j * spacing)
+        for i in range(n_side)
+        for j in range(n_side)
+    ]
+
+
+def test_a_close_pair_in_a_large_spread_fleet_is_caught_where_the_grid_skips_the_tree() -> None:
+    """400 agents 1 m apart (no pair near: the grid proves it without a tree), then one agent
+    moved next to another (across a cell edge), and two agents in one spot: each a violation,
+    the smallest separation the planted one."""
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    assert c.check(_crowd(20, 1.0, T0)) == []
+    assert c.report()["min_separation_m"] == pytest.approx(1.0)
+    assert c.check(_crowd(20, 1.0, T0 + 0.05)) == []
+    crowd = _crowd(20, 1.0, T0 + 0.1)
+    crowd[123] = replace(crowd[123], position=(6.0 + 0.0999, 4.0 - 1e-9))  # beside a0124
+    crowd[300] = replace(crowd[300], position=crowd[301].position)
+    got = sorted((v.check, v.agents) for v in c.check(crowd))
+    assert got == [("separation", ("a0123", "a0124")), ("separation", ("a0300", "a0301"))]
+    rep = c.report()
+    assert rep["min_separation_m"] == 0.0 and rep["min_separation"]["agents"] == ["a0300", "a0301"]
+    # the episodes last while the pairs stay close, and end when they part
+    assert c.check([replace(s, t_unix_s=T0 + 0.15) for s in crowd]) == []
+    assert c.check(_crowd(20, 1.0, T0 + 0.2)) == []
+    assert [v.agents for v in c.check([replace(s, t_unix_s=T0 + 0.25) for s in crowd])] == [
+        ("a0123", "a0124"),
+        ("a0300", "a0301"),
+    ]
+
+
+def test_an_agent_beyond_1e150_m_leaves_the_separation_check_only() -> None:
+    """A position of 1e300 m, or one extrapolated past the float range by a velocity of
+    1e308 m/s (finite numbers: the wire takes them), is nowhere: the others are still checked
+    (a close pair among them is caught), and the check does not fail on the overflow."""
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
+    crowd = _crowd(10, 1.0, T0)
+    crowd[0] = replace(crowd[0], position=(1e300, -1e300))
+    crowd[1] = replace(crowd[1], velocity=(1e308, 0.0))
+    crowd[50] = replace(crowd[50], position=(crowd[51].position[0], crowd[51].position[1] - 0.05))
+    got = c.check(crowd)
+    assert [(v.check, v.agents) for v in got] == [("separation", ("a0050", "a0051"))]
+    assert c.report()["min_separation"]["agents"] == ["a0050", "a0051"]
+    later = [replace(s, t_unix_s=T0 + 0.05) for s in crowd]
+    later[1] = replace(later[1], t_unix_s=T0)  # extrapolated by 0.05 s: past the float range
+    assert c.check(later) == []  # (the pair's episode is open)
+    assert c.report()["min_separation_m"] == pytest.approx(0.05)
