@@ -24,6 +24,10 @@
   const LIVE_TABLE_ROWS = 100;
   const LIVE_RATE_HZ = 5; // frames a second asked of the live stream (the server's default)
   const LIVE_LABELS = 64; // agents' ids are written beside them up to this many agents
+  // beyond this many agents, markers are stamped into the canvas's pixels (no anti-aliasing)
+  // instead of drawn as paths: headless Chromium strokes 10,000 circles in 100 to 300 ms, and
+  // 10,000 crosses on one spot in seconds; stamping them takes about 15 ms
+  const VECTOR_AGENTS = 500;
   const LIVE_REDRAW_MS = 250; // without a new frame, the live map is redrawn this often
   const TIMELINE_POLL_MS = 2000; // the timeline is polled this often while started or paused
   const MAX_TIMELINE_POLLS = 1800; // ... at most this many times per opened mission (1 h)
@@ -801,13 +805,18 @@
     const xs = positionsAt(t);
     const N = xs.length;
     const r = Math.max(2, Math.min(6, 120 / Math.sqrt(N)));
-    ctx.fillStyle = "#1f77b4";
-    ctx.beginPath(); // one path for the swarm: 10,000 fills would cost more than the drawing
-    for (const p of xs) {
-      const [u, w] = toPixel(p[0], p[1]);
-      ctx.moveTo(u + r, w); ctx.arc(u, w, r, 0, 2 * Math.PI);
+    if (N > VECTOR_AGENTS) {
+      const px = pixels(ctx);
+      const disc = stampOf("disc", r);
+      for (const p of xs) { const [u, w] = toPixel(p[0], p[1]); px.stamp(disc, u, w, BLUE_PX); }
+      px.put();
+    } else {
+      ctx.fillStyle = "#1f77b4";
+      for (const p of xs) {
+        const [u, w] = toPixel(p[0], p[1]);
+        ctx.beginPath(); ctx.arc(u, w, r, 0, 2 * Math.PI); ctx.fill();
+      }
     }
-    ctx.fill();
     // worst pair and binding agent, when the slider is at their moment
     if (c.closest_pair && near(c.min_separation_t_s)) {
       ctx.strokeStyle = "#d62728"; ctx.lineWidth = 2;
@@ -825,45 +834,99 @@
     ctx.fillText(`t = ${t.toFixed(2)} s` + which + (state.plan.dim === 3 ? "   (top view, x east, y north)" : ""), 8, 18);
   }
 
+  // ---- markers stamped into pixels (many agents) ------------------------------------------
+
+  const rgbaPx = (r, g, b) => ((255 << 24) | (b << 16) | (g << 8) | r) >>> 0; // RGBA bytes as a little-endian uint32
+  const BLUE_PX = rgbaPx(31, 119, 180), ORANGE_PX = rgbaPx(255, 127, 14), RED_PX = rgbaPx(214, 39, 40), GREY_PX = rgbaPx(136, 136, 136);
+  const stamps = new Map();
+  // the pixel offsets [dx0, dy0, dx1, dy1, ...] of a marker: "disc" (radius R px), "ring"
+  // (radius R, 2 px wide) or "cross" (arms R px, 3 px wide)
+  function stampOf(kind, R) {
+    const key = kind + R;
+    if (stamps.has(key)) return stamps.get(key);
+    const out = [];
+    const m = Math.ceil(R + 2);
+    for (let y = -m; y <= m; y++) {
+      for (let x = -m; x <= m; x++) {
+        const d = Math.hypot(x, y);
+        const on = kind === "disc" ? d <= R : kind === "ring" ? Math.abs(d - R) <= 1 : Math.abs(x) <= R && (Math.abs(x - y) <= 1 || Math.abs(x + y) <= 1);
+        if (on) out.push(x, y);
+      }
+    }
+    const offs = Int16Array.from(out);
+    stamps.set(key, offs);
+    return offs;
+  }
+
+  // the canvas's pixels, to stamp markers into and put back
+  function pixels(ctx) {
+    const W = ctx.canvas.width, H = ctx.canvas.height;
+    const img = ctx.getImageData(0, 0, W, H);
+    const px = new Uint32Array(img.data.buffer);
+    return {
+      stamp(offs, u, w, colour) {
+        const cu = Math.round(u), cw = Math.round(w);
+        for (let k = 0; k < offs.length; k += 2) {
+          const x = cu + offs[k], y = cw + offs[k + 1];
+          if (x >= 0 && x < W && y >= 0 && y < H) px[y * W + x] = colour;
+        }
+      },
+      put() { ctx.putImageData(img, 0, 0); },
+    };
+  }
+
   // the live agents: planned (blue dot) joined to reported (orange ring; red in a violation,
-  // a grey cross when lost); one path per style, so that 10,000 agents draw in a few ms
+  // a grey cross when lost); drawn as paths up to VECTOR_AGENTS agents, stamped beyond
   function drawLive(ctx, r) {
     const L = state.live;
     if (!L) return;
     const t0 = performance.now();
     const now = t0;
-    const dot = Math.max(2, r * 0.6);
-    const dots = new Path2D(), lines = new Path2D(), rings = new Path2D(), hot = new Path2D(), lost = new Path2D();
     const agents = Object.entries(L.agents);
-    const labels = agents.length <= LIVE_LABELS;
-    for (const [, a] of agents) {
+    if (agents.length > VECTOR_AGENTS) {
+      const dot = stampOf("disc", Math.max(2, Math.round(r * 0.6))), ring = stampOf("ring", Math.round(r + 3)), cross = stampOf("cross", 5);
+      const far = [];
+      const px = pixels(ctx);
+      for (const [, a] of agents) {
+        let pu = null, pw = null;
+        if (a.sp_pos) { [pu, pw] = toPixel(a.sp_pos[0], a.sp_pos[1]); px.stamp(dot, pu, pw, BLUE_PX); }
+        if (!a.pos) continue;
+        const [u, w] = toPixel(a.pos[0], a.pos[1]);
+        if (pu !== null && Math.abs(u - pu) + Math.abs(w - pw) > 3) far.push(pu, pw, u, w);
+        if (isLost(a, now)) px.stamp(cross, u, w, GREY_PX);
+        else px.stamp(ring, u, w, now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? RED_PX : ORANGE_PX);
+      }
+      px.put();
+      if (far.length) { // the lines from setpoint to reported position, where one is visible
+        ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.beginPath();
+        for (let k = 0; k < far.length; k += 4) { ctx.moveTo(far[k], far[k + 1]); ctx.lineTo(far[k + 2], far[k + 3]); }
+        ctx.stroke();
+      }
+      L.liveDrawMs = performance.now() - t0;
+      return;
+    }
+    for (const [id, a] of agents) {
+      const lost = isLost(a, now);
+      const viol = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS;
       if (a.sp_pos) {
         const [pu, pw] = toPixel(a.sp_pos[0], a.sp_pos[1]);
-        dots.moveTo(pu + dot, pw); dots.arc(pu, pw, dot, 0, 2 * Math.PI);
+        ctx.fillStyle = "#1f77b4"; ctx.beginPath(); ctx.arc(pu, pw, Math.max(2, r * 0.6), 0, 2 * Math.PI); ctx.fill();
         if (a.pos) {
           const [u, w] = toPixel(a.pos[0], a.pos[1]);
-          lines.moveTo(pu, pw); lines.lineTo(u, w);
+          ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.beginPath(); ctx.moveTo(pu, pw); ctx.lineTo(u, w); ctx.stroke();
         }
       }
       if (!a.pos) continue;
       const [u, w] = toPixel(a.pos[0], a.pos[1]);
-      if (isLost(a, now)) {
-        lost.moveTo(u - 7, w - 7); lost.lineTo(u + 7, w + 7); lost.moveTo(u + 7, w - 7); lost.lineTo(u - 7, w + 7);
+      if (lost) {
+        ctx.strokeStyle = "#888"; ctx.lineWidth = 3;
+        ctx.beginPath(); ctx.moveTo(u - 7, w - 7); ctx.lineTo(u + 7, w + 7); ctx.moveTo(u + 7, w - 7); ctx.lineTo(u - 7, w + 7); ctx.stroke();
       } else {
-        const ring = now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? hot : rings;
-        ring.moveTo(u + r + 3, w); ring.arc(u, w, r + 3, 0, 2 * Math.PI);
+        ctx.strokeStyle = viol ? "#d62728" : "#ff7f0e"; ctx.lineWidth = viol ? 4 : 2.5;
+        ctx.beginPath(); ctx.arc(u, w, r + 3, 0, 2 * Math.PI); ctx.stroke();
       }
-    }
-    ctx.fillStyle = "#1f77b4"; ctx.fill(dots);
-    ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.stroke(lines);
-    ctx.strokeStyle = "#ff7f0e"; ctx.lineWidth = 2.5; ctx.stroke(rings);
-    ctx.strokeStyle = "#d62728"; ctx.lineWidth = 4; ctx.stroke(hot);
-    ctx.strokeStyle = "#888"; ctx.lineWidth = 3; ctx.stroke(lost);
-    if (labels) {
-      ctx.fillStyle = "#333"; ctx.font = "10px sans-serif"; ctx.textAlign = "left";
-      for (const [id, a] of agents) {
-        if (!a.pos) continue;
-        const [u, w] = toPixel(a.pos[0], a.pos[1]);
+      if (agents.length <= LIVE_LABELS) {
+        ctx.fillStyle = "#333"; ctx.font = "10px sans-serif"; ctx.textAlign = "left";
         ctx.fillText(id, u + r + 4, w - r - 2);
       }
     }
@@ -1022,6 +1085,8 @@
     draw();
     if (!L) return;
     L.drawMs = performance.now() - t0;
+    L.drawTimes.push(L.drawMs);
+    if (L.drawTimes.length > 100) L.drawTimes.shift();
     L.drawnAt = t0;
     L.dirty = false;
   }
@@ -1035,8 +1100,9 @@
     stopLive();
     if (!state.id) return;
     // ids: the stream's agent ids by index (each frame names only the ids it adds); states: the
-    // state names that frames give by code (from hello); frames, samples: counts received
-    const L = { agents: {}, ids: [], states: [], violations: [], connected: false, lastT: null, messages: 0, frames: 0, dirty: false };
+    // state names that frames give by code (from hello); frames, messages: frames and samples
+    // received; drawTimes: the last 100 live redraws of the map, ms
+    const L = { agents: {}, ids: [], states: [], violations: [], connected: false, lastT: null, messages: 0, frames: 0, dirty: false, drawTimes: [] };
     state.live = L;
     $("live-status").textContent = "connecting to live telemetry...";
     const src = new EventSource(`/missions/${state.id}/live?rate_hz=${LIVE_RATE_HZ}`);

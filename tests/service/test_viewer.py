@@ -416,10 +416,12 @@ def test_live_refuses_a_nonsense_rate(client):
 
 
 def _columns(
-    ids: tuple[str, ...], mission: str, t: float, pos: np.ndarray
+    ids: tuple[str, ...], mission: str, t: float, pos: np.ndarray, sp: np.ndarray | None = None
 ) -> wire.TelemetryColumns:
-    """A 2-D batch of len(ids) agents at one tick, flying exactly on their setpoints."""
+    """A 2-D batch of len(ids) agents at one tick, at pos (m), their setpoints sp (m; pos when
+    None)."""
     n = len(ids)
+    sp = pos if sp is None else sp
     z1, z2 = np.zeros(n), np.zeros((n, 2))
     return wire.TelemetryColumns(
         agent_ids=ids,
@@ -431,11 +433,11 @@ def _columns(
         clock_offset_s=z1,
         clock_uncertainty_s=z1,
         command_N=z1,
-        tracking_error_m=z1,
+        tracking_error_m=np.linalg.norm(pos - sp, axis=1),
         position=pos,
         velocity=z2,
         command=z2,
-        setpoint_position=pos,
+        setpoint_position=sp,
         setpoint_velocity=z2,
         setpoint_acceleration=z2,
     )
@@ -491,102 +493,170 @@ class SseReader:
         return [(t, d) for t, e, d in self.events if e == kind]
 
 
+TEN_THOUSAND = {
+    "name": "tenk",
+    "dim": 2,
+    "agents": {
+        "generate": {"count": 10_000, "layout": "grid", "min_spacing_m": 0.1},
+        "radius_m": 0.01,
+        "mass_kg": 0.2,
+    },
+    "limits": {"max_force_N": 2.0, "min_separation_m": 0.02},
+    "start": {"center": [0.0, 0.0], "size": [20.0, 20.0]},
+    "goal": {"center": [30.0, 0.0]},
+    "route": [{"name": "east", "move_to": [30.0, 0.0], "duration_s": 20.0}],
+}
+"""A 2-D mission of 10,000 agents (a 100 x 100 grid) of our own; plans in about 0.1 s."""
+
+
+class LiveServer:
+    """A real uvicorn server (free port, 127.0.0.1) of the app, whose telemetry source is a
+    :class:`ZenohTelemetrySource` on a real Zenoh router (free port), and a Zenoh client
+    session on that router (:attr:`agent`) to publish as the fleet.  No checker runs: only the
+    viewer's path is measured.  A context manager: everything started is stopped."""
+
+    fleet = "viewtest"
+
+    def __init__(self, data_dir: Path) -> None:
+        self.data_dir = data_dir
+
+    def __enter__(self) -> LiveServer:
+        import uvicorn
+
+        endpoint = f"tcp/127.0.0.1:{free_port()}"
+        self.router = open_router([endpoint])
+        self.agent = _client(endpoint)
+        self.source = ZenohTelemetrySource(self.router, self.fleet)
+        app = create_app(Settings(data_dir=self.data_dir, token=TOKEN))
+        app.state.telemetry_source = self.source
+        port = free_port()
+        self.server = uvicorn.Server(
+            uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning")
+        )
+        self.thread = threading.Thread(target=self.server.run, daemon=True)
+        self.thread.start()
+        self.url = f"http://127.0.0.1:{port}"
+        if not wait_for(lambda: self.server.started, 20.0):
+            self.__exit__()
+            raise AssertionError("uvicorn did not start in 20 s")
+        return self
+
+    def post(self, path: str, body: dict) -> dict:
+        import httpx
+
+        r = httpx.post(
+            self.url + path, json=body, headers={"Authorization": f"Bearer {TOKEN}"}, timeout=60
+        )
+        assert r.status_code < 300, r.text
+        return r.json()
+
+    def __exit__(self, *exc: object) -> None:
+        self.server.should_exit = True
+        self.thread.join(10.0)
+        self.source.close()
+        self.agent.close()
+        self.router.close()
+
+
+class BatchFleet:
+    """Publishes n agents' telemetry as real wire batches of per agents (one publisher each, as
+    agent processes do) at rate_hz from a thread: agent i at ``base[i] + (0.01 k, 0)`` m at tick
+    k, time ``t0 + k / rate_hz``, flying on its setpoint but for ``offset`` (m, by index)."""
+
+    def __init__(
+        self,
+        live: LiveServer,
+        mission_id: str,
+        base: np.ndarray,
+        per: int = 1_000,
+        rate_hz: float = 20.0,
+        offset: dict[int, tuple[float, float]] | None = None,
+    ) -> None:
+        self.live, self.mission_id, self.base = live, mission_id, np.asarray(base, dtype=float)
+        self.n, self.per, self.rate_hz = len(self.base), per, rate_hz
+        self.ids = [f"a{i:05d}" for i in range(self.n)]
+        self.offset = offset or {}
+        self.t0 = 1_800_000_000.0
+        self.ticks: list[int] = []
+        self.stop = threading.Event()
+        self.thread: threading.Thread | None = None
+
+    def position(self, i: int, k: int) -> np.ndarray:
+        """Agent i's reported position at tick k, m."""
+        return self.base[i] + [0.01 * k, 0.0] + np.array(self.offset.get(i, (0.0, 0.0)))
+
+    def fly(self, seconds: float) -> None:
+        """Start flying for seconds (a thread); :meth:`join` waits for the end."""
+        self.thread = threading.Thread(target=self._fly, args=(seconds,), daemon=True)
+        self.thread.start()
+
+    def _fly(self, seconds: float) -> None:
+        fleet = self.live.fleet
+        names = [f"agents-{p}" for p in range(0, self.n, self.per)]
+        pubs = [self.live.agent.declare_publisher(wire.batch_key(fleet, nm)) for nm in names]
+        start = time.monotonic()
+        k = 0
+        while not self.stop.is_set() and time.monotonic() - start < seconds:
+            for p, (name, pub) in enumerate(zip(names, pubs, strict=True)):
+                rows = slice(p * self.per, (p + 1) * self.per)
+                sp = self.base[rows] + [0.01 * k, 0.0]
+                pos = sp.copy()
+                for i, d in self.offset.items():
+                    if rows.start <= i < rows.start + self.per:
+                        pos[i - rows.start] += d
+                cols = _columns(
+                    tuple(self.ids[rows]), self.mission_id, self.t0 + k / self.rate_hz, pos, sp
+                )
+                pub.put(wire.build_telemetry_batch(cols, name))
+            self.ticks.append(k)
+            k += 1
+            time.sleep(max(0.0, start + k / self.rate_hz - time.monotonic()))
+        for pub in pubs:
+            pub.undeclare()
+
+    def join(self) -> None:
+        """Stop (if still flying) and wait for the thread."""
+        self.stop.set()
+        if self.thread is not None:
+            self.thread.join(10.0)
+            assert not self.thread.is_alive()
+
+
 @pytest.mark.slow
 def test_the_live_stream_over_real_http_decimates_a_10000_agent_zenoh_fleet(tmp_path):
     """A real uvicorn server, a real Zenoh router with the viewer's source on it, and a Zenoh
     client publishing 10,000 agents as 10 batches of 1,000 at 20 Hz: the browser's stream gets
     at most 5 frames a second holding every agent's newest sample, and each violation."""
-    import uvicorn
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    agent = _client(endpoint)
-    source = ZenohTelemetrySource(router, "viewtest")
-    app = create_app(Settings(data_dir=tmp_path / "data", token=TOKEN))
-    app.state.telemetry_source = source
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    stop = threading.Event()
-    flyer = reader = None
-    try:
-        assert wait_for(lambda: server.started, 20.0)
-        url = f"http://127.0.0.1:{port}"
-        scenario = {
-            "name": "tenk",
-            "dim": 2,
-            "agents": {
-                "generate": {"count": 10_000, "layout": "grid", "min_spacing_m": 0.1},
-                "radius_m": 0.01,
-                "mass_kg": 0.2,
-            },
-            "limits": {"max_force_N": 2.0, "min_separation_m": 0.02},
-            "start": {"center": [0.0, 0.0], "size": [20.0, 20.0]},
-            "goal": {"center": [30.0, 0.0]},
-            "route": [{"name": "east", "move_to": [30.0, 0.0], "duration_s": 20.0}],
-        }
-        import httpx
-
-        created = httpx.post(
-            url + "/missions",
-            json=scenario,
-            headers={"Authorization": f"Bearer {TOKEN}"},
-            timeout=60,
-        ).json()
-        mid = created["id"]
-        n, per = 10_000, 1_000
-        ids = [f"a{i:05d}" for i in range(n)]
-        grid = np.column_stack([np.arange(n) % 100 * 0.2, np.arange(n) // 100 * 0.2])
-        t0 = 1_800_000_000.0
-        ticks: list[int] = []
-
-        def fly(seconds: float) -> None:
-            pubs = [
-                agent.declare_publisher(wire.batch_key("viewtest", f"agents-{p}"))
-                for p in range(n // per)
-            ]
-            start = time.monotonic()
-            k = 0
-            while not stop.is_set() and time.monotonic() - start < seconds:
-                for p, pub in enumerate(pubs):
-                    rows = slice(p * per, (p + 1) * per)
-                    cols = _columns(
-                        tuple(ids[rows]), mid, t0 + k * 0.05, grid[rows] + [0.01 * k, 0]
-                    )
-                    pub.put(wire.build_telemetry_batch(cols, f"agents-{p}"))
-                ticks.append(k)
-                k += 1
-                time.sleep(max(0.0, start + k * 0.05 - time.monotonic()))
-
-        reader = SseReader(f"{url}/missions/{mid}/live?rate_hz=5", seconds=7.0)
-        assert wait_for(lambda: reader.of("hello"), 10.0), reader.status
-        hello = reader.of("hello")[0][1]
-        assert hello["rate_hz"] == 5.0 and hello["max_agents"] == n and hello["dim"] == 2
-        assert tuple(hello["states"]) == wire.AGENT_STATES
-        flyer = threading.Thread(target=fly, args=(4.0,), daemon=True)
-        flyer.start()
-        time.sleep(1.0)
-        v = wire.Violation("tracking", ("a00042",), t0, 0.5, 0.1, 0.005, "m", mid, "a00042 off")
-        for _ in range(3):
-            agent.put(wire.violations_key("viewtest"), wire.build_violation(v))
-        token = agent.liveliness().declare_token(wire.alive_key("viewtest", "a00007"))
-        time.sleep(0.5)
-        token.undeclare()
-        flyer.join(10.0)
-        time.sleep(0.6)  # the last frame: at most a period (0.2 s) after the last batch
-        reader.close()
-    finally:
-        stop.set()
-        if flyer is not None:
-            flyer.join(10.0)
-        if reader is not None:
+    n = 10_000
+    grid = np.column_stack([np.arange(n) % 100 * 0.2, np.arange(n) // 100 * 0.2])
+    reader = fleet = None
+    with LiveServer(tmp_path / "data") as live:
+        try:
+            mid = live.post("/missions", TEN_THOUSAND)["id"]
+            fleet = BatchFleet(live, mid, grid)
+            agent, url, t0, ids = live.agent, live.url, fleet.t0, fleet.ids
+            reader = SseReader(f"{url}/missions/{mid}/live?rate_hz=5", seconds=7.0)
+            assert wait_for(lambda: reader.of("hello"), 10.0), reader.status
+            hello = reader.of("hello")[0][1]
+            assert hello["rate_hz"] == 5.0 and hello["max_agents"] == n and hello["dim"] == 2
+            assert tuple(hello["states"]) == wire.AGENT_STATES
+            fleet.fly(4.0)
+            time.sleep(1.0)
+            v = wire.Violation("tracking", ("a00042",), t0, 0.5, 0.1, 0.005, "m", mid, "a00042 off")
+            for _ in range(3):
+                agent.put(wire.violations_key(live.fleet), wire.build_violation(v))
+            token = agent.liveliness().declare_token(wire.alive_key(live.fleet, "a00007"))
+            time.sleep(0.5)
+            token.undeclare()
+            fleet.thread.join(10.0)
+            time.sleep(0.6)  # the last frame: at most a period (0.2 s) after the last batch
             reader.close()
-        server.should_exit = True
-        thread.join(10.0)
-        source.close()
-        agent.close()
-        router.close()
+        finally:
+            if fleet is not None:
+                fleet.join()
+            if reader is not None:
+                reader.close()
+    ticks = fleet.ticks
     frames = reader.of("frame")
     assert frames, reader.events[:3]
     times = np.array([t for t, _ in frames])
