@@ -1812,6 +1812,43 @@ _KIND_LUTS: Final = {
 }
 
 
+_HEADER_CACHE_ENTRIES: Final = 512
+"""How many distinct batch headers :func:`parse_telemetry_batch` keeps decoded (a process sends
+the same header every tick while its agents' states and maps hold; 40 processes of 250 agents
+send 40)."""
+
+_HEADER_CACHE_MAX_BYTES: Final = 32_768
+"""Headers longer than this (about 2,000 agent ids) are decoded every time, not kept: the cache
+holds at most 512 x 32 KiB = 16 MiB of header bytes."""
+
+_HEADERS: dict[bytes, tuple[_BatchWire, np.ndarray, np.ndarray]] = {}
+"""Decoded and checked batch headers by their exact bytes, with their state and command-kind
+code tables (cleared when full)."""
+
+
+def _batch_header(head: bytes) -> tuple[_BatchWire, np.ndarray, np.ndarray]:
+    """A batch's JSON header decoded and checked (the ids: n of them, distinct), with the codes
+    of its ``states`` and ``cmd_kinds`` lists; raises :class:`WireFormatError`."""
+    try:
+        m = _BATCH_DECODER.decode(head)
+    except msgspec.MsgspecError as exc:
+        raise _schema_error(exc, "telemetry_batch") from None
+    n = m.n
+    if len(m.agents) != n:
+        raise WireFormatError(f"telemetry_batch.agents: expected n = {n} ids, got {len(m.agents)}")
+    if len(set(m.agents)) != n:
+        raise WireFormatError("telemetry_batch.agents: an agent appears twice; one sample each")
+    state_lut = _STATE_LUTS.get(m.states)
+    if state_lut is None:
+        state_lut = np.array([STATE_CODES[s] for s in m.states], dtype=np.int8)
+        if len(_STATE_LUTS) < 4096:  # bounded: a sender chooses the lists
+            _STATE_LUTS[m.states] = state_lut
+    kind_lut = _KIND_LUTS.get(m.cmd_kinds)
+    if kind_lut is None:
+        kind_lut = np.array([COMMAND_KINDS.index(k) for k in m.cmd_kinds], dtype=np.int8)
+    return m, state_lut, kind_lut
+
+
 def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryColumns:
     """Parse a telemetry batch into columns: numpy views of its blocks, no per-sample objects
     but the agent ids.  Raises :class:`WireFormatError` naming the field
@@ -1824,15 +1861,16 @@ def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryC
     end = data.find(b"\n", len(BATCH_MAGIC))
     if end < 0:
         raise WireFormatError("telemetry_batch: no newline after the JSON header")
-    try:
-        m = _BATCH_DECODER.decode(data[len(BATCH_MAGIC) : end])
-    except msgspec.MsgspecError as exc:
-        raise _schema_error(exc, "telemetry_batch") from None
+    head = data[len(BATCH_MAGIC) : end]
+    known = _HEADERS.get(head)
+    if known is None:
+        known = _batch_header(head)
+        if len(head) <= _HEADER_CACHE_MAX_BYTES:
+            if len(_HEADERS) >= _HEADER_CACHE_ENTRIES:  # bounded: senders choose the headers
+                _HEADERS.clear()
+            _HEADERS[head] = known
+    m, state_lut, kind_lut = known
     n, dim = m.n, m.dim
-    if len(m.agents) != n:
-        raise WireFormatError(f"telemetry_batch.agents: expected n = {n} ids, got {len(m.agents)}")
-    if len(set(m.agents)) != n:
-        raise WireFormatError("telemetry_batch.agents: an agent appears twice; one sample each")
     rows = batch_rows(dim)
     start = end + 1
     size = 8 * rows * n + 6 * n
@@ -1853,14 +1891,6 @@ def parse_telemetry_batch(payload: bytes | bytearray | memoryview) -> TelemetryC
                 )
     _check_block(block, "telemetry_batch")
     bt = block.T
-    state_lut = _STATE_LUTS.get(m.states)
-    if state_lut is None:
-        state_lut = np.array([STATE_CODES[s] for s in m.states], dtype=np.int8)
-        if len(_STATE_LUTS) < 4096:  # bounded: a sender chooses the lists
-            _STATE_LUTS[m.states] = state_lut
-    kind_lut = _KIND_LUTS.get(m.cmd_kinds)
-    if kind_lut is None:
-        kind_lut = np.array([COMMAND_KINDS.index(k) for k in m.cmd_kinds], dtype=np.int8)
     cols = _new_object(TelemetryColumns)
     # the fields are checked above: the frozen dataclass's __init__ is skipped (as for samples)
     cols.__dict__.update(

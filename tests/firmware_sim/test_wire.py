@@ -646,6 +646,42 @@ def test_telemetry_batch_refuses_non_finite_numbers_and_bad_indices() -> None:
         wire.parse_telemetry_batch(bytes(wrong_index))
 
 
+def test_a_batch_header_seen_before_is_not_decoded_again_but_its_body_is_still_checked() -> None:
+    """The decoded header is kept by its bytes (a process repeats it every tick): a body
+    behind a known header is still refused when bad, a new body read, the cache bounded."""
+    data = wire.build_telemetry_batch(batch_samples(), "agents-a03-a04")
+    first = wire.parse_telemetry_batch(data)
+    head = data[len(wire.BATCH_MAGIC) : data.index(b"\n", len(wire.BATCH_MAGIC))]
+    assert head in wire._HEADERS
+    start = len(wire.BATCH_MAGIC) + len(head) + 1
+    bad = bytearray(data)
+    bad[start + 8 * (5 * 2 + 1) : start + 8 * (5 * 2 + 2)] = np.array([np.nan]).tobytes()
+    with pytest.raises(wire.WireFormatError, match=r"telemetry_batch\.pos\[0\]: sample 1"):
+        wire.parse_telemetry_batch(bytes(bad))
+    wrong_index = bytearray(data)
+    at = start + 8 * wire.batch_rows(2) * 2 + 2 * 2 + 2  # the state index of sample 1
+    wrong_index[at : at + 2] = np.array([-1], dtype="<i2").tobytes()
+    with pytest.raises(wire.WireFormatError, match="state index is outside"):
+        wire.parse_telemetry_batch(bytes(wrong_index))
+    with pytest.raises(wire.WireFormatError, match="bytes after the header"):
+        wire.parse_telemetry_batch(data + b"\0" * 8)
+    moved = bytearray(data)
+    moved[start + 8 * 10 : start + 8 * 11] = np.array([7.5]).tobytes()  # pos[0] of sample 0
+    again = wire.parse_telemetry_batch(bytes(moved))
+    assert again.agent_ids is first.agent_ids  # the header's decoding, shared
+    assert again.position[0, 0] == 7.5 and first.position[0, 0] == batch_samples()[0].position[0]
+    # a header that fails to decode is refused every time, and never kept
+    broken = data.replace(b'"v":1', b'"v":2')
+    for _ in range(2):
+        with pytest.raises(wire.WireFormatError, match=r"telemetry_batch\.v"):
+            wire.parse_telemetry_batch(broken)
+    assert broken[len(wire.BATCH_MAGIC) : start - 1] not in wire._HEADERS
+    s = batch_samples()[0]
+    for k in range(wire._HEADER_CACHE_ENTRIES + 10):  # distinct identities: distinct headers
+        wire.parse_telemetry_batch(wire.build_telemetry_batch([s], f"agent-{k}"))
+        assert len(wire._HEADERS) <= wire._HEADER_CACHE_ENTRIES
+
+
 def test_telemetry_batch_builder_refuses_what_a_receiver_refuses() -> None:
     s, idle = batch_samples()
     import dataclasses
