@@ -666,10 +666,12 @@ class TelemetryChecker:
             self._speed_source = "plan"
         r = lim.radius_m
         self._domain = None
+        self._inner: tuple[float, float, float, float] | None = None
         if lim.domain is not None:
             d = lim.domain.buffer(-r) if r > 0 else lim.domain
             self._domain = d
             shapely.prepare(d)
+            self._inner = _inner_box(d)
         self._obstacles = []
         self._boundaries = []
         for ob in lim.obstacles:
@@ -1345,7 +1347,17 @@ class TelemetryChecker:
                 )
 
         if self._domain is not None:
-            inside = shapely.contains_xy(self._domain, x, y)
+            inner = self._inner
+            if inner is None:
+                inside = shapely.contains_xy(self._domain, x, y)
+            else:
+                # a point strictly inside a box the domain contains is inside the domain: only
+                # the others are asked of shapely
+                x0, y0, x1, y1 = inner
+                inside = (x > x0) & (x < x1) & (y > y0) & (y < y1)
+                rest = np.flatnonzero(~inside)
+                if rest.size:
+                    inside[rest] = shapely.contains_xy(self._domain, x[rest], y[rest])
             if z is not None and lim.domain_z is not None:
                 lo, hi = lim.domain_z
                 floor_ok = z - r >= lo
@@ -1809,6 +1821,20 @@ class TelemetryChecker:
         if self.previous is not None:
             rep = self._merged(rep)
         return rep
+
+
+def _inner_box(domain: Polygon) -> tuple[float, float, float, float] | None:
+    """An axis-aligned box (x0, y0, x1, y1), m, that the domain contains (GEOS's exact
+    predicate): its bounding box, else that box shrunk towards a point inside the domain, by
+    up to 8 steps; None when none is found (the domain test then asks shapely of every point).
+    """
+    x0, y0, x1, y1 = domain.bounds
+    cx, cy = domain.representative_point().coords[0]
+    for f in (1.0, 0.9, 0.75, 0.6, 0.45, 0.3, 0.2, 0.1):
+        b = (cx + (x0 - cx) * f, cy + (y0 - cy) * f, cx + (x1 - cx) * f, cy + (y1 - cy) * f)
+        if b[0] < b[2] and b[1] < b[3] and domain.contains(shapely.box(*b)):
+            return b
+    return None
 
 
 _FAR_M = 1e150

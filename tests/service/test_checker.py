@@ -8,7 +8,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from shapely.geometry import box
+from shapely.geometry import Polygon, box
 
 from firmware_sim import wire
 from firmware_sim.agent import AgentCore, AgentSpec
@@ -849,3 +849,38 @@ def test_an_agent_beyond_1e150_m_leaves_the_separation_check_only() -> None:
     later[1] = replace(later[1], t_unix_s=T0)  # extrapolated by 0.05 s: past the float range
     assert c.check(later) == []  # (the pair's episode is open)
     assert c.report()["min_separation_m"] == pytest.approx(0.05)
+
+
+@pytest.mark.parametrize(
+    "domain",
+    [
+        box(-2.0, -1.0, 3.0, 2.0),  # its own inner box
+        Polygon([(0, 0), (4, 0), (4, 1), (1, 1), (1, 4), (0, 4)]),  # an L: a notch in its box
+        Polygon([(0, 0), (4, 2), (0, 4), (1, 2)]),  # an arrow head
+    ],
+)
+def test_the_domain_rule_agrees_with_shapely_for_every_agent_inner_box_or_not(domain) -> None:
+    """The domain test answers from a box inside the domain where it can: over 900 agents
+    spread over and past the domain (and on its box's edges), the agents judged outside are
+    exactly those shapely finds not inside the domain shrunk by the radius."""
+    import shapely
+
+    r = 0.05
+    c = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=1e-9, max_force_N=2.0, radius_m=r, domain=domain)
+    )
+    x0, y0, x1, y1 = domain.bounds
+    rng = np.random.default_rng(7)
+    xs = rng.uniform(x0 - 0.5, x1 + 0.5, 900)
+    ys = rng.uniform(y0 - 0.5, y1 + 0.5, 900)
+    inner = domain.buffer(-r)
+    b0, c0, b1, c1 = inner.bounds
+    xs[:4], ys[:4] = (b0, b1, (b0 + b1) / 2, (b0 + b1) / 2), ((c0 + c1) / 2, (c0 + c1) / 2, c0, c1)
+    samples = [
+        _sample(f"a{i:03d}", T0, float(x), float(y))
+        for i, (x, y) in enumerate(zip(xs, ys, strict=True))
+    ]
+    got = {v.agents[0] for v in c.check(samples) if v.check == "domain"}
+    want = {f"a{i:03d}" for i in np.flatnonzero(~shapely.contains_xy(inner, xs, ys)).tolist()}
+    assert got == want and len(want) > 100 and {"a000", "a001", "a002", "a003"} <= got
+    assert c._inner is not None  # (the shortcut was taken)
