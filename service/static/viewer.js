@@ -1089,6 +1089,8 @@
     if (L.drawTimes.length > 100) L.drawTimes.shift();
     L.drawnAt = t0;
     L.dirty = false;
+    // the table too, now and then: an agent silent for LOST_AFTER_MS is lost though no event came
+    if (t0 - (L.tableAt || 0) > 1000) scheduleTable();
   }
 
   function isLost(a, now) {
@@ -1207,6 +1209,7 @@
   function renderLiveTable() {
     const L = state.live;
     if (!L) return;
+    L.tableAt = performance.now();
     const tb = $("live-table").querySelector("tbody");
     const now = performance.now();
     const ids = Object.keys(L.agents).sort();

@@ -587,3 +587,92 @@ def test_the_timeline_shows_a_stop_and_a_replan_around_a_popup_obstacle(server, 
     page.js(f"viewer.setTime({t_h + 0.4}); true")  # braking towards the rest pose
     _keep(page, tmp_path, "viewer-timeline.png")
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+
+
+def _colour_counts(page: Page) -> dict[str, int]:
+    """How many map pixels are (exactly) the live markers' colours."""
+    return page.js(
+        "(() => { const c = document.getElementById('map'); const d = c.getContext('2d')"
+        ".getImageData(0, 0, c.width, c.height).data; const n = {orange: 0, grey: 0, blue: 0};"
+        " for (let k = 0; k < d.length; k += 4) { const r = d[k], g = d[k + 1], b = d[k + 2];"
+        " if (r === 255 && g === 127 && b === 14) n.orange++;"
+        " else if (r === 136 && g === 136 && b === 136) n.grey++;"
+        " else if (r === 31 && g === 119 && b === 180) n.blue++; } return n; })()"
+    )
+
+
+def test_the_live_view_draws_10000_agents_from_decimated_frames(page, tmp_path):
+    """A real uvicorn server with its Zenoh router and a 10,000-agent mission; a Zenoh client
+    publishes the fleet as 10 real batches of 1,000 at 20 Hz.  The page gets at most 5 frames
+    a second, holds every agent, and redraws the map in under 50 ms a frame (headless
+    Chromium, software canvas), also when all 10,000 are lost."""
+    from tests.service.test_viewer import TEN_THOUSAND, BatchFleet, LiveServer
+
+    with LiveServer(tmp_path / "data") as live:
+        created = live.post("/missions", TEN_THOUSAND)
+        mid = created["id"]
+        X = load_plan_document(created["plan"]).reference_positions
+        fleet = BatchFleet(live, mid, X, offset={42: (0.5, 0.0)})
+        try:
+            _open(page, Server(live.url, "", None, tmp_path / "unused.log"), mid)  # type: ignore[arg-type]
+            page.wait_for(
+                f"viewer.state.id === {json.dumps(mid)} && viewer.state.samples",
+                timeout_s=30,
+                what="the 10,000-agent mission",
+            )
+            assert page.js("viewer.positionsAt(0).length") == 10_000
+            page.js(
+                "const c = document.getElementById('live-toggle'); c.checked = true;"
+                " c.dispatchEvent(new Event('change')); true"
+            )
+            page.wait_for("viewer.state.live && viewer.state.live.connected", what="the stream")
+            fleet.fly(8.0)
+            page.wait_for(
+                "viewer.state.live.frames >= 3"
+                " && Object.keys(viewer.state.live.agents).length === 10000",
+                timeout_s=30,
+                what="frames holding all 10,000 agents",
+            )
+            f0, t0 = page.js("[viewer.state.live.frames, performance.now()]")
+            time.sleep(3.0)
+            f1, t1 = page.js("[viewer.state.live.frames, performance.now()]")
+            rate = (f1 - f0) / ((t1 - t0) / 1000)
+            assert 1.0 <= rate <= 5.5, rate  # at most 5 a second (about 5 when the page keeps up)
+            stats = page.js(
+                "(() => { const L = viewer.state.live; return {draws: L.drawTimes.slice(),"
+                " decode: L.frameMs, samples: L.messages, frames: L.frames}; })()"
+            )
+            draws = sorted(stats["draws"][-20:])
+            assert len(draws) >= 10, stats
+            median = draws[len(draws) // 2]
+            assert median < 50.0, draws
+            counts = _colour_counts(page)
+            assert counts["orange"] > 20_000 and counts["grey"] == 0, counts
+            status = page.js("document.getElementById('live-status').textContent")
+            assert "10000 agents reporting, 0 lost" in status, status
+            assert page.js("document.querySelectorAll('#live-table tbody tr').length") == 101
+            agent42 = page.js("viewer.state.live.agents.a00042")
+            assert agent42["err"] == pytest.approx(0.5, abs=1e-3)
+            assert agent42["pos"][0] - agent42["sp_pos"][0] == pytest.approx(0.5, abs=1e-3)
+            _keep(page, tmp_path, "viewer-live-10000.png")
+            print(
+                f"10,000 live agents: map redrawn in {median:.1f} ms (median of "
+                f"{len(draws)}; {draws[0]:.1f} to {draws[-1]:.1f}), a frame decoded in "
+                f"{stats['decode']:.1f} ms, {rate:.2f} frames/s"
+            )
+        finally:
+            fleet.join()
+        # the fleet falls silent: every agent lost (10,000 grey crosses), drawn as fast
+        page.wait_for(
+            "document.getElementById('live-status').textContent.includes('10000 lost')",
+            timeout_s=20,
+            what="all 10,000 lost",
+        )
+        time.sleep(1.0)  # a few redraws (every 250 ms without frames)
+        lost_draws = sorted(page.js("viewer.state.live.drawTimes.slice(-4)"))
+        assert lost_draws and lost_draws[len(lost_draws) // 2] < 50.0, lost_draws
+        counts = _colour_counts(page)
+        assert counts["grey"] > 20_000 and counts["orange"] == 0, counts
+        print(f"10,000 lost agents: map redrawn in {lost_draws} ms")
+        page.js("document.getElementById('live-toggle').click(); true")  # closes the stream
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
