@@ -35,7 +35,7 @@ import zenoh
 from firmware_sim import wire
 from service.checker import TelemetryChecker
 
-__all__ = ["Monitor", "agent_roster", "load_agent_roster"]
+__all__ = ["CheckingStats", "Monitor", "agent_roster", "load_agent_roster"]
 """The Zenoh loop; the checker and its types live in :mod:`service.checker`."""
 
 log = logging.getLogger("continuum_fleet.monitor")
@@ -44,6 +44,82 @@ MAX_INBOX = 100_000
 """Messages the loop holds between two drains at most; beyond, new ones are dropped unread and
 counted (the report's ``refused.overload``): about 10 s of the measured 49,600-message flood,
 while 16 agents at 50 Hz send 16 messages per 20 ms poll."""
+
+
+LAG_BIN_S = 0.001
+"""Width of a bin of :class:`CheckingStats`' lag histogram, s."""
+LAG_BINS = 10_000
+"""Bins of that histogram (lags from 0 to 10 s; longer ones fall in the last)."""
+
+
+class CheckingStats:
+    """How far behind the fleet the checker judges, and how often it hears each agent.
+
+    lag: for every sample checked, the checking time minus the sample's stamp, s (transport,
+    the inbox's wait for the next drain, and the checker's own backlog), kept as a histogram
+    of 1 ms bins (bounded memory, whatever the fleet's size and the flight's length).
+    rate: per agent, samples checked over the span between its first and last stamp.
+    """
+
+    def __init__(self) -> None:
+        self._hist = np.zeros(LAG_BINS + 1, dtype=np.int64)
+        self.lag_max_s = 0.0
+        """The largest lag seen, s."""
+        self._slot: dict[str, int] = {}
+        self._count = np.zeros(0, dtype=np.int64)
+        self._first = np.zeros(0)
+        self._last = np.zeros(0)
+
+    def add(self, cols: wire.TelemetryColumns, now: float) -> None:
+        """Count cols' samples, checked at now (s, the monitor's clock)."""
+        lag = now - np.asarray(cols.t_unix_s, dtype=float)
+        ok = np.isfinite(lag)
+        if not ok.any():
+            return
+        lag = np.maximum(lag[ok], 0.0)
+        self.lag_max_s = max(self.lag_max_s, float(lag.max()))
+        idx = np.minimum((lag / LAG_BIN_S).astype(np.int64), LAG_BINS)
+        self._hist += np.bincount(idx, minlength=LAG_BINS + 1)
+        ids = [a for a, good in zip(cols.agent_ids, ok.tolist(), strict=True) if good]
+        slot = self._slot
+        rows = np.fromiter((slot.setdefault(a, len(slot)) for a in ids), np.intp, len(ids))
+        if len(slot) > self._count.size:
+            grow = max(len(slot), 2 * self._count.size) - self._count.size
+            self._count = np.concatenate([self._count, np.zeros(grow, dtype=np.int64)])
+            self._first = np.concatenate([self._first, np.full(grow, np.inf)])
+            self._last = np.concatenate([self._last, np.full(grow, -np.inf)])
+        t = np.asarray(cols.t_unix_s, dtype=float)[ok]
+        np.add.at(self._count, rows, 1)
+        np.minimum.at(self._first, rows, t)
+        np.maximum.at(self._last, rows, t)
+
+    def lag_quantile_s(self, q: float) -> float:
+        """The q-quantile of the lag (q in [0, 1]), s, to the bin's upper edge (NaN: none)."""
+        total = int(self._hist.sum())
+        if total == 0:
+            return float("nan")
+        k = int(np.searchsorted(np.cumsum(self._hist), q * total, side="left"))
+        return min((k + 1) * LAG_BIN_S, self.lag_max_s)
+
+    def report(self) -> dict[str, Any]:
+        """``{"samples", "lag_p50_s", "lag_p99_s", "lag_max_s", "agents",
+        "min_agent_rate_hz", "min_rate_agent"}``: the lag's quantiles (s) and, over the agents
+        heard for at least a second, the lowest mean sample rate (Hz) and whose."""
+        n = len(self._slot)
+        count, span = self._count[:n], self._last[:n] - self._first[:n]
+        heard = span >= 1.0
+        rate = np.where(heard, (count - 1) / np.where(heard, span, 1.0), np.inf)
+        k = int(np.argmin(rate)) if heard.any() else -1
+        names = list(self._slot)
+        return {
+            "samples": int(self._hist.sum()),
+            "lag_p50_s": self.lag_quantile_s(0.5),
+            "lag_p99_s": self.lag_quantile_s(0.99),
+            "lag_max_s": self.lag_max_s,
+            "agents": n,
+            "min_agent_rate_hz": float(rate[k]) if k >= 0 else None,
+            "min_rate_agent": names[k] if k >= 0 else None,
+        }
 
 
 class Monitor:
@@ -90,6 +166,8 @@ class Monitor:
         self.overflow = 0
         """Messages dropped unread because the inbox held :data:`MAX_INBOX` already."""
         self._overflow_noted = 0
+        self.stats = CheckingStats()
+        """The checking lag and each agent's sample rate (the report's ``checking``)."""
 
     def run(
         self,
@@ -124,7 +202,15 @@ class Monitor:
             for entity in (sub, bsub, live, pub):
                 with contextlib.suppress(zenoh.ZError):
                     entity.undeclare()
-        return self.checker.report()
+        return self.report()
+
+    def report(self) -> dict[str, Any]:
+        """The checker's report (:meth:`TelemetryChecker.report`) with ``checking``: how far
+        behind the fleet it judged and the lowest sample rate of an agent
+        (:meth:`CheckingStats.report`)."""
+        report = self.checker.report()
+        report["checking"] = self.stats.report()
+        return report
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
         if len(self._inbox) >= MAX_INBOX:  # a flood: bounded memory, counted
@@ -193,6 +279,9 @@ class Monitor:
             parts.append(wire.TelemetryColumns.from_samples(batch))
             parts_rx.append(np.asarray(received, dtype=float))
         new = self.checker.check_batches(parts, parts_rx) + self.checker.check_silence(now)
+        checked = self.clock()
+        for cols in parts:
+            self.stats.add(cols, checked)
 
         for v in new:
             log.warning("violation: %s %s: %s", v.check, ",".join(v.agents), v.message)

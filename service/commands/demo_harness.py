@@ -534,8 +534,30 @@ def finish_demo(args: argparse.Namespace, report: dict[str, Any]) -> int:
         print(json.dumps(report, sort_keys=True))
     elif not args.quiet:
         print(summary_text(report))
+        line = checking_text(report)
+        if line:
+            print(line)
     bad = report["violations"] or report["lost_agents"] or report.get("agents_not_in_goal")
     return 1 if bad else 0
+
+
+def checking_text(report: dict[str, Any]) -> str:
+    """The report's ``checking`` (:class:`service.monitor.CheckingStats`) as two lines for
+    people: how far behind the fleet the checker judged, and its slowest-heard agent; "" when
+    the report has none."""
+    c = report.get("checking")
+    if not isinstance(c, dict) or not c.get("samples"):
+        return ""
+    text = (
+        f"checker lag      p50 {c['lag_p50_s'] * 1e3:.0f} ms, p99 {c['lag_p99_s'] * 1e3:.0f} ms, "
+        f"max {c['lag_max_s'] * 1e3:.0f} ms over {c['samples']} samples"
+    )
+    if c.get("min_agent_rate_hz") is not None:
+        text += (
+            f"\nslowest agent    {c['min_rate_agent']}: {c['min_agent_rate_hz']:.1f} samples/s "
+            f"({c['agents']} agents heard)"
+        )
+    return text
 
 
 @contextmanager

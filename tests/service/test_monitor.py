@@ -15,7 +15,7 @@ from firmware_sim import wire, zlink
 from firmware_sim.agent import AgentCore, AgentSpec
 from firmware_sim.vehicles import vehicle_model
 from service.checker import CheckLimits, TelemetryChecker
-from service.monitor import Monitor
+from service.monitor import CheckingStats, Monitor
 from service.pipeline import load_plan_document, safe_plan_document
 from service.schemas.plan import PlanDocument
 from tests.helpers import free_port, wait_for
@@ -298,6 +298,10 @@ def test_monitor_publishes_a_rogue_agents_violations_and_reports_them(plan) -> N
     force = next(v for v in result["violations"] if v["check"] == "force")
     assert force["t_unix_s"] == sent[20] and force["value"] == 3.0
     assert result["agents_seen"] == 2 and result["samples_checked"] == 60
+    # how far behind it judged: 60 samples, on one machine within a few polls of 20 ms
+    checking = result["checking"]
+    assert checking["samples"] == 60 and checking["agents"] == 2
+    assert 0.0 <= checking["lag_p50_s"] <= checking["lag_p99_s"] <= checking["lag_max_s"] < 1.0
 
 
 def test_a_frozen_agent_is_silent_then_vanished_whichever_comes_first(plan) -> None:
@@ -397,3 +401,35 @@ def test_a_full_inbox_drops_and_counts_and_unknown_keys_are_refused_unparsed(
     assert result["samples_checked"] == 49
     assert mon.malformed == 0  # the ghost's garbage was never parsed
     assert result["refused"]["unknown_agent"]["by_agent"] == {"ghost": 1}
+
+
+def _stamped(ids: list[str], t: float) -> wire.TelemetryColumns:
+    """One batch of agents ids, all stamped t (s)."""
+    return wire.TelemetryColumns.from_samples(
+        [
+            wire.TelemetrySample(**(rogue_sample(t, (0.0, 0.5)).__dict__ | {"agent_id": a}))
+            for a in ids
+        ]
+    )
+
+
+def test_checking_stats_give_the_lag_quantiles_and_the_slowest_agent() -> None:
+    stats = CheckingStats()
+    assert stats.report()["samples"] == 0 and stats.report()["min_agent_rate_hz"] is None
+    # a00 and a01 heard at 20 Hz for 2 s, a02 at 10 Hz; each batch checked 30 ms after its
+    # stamp, but one in ten 400 ms after (a backlog)
+    t0 = 1_800_000_000.0
+    for k in range(41):
+        t = t0 + 0.05 * k
+        ids = ["a00", "a01"] + (["a02"] if k % 2 == 0 else [])
+        stats.add(_stamped(ids, t), t + (0.4 if k % 10 == 5 else 0.03))
+    r = stats.report()
+    assert r["samples"] == 41 * 2 + 21 and r["agents"] == 3
+    assert r["lag_p50_s"] == pytest.approx(0.031, abs=0.0011)
+    assert r["lag_p99_s"] == pytest.approx(0.4, abs=0.0011)
+    assert r["lag_max_s"] == pytest.approx(0.4, abs=1e-6)
+    assert r["min_rate_agent"] == "a02" and r["min_agent_rate_hz"] == pytest.approx(10.0)
+    # a stamp ahead of the checker's clock counts as a lag of 0
+    stats.add(_stamped(["a03"], t0 + 100.0), t0 + 3.0)
+    assert stats.report()["samples"] == r["samples"] + 1
+    assert stats.report()["lag_max_s"] == pytest.approx(0.4, abs=1e-6)
