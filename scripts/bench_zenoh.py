@@ -1,8 +1,8 @@
 #!/usr/bin/env python3
 """Benchmark the Zenoh side: map size vs N, publish-to-all latency, checker throughput, agent cost.
 
-Usage: ``.venv/bin/python scripts/bench_zenoh.py [--quick] [--json]``.  Prints a Markdown table
-per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
+Usage: ``.venv/bin/python scripts/bench_zenoh.py [--quick] [--json] [--checker-only]``.  Prints
+a Markdown table per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
 
 1. Map envelope bytes for N agents (constant), beside a per-agent trajectory upload: every
    agent's setpoint (position, velocity, acceleration, float64) at 50 Hz for the whole plan.
@@ -11,8 +11,10 @@ per figure (what ``docs/benchmarks.md`` records under "Zenoh and agents").
    Latency per publish = the last session's adoption time minus the put time, same clock.
 3. Checker throughput with >= 1000 simulated agents (CPU time of one thread): telemetry bytes
    parsed and checked one tick at a time, agent-samples per second, both as one message per
-   sample and as telemetry batches (32 agents a batch for 1024 agents, 256 for 4096), a tick's
-   batches checked together as the Zenoh loop checks a drain.
+   sample and as telemetry batches (32 agents a batch for 1024 agents, 256 for 4096, 250 for
+   10,000), a tick's batches checked together as the Zenoh loop checks a drain; then 10,000
+   agents in batches of 250 at 20 Hz as a live fleet sends them (``--checker-only`` runs just
+   this section).
 4. One agent process (``fleet agent``, 50 Hz) flying the case study: resident memory and CPU
    share of one core, from /proc.
 5. Wire codecs, per message (``--wire-only`` runs just this): telemetry encode and decode, the
@@ -225,13 +227,27 @@ def bench_latency(n_agents: int, publishes: int, per_worker: int = 4, secure: bo
 # -- 3. checker throughput ----------------------------------------------------------------------
 
 
-def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
+def bench_checker(
+    n: int,
+    ticks: int,
+    per_process: int = 32,
+    rate_hz: float | None = None,
+    per_sample: bool = True,
+) -> dict:
     """Section 3 (CPU time of the benchmark's thread, one core): n agents x ticks telemetry
     ticks, checked one tick at a time, both ways:
     the per-sample path (n JSON messages per tick, parsed one by one into TelemetrySample and
-    given to TelemetryChecker.check) and the batched path (n / per_process telemetry batches
-    per tick, parsed into columns and given to TelemetryChecker.check_batches together, as the
-    Zenoh loop checks a drain)."""
+    given to TelemetryChecker.check; skipped when per_sample is False) and the batched path
+    (n / per_process telemetry batches per tick, parsed into columns and given to
+    TelemetryChecker.check_batches together, as the Zenoh loop checks a drain).
+
+    rate_hz None: the ticks spread evenly over the whole mission, every batch stamped at the
+    tick and received at its stamp.  A rate (Hz): the ticks at that rate from the middle of the
+    mission, as a live fleet sends them: each process's batch stamped at its own phase within
+    the tick (process j of P at j / (P rate_hz) s), its samples there, received 2 to 12 ms after
+    its stamp (uniform, seeded)."""
+
+    import numpy as np
 
     from firmware_sim import wire
     from firmware_sim.evaluator import affine_state
@@ -243,42 +259,61 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
     lp = load_plan_document(doc)
     T = doc.duration_s
     t0 = 1_800_000_000.0
-    ts = [T * k / (ticks - 1) for k in range(ticks)]
-    st = affine_state(lp.motion_map, ts)
-    x, v, a = st.apply(lp.reference_positions)
+    if rate_hz is None:
+        ts = [T * k / (ticks - 1) for k in range(ticks)]
+    else:
+        ts = [min(T, 0.5 * T + k / rate_hz) for k in range(ticks)]
     ids = [f"a{i:04d}" for i in range(n)]
-    singles, batches = [], []
-    for k, t in enumerate(ts):
-        samples = []
-        for i in range(n):
-            p = tuple(x[k, i].tolist())
-            samples.append(
-                wire.TelemetrySample(
-                    agent_id=ids[i],
-                    t_unix_s=t0 + t,
-                    mission_id="m",
-                    plan_version=1,
-                    state="flying",
-                    position=p,
-                    velocity=tuple(v[k, i].tolist()),
-                    command=tuple((0.2 * a[k, i]).tolist()),
-                    command_N=float(0.2 * (a[k, i] ** 2).sum() ** 0.5),
-                    command_kind="force",
-                    setpoint_position=p,
-                    setpoint_velocity=tuple(v[k, i].tolist()),
-                    setpoint_acceleration=tuple(a[k, i].tolist()),
-                    tracking_error_m=0.0,
-                    clock_offset_s=0.0004,  # a flying agent is synchronised (else unsynced)
-                    clock_uncertainty_s=0.0002,
-                )
-            )
-        singles.append([wire.build_telemetry(s) for s in samples])
-        batches.append(
-            [
-                wire.build_telemetry_batch(samples[j : j + per_process], f"agents-{j}")
-                for j in range(0, n, per_process)
-            ]
+    starts = list(range(0, n, per_process))
+    procs = len(starts)
+    rng = np.random.default_rng(16)
+    # per process: its stamps (the tick plus its phase) and its agents' states there
+    states = []
+    for j, lo in enumerate(starts):
+        phase = 0.0 if rate_hz is None else j / (procs * rate_hz)
+        tj = [min(T, t + phase) for t in ts]
+        x, v, a = affine_state(lp.motion_map, tj).apply(
+            lp.reference_positions[lo : lo + per_process]
         )
+        states.append((tj, x, v, a))
+    singles, batches, rx_single, rx_batch = [], [], [], []
+    for k in range(ticks):
+        tick_singles, tick_batches, tick_rx, tick_brx = [], [], [], []
+        for j, lo in enumerate(starts):
+            tj, x, v, a = states[j]
+            samples = []
+            for i in range(x.shape[1]):
+                p = tuple(x[k, i].tolist())
+                samples.append(
+                    wire.TelemetrySample(
+                        agent_id=ids[lo + i],
+                        t_unix_s=t0 + tj[k],
+                        mission_id="m",
+                        plan_version=1,
+                        state="flying",
+                        position=p,
+                        velocity=tuple(v[k, i].tolist()),
+                        command=tuple((0.2 * a[k, i]).tolist()),
+                        command_N=float(0.2 * (a[k, i] ** 2).sum() ** 0.5),
+                        command_kind="force",
+                        setpoint_position=p,
+                        setpoint_velocity=tuple(v[k, i].tolist()),
+                        setpoint_acceleration=tuple(a[k, i].tolist()),
+                        tracking_error_m=0.0,
+                        clock_offset_s=0.0004,  # a flying agent is synchronised (else unsynced)
+                        clock_uncertainty_s=0.0002,
+                    )
+                )
+            latency = 0.0 if rate_hz is None else 0.002 + 0.01 * float(rng.random())
+            if per_sample:
+                tick_singles += [wire.build_telemetry(s) for s in samples]
+                tick_rx += [t0 + tj[k] + latency] * len(samples)
+            tick_batches.append(wire.build_telemetry_batch(samples, f"agents-{lo}"))
+            tick_brx.append(t0 + tj[k] + latency)
+        singles.append(tick_singles)
+        batches.append(tick_batches)
+        rx_single.append(tick_rx)
+        rx_batch.append(tick_brx)
 
     def checker() -> TelemetryChecker:
         # the server's checker: the plan's roster (every agent known) and its map
@@ -291,17 +326,32 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
         )
 
     clock = time.thread_time  # CPU time of this thread: the machine is shared, wall time is not
-    c1 = checker()
-    t_parse = t_check = 0.0
-    violations = 0
-    for k, tick in enumerate(singles):
-        a0 = clock()
-        batch = [wire.parse_agent_message(b) for b in tick]
-        a1 = clock()
-        violations += len(c1.check(batch, [t0 + ts[k]] * len(batch)))
-        a2 = clock()
-        t_parse += a1 - a0
-        t_check += a2 - a1
+    samples = n * ticks
+    out = {
+        "agents": n,
+        "ticks": ticks,
+        "samples": samples,
+        "per_process": per_process,
+        "rate_hz": rate_hz,
+    }
+    if per_sample:
+        c1 = checker()
+        t_parse = t_check = 0.0
+        violations = 0
+        for k, tick in enumerate(singles):
+            a0 = clock()
+            batch = [wire.parse_agent_message(b) for b in tick]
+            a1 = clock()
+            violations += len(c1.check(batch, rx_single[k]))
+            a2 = clock()
+            t_parse += a1 - a0
+            t_check += a2 - a1
+        out |= {
+            "violations": violations,
+            "samples_per_s_parse_and_check": samples / (t_parse + t_check),
+            "samples_per_s_check_only": samples / t_check,
+            "single_bytes_per_sample": sum(map(len, singles[0])) / n,
+        }
     c2 = checker()
     b_parse = b_check = 0.0
     b_violations = 0
@@ -310,25 +360,19 @@ def bench_checker(n: int, ticks: int, per_process: int = 32) -> dict:
         cols = [wire.parse_telemetry_batch(b) for b in tick]
         a1 = clock()
         # as the Zenoh loop checks a drain: the batches together, one receive time each
-        b_violations += len(c2.check_batches(cols, [t0 + ts[k]] * len(cols)))
+        b_violations += len(c2.check_batches(cols, rx_batch[k]))
         a2 = clock()
         b_parse += a1 - a0
         b_check += a2 - a1
-    samples = n * ticks
-    return {
-        "agents": n,
-        "ticks": ticks,
-        "samples": samples,
-        "per_process": per_process,
-        "violations": violations,
-        "samples_per_s_parse_and_check": samples / (t_parse + t_check),
-        "samples_per_s_check_only": samples / t_check,
+    rep = c2.report()
+    return out | {
         "batched_violations": b_violations,
         "batched_samples_per_s_parse_and_check": samples / (b_parse + b_check),
         "batched_samples_per_s_check_only": samples / b_check,
         "batched_samples_per_s_parse_only": samples / b_parse,
         "batch_bytes_per_sample": sum(map(len, batches[0])) / n,
-        "single_bytes_per_sample": sum(map(len, singles[0])) / n,
+        "batched_min_separation_m": rep["min_separation_m"],
+        "batched_samples_checked": rep["samples_checked"],
     }
 
 
@@ -514,6 +558,42 @@ def print_wire(w: dict) -> None:
     )
 
 
+def checker_rows(quick: bool) -> list[dict]:
+    """Section 3's rows: 1,024 agents in batches of 32, 4,096 in batches of 256 and 10,000 in
+    batches of 250 (the live fleet of issue 16: 40 processes), ticks over the whole mission;
+    then 10,000 in batches of 250 at 20 Hz (phases and latencies as a live fleet's), batched
+    only."""
+    q = quick
+    return [
+        bench_checker(1024, 20 if q else 60),
+        bench_checker(4096, 12 if q else 30, per_process=256),
+        bench_checker(10000, 8 if q else 30, per_process=250),
+        bench_checker(10000, 20 if q else 100, per_process=250, rate_hz=20.0, per_sample=False),
+    ]
+
+
+def print_checker(rows: list[dict]) -> None:
+    for c in rows:
+        how = "ticks over the mission" if c["rate_hz"] is None else f"ticks at {c['rate_hz']:g} Hz"
+        if "samples_per_s_parse_and_check" in c:
+            print(
+                f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples "
+                f"({how}), CPU of one core: {c['samples_per_s_parse_and_check']:,.0f} "
+                f"agent-samples/s parsed and checked one message per sample, "
+                f"{c['samples_per_s_check_only']:,.0f}/s checking only ({c['violations']} "
+                f"violations; {c['single_bytes_per_sample']:.0f} bytes a sample)"
+            )
+        print(
+            f"checker, batched ({c['agents']} agents x {c['ticks']} ticks, {how}, "
+            f"{c['per_process']} agents a batch): "
+            f"{c['batched_samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and "
+            f"checked, {c['batched_samples_per_s_check_only']:,.0f}/s checking only, "
+            f"{c['batched_samples_per_s_parse_only']:,.0f}/s parsing only "
+            f"({c['batched_violations']} violations; {c['batch_bytes_per_sample']:.0f} bytes a "
+            f"sample; min separation {c['batched_min_separation_m']:.5f} m)"
+        )
+
+
 # -- main ------------------------------------------------------------------------------------------
 
 
@@ -525,8 +605,18 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions")
     ap.add_argument("--json", action="store_true", help="print all figures as one JSON object")
     ap.add_argument("--wire-only", action="store_true", help="only the wire codecs (section 5)")
+    ap.add_argument(
+        "--checker-only", action="store_true", help="only the checker throughput (section 3)"
+    )
     args = ap.parse_args()
     q = args.quick
+    if args.checker_only:
+        rows = checker_rows(q)
+        if args.json:
+            print(json.dumps({"checker": rows}, indent=2))
+        else:
+            print_checker(rows)
+        return 0
     if args.wire_only:
         w = bench_wire(2000 if q else 20000)
         if args.json:
@@ -541,8 +631,7 @@ def main() -> int:
             for n in (16, 64)
             for secure in (True, False)
         ],
-        "checker": bench_checker(1024, 20 if q else 60),
-        "checker_large": bench_checker(4096, 12 if q else 30, per_process=256),
+        "checker": checker_rows(q),
         "agent": [
             bench_agent(5.0 if q else 20.0, "service.cli", secure=sec) for sec in (True, False)
         ],
@@ -571,22 +660,7 @@ def main() -> int:
             f"{r['each_p50_ms']:.2f} / {r['each_p99_ms']:.2f} |"
         )
     print()
-    for c in (out["checker"], out["checker_large"]):
-        print(
-            f"checker: {c['agents']} agents x {c['ticks']} ticks = {c['samples']} samples, "
-            f"CPU of one core: {c['samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed "
-            f"and checked one message per sample, {c['samples_per_s_check_only']:,.0f}/s "
-            f"checking only ({c['violations']} violations; "
-            f"{c['single_bytes_per_sample']:.0f} bytes a sample)"
-        )
-        print(
-            f"checker, batched ({c['per_process']} agents a batch): "
-            f"{c['batched_samples_per_s_parse_and_check']:,.0f} agent-samples/s parsed and "
-            f"checked, {c['batched_samples_per_s_check_only']:,.0f}/s checking only, "
-            f"{c['batched_samples_per_s_parse_only']:,.0f}/s parsing only "
-            f"({c['batched_violations']} violations; {c['batch_bytes_per_sample']:.0f} bytes a "
-            "sample)"
-        )
+    print_checker(out["checker"])
     for a in out["agent"]:
         print(
             f"fleet agent (python -m service.cli agent, as fleet demo starts it, {a['bus']}): "
