@@ -9,7 +9,8 @@ whose rule fails after one of the same agent (in time order) where it held.  It 
 every sample,
 
 - pairwise separation >= ``min_separation_m`` (a scipy cKDTree over the fleet's latest
-  positions, each extrapolated to the batch's newest sample time with its own velocity);
+  positions, each extrapolated to the batch's newest sample time with its own velocity and
+  setpoint acceleration);
 - the commanded force (2-D) <= ``max_force_N``, or the thrust (3-D) within
   [``min_thrust_N``, ``max_thrust_N``];
 - the tracking error <= the plan's budget ``tracking_error_m`` plus a small checker slack
@@ -331,6 +332,7 @@ class _AgentTable(Mapping[str, _AgentView]):
     t: np.ndarray
     pos: np.ndarray
     vel: np.ndarray
+    acc: np.ndarray
     state: np.ndarray
     samples: np.ndarray
     alive: np.ndarray
@@ -370,6 +372,8 @@ class _AgentTable(Mapping[str, _AgentView]):
         """Newest sample time, s."""
         ext("pos", (d,), math.nan)
         ext("vel", (d,), 0.0)
+        ext("acc", (d,), 0.0)
+        """Newest setpoint acceleration, m/s^2 (the map's, which the agent tracks)."""
         ext("state", (), wire.STATE_CODES[wire.STATE_IDLE], np.int8)
         ext("samples", (), 0, np.int64)
         ext("alive", (), -1, np.int8)
@@ -475,7 +479,8 @@ def _runs(slots: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 class _Joined:
     """Several batches' columns joined, only those the checker reads (agent ids, maps and map
-    index, state codes, times s, commands N, tracking errors m, positions m, velocities m/s)."""
+    index, state codes, times s, commands N, tracking errors m, positions m, velocities m/s,
+    setpoint accelerations m/s^2)."""
 
     __slots__ = (
         "agent_ids",
@@ -483,6 +488,7 @@ class _Joined:
         "map_index",
         "maps",
         "position",
+        "setpoint_acceleration",
         "state_codes",
         "t_unix_s",
         "tracking_error_m",
@@ -493,6 +499,7 @@ class _Joined:
     map_index: np.ndarray
     maps: tuple[tuple[str | None, int | None], ...]
     position: np.ndarray
+    setpoint_acceleration: np.ndarray
     state_codes: np.ndarray
     t_unix_s: np.ndarray
     tracking_error_m: np.ndarray
@@ -526,6 +533,7 @@ class _Joined:
             tracking_error_m=cat("tracking_error_m"),
             position=cat("position"),
             velocity=cat("velocity"),
+            setpoint_acceleration=cat("setpoint_acceleration"),
         )
 
 
@@ -965,7 +973,9 @@ class TelemetryChecker:
         codes = cols.state_codes[idx]
         t_before = tab.t[sl]
         unique = int(np.bincount(sl).max()) == 1
-        self._update_agents(sl, tt, pos, cols.velocity[idx], codes, unique)
+        self._update_agents(
+            sl, tt, pos, cols.velocity[idx], cols.setpoint_acceleration[idx], codes, unique
+        )
         # by agent, then time: the order in which episodes open and close (any order when
         # every agent has one sample here, the usual drain)
         perm = np.arange(n) if unique else np.lexsort((np.arange(n), sl))
@@ -1022,12 +1032,13 @@ class TelemetryChecker:
         tt: np.ndarray,
         pos: np.ndarray,
         vel: np.ndarray,
+        acc: np.ndarray,
         codes: np.ndarray,
         unique: bool,
     ) -> None:
         """Each agent's newest state from samples in time order (slots sl, times tt s,
-        positions m, velocities m/s, state codes; unique: each slot once), as the samples
-        arriving one by one would."""
+        positions m, velocities m/s, setpoint accelerations m/s^2, state codes; unique: each
+        slot once), as the samples arriving one by one would."""
         tab, lim = self._tab, self.limits
         n = sl.size
         counts: np.ndarray | int
@@ -1041,6 +1052,7 @@ class TelemetryChecker:
         tab.t[u] = tt[lp]
         tab.pos[u] = pos[lp]
         tab.vel[u] = vel[lp]
+        tab.acc[u] = acc[lp]
         tab.state[u] = codes[lp]
         tab.samples[uniq] += counts
         tab.lost[uniq] = False
@@ -1400,15 +1412,20 @@ class TelemetryChecker:
     def _check_separation(self, t_ref: float, out: list[wire.Violation]) -> None:
         """Separation at t_ref (s, the batch's newest sample time): a cKDTree over every
         agent's newest position not older than ``stale_after_s``, each extrapolated to t_ref
-        with its own velocity (once a smallest separation is known, only over the agents that a
-        grid of cells puts near each other: :func:`_pairs_closer`)."""
+        with its own velocity and setpoint acceleration (once a smallest separation is known,
+        only over the agents that a grid of cells puts near each other:
+        :func:`_pairs_closer`)."""
         tab = self._tab
         n = tab.n
         live = np.flatnonzero((t_ref - tab.t[:n] <= self.stale_after_s) & ~tab.lost[:n])
         if live.size < 2:
             return
-        dt = t_ref - tab.t[live]
-        pts = tab.pos[live] + tab.vel[live] * dt[:, None]
+        dt = (t_ref - tab.t[live])[:, None]
+        # to second order: with the velocity alone, an agent whose newest sample is one
+        # telemetry period (50 ms) old and that accelerates at 7 m/s^2 is placed 9 mm off,
+        # enough for a false alarm (a 1,000-agent demo had 20); the map's acceleration, which
+        # the agent tracks, leaves the jerk term, under a millimetre
+        pts = tab.pos[live] + tab.vel[live] * dt + 0.5 * tab.acc[live] * dt * dt
         if not float(np.abs(pts).max()) <= _FAR_M:
             # a position beyond 1e150 m, or extrapolated past the float range (the wire refuses
             # non-finite numbers, not huge ones), is nowhere a vehicle can be, and the squares
@@ -1878,7 +1895,24 @@ def _norms(dx: np.ndarray) -> np.ndarray:
 
 def _distances(pts: np.ndarray, pairs: np.ndarray) -> np.ndarray:
     """The distance of each pair (i, j) of pts, m, shape (pairs,)."""
-    return _norms(pts[pairs[:, 0]] - pts[pairs[:, 1]])
+    return _gap(_columns(pts), pairs[:, 0], pairs[:, 1])
+
+
+def _columns(pts: np.ndarray) -> list[np.ndarray]:
+    """The coordinates of pts (shape (n, dim)) as dim contiguous arrays (n,): a gather from a
+    column is several times cheaper than one of rows of 2 or 3."""
+    return [np.ascontiguousarray(pts[:, k]) for k in range(pts.shape[1])]
+
+
+def _gap(cols: list[np.ndarray], a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The distance between points a and b (index arrays) of the columns cols, m: the same
+    operations, in the same order, as :func:`_norms` of their difference."""
+    dx = cols[0][a] - cols[0][b]
+    s = dx * dx
+    for c in cols[1:]:
+        dx = c[a] - c[b]
+        s += dx * dx
+    return np.sqrt(s)
 
 
 def _canonical(pairs: np.ndarray, d: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -1916,7 +1950,7 @@ def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     n, dim = pts.shape
     if n < 2:
         return np.empty((0, 2), dtype=np.intp), np.empty(0)
-    cols = [pts[:, k] for k in range(dim)]  # (min and max by column: see _norms)
+    cols = _columns(pts)  # (min and max by column: see _norms)
     lo = np.array([float(c.min()) for c in cols])
     hi = np.array([float(c.max()) for c in cols])
     if n < 64 or not r > 0 or not math.isfinite(float(lo.sum() + hi.sum())) or dim > 3:
@@ -1957,7 +1991,7 @@ def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
         have = np.flatnonzero(nb >= 0)
         if have.size:
             a, b = i[have], nb[have]
-            d = _norms(pts[a] - pts[b])
+            d = _gap(cols, a, b)
             under = np.flatnonzero(d < r)
             if under.size:
                 found_i.append(a[under])

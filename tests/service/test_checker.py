@@ -884,3 +884,41 @@ def test_the_domain_rule_agrees_with_shapely_for_every_agent_inner_box_or_not(do
     want = {f"a{i:03d}" for i in np.flatnonzero(~shapely.contains_xy(inner, xs, ys)).tolist()}
     assert got == want and len(want) > 100 and {"a000", "a001", "a002", "a003"} <= got
     assert c._inner is not None  # (the shortcut was taken)
+
+
+def _accelerating(agent: str, t: float, t0: float, x0: float, a: float) -> wire.TelemetrySample:
+    """An agent at rest at x = x0 (m) at t0 (s), accelerating at a (m/s^2) along x, sampled at
+    t (s)."""
+    dt = t - t0
+    x, v = x0 + 0.5 * a * dt * dt, a * dt
+    return replace(
+        _sample(agent, t, x, 0.0),
+        velocity=(v, 0.0),
+        setpoint_position=(x, 0.0),
+        setpoint_velocity=(v, 0.0),
+        setpoint_acceleration=(a, 0.0),
+    )
+
+
+@pytest.mark.parametrize("gap_m", [0.03, 0.015])
+def test_an_older_sample_is_extrapolated_with_its_acceleration(gap_m: float) -> None:
+    """Two agents one behind the other, gap_m apart, accelerating together at 7 m/s^2: the
+    leader's process's newest batch is 60 ms older than the follower's at each check (its batch
+    of the same instant is still on the way).  With the velocity alone the leader would be
+    placed 12.6 mm behind where it is, 17.4 mm from the follower at a gap of 30 mm: a false
+    alarm (limit 20 mm).  With the map's acceleration the pair is judged at its true distance:
+    no alarm at 30 mm, an alarm at 15 mm."""
+    limits = CheckLimits(dim=2, min_separation_m=0.02, max_force_N=2.0, tracking_error_m=0.01)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    t0 = T0 + 1.0
+    for k in range(1, 12):
+        t_new = t0 + 0.06 * k
+        old = wire.build_telemetry_batch([_accelerating("b", t_new - 0.06, t0, gap_m, 7.0)], "p1")
+        new = wire.build_telemetry_batch([_accelerating("a", t_new, t0, 0.0, 7.0)], "p0")
+        checker.check_batches(
+            [wire.parse_telemetry_batch(old), wire.parse_telemetry_batch(new)],
+            [t_new + 0.001, t_new + 0.001],
+        )
+    report = checker.report()
+    assert report["min_separation_m"] == pytest.approx(gap_m, abs=1e-6)
+    assert (report["violation_count"] > 0) == (gap_m < 0.02)
