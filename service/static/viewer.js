@@ -863,10 +863,16 @@
     const W = ctx.canvas.width, H = ctx.canvas.height;
     const img = ctx.getImageData(0, 0, W, H);
     const px = new Uint32Array(img.data.buffer);
+    const m = 16; // no stamp reaches further from its centre, px
     return {
       stamp(offs, u, w, colour) {
-        const cu = Math.round(u), cw = Math.round(w);
-        for (let k = 0; k < offs.length; k += 2) {
+        const cu = Math.round(u), cw = Math.round(w), n = offs.length;
+        if (cu >= m && cu < W - m && cw >= m && cw < H - m) { // wholly inside: no checks
+          const c = cw * W + cu;
+          for (let k = 0; k < n; k += 2) px[c + offs[k + 1] * W + offs[k]] = colour;
+          return;
+        }
+        for (let k = 0; k < n; k += 2) {
           const x = cu + offs[k], y = cw + offs[k + 1];
           if (x >= 0 && x < W && y >= 0 && y < H) px[y * W + x] = colour;
         }
@@ -887,13 +893,20 @@
       const dot = stampOf("disc", Math.max(2, Math.round(r * 0.6))), ring = stampOf("ring", Math.round(r + 3)), cross = stampOf("cross", 5);
       const far = [];
       const px = pixels(ctx);
-      for (const [, a] of agents) {
-        let pu = null, pw = null;
-        if (a.sp_pos) { [pu, pw] = toPixel(a.sp_pos[0], a.sp_pos[1]); px.stamp(dot, pu, pw, BLUE_PX); }
-        if (!a.pos) continue;
-        const [u, w] = toPixel(a.pos[0], a.pos[1]);
-        if (pu !== null && Math.abs(u - pu) + Math.abs(w - pw) > 3) far.push(pu, pw, u, w);
-        if (isLost(a, now)) px.stamp(cross, u, w, GREY_PX);
+      const v = state.view; // toPixel, inlined: 10,000 agents, two points each
+      const connected = L.connected;
+      for (const id in L.agents) {
+        const a = L.agents[id];
+        let pu = NaN, pw = NaN;
+        const sp = a.sp_pos, p = a.pos;
+        if (sp) {
+          pu = v.ox + (sp[0] - v.x0) * v.scale; pw = v.oy + (v.y1 - sp[1]) * v.scale;
+          px.stamp(dot, pu, pw, BLUE_PX);
+        }
+        if (!p) continue;
+        const u = v.ox + (p[0] - v.x0) * v.scale, w = v.oy + (v.y1 - p[1]) * v.scale;
+        if (Math.abs(u - pu) + Math.abs(w - pw) > 3) far.push(pu, pw, u, w); // (false for NaN)
+        if (a.alive === false || (connected && now - a.seen > LOST_AFTER_MS)) px.stamp(cross, u, w, GREY_PX);
         else px.stamp(ring, u, w, now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? RED_PX : ORANGE_PX);
       }
       px.put();
