@@ -126,9 +126,10 @@ class LiveSamples:
         return len(self.agent_ids)
 
 
-def samples_message(mission_id: str, samples: LiveSamples) -> dict[str, Any]:
+def samples_message(mission_id: str | None, samples: LiveSamples) -> dict[str, Any]:
     """The hub message of several agents' samples: ``{"kind": "samples", "mission",
-    "samples"}`` (in-process only: the samples are arrays, not JSON)."""
+    "samples"}`` (in-process only: the samples are arrays, not JSON; mission None: every
+    subscription's)."""
     return {"kind": "samples", "mission": mission_id, "samples": samples}
 
 
@@ -562,8 +563,8 @@ class ZenohTelemetrySource(TelemetryHub):
             self.malformed += 1
             return
         for k, (mission, _version) in enumerate(cols.maps):
-            if mission is None:
-                continue  # an idle agent's sample: no mission's view shows it
+            # (an idle agent's samples, mission None, go to every stream, as its single
+            # telemetry messages and its liveliness do)
             if len(cols.maps) == 1:
                 ids, pick = cols.agent_ids, slice(None)
             else:
