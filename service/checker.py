@@ -969,12 +969,18 @@ class TelemetryChecker:
         idx, sl, tt = cand[order], slots[order], t[order]
         n = idx.size
         self.samples_checked += n
-        pos = cols.position[idx]
+        pos = _take_rows(cols.position, idx)
         codes = cols.state_codes[idx]
         t_before = tab.t[sl]
         unique = int(np.bincount(sl).max()) == 1
         self._update_agents(
-            sl, tt, pos, cols.velocity[idx], cols.setpoint_acceleration[idx], codes, unique
+            sl,
+            tt,
+            pos,
+            _take_rows(cols.velocity, idx),
+            _take_rows(cols.setpoint_acceleration, idx),
+            codes,
+            unique,
         )
         # by agent, then time: the order in which episodes open and close (any order when
         # every agent has one sample here, the usual drain)
@@ -1048,12 +1054,19 @@ class TelemetryChecker:
             uniq, first_rev, cnt = np.unique(sl[::-1], return_index=True, return_counts=True)
             last, counts = n - 1 - first_rev, cnt
         newer = tt[last] >= tab.t[uniq]
-        u, lp = uniq[newer], last[newer]
-        tab.t[u] = tt[lp]
-        tab.pos[u] = pos[lp]
-        tab.vel[u] = vel[lp]
-        tab.acc[u] = acc[lp]
-        tab.state[u] = codes[lp]
+        if unique and bool(newer.all()):  # the usual drain: every sample is its agent's newest
+            tab.t[sl] = tt
+            _put_rows(tab.pos, sl, pos)
+            _put_rows(tab.vel, sl, vel)
+            _put_rows(tab.acc, sl, acc)
+            tab.state[sl] = codes
+        else:
+            u, lp = uniq[newer], last[newer]
+            tab.t[u] = tt[lp]
+            _put_rows(tab.pos, u, _take_rows(pos, lp))
+            _put_rows(tab.vel, u, _take_rows(vel, lp))
+            _put_rows(tab.acc, u, _take_rows(acc, lp))
+            tab.state[u] = codes[lp]
         tab.samples[uniq] += counts
         tab.lost[uniq] = False
         tab.silent[uniq] = False  # a sample ends a silence
@@ -1425,7 +1438,11 @@ class TelemetryChecker:
         # telemetry period (50 ms) old and that accelerates at 7 m/s^2 is placed 9 mm off,
         # enough for a false alarm (a 1,000-agent demo had 20); the map's acceleration, which
         # the agent tracks, leaves the jerk term, under a millimetre
-        pts = tab.pos[live] + tab.vel[live] * dt + 0.5 * tab.acc[live] * dt * dt
+        pts = (
+            _take_rows(tab.pos, live)
+            + _take_rows(tab.vel, live) * dt
+            + 0.5 * _take_rows(tab.acc, live) * dt * dt
+        )
         if not float(np.abs(pts).max()) <= _FAR_M:
             # a position beyond 1e150 m, or extrapolated past the float range (the wire refuses
             # non-finite numbers, not huge ones), is nowhere a vehicle can be, and the squares
@@ -1838,6 +1855,23 @@ class TelemetryChecker:
         if self.previous is not None:
             rep = self._merged(rep)
         return rep
+
+
+def _take_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``a[idx]`` for the rows of a (shape (n, dim)): numpy's ``take``, about 10 times as fast
+    as fancy indexing of rows of 2 or 3 numbers."""
+    return np.take(a, idx, axis=0)
+
+
+def _put_rows(a: np.ndarray, idx: np.ndarray, rows: np.ndarray) -> None:
+    """``a[idx] = rows`` for the rows of a C-contiguous a (shape (n, dim)), each row written as
+    one item (5 times as fast as fancy assignment in 2-D); idx distinct (else the last wins)."""
+    if a.ndim != 2 or not a.flags.c_contiguous:
+        a[idx] = rows
+        return
+    item = np.dtype((np.void, a.itemsize * a.shape[1]))
+    src = np.ascontiguousarray(rows, dtype=a.dtype)
+    a.view(item)[:, 0][idx] = src.view(item)[:, 0]
 
 
 def _inner_box(domain: Polygon) -> tuple[float, float, float, float] | None:
