@@ -922,3 +922,78 @@ def test_an_older_sample_is_extrapolated_with_its_acceleration(gap_m: float) -> 
     report = checker.report()
     assert report["min_separation_m"] == pytest.approx(gap_m, abs=1e-6)
     assert (report["violation_count"] > 0) == (gap_m < 0.02)
+
+
+def test_the_clock_rule_matches_its_definition_sample_by_sample() -> None:
+    """Six agents' lags (steady behind, jitter about the bound, a backlog flushed, ahead, on
+    time) through the vectorised rule, which reads an agent's window only for a sample later
+    than the bound: the same clock violations, at the same samples, as the rule written out
+    (behind: a full window all later than the bound and steady within it; ahead: one sample)."""
+    w, bound, ahead = 10, 0.1, 0.05
+    c = TelemetryChecker(
+        CheckLimits(dim=2, min_separation_m=0.01, max_force_N=2.0),
+        clock_window=w,
+        clock_latency_s=bound,
+        clock_ahead_s=ahead,
+    )
+    rng = np.random.default_rng(16)
+    ticks = 120
+
+    def lags(kind: str) -> np.ndarray:
+        k = np.arange(ticks)
+        if kind == "behind":
+            return 0.3 + rng.uniform(-0.02, 0.02, ticks)
+        if kind == "jitter":
+            return bound + rng.uniform(-0.03, 0.03, ticks)
+        if kind == "backlog":  # queued 1.5 s, flushed at once: the lag falls by 20 ms a sample
+            return np.where(k < 60, 0.01, np.maximum(0.01, 1.5 - 0.02 * (k - 60)))
+        if kind == "ahead":
+            return np.where(k % 37 == 5, -0.2, 0.01)
+        if kind == "late_then_steady":
+            return np.where(k < 50, 0.01, 0.25 + rng.uniform(-0.05, 0.05, ticks))
+        return rng.uniform(0.0, 0.05, ticks)
+
+    kinds = ["behind", "jitter", "backlog", "ahead", "late_then_steady", "on_time"]
+    table = {kind: lags(kind) for kind in kinds}
+    want, got = [], []
+    window: dict[str, list[float]] = {k: [] for k in kinds}
+    is_open = dict.fromkeys(kinds, False)
+    for i in range(ticks):
+        t = T0 + 0.02 * i
+        batch = [_sample(kind, t, 10.0 * n, 0.0) for n, kind in enumerate(kinds)]
+        got += [(v.agents[0], v.t_unix_s) for v in c.check(batch, [t + table[k][i] for k in kinds])]
+        for kind in kinds:
+            lag = (t + table[kind][i]) - t
+            window[kind] = (window[kind] + [lag])[-w:]
+            win = window[kind]
+            act = lag < -ahead or (
+                len(win) == w and min(win) > bound and max(win) - min(win) <= bound
+            )
+            if act and not is_open[kind]:
+                want.append((kind, t))
+            is_open[kind] = act
+    assert sorted(got) == sorted(want)
+    assert {a for a, _ in want} >= {"behind", "ahead", "late_then_steady"}
+    assert "on_time" not in {a for a, _ in want} and "backlog" not in {a for a, _ in want}
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_row_gathers_and_writes_equal_numpy_fancy_indexing(dim: int) -> None:
+    """The table's row helpers (take, one row written as one item) against fancy indexing,
+    on contiguous tables and on a strided view (the fallback)."""
+    from service.checker import _put_rows, _take_rows
+
+    rng = np.random.default_rng(dim)
+    a = rng.random((300, dim))
+    idx = rng.permutation(300)[:170]
+    rows = rng.random((170, dim))
+    assert np.array_equal(_take_rows(a, idx), a[idx])
+    b, want = a.copy(), a.copy()
+    _put_rows(b, idx, rows)
+    want[idx] = rows
+    assert np.array_equal(b, want)
+    wide = rng.random((300, dim + 4))
+    view, expect = wide[:, 1 : 1 + dim], wide.copy()[:, 1 : 1 + dim]
+    _put_rows(view, idx, rows.T.copy().T)  # a strided target and strided rows
+    expect[idx] = rows
+    assert np.array_equal(view, expect)
