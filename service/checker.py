@@ -441,7 +441,7 @@ class _AgentTable(Mapping[str, _AgentView]):
 
 
 def _edges(
-    slots: np.ndarray, bad: np.ndarray, open_now: np.ndarray
+    slots: np.ndarray, bad: np.ndarray, open_now: np.ndarray, unique: bool = False
 ) -> tuple[np.ndarray, np.ndarray]:
     """Episodes of a per-sample rule over samples ordered by (agent, time).
 
@@ -449,11 +449,16 @@ def _edges(
     bad: whether the rule fails at each sample, (n,).
     open_now: per slot, whether the rule's episode was open before the batch (updated in
         place: afterwards, whether it is open after each agent's last sample).
+    unique: each slot appears once (then any order).
     Returns (positions of the samples that open an episode, the slots written).
     """
     n = bad.size
     if n == 0:
         return np.empty(0, dtype=np.intp), np.empty(0, dtype=np.intp)
+    if unique:  # each agent once (the usual drain): its sample follows the episode's state
+        prev = open_now[slots]
+        open_now[slots] = bad
+        return np.flatnonzero(bad & ~prev), slots
     first = np.ones(n, dtype=bool)
     first[1:] = slots[1:] != slots[:-1]
     prev = np.empty(n, dtype=bool)
@@ -550,11 +555,14 @@ class _Batch:
         codes: np.ndarray,
         perm: np.ndarray,
         tab: _AgentTable,
+        unique: bool = False,
     ) -> None:
         self.cols, self.idx, self.sl, self.tt = cols, idx, sl, tt
         """The columns, the samples' positions in them, their slots and times (s)."""
         self.pos, self.codes, self.perm, self.tab = pos, codes, perm, tab
         """Positions (m), state codes, the order by agent then time, the agent table."""
+        self.unique = unique
+        """Each agent once (perm is then the identity)."""
         self.c = np.empty(0)
         """Commands, N (set by the sample rules)."""
         self.err = np.empty(0)
@@ -985,9 +993,12 @@ class TelemetryChecker:
         # by agent, then time: the order in which episodes open and close (any order when
         # every agent has one sample here, the usual drain)
         perm = np.arange(n) if unique else np.lexsort((np.arange(n), sl))
-        self._note_gaps(sl[perm], tt[perm], t_before[perm])
+        if unique:
+            self._note_gaps(sl, tt, t_before)
+        else:
+            self._note_gaps(sl[perm], tt[perm], t_before[perm])
         events: list[tuple[int, int, str, int]] = []
-        ctx = _Batch(cols, idx, sl, tt, pos, codes, perm, tab)
+        ctx = _Batch(cols, idx, sl, tt, pos, codes, perm, tab, unique)
         self._check_samples(ctx, events)
         events.sort(key=lambda e: (e[0], e[1]))
         for _k, _o, rule, i in events:
@@ -1269,8 +1280,12 @@ class TelemetryChecker:
             rules.append(("thrust_min", low))
         rules.append(("tracking", tracked & (err > lim.tracking_limit_m)))
         for rank, (rule, bad) in enumerate(rules):
-            opens, _ = _edges(b.sl[b.perm], bad[b.perm], b.tab.opened(rule))
-            for i in b.perm[opens].tolist():
+            if b.unique:
+                opens, _ = _edges(b.sl, bad, b.tab.opened(rule), unique=True)
+            else:
+                opens, _ = _edges(b.sl[b.perm], bad[b.perm], b.tab.opened(rule))
+                opens = b.perm[opens]
+            for i in opens.tolist():
                 events.append((i, rank, rule, i))
 
     def _worst(
@@ -1351,14 +1366,18 @@ class TelemetryChecker:
         x, y = pos[:, 0], pos[:, 1]
         z = pos[:, 2] if lim.dim == 3 else None
         r = lim.radius_m
-        ss = b.sl[b.perm]
+        ss = b.sl if b.unique else b.sl[b.perm]
 
         def flag(
             key: Any, bad: np.ndarray, agents: Callable[[str], tuple[str, ...]], text: str
         ) -> None:
-            opens, _ = _edges(ss, bad[b.perm], b.tab.opened(key))
+            if b.unique:
+                opens, _ = _edges(ss, bad, b.tab.opened(key), unique=True)
+            else:
+                opens, _ = _edges(ss, bad[b.perm], b.tab.opened(key))
+                opens = b.perm[opens]
             check = key if isinstance(key, str) else key[0]
-            for i in np.sort(b.perm[opens]).tolist():
+            for i in np.sort(opens).tolist():
                 aid = b.tab.ids[int(b.sl[i])]
                 self._emit(
                     check,
