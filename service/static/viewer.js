@@ -840,7 +840,7 @@
   const BLUE_PX = rgbaPx(31, 119, 180), ORANGE_PX = rgbaPx(255, 127, 14), RED_PX = rgbaPx(214, 39, 40), GREY_PX = rgbaPx(136, 136, 136);
   const stamps = new Map();
   // the pixel offsets [dx0, dy0, dx1, dy1, ...] of a marker: "disc" (radius R px), "ring"
-  // (radius R, 2 px wide) or "cross" (arms R px, 3 px wide)
+  // (radius R, 1 px wide) or "cross" (arms R px, 3 px wide)
   function stampOf(kind, R) {
     const key = kind + R;
     if (stamps.has(key)) return stamps.get(key);
@@ -849,7 +849,7 @@
     for (let y = -m; y <= m; y++) {
       for (let x = -m; x <= m; x++) {
         const d = Math.hypot(x, y);
-        const on = kind === "disc" ? d <= R : kind === "ring" ? Math.abs(d - R) <= 1 : Math.abs(x) <= R && (Math.abs(x - y) <= 1 || Math.abs(x + y) <= 1);
+        const on = kind === "disc" ? d <= R : kind === "ring" ? Math.abs(d - R) <= 0.6 : Math.abs(x) <= R && (Math.abs(x - y) <= 1 || Math.abs(x + y) <= 1);
         if (on) out.push(x, y);
       }
     }
@@ -890,8 +890,10 @@
     const now = t0;
     const agents = Object.entries(L.agents);
     if (agents.length > VECTOR_AGENTS) {
-      const dot = stampOf("disc", Math.max(2, Math.round(r * 0.6))), ring = stampOf("ring", Math.round(r + 3)), cross = stampOf("cross", 5);
-      const far = [];
+      // small markers (a dense swarm's agents are a few pixels apart); the lost and the
+      // violating stamped last, on top of their neighbours
+      const dot = stampOf("disc", 1), ring = stampOf("ring", 2), cross = stampOf("cross", 3);
+      const far = [], lostAt = [], hotAt = [];
       const px = pixels(ctx);
       const v = state.view; // toPixel, inlined: 10,000 agents, two points each
       const connected = L.connected;
@@ -906,9 +908,13 @@
         if (!p) continue;
         const u = v.ox + (p[0] - v.x0) * v.scale, w = v.oy + (v.y1 - p[1]) * v.scale;
         if (Math.abs(u - pu) + Math.abs(w - pw) > 3) far.push(pu, pw, u, w); // (false for NaN)
-        if (a.alive === false || (connected && now - a.seen > LOST_AFTER_MS)) px.stamp(cross, u, w, GREY_PX);
-        else px.stamp(ring, u, w, now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? RED_PX : ORANGE_PX);
+        if (a.alive === false || (connected && now - a.seen > LOST_AFTER_MS)) lostAt.push(u, w);
+        else if (now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS) hotAt.push(u, w);
+        else px.stamp(ring, u, w, ORANGE_PX);
       }
+      for (let k = 0; k < lostAt.length; k += 2) px.stamp(cross, lostAt[k], lostAt[k + 1], GREY_PX);
+      const hotRing = stampOf("disc", 3);
+      for (let k = 0; k < hotAt.length; k += 2) px.stamp(hotRing, hotAt[k], hotAt[k + 1], RED_PX);
       px.put();
       if (far.length) { // the lines from setpoint to reported position, where one is visible
         ctx.strokeStyle = "rgba(0,0,0,0.4)"; ctx.lineWidth = 1; ctx.beginPath();

@@ -647,7 +647,7 @@ def test_the_live_view_draws_10000_agents_from_decimated_frames(page, tmp_path):
             median = draws[len(draws) // 2]
             assert median < 50.0, draws
             counts = _colour_counts(page)
-            assert counts["orange"] > 20_000 and counts["grey"] == 0, counts
+            assert counts["orange"] > 5_000 and counts["grey"] == 0, counts
             status = page.js("document.getElementById('live-status').textContent")
             assert "10000 agents reporting, 0 lost" in status, status
             assert page.js("document.querySelectorAll('#live-table tbody tr').length") == 101
@@ -672,7 +672,7 @@ def test_the_live_view_draws_10000_agents_from_decimated_frames(page, tmp_path):
         lost_draws = sorted(page.js("viewer.state.live.drawTimes.slice(-4)"))
         assert lost_draws and lost_draws[len(lost_draws) // 2] < 50.0, lost_draws
         counts = _colour_counts(page)
-        assert counts["grey"] > 20_000 and counts["orange"] == 0, counts
+        assert counts["grey"] > 5_000 and counts["orange"] == 0, counts
         print(f"10,000 lost agents: map redrawn in {lost_draws} ms")
         page.js("document.getElementById('live-toggle').click(); true")  # closes the stream
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
