@@ -565,11 +565,12 @@ class ZenohTelemetrySource(TelemetryHub):
         for k, (mission, _version) in enumerate(cols.maps):
             # (an idle agent's samples, mission None, go to every stream, as its single
             # telemetry messages and its liveliness do)
+            pick: slice | np.ndarray
             if len(cols.maps) == 1:
                 ids, pick = cols.agent_ids, slice(None)
             else:
-                pick = np.flatnonzero(cols.map_index == k)
-                ids = tuple(cols.agent_ids[i] for i in pick.tolist())
+                rows = np.flatnonzero(cols.map_index == k)
+                ids, pick = tuple(cols.agent_ids[i] for i in rows.tolist()), rows
             live = LiveSamples(
                 agent_ids=ids,
                 t_unix_s=cols.t_unix_s[pick],
