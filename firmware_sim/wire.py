@@ -1812,14 +1812,15 @@ _KIND_LUTS: Final = {
 }
 
 
-_HEADER_CACHE_ENTRIES: Final = 512
+_HEADER_CACHE_ENTRIES: Final = 256
 """How many distinct batch headers :func:`parse_telemetry_batch` keeps decoded (a process sends
 the same header every tick while its agents' states and maps hold; 40 processes of 250 agents
-send 40)."""
+send 40, about 3.5 kB each)."""
 
-_HEADER_CACHE_MAX_BYTES: Final = 32_768
-"""Headers longer than this (about 2,000 agent ids) are decoded every time, not kept: the cache
-holds at most 512 x 32 KiB = 16 MiB of header bytes."""
+_HEADER_CACHE_MAX_BYTES: Final = 16_384
+"""Headers longer than this (about 1,000 agent ids) are decoded every time, not kept: the cache
+holds at most 256 x 16 KiB = 4 MiB of header bytes (and their decoded ids, about 4 times as
+much), whatever senders send."""
 
 _HEADERS: dict[bytes, tuple[_BatchWire, np.ndarray, np.ndarray]] = {}
 """Decoded and checked batch headers by their exact bytes, with their state and command-kind
