@@ -1898,6 +1898,8 @@ def _inner_box(domain: Polygon) -> tuple[float, float, float, float] | None:
     predicate): its bounding box, else that box shrunk towards a point inside the domain, by
     up to 8 steps; None when none is found (the domain test then asks shapely of every point).
     """
+    if domain.is_empty:  # (a domain narrower than the agents: every point is outside)
+        return None
     x0, y0, x1, y1 = domain.bounds
     cx, cy = domain.representative_point().coords[0]
     for f in (1.0, 0.9, 0.75, 0.6, 0.45, 0.3, 0.2, 0.1):

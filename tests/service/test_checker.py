@@ -997,3 +997,14 @@ def test_row_gathers_and_writes_equal_numpy_fancy_indexing(dim: int) -> None:
     _put_rows(view, idx, rows.T.copy().T)  # a strided target and strided rows
     expect[idx] = rows
     assert np.array_equal(view, expect)
+
+
+def test_a_domain_narrower_than_the_agents_puts_every_agent_outside() -> None:
+    """A domain that the radius shrinks to nothing (no inner box to find): every agent is
+    outside, none inside by a shortcut."""
+    limits = CheckLimits(
+        dim=2, min_separation_m=0.01, max_force_N=2.0, radius_m=0.6, domain=box(0, 0, 1, 1)
+    )
+    c = TelemetryChecker(limits)
+    got = c.check([_sample("a00", T0, 0.5, 0.5), _sample("a01", T0, 0.2, 0.8)])
+    assert sorted((v.check, v.agents) for v in got) == [("domain", ("a00",)), ("domain", ("a01",))]
