@@ -1918,6 +1918,11 @@ _GRID_MARGIN = 1e-6
 r (1 + 1e-6) keeps two points within r in the same or adjacent cells whatever the rounding of
 their cell coordinates (about 1e-16 relative, 1e-9 of a cell at 10^7 cells an axis)."""
 
+_GRID_FROM = 2048
+"""The grid serves from this many points on; below, a cKDTree over all is as fast (1,024
+points of the benchmark's formation: 0.42 ms by the tree, 0.50 by the grid, whose 40-odd numpy
+calls cost 0.3 ms whatever the size; 10,000: 3.2 against 1.0 ms)."""
+
 _GRID_CELLS_PER_POINT = 4
 """The separation grid has at most this many cells a point (at least 4,096): its edge grows
 past the radius for a sparse fleet (still sound: a larger cell only proves less)."""
@@ -1989,7 +1994,9 @@ def _tree_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     return _canonical(cand[under], d[under], pts.shape[0])
 
 
-def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
+def _pairs_closer(
+    pts: np.ndarray, r: float, grid_from: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Every pair (i < j) of points pts (m, shape (n, dim)) closer than r (m) by
     :func:`_distances`, shape (pairs, 2) in lexicographic order, and their distances (m).
 
@@ -1999,8 +2006,9 @@ def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     neighbouring cells (half of the 3^dim - 1 offsets: each pair once); a point not kept (its
     cell holds several) is paired with the kept point of its own and of every neighbouring
     cell, and with the other points not kept by a cKDTree over them.  Non-finite points, fewer
-    than 64, a grid above :data:`_GRID_CELLS_PER_POINT` cells a point even with larger cells,
-    or more than a quarter of the points not kept, take a cKDTree over all points.
+    than grid_from (default :data:`_GRID_FROM`), a grid above :data:`_GRID_CELLS_PER_POINT`
+    cells a point even with larger cells, or more than a quarter of the points not kept, take a
+    cKDTree over all points.
     """
     n, dim = pts.shape
     if n < 2:
@@ -2008,7 +2016,8 @@ def _pairs_closer(pts: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
     cols = _columns(pts)  # (min and max by column: see _norms)
     lo = np.array([float(c.min()) for c in cols])
     hi = np.array([float(c.max()) for c in cols])
-    if n < 64 or not r > 0 or not math.isfinite(float(lo.sum() + hi.sum())) or dim > 3:
+    small = n < (_GRID_FROM if grid_from is None else max(2, grid_from))
+    if small or not r > 0 or not math.isfinite(float(lo.sum() + hi.sum())) or dim > 3:
         return _tree_closer(pts, r)
     ext = hi - lo
     cap = max(4096, _GRID_CELLS_PER_POINT * n)

@@ -794,7 +794,7 @@ def test_the_separation_grid_finds_exactly_the_pairs_a_search_of_all_pairs_finds
     for _ in range(4):
         pts = _layout(kind, dim, rng)
         for r in (1e-3, 0.0499999, 0.05, 0.0500001, 0.1, 40.0):
-            pairs, d = _pairs_closer(pts, r)
+            pairs, d = _pairs_closer(pts, r, grid_from=64)  # (the grid, on few points)
             want = _brute_pairs(pts, r)
             assert dict(zip(map(tuple, pairs.tolist()), d.tolist(), strict=True)) == want
             assert len(pairs) == len(want)
@@ -810,15 +810,20 @@ def _crowd(n_side: int, spacing: float, t: float) -> list[wire.TelemetrySample]:
 
 
 def test_a_close_pair_in_a_large_spread_fleet_is_caught_where_the_grid_skips_the_tree() -> None:
-    """400 agents 1 m apart (no pair near: the grid proves it without a tree), then one agent
-    moved next to another (across a cell edge), and two agents in one spot: each a violation,
-    the smallest separation the planted one."""
+    """2,116 agents 1 m apart (enough for the grid's path: no pair nearer than the spacing),
+    then one agent moved next to another (across a cell edge), and two agents in one spot: each
+    a violation, the smallest separation the planted one."""
+    from service.checker import _GRID_FROM
+
+    side = 46
+    assert side * side >= _GRID_FROM  # (the grid's path, not the tree's)
     c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0))
-    assert c.check(_crowd(20, 1.0, T0)) == []
+    assert c.check(_crowd(side, 1.0, T0)) == []
     assert c.report()["min_separation_m"] == pytest.approx(1.0)
-    assert c.check(_crowd(20, 1.0, T0 + 0.05)) == []
-    crowd = _crowd(20, 1.0, T0 + 0.1)
-    crowd[123] = replace(crowd[123], position=(6.0 + 0.0999, 4.0 - 1e-9))  # beside a0124
+    assert c.check(_crowd(side, 1.0, T0 + 0.05)) == []
+    crowd = _crowd(side, 1.0, T0 + 0.1)
+    x, y = crowd[124].position
+    crowd[123] = replace(crowd[123], position=(x + 0.0999, y - 1e-9))  # beside a0124
     crowd[300] = replace(crowd[300], position=crowd[301].position)
     got = sorted((v.check, v.agents) for v in c.check(crowd))
     assert got == [("separation", ("a0123", "a0124")), ("separation", ("a0300", "a0301"))]
@@ -826,7 +831,7 @@ def test_a_close_pair_in_a_large_spread_fleet_is_caught_where_the_grid_skips_the
     assert rep["min_separation_m"] == 0.0 and rep["min_separation"]["agents"] == ["a0300", "a0301"]
     # the episodes last while the pairs stay close, and end when they part
     assert c.check([replace(s, t_unix_s=T0 + 0.15) for s in crowd]) == []
-    assert c.check(_crowd(20, 1.0, T0 + 0.2)) == []
+    assert c.check(_crowd(side, 1.0, T0 + 0.2)) == []
     assert [v.agents for v in c.check([replace(s, t_unix_s=T0 + 0.25) for s in crowd])] == [
         ("a0123", "a0124"),
         ("a0300", "a0301"),
