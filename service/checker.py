@@ -519,19 +519,27 @@ class _Joined:
         """The parts joined (one part: itself)."""
         if len(parts) == 1:
             return parts[0]
-        table: dict[tuple[str | None, int | None], int] = {}
-        index = []
-        for p in parts:
-            lut = np.array([table.setdefault(m, len(table)) for m in p.maps], dtype=np.intp)
-            index.append(lut[p.map_index])
+        ids = tuple(chain.from_iterable(p.agent_ids for p in parts))
+        one = parts[0].maps
+        if len(one) == 1 and all(p.maps == one for p in parts):
+            # every part names the same one map (the usual drain: one mission, one version):
+            # every index is 0 (a parsed batch's indices are checked against its maps)
+            maps, map_index = one, np.zeros(len(ids), dtype=np.intp)
+        else:
+            table: dict[tuple[str | None, int | None], int] = {}
+            index = []
+            for p in parts:
+                lut = np.array([table.setdefault(m, len(table)) for m in p.maps], dtype=np.intp)
+                index.append(lut[p.map_index])
+            maps, map_index = tuple(table), np.concatenate(index)
 
         def cat(name: str) -> np.ndarray:
             return np.concatenate([getattr(p, name) for p in parts])
 
         return cls(
-            agent_ids=tuple(chain.from_iterable(p.agent_ids for p in parts)),
-            maps=tuple(table),
-            map_index=np.concatenate(index),
+            agent_ids=ids,
+            maps=maps,
+            map_index=map_index,
             state_codes=cat("state_codes"),
             t_unix_s=cat("t_unix_s"),
             command_N=cat("command_N"),

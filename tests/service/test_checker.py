@@ -1013,3 +1013,25 @@ def test_a_domain_narrower_than_the_agents_puts_every_agent_outside() -> None:
     c = TelemetryChecker(limits)
     got = c.check([_sample("a00", T0, 0.5, 0.5), _sample("a01", T0, 0.2, 0.8)])
     assert sorted((v.check, v.agents) for v in got) == [("domain", ("a00",)), ("domain", ("a01",))]
+
+
+def test_a_drain_of_batches_of_several_missions_checks_only_the_checkers_own() -> None:
+    """Batches naming one map each (the shortcut when all name the same one) and batches of
+    another mission or with an idle agent (the map table merged): only the checker's mission
+    and the idle agents are checked."""
+    c = TelemetryChecker(CheckLimits(dim=2, min_separation_m=0.1, max_force_N=2.0), mission_id="m1")
+
+    def batch(name: str, *samples: wire.TelemetrySample) -> wire.TelemetryColumns:
+        return wire.parse_telemetry_batch(wire.build_telemetry_batch(list(samples), name))
+
+    idle = replace(_sample("c00", T0, 5.0, 5.0), mission_id=None, plan_version=None)
+    same = [batch("p0", _sample("a00", T0, 0.0, 0.0)), batch("p1", _sample("a01", T0, 0.05, 0))]
+    assert [v.agents for v in c.check_batches(same, [T0, T0])] == [("a00", "a01")]
+    mixed = [
+        batch("p0", _sample("a00", T0 + 0.05, 0.0, 0.0)),
+        batch("p2", replace(_sample("b00", T0 + 0.05, 0.0, 0.01), mission_id="m2", command_N=9.0)),
+        batch("p3", replace(idle, t_unix_s=T0 + 0.05), _sample("a02", T0 + 0.05, 5.0, 5.03)),
+    ]
+    got = c.check_batches(mixed, [T0 + 0.05] * 3)
+    assert [(v.check, v.agents) for v in got] == [("separation", ("a02", "c00"))]
+    assert sorted(c.agents) == ["a00", "a01", "a02", "c00"]  # b00 (mission m2) skipped
