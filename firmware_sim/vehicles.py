@@ -288,14 +288,30 @@ class VehicleModel:
         tau = (np.arange(steps) * h)[:, None, None]
         p_ref = p_sp + v_sp * tau + 0.5 * a_ff * tau * tau
         v_ref = v_sp + a_ff * tau
+        p, v = p.copy(), v.copy()
+        u, e, tmp = np.empty_like(p), np.empty_like(p), np.empty_like(p)
         for k in range(steps):
-            u = a_ff + kp * (p_ref[k] - p) + kd * (v_ref[k] - v)
-            cmd = np.array(self._command(list(u)))
+            # in place, each operation in the scalar loop's order (x + y == y + x exactly):
+            # u = (a_ff + kp (p_ref - p)) + kd (v_ref - v)
+            np.subtract(p_ref[k], p, out=e)
+            np.multiply(e, kp, out=u)
+            u += a_ff
+            np.subtract(v_ref[k], v, out=e)
+            e *= kd
+            u += e
+            cmd = np.array(self._command(u))
             acc = cmd / m
             if self.dim == 3:
                 acc[2] -= g
-            p = p + (v * h + 0.5 * acc * h * h)
-            v = v + acc * h
+            # p += v h + ((0.5 acc) h) h;  v += acc h
+            np.multiply(v, h, out=e)
+            np.multiply(acc, 0.5, out=tmp)
+            tmp *= h
+            tmp *= h
+            e += tmp
+            p += e
+            np.multiply(acc, h, out=tmp)
+            v += tmp
         return p, v, cmd
 
     def step_columns(
