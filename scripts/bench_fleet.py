@@ -106,7 +106,7 @@ def fly(agents: int, per_process: int, timeout_s: float) -> dict:
     ]
     t0 = time.monotonic()
     # the report (a few MB at 10,000 agents) into a file: a pipe would block the demo's exit
-    report_file = tempfile.TemporaryFile(mode="w+")
+    report_file = tempfile.TemporaryFile(mode="w+")  # noqa: SIM115 (read after the run)
     proc = subprocess.Popen(cmd, stdout=report_file, stderr=subprocess.PIPE, text=True)
     marks: dict[str, float] = {}
     lines: list[str] = []
@@ -158,7 +158,13 @@ def fly(agents: int, per_process: int, timeout_s: float) -> dict:
         fig["flight_window_s"] = span
     fig["report"] = {
         k: report.get(k)
-        for k in ("violation_count", "samples_checked", "lost_agents", "checking")
+        for k in (
+            "violation_count",
+            "samples_checked",
+            "lost_agents",
+            "checking",
+            "start_time_unix_s",
+        )
     } | {"in_goal": len(report.get("agents_in_goal", []) or [])}
     if not report:
         fig["stderr_tail"] = lines[-15:]
@@ -201,7 +207,9 @@ def main() -> int:
         if c:
             print(
                 f"  checker lag p50/p99/max {c['lag_p50_s'] * 1e3:.0f}/"
-                f"{c['lag_p99_s'] * 1e3:.0f}/{c['lag_max_s'] * 1e3:.0f} ms, slowest agent "
+                f"{c['lag_p99_s'] * 1e3:.0f}/{c['lag_max_s'] * 1e3:.0f} ms (the max at t = "
+                f"{(c.get('lag_max_t_unix_s') or 0) - (r.get('start_time_unix_s') or 0):.2f} s), "
+                "slowest agent "
                 f"{c.get('min_agent_rate_hz') or 0:.1f} samples/s; violations "
                 f"{r['violation_count']}, in goal {r['in_goal']} of {n}, exit {fig['exit']}"
             )

@@ -65,6 +65,8 @@ class CheckingStats:
         self._hist = np.zeros(LAG_BINS + 1, dtype=np.int64)
         self.lag_max_s = 0.0
         """The largest lag seen, s."""
+        self.lag_max_t_unix_s: float | None = None
+        """The stamp of the sample that had it, s since the epoch."""
         self._slot: dict[str, int] = {}
         self._count = np.zeros(0, dtype=np.int64)
         self._first = np.zeros(0)
@@ -77,7 +79,10 @@ class CheckingStats:
         if not ok.any():
             return
         lag = np.maximum(lag[ok], 0.0)
-        self.lag_max_s = max(self.lag_max_s, float(lag.max()))
+        worst = int(np.argmax(lag))
+        if float(lag[worst]) > self.lag_max_s or self.lag_max_t_unix_s is None:
+            self.lag_max_s = float(lag[worst])
+            self.lag_max_t_unix_s = float(np.asarray(cols.t_unix_s, dtype=float)[ok][worst])
         idx = np.minimum((lag / LAG_BIN_S).astype(np.int64), LAG_BINS)
         self._hist += np.bincount(idx, minlength=LAG_BINS + 1)
         ids = [a for a, good in zip(cols.agent_ids, ok.tolist(), strict=True) if good]
@@ -102,9 +107,10 @@ class CheckingStats:
         return min((k + 1) * LAG_BIN_S, self.lag_max_s)
 
     def report(self) -> dict[str, Any]:
-        """``{"samples", "lag_p50_s", "lag_p99_s", "lag_max_s", "agents",
-        "min_agent_rate_hz", "min_rate_agent"}``: the lag's quantiles (s) and, over the agents
-        heard for at least a second, the lowest mean sample rate (Hz) and whose."""
+        """``{"samples", "lag_p50_s", "lag_p99_s", "lag_max_s", "lag_max_t_unix_s", "agents",
+        "min_agent_rate_hz", "min_rate_agent"}``: the lag's quantiles (s), when the largest
+        was (its sample's stamp, s since the epoch) and, over the agents heard for at least a
+        second, the lowest mean sample rate (Hz) and whose."""
         n = len(self._slot)
         count, span = self._count[:n], self._last[:n] - self._first[:n]
         heard = span >= 1.0
@@ -116,6 +122,7 @@ class CheckingStats:
             "lag_p50_s": self.lag_quantile_s(0.5),
             "lag_p99_s": self.lag_quantile_s(0.99),
             "lag_max_s": self.lag_max_s,
+            "lag_max_t_unix_s": self.lag_max_t_unix_s,
             "agents": n,
             "min_agent_rate_hz": float(rate[k]) if k >= 0 else None,
             "min_rate_agent": names[k] if k >= 0 else None,

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -128,7 +129,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def demo_scenario(path: Path, agents: int | None, min_spacing_m: float) -> dict[str, Any]:
     """The scenario file at path; with agents (a fleet size other than the file's), its agents
-    regenerated as a grid of that many with min_spacing_m (m) between them."""
+    regenerated as a grid of that many with min_spacing_m (m) between them, the scenario scaled
+    (:func:`scale_to_fit`) when its start box cannot hold them that far apart."""
     from service.commands.demo_harness import DemoError
 
     if not path.is_file():
@@ -145,7 +147,59 @@ def demo_scenario(path: Path, agents: int | None, min_spacing_m: float) -> dict[
                 "radius_m": ag.get("radius_m", 0.01),
                 "mass_kg": ag.get("mass_kg", 0.2),
             }
+            sc = scale_to_fit(sc, agents, min_spacing_m)
     return sc
+
+
+def fit_factor(sc: dict[str, Any], agents: int, min_spacing_m: float) -> float:
+    """How much the start box must grow (the same factor on both horizontal axes, >= 1) for a
+    grid of agents to be min_spacing_m (m) apart in it (:func:`service.swarm.generate_agents`'
+    grid)."""
+    import numpy as np
+
+    from service.swarm import grid_shape
+
+    size = np.asarray(sc["start"]["size"], dtype=float)
+    n = grid_shape(size, agents)
+    spread = n > 1
+    if agents <= 1 or not spread.any():
+        return 1.0
+    step = float(np.min(size[spread] / (n[spread] - 1)))
+    return max(1.0, min_spacing_m / step)
+
+
+def scale_to_fit(sc: dict[str, Any], agents: int, min_spacing_m: float) -> dict[str, Any]:
+    """The scenario sc grown so that its start box holds a grid of agents min_spacing_m (m)
+    apart: every horizontal length (boxes, obstacles, the domain, the route's waypoints) times
+    f = :func:`fit_factor` and every phase's duration times sqrt(f), so that the same motion
+    needs the same accelerations (a ~ length / time^2) and so the same forces or thrusts; the
+    agents, their separation and the altitudes are unchanged.  sc itself when f is 1."""
+    f = fit_factor(sc, agents, min_spacing_m)
+    if f <= 1.0:
+        return sc
+    out = json.loads(json.dumps(sc))
+
+    def grow(point: list[float]) -> list[float]:
+        return [v * f for v in point[:2]] + list(point[2:])
+
+    for box in ("start", "goal"):
+        if isinstance(out.get(box), dict):
+            out[box]["center"] = grow(out[box]["center"])
+            out[box]["size"] = grow(out[box]["size"])
+    for ob in out.get("obstacles") or []:
+        ob["polygon"] = [grow(p) for p in ob["polygon"]]
+    if isinstance(out.get("domain"), dict) and "polygon" in out["domain"]:
+        out["domain"]["polygon"] = [grow(p) for p in out["domain"]["polygon"]]
+    for step in out.get("route") or []:
+        if "move_to" in step:
+            step["move_to"] = grow(step["move_to"])
+        if "duration_s" in step:
+            step["duration_s"] = step["duration_s"] * math.sqrt(f)
+    out["description"] = (
+        f"{sc.get('description', '')} Scaled by {f:.4g} in space and {math.sqrt(f):.4g} in time "
+        f"for {agents} agents {min_spacing_m:g} m apart (fleet demo)."
+    ).strip()
+    return out
 
 
 def cmd_demo(args: argparse.Namespace) -> int:

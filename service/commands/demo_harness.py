@@ -552,6 +552,9 @@ def checking_text(report: dict[str, Any]) -> str:
         f"checker lag      p50 {c['lag_p50_s'] * 1e3:.0f} ms, p99 {c['lag_p99_s'] * 1e3:.0f} ms, "
         f"max {c['lag_max_s'] * 1e3:.0f} ms over {c['samples']} samples"
     )
+    start, at = report.get("start_time_unix_s"), c.get("lag_max_t_unix_s")
+    if isinstance(start, float) and isinstance(at, float):
+        text += f" (the max at t = {at - start:.2f} s)"
     if c.get("min_agent_rate_hz") is not None:
         text += (
             f"\nslowest agent    {c['min_rate_agent']}: {c['min_agent_rate_hz']:.1f} samples/s "
