@@ -219,8 +219,10 @@ class VehicleModel:
         )
         return p, v, a, dt
 
-    def _command(self, u: list[float]) -> list[float]:
-        """Applied command, N, from the desired acceleration u (m/s^2, gravity excluded)."""
+    def _command(self, u: Any) -> Any:
+        """Applied command, N, from the desired acceleration u (m/s^2, gravity excluded), by
+        coordinate: floats (one vehicle), or rows of shape (K,) (K vehicles, when
+        :attr:`array_command`)."""
         raise NotImplementedError
 
     def _integrate(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
@@ -411,7 +413,7 @@ class PointMass2D(VehicleModel):
         self.kd = _check_positive(kd, "kd")
         self.max_substep_s = _check_positive(max_substep_s, "max_substep_s")
 
-    def _command(self, u: list[Any]) -> list[Any]:
+    def _command(self, u: Any) -> Any:
         f = [self.mass_kg * x for x in u]
         if isinstance(f[0], float):
             mag = math.sqrt(f[0] * f[0] + f[1] * f[1])
@@ -494,7 +496,7 @@ class Multirotor3D(VehicleModel):
         self.min_command_N = self.min_thrust_N
         self.max_command_N = self.max_thrust_N
 
-    def _command(self, u: list[Any]) -> list[Any]:
+    def _command(self, u: Any) -> Any:
         m = self.mass_kg
         tx, ty, tz = m * u[0], m * u[1], m * (u[2] + self.gravity_mps2)
         if not isinstance(tx, float):

@@ -521,6 +521,7 @@ class _Joined:
             return parts[0]
         ids = tuple(chain.from_iterable(p.agent_ids for p in parts))
         one = parts[0].maps
+        maps: tuple[tuple[str | None, int | None], ...]
         if len(one) == 1 and all(p.maps == one for p in parts):
             # every part names the same one map (the usual drain: one mission, one version):
             # every index is 0 (a parsed batch's indices are checked against its maps)

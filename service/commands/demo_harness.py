@@ -104,6 +104,7 @@ class DemoRun:
     mission_id: str | None = None
     plan: PlanDocument | None = None
     start_time_unix_s: float | None = None
+    _logs: list[Any] = field(default_factory=list, repr=False)
 
     def __post_init__(self) -> None:
         from service.cli import COMMANDS
@@ -220,8 +221,20 @@ class DemoRun:
         """The mission server's base URL."""
         return f"http://127.0.0.1:{self.http_port}"
 
-    def _out(self) -> Any:
-        return subprocess.DEVNULL if self.quiet else None
+    @property
+    def logs_dir(self) -> Path:
+        """Where a quiet run's processes write their output: ``<data dir>/logs/<name>.log``."""
+        return self.data_dir / "logs"
+
+    def _out(self, name: str) -> Any:
+        """A quiet process's stdout and stderr: its log file (nothing of a crash is lost);
+        None (the terminal) when not quiet."""
+        if not self.quiet:
+            return None
+        self.logs_dir.mkdir(parents=True, exist_ok=True)
+        f = (self.logs_dir / f"{name}.log").open("ab")
+        self._logs.append(f)
+        return f
 
     def start_router(self) -> None:
         """Start (or restart) ``fleet router`` on the fleet's endpoint."""
@@ -239,8 +252,8 @@ class DemoRun:
                 self.fleet,
                 *([] if self.secure else ["--insecure-zenoh"]),
             ),
-            stdout=self._out(),
-            stderr=self._out(),
+            stdout=(log := self._out("router")),
+            stderr=subprocess.STDOUT if log is not None else None,
         )
         _wait_port(self.zenoh_port, 15.0, "fleet router")
 
@@ -275,8 +288,8 @@ class DemoRun:
                 self.fleet,
                 *identity,
             ),
-            stdout=self._out(),
-            stderr=self._out(),
+            stdout=(log := self._out("serve")),
+            stderr=subprocess.STDOUT if log is not None else None,
         )
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -370,7 +383,12 @@ class DemoRun:
             cmd.extend(self.agent_args)
             if join_on_map:
                 cmd.append("--join-on-map")
-            procs.append(subprocess.Popen(cmd, stdout=self._out(), stderr=self._out()))
+            log = self._out(f"agent-a{group[0]:02d}")
+            procs.append(
+                subprocess.Popen(
+                    cmd, stdout=log, stderr=subprocess.STDOUT if log is not None else None
+                )
+            )
         self.agents.extend(procs)
         return procs
 
@@ -445,6 +463,9 @@ class DemoRun:
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait(5.0)
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
 
 
 def _scenario_agent_count(scenario: dict[str, Any]) -> int:
