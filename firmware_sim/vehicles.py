@@ -316,6 +316,67 @@ class VehicleModel:
             v += tmp
         return p, v, cmd
 
+    def _integrate_unlimited(
+        self,
+        p: np.ndarray,
+        v: np.ndarray,
+        p_sp: np.ndarray,
+        v_sp: np.ndarray,
+        a_ff: np.ndarray,
+        dt: float,
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The substep loop of :meth:`_integrate_arrays` in closed form, for the vehicles whose
+        command is never limited during dt (s): (position, velocity, command, free), each
+        (dim, K) but free, (K,) bool: True where the closed form holds (the other columns are
+        to be replaced by the loop's).
+
+        While the command is applied unchanged the vehicle's acceleration is u, so the error
+        to the setpoint's trajectory, e = (p_ref - p, v_ref - v), takes one linear step per
+        substep, e <- M e with M = [[1 - kp h^2/2, h - kd h^2/2], [-kp h, 1 - kd h]] (p_ref
+        advances exactly: the trajectory is quadratic).  So after n substeps e_n = M^n e_0, the
+        command at substep n is m (a_ff + kp e_p,n + kd e_v,n) (plus m g e_z in 3-D), and the
+        state after dt is the trajectory's end less e_N: a few array operations per tick
+        instead of a few per substep.  The loop's numbers in real arithmetic; in floating point
+        they agree to about 1e-15 relative (``tests/firmware_sim/test_vehicles.py``).
+        """
+        steps = max(1, math.ceil(dt / self.max_substep_s - 1e-9))
+        h = dt / steps
+        kp, kd = self.kp, self.kd
+        a11, a12 = 1.0 - 0.5 * kp * h * h, h - 0.5 * kd * h * h
+        a21, a22 = -kp * h, 1.0 - kd * h
+        powers = [(1.0, 0.0, 0.0, 1.0)]  # M^n for n = 0..steps, in floats
+        for _ in range(steps):
+            b11, b12, b21, b22 = powers[-1]
+            powers.append(
+                (
+                    a11 * b11 + a12 * b21,
+                    a11 * b12 + a12 * b22,
+                    a21 * b11 + a22 * b21,
+                    a21 * b12 + a22 * b22,
+                )
+            )
+        mp = np.array(powers[:steps])
+        # u_n = a_ff + c_p,n e_p0 + c_v,n e_v0 at every substep n, shape (steps, dim, K)
+        c_p = (kp * mp[:, 0] + kd * mp[:, 2])[:, None, None]
+        c_v = (kp * mp[:, 1] + kd * mp[:, 3])[:, None, None]
+        e_p0 = p_sp - p
+        e_v0 = v_sp - v
+        u = a_ff + c_p * e_p0 + c_v * e_v0
+        free = self._applied_unchanged(u)
+        b11, b12, b21, b22 = powers[steps]
+        p_end = p_sp + v_sp * dt + 0.5 * a_ff * dt * dt - (b11 * e_p0 + b12 * e_v0)
+        v_end = v_sp + a_ff * dt - (b21 * e_p0 + b22 * e_v0)
+        cmd = self.mass_kg * u[-1]
+        if self.dim == 3:
+            cmd[2] += self.mass_kg * self.gravity_mps2
+        return p_end, v_end, cmd, free
+
+    def _applied_unchanged(self, u: np.ndarray) -> np.ndarray:
+        """Per vehicle, whether the command for every substep's desired acceleration u (m/s^2,
+        shape (steps, dim, K)) is applied as asked (no limit acts), shape (K,) bool.  The
+        base says none: every vehicle takes the substep loop."""
+        return np.zeros(u.shape[2], dtype=bool)
+
     def step_columns(
         self,
         position: Columns,
@@ -362,8 +423,21 @@ class VehicleModel:
                 )
         if not self.array_command:
             return self._step_rows((p, v, cmd), (p_sp, v_sp, a_ff), dt)
-        p, v, cmd = self._integrate_arrays(p, v, cmd, p_sp, v_sp, a_ff, dt)
-        return tuple(p), tuple(v), tuple(cmd)
+        p1, v1, c1, free = self._integrate_unlimited(p, v, p_sp, v_sp, a_ff, dt)
+        if not free.all():  # the vehicles whose command is limited at some substep: the loop
+            rows = np.flatnonzero(~free)
+            sub = self._integrate_arrays(
+                p[:, rows],
+                v[:, rows],
+                cmd[:, rows],
+                p_sp[:, rows],
+                v_sp[:, rows],
+                a_ff[:, rows],
+                dt,
+            )
+            for full, part in zip((p1, v1, c1), sub, strict=True):
+                full[:, rows] = part
+        return tuple(p1), tuple(v1), tuple(c1)
 
     def _step_rows(
         self,
@@ -430,6 +504,12 @@ class PointMass2D(VehicleModel):
         return f
 
     array_command = True
+
+    def _applied_unchanged(self, u: np.ndarray) -> np.ndarray:
+        f = self.mass_kg * u
+        mag2 = f[:, 0] * f[:, 0] + f[:, 1] * f[:, 1]
+        # 1e-9 short of the limit: a vehicle at it takes the loop, which clips as step does
+        return (mag2 <= (self.max_force_N * (1.0 - 1e-9)) ** 2).all(axis=0)
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 2)."""
@@ -549,6 +629,22 @@ class Multirotor3D(VehicleModel):
         return [tx, ty, tz]
 
     array_command = True
+
+    def _applied_unchanged(self, u: np.ndarray) -> np.ndarray:
+        m = self.mass_kg
+        tx, ty, tz = m * u[:, 0], m * u[:, 1], m * (u[:, 2] + self.gravity_mps2)
+        h2 = tx * tx + ty * ty
+        mag2 = h2 + tz * tz
+        # as _command applies it unchanged (up, within the tilt and the thrust range), with a
+        # margin of 1e-9 relative: a vehicle at a limit takes the loop, which applies it as step
+        slack = 1.0 - 1e-9
+        ok = (
+            (tz > 0.0)
+            & (h2 <= (tz * self._tan_tilt * slack) ** 2)
+            & (mag2 <= (self.max_thrust_N * slack) ** 2)
+            & (mag2 * slack >= self.min_thrust_N**2)
+        )
+        return ok.all(axis=0)
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 3, ENU)."""

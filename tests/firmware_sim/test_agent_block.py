@@ -1,4 +1,4 @@
-"""AgentBlock: K agents in one vectorised evaluation and vehicle step per tick, exactly what K
+"""AgentBlock: K agents in one vectorised evaluation and vehicle step per tick, what K
 AgentCores (blocks of one) do, through starts, missed starts, late ticks, stops and resumes."""
 
 from __future__ import annotations
@@ -44,7 +44,9 @@ def _model(dim: int):
 
 
 def _same(blocks: list[AgentBlock], cores: list[AgentCore], vm, now: float, clock) -> None:
-    """The blocks' columns equal the cores' samples of this tick, bit for bit."""
+    """The blocks' columns equal the cores' samples of this tick: the same states, the same
+    setpoints (the same evaluator arithmetic), the vehicles to 1e-9 (a block's vehicles whose
+    command no limit touches are integrated in closed form)."""
     cols = wire.TelemetryColumns.concat([b.columns(vm, now, clock) for b in blocks])
     by_id = {c.spec.agent_id: c for c in cores}
     assert sorted(cols.agent_ids) == sorted(by_id)
@@ -53,7 +55,8 @@ def _same(blocks: list[AgentBlock], cores: list[AgentCore], vm, now: float, cloc
         want = by_id[aid].columns(vm, now, clock).sample(0)
         assert got.state == want.state, (aid, now - T0)
         for f in FIELDS:
-            assert getattr(got, f) == getattr(want, f), (aid, f, now - T0)
+            g, w = getattr(got, f), getattr(want, f)
+            assert g == pytest.approx(w, rel=1e-12, abs=1e-9), (aid, f, now - T0)
 
 
 def _fly_both(specs, dim, vm_at, times, *, budget: float = 0.0, clock=None):

@@ -357,19 +357,50 @@ def _random_fleet(model: VehicleModel, k: int, seed: int):
 
 @pytest.mark.parametrize("make", ARRAY_MEMBERS)
 @pytest.mark.parametrize("dt", [0.02, 0.0137, 0.2])
-def test_step_columns_is_step_row_by_row_bit_for_bit(make, dt: float) -> None:
+def test_step_columns_is_step_row_by_row(make, dt: float) -> None:
+    """K vehicles at once end where K calls of step do: bit for bit where a limit acts at a
+    substep (they take the same loop), to 1e-12 where none does (the closed form)."""
     model = make()
     pos, vel, cmd, sp = _random_fleet(model, 60, seed=7)
     cols = model.step_columns(pos.T, vel.T, cmd.T, tuple(part.T for part in sp), dt)
+    limited = 0
     for k in range(len(pos)):
         one = model.step(
             VehicleState(tuple(pos[k]), tuple(vel[k]), tuple(cmd[k])),
             tuple(tuple(part[k]) for part in sp),
             dt,
         )
-        assert tuple(float(c[k]) for c in cols[0]) == one.position
-        assert tuple(float(c[k]) for c in cols[1]) == one.velocity
-        assert tuple(float(c[k]) for c in cols[2]) == one.command
+        got = [tuple(float(c[k]) for c in part) for part in cols]
+        want = [one.position, one.velocity, one.command]
+        if got == want:
+            limited += 1
+        for g, w in zip(got, want, strict=True):
+            assert g == pytest.approx(w, rel=1e-12, abs=1e-12)
+    assert limited >= 10  # the far-off third: saturated, tilted, pulled down
+
+
+@pytest.mark.parametrize("make", ARRAY_MEMBERS)
+def test_the_closed_form_holds_over_a_long_unlimited_flight(make) -> None:
+    """A feasible trajectory tracked for 10 s at 50 Hz (500 ticks, 5,000 substeps): the closed
+    form and the loop of step stay within a nanometre of each other."""
+    model = make()
+    n = model.dim
+    k_n = 8
+    rng = np.random.default_rng(11)
+    offset = rng.normal(size=(k_n, n)) * 0.01
+    p = np.array([_trajectory(0.0, n)[0]] * k_n) + offset
+    v = np.array([_trajectory(0.0, n)[1]] * k_n)
+    cmd = np.array([model.at_rest(x).command for x in p])
+    cols = (tuple(p.T), tuple(v.T), tuple(cmd.T))
+    states = [VehicleState(tuple(p[i]), tuple(v[i]), tuple(cmd[i])) for i in range(k_n)]
+    for k in range(500):
+        x, xd, xdd = (np.asarray(c, dtype=float) for c in _trajectory(k * DT_S, n))
+        sp = tuple(tuple(np.repeat(c[:, None], k_n, axis=1)) for c in (x, xd, xdd))
+        cols = model.step_columns(*cols, sp, DT_S)
+        states = [model.step(s, (x, xd, xdd), DT_S) for s in states]
+    for i, s in enumerate(states):
+        assert tuple(float(c[i]) for c in cols[0]) == pytest.approx(s.position, abs=1e-9)
+        assert tuple(float(c[i]) for c in cols[1]) == pytest.approx(s.velocity, abs=1e-9)
 
 
 def test_step_columns_leaves_its_inputs_alone() -> None:
