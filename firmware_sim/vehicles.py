@@ -435,8 +435,8 @@ class VehicleModel:
                 a_ff[:, rows],
                 dt,
             )
-            for full, part in zip((p1, v1, c1), sub, strict=True):
-                full[:, rows] = part
+            for full, done in zip((p1, v1, c1), sub, strict=True):
+                full[:, rows] = done
         return tuple(p1), tuple(v1), tuple(c1)
 
     def _step_rows(
@@ -509,7 +509,7 @@ class PointMass2D(VehicleModel):
         f = self.mass_kg * u
         mag2 = f[:, 0] * f[:, 0] + f[:, 1] * f[:, 1]
         # 1e-9 short of the limit: a vehicle at it takes the loop, which clips as step does
-        return (mag2 <= (self.max_force_N * (1.0 - 1e-9)) ** 2).all(axis=0)
+        return np.asarray((mag2 <= (self.max_force_N * (1.0 - 1e-9)) ** 2).all(axis=0))
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 2)."""
@@ -644,7 +644,7 @@ class Multirotor3D(VehicleModel):
             & (mag2 <= (self.max_thrust_N * slack) ** 2)
             & (mag2 * slack >= self.min_thrust_N**2)
         )
-        return ok.all(axis=0)
+        return np.asarray(ok.all(axis=0))
 
     def step(self, state: VehicleState, setpoint: Setpoint, dt_s: float) -> VehicleState:
         """Advance the state by dt_s (s) under setpoint (m, m/s, m/s^2, each length 3, ENU)."""
