@@ -46,6 +46,12 @@ counted (the report's ``refused.overload``): about 10 s of the measured 49,600-m
 while 16 agents at 50 Hz send 16 messages per 20 ms poll."""
 
 
+HOLD_S = 0.25
+"""Longest a telemetry batch waits for the other processes' batches of its instant, s
+(:class:`Monitor`'s ``hold_s``)."""
+MAX_HELD = 20_000
+"""Batches held at most; beyond, the oldest are checked at once."""
+
 LAG_BIN_S = 0.001
 """Width of a bin of :class:`CheckingStats`' lag histogram, s."""
 LAG_BINS = 10_000
@@ -141,6 +147,14 @@ class Monitor:
     on_violation: called with each new violation (after logging), e.g. to print it.
     roster: each enrolled agent identity's name and its agents (:func:`agent_roster`); None:
         a batch's agents are bound to nothing (an open bus without a roster).
+    hold_s: how long a batch may wait for the other processes' batches of its instant, s
+        (>= 0; 0: checked as it comes).  The agent processes sample on one grid of the
+        server's clock, and the checker's separation rule compares the agents' positions at
+        one instant: a batch is checked once every process heard within hold_s has reported
+        that instant (the watermark: the oldest of their newest stamps), or once it has waited
+        hold_s.  Without it, an agent whose process's batch of the instant is still on the way
+        is judged from its sample before, extrapolated over a telemetry period or, under a
+        backlog, over much longer.
     """
 
     def __init__(
@@ -155,7 +169,15 @@ class Monitor:
         on_violation: Callable[[wire.Violation], None] | None = None,
         watch_router: bool = True,
         roster: Mapping[str, frozenset[str]] | None = None,
+        hold_s: float = HOLD_S,
     ) -> None:
+        if not (hold_s >= 0.0 and hold_s < 10.0):
+            raise ValueError(f"hold_s: must be in [0, 10) s, got {hold_s!r}")
+        self.hold_s = float(hold_s)
+        self._held: list[tuple[float, float, wire.TelemetryColumns]] = []
+        """(newest stamp s, receive time s, columns) of the batches waiting for their instant."""
+        self._sources: dict[str, tuple[float, float]] = {}
+        """Per batch identity: (its newest stamp s, when its newest batch arrived s)."""
         self.session = session
         self.roster = roster
         self.fleet = wire.check_name(fleet, "fleet")
@@ -204,7 +226,7 @@ class Monitor:
                 if now >= until_unix_s or (stop is not None and stop.is_set()):
                     break
                 self.sleep(min(poll_s, max(0.0, until_unix_s - now)))
-            self.step(self.clock(), pub)
+            self.step(self.clock(), pub, flush=True)
         finally:
             for entity in (sub, bsub, live, pub):
                 with contextlib.suppress(zenoh.ZError):
@@ -232,8 +254,9 @@ class Monitor:
             return
         self._live.append((aid, sample.kind == zenoh.SampleKind.PUT, self.clock()))
 
-    def step(self, now: float, pub: Any = None) -> list[wire.Violation]:
-        """Drain the inbox, check it, judge silence; returns the new violations."""
+    def step(self, now: float, pub: Any = None, flush: bool = False) -> list[wire.Violation]:
+        """Drain the inbox, check what may be checked (every held batch when flush), judge
+        silence; returns the new violations."""
         if self.watch_router:
             try:
                 connected = bool(list(self.session.info.routers_zid())) or (
@@ -253,12 +276,11 @@ class Monitor:
         self._overflow_noted = overflow
         batch: list[wire.TelemetrySample] = []
         received: list[float] = []
-        parts: list[wire.TelemetryColumns] = []
-        parts_rx: list[float | np.ndarray] = []
+        fresh: list[tuple[str, wire.TelemetryColumns, float]] = []
         while self._inbox:
             key, data, rx = self._inbox.popleft()
             if key.count("/") == 4 and key.split("/", 3)[2] == "batches":
-                self._take_batch(key, data, rx, parts, parts_rx)
+                self._take_batch(key, data, rx, fresh)
                 continue
             try:
                 key_agent = wire.agent_from_key(key)
@@ -282,6 +304,11 @@ class Monitor:
             elif msg.dim == self.checker.limits.dim:
                 batch.append(msg)
                 received.append(rx)
+        parts: list[wire.TelemetryColumns] = []
+        parts_rx: list[float | np.ndarray] = []
+        for _t, rx, cols in self._release(fresh, now, flush):
+            parts.append(cols)
+            parts_rx.append(rx)
         if batch:
             parts.append(wire.TelemetryColumns.from_samples(batch))
             parts_rx.append(np.asarray(received, dtype=float))
@@ -298,13 +325,46 @@ class Monitor:
                 self.on_violation(v)
         return new
 
+    def _release(
+        self,
+        fresh: list[tuple[str, wire.TelemetryColumns, float]],
+        now: float,
+        flush: bool = False,
+    ) -> list[tuple[float, float, wire.TelemetryColumns]]:
+        """The batches to check now, oldest first: of the held ones and fresh (identity,
+        columns, receive time s), those at or before the watermark and those that waited
+        hold_s (now: s, the monitor's clock); all of them when flush."""
+        for identity, cols, rx in fresh:
+            t = float(np.max(cols.t_unix_s))
+            old = self._sources.get(identity)
+            self._sources[identity] = (t if old is None else max(old[0], t), rx)
+            self._held.append((t, rx, cols))
+        if not self._held:
+            return []
+        if self.hold_s <= 0.0 or flush:
+            out, self._held = self._held, []
+            return sorted(out, key=lambda h: h[0])
+        live = [t for t, last in self._sources.values() if now - last <= self.hold_s]
+        mark = min(live) if live else float("inf")
+        out = [h for h in self._held if h[0] <= mark or now - h[1] >= self.hold_s]
+        keep = [h for h in self._held if not (h[0] <= mark or now - h[1] >= self.hold_s)]
+        if len(keep) > MAX_HELD:  # bounded: the oldest go now
+            keep.sort(key=lambda h: h[0])
+            out.extend(keep[: len(keep) - MAX_HELD])
+            keep = keep[len(keep) - MAX_HELD :]
+        self._held = keep
+        if len(self._sources) > 4 * len(live) + 64:  # forget identities long silent
+            self._sources = {
+                k: v for k, v in self._sources.items() if now - v[1] <= 10.0 * self.hold_s
+            }
+        return sorted(out, key=lambda h: h[0])
+
     def _take_batch(
         self,
         key: str,
         data: bytes,
         rx: float,
-        parts: list[wire.TelemetryColumns],
-        parts_rx: list[float | np.ndarray],
+        fresh: list[tuple[str, wire.TelemetryColumns, float]],
     ) -> None:
         """Parse one telemetry batch (received at rx, s) and keep the samples its key's
         identity may report (the roster's binding); refusals are counted as misaddressed."""
@@ -336,8 +396,7 @@ class Monitor:
                         self.checker.note_misaddressed(identity, a, rx)
                 cols = cols.take([i for i, ok in enumerate(mine) if ok])
         if len(cols) and cols.dim == self.checker.limits.dim:
-            parts.append(cols)
-            parts_rx.append(rx)
+            fresh.append((identity, cols, rx))
 
 
 def agent_roster(identities: Any) -> dict[str, frozenset[str]]:

@@ -4,8 +4,10 @@ silence and vanishing, and the Zenoh loop with its violations topic."""
 from __future__ import annotations
 
 import json
+import math
 import threading
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -433,3 +435,78 @@ def test_checking_stats_give_the_lag_quantiles_and_the_slowest_agent() -> None:
     stats.add(_stamped(["a03"], t0 + 100.0), t0 + 3.0)
     assert stats.report()["samples"] == r["samples"] + 1
     assert stats.report()["lag_max_s"] == pytest.approx(0.4, abs=1e-6)
+
+
+def _swaying(agent: str, t: float, x0: float) -> wire.TelemetrySample:
+    """An agent at x0 + 0.05 sin(15 t) (m, t in s): jerk up to 169 m/s^3, so a sample 80 ms
+    old extrapolated to second order is up to 14 mm off."""
+    w, amp = 15.0, 0.05
+    x = x0 + amp * math.sin(w * t)
+    v = amp * w * math.cos(w * t)
+    a = -amp * w * w * math.sin(w * t)
+    return replace(
+        rogue_sample(t, (x, 0.5)),
+        agent_id=agent,
+        velocity=(v, 0.0),
+        setpoint_position=(x, 0.5),
+        setpoint_velocity=(v, 0.0),
+        setpoint_acceleration=(a, 0.0),
+        tracking_error_m=0.0,
+    )
+
+
+@pytest.mark.parametrize("hold_s", [0.25, 0.0])
+def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
+    plan, hold_s: float
+) -> None:
+    """Two agent processes sample at the same instants (20 Hz); the leader's batches arrive
+    80 ms after the follower's.  Held for their instant (the default), the checker compares the
+    two agents at one instant and sees their true 30 mm: no alarm.  Unheld (hold_s 0), the
+    leader is judged from its sample before, extrapolated, and comes out closer than the 20 mm
+    limit: the false alarm the hold prevents."""
+    from service.distribution import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    mon_session = zlink.open_client([endpoint])
+    pub_session = zlink.open_client([endpoint])
+    limits = CheckLimits.from_plan(plan)
+    assert limits.min_separation_m == pytest.approx(0.02)
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=time.time())
+    mon = Monitor(mon_session, "t", checker, hold_s=hold_s, watch_router=False)
+    result: dict = {}
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: result.update(mon.run(time.time() + 20, stop=stop)))
+    try:
+        thread.start()
+        time.sleep(0.3)
+        follower = pub_session.declare_publisher(wire.batch_key("t", "p0"))
+        leader = pub_session.declare_publisher(wire.batch_key("t", "p1"))
+        t0 = math.floor(time.time() * 20) / 20 + 0.1
+        sends = []  # (wall time to send, publisher, payload)
+        for k in range(40):
+            t = t0 + 0.05 * k
+            sends.append((t, follower, wire.build_telemetry_batch([_swaying("f", t, 0.0)], "p0")))
+            sends.append(
+                (t + 0.08, leader, wire.build_telemetry_batch([_swaying("l", t, 0.03)], "p1"))
+            )
+        sends.sort(key=lambda s: s[0])
+        for when, pub, payload in sends:
+            time.sleep(max(0.0, when - time.time()))
+            pub.put(payload)
+        time.sleep(0.4)
+        stop.set()
+        thread.join(timeout=5.0)
+        assert not thread.is_alive()
+    finally:
+        stop.set()
+        pub_session.close()
+        mon_session.close()
+        router.close()
+    assert result["samples_checked"] == 80
+    if hold_s > 0:
+        assert result["violation_count"] == 0, result["violations"][:3]
+        assert result["min_separation_m"] == pytest.approx(0.03, abs=1e-6)
+        assert result["checking"]["lag_p50_s"] >= 0.08  # held for the leader's batch
+    else:
+        assert result["min_separation_m"] < 0.02
