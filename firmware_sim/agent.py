@@ -42,7 +42,9 @@ The rule: **no agent ever moves except along a certified map.**  States
   t = (local clock + offset) - start time, and telemetry is stamped on the server's clock
   (local + offset; the local clock while the offset is unknown).  An agent already flying a
   mission keeps flying it on its last estimate (the checker's ``clock`` check watches it):
-  stopping mid-flight would be an uncertified move of its own.
+  stopping mid-flight would be an uncertified move of its own.  While flying, a new estimate
+  is slewed in at most :data:`firmware_sim.clock.SLEW_RATE` (10 ms a second), never stepped:
+  a step of the mission time would be a step of every setpoint.
 
 :class:`AgentBlock` is the logic of K agents that share their decisions, without I/O (tests
 drive it with a fake clock): one evaluation of the map for all K per tick (the onboard evaluator
@@ -71,7 +73,13 @@ import numpy as np
 import zenoh
 
 from firmware_sim import wire
-from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal
+from firmware_sim.clock import (
+    DEFAULT_MAX_OFFSET_S,
+    EXACT,
+    ClockEstimate,
+    clock_refusal,
+    slewed,
+)
 from firmware_sim.evaluator import evaluate
 from firmware_sim.stop import Stop, plan_stop
 from firmware_sim.vehicles import VehicleModel, VehicleState
@@ -744,6 +752,9 @@ class AgentRunner:
         self.identity = wire.check_name(identity or f"agent-{ids[0]}", "identity")
         self.telemetry_rate_hz = float(telemetry_rate_hz)
         self._telemetry_slot: int | None = None
+        self._clock_flown: ClockEstimate | None = None
+        """The clock estimate the last tick flew on (:func:`firmware_sim.clock.slewed`)."""
+        self._clock_at = -math.inf
         self.batches_sent = 0
         """Telemetry batches put so far."""
         self.session = session
@@ -808,7 +819,7 @@ class AgentRunner:
             self.receiver.start(query_timeout_s)
             period = 1.0 / self.rate_hz
             t_begin = self.clock()
-            due = grid_instant(t_begin, period, self._offset(t_begin), math.ceil)
+            due = grid_instant(t_begin, period, 0.0, math.ceil)
             end = math.inf if duration_s is None else t_begin + float(duration_s)
             while True:
                 if stop is not None and stop.is_set():
@@ -821,12 +832,19 @@ class AgentRunner:
                 if now < due:
                     self.sleep(min(due - now, period))
                     continue
-                offset = self._offset(now)
+                clock = self._clock_to_fly(now)
+                offset = 0.0 if clock is None else clock.offset_s
+                # on the grid of the clock flown now (a first or newer estimate moves it)
+                snapped = grid_instant(due, period, offset, round)
+                if snapped > now:
+                    due = snapped
+                    continue
+                due = snapped
                 if now - due > period:  # fell behind (a stall): the newest instant, no burst
                     due = grid_instant(now, period, offset, math.floor)
                 # the vehicles are simulated to the grid instant (the sample goes out a little
                 # after it, as any sample does): every process of the fleet samples in step
-                self._tick(pubs, due)
+                self._tick(pubs, due, clock)
                 self.ticks += 1
                 following = grid_instant(due + period, period, offset, round)
                 due = following if following > due + 0.5 * period else following + period
@@ -839,14 +857,18 @@ class AgentRunner:
             self.clock_sync.close()
         return self.ticks
 
-    def _offset(self, now: float) -> float:
-        """The server's clock minus this agent's at now (s), 0 while unknown."""
+    def _clock_to_fly(self, now: float) -> ClockEstimate | None:
+        """The clock estimate to fly on at now (s, agent clock): the newest, but slewed in
+        (:func:`firmware_sim.clock.slewed`) while any hosted agent flies a map (a step of the
+        mission time would be a step of every setpoint, an uncertified jump)."""
         estimate = self.clock_sync.estimate(now)
-        return 0.0 if estimate is None else estimate.offset_s
+        if any(b.mode in _MAP_STATES for b in self.blocks):
+            estimate = slewed(self._clock_flown, estimate, now - self._clock_at)
+        self._clock_flown, self._clock_at = estimate, now
+        return estimate
 
-    def _tick(self, pubs: list[Any], now: float) -> None:
+    def _tick(self, pubs: list[Any], now: float, estimate: ClockEstimate | None) -> None:
         vm = self.receiver.current()
-        estimate = self.clock_sync.estimate(now)
         if (
             self.join_on_map
             and not self._joined

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 DEFAULT_MAX_OFFSET_S = 0.020
 """The largest clock offset (and uncertainty) an agent may fly with, s."""
@@ -95,6 +95,42 @@ class ClockEstimate:
 
 EXACT = ClockEstimate(offset_s=0.0, uncertainty_s=0.0)
 """The estimate of a clock that is the server's own (tests, and the server's in-process use)."""
+
+SLEW_RATE = 0.01
+"""How fast a flying agent's clock offset may follow a new estimate, s per s (10 ms a second,
+1 %): the flown mission time runs at most 1 % fast or slow while it catches up, instead of
+stepping (a step of the mission time is a step of the setpoint)."""
+
+
+def slewed(
+    flown: ClockEstimate | None,
+    estimate: ClockEstimate | None,
+    elapsed_s: float,
+    rate: float = SLEW_RATE,
+) -> ClockEstimate | None:
+    """The clock to fly on now: estimate, its offset moved from the one flown so far by at most
+    rate x elapsed_s.
+
+    flown: the estimate flown on at the last tick (None: none yet: the estimate is taken as
+        it is); estimate: the newest (None: unknown; the flown one is kept, as the agent keeps
+        flying its last estimate); elapsed_s: agent time since the last tick, s, >= 0; rate:
+        s per s, > 0.  The result's uncertainty is the estimate's plus the gap still to close
+        (s), so the clock rules judge the offset actually flown.
+    """
+    if estimate is None:
+        return flown
+    if flown is None:
+        return estimate
+    gap = estimate.offset_s - flown.offset_s
+    step = rate * max(0.0, elapsed_s)
+    if abs(gap) <= step:
+        return estimate
+    offset = flown.offset_s + math.copysign(step, gap)
+    return replace(
+        estimate,
+        offset_s=offset,
+        uncertainty_s=estimate.uncertainty_s + abs(estimate.offset_s - offset),
+    )
 
 
 def clock_refusal(

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -49,6 +50,8 @@ while 16 agents at 50 Hz send 16 messages per 20 ms poll."""
 HOLD_S = 0.25
 """Longest a telemetry batch waits for the other processes' batches of its instant, s
 (:class:`Monitor`'s ``hold_s``)."""
+INSTANT_S = 0.002
+"""Batches stamped within this of each other (s) are of one instant of the fleet's grid."""
 MAX_HELD = 20_000
 """Batches held at most; beyond, the oldest are checked at once."""
 
@@ -74,6 +77,7 @@ class CheckingStats:
         self.lag_max_t_unix_s: float | None = None
         """The stamp of the sample that had it, s since the epoch."""
         self._slot: dict[str, int] = {}
+        self._rows_of: dict[int, tuple[tuple[str, ...], np.ndarray]] = {}
         self._count = np.zeros(0, dtype=np.int64)
         self._first = np.zeros(0)
         self._last = np.zeros(0)
@@ -91,11 +95,11 @@ class CheckingStats:
             self.lag_max_t_unix_s = float(np.asarray(cols.t_unix_s, dtype=float)[ok][worst])
         idx = np.minimum((lag / LAG_BIN_S).astype(np.int64), LAG_BINS)
         self._hist += np.bincount(idx, minlength=LAG_BINS + 1)
-        ids = [a for a, good in zip(cols.agent_ids, ok.tolist(), strict=True) if good]
-        slot = self._slot
-        rows = np.fromiter((slot.setdefault(a, len(slot)) for a in ids), np.intp, len(ids))
-        if len(slot) > self._count.size:
-            grow = max(len(slot), 2 * self._count.size) - self._count.size
+        rows = self._rows(cols.agent_ids)
+        if not ok.all():
+            rows = rows[ok]
+        if len(self._slot) > self._count.size:
+            grow = max(len(self._slot), 2 * self._count.size) - self._count.size
             self._count = np.concatenate([self._count, np.zeros(grow, dtype=np.int64)])
             self._first = np.concatenate([self._first, np.full(grow, np.inf)])
             self._last = np.concatenate([self._last, np.full(grow, -np.inf)])
@@ -103,6 +107,19 @@ class CheckingStats:
         np.add.at(self._count, rows, 1)
         np.minimum.at(self._first, rows, t)
         np.maximum.at(self._last, rows, t)
+
+    def _rows(self, ids: tuple[str, ...]) -> np.ndarray:
+        """Each agent's row in the rate table, as an array (kept for the last few id tuples:
+        a process's batches repeat theirs)."""
+        hit = self._rows_of.get(id(ids))
+        if hit is not None and hit[0] is ids:
+            return hit[1]
+        slot = self._slot
+        rows = np.fromiter((slot.setdefault(a, len(slot)) for a in ids), np.intp, len(ids))
+        if len(self._rows_of) >= 1024:
+            self._rows_of.clear()
+        self._rows_of[id(ids)] = (ids, rows)
+        return rows
 
     def lag_quantile_s(self, q: float) -> float:
         """The q-quantile of the lag (q in [0, 1]), s, to the bin's upper edge (NaN: none)."""
@@ -177,6 +194,9 @@ class Monitor:
         self._held: list[tuple[float, float, wire.TelemetryColumns]] = []
         """(newest stamp s, receive time s, columns) of the batches waiting for their instant."""
         self._sources: dict[str, tuple[float, float]] = {}
+        self._bound: dict[str, tuple[str, ...]] = {}
+        """Per identity, the agent ids of its last batch that the roster allowed all of (the
+        header cache gives a repeated header's very tuple)."""
         """Per batch identity: (its newest stamp s, when its newest batch arrived s)."""
         self.session = session
         self.roster = roster
@@ -304,18 +324,29 @@ class Monitor:
             elif msg.dim == self.checker.limits.dim:
                 batch.append(msg)
                 received.append(rx)
-        parts: list[wire.TelemetryColumns] = []
-        parts_rx: list[float | np.ndarray] = []
-        for _t, rx, cols in self._release(fresh, now, flush):
-            parts.append(cols)
-            parts_rx.append(rx)
+        # one check per instant, in time order: the batches of one instant together (a drain
+        # that holds several ticks of the fleet, after a stall, is checked tick by tick at a
+        # cost linear in its size), then the single samples with the last
+        groups: list[tuple[list[wire.TelemetryColumns], list[float | np.ndarray]]] = []
+        t_group = -math.inf
+        for t, rx, cols in self._release(fresh, now, flush):
+            if not groups or t - t_group > INSTANT_S:
+                groups.append(([], []))
+                t_group = t
+            groups[-1][0].append(cols)
+            groups[-1][1].append(rx)
         if batch:
-            parts.append(wire.TelemetryColumns.from_samples(batch))
-            parts_rx.append(np.asarray(received, dtype=float))
-        new = self.checker.check_batches(parts, parts_rx) + self.checker.check_silence(now)
-        checked = self.clock()
-        for cols in parts:
-            self.stats.add(cols, checked)
+            if not groups:
+                groups.append(([], []))
+            groups[-1][0].append(wire.TelemetryColumns.from_samples(batch))
+            groups[-1][1].append(np.asarray(received, dtype=float))
+        new: list[wire.Violation] = []
+        for parts, parts_rx in groups or [([], [])]:
+            new += self.checker.check_batches(parts, parts_rx)
+            checked = self.clock()
+            for cols in parts:
+                self.stats.add(cols, checked)
+        new += self.checker.check_silence(now)
 
         for v in new:
             log.warning("violation: %s %s: %s", v.check, ",".join(v.agents), v.message)
@@ -389,7 +420,13 @@ class Monitor:
             return
         if allowed is not None:
             ids = cols.agent_ids
-            mine = [a in allowed for a in ids]
+            known = self._bound.get(identity)
+            if known is not None and known is ids:  # the same header as before: checked
+                mine = [True]
+            else:
+                mine = [a in allowed for a in ids]
+                if all(mine):
+                    self._bound[identity] = ids
             if not all(mine):
                 for a, ok in zip(ids, mine, strict=True):
                     if not ok:

@@ -3,6 +3,8 @@ refresh, and the flight rule (no estimate, or one beyond the bound, does not fly
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -100,3 +102,28 @@ def test_the_flight_rule_refuses_no_estimate_a_large_offset_or_a_large_uncertain
     assert "uncertainty" in clock_refusal(ClockEstimate(0.0, 0.030))
     assert clock_refusal(ClockEstimate(0.25, 0.001), max_offset_s=0.3) is None
     assert DEFAULT_MAX_OFFSET_S == 0.020
+
+
+def test_a_flying_clock_is_slewed_towards_a_new_estimate_never_stepped() -> None:
+    from firmware_sim.clock import SLEW_RATE, slewed
+
+    flown = ClockEstimate(offset_s=0.000, uncertainty_s=0.001)
+    new = ClockEstimate(offset_s=0.012, uncertainty_s=0.002)
+    # 20 ms later: 0.2 ms of the 12 ms gap closed; the uncertainty says what is left
+    step = slewed(flown, new, 0.02)
+    assert step.offset_s == pytest.approx(SLEW_RATE * 0.02)
+    assert step.uncertainty_s == pytest.approx(0.002 + 0.012 - SLEW_RATE * 0.02)
+    # tick by tick it closes at SLEW_RATE and then follows the estimate exactly
+    offsets, clock = [], flown
+    for _ in range(100):
+        clock = slewed(clock, new, 0.02)
+        offsets.append(clock.offset_s)
+    assert max(abs(b - a) for a, b in zip([0.0, *offsets], offsets, strict=False)) <= (
+        SLEW_RATE * 0.02 + 1e-15
+    )
+    assert clock == new
+    # a gap within one step is taken at once; no estimate keeps the one flown; none flown yet
+    # takes the estimate as it is
+    assert slewed(flown, replace(new, offset_s=0.0001), 0.02).offset_s == 0.0001
+    assert slewed(flown, None, 0.02) is flown
+    assert slewed(None, new, 0.02) is new

@@ -459,8 +459,8 @@ def _swaying(agent: str, t: float, x0: float) -> wire.TelemetrySample:
 def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
     plan, hold_s: float
 ) -> None:
-    """Two agent processes sample at the same instants (20 Hz); the leader's batches arrive
-    80 ms after the follower's.  Held for their instant (the default), the checker compares the
+    """Two agent processes sample at the same instants (20 Hz); after the first, the leader's
+    batches arrive 80 ms after the follower's.  Held for their instant (the default), the checker compares the
     two agents at one instant and sees their true 30 mm: no alarm.  Unheld (hold_s 0), the
     leader is judged from its sample before, extrapolated, and comes out closer than the 20 mm
     limit: the false alarm the hold prevents."""
@@ -487,8 +487,9 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
         for k in range(40):
             t = t0 + 0.05 * k
             sends.append((t, follower, wire.build_telemetry_batch([_swaying("f", t, 0.0)], "p0")))
+            late = 0.08 if k else 0.0  # known from its first batch on, then always late
             sends.append(
-                (t + 0.08, leader, wire.build_telemetry_batch([_swaying("l", t, 0.03)], "p1"))
+                (t + late, leader, wire.build_telemetry_batch([_swaying("l", t, 0.03)], "p1"))
             )
         sends.sort(key=lambda s: s[0])
         for when, pub, payload in sends:
