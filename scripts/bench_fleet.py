@@ -210,7 +210,10 @@ def main() -> int:
                 f"{c['lag_p99_s'] * 1e3:.0f}/{c['lag_max_s'] * 1e3:.0f} ms (the max at t = "
                 f"{(c.get('lag_max_t_unix_s') or 0) - (r.get('start_time_unix_s') or 0):.2f} s), "
                 "slowest agent "
-                f"{c.get('min_agent_rate_hz') or 0:.1f} samples/s; violations "
+                f"{c.get('min_agent_rate_hz') or 0:.1f} samples/s; in flight p50/p99/max "
+                f"{(c.get('flight_lag_p50_s') or 0) * 1e3:.0f}/"
+                f"{(c.get('flight_lag_p99_s') or 0) * 1e3:.0f}/"
+                f"{(c.get('flight_lag_max_s') or 0) * 1e3:.0f} ms; violations "
                 f"{r['violation_count']}, in goal {r['in_goal']} of {n}, exit {fig['exit']}"
             )
         sys.stdout.flush()

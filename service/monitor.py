@@ -68,10 +68,17 @@ class CheckingStats:
     the inbox's wait for the next drain, and the checker's own backlog), kept as a histogram
     of 1 ms bins (bounded memory, whatever the fleet's size and the flight's length).
     rate: per agent, samples checked over the span between its first and last stamp.
+    flight_start_unix_s: the mission's t = 0, s since the epoch: the lag of the samples from
+    then on is also kept apart (the flight's, without the start-up's: 10,000 liveliness tokens
+    and the first maps arrive together there).
     """
 
-    def __init__(self) -> None:
+    def __init__(self, flight_start_unix_s: float | None = None) -> None:
+        self.flight_start_unix_s = flight_start_unix_s
         self._hist = np.zeros(LAG_BINS + 1, dtype=np.int64)
+        self._flight_hist = np.zeros(LAG_BINS + 1, dtype=np.int64)
+        self.flight_lag_max_s = 0.0
+        """The largest lag of a sample of the flight (stamped at or after its start), s."""
         self.lag_max_s = 0.0
         """The largest lag seen, s."""
         self.lag_max_t_unix_s: float | None = None
@@ -95,6 +102,11 @@ class CheckingStats:
             self.lag_max_t_unix_s = float(np.asarray(cols.t_unix_s, dtype=float)[ok][worst])
         idx = np.minimum((lag / LAG_BIN_S).astype(np.int64), LAG_BINS)
         self._hist += np.bincount(idx, minlength=LAG_BINS + 1)
+        if self.flight_start_unix_s is not None:
+            flying = np.asarray(cols.t_unix_s, dtype=float)[ok] >= self.flight_start_unix_s
+            if flying.any():
+                self._flight_hist += np.bincount(idx[flying], minlength=LAG_BINS + 1)
+                self.flight_lag_max_s = max(self.flight_lag_max_s, float(lag[flying].max()))
         rows = self._rows(cols.agent_ids)
         if not ok.all():
             rows = rows[ok]
@@ -121,19 +133,24 @@ class CheckingStats:
         self._rows_of[id(ids)] = (ids, rows)
         return rows
 
-    def lag_quantile_s(self, q: float) -> float:
-        """The q-quantile of the lag (q in [0, 1]), s, to the bin's upper edge (NaN: none)."""
-        total = int(self._hist.sum())
+    def lag_quantile_s(self, q: float, flight: bool = False) -> float:
+        """The q-quantile of the lag (q in [0, 1]), s, to the bin's upper edge (NaN: none);
+        flight: of the flight's samples only."""
+        hist = self._flight_hist if flight else self._hist
+        top = self.flight_lag_max_s if flight else self.lag_max_s
+        total = int(hist.sum())
         if total == 0:
             return float("nan")
-        k = int(np.searchsorted(np.cumsum(self._hist), q * total, side="left"))
-        return min((k + 1) * LAG_BIN_S, self.lag_max_s)
+        k = int(np.searchsorted(np.cumsum(hist), q * total, side="left"))
+        return min((k + 1) * LAG_BIN_S, top)
 
     def report(self) -> dict[str, Any]:
-        """``{"samples", "lag_p50_s", "lag_p99_s", "lag_max_s", "lag_max_t_unix_s", "agents",
+        """``{"samples", "lag_p50_s", "lag_p99_s", "lag_max_s", "lag_max_t_unix_s",
+        "flight_samples", "flight_lag_p50_s", "flight_lag_p99_s", "flight_lag_max_s", "agents",
         "min_agent_rate_hz", "min_rate_agent"}``: the lag's quantiles (s), when the largest
-        was (its sample's stamp, s since the epoch) and, over the agents heard for at least a
-        second, the lowest mean sample rate (Hz) and whose."""
+        was (its sample's stamp, s since the epoch), the same over the flight's samples and,
+        over the agents heard for at least a second, the lowest mean sample rate (Hz) and
+        whose."""
         n = len(self._slot)
         count, span = self._count[:n], self._last[:n] - self._first[:n]
         heard = span >= 1.0
@@ -146,6 +163,10 @@ class CheckingStats:
             "lag_p99_s": self.lag_quantile_s(0.99),
             "lag_max_s": self.lag_max_s,
             "lag_max_t_unix_s": self.lag_max_t_unix_s,
+            "flight_samples": int(self._flight_hist.sum()),
+            "flight_lag_p50_s": self.lag_quantile_s(0.5, flight=True),
+            "flight_lag_p99_s": self.lag_quantile_s(0.99, flight=True),
+            "flight_lag_max_s": self.flight_lag_max_s,
             "agents": n,
             "min_agent_rate_hz": float(rate[k]) if k >= 0 else None,
             "min_rate_agent": names[k] if k >= 0 else None,
@@ -215,7 +236,7 @@ class Monitor:
         self.overflow = 0
         """Messages dropped unread because the inbox held :data:`MAX_INBOX` already."""
         self._overflow_noted = 0
-        self.stats = CheckingStats()
+        self.stats = CheckingStats(getattr(checker, "start_time_unix_s", None))
         """The checking lag and each agent's sample rate (the report's ``checking``)."""
 
     def run(

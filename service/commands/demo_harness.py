@@ -576,6 +576,12 @@ def checking_text(report: dict[str, Any]) -> str:
     start, at = report.get("start_time_unix_s"), c.get("lag_max_t_unix_s")
     if isinstance(start, float) and isinstance(at, float):
         text += f" (the max at t = {at - start:.2f} s)"
+    if c.get("flight_samples"):
+        text += (
+            f"\n  in flight      p50 {c['flight_lag_p50_s'] * 1e3:.0f} ms, p99 "
+            f"{c['flight_lag_p99_s'] * 1e3:.0f} ms, max {c['flight_lag_max_s'] * 1e3:.0f} ms over "
+            f"{c['flight_samples']} samples (t >= 0)"
+        )
     if c.get("min_agent_rate_hz") is not None:
         text += (
             f"\nslowest agent    {c['min_rate_agent']}: {c['min_agent_rate_hz']:.1f} samples/s "

@@ -416,11 +416,11 @@ def _stamped(ids: list[str], t: float) -> wire.TelemetryColumns:
 
 
 def test_checking_stats_give_the_lag_quantiles_and_the_slowest_agent() -> None:
-    stats = CheckingStats()
+    t0 = 1_800_000_000.0
+    stats = CheckingStats(flight_start_unix_s=t0 + 1.0)
     assert stats.report()["samples"] == 0 and stats.report()["min_agent_rate_hz"] is None
     # a00 and a01 heard at 20 Hz for 2 s, a02 at 10 Hz; each batch checked 30 ms after its
     # stamp, but one in ten 400 ms after (a backlog)
-    t0 = 1_800_000_000.0
     for k in range(41):
         t = t0 + 0.05 * k
         ids = ["a00", "a01"] + (["a02"] if k % 2 == 0 else [])
@@ -431,6 +431,10 @@ def test_checking_stats_give_the_lag_quantiles_and_the_slowest_agent() -> None:
     assert r["lag_p99_s"] == pytest.approx(0.4, abs=0.0011)
     assert r["lag_max_s"] == pytest.approx(0.4, abs=1e-6)
     assert r["min_rate_agent"] == "a02" and r["min_agent_rate_hz"] == pytest.approx(10.0)
+    # the flight (from t0 + 1 s on) apart: 21 ticks, two of them late (k = 25 and 35)
+    assert r["flight_samples"] == 21 * 2 + 11
+    assert r["flight_lag_max_s"] == pytest.approx(0.4, abs=1e-6)
+    assert r["flight_lag_p50_s"] == pytest.approx(0.031, abs=0.0011)
     # a stamp ahead of the checker's clock counts as a lag of 0
     stats.add(_stamped(["a03"], t0 + 100.0), t0 + 3.0)
     assert stats.report()["samples"] == r["samples"] + 1
@@ -460,8 +464,8 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
     plan, hold_s: float
 ) -> None:
     """Two agent processes sample at the same instants (20 Hz); after the first, the leader's
-    batches arrive 80 ms after the follower's.  Held for their instant (the default), the checker compares the
-    two agents at one instant and sees their true 30 mm: no alarm.  Unheld (hold_s 0), the
+    batches arrive 80 ms after the follower's.  Held for their instant (the default), the
+    checker compares the two agents at one instant and sees their true 30 mm: no alarm.  Unheld (hold_s 0), the
     leader is judged from its sample before, extrapolated, and comes out closer than the 20 mm
     limit: the false alarm the hold prevents."""
     from service.distribution import open_router
