@@ -465,9 +465,9 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
 ) -> None:
     """Two agent processes sample at the same instants (20 Hz); after the first, the leader's
     batches arrive 80 ms after the follower's.  Held for their instant (the default), the
-    checker compares the two agents at one instant and sees their true 30 mm: no alarm.  Unheld (hold_s 0), the
-    leader is judged from its sample before, extrapolated, and comes out closer than the 20 mm
-    limit: the false alarm the hold prevents."""
+    checker compares the two agents at one instant and sees their true 30 mm: no alarm.
+    Unheld (hold_s 0), the leader is judged from its sample before, extrapolated, and comes
+    out closer than the 20 mm limit: the false alarm the hold prevents."""
     from service.distribution import open_router
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
