@@ -829,6 +829,52 @@ class Distributor:
                     query.reply(key, stop)
 
 
+class _LatestWriter:
+    """Stores a mission's reports so far from a thread of its own, the newest only: the JSON
+    encoding and the SQLite write (about 75 ms at 10,000 agents) off the checker's loop, whose
+    lag they would otherwise add to every second.
+
+    sink: ``report_sink(mission_id, report)``; mission_id: the mission.
+    """
+
+    def __init__(self, sink: Callable[[str, dict[str, Any]], None], mission_id: str) -> None:
+        self._sink = sink
+        self._mission_id = mission_id
+        self._pending: dict[str, Any] | None = None
+        self._closed = False
+        self._cv = threading.Condition()
+        self._thread = threading.Thread(
+            target=self._run, name=f"report-writer-{mission_id[:8]}", daemon=True
+        )
+        self._thread.start()
+
+    def submit(self, report: dict[str, Any]) -> None:
+        """Store report soon (replacing one still waiting)."""
+        with self._cv:
+            self._pending = report
+            self._cv.notify()
+
+    def _run(self) -> None:
+        while True:
+            with self._cv:
+                while self._pending is None and not self._closed:
+                    self._cv.wait()
+                report, self._pending = self._pending, None
+            if report is None:
+                return
+            try:
+                self._sink(self._mission_id, report)
+            except Exception:
+                log.exception("could not store the report so far of mission %s", self._mission_id)
+
+    def close(self, timeout_s: float = 30.0) -> None:
+        """Store what waits, then stop (at most timeout_s, s)."""
+        with self._cv:
+            self._closed = True
+            self._cv.notify()
+        self._thread.join(timeout_s)
+
+
 class ZenohPublisher:
     """The publisher object the REST server's start/abort routes call.
 
@@ -1118,6 +1164,7 @@ class ZenohPublisher:
         until = map_end + (self.land_window_s if lands else 0.0)
 
         saved_at = [-math.inf]
+        writer = None if self.report_sink is None else _LatestWriter(self.report_sink, mission_id)
 
         def save_so_far(chk: TelemetryChecker, now: float) -> None:
             if lands and now >= map_end and chk.all_landed():
@@ -1133,10 +1180,8 @@ class ZenohPublisher:
                 "final": False,
                 "checked_until_unix_s": now,
             }
-            try:
-                self.report_sink(mission_id, report)
-            except Exception:
-                log.exception("could not store the report so far of mission %s", mission_id)
+            assert writer is not None
+            writer.submit(report)  # stored from the writer's thread, off the checker's loop
 
         def run() -> None:
             try:
@@ -1144,6 +1189,9 @@ class ZenohPublisher:
             except Exception:  # the checker must never take the server down
                 log.exception("telemetry checker of mission %s failed", mission_id)
                 return
+            finally:
+                if writer is not None:
+                    writer.close()  # the last report so far is stored before the final one
             if stop.is_set() and self._closing:
                 # the server is shutting down mid-flight: what was checked so far, to resume
                 report["final"] = False
