@@ -165,7 +165,10 @@ def fly(agents: int, per_process: int, timeout_s: float) -> dict:
             "checking",
             "start_time_unix_s",
         )
-    } | {"in_goal": len(report.get("agents_in_goal", []) or [])}
+    } | {
+        "in_goal": len(report.get("agents_in_goal", []) or []),
+        "violation_checks": sorted({v.get("check", "?") for v in report.get("violations") or []}),
+    }
     if not report:
         fig["stderr_tail"] = lines[-15:]
     return fig
@@ -214,7 +217,8 @@ def main() -> int:
                 f"{(c.get('flight_lag_p50_s') or 0) * 1e3:.0f}/"
                 f"{(c.get('flight_lag_p99_s') or 0) * 1e3:.0f}/"
                 f"{(c.get('flight_lag_max_s') or 0) * 1e3:.0f} ms; violations "
-                f"{r['violation_count']}, in goal {r['in_goal']} of {n}, exit {fig['exit']}"
+                f"{r['violation_count']} {r['violation_checks']}, in goal {r['in_goal']} of {n}, "
+                f"exit {fig['exit']}"
             )
         sys.stdout.flush()
     return 0

@@ -367,7 +367,10 @@ class Monitor:
             checked = self.clock()
             for cols in parts:
                 self.stats.add(cols, checked)
-        new += self.checker.check_silence(now)
+        # silence is judged from arrivals: a batch still held arrived, so its agents are not
+        # silent; judged as of the oldest arrival held (at most hold_s late)
+        held_rx = min((h[1] for h in self._held), default=now)
+        new += self.checker.check_silence(min(now, held_rx))
 
         for v in new:
             log.warning("violation: %s %s: %s", v.check, ",".join(v.agents), v.message)

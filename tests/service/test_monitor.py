@@ -515,3 +515,50 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
         assert result["checking"]["lag_p50_s"] >= 0.08  # held for the leader's batch
     else:
         assert result["min_separation_m"] < 0.02
+
+
+def test_agents_whose_batches_wait_for_their_instant_are_not_silent(plan) -> None:
+    """A process whose batches wait (the hold) for a late one's is heard all the same: silence
+    is judged from arrivals, as of the oldest batch still held (here held 0.2 s against a
+    silence limit of 0.15 s)."""
+    from service.distribution import open_router
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    mon_session = zlink.open_client([endpoint])
+    pub_session = zlink.open_client([endpoint])
+    checker = TelemetryChecker(
+        CheckLimits.from_plan(plan),
+        mission_id="m1",
+        start_time_unix_s=time.time(),
+        silent_after_s=0.15,
+    )
+    mon = Monitor(mon_session, "t", checker, hold_s=0.3, watch_router=False)
+    result: dict = {}
+    stop = threading.Event()
+    thread = threading.Thread(target=lambda: result.update(mon.run(time.time() + 20, stop=stop)))
+    try:
+        thread.start()
+        time.sleep(0.3)
+        prompt = pub_session.declare_publisher(wire.batch_key("t", "p0"))
+        late = pub_session.declare_publisher(wire.batch_key("t", "p1"))
+        for _ in range(40):
+            t = time.time()
+            prompt.put(wire.build_telemetry_batch([_swaying("f", t, 0.0)], "p0"))
+            # the late process's newest instant is always 0.2 s old: it holds p0's batches
+            late.put(wire.build_telemetry_batch([_swaying("l", t - 0.2, 1.0)], "p1"))
+            time.sleep(0.05)
+        t_last = time.time()
+        time.sleep(0.5)  # both fall silent now, truly
+        stop.set()
+        thread.join(timeout=5.0)
+        assert not thread.is_alive()
+    finally:
+        stop.set()
+        pub_session.close()
+        mon_session.close()
+        router.close()
+    silent = [v for v in result["violations"] if v["check"] == "silent"]
+    # only the true silence after the last batch (dated from f's last sample)
+    assert not [v for v in silent if v["agents"] == ["f"] and v["t_unix_s"] < t_last - 0.1], silent
+    assert result["checking"]["flight_lag_p50_s"] >= 0.15  # f's batches did wait
