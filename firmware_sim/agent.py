@@ -657,11 +657,6 @@ class AgentCore(AgentBlock):
         join_slack_m: float = DEFAULT_JOIN_SLACK_M,
         max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
     ) -> None:
-        if model.dim != len(spec.reference_position):
-            raise AgentConfigError(
-                f"reference_position: length {len(spec.reference_position)} does not match the "
-                f"{model.dim}-D vehicle model; give {model.dim} coordinates"
-            )
         super().__init__(
             [spec],
             model,
