@@ -43,8 +43,9 @@ The rule: **no agent ever moves except along a certified map.**  States
   (local + offset; the local clock while the offset is unknown).  An agent already flying a
   mission keeps flying it on its last estimate (the checker's ``clock`` check watches it):
   stopping mid-flight would be an uncertified move of its own.  While flying, a new estimate
-  is slewed in at most :data:`firmware_sim.clock.SLEW_RATE` (10 ms a second), never stepped:
-  a step of the mission time would be a step of every setpoint.
+  is slewed in at most :data:`firmware_sim.clock.SLEW_RATE` (1 ms a second), never stepped:
+  a step of the mission time would be a step of every setpoint.  The vehicles are driven along
+  the warped map with its derivatives in agent time, so the warp does not make them lag.
 
 :class:`AgentBlock` is the logic of K agents that share their decisions, without I/O (tests
 drive it with a fake clock): one evaluation of the map for all K per tick (the onboard evaluator
@@ -76,6 +77,7 @@ from firmware_sim import wire
 from firmware_sim.clock import (
     DEFAULT_MAX_OFFSET_S,
     EXACT,
+    SLEW_RATE,
     ClockEstimate,
     clock_refusal,
     slewed,
@@ -93,6 +95,11 @@ DEFAULT_RATE_HZ = 50.0
 DEFAULT_TELEMETRY_RATE_HZ = 20.0
 """Default telemetry rate, Hz: one batch of all the process's agents per telemetry tick (the
 checker's speed bound covers the time between two samples)."""
+
+MAX_WARP_RATE = 2.0 * SLEW_RATE
+"""Largest rate of the clock offset between two ticks (s per s) flown as a warp of the mission
+time (:meth:`AgentBlock.advance`); a faster change is a step (the slewed clock never makes one
+while the agents fly; the factor leaves room for rounding and a tick's jitter)."""
 
 MAX_STEP_S = 1.0
 """Longest gap simulated after a stall (a descheduled or suspended process), s; longer gaps are
@@ -264,6 +271,8 @@ class AgentBlock:
         self.t_unix_s = float(start_time_unix_s)
         """The time the vehicles' state is at, s since the epoch (agent clock)."""
         self._state_t: float | None = None
+        self._offset_flown: float | None = None
+        """The clock offset (s) the last tick flew on, or None before the first tick."""
         self._hold: Columns | None = self.position
         self._hold_for: tuple[str, int, str] | None = None
         self._stop: tuple[tuple[str, int, float], Stop] | None = None
@@ -551,6 +560,7 @@ class AgentBlock:
         self, vm: VerifiedMap | None, now_unix_s: float, clock: ClockEstimate | None
     ) -> None:
         offset = 0.0 if clock is None else clock.offset_s
+        offset_before, self._offset_flown = self._offset_flown, offset
         refusal = clock_refusal(clock, self.max_clock_offset_s)
         if refusal != self.refusal:
             if refusal is not None:
@@ -568,6 +578,17 @@ class AgentBlock:
             # SUBSTEP_S, each driven by the map at its own time, as a controller that had kept
             # running would have; gaps beyond MAX_STEP_S are clipped.
             dt_sim = min(dt, MAX_STEP_S)
+            # A slewed clock (firmware_sim.clock.slewed) warps the mission time flown:
+            # tau(t) = t + offset(t), the offset moving at rate r since the last tick.  The
+            # vehicles are driven along the map at tau, with its derivatives in agent time
+            # (velocity x (1 + r), acceleration x (1 + r)^2), and the offset moves linearly
+            # within the tick: fed the map's own derivatives, a vehicle lags a warped map by
+            # about kd r v / kp (4 cm at 1 % and 8 m/s, measured), and the checker rightly
+            # calls that a tracking error.  A step (a rate beyond MAX_WARP_RATE, or a first
+            # clock) is not a warp: the tick flies the new offset throughout, as before.
+            rate = 0.0 if offset_before is None else (offset - offset_before) / dt
+            if not (abs(rate) <= MAX_WARP_RATE and self.mode in _MAP_STATES):
+                rate = 0.0
             n = max(1, math.ceil(dt_sim / SUBSTEP_S - 1e-9))
             t_from = now_unix_s - dt_sim
             ends = [t_from + dt_sim * k / n for k in range(1, n)] + [now_unix_s]
@@ -578,10 +599,10 @@ class AgentBlock:
                 ends = sorted([*ends, switch])
             t_prev = t_from
             for t_k in ends:
-                self._state_t = t_prev + offset
+                self._state_t = t_prev + offset - rate * (now_unix_s - t_prev)
                 before = self._decided
                 self._decided = None
-                mode, setpoint = self.decide(vm, t_k + offset, refusal)
+                mode, setpoint = self.decide(vm, t_k + offset - rate * (now_unix_s - t_k), refusal)
                 drive = self.setpoint
                 if self.mode in _MAP_STATES and mode in _MAP_STATES:
                     # The map is known at any time, so the piece's feed-forward is the mean of
@@ -589,7 +610,15 @@ class AgentBlock:
                     p, v, a0 = self.setpoint
                     a1 = setpoint[2]
                     a0 = self._right_limit(vm, before, a0)
-                    drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
+                    if rate == 0.0:
+                        drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, a1, strict=True)))
+                    else:  # warped (see above); exact for r = 0, which keeps that path as is
+                        w, w2 = 1.0 + rate, (1.0 + rate) ** 2
+                        drive = (
+                            p,
+                            tuple(x * w for x in v),
+                            tuple(0.5 * (x + y) * w2 for x, y in zip(a0, a1, strict=True)),
+                        )
                 self.position, self.velocity, self.command = self.model.step_columns(
                     self.position, self.velocity, self.command, drive, t_k - t_prev
                 )

@@ -96,10 +96,17 @@ class ClockEstimate:
 EXACT = ClockEstimate(offset_s=0.0, uncertainty_s=0.0)
 """The estimate of a clock that is the server's own (tests, and the server's in-process use)."""
 
-SLEW_RATE = 0.01
-"""How fast a flying agent's clock offset may follow a new estimate, s per s (10 ms a second,
-1 %): the flown mission time runs at most 1 % fast or slow while it catches up, instead of
-stepping (a step of the mission time is a step of the setpoint)."""
+SLEW_RATE = 0.001
+"""How fast a flying agent's clock offset may follow a new estimate, s per s (1 ms a second,
+0.1 %; ntpd slews at most 0.5 ms a second): the flown mission time runs at most 0.1 % fast or
+slow while it catches up, instead of stepping (a step of the mission time is a step of the
+setpoint).  The agent drives its vehicles along the warped map with the warp's derivatives
+(:meth:`firmware_sim.agent.AgentBlock.advance`), so what remains is the rate's own step at the
+slew's ends: a velocity step of 0.1 % of the speed, under 1 mm of tracking error at 8 m/s
+(measured), where 1 % made 7 mm.  The warp scales the map's accelerations by at most
+(1 + SLEW_RATE)^2, 0.2 %.  Offsets of a few ms, the usual correction on one network, take a
+few seconds; an agent joins only with its offset's uncertainty within its bound, so it flies
+within that bound meanwhile."""
 
 
 def slewed(

@@ -93,6 +93,48 @@ def test_agent_holds_reference_flies_the_map_and_holds_the_goal(dim: int) -> Non
         assert after[-1].command_N == pytest.approx(9.80665, rel=1e-3)  # hovering
 
 
+def _fly_slewing(gap_s: float, X=(1.0, -1.0), n_agents: int = 1):
+    """The move map flown with a clock whose estimate moves by gap_s at t = 0.3 s (slewed in,
+    as the runner does); returns each agent's tracking error, m, per tick."""
+    from firmware_sim.agent import AgentBlock
+    from firmware_sim.clock import slewed
+
+    specs = [AgentSpec(f"a{k}", (X[0] + 0.1 * k, X[1])) for k in range(n_agents)]
+    block = (
+        AgentCore(specs[0], PointMass2D(1.0, 30.0), T0 - 0.5)
+        if n_agents == 1
+        else AgentBlock(specs, PointMass2D(1.0, 30.0), T0 - 0.5)
+    )
+    vm = verified(T0, T0 + 100.0)
+    flown, errors = None, []
+    for k in range(round(3.5 * 50) + 1):
+        local = T0 - 0.5 + k / 50
+        estimate = ClockEstimate(gap_s if local >= T0 + 0.3 else 0.0, 0.001)
+        flown = slewed(flown, estimate, 0.02 if flown is not None else 0.0)
+        block.advance(vm, local, flown)
+        errors.append(np.atleast_1d(block.columns(vm, local, flown).tracking_error_m))
+    return np.array(errors)
+
+
+def test_a_slewed_clock_warps_the_map_flown_without_lagging_it() -> None:
+    """A clock estimate that moves mid-flight is slewed in (never stepped), and the vehicles are
+    driven along the warped map with its derivatives in their own time.  Fed the map's own
+    velocity and acceleration instead, a vehicle lags the warped map by about kd r v / kp: a
+    10,000-agent demo had all 1,000 agents of one process 5.4 mm off their setpoints (above
+    the 5 mm slack) after a 2 ms correction, and 15 ms at the former 1 % gave 4 cm."""
+    from firmware_sim.clock import SLEW_RATE
+    from firmware_sim.vehicles import DEFAULT_KD, DEFAULT_KP
+
+    steady = _fly_slewing(0.0).max()
+    slewing = _fly_slewing(0.02).max()
+    v_peak = 1.875 * math.hypot(4.0, 2.0) / 2.0  # min_jerk over 2 s: 15/8 x distance / T
+    unwarped_lag = DEFAULT_KD * SLEW_RATE * v_peak / DEFAULT_KP
+    assert slewing - steady < 0.25 * unwarped_lag
+    # K agents as arrays fly the same warp, agent for agent
+    block = _fly_slewing(0.02, n_agents=3)
+    assert np.allclose(block[:, 0], _fly_slewing(0.02)[:, 0], rtol=0, atol=1e-12)
+
+
 def test_agent_stops_on_its_path_when_validity_ends_mid_flight() -> None:
     """Expiry mid-flight: the certified stop from the validity end, not a hold where it was."""
     X = (0.5, 0.5)

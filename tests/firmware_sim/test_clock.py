@@ -109,13 +109,13 @@ def test_a_flying_clock_is_slewed_towards_a_new_estimate_never_stepped() -> None
 
     flown = ClockEstimate(offset_s=0.000, uncertainty_s=0.001)
     new = ClockEstimate(offset_s=0.012, uncertainty_s=0.002)
-    # 20 ms later: 0.2 ms of the 12 ms gap closed; the uncertainty says what is left
+    # 20 ms later: 20 us of the 12 ms gap closed; the uncertainty says what is left
     step = slewed(flown, new, 0.02)
     assert step.offset_s == pytest.approx(SLEW_RATE * 0.02)
     assert step.uncertainty_s == pytest.approx(0.002 + 0.012 - SLEW_RATE * 0.02)
     # tick by tick it closes at SLEW_RATE and then follows the estimate exactly
     offsets, clock = [], flown
-    for _ in range(100):
+    for _ in range(round(0.012 / (SLEW_RATE * 0.02)) + 10):  # 12 ms closed, then some
         clock = slewed(clock, new, 0.02)
         offsets.append(clock.offset_s)
     assert max(abs(b - a) for a, b in zip([0.0, *offsets], offsets, strict=False)) <= (
@@ -124,6 +124,7 @@ def test_a_flying_clock_is_slewed_towards_a_new_estimate_never_stepped() -> None
     assert clock == new
     # a gap within one step is taken at once; no estimate keeps the one flown; none flown yet
     # takes the estimate as it is
-    assert slewed(flown, replace(new, offset_s=0.0001), 0.02).offset_s == 0.0001
+    small = 0.5 * SLEW_RATE * 0.02
+    assert slewed(flown, replace(new, offset_s=small), 0.02).offset_s == small
     assert slewed(flown, None, 0.02) is flown
     assert slewed(None, new, 0.02) is new
