@@ -1772,14 +1772,27 @@ class TelemetryChecker:
         """Whether a position (m) lies in the goal box, grown by the tracking limit (an agent
         on the box's edge in the plan may end a tracking error outside it); None when the goal
         has no size."""
+        inside = self._in_goal_rows(np.asarray(position, dtype=float).reshape(1, -1))
+        return None if inside is None else bool(inside[0])
+
+    def _in_goal_rows(self, positions: np.ndarray) -> np.ndarray | None:
+        """:meth:`in_goal` of each row of positions (m, shape (N, dim)): bools, shape (N,); None
+        when the goal has no size.  (A NaN position is not in the goal.)"""
         lim = self.limits
         if lim.goal_center is None or lim.goal_size is None:
             return None
-        d = np.asarray(position, dtype=float) - np.asarray(lim.goal_center)
+        d = positions - np.asarray(lim.goal_center, dtype=float)
         c, s = math.cos(lim.goal_yaw_rad), math.sin(lim.goal_yaw_rad)
         local = d.copy()
-        local[0], local[1] = c * d[0] + s * d[1], -s * d[0] + c * d[1]
-        return bool(np.all(np.abs(local) <= np.asarray(lim.goal_size) / 2 + lim.tracking_limit_m))
+        local[:, 0], local[:, 1] = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]
+        half = np.asarray(lim.goal_size, dtype=float) / 2 + lim.tracking_limit_m
+        return np.all(np.abs(local) <= half, axis=1)
+
+    def _goal_rows(self, slots: np.ndarray) -> np.ndarray:
+        """:meth:`_goal_position` of the agents at slots (table rows, shape (N,)), m, shape
+        (N, dim)."""
+        tab = self._tab
+        return np.where(tab.has_at_goal[slots][:, None], tab.at_goal[slots], tab.pos[slots])
 
     def _in_takeoff(self, t_unix_s: float) -> bool:
         """Whether t_unix_s (s) is within the map's take-off climb from the ground."""
@@ -1816,8 +1829,18 @@ class TelemetryChecker:
         lim = self.limits
         tab = self._tab
         seen = self._seen()
-        final = {aid: tab.pos[tab.slot[aid]].tolist() for aid in seen}
-        goal = {aid: self.in_goal(self._goal_position(aid)) for aid in seen}
+        # per agent, by table row: one array expression each (a 10,000-agent report so far,
+        # stored every second from the checking loop, took 0.17 s agent by agent)
+        rows = np.fromiter((tab.slot[a] for a in seen), np.intp, len(seen))
+        final = dict(zip(seen, tab.pos[rows].tolist(), strict=True))
+        goal_at = dict(zip(seen, self._goal_rows(rows).tolist(), strict=True))
+        inside = self._in_goal_rows(self._goal_rows(rows))
+        goal: dict[str, bool | None] = (
+            dict.fromkeys(seen, None)
+            if inside is None
+            else dict(zip(seen, inside.tolist(), strict=True))
+        )
+        states = wire.AGENT_STATES
 
         def worst(w: _Worst) -> dict[str, Any]:
             ok = math.isfinite(w.value)
@@ -1858,14 +1881,16 @@ class TelemetryChecker:
             "outages": [dict(o) for o in self.outages],
             "outages_dropped": self.outages_dropped,
             "final_positions": final,
-            "goal_positions": {aid: self._goal_position(aid) for aid in seen},
+            "goal_positions": goal_at,
             "agents_in_goal": sorted(a for a, g in goal.items() if g),
             "agents_not_in_goal": sorted(a for a, g in goal.items() if g is False),
-            "final_states": {aid: wire.AGENT_STATES[int(tab.state[tab.slot[aid]])] for aid in seen},
+            "final_states": dict(
+                zip(seen, [states[c] for c in tab.state[rows].tolist()], strict=True)
+            ),
             "landed": {
-                aid: tab.landed[tab.slot[aid]].tolist()
-                for aid in seen
-                if tab.has_landed[tab.slot[aid]]
+                aid: tab.landed[k].tolist()
+                for aid, k in zip(seen, rows.tolist(), strict=True)
+                if tab.has_landed[k]
             },
             "separation_bound": self.separation_bound(),
         }

@@ -829,17 +829,35 @@ class Distributor:
                     query.reply(key, stop)
 
 
+REPORT_DUTY = 0.05
+"""The largest share of the time the reports so far of a mission may take to store."""
+
+
 class _LatestWriter:
     """Stores a mission's reports so far from a thread of its own, the newest only: the JSON
     encoding and the SQLite write (about 75 ms at 10,000 agents) off the checker's loop, whose
     lag they would otherwise add to every second.
 
-    sink: ``report_sink(mission_id, report)``; mission_id: the mission.
+    The encoding still holds the interpreter's lock while it runs (json's C encoder does), so
+    :meth:`due` keeps the writer's share of the time small: a report so far is due once
+    :data:`REPORT_DUTY` ^-1 times the last one's cost has passed (at 10,000 agents a 1.4 MB
+    report costs 0.1 to 0.15 s: one every 2 to 3 s instead of every second).
+
+    sink: ``report_sink(mission_id, report)``; mission_id: the mission; clock: s (monotonic
+    enough to time a store).
     """
 
-    def __init__(self, sink: Callable[[str, dict[str, Any]], None], mission_id: str) -> None:
+    def __init__(
+        self,
+        sink: Callable[[str, dict[str, Any]], None],
+        mission_id: str,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         self._sink = sink
         self._mission_id = mission_id
+        self._clock = clock
+        self.cost_s = 0.0
+        """How long the last store took, s (encoding and writing)."""
         self._pending: dict[str, Any] | None = None
         self._closed = False
         self._cv = threading.Condition()
@@ -847,6 +865,11 @@ class _LatestWriter:
             target=self._run, name=f"report-writer-{mission_id[:8]}", daemon=True
         )
         self._thread.start()
+
+    def due(self, since_last_s: float, every_s: float) -> bool:
+        """Whether a report so far is due, since_last_s (s) after the last was submitted:
+        every every_s (s), but never more than :data:`REPORT_DUTY` of the time storing."""
+        return since_last_s >= max(every_s, self.cost_s / REPORT_DUTY)
 
     def submit(self, report: dict[str, Any]) -> None:
         """Store report soon (replacing one still waiting)."""
@@ -862,8 +885,10 @@ class _LatestWriter:
                 report, self._pending = self._pending, None
             if report is None:
                 return
+            began = self._clock()
             try:
                 self._sink(self._mission_id, report)
+                self.cost_s = max(0.0, self._clock() - began)
             except Exception:
                 log.exception("could not store the report so far of mission %s", self._mission_id)
 
@@ -891,7 +916,8 @@ class ZenohPublisher:
     checker_options: extra keyword arguments for :class:`service.checker.TelemetryChecker`.
     report_every_s: how often a flying mission's report so far is stored (``"final": false``,
         ``"checked_until_unix_s"``), s, so that a restarted server resumes it
-        (:meth:`resume`).
+        (:meth:`resume`); less often when storing it would take more than
+        :data:`REPORT_DUTY` of the time (large fleets).
     stop_sink: called as ``stop_sink(mission_id, kind, stop result, served map)`` after the
         reaction policy published a stop, so the server records the mission as paused or
         aborted (as ``POST /missions/{id}/pause`` would).
@@ -1170,7 +1196,9 @@ class ZenohPublisher:
             if lands and now >= map_end and chk.all_landed():
                 stop.set()  # every vehicle is down: the report is complete
             # the report so far, stored now and then: a restarted server resumes from it
-            if self.report_sink is None or now - saved_at[0] < self.report_every_s:
+            if self.report_sink is None or writer is None:
+                return
+            if not writer.due(now - saved_at[0], self.report_every_s):
                 return
             if threading.current_thread() in self._superseded:
                 return  # superseded (see run)
@@ -1180,7 +1208,6 @@ class ZenohPublisher:
                 "final": False,
                 "checked_until_unix_s": now,
             }
-            assert writer is not None
             writer.submit(report)  # stored from the writer's thread, off the checker's loop
 
         def run() -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from dataclasses import replace
@@ -1035,3 +1036,42 @@ def test_a_drain_of_batches_of_several_missions_checks_only_the_checkers_own() -
     got = c.check_batches(mixed, [T0 + 0.05] * 3)
     assert [(v.check, v.agents) for v in got] == [("separation", ("a02", "c00"))]
     assert sorted(c.agents) == ["a00", "a01", "a02", "c00"]  # b00 (mission m2) skipped
+
+
+def test_the_goal_box_of_the_report_is_judged_agent_by_agent_as_in_goal_says() -> None:
+    """The report judges every agent's goal position at once (array expressions): the same
+    answers as in_goal, one position at a time, for a rotated box grown by the tracking
+    limit, with agents inside, on the grown edge, outside and with a non-finite position."""
+    limits = CheckLimits(
+        dim=2,
+        min_separation_m=0.1,
+        max_force_N=10.0,
+        tracking_error_m=0.05,
+        goal_center=(10.0, 5.0),
+        goal_size=(4.0, 2.0),
+        goal_yaw_rad=math.radians(30.0),
+    )
+    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=T0)
+    c, s = math.cos(math.radians(30.0)), math.sin(math.radians(30.0))
+    grown = 2.0 + checker.limits.tracking_limit_m
+
+    def at(u: float, v: float) -> tuple[float, float]:  # box-local coordinates to world
+        return (10.0 + c * u - s * v, 5.0 + s * u + c * v)
+
+    where = {
+        "in": at(1.0, 0.5),
+        "edge": at(grown - 1e-9, 0.0),
+        "past_edge": at(grown + 1e-6, 0.0),
+        "far": (-3.0, 40.0),
+        "nan": (math.nan, 5.0),
+    }
+    for k, (aid, p) in enumerate(where.items()):
+        checker.check([_sample(aid, T0 + 0.01 * k, p[0], p[1])])
+    rep = checker.report()
+    assert rep["agents_in_goal"] == ["edge", "in"]
+    assert rep["agents_not_in_goal"] == ["far", "nan", "past_edge"]
+    for aid, p in rep["goal_positions"].items():
+        assert (aid in rep["agents_in_goal"]) == checker.in_goal(p)
+        assert p == pytest.approx(list(where[aid]), nan_ok=True)
+    assert repr(rep["final_positions"]) == repr(rep["goal_positions"])  # (NaN != NaN)
+    assert set(rep["final_states"]) == set(where)

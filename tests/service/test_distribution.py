@@ -641,3 +641,30 @@ def test_the_readiness_watch_reads_telemetry_batches_bound_to_their_identity(tmp
             assert "a02" not in watch.snapshot()[0]
         finally:
             fleet.close()
+
+
+def test_reports_so_far_are_stored_no_more_than_their_duty_allows() -> None:
+    """The report so far is stored from a thread of its own, and no more often than
+    REPORT_DUTY of the time: its JSON encoding holds the interpreter's lock, and at 10,000
+    agents a store costs 0.1 to 0.15 s (every second, that was a lag spike every second)."""
+    from service.distribution import REPORT_DUTY, _LatestWriter
+
+    t = [0.0]
+    stored: list[dict] = []
+
+    def slow_sink(mission_id: str, report: dict) -> None:
+        t[0] += 0.2  # a store of 0.2 s on the writer's clock
+        stored.append(report)
+
+    writer = _LatestWriter(slow_sink, "m1", clock=lambda: t[0])
+    try:
+        assert writer.due(1.0, 1.0) and not writer.due(0.5, 1.0)  # nothing stored yet: as asked
+        writer.submit({"n": 1})
+        assert wait_for(lambda: writer.cost_s > 0.0, 5.0)
+        assert writer.cost_s == pytest.approx(0.2)
+        # 0.2 s a store: one every 0.2 / REPORT_DUTY = 4 s at most, whatever every_s asks
+        assert not writer.due(1.0, 1.0) and not writer.due(3.9, 1.0)
+        assert writer.due(0.2 / REPORT_DUTY, 1.0) and writer.due(10.0, 5.0)
+    finally:
+        writer.close()
+    assert stored == [{"n": 1}]
