@@ -374,6 +374,12 @@ class ReadinessWatch:
             alive = set(self._alive)
         return dict(self._last_sample), alive
 
+    def alive(self) -> set[str]:
+        """The agents whose liveliness token is present (of those this watch keeps: at most
+        :data:`READINESS_AGENTS_KEPT`, named as mission agents are)."""
+        with self._lock:
+            return set(self._alive)
+
     def close(self) -> None:
         """Undeclare the subscriptions."""
         for entity in (self._sub, self._bsub, self._live):
@@ -709,6 +715,13 @@ class Distributor:
             "plan_version": version,
             "withdrawn_unix_s": now,
         }
+
+    def alive_agents(self) -> set[str]:
+        """The agents whose liveliness token is present, as the server's watch holds them
+        (:meth:`ReadinessWatch.alive`)."""
+        self._require_session()
+        assert self._watch is not None
+        return self._watch.alive()
 
     def readiness(
         self, mission_id: str, plan_doc: PlanDocument, *, fresh_s: float = 1.0
@@ -1183,6 +1196,10 @@ class ZenohPublisher:
             clock=self.distributor.clock,
             watch_router=not self.distributor.hosts_router,
             roster=self.distributor.roster,
+            # the tokens present come from the server's own watch, not from a history query
+            # (10,000 tokens at once stalled the router hosted in this process past the
+            # agents' 1 s lease); a mission larger than the watch keeps asks for the history
+            alive_now=(self.distributor.alive_agents if len(X) <= READINESS_AGENTS_KEPT else None),
         )
         stop = threading.Event()
         map_end = result["start_time_unix_s"] + result["duration_s"] + self.settle_s

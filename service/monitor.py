@@ -27,7 +27,7 @@ import math
 import threading
 import time
 from collections import deque
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
 import numpy as np
@@ -193,6 +193,12 @@ class Monitor:
         hold_s.  Without it, an agent whose process's batch of the instant is still on the way
         is judged from its sample before, extrapolated over a telemetry period or, under a
         backlog, over much longer.
+    alive_now: the agents whose liveliness token is present now, from a watch the caller
+        already holds (the server's); None: asked of the router (a liveliness history
+        query).  Given, the loop subscribes to the changes only and takes the tokens present
+        from it once subscribed: a history query delivers every token at once, one callback
+        each (0.86 s for 10,000 agents, measured, during which telemetry waits, and the
+        router hosted in the server's process stalled past the agents' 1 s lease).
     """
 
     def __init__(
@@ -208,10 +214,12 @@ class Monitor:
         watch_router: bool = True,
         roster: Mapping[str, frozenset[str]] | None = None,
         hold_s: float = HOLD_S,
+        alive_now: Callable[[], Iterable[str]] | None = None,
     ) -> None:
         if not (hold_s >= 0.0 and hold_s < 10.0):
             raise ValueError(f"hold_s: must be in [0, 10) s, got {hold_s!r}")
         self.hold_s = float(hold_s)
+        self.alive_now = alive_now
         self._held: list[tuple[float, float, wire.TelemetryColumns]] = []
         """(newest stamp s, receive time s, columns) of the batches waiting for their instant."""
         self._sources: dict[str, tuple[float, float]] = {}
@@ -255,8 +263,14 @@ class Monitor:
         sub = self.session.declare_subscriber(wire.all_telemetry_key(self.fleet), self._on_sample)
         bsub = self.session.declare_subscriber(wire.all_batches_key(self.fleet), self._on_sample)
         live = self.session.liveliness().declare_subscriber(
-            wire.all_alive_key(self.fleet), self._on_live, history=True
+            wire.all_alive_key(self.fleet), self._on_live, history=self.alive_now is None
         )
+        if self.alive_now is not None:
+            # after subscribing: a token that comes or goes from now on is also a change
+            # heard, and the changes heard are applied after these
+            now = self.clock()
+            present = [(aid, True, now) for aid in self.alive_now()]
+            self._live.extendleft(reversed(present))
         pub = self.session.declare_publisher(wire.violations_key(self.fleet))
         try:
             while True:

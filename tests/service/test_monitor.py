@@ -224,7 +224,9 @@ class MonitoredBus:
     """A router on a free loopback port, a Monitor running on a client session of it for
     run_s (s) with a checker of the plan, and a second client for a test's own publishers."""
 
-    def __init__(self, plan: PlanDocument, fleet: str = "t", run_s: float = 5.0) -> None:
+    def __init__(
+        self, plan: PlanDocument, fleet: str = "t", run_s: float = 5.0, alive_now=None
+    ) -> None:
         from service.distribution import open_router
 
         endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -235,7 +237,7 @@ class MonitoredBus:
         self.checker = TelemetryChecker(
             CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=self.start
         )
-        mon = Monitor(self.mon_session, fleet, self.checker)
+        mon = Monitor(self.mon_session, fleet, self.checker, alive_now=alive_now)
         self.result: dict = {}
         self.stop = threading.Event()
         self.thread = threading.Thread(
@@ -562,3 +564,61 @@ def test_agents_whose_batches_wait_for_their_instant_are_not_silent(plan) -> Non
     # only the true silence after the last batch (dated from f's last sample)
     assert not [v for v in silent if v["agents"] == ["f"] and v["t_unix_s"] < t_last - 0.1], silent
     assert result["checking"]["flight_lag_p50_s"] >= 0.15  # f's batches did wait
+
+
+@pytest.mark.parametrize("seeded", [False, True])
+def test_tokens_present_at_the_start_come_from_the_history_or_from_the_servers_watch(
+    plan, seeded: bool
+) -> None:
+    """The loop learns the tokens present when it starts either from a liveliness history
+    query or, given alive_now (the server's own watch), from that: 10,000 tokens delivered at
+    once by a history query stalled the router hosted in the server's process past the agents'
+    1 s lease.  Either way a token present before the start counts as alive, and one that goes
+    afterwards makes its agent vanish."""
+    from service.distribution import ReadinessWatch, open_router
+
+    ids = ("a01", "a02")
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = open_router([endpoint])
+    agents = zlink.open_client([endpoint])
+    try:
+        tokens = {a: agents.liveliness().declare_token(wire.alive_key("t", a)) for a in ids}
+        watch = ReadinessWatch(router, "t", time.time)
+        assert wait_for(lambda: watch.alive() == set(ids), 5.0)
+        mon_session = zlink.open_client([endpoint])
+        checker_ = TelemetryChecker(
+            CheckLimits.from_plan(plan),
+            mission_id="m1",
+            start_time_unix_s=time.time(),
+            lost_after_s=0.3,
+        )
+        asked: list[int] = []
+
+        def watch_alive():
+            asked.append(1)
+            return watch.alive()
+
+        mon = Monitor(mon_session, "t", checker_, alive_now=watch_alive if seeded else None)
+        stop = threading.Event()
+        result: dict = {}
+        th = threading.Thread(target=lambda: result.update(mon.run(time.time() + 8, stop=stop)))
+        th.start()
+        try:
+            assert wait_for(
+                lambda: all(a in checker_.agents and checker_.agents[a].alive for a in ids), 5.0
+            )
+            tokens.pop("a02").undeclare()
+            assert wait_for(lambda: checker_.agents["a02"].lost, 5.0)
+        finally:
+            stop.set()
+            th.join(5.0)
+            assert not th.is_alive()
+            mon_session.close()
+            watch.close()
+        assert checker_.agents["a01"].alive is True
+        assert [v["agents"] for v in result["violations"] if v["check"] == "vanished"] == [["a02"]]
+        assert asked == ([1] if seeded else [])  # asked once, at the start
+    finally:
+        agents.close()
+        router.close()
