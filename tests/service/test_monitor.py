@@ -222,10 +222,20 @@ def test_silent_and_vanished_agents_are_named_but_an_outage_is_not_a_fault(plan)
 
 class MonitoredBus:
     """A router on a free loopback port, a Monitor running on a client session of it for
-    run_s (s) with a checker of the plan, and a second client for a test's own publishers."""
+    run_s (s) with a checker of the plan, and a second client for a test's own publishers.
+
+    checker_kw: extra TelemetryChecker arguments; monitor_kw: extra Monitor arguments.  The
+    router and sessions are open once constructed; the monitor runs from ``with`` on.
+    """
 
     def __init__(
-        self, plan: PlanDocument, fleet: str = "t", run_s: float = 5.0, alive_now=None
+        self,
+        plan: PlanDocument,
+        fleet: str = "t",
+        run_s: float = 5.0,
+        checker_kw: dict | None = None,
+        poll_s: float = 0.02,
+        **monitor_kw,
     ) -> None:
         from service.distribution import open_router
 
@@ -235,13 +245,18 @@ class MonitoredBus:
         self.rogue = zlink.open_client([endpoint])
         self.start = time.time()
         self.checker = TelemetryChecker(
-            CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=self.start
+            CheckLimits.from_plan(plan),
+            mission_id="m1",
+            start_time_unix_s=self.start,
+            **(checker_kw or {}),
         )
-        mon = Monitor(self.mon_session, fleet, self.checker, alive_now=alive_now)
+        self.monitor = mon = Monitor(self.mon_session, fleet, self.checker, **monitor_kw)
         self.result: dict = {}
         self.stop = threading.Event()
         self.thread = threading.Thread(
-            target=lambda: self.result.update(mon.run(self.start + run_s, stop=self.stop))
+            target=lambda: self.result.update(
+                mon.run(self.start + run_s, stop=self.stop, poll_s=poll_s)
+            )
         )
 
     def __enter__(self) -> MonitoredBus:
@@ -249,10 +264,10 @@ class MonitoredBus:
         time.sleep(0.3)  # the monitor's subscriptions are declared
         return self
 
-    def finish(self) -> dict:
-        """Stop the monitor and wait (5 s at most) for its report."""
+    def finish(self, timeout_s: float = 5.0) -> dict:
+        """Stop the monitor and wait (timeout_s, s, at most) for its report."""
         self.stop.set()
-        self.thread.join(timeout=5.0)
+        self.thread.join(timeout=timeout_s)
         assert not self.thread.is_alive()
         return self.result
 
@@ -367,40 +382,21 @@ def test_a_full_inbox_drops_and_counts_and_unknown_keys_are_refused_unparsed(
     the rest are dropped unread (refused.overload); and a message on the key of an agent
     outside the mission is refused without parsing its body (it is not even telemetry)."""
     import service.monitor as monitor_module
-    from service.distribution import open_router
 
     monkeypatch.setattr(monitor_module, "MAX_INBOX", 50)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    sessions = [zlink.open_client([endpoint]) for _ in range(2)]
-    mon_session, sender = sessions
-    try:
-        start = time.time()
-        checker = TelemetryChecker(
-            CheckLimits.from_plan(plan), mission_id="m1", start_time_unix_s=start,
-            references={"good": (0.0, 0.5)},
-        )  # fmt: skip
-        mon = Monitor(mon_session, "t", checker)
-        result: dict = {}
-        stop = threading.Event()
-        thread = threading.Thread(
-            target=lambda: result.update(mon.run(start + 20.0, stop=stop, poll_s=5.0))
-        )
-        thread.start()
-        time.sleep(0.3)  # subscribed, and sleeping 5 s before its next drain
+    bus = MonitoredBus(
+        plan, run_s=20.0, checker_kw={"references": {"good": (0.0, 0.5)}}, poll_s=5.0
+    )
+    with bus:  # subscribed, and sleeping 5 s before its next drain
+        sender = bus.rogue
         sender.put(wire.telemetry_key("t", "ghost"), b"not even json")
         pub = sender.declare_publisher(wire.telemetry_key("t", "good"))
         for _ in range(200):
             good = rogue_sample(time.time(), (0.0, 0.5)).__dict__ | {"agent_id": "good"}
             pub.put(wire.build_telemetry(wire.TelemetrySample(**good)))
+        mon = bus.monitor
         assert wait_for(lambda: mon.overflow == 151, 3.0), mon.overflow  # 49 good ones kept
-        stop.set()
-        thread.join(timeout=10.0)
-        assert not thread.is_alive()
-    finally:
-        for s in sessions:
-            s.close()
-        router.close()
+        result = bus.finish(timeout_s=12.0)  # (it sees the stop after its 5 s sleep)
     assert result["refused"]["overload"]["count"] == 151
     assert result["samples_checked"] == 49
     assert mon.malformed == 0  # the ghost's garbage was never parsed
@@ -470,24 +466,10 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
     checker compares the two agents at one instant and sees their true 30 mm: no alarm.
     Unheld (hold_s 0), the leader is judged from its sample before, extrapolated, and comes
     out closer than the 20 mm limit: the false alarm the hold prevents."""
-    from service.distribution import open_router
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    mon_session = zlink.open_client([endpoint])
-    pub_session = zlink.open_client([endpoint])
-    limits = CheckLimits.from_plan(plan)
-    assert limits.min_separation_m == pytest.approx(0.02)
-    checker = TelemetryChecker(limits, mission_id="m1", start_time_unix_s=time.time())
-    mon = Monitor(mon_session, "t", checker, hold_s=hold_s, watch_router=False)
-    result: dict = {}
-    stop = threading.Event()
-    thread = threading.Thread(target=lambda: result.update(mon.run(time.time() + 20, stop=stop)))
-    try:
-        thread.start()
-        time.sleep(0.3)
-        follower = pub_session.declare_publisher(wire.batch_key("t", "p0"))
-        leader = pub_session.declare_publisher(wire.batch_key("t", "p1"))
+    assert CheckLimits.from_plan(plan).min_separation_m == pytest.approx(0.02)
+    with MonitoredBus(plan, run_s=20.0, hold_s=hold_s, watch_router=False) as bus:
+        follower = bus.rogue.declare_publisher(wire.batch_key("t", "p0"))
+        leader = bus.rogue.declare_publisher(wire.batch_key("t", "p1"))
         t0 = math.floor(time.time() * 20) / 20 + 0.1
         sends = []  # (wall time to send, publisher, payload)
         for k in range(40):
@@ -502,14 +484,7 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
             time.sleep(max(0.0, when - time.time()))
             pub.put(payload)
         time.sleep(0.4)
-        stop.set()
-        thread.join(timeout=5.0)
-        assert not thread.is_alive()
-    finally:
-        stop.set()
-        pub_session.close()
-        mon_session.close()
-        router.close()
+        result = bus.finish()
     assert result["samples_checked"] == 80
     if hold_s > 0:
         assert result["violation_count"] == 0, result["violations"][:3]
@@ -523,27 +498,12 @@ def test_agents_whose_batches_wait_for_their_instant_are_not_silent(plan) -> Non
     """A process whose batches wait (the hold) for a late one's is heard all the same: silence
     is judged from arrivals, as of the oldest batch still held (here held 0.2 s against a
     silence limit of 0.15 s)."""
-    from service.distribution import open_router
-
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    mon_session = zlink.open_client([endpoint])
-    pub_session = zlink.open_client([endpoint])
-    checker = TelemetryChecker(
-        CheckLimits.from_plan(plan),
-        mission_id="m1",
-        start_time_unix_s=time.time(),
-        silent_after_s=0.15,
+    bus = MonitoredBus(
+        plan, run_s=20.0, checker_kw={"silent_after_s": 0.15}, hold_s=0.3, watch_router=False
     )
-    mon = Monitor(mon_session, "t", checker, hold_s=0.3, watch_router=False)
-    result: dict = {}
-    stop = threading.Event()
-    thread = threading.Thread(target=lambda: result.update(mon.run(time.time() + 20, stop=stop)))
-    try:
-        thread.start()
-        time.sleep(0.3)
-        prompt = pub_session.declare_publisher(wire.batch_key("t", "p0"))
-        late = pub_session.declare_publisher(wire.batch_key("t", "p1"))
+    with bus:
+        prompt = bus.rogue.declare_publisher(wire.batch_key("t", "p0"))
+        late = bus.rogue.declare_publisher(wire.batch_key("t", "p1"))
         for _ in range(40):
             t = time.time()
             prompt.put(wire.build_telemetry_batch([_swaying("f", t, 0.0)], "p0"))
@@ -552,14 +512,7 @@ def test_agents_whose_batches_wait_for_their_instant_are_not_silent(plan) -> Non
             time.sleep(0.05)
         t_last = time.time()
         time.sleep(0.5)  # both fall silent now, truly
-        stop.set()
-        thread.join(timeout=5.0)
-        assert not thread.is_alive()
-    finally:
-        stop.set()
-        pub_session.close()
-        mon_session.close()
-        router.close()
+        result = bus.finish()
     silent = [v for v in result["violations"] if v["check"] == "silent"]
     # only the true silence after the last batch (dated from f's last sample)
     assert not [v for v in silent if v["agents"] == ["f"] and v["t_unix_s"] < t_last - 0.1], silent
@@ -575,50 +528,35 @@ def test_tokens_present_at_the_start_come_from_the_history_or_from_the_servers_w
     once by a history query stalled the router hosted in the server's process past the agents'
     1 s lease.  Either way a token present before the start counts as alive, and one that goes
     afterwards makes its agent vanish."""
-    from service.distribution import ReadinessWatch, open_router
+    from service.distribution import ReadinessWatch
 
     ids = ("a01", "a02")
+    asked: list[int] = []
+    watch: list[ReadinessWatch] = []
 
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    router = open_router([endpoint])
-    agents = zlink.open_client([endpoint])
+    def watch_alive():
+        asked.append(1)
+        return watch[0].alive()
+
+    bus = MonitoredBus(
+        plan,
+        run_s=8.0,
+        checker_kw={"lost_after_s": 0.3},
+        alive_now=watch_alive if seeded else None,
+    )
+    # the tokens are present before the monitor starts, and the server's watch has them
+    tokens = {a: bus.rogue.liveliness().declare_token(wire.alive_key("t", a)) for a in ids}
+    watch.append(ReadinessWatch(bus.router, "t", time.time))
     try:
-        tokens = {a: agents.liveliness().declare_token(wire.alive_key("t", a)) for a in ids}
-        watch = ReadinessWatch(router, "t", time.time)
-        assert wait_for(lambda: watch.alive() == set(ids), 5.0)
-        mon_session = zlink.open_client([endpoint])
-        checker_ = TelemetryChecker(
-            CheckLimits.from_plan(plan),
-            mission_id="m1",
-            start_time_unix_s=time.time(),
-            lost_after_s=0.3,
-        )
-        asked: list[int] = []
-
-        def watch_alive():
-            asked.append(1)
-            return watch.alive()
-
-        mon = Monitor(mon_session, "t", checker_, alive_now=watch_alive if seeded else None)
-        stop = threading.Event()
-        result: dict = {}
-        th = threading.Thread(target=lambda: result.update(mon.run(time.time() + 8, stop=stop)))
-        th.start()
-        try:
-            assert wait_for(
-                lambda: all(a in checker_.agents and checker_.agents[a].alive for a in ids), 5.0
-            )
+        assert wait_for(lambda: watch[0].alive() == set(ids), 5.0)
+        with bus:
+            agents = bus.checker.agents
+            assert wait_for(lambda: all(a in agents and agents[a].alive for a in ids), 5.0)
             tokens.pop("a02").undeclare()
-            assert wait_for(lambda: checker_.agents["a02"].lost, 5.0)
-        finally:
-            stop.set()
-            th.join(5.0)
-            assert not th.is_alive()
-            mon_session.close()
-            watch.close()
-        assert checker_.agents["a01"].alive is True
-        assert [v["agents"] for v in result["violations"] if v["check"] == "vanished"] == [["a02"]]
-        assert asked == ([1] if seeded else [])  # asked once, at the start
+            assert wait_for(lambda: agents["a02"].lost, 5.0)
+            result = bus.finish()
     finally:
-        agents.close()
-        router.close()
+        watch[0].close()
+    assert bus.checker.agents["a01"].alive is True
+    assert [v["agents"] for v in result["violations"] if v["check"] == "vanished"] == [["a02"]]
+    assert asked == ([1] if seeded else [])  # asked once, at the start
