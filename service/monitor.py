@@ -415,8 +415,10 @@ class Monitor:
             return sorted(out, key=lambda h: h[0])
         live = [t for t, last in self._sources.values() if now - last <= self.hold_s]
         mark = min(live) if live else float("inf")
-        out = [h for h in self._held if h[0] <= mark or now - h[1] >= self.hold_s]
-        keep = [h for h in self._held if not (h[0] <= mark or now - h[1] >= self.hold_s)]
+        out: list[tuple[float, float, wire.TelemetryColumns]] = []
+        keep: list[tuple[float, float, wire.TelemetryColumns]] = []
+        for h in self._held:  # at the watermark, or waited long enough
+            (out if h[0] <= mark or now - h[1] >= self.hold_s else keep).append(h)
         if len(keep) > MAX_HELD:  # bounded: the oldest go now
             keep.sort(key=lambda h: h[0])
             out.extend(keep[: len(keep) - MAX_HELD])
