@@ -411,8 +411,8 @@ class Monitor:
         if not self._held:
             return []
         if self.hold_s <= 0.0 or flush:
-            out, self._held = self._held, []
-            return sorted(out, key=lambda h: h[0])
+            everything, self._held = self._held, []
+            return sorted(everything, key=lambda h: h[0])
         live = [t for t, last in self._sources.values() if now - last <= self.hold_s]
         mark = min(live) if live else float("inf")
         out: list[tuple[float, float, wire.TelemetryColumns]] = []
