@@ -64,6 +64,11 @@ def _fleet_cmd(*args: str) -> list[str]:
     return [sys.executable, "-m", "service.cli", *args]
 
 
+SOLO_IDENTITIES_UP_TO = 1024
+"""Fleets up to this many agents get every agent enrolled on its own by default as well
+(:class:`DemoRun`'s ``solo_identities``)."""
+
+
 @dataclass
 class DemoRun:
     """The demo's processes and its steps, reusable by tests (each step bounded in time).
@@ -83,6 +88,11 @@ class DemoRun:
         "netns", "exec", "NAME")`` to run the server in a network namespace; default none.  The
         prefix must exec the command (as ``ip netns exec``, ``env`` or ``nice`` do), so that
         the process :meth:`stop` signals is the command itself.
+    solo_identities: also enroll every agent on its own (for :meth:`spawn_agents` of single
+        agents beside the ``per_process`` groups: late joins, kills); None: only for fleets
+        of at most :data:`SOLO_IDENTITIES_UP_TO` agents or one agent per process.  Each is a
+        certificate and a subject of the router's ACL: 10,000 of them took the enrolment
+        and the ACL to 10,012 identities for a demo whose 10 processes need 10.
     """
 
     scenario: dict[str, Any]
@@ -95,6 +105,7 @@ class DemoRun:
     quiet: bool = True
     agent_args: tuple[str, ...] = ()
     command_prefix: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    solo_identities: bool | None = None
     http_port: int = field(default_factory=free_port)
     zenoh_port: int = field(default_factory=free_port)
     token: str = field(default_factory=lambda: os.urandom(24).hex())
@@ -149,8 +160,9 @@ class DemoRun:
 
     def enroll(self) -> None:
         """Enroll the run's identities (before the router starts: it reads the roster then):
-        every agent on its own, every group of ``per_process`` agents, a checker, and the
-        server for an external router.  Nothing on an insecure bus."""
+        every group of ``per_process`` agents, every agent on its own (see
+        ``solo_identities``), a checker, and the server for an external router.  Nothing on an
+        insecure bus."""
         if not self.secure:
             return
         from service.zenoh_security import SERVER_NAME, FleetPki, Identity
@@ -161,8 +173,12 @@ class DemoRun:
         wanted = [Identity("checker", "checker")]
         if self.external_router:
             wanted.append(Identity(SERVER_NAME, "server"))
-        for a in ids:
-            wanted.append(Identity(self._group_identity([a]), "agent", (a,)))
+        solo = self.solo_identities
+        if solo is None:
+            solo = self.per_process == 1 or len(ids) <= SOLO_IDENTITIES_UP_TO
+        if solo:
+            for a in ids:
+                wanted.append(Identity(self._group_identity([a]), "agent", (a,)))
         if self.per_process > 1:
             for k in range(0, len(ids), self.per_process):
                 group = ids[k : k + self.per_process]
@@ -203,7 +219,8 @@ class DemoRun:
         if not d.is_dir():
             raise DemoError(
                 f"no Zenoh identity {name!r} enrolled for this run (agents {agent_ids}); a "
-                "process group must be one the run enrolled before its server started"
+                "process group must be one the run enrolled before its server started "
+                "(enroll_groups; a single agent of a large fleet: solo_identities=True)"
             )
         return ["--zenoh-credentials", str(d)]
 
