@@ -44,7 +44,9 @@ certified map):
   the stream ends and PX4 holds where the vehicle is.
 - ``unsynced``: the clock offset to the server's (:class:`firmware_sim.zlink.ClockSync`) is
   unknown or beyond ``max_clock_offset_s``: no take-off, no joining; hold.  Setpoints are
-  evaluated, and telemetry stamped, on the server's clock (local + offset).
+  evaluated, and telemetry stamped, on the server's clock (local + offset).  Once joined, a new
+  offset estimate is slewed in (:func:`firmware_sim.clock.slewed`), never stepped, and a lost
+  one keeps the offset flown.
 - ``flying``: the map's setpoint x_i(t), v_i(t), a_i(t).
 - ``stopping``, then ``paused`` or ``stopped``: a signed stop (pause, abort) of the map held.
   From its t_h on the stream carries the stop's setpoints, ``plan_stop(map, t_h)``
@@ -117,7 +119,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from firmware_sim import wire
-from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal
+from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal, slewed
 from firmware_sim.evaluator import evaluate
 from firmware_sim.mavlink import packets as pk
 from firmware_sim.mavlink.frames import ned_to_enu
@@ -1081,6 +1083,8 @@ class BridgeRunner:
         self.core = BridgeCore(config)
         self.clock_sync = clock_sync or ClockSync(session, self.fleet, clock=clock)
         self.core.clock = None  # unknown until the first exchange
+        self._clock_at = 0.0
+        """When the clock flown was last taken, s (bridge clock)."""
         self.receiver = receiver
         self.clock = clock
         self.on_status = on_status
@@ -1154,6 +1158,18 @@ class BridgeRunner:
                 f"{self.config.offboard.target_system}'s autopilot (check --sysid)"
             )
         return ""
+
+    def _clock_to_fly(self, now: float) -> ClockEstimate | None:
+        """The clock estimate to fly on at now (s, bridge clock): the newest, but slewed in
+        (:func:`firmware_sim.clock.slewed`) once the vehicle has joined a mission: a step of
+        the mission time would be a step of the position setpoint streamed to the autopilot
+        (v x the step), an uncertified jump.  (The setpoints' velocity and acceleration are the
+        map's: the warp is at most 0.1 %, within the autopilot's own tracking.)"""
+        estimate = self.clock_sync.estimate(now)
+        if self.core.joined is not None:
+            estimate = slewed(self.core.clock, estimate, now - self._clock_at)
+        self._clock_at = now
+        return estimate
 
     def _fleet_time(self, local_s: float) -> float:
         """The server's time (s) at bridge time local_s (s): local + the estimated offset."""
@@ -1331,7 +1347,7 @@ class BridgeRunner:
                     client.handle(m, t)
                 self._publish_rejections()
                 now = self.clock()
-                self.core.clock = self.clock_sync.estimate(now)
+                self.core.clock = self._clock_to_fly(now)
                 self._update_clock(now)
                 if client.state == ClientState.ACTIVE:
                     self.core.engaged(self._fleet_time(now), self.receiver.current())

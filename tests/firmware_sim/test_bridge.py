@@ -1207,3 +1207,43 @@ def test_the_client_asks_the_vehicle_to_stop_the_streams_it_does_not_use() -> No
     assert stops == [(float(mav.MAVLINK_MSG_ID_HIGHRES_IMU), -1.0)] * 2
     assert client.quieted == [mav.MAVLINK_MSG_ID_HIGHRES_IMU]
     assert client.state.value == "prestream"  # the ACKs of those commands changed nothing
+
+
+class _Estimates:
+    """A clock-offset source on a script (the runner's clock_sync: ``estimate(now)``)."""
+
+    def __init__(self) -> None:
+        from firmware_sim.clock import ClockEstimate
+
+        self.now: ClockEstimate | None = ClockEstimate(0.012, 0.001)
+
+    def estimate(self, now: float):
+        return self.now
+
+
+def test_a_joined_bridge_slews_its_clock_and_never_steps_its_setpoints() -> None:
+    """The bridge streams the map's setpoints at mission time (local + offset): once joined, a
+    new offset estimate is slewed in at SLEW_RATE (a step would step the position setpoint
+    streamed to the autopilot by v x the step), and an estimate lost keeps the one flown.
+    Before joining, the newest estimate is taken as it is."""
+    from firmware_sim.clock import SLEW_RATE, ClockEstimate
+
+    sync = _Estimates()
+    runner = BridgeRunner(
+        None,
+        FLEET,
+        BridgeConfig("b0", (0.0, 0.0, ALT)),
+        MapReceiver(None, FLEET, KEY.public_key()),
+        clock=lambda: 0.0,
+        clock_sync=sync,
+    )
+    assert runner._clock_to_fly(100.0).offset_s == 0.012  # not joined: taken at once
+    sync.now = ClockEstimate(0.0, 0.001)
+    assert runner._clock_to_fly(100.02).offset_s == 0.0
+    runner.core.clock = ClockEstimate(0.012, 0.001)
+    runner.core.joined = "m1"
+    flown = runner.core.clock = runner._clock_to_fly(100.04)
+    assert flown.offset_s == pytest.approx(0.012 - SLEW_RATE * 0.02)
+    assert flown.uncertainty_s == pytest.approx(0.001 + flown.offset_s)  # the gap left
+    sync.now = None
+    assert runner._clock_to_fly(100.06) is flown  # lost: the one flown is kept
