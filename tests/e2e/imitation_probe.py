@@ -64,8 +64,10 @@ BIG_STEP_M = 12.0
 BIG_STEP_S = 8.0
 """How long the large step is held, s."""
 
-LAND_TIMEOUT_S = 40.0
-"""Longest wait for landing and disarm after NAV_LAND, s."""
+LAND_TIMEOUT_S = 60.0
+"""Longest wait for landing and disarm after NAV_LAND, s: the bridge's own wait (PX4 SITL's
+land detector reported ON_GROUND 9 to 27 s after the command in ten runs, docs/mavlink.md, and
+once not within 40 s: its height estimate drifts on the ground)."""
 
 
 @dataclass

@@ -181,7 +181,10 @@ def test_four_px4_vehicles_fly_from_the_ground_to_landing(tmp_path, px4_sitl) ->
             assert p is not None
             # on the ground under where the map ended (PX4 lands where it is)
             assert math.dist(p[:2], final[aid][:2]) < 1.0 + budget, (aid, p, final[aid])
-            assert p[2] < final[aid][2] + 0.2, (aid, p, final[aid])
+            # (its height estimate drifts 0.2 to 0.6 m on the ground, docs/mavlink.md: the
+            # position when it reported itself landed may sit that much above the last one;
+            # 0.23 m was seen in a CI run)
+            assert p[2] < final[aid][2] + 0.6, (aid, p, final[aid])
     # the only other violations allowed: those of a vehicle standing on the ground before its
     # take-off (the checker judges thrust and the domain in 'waiting': a disarmed vehicle's
     # 0 N, its centre at the ground configuration's z = 0 with the domain's floor there)
