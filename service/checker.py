@@ -1760,14 +1760,6 @@ class TelemetryChecker:
         tab = self._tab
         return sorted(tab.ids[k] for k in np.flatnonzero(tab.samples[: tab.n] > 0).tolist())
 
-    def _goal_position(self, agent_id: str) -> list[float]:
-        """Where an agent is judged against the goal box: its position when a landing map's
-        descent began (if it got that far), else its last position, m."""
-        tab = self._tab
-        k = tab.slot[agent_id]
-        pos = tab.at_goal[k] if tab.has_at_goal[k] else tab.pos[k]
-        return [float(v) for v in pos]
-
     def in_goal(self, position: Sequence[float]) -> bool | None:
         """Whether a position (m) lies in the goal box, grown by the tracking limit (an agent
         on the box's edge in the plan may end a tracking error outside it); None when the goal
@@ -1789,8 +1781,9 @@ class TelemetryChecker:
         return np.all(np.abs(local) <= half, axis=1)
 
     def _goal_rows(self, slots: np.ndarray) -> np.ndarray:
-        """:meth:`_goal_position` of the agents at slots (table rows, shape (N,)), m, shape
-        (N, dim)."""
+        """Where the agents at slots (table rows, shape (N,)) are judged against the goal box:
+        each one's position when a landing map's descent began (if it got that far), else its
+        last position, m, shape (N, dim)."""
         tab = self._tab
         return np.where(tab.has_at_goal[slots][:, None], tab.at_goal[slots], tab.pos[slots])
 
@@ -1833,8 +1826,9 @@ class TelemetryChecker:
         # stored every second from the checking loop, took 0.17 s agent by agent)
         rows = np.fromiter((tab.slot[a] for a in seen), np.intp, len(seen))
         final = dict(zip(seen, tab.pos[rows].tolist(), strict=True))
-        goal_at = dict(zip(seen, self._goal_rows(rows).tolist(), strict=True))
-        inside = self._in_goal_rows(self._goal_rows(rows))
+        judged = self._goal_rows(rows)
+        goal_at = dict(zip(seen, judged.tolist(), strict=True))
+        inside = self._in_goal_rows(judged)
         goal: dict[str, bool | None] = (
             dict.fromkeys(seen, None)
             if inside is None
