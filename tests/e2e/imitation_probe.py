@@ -119,7 +119,10 @@ class ProbeResult:
     landed_after_s: float = math.nan
     """From NAV_LAND to EXTENDED_SYS_STATE ON_GROUND, s."""
     disarm_after_landed_s: float = math.nan
-    """From ON_GROUND to the HEARTBEAT's disarmed flag, s."""
+    """From the start of the ON_GROUND run that the disarm ended to the HEARTBEAT's disarmed
+    flag, s."""
+    land_ground_entries: int = 0
+    """How often the landed state turned ON_GROUND after NAV_LAND."""
     landed_height: float = math.nan
     """Height above the take-off's ground after landing, m."""
     takeoff_profile: list[tuple[float, float]] = field(default_factory=list)
@@ -399,14 +402,31 @@ def _fly(c: _Client, r: ProbeResult) -> None:
         )
     c.pump(1.0)
     r.land_landed_states = _dedup([_landed_name(s) for t, s in c.landed_log if t >= t0])
-    t_ground = next(
-        (t for t, s in c.landed_log if t >= t0 and s == mav.MAV_LANDED_STATE_ON_GROUND), math.nan
-    )
+    on_ground = mav.MAV_LANDED_STATE_ON_GROUND
+    t_ground = next((t for t, s in c.landed_log if t >= t0 and s == on_ground), math.nan)
     r.landed_after_s = t_ground - t0
     t_disarm = next((t for t, a in c.armed_log if t >= t0 and not a), math.nan)
-    r.disarm_after_landed_s = t_disarm - t_ground
+    # COM_DISARM_LAND counts from the land detector's latest "landed": PX4's detector may
+    # leave ON_GROUND again after the first report (its height estimate drifts after
+    # touch-down), which restarts the count, so the disarm is timed from the start of the
+    # ON_GROUND run it ended
+    entries = _run_starts([(t, s == on_ground) for t, s in c.landed_log if t >= t0])
+    r.land_ground_entries = len(entries)
+    t_last_ground = max((t for t in entries if t <= t_disarm), default=t_ground)
+    r.disarm_after_landed_s = t_disarm - t_last_ground
     r.landed_height = ground[2] - c.position()[2]
     r.land_profile = _every([(t, ground[2] - p[2]) for t, p in _positions_since(c, t0)], t0, 0.5)
+
+
+def _run_starts(flags: list[tuple[float, bool]]) -> list[float]:
+    """The times (s) at which flag turns true: each run of true samples' first time."""
+    starts: list[float] = []
+    before = False
+    for t, flag in flags:
+        if flag and not before:
+            starts.append(t)
+        before = flag
+    return starts
 
 
 def _every(
