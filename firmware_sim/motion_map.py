@@ -23,7 +23,7 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from firmware_sim.profiles import PROFILES, TimingProfile
+from firmware_sim.profiles import HERMITE5, PROFILES, Hermite5, TimingProfile
 
 MAP_FORMAT = "continuum-fleet/motion-map"
 """The ``format`` tag of a map dictionary."""
@@ -49,11 +49,19 @@ phase's ``brake_s2``), an optional top-level ``start`` (as version 3), plus a to
 (see :attr:`MotionMap.end`).  A map that holds at its end never uses it, so such maps stay
 byte-identical to versions 1 to 3; a map of an earlier version reads as ``"hold"``."""
 
+MAP_FORMAT_VERSION_BLEND = 5
+"""The version of the layout a map that flies through its corners is written in: version 4's
+layout (every phase's ``brake_s2``, an optional ``start``, and ``end``) where a phase may also
+carry ``via`` (the corner pose of a blend, :attr:`Phase.via`) and a ``"hermite5"`` phase carries
+``rates`` (:attr:`Phase.rates`).  Only maps that use either are written in it, so every earlier
+map stays byte-identical to its own version."""
+
 MAP_FORMAT_VERSIONS = (
     MAP_FORMAT_VERSION,
     MAP_FORMAT_VERSION_BRAKES,
     MAP_FORMAT_VERSION_START,
     MAP_FORMAT_VERSION_END,
+    MAP_FORMAT_VERSION_BLEND,
 )
 """Every version :meth:`MotionMap.from_dict` reads."""
 
@@ -62,6 +70,11 @@ MAP_ENDS = ("hold", "land")
 lands from there with its own autopilot (the bridge sends MAV_CMD_NAV_LAND)."""
 
 _CONTIGUITY_TOL_S = 1e-9
+
+JOIN_TOL = 1e-9
+"""How far the pose's rate of change may differ across a phase boundary (m/s for the centre,
+rad/s for the yaw, 1/s for the scale, relative to max(1, the rate)): a map whose velocity jumps
+at a boundary is refused (a jump is an infinite force)."""
 
 
 class MapFormatError(ValueError):
@@ -143,8 +156,34 @@ class Phase:
 
     A stop from inside the phase slows the path parameter s to rest with |d2s/dt2| <= beta
     (:mod:`firmware_sim.stop`); the stop certificate (:mod:`service.stop_certificate`) proves
-    the actuator limits for every such stop.  0: no brake certified, a stop finishes the phase.
+    the actuator limits for every such stop.  0: no brake certified, a stop finishes the phase
+    (and, where the phase ends moving, flies on to the map's next rest).
     """
+    via: BoxPose | None = None
+    """None: the pose moves on the straight line from ``start`` to ``end`` (in centre, yaw and
+    scale).  A pose V: the phase is a blend, the C2 corner curve
+
+        pose(s) = A + 2 (V - A) s + 2 (A - 2 V + B) (s^3 - s^4 / 2),   A = start, B = end,
+
+    tangent to A -> V at s = 0 and to V -> B at s = 1, with no curvature at either end (so a
+    straight phase along A -> V before it and one along V -> B after it join it with a continuous
+    velocity and acceleration).  Its weights on A, V and B are (1 - s)^3 (1 + s),
+    2 s (1 - s) (1 + s - s^2) and s^3 (2 - s), all >= 0: the curve stays in the triangle of the
+    three poses, so every scale stays between their smallest and largest (map version 5)."""
+    rates: tuple[float, float, float, float] | None = None
+    """For the ``"hermite5"`` profile only: (s'(0), s''(0), s'(1), s''(1)), the progress's
+    derivatives in tau at both ends, dimensionless (:class:`firmware_sim.profiles.Hermite5`);
+    None for a named profile (rest at both ends)."""
+    _timing: TimingProfile | None = field(default=None, init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if self.profile == HERMITE5 and self.rates is not None:
+            try:
+                rates = tuple(float(r) for r in self.rates)
+            except (TypeError, ValueError):
+                return  # the map's validation names the field
+            if len(rates) == 4 and all(math.isfinite(r) for r in rates):
+                object.__setattr__(self, "_timing", Hermite5(rates))  # type: ignore[arg-type]
 
     @property
     def t1_s(self) -> float:
@@ -153,21 +192,66 @@ class Phase:
 
     @property
     def timing(self) -> TimingProfile:
-        """The profile object named by :attr:`profile`."""
+        """The profile object: the one named by :attr:`profile`, or this phase's own
+        :class:`~firmware_sim.profiles.Hermite5`."""
+        if self._timing is not None:
+            return self._timing
         return PROFILES[self.profile]
 
+    @property
+    def end_rates(self) -> tuple[float, float]:
+        """(s'(0), s'(1)): the progress's rate in tau at the phase's start and end, 1."""
+        if self.rates is None:
+            return 0.0, 0.0
+        return self.rates[0], self.rates[2]
+
+    def pose(self, s: float) -> BoxPose:
+        """The box pose at progress s, 1, in [0, 1] (the straight line, or the blend's curve)."""
+        a, b, n = _flat(self.start), _flat(self.end), len(self.start.center)
+        if self.via is None:
+            f = [x + s * (y - x) for x, y in zip(a, b, strict=True)]
+        else:
+            G = s * s * s * (1.0 - 0.5 * s)
+            f = [
+                x + 2.0 * (v - x) * s + 2.0 * (x - 2.0 * v + y) * G
+                for x, v, y in zip(a, _flat(self.via), b, strict=True)
+            ]
+        return BoxPose(center=tuple(f[:n]), yaw_rad=f[n], scale=tuple(f[n + 1 :]))
+
+    def pose_rate(self, at_end: bool) -> tuple[float, ...]:
+        """The pose's rate of change at the phase's start (or end): (centre m/s..., yaw rad/s,
+        scale 1/s...), flattened, length 2 dim + 1."""
+        a, b, v = self.start, self.end, self.via
+        if v is None:
+            d = [y - x for x, y in zip(_flat(a), _flat(b), strict=True)]
+        elif at_end:
+            d = [2.0 * (y - x) for x, y in zip(_flat(v), _flat(b), strict=True)]
+        else:
+            d = [2.0 * (y - x) for x, y in zip(_flat(a), _flat(v), strict=True)]
+        rate = self.end_rates[1 if at_end else 0] / self.duration_s
+        return tuple(rate * x for x in d)
+
     def to_dict(self, brakes: bool = False) -> dict[str, Any]:
-        """Wire form of the phase; ``brakes``: include ``brake_s2`` (the version-2 layout)."""
-        out = {
+        """Wire form of the phase; ``brakes``: include ``brake_s2`` (the version-2 layout).
+        ``via`` and ``rates`` are written when set (the version-5 layout)."""
+        out: dict[str, Any] = {
             "t0_s": self.t0_s,
             "duration_s": self.duration_s,
             "profile": self.profile,
             "from": self.start.to_dict(),
             "to": self.end.to_dict(),
         }
+        if self.via is not None:
+            out["via"] = self.via.to_dict()
+        if self.rates is not None:
+            out["rates"] = list(self.rates)
         if brakes:
             out["brake_s2"] = self.brake_s2
         return out
+
+
+def _flat(p: BoxPose) -> tuple[float, ...]:
+    return (*p.center, p.yaw_rad, *p.scale)
 
 
 @dataclass(frozen=True)
@@ -216,10 +300,7 @@ class MotionMap:
         t_expected = 0.0
         for k, ph in enumerate(self.phases):
             what = f"phases[{k}]"
-            if ph.profile not in PROFILES:
-                raise MapFormatError(
-                    f"{what}.profile: unknown profile {ph.profile!r}; known: {sorted(PROFILES)}"
-                )
+            _check_timing(ph, what)
             if not (math.isfinite(ph.duration_s) and ph.duration_s > 0.0):
                 raise MapFormatError(f"{what}.duration_s must be finite and > 0")
             if not math.isfinite(ph.t0_s) or abs(ph.t0_s - t_expected) > _CONTIGUITY_TOL_S * max(
@@ -230,8 +311,14 @@ class MotionMap:
                 )
             ph.start.validate(self.dim, f"{what}.from")
             ph.end.validate(self.dim, f"{what}.to")
+            if ph.via is not None:
+                if not isinstance(ph.via, BoxPose):
+                    raise MapFormatError(f"{what}.via must be a BoxPose or None")
+                ph.via.validate(self.dim, f"{what}.via")
             if k > 0 and ph.start != self.phases[k - 1].end:
                 raise MapFormatError(f"{what}.from must equal phases[{k - 1}].to")
+            if k > 0:
+                _check_join(self.phases[k - 1], ph, k)
             if (
                 isinstance(ph.brake_s2, bool)
                 or not isinstance(ph.brake_s2, int | float)
@@ -242,6 +329,16 @@ class MotionMap:
                     f"got {ph.brake_s2!r}"
                 )
             t_expected = ph.t1_s
+        if self.phases[0].end_rates[0] != 0.0:
+            raise MapFormatError(
+                "phases[0].rates: a map starts at rest (s'(0) = 0); the fleet holds its first "
+                "pose before t = 0"
+            )
+        if self.phases[-1].end_rates[1] != 0.0:
+            raise MapFormatError(
+                f"phases[{len(self.phases) - 1}].rates: a map ends at rest (s'(1) = 0); the "
+                "fleet holds its final pose after the end"
+            )
         first = self.phases[0].start
         if self.start is not None:
             if not isinstance(self.start, BoxPose):
@@ -307,6 +404,18 @@ class MotionMap:
         )
 
     @property
+    def blended(self) -> bool:
+        """Whether a phase has a ``via`` or ``rates`` (the map is then written as version 5)."""
+        return any(ph.via is not None or ph.rates is not None for ph in self.phases)
+
+    def rest_after(self, k: int) -> int:
+        """The index of the first phase, k or later, that ends at rest (s'(1) = 0), 1."""
+        for j in range(k, len(self.phases)):
+            if self.phases[j].end_rates[1] == 0.0:
+                return j
+        return len(self.phases) - 1
+
+    @property
     def has_brakes(self) -> bool:
         """Whether any phase has a certified brake (the map is then written as version 2)."""
         return any(ph.brake_s2 > 0.0 for ph in self.phases)
@@ -319,7 +428,9 @@ class MotionMap:
         ``start``, the first pose) only for a map with an explicit :attr:`start`; version 4
         (version 2, ``start`` when there is one, and ``end``) only for a map that lands.
         """
-        if self.end != "hold":
+        if self.blended:
+            version, brakes = MAP_FORMAT_VERSION_BLEND, True
+        elif self.end != "hold":
             version, brakes = MAP_FORMAT_VERSION_END, True
         elif self.start is not None:
             version, brakes = MAP_FORMAT_VERSION_START, True
@@ -337,7 +448,7 @@ class MotionMap:
         }
         if self.start is not None:
             out["start"] = self.start.to_dict()
-        if version == MAP_FORMAT_VERSION_END:
+        if version in (MAP_FORMAT_VERSION_END, MAP_FORMAT_VERSION_BLEND):
             out["end"] = self.end
         out["phases"] = [ph.to_dict(brakes) for ph in self.phases]
         return out
@@ -360,15 +471,15 @@ class MotionMap:
             known.add("start")
             if "start" not in data:
                 raise MapFormatError("start: a version-3 map gives its first pose as start")
-        if version == MAP_FORMAT_VERSION_END:
+        if version in (MAP_FORMAT_VERSION_END, MAP_FORMAT_VERSION_BLEND):
             known.update(("start", "end"))
             if "end" not in data:
-                raise MapFormatError("end: a version-4 map says what happens at its end")
+                raise MapFormatError(f"end: a version-{version} map says what happens at its end")
         extra = set(data) - known
         if extra:
             raise MapFormatError(
                 f"unknown keys in motion map: {sorted(extra)} (map version {version}; only "
-                "version 3 has start (and version 4, the only one with end))"
+                "version 3 has start (and versions 4 and 5, the only ones with end))"
             )
         end = data.get("end", "hold")
         if not isinstance(end, str) or end not in MAP_ENDS:
@@ -386,16 +497,24 @@ class MotionMap:
         for k, raw in enumerate(raw_phases):
             what = f"phases[{k}]"
             keys = {"t0_s", "duration_s", "profile", "from", "to"}
-            if version in (
-                MAP_FORMAT_VERSION_BRAKES,
-                MAP_FORMAT_VERSION_START,
-                MAP_FORMAT_VERSION_END,
-            ):
+            if version != MAP_FORMAT_VERSION:
                 keys.add("brake_s2")
-            if not isinstance(raw, dict) or set(raw) != keys:
+            optional: set[str] = set()
+            if version == MAP_FORMAT_VERSION_BLEND and isinstance(raw, dict):
+                optional = {"via", "rates"} & set(raw)
+            if not isinstance(raw, dict) or set(raw) != keys | optional:
                 raise MapFormatError(
-                    f"{what}: expected an object with keys {sorted(keys)} (map version {version})"
+                    f"{what}: expected an object with keys {sorted(keys)} (map version {version}"
+                    + (", and optionally via and rates)" if version == 5 else ")")
                 )
+            rates = None
+            if "rates" in raw:
+                rr = raw["rates"]
+                if not isinstance(rr, list) or any(
+                    isinstance(x, bool) or not isinstance(x, int | float) for x in rr
+                ):
+                    raise MapFormatError(f"{what}.rates: expected a list of 4 numbers")
+                rates = _finite_tuple(rr, 4, f"{what}.rates")
             numbers = (
                 ("t0_s", "duration_s", "brake_s2") if "brake_s2" in keys else ("t0_s", "duration_s")
             )
@@ -412,6 +531,8 @@ class MotionMap:
                     start=BoxPose.from_dict(raw["from"], dim, f"{what}.from"),
                     end=BoxPose.from_dict(raw["to"], dim, f"{what}.to"),
                     brake_s2=float(raw.get("brake_s2", 0.0)),
+                    via=BoxPose.from_dict(raw["via"], dim, f"{what}.via") if "via" in raw else None,
+                    rates=rates,  # type: ignore[arg-type]
                 )
             )
         yaw = ref["yaw_rad"]
@@ -430,13 +551,74 @@ class MotionMap:
         )
 
 
+def _check_timing(ph: Phase, what: str) -> None:
+    """Raise :class:`MapFormatError` unless the phase's profile and rates are valid."""
+    if ph.profile == HERMITE5:
+        if ph.rates is None or ph._timing is None:
+            raise MapFormatError(
+                f"{what}.rates: a {HERMITE5!r} phase needs 4 finite rates (s'(0), s''(0), "
+                f"s'(1), s''(1)), got {ph.rates!r}"
+            )
+        if not ph._timing.monotone:  # type: ignore[attr-defined]
+            raise MapFormatError(
+                f"{what}.rates: the progress would run backwards within the phase (s' < 0 is "
+                f"not excluded for rates {ph.rates}); lengthen or shorten the phase"
+            )
+        if ph.rates[0] < 0.0 or ph.rates[2] < 0.0:
+            raise MapFormatError(f"{what}.rates: s'(0) and s'(1) must be >= 0, got {ph.rates}")
+        return
+    if ph.profile not in PROFILES:
+        raise MapFormatError(
+            f"{what}.profile: unknown profile {ph.profile!r}; known: "
+            f"{sorted([*PROFILES, HERMITE5])}"
+        )
+    if ph.rates is not None:
+        raise MapFormatError(
+            f"{what}.rates: only a {HERMITE5!r} phase has rates ({ph.profile!r} starts and "
+            "ends at rest)"
+        )
+
+
+def _check_join(before: Phase, after: Phase, k: int) -> None:
+    """Raise :class:`MapFormatError` unless the pose's rate is continuous into phase k."""
+    va, vb = before.pose_rate(at_end=True), after.pose_rate(at_end=False)
+    for x, y in zip(va, vb, strict=True):
+        if not abs(x - y) <= JOIN_TOL * max(1.0, abs(x), abs(y)):
+            raise MapFormatError(
+                f"phases[{k}]: the pose's rate jumps at its start ({list(va)} at the end of "
+                f"phases[{k - 1}], {list(vb)} at the start of phases[{k}]); a velocity step is "
+                "an infinite force: match the phases' rates"
+            )
+
+
 def _pack(ph: Phase) -> tuple[Any, ...]:
-    """Per-phase constants for the scalar evaluator: plain floats, no lookups per call."""
+    """Per-phase constants for the scalar evaluator: plain floats, no lookups per call.
+
+    A straight phase packs 9 values; a blend 11 (its two curve coefficients appended)."""
     a, b = ph.start, ph.end
+    if ph.via is not None:
+        v = ph.via
+        fa, fv, fb = _flat(a), _flat(v), _flat(b)
+        d1 = tuple(2.0 * (y - x) for x, y in zip(fa, fv, strict=True))
+        d2 = tuple(2.0 * (x - 2.0 * y + z) for x, y, z in zip(fa, fv, fb, strict=True))
+        n = len(a.center)
+        return (
+            ph.t0_s,
+            ph.duration_s,
+            ph.timing.derivatives,
+            a.center,
+            d1[:n],
+            a.yaw_rad,
+            d1[n],
+            a.scale,
+            d1[n + 1 :],
+            d2[:n],
+            (d2[n], d2[n + 1 :]),
+        )
     return (
         ph.t0_s,
         ph.duration_s,
-        PROFILES[ph.profile].derivatives,
+        ph.timing.derivatives,
         a.center,
         tuple(cb - ca for ca, cb in zip(a.center, b.center, strict=True)),
         a.yaw_rad,

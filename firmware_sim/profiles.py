@@ -8,7 +8,12 @@ every phase boundary (the swarm stops at each corner, as in the paper).
 A family member implements one method, :meth:`TimingProfile.derivatives`, and states the
 maxima of its first three derivatives in ``derivative_bounds`` (used by the certificate's
 rigorous between-sample bounds).  ``tests/firmware_sim/test_profiles.py`` holds the contract test
-that every member of :data:`PROFILES` passes.
+that every member of :data:`PROFILES` passes, and :class:`Hermite5` with its rates.
+
+The named profiles (:data:`PROFILES`) start and end at rest.  :class:`Hermite5` is the one
+profile with parameters: the quintic with given rates at both ends, so that a phase may begin
+and end moving (a blended route, :mod:`service.blending`, flies through its corners); a map
+names it ``"hermite5"`` and gives the phase's four ``rates``.
 """
 
 from __future__ import annotations
@@ -97,6 +102,104 @@ class MinJerk(TimingProfile):
             tau * (60.0 - 180.0 * tau + 120.0 * t2),
             60.0 - 360.0 * tau + 360.0 * t2,
         )
+
+
+HERMITE5 = "hermite5"
+"""The name of :class:`Hermite5` in map files (its phases also carry ``rates``)."""
+
+MONOTONE_TOL = 1e-12
+"""How far below 0 (relative to max s') the Bernstein bound of s' may reach for a
+:class:`Hermite5` to count as monotone: rounding of an s' that touches 0 at an end."""
+
+_BOUND_PIECES = 16
+"""Sub-intervals of [0, 1] over which :class:`Hermite5` bounds its derivatives (Bernstein)."""
+
+
+def _bernstein_extremes(coef: np.ndarray, pieces: int) -> tuple[float, float]:
+    """Rigorous (min, max) of a polynomial over [0, 1].
+
+    coef: power-basis coefficients, lowest first, shape (n + 1,).  Each of ``pieces`` equal
+    sub-intervals is re-expanded in the Bernstein basis; a polynomial lies within the hull of its
+    Bernstein coefficients, so the smallest and largest of them bound it (the subdivision makes
+    the bounds tight to O(1 / pieces^2)).
+    """
+    n = len(coef) - 1
+    lo, hi = math.inf, -math.inf
+    binom = [[math.comb(j, k) / math.comb(n, k) for k in range(n + 1)] for j in range(n + 1)]
+    poly = np.polynomial.Polynomial(coef)
+    h = 1.0 / pieces
+    for i in range(pieces):
+        # Taylor coefficients at the piece's start, scaled to its length: q_k = p^(k) h^k / k!
+        q = [
+            float(poly.deriv(k)(i * h)) * h**k / math.factorial(k) if k else float(poly(i * h))
+            for k in range(n + 1)
+        ]
+        for j in range(n + 1):
+            b = sum(binom[j][k] * q[k] for k in range(j + 1))
+            lo, hi = min(lo, b), max(hi, b)
+    return lo, hi
+
+
+class Hermite5(TimingProfile):
+    """The quintic s(tau) with s(0) = 0, s(1) = 1 and given first and second derivatives at
+    both ends: a phase entered and left moving.
+
+    rates: (s'(0), s''(0), s'(1), s''(1)), dimensionless (derivatives in tau).  All zero is the
+    minimum-jerk profile.  Its ``derivative_bounds`` are its own, rigorous (Bernstein bounds on
+    16 sub-intervals), and ``monotone`` says whether s' >= 0 is proven on [0, 1] (a map refuses
+    a phase whose progress could run backwards).
+    """
+
+    name = HERMITE5
+
+    def __init__(self, rates: tuple[float, float, float, float]) -> None:
+        v0, a0, v1, a1 = (float(r) for r in rates)
+        self.rates = (v0, a0, v1, a1)
+        r0 = 1.0 - v0 - 0.5 * a0
+        r1 = v1 - v0 - a0
+        r2 = a1 - a0
+        c = (
+            0.0,
+            v0,
+            0.5 * a0,
+            10.0 * r0 - 4.0 * r1 + 0.5 * r2,
+            -15.0 * r0 + 7.0 * r1 - r2,
+            6.0 * r0 - 3.0 * r1 + 0.5 * r2,
+        )
+        self.coefficients = c
+        """Power-basis coefficients of s(tau), lowest first."""
+        d1 = np.array([k * c[k] for k in range(1, 6)])
+        d2 = np.array([k * (k - 1) * c[k] for k in range(2, 6)])
+        d3 = np.array([k * (k - 1) * (k - 2) * c[k] for k in range(3, 6)])
+        with np.errstate(over="ignore", invalid="ignore"):
+            e1 = _bernstein_extremes(d1, _BOUND_PIECES)
+            e2 = _bernstein_extremes(d2, _BOUND_PIECES)
+            e3 = _bernstein_extremes(d3, _BOUND_PIECES)
+        self.derivative_bounds = tuple(max(abs(lo), abs(hi)) for lo, hi in (e1, e2, e3))
+        # s' may touch 0 (a phase ending at rest); rounding leaves it a few ulps below
+        self.monotone = e1[0] >= -MONOTONE_TOL * max(1.0, e1[1])
+
+    def derivatives(self, tau: float) -> tuple[float, float, float, float]:
+        _, c1, c2, c3, c4, c5 = self.coefficients
+        return (
+            tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+            c1 + tau * (2.0 * c2 + tau * (3.0 * c3 + tau * (4.0 * c4 + tau * 5.0 * c5))),
+            2.0 * c2 + tau * (6.0 * c3 + tau * (12.0 * c4 + tau * 20.0 * c5)),
+            6.0 * c3 + tau * (24.0 * c4 + tau * 60.0 * c5),
+        )
+
+    def derivatives_array(self, tau: np.ndarray) -> tuple[np.ndarray, ...]:
+        tau = np.asarray(tau, dtype=float)
+        _, c1, c2, c3, c4, c5 = self.coefficients
+        return (
+            tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+            c1 + tau * (2.0 * c2 + tau * (3.0 * c3 + tau * (4.0 * c4 + tau * 5.0 * c5))),
+            2.0 * c2 + tau * (6.0 * c3 + tau * (12.0 * c4 + tau * 20.0 * c5)),
+            6.0 * c3 + tau * (24.0 * c4 + tau * 60.0 * c5),
+        )
+
+    def __repr__(self) -> str:
+        return f"Hermite5({self.rates})"
 
 
 PROFILES: dict[str, TimingProfile] = {p.name: p for p in (Cycloid(), MinJerk())}

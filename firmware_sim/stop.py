@@ -25,8 +25,9 @@ phase's largest, so the rule is:
 - **rest**: at t_h <= 0, after the map's end, or where s' = 0 (a phase boundary): hold pose(s_h).
 - **brake**: if beta > 0 and the brake with T_b = 2 r0 / beta (so |d2s/dt2| <= beta) ends inside
   the phase (s_f = s_h + 2 r0^2 / (3 beta) <= 1): brake, then hold pose(s_f).
-- **finish**: otherwise keep flying phase k to its end (a certified rest-to-rest phase: the plan's
-  certificate covers it) and hold its end pose.
+- **finish**: otherwise keep flying the map to the end of the first phase from k on that ends at
+  rest (phase k itself unless the map flies through its corners, map version 5: the plan's
+  certificate covers every instant of it) and hold that phase's end pose.
 
 Times are the map's own (s since its t = 0); t_h is the common mission time every agent switches
 at.
@@ -74,7 +75,8 @@ class Stop:
     t_h_s: float
     """The stop's switching time t_h, s since the map's start."""
     phase: int
-    """Index k of the phase the swarm stops on."""
+    """Index of the phase the swarm comes to rest on (for a finish through moving phase
+    boundaries, the phase that ends at rest, not the one t_h is in)."""
     kind: str
     """:data:`REST`, :data:`BRAKE` or :data:`FINISH`."""
     s_h: float
@@ -82,7 +84,8 @@ class Stop:
     rate_h: float
     """r0, the path rate ds/dt at t_h, 1/s, >= 0."""
     delta_s: float
-    """s_f - s_h, the path parameter still travelled, 1, >= 0 (s_f <= 1)."""
+    """s_f - s_h, the path parameter still travelled, 1, >= 0 (s_f <= 1; for a finish through
+    moving phase boundaries, what is left of the phase t_h is in)."""
     duration_s: float
     """Time from t_h to rest, s, >= 0 (T_b for a brake, the phase's remaining time to finish)."""
 
@@ -117,10 +120,7 @@ class Stop:
             s, sd, sdd = self.path_rates(t)
             return evaluate_on_path(m, ph, s, sd, sdd, X)
         if self.kind == FINISH and t < self.t_rest_s:
-            T = ph[1]
-            tau = (t - ph[0]) / T
-            s, s1, s2, _ = ph[2](tau)
-            return evaluate_on_path(m, ph, s, s1 / T, s2 / (T * T), X)
+            return evaluate(m, t, X)  # the map itself, until it rests
         return evaluate_on_path(m, ph, self.s_f, 0.0, 0.0, X)
 
     def state(self, m: MotionMap, t: np.ndarray | Sequence[float] | float) -> AffineState:
@@ -128,6 +128,8 @@ class Stop:
         :meth:`setpoint`: the same rule and the evaluator's vectorised path)."""
         t = np.atleast_1d(np.asarray(t, dtype=float)).ravel()
         after = t > self.t_h_s
+        if self.kind == FINISH:  # the map itself until it rests
+            after &= t >= self.t_rest_s
         if not after.any():
             return affine_state(m, t)
         ta = t[after]
@@ -141,13 +143,6 @@ class Stop:
             s = np.full(ta.shape, self.s_f)
             sd = np.zeros(ta.shape)
             sdd = np.zeros(ta.shape)
-            if self.kind == FINISH:
-                ph = m.phases[self.phase]
-                flying = ta < self.t_rest_s
-                T = ph.duration_s
-                tau = (ta[flying] - ph.t0_s) / T
-                sp, s1, s2, _ = ph.timing.derivatives_array(tau)
-                s[flying], sd[flying], sdd[flying] = sp, s1 / T, s2 / (T * T)
         post = path_state(m, self.phase, ta, s, sd, sdd)
         if after.all():
             return post
@@ -186,7 +181,10 @@ def plan_stop(m: MotionMap, t_h: float) -> Stop:
         delta = r0 * T_b / 3.0
         if s_h + delta <= 1.0:
             return Stop(t_h, k, BRAKE, s_h, r0, delta, T_b)
-    return Stop(t_h, k, FINISH, s_h, r0, 1.0 - s_h, ph[0] + T - t_h)
+    j = m.rest_after(k)  # k itself unless phase k ends moving (map version 5)
+    if j == k:
+        return Stop(t_h, k, FINISH, s_h, r0, 1.0 - s_h, ph[0] + T - t_h)
+    return Stop(t_h, j, FINISH, s_h, r0, 1.0 - s_h, m.phases[j].t1_s - t_h)
 
 
 def stop_setpoint(
@@ -221,11 +219,4 @@ def stop_time(m: MotionMap, t_h: float) -> float:
 def stop_pose(m: MotionMap, t_h: float) -> BoxPose:
     """The containment box's pose where the swarm comes to rest after a stop at t_h, s."""
     stop = plan_stop(m, t_h)
-    ph = m.phases[stop.phase]
-    s = stop.s_f
-    a, b = ph.start, ph.end
-    return BoxPose(
-        center=tuple(ca + s * (cb - ca) for ca, cb in zip(a.center, b.center, strict=True)),
-        yaw_rad=a.yaw_rad + s * (b.yaw_rad - a.yaw_rad),
-        scale=tuple(sa + s * (sb - sa) for sa, sb in zip(a.scale, b.scale, strict=True)),
-    )
+    return m.phases[stop.phase].pose(stop.s_f)

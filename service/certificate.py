@@ -57,6 +57,7 @@ from service.geometry import (
     translation_domain_clearance,
     translation_obstacle_clearance,
 )
+from service.path_bounds import path_bounds, unit_path_bounds
 from service.scenario import GRAVITY_MPS2, Scenario
 from service.swarm import ReferenceStats, box_frame
 
@@ -344,24 +345,17 @@ def _phase_bounds(m: MotionMap, ph: Phase, Y0: np.ndarray) -> tuple[float, float
     """Speed and jerk bounds over one phase for points with body coordinates Y0.
 
     Y0: R(psi0)^T (X - Xbar), m, shape (P, dim).  Returns (max speed m/s, max jerk m/s^3), each
-    the largest over the points, from the closed-form expansions of the velocity and the jerk
-    (module doc).  Either may be inf or NaN for absurd phases; the proofs then refuse them.
+    the largest over the points: x' = x_s s' and x^(3) = x_sss s'^3 + 3 x_ss s' s'' + x_s s^(3)
+    with the path bounds of :mod:`service.path_bounds`.  Either may be inf or NaN for absurd
+    phases; the proofs then refuse them.
     """
     b1, b2, b3 = ph.timing.derivative_bounds
     T = ph.duration_s
+    pb = path_bounds(ph, Y0)
     with np.errstate(over="ignore", invalid="ignore"):
         s1, s2, s3 = b1 / T, b2 / T**2, b3 / T**3
-        Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
-        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
-        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
-        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
-        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-        speed = s1 * (dc + dp * B + e)
-        jerk = (
-            s3 * (dc + dp * B + e)
-            + 3.0 * s1 * s2 * (dp * dp * B + 2.0 * dp * e)
-            + s1**3 * (dp**3 * B + 3.0 * dp * dp * e)
-        )
+        speed = s1 * pb.p1
+        jerk = s3 * pb.p1 + 3.0 * s1 * s2 * pb.p2 + s1**3 * pb.p3
     # np.max propagates NaN, so a NaN constant reaches the proof (which refuses it)
     return float(np.max(speed, initial=0.0)), float(np.max(jerk, initial=0.0))
 
@@ -715,9 +709,32 @@ def _prove_analytic(
         return _Analytic(nan, float(grid[k]), nan, sep, None, sep, None)
     sv = np.linalg.svd(Qs, compute_uv=False)  # (K, dim), descending
     dets = np.prod(sv, axis=1) * np.sign(np.linalg.det(Qs))
+    # a blend's scales are convex combinations of its three poses' (Phase.via), and Q's
+    # singular values are its scales: per axis, the smallest and largest of the three bound
+    # every flown one.  Each blend adds a virtual row (at its middle) with those bounds.
+    blends = [ph for ph in m.phases if ph.via is not None]
+    if blends:
+        lows = [np.min([ph.start.scale, ph.via.scale, ph.end.scale], axis=0) for ph in blends]
+        highs = [np.max([ph.start.scale, ph.via.scale, ph.end.scale], axis=0) for ph in blends]
+        mids = np.array([ph.t0_s + 0.5 * ph.duration_s for ph in blends])
+        lo_sv = -np.sort(-np.array(lows), axis=1)
+        hi_sv = -np.sort(-np.array(highs), axis=1)
+        with np.errstate(over="ignore", invalid="ignore"):
+            Q_mid = affine_state(m, mids).Q
+        grid = np.concatenate([grid, mids, mids])
+        Qs = np.concatenate([Qs, Q_mid, Q_mid])
+        # the low rows bound the minima and the determinant, the high rows the maxima
+        sv_min_side = np.concatenate([sv, lo_sv, np.full_like(hi_sv, np.inf)])
+        sv_max_side = np.concatenate([sv, np.full_like(lo_sv, -np.inf), hi_sv])
+        dets = np.concatenate([dets, np.prod(lo_sv, axis=1), np.full(len(blends), np.inf)])
+        sv = sv_min_side
+        k_max = int(np.argmax(sv_max_side[:, 0]))
+        sv_top = sv_max_side[:, 0]
+    else:
+        k_max = int(np.argmax(sv[:, 0]))
+        sv_top = sv[:, 0]
     k_det = int(np.argmin(dets))
     k_min = int(np.argmin(sv[:, -1]))
-    k_max = int(np.argmax(sv[:, 0]))
     if dets[k_det] <= 0:
         run.violations.append(
             Violation(
@@ -769,7 +786,7 @@ def _prove_analytic(
                     fix,
                 )
             )
-        max_sep = float(sv[k_max, 0]) * stats.diameter_m + 2 * lim.tracking_error_m
+        max_sep = float(sv_top[k_max]) * stats.diameter_m + 2 * lim.tracking_error_m
         max_sep += 2.0 * rounding
         max_sep_t = float(grid[k_max])
         if lim.max_separation_m is not None and max_sep > lim.max_separation_m:
@@ -798,39 +815,31 @@ def _prove_analytic(
 
 
 def _offset_jerk_bound(ph: Phase) -> float:
-    """A bound on |Q'''(t)| over a phase, 1/s^3: the jerk of a unit body offset.
+    """A bound on |Q^(3)(t)| over a phase, 1/s^3: the jerk of a unit body offset.
 
-    The closed form of :func:`_phase_bounds` without the centre's term, with B = max S and
-    e = max |dS| (both are subadditive in the offset, so a point's jerk grows by at most this
-    times its distance).
+    The chain rule of :func:`_phase_bounds` on :func:`service.path_bounds.unit_path_bounds`
+    (both are subadditive in the offset, so a point's jerk grows by at most this times its
+    distance).
     """
     b1, b2, b3 = ph.timing.derivative_bounds
     T = ph.duration_s
     s1, s2, s3 = b1 / T, b2 / T**2, b3 / T**3
-    B = max(max(ph.start.scale), max(ph.end.scale))
-    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
-    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-    return (
-        s3 * (dp * B + e)
-        + 3.0 * s1 * s2 * (dp * dp * B + 2.0 * dp * e)
-        + s1**3 * (dp**3 * B + 3.0 * dp * dp * e)
-    )
+    u1, u2, u3 = unit_path_bounds(ph)
+    return s3 * u1 + 3.0 * s1 * s2 * u2 + s1**3 * u3
 
 
 def _ddq_bound(ph: Phase) -> float:
     """A bound on |Q''(t)| (spectral norm) over a phase, 1/s^2.
 
-    Q'' u is the acceleration of a body offset u (|u| = 1) relative to the centre: with
-    B = max S, e = max |dS|, the closed form of :func:`_phase_bounds` without the centre's term
-    gives s_2 (dpsi B + e) + s_1^2 (dpsi^2 B + 2 dpsi e).
+    Q'' u is the acceleration of a body offset u (|u| = 1) relative to the centre:
+    s_2 u_1 + s_1^2 u_2 with the unit path bounds u_j of
+    :func:`service.path_bounds.unit_path_bounds`.
     """
     b1, b2, _ = ph.timing.derivative_bounds
     T = ph.duration_s
     s1, s2 = b1 / T, b2 / T**2
-    B = max(max(ph.start.scale), max(ph.end.scale))
-    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
-    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-    return s2 * (dp * B + e) + s1 * s1 * (dp * dp * B + 2.0 * dp * e)
+    u1, u2, _ = unit_path_bounds(ph)
+    return s2 * u1 + s1 * s1 * u2
 
 
 def _accelerations(m: MotionMap, k: int, HX: np.ndarray) -> Callable[[np.ndarray], np.ndarray]:
@@ -1010,29 +1019,21 @@ def _prove_actuators(
 
 def _phase_accel_bound(ph: Phase, Y0: np.ndarray) -> float:
     """A bound on |x''(t)| over a phase for points with body coordinates Y0 (m, shape (P, dim)),
-    m/s^2: with x(s) as in :func:`_path_rate`, |x_ss| <= dpsi^2 B + 2 dpsi e, and
-    x'' = x_ss s'^2 + x_s s'' (the closed forms of :func:`_phase_bounds`)."""
+    m/s^2: x'' = x_ss s'^2 + x_s s'' with the path bounds of :mod:`service.path_bounds`."""
     b1, b2, _ = ph.timing.derivative_bounds
     T = ph.duration_s
+    pb = path_bounds(ph, Y0)
     with np.errstate(over="ignore", invalid="ignore"):
         s1, s2 = b1 / T, b2 / T**2
-        Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
-        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
-        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
-        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
-        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-        acc = s2 * (dc + dp * B + e) + s1 * s1 * (dp * dp * B + 2.0 * dp * e)
+        acc = s2 * pb.p1 + s1 * s1 * pb.p2
     return float(np.max(acc, initial=0.0))
 
 
 def _dq_bound(ph: Phase) -> float:
     """A bound on |Q'(t)| (spectral norm) over a phase, 1/s: the speed of a unit body offset
-    relative to the centre, s_1 (dpsi B + e) with B = max S, e = max |dS|."""
+    relative to the centre, s_1 u_1 (:func:`service.path_bounds.unit_path_bounds`)."""
     b1 = ph.timing.derivative_bounds[0]
-    B = max(max(ph.start.scale), max(ph.end.scale))
-    e = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
-    dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-    return b1 / ph.duration_s * (dp * B + e)
+    return b1 / ph.duration_s * unit_path_bounds(ph)[0]
 
 
 def _prove_kinematics(
@@ -1064,7 +1065,7 @@ def _prove_kinematics(
     # the vertical part is linear in s (the yaw is about z): x_z = c_z(s) + S_z(s) y_z, so
     # |a_z| <= max|s''| (|dc_z| + |dS_z y_z|), far tighter for level flight
     acc_z = acc
-    if m.dim == 3:
+    if m.dim == 3 and ph.via is None:
         b2 = ph.timing.derivative_bounds[1]
         dS_z = ph.end.scale[2] - ph.start.scale[2]
         dc_z = ph.end.center[2] - ph.start.center[2]
@@ -1162,18 +1163,9 @@ def _prove_kinematics(
 
 
 def _path_rate(ph: Phase, Y0: np.ndarray) -> float:
-    """max |dx/ds| over a phase for points with body coordinates Y0 (m, shape (P, dim)), m.
-
-    x(s) = c_a + s dc + R(psi_a + s dpsi) diag(S_a + s dS) y0, so
-    |dx/ds| <= |dc| + |dpsi| max(|S_a y0|, |S_b y0|) + |dS y0| (the middle term is convex in s).
-    """
-    Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
-    with np.errstate(over="ignore", invalid="ignore"):
-        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
-        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
-        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
-        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-        return float(np.max(dc + dp * B + e, initial=0.0))
+    """max |dx/ds| over a phase for points with body coordinates Y0 (m, shape (P, dim)), m
+    (:func:`service.path_bounds.path_bounds`)."""
+    return float(np.max(path_bounds(ph, Y0).p1, initial=0.0))
 
 
 def _prove_clearances(
@@ -1203,7 +1195,9 @@ def _prove_clearances(
     signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * dim, indexing="ij")).reshape(dim, -1).T
     rate = _path_rate(ph, signs * size / 2.0)
     infl = scenario.inflation_m
-    translation = ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
+    translation = (
+        ph.via is None and ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
+    )
     ca, cb = np.asarray(ph.start.center, dtype=float), np.asarray(ph.end.center, dtype=float)
     if interval is not None and translation:  # the part of the segment flown in [a, b]
         ca, cb = _box_pose(phase_state(m, k, np.array([a, b])), m, size)[0]

@@ -111,6 +111,7 @@ def plan_scenario(
     auto_route: bool = False,
     caps: ScenarioCaps = DEFAULT_CAPS,
     resolve_mission: MissionResolver | None = None,
+    blend: bool = False,
 ) -> Plan:
     """Validate, plan and certify; returns the :class:`~service.planner.Plan` (safe or not).
 
@@ -118,10 +119,10 @@ def plan_scenario(
     route and search one; caps: the largest scenario accepted; resolve_mission: where a chained
     scenario's ``start.from_mission`` left the fleet (:func:`service.resume.mission_end` of the
     stored plan).  Raises ScenarioError for a malformed scenario, NoRouteError when no route can
-    be found.
+    be found.  blend: fly the route through its corners (:func:`service.planner.plan`).
     """
     sc = load_scenario(raw, caps=caps, ignore_route=auto_route, resolve_mission=resolve_mission)
-    return plan(sc, expired=expired or (lambda: False), brakes=True)
+    return plan(sc, expired=expired or (lambda: False), brakes=True, blend=blend)
 
 
 def certificate_document(cert: Certificate) -> CertificateDoc:

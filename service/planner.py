@@ -20,6 +20,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from firmware_sim.motion_map import BoxPose, MotionMap
+from service.blending import BlendError, blend_route
 from service.certificate import Certificate, certify
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
@@ -68,10 +69,16 @@ class Plan:
     """How the route was found, when the planner searched it."""
     stop: StopFigures | None = None
     """What is proven about a stop from any instant (with the map's own brake rates)."""
+    blend_note: str | None = None
+    """With ``plan(..., blend=True)``: how the route was blended, or why it was not."""
 
 
 def plan(
-    scenario: Scenario, *, expired: Callable[[], bool] = lambda: False, brakes: bool = False
+    scenario: Scenario,
+    *,
+    expired: Callable[[], bool] = lambda: False,
+    brakes: bool = False,
+    blend: bool = False,
 ) -> Plan:
     """Time and certify a scenario's route, searching one first when it has none.
 
@@ -82,6 +89,11 @@ def plan(
     phase climbing from the ground pose to the route's start; one with ``"end": "land"`` a last
     phase descending from the goal to just above the ground (:func:`_landing_pose`).  Raises
     ScenarioError for an untimeable route, NoRouteError when no route can be found.
+
+    blend: fly the route through its corners (:mod:`service.blending`): one smooth path at
+    minimum time, given durations ignored, kept only when certified and faster than the
+    stop-and-go plan (which is returned otherwise, with ``blend_note`` saying why).  Not for a
+    scenario with ``takeoff`` or ``"end": "land"`` (their climb and descent stay rest to rest).
     """
     search = None
     if scenario.route is None:  # searched from where the fleet is (scenario.initial_pose)
@@ -106,7 +118,55 @@ def plan(
             legs.append(_Leg(LAND_PHASE, scenario.profile, None, "end"))
             poses.append(landed)
     p = _timed(scenario, poses, legs, brakes)
-    return replace(p, route_search=search)
+    p = replace(p, route_search=search)
+    if blend:
+        p = _blended(p, poses, legs, brakes)
+    return p
+
+
+def _blended(p: Plan, poses: list[BoxPose], legs: list[_Leg], brakes: bool) -> Plan:
+    """The plan flown through its corners, when certified and faster than p; else p, with a
+    note saying why not."""
+    scenario = p.scenario
+    if scenario.takeoff is not None or scenario.end == "land":
+        return replace(p, blend_note="not blended: a take-off or landing stays rest to rest")
+    if len(poses) < 3:
+        return replace(p, blend_note="not blended: a route of one leg has no corner")
+    try:
+        res = blend_route(scenario, poses, lambda m: certify(scenario, m, p.stats))
+    except BlendError as e:
+        return replace(p, blend_note=f"not blended: {e}")
+    if not res.certificate.ok:
+        why = "; ".join(f"{v.constraint} {v.status}" for v in res.certificate.violations[:3])
+        return replace(p, blend_note=f"not blended: the blended plan is not certified ({why})")
+    if res.motion_map.duration_s >= p.motion_map.duration_s:
+        return replace(p, blend_note="not blended: the blended plan is not faster")
+    m = res.motion_map
+    if brakes:
+        m = m.with_brakes(brake_rates(scenario, m, p.stats))
+    names = []
+    for k, corner in enumerate(res.corner_of_phase):
+        if corner is not None:
+            names.append(f"{legs[corner - 1].name} / {legs[corner].name}")
+        else:
+            names.append(legs[res.leg_of_phase[k]].name)
+    phases = tuple(
+        PhasePlan(n, "blended", ph.duration_s) for n, ph in zip(names, m.phases, strict=True)
+    )
+    stop = stop_figures(scenario, m, p.stats)
+    note = (
+        f"blended: {len(m.phases)} phases through {len(poses) - 2} corners, half-widths "
+        f"{', '.join(f'{w:g}' for w in res.widths)} legs; stop-and-go "
+        f"{p.motion_map.duration_s:.4f} s"
+    )
+    return replace(
+        p,
+        motion_map=m,
+        phases=phases,
+        certificate=with_stop_proof(res.certificate, stop),
+        stop=stop,
+        blend_note=note,
+    )
 
 
 @dataclass(frozen=True)

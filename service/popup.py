@@ -21,6 +21,7 @@ decides with these pure functions (no I/O, no clocks: the caller gives the missi
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -88,15 +89,12 @@ def pose_at(m: MotionMap, t_s: float) -> BoxPose:
     start: the first pose; after the end: the final pose)."""
     if t_s >= m.duration_s:
         return m.final_pose
-    stop = plan_stop(m, t_s)  # its phase and path parameter s_h at t_s
-    ph = m.phases[stop.phase]
-    s = stop.s_h if t_s > 0.0 else 0.0
-    a, b = ph.start, ph.end
-    return BoxPose(
-        center=tuple(ca + s * (cb - ca) for ca, cb in zip(a.center, b.center, strict=True)),
-        yaw_rad=a.yaw_rad + s * (b.yaw_rad - a.yaw_rad),
-        scale=tuple(sa + s * (sb - sa) for sa, sb in zip(a.scale, b.scale, strict=True)),
-    )
+    if t_s <= 0.0:
+        return m.initial_pose
+    k = bisect.bisect_right(m._starts, t_s) - 1  # the phase t_s is in, and its progress there
+    ph = m.phases[k]
+    s = float(ph.timing.derivatives((t_s - ph.t0_s) / ph.duration_s)[0])
+    return ph.pose(s)
 
 
 def stop_path_end_s(m: MotionMap, t_h_s: float) -> float:

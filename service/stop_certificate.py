@@ -56,6 +56,7 @@ from service.certificate import (
     Violation,
     prove_bound,
 )
+from service.path_bounds import path_bounds, unit_path_bounds
 from service.scenario import GRAVITY_MPS2, Limits, Scenario
 from service.swarm import ReferenceStats, box_frame
 
@@ -160,21 +161,16 @@ class _PathBounds:
 
 def _path_bounds(m: MotionMap, ph: Phase, HX: np.ndarray) -> _PathBounds:
     Y0 = box_frame(HX, np.asarray(m.reference_center), m.reference_yaw_rad)
-    Sa, Sb = np.asarray(ph.start.scale), np.asarray(ph.end.scale)
+    pb = path_bounds(ph, Y0)
+    p1u, p2u, p3u = unit_path_bounds(ph)
     with np.errstate(over="ignore", invalid="ignore"):
-        B = np.maximum(np.linalg.norm(Sa * Y0, axis=1), np.linalg.norm(Sb * Y0, axis=1))
-        e = np.linalg.norm((Sb - Sa) * Y0, axis=1)
-        dc = float(np.linalg.norm(np.subtract(ph.end.center, ph.start.center)))
-        dp = abs(ph.end.yaw_rad - ph.start.yaw_rad)
-        Bu = max(max(ph.start.scale), max(ph.end.scale))
-        eu = max(abs(sb - sa) for sa, sb in zip(ph.start.scale, ph.end.scale, strict=True))
         return _PathBounds(
-            p1=float(np.max(dc + dp * B + e, initial=0.0)),
-            p2=float(np.max(dp * dp * B + 2.0 * dp * e, initial=0.0)),
-            p3=float(np.max(dp**3 * B + 3.0 * dp * dp * e, initial=0.0)),
-            p1_unit=dp * Bu + eu,
-            p2_unit=dp * dp * Bu + 2.0 * dp * eu,
-            p3_unit=dp**3 * Bu + 3.0 * dp * dp * eu,
+            p1=float(np.max(pb.p1, initial=0.0)),
+            p2=float(np.max(pb.p2, initial=0.0)),
+            p3=float(np.max(pb.p3, initial=0.0)),
+            p1_unit=p1u,
+            p2_unit=p2u,
+            p3_unit=p3u,
         )
 
 
@@ -420,6 +416,15 @@ def phase_stop(
     s_f = float(ph.timing.derivatives(tau_f)[0])
     finish_time = ph.duration_s * (1.0 - tau_f) if tau_f < 1.0 else 0.0
     finish_ds = 1.0 - s_f if tau_f < 1.0 else 0.0
+    finish_m = p1 * finish_ds
+    # a phase that ends moving (map version 5) is finished by flying on to the map's next rest:
+    # every later phase up to it adds its whole time and path
+    rest = m.rest_after(k)
+    if tau_f < 1.0 and rest > k:
+        finish_time += m.phases[rest].t1_s - ph.t1_s
+        for j in range(k + 1, rest + 1):
+            later = _path_bounds(m, m.phases[j], HX)
+            finish_m += later.p1 + slack_m * later.p1_unit
     brake_time = 2.0 * R / beta if beta > 0.0 else 0.0
     brake_ds = min(2.0 * R * R / (3.0 * beta), 1.0) if beta > 0.0 else 0.0
     return (
@@ -430,7 +435,7 @@ def phase_stop(
             max_path_rate_per_s=R,
             finish_from_tau=tau_f,
             worst_stop_time_s=max(brake_time, finish_time),
-            worst_stop_distance_m=p1 * max(brake_ds, finish_ds),
+            worst_stop_distance_m=max(p1 * brake_ds, finish_m),
         ),
         evals,
     )

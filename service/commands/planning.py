@@ -53,6 +53,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "total times (the automatic plan is the one written)",
     )
     p.add_argument(
+        "--blend",
+        action="store_true",
+        help="fly the route through its corners: one smooth path at minimum time (given "
+        "durations are ignored), kept when certified and faster than stopping at every corner "
+        "(map version 5)",
+    )
+    p.add_argument(
         "--budget-s",
         type=float,
         default=60.0,
@@ -209,8 +216,10 @@ def cmd_plan(args: argparse.Namespace) -> int:
                 file=out,
                 flush=True,
             )
-        p = plan_scenario(raw, expired=deadline(args.budget_s), auto_route=args.auto)
-        hand = plan_scenario(raw) if args.auto and "route" in raw else None
+        p = plan_scenario(
+            raw, expired=deadline(args.budget_s), auto_route=args.auto, blend=args.blend
+        )
+        hand = plan_scenario(raw, blend=args.blend) if args.auto and "route" in raw else None
     except FleetError as e:
         return _fail(e)
     doc = plan_document_of(p)
@@ -221,6 +230,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         doc = doc.model_copy(update={"route_planner": summary})
     if not args.quiet:
         print_plan_table(doc, file=out)
+        if p.blend_note is not None:
+            print(p.blend_note, file=out)
         rp = doc.route_planner
         if rp is not None:
             line = (

@@ -24,7 +24,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from firmware_sim.motion_map import MAP_FORMAT, MAP_FORMAT_VERSION
 from service.errors import PlanFileError, Reason
-from service.schemas.scenario import ProfileName, ScenarioModel
+from service.schemas.scenario import ScenarioModel
 
 __all__ = [
     "PLAN_FORMAT",
@@ -88,12 +88,16 @@ class MapReferenceDoc(_Wire):
     yaw_rad: float = Field(description="psi0, the start box's yaw, rad.")
 
 
+MapProfileName = Literal["cycloid", "min_jerk", "hermite5"]
+"""A map phase's profile: a scenario's (``ProfileName``), or ``hermite5`` with its rates."""
+
+
 class MapPhaseDoc(_Wire):
     """One phase of the map: the box moves from ``from`` to ``to`` through a timing profile."""
 
     t0_s: float = Field(description="Phase start, s since the map's t = 0.")
     duration_s: float = Field(description="Phase duration T, s, > 0.")
-    profile: ProfileName = Field(description="Timing profile name.")
+    profile: MapProfileName = Field(description="Timing profile name.")
     from_: BoxPoseDoc = Field(alias="from", description="Box pose at t0_s.")
     to: BoxPoseDoc = Field(description="Box pose at t0_s + duration_s.")
     brake_s2: float = Field(
@@ -101,6 +105,18 @@ class MapPhaseDoc(_Wire):
         ge=0.0,
         description="Map version 2 only: the largest certified path deceleration of a stop in "
         "this phase, 1/s^2 (0: no brake certified, a stop finishes the phase).",
+    )
+    via: BoxPoseDoc | None = Field(
+        None,
+        description="Map version 5 only: the corner pose V of a blend (the phase flies the C2 "
+        "corner curve from ``from`` to ``to`` tangent to from->V and V->to).",
+    )
+    rates: list[float] | None = Field(
+        None,
+        min_length=4,
+        max_length=4,
+        description="Map version 5, profile ``hermite5`` only: s'(0), s''(0), s'(1), s''(1), "
+        "the progress's derivatives in tau at both ends (a phase entered or left moving).",
     )
 
 
@@ -112,11 +128,12 @@ class MotionMapDoc(_Wire):
     """
 
     format: Literal["continuum-fleet/motion-map"] = Field(description="Always " + MAP_FORMAT)
-    version: Literal[1, 2, 3, 4] = Field(
+    version: Literal[1, 2, 3, 4, 5] = Field(
         description="Map layout version: 1, or 2 when a phase carries a brake (``brake_s2``), or "
         "3 when the map starts away from its reference pose (``start``; every phase then carries "
         "``brake_s2``), or 4 when the map ends with a landing (``end``; ``start`` optional, every "
-        "phase carries ``brake_s2``)."
+        "phase carries ``brake_s2``), or 5 when the map flies through its corners (phases with "
+        "``via`` or ``rates``; otherwise as 4)."
     )
     dim: Literal[2, 3] = Field(description="Spatial dimension.")
     reference: MapReferenceDoc = Field(description="The reference box pose.")
@@ -236,9 +253,10 @@ class PlanPhase(_Wire):
     name: str = Field(description="The route phase's label.")
     t0_s: float = Field(description="Phase start, s since the map's t = 0.")
     duration_s: float = Field(description="Phase duration T, s.")
-    profile: ProfileName = Field(description="Timing profile name.")
-    timing: Literal["given", "minimum"] = Field(
-        description="``given`` (the scenario's duration) or ``minimum`` (the shortest allowed)."
+    profile: MapProfileName = Field(description="Timing profile name.")
+    timing: Literal["given", "minimum", "blended"] = Field(
+        description="``given`` (the scenario's duration), ``minimum`` (the shortest allowed) or "
+        "``blended`` (a piece of the route flown through its corners at minimum time)."
     )
     min_duration_s: float = Field(description="Shortest duration the actuators allow, s.")
     peak_force_N: Figure = Field(None, description="2-D only: largest force, N.")

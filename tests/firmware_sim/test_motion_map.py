@@ -280,7 +280,7 @@ def _v4() -> dict:
         (lambda d: d.pop("end"), "end: a version-4 map"),
         (lambda d: d.update(end="fly"), r"end must be one of \['hold', 'land'\]"),
         (lambda d: d.update(end=True), "end must be one of"),
-        (lambda d: d.update(version=3), r"only version 4.*end|the only one with end"),
+        (lambda d: d.update(version=3), r"versions 4 and 5, the only ones with end"),
         (lambda d: d["phases"][2].pop("brake_s2"), r"phases\[2\]"),
         (lambda d: d.pop("start"), r"reference pose"),
     ],
