@@ -61,11 +61,13 @@ class Row:
     certified: bool = False
 
 
-def our_row(name: str, raw: dict[str, Any], *, auto: bool = False) -> tuple[Row, Any]:
+def our_row(
+    name: str, raw: dict[str, Any], *, auto: bool = False, blend: bool = False
+) -> tuple[Row, Any]:
     """Plan raw (the scenario dict) and read the certificate's figures; returns the row and the
-    loaded plan."""
+    loaded plan.  blend: fly the route through its corners (``fleet plan --blend``)."""
     began = time.perf_counter()
-    plan = plan_scenario(raw, auto_route=auto)
+    plan = plan_scenario(raw, auto_route=auto, blend=blend)
     took = time.perf_counter() - began
     doc = plan_document_of(plan)
     cert = doc.certificate
@@ -256,6 +258,10 @@ def main(argv: list[str] | None = None) -> int:
         leg.pop("duration_s", None)
     rows.append(our_row("ours: that route at minimum time", fastest)[0])
     rows.append(our_row("ours: automatic route (--auto)", raw, auto=True)[0])
+    rows.append(our_row("ours: the paper's route blended (--blend)", raw, blend=True)[0])
+    rows.append(
+        our_row("ours: automatic route blended (--auto --blend)", raw, auto=True, blend=True)[0]
+    )
     mass = float(raw["agents"]["mass_kg"])
     accel = float(raw["limits"]["max_force_N"]) / mass
     wps = waypoints(loaded)

@@ -145,7 +145,7 @@ def _edited(doc: dict[str, Any], path: str, value: Any) -> dict[str, Any]:
         ("certificate.min_det_Q", "0.5", "certificate.min_det_Q", "number"),
         ("certificate.ok", 1, "certificate.ok", "boolean"),
         ("agents.count", KeyError, "agents.count", "required"),
-        ("phases.0.timing", "fast", "phases[0].timing", "'given' or 'minimum'"),
+        ("phases.0.timing", "fast", "phases[0].timing", "'given', 'minimum' or 'blended'"),
         ("motion_map.phases.1.from.scale", [1.0, True], "motion_map.phases[1].from.scale[1]", ""),
         ("certificate.surprise", 1, "certificate.surprise", "unknown key"),
         ("scenario.agents.mass_kg", -1.0, "scenario.agents.mass_kg", "greater than"),
