@@ -183,7 +183,7 @@ class Phase:
             except (TypeError, ValueError):
                 return  # the map's validation names the field
             if len(rates) == 4 and all(math.isfinite(r) for r in rates):
-                object.__setattr__(self, "_timing", Hermite5(rates))  # type: ignore[arg-type]
+                object.__setattr__(self, "_timing", Hermite5(rates))
 
     @property
     def t1_s(self) -> float:

@@ -35,7 +35,7 @@ class TimingProfile:
     name: ClassVar[str] = ""
     """The profile's name in scenario and map files."""
 
-    derivative_bounds: ClassVar[tuple[float, float, float]] = (0.0, 0.0, 0.0)
+    derivative_bounds: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """max |s'|, max |s''|, max |s'''| over tau in [0, 1], in units of 1, 1 and 1 (per tau^k)."""
 
     def derivatives(self, tau: float) -> tuple[float, float, float, float]:
@@ -175,7 +175,8 @@ class Hermite5(TimingProfile):
             e1 = _bernstein_extremes(d1, _BOUND_PIECES)
             e2 = _bernstein_extremes(d2, _BOUND_PIECES)
             e3 = _bernstein_extremes(d3, _BOUND_PIECES)
-        self.derivative_bounds = tuple(max(abs(lo), abs(hi)) for lo, hi in (e1, e2, e3))
+        b1, b2, b3 = (max(abs(lo), abs(hi)) for lo, hi in (e1, e2, e3))
+        self.derivative_bounds = (b1, b2, b3)
         # s' may touch 0 (a phase ending at rest); rounding leaves it a few ulps below
         self.monotone = e1[0] >= -MONOTONE_TOL * max(1.0, e1[1])
 

@@ -712,11 +712,11 @@ def _prove_analytic(
     # a blend's scales are convex combinations of its three poses' (Phase.via), and Q's
     # singular values are its scales: per axis, the smallest and largest of the three bound
     # every flown one.  Each blend adds a virtual row (at its middle) with those bounds.
-    blends = [ph for ph in m.phases if ph.via is not None]
+    blends = [(ph, ph.via) for ph in m.phases if ph.via is not None]
     if blends:
-        lows = [np.min([ph.start.scale, ph.via.scale, ph.end.scale], axis=0) for ph in blends]
-        highs = [np.max([ph.start.scale, ph.via.scale, ph.end.scale], axis=0) for ph in blends]
-        mids = np.array([ph.t0_s + 0.5 * ph.duration_s for ph in blends])
+        lows = [np.min([ph.start.scale, v.scale, ph.end.scale], axis=0) for ph, v in blends]
+        highs = [np.max([ph.start.scale, v.scale, ph.end.scale], axis=0) for ph, v in blends]
+        mids = np.array([ph.t0_s + 0.5 * ph.duration_s for ph, _ in blends])
         lo_sv = -np.sort(-np.array(lows), axis=1)
         hi_sv = -np.sort(-np.array(highs), axis=1)
         with np.errstate(over="ignore", invalid="ignore"):
