@@ -51,6 +51,10 @@ LEG_PIECES = 6
 """Most phases one straight leg is written as (its timing's knots)."""
 ACCEL_MARGIN = 0.985
 """The parametrisation aims at this fraction of the acceleration limit (the fit's slack)."""
+MIN_CUT = 0.05
+"""The shortest piece a straight part is cut into, legs."""
+ACCEL_WINDOW = 0.03
+"""Half-width of the window over which a knot's sigma'' is taken from the profile, legs."""
 FIT_SAMPLES = 48
 FIT_ROUNDS = 4
 """Rounds of lowering the limit where the written phases overshoot it."""
@@ -321,9 +325,14 @@ def _parametrised_map(
     x, switches = parametrise(J, H, sigma, a, rests, v_cap)
     # the straight parts are cut where the profile switches (accelerating, braking, at the
     # velocity limit) and into pieces of at most 1 / LEG_PIECES of a leg: each piece is then
-    # nearly one arc of the profile, which a quintic follows closely
+    # nearly one arc of the profile, which a quintic follows closely; cuts nearer than
+    # MIN_CUT legs to a kept one are dropped (a sliver of a phase would need a large jerk)
     regular = np.linspace(0.0, float(K), LEG_PIECES * K + 1)
-    pieces = path_pieces(poses, widths, np.unique(np.concatenate([switches, regular])))
+    kept: list[float] = list(knots)
+    for c in sorted(np.concatenate([switches, regular])):
+        if min(abs(c - k) for k in kept) >= MIN_CUT:
+            kept.append(float(c))
+    pieces = path_pieces(poses, widths, np.array(sorted(kept)))
     cut = np.array([pc.sigma0 for pc in pieces] + [pieces[-1].sigma1])
     rate_all = np.sqrt(x)
     sig_all = sigma
@@ -337,25 +346,26 @@ def _parametrised_map(
     t = np.concatenate([[0.0], np.cumsum(dt)])
     if not np.all(np.isfinite(t)):
         raise BlendError("the time-optimal parametrisation did not converge (a degenerate route)")
-    # sigma'' on each side of a knot: the profile's own (constant on each grid interval), so a
-    # phase follows its arc; where the profile switches from accelerating to braking, the
-    # acceleration steps there, as the time-optimal profile's does (the velocity never does)
-    u_int = np.diff(x) / (2.0 * np.diff(sigma))
+    # sigma'' at a knot: the profile's slope of sigma'^2 / 2 over a window of ACCEL_WINDOW legs
+    # on either side, the same for both phases that meet there, so the acceleration is
+    # continuous (the vehicles follow it); 0 at every rest (the hold before and after)
+    lo = np.interp(sigma - ACCEL_WINDOW, sigma, x)
+    hi = np.interp(sigma + ACCEL_WINDOW, sigma, x)
+    span = np.minimum(sigma + ACCEL_WINDOW, float(K)) - np.maximum(sigma - ACCEL_WINDOW, 0.0)
+    u_knot = np.where(rests, 0.0, (hi - lo) / (2.0 * span))
     at = {float(s): i for i, s in enumerate(sigma)}
     phases = []
-    t0 = 0.0
     for pc in pieces:
         i0, i1 = at[float(pc.sigma0)], at[float(pc.sigma1)]
         L = pc.sigma1 - pc.sigma0
         T = float(t[i1] - t[i0])
         rates = (
             rate[i0] * T / L,
-            u_int[i0] * T * T / L,
+            u_knot[i0] * T * T / L,
             rate[i1] * T / L,
-            u_int[i1 - 1] * T * T / L,
+            u_knot[i1] * T * T / L,
         )
         phases.append((pc, T, tuple(float(r) for r in rates)))
-        t0 += T
     m = _write(scenario, phases, end)
     object.__setattr__(m, "_pieces", tuple(pieces))  # the sigma range of each phase
     return m

@@ -90,7 +90,8 @@ def plan(
     phase descending from the goal to just above the ground (:func:`_landing_pose`).  Raises
     ScenarioError for an untimeable route, NoRouteError when no route can be found.
 
-    blend: fly the route through its corners (:mod:`service.blending`): one smooth path at
+    blend (or the scenario's ``"blend": true``): fly the route through its corners
+    (:mod:`service.blending`): one smooth path at
     minimum time, given durations ignored, kept only when certified and faster than the
     stop-and-go plan (which is returned otherwise, with ``blend_note`` saying why).  Not for a
     scenario with ``takeoff`` or ``"end": "land"`` (their climb and descent stay rest to rest).
@@ -119,7 +120,7 @@ def plan(
             poses.append(landed)
     p = _timed(scenario, poses, legs, brakes)
     p = replace(p, route_search=search)
-    if blend:
+    if blend or scenario.blend:
         p = _blended(p, poses, legs, brakes)
     return p
 

@@ -200,6 +200,8 @@ class Scenario:
     """The take-off from the ground before the route, or None (the map starts in the air)."""
     end: str = "hold"
     """``hold`` the goal pose after the route, or ``land``: descend to just above the ground."""
+    blend: bool = False
+    """Fly the route through its corners (``"blend": true``, :func:`service.planner.plan`)."""
 
     @property
     def reference_pose(self) -> BoxPose:
@@ -1185,6 +1187,7 @@ def load_scenario(
         vehicle=vehicle,
         takeoff=takeoff,
         end=end,
+        blend=bool(model.blend),
     )
 
 

@@ -345,3 +345,7 @@ class ScenarioModel(_Strict):
     takeoff: Takeoff | None = None
     end: Literal["hold", "land"] | None = None
     """What happens after the route: ``hold`` (the default, also when absent) or ``land``."""
+    blend: bool | None = None
+    """Fly the route through its corners (map version 5): one smooth path at minimum time,
+    the route's durations ignored, kept when certified and faster than stopping at every corner
+    (``fleet plan --blend`` does the same for any scenario).  Absent or false: stop and go."""
