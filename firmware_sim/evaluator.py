@@ -14,9 +14,10 @@ Meaning of a phase with profile s(tau), tau = (t - t0) / T, and end poses a -> b
     S(t)   = S_a + s (S_b - S_a)                  per-axis stretch, 1
     x_i(t) = c(t) + R(psi(t)) diag(S(t)) R(psi0)^T (X_i - Xbar)
 
-A blend phase (one with a ``via`` pose V, map version 5) replaces the straight line by the
-corner curve pose(s) = A + 2 (V - A) s + 2 (A - 2 V + B) (s^3 - s^4 / 2) in each feature, and a
-``"hermite5"`` phase's profile begins and ends moving (:class:`firmware_sim.profiles.Hermite5`).
+A curved phase (one with ``control`` poses, map version 5) replaces the straight line by the
+quartic Bezier curve through its five control poses, feature by feature
+(:attr:`firmware_sim.motion_map.Phase.control`), and a ``"hermite5"`` phase's profile begins and
+ends moving (:class:`firmware_sim.profiles.Hermite5`).
 
 Before t = 0 every agent holds the map's first pose (its reference position, unless the map
 starts elsewhere: :attr:`firmware_sim.motion_map.MotionMap.start`); after the map's end it holds
@@ -84,7 +85,7 @@ def evaluate_on_path(
     Returns (x, v, a): m, m/s, m/s^2, each a tuple of length dim.  :func:`evaluate` calls it with
     the phase's own profile, :mod:`firmware_sim.stop` with a brake's: one code path for both.
     """
-    if len(ph) != 9:
+    if len(ph) == 4:
         return _evaluate_blend(m, ph, s, sd, sdd, X)
     _t0, _T, _deriv, c0, dc, psi0, dpsi, S0, dS = ph
     xbar, cr, sr = m._ref
@@ -126,56 +127,53 @@ def evaluate_on_path(
 def _evaluate_blend(
     m: MotionMap, ph: tuple, s: float, sd: float, sdd: float, X: Sequence[float]
 ) -> tuple[Vector, Vector, Vector]:
-    """:func:`evaluate_on_path` on a blend phase: each feature f(s) = f0 + d1 s + d2 G(s), with
-    G = s^3 - s^4 / 2, G' = 3 s^2 - 2 s^3, G'' = 6 s (1 - s)."""
-    _t0, _T, _deriv, c0, d1c, psi0, d1p, S0, d1S, d2c, (d2p, d2S) = ph
-    xbar, cr, sr = m._ref
-    G = s * s * s * (1.0 - 0.5 * s)
-    g1 = s * s * (3.0 - 2.0 * s)
-    g2 = 6.0 * s * (1.0 - s)
+    """:func:`evaluate_on_path` on a curved phase: each feature is the quartic
+    f(s) = c0 + c1 s + c2 s^2 + c3 s^3 + c4 s^4 (the packed power-basis coefficients)."""
+    c0, c1, c2, c3, c4 = ph[3]
+    n = m.dim
     sd2 = sd * sd
+    f = []
+    ft = []
+    ftt = []
+    for a0, a1, a2, a3, a4 in zip(c0, c1, c2, c3, c4, strict=True):
+        fs = a1 + s * (2.0 * a2 + s * (3.0 * a3 + s * 4.0 * a4))
+        f.append(a0 + s * (a1 + s * (a2 + s * (a3 + s * a4))))
+        ft.append(fs * sd)
+        ftt.append((2.0 * a2 + s * (6.0 * a3 + s * 12.0 * a4)) * sd2 + fs * sdd)
+    xbar, cr, sr = m._ref
     dx = X[0] - xbar[0]
     dy = X[1] - xbar[1]
     y0x = cr * dx + sr * dy
     y0y = -sr * dx + cr * dy
-    # per feature: value, and its first and second time derivatives
-    ps = d1p + g1 * d2p
-    psi = psi0 + s * d1p + G * d2p
-    wd = ps * sd
-    wdd = g2 * d2p * sd2 + ps * sdd
-    Ssx = d1S[0] + g1 * d2S[0]
-    Ssy = d1S[1] + g1 * d2S[1]
-    bx = (S0[0] + s * d1S[0] + G * d2S[0]) * y0x
-    by = (S0[1] + s * d1S[1] + G * d2S[1]) * y0y
-    ex = Ssx * sd * y0x  # (dS/dt) y0
-    ey = Ssy * sd * y0y
-    fx = (g2 * d2S[0] * sd2 + Ssx * sdd) * y0x  # (d2S/dt2) y0
-    fy = (g2 * d2S[1] * sd2 + Ssy * sdd) * y0y
+    psi, wd, wdd = f[n], ft[n], ftt[n]
+    bx = f[n + 1] * y0x
+    by = f[n + 2] * y0y
+    ex = ft[n + 1] * y0x  # (dS/dt) y0
+    ey = ft[n + 2] * y0y
+    gx = ftt[n + 1] * y0x  # (d2S/dt2) y0
+    gy = ftt[n + 2] * y0y
     cp = cos(psi)
     sp = sin(psi)
     rx = cp * bx - sp * by
     ry = sp * bx + cp * by
     qx = cp * ex - sp * ey
     qy = sp * ex + cp * ey
-    hx = cp * fx - sp * fy
-    hy = sp * fx + cp * fy
-    csx = d1c[0] + g1 * d2c[0]
-    csy = d1c[1] + g1 * d2c[1]
-    px = c0[0] + s * d1c[0] + G * d2c[0] + rx
-    py = c0[1] + s * d1c[1] + G * d2c[1] + ry
-    vx = csx * sd - wd * ry + qx
-    vy = csy * sd + wd * rx + qy
-    ax = g2 * d2c[0] * sd2 + csx * sdd - wdd * ry - wd * wd * rx - 2.0 * wd * qy + hx
-    ay = g2 * d2c[1] * sd2 + csy * sdd + wdd * rx - wd * wd * ry + 2.0 * wd * qx + hy
-    if m.dim == 2:
+    hx = cp * gx - sp * gy
+    hy = sp * gx + cp * gy
+    px = f[0] + rx
+    py = f[1] + ry
+    vx = ft[0] - wd * ry + qx
+    vy = ft[1] + wd * rx + qy
+    ax = ftt[0] - wdd * ry - wd * wd * rx - 2.0 * wd * qy + hx
+    ay = ftt[1] + wdd * rx - wd * wd * ry + 2.0 * wd * qx + hy
+    if n == 2:
         return (px, py), (vx, vy), (ax, ay)
     dz = X[2] - xbar[2]
-    Ssz = d1S[2] + g1 * d2S[2]
-    csz = d1c[2] + g1 * d2c[2]
-    pz = c0[2] + s * d1c[2] + G * d2c[2] + (S0[2] + s * d1S[2] + G * d2S[2]) * dz
-    vz = (csz + Ssz * dz) * sd
-    az = g2 * (d2c[2] + d2S[2] * dz) * sd2 + (csz + Ssz * dz) * sdd
-    return (px, py, pz), (vx, vy, vz), (ax, ay, az)
+    return (
+        (px, py, f[2] + f[n + 3] * dz),
+        (vx, vy, ft[2] + ft[n + 3] * dz),
+        (ax, ay, ftt[2] + ftt[n + 3] * dz),
+    )
 
 
 @dataclass(frozen=True)
@@ -321,7 +319,7 @@ def path_state(
     S0 = np.asarray(ph.start.scale, dtype=float)
     dS = np.asarray(ph.end.scale, dtype=float) - S0
 
-    if ph.via is not None:
+    if ph.control is not None:
         return _blend_state(m, k, t, s, sd, sdd)
     psi = psi0 + s * dpsi
     wd = sd * dpsi
@@ -338,21 +336,14 @@ def path_state(
 def _blend_state(
     m: MotionMap, k: int, t: np.ndarray, s: np.ndarray, sd: np.ndarray, sdd: np.ndarray
 ) -> AffineState:
-    """:func:`path_state` on a blend phase (each feature f0 + d1 s + d2 G(s))."""
-    ph = m.phases[k]
-    assert ph.via is not None
-    fa = np.array([*ph.start.center, ph.start.yaw_rad, *ph.start.scale])
-    fv = np.array([*ph.via.center, ph.via.yaw_rad, *ph.via.scale])
-    fb = np.array([*ph.end.center, ph.end.yaw_rad, *ph.end.scale])
-    d1 = 2.0 * (fv - fa)
-    d2 = 2.0 * (fa - 2.0 * fv + fb)
-    G = s * s * s * (1.0 - 0.5 * s)
-    g1 = s * s * (3.0 - 2.0 * s)
-    g2 = 6.0 * s * (1.0 - s)
-    f = fa + s[:, None] * d1 + G[:, None] * d2
-    fs = d1 + g1[:, None] * d2
+    """:func:`path_state` on a curved phase (each feature a quartic in s)."""
+    c0, c1, c2, c3, c4 = (np.asarray(c, dtype=float) for c in m._packed[k][3])
+    S_ = s[:, None]
+    f = c0 + S_ * (c1 + S_ * (c2 + S_ * (c3 + S_ * c4)))
+    fs = c1 + S_ * (2.0 * c2 + S_ * (3.0 * c3 + S_ * 4.0 * c4))
+    fss = 2.0 * c2 + S_ * (6.0 * c3 + S_ * 12.0 * c4)
     ft = fs * sd[:, None]
-    ftt = (g2 * sd * sd)[:, None] * d2 + fs * sdd[:, None]
+    ftt = fss * (sd * sd)[:, None] + fs * sdd[:, None]
     n = m.dim
     return _compose(
         m,

@@ -52,7 +52,8 @@ byte-identical to versions 1 to 3; a map of an earlier version reads as ``"hold"
 MAP_FORMAT_VERSION_BLEND = 5
 """The version of the layout a map that flies through its corners is written in: version 4's
 layout (every phase's ``brake_s2``, an optional ``start``, and ``end``) where a phase may also
-carry ``via`` (the corner pose of a blend, :attr:`Phase.via`) and a ``"hermite5"`` phase carries
+carry ``control`` (a curved phase's Bezier control poses, :attr:`Phase.control`) and a
+``"hermite5"`` phase carries
 ``rates`` (:attr:`Phase.rates`).  Only maps that use either are written in it, so every earlier
 map stays byte-identical to its own version."""
 
@@ -159,17 +160,17 @@ class Phase:
     the actuator limits for every such stop.  0: no brake certified, a stop finishes the phase
     (and, where the phase ends moving, flies on to the map's next rest).
     """
-    via: BoxPose | None = None
+    control: tuple[BoxPose, BoxPose, BoxPose] | None = None
     """None: the pose moves on the straight line from ``start`` to ``end`` (in centre, yaw and
-    scale).  A pose V: the phase is a blend, the C2 corner curve
+    scale).  Three poses (P1, P2, P3): the pose follows the quartic Bezier curve with control
+    poses P0 = start, P1, P2, P3, P4 = end, feature by feature,
 
-        pose(s) = A + 2 (V - A) s + 2 (A - 2 V + B) (s^3 - s^4 / 2),   A = start, B = end,
+        pose(s) = sum_j C(4, j) s^j (1 - s)^(4 - j) P_j,
 
-    tangent to A -> V at s = 0 and to V -> B at s = 1, with no curvature at either end (so a
-    straight phase along A -> V before it and one along V -> B after it join it with a continuous
-    velocity and acceleration).  Its weights on A, V and B are (1 - s)^3 (1 + s),
-    2 s (1 - s) (1 + s - s^2) and s^3 (2 - s), all >= 0: the curve stays in the triangle of the
-    three poses, so every scale stays between their smallest and largest (map version 5)."""
+    a convex combination of the five (so every scale stays between their smallest and largest,
+    and with every control scale > 0 the swarm never folds).  A blended route's corners are
+    such curves (:mod:`service.blending`): tangent to the legs at both ends, with no curvature
+    there (map version 5)."""
     rates: tuple[float, float, float, float] | None = None
     """For the ``"hermite5"`` profile only: (s'(0), s''(0), s'(1), s''(1)), the progress's
     derivatives in tau at both ends, dimensionless (:class:`firmware_sim.profiles.Hermite5`);
@@ -206,34 +207,37 @@ class Phase:
         return self.rates[0], self.rates[2]
 
     def pose(self, s: float) -> BoxPose:
-        """The box pose at progress s, 1, in [0, 1] (the straight line, or the blend's curve)."""
+        """The box pose at progress s, 1, in [0, 1] (the straight line, or the curve)."""
         a, b, n = _flat(self.start), _flat(self.end), len(self.start.center)
-        if self.via is None:
+        if self.control is None:
             f = [x + s * (y - x) for x, y in zip(a, b, strict=True)]
         else:
-            G = s * s * s * (1.0 - 0.5 * s)
             f = [
-                x + 2.0 * (v - x) * s + 2.0 * (x - 2.0 * v + y) * G
-                for x, v, y in zip(a, _flat(self.via), b, strict=True)
+                c0 + s * (c1 + s * (c2 + s * (c3 + s * c4)))
+                for c0, c1, c2, c3, c4 in zip(*_power(self), strict=True)
             ]
         return BoxPose(center=tuple(f[:n]), yaw_rad=f[n], scale=tuple(f[n + 1 :]))
 
     def pose_rate(self, at_end: bool) -> tuple[float, ...]:
         """The pose's rate of change at the phase's start (or end): (centre m/s..., yaw rad/s,
         scale 1/s...), flattened, length 2 dim + 1."""
-        a, b, v = self.start, self.end, self.via
-        if v is None:
-            d = [y - x for x, y in zip(_flat(a), _flat(b), strict=True)]
+        if self.control is None:
+            d = [y - x for x, y in zip(_flat(self.start), _flat(self.end), strict=True)]
         elif at_end:
-            d = [2.0 * (y - x) for x, y in zip(_flat(v), _flat(b), strict=True)]
+            d = [
+                4.0 * (y - x) for x, y in zip(_flat(self.control[2]), _flat(self.end), strict=True)
+            ]
         else:
-            d = [2.0 * (y - x) for x, y in zip(_flat(a), _flat(v), strict=True)]
+            d = [
+                4.0 * (y - x)
+                for x, y in zip(_flat(self.start), _flat(self.control[0]), strict=True)
+            ]
         rate = self.end_rates[1 if at_end else 0] / self.duration_s
         return tuple(rate * x for x in d)
 
     def to_dict(self, brakes: bool = False) -> dict[str, Any]:
         """Wire form of the phase; ``brakes``: include ``brake_s2`` (the version-2 layout).
-        ``via`` and ``rates`` are written when set (the version-5 layout)."""
+        ``control`` and ``rates`` are written when set (the version-5 layout)."""
         out: dict[str, Any] = {
             "t0_s": self.t0_s,
             "duration_s": self.duration_s,
@@ -241,8 +245,8 @@ class Phase:
             "from": self.start.to_dict(),
             "to": self.end.to_dict(),
         }
-        if self.via is not None:
-            out["via"] = self.via.to_dict()
+        if self.control is not None:
+            out["control"] = [p.to_dict() for p in self.control]
         if self.rates is not None:
             out["rates"] = list(self.rates)
         if brakes:
@@ -252,6 +256,21 @@ class Phase:
 
 def _flat(p: BoxPose) -> tuple[float, ...]:
     return (*p.center, p.yaw_rad, *p.scale)
+
+
+def _power(ph: Phase) -> tuple[tuple[float, ...], ...]:
+    """A curved phase's power-basis coefficients c0..c4 per flattened feature (each a tuple of
+    length 2 dim + 1): pose(s) = c0 + c1 s + c2 s^2 + c3 s^3 + c4 s^4."""
+    assert ph.control is not None
+    P = [_flat(ph.start), *(_flat(q) for q in ph.control), _flat(ph.end)]
+    cols = list(zip(*P, strict=True))
+    return (
+        tuple(p0 for p0, _, _, _, _ in cols),
+        tuple(4.0 * (p1 - p0) for p0, p1, _, _, _ in cols),
+        tuple(6.0 * (p2 - 2.0 * p1 + p0) for p0, p1, p2, _, _ in cols),
+        tuple(4.0 * (p3 - 3.0 * p2 + 3.0 * p1 - p0) for p0, p1, p2, p3, _ in cols),
+        tuple(p4 - 4.0 * p3 + 6.0 * p2 - 4.0 * p1 + p0 for p0, p1, p2, p3, p4 in cols),
+    )
 
 
 @dataclass(frozen=True)
@@ -311,10 +330,15 @@ class MotionMap:
                 )
             ph.start.validate(self.dim, f"{what}.from")
             ph.end.validate(self.dim, f"{what}.to")
-            if ph.via is not None:
-                if not isinstance(ph.via, BoxPose):
-                    raise MapFormatError(f"{what}.via must be a BoxPose or None")
-                ph.via.validate(self.dim, f"{what}.via")
+            if ph.control is not None:
+                if (
+                    not isinstance(ph.control, tuple)
+                    or len(ph.control) != 3
+                    or not all(isinstance(q, BoxPose) for q in ph.control)
+                ):
+                    raise MapFormatError(f"{what}.control must be 3 box poses or None")
+                for j, q in enumerate(ph.control):
+                    q.validate(self.dim, f"{what}.control[{j}]")
             if k > 0 and ph.start != self.phases[k - 1].end:
                 raise MapFormatError(f"{what}.from must equal phases[{k - 1}].to")
             if k > 0:
@@ -405,8 +429,8 @@ class MotionMap:
 
     @property
     def blended(self) -> bool:
-        """Whether a phase has a ``via`` or ``rates`` (the map is then written as version 5)."""
-        return any(ph.via is not None or ph.rates is not None for ph in self.phases)
+        """Whether a phase has ``control`` or ``rates`` (the map is then written as version 5)."""
+        return any(ph.control is not None or ph.rates is not None for ph in self.phases)
 
     def rest_after(self, k: int) -> int:
         """The index of the first phase, k or later, that ends at rest (s'(1) = 0), 1."""
@@ -501,11 +525,11 @@ class MotionMap:
                 keys.add("brake_s2")
             optional: set[str] = set()
             if version == MAP_FORMAT_VERSION_BLEND and isinstance(raw, dict):
-                optional = {"via", "rates"} & set(raw)
+                optional = {"control", "rates"} & set(raw)
             if not isinstance(raw, dict) or set(raw) != keys | optional:
                 raise MapFormatError(
                     f"{what}: expected an object with keys {sorted(keys)} (map version {version}"
-                    + (", and optionally via and rates)" if version == 5 else ")")
+                    + (", and optionally control and rates)" if version == 5 else ")")
                 )
             rates = None
             if "rates" in raw:
@@ -531,7 +555,7 @@ class MotionMap:
                     start=BoxPose.from_dict(raw["from"], dim, f"{what}.from"),
                     end=BoxPose.from_dict(raw["to"], dim, f"{what}.to"),
                     brake_s2=float(raw.get("brake_s2", 0.0)),
-                    via=BoxPose.from_dict(raw["via"], dim, f"{what}.via") if "via" in raw else None,
+                    control=_controls(raw, dim, what),
                     rates=rates,  # type: ignore[arg-type]
                 )
             )
@@ -549,6 +573,17 @@ class MotionMap:
             start=start,
             end=end,
         )
+
+
+def _controls(raw: dict[str, Any], dim: int, what: str) -> tuple[BoxPose, BoxPose, BoxPose] | None:
+    """A phase's ``control`` poses from its wire form, or None."""
+    if "control" not in raw:
+        return None
+    c = raw["control"]
+    if not isinstance(c, list) or len(c) != 3:
+        raise MapFormatError(f"{what}.control: expected a list of 3 box poses")
+    p1, p2, p3 = (BoxPose.from_dict(q, dim, f"{what}.control[{j}]") for j, q in enumerate(c))
+    return (p1, p2, p3)
 
 
 def _check_timing(ph: Phase, what: str) -> None:
@@ -594,27 +629,10 @@ def _check_join(before: Phase, after: Phase, k: int) -> None:
 def _pack(ph: Phase) -> tuple[Any, ...]:
     """Per-phase constants for the scalar evaluator: plain floats, no lookups per call.
 
-    A straight phase packs 9 values; a blend 11 (its two curve coefficients appended)."""
+    A straight phase packs 9 values; a curved one 4 (its power-basis coefficients last)."""
     a, b = ph.start, ph.end
-    if ph.via is not None:
-        v = ph.via
-        fa, fv, fb = _flat(a), _flat(v), _flat(b)
-        d1 = tuple(2.0 * (y - x) for x, y in zip(fa, fv, strict=True))
-        d2 = tuple(2.0 * (x - 2.0 * y + z) for x, y, z in zip(fa, fv, fb, strict=True))
-        n = len(a.center)
-        return (
-            ph.t0_s,
-            ph.duration_s,
-            ph.timing.derivatives,
-            a.center,
-            d1[:n],
-            a.yaw_rad,
-            d1[n],
-            a.scale,
-            d1[n + 1 :],
-            d2[:n],
-            (d2[n], d2[n + 1 :]),
-        )
+    if ph.control is not None:
+        return (ph.t0_s, ph.duration_s, ph.timing.derivatives, _power(ph))
     return (
         ph.t0_s,
         ph.duration_s,

@@ -115,29 +115,47 @@ _BOUND_PIECES = 16
 """Sub-intervals of [0, 1] over which :class:`Hermite5` bounds its derivatives (Bernstein)."""
 
 
+def _bernstein_matrix(n: int, pieces: int) -> np.ndarray:
+    """The linear map from a degree-n polynomial's power coefficients to the Bernstein
+    coefficients of its restrictions to ``pieces`` equal sub-intervals of [0, 1], stacked:
+    shape (pieces (n + 1), n + 1).  On [a, a + h] the local power coefficients are
+    q_k = sum_j C(j, k) a^(j - k) h^k c_j, and b_i = sum_(k <= i) C(i, k) / C(n, k) q_k."""
+    key = (n, pieces)
+    if key not in _BERNSTEIN:
+        h = 1.0 / pieces
+        to_bern = np.array(
+            [
+                [math.comb(i, k) / math.comb(n, k) if k <= i else 0.0 for k in range(n + 1)]
+                for i in range(n + 1)
+            ]
+        )
+        blocks = []
+        for p in range(pieces):
+            a = p * h
+            taylor = np.array(
+                [
+                    [math.comb(j, k) * a ** (j - k) * h**k if j >= k else 0.0 for j in range(n + 1)]
+                    for k in range(n + 1)
+                ]
+            )
+            blocks.append(to_bern @ taylor)
+        _BERNSTEIN[key] = np.vstack(blocks)
+    return _BERNSTEIN[key]
+
+
+_BERNSTEIN: dict[tuple[int, int], np.ndarray] = {}
+
+
 def _bernstein_extremes(coef: np.ndarray, pieces: int) -> tuple[float, float]:
-    """Rigorous (min, max) of a polynomial over [0, 1].
+    """Rigorous (min, max) of a polynomial over [0, 1], up to rounding.
 
     coef: power-basis coefficients, lowest first, shape (n + 1,).  Each of ``pieces`` equal
-    sub-intervals is re-expanded in the Bernstein basis; a polynomial lies within the hull of its
-    Bernstein coefficients, so the smallest and largest of them bound it (the subdivision makes
-    the bounds tight to O(1 / pieces^2)).
+    sub-intervals is re-expanded in the Bernstein basis (:func:`_bernstein_matrix`); a
+    polynomial lies within the hull of its Bernstein coefficients, so the smallest and largest
+    of them bound it (the subdivision makes the bounds tight to O(1 / pieces^2)).
     """
-    n = len(coef) - 1
-    lo, hi = math.inf, -math.inf
-    binom = [[math.comb(j, k) / math.comb(n, k) for k in range(n + 1)] for j in range(n + 1)]
-    poly = np.polynomial.Polynomial(coef)
-    h = 1.0 / pieces
-    for i in range(pieces):
-        # Taylor coefficients at the piece's start, scaled to its length: q_k = p^(k) h^k / k!
-        q = [
-            float(poly.deriv(k)(i * h)) * h**k / math.factorial(k) if k else float(poly(i * h))
-            for k in range(n + 1)
-        ]
-        for j in range(n + 1):
-            b = sum(binom[j][k] * q[k] for k in range(j + 1))
-            lo, hi = min(lo, b), max(hi, b)
-    return lo, hi
+    b = _bernstein_matrix(len(coef) - 1, pieces) @ np.asarray(coef, dtype=float)
+    return float(b.min()), float(b.max())
 
 
 class Hermite5(TimingProfile):

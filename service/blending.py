@@ -3,9 +3,12 @@
 Pure: no I/O, no clocks.  Given the route's poses W_0 .. W_K (the straight legs W_k -> W_k+1 of
 a stop-and-go plan), the path is parametrised by sigma in [0, K], one unit per leg, and:
 
-1. **Path.**  Each interior corner W_k is replaced by a blend of half-width w_k (in legs): the
-   C2 corner curve of :attr:`firmware_sim.motion_map.Phase.via` from W_k - w_k (W_k - W_k-1) to
-   W_k + w_k (W_k+1 - W_k) with V = W_k.  The path's derivative in sigma is continuous (it turns
+1. **Path.**  Each interior corner W_k is replaced by a blend of half-width w_k (in legs): from
+   A = W_k - w_k (W_k - W_k-1) to B = W_k + w_k (W_k+1 - W_k), the quartic Bezier curve with
+   control poses A, (A + V) / 2, V, (V + B) / 2, B, V = W_k (:attr:`Phase.control`), that is
+   pose(u) = A + 2 (V - A) u + 2 (A - 2 V + B) (u^3 - u^4 / 2), written as
+   :data:`BLEND_PIECES` phases (de Casteljau, so that the timing has knots inside it).  The
+   path's derivative in sigma is continuous (it turns
    from one leg's direction to the next), and so is its second (zero at every blend's ends).
    Widths start at :data:`MAX_WIDTH` and are halved where the blend's swept box is not proven
    clear of the obstacles and the domain (the certificate's own clearance proof), down to
@@ -31,7 +34,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -39,6 +42,7 @@ import numpy as np
 from firmware_sim.evaluator import path_state
 from firmware_sim.motion_map import BoxPose, MapFormatError, MotionMap, Phase
 from firmware_sim.profiles import HERMITE5
+from service.path_bounds import split_bezier
 from service.scenario import GRAVITY_MPS2, Scenario
 
 MAX_WIDTH = 0.5
@@ -47,14 +51,22 @@ MIN_WIDTH = 0.02
 """Narrower blends are not tried: the corner is flown sharp (the swarm stops there)."""
 GRID_PER_LEG = 200
 """Grid points per unit of sigma for the time-optimal parametrisation."""
-LEG_PIECES = 6
+BLEND_PIECES = 2
+"""Phases one blend is written as (so that its timing has knots inside it)."""
+LEG_PIECES = 3
 """Most phases one straight leg is written as (its timing's knots)."""
 ACCEL_MARGIN = 0.985
 """The parametrisation aims at this fraction of the acceleration limit (the fit's slack)."""
-MIN_CUT = 0.05
+RAMP_CUT = 0.05
+"""The length of the first piece after (and the last before) a rest, legs."""
+MIN_CUT = 0.04
+SWITCH_CUT = 0.03
+"""Half the length of the two pieces around a switch of the profile, legs."""
 """The shortest piece a straight part is cut into, legs."""
-ACCEL_WINDOW = 0.03
-"""Half-width of the window over which a knot's sigma'' is taken from the profile, legs."""
+SMOOTHING_S = 0.1
+"""The smoothing pass's window, s: the profile's sigma'' is averaged over it, so the
+acceleration is continuous and its rate of change (the jerk) at most 2 max|a| / SMOOTHING_S;
+each rest-to-rest segment takes this much longer."""
 FIT_SAMPLES = 48
 FIT_ROUNDS = 4
 """Rounds of lowering the limit where the written phases overshoot it."""
@@ -76,7 +88,8 @@ class Piece:
     sigma1: float
     start: BoxPose
     end: BoxPose
-    via: BoxPose | None
+    control: tuple[BoxPose, BoxPose, BoxPose] | None
+    """The inner Bezier control poses of a curved piece, or None for a straight one."""
 
 
 def _lerp(a: BoxPose, b: BoxPose, u: float) -> BoxPose:
@@ -99,15 +112,28 @@ def path_pieces(
     for k in range(K):
         a, b = poses[k], poses[k + 1]
         if w[k] > 0.0:
-            pieces.append(
-                Piece(
-                    k - w[k],
-                    k + w[k],
-                    _lerp(poses[k - 1], a, 1.0 - w[k]),
-                    _lerp(a, b, w[k]),
-                    a,
+            A, B = _lerp(poses[k - 1], a, 1.0 - w[k]), _lerp(a, b, w[k])
+            rest = np.array([_flat(p) for p in (A, _mid(A, a), a, _mid(a, B), B)])
+            lo_b, span = k - w[k], 2.0 * w[k]
+            us = {j / BLEND_PIECES for j in range(1, BLEND_PIECES)}
+            if splits is not None:
+                us |= {(x - lo_b) / span for x in splits if lo_b + 1e-6 < x < lo_b + span - 1e-6}
+            bounds = [0.0]
+            for u in sorted(us):
+                if u - bounds[-1] > 1e-6 and 1.0 - u > 1e-6:  # no sliver of a piece
+                    bounds.append(u)
+            bounds.append(1.0)
+            for u0, u1 in itertools.pairwise(bounds):
+                if u1 < 1.0:  # the part on [u0, u1] of what is left, [u0, 1]
+                    left, rest = split_bezier(rest, (u1 - u0) / (1.0 - u0))
+                else:
+                    left = rest
+                sub = [_pose(r, len(a.center)) for r in left]
+                pieces.append(
+                    Piece(
+                        lo_b + span * u0, lo_b + span * u1, sub[0], sub[4], (sub[1], sub[2], sub[3])
+                    )
                 )
-            )
         lo, hi = k + w[k], k + 1 - w[k + 1]
         if hi - lo > 1e-12:
             inner = [] if splits is None else [x for x in splits if lo + 1e-6 < x < hi - 1e-6]
@@ -125,8 +151,23 @@ def path_pieces(
     # contiguity: every piece starts exactly where the previous ended
     for i in range(1, len(pieces)):
         prev = pieces[i - 1]
-        pieces[i] = Piece(prev.sigma1, pieces[i].sigma1, prev.end, pieces[i].end, pieces[i].via)
+        cur = pieces[i]
+        pieces[i] = Piece(prev.sigma1, cur.sigma1, prev.end, cur.end, cur.control)
+    pieces[-1] = replace(pieces[-1], sigma1=float(K), end=poses[-1])
     return pieces
+
+
+def _flat(p: BoxPose) -> list[float]:
+    return [*p.center, p.yaw_rad, *p.scale]
+
+
+def _pose(row: np.ndarray, n: int) -> BoxPose:
+    f = [float(x) for x in row]
+    return BoxPose(tuple(f[:n]), f[n], tuple(f[n + 1 :]))
+
+
+def _mid(a: BoxPose, b: BoxPose) -> BoxPose:
+    return _lerp(a, b, 0.5)
 
 
 def geometry_map(scenario: Scenario, pieces: list[Piece]) -> MotionMap:
@@ -135,7 +176,7 @@ def geometry_map(scenario: Scenario, pieces: list[Piece]) -> MotionMap:
     ref = scenario.reference_pose
     phases = []
     for i, pc in enumerate(pieces):
-        phases.append(Phase(float(i), 1.0, "min_jerk", pc.start, pc.end, via=pc.via))
+        phases.append(Phase(float(i), 1.0, "min_jerk", pc.start, pc.end, control=pc.control))
     start = None if pieces[0].start == ref else pieces[0].start
     return MotionMap(
         scenario.dim,
@@ -244,15 +285,34 @@ def parametrise(
         cap = np.minimum(cap, v_cap)
     cap = np.where(rests, 0.0, cap)
     ds = np.diff(sigma)
+    jj = np.einsum("gpd,gpd->gp", J, J)
+    jh = np.einsum("gpd,gpd->gp", J, H)
+    hh = np.einsum("gpd,gpd->gp", H, H)
+    a2 = np.broadcast_to(np.asarray(a, dtype=float), (G,)) ** 2
+
+    def bounds(j: int, x: float) -> tuple[float, float]:
+        # the admissible sigma'' at grid point j for sigma'^2 = x (see _accel_interval)
+        b = jh[j] * x
+        disc = b * b - jj[j] * (hh[j] * x * x - a2[j])
+        if (disc < 0.0).any():
+            return math.inf, -math.inf
+        root = np.sqrt(disc)
+        moving = jj[j] > 0.0
+        if not moving.any():
+            return -math.inf, math.inf
+        lo = ((-b - root)[moving] / jj[j][moving]).max()
+        hi = ((-b + root)[moving] / jj[j][moving]).min()
+        return float(lo), float(hi)
+
     fwd = np.zeros(G)
     for j in range(G - 1):
-        _, hi = _accel_interval(J[j : j + 1], H[j : j + 1], fwd[j : j + 1], a[j : j + 1])
-        u = max(float(hi[0]), 0.0) if np.isfinite(hi[0]) else 0.0
+        _, hi = bounds(j, fwd[j])
+        u = max(hi, 0.0) if math.isfinite(hi) else 0.0
         fwd[j + 1] = min(cap[j + 1], fwd[j] + 2.0 * ds[j] * u)
     bwd = np.zeros(G)
     for j in range(G - 1, 0, -1):
-        lo, _ = _accel_interval(J[j : j + 1], H[j : j + 1], bwd[j : j + 1], a[j : j + 1])
-        u = min(float(lo[0]), 0.0) if np.isfinite(lo[0]) else 0.0
+        lo, _ = bounds(j, bwd[j])
+        u = min(lo, 0.0) if math.isfinite(lo) else 0.0
         bwd[j - 1] = min(cap[j - 1], bwd[j] - 2.0 * ds[j - 1] * u)
     x = np.maximum(np.minimum(fwd, bwd), 0.0)
     # where the profile changes arc: accelerating (forward) to braking (backward), or onto and
@@ -283,8 +343,7 @@ def blended_map(
         if max(ratios) <= FIT_TARGET:
             break
         # the sigma range of each phase is where its overshoot is corrected
-        sig = _phase_sigmas(m, poses, widths)
-        for (lo, hi), r in zip(sig, ratios, strict=True):
+        for (lo, hi), r in zip(_phase_sigmas(m, poses, widths), ratios, strict=True):
             if r > FIT_TARGET:
                 local[(grid >= lo - 1e-9) & (grid <= hi + 1e-9)] /= r / FIT_TARGET
         m = _parametrised_map(scenario, poses, widths, end, grid, local)
@@ -328,6 +387,13 @@ def _parametrised_map(
     # nearly one arc of the profile, which a quintic follows closely; cuts nearer than
     # MIN_CUT legs to a kept one are dropped (a sliver of a phase would need a large jerk)
     regular = np.linspace(0.0, float(K), LEG_PIECES * K + 1)
+    # short pieces next to every rest: the acceleration starts (and ends) at 0 there, and a
+    # short ramp costs less time than a long one
+    ramps = [x for r in (0.0, float(K), *sharp) for x in (r - RAMP_CUT, r + RAMP_CUT)]
+    # likewise around every switch of the profile: the acceleration turns from one arc's to
+    # the next's within the two short pieces there, and only they are slowed for it
+    ramps += [x for c in switches for x in (c - SWITCH_CUT, c + SWITCH_CUT)]
+    regular = np.concatenate([[x for x in ramps if 0.0 < x < K], regular])
     kept: list[float] = list(knots)
     for c in sorted(np.concatenate([switches, regular])):
         if min(abs(c - k) for k in kept) >= MIN_CUT:
@@ -346,29 +412,101 @@ def _parametrised_map(
     t = np.concatenate([[0.0], np.cumsum(dt)])
     if not np.all(np.isfinite(t)):
         raise BlendError("the time-optimal parametrisation did not converge (a degenerate route)")
-    # sigma'' at a knot: the profile's slope of sigma'^2 / 2 over a window of ACCEL_WINDOW legs
-    # on either side, the same for both phases that meet there, so the acceleration is
-    # continuous (the vehicles follow it); 0 at every rest (the hold before and after)
-    lo = np.interp(sigma - ACCEL_WINDOW, sigma, x)
-    hi = np.interp(sigma + ACCEL_WINDOW, sigma, x)
-    span = np.minimum(sigma + ACCEL_WINDOW, float(K)) - np.maximum(sigma - ACCEL_WINDOW, 0.0)
-    u_knot = np.where(rests, 0.0, (hi - lo) / (2.0 * span))
-    at = {float(s): i for i, s in enumerate(sigma)}
+    # the profile smoothed in time (module doc): each rest-to-rest segment separately, so that
+    # the swarm still stops at every sharp corner
+    rest_idx = np.flatnonzero(rests)
+    knots_t: dict[float, tuple[float, float, float]] = {}
+    t_offset = 0.0
+    for i0, i1 in itertools.pairwise(rest_idx):
+        seg = slice(i0, i1 + 1)
+        profile = _Profile(sigma[seg], rate[seg], t[seg] - t[i0])
+        inside = [pc.sigma0 for pc in pieces if sigma[i0] <= pc.sigma0 <= sigma[i1]]
+        for sb, (tb, vb, ab) in zip(inside, profile.knots(inside, SMOOTHING_S), strict=True):
+            knots_t[float(sb)] = (t_offset + tb, vb, ab)
+        t_offset += profile.duration_s + SMOOTHING_S
+        knots_t[float(sigma[i1])] = (t_offset, 0.0, 0.0)
     phases = []
     for pc in pieces:
-        i0, i1 = at[float(pc.sigma0)], at[float(pc.sigma1)]
+        t0, v0, a0 = knots_t[float(pc.sigma0)]
+        t1, v1, a1 = knots_t[float(pc.sigma1)]
         L = pc.sigma1 - pc.sigma0
-        T = float(t[i1] - t[i0])
-        rates = (
-            rate[i0] * T / L,
-            u_knot[i0] * T * T / L,
-            rate[i1] * T / L,
-            u_knot[i1] * T * T / L,
-        )
+        T = t1 - t0
+        rates = (v0 * T / L, a0 * T * T / L, v1 * T / L, a1 * T * T / L)
         phases.append((pc, T, tuple(float(r) for r in rates)))
     m = _write(scenario, phases, end)
     object.__setattr__(m, "_pieces", tuple(pieces))  # the sigma range of each phase
     return m
+
+
+class _Profile:
+    """The time-optimal profile of one rest-to-rest segment as a function of time, and its
+    average over a sliding window (the smoothing pass).
+
+    sigma, rate: the grid and sigma' there, shape (G,), rate 0 at both ends; t: the time at each
+    grid point, s, from 0.  Between grid points sigma'' is constant (the integration's own
+    steps), so sigma(t) is exact and piecewise quadratic.
+    """
+
+    def __init__(self, sigma: np.ndarray, rate: np.ndarray, t: np.ndarray) -> None:
+        self.sigma, self.rate, self.t = sigma, rate, t
+        dt = np.diff(t)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            self.acc = np.where(dt > 0, np.diff(rate) / dt, 0.0)
+        self.duration_s = float(t[-1])
+
+    def _at(self, tq: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sigma, sigma') at times tq, s (held at the ends outside [0, duration])."""
+        tc = np.clip(tq, 0.0, self.duration_s)
+        j = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, len(self.t) - 2)
+        tau = tc - self.t[j]
+        s = self.sigma[j] + self.rate[j] * tau + 0.5 * self.acc[j] * tau * tau
+        v = self.rate[j] + self.acc[j] * tau
+        return s, np.where((tq < 0.0) | (tq > self.duration_s), 0.0, v)
+
+    def _integral(self, tq: np.ndarray) -> np.ndarray:
+        """The integral of sigma from 0 to tq, s (sigma held at its ends outside)."""
+        tc = np.clip(tq, 0.0, self.duration_s)
+        dt = np.diff(self.t)
+        seg = self.sigma[:-1] * dt + self.rate[:-1] * dt**2 / 2.0 + self.acc * dt**3 / 6.0
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        j = np.clip(np.searchsorted(self.t, tc, side="right") - 1, 0, len(self.t) - 2)
+        tau = tc - self.t[j]
+        inner = (
+            cum[j] + self.sigma[j] * tau + self.rate[j] * tau**2 / 2.0 + self.acc[j] * tau**3 / 6.0
+        )
+        return inner + np.maximum(tq - self.duration_s, 0.0) * self.sigma[-1]
+
+    def smoothed(self, tq: np.ndarray, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(sigma, sigma', sigma'') of the profile averaged over a window of h s, at times tq
+        in [0, duration + h] (the smoothed profile starts h / 2 earlier: shifted to 0)."""
+        c = tq - 0.5 * h
+        lo, hi = c - 0.5 * h, c + 0.5 * h
+        s = (self._integral(hi) - self._integral(lo)) / h
+        s_hi, v_hi = self._at(hi)
+        s_lo, v_lo = self._at(lo)
+        return s, (s_hi - s_lo) / h, (v_hi - v_lo) / h
+
+    def knots(self, sigmas: list[float], h: float) -> list[tuple[float, float, float]]:
+        """(time s, sigma' 1/s, sigma'' 1/s^2) of the smoothed profile where it passes each of
+        sigmas (its first point: time 0, at rest)."""
+        T = self.duration_s + h
+        grid = np.linspace(0.0, T, max(200, int(T / 0.001)))
+        s, _, _ = self.smoothed(grid, h)
+        s = np.maximum.accumulate(s)  # monotone up to rounding
+        out = []
+        for sb in sigmas:
+            if sb <= self.sigma[0]:
+                out.append((0.0, 0.0, 0.0))
+                continue
+            tb = float(np.interp(sb, s, grid))
+            for _ in range(3):  # Newton on sigma_h(t) = sb
+                sv, vv, _a = self.smoothed(np.array([tb]), h)
+                if vv[0] <= 0.0:
+                    break
+                tb -= float(sv[0] - sb) / float(vv[0])
+            _, vv, aa = self.smoothed(np.array([tb]), h)
+            out.append((tb, float(vv[0]), float(aa[0])))
+        return out
 
 
 def _speed_cap(scenario: Scenario, J: np.ndarray) -> np.ndarray | None:
@@ -405,7 +543,9 @@ def _write(
             v1 = 0.0
         if not T > 0.0:
             raise BlendError(f"piece {i} of the blended path has no duration")
-        out.append(Phase(t0, T, HERMITE5, pc.start, pc.end, via=pc.via, rates=(v0, a0, v1, a1)))
+        out.append(
+            Phase(t0, T, HERMITE5, pc.start, pc.end, control=pc.control, rates=(v0, a0, v1, a1))
+        )
         t0 += T
     start = None if out[0].start == ref else out[0].start
     try:
@@ -447,7 +587,9 @@ def stretched(m: MotionMap, factor: float) -> MotionMap:
     for ph in m.phases:
         T = ph.duration_s * factor
         phases.append(
-            Phase(t0, T, ph.profile, ph.start, ph.end, ph.brake_s2, via=ph.via, rates=ph.rates)
+            Phase(
+                t0, T, ph.profile, ph.start, ph.end, ph.brake_s2, control=ph.control, rates=ph.rates
+            )
         )
         t0 += T
     out = MotionMap(
@@ -458,10 +600,12 @@ def stretched(m: MotionMap, factor: float) -> MotionMap:
     return out
 
 
-INITIAL_WIDTH = 0.3
-"""The blend half-width every corner starts from, in legs."""
-WIDTH_ROUNDS = 5
-"""Rounds of halving the widths of corners whose blend is not proven clear."""
+INITIAL_WIDTH = 0.5
+"""The blend half-width every corner starts from, in legs (the widest: half of each leg)."""
+NARROWING = 0.6
+"""What a corner's width is multiplied by while its blend is not proven clear."""
+WIDTH_ROUNDS = 8
+"""Rounds of narrowing the corners whose blend is not proven clear (0.5 to 0.008 legs)."""
 
 
 @dataclass(frozen=True)
@@ -475,46 +619,91 @@ class BlendResult:
     corner_of_phase: tuple[int | None, ...]
     """Per phase, the corner (index of the route pose) it blends, or None for a straight one."""
     leg_of_phase: tuple[int, ...]
-    """Per phase, the route leg it belongs to (a blend: the leg it enters)."""
+    """Per phase, the route leg it belongs to (a blend: the leg it leaves)."""
+
+
+def clear_widths(
+    scenario: Scenario,
+    poses: list[BoxPose],
+    clearance: Callable[[MotionMap, float, float], bool],
+) -> list[float]:
+    """The widest corner half-widths (legs) whose blends are proven clear, corner by corner.
+
+    clearance: (geometry map, t_from s, t_to s) -> whether the map's box is proven clear of the
+    obstacles and the domain over that part (the certificate's own proof).  The path's
+    geometry does not depend on its timing, so this is decided before any timing is computed:
+    each corner starts at :data:`INITIAL_WIDTH` and is narrowed by :data:`NARROWING` until its
+    blend is clear, or made sharp (0) below :data:`MIN_WIDTH`."""
+    K = len(poses) - 1
+    widths = [INITIAL_WIDTH] * (K - 1)
+    pending = set(range(1, K))
+    for _ in range(WIDTH_ROUNDS + 1):
+        if not pending:
+            break
+        pieces = path_pieces(poses, widths)
+        gm = geometry_map(scenario, pieces)
+        for c in sorted(pending):
+            idx = [
+                i
+                for i, pc in enumerate(pieces)
+                if pc.control is not None and round(0.5 * (pc.sigma0 + pc.sigma1)) == c
+            ]
+            if not idx or clearance(gm, float(min(idx)), float(max(idx) + 1)):
+                pending.discard(c)
+                continue
+            w = widths[c - 1] * NARROWING
+            widths[c - 1] = w if w >= MIN_WIDTH else 0.0
+            if widths[c - 1] == 0.0:
+                pending.discard(c)
+    for c in pending:  # still not clear after every round: fly the corner sharp
+        widths[c - 1] = 0.0
+    return widths
 
 
 def blend_route(
     scenario: Scenario,
     poses: list[BoxPose],
     certify: Callable[[MotionMap], Any],
+    clearance: Callable[[MotionMap, float, float], bool],
     *,
     end: str = "hold",
 ) -> BlendResult:
-    """Blend the route through poses, narrowing each corner whose blend the certificate does not
-    prove clear (obstacle, domain) until it is, or until it is sharp.
+    """Blend the route through poses: the widest corners proven clear (:func:`clear_widths`),
+    the time-optimal timing, certified.
 
-    certify: map -> certificate (``ok``, ``violations`` with ``constraint`` and ``phase``).
-    Returns the first certified map, or the last one tried (its certificate says why not).
-    Raises :class:`BlendError` for a route of one leg (nothing to blend)."""
+    certify: map -> certificate (``ok``, ``violations`` with ``constraint`` and ``phase``);
+    clearance: as for :func:`clear_widths`.  Returns the certified map, or the one tried (its
+    certificate says why not).  Raises :class:`BlendError` for a route of one leg (nothing to
+    blend)."""
     K = len(poses) - 1
     if K < 2:
         raise BlendError("a route of one leg has no corner to blend")
-    widths = [INITIAL_WIDTH] * (K - 1)
-    for _ in range(WIDTH_ROUNDS + 1):
-        m = blended_map(scenario, poses, widths, end=end)
-        pieces = m._pieces  # type: ignore[attr-defined]
-        corners = tuple(
-            round(pc.sigma0 + (pc.sigma1 - pc.sigma0) / 2) if pc.via is not None else None
-            for pc in pieces
-        )
-        legs = tuple(min(K - 1, math.floor(pc.sigma0 + 1e-9)) for pc in pieces)
-        cert = certify(m)
-        if cert.ok:
-            break
-        narrow = {
-            corners[v.phase]
-            for v in cert.violations
-            if v.constraint in ("obstacle", "domain") and v.phase is not None
-        } - {None}
-        if not narrow or any(v.constraint not in ("obstacle", "domain") for v in cert.violations):
-            break
-        for c in narrow:
-            assert c is not None
-            w = widths[c - 1] / 2.0
-            widths[c - 1] = w if w >= MIN_WIDTH else 0.0
-    return BlendResult(m, cert, tuple(widths), corners, legs)
+    widths = clear_widths(scenario, poses, clearance)
+    m = blended_map(scenario, poses, widths, end=end)
+    pieces = m._pieces  # type: ignore[attr-defined]
+    corners = tuple(
+        round(0.5 * (pc.sigma0 + pc.sigma1)) if pc.control is not None else None for pc in pieces
+    )
+    legs = tuple(min(K - 1, math.floor(pc.sigma0 + 1e-9)) for pc in pieces)
+    return BlendResult(m, certify(m), tuple(widths), corners, legs)
+
+
+def optimal_time_s(
+    scenario: Scenario,
+    poses: list[BoxPose],
+    clearance: Callable[[MotionMap, float, float], bool],
+) -> float:
+    """The time of the route through poses flown blended, s: the widest clear corners
+    (:func:`clear_widths`) and one round of the parametrisation (no fit correction, no
+    certificate), a fast score for comparing candidate routes.  inf for a route of one leg."""
+    K = len(poses) - 1
+    if K < 2:
+        return math.inf
+    widths = clear_widths(scenario, poses, clearance)
+    n = max(2, int(GRID_PER_LEG * K))
+    grid = np.linspace(0.0, float(K), n + 1)
+    try:
+        m = _parametrised_map(scenario, poses, widths, scenario.end, grid, np.ones(n + 1))
+    except BlendError:
+        return math.inf
+    return m.duration_s

@@ -709,13 +709,14 @@ def _prove_analytic(
         return _Analytic(nan, float(grid[k]), nan, sep, None, sep, None)
     sv = np.linalg.svd(Qs, compute_uv=False)  # (K, dim), descending
     dets = np.prod(sv, axis=1) * np.sign(np.linalg.det(Qs))
-    # a blend's scales are convex combinations of its three poses' (Phase.via), and Q's
-    # singular values are its scales: per axis, the smallest and largest of the three bound
-    # every flown one.  Each blend adds a virtual row (at its middle) with those bounds.
-    blends = [(ph, ph.via) for ph in m.phases if ph.via is not None]
+    # a curved phase's scales are convex combinations of its control poses' (Phase.control),
+    # and Q's singular values are its scales: per axis, the smallest and largest of them bound
+    # every flown one.  Each such phase adds a virtual row (at its middle) with those bounds.
+    blends = [(ph, ph.control) for ph in m.phases if ph.control is not None]
     if blends:
-        lows = [np.min([ph.start.scale, v.scale, ph.end.scale], axis=0) for ph, v in blends]
-        highs = [np.max([ph.start.scale, v.scale, ph.end.scale], axis=0) for ph, v in blends]
+        scales = [[ph.start.scale, *(q.scale for q in c), ph.end.scale] for ph, c in blends]
+        lows = [np.min(sc, axis=0) for sc in scales]
+        highs = [np.max(sc, axis=0) for sc in scales]
         mids = np.array([ph.t0_s + 0.5 * ph.duration_s for ph, _ in blends])
         lo_sv = -np.sort(-np.array(lows), axis=1)
         hi_sv = -np.sort(-np.array(highs), axis=1)
@@ -1065,7 +1066,7 @@ def _prove_kinematics(
     # the vertical part is linear in s (the yaw is about z): x_z = c_z(s) + S_z(s) y_z, so
     # |a_z| <= max|s''| (|dc_z| + |dS_z y_z|), far tighter for level flight
     acc_z = acc
-    if m.dim == 3 and ph.via is None:
+    if m.dim == 3 and ph.control is None:
         b2 = ph.timing.derivative_bounds[1]
         dS_z = ph.end.scale[2] - ph.start.scale[2]
         dc_z = ph.end.center[2] - ph.start.center[2]
@@ -1196,7 +1197,7 @@ def _prove_clearances(
     rate = _path_rate(ph, signs * size / 2.0)
     infl = scenario.inflation_m
     translation = (
-        ph.via is None and ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
+        ph.control is None and ph.start.yaw_rad == ph.end.yaw_rad and ph.start.scale == ph.end.scale
     )
     ca, cb = np.asarray(ph.start.center, dtype=float), np.asarray(ph.end.center, dtype=float)
     if interval is not None and translation:  # the part of the segment flown in [a, b]

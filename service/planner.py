@@ -20,8 +20,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 from firmware_sim.motion_map import BoxPose, MotionMap
-from service.blending import BlendError, blend_route
-from service.certificate import Certificate, certify
+from service.blending import BlendError, blend_route, optimal_time_s
+from service.certificate import Certificate, certify, clearance_violations
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
@@ -97,8 +97,11 @@ def plan(
     scenario with ``takeoff`` or ``"end": "land"`` (their climb and descent stay rest to rest).
     """
     search = None
+    blending = (blend or scenario.blend) and scenario.takeoff is None and scenario.end != "land"
     if scenario.route is None:  # searched from where the fleet is (scenario.initial_pose)
         search = plan_route(scenario, expired=expired)
+        if blending:
+            search = _fastest_blended_route(scenario, search, expired)
         scenario = replace(scenario, route=search.steps)
     assert scenario.route is not None
     legs = [
@@ -125,6 +128,40 @@ def plan(
     return p
 
 
+BLEND_ROUTE_MARGINS = (0.05, 0.15)
+"""Extra clearances (fractions of the start box's smallest edge) the route search is run with
+when the route is to be blended: a route further from the obstacles lets its corners be cut
+wider, and is often faster blended though slower stop and go."""
+
+
+def _fastest_blended_route(
+    scenario: Scenario, search: RouteResult, expired: Callable[[], bool]
+) -> RouteResult:
+    """Of the searched route and those searched with :data:`BLEND_ROUTE_MARGINS`, the one
+    whose blended flight is fastest (:func:`service.blending.optimal_time_s`, its score)."""
+    edge = float(min(scenario.start.size))
+
+    def clear(m: MotionMap, a: float, b: float) -> bool:
+        return not clearance_violations(scenario, m, scenario.world, a, b).violations
+
+    def score(r: RouteResult) -> float:
+        routed = replace(scenario, route=r.steps)
+        return optimal_time_s(routed, route_poses(routed), clear)
+
+    best, best_s = search, score(search)
+    for f in BLEND_ROUTE_MARGINS:
+        if expired():
+            break
+        try:
+            alt = plan_route(scenario, expired=expired, extra_margin_m=f * edge)
+        except ScenarioError:  # no route keeps that much room: the others stand
+            continue
+        t = score(alt)
+        if t < best_s:
+            best, best_s = alt, t
+    return best
+
+
 def _blended(p: Plan, poses: list[BoxPose], legs: list[_Leg], brakes: bool) -> Plan:
     """The plan flown through its corners, when certified and faster than p; else p, with a
     note saying why not."""
@@ -134,7 +171,12 @@ def _blended(p: Plan, poses: list[BoxPose], legs: list[_Leg], brakes: bool) -> P
     if len(poses) < 3:
         return replace(p, blend_note="not blended: a route of one leg has no corner")
     try:
-        res = blend_route(scenario, poses, lambda m: certify(scenario, m, p.stats))
+        res = blend_route(
+            scenario,
+            poses,
+            lambda m: certify(scenario, m, p.stats),
+            lambda m, a, b: not clearance_violations(scenario, m, scenario.world, a, b).violations,
+        )
     except BlendError as e:
         return replace(p, blend_note=f"not blended: {e}")
     if not res.certificate.ok:

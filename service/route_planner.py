@@ -314,13 +314,15 @@ class _Space:
     Pure: it only memoises geometry computed from the scenario.
     """
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, extra_margin_m: float = 0.0) -> None:
         self.sc = scenario
         self.world = scenario.world
         self.dim = scenario.dim
         self.half0 = np.asarray(scenario.start.size, dtype=float) / 2.0
-        self.grow = scenario.inflation_m + planning_margin(scenario)
-        self.need = scenario.inflation_m + 0.5 * planning_margin(scenario)
+        # extra_margin_m keeps the route that much further from the obstacles (and the domain's
+        # walls), so that a blend may cut its corners (service.blending)
+        self.grow = scenario.inflation_m + planning_margin(scenario) + extra_margin_m
+        self.need = scenario.inflation_m + 0.5 * planning_margin(scenario) + extra_margin_m
         self.frame = _frame(scenario)
         obs = self.world.obstacles
         self.polys = [ob.polygon for ob in obs]
@@ -1022,15 +1024,17 @@ def plan_route(
     *,
     max_candidates: int = MAX_CANDIDATES,
     expired: Callable[[], bool] = lambda: False,
+    extra_margin_m: float = 0.0,
 ) -> RouteResult:
     """Search a route for a scenario without one (module doc).
 
     max_candidates: shapes tried one at a time at most; expired: called between candidates,
     True stops the search (the CLI and server pass a wall-clock budget here; the math reads no
-    clock).  Raises NoRouteError with an actionable reason when no route is found.
+    clock); extra_margin_m: clearance kept beyond the usual, m (room for a blend to cut the
+    route's corners).  Raises NoRouteError with an actionable reason when no route is found.
     """
     s_lo, s_hi = contraction_limits(scenario)
-    space = _Space(scenario)
+    space = _Space(scenario, extra_margin_m)
     origin = scenario.initial_pose
     g = _goal_shape(scenario, _start_shape(scenario))
     if BoxPose(tuple(scenario.goal.center.tolist()), g.yaw_rad, g.scale) == origin:

@@ -106,10 +106,13 @@ class MapPhaseDoc(_Wire):
         description="Map version 2 only: the largest certified path deceleration of a stop in "
         "this phase, 1/s^2 (0: no brake certified, a stop finishes the phase).",
     )
-    via: BoxPoseDoc | None = Field(
+    control: list[BoxPoseDoc] | None = Field(
         None,
-        description="Map version 5 only: the corner pose V of a blend (the phase flies the C2 "
-        "corner curve from ``from`` to ``to`` tangent to from->V and V->to).",
+        min_length=3,
+        max_length=3,
+        description="Map version 5 only: the inner control poses P1, P2, P3 of a curved phase "
+        "(the pose follows the quartic Bezier curve from ``from`` through them to ``to``; a "
+        "blended route's corners).",
     )
     rates: list[float] | None = Field(
         None,
@@ -133,7 +136,7 @@ class MotionMapDoc(_Wire):
         "3 when the map starts away from its reference pose (``start``; every phase then carries "
         "``brake_s2``), or 4 when the map ends with a landing (``end``; ``start`` optional, every "
         "phase carries ``brake_s2``), or 5 when the map flies through its corners (phases with "
-        "``via`` or ``rates``; otherwise as 4)."
+        "``control`` or ``rates``; otherwise as 4)."
     )
     dim: Literal[2, 3] = Field(description="Spatial dimension.")
     reference: MapReferenceDoc = Field(description="The reference box pose.")

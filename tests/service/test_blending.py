@@ -53,7 +53,7 @@ def test_the_hand_route_blended_is_certified_and_faster(hand, blended):
     assert blended.motion_map.duration_s <= 4.0
     assert blended.motion_map.duration_s < hand.motion_map.duration_s
     assert blended.motion_map.to_dict()["version"] == MAP_FORMAT_VERSION_BLEND
-    assert any(ph.via is not None for ph in blended.motion_map.phases)
+    assert any(ph.control is not None for ph in blended.motion_map.phases)
     assert all(ph.timing == "blended" for ph in blended.phases)
     assert blended.blend_note is not None and blended.blend_note.startswith("blended")
 
@@ -152,4 +152,4 @@ def test_a_route_of_one_leg_is_not_blended(case):
     with pytest.raises(BlendError):
         from service.blending import blend_route
 
-        blend_route(one, _poses(p.motion_map) * 1, lambda m: None)
+        blend_route(one, _poses(p.motion_map), lambda m: None, lambda m, a, b: True)
