@@ -305,6 +305,7 @@ class MotionMap:
     _starts: tuple[float, ...] = field(init=False, repr=False, compare=False)
     _packed: tuple[tuple[Any, ...], ...] = field(init=False, repr=False, compare=False)
     _ref: tuple[Any, ...] = field(init=False, repr=False, compare=False)
+    _seg: tuple[tuple[int, float, float], ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         if self.dim not in (2, 3):
@@ -383,6 +384,7 @@ class MotionMap:
                 "first pose as start (map version 3)"
             )
         object.__setattr__(self, "_starts", tuple(ph.t0_s for ph in self.phases))
+        object.__setattr__(self, "_seg", _segments(self.phases))
         object.__setattr__(self, "_packed", tuple(_pack(ph) for ph in self.phases))
         object.__setattr__(
             self,
@@ -431,6 +433,31 @@ class MotionMap:
     def blended(self) -> bool:
         """Whether a phase has ``control`` or ``rates`` (the map is then written as version 5)."""
         return any(ph.control is not None or ph.rates is not None for ph in self.phases)
+
+    def segment(self, k: int) -> tuple[int, float, float]:
+        """Where phase k sits in its brake segment, a run of straight phases joined in motion
+        (a blended map's legs): (the segment's first phase, sigma0, L), so that
+        sigma = sigma0 + L s runs through the segment with a continuous rate and tangent
+        (L_j+1 / L_j = (s'_j(1) / T_j) / (s'_j+1(0) / T_j+1)).  sigma0 = 0 and L = 1 for a
+        segment's first phase, for a curved phase, and for every phase of a map that rests
+        between its phases."""
+        return self._seg[k]
+
+    def segment_end(self, k: int) -> int:
+        """The last phase of phase k's brake segment."""
+        first = self._seg[k][0]
+        j = k
+        while j + 1 < len(self.phases) and self._seg[j + 1][0] == first:
+            j += 1
+        return j
+
+    def segment_brake_s2(self, k: int) -> float:
+        """beta of phase k's brake segment in sigma units, 1/s^2: min over its phases of
+        brake_s2 L (0 when any phase has none: then every stop in the segment finishes)."""
+        first = self._seg[k][0]
+        return min(
+            self.phases[j].brake_s2 * self._seg[j][2] for j in range(first, self.segment_end(k) + 1)
+        )
 
     def rest_after(self, k: int) -> int:
         """The index of the first phase, k or later, that ends at rest (s'(1) = 0), 1."""
@@ -586,6 +613,29 @@ def _controls(raw: dict[str, Any], dim: int, what: str) -> tuple[BoxPose, BoxPos
     return (p1, p2, p3)
 
 
+def _segments(phases: tuple[Phase, ...]) -> tuple[tuple[int, float, float], ...]:
+    """(first phase of its segment, sigma0, L) per phase (:meth:`MotionMap.segment`)."""
+    out: list[tuple[int, float, float]] = []
+    for k, ph in enumerate(phases):
+        before = phases[k - 1] if k else None
+        # a segment is a run of straight phases joined in motion: a brake runs through it in
+        # sigma; a curved phase is one of its own (a brake entering a curve faster than the
+        # plan flies it could need more than the limits: it must stop within the curve)
+        if (
+            before is None
+            or before.end_rates[1] <= 0.0
+            or before.control is not None
+            or ph.control is not None
+        ):
+            out.append((k, 0.0, 1.0))
+            continue
+        first, s0, L = out[-1]
+        rate_before = before.end_rates[1] / before.duration_s
+        rate_after = ph.end_rates[0] / ph.duration_s
+        out.append((first, s0 + L, L * rate_before / rate_after))
+    return tuple(out)
+
+
 def _check_timing(ph: Phase, what: str) -> None:
     """Raise :class:`MapFormatError` unless the phase's profile and rates are valid."""
     if ph.profile == HERMITE5:
@@ -615,7 +665,14 @@ def _check_timing(ph: Phase, what: str) -> None:
 
 
 def _check_join(before: Phase, after: Phase, k: int) -> None:
-    """Raise :class:`MapFormatError` unless the pose's rate is continuous into phase k."""
+    """Raise :class:`MapFormatError` unless the pose's rate is continuous into phase k, and
+    the progress either rests on both sides of the boundary or moves on both."""
+    if (before.end_rates[1] > 0.0) != (after.end_rates[0] > 0.0):
+        raise MapFormatError(
+            f"phases[{k}]: the progress rests on one side of its start and moves on the other "
+            f"(s'(1) = {before.end_rates[1]} before, s'(0) = {after.end_rates[0]} after): "
+            "both must be 0 or both > 0"
+        )
     va, vb = before.pose_rate(at_end=True), after.pose_rate(at_end=False)
     for x, y in zip(va, vb, strict=True):
         if not abs(x - y) <= JOIN_TOL * max(1.0, abs(x), abs(y)):

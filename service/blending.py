@@ -6,12 +6,11 @@ a stop-and-go plan), the path is parametrised by sigma in [0, K], one unit per l
 1. **Path.**  Each interior corner W_k is replaced by a blend of half-width w_k (in legs): from
    A = W_k - w_k (W_k - W_k-1) to B = W_k + w_k (W_k+1 - W_k), the quartic Bezier curve with
    control poses A, (A + V) / 2, V, (V + B) / 2, B, V = W_k (:attr:`Phase.control`), that is
-   pose(u) = A + 2 (V - A) u + 2 (A - 2 V + B) (u^3 - u^4 / 2), written as
-   :data:`BLEND_PIECES` phases (de Casteljau, so that the timing has knots inside it).  The
-   path's derivative in sigma is continuous (it turns
-   from one leg's direction to the next), and so is its second (zero at every blend's ends).
-   Widths start at :data:`MAX_WIDTH` and are halved where the blend's swept box is not proven
-   clear of the obstacles and the domain (the certificate's own clearance proof), down to
+   pose(u) = A + 2 (V - A) u + 2 (A - 2 V + B) (u^3 - u^4 / 2).  The path's derivative in sigma
+   is continuous (it turns from one leg's direction to the next), and so is its second (zero at
+   every blend's ends).  Widths start at :data:`INITIAL_WIDTH` and are narrowed by
+   :data:`NARROWING` where the blend's box is not proven clear of the obstacles and the domain
+   (the certificate's own clearance proof, on the geometry alone: :func:`clear_widths`), down to
    :data:`MIN_WIDTH`; below it the corner is sharp and the swarm stops there.
 2. **Timing.**  The time-optimal parametrisation sigma(t) under the actuator limits, by the
    classic numerical integration on a grid: every agent's acceleration is
@@ -21,12 +20,17 @@ a stop-and-go plan), the path is parametrised by sigma in [0, K], one unit per l
    the fastest profile is the minimum of the forward pass (accelerating as hard as allowed) and
    the backward pass (braking as hard as allowed into the end and every sharp corner).  In 3-D
    the thrust and tilt limits are replaced by the largest acceleration ball inside them.
-3. **Map.**  The timing is written phase by phase (:class:`firmware_sim.profiles.Hermite5`,
-   matching sigma' and sigma'' at every phase boundary, so the velocity and the acceleration are
-   continuous): straight legs are split into up to :data:`LEG_PIECES` phases, each blend is one.
-   The map is then sampled; if the fit overshoots the limit, all durations are stretched by the
-   square root of the overshoot (accelerations scale with 1/lambda^2), and the certificate has
-   the last word, as for every plan.
+3. **Smoothing.**  That profile's acceleration steps where it switches arcs, which a vehicle
+   cannot follow; each rest-to-rest segment of it is averaged over :data:`SMOOTHING_S` (exactly,
+   from its piecewise-quadratic closed form: :class:`_Profile`), so the acceleration is
+   continuous and the jerk bounded.
+4. **Map.**  The smoothed timing is written phase by phase (:class:`firmware_sim.profiles.
+   Hermite5`, matching sigma' and sigma'' at every phase boundary): straight legs are cut into
+   :data:`LEG_PIECES` phases and at the profile's switches, each blend into
+   :data:`BLEND_PIECES` (de Casteljau).  The map is sampled; where a phase overshoots the limit
+   the limit is lowered over its range and the profile computed again (:data:`FIT_ROUNDS`),
+   what is left is removed by stretching every duration (accelerations scale with
+   1/lambda^2), and the certificate has the last word, as for every plan.
 """
 
 from __future__ import annotations
@@ -45,8 +49,6 @@ from firmware_sim.profiles import HERMITE5
 from service.path_bounds import split_bezier
 from service.scenario import GRAVITY_MPS2, Scenario
 
-MAX_WIDTH = 0.5
-"""The widest blend, in legs: half of each adjacent leg (two blends may then meet)."""
 MIN_WIDTH = 0.02
 """Narrower blends are not tried: the corner is flown sharp (the swarm stops there)."""
 GRID_PER_LEG = 200
@@ -231,30 +233,6 @@ def _derivatives(
     return J, H
 
 
-def _accel_interval(
-    J: np.ndarray, H: np.ndarray, x: np.ndarray, a: float | np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """The admissible sigma'' interval [lo, hi] at each grid point for sigma'^2 = x.
-
-    J, H: (G, H, dim); x: (G,), 1/s^2 in sigma units; a: the acceleration limit, m/s^2.
-    Per point |J u + H x| <= a is |J|^2 u^2 + 2 (J.H) x u + |H|^2 x^2 - a^2 <= 0.  Where no u
-    is admissible, lo > hi."""
-    jj = np.einsum("gpd,gpd->gp", J, J)
-    jh = np.einsum("gpd,gpd->gp", J, H)
-    hh = np.einsum("gpd,gpd->gp", H, H)
-    xx = x[:, None]
-    aa = np.broadcast_to(np.asarray(a, dtype=float), x.shape)[:, None]
-    disc = (jh * xx) ** 2 - jj * (hh * xx * xx - aa * aa)
-    ok = disc >= 0.0
-    root = np.sqrt(np.where(ok, disc, 0.0))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        lo = np.where(jj > 0, (-jh * xx - root) / jj, -np.inf)
-        hi = np.where(jj > 0, (-jh * xx + root) / jj, np.inf)
-    lo = np.where(ok, lo, np.inf)
-    hi = np.where(ok, hi, -np.inf)
-    return lo.max(axis=1), hi.min(axis=1)
-
-
 def _max_x(J: np.ndarray, H: np.ndarray, a: np.ndarray) -> np.ndarray:
     """The largest sigma'^2 at which sigma'' = 0 is admissible at each grid point, 1/s^2 (a
     conservative velocity limit curve: |H| x <= a at every point)."""
@@ -291,7 +269,8 @@ def parametrise(
     a2 = np.broadcast_to(np.asarray(a, dtype=float), (G,)) ** 2
 
     def bounds(j: int, x: float) -> tuple[float, float]:
-        # the admissible sigma'' at grid point j for sigma'^2 = x (see _accel_interval)
+        # the admissible sigma'' at grid point j for sigma'^2 = x: per point,
+        # |J u + H x| <= a is |J|^2 u^2 + 2 (J.H) x u + |H|^2 x^2 - a^2 <= 0
         b = jh[j] * x
         disc = b * b - jj[j] * (hh[j] * x * x - a2[j])
         if (disc < 0.0).any():

@@ -106,7 +106,8 @@ def stop_path_end_s(m: MotionMap, t_h_s: float) -> float:
         return min(max(t_h_s, 0.0), m.duration_s) if stop.duration_s == 0.0 else stop.t_rest_s
     ph = m.phases[stop.phase]
     target = stop.s_f
-    lo, hi = (t_h_s - ph.t0_s) / ph.duration_s, 1.0
+    # a brake across moving phase boundaries may rest on a later phase than t_h's
+    lo, hi = max((t_h_s - ph.t0_s) / ph.duration_s, 0.0), 1.0
     for _ in range(60):  # bisection on the monotone timing profile s(tau): to float precision
         mid = 0.5 * (lo + hi)
         if ph.timing.derivatives_array(np.array([mid]))[0][0] < target:

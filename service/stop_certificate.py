@@ -49,6 +49,7 @@ import numpy as np
 
 from firmware_sim.evaluator import path_state
 from firmware_sim.motion_map import MotionMap, Phase
+from firmware_sim.stop import next_brake
 from service.certificate import (
     MAX_EVALUATIONS,
     POINT_EVALUATIONS,
@@ -145,6 +146,18 @@ class StopFigures:
 def max_path_rate(ph: Phase) -> float:
     """R_k = max_tau s'(tau) / T, the phase's largest path rate, 1/s."""
     return ph.timing.derivative_bounds[0] / ph.duration_s
+
+
+def brake_path_rate(m: MotionMap, k: int) -> float:
+    """The largest path rate ds/dt a brake can have on phase k, 1/s: the phase's own
+    :func:`max_path_rate` when it rests at both ends; in a moving segment (a blended map), where
+    a brake runs in the segment's sigma through its boundaries, the segment's largest sigma
+    rate, max_j L_j R_j, over L_k (:meth:`firmware_sim.motion_map.MotionMap.segment`)."""
+    first, last = m.segment(k)[0], m.segment_end(k)
+    if first == last:
+        return max_path_rate(m.phases[k])
+    R = max(m.segment(j)[2] * max_path_rate(m.phases[j]) for j in range(first, last + 1))
+    return R / m.segment(k)[2]
 
 
 @dataclass(frozen=True)
@@ -312,13 +325,14 @@ def _largest_on_samples(act: Actuators, A1: np.ndarray, A2: np.ndarray, R2: floa
 def prove_brake(
     m: MotionMap, k: int, HX: np.ndarray, act: Actuators, beta: float, slack_m: float = 0.0
 ) -> tuple[bool, int]:
-    """Prove every brake of phase k with |s''| <= beta (1/s^2) within the actuator limits.
+    """Prove every brake of phase k with |s''| <= beta (1/s^2) and s' up to
+    :func:`brake_path_rate` within the actuator limits.
 
     HX: the swarm's extreme points, m, shape (H, dim); slack_m: how far, m, the swarm may lie
     beyond them.  Returns (proven, samples evaluated).
     """
     ph = m.phases[k]
-    R2 = max_path_rate(ph) ** 2
+    R2 = brake_path_rate(m, k) ** 2
     pb = _path_bounds(m, ph, HX)
     budget = int(min(MAX_EVALUATIONS, max(128, POINT_EVALUATIONS // max(1, len(HX)))))
     evals = 0
@@ -356,8 +370,7 @@ def brake_rate(
     (beta, samples evaluated); beta is 0 when no brake rate of at least :data:`BRAKE_MIN_S2`
     is proven (the phase's stops then finish the phase).
     """
-    ph = m.phases[k]
-    R2 = max_path_rate(ph) ** 2
+    R2 = brake_path_rate(m, k) ** 2
     s = np.linspace(0.0, 1.0, SEARCH_SAMPLES + 1)
     A1 = _corner_accelerations(m, k, HX, 1.0, 0.0)(s)  # P1 at the points, m
     A2 = _corner_accelerations(m, k, HX, 0.0, 1.0)(s)  # P2 at the points, m
@@ -381,11 +394,16 @@ def brake_rates(scenario: Scenario, m: MotionMap, stats: ReferenceStats) -> tupl
     return tuple(brake_rate(m, k, HX, act, stats.hull_slack_m)[0] for k in range(len(m.phases)))
 
 
-def _finish_from_tau(ph: Phase, beta: float) -> float:
-    """A lower bound of the earliest tau at which a brake of rate beta overruns phase ph, 1.
+def _finish_from_tau(
+    ph: Phase, beta: float, sigma0: float = 0.0, L: float = 1.0, sigma_end: float = 1.0
+) -> float:
+    """A lower bound of the earliest tau at which a brake of rate beta overruns phase ph (or,
+    in a moving segment, the segment: sigma = sigma0 + L s, beta in sigma units, the segment
+    ending at sigma_end), 1.
 
-    g(tau) = s + 2 (s'/T)^2 / (3 beta) - 1 > 0 there; |g'| <= b1 + 4 b1 b2 / (3 beta T^2), so an
-    interval of the grid whose Lipschitz bound stays <= 0 holds no such tau.
+    g(tau) = sigma0 + L s + 2 (L s'/T)^2 / (3 beta) - sigma_end > 0 there;
+    |g'| <= L b1 + 4 L^2 b1 b2 / (3 beta T^2), so an interval of the grid whose Lipschitz bound
+    stays <= 0 holds no such tau.
     """
     if beta <= 0.0:
         return 0.0
@@ -394,8 +412,8 @@ def _finish_from_tau(ph: Phase, beta: float) -> float:
     tau = np.linspace(0.0, 1.0, FINISH_GRID + 1)
     s, s1, _, _ = ph.timing.derivatives_array(tau)
     with np.errstate(over="ignore", invalid="ignore"):
-        g = s + 2.0 * (s1 / T) ** 2 / (3.0 * beta) - 1.0
-        lip = b1 + 4.0 * b1 * b2 / (3.0 * beta * T * T)
+        g = sigma0 + L * s + 2.0 * (L * s1 / T) ** 2 / (3.0 * beta) - sigma_end
+        lip = L * b1 + 4.0 * L * L * b1 * b2 / (3.0 * beta * T * T)
         # + 1e-12: the rule's own test s_h + delta <= 1 rounds; near g = 0 it may go either way
         ub = 0.5 * (g[:-1] + g[1:]) + 0.5 * lip / FINISH_GRID + 1e-12
     bad = np.flatnonzero(~(ub <= 0.0))
@@ -403,30 +421,67 @@ def _finish_from_tau(ph: Phase, beta: float) -> float:
 
 
 def phase_stop(
-    m: MotionMap, k: int, HX: np.ndarray, act: Actuators, slack_m: float = 0.0
+    m: MotionMap,
+    k: int,
+    HX: np.ndarray,
+    act: Actuators,
+    slack_m: float = 0.0,
+    reach: list[float] | None = None,
 ) -> tuple[PhaseStop, int]:
-    """Stop figures of phase k with the map's own brake rate (proven again, not trusted)."""
+    """Stop figures of phase k with the map's own brake rate (proven again, not trusted).
+
+    reach: per phase, max |dx/ds| + slack (m), when the caller has them (computed otherwise).
+    In a brake segment of several phases (a blended map's legs) a brake runs through its
+    boundaries at the segment's rate (:meth:`MotionMap.segment_brake_s2`); a stop that cannot
+    brake within its segment flies the map on to its next rest."""
     ph = m.phases[k]
+    if reach is None:
+        reach = []
+        for q in m.phases:
+            pq = _path_bounds(m, q, HX)
+            reach.append(pq.p1 + slack_m * pq.p1_unit)
     beta = ph.brake_s2
-    R = max_path_rate(ph)
-    pb = _path_bounds(m, ph, HX)
-    p1 = pb.p1 + slack_m * pb.p1_unit
+    R = brake_path_rate(m, k)
+    p1 = reach[k]
     proven, evals = prove_brake(m, k, HX, act, beta, slack_m) if beta > 0.0 else (True, 0)
-    tau_f = _finish_from_tau(ph, beta)
+    first, sigma0, L = m.segment(k)
+    last = m.segment_end(k)
+    if first == last:
+        tau_f = _finish_from_tau(ph, beta)
+        brake_time = 2.0 * R / beta if beta > 0.0 else 0.0
+        brake_m = p1 * min(2.0 * R * R / (3.0 * beta), 1.0) if beta > 0.0 else 0.0
+    else:  # in sigma: rate R L, brake beta_seg; the path's length per sigma is p1_j / L_j
+        beta_seg = m.segment_brake_s2(k)
+        _, end0, end_L = m.segment(last)
+        tau_f = _finish_from_tau(ph, beta_seg, sigma0, L, end0 + end_L)
+        per_sigma = max(reach[j] / m.segment(j)[2] for j in range(first, last + 1))
+        r_seg = R * L
+        brake_time = 2.0 * r_seg / beta_seg if beta_seg > 0.0 else 0.0
+        brake_m = (
+            per_sigma * min(2.0 * r_seg * r_seg / (3.0 * beta_seg), end0 + end_L)
+            if beta_seg > 0.0
+            else 0.0
+        )
     s_f = float(ph.timing.derivatives(tau_f)[0])
     finish_time = ph.duration_s * (1.0 - tau_f) if tau_f < 1.0 else 0.0
-    finish_ds = 1.0 - s_f if tau_f < 1.0 else 0.0
-    finish_m = p1 * finish_ds
-    # a phase that ends moving (map version 5) is finished by flying on to the map's next rest:
-    # every later phase up to it adds its whole time and path
+    finish_m = p1 * (1.0 - s_f) if tau_f < 1.0 else 0.0
+    # a stop that cannot brake in its segment flies the map on to the next straight segment
+    # whose brake fits (firmware_sim.stop.next_brake) and brakes there, or else to the map's
+    # next rest: every phase flown on adds its whole time and path
     rest = m.rest_after(k)
     if tau_f < 1.0 and rest > k:
-        finish_time += m.phases[rest].t1_s - ph.t1_s
-        for j in range(k + 1, rest + 1):
-            later = _path_bounds(m, m.phases[j], HX)
-            finish_m += later.p1 + slack_m * later.p1_unit
-    brake_time = 2.0 * R / beta if beta > 0.0 else 0.0
-    brake_ds = min(2.0 * R * R / (3.0 * beta), 1.0) if beta > 0.0 else 0.0
+        later = next_brake(m, k)
+        if later is None:
+            finish_time += m.phases[rest].t1_s - ph.t1_s
+            finish_m += sum(reach[j] for j in range(k + 1, rest + 1))
+        else:
+            j = later.t_h_s  # the brake's start
+            start = next(i for i in range(k + 1, rest + 1) if m.phases[i].t0_s == j)
+            finish_time += (j - ph.t1_s) + later.duration_s
+            finish_m += sum(reach[i] for i in range(k + 1, start))
+            last = m.segment_end(start)
+            per_sigma = max(reach[i] / m.segment(i)[2] for i in range(start, last + 1))
+            finish_m += per_sigma * later.delta_s
     return (
         PhaseStop(
             index=k,
@@ -435,7 +490,7 @@ def phase_stop(
             max_path_rate_per_s=R,
             finish_from_tau=tau_f,
             worst_stop_time_s=max(brake_time, finish_time),
-            worst_stop_distance_m=max(p1 * brake_ds, finish_m),
+            worst_stop_distance_m=max(brake_m, finish_m),
         ),
         evals,
     )
@@ -447,8 +502,12 @@ def stop_figures(scenario: Scenario, m: MotionMap, stats: ReferenceStats) -> Sto
     act = Actuators.of(scenario)
     phases = []
     evals = 0
+    reach = []
+    for q in m.phases:
+        pq = _path_bounds(m, q, HX)
+        reach.append(pq.p1 + stats.hull_slack_m * pq.p1_unit)
     for k in range(len(m.phases)):
-        ps, n = phase_stop(m, k, HX, act, stats.hull_slack_m)
+        ps, n = phase_stop(m, k, HX, act, stats.hull_slack_m, reach)
         phases.append(ps)
         evals += n
     kt = max(range(len(phases)), key=lambda i: phases[i].worst_stop_time_s)

@@ -12,7 +12,7 @@ import pytest
 
 from firmware_sim.evaluator import affine_state, evaluate
 from firmware_sim.motion_map import MAP_FORMAT_VERSION_BLEND, MapFormatError, MotionMap
-from firmware_sim.stop import FINISH, plan_stop, stop_pose
+from firmware_sim.stop import BRAKE, FINISH, plan_stop, stop_pose
 from service.blending import (
     BlendError,
     acceleration_limit,
@@ -109,7 +109,15 @@ def test_a_nan_rate_is_refused(blended):
         MotionMap.from_dict(d)
 
 
-def test_a_stop_through_moving_boundaries_flies_the_map_to_its_next_rest(blended):
+def _stop_samples(m, t_h, X):
+    stop = plan_stop(m, t_h)
+    t = np.linspace(t_h - 0.05, stop.t_rest_s + 0.1, 600)
+    st = stop.state(m, t)
+    x, v, a = st.apply(X)
+    return stop, t, x, v, a
+
+
+def test_a_stop_without_brakes_flies_the_map_to_its_next_rest(blended):
     m = blended.motion_map.with_brakes([0.0] * len(blended.motion_map.phases))
     t_h = 0.3 * m.duration_s
     stop = plan_stop(m, t_h)
@@ -119,6 +127,60 @@ def test_a_stop_through_moving_boundaries_flies_the_map_to_its_next_rest(blended
     X = (1.0, 1.0)
     for t in np.linspace(t_h, m.duration_s, 50):
         assert stop.setpoint(m, float(t), X) == evaluate(m, float(t), X)
+
+
+def test_a_stop_on_a_straight_run_brakes_through_its_phase_boundaries(case, blended):
+    m = blended.motion_map
+    HX = case.positions[case.stats.hull]
+    runs = [k for k in range(len(m.phases)) if m.segment_end(k) > m.segment(k)[0]]
+    assert runs, "the blended plan has a straight run of several phases"
+    k = runs[0]
+    t_h = m.phases[k].t0_s + 0.3 * m.phases[k].duration_s
+    stop, t, _x, v, a = _stop_samples(m, t_h, HX)
+    assert stop.kind == BRAKE and stop.brake_from_s is None
+    assert stop.duration_s > 0.0
+    # the velocity never steps (it changes by at most the limit's acceleration times the
+    # sampling step), the limit holds, and the swarm comes to rest on the path
+    a_max = case.limits.max_force_N / case.mass_kg
+    assert np.linalg.norm(np.diff(v, axis=0), axis=-1).max() <= a_max * (t[1] - t[0]) * 1.01
+    assert (np.linalg.norm(a, axis=-1).max() * case.mass_kg) <= case.limits.max_force_N
+    assert np.allclose(v[-1], 0.0)
+    rest = m.phases[stop.phase].pose(stop.s_f)
+    assert rest == stop_pose(m, t_h)
+
+
+def test_a_stop_in_a_curve_follows_the_plan_out_of_it_then_brakes(case, blended):
+    m = blended.motion_map
+    HX = case.positions[case.stats.hull]
+    curved = [k for k, ph in enumerate(m.phases) if ph.control is not None]
+    found = None
+    for k in curved:
+        t_h = m.phases[k].t0_s + 0.5 * m.phases[k].duration_s
+        stop = plan_stop(m, t_h)
+        if stop.kind == BRAKE and stop.brake_from_s is not None:
+            found = (t_h, stop)
+            break
+    assert found is not None, "a stop in some curve brakes after it"
+    t_h, stop = found
+    X = tuple(HX[0])
+    for t in np.linspace(t_h, stop.brake_from_s, 20):  # the plan itself until the brake
+        assert stop.setpoint(m, float(t), X) == evaluate(m, float(t), X)
+    _, t, _x, v, a = _stop_samples(m, t_h, HX)
+    a_max = case.limits.max_force_N / case.mass_kg
+    assert np.linalg.norm(np.diff(v, axis=0), axis=-1).max() <= a_max * (t[1] - t[0]) * 1.01
+    assert (np.linalg.norm(a, axis=-1).max() * case.mass_kg) <= case.limits.max_force_N
+    # the scalar and the vectorised stop agree
+    for ti in np.linspace(t_h, stop.t_rest_s, 30):
+        p1, v1, a1 = stop.setpoint(m, float(ti), X)
+        P, Vv, Aa = stop.state(m, np.array([ti])).apply(np.array([X]))
+        assert np.allclose(p1, P[0, 0]) and np.allclose(v1, Vv[0, 0]) and np.allclose(a1, Aa[0, 0])
+
+
+def test_the_stop_figures_are_proven_and_finite(blended):
+    stop = blended.stop
+    assert stop is not None and stop.ok
+    assert 0.0 < stop.worst_stop_time_s < 10.0
+    assert 0.0 < stop.worst_stop_distance_m < 50.0
 
 
 def test_the_certificate_sees_an_obstacle_a_blend_cuts_into(case, hand):
