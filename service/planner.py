@@ -134,6 +134,11 @@ when the route is to be blended: a route further from the obstacles lets its cor
 wider, and is often faster blended though slower stop and go."""
 
 
+BLEND_ROUTE_CANDIDATES = 16
+"""Travelling shapes tried in each of those searches (the first ones: the search's own order
+puts the most promising first; the full search runs once, without extra room)."""
+
+
 def _fastest_blended_route(
     scenario: Scenario, search: RouteResult, expired: Callable[[], bool]
 ) -> RouteResult:
@@ -153,7 +158,12 @@ def _fastest_blended_route(
         if expired():
             break
         try:
-            alt = plan_route(scenario, expired=expired, extra_margin_m=f * edge)
+            alt = plan_route(
+                scenario,
+                expired=expired,
+                extra_margin_m=f * edge,
+                max_candidates=BLEND_ROUTE_CANDIDATES,
+            )
         except ScenarioError:  # no route keeps that much room: the others stand
             continue
         t = score(alt)

@@ -342,3 +342,42 @@ def test_demo_agents_flag_sets_the_fleet_size(tmp_path) -> None:
     assert proc.returncode == 0, proc.stderr[-3000:]
     report = json.loads(proc.stdout)
     check_clean_flight(report, 36)
+
+
+@pytest.mark.parametrize(
+    ("example", "most_s"),
+    [("paper_case_study_blended.json", 4.0), ("paper_case_study_auto_blended.json", 2.8)],
+)
+def test_the_case_study_flown_through_its_corners_flies_clean(tmp_path, example, most_s) -> None:
+    """Issue 17: the hand route blended (<= 4.0 s) and the automatic route blended (<= 2.8 s),
+    both certified, flown by 16 agents (4 processes) over the real bus, clean."""
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "service.cli",
+            "demo",
+            "--json",
+            "--quiet",
+            "--scenario",
+            str(ROOT / "examples" / example),
+            "--per-process",
+            "4",
+            "--data-dir",
+            str(tmp_path / "data"),
+            "--out",
+            str(tmp_path / "out"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=150,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    check_clean_flight(report, 16)
+    assert report["max_tracking_error_m"] < 0.005
+    plan = json.loads((tmp_path / "out" / "plan.json").read_text())
+    assert plan["certificate"]["ok"]
+    assert plan["motion_map"]["version"] == 5
+    assert plan["duration_s"] <= most_s
