@@ -85,7 +85,7 @@ def evaluate_on_path(
     Returns (x, v, a): m, m/s, m/s^2, each a tuple of length dim.  :func:`evaluate` calls it with
     the phase's own profile, :mod:`firmware_sim.stop` with a brake's: one code path for both.
     """
-    if len(ph) == 4:
+    if len(ph) == 5:
         return _evaluate_blend(m, ph, s, sd, sdd, X)
     _t0, _T, _deriv, c0, dc, psi0, dpsi, S0, dS = ph
     xbar, cr, sr = m._ref
@@ -129,17 +129,17 @@ def _evaluate_blend(
 ) -> tuple[Vector, Vector, Vector]:
     """:func:`evaluate_on_path` on a curved phase: each feature is the quartic
     f(s) = c0 + c1 s + c2 s^2 + c3 s^3 + c4 s^4 (the packed power-basis coefficients)."""
-    c0, c1, c2, c3, c4 = ph[3]
     n = m.dim
     sd2 = sd * sd
     f = []
     ft = []
     ftt = []
-    for a0, a1, a2, a3, a4 in zip(c0, c1, c2, c3, c4, strict=True):
-        fs = a1 + s * (2.0 * a2 + s * (3.0 * a3 + s * 4.0 * a4))
+    # per feature: the quartic's coefficients and its derivatives' (packed once per map)
+    for a0, a1, a2, a3, a4, b2, b3, b4, e3, e4 in ph[4]:
+        fs = a1 + s * (b2 + s * (b3 + s * b4))
         f.append(a0 + s * (a1 + s * (a2 + s * (a3 + s * a4))))
         ft.append(fs * sd)
-        ftt.append((2.0 * a2 + s * (6.0 * a3 + s * 12.0 * a4)) * sd2 + fs * sdd)
+        ftt.append((b2 + s * (e3 + s * e4)) * sd2 + fs * sdd)
     xbar, cr, sr = m._ref
     dx = X[0] - xbar[0]
     dy = X[1] - xbar[1]

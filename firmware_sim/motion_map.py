@@ -686,10 +686,16 @@ def _check_join(before: Phase, after: Phase, k: int) -> None:
 def _pack(ph: Phase) -> tuple[Any, ...]:
     """Per-phase constants for the scalar evaluator: plain floats, no lookups per call.
 
-    A straight phase packs 9 values; a curved one 4 (its power-basis coefficients last)."""
+    A straight phase packs 9 values; a curved one 5 (its power-basis coefficients, and per
+    feature those with its derivatives')."""
     a, b = ph.start, ph.end
     if ph.control is not None:
-        return (ph.t0_s, ph.duration_s, ph.timing.derivatives, _power(ph))
+        c = _power(ph)
+        rows = tuple(
+            (a0, a1, a2, a3, a4, 2.0 * a2, 3.0 * a3, 4.0 * a4, 6.0 * a3, 12.0 * a4)
+            for a0, a1, a2, a3, a4 in zip(*c, strict=True)
+        )
+        return (ph.t0_s, ph.duration_s, ph.timing.derivatives, c, rows)
     return (
         ph.t0_s,
         ph.duration_s,

@@ -86,6 +86,24 @@ def main() -> int:
 
     dt = best_of(scalar, args.repeat)
     print(f"scalar onboard evaluation: {dt / calls * 1e6:.2f} us per call")
+    # the same on the case study flown through its corners (map version 5: curved phases,
+    # hermite5 timing), and the map's size on the wire
+    pb = plan_scenario(
+        json.loads((ROOT / "examples" / "paper_case_study_blended.json").read_text())
+    )
+    mb = pb.motion_map
+    tb = np.linspace(0, mb.duration_s, 1000).tolist()
+
+    def scalar_blended() -> None:
+        for k in range(calls):
+            evaluate(mb, tb[k % 1000], X)
+
+    dt = best_of(scalar_blended, args.repeat)
+    size = len(json.dumps(mb.to_dict(), separators=(",", ":")))
+    print(
+        f"scalar onboard evaluation, blended map ({len(mb.phases)} phases, {size} bytes of "
+        f"JSON, {mb.duration_s:.3f} s): {dt / calls * 1e6:.2f} us per call"
+    )
     XN = np.random.default_rng(0).uniform(-1, 1, (1_000_000, 2))
     reps = 10
 

@@ -25,10 +25,12 @@ from typing import Any
 
 import numpy as np
 
+from firmware_sim.evaluator import affine_state
 from firmware_sim.motion_map import BoxPose, MotionMap
 from firmware_sim.stop import plan_stop, stop_pose
 from service.errors import Reason, ScenarioError
 from service.planner import Plan, plan
+from service.route_timing import route_poses
 from service.scenario import (
     DEFAULT_CAPS,
     MIN_PHASE_MOTION_M,
@@ -196,8 +198,52 @@ def resume_plan(
     if "from_mission" in doc["start"]:
         start["from_mission"] = doc["start"]["from_mission"]
     doc["start"] = start
-    doc["route"] = _route_from(scenario, m, first, rest)
+    if m.blended:  # through the original route's corners still ahead, blended again
+        route = _blended_route_from(scenario, m, stop.t_rest_s, rest)
+        if route:
+            doc["route"] = route
+        else:  # a searched route: search one again from the rest pose
+            doc.pop("route", None)
+    else:
+        doc["route"] = _route_from(scenario, m, first, rest)
     return plan(load_scenario(doc, caps=caps), brakes=True)
+
+
+def _blended_route_from(
+    scenario: Scenario, m: MotionMap, t_rest_s: float, rest: BoxPose
+) -> list[dict[str, Any]]:
+    """Route entries from ``rest`` through the corners of the route a blended map was planned
+    through that it had not passed by t_rest_s (s), then its goal pose.
+
+    A blended map does not pass its route's corners, it cuts them: a corner counts as passed
+    when the plan is nearest to it (in centre, yaw and scale, sampled every 1 ms) before
+    t_rest_s.  The scenario's own route gives the corners (a searched route's steps are not in
+    the document: then there is none, and the resumed mission searches one again)."""
+    route = scenario.document.get("route")
+    if not isinstance(route, list) or not route:
+        return []
+    poses = route_poses(scenario)[1:]
+    t = np.linspace(0.0, m.duration_s, max(2, int(m.duration_s / 0.001)))
+    st = affine_state(m, t)
+    flat = np.concatenate(
+        [st.c, np.arctan2(st.Q[:, 1, 0], st.Q[:, 0, 0])[:, None]], axis=1
+    )  # centre and yaw (the scale only breaks ties)
+    entries = []
+    t_prev = 0.0
+    for k, (step, pose) in enumerate(zip(route, poses, strict=True)):
+        target = np.array([*pose.center, pose.yaw_rad])
+        later = t >= t_prev
+        d = np.linalg.norm(flat[later] - target, axis=1)
+        t_k = float(t[later][int(np.argmin(d))]) if k < len(poses) - 1 else m.duration_s
+        t_prev = t_k
+        if t_k <= t_rest_s and k < len(poses) - 1:
+            continue  # passed before the swarm came to rest
+        entry: dict[str, Any] = {"name": step.get("name", f"route[{k}]")}
+        entry["move_to"] = list(pose.center)
+        entry["scale"] = list(pose.scale)
+        entry["yaw_deg"] = math.degrees(pose.yaw_rad)
+        entries.append(entry)
+    return entries
 
 
 def _route_from(

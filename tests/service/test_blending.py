@@ -215,3 +215,22 @@ def test_a_route_of_one_leg_is_not_blended(case):
         from service.blending import blend_route
 
         blend_route(one, _poses(p.motion_map), lambda m: None, lambda m, a, b: True)
+
+
+def test_a_resume_after_a_stop_flies_the_corners_still_ahead_blended_again():
+    raw = json.loads((CASE.parent / "paper_case_study_blended.json").read_text())
+    from service.pipeline import plan_scenario
+    from service.resume import resume_plan
+
+    p = plan_scenario(raw)
+    m = p.motion_map
+    t_h = 0.05 * m.duration_s  # still on the first leg: every corner is ahead
+    stop = plan_stop(m, t_h)
+    r = resume_plan(p, t_h)
+    assert r.certificate.ok
+    names = [step.name for step in r.scenario.route]
+    hand = [step["name"] for step in raw["route"]]
+    assert names == hand[-len(names) :] and len(names) >= 2
+    # it starts where the stop rests, and is blended again (the scenario asks for it)
+    assert r.motion_map.phases[0].start == stop_pose(m, t_h)
+    assert r.motion_map.blended
