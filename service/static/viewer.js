@@ -260,17 +260,60 @@
     min_jerk: (tau) => { const t2 = tau * tau; return [t2 * tau * (10 - 15 * tau + 6 * t2), 30 * t2 * (1 - tau) * (1 - tau)]; },
   };
 
+  // profiles.Hermite5: the quintic with given (s'(0), s''(0), s'(1), s''(1)), map version 5
+  function hermite5([v0, a0, v1, a1]) {
+    const r0 = 1.0 - v0 - 0.5 * a0, r1 = v1 - v0 - a0, r2 = a1 - a0;
+    const c1 = v0, c2 = 0.5 * a0, c3 = 10.0 * r0 - 4.0 * r1 + 0.5 * r2, c4 = -15.0 * r0 + 7.0 * r1 - r2, c5 = 6.0 * r0 - 3.0 * r1 + 0.5 * r2;
+    return (tau) => [tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
+      c1 + tau * (2.0 * c2 + tau * (3.0 * c3 + tau * (4.0 * c4 + tau * 5.0 * c5)))];
+  }
+
+  const flatPose = (p) => [...p.center, p.yaw_rad, ...p.scale];
+
+  // a curved phase's power-basis coefficients c0..c4 per flattened feature (motion_map._power)
+  function power(p) {
+    const P = [flatPose(p.from), ...p.control.map(flatPose), flatPose(p.to)];
+    return P[0].map((_, i) => {
+      const [p0, p1, p2, p3, p4] = P.map((r) => r[i]);
+      return [p0, 4.0 * (p1 - p0), 6.0 * (p2 - 2.0 * p1 + p0), 4.0 * (p3 - 3.0 * p2 + 3.0 * p1 - p0), p4 - 4.0 * p3 + 6.0 * p2 - 4.0 * p1 + p0];
+    });
+  }
+
   // a plan document's motion_map, packed as firmware_sim/motion_map.py packs it
   function parseMap(doc) {
     const phases = doc.phases.map((p) => {
-      const prof = PROFILES[p.profile];
+      const prof = p.profile === "hermite5" ? hermite5(p.rates) : PROFILES[p.profile];
       if (!prof) throw new Error(`unknown timing profile ${p.profile}`);
+      const rates = p.rates || [0, 0, 0, 0];
       return { t0: p.t0_s, T: p.duration_s, prof, beta: p.brake_s2 || 0, c0: p.from.center, psi0: p.from.yaw_rad, S0: p.from.scale,
-        dc: p.to.center.map((v, i) => v - p.from.center[i]), dpsi: p.to.yaw_rad - p.from.yaw_rad, dS: p.to.scale.map((v, i) => v - p.from.scale[i]) };
+        dc: p.to.center.map((v, i) => v - p.from.center[i]), dpsi: p.to.yaw_rad - p.from.yaw_rad, dS: p.to.scale.map((v, i) => v - p.from.scale[i]),
+        curve: p.control ? power(p) : null, v0: rates[0], v1: rates[2] };
+    });
+    // brake segments (MotionMap.segment): runs of straight phases joined in motion
+    const seg = [];
+    phases.forEach((ph, k) => {
+      const b = k ? phases[k - 1] : null;
+      if (!b || b.v1 <= 0 || b.curve || ph.curve) seg.push([k, 0.0, 1.0]);
+      else { const [f, s0, L] = seg[k - 1]; seg.push([f, s0 + L, (L * (b.v1 / b.T)) / (ph.v0 / ph.T)]); }
     });
     const last = phases[phases.length - 1];
     const psi0 = doc.reference.yaw_rad;
-    return { dim: doc.dim, xbar: doc.reference.center, cr: Math.cos(psi0), sr: Math.sin(psi0), phases, duration: last.t0 + last.T };
+    return { dim: doc.dim, xbar: doc.reference.center, cr: Math.cos(psi0), sr: Math.sin(psi0), phases, seg, duration: last.t0 + last.T };
+  }
+
+  const restAfter = (m, k) => { let j = k; while (j < m.phases.length - 1 && m.phases[j].v1 !== 0) j++; return j; };
+  const segmentEnd = (m, k) => { const f = m.seg[k][0]; let j = k; while (j + 1 < m.phases.length && m.seg[j + 1][0] === f) j++; return j; };
+  function segmentBrake(m, k) {
+    let b = Infinity;
+    for (let j = m.seg[k][0]; j <= segmentEnd(m, k); j++) b = Math.min(b, m.phases[j].beta * m.seg[j][2]);
+    return b;
+  }
+  // (phase j, its s) of a segment's sigma (stop._on_phase)
+  function onPhase(m, first, last, sigma) {
+    let j = first;
+    while (j < last && m.seg[j + 1][1] <= sigma) j++;
+    const [, s0, L] = m.seg[j];
+    return [j, Math.min(Math.max((sigma - s0) / L, 0.0), 1.0)];
   }
 
   function phaseIndex(m, t) { // bisect_right(starts, t) - 1
@@ -303,55 +346,114 @@
       const r0 = s1 / ph.T;
       if (!(r0 > 0)) out = rest(k, s_h);
       else {
-        if (ph.beta > 0) {
-          const Tb = (2 * r0) / ph.beta;
-          const delta = (r0 * Tb) / 3;
-          if (s_h + delta <= 1) out = { t_h, phase: k, kind: "brake", s_h, rate: r0, delta, duration: Tb };
+        const [first, sigma0, L] = m.seg[k];
+        const last = segmentEnd(m, k);
+        if (first === last) {
+          if (ph.beta > 0) {
+            const Tb = (2 * r0) / ph.beta;
+            const delta = (r0 * Tb) / 3;
+            if (s_h + delta <= 1) out = { t_h, phase: k, kind: "brake", s_h, rate: r0, delta, duration: Tb };
+          }
+        } else {
+          const beta = segmentBrake(m, k);
+          if (beta > 0) {
+            const rate = L * r0;
+            const Tb = (2.0 * rate) / beta;
+            const delta = (rate * Tb) / 3.0;
+            const sigma_h = sigma0 + L * s_h;
+            const [, e0, eL] = m.seg[last];
+            if (sigma_h + delta <= e0 + eL) {
+              const [j, local] = onPhase(m, first, last, sigma_h + delta);
+              out = { t_h, phase: j, kind: "brake", s_h: sigma_h, rate, delta, duration: Tb, segFirst: first, sRest: local };
+            }
+          }
         }
-        if (!out) out = { t_h, phase: k, kind: "finish", s_h, rate: r0, delta: 1 - s_h, duration: ph.t0 + ph.T - t_h };
+        if (!out) {
+          const j = restAfter(m, k);
+          const later = j === k ? null : nextBrake(m, k);
+          if (later) out = Object.assign(later, { t_h, duration: later.duration + later.t_h - t_h });
+          else out = { t_h, phase: j, kind: "finish", s_h, rate: r0, delta: 1 - s_h, duration: j === k ? ph.t0 + ph.T - t_h : m.phases[j].t0 + m.phases[j].T - t_h };
+        }
       }
     }
     out.t_rest = out.t_h + out.duration;
-    out.s_f = out.kind === "finish" ? 1 : out.s_h + out.delta;
+    out.s_f = out.kind === "finish" ? 1 : out.sRest !== undefined ? out.sRest : out.s_h + out.delta;
     return out;
+  }
+
+  // the first brake that fits after phase k, begun at a straight segment's start (stop.next_brake)
+  function nextBrake(m, k) {
+    const rest = restAfter(m, k);
+    for (let j = k + 1; j <= rest; j++) {
+      const ph = m.phases[j];
+      if (m.seg[j][0] !== j || ph.curve) continue;
+      const rate = ph.prof(0.0)[1] / ph.T;
+      const last = segmentEnd(m, j);
+      const beta = last === j ? ph.beta : segmentBrake(m, j);
+      if (!(rate > 0 && beta > 0)) continue;
+      const Tb = (2.0 * rate) / beta;
+      const delta = (rate * Tb) / 3.0;
+      if (last === j) {
+        if (delta <= 1.0) return { t_h: ph.t0, phase: j, kind: "brake", s_h: 0.0, rate, delta, duration: Tb, brakeFrom: ph.t0 };
+        continue;
+      }
+      const [, e0, eL] = m.seg[last];
+      if (delta <= e0 + eL) {
+        const [r, local] = onPhase(m, j, last, delta);
+        return { t_h: ph.t0, phase: r, kind: "brake", s_h: 0.0, rate, delta, duration: Tb, segFirst: j, sRest: local, brakeFrom: ph.t0 };
+      }
+    }
+    return null;
   }
 
   // (phase, s, ds/dt) of map m stopped at stop.t_h, at its time t, s (Stop.setpoint's rule)
   function stopPath(m, stop, t) {
-    if (t <= stop.t_h) return mapPath(m, t);
+    if (t <= stop.t_h || (stop.brakeFrom !== undefined && t <= stop.brakeFrom)) return mapPath(m, t);
     const k = stop.phase;
     if (stop.kind === "brake") {
-      if (t >= stop.t_rest) return { k, s: stop.s_h + stop.delta, sd: 0 };
-      const w = 1 - (t - stop.t_h) / stop.duration;
-      return { k, s: stop.s_h + stop.delta * (1 - w * w * w), sd: stop.rate * w * w };
+      if (t >= stop.t_rest) return { k, s: stop.s_f, sd: 0 };
+      const tb = stop.brakeFrom !== undefined ? stop.brakeFrom : stop.t_h;
+      const Tb = stop.brakeFrom !== undefined ? stop.duration - (stop.brakeFrom - stop.t_h) : stop.duration;
+      const w = 1 - (t - tb) / Tb;
+      const sigma = stop.s_h + stop.delta * (1 - w * w * w);
+      if (stop.segFirst !== undefined) {
+        const [j, local] = onPhase(m, stop.segFirst, k, sigma);
+        return { k: j, s: local, sd: (stop.rate * w * w) / m.seg[j][2] };
+      }
+      return { k, s: sigma, sd: stop.rate * w * w };
     }
-    if (stop.kind === "finish" && t < stop.t_rest) {
-      const ph = m.phases[k];
-      const [s, s1] = ph.prof((t - ph.t0) / ph.T);
-      return { k, s, sd: s1 / ph.T };
-    }
+    if (stop.kind === "finish" && t < stop.t_rest) return mapPath(m, t);
     return { k, s: stop.s_f, sd: 0 };
+  }
+
+  // the flattened features (centre..., yaw, scale...) at path parameter s of phase k
+  function features(m, k, s) {
+    const ph = m.phases[k];
+    if (ph.curve) return ph.curve.map(([a0, a1, a2, a3, a4]) => a0 + s * (a1 + s * (a2 + s * (a3 + s * a4))));
+    return [...ph.c0.map((v, i) => v + s * ph.dc[i]), ph.psi0 + s * ph.dpsi, ...ph.S0.map((v, i) => v + s * ph.dS[i])];
   }
 
   // the box's pose at path parameter s of phase k: {center, yaw, scale}
   function pathPose(m, k, s) {
-    const ph = m.phases[k];
-    return { center: ph.c0.map((v, i) => v + s * ph.dc[i]), yaw: ph.psi0 + s * ph.dpsi, scale: ph.S0.map((v, i) => v + s * ph.dS[i]) };
+    const f = features(m, k, s);
+    const n = m.dim;
+    return { center: f.slice(0, n), yaw: f[n], scale: f.slice(n + 1) };
   }
 
   // positions of reference points X ([N][dim], m) at path parameter s of phase k (evaluate_on_path)
   function pathPositions(m, k, s, X) {
-    const ph = m.phases[k];
     const { xbar, cr, sr } = m;
-    const psi = ph.psi0 + s * ph.dpsi;
+    const f = features(m, k, s);
+    const n = m.dim;
+    const psi = f[n];
     const cp = Math.cos(psi), sp = Math.sin(psi);
-    const Sx = ph.S0[0] + s * ph.dS[0], Sy = ph.S0[1] + s * ph.dS[1];
-    const cx = ph.c0[0] + s * ph.dc[0], cy = ph.c0[1] + s * ph.dc[1];
+    const Sx = f[n + 1], Sy = f[n + 2];
+    const cx = f[0], cy = f[1];
     return X.map((P) => {
       const dx = P[0] - xbar[0], dy = P[1] - xbar[1];
       const bx = Sx * (cr * dx + sr * dy), by = Sy * (-sr * dx + cr * dy);
       const out = [cx + cp * bx - sp * by, cy + sp * bx + cp * by];
-      if (m.dim === 3) out.push(ph.c0[2] + s * ph.dc[2] + (ph.S0[2] + s * ph.dS[2]) * (P[2] - xbar[2]));
+      if (m.dim === 3) out.push(f[2] + f[n + 3] * (P[2] - xbar[2]));
       return out;
     });
   }

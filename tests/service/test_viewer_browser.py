@@ -676,3 +676,44 @@ def test_the_live_view_draws_10000_agents_from_decimated_frames(page, tmp_path):
         print(f"10,000 lost agents: map redrawn in {lost_draws} ms")
         page.js("document.getElementById('live-toggle').click(); true")  # closes the stream
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+
+
+def test_a_blended_plan_and_its_stops_are_drawn_as_the_evaluator_flies_them(server, page):
+    """Map version 5 in the page: curved phases, hermite5 timing, and the stop rule (a brake
+    through a straight run's boundaries, a stop in a curve following the plan out of it)."""
+    from firmware_sim.stop import plan_stop, stop_swarm
+
+    raw = json.loads((ROOT / "examples" / "paper_case_study_blended.json").read_text())
+    created = server.http("POST", "/missions", raw)
+    mission_id = created["id"]
+    _open(page, server, mission_id)
+    page.wait_for(
+        f"viewer.state.id === {json.dumps(mission_id)} && viewer.state.flight",
+        what="the blended mission",
+    )
+    lp = load_plan_document(server.http("GET", f"/missions/{mission_id}/plan"))
+    m = lp.motion_map
+    assert m.to_dict()["version"] == 5
+    X = lp.reference_positions
+    kinds = set()
+    for frac in np.linspace(0.02, 0.98, 25):
+        t_h = float(frac * m.duration_s)
+        want = plan_stop(m, t_h)
+        kinds.add((want.kind, want.brake_from_s is not None))
+        got = page.js(
+            "(() => { const v = viewer.state.flight.versions[0];"
+            f" const st = viewer.planStop(v.map, {t_h}); v.stop = st;"
+            " return [st.kind, st.phase, st.s_f, st.t_rest]; })()"
+        )
+        assert got[:2] == [want.kind, want.phase], (t_h, got, want)
+        assert got[2] == pytest.approx(want.s_f, abs=1e-9)
+        assert got[3] == pytest.approx(want.t_rest_s, abs=1e-9)
+        for t in (t_h + 0.05, 0.5 * (t_h + want.t_rest_s), want.t_rest_s + 0.1):
+            js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
+            assert np.abs(js_pos - stop_swarm(m, t_h, t, X)[0]).max() < 1e-9, (t_h, t)
+    assert ("brake", False) in kinds and ("brake", True) in kinds, kinds
+    page.js("viewer.state.flight.versions[0].stop = null; true")
+    for t in np.linspace(0.0, m.duration_s, 13):
+        js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
+        assert np.abs(js_pos - affine_state(m, [t]).apply(X)[0][0]).max() < 1e-9, t
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
