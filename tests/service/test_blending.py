@@ -225,7 +225,6 @@ def test_a_resume_after_a_stop_flies_the_corners_still_ahead_blended_again():
     p = plan_scenario(raw)
     m = p.motion_map
     t_h = 0.05 * m.duration_s  # still on the first leg: every corner is ahead
-    stop = plan_stop(m, t_h)
     r = resume_plan(p, t_h)
     assert r.certificate.ok
     names = [step.name for step in r.scenario.route]
