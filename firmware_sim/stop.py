@@ -210,6 +210,20 @@ def plan_stop(m: MotionMap, t_h: float) -> Stop:
     r0 = s1 / T
     if not r0 > 0.0:
         return Stop(t_h, k, REST, s_h, 0.0, 0.0, 0.0)
+    stop = _brake_or_finish(m, k, t_h, s_h, r0)
+    j = m.rest_after(k)
+    if j > k and stop.kind == BRAKE and stop.t_rest_s > m.phases[j].t1_s:
+        # slower than flying the map on to its next rest (a gentle brake proven in a curve,
+        # or one begun far ahead): fly the map instead
+        return Stop(t_h, j, FINISH, s_h, r0, 1.0 - s_h, m.phases[j].t1_s - t_h)
+    return stop
+
+
+def _brake_or_finish(m: MotionMap, k: int, t_h: float, s_h: float, r0: float) -> Stop:
+    """The stop from t_h in phase k (progress s_h, rate r0 1/s) before the rule that a brake
+    slower than finishing is not taken."""
+    ph = m._packed[k]
+    T = ph[1]
     first, sigma0, L = m.segment(k)
     last = m.segment_end(k)
     if first == last:  # a segment of its own: the brake stays in the phase

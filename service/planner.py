@@ -28,7 +28,6 @@ from service.route_timing import build_map, phase_timings, route_poses
 from service.scenario import LAND_PHASE, MIN_PHASE_MOTION_M, TAKEOFF_PHASE, Scenario
 from service.stop_certificate import (
     StopFigures,
-    brake_path_rate,
     brake_rates,
     stop_figures,
     with_stop_proof,
@@ -145,25 +144,6 @@ BLEND_ROUTE_CANDIDATES = 16
 puts the most promising first; the full search runs once, without extra room)."""
 
 
-def _useful_brakes(m: MotionMap) -> MotionMap:
-    """The map with the brakes of every brake segment whose slowest brake (2 R / beta, R its
-    largest rate) would take longer than flying the rest of the map removed: a stop there
-    follows the plan to a later brake instead (:func:`firmware_sim.stop.next_brake`).  A
-    proven brake can be slow (a curve allows only a gentle one); removing it is a choice of
-    the planner, never a matter of safety (every stop stays on the certified path)."""
-    rates = [ph.brake_s2 for ph in m.phases]
-    k = 0
-    while k < len(m.phases):
-        last = m.segment_end(k)
-        beta = m.phases[k].brake_s2 if last == k else m.segment_brake_s2(k)
-        R = brake_path_rate(m, k) * m.segment(k)[2]  # in the segment's sigma
-        if beta > 0.0 and 2.0 * R / beta > m.duration_s - m.phases[k].t0_s:
-            for j in range(k, last + 1):
-                rates[j] = 0.0
-        k = last + 1
-    return m.with_brakes(rates)
-
-
 def _fastest_blended_route(
     scenario: Scenario, search: RouteResult, expired: Callable[[], bool]
 ) -> RouteResult:
@@ -221,7 +201,7 @@ def _blended(p: Plan, poses: list[BoxPose], legs: list[_Leg], brakes: bool) -> P
         return replace(p, blend_note="not blended: the blended plan is not faster")
     m = res.motion_map
     if brakes:
-        m = _useful_brakes(m.with_brakes(brake_rates(scenario, m, p.stats)))
+        m = m.with_brakes(brake_rates(scenario, m, p.stats))
     names = []
     for k, corner in enumerate(res.corner_of_phase):
         if corner is not None:

@@ -482,6 +482,10 @@ def phase_stop(
             last = m.segment_end(start)
             per_sigma = max(reach[i] / m.segment(i)[2] for i in range(start, last + 1))
             finish_m += per_sigma * later.delta_s
+    worst_time, worst_m = max(brake_time, finish_time), max(brake_m, finish_m)
+    if rest > k:  # a stop never takes longer than flying the map on to its next rest
+        worst_time = min(worst_time, m.phases[rest].t1_s - ph.t0_s)
+        worst_m = min(worst_m, sum(reach[j] for j in range(k, rest + 1)))
     return (
         PhaseStop(
             index=k,
@@ -489,8 +493,8 @@ def phase_stop(
             proven=proven,
             max_path_rate_per_s=R,
             finish_from_tau=tau_f,
-            worst_stop_time_s=max(brake_time, finish_time),
-            worst_stop_distance_m=max(brake_m, finish_m),
+            worst_stop_time_s=worst_time,
+            worst_stop_distance_m=worst_m,
         ),
         evals,
     )

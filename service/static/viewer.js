@@ -368,11 +368,16 @@
             }
           }
         }
+        const j = restAfter(m, k);
         if (!out) {
-          const j = restAfter(m, k);
           const later = j === k ? null : nextBrake(m, k);
           if (later) out = Object.assign(later, { t_h, duration: later.duration + later.t_h - t_h });
           else out = { t_h, phase: j, kind: "finish", s_h, rate: r0, delta: 1 - s_h, duration: j === k ? ph.t0 + ph.T - t_h : m.phases[j].t0 + m.phases[j].T - t_h };
+        }
+        // a brake slower than flying the map on to its next rest is not taken (plan_stop)
+        const restEnd = m.phases[j].t0 + m.phases[j].T;
+        if (j > k && out.kind === "brake" && out.t_h + out.duration > restEnd) {
+          out = { t_h, phase: j, kind: "finish", s_h, rate: r0, delta: 1 - s_h, duration: restEnd - t_h };
         }
       }
     }

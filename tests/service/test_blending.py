@@ -149,8 +149,11 @@ def test_a_stop_on_a_straight_run_brakes_through_its_phase_boundaries(case, blen
     assert rest == stop_pose(m, t_h)
 
 
-def test_a_stop_in_a_curve_follows_the_plan_out_of_it_then_brakes(case, blended):
-    m = blended.motion_map
+def test_a_stop_in_a_curve_follows_the_plan_out_of_it_then_brakes():
+    # the turn-slot example blended: long straight runs after its curves
+    raw = json.loads((CASE.parent / "turn_slot_turn_back.json").read_text())
+    case = load_scenario(raw)
+    m = plan(case, brakes=True, blend=True).motion_map
     HX = case.positions[case.stats.hull]
     curved = [k for k, ph in enumerate(m.phases) if ph.control is not None]
     found = None
@@ -161,6 +164,7 @@ def test_a_stop_in_a_curve_follows_the_plan_out_of_it_then_brakes(case, blended)
             found = (t_h, stop)
             break
     assert found is not None, "a stop in some curve brakes after it"
+    assert found[1].t_rest_s <= m.phases[m.rest_after(0)].t1_s  # sooner than flying on
     t_h, stop = found
     X = tuple(HX[0])
     for t in np.linspace(t_h, stop.brake_from_s, 20):  # the plan itself until the brake
@@ -176,11 +180,19 @@ def test_a_stop_in_a_curve_follows_the_plan_out_of_it_then_brakes(case, blended)
         assert np.allclose(p1, P[0, 0]) and np.allclose(v1, Vv[0, 0]) and np.allclose(a1, Aa[0, 0])
 
 
-def test_the_stop_figures_are_proven_and_finite(blended):
+def test_the_stop_figures_are_proven_and_never_longer_than_flying_on(blended):
     stop = blended.stop
     assert stop is not None and stop.ok
-    assert 0.0 < stop.worst_stop_time_s < 10.0
+    # a stop never takes longer than flying the rest of the map
+    assert 0.0 < stop.worst_stop_time_s <= blended.motion_map.duration_s
     assert 0.0 < stop.worst_stop_distance_m < 50.0
+
+
+def test_a_brake_slower_than_flying_on_is_not_taken(blended):
+    m = blended.motion_map
+    for t_h in np.linspace(0.01, 0.99, 60) * m.duration_s:
+        stop = plan_stop(m, float(t_h))
+        assert stop.t_rest_s <= m.duration_s + 1e-9
 
 
 def test_the_certificate_sees_an_obstacle_a_blend_cuts_into(case, hand):

@@ -678,12 +678,23 @@ def test_the_live_view_draws_10000_agents_from_decimated_frames(page, tmp_path):
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
 
 
-def test_a_blended_plan_and_its_stops_are_drawn_as_the_evaluator_flies_them(server, page):
+@pytest.mark.parametrize(
+    ("example", "kinds_seen"),
+    [
+        ("paper_case_study_blended.json", {("brake", False), ("finish", False)}),
+        ("turn_slot_turn_back.json", {("brake", False), ("brake", True), ("finish", False)}),
+    ],
+)
+def test_a_blended_plan_and_its_stops_are_drawn_as_the_evaluator_flies_them(
+    server, page, example, kinds_seen
+):
     """Map version 5 in the page: curved phases, hermite5 timing, and the stop rule (a brake
-    through a straight run's boundaries, a stop in a curve following the plan out of it)."""
+    through a straight run's boundaries, a stop in a curve following the plan out of it, a
+    finish where that is sooner)."""
     from firmware_sim.stop import plan_stop, stop_swarm
 
-    raw = json.loads((ROOT / "examples" / "paper_case_study_blended.json").read_text())
+    raw = json.loads((ROOT / "examples" / example).read_text())
+    raw["blend"] = True
     created = server.http("POST", "/missions", raw)
     mission_id = created["id"]
     _open(page, server, mission_id)
@@ -711,7 +722,7 @@ def test_a_blended_plan_and_its_stops_are_drawn_as_the_evaluator_flies_them(serv
         for t in (t_h + 0.05, 0.5 * (t_h + want.t_rest_s), want.t_rest_s + 0.1):
             js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
             assert np.abs(js_pos - stop_swarm(m, t_h, t, X)[0]).max() < 1e-9, (t_h, t)
-    assert ("brake", False) in kinds and ("brake", True) in kinds, kinds
+    assert kinds_seen <= kinds, kinds
     page.js("viewer.state.flight.versions[0].stop = null; true")
     for t in np.linspace(0.0, m.duration_s, 13):
         js_pos = np.array(page.js(f"viewer.positionsAt({t})"))
