@@ -19,7 +19,7 @@ names it ``"hermite5"`` and gives the phase's four ``rates``.
 from __future__ import annotations
 
 import math
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -199,16 +199,13 @@ class Hermite5(TimingProfile):
         self.monotone = e1[0] >= -MONOTONE_TOL * max(1.0, e1[1])
 
     def derivatives(self, tau: float) -> tuple[float, float, float, float]:
-        _, c1, c2, c3, c4, c5 = self.coefficients
-        return (
-            tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),
-            c1 + tau * (2.0 * c2 + tau * (3.0 * c3 + tau * (4.0 * c4 + tau * 5.0 * c5))),
-            2.0 * c2 + tau * (6.0 * c3 + tau * (12.0 * c4 + tau * 20.0 * c5)),
-            6.0 * c3 + tau * (24.0 * c4 + tau * 60.0 * c5),
-        )
+        return self._horner(tau)
 
     def derivatives_array(self, tau: np.ndarray) -> tuple[np.ndarray, ...]:
-        tau = np.asarray(tau, dtype=float)
+        return self._horner(np.asarray(tau, dtype=float))
+
+    def _horner(self, tau: Any) -> Any:
+        """(s, s', s'', s''') at tau: a float, or an array (the same arithmetic for both)."""
         _, c1, c2, c3, c4, c5 = self.coefficients
         return (
             tau * (c1 + tau * (c2 + tau * (c3 + tau * (c4 + tau * c5)))),

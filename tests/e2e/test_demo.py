@@ -40,8 +40,9 @@ def check_clean_flight(report: dict, n: int) -> None:
     assert 0 < report["max_force_N"] <= SCENARIO["limits"]["max_force_N"] * (1 + 1e-9)
 
 
-def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
-    """`fleet demo --json`: 16 separate agent processes, zero violations, all in the goal box."""
+def run_demo(tmp_path: Path, *flags: str, timeout_s: float = 150) -> dict:
+    """`fleet demo --json --quiet` with flags, its data in tmp_path/data and its --out in
+    tmp_path/out; the report, once it exited 0."""
     proc = subprocess.run(
         [
             sys.executable,
@@ -50,6 +51,7 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
             "demo",
             "--json",
             "--quiet",
+            *flags,
             "--data-dir",
             str(tmp_path / "data"),
             "--out",
@@ -58,10 +60,15 @@ def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
         cwd=ROOT,
         capture_output=True,
         text=True,
-        timeout=150,
+        timeout=timeout_s,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads(proc.stdout)
+    return json.loads(proc.stdout)
+
+
+def test_case_study_with_16_agent_processes_flies_clean(tmp_path) -> None:
+    """`fleet demo --json`: 16 separate agent processes, zero violations, all in the goal box."""
+    report = run_demo(tmp_path)
     check_clean_flight(report, 16)
     # --out: the report, the plan, its figures and the flight drawn over the plan
     out = tmp_path / "out"
@@ -351,30 +358,9 @@ def test_demo_agents_flag_sets_the_fleet_size(tmp_path) -> None:
 def test_the_case_study_flown_through_its_corners_flies_clean(tmp_path, example, most_s) -> None:
     """Issue 17: the hand route blended (<= 4.0 s) and the automatic route blended (<= 2.8 s),
     both certified, flown by 16 agents (4 processes) over the real bus, clean."""
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "service.cli",
-            "demo",
-            "--json",
-            "--quiet",
-            "--scenario",
-            str(ROOT / "examples" / example),
-            "--per-process",
-            "4",
-            "--data-dir",
-            str(tmp_path / "data"),
-            "--out",
-            str(tmp_path / "out"),
-        ],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        timeout=150,
+    report = run_demo(
+        tmp_path, "--scenario", str(ROOT / "examples" / example), "--per-process", "4"
     )
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    report = json.loads(proc.stdout)
     check_clean_flight(report, 16)
     assert report["max_tracking_error_m"] < 0.005
     plan = json.loads((tmp_path / "out" / "plan.json").read_text())

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from firmware_sim.profiles import PROFILES, TimingProfile, get_profile
+from firmware_sim.profiles import PROFILES, Hermite5, TimingProfile, get_profile
 
 MEMBERS = sorted(PROFILES.values(), key=lambda p: p.name)
 TAU = np.linspace(0.0, 1.0, 20001)
@@ -64,3 +64,39 @@ def test_base_array_default_loops_over_scalar_method() -> None:
 
     s, d1, _, _ = Linear().derivatives_array(np.array([0.0, 0.5]))
     assert s.tolist() == [0.0, 0.5] and d1.tolist() == [1.0, 1.0]
+
+
+# Hermite5 (map version 5): a family member with parameters, the same contract except rest at
+# the ends (it meets its given end rates instead) and bounds that are rigorous, not tight
+RATES = [
+    (0.0, 0.0, 0.0, 0.0),  # the minimum-jerk quintic
+    (0.0, 2.0, 2.0, 2.0),
+    (1.2, 0.3, 0.8, -0.1),
+    (0.9, -0.2, 1.1, 0.2),
+    (2.0, -2.0, 0.0, -2.0),  # s' touches 0 at the end (a phase braking to rest)
+]
+
+
+@pytest.mark.parametrize("rates", RATES, ids=str)
+def test_hermite5_meets_its_end_rates_and_bounds(rates) -> None:
+    from firmware_sim.profiles import MinJerk
+
+    h = Hermite5(rates)
+    assert isinstance(h, TimingProfile) and h.name == "hermite5"
+    s0, d0, dd0, _ = h.derivatives(0.0)
+    s1, d1, dd1, _ = h.derivatives(1.0)
+    assert s0 == 0.0 and s1 == pytest.approx(1.0, abs=1e-14)
+    assert (d0, dd0, d1, dd1) == pytest.approx(rates, abs=1e-12)
+    _, a1, a2, a3 = h.derivatives_array(TAU)
+    for got, bound in zip((a1, a2, a3), h.derivative_bounds, strict=True):
+        assert np.max(np.abs(got)) <= bound * (1 + 1e-12) + 1e-12  # rigorous (Bernstein)
+    assert h.monotone and np.all(a1 >= -1e-12)
+    arr = np.stack(h.derivatives_array(TAU[::200]), axis=1)
+    ref = np.array([h.derivatives(float(x)) for x in TAU[::200]])
+    np.testing.assert_allclose(arr, ref, rtol=0, atol=1e-12)
+    if rates == (0.0, 0.0, 0.0, 0.0):  # zero rates are the minimum-jerk profile exactly
+        np.testing.assert_allclose(arr, np.stack(MinJerk().derivatives_array(TAU[::200]), axis=1))
+
+
+def test_hermite5_that_would_run_backwards_is_not_monotone() -> None:
+    assert not Hermite5((3.0, 0.0, 3.0, 0.0)).monotone
