@@ -208,7 +208,7 @@ class Phase:
 
     def pose(self, s: float) -> BoxPose:
         """The box pose at progress s, 1, in [0, 1] (the straight line, or the curve)."""
-        a, b, n = _flat(self.start), _flat(self.end), len(self.start.center)
+        a, b, n = pose_features(self.start), pose_features(self.end), len(self.start.center)
         if self.control is None:
             f = [x + s * (y - x) for x, y in zip(a, b, strict=True)]
         else:
@@ -222,15 +222,23 @@ class Phase:
         """The pose's rate of change at the phase's start (or end): (centre m/s..., yaw rad/s,
         scale 1/s...), flattened, length 2 dim + 1."""
         if self.control is None:
-            d = [y - x for x, y in zip(_flat(self.start), _flat(self.end), strict=True)]
+            d = [
+                y - x
+                for x, y in zip(pose_features(self.start), pose_features(self.end), strict=True)
+            ]
         elif at_end:
             d = [
-                4.0 * (y - x) for x, y in zip(_flat(self.control[2]), _flat(self.end), strict=True)
+                4.0 * (y - x)
+                for x, y in zip(
+                    pose_features(self.control[2]), pose_features(self.end), strict=True
+                )
             ]
         else:
             d = [
                 4.0 * (y - x)
-                for x, y in zip(_flat(self.start), _flat(self.control[0]), strict=True)
+                for x, y in zip(
+                    pose_features(self.start), pose_features(self.control[0]), strict=True
+                )
             ]
         rate = self.end_rates[1 if at_end else 0] / self.duration_s
         return tuple(rate * x for x in d)
@@ -254,7 +262,8 @@ class Phase:
         return out
 
 
-def _flat(p: BoxPose) -> tuple[float, ...]:
+def pose_features(p: BoxPose) -> tuple[float, ...]:
+    """A pose's features flattened: (centre m..., yaw rad, scale 1...), length 2 dim + 1."""
     return (*p.center, p.yaw_rad, *p.scale)
 
 
@@ -262,7 +271,7 @@ def _power(ph: Phase) -> tuple[tuple[float, ...], ...]:
     """A curved phase's power-basis coefficients c0..c4 per flattened feature (each a tuple of
     length 2 dim + 1): pose(s) = c0 + c1 s + c2 s^2 + c3 s^3 + c4 s^4."""
     assert ph.control is not None
-    P = [_flat(ph.start), *(_flat(q) for q in ph.control), _flat(ph.end)]
+    P = [pose_features(ph.start), *(pose_features(q) for q in ph.control), pose_features(ph.end)]
     cols = list(zip(*P, strict=True))
     return (
         tuple(p0 for p0, _, _, _, _ in cols),

@@ -44,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from firmware_sim.evaluator import path_state
-from firmware_sim.motion_map import BoxPose, MapFormatError, MotionMap, Phase
+from firmware_sim.motion_map import BoxPose, MapFormatError, MotionMap, Phase, pose_features
 from firmware_sim.profiles import HERMITE5
 from service.path_bounds import split_bezier
 from service.scenario import GRAVITY_MPS2, Scenario
@@ -115,7 +115,7 @@ def path_pieces(
         a, b = poses[k], poses[k + 1]
         if w[k] > 0.0:
             A, B = _lerp(poses[k - 1], a, 1.0 - w[k]), _lerp(a, b, w[k])
-            rest = np.array([_flat(p) for p in (A, _mid(A, a), a, _mid(a, B), B)])
+            rest = np.array([pose_features(p) for p in (A, _mid(A, a), a, _mid(a, B), B)])
             lo_b, span = k - w[k], 2.0 * w[k]
             us = {j / BLEND_PIECES for j in range(1, BLEND_PIECES)}
             if splits is not None:
@@ -157,10 +157,6 @@ def path_pieces(
         pieces[i] = Piece(prev.sigma1, cur.sigma1, prev.end, cur.end, cur.control)
     pieces[-1] = replace(pieces[-1], sigma1=float(K), end=poses[-1])
     return pieces
-
-
-def _flat(p: BoxPose) -> list[float]:
-    return [*p.center, p.yaw_rad, *p.scale]
 
 
 def _pose(row: np.ndarray, n: int) -> BoxPose:
@@ -304,39 +300,39 @@ def parametrise(
 def blended_map(
     scenario: Scenario, poses: list[BoxPose], widths: list[float], *, end: str = "hold"
 ) -> MotionMap:
+    """The blended map of :func:`_fitted` (its pieces left out)."""
+    return _fitted(scenario, poses, widths, end)[0]
+
+
+def _fitted(
+    scenario: Scenario, poses: list[BoxPose], widths: list[float], end: str
+) -> tuple[MotionMap, tuple[Piece, ...]]:
     """The blended, time-parametrised map through poses with the given corner half-widths,
     within the acceleration limit at its samples (:func:`peak_ratio`).
 
     The parametrisation aims at the limit; where the written phases overshoot it (a quintic
     cannot follow a profile's arc exactly), the limit is lowered locally by the overshoot and
     the profile computed again (:data:`FIT_ROUNDS` times); what overshoot is left is removed by
-    stretching every duration.  Raises :class:`BlendError` when the timing cannot be written
-    (a degenerate route)."""
+    stretching every duration.  Returns the map and the path piece each phase flies.  Raises
+    :class:`BlendError` when the timing cannot be written (a degenerate route)."""
     K = len(poses) - 1
     n = max(2, int(GRID_PER_LEG * K))
     grid = np.linspace(0.0, float(K), n + 1)
     local = np.ones(n + 1)
-    m = _parametrised_map(scenario, poses, widths, end, grid, local)
+    m, pieces = _parametrised_map(scenario, poses, widths, end, grid, local)
     for _ in range(FIT_ROUNDS):
         ratios = phase_ratios(scenario, m)
         if max(ratios) <= FIT_TARGET:
             break
         # the sigma range of each phase is where its overshoot is corrected
-        for (lo, hi), r in zip(_phase_sigmas(m, poses, widths), ratios, strict=True):
+        for pc, r in zip(pieces, ratios, strict=True):
             if r > FIT_TARGET:
-                local[(grid >= lo - 1e-9) & (grid <= hi + 1e-9)] /= r / FIT_TARGET
-        m = _parametrised_map(scenario, poses, widths, end, grid, local)
+                local[(grid >= pc.sigma0 - 1e-9) & (grid <= pc.sigma1 + 1e-9)] /= r / FIT_TARGET
+        m, pieces = _parametrised_map(scenario, poses, widths, end, grid, local)
     r = max(phase_ratios(scenario, m))
     if r > FIT_TARGET:
         m = stretched(m, math.sqrt(r / FIT_TARGET))
-    return m
-
-
-def _phase_sigmas(
-    m: MotionMap, poses: list[BoxPose], widths: list[float]
-) -> list[tuple[float, float]]:
-    """The sigma range of each phase of a map written by :func:`_parametrised_map`."""
-    return [(pc.sigma0, pc.sigma1) for pc in m._pieces]  # type: ignore[attr-defined]
+    return m, pieces
 
 
 def _parametrised_map(
@@ -346,9 +342,10 @@ def _parametrised_map(
     end: str,
     grid: np.ndarray,
     local: np.ndarray,
-) -> MotionMap:
+) -> tuple[MotionMap, tuple[Piece, ...]]:
     """One round of :func:`blended_map`: the profile with the limit times ``local`` (per point
-    of ``grid``, 1), written as phases."""
+    of ``grid``, 1), written as phases; and the path piece each phase flies (its sigma
+    range)."""
     geometry = path_pieces(poses, widths)
     gm = geometry_map(scenario, geometry)
     K = len(poses) - 1
@@ -412,9 +409,7 @@ def _parametrised_map(
         T = t1 - t0
         rates = (v0 * T / L, a0 * T * T / L, v1 * T / L, a1 * T * T / L)
         phases.append((pc, T, tuple(float(r) for r in rates)))
-    m = _write(scenario, phases, end)
-    object.__setattr__(m, "_pieces", tuple(pieces))  # the sigma range of each phase
-    return m
+    return _write(scenario, phases, end), tuple(pieces)
 
 
 class _Profile:
@@ -564,19 +559,9 @@ def stretched(m: MotionMap, factor: float) -> MotionMap:
     phases = []
     t0 = 0.0
     for ph in m.phases:
-        T = ph.duration_s * factor
-        phases.append(
-            Phase(
-                t0, T, ph.profile, ph.start, ph.end, ph.brake_s2, control=ph.control, rates=ph.rates
-            )
-        )
-        t0 += T
-    out = MotionMap(
-        m.dim, m.reference_center, m.reference_yaw_rad, tuple(phases), start=m.start, end=m.end
-    )
-    if hasattr(m, "_pieces"):  # the sigma range of each phase stays the same
-        object.__setattr__(out, "_pieces", m._pieces)
-    return out
+        phases.append(replace(ph, t0_s=t0, duration_s=ph.duration_s * factor))
+        t0 += ph.duration_s * factor
+    return replace(m, phases=tuple(phases))
 
 
 INITIAL_WIDTH = 0.5
@@ -658,8 +643,7 @@ def blend_route(
     if K < 2:
         raise BlendError("a route of one leg has no corner to blend")
     widths = clear_widths(scenario, poses, clearance)
-    m = blended_map(scenario, poses, widths, end=end)
-    pieces = m._pieces  # type: ignore[attr-defined]
+    m, pieces = _fitted(scenario, poses, widths, end)
     corners = tuple(
         round(0.5 * (pc.sigma0 + pc.sigma1)) if pc.control is not None else None for pc in pieces
     )
@@ -682,7 +666,7 @@ def optimal_time_s(
     n = max(2, int(GRID_PER_LEG * K))
     grid = np.linspace(0.0, float(K), n + 1)
     try:
-        m = _parametrised_map(scenario, poses, widths, scenario.end, grid, np.ones(n + 1))
+        m, _ = _parametrised_map(scenario, poses, widths, scenario.end, grid, np.ones(n + 1))
     except BlendError:
         return math.inf
     return m.duration_s

@@ -31,7 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware_sim.motion_map import Phase
+from firmware_sim.motion_map import Phase, pose_features
 
 CURVE_PIECES = 4
 """Pieces a curved phase is cut into for its derivative bounds (tighter with more)."""
@@ -133,7 +133,7 @@ def _control_rows(ph: Phase) -> np.ndarray:
     """The five control poses of a curved phase, flattened, shape (5, 2 dim + 1)."""
     assert ph.control is not None
     poses = (ph.start, *ph.control, ph.end)
-    return np.array([[*p.center, p.yaw_rad, *p.scale] for p in poses], dtype=float)
+    return np.array([pose_features(p) for p in poses], dtype=float)
 
 
 def _pieces(ph: Phase) -> list[np.ndarray]:
