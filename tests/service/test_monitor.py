@@ -467,7 +467,11 @@ def test_batches_of_one_instant_are_checked_together_when_one_process_is_late(
     Unheld (hold_s 0), the leader is judged from its sample before, extrapolated, and comes
     out closer than the 20 mm limit: the false alarm the hold prevents."""
     assert CheckLimits.from_plan(plan).min_separation_m == pytest.approx(0.02)
-    with MonitoredBus(plan, run_s=20.0, hold_s=hold_s, watch_router=False) as bus:
+    # silence is not what this test judges: on a busy machine the 0.4 s wait after the last
+    # batch can stretch past the default 0.5 s limit, so it is set well clear of that
+    with MonitoredBus(
+        plan, run_s=20.0, checker_kw={"silent_after_s": 5.0}, hold_s=hold_s, watch_router=False
+    ) as bus:
         follower = bus.rogue.declare_publisher(wire.batch_key("t", "p0"))
         leader = bus.rogue.declare_publisher(wire.batch_key("t", "p1"))
         t0 = math.floor(time.time() * 20) / 20 + 0.1
