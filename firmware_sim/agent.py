@@ -760,6 +760,7 @@ class AgentRunner:
         clock_sync: ClockSync | None = None,
         tracking_budget_m: float = 0.0,
         max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
+        briefs: Any = None,
     ) -> None:
         if not specs:
             raise AgentConfigError("specs: host at least one agent")
@@ -816,6 +817,14 @@ class AgentRunner:
         """Ticks run so far."""
         self.join_on_map = join_on_map
         self._joined = False
+        self.briefs = briefs
+        """Leaders mode: a :class:`firmware_sim.follower.LeaderFeed` (None: never lead).  A hosted
+        agent whose reference position is a leader's in the brief of the mission it flies
+        streams its setpoint state every stream period (:mod:`firmware_sim.leader_wire`)."""
+        self._leads: dict[tuple[str, int, int], list[tuple[int, int, int]]] = {}
+        self._lead_slot: int | None = None
+        self.leader_states_sent = 0
+        """Leader states put so far."""
 
     def run(
         self,
@@ -840,6 +849,8 @@ class AgentRunner:
                     self.session.liveliness().declare_token(wire.alive_key(self.fleet, aid))
                 )
             self.clock_sync.start()
+            if self.briefs is not None:
+                self.briefs.start()
             self.receiver.start(query_timeout_s)
             period = 1.0 / self.rate_hz
             t_begin = self.clock()
@@ -878,6 +889,8 @@ class AgentRunner:
             for pub in pubs:
                 _undeclare(pub)
             self.receiver.close()
+            if self.briefs is not None:
+                self.briefs.close()
             self.clock_sync.close()
         return self.ticks
 
@@ -925,6 +938,8 @@ class AgentRunner:
         for block in self.blocks:
             blocks.extend(block.advance(vm, now, estimate))
         self.blocks = blocks
+        if self.briefs is not None and vm is not None and estimate is not None:
+            self._lead(vm, now + estimate.offset_s)
         # one batch in each telemetry period of the server's clock (the first control tick in
         # it), so every process reports the same instants; after a stall, the current period
         offset = 0.0 if estimate is None else estimate.offset_s
@@ -936,6 +951,71 @@ class AgentRunner:
             )
             pubs[0].put(wire.build_telemetry_batch(columns, self.identity))
             self.batches_sent += 1
+
+
+    def _leaders_here(self, brief: Any) -> list[tuple[int, int, int]]:
+        """(block, row, leader index) of every hosted leader of brief (computed once)."""
+        from firmware_sim.leader_wire import leader_index
+
+        key = (brief.mission_id, brief.plan_version, len(self.blocks))  # a join may split
+        if key not in self._leads:
+            found = []
+            for b, block in enumerate(self.blocks):
+                for row in range(len(block)):
+                    ref = [float(np.ravel(c)[row]) for c in block.references]
+                    k = leader_index(brief, ref)
+                    if k is not None:
+                        found.append((b, row, k))
+            self._leads = {key: found}
+            if found:
+                log.info(
+                    "leading mission %s as leader(s) %s",
+                    brief.mission_id,
+                    sorted(k for _, _, k in found),
+                )
+        return self._leads[key]
+
+    def _lead(self, vm: VerifiedMap, now_server_s: float) -> None:
+        """Stream each hosted leader's setpoint state, once per stream period (server clock)."""
+        from firmware_sim.leader_wire import LeaderStateMessage, build_leader_state, leader_key
+
+        view = self.briefs.current()
+        if (
+            view is None
+            or view.brief.mission_id != vm.mission_id
+            or view.brief.plan_version != vm.plan_version  # a later map was not briefed
+        ):
+            return
+        brief = view.brief
+        slot = math.floor(now_server_s / brief.stream_period_s + 1e-6)
+        if slot == self._lead_slot:
+            return
+        self._lead_slot = slot
+        for b, row, k in self._leaders_here(brief):
+            if b >= len(self.blocks):
+                continue
+            block = self.blocks[b]
+            if block.mode not in _MAP_STATES or block.joined != vm.mission_id:
+                continue
+            p, v, a = (
+                [float(np.ravel(np.broadcast_to(c, (len(block),)))[row]) for c in part]
+                for part in block.setpoint
+            )
+            t_s = block._decided[0] if block._decided is not None else now_server_s - (
+                vm.start_time_unix_s
+            )
+            msg = LeaderStateMessage(
+                mission_id=vm.mission_id,
+                plan_version=brief.plan_version,
+                index=k,
+                t_s=t_s,
+                position=tuple(p),
+                velocity=tuple(v),
+                acceleration=tuple(a),
+                state=block.mode,
+            )
+            self.session.put(leader_key(self.fleet, vm.mission_id, k), build_leader_state(msg))
+            self.leader_states_sent += 1
 
 
 def grid_instant(

@@ -131,6 +131,9 @@ map's)."""
 STATE_LANDED = "landed"
 """Such a landing has ended: the vehicle is on the ground (disarmed, or disarming); setpoint
 and tracking error as in ``landing``."""
+STATE_LEADERS_LOST = "leaders_lost"
+"""A follower (leaders mode) whose leaders fell silent with no complete set left: it brakes on
+the line of its last setpoint velocity and holds (uncertified; docs/leaders.md)."""
 AGENT_STATES = (
     STATE_IDLE,
     STATE_WAITING,
@@ -145,6 +148,7 @@ AGENT_STATES = (
     STATE_STOPPED,
     STATE_LANDING,
     STATE_LANDED,
+    STATE_LEADERS_LOST,
 )
 
 AgentState = Literal[
@@ -161,6 +165,7 @@ AgentState = Literal[
     "stopped",
     "landing",
     "landed",
+    "leaders_lost",
 ]
 """The type of a telemetry ``state``: one of :data:`AGENT_STATES`."""
 

@@ -84,9 +84,11 @@ FLYING_STATES = (
     wire.STATE_PAUSED,
     wire.STATE_STOPPED,
     wire.STATE_EXPIRED,
+    wire.STATE_LEADERS_LOST,
 )
 """States in which an agent follows the map or its certified stop (tracking and actuator limits
-apply; an expired agent flies the stop from its validity end)."""
+apply; an expired agent flies the stop from its validity end; a follower that lost its leaders
+is judged against the plan like any flight)."""
 
 REFUSED_NAMED = 20
 """Per kind of refused telemetry, how many agents the report names with their counts, and how
@@ -261,7 +263,10 @@ class CheckLimits:
             max_force_N=lim.max_force_N,
             min_thrust_N=lim.min_thrust_N,
             max_thrust_N=lim.max_thrust_N,
-            tracking_error_m=lim.tracking_error_m,
+            # leaders mode: the certificate was proven with the followers' budget
+            tracking_error_m=(
+                lim.tracking_error_m if plan.leaders is None else plan.leaders.follower_budget_m
+            ),
             tracking_slack_m=float(tracking_slack_m),
             radius_m=sc.agents.radius_m,
             domain=None if dom is None else poly(dom.polygon, "scenario.domain.polygon"),

@@ -594,6 +594,25 @@ class Distributor:
             self._missions[mission_id] = _Mission(data, version, m, start, until, plan_doc)
         key = wire.map_key(self.settings.fleet, mission_id)
         session.put(key, data)
+        leaders = None if plan_doc is None else plan_doc.leaders
+        if leaders is not None:  # leaders mode: the followers' brief, of the same version
+            from firmware_sim.leader_wire import LeaderBrief, brief_key, build_brief
+
+            brief = build_brief(
+                LeaderBrief(
+                    fleet=self.settings.fleet,
+                    mission_id=mission_id,
+                    plan_version=version,
+                    start_time_unix_s=start,
+                    valid_until_unix_s=until,
+                    leader_references=tuple(tuple(r) for r in leaders.references),
+                    horizon_s=leaders.horizon_s,
+                    stream_period_s=leaders.stream_period_s,
+                    follower_budget_m=leaders.follower_budget_m,
+                ),
+                self.private_key,
+            )
+            session.put(brief_key(self.settings.fleet, mission_id), brief)
         log.info(
             "published mission %s, plan version %d, %d bytes, start %.3f, valid until %.3f",
             mission_id,

@@ -47,6 +47,7 @@ from service.schemas.plan import (
     PLAN_FORMAT,
     PLAN_VERSION,
     CertificateDoc,
+    LeadersDoc,
     MotionMapDoc,
     PlanAgents,
     PlanDocument,
@@ -56,6 +57,7 @@ from service.schemas.plan import (
     parse_plan_document,
 )
 from service.schemas.scenario import COORDINATE_MAX_M, RANGES, ScenarioModel
+from service.leader_mode import certify_with_leaders
 from service.stop_certificate import stop_figures, with_stop_proof
 
 __all__ = [
@@ -183,6 +185,8 @@ def plan_document_of(p: Plan) -> PlanDocument:
         doc["route_planner"] = _route_summary(p)
     if p.stop is not None:
         doc["stop"] = p.stop.to_dict()
+    if p.leaders is not None:
+        doc["leaders"] = p.leaders.to_dict()
     return PlanDocument.model_validate(doc)
 
 
@@ -339,6 +343,29 @@ def certify_document(doc: Any) -> Certificate:
     brake rates included (each re-proven, never trusted)."""
     lp = load_plan_document(doc)
     stats = lp.scenario.stats
+    if lp.scenario.leaders is not None:  # leaders mode: with the followers' budget, re-derived
+        leaders, cert, _ = certify_with_leaders(lp.scenario, lp.motion_map, stats)
+        stated = lp.document.leaders
+        if stated is None or stated.model_dump() != LeadersDoc.model_validate(
+            leaders.to_dict()
+        ).model_dump():
+            from dataclasses import replace as _replace
+
+            from service.certificate import Violation
+
+            bad = Violation(
+                "leaders",
+                "violated",
+                1.0,
+                0.0,
+                0.0,
+                None,
+                "the plan's leaders section is missing or differs from the one its scenario "
+                "and map give",
+                "plan the scenario again (fleet plan) rather than editing its leaders",
+            )
+            cert = _replace(cert, ok=False, violations=[*cert.violations, bad])
+        return cert
     cert = certify(lp.scenario, lp.motion_map, stats)
     return with_stop_proof(cert, stop_figures(lp.scenario, lp.motion_map, stats))
 

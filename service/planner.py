@@ -21,6 +21,7 @@ from dataclasses import dataclass, replace
 
 from firmware_sim.motion_map import BoxPose, MotionMap
 from service.blending import BlendError, blend_route, optimal_time_s
+from service.leader_mode import LeaderPlan, certify_with_leaders
 from service.certificate import Certificate, certify, clearance_violations
 from service.errors import Reason, ScenarioError
 from service.route_planner import RouteResult, plan_route
@@ -76,6 +77,9 @@ class Plan:
     """What is proven about a stop from any instant (with the map's own brake rates)."""
     blend_note: str | None = None
     """With ``plan(..., blend=True)``: how the route was blended, or why it was not."""
+    leaders: LeaderPlan | None = None
+    """A ``"mode": "leaders"`` plan's leaders and followers' bound (its certificate and stop
+    figures are then proven with the followers' budget, :mod:`service.leader_mode`)."""
 
 
 def plan(
@@ -130,6 +134,12 @@ def plan(
     p = replace(p, route_search=search)
     if blend or scenario.blend:
         p = _blended(p, poses, legs, brakes)
+    if scenario.leaders is not None:
+        mins = [ph.min_duration_s for ph in p.phases] if len(p.phases) == len(
+            p.motion_map.phases
+        ) else None
+        lp, cert, stop = certify_with_leaders(p.scenario, p.motion_map, p.stats, mins)
+        p = replace(p, certificate=cert, stop=stop, leaders=lp)
     return p
 
 

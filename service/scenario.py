@@ -31,6 +31,7 @@ from firmware_sim.vehicle_profile import (
 )
 from service.errors import Reason, ScenarioError
 from service.geometry import Prism, World, make_polygon
+from service.leader_mode import LeaderSettings
 from service.schemas.scenario import (
     FIELD_RANGE,
     MAX_GENERATED_AGENTS,
@@ -202,6 +203,9 @@ class Scenario:
     """``hold`` the goal pose after the route, or ``land``: descend to just above the ground."""
     blend: bool = False
     """Fly the route through its corners (``"blend": true``, :func:`service.planner.plan`)."""
+    leaders: LeaderSettings | None = None
+    """``"mode": "leaders"``: how the leaders stream (:mod:`service.leader_mode`); None: every
+    agent flies the map."""
 
     @property
     def reference_pose(self) -> BoxPose:
@@ -1188,7 +1192,28 @@ def load_scenario(
         takeoff=takeoff,
         end=end,
         blend=bool(model.blend),
+        leaders=_leader_settings(model),
     )
+
+
+def _leader_settings(model: ScenarioModel) -> LeaderSettings | None:
+    """The leaders' stream of a ``"mode": "leaders"`` scenario, or None in map mode."""
+    if model.mode != "leaders":
+        if model.leaders is not None:
+            raise ScenarioError(
+                [
+                    Reason(
+                        "leaders",
+                        'is given but the scenario is not in "mode": "leaders"',
+                        'add "mode": "leaders", or remove "leaders"',
+                    )
+                ]
+            )
+        return None
+    lm = model.leaders
+    if lm is None:
+        return LeaderSettings()
+    return LeaderSettings(count=lm.count, stream_period_s=lm.stream_period_s, latency_s=lm.latency_s)
 
 
 def floor_z_m(world: World) -> float | None:

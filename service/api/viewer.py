@@ -100,6 +100,7 @@ AGENT_STATES: tuple[str, ...] = (
     "stopped",
     "landing",
     "landed",
+    "leaders_lost",
 )
 """The states a frame's ``state`` codes index: ``firmware_sim.wire.AGENT_STATES`` (checked
 equal by the tests; spelled here so that importing the app does not import the wire module)."""

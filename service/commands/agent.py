@@ -151,6 +151,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="TEST AID: add this many seconds to the agent's own clock (a skewed machine), to "
         "see it refused (default 0)",
     )
+    a.add_argument(
+        "--follow",
+        action="store_true",
+        help="leaders mode: fly as a follower of the leaders' stream (docs/leaders.md): take "
+        "the signed leader brief, never the map, and derive every setpoint from the leaders' "
+        "newest states",
+    )
+    a.add_argument(
+        "--brake-mps2",
+        type=float,
+        default=2.0,
+        help="with --follow: how hard a follower that lost its leaders brakes on its own "
+        "(uncertified), m/s^2 (default 2)",
+    )
     common.add_link_flags(a)
     a.set_defaults(func=cmd_agent)
 
@@ -269,8 +283,24 @@ def cmd_agent(args: argparse.Namespace) -> int:
         return 3
     try:
         identity = _identity_name(args)
+        from firmware_sim.follower import FollowerRunner, LeaderFeed
+
+        runner: AgentRunner
+        if args.follow:
+            runner = FollowerRunner(
+                session,
+                args.fleet,
+                specs,
+                model,
+                LeaderFeed(session, args.fleet, public_key, clock=agent_clock),
+                rate_hz=args.rate,
+                telemetry_rate_hz=args.telemetry_rate,
+                identity=identity,
+                clock=agent_clock,
+                brake_mps2=args.brake_mps2,
+            )
         receiver = zlink.MapReceiver(session, args.fleet, public_key)
-        runner = AgentRunner(
+        runner = runner if args.follow else AgentRunner(
             session,
             args.fleet,
             specs,
@@ -283,6 +313,8 @@ def cmd_agent(args: argparse.Namespace) -> int:
             clock=agent_clock,
             tracking_budget_m=budget or 0.0,
             max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
+            # a map-flying agent learns from the briefs whether it leads (briefs only)
+            briefs=LeaderFeed(session, args.fleet, public_key, clock=agent_clock, states=False),
         )
         if skew:
             log.warning("test aid: this agent's clock is skewed by %+.3f s", skew)

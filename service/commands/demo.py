@@ -82,6 +82,14 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     d.add_argument("--fleet", default="demo", help="fleet name (default demo)")
     d.add_argument(
+        "--mode",
+        choices=("map", "leaders"),
+        default=None,
+        help="map: every agent flies the map; leaders: only the leaders the server picks fly "
+        "it and stream their states, every other agent follows them (docs/leaders.md) "
+        "(default: the scenario's mode, map when it has none)",
+    )
+    d.add_argument(
         "--insecure-zenoh",
         action="store_true",
         help="fly over a plain TCP Zenoh bus on loopback (no TLS, no ACL), for development; by "
@@ -225,8 +233,13 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
     def new_run(data_dir: Path) -> DemoRun:
         tilt = () if args.max_tilt_deg is None else ("--max-tilt-deg", str(args.max_tilt_deg))
+        scenario = demo_scenario(Path(args.scenario), args.agents, args.min_spacing_m)
+        if args.mode is not None:
+            scenario["mode"] = args.mode
+            if args.mode == "map":
+                scenario.pop("leaders", None)
         return DemoRun(
-            demo_scenario(Path(args.scenario), args.agents, args.min_spacing_m),
+            scenario,
             data_dir,
             fleet=args.fleet,
             per_process=args.per_process,
@@ -245,7 +258,17 @@ def cmd_demo(args: argparse.Namespace) -> int:
             else None
         )
         try:
-            run.spawn_agents()
+            assert run.plan is not None
+            if run.plan.leaders is None:
+                run.spawn_agents()
+            else:  # leaders mode: the leaders fly the map, the others follow their stream
+                leaders = list(run.plan.leaders.agents)
+                run.spawn_agents(leaders)
+                run.spawn_agents([i for i in range(n) if i not in leaders], follow=True)
+                say(
+                    f"demo: leaders mode: agents {leaders} lead (followers' bound "
+                    f"{run.plan.leaders.follower_budget_m * 1e3:.1f} mm)"
+                )
             say(
                 f"demo: started {len(run.agents)} agent process(es) ({args.per_process} "
                 "agent(s) each)"

@@ -369,9 +369,10 @@ class DemoRun:
         return self.plan.agents.count
 
     def spawn_agents(
-        self, indices: list[int] | None = None, *, join_on_map: bool = False
+        self, indices: list[int] | None = None, *, join_on_map: bool = False, follow: bool = False
     ) -> list[subprocess.Popen]:
-        """Start agent processes for these plan indices (default: all), per_process each."""
+        """Start agent processes for these plan indices (default: all), per_process each;
+        follow: as followers of the leaders' stream (``fleet agent --follow``)."""
         assert self.plan is not None
         idx = list(range(self.n_agents())) if indices is None else list(indices)
         procs = []
@@ -400,6 +401,8 @@ class DemoRun:
             cmd.extend(self.agent_args)
             if join_on_map:
                 cmd.append("--join-on-map")
+            if follow:
+                cmd.append("--follow")
             log = self._out(f"agent-a{group[0]:02d}")
             procs.append(
                 subprocess.Popen(

@@ -340,6 +340,28 @@ class StopDoc(_Wire):
     phases: list[PhaseStopDoc] = Field(description="Per-phase figures.")
 
 
+class LeadersDoc(_Wire):
+    """A ``"mode": "leaders"`` plan's leaders and the proven bound on a follower's setpoint
+    error (docs/leaders.md)."""
+
+    agents: list[int] = Field(description="The leaders' indices into the scenario's agents.")
+    references: list[list[float]] = Field(description="The leaders' reference positions, m.")
+    stream_period_s: float = Field(description="How often each leader streams its state, s.")
+    latency_s: float = Field(description="The stream's latency bound, s.")
+    horizon_s: float = Field(description="H: the oldest state a follower extrapolates, s.")
+    amplification: float = Field(
+        description="max_i sum_k |alpha_ik| over every follower and leader set it may use."
+    )
+    accel_bound_mps2: float = Field(description="A: every leader's acceleration bound, m/s^2.")
+    accel_bound_source: str = Field(description="Which proven bound A is.")
+    extrapolation_m: float = Field(description="A H^2: one extrapolated state's error bound, m.")
+    tracking_error_m: float = Field(description="The agents' own tracking budget, m.")
+    follower_budget_m: float = Field(
+        description="The budget the certificate was proven with: tracking_error_m + "
+        "amplification x extrapolation_m, m."
+    )
+
+
 class PlanDocument(_Wire):
     """A certified plan: the motion map agents fly, the scenario it was planned for, and what
     the certificate proves about it.  ``fleet plan -o`` writes it; ``GET
@@ -363,6 +385,9 @@ class PlanDocument(_Wire):
     )
     stop: StopDoc | None = Field(
         None, description="The certified stop from any instant (plans made with brakes)."
+    )
+    leaders: LeadersDoc | None = Field(
+        None, description='Leaders mode (scenario "mode": "leaders"): who leads, the bound.'
     )
 
     def to_json_dict(self) -> dict[str, Any]:

@@ -225,6 +225,16 @@ class Takeoff(_Strict):
     profile: ProfileName | None = None
 
 
+class LeaderMode(_Strict):
+    """How a ``"mode": "leaders"`` mission streams its leaders (docs/leaders.md): ``count``
+    leaders (the swarm's dimension r plus 1, the minimum, or plus 2 so one may fall silent;
+    default r + 2), their state every ``stream_period_s`` (s), heard within ``latency_s`` (s)."""
+
+    count: Annotated[int, Field(ge=2, le=5)] | None = None
+    stream_period_s: Annotated[float, Field(gt=0.0, le=1.0)] = 0.02
+    latency_s: Annotated[float, Field(ge=0.0, le=1.0)] = 0.03
+
+
 class Box(_Strict):
     """A containment box: centre (m), size per axis (m), yaw about the up axis (deg)."""
 
@@ -349,3 +359,8 @@ class ScenarioModel(_Strict):
     """Fly the route through its corners (map version 5): one smooth path at minimum time,
     the route's durations ignored, kept when certified and faster than stopping at every corner
     (``fleet plan --blend`` does the same for any scenario).  Absent or false: stop and go."""
+    mode: Literal["map", "leaders"] | None = None
+    """``map`` (the default): every agent flies the map.  ``leaders``: only the leaders do and
+    stream their states; every other agent follows them (docs/leaders.md)."""
+    leaders: LeaderMode | None = None
+    """The leaders' stream, for ``"mode": "leaders"`` (defaults when absent)."""

@@ -1,0 +1,467 @@
+"""Followers: agents that fly from the leaders' stream, never from the map (docs/leaders.md).
+
+A follower knows its reference position X_i and the signed leader brief
+(:mod:`firmware_sim.leader_wire`): the leaders' reference positions and the horizon H.  From
+them it computes its fixed weights for every leader set it may follow
+(:func:`firmware_sim.leaders.weight_sets`, exactly as the server did when it certified the
+bound), and each control tick its setpoint is sum_k alpha_ik p_k, each leader's newest setpoint
+state extrapolated to the follower's own mission time (:func:`firmware_sim.leaders.follow`).
+
+States, as an agent's (:data:`firmware_sim.wire.AGENT_STATES`):
+
+- ``idle`` (no brief), ``waiting`` (t < 0): hold where it is.
+- At the first tick at or after t = 0 with every leader heard, the follower joins if within its
+  budget (the brief's follower budget plus ``join_slack_m``) of its setpoint, else it is
+  ``missed_start`` for that mission and holds.
+- Joined, it mirrors its leaders' state (``flying``, ``at_goal``, ``stopping``, ``paused``,
+  ``stopped``: the leaders fly the map or its certified stop, and the follower follows).
+- A leader whose newest state is older than H is silent.  With r + 2 leaders the follower
+  follows the other r + 1 (exact: they fly the same map), and the server's checker sees the
+  silent leader and applies the reaction policy (a pause: the remaining leaders fly the
+  certified stop, and the followers with them).  With no complete set left (two silent, the
+  stream lost, or r + 1 leaders and one silent) it is ``leaders_lost``: it never extrapolates
+  beyond H, so it brakes on the straight line of its last setpoint velocity at ``brake_mps2``
+  and holds.  That brake is **not** certified (a follower has no map to prove it with); the
+  checker judges it against the plan like any flight.
+
+:class:`FollowerBlock` is the logic of K followers, without I/O (tests drive it with a fake
+clock and hand-made leader states); :class:`FollowerRunner` runs blocks against a Zenoh session,
+with the agent runner's tick grid, clock sync, liveliness and telemetry batches.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import zenoh
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PublicKey
+
+from firmware_sim import wire
+from firmware_sim.agent import (
+    DEFAULT_JOIN_SLACK_M,
+    DEFAULT_RATE_HZ,
+    DEFAULT_TELEMETRY_RATE_HZ,
+    MAX_STEP_S,
+    SUBSTEP_S,
+    AgentConfigError,
+    AgentRunner,
+    AgentSpec,
+)
+from firmware_sim.clock import ClockEstimate
+from firmware_sim.leader_wire import (
+    LeaderBrief,
+    LeaderStateMessage,
+    all_briefs_key,
+    open_brief,
+    parse_leader_state,
+)
+from firmware_sim.leaders import LeaderState, follow, weight_sets
+from firmware_sim.vehicles import VehicleModel
+
+log = logging.getLogger("continuum_fleet.follower")
+
+DEFAULT_BRAKE_MPS2 = 2.0
+"""How hard a follower that lost its leaders brakes, m/s^2 (uncertified; module doc)."""
+
+_MIRRORED = (
+    wire.STATE_FLYING,
+    wire.STATE_AT_GOAL,
+    wire.STATE_STOPPING,
+    wire.STATE_PAUSED,
+    wire.STATE_STOPPED,
+    wire.STATE_EXPIRED,
+)
+"""Leader states a joined follower mirrors (its leaders fly the map or its certified stop)."""
+
+
+@dataclass
+class LeaderView:
+    """What a follower knows of its mission at one instant: the brief and the newest state of
+    each leader (by index); the ``current()`` of :class:`LeaderFeed`."""
+
+    brief: LeaderBrief
+    states: dict[int, LeaderStateMessage] = field(default_factory=dict)
+
+    @property
+    def mission_id(self) -> str:
+        return self.brief.mission_id
+
+    @property
+    def plan_version(self) -> int:
+        return self.brief.plan_version
+
+
+def _columns(a: np.ndarray) -> tuple[np.ndarray, ...]:
+    """(K, dim) -> dim arrays of shape (K,)."""
+    return tuple(np.ascontiguousarray(a[:, j]) for j in range(a.shape[1]))
+
+
+class FollowerBlock:
+    """K followers' decisions, no I/O (module doc).
+
+    specs: the followers (K >= 1, one dimension).  model: their vehicle model (integrates as
+    arrays).  start_time_unix_s: when the simulated vehicles' state is first valid, s (agent
+    clock).  join_slack_m: slack on the brief's budget at the join, m.  brake_mps2: the
+    uncertified brake's deceleration when the leaders are lost, m/s^2, > 0.
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[AgentSpec],
+        model: VehicleModel,
+        start_time_unix_s: float,
+        *,
+        join_slack_m: float = DEFAULT_JOIN_SLACK_M,
+        brake_mps2: float = DEFAULT_BRAKE_MPS2,
+    ) -> None:
+        if not specs:
+            raise AgentConfigError("specs: a block holds at least one follower")
+        if not (math.isfinite(brake_mps2) and brake_mps2 > 0):
+            raise AgentConfigError(f"brake_mps2: a finite number > 0 (m/s^2), got {brake_mps2!r}")
+        self.agent_ids = tuple(s.agent_id for s in specs)
+        self.model = model
+        dim = model.dim
+        self.references = np.array([s.reference_position for s in specs], dtype=float).reshape(
+            -1, dim
+        )
+        start = np.array(
+            [s.initial_position or s.reference_position for s in specs], dtype=float
+        ).reshape(-1, dim)
+        k = len(specs)
+        self.position = _columns(start)
+        self.velocity = _columns(np.zeros((k, dim)))
+        rest = model.at_rest(tuple(0.0 for _ in range(dim))).command
+        self.command = _columns(np.repeat([rest], k, axis=0))
+        self.setpoint = (self.position, self.velocity, self.velocity)
+        self.command_kind = wire.COMMAND_THRUST if dim == 3 else wire.COMMAND_FORCE
+        self.join_slack_m = float(join_slack_m)
+        self.brake_mps2 = float(brake_mps2)
+        self.t_unix_s = float(start_time_unix_s)
+        self.mode = wire.STATE_IDLE
+        self.joined: str | None = None
+        self.missed: set[str] = set()
+        self.weight_set: int | None = None
+        """The leader set followed at the last tick (0: all leaders; j: all but leader j - 1)."""
+        self._weights: tuple[LeaderBrief, np.ndarray] | None = None
+        self._hold: tuple[np.ndarray, ...] | None = None
+        self._lost: tuple[float, np.ndarray, np.ndarray, float] | None = None
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+    def weights(self, brief: LeaderBrief) -> np.ndarray:
+        """The followers' weights for brief's leaders, 1, shape (S, K, L) (computed once)."""
+        if self._weights is None or self._weights[0] is not brief:
+            W = weight_sets(np.array(brief.leader_references), self.references)
+            self._weights = (brief, W)
+        return self._weights[1]
+
+    def _hold_here(self) -> tuple[np.ndarray, ...]:
+        if self._hold is None:
+            self._hold = tuple(np.array(c) for c in self.position)
+        return self._hold
+
+    def decide(
+        self, view: LeaderView | None, now_server_s: float
+    ) -> tuple[str, tuple[tuple[np.ndarray, ...], ...]]:
+        """The followers' state and setpoints (m, m/s, m/s^2 by coordinate) at now_server_s (s,
+        the server's clock)."""
+        zero = tuple(np.zeros(len(self)) for _ in range(self.model.dim))
+
+        def hold(state: str) -> tuple[str, tuple[tuple[np.ndarray, ...], ...]]:
+            return state, (self._hold_here(), zero, zero)
+
+        if view is None:
+            return hold(wire.STATE_IDLE)
+        brief = view.brief
+        mission = brief.mission_id
+        t = now_server_s - brief.start_time_unix_s
+        if mission in self.missed:
+            return hold(wire.STATE_MISSED_START)
+        if self.joined != mission and t < 0.0:
+            return hold(wire.STATE_WAITING)
+        if self.joined != mission and now_server_s > brief.valid_until_unix_s:
+            return hold(wire.STATE_EXPIRED)
+        L = len(brief.leader_references)
+        states: list[LeaderState | None] = [None] * L
+        names: list[str | None] = [None] * L
+        for k, msg in view.states.items():
+            if 0 <= k < L and msg.plan_version == brief.plan_version:
+                states[k] = LeaderState(
+                    msg.t_s,
+                    np.asarray(msg.position),
+                    np.asarray(msg.velocity),
+                    np.asarray(msg.acceleration),
+                )
+                names[k] = msg.state
+        W = self.weights(brief)
+        got = follow(W[:, 0, :], states, t, brief.horizon_s)  # which set: shared by the block
+        if got is None:
+            self.weight_set = None
+            if self.joined != mission:
+                return hold(wire.STATE_WAITING)
+            return wire.STATE_LEADERS_LOST, self._brake(now_server_s)
+        self._lost = None
+        use = got[0]
+        self.weight_set = use
+        p = np.zeros((len(self), self.model.dim))
+        v = np.zeros_like(p)
+        a = np.zeros_like(p)
+        leader_state = wire.STATE_FLYING
+        for k, s in enumerate(states):
+            if s is None or not np.any(W[use, :, k]):
+                continue
+            pk, vk, ak = s.at(t)
+            w = W[use, :, k][:, None]
+            p += w * pk
+            v += w * vk
+            a += w * ak
+            if names[k] in _MIRRORED and names[k] != wire.STATE_FLYING:
+                leader_state = names[k]  # a stopping or resting leader outranks a flying one
+        sp = (_columns(p), _columns(v), _columns(a))
+        if self.joined != mission:
+            off = np.linalg.norm(np.column_stack(self.position) - p, axis=1)
+            if not np.all(off <= brief.follower_budget_m + self.join_slack_m):
+                self.missed.add(mission)
+                log.warning(
+                    "%s: missed the start of mission %s: %.3f m from the setpoint (budget "
+                    "%.3g m + slack %.3g m); holding",
+                    ",".join(self.agent_ids),
+                    mission,
+                    float(np.nanmax(off)),
+                    brief.follower_budget_m,
+                    self.join_slack_m,
+                )
+                return hold(wire.STATE_MISSED_START)
+            self.joined = mission
+            log.info("%s: joined mission %s at t = %.3f s", ",".join(self.agent_ids), mission, t)
+        self._hold = None
+        return leader_state, sp
+
+    def _brake(self, now_s: float) -> tuple[tuple[np.ndarray, ...], ...]:
+        """The uncertified brake from the last setpoint: along its velocity v0, slowing at
+        brake_mps2 (the fastest follower's rate for all, so the block stays an affine image),
+        s(u) = T_b (1 - (1 - u)^3) / 3, then hold."""
+        if self._lost is None:
+            p0 = np.column_stack(self.setpoint[0]).astype(float)
+            v0 = np.column_stack(self.setpoint[1]).astype(float)
+            vmax = float(np.max(np.linalg.norm(v0, axis=1), initial=0.0))
+            self._lost = (now_s, p0, v0, 2.0 * vmax / self.brake_mps2)
+            log.warning(
+                "%s: leaders lost: braking on its own (uncertified) within %.2f s",
+                ",".join(self.agent_ids),
+                self._lost[3],
+            )
+        t0, p0, v0, Tb = self._lost
+        if Tb <= 0.0:
+            z = np.zeros_like(p0)
+            return _columns(p0), _columns(z), _columns(z)
+        u = min(max((now_s - t0) / Tb, 0.0), 1.0)
+        p = p0 + v0 * (Tb * (1.0 - (1.0 - u) ** 3) / 3.0)
+        v = v0 * (1.0 - u) ** 2
+        a = v0 * (-2.0 * (1.0 - u) / Tb) if u < 1.0 else np.zeros_like(v0)
+        return _columns(p), _columns(v), _columns(a)
+
+    def advance(
+        self, view: LeaderView | None, now_unix_s: float, clock: ClockEstimate | None
+    ) -> list[FollowerBlock]:
+        """Advance to now_unix_s (s, agent clock) on view, the server's clock being
+        now_unix_s + clock.offset_s; a late tick is simulated in pieces of SUBSTEP_S."""
+        offset = 0.0 if clock is None else clock.offset_s
+        if clock is None:
+            view = None  # not synchronised: never join a mission
+        dt = min(now_unix_s - self.t_unix_s, MAX_STEP_S)
+        if dt <= 0.0:
+            self.mode, self.setpoint = self.decide(view, now_unix_s + offset)
+            return [self]
+        n = max(1, math.ceil(dt / SUBSTEP_S - 1e-9))
+        t_prev = now_unix_s - dt
+        for j in range(1, n + 1):
+            t_k = t_prev + dt / n if j < n else now_unix_s
+            mode, sp = self.decide(view, t_k + offset)
+            p, v, a0 = self.setpoint
+            drive = (p, v, tuple(0.5 * (x + y) for x, y in zip(a0, sp[2], strict=True)))
+            self.position, self.velocity, self.command = self.model.step_columns(
+                self.position, self.velocity, self.command, drive, t_k - t_prev
+            )
+            self.mode, self.setpoint = mode, sp
+            t_prev = t_k
+        self.t_unix_s = now_unix_s
+        return [self]
+
+    def columns(
+        self, view: LeaderView | None, now_unix_s: float, clock: ClockEstimate | None
+    ) -> wire.TelemetryColumns:
+        """The followers' telemetry at the last tick, stamped on the server's clock."""
+        k_n = len(self)
+        offset = 0.0 if clock is None else clock.offset_s
+        pos = np.column_stack(self.position)
+        sp = [np.column_stack(np.broadcast_arrays(*part)) for part in self.setpoint]
+        cmd = np.column_stack(self.command)
+        return wire.TelemetryColumns(
+            agent_ids=self.agent_ids,
+            maps=(
+                (
+                    None if view is None else view.mission_id,
+                    None if view is None else view.plan_version,
+                ),
+            ),
+            map_index=np.zeros(k_n, dtype=np.intp),
+            state_codes=np.full(k_n, wire.STATE_CODES[self.mode], dtype=np.int8),
+            kind_codes=np.full(k_n, wire.COMMAND_KINDS.index(self.command_kind), dtype=np.int8),
+            t_unix_s=np.full(k_n, now_unix_s + offset),
+            clock_offset_s=np.full(k_n, np.nan if clock is None else clock.offset_s),
+            clock_uncertainty_s=np.full(k_n, np.nan if clock is None else clock.uncertainty_s),
+            command_N=np.sqrt(np.sum(cmd * cmd, axis=1)),
+            tracking_error_m=np.sqrt(np.sum((pos - sp[0]) ** 2, axis=1)),
+            position=pos,
+            velocity=np.column_stack(self.velocity),
+            command=cmd,
+            setpoint_position=sp[0],
+            setpoint_velocity=sp[1],
+            setpoint_acceleration=sp[2],
+        )
+
+
+class LeaderFeed:
+    """The newest verified leader brief of a fleet and its leaders' newest states; thread-safe.
+    Stands where an agent runner's map receiver does (``start``, ``current``, ``close``).
+
+    session: an open Zenoh session.  fleet: the fleet name.  public_key: the fleet server's.
+    clock: wall clock, s (for the log only).  states: also take the leaders' states.
+    """
+
+    def __init__(
+        self,
+        session: zenoh.Session | None,
+        fleet: str,
+        public_key: Ed25519PublicKey,
+        *,
+        clock: Callable[[], float] = time.time,
+        states: bool = True,
+    ) -> None:
+        self.session = session
+        self.fleet = wire.check_name(fleet, "fleet")
+        self.public_key = public_key
+        self.clock = clock
+        self.states = states
+        """Subscribe to the leaders' streams too (a follower); False: the briefs only (what a
+        map-flying agent needs to know whether it leads)."""
+        self.on_reject: Callable[[Any], None] | None = None
+        self._lock = threading.Lock()
+        self._view: LeaderView | None = None
+        self._subs: list[Any] = []
+        self.rejected = 0
+        """Briefs and states refused (bad signature, malformed)."""
+
+    def offer_brief(self, payload: bytes) -> bool:
+        """Take a brief (verified); True when it became the current one."""
+        try:
+            brief = open_brief(payload, self.public_key)
+        except ValueError as exc:
+            self.rejected += 1
+            log.warning("leader brief refused: %s", exc)
+            return False
+        if brief.fleet != self.fleet:
+            self.rejected += 1
+            return False
+        with self._lock:
+            cur = self._view
+            if cur is not None and brief.plan_version <= cur.brief.plan_version:
+                return False
+            self._view = LeaderView(brief)
+        log.info("leader brief: mission %s version %d", brief.mission_id, brief.plan_version)
+        return True
+
+    def offer_state(self, payload: bytes) -> None:
+        """Take a leader state: kept when it is its mission's and newer than the one held."""
+        try:
+            msg = parse_leader_state(payload)
+        except ValueError:
+            self.rejected += 1
+            return
+        with self._lock:
+            view = self._view
+            if view is None or msg.mission_id != view.brief.mission_id:
+                return
+            old = view.states.get(msg.index)
+            if old is None or (msg.plan_version, msg.t_s) > (old.plan_version, old.t_s):
+                view.states[msg.index] = msg
+
+    def current(self) -> LeaderView | None:
+        """A snapshot: the brief and the leaders' newest states."""
+        with self._lock:
+            v = self._view
+            return None if v is None else LeaderView(v.brief, dict(v.states))
+
+    def start(self, query_timeout_s: float = 2.0) -> LeaderView | None:
+        """Subscribe to the fleet's briefs and leader streams."""
+        if self.session is None:
+            raise AgentConfigError("LeaderFeed.start: no session")
+        self._subs.append(
+            self.session.declare_subscriber(
+                all_briefs_key(self.fleet), lambda s: self.offer_brief(s.payload.to_bytes())
+            )
+        )
+        if self.states:
+            self._subs.append(
+                self.session.declare_subscriber(
+                    f"{wire.fleet_prefix(self.fleet)}/leaders/**",
+                    lambda s: self.offer_state(s.payload.to_bytes()),
+                )
+            )
+        return self.current()
+
+    def close(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.undeclare()
+            except zenoh.ZError:
+                pass
+        self._subs.clear()
+
+
+class FollowerRunner(AgentRunner):
+    """K followers in one process: the agent runner's loop (tick grid, clock sync, liveliness,
+    one telemetry batch per telemetry tick) with a :class:`LeaderFeed` for the map receiver
+    and :class:`FollowerBlock` for the agents."""
+
+    def __init__(
+        self,
+        session: zenoh.Session,
+        fleet: str,
+        specs: Sequence[AgentSpec],
+        model_factory: Callable[[], VehicleModel],
+        feed: LeaderFeed,
+        *,
+        rate_hz: float = DEFAULT_RATE_HZ,
+        telemetry_rate_hz: float = DEFAULT_TELEMETRY_RATE_HZ,
+        identity: str | None = None,
+        clock: Callable[[], float] = time.time,
+        sleep: Callable[[float], None] = time.sleep,
+        clock_sync: Any = None,
+        brake_mps2: float = DEFAULT_BRAKE_MPS2,
+    ) -> None:
+        super().__init__(
+            session,
+            fleet,
+            specs,
+            model_factory,
+            feed,  # type: ignore[arg-type]  # the same start/current/close
+            rate_hz=rate_hz,
+            telemetry_rate_hz=telemetry_rate_hz,
+            identity=identity,
+            clock=clock,
+            sleep=sleep,
+            clock_sync=clock_sync,
+        )
+        self.blocks = [  # type: ignore[list-item]
+            FollowerBlock(specs, model_factory(), clock(), brake_mps2=brake_mps2)
+        ]
