@@ -952,7 +952,6 @@ class AgentRunner:
             pubs[0].put(wire.build_telemetry_batch(columns, self.identity))
             self.batches_sent += 1
 
-
     def _leaders_here(self, brief: Any) -> list[tuple[int, int, int]]:
         """(block, row, leader index) of every hosted leader of brief (computed once)."""
         from firmware_sim.leader_wire import leader_index
@@ -991,27 +990,35 @@ class AgentRunner:
         if slot == self._lead_slot:
             return
         self._lead_slot = slot
+        t_h, _ = stop_in_force(vm, now_server_s)
+        # ahead by the horizon (latency bound + period): on time, a follower holds a state at
+        # or before its instant and one after it, so it interpolates the velocity and
+        # acceleration it feeds its vehicle (firmware_sim.leaders.follow)
+        t_s = now_server_s - vm.start_time_unix_s + brief.horizon_s
+        m = vm.motion_map
         for b, row, k in self._leaders_here(brief):
-            if b >= len(self.blocks):
+            if b >= len(self.blocks) or m is None:
                 continue
             block = self.blocks[b]
-            if block.mode not in _MAP_STATES or block.joined != vm.mission_id:
-                continue
-            p, v, a = (
-                [float(np.ravel(np.broadcast_to(c, (len(block),)))[row]) for c in part]
-                for part in block.setpoint
-            )
-            t_s = block._decided[0] if block._decided is not None else now_server_s - (
-                vm.start_time_unix_s
-            )
+            waiting = block.mode == wire.STATE_WAITING
+            if not waiting and (block.joined != vm.mission_id or block.mode not in _MAP_STATES):
+                continue  # a leader that missed its start, or holds, does not lead
+            X = tuple(float(np.ravel(c)[row]) for c in block.references)
+            if t_s < 0.0:  # the map holds its first pose until t = 0
+                p, _, _ = evaluate(m, 0.0, X)
+                v = a = tuple(0.0 for _ in X)
+            elif t_h is None:
+                p, v, a = evaluate(m, t_s, X)
+            else:
+                p, v, a = block._plan_stop(vm, t_h).setpoint(m, t_s, X)
             msg = LeaderStateMessage(
                 mission_id=vm.mission_id,
                 plan_version=brief.plan_version,
                 index=k,
                 t_s=t_s,
-                position=tuple(p),
-                velocity=tuple(v),
-                acceleration=tuple(a),
+                position=tuple(float(x) for x in p),
+                velocity=tuple(float(x) for x in v),
+                acceleration=tuple(float(x) for x in a),
                 state=block.mode,
             )
             self.session.put(leader_key(self.fleet, vm.mission_id, k), build_leader_state(msg))

@@ -31,6 +31,7 @@ with the agent runner's tick grid, clock sync, liveliness and telemetry batches.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import math
 import threading
@@ -62,10 +63,13 @@ from firmware_sim.leader_wire import (
     open_brief,
     parse_leader_state,
 )
-from firmware_sim.leaders import LeaderState, follow, weight_sets
+from firmware_sim.leaders import LeaderState, follow, leader_setpoint, weight_sets
 from firmware_sim.vehicles import VehicleModel
 
 log = logging.getLogger("continuum_fleet.follower")
+
+STATES_KEPT = 16
+"""Leader states kept per leader: enough to span the horizon ahead and behind at 50 Hz."""
 
 DEFAULT_BRAKE_MPS2 = 2.0
 """How hard a follower that lost its leaders brakes, m/s^2 (uncertified; module doc)."""
@@ -87,7 +91,8 @@ class LeaderView:
     each leader (by index); the ``current()`` of :class:`LeaderFeed`."""
 
     brief: LeaderBrief
-    states: dict[int, LeaderStateMessage] = field(default_factory=dict)
+    states: dict[int, list[LeaderStateMessage]] = field(default_factory=dict)
+    """Per leader index, its latest states in time order (at most :data:`STATES_KEPT`)."""
 
     @property
     def mission_id(self) -> str:
@@ -96,6 +101,14 @@ class LeaderView:
     @property
     def plan_version(self) -> int:
         return self.brief.plan_version
+
+
+def _state(msg: LeaderStateMessage | None) -> LeaderState | None:
+    if msg is None:
+        return None
+    return LeaderState(
+        msg.t_s, np.asarray(msg.position), np.asarray(msg.velocity), np.asarray(msg.acceleration)
+    )
 
 
 def _columns(a: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -139,7 +152,11 @@ class FollowerBlock:
         self.velocity = _columns(np.zeros((k, dim)))
         rest = model.at_rest(tuple(0.0 for _ in range(dim))).command
         self.command = _columns(np.repeat([rest], k, axis=0))
-        self.setpoint = (self.position, self.velocity, self.velocity)
+        self.setpoint: tuple[tuple[np.ndarray, ...], ...] = (
+            self.position,
+            self.velocity,
+            self.velocity,
+        )
         self.command_kind = wire.COMMAND_THRUST if dim == 3 else wire.COMMAND_FORCE
         self.join_slack_m = float(join_slack_m)
         self.brake_mps2 = float(brake_mps2)
@@ -190,41 +207,53 @@ class FollowerBlock:
         if self.joined != mission and now_server_s > brief.valid_until_unix_s:
             return hold(wire.STATE_EXPIRED)
         L = len(brief.leader_references)
-        states: list[LeaderState | None] = [None] * L
+        states: list[tuple[LeaderState | None, LeaderState | None]] = [(None, None)] * L
         names: list[str | None] = [None] * L
-        for k, msg in view.states.items():
-            if 0 <= k < L and msg.plan_version == brief.plan_version:
-                states[k] = LeaderState(
-                    msg.t_s,
-                    np.asarray(msg.position),
-                    np.asarray(msg.velocity),
-                    np.asarray(msg.acceleration),
-                )
-                names[k] = msg.state
+        for k, msgs in view.states.items():
+            if not 0 <= k < L:
+                continue
+            past: LeaderStateMessage | None = None
+            nxt: LeaderStateMessage | None = None
+            for msg in msgs:  # time order: the last at or before t, the first after it
+                if msg.plan_version != brief.plan_version:
+                    continue
+                if msg.t_s <= t:
+                    past = msg
+                elif nxt is None:
+                    nxt = msg
+            if past is not None:
+                names[k] = past.state
+            states[k] = (_state(past), _state(nxt))
         W = self.weights(brief)
         got = follow(W[:, 0, :], states, t, brief.horizon_s)  # which set: shared by the block
+        if self._lost is not None and self.joined == mission:
+            # once lost, never back: returning to the leaders from where the brake left the
+            # vehicles would be a step to the plan, an uncertified move of its own
+            return wire.STATE_LEADERS_LOST, self._brake(now_server_s)
         if got is None:
             self.weight_set = None
             if self.joined != mission:
                 return hold(wire.STATE_WAITING)
             return wire.STATE_LEADERS_LOST, self._brake(now_server_s)
-        self._lost = None
         use = got[0]
         self.weight_set = use
         p = np.zeros((len(self), self.model.dim))
         v = np.zeros_like(p)
         a = np.zeros_like(p)
         leader_state = wire.STATE_FLYING
-        for k, s in enumerate(states):
-            if s is None or not np.any(W[use, :, k]):
+        for k in range(L):
+            if states[k][0] is None or not np.any(W[use, :, k]):
                 continue
-            pk, vk, ak = s.at(t)
+            before, after = states[k]
+            assert before is not None
+            pk, vk, ak = leader_setpoint(before, after, t)
             w = W[use, :, k][:, None]
             p += w * pk
             v += w * vk
             a += w * ak
-            if names[k] in _MIRRORED and names[k] != wire.STATE_FLYING:
-                leader_state = names[k]  # a stopping or resting leader outranks a flying one
+            name = names[k]
+            if name is not None and name in _MIRRORED and name != wire.STATE_FLYING:
+                leader_state = name  # a stopping or resting leader outranks a flying one
         sp = (_columns(p), _columns(v), _columns(a))
         if self.joined != mission:
             off = np.linalg.norm(np.column_stack(self.position) - p, axis=1)
@@ -391,15 +420,21 @@ class LeaderFeed:
             view = self._view
             if view is None or msg.mission_id != view.brief.mission_id:
                 return
-            old = view.states.get(msg.index)
-            if old is None or (msg.plan_version, msg.t_s) > (old.plan_version, old.t_s):
-                view.states[msg.index] = msg
+            kept = view.states.setdefault(msg.index, [])
+            if kept and (msg.plan_version, msg.t_s) <= (kept[-1].plan_version, kept[-1].t_s):
+                return  # out of order or repeated: the stream is in time order
+            kept.append(msg)
+            del kept[:-STATES_KEPT]
 
     def current(self) -> LeaderView | None:
         """A snapshot: the brief and the leaders' newest states."""
         with self._lock:
             v = self._view
-            return None if v is None else LeaderView(v.brief, dict(v.states))
+            return (
+                None
+                if v is None
+                else LeaderView(v.brief, {k: list(m) for k, m in v.states.items()})
+            )
 
     def start(self, query_timeout_s: float = 2.0) -> LeaderView | None:
         """Subscribe to the fleet's briefs and leader streams."""
@@ -421,10 +456,8 @@ class LeaderFeed:
 
     def close(self) -> None:
         for sub in self._subs:
-            try:
+            with contextlib.suppress(zenoh.ZError):
                 sub.undeclare()
-            except zenoh.ZError:
-                pass
         self._subs.clear()
 
 
@@ -462,6 +495,6 @@ class FollowerRunner(AgentRunner):
             sleep=sleep,
             clock_sync=clock_sync,
         )
-        self.blocks = [  # type: ignore[list-item]
-            FollowerBlock(specs, model_factory(), clock(), brake_mps2=brake_mps2)
+        self.blocks = [  # the same advance/columns/mode
+            FollowerBlock(specs, model_factory(), clock(), brake_mps2=brake_mps2)  # type: ignore[list-item]
         ]

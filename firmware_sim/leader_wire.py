@@ -197,7 +197,9 @@ def build_brief(brief: LeaderBrief, private_key: Ed25519PrivateKey) -> bytes:
     )
 
 
-def open_brief(payload: bytes | bytearray | memoryview, public_key: Ed25519PublicKey) -> LeaderBrief:
+def open_brief(
+    payload: bytes | bytearray | memoryview, public_key: Ed25519PublicKey
+) -> LeaderBrief:
     """Verify and parse a brief: :class:`SignatureError` unless public_key signed exactly these
     body bytes, :class:`WireFormatError` for a malformed one (the body is read only once its
     signature verified)."""
@@ -211,12 +213,13 @@ def open_brief(payload: bytes | bytearray | memoryview, public_key: Ed25519Publi
         body = base64.b64decode(frame["body"], validate=True)
         signature = base64.b64decode(frame["signature"], validate=True)
     except (KeyError, TypeError, ValueError):
-        raise SignatureError("leader brief: unsigned or not base64; refused") from None
+        raise SignatureError("unsigned", "leader brief: unsigned or not base64; refused") from None
     try:
         public_key.verify(signature, BRIEF_SIGNING_DOMAIN + body)
     except InvalidSignature:
         raise SignatureError(
-            "leader brief: the signature does not verify with the fleet server's key"
+            "bad_signature",
+            "leader brief: the signature does not verify with the fleet server's key",
         ) from None
     return checked_brief(_json_object(body, "leader brief body"))
 
@@ -275,7 +278,18 @@ def _state(s: Any) -> str:
 def parse_leader_state(payload: bytes | bytearray | memoryview) -> LeaderStateMessage:
     """Parse a leader state (:class:`WireFormatError` names the bad field)."""
     obj = _json_object(payload, "leader state")
-    want = {"format", "version", "mission_id", "plan_version", "index", "t_s", "p", "v", "a", "state"}
+    want = {
+        "format",
+        "version",
+        "mission_id",
+        "plan_version",
+        "index",
+        "t_s",
+        "p",
+        "v",
+        "a",
+        "state",
+    }
     if set(obj) != want:
         raise WireFormatError(f"leader state: fields {sorted(set(obj) ^ want)} missing or unknown")
     if obj["format"] != STATE_FORMAT or obj["version"] != STATE_VERSION:

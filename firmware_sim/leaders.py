@@ -140,7 +140,7 @@ def weight_sets(leader_refs: np.ndarray, X: np.ndarray) -> np.ndarray:
     """
     P = np.asarray(leader_refs, dtype=float)
     X = np.atleast_2d(np.asarray(X, dtype=float))
-    L, dim = P.shape
+    L, _dim = P.shape
     if not (np.isfinite(P).all() and np.isfinite(X).all()):
         raise LeaderSetError("leaders: reference positions must be finite")
     r = affine_rank(np.vstack([P, X]))
@@ -150,7 +150,7 @@ def weight_sets(leader_refs: np.ndarray, X: np.ndarray) -> np.ndarray:
             f"affine map's minimum) or {r + 2} (one may fall silent)"
         )
     subsets = [list(range(L))]
-    if L == r + 2:
+    if r + 2 == L:
         subsets += [[k for k in range(L) if k != j] for j in range(L)]
     scale = max(1.0, float(np.max(np.abs(np.vstack([P, X])))))
     out = np.zeros((len(subsets), len(X), L))
@@ -195,8 +195,10 @@ def choose_leaders(X: np.ndarray, count: int, candidates: int = 12) -> tuple[int
         raise LeaderSetError(
             f"leaders.count: {count} for a swarm spanning {dim}-D; give {dim + 1} or {dim + 2}"
         )
-    if N < count:
-        raise LeaderSetError(f"leaders.count: {count} leaders need at least {count} agents, got {N}")
+    if count > N:
+        raise LeaderSetError(
+            f"leaders.count: {count} leaders need at least {count} agents, got {N}"
+        )
     far = np.linalg.norm(X - X.mean(axis=0), axis=1)
     pool = sorted(np.argsort(-far, kind="stable")[: max(candidates, count)].tolist())
     best: tuple[float, tuple[int, ...]] | None = None
@@ -239,24 +241,43 @@ class LeaderState:
         return p, self.velocity + self.acceleration * h, self.acceleration
 
 
+def leader_setpoint(
+    past: LeaderState, nxt: LeaderState | None, t_s: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One leader's setpoint at mission time t_s (s) from its state at or before t_s and the
+    next one (or None): the position extrapolated from past (error at most A h^2), the velocity
+    and acceleration interpolated linearly to nxt when there is one.  Each shape (dim,)."""
+    p, v, a = past.at(t_s)
+    if nxt is not None and nxt.t_s > past.t_s:
+        f = (t_s - past.t_s) / (nxt.t_s - past.t_s)
+        v = (1.0 - f) * past.velocity + f * nxt.velocity
+        a = (1.0 - f) * past.acceleration + f * nxt.acceleration
+    return p, v, a
+
+
 def follow(
     weights: np.ndarray,
-    states: Sequence[LeaderState | None],
+    states: Sequence[tuple[LeaderState | None, LeaderState | None]],
     t_s: float,
     horizon_s: float,
 ) -> tuple[int, tuple[np.ndarray, np.ndarray, np.ndarray]] | None:
-    """A follower's setpoint at mission time t_s from the newest leader states.
+    """A follower's setpoint at mission time t_s from the leaders' streamed states.
 
     weights: its weights, 1, shape (S, L) (:func:`weight_sets` for one follower).
-    states: the newest state of each of the L leaders, or None for one never heard.
-    t_s: the follower's mission time, s.  horizon_s: the oldest state it extrapolates, s: a
-        leader whose newest state is older than that (or from the future by more than that)
-        is silent.
+    states: per leader, (the newest state at or before t_s, the first one after it), either
+        None when not heard.  Leaders stream ahead (each state is for its send time plus the
+        latency bound), so on time both exist.
+    t_s: the follower's mission time, s.  horizon_s: H, s: a leader whose state at or before
+        t_s is older than H (or missing) is silent.
+    The position is the past state extrapolated to second order (its error is at most A h^2,
+    h <= H, the certified bound); the velocity and acceleration, which only feed the vehicle's
+    controller, are interpolated linearly to the next state when there is one (an extrapolated
+    acceleration lags by h, and a vehicle fed that lags further: docs/leaders.md).
     Returns (the weight set used, (p m, v m/s, a m/s^2) each shape (dim,)), or None when the
     silent leaders leave no set: set 0 when every leader is heard, set j + 1 when only leader
-    j is silent (with dim + 2 leaders).
+    j is silent (with r + 2 leaders).
     """
-    heard = [s is not None and abs(t_s - s.t_s) <= horizon_s for s in states]
+    heard = [past is not None and 0.0 <= t_s - past.t_s <= horizon_s for past, _ in states]
     if all(heard):
         use = 0
     elif weights.shape[0] > 1 and heard.count(False) == 1:
@@ -265,10 +286,10 @@ def follow(
         return None
     w = weights[use]
     p = v = a = None
-    for k, s in enumerate(states):
-        if w[k] == 0.0 or s is None:
+    for k, (past, nxt) in enumerate(states):
+        if w[k] == 0.0 or past is None:
             continue
-        pk, vk, ak = s.at(t_s)
+        pk, vk, ak = leader_setpoint(past, nxt, t_s)
         p = w[k] * pk if p is None else p + w[k] * pk
         v = w[k] * vk if v is None else v + w[k] * vk
         a = w[k] * ak if a is None else a + w[k] * ak

@@ -128,7 +128,8 @@ def _plan_accel(m: MotionMap, Y: np.ndarray) -> float:
 def _stop_accel(m: MotionMap, Y: np.ndarray) -> float:
     """A bound on |x''| of those points during any stop, m/s^2; inf for a blended map (its
     brakes run across phases; the actuator bound covers them).  A brake on phase k keeps
-    s' <= R_k and |s''| <= beta_k, so |x''| <= |P1| beta_k + |P2| R_k^2 (a finish flies the plan)."""
+    s' <= R_k and |s''| <= beta_k, so |x''| <= |P1| beta_k + |P2| R_k^2 (a finish flies the
+    plan)."""
     if m.blended:
         return math.inf
     worst = 0.0

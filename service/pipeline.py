@@ -33,6 +33,7 @@ from firmware_sim.evaluator import affine_state
 from firmware_sim.motion_map import MapFormatError, MotionMap
 from service.certificate import Certificate, certify
 from service.errors import PlanFileError, Reason, RequestError, ScenarioError, UnsafePlanError
+from service.leader_mode import certify_with_leaders
 from service.planner import Plan, plan
 from service.scenario import (
     DEFAULT_CAPS,
@@ -57,7 +58,6 @@ from service.schemas.plan import (
     parse_plan_document,
 )
 from service.schemas.scenario import COORDINATE_MAX_M, RANGES, ScenarioModel
-from service.leader_mode import certify_with_leaders
 from service.stop_certificate import stop_figures, with_stop_proof
 
 __all__ = [
@@ -346,9 +346,10 @@ def certify_document(doc: Any) -> Certificate:
     if lp.scenario.leaders is not None:  # leaders mode: with the followers' budget, re-derived
         leaders, cert, _ = certify_with_leaders(lp.scenario, lp.motion_map, stats)
         stated = lp.document.leaders
-        if stated is None or stated.model_dump() != LeadersDoc.model_validate(
-            leaders.to_dict()
-        ).model_dump():
+        if (
+            stated is None
+            or stated.model_dump() != LeadersDoc.model_validate(leaders.to_dict()).model_dump()
+        ):
             from dataclasses import replace as _replace
 
             from service.certificate import Violation

@@ -21,9 +21,9 @@ from dataclasses import dataclass, replace
 
 from firmware_sim.motion_map import BoxPose, MotionMap
 from service.blending import BlendError, blend_route, optimal_time_s
-from service.leader_mode import LeaderPlan, certify_with_leaders
 from service.certificate import Certificate, certify, clearance_violations
 from service.errors import Reason, ScenarioError
+from service.leader_mode import LeaderPlan, certify_with_leaders
 from service.route_planner import RouteResult, plan_route
 from service.route_timing import build_map, phase_timings, route_poses
 from service.scenario import LAND_PHASE, MIN_PHASE_MOTION_M, TAKEOFF_PHASE, Scenario
@@ -135,9 +135,11 @@ def plan(
     if blend or scenario.blend:
         p = _blended(p, poses, legs, brakes)
     if scenario.leaders is not None:
-        mins = [ph.min_duration_s for ph in p.phases] if len(p.phases) == len(
-            p.motion_map.phases
-        ) else None
+        mins: list[float | None] | None = (
+            [ph.min_duration_s for ph in p.phases]
+            if len(p.phases) == len(p.motion_map.phases)
+            else None
+        )
         lp, cert, stop = certify_with_leaders(p.scenario, p.motion_map, p.stats, mins)
         p = replace(p, certificate=cert, stop=stop, leaders=lp)
     return p

@@ -1213,7 +1213,9 @@ def _leader_settings(model: ScenarioModel) -> LeaderSettings | None:
     lm = model.leaders
     if lm is None:
         return LeaderSettings()
-    return LeaderSettings(count=lm.count, stream_period_s=lm.stream_period_s, latency_s=lm.latency_s)
+    return LeaderSettings(
+        count=lm.count, stream_period_s=lm.stream_period_s, latency_s=lm.latency_s
+    )
 
 
 def floor_z_m(world: World) -> float | None:

@@ -199,6 +199,9 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
     """
     p = wire.fleet_prefix(fleet)
     maps = wire.all_maps_key(fleet)
+    # leaders mode (docs/leaders.md): the server's briefs, and the leaders' stream, which any
+    # enrolled agent may lead (the brief names leaders by reference position, not identity)
+    briefs, leaders = f"{p}/briefs/*", f"{p}/leaders/**"
     rules: list[dict[str, Any]] = [
         {
             "id": "server-all",
@@ -213,7 +216,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "messages": ["declare_subscriber", "query"],
             "flows": ["ingress"],
             "permission": "allow",
-            "key_exprs": [maps, wire.time_key(fleet)],
+            "key_exprs": [maps, wire.time_key(fleet), briefs, leaders],
         },
         {
             # what it gets: maps, stops and withdraws (put or reply), the time (reply), and
@@ -222,7 +225,15 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "messages": ["put", "reply", "declare_queryable"],
             "flows": ["egress"],
             "permission": "allow",
-            "key_exprs": [maps, wire.time_key(fleet)],
+            "key_exprs": [maps, wire.time_key(fleet), briefs, leaders],
+        },
+        {
+            # a leader's state stream (and word that followers subscribe to it)
+            "id": "agent-leads",
+            "messages": ["put", "declare_subscriber"],
+            "flows": ["ingress", "egress"],
+            "permission": "allow",
+            "key_exprs": [leaders],
         },
         {
             # word that someone subscribes to telemetry: a declared publisher sends only to
@@ -323,6 +334,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
                 "agent-asks",
                 "agent-gets",
                 "agent-hears",
+                "agent-leads",
                 f"{own}-telemetry",
                 f"{own}-alive",
             ]

@@ -300,21 +300,25 @@ def cmd_agent(args: argparse.Namespace) -> int:
                 brake_mps2=args.brake_mps2,
             )
         receiver = zlink.MapReceiver(session, args.fleet, public_key)
-        runner = runner if args.follow else AgentRunner(
-            session,
-            args.fleet,
-            specs,
-            model,
-            receiver,
-            rate_hz=args.rate,
-            telemetry_rate_hz=args.telemetry_rate,
-            identity=identity,
-            join_on_map=args.join_on_map,
-            clock=agent_clock,
-            tracking_budget_m=budget or 0.0,
-            max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
-            # a map-flying agent learns from the briefs whether it leads (briefs only)
-            briefs=LeaderFeed(session, args.fleet, public_key, clock=agent_clock, states=False),
+        runner = (
+            runner
+            if args.follow
+            else AgentRunner(
+                session,
+                args.fleet,
+                specs,
+                model,
+                receiver,
+                rate_hz=args.rate,
+                telemetry_rate_hz=args.telemetry_rate,
+                identity=identity,
+                join_on_map=args.join_on_map,
+                clock=agent_clock,
+                tracking_budget_m=budget or 0.0,
+                max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
+                # a map-flying agent learns from the briefs whether it leads (briefs only)
+                briefs=LeaderFeed(session, args.fleet, public_key, clock=agent_clock, states=False),
+            )
         )
         if skew:
             log.warning("test aid: this agent's clock is skewed by %+.3f s", skew)

@@ -367,3 +367,14 @@ def test_the_case_study_flown_through_its_corners_flies_clean(tmp_path, example,
     assert plan["certificate"]["ok"]
     assert plan["motion_map"]["version"] == 5
     assert plan["duration_s"] <= most_s
+
+
+def test_leaders_mode_flies_the_case_study_clean_on_the_closed_bus(tmp_path) -> None:
+    """`fleet demo --mode leaders`: 4 leaders fly the map and stream their states over the
+    enrolled TLS bus, the 12 others follow them (never the map); 0 violations, all in the goal
+    box, the followers within the certified bound of the plan."""
+    report = run_demo(tmp_path, "--mode", "leaders")
+    check_clean_flight(report, 16)
+    plan = json.loads((tmp_path / "out" / "plan.json").read_text())
+    assert plan["leaders"]["agents"] == [0, 3, 12, 15]
+    assert report["max_tracking_error_m"] < plan["leaders"]["follower_budget_m"]
