@@ -761,6 +761,7 @@ class AgentRunner:
         tracking_budget_m: float = 0.0,
         max_clock_offset_s: float = DEFAULT_MAX_OFFSET_S,
         briefs: Any = None,
+        leader_lie_m: Sequence[float] | None = None,
     ) -> None:
         if not specs:
             raise AgentConfigError("specs: host at least one agent")
@@ -825,6 +826,9 @@ class AgentRunner:
         self._lead_slot: int | None = None
         self.leader_states_sent = 0
         """Leader states put so far."""
+        self.leader_lie_m = None if leader_lie_m is None else tuple(float(x) for x in leader_lie_m)
+        """TEST AID: added to every streamed leader position from t = 1 s on, m (a lying leader,
+        for the checker to catch); None: the truth."""
 
     def run(
         self,
@@ -976,7 +980,12 @@ class AgentRunner:
 
     def _lead(self, vm: VerifiedMap, now_server_s: float) -> None:
         """Stream each hosted leader's setpoint state, once per stream period (server clock)."""
-        from firmware_sim.leader_wire import LeaderStateMessage, build_leader_state, leader_key
+        from firmware_sim.leader_wire import (
+            LeaderStateMessage,
+            build_leader_state,
+            leader_key,
+            streamed_setpoint,
+        )
 
         view = self.briefs.current()
         if (
@@ -1004,13 +1013,10 @@ class AgentRunner:
             if not waiting and (block.joined != vm.mission_id or block.mode not in _MAP_STATES):
                 continue  # a leader that missed its start, or holds, does not lead
             X = tuple(float(np.ravel(c)[row]) for c in block.references)
-            if t_s < 0.0:  # the map holds its first pose until t = 0
-                p, _, _ = evaluate(m, 0.0, X)
-                v = a = tuple(0.0 for _ in X)
-            elif t_h is None:
-                p, v, a = evaluate(m, t_s, X)
-            else:
-                p, v, a = block._plan_stop(vm, t_h).setpoint(m, t_s, X)
+            stop = None if t_h is None else block._plan_stop(vm, t_h)
+            p, v, a = streamed_setpoint(m, stop, X, t_s)
+            if self.leader_lie_m is not None and t_s >= 1.0:
+                p = tuple(x + d for x, d in zip(p, self.leader_lie_m, strict=True))
             msg = LeaderStateMessage(
                 mission_id=vm.mission_id,
                 plan_version=brief.plan_version,

@@ -118,6 +118,8 @@ from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+import numpy as np
+
 from firmware_sim import wire
 from firmware_sim.clock import DEFAULT_MAX_OFFSET_S, EXACT, ClockEstimate, clock_refusal, slewed
 from firmware_sim.evaluator import evaluate
@@ -981,7 +983,65 @@ class BridgeCore:
         )
 
 
+class FollowerBridgeCore(BridgeCore):
+    """A follower vehicle's decisions (leaders mode, ``fleet bridge --follow``): the setpoints
+    come from the leaders' stream (:class:`firmware_sim.follower.FollowerLogic`, the same as a
+    simulated follower's), never from a map; the vehicle is the bridge's, as for a map.
+
+    The decide methods take a :class:`firmware_sim.follower.LeaderView` where the map core
+    takes a verified map.  Not for a ground start (its arming waits for a map's start).
+    """
+
+    def __init__(self, config: BridgeConfig, *, brake_mps2: float = 2.0) -> None:
+        from firmware_sim.follower import FollowerLogic
+
+        super().__init__(config)
+        if self.ground_start:
+            raise BridgeConfigError(
+                "--follow: a follower takes off in the air (its start position is at ground "
+                "height, which needs a map's start to arm for); start it above the ground"
+            )
+        self.logic = FollowerLogic(
+            np.array([config.reference_position], dtype=float),
+            [config.agent_id],
+            join_slack_m=config.join_slack_m,
+            brake_mps2=brake_mps2,
+        )
+        self._last = (np.array([self.reference], dtype=float), np.zeros((1, 3)))
+
+    def _note_map(self, vm: Any) -> None:
+        return  # a follower holds no map: its first setpoint is its reference
+
+    def decide(self, vm: Any, now_s: float) -> tuple[str, Setpoint, bool]:
+        """(state, setpoint in the plan frame, stream) at now_s (s, the server's clock) from
+        the leader view vm (None before a brief)."""
+        if self.refusal is not None and self.logic.joined is None:
+            return wire.STATE_UNSYNCED, self._before_map(now_s, ("", 0, "unsynced")), True
+        key = ("", 0, "idle") if vm is None else (vm.mission_id, vm.plan_version, "follow")
+        pos = self.vehicle_position
+        at = np.array([pos if pos is not None else (math.nan,) * 3], dtype=float)
+        state, sp = self.logic.decide(vm, now_s, at, self._last)
+        if sp is None:
+            if state in (wire.STATE_IDLE, wire.STATE_WAITING):
+                return state, self._before_map(now_s, key), True
+            return state, (self._hold_here(key), _ZERO, _ZERO), state != wire.STATE_MISSED_START
+        self._hold_for = None
+        self.took_off = True  # no take-off approach once following
+        self._last = (sp[0], sp[1])
+        return state, (_triple(sp[0][0]), _triple(sp[1][0]), _triple(sp[2][0])), True
+
+
 _HOLD_STATES = (wire.STATE_IDLE, wire.STATE_WAITING, wire.STATE_UNSYNCED)
+
+_LEADING_STATES = (
+    wire.STATE_FLYING,
+    wire.STATE_AT_GOAL,
+    wire.STATE_STOPPING,
+    wire.STATE_PAUSED,
+    wire.STATE_STOPPED,
+    wire.STATE_EXPIRED,
+)
+"""States in which a joined leader streams: it flies the map or its certified stop."""
 """States that hold (or take off) before a map is joined."""
 
 
@@ -1062,6 +1122,12 @@ class BridgeRunner:
         session, reading clock; :meth:`run` starts and closes it).
     signing: the link's MAVLink 2 signing (sign what is sent, take only frames with a good
         signature, pin only an authenticated peer); None: unsigned.
+    core: the decisions (default :class:`BridgeCore` of config; a follower's
+        :class:`FollowerBridgeCore`, with a :class:`firmware_sim.follower.LeaderFeed` for
+        receiver).
+    briefs: leaders mode: a :class:`firmware_sim.follower.LeaderFeed` of the briefs only; a
+        bridge whose reference is a leader's in the brief of the map it flies streams its
+        setpoint state every stream period, as an agent does (None: never lead).
     """
 
     def __init__(
@@ -1075,12 +1141,18 @@ class BridgeRunner:
         on_status: Callable[[ClientStatus], None] | None = None,
         clock_sync: ClockSync | None = None,
         signing: LinkSigning | None = None,
+        core: BridgeCore | None = None,
+        briefs: Any = None,
     ) -> None:
         self.session = session
         self.signing = signing
         self.fleet = wire.check_name(fleet, "fleet")
         self.config = config
-        self.core = BridgeCore(config)
+        self.core = core if core is not None else BridgeCore(config)
+        self.briefs = briefs
+        self._lead_slot: int | None = None
+        self.leader_states_sent = 0
+        """Leader states put so far."""
         self.clock_sync = clock_sync or ClockSync(session, self.fleet, clock=clock)
         self.core.clock = None  # unknown until the first exchange
         self._clock_at = 0.0
@@ -1262,6 +1334,42 @@ class BridgeRunner:
             self._next_clock_log_s = now_s + 10.0
             log.info("%s: %s", self.config.agent_id, describe_fit(fit, self.link_clock.counters))
 
+    def _lead(self, now_server_s: float) -> None:
+        """Stream the vehicle's setpoint state when it leads the map it flies (class doc),
+        for the horizon ahead (as :meth:`firmware_sim.agent.AgentRunner._lead`)."""
+        from firmware_sim.leader_wire import (
+            LeaderStateMessage,
+            build_leader_state,
+            leader_index,
+            leader_key,
+            streamed_setpoint,
+        )
+
+        view, vm = self.briefs.current(), self.receiver.current()
+        if view is None or vm is None or vm.motion_map is None:
+            return
+        brief = view.brief
+        if brief.mission_id != vm.mission_id or brief.plan_version != vm.plan_version:
+            return
+        k = leader_index(brief, self.config.reference_position)
+        if k is None:
+            return
+        slot = math.floor(now_server_s / brief.stream_period_s + 1e-6)
+        if slot == self._lead_slot:
+            return
+        self._lead_slot = slot
+        state, _sp, _stream = self.core.decide(vm, now_server_s)
+        leading = self.core.joined == vm.mission_id and state in _LEADING_STATES
+        if not (leading or state == wire.STATE_WAITING):
+            return  # a leader that missed its start, or holds, does not lead
+        t_h, _ = stop_in_force(vm, now_server_s)
+        t_s = now_server_s - vm.start_time_unix_s + brief.horizon_s
+        stop = None if t_h is None else self.core._plan_stop(vm, t_h)
+        p, v, a = streamed_setpoint(vm.motion_map, stop, self.config.reference_position, t_s)
+        msg = LeaderStateMessage(vm.mission_id, brief.plan_version, k, t_s, p, v, a, state)
+        self.session.put(leader_key(self.fleet, vm.mission_id, k), build_leader_state(msg))
+        self.leader_states_sent += 1
+
     def _publish_rejections(self) -> None:
         while self._pending_rejections:
             r = self._pending_rejections.popleft()
@@ -1323,6 +1431,8 @@ class BridgeRunner:
                 )
                 self.clock_sync.start()
                 self.receiver.start(query_timeout_s)
+                if self.briefs is not None:
+                    self.briefs.start()
             client = self._new_client(self.clock())
             restart_at: float | None = None
             while True:
@@ -1353,6 +1463,8 @@ class BridgeRunner:
                     self.core.engaged(self._fleet_time(now), self.receiver.current())
                 out.send(self.link_clock.tick(now))
                 out.send(client.tick(now))
+                if self.briefs is not None:
+                    self._lead(self._fleet_time(now))
                 if client.finished:
                     vm = self.receiver.current()
                     if client.state == ClientState.FAILED:
@@ -1407,6 +1519,8 @@ class BridgeRunner:
                 with contextlib.suppress(Exception):
                     self._pub.undeclare()
             self.receiver.close()
+            if self.briefs is not None:
+                self.briefs.close()
             self.clock_sync.close()
             self.stats.cpu_s = time.thread_time() - cpu0
             if self.stats.vehicle_clock is not None:

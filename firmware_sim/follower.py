@@ -102,6 +102,16 @@ class LeaderView:
     def plan_version(self) -> int:
         return self.brief.plan_version
 
+    @property
+    def start_time_unix_s(self) -> float:
+        """The mission's t = 0, s since the epoch (the brief's)."""
+        return self.brief.start_time_unix_s
+
+    withdrawn = False
+    """A brief is never a withdraw (the map receiver's view has this)."""
+    motion_map = None
+    """A follower holds no map."""
+
 
 def _state(msg: LeaderStateMessage | None) -> LeaderState | None:
     if msg is None:
@@ -116,62 +126,41 @@ def _columns(a: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(np.ascontiguousarray(a[:, j]) for j in range(a.shape[1]))
 
 
-class FollowerBlock:
-    """K followers' decisions, no I/O (module doc).
+class FollowerLogic:
+    """The decisions of K followers that share them (module doc), without I/O or vehicles:
+    which state, and which setpoint, from the brief and the leaders' states.  Used by
+    :class:`FollowerBlock` (simulated vehicles) and by the MAVLink bridge's follower core
+    (:class:`firmware_sim.bridge.FollowerBridgeCore`).
 
-    specs: the followers (K >= 1, one dimension).  model: their vehicle model (integrates as
-    arrays).  start_time_unix_s: when the simulated vehicles' state is first valid, s (agent
-    clock).  join_slack_m: slack on the brief's budget at the join, m.  brake_mps2: the
+    references: the followers' reference positions X_i, m, shape (K, dim).  ids: their ids
+    (for the log).  join_slack_m: slack on the brief's budget at the join, m.  brake_mps2: the
     uncertified brake's deceleration when the leaders are lost, m/s^2, > 0.
     """
 
     def __init__(
         self,
-        specs: Sequence[AgentSpec],
-        model: VehicleModel,
-        start_time_unix_s: float,
+        references: np.ndarray,
+        ids: Sequence[str],
         *,
         join_slack_m: float = DEFAULT_JOIN_SLACK_M,
         brake_mps2: float = DEFAULT_BRAKE_MPS2,
     ) -> None:
-        if not specs:
-            raise AgentConfigError("specs: a block holds at least one follower")
         if not (math.isfinite(brake_mps2) and brake_mps2 > 0):
             raise AgentConfigError(f"brake_mps2: a finite number > 0 (m/s^2), got {brake_mps2!r}")
-        self.agent_ids = tuple(s.agent_id for s in specs)
-        self.model = model
-        dim = model.dim
-        self.references = np.array([s.reference_position for s in specs], dtype=float).reshape(
-            -1, dim
-        )
-        start = np.array(
-            [s.initial_position or s.reference_position for s in specs], dtype=float
-        ).reshape(-1, dim)
-        k = len(specs)
-        self.position = _columns(start)
-        self.velocity = _columns(np.zeros((k, dim)))
-        rest = model.at_rest(tuple(0.0 for _ in range(dim))).command
-        self.command = _columns(np.repeat([rest], k, axis=0))
-        self.setpoint: tuple[tuple[np.ndarray, ...], ...] = (
-            self.position,
-            self.velocity,
-            self.velocity,
-        )
-        self.command_kind = wire.COMMAND_THRUST if dim == 3 else wire.COMMAND_FORCE
+        if not (math.isfinite(join_slack_m) and join_slack_m >= 0):
+            raise AgentConfigError(f"join_slack_m: a finite number >= 0 (m), got {join_slack_m!r}")
+        self.references = np.atleast_2d(np.asarray(references, dtype=float))
+        self.ids = tuple(ids)
         self.join_slack_m = float(join_slack_m)
         self.brake_mps2 = float(brake_mps2)
-        self.t_unix_s = float(start_time_unix_s)
-        self.mode = wire.STATE_IDLE
         self.joined: str | None = None
+        """The mission these followers joined, or None."""
         self.missed: set[str] = set()
+        """Missions whose start they missed."""
         self.weight_set: int | None = None
-        """The leader set followed at the last tick (0: all leaders; j: all but leader j - 1)."""
+        """The leader set followed at the last decision (0: all leaders; j: all but j - 1)."""
         self._weights: tuple[LeaderBrief, np.ndarray] | None = None
-        self._hold: tuple[np.ndarray, ...] | None = None
         self._lost: tuple[float, np.ndarray, np.ndarray, float] | None = None
-
-    def __len__(self) -> int:
-        return len(self.agent_ids)
 
     def weights(self, brief: LeaderBrief) -> np.ndarray:
         """The followers' weights for brief's leaders, 1, shape (S, K, L) (computed once)."""
@@ -180,32 +169,31 @@ class FollowerBlock:
             self._weights = (brief, W)
         return self._weights[1]
 
-    def _hold_here(self) -> tuple[np.ndarray, ...]:
-        if self._hold is None:
-            self._hold = tuple(np.array(c) for c in self.position)
-        return self._hold
-
     def decide(
-        self, view: LeaderView | None, now_server_s: float
-    ) -> tuple[str, tuple[tuple[np.ndarray, ...], ...]]:
-        """The followers' state and setpoints (m, m/s, m/s^2 by coordinate) at now_server_s (s,
-        the server's clock)."""
-        zero = tuple(np.zeros(len(self)) for _ in range(self.model.dim))
+        self,
+        view: LeaderView | None,
+        now_server_s: float,
+        position: np.ndarray,
+        last_setpoint: tuple[np.ndarray, np.ndarray],
+    ) -> tuple[str, tuple[np.ndarray, np.ndarray, np.ndarray] | None]:
+        """(state, setpoint) at now_server_s (s, the server's clock).
 
-        def hold(state: str) -> tuple[str, tuple[tuple[np.ndarray, ...], ...]]:
-            return state, (self._hold_here(), zero, zero)
-
+        position: the vehicles' positions, m, shape (K, dim) (for the join).
+        last_setpoint: the last setpoint's position (m) and velocity (m/s), each (K, dim) (where
+            the uncertified brake starts when the leaders are lost).
+        setpoint: (p m, v m/s, a m/s^2), each (K, dim); None: hold where they are.
+        """
         if view is None:
-            return hold(wire.STATE_IDLE)
+            return wire.STATE_IDLE, None
         brief = view.brief
         mission = brief.mission_id
         t = now_server_s - brief.start_time_unix_s
         if mission in self.missed:
-            return hold(wire.STATE_MISSED_START)
+            return wire.STATE_MISSED_START, None
         if self.joined != mission and t < 0.0:
-            return hold(wire.STATE_WAITING)
+            return wire.STATE_WAITING, None
         if self.joined != mission and now_server_s > brief.valid_until_unix_s:
-            return hold(wire.STATE_EXPIRED)
+            return wire.STATE_EXPIRED, None
         L = len(brief.leader_references)
         states: list[tuple[LeaderState | None, LeaderState | None]] = [(None, None)] * L
         names: list[str | None] = [None] * L
@@ -225,27 +213,26 @@ class FollowerBlock:
                 names[k] = past.state
             states[k] = (_state(past), _state(nxt))
         W = self.weights(brief)
-        got = follow(W[:, 0, :], states, t, brief.horizon_s)  # which set: shared by the block
+        got = follow(W[:, 0, :], states, t, brief.horizon_s)  # which set: shared by all K
         if self._lost is not None and self.joined == mission:
             # once lost, never back: returning to the leaders from where the brake left the
             # vehicles would be a step to the plan, an uncertified move of its own
-            return wire.STATE_LEADERS_LOST, self._brake(now_server_s)
+            return wire.STATE_LEADERS_LOST, self._brake(now_server_s, last_setpoint)
         if got is None:
             self.weight_set = None
             if self.joined != mission:
-                return hold(wire.STATE_WAITING)
-            return wire.STATE_LEADERS_LOST, self._brake(now_server_s)
+                return wire.STATE_WAITING, None
+            return wire.STATE_LEADERS_LOST, self._brake(now_server_s, last_setpoint)
         use = got[0]
         self.weight_set = use
-        p = np.zeros((len(self), self.model.dim))
+        p = np.zeros(self.references.shape)
         v = np.zeros_like(p)
         a = np.zeros_like(p)
         leader_state = wire.STATE_FLYING
         for k in range(L):
-            if states[k][0] is None or not np.any(W[use, :, k]):
-                continue
             before, after = states[k]
-            assert before is not None
+            if before is None or not np.any(W[use, :, k]):
+                continue
             pk, vk, ak = leader_setpoint(before, after, t)
             w = W[use, :, k][:, None]
             p += w * pk
@@ -254,49 +241,133 @@ class FollowerBlock:
             name = names[k]
             if name is not None and name in _MIRRORED and name != wire.STATE_FLYING:
                 leader_state = name  # a stopping or resting leader outranks a flying one
-        sp = (_columns(p), _columns(v), _columns(a))
         if self.joined != mission:
-            off = np.linalg.norm(np.column_stack(self.position) - p, axis=1)
+            off = np.linalg.norm(np.asarray(position, dtype=float) - p, axis=1)
             if not np.all(off <= brief.follower_budget_m + self.join_slack_m):
                 self.missed.add(mission)
                 log.warning(
                     "%s: missed the start of mission %s: %.3f m from the setpoint (budget "
                     "%.3g m + slack %.3g m); holding",
-                    ",".join(self.agent_ids),
+                    ",".join(self.ids),
                     mission,
                     float(np.nanmax(off)),
                     brief.follower_budget_m,
                     self.join_slack_m,
                 )
-                return hold(wire.STATE_MISSED_START)
+                return wire.STATE_MISSED_START, None
             self.joined = mission
-            log.info("%s: joined mission %s at t = %.3f s", ",".join(self.agent_ids), mission, t)
-        self._hold = None
-        return leader_state, sp
+            log.info("%s: joined mission %s at t = %.3f s", ",".join(self.ids), mission, t)
+        return leader_state, (p, v, a)
 
-    def _brake(self, now_s: float) -> tuple[tuple[np.ndarray, ...], ...]:
+    def _brake(
+        self, now_s: float, last: tuple[np.ndarray, np.ndarray]
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The uncertified brake from the last setpoint: along its velocity v0, slowing at
-        brake_mps2 (the fastest follower's rate for all, so the block stays an affine image),
+        brake_mps2 (the fastest follower's rate for all, so the K stay an affine image),
         s(u) = T_b (1 - (1 - u)^3) / 3, then hold."""
         if self._lost is None:
-            p0 = np.column_stack(self.setpoint[0]).astype(float)
-            v0 = np.column_stack(self.setpoint[1]).astype(float)
+            p0 = np.asarray(last[0], dtype=float).copy()
+            v0 = np.asarray(last[1], dtype=float).copy()
             vmax = float(np.max(np.linalg.norm(v0, axis=1), initial=0.0))
             self._lost = (now_s, p0, v0, 2.0 * vmax / self.brake_mps2)
             log.warning(
                 "%s: leaders lost: braking on its own (uncertified) within %.2f s",
-                ",".join(self.agent_ids),
+                ",".join(self.ids),
                 self._lost[3],
             )
         t0, p0, v0, Tb = self._lost
         if Tb <= 0.0:
             z = np.zeros_like(p0)
-            return _columns(p0), _columns(z), _columns(z)
+            return p0, z, z
         u = min(max((now_s - t0) / Tb, 0.0), 1.0)
         p = p0 + v0 * (Tb * (1.0 - (1.0 - u) ** 3) / 3.0)
         v = v0 * (1.0 - u) ** 2
         a = v0 * (-2.0 * (1.0 - u) / Tb) if u < 1.0 else np.zeros_like(v0)
-        return _columns(p), _columns(v), _columns(a)
+        return p, v, a
+
+
+class FollowerBlock:
+    """K followers with simulated vehicles, no I/O: :class:`FollowerLogic` decides, the vehicle
+    model (integrated as arrays) flies.
+
+    specs: the followers (K >= 1, one dimension).  model: their vehicle model.
+    start_time_unix_s: when the simulated vehicles' state is first valid, s (agent clock).
+    join_slack_m, brake_mps2: as for :class:`FollowerLogic`.
+    """
+
+    def __init__(
+        self,
+        specs: Sequence[AgentSpec],
+        model: VehicleModel,
+        start_time_unix_s: float,
+        *,
+        join_slack_m: float = DEFAULT_JOIN_SLACK_M,
+        brake_mps2: float = DEFAULT_BRAKE_MPS2,
+    ) -> None:
+        if not specs:
+            raise AgentConfigError("specs: a block holds at least one follower")
+        self.agent_ids = tuple(s.agent_id for s in specs)
+        self.model = model
+        dim = model.dim
+        for s in specs:
+            if len(s.reference_position) != dim:
+                raise AgentConfigError(
+                    f"reference_position of {s.agent_id}: give {dim} coordinates for the "
+                    f"{dim}-D vehicle model"
+                )
+        self.references = np.array([s.reference_position for s in specs], dtype=float)
+        self.logic = FollowerLogic(
+            self.references, self.agent_ids, join_slack_m=join_slack_m, brake_mps2=brake_mps2
+        )
+        start = np.array(
+            [s.initial_position or s.reference_position for s in specs], dtype=float
+        ).reshape(-1, dim)
+        k = len(specs)
+        self.position = _columns(start)
+        self.velocity = _columns(np.zeros((k, dim)))
+        rest = model.at_rest(tuple(0.0 for _ in range(dim))).command
+        self.command = _columns(np.repeat([rest], k, axis=0))
+        self.setpoint: tuple[tuple[np.ndarray, ...], ...] = (
+            self.position,
+            self.velocity,
+            self.velocity,
+        )
+        self.command_kind = wire.COMMAND_THRUST if dim == 3 else wire.COMMAND_FORCE
+        self.t_unix_s = float(start_time_unix_s)
+        self.mode = wire.STATE_IDLE
+        self._hold: tuple[np.ndarray, ...] | None = None
+
+    def __len__(self) -> int:
+        return len(self.agent_ids)
+
+    @property
+    def joined(self) -> str | None:
+        """The mission these followers joined, or None."""
+        return self.logic.joined
+
+    @property
+    def weight_set(self) -> int | None:
+        """The leader set followed at the last tick (:attr:`FollowerLogic.weight_set`)."""
+        return self.logic.weight_set
+
+    def decide(
+        self, view: LeaderView | None, now_server_s: float
+    ) -> tuple[str, tuple[tuple[np.ndarray, ...], ...]]:
+        """The followers' state and setpoints (m, m/s, m/s^2 by coordinate) at now_server_s (s,
+        the server's clock)."""
+        state, sp = self.logic.decide(
+            view,
+            now_server_s,
+            np.column_stack(self.position),
+            (np.column_stack(self.setpoint[0]), np.column_stack(self.setpoint[1])),
+        )
+        if sp is None:
+            if self._hold is None:
+                self._hold = tuple(np.array(c) for c in self.position)
+            zero = tuple(np.zeros(len(self)) for _ in range(self.model.dim))
+            return state, (self._hold, zero, zero)
+        self._hold = None
+        return state, (_columns(sp[0]), _columns(sp[1]), _columns(sp[2]))
 
     def advance(
         self, view: LeaderView | None, now_unix_s: float, clock: ClockEstimate | None

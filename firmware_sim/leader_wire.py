@@ -316,6 +316,31 @@ def parse_leader_state(payload: bytes | bytearray | memoryview) -> LeaderStateMe
     )
 
 
+def streamed_setpoint(
+    motion_map: Any, stop: Any, reference: Sequence[float], t_s: float
+) -> tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]:
+    """A leader's setpoint to stream for mission time t_s (s): the map's first pose at rest
+    before t = 0 (the map holds it until then), the map's, or its stop's (``stop``: a
+    :class:`firmware_sim.stop.Stop` in force, else None).  reference: the leader's X, m.
+    Returns (p m, v m/s, a m/s^2), each length dim."""
+    from firmware_sim.evaluator import evaluate
+
+    X = tuple(float(x) for x in reference)
+    if t_s < 0.0:
+        p, _, _ = evaluate(motion_map, 0.0, X)
+        zero = tuple(0.0 for _ in X)
+        return tuple(float(x) for x in p), zero, zero
+    if stop is None:
+        p, v, a = evaluate(motion_map, t_s, X)
+    else:
+        p, v, a = stop.setpoint(motion_map, t_s, X)
+    return (
+        tuple(float(x) for x in p),
+        tuple(float(x) for x in v),
+        tuple(float(x) for x in a),
+    )
+
+
 def leader_index(brief: LeaderBrief, reference: Sequence[float], tol_m: float = 1e-9) -> int | None:
     """Which leader of the brief an agent with this reference position (m) is, or None."""
     for k, r in enumerate(brief.leader_references):

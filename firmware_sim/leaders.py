@@ -193,7 +193,7 @@ def choose_leaders(X: np.ndarray, count: int, candidates: int = 12) -> tuple[int
     dim = affine_rank(X)
     if count not in (dim + 1, dim + 2):
         raise LeaderSetError(
-            f"leaders.count: {count} for a swarm spanning {dim}-D; give {dim + 1} or {dim + 2}"
+            f"{count} leaders for a swarm spanning {dim}-D; give {dim + 1} or {dim + 2}"
         )
     if count > N:
         raise LeaderSetError(

@@ -36,17 +36,25 @@ def main() -> int:
     for d in delays:
         block, worst, states = fly(p, latency_s=d)
         rows.append((d, worst, wire.STATE_LEADERS_LOST in states, block.joined is not None))
-        print(f"delay {d * 1e3:5.1f} ms: followers' worst {worst * 1e3:7.2f} mm, joined "
-              f"{block.joined is not None}, lost {wire.STATE_LEADERS_LOST in states}")
+        print(
+            f"delay {d * 1e3:5.1f} ms: followers' worst {worst * 1e3:7.2f} mm, joined "
+            f"{block.joined is not None}, lost {wire.STATE_LEADERS_LOST in states}"
+        )
     _, silent_one, _ = fly(p, silent={2}, silent_from_s=2.0)
     print(f"one leader of 4 silent from t = 2 s: worst {silent_one * 1e3:.2f} mm")
     map_bytes = len(json.dumps(p.motion_map.to_dict()).encode())
-    print(f"certified bound {lp.follower_budget_m * 1e3:.1f} mm (A {lp.accel_bound_mps2:.2f} "
-          f"m/s^2, H {lp.horizon_s * 1e3:.0f} ms, amplification {lp.amplification:.2f})")
+    print(
+        f"certified bound {lp.follower_budget_m * 1e3:.1f} mm (A {lp.accel_bound_mps2:.2f} "
+        f"m/s^2, H {lp.horizon_s * 1e3:.0f} ms, amplification {lp.amplification:.2f})"
+    )
     per_state = 171
-    print(f"wire: map mode one map of about {map_bytes} B per version (+ envelope); leaders "
-          f"mode a 510 B brief + {len(lp.agents)} x {per_state} B x "
-          f"{1 / lp.stream_period_s:.0f} Hz = {len(lp.agents) * per_state / lp.stream_period_s / 1e3:.1f} kB/s")
+    rate_hz = 1 / lp.stream_period_s
+    stream_kb_s = len(lp.agents) * per_state * rate_hz / 1e3
+    print(
+        f"wire: map mode one map of about {map_bytes} B per version (+ envelope); leaders "
+        f"mode a 510 B brief + {len(lp.agents)} x {per_state} B x {rate_hz:.0f} Hz = "
+        f"{stream_kb_s:.1f} kB/s"
+    )
     fig, ax = plt.subplots(figsize=(6, 3.6))
     joined = [r for r in rows if r[3] and not r[2]]  # a lost follower stopped: off the plan
     ax.plot([r[0] * 1e3 for r in joined], [r[1] * 1e3 for r in joined], "o-", label="followers")

@@ -217,6 +217,11 @@ class CheckLimits:
     """Mission time, s, at which the fleet is in its goal box: the start of the final descent of
     a map that lands (``"end": "land"``: it ends on the ground below the goal); None: at the
     map's end."""
+    judge_from_plan: bool = False
+    """Judge every sample's tracking from the plan (the map at the sample's time and the
+    agent's reference position, with the checker's ``motion_map`` and ``references``) rather
+    than from the error the agent reports: a leaders-mode mission, whose followers' setpoints
+    come from the leaders' stream and may be wrong (a lying leader)."""
 
     @property
     def tracking_limit_m(self) -> float:
@@ -268,6 +273,7 @@ class CheckLimits:
                 lim.tracking_error_m if plan.leaders is None else plan.leaders.follower_budget_m
             ),
             tracking_slack_m=float(tracking_slack_m),
+            judge_from_plan=plan.leaders is not None,
             radius_m=sc.agents.radius_m,
             domain=None if dom is None else poly(dom.polygon, "scenario.domain.polygon"),
             domain_z=None if dom is None else zr(dom.z_range),
@@ -620,9 +626,10 @@ class TelemetryChecker:
     references: each agent's reference position X_i by agent id, m, each length dim (needed by
         :meth:`stop`; the plan's agents by index, ``a00``, ``a01``, ...).
     on_reaction: called as ``on_reaction(event, violation)`` on the first violation of each
-        event, ``"agent_lost"`` (a :data:`AGENT_LOST_CHECKS` check) or ``"violation"`` (any
-        other), once per checker: the server applies the mission's reaction policy there.  It
-        runs on the checker's thread and must return quickly; what it raises is logged.
+        event, ``"agent_lost"`` (a :data:`AGENT_LOST_CHECKS` check), ``"leader_lost"`` (the same
+        of a leader, see :attr:`leaders`) or ``"violation"`` (any other), once per checker:
+        the server applies the mission's reaction policy there.  It runs on the checker's
+        thread and must return quickly; what it raises is logged.
     """
 
     limits: CheckLimits
@@ -670,6 +677,9 @@ class TelemetryChecker:
     stopped: Stop | None = None
     """The stop the mission obeys (see :meth:`stop`), or None."""
     on_reaction: Callable[[str, wire.Violation], None] | None = None
+    leaders: frozenset[str] = frozenset()
+    """Leaders mode: the leaders' agent ids; one lost is the event ``"leader_lost"`` (the
+    reaction policy's ``on_leader_lost``, a pause by default), not ``"agent_lost"``."""
     reacted: set[str] = field(default_factory=set)
     """The events :attr:`on_reaction` was called for."""
     _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
@@ -775,6 +785,8 @@ class TelemetryChecker:
             self.violations_dropped += 1
         out.append(v)
         event = "agent_lost" if check in AGENT_LOST_CHECKS else "violation"
+        if event == "agent_lost" and self.leaders.intersection(v.agents):
+            event = "leader_lost"  # leaders mode: its followers depend on it
         if self.on_reaction is not None and event not in self.reacted:
             self.reacted.add(event)
             try:
@@ -1244,6 +1256,40 @@ class TelemetryChecker:
             by[name] = by.get(name, 0) + 1
         return r
 
+    def _errors_from_plan(
+        self,
+        b: _Batch,
+        tt: np.ndarray,
+        codes: np.ndarray,
+        judged: np.ndarray,
+        err: np.ndarray,
+    ) -> None:
+        """err[i] (m) := the distance of sample i's position from the plan's setpoint of its
+        agent at its mission time, for the judged samples of this mission from t = 0 on whose
+        agent has a reference (:attr:`CheckLimits.judge_from_plan`)."""
+        from firmware_sim.evaluator import affine_state
+
+        m, refs = self.motion_map, self.references
+        assert m is not None and refs is not None and self.start_time_unix_s is not None
+        cols = b.cols
+        t_m = tt - self.start_time_unix_s
+        use = judged & (t_m >= 0.0)
+        if self.mission_id is not None:
+            mine = np.array([mm == self.mission_id for mm, _ in cols.maps], dtype=bool)
+            use &= mine[cols.map_index[b.idx]]
+        rows, X = [], []
+        for i in np.flatnonzero(use).tolist():
+            ref = refs.get(b.tab.ids[int(b.sl[i])])
+            if ref is None or len(ref) != self.limits.dim or int(codes[i]) in _NOT_JOINED_CODES:
+                continue
+            rows.append(i)
+            X.append(ref)
+        if not rows:
+            return
+        st = affine_state(m, np.minimum(t_m[rows], m.duration_s))
+        sp = np.einsum("kij,kj->ki", st.Q, np.asarray(X, dtype=float)) + st.D
+        err[rows] = np.linalg.norm(np.asarray(b.pos[rows], dtype=float) - sp, axis=1)
+
     def _check_samples(self, b: _Batch, events: list[tuple[int, int, str, int]]) -> None:
         """The per-sample rules (force or thrust, tracking; after a stop, tracking against the
         stop's setpoint) as array expressions; events gets (time rank, rule rank, rule, i) for
@@ -1270,6 +1316,13 @@ class TelemetryChecker:
                 sp = stop.setpoint(m, float(t_m[i]), X)[0]
                 err[i] = math.dist(b.pos[i], sp)
                 following[i] = on_stop[i] = True
+        if (
+            lim.judge_from_plan
+            and self.motion_map is not None
+            and self.start_time_unix_s is not None
+            and self.references
+        ):
+            self._errors_from_plan(b, tt, codes, following & ~on_stop, err)
         tracked = following | _LANDING_LUT[codes]
         b.c, b.err, b.on_stop = c, err, on_stop
         self._worst(following, c, tt, b, "_max_cmd", np.argmax, lambda new, old: new > old)

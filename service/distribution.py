@@ -92,9 +92,11 @@ READINESS_BATCH_BYTES = 2_000_000
 2-D): what it holds stays bounded by this times the identities it keeps."""
 
 
-DEFAULT_REACTION = {"on_violation": "pause", "on_agent_lost": "report"}
+DEFAULT_REACTION = {"on_violation": "pause", "on_agent_lost": "report", "on_leader_lost": "pause"}
 """A mission's reaction policy unless its start says otherwise: a violation pauses the fleet;
-a lost agent is reported only (the others are unaffected)."""
+a lost agent is reported only (the others are unaffected); a lost leader (leaders mode, whose
+followers fly from its stream) pauses the fleet: the remaining leaders fly the certified stop,
+and the followers with them."""
 
 
 class DistributionError(RuntimeError):
@@ -1042,7 +1044,11 @@ class ZenohPublisher:
         (``"agent_lost"``): apply the mission's policy (see the class doc)."""
         detected = self.distributor.clock()
         policy = self._policies.get(mission_id, DEFAULT_REACTION)
-        kind = policy["on_violation" if event == "violation" else "on_agent_lost"]
+        kind = policy[
+            {"violation": "on_violation", "leader_lost": "on_leader_lost"}.get(
+                event, "on_agent_lost"
+            )
+        ]
         record: dict[str, Any] = {
             "event": event,
             "check": violation.check,
@@ -1202,6 +1208,11 @@ class ZenohPublisher:
             motion_map=motion_map_of(plan_doc),
             references=dict(zip(mission_agent_ids(len(X)), map(tuple, X.tolist()), strict=True)),
             on_reaction=lambda event, v: self._react(mission_id, event, v),
+            leaders=frozenset(
+                ()
+                if plan_doc.leaders is None
+                else (mission_agent_ids(len(X))[i] for i in plan_doc.leaders.agents)
+            ),
             **self.checker_options,
         )
         if resume_from is not None:

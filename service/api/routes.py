@@ -674,6 +674,7 @@ async def start_mission(
     reaction: dict[str, str] = {
         "on_violation": body.on_violation,
         "on_agent_lost": body.on_agent_lost,
+        "on_leader_lost": body.on_leader_lost,
     }
 
     publish = _guarded_publish(publisher, mission_id, body.force, settings, reaction, "start")

@@ -159,6 +159,15 @@ def register(sub: argparse._SubParsersAction) -> None:
         "newest states",
     )
     a.add_argument(
+        "--test-lie-m",
+        type=float,
+        nargs="+",
+        default=None,
+        metavar="D",
+        help="TEST AID: as a leader, stream positions off the map by this vector (m) from "
+        "t = 1 s on (a lying leader), to see the checker catch its followers",
+    )
+    a.add_argument(
         "--brake-mps2",
         type=float,
         default=2.0,
@@ -318,8 +327,11 @@ def cmd_agent(args: argparse.Namespace) -> int:
                 max_clock_offset_s=args.max_clock_offset_ms / 1000.0,
                 # a map-flying agent learns from the briefs whether it leads (briefs only)
                 briefs=LeaderFeed(session, args.fleet, public_key, clock=agent_clock, states=False),
+                leader_lie_m=args.test_lie_m,
             )
         )
+        if args.test_lie_m is not None:
+            log.warning("test aid: as a leader, this agent lies by %s m", args.test_lie_m)
         if skew:
             log.warning("test aid: this agent's clock is skewed by %+.3f s", skew)
         log.info(

@@ -297,6 +297,19 @@ def register(sub: argparse._SubParsersAction) -> None:
         "MAV_CMD_SET_MESSAGE_INTERVAL, to stop the ones the bridge does not read: PX4 sends "
         "about 530 messages a second, and parsing them is most of a bridge's CPU)",
     )
+    p.add_argument(
+        "--follow",
+        action="store_true",
+        help="leaders mode: fly the vehicle as a follower of the leaders' stream "
+        "(docs/leaders.md): take the signed leader brief, never the map",
+    )
+    p.add_argument(
+        "--brake-mps2",
+        type=float,
+        default=2.0,
+        help="with --follow: how hard the vehicle brakes on its own when its leaders are lost "
+        "(uncertified), m/s^2 (default 2)",
+    )
     p.set_defaults(func=cmd_bridge)
 
 
@@ -482,6 +495,11 @@ def cmd_bridge(args: argparse.Namespace) -> int:
         wire.check_name(args.fleet, "--fleet")
         if args.signing_key is not None:
             signing = LinkSigning(load_signing_key(args.signing_key))
+        core = None
+        if args.follow:
+            from firmware_sim.bridge import FollowerBridgeCore
+
+            core = FollowerBridgeCore(config, brake_mps2=args.brake_mps2)
     except (BridgeConfigError, OffboardConfigError, ValueError, OSError) as exc:
         print(f"fleet bridge: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
@@ -519,8 +537,22 @@ def cmd_bridge(args: argparse.Namespace) -> int:
 
         if skew:
             log.warning("test aid: this bridge's clock is skewed by %+.3f s", skew)
+        from firmware_sim.follower import LeaderFeed
+
+        briefs = None
+        if args.follow:
+            receiver = LeaderFeed(session, args.fleet, public_key, clock=bridge_clock)  # type: ignore[assignment]
+        else:  # a map-flying bridge learns from the briefs whether it leads (briefs only)
+            briefs = LeaderFeed(session, args.fleet, public_key, clock=bridge_clock, states=False)
         runner = BridgeRunner(
-            session, args.fleet, config, receiver, clock=bridge_clock, signing=signing
+            session,
+            args.fleet,
+            config,
+            receiver,
+            clock=bridge_clock,
+            signing=signing,
+            core=core,
+            briefs=briefs,
         )
 
         log.info(

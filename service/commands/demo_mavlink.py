@@ -106,6 +106,7 @@ class MavlinkDemo:
         from firmware_sim.mavlink.signing import write_signing_key  # pymavlink: only when used
 
         doc = self.plan_doc()
+        leaders = None if doc.leaders is None else set(doc.leaders.agents)
         lim = doc.scenario.limits
         mass = doc.agents.mass_kg
         out = subprocess.DEVNULL if self.run.quiet else None
@@ -137,6 +138,8 @@ class MavlinkDemo:
                 "--fleet", self.run.fleet, "--log-level", self.log_level,
                 *self.run.zenoh_args([f"a{i:02d}"]), *signing,
             ]  # fmt: skip
+            if leaders is not None and i not in leaders:
+                bridge.append("--follow")  # leaders mode: flies from the leaders' stream
             b = subprocess.Popen(bridge, stdout=out, stderr=out)
             v = subprocess.Popen(vehicle, stdout=out, stderr=out)
             self.bridges.append(b)
@@ -218,8 +221,17 @@ def cmd_demo_mavlink(args: argparse.Namespace) -> int:
     is in the goal box, 1 otherwise, 2 when a step failed."""
 
     def new_run(data_dir: Path) -> DemoRun:
+        scenario = _scenario(args)
+        if getattr(args, "mode", None) is not None:
+            scenario["mode"] = args.mode
+            if args.mode == "map":
+                scenario.pop("leaders", None)
+            elif scenario.get("dim") == 3 and "leaders" not in scenario:
+                # the 3-D case study's margins fit the followers' budget with 3 leaders (the
+                # smallest amplification), not with 4 (docs/leaders.md)
+                scenario["leaders"] = {"count": 3}
         return DemoRun(
-            _scenario(args),
+            scenario,
             data_dir,
             fleet=args.fleet,
             quiet=True,

@@ -71,6 +71,14 @@ class StartIn(_Strict):
             "(the others are unaffected), or pause the fleet."
         ),
     )
+    on_leader_lost: Literal["report", "pause", "abort"] = Field(
+        "pause",
+        description=(
+            "Leaders mode: what the checker does when a leader is lost (its followers fly from "
+            "its stream): pause the fleet (the remaining leaders fly the certified stop and "
+            "the followers with them), abort, or report it only."
+        ),
+    )
 
 
 class ResumeIn(_Strict):
