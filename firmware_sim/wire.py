@@ -188,8 +188,10 @@ ViolationCheck = Literal[
     "silent",
     "vanished",
     "clock",
+    "leader_stream",
 ]
-"""The type of a violation's ``check``."""
+"""The type of a violation's ``check`` (``leader_stream``: leaders mode, a leader streamed a
+state off the plan)."""
 
 VIOLATION_CHECKS: tuple[str, ...] = get_args(ViolationCheck)
 """The checker's violation kinds (a refused map is an agent's notice, not a violation)."""

@@ -157,6 +157,10 @@ class MonitorConfigError(ValueError):
     """The checker's inputs (scenario, plan) are malformed; the message names the field."""
 
 
+LEADER_STREAM_TOL_M = 1e-6
+"""How far a streamed leader position may be from the plan's, m (rounding only: a leader
+streams the evaluator's own numbers)."""
+
 AGENT_LOST_CHECKS = frozenset({"vanished", "silent"})
 """Checks that mean an agent is lost (the reaction policy's ``on_agent_lost``); every other
 check is a violation (``on_violation``)."""
@@ -680,6 +684,9 @@ class TelemetryChecker:
     leaders: frozenset[str] = frozenset()
     """Leaders mode: the leaders' agent ids; one lost is the event ``"leader_lost"`` (the
     reaction policy's ``on_leader_lost``, a pause by default), not ``"agent_lost"``."""
+    leader_references: dict[int, tuple[str, tuple[float, ...]]] = field(default_factory=dict)
+    """Leaders mode: leader index k -> (its agent id, its reference position m): what
+    :meth:`check_leader_state` compares the leaders' stream with."""
     reacted: set[str] = field(default_factory=set)
     """The events :attr:`on_reaction` was called for."""
     _open: dict[tuple[str, tuple[str, ...]], bool] = field(default_factory=dict)
@@ -696,6 +703,7 @@ class TelemetryChecker:
     (sampled at 200 instants), else no proof is stated."""
     _max_gap_s: float = 0.0
     _slot_cache: dict[tuple[str, ...], np.ndarray] = field(default_factory=dict)
+    _leaders_flagged: set[str] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         lim = self.limits
@@ -793,6 +801,51 @@ class TelemetryChecker:
                 self.on_reaction(event, v)
             except Exception:  # the reaction must never stop the checking
                 log.exception("mission %s: the %s reaction failed", self.mission_id, event)
+
+    # -- the leaders' stream (leaders mode) -----------------------------------------------------
+
+    def check_leader_state(self, msg: Any, rx_unix_s: float) -> list[wire.Violation]:
+        """Judge one streamed leader state (a :class:`firmware_sim.leader_wire.LeaderStateMessage`
+        received at rx_unix_s, s) against the plan: a position more than
+        :data:`LEADER_STREAM_TOL_M` from what leader k streams for its time (the map's, or the
+        stop's once one is published: a leader that had not heard the stop yet streams the
+        map) is a ``leader_stream`` violation, once per leader."""
+        out: list[wire.Violation] = []
+        m = self.motion_map
+        if m is None or self.start_time_unix_s is None:
+            return out
+        if self.mission_id is not None and msg.mission_id != self.mission_id:
+            return out
+        known = self.leader_references.get(msg.index)
+        aid = known[0] if known is not None else f"leader-{msg.index}"
+        if aid in self._leaders_flagged:
+            return out
+        if known is None:
+            off = math.inf
+        else:
+            from firmware_sim.leader_wire import streamed_setpoint
+
+            ways = [None] if self.stopped is None else [None, self.stopped]
+            off = min(
+                math.dist(msg.position, streamed_setpoint(m, stop, known[1], msg.t_s)[0])
+                for stop in ways
+            )
+        if not off <= LEADER_STREAM_TOL_M:  # NaN or inf: off too
+            self._leaders_flagged.add(aid)
+            self._emit(
+                "leader_stream",
+                (aid,),
+                rx_unix_s,
+                off,
+                LEADER_STREAM_TOL_M,
+                "m",
+                lambda: (
+                    f"leader {msg.index} ({aid}) streamed a position {off:.3g} m off the plan "
+                    f"for t = {msg.t_s:.3f} s (its followers follow it)"
+                ),
+                out,
+            )
+        return out
 
     # -- the stop ----------------------------------------------------------------------------
 

@@ -1213,6 +1213,14 @@ class ZenohPublisher:
                 if plan_doc.leaders is None
                 else (mission_agent_ids(len(X))[i] for i in plan_doc.leaders.agents)
             ),
+            leader_references=(
+                {}
+                if plan_doc.leaders is None
+                else {
+                    k: (mission_agent_ids(len(X))[i], tuple(X[i].tolist()))
+                    for k, i in enumerate(plan_doc.leaders.agents)
+                }
+            ),
             **self.checker_options,
         )
         if resume_from is not None:

@@ -64,8 +64,9 @@ class LeaderSettings:
     """A leaders-mode scenario's stream (scenario ``"leaders"``)."""
 
     count: int | None = None
-    """How many leaders: r + 1 or r + 2 (r: the swarm's affine dimension); None: r + 2, so a
-    follower keeps following when one leader falls silent."""
+    """How many leaders: r + 1 or r + 2 (r: the swarm's affine dimension); None: r + 2 (a
+    follower then keeps following when one leader falls silent) when its followers' budget
+    certifies, else r + 1 (:func:`certify_with_leaders`)."""
     stream_period_s: float = 0.02
     """How often each leader sends its state, s."""
     latency_s: float = 0.03
@@ -204,16 +205,30 @@ def certify_with_leaders(
     min_durations: list[float | None] | None = None,
 ) -> tuple[LeaderPlan, Certificate, StopFigures]:
     """The leaders of a leaders-mode scenario, and map m's certificate and stop figures with
-    the followers' budget as the tracking budget (module doc).
+    the followers' budget as the tracking budget (module doc).  Without ``leaders.count``: r + 2
+    leaders when that certifies, else r + 1.
 
     Raises ScenarioError (field ``leaders.count``) when no leaders can carry the swarm."""
     from service.certificate import certify
     from service.errors import Reason, ScenarioError
     from service.stop_certificate import stop_figures, with_stop_proof
 
-    assert scenario.leaders is not None
+    settings = scenario.leaders
+    assert settings is not None
+    if settings.count is None:
+        # r + 2 leaders when their budget fits (a follower then survives a silent leader),
+        # else r + 1 (the smallest amplification); the refusal of r + 1 when neither does
+        r = affine_rank(scenario.positions)
+        first = certify_with_leaders(
+            replace(scenario, leaders=replace(settings, count=r + 2)), m, stats, min_durations
+        )
+        if first[1].ok:
+            return first
+        return certify_with_leaders(
+            replace(scenario, leaders=replace(settings, count=r + 1)), m, stats, min_durations
+        )
     try:
-        lp = leader_plan(scenario, m, stats, scenario.leaders)
+        lp = leader_plan(scenario, m, stats, settings)
     except LeaderSetError as exc:
         raise ScenarioError([Reason("leaders.count", str(exc), "use map mode")]) from None
     followed = with_follower_budget(scenario, lp.follower_budget_m)

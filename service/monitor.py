@@ -239,6 +239,8 @@ class Monitor:
         self._inbox: deque[tuple[str, bytes, float]] = deque()
         """(key, payload, receive time s on self.clock) per telemetry message."""
         self._live: deque[tuple[str, bool, float]] = deque()
+        self._leader_inbox: deque[tuple[bytes, float]] = deque(maxlen=MAX_INBOX)
+        """(payload, receive time s) per leader state (leaders mode)."""
         self.malformed = 0
         """Telemetry messages that did not parse."""
         self.overflow = 0
@@ -271,6 +273,16 @@ class Monitor:
             now = self.clock()
             present = [(aid, True, now) for aid in self.alive_now()]
             self._live.extendleft(reversed(present))
+        lsub = None
+        mission = getattr(self.checker, "mission_id", None)
+        if getattr(self.checker, "leader_references", None) and mission is not None:
+            # leaders mode: the leaders' stream itself is judged against the plan
+            from firmware_sim.leader_wire import mission_leaders_key
+
+            lsub = self.session.declare_subscriber(
+                mission_leaders_key(self.fleet, mission),
+                lambda s: self._leader_inbox.append((s.payload.to_bytes(), self.clock())),
+            )
         pub = self.session.declare_publisher(wire.violations_key(self.fleet))
         try:
             while True:
@@ -283,9 +295,10 @@ class Monitor:
                 self.sleep(min(poll_s, max(0.0, until_unix_s - now)))
             self.step(self.clock(), pub, flush=True)
         finally:
-            for entity in (sub, bsub, live, pub):
-                with contextlib.suppress(zenoh.ZError):
-                    entity.undeclare()
+            for entity in (sub, bsub, live, pub, lsub):
+                if entity is not None:
+                    with contextlib.suppress(zenoh.ZError):
+                        entity.undeclare()
         return self.report()
 
     def report(self) -> dict[str, Any]:
@@ -381,6 +394,17 @@ class Monitor:
             checked = self.clock()
             for cols in parts:
                 self.stats.add(cols, checked)
+        if self._leader_inbox:
+            from firmware_sim.leader_wire import parse_leader_state
+
+            while self._leader_inbox:
+                data, rx = self._leader_inbox.popleft()
+                try:
+                    state = parse_leader_state(data)
+                except ValueError:
+                    self.malformed += 1
+                    continue
+                new += self.checker.check_leader_state(state, rx)
         # silence is judged from arrivals: a batch still held arrived, so its agents are not
         # silent; judged as of the oldest arrival held (at most hold_s late)
         held_rx = min((h[1] for h in self._held), default=now)

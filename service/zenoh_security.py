@@ -250,6 +250,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "flows": ["ingress"],
             "permission": "allow",
             "key_exprs": [
+                f"{p}/leaders/*/*",  # leaders mode: a mission's stream, judged against the plan
                 wire.all_telemetry_key(fleet),
                 wire.all_batches_key(fleet),
                 wire.all_alive_key(fleet),
@@ -277,6 +278,7 @@ def build_acl(fleet: str, identities: Iterable[Identity]) -> dict[str, Any]:
             "flows": ["egress"],
             "permission": "allow",
             "key_exprs": [
+                f"{p}/leaders/*/*",
                 wire.all_telemetry_key(fleet),
                 wire.all_batches_key(fleet),
                 wire.all_alive_key(fleet),

@@ -192,6 +192,13 @@ def fly(
         refs = dict(zip(run.agent_ids(), reference_positions(fleet.plan_doc()).tolist(),
                         strict=True))  # fmt: skip
         say(f"demo: started {n} fleet vehicle and {n} fleet bridge processes")
+        if run.plan.leaders is not None:
+            leaders = list(run.plan.leaders.agents)
+            say(
+                f"demo: leaders mode: vehicles {leaders} lead, the others follow them (fleet "
+                f"bridge --follow; followers' bound {run.plan.leaders.follower_budget_m * 1e3:.1f}"
+                " mm)"
+            )
         if not watch.wait_alive(n, spawn_timeout_s):
             raise DemoError(
                 f"only {watch.count()} of {n} bridges came up within {spawn_timeout_s} s; "
@@ -226,10 +233,6 @@ def cmd_demo_mavlink(args: argparse.Namespace) -> int:
             scenario["mode"] = args.mode
             if args.mode == "map":
                 scenario.pop("leaders", None)
-            elif scenario.get("dim") == 3 and "leaders" not in scenario:
-                # the 3-D case study's margins fit the followers' budget with 3 leaders (the
-                # smallest amplification), not with 4 (docs/leaders.md)
-                scenario["leaders"] = {"count": 3}
         return DemoRun(
             scenario,
             data_dir,

@@ -129,6 +129,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
                 # refused (unknown_agent) before its body is parsed, so a flood of invented
                 # agent ids never crowds the mission's own agents out of the checker
                 references=roster,
+                **_leaders_mode(plan, roster),
             )
         except MonitorConfigError as exc:
             print(f"fleet monitor: {exc}", file=sys.stderr)
@@ -184,3 +185,19 @@ def _server_clock(sync: Any, stop: Any, wait_s: float = 3.0) -> Callable[[], flo
         return local if est is None else est.server_time(local)
 
     return now
+
+
+def _leaders_mode(plan: Any, roster: dict[str, tuple[float, ...]]) -> dict[str, Any]:
+    """The checker's leaders-mode arguments for a plan with ``leaders`` (the map, to judge every
+    sample from the plan and the leaders' stream against it; the leaders), else none."""
+    if plan.leaders is None:
+        return {}
+    from firmware_sim.motion_map import MotionMap
+
+    ids = list(roster)
+    leaders = {k: (ids[i], roster[ids[i]]) for k, i in enumerate(plan.leaders.agents)}
+    return {
+        "motion_map": MotionMap.from_dict(plan.motion_map.to_wire()),
+        "leaders": frozenset(aid for aid, _ in leaders.values()),
+        "leader_references": leaders,
+    }

@@ -228,7 +228,8 @@ class Takeoff(_Strict):
 class LeaderMode(_Strict):
     """How a ``"mode": "leaders"`` mission streams its leaders (docs/leaders.md): ``count``
     leaders (the swarm's dimension r plus 1, the minimum, or plus 2 so one may fall silent;
-    default r + 2), their state every ``stream_period_s`` (s), heard within ``latency_s`` (s)."""
+    default r + 2 when its followers' budget certifies, else r + 1), their state every
+    ``stream_period_s`` (s), heard within ``latency_s`` (s)."""
 
     count: Annotated[int, Field(ge=2, le=5)] | None = None
     stream_period_s: Annotated[float, Field(gt=0.0, le=1.0)] = 0.02

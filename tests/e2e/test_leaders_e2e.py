@@ -1,6 +1,6 @@
 """Leaders mode live, on the demo's closed bus: a leader killed mid-flight (its followers drop it,
 the checker pauses the fleet, every follower follows the remaining leaders' certified stop) and
-a lying leader (the checker catches its followers off the plan and pauses the fleet)."""
+a lying leader (the checker catches its stream off the plan and pauses the fleet)."""
 
 from __future__ import annotations
 
@@ -81,9 +81,12 @@ def test_a_lying_leader_is_caught_through_its_followers_and_the_fleet_pauses(run
     _fly(run, liar=15)
     report = run.wait_report(40.0)
     assert _mission(run)["state"] == "paused"
+    # at the source: the checker judges the leaders' stream against the plan
+    stream = [v for v in report["violations"] if v["check"] == "leader_stream"]
+    assert [v["agents"] for v in stream] == [["a15"]], report["violations"][:5]
+    assert 0.9 < stream[0]["t_mission_s"] < 1.0  # streamed for t = 1 s, H = 50 ms ahead
+    assert stream[0]["value"] == pytest.approx(0.25, abs=1e-6)
+    # and through its followers: off the plan by their weight on it times the lie
     tracking = [v for v in report["violations"] if v["check"] == "tracking"]
-    assert tracking, report["violations"][:5]
-    # the first: a follower with weight on leader 15, soon after the lie began at t = 1 s
-    first = min(tracking, key=lambda v: v["t_mission_s"])
-    assert 1.0 < first["t_mission_s"] < 2.5
-    assert first["agents"][0] not in {f"a{i:02d}" for i in LEADERS}
+    if tracking:  # the pause may come first; those that were judged are followers
+        assert all(v["agents"][0] not in {f"a{i:02d}" for i in LEADERS} for v in tracking)

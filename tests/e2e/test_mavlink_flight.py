@@ -81,3 +81,20 @@ def test_a_vehicle_killed_mid_flight_is_reported_and_the_others_fly_on(tmp_path)
     assert 1.0 < silent["t_mission_s"] < 4.0  # its last relayed sample, when it was killed
     assert report["lost_agents"] == ["a02"]
     assert report["agents_in_goal"] == ["a00", "a01", "a03"]
+
+
+def test_leaders_mode_over_mavlink_a_follower_vehicle_flies_from_the_leaders_stream(tmp_path):
+    """`fleet demo --mavlink --mode leaders`: three vehicles lead (their bridges fly the map and
+    stream their setpoints), the fourth's bridge flies with --follow from their stream, never
+    the map; zero violations, all in the goal box, the follower within the certified bound."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "service.cli", "demo", "--mavlink", "--mode", "leaders", "--json",
+         "--quiet", "--data-dir", str(tmp_path / "data")],
+        cwd=ROOT, capture_output=True, text=True, timeout=150,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    report = json.loads(proc.stdout)
+    plan = json.loads((tmp_path / "data" / "demo-plan.json").read_text())
+    assert plan["leaders"]["agents"] == [0, 1, 2]
+    assert report["violations"] == [] and report["agents_in_goal"] == report["agent_ids"]
+    assert report["max_tracking_error_m"] <= plan["leaders"]["follower_budget_m"]
