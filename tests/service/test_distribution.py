@@ -493,7 +493,7 @@ def test_a_restart_serves_a_paused_mission_with_its_stop_and_judges_the_stop(tmp
     store = MissionStore(tmp_path / "m.sqlite3", clock=time.time)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     settings = DistributionSettings(data_dir=tmp_path, fleet="t", listen=(endpoint,))
-    policy = {"on_violation": "abort", "on_agent_lost": "pause"}
+    policy = {"on_violation": "abort", "on_agent_lost": "pause", "on_leader_lost": "pause"}
     try:
         with Distributor(settings) as first:
             mid = store.create(plan).id

@@ -258,9 +258,12 @@ def test_publisher_hook(make_client, scenario: dict[str, Any], clock: Clock) -> 
     assert r.json()["publication"] == {
         "version": 1,
         "valid_until_unix_s": clock.t + 3605,
-        "reaction": {"on_violation": "pause", "on_agent_lost": "report"},  # the defaults
+        # the defaults
+        "reaction": {"on_violation": "pause", "on_agent_lost": "report", "on_leader_lost": "pause"},
     }
-    assert pub.reactions == [{"on_violation": "pause", "on_agent_lost": "report"}]
+    assert pub.reactions == [
+        {"on_violation": "pause", "on_agent_lost": "report", "on_leader_lost": "pause"}
+    ]
     assert pub.published == [(mid, "square4", clock.t + 5)]
     assert client.get(f"/missions/{mid}").json()["publication"]["version"] == 1
     client.post(f"/missions/{mid}/abort", headers=AUTH)
@@ -579,11 +582,16 @@ def test_the_reaction_policy_is_validated_handed_to_the_publisher_and_kept_on_re
     pub = RecordingPublisher()
     client = make_client(publisher=pub)
     mid = submit(client, scenario)["id"]
-    for bad in ({"on_violation": "land"}, {"on_agent_lost": "abort"}, {"on_violation": None}):
+    for bad in (
+        {"on_violation": "land"},
+        {"on_agent_lost": "abort"},
+        {"on_violation": None},
+        {"on_leader_lost": "land"},
+    ):
         r = client.post(f"/missions/{mid}/start", json=FORCE | bad, headers=AUTH)
         assert r.status_code == 422
         assert r.json()["reasons"][0]["field"] == f"body.{next(iter(bad))}"
-    policy = {"on_violation": "abort", "on_agent_lost": "pause"}
+    policy = {"on_violation": "abort", "on_agent_lost": "pause", "on_leader_lost": "abort"}
     r = client.post(f"/missions/{mid}/start", json=FORCE | policy, headers=AUTH)
     assert r.json()["publication"]["reaction"] == policy and pub.reactions == [policy]
     stop = client.post(f"/missions/{mid}/pause", headers=AUTH).json()["stop"]
