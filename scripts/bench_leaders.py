@@ -1,9 +1,15 @@
-"""Leaders mode against map mode on the case study: the followers' worst distance from the plan
-for a stream delayed by 0 to 90 ms (a delay relay in front of every leader state), on the fake
-clock of tests/firmware_sim/test_follower.py (the real FollowerBlock and vehicle model), the
-certified bound, and the bytes each mode puts on the wire.  Writes docs/leaders_latency.png.
+"""Leaders mode against map mode on the case study.
 
-Run: .venv/bin/python scripts/bench_leaders.py
+Default: the followers' worst distance from the plan for a stream delayed by 0 to 90 ms (a
+delay relay in front of every leader state), on the fake clock of
+tests/firmware_sim/test_follower.py (the real FollowerBlock and vehicle model), and the
+certified bound.  Writes docs/leaders_latency.png.
+
+--live: ``fleet demo`` of the 2-D and the 3-D case study in both modes (16 agent processes, the
+same agents), with a Zenoh subscriber on the demo's router counting the bytes put on each kind
+of key (maps, briefs, leaders' states, telemetry batches): the report's figures side by side.
+
+Run: .venv/bin/python scripts/bench_leaders.py [--live]
 """
 
 from __future__ import annotations
@@ -25,7 +31,64 @@ from service.pipeline import plan_scenario  # noqa: E402
 from tests.firmware_sim.test_follower import fly  # noqa: E402
 
 
+def live() -> int:
+    """The --live table (module doc)."""
+    import socket
+    import subprocess
+    import threading
+    import time
+    from collections import Counter
+
+    from firmware_sim import zlink
+
+    rows = []
+    for name in ("paper_case_study.json", "paper_case_study_3d.json"):
+        for mode in ("map", "leaders"):
+            with socket.socket() as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = sock.getsockname()[1]
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "service.cli", "demo", "--json", "--quiet",
+                 "--scenario", str(ROOT / "examples" / name), "--mode", mode,
+                 "--insecure-zenoh", "--router-port", str(port), "--fleet", "bench"],
+                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+            )  # fmt: skip
+            counts: Counter[str] = Counter()
+            lock = threading.Lock()
+
+            def count(sample, counts=counts, lock=lock) -> None:
+                kind = str(sample.key_expr).split("/")[2]
+                with lock:
+                    counts[kind] += len(sample.payload.to_bytes())
+
+            session = zlink.open_client([f"tcp/127.0.0.1:{port}"], retry_for_s=60.0)
+            sub = session.declare_subscriber("fleet/bench/**", count)
+            t0 = time.time()
+            out, _ = proc.communicate(timeout=600)
+            sub.undeclare()
+            session.close()
+            report = json.loads(out)
+            rows.append((name, mode, report, dict(counts), time.time() - t0))
+    print(
+        "| scenario | mode | violations | in goal | min separation, m | max tracking, mm "
+        "(agent) | map (and stops), B | briefs, B | leader states, kB | telemetry, kB |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, mode, r, c, _wall in rows:
+        worst = r["max_tracking_error"]
+        print(
+            f"| {'3-D' if '3d' in name else '2-D'} | {mode} | {r['violation_count']} | "
+            f"{len(r['agents_in_goal'])} of {r['agents_seen']} | {r['min_separation_m']:.4f} | "
+            f"{r['max_tracking_error_m'] * 1e3:.2f} ({worst['agents'][0]}) | "
+            f"{c.get('missions', 0)} | {c.get('briefs', 0)} | {c.get('leaders', 0) / 1e3:.1f} | "
+            f"{c.get('batches', 0) / 1e3:.0f} |"
+        )
+    return 0
+
+
 def main() -> int:
+    if "--live" in sys.argv[1:]:
+        return live()
     sc = json.loads((ROOT / "examples" / "paper_case_study.json").read_text())
     sc["mode"] = "leaders"
     p = plan_scenario(sc)
