@@ -145,6 +145,16 @@ def print_plan_table(doc: PlanDocument, file: Any = sys.stdout) -> None:
             f"on the certified path",
             file=file,
         )
+    if doc.leaders is not None:
+        ld = doc.leaders
+        print(
+            f"leaders mode: agents {ld.agents} lead; every follower within "
+            f"{ld.follower_budget_m * 1e3:.1f} mm of the plan (its budget "
+            f"{ld.tracking_error_m * 1e3:.3g} mm + amplification {ld.amplification:.3g} x A "
+            f"{ld.accel_bound_mps2:.3g} m/s^2 x H^2, H {ld.horizon_s * 1e3:.0f} ms); the "
+            "certificate above is proven with that budget",
+            file=file,
+        )
 
 
 def print_certificate(cert: CertificateDoc, dim: int, file: Any = sys.stdout) -> None:
