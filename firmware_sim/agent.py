@@ -109,14 +109,7 @@ SUBSTEP_S = 0.025
 """Longest piece a late tick is simulated in, s (a 50 Hz tick is one piece)."""
 
 
-_MAP_STATES = (
-    wire.STATE_FLYING,
-    wire.STATE_AT_GOAL,
-    wire.STATE_STOPPING,
-    wire.STATE_PAUSED,
-    wire.STATE_STOPPED,
-    wire.STATE_EXPIRED,
-)
+_MAP_STATES = wire.MAP_STATES
 """States whose setpoints come from the map or its stop, known at any time (pieces between two
 of them get a mean feed-forward)."""
 
@@ -639,31 +632,49 @@ class AgentBlock:
     ) -> wire.TelemetryColumns:
         """The agents' telemetry samples at the last tick (which ran at now_unix_s, s, agent
         clock, on vm with clock) as columns: stamped on the server's clock."""
-        k_n = len(self)
-        offset = 0.0 if clock is None else clock.offset_s
-        pos = np.column_stack(self.position)
-        sp = [np.column_stack(np.broadcast_arrays(*part, subok=False)) for part in self.setpoint]
-        cmd = np.column_stack(self.command)
-        return wire.TelemetryColumns(
-            agent_ids=self.agent_ids,
-            maps=(
-                (None if vm is None else vm.mission_id, None if vm is None else vm.plan_version),
+        return block_columns(self, vm, now_unix_s, clock)
+
+
+def block_columns(
+    block: Any, source: Any, now_unix_s: float, clock: ClockEstimate | None
+) -> wire.TelemetryColumns:
+    """A block's telemetry at its last tick as columns, stamped on the server's clock.
+
+    block: an :class:`AgentBlock` or a :class:`firmware_sim.follower.FollowerBlock` (its
+        ``agent_ids``, ``mode``, ``command_kind``, and ``position``, ``velocity``, ``command``,
+        ``setpoint`` by coordinate).
+    source: what it flew: a verified map or a leader view (its ``mission_id`` and
+        ``plan_version``), or None.
+    now_unix_s: the tick's time, s (agent clock); clock: its estimate of the server's clock.
+    """
+    k_n = len(block.agent_ids)
+    offset = 0.0 if clock is None else clock.offset_s
+    pos = np.column_stack(block.position)
+    sp = [np.column_stack(np.broadcast_arrays(*part, subok=False)) for part in block.setpoint]
+    cmd = np.column_stack(block.command)
+    return wire.TelemetryColumns(
+        agent_ids=block.agent_ids,
+        maps=(
+            (
+                None if source is None else source.mission_id,
+                None if source is None else source.plan_version,
             ),
-            map_index=np.zeros(k_n, dtype=np.intp),
-            state_codes=np.full(k_n, wire.STATE_CODES[self.mode], dtype=np.int8),
-            kind_codes=np.full(k_n, wire.COMMAND_KINDS.index(self.command_kind), dtype=np.int8),
-            t_unix_s=np.full(k_n, now_unix_s + offset),
-            clock_offset_s=np.full(k_n, np.nan if clock is None else clock.offset_s),
-            clock_uncertainty_s=np.full(k_n, np.nan if clock is None else clock.uncertainty_s),
-            command_N=np.sqrt(np.sum(cmd * cmd, axis=1)),
-            tracking_error_m=np.sqrt(np.sum((pos - sp[0]) ** 2, axis=1)),
-            position=pos,
-            velocity=np.column_stack(self.velocity),
-            command=cmd,
-            setpoint_position=sp[0],
-            setpoint_velocity=sp[1],
-            setpoint_acceleration=sp[2],
-        )
+        ),
+        map_index=np.zeros(k_n, dtype=np.intp),
+        state_codes=np.full(k_n, wire.STATE_CODES[block.mode], dtype=np.int8),
+        kind_codes=np.full(k_n, wire.COMMAND_KINDS.index(block.command_kind), dtype=np.int8),
+        t_unix_s=np.full(k_n, now_unix_s + offset),
+        clock_offset_s=np.full(k_n, np.nan if clock is None else clock.offset_s),
+        clock_uncertainty_s=np.full(k_n, np.nan if clock is None else clock.uncertainty_s),
+        command_N=np.sqrt(np.sum(cmd * cmd, axis=1)),
+        tracking_error_m=np.sqrt(np.sum((pos - sp[0]) ** 2, axis=1)),
+        position=pos,
+        velocity=np.column_stack(block.velocity),
+        command=cmd,
+        setpoint_position=sp[0],
+        setpoint_velocity=sp[1],
+        setpoint_acceleration=sp[2],
+    )
 
 
 class AgentCore(AgentBlock):

@@ -1033,14 +1033,7 @@ class FollowerBridgeCore(BridgeCore):
 
 _HOLD_STATES = (wire.STATE_IDLE, wire.STATE_WAITING, wire.STATE_UNSYNCED)
 
-_LEADING_STATES = (
-    wire.STATE_FLYING,
-    wire.STATE_AT_GOAL,
-    wire.STATE_STOPPING,
-    wire.STATE_PAUSED,
-    wire.STATE_STOPPED,
-    wire.STATE_EXPIRED,
-)
+_LEADING_STATES = wire.MAP_STATES
 """States in which a joined leader streams: it flies the map or its certified stop."""
 """States that hold (or take off) before a map is joined."""
 

@@ -54,6 +54,7 @@ from firmware_sim.agent import (
     AgentConfigError,
     AgentRunner,
     AgentSpec,
+    block_columns,
 )
 from firmware_sim.clock import ClockEstimate
 from firmware_sim.leader_wire import (
@@ -74,14 +75,7 @@ STATES_KEPT = 16
 DEFAULT_BRAKE_MPS2 = 2.0
 """How hard a follower that lost its leaders brakes, m/s^2 (uncertified; module doc)."""
 
-_MIRRORED = (
-    wire.STATE_FLYING,
-    wire.STATE_AT_GOAL,
-    wire.STATE_STOPPING,
-    wire.STATE_PAUSED,
-    wire.STATE_STOPPED,
-    wire.STATE_EXPIRED,
-)
+_MIRRORED = wire.MAP_STATES
 """Leader states a joined follower mirrors (its leaders fly the map or its certified stop)."""
 
 
@@ -400,34 +394,7 @@ class FollowerBlock:
         self, view: LeaderView | None, now_unix_s: float, clock: ClockEstimate | None
     ) -> wire.TelemetryColumns:
         """The followers' telemetry at the last tick, stamped on the server's clock."""
-        k_n = len(self)
-        offset = 0.0 if clock is None else clock.offset_s
-        pos = np.column_stack(self.position)
-        sp = [np.column_stack(np.broadcast_arrays(*part)) for part in self.setpoint]
-        cmd = np.column_stack(self.command)
-        return wire.TelemetryColumns(
-            agent_ids=self.agent_ids,
-            maps=(
-                (
-                    None if view is None else view.mission_id,
-                    None if view is None else view.plan_version,
-                ),
-            ),
-            map_index=np.zeros(k_n, dtype=np.intp),
-            state_codes=np.full(k_n, wire.STATE_CODES[self.mode], dtype=np.int8),
-            kind_codes=np.full(k_n, wire.COMMAND_KINDS.index(self.command_kind), dtype=np.int8),
-            t_unix_s=np.full(k_n, now_unix_s + offset),
-            clock_offset_s=np.full(k_n, np.nan if clock is None else clock.offset_s),
-            clock_uncertainty_s=np.full(k_n, np.nan if clock is None else clock.uncertainty_s),
-            command_N=np.sqrt(np.sum(cmd * cmd, axis=1)),
-            tracking_error_m=np.sqrt(np.sum((pos - sp[0]) ** 2, axis=1)),
-            position=pos,
-            velocity=np.column_stack(self.velocity),
-            command=cmd,
-            setpoint_position=sp[0],
-            setpoint_velocity=sp[1],
-            setpoint_acceleration=sp[2],
-        )
+        return block_columns(self, view, now_unix_s, clock)
 
 
 class LeaderFeed:

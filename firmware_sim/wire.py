@@ -151,6 +151,17 @@ AGENT_STATES = (
     STATE_LEADERS_LOST,
 )
 
+MAP_STATES = (
+    STATE_FLYING,
+    STATE_AT_GOAL,
+    STATE_STOPPING,
+    STATE_PAUSED,
+    STATE_STOPPED,
+    STATE_EXPIRED,
+)
+"""States of an agent that flies the map or its certified stop (a leader streams in them, a
+follower mirrors them)."""
+
 AgentState = Literal[
     "idle",
     "waiting",

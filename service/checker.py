@@ -76,16 +76,7 @@ from service.schemas.plan import PlanDocument
 # the logger keeps the monitor's name: operators filter the checker's lines by it
 log = logging.getLogger("continuum_fleet.monitor")
 
-FLYING_STATES = (
-    wire.STATE_WAITING,
-    wire.STATE_FLYING,
-    wire.STATE_AT_GOAL,
-    wire.STATE_STOPPING,
-    wire.STATE_PAUSED,
-    wire.STATE_STOPPED,
-    wire.STATE_EXPIRED,
-    wire.STATE_LEADERS_LOST,
-)
+FLYING_STATES = (wire.STATE_WAITING, *wire.MAP_STATES, wire.STATE_LEADERS_LOST)
 """States in which an agent follows the map or its certified stop (tracking and actuator limits
 apply; an expired agent flies the stop from its validity end; a follower that lost its leaders
 is judged against the plan like any flight)."""
