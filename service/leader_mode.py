@@ -122,7 +122,10 @@ def _plan_accel(m: MotionMap, Y: np.ndarray) -> float:
         pb = path_bounds(ph, Y)
         with np.errstate(over="ignore", invalid="ignore"):
             acc = (b2 / T**2) * pb.p1 + (b1 / T) ** 2 * pb.p2
-        worst = max(worst, float(np.max(acc, initial=0.0)))
+        peak = float(np.max(acc, initial=0.0))
+        if not math.isfinite(peak):
+            return math.inf  # NaN must never be dropped by max(): no bound from the plan
+        worst = max(worst, peak)
     return worst
 
 
@@ -139,7 +142,10 @@ def _stop_accel(m: MotionMap, Y: np.ndarray) -> float:
         pb = path_bounds(ph, Y)
         with np.errstate(over="ignore", invalid="ignore"):
             acc = pb.p1 * ph.brake_s2 + pb.p2 * R * R
-        worst = max(worst, float(np.max(acc, initial=0.0)))
+        peak = float(np.max(acc, initial=0.0))
+        if not math.isfinite(peak):
+            return math.inf  # as in _plan_accel
+        worst = max(worst, peak)
     return worst
 
 
@@ -148,8 +154,10 @@ def _actuator_accel(scenario: Scenario) -> float:
     (2-D |m a| <= F; 3-D |m (a + g e_z)| <= T_max, so |a| <= T_max / m + g); inf without one."""
     lim = scenario.limits
     if scenario.dim == 2:
-        return math.inf if lim.max_force_N is None else lim.max_force_N / scenario.mass_kg
-    return math.inf if lim.max_thrust_N is None else lim.max_thrust_N / scenario.mass_kg + G
+        bound = math.inf if lim.max_force_N is None else lim.max_force_N / scenario.mass_kg
+    else:
+        bound = math.inf if lim.max_thrust_N is None else lim.max_thrust_N / scenario.mass_kg + G
+    return bound if bound >= 0.0 else math.inf  # NaN: no bound
 
 
 def leader_plan(

@@ -120,3 +120,30 @@ def test_the_checker_judges_the_leaders_stream_and_every_sample_from_the_plan() 
     found = checker.check_batches([wire.TelemetryColumns.from_samples([sample])], [1002.01])
     assert [f.check for f in found] == ["tracking"]
     assert abs(found[0].value - 0.2) < 1e-6
+
+
+def test_a_non_finite_acceleration_bound_never_shrinks_the_budget(monkeypatch) -> None:
+    """A NaN in the path bounds must not be dropped by max(): the plan's bound is then inf and
+    the actuators' bound (F / m) is used; without one either, the budget is inf and refused."""
+    import math
+
+    import service.leader_mode as lm
+
+    p = plan_scenario(_scenario("paper_case_study.json"))
+    real = lm.path_bounds
+
+    def poisoned(ph, Y):
+        pb = real(ph, Y)
+        return type(pb)(p1=pb.p1 * math.nan, p2=pb.p2, p3=pb.p3)
+
+    monkeypatch.setattr(lm, "path_bounds", poisoned)
+    lp = lm.leader_plan(p.scenario, p.motion_map, p.stats, p.scenario.leaders)
+    assert lp.accel_bound_source == "actuators" and lp.accel_bound_mps2 == pytest.approx(10.0)
+    # (a 2-D scenario always has a force limit; the leader plan alone without one:)
+    no_limit = lm.replace(p.scenario, limits=lm.replace(p.scenario.limits, max_force_N=None))
+    lp = lm.leader_plan(no_limit, p.motion_map, p.stats, p.scenario.leaders)
+    assert math.isinf(lp.follower_budget_m)
+    from service.certificate import certify
+
+    cert = certify(lm.with_follower_budget(p.scenario, lp.follower_budget_m), p.motion_map, p.stats)
+    assert not cert.ok  # an infinite budget proves nothing
