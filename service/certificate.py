@@ -360,6 +360,12 @@ def _phase_bounds(m: MotionMap, ph: Phase, Y0: np.ndarray) -> tuple[float, float
     return float(np.max(speed, initial=0.0)), float(np.max(jerk, initial=0.0))
 
 
+def phase_jerk_bound(m: MotionMap, ph: Phase, Y0: np.ndarray) -> float:
+    """A bound on |x^(3)(t)| over one phase for points with body coordinates Y0 (m, shape
+    (P, dim)), m/s^3 (the jerk of :func:`_phase_bounds`; inf or NaN for absurd phases)."""
+    return _phase_bounds(m, ph, Y0)[1]
+
+
 def box_pose_at(
     m: MotionMap, start_size: np.ndarray, t: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -15,6 +15,7 @@ COMMANDS: dict[str, tuple[str, ...]] = {
     "service.commands.planning": ("plan", "sample", "check"),
     "service.commands.server": ("serve", "openapi"),
     "service.commands.plot": ("plot",),
+    "service.commands.export": ("export",),
     "service.commands.vehicle": ("vehicle",),
     "service.commands.bridge": ("bridge",),
     "service.commands.agent": ("agent",),
