@@ -3,7 +3,7 @@
 Default: the followers' worst distance from the plan for a stream delayed by 0 to 90 ms (a
 delay relay in front of every leader state), on the fake clock of
 tests/firmware_sim/test_follower.py (the real FollowerBlock and vehicle model), and the
-certified bound.  Writes docs/leaders_latency.png.
+certified bound.  Writes docs/img/leaders_latency.png.
 
 --live: ``fleet demo`` of the 2-D and the 3-D case study in both modes (16 agent processes, the
 same agents), with a Zenoh subscriber on the demo's router counting the bytes put on each kind
@@ -128,7 +128,7 @@ def main() -> int:
     ax.set_title("Case study, 4 leaders, 12 followers")
     ax.legend()
     fig.tight_layout()
-    fig.savefig(ROOT / "docs" / "leaders_latency.png", dpi=110)
+    fig.savefig(ROOT / "docs" / "img" / "leaders_latency.png", dpi=110)
     return 0
 
 

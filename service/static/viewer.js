@@ -819,7 +819,40 @@
     return hatchPattern;
   }
 
+  // the 3-D view's frame (viewer3d.js): the swarm at flight time t, the live agents, the
+  // certificate's worst margins
+  function draw3d() {
+    const v3 = window.viewer3d;
+    if (!v3) return;
+    if (!state.samples || !state.plan || state.plan.dim !== 3) { v3.hide(); return; }
+    const t = state.t;
+    const F = state.flight;
+    const f = flightAt(t);
+    const [cx, cy, cz] = F.ref.center, [sx, sy, sz] = F.ref.size;
+    const ring = boxCorners([cx, cy], [sx, sy], F.ref.yaw);
+    const corners = [...ring.map((p) => [p[0], p[1], cz - sz / 2]), ...ring.map((p) => [p[0], p[1], cz + sz / 2])];
+    const now = performance.now();
+    const live = [];
+    if (state.live) {
+      for (const a of Object.values(state.live.agents)) {
+        if (!a.pos || a.pos.length !== 3) continue;
+        const status = isLost(a, now) ? "lost" : now - (a.violationAt || -1e12) < VIOLATION_HIGHLIGHT_MS ? "violation" : "ok";
+        live.push({ pos: a.pos, status });
+      }
+    }
+    const c = state.plan.certificate;
+    const fmt = (v, unit) => (v === null || v === undefined ? "n/a" : `${Number(v).toFixed(3)} ${unit}`);
+    const worst = [
+      `min separation ${fmt(c.min_separation_m, "m")}`,
+      `min obstacle clearance ${fmt(c.min_obstacle_clearance_m, "m")}`,
+      `min domain clearance ${fmt(c.min_domain_clearance_m, "m")}`,
+      `max thrust ${fmt(c.max_thrust_N, "N")}`,
+    ];
+    v3.render({ plan: state.plan, t, planned: positionsAt(t), box: pathPositions(f.v.map, f.k, f.s, corners), live, worst });
+  }
+
   function draw() {
+    draw3d();
     const cv = $("map");
     const ctx = cv.getContext("2d");
     ctx.clearRect(0, 0, cv.width, cv.height);
@@ -1389,6 +1422,8 @@
   }
 
   window.addEventListener("DOMContentLoaded", () => {
+    // the 3-D view's module may load after the first frame: draw again once it is there
+    window.addEventListener("viewer3d-ready", () => { if (state.samples && state.flight) draw(); });
     $("refresh").addEventListener("click", loadMissions);
     $("submit-form").addEventListener("submit", submitScenario);
     $("play").addEventListener("click", togglePlay);

@@ -426,6 +426,53 @@ def test_a_3d_mission_is_drawn_as_a_top_view_with_altitude(server, page, tmp_pat
     assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
 
 
+_BLUE_3D = (
+    "(() => { const c = document.getElementById('map3d');"
+    " const o = document.createElement('canvas'); o.width = c.width; o.height = c.height;"
+    " const g = o.getContext('2d'); g.drawImage(c, 0, 0);"
+    " const d = g.getImageData(0, 0, o.width, o.height).data; let n = 0;"
+    " for (let i = 0; i < d.length; i += 4) if (d[i + 2] > d[i] + 60 && d[i + 2] > d[i + 1] + 20) n++;"
+    " return n; })()"
+)
+"""How many pixels of the 3-D view are the planned agents' blue (shaded: any strong blue)."""
+
+
+def test_a_3d_mission_is_drawn_in_3d_with_a_top_a_side_and_a_free_camera(server, page, tmp_path):
+    """three.js (vendored, no CDN) draws the plan in 3-D beside its top view: obstacles as
+    prisms, the domain, the swarm's box, every agent; the cameras switch; a 2-D plan keeps the
+    top view only."""
+    scenario = json.loads((ROOT / "examples" / "quadcopter_gap_3d.json").read_text())
+    created = server.http("POST", "/missions", scenario)
+    _open(page, server, created["id"])
+    page.wait_for(
+        "window.viewer3d && viewer3d.state && viewer3d.state.frames > 0",
+        what="the 3-D view",
+    )
+    page.js("viewer.setTime(3.0); true")
+    st = page.js("viewer3d.state")
+    assert st["agents"] == 32 and st["t"] == pytest.approx(3.0)
+    assert st["closest_m"] > 0
+    assert not page.js("document.getElementById('view3d').hidden")
+    assert "worst margins (certificate): min separation" in page.js(
+        "document.getElementById('worst3d').textContent"
+    )
+    seen = {}
+    for cam in ("top", "side", "free"):
+        page.js(f"viewer3d.camera('{cam}'); true")
+        assert page.js("viewer3d.state.camera") == cam
+        seen[cam] = page.js(_BLUE_3D)
+        assert seen[cam] > 30, seen  # the agents are drawn
+        _keep(page, tmp_path, f"viewer-3d-{cam}.png")
+    # the views differ: the same scene from three cameras
+    assert len(set(seen.values())) == 3, seen
+    # a 2-D plan: the top view only
+    plan2 = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
+    _open(page, server, plan2["id"])
+    page.wait_for(f"viewer.state.id === {json.dumps(plan2['id'])} && viewer.state.box", what="2-D")
+    assert page.js("document.getElementById('view3d').hidden")
+    assert not [c for c in page.console if c.startswith("EXCEPTION")], page.console
+
+
 def test_the_live_view_follows_a_running_demo_and_marks_its_agents_lost_when_killed(page, tmp_path):
     """The demo's own processes: fleet serve with its router, and real simulated agents (one
     process hosting all 16) flying the signed map; the agent process is killed mid-flight."""
