@@ -431,7 +431,8 @@ _BLUE_3D = (
     " const o = document.createElement('canvas'); o.width = c.width; o.height = c.height;"
     " const g = o.getContext('2d'); g.drawImage(c, 0, 0);"
     " const d = g.getImageData(0, 0, o.width, o.height).data; let n = 0;"
-    " for (let i = 0; i < d.length; i += 4) if (d[i + 2] > d[i] + 60 && d[i + 2] > d[i + 1] + 20) n++;"
+    " for (let i = 0; i < d.length; i += 4)"
+    " if (d[i + 2] > d[i] + 60 && d[i + 2] > d[i + 1] + 20) n++;"
     " return n; })()"
 )
 """How many pixels of the 3-D view are the planned agents' blue (shaded: any strong blue)."""
