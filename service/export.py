@@ -250,6 +250,18 @@ def skyc_documents(
             "location": {"origin": [float(v) for v in origin], "orientation": 90.0},
         }
     peaks = kinematic_peaks(fit)
+    for what, peak, limit in (
+        ("horizontal speed", peaks["speed_xy"], lim.max_speed_xy_mps),
+        ("climb rate", peaks["speed_z"], lim.max_speed_up_mps),
+        ("horizontal acceleration", peaks["acceleration"], lim.max_acc_xy_mps2),
+    ):
+        if limit is not None and not peak <= limit:
+            # (the acceleration peak is of the whole vector: above the horizontal limit only
+            # when it might be)
+            raise ExportError(
+                f"the exported {what} peaks at {peak:.4g}, above the scenario's limit "
+                f"{limit:.4g}: lower --max-fit-error-m (more pieces follow the plan closer)"
+            )
     validation: dict[str, Any] = {"minDistance": float(lim.min_separation_m or 0.0)}
     validation["maxVelocityXY"] = float(
         lim.max_speed_xy_mps if lim.max_speed_xy_mps is not None else _up(peaks["speed_xy"])

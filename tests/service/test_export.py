@@ -268,3 +268,20 @@ def test_qgc_plans_have_qgcs_keys_and_the_plans_corners(plan3d, tmp_path) -> Non
         north = (math.radians(lat) - lat0) * R
         assert math.dist((east, north, alt), x) < 1e-6
         assert wp["frame"] == 3 and wp["type"] == "SimpleItem"
+
+
+def test_an_export_above_the_scenarios_kinematic_limits_is_refused(plan3d) -> None:
+    import copy
+
+    from service.export import skyc_documents
+    from service.schemas.plan import parse_plan_document
+
+    _, doc = plan3d
+    slow = copy.deepcopy(doc)
+    slow["scenario"]["limits"]["max_speed_xy_mps"] = 0.5  # the plan flies faster
+    plan = parse_plan_document(slow)
+    m = MotionMap.from_dict(doc["motion_map"])
+    X = np.array(doc["scenario"]["agents"]["positions"], dtype=float)
+    fit = fit_swarm(m, X, tolerance_m=0.005)
+    with pytest.raises(ExportError, match="horizontal speed peaks at"):
+        skyc_documents(plan, fit, [f"a{i:02d}" for i in range(16)])
