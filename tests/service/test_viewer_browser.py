@@ -437,6 +437,12 @@ _BLUE_3D = (
 )
 """How many pixels of the 3-D view are the planned agents' blue (shaded: any strong blue)."""
 
+_ORANGE_3D = _BLUE_3D.replace(
+    "d[i + 2] > d[i] + 60 && d[i + 2] > d[i + 1] + 20",
+    "d[i] > 150 && d[i + 1] > 50 && d[i + 1] < 0.75 * d[i] && d[i + 2] < 60",
+)
+"""The same count for the live agents' orange."""
+
 
 def test_a_3d_mission_is_drawn_in_3d_with_a_top_a_side_and_a_free_camera(server, page, tmp_path):
     """three.js (vendored, no CDN) draws the plan in 3-D beside its top view: obstacles as
@@ -466,6 +472,20 @@ def test_a_3d_mission_is_drawn_in_3d_with_a_top_a_side_and_a_free_camera(server,
         _keep(page, tmp_path, f"viewer-3d-{cam}.png")
     # the views differ: the same scene from three cameras
     assert len(set(seen.values())) == 3, seen
+    # live agents over the plan: each reported position drawn (orange), a lost one grey
+    page.js("viewer3d.camera('top'); true")
+    orange = _ORANGE_3D
+    assert page.js(orange) == 0
+    page.js(
+        "(() => { const now = performance.now(), P = viewer.positionsAt(3.0);"
+        " viewer.state.live = {agents: {}, ids: [], states: [], violations: [], connected: true,"
+        " lastT: null, messages: 0, frames: 0, dirty: false, drawTimes: []};"
+        " P.forEach((p, i) => { viewer.state.live.agents['a' + String(i).padStart(2, '0')] ="
+        " {seen: now, alive: i !== 5, pos: [p[0] + 0.5, p[1], p[2] + 1.0], sp_pos: p, err: 1.1}; });"
+        " viewer.setTime(3.0); return true; })()"
+    )
+    assert page.js(orange) > 30
+    _keep(page, tmp_path, "viewer-3d-live.png")
     # a 2-D plan: the top view only
     plan2 = server.http("POST", "/missions", json.loads(CASE_STUDY.read_text()))
     _open(page, server, plan2["id"])
