@@ -481,7 +481,8 @@ def test_a_3d_mission_is_drawn_in_3d_with_a_top_a_side_and_a_free_camera(server,
         " viewer.state.live = {agents: {}, ids: [], states: [], violations: [], connected: true,"
         " lastT: null, messages: 0, frames: 0, dirty: false, drawTimes: []};"
         " P.forEach((p, i) => { viewer.state.live.agents['a' + String(i).padStart(2, '0')] ="
-        " {seen: now, alive: i !== 5, pos: [p[0] + 0.5, p[1], p[2] + 1.0], sp_pos: p, err: 1.1}; });"
+        " {seen: now, alive: i !== 5, pos: [p[0] + 0.5, p[1], p[2] + 1.0], sp_pos: p,"
+        " err: 1.1}; });"
         " viewer.setTime(3.0); return true; })()"
     )
     assert page.js(orange) > 30
