@@ -206,6 +206,36 @@ def kinematic_peaks(fit: SwarmFit) -> dict[str, float]:
     }
 
 
+def actuator_excess(fit: SwarmFit, plan: Any) -> str | None:
+    """Whether the exported cubic motion asks more of the actuators than the scenario allows;
+    None when it does not, else what exceeds what.
+
+    A cubic piece's acceleration is linear in time, and each limit is convex in it (2-D
+    |m a| <= F; 3-D |m (a + g e_z)| <= T_max and m (a_z + g) >= T_min), so its two ends
+    decide for the whole piece."""
+    C = bezier_controls(fit)
+    h = np.diff(fit.knots_s)[:, None, None, None]
+    acc = 6.0 * np.diff(C, n=2, axis=2) / h**2  # (K, N, 2, 3): each piece's end accelerations
+    sc = plan.scenario
+    lim, mass = sc.limits, sc.agents.mass_kg
+    if sc.dim == 2:
+        if lim.max_force_N is None:
+            return None
+        peak = float(np.max(mass * np.linalg.norm(acc[..., :2], axis=-1), initial=0.0))
+        return None if peak <= lim.max_force_N else f"force {peak:.4g} N > {lim.max_force_N:g} N"
+    g = 9.80665
+    lifted = acc + np.array([0.0, 0.0, g])
+    if lim.max_thrust_N is not None:
+        peak = float(np.max(mass * np.linalg.norm(lifted, axis=-1), initial=0.0))
+        if not peak <= lim.max_thrust_N:
+            return f"thrust {peak:.4g} N > {lim.max_thrust_N:g} N"
+    if lim.min_thrust_N is not None:
+        low = float(np.min(mass * lifted[..., 2], initial=np.inf))
+        if not low >= lim.min_thrust_N:
+            return f"vertical thrust {low:.4g} N < {lim.min_thrust_N:g} N"
+    return None
+
+
 def skyc_documents(
     plan: Any,
     fit: SwarmFit,
@@ -262,6 +292,12 @@ def skyc_documents(
                 f"the exported {what} peaks at {peak:.4g}, above the scenario's limit "
                 f"{limit:.4g}: lower --max-fit-error-m (more pieces follow the plan closer)"
             )
+    excess = actuator_excess(fit, plan)
+    if excess is not None:
+        raise ExportError(
+            f"the exported motion asks {excess}: lower --max-fit-error-m (more pieces follow "
+            "the plan closer)"
+        )
     validation: dict[str, Any] = {"minDistance": float(lim.min_separation_m or 0.0)}
     validation["maxVelocityXY"] = float(
         lim.max_speed_xy_mps if lim.max_speed_xy_mps is not None else _up(peaks["speed_xy"])

@@ -285,3 +285,20 @@ def test_an_export_above_the_scenarios_kinematic_limits_is_refused(plan3d) -> No
     fit = fit_swarm(m, X, tolerance_m=0.005)
     with pytest.raises(ExportError, match="horizontal speed peaks at"):
         skyc_documents(plan, fit, [f"a{i:02d}" for i in range(16)])
+
+
+def test_the_exported_motion_keeps_the_actuator_limits_or_is_refused(plan3d) -> None:
+    import copy
+
+    from service.export import actuator_excess
+    from service.schemas.plan import parse_plan_document
+
+    _, doc = plan3d
+    m = MotionMap.from_dict(doc["motion_map"])
+    X = np.array(doc["scenario"]["agents"]["positions"], dtype=float)
+    fit = fit_swarm(m, X, tolerance_m=0.005)
+    assert actuator_excess(fit, parse_plan_document(doc)) is None
+    weak = copy.deepcopy(doc)
+    # below what the plan needs (the plan's proven peak is an upper bound of its real peak)
+    weak["scenario"]["limits"]["max_thrust_N"] = 0.9 * doc["phases"][1]["peak_thrust_N"]
+    assert "thrust" in actuator_excess(fit, parse_plan_document(weak))
