@@ -122,20 +122,25 @@ function prismPositions(poly, z) {
   return { lo, hi };
 }
 
-function prismEdges(poly, z, colour, dashed) {
-  const { lo, hi } = prismPositions(poly, z);
+// the edges of a prism: its bottom ring lo, its top ring hi (THREE.Vector3, in order around)
+function ringEdges(lo, hi, colour, dashed, dash) {
   const seg = [];
-  for (let i = 0; i < poly.length; i++) {
-    const j = (i + 1) % poly.length;
+  for (let i = 0; i < lo.length; i++) {
+    const j = (i + 1) % lo.length;
     seg.push(lo[i], lo[j], hi[i], hi[j], lo[i], hi[i]);
   }
   const g = new THREE.BufferGeometry().setFromPoints(seg);
   const m = dashed
-    ? new THREE.LineDashedMaterial({ color: colour, dashSize: 0.4, gapSize: 0.25 })
+    ? new THREE.LineDashedMaterial({ color: colour, dashSize: dash[0], gapSize: dash[1] })
     : new THREE.LineBasicMaterial({ color: colour });
   const lines = new THREE.LineSegments(g, m);
   if (dashed) lines.computeLineDistances();
   return lines;
+}
+
+function prismEdges(poly, z, colour, dashed) {
+  const { lo, hi } = prismPositions(poly, z);
+  return ringEdges(lo, hi, colour, dashed, [0.4, 0.25]);
 }
 
 function prismSolid(poly, z, colour, opacity) {
@@ -160,18 +165,7 @@ function boxCorners3(center, size, yaw) {
 // 8 corners: the bottom ring then the top ring, each in order around
 function boxEdges(c, colour, dashed) {
   const V = c.map((p) => new THREE.Vector3(p[0], p[1], p[2]));
-  const seg = [];
-  for (let i = 0; i < 4; i++) {
-    const j = (i + 1) % 4;
-    seg.push(V[i], V[j], V[i + 4], V[j + 4], V[i], V[i + 4]);
-  }
-  const g = new THREE.BufferGeometry().setFromPoints(seg);
-  const m = dashed
-    ? new THREE.LineDashedMaterial({ color: colour, dashSize: 0.2, gapSize: 0.15 })
-    : new THREE.LineBasicMaterial({ color: colour });
-  const lines = new THREE.LineSegments(g, m);
-  if (dashed) lines.computeLineDistances();
-  return lines;
+  return ringEdges(V.slice(0, 4), V.slice(4), colour, dashed, [0.2, 0.15]);
 }
 
 function spheres(points, r, colour) {
