@@ -135,6 +135,13 @@ def register(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=cmd_demo)
 
 
+def scenario_positions(sc: dict[str, Any]) -> list[Any]:
+    """The agents' reference positions of a scenario dictionary (generated ones included)."""
+    from service.scenario import load_scenario
+
+    return load_scenario(sc).positions.tolist()
+
+
 def demo_scenario(path: Path, agents: int | None, min_spacing_m: float) -> dict[str, Any]:
     """The scenario file at path; with agents (a fleet size other than the file's), its agents
     regenerated as a grid of that many with min_spacing_m (m) between them, the scenario scaled
@@ -238,7 +245,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
             scenario["mode"] = args.mode
             if args.mode == "map":
                 scenario.pop("leaders", None)
-        return DemoRun(
+        run = DemoRun(
             scenario,
             data_dir,
             fleet=args.fleet,
@@ -248,6 +255,18 @@ def cmd_demo(args: argparse.Namespace) -> int:
             agent_args=tilt,
             secure=not args.insecure_zenoh,
         )
+        if scenario.get("mode") == "leaders" and args.per_process > 1:
+            # leaders and followers run in processes of their own kind: enroll those groups
+            # (the server picks the same leaders from the same scenario)
+            from service.pipeline import plan_scenario
+
+            planned = plan_scenario(scenario).leaders
+            if planned is not None:
+                lead = list(planned.agents)
+                rest = [i for i in range(len(scenario_positions(scenario))) if i not in lead]
+                k = args.per_process
+                run.enroll_groups([g[j : j + k] for g in (lead, rest) for j in range(0, len(g), k)])
+        return run
 
     def fly(run: DemoRun, say: Say) -> dict[str, Any]:
         n = run.n_agents()

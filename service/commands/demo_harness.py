@@ -195,12 +195,17 @@ class DemoRun:
             return
         from service.zenoh_security import FleetPki, Identity
 
+        pki = FleetPki(self.data_dir)
+        have = {i.name for i in pki.roster()}
         todo = []
         for group in groups:
             ids = [f"a{i:02d}" for i in group]
             name = self._group_identity(ids)
-            todo.append((Identity(name, "agent", tuple(ids)), self.credentials_dir(name)))
-        FleetPki(self.data_dir).enroll_many(todo)
+            if name not in have:  # (a group of one may be enrolled already, on its own)
+                have.add(name)
+                todo.append((Identity(name, "agent", tuple(ids)), self.credentials_dir(name)))
+        if todo:
+            pki.enroll_many(todo)
 
     def zenoh_args(self, agent_ids: list[str] | None = None, *, role: str = "agent") -> list[str]:
         """The identity flags of a fleet process: ``--zenoh-credentials DIR`` (the identity of
