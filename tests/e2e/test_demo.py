@@ -369,11 +369,13 @@ def test_the_case_study_flown_through_its_corners_flies_clean(tmp_path, example,
     assert plan["duration_s"] <= most_s
 
 
-def test_leaders_mode_flies_the_case_study_clean_on_the_closed_bus(tmp_path) -> None:
+@pytest.mark.parametrize("per_process", ["1", "4"])
+def test_leaders_mode_flies_the_case_study_clean_on_the_closed_bus(tmp_path, per_process) -> None:
     """`fleet demo --mode leaders`: 4 leaders fly the map and stream their states over the
     enrolled TLS bus, the 12 others follow them (never the map); 0 violations, all in the goal
-    box, the followers within the certified bound of the plan."""
-    report = run_demo(tmp_path, "--mode", "leaders")
+    box, the followers within the certified bound of the plan.  With 4 agents a process, the
+    leaders share one process and the followers three."""
+    report = run_demo(tmp_path, "--mode", "leaders", "--per-process", per_process)
     check_clean_flight(report, 16)
     plan = json.loads((tmp_path / "out" / "plan.json").read_text())
     assert plan["leaders"]["agents"] == [0, 3, 12, 15]
