@@ -59,6 +59,13 @@ def test_the_page_and_its_files_are_served(client):
         assert client.get(bad).status_code == 404, bad
     for text in (page.text, js.text, client.get("/static/viewer.css").text):
         assert "http://" not in text and "https://" not in text
+    # the 3-D view's module and three.js, vendored and served here (no CDN)
+    js3 = client.get("/static/viewer3d.js")
+    assert js3.status_code == 200 and "http://" not in js3.text and "https://" not in js3.text
+    assert '"three": "/static/vendor/three/three.module.min.js"' in page.text
+    for name in ("three.module.min.js", "OrbitControls.js"):
+        r = client.get(f"/static/vendor/three/{name}")
+        assert r.status_code == 200 and r.headers["content-type"].startswith("text/javascript")
 
 
 def test_viewer_routes_stay_out_of_the_openapi_document(client):
