@@ -992,32 +992,23 @@ class AgentRunner:
     def _lead(self, vm: VerifiedMap, now_server_s: float) -> None:
         """Stream each hosted leader's setpoint state, once per stream period (server clock)."""
         from firmware_sim.leader_wire import (
-            LeaderStateMessage,
+            briefed,
             build_leader_state,
             leader_key,
-            streamed_setpoint,
+            leader_state,
+            stream_slot,
         )
 
-        view = self.briefs.current()
-        if (
-            view is None
-            or view.brief.mission_id != vm.mission_id
-            or view.brief.plan_version != vm.plan_version  # a later map was not briefed
-        ):
+        brief = briefed(self.briefs.current(), vm)
+        if brief is None:
             return
-        brief = view.brief
-        slot = math.floor(now_server_s / brief.stream_period_s + 1e-6)
+        slot = stream_slot(brief, now_server_s)
         if slot == self._lead_slot:
             return
         self._lead_slot = slot
         t_h, _ = stop_in_force(vm, now_server_s)
-        # ahead by the horizon (latency bound + period): on time, a follower holds a state at
-        # or before its instant and one after it, so it interpolates the velocity and
-        # acceleration it feeds its vehicle (firmware_sim.leaders.follow)
-        t_s = now_server_s - vm.start_time_unix_s + brief.horizon_s
-        m = vm.motion_map
         for b, row, k in self._leaders_here(brief):
-            if b >= len(self.blocks) or m is None:
+            if b >= len(self.blocks):
                 continue
             block = self.blocks[b]
             waiting = block.mode == wire.STATE_WAITING
@@ -1025,19 +1016,7 @@ class AgentRunner:
                 continue  # a leader that missed its start, or holds, does not lead
             X = tuple(float(np.ravel(c)[row]) for c in block.references)
             stop = None if t_h is None else block._plan_stop(vm, t_h)
-            p, v, a = streamed_setpoint(m, stop, X, t_s)
-            if self.leader_lie_m is not None and t_s >= 1.0:
-                p = tuple(x + d for x, d in zip(p, self.leader_lie_m, strict=True))
-            msg = LeaderStateMessage(
-                mission_id=vm.mission_id,
-                plan_version=brief.plan_version,
-                index=k,
-                t_s=t_s,
-                position=tuple(float(x) for x in p),
-                velocity=tuple(float(x) for x in v),
-                acceleration=tuple(float(x) for x in a),
-                state=block.mode,
-            )
+            msg = leader_state(vm, brief, k, now_server_s, stop, X, block.mode, self.leader_lie_m)
             self.session.put(leader_key(self.fleet, vm.mission_id, k), build_leader_state(msg))
             self.leader_states_sent += 1
 

@@ -1331,23 +1331,22 @@ class BridgeRunner:
         """Stream the vehicle's setpoint state when it leads the map it flies (class doc),
         for the horizon ahead (as :meth:`firmware_sim.agent.AgentRunner._lead`)."""
         from firmware_sim.leader_wire import (
-            LeaderStateMessage,
+            briefed,
             build_leader_state,
             leader_index,
             leader_key,
-            streamed_setpoint,
+            leader_state,
+            stream_slot,
         )
 
-        view, vm = self.briefs.current(), self.receiver.current()
-        if view is None or vm is None or vm.motion_map is None:
-            return
-        brief = view.brief
-        if brief.mission_id != vm.mission_id or brief.plan_version != vm.plan_version:
+        vm = self.receiver.current()
+        brief = briefed(self.briefs.current(), vm)
+        if brief is None or vm is None:
             return
         k = leader_index(brief, self.config.reference_position)
         if k is None:
             return
-        slot = math.floor(now_server_s / brief.stream_period_s + 1e-6)
+        slot = stream_slot(brief, now_server_s)
         if slot == self._lead_slot:
             return
         self._lead_slot = slot
@@ -1356,10 +1355,9 @@ class BridgeRunner:
         if not (leading or state == wire.STATE_WAITING):
             return  # a leader that missed its start, or holds, does not lead
         t_h, _ = stop_in_force(vm, now_server_s)
-        t_s = now_server_s - vm.start_time_unix_s + brief.horizon_s
         stop = None if t_h is None else self.core._plan_stop(vm, t_h)
-        p, v, a = streamed_setpoint(vm.motion_map, stop, self.config.reference_position, t_s)
-        msg = LeaderStateMessage(vm.mission_id, brief.plan_version, k, t_s, p, v, a, state)
+        ref = self.config.reference_position
+        msg = leader_state(vm, brief, k, now_server_s, stop, ref, state)
         self.session.put(leader_key(self.fleet, vm.mission_id, k), build_leader_state(msg))
         self.leader_states_sent += 1
 

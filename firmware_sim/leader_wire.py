@@ -341,6 +341,48 @@ def streamed_setpoint(
     )
 
 
+def briefed(view: Any, vm: Any) -> LeaderBrief | None:
+    """The brief of view (a :class:`firmware_sim.follower.LeaderView`, or None) when it briefs
+    exactly the map vm flies (its mission and plan version; a later map was not briefed)."""
+    if view is None or vm is None or vm.motion_map is None:
+        return None
+    brief = view.brief
+    if brief.mission_id != vm.mission_id or brief.plan_version != vm.plan_version:
+        return None
+    return brief
+
+
+def stream_slot(brief: LeaderBrief, now_server_s: float) -> int:
+    """Which stream period of the server's clock now_server_s (s) is in: a leader streams once
+    per slot."""
+    return math.floor(now_server_s / brief.stream_period_s + 1e-6)
+
+
+def leader_state(
+    vm: Any,
+    brief: LeaderBrief,
+    index: int,
+    now_server_s: float,
+    stop: Any,
+    reference: Sequence[float],
+    state: str,
+    lie_m: Sequence[float] | None = None,
+) -> LeaderStateMessage:
+    """Leader index's state to stream at now_server_s (s, server clock), for the horizon ahead:
+    on time, a follower then holds a state at or before its instant and one after it, so it
+    interpolates the velocity and acceleration it feeds its vehicle
+    (:func:`firmware_sim.leaders.follow`).
+
+    vm: the verified map flown; stop: its stop in force (:class:`firmware_sim.stop.Stop`) or
+    None; reference: the leader's X, m; state: its agent state; lie_m: TEST AID, an offset added
+    to the streamed position from t = 1 s on, m."""
+    t_s = now_server_s - vm.start_time_unix_s + brief.horizon_s
+    p, v, a = streamed_setpoint(vm.motion_map, stop, reference, t_s)
+    if lie_m is not None and t_s >= 1.0:
+        p = tuple(x + d for x, d in zip(p, lie_m, strict=True))
+    return LeaderStateMessage(vm.mission_id, brief.plan_version, index, t_s, p, v, a, state)
+
+
 def leader_index(brief: LeaderBrief, reference: Sequence[float], tol_m: float = 1e-9) -> int | None:
     """Which leader of the brief an agent with this reference position (m) is, or None."""
     for k, r in enumerate(brief.leader_references):
