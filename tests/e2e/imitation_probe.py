@@ -414,7 +414,11 @@ def _fly(c: _Client, r: ProbeResult) -> None:
     r.land_ground_entries = len(entries)
     t_last_ground = max((t for t in entries if t <= t_disarm), default=t_ground)
     r.disarm_after_landed_s = t_disarm - t_last_ground
-    r.landed_height = ground[2] - c.position()[2]
+    # the height where the land detector said ON_GROUND (the run the disarm ended): after
+    # the disarm PX4's height estimate drifts upward on the ground (1.1 m seen in 3 s)
+    since = _positions_since(c, t0)
+    at = min(since, key=lambda tp: abs(tp[0] - t_last_ground)) if since else None
+    r.landed_height = ground[2] - (at[1] if at is not None else c.position())[2]
     r.land_profile = _every([(t, ground[2] - p[2]) for t, p in _positions_since(c, t0)], t0, 0.5)
 
 
