@@ -312,9 +312,10 @@ class BridgeConfig:
     """The ground's height in the plan's frame, m (ENU z)."""
     ground_tolerance_m: float = 0.5
     """A reference position within this of the ground's height starts on the ground, m (> 0)."""
-    arm_lead_s: float = 3.0
+    arm_lead_s: float | None = None
     """A ground start arms this long before the map's t = 0, s (> 0; PX4 disarms a vehicle
-    that does not take off within COM_DISARM_PRFLT, 10 s by default)."""
+    that does not take off within COM_DISARM_PRFLT, 10 s by default); None: the autopilot's
+    (:attr:`firmware_sim.mavlink.autopilots.Autopilot.arm_lead_s`: PX4 3 s, ArduPilot 6 s)."""
     ground_window: int = 30
     """Disarmed samples averaged for the vehicle's ground position (about 1 s of PX4's)."""
     start_position: Vector3 | None = None
@@ -367,6 +368,8 @@ class BridgeConfig:
             raise BridgeConfigError(f"max_restarts: must be >= 0, got {self.max_restarts}")
         for name in ("ground_tolerance_m", "arm_lead_s"):
             v = getattr(self, name)
+            if v is None and name == "arm_lead_s":
+                continue
             if not (math.isfinite(v) and v > 0):
                 raise BridgeConfigError(f"{name}: must be a finite number > 0, got {v}")
         if not math.isfinite(self.ground_z_m):
@@ -871,10 +874,10 @@ class BridgeCore:
                 _fmt(self.origin),
             )
 
-    def may_engage(self, vm: VerifiedMap | None, now_s: float) -> bool:
+    def may_engage(self, vm: VerifiedMap | None, now_s: float, default_lead_s: float = 3.0) -> bool:
         """Whether the offboard client may ask for OFFBOARD and arm at now_s (s, the server's
         clock): always, unless a ground start, which waits for a map that starts within
-        ``arm_lead_s`` (and a good clock)."""
+        ``arm_lead_s`` (else default_lead_s, s: the autopilot's) and a good clock."""
         self._note_map(vm)
         if not self.ground_start:
             return True
@@ -885,7 +888,9 @@ class BridgeCore:
         if vm.mission_id in self.missed or self.ended == (vm.mission_id, vm.plan_version):
             return False
         t = now_s - vm.start_time_unix_s
-        return -self.config.arm_lead_s <= t < vm.motion_map.duration_s
+        lead = self.config.arm_lead_s
+        lead = default_lead_s if lead is None else lead
+        return -lead <= t < vm.motion_map.duration_s
 
     def end_action(self, vm: VerifiedMap | None, now_s: float) -> str:
         """``"land"`` when the stream ends at the end of a map whose ``end`` is ``"land"``,
@@ -1300,7 +1305,7 @@ class BridgeRunner:
             on_telemetry=self._telemetry,
             vehicle_time_ms=self._vehicle_time_ms,
             engage_when=lambda t: self.core.may_engage(
-                self.receiver.current(), self._fleet_time(t)
+                self.receiver.current(), self._fleet_time(t), client.dialect.arm_lead_s
             ),
             end_action=lambda: self.core.end_action(
                 self.receiver.current(), self._fleet_time(self.clock())

@@ -44,6 +44,14 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 
 from firmware_sim.mavlink import packets as pk
+from firmware_sim.mavlink.autopilots import (
+    PX4,
+    Autopilot,
+    AutopilotError,
+    autopilot_named,
+    autopilot_of,
+    build_nav_takeoff,
+)
 from firmware_sim.mavlink.frames import enu_to_ned, ned_to_enu
 from firmware_sim.mavlink.link import LinkStats, Outbox, open_link, receive_all, wait_readable
 
@@ -65,6 +73,9 @@ class ClientState(StrEnum):
     """DO_SET_MODE OFFBOARD sent (or about to be resent)."""
     ARMING = "arming"
     """In OFFBOARD; arm command sent (or about to be resent)."""
+    TAKEOFF = "takeoff"
+    """Armed on the ground (ArduPilot): MAV_CMD_NAV_TAKEOFF sent; the setpoints take over once
+    the vehicle is off the ground and the source's setpoint has reached its height."""
     ACTIVE = "active"
     """Armed, in OFFBOARD, streaming."""
     RECOVERING = "recovering"
@@ -83,6 +94,7 @@ _STREAMING = {
     ClientState.PRESTREAM,
     ClientState.SET_OFFBOARD,
     ClientState.ARMING,
+    ClientState.TAKEOFF,
     ClientState.ACTIVE,
     ClientState.RECOVERING,
 }
@@ -180,6 +192,19 @@ class OffboardConfig:
     """Requests per parameter before it is taken as absent."""
     land_timeout_s: float = 60.0
     """After LAND is accepted, wait at most this long for the vehicle to be on the ground, s."""
+    autopilot: str = "auto"
+    """The vehicle's dialect (:mod:`firmware_sim.mavlink.autopilots`): ``auto`` from its first
+    HEARTBEAT, or ``px4`` / ``ardupilot``."""
+    takeoff_height_m: float = 1.0
+    """ArduPilot: MAV_CMD_NAV_TAKEOFF's height above home, m (> 0): the climb the autopilot
+    flies on its own, straight up, before the setpoints take over."""
+    takeoff_timeout_s: float = 20.0
+    """ArduPilot: the take-off must be off the ground and handed over within this, s."""
+    setpoint_loss_timeout_s: float | None = None
+    """Set the vehicle's setpoint-loss timeout parameter to this, s, before arming (PX4's
+    COM_OF_LOSS_T, ArduPilot's GUID_TIMEOUT; the client waits for the vehicle to confirm it);
+    None: the dialect's default (ArduPilot 1 s, as PX4's own COM_OF_LOSS_T; PX4 left as it
+    is)."""
     arm_settle_s: float = 30.0
     """How long arming answered TEMPORARILY_REJECTED is retried, s, from the first arm request,
     beyond ``max_attempts`` (PX4 refuses so until EKF2 and its health checks settle, 5 to 10 s
@@ -200,6 +225,19 @@ class OffboardConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise OffboardConfigError(f"{name}: must be a finite number >= 0, got {v}")
+        for name in ("takeoff_height_m", "takeoff_timeout_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise OffboardConfigError(f"{name}: must be a finite number > 0, got {v}")
+        loss = self.setpoint_loss_timeout_s
+        if loss is not None and not (math.isfinite(loss) and loss > 0):
+            raise OffboardConfigError(
+                f"setpoint_loss_timeout_s: must be a finite number > 0 (s) or None, got {loss}"
+            )
+        try:
+            autopilot_named(self.autopilot)
+        except AutopilotError as exc:
+            raise OffboardConfigError(str(exc)) from None
         if self.max_attempts < 1 or self.max_reengagements < 0:
             raise OffboardConfigError(
                 "max_attempts must be >= 1 and max_reengagements >= 0, got "
@@ -220,7 +258,8 @@ class ClientStatus:
     setpoints_sent: int
     """Setpoints streamed so far."""
     vehicle_mode: str | None
-    """The vehicle's mode from its last HEARTBEAT (``OFFBOARD``, ``HOLD``), None before one."""
+    """The vehicle's mode from its last HEARTBEAT (``OFFBOARD``, ``HOLD``, ``GUIDED``), None
+    before one."""
     vehicle_armed: bool | None
     """The vehicle's armed flag from its last HEARTBEAT."""
     link_ok: bool
@@ -270,6 +309,8 @@ class StreamStats:
     """Deadlines missed by more than a whole period (the schedule was reset)."""
     max_lateness_s: float = 0.0
     """Worst lateness, s."""
+    withheld: int = 0
+    """Setpoints not sent during the autopilot's own take-off (ArduPilot), before the hand-over."""
     source_errors: int = 0
     """Source results refused (wrong shape, non-finite, 2-D without planar_altitude_m)."""
     last_source_error: str = ""
@@ -298,6 +339,8 @@ class _Pending:
     patience_s: float = 0.0
     """TEMPORARILY_REJECTED answers are retried this long from first_send_s, s."""
     temporarily_rejected: bool = False
+    retry_results: frozenset[int] = frozenset({mav.MAV_RESULT_TEMPORARILY_REJECTED})
+    """Answers that mean "not yet" (retried for patience_s)."""
 
 
 @dataclass
@@ -369,7 +412,40 @@ class OffboardClient:
         self._link_ok = True
         self._next_heartbeat_s = now_s
         self._land_since_s = math.inf
+        self.autopilot: Autopilot | None = autopilot_named(self.config.autopilot)
+        """The vehicle's dialect (None until its first HEARTBEAT under ``auto``)."""
+        self._takeoff_since_s = math.inf
+        self._takeoff_ground: Vector3 | None = None
+        self._stream_asks: dict[int, int] = {}
+        self._streams_seen: set[int] = set()
+        self._next_stream_ask_s = now_s
+        self._param_set_asks = 0
+        self._next_param_set_s = now_s
+        self.loss_timeout_confirmed: float | None = None
+        """The setpoint-loss timeout the vehicle confirmed, s (None before)."""
         self._report()
+
+    @property
+    def dialect(self) -> Autopilot:
+        """The dialect in use (PX4's until the vehicle's is known)."""
+        return self.autopilot or PX4
+
+    @property
+    def loss_timeout_wanted_s(self) -> float | None:
+        """The setpoint-loss timeout the client sets, s (module doc), None: not set."""
+        if self.config.setpoint_loss_timeout_s is not None:
+            return self.config.setpoint_loss_timeout_s
+        return self.dialect.default_loss_timeout_s
+
+    def _mode_name(self, hb: pk.Heartbeat) -> str:
+        return self.dialect.mode_name(hb.custom_mode)
+
+    def _in_offboard(self, hb: pk.Heartbeat) -> bool:
+        return self.dialect.is_offboard(hb.custom_mode)
+
+    @property
+    def _offboard(self) -> str:
+        return self.dialect.offboard_name
 
     # -- reporting ----------------------------------------------------------------------------
 
@@ -392,7 +468,7 @@ class OffboardClient:
             self._reason,
             self._since_s,
             self.stream.sent,
-            hb.mode.name if hb else None,
+            self._mode_name(hb) if hb else None,
             hb.armed if hb else None,
             self._link_ok,
             self._reengagements,
@@ -425,6 +501,7 @@ class OffboardClient:
         if msg.get_srcSystem() != self.config.target_system:
             return
         kind = msg.get_type()
+        self._streams_seen.add(msg.get_msgId())
         if self.config.quiet_unused and kind not in USED_MESSAGES and kind not in NOT_STREAMS:
             self._quiet_asks.setdefault(msg.get_msgId(), 0)
         if kind == "HEARTBEAT":
@@ -471,6 +548,10 @@ class OffboardClient:
     def _on_param(self, pv: pk.ParamValue) -> None:
         v = self.vehicle
         v.params[pv.name] = float(pv.value)
+        want = self.loss_timeout_wanted_s
+        name = self.dialect.loss_timeout_param
+        if want is not None and pv.name == name and abs(float(pv.value) - want) <= 1e-4:
+            self.loss_timeout_confirmed = float(pv.value)
         if v.max_thrust_N is not None:
             return
         for name, count in self.config.thrust_params:
@@ -539,24 +620,38 @@ class OffboardClient:
             self._report()
         st = self._state
         if st == ClientState.CONNECTING:
+            if self.autopilot is None:
+                try:
+                    self.autopilot = autopilot_of(hb)
+                except AutopilotError as exc:
+                    self._fail(str(exc), now_s)
+                    return
             self._next_sp_s = now_s
-            self._goto(ClientState.PRESTREAM, "streaming setpoints before OFFBOARD", now_s)
+            what = (
+                "streaming setpoints before "
+                if self.dialect.stream_before_mode
+                else "waiting to ask for "
+            )
+            self._goto(ClientState.PRESTREAM, f"{what}{self._offboard} ({self.dialect.name})",
+                       now_s)  # fmt: skip
             return
-        if st in (ClientState.ACTIVE, ClientState.ARMING) and self._pending is None:
-            if st == ClientState.ACTIVE and not hb.armed:
+        active = (ClientState.ACTIVE, ClientState.ARMING, ClientState.TAKEOFF)
+        if st in active and self._pending is None:
+            if st in (ClientState.ACTIVE, ClientState.TAKEOFF) and not hb.armed:
                 self._fail(
                     "vehicle disarmed by someone else (pilot, ground station or failsafe); "
                     "not re-arming it",
                     now_s,
                 )
                 return
-            if hb.mode != pk.OFFBOARD:
+            if not self._in_offboard(hb):
                 self._reengage(hb, now_s)
 
     def _reengage(self, hb: pk.Heartbeat, now_s: float) -> None:
         if self._reengagements >= self.config.max_reengagements:
             self._fail(
-                f"vehicle left OFFBOARD {self._reengagements + 1} times (now {hb.mode.name}); "
+                f"vehicle left {self._offboard} {self._reengagements + 1} times (now "
+                f"{self._mode_name(hb)}); "
                 f"gave up after {self.config.max_reengagements} re-engagements",
                 now_s,
             )
@@ -564,7 +659,7 @@ class OffboardClient:
         self._reengagements += 1
         self._goto(
             ClientState.RECOVERING,
-            f"vehicle left OFFBOARD (now {hb.mode.name}); asking again "
+            f"vehicle left {self._offboard} (now {self._mode_name(hb)}); asking again "
             f"({self._reengagements}/{self.config.max_reengagements})",
             now_s,
         )
@@ -582,7 +677,7 @@ class OffboardClient:
             self._pending = None
             p.on_accept(now_s)
             return
-        p.temporarily_rejected = ack.result == mav.MAV_RESULT_TEMPORARILY_REJECTED
+        p.temporarily_rejected = ack.result in p.retry_results
         p.last_result = pk.result_name(ack.result)
         if self.vehicle.last_text:
             p.last_result += f" ({self.vehicle.last_text})"
@@ -608,7 +703,7 @@ class OffboardClient:
                 thrust,
                 thrust * max_n if thrust is not None and max_n is not None else None,
                 hb.armed if hb else None,
-                hb.mode.name if hb else None,
+                self._mode_name(hb) if hb else None,
                 self.vehicle.landed_state,
             )
         )
@@ -618,21 +713,69 @@ class OffboardClient:
     def _request_offboard(self, at_s: float) -> None:
         c = self.config
 
+        ap = self.dialect
+
         def accepted(now_s: float) -> None:
             hb = self.vehicle.heartbeat
             if hb is not None and hb.armed:
-                self._goto(ClientState.ACTIVE, "armed and in OFFBOARD, streaming", now_s)
+                self._armed(now_s)
             else:
-                self._goto(ClientState.ARMING, "in OFFBOARD; arming", now_s)
+                self._goto(ClientState.ARMING, f"in {self._offboard}; arming", now_s)
                 self._request_arm(now_s)
 
         self._pending = _Pending(
-            "DO_SET_MODE OFFBOARD",
+            f"DO_SET_MODE {self._offboard}",
             mav.MAV_CMD_DO_SET_MODE,
-            lambda k: pk.build_set_mode(c.target_system, c.target_component, pk.OFFBOARD, k),
+            lambda k: ap.build_set_mode(c.target_system, c.target_component, ap.offboard_mode, k),
             accepted,
             next_send_s=at_s,
         )
+
+    def _on_ground(self) -> bool:
+        landed = self.vehicle.landed_state
+        return landed is None or landed == mav.MAV_LANDED_STATE_ON_GROUND
+
+    def _armed(self, now_s: float) -> None:
+        """Armed in the offboard mode: streaming, after a take-off where the dialect needs one."""
+        if self.dialect.takeoff_command and self._on_ground():
+            self._goto(ClientState.TAKEOFF,
+                       f"armed in {self._offboard}; taking off to "
+                       f"{self.config.takeoff_height_m:g} m", now_s)  # fmt: skip
+            self._request_takeoff(now_s)
+            return
+        self._goto(ClientState.ACTIVE, f"armed and in {self._offboard}, streaming", now_s)
+
+    def _request_takeoff(self, at_s: float) -> None:
+        c = self.config
+
+        def accepted(now_s: float) -> None:
+            self._takeoff_since_s = now_s
+            self._takeoff_ground = self._position
+            self._goto(ClientState.TAKEOFF,
+                       f"NAV_TAKEOFF accepted: climbing to {c.takeoff_height_m:g} m; the "
+                       "setpoints take over once off the ground", now_s)  # fmt: skip
+
+        self._pending = _Pending(
+            "NAV_TAKEOFF",
+            mav.MAV_CMD_NAV_TAKEOFF,
+            lambda k: build_nav_takeoff(c.target_system, c.target_component, c.takeoff_height_m, k),
+            accepted,
+            next_send_s=at_s,
+        )
+
+    def _takeoff_handed_over(self, sp_enu: Vector3) -> bool:
+        """In TAKEOFF: whether the setpoints may take over (the vehicle is off the ground and
+        the source's setpoint, ENU local, is at or above it: from then on the setpoints climb
+        on from where the vehicle is, never pull it back down)."""
+        if self._pending is not None or self._takeoff_since_s == math.inf:
+            return False
+        pos, ground = self._position, self._takeoff_ground
+        if pos is None:
+            return False
+        airborne = self.vehicle.landed_state == mav.MAV_LANDED_STATE_IN_AIR or (
+            ground is not None and pos[2] - ground[2] >= 0.8 * self.config.takeoff_height_m
+        )
+        return airborne and sp_enu[2] >= pos[2] - 0.05
 
     def _request_arm(self, at_s: float) -> None:
         c = self.config
@@ -640,17 +783,19 @@ class OffboardClient:
             "arm",
             mav.MAV_CMD_COMPONENT_ARM_DISARM,
             lambda k: pk.build_arm(c.target_system, c.target_component, True, confirmation=k),
-            lambda now: self._goto(ClientState.ACTIVE, "armed and in OFFBOARD, streaming", now),
+            self._armed,
             next_send_s=at_s,
             patience_s=c.arm_settle_s,
+            retry_results=self.dialect.arm_retry_results,
         )
 
     def _request_hold(self, at_s: float) -> None:
         c = self.config
+        ap = self.dialect
         self._pending = _Pending(
-            "DO_SET_MODE HOLD",
+            f"DO_SET_MODE {ap.mode_name(ap.hold_mode)}",
             mav.MAV_CMD_DO_SET_MODE,
-            lambda k: pk.build_set_mode(c.target_system, c.target_component, pk.HOLD, k),
+            lambda k: ap.build_set_mode(c.target_system, c.target_component, ap.hold_mode, k),
             lambda now: self._goto(ClientState.DONE, "source ended; vehicle holding", now),
             next_send_s=at_s,
         )
@@ -665,6 +810,17 @@ class OffboardClient:
                 return
             self._goto(ClientState.LANDING, "LAND accepted; descending", now_s)
 
+        land = self.dialect.land_mode
+        if land is not None:
+            ap = self.dialect
+            self._pending = _Pending(
+                f"DO_SET_MODE {ap.mode_name(land)}",
+                mav.MAV_CMD_DO_SET_MODE,
+                lambda k: ap.build_set_mode(c.target_system, c.target_component, land, k),
+                accepted,
+                next_send_s=at_s,
+            )
+            return
         self._pending = _Pending(
             "NAV_LAND",
             mav.MAV_CMD_NAV_LAND,
@@ -744,6 +900,19 @@ class OffboardClient:
             self._next_heartbeat_s = now_s + 1.0
         out += self._param_tick(now_s)
         out += self._quiet_tick(now_s)
+        out += self._stream_request_tick(now_s)
+        out += self._param_set_tick(now_s)
+        if (
+            self._state == ClientState.TAKEOFF
+            and now_s - self._takeoff_since_s > c.takeoff_timeout_s
+        ):
+            self._fail(
+                f"NAV_TAKEOFF accepted but the vehicle was not off the ground and handed over "
+                f"within {c.takeoff_timeout_s:g} s (landed state "
+                f"{pk.LANDED_STATE_NAMES.get(v.landed_state or 0, v.landed_state)})",
+                now_s,
+            )
+            return out
         if (
             self._state == ClientState.LANDING
             and self._pending is None
@@ -757,35 +926,105 @@ class OffboardClient:
                 now_s,
             )
             return out
-        if self._state in _STREAMING:
+        if self._streaming():
             sp = self._stream_tick(now_s)
             if sp is not None:
                 out.append(sp)
         if (
             self._state == ClientState.PRESTREAM
             and now_s - self._since_s >= c.prestream_s
-            and self.stream.sent > 0
+            and (self.stream.sent > 0 or not self.dialect.stream_before_mode)
+            and self._loss_timeout_ready(now_s)
             and (self.engage_when is None or self.engage_when(now_s))
         ):
             hb = v.heartbeat
-            if hb is not None and hb.mode == pk.OFFBOARD:
+            if hb is not None and self._in_offboard(hb):
                 if hb.armed:
-                    self._goto(ClientState.ACTIVE, "vehicle already armed in OFFBOARD", now_s)
+                    self._armed(now_s)
                 else:
-                    self._goto(ClientState.ARMING, "vehicle already in OFFBOARD; arming", now_s)
+                    self._goto(ClientState.ARMING,
+                               f"vehicle already in {self._offboard}; arming", now_s)  # fmt: skip
                     self._request_arm(now_s)
             else:
-                self._goto(ClientState.SET_OFFBOARD, "requesting OFFBOARD", now_s)
+                self._goto(ClientState.SET_OFFBOARD, f"requesting {self._offboard}", now_s)
                 self._request_offboard(now_s)
         out += self._command_tick(now_s)
         return out
+
+    def _streaming(self) -> bool:
+        """Whether setpoints go out now: in a streaming state, and for a dialect that takes
+        no setpoints before its mode is engaged (ArduPilot), only once engaged (a setpoint
+        between NAV_TAKEOFF and lift-off would cancel the take-off)."""
+        st = self._state
+        if st not in _STREAMING:
+            return False
+        if self.dialect.stream_before_mode:
+            return True
+        return st in (ClientState.ACTIVE, ClientState.RECOVERING, ClientState.TAKEOFF)
+
+    def _stream_request_tick(self, now_s: float) -> list[Message]:
+        """Ask for each of the dialect's streams (SET_MESSAGE_INTERVAL) until one of its
+        messages arrives: at most ``param_attempts`` times, ``param_retry_s`` apart."""
+        c = self.config
+        if self.autopilot is None or now_s < self._next_stream_ask_s:
+            return []
+        out = []
+        for msg_id, hz in self.autopilot.streams:
+            k = self._stream_asks.get(msg_id, 0)
+            if (msg_id in self._streams_seen and k > 0) or k >= c.param_attempts:
+                continue
+            self._stream_asks[msg_id] = k + 1
+            out.append(
+                pk.build_set_message_interval(c.target_system, c.target_component, msg_id, 1e6 / hz)
+            )
+        self._next_stream_ask_s = now_s + c.param_retry_s
+        return out
+
+    def _param_set_tick(self, now_s: float) -> list[Message]:
+        c = self.config
+        want = self.loss_timeout_wanted_s
+        name = self.dialect.loss_timeout_param
+        if (
+            want is None
+            or name is None
+            or self.autopilot is None
+            or self.loss_timeout_confirmed is not None
+            or now_s < self._next_param_set_s
+            or self._param_set_asks >= c.param_attempts
+        ):
+            return []
+        self._param_set_asks += 1
+        self._next_param_set_s = now_s + c.param_retry_s
+        return [
+            pk.build_param_set(c.target_system, c.target_component, name, want, pk.PARAM_REAL32)
+        ]
+
+    def _loss_timeout_ready(self, now_s: float) -> bool:
+        """Whether the setpoint-loss timeout is set (or not asked for); fails the client once
+        every attempt went unconfirmed."""
+        c = self.config
+        name = self.dialect.loss_timeout_param
+        want = self.loss_timeout_wanted_s
+        if want is None or name is None:
+            return True
+        if self.loss_timeout_confirmed is not None:
+            return True
+        if self._param_set_asks >= c.param_attempts and now_s >= self._next_param_set_s:
+            got = self.vehicle.params.get(name)
+            self._fail(
+                f"the vehicle did not confirm {name} = {want:g} s after "
+                f"{self._param_set_asks} PARAM_SET (it answered {got!r}); not arming a vehicle "
+                "whose setpoint-loss reaction is unknown",
+                now_s,
+            )
+        return False
 
     def next_wakeup_s(self, now_s: float) -> float:
         """Seconds until the client next has something to do (at most 0.1 s), s."""
         if self._state == ClientState.CONNECTING or self.finished:
             return 0.05
         nxt = min(self._next_heartbeat_s, now_s + 0.1)
-        if self._state in _STREAMING:
+        if self._streaming():
             nxt = min(nxt, self._next_sp_s)
         if self._pending is not None:
             nxt = min(nxt, self._pending.next_send_s)
@@ -813,6 +1052,12 @@ class OffboardClient:
             st.source_errors += 1
             st.last_source_error = str(exc)
             return None
+        if self._state == ClientState.TAKEOFF:
+            if not self._takeoff_handed_over(ned_to_enu(p)):
+                st.withheld += 1
+                return None  # the autopilot's own take-off climbs on
+            why = f"off the ground; armed and in {self._offboard}, streaming"
+            self._goto(ClientState.ACTIVE, why, now_s)
         c = self.config
         boot_ms = None if self.vehicle_time_ms is None else self.vehicle_time_ms(now_s)
         if boot_ms is None:
@@ -863,9 +1108,10 @@ class OffboardClient:
             self._goto(ClientState.ENDING, "source ended; streaming stopped; requesting LAND",
                        now_s)  # fmt: skip
             self._request_land(now_s)
-        elif self.config.hold_on_end and hb is not None and hb.mode == pk.OFFBOARD:
-            self._goto(ClientState.ENDING, "source ended; streaming stopped; requesting HOLD",
-                       now_s)  # fmt: skip
+        elif self.config.hold_on_end and hb is not None and self._in_offboard(hb):
+            hold = self.dialect.mode_name(self.dialect.hold_mode)
+            self._goto(ClientState.ENDING,
+                       f"source ended; streaming stopped; requesting {hold}", now_s)  # fmt: skip
             self._request_hold(now_s)
         else:
             self._goto(ClientState.DONE, "source ended; streaming stopped", now_s)

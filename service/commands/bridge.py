@@ -24,6 +24,9 @@ if TYPE_CHECKING:  # imported at run time inside the command: pymavlink loads on
     from service.schemas.plan import PlanDocument
 
 EXIT_BAD_INPUT = 2
+AUTOPILOT_CHOICES = ("auto", "px4", "ardupilot")
+"""--autopilot's choices: firmware_sim.mavlink.autopilots.AUTOPILOT_CHOICES, spelled here so
+that --help does not load pymavlink (a test checks the two agree)."""
 EXIT_NO_ROUTER = 3
 
 _DESCRIPTION = """\
@@ -150,10 +153,35 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--arm-lead-s",
         type=float,
-        default=3.0,
+        default=None,
         metavar="S",
-        help="a ground start arms this long before the map's t = 0, s (default 3; PX4 "
-        "disarms a vehicle that does not take off within COM_DISARM_PRFLT, 10 s)",
+        help="a ground start arms this long before the map's t = 0, s (default: PX4 3, "
+        "ArduPilot 6, which spools up and climbs its own NAV_TAKEOFF first; PX4 disarms a "
+        "vehicle that does not take off within COM_DISARM_PRFLT, 10 s)",
+    )
+    p.add_argument(
+        "--autopilot",
+        choices=AUTOPILOT_CHOICES,
+        default="auto",
+        help="the vehicle's MAVLink dialect: auto (from its HEARTBEAT's autopilot field: PX4 "
+        "12, ArduPilot 3; default), px4 (OFFBOARD) or ardupilot (ArduCopter GUIDED, "
+        "NAV_TAKEOFF, LAND): docs/mavlink.md, 'Two autopilots'",
+    )
+    p.add_argument(
+        "--takeoff-height-m",
+        type=float,
+        default=1.0,
+        metavar="M",
+        help="ArduPilot: the height of its own NAV_TAKEOFF climb from the ground, m, straight "
+        "up in the agent's take-off column, before the map's setpoints take over (default 1)",
+    )
+    p.add_argument(
+        "--setpoint-loss-s",
+        type=float,
+        default=None,
+        metavar="S",
+        help="set the vehicle's setpoint-loss timeout before arming, s (PX4 COM_OF_LOSS_T, "
+        "ArduPilot GUID_TIMEOUT; default: ArduPilot 1, as PX4's own default; PX4 untouched)",
     )
     p.add_argument(
         "--router",
@@ -388,6 +416,9 @@ def _config(args: argparse.Namespace) -> BridgeConfig:
             target_system=args.sysid,
             rate_hz=args.rate,
             connect_timeout_s=args.vehicle_timeout_s,
+            autopilot=args.autopilot,
+            takeoff_height_m=args.takeoff_height_m,
+            setpoint_loss_timeout_s=args.setpoint_loss_s,
             max_thrust_N=None if max_thrust is None else float(max_thrust),
             fallback_max_thrust_N=None if fallback_thrust is None else float(fallback_thrust),
         ),
