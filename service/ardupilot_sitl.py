@@ -42,7 +42,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO
+from typing import IO, ClassVar
 
 from service.errors import FleetError
 
@@ -144,6 +144,14 @@ class ArduPilotInstance:
     """time.monotonic() when it said its EKF uses GPS (None before)."""
     texts: list[str] = field(default_factory=list)
     """Its STATUSTEXTs seen while waiting for it."""
+    autopilot: ClassVar[str] = "ardupilot"
+    """Its ``fleet bridge --autopilot`` dialect."""
+    profile: ClassVar[str] = "ardupilot_sitl_quad"
+    """The vehicle profile of its airframe (:data:`FRAME`)."""
+
+    def armable_in_s(self) -> float:
+        """How long until it can be armed, s: 0 once ready (its EKF uses GPS)."""
+        return 0.0
 
     @property
     def system_id(self) -> int:

@@ -43,7 +43,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO
+from typing import IO, ClassVar
 
 from service.errors import FleetError, Reason
 
@@ -143,6 +143,17 @@ class Px4Instance:
     """The directory of ``px4`` and its command links this run started it through."""
     ready_at_s: float | None = None
     """When its log first said it was ready, s (``time.monotonic``), None before."""
+    autopilot: ClassVar[str] = "px4"
+    """Its ``fleet bridge --autopilot`` dialect."""
+    profile: ClassVar[str] = "px4_sih_quadx"
+    """The vehicle profile of its airframe (firmware_sim/vehicle_profiles)."""
+    armable_after_s: ClassVar[float] = 12.0
+    """PX4 SITL answers arming TEMPORARILY_REJECTED until EKF2 and its health checks settle, 5
+    to 10 s after it is ready ('Ready for takeoff!'): armable this long after, s."""
+
+    def armable_in_s(self) -> float:
+        """How long until it can be armed, s (0: now)."""
+        return max(0.0, self.armable_after_s - self.ready_for_s())
 
     def ready_for_s(self) -> float:
         """How long it has been ready, s (0 before)."""

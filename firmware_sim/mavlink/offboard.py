@@ -805,10 +805,10 @@ class OffboardClient:
 
         def accepted(now_s: float) -> None:
             self._land_since_s = now_s
-            if self.vehicle.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
-                self._on_landed_state(mav.MAV_LANDED_STATE_ON_GROUND, now_s)
-                return
             self._goto(ClientState.LANDING, "LAND accepted; descending", now_s)
+            if self.vehicle.landed_state == mav.MAV_LANDED_STATE_ON_GROUND:
+                # already down (a landing from a low hover): disarm now
+                self._on_landed_state(mav.MAV_LANDED_STATE_ON_GROUND, now_s)
 
         land = self.dialect.land_mode
         if land is not None:
@@ -946,7 +946,9 @@ class OffboardClient:
                                f"vehicle already in {self._offboard}; arming", now_s)  # fmt: skip
                     self._request_arm(now_s)
             else:
-                self._goto(ClientState.SET_OFFBOARD, f"requesting {self._offboard}", now_s)
+                self._goto(
+                    ClientState.SET_OFFBOARD, f"requesting {self._offboard}{self._loss_note}", now_s
+                )
                 self._request_offboard(now_s)
         out += self._command_tick(now_s)
         return out
@@ -998,6 +1000,11 @@ class OffboardClient:
         return [
             pk.build_param_set(c.target_system, c.target_component, name, want, pk.PARAM_REAL32)
         ]
+
+    @property
+    def _loss_note(self) -> str:
+        v = self.loss_timeout_confirmed
+        return "" if v is None else f" ({self.dialect.loss_timeout_param} = {v:g} s confirmed)"
 
     def _loss_timeout_ready(self, now_s: float) -> bool:
         """Whether the setpoint-loss timeout is set (or not asked for); fails the client once

@@ -126,11 +126,20 @@ def register(sub: argparse._SubParsersAction) -> None:
         "(examples/paper_case_study_3d_px4.json) from the ground to landing",
     )
     d.add_argument(
+        "--ardupilot",
+        action="store_true",
+        help="fly real ArduPilot autopilots: N ArduCopter SITL instances "
+        "(FLEET_ARDUPILOT_SITL, default ../shared/ardupilot-sitl/bin/arducopter) in GUIDED "
+        "and a fleet bridge each, examples/paper_case_study_3d_ardupilot.json from the ground "
+        "to landing; with --px4 too, half of the vehicles are PX4 and half ArduCopter, one map "
+        "(examples/paper_case_study_3d_mixed.json)",
+    )
+    d.add_argument(
         "--count",
         type=int,
         default=None,
         metavar="N",
-        help="with --px4: how many PX4 instances (vehicles) to fly, 2..10 (default 4)",
+        help="with --px4 or --ardupilot: how many vehicles to fly, 2..10 (default 4)",
     )
     d.set_defaults(func=cmd_demo)
 
@@ -220,7 +229,7 @@ def scale_to_fit(sc: dict[str, Any], agents: int, min_spacing_m: float) -> dict[
 def cmd_demo(args: argparse.Namespace) -> int:
     """Run ``fleet demo``; exit 0 when the report has no violation and every agent is in the
     goal box, 1 otherwise, 2 when a step failed."""
-    if args.px4:
+    if args.px4 or args.ardupilot:
         from service.commands.demo_px4 import cmd_demo_px4
 
         return cmd_demo_px4(args)

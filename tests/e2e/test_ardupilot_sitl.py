@@ -18,6 +18,7 @@ from firmware_sim.mavlink.offboard import (
     OffboardConfig,
     run_offboard,
 )
+from firmware_sim.vehicle_profile import load_profile
 from tests.ardupilot import start_ardupilot
 
 pytestmark = pytest.mark.slow
@@ -41,7 +42,9 @@ def test_client_flies_arducopter_from_the_ground_to_landing(tmp_path) -> None:
                 return (0.0, 0.0, TOP_M), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
             return None
 
+        profile = load_profile(inst.profile)
         config = OffboardConfig(
+            limit_params=tuple(profile.params),  # read back: the profile's figures are its
             target_system=inst.system_id,
             rate_hz=20.0,
             connect_timeout_s=10.0,
@@ -77,3 +80,9 @@ def test_client_flies_arducopter_from_the_ground_to_landing(tmp_path) -> None:
         assert client.landed is not None and abs(heights[-1]) < 0.5
         assert client.status.vehicle_armed is False
         assert client.status.vehicle_mode == "LAND"
+        # the profile's parameters are the running SITL's (MOT_THST_HOVER is learned in flight)
+        got = client.vehicle.params
+        for name, value in profile.params.items():
+            if name != "MOT_THST_HOVER":
+                assert got.get(name) == pytest.approx(value, rel=1e-6), name
+        assert 0.3 < got["MOT_THST_HOVER"] < 0.7
