@@ -89,7 +89,7 @@ def test_real_autopilots_fly_the_case_study_from_the_ground_to_landing(
     assert report["violation_count"] == 0, report["violations"][:10]
     assert report["lost_agents"] == []
     assert report["agents_seen"] == count
-    assert report["agents_in_goal"] == count
+    assert len(report["agents_in_goal"]) == count
     assert worst <= budget
     ids = run.agent_ids()
     for k, aid in enumerate(ids):

@@ -867,8 +867,8 @@ def test_a_ground_start_learns_its_origin_arms_late_and_flies_the_map_from_t0() 
     assert core.origin == pytest.approx((1.8, -0.9, -0.4), abs=1e-9)
     # no arming without a map, nor before arm_lead_s ahead of its t = 0
     assert not core.may_engage(None, 50.0)
-    assert not core.may_engage(vm, 100.0 - core.config.arm_lead_s - 0.01)
-    assert core.may_engage(vm, 100.0 - core.config.arm_lead_s + 0.01)
+    assert not core.may_engage(vm, 100.0 - 3.0 - 0.01)
+    assert core.may_engage(vm, 100.0 - 3.0 + 0.01)
     core.engaged(97.5, vm)
     assert core.approach is None
     # armed: the origin is frozen, whatever the EKF says next
