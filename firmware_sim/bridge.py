@@ -136,7 +136,11 @@ from firmware_sim.mavlink.offboard import (
 from firmware_sim.mavlink.signing import LinkSigning
 from firmware_sim.mavlink.timesync import LinkClock, LinkClockCounters, VehicleClockFit
 from firmware_sim.stop import Stop, plan_stop
-from firmware_sim.vehicle_profile import controller_limit_problems
+from firmware_sim.vehicle_profile import (
+    ARDUPILOT_LIMIT_PARAMS,
+    ardupilot_needs,
+    controller_limit_problems,
+)
 from firmware_sim.zlink import ClockSync, MapReceiver, Rejection, VerifiedMap, stop_in_force
 
 log = logging.getLogger("continuum_fleet.bridge")
@@ -1286,7 +1290,14 @@ class BridgeRunner:
         client = self.client
         if not needs or client is None:
             return
-        problems = controller_limit_problems(client.vehicle.params, needs)
+        if client.dialect.name == "ardupilot":
+            problems = controller_limit_problems(
+                client.vehicle.params,
+                ardupilot_needs(needs),
+                table=tuple(row[:3] for row in ARDUPILOT_LIMIT_PARAMS),
+            )
+        else:
+            problems = controller_limit_problems(client.vehicle.params, needs)
         if problems != self.core.vehicle_problems:
             self.core.vehicle_problems = problems
             for why in problems:

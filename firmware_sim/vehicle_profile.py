@@ -111,16 +111,41 @@ unit): mc_pos_control clamps its velocity setpoint and its tilt to them in offbo
 plan beyond them is flown late, metres off.  The bridge reads them from the vehicle
 (PARAM_REQUEST_READ) and compares them with the plan's proven peaks."""
 
+ARDUPILOT_LIMIT_PARAMS = (
+    ("ANGLE_MAX", "tilt", "cdeg", "MPC_TILTMAX_AIR", 100.0),
+    ("WPNAV_SPEED", "horizontal speed", "cm/s", "MPC_XY_VEL_MAX", 100.0),
+    ("WPNAV_SPEED_UP", "climb rate", "cm/s", "MPC_Z_VEL_MAX_UP", 100.0),
+    ("WPNAV_SPEED_DN", "descent rate", "cm/s", "MPC_Z_VEL_MAX_DN", 100.0),
+)
+"""ArduCopter's counterparts, each (parameter, what it limits, its unit, the PX4 parameter whose
+need it takes, the factor from that need's unit to its own): GUIDED sets its position
+controller's speed limits from WPNAV_SPEED, WPNAV_SPEED_UP and WPNAV_SPEED_DN, and the attitude
+controller keeps the lean within ANGLE_MAX."""
+
+
+def ardupilot_needs(needs: dict[str, float]) -> dict[str, float]:
+    """The plan's needs (PX4 parameter -> peak, its unit) as ArduCopter's (parameter -> peak in
+    that parameter's unit: cdeg, cm/s)."""
+    return {
+        name: needs[px4] * scale
+        for name, _what, _unit, px4, scale in ARDUPILOT_LIMIT_PARAMS
+        if px4 in needs
+    }
+
 
 def controller_limit_problems(
-    params: dict[str, float], needs: dict[str, float], rel_tol: float = 1e-6
+    params: dict[str, float],
+    needs: dict[str, float],
+    rel_tol: float = 1e-6,
+    table: tuple[tuple[str, str, str], ...] = CONTROLLER_LIMIT_PARAMS,
 ) -> list[str]:
-    """Why the vehicle's controller cannot follow the plan: one line per parameter of
-    :data:`CONTROLLER_LIMIT_PARAMS` that the vehicle reported (params: name -> value, the
+    """Why the vehicle's controller cannot follow the plan: one line per parameter of table
+    (default :data:`CONTROLLER_LIMIT_PARAMS`; ArduCopter: the first three columns of
+    :data:`ARDUPILOT_LIMIT_PARAMS`) that the vehicle reported (params: name -> value, the
     parameter's unit) below the plan's proven peak (needs: name -> peak, same unit); a parameter
-    not reported, or not needed, is no problem (a vehicle that is not PX4 may not have it)."""
+    not reported, or not needed, is no problem (a vehicle of another kind may not have it)."""
     out = []
-    for name, what, unit in CONTROLLER_LIMIT_PARAMS:
+    for name, what, unit in table:
         have, need = params.get(name), needs.get(name)
         if have is None or need is None or not math.isfinite(have):
             continue

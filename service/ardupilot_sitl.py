@@ -10,22 +10,31 @@ says why.
 
 Each instance ``i`` runs in its own working directory (it writes ``eeprom.bin`` and logs there,
 wiped at start: ``-w``) as ``arducopter --model +:frame.json --speedup 1 --defaults
-copter.parm,fleet.parm -I<i> --sysid <i + 1> -w --serial0 udpclient:127.0.0.1:<api_port>``
-(the airframe :data:`FRAME`, the parameters :data:`EXTRA_PARAMS`): its first MAVLink link (SERIAL0)
-sends to a UDP port on 127.0.0.1 where the bridge listens (``udpin:127.0.0.1:<api_port>``), so
-that the flight link never listens on another address.  It also binds, on every address (it has
-no option to bind only loopback; nothing here connects to them but on 127.0.0.1), UDP 5501 + 10 i
-(RC input) and TCP 5762 + 10 i and 5763 + 10 i (SERIAL1 and SERIAL2).  :func:`start_ardupilot`
-picks instance numbers no other run holds: a lock file per instance in the temporary directory
-(``continuum-fleet-ardupilot-<i>.lock``, an advisory ``flock``) and every one of those ports, and
-the API port, free at the moment of the pick.
+copter.parm,fleet.parm -I<i> --sysid <i + 1> -w --serial1 udpclient:127.0.0.1:<api_port>``
+(the airframe :data:`FRAME`, the parameters :data:`EXTRA_PARAMS`).  Its links:
+
+- SERIAL0, TCP 5760 + 10 i: ArduPilot's channel 0, the one it treats as secure (USB on a board;
+  it accepts unsigned frames there, always).  The vehicle boots only once a client is connected
+  here; this module is that client while it starts the instance: it loads the signing key
+  (SETUP_SIGNING, when one is given), watches for readiness, then closes it.
+- SERIAL1, the flight link: it sends to a UDP port on 127.0.0.1 where the bridge listens
+  (``udpin:127.0.0.1:<api_port>``), so the flight link never listens on another address.  With
+  a key loaded, ArduPilot signs every frame on it and ignores unsigned ones: only the fleet can
+  use it (docs/mavlink.md, "Two autopilots").
+- It also binds, on every address (it has no option to bind only loopback; nothing here
+  connects to them but on 127.0.0.1), TCP 5760 + 10 i and 5763 + 10 i (SERIAL0, SERIAL2) and
+  UDP 5501 + 10 i (RC input).
+
+:func:`start_ardupilot` picks instance numbers no other run holds: a lock file per instance in
+the temporary directory (``continuum-fleet-ardupilot-<i>.lock``, an advisory ``flock``) and
+every one of those ports, and the API port, free at the moment of the pick.
 
 An instance is ready when its estimator uses GPS: the STATUSTEXT ``EKF3 IMU0 is using GPS``,
-read on SERIAL1 (TCP 5762 + 10 i on 127.0.0.1, where a companion HEARTBEAT is sent each second:
-ArduPilot sends texts only on links it has heard from), about 40 s after start at speedup 1
-(arming is refused with "Need Position Estimate" until then).  :func:`start_ardupilot` waits for it,
-bounded (:data:`READY_TIMEOUT_S`), then closes that probe link, and, whatever happens, stops
-every instance it started by its own process id: SIGTERM, then SIGKILL after
+read on SERIAL0 (where a companion HEARTBEAT is sent each second: ArduPilot sends texts only on
+links it has heard from), about 40 s after start at speedup 1 (arming is refused with "Need
+Position Estimate" until then).  With a key, it must also have signed what it sent since the
+key.  :func:`start_ardupilot` waits for that, bounded (:data:`READY_TIMEOUT_S`), and, whatever
+happens, stops every instance it started by its own process id: SIGTERM, then SIGKILL after
 :data:`STOP_TIMEOUT_S`.
 """
 
@@ -34,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import fcntl
 import json
+import math
 import os
 import socket
 import subprocess
@@ -71,16 +81,17 @@ MAX_INSTANCES = 20
 """Instance numbers 0..19."""
 
 API_PORT_BASE = 14700
-"""Instance i sends its SERIAL0 to 127.0.0.1:API_PORT_BASE + i (the bridge listens there)."""
+"""Instance i sends its SERIAL1 to 127.0.0.1:API_PORT_BASE + i (the bridge listens there)."""
 
 FRAME = {"mass": 1.0, "hoverThrOut": 0.5}
 """The simulated airframe (ArduPilot SITL's frame model, ``--model +:<file>``; every other
 value its default): 1 kg hovering at half throttle, a thrust-to-weight ratio of 2 (19.6 N),
 the class of PX4 SITL's SIH quadrotor (1 kg, 20 N), so that a mixed fleet flies one plan."""
 
-EXTRA_PARAMS = {"MOT_THST_HOVER": 0.5}
+EXTRA_PARAMS = {"MOT_THST_HOVER": 0.5, "SERIAL1_PROTOCOL": 2}
 """Parameters set at boot beyond copter.parm (a second ``--defaults`` file): the hover throttle
-the controller starts from is the frame's (it learns it in flight, MOT_HOVER_LEARN)."""
+the controller starts from is the frame's (it learns it in flight, MOT_HOVER_LEARN); the flight
+link SERIAL1 speaks MAVLink 2 (signing needs it)."""
 
 HOME = (47.397742, 8.545594, 488.0, 0.0)
 """Where every instance starts (latitude deg, longitude deg, altitude m AMSL, heading deg): PX4
@@ -139,7 +150,10 @@ class ArduPilotInstance:
     log_path: Path
     """Its console output."""
     api_port: int
-    """The UDP port on 127.0.0.1 its SERIAL0 sends to (the bridge's ``udpin``)."""
+    """The UDP port on 127.0.0.1 its SERIAL1, the flight link, sends to (the bridge's
+    ``udpin``)."""
+    signing_key: bytes | None = None
+    """The MAVLink 2 signing key loaded into it (None: unsigned)."""
     ready_at_s: float | None = None
     """time.monotonic() when it said its EKF uses GPS (None before)."""
     texts: list[str] = field(default_factory=list)
@@ -164,9 +178,9 @@ class ArduPilotInstance:
         return f"udpin:127.0.0.1:{self.api_port}"
 
     @property
-    def serial1_port(self) -> int:
-        """Its SERIAL1 TCP port (5762 + 10 i)."""
-        return 5762 + 10 * self.index
+    def serial0_port(self) -> int:
+        """Its SERIAL0 TCP port (5760 + 10 i)."""
+        return 5760 + 10 * self.index
 
     def log_text(self) -> str:
         """Its console output so far."""
@@ -178,7 +192,7 @@ class ArduPilotInstance:
 
 def instance_ports(i: int) -> tuple[list[int], list[int]]:
     """(UDP, TCP) ports instance i binds or sends to."""
-    return [5501 + 10 * i, API_PORT_BASE + i], [5762 + 10 * i, 5763 + 10 * i]
+    return [5501 + 10 * i, API_PORT_BASE + i], [5760 + 10 * i, 5763 + 10 * i]
 
 
 def _free(port: int, kind: int) -> bool:
@@ -225,9 +239,13 @@ def stop_instance(inst: ArduPilotInstance, timeout_s: float = STOP_TIMEOUT_S) ->
 
 
 def _wait_ready(instances: list[ArduPilotInstance], timeout_s: float) -> None:
-    """Wait until every instance said its EKF uses GPS, reading SERIAL1 on 127.0.0.1."""
+    """Wait until every instance said its EKF uses GPS (and, with a key, signs), on SERIAL0."""
     from firmware_sim.mavlink import packets as pk
+    from firmware_sim.mavlink import signing as sg
     from firmware_sim.mavlink.link import Outbox, open_link
+
+    keyed: dict[int, float] = {}  # instance -> when its SETUP_SIGNING was sent
+    signed_seen: dict[int, bool] = {}
 
     deadline = time.monotonic() + timeout_s
     links: dict[int, object] = {}
@@ -249,24 +267,42 @@ def _wait_ready(instances: list[ArduPilotInstance], timeout_s: float) -> None:
                 if conn is None:
                     try:
                         links[inst.index] = conn = open_link(
-                            f"tcp:127.0.0.1:{inst.serial1_port}", 245, 190
+                            f"tcp:127.0.0.1:{inst.serial0_port}", 245, 190
                         )
                     except OSError:
-                        continue  # SERIAL1 not listening yet
+                        continue  # SERIAL0 not listening yet
+                out = Outbox(245, 190, conn.write)  # type: ignore[attr-defined]
                 if beat:
                     # ArduPilot sends STATUSTEXT only on links it has heard from
-                    Outbox(245, 190, conn.write).send([pk.build_heartbeat_companion()])  # type: ignore[attr-defined]
+                    out.send([pk.build_heartbeat_companion()])
+                key = inst.signing_key
+                if (
+                    key is not None
+                    and not signed_seen.get(inst.index, False)
+                    and time.monotonic() - keyed.get(inst.index, -math.inf) > 2.0
+                ):
+                    # again every 2 s until what it sends is signed (early in its boot the
+                    # first one may be lost)
+                    stamp = sg.signing_timestamp(time.time())
+                    out.send([pk.build_setup_signing(inst.system_id, 0, key, stamp)])
+                    keyed[inst.index] = time.monotonic()
                 for _ in range(200):
                     m = conn.recv_msg()  # type: ignore[attr-defined]
                     if m is None:
                         break
+                    if (
+                        key is not None
+                        and time.monotonic() - keyed[inst.index] > 0.5
+                        and m.get_type() != "BAD_DATA"
+                    ):
+                        signed = bool(m.get_header().incompat_flags & sg.IFLAG_SIGNED)
+                        signed_seen[inst.index] = signed
                     if m.get_type() == "STATUSTEXT":
-                        text = str(m.text)
-                        inst.texts.append(text)
-                        if READY_TEXT in text:
-                            inst.ready_at_s = time.monotonic()
-                            pending.remove(inst)
-                            break
+                        inst.texts.append(str(m.text))
+                ready = any(READY_TEXT in t for t in inst.texts)
+                if ready and (key is None or signed_seen.get(inst.index, False)):
+                    inst.ready_at_s = time.monotonic()
+                    pending.remove(inst)
             time.sleep(0.1)
     finally:
         for conn in links.values():
@@ -274,9 +310,13 @@ def _wait_ready(instances: list[ArduPilotInstance], timeout_s: float) -> None:
                 conn.close()  # type: ignore[attr-defined]
     if pending:
         p = pending[0]
+        unsigned = [q.index for q in pending if q.signing_key is not None
+                    and not signed_seen.get(q.index, False)]  # fmt: skip
         raise ArduPilotUnavailableError(
             f"ArduCopter instances {[q.index for q in pending]} did not say '{READY_TEXT}' "
-            f"within {timeout_s:g} s; the first's last texts: {p.texts[-8:]}"
+            f"within {timeout_s:g} s"
+            + (f" (and {unsigned} did not sign after SETUP_SIGNING)" if unsigned else "")
+            + f"; the first's last texts: {p.texts[-8:]}"
         )
 
 
@@ -289,6 +329,7 @@ def start_ardupilot(
     ready_timeout_s: float = READY_TIMEOUT_S,
     home: tuple[float, float, float, float] = HOME,
     first_index: int | None = None,
+    signing_keys: list[bytes] | None = None,
 ) -> Iterator[list[ArduPilotInstance]]:
     """Start count ArduCopter SITL instances under base_dir, wait until each is armable, yield
     them; every instance started is stopped on exit, also when starting or the caller fails.
@@ -297,8 +338,11 @@ def start_ardupilot(
     each instance gets ``base_dir/ardupilot_<i>``.  build: default :func:`need_ardupilot`.
     ready_timeout_s: bound on the wait for all of them, s.  home: (lat deg, lon deg, alt m
     AMSL, heading deg).  first_index: where the search for free instance numbers starts
-    (default: apart for concurrent runs).
+    (default: apart for concurrent runs).  signing_keys: one MAVLink 2 signing key (32 bytes)
+    per instance, loaded over its SERIAL0 (SETUP_SIGNING); None: unsigned.
     """
+    if signing_keys is not None and len(signing_keys) != count:
+        raise ValueError(f"signing_keys: one per instance ({count}), got {len(signing_keys)}")
     if not 1 <= count <= MAX_INSTANCES:
         raise ValueError(f"count: 1..{MAX_INSTANCES} instances, got {count}")
     build = build or need_ardupilot()
@@ -328,14 +372,15 @@ def start_ardupilot(
                      "--defaults", f"{build.defaults},{extra}", f"-I{i}", "--sysid", str(i + 1),
                      "-w",
                      "--home", ",".join(f"{x:g}" for x in home),
-                     "--serial0", f"udpclient:127.0.0.1:{api}"],
+                     "--serial1", f"udpclient:127.0.0.1:{api}"],
                     cwd=workdir, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
                 )  # fmt: skip
-            instances.append(ArduPilotInstance(i, workdir, proc, log_path, api))
+            key = None if signing_keys is None else signing_keys[len(instances)]
+            instances.append(ArduPilotInstance(i, workdir, proc, log_path, api, signing_key=key))
         if len(instances) < count:
             raise ArduPilotUnavailableError(
                 f"only {len(instances)} of {count} ArduCopter instances could be given free "
-                f"ports: instance i needs UDP 5501+10i and {API_PORT_BASE}+i and TCP 5762+10i and "
+                f"ports: instance i needs UDP 5501+10i and {API_PORT_BASE}+i and TCP 5760+10i and "
                 f"5763+10i free, i < {MAX_INSTANCES}; another ArduPilot or test run holds them"
             )
         _wait_ready(instances, ready_timeout_s)

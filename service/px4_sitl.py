@@ -151,6 +151,12 @@ class Px4Instance:
     """PX4 SITL answers arming TEMPORARILY_REJECTED until EKF2 and its health checks settle, 5
     to 10 s after it is ready ('Ready for takeoff!'): armable this long after, s."""
 
+    @property
+    def signing_key(self) -> bytes | None:
+        """Its MAVLink 2 signing key: None (this PX4 build has no message signing:
+        docs/mavlink.md, "Loading the key into a real autopilot")."""
+        return None
+
     def armable_in_s(self) -> float:
         """How long until it can be armed, s (0: now)."""
         return max(0.0, self.armable_after_s - self.ready_for_s())

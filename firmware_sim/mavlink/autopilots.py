@@ -34,6 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_sim.mavlink import packets as pk
+from firmware_sim.vehicle_profile import ARDUPILOT_LIMIT_PARAMS
 
 mav = pk.mav
 
@@ -111,6 +112,14 @@ class Autopilot:
     thrust_params: tuple[tuple[str, str | None], ...] = ()
     """Parameters that give the airframe's maximum thrust (see
     :attr:`firmware_sim.mavlink.offboard.OffboardConfig.thrust_params`)."""
+
+    limit_param_names: tuple[tuple[str, str], ...] = ()
+    """(PX4 parameter, this autopilot's) for the controller limits a bridge reads
+    (``limit_params`` are named as PX4's)."""
+
+    def limit_param(self, px4_name: str) -> str:
+        """This autopilot's name of the controller limit PX4 calls px4_name (itself when none)."""
+        return dict(self.limit_param_names).get(px4_name, px4_name)
 
     def mode_name(self, custom_mode: int) -> str:
         """The mode's readable name (``OFFBOARD``, ``GUIDED``, ...)."""
@@ -192,6 +201,7 @@ ARDUPILOT = Autopilot(
     loss_timeout_param="GUID_TIMEOUT",
     default_loss_timeout_s=1.0,
     arm_lead_s=6.0,
+    limit_param_names=tuple((row[3], row[0]) for row in ARDUPILOT_LIMIT_PARAMS),
 )
 """ArduCopter (GUIDED)."""
 

@@ -125,6 +125,12 @@ USED_MESSAGES = frozenset(
 NOT_STREAMS = frozenset({"COMMAND_LONG", "COMMAND_INT", "MISSION_ITEM_INT", "MISSION_COUNT"})
 """Message kinds a vehicle sends now and then, not as a stream: never asked to stop."""
 
+PARAM_BURST = 4
+"""PARAM_REQUEST_READ sent at once, at most."""
+
+PARAM_BURST_GAP_S = 0.1
+"""Between two bursts of them, s."""
+
 QUIET_ASKS = 2
 """How many times the stop of one unused stream is asked (UDP may lose one)."""
 
@@ -388,6 +394,7 @@ class OffboardClient:
         ground after LAND."""
         self._position: Vector3 | None = None
         self._param_asks: dict[str, int] = {}
+        self._param_due: dict[str, float] = {}  # name -> when it may be asked again, s
         self._quiet_asks: dict[int, int] = {}  # message id -> times its stop was asked
         self._next_quiet_s = now_s
         self._next_param_s = now_s
@@ -596,19 +603,27 @@ class OffboardClient:
         return sorted(self._quiet_asks)
 
     def _param_tick(self, now_s: float) -> list[Message]:
+        """PARAM_REQUEST_READ of the parameters not answered yet: at most
+        :data:`PARAM_BURST` at a time, :data:`PARAM_BURST_GAP_S` apart (ArduPilot's queue of
+        parameter replies is short: a burst of 20 requests lost some replies, each name again
+        after ``param_retry_s`` until ``param_attempts``)."""
         c = self.config
-        names = list(c.limit_params)
+        names = [self.dialect.limit_param(n) for n in c.limit_params]
         if c.max_thrust_N is None and self.vehicle.max_thrust_N is None:
             names += [name for pair in c.thrust_params for name in pair if name is not None]
         if not names or now_s < self._next_param_s:
             return []
-        self._next_param_s = now_s + c.param_retry_s
         out = []
         for name in dict.fromkeys(names):
             k = self._param_asks.get(name, 0)
-            if k < c.param_attempts and name not in self.vehicle.params:
+            due = self._param_due.get(name, -math.inf) <= now_s
+            if k < c.param_attempts and name not in self.vehicle.params and due:
                 self._param_asks[name] = k + 1
+                self._param_due[name] = now_s + c.param_retry_s
                 out.append(pk.build_param_request_read(c.target_system, c.target_component, name))
+                if len(out) >= PARAM_BURST:
+                    break
+        self._next_param_s = now_s + PARAM_BURST_GAP_S
         return out
 
     def _on_heartbeat(self, hb: pk.Heartbeat, now_s: float) -> None:

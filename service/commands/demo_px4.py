@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import subprocess
 import sys
 import time
@@ -104,6 +105,7 @@ def spawn_bridges(
     """One ``fleet bridge`` per autopilot instance, agent k on instance k; added to the run's
     processes (:meth:`DemoRun.stop` ends them).  Each converts its vehicle's normalised thrust
     with the maximum of its own airframe's profile."""
+    from firmware_sim.mavlink.signing import write_signing_key
     from firmware_sim.vehicle_profile import load_profile
 
     n = run.n_agents()
@@ -113,6 +115,11 @@ def spawn_bridges(
     for k, inst in enumerate(instances):
         aid = run.agent_ids()[k]
         log_path = log_dir / f"bridge_{aid}.log"
+        signing: list[str] = []
+        if inst.signing_key is not None:
+            key_path = log_dir / f"{aid}.mavlink-key"
+            write_signing_key(key_path, inst.signing_key)
+            signing = ["--signing-key", str(key_path)]
         cmd = [
             sys.executable, "-m", "service.cli", "bridge",
             "--mavlink", inst.url, "--sysid", str(inst.system_id),
@@ -120,7 +127,7 @@ def spawn_bridges(
             "--agent-id", aid, "--index", str(k),
             "--plan", str(run.data_dir / "demo-plan.json"),
             "--router", run.endpoint, "--public-key", str(run.public_key_path),
-            "--fleet", run.fleet, "--log-level", log_level, *run.zenoh_args([aid]),
+            "--fleet", run.fleet, "--log-level", log_level, *run.zenoh_args([aid]), *signing,
         ]  # fmt: skip
         with log_path.open("wb") as log:
             proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=log)
@@ -287,7 +294,12 @@ def _instances(px4: int, ardupilot: int, base: Path) -> Iterator[list[SitlInstan
         if px4:
             out += stack.enter_context(start_px4(px4, base / "px4"))
         if ardupilot:
-            out += stack.enter_context(start_ardupilot(ardupilot, base / "ardupilot"))
+            # each ArduCopter gets a signing key of its own, loaded over its SERIAL0: its
+            # flight link (SERIAL1) then takes only frames its bridge signs
+            keys = [os.urandom(32) for _ in range(ardupilot)]
+            out += stack.enter_context(
+                start_ardupilot(ardupilot, base / "ardupilot", signing_keys=keys)
+            )
         yield out
 
 

@@ -14,13 +14,15 @@ the certified descent the bridge asks for LAND and the vehicle disarms itself on
 What is asserted, for each fleet: 0 violations (the checker's reaction is ``report``, so the
 flight goes on whatever it finds), no lost agent, every vehicle in the goal box and landed under
 its final pose, the worst tracking error within the plan's budget, each bridge on the dialect
-of its vehicle, ArduCopters' GUID_TIMEOUT set to 1 s and read back.
+of its vehicle, ArduCopters' GUID_TIMEOUT set to 1 s and read back, and their flight links
+signed (a key of their own each, loaded over SERIAL0: service/ardupilot_sitl.py).
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 from pathlib import Path
 
 import pytest
@@ -101,6 +103,9 @@ def test_real_autopilots_fly_the_case_study_from_the_ground_to_landing(
             assert "NAV_TAKEOFF accepted" in text, text[-3000:]
             assert "off the ground; armed and in GUIDED" in text, text[-3000:]
             assert "GUID_TIMEOUT = 1 s confirmed" in text, text[-3000:]
+            # its flight link is signed: ArduPilot takes only the frames its bridge signs
+            assert "MAVLink 2 signing on" in text, text[-3000:]
+            assert "refused by signing" not in text, text[-3000:]
     landed = report["landed"]
     assert set(report["final_states"].values()) == {wire.STATE_LANDED}, report["final_states"]
     final = report["final_positions"]
@@ -121,8 +126,9 @@ def contextlib_stack(n_px4, n_ardupilot, base, px4_build, ap_build):
             out = []
             if n_px4:
                 out += stack.enter_context(start_px4(n_px4, base / "px4", build=px4_build))
+            keys = [os.urandom(32) for _ in range(n_ardupilot)]
             out += stack.enter_context(
-                start_ardupilot(n_ardupilot, base / "ardupilot", build=ap_build)
+                start_ardupilot(n_ardupilot, base / "ardupilot", build=ap_build, signing_keys=keys)
             )
             yield out
 

@@ -81,12 +81,9 @@ def test_client_flies_arducopter_from_the_ground_to_landing(tmp_path) -> None:
         assert client.status.vehicle_armed is False
         assert client.status.vehicle_mode == "LAND"
         # the profile's parameters are the running SITL's (MOT_THST_HOVER is learned in flight)
-        # (a burst of PARAM_REQUEST_READ overflows ArduPilot's reply queue: one of 17 went
-        # unanswered in 5 asks in one run, so the answered ones are compared, most must answer)
         got = client.vehicle.params
-        answered = [name for name in profile.params if name in got]
-        assert len(answered) >= len(profile.params) - 2, sorted(set(profile.params) - set(got))
-        for name in answered:
+        assert set(profile.params) <= set(got), sorted(set(profile.params) - set(got))
+        for name, value in profile.params.items():
             if name != "MOT_THST_HOVER":
-                assert got[name] == pytest.approx(profile.params[name], rel=1e-6), name
-        assert "MOT_THST_HOVER" not in got or 0.3 < got["MOT_THST_HOVER"] < 0.7
+                assert got[name] == pytest.approx(value, rel=1e-6), name
+        assert 0.3 < got["MOT_THST_HOVER"] < 0.7

@@ -205,3 +205,27 @@ def test_options_are_checked() -> None:
         OffboardConfig(takeoff_height_m=0.0)
     with pytest.raises(OffboardConfigError, match="setpoint_loss_timeout_s"):
         OffboardConfig(setpoint_loss_timeout_s=float("nan"))
+
+
+def test_arducopter_controller_limits_are_read_and_compared_in_its_units() -> None:
+    from firmware_sim.vehicle_profile import (
+        ARDUPILOT_LIMIT_PARAMS,
+        ardupilot_needs,
+        controller_limit_problems,
+    )
+
+    c = OffboardClient(
+        lambda now: None,
+        OffboardConfig(limit_params=("MPC_XY_VEL_MAX", "MPC_TILTMAX_AIR"), max_thrust_N=20.0),
+        now_s=0.0,
+    )
+    c.handle(_copter_heartbeat(0, armed=False), 0.0)
+    asked = [m.param_id for m in c.tick(0.0) if m.get_type() == "PARAM_REQUEST_READ"]
+    assert asked == ["WPNAV_SPEED", "ANGLE_MAX"]  # ArduCopter's names, not PX4's
+    needs = ardupilot_needs({"MPC_XY_VEL_MAX": 4.0, "MPC_TILTMAX_AIR": 30.0})
+    assert needs == {"WPNAV_SPEED": 400.0, "ANGLE_MAX": 3000.0}
+    table = tuple(row[:3] for row in ARDUPILOT_LIMIT_PARAMS)
+    assert controller_limit_problems({"WPNAV_SPEED": 1000.0, "ANGLE_MAX": 3000.0}, needs,
+                                     table=table) == []  # fmt: skip
+    (why,) = controller_limit_problems({"WPNAV_SPEED": 300.0}, needs, table=table)
+    assert "WPNAV_SPEED is 300 cm/s, below the plan's horizontal speed of 400 cm/s" in why
