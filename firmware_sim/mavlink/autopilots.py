@@ -113,6 +113,9 @@ class Autopilot:
     """Parameters that give the airframe's maximum thrust (see
     :attr:`firmware_sim.mavlink.offboard.OffboardConfig.thrust_params`)."""
 
+    param_c_cast: bool = False
+    """Whether its integer parameters travel as the float's value (ArduPilot's C-cast
+    encoding), not PX4's bytewise one."""
     limit_param_names: tuple[tuple[str, str], ...] = ()
     """(PX4 parameter, this autopilot's) for the controller limits a bridge reads
     (``limit_params`` are named as PX4's)."""
@@ -202,6 +205,7 @@ ARDUPILOT = Autopilot(
     default_loss_timeout_s=1.0,
     arm_lead_s=6.0,
     limit_param_names=tuple((row[3], row[0]) for row in ARDUPILOT_LIMIT_PARAMS),
+    param_c_cast=True,
 )
 """ArduCopter (GUIDED)."""
 

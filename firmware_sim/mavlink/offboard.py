@@ -534,7 +534,7 @@ class OffboardClient:
                 self.vehicle.home = pk.parse_home_position(msg)
         elif kind == "PARAM_VALUE":
             with contextlib.suppress(pk.PacketError):
-                self._on_param(pk.parse_param_value(msg))
+                self._on_param(pk.parse_param_value(msg, c_cast=self.dialect.param_c_cast))
         elif kind == "STATUSTEXT":
             text = pk.parse_statustext(msg).text
             self.vehicle.last_text = text

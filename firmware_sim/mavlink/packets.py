@@ -971,8 +971,28 @@ def param_to_wire(value: float, param_type: int) -> float:
     raise PacketError(f"param_type: only INT32 ({PARAM_INT32}) and REAL32 ({PARAM_REAL32})")
 
 
-def param_from_wire(wire: float, param_type: int) -> float | int:
-    """Inverse of :func:`param_to_wire`."""
+_C_CAST_INT_TYPES = frozenset(
+    {
+        mav.MAV_PARAM_TYPE_UINT8,
+        mav.MAV_PARAM_TYPE_INT8,
+        mav.MAV_PARAM_TYPE_UINT16,
+        mav.MAV_PARAM_TYPE_INT16,
+        mav.MAV_PARAM_TYPE_UINT32,
+        mav.MAV_PARAM_TYPE_INT32,
+    }
+)
+
+
+def param_from_wire(wire: float, param_type: int, *, c_cast: bool = False) -> float | int:
+    """Inverse of :func:`param_to_wire` (PX4's bytewise encoding of INT32).
+
+    c_cast: the sender's integers are the float's value (ArduPilot's encoding,
+    MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_C_CAST: ANGLE_MAX is an INT16 sent as 3000.0), for
+    every integer type."""
+    if c_cast and param_type in _C_CAST_INT_TYPES:
+        if not math.isfinite(wire):
+            raise PacketError(f"param_value: an integer parameter sent as {wire}")
+        return round(wire)
     if param_type == PARAM_INT32:
         return struct.unpack("<i", struct.pack("<f", wire))[0]
     if param_type == PARAM_REAL32:
@@ -1007,12 +1027,12 @@ def build_param_value(p: ParamValue) -> Message:
     )
 
 
-def parse_param_value(msg: Message) -> ParamValue:
-    """A PARAM_VALUE as a :class:`ParamValue`."""
+def parse_param_value(msg: Message, *, c_cast: bool = False) -> ParamValue:
+    """A PARAM_VALUE as a :class:`ParamValue` (c_cast: see :func:`param_from_wire`)."""
     _expect(msg, "PARAM_VALUE")
     return ParamValue(
         msg.param_id,
-        param_from_wire(msg.param_value, msg.param_type),
+        param_from_wire(msg.param_value, msg.param_type, c_cast=c_cast),
         msg.param_type,
         msg.param_count,
         msg.param_index,

@@ -1,14 +1,17 @@
-"""``fleet calibrate``: measure a vehicle profile's tracking budget against PX4 SITL.
+"""``fleet calibrate``: measure a vehicle profile's tracking budget against PX4 SITL or
+ArduCopter SITL (``--autopilot``, by default the one the profile names: ``ardupilot_sitl_quad``
+is ArduCopter's, every other PX4's).
 
 For each *level* (a set of limits: horizontal acceleration, tilt, horizontal, climb and descent
 speed) the scenario (default ``examples/paper_case_study_3d_px4.json``) is planned at minimum
 time within that level's limits, so that the plan reaches them, and flown from the ground to
-landing by N PX4 SITL instances through ``fleet serve`` and one ``fleet bridge`` each, exactly
-as ``fleet demo --px4`` flies it (the checker's reaction is ``report``: the flight is not
-stopped at a violation, it is measured).  Every telemetry sample of a flying vehicle carries
-its position and the setpoint of the same instant; :mod:`service.tracking_calibration` turns
-them into the error as a function of the plan's acceleration, jerk and tilt, and each level's
-budget: the worst error times (1 + ``--margin``), rounded up to 5 cm.
+landing by N SITL instances through ``fleet serve`` and one ``fleet bridge`` each, exactly
+as ``fleet demo --px4`` (``--ardupilot``) flies it (the checker's reaction is ``report``: the
+flight is not stopped at a violation, it is measured).  Every telemetry sample of a flying
+vehicle carries its position and the setpoint of the same instant;
+:mod:`service.tracking_calibration` turns them into the error as a function of the plan's
+acceleration, jerk and tilt, and each level's budget: the worst error times (1 +
+``--margin``), rounded up to 5 cm.
 
 It prints one line per level and writes the data (``-o``, default
 ``firmware_sim/vehicle_profiles/calibration/<profile>.json``); with ``--write`` it also writes
@@ -23,9 +26,12 @@ Exit status: 0 when every level flew and was measured, 1 when a level could not 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -35,6 +41,9 @@ CALIBRATION_FORMAT = "continuum-fleet/tracking-calibration"
 
 DEFAULT_SCENARIO = Path("examples/paper_case_study_3d_px4.json")
 """The scenario flown at every level (relative to the working directory)."""
+
+DEFAULT_SCENARIO_ARDUPILOT = Path("examples/paper_case_study_3d_ardupilot.json")
+"""The same for ArduCopter (the same geometry and route)."""
 
 DEFAULT_PROFILE = "px4_sih_quadx"
 """The profile calibrated by default."""
@@ -131,10 +140,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     """Add ``calibrate`` to the ``fleet`` parser."""
     p = sub.add_parser(
         "calibrate",
-        help="measure a vehicle profile's tracking budget against PX4 SITL",
+        help="measure a vehicle profile's tracking budget against PX4 or ArduCopter SITL",
         description=(
             "Fly the scenario at each level's limits (planned at minimum time, so the plan "
-            "reaches them) with N PX4 SITL instances from the ground to landing, measure the "
+            "reaches them) with N PX4 or ArduCopter SITL instances from the ground to landing, "
+            "measure the "
             "tracking error against the setpoint of the same instant as a function of the "
             "plan's acceleration, jerk and tilt, and give each level's budget (worst error x "
             "(1 + margin)).  Writes the data; --write also puts the budgets into the profile.  "
@@ -148,16 +158,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         "flown with it",
     )
     p.add_argument(
+        "--autopilot",
+        choices=("auto", "px4", "ardupilot"),
+        default="auto",
+        help="the autopilot flown: px4 (PX4 SITL) or ardupilot (ArduCopter SITL); auto "
+        "(default): ardupilot for the profile ardupilot_sitl_quad, else px4",
+    )
+    p.add_argument(
         "--scenario",
-        default=str(DEFAULT_SCENARIO),
-        help=f"a 3-D scenario from the ground to landing (default {DEFAULT_SCENARIO})",
+        default=None,
+        help=f"a 3-D scenario from the ground to landing (default {DEFAULT_SCENARIO}, for "
+        f"ArduCopter {DEFAULT_SCENARIO_ARDUPILOT})",
     )
     p.add_argument(
         "--count",
         type=int,
         default=4,
         metavar="N",
-        help="PX4 instances (vehicles) per flight, 1..10, at most the scenario's agents "
+        help="SITL instances (vehicles) per flight, 1..10, at most the scenario's agents "
         "(default 4)",
     )
     p.add_argument(
@@ -197,9 +215,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def fly_level(
-    scenario: dict[str, Any], count: int, work_dir: Path, fleet: str, say: Any
+    scenario: dict[str, Any],
+    count: int,
+    work_dir: Path,
+    fleet: str,
+    say: Any,
+    autopilot: str = "px4",
 ) -> dict[str, Any]:
-    """Plan and fly one level's scenario with count PX4 instances; returns the flight's figures
+    """Plan and fly one level's scenario with count SITL instances of autopilot (``px4``,
+    ``ardupilot``: each ArduCopter signed with a key of its own); returns the flight's figures
     (:func:`service.tracking_calibration.level_summary` without the budget's margin applied
     twice) with the plan's duration and the checker's counts.  Raises DemoError when a step
     fails (the planner's refusal included)."""
@@ -208,7 +232,6 @@ def fly_level(
     from service.commands.demo_mavlink import subset_scenario
     from service.commands.demo_px4 import fly
     from service.commands.fleet_listeners import TelemetryRecorder
-    from service.px4_sitl import start_px4
     from service.tracking_calibration import tracking_points
 
     run = DemoRun(subset_scenario(scenario, count), work_dir, fleet=fleet, quiet=True)
@@ -220,7 +243,7 @@ def fly_level(
             run.endpoint, run.fleet, every_s=0.0, credentials=run.checker_credentials
         )
         try:
-            with start_px4(run.n_agents(), work_dir / "px4") as instances:
+            with _start(autopilot, run.n_agents(), work_dir) as instances:
                 report = fly(run, instances, say=say, on_violation="report")
         finally:
             recorder.close()
@@ -255,6 +278,7 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         load_profile,
         profile_path,
     )
+    from service.ardupilot_sitl import ArduPilotInstance, ArduPilotUnavailableError, find_ardupilot
     from service.commands.demo_harness import DemoError, demo_data_dir, progress_printer
     from service.px4_sitl import Px4UnavailableError, find_px4
     from service.tracking_calibration import CalibrationError, budget_table, level_summary
@@ -271,11 +295,15 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     if args.repeats < 1:
         print("fleet calibrate: --repeats must be >= 1", file=sys.stderr)
         return 2
-    build, why = find_px4()
+    autopilot = args.autopilot
+    if autopilot == "auto":
+        autopilot = "ardupilot" if profile.name == ArduPilotInstance.profile else "px4"
+    build, why = (find_ardupilot if autopilot == "ardupilot" else find_px4)()
     if build is None:
         print(f"fleet calibrate: {why}", file=sys.stderr)
         return 2
-    path = Path(args.scenario)
+    default = DEFAULT_SCENARIO_ARDUPILOT if autopilot == "ardupilot" else DEFAULT_SCENARIO
+    path = Path(args.scenario or default)
     if not path.is_file():
         print(f"fleet calibrate: --scenario: {path} not found", file=sys.stderr)
         return 2
@@ -300,11 +328,17 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
             try:
                 with demo_data_dir(None, "fleet-calibrate-") as work:
                     flown = fly_level(
-                        level_scenario(base, limits), args.count, work, args.fleet, say
+                        level_scenario(base, limits), args.count, work, args.fleet, say, autopilot
                     )
                 summary = level_summary(flown.pop("points"), margin=args.margin,
                                         step_m=BUDGET_STEP_M)  # fmt: skip
-            except (DemoError, CalibrationError, Px4UnavailableError, ValueError) as e:
+            except (
+                DemoError,
+                CalibrationError,
+                Px4UnavailableError,
+                ArduPilotUnavailableError,
+                ValueError,
+            ) as e:
                 print(f"fleet calibrate: level {level.name}: {e}", file=sys.stderr)
                 entry["runs"].append({"error": str(e)})
                 failed += 1
@@ -333,7 +367,12 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         "format": CALIBRATION_FORMAT,
         "version": 1,
         "profile": profile.name,
-        "against": f"PX4 SITL ({build.binary.name}, SIH), through fleet serve and fleet bridge",
+        "against": (
+            f"ArduCopter SITL ({build.binary.name}, GUIDED, frame {ArduPilotInstance.profile})"
+            if autopilot == "ardupilot"
+            else f"PX4 SITL ({build.binary.name}, SIH)"
+        )
+        + ", through fleet serve and fleet bridge",
         "scenario": base.get("name", path.stem),
         "vehicles": args.count,
         "repeats": args.repeats,
@@ -355,6 +394,22 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
         write_budgets(target, table, data, out)
         say(f"calibrate: wrote the budgets into {target}")
     return 1 if failed or not table else 0
+
+
+@contextlib.contextmanager
+def _start(autopilot: str, count: int, work_dir: Path) -> Iterator[list[Any]]:
+    """count SITL instances of autopilot, stopped on exit (ArduCopters signed, as in the demo)."""
+    if autopilot == "ardupilot":
+        from service.ardupilot_sitl import start_ardupilot
+
+        keys = [os.urandom(32) for _ in range(count)]
+        with start_ardupilot(count, work_dir / "ardupilot", signing_keys=keys) as instances:
+            yield list(instances)
+    else:
+        from service.px4_sitl import start_px4
+
+        with start_px4(count, work_dir / "px4") as instances:
+            yield list(instances)
 
 
 def kept_levels(out: Path, profile: Any, flown: set[str]) -> list[dict[str, Any]]:

@@ -229,3 +229,19 @@ def test_arducopter_controller_limits_are_read_and_compared_in_its_units() -> No
                                      table=table) == []  # fmt: skip
     (why,) = controller_limit_problems({"WPNAV_SPEED": 300.0}, needs, table=table)
     assert "WPNAV_SPEED is 300 cm/s, below the plan's horizontal speed of 400 cm/s" in why
+
+
+def test_arducopter_integer_parameters_are_read_as_it_sends_them() -> None:
+    # ArduPilot sends ANGLE_MAX (an INT16) as the float 3000.0 (C-cast), PX4 an INT32 bytewise
+    c = OffboardClient(
+        lambda now: None,
+        OffboardConfig(limit_params=("ANGLE_MAX",), max_thrust_N=20.0),
+        now_s=0.0,
+    )
+    c.handle(_copter_heartbeat(0, armed=False), 0.0)
+    msg = mav.MAVLink_param_value_message(b"ANGLE_MAX", 3000.0, mav.MAV_PARAM_TYPE_INT16, 1, 0)
+    c.handle(_from_vehicle(msg), 0.0)
+    assert c.vehicle.params["ANGLE_MAX"] == 3000.0
+    assert pk.param_from_wire(3000.0, mav.MAV_PARAM_TYPE_INT16, c_cast=True) == 3000
+    with pytest.raises(pk.PacketError):
+        pk.param_from_wire(3000.0, mav.MAV_PARAM_TYPE_INT16)  # not PX4's encoding
