@@ -1,4 +1,5 @@
-"""The bridge's MAVLink side: an offboard client that flies a PX4 from any setpoint source.
+"""The bridge's MAVLink side: an offboard client that flies a PX4 or an ArduCopter from any
+setpoint source.
 
 A setpoint source is any callable ``setpoints(t_s) -> (position, velocity, acceleration) | None``
 in ENU (m, m/s, m/s^2; length 3, or length 2 with ``planar_altitude_m`` set), where ``t_s`` is
@@ -12,7 +13,13 @@ Two layers, as for the vehicle:
   ``tick(now_s)`` returns what to send now.  No clock reads, no sockets.
 - :func:`run_offboard`: the thin link loop around it, with an injected ``clock``.
 
-The sequence is the one PX4 requires: wait for the vehicle's HEARTBEAT; stream
+What differs between the two autopilots (modes, take-off, hold, landing, streams, parameter
+encoding) is one table, :mod:`firmware_sim.mavlink.autopilots`, picked from the vehicle's first
+HEARTBEAT (``OffboardConfig.autopilot``); ArduCopter's sequence is the same state machine with
+GUIDED for OFFBOARD, no stream before it, a TAKEOFF state after arming on the ground
+(MAV_CMD_NAV_TAKEOFF, no setpoint until it is off the ground and the source's setpoint has
+reached it), GUID_TIMEOUT set and read back before arming, BRAKE for HOLD and LAND (mode 9)
+for NAV_LAND.  The sequence below is the one PX4 requires: wait for the vehicle's HEARTBEAT; stream
 SET_POSITION_TARGET_LOCAL_NED (type_mask 3072, MAV_FRAME_LOCAL_NED) at ``rate_hz`` for
 ``prestream_s``; request OFFBOARD (DO_SET_MODE); then arm; then keep streaming.  Every command
 is retried within bounds (``max_attempts`` sends, ``ack_timeout_s`` apart when unanswered,

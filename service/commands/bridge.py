@@ -30,13 +30,16 @@ that --help does not load pymavlink (a test checks the two agree)."""
 EXIT_NO_ROUTER = 3
 
 _DESCRIPTION = """\
-Fly one PX4-style autopilot from the fleet's motion map, as an agent process would.
+Fly one autopilot (PX4, or ArduCopter in GUIDED) from the fleet's motion map, as an agent
+process would.
 
 The bridge gets the fleet's signed map over Zenoh (queryable, then subscription), checks its
 signature against --public-key, and derives its vehicle's setpoints locally from its reference
 position X_i with the onboard evaluator.  It streams SET_POSITION_TARGET_LOCAL_NED (LOCAL_NED,
 position + velocity + acceleration, type_mask 3072) at --rate Hz over MAVLink 2, in PX4's order:
-stream first, then OFFBOARD, then arm.  The vehicle's telemetry is relayed to
+stream first, then OFFBOARD, then arm; to an ArduCopter (recognised from its HEARTBEAT, or
+--autopilot ardupilot): GUIDED, arm, its own NAV_TAKEOFF from the ground, then the stream, and
+LAND at the end (docs/mavlink.md, "Two autopilots").  The vehicle's telemetry is relayed to
 fleet/<fleet>/agents/<agent-id>/telemetry with a liveliness token, so the fleet's telemetry
 checker watches it exactly like an agent.
 
