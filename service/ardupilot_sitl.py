@@ -41,20 +41,18 @@ happens, stops every instance it started by its own process id: SIGTERM, then SI
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import math
 import os
-import socket
 import subprocess
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, ClassVar
 
-from service.errors import FleetError
+from service.errors import FleetError, Reason
+from service.sitl_processes import claim_instance, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository's root."""
@@ -113,11 +111,12 @@ def find_ardupilot() -> tuple[ArduPilotBuild | None, str]:
     """The build, or None and why not (the setting or the default path, and what is missing)."""
     setting = os.environ.get(ENV_BINARY, "").strip()
     binary = Path(setting) if setting else DEFAULT_BINARY
-    where = f"{ENV_BINARY}={setting}" if setting else f"the default {DEFAULT_BINARY.name} path"
+    where = f"{ENV_BINARY}={setting}" if setting else f"the default {binary}"
     if not binary.is_file() or not os.access(binary, os.X_OK):
         return None, (
-            f"no ArduCopter SITL executable at {binary} ({where}); set {ENV_BINARY} to ArduPilot's "
-            "arducopter built with ./waf configure --board sitl && ./waf copter"
+            f"no ArduCopter SITL executable at {where}; set {ENV_BINARY} to ArduPilot's "
+            "arducopter built with ./waf configure --board sitl && ./waf copter (README.md, "
+            "'ArduCopter SITL')"
         )
     defaults = binary.parent.parent / "copter.parm"
     if not defaults.is_file():
@@ -133,7 +132,7 @@ def need_ardupilot() -> ArduPilotBuild:
     """The build; raises :class:`ArduPilotUnavailableError` (saying why) without one."""
     build, why = find_ardupilot()
     if build is None:
-        raise ArduPilotUnavailableError(why)
+        raise ArduPilotUnavailableError(Reason(ENV_BINARY, why, "see README.md, 'ArduCopter SITL'"))
     return build
 
 
@@ -195,47 +194,15 @@ def instance_ports(i: int) -> tuple[list[int], list[int]]:
     return [5501 + 10 * i, API_PORT_BASE + i], [5760 + 10 * i, 5763 + 10 * i]
 
 
-def _free(port: int, kind: int) -> bool:
-    with socket.socket(socket.AF_INET, kind) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
 def _claim(i: int) -> IO[str] | None:
-    path = Path(tempfile.gettempdir()) / f"continuum-fleet-ardupilot-{i}.lock"
-    f = path.open("a")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        return None
+    """The instance's lock (held open) when no other run holds it and its ports are free."""
     udp, tcp = instance_ports(i)
-    if not (
-        all(_free(p, socket.SOCK_DGRAM) for p in udp)
-        and all(_free(p, socket.SOCK_STREAM) for p in tcp)
-    ):
-        f.close()
-        return None
-    return f
+    return claim_instance("ardupilot", i, udp, tcp)
 
 
 def stop_instance(inst: ArduPilotInstance, timeout_s: float = STOP_TIMEOUT_S) -> int | None:
     """Stop one instance by its own process id: SIGTERM, then SIGKILL after timeout_s (s)."""
-    p = inst.process
-    if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            p.terminate()
-        try:
-            p.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                p.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=timeout_s)
-    return p.poll()
+    return stop_process(inst.process, timeout_s)
 
 
 def _wait_ready(instances: list[ArduPilotInstance], timeout_s: float) -> None:

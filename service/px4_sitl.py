@@ -34,11 +34,8 @@ happens, stops every instance it started by its own process id: SIGTERM, then SI
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import os
-import socket
 import subprocess
-import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -46,6 +43,7 @@ from pathlib import Path
 from typing import IO, ClassVar
 
 from service.errors import FleetError, Reason
+from service.sitl_processes import claim_instance, stop_process
 
 ROOT = Path(__file__).resolve().parents[1]
 """The repository's root."""
@@ -215,15 +213,6 @@ class Px4Instance:
         return READY_MARK in self.log_text()
 
 
-def _udp_free(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("0.0.0.0", port))
-        except OSError:
-            return False
-    return True
-
-
 def instance_ports(i: int) -> list[int]:
     """Every UDP port instance i binds, and the one its client binds, sorted."""
     return sorted([API_PORT_BASE + i, *(b + i for b in PX4_PORT_BASES)])
@@ -231,17 +220,7 @@ def instance_ports(i: int) -> list[int]:
 
 def _claim(i: int) -> IO[str] | None:
     """The instance's lock (held open) when no other run holds it and its ports are free."""
-    path = Path(tempfile.gettempdir()) / f"continuum-fleet-px4-{i}.lock"
-    f = path.open("a")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        return None
-    if not all(_udp_free(p) for p in instance_ports(i)):
-        f.close()  # closing releases the lock
-        return None
-    return f
+    return claim_instance("px4", i, instance_ports(i))
 
 
 def _command_links(build: Px4Build, bin_dir: Path) -> Path:
@@ -264,18 +243,7 @@ def stop_instance(inst: Px4Instance, timeout_s: float = STOP_TIMEOUT_S) -> int |
 
     Returns its exit status (None when it could not be reaped).
     """
-    p = inst.process
-    if p.poll() is None:
-        with contextlib.suppress(ProcessLookupError):
-            p.terminate()
-        try:
-            p.wait(timeout=timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                p.kill()
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                p.wait(timeout=timeout_s)
-    return p.poll()
+    return stop_process(inst.process, timeout_s)
 
 
 @contextlib.contextmanager
