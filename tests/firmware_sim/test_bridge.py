@@ -480,9 +480,10 @@ def test_a_vehicle_whose_clock_runs_slow_is_stamped_on_the_fleets_clock(router) 
     assert fit is not None and fit.rate_known
     assert fit.rate == pytest.approx(0.95, abs=0.003)
     assert fit.uncertainty_s < 0.005
-    # the vehicle asked at 10 Hz over the 2.5 s (fewer when a busy machine delays its start)
+    # the vehicle asked at 10 Hz (TIMESYNC) and 1 Hz (PING) over the 2.5 s, fewer when a busy
+    # machine delays its start (a CI run answered 14 and 1)
     assert stats.link_clock.timesync_answered >= 10
-    assert stats.link_clock.pings_answered >= 2
+    assert stats.link_clock.pings_answered >= 1
     with router._lock:
         arrivals = list(router.arrivals)
     assert len(arrivals) > 30
